@@ -1,0 +1,160 @@
+"""The device layer: one small abstract class per kind of device, one config per backend.
+
+The recorder only talks to these classes, so the code above this seam is the code that runs on
+the robot. Backends:
+
+========================= ===================================== ===========================
+kind                      simulated (default)                   hardware
+========================= ===================================== ===========================
+:class:`MagneticSource`   ``collect.sim.SimMagneticSource``     ``tle493d-i2c``, ``rosbridge``
+:class:`TrackerSource`    ``collect.sim.SimTrackerSource``      ``openvr``
+:class:`RobotSink`        ``collect.sim.SimRobotSink``          ``rosbridge``; ``none``
+========================= ===================================== ===========================
+
+Every device is a context manager: ``with source: batch = source.read()``. ``read()`` blocks
+until the next readings are available on the device's :class:`Clock` and returns them as one
+batch (arrays over time); a hardware source typically returns one sample, a simulated source
+running on a :class:`SimClock` returns a whole block at once.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+from .log_format import MagneticBatch, TargetBatch, TrackerBatch
+
+
+class Clock(ABC):
+    """The host clock the recorder stamps ``log_time`` with (ns since the Unix epoch)."""
+
+    realtime: bool
+
+    @abstractmethod
+    def now_ns(self) -> int: ...
+
+    @abstractmethod
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
+        """Wait until ``t_ns``; return ``False`` if ``stop`` was set first."""
+
+
+class WallClock(Clock):
+    realtime = True
+
+    def now_ns(self) -> int:
+        return time.time_ns()
+
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
+        delay = (t_ns - time.time_ns()) / 1e9
+        if delay <= 0:
+            return not (stop and stop.is_set())
+        if stop is None:
+            time.sleep(delay)
+            return True
+        return not stop.wait(delay)
+
+
+class SimClock(Clock):
+    """A simulated clock for ``--speed max``: sleeping advances time instead of waiting."""
+
+    realtime = False
+
+    def __init__(self, start_ns: int | None = None):
+        self._t = int(start_ns if start_ns is not None else time.time_ns())
+        self._lock = threading.Lock()
+
+    def now_ns(self) -> int:
+        return self._t
+
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
+        with self._lock:
+            self._t = max(self._t, int(t_ns))
+        return not (stop and stop.is_set())
+
+
+@dataclass
+class DeviceStatus:
+    """A one-line health summary for the live display."""
+
+    name: str
+    state: str = "ok"  # "ok", "degraded", "lost", …
+    detail: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Device(ABC):
+    """Connect/disconnect lifecycle shared by every device."""
+
+    name: str = "device"
+
+    def __init__(self) -> None:
+        self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def connect(self) -> None:
+        """Open the device. Raise :class:`joint_calib.errors.DeviceError` (one line) if absent."""
+        self._connected = True
+
+    def disconnect(self) -> None:
+        self._connected = False
+
+    def describe(self) -> dict[str, Any]:
+        """What goes into the log's ``devices`` metadata (ids, serials, backend)."""
+        return {"backend": type(self).__name__}
+
+    def status(self) -> DeviceStatus:
+        return DeviceStatus(self.name)
+
+    def __enter__(self):
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.disconnect()
+
+
+class MagneticSource(Device):
+    """All Hall sensors of one joint, read together."""
+
+    name = "magnetic"
+    rate_hz: float
+    sensor_ids: list[int]
+
+    @abstractmethod
+    def read(self) -> MagneticBatch:
+        """Block until the next reading(s); faults are flagged in ``status``, never raised."""
+
+
+class TrackerSource(Device):
+    """The base and moving trackers, sampled at the same instant (index 0 = base, 1 = moving)."""
+
+    name = "trackers"
+    rate_hz: float
+    serials: tuple[str, str]
+
+    @abstractmethod
+    def read(self) -> TrackerBatch:
+        """Block until the next poll(s); loss of tracking is data (validity flags), not an error."""
+
+
+class RobotSink(Device):
+    """Where commanded joint targets go."""
+
+    name = "robot"
+
+    @abstractmethod
+    def send(self, targets: TargetBatch) -> None:
+        """Command targets (sorted in time). Must not block the recorder for long."""
+
+
+class NullRobotSink(RobotSink):
+    """``robot.sink = "none"``: the joint is moved by hand or by another program."""
+
+    def send(self, targets: TargetBatch) -> None:
+        return None

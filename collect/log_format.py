@@ -1,0 +1,764 @@
+"""The recording format: one self-describing MCAP log per collection session.
+
+This module owns both the writer and the reader, so the format changes in one place.
+
+Channels (protobuf; Foxglove's well-known schemas where one fits):
+
+================== ========================== ============================================
+topic              schema                     content
+================== ========================== ============================================
+/magnetic          jointcalib.MagneticReading all sensors of the joint, mT, per-sensor status
+/target            foxglove.JointStates       commanded joint targets q0..q2 (rad)
+/tracker/base      foxglove.PoseInFrame       base tracker pose in the tracking world
+/tracker/moving    foxglove.PoseInFrame       moving tracker pose in the tracking world
+/tracker/relative  foxglove.PoseInFrame       moving tracker in the base tracker's frame
+/tracker/state     jointcalib.TrackerState    per tracker: pose valid, connected, result
+/events            foxglove.Log               notable events (clamped targets, gaps, …)
+/sim/truth         jointcalib.SimTruth        simulated rigs only: true angles per reading
+/sim/tracker_truth jointcalib.SimTrackerTruth simulated rigs only: truth per tracker poll
+================== ========================== ============================================
+
+Times: every message has ``log_time`` = host receive time and ``publish_time`` = the source's own
+sample time (its own clock) or the receive time where the source has none, both in ns since the
+Unix epoch. The host clock is ``time.time_ns()`` (the simulated clock in ``--speed max``, which
+starts at the session's wall-clock start). Metadata records ``format``, ``rig``, ``session``,
+``devices`` and, for simulated rigs, ``sim_truth``; the rig file is attached as ``rig.toml``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+from foxglove_schemas_protobuf.Log_pb2 import Log as FoxgloveLog
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import register_schema
+
+from joint_calib.errors import LogError
+
+FORMAT_NAME = "joint-calib-log"
+FORMAT_VERSION = "1"
+PROFILE = "joint-calib"
+
+TOPIC_MAGNETIC = "/magnetic"
+TOPIC_TARGET = "/target"
+TOPIC_TRACKER_BASE = "/tracker/base"
+TOPIC_TRACKER_MOVING = "/tracker/moving"
+TOPIC_TRACKER_RELATIVE = "/tracker/relative"
+TOPIC_TRACKER_STATE = "/tracker/state"
+TOPIC_EVENTS = "/events"
+TOPIC_SIM_TRUTH = "/sim/truth"
+TOPIC_SIM_TRACKER_TRUTH = "/sim/tracker_truth"
+
+FRAME_WORLD = "tracking_world"
+FRAME_BASE_TRACKER = "tracker_base"
+
+TRACKER_ROLES = ("base", "moving")
+
+# Per-sensor status bits of a magnetic reading. 0 = a good reading.
+SENSOR_OK = 0
+SENSOR_MISSING = 1 << 0  # no value this sample (NaN); e.g. NACK or device gone
+SENSOR_ERROR_VALUE = 1 << 1  # all axes at the -2048 LSB (-266.24 mT) error value, or 0xFF bytes
+SENSOR_SATURATED = 1 << 2  # at least one axis at ±range
+SENSOR_FROZEN = 1 << 3  # frame counter did not advance / identical to the previous reading
+SENSOR_PARITY = 1 << 4  # parity or validity bits wrong
+SENSOR_RESET = 1 << 5  # driver reset and re-initialised the sensor before this reading
+SENSOR_STATUS_NAMES = {
+    SENSOR_MISSING: "missing",
+    SENSOR_ERROR_VALUE: "error_value",
+    SENSOR_SATURATED: "saturated",
+    SENSOR_FROZEN: "frozen",
+    SENSOR_PARITY: "parity",
+    SENSOR_RESET: "reset",
+}
+
+# Injected-fault bits in the simulator's truth (what was done to each reading).
+INJECT_SPIKE = 1 << 0
+INJECT_FROZEN = 1 << 1
+INJECT_ERROR_VALUE = 1 << 2
+INJECT_DROPPED = 1 << 3  # the whole reading was dropped (no /magnetic message for it)
+INJECT_NAMES = {INJECT_SPIKE: "spike", INJECT_FROZEN: "frozen", INJECT_ERROR_VALUE: "error_value", INJECT_DROPPED: "dropped"}
+
+# Tracker truth bits.
+TRACKER_INJECT_DROPOUT = 1 << 0
+TRACKER_INJECT_JUMP = 1 << 1
+
+# OpenVR ETrackingResult values (openvr.h).
+TRACKING_UNINITIALIZED = 1
+TRACKING_CALIBRATING_IN_PROGRESS = 100
+TRACKING_CALIBRATING_OUT_OF_RANGE = 101
+TRACKING_RUNNING_OK = 200
+TRACKING_RUNNING_OUT_OF_RANGE = 201
+TRACKING_FALLBACK_ROTATION_ONLY = 300
+
+
+# ---- schemas ---------------------------------------------------------------------------------
+
+_F = descriptor_pb2.FieldDescriptorProto
+_TYPES = {
+    "uint32": _F.TYPE_UINT32,
+    "int32": _F.TYPE_INT32,
+    "int64": _F.TYPE_INT64,
+    "uint64": _F.TYPE_UINT64,
+    "float": _F.TYPE_FLOAT,
+    "double": _F.TYPE_DOUBLE,
+    "bool": _F.TYPE_BOOL,
+    "string": _F.TYPE_STRING,
+}
+
+# name -> [(field, type, repeated, comment)]. Field numbers are positions: append, never reorder.
+_MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
+    "MagneticReading": [
+        ("joint_id", "uint32", False),
+        ("sensor_id", "uint32", True),
+        ("x", "float", True),  # mT, per sensor, sensor frame
+        ("y", "float", True),
+        ("z", "float", True),
+        ("status", "uint32", True),  # SENSOR_* bits per sensor
+        ("temperature_c", "float", True),  # NaN where the sensor reports none
+        ("frame_counter", "uint32", True),
+    ],
+    "TrackerState": [
+        ("role", "string", True),  # "base", "moving"
+        ("serial", "string", True),
+        ("pose_valid", "bool", True),
+        ("connected", "bool", True),
+        ("tracking_result", "int32", True),  # OpenVR ETrackingResult
+        ("relative_valid", "bool", False),  # both poses valid and tracking OK
+    ],
+    "SimTruth": [
+        ("true_time_ns", "int64", False),  # physical instant of this reading, host clock
+        ("q", "double", True),  # true joint angles (rad), rig convention
+        ("quat", "double", True),  # true joint orientation (x, y, z, w)
+        ("injected", "uint32", True),  # INJECT_* bits per sensor
+        ("field_true_mT", "float", True),  # noise-free field, sensor-major (s0x, s0y, s0z, s1x, …)
+        ("temperature_c", "float", True),
+    ],
+    "SimTrackerTruth": [
+        ("true_time_ns", "int64", False),  # physical instant the poll's poses describe
+        ("q", "double", True),  # true joint angles at that instant
+        ("relative_quat", "double", True),  # noise-free base→moving tracker orientation
+        ("injected", "uint32", True),  # TRACKER_INJECT_* bits per tracker (base, moving)
+    ],
+}
+
+
+def _build_messages() -> dict[str, type]:
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name="jointcalib/log.proto", package="jointcalib", syntax="proto3"
+    )
+    for name, fields in _MESSAGES.items():
+        msg = fdp.message_type.add(name=name)
+        for number, (fname, ftype, repeated) in enumerate(fields, start=1):
+            msg.field.add(
+                name=fname,
+                number=number,
+                type=_TYPES[ftype],
+                label=_F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL,
+            )
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    return {
+        name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"jointcalib.{name}"))
+        for name in _MESSAGES
+    }
+
+
+_CLASSES = _build_messages()
+MagneticReading = _CLASSES["MagneticReading"]
+TrackerState = _CLASSES["TrackerState"]
+SimTruth = _CLASSES["SimTruth"]
+SimTrackerTruth = _CLASSES["SimTrackerTruth"]
+
+TOPIC_SCHEMAS: dict[str, type] = {
+    TOPIC_MAGNETIC: MagneticReading,
+    TOPIC_TARGET: JointStates,
+    TOPIC_TRACKER_BASE: PoseInFrame,
+    TOPIC_TRACKER_MOVING: PoseInFrame,
+    TOPIC_TRACKER_RELATIVE: PoseInFrame,
+    TOPIC_TRACKER_STATE: TrackerState,
+    TOPIC_EVENTS: FoxgloveLog,
+    TOPIC_SIM_TRUTH: SimTruth,
+    TOPIC_SIM_TRACKER_TRUTH: SimTrackerTruth,
+}
+
+
+# ---- batches: what sources hand to the recorder (arrays over time) -----------------------------
+
+
+@dataclass
+class MagneticBatch:
+    """``N`` magnetic readings of ``S`` sensors."""
+
+    log_time_ns: np.ndarray  # (N,) int64
+    publish_time_ns: np.ndarray  # (N,) int64
+    field_mT: np.ndarray  # (N, S, 3) float32, NaN where missing
+    status: np.ndarray  # (N, S) uint32, SENSOR_* bits
+    temperature_c: np.ndarray | None = None  # (N, S) float32
+    frame_counter: np.ndarray | None = None  # (N, S) uint32
+    truth: SimTruthBatch | None = None  # simulated sources only
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+@dataclass
+class TrackerBatch:
+    """``N`` polls of both trackers; index 0 = base, 1 = moving."""
+
+    log_time_ns: np.ndarray  # (N,)
+    publish_time_ns: np.ndarray  # (N,)
+    position_m: np.ndarray  # (N, 2, 3)
+    quat: np.ndarray  # (N, 2, 4) x, y, z, w
+    pose_valid: np.ndarray  # (N, 2) bool
+    connected: np.ndarray  # (N, 2) bool
+    tracking_result: np.ndarray  # (N, 2) int
+    truth: SimTrackerTruthBatch | None = None  # simulated sources only
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+@dataclass
+class TargetBatch:
+    log_time_ns: np.ndarray  # (N,)
+    publish_time_ns: np.ndarray
+    q: np.ndarray  # (N, 3) rad
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+@dataclass
+class SimTruthBatch:
+    """Truth for the magnetic readings of a simulated rig (one row per reading, dropped included)."""
+
+    log_time_ns: np.ndarray  # receive time the reading has (or would have had)
+    publish_time_ns: np.ndarray
+    true_time_ns: np.ndarray
+    q: np.ndarray  # (N, 3)
+    quat: np.ndarray  # (N, 4)
+    injected: np.ndarray  # (N, S) uint32
+    field_true_mT: np.ndarray  # (N, S, 3)
+    temperature_c: np.ndarray  # (N, S)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+@dataclass
+class SimTrackerTruthBatch:
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    true_time_ns: np.ndarray
+    q: np.ndarray  # (N, 3)
+    relative_quat: np.ndarray  # (N, 4)
+    injected: np.ndarray  # (N, 2)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+# ---- writer ---------------------------------------------------------------------------------
+
+
+def _stamp(msg: Any, t_ns: int) -> None:
+    msg.timestamp.seconds = int(t_ns // 1_000_000_000)
+    msg.timestamp.nanos = int(t_ns % 1_000_000_000)
+
+
+class LogWriter:
+    """Writes one session's log. Use as a context manager; :meth:`close` finishes the file.
+
+    Crash safety: the current chunk is closed, written and ``fsync``-ed at least every
+    ``flush_interval_s`` of wall time (and whenever it reaches ``chunk_size`` bytes), so a crash
+    or power cut loses at most about that much data; :class:`LogReader` recovers the rest.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        joint_name: str = "joint",
+        joint_id: int = 0,
+        sensor_ids: Iterable[int] = (0, 1, 2, 3),
+        joint_names: Iterable[str] = ("axis0", "axis1", "axis2"),
+        tracker_serials: tuple[str, str] = ("base", "moving"),
+        flush_interval_s: float = 1.0,
+        chunk_size: int = 256 * 1024,
+        overwrite: bool = False,
+    ):
+        self.path = Path(path)
+        mode = "wb" if overwrite else "xb"
+        try:
+            self._file: BinaryIO = open(self.path, mode)  # noqa: SIM115 - closed in close()
+        except FileExistsError:
+            raise LogError("log already exists; choose another -o path or pass --force", path=self.path) from None
+        self._writer = McapWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=f"joint-calib/{_version()}")
+        self._channels: dict[str, int] = {}
+        self._flush_interval = flush_interval_s
+        self._last_flush = time.monotonic()
+        self.joint_id = joint_id
+        self.sensor_ids = list(sensor_ids)
+        self.joint_names = list(joint_names)
+        self.tracker_serials = tracker_serials
+        self.message_counts: dict[str, int] = {}
+        self._closed = False
+        self.add_metadata("format", {"name": FORMAT_NAME, "version": FORMAT_VERSION})
+
+    # -- records
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema_id = register_schema(self._writer, TOPIC_SCHEMAS[topic])
+            cid = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_id)
+            self._channels[topic] = cid
+            self.message_counts[topic] = 0
+        return cid
+
+    def _add(self, topic: str, log_time: int, publish_time: int, data: bytes) -> None:
+        self._writer.add_message(self._channel(topic), log_time=int(log_time), data=data, publish_time=int(publish_time))
+        self.message_counts[topic] += 1
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/toml") -> None:
+        now = time.time_ns()
+        self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
+
+    # -- streams (vectorised over a batch; protobuf needs one message per sample)
+    def write_magnetic(self, b: MagneticBatch) -> None:
+        n, s = b.status.shape
+        temp = b.temperature_c if b.temperature_c is not None else np.full((n, s), np.nan, np.float32)
+        fc = b.frame_counter if b.frame_counter is not None else np.zeros((n, s), np.uint32)
+        field = np.asarray(b.field_mT, dtype=np.float32)
+        xs, ys, zs = field[:, :, 0].tolist(), field[:, :, 1].tolist(), field[:, :, 2].tolist()
+        st, tc, fcl = b.status.tolist(), temp.tolist(), fc.tolist()
+        for i in range(n):
+            msg = MagneticReading(
+                joint_id=self.joint_id, sensor_id=self.sensor_ids, x=xs[i], y=ys[i], z=zs[i],
+                status=st[i], temperature_c=tc[i], frame_counter=fcl[i],
+            )
+            self._add(TOPIC_MAGNETIC, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+        self._maybe_flush()
+
+    def write_targets(self, b: TargetBatch) -> None:
+        for i, q in enumerate(np.asarray(b.q).tolist()):
+            msg = JointStates()
+            _stamp(msg, b.publish_time_ns[i])
+            for name, value in zip(self.joint_names, q, strict=True):
+                msg.joints.add(name=name, position=value)
+            self._add(TOPIC_TARGET, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+        self._maybe_flush()
+
+    def write_trackers(self, b: TrackerBatch) -> None:
+        from joint_calib.rotations import relative_rotation
+
+        pos, quat = np.asarray(b.position_m, float), np.asarray(b.quat, float)
+        rel_quat = relative_rotation(quat[:, 0], quat[:, 1]).reshape(-1, 4)
+        # moving tracker's position in the base tracker's frame
+        from scipy.spatial.transform import Rotation
+
+        rel_pos = Rotation.from_quat(quat[:, 0]).inv().apply(pos[:, 1] - pos[:, 0]).reshape(-1, 3)
+        ok = np.asarray(b.pose_valid) & (np.asarray(b.tracking_result) == TRACKING_RUNNING_OK)
+        rel_valid = ok.all(axis=1).tolist()
+        valid, conn, res = np.asarray(b.pose_valid).tolist(), np.asarray(b.connected).tolist(), np.asarray(b.tracking_result).tolist()
+        posl, quatl, rpl, rql = pos.tolist(), quat.tolist(), rel_pos.tolist(), rel_quat.tolist()
+        for i in range(len(b)):
+            lt, pt = b.log_time_ns[i], b.publish_time_ns[i]
+            for k, topic in ((0, TOPIC_TRACKER_BASE), (1, TOPIC_TRACKER_MOVING)):
+                self._add(topic, lt, pt, _pose_msg(FRAME_WORLD, pt, posl[i][k], quatl[i][k]))
+            self._add(TOPIC_TRACKER_RELATIVE, lt, pt, _pose_msg(FRAME_BASE_TRACKER, pt, rpl[i], rql[i]))
+            state = TrackerState(
+                role=TRACKER_ROLES, serial=self.tracker_serials, pose_valid=valid[i], connected=conn[i],
+                tracking_result=res[i], relative_valid=rel_valid[i],
+            )
+            self._add(TOPIC_TRACKER_STATE, lt, pt, state.SerializeToString())
+        self._maybe_flush()
+
+    def write_sim_truth(self, b: SimTruthBatch) -> None:
+        n = len(b)
+        ql, quatl = np.asarray(b.q).tolist(), np.asarray(b.quat).tolist()
+        inj = np.asarray(b.injected).tolist()
+        fld = np.asarray(b.field_true_mT, np.float32).reshape(n, -1).tolist()
+        tc = np.asarray(b.temperature_c, np.float32).tolist()
+        for i in range(n):
+            msg = SimTruth(true_time_ns=int(b.true_time_ns[i]), q=ql[i], quat=quatl[i], injected=inj[i], field_true_mT=fld[i], temperature_c=tc[i])
+            self._add(TOPIC_SIM_TRUTH, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+        self._maybe_flush()
+
+    def write_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
+        ql, rq, inj = np.asarray(b.q).tolist(), np.asarray(b.relative_quat).tolist(), np.asarray(b.injected).tolist()
+        for i in range(len(b)):
+            msg = SimTrackerTruth(true_time_ns=int(b.true_time_ns[i]), q=ql[i], relative_quat=rq[i], injected=inj[i])
+            self._add(TOPIC_SIM_TRACKER_TRUTH, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+        self._maybe_flush()
+
+    def write_event(self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib") -> None:
+        level_no = FoxgloveLog.DESCRIPTOR.enum_types_by_name["Level"].values_by_name[level].number
+        msg = FoxgloveLog(level=level_no, message=message, name=name)
+        _stamp(msg, t_ns)
+        self._add(TOPIC_EVENTS, t_ns, t_ns, msg.SerializeToString())
+
+    # -- durability
+    def _maybe_flush(self) -> None:
+        if time.monotonic() - self._last_flush >= self._flush_interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to disk (``fsync``)."""
+        # mcap's Writer has no public "end chunk now"; chunks otherwise close only by size.
+        self._writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _pose_msg(frame: str, t_ns: int, pos: list[float], quat: list[float]) -> bytes:
+    msg = PoseInFrame(frame_id=frame)
+    _stamp(msg, t_ns)
+    p, o = msg.pose.position, msg.pose.orientation
+    p.x, p.y, p.z = pos
+    o.x, o.y, o.z, o.w = quat
+    return msg.SerializeToString()
+
+
+def _version() -> str:
+    from joint_calib import __version__
+
+    return __version__
+
+
+# ---- reader ---------------------------------------------------------------------------------
+
+
+@dataclass
+class Stream:
+    """One channel as columns: times plus named arrays with the same first dimension."""
+
+    topic: str
+    schema: str
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.columns[key]
+
+
+@dataclass
+class Recovery:
+    """How much of a log was readable."""
+
+    complete: bool  # the file has its footer (finished cleanly)
+    bytes_total: int
+    bytes_read: int  # up to the end of the last complete record
+    error: str | None = None  # what stopped the read, for truncated files
+
+    @property
+    def fraction(self) -> float:
+        return self.bytes_read / self.bytes_total if self.bytes_total else 0.0
+
+
+@dataclass
+class Log:
+    """A whole log, read into memory as columns. Build with :func:`read_log`."""
+
+    path: Path
+    streams: dict[str, Stream]
+    metadata: dict[str, dict[str, str]]
+    attachments: dict[str, bytes]
+    recovery: Recovery
+    channel_schemas: dict[str, str]
+
+    def stream(self, topic: str) -> Stream:
+        """A stream by topic, or a :class:`LogError` naming the missing channel."""
+        try:
+            return self.streams[topic]
+        except KeyError:
+            have = ", ".join(sorted(self.streams)) or "none"
+            raise LogError(
+                f"log has no {topic} channel (channels: {have}); record it with joint-calib collect",
+                path=self.path,
+            ) from None
+
+    def meta_json(self, name: str, key: str = "json") -> Any:
+        """A metadata entry that holds JSON, decoded (``None`` if absent)."""
+        raw = self.metadata.get(name, {}).get(key)
+        return json.loads(raw) if raw is not None else None
+
+    @property
+    def rig(self):  # -> joint_calib.rig.Rig
+        from joint_calib.rig import rig_from_dict
+
+        data = self.meta_json("rig")
+        if data is None:
+            raise LogError("log has no 'rig' metadata; it was not written by joint-calib collect", path=self.path)
+        return rig_from_dict(data, source=f"{self.path} (rig metadata)")
+
+    @property
+    def is_simulated(self) -> bool:
+        return TOPIC_SIM_TRUTH in self.streams or "sim_truth" in self.metadata
+
+    @property
+    def duration_s(self) -> float:
+        starts = [s.log_time_ns[0] for s in self.streams.values() if len(s)]
+        ends = [s.log_time_ns[-1] for s in self.streams.values() if len(s)]
+        return (max(ends) - min(starts)) / 1e9 if starts else 0.0
+
+
+def _decode_magnetic(msgs: list[Any]) -> dict[str, np.ndarray]:
+    n = len(msgs)
+    s = len(msgs[0].x) if n else 0
+    # Readings with a different sensor count (a foreign or broken log) are padded with NaN.
+    def grid(attr: str, dtype: Any, fill: Any) -> np.ndarray:
+        rows = [getattr(m, attr) for m in msgs]
+        if all(len(r) == s for r in rows):
+            return np.array(rows, dtype=dtype).reshape(n, s)
+        out = np.full((n, s), fill, dtype=dtype)
+        for i, r in enumerate(rows):
+            k = min(len(r), s)
+            out[i, :k] = r[:k]
+        return out
+
+    field_mT = np.stack([grid("x", np.float32, np.nan), grid("y", np.float32, np.nan), grid("z", np.float32, np.nan)], axis=-1)
+    return {
+        "field_mT": field_mT,
+        "status": grid("status", np.uint32, SENSOR_MISSING),
+        "temperature_c": grid("temperature_c", np.float32, np.nan),
+        "frame_counter": grid("frame_counter", np.uint32, 0),
+        "sensor_id": np.array(msgs[0].sensor_id if n else [], dtype=np.uint32),
+        "joint_id": np.array([m.joint_id for m in msgs], dtype=np.uint32),
+    }
+
+
+def _decode_pose(msgs: list[Any]) -> dict[str, np.ndarray]:
+    flat = np.array(
+        [
+            (m.pose.position.x, m.pose.position.y, m.pose.position.z,
+             m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
+            for m in msgs
+        ],
+        dtype=float,
+    ).reshape(-1, 7)
+    return {"position_m": flat[:, :3], "quat": flat[:, 3:]}
+
+
+def _decode_target(msgs: list[Any]) -> dict[str, np.ndarray]:
+    return {"q": np.array([[j.position for j in m.joints] for m in msgs], dtype=float).reshape(-1, 3)}
+
+
+def _decode_tracker_state(msgs: list[Any]) -> dict[str, np.ndarray]:
+    return {
+        "pose_valid": np.array([list(m.pose_valid) for m in msgs], dtype=bool).reshape(-1, 2),
+        "connected": np.array([list(m.connected) for m in msgs], dtype=bool).reshape(-1, 2),
+        "tracking_result": np.array([list(m.tracking_result) for m in msgs], dtype=np.int32).reshape(-1, 2),
+        "relative_valid": np.array([m.relative_valid for m in msgs], dtype=bool),
+        "serial": np.array(list(msgs[0].serial) if msgs else [], dtype=object),
+    }
+
+
+def _decode_sim_truth(msgs: list[Any]) -> dict[str, np.ndarray]:
+    n = len(msgs)
+    s = len(msgs[0].injected) if n else 0
+    return {
+        "true_time_ns": np.array([m.true_time_ns for m in msgs], dtype=np.int64),
+        "q": np.array([list(m.q) for m in msgs], dtype=float).reshape(-1, 3),
+        "quat": np.array([list(m.quat) for m in msgs], dtype=float).reshape(-1, 4),
+        "injected": np.array([list(m.injected) for m in msgs], dtype=np.uint32).reshape(n, s),
+        "field_true_mT": np.array([list(m.field_true_mT) for m in msgs], dtype=np.float32).reshape(n, s, 3),
+        "temperature_c": np.array([list(m.temperature_c) for m in msgs], dtype=np.float32).reshape(n, s),
+    }
+
+
+def _decode_sim_tracker_truth(msgs: list[Any]) -> dict[str, np.ndarray]:
+    return {
+        "true_time_ns": np.array([m.true_time_ns for m in msgs], dtype=np.int64),
+        "q": np.array([list(m.q) for m in msgs], dtype=float).reshape(-1, 3),
+        "relative_quat": np.array([list(m.relative_quat) for m in msgs], dtype=float).reshape(-1, 4),
+        "injected": np.array([list(m.injected) for m in msgs], dtype=np.uint32).reshape(-1, 2),
+    }
+
+
+def _decode_events(msgs: list[Any]) -> dict[str, np.ndarray]:
+    return {
+        "level": np.array([m.level for m in msgs], dtype=np.int32),
+        "message": np.array([m.message for m in msgs], dtype=object),
+        "name": np.array([m.name for m in msgs], dtype=object),
+    }
+
+
+_DECODERS = {
+    "jointcalib.MagneticReading": _decode_magnetic,
+    "foxglove.PoseInFrame": _decode_pose,
+    "foxglove.JointStates": _decode_target,
+    "jointcalib.TrackerState": _decode_tracker_state,
+    "jointcalib.SimTruth": _decode_sim_truth,
+    "jointcalib.SimTrackerTruth": _decode_sim_tracker_truth,
+    "foxglove.Log": _decode_events,
+}
+# Columns that describe the channel rather than each message (not reordered by time).
+_CONSTANT_COLUMNS = {"sensor_id", "serial"}
+_CLASS_BY_SCHEMA = {cls.DESCRIPTOR.full_name: cls for cls in TOPIC_SCHEMAS.values()}
+
+
+def iter_records(path: str | Path) -> tuple[Iterator[Any], Recovery]:
+    """Iterate a log's records in file order, stopping cleanly at a truncation.
+
+    Returns the iterator and a :class:`Recovery` that is filled in as the iterator runs.
+    """
+    path = Path(path)
+    total = path.stat().st_size
+    rec = Recovery(complete=False, bytes_total=total, bytes_read=0)
+
+    def gen() -> Iterator[Any]:
+        with open(path, "rb") as fh:
+            counted = _CountingReader(fh)
+            reader = StreamReader(counted, record_size_limit=1 << 31)
+            try:
+                for record in reader.records:
+                    rec.bytes_read = counted.pos
+                    if isinstance(record, Footer):
+                        rec.complete = True
+                    yield record
+                rec.bytes_read = counted.pos
+            except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: BLE001
+                # A crash leaves a partial record at the end; everything before it is good.
+                rec.error = f"{type(exc).__name__}: {exc}"
+
+    return gen(), rec
+
+
+class _CountingReader(io.RawIOBase):
+    def __init__(self, fh: BinaryIO):
+        self._fh = fh
+        self.pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        n = self._fh.readinto(b)
+        self.pos += n or 0
+        return n
+
+    def read(self, size: int = -1) -> bytes:
+        data = self._fh.read(size)
+        self.pos += len(data)
+        return data
+
+
+def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: Iterable[str] = ()) -> Log:
+    """Read a log into columns. Truncated logs are read up to their last complete chunk.
+
+    ``topics`` limits decoding to those channels (faster); ``require`` names channels that must be
+    present, else a one-line :class:`LogError`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise LogError("no such log file", path=path)
+    if path.is_dir():
+        raise LogError("is a directory, expected an .mcap log", path=path)
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if len(head) == 0:
+        raise LogError("file is empty; expected an MCAP log from joint-calib collect", path=path)
+    if head != b"\x89MCAP0\r\n":
+        raise LogError("not an MCAP file (bad magic); expected a log from joint-calib collect", path=path)
+
+    wanted = set(topics) if topics is not None else None
+    channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    raw: dict[int, list[Message]] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    attachments: dict[str, bytes] = {}
+    records, rec = iter_records(path)
+    for record in records:
+        if isinstance(record, Message):
+            bucket = raw.get(record.channel_id)
+            if bucket is not None:
+                bucket.append(record)
+        elif isinstance(record, Channel):
+            if record.id not in channels:
+                channels[record.id] = record
+                if wanted is None or record.topic in wanted:
+                    raw[record.id] = []
+        elif isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Attachment):
+            attachments[record.name] = bytes(record.data)
+
+    if not channels and not rec.complete and rec.bytes_read <= 8:
+        raise LogError("MCAP file holds no complete record; it was cut off before any data", path=path)
+    fmt = metadata.get("format", {})
+    if fmt and fmt.get("name") == FORMAT_NAME and fmt.get("version") != FORMAT_VERSION:
+        raise LogError(
+            f"log format version {fmt.get('version')} is not supported (this joint-calib reads {FORMAT_VERSION}); upgrade joint-calib",
+            path=path,
+        )
+
+    streams: dict[str, Stream] = {}
+    channel_schemas: dict[str, str] = {}
+    for cid, ch in channels.items():
+        schema = schemas.get(ch.schema_id)
+        sname = schema.name if schema else ""
+        channel_schemas[ch.topic] = sname
+        if cid not in raw:
+            continue
+        msgs = raw[cid]
+        cls, decode = _CLASS_BY_SCHEMA.get(sname), _DECODERS.get(sname)
+        log_t = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
+        pub_t = np.fromiter((m.publish_time for m in msgs), dtype=np.int64, count=len(msgs))
+        columns: dict[str, np.ndarray] = {}
+        if cls is not None and decode is not None:
+            try:
+                parsed = [cls.FromString(m.data) for m in msgs]
+            except Exception as exc:  # noqa: BLE001 - protobuf raises DecodeError subclasses
+                raise LogError(f"channel {ch.topic}: messages do not decode as {sname} ({exc})", path=path) from None
+            columns = decode(parsed)
+        order = np.argsort(log_t, kind="stable")
+        if np.any(order != np.arange(len(order))):
+            log_t, pub_t = log_t[order], pub_t[order]
+            columns = {k: (v if k in _CONSTANT_COLUMNS else v[order]) for k, v in columns.items()}
+        streams[ch.topic] = Stream(ch.topic, sname, log_t, pub_t, columns)
+
+    log = Log(path, streams, metadata, attachments, rec, channel_schemas)
+    for topic in require:
+        log.stream(topic)
+    return log

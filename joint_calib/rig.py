@@ -1,0 +1,343 @@
+"""The rig description: one TOML file per joint setup, read by every stage through :class:`Rig`.
+
+A rig says which joint this is, how its angles are defined, where it may move, how to drive it,
+where the magnetic readings and the tracker poses come from, and (for the simulated rig) the
+physics of the digital twin in SI units. :func:`load_rig` validates a file and turns any mistake
+into one :class:`~joint_calib.errors.RigError` line naming the file, the key and what is expected.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .errors import RigError
+from .rotations import ROBOT_EULER, check_euler_sequence
+
+DEFAULT_RIG_NAME = "sim-shoulder-left.toml"
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+Probability = Annotated[float, Field(ge=0, le=1)]
+Vec3 = tuple[float, float, float]
+
+
+class _Model(BaseModel):
+    # Unknown keys are typos until proven otherwise.
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Range(_Model):
+    """A closed interval ``[min, max]``; written in TOML as ``[min, max]``."""
+
+    min: float
+    max: float
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_pair(cls, value: Any) -> Any:
+        if isinstance(value, list | tuple):
+            if len(value) != 2:
+                raise ValueError("expected [min, max]")
+            return {"min": value[0], "max": value[1]}
+        return value
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Range:
+        if self.min > self.max:
+            raise ValueError(f"min {self.min} > max {self.max}; expected min <= max")
+        return self
+
+    def contains(self, x: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        return (x >= self.min - tol) & (x <= self.max + tol)
+
+
+class JointConfig(_Model):
+    name: str = Field(min_length=1)
+    id: int = Field(0, ge=0, le=255, description="joint id in the robot's messages (0..4)")
+    euler: str = Field(ROBOT_EULER, description="scipy Euler sequence applied to (q0, q1, q2)")
+
+    @field_validator("euler")
+    @classmethod
+    def _seq(cls, v: str) -> str:
+        return check_euler_sequence(v)
+
+
+class BoxLimits(_Model):
+    kind: Literal["box"] = "box"
+    q0: Range
+    q1: Range
+    q2: Range
+
+    @property
+    def q2_range(self) -> Range:
+        return self.q2
+
+    def bounds(self) -> np.ndarray:
+        """``(3, 2)`` array of [min, max] per angle (the bounding box)."""
+        return np.array([[r.min, r.max] for r in (self.q0, self.q1, self.q2)])
+
+    def contains(self, q: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        q = np.atleast_2d(q)
+        return self.q0.contains(q[:, 0], tol) & self.q1.contains(q[:, 1], tol) & self.q2.contains(q[:, 2], tol)
+
+
+class PolygonLimits(_Model):
+    """A polygon in the (q0, q1) plane plus a range for q2, as the robot describes shoulders."""
+
+    kind: Literal["polygon"] = "polygon"
+    q0q1: list[tuple[float, float]] = Field(description="polygon vertices (q0, q1) in rad")
+    q2: Range
+
+    @field_validator("q0q1")
+    @classmethod
+    def _enough_points(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        if len(v) < 3:
+            raise ValueError(f"a polygon needs at least 3 points, got {len(v)}")
+        pts = np.asarray(v)
+        x, y = pts[:, 0], pts[:, 1]
+        if abs(0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)) < 1e-12:
+            raise ValueError("polygon has zero area; expected at least 3 non-collinear points")
+        return v
+
+    def bounds(self) -> np.ndarray:
+        pts = np.asarray(self.q0q1)
+        return np.array(
+            [[pts[:, 0].min(), pts[:, 0].max()], [pts[:, 1].min(), pts[:, 1].max()], [self.q2.min, self.q2.max]]
+        )
+
+    def contains(self, q: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+        q = np.atleast_2d(q)
+        return points_in_polygon(q[:, :2], np.asarray(self.q0q1), tol) & self.q2.contains(q[:, 2], tol)
+
+
+def points_in_polygon(points: np.ndarray, polygon: np.ndarray, tol: float = 0.0) -> np.ndarray:
+    """Vectorised even-odd test; points within ``tol`` of an edge count as inside."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    x0, y0 = polygon[:, 0], polygon[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    crosses = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    inside = (np.sum(crosses & (x < x_at), axis=1) % 2) == 1
+    if tol > 0:
+        # distance to each edge segment
+        ex, ey = x1 - x0, y1 - y0
+        length2 = np.maximum(ex**2 + ey**2, 1e-300)
+        t = np.clip(((x - x0) * ex + (y - y0) * ey) / length2, 0, 1)
+        d2 = (x - (x0 + t * ex)) ** 2 + (y - (y0 + t * ey)) ** 2
+        inside |= np.min(d2, axis=1) <= tol**2
+    return inside
+
+
+Limits = Annotated[BoxLimits | PolygonLimits, Field(discriminator="kind")]
+
+
+class TrajectoryConfig(_Model):
+    kind: Literal["random-walk", "coverage"] = "random-walk"
+    max_speed: PositiveFloat = Field(0.6, description="bound on each joint's speed, rad/s")
+    dwell: Range = Field(default_factory=lambda: Range(min=0.0, max=0.5), description="pause at each target, s")
+    target_rate_hz: PositiveFloat = 50.0
+    coverage_candidates: int = Field(64, ge=1, description="coverage: candidates drawn per target")
+
+
+class MagneticConfig(_Model):
+    source: Literal["sim", "tle493d-i2c", "rosbridge"] = "sim"
+    rate_hz: PositiveFloat = 65.0
+    sensor_ids: list[int] = Field(default_factory=lambda: [0, 1, 2, 3], min_length=1)
+    negate_z: bool = Field(True, description="negate z to make the sensor frame right-handed (robot firmware)")
+    lsb_mT: PositiveFloat = Field(0.13, description="sensitivity, mT per LSB (TLE493D full range)")
+    range_mT: PositiveFloat = Field(160.0, description="saturation, ±mT")
+    # Hardware backends (issue: collect on the robot) add their own sub-tables here.
+    i2c: dict[str, Any] | None = None
+    rosbridge: dict[str, Any] | None = None
+
+    @property
+    def sensor_count(self) -> int:
+        return len(self.sensor_ids)
+
+    @field_validator("sensor_ids")
+    @classmethod
+    def _unique(cls, v: list[int]) -> list[int]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"sensor ids must be unique, got {v}")
+        return v
+
+
+class TrackerConfig(_Model):
+    source: Literal["sim", "openvr"] = "sim"
+    rate_hz: PositiveFloat = 90.0
+    base_serial: str = Field("LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)")
+    moving_serial: str = Field("LHR-SIM0MOVE", min_length=1, description="tracker on the moving link (arm)")
+
+    @model_validator(mode="after")
+    def _distinct(self) -> TrackerConfig:
+        if self.base_serial == self.moving_serial:
+            raise ValueError("base_serial and moving_serial must differ")
+        return self
+
+
+class RobotConfig(_Model):
+    sink: Literal["sim", "none", "rosbridge"] = "sim"
+    joint_names: list[str] = Field(default_factory=lambda: ["axis0", "axis1", "axis2"], min_length=3, max_length=3)
+    rosbridge: dict[str, Any] | None = None
+
+
+# --- simulator -----------------------------------------------------------------------------
+
+
+class MagnetConfig(_Model):
+    position_m: Vec3
+    orientation_deg: Vec3 = Field(description="Euler angles 'xyz' (deg), as in the robot's config")
+    dimension_m: Vec3 = (0.01, 0.01, 0.01)
+    polarization_T: Vec3 = Field((0.0, 0.0, 1.3), description="magnetic polarization in the magnet's frame, T")
+
+
+class SensorConfig(_Model):
+    position_m: Vec3
+    orientation_deg: Vec3 = Field((0.0, 0.0, 90.0), description="Euler angles 'xyz' (deg) of the sensor frame")
+
+
+class SimRobotConfig(_Model):
+    lag_s: NonNegFloat = Field(0.08, description="first-order response time constant of the joint")
+    rate_limit: PositiveFloat = Field(1.2, description="max joint speed the robot reaches, rad/s")
+    error_amplitude_rad: NonNegFloat = Field(0.03, description="slowly varying tracking error amplitude")
+    error_period_s: PositiveFloat = Field(7.0, description="typical period of that error")
+    delay_s: NonNegFloat = Field(0.02, description="dead time between command and motion")
+
+
+class SimFaultsConfig(_Model):
+    spike_rate_hz: NonNegFloat = Field(0.0, description="single-sample spikes per second, per sensor")
+    spike_size_mT: PositiveFloat = 20.0
+    frozen_rate_hz: NonNegFloat = Field(0.0, description="frozen-reading runs per second, per sensor")
+    frozen_duration_s: Range = Field(default_factory=lambda: Range(min=0.2, max=2.0))
+    error_value_rate_hz: NonNegFloat = Field(0.0, description="-266.24 mT error readings per second, per sensor")
+    drop_probability: Probability = Field(0.0, description="probability that a whole reading is lost")
+
+
+class SimMagneticConfig(_Model):
+    noise_mT: NonNegFloat = Field(0.1, description="white noise std per axis")
+    temperature_C: float = 25.0
+    temperature_drift_C: NonNegFloat = Field(0.0, description="slow temperature wander amplitude")
+    faults: SimFaultsConfig = Field(default_factory=SimFaultsConfig)
+
+
+class SimTrackerConfig(_Model):
+    orientation_noise_deg: NonNegFloat = 0.02
+    position_noise_m: NonNegFloat = 0.0003
+    latency_s: NonNegFloat = Field(0.022, description="pose age at receive time (literature: ~22 ms)")
+    torso_sway_deg: NonNegFloat = Field(1.0, description="slow sway of the base tracker")
+    dropout_rate_hz: NonNegFloat = Field(0.0, description="tracking losses per second, per tracker")
+    dropout_duration_s: Range = Field(default_factory=lambda: Range(min=0.1, max=0.6))
+    jump_deg: NonNegFloat = Field(0.0, description="orientation offset jump after a loss (decays)")
+    mount_random: bool = Field(True, description="random mounting rotations per seed (never identity)")
+
+
+class SimClockConfig(_Model):
+    magnetic_offset_s: float = Field(0.037, description="magnetic clock minus host clock")
+    magnetic_jitter_s: NonNegFloat = Field(0.0005, description="receive-time jitter of magnetic readings")
+    tracker_jitter_s: NonNegFloat = Field(0.0003, description="poll-time jitter of tracker samples")
+    random_offset: bool = Field(True, description="draw the offset per seed around magnetic_offset_s")
+
+
+class SimConfig(_Model):
+    magnets: list[MagnetConfig] = Field(min_length=1)
+    sensors: list[SensorConfig] = Field(min_length=1)
+    robot: SimRobotConfig = Field(default_factory=SimRobotConfig)
+    magnetic: SimMagneticConfig = Field(default_factory=SimMagneticConfig)
+    trackers: SimTrackerConfig = Field(default_factory=SimTrackerConfig)
+    clock: SimClockConfig = Field(default_factory=SimClockConfig)
+
+
+class Rig(_Model):
+    """A validated rig description. Construct with :func:`load_rig`."""
+
+    joint: JointConfig
+    limits: Limits
+    trajectory: TrajectoryConfig = Field(default_factory=TrajectoryConfig)
+    magnetic: MagneticConfig = Field(default_factory=MagneticConfig)
+    trackers: TrackerConfig = Field(default_factory=TrackerConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    sim: SimConfig | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Rig:
+        uses_sim = self.magnetic.source == "sim" or self.trackers.source == "sim" or self.robot.sink == "sim"
+        if uses_sim and self.sim is None:
+            raise ValueError("a 'sim' source or sink needs a [sim] table")
+        if self.sim is not None and self.magnetic.source == "sim" and len(self.sim.sensors) != self.magnetic.sensor_count:
+            raise ValueError(
+                f"magnetic.sensor_ids lists {self.magnetic.sensor_count} sensors but [[sim.sensors]] has "
+                f"{len(self.sim.sensors)}; expected the same count"
+            )
+        return self
+
+    @property
+    def is_simulated(self) -> bool:
+        return self.magnetic.source == "sim" and self.trackers.source == "sim"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain, JSON/TOML-ready dict of the rig as loaded (defaults filled in)."""
+        return self.model_dump(mode="json", exclude_none=True)
+
+
+def _location(loc: tuple[Any, ...]) -> str:
+    # pydantic puts the union member's tag into the path ("limits.polygon.q2"); drop it.
+    parts = [str(p) for p in loc if p not in ("box", "polygon", "function-after[_ordered(), Range]")]
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
+    return out or "(top level)"
+
+
+def _one_line(err: ValidationError) -> str:
+    first = err.errors()[0]
+    key = _location(first["loc"])
+    kind = first["type"]
+    msg = first["msg"].removeprefix("Value error, ")
+    if kind == "extra_forbidden":
+        msg = "unknown key; check the spelling against the default rig (joint-calib rig --show)"
+    elif kind == "missing":
+        msg = "required key is missing"
+    elif "input" in first and kind not in ("value_error",):
+        msg = f"{msg} (got {first['input']!r})"
+    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{key}: {msg}{more}"
+
+
+def rig_from_dict(data: dict[str, Any], *, source: str | Path = "<rig>") -> Rig:
+    """Validate a rig given as a dict (e.g. from a log's metadata)."""
+    try:
+        return Rig.model_validate(data)
+    except ValidationError as err:
+        raise RigError(_one_line(err), path=source) from None
+
+
+def default_rig_path() -> Path:
+    return Path(str(resources.files("joint_calib") / "rigs" / DEFAULT_RIG_NAME))
+
+
+def load_rig(path: str | Path | None = None) -> Rig:
+    """Load and validate a rig file; ``None`` gives the default simulated left shoulder."""
+    path = Path(path) if path is not None else default_rig_path()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise RigError("no such rig file; pass an existing TOML file or omit --rig for the default", path=path) from None
+    except OSError as exc:
+        raise RigError(f"cannot read rig file ({exc.strerror})", path=path) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigError(f"not valid TOML: {exc}", path=path) from None
+    return rig_from_dict(data, source=path)
+
+
+def rig_text(path: str | Path | None = None) -> str:
+    """The rig file's text as written (for the log's attachment)."""
+    return Path(path or default_rig_path()).read_text(encoding="utf-8")

@@ -1,0 +1,119 @@
+"""Rotation conventions shared by every stage.
+
+Conventions (one place, so no stage has to guess):
+
+* Quaternions are scalar-last ``(x, y, z, w)``, as in :mod:`scipy.spatial.transform` and
+  Foxglove's ``Quaternion`` message.
+* Joint angles ``q = (q0, q1, q2)`` (rad) map to a rotation through the rig's Euler sequence, a
+  :mod:`scipy` sequence string applied to ``q`` in order. The robot's convention is ``"xyz"``
+  (lower case = extrinsic): ``R = Rz(q2) · Ry(q1) · Rx(q0)``.
+* The 6D representation (Zhou et al., 2019) is the first two *columns* of ``R`` stacked:
+  ``[R00, R10, R20, R01, R11, R21]``; Gram–Schmidt maps it back to ``SO(3)``.
+
+Everything is vectorised: leading dimensions are batch/time.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+ROBOT_EULER = "xyz"
+"""The robot's Euler sequence: R = Rz(q2)·Ry(q1)·Rx(q0)."""
+
+_VALID_SEQ = set("xyzXYZ")
+
+
+def check_euler_sequence(seq: str) -> str:
+    """Return ``seq`` if it is a valid scipy Euler sequence (3 axes, no repeat adjacent)."""
+    if (
+        len(seq) != 3
+        or not set(seq) <= _VALID_SEQ
+        or not (seq.islower() or seq.isupper())
+        or seq[0].lower() == seq[1].lower()
+        or seq[1].lower() == seq[2].lower()
+    ):
+        raise ValueError(
+            f"invalid Euler sequence {seq!r}; expected 3 axes like 'xyz' (extrinsic) or 'ZYX' (intrinsic)"
+        )
+    return seq
+
+
+def euler_to_rotation(q: np.ndarray, seq: str = ROBOT_EULER) -> Rotation:
+    """Joint angles ``(..., 3)`` in rad → :class:`Rotation` (flattened over leading dims)."""
+    q = np.asarray(q, dtype=float)
+    return Rotation.from_euler(seq, q.reshape(-1, 3))
+
+
+def rotation_to_euler(rot: Rotation, seq: str = ROBOT_EULER) -> np.ndarray:
+    """:class:`Rotation` → joint angles ``(N, 3)`` in rad, in the rig's order."""
+    out = rot.as_euler(seq)
+    return np.atleast_2d(out)
+
+
+def euler_to_quat(q: np.ndarray, seq: str = ROBOT_EULER) -> np.ndarray:
+    """Joint angles ``(..., 3)`` → quaternions ``(..., 4)`` (x, y, z, w), ``w >= 0``."""
+    q = np.asarray(q, dtype=float)
+    quat = canonical_quat(euler_to_rotation(q, seq).as_quat())
+    return quat.reshape(q.shape[:-1] + (4,))
+
+
+def quat_to_euler(quat: np.ndarray, seq: str = ROBOT_EULER) -> np.ndarray:
+    """Quaternions ``(..., 4)`` (x, y, z, w) → joint angles ``(..., 3)``."""
+    quat = np.asarray(quat, dtype=float)
+    out = Rotation.from_quat(quat.reshape(-1, 4)).as_euler(seq)
+    return out.reshape(quat.shape[:-1] + (3,))
+
+
+def canonical_quat(quat: np.ndarray) -> np.ndarray:
+    """Flip quaternions to the hemisphere ``w >= 0`` (same rotation, unique sign)."""
+    quat = np.array(quat, dtype=float, copy=True)
+    flip = quat[..., 3] < 0
+    quat[flip] *= -1.0
+    return quat
+
+
+def continuous_quat(quat: np.ndarray) -> np.ndarray:
+    """Choose each quaternion's sign so consecutive samples are in the same hemisphere.
+
+    ``q`` and ``-q`` are the same rotation; interpolation and filtering need a continuous sign.
+    Vectorised: a sign flip is needed where the dot product with the previous sample is negative,
+    and flips accumulate along the time axis (axis 0).
+    """
+    quat = np.asarray(quat, dtype=float)
+    if len(quat) < 2:
+        return quat.copy()
+    dots = np.einsum("...i,...i->...", quat[1:], quat[:-1])
+    flips = np.concatenate([np.zeros((1,) + dots.shape[1:], dtype=int), np.cumsum(dots < 0, axis=0)])
+    sign = np.where(flips % 2 == 1, -1.0, 1.0)
+    return quat * sign[..., None]
+
+
+def geodesic_angle(a: Rotation, b: Rotation) -> np.ndarray:
+    """Angle (rad) of the rotation taking ``a`` to ``b``, per element, in ``[0, π]``."""
+    return (a.inv() * b).magnitude()
+
+
+def matrix_to_6d(matrix: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` → 6D ``(..., 6)``: first two columns, column-major."""
+    matrix = np.asarray(matrix)
+    return np.concatenate([matrix[..., :, 0], matrix[..., :, 1]], axis=-1)
+
+
+def sixd_to_matrix(six: np.ndarray) -> np.ndarray:
+    """6D ``(..., 6)`` → rotation matrices ``(..., 3, 3)`` by Gram–Schmidt (Zhou et al.)."""
+    six = np.asarray(six, dtype=float)
+    a1, a2 = six[..., 0:3], six[..., 3:6]
+    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
+    a2p = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
+    b2 = a2p / np.linalg.norm(a2p, axis=-1, keepdims=True)
+    b3 = np.cross(b1, b2)
+    return np.stack([b1, b2, b3], axis=-1)
+
+
+def relative_rotation(base_quat: np.ndarray, moving_quat: np.ndarray) -> np.ndarray:
+    """Orientation of the moving frame in the base frame: ``R_base⁻¹ · R_moving`` (x, y, z, w)."""
+    rel = Rotation.from_quat(np.asarray(base_quat).reshape(-1, 4)).inv() * Rotation.from_quat(
+        np.asarray(moving_quat).reshape(-1, 4)
+    )
+    return rel.as_quat()
