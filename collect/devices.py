@@ -111,6 +111,11 @@ class Device(ABC):
     def status(self) -> DeviceStatus:
         return DeviceStatus(self.name)
 
+    def drain_events(self) -> list[tuple[int, str, str]]:
+        """Events since the last call, as ``(t_ns, level, text)``; the recorder logs them on
+        /events (level: "DEBUG", "INFO", "WARNING", "ERROR")."""
+        return []
+
     def __enter__(self):
         self.connect()
         return self

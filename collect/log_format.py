@@ -13,6 +13,7 @@ topic              schema                     content
 /tracker/moving    foxglove.PoseInFrame       moving tracker pose in the tracking world
 /tracker/relative  foxglove.PoseInFrame       moving tracker in the base tracker's frame
 /tracker/state     jointcalib.TrackerState    per tracker: pose valid, connected, result
+/joint/orientation jointcalib.JointOrientation ground truth already in the joint frame (imports)
 /events            foxglove.Log               notable events (clamped targets, gaps, …)
 /sim/truth         jointcalib.SimTruth        simulated rigs only: true angles per reading
 /sim/tracker_truth jointcalib.SimTrackerTruth simulated rigs only: truth per tracker poll
@@ -60,6 +61,7 @@ TOPIC_TRACKER_BASE = "/tracker/base"
 TOPIC_TRACKER_MOVING = "/tracker/moving"
 TOPIC_TRACKER_RELATIVE = "/tracker/relative"
 TOPIC_TRACKER_STATE = "/tracker/state"
+TOPIC_JOINT_ORIENTATION = "/joint/orientation"
 TOPIC_EVENTS = "/events"
 TOPIC_SIM_TRUTH = "/sim/truth"
 TOPIC_SIM_TRACKER_TRUTH = "/sim/tracker_truth"
@@ -140,6 +142,14 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("tracking_result", "int32", True),  # OpenVR ETrackingResult
         ("relative_valid", "bool", False),  # both poses valid and tracking OK
     ],
+    "JointOrientation": [
+        # Ground truth that arrives already as the joint's orientation (e.g. an imported log
+        # whose tracker-derived joint state was computed elsewhere); calibrate/align use it
+        # directly and skip the mounting calibration.
+        ("q", "double", True),  # joint angles (rad), rig convention
+        ("quat", "double", True),  # joint orientation (x, y, z, w)
+        ("valid", "bool", False),
+    ],
     "SimTruth": [
         ("true_time_ns", "int64", False),  # physical instant of this reading, host clock
         ("q", "double", True),  # true joint angles (rad), rig convention
@@ -181,6 +191,7 @@ def _build_messages() -> dict[str, type]:
 _CLASSES = _build_messages()
 MagneticReading = _CLASSES["MagneticReading"]
 TrackerState = _CLASSES["TrackerState"]
+JointOrientation = _CLASSES["JointOrientation"]
 SimTruth = _CLASSES["SimTruth"]
 SimTrackerTruth = _CLASSES["SimTrackerTruth"]
 
@@ -191,6 +202,7 @@ TOPIC_SCHEMAS: dict[str, type] = {
     TOPIC_TRACKER_MOVING: PoseInFrame,
     TOPIC_TRACKER_RELATIVE: PoseInFrame,
     TOPIC_TRACKER_STATE: TrackerState,
+    TOPIC_JOINT_ORIENTATION: JointOrientation,
     TOPIC_EVENTS: FoxgloveLog,
     TOPIC_SIM_TRUTH: SimTruth,
     TOPIC_SIM_TRACKER_TRUTH: SimTrackerTruth,
@@ -238,6 +250,20 @@ class TargetBatch:
     log_time_ns: np.ndarray  # (N,)
     publish_time_ns: np.ndarray
     q: np.ndarray  # (N, 3) rad
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+@dataclass
+class JointOrientationBatch:
+    """Ground truth already expressed as the joint's orientation."""
+
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    q: np.ndarray  # (N, 3) rad, rig convention
+    quat: np.ndarray  # (N, 4) x, y, z, w
+    valid: np.ndarray  # (N,) bool
 
     def __len__(self) -> int:
         return len(self.log_time_ns)
@@ -390,6 +416,13 @@ class LogWriter:
                 tracking_result=res[i], relative_valid=rel_valid[i],
             )
             self._add(TOPIC_TRACKER_STATE, lt, pt, state.SerializeToString())
+        self._maybe_flush()
+
+    def write_joint_orientation(self, b: JointOrientationBatch) -> None:
+        ql, quatl, vl = np.asarray(b.q).tolist(), np.asarray(b.quat).tolist(), np.asarray(b.valid).tolist()
+        for i in range(len(b)):
+            msg = JointOrientation(q=ql[i], quat=quatl[i], valid=vl[i])
+            self._add(TOPIC_JOINT_ORIENTATION, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
         self._maybe_flush()
 
     def write_sim_truth(self, b: SimTruthBatch) -> None:
@@ -592,6 +625,14 @@ def _decode_tracker_state(msgs: list[Any]) -> dict[str, np.ndarray]:
     }
 
 
+def _decode_joint_orientation(msgs: list[Any]) -> dict[str, np.ndarray]:
+    return {
+        "q": np.array([list(m.q) for m in msgs], dtype=float).reshape(-1, 3),
+        "quat": np.array([list(m.quat) for m in msgs], dtype=float).reshape(-1, 4),
+        "valid": np.array([m.valid for m in msgs], dtype=bool),
+    }
+
+
 def _decode_sim_truth(msgs: list[Any]) -> dict[str, np.ndarray]:
     n = len(msgs)
     s = len(msgs[0].injected) if n else 0
@@ -627,6 +668,7 @@ _DECODERS = {
     "foxglove.PoseInFrame": _decode_pose,
     "foxglove.JointStates": _decode_target,
     "jointcalib.TrackerState": _decode_tracker_state,
+    "jointcalib.JointOrientation": _decode_joint_orientation,
     "jointcalib.SimTruth": _decode_sim_truth,
     "jointcalib.SimTrackerTruth": _decode_sim_tracker_truth,
     "foxglove.Log": _decode_events,
@@ -658,7 +700,7 @@ def iter_records(path: str | Path) -> tuple[Iterator[Any], Recovery]:
                 rec.bytes_read = counted.pos
             except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: BLE001
                 # A crash leaves a partial record at the end; everything before it is good.
-                rec.error = f"{type(exc).__name__}: {exc}"
+                rec.error = f"{type(exc).__name__}: {exc}".rstrip(": ")
 
     return gen(), rec
 

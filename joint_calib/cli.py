@@ -17,8 +17,14 @@ from .errors import UserError
 
 # name -> ("module:attribute", one-line help). Order is the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "rig": ("joint_calib.cli:rig", "Check a rig file and print it with every default filled in."),
     "collect": ("collect.cli:collect", "Drive the joint and record a session into one MCAP log."),
-    "info": ("collect.cli:info", "Summarise a log or a dataset: channels, rates, gaps, faults."),
+    "import": ("collect.import_cli:import_command", "Bring a ROS bag or a text/CSV log in as a joint-calib log."),
+    "info": ("calibrate.cli:info", "Summarise a log or a dataset: channels, rates, gaps, faults."),
+    "train": ("train.cli:train", "Train an orientation estimator (mlp, lstm, dvbf) on a dataset."),
+    "evaluate": ("train.cli:evaluate", "Accuracy, robustness to sensor faults and speed of trained models."),
+    "predict": ("train.cli:predict", "Predict orientations for a log or dataset; export ONNX/TorchScript."),
+    "viz": ("viz.cli:viz", "Review a log, a dataset or predictions in Rerun (--save, --spawn, --serve)."),
 }
 
 
@@ -51,6 +57,31 @@ def cli() -> None:
       joint-calib info session.mcap
     Run any command with --help for its options.
     """
+
+
+@click.command()
+@click.argument("path", required=False, type=click.Path(path_type=str))
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML.")
+def rig(path: str | None, as_json: bool) -> None:
+    """Validate a rig file and print it as loaded (all defaults filled in).
+
+    Without PATH, prints the built-in simulated left shoulder: a good starting point for your
+    own rig (`joint-calib rig > my-rig.toml`).
+    """
+    import json
+
+    import tomli_w
+
+    from .rig import default_rig_path, load_rig
+
+    loaded = load_rig(path)
+    if as_json:
+        click.echo(json.dumps(loaded.to_dict(), indent=2))
+    elif path is None:
+        click.echo(default_rig_path().read_text(), nl=False)
+    else:
+        click.echo(f"# {path}: valid", err=True)
+        click.echo(tomli_w.dumps(loaded.to_dict()), nl=False)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -144,18 +144,91 @@ class TrajectoryConfig(_Model):
     dwell: Range = Field(default_factory=lambda: Range(min=0.0, max=0.5), description="pause at each target, s")
     target_rate_hz: PositiveFloat = 50.0
     coverage_candidates: int = Field(64, ge=1, description="coverage: candidates drawn per target")
+    coverage_grid: int = Field(8, ge=2, le=64, description="coverage: visit-grid cells per angle")
+
+
+# --- hardware backends (collect on the robot) ----------------------------------------------
+
+# 7-bit I2C addresses of the TLE493D-W2B6 address variants A0..A3 (joint-facts.md) and the
+# TLE493D-A1B6's two addresses (ADDR pin high / low at power-up).
+TLE493D_W2B6_ADDRESSES = {0x35: "A0", 0x22: "A1", 0x78: "A2", 0x44: "A3"}
+TLE493D_A1B6_ADDRESSES = {0x5E: "high", 0x1F: "low"}
+
+
+class I2CSensorConfig(_Model):
+    """One Hall sensor behind the I2C switch."""
+
+    channel: int = Field(ge=0, le=7, description="switch channel (0..3 on a TCA9546A, 0..7 on a TCA9548A)")
+    address: int = Field(0x35, ge=0x03, le=0x77, description="7-bit I2C address (W2B6-A0: 0x35)")
+
+
+class I2CConfig(_Model):
+    """``[magnetic.i2c]``: TLE493D sensors on a Linux I2C bus, each behind a TCA954x switch channel."""
+
+    bus: int | str = Field(1, description="bus number (/dev/i2c-N) or device path")
+    switch: Literal["tca9546a", "tca9548a"] = "tca9546a"
+    switch_address: int = Field(0x70, ge=0x70, le=0x77, description="7-bit address of the switch")
+    variant: Literal["W2B6", "A1B6"] = Field("W2B6", description="TLE493D generation: W2B6 (gen 2) or A1B6 (gen 1)")
+    sensors: list[I2CSensorConfig] = Field(min_length=1, description="one entry per magnetic.sensor_ids entry, same order")
+    reset_after: int = Field(5, ge=1, description="consecutive bad readings before the driver resets a sensor")
+    check_parity: bool = Field(True, description="flag readings whose bus parity / diagnosis bits are wrong")
+
+    @model_validator(mode="after")
+    def _channels(self) -> I2CConfig:
+        n_channels = 4 if self.switch == "tca9546a" else 8
+        valid = TLE493D_W2B6_ADDRESSES if self.variant == "W2B6" else TLE493D_A1B6_ADDRESSES
+        seen: set[tuple[int, int]] = set()
+        for k, s in enumerate(self.sensors):
+            if s.channel >= n_channels:
+                raise ValueError(f"sensors[{k}].channel {s.channel}: a {self.switch} has channels 0..{n_channels - 1}")
+            if s.address not in valid:
+                names = ", ".join(f"{a:#04x} ({n})" for a, n in valid.items())
+                raise ValueError(f"sensors[{k}].address {s.address:#04x} is not a TLE493D-{self.variant} address; expected one of {names}")
+            if s.address == self.switch_address:
+                raise ValueError(f"sensors[{k}].address {s.address:#04x} collides with switch_address")
+            if (s.channel, s.address) in seen:
+                raise ValueError(f"sensors[{k}]: channel {s.channel} address {s.address:#04x} is listed twice")
+            seen.add((s.channel, s.address))
+        return self
+
+
+class RosbridgeConfig(_Model):
+    """Where the rosbridge websocket server runs (``rosbridge_server``, ROS 1 or ROS 2)."""
+
+    host: str = Field("localhost", min_length=1)
+    port: int = Field(9090, ge=1, le=65535)
+    ros_version: Literal[1, 2] = Field(1, description="stamp layout of published messages: 1 = secs/nsecs, 2 = sec/nanosec")
+    connect_timeout_s: PositiveFloat = Field(5.0, description="give up at start after this long (exit 2)")
+    reconnect_max_delay_s: PositiveFloat = Field(5.0, description="cap of the reconnect back-off after a connection loss")
+
+
+class MagneticRosbridgeConfig(RosbridgeConfig):
+    """``[magnetic.rosbridge]``: the robot's FPGA publishes the readings as ROS messages."""
+
+    topic: str = Field("/roboy/middleware/MagneticSensor", min_length=1)
+    message_type: str = Field("roboy_middleware_msgs/MagneticSensor", min_length=1)
+    joint_id: int | None = Field(None, ge=0, le=255, description="keep messages with this id; default: joint.id")
+    tracking_loss_topic: str | None = Field(None, description="optional std_msgs/Bool topic, true while a tracker is lost")
+    tracking_loss_type: str = "std_msgs/Bool"
+
+
+class RobotRosbridgeConfig(RosbridgeConfig):
+    """``[robot.rosbridge]``: joint targets go out as ``sensor_msgs/JointState``."""
+
+    topic: str = Field("/roboy/middleware/JointTarget", min_length=1)
+    message_type: str = Field("sensor_msgs/JointState", min_length=1)
 
 
 class MagneticConfig(_Model):
-    source: Literal["sim", "tle493d-i2c", "rosbridge"] = "sim"
+    source: Literal["sim", "tle493d-i2c", "rosbridge", "import"] = "sim"  # "import": joint-calib import
     rate_hz: PositiveFloat = 65.0
     sensor_ids: list[int] = Field(default_factory=lambda: [0, 1, 2, 3], min_length=1)
     negate_z: bool = Field(True, description="negate z to make the sensor frame right-handed (robot firmware)")
     lsb_mT: PositiveFloat = Field(0.13, description="sensitivity, mT per LSB (TLE493D full range)")
     range_mT: PositiveFloat = Field(160.0, description="saturation, ±mT")
-    # Hardware backends (issue: collect on the robot) add their own sub-tables here.
-    i2c: dict[str, Any] | None = None
-    rosbridge: dict[str, Any] | None = None
+    # Hardware backends: required by (and only read for) the matching source.
+    i2c: I2CConfig | None = None
+    rosbridge: MagneticRosbridgeConfig | None = None
 
     @property
     def sensor_count(self) -> int:
@@ -168,9 +241,23 @@ class MagneticConfig(_Model):
             raise ValueError(f"sensor ids must be unique, got {v}")
         return v
 
+    @model_validator(mode="after")
+    def _backend_table(self) -> MagneticConfig:
+        if self.source == "tle493d-i2c":
+            if self.i2c is None:
+                raise ValueError('source "tle493d-i2c" needs a [magnetic.i2c] table (bus, switch_address, [[magnetic.i2c.sensors]])')
+            if len(self.i2c.sensors) != self.sensor_count:
+                raise ValueError(
+                    f"sensor_ids lists {self.sensor_count} sensors but [[magnetic.i2c.sensors]] has "
+                    f"{len(self.i2c.sensors)}; expected one entry per sensor id, same order"
+                )
+        if self.source == "rosbridge" and self.rosbridge is None:
+            raise ValueError('source "rosbridge" needs a [magnetic.rosbridge] table (host, port, topic)')
+        return self
+
 
 class TrackerConfig(_Model):
-    source: Literal["sim", "openvr"] = "sim"
+    source: Literal["sim", "openvr", "import"] = "sim"  # "import": joint-calib import
     rate_hz: PositiveFloat = 90.0
     base_serial: str = Field("LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)")
     moving_serial: str = Field("LHR-SIM0MOVE", min_length=1, description="tracker on the moving link (arm)")
@@ -185,7 +272,16 @@ class TrackerConfig(_Model):
 class RobotConfig(_Model):
     sink: Literal["sim", "none", "rosbridge"] = "sim"
     joint_names: list[str] = Field(default_factory=lambda: ["axis0", "axis1", "axis2"], min_length=3, max_length=3)
-    rosbridge: dict[str, Any] | None = None
+    max_speed: PositiveFloat | None = Field(
+        None, description="speed bound a hardware sink enforces, rad/s per joint; default 1.1 × trajectory.max_speed"
+    )
+    rosbridge: RobotRosbridgeConfig | None = None
+
+    @model_validator(mode="after")
+    def _backend_table(self) -> RobotConfig:
+        if self.sink == "rosbridge" and self.rosbridge is None:
+            raise ValueError('sink "rosbridge" needs a [robot.rosbridge] table (host, port, topic)')
+        return self
 
 
 # --- simulator -----------------------------------------------------------------------------
@@ -235,12 +331,15 @@ class SimTrackerConfig(_Model):
     dropout_rate_hz: NonNegFloat = Field(0.0, description="tracking losses per second, per tracker")
     dropout_duration_s: Range = Field(default_factory=lambda: Range(min=0.1, max=0.6))
     jump_deg: NonNegFloat = Field(0.0, description="orientation offset jump after a loss (decays)")
+    jump_decay_s: PositiveFloat = Field(1.5, description="time constant of that jump's decay")
+    torso_sway_period_s: PositiveFloat = Field(6.0, description="typical period of the torso sway")
     mount_random: bool = Field(True, description="random mounting rotations per seed (never identity)")
 
 
 class SimClockConfig(_Model):
     magnetic_offset_s: float = Field(0.037, description="magnetic clock minus host clock")
     magnetic_jitter_s: NonNegFloat = Field(0.0005, description="receive-time jitter of magnetic readings")
+    magnetic_transport_delay_s: NonNegFloat = Field(0.002, description="reading taken -> received by the host")
     tracker_jitter_s: NonNegFloat = Field(0.0003, description="poll-time jitter of tracker samples")
     random_offset: bool = Field(True, description="draw the offset per seed around magnetic_offset_s")
 
@@ -301,7 +400,7 @@ def _one_line(err: ValidationError) -> str:
     kind = first["type"]
     msg = first["msg"].removeprefix("Value error, ")
     if kind == "extra_forbidden":
-        msg = "unknown key; check the spelling against the default rig (joint-calib rig --show)"
+        msg = "unknown key; check the spelling (`joint-calib rig` prints every key of the default rig)"
     elif kind == "missing":
         msg = "required key is missing"
     elif "input" in first and kind not in ("value_error",):

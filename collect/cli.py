@@ -1,0 +1,112 @@
+"""``joint-calib collect``: drive the joint and record a session."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import click
+
+from joint_calib.rig import load_rig
+
+
+@click.command()
+@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None,
+              help="Rig file (TOML). Default: the built-in simulated left shoulder.")
+@click.option("--duration", type=float, default=60.0, show_default=True,
+              help="Seconds to record; 0 = until Ctrl-C (real time only).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed for the trajectory and the simulator.")
+@click.option("--speed", type=click.Choice(["realtime", "max"]), default="realtime", show_default=True,
+              help="'max' runs a simulated rig as fast as the machine allows (simulated clock).")
+@click.option("-o", "--output", "out", type=click.Path(path_type=Path), required=True, help="The log to write (.mcap).")
+@click.option("--force", is_flag=True, help="Overwrite an existing log.")
+@click.option("--dry-run", is_flag=True, help="Run every source but command nothing (no targets sent).")
+@click.option("--quiet", is_flag=True, help="No live status display; only the final summary.")
+def collect(rig_path: Path | None, duration: float, seed: int, speed: str, out: Path, force: bool, dry_run: bool, quiet: bool) -> None:
+    """Drive the joint along random targets and record every stream into one MCAP log.
+
+    Random-walk (or coverage) joint targets drive an open-loop trajectory while the magnetic
+    readings, both trackers' poses, their relative orientation and the targets are logged with
+    host receive times and source sample times. With no --rig the embedded physics-simulated rig
+    (magpylib) is used, so this works without hardware; its log also carries the simulator's
+    truth. Ctrl-C or SIGTERM stop cleanly; after a crash `joint-calib info` recovers all but the
+    last second.
+
+    \b
+    Examples:
+      joint-calib collect --duration 60 --seed 3 --speed max -o a.mcap
+      joint-calib collect --rig my-robot.toml --duration 900 -o session.mcap
+      joint-calib collect --rig my-robot.toml --dry-run --duration 10 -o check.mcap
+    """
+    rig = load_rig(rig_path)  # before the heavy imports: a bad rig fails fast
+
+    from .recorder import record
+
+    cmd = "joint-calib " + " ".join(sys.argv[1:]) if sys.argv else None
+    result = record(
+        rig, out, duration_s=None if duration == 0 else duration, seed=seed, speed=speed,  # type: ignore[arg-type]
+        rig_path=rig_path, force=force, dry_run=dry_run, command_line=cmd,
+        display=None if quiet else _display,
+    )
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
+    click.echo(
+        f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} s of "
+        f"{rig.joint.name} in {result.wall_s:.1f} s wall, stopped by {result.stopped_by}", err=True,
+    )
+    click.echo(f"messages: {counts}", err=True)
+
+
+@contextlib.contextmanager
+def _display(rec) -> Iterator[None]:
+    """Live status on a terminal; plain lines every few seconds otherwise."""
+    stop = threading.Event()
+    tty = sys.stderr.isatty()
+
+    def line() -> str:
+        now = rec.clock.now_ns()
+        parts = []
+        for s in rec.stats.values():
+            rate = s.rate(now)
+            parts.append(f"{s.name} {s.count} ({rate:.0f}/{s.expected_hz:.0f} Hz, gaps {s.gaps})")
+        rem = rec.remaining_s()
+        when = f"{rec.elapsed_s():6.1f} s" + (f" / {rec.elapsed_s() + rem:.0f} s" if rem is not None else "")
+        return f"{when} | " + " | ".join(parts) + f" | trackers {rec.tracker_state}"
+
+    if tty:
+        from rich.console import Console
+        from rich.live import Live
+
+        console = Console(stderr=True)
+        with Live(console=console, refresh_per_second=4, transient=False) as live:
+            def loop() -> None:
+                while not stop.wait(0.25):
+                    live.update(line())
+
+            th = threading.Thread(target=loop, daemon=True)
+            th.start()
+            try:
+                yield
+            finally:
+                stop.set()
+                th.join()
+                live.update(line())
+    else:
+        interval = 5.0 if rec.speed == "realtime" else 2.0
+
+        def loop() -> None:
+            while not stop.wait(interval):
+                print(line(), file=sys.stderr, flush=True)
+
+        th = threading.Thread(target=loop, daemon=True)
+        th.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            th.join()
+            print(line(), file=sys.stderr, flush=True)
+            time.sleep(0)

@@ -1,0 +1,430 @@
+"""The recorder: drive the joint along a trajectory and log every stream into one MCAP file.
+
+One recorder for the simulated rig and the robot. In real time (the default, and the only mode
+for hardware) each source runs in its own thread, blocking on its device, and feeds one writer
+through a queue; the targets are commanded on a wall-clock tick. ``--speed max`` runs the very
+same steps in lock-step blocks on a simulated clock, as fast as the machine allows.
+
+Crash safety comes from the writer (chunks closed and fsync-ed every second); SIGINT/SIGTERM stop
+cleanly: the file is finished and a summary printed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import getpass
+import json
+import platform
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from joint_calib import __version__
+from joint_calib.errors import LogError, UserError
+from joint_calib.rig import Rig, rig_text
+
+from .devices import Clock, SimClock, WallClock
+from .factory import Devices, make_devices
+from .log_format import MagneticBatch, LogWriter, TargetBatch, TrackerBatch
+from .trajectory import make_trajectory
+
+Speed = Literal["realtime", "max"]
+
+MAX_SPEED_BLOCK_S = 1.0
+"""Block length in ``--speed max``: each device produces this much simulated time per step."""
+REALTIME_BLOCK_S = 0.02
+"""Block length of simulated devices in real time (they pace themselves to the wall clock)."""
+
+
+@dataclass
+class StreamStats:
+    """Counters for the live display and the final summary."""
+
+    name: str
+    expected_hz: float
+    count: int = 0
+    last_t_ns: int | None = None
+    gaps: int = 0
+    recent: deque = field(default_factory=lambda: deque(maxlen=4096))
+
+    def add(self, t_ns: np.ndarray) -> None:
+        if len(t_ns) == 0:
+            return
+        if self.last_t_ns is not None:
+            dt = np.diff(np.concatenate([[self.last_t_ns], t_ns]))
+        else:
+            dt = np.diff(t_ns)
+        self.gaps += int(np.sum(dt > 3e9 / self.expected_hz))
+        self.count += len(t_ns)
+        self.last_t_ns = int(t_ns[-1])
+        self.recent.extend(t_ns.tolist())
+
+    def rate(self, now_ns: int, window_s: float = 2.0) -> float:
+        start = now_ns - int(window_s * 1e9)
+        n = sum(1 for t in self.recent if t >= start)
+        return n / window_s
+
+
+@dataclass
+class RecordResult:
+    path: Path
+    duration_s: float
+    wall_s: float
+    message_counts: dict[str, int]
+    stopped_by: str  # "duration", "signal", "error"
+    stats: dict[str, StreamStats]
+
+
+def _session_metadata(rig: Rig, seed: int, speed: Speed, start_ns: int, command_line: str | None) -> dict[str, Any]:
+    return {
+        "software_version": __version__,
+        "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
+        "start_time_ns": str(start_ns),
+        "command_line": command_line or " ".join(sys.argv),
+        "seed": str(seed),
+        "speed": speed,
+        "host": platform.node(),
+        "user": _user(),
+        "python": platform.python_version(),
+        "joint": rig.joint.name,
+    }
+
+
+def _user() -> str:
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001 - no passwd entry in some containers
+        return ""
+
+
+class _Stop:
+    """Stop flag set by SIGINT/SIGTERM (restores the previous handlers on exit)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.reason = "duration"
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.reason = "signal"
+        self.event.set()
+
+    def __enter__(self) -> _Stop:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def record(
+    rig: Rig,
+    out_path: str | Path,
+    *,
+    duration_s: float | None = 60.0,
+    seed: int = 0,
+    speed: Speed = "realtime",
+    rig_path: str | Path | None = None,
+    force: bool = False,
+    dry_run: bool = False,
+    display: Callable[[Recorder], Any] | None = None,
+    command_line: str | None = None,
+    devices: Devices | None = None,
+    stop_event: threading.Event | None = None,
+) -> RecordResult:
+    """Record one session. See :class:`Recorder`; this is the function the CLI calls."""
+    rec = Recorder(
+        rig, out_path, duration_s=duration_s, seed=seed, speed=speed, rig_path=rig_path, force=force,
+        dry_run=dry_run, command_line=command_line, devices=devices, stop_event=stop_event,
+    )
+    return rec.run(display=display)
+
+
+class Recorder:
+    """One collection session: devices → writer, in real time or as fast as possible."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        out_path: str | Path,
+        *,
+        duration_s: float | None = 60.0,
+        seed: int = 0,
+        speed: Speed = "realtime",
+        rig_path: str | Path | None = None,
+        force: bool = False,
+        dry_run: bool = False,
+        command_line: str | None = None,
+        devices: Devices | None = None,
+        stop_event: threading.Event | None = None,
+    ):
+        if speed not in ("realtime", "max"):
+            raise UserError(f"--speed {speed!r}: expected 'realtime' or 'max'")
+        if speed == "max" and not rig.is_simulated:
+            raise UserError("--speed max needs a simulated rig (magnetic.source and trackers.source = \"sim\"); hardware runs in real time")
+        if speed == "max" and duration_s is None:
+            raise UserError("--speed max needs --duration")
+        if duration_s is not None and duration_s <= 0:
+            raise UserError(f"--duration {duration_s}: expected a positive number of seconds")
+        self.rig = rig
+        self.path = Path(out_path)
+        if self.path.exists() and not force:
+            raise LogError("log already exists; choose another -o path or pass --force to overwrite", path=self.path)
+        if not self.path.parent.exists():
+            raise LogError(f"output folder {self.path.parent} does not exist; create it first", path=self.path)
+        self.duration_s = duration_s
+        self.seed = seed
+        self.speed: Speed = speed
+        self.rig_path = rig_path
+        self.force = force
+        self.dry_run = dry_run
+        self.command_line = command_line
+        self.clock: Clock = WallClock() if speed == "realtime" else SimClock()
+        self.block_s = REALTIME_BLOCK_S if speed == "realtime" else MAX_SPEED_BLOCK_S
+        self._devices = devices
+        self._external_stop = stop_event
+        self.stats = {
+            "magnetic": StreamStats("magnetic", rig.magnetic.rate_hz),
+            "trackers": StreamStats("trackers", rig.trackers.rate_hz),
+            "target": StreamStats("target", rig.trajectory.target_rate_hz),
+        }
+        self.start_ns = 0
+        self.wall_start = 0.0
+        self.devices: Devices | None = None
+        self.tracker_state = "-"
+        self.error: BaseException | None = None
+
+    # -- progress for displays
+    def elapsed_s(self) -> float:
+        return (self.clock.now_ns() - self.start_ns) / 1e9 if self.start_ns else 0.0
+
+    def remaining_s(self) -> float | None:
+        return None if self.duration_s is None else max(0.0, self.duration_s - self.elapsed_s())
+
+    def run(self, display: Callable[[Recorder], Any] | None = None) -> RecordResult:
+        trajectory = make_trajectory(self.rig, self.seed)
+        devices = self._devices or make_devices(self.rig, self.clock, seed=self.seed, block_s=self.block_s, dry_run=self.dry_run)
+        self.devices = devices
+        with contextlib.ExitStack() as stack, _Stop() as stop:
+            # Connect everything BEFORE the log exists: a missing device leaves no partial log.
+            for dev in devices.all():
+                stack.enter_context(dev)
+            writer = LogWriter(
+                self.path,
+                joint_name=self.rig.joint.name,
+                joint_id=self.rig.joint.id,
+                sensor_ids=self.rig.magnetic.sensor_ids,
+                joint_names=self.rig.robot.joint_names,
+                tracker_serials=(self.rig.trackers.base_serial, self.rig.trackers.moving_serial),
+                overwrite=self.force,
+            )
+            stack.callback(writer.close)
+            self.start_ns = self.clock.now_ns()
+            self.wall_start = time.monotonic()
+            self._write_metadata(writer, devices)
+            if self._external_stop is not None:
+                threading.Thread(target=lambda: (self._external_stop.wait(), stop.event.set()), daemon=True).start()
+            ctx = display(self) if display else contextlib.nullcontext()
+            with ctx:
+                try:
+                    if self.speed == "max":
+                        self._run_lockstep(writer, devices, trajectory, stop)
+                    else:
+                        self._run_threads(writer, devices, trajectory, stop)
+                except BaseException as exc:  # finish the file, then re-raise
+                    stop.reason = "error"
+                    self.error = exc
+                    raise
+            end_ns = self.clock.now_ns()
+            writer.write_event(end_ns, f"session stopped ({stop.reason})")
+        return RecordResult(
+            path=self.path,
+            duration_s=(end_ns - self.start_ns) / 1e9,
+            wall_s=time.monotonic() - self.wall_start,
+            message_counts=dict(writer.message_counts),
+            stopped_by=stop.reason,
+            stats=self.stats,
+        )
+
+    def _write_metadata(self, writer: LogWriter, devices: Devices) -> None:
+        rig_dict = self.rig.to_dict()
+        writer.add_metadata("rig", {"json": json.dumps(rig_dict), "joint": self.rig.joint.name, "euler": self.rig.joint.euler})
+        writer.add_metadata("session", _session_metadata(self.rig, self.seed, self.speed, self.start_ns, self.command_line) | {"dry_run": str(self.dry_run).lower()})
+        writer.add_metadata(
+            "devices",
+            {
+                "magnetic": json.dumps(devices.magnetic.describe()),
+                "trackers": json.dumps(devices.trackers.describe()),
+                "robot": json.dumps(devices.robot.describe()),
+                "sensor_ids": json.dumps(self.rig.magnetic.sensor_ids),
+                "base_tracker_serial": self.rig.trackers.base_serial,
+                "moving_tracker_serial": self.rig.trackers.moving_serial,
+            },
+        )
+        if devices.world is not None:
+            writer.add_metadata("sim_truth", {"json": json.dumps(devices.world.sim_truth_metadata())})
+        text = rig_text(self.rig_path) if self.rig_path or self.rig.is_simulated else None
+        if text is None:
+            import tomli_w
+
+            text = tomli_w.dumps(rig_dict)
+        writer.add_attachment("rig.toml", text.encode("utf-8"))
+        writer.write_event(self.start_ns, f"session started: {self.rig.joint.name}, seed {self.seed}, speed {self.speed}")
+        writer.flush()
+
+    # -- writing (one place for both modes)
+    def _write(self, writer: LogWriter, item: Any) -> None:
+        if isinstance(item, MagneticBatch):
+            writer.write_magnetic(item)
+            if item.truth is not None:
+                writer.write_sim_truth(item.truth)
+            self.stats["magnetic"].add(item.log_time_ns)
+        elif isinstance(item, TrackerBatch):
+            writer.write_trackers(item)
+            if item.truth is not None:
+                writer.write_sim_tracker_truth(item.truth)
+            self.stats["trackers"].add(item.log_time_ns)
+            if len(item):
+                ok = item.pose_valid[-1] & (item.tracking_result[-1] == 200)
+                self.tracker_state = " ".join(f"{r}:{'ok' if o else 'LOST'}" for r, o in zip(("base", "moving"), ok, strict=True))
+        elif isinstance(item, TargetBatch):
+            if not self.dry_run:
+                writer.write_targets(item)
+            self.stats["target"].add(item.log_time_ns)
+        elif isinstance(item, tuple):  # event
+            t_ns, level, text = item
+            writer.write_event(t_ns, text, level=level)
+
+    def _events(self, devices: Devices) -> Iterator[tuple[int, str, str]]:
+        for dev in devices.all():
+            yield from dev.drain_events()
+
+    def _targets(self, trajectory: Any, k0: int, k1: int) -> TargetBatch:
+        period_ns = 1e9 / self.rig.trajectory.target_rate_hz
+        k = np.arange(k0, k1)
+        t_ns = self.start_ns + np.round(k * period_ns).astype(np.int64)
+        q = trajectory.targets((t_ns - self.start_ns) / 1e9)
+        return TargetBatch(t_ns, t_ns.copy(), q)
+
+    def _end_ns(self) -> int | None:
+        return None if self.duration_s is None else self.start_ns + int(round(self.duration_s * 1e9))
+
+    def _run_lockstep(self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop) -> None:
+        end_ns = self._end_ns()
+        rate = self.rig.trajectory.target_rate_hz
+        k = 0
+        block_ns = int(self.block_s * 1e9)
+        t_block = self.start_ns
+        while t_block < end_ns and not stop.event.is_set():
+            t_next = min(t_block + block_ns, end_ns)
+            k_next = int(np.ceil((t_next - self.start_ns) * rate / 1e9 - 1e-9))
+            targets = self._targets(trajectory, k, k_next)
+            k = k_next
+            devices.robot.send(targets)
+            self._write(writer, targets)
+            # Devices read the block ending at t_next (the simulated clock advances as they "wait").
+            for item in (devices.trackers.read(), devices.magnetic.read()):
+                self._write(writer, _clip(item, end_ns))
+            for ev in self._events(devices):
+                self._write(writer, ev)
+            self.clock.sleep_until(t_next)
+            t_block = t_next
+
+    def _run_threads(self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop) -> None:
+        end_ns = self._end_ns()
+        q: queue.Queue = queue.Queue(maxsize=10000)
+        errors: list[BaseException] = []
+
+        def guarded(fn: Callable[[], None]) -> Callable[[], None]:
+            def run() -> None:
+                try:
+                    fn()
+                except BaseException as exc:  # noqa: BLE001 - surfaced in the main thread
+                    errors.append(exc)
+                    stop.event.set()
+
+            return run
+
+        def reader(dev: Any) -> Callable[[], None]:
+            def loop() -> None:
+                while not stop.event.is_set():
+                    item = dev.read()
+                    if item is not None and len(item):
+                        q.put(item)
+
+            return loop
+
+        def commander() -> None:
+            period_ns = 1e9 / self.rig.trajectory.target_rate_hz
+            k = 0
+            while not stop.event.is_set():
+                t_k = self.start_ns + int(round(k * period_ns))
+                if not self.clock.sleep_until(t_k, stop.event):
+                    return
+                batch = self._targets(trajectory, k, k + 1)
+                devices.robot.send(batch)
+                q.put(batch)
+                k += 1
+
+        threads = [
+            threading.Thread(target=guarded(commander), name="targets", daemon=True),
+            threading.Thread(target=guarded(reader(devices.trackers)), name="trackers", daemon=True),
+            threading.Thread(target=guarded(reader(devices.magnetic)), name="magnetic", daemon=True),
+        ]
+        for th in threads:
+            th.start()
+        while True:
+            now = self.clock.now_ns()
+            if end_ns is not None and now >= end_ns:
+                stop.event.set()
+            if stop.event.is_set() and q.empty():
+                break
+            try:
+                item = q.get(timeout=0.05)
+            except queue.Empty:
+                item = None
+            if item is not None:
+                self._write(writer, _clip(item, end_ns))
+            for ev in self._events(devices):
+                self._write(writer, ev)
+            writer._maybe_flush()
+        for th in threads:
+            th.join(timeout=2.0)
+        while not q.empty():
+            self._write(writer, _clip(q.get_nowait(), end_ns))
+        if errors:
+            raise errors[0]
+
+
+def _clip(item: Any, end_ns: int | None) -> Any:
+    """Drop samples at or after the session's end (a device's last block may overrun it)."""
+    if end_ns is None or not hasattr(item, "log_time_ns"):
+        return item
+    truth = getattr(item, "truth", None)
+    clipped_truth = _clip(truth, end_ns) if truth is not None else None
+    keep = item.log_time_ns < end_ns
+    if keep.all() and clipped_truth is truth:
+        return item
+    from dataclasses import fields, replace
+
+    changes: dict[str, Any] = {
+        f.name: getattr(item, f.name)[keep]
+        for f in fields(item)
+        if isinstance(getattr(item, f.name), np.ndarray) and getattr(item, f.name).shape[:1] == keep.shape
+    }
+    if truth is not None:
+        changes["truth"] = clipped_truth
+    return replace(item, **changes)

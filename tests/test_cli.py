@@ -1,0 +1,35 @@
+"""The command line as a user meets it: help that lists every command, a version, clean errors."""
+
+from __future__ import annotations
+
+from joint_calib import __version__
+from joint_calib.cli import COMMANDS
+
+from .conftest import run_cli
+
+
+def test_help_lists_every_command_with_one_line() -> None:
+    res = run_cli("--help")
+    assert res.returncode == 0
+    for name in COMMANDS:
+        lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith(name + " ")]
+        assert len(lines) == 1, name
+
+
+def test_every_command_has_a_help_page() -> None:
+    for name in COMMANDS:
+        res = run_cli(name, "--help")
+        assert res.returncode == 0, (name, res.stderr)
+        assert "Usage:" in res.stdout and len(res.stdout.splitlines()) > 5, name
+
+
+def test_version() -> None:
+    res = run_cli("--version")
+    assert res.returncode == 0 and __version__ in res.stdout
+
+
+def test_usage_error_exits_2_with_one_line() -> None:
+    res = run_cli("collect", "--speed", "warp", "-o", "x.mcap")
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    res = run_cli("no-such-command")
+    assert res.returncode == 2
