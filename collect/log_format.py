@@ -370,6 +370,8 @@ class LogWriter:
 
     # -- streams (vectorised over a batch; protobuf needs one message per sample)
     def write_magnetic(self, b: MagneticBatch) -> None:
+        if len(b) == 0:
+            return
         n, s = b.status.shape
         temp = b.temperature_c if b.temperature_c is not None else np.full((n, s), np.nan, np.float32)
         fc = b.frame_counter if b.frame_counter is not None else np.zeros((n, s), np.uint32)
@@ -385,6 +387,8 @@ class LogWriter:
         self._maybe_flush()
 
     def write_targets(self, b: TargetBatch) -> None:
+        if len(b) == 0:
+            return
         for i, q in enumerate(np.asarray(b.q).tolist()):
             msg = JointStates()
             _stamp(msg, b.publish_time_ns[i])
@@ -394,6 +398,8 @@ class LogWriter:
         self._maybe_flush()
 
     def write_trackers(self, b: TrackerBatch) -> None:
+        if len(b) == 0:
+            return
         from joint_calib.rotations import relative_rotation
 
         pos, quat = np.asarray(b.position_m, float), np.asarray(b.quat, float)
@@ -419,6 +425,8 @@ class LogWriter:
         self._maybe_flush()
 
     def write_joint_orientation(self, b: JointOrientationBatch) -> None:
+        if len(b) == 0:
+            return
         ql, quatl, vl = np.asarray(b.q).tolist(), np.asarray(b.quat).tolist(), np.asarray(b.valid).tolist()
         for i in range(len(b)):
             msg = JointOrientation(q=ql[i], quat=quatl[i], valid=vl[i])
@@ -426,6 +434,8 @@ class LogWriter:
         self._maybe_flush()
 
     def write_sim_truth(self, b: SimTruthBatch) -> None:
+        if len(b) == 0:
+            return
         n = len(b)
         ql, quatl = np.asarray(b.q).tolist(), np.asarray(b.quat).tolist()
         inj = np.asarray(b.injected).tolist()
@@ -437,6 +447,8 @@ class LogWriter:
         self._maybe_flush()
 
     def write_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
+        if len(b) == 0:
+            return
         ql, rq, inj = np.asarray(b.q).tolist(), np.asarray(b.relative_quat).tolist(), np.asarray(b.injected).tolist()
         for i in range(len(b)):
             msg = SimTrackerTruth(true_time_ns=int(b.true_time_ns[i]), q=ql[i], relative_quat=rq[i], injected=inj[i])

@@ -35,7 +35,7 @@ from joint_calib.rig import Rig, rig_text
 
 from .devices import Clock, SimClock, WallClock
 from .factory import Devices, make_devices
-from .log_format import MagneticBatch, LogWriter, TargetBatch, TrackerBatch
+from .log_format import LogWriter, MagneticBatch, TargetBatch, TrackerBatch
 from .trajectory import make_trajectory
 
 Speed = Literal["realtime", "max"]
@@ -249,6 +249,8 @@ class Recorder:
                     self.error = exc
                     raise
             end_ns = self.clock.now_ns()
+            if self._end_ns() is not None:  # the simulated clock may stand at a block's end
+                end_ns = min(end_ns, self._end_ns())
             writer.write_event(end_ns, f"session stopped ({stop.reason})")
         return RecordResult(
             path=self.path,
@@ -330,11 +332,13 @@ class Recorder:
         t_block = self.start_ns
         while t_block < end_ns and not stop.event.is_set():
             t_next = min(t_block + block_ns, end_ns)
-            k_next = int(np.ceil((t_next - self.start_ns) * rate / 1e9 - 1e-9))
+            # Devices always produce whole blocks, so command the whole block (the last one may
+            # overrun the end); what lies past the end is clipped before writing.
+            k_next = int(np.ceil((t_block + block_ns - self.start_ns) * rate / 1e9 - 1e-9))
             targets = self._targets(trajectory, k, k_next)
             k = k_next
             devices.robot.send(targets)
-            self._write(writer, targets)
+            self._write(writer, _clip(targets, end_ns))
             # Devices read the block ending at t_next (the simulated clock advances as they "wait").
             for item in (devices.trackers.read(), devices.magnetic.read()):
                 self._write(writer, _clip(item, end_ns))
@@ -362,7 +366,8 @@ class Recorder:
             def loop() -> None:
                 while not stop.event.is_set():
                     item = dev.read()
-                    if item is not None and len(item):
+                    # A batch whose readings were all dropped still carries their truth rows.
+                    if item is not None and (len(item) or (getattr(item, "truth", None) is not None and len(item.truth))):
                         q.put(item)
 
             return loop
