@@ -18,8 +18,11 @@ from .errors import UserError
 # name -> ("module:attribute", one-line help). Order is the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
     "rig": ("joint_calib.cli:rig", "Check a rig file and print it with every default filled in."),
+    "devices": ("collect.backends.cli:devices", "List the trackers, I2C sensors and rosbridge links this computer sees."),
     "collect": ("collect.cli:collect", "Drive the joint and record a session into one MCAP log."),
     "import": ("collect.import_cli:import_command", "Bring a ROS bag or a text/CSV log in as a joint-calib log."),
+    "calibrate": ("calibrate.cli:calibrate", "Estimate clock offset, tracker mountings and robot response from logs."),
+    "align": ("calibrate.cli:align", "Turn logs into a Parquet training set with calibrated ground truth."),
     "info": ("calibrate.cli:info", "Summarise a log or a dataset: channels, rates, gaps, faults."),
     "train": ("train.cli:train", "Train an orientation estimator (mlp, lstm, dvbf) on a dataset."),
     "evaluate": ("train.cli:evaluate", "Accuracy, robustness to sensor faults and speed of trained models."),

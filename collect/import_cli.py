@@ -1,0 +1,87 @@
+"""``joint-calib import``: bring a ROS bag or a text/CSV log in as a joint-calib log."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+
+@click.command("import")
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", type=click.Path(path_type=Path), required=True, help="The log to write (.mcap).")
+@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None,
+              help="Rig file (TOML) of the joint the data comes from. Default: the built-in rig, its "
+                   "sensor count and joint id adapted to the data.")
+@click.option("--map", "map_path", type=click.Path(path_type=Path), default=None,
+              help="Mapping file (TOML) saying what columns/topics mean. Default: detect them.")
+@click.option("--joint-id", type=click.IntRange(0, 255), default=None,
+              help="Keep this joint's MagneticSensor messages (0 = shoulder_left … 4 = hand_right). "
+                   "Default: the rig's joint.id with --rig, else the only id in the data.")
+@click.option("--force", is_flag=True, help="Overwrite an existing log.")
+def import_command(source: Path, out: Path, rig_path: Path | None, map_path: Path | None, joint_id: int | None, force: bool) -> None:
+    """Import a ROS bag or a text/CSV log into a joint-calib log (MCAP).
+
+    SOURCE is a ROS 1 .bag, a ROS 2 bag (its directory with metadata.yaml; sqlite3 or MCAP
+    storage) or a text log. No ROS installation is needed; message definitions the bag carries
+    are used as they are.
+
+    \b
+    From a bag: the robot's MagneticSensor messages of one joint -> /magnetic (header stamp =
+    publish time, bag receive time = log time); sensor_msgs/JointState -> /target (a command-like
+    topic name) or ground truth (a tracker-derived joint state); PoseStamped / TransformStamped / tf
+    tracker poses -> /tracker/base and /tracker/moving.
+    From a text log: the robot's header styles are recognised without a mapping,
+      time q.x q.y q.z q.w x y z magnet.x magnet.y magnet.z ...
+      qx qy qz qw mx0 my0 mz0 mx1 my1 mz1 ...
+    as are most others (time/t_ms/%time/ticks columns, mx0 / m0x / mag_s0_x / field.x0 sensor
+    axes, quaternion and Euler ground truth, target_q0..2). Wrapping or restarting time counters
+    are unwrapped to monotonic times; a file without time is spaced at the rig's magnetic rate.
+
+    Ground truth that is already the joint's orientation goes to /joint/orientation, and align
+    then uses it directly (no mounting calibration). The log records the source's name, sha256
+    and the mapping used (detected parts filled in) in its "import" metadata record; that
+    mapping (key mapping_toml, also attached as mapping.toml) can be passed back with --map.
+
+    \b
+    Examples:
+      joint-calib import shoulder.bag -o shoulder.mcap --joint-id 0
+      joint-calib import rosbag2_2024_03_01/ -o session.mcap --rig my-robot.toml
+      joint-calib import data0.log -o data0.mcap
+      joint-calib import sensors.csv --map sensors-map.toml -o sensors.mcap
+
+    \b
+    A mapping file (every section optional):
+      [time]
+      column = "ticks"
+      unit = "ticks"        # s | ms | us | ns | ticks
+      rate_hz = 1000.0
+      wrap = 65536          # or "auto" / "none"
+      [[sensors]]
+      x = "bx0"
+      y = "by0"
+      z = "bz0"
+      unit = "uT"           # mT | T | uT | G | LSB
+      [ground_truth]
+      kind = "euler"        # or "quaternion" (order = "xyzw" | "wxyz")
+      columns = ["a0", "a1", "a2"]
+      unit = "deg"
+      [bag]
+      base = "tracker_base"
+      moving = "tracker_arm"
+    """
+    from .importers import import_source
+
+    def say(line: str) -> None:
+        click.echo(f"note: {line}", err=True)
+
+    cmd = "joint-calib " + " ".join(sys.argv[1:]) if sys.argv else None
+    result = import_source(source, out, rig_path=rig_path, map_path=map_path, joint_id=joint_id, force=force, say=say, command_line=cmd)
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
+    click.echo(
+        f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} s of "
+        f"{result.rig.joint.name} from {result.source.name} ({result.source_kind}, {result.header_style})",
+        err=True,
+    )
+    click.echo(f"messages: {counts}", err=True)

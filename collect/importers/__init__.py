@@ -1,0 +1,467 @@
+"""Bring existing data in: ROS bags and text/CSV logs become normal joint-calib logs.
+
+:func:`import_source` reads a ROS 1 ``.bag``, a ROS 2 bag (directory with ``metadata.yaml``,
+sqlite3 or MCAP storage) or a whitespace/CSV text log and writes one MCAP log through
+:class:`collect.log_format.LogWriter`, so every later stage works on it unchanged. The log says
+where it came from in its ``import`` metadata (file name, sha256, the mapping used, the detected
+header style). Readers live in :mod:`.rosbag` and :mod:`.text`; both hand back an
+:class:`ImportedData` (arrays over time) that :func:`write_imported` turns into the log.
+
+Ground truth that arrives already as the joint's orientation (a joint-state topic, a quaternion
+column) goes to ``/joint/orientation``; calibrate/align use it directly and skip the mounting
+calibration. Tracker poses go to ``/tracker/base`` and ``/tracker/moving`` as if recorded.
+"""
+
+from __future__ import annotations
+
+import getpass
+import hashlib
+import json
+import platform
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from collect.log_format import (
+    SENSOR_ERROR_VALUE,
+    SENSOR_MISSING,
+    SENSOR_SATURATED,
+    JointOrientationBatch,
+    LogWriter,
+    MagneticBatch,
+    TargetBatch,
+    TrackerBatch,
+)
+from joint_calib import __version__
+from joint_calib.errors import LogError, RigError
+from joint_calib.rig import Rig, load_rig, rig_from_dict
+from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
+
+from .mapping import Mapping, MappingError, load_mapping
+
+__all__ = [
+    "ImportResult",
+    "ImportedData",
+    "MappingError",
+    "detect_source_kind",
+    "import_source",
+    "joint_orientation_from_euler",
+    "joint_orientation_from_quat",
+    "magnetic_status",
+    "write_imported",
+]
+
+Say = Callable[[str], None]
+
+# The firmware's error reading: -2048 LSB on every axis at 0.13 mT/LSB (joint-facts.md).
+ERROR_VALUE_MT = -266.24
+
+# Joint names by the id the robot uses in its messages (joint-facts.md: ids 0..4).
+ROBOT_JOINTS = ("shoulder_left", "shoulder_right", "head", "hand_left", "hand_right")
+
+SOURCE_ROS1 = "ros1-bag"
+SOURCE_ROS2 = "ros2-bag"
+SOURCE_TEXT = "text"
+
+
+@dataclass
+class ImportedData:
+    """What a reader found, as arrays over time, ready to be written as a log."""
+
+    source_kind: str  # SOURCE_*
+    header_style: str  # how the source was laid out (detected or "mapping")
+    mapping: Mapping  # the mapping actually used (detected parts filled in)
+    sensor_ids: list[int]
+    magnetic: MagneticBatch
+    joint_id: int | None = None  # joint id the magnetic readings were filtered by
+    targets: TargetBatch | None = None
+    trackers: TrackerBatch | None = None
+    tracker_names: tuple[str, str] = ("base", "moving")
+    joint_orientation: JointOrientationBatch | None = None
+    events: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, level, text)
+    notes: list[str] = field(default_factory=list)  # said to the user, stored in metadata
+    details: dict[str, Any] = field(default_factory=dict)  # topics/columns used and ignored
+
+    @property
+    def ground_truth(self) -> str:
+        parts = [name for name, b in (("joint_orientation", self.joint_orientation), ("trackers", self.trackers)) if b is not None and len(b)]
+        return "+".join(parts) or "none"
+
+
+@dataclass
+class ImportResult:
+    path: Path
+    source: Path
+    source_kind: str
+    header_style: str
+    sha256: str
+    message_counts: dict[str, int]
+    notes: list[str]
+    rig: Rig
+    mapping_toml: str
+    duration_s: float
+
+
+# ---- helpers the readers share (vectorised over time) ------------------------------------------
+
+
+def magnetic_status(field_mT: np.ndarray, range_mT: float) -> np.ndarray:
+    """SENSOR_* bits per reading and sensor from the values alone: missing, error value, saturated."""
+    field_mT = np.asarray(field_mT, dtype=np.float64)
+    status = np.zeros(field_mT.shape[:2], dtype=np.uint32)
+    missing = ~np.isfinite(field_mT).all(axis=-1)
+    # -2048 LSB on every axis; z may carry the firmware's sign flip (+266.24 mT) after negation
+    at = np.isclose(field_mT[..., :2], ERROR_VALUE_MT, atol=0.01).all(axis=-1)
+    error = at & np.isclose(np.abs(field_mT[..., 2]), -ERROR_VALUE_MT, atol=0.01)
+    with np.errstate(invalid="ignore"):
+        saturated = (np.abs(field_mT) >= range_mT).any(axis=-1) & ~error
+    status[missing] |= SENSOR_MISSING
+    status[error] |= SENSOR_ERROR_VALUE
+    status[saturated & ~missing] |= SENSOR_SATURATED
+    return status
+
+
+def joint_orientation_from_quat(log_ns: np.ndarray, pub_ns: np.ndarray, quat: np.ndarray, euler: str) -> JointOrientationBatch:
+    """Ground truth given as quaternions (x, y, z, w): normalised; q via the rig's Euler sequence."""
+    quat = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
+    norm = np.linalg.norm(quat, axis=1)
+    valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)  # not a rotation otherwise
+    unit = np.where(valid[:, None], quat / np.where(norm > 0, norm, 1.0)[:, None], np.array([0.0, 0.0, 0.0, 1.0]))
+    unit = canonical_quat(unit)
+    q = quat_to_euler(unit, euler)
+    q[~valid] = np.nan
+    unit[~valid] = np.nan
+    return JointOrientationBatch(np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, unit, valid)
+
+
+def joint_orientation_from_euler(
+    log_ns: np.ndarray, pub_ns: np.ndarray, angles: np.ndarray, source_seq: str, rig_seq: str
+) -> JointOrientationBatch:
+    """Ground truth given as Euler angles (rad) in ``source_seq``; stored in the rig's convention."""
+    angles = np.asarray(angles, dtype=np.float64).reshape(-1, 3)
+    valid = np.isfinite(angles).all(axis=1)
+    safe = np.where(valid[:, None], angles, 0.0)
+    quat = euler_to_quat(safe, source_seq)
+    q = safe.copy() if source_seq == rig_seq else quat_to_euler(quat, rig_seq)
+    q[~valid] = np.nan
+    quat[~valid] = np.nan
+    return JointOrientationBatch(np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, quat, valid)
+
+
+# ---- what kind of source is this ----------------------------------------------------------------
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def detect_source_kind(path: Path) -> tuple[str, Path]:
+    """``(SOURCE_*, path to open)``; a ROS 2 storage file inside its bag directory opens the directory."""
+    if path.is_dir():
+        if (path / "metadata.yaml").exists():
+            return SOURCE_ROS2, path
+        raise LogError(
+            "a directory without metadata.yaml is not a ROS 2 bag; pass a .bag file, a ROS 2 bag directory or a text log",
+            path=path,
+        )
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(65536)
+    except OSError as exc:
+        raise LogError(f"cannot read ({exc.strerror})", path=path) from None
+    if not head:
+        raise LogError("file is empty; expected a ROS bag or a text log", path=path)
+    if head.startswith(b"#ROSBAG V2.0"):
+        return SOURCE_ROS1, path
+    if head.startswith(b"#ROSBAG"):
+        version = head[8:12].decode("ascii", "replace")
+        raise LogError(f"ROS 1 bag format V{version} is not supported (only V2.0); re-save it with rosbag reindex/fix", path=path)
+    if head.startswith(_MCAP_MAGIC) or head.startswith(_SQLITE_MAGIC):
+        if head.startswith(_MCAP_MAGIC) and _is_joint_calib_log(path):
+            raise LogError("already a joint-calib log; no import needed (use it directly)", path=path)
+        parent = path.parent
+        return SOURCE_ROS2, parent if (parent / "metadata.yaml").exists() else path
+    if _looks_like_text(head):
+        return SOURCE_TEXT, path
+    raise LogError(
+        "neither a ROS bag (.bag, or a ROS 2 bag directory with metadata.yaml) nor a text log (header line + numeric columns)",
+        path=path,
+    )
+
+
+def _is_joint_calib_log(path: Path) -> bool:
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            return make_reader(fh).get_header().profile == "joint-calib"
+    except Exception:  # noqa: BLE001 - a damaged file is not ours either; the bag reader reports it
+        return False
+
+
+def _looks_like_text(head: bytes) -> bool:
+    if b"\x00" in head:
+        return False
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        if exc.start < len(head) - 4:  # a multi-byte character cut at the end is fine
+            return False
+    lines = [ln for ln in head.splitlines()[:20] if ln.strip()]
+    return any(len(ln.replace(b",", b" ").split()) >= 2 for ln in lines)
+
+
+def source_sha256(path: Path) -> tuple[str, dict[str, str]]:
+    """sha256 of a file, or of a bag directory (over its files' names and hashes, sorted)."""
+
+    def one(p: Path) -> str:
+        h = hashlib.sha256()
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        return h.hexdigest()
+
+    if path.is_file():
+        return one(path), {}
+    files = {str(p.relative_to(path)): one(p) for p in sorted(path.rglob("*")) if p.is_file()}
+    total = hashlib.sha256("".join(f"{name}\0{digest}\n" for name, digest in files.items()).encode())
+    return total.hexdigest(), files
+
+
+# ---- the rig of an imported log --------------------------------------------------------------
+
+
+def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, list[str]]:
+    """The rig stored in the log: the user's (checked against the data) or the default, adapted."""
+    notes: list[str] = []
+    n = len(data.sensor_ids)
+    if rig_given:
+        if base.magnetic.sensor_count != n:
+            raise RigError(
+                f"magnetic.sensor_ids lists {base.magnetic.sensor_count} sensors but the source has {n} "
+                f"(ids {data.sensor_ids}); pass a rig with {n} sensor ids or omit --rig",
+                path="--rig",
+            )
+        if data.joint_id is not None and data.joint_id != base.joint.id:
+            raise RigError(f"joint.id is {base.joint.id} but the data is joint {data.joint_id}; pass --joint-id {base.joint.id} or fix the rig", path="--rig")
+        return base, notes
+    d = base.to_dict()
+    d.pop("sim", None)  # the digital twin does not describe the imported hardware
+    d["magnetic"]["source"] = "import"
+    d["magnetic"]["sensor_ids"] = list(data.sensor_ids)
+    d["trackers"]["source"] = "import"
+    d["robot"]["sink"] = "none"
+    rate = _rate_hz(data.magnetic.publish_time_ns)
+    if rate:
+        d["magnetic"]["rate_hz"] = rate
+    if data.trackers is not None and (trate := _rate_hz(data.trackers.publish_time_ns)):
+        d["trackers"]["rate_hz"] = trate
+    jid = data.joint_id if data.joint_id is not None else base.joint.id
+    if jid != base.joint.id and jid < len(ROBOT_JOINTS):
+        d["joint"]["name"] = ROBOT_JOINTS[jid]
+        d["robot"]["joint_names"] = [f"{ROBOT_JOINTS[jid]}_axis{k}" for k in range(3)]
+    d["joint"]["id"] = jid
+    if base.magnetic.sensor_count != n:
+        notes.append(f"the default rig has {base.magnetic.sensor_count} sensors; the imported rig lists the source's {n} (ids {data.sensor_ids})")
+    return rig_from_dict(d, source="default rig (adapted for import)"), notes
+
+
+def _rate_hz(t_ns: np.ndarray) -> float | None:
+    if len(t_ns) < 2:
+        return None
+    dt = np.diff(np.asarray(t_ns, np.int64))
+    dt = dt[dt > 0]
+    return round(1e9 / float(np.median(dt)), 3) if len(dt) else None
+
+
+# ---- writing -------------------------------------------------------------------------------------
+
+_BLOCK = 20000  # rows per writer call (the writer flushes between calls)
+
+
+def _blocks(n: int):
+    for i in range(0, n, _BLOCK):
+        yield slice(i, min(n, i + _BLOCK))
+
+
+def write_imported(
+    out: Path,
+    data: ImportedData,
+    rig: Rig,
+    record: dict[str, Any],
+    *,
+    rig_toml: str,
+    force: bool = False,
+    command_line: str | None = None,
+) -> dict[str, int]:
+    """Write ``data`` as a joint-calib log with format, rig, session, devices and import metadata."""
+    mag = data.magnetic
+    start_ns = int(mag.log_time_ns.min()) if len(mag) else 0
+    writer = LogWriter(
+        out, joint_name=rig.joint.name, joint_id=rig.joint.id, sensor_ids=data.sensor_ids,
+        joint_names=rig.robot.joint_names, tracker_serials=data.tracker_names, overwrite=force,
+    )
+    ok = False
+    try:
+        rig_dict = rig.to_dict()
+        writer.add_metadata("rig", {"json": json.dumps(rig_dict), "joint": rig.joint.name, "euler": rig.joint.euler})
+        writer.add_metadata("session", {
+            "software_version": __version__,
+            "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
+            "start_time_ns": str(start_ns),
+            "command_line": command_line or " ".join(sys.argv),
+            "host": platform.node(),
+            "user": _user(),
+            "python": platform.python_version(),
+            "joint": rig.joint.name,
+            "source": "import",
+            "imported_from": record["source_name"],
+            "imported_at_utc": datetime.now(UTC).isoformat(),
+        })
+        writer.add_metadata("devices", {
+            "magnetic": json.dumps({"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}),
+            "trackers": json.dumps({"kind": "import", "base": data.tracker_names[0], "moving": data.tracker_names[1]} if data.trackers is not None else {"kind": "none"}),
+            "robot": json.dumps({"kind": "none"}),
+            "sensor_ids": json.dumps(list(data.sensor_ids)),
+            "base_tracker_serial": data.tracker_names[0],
+            "moving_tracker_serial": data.tracker_names[1],
+        })
+        writer.add_metadata("import", {
+            "json": json.dumps(record),
+            "source_name": record["source_name"],
+            "source_kind": record["source_kind"],
+            "sha256": record["sha256"],
+            "header_style": record["header_style"],
+            "ground_truth": record["ground_truth"],
+            "mapping_toml": record["mapping_toml"],
+            "mapping_json": json.dumps(record["mapping"]),
+        })
+        writer.add_attachment("rig.toml", rig_toml.encode("utf-8"))
+        writer.add_attachment("mapping.toml", record["mapping_toml"].encode("utf-8"))
+        writer.write_event(start_ns, f"imported from {record['source_name']} ({record['source_kind']}, {record['header_style']})")
+        for t_ns, level, text in data.events:
+            writer.write_event(int(t_ns), text, level=level)
+        for sl in _blocks(len(mag)):
+            writer.write_magnetic(MagneticBatch(
+                mag.log_time_ns[sl], mag.publish_time_ns[sl], mag.field_mT[sl], mag.status[sl],
+                None if mag.temperature_c is None else mag.temperature_c[sl],
+                None if mag.frame_counter is None else mag.frame_counter[sl],
+            ))
+        if data.targets is not None:
+            b = data.targets
+            for sl in _blocks(len(b)):
+                writer.write_targets(TargetBatch(b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl]))
+        if data.trackers is not None:
+            b = data.trackers
+            for sl in _blocks(len(b)):
+                writer.write_trackers(TrackerBatch(
+                    b.log_time_ns[sl], b.publish_time_ns[sl], b.position_m[sl], b.quat[sl],
+                    b.pose_valid[sl], b.connected[sl], b.tracking_result[sl],
+                ))
+        if data.joint_orientation is not None:
+            b = data.joint_orientation
+            for sl in _blocks(len(b)):
+                writer.write_joint_orientation(JointOrientationBatch(b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl], b.quat[sl], b.valid[sl]))
+        writer.close()
+        ok = True
+        return dict(writer.message_counts)
+    finally:
+        if not ok:
+            writer.close()
+            out.unlink(missing_ok=True)  # never leave half a log behind
+
+
+def _user() -> str:
+    try:
+        return getpass.getuser()
+    except Exception:  # noqa: BLE001 - no passwd entry in some containers
+        return ""
+
+
+# ---- the whole import ----------------------------------------------------------------------------
+
+
+def import_source(
+    source: str | Path,
+    out: str | Path,
+    *,
+    rig_path: str | Path | None = None,
+    map_path: str | Path | None = None,
+    joint_id: int | None = None,
+    force: bool = False,
+    say: Say | None = None,
+    command_line: str | None = None,
+) -> ImportResult:
+    """Import a ROS bag or a text log into the joint-calib log ``out``.
+
+    ``say`` receives one line per decision the importer made (what it detected, what it skipped);
+    every user mistake raises a one-line :class:`~joint_calib.errors.UserError`.
+    """
+    source, out = Path(source), Path(out)
+    tell: Say = say or (lambda _line: None)
+    if not source.exists():
+        raise LogError("no such file or directory; pass a ROS bag or a text log", path=source)
+    if out.exists() and not force:
+        raise LogError("log already exists; choose another -o path or pass --force", path=out)
+    if out.exists() and out.resolve() == source.resolve():
+        raise LogError("the output would overwrite the source; choose another -o path", path=out)
+    mapping = load_mapping(map_path)
+    base_rig = load_rig(rig_path)
+    kind, open_path = detect_source_kind(source)
+    if joint_id is None:
+        joint_id = mapping.bag.joint_id
+    if rig_path is not None and joint_id is None:
+        joint_id = base_rig.joint.id
+    if kind == SOURCE_TEXT:
+        from .text import read_text_log
+
+        data = read_text_log(open_path, mapping, base_rig, joint_id=joint_id, say=tell, map_path=map_path or "--map")
+    else:
+        from .rosbag import read_bag
+
+        data = read_bag(open_path, kind, mapping, base_rig, joint_id=joint_id, say=tell, map_path=map_path or "--map")
+    if len(data.magnetic) == 0:
+        raise LogError("holds no magnetic readings to import", path=source)
+
+    rig, rig_notes = imported_rig(base_rig, rig_path is not None, data)
+    for note in rig_notes:
+        tell(note)
+    data.notes.extend(rig_notes)
+    if data.joint_orientation is not None:
+        line = "ground truth arrives as the joint's orientation: stored on /joint/orientation, so align uses it directly and skips the mounting calibration"
+        tell(line)
+        data.notes.append(line)
+
+    import tomli_w
+
+    rig_toml = Path(rig_path).read_text(encoding="utf-8") if rig_path is not None else tomli_w.dumps(rig.to_dict())
+    digest, files = source_sha256(source)
+    mapping_toml = data.mapping.to_toml()
+    record: dict[str, Any] = {
+        "source_name": source.name,
+        "source_path": str(source.resolve()),
+        "source_kind": data.source_kind,
+        "sha256": digest,
+        "files_sha256": files,
+        "header_style": data.header_style,
+        "ground_truth": data.ground_truth,
+        "mapping": data.mapping.to_dict(),
+        "mapping_toml": mapping_toml,
+        "mapping_file": str(map_path) if map_path is not None else None,
+        "rig_file": str(rig_path) if rig_path is not None else None,
+        "joint_id": data.joint_id,
+        "sensor_ids": list(data.sensor_ids),
+        "notes": data.notes,
+        "details": data.details,
+    }
+    counts = write_imported(out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line)
+    t = data.magnetic.log_time_ns
+    return ImportResult(
+        path=out, source=source, source_kind=data.source_kind, header_style=data.header_style, sha256=digest,
+        message_counts=counts, notes=data.notes, rig=rig, mapping_toml=mapping_toml,
+        duration_s=float(t.max() - t.min()) / 1e9 if len(t) else 0.0,
+    )

@@ -1,0 +1,542 @@
+"""ROS 1 and ROS 2 bags, read with ``rosbags`` (no ROS installation needed).
+
+What is imported, by message type (types are recognised by name, the robot's magnetic message
+also by its fields, so a renamed copy of it is found too):
+
+* ``roboy_middleware_msgs/MagneticSensor`` (``Header header; uint8 id; uint8[] sensor_id;
+  float32[] x, y, z`` in mT) → ``/magnetic``, only the messages of this joint's id; any number of
+  sensors (the union of the ``sensor_id`` lists; a sensor absent from a message is "missing").
+* ``sensor_msgs/JointState`` → ``/target`` (a topic named like a command: ``target``, ``cmd``,
+  ``setpoint`` …) or, for a tracker-derived joint state, ground truth on ``/joint/orientation``.
+* ``geometry_msgs/PoseStamped``, ``geometry_msgs/TransformStamped`` and tf
+  (``tf2_msgs/TFMessage``) → ``/tracker/base`` and ``/tracker/moving``.
+
+Times: ``header.stamp`` → publish_time (the source's own clock), the bag's receive time →
+log_time. Message definitions that the bag carries are used as they are (``AnyReader``); bags
+without definitions are read with the ROS distribution's standard types plus the robot's
+``MagneticSensor``.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import tempfile
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from collect.log_format import (
+    TRACKING_RUNNING_OK,
+    TRACKING_UNINITIALIZED,
+    MagneticBatch,
+    TargetBatch,
+    TrackerBatch,
+)
+from joint_calib.errors import LogError
+from joint_calib.rig import Rig
+
+from . import (
+    SOURCE_ROS1,
+    ImportedData,
+    Say,
+    joint_orientation_from_euler,
+    joint_orientation_from_quat,
+    magnetic_status,
+)
+from .mapping import BagMap, Mapping, MappingError
+
+MAGNETIC_SENSOR_TYPE = "roboy_middleware_msgs/msg/MagneticSensor"
+MAGNETIC_SENSOR_MSG = """\
+std_msgs/Header header
+uint8 id
+uint8[] sensor_id
+float32[] x
+float32[] y
+float32[] z
+"""
+TF_MESSAGE_TYPE = "tf2_msgs/msg/TFMessage"
+TF_MESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms\n"
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
+TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")
+
+KIND_MAGNETIC = "magnetic"
+KIND_JOINT_STATE = "joint_state"
+KIND_POSE = "pose"
+KIND_TRANSFORM = "transform"
+KIND_TF = "tf"
+
+_TARGET_HINT = re.compile(r"target|command|cmd|setpoint|goal|desired|reference|control", re.I)
+_TRUTH_HINT = re.compile(r"truth|ground|training|tracker|vive|mocap|measured|optitrack", re.I)
+_NOT_TRUTH_HINT = re.compile(r"estimat|predict|nn\b|model|output", re.I)
+_BASE_HINT = re.compile(r"base|torso|chest|body|fixed|reference|root", re.I)
+_MOVING_HINT = re.compile(r"moving|arm|upper|top|hand|tool|ball|link|end", re.I)
+_TRACKER_HINT = re.compile(r"tracker|vive|lhr|pose|mocap|optitrack", re.I)
+_NOT_TRACKER_HINT = re.compile(r"estimat|predict|_nn|target|goal|visual", re.I)
+
+
+# ---- what the bag holds -------------------------------------------------------------------
+
+
+def _kind(msgtype: str, fields: list[str]) -> str | None:
+    if msgtype.endswith("/MagneticSensor") or {"id", "x", "y", "z"} <= set(fields):
+        return KIND_MAGNETIC
+    if msgtype == JOINT_STATE:
+        return KIND_JOINT_STATE
+    if msgtype == POSE_STAMPED:
+        return KIND_POSE
+    if msgtype == TRANSFORM_STAMPED:
+        return KIND_TRANSFORM
+    if msgtype in TF_TYPES:
+        return KIND_TF
+    return None
+
+
+@dataclass
+class PoseSeries:
+    """Poses of one frame over time (a PoseStamped/TransformStamped topic or one tf child frame)."""
+
+    key: str  # topic, or tf child frame
+    parent: str
+    log_ns: list[int] = field(default_factory=list)
+    pub_ns: list[int] = field(default_factory=list)
+    pose: list[tuple[float, ...]] = field(default_factory=list)  # px, py, pz, qx, qy, qz, qw
+    topic: str = ""
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        p = np.asarray(self.pose, dtype=np.float64).reshape(-1, 7)
+        return np.asarray(self.log_ns, np.int64), np.asarray(self.pub_ns, np.int64), p[:, :3], p[:, 3:]
+
+
+def _stamp_ns(msg: Any) -> int:
+    header = getattr(msg, "header", None)
+    if header is None:
+        return 0
+    s = header.stamp
+    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+
+
+def _progress(items: Iterable[Any], total: int, label: str) -> Iterator[Any]:
+    """Progress to stderr: a rich bar on a terminal, a few plain lines otherwise."""
+    if sys.stderr.isatty() and total > 5000:
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task(label, total=total)
+            for i, item in enumerate(items):
+                if i % 1000 == 0:
+                    bar.update(task, completed=i)
+                yield item
+        return
+    next_report, t0 = 0.25, time.monotonic()
+    for i, item in enumerate(items):
+        if total > 50000 and i / total >= next_report:
+            print(f"{label}: {int(100 * next_report)} % ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+            next_report += 0.25
+        yield item
+
+
+# ---- the reader -------------------------------------------------------------------------------
+
+
+def read_bag(path: Path, kind: str, mapping: Mapping, rig: Rig, *, joint_id: int | None = None, say: Say | None = None, map_path: str | Path = "--map") -> ImportedData:
+    """Read a ROS 1 or ROS 2 bag into :class:`ImportedData`."""
+    tell: Say = say or (lambda _line: None)
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    except ImportError:
+        raise LogError("reading ROS bags needs the rosbags package: pip install 'joint-calib[import]'", path=path) from None
+
+    store = get_typestore(Stores.ROS1_NOETIC if kind == SOURCE_ROS1 else Stores.ROS2_HUMBLE)
+    extra = get_types_from_msg(MAGNETIC_SENSOR_MSG, MAGNETIC_SENSOR_TYPE)
+    if TF_MESSAGE_TYPE not in store.fielddefs:
+        extra.update(get_types_from_msg(TF_MESSAGE_MSG, TF_MESSAGE_TYPE))
+    store.register(extra)
+    with tempfile.TemporaryDirectory(prefix="joint-calib-import-") as tmp:
+        open_path = path
+        if kind == SOURCE_ROS1 and path.suffix != ".bag":
+            # AnyReader tells ROS 1 from ROS 2 by the ".bag" suffix (e.g. "session.bag.active")
+            open_path = Path(tmp) / "source.bag"
+            open_path.symlink_to(path.resolve())
+        try:
+            reader = AnyReader([open_path], default_typestore=store)
+            reader.open()
+        except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds for damaged bags
+            hint = "; an unfinished .bag.active needs `rosbag reindex` first" if kind == SOURCE_ROS1 else ""
+            raise LogError(f"cannot open the bag ({type(exc).__name__}: {_first_line(exc)}){hint}", path=path) from None
+        try:
+            return _read_open_bag(reader, path, kind, mapping.bag, mapping, rig, joint_id, tell, map_path)
+        finally:
+            reader.close()
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapping, rig: Rig, joint_id: int | None, tell: Say, map_path: str | Path) -> ImportedData:
+    notes: list[str] = []
+
+    def note(line: str) -> None:
+        tell(line)
+        notes.append(line)
+
+    topics: dict[str, str] = {}  # topic -> msgtype
+    kinds: dict[str, str | None] = {}
+    for conn in reader.connections:
+        topics[conn.topic] = conn.msgtype
+        fields = [name for name, _ in reader.typestore.fielddefs.get(conn.msgtype, ([], []))[1]]
+        kinds[conn.topic] = _kind(conn.msgtype, fields)
+    listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
+
+    def need(topic: str | None, key: str, allowed: tuple[str, ...], what: str) -> str | None:
+        if topic is None:
+            return None
+        if topic not in topics:
+            raise MappingError(f"bag.{key}: no topic {topic!r} in {path.name} (topics: {listing})", path=map_path)
+        if kinds[topic] not in allowed:
+            raise MappingError(
+                f"bag.{key}: {topic} has message type {topics[topic]}, which import cannot read as {what} "
+                f"(expected {' or '.join(_KIND_TYPES[k] for k in allowed)})",
+                path=map_path,
+            )
+        return topic
+
+    # -- which topics play which role
+    mag_topics = [need(bm.magnetic_topic, "magnetic_topic", (KIND_MAGNETIC,), "magnetic readings")] if bm.magnetic_topic else [t for t, k in kinds.items() if k == KIND_MAGNETIC]
+    if not mag_topics:
+        unknown = [f"{t} ({topics[t]})" for t, k in kinds.items() if k is None]
+        hint = f"; message types import cannot read: {', '.join(unknown)}" if unknown else ""
+        raise LogError(f"no MagneticSensor topic in the bag (topics: {listing}){hint}; name it with [bag] magnetic_topic", path=path)
+    target_topic = need(bm.target_topic, "target_topic", (KIND_JOINT_STATE,), "targets")
+    gt_topic = need(bm.ground_truth_topic, "ground_truth_topic", (KIND_JOINT_STATE, KIND_POSE, KIND_TRANSFORM), "ground truth")
+    js = [t for t, k in kinds.items() if k == KIND_JOINT_STATE and t not in (target_topic, gt_topic)]
+    if target_topic is None:
+        cands = [t for t in js if _TARGET_HINT.search(t)]
+        if len(cands) == 1:
+            target_topic = cands[0]
+            note(f"targets: {target_topic} (JointState; its name reads as a command)")
+        elif len(cands) > 1:
+            note(f"several target-like JointState topics ({', '.join(cands)}); none imported as targets (set [bag] target_topic)")
+    if gt_topic is None and bm.ground_truth_topic is None:
+        rest = [t for t in js if t != target_topic and not _TARGET_HINT.search(t)]
+        truthy = [t for t in rest if _TRUTH_HINT.search(t) and not _NOT_TRUTH_HINT.search(t)]
+        plain = [t for t in rest if not _NOT_TRUTH_HINT.search(t)]
+        pick = truthy if len(truthy) == 1 else plain if len(plain) == 1 else []
+        if pick:
+            gt_topic = pick[0]
+            note(f"ground truth: {gt_topic} (a JointState that is not a command; taken as the tracker-derived joint state)")
+        elif rest:
+            note(f"JointState topics {', '.join(rest)} not imported: cannot tell which is ground truth (set [bag] ground_truth_topic)")
+    pose_topics = [t for t, k in kinds.items() if k in (KIND_POSE, KIND_TRANSFORM) and t != gt_topic]
+    tf_topics = [t for t, k in kinds.items() if k == KIND_TF]
+    ignored = sorted(t for t, k in kinds.items() if k is None or (k == KIND_JOINT_STATE and t not in (target_topic, gt_topic)))
+    if ignored:
+        note("topics not imported: " + ", ".join(f"{t} ({topics[t]})" for t in ignored))
+
+    # -- one pass over the messages we need
+    wanted = set(mag_topics) | {t for t in (target_topic, gt_topic) if t} | set(pose_topics) | set(tf_topics)
+    conns = [c for c in reader.connections if c.topic in wanted]
+    total = sum(c.msgcount for c in conns)
+    mag_rows: list[tuple[int, int, int, Any, Any, Any, Any]] = []
+    js_rows: dict[str, list[tuple[int, int, tuple[str, ...], Any]]] = {t: [] for t in (target_topic, gt_topic) if t and kinds[t] == KIND_JOINT_STATE}
+    series: dict[str, PoseSeries] = {}
+    gt_pose: PoseSeries | None = None
+    for conn, t_log, raw in _progress(reader.messages(connections=conns), total, f"reading {path.name}"):
+        try:
+            msg = reader.deserialize(raw, conn.msgtype)
+        except Exception as exc:  # noqa: BLE001 - unknown type or corrupt data, named below
+            raise LogError(f"cannot decode a {conn.msgtype} message on {conn.topic} ({_first_line(exc)}); is its message definition in the bag?", path=path) from None
+        k = kinds[conn.topic]
+        stamp = _stamp_ns(msg) if bm.header_stamps else 0
+        pub = stamp if stamp > 0 else t_log
+        if k == KIND_MAGNETIC:
+            sid = getattr(msg, "sensor_id", None)
+            mag_rows.append((t_log, pub, int(msg.id), None if sid is None else bytes(np.asarray(sid, np.uint8)), msg.x, msg.y, msg.z))
+        elif k == KIND_JOINT_STATE:
+            js_rows[conn.topic].append((t_log, pub, tuple(msg.name), msg.position))
+        elif k in (KIND_POSE, KIND_TRANSFORM):
+            if conn.topic == gt_topic:
+                if gt_pose is None:
+                    gt_pose = PoseSeries(conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic)
+                s = gt_pose
+            else:
+                s = series.get(conn.topic) or series.setdefault(conn.topic, PoseSeries(conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic))
+            if k == KIND_POSE:
+                p, o = msg.pose.position, msg.pose.orientation
+            else:
+                p, o = msg.transform.translation, msg.transform.rotation
+            _add_pose(s, t_log, pub, p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+        elif k == KIND_TF:
+            for ts in msg.transforms:
+                child = ts.child_frame_id.lstrip("/")
+                s = series.get(child)
+                if s is None:
+                    s = series[child] = PoseSeries(child, ts.header.frame_id.lstrip("/"), topic=conn.topic)
+                st = _stamp_ns(ts) if bm.header_stamps else 0
+                tr, ro = ts.transform.translation, ts.transform.rotation
+                _add_pose(s, t_log, st if st > 0 else t_log, tr.x, tr.y, tr.z, ro.x, ro.y, ro.z, ro.w)
+
+    # -- magnetic readings of this joint
+    if not mag_rows:
+        raise LogError(f"the MagneticSensor topic {', '.join(mag_topics)} holds no messages", path=path)
+    ids = np.fromiter((r[2] for r in mag_rows), dtype=np.int64, count=len(mag_rows))
+    present = sorted(int(v) for v in np.unique(ids))
+    if joint_id is None:
+        if len(present) > 1:
+            raise LogError(f"MagneticSensor messages of several joints (ids {present}); pass --joint-id (0 = shoulder_left … 4 = hand_right)", path=path)
+        joint_id = present[0]
+    sel = np.flatnonzero(ids == joint_id)
+    if len(sel) == 0:
+        raise LogError(f"no MagneticSensor message for joint id {joint_id} (ids present: {present}); pass --joint-id", path=path)
+    if len(present) > 1:
+        note(f"joint {joint_id}: {len(sel)} of {len(mag_rows)} MagneticSensor messages (ids present: {present})")
+    rows = [mag_rows[i] for i in sel]
+    mag, sensor_ids = _magnetic(rows, rig, note)
+    note(f"magnetic: {', '.join(mag_topics)} → {len(sensor_ids)} sensors (ids {sensor_ids}), {len(mag)} readings")
+
+    # -- targets
+    targets = None
+    if target_topic and js_rows.get(target_topic):
+        t_log, t_pub, q = _joint_positions(js_rows[target_topic], bm.target_names, rig, "target_names", target_topic, path)
+        targets = TargetBatch(t_log, t_pub, q)
+
+    # -- ground truth already as the joint's orientation
+    jo = None
+    if gt_topic:
+        if kinds[gt_topic] == KIND_JOINT_STATE and js_rows.get(gt_topic):
+            t_log, t_pub, q = _joint_positions(js_rows[gt_topic], bm.ground_truth_names, rig, "ground_truth_names", gt_topic, path)
+            if bm.ground_truth_unit == "deg":
+                q = np.deg2rad(q)
+            jo = joint_orientation_from_euler(t_log, t_pub, q, bm.ground_truth_convention or rig.joint.euler, rig.joint.euler)
+        elif gt_pose is not None and gt_pose.log_ns:
+            t_log, t_pub, _, quat = gt_pose.arrays()
+            jo = joint_orientation_from_quat(t_log, t_pub, quat, rig.joint.euler)
+
+    # -- tracker poses
+    trackers, names = _trackers(series, bm, rig, note, path, map_path, have_gt=jo is not None)
+
+    effective = mapping.model_copy(update={"bag": bm.model_copy(update={
+        "joint_id": joint_id,
+        "magnetic_topic": mag_topics[0] if len(mag_topics) == 1 else bm.magnetic_topic,
+        "target_topic": target_topic,
+        "ground_truth_topic": gt_topic,
+        "base": names[0] if trackers is not None else bm.base,
+        "moving": names[1] if trackers is not None else bm.moving,
+    })})
+    details = {
+        "topics": topics,
+        "magnetic_topics": mag_topics,
+        "target_topic": target_topic,
+        "ground_truth_topic": gt_topic,
+        "tracker_frames": sorted(series),
+        "ignored_topics": ignored,
+        "joint_ids_present": present,
+    }
+    if jo is None and trackers is None:
+        note("no ground truth (no joint-state topic, no tracker poses); the log can be predicted on but not aligned for training")
+    return ImportedData(
+        source_kind=kind, header_style=f"{kind} topics", mapping=effective, sensor_ids=sensor_ids, magnetic=mag,
+        joint_id=joint_id, targets=targets, trackers=trackers, tracker_names=names, joint_orientation=jo,
+        notes=notes, details=details,
+    )
+
+
+_KIND_TYPES = {
+    KIND_MAGNETIC: MAGNETIC_SENSOR_TYPE,
+    KIND_JOINT_STATE: JOINT_STATE,
+    KIND_POSE: POSE_STAMPED,
+    KIND_TRANSFORM: TRANSFORM_STAMPED,
+    KIND_TF: TF_MESSAGE_TYPE,
+}
+
+
+def _add_pose(s: PoseSeries, t_log: int, pub: int, *pose: float) -> None:
+    s.log_ns.append(t_log)
+    s.pub_ns.append(pub)
+    s.pose.append(pose)
+
+
+def _magnetic(rows: list[tuple[int, int, int, Any, Any, Any, Any]], rig: Rig, note: Say) -> tuple[MagneticBatch, list[int]]:
+    """Readings as an (N, S, 3) grid over the union of the sensor ids (vectorised when uniform)."""
+    n = len(rows)
+    log_ns = np.fromiter((r[0] for r in rows), dtype=np.int64, count=n)
+    pub_ns = np.fromiter((r[1] for r in rows), dtype=np.int64, count=n)
+    lengths = np.fromiter((len(r[4]) for r in rows), dtype=np.int64, count=n)
+    sid_sets = {r[3] for r in rows}
+    if None in sid_sets:  # an older message without sensor_id: sensors are positions 0..k-1
+        sid_sets = {bytes(range(int(length))) if r[3] is None else r[3] for r, length in zip(rows, lengths, strict=True)}
+    all_ids = sorted({b for s in sid_sets for b in s})
+    s_count = len(all_ids)
+    if len(sid_sets) == 1 and np.all(lengths == s_count):
+        order = np.argsort(np.frombuffer(next(iter(sid_sets)), dtype=np.uint8), kind="stable")
+        field_mT = np.stack([np.stack([np.asarray(r[a], np.float32) for r in rows]) for a in (4, 5, 6)], axis=-1)[:, order, :]
+    else:
+        col = {sid: j for j, sid in enumerate(all_ids)}
+        field_mT = np.full((n, s_count, 3), np.nan, dtype=np.float32)
+        for i, r in enumerate(rows):
+            sid = r[3] if r[3] is not None else bytes(range(len(r[4])))
+            k = min(len(sid), len(r[4]), len(r[5]), len(r[6]))
+            cols = [col[b] for b in sid[:k]]
+            field_mT[i, cols, 0], field_mT[i, cols, 1], field_mT[i, cols, 2] = r[4][:k], r[5][:k], r[6][:k]
+        note(f"MagneticSensor messages list different sensors ({len(sid_sets)} layouts); sensors absent from a message are marked missing")
+    status = magnetic_status(field_mT, rig.magnetic.range_mT)
+    return MagneticBatch(log_ns, pub_ns, field_mT, status), [int(s) for s in all_ids]
+
+
+def _joint_positions(rows: list[tuple[int, int, tuple[str, ...], Any]], wanted: list[str] | None, rig: Rig, key: str, topic: str, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 3 angles of this joint from JointState messages (resolved per distinct name list)."""
+    n = len(rows)
+    log_ns = np.fromiter((r[0] for r in rows), dtype=np.int64, count=n)
+    pub_ns = np.fromiter((r[1] for r in rows), dtype=np.int64, count=n)
+    q = np.full((n, 3), np.nan)
+    layouts: dict[tuple[str, ...], list[int]] = {}
+    for i, r in enumerate(rows):
+        layouts.setdefault(r[2], []).append(i)
+    for names, idx in layouts.items():
+        cols = _pick_names(list(names), wanted, rig, len(rows[idx[0]][3]))
+        if cols is None:
+            raise MappingError(
+                f"bag.{key}: cannot tell which 3 of the joints {list(names)} on {topic} are this joint's; name them in [bag] {key}",
+                path=path,
+            )
+        pos = np.stack([np.asarray(rows[i][3], dtype=np.float64) for i in idx])
+        q[idx] = pos[:, cols]
+    return log_ns, pub_ns, q
+
+
+def _pick_names(names: list[str], wanted: list[str] | None, rig: Rig, width: int) -> list[int] | None:
+    if wanted is not None:
+        return [names.index(w) for w in wanted] if all(w in names for w in wanted) else None
+    for cand in (rig.robot.joint_names, [f"{rig.joint.name}_axis{k}" for k in range(3)]):
+        if all(c in names for c in cand):
+            return [names.index(c) for c in cand]
+    axis = [[i for i, nm in enumerate(names) if nm.endswith(f"axis{k}")] for k in range(3)]
+    if all(len(a) == 1 for a in axis):
+        return [a[0] for a in axis]
+    if width == 3:
+        return [0, 1, 2]
+    return None
+
+
+# ---- trackers ---------------------------------------------------------------------------------
+
+
+def _match(series: dict[str, PoseSeries], name: str) -> PoseSeries | None:
+    """A pose stream by topic (PoseStamped/TransformStamped) or tf child frame; leading '/' optional."""
+    name = name.lstrip("/")
+    return next((s for s in series.values() if s.key.lstrip("/") == name), None)
+
+
+def _trackers(series: dict[str, PoseSeries], bm: BagMap, rig: Rig, note: Say, path: Path, map_path: str | Path, *, have_gt: bool) -> tuple[TrackerBatch | None, tuple[str, str]]:
+    names: tuple[str, str] = ("base", "moving")
+    if not series:
+        return None, names
+    cands = ", ".join(sorted(series)) or "none"
+    base: PoseSeries | None
+    moving: PoseSeries | None
+    if bm.base or bm.moving:
+        base = _match(series, bm.base) if bm.base else None
+        moving = _match(series, bm.moving) if bm.moving else None
+        for key, wanted, found in (("base", bm.base, base), ("moving", bm.moving, moving)):
+            if wanted and found is None:
+                raise MappingError(f"bag.{key}: no pose topic or tf frame {wanted!r} in {path.name} (poses: {cands})", path=map_path)
+        if moving is None:
+            raise MappingError(f"bag.moving: name the moving tracker too (poses: {cands})", path=map_path)
+    else:
+        base, moving = _auto_trackers(series, rig)
+        if moving is None:
+            if have_gt:
+                note(f"pose streams {cands} not imported as trackers: cannot tell base from moving (set [bag] base and moving); the joint-state ground truth is used")
+                return None, names
+            raise LogError(f"cannot tell which poses are the base and the moving tracker (poses: {cands}); set [bag] base = \"…\" and moving = \"…\" in a mapping file (--map)", path=path)
+    if base is None:
+        note(f"trackers: moving = {moving.key} (in {moving.parent or 'its parent frame'}); no base tracker, so the base is that fixed frame (identity)")
+    elif base.parent != moving.parent and moving.parent != base.key:
+        raise LogError(f"base {base.key} (in {base.parent!r}) and moving {moving.key} (in {moving.parent!r}) are given in different frames; choose poses in one parent frame", path=path)
+    elif moving.parent == base.key:
+        note(f"trackers: moving = {moving.key} is given in the base frame {base.key}; the base pose is identity")
+        base = None
+    else:
+        note(f"trackers: base = {base.key}, moving = {moving.key} (both in {moving.parent or 'one frame'})")
+
+    m_log, m_pub, m_pos, m_quat = moving.arrays()
+    times = m_pub
+    n = len(times)
+    if base is None:
+        b_pos, b_quat, b_valid = np.zeros((n, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.ones(n, bool)
+        names = (f"{moving.parent or 'world'} (fixed)", moving.key)
+    else:
+        _, b_pub, bp, bq = base.arrays()
+        b_pos, b_quat, b_valid = _sample_poses(b_pub, bp, bq, times, int(bm.max_pair_gap_s * 1e9))
+        names = (base.key, moving.key)
+        if not b_valid.all():
+            note(f"{int((~b_valid).sum())} of {n} moving-tracker poses have no base pose within {bm.max_pair_gap_s * 1e3:.0f} ms; marked invalid")
+    m_norm = np.linalg.norm(m_quat, axis=1)
+    m_valid = np.isfinite(m_quat).all(1) & np.isfinite(m_pos).all(1) & (np.abs(m_norm - 1) < 0.1)
+    valid = np.stack([b_valid, m_valid], axis=1)
+    ident = np.array([0.0, 0.0, 0.0, 1.0])
+    quat = np.stack([b_quat, np.where(m_valid[:, None], m_quat / np.where(m_norm > 0, m_norm, 1)[:, None], ident)], axis=1)
+    quat = np.where(valid[..., None], quat, ident)
+    pos = np.where(valid[..., None], np.stack([b_pos, m_pos], axis=1), 0.0)
+    result = np.where(valid, TRACKING_RUNNING_OK, TRACKING_UNINITIALIZED).astype(np.int32)
+    return TrackerBatch(m_log, m_pub, pos, quat, valid, np.ones((n, 2), bool), result), names
+
+
+def _auto_trackers(series: dict[str, PoseSeries], rig: Rig) -> tuple[PoseSeries | None, PoseSeries | None]:
+    vals = [s for s in series.values() if not _NOT_TRACKER_HINT.search(s.key)]
+    by_serial = {role: [s for s in vals if serial.lower() in s.key.lower()] for role, serial in (("base", rig.trackers.base_serial), ("moving", rig.trackers.moving_serial))}
+    if len(by_serial["base"]) == 1 and len(by_serial["moving"]) == 1:
+        return by_serial["base"][0], by_serial["moving"][0]
+    trackerish = [s for s in vals if _TRACKER_HINT.search(s.key)] or vals
+    bases = [s for s in trackerish if _BASE_HINT.search(s.key)]
+    movings = [s for s in trackerish if _MOVING_HINT.search(s.key) and s not in bases]
+    if len(bases) == 1 and len(movings) == 1:
+        return bases[0], movings[0]
+    if len(trackerish) == 1:
+        return None, trackerish[0]
+    if len(bases) == 1 and len(trackerish) == 2:
+        return bases[0], next(s for s in trackerish if s is not bases[0])
+    return None, None
+
+
+def _sample_poses(t: np.ndarray, pos: np.ndarray, quat: np.ndarray, at: np.ndarray, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses at times ``at``: linear position, slerped orientation between the neighbours."""
+    order = np.argsort(t, kind="stable")
+    t, pos, quat = t[order], pos[order], quat[order]
+    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    if len(t) == 1:  # one (static) pose holds for the whole log
+        n = len(at)
+        return np.tile(pos[0], (n, 1)), np.tile(quat[0], (n, 1)), np.ones(n, bool)
+    i1 = np.clip(np.searchsorted(t, at, side="left"), 1, len(t) - 1)
+    i0 = i1 - 1
+    t0, t1 = t[i0], t[i1]
+    span = np.maximum(t1 - t0, 1)
+    w = np.clip((at - t0) / span, 0.0, 1.0)
+    exact0, exact1 = at == t0, at == t1
+    valid = exact0 | exact1 | ((at >= t0) & (at <= t1) & (at - t0 <= max_gap_ns) & (t1 - at <= max_gap_ns))
+    q0, q1 = quat[i0], quat[i1].copy()
+    dot = np.sum(q0 * q1, axis=1)
+    q1[dot < 0] *= -1
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    small = theta < 1e-6
+    sin = np.where(small, 1.0, np.sin(theta))
+    a = np.where(small, 1 - w, np.sin((1 - w) * theta) / sin)
+    b = np.where(small, w, np.sin(w * theta) / sin)
+    q = a[:, None] * q0 + b[:, None] * q1
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    p = pos[i0] + w[:, None] * (pos[i1] - pos[i0])
+    # at a sample's own time, that sample exactly (sign included)
+    q = np.where(exact1[:, None], quat[i1], np.where(exact0[:, None], quat[i0], q))
+    p = np.where(exact1[:, None], pos[i1], np.where(exact0[:, None], pos[i0], p))
+    return p, q, valid
