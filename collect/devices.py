@@ -85,7 +85,7 @@ class DeviceStatus:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-class Device(ABC):
+class Device(ABC):  # noqa: B024 - abstract by intent; subclasses add read()/send()
     """Connect/disconnect lifecycle shared by every device."""
 
     name: str = "device"
@@ -154,12 +154,17 @@ class RobotSink(Device):
     name = "robot"
 
     @abstractmethod
-    def send(self, targets: TargetBatch) -> None:
-        """Command targets (sorted in time). Must not block the recorder for long."""
+    def send(self, targets: TargetBatch) -> TargetBatch | None:
+        """Command targets (sorted in time); must not block the recorder for long.
+
+        Returns what was actually commanded (after the sink's own safety clamp), which is what
+        the recorder logs on /target, or ``None`` when nothing was commanded (disconnected, or a
+        sink that commands nothing).
+        """
 
 
 class NullRobotSink(RobotSink):
-    """``robot.sink = "none"``: the joint is moved by hand or by another program."""
+    """``robot.sink = "none"`` or ``--dry-run``: nothing is commanded, so nothing is logged."""
 
     def send(self, targets: TargetBatch) -> None:
         return None

@@ -337,8 +337,9 @@ class Recorder:
             k_next = int(np.ceil((t_block + block_ns - self.start_ns) * rate / 1e9 - 1e-9))
             targets = self._targets(trajectory, k, k_next)
             k = k_next
-            devices.robot.send(targets)
-            self._write(writer, _clip(targets, end_ns))
+            sent = devices.robot.send(targets)
+            if sent is not None:
+                self._write(writer, _clip(sent, end_ns))
             # Devices read the block ending at t_next (the simulated clock advances as they "wait").
             for item in (devices.trackers.read(), devices.magnetic.read()):
                 self._write(writer, _clip(item, end_ns))
@@ -377,11 +378,13 @@ class Recorder:
             k = 0
             while not stop.event.is_set():
                 t_k = self.start_ns + int(round(k * period_ns))
+                if end_ns is not None and t_k >= end_ns:
+                    return  # never command past the session's end
                 if not self.clock.sleep_until(t_k, stop.event):
                     return
-                batch = self._targets(trajectory, k, k + 1)
-                devices.robot.send(batch)
-                q.put(batch)
+                sent = devices.robot.send(self._targets(trajectory, k, k + 1))
+                if sent is not None:
+                    q.put(sent)
                 k += 1
 
         threads = [

@@ -149,10 +149,8 @@ class TrajectoryConfig(_Model):
 
 # --- hardware backends (collect on the robot) ----------------------------------------------
 
-# 7-bit I2C addresses of the TLE493D-W2B6 address variants A0..A3 (joint-facts.md) and the
-# TLE493D-A1B6's two addresses (ADDR pin high / low at power-up).
+# 7-bit I2C addresses of the TLE493D-W2B6 address variants A0..A3 (joint-facts.md).
 TLE493D_W2B6_ADDRESSES = {0x35: "A0", 0x22: "A1", 0x78: "A2", 0x44: "A3"}
-TLE493D_A1B6_ADDRESSES = {0x5E: "high", 0x1F: "low"}
 
 
 class I2CSensorConfig(_Model):
@@ -168,7 +166,7 @@ class I2CConfig(_Model):
     bus: int | str = Field(1, description="bus number (/dev/i2c-N) or device path")
     switch: Literal["tca9546a", "tca9548a"] = "tca9546a"
     switch_address: int = Field(0x70, ge=0x70, le=0x77, description="7-bit address of the switch")
-    variant: Literal["W2B6", "A1B6"] = Field("W2B6", description="TLE493D generation: W2B6 (gen 2) or A1B6 (gen 1)")
+    variant: Literal["W2B6"] = Field("W2B6", description="TLE493D type (the gen-1 A1B6 is not supported yet)")
     sensors: list[I2CSensorConfig] = Field(min_length=1, description="one entry per magnetic.sensor_ids entry, same order")
     reset_after: int = Field(5, ge=1, description="consecutive bad readings before the driver resets a sensor")
     check_parity: bool = Field(True, description="flag readings whose bus parity / diagnosis bits are wrong")
@@ -176,7 +174,7 @@ class I2CConfig(_Model):
     @model_validator(mode="after")
     def _channels(self) -> I2CConfig:
         n_channels = 4 if self.switch == "tca9546a" else 8
-        valid = TLE493D_W2B6_ADDRESSES if self.variant == "W2B6" else TLE493D_A1B6_ADDRESSES
+        valid = TLE493D_W2B6_ADDRESSES
         seen: set[tuple[int, int]] = set()
         for k, s in enumerate(self.sensors):
             if s.channel >= n_channels:

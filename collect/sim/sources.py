@@ -467,9 +467,10 @@ class SimRobotSink(RobotSink):
         super().connect()
         self.world.sink_connected = True
 
-    def send(self, targets: TargetBatch) -> None:
+    def send(self, targets: TargetBatch) -> TargetBatch:
         self.world.sink_connected = True
         self.world.command(targets)
+        return targets
 
     def describe(self) -> dict[str, Any]:
         rc = self.world.sim.robot

@@ -1,0 +1,187 @@
+"""A local websocket server speaking the rosbridge v2 JSON protocol, for tests.
+
+Binds 127.0.0.1 on an ephemeral port and runs its own asyncio loop in a thread. It implements
+what a rosbridge_server does for topics: ``advertise`` / ``unadvertise`` / ``subscribe`` /
+``unsubscribe`` / ``publish`` (a client's publish is delivered to the other clients subscribed
+to that topic and recorded). Tests publish "robot" messages with :meth:`publish`, look at what
+the client sent with :meth:`received`, hook a simulated robot in with :meth:`on_publish`, and
+cut the connection with :meth:`stop` / :meth:`drop_clients` and bring it back with :meth:`start`
+on the same port.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import socket
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+from websockets.asyncio.server import ServerConnection, serve
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class RosbridgeServer:
+    def __init__(self, port: int | None = None):
+        self.host = "127.0.0.1"
+        self.port = port or free_port()
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="fake-rosbridge", daemon=True)
+        self._thread.start()
+        self._server: Any = None
+        self._clients: set[ServerConnection] = set()
+        self._subs: dict[str, set[ServerConnection]] = defaultdict(set)
+        self.advertised: dict[str, str] = {}
+        self.subscribed: dict[str, str] = {}
+        self.ops: list[dict[str, Any]] = []
+        self._received: dict[str, list[tuple[int, dict[str, Any]]]] = defaultdict(list)
+        self._hooks: dict[str, list[Callable[[int, dict[str, Any]], None]]] = defaultdict(list)
+        self.connections = 0
+        self._lock = threading.Lock()
+
+    # -- lifecycle (thread-safe, blocking)
+    def _call(self, coro: Any, timeout: float = 10.0) -> Any:
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
+
+    def start(self) -> RosbridgeServer:
+        async def go() -> None:
+            self._server = await serve(self._handler, self.host, self.port, compression=None, ping_interval=None)
+
+        self._call(go())
+        return self
+
+    def stop(self) -> None:
+        """Stop listening and close every connection (the robot's rosbridge went away)."""
+
+        async def go() -> None:
+            if self._server is not None:
+                self._server.close()
+                await self._server.wait_closed()
+                self._server = None
+            self._clients.clear()
+            self._subs.clear()
+
+        self._call(go())
+
+    def drop_clients(self) -> None:
+        """Close the client connections but keep listening (a network blip)."""
+
+        async def go() -> None:
+            for c in list(self._clients):
+                await c.close()
+
+        self._call(go())
+
+    def close(self) -> None:
+        self.stop()
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=5)
+
+    def __enter__(self) -> RosbridgeServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    # -- protocol
+    async def _handler(self, ws: ServerConnection) -> None:
+        self._clients.add(ws)
+        self.connections += 1
+        try:
+            async for raw in ws:
+                msg = json.loads(raw)
+                with self._lock:
+                    self.ops.append(msg)
+                op = msg.get("op")
+                topic = msg.get("topic", "")
+                if op == "advertise":
+                    self.advertised[topic] = msg.get("type", "")
+                elif op == "unadvertise":
+                    self.advertised.pop(topic, None)
+                elif op == "subscribe":
+                    self.subscribed[topic] = msg.get("type", "")
+                    self._subs[topic].add(ws)
+                elif op == "unsubscribe":
+                    self._subs[topic].discard(ws)
+                elif op == "publish":
+                    t = time.time_ns()
+                    with self._lock:
+                        self._received[topic].append((t, msg["msg"]))
+                    for hook in self._hooks.get(topic, []):
+                        hook(t, msg["msg"])
+                    out = json.dumps({"op": "publish", "topic": topic, "msg": msg["msg"]})
+                    for other in list(self._subs.get(topic, ())):
+                        if other is not ws:
+                            await other.send(out)
+        except Exception:  # noqa: BLE001 - a client that vanishes mid-message is routine here
+            pass
+        finally:
+            self._clients.discard(ws)
+            for subs in self._subs.values():
+                subs.discard(ws)
+
+    # -- test API
+    def publish(self, topic: str, msg: dict[str, Any]) -> int:
+        """Send ``msg`` to every client subscribed to ``topic``; returns how many got it."""
+
+        async def go() -> int:
+            out = json.dumps({"op": "publish", "topic": topic, "msg": msg})
+            n = 0
+            for ws in list(self._subs.get(topic, ())):
+                try:
+                    await ws.send(out)
+                    n += 1
+                except Exception:  # noqa: BLE001
+                    pass
+            return n
+
+        return self._call(go())
+
+    def subscribers(self, topic: str) -> int:
+        return len(self._subs.get(topic, ()))
+
+    def wait_for_subscriber(self, topic: str, timeout: float = 10.0) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.subscribers(topic):
+                return True
+            time.sleep(0.02)
+        return False
+
+    def received(self, topic: str) -> list[tuple[int, dict[str, Any]]]:
+        with self._lock:
+            return list(self._received[topic])
+
+    def on_publish(self, topic: str, hook: Callable[[int, dict[str, Any]], None]) -> None:
+        """Call ``hook(receive_time_ns, msg)`` for every message a client publishes on ``topic``."""
+        self._hooks[topic].append(hook)
+
+
+def magnetic_message(joint_id: int, sensor_ids: list[int], field_mT: Any, stamp_ns: int, *, ros_version: int = 1,
+                     seq: int = 0) -> dict[str, Any]:
+    """A ``roboy_middleware_msgs/MagneticSensor`` as rosbridge serialises it.
+
+    rosbridge (ROS 1) sends ``uint8[]`` fields as base64 strings; ROS 2 bridges send lists.
+    """
+    secs, nsecs = divmod(int(stamp_ns), 1_000_000_000)
+    stamp = {"secs": secs, "nsecs": nsecs} if ros_version == 1 else {"sec": secs, "nanosec": nsecs}
+    header: dict[str, Any] = {"stamp": stamp, "frame_id": ""}
+    if ros_version == 1:
+        header["seq"] = seq
+    f = [[float(v) for v in row] for row in field_mT]
+    ids: Any = base64.b64encode(bytes(sensor_ids)).decode() if ros_version == 1 else list(sensor_ids)
+    return {"header": header, "id": joint_id, "sensor_id": ids,
+            "x": [r[0] for r in f], "y": [r[1] for r in f], "z": [r[2] for r in f]}

@@ -1,0 +1,204 @@
+"""rosbridge magnetic source and robot sink against a local rosbridge-protocol websocket server."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from collect.backends.rosbridge import (
+    RosbridgeMagneticSource,
+    RosbridgeRobotSink,
+    stamp_to_ns,
+    uint8_array,
+)
+from collect.devices import WallClock
+from collect.log_format import SENSOR_ERROR_VALUE, SENSOR_MISSING, SENSOR_SATURATED, TargetBatch
+from joint_calib.errors import DeviceError
+from joint_calib.rig import load_rig, rig_from_dict
+from tests.fakes.rosbridge_server import RosbridgeServer, free_port, magnetic_message
+
+RIG = "joint_calib/rigs/robot-shoulder-left-rosbridge.toml"
+MAG_TOPIC = "/roboy/middleware/MagneticSensor"
+TARGET_TOPIC = "/roboy/middleware/JointTarget"
+
+
+def _rig(port, **mag):
+    d = load_rig(RIG).to_dict()
+    for key in ("magnetic", "robot"):
+        d[key]["rosbridge"].update(host="127.0.0.1", port=port, connect_timeout_s=1.0, reconnect_max_delay_s=0.5)
+    d["magnetic"]["rosbridge"].update(mag)
+    return rig_from_dict(d)
+
+
+@pytest.fixture
+def server():
+    with RosbridgeServer() as srv:
+        yield srv
+
+
+def _wait(pred, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def _drain(src, n, timeout=5.0):
+    got = []
+    end = time.monotonic() + timeout
+    while sum(len(b) for b in got) < n and time.monotonic() < end:
+        b = src.read()
+        if len(b):
+            got.append(b)
+    return got
+
+
+def test_stamps_and_uint8_arrays_of_both_ros_versions():
+    assert stamp_to_ns({"secs": 12, "nsecs": 5}) == 12_000_000_005
+    assert stamp_to_ns({"sec": 12, "nanosec": 5}) == 12_000_000_005
+    assert stamp_to_ns({"secs": 0, "nsecs": 0}) is None
+    assert uint8_array("AAECAw==") == [0, 1, 2, 3]  # rosbridge (ROS 1) sends uint8[] as base64
+    assert uint8_array([3, 2]) == [3, 2]
+
+
+@pytest.mark.parametrize("ros_version", [1, 2])
+def test_magnetic_messages_of_the_joint_become_readings(server, ros_version):
+    src = RosbridgeMagneticSource(_rig(server.port), WallClock())
+    src.connect()
+    try:
+        assert server.wait_for_subscriber(MAG_TOPIC)
+        assert server.subscribed[MAG_TOPIC] == "roboy_middleware_msgs/MagneticSensor"
+        stamps = []
+        for k in range(6):
+            stamp = time.time_ns() - 40_000_000  # the robot's clock runs 40 ms behind
+            stamps.append(stamp)
+            field = np.full((4, 3), float(k))
+            server.publish(MAG_TOPIC, magnetic_message(0, [0, 1, 2, 3], field, stamp, ros_version=ros_version, seq=k))
+            server.publish(MAG_TOPIC, magnetic_message(1, [0, 1, 2, 3], field + 100, stamp, ros_version=ros_version))
+        batches = _drain(src, 6)
+    finally:
+        src.disconnect()
+    pub = np.concatenate([b.publish_time_ns for b in batches])
+    log = np.concatenate([b.log_time_ns for b in batches])
+    field = np.concatenate([b.field_mT for b in batches])
+    assert len(pub) == 6  # joint 1's messages were filtered out
+    np.testing.assert_array_equal(pub, stamps)  # header stamp -> publish time
+    assert np.all(log - pub > 40_000_000 - 1) and np.all(log > pub)  # receive time -> log time
+    np.testing.assert_array_equal(field[:, 0, 0], np.arange(6))
+    assert np.all(np.concatenate([b.status for b in batches]) == 0)
+
+
+def test_missing_error_and_saturated_sensors_are_flagged(server):
+    src = RosbridgeMagneticSource(_rig(server.port), WallClock())
+    src.connect()
+    try:
+        assert server.wait_for_subscriber(MAG_TOPIC)
+        # sensor 2 absent, sensor 1 at the -2048 LSB error value, sensor 3 saturated
+        field = np.array([[1.0, 2, 3], [-266.24, -266.24, -266.24], [5.0, 1, 1], [170.0, 0, 0]])
+        msg = magnetic_message(0, [0, 1, 3], field[[0, 1, 3]], time.time_ns())
+        server.publish(MAG_TOPIC, msg)
+        (batch,) = _drain(src, 1)
+    finally:
+        src.disconnect()
+    assert batch.status[0].tolist() == [0, SENSOR_ERROR_VALUE, SENSOR_MISSING, SENSOR_SATURATED]
+    assert np.isnan(batch.field_mT[0, 2]).all()
+
+
+def test_tracking_loss_topic_becomes_events(server):
+    src = RosbridgeMagneticSource(_rig(server.port, tracking_loss_topic="/roboy/tracking_loss"), WallClock())
+    src.connect()
+    try:
+        assert server.wait_for_subscriber("/roboy/tracking_loss")
+        for value in (False, True, True, False):
+            server.publish("/roboy/tracking_loss", {"data": value})
+        assert _wait(lambda: len(src._events) >= 2)
+        texts = [text for _, _, text in src.drain_events()]
+    finally:
+        src.disconnect()
+    assert texts == ["/roboy/tracking_loss: robot reports tracking lost", "/roboy/tracking_loss: robot reports tracking regained"]
+
+
+def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
+    rig = _rig(server.port)
+    sink = RosbridgeRobotSink(rig, WallClock())
+    sink.connect()
+    try:
+        assert _wait(lambda: TARGET_TOPIC in server.advertised)
+        assert server.advertised[TARGET_TOPIC] == "sensor_msgs/JointState"
+        t0 = time.time_ns()
+        t = t0 + np.arange(3) * 20_000_000
+        q = np.array([[0.0, -0.5, -0.5], [0.005, -0.5, -0.5], [0.5, -0.5, -0.5]])  # the last is too fast
+        sent = sink.send(TargetBatch(t, t.copy(), q))
+        assert _wait(lambda: len(server.received(TARGET_TOPIC)) == 3)
+        msgs = [m for _, m in server.received(TARGET_TOPIC)]
+    finally:
+        sink.disconnect()
+    assert [m["name"] for m in msgs] == [list(rig.robot.joint_names)] * 3
+    assert [stamp_to_ns(m["header"]["stamp"]) for m in msgs] == t.tolist()
+    np.testing.assert_allclose([m["position"] for m in msgs], sent.q)
+    assert msgs[2]["position"][0] == pytest.approx(0.005 + 0.45 * 0.02)  # clamped by the speed bound
+    events = sink.drain_events()
+    assert len(events) == 1 and events[0][1] == "WARNING" and "too fast" in events[0][2]
+
+
+def test_connection_loss_is_marked_the_sink_holds_and_both_recover(server):
+    rig = _rig(server.port)
+    clock = WallClock()
+    src, sink = RosbridgeMagneticSource(rig, clock), RosbridgeRobotSink(rig, clock)
+    src.connect()
+    sink.connect()
+    try:
+        assert server.wait_for_subscriber(MAG_TOPIC)
+        server.stop()  # the robot's rosbridge goes away
+        assert _wait(lambda: not sink.link.is_connected and not src.link.is_connected)
+        t = time.time_ns()
+        t0 = time.monotonic()
+        assert sink.send(TargetBatch(np.array([t]), np.array([t]), np.array([[0.0, -0.5, -0.5]]))) is None
+        assert len(src.read()) == 0
+        assert time.monotonic() - t0 < 0.5  # neither blocks while the link is down
+        n_before = len(server.received(TARGET_TOPIC))
+        server.start()
+        assert _wait(lambda: sink.link.is_connected and src.link.is_connected, timeout=10)
+        assert server.wait_for_subscriber(MAG_TOPIC, timeout=10)  # roslibpy re-subscribed
+        server.publish(MAG_TOPIC, magnetic_message(0, [0, 1, 2, 3], np.ones((4, 3)), time.time_ns()))
+        assert len(_drain(src, 1)) == 1
+        t = time.time_ns()
+        sink.send(TargetBatch(np.array([t]), np.array([t]), np.array([[0.0, -0.5, -0.5]])))
+        assert _wait(lambda: len(server.received(TARGET_TOPIC)) == n_before + 1)  # the held target never went out
+        src_events, sink_events = src.drain_events(), sink.drain_events()
+    finally:
+        src.disconnect()
+        sink.disconnect()
+    assert [lvl for _, lvl, _ in src_events] == ["WARNING", "INFO"]
+    assert "connection to ws://127.0.0.1" in src_events[0][2] and "lost" in src_events[0][2]
+    assert "reconnected" in src_events[1][2] and "gap" in src_events[1][2]
+    texts = [text for _, _, text in sink_events]
+    assert any("not commanding, the robot holds its last target" in x for x in texts)
+    assert any("commanding again" in x for x in texts)
+
+
+def test_unreachable_rosbridge_at_start_is_one_line():
+    rig = _rig(free_port())
+    t0 = time.monotonic()
+    with pytest.raises(DeviceError) as err:
+        RosbridgeMagneticSource(rig, WallClock()).connect()
+    assert time.monotonic() - t0 < 6
+    text = str(err.value)
+    assert "\n" not in text and "cannot reach rosbridge at ws://127.0.0.1:" in text and "rosbridge_websocket" in text
+
+
+def test_dry_run_sink_connects_but_publishes_nothing(server):
+    sink = RosbridgeRobotSink(_rig(server.port), WallClock(), dry_run=True)
+    sink.connect()
+    try:
+        t = time.time_ns()
+        out = sink.send(TargetBatch(np.array([t]), np.array([t]), np.array([[0.0, -0.5, -0.5]])))
+        time.sleep(0.2)
+    finally:
+        sink.disconnect()
+    assert out is not None and server.connections == 1
+    assert TARGET_TOPIC not in server.advertised and server.received(TARGET_TOPIC) == []
