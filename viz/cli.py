@@ -1,0 +1,135 @@
+"""``joint-calib viz``: review a log, a dataset or predictions in Rerun."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import click
+
+from joint_calib.errors import UserError
+
+
+class _Progress:
+    """Step lines on stderr with the elapsed time; a live spinner instead when stderr is a TTY."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.status = None
+        if sys.stderr.isatty():
+            from rich.console import Console
+
+            self.status = Console(stderr=True).status("starting")
+            self.status.start()
+
+    def __call__(self, message: str) -> None:
+        if self.status is not None:
+            self.status.update(f"{message} …")
+        else:
+            click.echo(f"[{time.perf_counter() - self.t0:6.1f} s] {message}", err=True)
+
+    def done(self) -> None:
+        if self.status is not None:
+            self.status.stop()
+            self.status = None
+
+
+def _progress(message: str) -> None:
+    click.echo(message, err=True)
+
+
+@click.command("viz")
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option("--predictions", "-p", type=click.Path(path_type=Path), default=None,
+              help="Predictions (.parquet from joint-calib predict) to draw beside the ground truth.")
+@click.option("--calibration", type=click.Path(path_type=Path), default=None,
+              help="Mounting calibration (JSON with mount_base_quat, mount_moving_quat) that turns a real "
+                   "log's relative tracker orientation into joint angles. Default: the simulator's true "
+                   "mounting for simulated logs, else the raw relative orientation.")
+@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None,
+              help="Rig file for the geometry and Euler convention. Default: the rig the log or dataset carries.")
+@click.option("--save", "save_path", type=click.Path(path_type=Path), default=None,
+              help="Write the recording to this .rrd file (headless). Default when no mode is given: SOURCE with .rrd.")
+@click.option("--spawn", is_flag=True, help="Open the native Rerun viewer (needs a display).")
+@click.option("--serve", is_flag=True, help="Serve a web viewer to browsers until Ctrl-C (robots without a screen).")
+@click.option("--host", default=None, help="Host name the printed --serve URL uses. Default: this machine's name.")
+@click.option("--grpc-port", default=9876, show_default=True, help="--serve/--spawn: port of the data server.")
+@click.option("--web-port", default=9090, show_default=True, help="--serve: port of the web viewer.")
+def viz(
+    source: Path,
+    predictions: Path | None,
+    calibration: Path | None,
+    rig_path: Path | None,
+    save_path: Path | None,
+    spawn: bool,
+    serve: bool,
+    host: str | None,
+    grpc_port: int,
+    web_port: int,
+) -> None:
+    """Review SOURCE (an .mcap log or a dataset directory) in Rerun.
+
+    One recording with timelines on the log's clock (log_time) and the magnetic sample number
+    (frame), and a default layout: the ball (oriented by the ground truth) and the sensors in 3D,
+    each sensor's field with its faults marked, targets against measured angles, and tracker,
+    sensor and split states side by side.
+
+    \b
+    Examples:
+      joint-calib viz session.mcap --save session.rrd   # then: rerun session.rrd
+      joint-calib viz session.mcap --spawn              # native viewer (needs a display)
+      joint-calib viz session.mcap --serve              # browser, e.g. on a robot without a screen
+      joint-calib viz data/ds --predictions pred.parquet --save review.rrd
+    """
+    from .review import build_review, save_review, serve_review, spawn_review
+
+    modes = [m for m, on in (("--save", save_path is not None), ("--spawn", spawn), ("--serve", serve)) if on]
+    if len(modes) > 1:
+        raise click.UsageError(f"choose one of --save, --spawn, --serve (got {' and '.join(modes)})")
+    if not modes:
+        save_path = source.with_suffix(".rrd") if not source.is_dir() else source.parent / f"{source.name}.rrd"
+    if spawn:
+        from .review import has_display
+
+        if not has_display():  # fail before the (slow) conversion
+            raise UserError("no display ($DISPLAY and $WAYLAND_DISPLAY are unset); use --serve to view in a browser or --save OUT.rrd")
+
+    t0 = time.perf_counter()
+    progress = _Progress()
+    try:
+        review = build_review(source, predictions=predictions, calibration=calibration, rig_path=rig_path, progress=progress)
+    finally:
+        progress.done()
+    rows = sum(review.rows.values())
+    for note in review.notes:
+        _progress(note)
+    if save_path is not None:
+        out = save_review(review, save_path)
+        size = out.stat().st_size / 1e6
+        click.echo(f"wrote {out} ({rows} rows, {size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+        click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")
+    elif spawn:
+        spawn_review(review, port=grpc_port)
+        click.echo(f"sent {rows} rows to the Rerun viewer")
+    else:
+        served = serve_review(review, host=host or socket.gethostname(), grpc_port=grpc_port, web_port=web_port)
+        click.echo(f"serving {source.name}: open {served.web_url}")
+        click.echo(f"native viewer: rerun {served.grpc_url}")
+        click.echo("press Ctrl-C to stop")
+        sys.stdout.flush()
+        _serve_until_stopped()
+
+
+def _serve_until_stopped() -> None:
+    """Keep the servers (threads of this process) alive until Ctrl-C or SIGTERM."""
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:  # background jobs ignore SIGINT
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        pass
+    click.echo("stopped", err=True)
