@@ -31,8 +31,9 @@ from __future__ import annotations
 import io
 import json
 import os
+import struct
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -42,9 +43,8 @@ from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log as FoxgloveLog
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import register_schema
@@ -690,50 +690,146 @@ _CONSTANT_COLUMNS = {"sensor_id", "serial"}
 _CLASS_BY_SCHEMA = {cls.DESCRIPTOR.full_name: cls for cls in TOPIC_SCHEMAS.values()}
 
 
-def iter_records(path: str | Path) -> tuple[Iterator[Any], Recovery]:
-    """Iterate a log's records in file order, stopping cleanly at a truncation.
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
+_OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x09, 0x0C, 0x0F
 
-    Returns the iterator and a :class:`Recovery` that is filled in as the iterator runs.
+
+@dataclass
+class _Messages:
+    """Messages of one channel as raw columns: times as arrays, payloads as a list."""
+
+    log_time: list[np.ndarray] = field(default_factory=list)
+    publish_time: list[np.ndarray] = field(default_factory=list)
+    data: list[bytes] = field(default_factory=list)
+
+
+def _record_offsets(buf: bytes | memoryview, start: int, end: int) -> tuple[list[int], list[int], list[int], int]:
+    """Opcodes, body offsets and body lengths of the complete records in ``buf[start:end]``.
+
+    The one per-record loop of the reader: everything else works on whole arrays.
+    Returns the offset just past the last complete record.
     """
-    path = Path(path)
-    total = path.stat().st_size
-    rec = Recovery(complete=False, bytes_total=total, bytes_read=0)
-
-    def gen() -> Iterator[Any]:
-        with open(path, "rb") as fh:
-            counted = _CountingReader(fh)
-            reader = StreamReader(counted, record_size_limit=1 << 31)
-            try:
-                for record in reader.records:
-                    rec.bytes_read = counted.pos
-                    if isinstance(record, Footer):
-                        rec.complete = True
-                    yield record
-                rec.bytes_read = counted.pos
-            except (McapError, EOFError, ValueError, OSError, Exception) as exc:  # noqa: BLE001
-                # A crash leaves a partial record at the end; everything before it is good.
-                rec.error = f"{type(exc).__name__}: {exc}".rstrip(": ")
-
-    return gen(), rec
+    ops: list[int] = []
+    offs: list[int] = []
+    lens: list[int] = []
+    unpack = struct.unpack_from
+    off = start
+    while off + 9 <= end:
+        op, length = unpack("<BQ", buf, off)
+        body = off + 9
+        if body + length > end:
+            break
+        ops.append(op)
+        offs.append(body)
+        lens.append(length)
+        off = body + length
+    return ops, offs, lens, off
 
 
-class _CountingReader(io.RawIOBase):
-    def __init__(self, fh: BinaryIO):
-        self._fh = fh
-        self.pos = 0
+def _gather_u64(arr: np.ndarray, at: np.ndarray) -> np.ndarray:
+    idx = at[:, None] + np.arange(8)
+    return arr[idx].copy().view("<u8").ravel()
 
-    def readable(self) -> bool:
-        return True
 
-    def readinto(self, b: Any) -> int:
-        n = self._fh.readinto(b)
-        self.pos += n or 0
-        return n
+def _split_messages(buf: bytes, offs: np.ndarray, lens: np.ndarray, out: dict[int, _Messages], wanted: set[int] | None) -> None:
+    """Vectorised parse of message record headers (channel u16, sequence u32, two u64 times)."""
+    if len(offs) == 0:
+        return
+    arr = np.frombuffer(buf, dtype=np.uint8)
+    chan = (arr[offs].astype(np.uint16) | (arr[offs + 1].astype(np.uint16) << 8)).astype(np.int64)
+    log_t = _gather_u64(arr, offs + 6).astype(np.int64)
+    pub_t = _gather_u64(arr, offs + 14).astype(np.int64)
+    for cid in np.unique(chan).tolist():
+        if wanted is not None and cid not in wanted:
+            continue
+        sel = np.flatnonzero(chan == cid)
+        bucket = out.setdefault(cid, _Messages())
+        bucket.log_time.append(log_t[sel])
+        bucket.publish_time.append(pub_t[sel])
+        starts, stops = (offs[sel] + 22).tolist(), (offs[sel] + lens[sel]).tolist()
+        bucket.data.extend(buf[a:b] for a, b in zip(starts, stops, strict=True))
 
-    def read(self, size: int = -1) -> bytes:
-        data = self._fh.read(size)
-        self.pos += len(data)
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "":
         return data
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise LogError(f"chunk compression {compression!r} is not supported; expected zstd, lz4 or none")
+
+
+def _read_records(path: Path, wanted_topics: set[str] | None) -> tuple[dict[int, Channel], dict[int, Schema], dict[int, _Messages], dict[str, dict[str, str]], dict[str, bytes], Recovery]:
+    """Read a whole log's records; stops cleanly at the first incomplete record (a crash)."""
+    data = path.read_bytes()
+    rec = Recovery(complete=False, bytes_total=len(data), bytes_read=len(_MAGIC))
+    channels: dict[int, Channel] = {}
+    schemas: dict[int, Schema] = {}
+    messages: dict[int, _Messages] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    attachments: dict[str, bytes] = {}
+    wanted_ids: set[int] | None = None if wanted_topics is None else set()
+
+    def small_record(op: int, body: bytes) -> None:
+        nonlocal wanted_ids
+        stream = ReadDataStream(io.BytesIO(body))
+        if op == _OP_CHANNEL:
+            ch = Channel.read(stream)
+            channels.setdefault(ch.id, ch)
+            if wanted_ids is not None and ch.topic in wanted_topics:  # type: ignore[operator]
+                wanted_ids.add(ch.id)
+        elif op == _OP_SCHEMA:
+            sc = Schema.read(stream)
+            schemas.setdefault(sc.id, sc)
+
+    def records(buf: bytes, start: int, end: int, top: bool) -> int:
+        ops, offs, lens, stop = _record_offsets(buf, start, end)
+        op_arr, off_arr, len_arr = (np.asarray(v, dtype=np.int64) for v in (ops, offs, lens))
+        # Message order within a channel follows the file; read_log sorts by log_time anyway.
+        is_msg = op_arr == _OP_MESSAGE
+        _split_messages(buf, off_arr[is_msg], len_arr[is_msg], messages, wanted_ids)
+        for k in np.flatnonzero(~is_msg).tolist():
+            op, off, length = ops[k], offs[k], lens[k]
+            body = buf[off : off + length]
+            if op in (_OP_CHANNEL, _OP_SCHEMA):
+                small_record(op, body)
+            elif top and op == _OP_CHUNK:
+                st = ReadDataStream(io.BytesIO(body))
+                st.read8(), st.read8()  # message start/end time
+                size, _crc = st.read8(), st.read4()
+                compression = str(st.read(st.read4()), "utf-8")
+                inner = _decompress(compression, st.read(st.read8()), size)
+                records(inner, 0, len(inner), top=False)
+            elif top and op == _OP_METADATA:
+                md = Metadata.read(ReadDataStream(io.BytesIO(body)))
+                metadata[md.name] = dict(md.metadata)
+            elif top and op == _OP_ATTACHMENT:
+                at = Attachment.read(ReadDataStream(io.BytesIO(body)))
+                attachments[at.name] = bytes(at.data)
+            elif top and op == _OP_FOOTER:
+                rec.complete = True
+                length = len(buf) - off  # the closing magic belongs to the footer
+            if top:
+                rec.bytes_read = off + length  # a chunk counts once it is fully decoded
+        if top and ops and ops[-1] == _OP_MESSAGE:
+            rec.bytes_read = offs[-1] + lens[-1]
+        return stop
+
+    try:
+        stop = records(data, len(_MAGIC), len(data), top=True)
+        if not rec.complete:
+            rec.error = f"incomplete record at byte {stop} of {len(data)}"
+    except LogError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a torn chunk (crash mid-write) ends the readable part
+        rec.error = f"{type(exc).__name__}: {exc}".rstrip(": ")
+    return channels, schemas, messages, metadata, attachments, rec
 
 
 def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: Iterable[str] = ()) -> Log:
@@ -754,29 +850,7 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: 
     if head != b"\x89MCAP0\r\n":
         raise LogError("not an MCAP file (bad magic); expected a log from joint-calib collect", path=path)
 
-    wanted = set(topics) if topics is not None else None
-    channels: dict[int, Channel] = {}
-    schemas: dict[int, Schema] = {}
-    raw: dict[int, list[Message]] = {}
-    metadata: dict[str, dict[str, str]] = {}
-    attachments: dict[str, bytes] = {}
-    records, rec = iter_records(path)
-    for record in records:
-        if isinstance(record, Message):
-            bucket = raw.get(record.channel_id)
-            if bucket is not None:
-                bucket.append(record)
-        elif isinstance(record, Channel):
-            if record.id not in channels:
-                channels[record.id] = record
-                if wanted is None or record.topic in wanted:
-                    raw[record.id] = []
-        elif isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Metadata):
-            metadata[record.name] = dict(record.metadata)
-        elif isinstance(record, Attachment):
-            attachments[record.name] = bytes(record.data)
+    channels, schemas, raw, metadata, attachments, rec = _read_records(path, set(topics) if topics is not None else None)
 
     if not channels and not rec.complete and rec.bytes_read <= 8:
         raise LogError("MCAP file holds no complete record; it was cut off before any data", path=path)
@@ -793,16 +867,16 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: 
         schema = schemas.get(ch.schema_id)
         sname = schema.name if schema else ""
         channel_schemas[ch.topic] = sname
-        if cid not in raw:
+        if cid not in raw and topics is not None and ch.topic not in topics:
             continue
-        msgs = raw[cid]
+        msgs = raw.get(cid) or _Messages()
         cls, decode = _CLASS_BY_SCHEMA.get(sname), _DECODERS.get(sname)
-        log_t = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
-        pub_t = np.fromiter((m.publish_time for m in msgs), dtype=np.int64, count=len(msgs))
+        log_t = np.concatenate(msgs.log_time) if msgs.log_time else np.zeros(0, dtype=np.int64)
+        pub_t = np.concatenate(msgs.publish_time) if msgs.publish_time else np.zeros(0, dtype=np.int64)
         columns: dict[str, np.ndarray] = {}
         if cls is not None and decode is not None:
             try:
-                parsed = [cls.FromString(m.data) for m in msgs]
+                parsed = [cls.FromString(m) for m in msgs.data]
             except Exception as exc:  # noqa: BLE001 - protobuf raises DecodeError subclasses
                 raise LogError(f"channel {ch.topic}: messages do not decode as {sname} ({exc})", path=path) from None
             columns = decode(parsed)
