@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+import calibrate._threads  # noqa: F401 - before numpy loads (see the module)
 from collect.summary import summarize_log
 
 
@@ -20,21 +21,39 @@ def info(path: Path, as_json: bool) -> None:
     For a log: channels, message counts, duration, per-channel rate (median and worst gap), gaps
     longer than three periods, tracker validity %, sensor fault counts. A truncated log (a crash
     or power cut during collection) is recovered up to its last complete chunk, and the summary
-    says how much that is.
+    says how much that is. The health section adds what calibrate sees: per stream rate, jitter,
+    gaps, dropped samples, duplicates and non-monotonic times on the source's own clock; per
+    sensor the readings flagged as spike, frozen, error value, saturated or missing; the
+    trackers' invalid, non-OK, jumping and settling polls and quaternion sign flips.
+
+    For a dataset (a directory written by joint-calib align): rows and episodes per split,
+    ground-truth coverage, flagged readings per sensor, source logs and their clock offsets.
 
     \b
     Examples:
       joint-calib info recordings/clean.mcap
       joint-calib info recordings/truncated.mcap --json | jq .recovered
+      joint-calib info my-dataset/
     """
+    if path.is_dir():
+        summary = dataset_summary(path)
+        if as_json:
+            click.echo(json.dumps(summary, indent=2, default=str))
+            return
+        _print_dataset_summary(summary)
+        return
     from collect.log_format import read_log
+
+    from .logs import health_section
 
     log = read_log(path)
     summary = summarize_log(log)
+    summary["health"] = health_section(log)
     if as_json:
         click.echo(json.dumps(summary, indent=2, default=str))
         return
     _print_log_summary(summary)
+    _print_health(summary["health"])
 
 
 def _print_log_summary(s: dict) -> None:
@@ -72,3 +91,323 @@ def _print_log_summary(s: dict) -> None:
             detail = ", ".join(f"{k} {v}" for k, v in f.items() if k != "any" and v)
             parts.append(f"s{sid}: {f['any']}" + (f" ({detail})" if detail else ""))
         console.print("flagged readings per sensor: " + "; ".join(parts))
+
+
+# ---- health and dataset summaries ------------------------------------------------------------
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(file=sys.stdout, soft_wrap=True, width=None if sys.stdout.isatty() else 160)
+
+
+def _print_health(h: dict) -> None:
+    console = _console()
+    console.print("[bold]health[/bold] (source clocks)")
+    for name in ("magnetic", "trackers", "joint_orientation", "targets"):
+        if name not in h:
+            continue
+        s = h[name]
+        line = (f"  {name}: {s['count']} samples, {s.get('rate_hz') or 0:.2f} Hz, jitter {s.get('jitter_ms') or 0:.3f} ms, "
+                f"gaps {s.get('gaps', 0)} (dropped {s.get('dropped', 0)}, longest {s.get('longest_gap_ms', 0):.1f} ms), "
+                f"duplicates {s.get('duplicates', 0)}, non-monotonic {s.get('non_monotonic', 0)}")
+        if "receive_jitter_ms" in s:
+            line += f", receive − sample time {s['receive_minus_publish_ms']:.2f} ± {s['receive_jitter_ms']:.3f} ms"
+        console.print(line)
+        if name == "magnetic":
+            parts = []
+            for sensor, f in s["flags"].items():
+                detail = ", ".join(f"{k} {v}" for k, v in f.items() if k != "any" and v)
+                parts.append(f"{sensor} {f['any']}" + (f" ({detail})" if detail else ""))
+            console.print(f"    flagged {s['flagged_percent']:.3f} % of readings: " + "; ".join(parts))
+        if name == "trackers":
+            console.print(f"    valid {s['valid_percent']:.2f} %: invalid {s['invalid']}, not OK {s['not_ok']}, "
+                          f"jumps {s['jump']}, settling {s['settling']}, quaternion sign flips {s['quaternion_sign_flips']}")
+
+
+def dataset_summary(path: Path) -> dict:
+    """Rows per split, ground-truth coverage, faults and sources of a dataset."""
+    import numpy as np
+
+    from .dataset import SPLITS, load_dataset, mag_ok_columns
+
+    ds = load_dataset(path)
+    f = ds.frames
+    ok_cols = mag_ok_columns(ds.sensor_count)
+    splits = {}
+    for name in SPLITS:
+        part = f[f["split"].to_numpy() == name]
+        if not len(part):
+            continue
+        dur = part.groupby("episode_index")["timestamp"].agg(lambda x: x.max() - x.min()).sum()
+        splits[name] = {
+            "rows": len(part), "episodes": int(part["episode_index"].nunique()), "duration_s": round(float(dur), 2),
+            "gt_valid_percent": round(100 * float(part["gt_valid"].mean()), 3),
+            "flagged_percent": round(100 * float(1 - part[ok_cols].to_numpy().mean()), 4),
+        }
+    ok = f[ok_cols].to_numpy()
+    info = ds.info
+    cal = info.get("calibration", {})
+    return {
+        "path": str(path), "format_version": info.get("format_version"), "fingerprint": ds.fingerprint,
+        "joint": info.get("joint"), "sensor_count": ds.sensor_count, "rows": len(f),
+        "episodes": int(f["episode_index"].nunique()),
+        "gt_valid_percent": round(100 * float(f["gt_valid"].mean()), 3) if len(f) else 0.0,
+        "splits": splits,
+        "split_definition": info.get("split"),
+        "flagged_per_sensor_percent": {f"s{k}": round(100 * float(1 - ok[:, k].mean()), 4) for k in range(ok.shape[1])},
+        "any_sensor_flagged_percent": round(100 * float((~ok).any(axis=1).mean()), 4) if len(f) else 0.0,
+        "sources": [
+            {**{k: s.get(k) for k in ("path", "duration_s", "rows", "gt_valid_percent", "flagged_percent")},
+             "clock_offset_ms": next((e["clock"]["offset_ns"] / 1e6 for e in cal.get("logs", [])
+                                      if e["log"]["sha256"] == s["sha256"]), None)}
+            for s in info.get("source_logs", [])
+        ],
+        "software_version": info.get("software_version"),
+        "warnings": info.get("warnings", []),
+        "stats_features": len(ds.stats),
+        "rows_check": int(np.sum([v["rows"] for v in splits.values()])),
+    }
+
+
+def _print_dataset_summary(s: dict) -> None:
+    from rich.table import Table
+
+    console = _console()
+    j = s.get("joint") or {}
+    console.print(f"[bold]{s['path']}[/bold]  dataset format {s['format_version']}, fingerprint {s['fingerprint']}, "
+                  f"joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors")
+    console.print(f"{s['rows']} rows in {s['episodes']} episodes; ground truth valid on {s['gt_valid_percent']:.2f} %")
+    table = Table(title="splits")
+    for col in ("split", "rows", "episodes", "duration s", "gt valid %", "flagged %"):
+        table.add_column(col, justify="left" if col == "split" else "right")
+    for name, v in s["splits"].items():
+        table.add_row(name, str(v["rows"]), str(v["episodes"]), f"{v['duration_s']:.1f}", f"{v['gt_valid_percent']:.2f}",
+                      f"{v['flagged_percent']:.3f}")
+    console.print(table)
+    sd = s.get("split_definition") or {}
+    if sd:
+        console.print(f"split: {sd.get('kind')}, fractions {sd.get('fractions')}, guard {sd.get('guard_s')} s, "
+                      f"episodes break at gaps > {sd.get('episode_gap_s')} s")
+    console.print("flagged readings per sensor: " + ", ".join(f"{k} {v:.3f} %" for k, v in s["flagged_per_sensor_percent"].items())
+                  + f"; any sensor {s['any_sensor_flagged_percent']:.3f} %")
+    for src in s["sources"]:
+        off = src.get("clock_offset_ms")
+        console.print(f"  source {src['path']}: {src['duration_s']} s, {src['rows']} rows, gt valid {src['gt_valid_percent']} %"
+                      + (f", clock offset {off:.3f} ms" if off is not None else ""))
+    for w in s.get("warnings", []):
+        console.print(f"[yellow]warning: {w}[/yellow]")
+
+
+# ---- progress ---------------------------------------------------------------------------------
+
+
+def _progress_printer(total: int, what: str):
+    """A callback printing one line per finished log (a rich bar on a terminal)."""
+    if sys.stderr.isatty():
+        from rich.progress import Progress
+
+        prog = Progress(transient=True, console=None)
+        prog.start()
+        task = prog.add_task(what, total=total)
+
+        def step(msg: str) -> None:
+            prog.update(task, advance=1, description=msg[:60])
+            if prog.finished:
+                prog.stop()
+
+        return step
+    done = [0]
+
+    def step(msg: str) -> None:
+        done[0] += 1
+        print(f"[{done[0]}/{total}] {msg}", file=sys.stderr, flush=True)
+
+    return step
+
+
+def _calibrate_one(args: tuple) -> dict:
+    from .align import _euler_and_joint
+    from .calibration import calibrate_log
+    from .logs import load_log_data
+
+    path, settle_s, knot = args
+    data = load_log_data(path, settle_s=settle_s)
+    euler, joint, _ = _euler_and_joint(data)
+    entry = calibrate_log(data, euler, error_knot_s=knot)
+    return {"entry": entry, "joint": joint}
+
+
+def calibrate_paths(paths: list[Path], *, settle_s: float, knot: float | None, workers: int | None,
+                    command: str | None, progress=None) -> dict:
+    """Calibrate logs (in parallel across logs) and build the calibration document."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from joint_calib.errors import UserError
+
+    from .calibration import build_calibration
+
+    if not paths:
+        raise UserError("no logs given; pass one or more .mcap logs")
+    args = [(p, settle_s, knot) for p in paths]
+    n = max(1, min(len(paths), workers or os.cpu_count() or 1))
+    results = []
+    if n == 1:
+        for a in args:
+            results.append(_calibrate_one(a))
+            if progress:
+                progress(f"calibrated {a[0]}")
+    else:
+        with ProcessPoolExecutor(max_workers=n) as pool:
+            for a, r in zip(args, pool.map(_calibrate_one, args), strict=True):
+                results.append(r)
+                if progress:
+                    progress(f"calibrated {a[0]}")
+    joints = {r["joint"]["name"] for r in results}
+    if len(joints) > 1:
+        raise UserError(f"logs are of different joints ({', '.join(sorted(joints))}); calibrate one joint at a time")
+    j = results[0]["joint"]
+    return build_calibration([r["entry"] for r in results], euler=j["euler"], joint=j["name"], command=command,
+                             options={"settle_s": settle_s, "error_knot_s": knot})
+
+
+def _print_calibration(cal: dict) -> None:
+    console = _console()
+    for e in cal["logs"]:
+        c, m = e["clock"], e.get("mounting", {})
+        console.print(f"[bold]{e['log']['path']}[/bold] ({e['log']['duration_s']:.1f} s, ground truth from "
+                      f"{e['ground_truth_source']})")
+        unc = c.get("uncertainty_ns")
+        console.print(f"  clock offset tracker→magnetic: {c['offset_ns'] / 1e6:+.3f} ms"
+                      + (f" ± {unc / 1e6:.3f} ms" if unc is not None else "") + f"  ({c['method'].split(' (')[0]}" + (" + field regression)" if "field regression" in c["method"] else ")"))
+        if "skipped" in m:
+            console.print(f"  mounting: skipped — {m['skipped']}")
+        elif "mount_base_std_deg" in m:
+            rr = e["robot_response"]
+            console.print(f"  mount X (base tracker→socket) quat {_q(m['mount_base_quat'])} ± {max(m['mount_base_std_deg']):.4f}°")
+            console.print(f"  mount Y (ball→moving tracker) quat {_q(m['mount_moving_quat'])} ± {max(m['mount_moving_std_deg']):.4f}°")
+            console.print(f"  robot response: delay {rr['delay_s'] * 1e3:.1f} ± {rr['delay_std_s'] * 1e3:.1f} ms, "
+                          f"lag τ {rr['tau_s'] * 1e3:.1f} ± {rr['tau_std_s'] * 1e3:.1f} ms")
+            console.print(f"  residual after the tracking-error model: median {m['residual_median_deg']:.4f}°, "
+                          f"p95 {m['residual_p95_deg']:.4f}°; tracking error RMS "
+                          + "/".join(f"{v:.2f}" for v in m["tracking_error_rms_deg"]) + "° (q0/q1/q2)")
+        else:
+            console.print(f"  mounting: {m.get('source', 'given')}")
+        tc = e.get("truth_check")
+        if tc:
+            parts = [f"clock {tc['clock_offset_error_ms']:+.3f} ms"] if "clock_offset_error_ms" in tc else []
+            if "mount_base_error_deg" in tc:
+                parts.append(f"X {tc['mount_base_error_deg']:.4f}°, Y {tc['mount_moving_error_deg']:.4f}°")
+            console.print("  [dim]vs simulator truth: " + ", ".join(parts) + "[/dim]")
+    comb = cal.get("combined", {})
+    if comb.get("mounting_logs", 0) > 1:
+        console.print(f"combined over {comb['mounting_logs']} logs: X spread {comb['mount_base_spread_deg']:.4f}°, "
+                      f"Y spread {comb['mount_moving_spread_deg']:.4f}°, consistent: {comb['consistent']}")
+
+
+def _q(q: list[float]) -> str:
+    return "(" + ", ".join(f"{v:+.5f}" for v in q) + ")"
+
+
+_SETTLE_HELP = "Seconds after a tracking loss whose polls are not ground truth (trackers come back with a decaying offset)."
+_KNOT_HELP = ("Knot spacing (s) of the spline that models the robot's slowly varying tracking error during the "
+              "mounting solve; 0 = no model (plain robust least squares).")
+
+
+@click.command()
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", type=click.Path(path_type=Path), default=Path("calibration.json"),
+              show_default=True, help="Calibration file to write.")
+@click.option("--json", "as_json", is_flag=True, help="Also print the calibration as JSON on stdout.")
+@click.option("--settle-s", type=float, default=3.0, show_default=True, help=_SETTLE_HELP)
+@click.option("--error-knots-s", type=float, default=1.0, show_default=True, help=_KNOT_HELP)
+@click.option("--workers", type=int, default=None, help="Processes (default: all cores, at most one per log).")
+def calibrate(logs: tuple[Path, ...], out: Path, as_json: bool, settle_s: float, error_knots_s: float, workers: int | None) -> None:
+    """Estimate the clock offset, the tracker mountings and the robot's response from logs.
+
+    \b
+    Per log, from the data alone:
+      * the offset between the tracker clock and the magnetic clock (cross-correlation of
+        motion energy, refined to sub-millisecond by a field regression), with an uncertainty;
+      * the mounting rotations X (base tracker → joint base) and Y (moving link → moving
+        tracker) in R_rel = X·R(q)·Y, and the robot's response (delay, first-order lag) to the
+        commanded targets, by a robust least-squares fit that models the robot's slowly varying
+        tracking error; residuals, and a warning when the motion did not excite every axis.
+    Logs whose ground truth is already in the joint frame (/joint/orientation, e.g. imported)
+    skip the mounting. The file holds every log and a combined estimate; `joint-calib align
+    --calibration FILE` reuses it.
+
+    \b
+    Examples:
+      joint-calib calibrate recordings/clean.mcap -o calibration.json
+      joint-calib calibrate a.mcap b.mcap -o calibration.json --json | jq .combined
+    """
+    from .align import command_line
+    from .calibration import to_json, write_calibration
+
+    cal = calibrate_paths(list(logs), settle_s=settle_s, knot=error_knots_s or None, workers=workers,
+                          command=command_line(), progress=_progress_printer(len(logs), "calibrating"))
+    write_calibration(out, cal)
+    if as_json:
+        click.echo(to_json(cal), nl=False)
+    else:
+        _print_calibration(cal)
+    for w in cal.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
+    click.echo(f"wrote {out}", err=True)
+
+
+@click.command()
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", type=click.Path(path_type=Path), required=True, help="Dataset directory to write.")
+@click.option("--calibration", "cal_path", type=click.Path(path_type=Path), default=None,
+              help="Calibration file from joint-calib calibrate. Default: calibrate the given logs now.")
+@click.option("--split", type=click.Choice(["contiguous", "by-log"]), default="contiguous", show_default=True,
+              help="contiguous: train/val/test blocks in time within each log; by-log: whole logs.")
+@click.option("--fractions", default="0.7,0.15,0.15", show_default=True, help="Train,val,test fractions (of time or of logs).")
+@click.option("--guard-s", type=float, default=1.0, show_default=True,
+              help="Guard gap (s) between blocks of different splits, rows labelled 'guard'; at least the longest model window.")
+@click.option("--episode-gap-s", type=float, default=0.5, show_default=True, help="A magnetic gap longer than this starts a new episode.")
+@click.option("--settle-s", type=float, default=3.0, show_default=True, help=_SETTLE_HELP)
+@click.option("--error-knots-s", type=float, default=1.0, show_default=True, help=_KNOT_HELP)
+@click.option("--workers", type=int, default=None, help="Processes (default: all cores, at most one per log).")
+@click.option("--force", is_flag=True, help="Replace an existing dataset at -o.")
+def align(logs: tuple[Path, ...], out: Path, cal_path: Path | None, split: str, fractions: str, guard_s: float,
+          episode_gap_s: float, settle_s: float, error_knots_s: float, workers: int | None, force: bool) -> None:
+    """Turn logs into a Parquet training set: one row per magnetic reading, with ground truth.
+
+    Each reading gets the joint orientation from the trackers, interpolated (SLERP) at the
+    reading's instant on the calibrated common clock and mapped through the mounting rotations
+    (never across tracker gaps); flagged readings are kept with mag_s{k}_ok = False. Splits
+    leave no leakage: contiguous blocks in time (train, val, test, with guard rows between them)
+    or whole logs. Logs are processed in parallel. Load the result with pandas:
+    pd.read_parquet("DATASET/data").
+
+    \b
+    Examples:
+      joint-calib align recordings/clean.mcap -o data/clean
+      joint-calib align a.mcap b.mcap c.mcap --split by-log -o data/abc
+      joint-calib calibrate a.mcap -o cal.json && joint-calib align b.mcap --calibration cal.json -o data/b
+    """
+    from joint_calib.errors import DatasetError
+
+    from .align import align_logs, command_line, parse_fractions
+    from .calibration import read_calibration
+
+    fr = parse_fractions(fractions)
+    if (out / "meta" / "info.json").exists() and not force:
+        raise DatasetError("dataset already exists; choose another -o or pass --force", path=out)
+    if out.exists() and not out.is_dir():
+        raise DatasetError("exists and is not a directory; choose another -o", path=out)
+    cal = read_calibration(cal_path) if cal_path else None
+    ds, used = align_logs(list(logs), out, calibration=cal, split=split, fractions=fr, guard_s=guard_s,
+                          episode_gap_s=episode_gap_s, settle_s=settle_s, error_knot_s=error_knots_s or None,
+                          workers=workers, command=command_line(), progress=_progress_printer(len(logs), "aligning"))
+    for w in used.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
+    rc = ds.info["row_counts"]
+    click.echo(f"wrote {out}: {rc['total']} rows in {rc['episodes']} episodes (train {rc['train']}, val {rc['val']}, "
+               f"test {rc['test']}, guard {rc['guard']}); ground truth valid on {100 * rc['gt_valid'] / max(rc['total'], 1):.2f} %",
+               err=True)

@@ -29,6 +29,7 @@ starts at the session's wall-clock start). Metadata records ``format``, ``rig``,
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import struct
@@ -330,10 +331,18 @@ class LogWriter:
     ):
         self.path = Path(path)
         mode = "wb" if overwrite else "xb"
+        if self.path.is_dir():
+            raise LogError("is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path)
         try:
             self._file: BinaryIO = open(self.path, mode)  # noqa: SIM115 - closed in close()
         except FileExistsError:
             raise LogError("log already exists; choose another -o path or pass --force", path=self.path) from None
+        except FileNotFoundError:
+            if not self.path.parent.is_dir():
+                raise LogError(f"output folder {self.path.parent} does not exist; create it first", path=self.path) from None
+            raise LogError("cannot create the log here; choose another -o path", path=self.path) from None
+        except OSError as exc:
+            raise LogError(f"cannot create the log ({exc.strerror}); choose a writable -o path", path=self.path) from None
         self._writer = McapWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=f"joint-calib/{_version()}")
         self._channels: dict[str, int] = {}
@@ -593,7 +602,8 @@ def _decode_magnetic(msgs: list[Any]) -> dict[str, np.ndarray]:
     def grid(attr: str, dtype: Any, fill: Any) -> np.ndarray:
         rows = [getattr(m, attr) for m in msgs]
         if all(len(r) == s for r in rows):
-            return np.array(rows, dtype=dtype).reshape(n, s)
+            # one flat pass over the values: ~5x faster than np.array over repeated fields
+            return np.fromiter(itertools.chain.from_iterable(rows), dtype=dtype, count=n * s).reshape(n, s)
         out = np.full((n, s), fill, dtype=dtype)
         for i, r in enumerate(rows):
             k = min(len(r), s)
@@ -627,11 +637,19 @@ def _decode_target(msgs: list[Any]) -> dict[str, np.ndarray]:
     return {"q": np.array([[j.position for j in m.joints] for m in msgs], dtype=float).reshape(-1, 3)}
 
 
+def _pairs(msgs: list[Any], attr: str, dtype: Any) -> np.ndarray:
+    """``(N, 2)`` from a repeated field with two entries per message (base, moving)."""
+    rows = [getattr(m, attr) for m in msgs]
+    if all(len(r) == 2 for r in rows):  # the usual case, in one flat pass
+        return np.fromiter(itertools.chain.from_iterable(rows), dtype=dtype, count=2 * len(rows)).reshape(-1, 2)
+    return np.array([list(r) for r in rows], dtype=dtype).reshape(-1, 2)
+
+
 def _decode_tracker_state(msgs: list[Any]) -> dict[str, np.ndarray]:
     return {
-        "pose_valid": np.array([list(m.pose_valid) for m in msgs], dtype=bool).reshape(-1, 2),
-        "connected": np.array([list(m.connected) for m in msgs], dtype=bool).reshape(-1, 2),
-        "tracking_result": np.array([list(m.tracking_result) for m in msgs], dtype=np.int32).reshape(-1, 2),
+        "pose_valid": _pairs(msgs, "pose_valid", bool),
+        "connected": _pairs(msgs, "connected", bool),
+        "tracking_result": _pairs(msgs, "tracking_result", np.int32),
         "relative_valid": np.array([m.relative_valid for m in msgs], dtype=bool),
         "serial": np.array(list(msgs[0].serial) if msgs else [], dtype=object),
     }
@@ -793,12 +811,17 @@ def _read_records(path: Path, wanted_topics: set[str] | None) -> tuple[dict[int,
         op_arr, off_arr, len_arr = (np.asarray(v, dtype=np.int64) for v in (ops, offs, lens))
         # Message order within a channel follows the file; read_log sorts by log_time anyway.
         is_msg = op_arr == _OP_MESSAGE
+        # Channels first: a chunk holds the Channel record of its own first messages, and a
+        # topic filter must know that channel's id before those messages are sorted out.
+        is_def = (op_arr == _OP_CHANNEL) | (op_arr == _OP_SCHEMA)
+        for k in np.flatnonzero(is_def).tolist():
+            small_record(ops[k], buf[offs[k] : offs[k] + lens[k]])
         _split_messages(buf, off_arr[is_msg], len_arr[is_msg], messages, wanted_ids)
         for k in np.flatnonzero(~is_msg).tolist():
             op, off, length = ops[k], offs[k], lens[k]
             body = buf[off : off + length]
             if op in (_OP_CHANNEL, _OP_SCHEMA):
-                small_record(op, body)
+                pass  # read above
             elif top and op == _OP_CHUNK:
                 st = ReadDataStream(io.BytesIO(body))
                 st.read8(), st.read8()  # message start/end time
@@ -823,13 +846,36 @@ def _read_records(path: Path, wanted_topics: set[str] | None) -> tuple[dict[int,
 
     try:
         stop = records(data, len(_MAGIC), len(data), top=True)
-        if not rec.complete:
+        if not rec.complete and stop >= len(data):
+            # every record is whole: the writer was stopped between two chunks (kill, power cut)
+            rec.error = f"file ends at byte {stop} without its summary and footer"
+        elif not rec.complete:
             rec.error = f"incomplete record at byte {stop} of {len(data)}"
     except LogError:
         raise
     except Exception as exc:  # noqa: BLE001 - a torn chunk (crash mid-write) ends the readable part
         rec.error = f"{type(exc).__name__}: {exc}".rstrip(": ")
     return channels, schemas, messages, metadata, attachments, rec
+
+
+_DECODE_BATCH = 65_536
+
+
+def _decode_batched(cls: Any, decode: Any, data: list[bytes]) -> dict[str, np.ndarray]:
+    """Parse and decode a channel's payloads in batches, with the same result as all at once.
+
+    An hour of a 65 Hz joint is ~1M protobuf objects for the channels calibrate reads (~0.5 GB
+    alive together); batches keep a few tens of MB of them alive. If the batches disagree in
+    shape (a foreign log whose sensor count changes mid-way) the channel is decoded in one go,
+    exactly as before.
+    """
+    if len(data) <= _DECODE_BATCH:
+        return decode([cls.FromString(m) for m in data])
+    parts = [decode([cls.FromString(m) for m in data[i : i + _DECODE_BATCH]]) for i in range(0, len(data), _DECODE_BATCH)]
+    try:
+        return {k: parts[0][k] if k in _CONSTANT_COLUMNS else np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    except ValueError:
+        return decode([cls.FromString(m) for m in data])
 
 
 def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: Iterable[str] = ()) -> Log:
@@ -876,10 +922,10 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: 
         columns: dict[str, np.ndarray] = {}
         if cls is not None and decode is not None:
             try:
-                parsed = [cls.FromString(m) for m in msgs.data]
+                columns = _decode_batched(cls, decode, msgs.data)
             except Exception as exc:  # noqa: BLE001 - protobuf raises DecodeError subclasses
                 raise LogError(f"channel {ch.topic}: messages do not decode as {sname} ({exc})", path=path) from None
-            columns = decode(parsed)
+            msgs.data = []  # the payloads are columns now; free them before the next channel
         order = np.argsort(log_t, kind="stable")
         if np.any(order != np.arange(len(order))):
             log_t, pub_t = log_t[order], pub_t[order]

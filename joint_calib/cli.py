@@ -69,7 +69,13 @@ def rig(path: str | None, as_json: bool) -> None:
     """Validate a rig file and print it as loaded (all defaults filled in).
 
     Without PATH, prints the built-in simulated left shoulder: a good starting point for your
-    own rig (`joint-calib rig > my-rig.toml`).
+    own rig. A bad file exits with code 2 and one line naming the key and what is expected.
+
+    \b
+    Examples:
+      joint-calib rig > my-rig.toml          # start your own rig from the default
+      joint-calib rig my-rig.toml            # check it; prints it with every default filled in
+      joint-calib rig my-rig.toml --json     # the same as JSON (as stored in a log's metadata)
     """
     import json
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +27,8 @@ from collect.log_format import (
     read_log,
 )
 from joint_calib.errors import LogError
+
+from .conftest import RECORDINGS
 
 T0 = 1_765_000_000_000_000_000
 
@@ -92,6 +97,29 @@ def test_truncated_log_recovers_complete_chunks(tmp_path: Path) -> None:
         np.testing.assert_array_equal(log.stream(TOPIC_MAGNETIC).log_time_ns, full.stream(TOPIC_MAGNETIC).log_time_ns[:n])
 
 
+def test_topic_filter_reads_the_same_messages_as_a_full_read(tmp_path: Path) -> None:
+    # Each channel's record sits in the chunk of its first messages; a filtered read must keep them.
+    rng = np.random.default_rng(3)
+    path = tmp_path / "filtered.mcap"
+    with LogWriter(path, chunk_size=8192) as w:
+        for i in range(6):
+            mag, trk, tgt = _batches(rng, 40, 4, t0=T0 + i * 2_000_000_000)
+            w.write_magnetic(mag)
+            w.write_trackers(trk)
+            w.write_targets(tgt)
+    full = read_log(path)
+    for topics in ([TOPIC_MAGNETIC], [TOPIC_TARGET, TOPIC_TRACKER_STATE], [TOPIC_TRACKER_RELATIVE]):
+        part = read_log(path, topics=topics)
+        assert set(part.streams) == set(topics)
+        for topic in topics:
+            a, b = full.stream(topic), part.stream(topic)
+            assert len(a) == 240
+            np.testing.assert_array_equal(b.log_time_ns, a.log_time_ns)
+            np.testing.assert_array_equal(b.publish_time_ns, a.publish_time_ns)
+            for key, col in a.columns.items():
+                np.testing.assert_array_equal(b.columns[key], col, err_msg=f"{topic} {key}")
+
+
 def test_writer_output_opens_with_the_mcap_reader_including_summary(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     mag, trk, tgt = _batches(rng, 100, 4)
@@ -136,3 +164,47 @@ def test_missing_channel_is_named(tmp_path: Path) -> None:
         w.write_magnetic(mag)
     with pytest.raises(LogError, match="/tracker/state"):
         read_log(path, require=[TOPIC_TRACKER_STATE])
+
+
+RERUN = str(Path(sys.executable).parent / "rerun")
+
+
+@pytest.mark.parametrize("name", ["clean.mcap", "faulty.mcap"])
+def test_recordings_open_in_the_mcap_reader_and_in_rerun(tmp_path: Path, name: str) -> None:
+    """The issue's interoperability promise, on the sample logs `joint-calib collect` made."""
+    from mcap_protobuf.decoder import DecoderFactory
+
+    path = RECORDINGS / name
+    ours = read_log(path)
+    counts = {t: len(s) for t, s in ours.streams.items()}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == sum(counts.values())
+        by_topic = {c.topic: summary.statistics.channel_message_counts[cid] for cid, c in summary.channels.items()}
+        assert by_topic == counts
+        assert {m.name for m in reader.iter_metadata()} >= {"format", "rig", "session", "devices", "sim_truth"}
+        assert [a.name for a in reader.iter_attachments()] == ["rig.toml"]
+        # every message decodes with the stock protobuf decoder, from the schemas the file carries
+        decoded = Counter(ch.topic for _, ch, _, msg in reader.iter_decoded_messages() if msg is not None)
+        assert decoded == counts
+
+    info = subprocess.run([RERUN, "mcap", "info", str(path)], capture_output=True, text=True, timeout=120)
+    assert info.returncode == 0, info.stderr
+    assert "Summary                  embedded" in info.stdout
+    for topic, n in counts.items():
+        assert any(topic in line and f" {n} " in line for line in info.stdout.splitlines()), (topic, n)
+    rrd = tmp_path / name.replace(".mcap", ".rrd")
+    conv = subprocess.run([RERUN, "mcap", "convert", str(path), "--application-id", "joint-calib", "-o", str(rrd)],
+                          capture_output=True, text=True, timeout=300)
+    assert conv.returncode == 0, conv.stderr
+    assert " WARN" not in conv.stderr and " ERROR" not in conv.stderr, conv.stderr
+    verify = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    import rerun.chunk as rrc
+
+    rows: Counter[str] = Counter()
+    for chunk in rrc.RrdReader(rrd).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] += chunk.num_rows
+    assert {t: rows[t] for t in counts} == counts  # one row per message, every channel

@@ -1,0 +1,256 @@
+"""``calibration.json``: clock offset, tracker mountings and robot response per log, and combined.
+
+The file is versioned and self-describing: every estimate carries its uncertainty or residual,
+the method that produced it and the software version; ``align`` embeds it in the dataset's
+``meta/info.json``. Simulated logs also get a ``truth_check`` (the estimate against the
+simulator's injected values), clearly labelled, so the accuracy of a calibration is a measured
+figure.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from joint_calib.errors import LogError, UserError
+
+from .clock import estimate_clock_offset
+from .logs import LogData
+from .mounting import ERROR_KNOT_S, calibrate_mounting
+
+FORMAT_NAME = "joint-calib-calibration"
+FORMAT_VERSION = "1"
+MIN_CORRELATION = 0.2
+"""Below this normalised motion-energy correlation the clock offset is suspect (simulated logs: ~0.6-0.8)."""
+
+CONVENTIONS = {
+    "time": "int64 ns since the Unix epoch; tracker_to_magnetic_offset_ns: a magnetic reading with publish time p "
+            "shows the physical instant of the tracker poll stamped p - offset",
+    "frames": "R_rel = R_base_tracker^-1 · R_moving_tracker = X · R(q) · Y; X = mount_base_quat (base tracker -> "
+              "joint base frame), Y = mount_moving_quat (moving link -> moving tracker); quaternions (x, y, z, w)",
+    "robot_response": "q(t) = first-order lag tau_s of the zero-order-hold targets delayed by delay_s (target publish "
+                      "time -> tracker stamp, includes the tracker latency) + slowly varying tracking error",
+}
+
+
+class CalibrationError(UserError):
+    """A calibration file is missing, malformed or of another version."""
+
+
+def _rot_err_deg(a: list[float], b: list[float]) -> float:
+    return float(np.degrees((Rotation.from_quat(a).inv() * Rotation.from_quat(b)).magnitude()))
+
+
+def calibrate_log(data: LogData, euler: str, *, mounting: dict[str, Any] | None = None,
+                  reuse_mounting: bool = False, error_knot_s: float | None = ERROR_KNOT_S) -> dict[str, Any]:
+    """Calibrate one log.
+
+    ``mounting`` (X, Y from another calibration) is used when the log cannot determine its own
+    (no targets), or always with ``reuse_mounting`` (then only the clock is estimated).
+    """
+    truth = data.truth
+    t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
+    warnings: list[str] = list(data.warnings)
+    entry: dict[str, Any] = {
+        "log": {"path": str(data.path), "sha256": data.sha256, "duration_s": round(data.duration_s, 3),
+                "complete": data.log.recovery.complete,
+                "recovered_fraction": round(data.log.recovery.fraction, 4)},
+        "ground_truth_source": truth.kind,
+    }
+    if truth.kind != "joint_orientation" and data.target_t_ns is None and mounting is None:
+        raise LogError("log has no /target channel; the mounting calibration needs the commanded targets "
+                       "(or pass --calibration FILE from a log of the same mounting that has them)", path=data.path)
+    # --- clock
+    if len(t_ok) < 100:
+        raise LogError(f"only {len(t_ok)} valid ground-truth samples ({truth.health.get('source')}); "
+                       "need trackers that were tracking", path=data.path)
+    t_start = time.perf_counter()
+    try:
+        clock = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok).to_dict()
+    except ValueError as exc:
+        if truth.kind != "joint_orientation":
+            raise LogError(f"cannot estimate the tracker/magnetic clock offset ({exc}); the joint must move during the log",
+                           path=data.path) from None
+        clock = {"offset_ns": 0.0, "uncertainty_ns": None, "method": "assumed zero", "note": str(exc)}
+        warnings.append(f"{data.path}: the motion does not determine the clock offset of {truth.health.get('source')} "
+                        f"({exc}); assumed zero")
+    peak = clock.get("coarse_peak")
+    if peak is not None and peak < MIN_CORRELATION:
+        warnings.append(f"{data.path}: the motion-energy correlation between the streams is weak (peak {peak:.2f} < "
+                        f"{MIN_CORRELATION}); the clock offset may be wrong — record a session with more motion")
+    if clock.get("note"):
+        warnings.append(f"{data.path}: clock: {clock['note']}")
+    entry["clock"] = clock
+    t_clock = time.perf_counter()
+
+    # --- mounting and robot response
+    if truth.kind == "joint_orientation":
+        entry["mounting"] = {"skipped": "the log carries /joint/orientation (ground truth already in the joint frame); "
+                                        "no mounting calibration needed",
+                             "mount_base_quat": [0.0, 0.0, 0.0, 1.0], "mount_moving_quat": [0.0, 0.0, 0.0, 1.0]}
+        warnings.append(f"{data.path}: ground truth from /joint/orientation; mounting calibration skipped")
+    elif data.target_t_ns is None or (reuse_mounting and mounting is not None):
+        assert mounting is not None  # checked above
+        entry["mounting"] = {**{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
+                             "source": "from the given calibration" + (" (this log has no targets)" if data.target_t_ns is None else "")}
+    else:
+        try:
+            est = calibrate_mounting(t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s)
+        except ValueError as exc:
+            raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
+        m = est.to_dict()
+        entry["mounting"] = {k: m[k] for k in (
+            "mount_base_quat", "mount_moving_quat", "mount_base_std_deg", "mount_moving_std_deg",
+            "residual_rms_deg", "residual_median_deg", "residual_p95_deg", "tracking_error_rms_deg",
+            "samples", "outlier_percent", "sensitivity", "angle_span_rad", "method", "closed_form")}
+        entry["robot_response"] = {"delay_s": est.delay_s, "delay_std_s": est.delay_std_s, "tau_s": est.tau_s,
+                                   "tau_std_s": est.tau_std_s, "effective_lag_s": est.delay_s + est.tau_s}
+        warnings += [f"{data.path}: {w}" for w in est.warnings]
+        if mounting is not None:
+            entry["mounting"]["given"] = {k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")}
+    entry["health"] = data.health()
+    entry["timings_s"] = {"clock": round(t_clock - t_start, 3), "mounting": round(time.perf_counter() - t_clock, 3)}
+    entry["warnings"] = warnings
+    check = truth_check(data, entry)
+    if check:
+        entry["truth_check"] = check
+    return entry
+
+
+def truth_check(data: LogData, entry: dict[str, Any]) -> dict[str, Any] | None:
+    """For simulated logs: the estimates against what the simulator injected."""
+    sim = data.log.meta_json("sim_truth")
+    if not sim:
+        return None
+    out: dict[str, Any] = {"note": "simulated log: estimates compared with the simulator's injected values"}
+    if "tracker_to_magnetic_offset_ns" in sim:
+        out["clock_offset_error_ms"] = (entry["clock"]["offset_ns"] - sim["tracker_to_magnetic_offset_ns"]) / 1e6
+        out["true_clock_offset_ns"] = sim["tracker_to_magnetic_offset_ns"]
+    mnt = entry.get("mounting", {})
+    if "skipped" not in mnt and "mount_base_quat" in sim:
+        out["mount_base_error_deg"] = _rot_err_deg(mnt["mount_base_quat"], sim["mount_base_quat"])
+        out["mount_moving_error_deg"] = _rot_err_deg(mnt["mount_moving_quat"], sim["mount_moving_quat"])
+    rr, robot = entry.get("robot_response"), sim.get("robot", {})
+    if rr and "delay_s" in robot:
+        true_delay = robot["delay_s"] + sim.get("tracker_latency_ns", 0) / 1e9
+        out["delay_error_s"] = rr["delay_s"] - true_delay
+        out["tau_error_s"] = rr["tau_s"] - robot.get("lag_s", 0.0)
+    return out
+
+
+def combine(entries: list[dict[str, Any]]) -> dict[str, Any]:
+    """Precision-weighted mean of the logs' mounting rotations, with a consistency check."""
+    est = [e for e in entries if "mounting" in e and "mount_base_std_deg" in e["mounting"]]
+    out: dict[str, Any] = {"logs": len(entries), "mounting_logs": len(est)}
+    if not est:
+        return out
+    result: dict[str, Any] = {}
+    consistent = True
+    for key in ("mount_base", "mount_moving"):
+        rots = Rotation.from_quat([e["mounting"][f"{key}_quat"] for e in est])
+        var = np.array([np.mean(np.square(e["mounting"][f"{key}_std_deg"])) for e in est])
+        w = 1.0 / np.maximum(var, 1e-12)
+        mean = Rotation.from_matrix(np.einsum("i,ijk->jk", w / w.sum(), rots.as_matrix()))
+        dev = np.degrees((mean.inv() * rots).magnitude())
+        std = float(np.sqrt(1.0 / w.sum()))
+        tol = np.maximum(0.1, 5 * np.sqrt(var))
+        consistent &= bool(np.all(dev <= tol))
+        result[f"{key}_quat"] = mean.as_quat().tolist()
+        result[f"{key}_std_deg"] = std
+        result[f"{key}_spread_deg"] = float(dev.max())
+    out.update(result)
+    out["consistent"] = consistent
+    out["method"] = "precision-weighted chordal mean of the per-log estimates"
+    if not consistent and len(est) > 1:
+        out["warning"] = ("the logs' mounting rotations disagree beyond their uncertainties (spread "
+                          f"{max(result['mount_base_spread_deg'], result['mount_moving_spread_deg']):.2f}°): they were "
+                          "not recorded with the same mounting; align uses each log's own estimate")
+    return out
+
+
+def build_calibration(entries: list[dict[str, Any]], *, euler: str, joint: str, command: str | None = None,
+                      options: dict[str, Any] | None = None) -> dict[str, Any]:
+    from joint_calib import __version__
+
+    combined = combine(entries)
+    warnings = [w for e in entries for w in e.get("warnings", [])]
+    if combined.get("warning"):
+        warnings.append(combined["warning"])
+    return {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "software_version": __version__,
+        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "command": command,
+        "joint": {"name": joint, "euler": euler},
+        "conventions": CONVENTIONS,
+        "options": options or {},
+        "logs": entries,
+        "combined": combined,
+        "warnings": warnings,
+    }
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+def to_json(cal: dict[str, Any]) -> str:
+    return json.dumps(cal, indent=2, default=_json_default) + "\n"
+
+
+def write_calibration(path: str | Path, cal: dict[str, Any]) -> None:
+    Path(path).write_text(to_json(cal), encoding="utf-8")
+
+
+def read_calibration(path: str | Path) -> dict[str, Any]:
+    """Read and check a calibration file (one-line :class:`CalibrationError` otherwise)."""
+    path = Path(path)
+    if not path.exists():
+        raise CalibrationError("no such calibration file; create one with joint-calib calibrate LOG -o FILE", path=path)
+    try:
+        cal = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"not valid JSON ({exc}); create it with joint-calib calibrate", path=path) from None
+    if not isinstance(cal, dict) or cal.get("format") != FORMAT_NAME:
+        raise CalibrationError(f"format is not {FORMAT_NAME!r}; expected a file written by joint-calib calibrate", path=path)
+    if str(cal.get("format_version")) != FORMAT_VERSION:
+        raise CalibrationError(f"format_version {cal.get('format_version')} is not supported (this joint-calib reads "
+                               f"{FORMAT_VERSION}); re-run joint-calib calibrate", path=path)
+    if not isinstance(cal.get("logs"), list):
+        raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
+    return cal
+
+
+def entry_for(cal: dict[str, Any], sha256: str) -> dict[str, Any] | None:
+    """The calibration entry of a log (matched by content hash), if the file has one."""
+    for e in cal.get("logs", []):
+        if e.get("log", {}).get("sha256") == sha256:
+            return e
+    return None
+
+
+def default_mounting(cal: dict[str, Any]) -> dict[str, Any] | None:
+    """The mounting to reuse for logs the file does not cover: the combined one, else the only one."""
+    comb = cal.get("combined", {})
+    if "mount_base_quat" in comb:
+        return {"mount_base_quat": comb["mount_base_quat"], "mount_moving_quat": comb["mount_moving_quat"]}
+    for e in cal.get("logs", []):
+        m = e.get("mounting", {})
+        if "mount_base_quat" in m and "skipped" not in m:
+            return {"mount_base_quat": m["mount_base_quat"], "mount_moving_quat": m["mount_moving_quat"]}
+    return None

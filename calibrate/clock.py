@@ -1,0 +1,338 @@
+"""The clock offset between the tracker stream and the magnetic stream, from the data alone.
+
+Convention (BRIEF, "Time and frame semantics"): a magnetic reading with publish time ``p`` shows
+the same physical instant as the tracker poll stamped ``p - offset``; ``offset`` =
+``tracker_to_magnetic_offset_ns`` = magnetic clock offset − tracker latency.
+
+Two stages:
+
+1. **Motion-energy cross-correlation** (model-free, coarse). The trackers' relative angular speed
+   and the magnetic field's rate of change both peak when the joint moves fast; their normalised
+   cross-correlation on a 5 ms grid (FFT) peaks at the offset. The peak is refined on the
+   *continuous-time* correlation (the magnetic series is re-interpolated at every trial shift)
+   by bounded golden-section search, so it is not tied to the grid.
+2. **Field regression** (fine, sub-millisecond). With the right offset the field is a function
+   of the orientation alone, ``B(p) = f(R(p - offset))``. A residual offset ``ε`` adds a
+   velocity-dependent term: ``B ≈ f(R) - ε·dB/dt``. Fitting ``f`` as a polynomial of the
+   relative orientation (rotation vector about the mean) jointly with the single coefficient of
+   ``dB/dt`` over every sensor axis gives ``ε`` in closed form; polynomial misfit depends on the
+   position only, not on the direction of motion, so it adds noise, not bias. Iterated to a
+   fixed point (which also removes the errors-in-variables shrinkage of the ``dB/dt`` term).
+   The uncertainty is a block jackknife over contiguous stretches of the log (honest for
+   correlated residuals).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.optimize import minimize_scalar
+from scipy.spatial.transform import Rotation
+
+from .interp import nominal_period_ns, slerp
+
+GRID_S = 0.005
+MAX_OFFSET_S = 1.0
+MAX_POLY_DEGREE = 17
+JACKKNIFE_BLOCKS = 16
+MAX_REGRESSION_SAMPLES = 12_000
+TYPICAL_SLOPE = 0.6  # dc/d(offset) at high degree (the dB/dt term is diluted, see below)
+SECANT_ACCEPT_NS = 5e5
+FEATURE_BLOCK = 4096
+
+
+@dataclass
+class ClockEstimate:
+    """The tracker → magnetic clock offset (ns) with its uncertainty and how it was found."""
+
+    offset_ns: float
+    uncertainty_ns: float
+    method: str
+    coarse_offset_ns: float | None = None
+    coarse_peak: float | None = None  # normalised correlation at the peak (0..1)
+    samples: int = 0
+    iterations: list[float] = field(default_factory=list)
+    note: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["offset_ms"] = self.offset_ns / 1e6
+        d["uncertainty_ms"] = self.uncertainty_ns / 1e6
+        return d
+
+
+# ---- motion energy -------------------------------------------------------------------------
+
+
+def tracker_motion_energy(t_ns: np.ndarray, quat: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+    """Relative angular speed (rad/s) at the midpoints of consecutive polls; NaN across gaps."""
+    t_ns = np.asarray(t_ns, np.int64)
+    if len(t_ns) < 2:
+        return np.zeros(0, np.int64), np.zeros(0)
+    r = Rotation.from_quat(quat)
+    ang = (r[:-1].inv() * r[1:]).magnitude()
+    dt = np.diff(t_ns).astype(float)
+    speed = np.where((dt > 0) & (dt <= max_gap_ns), ang / np.where(dt > 0, dt, 1) * 1e9, np.nan)
+    return t_ns[:-1] + np.diff(t_ns) // 2, speed
+
+
+def magnetic_motion_energy(t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+    """The field's rate of change (mT/s, norm over usable sensors) at midpoints; NaN where none."""
+    t_ns = np.asarray(t_ns, np.int64)
+    if len(t_ns) < 2:
+        return np.zeros(0, np.int64), np.zeros(0)
+    d = np.diff(field_mT.astype(np.float64), axis=0)  # (N-1, S, 3)
+    both = ok[1:] & ok[:-1]
+    sq = np.where(both, np.sum(d * d, axis=-1), 0.0).sum(axis=1)
+    n_ok = both.sum(axis=1)
+    dt = np.diff(t_ns).astype(float)
+    good = (n_ok > 0) & (dt > 0) & (dt <= max_gap_ns)
+    rate = np.full(len(dt), np.nan)
+    rate[good] = np.sqrt(sq[good] * (ok.shape[1] / n_ok[good])) / dt[good] * 1e9
+    return t_ns[:-1] + np.diff(t_ns) // 2, rate
+
+
+def _standardise(x: np.ndarray) -> np.ndarray:
+    good = np.isfinite(x)
+    if good.sum() < 2:
+        return np.zeros_like(x)
+    mu, sd = x[good].mean(), x[good].std()
+    return np.where(good, (x - mu) / (sd if sd > 0 else 1.0), 0.0)
+
+
+def correlate_offset(t_a: np.ndarray, a: np.ndarray, t_b: np.ndarray, b: np.ndarray, *,
+                     max_offset_s: float = MAX_OFFSET_S, grid_s: float = GRID_S) -> tuple[float, float]:
+    """Offset (ns) maximising corr(a(t), b(t + offset)) and the normalised peak value.
+
+    ``a`` is on the tracker clock, ``b`` on the magnetic clock. Coarse FFT on a grid, then a
+    golden-section search of the continuous-time correlation around the peak.
+    """
+    a_ok, b_ok = np.isfinite(a), np.isfinite(b)
+    if a_ok.sum() < 16 or b_ok.sum() < 16:
+        raise ValueError("too few samples with motion to correlate")
+    t0 = max(t_a[a_ok][0], t_b[b_ok][0] - max_offset_s * 1e9)
+    t1 = min(t_a[a_ok][-1], t_b[b_ok][-1] + max_offset_s * 1e9)
+    h = grid_s * 1e9
+    grid = np.arange(t0, t1, h)
+    if len(grid) < 32:
+        raise ValueError("streams overlap too little in time to correlate")
+    # a on the grid; NaN (gaps) contribute nothing after standardising
+    ag = _standardise(_interp_nan(grid, t_a, a))
+    m = int(np.ceil(max_offset_s / grid_s))
+    gb = t0 - m * h + np.arange(len(grid) + 2 * m) * h  # b's grid covers every trial shift
+    bg = _standardise(_interp_nan(gb, t_b, b))
+    nfft = 1 << int(np.ceil(np.log2(len(gb) + len(grid))))
+    corr = np.fft.irfft(np.conj(np.fft.rfft(ag, nfft)) * np.fft.rfft(bg, nfft), nfft)[: 2 * m + 1]
+    # corr[j] = sum_t a(t) b(t + (j - m) h)
+    j = int(np.argmax(corr))
+    coarse = (j - m) * h
+    norm = np.sqrt(np.sum(ag * ag) * np.sum(bg[m: m + len(grid)] ** 2)) or 1.0
+
+    def neg_corr(off: float) -> float:
+        bb = _standardise(_interp_nan(grid + off, t_b, b))
+        return -float(np.dot(ag, bb))
+
+    res = minimize_scalar(neg_corr, bounds=(coarse - 1.5 * h, coarse + 1.5 * h), method="bounded",
+                          options={"xatol": 1e3})  # 1 µs
+    best = float(res.x) if res.success else coarse
+    return best, float(-neg_corr(best) / norm)
+
+
+def _interp_nan(tq: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Linear interpolation that propagates NaN from either neighbour and is NaN outside."""
+    t = np.asarray(t, float)
+    tq = np.asarray(tq, float)
+    i = np.searchsorted(t, tq, side="right") - 1
+    inside = (i >= 0) & (i < len(t) - 1)
+    ic = np.clip(i, 0, max(len(t) - 2, 0))
+    span = t[ic + 1] - t[ic]
+    f = np.where(span > 0, (tq - t[ic]) / np.where(span > 0, span, 1), 0)
+    out = v[ic] * (1 - f) + v[ic + 1] * f
+    return np.where(inside, out, np.nan)
+
+
+# ---- field regression ------------------------------------------------------------------------
+
+
+def n_terms(degree: int, dim: int = 3) -> int:
+    """Number of tensor Chebyshev terms of total degree <= ``degree`` in ``dim`` variables."""
+    from math import comb
+
+    return comb(degree + dim, dim)
+
+
+def chebyshev_features(u: np.ndarray, degree: int) -> np.ndarray:
+    """Products of Chebyshev polynomials ``T_i(u0)·T_j(u1)·T_k(u2)``, ``i+j+k <= degree``.
+
+    ``u`` should lie in [-1, 1]; Chebyshev products keep the least-squares problem well
+    conditioned up to degree ~20, where monomials would not.
+    """
+    t = [np.polynomial.chebyshev.chebvander(u[:, d], degree) for d in range(u.shape[1])]
+    cols = []
+    for i in range(degree + 1):
+        for j in range(degree + 1 - i):
+            tij = t[0][:, i] * t[1][:, j]
+            cols.append(tij[:, None] * t[2][:, : degree + 1 - i - j])
+    return np.concatenate(cols, axis=1)
+
+
+def choose_degree(samples: int, max_degree: int = MAX_POLY_DEGREE, per_term: int = 2) -> int:
+    """The highest degree whose term count leaves ``per_term`` samples per coefficient."""
+    d = 2
+    while d < max_degree and n_terms(d + 1) * per_term <= samples:
+        d += 1
+    return d
+
+
+def orientation_features(quat: np.ndarray, ref: Rotation | None = None) -> tuple[np.ndarray, Rotation]:
+    """Rotation vectors about a reference orientation (the mean by default), standardised."""
+    r = Rotation.from_quat(quat)
+    if ref is None:
+        ref = r.mean()
+    u = (ref.inv() * r).as_rotvec()
+    return u, ref
+
+
+def _field_derivative(t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference dB/dt (mT/s) at each sample, ``(N, S, 3)``; and where it is valid."""
+    n = len(t_ns)
+    deriv = np.full(field_mT.shape, np.nan)
+    valid = np.zeros(n, bool)
+    if n < 3:
+        return deriv, valid
+    span = (t_ns[2:] - t_ns[:-2]).astype(float)
+    d = (field_mT[2:].astype(float) - field_mT[:-2].astype(float)) / (span / 1e9)[:, None, None]
+    good = ok[2:].all(axis=1) & ok[:-2].all(axis=1) & ok[1:-1].all(axis=1) & (span > 0) & (span <= 2 * max_gap_ns)
+    deriv[1:-1] = d
+    valid[1:-1] = good
+    return deriv, valid
+
+
+def field_regression_offset(
+    t_trk: np.ndarray, quat_trk: np.ndarray, t_mag: np.ndarray, field_mT: np.ndarray, ok: np.ndarray,
+    offset0_ns: float, *, degree: int | None = None, iterations: int = 4, max_samples: int = MAX_REGRESSION_SAMPLES,
+    blocks: int = JACKKNIFE_BLOCKS,
+) -> tuple[float, float, int, list[float], int]:
+    """Refine the offset by the field regression; returns (offset, jackknife std, samples, trace, degree).
+
+    The polynomial's degree (default: as high as the sample count allows, up to
+    :data:`MAX_POLY_DEGREE`) matters: its misfit is what limits the accuracy (a degree-7 fit of
+    the cuboid magnets' field leaves ~2 mT and a ~2 ms error; degree 17 leaves ~0.1 mT, the
+    sensor noise, and errors of ~0.1 ms on simulated logs).
+    """
+    trk_gap = 3.5 * nominal_period_ns(t_trk)
+    mag_gap = 1.6 * nominal_period_ns(t_mag)
+    deriv, dvalid = _field_derivative(t_mag, field_mT, ok, mag_gap)
+    keep = np.flatnonzero(dvalid)
+    if len(keep) > max_samples:  # evenly thinned: keeps every part of the log
+        keep = keep[np.linspace(0, len(keep) - 1, max_samples).astype(int)]
+    trace: list[float] = []
+    std = float("nan")
+    used = 0
+    ref = None
+    scale = centre = None
+
+    def coefficient(offset: float) -> tuple[float, float]:
+        """The dB/dt coefficient c (s) at ``offset`` and its block-jackknife std."""
+        nonlocal used, ref, scale, centre, degree
+        tq = t_mag[keep] - np.int64(round(offset))
+        quat, qok = slerp(t_trk, quat_trk, tq, trk_gap)
+        idx = keep[qok]
+        used = len(idx)
+        if used < 200:
+            raise ValueError(f"only {used} magnetic samples overlap valid tracker poses")
+        u, ref = orientation_features(quat[qok], ref)
+        if scale is None:  # fixed after the first pass so the basis does not jump between passes
+            centre = 0.5 * (u.max(axis=0) + u.min(axis=0))
+            scale = np.maximum(0.5 * (u.max(axis=0) - u.min(axis=0)), 1e-6) * 1.05
+            degree = degree or choose_degree(used)
+        uc = np.clip((u - centre) / scale, -1, 1)
+        y = field_mT[idx].reshape(used, -1).astype(float)
+        g = deriv[idx].reshape(used, -1)
+        yg = np.concatenate([y, g], axis=1)
+        # normal equations (a QR of this tall matrix costs ~30x more), accumulated over row
+        # blocks so the feature matrix (20k x 1140 doubles would be 180 MB) never exists whole;
+        # Chebyshev products keep the Gram matrix well conditioned, a tiny ridge guards
+        # against empty directions
+        m = n_terms(degree)
+        gram, rhs = np.zeros((m, m)), np.zeros((m, yg.shape[1]))
+        for a in range(0, used, FEATURE_BLOCK):
+            phi = chebyshev_features(uc[a : a + FEATURE_BLOCK], degree)
+            gram += phi.T @ phi
+            rhs += phi.T @ yg[a : a + FEATURE_BLOCK]
+        gram[np.diag_indices_from(gram)] += 1e-10 * np.trace(gram) / len(gram)
+        coef = cho_solve(cho_factor(gram), rhs)
+        resid = yg.copy()
+        for a in range(0, used, FEATURE_BLOCK):
+            resid[a : a + FEATURE_BLOCK] -= chebyshev_features(uc[a : a + FEATURE_BLOCK], degree) @ coef
+        y_perp, g_perp = resid[:, : y.shape[1]], resid[:, y.shape[1]:]
+        num = np.sum(g_perp * y_perp, axis=1)
+        den = np.sum(g_perp * g_perp, axis=1)
+        c = num.sum() / den.sum()
+        # block jackknife over contiguous stretches (residuals are correlated in time)
+        k = min(blocks, max(2, used // 50))
+        parts = np.array_split(np.arange(used), k)
+        nb = np.array([num[p].sum() for p in parts])
+        db = np.array([den[p].sum() for p in parts])
+        loo = (num.sum() - nb) / (den.sum() - db)
+        return float(c), float(np.sqrt((k - 1) / k * np.sum((loo - loo.mean()) ** 2)))
+
+    # Root of c(offset) = 0 by the secant method. c = offset - true offset: slope +1 in theory, but the
+    # polynomial absorbs part of dB/dt and noise in dB/dt dilutes it (slope ~ 0.5 at degree 17),
+    # so a plain fixed-point step converges only linearly; the secant also measures the slope,
+    # which turns the jackknife std of c into the std of the offset.
+    x0 = float(offset0_ns)
+    c0, s0 = coefficient(x0)
+    trace.append(x0)
+    slope = TYPICAL_SLOPE
+    x1 = x0 - c0 / slope * 1e9
+    for _ in range(max(iterations, 1)):
+        c1, s1 = coefficient(x1)
+        trace.append(x1)
+        if x1 != x0 and c1 != c0:
+            slope = (c1 - c0) / ((x1 - x0) / 1e9)
+        slope = min(max(slope, 0.05), 2.0)  # c must grow with the offset; guard against noise
+        x2 = x1 - c1 / slope * 1e9
+        std = s1 / abs(slope) * 1e9
+        step = abs(x2 - x1)
+        x0, c0, x1 = x1, c1, x2
+        # c is linear in the offset to well within the noise over a few ms: a small secant
+        # step needs no further evaluation
+        if step < SECANT_ACCEPT_NS:
+            break
+    offset = x1
+    trace.append(offset)
+    return offset, std, used, trace, int(degree or 0)
+
+
+def estimate_clock_offset(
+    t_trk: np.ndarray, quat_trk: np.ndarray, t_mag: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, *,
+    max_offset_s: float = MAX_OFFSET_S, refine: bool = True,
+) -> ClockEstimate:
+    """Estimate the tracker → magnetic offset; ``t_trk``/``quat_trk`` are valid polls only."""
+    t_trk = np.asarray(t_trk, np.int64)
+    t_mag = np.asarray(t_mag, np.int64)
+    trk_gap = 3.5 * nominal_period_ns(t_trk)
+    mag_gap = 3.5 * nominal_period_ns(t_mag)
+    ta, a = tracker_motion_energy(t_trk, quat_trk, trk_gap)
+    tb, b = magnetic_motion_energy(t_mag, field_mT, ok, mag_gap)
+    coarse, peak = correlate_offset(ta, a, tb, b, max_offset_s=max_offset_s)
+    est = ClockEstimate(offset_ns=coarse, uncertainty_ns=GRID_S * 1e9 / 2, method="motion-energy cross-correlation",
+                        coarse_offset_ns=coarse, coarse_peak=peak, samples=int(np.isfinite(b).sum()))
+    if not refine:
+        return est
+    try:
+        off, std, used, trace, degree = field_regression_offset(t_trk, quat_trk, t_mag, field_mT, ok, coarse)
+    except (ValueError, np.linalg.LinAlgError, LinAlgError) as exc:
+        est.note = f"field regression skipped ({exc}); coarse estimate kept"
+        return est
+    if not np.isfinite(off) or abs(off - coarse) > 4 * GRID_S * 1e9:
+        est.note = f"field regression diverged ({(off - coarse) / 1e6:+.2f} ms from the correlation peak); coarse kept"
+        return est
+    est.offset_ns, est.uncertainty_ns, est.samples, est.iterations = off, std, used, trace
+    est.method = ("motion-energy cross-correlation (continuous-time, golden-section) refined by field regression "
+                  f"(B = Chebyshev polynomial of degree {degree} in the orientation + c·dB/dt, block jackknife)")
+    return est

@@ -1,0 +1,362 @@
+"""Health and cleaning: per-stream timing, per-sample flags for the magnetic and tracker streams.
+
+Everything is vectorised over whole streams. Flagged samples are *kept* and marked (the dataset's
+``mag_s{k}_ok`` is ``False``), never removed: the models must learn to live with faults.
+
+Magnetic flags per sensor and sample (bit set in :data:`FLAG_NAMES`):
+
+* ``missing`` — NaN or the driver's missing bit (NACK, device gone).
+* ``driver_status`` — any other status bit the driver set (parity, a reset before the reading).
+* ``error_value`` — all three axes at the TLE493D's -2048 LSB error value (-266.24 mT at
+  0.13 mT/LSB; joint-facts.md) or the driver's error bit.
+* ``saturated`` — an axis at ±range (±160 mT) or the driver's saturation bit.
+* ``frozen`` — the same reading (all three axes bit-identical) for at least
+  :data:`FROZEN_MIN_RUN` consecutive samples, or a frame counter that did not advance, or the
+  driver's frozen bit. With 0.1 mT noise on a 0.13 mT LSB, a stationary joint repeats a whole
+  3-axis reading about 4 % of the time, so a run of 4 happens by chance ≈ 6e-5 per sample.
+* ``spike`` — a robust (Hampel) outlier: the reading's distance from a running median of its
+  neighbours, or a pair of opposite jumps in its rate of change, exceeds
+  :data:`SPIKE_SIGMAS` robust standard deviations (MAD × 1.4826) of that residual, where the
+  scale is local (it grows during fast motion) but never below a global floor. Absolute, so it
+  works near zero field, unlike the robot's relative-change rule.
+
+Trackers: invalid poses, non-OK tracking results, jumps (the relative orientation moving faster
+than the joint can), settling after a tracking loss, quaternion sign flips.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from collect.log_format import (
+    SENSOR_ERROR_VALUE,
+    SENSOR_FROZEN,
+    SENSOR_MISSING,
+    SENSOR_SATURATED,
+    TRACKING_RUNNING_OK,
+)
+
+ERROR_VALUE_MT = -266.24
+"""The TLE493D's constant bad reading: -2048 LSB × 0.13 mT/LSB on every axis."""
+FROZEN_MIN_RUN = 4
+SPIKE_WINDOW = 7
+"""Running-median window (samples) of the Hampel test."""
+SPIKE_SCALE_WINDOW = 65
+"""Window (samples, ≈ 1 s at 65 Hz) over which the local robust scale of the residual is taken."""
+SPIKE_SIGMAS = 8.0
+SPIKE_FLOOR_MT = 0.5
+"""Smallest spike threshold (mT): a few LSB above the sensor's noise."""
+GAP_PERIODS = 1.5
+"""An interval longer than this many nominal periods means samples were dropped."""
+
+FLAG_MISSING = 1 << 0
+FLAG_ERROR_VALUE = 1 << 1
+FLAG_SATURATED = 1 << 2
+FLAG_FROZEN = 1 << 3
+FLAG_SPIKE = 1 << 4
+FLAG_DRIVER = 1 << 5  # any other status bit the driver set (parity, reset, unknown)
+FLAG_NAMES = {
+    FLAG_MISSING: "missing",
+    FLAG_ERROR_VALUE: "error_value",
+    FLAG_SATURATED: "saturated",
+    FLAG_FROZEN: "frozen",
+    FLAG_SPIKE: "spike",
+    FLAG_DRIVER: "driver_status",
+}
+_KNOWN_STATUS = SENSOR_MISSING | SENSOR_ERROR_VALUE | SENSOR_SATURATED | SENSOR_FROZEN
+
+TRACKER_INVALID = 1 << 0  # a pose invalid / not connected
+TRACKER_NOT_OK = 1 << 1  # tracking result other than Running_OK
+TRACKER_JUMP = 1 << 2  # moved faster than the joint can
+TRACKER_SETTLING = 1 << 3  # shortly after a tracking loss (offset jumps decay here)
+TRACKER_FLAG_NAMES = {TRACKER_INVALID: "invalid", TRACKER_NOT_OK: "not_ok", TRACKER_JUMP: "jump",
+                      TRACKER_SETTLING: "settling"}
+
+
+# ---- stream timing ---------------------------------------------------------------------------
+
+
+def stream_health(publish_ns: np.ndarray, log_ns: np.ndarray | None = None,
+                  nominal_hz: float | None = None) -> dict[str, Any]:
+    """Rate, jitter, gaps, duplicates and non-monotonic times of one stream.
+
+    ``publish_ns`` is the source's sample time (in receive order), ``log_ns`` the receive time.
+    Jitter is the spread of the sample interval (ms) and, with ``log_ns``, of ``log - publish``
+    (receive minus sample time, ms, robust std; its median mixes the transport delay with the
+    source clock's offset).
+    """
+    t = np.asarray(publish_ns, dtype=np.int64)
+    n = len(t)
+    out: dict[str, Any] = {"count": int(n)}
+    if n < 2:
+        out.update(rate_hz=None, period_ms=None, jitter_ms=None, gaps=0, dropped=0, duplicates=0,
+                   non_monotonic=0, duration_s=0.0)
+        return out
+    non_monotonic = int(np.sum(np.diff(t) < 0))
+    dt = np.diff(np.sort(t)).astype(np.float64)  # gaps and duplicates regardless of arrival order
+    pos = dt[dt > 0]
+    period = 1e9 / nominal_hz if nominal_hz else (float(np.median(pos)) if len(pos) else 0.0)
+    gaps = dt > GAP_PERIODS * period if period > 0 else np.zeros(len(dt), bool)
+    regular = (dt > 0) & ~gaps
+    duration = (t.max() - t.min()) / 1e9
+    out.update(
+        rate_hz=round((n - 1) / duration, 4) if duration > 0 else None,
+        period_ms=round(period / 1e6, 4),
+        jitter_ms=round(float(np.std(dt[regular])) / 1e6, 5) if regular.any() else 0.0,
+        gaps=int(gaps.sum()),
+        longest_gap_ms=round(float(dt.max()) / 1e6, 3),
+        dropped=int(np.sum(np.round(dt[gaps] / period) - 1)) if period > 0 else 0,
+        duplicates=int(np.sum(dt == 0)),
+        non_monotonic=non_monotonic,
+        duration_s=round(duration, 3),
+    )
+    if log_ns is not None and len(log_ns) == n:
+        delay = (np.asarray(log_ns, np.int64) - t).astype(np.float64) / 1e6
+        med = float(np.median(delay))
+        out["receive_minus_publish_ms"] = round(med, 4)
+        out["receive_jitter_ms"] = round(1.4826 * float(np.median(np.abs(delay - med))), 5)
+    return out
+
+
+# ---- magnetic ----------------------------------------------------------------------------------
+
+
+@dataclass
+class MagneticFlags:
+    """Per sensor and sample flags, ``(N, S)`` uint8 of ``FLAG_*`` bits."""
+
+    flags: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        """``(N, S)`` bool, ``True`` where the reading is usable."""
+        return self.flags == 0
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {}
+        for k in range(self.flags.shape[1]):
+            col = self.flags[:, k]
+            out[f"s{k}"] = {name: int(np.count_nonzero(col & bit)) for bit, name in FLAG_NAMES.items()}
+            out[f"s{k}"]["any"] = int(np.count_nonzero(col))
+        return out
+
+    def fraction_flagged(self) -> float:
+        return float(np.mean(self.flags != 0)) if self.flags.size else 0.0
+
+
+def _runs_of_repeats(values: np.ndarray, min_run: int) -> np.ndarray:
+    """``(N, S)`` bool: member of a run of >= ``min_run`` identical consecutive ``(N, S, 3)`` values."""
+    n = values.shape[0]
+    same = np.zeros(values.shape[:2], dtype=bool)  # same[i] = values[i] == values[i-1]
+    if n > 1:
+        same[1:] = np.all(values[1:] == values[:-1], axis=-1)
+    out = np.zeros_like(same)
+    for k in range(same.shape[1]):
+        s = same[:, k]
+        # run starts where a repeat begins: the sample before the first repeat belongs to the run
+        edges = np.diff(np.concatenate([[0], s.astype(np.int8), [0]]))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # repeats in [start, end)
+        length = ends - starts + 1
+        keep = length >= min_run
+        if not keep.any():
+            continue
+        mark = np.zeros(n + 1, dtype=np.int32)
+        np.add.at(mark, starts[keep] - 1, 1)
+        np.add.at(mark, ends[keep], -1)
+        out[:, k] = np.cumsum(mark[:n]) > 0
+    return out
+
+
+def running_median(values: np.ndarray, window: int) -> np.ndarray:
+    """Centred running median over axis 0 of ``(N, C)`` values.
+
+    NaN (already-flagged readings) are first filled with the previous finite value so they take
+    no part as outliers; NaN stays NaN in the output. ``scipy.ndimage.median_filter`` is ~2x
+    faster than pandas' rolling median and needs no window copies.
+    """
+    from scipy.ndimage import median_filter
+
+    finite = np.isfinite(values)
+    idx = np.where(finite, np.arange(len(values))[:, None], 0)
+    np.maximum.accumulate(idx, axis=0, out=idx)
+    filled = np.take_along_axis(values, idx, axis=0)
+    filled = np.where(np.isfinite(filled), filled, 0.0)  # leading NaNs
+    med = median_filter(filled, size=(window, 1), mode="nearest")
+    return np.where(finite, med, np.nan)
+
+
+def block_scale(values: np.ndarray, block: int) -> np.ndarray:
+    """A local robust scale per sample: the median of ``values`` (N, C) over blocks of ``block``
+    samples, the largest of a block and its two neighbours (so a fast stretch that starts near a
+    block edge is covered), repeated back to every sample."""
+    import warnings
+
+    n, c = values.shape
+    nb = -(-n // block)
+    padded = np.full((nb * block, c), np.nan)
+    padded[:n] = values
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks are expected: NaN scale
+        med = np.nanmedian(padded.reshape(nb, block, c), axis=1)
+        ext = np.pad(med, ((1, 1), (0, 0)), constant_values=np.nan)
+        wide = np.nanmax(np.stack([ext[:-2], ext[1:-1], ext[2:]]), axis=0)
+    return np.repeat(wide, block, axis=0)[:n]
+
+
+def spike_flags(field_mT: np.ndarray, usable: np.ndarray, *, sigmas: float = SPIKE_SIGMAS,
+                floor_mT: float = SPIKE_FLOOR_MT, window: int = SPIKE_WINDOW,
+                scale_window: int = SPIKE_SCALE_WINDOW) -> np.ndarray:
+    """Hampel spikes on the field and on its rate of change; ``(N, S)`` bool.
+
+    ``usable`` marks readings that take part (already-flagged ones are ignored as neighbours).
+    """
+    n, s, _ = field_mT.shape
+    x = field_mT.reshape(n, s * 3).astype(np.float64)
+    x[~np.repeat(usable, 3, axis=1)] = np.nan
+    # 1) distance from a running median of the neighbours (a median ignores one outlier)
+    resid = x - running_median(x, window)
+    absr = np.abs(resid)
+    # local robust scale: block median of |residual| (≈ MAD); grows during fast motion
+    local = 1.4826 * block_scale(absr, scale_window)
+    glob = 1.4826 * np.nanmedian(absr, axis=0) if np.isfinite(absr).any() else np.zeros(s * 3)
+    scale = np.fmax(local, glob[None, :])
+    thresh = np.fmax(sigmas * scale, floor_mT)
+    field_out = np.nan_to_num(absr, nan=0.0) > np.nan_to_num(thresh, nan=np.inf)
+    # 2) rate of change: a spike is a jump out and a jump back (opposite signs), both large;
+    # a step (e.g. a frozen run ending) is one jump only and is not a spike.
+    d = np.diff(x, axis=0)
+    absd = np.abs(d)
+    dglob = 1.4826 * np.nanmedian(absd, axis=0) if np.isfinite(absd).any() else np.zeros(s * 3)
+    dscale = np.fmax(1.4826 * block_scale(absd, scale_window), dglob[None, :])
+    dthresh = np.fmax(sigmas * dscale, floor_mT)
+    big = np.nan_to_num(absd, nan=0.0) > np.nan_to_num(dthresh, nan=np.inf)
+    rate_out = np.zeros_like(field_out)
+    # sample i (1..n-2): d[i-1] = x[i]-x[i-1] and d[i] = x[i+1]-x[i] both big, opposite signs
+    rate_out[1:-1] = big[:-1] & big[1:] & (np.sign(d[:-1]) == -np.sign(d[1:]))
+    hit = (field_out & rate_out) | (field_out & (absr > 3 * thresh))
+    return hit.reshape(n, s, 3).any(axis=-1)
+
+
+def magnetic_flags(field_mT: np.ndarray, status: np.ndarray | None = None,
+                   frame_counter: np.ndarray | None = None, *, range_mT: float = 160.0,
+                   lsb_mT: float = 0.13) -> MagneticFlags:
+    """Flag every sensor's every reading; see the module docstring for the rules."""
+    field_mT = np.asarray(field_mT)
+    n, s, _ = field_mT.shape
+    flags = np.zeros((n, s), dtype=np.uint8)
+    status = np.zeros((n, s), np.uint32) if status is None else np.asarray(status)
+    nan = np.isnan(field_mT).any(axis=-1)
+    flags[nan | (status & SENSOR_MISSING).astype(bool)] |= FLAG_MISSING
+    err = np.all(np.abs(field_mT - ERROR_VALUE_MT) < 0.5 * lsb_mT, axis=-1)
+    flags[err | (status & SENSOR_ERROR_VALUE).astype(bool)] |= FLAG_ERROR_VALUE
+    sat = np.any(np.abs(field_mT) >= range_mT - 0.5 * lsb_mT, axis=-1) & ~err
+    flags[sat | (status & SENSOR_SATURATED).astype(bool)] |= FLAG_SATURATED
+    frozen = _runs_of_repeats(np.where(nan[..., None], np.inf, field_mT), FROZEN_MIN_RUN) & ~nan & ~err
+    if frame_counter is not None and np.any(frame_counter):
+        fc = np.asarray(frame_counter)
+        stuck = np.zeros((n, s), bool)
+        stuck[1:] = fc[1:] == fc[:-1]
+        frozen |= stuck & ~nan
+    flags[frozen | (status & SENSOR_FROZEN).astype(bool)] |= FLAG_FROZEN
+    # parity/validity errors, a reset just before the reading, bits of a newer driver: not usable
+    flags[(status & ~np.uint32(_KNOWN_STATUS)).astype(bool)] |= FLAG_DRIVER
+    usable = flags == 0
+    flags[spike_flags(field_mT, usable) & usable] |= FLAG_SPIKE
+    return MagneticFlags(flags)
+
+
+# ---- trackers ----------------------------------------------------------------------------------
+
+
+@dataclass
+class TrackerHealth:
+    """Per-poll validity of the relative orientation."""
+
+    flags: np.ndarray  # (N,) uint8 TRACKER_* bits
+    quat: np.ndarray  # (N, 4) relative orientation, sign made continuous
+    sign_flips: int
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.flags == 0
+
+
+def angular_speed(t_ns: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """Geodesic speed (rad/s) between consecutive orientations, ``(N-1,)``."""
+    if len(t_ns) < 2:
+        return np.zeros(0)
+    r = Rotation.from_quat(quat)
+    ang = (r[:-1].inv() * r[1:]).magnitude()
+    dt = np.diff(t_ns).astype(np.float64) / 1e9
+    return ang / np.where(dt > 0, dt, np.nan)
+
+
+def tracker_health(t_ns: np.ndarray, rel_quat: np.ndarray, pose_valid: np.ndarray,
+                   tracking_result: np.ndarray, connected: np.ndarray | None = None, *,
+                   max_speed_rad_s: float = 2.5, settle_s: float = 1.0,
+                   noise_rad: float = 0.002) -> TrackerHealth:
+    """Flag polls whose relative orientation cannot be trusted.
+
+    ``max_speed_rad_s`` bounds how fast the joint can turn (a faster relative orientation is a
+    tracking jump). After every tracking loss, polls for ``settle_s`` are marked settling if the
+    pose on reacquisition jumped (Vive trackers are known to come back with an offset that then
+    decays, joint-facts.md); reacquisitions that land where the motion predicts are not marked.
+    """
+    t_ns = np.asarray(t_ns, np.int64)
+    n = len(t_ns)
+    flags = np.zeros(n, np.uint8)
+    pv = np.asarray(pose_valid, bool).reshape(n, -1)
+    if connected is not None:
+        pv = pv & np.asarray(connected, bool).reshape(n, -1)
+    flags[~pv.all(axis=1)] |= TRACKER_INVALID
+    flags[~(np.asarray(tracking_result).reshape(n, -1) == TRACKING_RUNNING_OK).all(axis=1)] |= TRACKER_NOT_OK
+    quat = np.asarray(rel_quat, float)
+    norm = np.linalg.norm(quat, axis=1)
+    bad_q = ~np.isfinite(norm) | (np.abs(norm - 1) > 1e-3)
+    flags[bad_q] |= TRACKER_INVALID
+    quat = np.where(bad_q[:, None], np.array([0.0, 0.0, 0.0, 1.0]), quat / np.where(bad_q, 1, norm)[:, None])
+    raw_dots = np.einsum("ij,ij->i", quat[1:], quat[:-1]) if n > 1 else np.zeros(0)
+    sign_flips = int(np.sum(raw_dots < -0.5))
+    quat = _continuous(quat)
+
+    # jumps: speed between consecutive *good* polls beyond what the joint can do (+ noise)
+    good = np.flatnonzero(flags == 0)
+    if len(good) > 1:
+        tg = t_ns[good]
+        r = Rotation.from_quat(quat[good])
+        ang = (r[:-1].inv() * r[1:]).magnitude()
+        dt = np.diff(tg) / 1e9
+        jump = ang > max_speed_rad_s * dt + 5 * noise_rad
+        flags[good[1:][jump]] |= TRACKER_JUMP
+        # settling after a loss: Vive trackers come back with an offset that then decays, and a
+        # short loss can hide a jump that the speed test cannot see (the joint may legitimately
+        # move far during the gap), so the polls within settle_s of every reacquisition are marked.
+        lost_before = np.zeros(len(good), bool)
+        lost_before[1:] = np.diff(good) > 1
+        if good[0] > 0:
+            lost_before[0] = True
+        reacq = np.flatnonzero(lost_before)
+        if len(reacq) and settle_s > 0:
+            idx_end = np.searchsorted(t_ns, tg[reacq] + int(settle_s * 1e9))
+            mark = np.zeros(n + 1, np.int32)
+            np.add.at(mark, good[reacq], 1)
+            np.add.at(mark, idx_end, -1)
+            flags[np.cumsum(mark[:n]) > 0] |= TRACKER_SETTLING
+    summary = {
+        "polls": int(n),
+        "valid_percent": round(100.0 * float(np.mean(flags == 0)), 3) if n else 0.0,
+        **{name: int(np.count_nonzero(flags & bit)) for bit, name in TRACKER_FLAG_NAMES.items()},
+        "quaternion_sign_flips": sign_flips,
+    }
+    return TrackerHealth(flags, quat, sign_flips, summary)
+
+
+def _continuous(quat: np.ndarray) -> np.ndarray:
+    from joint_calib.rotations import continuous_quat
+
+    return continuous_quat(quat)

@@ -1,0 +1,432 @@
+"""The two tracker mounting rotations and the robot's response, from trackers and targets.
+
+Model (BRIEF frames): the relative tracker orientation is ``R_rel(t) = X · R(q(t)) · Y`` with
+``X`` = base tracker → joint base (socket) frame, ``Y`` = moving link (ball) → moving tracker,
+``R(q)`` the joint rotation in the rig's Euler convention. ``q(t)`` is unknown; what we have is
+the commanded targets. The robot follows them with a dead time ``delay`` (on the tracker clock:
+command publish time → tracker stamp, so it includes the trackers' latency), a first-order lag
+``tau`` (exact response to the zero-order-hold command) and a *tracking error* ``e(t)`` of a few
+hundredths of a radian that varies slowly (periods of seconds) and averages to zero::
+
+    q(t) = response(targets; delay, tau)(t) + e(t)
+
+Solve:
+
+1. **Closed form** (hand-eye style) on a grid of delays: relative motions between pairs of
+   samples, ``R_rel,i⁻¹ R_rel,j = Y⁻¹ (R_i⁻¹ R_j) Y``, give ``Y`` by Kabsch on their rotation
+   vectors; then ``X`` is the chordal mean of ``R_rel,i Y⁻¹ R_i⁻¹``; one alternation.
+2. **Robust nonlinear least squares** (``scipy.optimize.least_squares``, ``soft_l1``) over
+   ``X``, ``Y``, ``delay``, ``tau``. Residuals are in *joint-angle space*,
+   ``euler(X⁻¹ R_rel Y⁻¹) − response``: that is where the tracking error is zero-mean, so the
+   mean that fixes the zero pose is unbiased there (a mean of rotation residuals is not: it
+   picks up the error's second-order terms and the configuration-dependent Jacobian).
+3. The slowly varying tracking error is modelled, not averaged: the residual is projected off a
+   cubic B-spline in time (knots every ``error_knot_s``) constrained to zero mean. The spline
+   soaks up ``e(t)`` — which would otherwise leak into ``X``/``Y`` through its correlation with
+   the configuration over a finite log — while the mounting's signature, which changes with
+   every change of direction of the joint, stays in the residual. The zero-mean constraint keeps
+   the parts of ``X``/``Y`` that act like a constant joint-angle offset (the zero pose) tied to
+   the mean of the targets.
+
+Uncertainties come from the Jacobian at the solution, with the residual variance inflated by the
+residuals' integrated autocorrelation time (they are not independent from poll to poll). A
+motion that leaves a direction of ``X``/``Y`` poorly determined (the joint turned about one or
+two axes only) raises an excitation warning naming the weakest direction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import sparse
+from scipy.interpolate import BSpline
+from scipy.optimize import least_squares
+from scipy.sparse.linalg import splu
+from scipy.spatial.transform import Rotation
+
+from .interp import autocorr_time
+
+MAX_SAMPLES = 25_000
+CLOSED_FORM_SAMPLES = 5_000
+COARSE_SAMPLES = 8_100
+ERROR_KNOT_S = 1.0
+DELAY_GRID_S = np.arange(0.0, 0.42, 0.03)
+SENSITIVITY_WARN = 0.15
+"""Smallest acceptable RMS joint-angle change per radian of mounting error (well excited ≈ 0.5–1)."""
+SPAN_WARN_RAD = 0.3
+
+
+@dataclass
+class MountingEstimate:
+    """Result of the mounting calibration (angles in degrees where named ``_deg``)."""
+
+    mount_base_quat: list[float]  # X (x, y, z, w)
+    mount_moving_quat: list[float]  # Y
+    mount_base_std_deg: list[float]  # 1-sigma per rotation-vector axis of X's correction
+    mount_moving_std_deg: list[float]
+    delay_s: float
+    delay_std_s: float
+    tau_s: float
+    tau_std_s: float
+    residual_rms_deg: list[float]  # per joint angle, after the tracking-error model
+    residual_median_deg: float  # geodesic
+    residual_p95_deg: float
+    tracking_error_rms_deg: list[float]  # the fitted slowly varying error, per joint angle
+    samples: int
+    outlier_percent: float
+    sensitivity: list[float]  # singular values of the normalised Jacobian w.r.t. X, Y
+    angle_span_rad: list[float]
+    method: str
+    warnings: list[str] = field(default_factory=list)
+    closed_form: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def X(self) -> Rotation:
+        return Rotation.from_quat(self.mount_base_quat)
+
+    @property
+    def Y(self) -> Rotation:
+        return Rotation.from_quat(self.mount_moving_quat)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---- robot response --------------------------------------------------------------------------
+
+
+def robot_response(t_cmd_ns: np.ndarray, q_cmd: np.ndarray, t_query_ns: np.ndarray, delay_s: float,
+                   tau_s: float, block: int = 4096) -> np.ndarray:
+    """Exact first-order response to zero-order-hold commands, delayed; ``(M, 3)``.
+
+    Command ``k`` holds from ``t_k + delay`` to ``t_{k+1} + delay``; the state starts at rest
+    at the first command. Over an interval of length ``Δ`` the state follows
+    ``x → u + (x − u)·exp(−Δ/τ)``; the recurrence is solved blockwise with cumulative products
+    (vectorised, numerically safe: products never span more than ``block`` intervals).
+    """
+    t = np.asarray(t_cmd_ns, np.int64)
+    u = np.asarray(q_cmd, float).reshape(-1, 3)
+    tq = np.asarray(t_query_ns, np.int64) - np.int64(round(delay_s * 1e9))
+    n = len(t)
+    if n == 0:
+        return np.full((len(tq), 3), np.nan)
+    if tau_s <= 1e-6:
+        k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 1)
+        return u[k]
+    dt = np.diff(t).astype(float) / 1e9
+    # clipping a at 1e-8 changes the state by < 1e-8 of a gap that has already decayed, and
+    # keeps the cumulative products of a block above ~1e-300
+    a = np.maximum(np.exp(-dt / tau_s), 1e-8)  # (n-1,)
+    block = int(np.clip(600.0 / max(float(-np.log(a).max()) if len(a) else 1.0, 1e-9), 1, block))
+    x = np.empty((n, 3))  # state at each command's start
+    x[0] = u[0]
+    for s in range(0, n - 1, block):
+        e = min(s + block, n - 1)
+        aa = a[s:e]
+        p = np.cumprod(aa)  # p[i] = prod a[s..s+i]
+        # x[s+i+1] = p[i] x[s] + sum_{j<=i} (1-a[s+j]) u[s+j] prod_{l=j+1..i} a[s+l]
+        w = (1 - aa)[:, None] * u[s:e] / p[:, None]
+        x[s + 1: e + 1] = p[:, None] * (x[s] + np.cumsum(w, axis=0))
+    k = np.searchsorted(t, tq, side="right") - 1
+    before = k < 0
+    k = np.clip(k, 0, n - 1)
+    el = np.maximum((tq - t[k]).astype(float) / 1e9, 0.0)
+    out = u[k] + (x[k] - u[k]) * np.exp(-el / tau_s)[:, None]
+    out[before] = u[0]
+    return out
+
+
+# ---- closed form ------------------------------------------------------------------------------
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> Rotation:
+    """Rotation ``M`` minimising ``Σ w |b − M a|²`` (rows are vectors)."""
+    w = np.ones(len(a)) if w is None else w
+    h = (a * w[:, None]).T @ b
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    m = vt.T @ np.diag([1, 1, d]) @ u.T
+    return Rotation.from_matrix(m)
+
+
+def _chordal_mean(r: Rotation) -> Rotation:
+    return Rotation.from_matrix(r.as_matrix().mean(axis=0)) if len(r) else Rotation.identity()
+
+
+def closed_form(rel: Rotation, joint: Rotation, rng: np.random.Generator, pairs: int = 2000,
+                min_angle: float = 0.3) -> tuple[Rotation, Rotation, float]:
+    """Hand-eye style ``(X, Y, median residual rad)`` for ``rel ≈ X · joint · Y``."""
+    n = len(rel)
+    i = rng.integers(0, n, pairs)
+    j = rng.integers(0, n, pairs)
+    dj = joint[i].inv() * joint[j]
+    keep = dj.magnitude() > min_angle
+    if keep.sum() < 10:
+        keep = dj.magnitude() > 0.05
+    i, j, dj = i[keep], j[keep], dj[keep]
+    dr = rel[i].inv() * rel[j]
+    # rotvec(dr) = Y⁻¹ rotvec(dj)
+    y_inv = _kabsch(dj.as_rotvec(), dr.as_rotvec())
+    y = y_inv.inv()
+    x = _chordal_mean(rel * y.inv() * joint.inv())
+    y = _chordal_mean(joint.inv() * x.inv() * rel)
+    x = _chordal_mean(rel * y.inv() * joint.inv())
+    resid = (x.inv() * rel * y.inv() * joint.inv()).magnitude()
+    return x, y, float(np.median(resid))
+
+
+# ---- tracking-error model -----------------------------------------------------------------------
+
+
+class ZeroMeanSpline:
+    """Least-squares projection onto cubic B-splines in time with a zero (tapered) mean.
+
+    ``fit(r)`` returns the fitted part of ``r`` ``(N, D)``: any slowly varying signal except its
+    *Hann-weighted* mean, which stays in ``r - fit(r)`` and so is what pins the zero pose.
+
+    Why tapered: the robot's tracking error averages to zero only over many of its periods. Over a
+    finite log the plain mean of a sinusoid of period P is off by up to ``P / (π T)`` of its
+    amplitude (leakage of its last partial period, falling as 1/T): 0.04° for a 60 s log and the
+    default rig's 0.03 rad, 7 s error. Under a Hann taper the leakage falls as 1/T³: ~0.002°.
+    ``taper=False`` gives the plain mean. Sparse and banded (one LU factorisation), so an
+    hour-long log costs milliseconds per call.
+    """
+
+    def __init__(self, t_s: np.ndarray, knot_s: float, *, taper: bool = True):
+        t = np.asarray(t_s, float)
+        t0, t1 = t.min(), t.max()
+        nk = max(int(np.ceil((t1 - t0) / knot_s)), 1)
+        inner = np.linspace(t0, t1, nk + 1)
+        knots = np.concatenate([[t0] * 3, inner, [t1] * 3])
+        self.basis = BSpline.design_matrix(np.clip(t, t0, t1), knots, 3).tocsc()
+        a = (self.basis.T @ self.basis).tocsc()
+        ridge = 1e-9 * max(float(a.diagonal().mean()), 1e-12)
+        self._lu = splu((a + ridge * sparse.identity(a.shape[0], format="csc")).tocsc())
+        self.weights = hann_weights(t) if taper else np.ones(len(t))
+        self._w = np.asarray(self.basis.T @ self.weights).ravel()  # Bᵀh: the spline's weighted sum
+        self._aw = self._lu.solve(self._w)
+        self._waw = float(self._w @ self._aw)
+        self.size = a.shape[0]
+
+    def fit(self, r: np.ndarray) -> np.ndarray:
+        rhs = self.basis.T @ r
+        c = self._lu.solve(rhs)
+        # exact constraint hᵀBc = 0 (the μ → ∞ limit of a Sherman–Morrison penalty)
+        c = c - np.outer(self._aw, (self._w @ c) / self._waw)
+        return self.basis @ c
+
+
+def hann_weights(t: np.ndarray) -> np.ndarray:
+    """Hann taper over the span of ``t`` (0 at the ends, 1 in the middle)."""
+    t = np.asarray(t, float)
+    span = t.max() - t.min()
+    if span <= 0:
+        return np.ones(len(t))
+    return np.sin(np.pi * (t - t.min()) / span) ** 2
+
+
+# ---- the solve ----------------------------------------------------------------------------------
+
+
+def euler_from_matrix(m: np.ndarray, seq: str) -> np.ndarray:
+    """Joint angles from rotation matrices ``(N, 3, 3)``; closed form for the robot's ``xyz``.
+
+    ``R = Rz(q2)·Ry(q1)·Rx(q0)``: q0 = atan2(R21, R22), q1 = atan2(-R20, hypot(R21, R22)),
+    q2 = atan2(R10, R00) (joint-facts.md) — the same angles as scipy's ``as_euler("xyz")`` away
+    from gimbal lock, at a fraction of the cost (this runs in the least-squares loop).
+    """
+    if seq != "xyz":
+        return Rotation.from_matrix(m).as_euler(seq)
+    return np.stack([np.arctan2(m[:, 2, 1], m[:, 2, 2]),
+                     np.arctan2(-m[:, 2, 0], np.hypot(m[:, 2, 1], m[:, 2, 2])),
+                     np.arctan2(m[:, 1, 0], m[:, 0, 0])], axis=1)
+
+
+_XYZ_ELEMENTS = [(2, 1), (2, 2), (2, 0), (1, 0), (0, 0)]
+
+
+def joint_angles(rel_flat: np.ndarray, x: np.ndarray, y: np.ndarray, seq: str) -> np.ndarray:
+    """Joint angles of ``X⁻¹ · R_rel · Y⁻¹`` for flattened ``R_rel`` ``(N, 9)``.
+
+    For ``xyz`` only the five matrix elements the angles need are formed, as one ``(N, 9) @
+    (9, 5)`` product: element ``(i, j)`` of ``Xᵀ R Yᵀ`` is ``Σ_kl X_ki R_kl Y_jl``. This is the
+    inner loop of the mounting solve.
+    """
+    if seq != "xyz":
+        m = np.einsum("ki,nkl,jl->nij", x, rel_flat.reshape(-1, 3, 3), y)
+        return Rotation.from_matrix(m).as_euler(seq)
+    k = np.stack([np.outer(x[:, i], y[j, :]).ravel() for i, j in _XYZ_ELEMENTS], axis=1)
+    e = rel_flat @ k  # columns: m21, m22, m20, m10, m00
+    return np.stack([np.arctan2(e[:, 0], e[:, 1]), np.arctan2(-e[:, 2], np.hypot(e[:, 0], e[:, 1])),
+                     np.arctan2(e[:, 3], e[:, 4])], axis=1)
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return a - (2 * np.pi) * np.rint(a / (2 * np.pi))
+
+
+def _stretches(n: int, max_samples: int, stretch: int = 900) -> np.ndarray:
+    """Indices of evenly spread stretches of ``stretch`` consecutive samples, ``max_samples`` in all."""
+    if n <= max_samples:
+        return np.arange(n)
+    k = max(max_samples // stretch, 1)
+    starts = np.linspace(0, n - stretch, k).astype(np.int64)
+    return np.unique((starts[:, None] + np.arange(stretch)[None, :]).ravel())
+
+
+def _thin(n: int, max_samples: int) -> np.ndarray:
+    if n <= max_samples:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_samples).astype(np.int64))
+
+
+def calibrate_mounting(
+    t_trk_ns: np.ndarray, rel_quat: np.ndarray, t_cmd_ns: np.ndarray, q_cmd: np.ndarray, euler: str = "xyz", *,
+    error_knot_s: float | None = ERROR_KNOT_S, max_samples: int = MAX_SAMPLES, seed: int = 0,
+    delay_grid_s: np.ndarray = DELAY_GRID_S,
+) -> MountingEstimate:
+    """Solve ``R_rel ≈ X · R(response(targets)) · Y``; tracker polls must already be the valid ones.
+
+    ``error_knot_s=None`` turns the tracking-error model off (plain robust least squares).
+    """
+    t_trk_ns = np.asarray(t_trk_ns, np.int64)
+    rng = np.random.default_rng(seed)
+    # only polls while the targets are known (after the first command)
+    inside = t_trk_ns >= t_cmd_ns[0]
+    sel = np.flatnonzero(inside)[_thin(int(inside.sum()), max_samples)]
+    if len(sel) < 100:
+        raise ValueError(f"only {len(sel)} valid tracker polls overlap the targets; need at least 100")
+    t = t_trk_ns[sel]
+    rel = Rotation.from_quat(rel_quat[sel])
+    t_s = (t - t[0]) / 1e9
+
+    # 1) closed form on a grid of delays (tau = 0): pick the best
+    best = None
+    sub = _thin(len(t), CLOSED_FORM_SAMPLES)  # an initial guess needs few samples
+    for d in delay_grid_s:
+        qm = robot_response(t_cmd_ns, q_cmd, t[sub], float(d), 0.0)
+        x, y, med = closed_form(rel[sub], Rotation.from_euler(euler, qm), rng)
+        if best is None or med < best[3]:
+            best = (x, y, float(d), med)
+    x0, y0, d0, med0 = best
+    closed = {"mount_base_quat": x0.as_quat().tolist(), "mount_moving_quat": y0.as_quat().tolist(),
+              "delay_s": d0, "median_residual_deg": float(np.degrees(med0))}
+
+    def problem(idx: np.ndarray):
+        """Residual functions over the polls ``idx`` (the coarse pass uses a subsample)."""
+        ti = t[idx]
+        spline = ZeroMeanSpline(t_s[idx], error_knot_s) if error_knot_s else None
+        cache: dict[tuple[float, float], np.ndarray] = {}
+        rel_flat = rel[idx].as_matrix().reshape(-1, 9)
+
+        def response(d: float, tau: float) -> np.ndarray:
+            key = (round(d, 12), round(tau, 12))
+            got = cache.get(key)
+            if got is None:
+                if len(cache) > 32:
+                    cache.clear()
+                got = robot_response(t_cmd_ns, q_cmd, ti, d, tau)
+                cache[key] = got
+            return got
+
+        def raw_residual(p: np.ndarray) -> np.ndarray:
+            x = (x0 * Rotation.from_rotvec(p[0:3])).as_matrix()
+            y = (Rotation.from_rotvec(p[3:6]) * y0).as_matrix()
+            return _wrap(joint_angles(rel_flat, x, y, euler) - response(p[6], p[7]))
+
+        def residual(p: np.ndarray) -> np.ndarray:
+            r = raw_residual(p)
+            if spline is not None:
+                r = r - spline.fit(r)
+            return r.ravel()
+
+        return residual, raw_residual, response
+
+    def robust_scale(r: np.ndarray, floor: float) -> float:
+        return max(3 * 1.4826 * float(np.median(np.abs(r - np.median(r)))), floor)
+
+    # lag ≈ delay + tau on ramps: start tau at a typical value, keep the sum
+    tau_init = min(0.05, d0) if d0 > 0 else 0.02
+    p0 = np.array([0, 0, 0, 0, 0, 0, max(d0 - tau_init, 0.0), tau_init], float)
+    lo = np.array([-np.inf] * 6 + [0.0, 0.0])
+    hi = np.array([np.inf] * 6 + [1.0, 1.0])
+    # coarse pass on a subsample (from degrees off to hundredths), keeping whole stretches of
+    # consecutive polls so the corners that pin the delay and lag are still resolved
+    coarse_idx = _stretches(len(t), COARSE_SAMPLES)
+    residual, _, _ = problem(coarse_idx)
+    sol = least_squares(residual, p0, bounds=(lo, hi), loss="soft_l1", f_scale=robust_scale(residual(p0), 1e-4),
+                        x_scale=np.array([1e-2] * 8), diff_step=1e-6, max_nfev=200)
+    # fine pass on every selected poll, with the scale of the converged residuals
+    residual, raw_residual, response = problem(np.arange(len(t)))
+    f_scale = robust_scale(residual(sol.x), 1e-5)
+    sol = least_squares(residual, sol.x, bounds=(lo, hi), loss="soft_l1", f_scale=f_scale,
+                        x_scale=np.array([1e-3] * 8), diff_step=1e-7, max_nfev=200)
+    p = sol.x
+    x = x0 * Rotation.from_rotvec(p[0:3])
+    y = Rotation.from_rotvec(p[3:6]) * y0
+
+    r = sol.fun.reshape(-1, 3)
+    raw = raw_residual(p)
+    err_fit = raw - r  # the fitted slowly varying tracking error
+    n = len(r)
+    outlier = np.abs(r) > 5 * max(f_scale / 3, 1e-6)
+    # uncertainty: Gauss-Newton covariance, inflated for correlated residuals
+    jac = np.asarray(sol.jac)
+    good = ~outlier.ravel()
+    j = jac[good]
+    rr = r.ravel()[good]
+    dof = max(len(rr) - len(p), 1)
+    s2 = float(rr @ rr) / dof
+    tau_ac = float(np.mean([autocorr_time(r[~outlier[:, k], k]) for k in range(3)]))
+    try:
+        cov = np.linalg.pinv(j.T @ j) * s2 * tau_ac
+    except np.linalg.LinAlgError:
+        cov = np.full((len(p), len(p)), np.nan)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    # excitation: how much the joint angles move per radian of mounting change, from the plain
+    # (not spline-projected) residuals: the geometry of the motion, not the error model
+    eps = 1e-6
+    base_r = raw_residual(p).ravel()
+    jr = np.empty((base_r.size, 6))
+    for k in range(6):
+        dp = p.copy()
+        dp[k] += eps
+        jr[:, k] = (raw_residual(dp).ravel() - base_r) / eps
+    jr -= jr.mean(axis=0)  # a constant shift of every angle is the zero pose, always determined
+    _, sv, vt = np.linalg.svd(jr / np.sqrt(n), full_matrices=False)
+    q_true_est = (x.inv() * rel * y.inv()).as_euler(euler)
+    span = (np.percentile(q_true_est, 98, axis=0) - np.percentile(q_true_est, 2, axis=0)).tolist()
+    warnings: list[str] = []
+    names = ["X about x", "X about y", "X about z", "Y about x", "Y about y", "Y about z"]
+    if sv[-1] < SENSITIVITY_WARN:
+        weakest = vt[-1]
+        which = names[int(np.argmax(np.abs(weakest)))]
+        warnings.append(
+            f"the motion did not excite every axis: the mounting is poorly determined along {which} "
+            f"(sensitivity {sv[-1]:.3f} rad/rad < {SENSITIVITY_WARN}); record a session that turns "
+            "the joint about all three axes"
+        )
+    for k, s in enumerate(span):
+        if s < SPAN_WARN_RAD:
+            warnings.append(f"q{k} spans only {s:.2f} rad (< {SPAN_WARN_RAD}); the calibration may be poorly excited")
+    model = Rotation.from_euler(euler, response(p[6], p[7]) + err_fit)
+    geo = (model.inv() * x.inv() * rel * y.inv()).magnitude()
+    return MountingEstimate(
+        mount_base_quat=x.as_quat().tolist(),
+        mount_moving_quat=y.as_quat().tolist(),
+        mount_base_std_deg=np.degrees(std[0:3]).tolist(),
+        mount_moving_std_deg=np.degrees(std[3:6]).tolist(),
+        delay_s=float(p[6]), delay_std_s=float(std[6]), tau_s=float(p[7]), tau_std_s=float(std[7]),
+        residual_rms_deg=np.degrees(np.sqrt(np.mean(r**2, axis=0))).tolist(),
+        residual_median_deg=float(np.degrees(np.median(geo))),
+        residual_p95_deg=float(np.degrees(np.percentile(geo, 95))),
+        tracking_error_rms_deg=np.degrees(np.sqrt(np.mean(err_fit**2, axis=0))).tolist(),
+        samples=int(n), outlier_percent=float(100 * outlier.any(axis=1).mean()),
+        sensitivity=sv.tolist(), angle_span_rad=span,
+        method=("closed-form hand-eye init on a delay grid, then robust least squares (soft_l1) on joint-angle "
+                "residuals euler(X⁻¹·R_rel·Y⁻¹) − response(targets; delay, tau)"
+                + (f", tracking error modelled as a zero-mean cubic B-spline (knots {error_knot_s} s)" if error_knot_s else "")),
+        warnings=warnings, closed_form=closed,
+    )

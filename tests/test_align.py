@@ -1,0 +1,293 @@
+"""calibrate + align on simulated logs: the Must-show figures, faults, splits, CLI, errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibrate.align import align_log, align_logs
+from calibrate.dataset import load_dataset
+from calibrate.evaluate import compare_with_sim_truth
+from calibrate.logs import load_log_data
+from collect.log_format import (
+    INJECT_ERROR_VALUE,
+    INJECT_FROZEN,
+    INJECT_SPIKE,
+    TOPIC_MAGNETIC,
+    TOPIC_SIM_TRACKER_TRUTH,
+    TOPIC_SIM_TRUTH,
+    JointOrientationBatch,
+    LogWriter,
+    MagneticBatch,
+    read_log,
+)
+from joint_calib.rig import load_rig
+
+from .conftest import RECORDINGS, run_cli
+
+
+@pytest.fixture(scope="module")
+def aligned_sim(sim_log: Path):
+    """The session's 60 s simulated log (default rig) aligned once, with its truth comparison."""
+    a = align_log(sim_log)
+    return a, compare_with_sim_truth(sim_log, a.frames, a.entry)
+
+
+@pytest.fixture(scope="module")
+def short_logs(tmp_path_factory) -> list[Path]:
+    """Three 15 s simulated logs of the default rig (different seeds: different mountings)."""
+    from collect.recorder import record
+
+    d = tmp_path_factory.mktemp("short")
+    paths = []
+    for seed in (11, 12, 13):
+        p = d / f"s{seed}.mcap"
+        record(load_rig(), p, duration_s=15, seed=seed, speed="max")
+        paths.append(p)
+    return paths
+
+
+def _print_figures(name: str, a, cmp: dict) -> None:
+    tc = a.entry["truth_check"]
+    nn, raw = cmp["nearest_receive_time_with_our_mounting"], cmp["nearest_receive_time_no_mounting"]
+    print(
+        f"\n[{name}] clock offset error {tc['clock_offset_error_ms']:+.3f} ms (± {a.entry['clock']['uncertainty_ns'] / 1e6:.3f}); "
+        f"mount X {tc['mount_base_error_deg']:.4f}°, Y {tc['mount_moving_error_deg']:.4f}°\n"
+        f"[{name}] ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}° (tracker-noise floor "
+        f"{cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}), p99 {cmp['ours']['p99_deg']:.4f}°\n"
+        f"[{name}] nearest neighbour on receive time (robot's method): with our mounting median {nn['median_deg']:.4f}° "
+        f"p99 {nn['p99_deg']:.4f}°; without mounting calibration median {raw['median_deg']:.2f}°"
+    )
+
+
+def test_must_show_ground_truth_accuracy(aligned_sim) -> None:
+    a, cmp = aligned_sim
+    _print_figures("sim 60 s seed 3", a, cmp)
+    tc = a.entry["truth_check"]
+    assert abs(tc["clock_offset_error_ms"]) < 1.0  # magnetic period is ~15 ms
+    assert tc["mount_base_error_deg"] < 0.3 and tc["mount_moving_error_deg"] < 0.3
+    assert cmp["ours"]["median_deg"] <= 1.5 * cmp["floor_median_deg"]
+    assert cmp["ours"]["p99_deg"] < 1.0
+    assert cmp["gt_valid_percent"] > 99
+    # the improvement over the robot's nearest-neighbour synchronisation is large and measured
+    assert cmp["ours"]["median_deg"] * 5 < cmp["nearest_receive_time_with_our_mounting"]["median_deg"]
+    # the uncertainty the file reports is honest: the true error is within 4 sigma
+    assert abs(tc["clock_offset_error_ms"]) < 4 * a.entry["clock"]["uncertainty_ns"] / 1e6 + 0.05
+    # the robot response was found too (delay includes the 22 ms tracker latency)
+    assert abs(tc["delay_error_s"]) < 0.005 and abs(tc["tau_error_s"]) < 0.005
+
+
+def test_dataset_rows_are_every_magnetic_reading(aligned_sim, sim_log: Path) -> None:
+    a, _ = aligned_sim
+    log = read_log(sim_log, topics=[TOPIC_MAGNETIC, TOPIC_SIM_TRUTH])
+    f = a.frames
+    assert len(f) == len(log.stream(TOPIC_MAGNETIC))
+    assert np.all(np.diff(f["time_ns"].to_numpy()) > 0)
+    offset = a.entry["clock"]["offset_ns"]
+    np.testing.assert_array_equal(f["time_ns"].to_numpy() + int(round(offset)), np.sort(log.stream(TOPIC_MAGNETIC).publish_time_ns))
+    # q and quat describe the same rotation
+    r_q = Rotation.from_euler("xyz", f[["q0", "q1", "q2"]].to_numpy())
+    r_quat = Rotation.from_quat(f[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy())
+    assert np.degrees((r_q.inv() * r_quat).magnitude()).max() < 1e-6
+    # targets lead the true angles by the robot's lag: close but not equal
+    err = np.abs(f[["target_q0", "target_q1", "target_q2"]].to_numpy() - f[["q0", "q1", "q2"]].to_numpy())
+    assert np.nanmedian(err) < 0.15 and np.nanmedian(err) > 1e-3
+
+
+def test_faulty_log_faults_flagged_clean_log_not() -> None:
+    faulty, clean = RECORDINGS / "faulty.mcap", RECORDINGS / "clean.mcap"
+    for path, is_faulty in ((faulty, True), (clean, False)):
+        data = load_log_data(path)
+        sim = read_log(path, topics=[TOPIC_SIM_TRUTH]).stream(TOPIC_SIM_TRUTH)
+        i = np.searchsorted(sim.publish_time_ns, data.mag_t_ns)
+        assert np.all(sim.publish_time_ns[i] == data.mag_t_ns)
+        inj = sim["injected"][i]
+        flagged = ~data.flags.ok
+        if is_faulty:
+            rates = {}
+            for bit, name in ((INJECT_ERROR_VALUE, "error_value"), (INJECT_SPIKE, "spike"), (INJECT_FROZEN, "frozen")):
+                m = (inj & bit) != 0
+                assert m.sum() > 5, name  # the sample log really has them
+                rates[name] = float(flagged[m].mean())
+            print(f"\nfaulty.mcap: flagged share of injected faults {rates}; "
+                  f"false flags on untouched readings {100 * flagged[inj == 0].mean():.3f} %")
+            assert rates["error_value"] == 1.0
+            assert rates["spike"] >= 0.95 and rates["frozen"] >= 0.95
+        else:
+            print(f"\nclean.mcap: {100 * flagged.mean():.4f} % of readings flagged")
+            assert flagged.mean() < 0.005
+
+
+def test_faulty_log_ground_truth_avoids_tracker_losses() -> None:
+    a = align_log(RECORDINGS / "faulty.mcap")
+    cmp = compare_with_sim_truth(RECORDINGS / "faulty.mcap", a.frames, a.entry)
+    tt = read_log(RECORDINGS / "faulty.mcap", topics=[TOPIC_SIM_TRACKER_TRUTH]).stream(TOPIC_SIM_TRACKER_TRUTH)
+    lost = (tt["injected"] & 1).any(axis=1)
+    assert lost.any()
+    print(f"\nfaulty.mcap ground truth: median {cmp['ours']['median_deg']:.4f}°, p99 {cmp['ours']['p99_deg']:.4f}°, "
+          f"valid {cmp['gt_valid_percent']:.1f} % of rows; clock error {a.entry['truth_check']['clock_offset_error_ms']:+.3f} ms")
+    # rows whose instant falls inside a tracking loss never claim valid ground truth
+    t = a.frames["time_ns"].to_numpy()
+    k = np.clip(np.searchsorted(tt.publish_time_ns, t), 1, len(tt) - 1)
+    inside_loss = lost[k] & lost[k - 1]
+    assert inside_loss.any() and not a.frames["gt_valid"].to_numpy()[inside_loss].any()
+    assert cmp["ours"]["p99_deg"] < 1.0
+    assert abs(a.entry["truth_check"]["clock_offset_error_ms"]) < 1.0
+    # flagged readings are kept, not removed
+    assert len(a.frames) == len(read_log(RECORDINGS / "faulty.mcap", topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC))
+    assert (~a.frames[[f"mag_s{k}_ok" for k in range(4)]].to_numpy()).sum() > 50
+
+
+def test_joint_orientation_log_skips_mounting(sim_log: Path, tmp_path: Path) -> None:
+    """A log whose ground truth is already the joint orientation (as an importer writes it)."""
+    src = read_log(sim_log, topics=[TOPIC_MAGNETIC, TOPIC_SIM_TRACKER_TRUTH])
+    mag, tt = src.stream(TOPIC_MAGNETIC), src.stream(TOPIC_SIM_TRACKER_TRUTH)
+    out = tmp_path / "imported.mcap"
+    with LogWriter(out) as w:
+        w.add_metadata("sim_truth", {"json": json.dumps(src.meta_json("sim_truth"))})
+        w.write_magnetic(MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"],
+                                       mag["temperature_c"], mag["frame_counter"]))
+        # stamped on the poll clock, like the trackers it came from
+        w.write_joint_orientation(JointOrientationBatch(tt.publish_time_ns, tt.publish_time_ns, tt["q"],
+                                                        Rotation.from_euler("xyz", tt["q"]).as_quat(),
+                                                        np.ones(len(tt), bool)))
+    a = align_log(out)
+    assert a.entry["ground_truth_source"] == "joint_orientation"
+    assert "skipped" in a.entry["mounting"]
+    assert any("mounting calibration skipped" in w for w in a.warnings)
+    assert abs(a.entry["truth_check"]["clock_offset_error_ms"]) < 1.0
+    cmp_sim = read_log(sim_log, topics=[TOPIC_SIM_TRUTH]).stream(TOPIC_SIM_TRUTH)
+    i = np.searchsorted(cmp_sim.publish_time_ns, a.frames["time_ns"].to_numpy() + int(round(a.entry["clock"]["offset_ns"])))
+    err = np.degrees((Rotation.from_quat(cmp_sim["quat"][i]).inv()
+                      * Rotation.from_quat(a.frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy())).magnitude())
+    assert np.median(err[a.frames["gt_valid"].to_numpy()]) < 0.05
+    assert a.frames["target_q0"].isna().all()  # no targets in this log
+
+
+def test_by_log_split_in_parallel_and_deterministic(short_logs: list[Path], tmp_path: Path) -> None:
+    ds, cal = align_logs(short_logs, tmp_path / "a", split="by-log", workers=2)
+    assert set(ds.frames["split"]) == {"train", "val", "test"}
+    per_log = ds.frames.groupby("log_index")["split"].nunique()
+    assert (per_log == 1).all()  # whole logs
+    assert len(cal["logs"]) == 3 and not cal["combined"]["consistent"]  # three seeds, three mountings
+    # same logs in another order, one worker, reusing the calibration: the same dataset
+    ds2, cal2 = align_logs(list(reversed(short_logs)), tmp_path / "b", split="by-log", workers=1, calibration=cal)
+    pd.testing.assert_frame_equal(ds.frames, ds2.frames)
+    assert [e["clock"] for e in cal2["logs"]] == [e["clock"] for e in cal["logs"]]
+    assert ds.stats == ds2.stats
+    # stats come from the train split only
+    train = ds.split("train")
+    assert ds.stats["q0"]["count"] == int(train["gt_valid"].sum())
+
+
+def test_align_cli_truncated_and_reuse_of_calibration(tmp_path: Path) -> None:
+    trunc = RECORDINGS / "truncated.mcap"
+    cal_path = tmp_path / "cal.json"
+    res = run_cli("calibrate", trunc, "-o", cal_path, "--json")
+    assert res.returncode == 0, res.stderr
+    cal = json.loads(res.stdout)
+    assert cal == json.loads(cal_path.read_text())
+    assert cal["format"] == "joint-calib-calibration" and cal["software_version"]
+    entry = cal["logs"][0]
+    for key in ("offset_ns", "uncertainty_ns", "method"):
+        assert key in entry["clock"]
+    assert "truncated" in res.stderr and "last complete chunk" in res.stderr
+    for key in ("mount_base_std_deg", "residual_median_deg", "method"):
+        assert key in entry["mounting"]
+
+    out = tmp_path / "ds"
+    res = run_cli("align", trunc, "--calibration", cal_path, "-o", out, "--guard-s", "0.5")
+    assert res.returncode == 0, res.stderr
+    ds = load_dataset(out)
+    recovered = read_log(trunc, topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC)
+    assert not read_log(trunc, topics=[]).recovery.complete
+    assert len(ds.frames) == len(recovered) > 100  # every reading up to the last complete chunk
+    assert ds.info["calibration"]["logs"][0]["clock"]["offset_ns"] == entry["clock"]["offset_ns"]
+    assert ds.info["split"]["guard_s"] == 0.5 and ds.info["source_logs"][0]["sha256"] == entry["log"]["sha256"]
+    # two boundaries (train|val, val|test), each with one run of guard rows spanning ~0.5 s
+    labels = ds.frames["split"].to_numpy()
+    t = ds.frames["time_ns"].to_numpy() / 1e9
+    is_guard = labels == "guard"
+    runs = np.split(np.flatnonzero(is_guard), np.flatnonzero(np.diff(np.flatnonzero(is_guard)) > 1) + 1)
+    assert len(runs) == 2
+    for run in runs:
+        assert 0.45 <= t[run[-1]] - t[run[0]] <= 0.5
+        assert labels[run[0] - 1] != labels[run[-1] + 1]  # it separates two different splits
+    res = run_cli("align", trunc, "-o", out)
+    assert res.returncode == 2 and "already exists" in res.stderr
+
+    res = run_cli("info", out, "--json")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["rows"] == len(ds.frames) and set(summary["splits"]) == {"train", "val", "test", "guard"}
+    assert sum(v["rows"] for v in summary["splits"].values()) == summary["rows"]
+    res = run_cli("info", out)
+    assert res.returncode == 0 and "gt valid" in res.stdout
+
+
+def test_info_log_has_health_section() -> None:
+    res = run_cli("info", RECORDINGS / "faulty.mcap", "--json")
+    assert res.returncode == 0, res.stderr
+    h = json.loads(res.stdout)["health"]
+    flags = h["magnetic"]["flags"]
+    assert sum(f["spike"] for f in flags.values()) > 0 and sum(f["frozen"] for f in flags.values()) > 0
+    assert h["magnetic"]["dropped"] > 0
+    assert h["trackers"]["not_ok"] > 0 and h["trackers"]["settling"] > 0
+    res = run_cli("info", RECORDINGS / "faulty.mcap")
+    assert res.returncode == 0 and "flagged" in res.stdout and "quaternion sign flips" in res.stdout
+
+
+@pytest.mark.parametrize("command", ["calibrate", "align"])
+def test_bad_logs_exit_2_with_one_line(command: str, tmp_path: Path) -> None:
+    not_mcap = tmp_path / "notes.mcap"
+    not_mcap.write_text("hello\n")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    only_mag = tmp_path / "only-magnetic.mcap"
+    with LogWriter(only_mag) as w:
+        n = 100
+        w.write_magnetic(MagneticBatch(np.arange(n, dtype=np.int64) * 15_000_000, np.arange(n, dtype=np.int64) * 15_000_000,
+                                       np.ones((n, 4, 3), np.float32), np.zeros((n, 4), np.uint32)))
+    cases = {not_mcap: "not an MCAP file", empty: "file is empty", only_mag: "no /tracker/relative",
+             tmp_path / "missing.mcap": "no such log file"}
+    for path, needle in cases.items():
+        res = run_cli(command, path, "-o", tmp_path / "out")
+        assert res.returncode == 2, (path, res.stderr)
+        lines = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+        assert len(lines) == 1 and needle in lines[0] and str(path) in lines[0], res.stderr
+        assert "Traceback" not in res.stderr
+
+
+def test_log_without_targets_names_the_channel(short_logs: list[Path], tmp_path: Path) -> None:
+    src = read_log(short_logs[0])
+    out = tmp_path / "no-targets.mcap"
+    rel, st, mag = src.stream("/tracker/relative"), src.stream("/tracker/state"), src.stream(TOPIC_MAGNETIC)
+    base, moving = src.stream("/tracker/base"), src.stream("/tracker/moving")
+    from collect.log_format import TrackerBatch
+
+    with LogWriter(out) as w:
+        w.add_metadata("rig", src.meta_json("rig"))
+        w.add_metadata("sim_truth", {"json": json.dumps(src.meta_json("sim_truth"))})
+        w.write_magnetic(MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"]))
+        w.write_trackers(TrackerBatch(rel.log_time_ns, rel.publish_time_ns,
+                                      np.stack([base["position_m"], moving["position_m"]], 1),
+                                      np.stack([base["quat"], moving["quat"]], 1), st["pose_valid"], st["connected"],
+                                      st["tracking_result"]))
+    res = run_cli("calibrate", out, "-o", tmp_path / "c.json")
+    assert res.returncode == 2 and "no /target channel" in res.stderr and "--calibration" in res.stderr
+    # with a calibration of the same session it aligns, reusing the mounting, estimating the clock
+    from calibrate.calibration import read_calibration, write_calibration
+    from calibrate.cli import calibrate_paths
+
+    cal_path = tmp_path / "cal.json"
+    write_calibration(cal_path, calibrate_paths([short_logs[0]], settle_s=3.0, knot=1.0, workers=1, command=None))
+    ds, _ = align_logs([out], tmp_path / "ds", calibration=read_calibration(cal_path))
+    entry = ds.info["calibration"]["logs"][0]
+    assert "given calibration" in entry["mounting"]["source"]
+    assert abs(entry["truth_check"]["clock_offset_error_ms"]) < 1.0
+    assert ds.frames["gt_valid"].mean() > 0.95

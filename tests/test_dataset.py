@@ -1,0 +1,148 @@
+"""The dataset format: round trip, validation and one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from calibrate.dataset import (
+    FORMAT_VERSION,
+    column_schema,
+    load_dataset,
+    mag_columns,
+    write_dataset,
+)
+from joint_calib.errors import DatasetError
+from joint_calib.rig import load_rig
+from joint_calib.rotations import euler_to_quat
+
+
+def make_frames(n: int = 200, sensors: int = 4, seed: int = 0, episode: int = 0) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-1, 1, (n, 3))
+    quat = euler_to_quat(q)
+    df = pd.DataFrame(
+        {
+            "episode_index": np.full(n, episode),
+            "frame_index": np.arange(n),
+            "time_ns": 1_700_000_000_000_000_000 + np.arange(n) * 15_384_615,
+            "timestamp": np.arange(n) / 65.0,
+            "split": np.array(["train"] * (n // 2) + ["guard"] * (n // 10) + ["val"] * (n - n // 2 - n // 10)),
+        }
+    )
+    for k in range(sensors):
+        for a in "xyz":
+            df[f"mag_s{k}_{a}"] = rng.normal(0, 10, n)
+        df[f"mag_s{k}_ok"] = rng.random(n) > 0.05
+    for i in range(3):
+        df[f"target_q{i}"] = q[:, i] + 0.01
+        df[f"q{i}"] = q[:, i]
+    for i, c in enumerate("xyzw"):
+        df[f"quat_{c}"] = quat[:, i]
+    df["gt_valid"] = rng.random(n) > 0.1
+    return df
+
+
+def test_round_trip_preserves_rows_dtypes_and_info(tmp_path):
+    frames = [make_frames(300, seed=1, episode=0), make_frames(150, seed=2, episode=1)]
+    frames[0].loc[5, "mag_s2_y"] = np.nan  # a missing reading survives as NaN
+    rig = load_rig()
+    ds = write_dataset(tmp_path / "ds", frames, {"rig": rig.to_dict(), "joint": {"name": "shoulder_left", "euler": "xyz"}})
+    back = load_dataset(tmp_path / "ds")
+    expected = pd.concat(frames, ignore_index=True)
+    assert len(back.frames) == 450 == ds.info["row_counts"]["total"]
+    for name, dtype, _ in column_schema(4):
+        col = back.frames[name]
+        if dtype == "string":
+            assert list(col) == list(expected[name])
+        else:
+            assert col.dtype == np.dtype(dtype), name
+            np.testing.assert_allclose(col.to_numpy(float), expected[name].to_numpy(float).astype(dtype).astype(float),
+                                       equal_nan=True)
+    assert np.isnan(back.frames.loc[5, "mag_s2_y"])
+    assert back.sensor_count == 4
+    assert back.euler == "xyz"
+    assert back.rig.joint.name == rig.joint.name
+    assert back.info["format_version"] == FORMAT_VERSION
+    assert back.info["row_counts"]["train"] == len(back.split("train"))
+    assert [f["name"] for f in back.info["features"]][:5] == ["episode_index", "frame_index", "time_ns", "timestamp", "split"]
+    assert back.fingerprint == ds.fingerprint and len(back.fingerprint) == 16
+    assert mag_columns(2) == ["mag_s0_x", "mag_s0_y", "mag_s0_z", "mag_s1_x", "mag_s1_y", "mag_s1_z"]
+    # plain pandas reads it too
+    plain = pd.read_parquet(tmp_path / "ds" / "data")
+    assert len(plain) == 450
+
+
+def test_stats_use_train_split_ok_samples_only(tmp_path):
+    df = make_frames(400, seed=3)
+    # values outside train, and flagged values inside train, must not move the stats
+    df.loc[df["split"] != "train", "mag_s0_x"] = 1e6
+    df.loc[0, "mag_s0_x"], df.loc[0, "mag_s0_ok"] = -266.24, False
+    ds = write_dataset(tmp_path / "ds", df, {})
+    train = df[(df["split"] == "train") & df["mag_s0_ok"]]
+    s = ds.stats["mag_s0_x"]
+    assert s["count"] == len(train)
+    assert s["max"] < 1e5 and s["min"] > -266
+    assert s["mean"] == pytest.approx(train["mag_s0_x"].astype(np.float32).mean(), rel=1e-5)
+    on_disk = json.loads((tmp_path / "ds" / "meta" / "stats.json").read_text())
+    assert on_disk["q0"]["count"] == int(((df["split"] == "train") & df["gt_valid"]).sum())
+
+
+def test_fingerprint_changes_with_content(tmp_path):
+    a = write_dataset(tmp_path / "a", make_frames(100, seed=4), {})
+    b = write_dataset(tmp_path / "b", make_frames(100, seed=5), {})
+    assert a.fingerprint != b.fingerprint
+
+
+@pytest.mark.parametrize(
+    "damage, needle",
+    [
+        (lambda p: None, "no such dataset directory"),
+        (lambda p: (p / "meta").mkdir(parents=True), "missing meta/info.json"),
+        (lambda p: ((p / "meta").mkdir(parents=True), (p / "meta" / "info.json").write_text('{"format_version": "99"}')),
+         "format_version 99 is not supported"),
+        (lambda p: ((p / "meta").mkdir(parents=True), (p / "meta" / "info.json").write_text("{oops")), "not valid JSON"),
+    ],
+)
+def test_load_errors_are_one_line(tmp_path, damage, needle):
+    path = tmp_path / "ds"
+    damage(path)
+    with pytest.raises(DatasetError) as err:
+        load_dataset(path)
+    assert needle in str(err.value) and "\n" not in str(err.value) and str(path) in str(err.value)
+
+
+def test_missing_column_is_named(tmp_path):
+    df = make_frames(50).drop(columns=["q1", "mag_s3_ok"])
+    with pytest.raises(DatasetError, match=r"missing column\(s\) mag_s3_ok, q1"):
+        write_dataset(tmp_path / "ds", df, {})
+    # and on read: a dataset whose part file lost a column
+    write_dataset(tmp_path / "ok", make_frames(50), {})
+    part = next((tmp_path / "ok" / "data").glob("*.parquet"))
+    pd.read_parquet(part).drop(columns=["gt_valid"]).to_parquet(part)
+    with pytest.raises(DatasetError, match="missing column.*gt_valid"):
+        load_dataset(tmp_path / "ok")
+
+
+def test_bad_split_value_rejected(tmp_path):
+    df = make_frames(50)
+    df.loc[3, "split"] = "validation"
+    with pytest.raises(DatasetError, match="'validation'"):
+        write_dataset(tmp_path / "ds", df, {})
+
+
+@settings(max_examples=15, deadline=None)
+@given(n=st.integers(1, 60), sensors=st.integers(1, 5), seed=st.integers(0, 1000))
+def test_round_trip_property(tmp_path_factory, n, sensors, seed):
+    path = tmp_path_factory.mktemp("ds")
+    df = make_frames(n, sensors=sensors, seed=seed)
+    ds = load_dataset(write_dataset(path, df, {}).path)
+    assert ds.sensor_count == sensors
+    np.testing.assert_array_equal(ds.frames["time_ns"].to_numpy(), df["time_ns"].to_numpy())
+    np.testing.assert_array_equal(ds.frames[mag_columns(sensors)].to_numpy(), df[mag_columns(sensors)].to_numpy(np.float32))
+    assert ds.info["row_counts"]["total"] == n
