@@ -11,7 +11,15 @@ from pathlib import Path
 
 import click
 
+from joint_calib.errors import LogError
 from joint_calib.rig import load_rig
+
+
+def check_log_name(out: Path) -> None:
+    """A log is written as ``*.mcap``: Foxglove, Rerun and ``joint-calib info`` go by the extension."""
+    if out.suffix.lower() != ".mcap":
+        example = out.with_suffix(".mcap").name if out.name else "session.mcap"
+        raise LogError(f"expected a .mcap file name for the log (e.g. -o {example})", path=out)
 
 
 @click.command()
@@ -42,6 +50,7 @@ def collect(rig_path: Path | None, duration: float, seed: int, speed: str, out: 
       joint-calib collect --rig my-robot.toml --duration 900 -o session.mcap
       joint-calib collect --rig my-robot.toml --dry-run --duration 10 -o check.mcap
     """
+    check_log_name(out)
     rig = load_rig(rig_path)  # before the heavy imports: a bad rig fails fast
 
     from .recorder import record
@@ -68,9 +77,11 @@ def _display(rec) -> Iterator[None]:
 
     def line() -> str:
         now = rec.clock.now_ns()
+        # rate over the last 2 s, or over what has been recorded so far (a 1 s log runs at full rate)
+        window = min(2.0, max(rec.elapsed_s(), 0.1))
         parts = []
         for s in rec.stats.values():
-            rate = s.rate(now)
+            rate = s.rate(now, window)
             parts.append(f"{s.name} {s.count} ({rate:.0f}/{s.expected_hz:.0f} Hz, gaps {s.gaps})")
         rem = rec.remaining_s()
         when = f"{rec.elapsed_s():6.1f} s" + (f" / {rec.elapsed_s() + rem:.0f} s" if rem is not None else "")

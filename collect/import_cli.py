@@ -71,7 +71,10 @@ def import_command(source: Path, out: Path, rig_path: Path | None, map_path: Pat
       base = "tracker_base"
       moving = "tracker_arm"
     """
+    from .cli import check_log_name
     from .importers import import_source
+
+    check_log_name(out)
 
     def say(line: str) -> None:
         click.echo(f"note: {line}", err=True)

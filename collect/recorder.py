@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import getpass
 import json
+import math
 import platform
 import queue
 import signal
@@ -176,11 +177,13 @@ class Recorder:
         if speed == "max" and not rig.is_simulated:
             raise UserError("--speed max needs a simulated rig (magnetic.source and trackers.source = \"sim\"); hardware runs in real time")
         if speed == "max" and duration_s is None:
-            raise UserError("--speed max needs --duration")
-        if duration_s is not None and duration_s <= 0:
-            raise UserError(f"--duration {duration_s}: expected a positive number of seconds")
+            raise UserError("--speed max needs a --duration > 0 (0 = until Ctrl-C works in real time only)")
+        if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+            raise UserError(f"--duration {duration_s}: expected a positive number of seconds (0 = until Ctrl-C, real time only)")
         self.rig = rig
         self.path = Path(out_path)
+        if self.path.is_dir():
+            raise LogError("is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path)
         if self.path.exists() and not force:
             raise LogError("log already exists; choose another -o path or pass --force to overwrite", path=self.path)
         if not self.path.parent.exists():

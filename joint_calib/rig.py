@@ -25,11 +25,17 @@ PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
 Probability = Annotated[float, Field(ge=0, le=1)]
 Vec3 = tuple[float, float, float]
+PositiveVec3 = tuple[PositiveFloat, PositiveFloat, PositiveFloat]
+# Upper bounds on rates: far above the hardware (TLE493D fast mode ~8 kHz, Vive polling 90-250 Hz),
+# low enough that a typo (65000 for 65) is an error instead of a recorder that runs out of memory.
+MAX_MAGNETIC_RATE_HZ = 10_000.0
+MAX_TRACKER_RATE_HZ = 2_000.0
+MAX_TARGET_RATE_HZ = 1_000.0
 
 
 class _Model(BaseModel):
-    # Unknown keys are typos until proven otherwise.
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # Unknown keys are typos until proven otherwise; TOML's nan/inf are never a valid setting.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Range(_Model):
@@ -55,6 +61,13 @@ class Range(_Model):
 
     def contains(self, x: np.ndarray, tol: float = 0.0) -> np.ndarray:
         return (x >= self.min - tol) & (x <= self.max + tol)
+
+
+def _durations(v: Range) -> Range:
+    """A range of durations (s): both ends >= 0."""
+    if v.min < 0:
+        raise ValueError(f"min {v.min} < 0; expected durations >= 0 s")
+    return v
 
 
 class JointConfig(_Model):
@@ -142,9 +155,11 @@ class TrajectoryConfig(_Model):
     kind: Literal["random-walk", "coverage"] = "random-walk"
     max_speed: PositiveFloat = Field(0.6, description="bound on each joint's speed, rad/s")
     dwell: Range = Field(default_factory=lambda: Range(min=0.0, max=0.5), description="pause at each target, s")
-    target_rate_hz: PositiveFloat = 50.0
+    target_rate_hz: PositiveFloat = Field(50.0, le=MAX_TARGET_RATE_HZ)
     coverage_candidates: int = Field(64, ge=1, description="coverage: candidates drawn per target")
     coverage_grid: int = Field(8, ge=2, le=64, description="coverage: visit-grid cells per angle")
+
+    _dwell = field_validator("dwell")(_durations)
 
 
 # --- hardware backends (collect on the robot) ----------------------------------------------
@@ -219,8 +234,9 @@ class RobotRosbridgeConfig(RosbridgeConfig):
 
 class MagneticConfig(_Model):
     source: Literal["sim", "tle493d-i2c", "rosbridge", "import"] = "sim"  # "import": joint-calib import
-    rate_hz: PositiveFloat = 65.0
-    sensor_ids: list[int] = Field(default_factory=lambda: [0, 1, 2, 3], min_length=1)
+    rate_hz: PositiveFloat = Field(65.0, le=MAX_MAGNETIC_RATE_HZ)
+    # uint32 in the log's MagneticReading
+    sensor_ids: list[Annotated[int, Field(ge=0, le=2**32 - 1)]] = Field(default_factory=lambda: [0, 1, 2, 3], min_length=1)
     negate_z: bool = Field(True, description="negate z to make the sensor frame right-handed (robot firmware)")
     lsb_mT: PositiveFloat = Field(0.13, description="sensitivity, mT per LSB (TLE493D full range)")
     range_mT: PositiveFloat = Field(160.0, description="saturation, ±mT")
@@ -256,7 +272,7 @@ class MagneticConfig(_Model):
 
 class TrackerConfig(_Model):
     source: Literal["sim", "openvr", "import"] = "sim"  # "import": joint-calib import
-    rate_hz: PositiveFloat = 90.0
+    rate_hz: PositiveFloat = Field(90.0, le=MAX_TRACKER_RATE_HZ)
     base_serial: str = Field("LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)")
     moving_serial: str = Field("LHR-SIM0MOVE", min_length=1, description="tracker on the moving link (arm)")
 
@@ -288,7 +304,7 @@ class RobotConfig(_Model):
 class MagnetConfig(_Model):
     position_m: Vec3
     orientation_deg: Vec3 = Field(description="Euler angles 'xyz' (deg), as in the robot's config")
-    dimension_m: Vec3 = (0.01, 0.01, 0.01)
+    dimension_m: PositiveVec3 = (0.01, 0.01, 0.01)
     polarization_T: Vec3 = Field((0.0, 0.0, 1.3), description="magnetic polarization in the magnet's frame, T")
 
 
@@ -313,6 +329,8 @@ class SimFaultsConfig(_Model):
     error_value_rate_hz: NonNegFloat = Field(0.0, description="-266.24 mT error readings per second, per sensor")
     drop_probability: Probability = Field(0.0, description="probability that a whole reading is lost")
 
+    _frozen_duration = field_validator("frozen_duration_s")(_durations)
+
 
 class SimMagneticConfig(_Model):
     noise_mT: NonNegFloat = Field(0.1, description="white noise std per axis")
@@ -332,6 +350,8 @@ class SimTrackerConfig(_Model):
     jump_decay_s: PositiveFloat = Field(1.5, description="time constant of that jump's decay")
     torso_sway_period_s: PositiveFloat = Field(6.0, description="typical period of the torso sway")
     mount_random: bool = Field(True, description="random mounting rotations per seed (never identity)")
+
+    _dropout_duration = field_validator("dropout_duration_s")(_durations)
 
 
 class SimClockConfig(_Model):
@@ -404,6 +424,8 @@ def _one_line(err: ValidationError) -> str:
     elif "input" in first and kind not in ("value_error",):
         msg = f"{msg} (got {first['input']!r})"
     more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    if not first["loc"]:  # a check across tables; its message names the keys itself
+        return f"{msg}{more}"
     return f"{key}: {msg}{more}"
 
 
@@ -428,6 +450,8 @@ def load_rig(path: str | Path | None = None) -> Rig:
         raise RigError("no such rig file; pass an existing TOML file or omit --rig for the default", path=path) from None
     except OSError as exc:
         raise RigError(f"cannot read rig file ({exc.strerror})", path=path) from None
+    except UnicodeDecodeError:
+        raise RigError("not a text file; expected a TOML rig file (start from `joint-calib rig > my-rig.toml`)", path=path) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

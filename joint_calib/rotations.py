@@ -117,3 +117,53 @@ def relative_rotation(base_quat: np.ndarray, moving_quat: np.ndarray) -> np.ndar
         np.asarray(moving_quat).reshape(-1, 4)
     )
     return rel.as_quat()
+
+
+# ---- matrix / quaternion / Euler round trips (added for the estimators; torch-free) ------------
+
+
+def euler_to_matrix(q: np.ndarray, seq: str = ROBOT_EULER) -> np.ndarray:
+    """Joint angles ``(..., 3)`` → rotation matrices ``(..., 3, 3)``."""
+    q = np.asarray(q, dtype=float)
+    return euler_to_rotation(q, seq).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_euler(matrix: np.ndarray, seq: str = ROBOT_EULER) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` → joint angles ``(..., 3)`` in the rig's order."""
+    matrix = np.asarray(matrix, dtype=float)
+    out = Rotation.from_matrix(matrix.reshape(-1, 3, 3)).as_euler(seq)
+    return out.reshape(matrix.shape[:-2] + (3,))
+
+
+def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
+    """Quaternions ``(..., 4)`` (x, y, z, w) → rotation matrices ``(..., 3, 3)``."""
+    quat = np.asarray(quat, dtype=float)
+    return Rotation.from_quat(quat.reshape(-1, 4)).as_matrix().reshape(quat.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(matrix: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` → quaternions ``(..., 4)`` (x, y, z, w), ``w >= 0``."""
+    matrix = np.asarray(matrix, dtype=float)
+    quat = canonical_quat(Rotation.from_matrix(matrix.reshape(-1, 3, 3)).as_quat())
+    return quat.reshape(matrix.shape[:-2] + (4,))
+
+
+def sixd_to_quat(six: np.ndarray) -> np.ndarray:
+    """6D ``(..., 6)`` → quaternions ``(..., 4)`` (x, y, z, w), ``w >= 0``, via Gram–Schmidt."""
+    return matrix_to_quat(sixd_to_matrix(six))
+
+
+def geodesic_angle_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (rad) between rotation matrices ``(..., 3, 3)``, per element, in ``[0, π]``.
+
+    From the trace of ``aᵀ·b`` (clipped), so it is vectorised without building Rotation objects;
+    accurate to ~1e-7 rad near 0, which is far below any error this project reports.
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    trace = np.einsum("...ij,...ij->...", a, b)
+    return np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
+
+
+def wrap_angle(x: np.ndarray) -> np.ndarray:
+    """Wrap angles (rad) to ``[-π, π)``: the difference of two Euler angles, taken the short way."""
+    return (np.asarray(x, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi

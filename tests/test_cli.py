@@ -21,6 +21,11 @@ def test_every_command_has_a_help_page() -> None:
         res = run_cli(name, "--help")
         assert res.returncode == 0, (name, res.stderr)
         assert "Usage:" in res.stdout and len(res.stdout.splitlines()) > 5, name
+        # --help teaches: an Examples section with runnable lines of this very command
+        lines = res.stdout.splitlines()
+        assert any(ln.strip() == "Examples:" for ln in lines), name
+        examples = lines[[ln.strip() for ln in lines].index("Examples:") + 1:]
+        assert any(ln.strip().startswith(f"joint-calib {name}") for ln in examples), name
 
 
 def test_version() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -14,6 +15,12 @@ import numpy as np
 import pytest
 
 from collect.log_format import (
+    INJECT_DROPPED,
+    INJECT_ERROR_VALUE,
+    INJECT_FROZEN,
+    INJECT_SPIKE,
+    SENSOR_ERROR_VALUE,
+    SENSOR_FROZEN,
     TOPIC_MAGNETIC,
     TOPIC_SIM_TRACKER_TRUTH,
     TOPIC_SIM_TRUTH,
@@ -22,11 +29,14 @@ from collect.log_format import (
     TOPIC_TRACKER_MOVING,
     TOPIC_TRACKER_RELATIVE,
     TOPIC_TRACKER_STATE,
+    TRACKER_INJECT_DROPOUT,
+    TRACKER_INJECT_JUMP,
+    TRACKING_RUNNING_OK,
     read_log,
 )
 from joint_calib.rig import load_rig
 
-from .conftest import run_cli
+from .conftest import RECORDINGS, run_cli
 
 
 def test_every_channel_at_its_configured_rate(sim_log: Path) -> None:
@@ -58,14 +68,25 @@ def test_log_is_self_describing(sim_log: Path) -> None:
     assert log.metadata["format"] == {"name": "joint-calib-log", "version": "1"}
     session = log.metadata["session"]
     for key in ("software_version", "start_time_utc", "command_line", "seed", "host"):
-        assert key in session
+        assert session[key], key
     assert session["seed"] == "3"
+    from datetime import datetime
+
+    from joint_calib import __version__
+
+    start = datetime.fromisoformat(session["start_time_utc"])
+    assert start.utcoffset() is not None and start.utcoffset().total_seconds() == 0  # UTC, said so
+    assert abs(start.timestamp() - int(session["start_time_ns"]) / 1e9) < 1e-3
+    first = read_log(sim_log, topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC).log_time_ns[0]
+    assert 0 <= first - int(session["start_time_ns"]) < 1e9  # the start of this very session
+    assert session["software_version"] == __version__ and session["host"] == platform.node()
     assert log.rig == load_rig()  # the full rig, as loaded, round-trips
     assert b"[sim.robot]" in log.attachments["rig.toml"]
     truth = log.meta_json("sim_truth")
     assert {"mount_base_quat", "mount_moving_quat", "tracker_to_magnetic_offset_ns"} <= set(truth)
     devices = log.metadata["devices"]
-    assert devices["base_tracker_serial"] == "LHR-SIM0BASE"
+    assert devices["base_tracker_serial"] == "LHR-SIM0BASE" and devices["moving_tracker_serial"] == "LHR-SIM0MOVE"
+    assert json.loads(devices["sensor_ids"]) == load_rig().magnetic.sensor_ids
 
 
 def test_seeded_runs_are_reproducible(tmp_path: Path) -> None:
@@ -92,6 +113,45 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
     res = run_cli("collect", "--duration", "1", "--speed", "max", "-o", out, "--force", "--quiet")
     assert res.returncode == 0, res.stderr
     assert read_log(out).recovery.complete
+
+
+def _cli(*args: object) -> int:
+    """``joint-calib`` in this process (fast; the subprocess runs above cover the real entry point)."""
+    from joint_calib.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main([str(a) for a in args])
+    return int(exit_.value.code or 0)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--duration", "-5", "--speed", "max"], "--duration -5.0: expected a positive number"),
+        (["--duration", "nan", "--speed", "max"], "--duration nan: expected a positive number"),
+        (["--duration", "inf"], "--duration inf: expected a positive number"),
+        (["--duration", "0", "--speed", "max"], "--speed max needs a --duration > 0"),
+        (["--rig", "{tmp}/old.mcap"], "not a text file"),
+        (["-o", "{tmp}"], "expected a .mcap file name"),
+        (["-o", "{tmp}/folder.mcap"], "is a folder"),
+        (["-o", "{tmp}/session.txt"], "expected a .mcap file name"),
+        (["-o", "{tmp}/no-such-folder/a.mcap"], "output folder"),
+        (["-o", "{tmp}/old.mcap/a.mcap"], "cannot create the log"),  # a file where a folder should be
+    ],
+    ids=["negative", "nan", "inf", "zero-at-max-speed", "log-as-rig", "folder-no-name", "folder",
+         "not-mcap", "missing-folder", "unwritable"],
+)
+def test_bad_collect_arguments_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture, args: list[str], message: str) -> None:
+    (tmp_path / "folder.mcap").mkdir()
+    (tmp_path / "old.mcap").write_bytes(b"\x89MCAP0\r\n\x00\xff")
+    args = [a.format(tmp=tmp_path) for a in args]
+    if "-o" not in args:
+        args += ["-o", str(tmp_path / "a.mcap")]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert _cli("collect", "--duration", "1", "--speed", "max", "--quiet", *args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # no partial log left behind
 
 
 def _start_realtime(out: Path, duration: float = 60) -> subprocess.Popen:
@@ -163,3 +223,106 @@ def test_info_on_a_non_mcap_file(tmp_path: Path) -> None:
     bad.write_text("hello")
     res = run_cli("info", bad)
     assert res.returncode == 2 and "not an MCAP file" in res.stderr and "Traceback" not in res.stderr
+
+
+# ---- the sample logs in recordings/ ---------------------------------------------------------------
+
+
+def _onsets(mask: np.ndarray) -> np.ndarray:
+    """Number of runs of True per column."""
+    m = mask.astype(np.int8)
+    return (np.diff(np.concatenate([np.zeros((1,) + m.shape[1:], np.int8), m]), axis=0) == 1).sum(axis=0)
+
+
+def test_clean_recording_is_clean() -> None:
+    log = read_log(RECORDINGS / "clean.mcap")
+    assert log.recovery.complete and log.is_simulated
+    assert (log.stream(TOPIC_SIM_TRUTH)["injected"] == 0).all()
+    assert (log.stream(TOPIC_MAGNETIC)["status"] == 0).all()
+    assert len(log.stream(TOPIC_MAGNETIC)) == len(log.stream(TOPIC_SIM_TRUTH))  # nothing dropped
+    state = log.stream(TOPIC_TRACKER_STATE)
+    assert state["pose_valid"].all() and (state["tracking_result"] == TRACKING_RUNNING_OK).all()
+    assert (log.stream(TOPIC_SIM_TRACKER_TRUTH)["injected"] == 0).all()
+
+
+def test_faulty_recording_holds_every_fault_kind() -> None:
+    """recordings/README.md: spikes, frozen runs, error values, dropped readings, tracker dropouts
+    with an offset jump after each loss; counted from the simulator's truth, seen in the data."""
+    log = read_log(RECORDINGS / "faulty.mcap")
+    assert log.recovery.complete
+    truth, mag = log.stream(TOPIC_SIM_TRUTH), log.stream(TOPIC_MAGNETIC)
+    inj = truth["injected"]
+    for bit in (INJECT_SPIKE, INJECT_FROZEN, INJECT_ERROR_VALUE, INJECT_DROPPED):
+        assert _onsets((inj & bit) > 0).sum() >= 3, bit
+    dropped = ((inj & INJECT_DROPPED) > 0).all(axis=1)
+    assert len(mag) == len(truth) - dropped.sum()  # a dropped reading is absent from /magnetic
+    kept = inj[~dropped]
+    assert np.array_equal(truth.publish_time_ns[~dropped], mag.publish_time_ns)
+    error_value = (kept & INJECT_ERROR_VALUE) > 0
+    assert np.array_equal((mag["status"] & SENSOR_ERROR_VALUE) > 0, error_value)
+    assert np.allclose(mag["field_mT"][error_value], -266.24, atol=1e-3)
+    frozen = (mag["status"] & SENSOR_FROZEN) > 0
+    assert frozen.sum() > 10 and (kept[frozen] & INJECT_FROZEN).all()
+    spike = (kept & INJECT_SPIKE) > 0
+    size = np.linalg.norm(mag["field_mT"] - truth["field_true_mT"][~dropped], axis=-1)
+    assert np.median(size[spike]) > 5.0  # there in the values, though no driver could flag them
+
+    state, tt = log.stream(TOPIC_TRACKER_STATE), log.stream(TOPIC_SIM_TRACKER_TRUTH)
+    lost = ~state["pose_valid"]
+    assert (_onsets(lost) >= 2).all()  # both trackers lose tracking, more than once
+    assert np.array_equal(lost, (tt["injected"] & TRACKER_INJECT_DROPOUT) > 0)
+    assert (state["tracking_result"][lost] != TRACKING_RUNNING_OK).all()
+    assert (state["tracking_result"][~lost] == TRACKING_RUNNING_OK).all()
+    jump = (tt["injected"] & TRACKER_INJECT_JUMP) > 0
+    for k in range(2):
+        regained = np.flatnonzero(lost[:-1, k] & ~lost[1:, k]) + 1
+        assert len(regained) and jump[regained, k].all(), k  # every loss ends in an offset jump
+
+
+def test_truncated_recording_is_a_prefix_of_its_session(tmp_path: Path) -> None:
+    """Cut as a crash leaves a file: what info recovers is exactly the start of the same session."""
+    from collect.recorder import record
+
+    cut = read_log(RECORDINGS / "truncated.mcap")
+    assert not cut.recovery.complete and 0.3 < cut.recovery.fraction < 1.0
+    full_path = tmp_path / "full.mcap"
+    record(load_rig(), full_path, duration_s=20, seed=3, speed="max")  # recordings/README.md
+    full = read_log(full_path)
+    t0_cut, t0_full = (int(x.metadata["session"]["start_time_ns"]) for x in (cut, full))
+    for topic in (TOPIC_MAGNETIC, TOPIC_TRACKER_RELATIVE, TOPIC_TARGET):
+        a, b = cut.stream(topic), full.stream(topic)
+        n = len(a)
+        assert 0 < n < len(b), topic
+        np.testing.assert_allclose(a.log_time_ns - t0_cut, b.log_time_ns[:n] - t0_full, atol=1e3, err_msg=topic)
+    res = run_cli("info", RECORDINGS / "truncated.mcap", "--json")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["complete"] is False
+    assert summary["recovered"]["messages"] == sum(len(s) for s in cut.streams.values())
+
+
+@pytest.mark.parametrize("name", ["clean.mcap", "faulty.mcap"])
+def test_recordings_are_what_the_current_code_makes(tmp_path: Path, name: str) -> None:
+    """Deterministic from their seeds: regenerating gives the committed data (else rerun
+    `python recordings/make_recordings.py` after changing the simulator)."""
+    import importlib.util
+
+    from collect.recorder import record
+
+    spec = importlib.util.spec_from_file_location("make_recordings", RECORDINGS / "make_recordings.py")
+    maker = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(maker)
+    rig_path, duration, seed = maker.RECORDINGS[name]
+    fresh_path = tmp_path / name
+    record(load_rig(rig_path), fresh_path, duration_s=duration, seed=seed, speed="max", rig_path=rig_path)
+    old, fresh = read_log(RECORDINGS / name), read_log(fresh_path)
+    t0_old, t0_fresh = (int(x.metadata["session"]["start_time_ns"]) for x in (old, fresh))
+    hint = f"recordings/{name} is stale: run python recordings/make_recordings.py"
+    assert {t: len(s) for t, s in old.streams.items()} == {t: len(s) for t, s in fresh.streams.items()}, hint
+    a, b = old.stream(TOPIC_MAGNETIC), fresh.stream(TOPIC_MAGNETIC)
+    np.testing.assert_allclose(a.publish_time_ns - t0_old, b.publish_time_ns - t0_fresh, atol=1e3, err_msg=hint)
+    np.testing.assert_array_equal(a["status"], b["status"], err_msg=hint)
+    lsb = load_rig(rig_path).magnetic.lsb_mT
+    np.testing.assert_allclose(a["field_mT"], b["field_mT"], atol=lsb + 1e-4, err_msg=hint)  # a rounding tie at most
+    rel_a, rel_b = old.stream(TOPIC_TRACKER_RELATIVE)["quat"], fresh.stream(TOPIC_TRACKER_RELATIVE)["quat"]
+    np.testing.assert_allclose(np.abs(np.sum(rel_a * rel_b, axis=1)), 1.0, atol=1e-9, err_msg=hint)

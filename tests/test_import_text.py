@@ -295,6 +295,16 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     code, err = _cli(capsys, "import", nosensor, "-o", out)
     _one_error(code, err, "n.log", "cannot tell which columns are sensor axes", "[[sensors]]")
 
+    words = tmp_path / "w.log"
+    words.write_text("time mx0 my0 mz0\n1 a b c\n2 d e f\n")  # sensor columns without a single number
+    code, err = _cli(capsys, "import", words, "-o", out)
+    _one_error(code, err, "w.log", "(mx0, my0, mz0)", "holds a number")
+
+    fast = _write(tmp_path / "us.log", "time mx0 my0 mz0", np.c_[np.arange(10), rng.normal(size=(10, 3))])
+    mapping.write_text('[time]\ncolumn = "time"\nunit = "us"\n')  # 1 µs apart: a wrong unit, not a 1 MHz sensor
+    code, err = _cli(capsys, "import", fast, "-o", out, "--map", mapping)
+    _one_error(code, err, "us.log", "magnetic readings arrive at 1e+06 Hz", "[time] unit")
+
     noheader = _write(tmp_path / "h.log", None, rng.normal(size=(5, 4)))
     code, err = _cli(capsys, "import", noheader, "-o", out)
     _one_error(code, err, "h.log", "no header line", "--map")
@@ -302,6 +312,15 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     code, err = _cli(capsys, "import", src, "-o", out, "--map", tmp_path / "nope.toml")
     _one_error(code, err, "nope.toml", "no such mapping file")
     assert not out.exists()
+
+    # where the log goes: a name that is not .mcap, a folder, a folder that is not there, a file
+    # standing where a folder should be
+    (tmp_path / "logs.mcap").mkdir()
+    for bad, message in ((tmp_path / "o.txt", "expected a .mcap file name"), (tmp_path / "logs.mcap", "is a folder"),
+                         (tmp_path / "nope" / "o.mcap", "output folder"), (src / "o.mcap", "cannot create the log")):
+        code, err = _cli(capsys, "import", src, "-o", bad)
+        _one_error(code, err, str(bad), message)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.log", "h.log", "logs.mcap", "m.toml", "n.log", "us.log", "w.log"]
 
 
 # ---- the unwrapping itself -----------------------------------------------------------------------

@@ -54,6 +54,20 @@ def _mutations() -> list[tuple[str, callable, str]]:
         d["trajectory"]["target_rate_hz"] = -5.0
     def box_min_gt_max(d):
         d["limits"] = {"kind": "box", "q0": [1.0, 0.0], "q1": [-1, 1], "q2": [-1, 1]}
+    def nan_rate(d):
+        d["magnetic"]["rate_hz"] = float("nan")  # TOML has nan and inf literals
+    def inf_limit(d):
+        d["limits"]["q2"] = [float("-inf"), 0.0]
+    def rate_beyond_hardware(d):
+        d["magnetic"]["rate_hz"] = 65000.0  # a typo for 65: would run the recorder out of memory
+    def negative_dwell(d):
+        d["trajectory"]["dwell"] = [-1.0, 0.5]
+    def flat_magnet(d):
+        d["sim"]["magnets"][0]["dimension_m"] = [0.01, 0.0, 0.01]
+    def negative_sensor_id(d):
+        d["magnetic"]["sensor_ids"] = [-1, 1, 2, 3]
+    def sensor_count_mismatch(d):
+        d["magnetic"]["sensor_ids"] = [0, 1, 2]  # the [[sim.sensors]] table still has four
     return [
         ("unknown key", unknown_key, "trackers.rate_hzz"),
         ("wrong type", wrong_type, "magnetic.rate_hz"),
@@ -62,6 +76,13 @@ def _mutations() -> list[tuple[str, callable, str]]:
         ("rate = 0", zero_rate, "trackers.rate_hz"),
         ("rate < 0", negative_rate, "trajectory.target_rate_hz"),
         ("box min > max", box_min_gt_max, "limits.q0"),
+        ("nan", nan_rate, "magnetic.rate_hz"),
+        ("inf", inf_limit, "limits.q2"),
+        ("rate beyond hardware", rate_beyond_hardware, "magnetic.rate_hz"),
+        ("negative dwell", negative_dwell, "trajectory.dwell"),
+        ("zero magnet size", flat_magnet, "sim.magnets[0].dimension_m"),
+        ("negative sensor id", negative_sensor_id, "magnetic.sensor_ids[0]"),
+        ("sensor count mismatch", sensor_count_mismatch, "magnetic.sensor_ids"),
     ]
 
 
@@ -96,6 +117,13 @@ def test_missing_and_non_toml_rig(tmp_path: Path) -> None:
     bad.write_text("[joint\nname=")
     with pytest.raises(RigError, match="not valid TOML"):
         load_rig(bad)
+    binary = tmp_path / "session.mcap"  # a log passed as --rig by mistake
+    binary.write_bytes(b"\x89MCAP0\r\n\x00\xff")
+    with pytest.raises(RigError, match="not a text file") as err:
+        load_rig(binary)
+    assert "\n" not in str(err.value)
+    with pytest.raises(RigError, match="cannot read rig file"):
+        load_rig(tmp_path)  # a folder
 
 
 @settings(max_examples=50, deadline=None)

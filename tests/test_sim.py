@@ -98,6 +98,27 @@ def test_field_agrees_with_independent_magpylib(clean):
     assert np.allclose(np.abs(np.sum(Rotation.from_euler("xyz", truth.q).as_quat() * truth.quat, axis=1)), 1.0)
 
 
+def test_logged_field_agrees_with_magpylib_of_the_logged_truth_and_geometry(sim_log):
+    """The Must-show check on a log as `joint-calib collect` writes it: only what the log holds
+    (the rig metadata's geometry, /sim/truth orientations) goes into a fresh magpylib evaluation."""
+    from collect.log_format import TOPIC_MAGNETIC, TOPIC_SIM_TRUTH, read_log
+
+    log = read_log(sim_log, topics=[TOPIC_MAGNETIC, TOPIC_SIM_TRUTH])
+    rig_dict = log.meta_json("rig")
+    mag, truth = log.stream(TOPIC_MAGNETIC), log.stream(TOPIC_SIM_TRUTH)
+    # each reading's truth row has the same publish time (dropped readings keep theirs)
+    at = np.searchsorted(truth.publish_time_ns, mag.publish_time_ns)
+    assert np.array_equal(truth.publish_time_ns[at], mag.publish_time_ns)
+    idx = np.linspace(0, len(mag) - 1, 120).astype(int)
+    ref = _reference_field_mT(rig_dict, truth["quat"][at[idx]])
+    assert np.ptp(ref, axis=0).max() > 5  # the joint moved: the check covers many orientations
+    sigma, lsb = rig_dict["sim"]["magnetic"]["noise_mT"], rig_dict["magnetic"]["lsb_mT"]
+    err = mag["field_mT"][idx] - ref
+    assert np.abs(err).max() <= 5 * sigma + lsb
+    assert np.std(err) < 1.3 * np.hypot(sigma, lsb / np.sqrt(12))  # noise and quantisation, no more
+    np.testing.assert_allclose(truth["field_true_mT"][at[idx]], ref, atol=1e-3)
+
+
 def test_field_magnitudes_and_distinct_orientations():
     from collect.sim import MagnetField
 

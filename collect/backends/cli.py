@@ -111,6 +111,8 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
 
     if as_json:
         click.echo(json.dumps(report, indent=2))
+    elif not report:
+        click.echo(f"{rig_path}: every source and sink of this rig is simulated or off; no hardware to check")
     else:
         _print(report)
     if problems:

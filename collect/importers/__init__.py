@@ -39,7 +39,7 @@ from collect.log_format import (
 )
 from joint_calib import __version__
 from joint_calib.errors import LogError, RigError
-from joint_calib.rig import Rig, load_rig, rig_from_dict
+from joint_calib.rig import MAX_MAGNETIC_RATE_HZ, MAX_TRACKER_RATE_HZ, Rig, load_rig, rig_from_dict
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
 
 from .mapping import Mapping, MappingError, load_mapping
@@ -405,6 +405,8 @@ def import_source(
     tell: Say = say or (lambda _line: None)
     if not source.exists():
         raise LogError("no such file or directory; pass a ROS bag or a text log", path=source)
+    if out.is_dir():
+        raise LogError("is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=out)
     if out.exists() and not force:
         raise LogError("log already exists; choose another -o path or pass --force", path=out)
     if out.exists() and out.resolve() == source.resolve():
@@ -427,6 +429,14 @@ def import_source(
     if len(data.magnetic) == 0:
         raise LogError("holds no magnetic readings to import", path=source)
 
+    # A rate no sensor reaches is a time column read in the wrong unit, not data to keep.
+    for what, batch, limit in (("magnetic readings", data.magnetic, MAX_MAGNETIC_RATE_HZ), ("tracker poses", data.trackers, MAX_TRACKER_RATE_HZ)):
+        rate = _rate_hz(batch.publish_time_ns) if batch is not None else None
+        if rate is not None and rate > limit:
+            raise LogError(
+                f"the {what} arrive at {rate:g} Hz, above the {limit:g} Hz this hardware reaches; "
+                "check the time column's unit ([time] unit in a --map file)", path=source,
+            )
     rig, rig_notes = imported_rig(base_rig, rig_path is not None, data)
     for note in rig_notes:
         tell(note)

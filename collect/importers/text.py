@@ -519,6 +519,9 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
     field_mT[:, negate, 2] *= -1.0
     field32 = field_mT.astype(np.float32)
     finite = np.isfinite(field_mT)
+    if n and not finite.any():
+        cols = ", ".join(table.keys[p] for grp in positions for p in grp)
+        raise LogError(f"no sensor axis column ({cols}) holds a number; check the file, or name the right columns in a mapping file ([[sensors]])", path=path)
     if finite.any():
         median = float(np.median(np.linalg.norm(np.where(finite, field_mT, 0.0), axis=-1)[finite.all(-1)]))
         if not 0.05 <= median <= 500:
