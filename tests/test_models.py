@@ -1,0 +1,220 @@
+"""The models' maths: DVBF fusion and KL, numpy streaming engines == torch, exports == torch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from train.data import Normalisation
+from train.export import example_inputs, export_model, run_onnx
+from train.fast import DVBFEngine, LSTMEngine, MLPEngine
+from train.inference import std_noise
+from train.models import FusionDVBF, build_model
+
+S = 4
+
+
+def _norm() -> Normalisation:
+    rng = np.random.default_rng(0)
+    return Normalisation(rng.normal(size=(S, 3)) * 5, rng.uniform(2, 8, size=(S, 3)),
+                         np.array([-0.3, -0.7, -0.9]), np.array([0.4, 0.3, 0.5]))
+
+
+def _model(kind: str) -> torch.nn.Module:
+    torch.manual_seed(1)
+    m = build_model(kind, S, _norm())
+    # random, non-trivial weights everywhere (the identity-initialised heads hide mistakes)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return m.eval()
+
+
+def test_fusion_is_the_product_of_gaussians():
+    # 1-D check against the textbook product: precisions add, mean is precision-weighted
+    prior_m, prior_v = torch.tensor([[0.5]]), torch.tensor([[2.0]])
+    mu = torch.tensor([[[1.0], [-1.0], [3.0]]])
+    var = torch.tensor([[[0.5], [1.0], [0.25]]])
+    mean, v = FusionDVBF.fuse(prior_m, prior_v, mu, var.log(), torch.ones(1, 3))
+    prec = 1 / 2.0 + 1 / 0.5 + 1 / 1.0 + 1 / 0.25
+    assert float(v) == pytest.approx(1 / prec)
+    assert float(mean) == pytest.approx((0.5 / 2.0 + 1.0 / 0.5 - 1.0 / 1.0 + 3.0 / 0.25) / prec)
+    # numerically: the normalised product of the four densities has that mean and variance
+    x = torch.linspace(-10, 10, 200001, dtype=torch.float64)
+    logp = -0.5 * (x - 0.5) ** 2 / 2.0
+    for m_i, v_i in zip(mu.flatten().double(), var.flatten().double(), strict=True):
+        logp = logp - 0.5 * (x - m_i) ** 2 / v_i
+    p = torch.exp(logp - logp.max())
+    p = p / p.sum()
+    num_mean = float((p * x).sum())
+    assert float(mean) == pytest.approx(num_mean, abs=1e-6)
+    assert float(v) == pytest.approx(float((p * (x - num_mean) ** 2).sum()), rel=1e-4)
+
+
+def test_a_flagged_sensor_is_left_out_of_the_product():
+    g = torch.Generator().manual_seed(0)
+    prior_m, prior_v = torch.randn(2, 5, generator=g), torch.rand(2, 5, generator=g) + 0.1
+    mu, logvar = torch.randn(2, 3, 5, generator=g), torch.randn(2, 3, 5, generator=g)
+    ok = torch.tensor([[1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    m_all, v_all = FusionDVBF.fuse(prior_m, prior_v, mu, logvar, ok)
+    keep = [0, 2]
+    m_two, v_two = FusionDVBF.fuse(prior_m[:1], prior_v[:1], mu[:1, keep], logvar[:1, keep], torch.ones(1, 2))
+    torch.testing.assert_close(m_all[:1], m_two)
+    torch.testing.assert_close(v_all[:1], v_two)
+    # no usable sensor: the posterior is the prediction
+    m0, v0 = FusionDVBF.fuse(prior_m, prior_v, mu, logvar, torch.zeros(2, 3))
+    torch.testing.assert_close(m0, prior_m)
+    torch.testing.assert_close(v0, prior_v)
+
+
+def test_dvbf_loss_terms_and_reparameterised_gradients():
+    m = _model("dvbf").train()
+    torch.manual_seed(3)
+    b, t = 3, 6
+    field = m.pre.mag_mean + m.pre.mag_std * torch.randn(b, t, S, 3)
+    ok = torch.ones(b, t, S, dtype=torch.bool)
+    target = torch.randn(b, t, 3)
+    rotation = torch.eye(3).expand(b, t, 3, 3)
+    valid = torch.ones(b, t, dtype=torch.bool)
+    torch.manual_seed(5)
+    out = m.loss(field, ok, target, rotation, valid, beta=1.0, alpha=0.0)
+    # the analytic KL equals torch.distributions' for the same Gaussians
+    torch.manual_seed(5)
+    r = m.run(field, ok, target, sample=True)
+    q = torch.distributions.Normal(r["mean"], r["var"].sqrt())
+    p = torch.distributions.Normal(r["prior_mean"], r["prior_var"].sqrt())
+    kl = torch.distributions.kl_divergence(q, p).sum(-1).mean()
+    assert float(out["kl"].detach()) == pytest.approx(float(kl.detach()), rel=1e-5)
+    # gradients reach the recognition nets through the sample z = μ + σ ε (reparameterisation)
+    out["loss"].backward()
+    assert m.rec1.weight.grad.abs().sum() > 0
+    assert m.A.grad.abs().sum() > 0 and m.B.grad.abs().sum() > 0
+    assert m.trans_logvar.grad.abs().sum() > 0
+
+
+def test_dvbf_invalid_ground_truth_does_not_change_the_loss():
+    m = _model("dvbf").train()
+    b, t = 2, 5
+    field = m.pre.mag_mean + m.pre.mag_std * torch.randn(b, t, S, 3)
+    ok = torch.ones(b, t, S, dtype=torch.bool)
+    target = torch.randn(b, t, 3)
+    rot_a = torch.eye(3).expand(b, t, 3, 3).clone()
+    valid = torch.ones(b, t, dtype=torch.bool)
+    valid[0, 2:4] = False
+    rot_b = rot_a.clone()
+    rot_b[0, 2:4] = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # a wrong pose where gt is invalid
+    torch.manual_seed(9)
+    la = m.loss(field, ok, target, rot_a, valid, beta=0.5, alpha=1e-3)["loss"].detach()
+    torch.manual_seed(9)
+    lb = m.loss(field, ok, target, rot_b, valid, beta=0.5, alpha=1e-3)["loss"].detach()
+    assert float(la) == float(lb)
+    rot_b[0, 1] = rot_b[0, 2]  # …while the same change at a valid row does change it
+    torch.manual_seed(9)
+    assert float(m.loss(field, ok, target, rot_b, valid, beta=0.5, alpha=1e-3)["loss"].detach()) != float(la)
+
+
+def test_transition_mixture_weights_form_a_convex_combination():
+    m = _model("dvbf")
+    z, u = torch.randn(7, m.latent), torch.randn(7, 3)
+    alpha = torch.softmax(m.mix(torch.cat([z, u], -1)), -1)
+    torch.testing.assert_close(alpha.sum(-1), torch.ones(7))
+    a = torch.einsum("nk,kij->nij", alpha, m.A)
+    b = torch.einsum("nk,kij->nij", alpha, m.B)
+    c = alpha @ m.c
+    expected = (a @ z[..., None])[..., 0] + (b @ u[..., None])[..., 0] + c
+    torch.testing.assert_close(m.predict(z, u), expected)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "lstm"])
+def test_numpy_window_engines_match_torch(kind):
+    m = _model(kind)
+    engine = MLPEngine(m) if kind == "mlp" else LSTMEngine(m)
+    inputs = example_inputs(m, {"sensor_count": S}, batch=4)
+    with torch.inference_mode():
+        expected = m(inputs["field_mT"], inputs["ok"]).numpy()
+    for i in range(4):
+        field = inputs["field_mT"][i].numpy()
+        usable = (inputs["ok"][i].numpy() > 0) & np.isfinite(field).all(-1)
+        np.testing.assert_allclose(engine(field, usable), expected[i], atol=2e-5)
+
+
+def test_numpy_dvbf_engine_matches_torch_filter():
+    m = _model("dvbf")
+    eng = DVBFEngine(m, std_noise(m.latent).numpy())
+    torch.manual_seed(4)
+    t = 12
+    field = (m.pre.mag_mean + m.pre.mag_std * torch.randn(1, t, S, 3))
+    ok = torch.rand(1, t, S) > 0.2
+    field[0, 3, 1] = float("nan")
+    target = torch.randn(1, t, 3)
+    target[0, 5] = float("nan")
+    with torch.inference_mode():
+        r = m.run(field, ok, target, sample=False)
+    z = None
+    u_prev = np.zeros(3, np.float32)
+    for i in range(t):
+        f = field[0, i].numpy()
+        usable = ok[0, i].numpy() & np.isfinite(f).all(-1)
+        mean, var = eng.step(f, usable, u_prev, z)
+        np.testing.assert_allclose(mean, r["mean"][0, i].numpy(), atol=2e-5, rtol=1e-4)
+        np.testing.assert_allclose(var, r["var"][0, i].numpy(), rtol=1e-4)
+        z, u_prev = mean, eng.pre.target(target[0, i].numpy())
+
+
+@pytest.mark.parametrize("kind", ["mlp", "lstm", "dvbf"])
+def test_onnx_export_matches_torch_on_fresh_inputs(kind, tmp_path):
+    m = _model(kind)
+    config = {"sensor_count": S}
+    path = export_model(m, config, tmp_path / f"{kind}.onnx", "onnx")
+    inputs = example_inputs(m, config, batch=5, seed=11)  # not the inputs the export checked
+    got = run_onnx(path, {k: v.numpy() for k, v in inputs.items()})
+    with torch.inference_mode():
+        if kind == "dvbf":
+            from train.export import _DVBFGraph
+
+            expected = _DVBFGraph(m)(*inputs.values())
+        else:
+            from train.export import _WindowGraph
+
+            expected = _WindowGraph(m)(*inputs.values())
+    for a, b in zip(got, expected, strict=True):
+        np.testing.assert_allclose(a, b.numpy(), atol=1e-4, rtol=1e-4)
+    rot = got[-1]
+    np.testing.assert_allclose(np.einsum("bji,bjk->bik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_torchscript_export_round_trips(tmp_path):
+    m = _model("lstm")
+    path = export_model(m, {"sensor_count": S}, tmp_path / "lstm.ts.pt", "torchscript")
+    loaded = torch.jit.load(str(path))
+    inputs = example_inputs(m, {"sensor_count": S}, batch=2, seed=5)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(*inputs.values())[0], m(*inputs.values()))
+
+
+def test_lstm_is_the_papers_architecture():
+    m = build_model("lstm", S)
+    assert (m.lstm.num_layers, m.lstm.hidden_size, m.lstm.dropout, m.window) == (2, 100, 0.2, 5)
+    assert m.lstm.input_size == S * 4  # 3 axes + 1 ok flag per sensor
+    assert m.head.out_features == 6
+    d = build_model("dvbf", S)
+    assert d.A.shape[0] == 16 and d.rec1.weight.shape[0] == S  # 16 base matrices, one net per sensor
+
+
+def test_dvbf_does_not_score_readings_corrupted_by_augmentation():
+    m = _model("dvbf").train()
+    b, t = 2, 4
+    field = m.pre.mag_mean + m.pre.mag_std * torch.randn(b, t, S, 3)
+    ok = torch.ones(b, t, S, dtype=torch.bool)
+    rotation = torch.eye(3).expand(b, t, 3, 3)
+    valid = torch.ones(b, t, dtype=torch.bool)
+    corrupted = torch.zeros(b, t, S, dtype=torch.bool)
+    corrupted[0, 1, 2] = True
+    torch.manual_seed(2)
+    full = m.loss(field, ok, torch.zeros(b, t, 3), rotation, valid, beta=1.0, alpha=0.0)["nll_x"].detach()
+    torch.manual_seed(2)
+    masked = m.loss(field, ok, torch.zeros(b, t, 3), rotation, valid, beta=1.0, alpha=0.0,
+                    corrupted=corrupted)["nll_x"].detach()
+    assert float(masked) < float(full)  # one reading fewer in p(x | z)

@@ -1,0 +1,130 @@
+"""Rotation maths (numpy, torch, the streaming fast path) against scipy.spatial.transform."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+from scipy.spatial.transform import Rotation
+
+from joint_calib import rotations as rot
+from train import fast
+from train import rotations_torch as rt
+
+SEQS = ["xyz", "zyx", "XYZ", "ZYX", "yzx"]
+finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)
+quats = arrays(np.float64, (4,), elements=finite).filter(lambda q: np.linalg.norm(q) > 0.2)
+six_vectors = arrays(np.float64, (6,), elements=st.floats(-5, 5, allow_nan=False, width=64)).filter(
+    lambda v: np.linalg.norm(v[:3]) > 0.1 and np.linalg.norm(np.cross(v[:3], v[3:])) > 0.1 * np.linalg.norm(v[:3])
+)
+
+
+def _rotation(q: np.ndarray) -> Rotation:
+    return Rotation.from_quat(q / np.linalg.norm(q))
+
+
+def assert_same_quat(got: np.ndarray, expected: np.ndarray) -> None:
+    """Same rotation, canonical sign (w >= 0; at w = 0 either sign is canonical)."""
+    assert got[3] >= -1e-12
+    sign = 1.0 if np.dot(got, expected) >= 0 else -1.0
+    np.testing.assert_allclose(got, sign * expected, atol=1e-10)
+    assert abs(np.dot(got, expected)) == pytest.approx(1.0, abs=1e-10)
+
+
+@settings(max_examples=60, deadline=None)
+@given(quats)
+def test_6d_layout_is_first_two_columns_and_round_trips(q):
+    m = _rotation(q).as_matrix()
+    six = rot.matrix_to_6d(m)
+    np.testing.assert_allclose(six, [m[0, 0], m[1, 0], m[2, 0], m[0, 1], m[1, 1], m[2, 1]])
+    np.testing.assert_allclose(rot.sixd_to_matrix(six), m, atol=1e-12)
+    t = torch.from_numpy(m)
+    np.testing.assert_allclose(rt.matrix_to_sixd(t).numpy(), six)
+    np.testing.assert_allclose(rt.sixd_to_matrix(torch.from_numpy(six)).numpy(), m, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(six_vectors)
+def test_gram_schmidt_gives_a_rotation_and_all_versions_agree(v):
+    m = rot.sixd_to_matrix(v)
+    np.testing.assert_allclose(m.T @ m, np.eye(3), atol=1e-9)
+    assert np.linalg.det(m) == pytest.approx(1.0, abs=1e-9)
+    # first column is the normalised first 3-vector; the second lies in the span of both inputs
+    np.testing.assert_allclose(m[:, 0], v[:3] / np.linalg.norm(v[:3]), atol=1e-12)
+    assert abs(np.dot(m[:, 2], v[3:])) < 1e-9 * max(1.0, np.linalg.norm(v[3:]))
+    np.testing.assert_allclose(rt.sixd_to_matrix(torch.from_numpy(v)).numpy(), m, atol=1e-10)
+    np.testing.assert_allclose(fast.gram_schmidt(v), m, atol=1e-12)
+    np.testing.assert_allclose(fast.gram_schmidt_batch(v[None])[0], m, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(quats)
+def test_matrix_quat_conversions_match_scipy(q):
+    r = _rotation(q)
+    m = r.as_matrix()
+    expected = r.as_quat()
+    assert_same_quat(rot.matrix_to_quat(m), expected)
+    assert_same_quat(fast.matrix_to_quat_xyzw(m), expected)
+    assert_same_quat(rot.sixd_to_quat(rot.matrix_to_6d(m)), expected)
+    np.testing.assert_allclose(rot.quat_to_matrix(q / np.linalg.norm(q)), m, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(arrays(np.float64, (3,), elements=st.floats(-1.4, 1.4, allow_nan=False, width=64)), st.sampled_from(SEQS))
+def test_euler_round_trip_matches_scipy(q, seq):
+    m = rot.euler_to_matrix(q, seq)
+    np.testing.assert_allclose(m, Rotation.from_euler(seq, q).as_matrix(), atol=1e-12)
+    # |middle angle| < π/2 keeps clear of gimbal lock, so the angles themselves come back
+    np.testing.assert_allclose(rot.matrix_to_euler(m, seq), q, atol=1e-9)
+
+
+@settings(max_examples=80, deadline=None)
+@given(quats)
+def test_fast_xyz_euler_matches_scipy_and_the_robot_formula(q):
+    m = _rotation(q).as_matrix()
+    got = fast.matrix_to_euler_xyz(m)
+    # whatever the pose (gimbal lock included), the angles rebuild the same rotation
+    np.testing.assert_allclose(rot.euler_to_matrix(got, "xyz"), m, atol=1e-7)
+    if abs(m[2, 0]) < 0.999:  # away from gimbal lock the decomposition is unique
+        diff = rot.wrap_angle(got - Rotation.from_matrix(m).as_euler("xyz"))  # ±π are one angle
+        np.testing.assert_allclose(diff, 0.0, atol=1e-9)
+
+
+def test_robot_convention_is_rz_ry_rx():
+    # joint-facts: R = Rz(q2)·Ry(q1)·Rx(q0) for the robot's "xyz"
+    q = np.array([0.3, -0.7, 1.1])
+    rz = Rotation.from_euler("z", q[2]).as_matrix()
+    ry = Rotation.from_euler("y", q[1]).as_matrix()
+    rx = Rotation.from_euler("x", q[0]).as_matrix()
+    np.testing.assert_allclose(rot.euler_to_matrix(q, "xyz"), rz @ ry @ rx, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(quats, quats)
+def test_geodesic_angle_matches_scipy(a, b):
+    ra, rb = _rotation(a), _rotation(b)
+    expected = (ra.inv() * rb).magnitude()
+    got = rot.geodesic_angle_matrix(ra.as_matrix(), rb.as_matrix())
+    assert got == pytest.approx(expected, abs=1e-6)
+    t = rt.geodesic_angle(torch.from_numpy(ra.as_matrix()), torch.from_numpy(rb.as_matrix()))
+    assert float(t) == pytest.approx(expected, abs=1e-6)
+    # the training loss is the chordal distance 4(1 - cos θ)
+    chord = rt.chordal_loss(torch.from_numpy(ra.as_matrix()), torch.from_numpy(rb.as_matrix()))
+    assert float(chord) == pytest.approx(4 * (1 - np.cos(expected)), abs=1e-9)
+
+
+@given(st.floats(-50, 50, allow_nan=False))
+def test_wrap_angle(x):
+    w = rot.wrap_angle(x)
+    assert -np.pi <= w < np.pi
+    assert np.cos(w) == pytest.approx(np.cos(x), abs=1e-9) and np.sin(w) == pytest.approx(np.sin(x), abs=1e-9)
+
+
+def test_torch_gram_schmidt_has_gradients():
+    six = torch.randn(8, 6, dtype=torch.float64, requires_grad=True)
+    target = torch.from_numpy(Rotation.random(8, random_state=1).as_matrix())
+    rt.chordal_loss(rt.sixd_to_matrix(six), target).sum().backward()
+    assert torch.isfinite(six.grad).all() and six.grad.abs().sum() > 0

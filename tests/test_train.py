@@ -1,0 +1,414 @@
+"""Training, model directories, streaming, predictions and the train/evaluate/predict commands.
+
+Datasets here are small synthetic ones in the real dataset format (train.synthetic: a smooth
+nonlinear "field" of the rotation plus noise), written through calibrate.dataset.write_dataset;
+models train for a few steps only.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from calibrate.dataset import load_dataset, write_dataset
+from joint_calib.cli import main
+from joint_calib.errors import ModelError, UserError
+from joint_calib.rotations import euler_to_quat, geodesic_angle_matrix
+from train import evaluate as ev
+from train.data import (
+    chunk_starts,
+    rows_from_dataset,
+    segments_of,
+    stream_ids,
+    window_ends,
+    window_index,
+)
+from train.inference import predict_rows
+from train.metrics import EVAL_WARMUP, eval_rows
+from train.model_dir import load_model
+from train.predictions import read_predictions, write_predictions
+from train.streaming import JointEstimator
+from train.synthetic import make_synthetic_dataset, synthetic_frames
+from train.training import TrainSettings, train_model
+
+QUICK = {"mlp": dict(epochs=3, steps_per_epoch=25), "lstm": dict(epochs=3, steps_per_epoch=25),
+         "dvbf": dict(epochs=3, steps_per_epoch=12, kl_anneal_steps=1)}
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return exc.value.code, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "syn", seconds=60, seed=0)
+
+
+@pytest.fixture(scope="module")
+def trained(ds, tmp_path_factory):
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("models")
+    out = {}
+    for kind, kw in QUICK.items():
+        r = train_model(ds, root / kind, TrainSettings(model=kind, seed=0, **kw), progress=False)
+        out[kind] = (root / kind, r)
+    return out
+
+
+# ---- windows, chunks, segments ------------------------------------------------------------------
+
+
+def test_windows_and_chunks_never_cross_episode_split_or_gap(ds):
+    frames = ds.frames.copy()
+    # drop a few rows inside the train split of episode 0: a gap in frame_index
+    frames = frames.drop(index=np.arange(500, 505)).reset_index(drop=True)
+    rows = rows_from_dataset(write_dataset(ds.path.parent / "gappy", frames, dict(ds.info)))
+    for split in ("train", "val", "test"):
+        ends = window_ends(rows, split, 5)
+        w = window_index(ends, 5)
+        assert len(ends) > 0
+        assert (rows.split[w] == split).all()
+        assert (rows.episode[w] == rows.episode[w[:, :1]]).all()
+        assert (np.diff(rows.frame[w], axis=1) == 1).all()  # consecutive: no gap inside a window
+        assert rows.gt_valid[ends].all()  # a window's target always has valid ground truth
+    # every valid train row far enough into its segment ends a window (nothing silently lost)
+    pos_ok = np.zeros(len(rows), bool)
+    for a, b in segments_of(rows, "train"):
+        pos_ok[a + 4:b] = True
+    assert set(window_ends(rows, "train", 5)) == set(np.flatnonzero(pos_ok & rows.gt_valid))
+    starts = chunk_starts(rows, "train", 64, np.random.default_rng(0))
+    c = starts[:, None] + np.arange(64)
+    assert (rows.segment[c] == rows.segment[c[:, :1]]).all() and (rows.split[c] == "train").all()
+    assert len(np.unique(c)) == c.size  # non-overlapping
+
+
+def test_scored_rows_exclude_invalid_gt_and_warmup(ds):
+    rows = rows_from_dataset(ds)
+    idx = eval_rows(rows, "test", 5)
+    assert rows.gt_valid[idx].all() and (rows.split[idx] == "test").all()
+    n_invalid_test = np.count_nonzero((rows.split == "test") & ~rows.gt_valid)
+    assert n_invalid_test > 0  # the fixture has invalid stretches in the test split to exclude
+    first = [a for a, _ in segments_of(rows, "test")]
+    for a in first:
+        assert not np.isin(np.arange(a, a + EVAL_WARMUP), idx).any()
+
+
+# ---- training -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["mlp", "lstm", "dvbf"])
+def test_each_model_learns_in_a_few_steps(trained, kind):
+    model_dir, r = trained[kind]
+    curve = pd.read_csv(model_dir / "training_curve.csv")
+    assert len(curve) == 3
+    assert curve["train_loss"].iloc[-1] < curve["train_loss"].iloc[0]
+    assert curve["val_rmse_deg"].min() < curve["val_rmse_deg"].iloc[0]
+    metrics = json.loads((model_dir / "metrics.json").read_text())
+    assert metrics["test"]["frames"] > 0 and metrics["val"]["geodesic_deg"]["rmse"] == pytest.approx(
+        curve["val_rmse_deg"].min())  # the kept checkpoint is the best validation epoch
+    config = json.loads((model_dir / "config.json").read_text())
+    assert config["model"] == kind and config["dataset"]["fingerprint"] == r.metrics["dataset_fingerprint"]
+    assert config["euler"] == "xyz" and config["window"] == (5 if kind == "lstm" else 1)
+    assert len(config["normalisation"]["mag_mean"]) == 4
+
+
+def test_saved_model_reloads_and_predicts_identically(trained, ds):
+    rows = rows_from_dataset(ds)
+    sub = rows.take(np.arange(800))
+    for _kind, (model_dir, r) in trained.items():
+        before = predict_rows(r.model, sub, stream_ids(sub.episode, sub.frame))
+        model, _ = load_model(model_dir)
+        after = predict_rows(model, sub, stream_ids(sub.episode, sub.frame))
+        np.testing.assert_array_equal(before.rotation, after.rotation)
+        np.testing.assert_array_equal(before.std, after.std)
+
+
+def test_training_is_seeded_and_reproducible(ds, tmp_path):
+    kw = dict(model="mlp", epochs=1, steps_per_epoch=8, threads=1)
+    a = train_model(ds, tmp_path / "a", TrainSettings(seed=3, **kw), progress=False)
+    b = train_model(ds, tmp_path / "b", TrainSettings(seed=3, **kw), progress=False)
+    c = train_model(ds, tmp_path / "c", TrainSettings(seed=4, **kw), progress=False)
+    assert a.config["weights_sha256"] == b.config["weights_sha256"]
+    assert a.config["weights_sha256"] != c.config["weights_sha256"]
+
+
+def test_invalid_ground_truth_never_enters_the_loss(ds, tmp_path):
+    # Same dataset twice, except that rows with gt_valid = False carry different (wrong) poses:
+    # if any of them reached a loss, the trained weights would differ.
+    frames = ds.frames.copy()
+    bad = ~frames["gt_valid"].to_numpy()
+    assert bad.sum() > 50
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-2, 2, size=(int(bad.sum()), 3))
+    frames.loc[bad, ["q0", "q1", "q2"]] = q
+    frames.loc[bad, ["quat_x", "quat_y", "quat_z", "quat_w"]] = euler_to_quat(q)
+    other = write_dataset(tmp_path / "other", frames, dict(ds.info))
+    for kind in ("lstm", "dvbf"):
+        kw = dict(model=kind, epochs=1, steps_per_epoch=4, seed=0, threads=1)
+        a = train_model(ds, tmp_path / f"a_{kind}", TrainSettings(**kw), progress=False)
+        b = train_model(other, tmp_path / f"b_{kind}", TrainSettings(**kw), progress=False)
+        wa, wb = load_file(str(tmp_path / f"a_{kind}" / "model.safetensors")), load_file(
+            str(tmp_path / f"b_{kind}" / "model.safetensors"))
+        for k in wa:
+            torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0)
+        assert a.metrics["test"] == b.metrics["test"]  # nor a metric
+
+
+def test_ctrl_c_keeps_the_best_checkpoint(ds, tmp_path, monkeypatch):
+    import train.training as tr
+
+    calls = {"n": 0}
+    real = tr._val_rmse
+
+    def interrupting(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(tr, "_val_rmse", interrupting)
+    r = train_model(ds, tmp_path / "m", TrainSettings(model="mlp", epochs=10, steps_per_epoch=5), progress=False)
+    assert r.stop_reason == "interrupted" and r.metrics["epochs_run"] == 2
+    model, config = load_model(tmp_path / "m")
+    assert config["stop_reason"] == "interrupted" and config["best_epoch"] in (1, 2)
+
+
+# ---- model directory errors ---------------------------------------------------------------------
+
+
+def _break(kind: str, src: Path, dst: Path) -> Path:
+    if kind == "missing":
+        return dst / "nope"
+    shutil.copytree(src, dst)
+    cfg = dst / "config.json"
+    if kind == "empty":
+        shutil.rmtree(dst)
+        dst.mkdir()
+    elif kind == "garbage_config":
+        cfg.write_text("{not json")
+    elif kind == "foreign_config":
+        cfg.write_text(json.dumps({"format": "some-other-tool", "layers": 3}))
+    elif kind == "truncated_weights":
+        w = dst / "model.safetensors"
+        w.write_bytes(w.read_bytes()[:1000])
+    elif kind == "weights_of_another_model":
+        data = json.loads(cfg.read_text())
+        data.pop("weights_sha256")
+        cfg.write_text(json.dumps(data))
+        shutil.copy(src.parent / ("lstm" if src.name != "lstm" else "mlp") / "model.safetensors",
+                    dst / "model.safetensors")
+    return dst
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty", "garbage_config", "foreign_config", "truncated_weights",
+                                  "weights_of_another_model"])
+def test_corrupted_or_foreign_model_dir_is_exit_2_one_line(kind, trained, ds, tmp_path, capsys):
+    model_dir = _break(kind, trained["mlp"][0], tmp_path / "m")
+    with pytest.raises(ModelError):
+        JointEstimator.load(model_dir)
+    code, _, err = run_cli(["evaluate", model_dir, ds.path, "--events", "0", "--no-speed"], capsys)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(model_dir) in lines[0]
+    assert "Traceback" not in err
+    code, _, err = run_cli(["predict", model_dir, ds.path, "-o", tmp_path / "p.parquet"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+# ---- streaming ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["mlp", "lstm", "dvbf"])
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_streaming_matches_batch_and_survives_bad_readings(trained, ds, kind, backend):
+    rows = rows_from_dataset(ds)
+    sub = rows.take(np.arange(300))
+    sub.field_mT[40, 1] = np.nan  # a missing sensor
+    sub.ok[60:70, 2] = False  # a flagged run
+    sub.field_mT[80] = np.nan  # a reading with no usable sensor at all
+    sub.field_mT[81, 0] = np.inf
+    sub.ok = sub.ok & np.isfinite(sub.field_mT).all(-1)
+    model_dir, _ = trained[kind]
+    est = JointEstimator.load(model_dir, backend=backend)
+    got = [est.update(sub.field_mT[i], sub.ok[i], sub.target[i]) for i in range(len(sub))]
+    batch = predict_rows(est.model, sub, stream_ids(sub.episode, sub.frame))
+    rot = np.array([g.rotation for g in got])
+    np.testing.assert_allclose(rot, batch.rotation, atol=2e-5)
+    assert all(np.isfinite(g.q).all() and np.isfinite(g.quat).all() for g in got)
+    assert got[80].sensors_used == 0 and got[40].sensors_used == 3 and got[81].sensors_used == 3
+    if kind == "dvbf":
+        stds = np.array([g.std for g in got])
+        np.testing.assert_allclose(stds, batch.std, atol=1e-4, rtol=1e-3)
+        # no usable sensor → a pure prediction step → less certain than the readings around it
+        assert stds[80] > stds[79]
+    else:
+        assert np.isnan(got[0].std)
+    # quaternion and angles describe the same rotation as the matrix
+    g = got[150]
+    np.testing.assert_allclose(geodesic_angle_matrix(g.rotation, np.asarray(
+        __import__("joint_calib.rotations", fromlist=["x"]).euler_to_matrix(g.q, "xyz"))), 0, atol=1e-6)
+    assert g.quat[3] >= 0
+    # reset starts a new stream: the same readings give the same estimates again
+    est.reset()
+    again = [est.update(sub.field_mT[i], sub.ok[i], sub.target[i]) for i in range(5)]
+    np.testing.assert_allclose(np.array([a.rotation for a in again]), rot[:5], atol=1e-9)
+
+
+def test_streaming_rejects_wrong_shapes(trained):
+    est = JointEstimator.load(trained["lstm"][0])
+    with pytest.raises(UserError, match="expected \\(4, 3\\)"):
+        est.update(np.zeros((3, 3)))
+    with pytest.raises(UserError, match="expected \\(4,\\)"):
+        est.update(np.zeros((4, 3)), ok=[True, False])
+    est.update(np.zeros((4, 3)))  # ok=None and target=None are fine
+
+
+# ---- predictions, predict, evaluate -------------------------------------------------------------
+
+
+def test_predictions_round_trip_and_reject_foreign_parquet(tmp_path):
+    n = 10
+    df = pd.DataFrame({"episode_index": np.zeros(n, np.int32), "frame_index": np.arange(n),
+                       "time_ns": np.arange(n) * 15_000_000, "timestamp": np.arange(n) * 0.015,
+                       **{f"pred_q{i}": np.linspace(0, 1, n) for i in range(3)},
+                       **{f"pred_quat_{c}": np.full(n, 0.5) for c in "xyzw"}, "pred_std": np.full(n, np.nan)})
+    write_predictions(tmp_path / "p.parquet", df, {"model": "lstm", "model_dir": "m", "source": "s"})
+    back, meta = read_predictions(tmp_path / "p.parquet")
+    pd.testing.assert_frame_equal(back, df, check_dtype=False)
+    assert meta["model"] == "lstm" and meta["format"] == "joint-calib-predictions" and "software_version" in meta
+    df.to_parquet(tmp_path / "foreign.parquet")
+    with pytest.raises(UserError, match="not a predictions file"):
+        read_predictions(tmp_path / "foreign.parquet")
+
+
+def test_predict_cli_on_a_dataset_with_export(trained, ds, tmp_path, capsys):
+    model_dir = trained["lstm"][0]
+    code, _, err = run_cli(["predict", model_dir, ds.path, "-o", tmp_path / "p.parquet", "--export", "onnx",
+                            "--export-path", tmp_path / "m.onnx"], capsys)
+    assert code == 0, err
+    df, meta = read_predictions(tmp_path / "p.parquet")
+    assert len(df) == len(ds.frames) and meta["source_kind"] == "dataset" and meta["model"] == "lstm"
+    assert df.loc[~df["gt_valid"], "error_deg"].isna().all()
+    assert df.loc[df["gt_valid"], "error_deg"].notna().all()
+    assert set(df["split"]) == {"train", "val", "test", "guard"}
+    # the angles and the quaternion agree
+    q = df[["pred_q0", "pred_q1", "pred_q2"]].to_numpy()
+    quat = df[["pred_quat_x", "pred_quat_y", "pred_quat_z", "pred_quat_w"]].to_numpy()
+    d = np.abs(np.sum(euler_to_quat(q) * quat, axis=1))
+    np.testing.assert_allclose(d, 1.0, atol=1e-6)
+    assert (tmp_path / "m.onnx").stat().st_size > 10_000
+
+
+def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
+    from collect.log_format import read_log
+    from collect.recorder import record
+    from joint_calib.rig import load_rig
+
+    log = tmp_path / "a.mcap"
+    record(load_rig(), log, duration_s=6, seed=2, speed="max")
+    n = len(read_log(log, topics=["/magnetic"]).stream("/magnetic"))
+    code, _, err = run_cli(["predict", trained["dvbf"][0], log, "-o", tmp_path / "p.parquet"], capsys)
+    assert code == 0, err
+    df, meta = read_predictions(tmp_path / "p.parquet")
+    assert len(df) == n and meta["source_kind"] == "log"
+    assert "error_deg" not in df.columns and df["pred_std"].notna().all()
+    assert (np.diff(df["time_ns"].to_numpy()) > 0).all()
+
+
+def test_evaluate_matches_an_independent_streaming_count(trained, ds, capsys):
+    model_dir = trained["lstm"][0]
+    code, out, err = run_cli(["evaluate", model_dir, trained["dvbf"][0], ds.path, "--json", "--events", "2",
+                              "--speed-readings", "300"], capsys)
+    assert code == 0, err
+    res = json.loads(out)
+    lstm = next(m for m in res["models"] if m["model"] == "lstm")
+    # recompute the test figures one reading at a time, resetting at each test segment
+    rows = rows_from_dataset(ds)
+    est = JointEstimator.load(model_dir)
+    errs = []
+    for a, b in segments_of(rows, "test"):
+        est.reset()
+        for i in range(a, b):
+            e = est.update(rows.field_mT[i], rows.ok[i], rows.target[i])
+            if i - a >= EVAL_WARMUP and rows.gt_valid[i]:
+                errs.append(np.degrees(geodesic_angle_matrix(e.rotation, rows.rotation[i].astype(float))))
+    acc = lstm["accuracy"]
+    assert acc["frames"] == len(errs)
+    assert acc["geodesic_deg"]["mean"] == pytest.approx(np.mean(errs), abs=1e-4)
+    assert acc["geodesic_deg"]["max"] == pytest.approx(np.max(errs), abs=1e-4)
+    assert set(acc["mse_rad2"]) == {"q0", "q1", "q2", "combined"}
+    for kind in ev.KINDS:
+        assert lstm["robustness"][kind]["events"] == 2
+    assert lstm["speed"]["latency_ms"]["p99"] > 0 and lstm["speed"]["sustained_hz"] > 0
+    ratio = res["dvbf_over_lstm_peak_deviation"]["spike"]
+    assert ratio["events"] == 2 and ratio["mean_peak_ratio"] > 0
+
+
+def test_injected_events_are_the_same_for_every_model_and_do_what_they_say(ds):
+    rows = rows_from_dataset(ds)
+    sub = rows.take(np.flatnonzero(rows.split == "test"))
+    for kind in ev.KINDS:
+        events = ev.plan_events(sub, "test", kind, 5, seed=1)
+        assert events == ev.plan_events(sub, "test", kind, 5, seed=1)
+        starts = np.array([e.row for e in events])
+        assert (np.diff(starts) >= ev.EVENT_SPACING_S * 65 - 1).all()
+        bad = ev.inject(sub, events, 20.0, seed=1)
+        changed = np.argwhere(np.any(bad.field_mT != sub.field_mT, axis=-1))
+        e = events[0]
+        if kind == "spike":
+            assert len(changed) == len(events)  # one sample of one sensor per event
+            jump = np.linalg.norm(bad.field_mT[e.row, e.sensor] - sub.field_mT[e.row, e.sensor])
+            assert jump == pytest.approx(20.0, rel=1e-4)
+            assert bad.ok.all() == sub.ok.all()  # not flagged
+        elif kind == "frozen":
+            held = bad.field_mT[e.row:e.row + e.length, e.sensor]
+            assert (held == sub.field_mT[e.row - 1, e.sensor]).all()
+        else:
+            assert (bad.field_mT[e.row:e.row + e.length, e.sensor] == np.float32(-266.24)).all()
+            assert not bad.ok[e.row:e.row + e.length, e.sensor].any()  # flagged as the driver does
+
+
+def test_train_cli_refuses_a_non_empty_model_dir(trained, ds, capsys):
+    code, _, err = run_cli(["train", ds.path, "--model", "mlp", "-o", trained["mlp"][0], "--epochs", "1"], capsys)
+    assert code == 2 and "--force" in err
+
+
+def test_train_cli_writes_a_model_dir(ds, tmp_path, capsys):
+    code, _, err = run_cli(["train", ds.path, "--model", "mlp", "-o", tmp_path / "m", "--epochs", "2",
+                            "--steps-per-epoch", "5", "--seed", "1"], capsys)
+    assert code == 0, err
+    assert "test geodesic RMSE" in err and "epoch 2/2" in err  # plain progress lines when not a TTY
+    assert {p.name for p in (tmp_path / "m").iterdir()} == {"model.safetensors", "config.json",
+                                                           "training_curve.csv", "metrics.json"}
+
+
+def test_a_dataset_without_valid_train_rows_is_a_dataset_error(tmp_path):
+    frames = synthetic_frames(20, seed=1)
+    frames["gt_valid"] = frames["split"] != "train"
+    bad = write_dataset(tmp_path / "bad", frames, {"joint": {"name": "x", "euler": "xyz"}})
+    with pytest.raises(UserError, match="train split holds no windows"):
+        train_model(load_dataset(bad.path), tmp_path / "m", TrainSettings(model="lstm", epochs=1), progress=False)
+
+
+def test_spike_augmentation_injects_what_it_says():
+    from train.training import _augment
+
+    torch.manual_seed(0)
+    field = torch.zeros(4000, 5, 4, 3)
+    out, hit = _augment(field, TrainSettings(augment_spikes=0.01, spike_mT=20.0))
+    size = out.norm(dim=-1)
+    assert hit.float().mean().item() == pytest.approx(0.01, abs=0.002)
+    assert ((size > 0) == hit).all()
+    assert size[hit].min() >= 10.0 - 1e-4 and size[hit].max() <= 30.0 + 1e-4
+    same, none = _augment(field, TrainSettings(augment_spikes=0.0))
+    assert same is field and none is None

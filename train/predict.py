@@ -1,0 +1,99 @@
+"""Predictions for a whole dataset or MCAP log, vectorised (``joint-calib predict``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from calibrate.dataset import Dataset
+from joint_calib.errors import DatasetError, LogError
+from joint_calib.rotations import geodesic_angle_matrix, matrix_to_euler, matrix_to_quat
+
+from .data import Rows, rows_from_dataset, segment_ids, stream_ids
+from .inference import predict_rows
+from .predictions import predictions_frame
+
+GAP_RESET_S = 0.5
+"""In a log, a gap longer than this between magnetic readings starts a new stream (fresh window /
+filter), as a dataset's episodes do."""
+
+
+def _check_sensors(config: dict[str, Any], sensor_count: int, where: str | Path, what: str) -> None:
+    expected = int(config["sensor_count"])
+    if sensor_count != expected:
+        err = DatasetError if what == "dataset" else LogError
+        raise err(f"{what} has {sensor_count} magnetic sensors but the model was trained on {expected}; "
+                  "use a model trained on this joint", path=where)
+
+
+def _frame(model: torch.nn.Module, config: dict, rows: Rows, runs: np.ndarray) -> tuple[pd.DataFrame, np.ndarray]:
+    pred = predict_rows(model, rows, runs)
+    q = matrix_to_euler(pred.rotation, config["euler"])
+    quat = matrix_to_quat(pred.rotation)
+    df = predictions_frame(rows.episode, rows.frame, rows.time_ns, rows.timestamp, q, quat, pred.std)
+    return df, pred.rotation
+
+
+def predict_dataset(model: torch.nn.Module, config: dict, ds: Dataset) -> pd.DataFrame:
+    """One row per dataset row; each episode is one stream (splits do not reset the estimator)."""
+    _check_sensors(config, ds.sensor_count, ds.path, "dataset")
+    rows = rows_from_dataset(ds)
+    df, rot = _frame(model, config, rows, stream_ids(rows.episode, rows.frame))
+    err = np.degrees(geodesic_angle_matrix(rot, rows.rotation.astype(np.float64)))
+    df["q0"], df["q1"], df["q2"] = rows.q[:, 0], rows.q[:, 1], rows.q[:, 2]
+    df["gt_valid"] = rows.gt_valid
+    df["split"] = rows.split.astype(str)
+    df["error_deg"] = np.where(rows.gt_valid, err, np.nan)
+    return df
+
+
+def rows_from_log(path: str | Path, sensor_count: int) -> Rows:
+    """Magnetic readings (and held targets) of an MCAP log as :class:`Rows` without ground truth.
+
+    Flags follow the dataset's rules (:func:`calibrate.health.magnetic_flags`), so the model sees
+    the inputs it was trained on; targets are the last command sent before each reading.
+    """
+    from calibrate.health import magnetic_flags
+    from collect.log_format import TOPIC_MAGNETIC, TOPIC_TARGET, read_log
+
+    log = read_log(path, topics=[TOPIC_MAGNETIC, TOPIC_TARGET], require=[TOPIC_MAGNETIC])
+    mag = log.stream(TOPIC_MAGNETIC)
+    n = len(mag)
+    if n == 0:
+        raise LogError("channel /magnetic holds no readings; nothing to predict", path=path)
+    field = mag["field_mT"].astype(np.float32)
+    _check_sensors({"sensor_count": sensor_count}, field.shape[1], path, "log")
+    try:
+        lsb, rng = log.rig.magnetic.lsb_mT, log.rig.magnetic.range_mT
+    except Exception:  # a log without a readable rig: the TLE493D defaults
+        lsb, rng = 0.13, 160.0
+    flags = magnetic_flags(field, mag.columns.get("status"), mag.columns.get("frame_counter"), range_mT=rng,
+                           lsb_mT=lsb)
+    t = mag.log_time_ns
+    target = np.full((n, 3), np.nan, dtype=np.float32)
+    if TOPIC_TARGET in log.streams and len(log.streams[TOPIC_TARGET]):
+        tg = log.streams[TOPIC_TARGET]
+        i = np.searchsorted(tg.log_time_ns, t, side="right") - 1
+        have = i >= 0
+        target[have] = tg["q"][i[have]]
+    gap = np.r_[False, np.diff(t) > GAP_RESET_S * 1e9]
+    episode = np.cumsum(gap)
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    first = np.repeat(starts, np.diff(np.r_[starts, n]))
+    frame = np.arange(n) - first
+    split = np.full(n, "guard", dtype=object)  # no split: never scored
+    return Rows(field_mT=field, ok=flags.ok & np.isfinite(field).all(axis=-1), target=target,
+                rotation=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)), q=np.full((n, 3), np.nan),
+                gt_valid=np.zeros(n, dtype=bool), episode=episode, frame=frame, time_ns=t.astype(np.int64),
+                timestamp=(t - t[first]) / 1e9, split=split, segment=segment_ids(episode, split, frame))
+
+
+def predict_log(model: torch.nn.Module, config: dict, path: str | Path) -> pd.DataFrame:
+    """One row per magnetic reading of an MCAP log (time = host receive time)."""
+    rows = rows_from_log(path, int(config["sensor_count"]))
+    df, _ = _frame(model, config, rows, rows.segment)
+    return df
