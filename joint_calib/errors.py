@@ -7,7 +7,9 @@ a bug and keeps its traceback.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 
 class UserError(Exception):
@@ -43,3 +45,48 @@ class ModelError(UserError):
 
 class DeviceError(UserError):
     """Hardware (trackers, sensors, robot) is missing or unreachable."""
+
+
+def validation_line(
+    err: Any,
+    *,
+    unknown_key: Callable[[tuple[Any, ...]], str],
+    skip: Iterable[str] = (),
+) -> str:
+    """One line for the first problem of a pydantic ``ValidationError``: ``key.path: message``.
+
+    ``unknown_key(loc)`` says what to write for a misspelt key (e.g. the valid ones); ``skip``
+    names union tags that pydantic puts into the path but the user never wrote.
+    """
+    first = err.errors()[0]
+    loc = first["loc"]
+    kind = first["type"]
+    msg = first["msg"].removeprefix("Value error, ")
+    if kind == "extra_forbidden":
+        msg = unknown_key(loc)
+    elif kind == "missing":
+        msg = "required key is missing"
+    elif "input" in first and kind != "value_error":
+        msg = f"{msg} (got {first['input']!r})"
+    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    key = _location(loc, set(skip))
+    if not key:  # a check across tables; its message names the keys itself
+        return f"{msg}{more}"
+    return f"{key}: {msg}{more}"
+
+
+_TYPE_TAGS = {"int", "float", "str", "bool"}
+_TAG_PREFIXES = ("function-", "literal[", "list[", "tuple[", "dict[")
+
+
+def _location(loc: tuple[Any, ...], skip: set[str]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+            continue
+        text = str(part)
+        if text in skip or text in _TYPE_TAGS or text.startswith(_TAG_PREFIXES):
+            continue
+        out += f".{text}" if out else text
+    return out

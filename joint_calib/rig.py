@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import RigError
+from .errors import RigError, validation_line
 from .rotations import ROBOT_EULER, check_euler_sequence
 
 DEFAULT_RIG_NAME = "sim-shoulder-left.toml"
@@ -403,30 +403,13 @@ class Rig(_Model):
         return self.model_dump(mode="json", exclude_none=True)
 
 
-def _location(loc: tuple[Any, ...]) -> str:
-    # pydantic puts the union member's tag into the path ("limits.polygon.q2"); drop it.
-    parts = [str(p) for p in loc if p not in ("box", "polygon", "function-after[_ordered(), Range]")]
-    out = ""
-    for p in parts:
-        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
-    return out or "(top level)"
-
-
 def _one_line(err: ValidationError) -> str:
-    first = err.errors()[0]
-    key = _location(first["loc"])
-    kind = first["type"]
-    msg = first["msg"].removeprefix("Value error, ")
-    if kind == "extra_forbidden":
-        msg = "unknown key; check the spelling (`joint-calib rig` prints every key of the default rig)"
-    elif kind == "missing":
-        msg = "required key is missing"
-    elif "input" in first and kind not in ("value_error",):
-        msg = f"{msg} (got {first['input']!r})"
-    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    if not first["loc"]:  # a check across tables; its message names the keys itself
-        return f"{msg}{more}"
-    return f"{key}: {msg}{more}"
+    return validation_line(
+        err,
+        # pydantic puts the limits' union tag into the path ("limits.polygon.q2"); drop it
+        skip=("box", "polygon"),
+        unknown_key=lambda loc: "unknown key; check the spelling (`joint-calib rig` prints every key of the default rig)",
+    )
 
 
 def rig_from_dict(data: dict[str, Any], *, source: str | Path = "<rig>") -> Rig:

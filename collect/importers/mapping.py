@@ -63,7 +63,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from joint_calib.errors import UserError
+from joint_calib.errors import UserError, validation_line
 from joint_calib.rotations import check_euler_sequence
 
 TimeUnit = Literal["s", "ms", "us", "ns", "ticks"]
@@ -219,32 +219,14 @@ def _inner_model(annotation: Any) -> type[BaseModel] | None:
     return None
 
 
-def _location(loc: tuple[Any, ...]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif not str(part).startswith(("function-", "literal[", "int", "str", "float")):
-            out += f".{part}" if out else str(part)
-    return out or "(top level)"
+def _unknown_key(loc: tuple[Any, ...]) -> str:
+    model = _model_at(loc)
+    allowed = ", ".join(model.model_fields) if model is not None else "see joint-calib import --help"
+    return f"unknown key; expected one of: {allowed}"
 
 
 def _one_line(err: ValidationError) -> str:
-    first = err.errors()[0]
-    loc = first["loc"]
-    key = _location(loc)
-    kind = first["type"]
-    msg = first["msg"].removeprefix("Value error, ")
-    if kind == "extra_forbidden":
-        model = _model_at(loc)
-        allowed = ", ".join(model.model_fields) if model is not None else "see joint-calib import --help"
-        msg = f"unknown key; expected one of: {allowed}"
-    elif kind == "missing":
-        msg = "required key is missing"
-    elif "input" in first and kind != "value_error":
-        msg = f"{msg} (got {first['input']!r})"
-    more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{key}: {msg}{more}"
+    return validation_line(err, unknown_key=_unknown_key)
 
 
 def mapping_from_dict(data: dict[str, Any], *, source: str | Path = "<mapping>") -> Mapping:
