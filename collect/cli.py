@@ -81,7 +81,9 @@ def _display(rec) -> Iterator[None]:
         window = min(2.0, max(rec.elapsed_s(), 0.1))
         parts = []
         for s in rec.stats.values():
-            rate = s.rate(now, window)
+            # On the simulated clock a device may already stand a block ahead of what is written.
+            end = now if rec.clock.realtime or s.last_t_ns is None else s.last_t_ns
+            rate = s.rate(end, window)
             parts.append(f"{s.name} {s.count} ({rate:.0f}/{s.expected_hz:.0f} Hz, gaps {s.gaps})")
         rem = rec.remaining_s()
         when = f"{rec.elapsed_s():6.1f} s" + (f" / {rec.elapsed_s() + rem:.0f} s" if rem is not None else "")

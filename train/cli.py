@@ -153,7 +153,8 @@ def _print_table(out: dict[str, Any]) -> None:
     table = Table(title=f"{out['dataset']} — split {out['split']}", title_justify="left")
     table.add_column("figure")
     for r in models:
-        table.add_column(f"{r['model']}\n{Path(r['model_dir']).name}", justify="right")
+        name = Path(r["model_dir"]).name
+        table.add_column(r["model"] if name == r["model"] else f"{r['model']}\n{name}", justify="right")
 
     def row(label: str, getter) -> None:  # noqa: ANN001
         vals = []
