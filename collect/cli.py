@@ -5,8 +5,7 @@ from __future__ import annotations
 import contextlib
 import sys
 import threading
-import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import click
@@ -89,30 +88,12 @@ def _display(rec) -> Iterator[None]:
         when = f"{rec.elapsed_s():6.1f} s" + (f" / {rec.elapsed_s() + rem:.0f} s" if rem is not None else "")
         return f"{when} | " + " | ".join(parts) + f" | trackers {rec.tracker_state}"
 
-    if tty:
-        from rich.console import Console
-        from rich.live import Live
-
-        console = Console(stderr=True)
-        with Live(console=console, refresh_per_second=4, transient=False) as live:
-            def loop() -> None:
-                while not stop.wait(0.25):
-                    live.update(line())
-
-            th = threading.Thread(target=loop, daemon=True)
-            th.start()
-            try:
-                yield
-            finally:
-                stop.set()
-                th.join()
-                live.update(line())
-    else:
-        interval = 5.0 if rec.speed == "realtime" else 2.0
-
+    @contextlib.contextmanager
+    def every(interval: float, show: Callable[[str], None]) -> Iterator[None]:
+        """Show the status line every ``interval`` s while recording, and once at the end."""
         def loop() -> None:
             while not stop.wait(interval):
-                print(line(), file=sys.stderr, flush=True)
+                show(line())
 
         th = threading.Thread(target=loop, daemon=True)
         th.start()
@@ -121,5 +102,14 @@ def _display(rec) -> Iterator[None]:
         finally:
             stop.set()
             th.join()
-            print(line(), file=sys.stderr, flush=True)
-            time.sleep(0)
+            show(line())
+
+    if tty:
+        from rich.console import Console
+        from rich.live import Live
+
+        with Live(console=Console(stderr=True), refresh_per_second=4, transient=False) as live, every(0.25, live.update):
+            yield
+    else:
+        with every(5.0 if rec.speed == "realtime" else 2.0, lambda text: print(text, file=sys.stderr, flush=True)):
+            yield
