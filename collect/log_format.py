@@ -31,6 +31,7 @@ from __future__ import annotations
 import io
 import itertools
 import json
+import operator
 import os
 import struct
 import time
@@ -621,15 +622,15 @@ def _decode_magnetic(msgs: list[Any]) -> dict[str, np.ndarray]:
     }
 
 
+_POSE_FIELDS = operator.attrgetter(
+    "pose.position.x", "pose.position.y", "pose.position.z",
+    "pose.orientation.x", "pose.orientation.y", "pose.orientation.z", "pose.orientation.w",
+)
+
+
 def _decode_pose(msgs: list[Any]) -> dict[str, np.ndarray]:
-    flat = np.array(
-        [
-            (m.pose.position.x, m.pose.position.y, m.pose.position.z,
-             m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
-            for m in msgs
-        ],
-        dtype=float,
-    ).reshape(-1, 7)
+    # attrgetter walks the nested messages in C; fromiter fills the array in one pass
+    flat = np.fromiter(itertools.chain.from_iterable(map(_POSE_FIELDS, msgs)), dtype=float, count=7 * len(msgs)).reshape(-1, 7)
     return {"position_m": flat[:, :3], "quat": flat[:, 3:]}
 
 
@@ -637,29 +638,33 @@ def _decode_target(msgs: list[Any]) -> dict[str, np.ndarray]:
     return {"q": np.array([[j.position for j in m.joints] for m in msgs], dtype=float).reshape(-1, 3)}
 
 
-def _pairs(msgs: list[Any], attr: str, dtype: Any) -> np.ndarray:
-    """``(N, 2)`` from a repeated field with two entries per message (base, moving)."""
-    rows = [getattr(m, attr) for m in msgs]
-    if all(len(r) == 2 for r in rows):  # the usual case, in one flat pass
-        return np.fromiter(itertools.chain.from_iterable(rows), dtype=dtype, count=2 * len(rows)).reshape(-1, 2)
-    return np.array([list(r) for r in rows], dtype=dtype).reshape(-1, 2)
+def _fixed(msgs: list[Any], attr: str, width: int, dtype: Any) -> np.ndarray:
+    """``(N, width)`` from a repeated field with ``width`` entries per message."""
+    rows = list(map(operator.attrgetter(attr), msgs))
+    if all(len(r) == width for r in rows):  # the usual case, in one flat pass
+        return np.fromiter(itertools.chain.from_iterable(rows), dtype=dtype, count=width * len(rows)).reshape(-1, width)
+    return np.array([list(r) for r in rows], dtype=dtype).reshape(-1, width)
+
+
+def _scalars(msgs: list[Any], attr: str, dtype: Any) -> np.ndarray:
+    return np.fromiter(map(operator.attrgetter(attr), msgs), dtype=dtype, count=len(msgs))
 
 
 def _decode_tracker_state(msgs: list[Any]) -> dict[str, np.ndarray]:
     return {
-        "pose_valid": _pairs(msgs, "pose_valid", bool),
-        "connected": _pairs(msgs, "connected", bool),
-        "tracking_result": _pairs(msgs, "tracking_result", np.int32),
-        "relative_valid": np.array([m.relative_valid for m in msgs], dtype=bool),
+        "pose_valid": _fixed(msgs, "pose_valid", 2, bool),
+        "connected": _fixed(msgs, "connected", 2, bool),
+        "tracking_result": _fixed(msgs, "tracking_result", 2, np.int32),
+        "relative_valid": _scalars(msgs, "relative_valid", bool),
         "serial": np.array(list(msgs[0].serial) if msgs else [], dtype=object),
     }
 
 
 def _decode_joint_orientation(msgs: list[Any]) -> dict[str, np.ndarray]:
     return {
-        "q": np.array([list(m.q) for m in msgs], dtype=float).reshape(-1, 3),
-        "quat": np.array([list(m.quat) for m in msgs], dtype=float).reshape(-1, 4),
-        "valid": np.array([m.valid for m in msgs], dtype=bool),
+        "q": _fixed(msgs, "q", 3, float),
+        "quat": _fixed(msgs, "quat", 4, float),
+        "valid": _scalars(msgs, "valid", bool),
     }
 
 
@@ -667,21 +672,21 @@ def _decode_sim_truth(msgs: list[Any]) -> dict[str, np.ndarray]:
     n = len(msgs)
     s = len(msgs[0].injected) if n else 0
     return {
-        "true_time_ns": np.array([m.true_time_ns for m in msgs], dtype=np.int64),
-        "q": np.array([list(m.q) for m in msgs], dtype=float).reshape(-1, 3),
-        "quat": np.array([list(m.quat) for m in msgs], dtype=float).reshape(-1, 4),
-        "injected": np.array([list(m.injected) for m in msgs], dtype=np.uint32).reshape(n, s),
-        "field_true_mT": np.array([list(m.field_true_mT) for m in msgs], dtype=np.float32).reshape(n, s, 3),
-        "temperature_c": np.array([list(m.temperature_c) for m in msgs], dtype=np.float32).reshape(n, s),
+        "true_time_ns": _scalars(msgs, "true_time_ns", np.int64),
+        "q": _fixed(msgs, "q", 3, float),
+        "quat": _fixed(msgs, "quat", 4, float),
+        "injected": _fixed(msgs, "injected", s, np.uint32).reshape(n, s),
+        "field_true_mT": _fixed(msgs, "field_true_mT", 3 * s, np.float32).reshape(n, s, 3),
+        "temperature_c": _fixed(msgs, "temperature_c", s, np.float32).reshape(n, s),
     }
 
 
 def _decode_sim_tracker_truth(msgs: list[Any]) -> dict[str, np.ndarray]:
     return {
-        "true_time_ns": np.array([m.true_time_ns for m in msgs], dtype=np.int64),
-        "q": np.array([list(m.q) for m in msgs], dtype=float).reshape(-1, 3),
-        "relative_quat": np.array([list(m.relative_quat) for m in msgs], dtype=float).reshape(-1, 4),
-        "injected": np.array([list(m.injected) for m in msgs], dtype=np.uint32).reshape(-1, 2),
+        "true_time_ns": _scalars(msgs, "true_time_ns", np.int64),
+        "q": _fixed(msgs, "q", 3, float),
+        "relative_quat": _fixed(msgs, "relative_quat", 4, float),
+        "injected": _fixed(msgs, "injected", 2, np.uint32),
     }
 
 
