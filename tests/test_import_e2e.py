@@ -69,10 +69,8 @@ def test_simulated_session_round_trips_through_the_robot_text_style(robot_text_l
 
 
 def _need_command(name: str) -> None:
-    """Skip only while the stage that provides ``name`` is not there yet (built concurrently)."""
-    if name not in COMMANDS:
-        pytest.skip(f"`joint-calib {name}` is not registered in joint_calib/cli.py COMMANDS yet")
-    pytest.importorskip(COMMANDS[name][0].split(":")[0])
+    """The stage that provides ``name`` must be there: an imported log must go through it."""
+    assert name in COMMANDS, f"`joint-calib {name}` is not registered in joint_calib/cli.py COMMANDS"
 
 
 def test_imported_log_goes_through_align_and_train(robot_text_log: tuple[Path, Path], tmp_path: Path) -> None:
