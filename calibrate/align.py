@@ -228,6 +228,16 @@ def split_by_log(shas: list[str], durations: list[float], fractions: tuple[float
 # ---- the whole stage ---------------------------------------------------------------------------------
 
 
+def check_common_options(*, settle_s: float, error_knot_s: float | None, workers: int | None) -> None:
+    """The options calibrate and align share: seconds are non-negative, workers positive."""
+    if not settle_s >= 0:
+        raise UserError(f"--settle-s {settle_s}: expected >= 0 seconds")
+    if error_knot_s is not None and not error_knot_s >= 0:
+        raise UserError(f"--error-knots-s {error_knot_s}: expected >= 0 seconds (0 = no tracking-error model)")
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers {workers}: expected at least 1 (leave it out to use all cores)")
+
+
 def _worker(args: tuple) -> AlignedLog:
     path, cal, settle_s, gap_s, knot = args
     return align_log(path, calibration=cal, settle_s=settle_s, episode_gap_s=gap_s, error_knot_s=knot)
@@ -247,6 +257,9 @@ def align_logs(
         raise DatasetError(f"--split {split!r}: expected contiguous or by-log")
     if guard_s < 0:
         raise DatasetError(f"--guard-s {guard_s}: expected >= 0 seconds")
+    if not episode_gap_s > 0:  # 0 would make every reading its own episode
+        raise DatasetError(f"--episode-gap-s {episode_gap_s}: expected > 0 seconds (default {DEFAULT_EPISODE_GAP_S})")
+    check_common_options(settle_s=settle_s, error_knot_s=error_knot_s, workers=workers)
     seen: dict[str, Path] = {}
     for p in paths:
         key = str(p.resolve())

@@ -214,7 +214,9 @@ def to_json(cal: dict[str, Any]) -> str:
 
 
 def write_calibration(path: str | Path, cal: dict[str, Any]) -> None:
-    Path(path).write_text(to_json(cal), encoding="utf-8")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # like align and predict: -o may name a new folder
+    path.write_text(to_json(cal), encoding="utf-8")
 
 
 def read_calibration(path: str | Path) -> dict[str, Any]:

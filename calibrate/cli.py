@@ -90,7 +90,8 @@ def _print_log_summary(s: dict) -> None:
         for sid, f in s["sensor_faults"].items():
             detail = ", ".join(f"{k} {v}" for k, v in f.items() if k != "any" and v)
             parts.append(f"s{sid}: {f['any']}" + (f" ({detail})" if detail else ""))
-        console.print("flagged readings per sensor: " + "; ".join(parts))
+        # the driver's own status bits; calibrate's flags (spikes, frozen runs, …) follow under health
+        console.print("driver status flags per sensor: " + "; ".join(parts))
 
 
 # ---- health and dataset summaries ------------------------------------------------------------
@@ -122,7 +123,8 @@ def _print_health(h: dict) -> None:
                 parts.append(f"{sensor} {f['any']}" + (f" ({detail})" if detail else ""))
             console.print(f"    flagged {s['flagged_percent']:.3f} % of readings: " + "; ".join(parts))
         if name == "trackers":
-            console.print(f"    valid {s['valid_percent']:.2f} %: invalid {s['invalid']}, not OK {s['not_ok']}, "
+            # stricter than the summary's "valid": settling polls after a loss are not ground truth
+            console.print(f"    usable as ground truth {s['valid_percent']:.2f} %: invalid {s['invalid']}, not OK {s['not_ok']}, "
                           f"jumps {s['jump']}, settling {s['settling']}, quaternion sign flips {s['quaternion_sign_flips']}")
 
 
@@ -135,12 +137,18 @@ def dataset_summary(path: Path) -> dict:
     ds = load_dataset(path)
     f = ds.frames
     ok_cols = mag_ok_columns(ds.sensor_count)
+    # a split's duration is the time its contiguous runs of rows span: the guard split (and a split
+    # over several episodes) is made of separate runs, and the time between them belongs to others
+    order = f.sort_values(["episode_index", "frame_index"], kind="stable")
+    split_arr = order["split"].to_numpy()
+    same_run = (np.diff(order["episode_index"].to_numpy()) == 0) & (split_arr[1:] == split_arr[:-1])
+    run_dt = np.where(same_run, np.diff(order["timestamp"].to_numpy(np.float64)), 0.0)
     splits = {}
     for name in SPLITS:
         part = f[f["split"].to_numpy() == name]
         if not len(part):
             continue
-        dur = part.groupby("episode_index")["timestamp"].agg(lambda x: x.max() - x.min()).sum()
+        dur = float(run_dt[split_arr[1:] == name].sum())
         splits[name] = {
             "rows": len(part), "episodes": int(part["episode_index"].nunique()), "duration_s": round(float(dur), 2),
             "gt_valid_percent": round(100 * float(part["gt_valid"].mean()), 3),
@@ -247,10 +255,12 @@ def calibrate_paths(paths: list[Path], *, settle_s: float, knot: float | None, w
 
     from joint_calib.errors import UserError
 
+    from .align import check_common_options
     from .calibration import build_calibration
 
     if not paths:
         raise UserError("no logs given; pass one or more .mcap logs")
+    check_common_options(settle_s=settle_s, error_knot_s=knot, workers=workers)
     args = [(p, settle_s, knot) for p in paths]
     n = max(1, min(len(paths), workers or os.cpu_count() or 1))
     results = []
@@ -346,7 +356,9 @@ def calibrate(logs: tuple[Path, ...], out: Path, as_json: bool, settle_s: float,
     """
     from .align import command_line
     from .calibration import to_json, write_calibration
+    from .dataset import check_output_file
 
+    check_output_file(out)  # before the work, not after it
     cal = calibrate_paths(list(logs), settle_s=settle_s, knot=error_knots_s or None, workers=workers,
                           command=command_line(), progress=_progress_printer(len(logs), "calibrating"))
     write_calibration(out, cal)
@@ -391,16 +403,12 @@ def align(logs: tuple[Path, ...], out: Path, cal_path: Path | None, split: str, 
       joint-calib align a.mcap b.mcap c.mcap --split by-log -o data/abc
       joint-calib calibrate a.mcap -o cal.json && joint-calib align b.mcap --calibration cal.json -o data/b
     """
-    from joint_calib.errors import DatasetError
-
     from .align import align_logs, command_line, parse_fractions
     from .calibration import read_calibration
+    from .dataset import check_output_dir
 
     fr = parse_fractions(fractions)
-    if (out / "meta" / "info.json").exists() and not force:
-        raise DatasetError("dataset already exists; choose another -o or pass --force", path=out)
-    if out.exists() and not out.is_dir():
-        raise DatasetError("exists and is not a directory; choose another -o", path=out)
+    check_output_dir(out, overwrite=force)  # before the work, not after it
     cal = read_calibration(cal_path) if cal_path else None
     ds, used = align_logs(list(logs), out, calibration=cal, split=split, fractions=fr, guard_s=guard_s,
                           episode_gap_s=episode_gap_s, settle_s=settle_s, error_knot_s=error_knots_s or None,

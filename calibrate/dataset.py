@@ -48,7 +48,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from joint_calib.errors import DatasetError
+from joint_calib.errors import DatasetError, UserError
 
 FORMAT_NAME = "joint-calib-dataset"
 FORMAT_VERSION = "1"
@@ -308,10 +308,7 @@ def write_dataset(
     stats = compute_stats(all_frames, sensor_count)
 
     data_dir, meta_dir = path / "data", path / "meta"
-    if path.exists() and not path.is_dir():
-        raise DatasetError("exists and is not a directory; choose another -o path", path=path)
-    if not overwrite and (meta_dir / "info.json").exists():
-        raise DatasetError("dataset already exists; choose another -o path or pass --force", path=path)
+    check_output_dir(path, overwrite=overwrite)
     data_dir.mkdir(parents=True, exist_ok=True)
     meta_dir.mkdir(parents=True, exist_ok=True)
     for old in data_dir.glob("*.parquet"):
@@ -321,6 +318,37 @@ def write_dataset(
     (meta_dir / "info.json").write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
     (meta_dir / "stats.json").write_text(json.dumps(stats, indent=2, default=_json_default) + "\n")
     return load_dataset(path)
+
+
+def check_output_dir(path: str | Path, *, overwrite: bool = False) -> None:
+    """Refuse an output path that would mix a dataset into something else: a file, a directory
+    with other content (a model directory, say), or an existing dataset without ``overwrite``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DatasetError("exists and is not a directory; choose another -o path", path=path)
+    if (path / "meta" / "info.json").exists():
+        if not overwrite:
+            raise DatasetError("dataset already exists; choose another -o path or pass --force", path=path)
+        return
+    if path.is_dir():
+        held = sorted(p.name for p in path.iterdir())
+        if held:
+            shown = ", ".join(held[:3]) + (", …" if len(held) > 3 else "")
+            raise DatasetError(f"is a non-empty directory that is not a dataset (holds {shown}); "
+                               "choose a new or empty -o path", path=path)
+
+
+def check_output_file(path: str | Path, option: str = "-o") -> None:
+    """Refuse an output file path that cannot be written: a directory, or one below a file.
+    Missing folders are fine (the writers create them)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"is a directory; {option} names the file to write", path=path)
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise UserError(f"{parent} is a file, not a folder; choose another {option} path", path=path)
 
 
 def read_info(path: str | Path) -> dict[str, Any]:

@@ -103,9 +103,14 @@ def main(argv: list[str] | None = None) -> None:
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         sys.exit(130)
+    except click.UsageError as err:
+        # one line like every other user error, naming where the options are explained
+        cmd = err.ctx.command_path if err.ctx is not None else "joint-calib"
+        click.echo(f"error: {err.format_message()} (see {cmd} --help)", err=True)
+        sys.exit(2)
     except click.ClickException as err:
         err.show()
-        sys.exit(2 if isinstance(err, click.UsageError) else err.exit_code)
+        sys.exit(err.exit_code)
     except click.exceptions.Exit as err:
         sys.exit(err.exit_code)
     except BrokenPipeError:

@@ -226,6 +226,10 @@ def test_align_cli_truncated_and_reuse_of_calibration(tmp_path: Path) -> None:
     summary = json.loads(res.stdout)
     assert summary["rows"] == len(ds.frames) and set(summary["splits"]) == {"train", "val", "test", "guard"}
     assert sum(v["rows"] for v in summary["splits"].values()) == summary["rows"]
+    # the guard split is two separate runs: its duration is what they span, not first-to-last row
+    guard_span = sum(t[run[-1]] - t[run[0]] for run in runs)
+    assert summary["splits"]["guard"]["duration_s"] == pytest.approx(guard_span, abs=0.01)
+    assert sum(v["duration_s"] for v in summary["splits"].values()) <= t[-1] - t[0] + 0.01
     res = run_cli("info", out)
     assert res.returncode == 0 and "gt valid" in res.stdout
 
@@ -240,6 +244,10 @@ def test_info_log_has_health_section() -> None:
     assert h["trackers"]["not_ok"] > 0 and h["trackers"]["settling"] > 0
     res = run_cli("info", RECORDINGS / "faulty.mcap")
     assert res.returncode == 0 and "flagged" in res.stdout and "quaternion sign flips" in res.stdout
+    # two different counts, two different names: the driver's status bits and calibrate's flags;
+    # the summary's tracker "valid" and the health's (stricter, settling excluded) ground-truth share
+    assert "driver status flags per sensor" in res.stdout and "flagged readings per sensor" not in res.stdout
+    assert f"usable as ground truth {h['trackers']['valid_percent']:.2f} %" in res.stdout
 
 
 @pytest.mark.parametrize("command", ["calibrate", "align"])
@@ -291,3 +299,53 @@ def test_log_without_targets_names_the_channel(short_logs: list[Path], tmp_path:
     assert "given calibration" in entry["mounting"]["source"]
     assert abs(entry["truth_check"]["clock_offset_error_ms"]) < 1.0
     assert ds.frames["gt_valid"].mean() > 0.95
+
+
+def _cli_in_process(capsys: pytest.CaptureFixture, *args: object) -> tuple[int, str]:
+    from joint_calib.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    return int(exc.value.code), capsys.readouterr().err
+
+
+def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Path, capsys) -> None:
+    trunc = RECORDINGS / "truncated.mcap"
+    cases = {
+        ("align", "--guard-s", "-1"): "--guard-s -1.0: expected >= 0",
+        ("align", "--episode-gap-s", "0"): "--episode-gap-s 0.0: expected > 0",
+        ("align", "--settle-s", "-1"): "--settle-s -1.0: expected >= 0",
+        ("align", "--error-knots-s", "-0.5"): "--error-knots-s -0.5: expected >= 0",
+        ("align", "--workers", "0"): "--workers 0: expected at least 1",
+        ("calibrate", "--settle-s", "-2"): "--settle-s -2.0: expected >= 0",
+        ("calibrate", "--workers", "-1"): "--workers -1: expected at least 1",
+        ("align", "--split", "random"): "Invalid value for '--split': 'random' is not one of 'contiguous', 'by-log'",
+    }
+    for (command, *opts), needle in cases.items():
+        code, err = _cli_in_process(capsys, command, trunc, *opts, "-o", tmp_path / f"out-{command}")
+        lines = err.strip().splitlines()
+        assert code == 2 and lines[-1].startswith(f"error: {needle}"), (opts, err)
+        assert len([ln for ln in lines if ln.startswith("error:")]) == 1 and "Traceback" not in err
+        assert not (tmp_path / f"out-{command}").exists()
+    # a directory holding something else (a model directory, notes) is never mixed with a dataset,
+    # not even with --force; an empty directory is fine
+    model_like = tmp_path / "model"
+    model_like.mkdir()
+    (model_like / "config.json").write_text("{}")
+    for force in ((), ("--force",)):
+        code, err = _cli_in_process(capsys, "align", trunc, "-o", model_like, *force)
+        assert code == 2 and "not a dataset (holds config.json)" in err and str(model_like) in err, err
+        assert sorted(p.name for p in model_like.iterdir()) == ["config.json"]
+    # calibrate's -o: a directory or a path below a file is refused up front; a new folder is made
+    code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", model_like)
+    assert code == 2 and err.strip() == f"error: {model_like}: is a directory; -o names the file to write", err
+    code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", model_like / "config.json" / "c.json")
+    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, err
+    code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", tmp_path / "new" / "c.json")
+    assert code == 0, err
+    assert json.loads((tmp_path / "new" / "c.json").read_text())["format"] == "joint-calib-calibration"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, err = _cli_in_process(capsys, "align", trunc, "-o", empty)
+    assert code == 0, err
+    assert len(load_dataset(empty).frames) > 100

@@ -115,7 +115,7 @@ def test_correlation_finds_a_pure_shift():
 
 
 def _commands_and_truth(duration: float, seed: int, axes: tuple[int, ...] = (0, 1, 2)):
-    """Piecewise-linear targets at 50 Hz; the joint follows with 20 ms dead time, a 80 ms lag and a
+    """Piecewise-linear targets at 50 Hz; the joint follows with 42 ms dead time, a 80 ms lag and a
     smooth tracking error of 0.03 rad (as in the default rig)."""
     rng = np.random.default_rng(seed)
     t_cmd = T0 + np.arange(0, duration, 0.02) * 1e9

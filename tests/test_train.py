@@ -323,6 +323,21 @@ def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
     assert len(df) == n and meta["source_kind"] == "log"
     assert "error_deg" not in df.columns and df["pred_std"].notna().all()
     assert (np.diff(df["time_ns"].to_numpy()) > 0).all()
+    assert "warning" not in err  # a complete log
+
+
+def test_predict_cli_on_a_truncated_log_says_how_much_was_recovered(trained, tmp_path, capsys):
+    from collect.log_format import read_log
+
+    from .conftest import RECORDINGS
+
+    trunc = RECORDINGS / "truncated.mcap"
+    code, _, err = run_cli(["predict", trained["mlp"][0], trunc, "-o", tmp_path / "p.parquet"], capsys)
+    assert code == 0, err
+    warning = next(line for line in err.splitlines() if line.startswith("warning: "))
+    assert "truncated" in warning and "last complete chunk" in warning and str(trunc) in warning
+    n = len(read_log(trunc, topics=["/magnetic"]).stream("/magnetic"))
+    assert len(read_predictions(tmp_path / "p.parquet")[0]) == n and f"{n} magnetic readings" in warning
 
 
 def test_evaluate_matches_an_independent_streaming_count(trained, ds, capsys):
@@ -383,6 +398,55 @@ def test_train_cli_refuses_a_non_empty_model_dir(trained, ds, capsys):
     assert code == 2 and "--force" in err
 
 
+@pytest.mark.parametrize("opts", [["--window", "0"], ["--batch-size", "0"], ["--lr", "-1"], ["--lr", "0"],
+                                  ["--max-minutes", "-1"], ["--max-minutes", "0"], ["--threads", "0"],
+                                  ["--steps-per-epoch", "0"], ["--epochs", "0"], ["--patience", "0"],
+                                  ["--seed", "-1"], ["--augment-spikes", "1.5"]])
+def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
+    # these used to crash torch (--window 0, --lr -1, --seed -1) or silently train with something else
+    # (a 0 falling back to the default, a negative time budget ending before the first step: loss nan)
+    code, _, err = run_cli(["train", ds.path, "--model", "lstm", "-o", tmp_path / "m", *opts], capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith(f"error: {opts[0]} "), err
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("opts", [["--events", "-1", "--no-speed"], ["--speed-readings", "0", "--events", "0"],
+                                  ["--speed-readings", "-5", "--events", "0"], ["--spike-mT", "-5", "--no-speed"],
+                                  ["--seed", "-1", "--no-speed"], ["--split", "guard"]])
+def test_evaluate_cli_bad_options_are_exit_2_one_line(opts, trained, ds, capsys):
+    # these used to be a traceback (--speed-readings 0, --seed -1) or quietly skip robustness (--events -1)
+    code, out, err = run_cli(["evaluate", trained["mlp"][0], ds.path, *opts], capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and opts[0] in lines[0], err
+    assert out == ""
+
+
+def test_evaluate_on_a_split_without_valid_rows_and_predict_into_a_directory_are_errors(trained, ds, tmp_path, capsys):
+    frames = ds.frames.copy()
+    frames.loc[frames["split"] == "test", "split"] = "val"  # no test rows left
+    no_test = write_dataset(tmp_path / "no-test", frames, dict(ds.info))
+    code, out, err = run_cli(["evaluate", trained["mlp"][0], no_test.path, "--no-speed", "--events", "0"], capsys)
+    assert code == 2 and "the test split holds no rows with valid ground truth" in err and out == "", err
+    code, _, err = run_cli(["predict", trained["mlp"][0], ds.path, "-o", tmp_path], capsys)
+    assert code == 2 and "is a directory" in err and len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+    code, _, err = run_cli(["predict", trained["mlp"][0], "--export", "onnx", "--export-path", tmp_path], capsys)
+    assert code == 2 and err.strip() == f"error: {tmp_path}: is a directory; --export-path names the file to write", err
+    code, _, err = run_cli(["predict", trained["mlp"][0], ds.path, "-o", no_test.path / "meta" / "info.json" / "p.parquet"],
+                           capsys)
+    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_train_cli_never_writes_a_model_into_a_dataset_dir(ds, tmp_path, capsys):
+    copy = tmp_path / "ds"
+    shutil.copytree(ds.path, copy)
+    before = sorted(p.name for p in copy.iterdir())
+    code, _, err = run_cli(["train", copy, "--model", "mlp", "-o", copy, "--epochs", "1", "--force"], capsys)
+    assert code == 2 and "is a dataset directory" in err and str(copy) in err
+    assert sorted(p.name for p in copy.iterdir()) == before
+
+
 def test_train_cli_writes_a_model_dir(ds, tmp_path, capsys):
     code, _, err = run_cli(["train", ds.path, "--model", "mlp", "-o", tmp_path / "m", "--epochs", "2",
                             "--steps-per-epoch", "5", "--seed", "1"], capsys)
@@ -412,3 +476,17 @@ def test_spike_augmentation_injects_what_it_says():
     assert size[hit].min() >= 10.0 - 1e-4 and size[hit].max() <= 30.0 + 1e-4
     same, none = _augment(field, TrainSettings(augment_spikes=0.0))
     assert same is field and none is None
+
+
+def test_evaluate_table_is_unwrapped_when_piped_and_rates_carry_no_decimals(trained, ds, capsys):
+    from train.cli import _fmt
+
+    assert (_fmt(8135.787), _fmt(12.74373), _fmt(0.00103), _fmt(float("nan")), _fmt(1132)) == (
+        "8136", "12.744", "0.00103", "–", "1132")
+    code, out, err = run_cli(["evaluate", trained["mlp"][0], trained["lstm"][0], ds.path, "--events", "2",
+                              "--speed-readings", "50"], capsys)
+    assert code == 0, err
+    # the longest label stays on one line (the table used to wrap at 80 columns in a pipe or CI log)
+    assert any("error_value: error increase near event (°)" in line for line in out.splitlines())
+    hz = next(line for line in out.splitlines() if "stream sustained (Hz)" in line)
+    assert "." not in hz

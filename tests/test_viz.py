@@ -547,6 +547,23 @@ def test_a_file_that_is_not_predictions_is_a_one_line_error(dataset, tmp_path, c
     assert "predictions" in line
 
 
+def test_predictions_of_another_session_are_a_one_line_error(dataset, tmp_path, capsys):
+    # they used to be drawn (and scored against the nearest, far-away, ground-truth sample) silently
+    frames = dataset.frames.copy()
+    span = int(frames["time_ns"].max() - frames["time_ns"].min())
+    elsewhere = frames.assign(time_ns=frames["time_ns"] + span + 10**9)
+    pred_path = tmp_path / "other.parquet"
+    write_predictions_for(elsewhere, pred_path, with_truth=False)
+    out = tmp_path / "o.rrd"
+    line = _error_line(viz_in_process(capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)))
+    assert "span no time of the reviewed source" in line and str(pred_path) in line
+    assert not out.exists()
+    # overlapping only in part (a prediction run cut short) is still this session's
+    half = frames.iloc[: len(frames) // 2]
+    write_predictions_for(half, pred_path, with_truth=False)
+    assert viz_in_process(capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)).returncode == 0
+
+
 def _free_port() -> int:
     import socket
 
@@ -618,8 +635,7 @@ def test_serve_on_a_busy_port_is_a_one_line_error(sim_log, capsys):
 def test_sample_logs_convert_with_one_row_per_message(name, tmp_path):
     """The committed sample logs (recordings/): every message of every viewed channel arrives."""
     log_path = REPO / "recordings" / name
-    if not log_path.exists():
-        pytest.skip(f"{log_path} not generated yet (python recordings/make_recordings.py)")
+    assert log_path.exists(), f"{log_path} missing (python recordings/make_recordings.py)"
     out = tmp_path / "sample.rrd"
     proc = viz_cli(str(log_path), "--save", str(out))
     assert proc.returncode == 0, proc.stderr

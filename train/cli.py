@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -54,12 +55,6 @@ def train(dataset: Path, kind: str, out: Path, epochs: int, max_minutes: float |
     from calibrate.dataset import load_dataset
     from joint_calib.errors import ModelError
 
-    ds = load_dataset(dataset)
-    if out.exists() and not out.is_dir():
-        raise ModelError("exists and is not a directory; choose another -o", path=out)
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise ModelError("MODEL_DIR exists and is not empty; choose another -o or pass --force", path=out)
-
     from .training import TrainSettings, train_model
 
     arch: dict[str, Any] = {}
@@ -70,6 +65,16 @@ def train(dataset: Path, kind: str, out: Path, epochs: int, max_minutes: float |
     settings = TrainSettings(model=kind, epochs=epochs, max_minutes=max_minutes, seed=seed, device=device,
                              batch_size=batch_size, lr=lr, patience=patience, steps_per_epoch=steps_per_epoch,
                              threads=threads, arch=arch, augment_spikes=augment_spikes)
+    settings.check()  # before reading the dataset
+
+    ds = load_dataset(dataset)
+    if out.exists() and not out.is_dir():
+        raise ModelError("exists and is not a directory; choose another -o", path=out)
+    if (out / "meta" / "info.json").exists() or (out / "data").is_dir():
+        # --force replaces a model, never mixes one into a dataset directory
+        raise ModelError("is a dataset directory, not a MODEL_DIR; choose another -o", path=out)
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise ModelError("MODEL_DIR exists and is not empty; choose another -o or pass --force", path=out)
     result = train_model(ds, out, settings, progress=not quiet)
     m = result.metrics
     test = m["test"].get("geodesic_deg", {})
@@ -106,6 +111,19 @@ def evaluate(paths: tuple[Path, ...], split: str, as_json: bool, events: int, sp
     """
     if len(paths) < 2:
         raise click.UsageError("expected MODEL_DIR... DATASET (at least one model and one dataset)")
+    from joint_calib.errors import DatasetError, UserError
+
+    # numpy/torch would crash on these far into the run, or quietly skip what was asked for
+    if events < 0:
+        raise UserError(f"--events {events}: expected 0 (skip robustness) or more")
+    if not spike_mT > 0:
+        raise UserError(f"--spike-mT {spike_mT}: expected a jump size above 0 mT")
+    if seed < 0:
+        raise UserError(f"--seed {seed}: expected a non-negative integer")
+    if speed_readings < 1 and not no_speed:
+        raise UserError(f"--speed-readings {speed_readings}: expected at least 1 (or pass --no-speed)")
+    import numpy as np
+
     from calibrate.dataset import load_dataset
 
     from .data import rows_from_dataset
@@ -118,6 +136,9 @@ def evaluate(paths: tuple[Path, ...], split: str, as_json: bool, events: int, sp
     loaded = [(d, *load_model(d)) for d in model_dirs]  # fail on a bad model before any work
     ds = load_dataset(dataset)
     rows = rows_from_dataset(ds)
+    if not np.any((rows.split == split) & rows.gt_valid):
+        raise DatasetError(f"the {split} split holds no rows with valid ground truth; choose another --split "
+                           "or re-split the dataset with joint-calib align --fractions", path=ds.path)
     results = []
     for d, model, config in loaded:
         _check_sensors(config, ds.sensor_count, ds.path, "dataset")
@@ -141,6 +162,8 @@ def _fmt(v: Any, digits: int = 3) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
     if isinstance(v, float):
+        if abs(v) >= 100:  # rates and throughputs: decimals there are noise
+            return f"{v:.0f}"
         return f"{v:.{digits}g}" if abs(v) < 1e-2 and v != 0 else f"{v:.{digits}f}"
     return str(v)
 
@@ -182,7 +205,8 @@ def _print_table(out: dict[str, Any]) -> None:
     row("stream p99 (ms, 1 thread)", lambda r: r["speed"]["latency_ms"]["p99"])
     row("stream sustained (Hz)", lambda r: r["speed"]["sustained_hz"])
     row("batch (readings/s, 1 thread)", lambda r: r["speed"]["batch_readings_per_s"])
-    console = Console()
+    # piped into a file or a CI log: no 80-column wrapping of the labels and the ratio line
+    console = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 160)
     console.print(table)
     ratio = out.get("dvbf_over_lstm_peak_deviation")
     if ratio:
@@ -224,6 +248,12 @@ def predict(model_dir: Path, source: Path | None, out: Path | None, export_fmt: 
         raise click.UsageError("give SOURCE (a log or dataset) with -o, or --export FORMAT")
     if source is not None and out is None:
         raise click.UsageError("-o/--output is required with SOURCE")
+    from calibrate.dataset import check_output_file
+
+    if out is not None:  # before the work, not after it
+        check_output_file(out)
+    if export_path is not None:
+        check_output_file(export_path, "--export-path")
     model, config = load_model(model_dir)
     if source is not None:
         from .predict import predict_dataset, predict_log
@@ -236,7 +266,7 @@ def predict(model_dir: Path, source: Path | None, out: Path | None, export_fmt: 
             df = predict_dataset(model, config, ds)
             kind = "dataset"
         else:
-            df = predict_log(model, config, source)
+            df = predict_log(model, config, source, warn=lambda m: click.echo(f"warning: {m}", err=True))
             kind = "log"
         meta = {"model": config["model"], "model_dir": str(model_dir), "source": str(source), "source_kind": kind,
                 "euler": config["euler"], "software_version": __version__,

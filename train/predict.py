@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +52,7 @@ def predict_dataset(model: torch.nn.Module, config: dict, ds: Dataset) -> pd.Dat
     return df
 
 
-def rows_from_log(path: str | Path, sensor_count: int) -> Rows:
+def rows_from_log(path: str | Path, sensor_count: int, warn: Callable[[str], None] | None = None) -> Rows:
     """Magnetic readings (and held targets) of an MCAP log as :class:`Rows` without ground truth.
 
     Flags follow the dataset's rules (:func:`calibrate.health.magnetic_flags`), so the model sees
@@ -61,6 +62,12 @@ def rows_from_log(path: str | Path, sensor_count: int) -> Rows:
     from collect.log_format import TOPIC_MAGNETIC, TOPIC_TARGET, read_log
 
     log = read_log(path, topics=[TOPIC_MAGNETIC, TOPIC_TARGET], require=[TOPIC_MAGNETIC])
+    if warn is not None:  # a truncated log predicts up to its last complete chunk: say how much
+        from calibrate.logs import recovery_warning
+
+        message = recovery_warning(log)
+        if message:
+            warn(message)
     mag = log.stream(TOPIC_MAGNETIC)
     n = len(mag)
     if n == 0:
@@ -92,8 +99,10 @@ def rows_from_log(path: str | Path, sensor_count: int) -> Rows:
                 timestamp=(t - t[first]) / 1e9, split=split, segment=segment_ids(episode, split, frame))
 
 
-def predict_log(model: torch.nn.Module, config: dict, path: str | Path) -> pd.DataFrame:
-    """One row per magnetic reading of an MCAP log (time = host receive time)."""
-    rows = rows_from_log(path, int(config["sensor_count"]))
+def predict_log(model: torch.nn.Module, config: dict, path: str | Path,
+                warn: Callable[[str], None] | None = None) -> pd.DataFrame:
+    """One row per magnetic reading of an MCAP log (time = host receive time); ``warn`` hears
+    about a truncated log."""
+    rows = rows_from_log(path, int(config["sensor_count"]), warn=warn)
     df, _ = _frame(model, config, rows, rows.segment)
     return df

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from calibrate.dataset import Dataset
-from joint_calib.errors import DatasetError, DeviceError
+from joint_calib.errors import DatasetError, DeviceError, UserError
 
 from . import model_dir as md
 from .data import Normalisation, Rows, chunk_starts, rows_from_dataset, window_ends
@@ -65,6 +65,21 @@ class TrainSettings:
     kl_anneal_steps: int = 3000  # DVBF: steps for the KL weight to rise from 0.01 to 1
     threads: int | None = None
     arch: dict[str, Any] = field(default_factory=dict)
+
+    def check(self) -> None:
+        """Refuse settings that would crash torch or silently mean something else (a 0 that falls
+        back to a default, a negative time budget that ends training before its first step)."""
+        positive = {"--epochs": self.epochs, "--batch-size": self.batch_size, "--lr": self.lr,
+                    "--patience": self.patience, "--steps-per-epoch": self.steps_per_epoch,
+                    "--threads": self.threads, "--max-minutes": self.max_minutes,
+                    "--window": self.arch.get("window")}
+        for name, value in positive.items():
+            if value is not None and not value > 0:
+                raise UserError(f"{name} {value}: expected a value above 0")
+        if self.seed < 0:
+            raise UserError(f"--seed {self.seed}: expected a non-negative integer")
+        if not 0 <= self.augment_spikes <= 1:
+            raise UserError(f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1")
 
     def resolved(self) -> TrainSettings:
         out = copy.deepcopy(self)
@@ -121,6 +136,7 @@ def _joint_info(ds: Dataset) -> dict[str, Any]:
 
 def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, progress: bool = True) -> TrainResult:
     """Train one model on ``ds`` into ``out_dir``; returns the best model and its metrics."""
+    settings.check()
     st = settings.resolved()
     out_dir = Path(out_dir)
     device = _device(st.device)

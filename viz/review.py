@@ -190,6 +190,16 @@ def _build_dataset(rec: rr.RecordingStream, ds: Any, *, rig_path: Any, progress:
     return _Built(sender, layout, dataset_orientation(frames), euler, geometry)
 
 
+def check_overlap(pred_ns: np.ndarray, source_ns: np.ndarray, path: str, pred_source: str) -> None:
+    """Predictions of another log would be drawn beside (and scored against) the wrong session:
+    refuse them when their time span does not meet the reviewed source's."""
+    if not len(pred_ns) or not len(source_ns):
+        return
+    if pred_ns.max() < source_ns.min() or pred_ns.min() > source_ns.max():
+        raise UserError(f"predictions (of {pred_source}) span no time of the reviewed source; pass the predictions "
+                        "of this log or dataset", path=path)
+
+
 def _add_predictions(built: _Built, path: Path) -> Layout:
     from train.predictions import read_predictions
 
@@ -197,6 +207,7 @@ def _add_predictions(built: _Built, path: Path) -> Layout:
 
     df, meta = read_predictions(path)
     df = check_predictions(pd.DataFrame(df), str(path))
+    check_overlap(df["time_ns"].to_numpy(np.int64), built.sender.frames.reference_ns, str(path), str(meta.get("source") or "?"))
     error, error_source = prediction_error(df, euler=str(meta.get("euler") or built.euler), reference=built.reference)
     sender, layout = built.sender, built.layout
     send_predictions(sender, df, meta, built.geometry, error)
