@@ -50,8 +50,10 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import register_schema
+from scipy.spatial.transform import Rotation
 
 from joint_calib.errors import LogError
+from joint_calib.rotations import relative_rotation
 
 FORMAT_NAME = "joint-calib-log"
 FORMAT_VERSION = "1"
@@ -410,13 +412,9 @@ class LogWriter:
     def write_trackers(self, b: TrackerBatch) -> None:
         if len(b) == 0:
             return
-        from joint_calib.rotations import relative_rotation
-
         pos, quat = np.asarray(b.position_m, float), np.asarray(b.quat, float)
         rel_quat = relative_rotation(quat[:, 0], quat[:, 1]).reshape(-1, 4)
         # moving tracker's position in the base tracker's frame
-        from scipy.spatial.transform import Rotation
-
         rel_pos = Rotation.from_quat(quat[:, 0]).inv().apply(pos[:, 1] - pos[:, 0]).reshape(-1, 3)
         ok = np.asarray(b.pose_valid) & (np.asarray(b.tracking_result) == TRACKING_RUNNING_OK)
         rel_valid = ok.all(axis=1).tolist()

@@ -23,20 +23,21 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import tomli_w
 
 from joint_calib import __version__
 from joint_calib.errors import LogError, UserError
-from joint_calib.rig import Rig, rig_text
+from joint_calib.rig import Rig, default_rig_path, load_rig, rig_text
 
 from .devices import Clock, SimClock, WallClock
 from .factory import Devices, make_devices
-from .log_format import LogWriter, MagneticBatch, TargetBatch, TrackerBatch
+from .log_format import TRACKING_RUNNING_OK, LogWriter, MagneticBatch, TargetBatch, TrackerBatch
 from .trajectory import make_trajectory
 
 Speed = Literal["realtime", "max"]
@@ -281,10 +282,14 @@ class Recorder:
         )
         if devices.world is not None:
             writer.add_metadata("sim_truth", {"json": json.dumps(devices.world.sim_truth_metadata())})
-        text = rig_text(self.rig_path) if self.rig_path or self.rig.is_simulated else None
-        if text is None:
-            import tomli_w
-
+        # The file as written when there is one (comments included); the default rig's own file
+        # when the rig is the default; otherwise the rig as loaded, so the attachment never
+        # disagrees with the rig metadata.
+        if self.rig_path:
+            text = rig_text(self.rig_path)
+        elif self.rig == load_rig():
+            text = rig_text(default_rig_path())
+        else:
             text = tomli_w.dumps(rig_dict)
         writer.add_attachment("rig.toml", text.encode("utf-8"))
         writer.write_event(self.start_ns, f"session started: {self.rig.joint.name}, seed {self.seed}, speed {self.speed}")
@@ -303,7 +308,7 @@ class Recorder:
                 writer.write_sim_tracker_truth(item.truth)
             self.stats["trackers"].add(item.log_time_ns)
             if len(item):
-                ok = item.pose_valid[-1] & (item.tracking_result[-1] == 200)
+                ok = item.pose_valid[-1] & (item.tracking_result[-1] == TRACKING_RUNNING_OK)
                 self.tracker_state = " ".join(f"{r}:{'ok' if o else 'LOST'}" for r, o in zip(("base", "moving"), ok, strict=True))
         elif isinstance(item, TargetBatch):
             if not self.dry_run:
@@ -429,8 +434,6 @@ def _clip(item: Any, end_ns: int | None) -> Any:
     keep = item.log_time_ns < end_ns
     if keep.all() and clipped_truth is truth:
         return item
-    from dataclasses import fields, replace
-
     changes: dict[str, Any] = {
         f.name: getattr(item, f.name)[keep]
         for f in fields(item)

@@ -6,7 +6,6 @@ recording's rates.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,7 +17,6 @@ from .log_format import (
     TRACKER_ROLES,
     TRACKING_RUNNING_OK,
     Log,
-    read_log,
 )
 
 GAP_PERIODS = 3.0
@@ -98,6 +96,3 @@ def summarize_log(log: Log) -> dict[str, Any]:
         out["sensor_faults"] = sensors
     return out
 
-
-def summarize_path(path: str | Path) -> dict[str, Any]:
-    return summarize_log(read_log(path))

@@ -326,3 +326,18 @@ def test_recordings_are_what_the_current_code_makes(tmp_path: Path, name: str) -
     np.testing.assert_allclose(a["field_mT"], b["field_mT"], atol=lsb + 1e-4, err_msg=hint)  # a rounding tie at most
     rel_a, rel_b = old.stream(TOPIC_TRACKER_RELATIVE)["quat"], fresh.stream(TOPIC_TRACKER_RELATIVE)["quat"]
     np.testing.assert_allclose(np.abs(np.sum(rel_a * rel_b, axis=1)), 1.0, atol=1e-9, err_msg=hint)
+
+
+def test_rig_attachment_agrees_with_the_rig_that_ran(tmp_path: Path) -> None:
+    import tomllib
+
+    from collect.recorder import record
+    from joint_calib.rig import rig_from_dict
+
+    rig = load_rig()
+    changed = rig.model_copy(update={"magnetic": rig.magnetic.model_copy(update={"rate_hz": 100.0})})
+    out = tmp_path / "changed.mcap"
+    record(changed, out, duration_s=2, seed=1, speed="max")  # a rig built in code, no file
+    log = read_log(out, topics=[])
+    attached = rig_from_dict(tomllib.loads(log.attachments["rig.toml"].decode()))
+    assert attached == log.rig == changed
