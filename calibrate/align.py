@@ -69,8 +69,16 @@ def _euler_and_joint(data: LogData) -> tuple[str, dict[str, Any], dict[str, Any]
         rig = data.log.rig
     except UserError:
         sim = data.log.meta_json("sim_truth") or {}
-        return sim.get("euler", "xyz"), {"name": "joint", "id": 0, "euler": sim.get("euler", "xyz")}, None
-    return rig.joint.euler, {"name": rig.joint.name, "id": rig.joint.id, "euler": rig.joint.euler}, rig.to_dict()
+        return (
+            sim.get("euler", "xyz"),
+            {"name": "joint", "id": 0, "euler": sim.get("euler", "xyz")},
+            None,
+        )
+    return (
+        rig.joint.euler,
+        {"name": rig.joint.name, "id": rig.joint.id, "euler": rig.joint.euler},
+        rig.to_dict(),
+    )
 
 
 def ground_truth(data: LogData, entry: dict[str, Any], euler: str) -> dict[str, np.ndarray]:
@@ -106,7 +114,13 @@ def episodes(t_ns: np.ndarray, gap_s: float) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(brk)]).astype(np.int32)
 
 
-def build_frames(data: LogData, entry: dict[str, Any], euler: str, *, episode_gap_s: float = DEFAULT_EPISODE_GAP_S) -> pd.DataFrame:
+def build_frames(
+    data: LogData,
+    entry: dict[str, Any],
+    euler: str,
+    *,
+    episode_gap_s: float = DEFAULT_EPISODE_GAP_S,
+) -> pd.DataFrame:
     """The rows of one log (``split`` left empty; ``episode_index`` local to the log)."""
     order = np.argsort(data.mag_t_ns, kind="stable")
     t_sorted = data.mag_t_ns[order]
@@ -143,8 +157,14 @@ def build_frames(data: LogData, entry: dict[str, Any], euler: str, *, episode_ga
     return pd.DataFrame(cols)
 
 
-def align_log(path: str | Path, *, calibration: dict[str, Any] | None = None, settle_s: float = TRACKER_SETTLE_S,
-              episode_gap_s: float = DEFAULT_EPISODE_GAP_S, error_knot_s: float | None = 1.0) -> AlignedLog:
+def align_log(
+    path: str | Path,
+    *,
+    calibration: dict[str, Any] | None = None,
+    settle_s: float = TRACKER_SETTLE_S,
+    episode_gap_s: float = DEFAULT_EPISODE_GAP_S,
+    error_knot_s: float | None = 1.0,
+) -> AlignedLog:
     """Read, check, calibrate (unless ``calibration`` covers the log) and align one log."""
     t0 = time.perf_counter()
     data = load_log_data(path, settle_s=settle_s)
@@ -153,14 +173,27 @@ def align_log(path: str | Path, *, calibration: dict[str, Any] | None = None, se
     entry = entry_for(calibration, data.sha256) if calibration else None
     if entry is None:
         fallback = default_mounting(calibration) if calibration else None
-        entry = calibrate_log(data, euler, mounting=fallback, reuse_mounting=fallback is not None,
-                              error_knot_s=error_knot_s)
+        entry = calibrate_log(
+            data,
+            euler,
+            mounting=fallback,
+            reuse_mounting=fallback is not None,
+            error_knot_s=error_knot_s,
+        )
     t2 = time.perf_counter()
     frames = build_frames(data, entry, euler, episode_gap_s=episode_gap_s)
-    entry = {**entry, "timings_s": {"read_and_health": round(t1 - t0, 3), "calibrate": round(t2 - t1, 3),
-                                    "ground_truth": round(time.perf_counter() - t2, 3),
-                                    **entry.get("timings_s", {})}}
-    return AlignedLog(Path(path), frames, entry, rig, joint, data.duration_s, list(entry.get("warnings", [])))
+    entry = {
+        **entry,
+        "timings_s": {
+            "read_and_health": round(t1 - t0, 3),
+            "calibrate": round(t2 - t1, 3),
+            "ground_truth": round(time.perf_counter() - t2, 3),
+            **entry.get("timings_s", {}),
+        },
+    }
+    return AlignedLog(
+        Path(path), frames, entry, rig, joint, data.duration_s, list(entry.get("warnings", []))
+    )
 
 
 # ---- splits -------------------------------------------------------------------------------------
@@ -171,13 +204,19 @@ def parse_fractions(text: str | Sequence[float]) -> tuple[float, float, float]:
     try:
         vals = [float(v) for v in (text.split(",") if isinstance(text, str) else text)]
     except ValueError:
-        raise DatasetError(f"--fractions {text!r}: expected three numbers like 0.7,0.15,0.15") from None
+        raise DatasetError(
+            f"--fractions {text!r}: expected three numbers like 0.7,0.15,0.15"
+        ) from None
     if len(vals) != 3 or any(v < 0 for v in vals) or abs(sum(vals) - 1) > 1e-6:
-        raise DatasetError(f"--fractions {text!r}: expected three non-negative fractions (train,val,test) summing to 1")
+        raise DatasetError(
+            f"--fractions {text!r}: expected three non-negative fractions (train,val,test) summing to 1"
+        )
     return vals[0], vals[1], vals[2]
 
 
-def split_contiguous(t_ns: np.ndarray, fractions: tuple[float, float, float], guard_s: float) -> np.ndarray:
+def split_contiguous(
+    t_ns: np.ndarray, fractions: tuple[float, float, float], guard_s: float
+) -> np.ndarray:
     """Split labels for one log's rows (time-ordered): train | val | test blocks, in time, with
     ``guard_s`` of ``guard`` rows centred on every boundary where two splits meet."""
     n = len(t_ns)
@@ -200,14 +239,18 @@ def split_contiguous(t_ns: np.ndarray, fractions: tuple[float, float, float], gu
     return labels
 
 
-def split_by_log(shas: list[str], durations: list[float], fractions: tuple[float, float, float]) -> list[str]:
+def split_by_log(
+    shas: list[str], durations: list[float], fractions: tuple[float, float, float]
+) -> list[str]:
     """Whole logs to splits: in content-hash order, each log to the split furthest below its share."""
     n = len(shas)
     names = ["train", "val", "test"]
     wanted = [k for k in range(3) if fractions[k] > 0]
     if n < len(wanted):
-        raise DatasetError(f"--split by-log needs at least {len(wanted)} logs for the non-zero fractions (got {n}); "
-                           "pass more logs or use --split contiguous")
+        raise DatasetError(
+            f"--split by-log needs at least {len(wanted)} logs for the non-zero fractions (got {n}); "
+            "pass more logs or use --split contiguous"
+        )
     total = float(sum(durations)) or 1.0
     assigned = [0.0, 0.0, 0.0]
     out = [""] * n
@@ -228,26 +271,41 @@ def split_by_log(shas: list[str], durations: list[float], fractions: tuple[float
 # ---- the whole stage ---------------------------------------------------------------------------------
 
 
-def check_common_options(*, settle_s: float, error_knot_s: float | None, workers: int | None) -> None:
+def check_common_options(
+    *, settle_s: float, error_knot_s: float | None, workers: int | None
+) -> None:
     """The options calibrate and align share: seconds are non-negative, workers positive."""
     if not settle_s >= 0:
         raise UserError(f"--settle-s {settle_s}: expected >= 0 seconds")
     if error_knot_s is not None and not error_knot_s >= 0:
-        raise UserError(f"--error-knots-s {error_knot_s}: expected >= 0 seconds (0 = no tracking-error model)")
+        raise UserError(
+            f"--error-knots-s {error_knot_s}: expected >= 0 seconds (0 = no tracking-error model)"
+        )
     if workers is not None and workers < 1:
         raise UserError(f"--workers {workers}: expected at least 1 (leave it out to use all cores)")
 
 
 def _worker(args: tuple) -> AlignedLog:
     path, cal, settle_s, gap_s, knot = args
-    return align_log(path, calibration=cal, settle_s=settle_s, episode_gap_s=gap_s, error_knot_s=knot)
+    return align_log(
+        path, calibration=cal, settle_s=settle_s, episode_gap_s=gap_s, error_knot_s=knot
+    )
 
 
 def align_logs(
-    paths: Sequence[str | Path], out: str | Path, *, calibration: dict[str, Any] | None = None,
-    split: str = "contiguous", fractions: tuple[float, float, float] = DEFAULT_FRACTIONS, guard_s: float = DEFAULT_GUARD_S,
-    episode_gap_s: float = DEFAULT_EPISODE_GAP_S, settle_s: float = TRACKER_SETTLE_S, error_knot_s: float | None = 1.0,
-    workers: int | None = None, command: str | None = None, progress: Callable[[str], None] | None = None,
+    paths: Sequence[str | Path],
+    out: str | Path,
+    *,
+    calibration: dict[str, Any] | None = None,
+    split: str = "contiguous",
+    fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
+    guard_s: float = DEFAULT_GUARD_S,
+    episode_gap_s: float = DEFAULT_EPISODE_GAP_S,
+    settle_s: float = TRACKER_SETTLE_S,
+    error_knot_s: float | None = 1.0,
+    workers: int | None = None,
+    command: str | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> tuple[Dataset, dict[str, Any]]:
     """Align logs into a dataset at ``out``; returns the dataset and the calibration used."""
     paths = [Path(p) for p in paths]
@@ -258,7 +316,9 @@ def align_logs(
     if guard_s < 0:
         raise DatasetError(f"--guard-s {guard_s}: expected >= 0 seconds")
     if not episode_gap_s > 0:  # 0 would make every reading its own episode
-        raise DatasetError(f"--episode-gap-s {episode_gap_s}: expected > 0 seconds (default {DEFAULT_EPISODE_GAP_S})")
+        raise DatasetError(
+            f"--episode-gap-s {episode_gap_s}: expected > 0 seconds (default {DEFAULT_EPISODE_GAP_S})"
+        )
     check_common_options(settle_s=settle_s, error_knot_s=error_knot_s, workers=workers)
     seen: dict[str, Path] = {}
     for p in paths:
@@ -278,7 +338,9 @@ def align_logs(
         with ProcessPoolExecutor(max_workers=n_workers) as pool:
             futures = {pool.submit(_worker, a): a[0] for a in args}
             for fut in as_completed(futures):
-                results[futures[fut]] = fut.result()  # a LogError in a worker re-raises here, one line
+                results[futures[fut]] = (
+                    fut.result()
+                )  # a LogError in a worker re-raises here, one line
                 if progress:
                     progress(f"aligned {futures[fut]}")
     aligned = [results[p] for p in paths]
@@ -286,12 +348,16 @@ def align_logs(
     first = aligned[0]
     for a in aligned[1:]:
         if a.joint["name"] != first.joint["name"] or a.frames.shape[1] != first.frames.shape[1]:
-            raise DatasetError(f"{a.path} is of joint {a.joint['name']!r} with {a.frames.shape[1]} columns but "
-                               f"{first.path} of {first.joint['name']!r} with {first.frames.shape[1]}; align one joint per dataset")
+            raise DatasetError(
+                f"{a.path} is of joint {a.joint['name']!r} with {a.frames.shape[1]} columns but "
+                f"{first.path} of {first.joint['name']!r} with {first.frames.shape[1]}; align one joint per dataset"
+            )
     # deterministic order: by content hash, so argument order does not matter
     aligned.sort(key=lambda a: a.entry["log"]["sha256"])
     if split == "by-log":
-        labels = split_by_log([a.entry["log"]["sha256"] for a in aligned], [a.duration_s for a in aligned], fractions)
+        labels = split_by_log(
+            [a.entry["log"]["sha256"] for a in aligned], [a.duration_s for a in aligned], fractions
+        )
     parts = []
     ep_offset = 0
     for i, a in enumerate(aligned):
@@ -305,33 +371,66 @@ def align_logs(
         f["log_index"] = np.int16(i)
         parts.append(f)
     entries = [a.entry for a in aligned]
-    cal = build_calibration(entries, euler=first.joint["euler"], joint=first.joint["name"], command=command,
-                            options={"settle_s": settle_s, "error_knot_s": error_knot_s})
+    cal = build_calibration(
+        entries,
+        euler=first.joint["euler"],
+        joint=first.joint["name"],
+        command=command,
+        options={"settle_s": settle_s, "error_knot_s": error_knot_s},
+    )
     if calibration is not None:
-        cal["given_calibration"] = {"created_utc": calibration.get("created_utc"),
-                                    "software_version": calibration.get("software_version")}
+        cal["given_calibration"] = {
+            "created_utc": calibration.get("created_utc"),
+            "software_version": calibration.get("software_version"),
+        }
     from joint_calib import __version__
 
     info: dict[str, Any] = {
         "joint": first.joint,
         "rig": first.rig,
-        "sensor_count": len([c for c in first.frames.columns if c.endswith("_ok") and c.startswith("mag_s")]),
+        "sensor_count": len(
+            [c for c in first.frames.columns if c.endswith("_ok") and c.startswith("mag_s")]
+        ),
         "source_logs": [
-            {"path": str(a.path), "sha256": a.entry["log"]["sha256"], "duration_s": round(a.duration_s, 3),
-             "complete": a.entry["log"]["complete"], "rows": len(a.frames),
-             "episodes": int(a.frames["episode_index"].nunique()), "log_index": i,
-             "split": labels[i] if split == "by-log" else "contiguous",
-             "gt_valid_percent": round(100 * float(a.frames["gt_valid"].mean()), 3) if len(a.frames) else 0.0,
-             "flagged_percent": round(100 * float(1 - a.frames[[c for c in a.frames.columns if c.endswith("_ok")]].to_numpy().mean()), 4) if len(a.frames) else 0.0}
+            {
+                "path": str(a.path),
+                "sha256": a.entry["log"]["sha256"],
+                "duration_s": round(a.duration_s, 3),
+                "complete": a.entry["log"]["complete"],
+                "rows": len(a.frames),
+                "episodes": int(a.frames["episode_index"].nunique()),
+                "log_index": i,
+                "split": labels[i] if split == "by-log" else "contiguous",
+                "gt_valid_percent": round(100 * float(a.frames["gt_valid"].mean()), 3)
+                if len(a.frames)
+                else 0.0,
+                "flagged_percent": round(
+                    100
+                    * float(
+                        1
+                        - a.frames[[c for c in a.frames.columns if c.endswith("_ok")]]
+                        .to_numpy()
+                        .mean()
+                    ),
+                    4,
+                )
+                if len(a.frames)
+                else 0.0,
+            }
             for i, a in enumerate(aligned)
         ],
         "calibration": cal,
         "split": {
-            "kind": split, "fractions": {"train": fractions[0], "val": fractions[1], "test": fractions[2]},
+            "kind": split,
+            "fractions": {"train": fractions[0], "val": fractions[1], "test": fractions[2]},
             "guard_s": guard_s if split == "contiguous" else 0.0,
             "episode_gap_s": episode_gap_s,
-            "rule": ("per log, contiguous blocks in time: train, val, test; rows within guard_s/2 of a boundary are "
-                     "'guard'" if split == "contiguous" else "whole logs, in sha256 order, to the split furthest below its share"),
+            "rule": (
+                "per log, contiguous blocks in time: train, val, test; rows within guard_s/2 of a boundary are "
+                "'guard'"
+                if split == "contiguous"
+                else "whole logs, in sha256 order, to the split furthest below its share"
+            ),
         },
         "ground_truth": {
             "source": sorted({a.entry["ground_truth_source"] for a in aligned}),
@@ -340,7 +439,9 @@ def align_logs(
             "time_ns": "magnetic publish time minus the calibrated tracker_to_magnetic_offset_ns (common tracker/host clock)",
             "targets": "newest target published at or before the reading's receive time",
         },
-        "extra_columns": [{"name": "log_index", "dtype": "int16", "unit": "", "meaning": "index into source_logs"}],
+        "extra_columns": [
+            {"name": "log_index", "dtype": "int16", "unit": "", "meaning": "index into source_logs"}
+        ],
         "software_version": __version__,
         "command": command,
         "warnings": cal["warnings"],
@@ -353,5 +454,13 @@ def command_line() -> str:
     return "joint-calib " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
-__all__ = ["align_logs", "align_log", "build_frames", "ground_truth", "split_contiguous", "split_by_log",
-           "parse_fractions", "LogError"]
+__all__ = [
+    "align_logs",
+    "align_log",
+    "build_frames",
+    "ground_truth",
+    "split_contiguous",
+    "split_by_log",
+    "parse_fractions",
+    "LogError",
+]

@@ -31,11 +31,11 @@ MIN_CORRELATION = 0.2
 
 CONVENTIONS = {
     "time": "int64 ns since the Unix epoch; tracker_to_magnetic_offset_ns: a magnetic reading with publish time p "
-            "shows the physical instant of the tracker poll stamped p - offset",
+    "shows the physical instant of the tracker poll stamped p - offset",
     "frames": "R_rel = R_base_tracker^-1 · R_moving_tracker = X · R(q) · Y; X = mount_base_quat (base tracker -> "
-              "joint base frame), Y = mount_moving_quat (moving link -> moving tracker); quaternions (x, y, z, w)",
+    "joint base frame), Y = mount_moving_quat (moving link -> moving tracker); quaternions (x, y, z, w)",
     "robot_response": "q(t) = first-order lag tau_s of the zero-order-hold targets delayed by delay_s (target publish "
-                      "time -> tracker stamp, includes the tracker latency) + slowly varying tracking error",
+    "time -> tracker stamp, includes the tracker latency) + slowly varying tracking error",
 }
 
 
@@ -47,8 +47,14 @@ def _rot_err_deg(a: list[float], b: list[float]) -> float:
     return float(np.degrees((Rotation.from_quat(a).inv() * Rotation.from_quat(b)).magnitude()))
 
 
-def calibrate_log(data: LogData, euler: str, *, mounting: dict[str, Any] | None = None,
-                  reuse_mounting: bool = False, error_knot_s: float | None = ERROR_KNOT_S) -> dict[str, Any]:
+def calibrate_log(
+    data: LogData,
+    euler: str,
+    *,
+    mounting: dict[str, Any] | None = None,
+    reuse_mounting: bool = False,
+    error_knot_s: float | None = ERROR_KNOT_S,
+) -> dict[str, Any]:
     """Calibrate one log.
 
     ``mounting`` (X, Y from another calibration) is used when the log cannot determine its own
@@ -58,32 +64,55 @@ def calibrate_log(data: LogData, euler: str, *, mounting: dict[str, Any] | None 
     t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
     warnings: list[str] = list(data.warnings)
     entry: dict[str, Any] = {
-        "log": {"path": str(data.path), "sha256": data.sha256, "duration_s": round(data.duration_s, 3),
-                "complete": data.log.recovery.complete,
-                "recovered_fraction": round(data.log.recovery.fraction, 4)},
+        "log": {
+            "path": str(data.path),
+            "sha256": data.sha256,
+            "duration_s": round(data.duration_s, 3),
+            "complete": data.log.recovery.complete,
+            "recovered_fraction": round(data.log.recovery.fraction, 4),
+        },
         "ground_truth_source": truth.kind,
     }
     if truth.kind != "joint_orientation" and data.target_t_ns is None and mounting is None:
-        raise LogError("log has no /target channel; the mounting calibration needs the commanded targets "
-                       "(or pass --calibration FILE from a log of the same mounting that has them)", path=data.path)
+        raise LogError(
+            "log has no /target channel; the mounting calibration needs the commanded targets "
+            "(or pass --calibration FILE from a log of the same mounting that has them)",
+            path=data.path,
+        )
     # --- clock
     if len(t_ok) < 100:
-        raise LogError(f"only {len(t_ok)} valid ground-truth samples ({truth.health.get('source')}); "
-                       "need trackers that were tracking", path=data.path)
+        raise LogError(
+            f"only {len(t_ok)} valid ground-truth samples ({truth.health.get('source')}); "
+            "need trackers that were tracking",
+            path=data.path,
+        )
     t_start = time.perf_counter()
     try:
-        clock = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok).to_dict()
+        clock = estimate_clock_offset(
+            t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok
+        ).to_dict()
     except ValueError as exc:
         if truth.kind != "joint_orientation":
-            raise LogError(f"cannot estimate the tracker/magnetic clock offset ({exc}); the joint must move during the log",
-                           path=data.path) from None
-        clock = {"offset_ns": 0.0, "uncertainty_ns": None, "method": "assumed zero", "note": str(exc)}
-        warnings.append(f"{data.path}: the motion does not determine the clock offset of {truth.health.get('source')} "
-                        f"({exc}); assumed zero")
+            raise LogError(
+                f"cannot estimate the tracker/magnetic clock offset ({exc}); the joint must move during the log",
+                path=data.path,
+            ) from None
+        clock = {
+            "offset_ns": 0.0,
+            "uncertainty_ns": None,
+            "method": "assumed zero",
+            "note": str(exc),
+        }
+        warnings.append(
+            f"{data.path}: the motion does not determine the clock offset of {truth.health.get('source')} "
+            f"({exc}); assumed zero"
+        )
     peak = clock.get("coarse_peak")
     if peak is not None and peak < MIN_CORRELATION:
-        warnings.append(f"{data.path}: the motion-energy correlation between the streams is weak (peak {peak:.2f} < "
-                        f"{MIN_CORRELATION}); the clock offset may be wrong — record a session with more motion")
+        warnings.append(
+            f"{data.path}: the motion-energy correlation between the streams is weak (peak {peak:.2f} < "
+            f"{MIN_CORRELATION}); the clock offset may be wrong — record a session with more motion"
+        )
     if clock.get("note"):
         warnings.append(f"{data.path}: clock: {clock['note']}")
     entry["clock"] = clock
@@ -91,31 +120,66 @@ def calibrate_log(data: LogData, euler: str, *, mounting: dict[str, Any] | None 
 
     # --- mounting and robot response
     if truth.kind == "joint_orientation":
-        entry["mounting"] = {"skipped": "the log carries /joint/orientation (ground truth already in the joint frame); "
-                                        "no mounting calibration needed",
-                             "mount_base_quat": [0.0, 0.0, 0.0, 1.0], "mount_moving_quat": [0.0, 0.0, 0.0, 1.0]}
-        warnings.append(f"{data.path}: ground truth from /joint/orientation; mounting calibration skipped")
+        entry["mounting"] = {
+            "skipped": "the log carries /joint/orientation (ground truth already in the joint frame); "
+            "no mounting calibration needed",
+            "mount_base_quat": [0.0, 0.0, 0.0, 1.0],
+            "mount_moving_quat": [0.0, 0.0, 0.0, 1.0],
+        }
+        warnings.append(
+            f"{data.path}: ground truth from /joint/orientation; mounting calibration skipped"
+        )
     elif data.target_t_ns is None or (reuse_mounting and mounting is not None):
         assert mounting is not None  # checked above
-        entry["mounting"] = {**{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
-                             "source": "from the given calibration" + (" (this log has no targets)" if data.target_t_ns is None else "")}
+        entry["mounting"] = {
+            **{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
+            "source": "from the given calibration"
+            + (" (this log has no targets)" if data.target_t_ns is None else ""),
+        }
     else:
         try:
-            est = calibrate_mounting(t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s)
+            est = calibrate_mounting(
+                t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s
+            )
         except ValueError as exc:
             raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
         m = est.to_dict()
-        entry["mounting"] = {k: m[k] for k in (
-            "mount_base_quat", "mount_moving_quat", "mount_base_std_deg", "mount_moving_std_deg",
-            "residual_rms_deg", "residual_median_deg", "residual_p95_deg", "tracking_error_rms_deg",
-            "samples", "outlier_percent", "sensitivity", "angle_span_rad", "method", "closed_form")}
-        entry["robot_response"] = {"delay_s": est.delay_s, "delay_std_s": est.delay_std_s, "tau_s": est.tau_s,
-                                   "tau_std_s": est.tau_std_s, "effective_lag_s": est.delay_s + est.tau_s}
+        entry["mounting"] = {
+            k: m[k]
+            for k in (
+                "mount_base_quat",
+                "mount_moving_quat",
+                "mount_base_std_deg",
+                "mount_moving_std_deg",
+                "residual_rms_deg",
+                "residual_median_deg",
+                "residual_p95_deg",
+                "tracking_error_rms_deg",
+                "samples",
+                "outlier_percent",
+                "sensitivity",
+                "angle_span_rad",
+                "method",
+                "closed_form",
+            )
+        }
+        entry["robot_response"] = {
+            "delay_s": est.delay_s,
+            "delay_std_s": est.delay_std_s,
+            "tau_s": est.tau_s,
+            "tau_std_s": est.tau_std_s,
+            "effective_lag_s": est.delay_s + est.tau_s,
+        }
         warnings += [f"{data.path}: {w}" for w in est.warnings]
         if mounting is not None:
-            entry["mounting"]["given"] = {k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")}
+            entry["mounting"]["given"] = {
+                k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")
+            }
     entry["health"] = data.health()
-    entry["timings_s"] = {"clock": round(t_clock - t_start, 3), "mounting": round(time.perf_counter() - t_clock, 3)}
+    entry["timings_s"] = {
+        "clock": round(t_clock - t_start, 3),
+        "mounting": round(time.perf_counter() - t_clock, 3),
+    }
     entry["warnings"] = warnings
     check = truth_check(data, entry)
     if check:
@@ -128,14 +192,20 @@ def truth_check(data: LogData, entry: dict[str, Any]) -> dict[str, Any] | None:
     sim = data.log.meta_json("sim_truth")
     if not sim:
         return None
-    out: dict[str, Any] = {"note": "simulated log: estimates compared with the simulator's injected values"}
+    out: dict[str, Any] = {
+        "note": "simulated log: estimates compared with the simulator's injected values"
+    }
     if "tracker_to_magnetic_offset_ns" in sim:
-        out["clock_offset_error_ms"] = (entry["clock"]["offset_ns"] - sim["tracker_to_magnetic_offset_ns"]) / 1e6
+        out["clock_offset_error_ms"] = (
+            entry["clock"]["offset_ns"] - sim["tracker_to_magnetic_offset_ns"]
+        ) / 1e6
         out["true_clock_offset_ns"] = sim["tracker_to_magnetic_offset_ns"]
     mnt = entry.get("mounting", {})
     if "skipped" not in mnt and "mount_base_quat" in sim:
         out["mount_base_error_deg"] = _rot_err_deg(mnt["mount_base_quat"], sim["mount_base_quat"])
-        out["mount_moving_error_deg"] = _rot_err_deg(mnt["mount_moving_quat"], sim["mount_moving_quat"])
+        out["mount_moving_error_deg"] = _rot_err_deg(
+            mnt["mount_moving_quat"], sim["mount_moving_quat"]
+        )
     rr, robot = entry.get("robot_response"), sim.get("robot", {})
     if rr and "delay_s" in robot:
         true_delay = robot["delay_s"] + sim.get("tracker_latency_ns", 0) / 1e9
@@ -168,14 +238,22 @@ def combine(entries: list[dict[str, Any]]) -> dict[str, Any]:
     out["consistent"] = consistent
     out["method"] = "precision-weighted chordal mean of the per-log estimates"
     if not consistent and len(est) > 1:
-        out["warning"] = ("the logs' mounting rotations disagree beyond their uncertainties (spread "
-                          f"{max(result['mount_base_spread_deg'], result['mount_moving_spread_deg']):.2f}°): they were "
-                          "not recorded with the same mounting; align uses each log's own estimate")
+        out["warning"] = (
+            "the logs' mounting rotations disagree beyond their uncertainties (spread "
+            f"{max(result['mount_base_spread_deg'], result['mount_moving_spread_deg']):.2f}°): they were "
+            "not recorded with the same mounting; align uses each log's own estimate"
+        )
     return out
 
 
-def build_calibration(entries: list[dict[str, Any]], *, euler: str, joint: str, command: str | None = None,
-                      options: dict[str, Any] | None = None) -> dict[str, Any]:
+def build_calibration(
+    entries: list[dict[str, Any]],
+    *,
+    euler: str,
+    joint: str,
+    command: str | None = None,
+    options: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     from joint_calib import __version__
 
     combined = combine(entries)
@@ -215,7 +293,9 @@ def to_json(cal: dict[str, Any]) -> str:
 
 def write_calibration(path: str | Path, cal: dict[str, Any]) -> None:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)  # like align and predict: -o may name a new folder
+    path.parent.mkdir(
+        parents=True, exist_ok=True
+    )  # like align and predict: -o may name a new folder
     path.write_text(to_json(cal), encoding="utf-8")
 
 
@@ -223,16 +303,26 @@ def read_calibration(path: str | Path) -> dict[str, Any]:
     """Read and check a calibration file (one-line :class:`CalibrationError` otherwise)."""
     path = Path(path)
     if not path.exists():
-        raise CalibrationError("no such calibration file; create one with joint-calib calibrate LOG -o FILE", path=path)
+        raise CalibrationError(
+            "no such calibration file; create one with joint-calib calibrate LOG -o FILE", path=path
+        )
     try:
         cal = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"not valid JSON ({exc}); create it with joint-calib calibrate", path=path) from None
+        raise CalibrationError(
+            f"not valid JSON ({exc}); create it with joint-calib calibrate", path=path
+        ) from None
     if not isinstance(cal, dict) or cal.get("format") != FORMAT_NAME:
-        raise CalibrationError(f"format is not {FORMAT_NAME!r}; expected a file written by joint-calib calibrate", path=path)
+        raise CalibrationError(
+            f"format is not {FORMAT_NAME!r}; expected a file written by joint-calib calibrate",
+            path=path,
+        )
     if str(cal.get("format_version")) != FORMAT_VERSION:
-        raise CalibrationError(f"format_version {cal.get('format_version')} is not supported (this joint-calib reads "
-                               f"{FORMAT_VERSION}); re-run joint-calib calibrate", path=path)
+        raise CalibrationError(
+            f"format_version {cal.get('format_version')} is not supported (this joint-calib reads "
+            f"{FORMAT_VERSION}); re-run joint-calib calibrate",
+            path=path,
+        )
     if not isinstance(cal.get("logs"), list):
         raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
     return cal
@@ -250,9 +340,15 @@ def default_mounting(cal: dict[str, Any]) -> dict[str, Any] | None:
     """The mounting to reuse for logs the file does not cover: the combined one, else the only one."""
     comb = cal.get("combined", {})
     if "mount_base_quat" in comb:
-        return {"mount_base_quat": comb["mount_base_quat"], "mount_moving_quat": comb["mount_moving_quat"]}
+        return {
+            "mount_base_quat": comb["mount_base_quat"],
+            "mount_moving_quat": comb["mount_moving_quat"],
+        }
     for e in cal.get("logs", []):
         m = e.get("mounting", {})
         if "mount_base_quat" in m and "skipped" not in m:
-            return {"mount_base_quat": m["mount_base_quat"], "mount_moving_quat": m["mount_moving_quat"]}
+            return {
+                "mount_base_quat": m["mount_base_quat"],
+                "mount_moving_quat": m["mount_moving_quat"],
+            }
     return None

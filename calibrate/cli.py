@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-import calibrate._threads  # noqa: F401 - before numpy loads (see the module)
-from collect.summary import summarize_log
+import joint_calib.calibrate._threads  # noqa: F401 - before numpy loads (see the module)
+from joint_calib.collect.summary import summarize_log
 
 
 @click.command()
@@ -42,7 +42,7 @@ def info(path: Path, as_json: bool) -> None:
             return
         _print_dataset_summary(summary)
         return
-    from collect.log_format import read_log
+    from joint_calib.collect.log_format import read_log
 
     from .logs import health_section
 
@@ -62,8 +62,10 @@ def _print_log_summary(s: dict) -> None:
 
     console = Console(file=sys.stdout, soft_wrap=True, width=None if sys.stdout.isatty() else 160)
     state = "complete" if s["complete"] else "TRUNCATED"
-    console.print(f"[bold]{s['path']}[/bold]  {s['bytes'] / 1e6:.2f} MB, {s['duration_s']:.1f} s, {state}"
-                  + ("  (simulated rig)" if s["simulated"] else ""))
+    console.print(
+        f"[bold]{s['path']}[/bold]  {s['bytes'] / 1e6:.2f} MB, {s['duration_s']:.1f} s, {state}"
+        + ("  (simulated rig)" if s["simulated"] else "")
+    )
     if not s["complete"]:
         r = s["recovered"]
         console.print(
@@ -72,19 +74,49 @@ def _print_log_summary(s: dict) -> None:
         )
     sess = s.get("session") or {}
     if sess:
-        console.print("session: " + ", ".join(f"{k}={v}" for k, v in sess.items() if k in ("start_time_utc", "seed", "software_version", "host", "speed")))
+        console.print(
+            "session: "
+            + ", ".join(
+                f"{k}={v}"
+                for k, v in sess.items()
+                if k in ("start_time_utc", "seed", "software_version", "host", "speed")
+            )
+        )
     table = Table(title="channels")
-    for col in ("topic", "schema", "messages", "rate Hz", "median period ms", "worst gap ms", "gaps > 3 periods", "monotonic"):
+    for col in (
+        "topic",
+        "schema",
+        "messages",
+        "rate Hz",
+        "median period ms",
+        "worst gap ms",
+        "gaps > 3 periods",
+        "monotonic",
+    ):
         table.add_column(col, justify="right" if col not in ("topic", "schema") else "left")
     for topic, c in s["channels"].items():
         fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
-        table.add_row(topic, c["schema"], str(c["count"]), fmt(c.get("rate_hz"), ".2f"), fmt(c.get("median_period_ms"), ".2f"),
-                      fmt(c.get("worst_gap_ms"), ".1f"), str(c.get("gaps", 0)), "yes" if c.get("monotonic", True) and c.get("publish_monotonic", True) else "NO")
+        table.add_row(
+            topic,
+            c["schema"],
+            str(c["count"]),
+            fmt(c.get("rate_hz"), ".2f"),
+            fmt(c.get("median_period_ms"), ".2f"),
+            fmt(c.get("worst_gap_ms"), ".1f"),
+            str(c.get("gaps", 0)),
+            "yes" if c.get("monotonic", True) and c.get("publish_monotonic", True) else "NO",
+        )
     console.print(table)
     if "trackers" in s:
         t = s["trackers"]
-        console.print("trackers: " + ", ".join(f"{role} {t[role]['serial']} valid {t[role]['valid_percent']:.2f} %" for role in ("base", "moving"))
-                      + f"; both valid {t['both_valid_percent']:.2f} %")
+        console.print(
+            "trackers: "
+            + ", ".join(
+                f"{role} {t[role]['serial']} valid {t[role]['valid_percent']:.2f} %"
+                for role in ("base", "moving")
+            )
+            + f"; both valid {t['both_valid_percent']:.2f} %"
+        )
     if "sensor_faults" in s:
         parts = []
         for sid, f in s["sensor_faults"].items():
@@ -110,9 +142,11 @@ def _print_health(h: dict) -> None:
         if name not in h:
             continue
         s = h[name]
-        line = (f"  {name}: {s['count']} samples, {s.get('rate_hz') or 0:.2f} Hz, jitter {s.get('jitter_ms') or 0:.3f} ms, "
-                f"gaps {s.get('gaps', 0)} (dropped {s.get('dropped', 0)}, longest {s.get('longest_gap_ms', 0):.1f} ms), "
-                f"duplicates {s.get('duplicates', 0)}, non-monotonic {s.get('non_monotonic', 0)}")
+        line = (
+            f"  {name}: {s['count']} samples, {s.get('rate_hz') or 0:.2f} Hz, jitter {s.get('jitter_ms') or 0:.3f} ms, "
+            f"gaps {s.get('gaps', 0)} (dropped {s.get('dropped', 0)}, longest {s.get('longest_gap_ms', 0):.1f} ms), "
+            f"duplicates {s.get('duplicates', 0)}, non-monotonic {s.get('non_monotonic', 0)}"
+        )
         if "receive_jitter_ms" in s:
             line += f", receive − sample time {s['receive_minus_publish_ms']:.2f} ± {s['receive_jitter_ms']:.3f} ms"
         console.print(line)
@@ -121,11 +155,15 @@ def _print_health(h: dict) -> None:
             for sensor, f in s["flags"].items():
                 detail = ", ".join(f"{k} {v}" for k, v in f.items() if k != "any" and v)
                 parts.append(f"{sensor} {f['any']}" + (f" ({detail})" if detail else ""))
-            console.print(f"    flagged {s['flagged_percent']:.3f} % of readings: " + "; ".join(parts))
+            console.print(
+                f"    flagged {s['flagged_percent']:.3f} % of readings: " + "; ".join(parts)
+            )
         if name == "trackers":
             # stricter than the summary's "valid": settling polls after a loss are not ground truth
-            console.print(f"    usable as ground truth {s['valid_percent']:.2f} %: invalid {s['invalid']}, not OK {s['not_ok']}, "
-                          f"jumps {s['jump']}, settling {s['settling']}, quaternion sign flips {s['quaternion_sign_flips']}")
+            console.print(
+                f"    usable as ground truth {s['valid_percent']:.2f} %: invalid {s['invalid']}, not OK {s['not_ok']}, "
+                f"jumps {s['jump']}, settling {s['settling']}, quaternion sign flips {s['quaternion_sign_flips']}"
+            )
 
 
 def dataset_summary(path: Path) -> dict:
@@ -150,7 +188,9 @@ def dataset_summary(path: Path) -> dict:
             continue
         dur = float(run_dt[split_arr[1:] == name].sum())
         splits[name] = {
-            "rows": len(part), "episodes": int(part["episode_index"].nunique()), "duration_s": round(float(dur), 2),
+            "rows": len(part),
+            "episodes": int(part["episode_index"].nunique()),
+            "duration_s": round(float(dur), 2),
             "gt_valid_percent": round(100 * float(part["gt_valid"].mean()), 3),
             "flagged_percent": round(100 * float(1 - part[ok_cols].to_numpy().mean()), 4),
         }
@@ -158,18 +198,37 @@ def dataset_summary(path: Path) -> dict:
     info = ds.info
     cal = info.get("calibration", {})
     return {
-        "path": str(path), "format_version": info.get("format_version"), "fingerprint": ds.fingerprint,
-        "joint": info.get("joint"), "sensor_count": ds.sensor_count, "rows": len(f),
+        "path": str(path),
+        "format_version": info.get("format_version"),
+        "fingerprint": ds.fingerprint,
+        "joint": info.get("joint"),
+        "sensor_count": ds.sensor_count,
+        "rows": len(f),
         "episodes": int(f["episode_index"].nunique()),
         "gt_valid_percent": round(100 * float(f["gt_valid"].mean()), 3) if len(f) else 0.0,
         "splits": splits,
         "split_definition": info.get("split"),
-        "flagged_per_sensor_percent": {f"s{k}": round(100 * float(1 - ok[:, k].mean()), 4) for k in range(ok.shape[1])},
-        "any_sensor_flagged_percent": round(100 * float((~ok).any(axis=1).mean()), 4) if len(f) else 0.0,
+        "flagged_per_sensor_percent": {
+            f"s{k}": round(100 * float(1 - ok[:, k].mean()), 4) for k in range(ok.shape[1])
+        },
+        "any_sensor_flagged_percent": round(100 * float((~ok).any(axis=1).mean()), 4)
+        if len(f)
+        else 0.0,
         "sources": [
-            {**{k: s.get(k) for k in ("path", "duration_s", "rows", "gt_valid_percent", "flagged_percent")},
-             "clock_offset_ms": next((e["clock"]["offset_ns"] / 1e6 for e in cal.get("logs", [])
-                                      if e["log"]["sha256"] == s["sha256"]), None)}
+            {
+                **{
+                    k: s.get(k)
+                    for k in ("path", "duration_s", "rows", "gt_valid_percent", "flagged_percent")
+                },
+                "clock_offset_ms": next(
+                    (
+                        e["clock"]["offset_ns"] / 1e6
+                        for e in cal.get("logs", [])
+                        if e["log"]["sha256"] == s["sha256"]
+                    ),
+                    None,
+                ),
+            }
             for s in info.get("source_logs", [])
         ],
         "software_version": info.get("software_version"),
@@ -184,26 +243,43 @@ def _print_dataset_summary(s: dict) -> None:
 
     console = _console()
     j = s.get("joint") or {}
-    console.print(f"[bold]{s['path']}[/bold]  dataset format {s['format_version']}, fingerprint {s['fingerprint']}, "
-                  f"joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors")
-    console.print(f"{s['rows']} rows in {s['episodes']} episodes; ground truth valid on {s['gt_valid_percent']:.2f} %")
+    console.print(
+        f"[bold]{s['path']}[/bold]  dataset format {s['format_version']}, fingerprint {s['fingerprint']}, "
+        f"joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors"
+    )
+    console.print(
+        f"{s['rows']} rows in {s['episodes']} episodes; ground truth valid on {s['gt_valid_percent']:.2f} %"
+    )
     table = Table(title="splits")
     for col in ("split", "rows", "episodes", "duration s", "gt valid %", "flagged %"):
         table.add_column(col, justify="left" if col == "split" else "right")
     for name, v in s["splits"].items():
-        table.add_row(name, str(v["rows"]), str(v["episodes"]), f"{v['duration_s']:.1f}", f"{v['gt_valid_percent']:.2f}",
-                      f"{v['flagged_percent']:.3f}")
+        table.add_row(
+            name,
+            str(v["rows"]),
+            str(v["episodes"]),
+            f"{v['duration_s']:.1f}",
+            f"{v['gt_valid_percent']:.2f}",
+            f"{v['flagged_percent']:.3f}",
+        )
     console.print(table)
     sd = s.get("split_definition") or {}
     if sd:
-        console.print(f"split: {sd.get('kind')}, fractions {sd.get('fractions')}, guard {sd.get('guard_s')} s, "
-                      f"episodes break at gaps > {sd.get('episode_gap_s')} s")
-    console.print("flagged readings per sensor: " + ", ".join(f"{k} {v:.3f} %" for k, v in s["flagged_per_sensor_percent"].items())
-                  + f"; any sensor {s['any_sensor_flagged_percent']:.3f} %")
+        console.print(
+            f"split: {sd.get('kind')}, fractions {sd.get('fractions')}, guard {sd.get('guard_s')} s, "
+            f"episodes break at gaps > {sd.get('episode_gap_s')} s"
+        )
+    console.print(
+        "flagged readings per sensor: "
+        + ", ".join(f"{k} {v:.3f} %" for k, v in s["flagged_per_sensor_percent"].items())
+        + f"; any sensor {s['any_sensor_flagged_percent']:.3f} %"
+    )
     for src in s["sources"]:
         off = src.get("clock_offset_ms")
-        console.print(f"  source {src['path']}: {src['duration_s']} s, {src['rows']} rows, gt valid {src['gt_valid_percent']} %"
-                      + (f", clock offset {off:.3f} ms" if off is not None else ""))
+        console.print(
+            f"  source {src['path']}: {src['duration_s']} s, {src['rows']} rows, gt valid {src['gt_valid_percent']} %"
+            + (f", clock offset {off:.3f} ms" if off is not None else "")
+        )
     for w in s.get("warnings", []):
         console.print(f"[yellow]warning: {w}[/yellow]")
 
@@ -247,8 +323,15 @@ def _calibrate_one(args: tuple) -> dict:
     return {"entry": entry, "joint": joint}
 
 
-def calibrate_paths(paths: list[Path], *, settle_s: float, knot: float | None, workers: int | None,
-                    command: str | None, progress=None) -> dict:
+def calibrate_paths(
+    paths: list[Path],
+    *,
+    settle_s: float,
+    knot: float | None,
+    workers: int | None,
+    command: str | None,
+    progress=None,
+) -> dict:
     """Calibrate logs (in parallel across logs) and build the calibration document."""
     import os
     from concurrent.futures import ProcessPoolExecutor
@@ -277,44 +360,74 @@ def calibrate_paths(paths: list[Path], *, settle_s: float, knot: float | None, w
                     progress(f"calibrated {a[0]}")
     joints = {r["joint"]["name"] for r in results}
     if len(joints) > 1:
-        raise UserError(f"logs are of different joints ({', '.join(sorted(joints))}); calibrate one joint at a time")
+        raise UserError(
+            f"logs are of different joints ({', '.join(sorted(joints))}); calibrate one joint at a time"
+        )
     j = results[0]["joint"]
-    return build_calibration([r["entry"] for r in results], euler=j["euler"], joint=j["name"], command=command,
-                             options={"settle_s": settle_s, "error_knot_s": knot})
+    return build_calibration(
+        [r["entry"] for r in results],
+        euler=j["euler"],
+        joint=j["name"],
+        command=command,
+        options={"settle_s": settle_s, "error_knot_s": knot},
+    )
 
 
 def _print_calibration(cal: dict) -> None:
     console = _console()
     for e in cal["logs"]:
         c, m = e["clock"], e.get("mounting", {})
-        console.print(f"[bold]{e['log']['path']}[/bold] ({e['log']['duration_s']:.1f} s, ground truth from "
-                      f"{e['ground_truth_source']})")
+        console.print(
+            f"[bold]{e['log']['path']}[/bold] ({e['log']['duration_s']:.1f} s, ground truth from "
+            f"{e['ground_truth_source']})"
+        )
         unc = c.get("uncertainty_ns")
-        console.print(f"  clock offset tracker→magnetic: {c['offset_ns'] / 1e6:+.3f} ms"
-                      + (f" ± {unc / 1e6:.3f} ms" if unc is not None else "") + f"  ({c['method'].split(' (')[0]}" + (" + field regression)" if "field regression" in c["method"] else ")"))
+        console.print(
+            f"  clock offset tracker→magnetic: {c['offset_ns'] / 1e6:+.3f} ms"
+            + (f" ± {unc / 1e6:.3f} ms" if unc is not None else "")
+            + f"  ({c['method'].split(' (')[0]}"
+            + (" + field regression)" if "field regression" in c["method"] else ")")
+        )
         if "skipped" in m:
             console.print(f"  mounting: skipped — {m['skipped']}")
         elif "mount_base_std_deg" in m:
             rr = e["robot_response"]
-            console.print(f"  mount X (base tracker→socket) quat {_q(m['mount_base_quat'])} ± {max(m['mount_base_std_deg']):.4f}°")
-            console.print(f"  mount Y (ball→moving tracker) quat {_q(m['mount_moving_quat'])} ± {max(m['mount_moving_std_deg']):.4f}°")
-            console.print(f"  robot response: delay {rr['delay_s'] * 1e3:.1f} ± {rr['delay_std_s'] * 1e3:.1f} ms, "
-                          f"lag τ {rr['tau_s'] * 1e3:.1f} ± {rr['tau_std_s'] * 1e3:.1f} ms")
-            console.print(f"  residual after the tracking-error model: median {m['residual_median_deg']:.4f}°, "
-                          f"p95 {m['residual_p95_deg']:.4f}°; tracking error RMS "
-                          + "/".join(f"{v:.2f}" for v in m["tracking_error_rms_deg"]) + "° (q0/q1/q2)")
+            console.print(
+                f"  mount X (base tracker→socket) quat {_q(m['mount_base_quat'])} ± {max(m['mount_base_std_deg']):.4f}°"
+            )
+            console.print(
+                f"  mount Y (ball→moving tracker) quat {_q(m['mount_moving_quat'])} ± {max(m['mount_moving_std_deg']):.4f}°"
+            )
+            console.print(
+                f"  robot response: delay {rr['delay_s'] * 1e3:.1f} ± {rr['delay_std_s'] * 1e3:.1f} ms, "
+                f"lag τ {rr['tau_s'] * 1e3:.1f} ± {rr['tau_std_s'] * 1e3:.1f} ms"
+            )
+            console.print(
+                f"  residual after the tracking-error model: median {m['residual_median_deg']:.4f}°, "
+                f"p95 {m['residual_p95_deg']:.4f}°; tracking error RMS "
+                + "/".join(f"{v:.2f}" for v in m["tracking_error_rms_deg"])
+                + "° (q0/q1/q2)"
+            )
         else:
             console.print(f"  mounting: {m.get('source', 'given')}")
         tc = e.get("truth_check")
         if tc:
-            parts = [f"clock {tc['clock_offset_error_ms']:+.3f} ms"] if "clock_offset_error_ms" in tc else []
+            parts = (
+                [f"clock {tc['clock_offset_error_ms']:+.3f} ms"]
+                if "clock_offset_error_ms" in tc
+                else []
+            )
             if "mount_base_error_deg" in tc:
-                parts.append(f"X {tc['mount_base_error_deg']:.4f}°, Y {tc['mount_moving_error_deg']:.4f}°")
+                parts.append(
+                    f"X {tc['mount_base_error_deg']:.4f}°, Y {tc['mount_moving_error_deg']:.4f}°"
+                )
             console.print("  [dim]vs simulator truth: " + ", ".join(parts) + "[/dim]")
     comb = cal.get("combined", {})
     if comb.get("mounting_logs", 0) > 1:
-        console.print(f"combined over {comb['mounting_logs']} logs: X spread {comb['mount_base_spread_deg']:.4f}°, "
-                      f"Y spread {comb['mount_moving_spread_deg']:.4f}°, consistent: {comb['consistent']}")
+        console.print(
+            f"combined over {comb['mounting_logs']} logs: X spread {comb['mount_base_spread_deg']:.4f}°, "
+            f"Y spread {comb['mount_moving_spread_deg']:.4f}°, consistent: {comb['consistent']}"
+        )
 
 
 def _q(q: list[float]) -> str:
@@ -322,19 +435,39 @@ def _q(q: list[float]) -> str:
 
 
 _SETTLE_HELP = "Seconds after a tracking loss whose polls are not ground truth (trackers come back with a decaying offset)."
-_KNOT_HELP = ("Knot spacing (s) of the spline that models the robot's slowly varying tracking error during the "
-              "mounting solve; 0 = no model (plain robust least squares).")
+_KNOT_HELP = (
+    "Knot spacing (s) of the spline that models the robot's slowly varying tracking error during the "
+    "mounting solve; 0 = no model (plain robust least squares)."
+)
 
 
 @click.command()
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("-o", "--output", "out", type=click.Path(path_type=Path), default=Path("calibration.json"),
-              show_default=True, help="Calibration file to write.")
-@click.option("--json", "as_json", is_flag=True, help="Also print the calibration as JSON on stdout.")
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    type=click.Path(path_type=Path),
+    default=Path("calibration.json"),
+    show_default=True,
+    help="Calibration file to write.",
+)
+@click.option(
+    "--json", "as_json", is_flag=True, help="Also print the calibration as JSON on stdout."
+)
 @click.option("--settle-s", type=float, default=3.0, show_default=True, help=_SETTLE_HELP)
 @click.option("--error-knots-s", type=float, default=1.0, show_default=True, help=_KNOT_HELP)
-@click.option("--workers", type=int, default=None, help="Processes (default: all cores, at most one per log).")
-def calibrate(logs: tuple[Path, ...], out: Path, as_json: bool, settle_s: float, error_knots_s: float, workers: int | None) -> None:
+@click.option(
+    "--workers", type=int, default=None, help="Processes (default: all cores, at most one per log)."
+)
+def calibrate(
+    logs: tuple[Path, ...],
+    out: Path,
+    as_json: bool,
+    settle_s: float,
+    error_knots_s: float,
+    workers: int | None,
+) -> None:
     """Estimate the clock offset, the tracker mountings and the robot's response from logs.
 
     \b
@@ -359,8 +492,14 @@ def calibrate(logs: tuple[Path, ...], out: Path, as_json: bool, settle_s: float,
     from .dataset import check_output_file
 
     check_output_file(out)  # before the work, not after it
-    cal = calibrate_paths(list(logs), settle_s=settle_s, knot=error_knots_s or None, workers=workers,
-                          command=command_line(), progress=_progress_printer(len(logs), "calibrating"))
+    cal = calibrate_paths(
+        list(logs),
+        settle_s=settle_s,
+        knot=error_knots_s or None,
+        workers=workers,
+        command=command_line(),
+        progress=_progress_printer(len(logs), "calibrating"),
+    )
     write_calibration(out, cal)
     if as_json:
         click.echo(to_json(cal), nl=False)
@@ -373,21 +512,67 @@ def calibrate(logs: tuple[Path, ...], out: Path, as_json: bool, settle_s: float,
 
 @click.command()
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("-o", "--output", "out", type=click.Path(path_type=Path), required=True, help="Dataset directory to write.")
-@click.option("--calibration", "cal_path", type=click.Path(path_type=Path), default=None,
-              help="Calibration file from joint-calib calibrate. Default: calibrate the given logs now.")
-@click.option("--split", type=click.Choice(["contiguous", "by-log"]), default="contiguous", show_default=True,
-              help="contiguous: train/val/test blocks in time within each log; by-log: whole logs.")
-@click.option("--fractions", default="0.7,0.15,0.15", show_default=True, help="Train,val,test fractions (of time or of logs).")
-@click.option("--guard-s", type=float, default=1.0, show_default=True,
-              help="Guard gap (s) between blocks of different splits, rows labelled 'guard'; at least the longest model window.")
-@click.option("--episode-gap-s", type=float, default=0.5, show_default=True, help="A magnetic gap longer than this starts a new episode.")
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Dataset directory to write.",
+)
+@click.option(
+    "--calibration",
+    "cal_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Calibration file from joint-calib calibrate. Default: calibrate the given logs now.",
+)
+@click.option(
+    "--split",
+    type=click.Choice(["contiguous", "by-log"]),
+    default="contiguous",
+    show_default=True,
+    help="contiguous: train/val/test blocks in time within each log; by-log: whole logs.",
+)
+@click.option(
+    "--fractions",
+    default="0.7,0.15,0.15",
+    show_default=True,
+    help="Train,val,test fractions (of time or of logs).",
+)
+@click.option(
+    "--guard-s",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Guard gap (s) between blocks of different splits, rows labelled 'guard'; at least the longest model window.",
+)
+@click.option(
+    "--episode-gap-s",
+    type=float,
+    default=0.5,
+    show_default=True,
+    help="A magnetic gap longer than this starts a new episode.",
+)
 @click.option("--settle-s", type=float, default=3.0, show_default=True, help=_SETTLE_HELP)
 @click.option("--error-knots-s", type=float, default=1.0, show_default=True, help=_KNOT_HELP)
-@click.option("--workers", type=int, default=None, help="Processes (default: all cores, at most one per log).")
+@click.option(
+    "--workers", type=int, default=None, help="Processes (default: all cores, at most one per log)."
+)
 @click.option("--force", is_flag=True, help="Replace an existing dataset at -o.")
-def align(logs: tuple[Path, ...], out: Path, cal_path: Path | None, split: str, fractions: str, guard_s: float,
-          episode_gap_s: float, settle_s: float, error_knots_s: float, workers: int | None, force: bool) -> None:
+def align(
+    logs: tuple[Path, ...],
+    out: Path,
+    cal_path: Path | None,
+    split: str,
+    fractions: str,
+    guard_s: float,
+    episode_gap_s: float,
+    settle_s: float,
+    error_knots_s: float,
+    workers: int | None,
+    force: bool,
+) -> None:
     """Turn logs into a Parquet training set: one row per magnetic reading, with ground truth.
 
     Each reading gets the joint orientation from the trackers, interpolated (SLERP) at the
@@ -410,12 +595,25 @@ def align(logs: tuple[Path, ...], out: Path, cal_path: Path | None, split: str, 
     fr = parse_fractions(fractions)
     check_output_dir(out, overwrite=force)  # before the work, not after it
     cal = read_calibration(cal_path) if cal_path else None
-    ds, used = align_logs(list(logs), out, calibration=cal, split=split, fractions=fr, guard_s=guard_s,
-                          episode_gap_s=episode_gap_s, settle_s=settle_s, error_knot_s=error_knots_s or None,
-                          workers=workers, command=command_line(), progress=_progress_printer(len(logs), "aligning"))
+    ds, used = align_logs(
+        list(logs),
+        out,
+        calibration=cal,
+        split=split,
+        fractions=fr,
+        guard_s=guard_s,
+        episode_gap_s=episode_gap_s,
+        settle_s=settle_s,
+        error_knot_s=error_knots_s or None,
+        workers=workers,
+        command=command_line(),
+        progress=_progress_printer(len(logs), "aligning"),
+    )
     for w in used.get("warnings", []):
         click.echo(f"warning: {w}", err=True)
     rc = ds.info["row_counts"]
-    click.echo(f"wrote {out}: {rc['total']} rows in {rc['episodes']} episodes (train {rc['train']}, val {rc['val']}, "
-               f"test {rc['test']}, guard {rc['guard']}); ground truth valid on {100 * rc['gt_valid'] / max(rc['total'], 1):.2f} %",
-               err=True)
+    click.echo(
+        f"wrote {out}: {rc['total']} rows in {rc['episodes']} episodes (train {rc['train']}, val {rc['val']}, "
+        f"test {rc['test']}, guard {rc['guard']}); ground truth valid on {100 * rc['gt_valid'] / max(rc['total'], 1):.2f} %",
+        err=True,
+    )

@@ -67,7 +67,9 @@ class ClockEstimate:
 # ---- motion energy -------------------------------------------------------------------------
 
 
-def tracker_motion_energy(t_ns: np.ndarray, quat: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+def tracker_motion_energy(
+    t_ns: np.ndarray, quat: np.ndarray, max_gap_ns: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Relative angular speed (rad/s) at the midpoints of consecutive polls; NaN across gaps."""
     t_ns = np.asarray(t_ns, np.int64)
     if len(t_ns) < 2:
@@ -79,7 +81,9 @@ def tracker_motion_energy(t_ns: np.ndarray, quat: np.ndarray, max_gap_ns: float)
     return t_ns[:-1] + np.diff(t_ns) // 2, speed
 
 
-def magnetic_motion_energy(t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+def magnetic_motion_energy(
+    t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, max_gap_ns: float
+) -> tuple[np.ndarray, np.ndarray]:
     """The field's rate of change (mT/s, norm over usable sensors) at midpoints; NaN where none."""
     t_ns = np.asarray(t_ns, np.int64)
     if len(t_ns) < 2:
@@ -103,8 +107,15 @@ def _standardise(x: np.ndarray) -> np.ndarray:
     return np.where(good, (x - mu) / (sd if sd > 0 else 1.0), 0.0)
 
 
-def correlate_offset(t_a: np.ndarray, a: np.ndarray, t_b: np.ndarray, b: np.ndarray, *,
-                     max_offset_s: float = MAX_OFFSET_S, grid_s: float = GRID_S) -> tuple[float, float]:
+def correlate_offset(
+    t_a: np.ndarray,
+    a: np.ndarray,
+    t_b: np.ndarray,
+    b: np.ndarray,
+    *,
+    max_offset_s: float = MAX_OFFSET_S,
+    grid_s: float = GRID_S,
+) -> tuple[float, float]:
     """Offset (ns) maximising corr(a(t), b(t + offset)) and the normalised peak value.
 
     ``a`` is on the tracker clock, ``b`` on the magnetic clock. Coarse FFT on a grid, then a
@@ -129,14 +140,18 @@ def correlate_offset(t_a: np.ndarray, a: np.ndarray, t_b: np.ndarray, b: np.ndar
     # corr[j] = sum_t a(t) b(t + (j - m) h)
     j = int(np.argmax(corr))
     coarse = (j - m) * h
-    norm = np.sqrt(np.sum(ag * ag) * np.sum(bg[m: m + len(grid)] ** 2)) or 1.0
+    norm = np.sqrt(np.sum(ag * ag) * np.sum(bg[m : m + len(grid)] ** 2)) or 1.0
 
     def neg_corr(off: float) -> float:
         bb = _standardise(_interp_nan(grid + off, t_b, b))
         return -float(np.dot(ag, bb))
 
-    res = minimize_scalar(neg_corr, bounds=(coarse - 1.5 * h, coarse + 1.5 * h), method="bounded",
-                          options={"xatol": 1e3})  # 1 µs
+    res = minimize_scalar(
+        neg_corr,
+        bounds=(coarse - 1.5 * h, coarse + 1.5 * h),
+        method="bounded",
+        options={"xatol": 1e3},
+    )  # 1 µs
     best = float(res.x) if res.success else coarse
     return best, float(-neg_corr(best) / norm)
 
@@ -187,7 +202,9 @@ def choose_degree(samples: int, max_degree: int = MAX_POLY_DEGREE, per_term: int
     return d
 
 
-def orientation_features(quat: np.ndarray, ref: Rotation | None = None) -> tuple[np.ndarray, Rotation]:
+def orientation_features(
+    quat: np.ndarray, ref: Rotation | None = None
+) -> tuple[np.ndarray, Rotation]:
     """Rotation vectors about a reference orientation (the mean by default), standardised."""
     r = Rotation.from_quat(quat)
     if ref is None:
@@ -196,7 +213,9 @@ def orientation_features(quat: np.ndarray, ref: Rotation | None = None) -> tuple
     return u, ref
 
 
-def _field_derivative(t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+def _field_derivative(
+    t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, max_gap_ns: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Central-difference dB/dt (mT/s) at each sample, ``(N, S, 3)``; and where it is valid."""
     n = len(t_ns)
     deriv = np.full(field_mT.shape, np.nan)
@@ -205,15 +224,29 @@ def _field_derivative(t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, ma
         return deriv, valid
     span = (t_ns[2:] - t_ns[:-2]).astype(float)
     d = (field_mT[2:].astype(float) - field_mT[:-2].astype(float)) / (span / 1e9)[:, None, None]
-    good = ok[2:].all(axis=1) & ok[:-2].all(axis=1) & ok[1:-1].all(axis=1) & (span > 0) & (span <= 2 * max_gap_ns)
+    good = (
+        ok[2:].all(axis=1)
+        & ok[:-2].all(axis=1)
+        & ok[1:-1].all(axis=1)
+        & (span > 0)
+        & (span <= 2 * max_gap_ns)
+    )
     deriv[1:-1] = d
     valid[1:-1] = good
     return deriv, valid
 
 
 def field_regression_offset(
-    t_trk: np.ndarray, quat_trk: np.ndarray, t_mag: np.ndarray, field_mT: np.ndarray, ok: np.ndarray,
-    offset0_ns: float, *, degree: int | None = None, iterations: int = 4, max_samples: int = MAX_REGRESSION_SAMPLES,
+    t_trk: np.ndarray,
+    quat_trk: np.ndarray,
+    t_mag: np.ndarray,
+    field_mT: np.ndarray,
+    ok: np.ndarray,
+    offset0_ns: float,
+    *,
+    degree: int | None = None,
+    iterations: int = 4,
+    max_samples: int = MAX_REGRESSION_SAMPLES,
     blocks: int = JACKKNIFE_BLOCKS,
 ) -> tuple[float, float, int, list[float], int]:
     """Refine the offset by the field regression; returns (offset, jackknife std, samples, trace, degree).
@@ -267,8 +300,10 @@ def field_regression_offset(
         coef = cho_solve(cho_factor(gram), rhs)
         resid = yg.copy()
         for a in range(0, used, FEATURE_BLOCK):
-            resid[a : a + FEATURE_BLOCK] -= chebyshev_features(uc[a : a + FEATURE_BLOCK], degree) @ coef
-        y_perp, g_perp = resid[:, : y.shape[1]], resid[:, y.shape[1]:]
+            resid[a : a + FEATURE_BLOCK] -= (
+                chebyshev_features(uc[a : a + FEATURE_BLOCK], degree) @ coef
+            )
+        y_perp, g_perp = resid[:, : y.shape[1]], resid[:, y.shape[1] :]
         num = np.sum(g_perp * y_perp, axis=1)
         den = np.sum(g_perp * g_perp, axis=1)
         c = num.sum() / den.sum()
@@ -309,8 +344,14 @@ def field_regression_offset(
 
 
 def estimate_clock_offset(
-    t_trk: np.ndarray, quat_trk: np.ndarray, t_mag: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, *,
-    max_offset_s: float = MAX_OFFSET_S, refine: bool = True,
+    t_trk: np.ndarray,
+    quat_trk: np.ndarray,
+    t_mag: np.ndarray,
+    field_mT: np.ndarray,
+    ok: np.ndarray,
+    *,
+    max_offset_s: float = MAX_OFFSET_S,
+    refine: bool = True,
 ) -> ClockEstimate:
     """Estimate the tracker → magnetic offset; ``t_trk``/``quat_trk`` are valid polls only."""
     t_trk = np.asarray(t_trk, np.int64)
@@ -320,12 +361,20 @@ def estimate_clock_offset(
     ta, a = tracker_motion_energy(t_trk, quat_trk, trk_gap)
     tb, b = magnetic_motion_energy(t_mag, field_mT, ok, mag_gap)
     coarse, peak = correlate_offset(ta, a, tb, b, max_offset_s=max_offset_s)
-    est = ClockEstimate(offset_ns=coarse, uncertainty_ns=GRID_S * 1e9 / 2, method="motion-energy cross-correlation",
-                        coarse_offset_ns=coarse, coarse_peak=peak, samples=int(np.isfinite(b).sum()))
+    est = ClockEstimate(
+        offset_ns=coarse,
+        uncertainty_ns=GRID_S * 1e9 / 2,
+        method="motion-energy cross-correlation",
+        coarse_offset_ns=coarse,
+        coarse_peak=peak,
+        samples=int(np.isfinite(b).sum()),
+    )
     if not refine:
         return est
     try:
-        off, std, used, trace, degree = field_regression_offset(t_trk, quat_trk, t_mag, field_mT, ok, coarse)
+        off, std, used, trace, degree = field_regression_offset(
+            t_trk, quat_trk, t_mag, field_mT, ok, coarse
+        )
     except (ValueError, np.linalg.LinAlgError, LinAlgError) as exc:
         est.note = f"field regression skipped ({exc}); coarse estimate kept"
         return est
@@ -333,6 +382,8 @@ def estimate_clock_offset(
         est.note = f"field regression diverged ({(off - coarse) / 1e6:+.2f} ms from the correlation peak); coarse kept"
         return est
     est.offset_ns, est.uncertainty_ns, est.samples, est.iterations = off, std, used, trace
-    est.method = ("motion-energy cross-correlation (continuous-time, golden-section) refined by field regression "
-                  f"(B = Chebyshev polynomial of degree {degree} in the orientation + c·dB/dt, block jackknife)")
+    est.method = (
+        "motion-energy cross-correlation (continuous-time, golden-section) refined by field regression "
+        f"(B = Chebyshev polynomial of degree {degree} in the orientation + c·dB/dt, block jackknife)"
+    )
     return est

@@ -120,8 +120,13 @@ def compute_stats(frames: pd.DataFrame, sensor_count: int) -> dict[str, dict[str
         v = v[np.isfinite(v)]
         if v.size == 0:
             return {"min": None, "max": None, "mean": None, "std": None, "count": 0}  # type: ignore[dict-item]
-        return {"min": float(v.min()), "max": float(v.max()), "mean": float(v.mean()), "std": float(v.std()),
-                "count": int(v.size)}
+        return {
+            "min": float(v.min()),
+            "max": float(v.max()),
+            "mean": float(v.mean()),
+            "std": float(v.std()),
+            "count": int(v.size),
+        }
 
     for k in range(sensor_count):
         ok = train[f"mag_s{k}_ok"].to_numpy(bool)
@@ -158,16 +163,21 @@ def _coerce(frames: pd.DataFrame, sensor_count: int, where: str) -> pd.DataFrame
             bad = ~np.isin(values, SPLITS)
             if bad.any():
                 raise DatasetError(
-                    f"column split has value {values[bad][0]!r}; expected one of {', '.join(SPLITS)}", path=where
+                    f"column split has value {values[bad][0]!r}; expected one of {', '.join(SPLITS)}",
+                    path=where,
                 )
             out[name] = values
         elif dtype == "bool":
             if col.isna().any():
-                raise DatasetError(f"column {name} has missing values; expected True/False everywhere", path=where)
+                raise DatasetError(
+                    f"column {name} has missing values; expected True/False everywhere", path=where
+                )
             out[name] = col.to_numpy(dtype=bool)
         elif dtype.startswith("int"):
             if col.isna().any():
-                raise DatasetError(f"column {name} has missing values; expected integers everywhere", path=where)
+                raise DatasetError(
+                    f"column {name} has missing values; expected integers everywhere", path=where
+                )
             out[name] = col.to_numpy(dtype=dtype)
         else:
             out[name] = col.to_numpy(dtype=dtype)
@@ -210,7 +220,9 @@ class Dataset:
     def split(self, name: str) -> pd.DataFrame:
         """Rows of one split (``train``, ``val``, ``test`` or ``guard``), in time order."""
         if name not in SPLITS:
-            raise DatasetError(f"unknown split {name!r}; expected one of {', '.join(SPLITS)}", path=self.path)
+            raise DatasetError(
+                f"unknown split {name!r}; expected one of {', '.join(SPLITS)}", path=self.path
+            )
         return self.frames[self.frames["split"].to_numpy() == name]
 
     @property
@@ -229,7 +241,10 @@ class Dataset:
 
         data = self.info.get("rig")
         if not isinstance(data, dict):
-            raise DatasetError("meta/info.json has no 'rig'; re-create the dataset with joint-calib align", path=self.path)
+            raise DatasetError(
+                "meta/info.json has no 'rig'; re-create the dataset with joint-calib align",
+                path=self.path,
+            )
         return rig_from_dict(data, source=f"{self.path}/meta/info.json (rig)")
 
     @property
@@ -328,14 +343,19 @@ def check_output_dir(path: str | Path, *, overwrite: bool = False) -> None:
         raise DatasetError("exists and is not a directory; choose another -o path", path=path)
     if (path / "meta" / "info.json").exists():
         if not overwrite:
-            raise DatasetError("dataset already exists; choose another -o path or pass --force", path=path)
+            raise DatasetError(
+                "dataset already exists; choose another -o path or pass --force", path=path
+            )
         return
     if path.is_dir():
         held = sorted(p.name for p in path.iterdir())
         if held:
             shown = ", ".join(held[:3]) + (", …" if len(held) > 3 else "")
-            raise DatasetError(f"is a non-empty directory that is not a dataset (holds {shown}); "
-                               "choose a new or empty -o path", path=path)
+            raise DatasetError(
+                f"is a non-empty directory that is not a dataset (holds {shown}); "
+                "choose a new or empty -o path",
+                path=path,
+            )
 
 
 def check_output_file(path: str | Path, option: str = "-o") -> None:
@@ -348,23 +368,33 @@ def check_output_file(path: str | Path, option: str = "-o") -> None:
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if parent.exists() and not parent.is_dir():
-        raise UserError(f"{parent} is a file, not a folder; choose another {option} path", path=path)
+        raise UserError(
+            f"{parent} is a file, not a folder; choose another {option} path", path=path
+        )
 
 
 def read_info(path: str | Path) -> dict[str, Any]:
     """Read and check ``meta/info.json`` alone (cheap: no Parquet is read)."""
     path = Path(path)
     if not path.exists():
-        raise DatasetError("no such dataset directory; create one with joint-calib align", path=path)
+        raise DatasetError(
+            "no such dataset directory; create one with joint-calib align", path=path
+        )
     if not path.is_dir():
-        raise DatasetError("is not a dataset directory (expected data/ and meta/info.json)", path=path)
+        raise DatasetError(
+            "is not a dataset directory (expected data/ and meta/info.json)", path=path
+        )
     info_path = path / "meta" / "info.json"
     if not info_path.exists():
-        raise DatasetError("missing meta/info.json; not a dataset written by joint-calib align", path=path)
+        raise DatasetError(
+            "missing meta/info.json; not a dataset written by joint-calib align", path=path
+        )
     try:
         info = json.loads(info_path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"meta/info.json is not valid JSON ({exc}); re-create the dataset", path=path) from None
+        raise DatasetError(
+            f"meta/info.json is not valid JSON ({exc}); re-create the dataset", path=path
+        ) from None
     if not isinstance(info, dict):
         raise DatasetError("meta/info.json is not a JSON object; re-create the dataset", path=path)
     version = str(info.get("format_version", ""))
@@ -383,12 +413,16 @@ def load_dataset(path: str | Path) -> Dataset:
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
     if not files:
-        raise DatasetError("data/ holds no .parquet files; re-create the dataset with joint-calib align", path=path)
+        raise DatasetError(
+            "data/ holds no .parquet files; re-create the dataset with joint-calib align", path=path
+        )
     try:
         tables = [pq.read_table(f) for f in files]
         frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
     except (pa.ArrowException, OSError) as exc:
-        raise DatasetError(f"cannot read data/*.parquet ({exc}); re-create the dataset", path=path) from None
+        raise DatasetError(
+            f"cannot read data/*.parquet ({exc}); re-create the dataset", path=path
+        ) from None
     sensor_count = int(info.get("sensor_count") or infer_sensor_count(frames.columns))
     frames = _coerce(frames, sensor_count, str(path))
     stats_path = path / "meta" / "stats.json"
@@ -396,7 +430,11 @@ def load_dataset(path: str | Path) -> Dataset:
         try:
             stats = json.loads(stats_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
-            raise DatasetError(f"meta/stats.json is not valid JSON ({exc}); re-create the dataset", path=path) from None
+            raise DatasetError(
+                f"meta/stats.json is not valid JSON ({exc}); re-create the dataset", path=path
+            ) from None
     else:
         stats = compute_stats(frames, sensor_count)
-    return Dataset(path=path, frames=frames, info=info, stats=stats, _fingerprint=_fingerprint(path))
+    return Dataset(
+        path=path, frames=frames, info=info, stats=stats, _fingerprint=_fingerprint(path)
+    )

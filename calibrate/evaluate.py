@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     TOPIC_MAGNETIC,
     TOPIC_SIM_TRACKER_TRUTH,
     TOPIC_SIM_TRUTH,
@@ -36,20 +36,42 @@ from joint_calib.errors import LogError
 def _stats(err_deg: np.ndarray) -> dict[str, float]:
     err_deg = err_deg[np.isfinite(err_deg)]
     if len(err_deg) == 0:
-        return {"median_deg": float("nan"), "p99_deg": float("nan"), "mean_deg": float("nan"), "n": 0}
-    return {"median_deg": float(np.median(err_deg)), "p99_deg": float(np.percentile(err_deg, 99)),
-            "mean_deg": float(np.mean(err_deg)), "max_deg": float(np.max(err_deg)), "n": int(len(err_deg))}
+        return {
+            "median_deg": float("nan"),
+            "p99_deg": float("nan"),
+            "mean_deg": float("nan"),
+            "n": 0,
+        }
+    return {
+        "median_deg": float(np.median(err_deg)),
+        "p99_deg": float(np.percentile(err_deg, 99)),
+        "mean_deg": float(np.mean(err_deg)),
+        "max_deg": float(np.max(err_deg)),
+        "n": int(len(err_deg)),
+    }
 
 
-def compare_with_sim_truth(log_path: str | Path, frames: pd.DataFrame, entry: dict[str, Any]) -> dict[str, Any]:
+def compare_with_sim_truth(
+    log_path: str | Path, frames: pd.DataFrame, entry: dict[str, Any]
+) -> dict[str, Any]:
     """Errors of one log's dataset rows against the simulator's truth (see the module docstring).
 
     ``frames`` are the dataset rows of this log (any split), ``entry`` its calibration entry.
     """
-    log = read_log(log_path, topics=[TOPIC_MAGNETIC, TOPIC_SIM_TRUTH, TOPIC_SIM_TRACKER_TRUTH,
-                                     TOPIC_TRACKER_RELATIVE, TOPIC_TRACKER_STATE])
+    log = read_log(
+        log_path,
+        topics=[
+            TOPIC_MAGNETIC,
+            TOPIC_SIM_TRUTH,
+            TOPIC_SIM_TRACKER_TRUTH,
+            TOPIC_TRACKER_RELATIVE,
+            TOPIC_TRACKER_STATE,
+        ],
+    )
     if TOPIC_SIM_TRUTH not in log.streams:
-        raise LogError("not a simulated log (no /sim/truth); nothing to compare with", path=log_path)
+        raise LogError(
+            "not a simulated log (no /sim/truth); nothing to compare with", path=log_path
+        )
     sim, mag = log.streams[TOPIC_SIM_TRUTH], log.streams[TOPIC_MAGNETIC]
     meta = log.meta_json("sim_truth") or {}
     euler = meta.get("euler", "xyz")
@@ -63,19 +85,36 @@ def compare_with_sim_truth(log_path: str | Path, frames: pd.DataFrame, entry: di
     quat_cols = frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy()
     ours = np.degrees((Rotation.from_quat(quat_cols).inv() * q_true).magnitude())
     valid = frames["gt_valid"].to_numpy() & matched
-    out: dict[str, Any] = {"ours": _stats(ours[valid]), "gt_valid_percent": 100 * float(valid.mean())}
+    out: dict[str, Any] = {
+        "ours": _stats(ours[valid]),
+        "gt_valid_percent": 100 * float(valid.mean()),
+    }
     q_angles = frames[["q0", "q1", "q2"]].to_numpy()
-    out["ours_angles_rmse_deg"] = np.degrees(np.sqrt(np.mean((q_angles[valid] - sim["q"][i][valid]) ** 2, axis=0))).tolist()
+    out["ours_angles_rmse_deg"] = np.degrees(
+        np.sqrt(np.mean((q_angles[valid] - sim["q"][i][valid]) ** 2, axis=0))
+    ).tolist()
 
     # floor: logged relative orientation vs its noise-free truth, valid polls
-    rel, st, tt = log.streams[TOPIC_TRACKER_RELATIVE], log.streams[TOPIC_TRACKER_STATE], log.streams[TOPIC_SIM_TRACKER_TRUTH]
+    rel, st, tt = (
+        log.streams[TOPIC_TRACKER_RELATIVE],
+        log.streams[TOPIC_TRACKER_STATE],
+        log.streams[TOPIC_SIM_TRACKER_TRUTH],
+    )
     j = np.clip(np.searchsorted(tt.publish_time_ns, rel.publish_time_ns), 0, len(tt) - 1)
     same = tt.publish_time_ns[j] == rel.publish_time_ns
     ok = same & st["relative_valid"][: len(rel)] & (tt["injected"][j] == 0).all(axis=1)
-    noise = np.degrees((Rotation.from_quat(tt["relative_quat"][j]).inv() * Rotation.from_quat(rel["quat"])).magnitude())
+    noise = np.degrees(
+        (
+            Rotation.from_quat(tt["relative_quat"][j]).inv() * Rotation.from_quat(rel["quat"])
+        ).magnitude()
+    )
     out["floor"] = _stats(noise[ok])
     out["floor_median_deg"] = out["floor"]["median_deg"]
-    out["ratio_to_floor"] = out["ours"]["median_deg"] / out["floor_median_deg"] if out["floor_median_deg"] else float("nan")
+    out["ratio_to_floor"] = (
+        out["ours"]["median_deg"] / out["floor_median_deg"]
+        if out["floor_median_deg"]
+        else float("nan")
+    )
 
     # the robot's method: nearest tracker poll by receive time
     m = entry["mounting"]
@@ -86,7 +125,9 @@ def compare_with_sim_truth(log_path: str | Path, frames: pd.DataFrame, entry: di
     has = mp[at] == pub
     recv = mag.log_time_ns[order][at]  # the reading's receive time
     k = np.clip(np.searchsorted(rel.log_time_ns, recv), 1, len(rel) - 1)
-    k = np.where(np.abs(rel.log_time_ns[k - 1] - recv) <= np.abs(rel.log_time_ns[k] - recv), k - 1, k)
+    k = np.where(
+        np.abs(rel.log_time_ns[k - 1] - recv) <= np.abs(rel.log_time_ns[k] - recv), k - 1, k
+    )
     nn_ok = has & matched & st["relative_valid"][k]
     r_nn = Rotation.from_quat(rel["quat"][k])
     nn_cal = np.degrees(((x.inv() * r_nn * y.inv()).inv() * q_true).magnitude())

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_FROZEN,
     SENSOR_MISSING,
@@ -73,15 +73,20 @@ TRACKER_INVALID = 1 << 0  # a pose invalid / not connected
 TRACKER_NOT_OK = 1 << 1  # tracking result other than Running_OK
 TRACKER_JUMP = 1 << 2  # moved faster than the joint can
 TRACKER_SETTLING = 1 << 3  # shortly after a tracking loss (offset jumps decay here)
-TRACKER_FLAG_NAMES = {TRACKER_INVALID: "invalid", TRACKER_NOT_OK: "not_ok", TRACKER_JUMP: "jump",
-                      TRACKER_SETTLING: "settling"}
+TRACKER_FLAG_NAMES = {
+    TRACKER_INVALID: "invalid",
+    TRACKER_NOT_OK: "not_ok",
+    TRACKER_JUMP: "jump",
+    TRACKER_SETTLING: "settling",
+}
 
 
 # ---- stream timing ---------------------------------------------------------------------------
 
 
-def stream_health(publish_ns: np.ndarray, log_ns: np.ndarray | None = None,
-                  nominal_hz: float | None = None) -> dict[str, Any]:
+def stream_health(
+    publish_ns: np.ndarray, log_ns: np.ndarray | None = None, nominal_hz: float | None = None
+) -> dict[str, Any]:
     """Rate, jitter, gaps, duplicates and non-monotonic times of one stream.
 
     ``publish_ns`` is the source's sample time (in receive order), ``log_ns`` the receive time.
@@ -93,8 +98,16 @@ def stream_health(publish_ns: np.ndarray, log_ns: np.ndarray | None = None,
     n = len(t)
     out: dict[str, Any] = {"count": int(n)}
     if n < 2:
-        out.update(rate_hz=None, period_ms=None, jitter_ms=None, gaps=0, dropped=0, duplicates=0,
-                   non_monotonic=0, duration_s=0.0)
+        out.update(
+            rate_hz=None,
+            period_ms=None,
+            jitter_ms=None,
+            gaps=0,
+            dropped=0,
+            duplicates=0,
+            non_monotonic=0,
+            duration_s=0.0,
+        )
         return out
     non_monotonic = int(np.sum(np.diff(t) < 0))
     dt = np.diff(np.sort(t)).astype(np.float64)  # gaps and duplicates regardless of arrival order
@@ -140,7 +153,9 @@ class MagneticFlags:
         out: dict[str, dict[str, int]] = {}
         for k in range(self.flags.shape[1]):
             col = self.flags[:, k]
-            out[f"s{k}"] = {name: int(np.count_nonzero(col & bit)) for bit, name in FLAG_NAMES.items()}
+            out[f"s{k}"] = {
+                name: int(np.count_nonzero(col & bit)) for bit, name in FLAG_NAMES.items()
+            }
             out[f"s{k}"]["any"] = int(np.count_nonzero(col))
         return out
 
@@ -159,7 +174,10 @@ def _runs_of_repeats(values: np.ndarray, min_run: int) -> np.ndarray:
         s = same[:, k]
         # run starts where a repeat begins: the sample before the first repeat belongs to the run
         edges = np.diff(np.concatenate([[0], s.astype(np.int8), [0]]))
-        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # repeats in [start, end)
+        starts, ends = (
+            np.flatnonzero(edges == 1),
+            np.flatnonzero(edges == -1),
+        )  # repeats in [start, end)
         length = ends - starts + 1
         keep = length >= min_run
         if not keep.any():
@@ -207,9 +225,15 @@ def block_scale(values: np.ndarray, block: int) -> np.ndarray:
     return np.repeat(wide, block, axis=0)[:n]
 
 
-def spike_flags(field_mT: np.ndarray, usable: np.ndarray, *, sigmas: float = SPIKE_SIGMAS,
-                floor_mT: float = SPIKE_FLOOR_MT, window: int = SPIKE_WINDOW,
-                scale_window: int = SPIKE_SCALE_WINDOW) -> np.ndarray:
+def spike_flags(
+    field_mT: np.ndarray,
+    usable: np.ndarray,
+    *,
+    sigmas: float = SPIKE_SIGMAS,
+    floor_mT: float = SPIKE_FLOOR_MT,
+    window: int = SPIKE_WINDOW,
+    scale_window: int = SPIKE_SCALE_WINDOW,
+) -> np.ndarray:
     """Hampel spikes on the field and on its rate of change; ``(N, S)`` bool.
 
     ``usable`` marks readings that take part (already-flagged ones are ignored as neighbours).
@@ -241,9 +265,14 @@ def spike_flags(field_mT: np.ndarray, usable: np.ndarray, *, sigmas: float = SPI
     return hit.reshape(n, s, 3).any(axis=-1)
 
 
-def magnetic_flags(field_mT: np.ndarray, status: np.ndarray | None = None,
-                   frame_counter: np.ndarray | None = None, *, range_mT: float = 160.0,
-                   lsb_mT: float = 0.13) -> MagneticFlags:
+def magnetic_flags(
+    field_mT: np.ndarray,
+    status: np.ndarray | None = None,
+    frame_counter: np.ndarray | None = None,
+    *,
+    range_mT: float = 160.0,
+    lsb_mT: float = 0.13,
+) -> MagneticFlags:
     """Flag every sensor's every reading; see the module docstring for the rules."""
     field_mT = np.asarray(field_mT)
     n, s, _ = field_mT.shape
@@ -255,7 +284,9 @@ def magnetic_flags(field_mT: np.ndarray, status: np.ndarray | None = None,
     flags[err | (status & SENSOR_ERROR_VALUE).astype(bool)] |= FLAG_ERROR_VALUE
     sat = np.any(np.abs(field_mT) >= range_mT - 0.5 * lsb_mT, axis=-1) & ~err
     flags[sat | (status & SENSOR_SATURATED).astype(bool)] |= FLAG_SATURATED
-    frozen = _runs_of_repeats(np.where(nan[..., None], np.inf, field_mT), FROZEN_MIN_RUN) & ~nan & ~err
+    frozen = (
+        _runs_of_repeats(np.where(nan[..., None], np.inf, field_mT), FROZEN_MIN_RUN) & ~nan & ~err
+    )
     if frame_counter is not None and np.any(frame_counter):
         fc = np.asarray(frame_counter)
         stuck = np.zeros((n, s), bool)
@@ -296,10 +327,17 @@ def angular_speed(t_ns: np.ndarray, quat: np.ndarray) -> np.ndarray:
     return ang / np.where(dt > 0, dt, np.nan)
 
 
-def tracker_health(t_ns: np.ndarray, rel_quat: np.ndarray, pose_valid: np.ndarray,
-                   tracking_result: np.ndarray, connected: np.ndarray | None = None, *,
-                   max_speed_rad_s: float = 2.5, settle_s: float = 1.0,
-                   noise_rad: float = 0.002) -> TrackerHealth:
+def tracker_health(
+    t_ns: np.ndarray,
+    rel_quat: np.ndarray,
+    pose_valid: np.ndarray,
+    tracking_result: np.ndarray,
+    connected: np.ndarray | None = None,
+    *,
+    max_speed_rad_s: float = 2.5,
+    settle_s: float = 1.0,
+    noise_rad: float = 0.002,
+) -> TrackerHealth:
     """Flag polls whose relative orientation cannot be trusted.
 
     ``max_speed_rad_s`` bounds how fast the joint can turn (a faster relative orientation is a
@@ -314,12 +352,16 @@ def tracker_health(t_ns: np.ndarray, rel_quat: np.ndarray, pose_valid: np.ndarra
     if connected is not None:
         pv = pv & np.asarray(connected, bool).reshape(n, -1)
     flags[~pv.all(axis=1)] |= TRACKER_INVALID
-    flags[~(np.asarray(tracking_result).reshape(n, -1) == TRACKING_RUNNING_OK).all(axis=1)] |= TRACKER_NOT_OK
+    flags[~(np.asarray(tracking_result).reshape(n, -1) == TRACKING_RUNNING_OK).all(axis=1)] |= (
+        TRACKER_NOT_OK
+    )
     quat = np.asarray(rel_quat, float)
     norm = np.linalg.norm(quat, axis=1)
     bad_q = ~np.isfinite(norm) | (np.abs(norm - 1) > 1e-3)
     flags[bad_q] |= TRACKER_INVALID
-    quat = np.where(bad_q[:, None], np.array([0.0, 0.0, 0.0, 1.0]), quat / np.where(bad_q, 1, norm)[:, None])
+    quat = np.where(
+        bad_q[:, None], np.array([0.0, 0.0, 0.0, 1.0]), quat / np.where(bad_q, 1, norm)[:, None]
+    )
     raw_dots = np.einsum("ij,ij->i", quat[1:], quat[:-1]) if n > 1 else np.zeros(0)
     sign_flips = int(np.sum(raw_dots < -0.5))
     quat = _continuous(quat)

@@ -6,7 +6,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 
-def bracket(t_src: np.ndarray, t_query: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def bracket(
+    t_src: np.ndarray, t_query: np.ndarray, max_gap_ns: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each query time: index ``i`` with ``t_src[i] <= t < t_src[i+1]``, fraction, and ok.
 
     ``ok`` is ``False`` outside the source's time span and where the bracketing samples are more
@@ -31,7 +33,9 @@ def bracket(t_src: np.ndarray, t_query: np.ndarray, max_gap_ns: float) -> tuple[
     return ic, np.clip(frac, 0.0, 1.0), ok
 
 
-def slerp(t_src: np.ndarray, quat_src: np.ndarray, t_query: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+def slerp(
+    t_src: np.ndarray, quat_src: np.ndarray, t_query: np.ndarray, max_gap_ns: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Spherical linear interpolation of orientations ``(N, 4)`` at ``t_query``.
 
     Returns ``(quat (M, 4), ok (M,))``; rows that are not ok hold the nearest source orientation
@@ -39,8 +43,11 @@ def slerp(t_src: np.ndarray, quat_src: np.ndarray, t_query: np.ndarray, max_gap_
     """
     i, frac, ok = bracket(t_src, t_query, max_gap_ns)
     if len(quat_src) < 2:
-        out = np.tile(np.asarray(quat_src, float).reshape(-1, 4)[:1], (len(t_query), 1)) if len(quat_src) else \
-            np.tile([0.0, 0.0, 0.0, 1.0], (len(t_query), 1))
+        out = (
+            np.tile(np.asarray(quat_src, float).reshape(-1, 4)[:1], (len(t_query), 1))
+            if len(quat_src)
+            else np.tile([0.0, 0.0, 0.0, 1.0], (len(t_query), 1))
+        )
         return out, ok
     r0 = Rotation.from_quat(quat_src[i])
     r1 = Rotation.from_quat(quat_src[i + 1])
@@ -49,7 +56,9 @@ def slerp(t_src: np.ndarray, quat_src: np.ndarray, t_query: np.ndarray, max_gap_
     return out, ok
 
 
-def linear(t_src: np.ndarray, values: np.ndarray, t_query: np.ndarray, max_gap_ns: float) -> tuple[np.ndarray, np.ndarray]:
+def linear(
+    t_src: np.ndarray, values: np.ndarray, t_query: np.ndarray, max_gap_ns: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation of ``(N, D)`` values; same ``ok`` rule as :func:`slerp`."""
     values = np.asarray(values, float)
     i, frac, ok = bracket(t_src, t_query, max_gap_ns)

@@ -97,8 +97,14 @@ class MountingEstimate:
 # ---- robot response --------------------------------------------------------------------------
 
 
-def robot_response(t_cmd_ns: np.ndarray, q_cmd: np.ndarray, t_query_ns: np.ndarray, delay_s: float,
-                   tau_s: float, block: int = 4096) -> np.ndarray:
+def robot_response(
+    t_cmd_ns: np.ndarray,
+    q_cmd: np.ndarray,
+    t_query_ns: np.ndarray,
+    delay_s: float,
+    tau_s: float,
+    block: int = 4096,
+) -> np.ndarray:
     """Exact first-order response to zero-order-hold commands, delayed; ``(M, 3)``.
 
     Command ``k`` holds from ``t_k + delay`` to ``t_{k+1} + delay``; the state starts at rest
@@ -128,7 +134,7 @@ def robot_response(t_cmd_ns: np.ndarray, q_cmd: np.ndarray, t_query_ns: np.ndarr
         p = np.cumprod(aa)  # p[i] = prod a[s..s+i]
         # x[s+i+1] = p[i] x[s] + sum_{j<=i} (1-a[s+j]) u[s+j] prod_{l=j+1..i} a[s+l]
         w = (1 - aa)[:, None] * u[s:e] / p[:, None]
-        x[s + 1: e + 1] = p[:, None] * (x[s] + np.cumsum(w, axis=0))
+        x[s + 1 : e + 1] = p[:, None] * (x[s] + np.cumsum(w, axis=0))
     k = np.searchsorted(t, tq, side="right") - 1
     before = k < 0
     k = np.clip(k, 0, n - 1)
@@ -155,8 +161,13 @@ def _chordal_mean(r: Rotation) -> Rotation:
     return Rotation.from_matrix(r.as_matrix().mean(axis=0)) if len(r) else Rotation.identity()
 
 
-def closed_form(rel: Rotation, joint: Rotation, rng: np.random.Generator, pairs: int = 2000,
-                min_angle: float = 0.3) -> tuple[Rotation, Rotation, float]:
+def closed_form(
+    rel: Rotation,
+    joint: Rotation,
+    rng: np.random.Generator,
+    pairs: int = 2000,
+    min_angle: float = 0.3,
+) -> tuple[Rotation, Rotation, float]:
     """Hand-eye style ``(X, Y, median residual rad)`` for ``rel ≈ X · joint · Y``."""
     n = len(rel)
     i = rng.integers(0, n, pairs)
@@ -239,9 +250,14 @@ def euler_from_matrix(m: np.ndarray, seq: str) -> np.ndarray:
     """
     if seq != "xyz":
         return Rotation.from_matrix(m).as_euler(seq)
-    return np.stack([np.arctan2(m[:, 2, 1], m[:, 2, 2]),
-                     np.arctan2(-m[:, 2, 0], np.hypot(m[:, 2, 1], m[:, 2, 2])),
-                     np.arctan2(m[:, 1, 0], m[:, 0, 0])], axis=1)
+    return np.stack(
+        [
+            np.arctan2(m[:, 2, 1], m[:, 2, 2]),
+            np.arctan2(-m[:, 2, 0], np.hypot(m[:, 2, 1], m[:, 2, 2])),
+            np.arctan2(m[:, 1, 0], m[:, 0, 0]),
+        ],
+        axis=1,
+    )
 
 
 _XYZ_ELEMENTS = [(2, 1), (2, 2), (2, 0), (1, 0), (0, 0)]
@@ -259,8 +275,14 @@ def joint_angles(rel_flat: np.ndarray, x: np.ndarray, y: np.ndarray, seq: str) -
         return Rotation.from_matrix(m).as_euler(seq)
     k = np.stack([np.outer(x[:, i], y[j, :]).ravel() for i, j in _XYZ_ELEMENTS], axis=1)
     e = rel_flat @ k  # columns: m21, m22, m20, m10, m00
-    return np.stack([np.arctan2(e[:, 0], e[:, 1]), np.arctan2(-e[:, 2], np.hypot(e[:, 0], e[:, 1])),
-                     np.arctan2(e[:, 3], e[:, 4])], axis=1)
+    return np.stack(
+        [
+            np.arctan2(e[:, 0], e[:, 1]),
+            np.arctan2(-e[:, 2], np.hypot(e[:, 0], e[:, 1])),
+            np.arctan2(e[:, 3], e[:, 4]),
+        ],
+        axis=1,
+    )
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -283,8 +305,15 @@ def _thin(n: int, max_samples: int) -> np.ndarray:
 
 
 def calibrate_mounting(
-    t_trk_ns: np.ndarray, rel_quat: np.ndarray, t_cmd_ns: np.ndarray, q_cmd: np.ndarray, euler: str = "xyz", *,
-    error_knot_s: float | None = ERROR_KNOT_S, max_samples: int = MAX_SAMPLES, seed: int = 0,
+    t_trk_ns: np.ndarray,
+    rel_quat: np.ndarray,
+    t_cmd_ns: np.ndarray,
+    q_cmd: np.ndarray,
+    euler: str = "xyz",
+    *,
+    error_knot_s: float | None = ERROR_KNOT_S,
+    max_samples: int = MAX_SAMPLES,
+    seed: int = 0,
     delay_grid_s: np.ndarray = DELAY_GRID_S,
 ) -> MountingEstimate:
     """Solve ``R_rel ≈ X · R(response(targets)) · Y``; tracker polls must already be the valid ones.
@@ -297,7 +326,9 @@ def calibrate_mounting(
     inside = t_trk_ns >= t_cmd_ns[0]
     sel = np.flatnonzero(inside)[_thin(int(inside.sum()), max_samples)]
     if len(sel) < 100:
-        raise ValueError(f"only {len(sel)} valid tracker polls overlap the targets; need at least 100")
+        raise ValueError(
+            f"only {len(sel)} valid tracker polls overlap the targets; need at least 100"
+        )
     t = t_trk_ns[sel]
     rel = Rotation.from_quat(rel_quat[sel])
     t_s = (t - t[0]) / 1e9
@@ -311,8 +342,12 @@ def calibrate_mounting(
         if best is None or med < best[3]:
             best = (x, y, float(d), med)
     x0, y0, d0, med0 = best
-    closed = {"mount_base_quat": x0.as_quat().tolist(), "mount_moving_quat": y0.as_quat().tolist(),
-              "delay_s": d0, "median_residual_deg": float(np.degrees(med0))}
+    closed = {
+        "mount_base_quat": x0.as_quat().tolist(),
+        "mount_moving_quat": y0.as_quat().tolist(),
+        "delay_s": d0,
+        "median_residual_deg": float(np.degrees(med0)),
+    }
 
     def problem(idx: np.ndarray):
         """Residual functions over the polls ``idx`` (the coarse pass uses a subsample)."""
@@ -356,13 +391,29 @@ def calibrate_mounting(
     # consecutive polls so the corners that pin the delay and lag are still resolved
     coarse_idx = _stretches(len(t), COARSE_SAMPLES)
     residual, _, _ = problem(coarse_idx)
-    sol = least_squares(residual, p0, bounds=(lo, hi), loss="soft_l1", f_scale=robust_scale(residual(p0), 1e-4),
-                        x_scale=np.array([1e-2] * 8), diff_step=1e-6, max_nfev=200)
+    sol = least_squares(
+        residual,
+        p0,
+        bounds=(lo, hi),
+        loss="soft_l1",
+        f_scale=robust_scale(residual(p0), 1e-4),
+        x_scale=np.array([1e-2] * 8),
+        diff_step=1e-6,
+        max_nfev=200,
+    )
     # fine pass on every selected poll, with the scale of the converged residuals
     residual, raw_residual, response = problem(np.arange(len(t)))
     f_scale = robust_scale(residual(sol.x), 1e-5)
-    sol = least_squares(residual, sol.x, bounds=(lo, hi), loss="soft_l1", f_scale=f_scale,
-                        x_scale=np.array([1e-3] * 8), diff_step=1e-7, max_nfev=200)
+    sol = least_squares(
+        residual,
+        sol.x,
+        bounds=(lo, hi),
+        loss="soft_l1",
+        f_scale=f_scale,
+        x_scale=np.array([1e-3] * 8),
+        diff_step=1e-7,
+        max_nfev=200,
+    )
     p = sol.x
     x = x0 * Rotation.from_rotvec(p[0:3])
     y = Rotation.from_rotvec(p[3:6]) * y0
@@ -410,7 +461,9 @@ def calibrate_mounting(
         )
     for k, s in enumerate(span):
         if s < SPAN_WARN_RAD:
-            warnings.append(f"q{k} spans only {s:.2f} rad (< {SPAN_WARN_RAD}); the calibration may be poorly excited")
+            warnings.append(
+                f"q{k} spans only {s:.2f} rad (< {SPAN_WARN_RAD}); the calibration may be poorly excited"
+            )
     model = Rotation.from_euler(euler, response(p[6], p[7]) + err_fit)
     geo = (model.inv() * x.inv() * rel * y.inv()).magnitude()
     return MountingEstimate(
@@ -418,15 +471,27 @@ def calibrate_mounting(
         mount_moving_quat=y.as_quat().tolist(),
         mount_base_std_deg=np.degrees(std[0:3]).tolist(),
         mount_moving_std_deg=np.degrees(std[3:6]).tolist(),
-        delay_s=float(p[6]), delay_std_s=float(std[6]), tau_s=float(p[7]), tau_std_s=float(std[7]),
+        delay_s=float(p[6]),
+        delay_std_s=float(std[6]),
+        tau_s=float(p[7]),
+        tau_std_s=float(std[7]),
         residual_rms_deg=np.degrees(np.sqrt(np.mean(r**2, axis=0))).tolist(),
         residual_median_deg=float(np.degrees(np.median(geo))),
         residual_p95_deg=float(np.degrees(np.percentile(geo, 95))),
         tracking_error_rms_deg=np.degrees(np.sqrt(np.mean(err_fit**2, axis=0))).tolist(),
-        samples=int(n), outlier_percent=float(100 * outlier.any(axis=1).mean()),
-        sensitivity=sv.tolist(), angle_span_rad=span,
-        method=("closed-form hand-eye init on a delay grid, then robust least squares (soft_l1) on joint-angle "
-                "residuals euler(X⁻¹·R_rel·Y⁻¹) − response(targets; delay, tau)"
-                + (f", tracking error modelled as a zero-mean cubic B-spline (knots {error_knot_s} s)" if error_knot_s else "")),
-        warnings=warnings, closed_form=closed,
+        samples=int(n),
+        outlier_percent=float(100 * outlier.any(axis=1).mean()),
+        sensitivity=sv.tolist(),
+        angle_span_rad=span,
+        method=(
+            "closed-form hand-eye init on a delay grid, then robust least squares (soft_l1) on joint-angle "
+            "residuals euler(X⁻¹·R_rel·Y⁻¹) − response(targets; delay, tau)"
+            + (
+                f", tracking error modelled as a zero-mean cubic B-spline (knots {error_knot_s} s)"
+                if error_knot_s
+                else ""
+            )
+        ),
+        warnings=warnings,
+        closed_form=closed,
     )

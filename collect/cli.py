@@ -22,18 +22,57 @@ def check_log_name(out: Path) -> None:
 
 
 @click.command()
-@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None,
-              help="Rig file (TOML). Default: the built-in simulated left shoulder.")
-@click.option("--duration", type=float, default=60.0, show_default=True,
-              help="Seconds to record; 0 = until Ctrl-C (real time only).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed for the trajectory and the simulator.")
-@click.option("--speed", type=click.Choice(["realtime", "max"]), default="realtime", show_default=True,
-              help="'max' runs a simulated rig as fast as the machine allows (simulated clock).")
-@click.option("-o", "--output", "out", type=click.Path(path_type=Path), required=True, help="The log to write (.mcap).")
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Rig file (TOML). Default: the built-in simulated left shoulder.",
+)
+@click.option(
+    "--duration",
+    type=float,
+    default=60.0,
+    show_default=True,
+    help="Seconds to record; 0 = until Ctrl-C (real time only).",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed for the trajectory and the simulator.",
+)
+@click.option(
+    "--speed",
+    type=click.Choice(["realtime", "max"]),
+    default="realtime",
+    show_default=True,
+    help="'max' runs a simulated rig as fast as the machine allows (simulated clock).",
+)
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="The log to write (.mcap).",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing log.")
-@click.option("--dry-run", is_flag=True, help="Run every source but command nothing (no targets sent).")
+@click.option(
+    "--dry-run", is_flag=True, help="Run every source but command nothing (no targets sent)."
+)
 @click.option("--quiet", is_flag=True, help="No live status display; only the final summary.")
-def collect(rig_path: Path | None, duration: float, seed: int, speed: str, out: Path, force: bool, dry_run: bool, quiet: bool) -> None:
+def collect(
+    rig_path: Path | None,
+    duration: float,
+    seed: int,
+    speed: str,
+    out: Path,
+    force: bool,
+    dry_run: bool,
+    quiet: bool,
+) -> None:
     """Drive the joint along random targets and record every stream into one MCAP log.
 
     Random-walk (or coverage) joint targets drive an open-loop trajectory while the magnetic
@@ -56,14 +95,22 @@ def collect(rig_path: Path | None, duration: float, seed: int, speed: str, out: 
 
     cmd = "joint-calib " + " ".join(sys.argv[1:]) if sys.argv else None
     result = record(
-        rig, out, duration_s=None if duration == 0 else duration, seed=seed, speed=speed,  # type: ignore[arg-type]
-        rig_path=rig_path, force=force, dry_run=dry_run, command_line=cmd,
+        rig,
+        out,
+        duration_s=None if duration == 0 else duration,
+        seed=seed,
+        speed=speed,  # type: ignore[arg-type]
+        rig_path=rig_path,
+        force=force,
+        dry_run=dry_run,
+        command_line=cmd,
         display=None if quiet else _display,
     )
     counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
     click.echo(
         f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} s of "
-        f"{rig.joint.name} in {result.wall_s:.1f} s wall, stopped by {result.stopped_by}", err=True,
+        f"{rig.joint.name} in {result.wall_s:.1f} s wall, stopped by {result.stopped_by}",
+        err=True,
     )
     click.echo(f"messages: {counts}", err=True)
 
@@ -85,12 +132,15 @@ def _display(rec) -> Iterator[None]:
             rate = s.rate(end, window)
             parts.append(f"{s.name} {s.count} ({rate:.0f}/{s.expected_hz:.0f} Hz, gaps {s.gaps})")
         rem = rec.remaining_s()
-        when = f"{rec.elapsed_s():6.1f} s" + (f" / {rec.elapsed_s() + rem:.0f} s" if rem is not None else "")
+        when = f"{rec.elapsed_s():6.1f} s" + (
+            f" / {rec.elapsed_s() + rem:.0f} s" if rem is not None else ""
+        )
         return f"{when} | " + " | ".join(parts) + f" | trackers {rec.tracker_state}"
 
     @contextlib.contextmanager
     def every(interval: float, show: Callable[[str], None]) -> Iterator[None]:
         """Show the status line every ``interval`` s while recording, and once at the end."""
+
         def loop() -> None:
             while not stop.wait(interval):
                 show(line())
@@ -108,8 +158,14 @@ def _display(rec) -> Iterator[None]:
         from rich.console import Console
         from rich.live import Live
 
-        with Live(console=Console(stderr=True), refresh_per_second=4, transient=False) as live, every(0.25, live.update):
+        with (
+            Live(console=Console(stderr=True), refresh_per_second=4, transient=False) as live,
+            every(0.25, live.update),
+        ):
             yield
     else:
-        with every(5.0 if rec.speed == "realtime" else 2.0, lambda text: print(text, file=sys.stderr, flush=True)):
+        with every(
+            5.0 if rec.speed == "realtime" else 2.0,
+            lambda text: print(text, file=sys.stderr, flush=True),
+        ):
             yield

@@ -6,9 +6,9 @@ the robot. Backends:
 ========================= ===================================== ===========================
 kind                      simulated (default)                   hardware
 ========================= ===================================== ===========================
-:class:`MagneticSource`   ``collect.sim.SimMagneticSource``     ``tle493d-i2c``, ``rosbridge``
-:class:`TrackerSource`    ``collect.sim.SimTrackerSource``      ``openvr``
-:class:`RobotSink`        ``collect.sim.SimRobotSink``          ``rosbridge``; ``none``
+:class:`MagneticSource`   ``joint_calib.collect.sim.SimMagneticSource``     ``tle493d-i2c``, ``rosbridge``
+:class:`TrackerSource`    ``joint_calib.collect.sim.SimTrackerSource``      ``openvr``
+:class:`RobotSink`        ``joint_calib.collect.sim.SimRobotSink``          ``rosbridge``; ``none``
 ========================= ===================================== ===========================
 
 Every device is a context manager: ``with source: batch = source.read()``. ``read()`` blocks

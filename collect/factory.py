@@ -22,7 +22,9 @@ class Devices:
         return [self.magnetic, self.trackers, self.robot]
 
 
-def make_devices(rig: Rig, clock: Clock, *, seed: int, block_s: float, dry_run: bool = False) -> Devices:
+def make_devices(
+    rig: Rig, clock: Clock, *, seed: int, block_s: float, dry_run: bool = False
+) -> Devices:
     """Instantiate (not connect) the magnetic source, tracker source and robot sink of ``rig``."""
     sim = None
     if "sim" in (rig.magnetic.source, rig.trackers.source, rig.robot.sink):
@@ -42,7 +44,9 @@ def make_devices(rig: Rig, clock: Clock, *, seed: int, block_s: float, dry_run: 
 
         magnetic = RosbridgeMagneticSource(rig, clock)
     else:
-        raise RigError(f"magnetic.source = {rig.magnetic.source!r} is not available in this build; use \"sim\"")
+        raise RigError(
+            f'magnetic.source = {rig.magnetic.source!r} is not available in this build; use "sim"'
+        )
 
     if rig.trackers.source == "sim":
         trackers: TrackerSource = sim[1]
@@ -51,7 +55,9 @@ def make_devices(rig: Rig, clock: Clock, *, seed: int, block_s: float, dry_run: 
 
         trackers = OpenVRTrackerSource(rig, clock)
     else:
-        raise RigError(f"trackers.source = {rig.trackers.source!r} is not available in this build; use \"sim\"")
+        raise RigError(
+            f'trackers.source = {rig.trackers.source!r} is not available in this build; use "sim"'
+        )
 
     if rig.robot.sink == "rosbridge":
         # Also under --dry-run: it connects (so the check covers the link) but publishes nothing.
@@ -63,5 +69,7 @@ def make_devices(rig: Rig, clock: Clock, *, seed: int, block_s: float, dry_run: 
     elif rig.robot.sink == "sim":
         robot = sim[2]
     else:
-        raise RigError(f"robot.sink = {rig.robot.sink!r} is not available in this build; use \"sim\" or \"none\"")
+        raise RigError(
+            f'robot.sink = {rig.robot.sink!r} is not available in this build; use "sim" or "none"'
+        )
     return Devices(magnetic, trackers, robot, world)

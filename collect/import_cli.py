@@ -10,17 +10,45 @@ import click
 
 @click.command("import")
 @click.argument("source", type=click.Path(path_type=Path))
-@click.option("-o", "--output", "out", type=click.Path(path_type=Path), required=True, help="The log to write (.mcap).")
-@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None,
-              help="Rig file (TOML) of the joint the data comes from. Default: the built-in rig, its "
-                   "sensor count and joint id adapted to the data.")
-@click.option("--map", "map_path", type=click.Path(path_type=Path), default=None,
-              help="Mapping file (TOML) saying what columns/topics mean. Default: detect them.")
-@click.option("--joint-id", type=click.IntRange(0, 255), default=None,
-              help="Keep this joint's MagneticSensor messages (0 = shoulder_left … 4 = hand_right). "
-                   "Default: the rig's joint.id with --rig, else the only id in the data.")
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="The log to write (.mcap).",
+)
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Rig file (TOML) of the joint the data comes from. Default: the built-in rig, its "
+    "sensor count and joint id adapted to the data.",
+)
+@click.option(
+    "--map",
+    "map_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Mapping file (TOML) saying what columns/topics mean. Default: detect them.",
+)
+@click.option(
+    "--joint-id",
+    type=click.IntRange(0, 255),
+    default=None,
+    help="Keep this joint's MagneticSensor messages (0 = shoulder_left … 4 = hand_right). "
+    "Default: the rig's joint.id with --rig, else the only id in the data.",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing log.")
-def import_command(source: Path, out: Path, rig_path: Path | None, map_path: Path | None, joint_id: int | None, force: bool) -> None:
+def import_command(
+    source: Path,
+    out: Path,
+    rig_path: Path | None,
+    map_path: Path | None,
+    joint_id: int | None,
+    force: bool,
+) -> None:
     """Import a ROS bag or a text/CSV log into a joint-calib log (MCAP).
 
     SOURCE is a ROS 1 .bag, a ROS 2 bag (its directory with metadata.yaml; sqlite3 or MCAP
@@ -80,7 +108,16 @@ def import_command(source: Path, out: Path, rig_path: Path | None, map_path: Pat
         click.echo(f"note: {line}", err=True)
 
     cmd = "joint-calib " + " ".join(sys.argv[1:]) if sys.argv else None
-    result = import_source(source, out, rig_path=rig_path, map_path=map_path, joint_id=joint_id, force=force, say=say, command_line=cmd)
+    result = import_source(
+        source,
+        out,
+        rig_path=rig_path,
+        map_path=map_path,
+        joint_id=joint_id,
+        force=force,
+        say=say,
+        command_line=cmd,
+    )
     counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
     click.echo(
         f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} s of "

@@ -97,7 +97,12 @@ INJECT_SPIKE = 1 << 0
 INJECT_FROZEN = 1 << 1
 INJECT_ERROR_VALUE = 1 << 2
 INJECT_DROPPED = 1 << 3  # the whole reading was dropped (no /magnetic message for it)
-INJECT_NAMES = {INJECT_SPIKE: "spike", INJECT_FROZEN: "frozen", INJECT_ERROR_VALUE: "error_value", INJECT_DROPPED: "dropped"}
+INJECT_NAMES = {
+    INJECT_SPIKE: "spike",
+    INJECT_FROZEN: "frozen",
+    INJECT_ERROR_VALUE: "error_value",
+    INJECT_DROPPED: "dropped",
+}
 
 # Tracker truth bits.
 TRACKER_INJECT_DROPOUT = 1 << 0
@@ -335,18 +340,31 @@ class LogWriter:
         self.path = Path(path)
         mode = "wb" if overwrite else "xb"
         if self.path.is_dir():
-            raise LogError("is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path)
+            raise LogError(
+                "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path
+            )
         try:
             self._file: BinaryIO = open(self.path, mode)  # noqa: SIM115 - closed in close()
         except FileExistsError:
-            raise LogError("log already exists; choose another -o path or pass --force", path=self.path) from None
+            raise LogError(
+                "log already exists; choose another -o path or pass --force", path=self.path
+            ) from None
         except FileNotFoundError:
             if not self.path.parent.is_dir():
-                raise LogError(f"output folder {self.path.parent} does not exist; create it first", path=self.path) from None
-            raise LogError("cannot create the log here; choose another -o path", path=self.path) from None
+                raise LogError(
+                    f"output folder {self.path.parent} does not exist; create it first",
+                    path=self.path,
+                ) from None
+            raise LogError(
+                "cannot create the log here; choose another -o path", path=self.path
+            ) from None
         except OSError as exc:
-            raise LogError(f"cannot create the log ({exc.strerror}); choose a writable -o path", path=self.path) from None
-        self._writer = McapWriter(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+            raise LogError(
+                f"cannot create the log ({exc.strerror}); choose a writable -o path", path=self.path
+            ) from None
+        self._writer = McapWriter(
+            self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD
+        )
         self._writer.start(profile=PROFILE, library=f"joint-calib/{_version()}")
         self._channels: dict[str, int] = {}
         self._flush_interval = flush_interval_s
@@ -364,38 +382,56 @@ class LogWriter:
         cid = self._channels.get(topic)
         if cid is None:
             schema_id = register_schema(self._writer, TOPIC_SCHEMAS[topic])
-            cid = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=schema_id)
+            cid = self._writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=schema_id
+            )
             self._channels[topic] = cid
             self.message_counts[topic] = 0
         return cid
 
     def _add(self, topic: str, log_time: int, publish_time: int, data: bytes) -> None:
-        self._writer.add_message(self._channel(topic), log_time=int(log_time), data=data, publish_time=int(publish_time))
+        self._writer.add_message(
+            self._channel(topic), log_time=int(log_time), data=data, publish_time=int(publish_time)
+        )
         self.message_counts[topic] += 1
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
-        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()})
+        self._writer.add_metadata(
+            name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
+        )
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/toml") -> None:
         now = time.time_ns()
-        self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=media_type, data=data)
+        self._writer.add_attachment(
+            create_time=now, log_time=now, name=name, media_type=media_type, data=data
+        )
 
     # -- streams (vectorised over a batch; protobuf needs one message per sample)
     def write_magnetic(self, b: MagneticBatch) -> None:
         if len(b) == 0:
             return
         n, s = b.status.shape
-        temp = b.temperature_c if b.temperature_c is not None else np.full((n, s), np.nan, np.float32)
+        temp = (
+            b.temperature_c if b.temperature_c is not None else np.full((n, s), np.nan, np.float32)
+        )
         fc = b.frame_counter if b.frame_counter is not None else np.zeros((n, s), np.uint32)
         field = np.asarray(b.field_mT, dtype=np.float32)
         xs, ys, zs = field[:, :, 0].tolist(), field[:, :, 1].tolist(), field[:, :, 2].tolist()
         st, tc, fcl = b.status.tolist(), temp.tolist(), fc.tolist()
         for i in range(n):
             msg = MagneticReading(
-                joint_id=self.joint_id, sensor_id=self.sensor_ids, x=xs[i], y=ys[i], z=zs[i],
-                status=st[i], temperature_c=tc[i], frame_counter=fcl[i],
+                joint_id=self.joint_id,
+                sensor_id=self.sensor_ids,
+                x=xs[i],
+                y=ys[i],
+                z=zs[i],
+                status=st[i],
+                temperature_c=tc[i],
+                frame_counter=fcl[i],
             )
-            self._add(TOPIC_MAGNETIC, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+            self._add(
+                TOPIC_MAGNETIC, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString()
+            )
         self._maybe_flush()
 
     def write_targets(self, b: TargetBatch) -> None:
@@ -418,16 +454,26 @@ class LogWriter:
         rel_pos = Rotation.from_quat(quat[:, 0]).inv().apply(pos[:, 1] - pos[:, 0]).reshape(-1, 3)
         ok = np.asarray(b.pose_valid) & (np.asarray(b.tracking_result) == TRACKING_RUNNING_OK)
         rel_valid = ok.all(axis=1).tolist()
-        valid, conn, res = np.asarray(b.pose_valid).tolist(), np.asarray(b.connected).tolist(), np.asarray(b.tracking_result).tolist()
+        valid, conn, res = (
+            np.asarray(b.pose_valid).tolist(),
+            np.asarray(b.connected).tolist(),
+            np.asarray(b.tracking_result).tolist(),
+        )
         posl, quatl, rpl, rql = pos.tolist(), quat.tolist(), rel_pos.tolist(), rel_quat.tolist()
         for i in range(len(b)):
             lt, pt = b.log_time_ns[i], b.publish_time_ns[i]
             for k, topic in ((0, TOPIC_TRACKER_BASE), (1, TOPIC_TRACKER_MOVING)):
                 self._add(topic, lt, pt, _pose_msg(FRAME_WORLD, pt, posl[i][k], quatl[i][k]))
-            self._add(TOPIC_TRACKER_RELATIVE, lt, pt, _pose_msg(FRAME_BASE_TRACKER, pt, rpl[i], rql[i]))
+            self._add(
+                TOPIC_TRACKER_RELATIVE, lt, pt, _pose_msg(FRAME_BASE_TRACKER, pt, rpl[i], rql[i])
+            )
             state = TrackerState(
-                role=TRACKER_ROLES, serial=self.tracker_serials, pose_valid=valid[i], connected=conn[i],
-                tracking_result=res[i], relative_valid=rel_valid[i],
+                role=TRACKER_ROLES,
+                serial=self.tracker_serials,
+                pose_valid=valid[i],
+                connected=conn[i],
+                tracking_result=res[i],
+                relative_valid=rel_valid[i],
             )
             self._add(TOPIC_TRACKER_STATE, lt, pt, state.SerializeToString())
         self._maybe_flush()
@@ -435,10 +481,19 @@ class LogWriter:
     def write_joint_orientation(self, b: JointOrientationBatch) -> None:
         if len(b) == 0:
             return
-        ql, quatl, vl = np.asarray(b.q).tolist(), np.asarray(b.quat).tolist(), np.asarray(b.valid).tolist()
+        ql, quatl, vl = (
+            np.asarray(b.q).tolist(),
+            np.asarray(b.quat).tolist(),
+            np.asarray(b.valid).tolist(),
+        )
         for i in range(len(b)):
             msg = JointOrientation(q=ql[i], quat=quatl[i], valid=vl[i])
-            self._add(TOPIC_JOINT_ORIENTATION, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+            self._add(
+                TOPIC_JOINT_ORIENTATION,
+                b.log_time_ns[i],
+                b.publish_time_ns[i],
+                msg.SerializeToString(),
+            )
         self._maybe_flush()
 
     def write_sim_truth(self, b: SimTruthBatch) -> None:
@@ -450,20 +505,42 @@ class LogWriter:
         fld = np.asarray(b.field_true_mT, np.float32).reshape(n, -1).tolist()
         tc = np.asarray(b.temperature_c, np.float32).tolist()
         for i in range(n):
-            msg = SimTruth(true_time_ns=int(b.true_time_ns[i]), q=ql[i], quat=quatl[i], injected=inj[i], field_true_mT=fld[i], temperature_c=tc[i])
-            self._add(TOPIC_SIM_TRUTH, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+            msg = SimTruth(
+                true_time_ns=int(b.true_time_ns[i]),
+                q=ql[i],
+                quat=quatl[i],
+                injected=inj[i],
+                field_true_mT=fld[i],
+                temperature_c=tc[i],
+            )
+            self._add(
+                TOPIC_SIM_TRUTH, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString()
+            )
         self._maybe_flush()
 
     def write_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
         if len(b) == 0:
             return
-        ql, rq, inj = np.asarray(b.q).tolist(), np.asarray(b.relative_quat).tolist(), np.asarray(b.injected).tolist()
+        ql, rq, inj = (
+            np.asarray(b.q).tolist(),
+            np.asarray(b.relative_quat).tolist(),
+            np.asarray(b.injected).tolist(),
+        )
         for i in range(len(b)):
-            msg = SimTrackerTruth(true_time_ns=int(b.true_time_ns[i]), q=ql[i], relative_quat=rq[i], injected=inj[i])
-            self._add(TOPIC_SIM_TRACKER_TRUTH, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
+            msg = SimTrackerTruth(
+                true_time_ns=int(b.true_time_ns[i]), q=ql[i], relative_quat=rq[i], injected=inj[i]
+            )
+            self._add(
+                TOPIC_SIM_TRACKER_TRUTH,
+                b.log_time_ns[i],
+                b.publish_time_ns[i],
+                msg.SerializeToString(),
+            )
         self._maybe_flush()
 
-    def write_event(self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib") -> None:
+    def write_event(
+        self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib"
+    ) -> None:
         level_no = FoxgloveLog.DESCRIPTOR.enum_types_by_name["Level"].values_by_name[level].number
         msg = FoxgloveLog(level=level_no, message=message, name=name)
         _stamp(msg, t_ns)
@@ -580,7 +657,10 @@ class Log:
 
         data = self.meta_json("rig")
         if data is None:
-            raise LogError("log has no 'rig' metadata; it was not written by joint-calib collect", path=self.path)
+            raise LogError(
+                "log has no 'rig' metadata; it was not written by joint-calib collect",
+                path=self.path,
+            )
         return rig_from_dict(data, source=f"{self.path} (rig metadata)")
 
     @property
@@ -597,19 +677,29 @@ class Log:
 def _decode_magnetic(msgs: list[Any]) -> dict[str, np.ndarray]:
     n = len(msgs)
     s = len(msgs[0].x) if n else 0
+
     # Readings with a different sensor count (a foreign or broken log) are padded with NaN.
     def grid(attr: str, dtype: Any, fill: Any) -> np.ndarray:
         rows = [getattr(m, attr) for m in msgs]
         if all(len(r) == s for r in rows):
             # one flat pass over the values: ~5x faster than np.array over repeated fields
-            return np.fromiter(itertools.chain.from_iterable(rows), dtype=dtype, count=n * s).reshape(n, s)
+            return np.fromiter(
+                itertools.chain.from_iterable(rows), dtype=dtype, count=n * s
+            ).reshape(n, s)
         out = np.full((n, s), fill, dtype=dtype)
         for i, r in enumerate(rows):
             k = min(len(r), s)
             out[i, :k] = r[:k]
         return out
 
-    field_mT = np.stack([grid("x", np.float32, np.nan), grid("y", np.float32, np.nan), grid("z", np.float32, np.nan)], axis=-1)
+    field_mT = np.stack(
+        [
+            grid("x", np.float32, np.nan),
+            grid("y", np.float32, np.nan),
+            grid("z", np.float32, np.nan),
+        ],
+        axis=-1,
+    )
     return {
         "field_mT": field_mT,
         "status": grid("status", np.uint32, SENSOR_MISSING),
@@ -621,26 +711,37 @@ def _decode_magnetic(msgs: list[Any]) -> dict[str, np.ndarray]:
 
 
 _POSE_FIELDS = operator.attrgetter(
-    "pose.position.x", "pose.position.y", "pose.position.z",
-    "pose.orientation.x", "pose.orientation.y", "pose.orientation.z", "pose.orientation.w",
+    "pose.position.x",
+    "pose.position.y",
+    "pose.position.z",
+    "pose.orientation.x",
+    "pose.orientation.y",
+    "pose.orientation.z",
+    "pose.orientation.w",
 )
 
 
 def _decode_pose(msgs: list[Any]) -> dict[str, np.ndarray]:
     # attrgetter walks the nested messages in C; fromiter fills the array in one pass
-    flat = np.fromiter(itertools.chain.from_iterable(map(_POSE_FIELDS, msgs)), dtype=float, count=7 * len(msgs)).reshape(-1, 7)
+    flat = np.fromiter(
+        itertools.chain.from_iterable(map(_POSE_FIELDS, msgs)), dtype=float, count=7 * len(msgs)
+    ).reshape(-1, 7)
     return {"position_m": flat[:, :3], "quat": flat[:, 3:]}
 
 
 def _decode_target(msgs: list[Any]) -> dict[str, np.ndarray]:
-    return {"q": np.array([[j.position for j in m.joints] for m in msgs], dtype=float).reshape(-1, 3)}
+    return {
+        "q": np.array([[j.position for j in m.joints] for m in msgs], dtype=float).reshape(-1, 3)
+    }
 
 
 def _fixed(msgs: list[Any], attr: str, width: int, dtype: Any) -> np.ndarray:
     """``(N, width)`` from a repeated field with ``width`` entries per message."""
     rows = list(map(operator.attrgetter(attr), msgs))
     if all(len(r) == width for r in rows):  # the usual case, in one flat pass
-        return np.fromiter(itertools.chain.from_iterable(rows), dtype=dtype, count=width * len(rows)).reshape(-1, width)
+        return np.fromiter(
+            itertools.chain.from_iterable(rows), dtype=dtype, count=width * len(rows)
+        ).reshape(-1, width)
     return np.array([list(r) for r in rows], dtype=dtype).reshape(-1, width)
 
 
@@ -725,7 +826,9 @@ class _Messages:
     data: list[bytes] = field(default_factory=list)
 
 
-def _record_offsets(buf: bytes | memoryview, start: int, end: int) -> tuple[list[int], list[int], list[int], int]:
+def _record_offsets(
+    buf: bytes | memoryview, start: int, end: int
+) -> tuple[list[int], list[int], list[int], int]:
     """Opcodes, body offsets and body lengths of the complete records in ``buf[start:end]``.
 
     The one per-record loop of the reader: everything else works on whole arrays.
@@ -753,7 +856,13 @@ def _gather_u64(arr: np.ndarray, at: np.ndarray) -> np.ndarray:
     return arr[idx].copy().view("<u8").ravel()
 
 
-def _split_messages(buf: bytes, offs: np.ndarray, lens: np.ndarray, out: dict[int, _Messages], wanted: set[int] | None) -> None:
+def _split_messages(
+    buf: bytes,
+    offs: np.ndarray,
+    lens: np.ndarray,
+    out: dict[int, _Messages],
+    wanted: set[int] | None,
+) -> None:
     """Vectorised parse of message record headers (channel u16, sequence u32, two u64 times)."""
     if len(offs) == 0:
         return
@@ -783,10 +892,21 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
         import lz4.frame
 
         return lz4.frame.decompress(data)
-    raise LogError(f"chunk compression {compression!r} is not supported; expected zstd, lz4 or none")
+    raise LogError(
+        f"chunk compression {compression!r} is not supported; expected zstd, lz4 or none"
+    )
 
 
-def _read_records(path: Path, wanted_topics: set[str] | None) -> tuple[dict[int, Channel], dict[int, Schema], dict[int, _Messages], dict[str, dict[str, str]], dict[str, bytes], Recovery]:
+def _read_records(
+    path: Path, wanted_topics: set[str] | None
+) -> tuple[
+    dict[int, Channel],
+    dict[int, Schema],
+    dict[int, _Messages],
+    dict[str, dict[str, str]],
+    dict[str, bytes],
+    Recovery,
+]:
     """Read a whole log's records; stops cleanly at the first incomplete record (a crash)."""
     data = path.read_bytes()
     rec = Recovery(complete=False, bytes_total=len(data), bytes_read=len(_MAGIC))
@@ -874,14 +994,22 @@ def _decode_batched(cls: Any, decode: Any, data: list[bytes]) -> dict[str, np.nd
     """
     if len(data) <= _DECODE_BATCH:
         return decode([cls.FromString(m) for m in data])
-    parts = [decode([cls.FromString(m) for m in data[i : i + _DECODE_BATCH]]) for i in range(0, len(data), _DECODE_BATCH)]
+    parts = [
+        decode([cls.FromString(m) for m in data[i : i + _DECODE_BATCH]])
+        for i in range(0, len(data), _DECODE_BATCH)
+    ]
     try:
-        return {k: parts[0][k] if k in _CONSTANT_COLUMNS else np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        return {
+            k: parts[0][k] if k in _CONSTANT_COLUMNS else np.concatenate([p[k] for p in parts])
+            for k in parts[0]
+        }
     except ValueError:
         return decode([cls.FromString(m) for m in data])
 
 
-def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: Iterable[str] = ()) -> Log:
+def read_log(
+    path: str | Path, topics: Iterable[str] | None = None, *, require: Iterable[str] = ()
+) -> Log:
     """Read a log into columns. Truncated logs are read up to their last complete chunk.
 
     ``topics`` limits decoding to those channels (faster); ``require`` names channels that must be
@@ -897,12 +1025,18 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: 
     if len(head) == 0:
         raise LogError("file is empty; expected an MCAP log from joint-calib collect", path=path)
     if head != b"\x89MCAP0\r\n":
-        raise LogError("not an MCAP file (bad magic); expected a log from joint-calib collect", path=path)
+        raise LogError(
+            "not an MCAP file (bad magic); expected a log from joint-calib collect", path=path
+        )
 
-    channels, schemas, raw, metadata, attachments, rec = _read_records(path, set(topics) if topics is not None else None)
+    channels, schemas, raw, metadata, attachments, rec = _read_records(
+        path, set(topics) if topics is not None else None
+    )
 
     if not channels and not rec.complete and rec.bytes_read <= 8:
-        raise LogError("MCAP file holds no complete record; it was cut off before any data", path=path)
+        raise LogError(
+            "MCAP file holds no complete record; it was cut off before any data", path=path
+        )
     fmt = metadata.get("format", {})
     if fmt and fmt.get("name") == FORMAT_NAME and fmt.get("version") != FORMAT_VERSION:
         raise LogError(
@@ -921,13 +1055,17 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None, *, require: 
         msgs = raw.get(cid) or _Messages()
         cls, decode = _CLASS_BY_SCHEMA.get(sname), _DECODERS.get(sname)
         log_t = np.concatenate(msgs.log_time) if msgs.log_time else np.zeros(0, dtype=np.int64)
-        pub_t = np.concatenate(msgs.publish_time) if msgs.publish_time else np.zeros(0, dtype=np.int64)
+        pub_t = (
+            np.concatenate(msgs.publish_time) if msgs.publish_time else np.zeros(0, dtype=np.int64)
+        )
         columns: dict[str, np.ndarray] = {}
         if cls is not None and decode is not None:
             try:
                 columns = _decode_batched(cls, decode, msgs.data)
             except Exception as exc:  # noqa: BLE001 - protobuf raises DecodeError subclasses
-                raise LogError(f"channel {ch.topic}: messages do not decode as {sname} ({exc})", path=path) from None
+                raise LogError(
+                    f"channel {ch.topic}: messages do not decode as {sname} ({exc})", path=path
+                ) from None
             msgs.data = []  # the payloads are columns now; free them before the next channel
         order = np.argsort(log_t, kind="stable")
         if np.any(order != np.arange(len(order))):

@@ -87,7 +87,9 @@ class RecordResult:
     stats: dict[str, StreamStats]
 
 
-def _session_metadata(rig: Rig, seed: int, speed: Speed, start_ns: int, command_line: str | None) -> dict[str, Any]:
+def _session_metadata(
+    rig: Rig, seed: int, speed: Speed, start_ns: int, command_line: str | None
+) -> dict[str, Any]:
     return {
         "software_version": __version__,
         "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
@@ -149,8 +151,17 @@ def record(
 ) -> RecordResult:
     """Record one session. See :class:`Recorder`; this is the function the CLI calls."""
     rec = Recorder(
-        rig, out_path, duration_s=duration_s, seed=seed, speed=speed, rig_path=rig_path, force=force,
-        dry_run=dry_run, command_line=command_line, devices=devices, stop_event=stop_event,
+        rig,
+        out_path,
+        duration_s=duration_s,
+        seed=seed,
+        speed=speed,
+        rig_path=rig_path,
+        force=force,
+        dry_run=dry_run,
+        command_line=command_line,
+        devices=devices,
+        stop_event=stop_event,
     )
     return rec.run(display=display)
 
@@ -176,19 +187,32 @@ class Recorder:
         if speed not in ("realtime", "max"):
             raise UserError(f"--speed {speed!r}: expected 'realtime' or 'max'")
         if speed == "max" and not rig.is_simulated:
-            raise UserError("--speed max needs a simulated rig (magnetic.source and trackers.source = \"sim\"); hardware runs in real time")
+            raise UserError(
+                '--speed max needs a simulated rig (magnetic.source and trackers.source = "sim"); hardware runs in real time'
+            )
         if speed == "max" and duration_s is None:
-            raise UserError("--speed max needs a --duration > 0 (0 = until Ctrl-C works in real time only)")
+            raise UserError(
+                "--speed max needs a --duration > 0 (0 = until Ctrl-C works in real time only)"
+            )
         if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
-            raise UserError(f"--duration {duration_s}: expected a positive number of seconds (0 = until Ctrl-C, real time only)")
+            raise UserError(
+                f"--duration {duration_s}: expected a positive number of seconds (0 = until Ctrl-C, real time only)"
+            )
         self.rig = rig
         self.path = Path(out_path)
         if self.path.is_dir():
-            raise LogError("is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path)
+            raise LogError(
+                "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path
+            )
         if self.path.exists() and not force:
-            raise LogError("log already exists; choose another -o path or pass --force to overwrite", path=self.path)
+            raise LogError(
+                "log already exists; choose another -o path or pass --force to overwrite",
+                path=self.path,
+            )
         if not self.path.parent.exists():
-            raise LogError(f"output folder {self.path.parent} does not exist; create it first", path=self.path)
+            raise LogError(
+                f"output folder {self.path.parent} does not exist; create it first", path=self.path
+            )
         self.duration_s = duration_s
         self.seed = seed
         self.speed: Speed = speed
@@ -220,7 +244,9 @@ class Recorder:
 
     def run(self, display: Callable[[Recorder], Any] | None = None) -> RecordResult:
         trajectory = make_trajectory(self.rig, self.seed)
-        devices = self._devices or make_devices(self.rig, self.clock, seed=self.seed, block_s=self.block_s, dry_run=self.dry_run)
+        devices = self._devices or make_devices(
+            self.rig, self.clock, seed=self.seed, block_s=self.block_s, dry_run=self.dry_run
+        )
         self.devices = devices
         with contextlib.ExitStack() as stack, _Stop() as stop:
             # Connect everything BEFORE the log exists: a missing device leaves no partial log.
@@ -240,7 +266,9 @@ class Recorder:
             self.wall_start = time.monotonic()
             self._write_metadata(writer, devices)
             if self._external_stop is not None:
-                threading.Thread(target=lambda: (self._external_stop.wait(), stop.event.set()), daemon=True).start()
+                threading.Thread(
+                    target=lambda: (self._external_stop.wait(), stop.event.set()), daemon=True
+                ).start()
             ctx = display(self) if display else contextlib.nullcontext()
             with ctx:
                 try:
@@ -267,8 +295,19 @@ class Recorder:
 
     def _write_metadata(self, writer: LogWriter, devices: Devices) -> None:
         rig_dict = self.rig.to_dict()
-        writer.add_metadata("rig", {"json": json.dumps(rig_dict), "joint": self.rig.joint.name, "euler": self.rig.joint.euler})
-        writer.add_metadata("session", _session_metadata(self.rig, self.seed, self.speed, self.start_ns, self.command_line) | {"dry_run": str(self.dry_run).lower()})
+        writer.add_metadata(
+            "rig",
+            {
+                "json": json.dumps(rig_dict),
+                "joint": self.rig.joint.name,
+                "euler": self.rig.joint.euler,
+            },
+        )
+        writer.add_metadata(
+            "session",
+            _session_metadata(self.rig, self.seed, self.speed, self.start_ns, self.command_line)
+            | {"dry_run": str(self.dry_run).lower()},
+        )
         writer.add_metadata(
             "devices",
             {
@@ -281,7 +320,9 @@ class Recorder:
             },
         )
         if devices.world is not None:
-            writer.add_metadata("sim_truth", {"json": json.dumps(devices.world.sim_truth_metadata())})
+            writer.add_metadata(
+                "sim_truth", {"json": json.dumps(devices.world.sim_truth_metadata())}
+            )
         # The file as written when there is one (comments included); the default rig's own file
         # when the rig is the default; otherwise the rig as loaded, so the attachment never
         # disagrees with the rig metadata.
@@ -292,7 +333,10 @@ class Recorder:
         else:
             text = tomli_w.dumps(rig_dict)
         writer.add_attachment("rig.toml", text.encode("utf-8"))
-        writer.write_event(self.start_ns, f"session started: {self.rig.joint.name}, seed {self.seed}, speed {self.speed}")
+        writer.write_event(
+            self.start_ns,
+            f"session started: {self.rig.joint.name}, seed {self.seed}, speed {self.speed}",
+        )
         writer.flush()
 
     # -- writing (one place for both modes)
@@ -309,7 +353,10 @@ class Recorder:
             self.stats["trackers"].add(item.log_time_ns)
             if len(item):
                 ok = item.pose_valid[-1] & (item.tracking_result[-1] == TRACKING_RUNNING_OK)
-                self.tracker_state = " ".join(f"{r}:{'ok' if o else 'LOST'}" for r, o in zip(("base", "moving"), ok, strict=True))
+                self.tracker_state = " ".join(
+                    f"{r}:{'ok' if o else 'LOST'}"
+                    for r, o in zip(("base", "moving"), ok, strict=True)
+                )
         elif isinstance(item, TargetBatch):
             if not self.dry_run:
                 writer.write_targets(item)
@@ -330,9 +377,13 @@ class Recorder:
         return TargetBatch(t_ns, t_ns.copy(), q)
 
     def _end_ns(self) -> int | None:
-        return None if self.duration_s is None else self.start_ns + int(round(self.duration_s * 1e9))
+        return (
+            None if self.duration_s is None else self.start_ns + int(round(self.duration_s * 1e9))
+        )
 
-    def _run_lockstep(self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop) -> None:
+    def _run_lockstep(
+        self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop
+    ) -> None:
         end_ns = self._end_ns()
         rate = self.rig.trajectory.target_rate_hz
         k = 0
@@ -356,7 +407,9 @@ class Recorder:
             self.clock.sleep_until(t_next)
             t_block = t_next
 
-    def _run_threads(self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop) -> None:
+    def _run_threads(
+        self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop
+    ) -> None:
         end_ns = self._end_ns()
         q: queue.Queue = queue.Queue(maxsize=10000)
         errors: list[BaseException] = []
@@ -376,7 +429,9 @@ class Recorder:
                 while not stop.event.is_set():
                     item = dev.read()
                     # A batch whose readings were all dropped still carries their truth rows.
-                    if item is not None and (len(item) or (getattr(item, "truth", None) is not None and len(item.truth))):
+                    if item is not None and (
+                        len(item) or (getattr(item, "truth", None) is not None and len(item.truth))
+                    ):
                         q.put(item)
 
             return loop
@@ -397,8 +452,12 @@ class Recorder:
 
         threads = [
             threading.Thread(target=guarded(commander), name="targets", daemon=True),
-            threading.Thread(target=guarded(reader(devices.trackers)), name="trackers", daemon=True),
-            threading.Thread(target=guarded(reader(devices.magnetic)), name="magnetic", daemon=True),
+            threading.Thread(
+                target=guarded(reader(devices.trackers)), name="trackers", daemon=True
+            ),
+            threading.Thread(
+                target=guarded(reader(devices.magnetic)), name="magnetic", daemon=True
+            ),
         ]
         for th in threads:
             th.start()
@@ -437,7 +496,8 @@ def _clip(item: Any, end_ns: int | None) -> Any:
     changes: dict[str, Any] = {
         f.name: getattr(item, f.name)[keep]
         for f in fields(item)
-        if isinstance(getattr(item, f.name), np.ndarray) and getattr(item, f.name).shape[:1] == keep.shape
+        if isinstance(getattr(item, f.name), np.ndarray)
+        and getattr(item, f.name).shape[:1] == keep.shape
     }
     if truth is not None:
         changes["truth"] = clipped_truth

@@ -28,7 +28,14 @@ def stream_timing(t_ns: np.ndarray) -> dict[str, Any]:
     n = len(t_ns)
     out: dict[str, Any] = {"count": int(n)}
     if n < 2:
-        out.update(rate_hz=None, median_period_ms=None, worst_gap_ms=None, gaps=0, gap_s=0.0, monotonic=True)
+        out.update(
+            rate_hz=None,
+            median_period_ms=None,
+            worst_gap_ms=None,
+            gaps=0,
+            gap_s=0.0,
+            monotonic=True,
+        )
         return out
     dt = np.diff(t_ns).astype(np.float64)
     period = float(np.median(dt))
@@ -70,7 +77,9 @@ def summarize_log(log: Log) -> dict[str, Any]:
         }
     for topic, stream in sorted(log.streams.items()):
         info = {"schema": stream.schema, **stream_timing(stream.log_time_ns)}
-        info["publish_monotonic"] = bool(np.all(np.diff(stream.publish_time_ns) >= 0)) if len(stream) > 1 else True
+        info["publish_monotonic"] = (
+            bool(np.all(np.diff(stream.publish_time_ns) >= 0)) if len(stream) > 1 else True
+        )
         out["channels"][topic] = info
 
     if TOPIC_TRACKER_STATE in log.streams:
@@ -80,19 +89,27 @@ def summarize_log(log: Log) -> dict[str, Any]:
             role: {
                 "serial": str(st["serial"][k]) if len(st["serial"]) > k else "",
                 "valid_percent": round(100.0 * float(ok[:, k].mean()), 3) if len(st) else 0.0,
-                "results": {str(int(r)): int(c) for r, c in zip(*np.unique(st["tracking_result"][:, k], return_counts=True), strict=True)},
+                "results": {
+                    str(int(r)): int(c)
+                    for r, c in zip(
+                        *np.unique(st["tracking_result"][:, k], return_counts=True), strict=True
+                    )
+                },
             }
             for k, role in enumerate(TRACKER_ROLES)
         }
-        out["trackers"]["both_valid_percent"] = round(100.0 * float(st["relative_valid"].mean()), 3) if len(st) else 0.0
+        out["trackers"]["both_valid_percent"] = (
+            round(100.0 * float(st["relative_valid"].mean()), 3) if len(st) else 0.0
+        )
     if TOPIC_MAGNETIC in log.streams:
         mag = log.streams[TOPIC_MAGNETIC]
         status = mag["status"]
         sensors = {}
         for k, sid in enumerate(mag["sensor_id"].tolist()):
             col = status[:, k]
-            sensors[str(sid)] = {name: int(np.count_nonzero(col & bit)) for bit, name in SENSOR_STATUS_NAMES.items()}
+            sensors[str(sid)] = {
+                name: int(np.count_nonzero(col & bit)) for bit, name in SENSOR_STATUS_NAMES.items()
+            }
             sensors[str(sid)]["any"] = int(np.count_nonzero(col))
         out["sensor_faults"] = sensors
     return out
-

@@ -39,7 +39,9 @@ _BATCH = 32  # waypoints generated per extension (fixed: results do not depend o
 # ---- sampling inside the limits -----------------------------------------------------------------
 
 
-def sample_inside(limits: Limits, rng: np.random.Generator, n: int, *, max_rounds: int = 10_000) -> np.ndarray:
+def sample_inside(
+    limits: Limits, rng: np.random.Generator, n: int, *, max_rounds: int = 10_000
+) -> np.ndarray:
     """``n`` joint angles ``(n, 3)`` uniform inside ``limits`` (rejection sampling for polygons)."""
     lo, hi = limits.bounds()[:, 0], limits.bounds()[:, 1]
     if isinstance(limits, BoxLimits):
@@ -67,7 +69,9 @@ def polygon_is_convex(polygon: np.ndarray) -> bool:
     return bool(np.all(cross > 0) or np.all(cross < 0))
 
 
-def segments_inside(start: np.ndarray, ends: np.ndarray, limits: Limits, *, convex: bool | None = None) -> np.ndarray:
+def segments_inside(
+    start: np.ndarray, ends: np.ndarray, limits: Limits, *, convex: bool | None = None
+) -> np.ndarray:
     """For each row of ``ends`` ``(K, 3)``: does the straight segment from ``start`` stay inside?
 
     Box and convex polygon limits contain every segment between inside points; a concave polygon
@@ -86,14 +90,18 @@ def segments_inside(start: np.ndarray, ends: np.ndarray, limits: Limits, *, conv
     c, d = poly, np.roll(poly, -1, axis=0)
 
     def orient(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (
+            r[..., 0] - p[..., 0]
+        )
 
     A, B = a[None, None, :], b[:, None, :]
     C, D = c[None, :, :], d[None, :, :]
     o1, o2 = orient(A, B, C), orient(A, B, D)
     o3, o4 = orient(C, D, A), orient(C, D, B)
     eps = 1e-12
-    crosses = ((o1 > eps) & (o2 < -eps) | (o1 < -eps) & (o2 > eps)) & ((o3 > eps) & (o4 < -eps) | (o3 < -eps) & (o4 > eps))
+    crosses = ((o1 > eps) & (o2 < -eps) | (o1 < -eps) & (o2 > eps)) & (
+        (o3 > eps) & (o4 < -eps) | (o3 < -eps) & (o4 > eps)
+    )
     mid = 0.5 * (a[None, :] + b)
     return inside & ~crosses.any(axis=1) & points_in_polygon(mid, poly, 1e-9)
 
@@ -117,7 +125,9 @@ class Trajectory(ABC):
         self.max_speed = float(max_speed)
         self.dwell = dwell
         self.seed = int(seed)
-        self._rng = np.random.default_rng(np.random.SeedSequence([_seed_key(seed), _STREAM_TRAJECTORY]))
+        self._rng = np.random.default_rng(
+            np.random.SeedSequence([_seed_key(seed), _STREAM_TRAJECTORY])
+        )
         self._lock = threading.Lock()
         self._convex = isinstance(limits, BoxLimits) or polygon_is_convex(np.asarray(limits.q0q1))
         self._pool = np.empty((0, 3))
@@ -135,7 +145,9 @@ class Trajectory(ABC):
     def _inside(self, n: int) -> np.ndarray:
         """The next ``n`` uniform points inside the limits (drawn ahead in pools: fewer calls)."""
         if len(self._pool) < n:
-            self._pool = np.concatenate([self._pool, sample_inside(self.limits, self._rng, max(256, n))])
+            self._pool = np.concatenate(
+                [self._pool, sample_inside(self.limits, self._rng, max(256, n))]
+            )
         out, self._pool = self._pool[:n], self._pool[n:]
         return out
 
@@ -169,7 +181,9 @@ class Trajectory(ABC):
         duration = float(np.max(np.abs(target - cur))) / self.max_speed
         t0 = self._t[self._n - 1]
         self._push(t0 + duration, target)
-        dwell = float(self._rng.uniform(self.dwell.min, self.dwell.max)) if self.dwell.max > 0 else 0.0
+        dwell = (
+            float(self._rng.uniform(self.dwell.min, self.dwell.max)) if self.dwell.max > 0 else 0.0
+        )
         if dwell > 0:
             self._push(t0 + duration + dwell, target)
         steps = max(2, int(np.ceil(duration * 20)))
@@ -207,8 +221,12 @@ class Trajectory(ABC):
         return self._t[:k].copy(), self._q[:k].copy()
 
     def describe(self) -> dict[str, Any]:
-        return {"kind": self.kind, "seed": self.seed, "max_speed": self.max_speed,
-                "dwell": [self.dwell.min, self.dwell.max]}
+        return {
+            "kind": self.kind,
+            "seed": self.seed,
+            "max_speed": self.max_speed,
+            "dwell": [self.dwell.min, self.dwell.max],
+        }
 
 
 class RandomWalk(Trajectory):
@@ -240,7 +258,16 @@ class Coverage(Trajectory):
 
     kind = "coverage"
 
-    def __init__(self, limits: Limits, *, max_speed: float, dwell: Range, seed: int, candidates: int = 64, grid: int = 8):
+    def __init__(
+        self,
+        limits: Limits,
+        *,
+        max_speed: float,
+        dwell: Range,
+        seed: int,
+        candidates: int = 64,
+        grid: int = 8,
+    ):
         self.candidates = int(candidates)
         self.grid = int(grid)
         b = limits.bounds()
@@ -262,7 +289,9 @@ class Coverage(Trajectory):
         cand = np.empty((0, 3))
         for _ in range(10_000):
             more = self._inside(self.candidates)
-            cand = np.concatenate([cand, more if self._convex else more[self._reachable(current, more)]])
+            cand = np.concatenate(
+                [cand, more if self._convex else more[self._reachable(current, more)]]
+            )
             if len(cand) >= self.candidates:
                 break
         if len(cand) == 0:
@@ -284,8 +313,14 @@ def make_trajectory(rig: Rig, seed: int) -> Trajectory:
     """The trajectory the rig asks for (``trajectory.kind``), seeded."""
     cfg = rig.trajectory
     if cfg.kind == "coverage":
-        return Coverage(rig.limits, max_speed=cfg.max_speed, dwell=cfg.dwell, seed=seed,
-                        candidates=cfg.coverage_candidates, grid=cfg.coverage_grid)
+        return Coverage(
+            rig.limits,
+            max_speed=cfg.max_speed,
+            dwell=cfg.dwell,
+            seed=seed,
+            candidates=cfg.coverage_candidates,
+            grid=cfg.coverage_grid,
+        )
     return RandomWalk(rig.limits, max_speed=cfg.max_speed, dwell=cfg.dwell, seed=seed)
 
 

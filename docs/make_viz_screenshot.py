@@ -49,7 +49,13 @@ async def capture(ws_url: str, url: str, out: Path) -> None:
                 if msg.get("id") == counter:
                     return msg
 
-        await call("Emulation.setDeviceMetricsOverride", width=WIDTH, height=HEIGHT, deviceScaleFactor=1, mobile=False)
+        await call(
+            "Emulation.setDeviceMetricsOverride",
+            width=WIDTH,
+            height=HEIGHT,
+            deviceScaleFactor=1,
+            mobile=False,
+        )
         await call("Page.navigate", url=url)
         end = time.time() + LOAD_WAIT_S
         while time.time() < end:  # real time: the viewer needs it, virtual time would not do
@@ -66,9 +72,22 @@ def main() -> None:
     out = Path(sys.argv[2] if len(sys.argv) > 2 else "docs/viz-default-layout.png")
     grpc_port, web_port, debug_port = free_port(), free_port(), free_port()
     server = subprocess.Popen(
-        [sys.executable, "-m", "joint_calib", "viz", str(log), "--serve", "--host", "localhost",
-         "--grpc-port", str(grpc_port), "--web-port", str(web_port)],
-        stdout=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "joint_calib",
+            "viz",
+            str(log),
+            "--serve",
+            "--host",
+            "localhost",
+            "--grpc-port",
+            str(grpc_port),
+            "--web-port",
+            str(web_port),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     chrome = None
     try:
@@ -79,11 +98,25 @@ def main() -> None:
                 sys.exit("joint-calib viz --serve did not start")
         url = line.split("open ", 1)[1].strip()
         chrome = subprocess.Popen(
-            ["chromium", "--headless=new", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
-             "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run", "--disable-background-networking",
-             "--disable-component-update", "--disable-sync", f"--user-data-dir={tempfile.mkdtemp()}",
-             f"--window-size={WIDTH},{HEIGHT}", f"--remote-debugging-port={debug_port}", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            [
+                "chromium",
+                "--headless=new",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                f"--user-data-dir={tempfile.mkdtemp()}",
+                f"--window-size={WIDTH},{HEIGHT}",
+                f"--remote-debugging-port={debug_port}",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
         )
         for _ in range(100):
             try:

@@ -18,16 +18,46 @@ from .errors import UserError
 # name -> ("module:attribute", one-line help). Order is the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
     "rig": ("joint_calib.cli:rig", "Check a rig file and print it with every default filled in."),
-    "devices": ("collect.backends.cli:devices", "List the trackers, I2C sensors and rosbridge links this computer sees."),
-    "collect": ("collect.cli:collect", "Drive the joint and record a session into one MCAP log."),
-    "import": ("collect.import_cli:import_command", "Bring a ROS bag or a text/CSV log in as a joint-calib log."),
-    "calibrate": ("calibrate.cli:calibrate", "Estimate clock offset, tracker mountings and robot response from logs."),
-    "align": ("calibrate.cli:align", "Turn logs into a Parquet training set with calibrated ground truth."),
-    "info": ("calibrate.cli:info", "Summarise a log or a dataset: channels, rates, gaps, faults."),
-    "train": ("train.cli:train", "Train an orientation estimator (mlp, lstm, dvbf) on a dataset."),
-    "evaluate": ("train.cli:evaluate", "Accuracy, robustness to sensor faults and speed of trained models."),
-    "predict": ("train.cli:predict", "Predict orientations for a log or dataset; export ONNX/TorchScript."),
-    "viz": ("viz.cli:viz", "Review a log, a dataset or predictions in Rerun (--save, --spawn, --serve)."),
+    "devices": (
+        "joint_calib.collect.backends.cli:devices",
+        "List the trackers, I2C sensors and rosbridge links this computer sees.",
+    ),
+    "collect": (
+        "joint_calib.collect.cli:collect",
+        "Drive the joint and record a session into one MCAP log.",
+    ),
+    "import": (
+        "joint_calib.collect.import_cli:import_command",
+        "Bring a ROS bag or a text/CSV log in as a joint-calib log.",
+    ),
+    "calibrate": (
+        "joint_calib.calibrate.cli:calibrate",
+        "Estimate clock offset, tracker mountings and robot response from logs.",
+    ),
+    "align": (
+        "joint_calib.calibrate.cli:align",
+        "Turn logs into a Parquet training set with calibrated ground truth.",
+    ),
+    "info": (
+        "joint_calib.calibrate.cli:info",
+        "Summarise a log or a dataset: channels, rates, gaps, faults.",
+    ),
+    "train": (
+        "joint_calib.train.cli:train",
+        "Train an orientation estimator (mlp, lstm, dvbf) on a dataset.",
+    ),
+    "evaluate": (
+        "joint_calib.train.cli:evaluate",
+        "Accuracy, robustness to sensor faults and speed of trained models.",
+    ),
+    "predict": (
+        "joint_calib.train.cli:predict",
+        "Predict orientations for a log or dataset; export ONNX/TorchScript.",
+    ),
+    "viz": (
+        "joint_calib.viz.cli:viz",
+        "Review a log, a dataset or predictions in Rerun (--save, --spawn, --serve).",
+    ),
 }
 
 
@@ -49,7 +79,10 @@ class _LazyGroup(click.Group):
             formatter.write_dl(rows)
 
 
-@click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.group(
+    cls=_LazyGroup,
+    context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100},
+)
 @click.version_option(__version__, "-V", "--version", prog_name="joint-calib")
 def cli() -> None:
     """An absolute orientation sensor for a 3-DoF ball-and-socket joint.

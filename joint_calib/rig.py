@@ -97,7 +97,11 @@ class BoxLimits(_Model):
 
     def contains(self, q: np.ndarray, tol: float = 1e-9) -> np.ndarray:
         q = np.atleast_2d(q)
-        return self.q0.contains(q[:, 0], tol) & self.q1.contains(q[:, 1], tol) & self.q2.contains(q[:, 2], tol)
+        return (
+            self.q0.contains(q[:, 0], tol)
+            & self.q1.contains(q[:, 1], tol)
+            & self.q2.contains(q[:, 2], tol)
+        )
 
 
 class PolygonLimits(_Model):
@@ -121,12 +125,18 @@ class PolygonLimits(_Model):
     def bounds(self) -> np.ndarray:
         pts = np.asarray(self.q0q1)
         return np.array(
-            [[pts[:, 0].min(), pts[:, 0].max()], [pts[:, 1].min(), pts[:, 1].max()], [self.q2.min, self.q2.max]]
+            [
+                [pts[:, 0].min(), pts[:, 0].max()],
+                [pts[:, 1].min(), pts[:, 1].max()],
+                [self.q2.min, self.q2.max],
+            ]
         )
 
     def contains(self, q: np.ndarray, tol: float = 1e-9) -> np.ndarray:
         q = np.atleast_2d(q)
-        return points_in_polygon(q[:, :2], np.asarray(self.q0q1), tol) & self.q2.contains(q[:, 2], tol)
+        return points_in_polygon(q[:, :2], np.asarray(self.q0q1), tol) & self.q2.contains(
+            q[:, 2], tol
+        )
 
 
 def points_in_polygon(points: np.ndarray, polygon: np.ndarray, tol: float = 0.0) -> np.ndarray:
@@ -154,7 +164,9 @@ Limits = Annotated[BoxLimits | PolygonLimits, Field(discriminator="kind")]
 class TrajectoryConfig(_Model):
     kind: Literal["random-walk", "coverage"] = "random-walk"
     max_speed: PositiveFloat = Field(0.6, description="bound on each joint's speed, rad/s")
-    dwell: Range = Field(default_factory=lambda: Range(min=0.0, max=0.5), description="pause at each target, s")
+    dwell: Range = Field(
+        default_factory=lambda: Range(min=0.0, max=0.5), description="pause at each target, s"
+    )
     target_rate_hz: PositiveFloat = Field(50.0, le=MAX_TARGET_RATE_HZ)
     coverage_candidates: int = Field(64, ge=1, description="coverage: candidates drawn per target")
     coverage_grid: int = Field(8, ge=2, le=64, description="coverage: visit-grid cells per angle")
@@ -171,7 +183,9 @@ TLE493D_W2B6_ADDRESSES = {0x35: "A0", 0x22: "A1", 0x78: "A2", 0x44: "A3"}
 class I2CSensorConfig(_Model):
     """One Hall sensor behind the I2C switch."""
 
-    channel: int = Field(ge=0, le=7, description="switch channel (0..3 on a TCA9546A, 0..7 on a TCA9548A)")
+    channel: int = Field(
+        ge=0, le=7, description="switch channel (0..3 on a TCA9546A, 0..7 on a TCA9548A)"
+    )
     address: int = Field(0x35, ge=0x03, le=0x77, description="7-bit I2C address (W2B6-A0: 0x35)")
 
 
@@ -181,10 +195,18 @@ class I2CConfig(_Model):
     bus: int | str = Field(1, description="bus number (/dev/i2c-N) or device path")
     switch: Literal["tca9546a", "tca9548a"] = "tca9546a"
     switch_address: int = Field(0x70, ge=0x70, le=0x77, description="7-bit address of the switch")
-    variant: Literal["W2B6"] = Field("W2B6", description="TLE493D type (the gen-1 A1B6 is not supported yet)")
-    sensors: list[I2CSensorConfig] = Field(min_length=1, description="one entry per magnetic.sensor_ids entry, same order")
-    reset_after: int = Field(5, ge=1, description="consecutive bad readings before the driver resets a sensor")
-    check_parity: bool = Field(True, description="flag readings whose bus parity / diagnosis bits are wrong")
+    variant: Literal["W2B6"] = Field(
+        "W2B6", description="TLE493D type (the gen-1 A1B6 is not supported yet)"
+    )
+    sensors: list[I2CSensorConfig] = Field(
+        min_length=1, description="one entry per magnetic.sensor_ids entry, same order"
+    )
+    reset_after: int = Field(
+        5, ge=1, description="consecutive bad readings before the driver resets a sensor"
+    )
+    check_parity: bool = Field(
+        True, description="flag readings whose bus parity / diagnosis bits are wrong"
+    )
 
     @model_validator(mode="after")
     def _channels(self) -> I2CConfig:
@@ -193,14 +215,22 @@ class I2CConfig(_Model):
         seen: set[tuple[int, int]] = set()
         for k, s in enumerate(self.sensors):
             if s.channel >= n_channels:
-                raise ValueError(f"sensors[{k}].channel {s.channel}: a {self.switch} has channels 0..{n_channels - 1}")
+                raise ValueError(
+                    f"sensors[{k}].channel {s.channel}: a {self.switch} has channels 0..{n_channels - 1}"
+                )
             if s.address not in valid:
                 names = ", ".join(f"{a:#04x} ({n})" for a, n in valid.items())
-                raise ValueError(f"sensors[{k}].address {s.address:#04x} is not a TLE493D-{self.variant} address; expected one of {names}")
+                raise ValueError(
+                    f"sensors[{k}].address {s.address:#04x} is not a TLE493D-{self.variant} address; expected one of {names}"
+                )
             if s.address == self.switch_address:
-                raise ValueError(f"sensors[{k}].address {s.address:#04x} collides with switch_address")
+                raise ValueError(
+                    f"sensors[{k}].address {s.address:#04x} collides with switch_address"
+                )
             if (s.channel, s.address) in seen:
-                raise ValueError(f"sensors[{k}]: channel {s.channel} address {s.address:#04x} is listed twice")
+                raise ValueError(
+                    f"sensors[{k}]: channel {s.channel} address {s.address:#04x} is listed twice"
+                )
             seen.add((s.channel, s.address))
         return self
 
@@ -210,9 +240,15 @@ class RosbridgeConfig(_Model):
 
     host: str = Field("localhost", min_length=1)
     port: int = Field(9090, ge=1, le=65535)
-    ros_version: Literal[1, 2] = Field(1, description="stamp layout of published messages: 1 = secs/nsecs, 2 = sec/nanosec")
-    connect_timeout_s: PositiveFloat = Field(5.0, description="give up at start after this long (exit 2)")
-    reconnect_max_delay_s: PositiveFloat = Field(5.0, description="cap of the reconnect back-off after a connection loss")
+    ros_version: Literal[1, 2] = Field(
+        1, description="stamp layout of published messages: 1 = secs/nsecs, 2 = sec/nanosec"
+    )
+    connect_timeout_s: PositiveFloat = Field(
+        5.0, description="give up at start after this long (exit 2)"
+    )
+    reconnect_max_delay_s: PositiveFloat = Field(
+        5.0, description="cap of the reconnect back-off after a connection loss"
+    )
 
 
 class MagneticRosbridgeConfig(RosbridgeConfig):
@@ -220,8 +256,12 @@ class MagneticRosbridgeConfig(RosbridgeConfig):
 
     topic: str = Field("/roboy/middleware/MagneticSensor", min_length=1)
     message_type: str = Field("roboy_middleware_msgs/MagneticSensor", min_length=1)
-    joint_id: int | None = Field(None, ge=0, le=255, description="keep messages with this id; default: joint.id")
-    tracking_loss_topic: str | None = Field(None, description="optional std_msgs/Bool topic, true while a tracker is lost")
+    joint_id: int | None = Field(
+        None, ge=0, le=255, description="keep messages with this id; default: joint.id"
+    )
+    tracking_loss_topic: str | None = Field(
+        None, description="optional std_msgs/Bool topic, true while a tracker is lost"
+    )
     tracking_loss_type: str = "std_msgs/Bool"
 
 
@@ -233,11 +273,17 @@ class RobotRosbridgeConfig(RosbridgeConfig):
 
 
 class MagneticConfig(_Model):
-    source: Literal["sim", "tle493d-i2c", "rosbridge", "import"] = "sim"  # "import": joint-calib import
+    source: Literal["sim", "tle493d-i2c", "rosbridge", "import"] = (
+        "sim"  # "import": joint-calib import
+    )
     rate_hz: PositiveFloat = Field(65.0, le=MAX_MAGNETIC_RATE_HZ)
     # uint32 in the log's MagneticReading
-    sensor_ids: list[Annotated[int, Field(ge=0, le=2**32 - 1)]] = Field(default_factory=lambda: [0, 1, 2, 3], min_length=1)
-    negate_z: bool = Field(True, description="negate z to make the sensor frame right-handed (robot firmware)")
+    sensor_ids: list[Annotated[int, Field(ge=0, le=2**32 - 1)]] = Field(
+        default_factory=lambda: [0, 1, 2, 3], min_length=1
+    )
+    negate_z: bool = Field(
+        True, description="negate z to make the sensor frame right-handed (robot firmware)"
+    )
     lsb_mT: PositiveFloat = Field(0.13, description="sensitivity, mT per LSB (TLE493D full range)")
     range_mT: PositiveFloat = Field(160.0, description="saturation, ±mT")
     # Hardware backends: required by (and only read for) the matching source.
@@ -259,22 +305,30 @@ class MagneticConfig(_Model):
     def _backend_table(self) -> MagneticConfig:
         if self.source == "tle493d-i2c":
             if self.i2c is None:
-                raise ValueError('source "tle493d-i2c" needs a [magnetic.i2c] table (bus, switch_address, [[magnetic.i2c.sensors]])')
+                raise ValueError(
+                    'source "tle493d-i2c" needs a [magnetic.i2c] table (bus, switch_address, [[magnetic.i2c.sensors]])'
+                )
             if len(self.i2c.sensors) != self.sensor_count:
                 raise ValueError(
                     f"sensor_ids lists {self.sensor_count} sensors but [[magnetic.i2c.sensors]] has "
                     f"{len(self.i2c.sensors)}; expected one entry per sensor id, same order"
                 )
         if self.source == "rosbridge" and self.rosbridge is None:
-            raise ValueError('source "rosbridge" needs a [magnetic.rosbridge] table (host, port, topic)')
+            raise ValueError(
+                'source "rosbridge" needs a [magnetic.rosbridge] table (host, port, topic)'
+            )
         return self
 
 
 class TrackerConfig(_Model):
     source: Literal["sim", "openvr", "import"] = "sim"  # "import": joint-calib import
     rate_hz: PositiveFloat = Field(90.0, le=MAX_TRACKER_RATE_HZ)
-    base_serial: str = Field("LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)")
-    moving_serial: str = Field("LHR-SIM0MOVE", min_length=1, description="tracker on the moving link (arm)")
+    base_serial: str = Field(
+        "LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)"
+    )
+    moving_serial: str = Field(
+        "LHR-SIM0MOVE", min_length=1, description="tracker on the moving link (arm)"
+    )
 
     @model_validator(mode="after")
     def _distinct(self) -> TrackerConfig:
@@ -285,9 +339,12 @@ class TrackerConfig(_Model):
 
 class RobotConfig(_Model):
     sink: Literal["sim", "none", "rosbridge"] = "sim"
-    joint_names: list[str] = Field(default_factory=lambda: ["axis0", "axis1", "axis2"], min_length=3, max_length=3)
+    joint_names: list[str] = Field(
+        default_factory=lambda: ["axis0", "axis1", "axis2"], min_length=3, max_length=3
+    )
     max_speed: PositiveFloat | None = Field(
-        None, description="speed bound a hardware sink enforces, rad/s per joint; default 1.1 × trajectory.max_speed"
+        None,
+        description="speed bound a hardware sink enforces, rad/s per joint; default 1.1 × trajectory.max_speed",
     )
     rosbridge: RobotRosbridgeConfig | None = None
 
@@ -305,29 +362,43 @@ class MagnetConfig(_Model):
     position_m: Vec3
     orientation_deg: Vec3 = Field(description="Euler angles 'xyz' (deg), as in the robot's config")
     dimension_m: PositiveVec3 = (0.01, 0.01, 0.01)
-    polarization_T: Vec3 = Field((0.0, 0.0, 1.3), description="magnetic polarization in the magnet's frame, T")
+    polarization_T: Vec3 = Field(
+        (0.0, 0.0, 1.3), description="magnetic polarization in the magnet's frame, T"
+    )
 
 
 class SensorConfig(_Model):
     position_m: Vec3
-    orientation_deg: Vec3 = Field((0.0, 0.0, 90.0), description="Euler angles 'xyz' (deg) of the sensor frame")
+    orientation_deg: Vec3 = Field(
+        (0.0, 0.0, 90.0), description="Euler angles 'xyz' (deg) of the sensor frame"
+    )
 
 
 class SimRobotConfig(_Model):
     lag_s: NonNegFloat = Field(0.08, description="first-order response time constant of the joint")
     rate_limit: PositiveFloat = Field(1.2, description="max joint speed the robot reaches, rad/s")
-    error_amplitude_rad: NonNegFloat = Field(0.03, description="slowly varying tracking error amplitude")
+    error_amplitude_rad: NonNegFloat = Field(
+        0.03, description="slowly varying tracking error amplitude"
+    )
     error_period_s: PositiveFloat = Field(7.0, description="typical period of that error")
     delay_s: NonNegFloat = Field(0.02, description="dead time between command and motion")
 
 
 class SimFaultsConfig(_Model):
-    spike_rate_hz: NonNegFloat = Field(0.0, description="single-sample spikes per second, per sensor")
+    spike_rate_hz: NonNegFloat = Field(
+        0.0, description="single-sample spikes per second, per sensor"
+    )
     spike_size_mT: PositiveFloat = 20.0
-    frozen_rate_hz: NonNegFloat = Field(0.0, description="frozen-reading runs per second, per sensor")
+    frozen_rate_hz: NonNegFloat = Field(
+        0.0, description="frozen-reading runs per second, per sensor"
+    )
     frozen_duration_s: Range = Field(default_factory=lambda: Range(min=0.2, max=2.0))
-    error_value_rate_hz: NonNegFloat = Field(0.0, description="-266.24 mT error readings per second, per sensor")
-    drop_probability: Probability = Field(0.0, description="probability that a whole reading is lost")
+    error_value_rate_hz: NonNegFloat = Field(
+        0.0, description="-266.24 mT error readings per second, per sensor"
+    )
+    drop_probability: Probability = Field(
+        0.0, description="probability that a whole reading is lost"
+    )
 
     _frozen_duration = field_validator("frozen_duration_s")(_durations)
 
@@ -342,24 +413,34 @@ class SimMagneticConfig(_Model):
 class SimTrackerConfig(_Model):
     orientation_noise_deg: NonNegFloat = 0.02
     position_noise_m: NonNegFloat = 0.0003
-    latency_s: NonNegFloat = Field(0.022, description="pose age at receive time (literature: ~22 ms)")
+    latency_s: NonNegFloat = Field(
+        0.022, description="pose age at receive time (literature: ~22 ms)"
+    )
     torso_sway_deg: NonNegFloat = Field(1.0, description="slow sway of the base tracker")
     dropout_rate_hz: NonNegFloat = Field(0.0, description="tracking losses per second, per tracker")
     dropout_duration_s: Range = Field(default_factory=lambda: Range(min=0.1, max=0.6))
     jump_deg: NonNegFloat = Field(0.0, description="orientation offset jump after a loss (decays)")
     jump_decay_s: PositiveFloat = Field(1.5, description="time constant of that jump's decay")
     torso_sway_period_s: PositiveFloat = Field(6.0, description="typical period of the torso sway")
-    mount_random: bool = Field(True, description="random mounting rotations per seed (never identity)")
+    mount_random: bool = Field(
+        True, description="random mounting rotations per seed (never identity)"
+    )
 
     _dropout_duration = field_validator("dropout_duration_s")(_durations)
 
 
 class SimClockConfig(_Model):
     magnetic_offset_s: float = Field(0.037, description="magnetic clock minus host clock")
-    magnetic_jitter_s: NonNegFloat = Field(0.0005, description="receive-time jitter of magnetic readings")
-    magnetic_transport_delay_s: NonNegFloat = Field(0.002, description="reading taken -> received by the host")
+    magnetic_jitter_s: NonNegFloat = Field(
+        0.0005, description="receive-time jitter of magnetic readings"
+    )
+    magnetic_transport_delay_s: NonNegFloat = Field(
+        0.002, description="reading taken -> received by the host"
+    )
     tracker_jitter_s: NonNegFloat = Field(0.0003, description="poll-time jitter of tracker samples")
-    random_offset: bool = Field(True, description="draw the offset per seed around magnetic_offset_s")
+    random_offset: bool = Field(
+        True, description="draw the offset per seed around magnetic_offset_s"
+    )
 
 
 class SimConfig(_Model):
@@ -384,10 +465,18 @@ class Rig(_Model):
 
     @model_validator(mode="after")
     def _consistent(self) -> Rig:
-        uses_sim = self.magnetic.source == "sim" or self.trackers.source == "sim" or self.robot.sink == "sim"
+        uses_sim = (
+            self.magnetic.source == "sim"
+            or self.trackers.source == "sim"
+            or self.robot.sink == "sim"
+        )
         if uses_sim and self.sim is None:
             raise ValueError("a 'sim' source or sink needs a [sim] table")
-        if self.sim is not None and self.magnetic.source == "sim" and len(self.sim.sensors) != self.magnetic.sensor_count:
+        if (
+            self.sim is not None
+            and self.magnetic.source == "sim"
+            and len(self.sim.sensors) != self.magnetic.sensor_count
+        ):
             raise ValueError(
                 f"magnetic.sensor_ids lists {self.magnetic.sensor_count} sensors but [[sim.sensors]] has "
                 f"{len(self.sim.sensors)}; expected the same count"
@@ -408,7 +497,9 @@ def _one_line(err: ValidationError) -> str:
         err,
         # pydantic puts the limits' union tag into the path ("limits.polygon.q2"); drop it
         skip=("box", "polygon"),
-        unknown_key=lambda loc: "unknown key; check the spelling (`joint-calib rig` prints every key of the default rig)",
+        unknown_key=lambda loc: (
+            "unknown key; check the spelling (`joint-calib rig` prints every key of the default rig)"
+        ),
     )
 
 
@@ -430,11 +521,16 @@ def load_rig(path: str | Path | None = None) -> Rig:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise RigError("no such rig file; pass an existing TOML file or omit --rig for the default", path=path) from None
+        raise RigError(
+            "no such rig file; pass an existing TOML file or omit --rig for the default", path=path
+        ) from None
     except OSError as exc:
         raise RigError(f"cannot read rig file ({exc.strerror})", path=path) from None
     except UnicodeDecodeError:
-        raise RigError("not a text file; expected a TOML rig file (start from `joint-calib rig > my-rig.toml`)", path=path) from None
+        raise RigError(
+            "not a text file; expected a TOML rig file (start from `joint-calib rig > my-rig.toml`)",
+            path=path,
+        ) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

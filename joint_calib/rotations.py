@@ -84,7 +84,9 @@ def continuous_quat(quat: np.ndarray) -> np.ndarray:
     if len(quat) < 2:
         return quat.copy()
     dots = np.einsum("...i,...i->...", quat[1:], quat[:-1])
-    flips = np.concatenate([np.zeros((1,) + dots.shape[1:], dtype=int), np.cumsum(dots < 0, axis=0)])
+    flips = np.concatenate(
+        [np.zeros((1,) + dots.shape[1:], dtype=int), np.cumsum(dots < 0, axis=0)]
+    )
     sign = np.where(flips % 2 == 1, -1.0, 1.0)
     return quat * sign[..., None]
 

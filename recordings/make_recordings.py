@@ -11,7 +11,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from collect.recorder import record
+from joint_calib.collect.recorder import record
 from joint_calib.rig import load_rig
 
 HERE = Path(__file__).resolve().parent
@@ -27,7 +27,16 @@ TRUNCATED = ("truncated.mcap", None, 20.0, 3, 0.6)  # cut at 60 % of the data se
 def make(name: str, rig_path: Path | None, duration: float, seed: int) -> Path:
     out = HERE / name
     cmd = f"joint-calib collect {'--rig ' + str(rig_path.relative_to(HERE.parent)) + ' ' if rig_path else ''}--duration {duration:g} --seed {seed} --speed max -o recordings/{name}"
-    record(load_rig(rig_path), out, duration_s=duration, seed=seed, speed="max", rig_path=rig_path, force=True, command_line=cmd)
+    record(
+        load_rig(rig_path),
+        out,
+        duration_s=duration,
+        seed=seed,
+        speed="max",
+        rig_path=rig_path,
+        force=True,
+        command_line=cmd,
+    )
     return out
 
 

@@ -10,11 +10,11 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calibrate.align import align_log, align_logs
-from calibrate.dataset import load_dataset
-from calibrate.evaluate import compare_with_sim_truth
-from calibrate.logs import load_log_data
-from collect.log_format import (
+from joint_calib.calibrate.align import align_log, align_logs
+from joint_calib.calibrate.dataset import load_dataset
+from joint_calib.calibrate.evaluate import compare_with_sim_truth
+from joint_calib.calibrate.logs import load_log_data
+from joint_calib.collect.log_format import (
     INJECT_ERROR_VALUE,
     INJECT_FROZEN,
     INJECT_SPIKE,
@@ -41,7 +41,7 @@ def aligned_sim(sim_log: Path):
 @pytest.fixture(scope="module")
 def short_logs(tmp_path_factory) -> list[Path]:
     """Three 15 s simulated logs of the default rig (different seeds: different mountings)."""
-    from collect.recorder import record
+    from joint_calib.collect.recorder import record
 
     d = tmp_path_factory.mktemp("short")
     paths = []
@@ -75,7 +75,9 @@ def test_must_show_ground_truth_accuracy(aligned_sim) -> None:
     assert cmp["ours"]["p99_deg"] < 1.0
     assert cmp["gt_valid_percent"] > 99
     # the improvement over the robot's nearest-neighbour synchronisation is large and measured
-    assert cmp["ours"]["median_deg"] * 5 < cmp["nearest_receive_time_with_our_mounting"]["median_deg"]
+    assert (
+        cmp["ours"]["median_deg"] * 5 < cmp["nearest_receive_time_with_our_mounting"]["median_deg"]
+    )
     # the uncertainty the file reports is honest: the true error is within 4 sigma
     assert abs(tc["clock_offset_error_ms"]) < 4 * a.entry["clock"]["uncertainty_ns"] / 1e6 + 0.05
     # the robot response was found too (delay includes the 22 ms tracker latency)
@@ -89,13 +91,18 @@ def test_dataset_rows_are_every_magnetic_reading(aligned_sim, sim_log: Path) -> 
     assert len(f) == len(log.stream(TOPIC_MAGNETIC))
     assert np.all(np.diff(f["time_ns"].to_numpy()) > 0)
     offset = a.entry["clock"]["offset_ns"]
-    np.testing.assert_array_equal(f["time_ns"].to_numpy() + int(round(offset)), np.sort(log.stream(TOPIC_MAGNETIC).publish_time_ns))
+    np.testing.assert_array_equal(
+        f["time_ns"].to_numpy() + int(round(offset)),
+        np.sort(log.stream(TOPIC_MAGNETIC).publish_time_ns),
+    )
     # q and quat describe the same rotation
     r_q = Rotation.from_euler("xyz", f[["q0", "q1", "q2"]].to_numpy())
     r_quat = Rotation.from_quat(f[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy())
     assert np.degrees((r_q.inv() * r_quat).magnitude()).max() < 1e-6
     # targets lead the true angles by the robot's lag: close but not equal
-    err = np.abs(f[["target_q0", "target_q1", "target_q2"]].to_numpy() - f[["q0", "q1", "q2"]].to_numpy())
+    err = np.abs(
+        f[["target_q0", "target_q1", "target_q2"]].to_numpy() - f[["q0", "q1", "q2"]].to_numpy()
+    )
     assert np.nanmedian(err) < 0.15 and np.nanmedian(err) > 1e-3
 
 
@@ -110,12 +117,18 @@ def test_faulty_log_faults_flagged_clean_log_not() -> None:
         flagged = ~data.flags.ok
         if is_faulty:
             rates = {}
-            for bit, name in ((INJECT_ERROR_VALUE, "error_value"), (INJECT_SPIKE, "spike"), (INJECT_FROZEN, "frozen")):
+            for bit, name in (
+                (INJECT_ERROR_VALUE, "error_value"),
+                (INJECT_SPIKE, "spike"),
+                (INJECT_FROZEN, "frozen"),
+            ):
                 m = (inj & bit) != 0
                 assert m.sum() > 5, name  # the sample log really has them
                 rates[name] = float(flagged[m].mean())
-            print(f"\nfaulty.mcap: flagged share of injected faults {rates}; "
-                  f"false flags on untouched readings {100 * flagged[inj == 0].mean():.3f} %")
+            print(
+                f"\nfaulty.mcap: flagged share of injected faults {rates}; "
+                f"false flags on untouched readings {100 * flagged[inj == 0].mean():.3f} %"
+            )
             assert rates["error_value"] == 1.0
             assert rates["spike"] >= 0.95 and rates["frozen"] >= 0.95
         else:
@@ -126,11 +139,15 @@ def test_faulty_log_faults_flagged_clean_log_not() -> None:
 def test_faulty_log_ground_truth_avoids_tracker_losses() -> None:
     a = align_log(RECORDINGS / "faulty.mcap")
     cmp = compare_with_sim_truth(RECORDINGS / "faulty.mcap", a.frames, a.entry)
-    tt = read_log(RECORDINGS / "faulty.mcap", topics=[TOPIC_SIM_TRACKER_TRUTH]).stream(TOPIC_SIM_TRACKER_TRUTH)
+    tt = read_log(RECORDINGS / "faulty.mcap", topics=[TOPIC_SIM_TRACKER_TRUTH]).stream(
+        TOPIC_SIM_TRACKER_TRUTH
+    )
     lost = (tt["injected"] & 1).any(axis=1)
     assert lost.any()
-    print(f"\nfaulty.mcap ground truth: median {cmp['ours']['median_deg']:.4f}°, p99 {cmp['ours']['p99_deg']:.4f}°, "
-          f"valid {cmp['gt_valid_percent']:.1f} % of rows; clock error {a.entry['truth_check']['clock_offset_error_ms']:+.3f} ms")
+    print(
+        f"\nfaulty.mcap ground truth: median {cmp['ours']['median_deg']:.4f}°, p99 {cmp['ours']['p99_deg']:.4f}°, "
+        f"valid {cmp['gt_valid_percent']:.1f} % of rows; clock error {a.entry['truth_check']['clock_offset_error_ms']:+.3f} ms"
+    )
     # rows whose instant falls inside a tracking loss never claim valid ground truth
     t = a.frames["time_ns"].to_numpy()
     k = np.clip(np.searchsorted(tt.publish_time_ns, t), 1, len(tt) - 1)
@@ -139,7 +156,9 @@ def test_faulty_log_ground_truth_avoids_tracker_losses() -> None:
     assert cmp["ours"]["p99_deg"] < 1.0
     assert abs(a.entry["truth_check"]["clock_offset_error_ms"]) < 1.0
     # flagged readings are kept, not removed
-    assert len(a.frames) == len(read_log(RECORDINGS / "faulty.mcap", topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC))
+    assert len(a.frames) == len(
+        read_log(RECORDINGS / "faulty.mcap", topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC)
+    )
     assert (~a.frames[[f"mag_s{k}_ok" for k in range(4)]].to_numpy()).sum() > 50
 
 
@@ -150,21 +169,42 @@ def test_joint_orientation_log_skips_mounting(sim_log: Path, tmp_path: Path) -> 
     out = tmp_path / "imported.mcap"
     with LogWriter(out) as w:
         w.add_metadata("sim_truth", {"json": json.dumps(src.meta_json("sim_truth"))})
-        w.write_magnetic(MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"],
-                                       mag["temperature_c"], mag["frame_counter"]))
+        w.write_magnetic(
+            MagneticBatch(
+                mag.log_time_ns,
+                mag.publish_time_ns,
+                mag["field_mT"],
+                mag["status"],
+                mag["temperature_c"],
+                mag["frame_counter"],
+            )
+        )
         # stamped on the poll clock, like the trackers it came from
-        w.write_joint_orientation(JointOrientationBatch(tt.publish_time_ns, tt.publish_time_ns, tt["q"],
-                                                        Rotation.from_euler("xyz", tt["q"]).as_quat(),
-                                                        np.ones(len(tt), bool)))
+        w.write_joint_orientation(
+            JointOrientationBatch(
+                tt.publish_time_ns,
+                tt.publish_time_ns,
+                tt["q"],
+                Rotation.from_euler("xyz", tt["q"]).as_quat(),
+                np.ones(len(tt), bool),
+            )
+        )
     a = align_log(out)
     assert a.entry["ground_truth_source"] == "joint_orientation"
     assert "skipped" in a.entry["mounting"]
     assert any("mounting calibration skipped" in w for w in a.warnings)
     assert abs(a.entry["truth_check"]["clock_offset_error_ms"]) < 1.0
     cmp_sim = read_log(sim_log, topics=[TOPIC_SIM_TRUTH]).stream(TOPIC_SIM_TRUTH)
-    i = np.searchsorted(cmp_sim.publish_time_ns, a.frames["time_ns"].to_numpy() + int(round(a.entry["clock"]["offset_ns"])))
-    err = np.degrees((Rotation.from_quat(cmp_sim["quat"][i]).inv()
-                      * Rotation.from_quat(a.frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy())).magnitude())
+    i = np.searchsorted(
+        cmp_sim.publish_time_ns,
+        a.frames["time_ns"].to_numpy() + int(round(a.entry["clock"]["offset_ns"])),
+    )
+    err = np.degrees(
+        (
+            Rotation.from_quat(cmp_sim["quat"][i]).inv()
+            * Rotation.from_quat(a.frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy())
+        ).magnitude()
+    )
     assert np.median(err[a.frames["gt_valid"].to_numpy()]) < 0.05
     assert a.frames["target_q0"].isna().all()  # no targets in this log
 
@@ -174,9 +214,13 @@ def test_by_log_split_in_parallel_and_deterministic(short_logs: list[Path], tmp_
     assert set(ds.frames["split"]) == {"train", "val", "test"}
     per_log = ds.frames.groupby("log_index")["split"].nunique()
     assert (per_log == 1).all()  # whole logs
-    assert len(cal["logs"]) == 3 and not cal["combined"]["consistent"]  # three seeds, three mountings
+    assert (
+        len(cal["logs"]) == 3 and not cal["combined"]["consistent"]
+    )  # three seeds, three mountings
     # same logs in another order, one worker, reusing the calibration: the same dataset
-    ds2, cal2 = align_logs(list(reversed(short_logs)), tmp_path / "b", split="by-log", workers=1, calibration=cal)
+    ds2, cal2 = align_logs(
+        list(reversed(short_logs)), tmp_path / "b", split="by-log", workers=1, calibration=cal
+    )
     pd.testing.assert_frame_equal(ds.frames, ds2.frames)
     assert [e["clock"] for e in cal2["logs"]] == [e["clock"] for e in cal["logs"]]
     assert ds.stats == ds2.stats
@@ -208,12 +252,17 @@ def test_align_cli_truncated_and_reuse_of_calibration(tmp_path: Path) -> None:
     assert not read_log(trunc, topics=[]).recovery.complete
     assert len(ds.frames) == len(recovered) > 100  # every reading up to the last complete chunk
     assert ds.info["calibration"]["logs"][0]["clock"]["offset_ns"] == entry["clock"]["offset_ns"]
-    assert ds.info["split"]["guard_s"] == 0.5 and ds.info["source_logs"][0]["sha256"] == entry["log"]["sha256"]
+    assert (
+        ds.info["split"]["guard_s"] == 0.5
+        and ds.info["source_logs"][0]["sha256"] == entry["log"]["sha256"]
+    )
     # two boundaries (train|val, val|test), each with one run of guard rows spanning ~0.5 s
     labels = ds.frames["split"].to_numpy()
     t = ds.frames["time_ns"].to_numpy() / 1e9
     is_guard = labels == "guard"
-    runs = np.split(np.flatnonzero(is_guard), np.flatnonzero(np.diff(np.flatnonzero(is_guard)) > 1) + 1)
+    runs = np.split(
+        np.flatnonzero(is_guard), np.flatnonzero(np.diff(np.flatnonzero(is_guard)) > 1) + 1
+    )
     assert len(runs) == 2
     for run in runs:
         assert 0.45 <= t[run[-1]] - t[run[0]] <= 0.5
@@ -224,7 +273,12 @@ def test_align_cli_truncated_and_reuse_of_calibration(tmp_path: Path) -> None:
     res = run_cli("info", out, "--json")
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
-    assert summary["rows"] == len(ds.frames) and set(summary["splits"]) == {"train", "val", "test", "guard"}
+    assert summary["rows"] == len(ds.frames) and set(summary["splits"]) == {
+        "train",
+        "val",
+        "test",
+        "guard",
+    }
     assert sum(v["rows"] for v in summary["splits"].values()) == summary["rows"]
     # the guard split is two separate runs: its duration is what they span, not first-to-last row
     guard_span = sum(t[run[-1]] - t[run[0]] for run in runs)
@@ -239,14 +293,19 @@ def test_info_log_has_health_section() -> None:
     assert res.returncode == 0, res.stderr
     h = json.loads(res.stdout)["health"]
     flags = h["magnetic"]["flags"]
-    assert sum(f["spike"] for f in flags.values()) > 0 and sum(f["frozen"] for f in flags.values()) > 0
+    assert (
+        sum(f["spike"] for f in flags.values()) > 0 and sum(f["frozen"] for f in flags.values()) > 0
+    )
     assert h["magnetic"]["dropped"] > 0
     assert h["trackers"]["not_ok"] > 0 and h["trackers"]["settling"] > 0
     res = run_cli("info", RECORDINGS / "faulty.mcap")
     assert res.returncode == 0 and "flagged" in res.stdout and "quaternion sign flips" in res.stdout
     # two different counts, two different names: the driver's status bits and calibrate's flags;
     # the summary's tracker "valid" and the health's (stricter, settling excluded) ground-truth share
-    assert "driver status flags per sensor" in res.stdout and "flagged readings per sensor" not in res.stdout
+    assert (
+        "driver status flags per sensor" in res.stdout
+        and "flagged readings per sensor" not in res.stdout
+    )
     assert f"usable as ground truth {h['trackers']['valid_percent']:.2f} %" in res.stdout
 
 
@@ -259,10 +318,20 @@ def test_bad_logs_exit_2_with_one_line(command: str, tmp_path: Path) -> None:
     only_mag = tmp_path / "only-magnetic.mcap"
     with LogWriter(only_mag) as w:
         n = 100
-        w.write_magnetic(MagneticBatch(np.arange(n, dtype=np.int64) * 15_000_000, np.arange(n, dtype=np.int64) * 15_000_000,
-                                       np.ones((n, 4, 3), np.float32), np.zeros((n, 4), np.uint32)))
-    cases = {not_mcap: "not an MCAP file", empty: "file is empty", only_mag: "no /tracker/relative",
-             tmp_path / "missing.mcap": "no such log file"}
+        w.write_magnetic(
+            MagneticBatch(
+                np.arange(n, dtype=np.int64) * 15_000_000,
+                np.arange(n, dtype=np.int64) * 15_000_000,
+                np.ones((n, 4, 3), np.float32),
+                np.zeros((n, 4), np.uint32),
+            )
+        )
+    cases = {
+        not_mcap: "not an MCAP file",
+        empty: "file is empty",
+        only_mag: "no /tracker/relative",
+        tmp_path / "missing.mcap": "no such log file",
+    }
     for path, needle in cases.items():
         res = run_cli(command, path, "-o", tmp_path / "out")
         assert res.returncode == 2, (path, res.stderr)
@@ -274,26 +343,43 @@ def test_bad_logs_exit_2_with_one_line(command: str, tmp_path: Path) -> None:
 def test_log_without_targets_names_the_channel(short_logs: list[Path], tmp_path: Path) -> None:
     src = read_log(short_logs[0])
     out = tmp_path / "no-targets.mcap"
-    rel, st, mag = src.stream("/tracker/relative"), src.stream("/tracker/state"), src.stream(TOPIC_MAGNETIC)
+    rel, st, mag = (
+        src.stream("/tracker/relative"),
+        src.stream("/tracker/state"),
+        src.stream(TOPIC_MAGNETIC),
+    )
     base, moving = src.stream("/tracker/base"), src.stream("/tracker/moving")
-    from collect.log_format import TrackerBatch
+    from joint_calib.collect.log_format import TrackerBatch
 
     with LogWriter(out) as w:
         w.add_metadata("rig", src.meta_json("rig"))
         w.add_metadata("sim_truth", {"json": json.dumps(src.meta_json("sim_truth"))})
-        w.write_magnetic(MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"]))
-        w.write_trackers(TrackerBatch(rel.log_time_ns, rel.publish_time_ns,
-                                      np.stack([base["position_m"], moving["position_m"]], 1),
-                                      np.stack([base["quat"], moving["quat"]], 1), st["pose_valid"], st["connected"],
-                                      st["tracking_result"]))
+        w.write_magnetic(
+            MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"])
+        )
+        w.write_trackers(
+            TrackerBatch(
+                rel.log_time_ns,
+                rel.publish_time_ns,
+                np.stack([base["position_m"], moving["position_m"]], 1),
+                np.stack([base["quat"], moving["quat"]], 1),
+                st["pose_valid"],
+                st["connected"],
+                st["tracking_result"],
+            )
+        )
     res = run_cli("calibrate", out, "-o", tmp_path / "c.json")
-    assert res.returncode == 2 and "no /target channel" in res.stderr and "--calibration" in res.stderr
+    assert (
+        res.returncode == 2 and "no /target channel" in res.stderr and "--calibration" in res.stderr
+    )
     # with a calibration of the same session it aligns, reusing the mounting, estimating the clock
-    from calibrate.calibration import read_calibration, write_calibration
-    from calibrate.cli import calibrate_paths
+    from joint_calib.calibrate.calibration import read_calibration, write_calibration
+    from joint_calib.calibrate.cli import calibrate_paths
 
     cal_path = tmp_path / "cal.json"
-    write_calibration(cal_path, calibrate_paths([short_logs[0]], settle_s=3.0, knot=1.0, workers=1, command=None))
+    write_calibration(
+        cal_path, calibrate_paths([short_logs[0]], settle_s=3.0, knot=1.0, workers=1, command=None)
+    )
     ds, _ = align_logs([out], tmp_path / "ds", calibration=read_calibration(cal_path))
     entry = ds.info["calibration"]["logs"][0]
     assert "given calibration" in entry["mounting"]["source"]
@@ -319,10 +405,16 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
         ("align", "--workers", "0"): "--workers 0: expected at least 1",
         ("calibrate", "--settle-s", "-2"): "--settle-s -2.0: expected >= 0",
         ("calibrate", "--workers", "-1"): "--workers -1: expected at least 1",
-        ("align", "--split", "random"): "Invalid value for '--split': 'random' is not one of 'contiguous', 'by-log'",
+        (
+            "align",
+            "--split",
+            "random",
+        ): "Invalid value for '--split': 'random' is not one of 'contiguous', 'by-log'",
     }
     for (command, *opts), needle in cases.items():
-        code, err = _cli_in_process(capsys, command, trunc, *opts, "-o", tmp_path / f"out-{command}")
+        code, err = _cli_in_process(
+            capsys, command, trunc, *opts, "-o", tmp_path / f"out-{command}"
+        )
         lines = err.strip().splitlines()
         assert code == 2 and lines[-1].startswith(f"error: {needle}"), (opts, err)
         assert len([ln for ln in lines if ln.startswith("error:")]) == 1 and "Traceback" not in err
@@ -334,16 +426,27 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
     (model_like / "config.json").write_text("{}")
     for force in ((), ("--force",)):
         code, err = _cli_in_process(capsys, "align", trunc, "-o", model_like, *force)
-        assert code == 2 and "not a dataset (holds config.json)" in err and str(model_like) in err, err
+        assert (
+            code == 2 and "not a dataset (holds config.json)" in err and str(model_like) in err
+        ), err
         assert sorted(p.name for p in model_like.iterdir()) == ["config.json"]
     # calibrate's -o: a directory or a path below a file is refused up front; a new folder is made
     code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", model_like)
-    assert code == 2 and err.strip() == f"error: {model_like}: is a directory; -o names the file to write", err
-    code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", model_like / "config.json" / "c.json")
-    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, err
+    assert (
+        code == 2
+        and err.strip() == f"error: {model_like}: is a directory; -o names the file to write"
+    ), err
+    code, err = _cli_in_process(
+        capsys, "calibrate", trunc, "-o", model_like / "config.json" / "c.json"
+    )
+    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, (
+        err
+    )
     code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", tmp_path / "new" / "c.json")
     assert code == 0, err
-    assert json.loads((tmp_path / "new" / "c.json").read_text())["format"] == "joint-calib-calibration"
+    assert (
+        json.loads((tmp_path / "new" / "c.json").read_text())["format"] == "joint-calib-calibration"
+    )
     empty = tmp_path / "empty"
     empty.mkdir()
     code, err = _cli_in_process(capsys, "align", trunc, "-o", empty)

@@ -8,10 +8,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from calibrate.align import episodes, parse_fractions, split_by_log, split_contiguous, targets_at
-from calibrate.calibration import CalibrationError, combine, read_calibration
-from calibrate.clock import correlate_offset, estimate_clock_offset
-from calibrate.health import (
+from joint_calib.calibrate.align import (
+    episodes,
+    parse_fractions,
+    split_by_log,
+    split_contiguous,
+    targets_at,
+)
+from joint_calib.calibrate.calibration import CalibrationError, combine, read_calibration
+from joint_calib.calibrate.clock import correlate_offset, estimate_clock_offset
+from joint_calib.calibrate.health import (
     ERROR_VALUE_MT,
     FLAG_DRIVER,
     FLAG_ERROR_VALUE,
@@ -24,9 +30,14 @@ from calibrate.health import (
     stream_health,
     tracker_health,
 )
-from calibrate.interp import autocorr_time, slerp
-from calibrate.mounting import ZeroMeanSpline, calibrate_mounting, hann_weights, robot_response
-from collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
+from joint_calib.calibrate.interp import autocorr_time, slerp
+from joint_calib.calibrate.mounting import (
+    ZeroMeanSpline,
+    calibrate_mounting,
+    hann_weights,
+    robot_response,
+)
+from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
 from joint_calib.errors import DatasetError
 from joint_calib.rig import load_rig
 
@@ -54,14 +65,20 @@ def dipole_field(q: np.ndarray) -> np.ndarray:
     r = Rotation.from_euler("xyz", q)
     out = np.zeros((len(q), len(rig.sim.sensors), 3))
     for m in rig.sim.magnets:
-        moment = Rotation.from_euler("xyz", m.orientation_deg, degrees=True).apply(m.polarization_T) * 1e-6 / (4e-7 * np.pi)
+        moment = (
+            Rotation.from_euler("xyz", m.orientation_deg, degrees=True).apply(m.polarization_T)
+            * 1e-6
+            / (4e-7 * np.pi)
+        )
         p, mm = r.apply(np.array(m.position_m)), r.apply(moment)
         for j, s in enumerate(rig.sim.sensors):
             d = np.array(s.position_m) - p
             dist = np.linalg.norm(d, axis=1, keepdims=True)
             u = d / dist
             b = 1e-7 * (3 * u * np.sum(mm * u, axis=1, keepdims=True) - mm) / dist**3
-            out[:, j] += Rotation.from_euler("xyz", s.orientation_deg, degrees=True).inv().apply(b) * 1e3
+            out[:, j] += (
+                Rotation.from_euler("xyz", s.orientation_deg, degrees=True).inv().apply(b) * 1e3
+            )
     return out
 
 
@@ -79,8 +96,10 @@ def synthetic_session():
     field = dipole_field(smooth_angles(t_mag_phys, 0))
     field = np.round((field + rng.normal(0, 0.1, field.shape)) / 0.13) * 0.13
     return {
-        "t_trk": (T0 + (t_trk_phys + latency) * 1e9).astype(np.int64), "quat": rel.as_quat(),
-        "t_mag": (T0 + (t_mag_phys + off_mag) * 1e9).astype(np.int64), "field": field.astype(np.float32),
+        "t_trk": (T0 + (t_trk_phys + latency) * 1e9).astype(np.int64),
+        "quat": rel.as_quat(),
+        "t_mag": (T0 + (t_mag_phys + off_mag) * 1e9).astype(np.int64),
+        "field": field.astype(np.float32),
         "offset_ns": (off_mag - latency) * 1e9,
     }
 
@@ -94,7 +113,9 @@ def test_clock_offset_recovered_to_sub_millisecond(synthetic_session):
     est = estimate_clock_offset(s["t_trk"], s["quat"], s["t_mag"], s["field"], ok)
     err_ms = (est.offset_ns - s["offset_ns"]) / 1e6
     coarse_ms = (est.coarse_offset_ns - s["offset_ns"]) / 1e6
-    print(f"synthetic clock: coarse {coarse_ms:+.3f} ms, refined {err_ms:+.4f} ms ± {est.uncertainty_ns / 1e6:.4f} ms")
+    print(
+        f"synthetic clock: coarse {coarse_ms:+.3f} ms, refined {err_ms:+.4f} ms ± {est.uncertainty_ns / 1e6:.4f} ms"
+    )
     assert abs(coarse_ms) < 10  # the model-free correlation lands within a few grid steps
     assert abs(err_ms) < 0.3  # the field regression: a fraction of the 15 ms magnetic period
     assert 0 < est.uncertainty_ns < 1e6
@@ -139,15 +160,22 @@ def test_mounting_and_robot_response_recovered():
     t_cmd, q_cmd, t_trk, q_true = _commands_and_truth(90, seed=4)
     x, y = Rotation.from_rotvec([0.4, -1.9, 0.7]), Rotation.from_rotvec([2.2, 0.3, -0.5])
     rng = np.random.default_rng(5)
-    rel = x * Rotation.from_euler("xyz", q_true) * y * Rotation.from_rotvec(rng.normal(0, 5e-4, (len(t_trk), 3)))
+    rel = (
+        x
+        * Rotation.from_euler("xyz", q_true)
+        * y
+        * Rotation.from_rotvec(rng.normal(0, 5e-4, (len(t_trk), 3)))
+    )
     est = calibrate_mounting(t_trk, rel.as_quat(), t_cmd, q_cmd, "xyz")
     ex = np.degrees((est.X.inv() * x).magnitude())
     ey = np.degrees((est.Y.inv() * y).magnitude())
     plain = calibrate_mounting(t_trk, rel.as_quat(), t_cmd, q_cmd, "xyz", error_knot_s=None)
     px = np.degrees((plain.X.inv() * x).magnitude())
     py = np.degrees((plain.Y.inv() * y).magnitude())
-    print(f"synthetic mounting: X {ex:.4f}°, Y {ey:.4f}° (without the tracking-error model: X {px:.4f}°, Y {py:.4f}°); "
-          f"delay {est.delay_s * 1e3:.2f} ms, tau {est.tau_s * 1e3:.2f} ms")
+    print(
+        f"synthetic mounting: X {ex:.4f}°, Y {ey:.4f}° (without the tracking-error model: X {px:.4f}°, Y {py:.4f}°); "
+        f"delay {est.delay_s * 1e3:.2f} ms, tau {est.tau_s * 1e3:.2f} ms"
+    )
     assert ex < 0.05 and ey < 0.05
     assert abs(est.delay_s - 0.042) < 0.003 and abs(est.tau_s - 0.08) < 0.003
     assert est.warnings == []
@@ -182,7 +210,9 @@ def test_robot_response_matches_sequential_recurrence():
 
 
 @settings(max_examples=20, deadline=None)
-@given(n=st.integers(20, 400), knot=st.floats(0.3, 5.0), seed=st.integers(0, 100), taper=st.booleans())
+@given(
+    n=st.integers(20, 400), knot=st.floats(0.3, 5.0), seed=st.integers(0, 100), taper=st.booleans()
+)
 def test_zero_mean_spline_keeps_the_weighted_mean(n, knot, seed, taper):
     rng = np.random.default_rng(seed)
     t = np.sort(rng.uniform(0, 30, n))
@@ -227,7 +257,9 @@ def test_magnetic_flags_find_injected_faults_and_few_false_ones():
     assert base.fraction_flagged() < 0.002
     field = clean.copy()
     rng = np.random.default_rng(8)
-    spikes = [(i, int(rng.integers(4))) for i in rng.choice(np.arange(20, n - 20), 60, replace=False)]
+    spikes = [
+        (i, int(rng.integers(4))) for i in rng.choice(np.arange(20, n - 20), 60, replace=False)
+    ]
     for i, k in spikes:
         field[i, k] += rng.normal(0, 20.0 / np.sqrt(3), 3).astype(np.float32)
     # a spike on a sensor reading near zero field: a relative-change rule fails there
@@ -290,7 +322,9 @@ def test_stream_health_counts_gaps_duplicates_and_disorder():
     t = np.insert(t, 200, t[200])  # a duplicate
     t[500], t[501] = t[501], t[500]  # out of order
     h = stream_health(t, t + 2_000_000, 65.0)
-    assert h["dropped"] == 10 and h["gaps"] == 1 and h["duplicates"] == 1 and h["non_monotonic"] == 1
+    assert (
+        h["dropped"] == 10 and h["gaps"] == 1 and h["duplicates"] == 1 and h["non_monotonic"] == 1
+    )
     assert abs(h["receive_minus_publish_ms"] - 2.0) < 1e-9
 
 
@@ -316,7 +350,10 @@ def test_targets_are_the_newest_sent_before_receipt():
 
 @settings(max_examples=40, deadline=None)
 @given(
-    train=st.floats(0.05, 0.9), val=st.floats(0.0, 0.5), guard=st.floats(0.0, 3.0), duration=st.floats(20, 300),
+    train=st.floats(0.05, 0.9),
+    val=st.floats(0.0, 0.5),
+    guard=st.floats(0.0, 3.0),
+    duration=st.floats(20, 300),
 )
 def test_contiguous_splits_leave_a_guard_between_splits(train, val, guard, duration):
     test = max(0.0, 1 - train - val)
@@ -330,8 +367,11 @@ def test_contiguous_splits_leave_a_guard_between_splits(train, val, guard, durat
         for b in names:
             if a < b:
                 ta, tb = ts[labels == a], ts[labels == b]
-                gap = np.min(np.abs(ta[:, None] - tb[None, :])) if len(ta) * len(tb) < 4e6 else \
-                    min(abs(ta.max() - tb.min()), abs(tb.max() - ta.min()))
+                gap = (
+                    np.min(np.abs(ta[:, None] - tb[None, :]))
+                    if len(ta) * len(tb) < 4e6
+                    else min(abs(ta.max() - tb.min()), abs(tb.max() - ta.min()))
+                )
                 assert gap >= guard - 2 / 65
     # blocks are contiguous and in time order train < val < test
     order = {"train": 0, "val": 1, "test": 2}
@@ -373,9 +413,14 @@ def test_autocorrelation_time_of_white_and_smooth_noise():
 
 
 def _entry(x_rotvec, y_rotvec, std_deg):
-    return {"mounting": {"mount_base_quat": Rotation.from_rotvec(x_rotvec).as_quat().tolist(),
-                         "mount_moving_quat": Rotation.from_rotvec(y_rotvec).as_quat().tolist(),
-                         "mount_base_std_deg": [std_deg] * 3, "mount_moving_std_deg": [std_deg] * 3}}
+    return {
+        "mounting": {
+            "mount_base_quat": Rotation.from_rotvec(x_rotvec).as_quat().tolist(),
+            "mount_moving_quat": Rotation.from_rotvec(y_rotvec).as_quat().tolist(),
+            "mount_base_std_deg": [std_deg] * 3,
+            "mount_moving_std_deg": [std_deg] * 3,
+        }
+    }
 
 
 def test_combined_mounting_is_weighted_and_checked():
@@ -386,7 +431,9 @@ def test_combined_mounting_is_weighted_and_checked():
     got = Rotation.from_quat(comb["mount_base_quat"]).as_rotvec()[0]
     assert 0.5 < got < 0.5 + small / 2  # pulled towards the more precise log
     assert comb["mount_base_std_deg"] < 0.01
-    apart = combine([_entry([0.5, 0, 0], [0, 1.0, 0], 0.01), _entry([0.9, 0, 0], [0, 1.0, 0], 0.01)])
+    apart = combine(
+        [_entry([0.5, 0, 0], [0, 1.0, 0], 0.01), _entry([0.9, 0, 0], [0, 1.0, 0], 0.01)]
+    )
     assert not apart["consistent"] and "disagree" in apart["warning"]
 
 
@@ -399,8 +446,12 @@ def test_calibration_file_errors_are_one_line(tmp_path):
     }
     (tmp_path / "bad.json").write_text("{")
     (tmp_path / "other.json").write_text('{"format": "something"}')
-    (tmp_path / "v9.json").write_text('{"format": "joint-calib-calibration", "format_version": "9", "logs": []}')
+    (tmp_path / "v9.json").write_text(
+        '{"format": "joint-calib-calibration", "format_version": "9", "logs": []}'
+    )
     for path, needle in cases.items():
         with pytest.raises(CalibrationError) as err:
             read_calibration(path)
-        assert needle in str(err.value) and "\n" not in str(err.value) and str(path) in str(err.value)
+        assert (
+            needle in str(err.value) and "\n" not in str(err.value) and str(path) in str(err.value)
+        )

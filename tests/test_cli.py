@@ -24,7 +24,7 @@ def test_every_command_has_a_help_page() -> None:
         # --help teaches: an Examples section with runnable lines of this very command
         lines = res.stdout.splitlines()
         assert any(ln.strip() == "Examples:" for ln in lines), name
-        examples = lines[[ln.strip() for ln in lines].index("Examples:") + 1:]
+        examples = lines[[ln.strip() for ln in lines].index("Examples:") + 1 :]
         assert any(ln.strip().startswith(f"joint-calib {name}") for ln in examples), name
 
 

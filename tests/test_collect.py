@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     INJECT_DROPPED,
     INJECT_ERROR_VALUE,
     INJECT_FROZEN,
@@ -85,12 +85,15 @@ def test_log_is_self_describing(sim_log: Path) -> None:
     truth = log.meta_json("sim_truth")
     assert {"mount_base_quat", "mount_moving_quat", "tracker_to_magnetic_offset_ns"} <= set(truth)
     devices = log.metadata["devices"]
-    assert devices["base_tracker_serial"] == "LHR-SIM0BASE" and devices["moving_tracker_serial"] == "LHR-SIM0MOVE"
+    assert (
+        devices["base_tracker_serial"] == "LHR-SIM0BASE"
+        and devices["moving_tracker_serial"] == "LHR-SIM0MOVE"
+    )
     assert json.loads(devices["sensor_ids"]) == load_rig().magnetic.sensor_ids
 
 
 def test_seeded_runs_are_reproducible(tmp_path: Path) -> None:
-    from collect.recorder import record
+    from joint_calib.collect.recorder import record
 
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     record(load_rig(), a, duration_s=5, seed=11, speed="max")
@@ -101,14 +104,20 @@ def test_seeded_runs_are_reproducible(tmp_path: Path) -> None:
         tb = lb.stream(topic).log_time_ns - int(lb.metadata["session"]["start_time_ns"])
         np.testing.assert_array_equal(ta, tb)
         for key, col in la.stream(topic).columns.items():
-            np.testing.assert_array_equal(col, lb.stream(topic).columns[key], err_msg=f"{topic} {key}")
+            np.testing.assert_array_equal(
+                col, lb.stream(topic).columns[key], err_msg=f"{topic} {key}"
+            )
 
 
 def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
     out = tmp_path / "a.mcap"
     out.write_bytes(b"keep me")
     res = run_cli("collect", "--duration", "1", "--speed", "max", "-o", out)
-    assert res.returncode == 2 and "--force" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert (
+        res.returncode == 2
+        and "--force" in res.stderr
+        and len(res.stderr.strip().splitlines()) == 1
+    )
     assert out.read_bytes() == b"keep me"
     res = run_cli("collect", "--duration", "1", "--speed", "max", "-o", out, "--force", "--quiet")
     assert res.returncode == 0, res.stderr
@@ -136,12 +145,27 @@ def _cli(*args: object) -> int:
         (["-o", "{tmp}/folder.mcap"], "is a folder"),
         (["-o", "{tmp}/session.txt"], "expected a .mcap file name"),
         (["-o", "{tmp}/no-such-folder/a.mcap"], "output folder"),
-        (["-o", "{tmp}/old.mcap/a.mcap"], "cannot create the log"),  # a file where a folder should be
+        (
+            ["-o", "{tmp}/old.mcap/a.mcap"],
+            "cannot create the log",
+        ),  # a file where a folder should be
     ],
-    ids=["negative", "nan", "inf", "zero-at-max-speed", "log-as-rig", "folder-no-name", "folder",
-         "not-mcap", "missing-folder", "unwritable"],
+    ids=[
+        "negative",
+        "nan",
+        "inf",
+        "zero-at-max-speed",
+        "log-as-rig",
+        "folder-no-name",
+        "folder",
+        "not-mcap",
+        "missing-folder",
+        "unwritable",
+    ],
 )
-def test_bad_collect_arguments_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture, args: list[str], message: str) -> None:
+def test_bad_collect_arguments_are_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture, args: list[str], message: str
+) -> None:
     (tmp_path / "folder.mcap").mkdir()
     (tmp_path / "old.mcap").write_bytes(b"\x89MCAP0\r\n\x00\xff")
     args = [a.format(tmp=tmp_path) for a in args]
@@ -156,8 +180,19 @@ def test_bad_collect_arguments_are_one_line_and_exit_2(tmp_path: Path, capsys: p
 
 def _start_realtime(out: Path, duration: float = 60) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "joint_calib", "collect", "--duration", str(duration), "-o", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "joint_calib",
+            "collect",
+            "--duration",
+            str(duration),
+            "-o",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
 
 
@@ -222,7 +257,9 @@ def test_info_on_a_non_mcap_file(tmp_path: Path) -> None:
     bad = tmp_path / "notes.txt"
     bad.write_text("hello")
     res = run_cli("info", bad)
-    assert res.returncode == 2 and "not an MCAP file" in res.stderr and "Traceback" not in res.stderr
+    assert (
+        res.returncode == 2 and "not an MCAP file" in res.stderr and "Traceback" not in res.stderr
+    )
 
 
 # ---- the sample logs in recordings/ ---------------------------------------------------------------
@@ -231,7 +268,9 @@ def test_info_on_a_non_mcap_file(tmp_path: Path) -> None:
 def _onsets(mask: np.ndarray) -> np.ndarray:
     """Number of runs of True per column."""
     m = mask.astype(np.int8)
-    return (np.diff(np.concatenate([np.zeros((1,) + m.shape[1:], np.int8), m]), axis=0) == 1).sum(axis=0)
+    return (np.diff(np.concatenate([np.zeros((1,) + m.shape[1:], np.int8), m]), axis=0) == 1).sum(
+        axis=0
+    )
 
 
 def test_clean_recording_is_clean() -> None:
@@ -281,7 +320,7 @@ def test_faulty_recording_holds_every_fault_kind() -> None:
 
 def test_truncated_recording_is_a_prefix_of_its_session(tmp_path: Path) -> None:
     """Cut as a crash leaves a file: what info recovers is exactly the start of the same session."""
-    from collect.recorder import record
+    from joint_calib.collect.recorder import record
 
     cut = read_log(RECORDINGS / "truncated.mcap")
     assert not cut.recovery.complete and 0.3 < cut.recovery.fraction < 1.0
@@ -293,7 +332,9 @@ def test_truncated_recording_is_a_prefix_of_its_session(tmp_path: Path) -> None:
         a, b = cut.stream(topic), full.stream(topic)
         n = len(a)
         assert 0 < n < len(b), topic
-        np.testing.assert_allclose(a.log_time_ns - t0_cut, b.log_time_ns[:n] - t0_full, atol=1e3, err_msg=topic)
+        np.testing.assert_allclose(
+            a.log_time_ns - t0_cut, b.log_time_ns[:n] - t0_full, atol=1e3, err_msg=topic
+        )
     res = run_cli("info", RECORDINGS / "truncated.mcap", "--json")
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
@@ -307,35 +348,55 @@ def test_recordings_are_what_the_current_code_makes(tmp_path: Path, name: str) -
     `python recordings/make_recordings.py` after changing the simulator)."""
     import importlib.util
 
-    from collect.recorder import record
+    from joint_calib.collect.recorder import record
 
-    spec = importlib.util.spec_from_file_location("make_recordings", RECORDINGS / "make_recordings.py")
+    spec = importlib.util.spec_from_file_location(
+        "make_recordings", RECORDINGS / "make_recordings.py"
+    )
     maker = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(maker)
     rig_path, duration, seed = maker.RECORDINGS[name]
     fresh_path = tmp_path / name
-    record(load_rig(rig_path), fresh_path, duration_s=duration, seed=seed, speed="max", rig_path=rig_path)
+    record(
+        load_rig(rig_path),
+        fresh_path,
+        duration_s=duration,
+        seed=seed,
+        speed="max",
+        rig_path=rig_path,
+    )
     old, fresh = read_log(RECORDINGS / name), read_log(fresh_path)
     t0_old, t0_fresh = (int(x.metadata["session"]["start_time_ns"]) for x in (old, fresh))
     hint = f"recordings/{name} is stale: run python recordings/make_recordings.py"
-    assert {t: len(s) for t, s in old.streams.items()} == {t: len(s) for t, s in fresh.streams.items()}, hint
+    assert {t: len(s) for t, s in old.streams.items()} == {
+        t: len(s) for t, s in fresh.streams.items()
+    }, hint
     a, b = old.stream(TOPIC_MAGNETIC), fresh.stream(TOPIC_MAGNETIC)
-    np.testing.assert_allclose(a.publish_time_ns - t0_old, b.publish_time_ns - t0_fresh, atol=1e3, err_msg=hint)
+    np.testing.assert_allclose(
+        a.publish_time_ns - t0_old, b.publish_time_ns - t0_fresh, atol=1e3, err_msg=hint
+    )
     np.testing.assert_array_equal(a["status"], b["status"], err_msg=hint)
     lsb = load_rig(rig_path).magnetic.lsb_mT
-    np.testing.assert_allclose(a["field_mT"], b["field_mT"], atol=lsb + 1e-4, err_msg=hint)  # a rounding tie at most
-    rel_a, rel_b = old.stream(TOPIC_TRACKER_RELATIVE)["quat"], fresh.stream(TOPIC_TRACKER_RELATIVE)["quat"]
+    np.testing.assert_allclose(
+        a["field_mT"], b["field_mT"], atol=lsb + 1e-4, err_msg=hint
+    )  # a rounding tie at most
+    rel_a, rel_b = (
+        old.stream(TOPIC_TRACKER_RELATIVE)["quat"],
+        fresh.stream(TOPIC_TRACKER_RELATIVE)["quat"],
+    )
     np.testing.assert_allclose(np.abs(np.sum(rel_a * rel_b, axis=1)), 1.0, atol=1e-9, err_msg=hint)
 
 
 def test_rig_attachment_agrees_with_the_rig_that_ran(tmp_path: Path) -> None:
     import tomllib
 
-    from collect.recorder import record
+    from joint_calib.collect.recorder import record
     from joint_calib.rig import rig_from_dict
 
     rig = load_rig()
-    changed = rig.model_copy(update={"magnetic": rig.magnetic.model_copy(update={"rate_hz": 100.0})})
+    changed = rig.model_copy(
+        update={"magnetic": rig.magnetic.model_copy(update={"rate_hz": 100.0})}
+    )
     out = tmp_path / "changed.mcap"
     record(changed, out, duration_s=2, seed=1, speed="max")  # a rig built in code, no file
     log = read_log(out, topics=[])

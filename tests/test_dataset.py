@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calibrate.dataset import (
+from joint_calib.calibrate.dataset import (
     FORMAT_VERSION,
     column_schema,
     load_dataset,
@@ -32,7 +32,9 @@ def make_frames(n: int = 200, sensors: int = 4, seed: int = 0, episode: int = 0)
             "frame_index": np.arange(n),
             "time_ns": 1_700_000_000_000_000_000 + np.arange(n) * 15_384_615,
             "timestamp": np.arange(n) / 65.0,
-            "split": np.array(["train"] * (n // 2) + ["guard"] * (n // 10) + ["val"] * (n - n // 2 - n // 10)),
+            "split": np.array(
+                ["train"] * (n // 2) + ["guard"] * (n // 10) + ["val"] * (n - n // 2 - n // 10)
+            ),
         }
     )
     for k in range(sensors):
@@ -52,7 +54,11 @@ def test_round_trip_preserves_rows_dtypes_and_info(tmp_path):
     frames = [make_frames(300, seed=1, episode=0), make_frames(150, seed=2, episode=1)]
     frames[0].loc[5, "mag_s2_y"] = np.nan  # a missing reading survives as NaN
     rig = load_rig()
-    ds = write_dataset(tmp_path / "ds", frames, {"rig": rig.to_dict(), "joint": {"name": "shoulder_left", "euler": "xyz"}})
+    ds = write_dataset(
+        tmp_path / "ds",
+        frames,
+        {"rig": rig.to_dict(), "joint": {"name": "shoulder_left", "euler": "xyz"}},
+    )
     back = load_dataset(tmp_path / "ds")
     expected = pd.concat(frames, ignore_index=True)
     assert len(back.frames) == 450 == ds.info["row_counts"]["total"]
@@ -62,17 +68,33 @@ def test_round_trip_preserves_rows_dtypes_and_info(tmp_path):
             assert list(col) == list(expected[name])
         else:
             assert col.dtype == np.dtype(dtype), name
-            np.testing.assert_allclose(col.to_numpy(float), expected[name].to_numpy(float).astype(dtype).astype(float),
-                                       equal_nan=True)
+            np.testing.assert_allclose(
+                col.to_numpy(float),
+                expected[name].to_numpy(float).astype(dtype).astype(float),
+                equal_nan=True,
+            )
     assert np.isnan(back.frames.loc[5, "mag_s2_y"])
     assert back.sensor_count == 4
     assert back.euler == "xyz"
     assert back.rig.joint.name == rig.joint.name
     assert back.info["format_version"] == FORMAT_VERSION
     assert back.info["row_counts"]["train"] == len(back.split("train"))
-    assert [f["name"] for f in back.info["features"]][:5] == ["episode_index", "frame_index", "time_ns", "timestamp", "split"]
+    assert [f["name"] for f in back.info["features"]][:5] == [
+        "episode_index",
+        "frame_index",
+        "time_ns",
+        "timestamp",
+        "split",
+    ]
     assert back.fingerprint == ds.fingerprint and len(back.fingerprint) == 16
-    assert mag_columns(2) == ["mag_s0_x", "mag_s0_y", "mag_s0_z", "mag_s1_x", "mag_s1_y", "mag_s1_z"]
+    assert mag_columns(2) == [
+        "mag_s0_x",
+        "mag_s0_y",
+        "mag_s0_z",
+        "mag_s1_x",
+        "mag_s1_y",
+        "mag_s1_z",
+    ]
     # plain pandas reads it too
     plain = pd.read_parquet(tmp_path / "ds" / "data")
     assert len(plain) == 450
@@ -104,9 +126,20 @@ def test_fingerprint_changes_with_content(tmp_path):
     [
         (lambda p: None, "no such dataset directory"),
         (lambda p: (p / "meta").mkdir(parents=True), "missing meta/info.json"),
-        (lambda p: ((p / "meta").mkdir(parents=True), (p / "meta" / "info.json").write_text('{"format_version": "99"}')),
-         "format_version 99 is not supported"),
-        (lambda p: ((p / "meta").mkdir(parents=True), (p / "meta" / "info.json").write_text("{oops")), "not valid JSON"),
+        (
+            lambda p: (
+                (p / "meta").mkdir(parents=True),
+                (p / "meta" / "info.json").write_text('{"format_version": "99"}'),
+            ),
+            "format_version 99 is not supported",
+        ),
+        (
+            lambda p: (
+                (p / "meta").mkdir(parents=True),
+                (p / "meta" / "info.json").write_text("{oops"),
+            ),
+            "not valid JSON",
+        ),
     ],
 )
 def test_load_errors_are_one_line(tmp_path, damage, needle):
@@ -144,5 +177,7 @@ def test_round_trip_property(tmp_path_factory, n, sensors, seed):
     ds = load_dataset(write_dataset(path, df, {}).path)
     assert ds.sensor_count == sensors
     np.testing.assert_array_equal(ds.frames["time_ns"].to_numpy(), df["time_ns"].to_numpy())
-    np.testing.assert_array_equal(ds.frames[mag_columns(sensors)].to_numpy(), df[mag_columns(sensors)].to_numpy(np.float32))
+    np.testing.assert_array_equal(
+        ds.frames[mag_columns(sensors)].to_numpy(), df[mag_columns(sensors)].to_numpy(np.float32)
+    )
     assert ds.info["row_counts"]["total"] == n

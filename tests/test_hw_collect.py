@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from collect.backends.rosbridge import stamp_to_ns
-from collect.log_format import (
+from joint_calib.cli import main
+from joint_calib.collect.backends.rosbridge import stamp_to_ns
+from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_FROZEN,
     SENSOR_MISSING,
@@ -30,7 +31,6 @@ from collect.log_format import (
     TOPIC_TRACKER_STATE,
     read_log,
 )
-from joint_calib.cli import main
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_rotation
 from tests.conftest import run_cli
@@ -93,7 +93,18 @@ def i2c_session(tmp_path_factory):
         threading.Thread(target=faults, daemon=True).start()
         out = tmp / "robot.mcap"
         try:
-            code = _cli("collect", "--rig", rig_path, "--duration", SESSION_S, "--seed", 4, "-o", out, "--quiet")
+            code = _cli(
+                "collect",
+                "--rig",
+                rig_path,
+                "--duration",
+                SESSION_S,
+                "--seed",
+                4,
+                "-o",
+                out,
+                "--quiet",
+            )
         finally:
             mp.undo()
         received = server.received(plant.rig.robot.rosbridge.topic)
@@ -105,9 +116,14 @@ def test_the_hardware_log_has_every_channel_at_its_rate(i2c_session, capsys):
     out = i2c_session["out"]
     log = read_log(out)
     rig = load_rig(i2c_session["rig_path"])
-    for topic, rate in ((TOPIC_MAGNETIC, rig.magnetic.rate_hz), (TOPIC_TARGET, rig.trajectory.target_rate_hz),
-                        (TOPIC_TRACKER_BASE, rig.trackers.rate_hz), (TOPIC_TRACKER_MOVING, rig.trackers.rate_hz),
-                        (TOPIC_TRACKER_RELATIVE, rig.trackers.rate_hz), (TOPIC_TRACKER_STATE, rig.trackers.rate_hz)):
+    for topic, rate in (
+        (TOPIC_MAGNETIC, rig.magnetic.rate_hz),
+        (TOPIC_TARGET, rig.trajectory.target_rate_hz),
+        (TOPIC_TRACKER_BASE, rig.trackers.rate_hz),
+        (TOPIC_TRACKER_MOVING, rig.trackers.rate_hz),
+        (TOPIC_TRACKER_RELATIVE, rig.trackers.rate_hz),
+        (TOPIC_TRACKER_STATE, rig.trackers.rate_hz),
+    ):
         s = log.stream(topic)
         assert _at_rate(s.log_time_ns, rate), (topic, _rate(s.log_time_ns))
         assert (s.log_time_ns[-1] - s.log_time_ns[0]) / 1e9 > SESSION_S - 0.3
@@ -132,8 +148,11 @@ def test_every_target_reached_the_robot_clamped_and_stamped(i2c_session):
     rig = load_rig(i2c_session["rig_path"])
     target = log.stream(TOPIC_TARGET)
     # the recorder logs targets before the session's end; the commander may send one or two more
-    received = [m for _, m in i2c_session["received"]
-                if stamp_to_ns(m["header"]["stamp"]) <= target.publish_time_ns[-1]]
+    received = [
+        m
+        for _, m in i2c_session["received"]
+        if stamp_to_ns(m["header"]["stamp"]) <= target.publish_time_ns[-1]
+    ]
     assert [stamp_to_ns(m["header"]["stamp"]) for m in received] == target.publish_time_ns.tolist()
     q = np.array([m["position"] for m in received])
     assert rig.limits.contains(q).all()
@@ -190,13 +209,16 @@ def test_each_sensor_fault_is_a_flagged_sample_and_the_session_survives(i2c_sess
     assert np.all(np.diff(mag.publish_time_ns) > 0)
     t_fault = mag.log_time_ns[np.flatnonzero(status.any(axis=1))[0]]
     after = mag.log_time_ns > t_fault
-    assert _at_rate(mag.log_time_ns[after], 65) and mag.log_time_ns[-1] > mag.log_time_ns[0] + (SESSION_S - 0.3) * 1e9
+    assert (
+        _at_rate(mag.log_time_ns[after], 65)
+        and mag.log_time_ns[-1] > mag.log_time_ns[0] + (SESSION_S - 0.3) * 1e9
+    )
     events = log.stream(TOPIC_EVENTS)["message"].tolist()
     assert any("sensor 3" in e and "reset and re-initialised" in e for e in events)
 
 
 def test_align_treats_the_hardware_log_like_a_simulated_one(i2c_session, tmp_path):
-    from calibrate.align import align_logs
+    from joint_calib.calibrate.align import align_logs
 
     log = read_log(i2c_session["out"])
     mag = log.stream(TOPIC_MAGNETIC)
@@ -226,7 +248,9 @@ def test_align_treats_the_hardware_log_like_a_simulated_one(i2c_session, tmp_pat
 def test_the_recorder_connects_before_the_log_exists_missing_i2c_bus(tmp_path):
     # the real smbus2 on a machine without /dev/i2c-1
     out = tmp_path / "x.mcap"
-    proc = run_cli("collect", "--rig", I2C_RIG, "--duration", "2", "-o", out, "--quiet", timeout=120)
+    proc = run_cli(
+        "collect", "--rig", I2C_RIG, "--duration", "2", "-o", out, "--quiet", timeout=120
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "no I2C bus /dev/i2c-1" in lines[0]
@@ -259,7 +283,17 @@ def test_rosbridge_magnetic_rig_with_a_connection_drop_and_dry_run(tmp_path, mon
         _later(1.8, server.drop_clients)  # a network blip in the middle of the session
         out = tmp_path / "ros.mcap"
         try:
-            code = _cli("collect", "--rig", rig_path, "--duration", DURATION_S, "-o", out, "--quiet", "--dry-run")
+            code = _cli(
+                "collect",
+                "--rig",
+                rig_path,
+                "--duration",
+                DURATION_S,
+                "-o",
+                out,
+                "--quiet",
+                "--dry-run",
+            )
         finally:
             plant.stop()
         assert code == 0
@@ -293,7 +327,9 @@ def test_devices_command_with_a_rig_checks_every_link(tmp_path, monkeypatch, cap
         assert _cli("devices", "--rig", rig_path, "--json") == 0
         report = json.loads(capsys.readouterr().out)
         assert {t["serial"]: t["rig_role"] for t in report["trackers"] if t["rig_role"]} == {
-            "LHR-1A2B3C4D": "base", "LHR-5E6F7A8B": "moving"}
+            "LHR-1A2B3C4D": "base",
+            "LHR-5E6F7A8B": "moving",
+        }
         assert report["i2c"]["found"] == [{"channel": k, "address": "0x35"} for k in range(4)]
         assert all(s["found"] for s in report["i2c"]["configured"])
         assert report["rosbridge"] == {"robot": "reachable"}
@@ -303,4 +339,7 @@ def test_devices_command_with_a_rig_checks_every_link(tmp_path, monkeypatch, cap
         assert _cli("devices", "--rig", rig_path) == 2
         captured = capsys.readouterr()
         assert "sensor 2: channel 2 address 0x35: MISSING" in captured.out
-        assert captured.err.strip() == "error: magnetic.i2c.sensors: sensor 2 (channel 2, address 0x35) does not answer"
+        assert (
+            captured.err.strip()
+            == "error: magnetic.i2c.sensors: sensor 2 (channel 2, address 0x35) does not answer"
+        )

@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from collect.backends import openvr_trackers as ovr
-from collect.devices import SimClock
-from collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
+from joint_calib.collect.backends import openvr_trackers as ovr
+from joint_calib.collect.devices import SimClock
+from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
 from joint_calib.errors import DeviceError
 from joint_calib.rig import load_rig, rig_from_dict
 from tests.conftest import run_cli
@@ -56,11 +56,15 @@ def test_collect_without_steamvr_exits_2_with_one_line_and_no_log(tmp_path):
     rig_path = tmp_path / "rig.toml"
     rig_path.write_text(tomli_w.dumps(d))
     out = tmp_path / "s.mcap"
-    proc = run_cli("collect", "--rig", rig_path, "--duration", "2", "-o", out, "--quiet", timeout=120)
+    proc = run_cli(
+        "collect", "--rig", rig_path, "--duration", "2", "-o", out, "--quiet", timeout=120
+    )
     assert proc.returncode == 2, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and "SteamVR" in lines[0], proc.stderr
-    assert "Unable to read VR Path Registry" not in proc.stderr + proc.stdout  # the C library's noise
+    assert (
+        "Unable to read VR Path Registry" not in proc.stderr + proc.stdout
+    )  # the C library's noise
     assert not out.exists()
 
 
@@ -99,7 +103,10 @@ def test_nearest_rotation_fixes_a_reflection_and_scale():
 
 
 def test_trackers_are_found_by_serial_and_read_in_one_call_per_poll(monkeypatch):
-    base, moving = Rotation.from_euler("xyz", [10, 20, 30], degrees=True), Rotation.from_euler("xyz", [-170, 5, 95], degrees=True)
+    base, moving = (
+        Rotation.from_euler("xyz", [10, 20, 30], degrees=True),
+        Rotation.from_euler("xyz", [-170, 5, 95], degrees=True),
+    )
     system = install(monkeypatch, make_system(pose_fn=constant_pose_fn(base, moving)))
     clock = SimClock(1_000_000_000_000)
     src = ovr.OpenVRTrackerSource(_rig(), clock)
@@ -136,12 +143,16 @@ def test_lost_tracking_is_data_and_an_event(monkeypatch):
     system.devices[4].tracking_result = TRACKING_RUNNING_OK
     src.read()
     events = [text for _, _, text in src.drain_events()]
-    assert events == ["moving tracker LHR-FAKE0MOVE: tracking lost (Running_OutOfRange)",
-                      "moving tracker LHR-FAKE0MOVE: tracking regained"]
+    assert events == [
+        "moving tracker LHR-FAKE0MOVE: tracking lost (Running_OutOfRange)",
+        "moving tracker LHR-FAKE0MOVE: tracking regained",
+    ]
 
 
 def test_a_serial_that_is_not_connected_names_it_and_lists_the_connected_ones(monkeypatch):
-    system = install(monkeypatch, make_system(extra={7: FakeDevice("LHR-SPARE777", connected=False)}))
+    system = install(
+        monkeypatch, make_system(extra={7: FakeDevice("LHR-SPARE777", connected=False)})
+    )
     with pytest.raises(DeviceError) as err:
         ovr.OpenVRTrackerSource(_rig(moving="LHR-SPARE777"), SimClock()).connect()
     text = str(err.value)

@@ -7,14 +7,19 @@ import time
 import numpy as np
 import pytest
 
-from collect.backends.rosbridge import (
+from joint_calib.collect.backends.rosbridge import (
     RosbridgeMagneticSource,
     RosbridgeRobotSink,
     stamp_to_ns,
     uint8_array,
 )
-from collect.devices import WallClock
-from collect.log_format import SENSOR_ERROR_VALUE, SENSOR_MISSING, SENSOR_SATURATED, TargetBatch
+from joint_calib.collect.devices import WallClock
+from joint_calib.collect.log_format import (
+    SENSOR_ERROR_VALUE,
+    SENSOR_MISSING,
+    SENSOR_SATURATED,
+    TargetBatch,
+)
 from joint_calib.errors import DeviceError
 from joint_calib.rig import load_rig, rig_from_dict
 from tests.fakes.rosbridge_server import RosbridgeServer, free_port, magnetic_message
@@ -27,7 +32,9 @@ TARGET_TOPIC = "/roboy/middleware/JointTarget"
 def _rig(port, **mag):
     d = load_rig(RIG).to_dict()
     for key in ("magnetic", "robot"):
-        d[key]["rosbridge"].update(host="127.0.0.1", port=port, connect_timeout_s=1.0, reconnect_max_delay_s=0.5)
+        d[key]["rosbridge"].update(
+            host="127.0.0.1", port=port, connect_timeout_s=1.0, reconnect_max_delay_s=0.5
+        )
     d["magnetic"]["rosbridge"].update(mag)
     return rig_from_dict(d)
 
@@ -77,8 +84,14 @@ def test_magnetic_messages_of_the_joint_become_readings(server, ros_version):
             stamp = time.time_ns() - 40_000_000  # the robot's clock runs 40 ms behind
             stamps.append(stamp)
             field = np.full((4, 3), float(k))
-            server.publish(MAG_TOPIC, magnetic_message(0, [0, 1, 2, 3], field, stamp, ros_version=ros_version, seq=k))
-            server.publish(MAG_TOPIC, magnetic_message(1, [0, 1, 2, 3], field + 100, stamp, ros_version=ros_version))
+            server.publish(
+                MAG_TOPIC,
+                magnetic_message(0, [0, 1, 2, 3], field, stamp, ros_version=ros_version, seq=k),
+            )
+            server.publish(
+                MAG_TOPIC,
+                magnetic_message(1, [0, 1, 2, 3], field + 100, stamp, ros_version=ros_version),
+            )
         batches = _drain(src, 6)
     finally:
         src.disconnect()
@@ -109,7 +122,9 @@ def test_missing_error_and_saturated_sensors_are_flagged(server):
 
 
 def test_tracking_loss_topic_becomes_events(server):
-    src = RosbridgeMagneticSource(_rig(server.port, tracking_loss_topic="/roboy/tracking_loss"), WallClock())
+    src = RosbridgeMagneticSource(
+        _rig(server.port, tracking_loss_topic="/roboy/tracking_loss"), WallClock()
+    )
     src.connect()
     try:
         assert server.wait_for_subscriber("/roboy/tracking_loss")
@@ -119,7 +134,10 @@ def test_tracking_loss_topic_becomes_events(server):
         texts = [text for _, _, text in src.drain_events()]
     finally:
         src.disconnect()
-    assert texts == ["/roboy/tracking_loss: robot reports tracking lost", "/roboy/tracking_loss: robot reports tracking regained"]
+    assert texts == [
+        "/roboy/tracking_loss: robot reports tracking lost",
+        "/roboy/tracking_loss: robot reports tracking regained",
+    ]
 
 
 def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
@@ -131,7 +149,9 @@ def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
         assert server.advertised[TARGET_TOPIC] == "sensor_msgs/JointState"
         t0 = time.time_ns()
         t = t0 + np.arange(3) * 20_000_000
-        q = np.array([[0.0, -0.5, -0.5], [0.005, -0.5, -0.5], [0.5, -0.5, -0.5]])  # the last is too fast
+        q = np.array(
+            [[0.0, -0.5, -0.5], [0.005, -0.5, -0.5], [0.5, -0.5, -0.5]]
+        )  # the last is too fast
         sent = sink.send(TargetBatch(t, t.copy(), q))
         assert _wait(lambda: len(server.received(TARGET_TOPIC)) == 3)
         msgs = [m for _, m in server.received(TARGET_TOPIC)]
@@ -140,7 +160,9 @@ def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
     assert [m["name"] for m in msgs] == [list(rig.robot.joint_names)] * 3
     assert [stamp_to_ns(m["header"]["stamp"]) for m in msgs] == t.tolist()
     np.testing.assert_allclose([m["position"] for m in msgs], sent.q)
-    assert msgs[2]["position"][0] == pytest.approx(0.005 + 0.45 * 0.02)  # clamped by the speed bound
+    assert msgs[2]["position"][0] == pytest.approx(
+        0.005 + 0.45 * 0.02
+    )  # clamped by the speed bound
     events = sink.drain_events()
     assert len(events) == 1 and events[0][1] == "WARNING" and "too fast" in events[0][2]
 
@@ -157,18 +179,25 @@ def test_connection_loss_is_marked_the_sink_holds_and_both_recover(server):
         assert _wait(lambda: not sink.link.is_connected and not src.link.is_connected)
         t = time.time_ns()
         t0 = time.monotonic()
-        assert sink.send(TargetBatch(np.array([t]), np.array([t]), np.array([[0.0, -0.5, -0.5]]))) is None
+        assert (
+            sink.send(TargetBatch(np.array([t]), np.array([t]), np.array([[0.0, -0.5, -0.5]])))
+            is None
+        )
         assert len(src.read()) == 0
         assert time.monotonic() - t0 < 0.5  # neither blocks while the link is down
         n_before = len(server.received(TARGET_TOPIC))
         server.start()
         assert _wait(lambda: sink.link.is_connected and src.link.is_connected, timeout=10)
         assert server.wait_for_subscriber(MAG_TOPIC, timeout=10)  # roslibpy re-subscribed
-        server.publish(MAG_TOPIC, magnetic_message(0, [0, 1, 2, 3], np.ones((4, 3)), time.time_ns()))
+        server.publish(
+            MAG_TOPIC, magnetic_message(0, [0, 1, 2, 3], np.ones((4, 3)), time.time_ns())
+        )
         assert len(_drain(src, 1)) == 1
         t = time.time_ns()
         sink.send(TargetBatch(np.array([t]), np.array([t]), np.array([[0.0, -0.5, -0.5]])))
-        assert _wait(lambda: len(server.received(TARGET_TOPIC)) == n_before + 1)  # the held target never went out
+        assert _wait(
+            lambda: len(server.received(TARGET_TOPIC)) == n_before + 1
+        )  # the held target never went out
         src_events, sink_events = src.drain_events(), sink.drain_events()
     finally:
         src.disconnect()
@@ -188,7 +217,11 @@ def test_unreachable_rosbridge_at_start_is_one_line():
         RosbridgeMagneticSource(rig, WallClock()).connect()
     assert time.monotonic() - t0 < 6
     text = str(err.value)
-    assert "\n" not in text and "cannot reach rosbridge at ws://127.0.0.1:" in text and "rosbridge_websocket" in text
+    assert (
+        "\n" not in text
+        and "cannot reach rosbridge at ws://127.0.0.1:" in text
+        and "rosbridge_websocket" in text
+    )
 
 
 def test_dry_run_sink_connects_but_publishes_nothing(server):

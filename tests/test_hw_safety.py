@@ -6,8 +6,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from collect.backends.safety import TargetGuard, clamp_to_limits, project_to_polygon
-from collect.log_format import TargetBatch
+from joint_calib.collect.backends.safety import TargetGuard, clamp_to_limits, project_to_polygon
+from joint_calib.collect.log_format import TargetBatch
 from joint_calib.rig import BoxLimits, load_rig
 
 RIG = load_rig("joint_calib/rigs/robot-shoulder-left.toml")  # polygon limits, max_speed 0.45
@@ -71,7 +71,7 @@ def test_sent_targets_never_exceed_the_speed_bound_nor_leave_the_limits(qs, dt):
 
 
 def test_a_valid_trajectory_passes_untouched():
-    from collect.trajectory import make_trajectory
+    from joint_calib.collect.trajectory import make_trajectory
 
     traj = make_trajectory(RIG, seed=5)
     t = np.arange(0, 30, 1 / RIG.trajectory.target_rate_hz)
@@ -91,7 +91,9 @@ def test_speed_bound_holds_across_batches_and_names_the_reason():
     out, events = guard.apply(_batch([0.04], [[5.0, -0.5, -0.5]]))
     assert events == []  # the same run of clamped targets goes on
     out, events = guard.apply(_batch([0.06], [[out.q[0, 0] + 0.001, -0.5, -0.5]]))
-    assert events[0][1] == "INFO" and events[0][2].startswith("2 targets in a row clamped over 0.02 s")
+    assert events[0][1] == "INFO" and events[0][2].startswith(
+        "2 targets in a row clamped over 0.02 s"
+    )
     guard.apply(_batch([0.08], [[5.0, -0.5, -0.5]]))
     _, events = guard.apply(_batch([0.10], [[5.0, -0.5, -0.5]]))
     assert events == [] and guard.clamped == 4

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from collect.backends import tle493d
-from collect.backends.tle493d import (
+from joint_calib.collect.backends import tle493d
+from joint_calib.collect.backends.tle493d import (
     CONFIG_TRIG_AFTER_05,
     TLE493DMagneticSource,
     config_parity,
@@ -16,8 +16,8 @@ from collect.backends.tle493d import (
     fuse_parity,
     temperature_c,
 )
-from collect.devices import SimClock
-from collect.log_format import (
+from joint_calib.collect.devices import SimClock
+from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_FROZEN,
     SENSOR_MISSING,
@@ -30,7 +30,9 @@ from joint_calib.rig import load_rig, rig_from_dict
 from tests.fakes.emulated_tle493d import RESET_VALUES, EmulatedTLE493D, make_joint_bus
 
 RIG = "joint_calib/rigs/robot-shoulder-left.toml"
-FIELDS = np.array([[1.3, 2.6, -3.9], [10.4, -5.2, 26.0], [-7.8, 7.8, -13.0], [20.8, -31.2, 39.0]])  # multiples of 0.13
+FIELDS = np.array(
+    [[1.3, 2.6, -3.9], [10.4, -5.2, 26.0], [-7.8, 7.8, -13.0], [20.8, -31.2, 39.0]]
+)  # multiples of 0.13
 
 
 def _rig(**i2c):
@@ -41,7 +43,9 @@ def _rig(**i2c):
 
 def _source(fields=FIELDS, rig=None, clock=None, **bus_kw):
     bus, devs = make_joint_bus(lambda t: fields, **bus_kw)
-    src = TLE493DMagneticSource(rig or _rig(), clock or SimClock(1_000_000_000_000), bus_opener=bus.opener(1))
+    src = TLE493DMagneticSource(
+        rig or _rig(), clock or SimClock(1_000_000_000_000), bus_opener=bus.opener(1)
+    )
     return src, bus, devs
 
 
@@ -81,7 +85,9 @@ def test_config_parity_matches_infineons_worked_example():
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.integers(-2047, 2047), min_size=3, max_size=3), st.floats(-40, 125))
 def test_decoding_inverts_the_chip_encoding(raw, temp_c):
-    dev = EmulatedTLE493D(field_fn=lambda t: np.array(raw, float) * 0.13 * np.array([1, 1, -1]), temperature_c=temp_c)
+    dev = EmulatedTLE493D(
+        field_fn=lambda t: np.array(raw, float) * 0.13 * np.array([1, 1, -1]), temperature_c=temp_c
+    )
     dev.write(0x10, [0x20])  # TRIG after 05h
     dev.write(0x11, [0x15])  # master controlled, 1-byte read
     dev.read(7)  # triggers the conversion
@@ -157,7 +163,10 @@ def test_a_single_fault_flags_that_sensor_in_that_sample_only(fault, bits, field
     rest = [k]
     if fault == "nack":
         # the reading after a NACK is the conversion of two polls ago: dropped, not misdated
-        assert status[1].tolist() == [0, SENSOR_MISSING, 0, 0] and np.isnan(batches[1].field_mT[0, 1]).all()
+        assert (
+            status[1].tolist() == [0, SENSOR_MISSING, 0, 0]
+            and np.isnan(batches[1].field_mT[0, 1]).all()
+        )
         rest.append(1)
     assert np.all(np.delete(status, rest, axis=0) == 0)
     assert np.isnan(batches[k].field_mT[0, 1]).all() == field_nan
@@ -184,7 +193,10 @@ def test_a_frozen_adc_is_caught_by_its_frame_counter_and_reset():
     assert status[5] == SENSOR_RESET
     assert np.all(status[6:] == 0)
     events = src.drain_events()
-    assert any("sensor 2" in text and "reset and re-initialised" in text and level == "WARNING" for _, level, text in events)
+    assert any(
+        "sensor 2" in text and "reset and re-initialised" in text and level == "WARNING"
+        for _, level, text in events
+    )
     # the field values of the frozen sensor were those of before the hang (frozen, flagged)
     np.testing.assert_allclose(batches[2].field_mT[0, 2], FIELDS[2], atol=1e-4)
 
@@ -232,7 +244,10 @@ def test_a_reset_that_is_nacked_is_reported_and_retried_later():
     assert np.all(status[3:] == 0)  # the chip kept its configuration: good again, no reset mark
     events = src.drain_events()
     assert [lvl for _, lvl, _ in events] == ["ERROR", "INFO"]
-    assert "reset failed (no answer)" in events[0][2] and "good again after 2 bad readings" in events[1][2]
+    assert (
+        "reset failed (no answer)" in events[0][2]
+        and "good again after 2 bad readings" in events[1][2]
+    )
 
 
 # ---- missing hardware at start: one line, exit 2 -----------------------------------------------
@@ -241,7 +256,9 @@ def test_a_reset_that_is_nacked_is_reported_and_retried_later():
 def test_missing_bus_switch_or_sensor_is_a_one_line_device_error():
     rig = _rig()
     with pytest.raises(DeviceError, match=r"no I2C bus /dev/i2c-1") as err:
-        TLE493DMagneticSource(rig, SimClock(), bus_opener=make_joint_bus()[0].opener(expected_bus=7)).connect()
+        TLE493DMagneticSource(
+            rig, SimClock(), bus_opener=make_joint_bus()[0].opener(expected_bus=7)
+        ).connect()
     assert "\n" not in str(err.value)
 
     bus, _ = make_joint_bus()

@@ -23,16 +23,16 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation
 
-from collect.importers import import_source
-from collect.importers.rosbag import (
+from joint_calib.cli import main
+from joint_calib.collect.importers import import_source
+from joint_calib.collect.importers.rosbag import (
     MAGNETIC_SENSOR_MSG,
     MAGNETIC_SENSOR_TYPE,
     TF_MESSAGE_MSG,
     TF_MESSAGE_TYPE,
     _sample_poses,
 )
-from collect.log_format import read_log
-from joint_calib.cli import main
+from joint_calib.collect.log_format import read_log
 from joint_calib.rotations import euler_to_quat, relative_rotation
 
 from .conftest import run_cli
@@ -81,7 +81,9 @@ def _unit(q: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def make_truth(n: int = 120, sensors: int = 4, seed: int = 0, sensor_order: list[int] | None = None) -> BagTruth:
+def make_truth(
+    n: int = 120, sensors: int = 4, seed: int = 0, sensor_order: list[int] | None = None
+) -> BagTruth:
     rng = np.random.default_rng(seed)
     period = 10_000_000  # 100 Hz, as the robot's firmware publishes
     t_phys = T0_NS + np.arange(n, dtype=np.int64) * period
@@ -128,65 +130,139 @@ def write_bag(
     Mag = T[MAGNETIC_SENSOR_TYPE]
     Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
     JointState = T["sensor_msgs/msg/JointState"]
-    Pose, Point, Quat = T["geometry_msgs/msg/Pose"], T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
-    PoseStamped, TransformStamped = T["geometry_msgs/msg/PoseStamped"], T["geometry_msgs/msg/TransformStamped"]
+    Pose, Point, Quat = (
+        T["geometry_msgs/msg/Pose"],
+        T["geometry_msgs/msg/Point"],
+        T["geometry_msgs/msg/Quaternion"],
+    )
+    PoseStamped, TransformStamped = (
+        T["geometry_msgs/msg/PoseStamped"],
+        T["geometry_msgs/msg/TransformStamped"],
+    )
     Transform, Vector3 = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/Vector3"]
     TFMessage = T[TF_MESSAGE_TYPE]
     ser = store.serialize_ros1 if ros == 1 else store.serialize_cdr
 
     def header(t_ns: int, frame: str = "") -> object:
         stamp = Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
-        return Header(seq=0, stamp=stamp, frame_id=frame) if ros == 1 else Header(stamp=stamp, frame_id=frame)
+        return (
+            Header(seq=0, stamp=stamp, frame_id=frame)
+            if ros == 1
+            else Header(stamp=stamp, frame_id=frame)
+        )
 
     if ros == 1:
         writer = Writer1(path)
     else:
-        writer = Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
+        writer = Writer2(
+            path,
+            version=9,
+            storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3,
+        )
     order = sensor_order or truth.sensor_ids
     col = [truth.sensor_ids.index(s) for s in order]  # the message lists sensors in this order
     with writer:
         c_mag = writer.add_connection(MAG_TOPIC, Mag.__msgtype__, typestore=store)
         c_tgt = writer.add_connection(TARGET_TOPIC, JointState.__msgtype__, typestore=store)
-        c_gt = writer.add_connection(GT_TOPIC, JointState.__msgtype__, typestore=store) if joint_state_gt else None
+        c_gt = (
+            writer.add_connection(GT_TOPIC, JointState.__msgtype__, typestore=store)
+            if joint_state_gt
+            else None
+        )
         if extra_topics:
             c_str = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
-            writer.write(c_str, int(truth.mag_log[0]), ser(T["std_msgs/msg/String"](data="hello"), "std_msgs/msg/String"))
+            writer.write(
+                c_str,
+                int(truth.mag_log[0]),
+                ser(T["std_msgs/msg/String"](data="hello"), "std_msgs/msg/String"),
+            )
         msgs: list[tuple[int, object, bytes]] = []
         sid = np.asarray(order, np.uint8)
         for i in range(len(truth.mag_log)):
             f = truth.field[i][col]
-            m = Mag(header=header(int(truth.mag_stamp[i])), id=0, sensor_id=sid, x=f[:, 0].copy(), y=f[:, 1].copy(), z=f[:, 2].copy())
+            m = Mag(
+                header=header(int(truth.mag_stamp[i])),
+                id=0,
+                sensor_id=sid,
+                x=f[:, 0].copy(),
+                y=f[:, 1].copy(),
+                z=f[:, 2].copy(),
+            )
             msgs.append((int(truth.mag_log[i]), c_mag, ser(m, Mag.__msgtype__)))
         for i in range(truth.other_joint_count):  # joint 1 on the same topic: must be filtered out
             f = np.full((len(sid), 3), 99.0, np.float32)
-            m = Mag(header=header(int(truth.mag_stamp[i]) + 1), id=1, sensor_id=sid, x=f[:, 0].copy(), y=f[:, 1].copy(), z=f[:, 2].copy())
+            m = Mag(
+                header=header(int(truth.mag_stamp[i]) + 1),
+                id=1,
+                sensor_id=sid,
+                x=f[:, 0].copy(),
+                y=f[:, 1].copy(),
+                z=f[:, 2].copy(),
+            )
             msgs.append((int(truth.mag_log[i]) + 1, c_mag, ser(m, Mag.__msgtype__)))
         zeros = np.zeros(6)
         for i in range(len(truth.target_log)):
             pos = np.concatenate([np.full(3, 7.0), truth.target_q[i]])  # another joint first
-            m = JointState(header=header(int(truth.target_stamp[i])), name=OTHER_NAMES + JOINT_NAMES, position=pos, velocity=zeros, effort=zeros)
+            m = JointState(
+                header=header(int(truth.target_stamp[i])),
+                name=OTHER_NAMES + JOINT_NAMES,
+                position=pos,
+                velocity=zeros,
+                effort=zeros,
+            )
             msgs.append((int(truth.target_log[i]), c_tgt, ser(m, JointState.__msgtype__)))
             if c_gt is not None:
-                m = JointState(header=header(int(truth.gt_stamp[i])), name=JOINT_NAMES, position=truth.gt_q[i].copy(), velocity=np.zeros(3), effort=np.zeros(3))
+                m = JointState(
+                    header=header(int(truth.gt_stamp[i])),
+                    name=JOINT_NAMES,
+                    position=truth.gt_q[i].copy(),
+                    velocity=np.zeros(3),
+                    effort=np.zeros(3),
+                )
                 msgs.append((int(truth.gt_log[i]), c_gt, ser(m, JointState.__msgtype__)))
         if trackers:
-            frames = [(frame_names[0], truth.base_pos, truth.base_quat), (frame_names[1], truth.moving_pos, truth.moving_quat)]
+            frames = [
+                (frame_names[0], truth.base_pos, truth.base_quat),
+                (frame_names[1], truth.moving_pos, truth.moving_quat),
+            ]
             if poses == "tf":
                 c_tf = writer.add_connection("/tf", TFMessage.__msgtype__, typestore=store)
             else:
                 typ = PoseStamped if poses == "pose" else TransformStamped
-                conns = [writer.add_connection(f"/vive/{name}/pose", typ.__msgtype__, typestore=store) for name, _, _ in frames]
+                conns = [
+                    writer.add_connection(f"/vive/{name}/pose", typ.__msgtype__, typestore=store)
+                    for name, _, _ in frames
+                ]
             for i in range(len(truth.pose_log)):
                 stamped = []
                 for name, p, q in frames:
                     h = header(int(truth.pose_stamp[i]), "world")
                     if poses == "pose":
-                        stamped.append(PoseStamped(header=h, pose=Pose(position=Point(x=p[i, 0], y=p[i, 1], z=p[i, 2]), orientation=Quat(x=q[i, 0], y=q[i, 1], z=q[i, 2], w=q[i, 3]))))
+                        stamped.append(
+                            PoseStamped(
+                                header=h,
+                                pose=Pose(
+                                    position=Point(x=p[i, 0], y=p[i, 1], z=p[i, 2]),
+                                    orientation=Quat(x=q[i, 0], y=q[i, 1], z=q[i, 2], w=q[i, 3]),
+                                ),
+                            )
+                        )
                     else:
-                        tr = Transform(translation=Vector3(x=p[i, 0], y=p[i, 1], z=p[i, 2]), rotation=Quat(x=q[i, 0], y=q[i, 1], z=q[i, 2], w=q[i, 3]))
-                        stamped.append(TransformStamped(header=h, child_frame_id=name, transform=tr))
+                        tr = Transform(
+                            translation=Vector3(x=p[i, 0], y=p[i, 1], z=p[i, 2]),
+                            rotation=Quat(x=q[i, 0], y=q[i, 1], z=q[i, 2], w=q[i, 3]),
+                        )
+                        stamped.append(
+                            TransformStamped(header=h, child_frame_id=name, transform=tr)
+                        )
                 if poses == "tf":
-                    msgs.append((int(truth.pose_log[i]), c_tf, ser(TFMessage(transforms=stamped), TFMessage.__msgtype__)))
+                    msgs.append(
+                        (
+                            int(truth.pose_log[i]),
+                            c_tf,
+                            ser(TFMessage(transforms=stamped), TFMessage.__msgtype__),
+                        )
+                    )
                 else:
                     for c, m in zip(conns, stamped, strict=True):
                         msgs.append((int(truth.pose_log[i]), c, ser(m, m.__msgtype__)))
@@ -197,7 +273,6 @@ def write_bag(
 
 
 # ---- tests ------------------------------------------------------------------------------------
-
 
 
 def _cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
@@ -225,8 +300,14 @@ def _bag_path(tmp_path: Path, ros: int, storage: str) -> Path:
 CASES = [(1, "", "tf"), (2, "sqlite3", "pose"), (2, "mcap", "transform"), (2, "sqlite3", "tf")]
 
 
-@pytest.mark.parametrize(("ros", "storage", "poses"), CASES, ids=["ros1-tf", "ros2-sqlite3-pose", "ros2-mcap-transform", "ros2-sqlite3-tf"])
-def test_bag_import_keeps_every_value_and_time(tmp_path: Path, ros: int, storage: str, poses: str) -> None:
+@pytest.mark.parametrize(
+    ("ros", "storage", "poses"),
+    CASES,
+    ids=["ros1-tf", "ros2-sqlite3-pose", "ros2-mcap-transform", "ros2-sqlite3-tf"],
+)
+def test_bag_import_keeps_every_value_and_time(
+    tmp_path: Path, ros: int, storage: str, poses: str
+) -> None:
     truth = make_truth(seed=ros + len(storage))
     bag = write_bag(_bag_path(tmp_path, ros, storage), truth, ros=ros, storage=storage, poses=poses)
     said: list[str] = []
@@ -257,14 +338,20 @@ def test_bag_import_keeps_every_value_and_time(tmp_path: Path, ros: int, storage
     assert jo["valid"].all()
 
     # trackers: both poses of each poll, in the world frame, and their relative orientation
-    for topic, pos, quat in (("/tracker/base", truth.base_pos, truth.base_quat), ("/tracker/moving", truth.moving_pos, truth.moving_quat)):
+    for topic, pos, quat in (
+        ("/tracker/base", truth.base_pos, truth.base_quat),
+        ("/tracker/moving", truth.moving_pos, truth.moving_quat),
+    ):
         s = log.stream(topic)
         np.testing.assert_array_equal(s.log_time_ns, truth.pose_log)
         np.testing.assert_array_equal(s.publish_time_ns, truth.pose_stamp)
         np.testing.assert_allclose(s["position_m"], pos, atol=1e-12)
         np.testing.assert_allclose(s["quat"], quat, atol=1e-12)
     rel = log.stream("/tracker/relative")["quat"]
-    angle = (Rotation.from_quat(rel).inv() * Rotation.from_quat(relative_rotation(truth.base_quat, truth.moving_quat))).magnitude()
+    angle = (
+        Rotation.from_quat(rel).inv()
+        * Rotation.from_quat(relative_rotation(truth.base_quat, truth.moving_quat))
+    ).magnitude()
     assert angle.max() < 1e-9
     assert log.stream("/tracker/state")["relative_valid"].all()
 
@@ -280,7 +367,10 @@ def test_bag_import_keeps_every_value_and_time(tmp_path: Path, ros: int, storage
     assert meta["source_kind"] == ("ros1-bag" if ros == 1 else "ros2-bag")
     assert meta["ground_truth"] == "joint_orientation+trackers"
     mapping = tomllib.loads(meta["mapping_toml"])
-    assert mapping["bag"]["magnetic_topic"] == MAG_TOPIC and mapping["bag"]["ground_truth_topic"] == GT_TOPIC
+    assert (
+        mapping["bag"]["magnetic_topic"] == MAG_TOPIC
+        and mapping["bag"]["ground_truth_topic"] == GT_TOPIC
+    )
     assert log.meta_json("rig")["magnetic"]["sensor_ids"] == truth.sensor_ids
     assert log.metadata["session"]["source"] == "import"
     assert log.metadata["format"]["name"] == "joint-calib-log"
@@ -340,7 +430,9 @@ def test_ros1_bag_without_suffix_and_ground_truth_in_another_convention(tmp_path
     log = read_log(import_source(renamed, tmp_path / "o.mcap", map_path=mapping).path)
     jo = log.stream("/joint/orientation")
     np.testing.assert_allclose(jo["quat"], euler_to_quat(truth.gt_q, "ZYX"), atol=1e-12)
-    np.testing.assert_allclose(euler_to_quat(jo["q"], "xyz"), jo["quat"], atol=1e-12)  # stored in the rig's convention
+    np.testing.assert_allclose(
+        euler_to_quat(jo["q"], "xyz"), jo["quat"], atol=1e-12
+    )  # stored in the rig's convention
     assert log.metadata["import"]["source_kind"] == "ros1-bag"
 
 
@@ -351,24 +443,42 @@ def test_single_tracker_is_the_moving_one_with_a_fixed_base(tmp_path: Path) -> N
     mapping = tmp_path / "m.toml"
     mapping.write_text('[bag]\nmoving = "/vive/tracker_arm/pose"\n')
     said: list[str] = []
-    log = read_log(import_source(bag, tmp_path / "o.mcap", joint_id=0, map_path=mapping, say=said.append).path)
-    np.testing.assert_allclose(log.stream("/tracker/base")["quat"], np.tile([0, 0, 0, 1.0], (len(truth.pose_log), 1)))
-    np.testing.assert_allclose(log.stream("/tracker/relative")["quat"], truth.moving_quat, atol=1e-12)
+    log = read_log(
+        import_source(bag, tmp_path / "o.mcap", joint_id=0, map_path=mapping, say=said.append).path
+    )
+    np.testing.assert_allclose(
+        log.stream("/tracker/base")["quat"], np.tile([0, 0, 0, 1.0], (len(truth.pose_log), 1))
+    )
+    np.testing.assert_allclose(
+        log.stream("/tracker/relative")["quat"], truth.moving_quat, atol=1e-12
+    )
     assert "/joint/orientation" not in log.streams
     assert any("fixed frame" in s for s in said)
 
 
-def test_trackers_that_cannot_be_told_apart_need_a_mapping(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_trackers_that_cannot_be_told_apart_need_a_mapping(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     truth = make_truth(seed=4)
     names = ("tracker_1", "tracker_2")  # what the robot's tf tree called them: no base/moving hint
-    bag = write_bag(tmp_path / "r2", truth, ros=2, poses="tf", joint_state_gt=False, frame_names=names)
+    bag = write_bag(
+        tmp_path / "r2", truth, ros=2, poses="tf", joint_state_gt=False, frame_names=names
+    )
     code, err = _cli(capsys, "import", bag, "-o", tmp_path / "x.mcap", "--joint-id", "0")
-    _errors_in_one_line(code, err, "cannot tell which poses are the base and the moving tracker", "tracker_1, tracker_2", "[bag] base")
+    _errors_in_one_line(
+        code,
+        err,
+        "cannot tell which poses are the base and the moving tracker",
+        "tracker_1, tracker_2",
+        "[bag] base",
+    )
     assert not (tmp_path / "x.mcap").exists()
 
     mapping = tmp_path / "m.toml"
     mapping.write_text('[bag]\nbase = "tracker_torso"\nmoving = "tracker_2"\n')
-    code, err = _cli(capsys, "import", bag, "-o", tmp_path / "x.mcap", "--joint-id", "0", "--map", mapping)
+    code, err = _cli(
+        capsys, "import", bag, "-o", tmp_path / "x.mcap", "--joint-id", "0", "--map", mapping
+    )
     _errors_in_one_line(code, err, "bag.base", "tracker_torso", "tracker_1, tracker_2")
 
     mapping.write_text('[bag]\nbase = "/tracker_1"\nmoving = "tracker_2"\n')
@@ -403,8 +513,15 @@ def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     _errors_in_one_line(code, err, "m.toml", "bag.magnetic_topc", "unknown key", "magnetic_topic")
 
     rig = tmp_path / "rig.toml"
-    rig.write_text((Path(__file__).resolve().parents[1] / "joint_calib/rigs/sim-shoulder-left.toml").read_text().replace("sensor_ids = [0, 1, 2, 3]", "sensor_ids = [0, 1, 2]").replace(
-        "[[sim.sensors]]\nposition_m = [0.022325, 0.006675, 0.0]\norientation_deg = [0.0, 0.0, 90.0]\n", ""))
+    rig.write_text(
+        (Path(__file__).resolve().parents[1] / "joint_calib/rigs/sim-shoulder-left.toml")
+        .read_text()
+        .replace("sensor_ids = [0, 1, 2, 3]", "sensor_ids = [0, 1, 2]")
+        .replace(
+            "[[sim.sensors]]\nposition_m = [0.022325, 0.006675, 0.0]\norientation_deg = [0.0, 0.0, 90.0]\n",
+            "",
+        )
+    )
     code, err = _cli(capsys, "import", bag, "-o", out, "--rig", rig)
     _errors_in_one_line(code, err, "3 sensors", "the source has 4")
     assert not out.exists()
@@ -414,7 +531,13 @@ def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     store = typestore(1)
     with Writer1(only) as w:
         c = w.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
-        w.write(c, T0_NS, store.serialize_ros1(store.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"))
+        w.write(
+            c,
+            T0_NS,
+            store.serialize_ros1(
+                store.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"
+            ),
+        )
     code, err = _cli(capsys, "import", only, "-o", out)
     _errors_in_one_line(code, err, "no MagneticSensor topic", "/chatter (std_msgs/msg/String)")
 
@@ -440,7 +563,9 @@ def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     axis=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(0.1, 1)),
     frac=st.floats(0.0, 1.0),
 )
-def test_pose_pairing_interpolates_on_the_geodesic(angles: list[float], axis: tuple[float, float, float], frac: float) -> None:
+def test_pose_pairing_interpolates_on_the_geodesic(
+    angles: list[float], axis: tuple[float, float, float], frac: float
+) -> None:
     """Base poses sampled at other times than the moving ones: exact at samples, slerp between."""
     ax = np.asarray(axis) / np.linalg.norm(axis)
     rot = np.cumsum(np.abs(angles)) * 0.3  # increasing rotation about one axis (< π per step)

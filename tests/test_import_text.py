@@ -12,8 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from collect.importers import import_source
-from collect.importers.text import (
+from joint_calib.cli import main
+from joint_calib.collect.importers import import_source
+from joint_calib.collect.importers.text import (
     STYLE_MAPPING,
     STYLE_Q_MXYZ,
     STYLE_ROSTOPIC,
@@ -22,8 +23,7 @@ from collect.importers.text import (
     read_table,
     unwrap_counter,
 )
-from collect.log_format import SENSOR_ERROR_VALUE, SENSOR_MISSING, read_log
-from joint_calib.cli import main
+from joint_calib.collect.log_format import SENSOR_ERROR_VALUE, SENSOR_MISSING, read_log
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
 
 from .conftest import run_cli
@@ -40,12 +40,16 @@ def _cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str]:
 def _one_error(code: int, err: str, *needles: str) -> None:
     assert code == 2, err
     lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert lines[-1].startswith("error: ") and all(ln.startswith("note: ") for ln in lines[:-1]), err
+    assert lines[-1].startswith("error: ") and all(ln.startswith("note: ") for ln in lines[:-1]), (
+        err
+    )
     for needle in needles:
         assert needle in lines[-1], (needle, lines[-1])
 
 
-def _write(path: Path, header: str | None, rows: np.ndarray, sep: str = " ", trailing: str = "") -> Path:
+def _write(
+    path: Path, header: str | None, rows: np.ndarray, sep: str = " ", trailing: str = ""
+) -> Path:
     """Rows as the robot's tools wrote them (repr of each float: the parse is exact)."""
     lines = [] if header is None else [header]
     lines += [sep.join(repr(float(v)) for v in row) + trailing for row in rows]
@@ -68,7 +72,9 @@ def test_rviz_style_time_q_magnet_without_mapping(tmp_path: Path) -> None:
     pos = rng.normal(size=(n, 3))
     field = rng.normal(0, 12, size=(n, 4, 3))
     header = "time q.x q.y q.z q.w x y z " + " ".join(["magnet.x magnet.y magnet.z"] * 3)
-    src = _write(tmp_path / "data.log", header, np.c_[t, q, pos, field.reshape(n, 12)], trailing=" ")
+    src = _write(
+        tmp_path / "data.log", header, np.c_[t, q, pos, field.reshape(n, 12)], trailing=" "
+    )
     said: list[str] = []
     log = read_log(import_source(src, tmp_path / "out.mcap", say=said.append).path)
 
@@ -76,7 +82,9 @@ def test_rviz_style_time_q_magnet_without_mapping(tmp_path: Path) -> None:
     np.testing.assert_array_equal(mag["field_mT"], field.astype(np.float32))
     np.testing.assert_array_equal(mag["sensor_id"], [0, 1, 2, 3])
     t_ns = np.round(t * 1e9).astype(np.int64)
-    np.testing.assert_array_equal(mag.log_time_ns, t_ns - t_ns[-1] + MTIME_NS)  # ends at the file's mtime
+    np.testing.assert_array_equal(
+        mag.log_time_ns, t_ns - t_ns[-1] + MTIME_NS
+    )  # ends at the file's mtime
     np.testing.assert_array_equal(mag.publish_time_ns, mag.log_time_ns)
     jo = log.stream("/joint/orientation")
     np.testing.assert_array_equal(jo.log_time_ns, mag.log_time_ns)
@@ -86,7 +94,12 @@ def test_rviz_style_time_q_magnet_without_mapping(tmp_path: Path) -> None:
     meta = log.metadata["import"]
     assert meta["header_style"] == STYLE_TIME_Q_MAGNET
     mapping = tomllib.loads(meta["mapping_toml"])
-    assert [s["x"] for s in mapping["sensors"]] == ["magnet.x", "magnet.x#1", "magnet.x#2", "magnet.x#3"]
+    assert [s["x"] for s in mapping["sensors"]] == [
+        "magnet.x",
+        "magnet.x#1",
+        "magnet.x#2",
+        "magnet.x#3",
+    ]
     assert mapping["ground_truth"]["columns"] == ["q.x", "q.y", "q.z", "q.w"]
     assert json.loads(meta["json"])["details"]["ignored_columns"] == ["x", "y", "z"]
     assert any("more columns than the header" in s for s in said)
@@ -100,7 +113,9 @@ def test_training_style_q_mxyz_without_time(tmp_path: Path) -> None:
     q = _quats(n, rng)
     field = rng.normal(0, 12, size=(n, 3, 3))
     extra = rng.normal(size=(n, 7))  # roll pitch yaw qx_top qy_top qz_top qw_top: not imported
-    header = "qx qy qz qw mx0 my0 mz0 mx1 my1 mz1 mx2 my2 mz2 roll pitch yaw qx_top qy_top qz_top qw_top"
+    header = (
+        "qx qy qz qw mx0 my0 mz0 mx1 my1 mz1 mx2 my2 mz2 roll pitch yaw qx_top qy_top qz_top qw_top"
+    )
     src = _write(tmp_path / "data0.log", header, np.c_[q, field.reshape(n, 9), extra])
     proc = run_cli("import", src, "-o", tmp_path / "out.mcap")
     assert proc.returncode == 0, proc.stderr
@@ -111,7 +126,9 @@ def test_training_style_q_mxyz_without_time(tmp_path: Path) -> None:
     period = np.diff(mag.log_time_ns)
     assert np.abs(period - 1e9 / 65).max() <= 1  # ns rounding only
     assert mag.log_time_ns[-1] == MTIME_NS
-    np.testing.assert_allclose(log.stream("/joint/orientation")["quat"], canonical_quat(q), atol=1e-12)
+    np.testing.assert_allclose(
+        log.stream("/joint/orientation")["quat"], canonical_quat(q), atol=1e-12
+    )
     assert log.metadata["import"]["header_style"] == STYLE_Q_MXYZ
     rig = log.meta_json("rig")
     assert rig["magnetic"]["sensor_ids"] == [0, 1, 2]
@@ -128,22 +145,33 @@ def test_wrapping_tick_counter_imports_with_monotonic_times(tmp_path: Path) -> N
     field = rng.normal(0, 10, size=(n, 4, 3))
     header = "ticks,m0x,m0y,m0z,m1x,m1y,m1z,m2x,m2y,m2z,m3x,m3y,m3z"
     src = tmp_path / "ticks.csv"
-    rows = [",".join([str(int(k))] + [repr(float(v)) for v in f]) for k, f in zip(ticks, field.reshape(n, 12), strict=True)]
+    rows = [
+        ",".join([str(int(k))] + [repr(float(v)) for v in f])
+        for k, f in zip(ticks, field.reshape(n, 12), strict=True)
+    ]
     src.write_text(header + "\n" + "\n".join(rows) + "\n")
     mapping = tmp_path / "map.toml"
-    mapping.write_text('[time]\ncolumn = "ticks"\nunit = "ticks"\nrate_hz = 1e6\nstart = 1700000000000000000\n')
+    mapping.write_text(
+        '[time]\ncolumn = "ticks"\nunit = "ticks"\nrate_hz = 1e6\nstart = 1700000000000000000\n'
+    )
     said: list[str] = []
-    log = read_log(import_source(src, tmp_path / "out.mcap", map_path=mapping, say=said.append).path)
+    log = read_log(
+        import_source(src, tmp_path / "out.mcap", map_path=mapping, say=said.append).path
+    )
     mag = log.stream("/magnetic")
     assert np.all(np.diff(mag.log_time_ns) > 0)
-    np.testing.assert_array_equal(mag.log_time_ns, 1_700_000_000_000_000_000 + (true_us - true_us[0]) * 1000)
+    np.testing.assert_array_equal(
+        mag.log_time_ns, 1_700_000_000_000_000_000 + (true_us - true_us[0]) * 1000
+    )
     np.testing.assert_array_equal(mag["field_mT"], field.astype(np.float32))
     wraps = int(np.sum(np.diff(ticks) < 0))
     assert wraps > 250
     assert any(f"wrapped {wraps} time(s) (modulus 65536)" in s for s in said)
     events = log.stream("/events")["message"].tolist()
     assert sum("wrapped" in e for e in events) == wraps
-    assert not log.metadata["import"]["header_style"] == STYLE_MAPPING  # sensors were still detected
+    assert (
+        not log.metadata["import"]["header_style"] == STYLE_MAPPING
+    )  # sensors were still detected
 
 
 def test_restarting_time_column_continues_monotonic(tmp_path: Path) -> None:
@@ -152,12 +180,18 @@ def test_restarting_time_column_continues_monotonic(tmp_path: Path) -> None:
     a, b = 400, 250
     t = np.r_[np.arange(a) * 0.02, 0.5 + np.arange(b) * 0.02]  # second part restarts at 0.5 s
     field = rng.normal(0, 10, size=(a + b, 4, 3))
-    src = _write(tmp_path / "restart.txt", "time " + " ".join(f"mx{k} my{k} mz{k}" for k in range(4)), np.c_[t, field.reshape(-1, 12)])
+    src = _write(
+        tmp_path / "restart.txt",
+        "time " + " ".join(f"mx{k} my{k} mz{k}" for k in range(4)),
+        np.c_[t, field.reshape(-1, 12)],
+    )
     log = read_log(import_source(src, tmp_path / "out.mcap").path)
     mag = log.stream("/magnetic")
     rel = (mag.log_time_ns - mag.log_time_ns[0]) / 1e9
     assert np.all(np.diff(mag.log_time_ns) > 0)
-    np.testing.assert_allclose(rel, np.arange(a + b) * 0.02, atol=1e-9)  # one period across the restart
+    np.testing.assert_allclose(
+        rel, np.arange(a + b) * 0.02, atol=1e-9
+    )  # one period across the restart
     ev = log.stream("/events")
     restart = [i for i, m in enumerate(ev["message"]) if "restarted after row 400" in m]
     assert len(restart) == 1 and ev.log_time_ns[restart[0]] == mag.log_time_ns[a]
@@ -177,7 +211,12 @@ def test_mapping_units_orders_and_targets(tmp_path: Path) -> None:
     header = "stamp_ms,bx,by,bz,r0,r1,r2,yaw,pitch,roll,c0,c1,c2,notes"
     src = tmp_path / "lab.csv"
     body = np.c_[t_ms, b_uT, lsb, angles_deg, target_deg, np.zeros(n)]
-    src.write_text(header + "\n" + "\n".join(",".join("nan" if np.isnan(v) else repr(float(v)) for v in r) for r in body) + "\n")
+    src.write_text(
+        header
+        + "\n"
+        + "\n".join(",".join("nan" if np.isnan(v) else repr(float(v)) for v in r) for r in body)
+        + "\n"
+    )
     mapping = tmp_path / "lab.toml"
     mapping.write_text(
         '[time]\ncolumn = "stamp_ms"\nunit = "ms"\nstart = "2024-03-01T12:00:00+00:00"\n'
@@ -197,7 +236,9 @@ def test_mapping_units_orders_and_targets(tmp_path: Path) -> None:
     np.testing.assert_array_equal(np.diff(mag.log_time_ns), 15_000_000)
     jo = log.stream("/joint/orientation")
     np.testing.assert_allclose(jo["quat"], euler_to_quat(np.deg2rad(angles_deg), "ZYX"), atol=1e-12)
-    np.testing.assert_allclose(jo["q"], quat_to_euler(jo["quat"], "xyz"), atol=1e-12)  # rig convention
+    np.testing.assert_allclose(
+        jo["q"], quat_to_euler(jo["quat"], "xyz"), atol=1e-12
+    )  # rig convention
     np.testing.assert_allclose(log.stream("/target")["q"], np.deg2rad(target_deg), atol=1e-15)
     assert log.metadata["import"]["header_style"] == STYLE_MAPPING
     assert log.meta_json("rig")["magnetic"]["sensor_ids"] == [4, 7]
@@ -210,10 +251,16 @@ def test_quaternion_order_wxyz_and_no_header_by_position(tmp_path: Path) -> None
     field = rng.normal(0, 10, size=(n, 3))
     src = _write(tmp_path / "raw.txt", None, np.c_[q[:, [3, 0, 1, 2]], field])
     mapping = tmp_path / "m.toml"
-    mapping.write_text('[time]\nrate_hz = 100.0\n[[sensors]]\nx = "4"\ny = "5"\nz = "6"\n[ground_truth]\nkind = "quaternion"\ncolumns = ["0", "1", "2", "3"]\norder = "wxyz"\n')
+    mapping.write_text(
+        '[time]\nrate_hz = 100.0\n[[sensors]]\nx = "4"\ny = "5"\nz = "6"\n[ground_truth]\nkind = "quaternion"\ncolumns = ["0", "1", "2", "3"]\norder = "wxyz"\n'
+    )
     log = read_log(import_source(src, tmp_path / "o.mcap", map_path=mapping).path)
-    np.testing.assert_allclose(log.stream("/joint/orientation")["quat"], canonical_quat(q), atol=1e-12)
-    np.testing.assert_array_equal(log.stream("/magnetic")["field_mT"][:, 0], field.astype(np.float32))
+    np.testing.assert_allclose(
+        log.stream("/joint/orientation")["quat"], canonical_quat(q), atol=1e-12
+    )
+    np.testing.assert_array_equal(
+        log.stream("/magnetic")["field_mT"][:, 0], field.astype(np.float32)
+    )
     np.testing.assert_array_equal(np.diff(log.stream("/magnetic").log_time_ns), 10_000_000)
 
 
@@ -226,7 +273,9 @@ def test_rostopic_csv_of_several_joints(tmp_path: Path) -> None:
     joint = np.arange(n) % 3  # three joints interleaved on one topic
     x, y, z = (rng.normal(0, 10, size=(n, 4)) for _ in range(3))
     cols = ["%time", "field.header.seq", "field.header.stamp", "field.header.frame_id", "field.id"]
-    cols += [f"field.sensor_id{k}" for k in range(4)] + [f"field.{a}{k}" for a in "xyz" for k in range(4)]
+    cols += [f"field.sensor_id{k}" for k in range(4)] + [
+        f"field.{a}{k}" for a in "xyz" for k in range(4)
+    ]
     lines = [",".join(cols)]
     for i in range(n):
         vals = [str(recv[i]), str(i), str(stamp[i]), "", str(joint[i]), "0", "1", "2", "3"]
@@ -239,7 +288,9 @@ def test_rostopic_csv_of_several_joints(tmp_path: Path) -> None:
     keep = joint == 2
     np.testing.assert_array_equal(mag.log_time_ns, recv[keep])
     np.testing.assert_array_equal(mag.publish_time_ns, stamp[keep])
-    np.testing.assert_array_equal(mag["field_mT"], np.stack([x, y, z], axis=-1)[keep].astype(np.float32))
+    np.testing.assert_array_equal(
+        mag["field_mT"], np.stack([x, y, z], axis=-1)[keep].astype(np.float32)
+    )
     assert log.metadata["import"]["header_style"] == STYLE_ROSTOPIC
     rig = log.meta_json("rig")
     assert rig["joint"]["id"] == 2 and rig["joint"]["name"] == "head"  # joint-facts.md: id 2 = head
@@ -248,14 +299,26 @@ def test_rostopic_csv_of_several_joints(tmp_path: Path) -> None:
 def test_header_styles_are_detected_from_names() -> None:
     """Column grouping on headers alone (no data needed)."""
     cases = {
-        "time q.x q.y q.z q.w x y z magnet.x magnet.y magnet.z magnet.x magnet.y magnet.z": (2, "quaternion", "time"),
-        "qx qy qz qw mx0 my0 mz0 mx1 my1 mz1 mx2 my2 mz2 qx_top qy_top qz_top qw_top": (3, "quaternion", None),
-        "t_ms mag_s0_x mag_s0_y mag_s0_z mag_s1_x mag_s1_y mag_s1_z q0 q1 q2 target_q0 target_q1 target_q2": (2, "euler", "t_ms"),
+        "time q.x q.y q.z q.w x y z magnet.x magnet.y magnet.z magnet.x magnet.y magnet.z": (
+            2,
+            "quaternion",
+            "time",
+        ),
+        "qx qy qz qw mx0 my0 mz0 mx1 my1 mz1 mx2 my2 mz2 qx_top qy_top qz_top qw_top": (
+            3,
+            "quaternion",
+            None,
+        ),
+        "t_ms mag_s0_x mag_s0_y mag_s0_z mag_s1_x mag_s1_y mag_s1_z q0 q1 q2 target_q0 target_q1 target_q2": (
+            2,
+            "euler",
+            "t_ms",
+        ),
         "timestamp x0 y0 z0 x1 y1 z1 x2 y2 z2 roll pitch yaw": (3, "euler", "timestamp"),
     }
     import pandas as pd
 
-    from collect.importers.text import Table
+    from joint_calib.collect.importers.text import Table
 
     for header, (sensors, gt, time) in cases.items():
         names = header.split()
@@ -266,12 +329,20 @@ def test_header_styles_are_detected_from_names() -> None:
         assert lay.time == time, header
     names = "t_ms mag_s0_x mag_s0_y mag_s0_z q0 q1 q2 target_q0 target_q1 target_q2".split()
     lay = detect_layout(Table(names, names, pd.DataFrame(np.zeros((1, len(names)))), True, None))
-    assert lay.time_unit == "ms" and lay.targets is not None and lay.targets.columns == ["target_q0", "target_q1", "target_q2"]
+    assert (
+        lay.time_unit == "ms"
+        and lay.targets is not None
+        and lay.targets.columns == ["target_q0", "target_q1", "target_q2"]
+    )
 
 
 def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rng = np.random.default_rng(8)
-    src = _write(tmp_path / "d.log", "qx qy qz qw mx0 my0 mz0", np.c_[_quats(10, rng), rng.normal(size=(10, 3))])
+    src = _write(
+        tmp_path / "d.log",
+        "qx qy qz qw mx0 my0 mz0",
+        np.c_[_quats(10, rng), rng.normal(size=(10, 3))],
+    )
     out = tmp_path / "o.mcap"
     mapping = tmp_path / "m.toml"
 
@@ -281,7 +352,9 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
 
     mapping.write_text('[time]\ncolum = "t"\n')
     code, err = _cli(capsys, "import", src, "-o", out, "--map", mapping)
-    _one_error(code, err, "m.toml", "time.colum", "unknown key", "column, unit, rate_hz, wrap, start")
+    _one_error(
+        code, err, "m.toml", "time.colum", "unknown key", "column, unit, rate_hz, wrap, start"
+    )
 
     mapping.write_text('[[sensors]]\nx = "mx0"\ny = "my0"\nz = "mz0"\nunit = "mt"\n')
     code, err = _cli(capsys, "import", src, "-o", out, "--map", mapping)
@@ -296,12 +369,18 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     _one_error(code, err, "n.log", "cannot tell which columns are sensor axes", "[[sensors]]")
 
     words = tmp_path / "w.log"
-    words.write_text("time mx0 my0 mz0\n1 a b c\n2 d e f\n")  # sensor columns without a single number
+    words.write_text(
+        "time mx0 my0 mz0\n1 a b c\n2 d e f\n"
+    )  # sensor columns without a single number
     code, err = _cli(capsys, "import", words, "-o", out)
     _one_error(code, err, "w.log", "(mx0, my0, mz0)", "holds a number")
 
-    fast = _write(tmp_path / "us.log", "time mx0 my0 mz0", np.c_[np.arange(10), rng.normal(size=(10, 3))])
-    mapping.write_text('[time]\ncolumn = "time"\nunit = "us"\n')  # 1 µs apart: a wrong unit, not a 1 MHz sensor
+    fast = _write(
+        tmp_path / "us.log", "time mx0 my0 mz0", np.c_[np.arange(10), rng.normal(size=(10, 3))]
+    )
+    mapping.write_text(
+        '[time]\ncolumn = "time"\nunit = "us"\n'
+    )  # 1 µs apart: a wrong unit, not a 1 MHz sensor
     code, err = _cli(capsys, "import", fast, "-o", out, "--map", mapping)
     _one_error(code, err, "us.log", "magnetic readings arrive at 1e+06 Hz", "[time] unit")
 
@@ -316,11 +395,23 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     # where the log goes: a name that is not .mcap, a folder, a folder that is not there, a file
     # standing where a folder should be
     (tmp_path / "logs.mcap").mkdir()
-    for bad, message in ((tmp_path / "o.txt", "expected a .mcap file name"), (tmp_path / "logs.mcap", "is a folder"),
-                         (tmp_path / "nope" / "o.mcap", "output folder"), (src / "o.mcap", "cannot create the log")):
+    for bad, message in (
+        (tmp_path / "o.txt", "expected a .mcap file name"),
+        (tmp_path / "logs.mcap", "is a folder"),
+        (tmp_path / "nope" / "o.mcap", "output folder"),
+        (src / "o.mcap", "cannot create the log"),
+    ):
         code, err = _cli(capsys, "import", src, "-o", bad)
         _one_error(code, err, str(bad), message)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.log", "h.log", "logs.mcap", "m.toml", "n.log", "us.log", "w.log"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "d.log",
+        "h.log",
+        "logs.mcap",
+        "m.toml",
+        "n.log",
+        "us.log",
+        "w.log",
+    ]
 
 
 # ---- the unwrapping itself -----------------------------------------------------------------------
@@ -345,8 +436,13 @@ def test_unwrap_recovers_any_wrapped_counter(bits: int, steps: list[int], start:
 
 
 @settings(max_examples=60, deadline=None)
-@given(segments=st.lists(st.tuples(st.floats(0.0, 50.0), st.integers(2, 60)), min_size=1, max_size=6), step=st.floats(0.001, 0.1))
-def test_restarts_give_monotonic_times_one_step_apart(segments: list[tuple[float, int]], step: float) -> None:
+@given(
+    segments=st.lists(st.tuples(st.floats(0.0, 50.0), st.integers(2, 60)), min_size=1, max_size=6),
+    step=st.floats(0.001, 0.1),
+)
+def test_restarts_give_monotonic_times_one_step_apart(
+    segments: list[tuple[float, int]], step: float
+) -> None:
     """Segments that each restart lower: the result increases by exactly one step across restarts."""
     parts, lo = [], None
     for begin, count in segments:

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from scipy.spatial.transform import Rotation
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     TOPIC_MAGNETIC,
     TOPIC_TARGET,
@@ -38,14 +38,33 @@ def _batches(rng: np.random.Generator, n: int, sensors: int, t0: int = T0):
     field = rng.normal(0, 30, (n, sensors, 3)).astype(np.float32)
     field[rng.random((n, sensors)) < 0.1] = np.nan
     status = rng.choice([0, SENSOR_ERROR_VALUE, 1], size=(n, sensors)).astype(np.uint32)
-    mag = MagneticBatch(t, t - 7, field, status, rng.normal(25, 1, (n, sensors)).astype(np.float32), rng.integers(0, 2**16, (n, sensors)).astype(np.uint32))
-    quat = Rotation.random(2 * n, random_state=int(rng.integers(1 << 31))).as_quat().reshape(n, 2, 4)
-    trk = TrackerBatch(t, t, rng.normal(0, 1, (n, 2, 3)), quat, rng.random((n, 2)) > 0.2, np.ones((n, 2), bool), rng.choice([200, 201, 101], (n, 2)))
+    mag = MagneticBatch(
+        t,
+        t - 7,
+        field,
+        status,
+        rng.normal(25, 1, (n, sensors)).astype(np.float32),
+        rng.integers(0, 2**16, (n, sensors)).astype(np.uint32),
+    )
+    quat = (
+        Rotation.random(2 * n, random_state=int(rng.integers(1 << 31))).as_quat().reshape(n, 2, 4)
+    )
+    trk = TrackerBatch(
+        t,
+        t,
+        rng.normal(0, 1, (n, 2, 3)),
+        quat,
+        rng.random((n, 2)) > 0.2,
+        np.ones((n, 2), bool),
+        rng.choice([200, 201, 101], (n, 2)),
+    )
     tgt = TargetBatch(t, t + 1, rng.uniform(-2, 2, (n, 3)))
     return mag, trk, tgt
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 200), sensors=st.integers(1, 6))
 def test_round_trip(tmp_path: Path, seed: int, n: int, sensors: int) -> None:
     rng = np.random.default_rng(seed)
@@ -68,7 +87,9 @@ def test_round_trip(tmp_path: Path, seed: int, n: int, sensors: int) -> None:
     s = log.stream(TOPIC_TRACKER_STATE)
     np.testing.assert_array_equal(s["pose_valid"], trk.pose_valid)
     np.testing.assert_array_equal(s["tracking_result"], trk.tracking_result)
-    np.testing.assert_array_equal(s["relative_valid"], (trk.pose_valid & (trk.tracking_result == 200)).all(axis=1))
+    np.testing.assert_array_equal(
+        s["relative_valid"], (trk.pose_valid & (trk.tracking_result == 200)).all(axis=1)
+    )
     # the relative orientation is base⁻¹·moving
     rel = Rotation.from_quat(log.stream(TOPIC_TRACKER_RELATIVE)["quat"])
     want = Rotation.from_quat(trk.quat[:, 0]).inv() * Rotation.from_quat(trk.quat[:, 1])
@@ -94,7 +115,9 @@ def test_truncated_log_recovers_complete_chunks(tmp_path: Path) -> None:
         n = len(log.stream(TOPIC_MAGNETIC))
         assert 0 < n < len(full.stream(TOPIC_MAGNETIC))
         # what is recovered is an exact prefix of what was written
-        np.testing.assert_array_equal(log.stream(TOPIC_MAGNETIC).log_time_ns, full.stream(TOPIC_MAGNETIC).log_time_ns[:n])
+        np.testing.assert_array_equal(
+            log.stream(TOPIC_MAGNETIC).log_time_ns, full.stream(TOPIC_MAGNETIC).log_time_ns[:n]
+        )
 
 
 def test_topic_filter_reads_the_same_messages_as_a_full_read(tmp_path: Path) -> None:
@@ -132,8 +155,14 @@ def test_writer_output_opens_with_the_mcap_reader_including_summary(tmp_path: Pa
         reader = make_reader(fh)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count == 100 * 6
-        assert {c.topic for c in summary.channels.values()} >= {TOPIC_MAGNETIC, TOPIC_TARGET, TOPIC_TRACKER_STATE}
-        assert summary.chunk_indexes and all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+        assert {c.topic for c in summary.channels.values()} >= {
+            TOPIC_MAGNETIC,
+            TOPIC_TARGET,
+            TOPIC_TRACKER_STATE,
+        }
+        assert summary.chunk_indexes and all(
+            ci.compression == "zstd" for ci in summary.chunk_indexes
+        )
 
 
 def test_writer_refuses_to_overwrite(tmp_path: Path) -> None:
@@ -146,7 +175,11 @@ def test_writer_refuses_to_overwrite(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("content", "message"),
-    [(b"", "empty"), (b"time qx qy qz qw\n1 0 0 0 1\n", "not an MCAP file"), (b"\x89MCAP0\r\n", "no complete record")],
+    [
+        (b"", "empty"),
+        (b"time qx qy qz qw\n1 0 0 0 1\n", "not an MCAP file"),
+        (b"\x89MCAP0\r\n", "no complete record"),
+    ],
 )
 def test_unreadable_files_give_one_line(tmp_path: Path, content: bytes, message: str) -> None:
     path = tmp_path / "bad.mcap"
@@ -181,25 +214,47 @@ def test_recordings_open_in_the_mcap_reader_and_in_rerun(tmp_path: Path, name: s
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         assert summary is not None and summary.statistics.message_count == sum(counts.values())
-        by_topic = {c.topic: summary.statistics.channel_message_counts[cid] for cid, c in summary.channels.items()}
+        by_topic = {
+            c.topic: summary.statistics.channel_message_counts[cid]
+            for cid, c in summary.channels.items()
+        }
         assert by_topic == counts
-        assert {m.name for m in reader.iter_metadata()} >= {"format", "rig", "session", "devices", "sim_truth"}
+        assert {m.name for m in reader.iter_metadata()} >= {
+            "format",
+            "rig",
+            "session",
+            "devices",
+            "sim_truth",
+        }
         assert [a.name for a in reader.iter_attachments()] == ["rig.toml"]
         # every message decodes with the stock protobuf decoder, from the schemas the file carries
-        decoded = Counter(ch.topic for _, ch, _, msg in reader.iter_decoded_messages() if msg is not None)
+        decoded = Counter(
+            ch.topic for _, ch, _, msg in reader.iter_decoded_messages() if msg is not None
+        )
         assert decoded == counts
 
-    info = subprocess.run([RERUN, "mcap", "info", str(path)], capture_output=True, text=True, timeout=120)
+    info = subprocess.run(
+        [RERUN, "mcap", "info", str(path)], capture_output=True, text=True, timeout=120
+    )
     assert info.returncode == 0, info.stderr
     assert "Summary                  embedded" in info.stdout
     for topic, n in counts.items():
-        assert any(topic in line and f" {n} " in line for line in info.stdout.splitlines()), (topic, n)
+        assert any(topic in line and f" {n} " in line for line in info.stdout.splitlines()), (
+            topic,
+            n,
+        )
     rrd = tmp_path / name.replace(".mcap", ".rrd")
-    conv = subprocess.run([RERUN, "mcap", "convert", str(path), "--application-id", "joint-calib", "-o", str(rrd)],
-                          capture_output=True, text=True, timeout=300)
+    conv = subprocess.run(
+        [RERUN, "mcap", "convert", str(path), "--application-id", "joint-calib", "-o", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert conv.returncode == 0, conv.stderr
     assert " WARN" not in conv.stderr and " ERROR" not in conv.stderr, conv.stderr
-    verify = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    verify = subprocess.run(
+        [RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120
+    )
     assert verify.returncode == 0, verify.stderr
     import rerun.chunk as rrc
 

@@ -6,19 +6,23 @@ import numpy as np
 import pytest
 import torch
 
-from train.data import Normalisation
-from train.export import example_inputs, export_model, run_onnx
-from train.fast import DVBFEngine, LSTMEngine, MLPEngine
-from train.inference import std_noise
-from train.models import FusionDVBF, build_model
+from joint_calib.train.data import Normalisation
+from joint_calib.train.export import example_inputs, export_model, run_onnx
+from joint_calib.train.fast import DVBFEngine, LSTMEngine, MLPEngine
+from joint_calib.train.inference import std_noise
+from joint_calib.train.models import FusionDVBF, build_model
 
 S = 4
 
 
 def _norm() -> Normalisation:
     rng = np.random.default_rng(0)
-    return Normalisation(rng.normal(size=(S, 3)) * 5, rng.uniform(2, 8, size=(S, 3)),
-                         np.array([-0.3, -0.7, -0.9]), np.array([0.4, 0.3, 0.5]))
+    return Normalisation(
+        rng.normal(size=(S, 3)) * 5,
+        rng.uniform(2, 8, size=(S, 3)),
+        np.array([-0.3, -0.7, -0.9]),
+        np.array([0.4, 0.3, 0.5]),
+    )
 
 
 def _model(kind: str) -> torch.nn.Module:
@@ -59,7 +63,9 @@ def test_a_flagged_sensor_is_left_out_of_the_product():
     ok = torch.tensor([[1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
     m_all, v_all = FusionDVBF.fuse(prior_m, prior_v, mu, logvar, ok)
     keep = [0, 2]
-    m_two, v_two = FusionDVBF.fuse(prior_m[:1], prior_v[:1], mu[:1, keep], logvar[:1, keep], torch.ones(1, 2))
+    m_two, v_two = FusionDVBF.fuse(
+        prior_m[:1], prior_v[:1], mu[:1, keep], logvar[:1, keep], torch.ones(1, 2)
+    )
     torch.testing.assert_close(m_all[:1], m_two)
     torch.testing.assert_close(v_all[:1], v_two)
     # no usable sensor: the posterior is the prediction
@@ -103,7 +109,9 @@ def test_dvbf_invalid_ground_truth_does_not_change_the_loss():
     valid = torch.ones(b, t, dtype=torch.bool)
     valid[0, 2:4] = False
     rot_b = rot_a.clone()
-    rot_b[0, 2:4] = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # a wrong pose where gt is invalid
+    rot_b[0, 2:4] = torch.tensor(
+        [[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    )  # a wrong pose where gt is invalid
     torch.manual_seed(9)
     la = m.loss(field, ok, target, rot_a, valid, beta=0.5, alpha=1e-3)["loss"].detach()
     torch.manual_seed(9)
@@ -111,7 +119,9 @@ def test_dvbf_invalid_ground_truth_does_not_change_the_loss():
     assert float(la) == float(lb)
     rot_b[0, 1] = rot_b[0, 2]  # …while the same change at a valid row does change it
     torch.manual_seed(9)
-    assert float(m.loss(field, ok, target, rot_b, valid, beta=0.5, alpha=1e-3)["loss"].detach()) != float(la)
+    assert float(
+        m.loss(field, ok, target, rot_b, valid, beta=0.5, alpha=1e-3)["loss"].detach()
+    ) != float(la)
 
 
 def test_transition_mixture_weights_form_a_convex_combination():
@@ -144,7 +154,7 @@ def test_numpy_dvbf_engine_matches_torch_filter():
     eng = DVBFEngine(m, std_noise(m.latent).numpy())
     torch.manual_seed(4)
     t = 12
-    field = (m.pre.mag_mean + m.pre.mag_std * torch.randn(1, t, S, 3))
+    field = m.pre.mag_mean + m.pre.mag_std * torch.randn(1, t, S, 3)
     ok = torch.rand(1, t, S) > 0.2
     field[0, 3, 1] = float("nan")
     target = torch.randn(1, t, 3)
@@ -171,17 +181,19 @@ def test_onnx_export_matches_torch_on_fresh_inputs(kind, tmp_path):
     got = run_onnx(path, {k: v.numpy() for k, v in inputs.items()})
     with torch.inference_mode():
         if kind == "dvbf":
-            from train.export import _DVBFGraph
+            from joint_calib.train.export import _DVBFGraph
 
             expected = _DVBFGraph(m)(*inputs.values())
         else:
-            from train.export import _WindowGraph
+            from joint_calib.train.export import _WindowGraph
 
             expected = _WindowGraph(m)(*inputs.values())
     for a, b in zip(got, expected, strict=True):
         np.testing.assert_allclose(a, b.numpy(), atol=1e-4, rtol=1e-4)
     rot = got[-1]
-    np.testing.assert_allclose(np.einsum("bji,bjk->bik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5)
+    np.testing.assert_allclose(
+        np.einsum("bji,bjk->bik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5
+    )
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -200,7 +212,9 @@ def test_lstm_is_the_papers_architecture():
     assert m.lstm.input_size == S * 4  # 3 axes + 1 ok flag per sensor
     assert m.head.out_features == 6
     d = build_model("dvbf", S)
-    assert d.A.shape[0] == 16 and d.rec1.weight.shape[0] == S  # 16 base matrices, one net per sensor
+    assert (
+        d.A.shape[0] == 16 and d.rec1.weight.shape[0] == S
+    )  # 16 base matrices, one net per sensor
 
 
 def test_dvbf_does_not_score_readings_corrupted_by_augmentation():
@@ -213,8 +227,11 @@ def test_dvbf_does_not_score_readings_corrupted_by_augmentation():
     corrupted = torch.zeros(b, t, S, dtype=torch.bool)
     corrupted[0, 1, 2] = True
     torch.manual_seed(2)
-    full = m.loss(field, ok, torch.zeros(b, t, 3), rotation, valid, beta=1.0, alpha=0.0)["nll_x"].detach()
+    full = m.loss(field, ok, torch.zeros(b, t, 3), rotation, valid, beta=1.0, alpha=0.0)[
+        "nll_x"
+    ].detach()
     torch.manual_seed(2)
-    masked = m.loss(field, ok, torch.zeros(b, t, 3), rotation, valid, beta=1.0, alpha=0.0,
-                    corrupted=corrupted)["nll_x"].detach()
+    masked = m.loss(
+        field, ok, torch.zeros(b, t, 3), rotation, valid, beta=1.0, alpha=0.0, corrupted=corrupted
+    )["nll_x"].detach()
     assert float(masked) < float(full)  # one reading fewer in p(x | z)

@@ -25,7 +25,11 @@ def test_default_rig_is_the_papers_left_shoulder() -> None:
     rig = load_rig()
     assert rig.joint.name == "shoulder_left"
     assert rig.joint.euler == "xyz"
-    assert (rig.magnetic.rate_hz, rig.trackers.rate_hz, rig.trajectory.target_rate_hz) == (65.0, 90.0, 50.0)
+    assert (rig.magnetic.rate_hz, rig.trackers.rate_hz, rig.trajectory.target_rate_hz) == (
+        65.0,
+        90.0,
+        50.0,
+    )
     assert rig.limits.kind == "polygon"
     assert len(rig.sim.magnets) == 3 and len(rig.sim.sensors) == 4
     # magnets on a 12.5 mm circle (facts file)
@@ -42,32 +46,46 @@ def _write(tmp_path: Path, data: dict) -> Path:
 def _mutations() -> list[tuple[str, callable, str]]:
     def unknown_key(d):
         d["trackers"]["rate_hzz"] = 90
+
     def wrong_type(d):
         d["magnetic"]["rate_hz"] = "fast"
+
     def min_gt_max(d):
         d["limits"]["q2"] = [0.5, -0.5]
+
     def short_polygon(d):
         d["limits"]["q0q1"] = [[0.0, 0.0], [1.0, 0.0]]
+
     def zero_rate(d):
         d["trackers"]["rate_hz"] = 0
+
     def negative_rate(d):
         d["trajectory"]["target_rate_hz"] = -5.0
+
     def box_min_gt_max(d):
         d["limits"] = {"kind": "box", "q0": [1.0, 0.0], "q1": [-1, 1], "q2": [-1, 1]}
+
     def nan_rate(d):
         d["magnetic"]["rate_hz"] = float("nan")  # TOML has nan and inf literals
+
     def inf_limit(d):
         d["limits"]["q2"] = [float("-inf"), 0.0]
+
     def rate_beyond_hardware(d):
         d["magnetic"]["rate_hz"] = 65000.0  # a typo for 65: would run the recorder out of memory
+
     def negative_dwell(d):
         d["trajectory"]["dwell"] = [-1.0, 0.5]
+
     def flat_magnet(d):
         d["sim"]["magnets"][0]["dimension_m"] = [0.01, 0.0, 0.01]
+
     def negative_sensor_id(d):
         d["magnetic"]["sensor_ids"] = [-1, 1, 2, 3]
+
     def sensor_count_mismatch(d):
         d["magnetic"]["sensor_ids"] = [0, 1, 2]  # the [[sim.sensors]] table still has four
+
     return [
         ("unknown key", unknown_key, "trackers.rate_hzz"),
         ("wrong type", wrong_type, "magnetic.rate_hz"),
@@ -102,7 +120,9 @@ def test_bad_rig_exit_code_2_from_the_cli(tmp_path: Path) -> None:
     data = _default()
     data["limits"]["q2"] = [0.5, -0.5]
     path = _write(tmp_path, data)
-    res = run_cli("collect", "--rig", path, "--duration", "1", "--speed", "max", "-o", tmp_path / "x.mcap")
+    res = run_cli(
+        "collect", "--rig", path, "--duration", "1", "--speed", "max", "-o", tmp_path / "x.mcap"
+    )
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "limits.q2" in lines[0] and "min" in lines[0], res.stderr
@@ -138,7 +158,9 @@ def test_polygon_contains_matches_convex_hull_test(points, radius) -> None:
     poly = np.c_[radius * np.cos(ang), radius * np.sin(ang)]
     pts = np.asarray(points)
     edges = np.roll(poly, -1, axis=0) - poly
-    cross = edges[None, :, 0] * (pts[:, None, 1] - poly[None, :, 1]) - edges[None, :, 1] * (pts[:, None, 0] - poly[None, :, 0])
+    cross = edges[None, :, 0] * (pts[:, None, 1] - poly[None, :, 1]) - edges[None, :, 1] * (
+        pts[:, None, 0] - poly[None, :, 0]
+    )
     inside = np.all(cross > 1e-9, axis=1)
     outside = np.any(cross < -1e-9, axis=1)
     got = points_in_polygon(pts, poly)

@@ -11,14 +11,17 @@ from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
 from joint_calib import rotations as rot
-from train import fast
-from train import rotations_torch as rt
+from joint_calib.train import fast
+from joint_calib.train import rotations_torch as rt
 
 SEQS = ["xyz", "zyx", "XYZ", "ZYX", "yzx"]
 finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)
 quats = arrays(np.float64, (4,), elements=finite).filter(lambda q: np.linalg.norm(q) > 0.2)
 six_vectors = arrays(np.float64, (6,), elements=st.floats(-5, 5, allow_nan=False, width=64)).filter(
-    lambda v: np.linalg.norm(v[:3]) > 0.1 and np.linalg.norm(np.cross(v[:3], v[3:])) > 0.1 * np.linalg.norm(v[:3])
+    lambda v: (
+        np.linalg.norm(v[:3]) > 0.1
+        and np.linalg.norm(np.cross(v[:3], v[3:])) > 0.1 * np.linalg.norm(v[:3])
+    )
 )
 
 
@@ -73,7 +76,10 @@ def test_matrix_quat_conversions_match_scipy(q):
 
 
 @settings(max_examples=60, deadline=None)
-@given(arrays(np.float64, (3,), elements=st.floats(-1.4, 1.4, allow_nan=False, width=64)), st.sampled_from(SEQS))
+@given(
+    arrays(np.float64, (3,), elements=st.floats(-1.4, 1.4, allow_nan=False, width=64)),
+    st.sampled_from(SEQS),
+)
 def test_euler_round_trip_matches_scipy(q, seq):
     m = rot.euler_to_matrix(q, seq)
     np.testing.assert_allclose(m, Rotation.from_euler(seq, q).as_matrix(), atol=1e-12)
@@ -120,7 +126,9 @@ def test_geodesic_angle_matches_scipy(a, b):
 def test_wrap_angle(x):
     w = rot.wrap_angle(x)
     assert -np.pi <= w < np.pi
-    assert np.cos(w) == pytest.approx(np.cos(x), abs=1e-9) and np.sin(w) == pytest.approx(np.sin(x), abs=1e-9)
+    assert np.cos(w) == pytest.approx(np.cos(x), abs=1e-9) and np.sin(w) == pytest.approx(
+        np.sin(x), abs=1e-9
+    )
 
 
 def test_torch_gram_schmidt_has_gradients():

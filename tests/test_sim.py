@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from collect.devices import SimClock, WallClock
-from collect.log_format import (
+from joint_calib.collect.devices import SimClock, WallClock
+from joint_calib.collect.log_format import (
     INJECT_DROPPED,
     INJECT_ERROR_VALUE,
     INJECT_FROZEN,
@@ -28,13 +28,18 @@ from collect.log_format import (
     TRACKING_RUNNING_OUT_OF_RANGE,
     TargetBatch,
 )
-from collect.sim import RobotResponse, make_sim_devices, simulate
-from collect.trajectory import make_trajectory, sample_inside
+from joint_calib.collect.sim import RobotResponse, make_sim_devices, simulate
+from joint_calib.collect.trajectory import make_trajectory, sample_inside
 from joint_calib.rig import load_rig, rig_from_dict
 from joint_calib.rotations import geodesic_angle
 
 START = 1_700_000_000_000_000_000
-FAULTS = {"spike_rate_hz": 0.2, "frozen_rate_hz": 0.05, "error_value_rate_hz": 0.1, "drop_probability": 0.01}
+FAULTS = {
+    "spike_rate_hz": 0.2,
+    "frozen_rate_hz": 0.05,
+    "error_value_rate_hz": 0.1,
+    "drop_probability": 0.01,
+}
 DURATION_FAULTY_S = 200.0
 
 
@@ -65,14 +70,19 @@ def _reference_field_mT(rig_dict: dict, quat: np.ndarray) -> np.ndarray:
     centre by the truth orientation, one orientation at a time."""
     out = []
     sensors = [
-        magpy.Sensor(position=s["position_m"], orientation=Rotation.from_euler("xyz", s["orientation_deg"], degrees=True))
+        magpy.Sensor(
+            position=s["position_m"],
+            orientation=Rotation.from_euler("xyz", s["orientation_deg"], degrees=True),
+        )
         for s in rig_dict["sim"]["sensors"]
     ]
     for qt in quat:
         magnets = []
         for m in rig_dict["sim"]["magnets"]:
             cube = magpy.magnet.Cuboid(
-                polarization=m["polarization_T"], dimension=m["dimension_m"], position=m["position_m"],
+                polarization=m["polarization_T"],
+                dimension=m["dimension_m"],
+                position=m["position_m"],
                 orientation=Rotation.from_euler("xyz", m["orientation_deg"], degrees=True),
             )
             cube.rotate(Rotation.from_quat(qt), anchor=(0, 0, 0))
@@ -95,13 +105,15 @@ def test_field_agrees_with_independent_magpylib(clean):
     err = np.abs(m.field_mT[idx] - ref)
     assert err.max() <= 5 * sigma + lsb
     # and the truth quaternion is the rig-convention rotation of the truth angles
-    assert np.allclose(np.abs(np.sum(Rotation.from_euler("xyz", truth.q).as_quat() * truth.quat, axis=1)), 1.0)
+    assert np.allclose(
+        np.abs(np.sum(Rotation.from_euler("xyz", truth.q).as_quat() * truth.quat, axis=1)), 1.0
+    )
 
 
 def test_logged_field_agrees_with_magpylib_of_the_logged_truth_and_geometry(sim_log):
     """The Must-show check on a log as `joint-calib collect` writes it: only what the log holds
     (the rig metadata's geometry, /sim/truth orientations) goes into a fresh magpylib evaluation."""
-    from collect.log_format import TOPIC_MAGNETIC, TOPIC_SIM_TRUTH, read_log
+    from joint_calib.collect.log_format import TOPIC_MAGNETIC, TOPIC_SIM_TRUTH, read_log
 
     log = read_log(sim_log, topics=[TOPIC_MAGNETIC, TOPIC_SIM_TRUTH])
     rig_dict = log.meta_json("rig")
@@ -120,7 +132,7 @@ def test_logged_field_agrees_with_magpylib_of_the_logged_truth_and_geometry(sim_
 
 
 def test_field_magnitudes_and_distinct_orientations():
-    from collect.sim import MagnetField
+    from joint_calib.collect.sim import MagnetField
 
     rig = load_rig()
     field = MagnetField(rig)
@@ -146,10 +158,16 @@ def test_readings_quantised_noisy_and_in_sensor_frame(clean):
     raw = m.field_mT / lsb
     assert np.allclose(raw, np.round(raw), atol=1e-3)  # 12-bit codes
     resid = m.field_mT - m.truth.field_true_mT
-    assert 0.8 * rig.sim.magnetic.noise_mT < resid.std() < 1.3 * np.hypot(rig.sim.magnetic.noise_mT, lsb / np.sqrt(12))
+    assert (
+        0.8 * rig.sim.magnetic.noise_mT
+        < resid.std()
+        < 1.3 * np.hypot(rig.sim.magnetic.noise_mT, lsb / np.sqrt(12))
+    )
     assert (m.status == 0).all()
     # temperature reported in 0.24 K steps near the configured 25 °C, frame counters advance by one
-    assert np.allclose((m.temperature_c - 25) / 0.24, np.round((m.temperature_c - 25) / 0.24), atol=1e-3)
+    assert np.allclose(
+        (m.temperature_c - 25) / 0.24, np.round((m.temperature_c - 25) / 0.24), atol=1e-3
+    )
     assert (np.abs(m.temperature_c - 25) < 3).all()
     assert (np.diff(m.frame_counter.astype(np.int64), axis=0) == 1).all()
 
@@ -169,7 +187,9 @@ def test_saturation_is_flagged():
 
 def _onsets(mask: np.ndarray) -> np.ndarray:
     m = mask.astype(int)
-    return (np.diff(np.concatenate([np.zeros((1,) + m.shape[1:], int), m]), axis=0) == 1).sum(axis=0)
+    return (np.diff(np.concatenate([np.zeros((1,) + m.shape[1:], int), m]), axis=0) == 1).sum(
+        axis=0
+    )
 
 
 def test_faults_at_configured_rates_and_flagged_only_where_visible(faulty):
@@ -177,8 +197,11 @@ def test_faults_at_configured_rates_and_flagged_only_where_visible(faulty):
     truth = m.truth
     inj = truth.injected
     n_sensors = inj.shape[1]
-    expect = {INJECT_SPIKE: FAULTS["spike_rate_hz"], INJECT_FROZEN: FAULTS["frozen_rate_hz"],
-              INJECT_ERROR_VALUE: FAULTS["error_value_rate_hz"]}
+    expect = {
+        INJECT_SPIKE: FAULTS["spike_rate_hz"],
+        INJECT_FROZEN: FAULTS["frozen_rate_hz"],
+        INJECT_ERROR_VALUE: FAULTS["error_value_rate_hz"],
+    }
     for bit, rate in expect.items():
         runs = _onsets((inj & bit) > 0).sum()
         expected = rate * DURATION_FAULTY_S * n_sensors
@@ -215,16 +238,23 @@ def test_faults_at_configured_rates_and_flagged_only_where_visible(faulty):
 def test_true_angles_lag_targets_but_stay_close(clean):
     rig = load_rig()
     tg, truth = clean.targets, clean.magnetic.truth
-    target = np.stack([np.interp(truth.true_time_ns, tg.publish_time_ns, tg.q[:, j]) for j in range(3)], axis=1)
+    target = np.stack(
+        [np.interp(truth.true_time_ns, tg.publish_time_ns, tg.q[:, j]) for j in range(3)], axis=1
+    )
     gap = np.abs(truth.q - target)
     rc = rig.sim.robot
-    bound = rig.trajectory.max_speed * (rc.lag_s + rc.delay_s + 0.02) + rc.error_amplitude_rad + 0.02
+    bound = (
+        rig.trajectory.max_speed * (rc.lag_s + rc.delay_s + 0.02) + rc.error_amplitude_rad + 0.02
+    )
     assert gap.max() < bound
     assert np.sqrt((gap**2).mean()) > 0.01  # they do differ (lag, dead time, tracking error)
     # the true motion is smooth: bounded by the robot's rate limit plus the error's speed
     q, t = truth.q, truth.true_time_ns * 1e-9
     speed = np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None]
-    assert speed.max() < rc.rate_limit + 2 * np.pi * 1.5 / rc.error_period_s * rc.error_amplitude_rad + 1e-6
+    assert (
+        speed.max()
+        < rc.rate_limit + 2 * np.pi * 1.5 / rc.error_period_s * rc.error_amplitude_rad + 1e-6
+    )
 
 
 def test_robot_response_dead_time_rate_limit_and_lag():
@@ -251,8 +281,14 @@ def test_tracker_relative_orientation_is_mount_joint_mount(clean):
     tr = clean.trackers
     truth = tr.truth
     expected = x * Rotation.from_euler("xyz", truth.q) * y
-    assert np.degrees(geodesic_angle(expected, Rotation.from_quat(truth.relative_quat))).max() < 1e-6
-    assert tr.pose_valid.all() and tr.connected.all() and (tr.tracking_result == TRACKING_RUNNING_OK).all()
+    assert (
+        np.degrees(geodesic_angle(expected, Rotation.from_quat(truth.relative_quat))).max() < 1e-6
+    )
+    assert (
+        tr.pose_valid.all()
+        and tr.connected.all()
+        and (tr.tracking_result == TRACKING_RUNNING_OK).all()
+    )
     measured = Rotation.from_quat(tr.quat[:, 0]).inv() * Rotation.from_quat(tr.quat[:, 1])
     err = np.degrees(geodesic_angle(expected, measured))
     sigma = load_rig().sim.trackers.orientation_noise_deg
@@ -292,15 +328,20 @@ def test_clock_semantics(clean):
     assert tau - lat == m.truth.true_time_ns[100]
     # the offset is drawn per seed around the configured value
     spread = max(0.5 * abs(rig.sim.clock.magnetic_offset_s), 0.01)
-    offsets = {simulate(rig, s, 0.1, start_ns=START).world.magnetic_clock_offset_ns for s in range(4)}
+    offsets = {
+        simulate(rig, s, 0.1, start_ns=START).world.magnetic_clock_offset_ns for s in range(4)
+    }
     assert len(offsets) == 4
     assert all(abs(o / 1e9 - rig.sim.clock.magnetic_offset_s) <= spread for o in offsets)
 
 
 def test_rates_and_monotonic_times(clean):
     rig = load_rig()
-    for batch, rate in ((clean.magnetic, rig.magnetic.rate_hz), (clean.trackers, rig.trackers.rate_hz),
-                        (clean.targets, rig.trajectory.target_rate_hz)):
+    for batch, rate in (
+        (clean.magnetic, rig.magnetic.rate_hz),
+        (clean.trackers, rig.trackers.rate_hz),
+        (clean.targets, rig.trajectory.target_rate_hz),
+    ):
         assert abs(len(batch) - rate * 30.0) <= 0.01 * rate * 30.0
         assert (np.diff(batch.log_time_ns) > 0).all()
         assert (np.diff(batch.publish_time_ns) > 0).all()
@@ -337,7 +378,10 @@ def test_tracker_dropouts_and_jumps_as_openvr_reports(faulty):
     lost = ~tr.pose_valid
     assert lost.any(axis=0).all()
     assert np.array_equal(lost, (inj & TRACKER_INJECT_DROPOUT) > 0)
-    assert set(np.unique(tr.tracking_result[lost])) <= {TRACKING_RUNNING_OUT_OF_RANGE, TRACKING_CALIBRATING_OUT_OF_RANGE}
+    assert set(np.unique(tr.tracking_result[lost])) <= {
+        TRACKING_RUNNING_OUT_OF_RANGE,
+        TRACKING_CALIBRATING_OUT_OF_RANGE,
+    }
     assert (tr.tracking_result[~lost] == TRACKING_RUNNING_OK).all() and tr.connected.all()
     losses = _onsets(lost)
     expected = 0.05 * DURATION_FAULTY_S
@@ -379,12 +423,20 @@ def test_world_waits_for_commands_from_another_thread():
 
 def test_robot_holds_when_no_target_arrives():
     rig = load_rig()
-    mag, trk, sink = make_sim_devices(rig, 2, SimClock(START), 0.5, start_ns=START, command_wait_s=0.05)
+    mag, trk, sink = make_sim_devices(
+        rig, 2, SimClock(START), 0.5, start_ns=START, command_wait_s=0.05
+    )
     with mag, trk, sink:
         first = mag.read()
         events = sink.drain_events()
     assert len(first) > 0 and any("holding" in text for _, _, text in events)
-    assert np.ptp(first.truth.q - mag.world.tracking_error((first.truth.true_time_ns - START) * 1e-9), axis=0).max() < 1e-9
+    assert (
+        np.ptp(
+            first.truth.q - mag.world.tracking_error((first.truth.true_time_ns - START) * 1e-9),
+            axis=0,
+        ).max()
+        < 1e-9
+    )
 
 
 def test_without_a_sink_the_world_follows_the_rig_trajectory():
@@ -413,8 +465,16 @@ def test_wall_clock_paces_reads():
 
 def test_sim_truth_metadata_is_json_and_complete(faulty):
     meta = json.loads(json.dumps(faulty.world.sim_truth_metadata()))
-    for key in ("seed", "mount_base_quat", "mount_moving_quat", "magnetic_clock_offset_ns",
-                "magnetic_transport_delay_ns", "tracker_latency_ns", "tracker_to_magnetic_offset_ns", "robot"):
+    for key in (
+        "seed",
+        "mount_base_quat",
+        "mount_moving_quat",
+        "magnetic_clock_offset_ns",
+        "magnetic_transport_delay_ns",
+        "tracker_latency_ns",
+        "tracker_to_magnetic_offset_ns",
+        "robot",
+    ):
         assert key in meta
     assert meta["seed"] == 5
     assert meta["magnetic"]["faults"]["spike_rate_hz"] == FAULTS["spike_rate_hz"]

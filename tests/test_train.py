@@ -17,12 +17,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from calibrate.dataset import load_dataset, write_dataset
+from joint_calib.calibrate.dataset import load_dataset, write_dataset
 from joint_calib.cli import main
 from joint_calib.errors import ModelError, UserError
 from joint_calib.rotations import euler_to_quat, geodesic_angle_matrix
-from train import evaluate as ev
-from train.data import (
+from joint_calib.train import evaluate as ev
+from joint_calib.train.data import (
     chunk_starts,
     rows_from_dataset,
     segments_of,
@@ -30,16 +30,19 @@ from train.data import (
     window_ends,
     window_index,
 )
-from train.inference import predict_rows
-from train.metrics import EVAL_WARMUP, eval_rows
-from train.model_dir import load_model
-from train.predictions import read_predictions, write_predictions
-from train.streaming import JointEstimator
-from train.synthetic import make_synthetic_dataset, synthetic_frames
-from train.training import TrainSettings, train_model
+from joint_calib.train.inference import predict_rows
+from joint_calib.train.metrics import EVAL_WARMUP, eval_rows
+from joint_calib.train.model_dir import load_model
+from joint_calib.train.predictions import read_predictions, write_predictions
+from joint_calib.train.streaming import JointEstimator
+from joint_calib.train.synthetic import make_synthetic_dataset, synthetic_frames
+from joint_calib.train.training import TrainSettings, train_model
 
-QUICK = {"mlp": dict(epochs=3, steps_per_epoch=25), "lstm": dict(epochs=3, steps_per_epoch=25),
-         "dvbf": dict(epochs=3, steps_per_epoch=12, kl_anneal_steps=1)}
+QUICK = {
+    "mlp": dict(epochs=3, steps_per_epoch=25),
+    "lstm": dict(epochs=3, steps_per_epoch=25),
+    "dvbf": dict(epochs=3, steps_per_epoch=12, kl_anneal_steps=1),
+}
 
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
@@ -84,7 +87,7 @@ def test_windows_and_chunks_never_cross_episode_split_or_gap(ds):
     # every valid train row far enough into its segment ends a window (nothing silently lost)
     pos_ok = np.zeros(len(rows), bool)
     for a, b in segments_of(rows, "train"):
-        pos_ok[a + 4:b] = True
+        pos_ok[a + 4 : b] = True
     assert set(window_ends(rows, "train", 5)) == set(np.flatnonzero(pos_ok & rows.gt_valid))
     starts = chunk_starts(rows, "train", 64, np.random.default_rng(0))
     c = starts[:, None] + np.arange(64)
@@ -114,10 +117,16 @@ def test_each_model_learns_in_a_few_steps(trained, kind):
     assert curve["train_loss"].iloc[-1] < curve["train_loss"].iloc[0]
     assert curve["val_rmse_deg"].min() < curve["val_rmse_deg"].iloc[0]
     metrics = json.loads((model_dir / "metrics.json").read_text())
-    assert metrics["test"]["frames"] > 0 and metrics["val"]["geodesic_deg"]["rmse"] == pytest.approx(
-        curve["val_rmse_deg"].min())  # the kept checkpoint is the best validation epoch
+    assert metrics["test"]["frames"] > 0 and metrics["val"]["geodesic_deg"][
+        "rmse"
+    ] == pytest.approx(
+        curve["val_rmse_deg"].min()
+    )  # the kept checkpoint is the best validation epoch
     config = json.loads((model_dir / "config.json").read_text())
-    assert config["model"] == kind and config["dataset"]["fingerprint"] == r.metrics["dataset_fingerprint"]
+    assert (
+        config["model"] == kind
+        and config["dataset"]["fingerprint"] == r.metrics["dataset_fingerprint"]
+    )
     assert config["euler"] == "xyz" and config["window"] == (5 if kind == "lstm" else 1)
     assert len(config["normalisation"]["mag_mean"]) == 4
 
@@ -157,15 +166,17 @@ def test_invalid_ground_truth_never_enters_the_loss(ds, tmp_path):
         kw = dict(model=kind, epochs=1, steps_per_epoch=4, seed=0, threads=1)
         a = train_model(ds, tmp_path / f"a_{kind}", TrainSettings(**kw), progress=False)
         b = train_model(other, tmp_path / f"b_{kind}", TrainSettings(**kw), progress=False)
-        wa, wb = load_file(str(tmp_path / f"a_{kind}" / "model.safetensors")), load_file(
-            str(tmp_path / f"b_{kind}" / "model.safetensors"))
+        wa, wb = (
+            load_file(str(tmp_path / f"a_{kind}" / "model.safetensors")),
+            load_file(str(tmp_path / f"b_{kind}" / "model.safetensors")),
+        )
         for k in wa:
             torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0)
         assert a.metrics["test"] == b.metrics["test"]  # nor a metric
 
 
 def test_ctrl_c_keeps_the_best_checkpoint(ds, tmp_path, monkeypatch):
-    import train.training as tr
+    import joint_calib.train.training as tr
 
     calls = {"n": 0}
     real = tr._val_rmse
@@ -177,7 +188,9 @@ def test_ctrl_c_keeps_the_best_checkpoint(ds, tmp_path, monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(tr, "_val_rmse", interrupting)
-    r = train_model(ds, tmp_path / "m", TrainSettings(model="mlp", epochs=10, steps_per_epoch=5), progress=False)
+    r = train_model(
+        ds, tmp_path / "m", TrainSettings(model="mlp", epochs=10, steps_per_epoch=5), progress=False
+    )
     assert r.stop_reason == "interrupted" and r.metrics["epochs_run"] == 2
     model, config = load_model(tmp_path / "m")
     assert config["stop_reason"] == "interrupted" and config["best_epoch"] in (1, 2)
@@ -205,13 +218,24 @@ def _break(kind: str, src: Path, dst: Path) -> Path:
         data = json.loads(cfg.read_text())
         data.pop("weights_sha256")
         cfg.write_text(json.dumps(data))
-        shutil.copy(src.parent / ("lstm" if src.name != "lstm" else "mlp") / "model.safetensors",
-                    dst / "model.safetensors")
+        shutil.copy(
+            src.parent / ("lstm" if src.name != "lstm" else "mlp") / "model.safetensors",
+            dst / "model.safetensors",
+        )
     return dst
 
 
-@pytest.mark.parametrize("kind", ["missing", "empty", "garbage_config", "foreign_config", "truncated_weights",
-                                  "weights_of_another_model"])
+@pytest.mark.parametrize(
+    "kind",
+    [
+        "missing",
+        "empty",
+        "garbage_config",
+        "foreign_config",
+        "truncated_weights",
+        "weights_of_another_model",
+    ],
+)
 def test_corrupted_or_foreign_model_dir_is_exit_2_one_line(kind, trained, ds, tmp_path, capsys):
     model_dir = _break(kind, trained["mlp"][0], tmp_path / "m")
     with pytest.raises(ModelError):
@@ -255,8 +279,16 @@ def test_streaming_matches_batch_and_survives_bad_readings(trained, ds, kind, ba
         assert np.isnan(got[0].std)
     # quaternion and angles describe the same rotation as the matrix
     g = got[150]
-    np.testing.assert_allclose(geodesic_angle_matrix(g.rotation, np.asarray(
-        __import__("joint_calib.rotations", fromlist=["x"]).euler_to_matrix(g.q, "xyz"))), 0, atol=1e-6)
+    np.testing.assert_allclose(
+        geodesic_angle_matrix(
+            g.rotation,
+            np.asarray(
+                __import__("joint_calib.rotations", fromlist=["x"]).euler_to_matrix(g.q, "xyz")
+            ),
+        ),
+        0,
+        atol=1e-6,
+    )
     assert g.quat[3] >= 0
     # reset starts a new stream: the same readings give the same estimates again
     est.reset()
@@ -278,14 +310,27 @@ def test_streaming_rejects_wrong_shapes(trained):
 
 def test_predictions_round_trip_and_reject_foreign_parquet(tmp_path):
     n = 10
-    df = pd.DataFrame({"episode_index": np.zeros(n, np.int32), "frame_index": np.arange(n),
-                       "time_ns": np.arange(n) * 15_000_000, "timestamp": np.arange(n) * 0.015,
-                       **{f"pred_q{i}": np.linspace(0, 1, n) for i in range(3)},
-                       **{f"pred_quat_{c}": np.full(n, 0.5) for c in "xyzw"}, "pred_std": np.full(n, np.nan)})
-    write_predictions(tmp_path / "p.parquet", df, {"model": "lstm", "model_dir": "m", "source": "s"})
+    df = pd.DataFrame(
+        {
+            "episode_index": np.zeros(n, np.int32),
+            "frame_index": np.arange(n),
+            "time_ns": np.arange(n) * 15_000_000,
+            "timestamp": np.arange(n) * 0.015,
+            **{f"pred_q{i}": np.linspace(0, 1, n) for i in range(3)},
+            **{f"pred_quat_{c}": np.full(n, 0.5) for c in "xyzw"},
+            "pred_std": np.full(n, np.nan),
+        }
+    )
+    write_predictions(
+        tmp_path / "p.parquet", df, {"model": "lstm", "model_dir": "m", "source": "s"}
+    )
     back, meta = read_predictions(tmp_path / "p.parquet")
     pd.testing.assert_frame_equal(back, df, check_dtype=False)
-    assert meta["model"] == "lstm" and meta["format"] == "joint-calib-predictions" and "software_version" in meta
+    assert (
+        meta["model"] == "lstm"
+        and meta["format"] == "joint-calib-predictions"
+        and "software_version" in meta
+    )
     df.to_parquet(tmp_path / "foreign.parquet")
     with pytest.raises(UserError, match="not a predictions file"):
         read_predictions(tmp_path / "foreign.parquet")
@@ -293,11 +338,25 @@ def test_predictions_round_trip_and_reject_foreign_parquet(tmp_path):
 
 def test_predict_cli_on_a_dataset_with_export(trained, ds, tmp_path, capsys):
     model_dir = trained["lstm"][0]
-    code, _, err = run_cli(["predict", model_dir, ds.path, "-o", tmp_path / "p.parquet", "--export", "onnx",
-                            "--export-path", tmp_path / "m.onnx"], capsys)
+    code, _, err = run_cli(
+        [
+            "predict",
+            model_dir,
+            ds.path,
+            "-o",
+            tmp_path / "p.parquet",
+            "--export",
+            "onnx",
+            "--export-path",
+            tmp_path / "m.onnx",
+        ],
+        capsys,
+    )
     assert code == 0, err
     df, meta = read_predictions(tmp_path / "p.parquet")
-    assert len(df) == len(ds.frames) and meta["source_kind"] == "dataset" and meta["model"] == "lstm"
+    assert (
+        len(df) == len(ds.frames) and meta["source_kind"] == "dataset" and meta["model"] == "lstm"
+    )
     assert df.loc[~df["gt_valid"], "error_deg"].isna().all()
     assert df.loc[df["gt_valid"], "error_deg"].notna().all()
     assert set(df["split"]) == {"train", "val", "test", "guard"}
@@ -310,14 +369,16 @@ def test_predict_cli_on_a_dataset_with_export(trained, ds, tmp_path, capsys):
 
 
 def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
-    from collect.log_format import read_log
-    from collect.recorder import record
+    from joint_calib.collect.log_format import read_log
+    from joint_calib.collect.recorder import record
     from joint_calib.rig import load_rig
 
     log = tmp_path / "a.mcap"
     record(load_rig(), log, duration_s=6, seed=2, speed="max")
     n = len(read_log(log, topics=["/magnetic"]).stream("/magnetic"))
-    code, _, err = run_cli(["predict", trained["dvbf"][0], log, "-o", tmp_path / "p.parquet"], capsys)
+    code, _, err = run_cli(
+        ["predict", trained["dvbf"][0], log, "-o", tmp_path / "p.parquet"], capsys
+    )
     assert code == 0, err
     df, meta = read_predictions(tmp_path / "p.parquet")
     assert len(df) == n and meta["source_kind"] == "log"
@@ -327,23 +388,40 @@ def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
 
 
 def test_predict_cli_on_a_truncated_log_says_how_much_was_recovered(trained, tmp_path, capsys):
-    from collect.log_format import read_log
+    from joint_calib.collect.log_format import read_log
 
     from .conftest import RECORDINGS
 
     trunc = RECORDINGS / "truncated.mcap"
-    code, _, err = run_cli(["predict", trained["mlp"][0], trunc, "-o", tmp_path / "p.parquet"], capsys)
+    code, _, err = run_cli(
+        ["predict", trained["mlp"][0], trunc, "-o", tmp_path / "p.parquet"], capsys
+    )
     assert code == 0, err
     warning = next(line for line in err.splitlines() if line.startswith("warning: "))
     assert "truncated" in warning and "last complete chunk" in warning and str(trunc) in warning
     n = len(read_log(trunc, topics=["/magnetic"]).stream("/magnetic"))
-    assert len(read_predictions(tmp_path / "p.parquet")[0]) == n and f"{n} magnetic readings" in warning
+    assert (
+        len(read_predictions(tmp_path / "p.parquet")[0]) == n
+        and f"{n} magnetic readings" in warning
+    )
 
 
 def test_evaluate_matches_an_independent_streaming_count(trained, ds, capsys):
     model_dir = trained["lstm"][0]
-    code, out, err = run_cli(["evaluate", model_dir, trained["dvbf"][0], ds.path, "--json", "--events", "2",
-                              "--speed-readings", "300"], capsys)
+    code, out, err = run_cli(
+        [
+            "evaluate",
+            model_dir,
+            trained["dvbf"][0],
+            ds.path,
+            "--json",
+            "--events",
+            "2",
+            "--speed-readings",
+            "300",
+        ],
+        capsys,
+    )
     assert code == 0, err
     res = json.loads(out)
     lstm = next(m for m in res["models"] if m["model"] == "lstm")
@@ -356,7 +434,9 @@ def test_evaluate_matches_an_independent_streaming_count(trained, ds, capsys):
         for i in range(a, b):
             e = est.update(rows.field_mT[i], rows.ok[i], rows.target[i])
             if i - a >= EVAL_WARMUP and rows.gt_valid[i]:
-                errs.append(np.degrees(geodesic_angle_matrix(e.rotation, rows.rotation[i].astype(float))))
+                errs.append(
+                    np.degrees(geodesic_angle_matrix(e.rotation, rows.rotation[i].astype(float)))
+                )
     acc = lstm["accuracy"]
     assert acc["frames"] == len(errs)
     assert acc["geodesic_deg"]["mean"] == pytest.approx(np.mean(errs), abs=1e-4)
@@ -386,74 +466,146 @@ def test_injected_events_are_the_same_for_every_model_and_do_what_they_say(ds):
             assert jump == pytest.approx(20.0, rel=1e-4)
             assert bad.ok.all() == sub.ok.all()  # not flagged
         elif kind == "frozen":
-            held = bad.field_mT[e.row:e.row + e.length, e.sensor]
+            held = bad.field_mT[e.row : e.row + e.length, e.sensor]
             assert (held == sub.field_mT[e.row - 1, e.sensor]).all()
         else:
-            assert (bad.field_mT[e.row:e.row + e.length, e.sensor] == np.float32(-266.24)).all()
-            assert not bad.ok[e.row:e.row + e.length, e.sensor].any()  # flagged as the driver does
+            assert (bad.field_mT[e.row : e.row + e.length, e.sensor] == np.float32(-266.24)).all()
+            assert not bad.ok[
+                e.row : e.row + e.length, e.sensor
+            ].any()  # flagged as the driver does
 
 
 def test_train_cli_refuses_a_non_empty_model_dir(trained, ds, capsys):
-    code, _, err = run_cli(["train", ds.path, "--model", "mlp", "-o", trained["mlp"][0], "--epochs", "1"], capsys)
+    code, _, err = run_cli(
+        ["train", ds.path, "--model", "mlp", "-o", trained["mlp"][0], "--epochs", "1"], capsys
+    )
     assert code == 2 and "--force" in err
 
 
-@pytest.mark.parametrize("opts", [["--window", "0"], ["--batch-size", "0"], ["--lr", "-1"], ["--lr", "0"],
-                                  ["--max-minutes", "-1"], ["--max-minutes", "0"], ["--threads", "0"],
-                                  ["--steps-per-epoch", "0"], ["--epochs", "0"], ["--patience", "0"],
-                                  ["--seed", "-1"], ["--augment-spikes", "1.5"]])
+@pytest.mark.parametrize(
+    "opts",
+    [
+        ["--window", "0"],
+        ["--batch-size", "0"],
+        ["--lr", "-1"],
+        ["--lr", "0"],
+        ["--max-minutes", "-1"],
+        ["--max-minutes", "0"],
+        ["--threads", "0"],
+        ["--steps-per-epoch", "0"],
+        ["--epochs", "0"],
+        ["--patience", "0"],
+        ["--seed", "-1"],
+        ["--augment-spikes", "1.5"],
+    ],
+)
 def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
     # these used to crash torch (--window 0, --lr -1, --seed -1) or silently train with something else
     # (a 0 falling back to the default, a negative time budget ending before the first step: loss nan)
-    code, _, err = run_cli(["train", ds.path, "--model", "lstm", "-o", tmp_path / "m", *opts], capsys)
+    code, _, err = run_cli(
+        ["train", ds.path, "--model", "lstm", "-o", tmp_path / "m", *opts], capsys
+    )
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and lines[0].startswith(f"error: {opts[0]} "), err
     assert not (tmp_path / "m").exists()
 
 
-@pytest.mark.parametrize("opts", [["--events", "-1", "--no-speed"], ["--speed-readings", "0", "--events", "0"],
-                                  ["--speed-readings", "-5", "--events", "0"], ["--spike-mT", "-5", "--no-speed"],
-                                  ["--seed", "-1", "--no-speed"], ["--split", "guard"]])
+@pytest.mark.parametrize(
+    "opts",
+    [
+        ["--events", "-1", "--no-speed"],
+        ["--speed-readings", "0", "--events", "0"],
+        ["--speed-readings", "-5", "--events", "0"],
+        ["--spike-mT", "-5", "--no-speed"],
+        ["--seed", "-1", "--no-speed"],
+        ["--split", "guard"],
+    ],
+)
 def test_evaluate_cli_bad_options_are_exit_2_one_line(opts, trained, ds, capsys):
     # these used to be a traceback (--speed-readings 0, --seed -1) or quietly skip robustness (--events -1)
     code, out, err = run_cli(["evaluate", trained["mlp"][0], ds.path, *opts], capsys)
     lines = err.strip().splitlines()
-    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and opts[0] in lines[0], err
+    assert (
+        code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and opts[0] in lines[0]
+    ), err
     assert out == ""
 
 
-def test_evaluate_on_a_split_without_valid_rows_and_predict_into_a_directory_are_errors(trained, ds, tmp_path, capsys):
+def test_evaluate_on_a_split_without_valid_rows_and_predict_into_a_directory_are_errors(
+    trained, ds, tmp_path, capsys
+):
     frames = ds.frames.copy()
     frames.loc[frames["split"] == "test", "split"] = "val"  # no test rows left
     no_test = write_dataset(tmp_path / "no-test", frames, dict(ds.info))
-    code, out, err = run_cli(["evaluate", trained["mlp"][0], no_test.path, "--no-speed", "--events", "0"], capsys)
-    assert code == 2 and "the test split holds no rows with valid ground truth" in err and out == "", err
+    code, out, err = run_cli(
+        ["evaluate", trained["mlp"][0], no_test.path, "--no-speed", "--events", "0"], capsys
+    )
+    assert (
+        code == 2 and "the test split holds no rows with valid ground truth" in err and out == ""
+    ), err
     code, _, err = run_cli(["predict", trained["mlp"][0], ds.path, "-o", tmp_path], capsys)
     assert code == 2 and "is a directory" in err and len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err
-    code, _, err = run_cli(["predict", trained["mlp"][0], "--export", "onnx", "--export-path", tmp_path], capsys)
-    assert code == 2 and err.strip() == f"error: {tmp_path}: is a directory; --export-path names the file to write", err
-    code, _, err = run_cli(["predict", trained["mlp"][0], ds.path, "-o", no_test.path / "meta" / "info.json" / "p.parquet"],
-                           capsys)
-    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, err
+    code, _, err = run_cli(
+        ["predict", trained["mlp"][0], "--export", "onnx", "--export-path", tmp_path], capsys
+    )
+    assert (
+        code == 2
+        and err.strip()
+        == f"error: {tmp_path}: is a directory; --export-path names the file to write"
+    ), err
+    code, _, err = run_cli(
+        [
+            "predict",
+            trained["mlp"][0],
+            ds.path,
+            "-o",
+            no_test.path / "meta" / "info.json" / "p.parquet",
+        ],
+        capsys,
+    )
+    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, (
+        err
+    )
 
 
 def test_train_cli_never_writes_a_model_into_a_dataset_dir(ds, tmp_path, capsys):
     copy = tmp_path / "ds"
     shutil.copytree(ds.path, copy)
     before = sorted(p.name for p in copy.iterdir())
-    code, _, err = run_cli(["train", copy, "--model", "mlp", "-o", copy, "--epochs", "1", "--force"], capsys)
+    code, _, err = run_cli(
+        ["train", copy, "--model", "mlp", "-o", copy, "--epochs", "1", "--force"], capsys
+    )
     assert code == 2 and "is a dataset directory" in err and str(copy) in err
     assert sorted(p.name for p in copy.iterdir()) == before
 
 
 def test_train_cli_writes_a_model_dir(ds, tmp_path, capsys):
-    code, _, err = run_cli(["train", ds.path, "--model", "mlp", "-o", tmp_path / "m", "--epochs", "2",
-                            "--steps-per-epoch", "5", "--seed", "1"], capsys)
+    code, _, err = run_cli(
+        [
+            "train",
+            ds.path,
+            "--model",
+            "mlp",
+            "-o",
+            tmp_path / "m",
+            "--epochs",
+            "2",
+            "--steps-per-epoch",
+            "5",
+            "--seed",
+            "1",
+        ],
+        capsys,
+    )
     assert code == 0, err
     assert "test geodesic RMSE" in err and "epoch 2/2" in err  # plain progress lines when not a TTY
-    assert {p.name for p in (tmp_path / "m").iterdir()} == {"model.safetensors", "config.json",
-                                                           "training_curve.csv", "metrics.json"}
+    assert {p.name for p in (tmp_path / "m").iterdir()} == {
+        "model.safetensors",
+        "config.json",
+        "training_curve.csv",
+        "metrics.json",
+    }
 
 
 def test_a_dataset_without_valid_train_rows_is_a_dataset_error(tmp_path):
@@ -461,11 +613,16 @@ def test_a_dataset_without_valid_train_rows_is_a_dataset_error(tmp_path):
     frames["gt_valid"] = frames["split"] != "train"
     bad = write_dataset(tmp_path / "bad", frames, {"joint": {"name": "x", "euler": "xyz"}})
     with pytest.raises(UserError, match="train split holds no windows"):
-        train_model(load_dataset(bad.path), tmp_path / "m", TrainSettings(model="lstm", epochs=1), progress=False)
+        train_model(
+            load_dataset(bad.path),
+            tmp_path / "m",
+            TrainSettings(model="lstm", epochs=1),
+            progress=False,
+        )
 
 
 def test_spike_augmentation_injects_what_it_says():
-    from train.training import _augment
+    from joint_calib.train.training import _augment
 
     torch.manual_seed(0)
     field = torch.zeros(4000, 5, 4, 3)
@@ -479,12 +636,28 @@ def test_spike_augmentation_injects_what_it_says():
 
 
 def test_evaluate_table_is_unwrapped_when_piped_and_rates_carry_no_decimals(trained, ds, capsys):
-    from train.cli import _fmt
+    from joint_calib.train.cli import _fmt
 
     assert (_fmt(8135.787), _fmt(12.74373), _fmt(0.00103), _fmt(float("nan")), _fmt(1132)) == (
-        "8136", "12.744", "0.00103", "–", "1132")
-    code, out, err = run_cli(["evaluate", trained["mlp"][0], trained["lstm"][0], ds.path, "--events", "2",
-                              "--speed-readings", "50"], capsys)
+        "8136",
+        "12.744",
+        "0.00103",
+        "–",
+        "1132",
+    )
+    code, out, err = run_cli(
+        [
+            "evaluate",
+            trained["mlp"][0],
+            trained["lstm"][0],
+            ds.path,
+            "--events",
+            "2",
+            "--speed-readings",
+            "50",
+        ],
+        capsys,
+    )
     assert code == 0, err
     # the longest label stays on one line (the table used to wrap at 80 columns in a pipe or CI log)
     assert any("error_value: error increase near event (°)" in line for line in out.splitlines())

@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
-from collect.trajectory import (
+from joint_calib.collect.trajectory import (
     Coverage,
     RandomWalk,
     make_trajectory,
@@ -57,7 +57,9 @@ def limits_strategy(draw: st.DrawFn) -> BoxLimits | PolygonLimits:
 def test_targets_inside_limits_and_speed_bounded(limits, seed, kind, max_speed, dwell_max):
     cls = Coverage if kind == "coverage" else RandomWalk
     kwargs = {"candidates": 16} if kind == "coverage" else {}
-    traj = cls(limits, max_speed=max_speed, dwell=Range(min=0.0, max=dwell_max), seed=seed, **kwargs)
+    traj = cls(
+        limits, max_speed=max_speed, dwell=Range(min=0.0, max=dwell_max), seed=seed, **kwargs
+    )
     t = np.arange(0.0, 40.0, 1.0 / TARGET_RATE_HZ)
     q = traj.targets(t)
     assert q.shape == (len(t), 3)
@@ -68,7 +70,9 @@ def test_targets_inside_limits_and_speed_bounded(limits, seed, kind, max_speed, 
     kt, kq = traj.waypoints(40.0)
     dt = np.diff(kt)
     moving = dt > 0
-    assert (np.abs(np.diff(kq, axis=0))[moving] <= max_speed * dt[moving, None] * (1 + 1e-12) + EPS).all()
+    assert (
+        np.abs(np.diff(kq, axis=0))[moving] <= max_speed * dt[moving, None] * (1 + 1e-12) + EPS
+    ).all()
     # it actually moves (not stuck at the start)
     assert np.ptp(q, axis=0).max() > 0
 
@@ -128,7 +132,9 @@ def test_concave_polygon_paths_stay_inside():
     limits = PolygonLimits(q0q1=poly, q2=Range(min=-0.5, max=0.5))
     assert not polygon_is_convex(np.asarray(poly))
     # a segment from one arm of the L to the other crosses the notch
-    ok = segments_inside(np.array([1.8, 0.2, 0.0]), np.array([[0.2, 1.8, 0.0], [0.2, 0.2, 0.0]]), limits)
+    ok = segments_inside(
+        np.array([1.8, 0.2, 0.0]), np.array([[0.2, 1.8, 0.0], [0.2, 0.2, 0.0]]), limits
+    )
     assert ok.tolist() == [False, True]
     for cls in (RandomWalk, Coverage):
         traj = cls(limits, max_speed=1.0, dwell=Range(min=0.0, max=0.2), seed=3)
@@ -146,7 +152,9 @@ def _coverage_metrics(q: np.ndarray, limits, cells: int = 10) -> tuple[float, fl
     grid = np.stack(np.meshgrid(*[np.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
     reachable = limits.contains(b[:, 0] + (grid + 0.5) / cells * (b[:, 1] - b[:, 0]))
     p = counts[counts > 0] / counts.sum()
-    return float((counts[reachable] > 0).mean()), float(-(p * np.log(p)).sum() / np.log(reachable.sum()))
+    return float((counts[reachable] > 0).mean()), float(
+        -(p * np.log(p)).sum() / np.log(reachable.sum())
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])

@@ -22,7 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     SENSOR_FROZEN,
     SENSOR_MISSING,
     SENSOR_RESET,
@@ -43,8 +43,8 @@ from collect.log_format import (
 )
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_quat
-from viz.columns import state_changes
-from viz.log_view import Mounting, sensor_status_labels, tracker_state_labels
+from joint_calib.viz.columns import state_changes
+from joint_calib.viz.log_view import Mounting, sensor_status_labels, tracker_state_labels
 
 REPO = Path(__file__).resolve().parents[1]
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
@@ -55,17 +55,28 @@ MOUNT_Y = Rotation.from_euler("xyz", [-60, 15, 40], degrees=True)
 
 def joint_angles(t_s: np.ndarray) -> np.ndarray:
     """A smooth motion inside the default rig's limits (rad)."""
-    return np.stack([-0.4 + 0.3 * np.sin(0.9 * t_s), -0.7 + 0.3 * np.sin(0.6 * t_s + 1), -0.9 + 0.5 * np.sin(0.4 * t_s)], axis=1)
+    return np.stack(
+        [
+            -0.4 + 0.3 * np.sin(0.9 * t_s),
+            -0.7 + 0.3 * np.sin(0.6 * t_s + 1),
+            -0.9 + 0.5 * np.sin(0.4 * t_s),
+        ],
+        axis=1,
+    )
 
 
-def write_log(path: Path, duration_s: float = 4.0, *, faults: bool = True, with_truth: bool = True) -> dict:
+def write_log(
+    path: Path, duration_s: float = 4.0, *, faults: bool = True, with_truth: bool = True
+) -> dict:
     """A short log of the default rig with known faults; returns what went into it."""
     rig = load_rig()
     n = int(duration_s * 65)
     t_mag = T0 + (np.arange(n) * (1e9 / 65)).astype(np.int64)
     q_mag = joint_angles((t_mag - T0) / 1e9)
     s = 4
-    field = (20 * np.sin(q_mag[:, None, :] * np.arange(1, s + 1)[None, :, None] + np.arange(3))).astype(np.float32)
+    field = (
+        20 * np.sin(q_mag[:, None, :] * np.arange(1, s + 1)[None, :, None] + np.arange(3))
+    ).astype(np.float32)
     status = np.zeros((n, s), np.uint32)
     if faults:
         status[10:14, 1] = SENSOR_FROZEN
@@ -101,28 +112,77 @@ def write_log(path: Path, duration_s: float = 4.0, *, faults: bool = True, with_
     t_tgt = T0 + (np.arange(k) * 2e7).astype(np.int64)
     q_tgt = joint_angles((t_tgt - T0) / 1e9 + 0.1)
 
-    with LogWriter(path, sensor_ids=rig.magnetic.sensor_ids, tracker_serials=(rig.trackers.base_serial, rig.trackers.moving_serial)) as w:
-        w.add_metadata("rig", {"json": json.dumps(rig.to_dict()), "joint": rig.joint.name, "euler": rig.joint.euler})
+    with LogWriter(
+        path,
+        sensor_ids=rig.magnetic.sensor_ids,
+        tracker_serials=(rig.trackers.base_serial, rig.trackers.moving_serial),
+    ) as w:
+        w.add_metadata(
+            "rig",
+            {"json": json.dumps(rig.to_dict()), "joint": rig.joint.name, "euler": rig.joint.euler},
+        )
         w.add_metadata("session", {"seed": "0", "speed": "max", "joint": rig.joint.name})
         if with_truth:
-            w.add_metadata("sim_truth", {"json": json.dumps({"mount_base_quat": MOUNT_X.as_quat().tolist(), "mount_moving_quat": MOUNT_Y.as_quat().tolist()})})
+            w.add_metadata(
+                "sim_truth",
+                {
+                    "json": json.dumps(
+                        {
+                            "mount_base_quat": MOUNT_X.as_quat().tolist(),
+                            "mount_moving_quat": MOUNT_Y.as_quat().tolist(),
+                        }
+                    )
+                },
+            )
         w.write_event(T0, "session started")
         w.write_targets(TargetBatch(t_tgt, t_tgt, q_tgt))
-        truth = SimTruthBatch(t_mag, t_mag, t_mag, q_mag, quat_mag, injected, field.astype(np.float32), np.full((n, s), 25.0, np.float32))
+        truth = SimTruthBatch(
+            t_mag,
+            t_mag,
+            t_mag,
+            q_mag,
+            quat_mag,
+            injected,
+            field.astype(np.float32),
+            np.full((n, s), 25.0, np.float32),
+        )
         w.write_magnetic(MagneticBatch(t_mag, t_mag, field, status, truth=truth))
         if with_truth:
             w.write_sim_truth(truth)
         w.write_trackers(
-            TrackerBatch(t_trk, t_trk, pos, np.stack([base_q, moving.as_quat()], axis=1), pose_valid, connected, result)
+            TrackerBatch(
+                t_trk,
+                t_trk,
+                pos,
+                np.stack([base_q, moving.as_quat()], axis=1),
+                pose_valid,
+                connected,
+                result,
+            )
         )
         w.write_event(T0 + int(duration_s * 1e9), "session ended", level="WARNING")
-    return {"n_mag": n, "n_trk": m, "n_tgt": k, "field": field, "status": status, "q_mag": q_mag, "q_trk": q_trk,
-            "injected": injected, "pose_valid": pose_valid, "connected": connected, "result": result}
+    return {
+        "n_mag": n,
+        "n_trk": m,
+        "n_tgt": k,
+        "field": field,
+        "status": status,
+        "q_mag": q_mag,
+        "q_trk": q_trk,
+        "injected": injected,
+        "pose_valid": pose_valid,
+        "connected": connected,
+        "result": result,
+    }
 
 
 def viz_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "joint_calib", "viz", *args], capture_output=True, text=True, timeout=timeout, cwd=REPO
+        [sys.executable, "-m", "joint_calib", "viz", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
     )
 
 
@@ -142,7 +202,9 @@ def read_rrd(path: Path) -> tuple[dict[str, int], dict[str, list], dict[str, set
         for c in comps:
             values[f"{chunk.entity_path}:{c}"].extend(batch.column(c).to_pylist())
         if "log_time" in chunk.timeline_names:
-            values[f"{chunk.entity_path}:log_time"].extend(batch.column("log_time").cast("int64").to_pylist())
+            values[f"{chunk.entity_path}:log_time"].extend(
+                batch.column("log_time").cast("int64").to_pylist()
+            )
         if "frame" in chunk.timeline_names:
             values[f"{chunk.entity_path}:frame"].extend(batch.column("frame").to_pylist())
     return dict(rows), dict(values), dict(static)
@@ -166,7 +228,9 @@ def test_log_to_rrd_verifies_and_holds_one_row_per_message(sim_log, sim_rrd):
     out, proc = sim_rrd
     assert proc.returncode == 0, proc.stderr
     assert "rerun " + str(out) in proc.stdout  # says how to open it
-    verify = subprocess.run([RERUN, "rrd", "verify", str(out)], capture_output=True, text=True, timeout=60)
+    verify = subprocess.run(
+        [RERUN, "rrd", "verify", str(out)], capture_output=True, text=True, timeout=60
+    )
     assert verify.returncode == 0, verify.stderr + verify.stdout
 
     log = read_log(log_path)
@@ -201,7 +265,9 @@ def test_field_values_and_fault_markers_match_the_log(sim_log, sim_rrd):
         got = np.array(values[f"/magnetic/s{k}/field:Scalars:scalars"], dtype=float)
         assert got.shape == (made["n_mag"], 4)  # x, y, z, |B|
         np.testing.assert_allclose(got[:, :3], field[:, k, :], rtol=1e-6, equal_nan=True)
-        np.testing.assert_allclose(got[:, 3], np.linalg.norm(field[:, k, :], axis=1), rtol=1e-6, equal_nan=True)
+        np.testing.assert_allclose(
+            got[:, 3], np.linalg.norm(field[:, k, :], axis=1), rtol=1e-6, equal_nan=True
+        )
         n_bad = int(np.count_nonzero(status[:, k]))
         assert rows.get(f"/magnetic/s{k}/faults", 0) == n_bad
         # the state lane sends a row only where the status changes
@@ -226,7 +292,9 @@ def test_ground_truth_and_tracker_angles_agree(sim_log, sim_rrd):
     truth = np.array([v[0] for v in values["/angles/q0/truth:Scalars:scalars"]])
     np.testing.assert_allclose(truth, np.degrees(made["q_mag"][:, 0]), atol=1e-9)
     for i in range(3):
-        trk = np.array([v[0] for v in values[f"/angles/q{i}/trackers:Scalars:scalars"]], dtype=float)
+        trk = np.array(
+            [v[0] for v in values[f"/angles/q{i}/trackers:Scalars:scalars"]], dtype=float
+        )
         ok = made["pose_valid"].all(axis=1)
         np.testing.assert_allclose(trk[ok], np.degrees(made["q_trk"][ok, i]), atol=1e-6)
         assert np.all(np.isnan(trk[~ok]))  # lost tracking shows as a gap, not as a wrong angle
@@ -257,9 +325,13 @@ def blueprint_views(path: Path) -> dict[str, str]:
     for chunk in reader.stream(store=bp):
         batch = chunk.to_record_batch()
         if "ViewBlueprint:space_origin" in batch.schema.names:
-            origin[chunk.entity_path] = batch.column("ViewBlueprint:space_origin").to_pylist()[-1][0]
+            origin[chunk.entity_path] = batch.column("ViewBlueprint:space_origin").to_pylist()[-1][
+                0
+            ]
         if "ViewBlueprint:class_identifier" in batch.schema.names:
-            kind[chunk.entity_path] = batch.column("ViewBlueprint:class_identifier").to_pylist()[-1][0]
+            kind[chunk.entity_path] = batch.column("ViewBlueprint:class_identifier").to_pylist()[
+                -1
+            ][0]
     return {origin[e]: kind[e] for e in origin}
 
 
@@ -279,7 +351,7 @@ def test_uncalibrated_real_log_uses_raw_relative_orientation_and_says_so(tmp_pat
     """A real log without a calibration: no truth, the ball follows the raw relative orientation."""
     log_path = tmp_path / "real.mcap"
     made = write_log(log_path, duration_s=1.0, faults=False, with_truth=False)
-    from viz.review import build_review, save_review
+    from joint_calib.viz.review import build_review, save_review
 
     review = build_review(log_path)
     out = save_review(review, tmp_path / "real.rrd")
@@ -292,7 +364,9 @@ def test_uncalibrated_real_log_uses_raw_relative_orientation_and_says_so(tmp_pat
     assert any("uncalibrated" in n for n in review.notes)
     label = next(iter(static["/joint/ball/sphere"]))
     assert label  # the sphere carries its label (checked in text below)
-    text = subprocess.run([RERUN, "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=60).stdout
+    text = subprocess.run(
+        [RERUN, "rrd", "print", "-v", str(out)], capture_output=True, text=True, timeout=60
+    ).stdout
     assert "uncalibrated" in text
 
 
@@ -300,7 +374,16 @@ def test_calibration_file_maps_relative_orientation_to_joint_angles(tmp_path):
     log_path = tmp_path / "real.mcap"
     made = write_log(log_path, duration_s=1.0, faults=False, with_truth=False)
     cal = tmp_path / "mounting.json"
-    cal.write_text(json.dumps({"mounting": {"mount_base_quat": MOUNT_X.as_quat().tolist(), "mount_moving_quat": MOUNT_Y.as_quat().tolist()}}))
+    cal.write_text(
+        json.dumps(
+            {
+                "mounting": {
+                    "mount_base_quat": MOUNT_X.as_quat().tolist(),
+                    "mount_moving_quat": MOUNT_Y.as_quat().tolist(),
+                }
+            }
+        )
+    )
     out = tmp_path / "real.rrd"
     proc = viz_cli(str(log_path), "--calibration", str(cal), "--save", str(out))
     assert proc.returncode == 0, proc.stderr
@@ -325,12 +408,16 @@ def test_status_labels_name_every_bit_and_ok_only_for_zero(bits):
 @given(st.lists(st.sampled_from(["a", "b", "c"]), min_size=0, max_size=50))
 def test_state_changes_counts_runs(labels):
     arr = np.array(labels, dtype=str)
-    runs = 0 if not labels else 1 + sum(1 for x, y in zip(labels, labels[1:], strict=False) if x != y)
+    runs = (
+        0 if not labels else 1 + sum(1 for x, y in zip(labels, labels[1:], strict=False) if x != y)
+    )
     assert state_changes(arr) == runs
 
 
 def test_tracker_labels_prefer_disconnected_over_invalid():
-    lab = tracker_state_labels(np.array([True, True, False]), np.array([True, False, False]), np.array([200, 201, 1]))
+    lab = tracker_state_labels(
+        np.array([True, True, False]), np.array([True, False, False]), np.array([200, 201, 1])
+    )
     assert lab.tolist() == ["Running_OK", "pose invalid: Running_OutOfRange", "disconnected"]
 
 
@@ -361,7 +448,9 @@ def viz_in_process(capsys: pytest.CaptureFixture, *args: str) -> subprocess.Comp
     with pytest.raises(SystemExit) as exit_:
         main(["viz", *args])
     out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(["joint-calib", "viz", *args], int(exit_.value.code or 0), out, err)
+    return subprocess.CompletedProcess(
+        ["joint-calib", "viz", *args], int(exit_.value.code or 0), out, err
+    )
 
 
 def test_bad_inputs_are_one_line_errors(tmp_path, sim_log, capsys):
@@ -380,16 +469,34 @@ def test_bad_inputs_are_one_line_errors(tmp_path, sim_log, capsys):
     assert "does not exist" in run(str(log_path), "--save", str(tmp_path / "no" / "x.rrd"))
     bad_cal = tmp_path / "cal.json"
     bad_cal.write_text('{"x": 1}')
-    assert "mount_base_quat" in run(str(log_path), "--calibration", str(bad_cal), "--save", str(tmp_path / "y.rrd"))
+    assert "mount_base_quat" in run(
+        str(log_path), "--calibration", str(bad_cal), "--save", str(tmp_path / "y.rrd")
+    )
     assert not (tmp_path / "y.rrd").exists()
-    assert "no such rig file" in run(str(log_path), "--rig", str(tmp_path / "none.toml"), "--save", str(tmp_path / "r.rrd"))
-    assert "choose one of" in viz_in_process(capsys, str(log_path), "--save", str(tmp_path / "z.rrd"), "--serve").stderr
+    assert "no such rig file" in run(
+        str(log_path), "--rig", str(tmp_path / "none.toml"), "--save", str(tmp_path / "r.rrd")
+    )
+    assert (
+        "choose one of"
+        in viz_in_process(
+            capsys, str(log_path), "--save", str(tmp_path / "z.rrd"), "--serve"
+        ).stderr
+    )
 
 
 def test_spawn_without_a_display_says_what_to_do_instead(sim_log):
     log_path, _ = sim_log
-    env = {k: v for k, v in __import__("os").environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    proc = subprocess.run([sys.executable, "-m", "joint_calib", "viz", str(log_path), "--spawn"], capture_output=True, text=True, timeout=60, cwd=REPO, env=env)
+    env = {
+        k: v for k, v in __import__("os").environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")
+    }
+    proc = subprocess.run(
+        [sys.executable, "-m", "joint_calib", "viz", str(log_path), "--spawn"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO,
+        env=env,
+    )
     line = _error_line(proc)
     assert "--serve" in line and "--save" in line
 
@@ -400,17 +507,23 @@ def test_spawn_without_a_display_says_what_to_do_instead(sim_log):
 def make_dataset_frames(n: int = 400, episodes: int = 2) -> pd.DataFrame:
     """Dataset rows (the calibrate contract) with a known split, flags and gaps in the truth."""
     t_s = np.arange(n) / 65.0
-    episode = (np.arange(n) >= n // episodes).astype(np.int32) if episodes == 2 else np.zeros(n, np.int32)
-    time_ns = T0 + (t_s * 1e9).astype(np.int64) + episode.astype(np.int64) * 5_000_000_000  # a gap between episodes
+    episode = (
+        (np.arange(n) >= n // episodes).astype(np.int32) if episodes == 2 else np.zeros(n, np.int32)
+    )
+    time_ns = (
+        T0 + (t_s * 1e9).astype(np.int64) + episode.astype(np.int64) * 5_000_000_000
+    )  # a gap between episodes
     q = joint_angles(t_s)
     quat = euler_to_quat(q)
     split = np.array(["train"] * n, dtype=object)
-    split[int(0.6 * n):int(0.62 * n)] = "guard"
-    split[int(0.62 * n):int(0.8 * n)] = "val"
-    split[int(0.8 * n):] = "test"
+    split[int(0.6 * n) : int(0.62 * n)] = "guard"
+    split[int(0.62 * n) : int(0.8 * n)] = "val"
+    split[int(0.8 * n) :] = "test"
     cols: dict[str, np.ndarray] = {
         "episode_index": episode,
-        "frame_index": np.concatenate([np.arange(np.sum(episode == e)) for e in range(episodes)]).astype(np.int64),
+        "frame_index": np.concatenate(
+            [np.arange(np.sum(episode == e)) for e in range(episodes)]
+        ).astype(np.int64),
         "time_ns": time_ns,
         "timestamp": t_s,
         "split": split,
@@ -434,7 +547,7 @@ def make_dataset_frames(n: int = 400, episodes: int = 2) -> pd.DataFrame:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory):
-    from calibrate.dataset import write_dataset
+    from joint_calib.calibrate.dataset import write_dataset
 
     path = tmp_path_factory.mktemp("vizds") / "ds"
     frames = make_dataset_frames()
@@ -447,7 +560,12 @@ def test_dataset_shows_truth_split_and_flags(dataset, tmp_path):
     out = tmp_path / "ds.rrd"
     proc = viz_cli(str(dataset.path), "--save", str(out))
     assert proc.returncode == 0, proc.stderr
-    assert subprocess.run([RERUN, "rrd", "verify", str(out)], capture_output=True, timeout=60).returncode == 0
+    assert (
+        subprocess.run(
+            [RERUN, "rrd", "verify", str(out)], capture_output=True, timeout=60
+        ).returncode
+        == 0
+    )
     rows, values, static = read_rrd(out)
     frames = dataset.frames
     n = len(frames)
@@ -463,27 +581,44 @@ def test_dataset_shows_truth_split_and_flags(dataset, tmp_path):
     split = [s[0] for s in values["/state/split:StateChange:state"]]
     assert split == ["train", "guard", "val", "test"]
     assert [s[0] for s in values["/state/episode:StateChange:state"]] == ["episode 0", "episode 1"]
-    assert [s[0] for s in values["/state/ground_truth:StateChange:state"]] == ["valid", "invalid", "valid"]
+    assert [s[0] for s in values["/state/ground_truth:StateChange:state"]] == [
+        "valid",
+        "invalid",
+        "valid",
+    ]
     assert [s[0] for s in values["/state/sensor_s2:StateChange:state"]] == ["ok", "flagged", "ok"]
     # log_time is the dataset's clock; frame the row number in time order
     assert values["/angles/q0/truth:log_time"] == frames["time_ns"].tolist()
     assert values["/angles/q0/truth:frame"] == list(range(n))
     assert rows["/joint/ball"] == n and "TextDocument:text" in static["/metadata/dataset"]
     views = blueprint_views(out)
-    assert views["/state"] == "StateTimeline" and "/world" not in views and views["/metadata/dataset"] == "TextDocument"
+    assert (
+        views["/state"] == "StateTimeline"
+        and "/world" not in views
+        and views["/metadata/dataset"] == "TextDocument"
+    )
 
 
-def write_predictions_for(frames: pd.DataFrame, path: Path, *, with_truth: bool, offset_deg: float = 3.0) -> np.ndarray:
+def write_predictions_for(
+    frames: pd.DataFrame, path: Path, *, with_truth: bool, offset_deg: float = 3.0
+) -> np.ndarray:
     """Predictions off the truth by a rotation of ``offset_deg`` about x (the first 5 rows: none yet)."""
-    from train.predictions import predictions_frame, write_predictions
+    from joint_calib.train.predictions import predictions_frame, write_predictions
 
     truth = Rotation.from_quat(frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy())
     pred = truth * Rotation.from_euler("x", offset_deg, degrees=True)
     q, quat = pred.as_euler("xyz"), pred.as_quat()
     quat[quat[:, 3] < 0] *= -1
     q[:5], quat[:5] = np.nan, np.nan  # a window model has no prediction for its first samples
-    df = predictions_frame(frames["episode_index"].to_numpy(), frames["frame_index"].to_numpy(), frames["time_ns"].to_numpy(),
-                           frames["timestamp"].to_numpy(), q, quat, np.full(len(frames), np.nan))
+    df = predictions_frame(
+        frames["episode_index"].to_numpy(),
+        frames["frame_index"].to_numpy(),
+        frames["time_ns"].to_numpy(),
+        frames["timestamp"].to_numpy(),
+        q,
+        quat,
+        np.full(len(frames), np.nan),
+    )
     if with_truth:
         for c in ["q0", "q1", "q2", "gt_valid", "split"]:
             df[c] = frames[c].to_numpy()
@@ -509,7 +644,9 @@ def test_predictions_on_a_dataset_add_angles_error_and_a_second_ball(dataset, tm
     err = np.array([v[0] for v in values["/error/geodesic_deg:Scalars:scalars"]], dtype=float)
     assert np.nanmax(np.abs(err - 3.0)) < 1e-9 and np.isnan(err[:5]).all()
     assert rows["/joint/ball_predicted"] == n - 5  # rows without a prediction draw no ball
-    got = np.array(values["/joint/ball_predicted:Transform3D:quaternion"], dtype=float).reshape(-1, 4)
+    got = np.array(values["/joint/ball_predicted:Transform3D:quaternion"], dtype=float).reshape(
+        -1, 4
+    )
     assert np.max((Rotation.from_quat(got).inv() * Rotation.from_quat(quat[5:])).magnitude()) < 1e-5
     assert "/error/pred_std" not in rows  # all NaN: an LSTM gives no uncertainty
     views = blueprint_views(out)
@@ -524,11 +661,17 @@ def test_predictions_on_a_log_are_compared_with_its_truth(sim_log, tmp_path):
     log_path, made = sim_log
     log = read_log(log_path)
     st_ = log.stream(TOPIC_SIM_TRUTH)
-    frames = pd.DataFrame({
-        "episode_index": np.zeros(len(st_), np.int32), "frame_index": np.arange(len(st_)), "time_ns": st_.log_time_ns,
-        "timestamp": (st_.log_time_ns - st_.log_time_ns[0]) / 1e9,
-        **{c: st_["quat"][:, j] for j, c in enumerate(["quat_x", "quat_y", "quat_z", "quat_w"])},
-    })
+    frames = pd.DataFrame(
+        {
+            "episode_index": np.zeros(len(st_), np.int32),
+            "frame_index": np.arange(len(st_)),
+            "time_ns": st_.log_time_ns,
+            "timestamp": (st_.log_time_ns - st_.log_time_ns[0]) / 1e9,
+            **{
+                c: st_["quat"][:, j] for j, c in enumerate(["quat_x", "quat_y", "quat_z", "quat_w"])
+            },
+        }
+    )
     pred_path = tmp_path / "pred_log.parquet"
     write_predictions_for(frames, pred_path, with_truth=False, offset_deg=5.0)
     out = tmp_path / "pred_log.rrd"
@@ -543,7 +686,16 @@ def test_predictions_on_a_log_are_compared_with_its_truth(sim_log, tmp_path):
 def test_a_file_that_is_not_predictions_is_a_one_line_error(dataset, tmp_path, capsys):
     bogus = tmp_path / "bogus.parquet"
     dataset.frames.to_parquet(bogus)
-    line = _error_line(viz_in_process(capsys, str(dataset.path), "--predictions", str(bogus), "--save", str(tmp_path / "b.rrd")))
+    line = _error_line(
+        viz_in_process(
+            capsys,
+            str(dataset.path),
+            "--predictions",
+            str(bogus),
+            "--save",
+            str(tmp_path / "b.rrd"),
+        )
+    )
     assert "predictions" in line
 
 
@@ -555,13 +707,22 @@ def test_predictions_of_another_session_are_a_one_line_error(dataset, tmp_path, 
     pred_path = tmp_path / "other.parquet"
     write_predictions_for(elsewhere, pred_path, with_truth=False)
     out = tmp_path / "o.rrd"
-    line = _error_line(viz_in_process(capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)))
+    line = _error_line(
+        viz_in_process(
+            capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)
+        )
+    )
     assert "span no time of the reviewed source" in line and str(pred_path) in line
     assert not out.exists()
     # overlapping only in part (a prediction run cut short) is still this session's
     half = frames.iloc[: len(frames) // 2]
     write_predictions_for(half, pred_path, with_truth=False)
-    assert viz_in_process(capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)).returncode == 0
+    assert (
+        viz_in_process(
+            capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)
+        ).returncode
+        == 0
+    )
 
 
 def _free_port() -> int:
@@ -582,9 +743,24 @@ def test_serve_hands_the_whole_recording_to_a_browser_and_stops_on_sigterm(sim_l
     log_path, made = sim_log
     grpc_port, web_port, viewer_port = _free_port(), _free_port(), _free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "joint_calib", "viz", str(log_path), "--serve", "--host", "localhost",
-         "--grpc-port", str(grpc_port), "--web-port", str(web_port)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        [
+            sys.executable,
+            "-m",
+            "joint_calib",
+            "viz",
+            str(log_path),
+            "--serve",
+            "--host",
+            "localhost",
+            "--grpc-port",
+            str(grpc_port),
+            "--web-port",
+            str(web_port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
     )
     try:
         line = ""
@@ -592,12 +768,24 @@ def test_serve_hands_the_whole_recording_to_a_browser_and_stops_on_sigterm(sim_l
             line = proc.stdout.readline()
             assert line, proc.stderr.read()
         url = line.split("open ", 1)[1].strip()
-        assert url.startswith(f"http://localhost:{web_port}/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A{grpc_port}")
+        assert url.startswith(
+            f"http://localhost:{web_port}/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A{grpc_port}"
+        )
         page = urllib.request.urlopen(f"http://localhost:{web_port}/", timeout=10).read().decode()
         assert "re_viewer" in page  # the Rerun web viewer's bundle
         got = tmp_path / "served.rrd"
-        viewer = subprocess.Popen([RERUN, f"rerun+http://localhost:{grpc_port}/proxy", "--save", str(got), "--port", str(viewer_port)],
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        viewer = subprocess.Popen(
+            [
+                RERUN,
+                f"rerun+http://localhost:{grpc_port}/proxy",
+                "--save",
+                str(got),
+                "--port",
+                str(viewer_port),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             for _ in range(40):  # until every magnetic row has arrived
                 time.sleep(0.5)
@@ -612,7 +800,10 @@ def test_serve_hands_the_whole_recording_to_a_browser_and_stops_on_sigterm(sim_l
             viewer.send_signal(signal.SIGTERM)
             viewer.wait(10)
         rows, _, _ = read_rrd(got)
-        assert rows["/magnetic/s0/field"] == made["n_mag"] and rows["/world/tracker_moving"] == made["n_trk"]
+        assert (
+            rows["/magnetic/s0/field"] == made["n_mag"]
+            and rows["/world/tracker_moving"] == made["n_trk"]
+        )
     finally:
         os.kill(proc.pid, signal.SIGTERM)
         out, err = proc.communicate(timeout=20)
@@ -627,7 +818,17 @@ def test_serve_on_a_busy_port_is_a_one_line_error(sim_log, capsys):
         busy.bind(("0.0.0.0", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        line = _error_line(viz_in_process(capsys, str(log_path), "--serve", "--grpc-port", str(port), "--web-port", str(_free_port())))
+        line = _error_line(
+            viz_in_process(
+                capsys,
+                str(log_path),
+                "--serve",
+                "--grpc-port",
+                str(port),
+                "--web-port",
+                str(_free_port()),
+            )
+        )
     assert f"port {port}" in line and "--grpc-port" in line
 
 
@@ -639,7 +840,12 @@ def test_sample_logs_convert_with_one_row_per_message(name, tmp_path):
     out = tmp_path / "sample.rrd"
     proc = viz_cli(str(log_path), "--save", str(out))
     assert proc.returncode == 0, proc.stderr
-    assert subprocess.run([RERUN, "rrd", "verify", str(out)], capture_output=True, timeout=60).returncode == 0
+    assert (
+        subprocess.run(
+            [RERUN, "rrd", "verify", str(out)], capture_output=True, timeout=60
+        ).returncode
+        == 0
+    )
     log = read_log(log_path)
     rows, _, _ = read_rrd(out)
     mag = log.stream(TOPIC_MAGNETIC)
@@ -651,6 +857,8 @@ def test_sample_logs_convert_with_one_row_per_message(name, tmp_path):
     assert rows["/world/tracker_base"] == len(log.stream(TOPIC_TRACKER_BASE))
     assert rows["/angles/q0/trackers"] == len(log.stream(TOPIC_TRACKER_RELATIVE))
     if name == "faulty.mcap":
-        assert sum(rows.get(f"/magnetic/s{k}/faults", 0) for k in range(4)) > 0  # the faults are there to see
+        assert (
+            sum(rows.get(f"/magnetic/s{k}/faults", 0) for k in range(4)) > 0
+        )  # the faults are there to see
     else:
         assert not log.recovery.complete and "truncated" in proc.stderr

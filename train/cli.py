@@ -15,27 +15,108 @@ MODEL_CHOICES = ["mlp", "lstm", "dvbf"]
 
 @click.command()
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--model", "kind", type=click.Choice(MODEL_CHOICES), default="lstm", show_default=True,
-              help="mlp: one reading; lstm: the paper's window LSTM; dvbf: the Fusion DVBF filter.")
-@click.option("-o", "--output", "out", type=click.Path(path_type=Path), required=True, help="MODEL_DIR to write.")
-@click.option("--epochs", type=int, default=300, show_default=True, help="Upper bound on epochs (early stopping ends sooner).")
-@click.option("--max-minutes", type=float, default=None, help="Stop after this much training time (best checkpoint kept).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed for initialisation, shuffling and dropout.")
+@click.option(
+    "--model",
+    "kind",
+    type=click.Choice(MODEL_CHOICES),
+    default="lstm",
+    show_default=True,
+    help="mlp: one reading; lstm: the paper's window LSTM; dvbf: the Fusion DVBF filter.",
+)
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="MODEL_DIR to write.",
+)
+@click.option(
+    "--epochs",
+    type=int,
+    default=300,
+    show_default=True,
+    help="Upper bound on epochs (early stopping ends sooner).",
+)
+@click.option(
+    "--max-minutes",
+    type=float,
+    default=None,
+    help="Stop after this much training time (best checkpoint kept).",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed for initialisation, shuffling and dropout.",
+)
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
-@click.option("--batch-size", type=int, default=None, help="Default: 256 windows (mlp, lstm), 32 chunks of 64 rows (dvbf).")
-@click.option("--lr", type=float, default=None, help="Adam learning rate. Default: 2e-3 (mlp), 3e-3 (lstm), 1e-3 (dvbf); the paper used 5e-4.")
-@click.option("--patience", type=int, default=15, show_default=True, help="Epochs without a better validation error before stopping.")
-@click.option("--window", type=int, default=None, help="LSTM window (readings); the paper's 5 by default. Same in training and inference.")
-@click.option("--steps-per-epoch", type=int, default=None, help="Cap on optimiser steps per epoch (quick trials).")
-@click.option("--threads", type=int, default=None, help="Torch CPU threads for training. Default: 1 (faster than 2 on a shared 2-core machine).")
-@click.option("--augment-spikes", type=float, default=0.0, show_default=True,
-              help="Probability per sensor reading of an injected unflagged jump (10–30 mT) in the training "
-                   "inputs, labels untouched; teaches robustness to spikes. 0 = the paper's training.")
+@click.option(
+    "--batch-size",
+    type=int,
+    default=None,
+    help="Default: 256 windows (mlp, lstm), 32 chunks of 64 rows (dvbf).",
+)
+@click.option(
+    "--lr",
+    type=float,
+    default=None,
+    help="Adam learning rate. Default: 2e-3 (mlp), 3e-3 (lstm), 1e-3 (dvbf); the paper used 5e-4.",
+)
+@click.option(
+    "--patience",
+    type=int,
+    default=15,
+    show_default=True,
+    help="Epochs without a better validation error before stopping.",
+)
+@click.option(
+    "--window",
+    type=int,
+    default=None,
+    help="LSTM window (readings); the paper's 5 by default. Same in training and inference.",
+)
+@click.option(
+    "--steps-per-epoch",
+    type=int,
+    default=None,
+    help="Cap on optimiser steps per epoch (quick trials).",
+)
+@click.option(
+    "--threads",
+    type=int,
+    default=None,
+    help="Torch CPU threads for training. Default: 1 (faster than 2 on a shared 2-core machine).",
+)
+@click.option(
+    "--augment-spikes",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Probability per sensor reading of an injected unflagged jump (10–30 mT) in the training "
+    "inputs, labels untouched; teaches robustness to spikes. 0 = the paper's training.",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing MODEL_DIR.")
 @click.option("--quiet", is_flag=True, help="No progress display.")
-def train(dataset: Path, kind: str, out: Path, epochs: int, max_minutes: float | None, seed: int, device: str,
-          batch_size: int | None, lr: float | None, patience: int, window: int | None, steps_per_epoch: int | None,
-          threads: int | None, augment_spikes: float, force: bool, quiet: bool) -> None:
+def train(
+    dataset: Path,
+    kind: str,
+    out: Path,
+    epochs: int,
+    max_minutes: float | None,
+    seed: int,
+    device: str,
+    batch_size: int | None,
+    lr: float | None,
+    patience: int,
+    window: int | None,
+    steps_per_epoch: int | None,
+    threads: int | None,
+    augment_spikes: float,
+    force: bool,
+    quiet: bool,
+) -> None:
     """Train an orientation estimator on DATASET's train split.
 
     Selects on the val split (geodesic RMSE), stops early, and writes MODEL_DIR: model.safetensors,
@@ -52,7 +133,7 @@ def train(dataset: Path, kind: str, out: Path, epochs: int, max_minutes: float |
       joint-calib train data/session --model dvbf --max-minutes 10 -o models/dvbf
       joint-calib train data/session --model mlp --epochs 20 --seed 3 -o models/mlp
     """
-    from calibrate.dataset import load_dataset
+    from joint_calib.calibrate.dataset import load_dataset
     from joint_calib.errors import ModelError
 
     from .training import TrainSettings, train_model
@@ -62,9 +143,20 @@ def train(dataset: Path, kind: str, out: Path, epochs: int, max_minutes: float |
         if kind != "lstm":
             raise click.BadParameter("--window applies to --model lstm only", param_hint="--window")
         arch["window"] = window
-    settings = TrainSettings(model=kind, epochs=epochs, max_minutes=max_minutes, seed=seed, device=device,
-                             batch_size=batch_size, lr=lr, patience=patience, steps_per_epoch=steps_per_epoch,
-                             threads=threads, arch=arch, augment_spikes=augment_spikes)
+    settings = TrainSettings(
+        model=kind,
+        epochs=epochs,
+        max_minutes=max_minutes,
+        seed=seed,
+        device=device,
+        batch_size=batch_size,
+        lr=lr,
+        patience=patience,
+        steps_per_epoch=steps_per_epoch,
+        threads=threads,
+        arch=arch,
+        augment_spikes=augment_spikes,
+    )
     settings.check()  # before reading the dataset
 
     ds = load_dataset(dataset)
@@ -74,26 +166,66 @@ def train(dataset: Path, kind: str, out: Path, epochs: int, max_minutes: float |
         # --force replaces a model, never mixes one into a dataset directory
         raise ModelError("is a dataset directory, not a MODEL_DIR; choose another -o", path=out)
     if out.is_dir() and any(out.iterdir()) and not force:
-        raise ModelError("MODEL_DIR exists and is not empty; choose another -o or pass --force", path=out)
+        raise ModelError(
+            "MODEL_DIR exists and is not empty; choose another -o or pass --force", path=out
+        )
     result = train_model(ds, out, settings, progress=not quiet)
     m = result.metrics
     test = m["test"].get("geodesic_deg", {})
-    click.echo(f"wrote {out}: {kind}, best epoch {m['best_epoch']}/{m['epochs_run']} ({m['stop_reason']}), "
-               f"{m['train_seconds']:.0f} s; test geodesic RMSE {test.get('rmse', math.nan):.3f}°, "
-               f"MSE {m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²", err=True)
+    click.echo(
+        f"wrote {out}: {kind}, best epoch {m['best_epoch']}/{m['epochs_run']} ({m['stop_reason']}), "
+        f"{m['train_seconds']:.0f} s; test geodesic RMSE {test.get('rmse', math.nan):.3f}°, "
+        f"MSE {m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²",
+        err=True,
+    )
 
 
 @click.command()
-@click.argument("paths", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="MODEL_DIR... DATASET")
-@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True)
+@click.argument(
+    "paths",
+    nargs=-1,
+    required=True,
+    type=click.Path(path_type=Path),
+    metavar="MODEL_DIR... DATASET",
+)
+@click.option(
+    "--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object with every figure.")
-@click.option("--events", type=int, default=20, show_default=True, help="Injected events per fault kind (0 = skip robustness).")
-@click.option("--spike-mT", "spike_mT", type=float, default=20.0, show_default=True, help="Size of the injected single-sample jumps.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed for choosing and shaping the events.")
+@click.option(
+    "--events",
+    type=int,
+    default=20,
+    show_default=True,
+    help="Injected events per fault kind (0 = skip robustness).",
+)
+@click.option(
+    "--spike-mT",
+    "spike_mT",
+    type=float,
+    default=20.0,
+    show_default=True,
+    help="Size of the injected single-sample jumps.",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed for choosing and shaping the events.",
+)
 @click.option("--no-speed", is_flag=True, help="Skip the streaming/batch speed measurement.")
 @click.option("--speed-readings", type=int, default=3000, show_default=True)
-def evaluate(paths: tuple[Path, ...], split: str, as_json: bool, events: int, spike_mT: float, seed: int,
-             no_speed: bool, speed_readings: int) -> None:
+def evaluate(
+    paths: tuple[Path, ...],
+    split: str,
+    as_json: bool,
+    events: int,
+    spike_mT: float,
+    seed: int,
+    no_speed: bool,
+    speed_readings: int,
+) -> None:
     """Evaluate one or more models on a DATASET split: accuracy, robustness, speed.
 
     Accuracy on valid frames only: MSE in rad² per Euler angle and combined (the paper's
@@ -121,10 +253,12 @@ def evaluate(paths: tuple[Path, ...], split: str, as_json: bool, events: int, sp
     if seed < 0:
         raise UserError(f"--seed {seed}: expected a non-negative integer")
     if speed_readings < 1 and not no_speed:
-        raise UserError(f"--speed-readings {speed_readings}: expected at least 1 (or pass --no-speed)")
+        raise UserError(
+            f"--speed-readings {speed_readings}: expected at least 1 (or pass --no-speed)"
+        )
     import numpy as np
 
-    from calibrate.dataset import load_dataset
+    from joint_calib.calibrate.dataset import load_dataset
 
     from .data import rows_from_dataset
     from .evaluate import evaluate as run_eval
@@ -137,21 +271,44 @@ def evaluate(paths: tuple[Path, ...], split: str, as_json: bool, events: int, sp
     ds = load_dataset(dataset)
     rows = rows_from_dataset(ds)
     if not np.any((rows.split == split) & rows.gt_valid):
-        raise DatasetError(f"the {split} split holds no rows with valid ground truth; choose another --split "
-                           "or re-split the dataset with joint-calib align --fractions", path=ds.path)
+        raise DatasetError(
+            f"the {split} split holds no rows with valid ground truth; choose another --split "
+            "or re-split the dataset with joint-calib align --fractions",
+            path=ds.path,
+        )
     results = []
     for d, model, config in loaded:
         _check_sensors(config, ds.sensor_count, ds.path, "dataset")
-        r = run_eval(model, config, rows, split, ds.euler, with_robustness=events > 0, with_speed=not no_speed,
-                     events_per_kind=events, seed=seed, spike_mT=spike_mT, speed_readings=speed_readings)
+        r = run_eval(
+            model,
+            config,
+            rows,
+            split,
+            ds.euler,
+            with_robustness=events > 0,
+            with_speed=not no_speed,
+            events_per_kind=events,
+            seed=seed,
+            spike_mT=spike_mT,
+            speed_readings=speed_readings,
+        )
         r["model_dir"] = str(d)
-        r["trained_on_this_dataset"] = config.get("dataset", {}).get("fingerprint") == ds.fingerprint
+        r["trained_on_this_dataset"] = (
+            config.get("dataset", {}).get("fingerprint") == ds.fingerprint
+        )
         results.append(r)
-    out: dict[str, Any] = {"dataset": str(ds.path), "fingerprint": ds.fingerprint, "split": split, "models": results}
+    out: dict[str, Any] = {
+        "dataset": str(ds.path),
+        "fingerprint": ds.fingerprint,
+        "split": split,
+        "models": results,
+    }
     by_kind = {r["model"]: r for r in results}
     if "dvbf" in by_kind and "lstm" in by_kind and events > 0:
-        out["dvbf_over_lstm_peak_deviation"] = {k: peak_ratio(by_kind["dvbf"], by_kind["lstm"], k)
-                                                for k in ("spike", "frozen", "error_value")}
+        out["dvbf_over_lstm_peak_deviation"] = {
+            k: peak_ratio(by_kind["dvbf"], by_kind["lstm"], k)
+            for k in ("spike", "frozen", "error_value")
+        }
     if as_json:
         click.echo(json.dumps(out, indent=None if len(results) > 1 else 2, default=float))
     else:
@@ -177,7 +334,9 @@ def _print_table(out: dict[str, Any]) -> None:
     table.add_column("figure")
     for r in models:
         name = Path(r["model_dir"]).name
-        table.add_column(r["model"] if name == r["model"] else f"{r['model']}\n{name}", justify="right")
+        table.add_column(
+            r["model"] if name == r["model"] else f"{r['model']}\n{name}", justify="right"
+        )
 
     def row(label: str, getter) -> None:  # noqa: ANN001
         vals = []
@@ -198,9 +357,18 @@ def _print_table(out: dict[str, Any]) -> None:
         row(f"geodesic {k} (°)", lambda r, k=k: a(r)["geodesic_deg"][k])
     row("DVBF std mean (°)", lambda r: a(r)["pred_std_deg"]["mean"])
     for kind in ("spike", "frozen", "error_value"):
-        row(f"{kind}: peak deviation mean (°)", lambda r, kind=kind: r["robustness"][kind]["peak_deviation_deg"]["mean"])
-        row(f"{kind}: peak deviation max (°)", lambda r, kind=kind: r["robustness"][kind]["peak_deviation_deg"]["max"])
-        row(f"{kind}: error increase near event (°)", lambda r, kind=kind: r["robustness"][kind]["event_error_increase_deg"])
+        row(
+            f"{kind}: peak deviation mean (°)",
+            lambda r, kind=kind: r["robustness"][kind]["peak_deviation_deg"]["mean"],
+        )
+        row(
+            f"{kind}: peak deviation max (°)",
+            lambda r, kind=kind: r["robustness"][kind]["peak_deviation_deg"]["max"],
+        )
+        row(
+            f"{kind}: error increase near event (°)",
+            lambda r, kind=kind: r["robustness"][kind]["event_error_increase_deg"],
+        )
     row("stream p50 (ms, 1 thread)", lambda r: r["speed"]["latency_ms"]["p50"])
     row("stream p99 (ms, 1 thread)", lambda r: r["speed"]["latency_ms"]["p99"])
     row("stream sustained (Hz)", lambda r: r["speed"]["sustained_hz"])
@@ -210,22 +378,45 @@ def _print_table(out: dict[str, Any]) -> None:
     console.print(table)
     ratio = out.get("dvbf_over_lstm_peak_deviation")
     if ratio:
-        parts = [f"{k}: {v['mean_peak_ratio']:.2f} (median per event {v['median_event_ratio']:.2f}, {v['events']} events)"
-                 for k, v in ratio.items() if v]
+        parts = [
+            f"{k}: {v['mean_peak_ratio']:.2f} (median per event {v['median_event_ratio']:.2f}, {v['events']} events)"
+            for k, v in ratio.items()
+            if v
+        ]
         console.print("DVBF / LSTM peak output deviation — " + "; ".join(parts))
 
 
 @click.command()
 @click.argument("model_dir", type=click.Path(path_type=Path))
 @click.argument("source", type=click.Path(path_type=Path), required=False)
-@click.option("-o", "--output", "out", type=click.Path(path_type=Path), default=None,
-              help="Predictions file to write (.parquet). Required with SOURCE.")
-@click.option("--export", "export_fmt", type=click.Choice(["onnx", "torchscript"]), default=None,
-              help="Also write a deployable model (checked against torch).")
-@click.option("--export-path", type=click.Path(path_type=Path), default=None,
-              help="Where to write the export. Default: MODEL_DIR/model.onnx or MODEL_DIR/model.ts.pt.")
-def predict(model_dir: Path, source: Path | None, out: Path | None, export_fmt: str | None,
-            export_path: Path | None) -> None:
+@click.option(
+    "-o",
+    "--output",
+    "out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Predictions file to write (.parquet). Required with SOURCE.",
+)
+@click.option(
+    "--export",
+    "export_fmt",
+    type=click.Choice(["onnx", "torchscript"]),
+    default=None,
+    help="Also write a deployable model (checked against torch).",
+)
+@click.option(
+    "--export-path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Where to write the export. Default: MODEL_DIR/model.onnx or MODEL_DIR/model.ts.pt.",
+)
+def predict(
+    model_dir: Path,
+    source: Path | None,
+    out: Path | None,
+    export_fmt: str | None,
+    export_path: Path | None,
+) -> None:
     """Predict the joint's orientation for every magnetic sample of a log or a dataset.
 
     SOURCE is an MCAP log from joint-calib collect (no ground truth needed) or a dataset
@@ -248,7 +439,7 @@ def predict(model_dir: Path, source: Path | None, out: Path | None, export_fmt: 
         raise click.UsageError("give SOURCE (a log or dataset) with -o, or --export FORMAT")
     if source is not None and out is None:
         raise click.UsageError("-o/--output is required with SOURCE")
-    from calibrate.dataset import check_output_file
+    from joint_calib.calibrate.dataset import check_output_file
 
     if out is not None:  # before the work, not after it
         check_output_file(out)
@@ -260,18 +451,28 @@ def predict(model_dir: Path, source: Path | None, out: Path | None, export_fmt: 
         from .predictions import write_predictions
 
         if source.is_dir():
-            from calibrate.dataset import load_dataset
+            from joint_calib.calibrate.dataset import load_dataset
 
             ds = load_dataset(source)
             df = predict_dataset(model, config, ds)
             kind = "dataset"
         else:
-            df = predict_log(model, config, source, warn=lambda m: click.echo(f"warning: {m}", err=True))
+            df = predict_log(
+                model, config, source, warn=lambda m: click.echo(f"warning: {m}", err=True)
+            )
             kind = "log"
-        meta = {"model": config["model"], "model_dir": str(model_dir), "source": str(source), "source_kind": kind,
-                "euler": config["euler"], "software_version": __version__,
-                "time_source": "dataset time_ns" if kind == "dataset" else "magnetic log_time (host receive)",
-                "model_dataset_fingerprint": config.get("dataset", {}).get("fingerprint")}
+        meta = {
+            "model": config["model"],
+            "model_dir": str(model_dir),
+            "source": str(source),
+            "source_kind": kind,
+            "euler": config["euler"],
+            "software_version": __version__,
+            "time_source": "dataset time_ns"
+            if kind == "dataset"
+            else "magnetic log_time (host receive)",
+            "model_dataset_fingerprint": config.get("dataset", {}).get("fingerprint"),
+        }
         write_predictions(out, df, meta)
         extra = ""
         if kind == "dataset":
@@ -284,4 +485,7 @@ def predict(model_dir: Path, source: Path | None, out: Path | None, export_fmt: 
 
         path = export_path or (model_dir / ("model" + SUFFIX[export_fmt]))
         export_model(model, config, path, export_fmt)
-        click.echo(f"wrote {path}: {export_fmt} export of {config['model']} (outputs match torch)", err=True)
+        click.echo(
+            f"wrote {path}: {export_fmt} export of {config['model']} (outputs match torch)",
+            err=True,
+        )

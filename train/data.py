@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from calibrate.dataset import (
+from joint_calib.calibrate.dataset import (
     ANGLE_COLUMNS,
     QUAT_COLUMNS,
     TARGET_COLUMNS,
@@ -65,11 +65,19 @@ class Normalisation:
         return cls(mag[..., 0], mag[..., 1], tgt[:, 0], tgt[:, 1])
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: np.asarray(getattr(self, k)).tolist() for k in ("mag_mean", "mag_std", "target_mean", "target_std")}
+        return {
+            k: np.asarray(getattr(self, k)).tolist()
+            for k in ("mag_mean", "mag_std", "target_mean", "target_std")
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Normalisation:
-        return cls(*(np.asarray(d[k], dtype=np.float64) for k in ("mag_mean", "mag_std", "target_mean", "target_std")))
+        return cls(
+            *(
+                np.asarray(d[k], dtype=np.float64)
+                for k in ("mag_mean", "mag_std", "target_mean", "target_std")
+            )
+        )
 
 
 @dataclass
@@ -141,7 +149,11 @@ def rows_from_frames(frames: pd.DataFrame, sensor_count: int) -> Rows:
     ok = frames[mag_ok_columns(s)].to_numpy(bool) & np.isfinite(field_mT).all(axis=-1)
     gt_valid = frames["gt_valid"].to_numpy(bool)
     quat = frames[QUAT_COLUMNS].to_numpy(np.float64)
-    good = gt_valid & np.isfinite(quat).all(axis=1) & (np.linalg.norm(np.nan_to_num(quat), axis=1) > 0.5)
+    good = (
+        gt_valid
+        & np.isfinite(quat).all(axis=1)
+        & (np.linalg.norm(np.nan_to_num(quat), axis=1) > 0.5)
+    )
     gt_valid = gt_valid & good
     rotation = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     if good.any():
@@ -208,4 +220,8 @@ def segments_of(rows: Rows, split: str | None = None) -> list[tuple[int, int]]:
         return []
     starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
     stops = np.r_[starts[1:], len(seg)]
-    return [(int(a), int(b)) for a, b in zip(starts, stops, strict=True) if split is None or rows.split[a] == split]
+    return [
+        (int(a), int(b))
+        for a, b in zip(starts, stops, strict=True)
+        if split is None or rows.split[a] == split
+    ]

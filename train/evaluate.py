@@ -18,7 +18,7 @@ over the event and ``EVENT_HORIZON_S`` after it, and the mean error increase ove
 Events depend only on the rows and the seed, never on the model, so two models see the same ones
 and their ratio (the paper's claim: DVBF spikes less than LSTM) is a number.
 
-Speed — streaming one reading at a time through :class:`train.streaming.JointEstimator` on one
+Speed — streaming one reading at a time through :class:`joint_calib.train.streaming.JointEstimator` on one
 CPU thread (p50/p99/max latency, sustained rate), and batch throughput on one thread.
 """
 
@@ -68,7 +68,11 @@ def plan_events(rows: Rows, split: str, kind: str, count: int, seed: int) -> lis
     horizon = int(round(EVENT_HORIZON_S * rate))
     spacing = int(round(EVENT_SPACING_S * rate))
     rng = np.random.default_rng([seed, KINDS.index(kind)])
-    max_len = {"spike": 1, "frozen": int(round(FROZEN_S[1] * rate)), "error_value": int(round(ERROR_VALUE_S * rate))}[kind]
+    max_len = {
+        "spike": 1,
+        "frozen": int(round(FROZEN_S[1] * rate)),
+        "error_value": int(round(ERROR_VALUE_S * rate)),
+    }[kind]
     cand = eval_rows(rows, split, EVAL_WARMUP + 1)
     # room after the event inside the same segment
     seg = rows.segment
@@ -109,13 +113,25 @@ def inject(rows: Rows, events: list[Event], spike_mT: float, seed: int) -> Rows:
     return rows.with_field(field, ok)
 
 
-def robustness(model: torch.nn.Module, rows: Rows, split: str, *, events_per_kind: int = 20, seed: int = 0,
-               spike_mT: float = DEFAULT_SPIKE_MT, clean_rotation: np.ndarray | None = None) -> dict[str, Any]:
+def robustness(
+    model: torch.nn.Module,
+    rows: Rows,
+    split: str,
+    *,
+    events_per_kind: int = 20,
+    seed: int = 0,
+    spike_mT: float = DEFAULT_SPIKE_MT,
+    clean_rotation: np.ndarray | None = None,
+) -> dict[str, Any]:
     """Injected-fault figures on ``rows`` (already restricted to ``split``)."""
     rate = _rate_hz(rows)
     horizon = int(round(EVENT_HORIZON_S * rate))
     scored = eval_rows(rows, split, EVAL_WARMUP + 1)
-    clean = clean_rotation if clean_rotation is not None else predict_rows(model, rows, rows.segment).rotation
+    clean = (
+        clean_rotation
+        if clean_rotation is not None
+        else predict_rows(model, rows, rows.segment).rotation
+    )
     truth = rows.rotation.astype(np.float64)
     err_clean = np.degrees(geodesic_angle_matrix(clean, truth))
     out: dict[str, Any] = {"spike_mT": spike_mT, "horizon_s": EVENT_HORIZON_S, "seed": seed}
@@ -137,8 +153,11 @@ def robustness(model: torch.nn.Module, rows: Rows, split: str, *, events_per_kin
         peaks_a = np.array(peaks)
         out[kind] = {
             "events": len(events),
-            "peak_deviation_deg": {"mean": float(peaks_a.mean()), "median": float(np.median(peaks_a)),
-                                   "max": float(peaks_a.max())},
+            "peak_deviation_deg": {
+                "mean": float(peaks_a.mean()),
+                "median": float(np.median(peaks_a)),
+                "max": float(peaks_a.max()),
+            },
             "event_error_increase_deg": float(np.nanmean(incs)),
             "split_error_increase_deg": float(err[scored].mean() - err_clean[scored].mean()),
             "peaks_deg": peaks,
@@ -146,8 +165,15 @@ def robustness(model: torch.nn.Module, rows: Rows, split: str, *, events_per_kin
     return out
 
 
-def speed(model: torch.nn.Module, config: dict, rows: Rows, *, readings: int = 3000, warmup: int = 200,
-          backend: str = "numpy") -> dict[str, Any]:
+def speed(
+    model: torch.nn.Module,
+    config: dict,
+    rows: Rows,
+    *,
+    readings: int = 3000,
+    warmup: int = 200,
+    backend: str = "numpy",
+) -> dict[str, Any]:
     """Streaming latency on one CPU thread, and one-thread batch throughput."""
     threads = torch.get_num_threads()
     try:
@@ -174,17 +200,31 @@ def speed(model: torch.nn.Module, config: dict, rows: Rows, *, readings: int = 3
         "backend": backend,
         "threads": 1,
         "readings": readings,
-        "latency_ms": {"p50": float(np.percentile(lat, 50) * 1e3), "p99": float(np.percentile(lat, 99) * 1e3),
-                       "max": float(lat.max() * 1e3)},
+        "latency_ms": {
+            "p50": float(np.percentile(lat, 50) * 1e3),
+            "p99": float(np.percentile(lat, 99) * 1e3),
+            "max": float(lat.max() * 1e3),
+        },
         "sustained_hz": float(readings / total),
         "batch_readings_per_s": float(len(rows) / batch_s) if batch_s > 0 else float("nan"),
         "batch_rows": len(rows),
     }
 
 
-def evaluate(model: torch.nn.Module, config: dict, rows: Rows, split: str, euler: str, *, with_robustness: bool = True,
-             with_speed: bool = True, events_per_kind: int = 20, seed: int = 0,
-             spike_mT: float = DEFAULT_SPIKE_MT, speed_readings: int = 3000) -> dict[str, Any]:
+def evaluate(
+    model: torch.nn.Module,
+    config: dict,
+    rows: Rows,
+    split: str,
+    euler: str,
+    *,
+    with_robustness: bool = True,
+    with_speed: bool = True,
+    events_per_kind: int = 20,
+    seed: int = 0,
+    spike_mT: float = DEFAULT_SPIKE_MT,
+    speed_readings: int = 3000,
+) -> dict[str, Any]:
     """All figures for one model on one split of ``rows`` (all dataset rows)."""
     sub = rows.take(np.flatnonzero(rows.split == split))
     idx = eval_rows(sub, split, EVAL_WARMUP + 1)
@@ -193,22 +233,37 @@ def evaluate(model: torch.nn.Module, config: dict, rows: Rows, split: str, euler
         out["accuracy"] = {"frames": 0}
         return out
     pred = predict_rows(model, sub, sub.segment)
-    out["accuracy"] = accuracy(pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler)
+    out["accuracy"] = accuracy(
+        pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler
+    )
     if model.kind == "dvbf":
         std = pred.std[idx]
-        out["accuracy"]["pred_std_deg"] = {"mean": float(np.degrees(np.nanmean(std))),
-                                          "median": float(np.degrees(np.nanmedian(std)))}
+        out["accuracy"]["pred_std_deg"] = {
+            "mean": float(np.degrees(np.nanmean(std))),
+            "median": float(np.degrees(np.nanmedian(std))),
+        }
     out["accuracy"]["segments"] = int(len(np.unique(sub.segment)))
-    out["accuracy"]["warmup_frames"] = int(np.count_nonzero(position_in_run(sub.segment) < EVAL_WARMUP))
+    out["accuracy"]["warmup_frames"] = int(
+        np.count_nonzero(position_in_run(sub.segment) < EVAL_WARMUP)
+    )
     if with_robustness:
-        out["robustness"] = robustness(model, sub, split, events_per_kind=events_per_kind, seed=seed,
-                                       spike_mT=spike_mT, clean_rotation=pred.rotation)
+        out["robustness"] = robustness(
+            model,
+            sub,
+            split,
+            events_per_kind=events_per_kind,
+            seed=seed,
+            spike_mT=spike_mT,
+            clean_rotation=pred.rotation,
+        )
     if with_speed:
         out["speed"] = speed(model, config, sub, readings=speed_readings)
     return out
 
 
-def peak_ratio(a: dict[str, Any], b: dict[str, Any], kind: str = "spike") -> dict[str, float] | None:
+def peak_ratio(
+    a: dict[str, Any], b: dict[str, Any], kind: str = "spike"
+) -> dict[str, float] | None:
     """``a``'s peak deviation over ``b``'s on the same events (mean of peaks, median per event)."""
     ra, rb = a.get("robustness", {}).get(kind), b.get("robustness", {}).get(kind)
     if not ra or not rb or not ra.get("events") or ra["events"] != rb["events"]:
@@ -216,5 +271,8 @@ def peak_ratio(a: dict[str, Any], b: dict[str, Any], kind: str = "spike") -> dic
     pa, pb = np.array(ra["peaks_deg"]), np.array(rb["peaks_deg"])
     with np.errstate(divide="ignore", invalid="ignore"):
         per = pa / pb
-    return {"mean_peak_ratio": float(pa.mean() / pb.mean()) if pb.mean() > 0 else float("nan"),
-            "median_event_ratio": float(np.nanmedian(per)), "events": int(len(pa))}
+    return {
+        "mean_peak_ratio": float(pa.mean() / pb.mean()) if pb.mean() > 0 else float("nan"),
+        "median_event_ratio": float(np.nanmedian(per)),
+        "events": int(len(pa)),
+    }

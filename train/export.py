@@ -37,7 +37,9 @@ class _WindowGraph(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, field_mT: torch.Tensor, ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, field_mT: torch.Tensor, ok: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         six = self.model(field_mT, ok)
         return six, sixd_to_matrix(six)
 
@@ -52,7 +54,9 @@ class _DVBFGraph(nn.Module):
         return mean, var, six, sixd_to_matrix(six)
 
 
-def example_inputs(model: nn.Module, config: dict, batch: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+def example_inputs(
+    model: nn.Module, config: dict, batch: int = 3, seed: int = 0
+) -> dict[str, torch.Tensor]:
     """Plausible inputs around the train-split means (with one flagged and one NaN sensor)."""
     g = torch.Generator().manual_seed(seed)
     s = int(config["sensor_count"])
@@ -62,10 +66,14 @@ def example_inputs(model: nn.Module, config: dict, batch: int = 3, seed: int = 0
         ok = torch.ones(batch, s)
         ok[0, 0] = 0.0
         field[-1, -1] = float("nan")
-        return {"field_mT": field, "ok": ok,
-                "target_prev": model.pre.target_mean + model.pre.target_std * torch.randn(batch, 3, generator=g),
-                "z_prev": torch.randn(batch, model.latent, generator=g),
-                "started": torch.tensor([[0.0]] + [[1.0]] * (batch - 1))}
+        return {
+            "field_mT": field,
+            "ok": ok,
+            "target_prev": model.pre.target_mean
+            + model.pre.target_std * torch.randn(batch, 3, generator=g),
+            "z_prev": torch.randn(batch, model.latent, generator=g),
+            "started": torch.tensor([[0.0]] + [[1.0]] * (batch - 1)),
+        }
     w = model.window
     field = mean + std * torch.randn(batch, w, s, 3, generator=g)
     ok = torch.ones(batch, w, s)
@@ -95,13 +103,25 @@ def export_model(model: nn.Module, config: dict, path: str | Path, fmt: str = "o
     if fmt == "onnx":
         dyn = {n: {0: "batch"} for n in names + out_names}
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the TorchScript-based exporter is deprecated, still fine
-            torch.onnx.export(graph, args, str(path), input_names=names, output_names=out_names,
-                              dynamic_axes=dyn, opset_version=17, dynamo=False)
+            warnings.simplefilter(
+                "ignore"
+            )  # the TorchScript-based exporter is deprecated, still fine
+            torch.onnx.export(
+                graph,
+                args,
+                str(path),
+                input_names=names,
+                output_names=out_names,
+                dynamic_axes=dyn,
+                opset_version=17,
+                dynamo=False,
+            )
         got = run_onnx(path, {k: v.numpy() for k, v in inputs.items()})
     else:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # tracer and deprecation notices: the check below decides
+            warnings.simplefilter(
+                "ignore"
+            )  # tracer and deprecation notices: the check below decides
             with torch.no_grad():
                 traced = torch.jit.trace(graph, args, check_trace=False)
             traced.save(str(path))
@@ -109,9 +129,14 @@ def export_model(model: nn.Module, config: dict, path: str | Path, fmt: str = "o
             with torch.no_grad():
                 got = [t.numpy() for t in loaded(*args)]
     for name, a, b in zip(out_names, expected, got, strict=True):
-        if a.shape != b.shape or not np.allclose(a, b, atol=TOLERANCE, rtol=TOLERANCE, equal_nan=True):
-            raise ModelError(f"exported {fmt} output {name} differs from torch by "
-                             f"{np.nanmax(np.abs(a - b)):.3g}; report this model", path=path)
+        if a.shape != b.shape or not np.allclose(
+            a, b, atol=TOLERANCE, rtol=TOLERANCE, equal_nan=True
+        ):
+            raise ModelError(
+                f"exported {fmt} output {name} differs from torch by "
+                f"{np.nanmax(np.abs(a - b)):.3g}; report this model",
+                path=path,
+            )
     return path
 
 

@@ -55,7 +55,11 @@ class _Pre:
 class MLPEngine:
     def __init__(self, model: MLPEstimator):
         self.pre = _Pre(model)
-        self.layers = [(_np(m.weight).T.copy(), _np(m.bias)) for m in model.body if isinstance(m, torch.nn.Linear)]
+        self.layers = [
+            (_np(m.weight).T.copy(), _np(m.bias))
+            for m in model.body
+            if isinstance(m, torch.nn.Linear)
+        ]
         self.head = (_np(model.head.weight).T.copy(), _np(model.head.bias))
 
     def __call__(self, field: np.ndarray, usable: np.ndarray) -> np.ndarray:
@@ -73,7 +77,7 @@ class LSTMEngine:
         lstm = model.lstm
         self.hidden = lstm.hidden_size
         h = self.hidden
-        order = np.r_[0:h, h:2 * h, 3 * h:4 * h, 2 * h:3 * h]  # torch i, f, g, o → i, f, o, g
+        order = np.r_[0:h, h : 2 * h, 3 * h : 4 * h, 2 * h : 3 * h]  # torch i, f, g, o → i, f, o, g
         self.layers = []
         for k in range(lstm.num_layers):
             w_ih = _np(getattr(lstm, f"weight_ih_l{k}"))[order]
@@ -97,7 +101,7 @@ class LSTMEngine:
                 g = gates_in[t] if hs is None else gates_in[t] + hs @ w_hh
                 s = _sigmoid(g[:h3])
                 cand = np.tanh(g[h3:])
-                i, f, o = s[: self.hidden], s[self.hidden: 2 * self.hidden], s[2 * self.hidden:]
+                i, f, o = s[: self.hidden], s[self.hidden : 2 * self.hidden], s[2 * self.hidden :]
                 c = i * cand if c is None else f * c + i * cand
                 hs = o * np.tanh(c)
                 out[t] = hs
@@ -106,11 +110,13 @@ class LSTMEngine:
 
 
 class DVBFEngine:
-    """One filter update of :class:`~train.models.FusionDVBF` in numpy (posterior means)."""
+    """One filter update of :class:`~joint_calib.train.models.FusionDVBF` in numpy (posterior means)."""
 
     def __init__(self, model: FusionDVBF, eps: np.ndarray):
         self.pre = _Pre(model)
-        self.rec = [(_np(lin.weight), _np(lin.bias)) for lin in (model.rec1, model.rec2, model.rec3)]
+        self.rec = [
+            (_np(lin.weight), _np(lin.bias)) for lin in (model.rec1, model.rec2, model.rec3)
+        ]
         self.latent = model.latent
         self.mix = (_np(model.mix.weight).T.copy(), _np(model.mix.bias))
         k = model.A.shape[0]
@@ -119,7 +125,11 @@ class DVBFEngine:
         self.c = _np(model.c)
         self.control = model.control
         self.var_w = np.exp(_np(model.trans_logvar))
-        self.dec = [(_np(m.weight).T.copy(), _np(m.bias)) for m in model.dec_y if isinstance(m, torch.nn.Linear)]
+        self.dec = [
+            (_np(m.weight).T.copy(), _np(m.bias))
+            for m in model.dec_y
+            if isinstance(m, torch.nn.Linear)
+        ]
         self.eps = eps.astype(np.float32)
 
     def measure(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +139,7 @@ class DVBFEngine:
             if j < 2:
                 h = _silu(h)
         h = h[:, 0, :]
-        return h[:, : self.latent], np.clip(h[:, self.latent:], -12.0, 8.0)
+        return h[:, : self.latent], np.clip(h[:, self.latent :], -12.0, 8.0)
 
     def predict(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
         logits = np.concatenate([z, u]) @ self.mix[0] + self.mix[1]
@@ -147,8 +157,9 @@ class DVBFEngine:
                 h = _silu(h)
         return h
 
-    def step(self, field: np.ndarray, usable: np.ndarray, u_prev: np.ndarray, z_prev: np.ndarray | None
-             ) -> tuple[np.ndarray, np.ndarray]:
+    def step(
+        self, field: np.ndarray, usable: np.ndarray, u_prev: np.ndarray, z_prev: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``(S, 3)``, ``(S,)``, normalised ``u_prev (3,)``, previous mean or None → mean, var."""
         mu, logvar = self.measure(self.pre.field(field, usable))
         if z_prev is None:
@@ -219,4 +230,10 @@ def matrix_to_euler_xyz(r: np.ndarray) -> np.ndarray:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             return Rotation.from_matrix(r).as_euler("xyz")
-    return np.array([math.atan2(r21, r22), math.atan2(-r20, math.hypot(r21, r22)), math.atan2(float(r[1, 0]), float(r[0, 0]))])
+    return np.array(
+        [
+            math.atan2(r21, r22),
+            math.atan2(-r20, math.hypot(r21, r22)),
+            math.atan2(float(r[1, 0]), float(r[0, 0])),
+        ]
+    )

@@ -2,7 +2,7 @@
 
 A *run* is a stretch of rows processed as one stream: for evaluation the dataset's segments
 (one episode, one split, no gap), for ``predict`` whole streams (breaks only at gaps). Each run
-starts fresh, exactly as :class:`train.streaming.JointEstimator` does after ``reset()``: window
+starts fresh, exactly as :class:`joint_calib.train.streaming.JointEstimator` does after ``reset()``: window
 models replicate the run's first reading until their window fills, the DVBF starts from its
 N(0, I) prior. So batch and streaming outputs agree row for row (a test checks it).
 """
@@ -45,8 +45,14 @@ def window_rows(run_ids: np.ndarray, ends: np.ndarray, window: int) -> np.ndarra
 
 
 @torch.inference_mode()
-def predict_rows(model: nn.Module, rows: Rows, run_ids: np.ndarray | None = None, *, batch_size: int = 8192,
-                 rows_wanted: np.ndarray | None = None) -> Prediction:
+def predict_rows(
+    model: nn.Module,
+    rows: Rows,
+    run_ids: np.ndarray | None = None,
+    *,
+    batch_size: int = 8192,
+    rows_wanted: np.ndarray | None = None,
+) -> Prediction:
     """Orientation for every row (or the rows in ``rows_wanted``) of ``rows``."""
     model.eval()
     dev = next(model.parameters()).device
@@ -60,7 +66,7 @@ def predict_rows(model: nn.Module, rows: Rows, run_ids: np.ndarray | None = None
         mean, var = dvbf_filter(model, rows, run_ids, dev)
         sel = np.arange(n) if rows_wanted is None else rows_wanted
         for a in range(0, len(sel), batch_size):
-            idx = sel[a:a + batch_size]
+            idx = sel[a : a + batch_size]
             m = torch.from_numpy(mean[idx]).to(dev)
             r_mean = sixd_to_matrix_t(model.dec_y(m))
             rot[idx] = r_mean.double().cpu().numpy()
@@ -72,15 +78,18 @@ def predict_rows(model: nn.Module, rows: Rows, run_ids: np.ndarray | None = None
         return Prediction(rot, std)
     ends = np.arange(n) if rows_wanted is None else rows_wanted
     for a in range(0, len(ends), batch_size):
-        e = ends[a:a + batch_size]
+        e = ends[a : a + batch_size]
         w = window_rows(run_ids, e, model.window)
-        six = model(torch.from_numpy(rows.field_mT[w]).to(dev), torch.from_numpy(rows.ok[w]).to(dev))
+        six = model(
+            torch.from_numpy(rows.field_mT[w]).to(dev), torch.from_numpy(rows.ok[w]).to(dev)
+        )
         rot[e] = sixd_to_matrix(six.double().cpu().numpy())
     return Prediction(rot, std)
 
 
-def dvbf_filter(model: nn.Module, rows: Rows, run_ids: np.ndarray,
-                device: torch.device | str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+def dvbf_filter(
+    model: nn.Module, rows: Rows, run_ids: np.ndarray, device: torch.device | str = "cpu"
+) -> tuple[np.ndarray, np.ndarray]:
     """Run the deterministic filter over every run at once (runs batched, padded at the end)."""
     starts = np.flatnonzero(np.r_[True, run_ids[1:] != run_ids[:-1]])
     stops = np.r_[starts[1:], len(run_ids)]
@@ -95,8 +104,12 @@ def dvbf_filter(model: nn.Module, rows: Rows, run_ids: np.ndarray,
     field[which, pos] = rows.field_mT
     ok[which, pos] = rows.ok
     target[which, pos] = rows.target
-    out = model.run(torch.from_numpy(field).to(device), torch.from_numpy(ok).to(device),
-                    torch.from_numpy(target).to(device), sample=False)
+    out = model.run(
+        torch.from_numpy(field).to(device),
+        torch.from_numpy(ok).to(device),
+        torch.from_numpy(target).to(device),
+        sample=False,
+    )
     mean = out["mean"].cpu().numpy()[which, pos]
     var = out["var"].cpu().numpy()[which, pos]
     return mean, var

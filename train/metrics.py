@@ -23,7 +23,9 @@ def eval_rows(rows: Rows, split: str, window: int = 1) -> np.ndarray:
     return window_ends(rows, split, max(EVAL_WARMUP + 1, window))
 
 
-def accuracy(pred_rotation: np.ndarray, true_rotation: np.ndarray, true_q: np.ndarray, euler: str) -> dict[str, Any]:
+def accuracy(
+    pred_rotation: np.ndarray, true_rotation: np.ndarray, true_q: np.ndarray, euler: str
+) -> dict[str, Any]:
     """Accuracy of ``(N, 3, 3)`` predictions against ground truth (all rows must be valid)."""
     n = len(pred_rotation)
     if n == 0:
@@ -34,7 +36,12 @@ def accuracy(pred_rotation: np.ndarray, true_rotation: np.ndarray, true_q: np.nd
     mse = np.mean(err**2, axis=0)
     return {
         "frames": int(n),
-        "mse_rad2": {"q0": float(mse[0]), "q1": float(mse[1]), "q2": float(mse[2]), "combined": float(mse.mean())},
+        "mse_rad2": {
+            "q0": float(mse[0]),
+            "q1": float(mse[1]),
+            "q2": float(mse[2]),
+            "combined": float(mse.mean()),
+        },
         "rmse_deg": {f"q{i}": float(np.degrees(np.sqrt(mse[i]))) for i in range(3)}
         | {"combined": float(np.degrees(np.sqrt(mse.mean())))},
         "geodesic_deg": {

@@ -79,27 +79,39 @@ def read_config(model_dir: str | Path) -> dict[str, Any]:
     """Read and check ``config.json`` alone."""
     model_dir = Path(model_dir)
     if not model_dir.is_dir():
-        raise ModelError("no such model directory; create one with joint-calib train", path=model_dir)
+        raise ModelError(
+            "no such model directory; create one with joint-calib train", path=model_dir
+        )
     path = model_dir / CONFIG
     if not path.exists():
-        raise ModelError(f"missing {CONFIG}; not a model directory written by joint-calib train", path=model_dir)
+        raise ModelError(
+            f"missing {CONFIG}; not a model directory written by joint-calib train", path=model_dir
+        )
     try:
         config = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelError(f"{CONFIG} is not valid JSON ({exc}); re-train or restore the directory", path=model_dir) from None
+        raise ModelError(
+            f"{CONFIG} is not valid JSON ({exc}); re-train or restore the directory", path=model_dir
+        ) from None
     if not isinstance(config, dict) or config.get("format") != FORMAT_NAME:
-        raise ModelError(f"{CONFIG}: format is not {FORMAT_NAME!r}; this is not a joint-calib model directory",
-                         path=model_dir)
+        raise ModelError(
+            f"{CONFIG}: format is not {FORMAT_NAME!r}; this is not a joint-calib model directory",
+            path=model_dir,
+        )
     if str(config.get("format_version")) != FORMAT_VERSION:
         raise ModelError(
             f"{CONFIG}: format_version {config.get('format_version')!r} is not supported (expected {FORMAT_VERSION}); "
-            "re-train with this joint-calib", path=model_dir)
+            "re-train with this joint-calib",
+            path=model_dir,
+        )
     for key in ("model", "architecture", "sensor_count", "normalisation", "euler"):
         if key not in config:
             raise ModelError(f"{CONFIG}: missing key {key!r}; re-train the model", path=model_dir)
     if config["model"] not in MODELS:
-        raise ModelError(f"{CONFIG}: model {config['model']!r} is unknown; expected one of {', '.join(MODELS)}",
-                         path=model_dir)
+        raise ModelError(
+            f"{CONFIG}: model {config['model']!r} is unknown; expected one of {', '.join(MODELS)}",
+            path=model_dir,
+        )
     return config
 
 
@@ -109,15 +121,21 @@ def load_model(model_dir: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     config = read_config(model_dir)
     weights = model_dir / WEIGHTS
     if not weights.exists():
-        raise ModelError(f"missing {WEIGHTS}; the training did not finish saving, re-train", path=model_dir)
+        raise ModelError(
+            f"missing {WEIGHTS}; the training did not finish saving, re-train", path=model_dir
+        )
     expected = config.get("weights_sha256")
     if expected and _sha256(weights) != expected:
-        raise ModelError(f"{WEIGHTS} does not match the sha256 in {CONFIG} (corrupted or replaced); re-train",
-                         path=model_dir)
+        raise ModelError(
+            f"{WEIGHTS} does not match the sha256 in {CONFIG} (corrupted or replaced); re-train",
+            path=model_dir,
+        )
     try:
         state = load_file(str(weights))
     except (SafetensorError, OSError, ValueError) as exc:
-        raise ModelError(f"{WEIGHTS} is not a readable safetensors file ({exc}); re-train", path=model_dir) from None
+        raise ModelError(
+            f"{WEIGHTS} is not a readable safetensors file ({exc}); re-train", path=model_dir
+        ) from None
     try:
         norm = Normalisation.from_dict(config["normalisation"])
         arch = {k: v for k, v in config["architecture"].items()}
@@ -125,6 +143,8 @@ def load_model(model_dir: str | Path) -> tuple[nn.Module, dict[str, Any]]:
         model.load_state_dict(state, strict=True)
     except (RuntimeError, KeyError, TypeError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelError(f"{WEIGHTS} does not fit {CONFIG} ({first}); re-train", path=model_dir) from None
+        raise ModelError(
+            f"{WEIGHTS} does not fit {CONFIG} ({first}); re-train", path=model_dir
+        ) from None
     model.eval()
     return model, config

@@ -32,10 +32,22 @@ class Preprocess(nn.Module):
     def __init__(self, sensor_count: int, norm: Normalisation | None = None):
         super().__init__()
         s = sensor_count
-        self.register_buffer("mag_mean", torch.zeros(s, 3) if norm is None else torch.tensor(norm.mag_mean, dtype=torch.float32))
-        self.register_buffer("mag_std", torch.ones(s, 3) if norm is None else torch.tensor(norm.mag_std, dtype=torch.float32))
-        self.register_buffer("target_mean", torch.zeros(3) if norm is None else torch.tensor(norm.target_mean, dtype=torch.float32))
-        self.register_buffer("target_std", torch.ones(3) if norm is None else torch.tensor(norm.target_std, dtype=torch.float32))
+        self.register_buffer(
+            "mag_mean",
+            torch.zeros(s, 3) if norm is None else torch.tensor(norm.mag_mean, dtype=torch.float32),
+        )
+        self.register_buffer(
+            "mag_std",
+            torch.ones(s, 3) if norm is None else torch.tensor(norm.mag_std, dtype=torch.float32),
+        )
+        self.register_buffer(
+            "target_mean",
+            torch.zeros(3) if norm is None else torch.tensor(norm.target_mean, dtype=torch.float32),
+        )
+        self.register_buffer(
+            "target_std",
+            torch.ones(3) if norm is None else torch.tensor(norm.target_std, dtype=torch.float32),
+        )
 
     def field(self, field_mT: torch.Tensor, ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(…, S, 3)`` mT and ``(…, S)`` flags → normalised field (0 where unusable), ok as 0/1."""
@@ -47,7 +59,9 @@ class Preprocess(nn.Module):
     def target(self, target: torch.Tensor) -> torch.Tensor:
         """``(…, 3)`` rad → normalised; unknown (NaN) targets become 0 (the train mean)."""
         nan = torch.isnan(target)
-        return torch.where(nan, torch.zeros_like(target), (target - self.target_mean) / self.target_std)
+        return torch.where(
+            nan, torch.zeros_like(target), (target - self.target_mean) / self.target_std
+        )
 
 
 class MLPEstimator(nn.Module):
@@ -55,8 +69,15 @@ class MLPEstimator(nn.Module):
 
     kind = "mlp"
 
-    def __init__(self, sensor_count: int, norm: Normalisation | None = None, hidden: int = 256, layers: int = 3,
-                 dropout: float = 0.0, window: int = 1):
+    def __init__(
+        self,
+        sensor_count: int,
+        norm: Normalisation | None = None,
+        hidden: int = 256,
+        layers: int = 3,
+        dropout: float = 0.0,
+        window: int = 1,
+    ):
         super().__init__()
         self.arch = {"hidden": hidden, "layers": layers, "dropout": dropout, "window": 1}
         self.window = 1
@@ -80,13 +101,26 @@ class LSTMEstimator(nn.Module):
 
     kind = "lstm"
 
-    def __init__(self, sensor_count: int, norm: Normalisation | None = None, hidden: int = 100, layers: int = 2,
-                 dropout: float = 0.2, window: int = 5):
+    def __init__(
+        self,
+        sensor_count: int,
+        norm: Normalisation | None = None,
+        hidden: int = 100,
+        layers: int = 2,
+        dropout: float = 0.2,
+        window: int = 5,
+    ):
         super().__init__()
         self.arch = {"hidden": hidden, "layers": layers, "dropout": dropout, "window": window}
         self.window = window
         self.pre = Preprocess(sensor_count, norm)
-        self.lstm = nn.LSTM(sensor_count * 4, hidden, layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
+        self.lstm = nn.LSTM(
+            sensor_count * 4,
+            hidden,
+            layers,
+            batch_first=True,
+            dropout=dropout if layers > 1 else 0.0,
+        )
         self.head = nn.Linear(hidden, 6)
         _init_head(self.head)
 
@@ -125,7 +159,13 @@ class GroupedLinear(nn.Module):
 
 
 def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(d_in, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, d_out))
+    return nn.Sequential(
+        nn.Linear(d_in, hidden),
+        nn.SiLU(),
+        nn.Linear(hidden, hidden),
+        nn.SiLU(),
+        nn.Linear(hidden, d_out),
+    )
 
 
 class FusionDVBF(nn.Module):
@@ -151,10 +191,24 @@ class FusionDVBF(nn.Module):
 
     kind = "dvbf"
 
-    def __init__(self, sensor_count: int, norm: Normalisation | None = None, latent: int = 16, bases: int = 16,
-                 hidden: int = 128, control: int = 3, window: int = 1):
+    def __init__(
+        self,
+        sensor_count: int,
+        norm: Normalisation | None = None,
+        latent: int = 16,
+        bases: int = 16,
+        hidden: int = 128,
+        control: int = 3,
+        window: int = 1,
+    ):
         super().__init__()
-        self.arch = {"latent": latent, "bases": bases, "hidden": hidden, "control": control, "window": 1}
+        self.arch = {
+            "latent": latent,
+            "bases": bases,
+            "hidden": hidden,
+            "control": control,
+            "window": 1,
+        }
         self.window = 1
         self.sensor_count, self.latent, self.control = sensor_count, latent, control
         self.pre = Preprocess(sensor_count, norm)
@@ -191,8 +245,13 @@ class FusionDVBF(nn.Module):
         return (a @ z.unsqueeze(-1)).squeeze(-1) + (b @ u.unsqueeze(-1)).squeeze(-1) + c
 
     @staticmethod
-    def fuse(prior_mean: torch.Tensor, prior_var: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor,
-             okf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def fuse(
+        prior_mean: torch.Tensor,
+        prior_var: torch.Tensor,
+        mu: torch.Tensor,
+        logvar: torch.Tensor,
+        okf: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Product of Gaussians: prior ``(…, Z)`` with sensors ``(…, S, Z)`` weighted by ``okf``."""
         prec_i = torch.exp(-logvar) * okf.unsqueeze(-1)
         prec = 1.0 / prior_var + prec_i.sum(dim=-2)
@@ -205,8 +264,14 @@ class FusionDVBF(nn.Module):
 
     # ---- the filter --------------------------------------------------------------------------
 
-    def step(self, x: torch.Tensor, okf: torch.Tensor, u_prev: torch.Tensor, z_prev: torch.Tensor,
-             started: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def step(
+        self,
+        x: torch.Tensor,
+        okf: torch.Tensor,
+        u_prev: torch.Tensor,
+        z_prev: torch.Tensor,
+        started: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """One filter update on normalised inputs. ``started`` ``(B, 1)``: 0 → prior N(0, I)."""
         mu, logvar = self.measure(x)
         pred = self.predict(z_prev, u_prev)
@@ -214,8 +279,15 @@ class FusionDVBF(nn.Module):
         prior_var = started * torch.exp(self.trans_logvar) + (1.0 - started)
         return self.fuse(prior_mean, prior_var, mu, logvar, okf)
 
-    def run(self, field_mT: torch.Tensor, ok: torch.Tensor, target: torch.Tensor, *, sample: bool,
-            flag_dropout: float = 0.0) -> dict[str, torch.Tensor]:
+    def run(
+        self,
+        field_mT: torch.Tensor,
+        ok: torch.Tensor,
+        target: torch.Tensor,
+        *,
+        sample: bool,
+        flag_dropout: float = 0.0,
+    ) -> dict[str, torch.Tensor]:
         """Filter whole sequences ``(B, T, …)`` from the N(0, I) prior at ``t = 0``.
 
         ``sample=True`` (training) propagates reparameterised samples; ``False`` propagates the
@@ -245,12 +317,31 @@ class FusionDVBF(nn.Module):
             pmeans.append(p_mean)
             pvars.append(p_var)
         st = lambda xs: torch.stack(xs, dim=1)  # noqa: E731
-        return {"x": x, "okf": okf, "mu": mu, "logvar": logvar, "mean": st(means), "var": st(vars_), "z": st(zs),
-                "prior_mean": st(pmeans), "prior_var": st(pvars)}
+        return {
+            "x": x,
+            "okf": okf,
+            "mu": mu,
+            "logvar": logvar,
+            "mean": st(means),
+            "var": st(vars_),
+            "z": st(zs),
+            "prior_mean": st(pmeans),
+            "prior_var": st(pvars),
+        }
 
-    def loss(self, field_mT: torch.Tensor, ok: torch.Tensor, target: torch.Tensor, rotation: torch.Tensor,
-             gt_valid: torch.Tensor, *, beta: float, alpha: float, flag_dropout: float = 0.0,
-             corrupted: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def loss(
+        self,
+        field_mT: torch.Tensor,
+        ok: torch.Tensor,
+        target: torch.Tensor,
+        rotation: torch.Tensor,
+        gt_valid: torch.Tensor,
+        *,
+        beta: float,
+        alpha: float,
+        flag_dropout: float = 0.0,
+        corrupted: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Negative ELBO per time step (plus the α term) on chunks ``(B, T, …)``.
 
         ``corrupted`` ``(B, T, S)`` marks readings that training augmentation corrupted on
@@ -278,8 +369,14 @@ class FusionDVBF(nn.Module):
         n = z.shape[0] * z.shape[1]
         total = (nll_x.sum() + nll_y.sum() + beta * kl.sum() + alpha * mu2.sum()) / n
         chordal = (sq * valid).sum() / valid.sum().clamp_min(1.0)
-        return {"loss": total, "nll_x": nll_x.sum() / n, "nll_y": nll_y.sum() / n, "kl": kl.sum() / n,
-                "mu2": mu2.sum() / n, "chordal": chordal}
+        return {
+            "loss": total,
+            "nll_x": nll_x.sum() / n,
+            "nll_y": nll_y.sum() / n,
+            "kl": kl.sum() / n,
+            "mu2": mu2.sum() / n,
+            "chordal": chordal,
+        }
 
 
 class DVBFStep(nn.Module):
@@ -294,15 +391,25 @@ class DVBFStep(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, field_mT: torch.Tensor, ok: torch.Tensor, target_prev: torch.Tensor, z_prev: torch.Tensor,
-                started: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        field_mT: torch.Tensor,
+        ok: torch.Tensor,
+        target_prev: torch.Tensor,
+        z_prev: torch.Tensor,
+        started: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         m = self.model
         x, okf = m.pre.field(field_mT, ok)
         mean, var = m.step(x, okf, m.pre.target(target_prev), z_prev, started)
         return mean, var, m.dec_y(mean)
 
 
-MODELS: dict[str, type[nn.Module]] = {"mlp": MLPEstimator, "lstm": LSTMEstimator, "dvbf": FusionDVBF}
+MODELS: dict[str, type[nn.Module]] = {
+    "mlp": MLPEstimator,
+    "lstm": LSTMEstimator,
+    "dvbf": FusionDVBF,
+}
 
 DEFAULT_ARCH: dict[str, dict[str, Any]] = {
     "mlp": {"hidden": 256, "layers": 3, "dropout": 0.0, "window": 1},
@@ -311,7 +418,9 @@ DEFAULT_ARCH: dict[str, dict[str, Any]] = {
 }
 
 
-def build_model(kind: str, sensor_count: int, norm: Normalisation | None = None, **arch: Any) -> nn.Module:
+def build_model(
+    kind: str, sensor_count: int, norm: Normalisation | None = None, **arch: Any
+) -> nn.Module:
     """Construct a model by name with default architecture overridden by ``arch``."""
     if kind not in MODELS:
         raise ValueError(f"unknown model {kind!r}; expected one of {', '.join(MODELS)}")

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from calibrate.dataset import Dataset
+from joint_calib.calibrate.dataset import Dataset
 from joint_calib.errors import DatasetError, LogError
 from joint_calib.rotations import geodesic_angle_matrix, matrix_to_euler, matrix_to_quat
 
@@ -27,15 +27,22 @@ def _check_sensors(config: dict[str, Any], sensor_count: int, where: str | Path,
     expected = int(config["sensor_count"])
     if sensor_count != expected:
         err = DatasetError if what == "dataset" else LogError
-        raise err(f"{what} has {sensor_count} magnetic sensors but the model was trained on {expected}; "
-                  "use a model trained on this joint", path=where)
+        raise err(
+            f"{what} has {sensor_count} magnetic sensors but the model was trained on {expected}; "
+            "use a model trained on this joint",
+            path=where,
+        )
 
 
-def _frame(model: torch.nn.Module, config: dict, rows: Rows, runs: np.ndarray) -> tuple[pd.DataFrame, np.ndarray]:
+def _frame(
+    model: torch.nn.Module, config: dict, rows: Rows, runs: np.ndarray
+) -> tuple[pd.DataFrame, np.ndarray]:
     pred = predict_rows(model, rows, runs)
     q = matrix_to_euler(pred.rotation, config["euler"])
     quat = matrix_to_quat(pred.rotation)
-    df = predictions_frame(rows.episode, rows.frame, rows.time_ns, rows.timestamp, q, quat, pred.std)
+    df = predictions_frame(
+        rows.episode, rows.frame, rows.time_ns, rows.timestamp, q, quat, pred.std
+    )
     return df, pred.rotation
 
 
@@ -52,18 +59,20 @@ def predict_dataset(model: torch.nn.Module, config: dict, ds: Dataset) -> pd.Dat
     return df
 
 
-def rows_from_log(path: str | Path, sensor_count: int, warn: Callable[[str], None] | None = None) -> Rows:
+def rows_from_log(
+    path: str | Path, sensor_count: int, warn: Callable[[str], None] | None = None
+) -> Rows:
     """Magnetic readings (and held targets) of an MCAP log as :class:`Rows` without ground truth.
 
-    Flags follow the dataset's rules (:func:`calibrate.health.magnetic_flags`), so the model sees
+    Flags follow the dataset's rules (:func:`joint_calib.calibrate.health.magnetic_flags`), so the model sees
     the inputs it was trained on; targets are the last command sent before each reading.
     """
-    from calibrate.health import magnetic_flags
-    from collect.log_format import TOPIC_MAGNETIC, TOPIC_TARGET, read_log
+    from joint_calib.calibrate.health import magnetic_flags
+    from joint_calib.collect.log_format import TOPIC_MAGNETIC, TOPIC_TARGET, read_log
 
     log = read_log(path, topics=[TOPIC_MAGNETIC, TOPIC_TARGET], require=[TOPIC_MAGNETIC])
     if warn is not None:  # a truncated log predicts up to its last complete chunk: say how much
-        from calibrate.logs import recovery_warning
+        from joint_calib.calibrate.logs import recovery_warning
 
         message = recovery_warning(log)
         if message:
@@ -78,8 +87,9 @@ def rows_from_log(path: str | Path, sensor_count: int, warn: Callable[[str], Non
         lsb, rng = log.rig.magnetic.lsb_mT, log.rig.magnetic.range_mT
     except Exception:  # a log without a readable rig: the TLE493D defaults
         lsb, rng = 0.13, 160.0
-    flags = magnetic_flags(field, mag.columns.get("status"), mag.columns.get("frame_counter"), range_mT=rng,
-                           lsb_mT=lsb)
+    flags = magnetic_flags(
+        field, mag.columns.get("status"), mag.columns.get("frame_counter"), range_mT=rng, lsb_mT=lsb
+    )
     t = mag.log_time_ns
     target = np.full((n, 3), np.nan, dtype=np.float32)
     if TOPIC_TARGET in log.streams and len(log.streams[TOPIC_TARGET]):
@@ -93,14 +103,28 @@ def rows_from_log(path: str | Path, sensor_count: int, warn: Callable[[str], Non
     first = np.repeat(starts, np.diff(np.r_[starts, n]))
     frame = np.arange(n) - first
     split = np.full(n, "guard", dtype=object)  # no split: never scored
-    return Rows(field_mT=field, ok=flags.ok & np.isfinite(field).all(axis=-1), target=target,
-                rotation=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)), q=np.full((n, 3), np.nan),
-                gt_valid=np.zeros(n, dtype=bool), episode=episode, frame=frame, time_ns=t.astype(np.int64),
-                timestamp=(t - t[first]) / 1e9, split=split, segment=segment_ids(episode, split, frame))
+    return Rows(
+        field_mT=field,
+        ok=flags.ok & np.isfinite(field).all(axis=-1),
+        target=target,
+        rotation=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
+        q=np.full((n, 3), np.nan),
+        gt_valid=np.zeros(n, dtype=bool),
+        episode=episode,
+        frame=frame,
+        time_ns=t.astype(np.int64),
+        timestamp=(t - t[first]) / 1e9,
+        split=split,
+        segment=segment_ids(episode, split, frame),
+    )
 
 
-def predict_log(model: torch.nn.Module, config: dict, path: str | Path,
-                warn: Callable[[str], None] | None = None) -> pd.DataFrame:
+def predict_log(
+    model: torch.nn.Module,
+    config: dict,
+    path: str | Path,
+    warn: Callable[[str], None] | None = None,
+) -> pd.DataFrame:
     """One row per magnetic reading of an MCAP log (time = host receive time); ``warn`` hears
     about a truncated log."""
     rows = rows_from_log(path, int(config["sensor_count"]), warn=warn)

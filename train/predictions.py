@@ -37,8 +37,20 @@ FORMAT_NAME = "joint-calib-predictions"
 FORMAT_VERSION = "1"
 META_KEY = "joint_calib.predictions"
 
-BASE_COLUMNS = ["episode_index", "frame_index", "time_ns", "timestamp", "pred_q0", "pred_q1", "pred_q2",
-                "pred_quat_x", "pred_quat_y", "pred_quat_z", "pred_quat_w", "pred_std"]
+BASE_COLUMNS = [
+    "episode_index",
+    "frame_index",
+    "time_ns",
+    "timestamp",
+    "pred_q0",
+    "pred_q1",
+    "pred_q2",
+    "pred_quat_x",
+    "pred_quat_y",
+    "pred_quat_z",
+    "pred_quat_w",
+    "pred_std",
+]
 TRUTH_COLUMNS = ["q0", "q1", "q2", "gt_valid", "split", "error_deg"]
 _DTYPES = {"episode_index": "int32", "frame_index": "int64", "time_ns": "int64", "gt_valid": "bool"}
 
@@ -51,7 +63,9 @@ def write_predictions(path: str | Path, df: pd.DataFrame, meta: dict[str, Any]) 
         raise ValueError(f"predictions lack column(s) {', '.join(missing)}")
     truth = [c for c in TRUTH_COLUMNS if c in df.columns]
     if truth and len(truth) != len(TRUTH_COLUMNS):
-        raise ValueError(f"predictions have some truth columns ({', '.join(truth)}) but not all of {TRUTH_COLUMNS}")
+        raise ValueError(
+            f"predictions have some truth columns ({', '.join(truth)}) but not all of {TRUTH_COLUMNS}"
+        )
     cols = BASE_COLUMNS + (TRUTH_COLUMNS if truth else [])
     arrays = []
     for c in cols:
@@ -60,9 +74,16 @@ def write_predictions(path: str | Path, df: pd.DataFrame, meta: dict[str, Any]) 
             arrays.append(pa.array(v.astype(str), type=pa.string()))
         else:
             arrays.append(pa.array(v.astype(_DTYPES.get(c, "float64"))))
-    meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "software_version": __version__, **meta}
+    meta = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "software_version": __version__,
+        **meta,
+    }
     kv = {META_KEY: json.dumps(meta, default=str)}
-    kv.update({k: (v if isinstance(v, str) else json.dumps(v, default=str)) for k, v in meta.items()})
+    kv.update(
+        {k: (v if isinstance(v, str) else json.dumps(v, default=str)) for k, v in meta.items()}
+    )
     table = pa.Table.from_arrays(arrays, names=cols).replace_schema_metadata(kv)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -75,36 +96,66 @@ def read_predictions(path: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Read a predictions file → ``(DataFrame, metadata)``; one-line error if it is not one."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError("no such predictions file; write one with joint-calib predict", path=path)
+        raise DatasetError(
+            "no such predictions file; write one with joint-calib predict", path=path
+        )
     try:
         table = pq.read_table(path)
     except (pa.ArrowException, OSError) as exc:
-        raise DatasetError(f"not a readable Parquet file ({exc}); re-run joint-calib predict", path=path) from None
+        raise DatasetError(
+            f"not a readable Parquet file ({exc}); re-run joint-calib predict", path=path
+        ) from None
     raw = table.schema.metadata or {}
     blob = raw.get(META_KEY.encode())
     if blob is None:
-        raise DatasetError(f"no {META_KEY} metadata; not a predictions file written by joint-calib predict", path=path)
+        raise DatasetError(
+            f"no {META_KEY} metadata; not a predictions file written by joint-calib predict",
+            path=path,
+        )
     try:
         meta = json.loads(blob)
     except json.JSONDecodeError:
-        raise DatasetError(f"{META_KEY} metadata is not JSON; re-run joint-calib predict", path=path) from None
+        raise DatasetError(
+            f"{META_KEY} metadata is not JSON; re-run joint-calib predict", path=path
+        ) from None
     if meta.get("format") != FORMAT_NAME or str(meta.get("format_version")) != FORMAT_VERSION:
-        raise DatasetError(f"predictions format {meta.get('format')!r} v{meta.get('format_version')} is not "
-                           f"{FORMAT_NAME} v{FORMAT_VERSION}; re-run joint-calib predict", path=path)
+        raise DatasetError(
+            f"predictions format {meta.get('format')!r} v{meta.get('format_version')} is not "
+            f"{FORMAT_NAME} v{FORMAT_VERSION}; re-run joint-calib predict",
+            path=path,
+        )
     df = table.to_pandas()
     missing = [c for c in BASE_COLUMNS if c not in df.columns]
     if missing:
-        raise DatasetError(f"missing column(s) {', '.join(missing)}; re-run joint-calib predict", path=path)
+        raise DatasetError(
+            f"missing column(s) {', '.join(missing)}; re-run joint-calib predict", path=path
+        )
     return df, meta
 
 
-def predictions_frame(episode: np.ndarray, frame: np.ndarray, time_ns: np.ndarray, timestamp: np.ndarray,
-                      q: np.ndarray, quat: np.ndarray, std: np.ndarray) -> pd.DataFrame:
+def predictions_frame(
+    episode: np.ndarray,
+    frame: np.ndarray,
+    time_ns: np.ndarray,
+    timestamp: np.ndarray,
+    q: np.ndarray,
+    quat: np.ndarray,
+    std: np.ndarray,
+) -> pd.DataFrame:
     """Assemble the base columns from arrays."""
-    return pd.DataFrame({
-        "episode_index": episode.astype(np.int32), "frame_index": frame.astype(np.int64),
-        "time_ns": time_ns.astype(np.int64), "timestamp": timestamp.astype(np.float64),
-        "pred_q0": q[:, 0], "pred_q1": q[:, 1], "pred_q2": q[:, 2],
-        "pred_quat_x": quat[:, 0], "pred_quat_y": quat[:, 1], "pred_quat_z": quat[:, 2], "pred_quat_w": quat[:, 3],
-        "pred_std": std.astype(np.float64),
-    })
+    return pd.DataFrame(
+        {
+            "episode_index": episode.astype(np.int32),
+            "frame_index": frame.astype(np.int64),
+            "time_ns": time_ns.astype(np.int64),
+            "timestamp": timestamp.astype(np.float64),
+            "pred_q0": q[:, 0],
+            "pred_q1": q[:, 1],
+            "pred_q2": q[:, 2],
+            "pred_quat_x": quat[:, 0],
+            "pred_quat_y": quat[:, 1],
+            "pred_quat_z": quat[:, 2],
+            "pred_quat_w": quat[:, 3],
+            "pred_std": std.astype(np.float64),
+        }
+    )

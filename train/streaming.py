@@ -2,7 +2,7 @@
 
 ::
 
-    from train.streaming import JointEstimator
+    from joint_calib.train.streaming import JointEstimator
 
     est = JointEstimator.load("models/lstm")      # checks the model directory (ModelError)
     for reading in sensor_stream:                   # (S, 3) mT per reading, NaN where missing
@@ -57,12 +57,18 @@ class Estimate:
 class JointEstimator:
     """Stateful one-reading-at-a-time estimator around a trained model.
 
-    ``backend="numpy"`` (default) runs the numpy engines of :mod:`train.fast` (the fast path,
+    ``backend="numpy"`` (default) runs the numpy engines of :mod:`joint_calib.train.fast` (the fast path,
     checked against torch in the tests); ``backend="torch"`` calls the torch modules themselves.
     """
 
-    def __init__(self, model: torch.nn.Module, config: dict, *, threads: int | None = None,
-                 backend: str = "numpy"):
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        config: dict,
+        *,
+        threads: int | None = None,
+        backend: str = "numpy",
+    ):
         if threads is not None:
             torch.set_num_threads(threads)  # process-wide in torch; a control loop wants 1
         if backend not in ("numpy", "torch"):
@@ -93,7 +99,9 @@ class JointEstimator:
         self._count = 0
 
     @classmethod
-    def load(cls, model_dir: str | Path, *, threads: int | None = None, backend: str = "numpy") -> JointEstimator:
+    def load(
+        cls, model_dir: str | Path, *, threads: int | None = None, backend: str = "numpy"
+    ) -> JointEstimator:
         """Load ``MODEL_DIR`` (one-line :class:`~joint_calib.errors.ModelError` if it is bad)."""
         model, config = load_model(model_dir)
         return cls(model, config, threads=threads, backend=backend)
@@ -104,10 +112,14 @@ class JointEstimator:
         self._z = None
         self._u_prev = None
 
-    def _reading(self, field_mT: np.ndarray, ok: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def _reading(
+        self, field_mT: np.ndarray, ok: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
         f = np.asarray(field_mT, dtype=np.float32)
         if f.shape != (self.sensor_count, 3):
-            raise UserError(f"field_mT has shape {f.shape}; expected ({self.sensor_count}, 3) for this model")
+            raise UserError(
+                f"field_mT has shape {f.shape}; expected ({self.sensor_count}, 3) for this model"
+            )
         usable = ~np.isnan(f).any(axis=1) & np.isfinite(f).all(axis=1)
         if ok is not None:
             o = np.asarray(ok, dtype=bool).reshape(-1)
@@ -116,7 +128,9 @@ class JointEstimator:
             usable &= o
         return f, usable
 
-    def update(self, field_mT: np.ndarray, ok: np.ndarray | None = None, target: np.ndarray | None = None) -> Estimate:
+    def update(
+        self, field_mT: np.ndarray, ok: np.ndarray | None = None, target: np.ndarray | None = None
+    ) -> Estimate:
         """Feed one reading ``(S, 3)`` mT (NaN = missing), optional flags ``(S,)`` and target ``(3,)`` rad.
 
         ``target`` (the commanded joint angles) drives the DVBF's transition to the *next*
@@ -143,10 +157,16 @@ class JointEstimator:
             std = float("nan")
         self._count += 1
         quat = matrix_to_quat_xyzw(rot)
-        q = matrix_to_euler_xyz(rot) if self._fast_euler else Rotation.from_matrix(rot).as_euler(self.euler)
+        q = (
+            matrix_to_euler_xyz(rot)
+            if self._fast_euler
+            else Rotation.from_matrix(rot).as_euler(self.euler)
+        )
         return Estimate(q=q, quat=quat, rotation=rot, std=std, sensors_used=int(usable.sum()))
 
-    def _dvbf(self, f: np.ndarray, usable: np.ndarray, target: np.ndarray | None) -> tuple[np.ndarray, float]:
+    def _dvbf(
+        self, f: np.ndarray, usable: np.ndarray, target: np.ndarray | None
+    ) -> tuple[np.ndarray, float]:
         eng = self._engine
         if self.backend == "numpy":
             u_prev = self._u_prev if self._u_prev is not None else np.zeros(3, np.float32)
@@ -158,11 +178,17 @@ class JointEstimator:
             std = float(np.sqrt(np.mean(np.arccos(np.clip(cos, -1.0, 1.0)) ** 2)))
         else:
             with torch.inference_mode():
-                u_t = torch.from_numpy(self._u_prev if self._u_prev is not None else np.zeros(3, np.float32))[None]
-                z_t = torch.from_numpy(self._z if self._z is not None else np.zeros(eng.latent, np.float32))[None]
+                u_t = torch.from_numpy(
+                    self._u_prev if self._u_prev is not None else np.zeros(3, np.float32)
+                )[None]
+                z_t = torch.from_numpy(
+                    self._z if self._z is not None else np.zeros(eng.latent, np.float32)
+                )[None]
                 started = torch.full((1, 1), 0.0 if self._z is None else 1.0)
                 # model.step takes normalised inputs (u_prev is stored normalised)
-                x, okf = self.model.pre.field(torch.from_numpy(f)[None], torch.from_numpy(usable)[None])
+                x, okf = self.model.pre.field(
+                    torch.from_numpy(f)[None], torch.from_numpy(usable)[None]
+                )
                 m_t, v_t = self.model.step(x, okf, u_t, z_t, started)
                 r_mean = sixd_to_matrix_t(self.model.dec_y(m_t))
                 zs = m_t + v_t.sqrt() * self._eps_t

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from calibrate.dataset import Dataset
+from joint_calib.calibrate.dataset import Dataset
 from joint_calib.errors import DatasetError, DeviceError, UserError
 
 from . import model_dir as md
@@ -69,17 +69,25 @@ class TrainSettings:
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
         back to a default, a negative time budget that ends training before its first step)."""
-        positive = {"--epochs": self.epochs, "--batch-size": self.batch_size, "--lr": self.lr,
-                    "--patience": self.patience, "--steps-per-epoch": self.steps_per_epoch,
-                    "--threads": self.threads, "--max-minutes": self.max_minutes,
-                    "--window": self.arch.get("window")}
+        positive = {
+            "--epochs": self.epochs,
+            "--batch-size": self.batch_size,
+            "--lr": self.lr,
+            "--patience": self.patience,
+            "--steps-per-epoch": self.steps_per_epoch,
+            "--threads": self.threads,
+            "--max-minutes": self.max_minutes,
+            "--window": self.arch.get("window"),
+        }
         for name, value in positive.items():
             if value is not None and not value > 0:
                 raise UserError(f"{name} {value}: expected a value above 0")
         if self.seed < 0:
             raise UserError(f"--seed {self.seed}: expected a non-negative integer")
         if not 0 <= self.augment_spikes <= 1:
-            raise UserError(f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1")
+            raise UserError(
+                f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1"
+            )
 
     def resolved(self) -> TrainSettings:
         out = copy.deepcopy(self)
@@ -134,7 +142,9 @@ def _joint_info(ds: Dataset) -> dict[str, Any]:
         return {"name": None, "id": None, "euler": ds.euler}
 
 
-def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, progress: bool = True) -> TrainResult:
+def train_model(
+    ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, progress: bool = True
+) -> TrainResult:
     """Train one model on ``ds`` into ``out_dir``; returns the best model and its metrics."""
     settings.check()
     st = settings.resolved()
@@ -156,24 +166,41 @@ def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, pr
         n_train = len(window_ends(rows, "train", window))
         what = f"windows of {window} rows with valid ground truth"
     if n_train == 0:
-        raise DatasetError(f"the train split holds no {what}; record a longer session or re-split", path=ds.path)
+        raise DatasetError(
+            f"the train split holds no {what}; record a longer session or re-split", path=ds.path
+        )
     if len(eval_rows(rows, "val", window)) == 0:
-        raise DatasetError("the val split holds no rows with valid ground truth; re-split the dataset", path=ds.path)
+        raise DatasetError(
+            "the val split holds no rows with valid ground truth; re-split the dataset",
+            path=ds.path,
+        )
 
-    t = {k: torch.from_numpy(np.ascontiguousarray(getattr(rows, k))).to(device)
-         for k in ("field_mT", "ok", "target", "rotation", "gt_valid")}
+    t = {
+        k: torch.from_numpy(np.ascontiguousarray(getattr(rows, k))).to(device)
+        for k in ("field_mT", "ok", "target", "rotation", "gt_valid")
+    }
     opt = torch.optim.Adam(model.parameters(), lr=st.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=st.lr_patience)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, mode="min", factor=0.5, patience=st.lr_patience
+    )
 
     base_config: dict[str, Any] = {
         "sensor_count": ds.sensor_count,
         "normalisation": norm.to_dict(),
         "euler": euler,
         "joint": _joint_info(ds),
-        "inputs": {"field": "mT per sensor axis, NaN = missing", "ok": "mag_s{k}_ok & finite",
-                   "control": "target_q0..2 (DVBF only)", "features": "normalised field (0 where unusable) + ok flags"},
+        "inputs": {
+            "field": "mT per sensor axis, NaN = missing",
+            "ok": "mag_s{k}_ok & finite",
+            "control": "target_q0..2 (DVBF only)",
+            "features": "normalised field (0 where unusable) + ok flags",
+        },
         "output": "6D rotation: first two columns of R, [R00,R10,R20,R01,R11,R21]; Gram-Schmidt to SO(3)",
-        "dataset": {"path": str(ds.path), "fingerprint": ds.fingerprint, "rows": ds.info.get("row_counts")},
+        "dataset": {
+            "path": str(ds.path),
+            "fingerprint": ds.fingerprint,
+            "rows": ds.info.get("row_counts"),
+        },
         "training": asdict(st),
     }
 
@@ -192,10 +219,14 @@ def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, pr
                 losses: list[float] = []
                 if st.model == "dvbf":
                     starts = rng.permutation(chunk_starts(rows, "train", st.chunk, rng))
-                    batches = [starts[i:i + st.batch_size] for i in range(0, len(starts), st.batch_size)]
+                    batches = [
+                        starts[i : i + st.batch_size] for i in range(0, len(starts), st.batch_size)
+                    ]
                 else:
                     ends = rng.permutation(window_ends(rows, "train", window))
-                    batches = [ends[i:i + st.batch_size] for i in range(0, len(ends), st.batch_size)]
+                    batches = [
+                        ends[i : i + st.batch_size] for i in range(0, len(ends), st.batch_size)
+                    ]
                 if st.steps_per_epoch:
                     batches = batches[: st.steps_per_epoch]
                 for b in batches:
@@ -205,12 +236,22 @@ def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, pr
                         idx = torch.from_numpy(b[:, None] + np.arange(st.chunk)[None]).to(device)
                         field, corrupted = _augment(t["field_mT"][idx], st)
                         beta = min(1.0, 0.01 + step / max(st.kl_anneal_steps, 1))
-                        out = model.loss(field, t["ok"][idx], t["target"][idx], t["rotation"][idx],
-                                         t["gt_valid"][idx], beta=beta, alpha=st.alpha, flag_dropout=st.flag_dropout,
-                                         corrupted=corrupted)
+                        out = model.loss(
+                            field,
+                            t["ok"][idx],
+                            t["target"][idx],
+                            t["rotation"][idx],
+                            t["gt_valid"][idx],
+                            beta=beta,
+                            alpha=st.alpha,
+                            flag_dropout=st.flag_dropout,
+                            corrupted=corrupted,
+                        )
                         loss = out["loss"]
                     else:
-                        idx = torch.from_numpy(b[:, None] + np.arange(-window + 1, 1)[None]).to(device)
+                        idx = torch.from_numpy(b[:, None] + np.arange(-window + 1, 1)[None]).to(
+                            device
+                        )
                         ok = t["ok"][idx]
                         if st.flag_dropout > 0:
                             ok = ok & (torch.rand(ok.shape, device=device) >= st.flag_dropout)
@@ -222,7 +263,9 @@ def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, pr
                         # a known budget: cosine-anneal the learning rate over wall time, so the
                         # last minutes refine instead of bouncing at the initial rate
                         frac = min(1.0, (time.monotonic() - t0) / (st.max_minutes * 60))
-                        lr_now = st.lr * (st.lr_final + (1 - st.lr_final) * 0.5 * (1 + math.cos(math.pi * frac)))
+                        lr_now = st.lr * (
+                            st.lr_final + (1 - st.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
+                        )
                         for group in opt.param_groups:
                             group["lr"] = lr_now
                     opt.zero_grad(set_to_none=True)
@@ -237,14 +280,29 @@ def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, pr
                 improved = math.isfinite(val_rmse) and val_rmse < best["rmse"]
                 if improved:
                     best.update(rmse=val_rmse, epoch=epoch, state=copy.deepcopy(model.state_dict()))
-                    md.save_model(out_dir, _cpu(model), {**base_config, "best_epoch": epoch,
-                                                         "best_val_geodesic_rmse_deg": val_rmse})
+                    md.save_model(
+                        out_dir,
+                        _cpu(model),
+                        {
+                            **base_config,
+                            "best_epoch": epoch,
+                            "best_val_geodesic_rmse_deg": val_rmse,
+                        },
+                    )
                     model.to(device)
                 elapsed = time.monotonic() - t0
-                row = {"epoch": epoch, "steps": step, "train_loss": float(np.mean(losses)) if losses else math.nan,
-                       "val_rmse_deg": val_rmse, "val_median_deg": val_median,
-                       "best_val_rmse_deg": best["rmse"], "lr": opt.param_groups[0]["lr"],
-                       "beta": beta, "elapsed_s": elapsed, "improved": improved}
+                row = {
+                    "epoch": epoch,
+                    "steps": step,
+                    "train_loss": float(np.mean(losses)) if losses else math.nan,
+                    "val_rmse_deg": val_rmse,
+                    "val_median_deg": val_median,
+                    "best_val_rmse_deg": best["rmse"],
+                    "lr": opt.param_groups[0]["lr"],
+                    "beta": beta,
+                    "elapsed_s": elapsed,
+                    "improved": improved,
+                }
                 curve.append(row)
                 _write_curve(out_dir / md.CURVE, curve)
                 bar.update(epoch, row)
@@ -260,7 +318,9 @@ def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, pr
     if best["state"] is None:
         if stop_reason == "interrupted":
             raise KeyboardInterrupt
-        raise DatasetError("validation error never became finite; check the dataset's val split", path=ds.path)
+        raise DatasetError(
+            "validation error never became finite; check the dataset's val split", path=ds.path
+        )
     model.load_state_dict(best["state"])
     model = _cpu(model).eval()
     train_s = time.monotonic() - t0
@@ -275,8 +335,13 @@ def train_model(ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, pr
         "val": score_split(model, rows, "val", euler),
         "test": score_split(model, rows, "test", euler),
     }
-    config = {**base_config, "best_epoch": best["epoch"], "best_val_geodesic_rmse_deg": best["rmse"],
-              "stop_reason": stop_reason, "train_seconds": train_s}
+    config = {
+        **base_config,
+        "best_epoch": best["epoch"],
+        "best_val_geodesic_rmse_deg": best["rmse"],
+        "stop_reason": stop_reason,
+        "train_seconds": train_s,
+    }
     md.save_model(out_dir, model, config)
     md.write_json(out_dir / md.METRICS, metrics)
     return TrainResult(model, md.read_config(out_dir), curve, metrics, stop_reason)

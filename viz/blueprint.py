@@ -27,7 +27,9 @@ class Layout:
     has_events: bool = False
     has_error: bool = False  # predictions with a ground truth to compare with
     documents: tuple[str, ...] = ("session",)  # /metadata/<name> text documents
-    sensor_ranges: tuple[tuple[float, float] | None, ...] = ()  # y range per sensor plot (good readings)
+    sensor_ranges: tuple[
+        tuple[float, float] | None, ...
+    ] = ()  # y range per sensor plot (good readings)
     title: str = "joint-calib review"
 
 
@@ -35,7 +37,9 @@ def default_blueprint(layout: Layout) -> rrb.Blueprint:
     joint = rrb.Spatial3DView(
         origin="/joint",
         name="Joint: ball & socket",
-        eye_controls=rrb.EyeControls3D(position=(0.07, -0.09, 0.07), look_target=(0, 0, 0), eye_up=(0, 0, 1)),
+        eye_controls=rrb.EyeControls3D(
+            position=(0.07, -0.09, 0.07), look_target=(0, 0, 0), eye_up=(0, 0, 1)
+        ),
     )
     tabs: list[rrb.View] = []
     if layout.has_world:
@@ -51,7 +55,8 @@ def default_blueprint(layout: Layout) -> rrb.Blueprint:
         return rrb.TimeSeriesView(
             origin=f"/magnetic/s{k}",
             # x, y, z, |B| colours are fixed (red, green, blue, white); the legend would hide the data
-            name=f"s{k} field (mT): x y z |B|, × fault" + (" (y range: good readings)" if rng else ""),
+            name=f"s{k} field (mT): x y z |B|, × fault"
+            + (" (y range: good readings)" if rng else ""),
             plot_legend=rrb.PlotLegend(visible=False),
             axis_y=rrb.ScalarAxis(range=rng) if rng else None,
         )
@@ -61,14 +66,19 @@ def default_blueprint(layout: Layout) -> rrb.Blueprint:
 
     right_views: list[rrb.View] = [
         rrb.TimeSeriesView(
-            origin=f"/angles/q{i}", name=f"q{i} (deg): target · truth · prediction",
-            plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop) if i == 0 else rrb.PlotLegend(visible=False),
+            origin=f"/angles/q{i}",
+            name=f"q{i} (deg): target · truth · prediction",
+            plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)
+            if i == 0
+            else rrb.PlotLegend(visible=False),
         )
         for i in range(3)
     ]
     if layout.has_error:
         right_views.append(rrb.TimeSeriesView(origin="/error", name="prediction error (deg)"))
-    right_views.append(rrb.StateTimelineView(origin="/state", name="States: sensors · trackers · split"))
+    right_views.append(
+        rrb.StateTimelineView(origin="/state", name="States: sensors · trackers · split")
+    )
     right = rrb.Vertical(*right_views, row_shares=[2] * (len(right_views) - 1) + [3])
 
     return rrb.Blueprint(

@@ -44,21 +44,52 @@ def _progress(message: str) -> None:
 
 @click.command("viz")
 @click.argument("source", type=click.Path(path_type=Path))
-@click.option("--predictions", "-p", type=click.Path(path_type=Path), default=None,
-              help="Predictions (.parquet from joint-calib predict) to draw beside the ground truth.")
-@click.option("--calibration", type=click.Path(path_type=Path), default=None,
-              help="Mounting calibration (JSON with mount_base_quat, mount_moving_quat) that turns a real "
-                   "log's relative tracker orientation into joint angles. Default: the simulator's true "
-                   "mounting for simulated logs, else the raw relative orientation.")
-@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None,
-              help="Rig file for the geometry and Euler convention. Default: the rig the log or dataset carries.")
-@click.option("--save", "save_path", type=click.Path(path_type=Path), default=None,
-              help="Write the recording to this .rrd file (headless). Default when no mode is given: SOURCE with .rrd.")
+@click.option(
+    "--predictions",
+    "-p",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Predictions (.parquet from joint-calib predict) to draw beside the ground truth.",
+)
+@click.option(
+    "--calibration",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Mounting calibration (JSON with mount_base_quat, mount_moving_quat) that turns a real "
+    "log's relative tracker orientation into joint angles. Default: the simulator's true "
+    "mounting for simulated logs, else the raw relative orientation.",
+)
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Rig file for the geometry and Euler convention. Default: the rig the log or dataset carries.",
+)
+@click.option(
+    "--save",
+    "save_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Write the recording to this .rrd file (headless). Default when no mode is given: SOURCE with .rrd.",
+)
 @click.option("--spawn", is_flag=True, help="Open the native Rerun viewer (needs a display).")
-@click.option("--serve", is_flag=True, help="Serve a web viewer to browsers until Ctrl-C (robots without a screen).")
-@click.option("--host", default=None, help="Host name the printed --serve URL uses. Default: this machine's name.")
-@click.option("--grpc-port", default=9876, show_default=True, help="--serve/--spawn: port of the data server.")
-@click.option("--web-port", default=9090, show_default=True, help="--serve: port of the web viewer.")
+@click.option(
+    "--serve",
+    is_flag=True,
+    help="Serve a web viewer to browsers until Ctrl-C (robots without a screen).",
+)
+@click.option(
+    "--host",
+    default=None,
+    help="Host name the printed --serve URL uses. Default: this machine's name.",
+)
+@click.option(
+    "--grpc-port", default=9876, show_default=True, help="--serve/--spawn: port of the data server."
+)
+@click.option(
+    "--web-port", default=9090, show_default=True, help="--serve: port of the web viewer."
+)
 def viz(
     source: Path,
     predictions: Path | None,
@@ -87,21 +118,39 @@ def viz(
     """
     from .review import build_review, save_review, serve_review, spawn_review
 
-    modes = [m for m, on in (("--save", save_path is not None), ("--spawn", spawn), ("--serve", serve)) if on]
+    modes = [
+        m
+        for m, on in (("--save", save_path is not None), ("--spawn", spawn), ("--serve", serve))
+        if on
+    ]
     if len(modes) > 1:
-        raise click.UsageError(f"choose one of --save, --spawn, --serve (got {' and '.join(modes)})")
+        raise click.UsageError(
+            f"choose one of --save, --spawn, --serve (got {' and '.join(modes)})"
+        )
     if not modes:
-        save_path = source.with_suffix(".rrd") if not source.is_dir() else source.parent / f"{source.name}.rrd"
+        save_path = (
+            source.with_suffix(".rrd")
+            if not source.is_dir()
+            else source.parent / f"{source.name}.rrd"
+        )
     if spawn:
         from .review import has_display
 
         if not has_display():  # fail before the (slow) conversion
-            raise UserError("no display ($DISPLAY and $WAYLAND_DISPLAY are unset); use --serve to view in a browser or --save OUT.rrd")
+            raise UserError(
+                "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); use --serve to view in a browser or --save OUT.rrd"
+            )
 
     t0 = time.perf_counter()
     progress = _Progress()
     try:
-        review = build_review(source, predictions=predictions, calibration=calibration, rig_path=rig_path, progress=progress)
+        review = build_review(
+            source,
+            predictions=predictions,
+            calibration=calibration,
+            rig_path=rig_path,
+            progress=progress,
+        )
     finally:
         progress.done()
     rows = sum(review.rows.values())
@@ -116,7 +165,9 @@ def viz(
         spawn_review(review, port=grpc_port)
         click.echo(f"sent {rows} rows to the Rerun viewer")
     else:
-        served = serve_review(review, host=host or socket.gethostname(), grpc_port=grpc_port, web_port=web_port)
+        served = serve_review(
+            review, host=host or socket.gethostname(), grpc_port=grpc_port, web_port=web_port
+        )
         click.echo(f"serving {source.name}: open {served.web_url}")
         click.echo(f"native viewer: rerun {served.grpc_url}")
         click.echo("press Ctrl-C to stop")

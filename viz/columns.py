@@ -39,7 +39,10 @@ class FrameIndex:
     def frames(self, time_ns: np.ndarray) -> np.ndarray:
         if len(self.reference_ns) == 0:
             return np.arange(len(time_ns), dtype=np.int64)
-        idx = np.searchsorted(self.reference_ns, np.asarray(time_ns, dtype=np.int64), side="right") - 1
+        idx = (
+            np.searchsorted(self.reference_ns, np.asarray(time_ns, dtype=np.int64), side="right")
+            - 1
+        )
         return np.clip(idx, 0, None).astype(np.int64)
 
 
@@ -58,7 +61,9 @@ class Sender:
             rr.TimeColumn(TIMELINE_FRAME, sequence=self.frames.frames(t)),
         ]
 
-    def send(self, entity: str, time_ns: np.ndarray, columns: rr.ComponentColumnList | Sequence) -> None:
+    def send(
+        self, entity: str, time_ns: np.ndarray, columns: rr.ComponentColumnList | Sequence
+    ) -> None:
         n = len(time_ns)
         if n == 0:
             return
@@ -99,11 +104,15 @@ def safe_quats(quat: np.ndarray) -> np.ndarray:
     q = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
     norm = np.linalg.norm(q, axis=1, keepdims=True)
     bad = ~np.isfinite(norm[:, 0]) | (norm[:, 0] < 1e-9)
-    out = np.where(bad[:, None], np.array([0.0, 0.0, 0.0, 1.0]), q / np.where(bad[:, None], 1.0, norm))
+    out = np.where(
+        bad[:, None], np.array([0.0, 0.0, 0.0, 1.0]), q / np.where(bad[:, None], 1.0, norm)
+    )
     return out
 
 
-def robust_range(values: np.ndarray, good: np.ndarray, pad: float = 0.1) -> tuple[float, float] | None:
+def robust_range(
+    values: np.ndarray, good: np.ndarray, pad: float = 0.1
+) -> tuple[float, float] | None:
     """A plot range that fits the good samples (0.1–99.9 percentile, padded), or ``None``.
 
     Error values (−266.24 mT on every axis) and spikes would otherwise stretch a sensor's plot

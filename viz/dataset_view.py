@@ -57,19 +57,29 @@ def ordered_frames(frames: pd.DataFrame) -> pd.DataFrame:
 
 def dataset_orientation(frames: pd.DataFrame) -> Orientation:
     return Orientation(
-        "truth", "dataset ground truth (quat_*, q*)", frames["time_ns"].to_numpy(np.int64),
-        frames[ANGLES].to_numpy(np.float64), frames[QUAT].to_numpy(np.float64), frames["gt_valid"].to_numpy(bool),
+        "truth",
+        "dataset ground truth (quat_*, q*)",
+        frames["time_ns"].to_numpy(np.int64),
+        frames[ANGLES].to_numpy(np.float64),
+        frames[QUAT].to_numpy(np.float64),
+        frames["gt_valid"].to_numpy(bool),
     )
 
 
-def send_dataset(sender: Sender, frames: pd.DataFrame, sensor_count: int, geometry: JointGeometry) -> list[tuple[float, float] | None]:
+def send_dataset(
+    sender: Sender, frames: pd.DataFrame, sensor_count: int, geometry: JointGeometry
+) -> list[tuple[float, float] | None]:
     """Send a dataset's rows (already in time order, see :func:`ordered_frames`); returns each
     sensor's plot range (over the rows flagged ok)."""
     rec = sender.rec
     rec.log("/joint", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     t = frames["time_ns"].to_numpy(np.int64)
     field = np.stack(
-        [frames[[f"mag_s{k}_x", f"mag_s{k}_y", f"mag_s{k}_z"]].to_numpy(np.float64) for k in range(sensor_count)], axis=1
+        [
+            frames[[f"mag_s{k}_x", f"mag_s{k}_y", f"mag_s{k}_z"]].to_numpy(np.float64)
+            for k in range(sensor_count)
+        ],
+        axis=1,
     )  # (N, S, 3)
     mags = magnitude(field)
     ranges: list[tuple[float, float] | None] = []
@@ -79,11 +89,27 @@ def send_dataset(sender: Sender, frames: pd.DataFrame, sensor_count: int, geomet
         series = np.column_stack([field[:, k, :], mags[:, k]])
         rng = robust_range(series, ok)
         ranges.append(rng)
-        sender.static(f"{base}/field", rr.SeriesLines(names=[f"s{k} x", f"s{k} y", f"s{k} z", f"s{k} |B|"], colors=[*AXIS_COLORS, MAGNITUDE_COLOR]))
+        sender.static(
+            f"{base}/field",
+            rr.SeriesLines(
+                names=[f"s{k} x", f"s{k} y", f"s{k} z", f"s{k} |B|"],
+                colors=[*AXIS_COLORS, MAGNITUDE_COLOR],
+            ),
+        )
         sender.scalars(f"{base}/field", t, series)
         if not ok.all():
-            sender.static(f"{base}/faults", rr.SeriesPoints(names=[f"s{k} flagged"], colors=[FAULT_COLOR], markers=["cross"], marker_sizes=[4]))
-            sender.scalars(f"{base}/faults", t[~ok], on_rail(mags[~ok, k], 0.95 * rng[1] if rng else None))
+            sender.static(
+                f"{base}/faults",
+                rr.SeriesPoints(
+                    names=[f"s{k} flagged"],
+                    colors=[FAULT_COLOR],
+                    markers=["cross"],
+                    marker_sizes=[4],
+                ),
+            )
+            sender.scalars(
+                f"{base}/faults", t[~ok], on_rail(mags[~ok, k], 0.95 * rng[1] if rng else None)
+            )
         sender.states(f"/state/sensor_s{k}", t, np.where(ok, "ok", "flagged"))
 
     gt_valid = frames["gt_valid"].to_numpy(bool)
@@ -91,22 +117,42 @@ def send_dataset(sender: Sender, frames: pd.DataFrame, sensor_count: int, geomet
     truth = np.where(gt_valid[:, None], frames[ANGLES].to_numpy(np.float64), np.nan)
     for i in range(3):
         if np.any(np.isfinite(targets[:, i])):
-            sender.static(f"/angles/q{i}/target", rr.SeriesLines(names=[f"q{i} target (deg)"], colors=[TARGET_COLOR]))
+            sender.static(
+                f"/angles/q{i}/target",
+                rr.SeriesLines(names=[f"q{i} target (deg)"], colors=[TARGET_COLOR]),
+            )
             sender.scalars(f"/angles/q{i}/target", t, np.degrees(targets[:, i]))
-        sender.static(f"/angles/q{i}/truth", rr.SeriesLines(names=[f"q{i} truth (deg)"], colors=[TRUTH_COLOR], widths=[1.5]))
+        sender.static(
+            f"/angles/q{i}/truth",
+            rr.SeriesLines(names=[f"q{i} truth (deg)"], colors=[TRUTH_COLOR], widths=[1.5]),
+        )
         sender.scalars(f"/angles/q{i}/truth", t, np.degrees(truth[:, i]))
 
     sender.states("/state/split", t, frames["split"].astype(str).to_numpy())
-    sender.states("/state/episode", t, np.char.add("episode ", frames["episode_index"].to_numpy().astype(str)))
+    sender.states(
+        "/state/episode", t, np.char.add("episode ", frames["episode_index"].to_numpy().astype(str))
+    )
     sender.states("/state/ground_truth", t, np.where(gt_valid, "valid", "invalid"))
 
     log_socket(rec, geometry)
     log_ball(rec, geometry, "/joint/ball", label="ball · dataset ground truth")
-    sender.send("/joint/ball", t, rr.Transform3D.columns(quaternion=safe_quats(frames[QUAT].to_numpy(np.float64))))
+    sender.send(
+        "/joint/ball",
+        t,
+        rr.Transform3D.columns(quaternion=safe_quats(frames[QUAT].to_numpy(np.float64))),
+    )
     s = min(sensor_count, geometry.sensor_count)
     if s:
         vec = np.nan_to_num(field_in_socket_frame(geometry, field)) * FIELD_ARROW_M_PER_MT
         origins = np.broadcast_to(geometry.sensor_positions_m[:s], vec.shape)
-        sender.static("/joint/socket/field", rr.Arrows3D.from_fields(colors=[(255, 220, 80)], radii=[0.0003]))
-        sender.send("/joint/socket/field", t, rr.Arrows3D.columns(vectors=vec.reshape(-1, 3), origins=origins.reshape(-1, 3)).partition([s] * len(t)))
+        sender.static(
+            "/joint/socket/field", rr.Arrows3D.from_fields(colors=[(255, 220, 80)], radii=[0.0003])
+        )
+        sender.send(
+            "/joint/socket/field",
+            t,
+            rr.Arrows3D.columns(
+                vectors=vec.reshape(-1, 3), origins=origins.reshape(-1, 3)
+            ).partition([s] * len(t)),
+        )
     return ranges

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from collect.log_format import Log
-from collect.summary import summarize_log
+from joint_calib.collect.log_format import Log
+from joint_calib.collect.summary import summarize_log
 from joint_calib.rig import Rig
 
 
@@ -28,7 +28,11 @@ def _table(header: list[str], rows: list[list[Any]]) -> str:
 
 
 def _compact(value: Any, limit: int = 240) -> str:
-    text = value if isinstance(value, str) else json.dumps(value, separators=(", ", ": "), ensure_ascii=False, default=str)
+    text = (
+        value
+        if isinstance(value, str)
+        else json.dumps(value, separators=(", ", ": "), ensure_ascii=False, default=str)
+    )
     text = text.replace("|", "\\|")  # a pipe would end the markdown table cell
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
@@ -47,7 +51,9 @@ def _decoded(value: str) -> Any:
 
 def rig_section(rig: Rig, source: str) -> str:
     lim = rig.limits.bounds()
-    rows = [[f"q{i}", f"{np.degrees(lim[i, 0]):.1f}", f"{np.degrees(lim[i, 1]):.1f}"] for i in range(3)]
+    rows = [
+        [f"q{i}", f"{np.degrees(lim[i, 0]):.1f}", f"{np.degrees(lim[i, 1]):.1f}"] for i in range(3)
+    ]
     return "\n\n".join(
         [
             f"## Rig: {rig.joint.name} (id {rig.joint.id})",
@@ -56,21 +62,42 @@ def rig_section(rig: Rig, source: str) -> str:
             _table(
                 ["stream", "source", "rate (Hz)", "details"],
                 [
-                    ["magnetic", rig.magnetic.source, rig.magnetic.rate_hz, f"sensor ids {rig.magnetic.sensor_ids}"],
-                    ["trackers", rig.trackers.source, rig.trackers.rate_hz, f"base {rig.trackers.base_serial}, moving {rig.trackers.moving_serial}"],
-                    ["robot", rig.robot.sink, rig.trajectory.target_rate_hz, f"trajectory {rig.trajectory.kind}, ≤ {rig.trajectory.max_speed} rad/s"],
+                    [
+                        "magnetic",
+                        rig.magnetic.source,
+                        rig.magnetic.rate_hz,
+                        f"sensor ids {rig.magnetic.sensor_ids}",
+                    ],
+                    [
+                        "trackers",
+                        rig.trackers.source,
+                        rig.trackers.rate_hz,
+                        f"base {rig.trackers.base_serial}, moving {rig.trackers.moving_serial}",
+                    ],
+                    [
+                        "robot",
+                        rig.robot.sink,
+                        rig.trajectory.target_rate_hz,
+                        f"trajectory {rig.trajectory.kind}, ≤ {rig.trajectory.max_speed} rad/s",
+                    ],
                 ],
             ),
         ]
     )
 
 
-def log_document(log: Log, *, rig: Rig, rig_source: str, shown: list[str], geometry_source: str) -> str:
+def log_document(
+    log: Log, *, rig: Rig, rig_source: str, shown: list[str], geometry_source: str
+) -> str:
     """The session page: what was recorded, how healthy it is, and where every figure came from."""
     s = summarize_log(log)
     parts = [f"# Session log `{log.path.name}`"]
-    status = "complete" if log.recovery.complete else (
-        f"**truncated** — recovered {100 * log.recovery.fraction:.1f} % of the file ({log.recovery.error})"
+    status = (
+        "complete"
+        if log.recovery.complete
+        else (
+            f"**truncated** — recovered {100 * log.recovery.fraction:.1f} % of the file ({log.recovery.error})"
+        )
     )
     parts.append(
         "\n".join(
@@ -85,19 +112,40 @@ def log_document(log: Log, *, rig: Rig, rig_source: str, shown: list[str], geome
         )
     )
     rows = [
-        [topic, c["schema"], c["count"], c.get("median_rate_hz"), c.get("gaps"), c.get("worst_gap_ms")]
+        [
+            topic,
+            c["schema"],
+            c["count"],
+            c.get("median_rate_hz"),
+            c.get("gaps"),
+            c.get("worst_gap_ms"),
+        ]
         for topic, c in s["channels"].items()
     ]
     skipped = sorted(set(log.channel_schemas) - set(log.streams))
-    rows += [[topic, log.channel_schemas[topic], "(not shown)", None, None, None] for topic in skipped]
-    parts += ["## Channels", _table(["topic", "schema", "messages", "rate (Hz)", "gaps", "worst gap (ms)"], rows)]
+    rows += [
+        [topic, log.channel_schemas[topic], "(not shown)", None, None, None] for topic in skipped
+    ]
+    parts += [
+        "## Channels",
+        _table(["topic", "schema", "messages", "rate (Hz)", "gaps", "worst gap (ms)"], rows),
+    ]
     if "sensor_faults" in s:
         names = [n for n in next(iter(s["sensor_faults"].values()), {}) if n != "any"]
-        rows = [[f"s{k} (id {sid})", *[f[n] for n in names], f["any"]] for k, (sid, f) in enumerate(s["sensor_faults"].items())]
-        parts += ["## Sensor faults (readings with status bits set)", _table(["sensor", *names, "any"], rows)]
+        rows = [
+            [f"s{k} (id {sid})", *[f[n] for n in names], f["any"]]
+            for k, (sid, f) in enumerate(s["sensor_faults"].items())
+        ]
+        parts += [
+            "## Sensor faults (readings with status bits set)",
+            _table(["sensor", *names, "any"], rows),
+        ]
     if "trackers" in s:
         t = s["trackers"]
-        rows = [[role, t[role]["serial"], t[role]["valid_percent"], t[role]["results"]] for role in ("base", "moving")]
+        rows = [
+            [role, t[role]["serial"], t[role]["valid_percent"], t[role]["results"]]
+            for role in ("base", "moving")
+        ]
         parts += [
             "## Trackers",
             _table(["tracker", "serial", "valid %", "tracking results (count)"], rows),
@@ -107,19 +155,30 @@ def log_document(log: Log, *, rig: Rig, rig_source: str, shown: list[str], geome
     for name in ("session", "devices"):
         md = log.metadata.get(name)
         if md:
-            parts += [f"## {name.capitalize()}", _kv_table({k: _decoded(v) for k, v in sorted(md.items())})]
+            parts += [
+                f"## {name.capitalize()}",
+                _kv_table({k: _decoded(v) for k, v in sorted(md.items())}),
+            ]
     sim = log.meta_json("sim_truth")
     if isinstance(sim, dict):
         parts += ["## Simulator truth (injected quantities)", _kv_table(sim)]
     others = sorted(set(log.metadata) - {"session", "devices", "sim_truth", "rig", "format"})
     for name in others:
-        parts += [f"## Metadata `{name}`", _kv_table({k: _decoded(v) for k, v in log.metadata[name].items()})]
+        parts += [
+            f"## Metadata `{name}`",
+            _kv_table({k: _decoded(v) for k, v in log.metadata[name].items()}),
+        ]
     if log.attachments:
-        parts += ["## Attachments", "\n".join(f"- `{n}` ({len(b)} bytes)" for n, b in sorted(log.attachments.items()))]
+        parts += [
+            "## Attachments",
+            "\n".join(f"- `{n}` ({len(b)} bytes)" for n, b in sorted(log.attachments.items())),
+        ]
     return "\n\n".join(parts) + "\n"
 
 
-def dataset_document(info: dict[str, Any], *, path: str, frames: pd.DataFrame, geometry_source: str, rig: Rig | None) -> str:
+def dataset_document(
+    info: dict[str, Any], *, path: str, frames: pd.DataFrame, geometry_source: str, rig: Rig | None
+) -> str:
     parts = [f"# Dataset `{path}`"]
     counts = info.get("row_counts", {})
     parts.append(
@@ -133,10 +192,16 @@ def dataset_document(info: dict[str, Any], *, path: str, frames: pd.DataFrame, g
         )
     )
     if counts:
-        parts += ["## Rows per split", _table(["split", "rows"], [[k, v] for k, v in counts.items()])]
+        parts += [
+            "## Rows per split",
+            _table(["split", "rows"], [[k, v] for k, v in counts.items()]),
+        ]
     ok_cols = [c for c in frames.columns if c.startswith("mag_s") and c.endswith("_ok")]
     if ok_cols:
-        rows = [[c.removesuffix("_ok").removeprefix("mag_"), int((~frames[c].to_numpy(bool)).sum())] for c in ok_cols]
+        rows = [
+            [c.removesuffix("_ok").removeprefix("mag_"), int((~frames[c].to_numpy(bool)).sum())]
+            for c in ok_cols
+        ]
         parts += ["## Flagged samples per sensor", _table(["sensor", "flagged rows"], rows)]
     if rig is not None:
         parts.append(rig_section(rig, "the dataset's meta/info.json"))
@@ -145,16 +210,34 @@ def dataset_document(info: dict[str, Any], *, path: str, frames: pd.DataFrame, g
     return "\n\n".join(parts) + "\n"
 
 
-def predictions_document(meta: dict[str, Any], df: pd.DataFrame, *, path: str, error_deg: np.ndarray | None, error_source: str) -> str:
+def predictions_document(
+    meta: dict[str, Any],
+    df: pd.DataFrame,
+    *,
+    path: str,
+    error_deg: np.ndarray | None,
+    error_source: str,
+) -> str:
     parts = [f"# Predictions `{path}`", _kv_table(dict(sorted(meta.items())))]
     if error_deg is not None and np.any(np.isfinite(error_deg)):
-        splits = df["split"].astype(str).to_numpy() if "split" in df.columns else np.full(len(df), "all")
+        splits = (
+            df["split"].astype(str).to_numpy() if "split" in df.columns else np.full(len(df), "all")
+        )
         rows = []
         for name in ["all", *sorted(set(splits.tolist()) - {"all"})]:
             e = error_deg if name == "all" else error_deg[splits == name]
             e = e[np.isfinite(e)]
             if len(e):
-                rows.append([name, len(e), float(np.mean(e)), float(np.median(e)), float(np.percentile(e, 95)), float(np.max(e))])
+                rows.append(
+                    [
+                        name,
+                        len(e),
+                        float(np.mean(e)),
+                        float(np.median(e)),
+                        float(np.percentile(e, 95)),
+                        float(np.max(e)),
+                    ]
+                )
         parts += [
             f"## Geodesic error (deg; {error_source})",
             _table(["split", "rows", "mean", "median", "p95", "max"], rows),

@@ -50,16 +50,23 @@ def geometry_from_rig(rig: Rig | None, *, source: str) -> JointGeometry:
     layout is the design the real joint was built to, which is what a reviewer wants to see.
     """
     if rig is None or rig.sim is None:
-        rig, source = load_rig(None), f"{source}; magnets and sensors drawn from the default rig (the rig has no [sim] geometry)"
+        rig, source = (
+            load_rig(None),
+            f"{source}; magnets and sensors drawn from the default rig (the rig has no [sim] geometry)",
+        )
     sim = rig.sim
     assert sim is not None  # the default rig always has one
     mags, sens = sim.magnets, sim.sensors
     return JointGeometry(
         magnet_centers_m=np.array([m.position_m for m in mags], dtype=float),
         magnet_half_sizes_m=0.5 * np.array([m.dimension_m for m in mags], dtype=float),
-        magnet_quats=Rotation.from_euler("xyz", [m.orientation_deg for m in mags], degrees=True).as_quat(),
+        magnet_quats=Rotation.from_euler(
+            "xyz", [m.orientation_deg for m in mags], degrees=True
+        ).as_quat(),
         sensor_positions_m=np.array([s.position_m for s in sens], dtype=float),
-        sensor_quats=Rotation.from_euler("xyz", [s.orientation_deg for s in sens], degrees=True).as_quat(),
+        sensor_quats=Rotation.from_euler(
+            "xyz", [s.orientation_deg for s in sens], degrees=True
+        ).as_quat(),
         ball_radius_m=BALL_RADIUS_M,
         source=source,
     )
@@ -73,19 +80,31 @@ def field_in_socket_frame(geometry: JointGeometry, field_mT: np.ndarray) -> np.n
     return np.einsum("sij,nsj->nsi", rots, field_mT[:, :s, :].astype(np.float64))
 
 
-def log_socket(rec: rr.RecordingStream, geometry: JointGeometry, entity: str = "/joint/socket") -> None:
+def log_socket(
+    rec: rr.RecordingStream, geometry: JointGeometry, entity: str = "/joint/socket"
+) -> None:
     """The socket: sensors as labelled points on their ring, plus the ring itself."""
     pos = geometry.sensor_positions_m
     rec.log(
         f"{entity}/sensors",
-        rr.Points3D(pos, radii=0.0015, colors=SENSOR_COLOR, labels=[f"s{k}" for k in range(len(pos))], show_labels=True),
+        rr.Points3D(
+            pos,
+            radii=0.0015,
+            colors=SENSOR_COLOR,
+            labels=[f"s{k}" for k in range(len(pos))],
+            show_labels=True,
+        ),
         static=True,
     )
-    ring_r = float(np.median(np.linalg.norm(pos[:, :2], axis=1))) if len(pos) else geometry.ball_radius_m
+    ring_r = (
+        float(np.median(np.linalg.norm(pos[:, :2], axis=1))) if len(pos) else geometry.ball_radius_m
+    )
     a = np.linspace(0, 2 * np.pi, 97)
     z = float(np.mean(pos[:, 2])) if len(pos) else 0.0
     ring = np.stack([ring_r * np.cos(a), ring_r * np.sin(a), np.full_like(a, z)], axis=1)
-    rec.log(f"{entity}/ring", rr.LineStrips3D([ring], colors=(120, 120, 130), radii=0.0003), static=True)
+    rec.log(
+        f"{entity}/ring", rr.LineStrips3D([ring], colors=(120, 120, 130), radii=0.0003), static=True
+    )
 
 
 def log_ball(
@@ -102,13 +121,19 @@ def log_ball(
     rec.log(
         f"{entity}/sphere",
         rr.Ellipsoids3D(
-            radii=[geometry.ball_radius_m], colors=[color], fill_mode=fill, labels=[label], show_labels=True,
+            radii=[geometry.ball_radius_m],
+            colors=[color],
+            fill_mode=fill,
+            labels=[label],
+            show_labels=True,
             line_radii=0.0002,
         ),
         static=True,
     )
     m = len(geometry.magnet_centers_m)
-    colors = [color[:3]] * m if wireframe else [MAGNET_COLORS[i % len(MAGNET_COLORS)] for i in range(m)]
+    colors = (
+        [color[:3]] * m if wireframe else [MAGNET_COLORS[i % len(MAGNET_COLORS)] for i in range(m)]
+    )
     rec.log(
         f"{entity}/magnets",
         rr.Boxes3D(
@@ -116,7 +141,9 @@ def log_ball(
             half_sizes=geometry.magnet_half_sizes_m,
             quaternions=[rr.Quaternion(xyzw=q) for q in geometry.magnet_quats],
             colors=colors,
-            fill_mode=rr.components.FillMode.MajorWireframe if wireframe else rr.components.FillMode.Solid,
+            fill_mode=rr.components.FillMode.MajorWireframe
+            if wireframe
+            else rr.components.FillMode.Solid,
             labels=[f"magnet {i}" for i in range(m)] if not wireframe else None,
         ),
         static=True,

@@ -35,7 +35,7 @@ import numpy as np
 import rerun as rr
 from scipy.spatial.transform import Rotation
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     INJECT_NAMES,
     SENSOR_STATUS_NAMES,
     TOPIC_EVENTS,
@@ -91,8 +91,15 @@ TRACKING_RESULT_NAMES = {
     TRACKING_FALLBACK_ROTATION_ONLY: "Fallback_RotationOnly",
 }
 VIEWED_TOPICS = (
-    TOPIC_MAGNETIC, TOPIC_TARGET, TOPIC_TRACKER_BASE, TOPIC_TRACKER_MOVING, TOPIC_TRACKER_RELATIVE,
-    TOPIC_TRACKER_STATE, TOPIC_JOINT_ORIENTATION, TOPIC_EVENTS, TOPIC_SIM_TRUTH,
+    TOPIC_MAGNETIC,
+    TOPIC_TARGET,
+    TOPIC_TRACKER_BASE,
+    TOPIC_TRACKER_MOVING,
+    TOPIC_TRACKER_RELATIVE,
+    TOPIC_TRACKER_STATE,
+    TOPIC_JOINT_ORIENTATION,
+    TOPIC_EVENTS,
+    TOPIC_SIM_TRUTH,
 )
 """The channels the review decodes; others (/sim/tracker_truth) are listed in the session page
 but not decoded, which saves a seventh of the reading time of a simulated log."""
@@ -140,7 +147,9 @@ def mounting_from_file(path: str | Path) -> Mounting:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise UserError("no such calibration file; pass the JSON written by joint-calib calibrate", path=path) from None
+        raise UserError(
+            "no such calibration file; pass the JSON written by joint-calib calibrate", path=path
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"calibration is not valid JSON ({exc})", path=path) from None
     found = _find_mounting(data)
@@ -163,7 +172,12 @@ def _find_mounting(data: Any, depth: int = 3) -> tuple[np.ndarray, np.ndarray] |
             x, y = d.get("mount_base_quat"), d.get("mount_moving_quat")
             if x is not None and y is not None:
                 xq, yq = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-                if xq.shape == (4,) and yq.shape == (4,) and np.linalg.norm(xq) > 0 and np.linalg.norm(yq) > 0:
+                if (
+                    xq.shape == (4,)
+                    and yq.shape == (4,)
+                    and np.linalg.norm(xq) > 0
+                    and np.linalg.norm(yq) > 0
+                ):
                     return xq / np.linalg.norm(xq), yq / np.linalg.norm(yq)
             nxt += [v for v in d.values() if isinstance(v, dict)]
         level = nxt
@@ -173,7 +187,11 @@ def _find_mounting(data: Any, depth: int = 3) -> tuple[np.ndarray, np.ndarray] |
 def sim_mounting(log: Log) -> Mounting | None:
     """A simulated log's true mounting rotations from its ``sim_truth`` metadata."""
     found = _find_mounting(log.meta_json("sim_truth"))
-    return Mounting(found[0], found[1], source="the simulator's true mounting (sim_truth metadata)") if found else None
+    return (
+        Mounting(found[0], found[1], source="the simulator's true mounting (sim_truth metadata)")
+        if found
+        else None
+    )
 
 
 def log_orientations(log: Log, euler: str, mounting: Mounting | None) -> list[Orientation]:
@@ -186,25 +204,55 @@ def log_orientations(log: Log, euler: str, mounting: Mounting | None) -> list[Or
     out: list[Orientation] = []
     if TOPIC_SIM_TRUTH in log.streams and len(log.streams[TOPIC_SIM_TRUTH]):
         st = log.streams[TOPIC_SIM_TRUTH]
-        out.append(Orientation("truth", "simulator truth", st.log_time_ns, st["q"], st["quat"], np.ones(len(st), bool)))
+        out.append(
+            Orientation(
+                "truth",
+                "simulator truth",
+                st.log_time_ns,
+                st["q"],
+                st["quat"],
+                np.ones(len(st), bool),
+            )
+        )
     if TOPIC_JOINT_ORIENTATION in log.streams and len(log.streams[TOPIC_JOINT_ORIENTATION]):
         jo = log.streams[TOPIC_JOINT_ORIENTATION]
         if not out:
-            out.append(Orientation("truth", "joint orientation (/joint/orientation)", jo.log_time_ns, jo["q"], jo["quat"], jo["valid"]))
+            out.append(
+                Orientation(
+                    "truth",
+                    "joint orientation (/joint/orientation)",
+                    jo.log_time_ns,
+                    jo["q"],
+                    jo["quat"],
+                    jo["valid"],
+                )
+            )
     if TOPIC_TRACKER_RELATIVE in log.streams and len(log.streams[TOPIC_TRACKER_RELATIVE]):
         rel = log.streams[TOPIC_TRACKER_RELATIVE]
         valid = _relative_valid(log, rel.log_time_ns)
         if mounting is not None:
             rot = mounting.joint_rotation(rel["quat"])
             quat = rot.as_quat()
-            out.append(Orientation("trackers", f"trackers via {mounting.source}", rel.log_time_ns, quat_to_euler(quat, euler), quat, valid))
+            out.append(
+                Orientation(
+                    "trackers",
+                    f"trackers via {mounting.source}",
+                    rel.log_time_ns,
+                    quat_to_euler(quat, euler),
+                    quat,
+                    valid,
+                )
+            )
         else:
             quat = safe_quats(rel["quat"])
             out.append(
                 Orientation(
                     "trackers_uncalibrated",
                     "trackers, uncalibrated: raw relative orientation (still holds both mounting rotations)",
-                    rel.log_time_ns, quat_to_euler(quat, euler), quat, valid,
+                    rel.log_time_ns,
+                    quat_to_euler(quat, euler),
+                    quat,
+                    valid,
                 )
             )
     return out
@@ -234,11 +282,20 @@ def sensor_status_labels(status: np.ndarray) -> np.ndarray:
     return labels.astype(str)
 
 
-def tracker_state_labels(connected: np.ndarray, pose_valid: np.ndarray, result: np.ndarray) -> np.ndarray:
+def tracker_state_labels(
+    connected: np.ndarray, pose_valid: np.ndarray, result: np.ndarray
+) -> np.ndarray:
     """Per-poll label of one tracker: "disconnected", "pose invalid: <result>" or the result."""
-    names = np.array([TRACKING_RESULT_NAMES.get(int(r), f"result {int(r)}") for r in np.unique(result)], dtype=object)
+    names = np.array(
+        [TRACKING_RESULT_NAMES.get(int(r), f"result {int(r)}") for r in np.unique(result)],
+        dtype=object,
+    )
     lookup = dict(zip(np.unique(result).tolist(), names, strict=True))
-    res = np.array([lookup[r] for r in np.asarray(result).tolist()], dtype=object) if len(result) else np.array([], object)
+    res = (
+        np.array([lookup[r] for r in np.asarray(result).tolist()], dtype=object)
+        if len(result)
+        else np.array([], object)
+    )
     labels = np.where(np.asarray(pose_valid, bool), res, "pose invalid: " + res.astype(str))
     labels = np.where(np.asarray(connected, bool), labels, "disconnected")
     return labels.astype(str)
@@ -254,7 +311,9 @@ def send_log(
 ) -> list[tuple[float, float] | None]:
     """Send every stream of ``log`` into the recording; returns each sensor's plot range."""
     rec = sender.rec
-    rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)  # OpenVR's tracking space is y-up
+    rec.log(
+        "/world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True
+    )  # OpenVR's tracking space is y-up
     rec.log("/joint", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # socket PCB in the xy plane
     ranges = _send_magnetic(sender, log, geometry)
     _send_targets(sender, log)
@@ -264,7 +323,9 @@ def send_log(
     return ranges
 
 
-def _send_magnetic(sender: Sender, log: Log, geometry: JointGeometry) -> list[tuple[float, float] | None]:
+def _send_magnetic(
+    sender: Sender, log: Log, geometry: JointGeometry
+) -> list[tuple[float, float] | None]:
     """Each sensor's field, faults and state; returns each sensor's plot range (good readings)."""
     mag = log.streams.get(TOPIC_MAGNETIC)
     if mag is None or len(mag) == 0:
@@ -282,12 +343,24 @@ def _send_magnetic(sender: Sender, log: Log, geometry: JointGeometry) -> list[tu
         rail = 0.95 * rng[1] if rng else None
         sender.static(
             f"{base}/field",
-            rr.SeriesLines(names=[f"s{k} x", f"s{k} y", f"s{k} z", f"s{k} |B|"], colors=[*AXIS_COLORS, MAGNITUDE_COLOR], widths=[1, 1, 1, 1.5]),
+            rr.SeriesLines(
+                names=[f"s{k} x", f"s{k} y", f"s{k} z", f"s{k} |B|"],
+                colors=[*AXIS_COLORS, MAGNITUDE_COLOR],
+                widths=[1, 1, 1, 1.5],
+            ),
         )
         sender.scalars(f"{base}/field", t, series)
         bad = status[:, k] != 0
         if np.any(bad):
-            sender.static(f"{base}/faults", rr.SeriesPoints(names=[f"s{k} fault (status ≠ 0)"], colors=[FAULT_COLOR], markers=["cross"], marker_sizes=[4]))
+            sender.static(
+                f"{base}/faults",
+                rr.SeriesPoints(
+                    names=[f"s{k} fault (status ≠ 0)"],
+                    colors=[FAULT_COLOR],
+                    markers=["cross"],
+                    marker_sizes=[4],
+                ),
+            )
             sender.scalars(f"{base}/faults", t[bad], on_rail(mags[bad, k], rail))
         sender.states(f"/state/sensor_s{k}", t, sensor_status_labels(status[:, k]))
     truth = log.streams.get(TOPIC_SIM_TRUTH)
@@ -298,16 +371,32 @@ def _send_magnetic(sender: Sender, log: Log, geometry: JointGeometry) -> list[tu
             hit = inj[:, k] != 0
             if np.any(hit):
                 kinds = "/".join(INJECT_NAMES.values())
-                sender.static(f"/magnetic/s{k}/injected", rr.SeriesPoints(names=[f"s{k} injected ({kinds})"], colors=[INJECTED_COLOR], markers=["diamond"], marker_sizes=[3]))
+                sender.static(
+                    f"/magnetic/s{k}/injected",
+                    rr.SeriesPoints(
+                        names=[f"s{k} injected ({kinds})"],
+                        colors=[INJECTED_COLOR],
+                        markers=["diamond"],
+                        marker_sizes=[3],
+                    ),
+                )
                 rail = 0.95 * ranges[k][1] if ranges[k] else None
-                sender.scalars(f"/magnetic/s{k}/injected", truth.log_time_ns[hit], on_rail(true_mag[hit, k], rail))
+                sender.scalars(
+                    f"/magnetic/s{k}/injected",
+                    truth.log_time_ns[hit],
+                    on_rail(true_mag[hit, k], rail),
+                )
     # Field arrows at the sensors, in the socket frame: one row per reading, S arrows each.
     s = min(field.shape[1], geometry.sensor_count)
     if s:
         vec = np.nan_to_num(field_in_socket_frame(geometry, field)) * FIELD_ARROW_M_PER_MT
         origins = np.broadcast_to(geometry.sensor_positions_m[:s], vec.shape)
-        cols = rr.Arrows3D.columns(vectors=vec.reshape(-1, 3), origins=origins.reshape(-1, 3)).partition([s] * len(t))
-        sender.static("/joint/socket/field", rr.Arrows3D.from_fields(colors=[(255, 220, 80)], radii=[0.0003]))
+        cols = rr.Arrows3D.columns(
+            vectors=vec.reshape(-1, 3), origins=origins.reshape(-1, 3)
+        ).partition([s] * len(t))
+        sender.static(
+            "/joint/socket/field", rr.Arrows3D.from_fields(colors=[(255, 220, 80)], radii=[0.0003])
+        )
         sender.send("/joint/socket/field", t, cols)
     return ranges
 
@@ -318,26 +407,44 @@ def _send_targets(sender: Sender, log: Log) -> None:
         return
     deg = np.degrees(tg["q"])
     for i in range(3):
-        sender.static(f"/angles/q{i}/target", rr.SeriesLines(names=[f"q{i} target (deg)"], colors=[TARGET_COLOR], widths=[1]))
+        sender.static(
+            f"/angles/q{i}/target",
+            rr.SeriesLines(names=[f"q{i} target (deg)"], colors=[TARGET_COLOR], widths=[1]),
+        )
         sender.scalars(f"/angles/q{i}/target", tg.log_time_ns, deg[:, i])
 
 
-ORIENTATION_COLORS = {"truth": TRUTH_COLOR, "trackers": TRACKERS_COLOR, "trackers_uncalibrated": TRACKERS_COLOR}
+ORIENTATION_COLORS = {
+    "truth": TRUTH_COLOR,
+    "trackers": TRACKERS_COLOR,
+    "trackers_uncalibrated": TRACKERS_COLOR,
+}
 
 
-def _send_orientations(sender: Sender, orientations: list[Orientation], geometry: JointGeometry) -> None:
+def _send_orientations(
+    sender: Sender, orientations: list[Orientation], geometry: JointGeometry
+) -> None:
     """Angles of every ground-truth series, and the ball oriented by the first (best) one."""
     for o in orientations:
-        deg = np.where(o.valid[:, None], np.degrees(o.q), np.nan)  # invalid tracker rows show as gaps
+        deg = np.where(
+            o.valid[:, None], np.degrees(o.q), np.nan
+        )  # invalid tracker rows show as gaps
         color = ORIENTATION_COLORS.get(o.key, TRUTH_COLOR)
         for i in range(3):
-            sender.static(f"/angles/q{i}/{o.key}", rr.SeriesLines(names=[f"q{i} {o.key.replace('_', ' ')} (deg)"], colors=[color], widths=[1.5]))
+            sender.static(
+                f"/angles/q{i}/{o.key}",
+                rr.SeriesLines(
+                    names=[f"q{i} {o.key.replace('_', ' ')} (deg)"], colors=[color], widths=[1.5]
+                ),
+            )
             sender.scalars(f"/angles/q{i}/{o.key}", o.time_ns, deg[:, i])
     log_socket(sender.rec, geometry)
     if orientations:
         best = orientations[0]
         log_ball(sender.rec, geometry, "/joint/ball", label=f"ball · {best.label}")
-        sender.send("/joint/ball", best.time_ns, rr.Transform3D.columns(quaternion=safe_quats(best.quat)))
+        sender.send(
+            "/joint/ball", best.time_ns, rr.Transform3D.columns(quaternion=safe_quats(best.quat))
+        )
 
 
 def _send_trackers(sender: Sender, log: Log, rig: Rig) -> None:
@@ -350,28 +457,60 @@ def _send_trackers(sender: Sender, log: Log, rig: Rig) -> None:
         sender.static(entity, rr.TransformAxes3D(0.08))
         sender.static(
             f"{entity}/body",
-            rr.Boxes3D(half_sizes=[[0.035, 0.035, 0.015]], colors=[(200, 200, 210)], labels=[f"{role} {serials[role]}"], show_labels=True),
+            rr.Boxes3D(
+                half_sizes=[[0.035, 0.035, 0.015]],
+                colors=[(200, 200, 210)],
+                labels=[f"{role} {serials[role]}"],
+                show_labels=True,
+            ),
         )
-        sender.send(entity, st.log_time_ns, rr.Transform3D.columns(translation=st["position_m"], quaternion=safe_quats(st["quat"])))
+        sender.send(
+            entity,
+            st.log_time_ns,
+            rr.Transform3D.columns(translation=st["position_m"], quaternion=safe_quats(st["quat"])),
+        )
         # A decimated path of the tracker through the session (≤ 4000 points): where it went.
         step = max(1, len(st) // 4000)
         path = st["position_m"][::step]
         path = path[np.all(np.isfinite(path), axis=1)]
         if len(path) > 1:
-            sender.static(f"/world/paths/{role}", rr.LineStrips3D([path], colors=[(120, 120, 140)], radii=0.001))
+            sender.static(
+                f"/world/paths/{role}",
+                rr.LineStrips3D([path], colors=[(120, 120, 140)], radii=0.001),
+            )
     rel = log.streams.get(TOPIC_TRACKER_RELATIVE)
     if rel is not None and len(rel):
         entity = "/world/tracker_base/relative"
-        sender.static(entity, rr.Arrows3D.from_fields(colors=[TRACKERS_COLOR], radii=[0.003], labels=["relative pose (moving in base frame)"]))
-        sender.send(entity, rel.log_time_ns, rr.Arrows3D.columns(vectors=np.nan_to_num(rel["position_m"]), origins=np.zeros_like(rel["position_m"])))
+        sender.static(
+            entity,
+            rr.Arrows3D.from_fields(
+                colors=[TRACKERS_COLOR],
+                radii=[0.003],
+                labels=["relative pose (moving in base frame)"],
+            ),
+        )
+        sender.send(
+            entity,
+            rel.log_time_ns,
+            rr.Arrows3D.columns(
+                vectors=np.nan_to_num(rel["position_m"]), origins=np.zeros_like(rel["position_m"])
+            ),
+        )
     st = log.streams.get(TOPIC_TRACKER_STATE)
     if st is not None and len(st):
         for k, role in enumerate(TRACKER_ROLES):
             sender.states(
-                f"/state/tracker_{role}", st.log_time_ns,
-                tracker_state_labels(st["connected"][:, k], st["pose_valid"][:, k], st["tracking_result"][:, k]),
+                f"/state/tracker_{role}",
+                st.log_time_ns,
+                tracker_state_labels(
+                    st["connected"][:, k], st["pose_valid"][:, k], st["tracking_result"][:, k]
+                ),
             )
-        sender.states("/state/relative_pose", st.log_time_ns, np.where(st["relative_valid"], "valid", "invalid"))
+        sender.states(
+            "/state/relative_pose",
+            st.log_time_ns,
+            np.where(st["relative_valid"], "valid", "invalid"),
+        )
 
 
 def _send_events(sender: Sender, log: Log) -> None:
@@ -379,4 +518,6 @@ def _send_events(sender: Sender, log: Log) -> None:
     if ev is None or len(ev) == 0:
         return
     levels = [_LOG_LEVELS.get(int(v), "INFO") for v in ev["level"].tolist()]
-    sender.send("/events", ev.log_time_ns, rr.TextLog.columns(text=ev["message"].astype(str), level=levels))
+    sender.send(
+        "/events", ev.log_time_ns, rr.TextLog.columns(text=ev["message"].astype(str), level=levels)
+    )

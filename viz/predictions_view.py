@@ -39,7 +39,9 @@ def check_predictions(df: pd.DataFrame, path: str) -> pd.DataFrame:
     """The columns the view needs, or a one-line error naming the first one missing."""
     for col in ["time_ns", *PRED_ANGLES, *PRED_QUAT]:
         if col not in df.columns:
-            raise UserError(f"predictions lack column {col!r}; write them with joint-calib predict", path=path)
+            raise UserError(
+                f"predictions lack column {col!r}; write them with joint-calib predict", path=path
+            )
     order = np.argsort(df["time_ns"].to_numpy(np.int64), kind="stable")
     return df.iloc[order].reset_index(drop=True)
 
@@ -54,11 +56,17 @@ def prediction_error(
     ok = np.all(np.isfinite(pred), axis=1) & (np.linalg.norm(pred, axis=1) > 0)
     if all(c in df.columns for c in ("q0", "q1", "q2")):
         truth = euler_to_quat(df[["q0", "q1", "q2"]].to_numpy(np.float64), euler)
-        valid = df["gt_valid"].to_numpy(bool) if "gt_valid" in df.columns else np.ones(len(df), bool)
+        valid = (
+            df["gt_valid"].to_numpy(bool) if "gt_valid" in df.columns else np.ones(len(df), bool)
+        )
         source = "computed against the file's q0..q2"
     elif reference is not None and len(reference.time_ns):
         t, rt = df["time_ns"].to_numpy(np.int64), reference.time_ns
-        j = np.clip(np.searchsorted(rt, t), 1, len(rt) - 1) if len(rt) > 1 else np.zeros(len(t), int)
+        j = (
+            np.clip(np.searchsorted(rt, t), 1, len(rt) - 1)
+            if len(rt) > 1
+            else np.zeros(len(t), int)
+        )
         if len(rt) > 1:  # nearest reference sample
             j = np.where(np.abs(rt[j - 1] - t) <= np.abs(rt[j] - t), j - 1, j)
         truth, valid = reference.quat[j], reference.valid[j]
@@ -68,26 +76,60 @@ def prediction_error(
     ok &= valid & np.all(np.isfinite(truth), axis=1)
     err = np.full(len(df), np.nan)
     if np.any(ok):
-        err[ok] = np.degrees((Rotation.from_quat(pred[ok]).inv() * Rotation.from_quat(truth[ok])).magnitude())
+        err[ok] = np.degrees(
+            (Rotation.from_quat(pred[ok]).inv() * Rotation.from_quat(truth[ok])).magnitude()
+        )
     return err, source
 
 
-def send_predictions(sender: Sender, df: pd.DataFrame, meta: dict[str, Any], geometry: JointGeometry, error_deg: np.ndarray | None) -> None:
+def send_predictions(
+    sender: Sender,
+    df: pd.DataFrame,
+    meta: dict[str, Any],
+    geometry: JointGeometry,
+    error_deg: np.ndarray | None,
+) -> None:
     t = df["time_ns"].to_numpy(np.int64)
     model = str(meta.get("model_name") or meta.get("model") or "model")
     deg = np.degrees(df[PRED_ANGLES].to_numpy(np.float64))
     for i in range(3):
-        sender.static(f"/angles/q{i}/predicted", rr.SeriesLines(names=[f"q{i} predicted · {model} (deg)"], colors=[PREDICTED_COLOR], widths=[1.5]))
+        sender.static(
+            f"/angles/q{i}/predicted",
+            rr.SeriesLines(
+                names=[f"q{i} predicted · {model} (deg)"], colors=[PREDICTED_COLOR], widths=[1.5]
+            ),
+        )
         sender.scalars(f"/angles/q{i}/predicted", t, deg[:, i])
     if error_deg is not None:
-        sender.static("/error/geodesic_deg", rr.SeriesLines(names=[f"geodesic error · {model} (deg)"], colors=[(255, 120, 80)]))
+        sender.static(
+            "/error/geodesic_deg",
+            rr.SeriesLines(names=[f"geodesic error · {model} (deg)"], colors=[(255, 120, 80)]),
+        )
         sender.scalars("/error/geodesic_deg", t, error_deg)
     if "pred_std" in df.columns:
         std = df["pred_std"].to_numpy(np.float64)
         if np.any(np.isfinite(std)):
-            sender.static("/error/pred_std", rr.SeriesLines(names=[f"predicted std · {model}"], colors=[(180, 180, 255)]))
+            sender.static(
+                "/error/pred_std",
+                rr.SeriesLines(names=[f"predicted std · {model}"], colors=[(180, 180, 255)]),
+            )
             sender.scalars("/error/pred_std", t, std)
     quat = df[PRED_QUAT].to_numpy(np.float64)
-    ok = np.all(np.isfinite(quat), axis=1) & (np.linalg.norm(quat, axis=1) > 0)  # warm-up rows have none
-    log_ball(sender.rec, geometry, "/joint/ball_predicted", label=f"prediction · {model}", wireframe=True, color=(80, 220, 255, 255))
-    sender.send("/joint/ball_predicted", t[ok], rr.Transform3D.columns(quaternion=quat[ok] / np.linalg.norm(quat[ok], axis=1, keepdims=True)))
+    ok = np.all(np.isfinite(quat), axis=1) & (
+        np.linalg.norm(quat, axis=1) > 0
+    )  # warm-up rows have none
+    log_ball(
+        sender.rec,
+        geometry,
+        "/joint/ball_predicted",
+        label=f"prediction · {model}",
+        wireframe=True,
+        color=(80, 220, 255, 255),
+    )
+    sender.send(
+        "/joint/ball_predicted",
+        t[ok],
+        rr.Transform3D.columns(
+            quaternion=quat[ok] / np.linalg.norm(quat[ok], axis=1, keepdims=True)
+        ),
+    )

@@ -24,7 +24,7 @@ import pandas as pd
 import rerun as rr
 import rerun.blueprint as rrb
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     TOPIC_EVENTS,
     TOPIC_MAGNETIC,
     TOPIC_TRACKER_BASE,
@@ -71,7 +71,9 @@ class Review:
 class _Built:
     sender: Sender
     layout: Layout
-    reference: Orientation | None  # the ball's orientation: the ground truth predictions are compared with
+    reference: (
+        Orientation | None
+    )  # the ball's orientation: the ground truth predictions are compared with
     euler: str
     geometry: JointGeometry
 
@@ -90,7 +92,7 @@ def build_review(
     progress: Progress = _quiet,
 ) -> Review:
     """Build the review recording of ``source``: an ``.mcap`` log or a dataset directory (a path),
-    or an already loaded :class:`~collect.log_format.Log` / ``calibrate.dataset.Dataset``.
+    or an already loaded :class:`~joint_calib.collect.log_format.Log` / ``joint_calib.calibrate.dataset.Dataset``.
 
     ``predictions`` adds a prediction file's angles, error and a second ball. ``calibration`` (a
     JSON with ``mount_base_quat``/``mount_moving_quat``) maps a real log's relative tracker
@@ -104,7 +106,7 @@ def build_review(
     if loaded is None:
         source = Path(source)
         if source.is_dir():
-            from calibrate.dataset import load_dataset
+            from joint_calib.calibrate.dataset import load_dataset
 
             progress(f"reading dataset {source}")
             loaded = load_dataset(source)
@@ -114,7 +116,9 @@ def build_review(
     timings["read"] = time.perf_counter() - t0
     if isinstance(loaded, Log):
         kind, source = "log", loaded.path
-        built = _build_log(rec, loaded, calibration=calibration, rig_path=rig_path, progress=progress)
+        built = _build_log(
+            rec, loaded, calibration=calibration, rig_path=rig_path, progress=progress
+        )
     else:
         kind, source = "dataset", Path(loaded.path)
         built = _build_dataset(rec, loaded, rig_path=rig_path, progress=progress)
@@ -125,13 +129,23 @@ def build_review(
         layout = _add_predictions(built, Path(predictions))
         timings["predictions"] = time.perf_counter() - t1
     timings["send"] = time.perf_counter() - t0 - timings["read"] - timings.get("predictions", 0.0)
-    notes = [f"ball orientation: {reference.label}" if reference else "no ground truth: the ball is not drawn"]
+    notes = [
+        f"ball orientation: {reference.label}"
+        if reference
+        else "no ground truth: the ball is not drawn"
+    ]
     if isinstance(loaded, Log) and not loaded.recovery.complete:
-        notes.append(f"log is truncated: showing the {100 * loaded.recovery.fraction:.0f} % recovered up to its last complete chunk")
-    return Review(rec, default_blueprint(layout), kind, source, dict(built.sender.rows), notes, timings)
+        notes.append(
+            f"log is truncated: showing the {100 * loaded.recovery.fraction:.0f} % recovered up to its last complete chunk"
+        )
+    return Review(
+        rec, default_blueprint(layout), kind, source, dict(built.sender.rows), notes, timings
+    )
 
 
-def _resolve_rig(carried: Callable[[], Rig], rig_path: str | Path | None, what: str) -> tuple[Rig | None, str]:
+def _resolve_rig(
+    carried: Callable[[], Rig], rig_path: str | Path | None, what: str
+) -> tuple[Rig | None, str]:
     if rig_path is not None:
         return load_rig(rig_path), f"--rig {rig_path}"
     try:
@@ -140,12 +154,16 @@ def _resolve_rig(carried: Callable[[], Rig], rig_path: str | Path | None, what: 
         return None, "none"
 
 
-def _build_log(rec: rr.RecordingStream, log: Log, *, calibration: Any, rig_path: Any, progress: Progress) -> _Built:
+def _build_log(
+    rec: rr.RecordingStream, log: Log, *, calibration: Any, rig_path: Any, progress: Progress
+) -> _Built:
     rig, rig_source = _resolve_rig(lambda: log.rig, rig_path, "the log's rig metadata")
     if rig is None:
         rig, rig_source = load_rig(None), "the default rig (the log carries no rig metadata)"
     geometry = geometry_from_rig(rig, source=f"rig from {rig_source}")
-    mounting: Mounting | None = mounting_from_file(calibration) if calibration is not None else sim_mounting(log)
+    mounting: Mounting | None = (
+        mounting_from_file(calibration) if calibration is not None else sim_mounting(log)
+    )
     orientations = log_orientations(log, rig.joint.euler, mounting)
     mag = log.streams.get(TOPIC_MAGNETIC)
     frames_ref = np.sort(mag.log_time_ns) if mag is not None else np.array([], np.int64)
@@ -156,9 +174,19 @@ def _build_log(rec: rr.RecordingStream, log: Log, *, calibration: Any, rig_path:
         rec.send_recording_start_time_nanos(min(starts))
     progress("sending streams to rerun")
     ranges = send_log(sender, log, rig=rig, geometry=geometry, orientations=orientations)
-    doc = log_document(log, rig=rig, rig_source=rig_source, shown=[o.label for o in orientations], geometry_source=geometry.source)
-    rec.log("/metadata/session", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True)
-    sensor_count = mag["field_mT"].shape[1] if mag is not None and len(mag) else rig.magnetic.sensor_count
+    doc = log_document(
+        log,
+        rig=rig,
+        rig_source=rig_source,
+        shown=[o.label for o in orientations],
+        geometry_source=geometry.source,
+    )
+    rec.log(
+        "/metadata/session", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True
+    )
+    sensor_count = (
+        mag["field_mT"].shape[1] if mag is not None and len(mag) else rig.magnetic.sensor_count
+    )
     layout = Layout(
         sensor_count=sensor_count,
         has_world=TOPIC_TRACKER_BASE in log.streams or TOPIC_TRACKER_MOVING in log.streams,
@@ -167,10 +195,14 @@ def _build_log(rec: rr.RecordingStream, log: Log, *, calibration: Any, rig_path:
         sensor_ranges=tuple(ranges),
         title=log.path.name,
     )
-    return _Built(sender, layout, orientations[0] if orientations else None, rig.joint.euler, geometry)
+    return _Built(
+        sender, layout, orientations[0] if orientations else None, rig.joint.euler, geometry
+    )
 
 
-def _build_dataset(rec: rr.RecordingStream, ds: Any, *, rig_path: Any, progress: Progress) -> _Built:
+def _build_dataset(
+    rec: rr.RecordingStream, ds: Any, *, rig_path: Any, progress: Progress
+) -> _Built:
     from .dataset_view import dataset_orientation, ordered_frames, send_dataset
 
     rig, rig_source = _resolve_rig(lambda: ds.rig, rig_path, "the dataset's meta/info.json")
@@ -184,9 +216,18 @@ def _build_dataset(rec: rr.RecordingStream, ds: Any, *, rig_path: Any, progress:
         rec.send_recording_start_time_nanos(int(t[0]))
     progress("sending rows to rerun")
     ranges = send_dataset(sender, frames, ds.sensor_count, geometry)
-    doc = dataset_document(ds.info, path=str(ds.path), frames=frames, geometry_source=geometry.source, rig=rig)
-    rec.log("/metadata/dataset", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True)
-    layout = Layout(sensor_count=ds.sensor_count, documents=("dataset",), sensor_ranges=tuple(ranges), title=ds.path.name)
+    doc = dataset_document(
+        ds.info, path=str(ds.path), frames=frames, geometry_source=geometry.source, rig=rig
+    )
+    rec.log(
+        "/metadata/dataset", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True
+    )
+    layout = Layout(
+        sensor_count=ds.sensor_count,
+        documents=("dataset",),
+        sensor_ranges=tuple(ranges),
+        title=ds.path.name,
+    )
     return _Built(sender, layout, dataset_orientation(frames), euler, geometry)
 
 
@@ -196,27 +237,43 @@ def check_overlap(pred_ns: np.ndarray, source_ns: np.ndarray, path: str, pred_so
     if not len(pred_ns) or not len(source_ns):
         return
     if pred_ns.max() < source_ns.min() or pred_ns.min() > source_ns.max():
-        raise UserError(f"predictions (of {pred_source}) span no time of the reviewed source; pass the predictions "
-                        "of this log or dataset", path=path)
+        raise UserError(
+            f"predictions (of {pred_source}) span no time of the reviewed source; pass the predictions "
+            "of this log or dataset",
+            path=path,
+        )
 
 
 def _add_predictions(built: _Built, path: Path) -> Layout:
-    from train.predictions import read_predictions
+    from joint_calib.train.predictions import read_predictions
 
     from .predictions_view import check_predictions, prediction_error, send_predictions
 
     df, meta = read_predictions(path)
     df = check_predictions(pd.DataFrame(df), str(path))
-    check_overlap(df["time_ns"].to_numpy(np.int64), built.sender.frames.reference_ns, str(path), str(meta.get("source") or "?"))
-    error, error_source = prediction_error(df, euler=str(meta.get("euler") or built.euler), reference=built.reference)
+    check_overlap(
+        df["time_ns"].to_numpy(np.int64),
+        built.sender.frames.reference_ns,
+        str(path),
+        str(meta.get("source") or "?"),
+    )
+    error, error_source = prediction_error(
+        df, euler=str(meta.get("euler") or built.euler), reference=built.reference
+    )
     sender, layout = built.sender, built.layout
     send_predictions(sender, df, meta, built.geometry, error)
     doc = predictions_document(meta, df, path=str(path), error_deg=error, error_source=error_source)
-    sender.rec.log("/metadata/predictions", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True)
+    sender.rec.log(
+        "/metadata/predictions", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True
+    )
     return Layout(
-        sensor_count=layout.sensor_count, has_world=layout.has_world, has_events=layout.has_events,
+        sensor_count=layout.sensor_count,
+        has_world=layout.has_world,
+        has_events=layout.has_events,
         has_error=error is not None or "pred_std" in df.columns,
-        documents=(*layout.documents, "predictions"), sensor_ranges=layout.sensor_ranges, title=layout.title,
+        documents=(*layout.documents, "predictions"),
+        sensor_ranges=layout.sensor_ranges,
+        title=layout.title,
     )
 
 
@@ -229,7 +286,9 @@ def save_review(review: Review, out: str | Path) -> Path:
     if out.suffix != ".rrd":
         raise UserError("output must end in .rrd (a Rerun recording)", path=out)
     if not out.parent.exists():
-        raise UserError("output folder does not exist; create it or choose another --save path", path=out)
+        raise UserError(
+            "output folder does not exist; create it or choose another --save path", path=out
+        )
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     review.rec.save(tmp, default_blueprint=review.blueprint)
     review.rec.flush()
@@ -248,11 +307,15 @@ def has_display() -> bool:
 def spawn_review(review: Review, *, port: int = 9876) -> None:
     """Open the native Rerun viewer and stream the recording into it."""
     if not has_display():
-        raise UserError("no display ($DISPLAY and $WAYLAND_DISPLAY are unset); use --serve to view in a browser or --save OUT.rrd")
+        raise UserError(
+            "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); use --serve to view in a browser or --save OUT.rrd"
+        )
     try:
         review.rec.spawn(port=port, default_blueprint=review.blueprint)
     except Exception as exc:  # noqa: BLE001 - the SDK raises plain RuntimeError/OSError variants
-        raise UserError(f"cannot start the Rerun viewer ({exc}); use --save OUT.rrd and open it with `rerun OUT.rrd`") from None
+        raise UserError(
+            f"cannot start the Rerun viewer ({exc}); use --save OUT.rrd and open it with `rerun OUT.rrd`"
+        ) from None
     review.rec.flush()
 
 
@@ -273,7 +336,14 @@ class Served:
     web_url: str
 
 
-def serve_review(review: Review, *, host: str, grpc_port: int = 9876, web_port: int = 9090, open_browser: bool = False) -> Served:
+def serve_review(
+    review: Review,
+    *,
+    host: str,
+    grpc_port: int = 9876,
+    web_port: int = 9090,
+    open_browser: bool = False,
+) -> Served:
     """Serve the recording over gRPC and a web viewer over HTTP; returns the URLs to open.
 
     The gRPC server keeps the whole recording in memory so browsers that connect later get all of
@@ -281,7 +351,9 @@ def serve_review(review: Review, *, host: str, grpc_port: int = 9876, web_port: 
     """
     for port, what in ((grpc_port, "--grpc-port"), (web_port, "--web-port")):
         if not port_is_free(port):
-            raise UserError(f"port {port} is already in use (another viewer or server?); choose another with {what}")
+            raise UserError(
+                f"port {port} is already in use (another viewer or server?); choose another with {what}"
+            )
     try:
         url = review.rec.serve_grpc(
             grpc_port=grpc_port,
@@ -289,9 +361,13 @@ def serve_review(review: Review, *, host: str, grpc_port: int = 9876, web_port: 
             server_memory_limit="50%",
             cors_allow_origin=[f"http://*:{web_port}", f"https://*:{web_port}"],
         )
-        grpc_url = url.replace("127.0.0.1", host).replace("localhost", host).replace("0.0.0.0", host)
+        grpc_url = (
+            url.replace("127.0.0.1", host).replace("localhost", host).replace("0.0.0.0", host)
+        )
         rr.serve_web_viewer(web_port=web_port, open_browser=open_browser, connect_to=grpc_url)
     except Exception as exc:  # noqa: BLE001 - port in use and friends
-        raise UserError(f"cannot serve the recording ({exc}); choose other ports with --grpc-port/--web-port") from None
+        raise UserError(
+            f"cannot serve the recording ({exc}); choose other ports with --grpc-port/--web-port"
+        ) from None
     review.rec.flush()
     return Served(grpc_url, f"http://{host}:{web_port}/?url={quote(grpc_url, safe='')}")

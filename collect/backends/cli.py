@@ -26,8 +26,15 @@ def _trackers(rig: Any) -> tuple[list[dict[str, Any]] | None, str | None]:
     if rig is not None:
         roles = {rig.trackers.base_serial: "base", rig.trackers.moving_serial: "moving"}
     return [
-        {"index": d.index, "class": d.class_name, "serial": d.serial, "connected": d.connected,
-         "pose_valid": d.pose_valid, "tracking_result": d.result_name, "rig_role": roles.get(d.serial, "")}
+        {
+            "index": d.index,
+            "class": d.class_name,
+            "serial": d.serial,
+            "connected": d.connected,
+            "pose_valid": d.pose_valid,
+            "tracking_result": d.result_name,
+            "rig_role": roles.get(d.serial, ""),
+        }
         for d in devices
     ], None
 
@@ -44,16 +51,25 @@ def _i2c(rig: Any) -> dict[str, Any]:
     found = tle493d.scan_bus(tle493d.open_bus, cfg.bus, cfg.switch_address, channels)
     wanted = [(s.channel, s.address) for s in cfg.sensors]
     return {
-        "bus": cfg.bus, "switch": cfg.switch, "switch_address": f"{cfg.switch_address:#04x}",
+        "bus": cfg.bus,
+        "switch": cfg.switch,
+        "switch_address": f"{cfg.switch_address:#04x}",
         "found": [{"channel": c, "address": f"{a:#04x}"} for c, a in found],
-        "configured": [{"sensor_id": sid, "channel": c, "address": f"{a:#04x}", "found": (c, a) in found}
-                       for sid, (c, a) in zip(rig.magnetic.sensor_ids, wanted, strict=True)],
+        "configured": [
+            {"sensor_id": sid, "channel": c, "address": f"{a:#04x}", "found": (c, a) in found}
+            for sid, (c, a) in zip(rig.magnetic.sensor_ids, wanted, strict=True)
+        ],
     }
 
 
 @click.command()
-@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None,
-              help="Rig file: mark its trackers, and check its I2C sensors and rosbridge links.")
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Rig file: mark its trackers, and check its I2C sensors and rosbridge links.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
 def devices(rig_path: Path | None, as_json: bool) -> None:
     """List the hardware this computer sees: Vive trackers, TLE493D sensors, rosbridge.
@@ -83,7 +99,10 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
         if err:
             problems.append(err)
         elif rig is not None:
-            for role, serial in (("base", rig.trackers.base_serial), ("moving", rig.trackers.moving_serial)):
+            for role, serial in (
+                ("base", rig.trackers.base_serial),
+                ("moving", rig.trackers.moving_serial),
+            ):
                 if not any(t["serial"] == serial and t["connected"] for t in trackers or []):
                     problems.append(f"trackers.{role}_serial: tracker {serial} is not connected")
 
@@ -94,7 +113,9 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
             problems.append(i2c["error"])
         for s in i2c.get("configured", []):
             if not s["found"]:
-                problems.append(f"magnetic.i2c.sensors: sensor {s['sensor_id']} (channel {s['channel']}, address {s['address']}) does not answer")
+                problems.append(
+                    f"magnetic.i2c.sensors: sensor {s['sensor_id']} (channel {s['channel']}, address {s['address']}) does not answer"
+                )
 
     if rig is not None:
         from ..devices import WallClock
@@ -112,22 +133,30 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(report, indent=2))
     elif not report:
-        click.echo(f"{rig_path}: every source and sink of this rig is simulated or off; no hardware to check")
+        click.echo(
+            f"{rig_path}: every source and sink of this rig is simulated or off; no hardware to check"
+        )
     else:
         _print(report)
     if problems:
-        raise DeviceError(problems[0] + (f" (+{len(problems) - 1} more, see above)" if len(problems) > 1 else ""))
+        raise DeviceError(
+            problems[0] + (f" (+{len(problems) - 1} more, see above)" if len(problems) > 1 else "")
+        )
 
 
 def _print(report: dict[str, Any]) -> None:
     trackers = report.get("trackers")
     if isinstance(trackers, list):
         click.echo("Tracked devices (SteamVR):")
-        head = f"  {'index':>5}  {'class':<18} {'serial':<20} {'connected':<9}  {'tracking':<24} rig"
+        head = (
+            f"  {'index':>5}  {'class':<18} {'serial':<20} {'connected':<9}  {'tracking':<24} rig"
+        )
         click.echo(head)
         for t in trackers:
-            click.echo(f"  {t['index']:>5}  {t['class']:<18} {t['serial']:<20} {'yes' if t['connected'] else 'no':<9}  "
-                       f"{t['tracking_result']:<24} {t['rig_role']}")
+            click.echo(
+                f"  {t['index']:>5}  {t['class']:<18} {t['serial']:<20} {'yes' if t['connected'] else 'no':<9}  "
+                f"{t['tracking_result']:<24} {t['rig_role']}"
+            )
         if not trackers:
             click.echo("  (none: switch the trackers on and pair them in SteamVR)")
     elif isinstance(trackers, dict):
@@ -137,9 +166,12 @@ def _print(report: dict[str, Any]) -> None:
     elif "i2c" in report:
         i2c = report["i2c"]
         found = ", ".join(f"channel {f['channel']}: {f['address']}" for f in i2c["found"]) or "none"
-        click.echo(f"I2C bus {i2c['bus']}, {i2c['switch']} at {i2c['switch_address']}: TLE493D found on {found}")
+        click.echo(
+            f"I2C bus {i2c['bus']}, {i2c['switch']} at {i2c['switch_address']}: TLE493D found on {found}"
+        )
         for s in i2c["configured"]:
-            click.echo(f"  sensor {s['sensor_id']}: channel {s['channel']} address {s['address']}: {'ok' if s['found'] else 'MISSING'}")
+            click.echo(
+                f"  sensor {s['sensor_id']}: channel {s['channel']} address {s['address']}: {'ok' if s['found'] else 'MISSING'}"
+            )
     for what, state in report.get("rosbridge", {}).items():
         click.echo(f"rosbridge ({what}): {state}")
-

@@ -37,10 +37,23 @@ from ..devices import Clock, DeviceStatus, TrackerSource
 from ..log_format import TRACKING_RUNNING_OK, TrackerBatch
 from .ticker import Ticker
 
-CLASS_NAMES = {0: "Invalid", 1: "HMD", 2: "Controller", 3: "GenericTracker", 4: "TrackingReference", 5: "DisplayRedirect"}
+CLASS_NAMES = {
+    0: "Invalid",
+    1: "HMD",
+    2: "Controller",
+    3: "GenericTracker",
+    4: "TrackingReference",
+    5: "DisplayRedirect",
+}
 CLASS_GENERIC_TRACKER = 3
-RESULT_NAMES = {1: "Uninitialized", 100: "Calibrating_InProgress", 101: "Calibrating_OutOfRange", 200: "Running_OK",
-                201: "Running_OutOfRange", 300: "Fallback_RotationOnly"}
+RESULT_NAMES = {
+    1: "Uninitialized",
+    100: "Calibrating_InProgress",
+    101: "Calibrating_OutOfRange",
+    200: "Running_OK",
+    201: "Running_OutOfRange",
+    300: "Fallback_RotationOnly",
+}
 MAX_DEVICES = 64  # openvr.k_unMaxTrackedDeviceCount
 
 
@@ -92,25 +105,39 @@ def _openvr() -> Any:
     except ImportError:
         raise DeviceError(
             "trackers.source = \"openvr\" needs the openvr package: pip install 'joint-calib[robot]' "
-            "(or set trackers.source = \"sim\")"
+            '(or set trackers.source = "sim")'
         ) from None
     except OSError as exc:  # the bundled libopenvr_api could not be loaded
-        raise DeviceError(f"trackers.source = \"openvr\": cannot load the OpenVR library ({exc}); set trackers.source = \"sim\"") from None
+        raise DeviceError(
+            f'trackers.source = "openvr": cannot load the OpenVR library ({exc}); set trackers.source = "sim"'
+        ) from None
     return openvr
 
 
 def init_error_message(exc: Exception) -> str:
     """One line for an ``openvr.init`` failure: what is missing and how to go on."""
     name = type(exc).__name__.removeprefix("InitError_")
-    if name in ("Init_PathRegistryNotFound", "Init_InstallationNotFound", "Init_VRClientDLLNotFound", "Init_FileNotFound"):
+    if name in (
+        "Init_PathRegistryNotFound",
+        "Init_InstallationNotFound",
+        "Init_VRClientDLLNotFound",
+        "Init_FileNotFound",
+    ):
         what = "SteamVR is not installed or not set up for this user"
-    elif name in ("Init_NoServerForBackgroundApp", "IPC_ServerInitFailed", "IPC_ConnectFailed", "Init_HmdNotFound",
-                  "Init_HmdNotFoundPresenceFailed"):
+    elif name in (
+        "Init_NoServerForBackgroundApp",
+        "IPC_ServerInitFailed",
+        "IPC_ConnectFailed",
+        "Init_HmdNotFound",
+        "Init_HmdNotFoundPresenceFailed",
+    ):
         what = "SteamVR is not running"
     else:
         what = "SteamVR did not accept the connection"
-    return (f"trackers.source = \"openvr\": {what} (OpenVR {name}); start SteamVR with both trackers switched on "
-            "and try again, or set trackers.source = \"sim\" to record without trackers")
+    return (
+        f'trackers.source = "openvr": {what} (OpenVR {name}); start SteamVR with both trackers switched on '
+        'and try again, or set trackers.source = "sim" to record without trackers'
+    )
 
 
 # ---- pure helpers ---------------------------------------------------------------------------
@@ -170,8 +197,16 @@ def list_devices(system: Any) -> list[TrackedDevice]:
             serial = system.getStringTrackedDeviceProperty(i, openvr.Prop_SerialNumber_String)
         except openvr.error_code.TrackedPropertyError:
             serial = ""
-        out.append(TrackedDevice(i, cls, serial, bool(system.isTrackedDeviceConnected(i)),
-                                 bool(poses[i].bPoseIsValid), int(poses[i].eTrackingResult)))
+        out.append(
+            TrackedDevice(
+                i,
+                cls,
+                serial,
+                bool(system.isTrackedDeviceConnected(i)),
+                bool(poses[i].bPoseIsValid),
+                int(poses[i].eTrackingResult),
+            )
+        )
     return out
 
 
@@ -208,17 +243,23 @@ class OpenVRTrackerSource(TrackerSource):
         self.system = connect_system()
         try:
             devices = list_devices(self.system)
-            trackers = [d for d in devices if d.device_class == CLASS_GENERIC_TRACKER and d.connected]
+            trackers = [
+                d for d in devices if d.device_class == CLASS_GENERIC_TRACKER and d.connected
+            ]
             indices = []
             for role, serial in zip(("base", "moving"), self.serials, strict=True):
                 match = [d for d in devices if d.serial == serial]
                 if match and match[0].device_class != CLASS_GENERIC_TRACKER:
-                    raise DeviceError(f"trackers.{role}_serial: {serial} is a {match[0].class_name}, not a GenericTracker; "
-                                      "use a Vive tracker's serial (joint-calib devices lists them)")
+                    raise DeviceError(
+                        f"trackers.{role}_serial: {serial} is a {match[0].class_name}, not a GenericTracker; "
+                        "use a Vive tracker's serial (joint-calib devices lists them)"
+                    )
                 if not match or not match[0].connected:
                     seen = ", ".join(f"{d.serial} (index {d.index})" for d in trackers) or "none"
-                    raise DeviceError(f"trackers.{role}_serial: tracker {serial} is not connected; connected trackers: {seen}; "
-                                      "switch it on or correct the serial (joint-calib devices lists them)")
+                    raise DeviceError(
+                        f"trackers.{role}_serial: tracker {serial} is not connected; connected trackers: {seen}; "
+                        "switch it on or correct the serial (joint-calib devices lists them)"
+                    )
                 indices.append(match[0].index)
         except BaseException:
             self._shutdown()
@@ -239,8 +280,13 @@ class OpenVRTrackerSource(TrackerSource):
         self._connected = False
 
     def describe(self) -> dict[str, Any]:
-        return {"backend": "openvr", "serials": list(self.serials), "indices": list(self.indices or ()),
-                "universe": "standing", "rate_hz": self.rate_hz}
+        return {
+            "backend": "openvr",
+            "serials": list(self.serials),
+            "indices": list(self.indices or ()),
+            "universe": "standing",
+            "rate_hz": self.rate_hz,
+        }
 
     def status(self) -> DeviceStatus:
         ok = self._last_ok
@@ -257,7 +303,9 @@ class OpenVRTrackerSource(TrackerSource):
         t = self.clock.now_ns()
         self.system.getDeviceToAbsoluteTrackingPose(self._universe, 0.0, self._poses)
         p = [self._poses[i] for i in self.indices]
-        m34 = np.stack([np.ctypeslib.as_array(x.mDeviceToAbsoluteTracking.m) for x in p]).astype(float)
+        m34 = np.stack([np.ctypeslib.as_array(x.mDeviceToAbsoluteTracking.m) for x in p]).astype(
+            float
+        )
         pos, quat = pose_matrices_to_pose(m34)
         valid = np.array([[bool(x.bPoseIsValid) for x in p]])
         connected = np.array([[bool(x.bDeviceIsConnected) for x in p]])
@@ -274,10 +322,18 @@ class OpenVRTrackerSource(TrackerSource):
         if self._last_ok is not None:
             for k, role in enumerate(("base", "moving")):
                 if self._last_ok[k] and not ok[k]:
-                    why = "disconnected" if not connected[k] else RESULT_NAMES.get(int(result[k]), str(result[k]))
-                    self._events.append((t, "WARNING", f"{role} tracker {self.serials[k]}: tracking lost ({why})"))
+                    why = (
+                        "disconnected"
+                        if not connected[k]
+                        else RESULT_NAMES.get(int(result[k]), str(result[k]))
+                    )
+                    self._events.append(
+                        (t, "WARNING", f"{role} tracker {self.serials[k]}: tracking lost ({why})")
+                    )
                 elif not self._last_ok[k] and ok[k]:
-                    self._events.append((t, "INFO", f"{role} tracker {self.serials[k]}: tracking regained"))
+                    self._events.append(
+                        (t, "INFO", f"{role} tracker {self.serials[k]}: tracking regained")
+                    )
         self._last_ok = ok
 
     def read(self) -> TrackerBatch:

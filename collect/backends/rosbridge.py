@@ -55,7 +55,9 @@ def _roslibpy() -> Any:
     try:
         import roslibpy
     except ImportError:
-        raise DeviceError("the rosbridge backends need roslibpy: pip install 'joint-calib[robot]'") from None
+        raise DeviceError(
+            "the rosbridge backends need roslibpy: pip install 'joint-calib[robot]'"
+        ) from None
     return roslibpy
 
 
@@ -163,15 +165,27 @@ class RosbridgeLink:
             if self._lost_at is None:
                 self._lost_at = t
                 self.losses += 1
-                self.events.append((t, "WARNING", f"{self.what}: rosbridge connection to {self.url} lost; reconnecting "
-                                                  f"(back-off up to {self.cfg.reconnect_max_delay_s:g} s)"))
+                self.events.append(
+                    (
+                        t,
+                        "WARNING",
+                        f"{self.what}: rosbridge connection to {self.url} lost; reconnecting "
+                        f"(back-off up to {self.cfg.reconnect_max_delay_s:g} s)",
+                    )
+                )
 
     def _on_ready(self, *_: Any) -> None:
         t = self.clock.now_ns()
         with self._lock:
             if self._lost_at is not None:
                 gap = (t - self._lost_at) / 1e9
-                self.events.append((t, "INFO", f"{self.what}: rosbridge reconnected to {self.url} after a {gap:.1f} s gap"))
+                self.events.append(
+                    (
+                        t,
+                        "INFO",
+                        f"{self.what}: rosbridge reconnected to {self.url} after a {gap:.1f} s gap",
+                    )
+                )
                 self._lost_at = None
 
     @property
@@ -202,7 +216,9 @@ class RosbridgeMagneticSource(MagneticSource):
     def __init__(self, rig: Rig, clock: Clock):
         super().__init__()
         if rig.magnetic.rosbridge is None:
-            raise DeviceError("magnetic.rosbridge: missing; the rosbridge source needs a [magnetic.rosbridge] table")
+            raise DeviceError(
+                "magnetic.rosbridge: missing; the rosbridge source needs a [magnetic.rosbridge] table"
+            )
         self.rig, self.clock = rig, clock
         self.cfg = rig.magnetic.rosbridge
         self.joint_id = self.cfg.joint_id if self.cfg.joint_id is not None else rig.joint.id
@@ -228,7 +244,9 @@ class RosbridgeMagneticSource(MagneticSource):
         topic.subscribe(self._on_message)
         self._topics.append(topic)
         if self.cfg.tracking_loss_topic:
-            loss = roslibpy.Topic(self.link.ros, self.cfg.tracking_loss_topic, self.cfg.tracking_loss_type)
+            loss = roslibpy.Topic(
+                self.link.ros, self.cfg.tracking_loss_topic, self.cfg.tracking_loss_type
+            )
             loss.subscribe(self._on_tracking_loss)
             self._topics.append(loss)
         self._connected = True
@@ -244,13 +262,23 @@ class RosbridgeMagneticSource(MagneticSource):
         self._connected = False
 
     def describe(self) -> dict[str, Any]:
-        return {"backend": "rosbridge", "url": self.link.url, "topic": self.cfg.topic, "type": self.cfg.message_type,
-                "joint_id": self.joint_id, "tracking_loss_topic": self.cfg.tracking_loss_topic}
+        return {
+            "backend": "rosbridge",
+            "url": self.link.url,
+            "topic": self.cfg.topic,
+            "type": self.cfg.message_type,
+            "joint_id": self.joint_id,
+            "tracking_loss_topic": self.cfg.tracking_loss_topic,
+        }
 
     def status(self) -> DeviceStatus:
         state = "ok" if self.link.is_connected else "lost"
-        return DeviceStatus(self.name, state, "" if state == "ok" else f"reconnecting to {self.link.url}",
-                            {"received": self.received, "losses": self.link.losses})
+        return DeviceStatus(
+            self.name,
+            state,
+            "" if state == "ok" else f"reconnecting to {self.link.url}",
+            {"received": self.received, "losses": self.link.losses},
+        )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
         with self._cv:
@@ -300,7 +328,9 @@ class RosbridgeMagneticSource(MagneticSource):
             same = present & np.all(field == self._last_raw, axis=1)
             self._identical = np.where(same, self._identical + 1, 0)
         self._last_raw = field.copy()
-        status |= np.where(self._identical >= FROZEN_IDENTICAL_RUN, SENSOR_FROZEN, 0).astype(np.uint32)
+        status |= np.where(self._identical >= FROZEN_IDENTICAL_RUN, SENSOR_FROZEN, 0).astype(
+            np.uint32
+        )
         return status
 
     def _on_tracking_loss(self, msg: dict[str, Any]) -> None:
@@ -309,8 +339,16 @@ class RosbridgeMagneticSource(MagneticSource):
         with self._cv:
             if lost != self._tracking_lost:
                 if lost or self._tracking_lost is not None:
-                    text = "robot reports tracking lost" if lost else "robot reports tracking regained"
-                    self._events.append((t, "WARNING" if lost else "INFO", f"{self.cfg.tracking_loss_topic}: {text}"))
+                    text = (
+                        "robot reports tracking lost" if lost else "robot reports tracking regained"
+                    )
+                    self._events.append(
+                        (
+                            t,
+                            "WARNING" if lost else "INFO",
+                            f"{self.cfg.tracking_loss_topic}: {text}",
+                        )
+                    )
                 self._tracking_lost = lost
 
     # -- reading
@@ -322,8 +360,14 @@ class RosbridgeMagneticSource(MagneticSource):
             self._queue.clear()
         s = len(self.sensor_ids)
         if not items:
-            return MagneticBatch(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, s, 3), np.float32),
-                                 np.zeros((0, s), np.uint32), np.zeros((0, s), np.float32), np.zeros((0, s), np.uint32))
+            return MagneticBatch(
+                np.zeros(0, np.int64),
+                np.zeros(0, np.int64),
+                np.zeros((0, s, 3), np.float32),
+                np.zeros((0, s), np.uint32),
+                np.zeros((0, s), np.float32),
+                np.zeros((0, s), np.uint32),
+            )
         log_t = np.array([i[0] for i in items], np.int64)
         pub_t = np.array([i[1] for i in items], np.int64)
         field = np.stack([i[2] for i in items]).astype(np.float32)
@@ -342,7 +386,9 @@ class RosbridgeRobotSink(RobotSink):
     def __init__(self, rig: Rig, clock: Clock, *, dry_run: bool = False):
         super().__init__()
         if rig.robot.rosbridge is None:
-            raise DeviceError("robot.rosbridge: missing; the rosbridge sink needs a [robot.rosbridge] table")
+            raise DeviceError(
+                "robot.rosbridge: missing; the rosbridge sink needs a [robot.rosbridge] table"
+            )
         self.rig, self.clock = rig, clock
         self.cfg = rig.robot.rosbridge
         self.guard = TargetGuard.for_rig(rig)
@@ -360,7 +406,9 @@ class RosbridgeRobotSink(RobotSink):
         roslibpy = _roslibpy()
         self.link.connect()
         if not self.dry_run:
-            self.topic = roslibpy.Topic(self.link.ros, self.cfg.topic, self.cfg.message_type, queue_size=1)
+            self.topic = roslibpy.Topic(
+                self.link.ros, self.cfg.topic, self.cfg.message_type, queue_size=1
+            )
             self.topic.advertise()
         self._connected = True
 
@@ -375,14 +423,24 @@ class RosbridgeRobotSink(RobotSink):
         self._connected = False
 
     def describe(self) -> dict[str, Any]:
-        return {"backend": "rosbridge", "url": self.link.url, "topic": self.cfg.topic, "type": self.cfg.message_type,
-                "joint_names": list(self.rig.robot.joint_names), "max_speed": self.guard.max_speed,
-                "dry_run": self.dry_run}
+        return {
+            "backend": "rosbridge",
+            "url": self.link.url,
+            "topic": self.cfg.topic,
+            "type": self.cfg.message_type,
+            "joint_names": list(self.rig.robot.joint_names),
+            "max_speed": self.guard.max_speed,
+            "dry_run": self.dry_run,
+        }
 
     def status(self) -> DeviceStatus:
         state = "ok" if self.link.is_connected else "lost"
-        return DeviceStatus(self.name, state, "holding the last target" if self._holding else "",
-                            {"sent": self.sent, "clamped": self.guard.clamped})
+        return DeviceStatus(
+            self.name,
+            state,
+            "holding the last target" if self._holding else "",
+            {"sent": self.sent, "clamped": self.guard.clamped},
+        )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
         with self._lock:
@@ -394,8 +452,13 @@ class RosbridgeRobotSink(RobotSink):
         if self.cfg.ros_version == 1:
             header["seq"] = self._seq
         self._seq += 1
-        return {"header": header, "name": list(self.rig.robot.joint_names), "position": [float(v) for v in q],
-                "velocity": [], "effort": []}
+        return {
+            "header": header,
+            "name": list(self.rig.robot.joint_names),
+            "position": [float(v) for v in q],
+            "velocity": [],
+            "effort": [],
+        }
 
     def send(self, targets: TargetBatch) -> TargetBatch | None:
         """Publish ``targets`` after the guard; returns what was (or in a dry run would be)
@@ -410,7 +473,13 @@ class RosbridgeRobotSink(RobotSink):
             t = int(targets.publish_time_ns[-1])
             with self._lock:
                 if not self._holding:
-                    self._events.append((t, "WARNING", "robot: rosbridge disconnected; not commanding, the robot holds its last target"))
+                    self._events.append(
+                        (
+                            t,
+                            "WARNING",
+                            "robot: rosbridge disconnected; not commanding, the robot holds its last target",
+                        )
+                    )
                 self._holding = True
                 self.held += len(targets)
             if self.guard.last_q is not None:
@@ -419,7 +488,13 @@ class RosbridgeRobotSink(RobotSink):
         safe, events = self.guard.apply(targets)
         with self._lock:
             if self._holding:
-                self._events.append((int(targets.publish_time_ns[0]), "INFO", "robot: rosbridge back; commanding again"))
+                self._events.append(
+                    (
+                        int(targets.publish_time_ns[0]),
+                        "INFO",
+                        "robot: rosbridge back; commanding again",
+                    )
+                )
                 self._holding = False
             self._events.extend(events)
         if self.dry_run:
@@ -440,4 +515,3 @@ def check_rosbridge(cfg: RosbridgeConfig, clock: Clock, what: str) -> str:
     finally:
         link.close()
     return "reachable"
-

@@ -59,7 +59,12 @@ class TargetGuard:
     and is only clamped to the limits.
     """
 
-    def __init__(self, limits: BoxLimits | PolygonLimits, max_speed: float, joint_names: list[str] | None = None):
+    def __init__(
+        self,
+        limits: BoxLimits | PolygonLimits,
+        max_speed: float,
+        joint_names: list[str] | None = None,
+    ):
         self.limits = limits
         self.max_speed = float(max_speed)
         self.joint_names = joint_names or ["q0", "q1", "q2"]
@@ -102,16 +107,30 @@ class TargetGuard:
             if why:
                 self.clamped += 1
                 if self._run == 0:
-                    want = ", ".join(f"{n}={v:+.3f}" for n, v in zip(self.joint_names, q_in[i], strict=True))
+                    want = ", ".join(
+                        f"{n}={v:+.3f}" for n, v in zip(self.joint_names, q_in[i], strict=True)
+                    )
                     got = ", ".join(f"{v:+.3f}" for v in q)
-                    events.append((t, "WARNING", f"target clamped ({'; '.join(why)}): wanted {want} rad, sent {got}"))
+                    events.append(
+                        (
+                            t,
+                            "WARNING",
+                            f"target clamped ({'; '.join(why)}): wanted {want} rad, sent {got}",
+                        )
+                    )
                     self._run_start_ns = t
                 self._run += 1
                 self._run_last_ns = t
             elif self._run:
                 span = (self._run_last_ns - self._run_start_ns) / 1e9
-                events.append((t, "INFO", f"{self._run} target{'s' if self._run > 1 else ''} in a row clamped over "
-                                          f"{span:.2f} s; targets pass unclamped again"))
+                events.append(
+                    (
+                        t,
+                        "INFO",
+                        f"{self._run} target{'s' if self._run > 1 else ''} in a row clamped over "
+                        f"{span:.2f} s; targets pass unclamped again",
+                    )
+                )
                 self._run = 0
             out[i] = q
             self.last_q, self.last_t_ns = q.copy(), t

@@ -114,7 +114,9 @@ class SMBusLike(Protocol):
 
     def write_byte(self, i2c_addr: int, value: int, force: bool | None = None) -> None: ...
     def read_byte(self, i2c_addr: int, force: bool | None = None) -> int: ...
-    def write_i2c_block_data(self, i2c_addr: int, register: int, data: list[int], force: bool | None = None) -> None: ...
+    def write_i2c_block_data(
+        self, i2c_addr: int, register: int, data: list[int], force: bool | None = None
+    ) -> None: ...
     def i2c_rdwr(self, *i2c_msgs: Any) -> None: ...
     def close(self) -> None: ...
 
@@ -156,7 +158,13 @@ def odd_parity_bit(values: bytes | list[int]) -> int:
 def config_parity(regs: bytes | list[int], config_without_cp: int) -> int:
     """CP: odd parity over 0x07..0x0C, 0x0D without WA, 0x0E without TST, 0x0F without PH and
     the Config register itself (user manual; Infineon's library computes it the same way)."""
-    covered = [*regs[0x07:0x0D], regs[0x0D] & 0x7F, regs[0x0E] & 0x3F, regs[0x0F] & 0x3F, config_without_cp & 0xFE]
+    covered = [
+        *regs[0x07:0x0D],
+        regs[0x0D] & 0x7F,
+        regs[0x0E] & 0x3F,
+        regs[0x0F] & 0x3F,
+        config_without_cp & 0xFE,
+    ]
     return odd_parity_bit(covered)
 
 
@@ -233,12 +241,34 @@ class SensorInitError(Exception):
 class TLE493D:
     """One TLE493D-W2B6 behind a switch channel: configure, read, reset. Reads never raise."""
 
-    def __init__(self, bus: SMBusLike, switch: TCA954x, channel: int, address: int, clock: Clock, *,
-                 lsb_mT: float = 0.13, range_mT: float = 160.0, negate_z: bool = True, check_parity: bool = True):
+    def __init__(
+        self,
+        bus: SMBusLike,
+        switch: TCA954x,
+        channel: int,
+        address: int,
+        clock: Clock,
+        *,
+        lsb_mT: float = 0.13,
+        range_mT: float = 160.0,
+        negate_z: bool = True,
+        check_parity: bool = True,
+    ):
         if address not in IICADR_BITS:
             raise ValueError(f"address {address:#04x} is not a TLE493D-W2B6 address")
-        self.bus, self.switch, self.channel, self.address, self.clock = bus, switch, channel, address, clock
-        self.lsb_mT, self.range_mT, self.negate_z, self.check_parity = lsb_mT, range_mT, negate_z, check_parity
+        self.bus, self.switch, self.channel, self.address, self.clock = (
+            bus,
+            switch,
+            channel,
+            address,
+            clock,
+        )
+        self.lsb_mT, self.range_mT, self.negate_z, self.check_parity = (
+            lsb_mT,
+            range_mT,
+            negate_z,
+            check_parity,
+        )
         self.mod1 = 0
         self.config = 0
         self._last_frame: int | None = None
@@ -253,7 +283,12 @@ class TLE493D:
 
         Raises ``OSError`` (no answer) or :class:`SensorInitError` (wrong read-back)."""
         self.switch.select(self.channel)
-        mod1 = (IICADR_BITS[self.address] << 5) | MOD1_PR_1BYTE | MOD1_INT_DISABLED | MOD1_MODE_MASTER_CONTROLLED
+        mod1 = (
+            (IICADR_BITS[self.address] << 5)
+            | MOD1_PR_1BYTE
+            | MOD1_INT_DISABLED
+            | MOD1_MODE_MASTER_CONTROLLED
+        )
         mod1 |= fuse_parity(mod1, 0) << 7  # PRD is 000 after power-up; checked below
         self.bus.write_i2c_block_data(self.address, REG_MOD1, [mod1])
         regs = _read_block(self.bus, self.address, REGISTER_COUNT)
@@ -274,7 +309,9 @@ class TLE493D:
             )
         diag = regs[REG_DIAG]
         if not (diag & DIAG_FF and diag & DIAG_CF) or diag & DIAG_T:
-            raise SensorInitError(f"diagnosis {diag:#04x}: fuse/config parity not confirmed or test mode set")
+            raise SensorInitError(
+                f"diagnosis {diag:#04x}: fuse/config parity not confirmed or test mode set"
+            )
         self.mod1, self.config = mod1, config
         self._last_read_ok = True  # the read above started the conversion the next read returns
         self._last_frame = diag & DIAG_FRM
@@ -367,10 +404,14 @@ def _status_text(bits: int) -> str:
 class TLE493DMagneticSource(MagneticSource):
     """All sensors of the joint read in turn at ``magnetic.rate_hz`` on the recorder's clock."""
 
-    def __init__(self, rig: Rig, clock: Clock, *, bus_opener: Callable[[int | str], SMBusLike] | None = None):
+    def __init__(
+        self, rig: Rig, clock: Clock, *, bus_opener: Callable[[int | str], SMBusLike] | None = None
+    ):
         super().__init__()
         if rig.magnetic.i2c is None:
-            raise DeviceError("magnetic.i2c: missing; the tle493d-i2c source needs a [magnetic.i2c] table")
+            raise DeviceError(
+                "magnetic.i2c: missing; the tle493d-i2c source needs a [magnetic.i2c] table"
+            )
         self.cfg: I2CConfig = rig.magnetic.i2c
         self.rig, self.clock = rig, clock
         self.rate_hz = rig.magnetic.rate_hz
@@ -406,8 +447,17 @@ class TLE493DMagneticSource(MagneticSource):
             ) from None
         m = self.rig.magnetic
         self.sensors = [
-            TLE493D(self.bus, self.switch, s.channel, s.address, self.clock, lsb_mT=m.lsb_mT, range_mT=m.range_mT,
-                    negate_z=m.negate_z, check_parity=self.cfg.check_parity)
+            TLE493D(
+                self.bus,
+                self.switch,
+                s.channel,
+                s.address,
+                self.clock,
+                lsb_mT=m.lsb_mT,
+                range_mT=m.range_mT,
+                negate_z=m.negate_z,
+                check_parity=self.cfg.check_parity,
+            )
             for s in self.cfg.sensors
         ]
         missing = []
@@ -420,10 +470,15 @@ class TLE493DMagneticSource(MagneticSource):
                 missing.append(f"{self._where(k)} rejected its configuration ({exc})")
         if missing:
             self._close_bus()
-            found = scan_bus(self._open or open_bus, self.cfg.bus, self.cfg.switch_address, channels)
+            found = scan_bus(
+                self._open or open_bus, self.cfg.bus, self.cfg.switch_address, channels
+            )
             seen = ", ".join(f"ch{c}:{a:#04x}" for c, a in found) or "none"
-            raise DeviceError(f"magnetic.i2c.sensors: {missing[0]}" + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else "")
-                              + f"; TLE493D found on {bus_name}: {seen}")
+            raise DeviceError(
+                f"magnetic.i2c.sensors: {missing[0]}"
+                + (f" (+{len(missing) - 1} more)" if len(missing) > 1 else "")
+                + f"; TLE493D found on {bus_name}: {seen}"
+            )
         self._deselect()
         self._connected = True
 
@@ -454,7 +509,10 @@ class TLE493DMagneticSource(MagneticSource):
             "bus": self.cfg.bus,
             "switch": self.cfg.switch,
             "switch_address": self.cfg.switch_address,
-            "sensors": [{"id": i, "channel": s.channel, "address": s.address} for i, s in zip(self.sensor_ids, self.cfg.sensors, strict=True)],
+            "sensors": [
+                {"id": i, "channel": s.channel, "address": s.address}
+                for i, s in zip(self.sensor_ids, self.cfg.sensors, strict=True)
+            ],
             "mode": "master-controlled, 1-byte read, ADC trigger after 05h",
             "lsb_mT": self.rig.magnetic.lsb_mT,
             "negate_z": self.rig.magnetic.negate_z,
@@ -462,7 +520,12 @@ class TLE493DMagneticSource(MagneticSource):
 
     def status(self) -> DeviceStatus:
         bad = [self.sensor_ids[k] for k in range(len(self._bad)) if self._bad[k]]
-        return DeviceStatus(self.name, "degraded" if bad else "ok", f"bad sensors {bad}" if bad else "", {"resets": self.resets})
+        return DeviceStatus(
+            self.name,
+            "degraded" if bad else "ok",
+            f"bad sensors {bad}" if bad else "",
+            {"resets": self.resets},
+        )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
         events, self._events = self._events, []
@@ -479,7 +542,9 @@ class TLE493DMagneticSource(MagneticSource):
         status = np.array([[r.status for r in readings]], np.uint32)
         temp = np.array([[r.temperature_c for r in readings]], np.float32)
         frame = np.array([[r.frame for r in readings]], np.uint32)
-        have = np.array([r.trigger_ns is not None and not r.status & SENSOR_MISSING for r in readings])
+        have = np.array(
+            [r.trigger_ns is not None and not r.status & SENSOR_MISSING for r in readings]
+        )
         fresh = have & np.array([r.fresh for r in readings])
         trig = [r.trigger_ns for r, ok in zip(readings, fresh, strict=True) if ok]
         publish = int(np.median(trig)) if trig else log_t
@@ -492,7 +557,9 @@ class TLE493DMagneticSource(MagneticSource):
             status[0, stale] = (status[0, stale] & ~np.uint32(SENSOR_RESET)) | SENSOR_MISSING
             field[0, stale] = np.nan
             temp[0, stale] = np.nan
-        return MagneticBatch(np.array([log_t], np.int64), np.array([publish], np.int64), field, status, temp, frame)
+        return MagneticBatch(
+            np.array([log_t], np.int64), np.array([publish], np.int64), field, status, temp, frame
+        )
 
     def _supervise(self, status: np.ndarray, t_ns: int) -> None:
         """Count bad readings per sensor; reset a sensor that keeps failing (in place)."""
@@ -506,7 +573,9 @@ class TLE493DMagneticSource(MagneticSource):
                 status[k] |= SENSOR_RESET
                 self._just_reset[k] = False
             if self._bad[k]:
-                self._events.append((t_ns, "INFO", f"{self._where(k)}: good again after {_readings(self._bad[k])}"))
+                self._events.append(
+                    (t_ns, "INFO", f"{self._where(k)}: good again after {_readings(self._bad[k])}")
+                )
             self._bad[k] = 0
             self._next_reset[k] = self.cfg.reset_after
             self._resets_failed[k] = 0
@@ -520,20 +589,34 @@ class TLE493DMagneticSource(MagneticSource):
             back = min(2 ** int(self._resets_failed[k]), MAX_RESET_BACKOFF)
             self._next_reset[k] = self._bad[k] + self.cfg.reset_after * back
             why = "no answer" if isinstance(exc, OSError) else str(exc)
-            self._events.append((t_ns, "ERROR", f"{self._where(k)}: {_readings(self._bad[k])} ({_status_text(bits)}); "
-                                                f"reset failed ({why}), retrying after {self.cfg.reset_after * back} more"))
+            self._events.append(
+                (
+                    t_ns,
+                    "ERROR",
+                    f"{self._where(k)}: {_readings(self._bad[k])} ({_status_text(bits)}); "
+                    f"reset failed ({why}), retrying after {self.cfg.reset_after * back} more",
+                )
+            )
         else:
             self._just_reset[k] = True
             self._next_reset[k] = self._bad[k] + self.cfg.reset_after
-            self._events.append((t_ns, "WARNING", f"{self._where(k)}: {_readings(self._bad[k])} ({_status_text(bits)}); "
-                                                  "reset and re-initialised"))
+            self._events.append(
+                (
+                    t_ns,
+                    "WARNING",
+                    f"{self._where(k)}: {_readings(self._bad[k])} ({_status_text(bits)}); "
+                    "reset and re-initialised",
+                )
+            )
 
 
 def bus_path(bus: int | str) -> str:
     return bus if isinstance(bus, str) else f"/dev/i2c-{bus}"
 
 
-def open_bus_checked(bus: int | str, opener: Callable[[int | str], SMBusLike] | None = None) -> SMBusLike:
+def open_bus_checked(
+    bus: int | str, opener: Callable[[int | str], SMBusLike] | None = None
+) -> SMBusLike:
     """Open the bus, or a one-line :class:`DeviceError` saying why not and what to do."""
     name = bus_path(bus)
     try:
@@ -541,18 +624,24 @@ def open_bus_checked(bus: int | str, opener: Callable[[int | str], SMBusLike] | 
     except FileNotFoundError:
         raise DeviceError(
             f"magnetic.i2c.bus: no I2C bus {name}; enable I2C on this computer or set the bus number "
-            "(ls /dev/i2c-*), or set magnetic.source = \"sim\""
+            '(ls /dev/i2c-*), or set magnetic.source = "sim"'
         ) from None
     except PermissionError:
-        raise DeviceError(f"magnetic.i2c.bus: no permission to open {name}; add your user to the 'i2c' group") from None
+        raise DeviceError(
+            f"magnetic.i2c.bus: no permission to open {name}; add your user to the 'i2c' group"
+        ) from None
     except OSError as exc:
-        raise DeviceError(f"magnetic.i2c.bus: cannot open {name} ({os.strerror(exc.errno or 0)})") from None
+        raise DeviceError(
+            f"magnetic.i2c.bus: cannot open {name} ({os.strerror(exc.errno or 0)})"
+        ) from None
 
 
 # ---- discovery (joint-calib devices) -------------------------------------------------------------
 
 
-def scan_bus(opener: Callable[[int | str], SMBusLike], bus: int | str, switch_address: int, channels: int) -> list[tuple[int, int]]:
+def scan_bus(
+    opener: Callable[[int | str], SMBusLike], bus: int | str, switch_address: int, channels: int
+) -> list[tuple[int, int]]:
     """``(channel, address)`` of every TLE493D-W2B6 address that answers, channel by channel.
 
     Probes with a 1-byte read (as ``i2cdetect`` does in this address range); never writes to a
@@ -574,7 +663,14 @@ def scan_bus(opener: Callable[[int | str], SMBusLike], bus: int | str, switch_ad
                 try:
                     handle.read_byte(address)
                 except OSError as exc:
-                    if exc.errno not in (None, errno.EREMOTEIO, errno.ENXIO, errno.EIO, errno.ETIMEDOUT, errno.EAGAIN):
+                    if exc.errno not in (
+                        None,
+                        errno.EREMOTEIO,
+                        errno.ENXIO,
+                        errno.EIO,
+                        errno.ETIMEDOUT,
+                        errno.EAGAIN,
+                    ):
                         raise
                     continue
                 found.append((ch, address))

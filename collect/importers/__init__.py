@@ -2,7 +2,7 @@
 
 :func:`import_source` reads a ROS 1 ``.bag``, a ROS 2 bag (directory with ``metadata.yaml``,
 sqlite3 or MCAP storage) or a whitespace/CSV text log and writes one MCAP log through
-:class:`collect.log_format.LogWriter`, so every later stage works on it unchanged. The log says
+:class:`joint_calib.collect.log_format.LogWriter`, so every later stage works on it unchanged. The log says
 where it came from in its ``import`` metadata (file name, sha256, the mapping used, the detected
 header style). Readers live in :mod:`.rosbag` and :mod:`.text`; both hand back an
 :class:`ImportedData` (arrays over time) that :func:`write_imported` turns into the log.
@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from collect.log_format import (
+from joint_calib import __version__
+from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_MISSING,
     SENSOR_SATURATED,
@@ -37,7 +38,6 @@ from collect.log_format import (
     TargetBatch,
     TrackerBatch,
 )
-from joint_calib import __version__
 from joint_calib.errors import LogError, RigError
 from joint_calib.rig import MAX_MAGNETIC_RATE_HZ, MAX_TRACKER_RATE_HZ, Rig, load_rig, rig_from_dict
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
@@ -89,7 +89,14 @@ class ImportedData:
 
     @property
     def ground_truth(self) -> str:
-        parts = [name for name, b in (("joint_orientation", self.joint_orientation), ("trackers", self.trackers)) if b is not None and len(b)]
+        parts = [
+            name
+            for name, b in (
+                ("joint_orientation", self.joint_orientation),
+                ("trackers", self.trackers),
+            )
+            if b is not None and len(b)
+        ]
         return "+".join(parts) or "none"
 
 
@@ -126,17 +133,25 @@ def magnetic_status(field_mT: np.ndarray, range_mT: float) -> np.ndarray:
     return status
 
 
-def joint_orientation_from_quat(log_ns: np.ndarray, pub_ns: np.ndarray, quat: np.ndarray, euler: str) -> JointOrientationBatch:
+def joint_orientation_from_quat(
+    log_ns: np.ndarray, pub_ns: np.ndarray, quat: np.ndarray, euler: str
+) -> JointOrientationBatch:
     """Ground truth given as quaternions (x, y, z, w): normalised; q via the rig's Euler sequence."""
     quat = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
     norm = np.linalg.norm(quat, axis=1)
     valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)  # not a rotation otherwise
-    unit = np.where(valid[:, None], quat / np.where(norm > 0, norm, 1.0)[:, None], np.array([0.0, 0.0, 0.0, 1.0]))
+    unit = np.where(
+        valid[:, None],
+        quat / np.where(norm > 0, norm, 1.0)[:, None],
+        np.array([0.0, 0.0, 0.0, 1.0]),
+    )
     unit = canonical_quat(unit)
     q = quat_to_euler(unit, euler)
     q[~valid] = np.nan
     unit[~valid] = np.nan
-    return JointOrientationBatch(np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, unit, valid)
+    return JointOrientationBatch(
+        np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, unit, valid
+    )
 
 
 def joint_orientation_from_euler(
@@ -150,7 +165,9 @@ def joint_orientation_from_euler(
     q = safe.copy() if source_seq == rig_seq else quat_to_euler(quat, rig_seq)
     q[~valid] = np.nan
     quat[~valid] = np.nan
-    return JointOrientationBatch(np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, quat, valid)
+    return JointOrientationBatch(
+        np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, quat, valid
+    )
 
 
 # ---- what kind of source is this ----------------------------------------------------------------
@@ -179,10 +196,15 @@ def detect_source_kind(path: Path) -> tuple[str, Path]:
         return SOURCE_ROS1, path
     if head.startswith(b"#ROSBAG"):
         version = head[8:12].decode("ascii", "replace")
-        raise LogError(f"ROS 1 bag format V{version} is not supported (only V2.0); re-save it with rosbag reindex/fix", path=path)
+        raise LogError(
+            f"ROS 1 bag format V{version} is not supported (only V2.0); re-save it with rosbag reindex/fix",
+            path=path,
+        )
     if head.startswith(_MCAP_MAGIC) or head.startswith(_SQLITE_MAGIC):
         if head.startswith(_MCAP_MAGIC) and _is_joint_calib_log(path):
-            raise LogError("already a joint-calib log; no import needed (use it directly)", path=path)
+            raise LogError(
+                "already a joint-calib log; no import needed (use it directly)", path=path
+            )
         parent = path.parent
         return SOURCE_ROS2, parent if (parent / "metadata.yaml").exists() else path
     if _looks_like_text(head):
@@ -228,7 +250,9 @@ def source_sha256(path: Path) -> tuple[str, dict[str, str]]:
     if path.is_file():
         return one(path), {}
     files = {str(p.relative_to(path)): one(p) for p in sorted(path.rglob("*")) if p.is_file()}
-    total = hashlib.sha256("".join(f"{name}\0{digest}\n" for name, digest in files.items()).encode())
+    total = hashlib.sha256(
+        "".join(f"{name}\0{digest}\n" for name, digest in files.items()).encode()
+    )
     return total.hexdigest(), files
 
 
@@ -247,7 +271,10 @@ def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, l
                 path="--rig",
             )
         if data.joint_id is not None and data.joint_id != base.joint.id:
-            raise RigError(f"joint.id is {base.joint.id} but the data is joint {data.joint_id}; pass --joint-id {base.joint.id} or fix the rig", path="--rig")
+            raise RigError(
+                f"joint.id is {base.joint.id} but the data is joint {data.joint_id}; pass --joint-id {base.joint.id} or fix the rig",
+                path="--rig",
+            )
         return base, notes
     d = base.to_dict()
     d.pop("sim", None)  # the digital twin does not describe the imported hardware
@@ -266,7 +293,9 @@ def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, l
         d["robot"]["joint_names"] = [f"{ROBOT_JOINTS[jid]}_axis{k}" for k in range(3)]
     d["joint"]["id"] = jid
     if base.magnetic.sensor_count != n:
-        notes.append(f"the default rig has {base.magnetic.sensor_count} sensors; the imported rig lists the source's {n} (ids {data.sensor_ids})")
+        notes.append(
+            f"the default rig has {base.magnetic.sensor_count} sensors; the imported rig lists the source's {n} (ids {data.sensor_ids})"
+        )
     return rig_from_dict(d, source="default rig (adapted for import)"), notes
 
 
@@ -302,55 +331,89 @@ def write_imported(
     mag = data.magnetic
     start_ns = int(mag.log_time_ns.min()) if len(mag) else 0
     writer = LogWriter(
-        out, joint_name=rig.joint.name, joint_id=rig.joint.id, sensor_ids=data.sensor_ids,
-        joint_names=rig.robot.joint_names, tracker_serials=data.tracker_names, overwrite=force,
+        out,
+        joint_name=rig.joint.name,
+        joint_id=rig.joint.id,
+        sensor_ids=data.sensor_ids,
+        joint_names=rig.robot.joint_names,
+        tracker_serials=data.tracker_names,
+        overwrite=force,
     )
     ok = False
     try:
         rig_dict = rig.to_dict()
-        writer.add_metadata("rig", {"json": json.dumps(rig_dict), "joint": rig.joint.name, "euler": rig.joint.euler})
-        writer.add_metadata("session", {
-            "software_version": __version__,
-            "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
-            "start_time_ns": str(start_ns),
-            "command_line": command_line or " ".join(sys.argv),
-            "host": platform.node(),
-            "user": _user(),
-            "python": platform.python_version(),
-            "joint": rig.joint.name,
-            "source": "import",
-            "imported_from": record["source_name"],
-            "imported_at_utc": datetime.now(UTC).isoformat(),
-        })
-        writer.add_metadata("devices", {
-            "magnetic": json.dumps({"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}),
-            "trackers": json.dumps({"kind": "import", "base": data.tracker_names[0], "moving": data.tracker_names[1]} if data.trackers is not None else {"kind": "none"}),
-            "robot": json.dumps({"kind": "none"}),
-            "sensor_ids": json.dumps(list(data.sensor_ids)),
-            "base_tracker_serial": data.tracker_names[0],
-            "moving_tracker_serial": data.tracker_names[1],
-        })
-        writer.add_metadata("import", {
-            "json": json.dumps(record),
-            "source_name": record["source_name"],
-            "source_kind": record["source_kind"],
-            "sha256": record["sha256"],
-            "header_style": record["header_style"],
-            "ground_truth": record["ground_truth"],
-            "mapping_toml": record["mapping_toml"],
-            "mapping_json": json.dumps(record["mapping"]),
-        })
+        writer.add_metadata(
+            "rig", {"json": json.dumps(rig_dict), "joint": rig.joint.name, "euler": rig.joint.euler}
+        )
+        writer.add_metadata(
+            "session",
+            {
+                "software_version": __version__,
+                "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
+                "start_time_ns": str(start_ns),
+                "command_line": command_line or " ".join(sys.argv),
+                "host": platform.node(),
+                "user": _user(),
+                "python": platform.python_version(),
+                "joint": rig.joint.name,
+                "source": "import",
+                "imported_from": record["source_name"],
+                "imported_at_utc": datetime.now(UTC).isoformat(),
+            },
+        )
+        writer.add_metadata(
+            "devices",
+            {
+                "magnetic": json.dumps(
+                    {"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}
+                ),
+                "trackers": json.dumps(
+                    {
+                        "kind": "import",
+                        "base": data.tracker_names[0],
+                        "moving": data.tracker_names[1],
+                    }
+                    if data.trackers is not None
+                    else {"kind": "none"}
+                ),
+                "robot": json.dumps({"kind": "none"}),
+                "sensor_ids": json.dumps(list(data.sensor_ids)),
+                "base_tracker_serial": data.tracker_names[0],
+                "moving_tracker_serial": data.tracker_names[1],
+            },
+        )
+        writer.add_metadata(
+            "import",
+            {
+                "json": json.dumps(record),
+                "source_name": record["source_name"],
+                "source_kind": record["source_kind"],
+                "sha256": record["sha256"],
+                "header_style": record["header_style"],
+                "ground_truth": record["ground_truth"],
+                "mapping_toml": record["mapping_toml"],
+                "mapping_json": json.dumps(record["mapping"]),
+            },
+        )
         writer.add_attachment("rig.toml", rig_toml.encode("utf-8"))
         writer.add_attachment("mapping.toml", record["mapping_toml"].encode("utf-8"))
-        writer.write_event(start_ns, f"imported from {record['source_name']} ({record['source_kind']}, {record['header_style']})")
+        writer.write_event(
+            start_ns,
+            f"imported from {record['source_name']} ({record['source_kind']}, {record['header_style']})",
+        )
         for t_ns, level, text in data.events:
             writer.write_event(int(t_ns), text, level=level)
         for sl in _blocks(len(mag)):
-            writer.write_magnetic(MagneticBatch(
-                mag.log_time_ns[sl], mag.publish_time_ns[sl], mag.field_mT[sl], mag.status[sl],
-                None if mag.temperature_c is None else mag.temperature_c[sl],
-                None if mag.frame_counter is None else mag.frame_counter[sl],
-            ))
+            writer.write_magnetic(
+                MagneticBatch(
+                    mag.log_time_ns[sl],
+                    mag.publish_time_ns[sl],
+                    mag.field_mT[sl],
+                    mag.status[sl],
+                    None if mag.temperature_c is None else mag.temperature_c[sl],
+                    None if mag.frame_counter is None else mag.frame_counter[sl],
+                )
+            )
         if data.targets is not None:
             b = data.targets
             for sl in _blocks(len(b)):
@@ -358,14 +421,25 @@ def write_imported(
         if data.trackers is not None:
             b = data.trackers
             for sl in _blocks(len(b)):
-                writer.write_trackers(TrackerBatch(
-                    b.log_time_ns[sl], b.publish_time_ns[sl], b.position_m[sl], b.quat[sl],
-                    b.pose_valid[sl], b.connected[sl], b.tracking_result[sl],
-                ))
+                writer.write_trackers(
+                    TrackerBatch(
+                        b.log_time_ns[sl],
+                        b.publish_time_ns[sl],
+                        b.position_m[sl],
+                        b.quat[sl],
+                        b.pose_valid[sl],
+                        b.connected[sl],
+                        b.tracking_result[sl],
+                    )
+                )
         if data.joint_orientation is not None:
             b = data.joint_orientation
             for sl in _blocks(len(b)):
-                writer.write_joint_orientation(JointOrientationBatch(b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl], b.quat[sl], b.valid[sl]))
+                writer.write_joint_orientation(
+                    JointOrientationBatch(
+                        b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl], b.quat[sl], b.valid[sl]
+                    )
+                )
         writer.close()
         ok = True
         return dict(writer.message_counts)
@@ -406,7 +480,9 @@ def import_source(
     if not source.exists():
         raise LogError("no such file or directory; pass a ROS bag or a text log", path=source)
     if out.is_dir():
-        raise LogError("is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=out)
+        raise LogError(
+            "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=out
+        )
     if out.exists() and not force:
         raise LogError("log already exists; choose another -o path or pass --force", path=out)
     if out.exists() and out.resolve() == source.resolve():
@@ -421,21 +497,35 @@ def import_source(
     if kind == SOURCE_TEXT:
         from .text import read_text_log
 
-        data = read_text_log(open_path, mapping, base_rig, joint_id=joint_id, say=tell, map_path=map_path or "--map")
+        data = read_text_log(
+            open_path, mapping, base_rig, joint_id=joint_id, say=tell, map_path=map_path or "--map"
+        )
     else:
         from .rosbag import read_bag
 
-        data = read_bag(open_path, kind, mapping, base_rig, joint_id=joint_id, say=tell, map_path=map_path or "--map")
+        data = read_bag(
+            open_path,
+            kind,
+            mapping,
+            base_rig,
+            joint_id=joint_id,
+            say=tell,
+            map_path=map_path or "--map",
+        )
     if len(data.magnetic) == 0:
         raise LogError("holds no magnetic readings to import", path=source)
 
     # A rate no sensor reaches is a time column read in the wrong unit, not data to keep.
-    for what, batch, limit in (("magnetic readings", data.magnetic, MAX_MAGNETIC_RATE_HZ), ("tracker poses", data.trackers, MAX_TRACKER_RATE_HZ)):
+    for what, batch, limit in (
+        ("magnetic readings", data.magnetic, MAX_MAGNETIC_RATE_HZ),
+        ("tracker poses", data.trackers, MAX_TRACKER_RATE_HZ),
+    ):
         rate = _rate_hz(batch.publish_time_ns) if batch is not None else None
         if rate is not None and rate > limit:
             raise LogError(
                 f"the {what} arrive at {rate:g} Hz, above the {limit:g} Hz this hardware reaches; "
-                "check the time column's unit ([time] unit in a --map file)", path=source,
+                "check the time column's unit ([time] unit in a --map file)",
+                path=source,
             )
     rig, rig_notes = imported_rig(base_rig, rig_path is not None, data)
     for note in rig_notes:
@@ -448,7 +538,11 @@ def import_source(
 
     import tomli_w
 
-    rig_toml = Path(rig_path).read_text(encoding="utf-8") if rig_path is not None else tomli_w.dumps(rig.to_dict())
+    rig_toml = (
+        Path(rig_path).read_text(encoding="utf-8")
+        if rig_path is not None
+        else tomli_w.dumps(rig.to_dict())
+    )
     digest, files = source_sha256(source)
     mapping_toml = data.mapping.to_toml()
     record: dict[str, Any] = {
@@ -468,10 +562,19 @@ def import_source(
         "notes": data.notes,
         "details": data.details,
     }
-    counts = write_imported(out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line)
+    counts = write_imported(
+        out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line
+    )
     t = data.magnetic.log_time_ns
     return ImportResult(
-        path=out, source=source, source_kind=data.source_kind, header_style=data.header_style, sha256=digest,
-        message_counts=counts, notes=data.notes, rig=rig, mapping_toml=mapping_toml,
+        path=out,
+        source=source,
+        source_kind=data.source_kind,
+        header_style=data.header_style,
+        sha256=digest,
+        message_counts=counts,
+        notes=data.notes,
+        rig=rig,
+        mapping_toml=mapping_toml,
         duration_s=float(t.max() - t.min()) / 1e9 if len(t) else 0.0,
     )

@@ -140,7 +140,9 @@ class GroundTruthMap(_Model):
     def _count(self) -> GroundTruthMap:
         want = 4 if self.kind == "quaternion" else 3
         if len(self.columns) != want:
-            raise ValueError(f"{self.kind} ground truth needs {want} columns, got {len(self.columns)}")
+            raise ValueError(
+                f"{self.kind} ground truth needs {want} columns, got {len(self.columns)}"
+            )
         return self
 
 
@@ -157,7 +159,9 @@ class BagMap(_Model):
     ground_truth_topic: str | None = None
     ground_truth_names: list[str] | None = Field(None, min_length=3, max_length=3)
     ground_truth_unit: AngleUnit = "rad"
-    ground_truth_convention: str | None = Field(None, description="Euler sequence of a JointState ground truth; default: the rig's")
+    ground_truth_convention: str | None = Field(
+        None, description="Euler sequence of a JointState ground truth; default: the rig's"
+    )
     base: str | None = None
     moving: str | None = None
     header_stamps: bool = True
@@ -200,7 +204,11 @@ def _model_at(loc: tuple[Any, ...]) -> type[BaseModel] | None:
     for part in loc[:-1]:
         if isinstance(part, int):
             continue
-        field = model.model_fields.get(part) if isinstance(model, type) and issubclass(model, BaseModel) else None
+        field = (
+            model.model_fields.get(part)
+            if isinstance(model, type) and issubclass(model, BaseModel)
+            else None
+        )
         if field is None:
             return None
         model = _inner_model(field.annotation)
@@ -221,7 +229,9 @@ def _inner_model(annotation: Any) -> type[BaseModel] | None:
 
 def _unknown_key(loc: tuple[Any, ...]) -> str:
     model = _model_at(loc)
-    allowed = ", ".join(model.model_fields) if model is not None else "see joint-calib import --help"
+    allowed = (
+        ", ".join(model.model_fields) if model is not None else "see joint-calib import --help"
+    )
     return f"unknown key; expected one of: {allowed}"
 
 
@@ -245,7 +255,9 @@ def load_mapping(path: str | Path | None) -> Mapping:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise MappingError("no such mapping file; pass an existing TOML file or omit --map", path=path) from None
+        raise MappingError(
+            "no such mapping file; pass an existing TOML file or omit --map", path=path
+        ) from None
     except OSError as exc:
         raise MappingError(f"cannot read mapping file ({exc.strerror})", path=path) from None
     try:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from collect.log_format import (
+from joint_calib.collect.log_format import (
     TRACKING_RUNNING_OK,
     TRACKING_UNINITIALIZED,
     MagneticBatch,
@@ -112,7 +112,12 @@ class PoseSeries:
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         p = np.asarray(self.pose, dtype=np.float64).reshape(-1, 7)
-        return np.asarray(self.log_ns, np.int64), np.asarray(self.pub_ns, np.int64), p[:, :3], p[:, 3:]
+        return (
+            np.asarray(self.log_ns, np.int64),
+            np.asarray(self.pub_ns, np.int64),
+            p[:, :3],
+            p[:, 3:],
+        )
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -138,7 +143,10 @@ def _progress(items: Iterable[Any], total: int, label: str) -> Iterator[Any]:
     next_report, t0 = 0.25, time.monotonic()
     for i, item in enumerate(items):
         if total > 50000 and i / total >= next_report:
-            print(f"{label}: {int(100 * next_report)} % ({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+            print(
+                f"{label}: {int(100 * next_report)} % ({time.monotonic() - t0:.0f} s)",
+                file=sys.stderr,
+            )
             next_report += 0.25
         yield item
 
@@ -146,14 +154,26 @@ def _progress(items: Iterable[Any], total: int, label: str) -> Iterator[Any]:
 # ---- the reader -------------------------------------------------------------------------------
 
 
-def read_bag(path: Path, kind: str, mapping: Mapping, rig: Rig, *, joint_id: int | None = None, say: Say | None = None, map_path: str | Path = "--map") -> ImportedData:
+def read_bag(
+    path: Path,
+    kind: str,
+    mapping: Mapping,
+    rig: Rig,
+    *,
+    joint_id: int | None = None,
+    say: Say | None = None,
+    map_path: str | Path = "--map",
+) -> ImportedData:
     """Read a ROS 1 or ROS 2 bag into :class:`ImportedData`."""
     tell: Say = say or (lambda _line: None)
     try:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_types_from_msg, get_typestore
     except ImportError:
-        raise LogError("reading ROS bags needs the rosbags package: pip install 'joint-calib[import]'", path=path) from None
+        raise LogError(
+            "reading ROS bags needs the rosbags package: pip install 'joint-calib[import]'",
+            path=path,
+        ) from None
 
     store = get_typestore(Stores.ROS1_NOETIC if kind == SOURCE_ROS1 else Stores.ROS2_HUMBLE)
     extra = get_types_from_msg(MAGNETIC_SENSOR_MSG, MAGNETIC_SENSOR_TYPE)
@@ -170,10 +190,18 @@ def read_bag(path: Path, kind: str, mapping: Mapping, rig: Rig, *, joint_id: int
             reader = AnyReader([open_path], default_typestore=store)
             reader.open()
         except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds for damaged bags
-            hint = "; an unfinished .bag.active needs `rosbag reindex` first" if kind == SOURCE_ROS1 else ""
-            raise LogError(f"cannot open the bag ({type(exc).__name__}: {_first_line(exc)}){hint}", path=path) from None
+            hint = (
+                "; an unfinished .bag.active needs `rosbag reindex` first"
+                if kind == SOURCE_ROS1
+                else ""
+            )
+            raise LogError(
+                f"cannot open the bag ({type(exc).__name__}: {_first_line(exc)}){hint}", path=path
+            ) from None
         try:
-            return _read_open_bag(reader, path, kind, mapping.bag, mapping, rig, joint_id, tell, map_path)
+            return _read_open_bag(
+                reader, path, kind, mapping.bag, mapping, rig, joint_id, tell, map_path
+            )
         finally:
             reader.close()
 
@@ -183,7 +211,17 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapping, rig: Rig, joint_id: int | None, tell: Say, map_path: str | Path) -> ImportedData:
+def _read_open_bag(
+    reader: Any,
+    path: Path,
+    kind: str,
+    bm: BagMap,
+    mapping: Mapping,
+    rig: Rig,
+    joint_id: int | None,
+    tell: Say,
+    map_path: str | Path,
+) -> ImportedData:
     notes: list[str] = []
 
     def note(line: str) -> None:
@@ -202,7 +240,9 @@ def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapp
         if topic is None:
             return None
         if topic not in topics:
-            raise MappingError(f"bag.{key}: no topic {topic!r} in {path.name} (topics: {listing})", path=map_path)
+            raise MappingError(
+                f"bag.{key}: no topic {topic!r} in {path.name} (topics: {listing})", path=map_path
+            )
         if kinds[topic] not in allowed:
             raise MappingError(
                 f"bag.{key}: {topic} has message type {topics[topic]}, which import cannot read as {what} "
@@ -212,21 +252,37 @@ def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapp
         return topic
 
     # -- which topics play which role
-    mag_topics = [need(bm.magnetic_topic, "magnetic_topic", (KIND_MAGNETIC,), "magnetic readings")] if bm.magnetic_topic else [t for t, k in kinds.items() if k == KIND_MAGNETIC]
+    mag_topics = (
+        [need(bm.magnetic_topic, "magnetic_topic", (KIND_MAGNETIC,), "magnetic readings")]
+        if bm.magnetic_topic
+        else [t for t, k in kinds.items() if k == KIND_MAGNETIC]
+    )
     if not mag_topics:
         unknown = [f"{t} ({topics[t]})" for t, k in kinds.items() if k is None]
         hint = f"; message types import cannot read: {', '.join(unknown)}" if unknown else ""
-        raise LogError(f"no MagneticSensor topic in the bag (topics: {listing}){hint}; name it with [bag] magnetic_topic", path=path)
+        raise LogError(
+            f"no MagneticSensor topic in the bag (topics: {listing}){hint}; name it with [bag] magnetic_topic",
+            path=path,
+        )
     target_topic = need(bm.target_topic, "target_topic", (KIND_JOINT_STATE,), "targets")
-    gt_topic = need(bm.ground_truth_topic, "ground_truth_topic", (KIND_JOINT_STATE, KIND_POSE, KIND_TRANSFORM), "ground truth")
-    js = [t for t, k in kinds.items() if k == KIND_JOINT_STATE and t not in (target_topic, gt_topic)]
+    gt_topic = need(
+        bm.ground_truth_topic,
+        "ground_truth_topic",
+        (KIND_JOINT_STATE, KIND_POSE, KIND_TRANSFORM),
+        "ground truth",
+    )
+    js = [
+        t for t, k in kinds.items() if k == KIND_JOINT_STATE and t not in (target_topic, gt_topic)
+    ]
     if target_topic is None:
         cands = [t for t in js if _TARGET_HINT.search(t)]
         if len(cands) == 1:
             target_topic = cands[0]
             note(f"targets: {target_topic} (JointState; its name reads as a command)")
         elif len(cands) > 1:
-            note(f"several target-like JointState topics ({', '.join(cands)}); none imported as targets (set [bag] target_topic)")
+            note(
+                f"several target-like JointState topics ({', '.join(cands)}); none imported as targets (set [bag] target_topic)"
+            )
     if gt_topic is None and bm.ground_truth_topic is None:
         rest = [t for t in js if t != target_topic and not _TARGET_HINT.search(t)]
         truthy = [t for t in rest if _TRUTH_HINT.search(t) and not _NOT_TRUTH_HINT.search(t)]
@@ -234,43 +290,80 @@ def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapp
         pick = truthy if len(truthy) == 1 else plain if len(plain) == 1 else []
         if pick:
             gt_topic = pick[0]
-            note(f"ground truth: {gt_topic} (a JointState that is not a command; taken as the tracker-derived joint state)")
+            note(
+                f"ground truth: {gt_topic} (a JointState that is not a command; taken as the tracker-derived joint state)"
+            )
         elif rest:
-            note(f"JointState topics {', '.join(rest)} not imported: cannot tell which is ground truth (set [bag] ground_truth_topic)")
-    pose_topics = [t for t, k in kinds.items() if k in (KIND_POSE, KIND_TRANSFORM) and t != gt_topic]
+            note(
+                f"JointState topics {', '.join(rest)} not imported: cannot tell which is ground truth (set [bag] ground_truth_topic)"
+            )
+    pose_topics = [
+        t for t, k in kinds.items() if k in (KIND_POSE, KIND_TRANSFORM) and t != gt_topic
+    ]
     tf_topics = [t for t, k in kinds.items() if k == KIND_TF]
-    ignored = sorted(t for t, k in kinds.items() if k is None or (k == KIND_JOINT_STATE and t not in (target_topic, gt_topic)))
+    ignored = sorted(
+        t
+        for t, k in kinds.items()
+        if k is None or (k == KIND_JOINT_STATE and t not in (target_topic, gt_topic))
+    )
     if ignored:
         note("topics not imported: " + ", ".join(f"{t} ({topics[t]})" for t in ignored))
 
     # -- one pass over the messages we need
-    wanted = set(mag_topics) | {t for t in (target_topic, gt_topic) if t} | set(pose_topics) | set(tf_topics)
+    wanted = (
+        set(mag_topics)
+        | {t for t in (target_topic, gt_topic) if t}
+        | set(pose_topics)
+        | set(tf_topics)
+    )
     conns = [c for c in reader.connections if c.topic in wanted]
     total = sum(c.msgcount for c in conns)
     mag_rows: list[tuple[int, int, int, Any, Any, Any, Any]] = []
-    js_rows: dict[str, list[tuple[int, int, tuple[str, ...], Any]]] = {t: [] for t in (target_topic, gt_topic) if t and kinds[t] == KIND_JOINT_STATE}
+    js_rows: dict[str, list[tuple[int, int, tuple[str, ...], Any]]] = {
+        t: [] for t in (target_topic, gt_topic) if t and kinds[t] == KIND_JOINT_STATE
+    }
     series: dict[str, PoseSeries] = {}
     gt_pose: PoseSeries | None = None
-    for conn, t_log, raw in _progress(reader.messages(connections=conns), total, f"reading {path.name}"):
+    for conn, t_log, raw in _progress(
+        reader.messages(connections=conns), total, f"reading {path.name}"
+    ):
         try:
             msg = reader.deserialize(raw, conn.msgtype)
         except Exception as exc:  # noqa: BLE001 - unknown type or corrupt data, named below
-            raise LogError(f"cannot decode a {conn.msgtype} message on {conn.topic} ({_first_line(exc)}); is its message definition in the bag?", path=path) from None
+            raise LogError(
+                f"cannot decode a {conn.msgtype} message on {conn.topic} ({_first_line(exc)}); is its message definition in the bag?",
+                path=path,
+            ) from None
         k = kinds[conn.topic]
         stamp = _stamp_ns(msg) if bm.header_stamps else 0
         pub = stamp if stamp > 0 else t_log
         if k == KIND_MAGNETIC:
             sid = getattr(msg, "sensor_id", None)
-            mag_rows.append((t_log, pub, int(msg.id), None if sid is None else bytes(np.asarray(sid, np.uint8)), msg.x, msg.y, msg.z))
+            mag_rows.append(
+                (
+                    t_log,
+                    pub,
+                    int(msg.id),
+                    None if sid is None else bytes(np.asarray(sid, np.uint8)),
+                    msg.x,
+                    msg.y,
+                    msg.z,
+                )
+            )
         elif k == KIND_JOINT_STATE:
             js_rows[conn.topic].append((t_log, pub, tuple(msg.name), msg.position))
         elif k in (KIND_POSE, KIND_TRANSFORM):
             if conn.topic == gt_topic:
                 if gt_pose is None:
-                    gt_pose = PoseSeries(conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic)
+                    gt_pose = PoseSeries(
+                        conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic
+                    )
                 s = gt_pose
             else:
-                s = series.get(conn.topic) or series.setdefault(conn.topic, PoseSeries(conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic))
+                s = series.get(conn.topic) or series.setdefault(
+                    conn.topic,
+                    PoseSeries(conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic),
+                )
             if k == KIND_POSE:
                 p, o = msg.pose.position, msg.pose.orientation
             else:
@@ -281,43 +374,65 @@ def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapp
                 child = ts.child_frame_id.lstrip("/")
                 s = series.get(child)
                 if s is None:
-                    s = series[child] = PoseSeries(child, ts.header.frame_id.lstrip("/"), topic=conn.topic)
+                    s = series[child] = PoseSeries(
+                        child, ts.header.frame_id.lstrip("/"), topic=conn.topic
+                    )
                 st = _stamp_ns(ts) if bm.header_stamps else 0
                 tr, ro = ts.transform.translation, ts.transform.rotation
-                _add_pose(s, t_log, st if st > 0 else t_log, tr.x, tr.y, tr.z, ro.x, ro.y, ro.z, ro.w)
+                _add_pose(
+                    s, t_log, st if st > 0 else t_log, tr.x, tr.y, tr.z, ro.x, ro.y, ro.z, ro.w
+                )
 
     # -- magnetic readings of this joint
     if not mag_rows:
-        raise LogError(f"the MagneticSensor topic {', '.join(mag_topics)} holds no messages", path=path)
+        raise LogError(
+            f"the MagneticSensor topic {', '.join(mag_topics)} holds no messages", path=path
+        )
     ids = np.fromiter((r[2] for r in mag_rows), dtype=np.int64, count=len(mag_rows))
     present = sorted(int(v) for v in np.unique(ids))
     if joint_id is None:
         if len(present) > 1:
-            raise LogError(f"MagneticSensor messages of several joints (ids {present}); pass --joint-id (0 = shoulder_left … 4 = hand_right)", path=path)
+            raise LogError(
+                f"MagneticSensor messages of several joints (ids {present}); pass --joint-id (0 = shoulder_left … 4 = hand_right)",
+                path=path,
+            )
         joint_id = present[0]
     sel = np.flatnonzero(ids == joint_id)
     if len(sel) == 0:
-        raise LogError(f"no MagneticSensor message for joint id {joint_id} (ids present: {present}); pass --joint-id", path=path)
+        raise LogError(
+            f"no MagneticSensor message for joint id {joint_id} (ids present: {present}); pass --joint-id",
+            path=path,
+        )
     if len(present) > 1:
-        note(f"joint {joint_id}: {len(sel)} of {len(mag_rows)} MagneticSensor messages (ids present: {present})")
+        note(
+            f"joint {joint_id}: {len(sel)} of {len(mag_rows)} MagneticSensor messages (ids present: {present})"
+        )
     rows = [mag_rows[i] for i in sel]
     mag, sensor_ids = _magnetic(rows, rig, note)
-    note(f"magnetic: {', '.join(mag_topics)} → {len(sensor_ids)} sensors (ids {sensor_ids}), {len(mag)} readings")
+    note(
+        f"magnetic: {', '.join(mag_topics)} → {len(sensor_ids)} sensors (ids {sensor_ids}), {len(mag)} readings"
+    )
 
     # -- targets
     targets = None
     if target_topic and js_rows.get(target_topic):
-        t_log, t_pub, q = _joint_positions(js_rows[target_topic], bm.target_names, rig, "target_names", target_topic, path)
+        t_log, t_pub, q = _joint_positions(
+            js_rows[target_topic], bm.target_names, rig, "target_names", target_topic, path
+        )
         targets = TargetBatch(t_log, t_pub, q)
 
     # -- ground truth already as the joint's orientation
     jo = None
     if gt_topic:
         if kinds[gt_topic] == KIND_JOINT_STATE and js_rows.get(gt_topic):
-            t_log, t_pub, q = _joint_positions(js_rows[gt_topic], bm.ground_truth_names, rig, "ground_truth_names", gt_topic, path)
+            t_log, t_pub, q = _joint_positions(
+                js_rows[gt_topic], bm.ground_truth_names, rig, "ground_truth_names", gt_topic, path
+            )
             if bm.ground_truth_unit == "deg":
                 q = np.deg2rad(q)
-            jo = joint_orientation_from_euler(t_log, t_pub, q, bm.ground_truth_convention or rig.joint.euler, rig.joint.euler)
+            jo = joint_orientation_from_euler(
+                t_log, t_pub, q, bm.ground_truth_convention or rig.joint.euler, rig.joint.euler
+            )
         elif gt_pose is not None and gt_pose.log_ns:
             t_log, t_pub, _, quat = gt_pose.arrays()
             jo = joint_orientation_from_quat(t_log, t_pub, quat, rig.joint.euler)
@@ -325,14 +440,20 @@ def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapp
     # -- tracker poses
     trackers, names = _trackers(series, bm, rig, note, path, map_path, have_gt=jo is not None)
 
-    effective = mapping.model_copy(update={"bag": bm.model_copy(update={
-        "joint_id": joint_id,
-        "magnetic_topic": mag_topics[0] if len(mag_topics) == 1 else bm.magnetic_topic,
-        "target_topic": target_topic,
-        "ground_truth_topic": gt_topic,
-        "base": names[0] if trackers is not None else bm.base,
-        "moving": names[1] if trackers is not None else bm.moving,
-    })})
+    effective = mapping.model_copy(
+        update={
+            "bag": bm.model_copy(
+                update={
+                    "joint_id": joint_id,
+                    "magnetic_topic": mag_topics[0] if len(mag_topics) == 1 else bm.magnetic_topic,
+                    "target_topic": target_topic,
+                    "ground_truth_topic": gt_topic,
+                    "base": names[0] if trackers is not None else bm.base,
+                    "moving": names[1] if trackers is not None else bm.moving,
+                }
+            )
+        }
+    )
     details = {
         "topics": topics,
         "magnetic_topics": mag_topics,
@@ -343,11 +464,22 @@ def _read_open_bag(reader: Any, path: Path, kind: str, bm: BagMap, mapping: Mapp
         "joint_ids_present": present,
     }
     if jo is None and trackers is None:
-        note("no ground truth (no joint-state topic, no tracker poses); the log can be predicted on but not aligned for training")
+        note(
+            "no ground truth (no joint-state topic, no tracker poses); the log can be predicted on but not aligned for training"
+        )
     return ImportedData(
-        source_kind=kind, header_style=f"{kind} topics", mapping=effective, sensor_ids=sensor_ids, magnetic=mag,
-        joint_id=joint_id, targets=targets, trackers=trackers, tracker_names=names, joint_orientation=jo,
-        notes=notes, details=details,
+        source_kind=kind,
+        header_style=f"{kind} topics",
+        mapping=effective,
+        sensor_ids=sensor_ids,
+        magnetic=mag,
+        joint_id=joint_id,
+        targets=targets,
+        trackers=trackers,
+        tracker_names=names,
+        joint_orientation=jo,
+        notes=notes,
+        details=details,
     )
 
 
@@ -366,7 +498,9 @@ def _add_pose(s: PoseSeries, t_log: int, pub: int, *pose: float) -> None:
     s.pose.append(pose)
 
 
-def _magnetic(rows: list[tuple[int, int, int, Any, Any, Any, Any]], rig: Rig, note: Say) -> tuple[MagneticBatch, list[int]]:
+def _magnetic(
+    rows: list[tuple[int, int, int, Any, Any, Any, Any]], rig: Rig, note: Say
+) -> tuple[MagneticBatch, list[int]]:
     """Readings as an (N, S, 3) grid over the union of the sensor ids (vectorised when uniform)."""
     n = len(rows)
     log_ns = np.fromiter((r[0] for r in rows), dtype=np.int64, count=n)
@@ -374,12 +508,17 @@ def _magnetic(rows: list[tuple[int, int, int, Any, Any, Any, Any]], rig: Rig, no
     lengths = np.fromiter((len(r[4]) for r in rows), dtype=np.int64, count=n)
     sid_sets = {r[3] for r in rows}
     if None in sid_sets:  # an older message without sensor_id: sensors are positions 0..k-1
-        sid_sets = {bytes(range(int(length))) if r[3] is None else r[3] for r, length in zip(rows, lengths, strict=True)}
+        sid_sets = {
+            bytes(range(int(length))) if r[3] is None else r[3]
+            for r, length in zip(rows, lengths, strict=True)
+        }
     all_ids = sorted({b for s in sid_sets for b in s})
     s_count = len(all_ids)
     if len(sid_sets) == 1 and np.all(lengths == s_count):
         order = np.argsort(np.frombuffer(next(iter(sid_sets)), dtype=np.uint8), kind="stable")
-        field_mT = np.stack([np.stack([np.asarray(r[a], np.float32) for r in rows]) for a in (4, 5, 6)], axis=-1)[:, order, :]
+        field_mT = np.stack(
+            [np.stack([np.asarray(r[a], np.float32) for r in rows]) for a in (4, 5, 6)], axis=-1
+        )[:, order, :]
     else:
         col = {sid: j for j, sid in enumerate(all_ids)}
         field_mT = np.full((n, s_count, 3), np.nan, dtype=np.float32)
@@ -387,13 +526,26 @@ def _magnetic(rows: list[tuple[int, int, int, Any, Any, Any, Any]], rig: Rig, no
             sid = r[3] if r[3] is not None else bytes(range(len(r[4])))
             k = min(len(sid), len(r[4]), len(r[5]), len(r[6]))
             cols = [col[b] for b in sid[:k]]
-            field_mT[i, cols, 0], field_mT[i, cols, 1], field_mT[i, cols, 2] = r[4][:k], r[5][:k], r[6][:k]
-        note(f"MagneticSensor messages list different sensors ({len(sid_sets)} layouts); sensors absent from a message are marked missing")
+            field_mT[i, cols, 0], field_mT[i, cols, 1], field_mT[i, cols, 2] = (
+                r[4][:k],
+                r[5][:k],
+                r[6][:k],
+            )
+        note(
+            f"MagneticSensor messages list different sensors ({len(sid_sets)} layouts); sensors absent from a message are marked missing"
+        )
     status = magnetic_status(field_mT, rig.magnetic.range_mT)
     return MagneticBatch(log_ns, pub_ns, field_mT, status), [int(s) for s in all_ids]
 
 
-def _joint_positions(rows: list[tuple[int, int, tuple[str, ...], Any]], wanted: list[str] | None, rig: Rig, key: str, topic: str, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _joint_positions(
+    rows: list[tuple[int, int, tuple[str, ...], Any]],
+    wanted: list[str] | None,
+    rig: Rig,
+    key: str,
+    topic: str,
+    path: Path,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The 3 angles of this joint from JointState messages (resolved per distinct name list)."""
     n = len(rows)
     log_ns = np.fromiter((r[0] for r in rows), dtype=np.int64, count=n)
@@ -414,7 +566,9 @@ def _joint_positions(rows: list[tuple[int, int, tuple[str, ...], Any]], wanted: 
     return log_ns, pub_ns, q
 
 
-def _pick_names(names: list[str], wanted: list[str] | None, rig: Rig, width: int) -> list[int] | None:
+def _pick_names(
+    names: list[str], wanted: list[str] | None, rig: Rig, width: int
+) -> list[int] | None:
     if wanted is not None:
         return [names.index(w) for w in wanted] if all(w in names for w in wanted) else None
     for cand in (rig.robot.joint_names, [f"{rig.joint.name}_axis{k}" for k in range(3)]):
@@ -437,7 +591,16 @@ def _match(series: dict[str, PoseSeries], name: str) -> PoseSeries | None:
     return next((s for s in series.values() if s.key.lstrip("/") == name), None)
 
 
-def _trackers(series: dict[str, PoseSeries], bm: BagMap, rig: Rig, note: Say, path: Path, map_path: str | Path, *, have_gt: bool) -> tuple[TrackerBatch | None, tuple[str, str]]:
+def _trackers(
+    series: dict[str, PoseSeries],
+    bm: BagMap,
+    rig: Rig,
+    note: Say,
+    path: Path,
+    map_path: str | Path,
+    *,
+    have_gt: bool,
+) -> tuple[TrackerBatch | None, tuple[str, str]]:
     names: tuple[str, str] = ("base", "moving")
     if not series:
         return None, names
@@ -449,52 +612,91 @@ def _trackers(series: dict[str, PoseSeries], bm: BagMap, rig: Rig, note: Say, pa
         moving = _match(series, bm.moving) if bm.moving else None
         for key, wanted, found in (("base", bm.base, base), ("moving", bm.moving, moving)):
             if wanted and found is None:
-                raise MappingError(f"bag.{key}: no pose topic or tf frame {wanted!r} in {path.name} (poses: {cands})", path=map_path)
+                raise MappingError(
+                    f"bag.{key}: no pose topic or tf frame {wanted!r} in {path.name} (poses: {cands})",
+                    path=map_path,
+                )
         if moving is None:
-            raise MappingError(f"bag.moving: name the moving tracker too (poses: {cands})", path=map_path)
+            raise MappingError(
+                f"bag.moving: name the moving tracker too (poses: {cands})", path=map_path
+            )
     else:
         base, moving = _auto_trackers(series, rig)
         if moving is None:
             if have_gt:
-                note(f"pose streams {cands} not imported as trackers: cannot tell base from moving (set [bag] base and moving); the joint-state ground truth is used")
+                note(
+                    f"pose streams {cands} not imported as trackers: cannot tell base from moving (set [bag] base and moving); the joint-state ground truth is used"
+                )
                 return None, names
-            raise LogError(f"cannot tell which poses are the base and the moving tracker (poses: {cands}); set [bag] base = \"…\" and moving = \"…\" in a mapping file (--map)", path=path)
+            raise LogError(
+                f'cannot tell which poses are the base and the moving tracker (poses: {cands}); set [bag] base = "…" and moving = "…" in a mapping file (--map)',
+                path=path,
+            )
     if base is None:
-        note(f"trackers: moving = {moving.key} (in {moving.parent or 'its parent frame'}); no base tracker, so the base is that fixed frame (identity)")
+        note(
+            f"trackers: moving = {moving.key} (in {moving.parent or 'its parent frame'}); no base tracker, so the base is that fixed frame (identity)"
+        )
     elif base.parent != moving.parent and moving.parent != base.key:
-        raise LogError(f"base {base.key} (in {base.parent!r}) and moving {moving.key} (in {moving.parent!r}) are given in different frames; choose poses in one parent frame", path=path)
+        raise LogError(
+            f"base {base.key} (in {base.parent!r}) and moving {moving.key} (in {moving.parent!r}) are given in different frames; choose poses in one parent frame",
+            path=path,
+        )
     elif moving.parent == base.key:
-        note(f"trackers: moving = {moving.key} is given in the base frame {base.key}; the base pose is identity")
+        note(
+            f"trackers: moving = {moving.key} is given in the base frame {base.key}; the base pose is identity"
+        )
         base = None
     else:
-        note(f"trackers: base = {base.key}, moving = {moving.key} (both in {moving.parent or 'one frame'})")
+        note(
+            f"trackers: base = {base.key}, moving = {moving.key} (both in {moving.parent or 'one frame'})"
+        )
 
     m_log, m_pub, m_pos, m_quat = moving.arrays()
     times = m_pub
     n = len(times)
     if base is None:
-        b_pos, b_quat, b_valid = np.zeros((n, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.ones(n, bool)
+        b_pos, b_quat, b_valid = (
+            np.zeros((n, 3)),
+            np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
+            np.ones(n, bool),
+        )
         names = (f"{moving.parent or 'world'} (fixed)", moving.key)
     else:
         _, b_pub, bp, bq = base.arrays()
         b_pos, b_quat, b_valid = _sample_poses(b_pub, bp, bq, times, int(bm.max_pair_gap_s * 1e9))
         names = (base.key, moving.key)
         if not b_valid.all():
-            note(f"{int((~b_valid).sum())} of {n} moving-tracker poses have no base pose within {bm.max_pair_gap_s * 1e3:.0f} ms; marked invalid")
+            note(
+                f"{int((~b_valid).sum())} of {n} moving-tracker poses have no base pose within {bm.max_pair_gap_s * 1e3:.0f} ms; marked invalid"
+            )
     m_norm = np.linalg.norm(m_quat, axis=1)
     m_valid = np.isfinite(m_quat).all(1) & np.isfinite(m_pos).all(1) & (np.abs(m_norm - 1) < 0.1)
     valid = np.stack([b_valid, m_valid], axis=1)
     ident = np.array([0.0, 0.0, 0.0, 1.0])
-    quat = np.stack([b_quat, np.where(m_valid[:, None], m_quat / np.where(m_norm > 0, m_norm, 1)[:, None], ident)], axis=1)
+    quat = np.stack(
+        [
+            b_quat,
+            np.where(m_valid[:, None], m_quat / np.where(m_norm > 0, m_norm, 1)[:, None], ident),
+        ],
+        axis=1,
+    )
     quat = np.where(valid[..., None], quat, ident)
     pos = np.where(valid[..., None], np.stack([b_pos, m_pos], axis=1), 0.0)
     result = np.where(valid, TRACKING_RUNNING_OK, TRACKING_UNINITIALIZED).astype(np.int32)
     return TrackerBatch(m_log, m_pub, pos, quat, valid, np.ones((n, 2), bool), result), names
 
 
-def _auto_trackers(series: dict[str, PoseSeries], rig: Rig) -> tuple[PoseSeries | None, PoseSeries | None]:
+def _auto_trackers(
+    series: dict[str, PoseSeries], rig: Rig
+) -> tuple[PoseSeries | None, PoseSeries | None]:
     vals = [s for s in series.values() if not _NOT_TRACKER_HINT.search(s.key)]
-    by_serial = {role: [s for s in vals if serial.lower() in s.key.lower()] for role, serial in (("base", rig.trackers.base_serial), ("moving", rig.trackers.moving_serial))}
+    by_serial = {
+        role: [s for s in vals if serial.lower() in s.key.lower()]
+        for role, serial in (
+            ("base", rig.trackers.base_serial),
+            ("moving", rig.trackers.moving_serial),
+        )
+    }
     if len(by_serial["base"]) == 1 and len(by_serial["moving"]) == 1:
         return by_serial["base"][0], by_serial["moving"][0]
     trackerish = [s for s in vals if _TRACKER_HINT.search(s.key)] or vals
@@ -509,7 +711,9 @@ def _auto_trackers(series: dict[str, PoseSeries], rig: Rig) -> tuple[PoseSeries 
     return None, None
 
 
-def _sample_poses(t: np.ndarray, pos: np.ndarray, quat: np.ndarray, at: np.ndarray, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sample_poses(
+    t: np.ndarray, pos: np.ndarray, quat: np.ndarray, at: np.ndarray, max_gap_ns: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Poses at times ``at``: linear position, slerped orientation between the neighbours."""
     order = np.argsort(t, kind="stable")
     t, pos, quat = t[order], pos[order], quat[order]
@@ -523,7 +727,11 @@ def _sample_poses(t: np.ndarray, pos: np.ndarray, quat: np.ndarray, at: np.ndarr
     span = np.maximum(t1 - t0, 1)
     w = np.clip((at - t0) / span, 0.0, 1.0)
     exact0, exact1 = at == t0, at == t1
-    valid = exact0 | exact1 | ((at >= t0) & (at <= t1) & (at - t0 <= max_gap_ns) & (t1 - at <= max_gap_ns))
+    valid = (
+        exact0
+        | exact1
+        | ((at >= t0) & (at <= t1) & (at - t0 <= max_gap_ns) & (t1 - at <= max_gap_ns))
+    )
     q0, q1 = quat[i0], quat[i1].copy()
     dot = np.sum(q0 * q1, axis=1)
     q1[dot < 0] *= -1

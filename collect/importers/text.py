@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from collect.log_format import MagneticBatch, TargetBatch
+from joint_calib.collect.log_format import MagneticBatch, TargetBatch
 from joint_calib.errors import LogError
 from joint_calib.rig import Rig
 
@@ -125,7 +125,9 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
     tokens = _split(first, sep)
     has_header = tm.header and not all(_is_number(t) for t in tokens if t)
     data_start = first_no + 1 if has_header else first_no
-    kwargs = dict(header=None, skiprows=data_start, comment=tm.comment, skip_blank_lines=True, engine="c")
+    kwargs = dict(
+        header=None, skiprows=data_start, comment=tm.comment, skip_blank_lines=True, engine="c"
+    )
     sep_arg = r"\s+" if sep is None else sep
     try:
         values = pd.read_csv(path, sep=sep_arg, **kwargs)
@@ -135,13 +137,26 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
         # Rows of different lengths (e.g. more sensor groups than the header names): size the
         # table by the longest row; shorter rows are padded with NaN.
         with open(path, encoding="utf-8", errors="replace") as fh:
-            width = max((len(_split(ln, sep)) for i, ln in enumerate(fh) if i >= data_start and ln.strip() and not ln.lstrip().startswith(tm.comment)), default=0)
+            width = max(
+                (
+                    len(_split(ln, sep))
+                    for i, ln in enumerate(fh)
+                    if i >= data_start and ln.strip() and not ln.lstrip().startswith(tm.comment)
+                ),
+                default=0,
+            )
         try:
             values = pd.read_csv(path, sep=sep_arg, names=list(range(width)), **kwargs)
         except (pd.errors.ParserError, ValueError) as exc:
-            raise LogError(f"cannot parse the text log ({str(exc).splitlines()[0]})", path=path) from None
+            raise LogError(
+                f"cannot parse the text log ({str(exc).splitlines()[0]})", path=path
+            ) from None
     values.columns = list(range(values.shape[1]))
-    names = [t.strip().strip('"') for t in tokens] if has_header else [str(i) for i in range(values.shape[1])]
+    names = (
+        [t.strip().strip('"') for t in tokens]
+        if has_header
+        else [str(i) for i in range(values.shape[1])]
+    )
     names = [n for n in names if n != ""] if has_header else names
     extended = 0
     if has_header and values.shape[1] > len(names):
@@ -178,18 +193,45 @@ def _extend_names(names: list[str], width: int) -> tuple[list[str], int]:
 
 # ---- detecting what the columns are ----------------------------------------------------------------
 
-_MAG_PREFIXES = {"", "m", "mag", "magnet", "magnetic", "b", "field", "hall", "s", "sensor", "mag_s", "magsensor", "h", "bfield"}
+_MAG_PREFIXES = {
+    "",
+    "m",
+    "mag",
+    "magnet",
+    "magnetic",
+    "b",
+    "field",
+    "hall",
+    "s",
+    "sensor",
+    "mag_s",
+    "magsensor",
+    "h",
+    "bfield",
+}
 _RE_AXIS_INDEX = re.compile(r"^(?P<p>[a-z][a-z_.]*?)?[._]?(?P<a>[xyz])[._]?(?P<k>\d+)$")
 _RE_INDEX_AXIS = re.compile(r"^(?P<p>[a-z][a-z_.]*?)[._]?(?P<k>\d+)[._]?(?P<a>[xyz])$")
 _RE_REPEATED = re.compile(r"^(?P<p>[a-z][a-z_]*?)[._]?(?P<a>[xyz])$")
-_RE_QUAT = re.compile(r"^(?P<p>q|quat|quaternion|orientation|rot|rotation|gt_q|gt_quat)[._]?(?P<c>[xyzw])(?P<s>[._][a-z0-9_]+)?$")
+_RE_QUAT = re.compile(
+    r"^(?P<p>q|quat|quaternion|orientation|rot|rotation|gt_q|gt_quat)[._]?(?P<c>[xyzw])(?P<s>[._][a-z0-9_]+)?$"
+)
 _RE_POSITION = re.compile(r"^(?:p|pos|position|t|trans|translation)?[._]?(?P<a>[xyz])$")
-_RE_TIME = re.compile(r"^%?(?P<n>time|timestamp|time_stamp|stamp|t|sec|secs|seconds)(?:[._ ]?[\[(]?(?P<u>s|sec|ms|us|µs|ns)[\])]?)?$")
+_RE_TIME = re.compile(
+    r"^%?(?P<n>time|timestamp|time_stamp|stamp|t|sec|secs|seconds)(?:[._ ]?[\[(]?(?P<u>s|sec|ms|us|µs|ns)[\])]?)?$"
+)
 _RE_TICKS = re.compile(r"^(ticks?|counter|cnt|frame_counter|framecounter|tick_count)$")
-_RE_TARGET = re.compile(r"^(?:target|targets|cmd|command|setpoint|goal|q_target|q_cmd|qd|q_des|target_q)[._]?(?:q)?[._]?(?P<k>[0-2])$")
+_RE_TARGET = re.compile(
+    r"^(?:target|targets|cmd|command|setpoint|goal|q_target|q_cmd|qd|q_des|target_q)[._]?(?:q)?[._]?(?P<k>[0-2])$"
+)
 _STAMP_NAMES = ("field.header.stamp", "header.stamp")
 _ID_NAMES = ("field.id", "joint_id", "id")
-_EULER_SETS = (("roll", "pitch", "yaw"), ("q0", "q1", "q2"), ("axis0", "axis1", "axis2"), ("angle0", "angle1", "angle2"), ("joint0", "joint1", "joint2"))
+_EULER_SETS = (
+    ("roll", "pitch", "yaw"),
+    ("q0", "q1", "q2"),
+    ("axis0", "axis1", "axis2"),
+    ("angle0", "angle1", "angle2"),
+    ("joint0", "joint1", "joint2"),
+)
 
 
 @dataclass
@@ -219,7 +261,11 @@ def detect_layout(table: Table) -> Layout:
         if lay.time is None and (m := _RE_TIME.match(n)):
             lay.time, used = table.keys[i], used | {i}
             unit = m.group("u")
-            lay.time_unit = {"sec": "s", "µs": "us"}.get(unit, unit) if unit else ("ns" if n == "%time" else None)
+            lay.time_unit = (
+                {"sec": "s", "µs": "us"}.get(unit, unit)
+                if unit
+                else ("ns" if n == "%time" else None)
+            )
         elif lay.time is None and _RE_TICKS.match(n):
             lay.time, lay.time_unit, used = table.keys[i], "ticks", used | {i}
     for name in _STAMP_NAMES:
@@ -239,10 +285,14 @@ def detect_layout(table: Table) -> Layout:
         if i not in used and (m := _RE_QUAT.match(n)):
             quats.setdefault((m.group("p"), m.group("s") or ""), {})[m.group("c")] = i
     complete = [(k, v) for k, v in quats.items() if set(v) == set("xyzw")]
-    complete.sort(key=lambda kv: (kv[0][1] != "", min(kv[1].values())))  # unsuffixed, leftmost first
+    complete.sort(
+        key=lambda kv: (kv[0][1] != "", min(kv[1].values()))
+    )  # unsuffixed, leftmost first
     if complete:
         (_, _), comps = complete[0]
-        lay.ground_truth = GroundTruthMap(kind="quaternion", columns=[table.keys[comps[c]] for c in "xyzw"], order="xyzw")
+        lay.ground_truth = GroundTruthMap(
+            kind="quaternion", columns=[table.keys[comps[c]] for c in "xyzw"], order="xyzw"
+        )
         used |= set(comps.values())
 
     # sensors: indexed groups first, then groups repeated by occurrence
@@ -252,7 +302,9 @@ def detect_layout(table: Table) -> Layout:
             continue
         m = _RE_AXIS_INDEX.match(n) or _RE_INDEX_AXIS.match(n)
         if m and (m.group("p") or "").rstrip("._") in _MAG_PREFIXES:
-            groups.setdefault(((m.group("p") or "").rstrip("._"), int(m.group("k"))), {})[m.group("a")] = i
+            groups.setdefault(((m.group("p") or "").rstrip("._"), int(m.group("k"))), {})[
+                m.group("a")
+            ] = i
     occurrences: dict[tuple[str, str], int] = {}
     for i, n in enumerate(base):
         if i in used or any(i in g.values() for g in groups.values()):
@@ -266,10 +318,23 @@ def detect_layout(table: Table) -> Layout:
     full = {k: v for k, v in groups.items() if set(v) == set("xyz")}
     if full:
         # one family of sensor columns: the prefix with the most complete groups
-        best = max({p for p, _ in full}, key=lambda p: (sum(1 for q, _ in full if q == p), -min(min(v.values()) for (q, _), v in full.items() if q == p)))
+        best = max(
+            {p for p, _ in full},
+            key=lambda p: (
+                sum(1 for q, _ in full if q == p),
+                -min(min(v.values()) for (q, _), v in full.items() if q == p),
+            ),
+        )
         chosen = sorted(((k, v) for (p, k), v in full.items() if p == best), key=lambda kv: kv[0])
         for k, comps in chosen:
-            lay.sensors.append(SensorMap(id=k, x=table.keys[comps["x"]], y=table.keys[comps["y"]], z=table.keys[comps["z"]]))
+            lay.sensors.append(
+                SensorMap(
+                    id=k,
+                    x=table.keys[comps["x"]],
+                    y=table.keys[comps["y"]],
+                    z=table.keys[comps["z"]],
+                )
+            )
             used |= set(comps.values())
 
     for i, n in enumerate(low):
@@ -306,9 +371,19 @@ def _style(table: Table, lay: Layout) -> str:
     gt = lay.ground_truth.columns if lay.ground_truth is not None else []
     if lay.time and lay.time.lower() == "%time":
         return STYLE_ROSTOPIC
-    if first.x.lower().startswith("magnet.") and [c.lower() for c in gt] == ["q.x", "q.y", "q.z", "q.w"]:
+    if first.x.lower().startswith("magnet.") and [c.lower() for c in gt] == [
+        "q.x",
+        "q.y",
+        "q.z",
+        "q.w",
+    ]:
         return STYLE_TIME_Q_MAGNET
-    if re.fullmatch(r"mx\d+", first.x.lower()) and [c.lower() for c in gt] == ["qx", "qy", "qz", "qw"]:
+    if re.fullmatch(r"mx\d+", first.x.lower()) and [c.lower() for c in gt] == [
+        "qx",
+        "qy",
+        "qz",
+        "qw",
+    ]:
         return STYLE_Q_MXYZ
     return STYLE_DETECTED
 
@@ -335,7 +410,9 @@ def unwrap_counter(raw: np.ndarray, wrap: int | str = "auto") -> Unwrapped:
     is shifted so that it continues one typical step after the sample before the jump.
     """
     raw = np.asarray(raw)
-    integral = raw.dtype.kind in "iu" or (len(raw) > 0 and np.all(np.isfinite(raw)) and np.all(raw == np.round(raw)))
+    integral = raw.dtype.kind in "iu" or (
+        len(raw) > 0 and np.all(np.isfinite(raw)) and np.all(raw == np.round(raw))
+    )
     t = raw.astype(np.int64) if integral and raw.dtype.kind in "iu" else raw.astype(np.float64)
     empty = np.zeros(0, dtype=np.int64)
     if len(t) < 2:
@@ -380,7 +457,10 @@ def _parse_start(start: str | int, path: Path) -> int:
     try:
         dt = datetime.fromisoformat(start)
     except ValueError:
-        raise MappingError(f"time.start: {start!r} is not an ISO 8601 time (e.g. 2024-03-01T12:00:00+00:00) or ns since the epoch", path=path) from None
+        raise MappingError(
+            f"time.start: {start!r} is not an ISO 8601 time (e.g. 2024-03-01T12:00:00+00:00) or ns since the epoch",
+            path=path,
+        ) from None
     if dt.tzinfo is None:
         dt = dt.replace(tzinfo=UTC)
     return int(round(dt.timestamp() * 1e9))
@@ -389,18 +469,28 @@ def _parse_start(start: str | int, path: Path) -> int:
 # ---- the reader -------------------------------------------------------------------------------------
 
 
-def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | None = None, say: Say | None = None, map_path: Path | str = "--map") -> ImportedData:
+def read_text_log(
+    path: Path,
+    mapping: Mapping,
+    rig: Rig,
+    *,
+    joint_id: int | None = None,
+    say: Say | None = None,
+    map_path: Path | str = "--map",
+) -> ImportedData:
     """Read a text/CSV log into :class:`ImportedData`; the mapping overrides what is detected."""
     tell: Say = say or (lambda _line: None)
     table = read_table(path, mapping)
     if not table.has_header and mapping.sensors is None:
         raise LogError(
-            "no header line; describe the columns in a mapping file (--map) with [[sensors]] x/y/z naming columns by position \"0\", \"1\", …",
+            'no header line; describe the columns in a mapping file (--map) with [[sensors]] x/y/z naming columns by position "0", "1", …',
             path=path,
         )
     lay = detect_layout(table) if table.has_header else Layout(style=STYLE_NO_HEADER)
     if table.extended:
-        tell(f"data rows have {table.extended} more columns than the header; named them by repeating its last group ({', '.join(table.names[-3:])})")
+        tell(
+            f"data rows have {table.extended} more columns than the header; named them by repeating its last group ({', '.join(table.names[-3:])})"
+        )
     notes: list[str] = []
     events: list[tuple[int, str, str]] = []
 
@@ -412,28 +502,40 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
         pos = table.position(key)
         if pos is None:
             shown = " ".join(table.keys[:24]) + (" …" if len(table.keys) > 24 else "")
-            raise MappingError(f"{where}: column {key!r} is not in {path.name} (columns: {shown})", path=map_path)
+            raise MappingError(
+                f"{where}: column {key!r} is not in {path.name} (columns: {shown})", path=map_path
+            )
         return pos
 
     # -- the effective mapping: the file's sections win, detection fills the rest
     sensors = mapping.sensors if mapping.sensors is not None else lay.sensors
     if not sensors:
         shown = " ".join(table.keys[:24])
-        raise LogError(f"cannot tell which columns are sensor axes (header: {shown}); name them in a mapping file ([[sensors]] x/y/z, see joint-calib import --help)", path=path)
+        raise LogError(
+            f"cannot tell which columns are sensor axes (header: {shown}); name them in a mapping file ([[sensors]] x/y/z, see joint-calib import --help)",
+            path=path,
+        )
     gt = mapping.ground_truth if mapping.ground_truth is not None else lay.ground_truth
     targets = mapping.targets if mapping.targets is not None else lay.targets
     tmap = mapping.time
     time_key = tmap.column if tmap.column is not None else lay.time
-    time_unit = tmap.unit or (lay.time_unit if tmap.column is None or tmap.column == lay.time else None)
+    time_unit = tmap.unit or (
+        lay.time_unit if tmap.column is None or tmap.column == lay.time else None
+    )
     style = STYLE_MAPPING if mapping.sensors is not None else lay.style
 
-    positions = [[col(s.x, f"sensors[{i}].x"), col(s.y, f"sensors[{i}].y"), col(s.z, f"sensors[{i}].z")] for i, s in enumerate(sensors)]
+    positions = [
+        [col(s.x, f"sensors[{i}].x"), col(s.y, f"sensors[{i}].y"), col(s.z, f"sensors[{i}].z")]
+        for i, s in enumerate(sensors)
+    ]
     gt_pos = [col(c, "ground_truth.columns") for c in gt.columns] if gt is not None else None
     tg_pos = [col(c, "targets.columns") for c in targets.columns] if targets is not None else None
     t_pos = col(time_key, "time.column") if time_key is not None else None
     ids = [s.id if s.id is not None else i for i, s in enumerate(sensors)]
     if len(set(ids)) != len(ids):
-        raise MappingError(f"sensors: ids {ids} repeat; give each [[sensors]] table its own id", path=map_path)
+        raise MappingError(
+            f"sensors: ids {ids} repeat; give each [[sensors]] table its own id", path=map_path
+        )
 
     # -- rows of this joint only (a joint id column, e.g. rostopic CSV of the robot's topic)
     keep = np.ones(len(table.values), dtype=bool)
@@ -442,19 +544,31 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
         jid = table.numeric(table.position(lay.joint_id))
         present = sorted({int(v) for v in np.unique(jid[np.isfinite(jid)])})
         if joint_id is None and len(present) > 1:
-            raise LogError(f"rows of several joints (ids {present} in column {lay.joint_id!r}); pass --joint-id", path=path)
+            raise LogError(
+                f"rows of several joints (ids {present} in column {lay.joint_id!r}); pass --joint-id",
+                path=path,
+            )
         chosen_joint = joint_id if joint_id is not None else (present[0] if present else None)
         keep = jid == chosen_joint
         if not keep.any():
-            raise LogError(f"no rows for joint id {chosen_joint} (ids present: {present}); pass --joint-id", path=path)
+            raise LogError(
+                f"no rows for joint id {chosen_joint} (ids present: {present}); pass --joint-id",
+                path=path,
+            )
         if len(present) > 1:
-            note(f"kept the {int(keep.sum())} rows of joint {chosen_joint} (column {lay.joint_id!r}; ids present: {present})")
+            note(
+                f"kept the {int(keep.sum())} rows of joint {chosen_joint} (column {lay.joint_id!r}; ids present: {present})"
+            )
     values = table.values[keep] if not keep.all() else table.values
-    sub = Table(table.keys, table.names, values.reset_index(drop=True), table.has_header, table.header_line)
+    sub = Table(
+        table.keys, table.names, values.reset_index(drop=True), table.has_header, table.header_line
+    )
     n = len(sub.values)
 
     # -- time
-    time_map = TimeMap(column=time_key, unit=None, rate_hz=tmap.rate_hz, wrap=tmap.wrap, start=tmap.start)
+    time_map = TimeMap(
+        column=time_key, unit=None, rate_hz=tmap.rate_hz, wrap=tmap.wrap, start=tmap.start
+    )
     if t_pos is not None:
         raw = sub.numeric(t_pos)
         if not np.all(np.isfinite(raw.astype(float))):
@@ -463,13 +577,19 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
         un = unwrap_counter(raw, tmap.wrap)
         if time_unit is None:
             time_unit = _guess_unit(un.step)
-            note(f"time column {time_key!r} has no unit; its spacing ({un.step:g}) reads as {time_unit} (set [time] unit to change)")
+            note(
+                f"time column {time_key!r} has no unit; its spacing ({un.step:g}) reads as {time_unit} (set [time] unit to change)"
+            )
         if time_unit == "ticks":
             rate = tmap.rate_hz or rig.magnetic.rate_hz
             if tmap.rate_hz is None:
-                note(f"time column {time_key!r} counts ticks; assuming {rate:g} ticks/s (the rig's magnetic.rate_hz; set [time] rate_hz to change)")
+                note(
+                    f"time column {time_key!r} counts ticks; assuming {rate:g} ticks/s (the rig's magnetic.rate_hz; set [time] rate_hz to change)"
+                )
             time_map.rate_hz = rate
-            rel_ns = np.round((un.values - un.values[0]).astype(np.float64) * (1e9 / rate)).astype(np.int64)
+            rel_ns = np.round((un.values - un.values[0]).astype(np.float64) * (1e9 / rate)).astype(
+                np.int64
+            )
             t_ns, absolute = rel_ns, False
         else:
             scale = TIME_UNIT_NS[time_unit]
@@ -482,12 +602,18 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
             absolute = bool(t_ns[0] >= _EPOCH_NS)
         time_map.unit = time_unit  # type: ignore[assignment]
         if len(un.wraps):
-            note(f"time counter {time_key!r} wrapped {len(un.wraps)} time(s) (modulus {un.modulus}); unwrapped to monotonic times")
+            note(
+                f"time counter {time_key!r} wrapped {len(un.wraps)} time(s) (modulus {un.modulus}); unwrapped to monotonic times"
+            )
         if len(un.restarts):
-            note(f"time column {time_key!r} jumped back {len(un.restarts)} time(s) (restarts); each later segment continues one sample after the previous one")
+            note(
+                f"time column {time_key!r} jumped back {len(un.restarts)} time(s) (restarts); each later segment continues one sample after the previous one"
+            )
     else:
         rate = tmap.rate_hz or rig.magnetic.rate_hz
-        note(f"no time column; samples are spaced evenly at {rate:g} Hz ({'[time] rate_hz' if tmap.rate_hz else 'the rig magnetic.rate_hz'}; set [time] rate_hz to change)")
+        note(
+            f"no time column; samples are spaced evenly at {rate:g} Hz ({'[time] rate_hz' if tmap.rate_hz else 'the rig magnetic.rate_hz'}; set [time] rate_hz to change)"
+        )
         time_map.rate_hz = rate
         t_ns = np.round(np.arange(n) * (1e9 / rate)).astype(np.int64)
         absolute, un = False, None
@@ -497,7 +623,9 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
         else:
             duration = int(t_ns[-1] - t_ns[0]) if n else 0
             origin = int(path.stat().st_mtime_ns) - duration
-            note("times are relative; the session is placed to end at the file's modification time (set [time] start to change)")
+            note(
+                "times are relative; the session is placed to end at the file's modification time (set [time] start to change)"
+            )
         t_ns = t_ns - t_ns[0] + origin
     log_ns = t_ns
     pub_ns = t_ns
@@ -506,14 +634,31 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
         pub_ns = np.where(stamp > 0, stamp, log_ns)
     if un is not None:
         for i in un.wraps:
-            events.append((int(log_ns[i + 1]), "INFO", f"import: time counter {time_key!r} wrapped after row {i + 1} (modulus {un.modulus})"))
+            events.append(
+                (
+                    int(log_ns[i + 1]),
+                    "INFO",
+                    f"import: time counter {time_key!r} wrapped after row {i + 1} (modulus {un.modulus})",
+                )
+            )
         for i in un.restarts:
-            events.append((int(log_ns[i + 1]), "WARNING", f"import: time column {time_key!r} restarted after row {i + 1}; later times shifted to continue"))
+            events.append(
+                (
+                    int(log_ns[i + 1]),
+                    "WARNING",
+                    f"import: time column {time_key!r} restarted after row {i + 1}; later times shifted to continue",
+                )
+            )
 
     # -- magnetic readings (mT, sensor frame)
     flat = np.stack([sub.numeric(p).astype(np.float64) for grp in positions for p in grp], axis=1)
     field_mT = flat.reshape(n, len(sensors), 3)
-    scale = np.array([(s.lsb_mT or rig.magnetic.lsb_mT) if s.unit == "LSB" else FIELD_UNIT_MT[s.unit] for s in sensors])
+    scale = np.array(
+        [
+            (s.lsb_mT or rig.magnetic.lsb_mT) if s.unit == "LSB" else FIELD_UNIT_MT[s.unit]
+            for s in sensors
+        ]
+    )
     field_mT = field_mT * scale[None, :, None]
     negate = np.array([s.negate_z for s in sensors])
     field_mT[:, negate, 2] *= -1.0
@@ -521,14 +666,25 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
     finite = np.isfinite(field_mT)
     if n and not finite.any():
         cols = ", ".join(table.keys[p] for grp in positions for p in grp)
-        raise LogError(f"no sensor axis column ({cols}) holds a number; check the file, or name the right columns in a mapping file ([[sensors]])", path=path)
+        raise LogError(
+            f"no sensor axis column ({cols}) holds a number; check the file, or name the right columns in a mapping file ([[sensors]])",
+            path=path,
+        )
     if finite.any():
-        median = float(np.median(np.linalg.norm(np.where(finite, field_mT, 0.0), axis=-1)[finite.all(-1)]))
+        median = float(
+            np.median(np.linalg.norm(np.where(finite, field_mT, 0.0), axis=-1)[finite.all(-1)])
+        )
         if not 0.05 <= median <= 500:
-            note(f"median field magnitude is {median:.4g} mT, far from the 5-35 mT of such joints; check the sensors' unit (set unit in [[sensors]])")
+            note(
+                f"median field magnitude is {median:.4g} mT, far from the 5-35 mT of such joints; check the sensors' unit (set unit in [[sensors]])"
+            )
     mag = MagneticBatch(log_ns, pub_ns, field32, magnetic_status(field32, rig.magnetic.range_mT))
     if mapping.sensors is None:
-        note(f"{len(sensors)} sensors: " + "; ".join(f"s{i}={s.x}/{s.y}/{s.z}" for i, s in zip(ids, sensors, strict=True)) + " (mT)")
+        note(
+            f"{len(sensors)} sensors: "
+            + "; ".join(f"s{i}={s.x}/{s.y}/{s.z}" for i, s in zip(ids, sensors, strict=True))
+            + " (mT)"
+        )
 
     # -- ground truth and targets
     jo = None
@@ -539,19 +695,37 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
             jo = joint_orientation_from_quat(log_ns, pub_ns, quat, rig.joint.euler)
         else:
             angles = np.deg2rad(arr) if gt.unit == "deg" else arr
-            jo = joint_orientation_from_euler(log_ns, pub_ns, angles, gt.convention or rig.joint.euler, rig.joint.euler)
+            jo = joint_orientation_from_euler(
+                log_ns, pub_ns, angles, gt.convention or rig.joint.euler, rig.joint.euler
+            )
         if mapping.ground_truth is None:
-            note(f"ground truth: {gt.kind} columns {' '.join(gt.columns)}" + (" (Euler in the rig's convention)" if gt.kind == "euler" else ""))
+            note(
+                f"ground truth: {gt.kind} columns {' '.join(gt.columns)}"
+                + (" (Euler in the rig's convention)" if gt.kind == "euler" else "")
+            )
         if not jo.valid.all():
-            note(f"{int((~jo.valid).sum())} rows have no valid ground truth (NaN or not a unit quaternion)")
+            note(
+                f"{int((~jo.valid).sum())} rows have no valid ground truth (NaN or not a unit quaternion)"
+            )
     else:
-        note("no ground-truth columns; the log can be predicted on but not aligned for training (name them in [ground_truth])")
+        note(
+            "no ground-truth columns; the log can be predicted on but not aligned for training (name them in [ground_truth])"
+        )
     tb = None
     if targets is not None and tg_pos is not None:
         q = np.stack([sub.numeric(p).astype(np.float64) for p in tg_pos], axis=1)
         tb = TargetBatch(log_ns, pub_ns, np.deg2rad(q) if targets.unit == "deg" else q)
 
-    ignored = [k for i, k in enumerate(table.keys) if i not in {p for grp in positions for p in grp} | set(gt_pos or []) | set(tg_pos or []) | ({t_pos} if t_pos is not None else set()) | {table.position(x) for x in (lay.stamp, lay.joint_id) if x is not None}]
+    ignored = [
+        k
+        for i, k in enumerate(table.keys)
+        if i
+        not in {p for grp in positions for p in grp}
+        | set(gt_pos or [])
+        | set(tg_pos or [])
+        | ({t_pos} if t_pos is not None else set())
+        | {table.position(x) for x in (lay.stamp, lay.joint_id) if x is not None}
+    ]
     if ignored:
         what = []
         if lay.position and set(lay.position) <= set(ignored):
@@ -582,6 +756,15 @@ def read_text_log(path: Path, mapping: Mapping, rig: Rig, *, joint_id: int | Non
         "header": table.header_line,
     }
     return ImportedData(
-        source_kind=SOURCE_TEXT, header_style=style, mapping=effective, sensor_ids=ids, magnetic=mag,
-        joint_id=chosen_joint, targets=tb, joint_orientation=jo, events=events, notes=notes, details=details,
+        source_kind=SOURCE_TEXT,
+        header_style=style,
+        mapping=effective,
+        sensor_ids=ids,
+        magnetic=mag,
+        joint_id=chosen_joint,
+        targets=tb,
+        joint_orientation=jo,
+        events=events,
+        notes=notes,
+        details=details,
     )

@@ -149,8 +149,15 @@ def simulate(
     finally:
         for dev in devices:
             dev.disconnect()
-    return SimRun(magnetic.world, concat_batches(mags), concat_batches(trks), concat_batches(tgts),
-                  start_ns, end_ns, events)
+    return SimRun(
+        magnetic.world,
+        concat_batches(mags),
+        concat_batches(trks),
+        concat_batches(tgts),
+        start_ns,
+        end_ns,
+        events,
+    )
 
 
 def _clip(batch: Any, end_ns: int) -> Any:
@@ -158,8 +165,11 @@ def _clip(batch: Any, end_ns: int) -> Any:
     truth = getattr(batch, "truth", None)
     if keep.all() and (truth is None or (truth.log_time_ns < end_ns).all()):
         return batch
-    changes = {f.name: getattr(batch, f.name)[keep] for f in fields(batch)
-               if isinstance(getattr(batch, f.name), np.ndarray)}
+    changes = {
+        f.name: getattr(batch, f.name)[keep]
+        for f in fields(batch)
+        if isinstance(getattr(batch, f.name), np.ndarray)
+    }
     if truth is not None:
         changes["truth"] = _clip(truth, end_ns)
     return replace(batch, **changes)

@@ -29,13 +29,18 @@ class MagnetField:
             raise ValueError("the rig has no [sim] table")
         self.euler = rig.joint.euler
         self._mag_pos = np.array([m.position_m for m in rig.sim.magnets], dtype=float)
-        self._mag_rot = [Rotation.from_euler("xyz", m.orientation_deg, degrees=True) for m in rig.sim.magnets]
+        self._mag_rot = [
+            Rotation.from_euler("xyz", m.orientation_deg, degrees=True) for m in rig.sim.magnets
+        ]
         self._magnets = [
             magpy.magnet.Cuboid(polarization=m.polarization_T, dimension=m.dimension_m)
             for m in rig.sim.magnets
         ]
         self._sensors = [
-            magpy.Sensor(position=s.position_m, orientation=Rotation.from_euler("xyz", s.orientation_deg, degrees=True))
+            magpy.Sensor(
+                position=s.position_m,
+                orientation=Rotation.from_euler("xyz", s.orientation_deg, degrees=True),
+            )
             for s in rig.sim.sensors
         ]
         self.sensor_count = len(self._sensors)

@@ -65,7 +65,9 @@ class IndexedDraws:
             sel = chunks == c
             local = idx[sel] - c * self.chunk
             if out is None:
-                out = {k: np.empty((len(idx),) + v.shape[1:], dtype=v.dtype) for k, v in data.items()}
+                out = {
+                    k: np.empty((len(idx),) + v.shape[1:], dtype=v.dtype) for k, v in data.items()
+                }
             for k, v in data.items():
                 out[k][sel] = v[local]
         if out is None:  # empty request: shapes from a probe chunk
@@ -90,7 +92,14 @@ class SmoothSignal:
     weight: np.ndarray  # (C, dim)
 
     @classmethod
-    def draw(cls, rng: np.random.Generator, dim: int, amplitude: float | np.ndarray, period_s: float, components: int = 3) -> SmoothSignal:
+    def draw(
+        cls,
+        rng: np.random.Generator,
+        dim: int,
+        amplitude: float | np.ndarray,
+        period_s: float,
+        components: int = 3,
+    ) -> SmoothSignal:
         freq = rng.uniform(0.5, 1.5, (components, dim)) / period_s
         phase = rng.uniform(0.0, 2 * np.pi, (components, dim))
         w = rng.uniform(0.5, 1.0, (components, dim))
@@ -103,7 +112,11 @@ class SmoothSignal:
         return np.sum(self.weight[None] * np.sin(arg), axis=1)
 
     def to_dict(self) -> dict[str, list]:
-        return {"freq_hz": self.freq_hz.tolist(), "phase_rad": self.phase.tolist(), "weight": self.weight.tolist()}
+        return {
+            "freq_hz": self.freq_hz.tolist(),
+            "phase_rad": self.phase.tolist(),
+            "weight": self.weight.tolist(),
+        }
 
 
 class PoissonEvents:
@@ -115,7 +128,13 @@ class PoissonEvents:
     """
 
     def __init__(self, seed: int, stream: int, rate_hz: float, marks: Draw, chunk_s: float = 32.0):
-        self.seed, self.stream, self.rate_hz, self.marks, self.chunk_s = seed, stream, float(rate_hz), marks, float(chunk_s)
+        self.seed, self.stream, self.rate_hz, self.marks, self.chunk_s = (
+            seed,
+            stream,
+            float(rate_hz),
+            marks,
+            float(chunk_s),
+        )
         self._cache: dict[int, dict[str, np.ndarray]] = {}
 
     def _chunk(self, c: int) -> dict[str, np.ndarray]:
@@ -135,7 +154,10 @@ class PoissonEvents:
         t0 = max(t0, 0.0)
         if t1 <= t0 or self.rate_hz <= 0:
             return {"start_s": np.zeros(0)} | self.marks(np.random.default_rng(0), 0)
-        parts = [self._chunk(c) for c in range(int(t0 // self.chunk_s), int(np.ceil(t1 / self.chunk_s)) + 1)]
+        parts = [
+            self._chunk(c)
+            for c in range(int(t0 // self.chunk_s), int(np.ceil(t1 / self.chunk_s)) + 1)
+        ]
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         keep = (out["start_s"] >= t0) & (out["start_s"] < t1)
         return {k: v[keep] for k, v in out.items()}

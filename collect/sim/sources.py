@@ -1,11 +1,11 @@
 """Simulated devices: the Hall sensors, the two trackers and the robot sink.
 
-They implement the device layer's interfaces (:mod:`collect.devices`) over one shared
-:class:`~collect.sim.world.SimWorld`. ``read()`` waits on the clock until the end of the next
+They implement the device layer's interfaces (:mod:`joint_calib.collect.devices`) over one shared
+:class:`~joint_calib.collect.sim.world.SimWorld`. ``read()`` waits on the clock until the end of the next
 ``block_s`` window and returns every sample *received* in it (by ``log_time``), so with a
-:class:`~collect.devices.WallClock` a source paces itself to real time and with a
-:class:`~collect.devices.SimClock` it returns at once. Samples are indexed from the session start
-and every random draw is addressed by sample index (:mod:`collect.sim.noise`), so the data do not
+:class:`~joint_calib.collect.devices.WallClock` a source paces itself to real time and with a
+:class:`~joint_calib.collect.devices.SimClock` it returns at once. Samples are indexed from the session start
+and every random draw is addressed by sample index (:mod:`joint_calib.collect.sim.noise`), so the data do not
 depend on the block length.
 
 What a driver could see is flagged in the readings' ``status``; what was *done* is in the truth
@@ -86,7 +86,9 @@ class SimMagneticSource(MagneticSource):
         self.p_frozen = min(f.frozen_rate_hz / self.rate_hz, 1.0)
         self.p_error = min(f.error_value_rate_hz / self.rate_hz, 1.0)
         self.p_drop = float(f.drop_probability)
-        self.frozen_max_samples = int(np.ceil(f.frozen_duration_s.max * self.rate_hz)) if self.p_frozen > 0 else 0
+        self.frozen_max_samples = (
+            int(np.ceil(f.frozen_duration_s.max * self.rate_hz)) if self.p_frozen > 0 else 0
+        )
         s = len(self.sensor_ids)
         self.sensor_count = s
         seed = world.seed
@@ -94,14 +96,19 @@ class SimMagneticSource(MagneticSource):
         setup = rng_for(seed, STREAM_MAGNETIC_SETUP)
         self.counter_start = setup.integers(0, 1 << 16, s).astype(np.int64)
         self.temperature_offset_c = setup.normal(0.0, 0.3, s)
-        self.temperature = SmoothSignal.draw(setup, 1, cfg.temperature_drift_C, TEMPERATURE_PERIOD_S)
+        self.temperature = SmoothSignal.draw(
+            setup, 1, cfg.temperature_drift_C, TEMPERATURE_PERIOD_S
+        )
         self.temperature_c = float(cfg.temperature_C)
-        world.register_truth("magnetic", {
-            "frame_counter_start": self.counter_start.tolist(),
-            "temperature_offset_c": self.temperature_offset_c.tolist(),
-            "temperature_drift": self.temperature.to_dict(),
-            "saturation_lsb": self.max_lsb,
-        })
+        world.register_truth(
+            "magnetic",
+            {
+                "frame_counter_start": self.counter_start.tolist(),
+                "temperature_offset_c": self.temperature_offset_c.tolist(),
+                "temperature_drift": self.temperature.to_dict(),
+                "saturation_lsb": self.max_lsb,
+            },
+        )
         self._window = 0
         self._prev_counter: np.ndarray | None = None  # last delivered frame counter per sensor
         self._prev_flag = np.zeros(s, dtype=np.uint32)
@@ -129,20 +136,33 @@ class SimMagneticSource(MagneticSource):
     def sample_time_ns(self, n: np.ndarray) -> np.ndarray:
         """Physical instant of reading ``n`` (host clock)."""
         start = self.world.ensure_started()
-        return start + self.world.magnetic_phase_ns + np.round(np.asarray(n) * self.period_ns).astype(np.int64)
+        return (
+            start
+            + self.world.magnetic_phase_ns
+            + np.round(np.asarray(n) * self.period_ns).astype(np.int64)
+        )
 
     def _log_time_ns(self, n: np.ndarray, jitter: np.ndarray, t_phys: np.ndarray) -> np.ndarray:
         # jitter >= 0 (nothing arrives before it is sent) and < 0.9 period, so log times stay monotonic
-        jit = np.minimum(jitter * self.world.sim.clock.magnetic_jitter_s * 1e9, 0.9 * self.period_ns - 1e3)
+        jit = np.minimum(
+            jitter * self.world.sim.clock.magnetic_jitter_s * 1e9, 0.9 * self.period_ns - 1e3
+        )
         return t_phys + self.world.magnetic_transport_delay_ns + np.maximum(jit, 0).astype(np.int64)
 
     def describe(self) -> dict[str, Any]:
-        return {"backend": "sim", "device": f"simulated TLE493D-W2B6 x{self.sensor_count}",
-                "sensor_ids": self.sensor_ids, "rate_hz": self.rate_hz, "lsb_mT": self.lsb}
+        return {
+            "backend": "sim",
+            "device": f"simulated TLE493D-W2B6 x{self.sensor_count}",
+            "sensor_ids": self.sensor_ids,
+            "rate_hz": self.rate_hz,
+            "lsb_mT": self.lsb,
+        }
 
     def status(self) -> DeviceStatus:
         state = "degraded" if np.any(self._prev_flag) else "ok"
-        return DeviceStatus(self.name, state, f"{self._delivered} readings, {self._flagged} flagged")
+        return DeviceStatus(
+            self.name, state, f"{self._delivered} readings, {self._flagged} flagged"
+        )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
         with self._events_lock:
@@ -182,10 +202,19 @@ class SimMagneticSource(MagneticSource):
             noisy += (spike * d["spike_scale"] * self.faults.spike_size_mT)[..., None] * dirs
         raw = np.clip(np.round(noisy / self.lsb), -self.max_lsb, self.max_lsb).astype(np.int32)
         temp_true = (
-            self.temperature_c + self.temperature_offset_c[None, :] + self.temperature((t - self.world.start_ns) * 1e-9)
+            self.temperature_c
+            + self.temperature_offset_c[None, :]
+            + self.temperature((t - self.world.start_ns) * 1e-9)
         )
         temp_rep = 25.0 + np.round((temp_true - 25.0) / TEMP_LSB_K) * TEMP_LSB_K
-        return {"q": q, "b_true": b_true, "raw": raw, "spike": spike, "temp_true": temp_true, "temp_rep": temp_rep}
+        return {
+            "q": q,
+            "b_true": b_true,
+            "raw": raw,
+            "spike": spike,
+            "temp_true": temp_true,
+            "temp_rep": temp_rep,
+        }
 
     def _frozen(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per reading and sensor: frozen? and the index of the reading it repeats."""
@@ -200,7 +229,9 @@ class SimMagneticSource(MagneticSource):
         m = e1 - e0
         starts = d["frozen_u"] < self.p_frozen
         fd = self.faults.frozen_duration_s
-        length = np.maximum(np.round((fd.min + (fd.max - fd.min) * d["frozen_len"]) * self.rate_hz), 1).astype(np.int64)
+        length = np.maximum(
+            np.round((fd.min + (fd.max - fd.min) * d["frozen_len"]) * self.rate_hz), 1
+        ).astype(np.int64)
         si, ss = np.nonzero(starts)
         diff = np.zeros((m + 1, s), dtype=np.int64)
         np.add.at(diff, (si, ss), 1)
@@ -248,8 +279,13 @@ class SimMagneticSource(MagneticSource):
 
         q = clean["q"][at]
         truth = SimTruthBatch(
-            log_time_ns=log_t, publish_time_ns=pub, true_time_ns=t_phys, q=q, quat=world.joint_quat(q),
-            injected=injected, field_true_mT=clean["b_true"][at].astype(np.float32),
+            log_time_ns=log_t,
+            publish_time_ns=pub,
+            true_time_ns=t_phys,
+            q=q,
+            quat=world.joint_quat(q),
+            injected=injected,
+            field_true_mT=clean["b_true"][at].astype(np.float32),
             temperature_c=clean["temp_true"][at].astype(np.float32),
         )
 
@@ -260,7 +296,12 @@ class SimMagneticSource(MagneticSource):
         status[(np.abs(raw) >= self.max_lsb).any(axis=-1) & ~err_k] |= SENSOR_SATURATED
         # what a driver can see of a frozen sensor: its frame counter did not advance
         if len(counter):
-            prev = np.concatenate([self._prev_counter[None] if self._prev_counter is not None else counter[:1] - 1, counter[:-1]])
+            prev = np.concatenate(
+                [
+                    self._prev_counter[None] if self._prev_counter is not None else counter[:1] - 1,
+                    counter[:-1],
+                ]
+            )
             status[counter == prev] |= SENSOR_FROZEN
             self._note_events(log_t[keep], status, counter)
             self._prev_counter = counter[-1].copy()
@@ -279,12 +320,16 @@ class SimMagneticSource(MagneticSource):
 
     def _note_events(self, log_t: np.ndarray, status: np.ndarray, counter: np.ndarray) -> None:
         prev = np.concatenate([self._prev_flag[None], status[:-1]])
-        for bit, text in ((SENSOR_FROZEN, "frame counter stuck (frozen readings)"),
-                          (SENSOR_ERROR_VALUE, "error value -2048 LSB on every axis")):
+        for bit, text in (
+            (SENSOR_FROZEN, "frame counter stuck (frozen readings)"),
+            (SENSOR_ERROR_VALUE, "error value -2048 LSB on every axis"),
+        ):
             onset = (status & bit).astype(bool) & ~(prev & bit).astype(bool)
             with self._events_lock:
                 for i, k in zip(*np.nonzero(onset), strict=True):
-                    self._events.append((int(log_t[i]), "WARNING", f"sensor {self.sensor_ids[k]}: {text}"))
+                    self._events.append(
+                        (int(log_t[i]), "WARNING", f"sensor {self.sensor_ids[k]}: {text}")
+                    )
 
 
 class SimTrackerSource(TrackerSource):
@@ -314,9 +359,14 @@ class SimTrackerSource(TrackerSource):
                 "axis": axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12),
             }
 
-        self._dropouts = [PoissonEvents(seed, STREAM_TRACKER_DROPOUT + j, cfg.dropout_rate_hz, marks) for j in range(2)]
+        self._dropouts = [
+            PoissonEvents(seed, STREAM_TRACKER_DROPOUT + j, cfg.dropout_rate_hz, marks)
+            for j in range(2)
+        ]
         self._window = 0
-        self._last_pos: np.ndarray | None = None  # last reported pose per tracker (frozen in a loss)
+        self._last_pos: np.ndarray | None = (
+            None  # last reported pose per tracker (frozen in a loss)
+        )
         self._last_quat: np.ndarray | None = None
         self._last_valid = np.ones(2, dtype=bool)
         self._events: list[tuple[int, str, str]] = []
@@ -331,12 +381,21 @@ class SimTrackerSource(TrackerSource):
         }
 
     def describe(self) -> dict[str, Any]:
-        return {"backend": "sim", "device": "simulated HTC Vive Tracker x2", "serials": list(self.serials),
-                "roles": ["base", "moving"], "rate_hz": self.rate_hz}
+        return {
+            "backend": "sim",
+            "device": "simulated HTC Vive Tracker x2",
+            "serials": list(self.serials),
+            "roles": ["base", "moving"],
+            "rate_hz": self.rate_hz,
+        }
 
     def status(self) -> DeviceStatus:
         lost = [r for r, v in zip(("base", "moving"), self._last_valid, strict=True) if not v]
-        return DeviceStatus(self.name, "lost" if lost else "ok", ("lost: " + ", ".join(lost)) if lost else f"{self._polls} polls")
+        return DeviceStatus(
+            self.name,
+            "lost" if lost else "ok",
+            ("lost: " + ", ".join(lost)) if lost else f"{self._polls} polls",
+        )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
         with self._events_lock:
@@ -370,8 +429,12 @@ class SimTrackerSource(TrackerSource):
         """Dropout state of tracker ``j`` at poll times ``t_rel`` (s since start)."""
         cfg = self.cfg
         n = len(t_rel)
-        out = {"lost": np.zeros(n, bool), "result": np.full(n, TRACKING_RUNNING_OK, np.int32),
-               "jump": np.zeros((n, 3)), "jumping": np.zeros(n, bool)}
+        out = {
+            "lost": np.zeros(n, bool),
+            "result": np.full(n, TRACKING_RUNNING_OK, np.int32),
+            "jump": np.zeros((n, 3)),
+            "jumping": np.zeros(n, bool),
+        }
         if cfg.dropout_rate_hz <= 0 or n == 0:
             return out
         back = cfg.dropout_duration_s.max + (10 * cfg.jump_decay_s if cfg.jump_deg > 0 else 0.0)
@@ -383,7 +446,9 @@ class SimTrackerSource(TrackerSource):
         inside = (t >= st) & (t < en)
         out["lost"] = inside.any(axis=1)
         first = np.argmax(inside, axis=1)
-        code = np.where(ev["calibrating"], TRACKING_CALIBRATING_OUT_OF_RANGE, TRACKING_RUNNING_OUT_OF_RANGE)
+        code = np.where(
+            ev["calibrating"], TRACKING_CALIBRATING_OUT_OF_RANGE, TRACKING_RUNNING_OUT_OF_RANGE
+        )
         out["result"] = np.where(out["lost"], code[first], TRACKING_RUNNING_OK).astype(np.int32)
         if cfg.jump_deg > 0:
             since = t - en
@@ -392,7 +457,9 @@ class SimTrackerSource(TrackerSource):
             out["jump"] = np.radians(cfg.jump_deg) * (w @ ev["axis"])
             # flagged while the residual offset exceeds the orientation noise (>= 0.01°)
             residual = np.degrees(np.linalg.norm(out["jump"], axis=1))
-            out["jumping"] = (residual > max(cfg.orientation_noise_deg, JUMP_FLAG_MIN_DEG)) & ~out["lost"]
+            out["jumping"] = (residual > max(cfg.orientation_noise_deg, JUMP_FLAG_MIN_DEG)) & ~out[
+                "lost"
+            ]
         return out
 
     def _polls_at(self, poll: np.ndarray, d: dict[str, np.ndarray]) -> TrackerBatch:
@@ -401,9 +468,18 @@ class SimTrackerSource(TrackerSource):
         true_t = poll - world.tracker_latency_ns
         if n == 0:
             z = np.zeros(0, np.int64)
-            return TrackerBatch(z, z, np.zeros((0, 2, 3)), np.zeros((0, 2, 4)), np.zeros((0, 2), bool),
-                                np.zeros((0, 2), bool), np.zeros((0, 2), np.int32),
-                                truth=SimTrackerTruthBatch(z, z, z, np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 2), np.uint32)))
+            return TrackerBatch(
+                z,
+                z,
+                np.zeros((0, 2, 3)),
+                np.zeros((0, 2, 4)),
+                np.zeros((0, 2), bool),
+                np.zeros((0, 2), bool),
+                np.zeros((0, 2), np.int32),
+                truth=SimTrackerTruthBatch(
+                    z, z, z, np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 2), np.uint32)
+                ),
+            )
         poses = world.tracker_poses(true_t)
         t_rel = (poll - world.start_ns) * 1e-9
         pos = poses["position_m"] + cfg.position_noise_m * d["pos"]
@@ -414,7 +490,11 @@ class SimTrackerSource(TrackerSource):
         sigma = np.radians(cfg.orientation_noise_deg)
         for j, rot in enumerate((poses["base"], poses["moving"])):
             loss = self._loss(j, t_rel)
-            noisy = Rotation.from_rotvec(loss["jump"]) * Rotation.from_rotvec(sigma * d["rot"][:, j]) * rot
+            noisy = (
+                Rotation.from_rotvec(loss["jump"])
+                * Rotation.from_rotvec(sigma * d["rot"][:, j])
+                * rot
+            )
             quat[:, j] = canonical_quat(noisy.as_quat())
             valid[:, j] = ~loss["lost"]
             result[:, j] = loss["result"]
@@ -438,12 +518,22 @@ class SimTrackerSource(TrackerSource):
         self._last_valid = valid[-1].copy()
         self._polls += n
         truth = SimTrackerTruthBatch(
-            log_time_ns=poll, publish_time_ns=poll.copy(), true_time_ns=true_t, q=poses["q"],
-            relative_quat=canonical_quat(poses["relative"].as_quat()), injected=injected,
+            log_time_ns=poll,
+            publish_time_ns=poll.copy(),
+            true_time_ns=true_t,
+            q=poses["q"],
+            relative_quat=canonical_quat(poses["relative"].as_quat()),
+            injected=injected,
         )
         return TrackerBatch(
-            log_time_ns=poll, publish_time_ns=poll.copy(), position_m=pos, quat=quat, pose_valid=valid,
-            connected=np.ones((n, 2), bool), tracking_result=result, truth=truth,
+            log_time_ns=poll,
+            publish_time_ns=poll.copy(),
+            position_m=pos,
+            quat=quat,
+            pose_valid=valid,
+            connected=np.ones((n, 2), bool),
+            tracking_result=result,
+            truth=truth,
         )
 
     def _note_events(self, poll: np.ndarray, valid: np.ndarray, result: np.ndarray, j: int) -> None:
@@ -451,9 +541,17 @@ class SimTrackerSource(TrackerSource):
         role = ("base", "moving")[j]
         with self._events_lock:
             for i in np.nonzero(prev & ~valid)[0]:
-                self._events.append((int(poll[i]), "WARNING", f"tracker {role} ({self.serials[j]}): tracking lost (result {int(result[i])})"))
+                self._events.append(
+                    (
+                        int(poll[i]),
+                        "WARNING",
+                        f"tracker {role} ({self.serials[j]}): tracking lost (result {int(result[i])})",
+                    )
+                )
             for i in np.nonzero(~prev & valid)[0]:
-                self._events.append((int(poll[i]), "INFO", f"tracker {role} ({self.serials[j]}): tracking regained"))
+                self._events.append(
+                    (int(poll[i]), "INFO", f"tracker {role} ({self.serials[j]}): tracking regained")
+                )
 
 
 class SimRobotSink(RobotSink):
@@ -474,8 +572,13 @@ class SimRobotSink(RobotSink):
 
     def describe(self) -> dict[str, Any]:
         rc = self.world.sim.robot
-        return {"backend": "sim", "device": "simulated tendon-driven joint", "delay_s": rc.delay_s,
-                "lag_s": rc.lag_s, "rate_limit": rc.rate_limit}
+        return {
+            "backend": "sim",
+            "device": "simulated tendon-driven joint",
+            "delay_s": rc.delay_s,
+            "lag_s": rc.lag_s,
+            "rate_limit": rc.rate_limit,
+        }
 
     def drain_events(self) -> list[tuple[int, str, str]]:
         return self.world.drain_events()

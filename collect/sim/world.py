@@ -8,7 +8,7 @@
   is large, exponential approach after), plus a smooth random tracking error of amplitude
   ``error_amplitude_rad`` and period about ``error_period_s``. True angles = lagged response +
   error.
-* **Commands** arrive through :class:`~collect.sim.SimRobotSink` (host times of the batch's
+* **Commands** arrive through :class:`~joint_calib.collect.sim.SimRobotSink` (host times of the batch's
   ``publish_time_ns``) and take effect ``delay_s`` later. A command arriving after the world has
   already answered for its effect time (the sources ran ahead) takes effect when it arrives, as
   on a real robot; in lock-step (``--speed max``) that never happens. If no sink is connected
@@ -234,7 +234,9 @@ class SimWorld:
             self.mount_base = Rotation.from_euler("xyz", [90.0, 0.0, 0.0], degrees=True)
             self.mount_moving = Rotation.from_euler("xyz", [0.0, -90.0, 180.0], degrees=True)
         self.base_rotation0 = Rotation.random(random_state=rng)
-        self.base_position0 = np.array([rng.uniform(-0.5, 0.5), rng.uniform(1.1, 1.5), rng.uniform(-0.5, 0.5)])
+        self.base_position0 = np.array(
+            [rng.uniform(-0.5, 0.5), rng.uniform(1.1, 1.5), rng.uniform(-0.5, 0.5)]
+        )
         self.joint_in_base_tracker_m = _unit(rng) * rng.uniform(0.12, 0.25)
         self.moving_tracker_in_ball_m = _unit(rng) * rng.uniform(0.15, 0.30)
 
@@ -242,12 +244,18 @@ class SimWorld:
         rc = self.sim.robot
         self.delay_ns = int(round(rc.delay_s * 1e9))
         self.robot = RobotResponse(rc.lag_s, rc.rate_limit)
-        self.tracking_error = SmoothSignal.draw(rng_for(seed, STREAM_ROBOT_ERROR), 3, rc.error_amplitude_rad, rc.error_period_s)
+        self.tracking_error = SmoothSignal.draw(
+            rng_for(seed, STREAM_ROBOT_ERROR), 3, rc.error_amplitude_rad, rc.error_period_s
+        )
         tc = self.sim.trackers
         sway_rng = rng_for(seed, STREAM_SWAY)
-        self.sway_rotation = SmoothSignal.draw(sway_rng, 3, np.radians(tc.torso_sway_deg), tc.torso_sway_period_s)
+        self.sway_rotation = SmoothSignal.draw(
+            sway_rng, 3, np.radians(tc.torso_sway_deg), tc.torso_sway_period_s
+        )
         # the torso sways about the hips: the tracker moves ~0.3 m × the sway angle
-        self.sway_position = SmoothSignal.draw(sway_rng, 3, 0.3 * np.radians(tc.torso_sway_deg), tc.torso_sway_period_s)
+        self.sway_position = SmoothSignal.draw(
+            sway_rng, 3, 0.3 * np.radians(tc.torso_sway_deg), tc.torso_sway_period_s
+        )
 
         self.target_period_ns = 1e9 / rig.trajectory.target_rate_hz
         self._last_command_ns: int | None = None  # publish time of the newest command
@@ -269,7 +277,9 @@ class SimWorld:
         """Fix the time origin (and whether commands or the world's own trajectory drive the joint)."""
         with self._cv:
             if self.start_ns is None:
-                self.start_ns = int(self.clock.now_ns()) if self.clock is not None else time.time_ns()
+                self.start_ns = (
+                    int(self.clock.now_ns()) if self.clock is not None else time.time_ns()
+                )
             if self.autopilot is None:
                 self.autopilot = not self.sink_connected
                 if self.autopilot:
@@ -347,7 +357,13 @@ class SimWorld:
             self._last_command_ns = self.start_ns
         if self._committed_ns is None or horizon_ns > self._committed_ns:
             self._committed_ns = horizon_ns
-            self._events.append((horizon_ns, "WARNING", "simulated robot: no target arrived in time; holding the last target"))
+            self._events.append(
+                (
+                    horizon_ns,
+                    "WARNING",
+                    "simulated robot: no target arrived in time; holding the last target",
+                )
+            )
 
     def _autopilot_until(self, horizon_ns: int) -> None:
         assert self.start_ns is not None
@@ -389,10 +405,17 @@ class SimWorld:
         relative = self.mount_base * rq * self.mount_moving
         moving = base * relative
         p_base = self.base_position0 + self.sway_position(t_rel)
-        arm = self.joint_in_base_tracker_m + self.mount_base.apply(rq.apply(self.moving_tracker_in_ball_m))
+        arm = self.joint_in_base_tracker_m + self.mount_base.apply(
+            rq.apply(self.moving_tracker_in_ball_m)
+        )
         p_moving = p_base + base.apply(arm)
-        return {"q": q, "base": base, "moving": moving, "relative": relative,
-                "position_m": np.stack([p_base, p_moving], axis=1)}
+        return {
+            "q": q,
+            "base": base,
+            "moving": moving,
+            "relative": relative,
+            "position_m": np.stack([p_base, p_moving], axis=1),
+        }
 
     def sim_truth_metadata(self) -> dict[str, Any]:
         """Everything the simulator injected, JSON-ready (the log's ``sim_truth`` metadata)."""
@@ -411,7 +434,8 @@ class SimWorld:
             "magnetic_phase_ns": self.magnetic_phase_ns,
             "tracker_latency_ns": self.tracker_latency_ns,
             "tracker_jitter_s": sim.clock.tracker_jitter_s,
-            "tracker_to_magnetic_offset_ns": self.magnetic_clock_offset_ns - self.tracker_latency_ns,
+            "tracker_to_magnetic_offset_ns": self.magnetic_clock_offset_ns
+            - self.tracker_latency_ns,
             "robot": {
                 "driven_by": "trajectory (no sink connected)" if self.autopilot else "commands",
                 "delay_s": sim.robot.delay_s,
@@ -426,11 +450,17 @@ class SimWorld:
                 "base_position0_m": self.base_position0.tolist(),
                 "joint_in_base_tracker_m": self.joint_in_base_tracker_m.tolist(),
                 "moving_tracker_in_ball_m": self.moving_tracker_in_ball_m.tolist(),
-                "torso_sway": {"rotation_rad": self.sway_rotation.to_dict(), "position_m": self.sway_position.to_dict()},
+                "torso_sway": {
+                    "rotation_rad": self.sway_rotation.to_dict(),
+                    "position_m": self.sway_position.to_dict(),
+                },
                 "orientation_noise_deg": sim.trackers.orientation_noise_deg,
                 "position_noise_m": sim.trackers.position_noise_m,
                 "dropout_rate_hz": sim.trackers.dropout_rate_hz,
-                "dropout_duration_s": [sim.trackers.dropout_duration_s.min, sim.trackers.dropout_duration_s.max],
+                "dropout_duration_s": [
+                    sim.trackers.dropout_duration_s.min,
+                    sim.trackers.dropout_duration_s.max,
+                ],
                 "jump_deg": sim.trackers.jump_deg,
                 "jump_decay_s": sim.trackers.jump_decay_s,
             },

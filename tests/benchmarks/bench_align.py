@@ -35,7 +35,7 @@ def log_path(minutes: float, seed: int) -> Path:
     name = f"sim-1h-seed{seed}.mcap" if minutes == 60 else f"sim-{minutes:g}min-seed{seed}.mcap"
     path = CACHE / name
     if not path.exists():
-        from collect.recorder import record
+        from joint_calib.collect.recorder import record
         from joint_calib.rig import load_rig
 
         t = time.perf_counter()
@@ -60,7 +60,9 @@ def io_floor(path: Path) -> tuple[float, int]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--no-accuracy", action="store_true", help="skip the truth comparison")
@@ -72,24 +74,43 @@ def main() -> None:
     floor_s2, _ = io_floor(path)  # warm cache both times: take the faster
     floor_s = min(floor_s, floor_s2)
 
-    from collect.log_format import read_log
+    from joint_calib.collect.log_format import read_log
 
     t = time.perf_counter()
-    log = read_log(path, topics=["/magnetic", "/target", "/tracker/relative", "/tracker/state", "/joint/orientation"])
+    log = read_log(
+        path,
+        topics=[
+            "/magnetic",
+            "/target",
+            "/tracker/relative",
+            "/tracker/state",
+            "/joint/orientation",
+        ],
+    )
     read_s = time.perf_counter() - t
     del log
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ds"
         # exactly as a user runs it: a fresh process (imports included); its peak RSS is its own
-        cmd = [sys.executable, "-m", "joint_calib", "align", str(path), "-o", str(out), "--workers", "1"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "joint_calib",
+            "align",
+            str(path),
+            "-o",
+            str(out),
+            "--workers",
+            "1",
+        ]
         t = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
         wall = time.perf_counter() - t
         if res.returncode != 0:
             raise SystemExit(res.stderr)
         rss_child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-        from calibrate.dataset import load_dataset
+        from joint_calib.calibrate.dataset import load_dataset
 
         ds = load_dataset(out)
         rows = len(ds.frames)
@@ -98,32 +119,61 @@ def main() -> None:
 
     print()
     print(f"log: {path} ({size_mb:.1f} MB, {n_msgs} messages, {args.minutes:g} min)")
-    print(f"I/O floor  (mcap reader, iterate all messages, no decode): {floor_s:7.2f} s   {n_msgs / floor_s:10.0f} msg/s")
+    print(
+        f"I/O floor  (mcap reader, iterate all messages, no decode): {floor_s:7.2f} s   {n_msgs / floor_s:10.0f} msg/s"
+    )
     print(f"read_log   (decode the 4 channels align needs)           : {read_s:7.2f} s")
-    print(f"align      (joint-calib align: read + health + calibrate + ground truth + write): {wall:7.2f} s   {n_msgs / wall:10.0f} msg/s"
-          f"   = {wall / floor_s:.2f}x the I/O floor (goal <= 1.5x)")
-    print(f"peak memory of the align process: {rss_child:.0f} MB RSS (goal < 1024 MB); rows written {rows}")
-    print("align phases (s): " + ", ".join(f"{k} {v:.2f}" for k, v in entry.get("timings_s", {}).items()))
+    print(
+        f"align      (joint-calib align: read + health + calibrate + ground truth + write): {wall:7.2f} s   {n_msgs / wall:10.0f} msg/s"
+        f"   = {wall / floor_s:.2f}x the I/O floor (goal <= 1.5x)"
+    )
+    print(
+        f"peak memory of the align process: {rss_child:.0f} MB RSS (goal < 1024 MB); rows written {rows}"
+    )
+    print(
+        "align phases (s): "
+        + ", ".join(f"{k} {v:.2f}" for k, v in entry.get("timings_s", {}).items())
+    )
     if args.no_accuracy:
         return
-    from calibrate.evaluate import compare_with_sim_truth
+    from joint_calib.calibrate.evaluate import compare_with_sim_truth
 
     cmp = compare_with_sim_truth(path, frames, entry)
     tc = entry["truth_check"]
     nn, raw = cmp["nearest_receive_time_with_our_mounting"], cmp["nearest_receive_time_no_mounting"]
     print()
-    print(f"clock offset: {entry['clock']['offset_ns'] / 1e6:+.4f} ms ± {entry['clock']['uncertainty_ns'] / 1e6:.4f}, "
-          f"error vs truth {tc['clock_offset_error_ms']:+.4f} ms (bar: 1 ms)")
-    print(f"mounting: X error {tc['mount_base_error_deg']:.4f}°, Y error {tc['mount_moving_error_deg']:.4f}° (bar: 0.3°)")
-    print(f"ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}°, p99 {cmp['ours']['p99_deg']:.4f}° "
-          f"(tracker-noise floor median {cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}; bars 1.5x, p99 < 1°)")
-    print(f"nearest neighbour on receive time (robot's method), same log: with our mounting median {nn['median_deg']:.4f}°, "
-          f"p99 {nn['p99_deg']:.4f}°; with no mounting calibration median {raw['median_deg']:.2f}°")
-    print(json.dumps({"wall_s": wall, "floor_s": floor_s, "ratio": wall / floor_s, "peak_rss_mb": rss_child,
-                      "messages": n_msgs, "clock_error_ms": tc["clock_offset_error_ms"],
-                      "mount_errors_deg": [tc["mount_base_error_deg"], tc["mount_moving_error_deg"]],
-                      "gt_median_deg": cmp["ours"]["median_deg"], "gt_p99_deg": cmp["ours"]["p99_deg"],
-                      "floor_deg": cmp["floor_median_deg"], "nn_median_deg": nn["median_deg"]}))
+    print(
+        f"clock offset: {entry['clock']['offset_ns'] / 1e6:+.4f} ms ± {entry['clock']['uncertainty_ns'] / 1e6:.4f}, "
+        f"error vs truth {tc['clock_offset_error_ms']:+.4f} ms (bar: 1 ms)"
+    )
+    print(
+        f"mounting: X error {tc['mount_base_error_deg']:.4f}°, Y error {tc['mount_moving_error_deg']:.4f}° (bar: 0.3°)"
+    )
+    print(
+        f"ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}°, p99 {cmp['ours']['p99_deg']:.4f}° "
+        f"(tracker-noise floor median {cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}; bars 1.5x, p99 < 1°)"
+    )
+    print(
+        f"nearest neighbour on receive time (robot's method), same log: with our mounting median {nn['median_deg']:.4f}°, "
+        f"p99 {nn['p99_deg']:.4f}°; with no mounting calibration median {raw['median_deg']:.2f}°"
+    )
+    print(
+        json.dumps(
+            {
+                "wall_s": wall,
+                "floor_s": floor_s,
+                "ratio": wall / floor_s,
+                "peak_rss_mb": rss_child,
+                "messages": n_msgs,
+                "clock_error_ms": tc["clock_offset_error_ms"],
+                "mount_errors_deg": [tc["mount_base_error_deg"], tc["mount_moving_error_deg"]],
+                "gt_median_deg": cmp["ours"]["median_deg"],
+                "gt_p99_deg": cmp["ours"]["p99_deg"],
+                "floor_deg": cmp["floor_median_deg"],
+                "nn_median_deg": nn["median_deg"],
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -14,24 +14,37 @@ import tempfile
 import time
 from pathlib import Path
 
-from collect.recorder import record
+from joint_calib.collect.recorder import record
 from joint_calib.rig import load_rig
 
 
 def _rig_at(rate_mag: float, rate_trk: float, rate_tgt: float):
     rig = load_rig()
-    return rig.model_copy(update={
-        "magnetic": rig.magnetic.model_copy(update={"rate_hz": rate_mag}),
-        "trackers": rig.trackers.model_copy(update={"rate_hz": rate_trk}),
-        "trajectory": rig.trajectory.model_copy(update={"target_rate_hz": rate_tgt}),
-    })
+    return rig.model_copy(
+        update={
+            "magnetic": rig.magnetic.model_copy(update={"rate_hz": rate_mag}),
+            "trackers": rig.trackers.model_copy(update={"rate_hz": rate_trk}),
+            "trajectory": rig.trajectory.model_copy(update={"target_rate_hz": rate_tgt}),
+        }
+    )
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=60.0, help="simulated seconds for --speed max")
-    ap.add_argument("--realtime-s", type=float, default=10.0, help="wall seconds for the real-time run")
-    ap.add_argument("--rate-scale", type=float, default=8.0, help="real-time run: multiply the default rates by this")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--duration", type=float, default=60.0, help="simulated seconds for --speed max"
+    )
+    ap.add_argument(
+        "--realtime-s", type=float, default=10.0, help="wall seconds for the real-time run"
+    )
+    ap.add_argument(
+        "--rate-scale",
+        type=float,
+        default=8.0,
+        help="real-time run: multiply the default rates by this",
+    )
     args = ap.parse_args()
     rig = load_rig()
     with tempfile.TemporaryDirectory() as tmp:
@@ -40,9 +53,11 @@ def main() -> None:
         res = record(rig, out, duration_s=args.duration, seed=3, speed="max")
         wall = time.perf_counter() - t0
         msgs = sum(res.message_counts.values())
-        print(f"--speed max: {args.duration:.0f} simulated s in {wall:.2f} s wall = "
-              f"{args.duration / wall:.1f} simulated s per wall s; {msgs / wall:,.0f} messages/s written "
-              f"(baseline: issue #2 budget is 60 s in < 30 s = 2 simulated s per wall s)")
+        print(
+            f"--speed max: {args.duration:.0f} simulated s in {wall:.2f} s wall = "
+            f"{args.duration / wall:.1f} simulated s per wall s; {msgs / wall:,.0f} messages/s written "
+            f"(baseline: issue #2 budget is 60 s in < 30 s = 2 simulated s per wall s)"
+        )
 
         s = args.rate_scale
         fast = _rig_at(65 * s, 90 * s, 50 * s)
@@ -51,11 +66,15 @@ def main() -> None:
         res = record(fast, out, duration_s=args.realtime_s, seed=3, speed="realtime")
         wall = time.perf_counter() - t0
         msgs = sum(res.message_counts.values())
-        expected = (65 * s * 2 + 90 * s * 5 + 50 * s) * args.realtime_s  # mag+truth, 4 tracker + truth, targets
-        need = (65 * 2 + 90 * 5 + 50)
-        print(f"real time at {s:g}x the default rates: {msgs:,} messages in {wall:.2f} s wall = {msgs / wall:,.0f} messages/s sustained, "
-              f"{100 * msgs / expected:.1f} % of the {expected:,.0f} expected "
-              f"(baseline: the default rig needs {need} messages/s)")
+        expected = (
+            65 * s * 2 + 90 * s * 5 + 50 * s
+        ) * args.realtime_s  # mag+truth, 4 tracker + truth, targets
+        need = 65 * 2 + 90 * 5 + 50
+        print(
+            f"real time at {s:g}x the default rates: {msgs:,} messages in {wall:.2f} s wall = {msgs / wall:,.0f} messages/s sustained, "
+            f"{100 * msgs / expected:.1f} % of the {expected:,.0f} expected "
+            f"(baseline: the default rig needs {need} messages/s)"
+        )
 
 
 if __name__ == "__main__":

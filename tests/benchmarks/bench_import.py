@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from collect.importers import import_source  # noqa: E402
+from joint_calib.collect.importers import import_source  # noqa: E402
 from tests.test_import_rosbag import make_truth, write_bag  # noqa: E402
 
 
@@ -39,11 +39,15 @@ def main() -> None:
         truth = make_truth(n=n, seed=0)
         t0 = time.perf_counter()
         bag = write_bag(d / "s.bag", truth, ros=1, poses="tf")
-        print(f"built a {seconds:.0f} s ROS 1 bag ({bag.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+        print(
+            f"built a {seconds:.0f} s ROS 1 bag ({bag.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s"
+        )
         t0 = time.perf_counter()
         import_source(bag, d / "bag.mcap", joint_id=0)
         wall = time.perf_counter() - t0
-        print(f"ROS 1 bag:  {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s)   baseline: 1.0 (real time)")
+        print(
+            f"ROS 1 bag:  {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s)   baseline: 1.0 (real time)"
+        )
 
         rng = np.random.default_rng(0)
         q = rng.normal(size=(n, 4))
@@ -56,7 +60,9 @@ def main() -> None:
         t0 = time.perf_counter()
         import_source(text, d / "text.mcap")
         wall = time.perf_counter() - t0
-        print(f"text log:   {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s)   baseline: 1.0 (real time)")
+        print(
+            f"text log:   {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s)   baseline: 1.0 (real time)"
+        )
 
 
 if __name__ == "__main__":

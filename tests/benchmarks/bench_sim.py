@@ -1,6 +1,6 @@
 """Benchmark of the simulator's sources alone (no log writing): simulated seconds per wall second.
 
-Runs :func:`collect.sim.simulate` (lock-step, SimClock, 1 s blocks, as ``--speed max``) on the
+Runs :func:`joint_calib.collect.sim.simulate` (lock-step, SimClock, 1 s blocks, as ``--speed max``) on the
 default rig and on the same rig with every fault and tracker dropouts switched on, and times the
 magnetic source, the tracker source and the targets separately.
 
@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 
-from collect.devices import SimClock
-from collect.log_format import TargetBatch
-from collect.sim import make_sim_devices
-from collect.trajectory import make_trajectory
+from joint_calib.collect.devices import SimClock
+from joint_calib.collect.log_format import TargetBatch
+from joint_calib.collect.sim import make_sim_devices
+from joint_calib.collect.trajectory import make_trajectory
 from joint_calib.rig import load_rig, rig_from_dict
 
 START = 1_700_000_000_000_000_000
@@ -28,7 +28,9 @@ START = 1_700_000_000_000_000_000
 
 def _faulty():
     d = load_rig().to_dict()
-    d["sim"]["magnetic"]["faults"].update(spike_rate_hz=0.2, frozen_rate_hz=0.05, error_value_rate_hz=0.1, drop_probability=0.01)
+    d["sim"]["magnetic"]["faults"].update(
+        spike_rate_hz=0.2, frozen_rate_hz=0.05, error_value_rate_hz=0.1, drop_probability=0.01
+    )
     d["sim"]["trackers"].update(dropout_rate_hz=0.05, jump_deg=3.0)
     return rig_from_dict(d)
 
@@ -58,18 +60,27 @@ def run(rig, duration_s: float, seed: int = 3, block_s: float = 1.0) -> dict[str
             spent["trackers"] += t2 - t1
             spent["magnetic"] += t3 - t2
     wall = time.perf_counter() - t_all
-    return {"wall_s": wall, "sim_per_wall": duration_s / wall, **{f"{k}_s": v for k, v in spent.items()}, **counts}
+    return {
+        "wall_s": wall,
+        "sim_per_wall": duration_s / wall,
+        **{f"{k}_s": v for k, v in spent.items()},
+        **counts,
+    }
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--duration", type=float, default=60.0, help="simulated seconds per run")
     ap.add_argument("--hour", action="store_true", help="also run one simulated hour (default rig)")
     args = ap.parse_args()
     cases = [("default rig", load_rig(), args.duration), ("faulty rig", _faulty(), args.duration)]
     if args.hour:
         cases.append(("default rig, 1 h", load_rig(), 3600.0))
-    print("baseline: real time = 1.0 sim-s/wall-s; issue #2 budget for 60 s at --speed max = 2.0 sim-s/wall-s (writing included)")
+    print(
+        "baseline: real time = 1.0 sim-s/wall-s; issue #2 budget for 60 s at --speed max = 2.0 sim-s/wall-s (writing included)"
+    )
     for name, rig, dur in cases:
         r = run(rig, dur)
         print(

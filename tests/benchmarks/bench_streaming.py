@@ -2,7 +2,7 @@
 
     python tests/benchmarks/bench_streaming.py [--models /tmp/jc_bench/models] [--readings 5000]
 
-For each of mlp, lstm, dvbf: :class:`train.streaming.JointEstimator` with the numpy engines (the
+For each of mlp, lstm, dvbf: :class:`joint_calib.train.streaming.JointEstimator` with the numpy engines (the
 default path) and with plain torch modules, plus the exported ONNX graph in onnxruntime, each fed
 readings one by one (a mix of clean, flagged and NaN readings): p50 / p99 / max latency and the
 sustained rate. Uses trained models from ``--models`` when present (``bench_train.py`` writes
@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from train.export import export_model
-from train.model_dir import load_model
-from train.models import build_model
-from train.streaming import JointEstimator
-from train.synthetic import make_synthetic_dataset
+from joint_calib.train.export import export_model
+from joint_calib.train.model_dir import load_model
+from joint_calib.train.models import build_model
+from joint_calib.train.streaming import JointEstimator
+from joint_calib.train.synthetic import make_synthetic_dataset
 
 PAPER_HZ = 37.0
 
@@ -43,7 +43,7 @@ def _models(models_dir: Path | None) -> dict[str, tuple[torch.nn.Module, dict, s
             continue
         if ds is None:
             ds = make_synthetic_dataset(tmp / "syn", seconds=20)
-        from train.data import Normalisation
+        from joint_calib.train.data import Normalisation
 
         torch.manual_seed(0)
         model = build_model(kind, ds.sensor_count, Normalisation.from_dataset(ds)).eval()
@@ -52,7 +52,9 @@ def _models(models_dir: Path | None) -> dict[str, tuple[torch.nn.Module, dict, s
     return out
 
 
-def _readings(n: int, s: int, mean: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _readings(
+    n: int, s: int, mean: np.ndarray, std: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(0)
     field = (mean + std * rng.normal(size=(n, s, 3))).astype(np.float32)
     ok = rng.random((n, s)) > 0.02
@@ -71,8 +73,12 @@ def _time(fn, n: int, warmup: int = 300) -> dict[str, float]:
         fn(warmup + i)
         lat[i] = time.perf_counter() - t
     total = time.perf_counter() - t_all
-    return {"p50_ms": np.percentile(lat, 50) * 1e3, "p99_ms": np.percentile(lat, 99) * 1e3,
-            "max_ms": lat.max() * 1e3, "hz": n / total}
+    return {
+        "p50_ms": np.percentile(lat, 50) * 1e3,
+        "p99_ms": np.percentile(lat, 99) * 1e3,
+        "max_ms": lat.max() * 1e3,
+        "hz": n / total,
+    }
 
 
 def _onnx_stream(model, config, path: Path, field, ok, target):
@@ -84,16 +90,27 @@ def _onnx_stream(model, config, path: Path, field, ok, target):
     opts.inter_op_num_threads = 1
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     if model.kind == "dvbf":
-        state = {"z": np.zeros((1, model.latent), np.float32), "started": np.zeros((1, 1), np.float32),
-                 "u": np.full((1, 3), np.nan, np.float32)}
+        state = {
+            "z": np.zeros((1, model.latent), np.float32),
+            "started": np.zeros((1, 1), np.float32),
+            "u": np.full((1, 3), np.nan, np.float32),
+        }
 
         def step(i):
-            z_mean, _, _, rot = sess.run(None, {"field_mT": field[i][None], "ok": ok[i][None].astype(np.float32),
-                                                "target_prev": state["u"], "z_prev": state["z"],
-                                                "started": state["started"]})
+            z_mean, _, _, rot = sess.run(
+                None,
+                {
+                    "field_mT": field[i][None],
+                    "ok": ok[i][None].astype(np.float32),
+                    "target_prev": state["u"],
+                    "z_prev": state["z"],
+                    "started": state["started"],
+                },
+            )
             state["z"], state["started"][:] = z_mean, 1.0
             state["u"] = target[i][None]
             return rot
+
         return step
     w = model.window
     buf_f = np.zeros((1, w) + field.shape[1:], np.float32)
@@ -103,17 +120,22 @@ def _onnx_stream(model, config, path: Path, field, ok, target):
         buf_f[0, :-1], buf_o[0, :-1] = buf_f[0, 1:], buf_o[0, 1:]
         buf_f[0, -1], buf_o[0, -1] = field[i], ok[i]
         return sess.run(None, {"field_mT": buf_f, "ok": buf_o})[1]
+
     return step
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--models", type=Path, default=Path("/tmp/jc_bench/models"))
     ap.add_argument("--readings", type=int, default=5000)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print(f"one CPU thread (torch.set_num_threads(1), onnxruntime intra_op=1); machine has {os.cpu_count()} cores; "
-          f"load average {os.getloadavg()[0]:.2f} at start")
+    print(
+        f"one CPU thread (torch.set_num_threads(1), onnxruntime intra_op=1); machine has {os.cpu_count()} cores; "
+        f"load average {os.getloadavg()[0]:.2f} at start"
+    )
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="jc_bench_onnx_"))
     for kind, (model, config, origin) in _models(args.models).items():
@@ -122,18 +144,29 @@ def main() -> None:
         field, ok, target = _readings(n, s, model.pre.mag_mean.numpy(), model.pre.mag_std.numpy())
         for backend in ("numpy", "torch"):
             est = JointEstimator(model, config, threads=1, backend=backend)
-            r = _time(lambda i, est=est, f=field, o=ok, u=target: est.update(f[i], o[i], u[i]), args.readings)
+            r = _time(
+                lambda i, est=est, f=field, o=ok, u=target: est.update(f[i], o[i], u[i]),
+                args.readings,
+            )
             rows.append((kind, f"JointEstimator[{backend}]", origin, r))
-        r = _time(_onnx_stream(model, config, tmp / f"{kind}.onnx", field, ok, target), args.readings)
+        r = _time(
+            _onnx_stream(model, config, tmp / f"{kind}.onnx", field, ok, target), args.readings
+        )
         rows.append((kind, "onnxruntime graph only", origin, r))
-    print(f"\n{'model':6} {'path':28} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'rate Hz':>9}   weights")
+    print(
+        f"\n{'model':6} {'path':28} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'rate Hz':>9}   weights"
+    )
     for kind, path, origin, r in rows:
-        print(f"{kind:6} {path:28} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['max_ms']:8.2f} {r['hz']:9.0f}   {origin}")
+        print(
+            f"{kind:6} {path:28} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['max_ms']:8.2f} {r['hz']:9.0f}   {origin}"
+        )
     lstm = next(r for k, p, _, r in rows if k == "lstm" and p == "JointEstimator[numpy]")
     verdict = "PASS" if lstm["hz"] >= 1000 and lstm["p99_ms"] <= 2.0 else "FAIL"
-    print(f"\nbaseline: issue #4 target LSTM >= 1000 Hz and p99 <= 2 ms on one thread -> {verdict} "
-          f"({lstm['hz']:.0f} Hz, p99 {lstm['p99_ms']:.3f} ms); the paper ran at {PAPER_HZ:.0f} Hz "
-          f"(x{lstm['hz'] / PAPER_HZ:.0f}). The ONNX row is the graph alone (no quaternion/Euler conversion).")
+    print(
+        f"\nbaseline: issue #4 target LSTM >= 1000 Hz and p99 <= 2 ms on one thread -> {verdict} "
+        f"({lstm['hz']:.0f} Hz, p99 {lstm['p99_ms']:.3f} ms); the paper ran at {PAPER_HZ:.0f} Hz "
+        f"(x{lstm['hz'] / PAPER_HZ:.0f}). The ONNX row is the graph alone (no quaternion/Euler conversion)."
+    )
 
 
 if __name__ == "__main__":

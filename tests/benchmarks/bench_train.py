@@ -4,7 +4,7 @@
         [--mlp-minutes 3] [--dvbf-minutes 10] [--events 20]
 
 Pipeline (cached in --cache; delete it to regenerate): ``record(load_rig(), …, duration_s=1800,
-seed=11, speed="max")`` → ``calibrate.align.align_logs`` (calibrated clock offset and mounting
+seed=11, speed="max")`` → ``joint_calib.calibrate.align.align_logs`` (calibrated clock offset and mounting
 rotations, tracker ground truth, contiguous 70/15/15 splits with guard gaps) → one dataset. Each
 model trains on the train split with a wall-clock budget (cosine learning-rate decay over it),
 selected on val; figures are on the test split: the paper's MSE (rad², Euler angles), RMSE in
@@ -28,10 +28,10 @@ from pathlib import Path
 
 import torch
 
-from calibrate.dataset import load_dataset
-from train.data import rows_from_dataset
-from train.evaluate import evaluate, peak_ratio
-from train.training import TrainSettings, train_model
+from joint_calib.calibrate.dataset import load_dataset
+from joint_calib.train.data import rows_from_dataset
+from joint_calib.train.evaluate import evaluate, peak_ratio
+from joint_calib.train.training import TrainSettings, train_model
 
 PAPER = {"lstm": {"mse": 0.0362, "train": "10 min"}, "dvbf": {"mse": 0.0382, "train": "2.5 h"}}
 
@@ -40,8 +40,8 @@ def dataset(cache: Path) -> Path:
     ds_dir = cache / "dataset_sim30min_seed11"
     if (ds_dir / "meta" / "info.json").exists():
         return ds_dir
-    from calibrate.align import align_logs
-    from collect.recorder import record
+    from joint_calib.calibrate.align import align_logs
+    from joint_calib.collect.recorder import record
     from joint_calib.rig import load_rig
 
     log = cache / "sim30min_seed11.mcap"
@@ -56,19 +56,30 @@ def dataset(cache: Path) -> Path:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--cache", type=Path, default=Path("/tmp/jc_bench"))
     ap.add_argument("--mlp-minutes", type=float, default=3.0)
-    ap.add_argument("--lstm-minutes", type=float, default=4.75, help="under 5 min including the last validation pass")
+    ap.add_argument(
+        "--lstm-minutes",
+        type=float,
+        default=4.75,
+        help="under 5 min including the last validation pass",
+    )
     ap.add_argument("--dvbf-minutes", type=float, default=10.0)
     ap.add_argument("--events", type=int, default=20)
-    ap.add_argument("--retrain", action="store_true", help="Train again even if CACHE/models holds models.")
+    ap.add_argument(
+        "--retrain", action="store_true", help="Train again even if CACHE/models holds models."
+    )
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(dataset(args.cache))
     rc = ds.info["row_counts"]
-    print(f"dataset {ds.path}: {rc['total']} rows (train {rc['train']}, val {rc['val']}, test {rc['test']}), "
-          f"gt valid {rc['gt_valid']}; {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"dataset {ds.path}: {rc['total']} rows (train {rc['train']}, val {rc['val']}, test {rc['test']}), "
+        f"gt valid {rc['gt_valid']}; {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.2f}"
+    )
     rows = rows_from_dataset(ds)
     budgets = {"mlp": args.mlp_minutes, "lstm": args.lstm_minutes, "dvbf": args.dvbf_minutes}
     results = {}
@@ -77,13 +88,21 @@ def main() -> None:
         if args.retrain or not (out / "metrics.json").exists():
             shutil.rmtree(out, ignore_errors=True)
             load0 = os.getloadavg()[0]
-            r = train_model(ds, out, TrainSettings(model=kind, max_minutes=minutes, seed=0), progress=True)
-            train_s, epochs, stop = r.metrics["train_seconds"], r.metrics["epochs_run"], r.metrics["stop_reason"]
+            r = train_model(
+                ds, out, TrainSettings(model=kind, max_minutes=minutes, seed=0), progress=True
+            )
+            train_s, epochs, stop = (
+                r.metrics["train_seconds"],
+                r.metrics["epochs_run"],
+                r.metrics["stop_reason"],
+            )
             model, config = r.model, r.config
-            print(f"{kind}: trained {train_s:.0f} s, {epochs} epochs, stop {stop}, load average "
-                  f"{load0:.2f} → {os.getloadavg()[0]:.2f}")
+            print(
+                f"{kind}: trained {train_s:.0f} s, {epochs} epochs, stop {stop}, load average "
+                f"{load0:.2f} → {os.getloadavg()[0]:.2f}"
+            )
         else:
-            from train.model_dir import load_model
+            from joint_calib.train.model_dir import load_model
 
             model, config = load_model(out)
             m = json.loads((out / "metrics.json").read_text())
@@ -101,37 +120,68 @@ def main() -> None:
     print(f"\ntest split, {fig('lstm', 'accuracy', 'frames')} scored frames (valid gt only)")
     print(f"{'':38}" + "".join(f"{k:>12}" for k in budgets) + "   paper (LSTM / DVBF)")
     lines = [
-        ("MSE combined (rad², Euler angles)", ("accuracy", "mse_rad2", "combined"), "0.0362 / 0.0382 (\"MSE\", unit unclear)"),
+        (
+            "MSE combined (rad², Euler angles)",
+            ("accuracy", "mse_rad2", "combined"),
+            '0.0362 / 0.0382 ("MSE", unit unclear)',
+        ),
         ("RMSE q0 (deg)", ("accuracy", "rmse_deg", "q0"), ""),
         ("RMSE q1 (deg)", ("accuracy", "rmse_deg", "q1"), ""),
         ("RMSE q2 (deg)", ("accuracy", "rmse_deg", "q2"), ""),
         ("geodesic RMSE (deg)", ("accuracy", "geodesic_deg", "rmse"), ""),
         ("geodesic median (deg)", ("accuracy", "geodesic_deg", "median"), ""),
         ("geodesic p95 (deg)", ("accuracy", "geodesic_deg", "p95"), ""),
-        ("spike peak deviation mean (deg)", ("robustness", "spike", "peak_deviation_deg", "mean"), ""),
-        ("spike error increase near event (deg)", ("robustness", "spike", "event_error_increase_deg"), ""),
-        ("frozen peak deviation mean (deg)", ("robustness", "frozen", "peak_deviation_deg", "mean"), ""),
-        ("error-value peak deviation mean (deg)", ("robustness", "error_value", "peak_deviation_deg", "mean"), ""),
+        (
+            "spike peak deviation mean (deg)",
+            ("robustness", "spike", "peak_deviation_deg", "mean"),
+            "",
+        ),
+        (
+            "spike error increase near event (deg)",
+            ("robustness", "spike", "event_error_increase_deg"),
+            "",
+        ),
+        (
+            "frozen peak deviation mean (deg)",
+            ("robustness", "frozen", "peak_deviation_deg", "mean"),
+            "",
+        ),
+        (
+            "error-value peak deviation mean (deg)",
+            ("robustness", "error_value", "peak_deviation_deg", "mean"),
+            "",
+        ),
         ("stream p50 (ms, 1 thread)", ("speed", "latency_ms", "p50"), ""),
         ("stream p99 (ms, 1 thread)", ("speed", "latency_ms", "p99"), ""),
         ("stream sustained (Hz, 1 thread)", ("speed", "sustained_hz"), "37 Hz"),
     ]
     for label, keys, paper in lines:
         print(f"{label:38}" + "".join(f"{fig(k, *keys):12.4g}" for k in budgets) + f"   {paper}")
-    print(f"{'training wall time (s)':38}" + "".join(f"{results[k]['train_s']:12.0f}" for k in budgets)
-          + "   600 / 9000 s")
-    print(f"{'epochs (stop reason)':38}" + "".join(f"{str(results[k]['epochs']) + ' ' + results[k]['stop'][:5]:>12}"
-                                                   for k in budgets))
+    print(
+        f"{'training wall time (s)':38}"
+        + "".join(f"{results[k]['train_s']:12.0f}" for k in budgets)
+        + "   600 / 9000 s"
+    )
+    print(
+        f"{'epochs (stop reason)':38}"
+        + "".join(
+            f"{str(results[k]['epochs']) + ' ' + results[k]['stop'][:5]:>12}" for k in budgets
+        )
+    )
     for kind in ("spike", "frozen", "error_value"):
         r = peak_ratio(results["dvbf"]["eval"], results["lstm"]["eval"], kind)
         if r:
-            print(f"DVBF/LSTM peak output deviation, {kind:11}: mean-of-peaks ratio {r['mean_peak_ratio']:.3f}, "
-                  f"median per-event ratio {r['median_event_ratio']:.3f} over {r['events']} events "
-                  f"(paper's claim: well below 1)")
+            print(
+                f"DVBF/LSTM peak output deviation, {kind:11}: mean-of-peaks ratio {r['mean_peak_ratio']:.3f}, "
+                f"median per-event ratio {r['median_event_ratio']:.3f} over {r['events']} events "
+                f"(paper's claim: well below 1)"
+            )
     lstm_rmse = fig("lstm", "accuracy", "geodesic_deg", "rmse")
     ok = lstm_rmse < 1.0 and results["lstm"]["train_s"] < 300
-    print(f"issue #4 target: LSTM test geodesic RMSE < 1° in < 5 min → {'PASS' if ok else 'FAIL'} "
-          f"({lstm_rmse:.3f}° after {results['lstm']['train_s']:.0f} s)")
+    print(
+        f"issue #4 target: LSTM test geodesic RMSE < 1° in < 5 min → {'PASS' if ok else 'FAIL'} "
+        f"({lstm_rmse:.3f}° after {results['lstm']['train_s']:.0f} s)"
+    )
     (args.cache / "bench_train.json").write_text(json.dumps(results, indent=1, default=float))
 
 

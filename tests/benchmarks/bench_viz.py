@@ -2,7 +2,7 @@
 
 Prints, for the same log:
 
-* reading the log (``collect.log_format.read_log``: the floor; viz needs every message decoded),
+* reading the log (``joint_calib.collect.log_format.read_log``: the floor; viz needs every message decoded),
 * building the review (all streams through ``rr.send_columns``) and saving it,
 * the whole command end to end (a fresh process, as a user runs it),
 * plain ``rerun mcap convert`` (Rerun's own MCAP → RRD converter: generic decoding, no layout).
@@ -30,7 +30,7 @@ BENCH_DIR = Path("/tmp/jc-bench")
 def ensure_log(path: Path, duration_s: float) -> Path:
     if path.exists():
         return path
-    from collect.recorder import record
+    from joint_calib.collect.recorder import record
     from joint_calib.rig import load_rig
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -51,14 +51,19 @@ def rerun_exe() -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--duration", type=float, default=3600.0, help="log length to generate, s")
     ap.add_argument("--log", type=Path, default=None, help="use this log instead of the cached one")
     args = ap.parse_args()
-    log_path = args.log or ensure_log(BENCH_DIR / ("sim-1h.mcap" if args.duration == 3600 else f"sim-{args.duration:.0f}s.mcap"), args.duration)
+    log_path = args.log or ensure_log(
+        BENCH_DIR / ("sim-1h.mcap" if args.duration == 3600 else f"sim-{args.duration:.0f}s.mcap"),
+        args.duration,
+    )
 
-    from collect.log_format import read_log
-    from viz.review import build_review, save_review
+    from joint_calib.collect.log_format import read_log
+    from joint_calib.viz.review import build_review, save_review
 
     out_dir = Path(tempfile.mkdtemp(prefix="bench-viz-"))
     try:
@@ -81,20 +86,35 @@ def main() -> None:
 
         t0 = time.perf_counter()
         proc = subprocess.run(
-            [sys.executable, "-m", "joint_calib", "viz", str(log_path), "--save", str(out_dir / "cli.rrd")],
-            capture_output=True, text=True,
+            [
+                sys.executable,
+                "-m",
+                "joint_calib",
+                "viz",
+                str(log_path),
+                "--save",
+                str(out_dir / "cli.rrd"),
+            ],
+            capture_output=True,
+            text=True,
         )
         t_cli = time.perf_counter() - t0
         if proc.returncode != 0:
             sys.exit(f"joint-calib viz failed: {proc.stderr}")
 
         t0 = time.perf_counter()
-        proc = subprocess.run([rerun_exe(), "mcap", "convert", str(log_path), "-o", str(out_dir / "convert.rrd")], capture_output=True, text=True)
+        proc = subprocess.run(
+            [rerun_exe(), "mcap", "convert", str(log_path), "-o", str(out_dir / "convert.rrd")],
+            capture_output=True,
+            text=True,
+        )
         t_convert = time.perf_counter() - t0
         if proc.returncode != 0:
             sys.exit(f"rerun mcap convert failed: {proc.stderr[-2000:]}")
         size_convert = (out_dir / "convert.rrd").stat().st_size
-        verify = subprocess.run([rerun_exe(), "rrd", "verify", str(out)], capture_output=True, text=True)
+        verify = subprocess.run(
+            [rerun_exe(), "rrd", "verify", str(out)], capture_output=True, text=True
+        )
     finally:
         shutil.rmtree(out_dir, ignore_errors=True)
 
@@ -106,8 +126,12 @@ def main() -> None:
     print(f"{'viz: save .rrd (flush + footer)':<46} {t_save:8.1f}")
     print(f"{'joint-calib viz LOG --save OUT.rrd (process)':<46} {t_cli:8.1f}")
     print(f"{'baseline: rerun mcap convert LOG -o OUT.rrd':<46} {t_convert:8.1f}")
-    print(f"rows sent by viz: {rows}; rrd {size_viz / 1e6:.0f} MB (viz) vs {size_convert / 1e6:.0f} MB (mcap convert)")
-    print(f"rerun rrd verify: {'ok' if verify.returncode == 0 else 'FAILED ' + verify.stderr[-500:]}")
+    print(
+        f"rows sent by viz: {rows}; rrd {size_viz / 1e6:.0f} MB (viz) vs {size_convert / 1e6:.0f} MB (mcap convert)"
+    )
+    print(
+        f"rerun rrd verify: {'ok' if verify.returncode == 0 else 'FAILED ' + verify.stderr[-500:]}"
+    )
 
 
 if __name__ == "__main__":

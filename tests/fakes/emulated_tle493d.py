@@ -26,11 +26,24 @@ from collections.abc import Callable
 
 import numpy as np
 
-from collect.backends.tle493d import config_parity, fuse_parity, odd_parity_bit
+from joint_calib.collect.backends.tle493d import config_parity, fuse_parity, odd_parity_bit
 
 # Power-on register values (user manual; Infineon's library uses the same).
-RESET_VALUES = {0x07: 0x80, 0x08: 0x7F, 0x09: 0x80, 0x0A: 0x7F, 0x0B: 0x80, 0x0C: 0x7F,
-                0x0D: 0x38, 0x0E: 0x38, 0x0F: 0x38, 0x10: 0x01, 0x12: 0x00, 0x13: 0x00, 0x16: 0x09}
+RESET_VALUES = {
+    0x07: 0x80,
+    0x08: 0x7F,
+    0x09: 0x80,
+    0x0A: 0x7F,
+    0x0B: 0x80,
+    0x0C: 0x7F,
+    0x0D: 0x38,
+    0x0E: 0x38,
+    0x0F: 0x38,
+    0x10: 0x01,
+    0x12: 0x00,
+    0x13: 0x00,
+    0x16: 0x09,
+}
 WRITABLE = set(range(0x07, 0x12)) | {0x13}
 IICADR = {0x35: 0b00, 0x22: 0b01, 0x78: 0b10, 0x44: 0b11}
 
@@ -42,9 +55,15 @@ def _nack() -> OSError:
 class EmulatedTLE493D:
     """One sensor's register file and measurement state machine."""
 
-    def __init__(self, address: int = 0x35, field_fn: Callable[[int], np.ndarray] | None = None,
-                 temperature_c: float = 25.0, noise_lsb: float = 0.0, seed: int = 0,
-                 clock: Callable[[], int] = time.time_ns):
+    def __init__(
+        self,
+        address: int = 0x35,
+        field_fn: Callable[[int], np.ndarray] | None = None,
+        temperature_c: float = 25.0,
+        noise_lsb: float = 0.0,
+        seed: int = 0,
+        clock: Callable[[], int] = time.time_ns,
+    ):
         self.address = address
         self.field_fn = field_fn or (lambda t: np.array([5.0, -3.0, 12.0]))
         self.temperature_c = temperature_c
@@ -165,7 +184,11 @@ class EmulatedTLE493D:
         else:
             b = np.asarray(self.field_fn(now), float).copy()
             b[2] = -b[2]  # the chip's own frame is left-handed
-            raw = np.round(b / 0.13 + self.rng.normal(0, self.noise_lsb, 3)) if self.noise_lsb else np.round(b / 0.13)
+            raw = (
+                np.round(b / 0.13 + self.rng.normal(0, self.noise_lsb, 3))
+                if self.noise_lsb
+                else np.round(b / 0.13)
+            )
             raw = np.clip(raw, -2047, 2047).astype(int)
         t12 = int(round((self.temperature_c - 25.0) / 0.24 + 1180))
         t10 = (t12 >> 2) & 0x3FF
@@ -206,12 +229,16 @@ class EmulatedI2CBus:
         self.devices.setdefault(channel, []).append(device)
         return device
 
-    def opener(self, expected_bus: int | str | None = None) -> Callable[[int | str], EmulatedI2CBus]:
+    def opener(
+        self, expected_bus: int | str | None = None
+    ) -> Callable[[int | str], EmulatedI2CBus]:
         """A replacement for ``smbus2.SMBus(bus)``: returns this bus (FileNotFoundError otherwise)."""
 
         def open_bus(bus: int | str) -> EmulatedI2CBus:
             if expected_bus is not None and bus != expected_bus:
-                raise FileNotFoundError(errno.ENOENT, "No such file or directory", f"/dev/i2c-{bus}")
+                raise FileNotFoundError(
+                    errno.ENOENT, "No such file or directory", f"/dev/i2c-{bus}"
+                )
             self.opened += 1
             return self
 
@@ -251,7 +278,9 @@ class EmulatedI2CBus:
                 return self.switch.control
             return self._device(i2c_addr).read(1)[0]
 
-    def write_i2c_block_data(self, i2c_addr: int, register: int, data: list[int], force: bool | None = None) -> None:
+    def write_i2c_block_data(
+        self, i2c_addr: int, register: int, data: list[int], force: bool | None = None
+    ) -> None:
         with self.lock:
             self.transactions += 1
             self._device(i2c_addr).write(register, list(data))
@@ -274,9 +303,16 @@ class EmulatedI2CBus:
         self.closed += 1
 
 
-def make_joint_bus(field_fn: Callable[[int], np.ndarray] | None = None, *, sensors: int = 4, address: int = 0x35,
-                   switch_address: int = 0x70, channels: int = 4, noise_lsb: float = 0.0, seed: int = 0,
-                   ) -> tuple[EmulatedI2CBus, list[EmulatedTLE493D]]:
+def make_joint_bus(
+    field_fn: Callable[[int], np.ndarray] | None = None,
+    *,
+    sensors: int = 4,
+    address: int = 0x35,
+    switch_address: int = 0x70,
+    channels: int = 4,
+    noise_lsb: float = 0.0,
+    seed: int = 0,
+) -> tuple[EmulatedI2CBus, list[EmulatedTLE493D]]:
     """A bus with one switch and ``sensors`` W2B6 at the same address on channels 0..n-1.
 
     ``field_fn(t_ns) -> (S, 3)`` gives all sensors' fields (right-handed frame, mT).
@@ -285,6 +321,15 @@ def make_joint_bus(field_fn: Callable[[int], np.ndarray] | None = None, *, senso
     field_fn = field_fn or (lambda t: np.tile([5.0, -3.0, 12.0], (sensors, 1)))
     devs = []
     for k in range(sensors):
-        devs.append(bus.attach(k, EmulatedTLE493D(address, field_fn=lambda t, k=k: np.asarray(field_fn(t))[k],
-                                                  noise_lsb=noise_lsb, seed=seed + k)))
+        devs.append(
+            bus.attach(
+                k,
+                EmulatedTLE493D(
+                    address,
+                    field_fn=lambda t, k=k: np.asarray(field_fn(t))[k],
+                    noise_lsb=noise_lsb,
+                    seed=seed + k,
+                ),
+            )
+        )
     return bus, devs

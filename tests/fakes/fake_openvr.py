@@ -4,7 +4,7 @@ Same method names and arguments as ``openvr.IVRSystem`` (``getDeviceToAbsoluteTr
 ``getTrackedDeviceClass``, ``isTrackedDeviceConnected``, ``getStringTrackedDeviceProperty``),
 filling the real ``openvr.TrackedDevicePose_t`` ctypes structs (``HmdMatrix34_t`` rows, float32)
 and raising the real ``openvr.error_code`` exceptions. Tracker motion comes from ``pose_fn(t_ns)``
-— in the end-to-end tests the simulator's :class:`collect.sim.SimWorld`, so the ground truth of a
+— in the end-to-end tests the simulator's :class:`joint_calib.collect.sim.SimWorld`, so the ground truth of a
 "hardware" log is known.
 """
 
@@ -20,7 +20,9 @@ import numpy as np
 import openvr
 from scipy.spatial.transform import Rotation
 
-PoseFn = Callable[[int], tuple[np.ndarray, np.ndarray]]  # t_ns -> (positions (K,3), rotations (K,3,3))
+PoseFn = Callable[
+    [int], tuple[np.ndarray, np.ndarray]
+]  # t_ns -> (positions (K,3), rotations (K,3,3))
 
 
 @dataclass
@@ -63,8 +65,12 @@ class FakeVRSystem:
             raise openvr.error_code.TrackedProp_UnknownProperty(4)
         return dev.serial
 
-    def getDeviceToAbsoluteTrackingPose(self, origin: int, predictedSecondsToPhotonsFromNow: float,  # noqa: N802
-                                        trackedDevicePoseArray: object) -> object:
+    def getDeviceToAbsoluteTrackingPose(
+        self,
+        origin: int,
+        predictedSecondsToPhotonsFromNow: float,  # noqa: N802
+        trackedDevicePoseArray: object,
+    ) -> object:
         with self.lock:
             self.calls += 1
             t = self.clock()
@@ -72,7 +78,11 @@ class FakeVRSystem:
         poses = trackedDevicePoseArray
         if not isinstance(poses, ctypes.Array):
             poses = (openvr.TrackedDevicePose_t * openvr.k_unMaxTrackedDeviceCount)()
-        pos, rot = self.pose_fn(t - self.latency_ns) if self.pose_fn else (np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)))
+        pos, rot = (
+            self.pose_fn(t - self.latency_ns)
+            if self.pose_fn
+            else (np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1)))
+        )
         for i in range(len(poses)):
             p = poses[i]
             dev = self.devices.get(i)
@@ -100,8 +110,12 @@ class FakeVRSystem:
         self.shutdowns += 1
 
 
-def make_system(base_serial: str = "LHR-FAKE0BASE", moving_serial: str = "LHR-FAKE0MOVE", pose_fn: PoseFn | None = None,
-                extra: dict[int, FakeDevice] | None = None) -> FakeVRSystem:
+def make_system(
+    base_serial: str = "LHR-FAKE0BASE",
+    moving_serial: str = "LHR-FAKE0MOVE",
+    pose_fn: PoseFn | None = None,
+    extra: dict[int, FakeDevice] | None = None,
+) -> FakeVRSystem:
     """Two trackers (indices 3 and 4), a headset at 0 and two base stations, like a real room."""
     devices = {
         0: FakeDevice("LHR-HMD00000", openvr.TrackedDeviceClass_HMD, slot=0),
@@ -115,7 +129,7 @@ def make_system(base_serial: str = "LHR-FAKE0BASE", moving_serial: str = "LHR-FA
 
 
 def world_pose_fn(world: object) -> PoseFn:
-    """Tracker motion from a :class:`collect.sim.SimWorld` (base = row 0, moving = row 1)."""
+    """Tracker motion from a :class:`joint_calib.collect.sim.SimWorld` (base = row 0, moving = row 1)."""
 
     def pose(t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         poses = world.tracker_poses(np.array([t_ns], np.int64))  # type: ignore[attr-defined]
@@ -133,7 +147,7 @@ def constant_pose_fn(base: Rotation, moving: Rotation) -> PoseFn:
 
 def install(monkeypatch: object, system: FakeVRSystem) -> FakeVRSystem:
     """Replace the driver's seam (``vr_init`` / ``vr_shutdown``) with ``system``."""
-    from collect.backends import openvr_trackers
+    from joint_calib.collect.backends import openvr_trackers
 
     monkeypatch.setattr(openvr_trackers, "vr_init", system.init)  # type: ignore[attr-defined]
     monkeypatch.setattr(openvr_trackers, "vr_shutdown", system.shutdown)  # type: ignore[attr-defined]

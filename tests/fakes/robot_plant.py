@@ -1,6 +1,6 @@
 """The whole robot, faked at its lowest seams and driven by the simulator's physics.
 
-:class:`RobotPlant` stands a :class:`collect.sim.SimWorld` (magpylib field, lagging tendon
+:class:`RobotPlant` stands a :class:`joint_calib.collect.sim.SimWorld` (magpylib field, lagging tendon
 joint, swaying torso, two mounted trackers) behind the three real interfaces a hardware rig
 talks to: the rosbridge websocket (joint targets in, ``MagneticSensor`` messages out), the
 OpenVR system object (tracker poses) and the I2C bus (emulated TLE493D register files). The
@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from collect.log_format import TargetBatch
-from collect.sim import SimWorld
+from joint_calib.collect.log_format import TargetBatch
+from joint_calib.collect.sim import SimWorld
 from joint_calib.rig import Rig, load_rig, rig_from_dict
 
 from .emulated_tle493d import EmulatedI2CBus, EmulatedTLE493D, make_joint_bus
@@ -35,7 +35,9 @@ def hardware_rig_dict(template: str | Path, server: RosbridgeServer) -> dict[str
     d["trackers"].update(base_serial=BASE_SERIAL, moving_serial=MOVING_SERIAL)
     for key in ("magnetic", "robot"):
         if key in d and d[key].get("rosbridge"):
-            d[key]["rosbridge"].update(host=server.host, port=server.port, connect_timeout_s=3.0, reconnect_max_delay_s=0.5)
+            d[key]["rosbridge"].update(
+                host=server.host, port=server.port, connect_timeout_s=3.0, reconnect_max_delay_s=0.5
+            )
     return d
 
 
@@ -59,7 +61,9 @@ class RobotPlant:
         self.commands = 0
         if rig.robot.rosbridge is not None:
             server.on_publish(rig.robot.rosbridge.topic, self._on_target)
-        self.vr: FakeVRSystem = make_system(BASE_SERIAL, MOVING_SERIAL, pose_fn=world_pose_fn(self.world))
+        self.vr: FakeVRSystem = make_system(
+            BASE_SERIAL, MOVING_SERIAL, pose_fn=world_pose_fn(self.world)
+        )
         self.bus: EmulatedI2CBus | None = None
         self.sensors: list[EmulatedTLE493D] = []
         self._field_cache: tuple[int, np.ndarray] | None = None
@@ -87,13 +91,18 @@ class RobotPlant:
     def i2c(self) -> EmulatedI2CBus:
         cfg = self.rig.magnetic.i2c
         assert cfg is not None
-        self.bus, self.sensors = make_joint_bus(self.field_at, sensors=len(cfg.sensors), switch_address=cfg.switch_address,
-                                                noise_lsb=0.8, seed=3)
+        self.bus, self.sensors = make_joint_bus(
+            self.field_at,
+            sensors=len(cfg.sensors),
+            switch_address=cfg.switch_address,
+            noise_lsb=0.8,
+            seed=3,
+        )
         return self.bus
 
     def install(self, monkeypatch: Any) -> None:
         """Point the backends' seams (OpenVR system object, smbus2 constructor) at this plant."""
-        from collect.backends import tle493d
+        from joint_calib.collect.backends import tle493d
 
         install(monkeypatch, self.vr)
         if self.rig.magnetic.source == "tle493d-i2c":
@@ -114,9 +123,23 @@ class RobotPlant:
             while not self._stop.is_set():
                 t = time.time_ns()
                 # what the FPGA publishes: raw 12-bit counts (with ~1 LSB of noise) × 0.13 mT
-                f = np.round(self.field_at(t) / lsb + rng.normal(0, 0.8, (len(self.rig.magnetic.sensor_ids), 3))) * lsb
-                self.server.publish(cfg.topic, magnetic_message(self.rig.joint.id, self.rig.magnetic.sensor_ids, f,
-                                                                t + clock_offset_ns, seq=seq))
+                f = (
+                    np.round(
+                        self.field_at(t) / lsb
+                        + rng.normal(0, 0.8, (len(self.rig.magnetic.sensor_ids), 3))
+                    )
+                    * lsb
+                )
+                self.server.publish(
+                    cfg.topic,
+                    magnetic_message(
+                        self.rig.joint.id,
+                        self.rig.magnetic.sensor_ids,
+                        f,
+                        t + clock_offset_ns,
+                        seq=seq,
+                    ),
+                )
                 seq += 1
                 next_t += period
                 self._stop.wait(max(0.0, next_t - time.monotonic()))

@@ -35,7 +35,9 @@ class RosbridgeServer:
         self.host = "127.0.0.1"
         self.port = port or free_port()
         self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="fake-rosbridge", daemon=True)
+        self._thread = threading.Thread(
+            target=self._loop.run_forever, name="fake-rosbridge", daemon=True
+        )
         self._thread.start()
         self._server: Any = None
         self._clients: set[ServerConnection] = set()
@@ -54,7 +56,9 @@ class RosbridgeServer:
 
     def start(self) -> RosbridgeServer:
         async def go() -> None:
-            self._server = await serve(self._handler, self.host, self.port, compression=None, ping_interval=None)
+            self._server = await serve(
+                self._handler, self.host, self.port, compression=None, ping_interval=None
+            )
 
         self._call(go())
         return self
@@ -170,8 +174,15 @@ class RosbridgeServer:
         self._hooks[topic].append(hook)
 
 
-def magnetic_message(joint_id: int, sensor_ids: list[int], field_mT: Any, stamp_ns: int, *, ros_version: int = 1,
-                     seq: int = 0) -> dict[str, Any]:
+def magnetic_message(
+    joint_id: int,
+    sensor_ids: list[int],
+    field_mT: Any,
+    stamp_ns: int,
+    *,
+    ros_version: int = 1,
+    seq: int = 0,
+) -> dict[str, Any]:
     """A ``roboy_middleware_msgs/MagneticSensor`` as rosbridge serialises it.
 
     rosbridge (ROS 1) sends ``uint8[]`` fields as base64 strings; ROS 2 bridges send lists.
@@ -182,6 +193,14 @@ def magnetic_message(joint_id: int, sensor_ids: list[int], field_mT: Any, stamp_
     if ros_version == 1:
         header["seq"] = seq
     f = [[float(v) for v in row] for row in field_mT]
-    ids: Any = base64.b64encode(bytes(sensor_ids)).decode() if ros_version == 1 else list(sensor_ids)
-    return {"header": header, "id": joint_id, "sensor_id": ids,
-            "x": [r[0] for r in f], "y": [r[1] for r in f], "z": [r[2] for r in f]}
+    ids: Any = (
+        base64.b64encode(bytes(sensor_ids)).decode() if ros_version == 1 else list(sensor_ids)
+    )
+    return {
+        "header": header,
+        "id": joint_id,
+        "sensor_id": ids,
+        "x": [r[0] for r in f],
+        "y": [r[1] for r in f],
+        "z": [r[2] for r in f],
+    }
