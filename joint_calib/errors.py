@@ -90,3 +90,20 @@ def _location(loc: tuple[Any, ...], skip: set[str]) -> str:
             continue
         out += f".{text}" if out else text
     return out
+
+
+def require_extra(module: str, *, extra: str, purpose: str) -> Any:
+    """Import an optional dependency, or one line naming the extra that brings it.
+
+    ``require_extra("onnx", extra="export", purpose="--export onnx")``.
+    """
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        top = module.split(".")[0]
+        raise UserError(
+            f"{purpose} needs the optional package {top!r}, which is not installed; "
+            f"install it with: pip install 'joint-calib[{extra}]'"
+        ) from None
