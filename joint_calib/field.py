@@ -1,5 +1,8 @@
 """The magnetic field of the joint's magnets at its Hall sensors (magpylib, SI units).
 
+Shared by every stage that needs the physics: the simulator (``collect.sim``) and the estimators
+that invert or bound it (``train``).
+
 Geometry from the rig (``[[sim.magnets]]``, ``[[sim.sensors]]``): magnets sit in the ball frame,
 sensors in the socket frame; both frames coincide at the joint's zero pose and share the ball
 centre as origin. A joint orientation ``R(q)`` (rig Euler convention) turns the ball, so each

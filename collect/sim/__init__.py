@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from joint_calib.field import MagnetField
 from joint_calib.rig import Rig
 
 from ..devices import Clock, SimClock
 from ..log_format import MagneticBatch, TargetBatch, TrackerBatch
-from .field import MagnetField
 from .sources import SimMagneticSource, SimRobotSink, SimTrackerSource
 from .world import RobotResponse, SimWorld
 

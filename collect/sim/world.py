@@ -35,12 +35,12 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from joint_calib.field import MagnetField
 from joint_calib.rig import Rig
 from joint_calib.rotations import canonical_quat, euler_to_quat, euler_to_rotation
 
 from ..devices import Clock
 from ..log_format import TargetBatch
-from .field import MagnetField
 from .noise import SmoothSignal, rng_for
 
 # seed-sequence keys of the world's random streams
