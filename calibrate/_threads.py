@@ -1,4 +1,5 @@
-"""One BLAS thread per process for the offline commands (imported by ``joint_calib.calibrate.cli`` first).
+"""One BLAS thread per process for the offline commands (imported by
+``joint_calib.calibrate.cli`` first).
 
 ``calibrate`` and ``align`` parallelise across logs, one process per log on every core; the
 linear algebra inside each is small (at most a 1140 × 1140 Cholesky), where BLAS threads only

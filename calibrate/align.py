@@ -209,7 +209,8 @@ def parse_fractions(text: str | Sequence[float]) -> tuple[float, float, float]:
         ) from None
     if len(vals) != 3 or any(v < 0 for v in vals) or abs(sum(vals) - 1) > 1e-6:
         raise DatasetError(
-            f"--fractions {text!r}: expected three non-negative fractions (train,val,test) summing to 1"
+            f"--fractions {text!r}: expected three non-negative fractions "
+            "(train,val,test) summing to 1"
         )
     return vals[0], vals[1], vals[2]
 
@@ -242,14 +243,15 @@ def split_contiguous(
 def split_by_log(
     shas: list[str], durations: list[float], fractions: tuple[float, float, float]
 ) -> list[str]:
-    """Whole logs to splits: in content-hash order, each log to the split furthest below its share."""
+    """Whole logs to splits: in content-hash order, each log to the split
+    furthest below its share."""
     n = len(shas)
     names = ["train", "val", "test"]
     wanted = [k for k in range(3) if fractions[k] > 0]
     if n < len(wanted):
         raise DatasetError(
-            f"--split by-log needs at least {len(wanted)} logs for the non-zero fractions (got {n}); "
-            "pass more logs or use --split contiguous"
+            f"--split by-log needs at least {len(wanted)} logs for the non-zero fractions (got "
+            f"{n}); pass more logs or use --split contiguous"
         )
     total = float(sum(durations)) or 1.0
     assigned = [0.0, 0.0, 0.0]
@@ -268,7 +270,7 @@ def split_by_log(
     return out
 
 
-# ---- the whole stage ---------------------------------------------------------------------------------
+# ---- the whole stage -----------------------------------------------------------------------------
 
 
 def check_common_options(
@@ -317,7 +319,8 @@ def align_logs(
         raise DatasetError(f"--guard-s {guard_s}: expected >= 0 seconds")
     if not episode_gap_s > 0:  # 0 would make every reading its own episode
         raise DatasetError(
-            f"--episode-gap-s {episode_gap_s}: expected > 0 seconds (default {DEFAULT_EPISODE_GAP_S})"
+            f"--episode-gap-s {episode_gap_s}: "
+            f"expected > 0 seconds (default {DEFAULT_EPISODE_GAP_S})"
         )
     check_common_options(settle_s=settle_s, error_knot_s=error_knot_s, workers=workers)
     seen: dict[str, Path] = {}
@@ -350,7 +353,8 @@ def align_logs(
         if a.joint["name"] != first.joint["name"] or a.frames.shape[1] != first.frames.shape[1]:
             raise DatasetError(
                 f"{a.path} is of joint {a.joint['name']!r} with {a.frames.shape[1]} columns but "
-                f"{first.path} of {first.joint['name']!r} with {first.frames.shape[1]}; align one joint per dataset"
+                f"{first.path} of {first.joint['name']!r} with {first.frames.shape[1]}; "
+                "align one joint per dataset"
             )
     # deterministic order: by content hash, so argument order does not matter
     aligned.sort(key=lambda a: a.entry["log"]["sha256"])
@@ -426,17 +430,22 @@ def align_logs(
             "guard_s": guard_s if split == "contiguous" else 0.0,
             "episode_gap_s": episode_gap_s,
             "rule": (
-                "per log, contiguous blocks in time: train, val, test; rows within guard_s/2 of a boundary are "
-                "'guard'"
+                "per log, contiguous blocks in time: train, val, test; "
+                "rows within guard_s/2 of a boundary are 'guard'"
                 if split == "contiguous"
                 else "whole logs, in sha256 order, to the split furthest below its share"
             ),
         },
         "ground_truth": {
             "source": sorted({a.entry["ground_truth_source"] for a in aligned}),
-            "interpolation": f"SLERP between valid polls at most {GT_MAX_GAP_PERIODS} tracker periods apart",
+            "interpolation": (
+                f"SLERP between valid polls at most {GT_MAX_GAP_PERIODS} tracker periods apart"
+            ),
             "tracker_settle_s": settle_s,
-            "time_ns": "magnetic publish time minus the calibrated tracker_to_magnetic_offset_ns (common tracker/host clock)",
+            "time_ns": (
+                "magnetic publish time minus the calibrated tracker_to_magnetic_offset_ns (common "
+                "tracker/host clock)"
+            ),
             "targets": "newest target published at or before the reading's receive time",
         },
         "extra_columns": [

@@ -27,15 +27,24 @@ from .mounting import ERROR_KNOT_S, calibrate_mounting
 FORMAT_NAME = "joint-calib-calibration"
 FORMAT_VERSION = "1"
 MIN_CORRELATION = 0.2
-"""Below this normalised motion-energy correlation the clock offset is suspect (simulated logs: ~0.6-0.8)."""
+"""Below this normalised motion-energy correlation the clock offset is suspect
+(simulated logs: ~0.6-0.8)."""
 
 CONVENTIONS = {
-    "time": "int64 ns since the Unix epoch; tracker_to_magnetic_offset_ns: a magnetic reading with publish time p "
-    "shows the physical instant of the tracker poll stamped p - offset",
-    "frames": "R_rel = R_base_tracker^-1 · R_moving_tracker = X · R(q) · Y; X = mount_base_quat (base tracker -> "
-    "joint base frame), Y = mount_moving_quat (moving link -> moving tracker); quaternions (x, y, z, w)",
-    "robot_response": "q(t) = first-order lag tau_s of the zero-order-hold targets delayed by delay_s (target publish "
-    "time -> tracker stamp, includes the tracker latency) + slowly varying tracking error",
+    "time": (
+        "int64 ns since the Unix epoch; tracker_to_magnetic_offset_ns: a magnetic reading with "
+        "publish time p shows the physical instant of the tracker poll stamped p - offset"
+    ),
+    "frames": (
+        "R_rel = R_base_tracker^-1 · R_moving_tracker = X · R(q) · Y; X = mount_base_quat (base "
+        "tracker -> joint base frame), Y = mount_moving_quat (moving link -> moving tracker); "
+        "quaternions (x, y, z, w)"
+    ),
+    "robot_response": (
+        "q(t) = first-order lag tau_s of the zero-order-hold targets delayed by delay_s (target "
+        "publish time -> tracker stamp, includes the tracker latency) "
+        "+ slowly varying tracking error"
+    ),
 }
 
 
@@ -94,7 +103,8 @@ def calibrate_log(
     except ValueError as exc:
         if truth.kind != "joint_orientation":
             raise LogError(
-                f"cannot estimate the tracker/magnetic clock offset ({exc}); the joint must move during the log",
+                f"cannot estimate the tracker/magnetic clock offset ({exc}); "
+                "the joint must move during the log",
                 path=data.path,
             ) from None
         clock = {
@@ -104,14 +114,15 @@ def calibrate_log(
             "note": str(exc),
         }
         warnings.append(
-            f"{data.path}: the motion does not determine the clock offset of {truth.health.get('source')} "
-            f"({exc}); assumed zero"
+            f"{data.path}: the motion does not determine the clock offset of "
+            f"{truth.health.get('source')} ({exc}); assumed zero"
         )
     peak = clock.get("coarse_peak")
     if peak is not None and peak < MIN_CORRELATION:
         warnings.append(
-            f"{data.path}: the motion-energy correlation between the streams is weak (peak {peak:.2f} < "
-            f"{MIN_CORRELATION}); the clock offset may be wrong — record a session with more motion"
+            f"{data.path}: the motion-energy correlation between the streams is weak (peak "
+            f"{peak:.2f} < {MIN_CORRELATION}); "
+            "the clock offset may be wrong — record a session with more motion"
         )
     if clock.get("note"):
         warnings.append(f"{data.path}: clock: {clock['note']}")
@@ -121,8 +132,10 @@ def calibrate_log(
     # --- mounting and robot response
     if truth.kind == "joint_orientation":
         entry["mounting"] = {
-            "skipped": "the log carries /joint/orientation (ground truth already in the joint frame); "
-            "no mounting calibration needed",
+            "skipped": (
+                "the log carries /joint/orientation (ground truth already in the joint frame); "
+                "no mounting calibration needed"
+            ),
             "mount_base_quat": [0.0, 0.0, 0.0, 1.0],
             "mount_moving_quat": [0.0, 0.0, 0.0, 1.0],
         }
@@ -240,8 +253,8 @@ def combine(entries: list[dict[str, Any]]) -> dict[str, Any]:
     if not consistent and len(est) > 1:
         out["warning"] = (
             "the logs' mounting rotations disagree beyond their uncertainties (spread "
-            f"{max(result['mount_base_spread_deg'], result['mount_moving_spread_deg']):.2f}°): they were "
-            "not recorded with the same mounting; align uses each log's own estimate"
+            f"{max(result['mount_base_spread_deg'], result['mount_moving_spread_deg']):.2f}°): "
+            "they were not recorded with the same mounting; align uses each log's own estimate"
         )
     return out
 
@@ -337,7 +350,8 @@ def entry_for(cal: dict[str, Any], sha256: str) -> dict[str, Any] | None:
 
 
 def default_mounting(cal: dict[str, Any]) -> dict[str, Any] | None:
-    """The mounting to reuse for logs the file does not cover: the combined one, else the only one."""
+    """The mounting to reuse for logs the file does not cover: the combined
+    one, else the only one."""
     comb = cal.get("combined", {})
     if "mount_base_quat" in comb:
         return {

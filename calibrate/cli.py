@@ -69,8 +69,8 @@ def _print_log_summary(s: dict) -> None:
     if not s["complete"]:
         r = s["recovered"]
         console.print(
-            f"[yellow]recovered {r['messages']} messages from {100 * r['fraction']:.1f} % of the file "
-            f"(up to its last complete chunk); stopped by: {r['stopped_by']}[/yellow]"
+            f"[yellow]recovered {r['messages']} messages from {100 * r['fraction']:.1f} % of the "
+            f"file (up to its last complete chunk); stopped by: {r['stopped_by']}[/yellow]"
         )
     sess = s.get("session") or {}
     if sess:
@@ -122,7 +122,8 @@ def _print_log_summary(s: dict) -> None:
         for sid, f in s["sensor_faults"].items():
             detail = ", ".join(f"{k} {v}" for k, v in f.items() if k != "any" and v)
             parts.append(f"s{sid}: {f['any']}" + (f" ({detail})" if detail else ""))
-        # the driver's own status bits; calibrate's flags (spikes, frozen runs, …) follow under health
+        # the driver's own status bits; calibrate's flags (spikes, frozen runs, …)
+        # follow under health
         console.print("driver status flags per sensor: " + "; ".join(parts))
 
 
@@ -143,12 +144,16 @@ def _print_health(h: dict) -> None:
             continue
         s = h[name]
         line = (
-            f"  {name}: {s['count']} samples, {s.get('rate_hz') or 0:.2f} Hz, jitter {s.get('jitter_ms') or 0:.3f} ms, "
-            f"gaps {s.get('gaps', 0)} (dropped {s.get('dropped', 0)}, longest {s.get('longest_gap_ms', 0):.1f} ms), "
-            f"duplicates {s.get('duplicates', 0)}, non-monotonic {s.get('non_monotonic', 0)}"
+            f"  {name}: {s['count']} samples, {s.get('rate_hz') or 0:.2f} Hz, jitter "
+            f"{s.get('jitter_ms') or 0:.3f} ms, gaps {s.get('gaps', 0)} (dropped "
+            f"{s.get('dropped', 0)}, longest {s.get('longest_gap_ms', 0):.1f} ms), duplicates "
+            f"{s.get('duplicates', 0)}, non-monotonic {s.get('non_monotonic', 0)}"
         )
         if "receive_jitter_ms" in s:
-            line += f", receive − sample time {s['receive_minus_publish_ms']:.2f} ± {s['receive_jitter_ms']:.3f} ms"
+            line += (
+                f", receive − sample time {s['receive_minus_publish_ms']:.2f} ± "
+                f"{s['receive_jitter_ms']:.3f} ms"
+            )
         console.print(line)
         if name == "magnetic":
             parts = []
@@ -161,8 +166,9 @@ def _print_health(h: dict) -> None:
         if name == "trackers":
             # stricter than the summary's "valid": settling polls after a loss are not ground truth
             console.print(
-                f"    usable as ground truth {s['valid_percent']:.2f} %: invalid {s['invalid']}, not OK {s['not_ok']}, "
-                f"jumps {s['jump']}, settling {s['settling']}, quaternion sign flips {s['quaternion_sign_flips']}"
+                f"    usable as ground truth {s['valid_percent']:.2f} %: invalid {s['invalid']}, "
+                f"not OK {s['not_ok']}, jumps {s['jump']}, settling {s['settling']}, quaternion "
+                f"sign flips {s['quaternion_sign_flips']}"
             )
 
 
@@ -244,11 +250,12 @@ def _print_dataset_summary(s: dict) -> None:
     console = _console()
     j = s.get("joint") or {}
     console.print(
-        f"[bold]{s['path']}[/bold]  dataset format {s['format_version']}, fingerprint {s['fingerprint']}, "
-        f"joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors"
+        f"[bold]{s['path']}[/bold]  dataset format {s['format_version']}, fingerprint "
+        f"{s['fingerprint']}, joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors"
     )
     console.print(
-        f"{s['rows']} rows in {s['episodes']} episodes; ground truth valid on {s['gt_valid_percent']:.2f} %"
+        f"{s['rows']} rows in {s['episodes']} episodes; "
+        f"ground truth valid on {s['gt_valid_percent']:.2f} %"
     )
     table = Table(title="splits")
     for col in ("split", "rows", "episodes", "duration s", "gt valid %", "flagged %"):
@@ -266,8 +273,8 @@ def _print_dataset_summary(s: dict) -> None:
     sd = s.get("split_definition") or {}
     if sd:
         console.print(
-            f"split: {sd.get('kind')}, fractions {sd.get('fractions')}, guard {sd.get('guard_s')} s, "
-            f"episodes break at gaps > {sd.get('episode_gap_s')} s"
+            f"split: {sd.get('kind')}, fractions {sd.get('fractions')}, guard {sd.get('guard_s')} "
+            f"s, episodes break at gaps > {sd.get('episode_gap_s')} s"
         )
     console.print(
         "flagged readings per sensor: "
@@ -277,7 +284,8 @@ def _print_dataset_summary(s: dict) -> None:
     for src in s["sources"]:
         off = src.get("clock_offset_ms")
         console.print(
-            f"  source {src['path']}: {src['duration_s']} s, {src['rows']} rows, gt valid {src['gt_valid_percent']} %"
+            f"  source {src['path']}: {src['duration_s']} s, {src['rows']} rows, "
+            f"gt valid {src['gt_valid_percent']} %"
             + (f", clock offset {off:.3f} ms" if off is not None else "")
         )
     for w in s.get("warnings", []):
@@ -361,7 +369,8 @@ def calibrate_paths(
     joints = {r["joint"]["name"] for r in results}
     if len(joints) > 1:
         raise UserError(
-            f"logs are of different joints ({', '.join(sorted(joints))}); calibrate one joint at a time"
+            f"logs are of different joints ({', '.join(sorted(joints))}); "
+            "calibrate one joint at a time"
         )
     j = results[0]["joint"]
     return build_calibration(
@@ -393,18 +402,22 @@ def _print_calibration(cal: dict) -> None:
         elif "mount_base_std_deg" in m:
             rr = e["robot_response"]
             console.print(
-                f"  mount X (base tracker→socket) quat {_q(m['mount_base_quat'])} ± {max(m['mount_base_std_deg']):.4f}°"
+                f"  mount X (base tracker→socket) quat {_q(m['mount_base_quat'])} ± "
+                f"{max(m['mount_base_std_deg']):.4f}°"
             )
             console.print(
-                f"  mount Y (ball→moving tracker) quat {_q(m['mount_moving_quat'])} ± {max(m['mount_moving_std_deg']):.4f}°"
+                f"  mount Y (ball→moving tracker) quat {_q(m['mount_moving_quat'])} ± "
+                f"{max(m['mount_moving_std_deg']):.4f}°"
             )
             console.print(
-                f"  robot response: delay {rr['delay_s'] * 1e3:.1f} ± {rr['delay_std_s'] * 1e3:.1f} ms, "
-                f"lag τ {rr['tau_s'] * 1e3:.1f} ± {rr['tau_std_s'] * 1e3:.1f} ms"
+                f"  robot response: delay {rr['delay_s'] * 1e3:.1f} ± "
+                f"{rr['delay_std_s'] * 1e3:.1f} ms, lag τ {rr['tau_s'] * 1e3:.1f} ± "
+                f"{rr['tau_std_s'] * 1e3:.1f} ms"
             )
             console.print(
-                f"  residual after the tracking-error model: median {m['residual_median_deg']:.4f}°, "
-                f"p95 {m['residual_p95_deg']:.4f}°; tracking error RMS "
+                "  residual after the tracking-error model: median "
+                f"{m['residual_median_deg']:.4f}°, p95 {m['residual_p95_deg']:.4f}°; "
+                "tracking error RMS "
                 + "/".join(f"{v:.2f}" for v in m["tracking_error_rms_deg"])
                 + "° (q0/q1/q2)"
             )
@@ -425,8 +438,9 @@ def _print_calibration(cal: dict) -> None:
     comb = cal.get("combined", {})
     if comb.get("mounting_logs", 0) > 1:
         console.print(
-            f"combined over {comb['mounting_logs']} logs: X spread {comb['mount_base_spread_deg']:.4f}°, "
-            f"Y spread {comb['mount_moving_spread_deg']:.4f}°, consistent: {comb['consistent']}"
+            f"combined over {comb['mounting_logs']} logs: X spread "
+            f"{comb['mount_base_spread_deg']:.4f}°, Y spread "
+            f"{comb['mount_moving_spread_deg']:.4f}°, consistent: {comb['consistent']}"
         )
 
 
@@ -434,10 +448,13 @@ def _q(q: list[float]) -> str:
     return "(" + ", ".join(f"{v:+.5f}" for v in q) + ")"
 
 
-_SETTLE_HELP = "Seconds after a tracking loss whose polls are not ground truth (trackers come back with a decaying offset)."
+_SETTLE_HELP = (
+    "Seconds after a tracking loss whose polls are not ground truth (trackers come back with a "
+    "decaying offset)."
+)
 _KNOT_HELP = (
-    "Knot spacing (s) of the spline that models the robot's slowly varying tracking error during the "
-    "mounting solve; 0 = no model (plain robust least squares)."
+    "Knot spacing (s) of the spline that models the robot's slowly varying tracking error during "
+    "the mounting solve; 0 = no model (plain robust least squares)."
 )
 
 
@@ -545,7 +562,10 @@ def calibrate(
     type=float,
     default=1.0,
     show_default=True,
-    help="Guard gap (s) between blocks of different splits, rows labelled 'guard'; at least the longest model window.",
+    help=(
+        "Guard gap (s) between blocks of different splits, rows labelled 'guard'; "
+        "at least the longest model window."
+    ),
 )
 @click.option(
     "--episode-gap-s",
@@ -586,7 +606,8 @@ def align(
     Examples:
       joint-calib align recordings/clean.mcap -o data/clean
       joint-calib align a.mcap b.mcap c.mcap --split by-log -o data/abc
-      joint-calib calibrate a.mcap -o cal.json && joint-calib align b.mcap --calibration cal.json -o data/b
+      joint-calib calibrate a.mcap -o cal.json && joint-calib align b.mcap \
+--calibration cal.json -o data/b
     """
     from .align import align_logs, command_line, parse_fractions
     from .calibration import read_calibration
@@ -613,7 +634,8 @@ def align(
         click.echo(f"warning: {w}", err=True)
     rc = ds.info["row_counts"]
     click.echo(
-        f"wrote {out}: {rc['total']} rows in {rc['episodes']} episodes (train {rc['train']}, val {rc['val']}, "
-        f"test {rc['test']}, guard {rc['guard']}); ground truth valid on {100 * rc['gt_valid'] / max(rc['total'], 1):.2f} %",
+        f"wrote {out}: {rc['total']} rows in {rc['episodes']} episodes (train {rc['train']}, val "
+        f"{rc['val']}, test {rc['test']}, guard {rc['guard']}); ground truth valid on "
+        f"{100 * rc['gt_valid'] / max(rc['total'], 1):.2f} %",
         err=True,
     )

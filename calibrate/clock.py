@@ -249,7 +249,8 @@ def field_regression_offset(
     max_samples: int = MAX_REGRESSION_SAMPLES,
     blocks: int = JACKKNIFE_BLOCKS,
 ) -> tuple[float, float, int, list[float], int]:
-    """Refine the offset by the field regression; returns (offset, jackknife std, samples, trace, degree).
+    """Refine the offset by the field regression; returns (offset, jackknife std, samples, trace,
+    degree).
 
     The polynomial's degree (default: as high as the sample count allows, up to
     :data:`MAX_POLY_DEGREE`) matters: its misfit is what limits the accuracy (a degree-7 fit of
@@ -315,10 +316,10 @@ def field_regression_offset(
         loo = (num.sum() - nb) / (den.sum() - db)
         return float(c), float(np.sqrt((k - 1) / k * np.sum((loo - loo.mean()) ** 2)))
 
-    # Root of c(offset) = 0 by the secant method. c = offset - true offset: slope +1 in theory, but the
-    # polynomial absorbs part of dB/dt and noise in dB/dt dilutes it (slope ~ 0.5 at degree 17),
-    # so a plain fixed-point step converges only linearly; the secant also measures the slope,
-    # which turns the jackknife std of c into the std of the offset.
+    # Root of c(offset) = 0 by the secant method. c = offset - true offset: slope +1 in theory,
+    # but the polynomial absorbs part of dB/dt and noise in dB/dt dilutes it (slope ~ 0.5 at
+    # degree 17), so a plain fixed-point step converges only linearly; the secant also measures
+    # the slope, which turns the jackknife std of c into the std of the offset.
     x0 = float(offset0_ns)
     c0, s0 = coefficient(x0)
     trace.append(x0)
@@ -379,11 +380,15 @@ def estimate_clock_offset(
         est.note = f"field regression skipped ({exc}); coarse estimate kept"
         return est
     if not np.isfinite(off) or abs(off - coarse) > 4 * GRID_S * 1e9:
-        est.note = f"field regression diverged ({(off - coarse) / 1e6:+.2f} ms from the correlation peak); coarse kept"
+        est.note = (
+            f"field regression diverged ({(off - coarse) / 1e6:+.2f} ms from the correlation "
+            "peak); coarse kept"
+        )
         return est
     est.offset_ns, est.uncertainty_ns, est.samples, est.iterations = off, std, used, trace
     est.method = (
-        "motion-energy cross-correlation (continuous-time, golden-section) refined by field regression "
-        f"(B = Chebyshev polynomial of degree {degree} in the orientation + c·dB/dt, block jackknife)"
+        "motion-energy cross-correlation (continuous-time, golden-section) refined by field "
+        f"regression (B = Chebyshev polynomial of degree {degree} in the orientation + c·dB/dt, "
+        "block jackknife)"
     )
     return est

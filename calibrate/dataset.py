@@ -151,8 +151,8 @@ def _coerce(frames: pd.DataFrame, sensor_count: int, where: str) -> pd.DataFrame
     if missing:
         more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
         raise DatasetError(
-            f"missing column(s) {', '.join(missing[:3])}{more}; expected the columns of dataset format {FORMAT_VERSION} "
-            "(see calibrate.dataset.column_schema)",
+            f"missing column(s) {', '.join(missing[:3])}{more}; expected the columns of dataset "
+            f"format {FORMAT_VERSION} (see calibrate.dataset.column_schema)",
             path=where,
         )
     out = {}
@@ -163,7 +163,8 @@ def _coerce(frames: pd.DataFrame, sensor_count: int, where: str) -> pd.DataFrame
             bad = ~np.isin(values, SPLITS)
             if bad.any():
                 raise DatasetError(
-                    f"column split has value {values[bad][0]!r}; expected one of {', '.join(SPLITS)}",
+                    f"column split has value {values[bad][0]!r}; "
+                    f"expected one of {', '.join(SPLITS)}",
                     path=where,
                 )
             out[name] = values
@@ -400,8 +401,9 @@ def read_info(path: str | Path) -> dict[str, Any]:
     version = str(info.get("format_version", ""))
     if version != FORMAT_VERSION:
         raise DatasetError(
-            f"meta/info.json: format_version {version or '(none)'} is not supported (this joint-calib reads "
-            f"{FORMAT_VERSION}); re-create it with joint-calib align or upgrade joint-calib",
+            f"meta/info.json: format_version {version or '(none)'} is not supported (this "
+            f"joint-calib reads {FORMAT_VERSION}); "
+            "re-create it with joint-calib align or upgrade joint-calib",
             path=path,
         )
     return info

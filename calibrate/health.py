@@ -164,7 +164,8 @@ class MagneticFlags:
 
 
 def _runs_of_repeats(values: np.ndarray, min_run: int) -> np.ndarray:
-    """``(N, S)`` bool: member of a run of >= ``min_run`` identical consecutive ``(N, S, 3)`` values."""
+    """``(N, S)`` bool: member of a run of >= ``min_run`` identical consecutive
+    ``(N, S, 3)`` values."""
     n = values.shape[0]
     same = np.zeros(values.shape[:2], dtype=bool)  # same[i] = values[i] == values[i-1]
     if n > 1:

@@ -1,8 +1,8 @@
 """Reading a log for the offline stage: the streams it needs, checked and named, plus health.
 
-Logs are read only through :func:`joint_calib.collect.log_format.read_log`. This module decides which
-channels the offline stage needs, says which one is missing in one line, and turns a truncated
-log into a warning that says how much was recovered.
+Logs are read only through :func:`joint_calib.collect.log_format.read_log`. This module decides
+which channels the offline stage needs, says which one is missing in one line, and turns a
+truncated log into a warning that says how much was recovered.
 """
 
 from __future__ import annotations
@@ -130,7 +130,8 @@ def load_log_data(path: str | Path, *, settle_s: float = TRACKER_SETTLE_S) -> Lo
             else "an empty /magnetic channel"
         )
         raise LogError(
-            f"log has {what}; calibrate/align need the magnetic readings (record with joint-calib collect)",
+            f"log has {what}; calibrate/align need the magnetic readings (record "
+            "with joint-calib collect)",
             path=path,
         )
     mag = log.streams[TOPIC_MAGNETIC]
@@ -173,8 +174,8 @@ def load_log_data(path: str | Path, *, settle_s: float = TRACKER_SETTLE_S) -> Lo
     elif has_trackers:
         if TOPIC_TRACKER_STATE not in log.streams:
             raise LogError(
-                f"log has {TOPIC_TRACKER_RELATIVE} but no {TOPIC_TRACKER_STATE} channel; ground truth needs the "
-                "trackers' validity (record with joint-calib collect)",
+                f"log has {TOPIC_TRACKER_RELATIVE} but no {TOPIC_TRACKER_STATE} channel; ground "
+                "truth needs the trackers' validity (record with joint-calib collect)",
                 path=path,
             )
         rel, st = log.streams[TOPIC_TRACKER_RELATIVE], log.streams[TOPIC_TRACKER_STATE]
@@ -210,8 +211,8 @@ def load_log_data(path: str | Path, *, settle_s: float = TRACKER_SETTLE_S) -> Lo
     else:
         have = ", ".join(sorted(log.streams)) or "none"
         raise LogError(
-            f"log has no {TOPIC_TRACKER_RELATIVE} (trackers) and no {TOPIC_JOINT_ORIENTATION} channel (channels: {have}); "
-            "ground truth needs one of them",
+            f"log has no {TOPIC_TRACKER_RELATIVE} (trackers) and no {TOPIC_JOINT_ORIENTATION} "
+            f"channel (channels: {have}); ground truth needs one of them",
             path=path,
         )
     tgt = log.streams.get(TOPIC_TARGET)
@@ -231,7 +232,8 @@ def load_log_data(path: str | Path, *, settle_s: float = TRACKER_SETTLE_S) -> Lo
 
 
 def _match_state(rel: Any, st: Any) -> tuple[Any, Any]:
-    """Pair relative poses with tracker states of the same poll (a truncated log may cut them apart)."""
+    """Pair relative poses with tracker states of the same poll (a truncated log
+    may cut them apart)."""
     from joint_calib.collect.log_format import Stream
 
     common, ir, is_ = np.intersect1d(rel.publish_time_ns, st.publish_time_ns, return_indices=True)

@@ -54,7 +54,8 @@ COARSE_SAMPLES = 8_100
 ERROR_KNOT_S = 1.0
 DELAY_GRID_S = np.arange(0.0, 0.42, 0.03)
 SENSITIVITY_WARN = 0.15
-"""Smallest acceptable RMS joint-angle change per radian of mounting error (well excited ≈ 0.5–1)."""
+"""Smallest acceptable RMS joint-angle change per radian of mounting error
+(well excited ≈ 0.5–1)."""
 SPAN_WARN_RAD = 0.3
 
 
@@ -290,7 +291,8 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 
 
 def _stretches(n: int, max_samples: int, stretch: int = 900) -> np.ndarray:
-    """Indices of evenly spread stretches of ``stretch`` consecutive samples, ``max_samples`` in all."""
+    """Indices of evenly spread stretches of ``stretch`` consecutive samples,
+    ``max_samples`` in all."""
     if n <= max_samples:
         return np.arange(n)
     k = max(max_samples // stretch, 1)
@@ -455,14 +457,15 @@ def calibrate_mounting(
         weakest = vt[-1]
         which = names[int(np.argmax(np.abs(weakest)))]
         warnings.append(
-            f"the motion did not excite every axis: the mounting is poorly determined along {which} "
-            f"(sensitivity {sv[-1]:.3f} rad/rad < {SENSITIVITY_WARN}); record a session that turns "
-            "the joint about all three axes"
+            "the motion did not excite every axis: the mounting is poorly determined along "
+            f"{which} (sensitivity {sv[-1]:.3f} rad/rad < {SENSITIVITY_WARN}); record a session "
+            "that turns the joint about all three axes"
         )
     for k, s in enumerate(span):
         if s < SPAN_WARN_RAD:
             warnings.append(
-                f"q{k} spans only {s:.2f} rad (< {SPAN_WARN_RAD}); the calibration may be poorly excited"
+                f"q{k} spans only {s:.2f} rad (< {SPAN_WARN_RAD}); "
+                "the calibration may be poorly excited"
             )
     model = Rotation.from_euler(euler, response(p[6], p[7]) + err_fit)
     geo = (model.inv() * x.inv() * rel * y.inv()).magnitude()
@@ -484,8 +487,8 @@ def calibrate_mounting(
         sensitivity=sv.tolist(),
         angle_span_rad=span,
         method=(
-            "closed-form hand-eye init on a delay grid, then robust least squares (soft_l1) on joint-angle "
-            "residuals euler(X⁻¹·R_rel·Y⁻¹) − response(targets; delay, tau)"
+            "closed-form hand-eye init on a delay grid, then robust least squares (soft_l1) on "
+            "joint-angle residuals euler(X⁻¹·R_rel·Y⁻¹) − response(targets; delay, tau)"
             + (
                 f", tracking error modelled as a zero-mean cubic B-spline (knots {error_knot_s} s)"
                 if error_knot_s

@@ -15,7 +15,8 @@ from joint_calib.rig import load_rig
 
 
 def check_log_name(out: Path) -> None:
-    """A log is written as ``*.mcap``: Foxglove, Rerun and ``joint-calib info`` go by the extension."""
+    """A log is written as ``*.mcap``: Foxglove, Rerun and ``joint-calib info``
+    go by the extension."""
     if out.suffix.lower() != ".mcap":
         example = out.with_suffix(".mcap").name if out.name else "session.mcap"
         raise LogError(f"expected a .mcap file name for the log (e.g. -o {example})", path=out)
@@ -108,8 +109,8 @@ def collect(
     )
     counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
     click.echo(
-        f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} s of "
-        f"{rig.joint.name} in {result.wall_s:.1f} s wall, stopped by {result.stopped_by}",
+        f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} "
+        f"s of {rig.joint.name} in {result.wall_s:.1f} s wall, stopped by {result.stopped_by}",
         err=True,
     )
     click.echo(f"messages: {counts}", err=True)
@@ -123,7 +124,8 @@ def _display(rec) -> Iterator[None]:
 
     def line() -> str:
         now = rec.clock.now_ns()
-        # rate over the last 2 s, or over what has been recorded so far (a 1 s log runs at full rate)
+        # rate over the last 2 s, or over what has been recorded so far
+        # (a 1 s log runs at full rate)
         window = min(2.0, max(rec.elapsed_s(), 0.1))
         parts = []
         for s in rec.stats.values():

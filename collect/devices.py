@@ -3,13 +3,13 @@
 The recorder only talks to these classes, so the code above this seam is the code that runs on
 the robot. Backends:
 
-========================= ===================================== ===========================
-kind                      simulated (default)                   hardware
-========================= ===================================== ===========================
-:class:`MagneticSource`   ``joint_calib.collect.sim.SimMagneticSource``     ``tle493d-i2c``, ``rosbridge``
-:class:`TrackerSource`    ``joint_calib.collect.sim.SimTrackerSource``      ``openvr``
-:class:`RobotSink`        ``joint_calib.collect.sim.SimRobotSink``          ``rosbridge``; ``none``
-========================= ===================================== ===========================
+======================= ============================================= ==============================
+kind                    simulated (default)                           hardware
+======================= ============================================= ==============================
+:class:`MagneticSource` ``joint_calib.collect.sim.SimMagneticSource`` ``tle493d-i2c``, ``rosbridge``
+:class:`TrackerSource`  ``joint_calib.collect.sim.SimTrackerSource``  ``openvr``
+:class:`RobotSink`      ``joint_calib.collect.sim.SimRobotSink``      ``rosbridge``; ``none``
+======================= ============================================= ==============================
 
 Every device is a context manager: ``with source: batch = source.read()``. ``read()`` blocks
 until the next readings are available on the device's :class:`Clock` and returns them as one

@@ -120,8 +120,9 @@ def import_command(
     )
     counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
     click.echo(
-        f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} s of "
-        f"{result.rig.joint.name} from {result.source.name} ({result.source_kind}, {result.header_style})",
+        f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} "
+        f"s of {result.rig.joint.name} from {result.source.name} ({result.source_kind}, "
+        f"{result.header_style})",
         err=True,
     )
     click.echo(f"messages: {counts}", err=True)

@@ -280,7 +280,8 @@ class JointOrientationBatch:
 
 @dataclass
 class SimTruthBatch:
-    """Truth for the magnetic readings of a simulated rig (one row per reading, dropped included)."""
+    """Truth for the magnetic readings of a simulated rig (one row per
+    reading, dropped included)."""
 
     log_time_ns: np.ndarray  # receive time the reading has (or would have had)
     publish_time_ns: np.ndarray
@@ -642,7 +643,8 @@ class Log:
         except KeyError:
             have = ", ".join(sorted(self.streams)) or "none"
             raise LogError(
-                f"log has no {topic} channel (channels: {have}); record it with joint-calib collect",
+                f"log has no {topic} channel (channels: {have}); "
+                "record it with joint-calib collect",
                 path=self.path,
             ) from None
 
@@ -1040,7 +1042,8 @@ def read_log(
     fmt = metadata.get("format", {})
     if fmt and fmt.get("name") == FORMAT_NAME and fmt.get("version") != FORMAT_VERSION:
         raise LogError(
-            f"log format version {fmt.get('version')} is not supported (this joint-calib reads {FORMAT_VERSION}); upgrade joint-calib",
+            f"log format version {fmt.get('version')} is not supported (this joint-calib reads "
+            f"{FORMAT_VERSION}); upgrade joint-calib",
             path=path,
         )
 

@@ -188,7 +188,8 @@ class Recorder:
             raise UserError(f"--speed {speed!r}: expected 'realtime' or 'max'")
         if speed == "max" and not rig.is_simulated:
             raise UserError(
-                '--speed max needs a simulated rig (magnetic.source and trackers.source = "sim"); hardware runs in real time'
+                '--speed max needs a simulated rig (magnetic.source and trackers.source = "sim"); '
+                "hardware runs in real time"
             )
         if speed == "max" and duration_s is None:
             raise UserError(
@@ -196,7 +197,8 @@ class Recorder:
             )
         if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
             raise UserError(
-                f"--duration {duration_s}: expected a positive number of seconds (0 = until Ctrl-C, real time only)"
+                f"--duration {duration_s}: expected a positive number of seconds (0 = until "
+                "Ctrl-C, real time only)"
             )
         self.rig = rig
         self.path = Path(out_path)

@@ -6,7 +6,8 @@ and saves a screenshot through the DevTools protocol::
 
     python docs/make_viz_screenshot.py [recordings/faulty.mcap] [docs/viz-default-layout.png]
 
-Needs ``chromium`` (Debian: ``apt-get install chromium``) and the ``websockets`` package (dev extra).
+Needs ``chromium`` (Debian: ``apt-get install chromium``) and the ``websockets`` package (dev
+extra).
 """
 
 from __future__ import annotations

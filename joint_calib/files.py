@@ -43,7 +43,8 @@ MAX_NESTING = 32
 def check_regular_file(
     path: str | Path, *, what: str = "file", max_bytes: int | None = None, error: type = UserError
 ) -> Path:
-    """``path`` as a Path if it is an existing regular file (symlinks followed) within ``max_bytes``."""
+    """``path`` as a Path if it is an existing regular file (symlinks followed) within
+    ``max_bytes``."""
     path = Path(path)
     try:
         st = path.stat()
@@ -260,7 +261,8 @@ def _exclusive_lock(path: Path, *, option: str) -> Iterator[None]:
         except BlockingIOError:
             os.close(fd)
             raise UserError(
-                f"{option}: another joint-calib process is writing this output; wait for it or choose another path",
+                f"{option}: another joint-calib process is writing this output; "
+                "wait for it or choose another path",
                 path=path,
             ) from None
         # the previous holder may have unlinked the lock file after we opened it: lock the live one

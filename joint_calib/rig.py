@@ -190,7 +190,8 @@ class I2CSensorConfig(_Model):
 
 
 class I2CConfig(_Model):
-    """``[magnetic.i2c]``: TLE493D sensors on a Linux I2C bus, each behind a TCA954x switch channel."""
+    """``[magnetic.i2c]``: TLE493D sensors on a Linux I2C bus, each behind a
+    TCA954x switch channel."""
 
     bus: int | str = Field(1, description="bus number (/dev/i2c-N) or device path")
     switch: Literal["tca9546a", "tca9548a"] = "tca9546a"
@@ -216,12 +217,14 @@ class I2CConfig(_Model):
         for k, s in enumerate(self.sensors):
             if s.channel >= n_channels:
                 raise ValueError(
-                    f"sensors[{k}].channel {s.channel}: a {self.switch} has channels 0..{n_channels - 1}"
+                    f"sensors[{k}].channel {s.channel}: "
+                    f"a {self.switch} has channels 0..{n_channels - 1}"
                 )
             if s.address not in valid:
                 names = ", ".join(f"{a:#04x} ({n})" for a, n in valid.items())
                 raise ValueError(
-                    f"sensors[{k}].address {s.address:#04x} is not a TLE493D-{self.variant} address; expected one of {names}"
+                    f"sensors[{k}].address {s.address:#04x} is not a TLE493D-{self.variant} "
+                    f"address; expected one of {names}"
                 )
             if s.address == self.switch_address:
                 raise ValueError(
@@ -306,12 +309,13 @@ class MagneticConfig(_Model):
         if self.source == "tle493d-i2c":
             if self.i2c is None:
                 raise ValueError(
-                    'source "tle493d-i2c" needs a [magnetic.i2c] table (bus, switch_address, [[magnetic.i2c.sensors]])'
+                    'source "tle493d-i2c" needs a [magnetic.i2c] table (bus, '
+                    "switch_address, [[magnetic.i2c.sensors]])"
                 )
             if len(self.i2c.sensors) != self.sensor_count:
                 raise ValueError(
-                    f"sensor_ids lists {self.sensor_count} sensors but [[magnetic.i2c.sensors]] has "
-                    f"{len(self.i2c.sensors)}; expected one entry per sensor id, same order"
+                    f"sensor_ids lists {self.sensor_count} sensors but [[magnetic.i2c.sensors]] "
+                    f"has {len(self.i2c.sensors)}; expected one entry per sensor id, same order"
                 )
         if self.source == "rosbridge" and self.rosbridge is None:
             raise ValueError(
@@ -344,7 +348,10 @@ class RobotConfig(_Model):
     )
     max_speed: PositiveFloat | None = Field(
         None,
-        description="speed bound a hardware sink enforces, rad/s per joint; default 1.1 × trajectory.max_speed",
+        description=(
+            "speed bound a hardware sink enforces, rad/s per joint; "
+            "default 1.1 × trajectory.max_speed"
+        ),
     )
     rosbridge: RobotRosbridgeConfig | None = None
 
@@ -478,8 +485,8 @@ class Rig(_Model):
             and len(self.sim.sensors) != self.magnetic.sensor_count
         ):
             raise ValueError(
-                f"magnetic.sensor_ids lists {self.magnetic.sensor_count} sensors but [[sim.sensors]] has "
-                f"{len(self.sim.sensors)}; expected the same count"
+                f"magnetic.sensor_ids lists {self.magnetic.sensor_count} sensors but "
+                f"[[sim.sensors]] has {len(self.sim.sensors)}; expected the same count"
             )
         return self
 
@@ -498,7 +505,8 @@ def _one_line(err: ValidationError) -> str:
         # pydantic puts the limits' union tag into the path ("limits.polygon.q2"); drop it
         skip=("box", "polygon"),
         unknown_key=lambda loc: (
-            "unknown key; check the spelling (`joint-calib rig` prints every key of the default rig)"
+            "unknown key; check the spelling (`joint-calib rig` prints "
+            "every key of the default rig)"
         ),
     )
 
@@ -528,7 +536,8 @@ def load_rig(path: str | Path | None = None) -> Rig:
         raise RigError(f"cannot read rig file ({exc.strerror})", path=path) from None
     except UnicodeDecodeError:
         raise RigError(
-            "not a text file; expected a TOML rig file (start from `joint-calib rig > my-rig.toml`)",
+            "not a text file; expected a TOML rig file (start from "
+            "`joint-calib rig > my-rig.toml`)",
             path=path,
         ) from None
     try:

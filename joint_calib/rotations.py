@@ -34,7 +34,8 @@ def check_euler_sequence(seq: str) -> str:
         or seq[1].lower() == seq[2].lower()
     ):
         raise ValueError(
-            f"invalid Euler sequence {seq!r}; expected 3 axes like 'xyz' (extrinsic) or 'ZYX' (intrinsic)"
+            f"invalid Euler sequence {seq!r}; expected 3 axes like 'xyz' (extrinsic) "
+            "or 'ZYX' (intrinsic)"
         )
     return seq
 

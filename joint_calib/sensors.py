@@ -1,4 +1,5 @@
-"""The Hall sensors' facts, in one place: steps per readout mode, range, error value, diagnosis bits.
+"""The Hall sensors' facts, in one place: steps per readout mode, range, error value, diagnosis
+bits.
 
 Every stage that needs a fact about the sensors (the simulator, the I2C driver, the importers,
 the cleaning in ``calibrate``, the fault injection in ``evaluate``) reads it from here, and every
@@ -15,8 +16,8 @@ Sources:
 * TLV493D-A1B6 (Roboy's earlier ball-sensor boards): Infineon, *TLV493D-A1B6 User Manual*.
   12-bit two's complement at 0.098 mT/LSB, ±130 mT; in the fast 8-bit read the step is 1.56 mT
   (16 × 0.098, as the recordings show). Register 0x03 holds FRM (2-bit frame counter) and CH
-  (channel); register 0x05 T (test mode), FF (fuse parity) and PD (conversion done). Its saturated/erroneous code is
-  the same full-scale negative -2048 LSB (0x800) on every axis.
+  (channel); register 0x05 T (test mode), FF (fuse parity) and PD (conversion done). Its
+  saturated/erroneous code is the same full-scale negative -2048 LSB (0x800) on every axis.
 """
 
 from __future__ import annotations

@@ -26,7 +26,11 @@ TRUNCATED = ("truncated.mcap", None, 20.0, 3, 0.6)  # cut at 60 % of the data se
 
 def make(name: str, rig_path: Path | None, duration: float, seed: int) -> Path:
     out = HERE / name
-    cmd = f"joint-calib collect {'--rig ' + str(rig_path.relative_to(HERE.parent)) + ' ' if rig_path else ''}--duration {duration:g} --seed {seed} --speed max -o recordings/{name}"
+    cmd = (
+        "joint-calib collect "
+        f"{'--rig ' + str(rig_path.relative_to(HERE.parent)) + ' ' if rig_path else ''}--duration "
+        f"{duration:g} --seed {seed} --speed max -o recordings/{name}"
+    )
     record(
         load_rig(rig_path),
         out,

@@ -56,12 +56,14 @@ def _print_figures(name: str, a, cmp: dict) -> None:
     tc = a.entry["truth_check"]
     nn, raw = cmp["nearest_receive_time_with_our_mounting"], cmp["nearest_receive_time_no_mounting"]
     print(
-        f"\n[{name}] clock offset error {tc['clock_offset_error_ms']:+.3f} ms (± {a.entry['clock']['uncertainty_ns'] / 1e6:.3f}); "
-        f"mount X {tc['mount_base_error_deg']:.4f}°, Y {tc['mount_moving_error_deg']:.4f}°\n"
-        f"[{name}] ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}° (tracker-noise floor "
-        f"{cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}), p99 {cmp['ours']['p99_deg']:.4f}°\n"
-        f"[{name}] nearest neighbour on receive time (robot's method): with our mounting median {nn['median_deg']:.4f}° "
-        f"p99 {nn['p99_deg']:.4f}°; without mounting calibration median {raw['median_deg']:.2f}°"
+        f"\n[{name}] clock offset error {tc['clock_offset_error_ms']:+.3f} ms (± "
+        f"{a.entry['clock']['uncertainty_ns'] / 1e6:.3f}); mount X "
+        f"{tc['mount_base_error_deg']:.4f}°, Y {tc['mount_moving_error_deg']:.4f}°\n[{name}] "
+        f"ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}° (tracker-noise floor "
+        f"{cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}), p99 "
+        f"{cmp['ours']['p99_deg']:.4f}°\n[{name}] nearest neighbour on receive time (robot's "
+        f"method): with our mounting median {nn['median_deg']:.4f}° p99 {nn['p99_deg']:.4f}°; "
+        f"without mounting calibration median {raw['median_deg']:.2f}°"
     )
 
 
@@ -145,8 +147,9 @@ def test_faulty_log_ground_truth_avoids_tracker_losses() -> None:
     lost = (tt["injected"] & 1).any(axis=1)
     assert lost.any()
     print(
-        f"\nfaulty.mcap ground truth: median {cmp['ours']['median_deg']:.4f}°, p99 {cmp['ours']['p99_deg']:.4f}°, "
-        f"valid {cmp['gt_valid_percent']:.1f} % of rows; clock error {a.entry['truth_check']['clock_offset_error_ms']:+.3f} ms"
+        f"\nfaulty.mcap ground truth: median {cmp['ours']['median_deg']:.4f}°, p99 "
+        f"{cmp['ours']['p99_deg']:.4f}°, valid {cmp['gt_valid_percent']:.1f} % of rows; clock "
+        f"error {a.entry['truth_check']['clock_offset_error_ms']:+.3f} ms"
     )
     # rows whose instant falls inside a tracking loss never claim valid ground truth
     t = a.frames["time_ns"].to_numpy()
@@ -301,7 +304,8 @@ def test_info_log_has_health_section() -> None:
     res = run_cli("info", RECORDINGS / "faulty.mcap")
     assert res.returncode == 0 and "flagged" in res.stdout and "quaternion sign flips" in res.stdout
     # two different counts, two different names: the driver's status bits and calibrate's flags;
-    # the summary's tracker "valid" and the health's (stricter, settling excluded) ground-truth share
+    # the summary's tracker "valid" and the health's (stricter, settling excluded)
+    # ground-truth share
     assert (
         "driver status flags per sensor" in res.stdout
         and "flagged readings per sensor" not in res.stdout

@@ -114,7 +114,8 @@ def test_clock_offset_recovered_to_sub_millisecond(synthetic_session):
     err_ms = (est.offset_ns - s["offset_ns"]) / 1e6
     coarse_ms = (est.coarse_offset_ns - s["offset_ns"]) / 1e6
     print(
-        f"synthetic clock: coarse {coarse_ms:+.3f} ms, refined {err_ms:+.4f} ms ± {est.uncertainty_ns / 1e6:.4f} ms"
+        f"synthetic clock: coarse {coarse_ms:+.3f} ms, refined {err_ms:+.4f} ms ± "
+        f"{est.uncertainty_ns / 1e6:.4f} ms"
     )
     assert abs(coarse_ms) < 10  # the model-free correlation lands within a few grid steps
     assert abs(err_ms) < 0.3  # the field regression: a fraction of the 15 ms magnetic period
@@ -173,8 +174,8 @@ def test_mounting_and_robot_response_recovered():
     px = np.degrees((plain.X.inv() * x).magnitude())
     py = np.degrees((plain.Y.inv() * y).magnitude())
     print(
-        f"synthetic mounting: X {ex:.4f}°, Y {ey:.4f}° (without the tracking-error model: X {px:.4f}°, Y {py:.4f}°); "
-        f"delay {est.delay_s * 1e3:.2f} ms, tau {est.tau_s * 1e3:.2f} ms"
+        f"synthetic mounting: X {ex:.4f}°, Y {ey:.4f}° (without the tracking-error model: X "
+        f"{px:.4f}°, Y {py:.4f}°); delay {est.delay_s * 1e3:.2f} ms, tau {est.tau_s * 1e3:.2f} ms"
     )
     assert ex < 0.05 and ey < 0.05
     assert abs(est.delay_s - 0.042) < 0.003 and abs(est.tau_s - 0.08) < 0.003
@@ -225,7 +226,8 @@ def test_zero_mean_spline_keeps_the_weighted_mean(n, knot, seed, taper):
 
 
 def test_tapered_mean_of_a_slow_error_is_near_zero():
-    """Why the taper: a finite log's plain mean of a 7 s sinusoid leaks; the Hann mean hardly does."""
+    """Why the taper: a finite log's plain mean of a 7 s sinusoid leaks; the
+    Hann mean hardly does."""
     t = np.arange(0, 60, 1 / 90)
     rng = np.random.default_rng(3)
     worst_plain = worst_hann = 0.0

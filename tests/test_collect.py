@@ -125,7 +125,8 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
 
 
 def _cli(*args: object) -> int:
-    """``joint-calib`` in this process (fast; the subprocess runs above cover the real entry point)."""
+    """``joint-calib`` in this process (fast; the subprocess runs above cover
+    the real entry point)."""
     from joint_calib.cli import main
 
     with pytest.raises(SystemExit) as exit_:
@@ -262,7 +263,7 @@ def test_info_on_a_non_mcap_file(tmp_path: Path) -> None:
     )
 
 
-# ---- the sample logs in recordings/ ---------------------------------------------------------------
+# ---- the sample logs in recordings/ --------------------------------------------------------------
 
 
 def _onsets(mask: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""A simulated session written out in the robot's text style, imported back, and used like a recording.
+"""A simulated session written out in the robot's text style, imported back, and used like a
+recording.
 
 The simulator's readings (/magnetic) and truth (/sim/truth) become a text log in the rviz
 plugin's header style (``time q.x q.y q.z q.w x y z magnet.x …``), so the data is learnable and

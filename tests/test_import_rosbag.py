@@ -124,7 +124,8 @@ def write_bag(
     trackers: bool = True,
     frame_names: tuple[str, str] = ("tracker_base", "tracker_arm"),
 ) -> Path:
-    """Write ``truth`` as a bag: joint 0 plus another joint's readings, targets, ground truth, poses."""
+    """Write ``truth`` as a bag: joint 0 plus another joint's readings, targets,
+    ground truth, poses."""
     store = typestore(ros)
     T = store.types
     Mag = T[MAGNETIC_SENSOR_TYPE]
@@ -518,7 +519,8 @@ def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
         .read_text()
         .replace("sensor_ids = [0, 1, 2, 3]", "sensor_ids = [0, 1, 2]")
         .replace(
-            "[[sim.sensors]]\nposition_m = [0.022325, 0.006675, 0.0]\norientation_deg = [0.0, 0.0, 90.0]\n",
+            "[[sim.sensors]]\nposition_m = [0.022325, 0.006675, 0.0]\n"
+            "orientation_deg = [0.0, 0.0, 90.0]\n",
             "",
         )
     )

@@ -64,7 +64,8 @@ def _quats(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def test_rviz_style_time_q_magnet_without_mapping(tmp_path: Path) -> None:
-    """``time q.x q.y q.z q.w x y z magnet.x …``: the header names 3 groups, rows carry 4 sensors."""
+    """``time q.x q.y q.z q.w x y z magnet.x …``: the header names 3 groups,
+    rows carry 4 sensors."""
     rng = np.random.default_rng(1)
     n = 300
     t = np.cumsum(rng.uniform(0.012, 0.018, n))  # s since the start, as ros::Time differences
@@ -136,7 +137,8 @@ def test_training_style_q_mxyz_without_time(tmp_path: Path) -> None:
 
 
 def test_wrapping_tick_counter_imports_with_monotonic_times(tmp_path: Path) -> None:
-    """A uint16 microsecond counter at 1 MHz wraps every 65.5 ms; times come out monotonic and exact."""
+    """A uint16 microsecond counter at 1 MHz wraps every 65.5 ms; times come out
+    monotonic and exact."""
     rng = np.random.default_rng(3)
     n = 1500
     step_us = rng.integers(14000, 16000, n)  # jittery ~65 Hz sampling
@@ -175,7 +177,8 @@ def test_wrapping_tick_counter_imports_with_monotonic_times(tmp_path: Path) -> N
 
 
 def test_restarting_time_column_continues_monotonic(tmp_path: Path) -> None:
-    """A recording restarted in the same file (time back to 0): the later part continues after it."""
+    """A recording restarted in the same file (time back to 0): the later
+    part continues after it."""
     rng = np.random.default_rng(4)
     a, b = 400, 250
     t = np.r_[np.arange(a) * 0.02, 0.5 + np.arange(b) * 0.02]  # second part restarts at 0.5 s
@@ -220,9 +223,9 @@ def test_mapping_units_orders_and_targets(tmp_path: Path) -> None:
     mapping = tmp_path / "lab.toml"
     mapping.write_text(
         '[time]\ncolumn = "stamp_ms"\nunit = "ms"\nstart = "2024-03-01T12:00:00+00:00"\n'
-        '[[sensors]]\nid = 4\nx = "bx"\ny = "by"\nz = "bz"\nunit = "uT"\n'
-        '[[sensors]]\nid = 7\nx = "r0"\ny = "r1"\nz = "r2"\nunit = "LSB"\nlsb_mT = 0.13\nnegate_z = true\n'
-        '[ground_truth]\nkind = "euler"\ncolumns = ["yaw", "pitch", "roll"]\nconvention = "ZYX"\nunit = "deg"\n'
+        '[[sensors]]\nid = 4\nx = "bx"\ny = "by"\nz = "bz"\nunit = "uT"\n[[sensors]]\nid = 7\nx = '
+        '"r0"\ny = "r1"\nz = "r2"\nunit = "LSB"\nlsb_mT = 0.13\nnegate_z = true\n[ground_truth]\n'
+        'kind = "euler"\ncolumns = ["yaw", "pitch", "roll"]\nconvention = "ZYX"\nunit = "deg"\n'
         '[targets]\ncolumns = ["c0", "c1", "c2"]\nunit = "deg"\n'
     )
     log = read_log(import_source(src, tmp_path / "out.mcap", map_path=mapping).path)
@@ -252,7 +255,8 @@ def test_quaternion_order_wxyz_and_no_header_by_position(tmp_path: Path) -> None
     src = _write(tmp_path / "raw.txt", None, np.c_[q[:, [3, 0, 1, 2]], field])
     mapping = tmp_path / "m.toml"
     mapping.write_text(
-        '[time]\nrate_hz = 100.0\n[[sensors]]\nx = "4"\ny = "5"\nz = "6"\n[ground_truth]\nkind = "quaternion"\ncolumns = ["0", "1", "2", "3"]\norder = "wxyz"\n'
+        '[time]\nrate_hz = 100.0\n[[sensors]]\nx = "4"\ny = "5"\nz = "6"\n[ground_truth]\nkind = '
+        '"quaternion"\ncolumns = ["0", "1", "2", "3"]\norder = "wxyz"\n'
     )
     log = read_log(import_source(src, tmp_path / "o.mcap", map_path=mapping).path)
     np.testing.assert_allclose(
@@ -265,7 +269,8 @@ def test_quaternion_order_wxyz_and_no_header_by_position(tmp_path: Path) -> None
 
 
 def test_rostopic_csv_of_several_joints(tmp_path: Path) -> None:
-    """``rostopic echo -p`` of the MagneticSensor topic: %time = receive time, header stamp = publish."""
+    """``rostopic echo -p`` of the MagneticSensor topic: %time = receive time,
+    header stamp = publish."""
     rng = np.random.default_rng(7)
     n = 90
     recv = 1_700_000_000_000_000_000 + np.arange(n, dtype=np.int64) * 10_000_000 + 123
@@ -309,7 +314,8 @@ def test_header_styles_are_detected_from_names() -> None:
             "quaternion",
             None,
         ),
-        "t_ms mag_s0_x mag_s0_y mag_s0_z mag_s1_x mag_s1_y mag_s1_z q0 q1 q2 target_q0 target_q1 target_q2": (
+        "t_ms mag_s0_x mag_s0_y mag_s0_z mag_s1_x mag_s1_y mag_s1_z q0 q1 q2 "
+        "target_q0 target_q1 target_q2": (
             2,
             "euler",
             "t_ms",
@@ -443,7 +449,8 @@ def test_unwrap_recovers_any_wrapped_counter(bits: int, steps: list[int], start:
 def test_restarts_give_monotonic_times_one_step_apart(
     segments: list[tuple[float, int]], step: float
 ) -> None:
-    """Segments that each restart lower: the result increases by exactly one step across restarts."""
+    """Segments that each restart lower: the result increases by exactly one
+    step across restarts."""
     parts, lo = [], None
     for begin, count in segments:
         if lo is not None:

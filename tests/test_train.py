@@ -500,8 +500,9 @@ def test_train_cli_refuses_a_non_empty_model_dir(trained, ds, capsys):
     ],
 )
 def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
-    # these used to crash torch (--window 0, --lr -1, --seed -1) or silently train with something else
-    # (a 0 falling back to the default, a negative time budget ending before the first step: loss nan)
+    # these used to crash torch (--window 0, --lr -1, --seed -1) or silently train with
+    # something else (a 0 falling back to the default, a negative time budget ending before
+    # the first step: loss nan)
     code, _, err = run_cli(
         ["train", ds.path, "--model", "lstm", "-o", tmp_path / "m", *opts], capsys
     )
@@ -522,7 +523,8 @@ def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
     ],
 )
 def test_evaluate_cli_bad_options_are_exit_2_one_line(opts, trained, ds, capsys):
-    # these used to be a traceback (--speed-readings 0, --seed -1) or quietly skip robustness (--events -1)
+    # these used to be a traceback (--speed-readings 0, --seed -1)
+    # or quietly skip robustness (--events -1)
     code, out, err = run_cli(["evaluate", trained["mlp"][0], ds.path, *opts], capsys)
     lines = err.strip().splitlines()
     assert (

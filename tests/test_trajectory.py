@@ -164,7 +164,8 @@ def test_coverage_covers_workspace_more_evenly_than_random_walk(seed):
     t = np.arange(0.0, 240.0, 1.0 / cfg.target_rate_hz)
     walk = RandomWalk(rig.limits, max_speed=cfg.max_speed, dwell=cfg.dwell, seed=seed).targets(t)
     cover = Coverage(rig.limits, max_speed=cfg.max_speed, dwell=cfg.dwell, seed=seed).targets(t)
-    # a grid finer than the generator's own (10 vs 8 cells per angle), so the test is not its objective
+    # a grid finer than the generator's own (10 vs 8 cells per angle),
+    # so the test is not its objective
     occ_w, ent_w = _coverage_metrics(walk, rig.limits)
     occ_c, ent_c = _coverage_metrics(cover, rig.limits)
     assert occ_c > occ_w + 0.05, (occ_c, occ_w)

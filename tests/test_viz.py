@@ -1,4 +1,5 @@
-"""`joint-calib viz`: the recording a log, a dataset and predictions turn into, read back from the .rrd.
+"""`joint-calib viz`: the recording a log, a dataset and predictions turn into, read back from the
+.rrd.
 
 The small logs here are written with the real LogWriter (real MCAP) from a known joint motion, so
 each test knows exactly how many rows every entity must hold and what the values must be.
@@ -602,7 +603,8 @@ def test_dataset_shows_truth_split_and_flags(dataset, tmp_path):
 def write_predictions_for(
     frames: pd.DataFrame, path: Path, *, with_truth: bool, offset_deg: float = 3.0
 ) -> np.ndarray:
-    """Predictions off the truth by a rotation of ``offset_deg`` about x (the first 5 rows: none yet)."""
+    """Predictions off the truth by a rotation of ``offset_deg`` about x (the
+    first 5 rows: none yet)."""
     from joint_calib.train.predictions import predictions_frame, write_predictions
 
     truth = Rotation.from_quat(frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy())
@@ -657,7 +659,8 @@ def test_predictions_on_a_dataset_add_angles_error_and_a_second_ball(dataset, tm
 
 
 def test_predictions_on_a_log_are_compared_with_its_truth(sim_log, tmp_path):
-    """Predictions without truth columns (predicted on a log): the error comes from the log's truth."""
+    """Predictions without truth columns (predicted on a log): the error comes
+    from the log's truth."""
     log_path, made = sim_log
     log = read_log(log_path)
     st_ = log.stream(TOPIC_SIM_TRUTH)
@@ -735,7 +738,8 @@ def _free_port() -> int:
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # `rerun --save` stopped by SIGTERM
 def test_serve_hands_the_whole_recording_to_a_browser_and_stops_on_sigterm(sim_log, tmp_path):
-    """--serve: a web viewer page, and a gRPC stream that a viewer (here `rerun --save`) receives."""
+    """--serve: a web viewer page, and a gRPC stream that a viewer (here
+    `rerun --save`) receives."""
     import os
     import signal
     import urllib.request

@@ -173,9 +173,10 @@ def train(
     m = result.metrics
     test = m["test"].get("geodesic_deg", {})
     click.echo(
-        f"wrote {out}: {kind}, best epoch {m['best_epoch']}/{m['epochs_run']} ({m['stop_reason']}), "
-        f"{m['train_seconds']:.0f} s; test geodesic RMSE {test.get('rmse', math.nan):.3f}°, "
-        f"MSE {m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²",
+        f"wrote {out}: {kind}, best epoch {m['best_epoch']}/{m['epochs_run']} "
+        f"({m['stop_reason']}), {m['train_seconds']:.0f} s; test geodesic RMSE "
+        f"{test.get('rmse', math.nan):.3f}°, MSE "
+        f"{m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²",
         err=True,
     )
 
@@ -379,7 +380,8 @@ def _print_table(out: dict[str, Any]) -> None:
     ratio = out.get("dvbf_over_lstm_peak_deviation")
     if ratio:
         parts = [
-            f"{k}: {v['mean_peak_ratio']:.2f} (median per event {v['median_event_ratio']:.2f}, {v['events']} events)"
+            f"{k}: {v['mean_peak_ratio']:.2f} (median per event {v['median_event_ratio']:.2f}, "
+            f"{v['events']} events)"
             for k, v in ratio.items()
             if v
         ]

@@ -53,8 +53,8 @@ class Normalisation:
             if not st.get("count"):
                 if required:
                     raise DatasetError(
-                        f"meta/stats.json: {name} has no usable train-split value; the train split needs "
-                        "readings flagged ok (re-run joint-calib align with a longer log)",
+                        f"meta/stats.json: {name} has no usable train-split value; the train split "
+                        "needs readings flagged ok (re-run joint-calib align with a longer log)",
                         path=ds.path,
                     )
                 return 0.0, 1.0

@@ -18,8 +18,8 @@ over the event and ``EVENT_HORIZON_S`` after it, and the mean error increase ove
 Events depend only on the rows and the seed, never on the model, so two models see the same ones
 and their ratio (the paper's claim: DVBF spikes less than LSTM) is a number.
 
-Speed — streaming one reading at a time through :class:`joint_calib.train.streaming.JointEstimator` on one
-CPU thread (p50/p99/max latency, sustained rate), and batch throughput on one thread.
+Speed — streaming one reading at a time through :class:`joint_calib.train.streaming.JointEstimator`
+on one CPU thread (p50/p99/max latency, sustained rate), and batch throughput on one thread.
 """
 
 from __future__ import annotations

@@ -110,7 +110,8 @@ class LSTMEngine:
 
 
 class DVBFEngine:
-    """One filter update of :class:`~joint_calib.train.models.FusionDVBF` in numpy (posterior means)."""
+    """One filter update of :class:`~joint_calib.train.models.FusionDVBF` in
+    numpy (posterior means)."""
 
     def __init__(self, model: FusionDVBF, eps: np.ndarray):
         self.pre = _Pre(model)

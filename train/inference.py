@@ -1,10 +1,10 @@
 """Batch inference over many rows (evaluation, ``predict``), vectorised over time.
 
-A *run* is a stretch of rows processed as one stream: for evaluation the dataset's segments
-(one episode, one split, no gap), for ``predict`` whole streams (breaks only at gaps). Each run
-starts fresh, exactly as :class:`joint_calib.train.streaming.JointEstimator` does after ``reset()``: window
-models replicate the run's first reading until their window fills, the DVBF starts from its
-N(0, I) prior. So batch and streaming outputs agree row for row (a test checks it).
+A *run* is a stretch of rows processed as one stream: for evaluation the dataset's segments (one
+episode, one split, no gap), for ``predict`` whole streams (breaks only at gaps). Each run starts
+fresh, exactly as :class:`joint_calib.train.streaming.JointEstimator` does after ``reset()``: window
+models replicate the run's first reading until their window fills, the DVBF starts from its N(0, I)
+prior. So batch and streaming outputs agree row for row (a test checks it).
 """
 
 from __future__ import annotations

@@ -100,8 +100,8 @@ def read_config(model_dir: str | Path) -> dict[str, Any]:
         )
     if str(config.get("format_version")) != FORMAT_VERSION:
         raise ModelError(
-            f"{CONFIG}: format_version {config.get('format_version')!r} is not supported (expected {FORMAT_VERSION}); "
-            "re-train with this joint-calib",
+            f"{CONFIG}: format_version {config.get('format_version')!r} is not supported (expected "
+            f"{FORMAT_VERSION}); re-train with this joint-calib",
             path=model_dir,
         )
     for key in ("model", "architecture", "sensor_count", "normalisation", "euler"):

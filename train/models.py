@@ -50,7 +50,8 @@ class Preprocess(nn.Module):
         )
 
     def field(self, field_mT: torch.Tensor, ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(…, S, 3)`` mT and ``(…, S)`` flags → normalised field (0 where unusable), ok as 0/1."""
+        """``(…, S, 3)`` mT and ``(…, S)`` flags → normalised field (0 where
+        unusable), ok as 0/1."""
         bad = torch.isnan(field_mT) | torch.isinf(field_mT)  # (isfinite has no ONNX export)
         okf = ok.to(field_mT.dtype) * (1.0 - bad.any(dim=-1).to(field_mT.dtype))
         x = (field_mT - self.mag_mean) / self.mag_std

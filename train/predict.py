@@ -64,8 +64,8 @@ def rows_from_log(
 ) -> Rows:
     """Magnetic readings (and held targets) of an MCAP log as :class:`Rows` without ground truth.
 
-    Flags follow the dataset's rules (:func:`joint_calib.calibrate.health.magnetic_flags`), so the model sees
-    the inputs it was trained on; targets are the last command sent before each reading.
+    Flags follow the dataset's rules (:func:`joint_calib.calibrate.health.magnetic_flags`), so the
+    model sees the inputs it was trained on; targets are the last command sent before each reading.
     """
     from joint_calib.calibrate.health import magnetic_flags
     from joint_calib.collect.log_format import TOPIC_MAGNETIC, TOPIC_TARGET, read_log

@@ -64,7 +64,8 @@ def write_predictions(path: str | Path, df: pd.DataFrame, meta: dict[str, Any]) 
     truth = [c for c in TRUTH_COLUMNS if c in df.columns]
     if truth and len(truth) != len(TRUTH_COLUMNS):
         raise ValueError(
-            f"predictions have some truth columns ({', '.join(truth)}) but not all of {TRUTH_COLUMNS}"
+            f"predictions have some truth columns ({', '.join(truth)}) "
+            f"but not all of {TRUTH_COLUMNS}"
         )
     cols = BASE_COLUMNS + (TRUTH_COLUMNS if truth else [])
     arrays = []

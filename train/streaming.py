@@ -57,8 +57,9 @@ class Estimate:
 class JointEstimator:
     """Stateful one-reading-at-a-time estimator around a trained model.
 
-    ``backend="numpy"`` (default) runs the numpy engines of :mod:`joint_calib.train.fast` (the fast path,
-    checked against torch in the tests); ``backend="torch"`` calls the torch modules themselves.
+    ``backend="numpy"`` (default) runs the numpy engines of :mod:`joint_calib.train.fast` (the fast
+    path, checked against torch in the tests); ``backend="torch"`` calls the torch modules
+    themselves.
     """
 
     def __init__(
@@ -131,7 +132,8 @@ class JointEstimator:
     def update(
         self, field_mT: np.ndarray, ok: np.ndarray | None = None, target: np.ndarray | None = None
     ) -> Estimate:
-        """Feed one reading ``(S, 3)`` mT (NaN = missing), optional flags ``(S,)`` and target ``(3,)`` rad.
+        """Feed one reading ``(S, 3)`` mT (NaN = missing), optional flags ``(S,)`` and target
+        ``(3,)`` rad.
 
         ``target`` (the commanded joint angles) drives the DVBF's transition to the *next*
         reading; the MLP and LSTM ignore it.

@@ -1,9 +1,9 @@
 """A small synthetic dataset (no physics) for the estimators' tests and examples.
 
-The joint follows a smooth random trajectory inside a box; each "sensor" reads a smooth,
-injective, nonlinear function of the rotation matrix plus white noise. It is written through
-:func:`joint_calib.calibrate.dataset.write_dataset`, so it is a real dataset in the contract format; use the
-simulator (``collect`` → ``align``) for anything that claims physical realism.
+The joint follows a smooth random trajectory inside a box; each "sensor" reads a smooth, injective,
+nonlinear function of the rotation matrix plus white noise. It is written through
+:func:`joint_calib.calibrate.dataset.write_dataset`, so it is a real dataset in the contract format;
+use the simulator (``collect`` → ``align``) for anything that claims physical realism.
 """
 
 from __future__ import annotations

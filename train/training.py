@@ -53,9 +53,9 @@ class TrainSettings:
     lr_patience: int = 4
     lr_final: float = 0.02  # with --max-minutes: cosine decay over the time budget to lr × this
     flag_dropout: float = 0.05
-    # Probability per sensor and reading of an injected, unflagged jump (a random direction, 0.5–1.5 ×
-    # spike_mT) in the training inputs, labels untouched: teaches robustness to spikes. 0 = the
-    # paper's training (off by default).
+    # Probability per sensor and reading of an injected, unflagged jump (a random direction,
+    # 0.5–1.5 × spike_mT) in the training inputs, labels untouched: teaches robustness to spikes.
+    # 0 = the paper's training (off by default).
     augment_spikes: float = 0.0
     spike_mT: float = 20.0
     grad_clip: float = 5.0
@@ -195,7 +195,9 @@ def train_model(
             "control": "target_q0..2 (DVBF only)",
             "features": "normalised field (0 where unusable) + ok flags",
         },
-        "output": "6D rotation: first two columns of R, [R00,R10,R20,R01,R11,R21]; Gram-Schmidt to SO(3)",
+        "output": (
+            "6D rotation: first two columns of R, [R00,R10,R20,R01,R11,R21]; Gram-Schmidt to SO(3)"
+        ),
         "dataset": {
             "path": str(ds.path),
             "fingerprint": ds.fingerprint,
@@ -257,7 +259,8 @@ def train_model(
                             ok = ok & (torch.rand(ok.shape, device=device) >= st.flag_dropout)
                         field, _ = _augment(t["field_mT"][idx], st)
                         r_hat = sixd_to_matrix(model(field, ok))
-                        # b holds only rows with valid gt (window_ends), so every term is a real target
+                        # b holds only rows with valid gt (window_ends),
+                        # so every term is a real target
                         loss = chordal_loss(r_hat, t["rotation"][idx[:, -1]]).mean()
                     if st.max_minutes:
                         # a known budget: cosine-anneal the learning rate over wall time, so the

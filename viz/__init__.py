@@ -1,6 +1,7 @@
 """Review in Rerun: logs, datasets and predictions as one recording with a default layout.
 
-* :mod:`joint_calib.viz.review` — :func:`build_review` and the sinks (:func:`save_review`, spawn, serve).
+* :mod:`joint_calib.viz.review` — :func:`build_review` and the sinks (:func:`save_review`, spawn,
+  serve).
 * :mod:`joint_calib.viz.log_view` — a collection log's streams as entities.
 * :mod:`joint_calib.viz.dataset_view` — a dataset's rows, split and flags.
 * :mod:`joint_calib.viz.predictions_view` — predictions, their error and a second ball.

@@ -1,4 +1,5 @@
-"""The default layout, saved with every recording: 3D on the left, sensors in the middle, angles right.
+"""The default layout, saved with every recording: 3D on the left, sensors in the middle, angles
+right.
 
 ::
 
@@ -54,7 +55,8 @@ def default_blueprint(layout: Layout) -> rrb.Blueprint:
         rng = layout.sensor_ranges[k] if k < len(layout.sensor_ranges) else None
         return rrb.TimeSeriesView(
             origin=f"/magnetic/s{k}",
-            # x, y, z, |B| colours are fixed (red, green, blue, white); the legend would hide the data
+            # x, y, z, |B| colours are fixed (red, green, blue, white);
+            # the legend would hide the data
             name=f"s{k} field (mT): x y z |B|, × fault"
             + (" (y range: good readings)" if rng else ""),
             plot_legend=rrb.PlotLegend(visible=False),

@@ -64,14 +64,20 @@ def _progress(message: str) -> None:
     "rig_path",
     type=click.Path(path_type=Path),
     default=None,
-    help="Rig file for the geometry and Euler convention. Default: the rig the log or dataset carries.",
+    help=(
+        "Rig file for the geometry and Euler convention. Default: "
+        "the rig the log or dataset carries."
+    ),
 )
 @click.option(
     "--save",
     "save_path",
     type=click.Path(path_type=Path),
     default=None,
-    help="Write the recording to this .rrd file (headless). Default when no mode is given: SOURCE with .rrd.",
+    help=(
+        "Write the recording to this .rrd file (headless). Default when no mode is given: "
+        "SOURCE with .rrd."
+    ),
 )
 @click.option("--spawn", is_flag=True, help="Open the native Rerun viewer (needs a display).")
 @click.option(
@@ -138,7 +144,8 @@ def viz(
 
         if not has_display():  # fail before the (slow) conversion
             raise UserError(
-                "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); use --serve to view in a browser or --save OUT.rrd"
+                "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
+                "use --serve to view in a browser or --save OUT.rrd"
             )
 
     t0 = time.perf_counter()

@@ -57,7 +57,8 @@ def rig_section(rig: Rig, source: str) -> str:
     return "\n\n".join(
         [
             f"## Rig: {rig.joint.name} (id {rig.joint.id})",
-            f"Rig from {source}. Euler convention `{rig.joint.euler}`; limits ({rig.limits.kind}, bounding box, deg):",
+            f"Rig from {source}. Euler convention `{rig.joint.euler}`; "
+            f"limits ({rig.limits.kind}, bounding box, deg):",
             _table(["angle", "min", "max"], rows),
             _table(
                 ["stream", "source", "rate (Hz)", "details"],
@@ -96,7 +97,8 @@ def log_document(
         "complete"
         if log.recovery.complete
         else (
-            f"**truncated** — recovered {100 * log.recovery.fraction:.1f} % of the file ({log.recovery.error})"
+            f"**truncated** — recovered {100 * log.recovery.fraction:.1f} % of the file "
+            f"({log.recovery.error})"
         )
     )
     parts.append(
@@ -104,7 +106,8 @@ def log_document(
             [
                 f"- joint: **{rig.joint.name}**, {'simulated' if log.is_simulated else 'real'} rig",
                 f"- duration: {log.duration_s:.1f} s; file {status}",
-                f"- ball orientation in the 3D view: **{shown[0] if shown else 'none (no ground truth in this log)'}**",
+                "- ball orientation in the 3D view: "
+                f"**{shown[0] if shown else 'none (no ground truth in this log)'}**",
                 *[f"- also plotted: {o}" for o in shown[1:]],
                 f"- geometry: {geometry_source}",
                 "- timelines: `log_time` (host receive time) and `frame` (magnetic sample number)",
@@ -187,7 +190,8 @@ def dataset_document(
                 f"- rows: {len(frames)}; episodes: {frames['episode_index'].nunique()}",
                 f"- ground truth valid: {int(frames['gt_valid'].sum())} rows",
                 f"- geometry: {geometry_source}",
-                "- timelines: `log_time` (the dataset's corrected common clock, `time_ns`) and `frame` (row number in time order)",
+                "- timelines: `log_time` (the dataset's corrected common clock, `time_ns`) and "
+                "`frame` (row number in time order)",
             ]
         )
     )

@@ -52,7 +52,8 @@ def geometry_from_rig(rig: Rig | None, *, source: str) -> JointGeometry:
     if rig is None or rig.sim is None:
         rig, source = (
             load_rig(None),
-            f"{source}; magnets and sensors drawn from the default rig (the rig has no [sim] geometry)",
+            f"{source}; magnets and sensors drawn from the default rig (the "
+            "rig has no [sim] geometry)",
         )
     sim = rig.sim
     assert sim is not None  # the default rig always has one
@@ -116,7 +117,8 @@ def log_ball(
     wireframe: bool = False,
     color: tuple[int, ...] = BALL_COLOR,
 ) -> None:
-    """A ball (sphere + magnet boxes + axes) under ``entity``; its orientation is logged separately."""
+    """A ball (sphere + magnet boxes + axes) under ``entity``; its orientation
+    is logged separately."""
     fill = rr.components.FillMode.MajorWireframe if wireframe else rr.components.FillMode.Solid
     rec.log(
         f"{entity}/sphere",

@@ -2,9 +2,9 @@
 
 Entities (all time-varying ones on the ``log_time`` and ``frame`` timelines, sent as columns):
 
-==================================== ================================================================
+==================================== ===============================================================
 entity                               content
-==================================== ================================================================
+==================================== ===============================================================
 /magnetic/s{k}/field                 sensor k: x, y, z and |B| (mT), one row per /magnetic message
 /magnetic/s{k}/faults                points at |B| where the sensor's status bits are not 0
 /magnetic/s{k}/injected              simulated logs: points where the simulator injected a fault
@@ -21,7 +21,7 @@ entity                               content
 /joint/socket/sensors, ring, field   sensors on the socket; field arrows in the socket frame
 /events                              the log's /events as a text log
 /metadata/session                    rig, session, devices, channels, faults (markdown)
-==================================== ================================================================
+==================================== ===============================================================
 """
 
 from __future__ import annotations
@@ -110,7 +110,8 @@ _LOG_LEVELS = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
 
 @dataclass(frozen=True)
 class Mounting:
-    """The two tracker mounting rotations: R_rel = X · R(q) · Y (see the brief's frame semantics)."""
+    """The two tracker mounting rotations: R_rel = X · R(q) · Y (see the
+    brief's frame semantics)."""
 
     base_quat: np.ndarray  # X: base tracker → joint base (socket) frame, (x, y, z, w)
     moving_quat: np.ndarray  # Y: moving link (ball) → moving tracker
@@ -135,7 +136,8 @@ class Orientation:
 
 
 def mounting_from_file(path: str | Path) -> Mounting:
-    """Read a mounting calibration: a JSON object with ``mount_base_quat`` and ``mount_moving_quat``.
+    """Read a mounting calibration: a JSON object with ``mount_base_quat`` and
+    ``mount_moving_quat``.
 
     The keys may sit at the top level or a few levels down (e.g. under ``"mounting"`` in a
     dataset's ``meta/info.json``), so calibrate's ``MountingEstimate.to_dict()`` written as JSON, a
@@ -155,7 +157,8 @@ def mounting_from_file(path: str | Path) -> Mounting:
     found = _find_mounting(data)
     if found is None:
         raise UserError(
-            "calibration has no mount_base_quat/mount_moving_quat (x, y, z, w); pass the file joint-calib calibrate wrote",
+            "calibration has no mount_base_quat/mount_moving_quat (x, y, z, w); "
+            "pass the file joint-calib calibrate wrote",
             path=path,
         )
     return Mounting(found[0], found[1], source=f"calibration {path.name}")
@@ -248,7 +251,8 @@ def log_orientations(log: Log, euler: str, mounting: Mounting | None) -> list[Or
             out.append(
                 Orientation(
                     "trackers_uncalibrated",
-                    "trackers, uncalibrated: raw relative orientation (still holds both mounting rotations)",
+                    "trackers, uncalibrated: raw relative orientation (still holds "
+                    "both mounting rotations)",
                     rel.log_time_ns,
                     quat_to_euler(quat, euler),
                     quat,

@@ -92,7 +92,8 @@ def build_review(
     progress: Progress = _quiet,
 ) -> Review:
     """Build the review recording of ``source``: an ``.mcap`` log or a dataset directory (a path),
-    or an already loaded :class:`~joint_calib.collect.log_format.Log` / ``joint_calib.calibrate.dataset.Dataset``.
+    or an already loaded :class:`~joint_calib.collect.log_format.Log` /
+    ``joint_calib.calibrate.dataset.Dataset``.
 
     ``predictions`` adds a prediction file's angles, error and a second ball. ``calibration`` (a
     JSON with ``mount_base_quat``/``mount_moving_quat``) maps a real log's relative tracker
@@ -136,7 +137,8 @@ def build_review(
     ]
     if isinstance(loaded, Log) and not loaded.recovery.complete:
         notes.append(
-            f"log is truncated: showing the {100 * loaded.recovery.fraction:.0f} % recovered up to its last complete chunk"
+            f"log is truncated: showing the {100 * loaded.recovery.fraction:.0f} % recovered up to "
+            "its last complete chunk"
         )
     return Review(
         rec, default_blueprint(layout), kind, source, dict(built.sender.rows), notes, timings
@@ -238,8 +240,8 @@ def check_overlap(pred_ns: np.ndarray, source_ns: np.ndarray, path: str, pred_so
         return
     if pred_ns.max() < source_ns.min() or pred_ns.min() > source_ns.max():
         raise UserError(
-            f"predictions (of {pred_source}) span no time of the reviewed source; pass the predictions "
-            "of this log or dataset",
+            f"predictions (of {pred_source}) span no time of the reviewed source; pass the "
+            "predictions of this log or dataset",
             path=path,
         )
 
@@ -308,13 +310,15 @@ def spawn_review(review: Review, *, port: int = 9876) -> None:
     """Open the native Rerun viewer and stream the recording into it."""
     if not has_display():
         raise UserError(
-            "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); use --serve to view in a browser or --save OUT.rrd"
+            "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
+            "use --serve to view in a browser or --save OUT.rrd"
         )
     try:
         review.rec.spawn(port=port, default_blueprint=review.blueprint)
     except Exception as exc:  # noqa: BLE001 - the SDK raises plain RuntimeError/OSError variants
         raise UserError(
-            f"cannot start the Rerun viewer ({exc}); use --save OUT.rrd and open it with `rerun OUT.rrd`"
+            f"cannot start the Rerun viewer ({exc}); "
+            "use --save OUT.rrd and open it with `rerun OUT.rrd`"
         ) from None
     review.rec.flush()
 
@@ -352,7 +356,8 @@ def serve_review(
     for port, what in ((grpc_port, "--grpc-port"), (web_port, "--web-port")):
         if not port_is_free(port):
             raise UserError(
-                f"port {port} is already in use (another viewer or server?); choose another with {what}"
+                f"port {port} is already in use (another viewer or server?); "
+                f"choose another with {what}"
             )
     try:
         url = review.rec.serve_grpc(

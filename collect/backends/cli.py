@@ -114,7 +114,8 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
         for s in i2c.get("configured", []):
             if not s["found"]:
                 problems.append(
-                    f"magnetic.i2c.sensors: sensor {s['sensor_id']} (channel {s['channel']}, address {s['address']}) does not answer"
+                    f"magnetic.i2c.sensors: sensor {s['sensor_id']} (channel {s['channel']}, "
+                    f"address {s['address']}) does not answer"
                 )
 
     if rig is not None:
@@ -134,7 +135,8 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
         click.echo(json.dumps(report, indent=2))
     elif not report:
         click.echo(
-            f"{rig_path}: every source and sink of this rig is simulated or off; no hardware to check"
+            f"{rig_path}: every source and sink of this rig is simulated or off; "
+            "no hardware to check"
         )
     else:
         _print(report)
@@ -154,7 +156,8 @@ def _print(report: dict[str, Any]) -> None:
         click.echo(head)
         for t in trackers:
             click.echo(
-                f"  {t['index']:>5}  {t['class']:<18} {t['serial']:<20} {'yes' if t['connected'] else 'no':<9}  "
+                f"  {t['index']:>5}  {t['class']:<18} {t['serial']:<20} "
+                f"{'yes' if t['connected'] else 'no':<9}  "
                 f"{t['tracking_result']:<24} {t['rig_role']}"
             )
         if not trackers:
@@ -167,11 +170,13 @@ def _print(report: dict[str, Any]) -> None:
         i2c = report["i2c"]
         found = ", ".join(f"channel {f['channel']}: {f['address']}" for f in i2c["found"]) or "none"
         click.echo(
-            f"I2C bus {i2c['bus']}, {i2c['switch']} at {i2c['switch_address']}: TLE493D found on {found}"
+            f"I2C bus {i2c['bus']}, {i2c['switch']} at {i2c['switch_address']}: "
+            f"TLE493D found on {found}"
         )
         for s in i2c["configured"]:
             click.echo(
-                f"  sensor {s['sensor_id']}: channel {s['channel']} address {s['address']}: {'ok' if s['found'] else 'MISSING'}"
+                f"  sensor {s['sensor_id']}: channel {s['channel']} address {s['address']}: "
+                f"{'ok' if s['found'] else 'MISSING'}"
             )
     for what, state in report.get("rosbridge", {}).items():
         click.echo(f"rosbridge ({what}): {state}")

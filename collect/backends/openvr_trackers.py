@@ -104,12 +104,14 @@ def _openvr() -> Any:
         import openvr
     except ImportError:
         raise DeviceError(
-            "trackers.source = \"openvr\" needs the openvr package: pip install 'joint-calib[robot]' "
+            'trackers.source = "openvr" needs the openvr package: '
+            "pip install 'joint-calib[robot]' "
             '(or set trackers.source = "sim")'
         ) from None
     except OSError as exc:  # the bundled libopenvr_api could not be loaded
         raise DeviceError(
-            f'trackers.source = "openvr": cannot load the OpenVR library ({exc}); set trackers.source = "sim"'
+            f'trackers.source = "openvr": cannot load the OpenVR library ({exc}); '
+            'set trackers.source = "sim"'
         ) from None
     return openvr
 
@@ -135,8 +137,8 @@ def init_error_message(exc: Exception) -> str:
     else:
         what = "SteamVR did not accept the connection"
     return (
-        f'trackers.source = "openvr": {what} (OpenVR {name}); start SteamVR with both trackers switched on '
-        'and try again, or set trackers.source = "sim" to record without trackers'
+        f'trackers.source = "openvr": {what} (OpenVR {name}); start SteamVR with both trackers '
+        'switched on and try again, or set trackers.source = "sim" to record without trackers'
     )
 
 
@@ -144,7 +146,8 @@ def init_error_message(exc: Exception) -> str:
 
 
 def nearest_rotation(m: np.ndarray) -> np.ndarray:
-    """The rotation matrices nearest (Frobenius) to ``m`` ``(..., 3, 3)``: ``U·diag(1,1,det)·Vᵀ``."""
+    """The rotation matrices nearest (Frobenius) to ``m`` ``(..., 3, 3)``:
+    ``U·diag(1,1,det)·Vᵀ``."""
     m = np.asarray(m, float)
     u, _, vt = np.linalg.svd(m)
     d = np.sign(np.linalg.det(u @ vt))
@@ -251,14 +254,16 @@ class OpenVRTrackerSource(TrackerSource):
                 match = [d for d in devices if d.serial == serial]
                 if match and match[0].device_class != CLASS_GENERIC_TRACKER:
                     raise DeviceError(
-                        f"trackers.{role}_serial: {serial} is a {match[0].class_name}, not a GenericTracker; "
-                        "use a Vive tracker's serial (joint-calib devices lists them)"
+                        f"trackers.{role}_serial: {serial} is a {match[0].class_name}, not a "
+                        "GenericTracker; use a Vive tracker's serial "
+                        "(joint-calib devices lists them)"
                     )
                 if not match or not match[0].connected:
                     seen = ", ".join(f"{d.serial} (index {d.index})" for d in trackers) or "none"
                     raise DeviceError(
-                        f"trackers.{role}_serial: tracker {serial} is not connected; connected trackers: {seen}; "
-                        "switch it on or correct the serial (joint-calib devices lists them)"
+                        f"trackers.{role}_serial: tracker {serial} is not connected; connected "
+                        f"trackers: {seen}; switch it on or correct the serial (joint-calib "
+                        "devices lists them)"
                     )
                 indices.append(match[0].index)
         except BaseException:

@@ -62,7 +62,8 @@ def _roslibpy() -> Any:
 
 
 def stamp_to_ns(stamp: Any) -> int | None:
-    """ROS 1 ``{secs, nsecs}`` or ROS 2 ``{sec, nanosec}`` → ns; ``None`` for a zero/absent stamp."""
+    """ROS 1 ``{secs, nsecs}`` or ROS 2 ``{sec, nanosec}`` → ns; ``None`` for
+    a zero/absent stamp."""
     if not isinstance(stamp, dict):
         return None
     secs = stamp.get("secs", stamp.get("sec"))
@@ -135,8 +136,9 @@ class RosbridgeLink:
         except RosTimeoutError:
             self._give_up()
             raise DeviceError(
-                f"{self.what}: cannot reach rosbridge at {self.url} within {self.cfg.connect_timeout_s:g} s; start it on the "
-                "robot (ROS 1: roslaunch rosbridge_server rosbridge_websocket.launch, ROS 2: ros2 launch rosbridge_server "
+                f"{self.what}: cannot reach rosbridge at {self.url} within "
+                f"{self.cfg.connect_timeout_s:g} s; start it on the robot (ROS 1: roslaunch "
+                "rosbridge_server rosbridge_websocket.launch, ROS 2: ros2 launch rosbridge_server "
                 "rosbridge_websocket_launch.xml) or fix host/port in the rig"
             ) from None
         f.on("close", self._on_close)
@@ -217,7 +219,8 @@ class RosbridgeMagneticSource(MagneticSource):
         super().__init__()
         if rig.magnetic.rosbridge is None:
             raise DeviceError(
-                "magnetic.rosbridge: missing; the rosbridge source needs a [magnetic.rosbridge] table"
+                "magnetic.rosbridge: missing; "
+                "the rosbridge source needs a [magnetic.rosbridge] table"
             )
         self.rig, self.clock = rig, clock
         self.cfg = rig.magnetic.rosbridge
@@ -477,7 +480,8 @@ class RosbridgeRobotSink(RobotSink):
                         (
                             t,
                             "WARNING",
-                            "robot: rosbridge disconnected; not commanding, the robot holds its last target",
+                            "robot: rosbridge disconnected; not commanding, "
+                            "the robot holds its last target",
                         )
                     )
                 self._holding = True

@@ -305,7 +305,8 @@ class TLE493D:
         self._trigger_ns = t0 + TRIGGER_AFTER_NS
         if regs[REG_MOD1] != mod1 or regs[REG_CONFIG] != config:
             raise SensorInitError(
-                f"read back MOD1 {regs[REG_MOD1]:#04x} / Config {regs[REG_CONFIG]:#04x}, wrote {mod1:#04x} / {config:#04x}"
+                f"read back MOD1 {regs[REG_MOD1]:#04x} / Config {regs[REG_CONFIG]:#04x}, "
+                f"wrote {mod1:#04x} / {config:#04x}"
             )
         diag = regs[REG_DIAG]
         if not (diag & DIAG_FF and diag & DIAG_CF) or diag & DIAG_T:
@@ -328,7 +329,8 @@ class TLE493D:
                 pass
 
     def reset(self) -> None:
-        """Recover the bus and write the whole configuration again (raises like :meth:`configure`)."""
+        """Recover the bus and write the whole configuration again (raises like
+        :meth:`configure`)."""
         self.switch.select(self.channel)
         self.recover()
         self.configure()
@@ -442,8 +444,9 @@ class TLE493DMagneticSource(MagneticSource):
         except OSError:
             self._close_bus()
             raise DeviceError(
-                f"magnetic.i2c.switch_address: no {self.cfg.switch.upper()} answers at {self.cfg.switch_address:#04x} on "
-                f"{bus_name}; check the wiring or the address (joint-calib devices lists what answers)"
+                f"magnetic.i2c.switch_address: no {self.cfg.switch.upper()} answers at "
+                f"{self.cfg.switch_address:#04x} on {bus_name}; check the wiring or the address "
+                "(joint-calib devices lists what answers)"
             ) from None
         m = self.rig.magnetic
         self.sensors = [
@@ -623,8 +626,8 @@ def open_bus_checked(
         return (opener or open_bus)(bus)
     except FileNotFoundError:
         raise DeviceError(
-            f"magnetic.i2c.bus: no I2C bus {name}; enable I2C on this computer or set the bus number "
-            '(ls /dev/i2c-*), or set magnetic.source = "sim"'
+            f"magnetic.i2c.bus: no I2C bus {name}; enable I2C on this computer or set the bus "
+            'number (ls /dev/i2c-*), or set magnetic.source = "sim"'
         ) from None
     except PermissionError:
         raise DeviceError(

@@ -2,9 +2,9 @@
 
 :func:`import_source` reads a ROS 1 ``.bag``, a ROS 2 bag (directory with ``metadata.yaml``,
 sqlite3 or MCAP storage) or a whitespace/CSV text log and writes one MCAP log through
-:class:`joint_calib.collect.log_format.LogWriter`, so every later stage works on it unchanged. The log says
-where it came from in its ``import`` metadata (file name, sha256, the mapping used, the detected
-header style). Readers live in :mod:`.rosbag` and :mod:`.text`; both hand back an
+:class:`joint_calib.collect.log_format.LogWriter`, so every later stage works on it unchanged. The
+log says where it came from in its ``import`` metadata (file name, sha256, the mapping used, the
+detected header style). Readers live in :mod:`.rosbag` and :mod:`.text`; both hand back an
 :class:`ImportedData` (arrays over time) that :func:`write_imported` turns into the log.
 
 Ground truth that arrives already as the joint's orientation (a joint-state topic, a quaternion
@@ -118,7 +118,8 @@ class ImportResult:
 
 
 def magnetic_status(field_mT: np.ndarray, range_mT: float) -> np.ndarray:
-    """SENSOR_* bits per reading and sensor from the values alone: missing, error value, saturated."""
+    """SENSOR_* bits per reading and sensor from the values alone: missing,
+    error value, saturated."""
     field_mT = np.asarray(field_mT, dtype=np.float64)
     status = np.zeros(field_mT.shape[:2], dtype=np.uint32)
     missing = ~np.isfinite(field_mT).all(axis=-1)
@@ -136,7 +137,8 @@ def magnetic_status(field_mT: np.ndarray, range_mT: float) -> np.ndarray:
 def joint_orientation_from_quat(
     log_ns: np.ndarray, pub_ns: np.ndarray, quat: np.ndarray, euler: str
 ) -> JointOrientationBatch:
-    """Ground truth given as quaternions (x, y, z, w): normalised; q via the rig's Euler sequence."""
+    """Ground truth given as quaternions (x, y, z, w): normalised; q via the
+    rig's Euler sequence."""
     quat = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
     norm = np.linalg.norm(quat, axis=1)
     valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)  # not a rotation otherwise
@@ -157,7 +159,8 @@ def joint_orientation_from_quat(
 def joint_orientation_from_euler(
     log_ns: np.ndarray, pub_ns: np.ndarray, angles: np.ndarray, source_seq: str, rig_seq: str
 ) -> JointOrientationBatch:
-    """Ground truth given as Euler angles (rad) in ``source_seq``; stored in the rig's convention."""
+    """Ground truth given as Euler angles (rad) in ``source_seq``; stored in
+    the rig's convention."""
     angles = np.asarray(angles, dtype=np.float64).reshape(-1, 3)
     valid = np.isfinite(angles).all(axis=1)
     safe = np.where(valid[:, None], angles, 0.0)
@@ -177,12 +180,14 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
 def detect_source_kind(path: Path) -> tuple[str, Path]:
-    """``(SOURCE_*, path to open)``; a ROS 2 storage file inside its bag directory opens the directory."""
+    """``(SOURCE_*, path to open)``; a ROS 2 storage file inside its bag directory
+    opens the directory."""
     if path.is_dir():
         if (path / "metadata.yaml").exists():
             return SOURCE_ROS2, path
         raise LogError(
-            "a directory without metadata.yaml is not a ROS 2 bag; pass a .bag file, a ROS 2 bag directory or a text log",
+            "a directory without metadata.yaml is not a ROS 2 bag; pass a .bag file, "
+            "a ROS 2 bag directory or a text log",
             path=path,
         )
     try:
@@ -197,7 +202,8 @@ def detect_source_kind(path: Path) -> tuple[str, Path]:
     if head.startswith(b"#ROSBAG"):
         version = head[8:12].decode("ascii", "replace")
         raise LogError(
-            f"ROS 1 bag format V{version} is not supported (only V2.0); re-save it with rosbag reindex/fix",
+            f"ROS 1 bag format V{version} is not supported (only V2.0); "
+            "re-save it with rosbag reindex/fix",
             path=path,
         )
     if head.startswith(_MCAP_MAGIC) or head.startswith(_SQLITE_MAGIC):
@@ -210,7 +216,8 @@ def detect_source_kind(path: Path) -> tuple[str, Path]:
     if _looks_like_text(head):
         return SOURCE_TEXT, path
     raise LogError(
-        "neither a ROS bag (.bag, or a ROS 2 bag directory with metadata.yaml) nor a text log (header line + numeric columns)",
+        "neither a ROS bag (.bag, or a ROS 2 bag directory with metadata.yaml) nor a text log "
+        "(header line + numeric columns)",
         path=path,
     )
 
@@ -266,13 +273,14 @@ def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, l
     if rig_given:
         if base.magnetic.sensor_count != n:
             raise RigError(
-                f"magnetic.sensor_ids lists {base.magnetic.sensor_count} sensors but the source has {n} "
-                f"(ids {data.sensor_ids}); pass a rig with {n} sensor ids or omit --rig",
+                f"magnetic.sensor_ids lists {base.magnetic.sensor_count} sensors but the source "
+                f"has {n} (ids {data.sensor_ids}); pass a rig with {n} sensor ids or omit --rig",
                 path="--rig",
             )
         if data.joint_id is not None and data.joint_id != base.joint.id:
             raise RigError(
-                f"joint.id is {base.joint.id} but the data is joint {data.joint_id}; pass --joint-id {base.joint.id} or fix the rig",
+                f"joint.id is {base.joint.id} but the data is joint {data.joint_id}; pass "
+                f"--joint-id {base.joint.id} or fix the rig",
                 path="--rig",
             )
         return base, notes
@@ -294,7 +302,8 @@ def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, l
     d["joint"]["id"] = jid
     if base.magnetic.sensor_count != n:
         notes.append(
-            f"the default rig has {base.magnetic.sensor_count} sensors; the imported rig lists the source's {n} (ids {data.sensor_ids})"
+            f"the default rig has {base.magnetic.sensor_count} sensors; the imported rig lists the "
+            f"source's {n} (ids {data.sensor_ids})"
         )
     return rig_from_dict(d, source="default rig (adapted for import)"), notes
 
@@ -327,7 +336,8 @@ def write_imported(
     force: bool = False,
     command_line: str | None = None,
 ) -> dict[str, int]:
-    """Write ``data`` as a joint-calib log with format, rig, session, devices and import metadata."""
+    """Write ``data`` as a joint-calib log with format, rig, session, devices
+    and import metadata."""
     mag = data.magnetic
     start_ns = int(mag.log_time_ns.min()) if len(mag) else 0
     writer = LogWriter(
@@ -399,7 +409,8 @@ def write_imported(
         writer.add_attachment("mapping.toml", record["mapping_toml"].encode("utf-8"))
         writer.write_event(
             start_ns,
-            f"imported from {record['source_name']} ({record['source_kind']}, {record['header_style']})",
+            f"imported from {record['source_name']} ({record['source_kind']}, "
+            f"{record['header_style']})",
         )
         for t_ns, level, text in data.events:
             writer.write_event(int(t_ns), text, level=level)
@@ -532,7 +543,10 @@ def import_source(
         tell(note)
     data.notes.extend(rig_notes)
     if data.joint_orientation is not None:
-        line = "ground truth arrives as the joint's orientation: stored on /joint/orientation, so align uses it directly and skips the mounting calibration"
+        line = (
+            "ground truth arrives as the joint's orientation: stored on /joint/orientation, so "
+            "align uses it directly and skips the mounting calibration"
+        )
         tell(line)
         data.notes.append(line)
 

@@ -17,7 +17,7 @@ Example for a text log (all keys shown; units in comments)::
     unit = "ticks"              # s | ms | us | ns | ticks
     rate_hz = 1000.0            # ticks per second, or the sample rate when there is no column
     wrap = 65536                # "auto" | "none" | the counter's modulus
-    start = "2024-03-01T12:00:00+00:00"   # origin of relative times (default: file mtime − duration)
+    start = "2024-03-01T12:00:00+00:00"  # origin of relative times (default: file mtime − duration)
 
     [[sensors]]                 # one table per sensor, in order
     id = 0

@@ -245,8 +245,8 @@ def _read_open_bag(
             )
         if kinds[topic] not in allowed:
             raise MappingError(
-                f"bag.{key}: {topic} has message type {topics[topic]}, which import cannot read as {what} "
-                f"(expected {' or '.join(_KIND_TYPES[k] for k in allowed)})",
+                f"bag.{key}: {topic} has message type {topics[topic]}, which import cannot read as "
+                f"{what} (expected {' or '.join(_KIND_TYPES[k] for k in allowed)})",
                 path=map_path,
             )
         return topic
@@ -261,7 +261,8 @@ def _read_open_bag(
         unknown = [f"{t} ({topics[t]})" for t, k in kinds.items() if k is None]
         hint = f"; message types import cannot read: {', '.join(unknown)}" if unknown else ""
         raise LogError(
-            f"no MagneticSensor topic in the bag (topics: {listing}){hint}; name it with [bag] magnetic_topic",
+            f"no MagneticSensor topic in the bag (topics: {listing}){hint}; "
+            "name it with [bag] magnetic_topic",
             path=path,
         )
     target_topic = need(bm.target_topic, "target_topic", (KIND_JOINT_STATE,), "targets")
@@ -281,7 +282,8 @@ def _read_open_bag(
             note(f"targets: {target_topic} (JointState; its name reads as a command)")
         elif len(cands) > 1:
             note(
-                f"several target-like JointState topics ({', '.join(cands)}); none imported as targets (set [bag] target_topic)"
+                f"several target-like JointState topics ({', '.join(cands)}); none imported as "
+                "targets (set [bag] target_topic)"
             )
     if gt_topic is None and bm.ground_truth_topic is None:
         rest = [t for t in js if t != target_topic and not _TARGET_HINT.search(t)]
@@ -291,11 +293,13 @@ def _read_open_bag(
         if pick:
             gt_topic = pick[0]
             note(
-                f"ground truth: {gt_topic} (a JointState that is not a command; taken as the tracker-derived joint state)"
+                f"ground truth: {gt_topic} (a JointState that is not a command; "
+                "taken as the tracker-derived joint state)"
             )
         elif rest:
             note(
-                f"JointState topics {', '.join(rest)} not imported: cannot tell which is ground truth (set [bag] ground_truth_topic)"
+                f"JointState topics {', '.join(rest)} not imported: cannot tell which is ground "
+                "truth (set [bag] ground_truth_topic)"
             )
     pose_topics = [
         t for t, k in kinds.items() if k in (KIND_POSE, KIND_TRANSFORM) and t != gt_topic
@@ -331,7 +335,8 @@ def _read_open_bag(
             msg = reader.deserialize(raw, conn.msgtype)
         except Exception as exc:  # noqa: BLE001 - unknown type or corrupt data, named below
             raise LogError(
-                f"cannot decode a {conn.msgtype} message on {conn.topic} ({_first_line(exc)}); is its message definition in the bag?",
+                f"cannot decode a {conn.msgtype} message on {conn.topic} ({_first_line(exc)}); is "
+                "its message definition in the bag?",
                 path=path,
             ) from None
         k = kinds[conn.topic]
@@ -393,24 +398,28 @@ def _read_open_bag(
     if joint_id is None:
         if len(present) > 1:
             raise LogError(
-                f"MagneticSensor messages of several joints (ids {present}); pass --joint-id (0 = shoulder_left … 4 = hand_right)",
+                f"MagneticSensor messages of several joints (ids {present}); pass --joint-id (0 = "
+                "shoulder_left … 4 = hand_right)",
                 path=path,
             )
         joint_id = present[0]
     sel = np.flatnonzero(ids == joint_id)
     if len(sel) == 0:
         raise LogError(
-            f"no MagneticSensor message for joint id {joint_id} (ids present: {present}); pass --joint-id",
+            f"no MagneticSensor message for joint id {joint_id} (ids present: "
+            f"{present}); pass --joint-id",
             path=path,
         )
     if len(present) > 1:
         note(
-            f"joint {joint_id}: {len(sel)} of {len(mag_rows)} MagneticSensor messages (ids present: {present})"
+            f"joint {joint_id}: {len(sel)} of {len(mag_rows)} MagneticSensor messages (ids "
+            f"present: {present})"
         )
     rows = [mag_rows[i] for i in sel]
     mag, sensor_ids = _magnetic(rows, rig, note)
     note(
-        f"magnetic: {', '.join(mag_topics)} → {len(sensor_ids)} sensors (ids {sensor_ids}), {len(mag)} readings"
+        f"magnetic: {', '.join(mag_topics)} → {len(sensor_ids)} sensors (ids {sensor_ids}), "
+        f"{len(mag)} readings"
     )
 
     # -- targets
@@ -465,7 +474,8 @@ def _read_open_bag(
     }
     if jo is None and trackers is None:
         note(
-            "no ground truth (no joint-state topic, no tracker poses); the log can be predicted on but not aligned for training"
+            "no ground truth (no joint-state topic, no tracker poses); "
+            "the log can be predicted on but not aligned for training"
         )
     return ImportedData(
         source_kind=kind,
@@ -532,7 +542,8 @@ def _magnetic(
                 r[6][:k],
             )
         note(
-            f"MagneticSensor messages list different sensors ({len(sid_sets)} layouts); sensors absent from a message are marked missing"
+            f"MagneticSensor messages list different sensors ({len(sid_sets)} layouts); sensors "
+            "absent from a message are marked missing"
         )
     status = magnetic_status(field_mT, rig.magnetic.range_mT)
     return MagneticBatch(log_ns, pub_ns, field_mT, status), [int(s) for s in all_ids]
@@ -558,7 +569,8 @@ def _joint_positions(
         cols = _pick_names(list(names), wanted, rig, len(rows[idx[0]][3]))
         if cols is None:
             raise MappingError(
-                f"bag.{key}: cannot tell which 3 of the joints {list(names)} on {topic} are this joint's; name them in [bag] {key}",
+                f"bag.{key}: cannot tell which 3 of the joints {list(names)} on {topic} are this "
+                f"joint's; name them in [bag] {key}",
                 path=path,
             )
         pos = np.stack([np.asarray(rows[i][3], dtype=np.float64) for i in idx])
@@ -586,7 +598,8 @@ def _pick_names(
 
 
 def _match(series: dict[str, PoseSeries], name: str) -> PoseSeries | None:
-    """A pose stream by topic (PoseStamped/TransformStamped) or tf child frame; leading '/' optional."""
+    """A pose stream by topic (PoseStamped/TransformStamped) or tf child frame;
+    leading '/' optional."""
     name = name.lstrip("/")
     return next((s for s in series.values() if s.key.lstrip("/") == name), None)
 
@@ -613,7 +626,8 @@ def _trackers(
         for key, wanted, found in (("base", bm.base, base), ("moving", bm.moving, moving)):
             if wanted and found is None:
                 raise MappingError(
-                    f"bag.{key}: no pose topic or tf frame {wanted!r} in {path.name} (poses: {cands})",
+                    f"bag.{key}: no pose topic or tf frame {wanted!r} in "
+                    f"{path.name} (poses: {cands})",
                     path=map_path,
                 )
         if moving is None:
@@ -625,30 +639,36 @@ def _trackers(
         if moving is None:
             if have_gt:
                 note(
-                    f"pose streams {cands} not imported as trackers: cannot tell base from moving (set [bag] base and moving); the joint-state ground truth is used"
+                    f"pose streams {cands} not imported as trackers: cannot tell base from moving "
+                    "(set [bag] base and moving); the joint-state ground truth is used"
                 )
                 return None, names
             raise LogError(
-                f'cannot tell which poses are the base and the moving tracker (poses: {cands}); set [bag] base = "…" and moving = "…" in a mapping file (--map)',
+                f"cannot tell which poses are the base and the moving tracker (poses: {cands}); "
+                'set [bag] base = "…" and moving = "…" in a mapping file (--map)',
                 path=path,
             )
     if base is None:
         note(
-            f"trackers: moving = {moving.key} (in {moving.parent or 'its parent frame'}); no base tracker, so the base is that fixed frame (identity)"
+            f"trackers: moving = {moving.key} (in {moving.parent or 'its parent frame'}); no base "
+            "tracker, so the base is that fixed frame (identity)"
         )
     elif base.parent != moving.parent and moving.parent != base.key:
         raise LogError(
-            f"base {base.key} (in {base.parent!r}) and moving {moving.key} (in {moving.parent!r}) are given in different frames; choose poses in one parent frame",
+            f"base {base.key} (in {base.parent!r}) and moving {moving.key} (in {moving.parent!r}) "
+            "are given in different frames; choose poses in one parent frame",
             path=path,
         )
     elif moving.parent == base.key:
         note(
-            f"trackers: moving = {moving.key} is given in the base frame {base.key}; the base pose is identity"
+            f"trackers: moving = {moving.key} is given in the base frame {base.key}; "
+            "the base pose is identity"
         )
         base = None
     else:
         note(
-            f"trackers: base = {base.key}, moving = {moving.key} (both in {moving.parent or 'one frame'})"
+            f"trackers: base = {base.key}, moving = {moving.key} (both in "
+            f"{moving.parent or 'one frame'})"
         )
 
     m_log, m_pub, m_pos, m_quat = moving.arrays()
@@ -667,7 +687,8 @@ def _trackers(
         names = (base.key, moving.key)
         if not b_valid.all():
             note(
-                f"{int((~b_valid).sum())} of {n} moving-tracker poses have no base pose within {bm.max_pair_gap_s * 1e3:.0f} ms; marked invalid"
+                f"{int((~b_valid).sum())} of {n} moving-tracker poses have no base pose within "
+                f"{bm.max_pair_gap_s * 1e3:.0f} ms; marked invalid"
             )
     m_norm = np.linalg.norm(m_quat, axis=1)
     m_valid = np.isfinite(m_quat).all(1) & np.isfinite(m_pos).all(1) & (np.abs(m_norm - 1) < 0.1)

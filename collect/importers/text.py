@@ -62,12 +62,13 @@ STYLE_NO_HEADER = "no header (mapping by position)"
 _EPOCH_NS = 1e17  # times past 1973 are absolute (Unix epoch); smaller ones are relative
 
 
-# ---- reading the table ----------------------------------------------------------------------------
+# ---- reading the table ---------------------------------------------------------------------------
 
 
 @dataclass
 class Table:
-    """The file's numeric columns; ``keys[i]`` names column ``i`` uniquely (``name#k`` for repeats)."""
+    """The file's numeric columns; ``keys[i]`` names column ``i`` uniquely
+    (``name#k`` for repeats)."""
 
     keys: list[str]
     names: list[str]  # as in the header (may repeat)
@@ -191,7 +192,7 @@ def _extend_names(names: list[str], width: int) -> tuple[list[str], int]:
     return names + [f"col{i}" for i in range(len(names), width)], extra
 
 
-# ---- detecting what the columns are ----------------------------------------------------------------
+# ---- detecting what the columns are --------------------------------------------------------------
 
 _MAG_PREFIXES = {
     "",
@@ -217,7 +218,8 @@ _RE_QUAT = re.compile(
 )
 _RE_POSITION = re.compile(r"^(?:p|pos|position|t|trans|translation)?[._]?(?P<a>[xyz])$")
 _RE_TIME = re.compile(
-    r"^%?(?P<n>time|timestamp|time_stamp|stamp|t|sec|secs|seconds)(?:[._ ]?[\[(]?(?P<u>s|sec|ms|us|µs|ns)[\])]?)?$"
+    r"^%?(?P<n>time|timestamp|time_stamp|stamp|t|sec|secs|seconds)"
+    r"(?:[._ ]?[\[(]?(?P<u>s|sec|ms|us|µs|ns)[\])]?)?$"
 )
 _RE_TICKS = re.compile(r"^(ticks?|counter|cnt|frame_counter|framecounter|tick_count)$")
 _RE_TARGET = re.compile(
@@ -388,7 +390,7 @@ def _style(table: Table, lay: Layout) -> str:
     return STYLE_DETECTED
 
 
-# ---- time -----------------------------------------------------------------------------------------
+# ---- time ----------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -458,7 +460,8 @@ def _parse_start(start: str | int, path: Path) -> int:
         dt = datetime.fromisoformat(start)
     except ValueError:
         raise MappingError(
-            f"time.start: {start!r} is not an ISO 8601 time (e.g. 2024-03-01T12:00:00+00:00) or ns since the epoch",
+            f"time.start: {start!r} is not an ISO 8601 time (e.g. 2024-03-01T12:00:00+00:00) "
+            "or ns since the epoch",
             path=path,
         ) from None
     if dt.tzinfo is None:
@@ -466,7 +469,7 @@ def _parse_start(start: str | int, path: Path) -> int:
     return int(round(dt.timestamp() * 1e9))
 
 
-# ---- the reader -------------------------------------------------------------------------------------
+# ---- the reader ----------------------------------------------------------------------------------
 
 
 def read_text_log(
@@ -483,13 +486,15 @@ def read_text_log(
     table = read_table(path, mapping)
     if not table.has_header and mapping.sensors is None:
         raise LogError(
-            'no header line; describe the columns in a mapping file (--map) with [[sensors]] x/y/z naming columns by position "0", "1", …',
+            "no header line; describe the columns in a mapping file (--map) with [[sensors]] x/y/z "
+            'naming columns by position "0", "1", …',
             path=path,
         )
     lay = detect_layout(table) if table.has_header else Layout(style=STYLE_NO_HEADER)
     if table.extended:
         tell(
-            f"data rows have {table.extended} more columns than the header; named them by repeating its last group ({', '.join(table.names[-3:])})"
+            f"data rows have {table.extended} more columns than the header; named them by "
+            f"repeating its last group ({', '.join(table.names[-3:])})"
         )
     notes: list[str] = []
     events: list[tuple[int, str, str]] = []
@@ -512,7 +517,8 @@ def read_text_log(
     if not sensors:
         shown = " ".join(table.keys[:24])
         raise LogError(
-            f"cannot tell which columns are sensor axes (header: {shown}); name them in a mapping file ([[sensors]] x/y/z, see joint-calib import --help)",
+            f"cannot tell which columns are sensor axes (header: {shown}); name them in a mapping "
+            "file ([[sensors]] x/y/z, see joint-calib import --help)",
             path=path,
         )
     gt = mapping.ground_truth if mapping.ground_truth is not None else lay.ground_truth
@@ -545,7 +551,8 @@ def read_text_log(
         present = sorted({int(v) for v in np.unique(jid[np.isfinite(jid)])})
         if joint_id is None and len(present) > 1:
             raise LogError(
-                f"rows of several joints (ids {present} in column {lay.joint_id!r}); pass --joint-id",
+                f"rows of several joints (ids {present} in column "
+                f"{lay.joint_id!r}); pass --joint-id",
                 path=path,
             )
         chosen_joint = joint_id if joint_id is not None else (present[0] if present else None)
@@ -557,7 +564,8 @@ def read_text_log(
             )
         if len(present) > 1:
             note(
-                f"kept the {int(keep.sum())} rows of joint {chosen_joint} (column {lay.joint_id!r}; ids present: {present})"
+                f"kept the {int(keep.sum())} rows of joint {chosen_joint} (column "
+                f"{lay.joint_id!r}; ids present: {present})"
             )
     values = table.values[keep] if not keep.all() else table.values
     sub = Table(
@@ -578,13 +586,15 @@ def read_text_log(
         if time_unit is None:
             time_unit = _guess_unit(un.step)
             note(
-                f"time column {time_key!r} has no unit; its spacing ({un.step:g}) reads as {time_unit} (set [time] unit to change)"
+                f"time column {time_key!r} has no unit; its spacing ({un.step:g}) reads as "
+                f"{time_unit} (set [time] unit to change)"
             )
         if time_unit == "ticks":
             rate = tmap.rate_hz or rig.magnetic.rate_hz
             if tmap.rate_hz is None:
                 note(
-                    f"time column {time_key!r} counts ticks; assuming {rate:g} ticks/s (the rig's magnetic.rate_hz; set [time] rate_hz to change)"
+                    f"time column {time_key!r} counts ticks; assuming {rate:g} ticks/s (the rig's "
+                    "magnetic.rate_hz; set [time] rate_hz to change)"
                 )
             time_map.rate_hz = rate
             rel_ns = np.round((un.values - un.values[0]).astype(np.float64) * (1e9 / rate)).astype(
@@ -603,16 +613,20 @@ def read_text_log(
         time_map.unit = time_unit  # type: ignore[assignment]
         if len(un.wraps):
             note(
-                f"time counter {time_key!r} wrapped {len(un.wraps)} time(s) (modulus {un.modulus}); unwrapped to monotonic times"
+                f"time counter {time_key!r} wrapped {len(un.wraps)} time(s) (modulus "
+                f"{un.modulus}); unwrapped to monotonic times"
             )
         if len(un.restarts):
             note(
-                f"time column {time_key!r} jumped back {len(un.restarts)} time(s) (restarts); each later segment continues one sample after the previous one"
+                f"time column {time_key!r} jumped back {len(un.restarts)} time(s) (restarts); each "
+                "later segment continues one sample after the previous one"
             )
     else:
         rate = tmap.rate_hz or rig.magnetic.rate_hz
         note(
-            f"no time column; samples are spaced evenly at {rate:g} Hz ({'[time] rate_hz' if tmap.rate_hz else 'the rig magnetic.rate_hz'}; set [time] rate_hz to change)"
+            f"no time column; samples are spaced evenly at {rate:g} Hz "
+            f"({'[time] rate_hz' if tmap.rate_hz else 'the rig magnetic.rate_hz'}; "
+            "set [time] rate_hz to change)"
         )
         time_map.rate_hz = rate
         t_ns = np.round(np.arange(n) * (1e9 / rate)).astype(np.int64)
@@ -624,7 +638,8 @@ def read_text_log(
             duration = int(t_ns[-1] - t_ns[0]) if n else 0
             origin = int(path.stat().st_mtime_ns) - duration
             note(
-                "times are relative; the session is placed to end at the file's modification time (set [time] start to change)"
+                "times are relative; the session is placed to end at the file's modification time "
+                "(set [time] start to change)"
             )
         t_ns = t_ns - t_ns[0] + origin
     log_ns = t_ns
@@ -638,7 +653,8 @@ def read_text_log(
                 (
                     int(log_ns[i + 1]),
                     "INFO",
-                    f"import: time counter {time_key!r} wrapped after row {i + 1} (modulus {un.modulus})",
+                    f"import: time counter {time_key!r} wrapped after row "
+                    f"{i + 1} (modulus {un.modulus})",
                 )
             )
         for i in un.restarts:
@@ -646,7 +662,8 @@ def read_text_log(
                 (
                     int(log_ns[i + 1]),
                     "WARNING",
-                    f"import: time column {time_key!r} restarted after row {i + 1}; later times shifted to continue",
+                    f"import: time column {time_key!r} restarted after row {i + 1}; "
+                    "later times shifted to continue",
                 )
             )
 
@@ -667,7 +684,8 @@ def read_text_log(
     if n and not finite.any():
         cols = ", ".join(table.keys[p] for grp in positions for p in grp)
         raise LogError(
-            f"no sensor axis column ({cols}) holds a number; check the file, or name the right columns in a mapping file ([[sensors]])",
+            f"no sensor axis column ({cols}) holds a number; check the file, or name the right "
+            "columns in a mapping file ([[sensors]])",
             path=path,
         )
     if finite.any():
@@ -676,7 +694,8 @@ def read_text_log(
         )
         if not 0.05 <= median <= 500:
             note(
-                f"median field magnitude is {median:.4g} mT, far from the 5-35 mT of such joints; check the sensors' unit (set unit in [[sensors]])"
+                f"median field magnitude is {median:.4g} mT, far from the 5-35 mT of such joints; "
+                "check the sensors' unit (set unit in [[sensors]])"
             )
     mag = MagneticBatch(log_ns, pub_ns, field32, magnetic_status(field32, rig.magnetic.range_mT))
     if mapping.sensors is None:
@@ -705,11 +724,13 @@ def read_text_log(
             )
         if not jo.valid.all():
             note(
-                f"{int((~jo.valid).sum())} rows have no valid ground truth (NaN or not a unit quaternion)"
+                f"{int((~jo.valid).sum())} rows have no valid ground truth (NaN "
+                "or not a unit quaternion)"
             )
     else:
         note(
-            "no ground-truth columns; the log can be predicted on but not aligned for training (name them in [ground_truth])"
+            "no ground-truth columns; the log can be predicted on but not aligned for training "
+            "(name them in [ground_truth])"
         )
     tb = None
     if targets is not None and tg_pos is not None:

@@ -16,7 +16,8 @@ import numpy as np
 
 
 def seed_key(seed: int) -> int:
-    """Non-negative entropy for :class:`numpy.random.SeedSequence` (negative seeds stay distinct)."""
+    """Non-negative entropy for :class:`numpy.random.SeedSequence` (negative
+    seeds stay distinct)."""
     seed = int(seed)
     return seed if seed >= 0 else (1 << 64) + seed
 

@@ -1,12 +1,12 @@
 """Simulated devices: the Hall sensors, the two trackers and the robot sink.
 
 They implement the device layer's interfaces (:mod:`joint_calib.collect.devices`) over one shared
-:class:`~joint_calib.collect.sim.world.SimWorld`. ``read()`` waits on the clock until the end of the next
-``block_s`` window and returns every sample *received* in it (by ``log_time``), so with a
-:class:`~joint_calib.collect.devices.WallClock` a source paces itself to real time and with a
-:class:`~joint_calib.collect.devices.SimClock` it returns at once. Samples are indexed from the session start
-and every random draw is addressed by sample index (:mod:`joint_calib.collect.sim.noise`), so the data do not
-depend on the block length.
+:class:`~joint_calib.collect.sim.world.SimWorld`. ``read()`` waits on the clock until the end of
+the next ``block_s`` window and returns every sample *received* in it (by ``log_time``), so with
+a :class:`~joint_calib.collect.devices.WallClock` a source paces itself to real time and with a
+:class:`~joint_calib.collect.devices.SimClock` it returns at once. Samples are indexed from the
+session start and every random draw is addressed by sample index
+(:mod:`joint_calib.collect.sim.noise`), so the data do not depend on the block length.
 
 What a driver could see is flagged in the readings' ``status``; what was *done* is in the truth
 (``batch.truth``): a spike is invisible to a driver and so never flagged; a frozen sensor is
@@ -143,7 +143,8 @@ class SimMagneticSource(MagneticSource):
         )
 
     def _log_time_ns(self, n: np.ndarray, jitter: np.ndarray, t_phys: np.ndarray) -> np.ndarray:
-        # jitter >= 0 (nothing arrives before it is sent) and < 0.9 period, so log times stay monotonic
+        # jitter >= 0 (nothing arrives before it is sent) and < 0.9 period,
+        # so log times stay monotonic
         jit = np.minimum(
             jitter * self.world.sim.clock.magnetic_jitter_s * 1e9, 0.9 * self.period_ns - 1e3
         )
@@ -177,7 +178,8 @@ class SimMagneticSource(MagneticSource):
         return self.readings_between(w0, w1)
 
     def readings_between(self, w0: int, w1: int) -> MagneticBatch:
-        """Every reading received in ``[w0, w1)`` (host ns), in order. Call with consecutive windows."""
+        """Every reading received in ``[w0, w1)`` (host ns), in order. Call with
+        consecutive windows."""
         start = self.world.ensure_started()
         base = start + self.world.magnetic_phase_ns + self.world.magnetic_transport_delay_ns
         n_lo = max(0, int(np.floor((w0 - base - self.period_ns) / self.period_ns)) - 1)
@@ -545,7 +547,8 @@ class SimTrackerSource(TrackerSource):
                     (
                         int(poll[i]),
                         "WARNING",
-                        f"tracker {role} ({self.serials[j]}): tracking lost (result {int(result[i])})",
+                        f"tracker {role} ({self.serials[j]}): "
+                        f"tracking lost (result {int(result[i])})",
                     )
                 )
             for i in np.nonzero(~prev & valid)[0]:

@@ -8,12 +8,12 @@
   is large, exponential approach after), plus a smooth random tracking error of amplitude
   ``error_amplitude_rad`` and period about ``error_period_s``. True angles = lagged response +
   error.
-* **Commands** arrive through :class:`~joint_calib.collect.sim.SimRobotSink` (host times of the batch's
-  ``publish_time_ns``) and take effect ``delay_s`` later. A command arriving after the world has
-  already answered for its effect time (the sources ran ahead) takes effect when it arrives, as
-  on a real robot; in lock-step (``--speed max``) that never happens. If no sink is connected
-  when the world starts (``robot.sink = "none"``, a dry run), the world drives itself along the
-  rig's own trajectory (same seed), so the simulated joint still moves.
+* **Commands** arrive through :class:`~joint_calib.collect.sim.SimRobotSink` (host times of the
+  batch's ``publish_time_ns``) and take effect ``delay_s`` later. A command arriving after the world
+  has already answered for its effect time (the sources ran ahead) takes effect when it arrives, as
+  on a real robot; in lock-step (``--speed max``) that never happens. If no sink is connected when
+  the world starts (``robot.sink = "none"``, a dry run), the world drives itself along the rig's own
+  trajectory (same seed), so the simulated joint still moves.
 * **Trackers**: base tracker on the torso (fixed pose plus a slow sway), moving tracker on the
   arm: ``R_moving = R_base · X · R(q) · Y`` with ``X``, ``Y`` the mounting rotations (uniformly
   random per seed and never near identity when ``mount_random``), positions from a lever arm.
@@ -274,7 +274,8 @@ class SimWorld:
 
     # -- lifecycle
     def ensure_started(self) -> int:
-        """Fix the time origin (and whether commands or the world's own trajectory drive the joint)."""
+        """Fix the time origin (and whether commands or the world's own
+        trajectory drive the joint)."""
         with self._cv:
             if self.start_ns is None:
                 self.start_ns = (
@@ -425,7 +426,10 @@ class SimWorld:
             "seed": self.seed,
             "start_ns": start,
             "euler": self.euler,
-            "frames": "R_moving_world = R_base_world · X · R(q) · Y; X = mount_base_quat, Y = mount_moving_quat (x, y, z, w)",
+            "frames": (
+                "R_moving_world = R_base_world · X · R(q) · Y; X = mount_base_quat, Y = "
+                "mount_moving_quat (x, y, z, w)"
+            ),
             "mount_base_quat": canonical_quat(self.mount_base.as_quat()).tolist(),
             "mount_moving_quat": canonical_quat(self.mount_moving.as_quat()).tolist(),
             "magnetic_clock_offset_ns": self.magnetic_clock_offset_ns,
@@ -469,15 +473,23 @@ class SimWorld:
                 "lsb_mT": self.rig.magnetic.lsb_mT,
                 "range_mT": self.rig.magnetic.range_mT,
                 "error_value_mT": -2048 * self.rig.magnetic.lsb_mT,
-                "field_frame": "each sensor's own right-handed frame (as published after the firmware negates z)",
+                "field_frame": (
+                    "each sensor's own right-handed frame (as published "
+                    "after the firmware negates z)"
+                ),
                 "temperature_C": sim.magnetic.temperature_C,
                 "temperature_drift_C": sim.magnetic.temperature_drift_C,
                 "faults": sim.magnetic.faults.model_dump(mode="json"),
             },
             "devices": self._device_truth,
             "truth_channels": {
-                "/sim/truth": "one row per magnetic reading (dropped ones too); true_time_ns = physical instant",
-                "/sim/tracker_truth": "one row per tracker poll; true_time_ns = poll − tracker latency",
+                "/sim/truth": (
+                    "one row per magnetic reading (dropped ones too); "
+                    "true_time_ns = physical instant"
+                ),
+                "/sim/tracker_truth": (
+                    "one row per tracker poll; true_time_ns = poll − tracker latency"
+                ),
             },
         }
 

@@ -120,15 +120,18 @@ def main() -> None:
     print()
     print(f"log: {path} ({size_mb:.1f} MB, {n_msgs} messages, {args.minutes:g} min)")
     print(
-        f"I/O floor  (mcap reader, iterate all messages, no decode): {floor_s:7.2f} s   {n_msgs / floor_s:10.0f} msg/s"
+        f"I/O floor  (mcap reader, iterate all messages, no decode): {floor_s:7.2f} s   "
+        f"{n_msgs / floor_s:10.0f} msg/s"
     )
     print(f"read_log   (decode the 4 channels align needs)           : {read_s:7.2f} s")
     print(
-        f"align      (joint-calib align: read + health + calibrate + ground truth + write): {wall:7.2f} s   {n_msgs / wall:10.0f} msg/s"
-        f"   = {wall / floor_s:.2f}x the I/O floor (goal <= 1.5x)"
+        "align      (joint-calib align: read + health + calibrate + ground truth + write): "
+        f"{wall:7.2f} s   {n_msgs / wall:10.0f} msg/s   = {wall / floor_s:.2f}x the "
+        "I/O floor (goal <= 1.5x)"
     )
     print(
-        f"peak memory of the align process: {rss_child:.0f} MB RSS (goal < 1024 MB); rows written {rows}"
+        f"peak memory of the align process: {rss_child:.0f} MB RSS (goal < 1024 MB); "
+        f"rows written {rows}"
     )
     print(
         "align phases (s): "
@@ -143,19 +146,23 @@ def main() -> None:
     nn, raw = cmp["nearest_receive_time_with_our_mounting"], cmp["nearest_receive_time_no_mounting"]
     print()
     print(
-        f"clock offset: {entry['clock']['offset_ns'] / 1e6:+.4f} ms ± {entry['clock']['uncertainty_ns'] / 1e6:.4f}, "
-        f"error vs truth {tc['clock_offset_error_ms']:+.4f} ms (bar: 1 ms)"
+        f"clock offset: {entry['clock']['offset_ns'] / 1e6:+.4f} ms ± "
+        f"{entry['clock']['uncertainty_ns'] / 1e6:.4f}, error vs truth "
+        f"{tc['clock_offset_error_ms']:+.4f} ms (bar: 1 ms)"
     )
     print(
-        f"mounting: X error {tc['mount_base_error_deg']:.4f}°, Y error {tc['mount_moving_error_deg']:.4f}° (bar: 0.3°)"
+        f"mounting: X error {tc['mount_base_error_deg']:.4f}°, Y error "
+        f"{tc['mount_moving_error_deg']:.4f}° (bar: 0.3°)"
     )
     print(
-        f"ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}°, p99 {cmp['ours']['p99_deg']:.4f}° "
-        f"(tracker-noise floor median {cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}; bars 1.5x, p99 < 1°)"
+        f"ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}°, p99 "
+        f"{cmp['ours']['p99_deg']:.4f}° (tracker-noise floor median "
+        f"{cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}; bars 1.5x, p99 < 1°)"
     )
     print(
-        f"nearest neighbour on receive time (robot's method), same log: with our mounting median {nn['median_deg']:.4f}°, "
-        f"p99 {nn['p99_deg']:.4f}°; with no mounting calibration median {raw['median_deg']:.2f}°"
+        "nearest neighbour on receive time (robot's method), same log: with our mounting median "
+        f"{nn['median_deg']:.4f}°, p99 {nn['p99_deg']:.4f}°; "
+        f"with no mounting calibration median {raw['median_deg']:.2f}°"
     )
     print(
         json.dumps(

@@ -55,8 +55,8 @@ def main() -> None:
         msgs = sum(res.message_counts.values())
         print(
             f"--speed max: {args.duration:.0f} simulated s in {wall:.2f} s wall = "
-            f"{args.duration / wall:.1f} simulated s per wall s; {msgs / wall:,.0f} messages/s written "
-            f"(baseline: issue #2 budget is 60 s in < 30 s = 2 simulated s per wall s)"
+            f"{args.duration / wall:.1f} simulated s per wall s; {msgs / wall:,.0f} messages/s "
+            "written (baseline: issue #2 budget is 60 s in < 30 s = 2 simulated s per wall s)"
         )
 
         s = args.rate_scale
@@ -71,9 +71,9 @@ def main() -> None:
         ) * args.realtime_s  # mag+truth, 4 tracker + truth, targets
         need = 65 * 2 + 90 * 5 + 50
         print(
-            f"real time at {s:g}x the default rates: {msgs:,} messages in {wall:.2f} s wall = {msgs / wall:,.0f} messages/s sustained, "
-            f"{100 * msgs / expected:.1f} % of the {expected:,.0f} expected "
-            f"(baseline: the default rig needs {need} messages/s)"
+            f"real time at {s:g}x the default rates: {msgs:,} messages in {wall:.2f} s wall = "
+            f"{msgs / wall:,.0f} messages/s sustained, {100 * msgs / expected:.1f} % of the "
+            f"{expected:,.0f} expected (baseline: the default rig needs {need} messages/s)"
         )
 
 

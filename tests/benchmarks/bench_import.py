@@ -40,13 +40,15 @@ def main() -> None:
         t0 = time.perf_counter()
         bag = write_bag(d / "s.bag", truth, ros=1, poses="tf")
         print(
-            f"built a {seconds:.0f} s ROS 1 bag ({bag.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t0:.1f} s"
+            f"built a {seconds:.0f} s ROS 1 bag ({bag.stat().st_size / 1e6:.1f} MB) in "
+            f"{time.perf_counter() - t0:.1f} s"
         )
         t0 = time.perf_counter()
         import_source(bag, d / "bag.mcap", joint_id=0)
         wall = time.perf_counter() - t0
         print(
-            f"ROS 1 bag:  {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s)   baseline: 1.0 (real time)"
+            f"ROS 1 bag:  {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s) "
+            "  baseline: 1.0 (real time)"
         )
 
         rng = np.random.default_rng(0)
@@ -61,7 +63,8 @@ def main() -> None:
         import_source(text, d / "text.mcap")
         wall = time.perf_counter() - t0
         print(
-            f"text log:   {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s)   baseline: 1.0 (real time)"
+            f"text log:   {seconds / wall:8.1f} recorded s per wall s ({wall:.2f} s) "
+            "  baseline: 1.0 (real time)"
         )
 
 

@@ -1,6 +1,7 @@
 """Benchmark of the simulator's sources alone (no log writing): simulated seconds per wall second.
 
-Runs :func:`joint_calib.collect.sim.simulate` (lock-step, SimClock, 1 s blocks, as ``--speed max``) on the
+Runs :func:`joint_calib.collect.sim.simulate` (lock-step, SimClock, 1 s blocks, as \
+``--speed max``) on the
 default rig and on the same rig with every fault and tracker dropouts switched on, and times the
 magnetic source, the tracker source and the targets separately.
 
@@ -79,14 +80,15 @@ def main() -> None:
     if args.hour:
         cases.append(("default rig, 1 h", load_rig(), 3600.0))
     print(
-        "baseline: real time = 1.0 sim-s/wall-s; issue #2 budget for 60 s at --speed max = 2.0 sim-s/wall-s (writing included)"
+        "baseline: real time = 1.0 sim-s/wall-s; issue #2 budget for 60 s at --speed max = 2.0 "
+        "sim-s/wall-s (writing included)"
     )
     for name, rig, dur in cases:
         r = run(rig, dur)
         print(
-            f"{name:18s} {dur:7.0f} sim-s in {r['wall_s']:6.2f} wall-s = {r['sim_per_wall']:7.1f} sim-s/wall-s "
-            f"(targets {r['targets_s']:.2f} s, trackers {r['trackers_s']:.2f} s, magnetic {r['magnetic_s']:.2f} s; "
-            f"{r['magnetic']} readings, {r['trackers']} polls)"
+            f"{name:18s} {dur:7.0f} sim-s in {r['wall_s']:6.2f} wall-s = {r['sim_per_wall']:7.1f} "
+            f"sim-s/wall-s (targets {r['targets_s']:.2f} s, trackers {r['trackers_s']:.2f} s, "
+            f"magnetic {r['magnetic_s']:.2f} s; {r['magnetic']} readings, {r['trackers']} polls)"
         )
 
 

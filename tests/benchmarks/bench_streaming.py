@@ -2,7 +2,8 @@
 
     python tests/benchmarks/bench_streaming.py [--models /tmp/jc_bench/models] [--readings 5000]
 
-For each of mlp, lstm, dvbf: :class:`joint_calib.train.streaming.JointEstimator` with the numpy engines (the
+For each of mlp, lstm, dvbf: :class:`joint_calib.train.streaming.JointEstimator` with the numpy \
+engines (the
 default path) and with plain torch modules, plus the exported ONNX graph in onnxruntime, each fed
 readings one by one (a mix of clean, flagged and NaN readings): p50 / p99 / max latency and the
 sustained rate. Uses trained models from ``--models`` when present (``bench_train.py`` writes
@@ -133,8 +134,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(
-        f"one CPU thread (torch.set_num_threads(1), onnxruntime intra_op=1); machine has {os.cpu_count()} cores; "
-        f"load average {os.getloadavg()[0]:.2f} at start"
+        "one CPU thread (torch.set_num_threads(1), onnxruntime intra_op=1); machine has "
+        f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at start"
     )
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="jc_bench_onnx_"))
@@ -154,18 +155,21 @@ def main() -> None:
         )
         rows.append((kind, "onnxruntime graph only", origin, r))
     print(
-        f"\n{'model':6} {'path':28} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'rate Hz':>9}   weights"
+        f"\n{'model':6} {'path':28} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} "
+        f"{'rate Hz':>9}   weights"
     )
     for kind, path, origin, r in rows:
         print(
-            f"{kind:6} {path:28} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['max_ms']:8.2f} {r['hz']:9.0f}   {origin}"
+            f"{kind:6} {path:28} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f} {r['max_ms']:8.2f} "
+            f"{r['hz']:9.0f}   {origin}"
         )
     lstm = next(r for k, p, _, r in rows if k == "lstm" and p == "JointEstimator[numpy]")
     verdict = "PASS" if lstm["hz"] >= 1000 and lstm["p99_ms"] <= 2.0 else "FAIL"
     print(
         f"\nbaseline: issue #4 target LSTM >= 1000 Hz and p99 <= 2 ms on one thread -> {verdict} "
         f"({lstm['hz']:.0f} Hz, p99 {lstm['p99_ms']:.3f} ms); the paper ran at {PAPER_HZ:.0f} Hz "
-        f"(x{lstm['hz'] / PAPER_HZ:.0f}). The ONNX row is the graph alone (no quaternion/Euler conversion)."
+        f"(x{lstm['hz'] / PAPER_HZ:.0f}). The ONNX row is the graph alone (no "
+        "quaternion/Euler conversion)."
     )
 
 

@@ -4,7 +4,8 @@
         [--mlp-minutes 3] [--dvbf-minutes 10] [--events 20]
 
 Pipeline (cached in --cache; delete it to regenerate): ``record(load_rig(), …, duration_s=1800,
-seed=11, speed="max")`` → ``joint_calib.calibrate.align.align_logs`` (calibrated clock offset and mounting
+seed=11, speed="max")`` → ``joint_calib.calibrate.align.align_logs`` (calibrated clock offset \
+and mounting
 rotations, tracker ground truth, contiguous 70/15/15 splits with guard gaps) → one dataset. Each
 model trains on the train split with a wall-clock budget (cosine learning-rate decay over it),
 selected on val; figures are on the test split: the paper's MSE (rad², Euler angles), RMSE in
@@ -77,8 +78,9 @@ def main() -> None:
     ds = load_dataset(dataset(args.cache))
     rc = ds.info["row_counts"]
     print(
-        f"dataset {ds.path}: {rc['total']} rows (train {rc['train']}, val {rc['val']}, test {rc['test']}), "
-        f"gt valid {rc['gt_valid']}; {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.2f}"
+        f"dataset {ds.path}: {rc['total']} rows (train {rc['train']}, val {rc['val']}, test "
+        f"{rc['test']}), gt valid {rc['gt_valid']}; {os.cpu_count()} CPU cores, "
+        f"load average {os.getloadavg()[0]:.2f}"
     )
     rows = rows_from_dataset(ds)
     budgets = {"mlp": args.mlp_minutes, "lstm": args.lstm_minutes, "dvbf": args.dvbf_minutes}
@@ -172,9 +174,9 @@ def main() -> None:
         r = peak_ratio(results["dvbf"]["eval"], results["lstm"]["eval"], kind)
         if r:
             print(
-                f"DVBF/LSTM peak output deviation, {kind:11}: mean-of-peaks ratio {r['mean_peak_ratio']:.3f}, "
-                f"median per-event ratio {r['median_event_ratio']:.3f} over {r['events']} events "
-                f"(paper's claim: well below 1)"
+                f"DVBF/LSTM peak output deviation, {kind:11}: mean-of-peaks ratio "
+                f"{r['mean_peak_ratio']:.3f}, median per-event ratio {r['median_event_ratio']:.3f} "
+                f"over {r['events']} events (paper's claim: well below 1)"
             )
     lstm_rmse = fig("lstm", "accuracy", "geodesic_deg", "rmse")
     ok = lstm_rmse < 1.0 and results["lstm"]["train_s"] < 300

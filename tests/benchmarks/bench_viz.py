@@ -1,8 +1,10 @@
-"""How long `joint-calib viz LOG --save OUT.rrd` takes on a 1-hour simulated log, beside the baseline.
+"""How long `joint-calib viz LOG --save OUT.rrd` takes on a 1-hour simulated log, beside the \
+baseline.
 
 Prints, for the same log:
 
-* reading the log (``joint_calib.collect.log_format.read_log``: the floor; viz needs every message decoded),
+* reading the log (``joint_calib.collect.log_format.read_log``: the floor; viz needs every \
+message decoded),
 * building the review (all streams through ``rr.send_columns``) and saving it,
 * the whole command end to end (a fresh process, as a user runs it),
 * plain ``rerun mcap convert`` (Rerun's own MCAP → RRD converter: generic decoding, no layout).
@@ -127,7 +129,8 @@ def main() -> None:
     print(f"{'joint-calib viz LOG --save OUT.rrd (process)':<46} {t_cli:8.1f}")
     print(f"{'baseline: rerun mcap convert LOG -o OUT.rrd':<46} {t_convert:8.1f}")
     print(
-        f"rows sent by viz: {rows}; rrd {size_viz / 1e6:.0f} MB (viz) vs {size_convert / 1e6:.0f} MB (mcap convert)"
+        f"rows sent by viz: {rows}; rrd {size_viz / 1e6:.0f} MB (viz) "
+        f"vs {size_convert / 1e6:.0f} MB (mcap convert)"
     )
     print(
         f"rerun rrd verify: {'ok' if verify.returncode == 0 else 'FAILED ' + verify.stderr[-500:]}"

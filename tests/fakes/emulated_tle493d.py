@@ -232,7 +232,8 @@ class EmulatedI2CBus:
     def opener(
         self, expected_bus: int | str | None = None
     ) -> Callable[[int | str], EmulatedI2CBus]:
-        """A replacement for ``smbus2.SMBus(bus)``: returns this bus (FileNotFoundError otherwise)."""
+        """A replacement for ``smbus2.SMBus(bus)``: returns this bus
+        (FileNotFoundError otherwise)."""
 
         def open_bus(bus: int | str) -> EmulatedI2CBus:
             if expected_bus is not None and bus != expected_bus:

@@ -3,9 +3,9 @@
 Same method names and arguments as ``openvr.IVRSystem`` (``getDeviceToAbsoluteTrackingPose``,
 ``getTrackedDeviceClass``, ``isTrackedDeviceConnected``, ``getStringTrackedDeviceProperty``),
 filling the real ``openvr.TrackedDevicePose_t`` ctypes structs (``HmdMatrix34_t`` rows, float32)
-and raising the real ``openvr.error_code`` exceptions. Tracker motion comes from ``pose_fn(t_ns)``
-— in the end-to-end tests the simulator's :class:`joint_calib.collect.sim.SimWorld`, so the ground truth of a
-"hardware" log is known.
+and raising the real ``openvr.error_code`` exceptions. Tracker motion comes from ``pose_fn(t_ns)`` —
+in the end-to-end tests the simulator's :class:`joint_calib.collect.sim.SimWorld`, so the ground
+truth of a "hardware" log is known.
 """
 
 from __future__ import annotations
@@ -129,7 +129,8 @@ def make_system(
 
 
 def world_pose_fn(world: object) -> PoseFn:
-    """Tracker motion from a :class:`joint_calib.collect.sim.SimWorld` (base = row 0, moving = row 1)."""
+    """Tracker motion from a :class:`joint_calib.collect.sim.SimWorld`
+    (base = row 0, moving = row 1)."""
 
     def pose(t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         poses = world.tracker_poses(np.array([t_ns], np.int64))  # type: ignore[attr-defined]

@@ -1,11 +1,11 @@
 """The whole robot, faked at its lowest seams and driven by the simulator's physics.
 
-:class:`RobotPlant` stands a :class:`joint_calib.collect.sim.SimWorld` (magpylib field, lagging tendon
-joint, swaying torso, two mounted trackers) behind the three real interfaces a hardware rig
-talks to: the rosbridge websocket (joint targets in, ``MagneticSensor`` messages out), the
-OpenVR system object (tracker poses) and the I2C bus (emulated TLE493D register files). The
-code under test is the unchanged hardware path — rig → factory → backends → recorder → log — and
-the truth (joint angles, mounting rotations, clock offsets) is the world's.
+:class:`RobotPlant` stands a :class:`joint_calib.collect.sim.SimWorld` (magpylib field, lagging
+tendon joint, swaying torso, two mounted trackers) behind the three real interfaces a hardware rig
+talks to: the rosbridge websocket (joint targets in, ``MagneticSensor`` messages out), the OpenVR
+system object (tracker poses) and the I2C bus (emulated TLE493D register files). The code under test
+is the unchanged hardware path — rig → factory → backends → recorder → log — and the truth (joint
+angles, mounting rotations, clock offsets) is the world's.
 """
 
 from __future__ import annotations

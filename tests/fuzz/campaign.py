@@ -1,4 +1,5 @@
-"""Fuzz campaigns with counts: ``python -m tests.fuzz.campaign [PROBE ...] [--inputs N] [--seed S]``.
+"""Fuzz campaigns with counts: ``python -m tests.fuzz.campaign [PROBE ...] [--inputs N] \
+[--seed S]``.
 
 Each probe generates inputs from a seed (deterministic, so a failure can be replayed) and runs the
 code under test on each, classifying what happened:
@@ -83,7 +84,11 @@ def run_cli(args: list[str], timeout_s: float = 20.0) -> tuple[Outcome | None, s
     out, err = io.StringIO(), io.StringIO()
     code: int | None = None
     try:
-        with time_limit(timeout_s), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        with (
+            time_limit(timeout_s),
+            contextlib.redirect_stdout(out),
+            contextlib.redirect_stderr(err),
+        ):
             main(args)
     except SystemExit as exc:
         code = int(exc.code or 0)
@@ -144,7 +149,10 @@ def run_probe(probe: Probe, n: int, seed: int) -> Tally:
 
 
 def table(tallies: list[Tally]) -> str:
-    head = "| probe | inputs | correct | clean errors | tracebacks | hangs | silent-wrong | data lost |"
+    head = (
+        "| probe | inputs | correct | clean errors | tracebacks | hangs | "
+        "silent-wrong | data lost |"
+    )
     rows = [head, "|" + "---|" * 8]
     for t in tallies:
         c = t.counts
