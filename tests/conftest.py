@@ -1,28 +1,14 @@
-"""Shared fixtures: the CLI runner, sample logs, and a short simulated log made once per session."""
+"""Shared fixtures: a short simulated log made once per session.
+
+The CLI runners and the sample recordings' folder are in :mod:`tests.helpers`; tests import them
+from there, never from this file.
+"""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-RECORDINGS = REPO / "recordings"
-
-
-def run_cli(
-    *args: str, timeout: float = 300, cwd: Path | None = None
-) -> subprocess.CompletedProcess:
-    """Run ``joint-calib`` in a subprocess exactly as a user would (exit code, stdout, stderr)."""
-    return subprocess.run(
-        [sys.executable, "-m", "joint_calib", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=cwd,
-    )
 
 
 @pytest.fixture(scope="session")

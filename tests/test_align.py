@@ -27,8 +27,7 @@ from joint_calib.collect.log_format import (
     read_log,
 )
 from joint_calib.rig import load_rig
-
-from .conftest import RECORDINGS, run_cli
+from tests.helpers import RECORDINGS, cli, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -391,14 +390,6 @@ def test_log_without_targets_names_the_channel(short_logs: list[Path], tmp_path:
     assert ds.frames["gt_valid"].mean() > 0.95
 
 
-def _cli_in_process(capsys: pytest.CaptureFixture, *args: object) -> tuple[int, str]:
-    from joint_calib.cli import main
-
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in args])
-    return int(exc.value.code), capsys.readouterr().err
-
-
 def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Path, capsys) -> None:
     trunc = RECORDINGS / "truncated.mcap"
     cases = {
@@ -416,12 +407,12 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
         ): "Invalid value for '--split': 'random' is not one of 'contiguous', 'by-log'",
     }
     for (command, *opts), needle in cases.items():
-        code, err = _cli_in_process(
-            capsys, command, trunc, *opts, "-o", tmp_path / f"out-{command}"
+        r = cli(capsys, command, trunc, *opts, "-o", tmp_path / f"out-{command}")
+        lines = r.err.strip().splitlines()
+        assert r.code == 2 and lines[-1].startswith(f"error: {needle}"), (opts, r.err)
+        assert (
+            len([ln for ln in lines if ln.startswith("error:")]) == 1 and "Traceback" not in r.err
         )
-        lines = err.strip().splitlines()
-        assert code == 2 and lines[-1].startswith(f"error: {needle}"), (opts, err)
-        assert len([ln for ln in lines if ln.startswith("error:")]) == 1 and "Traceback" not in err
         assert not (tmp_path / f"out-{command}").exists()
     # a directory holding something else (a model directory, notes) is never mixed with a dataset,
     # not even with --force; an empty directory is fine
@@ -429,30 +420,30 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
     model_like.mkdir()
     (model_like / "config.json").write_text("{}")
     for force in ((), ("--force",)):
-        code, err = _cli_in_process(capsys, "align", trunc, "-o", model_like, *force)
+        r = cli(capsys, "align", trunc, "-o", model_like, *force)
         assert (
-            code == 2 and "not a dataset (holds config.json)" in err and str(model_like) in err
-        ), err
+            r.code == 2
+            and "not a dataset (holds config.json)" in r.err
+            and str(model_like) in r.err
+        ), r.err
         assert sorted(p.name for p in model_like.iterdir()) == ["config.json"]
     # calibrate's -o: a directory or a path below a file is refused up front; a new folder is made
-    code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", model_like)
+    r = cli(capsys, "calibrate", trunc, "-o", model_like)
     assert (
-        code == 2
-        and err.strip() == f"error: {model_like}: is a directory; -o names the file to write"
-    ), err
-    code, err = _cli_in_process(
-        capsys, "calibrate", trunc, "-o", model_like / "config.json" / "c.json"
-    )
-    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, (
-        err
-    )
-    code, err = _cli_in_process(capsys, "calibrate", trunc, "-o", tmp_path / "new" / "c.json")
-    assert code == 0, err
+        r.code == 2
+        and r.err.strip() == f"error: {model_like}: is a directory; -o names the file to write"
+    ), r.err
+    r = cli(capsys, "calibrate", trunc, "-o", model_like / "config.json" / "c.json")
+    assert (
+        r.code == 2 and "is a file, not a folder" in r.err and len(r.err.strip().splitlines()) == 1
+    ), r.err
+    r = cli(capsys, "calibrate", trunc, "-o", tmp_path / "new" / "c.json")
+    assert r.code == 0, r.err
     assert (
         json.loads((tmp_path / "new" / "c.json").read_text())["format"] == "joint-calib-calibration"
     )
     empty = tmp_path / "empty"
     empty.mkdir()
-    code, err = _cli_in_process(capsys, "align", trunc, "-o", empty)
-    assert code == 0, err
+    r = cli(capsys, "align", trunc, "-o", empty)
+    assert r.code == 0, r.err
     assert len(load_dataset(empty).frames) > 100

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from joint_calib import __version__
 from joint_calib.cli import COMMANDS
-
-from .conftest import run_cli
+from tests.helpers import run_cli
 
 
 def test_help_lists_every_command_with_one_line() -> None:

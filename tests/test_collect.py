@@ -35,8 +35,7 @@ from joint_calib.collect.log_format import (
     read_log,
 )
 from joint_calib.rig import load_rig
-
-from .conftest import RECORDINGS, run_cli
+from tests.helpers import RECORDINGS, cli, run_cli
 
 
 def test_every_channel_at_its_configured_rate(sim_log: Path) -> None:
@@ -124,16 +123,6 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
     assert read_log(out).recovery.complete
 
 
-def _cli(*args: object) -> int:
-    """``joint-calib`` in this process (fast; the subprocess runs above cover
-    the real entry point)."""
-    from joint_calib.cli import main
-
-    with pytest.raises(SystemExit) as exit_:
-        main([str(a) for a in args])
-    return int(exit_.value.code or 0)
-
-
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -173,8 +162,10 @@ def test_bad_collect_arguments_are_one_line_and_exit_2(
     if "-o" not in args:
         args += ["-o", str(tmp_path / "a.mcap")]
     before = sorted(p.name for p in tmp_path.iterdir())
-    assert _cli("collect", "--duration", "1", "--speed", "max", "--quiet", *args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    # in this process (fast; the subprocess runs above cover the real entry point)
+    r = cli(capsys, "collect", "--duration", "1", "--speed", "max", "--quiet", *args)
+    assert r.code == 2
+    err = r.err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no partial log left behind
 

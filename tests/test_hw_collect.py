@@ -33,20 +33,14 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_rotation
-from tests.conftest import run_cli
 from tests.fakes.robot_plant import RobotPlant, hardware_rig_dict, write_rig
 from tests.fakes.rosbridge_server import RosbridgeServer, free_port
+from tests.helpers import cli, run_cli
 
 I2C_RIG = "joint_calib/rigs/robot-shoulder-left.toml"
 ROS_RIG = "joint_calib/rigs/robot-shoulder-left-rosbridge.toml"
 SESSION_S = 12.0  # long enough for calibrate to pin the clock offset down (~0.7 ms)
 DURATION_S = 4.0
-
-
-def _cli(*args: str) -> int:
-    with pytest.raises(SystemExit) as exit_:
-        main([str(a) for a in args])
-    return int(exit_.value.code or 0)
 
 
 def _rate(t_ns: np.ndarray) -> float:
@@ -93,18 +87,12 @@ def i2c_session(tmp_path_factory):
         threading.Thread(target=faults, daemon=True).start()
         out = tmp / "robot.mcap"
         try:
-            code = _cli(
-                "collect",
-                "--rig",
-                rig_path,
-                "--duration",
-                SESSION_S,
-                "--seed",
-                4,
-                "-o",
-                out,
-                "--quiet",
-            )
+            # in this process, where the fakes are installed; a module-scoped fixture has no
+            # capsys (function-scoped), so not tests.helpers.cli but the entry point itself
+            args = ("collect", "--rig", rig_path, "--duration", SESSION_S, "--seed", 4, "-o", out)
+            with pytest.raises(SystemExit) as exit_:
+                main([str(a) for a in (*args, "--quiet")])
+            code = int(exit_.value.code or 0)
         finally:
             mp.undo()
         received = server.received(plant.rig.robot.rosbridge.topic)
@@ -134,9 +122,9 @@ def test_the_hardware_log_has_every_channel_at_its_rate(i2c_session, capsys):
     assert json.loads(devices["magnetic"])["backend"] == "tle493d-i2c"
     assert json.loads(devices["trackers"])["indices"] == [3, 4]
     # `joint-calib info` reads it like any other log
-    capsys.readouterr()
-    assert _cli("info", out, "--json") == 0
-    summary = json.loads(capsys.readouterr().out)
+    r = cli(capsys, "info", out, "--json")
+    assert r.code == 0
+    summary = json.loads(r.out)
     channel = summary["channels"][TOPIC_MAGNETIC]
     assert summary["complete"] and channel["median_period_ms"] == pytest.approx(1e3 / 65, rel=0.15)
     assert channel["publish_monotonic"] and channel["monotonic"]
@@ -265,15 +253,16 @@ def test_unreachable_rosbridge_exits_2_with_no_partial_log(tmp_path, monkeypatch
     plant = RobotPlant(load_rig(rig_path), server)
     plant.install(monkeypatch)
     out = tmp_path / "x.mcap"
-    assert _cli("collect", "--rig", rig_path, "--duration", "2", "-o", out, "--quiet") == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    r = cli(capsys, "collect", "--rig", rig_path, "--duration", "2", "-o", out, "--quiet")
+    assert r.code == 2
+    err = r.err.strip().splitlines()
     assert len(err) == 1 and "cannot reach rosbridge" in err[0]
     assert not out.exists()
     assert plant.vr.shutdowns == 1 and plant.bus.closed >= 1  # what had connected was released
     server.close()
 
 
-def test_rosbridge_magnetic_rig_with_a_connection_drop_and_dry_run(tmp_path, monkeypatch):
+def test_rosbridge_magnetic_rig_with_a_connection_drop_and_dry_run(tmp_path, monkeypatch, capsys):
     with RosbridgeServer() as server:
         d = hardware_rig_dict(ROS_RIG, server)
         rig_path = write_rig(d, tmp_path / "ros.toml")
@@ -283,7 +272,8 @@ def test_rosbridge_magnetic_rig_with_a_connection_drop_and_dry_run(tmp_path, mon
         _later(1.8, server.drop_clients)  # a network blip in the middle of the session
         out = tmp_path / "ros.mcap"
         try:
-            code = _cli(
+            r = cli(
+                capsys,
                 "collect",
                 "--rig",
                 rig_path,
@@ -296,7 +286,7 @@ def test_rosbridge_magnetic_rig_with_a_connection_drop_and_dry_run(tmp_path, mon
             )
         finally:
             plant.stop()
-        assert code == 0
+        assert r.code == 0
         # --dry-run: every source ran, the sink connected, nothing was commanded
         assert server.received(plant.rig.robot.rosbridge.topic) == []
         assert plant.rig.robot.rosbridge.topic not in server.advertised
@@ -323,9 +313,9 @@ def test_devices_command_with_a_rig_checks_every_link(tmp_path, monkeypatch, cap
         rig_path = write_rig(hardware_rig_dict(I2C_RIG, server), tmp_path / "robot.toml")
         plant = RobotPlant(load_rig(rig_path), server)
         plant.install(monkeypatch)
-        capsys.readouterr()
-        assert _cli("devices", "--rig", rig_path, "--json") == 0
-        report = json.loads(capsys.readouterr().out)
+        r = cli(capsys, "devices", "--rig", rig_path, "--json")
+        assert r.code == 0
+        report = json.loads(r.out)
         assert {t["serial"]: t["rig_role"] for t in report["trackers"] if t["rig_role"]} == {
             "LHR-1A2B3C4D": "base",
             "LHR-5E6F7A8B": "moving",
@@ -336,10 +326,10 @@ def test_devices_command_with_a_rig_checks_every_link(tmp_path, monkeypatch, cap
         assert all(chip.configures == 0 for chip in plant.sensors)  # probing never configures
         # a sensor gone from its channel: named, exit 2
         plant.bus.devices[2].clear()
-        assert _cli("devices", "--rig", rig_path) == 2
-        captured = capsys.readouterr()
-        assert "sensor 2: channel 2 address 0x35: MISSING" in captured.out
+        r = cli(capsys, "devices", "--rig", rig_path)
+        assert r.code == 2
+        assert "sensor 2: channel 2 address 0x35: MISSING" in r.out
         assert (
-            captured.err.strip()
+            r.err.strip()
             == "error: magnetic.i2c.sensors: sensor 2 (channel 2, address 0x35) does not answer"
         )

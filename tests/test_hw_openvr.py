@@ -14,8 +14,8 @@ from joint_calib.collect.devices import SimClock
 from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
 from joint_calib.errors import DeviceError
 from joint_calib.rig import load_rig, rig_from_dict
-from tests.conftest import run_cli
 from tests.fakes.fake_openvr import FakeDevice, constant_pose_fn, install, make_system
+from tests.helpers import cli, run_cli
 
 RIG = "joint_calib/rigs/robot-shoulder-left.toml"
 
@@ -166,13 +166,9 @@ def test_a_serial_that_is_not_connected_names_it_and_lists_the_connected_ones(mo
 
 
 def test_devices_command_lists_trackers(monkeypatch, capsys):
-    from joint_calib.cli import main
-
     install(monkeypatch, make_system())
-    with pytest.raises(SystemExit) as exit_:
-        main(["devices"])
-    assert exit_.value.code == 0
-    out = capsys.readouterr().out
-    rows = {line.split()[0]: line.split() for line in out.splitlines()[2:]}
+    r = cli(capsys, "devices")
+    assert r.code == 0
+    rows = {line.split()[0]: line.split() for line in r.out.splitlines()[2:]}
     assert rows["3"][1:5] == ["GenericTracker", "LHR-FAKE0BASE", "yes", "Running_OK"]
     assert rows["0"][1] == "HMD" and rows["1"][1] == "TrackingReference"

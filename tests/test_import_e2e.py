@@ -19,8 +19,7 @@ from joint_calib.cli import COMMANDS
 from joint_calib.collect.importers import import_source
 from joint_calib.collect.importers.text import STYLE_TIME_Q_MAGNET
 from joint_calib.collect.log_format import read_log
-
-from .conftest import run_cli
+from tests.helpers import run_cli
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,6 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation
 
-from joint_calib.cli import main
 from joint_calib.collect.importers import import_source
 from joint_calib.collect.importers.rosbag import (
     MAGNETIC_SENSOR_MSG,
@@ -34,8 +33,7 @@ from joint_calib.collect.importers.rosbag import (
 )
 from joint_calib.collect.log_format import read_log
 from joint_calib.rotations import euler_to_quat, relative_rotation
-
-from .conftest import run_cli
+from tests.helpers import CliResult, cli, run_cli
 
 T0_NS = 1_700_000_000_000_000_000  # an epoch time, so times are absolute like a robot's
 MAG_TOPIC = "/roboy/middleware/MagneticSensor"
@@ -276,20 +274,13 @@ def write_bag(
 # ---- tests ------------------------------------------------------------------------------------
 
 
-def _cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
-    """Run ``joint-calib`` in-process (fast) and return (exit code, stderr)."""
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in args])
-    return int(exc.value.code or 0), capsys.readouterr().err
-
-
-def _errors_in_one_line(code: int, err: str, *needles: str) -> None:
-    assert code == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+def _errors_in_one_line(r: CliResult, *needles: str) -> None:
+    assert r.code == 2, r.err
+    lines = [ln for ln in r.err.splitlines() if ln.strip()]
     errors = [ln for ln in lines if ln.startswith("error: ")]
     # one error line, last; anything before it is the importer's "note:" lines
-    assert len(errors) == 1 and lines[-1] == errors[0], err
-    assert all(ln.startswith("note: ") for ln in lines[:-1]), err
+    assert len(errors) == 1 and lines[-1] == errors[0], r.err
+    assert all(ln.startswith("note: ") for ln in lines[:-1]), r.err
     for needle in needles:
         assert needle in errors[0], (needle, errors[0])
 
@@ -465,10 +456,9 @@ def test_trackers_that_cannot_be_told_apart_need_a_mapping(
     bag = write_bag(
         tmp_path / "r2", truth, ros=2, poses="tf", joint_state_gt=False, frame_names=names
     )
-    code, err = _cli(capsys, "import", bag, "-o", tmp_path / "x.mcap", "--joint-id", "0")
+    r = cli(capsys, "import", bag, "-o", tmp_path / "x.mcap", "--joint-id", "0")
     _errors_in_one_line(
-        code,
-        err,
+        r,
         "cannot tell which poses are the base and the moving tracker",
         "tracker_1, tracker_2",
         "[bag] base",
@@ -477,10 +467,8 @@ def test_trackers_that_cannot_be_told_apart_need_a_mapping(
 
     mapping = tmp_path / "m.toml"
     mapping.write_text('[bag]\nbase = "tracker_torso"\nmoving = "tracker_2"\n')
-    code, err = _cli(
-        capsys, "import", bag, "-o", tmp_path / "x.mcap", "--joint-id", "0", "--map", mapping
-    )
-    _errors_in_one_line(code, err, "bag.base", "tracker_torso", "tracker_1, tracker_2")
+    r = cli(capsys, "import", bag, "-o", tmp_path / "x.mcap", "--joint-id", "0", "--map", mapping)
+    _errors_in_one_line(r, "bag.base", "tracker_torso", "tracker_1, tracker_2")
 
     mapping.write_text('[bag]\nbase = "/tracker_1"\nmoving = "tracker_2"\n')
     log = read_log(import_source(bag, tmp_path / "ok.mcap", joint_id=0, map_path=mapping).path)
@@ -500,18 +488,18 @@ def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     bag = write_bag(tmp_path / "in.bag", truth, ros=1, poses="tf")
     out = tmp_path / "o.mcap"
 
-    code, err = _cli(capsys, "import", bag, "-o", out)
-    _errors_in_one_line(code, err, "several joints", "[0, 1]", "--joint-id")
-    code, err = _cli(capsys, "import", bag, "-o", out, "--joint-id", "3")
-    _errors_in_one_line(code, err, "joint id 3", "ids present: [0, 1]")
+    r = cli(capsys, "import", bag, "-o", out)
+    _errors_in_one_line(r, "several joints", "[0, 1]", "--joint-id")
+    r = cli(capsys, "import", bag, "-o", out, "--joint-id", "3")
+    _errors_in_one_line(r, "joint id 3", "ids present: [0, 1]")
 
     mapping = tmp_path / "m.toml"
     mapping.write_text('[bag]\nmagnetic_topic = "/chatter"\n')
-    code, err = _cli(capsys, "import", bag, "-o", out, "--map", mapping)
-    _errors_in_one_line(code, err, "bag.magnetic_topic", "std_msgs/msg/String", "cannot read")
+    r = cli(capsys, "import", bag, "-o", out, "--map", mapping)
+    _errors_in_one_line(r, "bag.magnetic_topic", "std_msgs/msg/String", "cannot read")
     mapping.write_text('[bag]\nmagnetic_topc = "/roboy/middleware/MagneticSensor"\n')
-    code, err = _cli(capsys, "import", bag, "-o", out, "--map", mapping)
-    _errors_in_one_line(code, err, "m.toml", "bag.magnetic_topc", "unknown key", "magnetic_topic")
+    r = cli(capsys, "import", bag, "-o", out, "--map", mapping)
+    _errors_in_one_line(r, "m.toml", "bag.magnetic_topc", "unknown key", "magnetic_topic")
 
     rig = tmp_path / "rig.toml"
     rig.write_text(
@@ -524,8 +512,8 @@ def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
             "",
         )
     )
-    code, err = _cli(capsys, "import", bag, "-o", out, "--rig", rig)
-    _errors_in_one_line(code, err, "3 sensors", "the source has 4")
+    r = cli(capsys, "import", bag, "-o", out, "--rig", rig)
+    _errors_in_one_line(r, "3 sensors", "the source has 4")
     assert not out.exists()
 
     # a bag whose only topic is a type import cannot read
@@ -540,23 +528,23 @@ def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
                 store.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"
             ),
         )
-    code, err = _cli(capsys, "import", only, "-o", out)
-    _errors_in_one_line(code, err, "no MagneticSensor topic", "/chatter (std_msgs/msg/String)")
+    r = cli(capsys, "import", only, "-o", out)
+    _errors_in_one_line(r, "no MagneticSensor topic", "/chatter (std_msgs/msg/String)")
 
     junk = tmp_path / "junk.bin"
     junk.write_bytes(bytes(range(256)) * 8)
-    code, err = _cli(capsys, "import", junk, "-o", out)
-    _errors_in_one_line(code, err, "junk.bin", "neither a ROS bag")
-    code, err = _cli(capsys, "import", tmp_path / "missing.bag", "-o", out)
-    _errors_in_one_line(code, err, "missing.bag", "no such file")
+    r = cli(capsys, "import", junk, "-o", out)
+    _errors_in_one_line(r, "junk.bin", "neither a ROS bag")
+    r = cli(capsys, "import", tmp_path / "missing.bag", "-o", out)
+    _errors_in_one_line(r, "missing.bag", "no such file")
 
     good = import_source(bag, tmp_path / "good.mcap", joint_id=0)
-    code, err = _cli(capsys, "import", good.path, "-o", out)
-    _errors_in_one_line(code, err, "already a joint-calib log")
-    code, err = _cli(capsys, "import", bag, "-o", good.path, "--joint-id", "0")
-    _errors_in_one_line(code, err, "already exists", "--force")
-    code, _ = _cli(capsys, "import", bag, "-o", good.path, "--joint-id", "0", "--force")
-    assert code == 0
+    r = cli(capsys, "import", good.path, "-o", out)
+    _errors_in_one_line(r, "already a joint-calib log")
+    r = cli(capsys, "import", bag, "-o", good.path, "--joint-id", "0")
+    _errors_in_one_line(r, "already exists", "--force")
+    r = cli(capsys, "import", bag, "-o", good.path, "--joint-id", "0", "--force")
+    assert r.code == 0
 
 
 @settings(max_examples=40, deadline=None)

@@ -12,7 +12,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from joint_calib.cli import main
 from joint_calib.collect.importers import import_source
 from joint_calib.collect.importers.text import (
     STYLE_MAPPING,
@@ -25,23 +24,16 @@ from joint_calib.collect.importers.text import (
 )
 from joint_calib.collect.log_format import SENSOR_ERROR_VALUE, SENSOR_MISSING, read_log
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
-
-from .conftest import run_cli
+from tests.helpers import CliResult, cli, run_cli
 
 MTIME_NS = 1_712_000_000_000_000_000  # the file's modification time: where a relative log ends
 
 
-def _cli(capsys: pytest.CaptureFixture[str], *args: object) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in args])
-    return int(exc.value.code or 0), capsys.readouterr().err
-
-
-def _one_error(code: int, err: str, *needles: str) -> None:
-    assert code == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+def _one_error(r: CliResult, *needles: str) -> None:
+    assert r.code == 2, r.err
+    lines = [ln for ln in r.err.splitlines() if ln.strip()]
     assert lines[-1].startswith("error: ") and all(ln.startswith("note: ") for ln in lines[:-1]), (
-        err
+        r.err
     )
     for needle in needles:
         assert needle in lines[-1], (needle, lines[-1])
@@ -353,33 +345,31 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     mapping = tmp_path / "m.toml"
 
     mapping.write_text('[[sensors]]\nx = "mx9"\ny = "my0"\nz = "mz0"\n')
-    code, err = _cli(capsys, "import", src, "-o", out, "--map", mapping)
-    _one_error(code, err, "m.toml", "sensors[0].x", "'mx9'", "not in d.log", "qx qy qz qw mx0")
+    r = cli(capsys, "import", src, "-o", out, "--map", mapping)
+    _one_error(r, "m.toml", "sensors[0].x", "'mx9'", "not in d.log", "qx qy qz qw mx0")
 
     mapping.write_text('[time]\ncolum = "t"\n')
-    code, err = _cli(capsys, "import", src, "-o", out, "--map", mapping)
-    _one_error(
-        code, err, "m.toml", "time.colum", "unknown key", "column, unit, rate_hz, wrap, start"
-    )
+    r = cli(capsys, "import", src, "-o", out, "--map", mapping)
+    _one_error(r, "m.toml", "time.colum", "unknown key", "column, unit, rate_hz, wrap, start")
 
     mapping.write_text('[[sensors]]\nx = "mx0"\ny = "my0"\nz = "mz0"\nunit = "mt"\n')
-    code, err = _cli(capsys, "import", src, "-o", out, "--map", mapping)
-    _one_error(code, err, "sensors[0].unit", "'mt'")
+    r = cli(capsys, "import", src, "-o", out, "--map", mapping)
+    _one_error(r, "sensors[0].unit", "'mt'")
 
     mapping.write_text('[ground_truth]\nkind = "quaternion"\ncolumns = ["qx", "qy", "qz"]\n')
-    code, err = _cli(capsys, "import", src, "-o", out, "--map", mapping)
-    _one_error(code, err, "ground_truth", "needs 4 columns")
+    r = cli(capsys, "import", src, "-o", out, "--map", mapping)
+    _one_error(r, "ground_truth", "needs 4 columns")
 
     nosensor = _write(tmp_path / "n.log", "time a b c", rng.normal(size=(5, 4)))
-    code, err = _cli(capsys, "import", nosensor, "-o", out)
-    _one_error(code, err, "n.log", "cannot tell which columns are sensor axes", "[[sensors]]")
+    r = cli(capsys, "import", nosensor, "-o", out)
+    _one_error(r, "n.log", "cannot tell which columns are sensor axes", "[[sensors]]")
 
     words = tmp_path / "w.log"
     words.write_text(
         "time mx0 my0 mz0\n1 a b c\n2 d e f\n"
     )  # sensor columns without a single number
-    code, err = _cli(capsys, "import", words, "-o", out)
-    _one_error(code, err, "w.log", "(mx0, my0, mz0)", "holds a number")
+    r = cli(capsys, "import", words, "-o", out)
+    _one_error(r, "w.log", "(mx0, my0, mz0)", "holds a number")
 
     fast = _write(
         tmp_path / "us.log", "time mx0 my0 mz0", np.c_[np.arange(10), rng.normal(size=(10, 3))]
@@ -387,15 +377,15 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     mapping.write_text(
         '[time]\ncolumn = "time"\nunit = "us"\n'
     )  # 1 µs apart: a wrong unit, not a 1 MHz sensor
-    code, err = _cli(capsys, "import", fast, "-o", out, "--map", mapping)
-    _one_error(code, err, "us.log", "magnetic readings arrive at 1e+06 Hz", "[time] unit")
+    r = cli(capsys, "import", fast, "-o", out, "--map", mapping)
+    _one_error(r, "us.log", "magnetic readings arrive at 1e+06 Hz", "[time] unit")
 
     noheader = _write(tmp_path / "h.log", None, rng.normal(size=(5, 4)))
-    code, err = _cli(capsys, "import", noheader, "-o", out)
-    _one_error(code, err, "h.log", "no header line", "--map")
+    r = cli(capsys, "import", noheader, "-o", out)
+    _one_error(r, "h.log", "no header line", "--map")
 
-    code, err = _cli(capsys, "import", src, "-o", out, "--map", tmp_path / "nope.toml")
-    _one_error(code, err, "nope.toml", "no such mapping file")
+    r = cli(capsys, "import", src, "-o", out, "--map", tmp_path / "nope.toml")
+    _one_error(r, "nope.toml", "no such mapping file")
     assert not out.exists()
 
     # where the log goes: a name that is not .mcap, a folder, a folder that is not there, a file
@@ -407,8 +397,8 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
         (tmp_path / "nope" / "o.mcap", "output folder"),
         (src / "o.mcap", "cannot create the log"),
     ):
-        code, err = _cli(capsys, "import", src, "-o", bad)
-        _one_error(code, err, str(bad), message)
+        r = cli(capsys, "import", src, "-o", bad)
+        _one_error(r, str(bad), message)
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         "d.log",
         "h.log",

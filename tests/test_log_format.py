@@ -27,8 +27,7 @@ from joint_calib.collect.log_format import (
     read_log,
 )
 from joint_calib.errors import LogError
-
-from .conftest import RECORDINGS
+from tests.helpers import RECORDINGS
 
 T0 = 1_765_000_000_000_000_000
 

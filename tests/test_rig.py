@@ -13,8 +13,7 @@ from hypothesis import strategies as st
 
 from joint_calib.errors import RigError
 from joint_calib.rig import PolygonLimits, default_rig_path, load_rig, points_in_polygon
-
-from .conftest import run_cli
+from tests.helpers import run_cli
 
 
 def _default() -> dict:

@@ -18,7 +18,6 @@ import torch
 from safetensors.torch import load_file
 
 from joint_calib.calibrate.dataset import load_dataset, write_dataset
-from joint_calib.cli import main
 from joint_calib.errors import ModelError, UserError
 from joint_calib.rotations import euler_to_quat, geodesic_angle_matrix
 from joint_calib.train import evaluate as ev
@@ -37,19 +36,13 @@ from joint_calib.train.predictions import read_predictions, write_predictions
 from joint_calib.train.streaming import JointEstimator
 from joint_calib.train.synthetic import make_synthetic_dataset, synthetic_frames
 from joint_calib.train.training import TrainSettings, train_model
+from tests.helpers import RECORDINGS, cli
 
 QUICK = {
     "mlp": dict(epochs=3, steps_per_epoch=25),
     "lstm": dict(epochs=3, steps_per_epoch=25),
     "dvbf": dict(epochs=3, steps_per_epoch=12, kl_anneal_steps=1),
 }
-
-
-def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in argv])
-    out = capsys.readouterr()
-    return exc.value.code, out.out, out.err
 
 
 @pytest.fixture(scope="module")
@@ -240,13 +233,13 @@ def test_corrupted_or_foreign_model_dir_is_exit_2_one_line(kind, trained, ds, tm
     model_dir = _break(kind, trained["mlp"][0], tmp_path / "m")
     with pytest.raises(ModelError):
         JointEstimator.load(model_dir)
-    code, _, err = run_cli(["evaluate", model_dir, ds.path, "--events", "0", "--no-speed"], capsys)
-    assert code == 2
-    lines = err.strip().splitlines()
+    r = cli(capsys, "evaluate", model_dir, ds.path, "--events", "0", "--no-speed")
+    assert r.code == 2
+    lines = r.err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and str(model_dir) in lines[0]
-    assert "Traceback" not in err
-    code, _, err = run_cli(["predict", model_dir, ds.path, "-o", tmp_path / "p.parquet"], capsys)
-    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "Traceback" not in r.err
+    r = cli(capsys, "predict", model_dir, ds.path, "-o", tmp_path / "p.parquet")
+    assert r.code == 2 and len(r.err.strip().splitlines()) == 1
 
 
 # ---- streaming ----------------------------------------------------------------------------------
@@ -338,21 +331,19 @@ def test_predictions_round_trip_and_reject_foreign_parquet(tmp_path):
 
 def test_predict_cli_on_a_dataset_with_export(trained, ds, tmp_path, capsys):
     model_dir = trained["lstm"][0]
-    code, _, err = run_cli(
-        [
-            "predict",
-            model_dir,
-            ds.path,
-            "-o",
-            tmp_path / "p.parquet",
-            "--export",
-            "onnx",
-            "--export-path",
-            tmp_path / "m.onnx",
-        ],
+    r = cli(
         capsys,
+        "predict",
+        model_dir,
+        ds.path,
+        "-o",
+        tmp_path / "p.parquet",
+        "--export",
+        "onnx",
+        "--export-path",
+        tmp_path / "m.onnx",
     )
-    assert code == 0, err
+    assert r.code == 0, r.err
     df, meta = read_predictions(tmp_path / "p.parquet")
     assert (
         len(df) == len(ds.frames) and meta["source_kind"] == "dataset" and meta["model"] == "lstm"
@@ -376,28 +367,22 @@ def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
     log = tmp_path / "a.mcap"
     record(load_rig(), log, duration_s=6, seed=2, speed="max")
     n = len(read_log(log, topics=["/magnetic"]).stream("/magnetic"))
-    code, _, err = run_cli(
-        ["predict", trained["dvbf"][0], log, "-o", tmp_path / "p.parquet"], capsys
-    )
-    assert code == 0, err
+    r = cli(capsys, "predict", trained["dvbf"][0], log, "-o", tmp_path / "p.parquet")
+    assert r.code == 0, r.err
     df, meta = read_predictions(tmp_path / "p.parquet")
     assert len(df) == n and meta["source_kind"] == "log"
     assert "error_deg" not in df.columns and df["pred_std"].notna().all()
     assert (np.diff(df["time_ns"].to_numpy()) > 0).all()
-    assert "warning" not in err  # a complete log
+    assert "warning" not in r.err  # a complete log
 
 
 def test_predict_cli_on_a_truncated_log_says_how_much_was_recovered(trained, tmp_path, capsys):
     from joint_calib.collect.log_format import read_log
 
-    from .conftest import RECORDINGS
-
     trunc = RECORDINGS / "truncated.mcap"
-    code, _, err = run_cli(
-        ["predict", trained["mlp"][0], trunc, "-o", tmp_path / "p.parquet"], capsys
-    )
-    assert code == 0, err
-    warning = next(line for line in err.splitlines() if line.startswith("warning: "))
+    r = cli(capsys, "predict", trained["mlp"][0], trunc, "-o", tmp_path / "p.parquet")
+    assert r.code == 0, r.err
+    warning = next(line for line in r.err.splitlines() if line.startswith("warning: "))
     assert "truncated" in warning and "last complete chunk" in warning and str(trunc) in warning
     n = len(read_log(trunc, topics=["/magnetic"]).stream("/magnetic"))
     assert (
@@ -408,22 +393,20 @@ def test_predict_cli_on_a_truncated_log_says_how_much_was_recovered(trained, tmp
 
 def test_evaluate_matches_an_independent_streaming_count(trained, ds, capsys):
     model_dir = trained["lstm"][0]
-    code, out, err = run_cli(
-        [
-            "evaluate",
-            model_dir,
-            trained["dvbf"][0],
-            ds.path,
-            "--json",
-            "--events",
-            "2",
-            "--speed-readings",
-            "300",
-        ],
+    r = cli(
         capsys,
+        "evaluate",
+        model_dir,
+        trained["dvbf"][0],
+        ds.path,
+        "--json",
+        "--events",
+        "2",
+        "--speed-readings",
+        "300",
     )
-    assert code == 0, err
-    res = json.loads(out)
+    assert r.code == 0, r.err
+    res = json.loads(r.out)
     lstm = next(m for m in res["models"] if m["model"] == "lstm")
     # recompute the test figures one reading at a time, resetting at each test segment
     rows = rows_from_dataset(ds)
@@ -476,10 +459,8 @@ def test_injected_events_are_the_same_for_every_model_and_do_what_they_say(ds):
 
 
 def test_train_cli_refuses_a_non_empty_model_dir(trained, ds, capsys):
-    code, _, err = run_cli(
-        ["train", ds.path, "--model", "mlp", "-o", trained["mlp"][0], "--epochs", "1"], capsys
-    )
-    assert code == 2 and "--force" in err
+    r = cli(capsys, "train", ds.path, "--model", "mlp", "-o", trained["mlp"][0], "--epochs", "1")
+    assert r.code == 2 and "--force" in r.err
 
 
 @pytest.mark.parametrize(
@@ -503,11 +484,9 @@ def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
     # these used to crash torch (--window 0, --lr -1, --seed -1) or silently train with
     # something else (a 0 falling back to the default, a negative time budget ending before
     # the first step: loss nan)
-    code, _, err = run_cli(
-        ["train", ds.path, "--model", "lstm", "-o", tmp_path / "m", *opts], capsys
-    )
-    lines = err.strip().splitlines()
-    assert code == 2 and len(lines) == 1 and lines[0].startswith(f"error: {opts[0]} "), err
+    r = cli(capsys, "train", ds.path, "--model", "lstm", "-o", tmp_path / "m", *opts)
+    lines = r.err.strip().splitlines()
+    assert r.code == 2 and len(lines) == 1 and lines[0].startswith(f"error: {opts[0]} "), r.err
     assert not (tmp_path / "m").exists()
 
 
@@ -525,12 +504,12 @@ def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
 def test_evaluate_cli_bad_options_are_exit_2_one_line(opts, trained, ds, capsys):
     # these used to be a traceback (--speed-readings 0, --seed -1)
     # or quietly skip robustness (--events -1)
-    code, out, err = run_cli(["evaluate", trained["mlp"][0], ds.path, *opts], capsys)
-    lines = err.strip().splitlines()
+    r = cli(capsys, "evaluate", trained["mlp"][0], ds.path, *opts)
+    lines = r.err.strip().splitlines()
     assert (
-        code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and opts[0] in lines[0]
-    ), err
-    assert out == ""
+        r.code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and opts[0] in lines[0]
+    ), r.err
+    assert r.out == ""
 
 
 def test_evaluate_on_a_split_without_valid_rows_and_predict_into_a_directory_are_errors(
@@ -539,69 +518,63 @@ def test_evaluate_on_a_split_without_valid_rows_and_predict_into_a_directory_are
     frames = ds.frames.copy()
     frames.loc[frames["split"] == "test", "split"] = "val"  # no test rows left
     no_test = write_dataset(tmp_path / "no-test", frames, dict(ds.info))
-    code, out, err = run_cli(
-        ["evaluate", trained["mlp"][0], no_test.path, "--no-speed", "--events", "0"], capsys
-    )
+    r = cli(capsys, "evaluate", trained["mlp"][0], no_test.path, "--no-speed", "--events", "0")
     assert (
-        code == 2 and "the test split holds no rows with valid ground truth" in err and out == ""
-    ), err
-    code, _, err = run_cli(["predict", trained["mlp"][0], ds.path, "-o", tmp_path], capsys)
-    assert code == 2 and "is a directory" in err and len(err.strip().splitlines()) == 1, err
-    assert "Traceback" not in err
-    code, _, err = run_cli(
-        ["predict", trained["mlp"][0], "--export", "onnx", "--export-path", tmp_path], capsys
-    )
+        r.code == 2
+        and "the test split holds no rows with valid ground truth" in r.err
+        and r.out == ""
+    ), r.err
+    r = cli(capsys, "predict", trained["mlp"][0], ds.path, "-o", tmp_path)
+    assert r.code == 2 and "is a directory" in r.err and len(r.err.strip().splitlines()) == 1, r.err
+    assert "Traceback" not in r.err
+    r = cli(capsys, "predict", trained["mlp"][0], "--export", "onnx", "--export-path", tmp_path)
     assert (
-        code == 2
-        and err.strip()
+        r.code == 2
+        and r.err.strip()
         == f"error: {tmp_path}: is a directory; --export-path names the file to write"
-    ), err
-    code, _, err = run_cli(
-        [
-            "predict",
-            trained["mlp"][0],
-            ds.path,
-            "-o",
-            no_test.path / "meta" / "info.json" / "p.parquet",
-        ],
+    ), r.err
+    r = cli(
         capsys,
+        "predict",
+        trained["mlp"][0],
+        ds.path,
+        "-o",
+        no_test.path / "meta" / "info.json" / "p.parquet",
     )
-    assert code == 2 and "is a file, not a folder" in err and len(err.strip().splitlines()) == 1, (
-        err
-    )
+    assert (
+        r.code == 2 and "is a file, not a folder" in r.err and len(r.err.strip().splitlines()) == 1
+    ), r.err
 
 
 def test_train_cli_never_writes_a_model_into_a_dataset_dir(ds, tmp_path, capsys):
     copy = tmp_path / "ds"
     shutil.copytree(ds.path, copy)
     before = sorted(p.name for p in copy.iterdir())
-    code, _, err = run_cli(
-        ["train", copy, "--model", "mlp", "-o", copy, "--epochs", "1", "--force"], capsys
-    )
-    assert code == 2 and "is a dataset directory" in err and str(copy) in err
+    r = cli(capsys, "train", copy, "--model", "mlp", "-o", copy, "--epochs", "1", "--force")
+    assert r.code == 2 and "is a dataset directory" in r.err and str(copy) in r.err
     assert sorted(p.name for p in copy.iterdir()) == before
 
 
 def test_train_cli_writes_a_model_dir(ds, tmp_path, capsys):
-    code, _, err = run_cli(
-        [
-            "train",
-            ds.path,
-            "--model",
-            "mlp",
-            "-o",
-            tmp_path / "m",
-            "--epochs",
-            "2",
-            "--steps-per-epoch",
-            "5",
-            "--seed",
-            "1",
-        ],
+    r = cli(
         capsys,
+        "train",
+        ds.path,
+        "--model",
+        "mlp",
+        "-o",
+        tmp_path / "m",
+        "--epochs",
+        "2",
+        "--steps-per-epoch",
+        "5",
+        "--seed",
+        "1",
     )
-    assert code == 0, err
-    assert "test geodesic RMSE" in err and "epoch 2/2" in err  # plain progress lines when not a TTY
+    assert r.code == 0, r.err
+    assert (
+        "test geodesic RMSE" in r.err and "epoch 2/2" in r.err
+    )  # plain progress lines when not a TTY
     assert {p.name for p in (tmp_path / "m").iterdir()} == {
         "model.safetensors",
         "config.json",
@@ -647,21 +620,19 @@ def test_evaluate_table_is_unwrapped_when_piped_and_rates_carry_no_decimals(trai
         "–",
         "1132",
     )
-    code, out, err = run_cli(
-        [
-            "evaluate",
-            trained["mlp"][0],
-            trained["lstm"][0],
-            ds.path,
-            "--events",
-            "2",
-            "--speed-readings",
-            "50",
-        ],
+    r = cli(
         capsys,
+        "evaluate",
+        trained["mlp"][0],
+        trained["lstm"][0],
+        ds.path,
+        "--events",
+        "2",
+        "--speed-readings",
+        "50",
     )
-    assert code == 0, err
+    assert r.code == 0, r.err
     # the longest label stays on one line (the table used to wrap at 80 columns in a pipe or CI log)
-    assert any("error_value: error increase near event (°)" in line for line in out.splitlines())
-    hz = next(line for line in out.splitlines() if "stream sustained (Hz)" in line)
+    assert any("error_value: error increase near event (°)" in line for line in r.out.splitlines())
+    hz = next(line for line in r.out.splitlines() if "stream sustained (Hz)" in line)
     assert "." not in hz

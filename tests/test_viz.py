@@ -46,8 +46,8 @@ from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_quat
 from joint_calib.viz.columns import state_changes
 from joint_calib.viz.log_view import Mounting, sensor_status_labels, tracker_state_labels
+from tests.helpers import REPO, CliResult, cli, run_cli
 
-REPO = Path(__file__).resolve().parents[1]
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 T0 = 1_760_000_000_000_000_000
 MOUNT_X = Rotation.from_euler("xyz", [20, -35, 110], degrees=True)
@@ -177,16 +177,6 @@ def write_log(
     }
 
 
-def viz_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "joint_calib", "viz", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=REPO,
-    )
-
-
 def read_rrd(path: Path) -> tuple[dict[str, int], dict[str, list], dict[str, set[str]]]:
     """Rows per entity (time-varying chunks), the values of each time-varying component, and
     the components logged statically per entity."""
@@ -221,7 +211,7 @@ def sim_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 def sim_rrd(sim_log: tuple[Path, dict]) -> tuple[Path, subprocess.CompletedProcess]:
     log_path, _ = sim_log
     out = log_path.with_name("sim.rrd")
-    return out, viz_cli(str(log_path), "--save", str(out))
+    return out, run_cli("viz", str(log_path), "--save", str(out), timeout=120, cwd=REPO)
 
 
 def test_log_to_rrd_verifies_and_holds_one_row_per_message(sim_log, sim_rrd):
@@ -386,7 +376,9 @@ def test_calibration_file_maps_relative_orientation_to_joint_angles(tmp_path):
         )
     )
     out = tmp_path / "real.rrd"
-    proc = viz_cli(str(log_path), "--calibration", str(cal), "--save", str(out))
+    proc = run_cli(
+        "viz", str(log_path), "--calibration", str(cal), "--save", str(out), timeout=120, cwd=REPO
+    )
     assert proc.returncode == 0, proc.stderr
     _, values, _ = read_rrd(out)
     q1 = np.array([v[0] for v in values["/angles/q1/trackers:Scalars:scalars"]], dtype=float)
@@ -432,31 +424,18 @@ def test_mounting_inverts_the_frame_chain(q):
     assert (back.inv() * Rotation.from_euler("xyz", q)).magnitude()[0] < 1e-9
 
 
-def _error_line(proc: subprocess.CompletedProcess) -> str:
+def _error_line(r: CliResult) -> str:
     """The CLI's user error: exit 2, no traceback, one `error:` line (after any progress lines)."""
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
-    assert len(errors) == 1 and proc.stderr.strip().splitlines()[-1] == errors[0]
+    assert r.code == 2, r.err
+    assert "Traceback" not in r.err
+    errors = [line for line in r.err.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and r.err.strip().splitlines()[-1] == errors[0]
     return errors[0]
-
-
-def viz_in_process(capsys: pytest.CaptureFixture, *args: str) -> subprocess.CompletedProcess:
-    """`joint-calib viz` through the real entry point, in this process (no interpreter start-up)."""
-    from joint_calib.cli import main
-
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exit_:
-        main(["viz", *args])
-    out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(
-        ["joint-calib", "viz", *args], int(exit_.value.code or 0), out, err
-    )
 
 
 def test_bad_inputs_are_one_line_errors(tmp_path, sim_log, capsys):
     def run(*args: str) -> str:
-        return _error_line(viz_in_process(capsys, *args))
+        return _error_line(cli(capsys, "viz", *args))
 
     not_mcap = tmp_path / "x.mcap"
     not_mcap.write_text("hello")
@@ -479,9 +458,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path, sim_log, capsys):
     )
     assert (
         "choose one of"
-        in viz_in_process(
-            capsys, str(log_path), "--save", str(tmp_path / "z.rrd"), "--serve"
-        ).stderr
+        in cli(capsys, "viz", str(log_path), "--save", str(tmp_path / "z.rrd"), "--serve").err
     )
 
 
@@ -498,7 +475,7 @@ def test_spawn_without_a_display_says_what_to_do_instead(sim_log):
         cwd=REPO,
         env=env,
     )
-    line = _error_line(proc)
+    line = _error_line(CliResult(proc.returncode, proc.stdout, proc.stderr))
     assert "--serve" in line and "--save" in line
 
 
@@ -559,7 +536,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory):
 
 def test_dataset_shows_truth_split_and_flags(dataset, tmp_path):
     out = tmp_path / "ds.rrd"
-    proc = viz_cli(str(dataset.path), "--save", str(out))
+    proc = run_cli("viz", str(dataset.path), "--save", str(out), timeout=120, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
     assert (
         subprocess.run(
@@ -636,7 +613,16 @@ def test_predictions_on_a_dataset_add_angles_error_and_a_second_ball(dataset, tm
     pred_path = tmp_path / "pred.parquet"
     quat = write_predictions_for(dataset.frames, pred_path, with_truth=True)
     out = tmp_path / "pred.rrd"
-    proc = viz_cli(str(dataset.path), "--predictions", str(pred_path), "--save", str(out))
+    proc = run_cli(
+        "viz",
+        str(dataset.path),
+        "--predictions",
+        str(pred_path),
+        "--save",
+        str(out),
+        timeout=120,
+        cwd=REPO,
+    )
     assert proc.returncode == 0, proc.stderr
     rows, values, static = read_rrd(out)
     n = len(dataset.frames)
@@ -678,7 +664,16 @@ def test_predictions_on_a_log_are_compared_with_its_truth(sim_log, tmp_path):
     pred_path = tmp_path / "pred_log.parquet"
     write_predictions_for(frames, pred_path, with_truth=False, offset_deg=5.0)
     out = tmp_path / "pred_log.rrd"
-    proc = viz_cli(str(log_path), "--predictions", str(pred_path), "--save", str(out))
+    proc = run_cli(
+        "viz",
+        str(log_path),
+        "--predictions",
+        str(pred_path),
+        "--save",
+        str(out),
+        timeout=120,
+        cwd=REPO,
+    )
     assert proc.returncode == 0, proc.stderr
     rows, values, _ = read_rrd(out)
     err = np.array([v[0] for v in values["/error/geodesic_deg:Scalars:scalars"]], dtype=float)
@@ -690,8 +685,9 @@ def test_a_file_that_is_not_predictions_is_a_one_line_error(dataset, tmp_path, c
     bogus = tmp_path / "bogus.parquet"
     dataset.frames.to_parquet(bogus)
     line = _error_line(
-        viz_in_process(
+        cli(
             capsys,
+            "viz",
             str(dataset.path),
             "--predictions",
             str(bogus),
@@ -711,9 +707,7 @@ def test_predictions_of_another_session_are_a_one_line_error(dataset, tmp_path, 
     write_predictions_for(elsewhere, pred_path, with_truth=False)
     out = tmp_path / "o.rrd"
     line = _error_line(
-        viz_in_process(
-            capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)
-        )
+        cli(capsys, "viz", str(dataset.path), "--predictions", str(pred_path), "--save", str(out))
     )
     assert "span no time of the reviewed source" in line and str(pred_path) in line
     assert not out.exists()
@@ -721,9 +715,9 @@ def test_predictions_of_another_session_are_a_one_line_error(dataset, tmp_path, 
     half = frames.iloc[: len(frames) // 2]
     write_predictions_for(half, pred_path, with_truth=False)
     assert (
-        viz_in_process(
-            capsys, str(dataset.path), "--predictions", str(pred_path), "--save", str(out)
-        ).returncode
+        cli(
+            capsys, "viz", str(dataset.path), "--predictions", str(pred_path), "--save", str(out)
+        ).code
         == 0
     )
 
@@ -823,8 +817,9 @@ def test_serve_on_a_busy_port_is_a_one_line_error(sim_log, capsys):
         busy.listen()
         port = busy.getsockname()[1]
         line = _error_line(
-            viz_in_process(
+            cli(
                 capsys,
+                "viz",
                 str(log_path),
                 "--serve",
                 "--grpc-port",
@@ -842,7 +837,7 @@ def test_sample_logs_convert_with_one_row_per_message(name, tmp_path):
     log_path = REPO / "recordings" / name
     assert log_path.exists(), f"{log_path} missing (python recordings/make_recordings.py)"
     out = tmp_path / "sample.rrd"
-    proc = viz_cli(str(log_path), "--save", str(out))
+    proc = run_cli("viz", str(log_path), "--save", str(out), timeout=120, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
     assert (
         subprocess.run(
