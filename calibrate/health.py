@@ -8,7 +8,7 @@ Magnetic flags per sensor and sample (bit set in :data:`FLAG_NAMES`):
 * ``missing`` — NaN or the driver's missing bit (NACK, device gone).
 * ``driver_status`` — any other status bit the driver set (parity, a reset before the reading).
 * ``error_value`` — all three axes at the TLE493D's -2048 LSB error value (-266.24 mT at
-  0.13 mT/LSB; joint-facts.md) or the driver's error bit.
+  0.13 mT/LSB; TLE493D-W2B6 user manual) or the driver's error bit.
 * ``saturated`` — an axis at ±range (±160 mT) or the driver's saturation bit.
 * ``frozen`` — the same reading (all three axes bit-identical) for at least
   :data:`FROZEN_MIN_RUN` consecutive samples, or a frame counter that did not advance, or the
@@ -344,7 +344,7 @@ def tracker_health(
     ``max_speed_rad_s`` bounds how fast the joint can turn (a faster relative orientation is a
     tracking jump). After every tracking loss, polls for ``settle_s`` are marked settling if the
     pose on reacquisition jumped (Vive trackers are known to come back with an offset that then
-    decays, joint-facts.md); reacquisitions that land where the motion predicts are not marked.
+    decays); reacquisitions that land where the motion predicts are not marked.
     """
     t_ns = np.asarray(t_ns, np.int64)
     n = len(t_ns)

@@ -38,7 +38,7 @@ from .inference import predict_rows
 from .metrics import EVAL_WARMUP, accuracy, eval_rows
 from .streaming import JointEstimator
 
-ERROR_VALUE_MT = -266.24  # joint-facts: -2048 LSB × 0.13 mT/LSB on every axis
+ERROR_VALUE_MT = -266.24  # TLE493D-W2B6: -2048 LSB × 0.13 mT/LSB on every axis
 DEFAULT_SPIKE_MT = 20.0  # the simulator's default spike_size_mT
 EVENT_HORIZON_S = 1.0
 EVENT_SPACING_S = 3.0

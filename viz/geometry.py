@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from joint_calib.rig import Rig, load_rig
 
 BALL_RADIUS_M = 0.020
-"""The ball is ~40 mm across (joint-facts.md, "three magnet" layout); the rig file has no radius."""
+"""The ball is ~40 mm across (the paper's "three magnet" layout); the rig file has no radius."""
 
 FIELD_ARROW_M_PER_MT = 0.0006
 """Length of a field arrow per mT: 35 mT (the strongest field at a sensor) draws about 2 cm."""

@@ -110,8 +110,8 @@ _LOG_LEVELS = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
 
 @dataclass(frozen=True)
 class Mounting:
-    """The two tracker mounting rotations: R_rel = X · R(q) · Y (see the
-    brief's frame semantics)."""
+    """The two tracker mounting rotations: R_rel = X · R(q) · Y (X maps the base
+    tracker's frame to the joint's base, Y the moving link to the moving tracker)."""
 
     base_quat: np.ndarray  # X: base tracker → joint base (socket) frame, (x, y, z, w)
     moving_quat: np.ndarray  # Y: moving link (ball) → moving tracker

@@ -5,7 +5,7 @@ The base tracker (torso) and the moving tracker (upper arm) are found by their s
 Each poll is ONE ``IVRSystem.getDeviceToAbsoluteTrackingPose`` call, so both poses describe the
 same instant; with each pose the driver records ``bPoseIsValid``, ``bDeviceIsConnected`` and
 ``eTrackingResult``. A poll is stamped with the host time of the call (log and publish time);
-the poses themselves are about 22 ms old (joint-facts.md), which calibrate's time alignment
+the poses themselves are about 22 ms old (published Vive latency), which calibrate's time alignment
 absorbs. Polls run at ``trackers.rate_hz`` on the recorder's clock.
 
 Rotation: OpenVR hands out a float32 3×4 ``[R|t]``. Its 3×3 block is orthonormalised (nearest

@@ -58,10 +58,10 @@ __all__ = [
 
 Say = Callable[[str], None]
 
-# The firmware's error reading: -2048 LSB on every axis at 0.13 mT/LSB (joint-facts.md).
+# The firmware's error reading: -2048 LSB on every axis at 0.13 mT/LSB (TLE493D-W2B6 user manual).
 ERROR_VALUE_MT = -266.24
 
-# Joint names by the id the robot uses in its messages (joint-facts.md: ids 0..4).
+# Joint names by the id the robot uses in its messages (Roboy's ROS code: ids 0..4).
 ROBOT_JOINTS = ("shoulder_left", "shoulder_right", "head", "hand_left", "hand_right")
 
 SOURCE_ROS1 = "ros1-bag"

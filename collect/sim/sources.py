@@ -55,7 +55,7 @@ STREAM_TRACKER_DROPOUT = 0x310  # + tracker index
 
 ERROR_VALUE_LSB = -2048  # TLE493D: every axis at -2048 LSB (-266.24 mT at 0.13 mT/LSB)
 RAW_MAX_LSB = 2047  # 12-bit signed
-TEMP_LSB_K = 0.24  # TLE493D temperature: 0.24 K/LSB (joint-facts.md)
+TEMP_LSB_K = 0.24  # TLE493D temperature: 0.24 K/LSB (TLE493D-W2B6 user manual)
 TEMPERATURE_PERIOD_S = 300.0  # the temperature wanders over minutes
 JUMP_FLAG_MIN_DEG = 0.01  # truth flags a jump while its residual offset is above the noise
 
