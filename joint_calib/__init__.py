@@ -5,11 +5,8 @@ rotation conventions (:mod:`joint_calib.rotations`), user-facing errors
 (:mod:`joint_calib.errors`) and the ``joint-calib`` command line (:mod:`joint_calib.cli`).
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("joint-calib")
-except PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+unknown"
+# The one place the version is written (pyproject.toml reads it from here); no
+# importlib.metadata at start-up, which costs every command tens of milliseconds.
+__version__ = "0.1.0"
 
 __all__ = ["__version__"]

@@ -7,7 +7,9 @@ heavy imports (torch, rerun) are paid only by the commands that need them.
 
 from __future__ import annotations
 
+import difflib
 import importlib
+import os
 import sys
 
 import click
@@ -70,7 +72,19 @@ class _LazyGroup(click.Group):
             return None
         target, _ = COMMANDS[name]
         module, attr = target.split(":")
-        return getattr(importlib.import_module(module), attr)
+        command = getattr(importlib.import_module(module), attr)
+        _rich_pipe_safe()
+        return command
+
+    def resolve_command(
+        self, ctx: click.Context, args: list[str]
+    ) -> tuple[str | None, click.Command | None, list[str]]:
+        name = args[0] if args else ""
+        if name and name not in COMMANDS and not name.startswith("-"):
+            close = difflib.get_close_matches(name, list(COMMANDS), n=2, cutoff=0.6)
+            hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+            ctx.fail(f"No such command {name!r}.{hint}")
+        return super().resolve_command(ctx, args)
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         # One line per command without importing every stage.
@@ -147,7 +161,30 @@ def main(argv: list[str] | None = None) -> None:
     except click.exceptions.Exit as err:
         sys.exit(err.exit_code)
     except BrokenPipeError:
-        sys.exit(0)
+        _quiet_broken_pipe()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _quiet_broken_pipe()
+    sys.exit(0)
+
+
+def _rich_pipe_safe() -> None:
+    # rich ends the process with exit code 1 when the reader of stdout goes away; for us a closed
+    # pipe is no error. Patched here, when a command runs, so `--help` never pays rich's import.
+    from rich.console import Console
+
+    Console.on_broken_pipe = lambda self: _quiet_broken_pipe()  # type: ignore[method-assign]
+
+
+def _quiet_broken_pipe() -> None:
+    """The reader went away (``joint-calib info LOG | head -1``): not an error.
+
+    Python would flush stdout again at exit and fail on the closed pipe, so stdout is pointed at
+    /dev/null first (the recipe of Python's own signal documentation).
+    """
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
     sys.exit(0)
 
 

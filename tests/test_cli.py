@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from joint_calib import __version__
 from joint_calib.cli import COMMANDS
-from tests.helpers import run_cli
+from tests.helpers import RECORDINGS, cli, run_cli
 
 
 def test_help_lists_every_command_with_one_line() -> None:
@@ -37,3 +37,39 @@ def test_usage_error_exits_2_with_one_line() -> None:
     assert res.returncode == 2 and "Traceback" not in res.stderr
     res = run_cli("no-such-command")
     assert res.returncode == 2
+
+
+def test_a_mistyped_command_gets_did_you_mean(capsys) -> None:
+    r = cli(capsys, "colect", "-o", "x.mcap")
+    assert r.code == 2 and "Did you mean 'collect'?" in r.error_line
+    assert "Did you mean" not in cli(capsys, "frobnicate").error_line  # nothing close: no guess
+
+
+def test_every_option_of_every_command_has_help_text() -> None:
+    import importlib
+
+    import click
+
+    for name, (target, _) in COMMANDS.items():
+        module, attr = target.split(":")
+        command = getattr(importlib.import_module(module), attr)
+        for param in command.params:
+            if isinstance(param, click.Option) and not param.hidden:
+                assert (param.help or "").strip(), f"{name} {param.opts[0]} has no help text"
+
+
+def test_a_closed_pipe_is_not_an_error() -> None:
+    # `joint-calib info LOG | head -1`: the reader leaves after one line
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "joint_calib", "info", str(RECORDINGS / "clean.mcap")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None and proc.stdout.readline()
+    proc.stdout.close()
+    err = proc.stderr.read().decode() if proc.stderr else ""
+    assert proc.wait(timeout=60) == 0, err
+    assert "Traceback" not in err and "Exception ignored" not in err

@@ -51,7 +51,13 @@ MODEL_CHOICES = ["mlp", "lstm", "dvbf"]
     show_default=True,
     help="Seed for initialisation, shuffling and dropout.",
 )
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option(
+    "--device",
+    type=click.Choice(["cpu", "cuda"]),
+    default="cpu",
+    show_default=True,
+    help="Where torch trains: the CPU, or an NVIDIA GPU when one is present.",
+)
 @click.option(
     "--batch-size",
     type=int,
@@ -190,7 +196,11 @@ def train(
     metavar="MODEL_DIR... DATASET",
 )
 @click.option(
-    "--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True
+    "--split",
+    type=click.Choice(["train", "val", "test"]),
+    default="test",
+    show_default=True,
+    help="Which split of the dataset to evaluate on.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object with every figure.")
 @click.option(
@@ -216,7 +226,13 @@ def train(
     help="Seed for choosing and shaping the events.",
 )
 @click.option("--no-speed", is_flag=True, help="Skip the streaming/batch speed measurement.")
-@click.option("--speed-readings", type=int, default=3000, show_default=True)
+@click.option(
+    "--speed-readings",
+    type=int,
+    default=3000,
+    show_default=True,
+    help="Readings streamed one at a time to measure latency and sustained rate.",
+)
 def evaluate(
     paths: tuple[Path, ...],
     split: str,
