@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -33,9 +34,13 @@ def test_every_package_folder_is_listed_and_mapped_under_joint_calib() -> None:
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
+    # built from a copy, so setuptools' build/ and egg-info never land in the checkout
+    src = tmp_path_factory.mktemp("src") / "joint-calib"
+    skip = (".git", ".venv", "build", "*.egg-info", "recordings", "demo", ".hypothesis", "*.mcap")
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(*skip, "__pycache__"))
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-         "-w", str(out), str(REPO)],
+         "-w", str(out), str(src)],
         check=True, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     (found,) = out.glob("joint_calib-*.whl")
