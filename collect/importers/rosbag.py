@@ -33,6 +33,7 @@ import numpy as np
 from joint_calib.collect.log_format import (
     TRACKING_RUNNING_OK,
     TRACKING_UNINITIALIZED,
+    JointOrientationBatch,
     MagneticBatch,
     TargetBatch,
     TrackerBatch,
@@ -211,6 +212,32 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+@dataclass
+class _Roles:
+    """Which topic plays which part, and what the bag holds (``topics``: topic -> msgtype)."""
+
+    topics: dict[str, str]
+    kinds: dict[str, str | None]
+    magnetic: list[str]
+    target: str | None
+    ground_truth: str | None
+    poses: list[str]
+    tf: list[str]
+    ignored: list[str]
+
+
+@dataclass
+class _Messages:
+    """What one pass over the bag collected, per role."""
+
+    magnetic: list[tuple[int, int, int, Any, Any, Any, Any]] = field(default_factory=list)
+    joint_states: dict[str, list[tuple[int, int, tuple[str, ...], Any]]] = field(
+        default_factory=dict
+    )
+    series: dict[str, PoseSeries] = field(default_factory=dict)
+    gt_pose: PoseSeries | None = None
+
+
 def _read_open_bag(
     reader: Any,
     path: Path,
@@ -228,6 +255,60 @@ def _read_open_bag(
         tell(line)
         notes.append(line)
 
+    roles = _bag_roles(reader, path, bm, note, map_path)
+    got = _scan_messages(reader, path, bm, roles)
+    joint_id, present, mag, sensor_ids = _joint_magnetic(got, roles, joint_id, rig, path, note)
+    targets, jo = _bag_ground_truth(got, roles, bm, rig, path)
+    trackers, names = _trackers(got.series, bm, rig, note, path, map_path, have_gt=jo is not None)
+
+    effective = mapping.model_copy(
+        update={
+            "bag": bm.model_copy(
+                update={
+                    "joint_id": joint_id,
+                    "magnetic_topic": (
+                        roles.magnetic[0] if len(roles.magnetic) == 1 else bm.magnetic_topic
+                    ),
+                    "target_topic": roles.target,
+                    "ground_truth_topic": roles.ground_truth,
+                    "base": names[0] if trackers is not None else bm.base,
+                    "moving": names[1] if trackers is not None else bm.moving,
+                }
+            )
+        }
+    )
+    details = {
+        "topics": roles.topics,
+        "magnetic_topics": roles.magnetic,
+        "target_topic": roles.target,
+        "ground_truth_topic": roles.ground_truth,
+        "tracker_frames": sorted(got.series),
+        "ignored_topics": roles.ignored,
+        "joint_ids_present": present,
+    }
+    if jo is None and trackers is None:
+        note(
+            "no ground truth (no joint-state topic, no tracker poses); "
+            "the log can be predicted on but not aligned for training"
+        )
+    return ImportedData(
+        source_kind=kind,
+        header_style=f"{kind} topics",
+        mapping=effective,
+        sensor_ids=sensor_ids,
+        magnetic=mag,
+        joint_id=joint_id,
+        targets=targets,
+        trackers=trackers,
+        tracker_names=names,
+        joint_orientation=jo,
+        notes=notes,
+        details=details,
+    )
+
+
+def _bag_roles(reader: Any, path: Path, bm: BagMap, note: Say, map_path: str | Path) -> _Roles:
+    """Which topics play which role: the mapping's, else recognised by type and name."""
     topics: dict[str, str] = {}  # topic -> msgtype
     kinds: dict[str, str | None] = {}
     for conn in reader.connections:
@@ -251,7 +332,6 @@ def _read_open_bag(
             )
         return topic
 
-    # -- which topics play which role
     mag_topics = (
         [need(bm.magnetic_topic, "magnetic_topic", (KIND_MAGNETIC,), "magnetic readings")]
         if bm.magnetic_topic
@@ -276,31 +356,9 @@ def _read_open_bag(
         t for t, k in kinds.items() if k == KIND_JOINT_STATE and t not in (target_topic, gt_topic)
     ]
     if target_topic is None:
-        cands = [t for t in js if _TARGET_HINT.search(t)]
-        if len(cands) == 1:
-            target_topic = cands[0]
-            note(f"targets: {target_topic} (JointState; its name reads as a command)")
-        elif len(cands) > 1:
-            note(
-                f"several target-like JointState topics ({', '.join(cands)}); none imported as "
-                "targets (set [bag] target_topic)"
-            )
+        target_topic = _guess_target(js, note)
     if gt_topic is None and bm.ground_truth_topic is None:
-        rest = [t for t in js if t != target_topic and not _TARGET_HINT.search(t)]
-        truthy = [t for t in rest if _TRUTH_HINT.search(t) and not _NOT_TRUTH_HINT.search(t)]
-        plain = [t for t in rest if not _NOT_TRUTH_HINT.search(t)]
-        pick = truthy if len(truthy) == 1 else plain if len(plain) == 1 else []
-        if pick:
-            gt_topic = pick[0]
-            note(
-                f"ground truth: {gt_topic} (a JointState that is not a command; "
-                "taken as the tracker-derived joint state)"
-            )
-        elif rest:
-            note(
-                f"JointState topics {', '.join(rest)} not imported: cannot tell which is ground "
-                "truth (set [bag] ground_truth_topic)"
-            )
+        gt_topic = _guess_ground_truth(js, target_topic, note)
     pose_topics = [
         t for t, k in kinds.items() if k in (KIND_POSE, KIND_TRANSFORM) and t != gt_topic
     ]
@@ -312,22 +370,66 @@ def _read_open_bag(
     )
     if ignored:
         note("topics not imported: " + ", ".join(f"{t} ({topics[t]})" for t in ignored))
+    return _Roles(
+        topics,
+        kinds,
+        [t for t in mag_topics if t is not None],
+        target_topic,
+        gt_topic,
+        pose_topics,
+        tf_topics,
+        ignored,
+    )
 
-    # -- one pass over the messages we need
+
+def _guess_target(js: list[str], note: Say) -> str | None:
+    cands = [t for t in js if _TARGET_HINT.search(t)]
+    if len(cands) == 1:
+        note(f"targets: {cands[0]} (JointState; its name reads as a command)")
+        return cands[0]
+    if len(cands) > 1:
+        note(
+            f"several target-like JointState topics ({', '.join(cands)}); none imported as "
+            "targets (set [bag] target_topic)"
+        )
+    return None
+
+
+def _guess_ground_truth(js: list[str], target_topic: str | None, note: Say) -> str | None:
+    rest = [t for t in js if t != target_topic and not _TARGET_HINT.search(t)]
+    truthy = [t for t in rest if _TRUTH_HINT.search(t) and not _NOT_TRUTH_HINT.search(t)]
+    plain = [t for t in rest if not _NOT_TRUTH_HINT.search(t)]
+    pick = truthy if len(truthy) == 1 else plain if len(plain) == 1 else []
+    if pick:
+        note(
+            f"ground truth: {pick[0]} (a JointState that is not a command; "
+            "taken as the tracker-derived joint state)"
+        )
+        return pick[0]
+    if rest:
+        note(
+            f"JointState topics {', '.join(rest)} not imported: cannot tell which is ground "
+            "truth (set [bag] ground_truth_topic)"
+        )
+    return None
+
+
+def _scan_messages(reader: Any, path: Path, bm: BagMap, roles: _Roles) -> _Messages:
+    """One pass over the messages of the topics in use, collected per role."""
+    kinds = roles.kinds
     wanted = (
-        set(mag_topics)
-        | {t for t in (target_topic, gt_topic) if t}
-        | set(pose_topics)
-        | set(tf_topics)
+        set(roles.magnetic)
+        | {t for t in (roles.target, roles.ground_truth) if t}
+        | set(roles.poses)
+        | set(roles.tf)
     )
     conns = [c for c in reader.connections if c.topic in wanted]
     total = sum(c.msgcount for c in conns)
-    mag_rows: list[tuple[int, int, int, Any, Any, Any, Any]] = []
-    js_rows: dict[str, list[tuple[int, int, tuple[str, ...], Any]]] = {
-        t: [] for t in (target_topic, gt_topic) if t and kinds[t] == KIND_JOINT_STATE
-    }
-    series: dict[str, PoseSeries] = {}
-    gt_pose: PoseSeries | None = None
+    got = _Messages(
+        joint_states={
+            t: [] for t in (roles.target, roles.ground_truth) if t and kinds[t] == KIND_JOINT_STATE
+        }
+    )
     for conn, t_log, raw in _progress(
         reader.messages(connections=conns), total, f"reading {path.name}"
     ):
@@ -344,7 +446,7 @@ def _read_open_bag(
         pub = stamp if stamp > 0 else t_log
         if k == KIND_MAGNETIC:
             sid = getattr(msg, "sensor_id", None)
-            mag_rows.append(
+            got.magnetic.append(
                 (
                     t_log,
                     pub,
@@ -356,30 +458,15 @@ def _read_open_bag(
                 )
             )
         elif k == KIND_JOINT_STATE:
-            js_rows[conn.topic].append((t_log, pub, tuple(msg.name), msg.position))
+            got.joint_states[conn.topic].append((t_log, pub, tuple(msg.name), msg.position))
         elif k in (KIND_POSE, KIND_TRANSFORM):
-            if conn.topic == gt_topic:
-                if gt_pose is None:
-                    gt_pose = PoseSeries(
-                        conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic
-                    )
-                s = gt_pose
-            else:
-                s = series.get(conn.topic) or series.setdefault(
-                    conn.topic,
-                    PoseSeries(conn.topic, msg.header.frame_id.lstrip("/"), topic=conn.topic),
-                )
-            if k == KIND_POSE:
-                p, o = msg.pose.position, msg.pose.orientation
-            else:
-                p, o = msg.transform.translation, msg.transform.rotation
-            _add_pose(s, t_log, pub, p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+            _add_pose_message(got, conn.topic, k, msg, t_log, pub, roles.ground_truth)
         elif k == KIND_TF:
             for ts in msg.transforms:
                 child = ts.child_frame_id.lstrip("/")
-                s = series.get(child)
+                s = got.series.get(child)
                 if s is None:
-                    s = series[child] = PoseSeries(
+                    s = got.series[child] = PoseSeries(
                         child, ts.header.frame_id.lstrip("/"), topic=conn.topic
                     )
                 st = _stamp_ns(ts) if bm.header_stamps else 0
@@ -387,11 +474,36 @@ def _read_open_bag(
                 _add_pose(
                     s, t_log, st if st > 0 else t_log, tr.x, tr.y, tr.z, ro.x, ro.y, ro.z, ro.w
                 )
+    return got
 
-    # -- magnetic readings of this joint
+
+def _add_pose_message(
+    got: _Messages, topic: str, k: str, msg: Any, t_log: int, pub: int, gt_topic: str | None
+) -> None:
+    """A PoseStamped / TransformStamped message: ground truth, or one more tracker pose."""
+    if topic == gt_topic:
+        if got.gt_pose is None:
+            got.gt_pose = PoseSeries(topic, msg.header.frame_id.lstrip("/"), topic=topic)
+        s = got.gt_pose
+    else:
+        s = got.series.get(topic) or got.series.setdefault(
+            topic, PoseSeries(topic, msg.header.frame_id.lstrip("/"), topic=topic)
+        )
+    if k == KIND_POSE:
+        p, o = msg.pose.position, msg.pose.orientation
+    else:
+        p, o = msg.transform.translation, msg.transform.rotation
+    _add_pose(s, t_log, pub, p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+
+
+def _joint_magnetic(
+    got: _Messages, roles: _Roles, joint_id: int | None, rig: Rig, path: Path, note: Say
+) -> tuple[int, list[int], MagneticBatch, list[int]]:
+    """This joint's magnetic readings: ``(joint id, ids present, readings, sensor ids)``."""
+    mag_rows = got.magnetic
     if not mag_rows:
         raise LogError(
-            f"the MagneticSensor topic {', '.join(mag_topics)} holds no messages", path=path
+            f"the MagneticSensor topic {', '.join(roles.magnetic)} holds no messages", path=path
         )
     ids = np.fromiter((r[2] for r in mag_rows), dtype=np.int64, count=len(mag_rows))
     present = sorted(int(v) for v in np.unique(ids))
@@ -415,82 +527,45 @@ def _read_open_bag(
             f"joint {joint_id}: {len(sel)} of {len(mag_rows)} MagneticSensor messages (ids "
             f"present: {present})"
         )
-    rows = [mag_rows[i] for i in sel]
-    mag, sensor_ids = _magnetic(rows, rig, note)
+    mag, sensor_ids = _magnetic([mag_rows[i] for i in sel], rig, note)
     note(
-        f"magnetic: {', '.join(mag_topics)} → {len(sensor_ids)} sensors (ids {sensor_ids}), "
+        f"magnetic: {', '.join(roles.magnetic)} → {len(sensor_ids)} sensors (ids {sensor_ids}), "
         f"{len(mag)} readings"
     )
+    return joint_id, present, mag, sensor_ids
 
-    # -- targets
+
+def _bag_ground_truth(
+    got: _Messages, roles: _Roles, bm: BagMap, rig: Rig, path: Path
+) -> tuple[TargetBatch | None, JointOrientationBatch | None]:
+    """Targets, and ground truth that already is the joint's orientation."""
     targets = None
-    if target_topic and js_rows.get(target_topic):
+    target_topic, gt_topic = roles.target, roles.ground_truth
+    if target_topic and got.joint_states.get(target_topic):
         t_log, t_pub, q = _joint_positions(
-            js_rows[target_topic], bm.target_names, rig, "target_names", target_topic, path
+            got.joint_states[target_topic], bm.target_names, rig, "target_names", target_topic, path
         )
         targets = TargetBatch(t_log, t_pub, q)
-
-    # -- ground truth already as the joint's orientation
     jo = None
     if gt_topic:
-        if kinds[gt_topic] == KIND_JOINT_STATE and js_rows.get(gt_topic):
+        if roles.kinds[gt_topic] == KIND_JOINT_STATE and got.joint_states.get(gt_topic):
             t_log, t_pub, q = _joint_positions(
-                js_rows[gt_topic], bm.ground_truth_names, rig, "ground_truth_names", gt_topic, path
+                got.joint_states[gt_topic],
+                bm.ground_truth_names,
+                rig,
+                "ground_truth_names",
+                gt_topic,
+                path,
             )
             if bm.ground_truth_unit == "deg":
                 q = np.deg2rad(q)
             jo = joint_orientation_from_euler(
                 t_log, t_pub, q, bm.ground_truth_convention or rig.joint.euler, rig.joint.euler
             )
-        elif gt_pose is not None and gt_pose.log_ns:
-            t_log, t_pub, _, quat = gt_pose.arrays()
+        elif got.gt_pose is not None and got.gt_pose.log_ns:
+            t_log, t_pub, _, quat = got.gt_pose.arrays()
             jo = joint_orientation_from_quat(t_log, t_pub, quat, rig.joint.euler)
-
-    # -- tracker poses
-    trackers, names = _trackers(series, bm, rig, note, path, map_path, have_gt=jo is not None)
-
-    effective = mapping.model_copy(
-        update={
-            "bag": bm.model_copy(
-                update={
-                    "joint_id": joint_id,
-                    "magnetic_topic": mag_topics[0] if len(mag_topics) == 1 else bm.magnetic_topic,
-                    "target_topic": target_topic,
-                    "ground_truth_topic": gt_topic,
-                    "base": names[0] if trackers is not None else bm.base,
-                    "moving": names[1] if trackers is not None else bm.moving,
-                }
-            )
-        }
-    )
-    details = {
-        "topics": topics,
-        "magnetic_topics": mag_topics,
-        "target_topic": target_topic,
-        "ground_truth_topic": gt_topic,
-        "tracker_frames": sorted(series),
-        "ignored_topics": ignored,
-        "joint_ids_present": present,
-    }
-    if jo is None and trackers is None:
-        note(
-            "no ground truth (no joint-state topic, no tracker poses); "
-            "the log can be predicted on but not aligned for training"
-        )
-    return ImportedData(
-        source_kind=kind,
-        header_style=f"{kind} topics",
-        mapping=effective,
-        sensor_ids=sensor_ids,
-        magnetic=mag,
-        joint_id=joint_id,
-        targets=targets,
-        trackers=trackers,
-        tracker_names=names,
-        joint_orientation=jo,
-        notes=notes,
-        details=details,
-    )
+    return targets, jo
 
 
 _KIND_TYPES = {
