@@ -97,11 +97,13 @@ INJECT_SPIKE = 1 << 0
 INJECT_FROZEN = 1 << 1
 INJECT_ERROR_VALUE = 1 << 2
 INJECT_DROPPED = 1 << 3  # the whole reading was dropped (no /magnetic message for it)
+INJECT_DEAD = 1 << 4  # the sensor is dead: it reads all zeros, every reading
 INJECT_NAMES = {
     INJECT_SPIKE: "spike",
     INJECT_FROZEN: "frozen",
     INJECT_ERROR_VALUE: "error_value",
     INJECT_DROPPED: "dropped",
+    INJECT_DEAD: "dead",
 }
 
 # Tracker truth bits.

@@ -18,6 +18,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .errors import RigError, validation_line
 from .rotations import ROBOT_EULER, check_euler_sequence
+from .sensors import DEFAULT_LSB_MT, DEFAULT_RANGE_MT, DEFAULT_VARIANT
+from .sensors import variant as hall_variant
 
 DEFAULT_RIG_NAME = "sim-shoulder-left.toml"
 
@@ -287,8 +289,18 @@ class MagneticConfig(_Model):
     negate_z: bool = Field(
         True, description="negate z to make the sensor frame right-handed (robot firmware)"
     )
-    lsb_mT: PositiveFloat = Field(0.13, description="sensitivity, mT per LSB (TLE493D full range)")
-    range_mT: PositiveFloat = Field(160.0, description="saturation, ±mT")
+    sensor: Literal["TLE493D-W2B6", "TLV493D-A1B6"] = Field(
+        "TLE493D-W2B6", description="the Hall sensor part (its steps, range and error value)"
+    )
+    readout_mode: Literal["12bit", "8bit"] = Field(
+        "12bit", description="12bit: the full read; 8bit: the fast read of the top 8 bits"
+    )
+    lsb_mT: PositiveFloat = Field(
+        DEFAULT_LSB_MT, description="mT per step; default: the sensor's step in readout_mode"
+    )
+    range_mT: PositiveFloat = Field(
+        DEFAULT_RANGE_MT, description="saturation, ±mT; default: the sensor's range"
+    )
     # Hardware backends: required by (and only read for) the matching source.
     i2c: I2CConfig | None = None
     rosbridge: MagneticRosbridgeConfig | None = None
@@ -303,6 +315,39 @@ class MagneticConfig(_Model):
         if len(set(v)) != len(v):
             raise ValueError(f"sensor ids must be unique, got {v}")
         return v
+
+    @model_validator(mode="before")
+    @classmethod
+    def _steps_from_part(cls, data: Any) -> Any:
+        """``lsb_mT`` and ``range_mT`` follow ``sensor`` and ``readout_mode`` unless given; given
+        beside an explicit part, the step must be that part's (within 5 %)."""
+        if not isinstance(data, dict) or not isinstance(data.get("sensor", ""), str):
+            return data
+        if data.get("readout_mode", "12bit") not in ("12bit", "8bit"):
+            return data  # the field validator names the allowed modes
+        try:
+            part = hall_variant(data.get("sensor", DEFAULT_VARIANT.name))
+        except ValueError:
+            return data  # the field validator names the allowed parts
+        mode = data.get("readout_mode", "12bit")
+        step = part.step_mT(mode)
+        given = data.get("lsb_mT")
+        explicit = "sensor" in data or "readout_mode" in data
+        if (
+            explicit
+            and isinstance(given, int | float)
+            and not isinstance(given, bool)
+            and given > 0
+            and abs(given / step - 1) > 0.05
+        ):
+            raise ValueError(
+                f"lsb_mT {given:g} is not the {part.name}'s {mode} step ({step:g} mT); leave "
+                "lsb_mT out (it follows sensor and readout_mode) or fix sensor / readout_mode"
+            )
+        out = dict(data)
+        out.setdefault("lsb_mT", step)
+        out.setdefault("range_mT", part.range_mT)
+        return out
 
     @model_validator(mode="after")
     def _backend_table(self) -> MagneticConfig:
@@ -401,13 +446,64 @@ class SimFaultsConfig(_Model):
     )
     frozen_duration_s: Range = Field(default_factory=lambda: Range(min=0.2, max=2.0))
     error_value_rate_hz: NonNegFloat = Field(
-        0.0, description="-266.24 mT error readings per second, per sensor"
+        0.0, description="runs of the sensor's error value per second, per sensor"
+    )
+    error_value_duration_s: Range = Field(
+        default_factory=lambda: Range(min=0.0, max=0.0),
+        description="length of each error-value run, s (0: one reading)",
     )
     drop_probability: Probability = Field(
         0.0, description="probability that a whole reading is lost"
     )
+    dead_sensors: list[Annotated[int, Field(ge=0)]] = Field(
+        default_factory=list,
+        description="sensors (0-based positions in magnetic.sensor_ids) that read all zeros",
+    )
 
     _frozen_duration = field_validator("frozen_duration_s")(_durations)
+    _error_duration = field_validator("error_value_duration_s")(_durations)
+
+    @field_validator("dead_sensors")
+    @classmethod
+    def _unique_dead(cls, v: list[int]) -> list[int]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"dead_sensors repeats a sensor: {v}")
+        return v
+
+
+class SimDeliveryConfig(_Model):
+    """How readings reach the host: directly (every conversion, on time), or through a sensor bus
+    and ROS, where the host sees them late, in bursts and repeated.
+
+    ``bus-ros``: the device publishes the newest conversion at random intervals (a gamma renewal
+    process of the given mean and std, each interval at most ``max_interval_s``); each message
+    takes ``latency_s`` (uniform) to arrive and overtakes none before it (a FIFO queue, so a late
+    message holds back the ones behind it, which then arrive in a burst); two publishes within
+    one conversion carry the same reading (a repeat). The message carries no frame counter and
+    no temperature, as the robot's ``MagneticSensor`` message has neither.
+    """
+
+    kind: Literal["direct", "bus-ros"] = "direct"
+    interval_mean_s: PositiveFloat = Field(0.030, le=10.0, description="mean publish interval")
+    interval_std_s: PositiveFloat = Field(0.017, le=10.0, description="std of publish intervals")
+    max_interval_s: PositiveFloat = Field(0.110, le=60.0, description="longest publish interval")
+    latency_s: Range = Field(
+        default_factory=lambda: Range(min=0.002, max=0.010),
+        description="bus + ROS latency of each message, s (uniform)",
+    )
+
+    _latency = field_validator("latency_s")(_durations)
+
+    @model_validator(mode="after")
+    def _sane(self) -> SimDeliveryConfig:
+        if self.max_interval_s < self.interval_mean_s:
+            raise ValueError(
+                f"max_interval_s {self.max_interval_s:g} is below interval_mean_s "
+                f"{self.interval_mean_s:g}; expected max_interval_s >= interval_mean_s"
+            )
+        if self.latency_s.max > 10.0:
+            raise ValueError(f"latency_s max {self.latency_s.max:g} s; expected at most 10 s")
+        return self
 
 
 class SimMagneticConfig(_Model):
@@ -457,6 +553,17 @@ class SimConfig(_Model):
     magnetic: SimMagneticConfig = Field(default_factory=SimMagneticConfig)
     trackers: SimTrackerConfig = Field(default_factory=SimTrackerConfig)
     clock: SimClockConfig = Field(default_factory=SimClockConfig)
+    delivery: SimDeliveryConfig = Field(default_factory=SimDeliveryConfig)
+
+    @model_validator(mode="after")
+    def _dead_in_range(self) -> SimConfig:
+        bad = [k for k in self.magnetic.faults.dead_sensors if k >= len(self.sensors)]
+        if bad:
+            raise ValueError(
+                f"magnetic.faults.dead_sensors {bad}: there are {len(self.sensors)} "
+                f"[[sim.sensors]]; expected positions 0..{len(self.sensors) - 1}"
+            )
+        return self
 
 
 class Rig(_Model):

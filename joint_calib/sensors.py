@@ -108,6 +108,28 @@ def error_value_mT(lsb_mT: float, mode: ReadoutMode = "12bit") -> float:
     return error_code(mode) * lsb_mT
 
 
+def code_limit(mode: ReadoutMode = "12bit") -> int:
+    """The largest positive code of a readout mode (two's complement: 2047 in 12 bits, 127 in 8)."""
+    return (1 << 11) - 1 if mode == "12bit" else (1 << 7) - 1
+
+
+def quantise(field_mT: np.ndarray, lsb_mT: float, mode: ReadoutMode = "12bit") -> np.ndarray:
+    """The codes a sensor reports for a field (mT), before clipping to its range.
+
+    12 bits: the nearest step. 8 bits: the conversion is the same 12-bit one (step
+    ``lsb_mT / 16``), and the fast read returns only its 8 most significant bits (the MSB
+    registers Bx[11:4], By[11:4], Bz[11:4] of both parts' register maps), so the code is that
+    12-bit code shifted right by 4, i.e. rounded towards minus infinity.
+    """
+    # far beyond any range, so a wild input cannot overflow the integer cast
+    big = float(1 << 40)
+    field_mT = np.asarray(field_mT, dtype=np.float64)
+    if mode == "12bit":
+        return np.round(np.clip(field_mT / lsb_mT, -big, big)).astype(np.int64)
+    code12 = np.round(np.clip(field_mT / (lsb_mT / 16.0), -big, big)).astype(np.int64)
+    return code12 >> 4
+
+
 def error_value_mask(
     field_mT: np.ndarray, lsb_mT: float = DEFAULT_LSB_MT, mode: ReadoutMode = "12bit"
 ) -> np.ndarray:

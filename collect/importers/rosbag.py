@@ -689,9 +689,26 @@ def _trackers(
     *,
     have_gt: bool,
 ) -> tuple[TrackerBatch | None, tuple[str, str]]:
-    names: tuple[str, str] = ("base", "moving")
+    """The base and moving tracker poses (the mapping's, else recognised), paired in time."""
+    picked = _pick_trackers(series, bm, rig, note, path, map_path, have_gt=have_gt)
+    if picked is None:
+        return None, ("base", "moving")
+    return _tracker_batch(*picked, bm, note)
+
+
+def _pick_trackers(
+    series: dict[str, PoseSeries],
+    bm: BagMap,
+    rig: Rig,
+    note: Say,
+    path: Path,
+    map_path: str | Path,
+    *,
+    have_gt: bool,
+) -> tuple[PoseSeries | None, PoseSeries] | None:
+    """``(base or None for a fixed frame, moving)``; None when no tracker is imported."""
     if not series:
-        return None, names
+        return None
     cands = ", ".join(sorted(series)) or "none"
     base: PoseSeries | None
     moving: PoseSeries | None
@@ -717,7 +734,7 @@ def _trackers(
                     f"pose streams {cands} not imported as trackers: cannot tell base from moving "
                     "(set [bag] base and moving); the joint-state ground truth is used"
                 )
-                return None, names
+                return None
             raise LogError(
                 f"cannot tell which poses are the base and the moving tracker (poses: {cands}); "
                 'set [bag] base = "…" and moving = "…" in a mapping file (--map)',
@@ -746,6 +763,13 @@ def _trackers(
             f"{moving.parent or 'one frame'})"
         )
 
+    return base, moving
+
+
+def _tracker_batch(
+    base: PoseSeries | None, moving: PoseSeries, bm: BagMap, note: Say
+) -> tuple[TrackerBatch, tuple[str, str]]:
+    """The moving tracker's poses with the base's sampled at their times."""
     m_log, m_pub, m_pos, m_quat = moving.arrays()
     times = m_pub
     n = len(times)

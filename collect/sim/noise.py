@@ -162,3 +162,72 @@ class PoissonEvents:
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         keep = (out["start_s"] >= t0) & (out["start_s"] < t1)
         return {k: v[keep] for k, v in out.items()}
+
+
+class RenewalProcess:
+    """Event times of a renewal process, addressed by event index ``m >= 0`` (int ns since the
+    session start): ``t_m = d_0 + … + d_m``.
+
+    The intervals of chunk ``c`` (events ``c·chunk … (c+1)·chunk − 1``) come from
+    ``rng_for(seed, stream, c)`` via ``draw(rng, n)`` (seconds, ``> 0``); a chunk's start is the
+    sum of every earlier chunk, kept once computed (one integer per chunk), so the times do not
+    depend on the order or size of the requests.
+    """
+
+    def __init__(
+        self,
+        seed: int,
+        stream: int,
+        draw: Callable[[np.random.Generator, int], np.ndarray],
+        chunk: int = 4096,
+        cache: int = 4,
+    ):
+        self.seed, self.stream, self.draw, self.chunk = seed, stream, draw, int(chunk)
+        self._starts: list[int] = [0]  # start of chunk c (ns), known for c < len
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._cache_size = cache
+
+    def _intervals_ns(self, c: int) -> np.ndarray:
+        d = np.asarray(self.draw(rng_for(self.seed, self.stream, c), self.chunk), dtype=float)
+        return np.maximum(np.round(d * 1e9), 1).astype(np.int64)
+
+    def _extend(self) -> None:
+        k = len(self._starts) - 1
+        self._starts.append(self._starts[k] + int(self._intervals_ns(k).sum()))
+
+    def _chunk(self, c: int) -> np.ndarray:
+        got = self._cache.get(c)
+        if got is not None:
+            self._cache.move_to_end(c)
+            return got
+        while len(self._starts) <= c:  # sums of the chunks before c, in order, once
+            self._extend()
+        got = self._starts[c] + np.cumsum(self._intervals_ns(c))
+        self._cache[c] = got
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return got
+
+    def times_ns(self, idx: np.ndarray) -> np.ndarray:
+        """Times of events ``idx`` (non-negative, any order)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        out = np.empty(len(idx), dtype=np.int64)
+        chunks = idx // self.chunk
+        for c in np.unique(chunks):
+            sel = chunks == c
+            out[sel] = self._chunk(int(c))[idx[sel] - c * self.chunk]
+        return out
+
+    def first_at_or_after(self, t_ns: int) -> int:
+        """The index of the first event at or after ``t_ns``."""
+        while self._starts[-1] < t_ns:
+            self._extend()
+        # chunk c holds the events in (starts[c], starts[c + 1]]
+        c = max(int(np.searchsorted(self._starts, t_ns, side="left")) - 1, 0)
+        return c * self.chunk + int(np.searchsorted(self._chunk(c), t_ns, side="left"))
+
+    def between(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """Indices of the events in ``[t0_ns, t1_ns)``."""
+        m0 = self.first_at_or_after(t0_ns)
+        m1 = self.first_at_or_after(t1_ns)
+        return np.arange(m0, max(m0, m1), dtype=np.int64)

@@ -24,9 +24,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from joint_calib.rotations import canonical_quat
+from joint_calib.sensors import code_limit, error_code, quantise
+from joint_calib.sensors import variant as hall_variant
 
 from ..devices import Clock, DeviceStatus, MagneticSource, RobotSink, TrackerSource
 from ..log_format import (
+    INJECT_DEAD,
     INJECT_DROPPED,
     INJECT_ERROR_VALUE,
     INJECT_FROZEN,
@@ -45,6 +48,7 @@ from ..log_format import (
     TargetBatch,
     TrackerBatch,
 )
+from .delivery import BusRosDelivery
 from .noise import IndexedDraws, PoissonEvents, SmoothSignal, rng_for
 from .world import SimWorld
 
@@ -53,9 +57,7 @@ STREAM_MAGNETIC_SETUP = 0x201
 STREAM_TRACKER = 0x300
 STREAM_TRACKER_DROPOUT = 0x310  # + tracker index
 
-ERROR_VALUE_LSB = -2048  # TLE493D: every axis at -2048 LSB (-266.24 mT at 0.13 mT/LSB)
-RAW_MAX_LSB = 2047  # 12-bit signed
-TEMP_LSB_K = 0.24  # TLE493D temperature: 0.24 K/LSB (joint-facts.md)
+TEMP_LSB_K = 0.24  # TLE493D-W2B6 temperature: 0.24 K/LSB (Infineon TLE493D-W2B6 data sheet)
 TEMPERATURE_PERIOD_S = 300.0  # the temperature wanders over minutes
 JUMP_FLAG_MIN_DEG = 0.01  # truth flags a jump while its residual offset is above the noise
 
@@ -66,7 +68,13 @@ def _window_bounds(start_ns: int, k: int, block_ns: int) -> tuple[int, int]:
 
 
 class SimMagneticSource(MagneticSource):
-    """All Hall sensors of the joint (simulated TLE493D-W2B6 behind the robot's firmware)."""
+    """All Hall sensors of the joint (the rig's part and readout mode behind the robot's firmware).
+
+    Conversions ``n`` happen at ``magnetic.rate_hz``; ``[sim.delivery]`` decides which reach the
+    host and when (:mod:`.delivery`): all of them, in order (``direct``), or the newest one at
+    each publish, late, in bursts and repeated (``bus-ros``, no frame counter or temperature in
+    the message, so the status holds only what the values show).
+    """
 
     def __init__(self, world: SimWorld, clock: Clock, block_s: float):
         super().__init__()
@@ -77,7 +85,12 @@ class SimMagneticSource(MagneticSource):
         self.sensor_ids = list(rig.magnetic.sensor_ids)
         self.period_ns = 1e9 / self.rate_hz
         self.lsb = float(rig.magnetic.lsb_mT)
-        self.max_lsb = int(min(np.floor(rig.magnetic.range_mT / self.lsb + 1e-9), RAW_MAX_LSB))
+        self.part = hall_variant(rig.magnetic.sensor)
+        self.mode = rig.magnetic.readout_mode
+        self.max_lsb = int(
+            min(np.floor(rig.magnetic.range_mT / self.lsb + 1e-9), code_limit(self.mode))
+        )
+        self.error_code = error_code(self.mode)
         cfg = world.sim.magnetic
         self.noise_mT = float(cfg.noise_mT)
         f = cfg.faults
@@ -89,8 +102,16 @@ class SimMagneticSource(MagneticSource):
         self.frozen_max_samples = (
             int(np.ceil(f.frozen_duration_s.max * self.rate_hz)) if self.p_frozen > 0 else 0
         )
+        self.error_max_samples = (
+            int(np.ceil(f.error_value_duration_s.max * self.rate_hz)) if self.p_error > 0 else 0
+        )
         s = len(self.sensor_ids)
         self.sensor_count = s
+        self.dead = np.zeros(s, dtype=bool)
+        self.dead[list(f.dead_sensors)] = True
+        dc = world.sim.delivery
+        self.via_bus = dc.kind == "bus-ros"
+        self._bus: BusRosDelivery | None = None  # made at the first read (needs the start time)
         seed = world.seed
         self._draws = IndexedDraws(seed, STREAM_MAGNETIC, self._draw)
         setup = rng_for(seed, STREAM_MAGNETIC_SETUP)
@@ -107,6 +128,11 @@ class SimMagneticSource(MagneticSource):
                 "temperature_offset_c": self.temperature_offset_c.tolist(),
                 "temperature_drift": self.temperature.to_dict(),
                 "saturation_lsb": self.max_lsb,
+                "sensor": self.part.name,
+                "readout_mode": self.mode,
+                "error_code": self.error_code,
+                "dead_sensors": [int(k) for k in np.flatnonzero(self.dead)],
+                "delivery": dc.model_dump(mode="json"),
             },
         )
         self._window = 0
@@ -130,6 +156,7 @@ class SimMagneticSource(MagneticSource):
             "frozen_len": rng.random((n, s)),
             "error_u": rng.random((n, s)),
             "drop_u": rng.random(n),
+            "error_len": rng.random((n, s)),  # appended last: earlier draws stay the same
         }
 
     # -- sample clock
@@ -153,7 +180,8 @@ class SimMagneticSource(MagneticSource):
     def describe(self) -> dict[str, Any]:
         return {
             "backend": "sim",
-            "device": f"simulated TLE493D-W2B6 x{self.sensor_count}",
+            "device": f"simulated {self.part.name} ({self.mode}) x{self.sensor_count}",
+            "delivery": self.world.sim.delivery.kind,
             "sensor_ids": self.sensor_ids,
             "rate_hz": self.rate_hz,
             "lsb_mT": self.lsb,
@@ -181,6 +209,17 @@ class SimMagneticSource(MagneticSource):
         """Every reading received in ``[w0, w1)`` (host ns), in order. Call with
         consecutive windows."""
         start = self.world.ensure_started()
+        if self.via_bus:
+            if self._bus is None:
+                self._bus = BusRosDelivery(
+                    self.world.sim.delivery,
+                    self.world.seed,
+                    start,
+                    start + self.world.magnetic_phase_ns,
+                    self.period_ns,
+                )
+            n, log_t = self._bus.between(w0, w1)
+            return self._readings(n, self.sample_time_ns(n), log_t)
         base = start + self.world.magnetic_phase_ns + self.world.magnetic_transport_delay_ns
         n_lo = max(0, int(np.floor((w0 - base - self.period_ns) / self.period_ns)) - 1)
         n_hi = max(0, int(np.ceil((w1 - base) / self.period_ns)) + 1)
@@ -202,7 +241,9 @@ class SimMagneticSource(MagneticSource):
         if spike.any():
             dirs = d["spike_dir"] / np.linalg.norm(d["spike_dir"], axis=-1, keepdims=True)
             noisy += (spike * d["spike_scale"] * self.faults.spike_size_mT)[..., None] * dirs
-        raw = np.clip(np.round(noisy / self.lsb), -self.max_lsb, self.max_lsb).astype(np.int32)
+        raw = np.clip(quantise(noisy, self.lsb, self.mode), -self.max_lsb, self.max_lsb).astype(
+            np.int32
+        )
         temp_true = (
             self.temperature_c
             + self.temperature_offset_c[None, :]
@@ -218,29 +259,49 @@ class SimMagneticSource(MagneticSource):
             "temp_rep": temp_rep,
         }
 
+    def _runs(
+        self, idx: np.ndarray, p: float, duration: Any, max_samples: int, u: str, length: str
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Fault runs over conversions: a run starts at conversion ``k`` (per sensor) where draw
+        ``u`` is below ``p`` and lasts ``duration`` (a range, s; at least one conversion).
+
+        Returns ``(inside, last_outside, e0)``: for every conversion ``e0 … idx[-1]``, whether
+        it lies in a run, and the latest conversion before it that does not (``-1``: none since
+        ``e0``); the look-back ``e0`` reaches past any run that covers ``idx[0]``.
+        """
+        s = self.sensor_count
+        look = 2 * max_samples + 1
+        e0 = max(0, int(idx[0]) - look)
+        e1 = int(idx[-1]) + 1
+        d = self._draws.range(e0, e1)
+        m = e1 - e0
+        starts = d[u] < p
+        lengths = np.maximum(
+            np.round((duration.min + (duration.max - duration.min) * d[length]) * self.rate_hz), 1
+        ).astype(np.int64)
+        si, ss = np.nonzero(starts)
+        diff = np.zeros((m + 1, s), dtype=np.int64)
+        np.add.at(diff, (si, ss), 1)
+        np.add.at(diff, (np.minimum(si + lengths[si, ss], m), ss), -1)
+        inside = np.cumsum(diff[:-1], axis=0) > 0
+        local = np.arange(m)[:, None]
+        last_outside = np.maximum.accumulate(np.where(inside, -1, local), axis=0)
+        return inside, last_outside, e0
+
     def _frozen(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per reading and sensor: frozen? and the index of the reading it repeats."""
         s = self.sensor_count
         held = np.repeat(idx[:, None], s, axis=1)
         if self.frozen_max_samples == 0 or len(idx) == 0:
             return np.zeros((len(idx), s), dtype=bool), held
-        look = 2 * self.frozen_max_samples + 1
-        e0 = max(0, int(idx[0]) - look)
-        e1 = int(idx[-1]) + 1
-        d = self._draws.range(e0, e1)
-        m = e1 - e0
-        starts = d["frozen_u"] < self.p_frozen
-        fd = self.faults.frozen_duration_s
-        length = np.maximum(
-            np.round((fd.min + (fd.max - fd.min) * d["frozen_len"]) * self.rate_hz), 1
-        ).astype(np.int64)
-        si, ss = np.nonzero(starts)
-        diff = np.zeros((m + 1, s), dtype=np.int64)
-        np.add.at(diff, (si, ss), 1)
-        np.add.at(diff, (np.minimum(si + length[si, ss], m), ss), -1)
-        frozen = np.cumsum(diff[:-1], axis=0) > 0
-        local = np.arange(m)[:, None]
-        last_good = np.maximum.accumulate(np.where(frozen, -1, local), axis=0)
+        frozen, last_good, e0 = self._runs(
+            idx,
+            self.p_frozen,
+            self.faults.frozen_duration_s,
+            self.frozen_max_samples,
+            "frozen_u",
+            "frozen_len",
+        )
         if e0 > 0:
             # a chain of runs longer than the look-back: hold the reading just before it
             held_ext = np.where(last_good < 0, e0 - 1, e0 + last_good)
@@ -250,6 +311,20 @@ class SimMagneticSource(MagneticSource):
         pos = idx - e0
         fz = frozen[pos]
         return fz, np.where(fz, held_ext[pos], held)
+
+    def _error_runs(self, idx: np.ndarray) -> np.ndarray:
+        """Per reading and sensor: inside a run of the error value?"""
+        if self.p_error <= 0 or len(idx) == 0:
+            return np.zeros((len(idx), self.sensor_count), dtype=bool)
+        inside, _, e0 = self._runs(
+            idx,
+            self.p_error,
+            self.faults.error_value_duration_s,
+            self.error_max_samples,
+            "error_u",
+            "error_len",
+        )
+        return inside[idx - e0]
 
     def _readings(self, idx: np.ndarray, t_phys: np.ndarray, log_t: np.ndarray) -> MagneticBatch:
         s = self.sensor_count
@@ -269,14 +344,18 @@ class SimMagneticSource(MagneticSource):
             temp_rep[fr, fs] = clean["temp_rep"][h_at[fr, fs], fs]
             counter[fr, fs] = self.counter_start[fs] + held[fr, fs]
         d = self._draws.take(idx)
-        error = (d["error_u"] < self.p_error) & ~frozen
-        raw[error] = ERROR_VALUE_LSB
+        error = self._error_runs(idx) & ~frozen
+        raw[error] = self.error_code
+        dead = np.broadcast_to(self.dead[None, :], raw.shape[:2])
+        raw[dead] = 0  # a dead sensor's bytes are all zero: the field, the frame counter too
+        counter[dead] = 0
         dropped = d["drop_u"] < self.p_drop
 
         injected = np.zeros((len(idx), s), dtype=np.uint32)
-        injected[clean["spike"][at] & ~frozen & ~error] |= INJECT_SPIKE
-        injected[frozen] |= INJECT_FROZEN
-        injected[error] |= INJECT_ERROR_VALUE
+        injected[clean["spike"][at] & ~frozen & ~error & ~dead] |= INJECT_SPIKE
+        injected[frozen & ~dead] |= INJECT_FROZEN
+        injected[error & ~dead] |= INJECT_ERROR_VALUE
+        injected[dead] |= INJECT_DEAD
         injected[dropped] |= INJECT_DROPPED
 
         q = clean["q"][at]
@@ -292,12 +371,14 @@ class SimMagneticSource(MagneticSource):
         )
 
         keep = ~dropped
-        raw, counter, temp_rep, err_k = raw[keep], counter[keep], temp_rep[keep], error[keep]
+        raw, counter, temp_rep = raw[keep], counter[keep], temp_rep[keep]
+        err_k = error[keep] & ~dead[keep]
         status = np.zeros(raw.shape[:2], dtype=np.uint32)
         status[err_k] |= SENSOR_ERROR_VALUE
         status[(np.abs(raw) >= self.max_lsb).any(axis=-1) & ~err_k] |= SENSOR_SATURATED
-        # what a driver can see of a frozen sensor: its frame counter did not advance
-        if len(counter):
+        # what a driver can see of a frozen sensor: its frame counter did not advance (a message
+        # through ROS carries no counter, so there it sees nothing)
+        if len(counter) and not self.via_bus:
             prev = np.concatenate(
                 [
                     self._prev_counter[None] if self._prev_counter is not None else counter[:1] - 1,
@@ -305,8 +386,9 @@ class SimMagneticSource(MagneticSource):
                 ]
             )
             status[counter == prev] |= SENSOR_FROZEN
-            self._note_events(log_t[keep], status, counter)
             self._prev_counter = counter[-1].copy()
+        if len(counter):
+            self._note_events(log_t[keep], status, counter)
             self._prev_flag = status[-1].copy()
         self._delivered += len(raw)
         self._flagged += int(np.any(status != 0, axis=1).sum())
@@ -315,8 +397,8 @@ class SimMagneticSource(MagneticSource):
             publish_time_ns=pub[keep],
             field_mT=(raw * self.lsb).astype(np.float32),
             status=status,
-            temperature_c=temp_rep.astype(np.float32),
-            frame_counter=(counter % (1 << 32)).astype(np.uint32),
+            temperature_c=None if self.via_bus else temp_rep.astype(np.float32),
+            frame_counter=None if self.via_bus else (counter % (1 << 32)).astype(np.uint32),
             truth=truth,
         )
 
@@ -324,7 +406,7 @@ class SimMagneticSource(MagneticSource):
         prev = np.concatenate([self._prev_flag[None], status[:-1]])
         for bit, text in (
             (SENSOR_FROZEN, "frame counter stuck (frozen readings)"),
-            (SENSOR_ERROR_VALUE, "error value -2048 LSB on every axis"),
+            (SENSOR_ERROR_VALUE, f"error value {self.error_code} LSB on every axis"),
         ):
             onset = (status & bit).astype(bool) & ~(prev & bit).astype(bool)
             with self._events_lock:

@@ -38,6 +38,7 @@ from scipy.spatial.transform import Rotation
 from joint_calib.field import MagnetField
 from joint_calib.rig import Rig
 from joint_calib.rotations import canonical_quat, euler_to_quat, euler_to_rotation
+from joint_calib.sensors import error_value_mT
 
 from ..devices import Clock
 from ..log_format import TargetBatch
@@ -470,9 +471,13 @@ class SimWorld:
             },
             "magnetic": {
                 "noise_mT": sim.magnetic.noise_mT,
+                "sensor": self.rig.magnetic.sensor,
+                "readout_mode": self.rig.magnetic.readout_mode,
                 "lsb_mT": self.rig.magnetic.lsb_mT,
                 "range_mT": self.rig.magnetic.range_mT,
-                "error_value_mT": -2048 * self.rig.magnetic.lsb_mT,
+                "error_value_mT": error_value_mT(
+                    self.rig.magnetic.lsb_mT, self.rig.magnetic.readout_mode
+                ),
                 "field_frame": (
                     "each sensor's own right-handed frame (as published "
                     "after the firmware negates z)"
@@ -480,6 +485,7 @@ class SimWorld:
                 "temperature_C": sim.magnetic.temperature_C,
                 "temperature_drift_C": sim.magnetic.temperature_drift_C,
                 "faults": sim.magnetic.faults.model_dump(mode="json"),
+                "delivery": sim.delivery.model_dump(mode="json"),
             },
             "devices": self._device_truth,
             "truth_channels": {
