@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from joint_calib.collect.importers import import_source
@@ -160,7 +160,7 @@ def test_wrapping_tick_counter_imports_with_monotonic_times(tmp_path: Path) -> N
     np.testing.assert_array_equal(mag["field_mT"], field.astype(np.float32))
     wraps = int(np.sum(np.diff(ticks) < 0))
     assert wraps > 250
-    assert any(f"wrapped {wraps} time(s) (modulus 65536)" in s for s in said)
+    assert any(f"wrapped {wraps} time(s) (modulus 2^16 = 65536" in s for s in said), said
     events = log.stream("/events")["message"].tolist()
     assert sum("wrapped" in e for e in events) == wraps
     assert (
@@ -419,16 +419,37 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     steps=st.lists(st.integers(1, 40), min_size=2, max_size=400),
     start=st.integers(0, 2**32),
 )
-def test_unwrap_recovers_any_wrapped_counter(bits: int, steps: list[int], start: int) -> None:
+def test_unwrap_with_a_known_modulus_recovers_any_wrapped_counter(
+    bits: int, steps: list[int], start: int
+) -> None:
     modulus = 1 << bits
     true = (start % modulus) + np.cumsum(np.r_[0, steps]).astype(np.int64)
     raw = true % modulus
-    auto = unwrap_counter(raw, "auto")
-    known = unwrap_counter(raw, modulus)
-    expect_wraps = int(np.sum(np.diff(raw) < 0))
-    for out in (known,) + ((auto,) if raw.max() >= modulus // 2 or expect_wraps == 0 else ()):
-        np.testing.assert_array_equal(out.values, true)
-        assert len(out.wraps) == expect_wraps and len(out.restarts) == 0
+    out = unwrap_counter(raw, modulus)
+    np.testing.assert_array_equal(out.values, true)
+    assert len(out.wraps) == int(np.sum(np.diff(raw) < 0)) and len(out.restarts) == 0
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    modulus=st.sampled_from([2**8, 1000, 2**10, 10**4, 2**16, 10**5, 10**6, 2**20, 10**9, 2**30]),
+    step=st.integers(5, 40),
+    jitter=st.lists(st.floats(-0.05, 0.05), min_size=40, max_size=400),
+    start=st.integers(0, 2**32),
+)
+def test_unwrap_finds_binary_and_decimal_moduli_from_regular_steps(
+    modulus: int, step: int, jitter: list[float], start: int
+) -> None:
+    """Auto: the modulus, binary or decimal, whose steps across the wraps look like the rest."""
+    steps = np.maximum(np.round(step * (1 + np.asarray(jitter))), 1).astype(np.int64)
+    steps = steps * max(1, modulus // (8 * step * len(steps)))  # wrap a few times at least
+    true = (start % modulus) + np.cumsum(np.r_[0, steps])
+    raw = true % modulus
+    assume(np.sum(np.diff(raw) < 0) >= 1 and raw.max() >= modulus // 2)
+    out = unwrap_counter(raw, "auto")
+    np.testing.assert_array_equal(out.values, true)
+    assert out.modulus == modulus and len(out.restarts) == 0
+    assert "would make them" in out.why  # the reason names the candidates it ruled out
 
 
 @settings(max_examples=60, deadline=None)

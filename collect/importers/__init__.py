@@ -14,11 +14,8 @@ calibration. Tracker poses go to ``/tracker/base`` and ``/tracker/moving`` as if
 
 from __future__ import annotations
 
-import getpass
-import hashlib
 import json
 import platform
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -27,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from joint_calib import __version__
+from joint_calib import __version__, provenance
 from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_MISSING,
@@ -41,6 +38,7 @@ from joint_calib.collect.log_format import (
 from joint_calib.errors import LogError, RigError
 from joint_calib.rig import MAX_MAGNETIC_RATE_HZ, MAX_TRACKER_RATE_HZ, Rig, load_rig, rig_from_dict
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
+from joint_calib.sensors import error_value_mask
 
 from .mapping import Mapping, MappingError, load_mapping
 
@@ -58,10 +56,7 @@ __all__ = [
 
 Say = Callable[[str], None]
 
-# The firmware's error reading: -2048 LSB on every axis at 0.13 mT/LSB (joint-facts.md).
-ERROR_VALUE_MT = -266.24
-
-# Joint names by the id the robot uses in its messages (joint-facts.md: ids 0..4).
+# Joint names by the id the robot uses in its messages (ids 0..4 in Roboy's MagneticSensor).
 ROBOT_JOINTS = ("shoulder_left", "shoulder_right", "head", "hand_left", "hand_right")
 
 SOURCE_ROS1 = "ros1-bag"
@@ -86,6 +81,10 @@ class ImportedData:
     events: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, level, text)
     notes: list[str] = field(default_factory=list)  # said to the user, stored in metadata
     details: dict[str, Any] = field(default_factory=dict)  # topics/columns used and ignored
+    # Known offset between the ground truth's and the magnetic readings' clocks (ns), and why;
+    # None: unknown, calibrate estimates it.
+    clock_offset_known_ns: int | None = None
+    clock_offset_reason: str | None = None
 
     @property
     def ground_truth(self) -> str:
@@ -117,15 +116,14 @@ class ImportResult:
 # ---- helpers the readers share (vectorised over time) ------------------------------------------
 
 
-def magnetic_status(field_mT: np.ndarray, range_mT: float) -> np.ndarray:
-    """SENSOR_* bits per reading and sensor from the values alone: missing,
-    error value, saturated."""
+def magnetic_status(field_mT: np.ndarray, rig: Rig) -> np.ndarray:
+    """SENSOR_* bits per reading and sensor from the values alone: missing, the rig's sensor's
+    error value (its step and readout mode), saturated (at or beyond its range)."""
     field_mT = np.asarray(field_mT, dtype=np.float64)
+    range_mT = rig.magnetic.range_mT
     status = np.zeros(field_mT.shape[:2], dtype=np.uint32)
     missing = ~np.isfinite(field_mT).all(axis=-1)
-    # -2048 LSB on every axis; z may carry the firmware's sign flip (+266.24 mT) after negation
-    at = np.isclose(field_mT[..., :2], ERROR_VALUE_MT, atol=0.01).all(axis=-1)
-    error = at & np.isclose(np.abs(field_mT[..., 2]), -ERROR_VALUE_MT, atol=0.01)
+    error = error_value_mask(field_mT, rig.magnetic.lsb_mT, rig.magnetic.readout_mode)
     with np.errstate(invalid="ignore"):
         saturated = (np.abs(field_mT) >= range_mT).any(axis=-1) & ~error
     status[missing] |= SENSOR_MISSING
@@ -244,25 +242,6 @@ def _looks_like_text(head: bytes) -> bool:
     return any(len(ln.replace(b",", b" ").split()) >= 2 for ln in lines)
 
 
-def source_sha256(path: Path) -> tuple[str, dict[str, str]]:
-    """sha256 of a file, or of a bag directory (over its files' names and hashes, sorted)."""
-
-    def one(p: Path) -> str:
-        h = hashlib.sha256()
-        with open(p, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        return h.hexdigest()
-
-    if path.is_file():
-        return one(path), {}
-    files = {str(p.relative_to(path)): one(p) for p in sorted(path.rglob("*")) if p.is_file()}
-    total = hashlib.sha256(
-        "".join(f"{name}\0{digest}\n" for name, digest in files.items()).encode()
-    )
-    return total.hexdigest(), files
-
-
 # ---- the rig of an imported log --------------------------------------------------------------
 
 
@@ -361,9 +340,9 @@ def write_imported(
                 "software_version": __version__,
                 "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
                 "start_time_ns": str(start_ns),
-                "command_line": command_line or " ".join(sys.argv),
-                "host": platform.node(),
-                "user": _user(),
+                "command_line": command_line or provenance.command_line(),
+                "host": provenance.host(),
+                "user": provenance.user(),
                 "python": platform.python_version(),
                 "joint": rig.joint.name,
                 "source": "import",
@@ -403,7 +382,20 @@ def write_imported(
                 "ground_truth": record["ground_truth"],
                 "mapping_toml": record["mapping_toml"],
                 "mapping_json": json.dumps(record["mapping"]),
-            },
+            }
+            | (
+                {
+                    "clock_offset_known_ns": record["clock_offset_known_ns"],
+                    "clock_offset_reason": record["clock_offset_reason"],
+                }
+                if record.get("clock_offset_known_ns") is not None
+                else {}
+            )
+            | (
+                {"time_wrap": json.dumps(record["details"]["time_wrap"])}
+                if record["details"].get("time_wrap")
+                else {}
+            ),
         )
         writer.add_attachment("rig.toml", rig_toml.encode("utf-8"))
         writer.add_attachment("mapping.toml", record["mapping_toml"].encode("utf-8"))
@@ -458,13 +450,6 @@ def write_imported(
         if not ok:
             writer.close()
             out.unlink(missing_ok=True)  # never leave half a log behind
-
-
-def _user() -> str:
-    try:
-        return getpass.getuser()
-    except Exception:  # noqa: BLE001 - no passwd entry in some containers
-        return ""
 
 
 # ---- the whole import ----------------------------------------------------------------------------
@@ -557,7 +542,7 @@ def import_source(
         if rig_path is not None
         else tomli_w.dumps(rig.to_dict())
     )
-    digest, files = source_sha256(source)
+    digest, files = provenance.sha256_tree(source)
     mapping_toml = data.mapping.to_toml()
     record: dict[str, Any] = {
         "source_name": source.name,
@@ -575,6 +560,8 @@ def import_source(
         "sensor_ids": list(data.sensor_ids),
         "notes": data.notes,
         "details": data.details,
+        "clock_offset_known_ns": data.clock_offset_known_ns,
+        "clock_offset_reason": data.clock_offset_reason,
     }
     counts = write_imported(
         out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line

@@ -11,6 +11,7 @@ Example for a text log (all keys shown; units in comments)::
     comment = "#"
     header = true               # false: columns are named by 0-based position, "0", "1", …
     skip_rows = 0               # lines before the header (or before the data)
+    tracker_rows = "auto"       # true: rows changing only the ground truth are tracker updates
 
     [time]
     column = "ticks"            # leave out: no time column, samples spaced at rate_hz
@@ -90,6 +91,10 @@ class TextMap(_Model):
     comment: str = Field("#", max_length=1)
     header: bool = True
     skip_rows: int = Field(0, ge=0)
+    tracker_rows: bool | Literal["auto"] = Field(
+        "auto",
+        description="rows that change only the ground truth are tracker updates, not readings",
+    )
 
     @field_validator("delimiter")
     @classmethod
@@ -180,7 +185,7 @@ class Mapping(_Model):
 
     text: TextMap = Field(default_factory=TextMap)
     time: TimeMap = Field(default_factory=TimeMap)
-    sensors: list[SensorMap] | None = Field(None, min_length=1)
+    sensors: list[SensorMap] | None = Field(None, min_length=1, max_length=256)
     ground_truth: GroundTruthMap | None = None
     targets: TargetsMap | None = None
     bag: BagMap = Field(default_factory=BagMap)

@@ -620,7 +620,7 @@ def _magnetic(
             f"MagneticSensor messages list different sensors ({len(sid_sets)} layouts); sensors "
             "absent from a message are marked missing"
         )
-    status = magnetic_status(field_mT, rig.magnetic.range_mT)
+    status = magnetic_status(field_mT, rig)
     return MagneticBatch(log_ns, pub_ns, field_mT, status), [int(s) for s in all_ids]
 
 

@@ -25,11 +25,12 @@ import re
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from joint_calib.collect.log_format import MagneticBatch, TargetBatch
+from joint_calib.collect.log_format import JointOrientationBatch, MagneticBatch, TargetBatch
 from joint_calib.errors import LogError
 from joint_calib.rig import Rig
 
@@ -49,6 +50,7 @@ from .mapping import (
     MappingError,
     SensorMap,
     TargetsMap,
+    TextMap,
     TimeMap,
 )
 
@@ -64,6 +66,8 @@ _EPOCH_NS = 1e17  # times past 1973 are absolute (Unix epoch); smaller ones are 
 
 # ---- reading the table ---------------------------------------------------------------------------
 
+MAX_COLUMNS = 4096  # far beyond any joint's log (4 sensors: ~20 columns); a bound before allocating
+
 
 @dataclass
 class Table:
@@ -76,6 +80,8 @@ class Table:
     has_header: bool
     header_line: str | None
     extended: int = 0  # columns beyond the header, named by repeating its last group
+    glued: str | None = None  # how a header glued to the first data row was split
+    short_rows: int = 0  # rows with fewer columns than the widest (their missing cells are NaN)
 
     def position(self, key: str) -> int | None:
         try:
@@ -105,11 +111,10 @@ def _split(line: str, sep: str | None) -> list[str]:
     return [t.strip() for t in line.split(sep)] if sep else line.split()
 
 
-def read_table(path: Path, text: Mapping | None = None) -> Table:
-    """Read the header (if any) and all rows into a numeric table (vectorised, pandas C parser)."""
-    tm = (text or Mapping()).text
+def _first_lines(path: Path, tm: TextMap) -> list[tuple[int, str]]:
+    """The first two content lines (after ``skip_rows``, comments and blank lines skipped)."""
+    lines: list[tuple[int, str]] = []
     with open(path, encoding="utf-8", errors="replace") as fh:
-        lines: list[tuple[int, str]] = []
         for no, line in enumerate(fh):
             if no < tm.skip_rows:
                 continue
@@ -119,57 +124,193 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
             lines.append((no, line.rstrip("\r\n")))
             if len(lines) >= 2:
                 break
-    if not lines:
-        raise LogError("text log holds no rows", path=path)
-    first_no, first = lines[0]
-    sep = _delimiter(first, tm.delimiter)
-    tokens = _split(first, sep)
-    has_header = tm.header and not all(_is_number(t) for t in tokens if t)
-    data_start = first_no + 1 if has_header else first_no
-    kwargs = dict(
+    return lines
+
+
+def _read_values(
+    path: Path, sep: str | None, data_start: int, tm: TextMap
+) -> tuple[pd.DataFrame, int]:
+    """The data rows as a frame (pandas' C parser) and how many rows are shorter than the widest."""
+    kwargs: dict[str, Any] = dict(
         header=None, skiprows=data_start, comment=tm.comment, skip_blank_lines=True, engine="c"
     )
     sep_arg = r"\s+" if sep is None else sep
     try:
-        values = pd.read_csv(path, sep=sep_arg, **kwargs)
+        return pd.read_csv(path, sep=sep_arg, **kwargs), 0
     except pd.errors.EmptyDataError:
-        raise LogError("text log has a header but no data rows", path=path) from None
+        return pd.DataFrame(), 0
     except pd.errors.ParserError:
-        # Rows of different lengths (e.g. more sensor groups than the header names): size the
-        # table by the longest row; shorter rows are padded with NaN.
-        with open(path, encoding="utf-8", errors="replace") as fh:
-            width = max(
-                (
-                    len(_split(ln, sep))
-                    for i, ln in enumerate(fh)
-                    if i >= data_start and ln.strip() and not ln.lstrip().startswith(tm.comment)
-                ),
-                default=0,
-            )
-        try:
-            values = pd.read_csv(path, sep=sep_arg, names=list(range(width)), **kwargs)
-        except (pd.errors.ParserError, ValueError) as exc:
-            raise LogError(
-                f"cannot parse the text log ({str(exc).splitlines()[0]})", path=path
-            ) from None
-    values.columns = list(range(values.shape[1]))
-    names = (
-        [t.strip().strip('"') for t in tokens]
-        if has_header
-        else [str(i) for i in range(values.shape[1])]
-    )
-    names = [n for n in names if n != ""] if has_header else names
+        pass
+    # Rows of different lengths: size the table by the longest row; shorter rows are NaN-padded.
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        widths = [
+            len(_split(ln, sep))
+            for i, ln in enumerate(fh)
+            if i >= data_start and ln.strip() and not ln.lstrip().startswith(tm.comment)
+        ]
+    width = max(widths, default=0)
+    if width > MAX_COLUMNS:
+        raise LogError(
+            f"a row holds {width} columns, more than the {MAX_COLUMNS} a text log may have",
+            path=path,
+        )
+    try:
+        values = pd.read_csv(path, sep=sep_arg, names=list(range(width)), **kwargs)
+    except (pd.errors.ParserError, ValueError) as exc:
+        raise LogError(
+            f"cannot parse the text log ({str(exc).splitlines()[0]})", path=path
+        ) from None
+    return values, int(sum(w < width for w in widths))
+
+
+def _header_and_row(
+    tokens: list[str], width: int, path: Path
+) -> tuple[list[str], list[str] | None, str | None]:
+    """``(names, first data row or None, how it was split)`` of a header line that may be glued
+    to the first data row (a recorder that wrote no line break after the header).
+
+    Glued means: names, then numbers, with as many numbers as the data rows have columns, the
+    first number either its own token or stuck to the last name (``mz2-0.0123``). A stuck token is
+    split where the names then form the most recognised columns; a tie is ambiguous (an error).
+    """
+    j = next((i for i, t in enumerate(tokens) if _is_number(t)), None)
+    if j is None or not all(_is_number(t) for t in tokens[j:]):
+        return tokens, None, None
+
+    def fits(names: list[str], row: list[str]) -> bool:
+        return len(row) == width and (len(names) == width or _extendable(names, width))
+
+    if j > 0 and fits(tokens[:j], tokens[j:]):
+        return tokens[:j], tokens[j:], f"line break missing before {tokens[j]!r}"
+    if j < 1:
+        return tokens, None, None
+    stuck = tokens[j - 1]
+    splits = [
+        (stuck[:k], stuck[k:])
+        for k in range(1, len(stuck))
+        if not _is_number(stuck[:k]) and _is_number(stuck[k:]) and stuck[k:].lower() != "inf"
+    ]
+    cands = [
+        (name, num) for name, num in splits if fits(tokens[: j - 1] + [name], [num] + tokens[j:])
+    ]
+    if not cands:
+        return tokens, None, None
+    scored = [(_recognised(tokens[: j - 1] + [name]), name, num) for name, num in cands]
+    best = max(sc for sc, _, _ in scored)
+    top = [(name, num) for sc, name, num in scored if sc == best]
+    if len(top) > 1:
+        ways = ", ".join(f"{name} | {num}" for name, num in top)
+        raise LogError(
+            f"the header line runs into the first data row, and {stuck!r} splits more than one "
+            f"way ({ways}); put a line break after the header's last name",
+            path=path,
+        )
+    name, num = top[0]
+    return tokens[: j - 1] + [name], [num] + tokens[j:], f"split {stuck!r} as {name} | {num}"
+
+
+def _recognised(names: list[str]) -> int:
+    """How many header columns :func:`detect_layout` gives a meaning (to choose a split)."""
+    table = Table(names, names, pd.DataFrame(np.zeros((1, len(names)))), True, None)
+    try:
+        lay = detect_layout(table)
+    except LogError:
+        return -1
+    cols = [c for s in lay.sensors for c in (s.x, s.y, s.z)] + lay.position
+    cols += lay.ground_truth.columns if lay.ground_truth is not None else []
+    cols += [lay.time] if lay.time else []
+    return len(cols)
+
+
+def _extendable(names: list[str], width: int) -> bool:
+    return _extend_names(names, width) is not None
+
+
+def _extend_names(names: list[str], width: int) -> list[str] | None:
+    """Names for columns past the header when they are more sensors: whole x/y/z groups after a
+    last x/y/z group, numbered on from it (``mx1 my1 mz1`` → ``mx2 …``) or repeated
+    (``magnet.x magnet.y magnet.z``); None when the extra columns are not that."""
+    extra = width - len(names)
+    if extra <= 0 or extra % 3 or len(names) < 3:
+        return None
+    last = names[-3:]
+    low = [n.lower() for n in last]
+    indexed = [_RE_AXIS_INDEX.match(n) or _RE_INDEX_AXIS.match(n) for n in low]
+    if all(indexed) and [m.group("a") for m in indexed] == ["x", "y", "z"]:  # type: ignore[union-attr]
+        ks = {m.group("k") for m in indexed}  # type: ignore[union-attr]
+        if len(ks) == 1:
+            k = ks.pop()
+            out = list(names)
+            for g in range(1, extra // 3 + 1):
+                for n in last:
+                    at = n.lower().rfind(k)
+                    out.append(n[:at] + str(int(k) + g) + n[at + len(k) :])
+            return out
+        return None
+    repeated = [_RE_REPEATED.match(n) for n in low]
+    if all(repeated) and [m.group("a") for m in repeated] == ["x", "y", "z"]:  # type: ignore[union-attr]
+        return names + last * (extra // 3)
+    return None
+
+
+def read_table(path: Path, text: Mapping | None = None) -> Table:
+    """Read the header (if any) and all rows into a numeric table (vectorised, pandas C parser).
+
+    The header must name as many columns as the data rows hold, except that rows may hold more
+    whole x/y/z sensor groups than it names (the robot's plugin wrote one header group per
+    sensor it expected) and that a header glued to the first data row is split off; any other
+    mismatch is an error naming both counts.
+    """
+    tm = (text or Mapping()).text
+    lines = _first_lines(path, tm)
+    if not lines:
+        raise LogError("text log holds no rows", path=path)
+    first_no, first = lines[0]
+    sep = _delimiter(first, tm.delimiter)
+    tokens = [t.strip().strip('"') for t in _split(first, sep)]
+    while tokens and tokens[-1] == "":
+        tokens.pop()  # a trailing delimiter
+    if len(tokens) > MAX_COLUMNS:
+        raise LogError(
+            f"the first line holds {len(tokens)} columns, more than the {MAX_COLUMNS} a text log "
+            "may have",
+            path=path,
+        )
+    has_header = tm.header and not all(_is_number(t) for t in tokens if t)
+    values, short_rows = _read_values(path, sep, first_no + 1 if has_header else first_no, tm)
+    if not has_header:
+        values.columns = list(range(values.shape[1]))
+        names = [str(i) for i in range(values.shape[1])]
+        return Table(names, list(names), values, False, None, short_rows=short_rows)
+    width = values.shape[1]
+    while width > len(tokens) and values.iloc[:, width - 1].isna().all():
+        width -= 1  # a trailing delimiter on every row: an empty last column
+    values = values.iloc[:, :width]
+    names, row, glued = _header_and_row(tokens, width if len(values) else len(tokens), path)
+    if row is not None:
+        first_row = pd.DataFrame([[float(v) for v in row]])
+        values = pd.concat([first_row, values], ignore_index=True) if len(values) else first_row
+        width = values.shape[1]
+    if len(values) == 0:
+        raise LogError("text log has a header but no data rows", path=path)
+    values.columns = list(range(width))
     extended = 0
-    if has_header and values.shape[1] > len(names):
-        names, extended = _extend_names(names, values.shape[1])
-    elif has_header and values.shape[1] < len(names):
-        values = values.reindex(columns=range(len(names)))
+    longer = _extend_names(names, width) if len(names) < width else None
+    if longer is not None:
+        names, extended = longer, width - len(names)
+    elif len(names) != width:
+        raise LogError(
+            f"the header names {len(names)} columns but the data rows have {width}; fix the "
+            "header, or describe the columns by position in a mapping ([text] header = false, "
+            '[[sensors]] x = "0" …)',
+            path=path,
+        )
     keys, seen = [], {}
     for n in names:
         k = seen.get(n, 0)
         keys.append(n if k == 0 else f"{n}#{k}")
         seen[n] = k + 1
-    return Table(keys, names, values, has_header, first if has_header else None, extended)
+    return Table(keys, names, values, True, first, extended, glued, short_rows)
 
 
 def _delimiter(line: str, wanted: str) -> str | None:
@@ -181,15 +322,6 @@ def _delimiter(line: str, wanted: str) -> str | None:
         if sep in line:
             return sep
     return None  # whitespace (tabs included)
-
-
-def _extend_names(names: list[str], width: int) -> tuple[list[str], int]:
-    """Name columns past the header: repeat the last x/y/z group if the extra count fits it."""
-    extra = width - len(names)
-    tail = [n.lower() for n in names[-3:]]
-    if len(tail) == 3 and extra % 3 == 0 and [t[-1:] for t in tail] == ["x", "y", "z"]:
-        return names + names[-3:] * (extra // 3), extra
-    return names + [f"col{i}" for i in range(len(names), width)], extra
 
 
 # ---- detecting what the columns are --------------------------------------------------------------
@@ -318,6 +450,14 @@ def detect_layout(table: Table) -> Layout:
             occurrences[(p, a)] = k + 1
             groups.setdefault((p + "#", k), {})[a] = i
     full = {k: v for k, v in groups.items() if set(v) == set("xyz")}
+    too_many = [k for (_, k) in full if k > 255]
+    if len(full) > MAX_SENSORS or too_many:
+        raise LogError(
+            f"the header names {len(full)} sensor groups"
+            + (f" numbered up to {max(too_many)}" if too_many else "")
+            + f"; a joint's MagneticSensor message numbers at most {MAX_SENSORS} sensors (uint8 "
+            "ids 0-255): name the sensor columns in a mapping file ([[sensors]])"
+        )
     if full:
         # one family of sensor columns: the prefix with the most complete groups
         best = max(
@@ -392,6 +532,9 @@ def _style(table: Table, lay: Layout) -> str:
 
 # ---- time ----------------------------------------------------------------------------------------
 
+# int64 nanoseconds reach about ±292 years around 1970; a time beyond is not a time.
+MAX_TIME_NS = 2**62
+
 
 @dataclass
 class Unwrapped:
@@ -400,22 +543,93 @@ class Unwrapped:
     restarts: np.ndarray
     modulus: int | None
     step: float  # typical sample spacing (input units)
+    # how the modulus was chosen: candidate -> median step across its wraps (input units)
+    candidates: dict[int, float] = field(default_factory=dict)
+    why: str = ""
+
+
+def _modulus_candidates(top: int) -> list[int]:
+    """Moduli a counter whose largest value is ``top`` may have: the two smallest powers of two
+    and of ten above it (binary tick counters, decimal fields such as a ROS stamp's
+    nanoseconds)."""
+    p2 = 1 << max(1, int(np.ceil(np.log2(top + 1))))
+    p10 = 10 ** max(1, int(np.ceil(np.log10(top + 1))))
+    cands = {p2, 2 * p2, p10, 10 * p10}
+    return sorted(c for c in cands if c > top)
+
+
+def _wrap_distance(gap: np.ndarray, steps: np.ndarray) -> float:
+    """Kolmogorov-Smirnov distance between the steps across wraps and the other steps, each of
+    those weighted by its length: a wrap is an instant, so it falls into a step with a chance
+    proportional to the step's length (long steps hold more wraps than short ones)."""
+    order = np.sort(steps)
+    weight = np.cumsum(order) / order.sum()  # length-weighted CDF at each ordinary step
+    points = np.sort(np.concatenate([order, gap]))
+    f_steps = np.concatenate([[0.0], weight])[np.searchsorted(order, points, side="right")]
+    f_gaps = np.searchsorted(np.sort(gap), points, side="right") / len(gap)
+    return float(np.max(np.abs(f_steps - f_gaps)))
+
+
+def _choose_modulus(t: np.ndarray, back: np.ndarray, forward: np.ndarray) -> Unwrapped:
+    """The modulus that makes the unwrapped steps most regular (see :func:`unwrap_counter`)."""
+    top = int(t.max())
+    fwd = forward.astype(np.float64)
+    distance: dict[int, float] = {}
+    medians: dict[int, float] = {}
+    for m in _modulus_candidates(top):
+        gap = (t[back + 1] + m - t[back]).astype(np.float64)
+        if not np.all(gap > 0):
+            continue
+        distance[m] = _wrap_distance(gap, fwd)
+        medians[m] = float(np.median(gap))
+    typical = float(np.median(fwd))
+    if not distance:
+        return Unwrapped(t, np.zeros(0, np.int64), back, None, typical)
+    best = min(distance.values())
+    # equally good fits: the one leaving the least room above the largest value
+    modulus = min((m for m, dm in distance.items() if dm == best), key=lambda m: m - 1 - top)
+    why = (
+        f"the steps across its {len(back)} wrap(s) (median {medians[modulus]:.6g}) are "
+        f"distributed like the other steps, length-weighted (Kolmogorov-Smirnov distance "
+        f"{distance[modulus]:.2f})"
+    )
+    others = [m for m in distance if m != modulus]
+    if others:
+        why += "; " + ", ".join(
+            f"{_modulus_name(m)} would make them {medians[m]:.6g} (distance {distance[m]:.2f})"
+            for m in others
+        )
+    return Unwrapped(t, np.zeros(0, np.int64), back, modulus, typical, medians, why)
+
+
+def _modulus_name(m: int) -> str:
+    if m > 1 and (m & (m - 1)) == 0:
+        return f"2^{m.bit_length() - 1}"
+    k = int(round(np.log10(m)))
+    return f"10^{k}" if 10**k == m else str(m)
 
 
 def unwrap_counter(raw: np.ndarray, wrap: int | str = "auto") -> Unwrapped:
     """Make a time column monotonic: unwrap counter wraps, continue across restarts.
 
-    ``wrap``: ``"auto"`` (integer columns: the smallest power of two above the maximum),
-    ``"none"`` (every backward jump is a restart) or the counter's modulus. A backward jump is a
-    wrap when adding the modulus gives a forward step no longer than 64 typical steps (dropped
-    samples) and less than half the modulus; otherwise it is a restart, and everything after it
-    is shifted so that it continues one typical step after the sample before the jump.
+    ``wrap``: ``"auto"`` (integer columns that jump back: of the two smallest powers of two and
+    of ten above the maximum, the modulus whose steps across the jumps are distributed most like
+    the other steps weighted by their length, by the Kolmogorov-Smirnov distance; equal fits go
+    to the one leaving the least room above the largest value), ``"none"`` (every backward jump is a
+    restart) or the counter's modulus. A
+    backward jump is a wrap when adding the modulus gives a forward step no longer than 64
+    typical steps (dropped samples) and less than half the modulus; otherwise it is a restart,
+    and everything after it is shifted so that it continues one typical step after the sample
+    before the jump.
     """
     raw = np.asarray(raw)
     integral = raw.dtype.kind in "iu" or (
-        len(raw) > 0 and np.all(np.isfinite(raw)) and np.all(raw == np.round(raw))
+        len(raw) > 0
+        and np.all(np.isfinite(raw))
+        and np.all(raw == np.round(raw))
+        and np.all(np.abs(raw) < MAX_TIME_NS)
     )
-    t = raw.astype(np.int64) if integral and raw.dtype.kind in "iu" else raw.astype(np.float64)
+    t = raw.astype(np.int64) if integral else raw.astype(np.float64)
     empty = np.zeros(0, dtype=np.int64)
     if len(t) < 2:
         return Unwrapped(t.copy(), empty, empty, None, 1.0)
@@ -426,10 +640,12 @@ def unwrap_counter(raw: np.ndarray, wrap: int | str = "auto") -> Unwrapped:
     if len(back) == 0:
         return Unwrapped(t.copy(), empty, empty, None, step)
     modulus: int | None = None
+    choice = Unwrapped(t, empty, back, None, step)
     if isinstance(wrap, int):
-        modulus = wrap
-    elif wrap == "auto" and integral and t.min() >= 0:
-        modulus = 1 << int(np.ceil(np.log2(float(t.max()) + 1)))
+        modulus, choice.why = wrap, "given by [time] wrap"
+    elif wrap == "auto" and integral and t.min() >= 0 and len(forward):
+        choice = _choose_modulus(t, back, forward)
+        modulus = choice.modulus
     inc = np.zeros(len(d), dtype=t.dtype)
     is_wrap = np.zeros(len(back), dtype=bool)
     if modulus is not None:
@@ -439,7 +655,15 @@ def unwrap_counter(raw: np.ndarray, wrap: int | str = "auto") -> Unwrapped:
     rs = back[~is_wrap]
     inc[rs] = (t[rs] - t[rs + 1] + step).astype(t.dtype)
     out = t + np.concatenate([np.zeros(1, dtype=t.dtype), np.cumsum(inc)])
-    return Unwrapped(out, back[is_wrap], rs, modulus if is_wrap.any() else None, step)
+    return Unwrapped(
+        out,
+        back[is_wrap],
+        rs,
+        modulus if is_wrap.any() else None,
+        step,
+        choice.candidates,
+        choice.why,
+    )
 
 
 def _guess_unit(step: float) -> str:
@@ -471,6 +695,55 @@ def _parse_start(start: str | int, path: Path) -> int:
 
 # ---- the reader ----------------------------------------------------------------------------------
 
+# Sensor groups a header may name: the robot's MagneticSensor message numbers its sensors with
+# uint8 ids (0..255).
+MAX_SENSORS = 256
+# Angles beyond a full turn either way are not joint angles in rad (degrees read as rad, or junk).
+MAX_ANGLE_RAD = 2 * np.pi
+
+
+@dataclass
+class _Reading:
+    """One text import in progress: where it reads from and what it has said."""
+
+    path: Path
+    mapping: Mapping
+    rig: Rig
+    tell: Say
+    map_path: Path | str
+    notes: list[str] = field(default_factory=list)
+    events: list[tuple[int, str, str]] = field(default_factory=list)
+
+    def note(self, line: str) -> None:
+        self.tell(line)
+        self.notes.append(line)
+
+
+@dataclass
+class _Columns:
+    """The effective mapping: the file's sections win, detection fills the rest."""
+
+    lay: Layout
+    sensors: list[SensorMap]
+    ids: list[int]
+    positions: list[list[int]]  # per sensor: x, y, z column positions
+    gt: GroundTruthMap | None
+    gt_pos: list[int] | None
+    targets: TargetsMap | None
+    tg_pos: list[int] | None
+    time_key: str | None
+    time_unit: str | None
+    t_pos: int | None
+    style: str
+
+
+@dataclass
+class _Times:
+    log_ns: np.ndarray  # per row, host clock
+    pub_ns: np.ndarray
+    time_map: TimeMap
+    un: Unwrapped | None
+
 
 def read_text_log(
     path: Path,
@@ -482,7 +755,7 @@ def read_text_log(
     map_path: Path | str = "--map",
 ) -> ImportedData:
     """Read a text/CSV log into :class:`ImportedData`; the mapping overrides what is detected."""
-    tell: Say = say or (lambda _line: None)
+    r = _Reading(path, mapping, rig, say or (lambda _line: None), map_path)
     table = read_table(path, mapping)
     if not table.has_header and mapping.sensors is None:
         raise LogError(
@@ -490,29 +763,118 @@ def read_text_log(
             'naming columns by position "0", "1", …',
             path=path,
         )
-    lay = detect_layout(table) if table.has_header else Layout(style=STYLE_NO_HEADER)
-    if table.extended:
-        tell(
-            f"data rows have {table.extended} more columns than the header; named them by "
-            f"repeating its last group ({', '.join(table.names[-3:])})"
+    _say_table(r, table)
+    cols = _columns(r, table)
+    sub, chosen_joint = _joint_rows(r, table, cols.lay, joint_id)
+    times = _row_times(r, sub, cols)
+    field_mT = _field(r, sub, cols, table)
+    gt_raw = (
+        np.stack([sub.numeric(p).astype(np.float64) for p in cols.gt_pos], axis=1)
+        if cols.gt_pos is not None
+        else None
+    )
+    mag_rows, gt_rows, row_kinds = _row_kinds(r, field_mT, gt_raw, times.log_ns)
+    _check_reading_times(r, times.log_ns[mag_rows], cols.time_key)
+    field32 = field_mT[mag_rows].astype(np.float32)
+    mag = MagneticBatch(
+        times.log_ns[mag_rows], times.pub_ns[mag_rows], field32, magnetic_status(field32, rig)
+    )
+    _say_field(r, field32, cols)
+    jo = None
+    if gt_raw is not None and cols.gt is not None:
+        jo = _ground_truth(r, cols.gt, gt_raw[gt_rows], times, gt_rows, mapping)
+    else:
+        r.note(
+            "no ground-truth columns; the log can be predicted on but not aligned for training "
+            "(name them in [ground_truth])"
         )
-    notes: list[str] = []
-    events: list[tuple[int, str, str]] = []
+    tb = _targets(r, sub, cols, times)
+    ignored = _ignored_columns(r, table, cols)
+    effective = Mapping(
+        text=mapping.text,
+        time=times.time_map,
+        sensors=[
+            s.model_copy(update={"id": i}) for i, s in zip(cols.ids, cols.sensors, strict=True)
+        ],
+        ground_truth=cols.gt,
+        targets=cols.targets,
+        bag=mapping.bag,
+    )
+    un = times.un
+    details = {
+        "rows": int(len(sub.values)),
+        "magnetic_rows": int(mag_rows.sum()),
+        "row_kinds": row_kinds,
+        "columns": table.keys,
+        "ignored_columns": ignored,
+        "time_column": cols.time_key,
+        "time_unit": times.time_map.unit,
+        "time_wraps": int(len(un.wraps)) if un is not None else 0,
+        "time_restarts": int(len(un.restarts)) if un is not None else 0,
+        "time_wrap": _wrap_record(un, times.time_map) if un is not None and un.why else None,
+        "header": table.header_line,
+        "header_glued": table.glued,
+    }
+    same_rows = jo is not None
+    return ImportedData(
+        source_kind=SOURCE_TEXT,
+        header_style=cols.style,
+        mapping=effective,
+        sensor_ids=cols.ids,
+        magnetic=mag,
+        joint_id=chosen_joint,
+        targets=tb,
+        joint_orientation=jo,
+        events=r.events,
+        notes=r.notes,
+        details=details,
+        clock_offset_known_ns=0 if same_rows else None,
+        clock_offset_reason=(
+            "the ground truth and the magnetic readings come from the rows of one text file and "
+            f"share its time column ({cols.time_key or 'row order'}): one clock, offset zero"
+            if same_rows
+            else None
+        ),
+    )
 
-    def note(line: str) -> None:
-        tell(line)
-        notes.append(line)
+
+def _say_table(r: _Reading, table: Table) -> None:
+    """Notes on how the table's shape was read."""
+    if table.glued:
+        r.note(
+            f"the header line ran into the first data row ({table.glued}); that row is read as data"
+        )
+    if table.extended:
+        r.note(
+            f"data rows have {table.extended} more columns than the header; read them as "
+            f"{table.extended // 3} more sensor(s), named "
+            + " ".join(table.names[-table.extended :])
+        )
+    if table.short_rows:
+        r.note(
+            f"{table.short_rows} of {len(table.values)} rows have fewer columns than the widest; "
+            "their missing cells read as NaN (missing values)"
+        )
+
+
+def _columns(r: _Reading, table: Table) -> _Columns:
+    """Which column is what: the mapping's sections, else the detected layout."""
+    mapping, path = r.mapping, r.path
+    try:
+        lay = detect_layout(table) if table.has_header else Layout(style=STYLE_NO_HEADER)
+    except LogError as exc:
+        raise LogError(str(exc), path=path) from None
 
     def col(key: str, where: str) -> int:
         pos = table.position(key)
         if pos is None:
             shown = " ".join(table.keys[:24]) + (" …" if len(table.keys) > 24 else "")
             raise MappingError(
-                f"{where}: column {key!r} is not in {path.name} (columns: {shown})", path=map_path
+                f"{where}: column {key!r} is not in {path.name} (columns: {shown})",
+                path=r.map_path,
             )
         return pos
 
-    # -- the effective mapping: the file's sections win, detection fills the rest
     sensors = mapping.sensors if mapping.sensors is not None else lay.sensors
     if not sensors:
         shown = " ".join(table.keys[:24])
@@ -528,225 +890,419 @@ def read_text_log(
     time_unit = tmap.unit or (
         lay.time_unit if tmap.column is None or tmap.column == lay.time else None
     )
-    style = STYLE_MAPPING if mapping.sensors is not None else lay.style
-
-    positions = [
-        [col(s.x, f"sensors[{i}].x"), col(s.y, f"sensors[{i}].y"), col(s.z, f"sensors[{i}].z")]
-        for i, s in enumerate(sensors)
-    ]
-    gt_pos = [col(c, "ground_truth.columns") for c in gt.columns] if gt is not None else None
-    tg_pos = [col(c, "targets.columns") for c in targets.columns] if targets is not None else None
-    t_pos = col(time_key, "time.column") if time_key is not None else None
     ids = [s.id if s.id is not None else i for i, s in enumerate(sensors)]
     if len(set(ids)) != len(ids):
         raise MappingError(
-            f"sensors: ids {ids} repeat; give each [[sensors]] table its own id", path=map_path
+            f"sensors: ids {ids} repeat; give each [[sensors]] table its own id", path=r.map_path
         )
-
-    # -- rows of this joint only (a joint id column, e.g. rostopic CSV of the robot's topic)
-    keep = np.ones(len(table.values), dtype=bool)
-    chosen_joint: int | None = None
-    if lay.joint_id is not None:
-        jid = table.numeric(table.position(lay.joint_id))
-        present = sorted({int(v) for v in np.unique(jid[np.isfinite(jid)])})
-        if joint_id is None and len(present) > 1:
-            raise LogError(
-                f"rows of several joints (ids {present} in column "
-                f"{lay.joint_id!r}); pass --joint-id",
-                path=path,
-            )
-        chosen_joint = joint_id if joint_id is not None else (present[0] if present else None)
-        keep = jid == chosen_joint
-        if not keep.any():
-            raise LogError(
-                f"no rows for joint id {chosen_joint} (ids present: {present}); pass --joint-id",
-                path=path,
-            )
-        if len(present) > 1:
-            note(
-                f"kept the {int(keep.sum())} rows of joint {chosen_joint} (column "
-                f"{lay.joint_id!r}; ids present: {present})"
-            )
-    values = table.values[keep] if not keep.all() else table.values
-    sub = Table(
-        table.keys, table.names, values.reset_index(drop=True), table.has_header, table.header_line
+    return _Columns(
+        lay=lay,
+        sensors=sensors,
+        ids=ids,
+        positions=[
+            [col(s.x, f"sensors[{i}].x"), col(s.y, f"sensors[{i}].y"), col(s.z, f"sensors[{i}].z")]
+            for i, s in enumerate(sensors)
+        ],
+        gt=gt,
+        gt_pos=[col(c, "ground_truth.columns") for c in gt.columns] if gt is not None else None,
+        targets=targets,
+        tg_pos=(
+            [col(c, "targets.columns") for c in targets.columns] if targets is not None else None
+        ),
+        time_key=time_key,
+        time_unit=time_unit,
+        t_pos=col(time_key, "time.column") if time_key is not None else None,
+        style=STYLE_MAPPING if mapping.sensors is not None else lay.style,
     )
-    n = len(sub.values)
 
-    # -- time
+
+def _joint_rows(
+    r: _Reading, table: Table, lay: Layout, joint_id: int | None
+) -> tuple[Table, int | None]:
+    """The rows of this joint only (a joint id column, e.g. rostopic CSV of the robot's topic)."""
+    if lay.joint_id is None:
+        return table, None
+    jid = table.numeric(table.position(lay.joint_id))  # type: ignore[arg-type]
+    present = sorted({int(v) for v in np.unique(jid[np.isfinite(jid) & (np.abs(jid) < 2**31)])})
+    if joint_id is None and len(present) > 1:
+        raise LogError(
+            f"rows of several joints (ids {present} in column {lay.joint_id!r}); pass --joint-id",
+            path=r.path,
+        )
+    chosen = joint_id if joint_id is not None else (present[0] if present else None)
+    keep = jid == chosen
+    if not keep.any():
+        raise LogError(
+            f"no rows for joint id {chosen} (ids present: {present}); pass --joint-id",
+            path=r.path,
+        )
+    if len(present) > 1:
+        r.note(
+            f"kept the {int(keep.sum())} rows of joint {chosen} (column {lay.joint_id!r}; ids "
+            f"present: {present})"
+        )
+    values = table.values[keep].reset_index(drop=True) if not keep.all() else table.values
+    return Table(table.keys, table.names, values, table.has_header, table.header_line), chosen
+
+
+def _row_times(r: _Reading, sub: Table, cols: _Columns) -> _Times:
+    """Host time of every row (ns): the time column unwrapped and scaled, or evenly spaced."""
+    tmap, rig, n = r.mapping.time, r.rig, len(sub.values)
     time_map = TimeMap(
-        column=time_key, unit=None, rate_hz=tmap.rate_hz, wrap=tmap.wrap, start=tmap.start
+        column=cols.time_key, unit=None, rate_hz=tmap.rate_hz, wrap=tmap.wrap, start=tmap.start
     )
-    if t_pos is not None:
-        raw = sub.numeric(t_pos)
-        if not np.all(np.isfinite(raw.astype(float))):
-            bad = int(np.flatnonzero(~np.isfinite(raw.astype(float)))[0])
-            raise LogError(f"time column {time_key!r}: row {bad + 1} is not a number", path=path)
-        un = unwrap_counter(raw, tmap.wrap)
-        if time_unit is None:
-            time_unit = _guess_unit(un.step)
-            note(
-                f"time column {time_key!r} has no unit; its spacing ({un.step:g}) reads as "
-                f"{time_unit} (set [time] unit to change)"
-            )
-        if time_unit == "ticks":
-            rate = tmap.rate_hz or rig.magnetic.rate_hz
-            if tmap.rate_hz is None:
-                note(
-                    f"time column {time_key!r} counts ticks; assuming {rate:g} ticks/s (the rig's "
-                    "magnetic.rate_hz; set [time] rate_hz to change)"
-                )
-            time_map.rate_hz = rate
-            rel_ns = np.round((un.values - un.values[0]).astype(np.float64) * (1e9 / rate)).astype(
-                np.int64
-            )
-            t_ns, absolute = rel_ns, False
-        else:
-            scale = TIME_UNIT_NS[time_unit]
-            if un.values.dtype.kind in "iu" and scale == 1.0:
-                t_ns = un.values.astype(np.int64)
-            elif un.values.dtype.kind in "iu":
-                t_ns = un.values.astype(np.int64) * int(scale)
-            else:
-                t_ns = np.round(un.values * scale).astype(np.int64)
-            absolute = bool(t_ns[0] >= _EPOCH_NS)
-        time_map.unit = time_unit  # type: ignore[assignment]
-        if len(un.wraps):
-            note(
-                f"time counter {time_key!r} wrapped {len(un.wraps)} time(s) (modulus "
-                f"{un.modulus}); unwrapped to monotonic times"
-            )
-        if len(un.restarts):
-            note(
-                f"time column {time_key!r} jumped back {len(un.restarts)} time(s) (restarts); each "
-                "later segment continues one sample after the previous one"
-            )
+    un: Unwrapped | None = None
+    if cols.t_pos is not None:
+        t_ns, absolute, un = _column_times(r, sub.numeric(cols.t_pos), cols, time_map)
     else:
         rate = tmap.rate_hz or rig.magnetic.rate_hz
-        note(
+        r.note(
             f"no time column; samples are spaced evenly at {rate:g} Hz "
             f"({'[time] rate_hz' if tmap.rate_hz else 'the rig magnetic.rate_hz'}; "
             "set [time] rate_hz to change)"
         )
         time_map.rate_hz = rate
-        t_ns = np.round(np.arange(n) * (1e9 / rate)).astype(np.int64)
-        absolute, un = False, None
+        t_ns, absolute = np.round(np.arange(n) * (1e9 / rate)).astype(np.int64), False
     if not absolute:
         if tmap.start is not None:
-            origin = _parse_start(tmap.start, Path(map_path))
+            origin = _parse_start(tmap.start, Path(r.map_path))
         else:
             duration = int(t_ns[-1] - t_ns[0]) if n else 0
-            origin = int(path.stat().st_mtime_ns) - duration
-            note(
+            origin = int(r.path.stat().st_mtime_ns) - duration
+            r.note(
                 "times are relative; the session is placed to end at the file's modification time "
                 "(set [time] start to change)"
             )
+        if abs(origin) >= MAX_TIME_NS:
+            raise MappingError(f"time.start {tmap.start!r} is beyond 2116", path=r.map_path)
         t_ns = t_ns - t_ns[0] + origin
-    log_ns = t_ns
     pub_ns = t_ns
-    if lay.stamp is not None:
-        stamp = sub.numeric(sub.position(lay.stamp)).astype(np.int64)
-        pub_ns = np.where(stamp > 0, stamp, log_ns)
+    if cols.lay.stamp is not None:
+        stamp = sub.numeric(sub.position(cols.lay.stamp))  # type: ignore[arg-type]
+        ok = np.isfinite(stamp) & (stamp > 0) & (stamp < MAX_TIME_NS)
+        pub_ns = np.where(ok, np.where(ok, stamp, 0).astype(np.int64), t_ns)
     if un is not None:
-        for i in un.wraps:
-            events.append(
-                (
-                    int(log_ns[i + 1]),
-                    "INFO",
-                    f"import: time counter {time_key!r} wrapped after row "
-                    f"{i + 1} (modulus {un.modulus})",
-                )
-            )
-        for i in un.restarts:
-            events.append(
-                (
-                    int(log_ns[i + 1]),
-                    "WARNING",
-                    f"import: time column {time_key!r} restarted after row {i + 1}; "
-                    "later times shifted to continue",
-                )
-            )
+        _time_events(r, un, t_ns, cols.time_key)
+    return _Times(t_ns, pub_ns, time_map, un)
 
-    # -- magnetic readings (mT, sensor frame)
-    flat = np.stack([sub.numeric(p).astype(np.float64) for grp in positions for p in grp], axis=1)
+
+def _column_times(
+    r: _Reading, raw: np.ndarray, cols: _Columns, time_map: TimeMap
+) -> tuple[np.ndarray, bool, Unwrapped]:
+    """``(ns per row, absolute?, unwrapping)`` of a time column."""
+    key, path, tmap = cols.time_key, r.path, r.mapping.time
+    as_float = raw.astype(float)
+    if not np.all(np.isfinite(as_float)):
+        bad = int(np.flatnonzero(~np.isfinite(as_float))[0])
+        raise LogError(f"time column {key!r}: row {bad + 1} is not a number", path=path)
+    un = unwrap_counter(raw, tmap.wrap)
+    unit = cols.time_unit
+    if unit is None:
+        unit = _guess_unit(un.step)
+        r.note(
+            f"time column {key!r} has no unit; its spacing ({un.step:g}) reads as {unit} "
+            "(set [time] unit to change)"
+        )
+    if unit == "ticks":
+        rate = tmap.rate_hz or r.rig.magnetic.rate_hz
+        if tmap.rate_hz is None:
+            r.note(
+                f"time column {key!r} counts ticks; assuming {rate:g} ticks/s (the rig's "
+                "magnetic.rate_hz; set [time] rate_hz to change)"
+            )
+        time_map.rate_hz = rate
+        scale = 1e9 / rate
+        rel = (un.values - un.values[0]).astype(np.float64) * scale
+    else:
+        scale = TIME_UNIT_NS[unit]
+        rel = un.values.astype(np.float64) * scale
+    far = np.flatnonzero(~(np.abs(rel) < MAX_TIME_NS))
+    if len(far):
+        raise LogError(
+            f"time column {key!r}: row {int(far[0]) + 1} is {float(raw[far[0]]):g} {unit}, "
+            "beyond what a log's clock holds (int64 ns: about ±146 years); check the column and "
+            "its unit ([time] unit)",
+            path=path,
+        )
+    if unit == "ticks":
+        t_ns, absolute = np.round(rel).astype(np.int64), False
+    elif un.values.dtype.kind in "iu":
+        t_ns = un.values.astype(np.int64) * int(scale)
+        absolute = bool(t_ns[0] >= _EPOCH_NS)
+    else:
+        t_ns = np.round(rel).astype(np.int64)
+        absolute = bool(t_ns[0] >= _EPOCH_NS)
+    time_map.unit = unit  # type: ignore[assignment]
+    if un.modulus is not None and len(un.wraps):
+        how = un.why if tmap.wrap == "auto" else "given by [time] wrap"
+        r.note(
+            f"time counter {key!r} wrapped {len(un.wraps)} time(s) (modulus "
+            f"{_modulus_name(un.modulus)} = {un.modulus}: {_in_ms(how, scale)}); unwrapped to "
+            "monotonic times (set [time] wrap to change)"
+        )
+    if len(un.restarts):
+        r.note(
+            f"time column {key!r} jumped back {len(un.restarts)} time(s) (restarts); each "
+            "later segment continues one sample after the previous one"
+        )
+    _say_long_gap(r, t_ns, key)
+    return t_ns, absolute, un
+
+
+def _in_ms(text: str, scale_ns: float) -> str:
+    """The step figures of a modulus explanation (column units) in ms."""
+
+    def ms(m: re.Match[str]) -> str:
+        return f"{m.group(1)}{float(m.group(2)) * scale_ns / 1e6:.4g} ms"
+
+    return re.sub(r"(median |make them )([-+0-9.eE]+)", ms, text)
+
+
+def _say_long_gap(r: _Reading, t_ns: np.ndarray, key: str | None) -> None:
+    if len(t_ns) < 3:
+        return
+    d = np.diff(t_ns)
+    i = int(np.argmax(d))
+    typical = float(np.median(d[d > 0])) if np.any(d > 0) else 0.0
+    if d[i] > 60e9 and d[i] > 1000 * typical:
+        r.note(
+            f"time column {key!r} jumps forward by {d[i] / 1e9:.6g} s after row {i + 1} (a pause "
+            "in the recording, or a bad time value)"
+        )
+
+
+def _time_events(r: _Reading, un: Unwrapped, log_ns: np.ndarray, key: str | None) -> None:
+    for i in un.wraps:
+        r.events.append(
+            (
+                int(log_ns[i + 1]),
+                "INFO",
+                f"import: time counter {key!r} wrapped after row {i + 1} (modulus {un.modulus})",
+            )
+        )
+    for i in un.restarts:
+        r.events.append(
+            (
+                int(log_ns[i + 1]),
+                "WARNING",
+                f"import: time column {key!r} restarted after row {i + 1}; "
+                "later times shifted to continue",
+            )
+        )
+
+
+def _wrap_record(un: Unwrapped, time_map: TimeMap) -> dict[str, Any]:
+    """How the time counter's modulus was chosen, for the import metadata."""
+    return {
+        "modulus": un.modulus,
+        "wraps": int(len(un.wraps)),
+        "unit": time_map.unit,
+        "why": un.why,
+        "candidates_median_step": {str(m): v for m, v in un.candidates.items()},
+    }
+
+
+def _field(r: _Reading, sub: Table, cols: _Columns, table: Table) -> np.ndarray:
+    """The sensor columns as ``(rows, sensors, 3)`` mT in the sensor frame."""
+    n, sensors = len(sub.values), cols.sensors
+    flat = np.stack(
+        [sub.numeric(p).astype(np.float64) for grp in cols.positions for p in grp], axis=1
+    )
     field_mT = flat.reshape(n, len(sensors), 3)
     scale = np.array(
         [
-            (s.lsb_mT or rig.magnetic.lsb_mT) if s.unit == "LSB" else FIELD_UNIT_MT[s.unit]
+            (s.lsb_mT or r.rig.magnetic.lsb_mT) if s.unit == "LSB" else FIELD_UNIT_MT[s.unit]
             for s in sensors
         ]
     )
     field_mT = field_mT * scale[None, :, None]
     negate = np.array([s.negate_z for s in sensors])
     field_mT[:, negate, 2] *= -1.0
-    field32 = field_mT.astype(np.float32)
-    finite = np.isfinite(field_mT)
-    if n and not finite.any():
-        cols = ", ".join(table.keys[p] for grp in positions for p in grp)
+    if n and not np.isfinite(field_mT).any():
+        names = ", ".join(table.keys[p] for grp in cols.positions for p in grp)
         raise LogError(
-            f"no sensor axis column ({cols}) holds a number; check the file, or name the right "
+            f"no sensor axis column ({names}) holds a number; check the file, or name the right "
             "columns in a mapping file ([[sensors]])",
-            path=path,
+            path=r.path,
         )
-    if finite.any():
-        median = float(
-            np.median(np.linalg.norm(np.where(finite, field_mT, 0.0), axis=-1)[finite.all(-1)])
-        )
+    return field_mT
+
+
+def _say_field(r: _Reading, field32: np.ndarray, cols: _Columns) -> None:
+    """Notes on what the readings look like: unit, dead sensors, values out of range."""
+    finite = np.isfinite(field32)
+    if finite.all(-1).any():
+        median = float(np.median(np.linalg.norm(field32[finite.all(-1)].astype(float), axis=-1)))
         if not 0.05 <= median <= 500:
-            note(
+            r.note(
                 f"median field magnitude is {median:.4g} mT, far from the 5-35 mT of such joints; "
                 "check the sensors' unit (set unit in [[sensors]])"
             )
-    mag = MagneticBatch(log_ns, pub_ns, field32, magnetic_status(field32, rig.magnetic.range_mT))
-    if mapping.sensors is None:
-        note(
-            f"{len(sensors)} sensors: "
-            + "; ".join(f"s{i}={s.x}/{s.y}/{s.z}" for i, s in zip(ids, sensors, strict=True))
+    dead = [
+        cols.ids[k]
+        for k in range(field32.shape[1])
+        if len(field32) > 1 and np.all(field32[:, k] == 0)
+    ]
+    if dead:
+        r.note(
+            f"sensor(s) {dead} read 0 on every axis in every row (dead or not connected); "
+            "imported as they are"
+        )
+    with np.errstate(invalid="ignore"):
+        beyond = int(np.sum(np.any(np.abs(field32) >= r.rig.magnetic.range_mT, axis=-1)))
+    if beyond:
+        r.note(
+            f"{beyond} sensor readings reach or exceed the sensor's range (±"
+            f"{r.rig.magnetic.range_mT:g} mT) and are flagged saturated"
+        )
+    if r.mapping.sensors is None:
+        r.note(
+            f"{len(cols.sensors)} sensors: "
+            + "; ".join(
+                f"s{i}={s.x}/{s.y}/{s.z}" for i, s in zip(cols.ids, cols.sensors, strict=True)
+            )
             + " (mT)"
         )
 
-    # -- ground truth and targets
-    jo = None
-    if gt is not None and gt_pos is not None:
-        arr = np.stack([sub.numeric(p).astype(np.float64) for p in gt_pos], axis=1)
-        if gt.kind == "quaternion":
-            quat = arr if gt.order == "xyzw" else arr[:, [1, 2, 3, 0]]
-            jo = joint_orientation_from_quat(log_ns, pub_ns, quat, rig.joint.euler)
-        else:
-            angles = np.deg2rad(arr) if gt.unit == "deg" else arr
-            jo = joint_orientation_from_euler(
-                log_ns, pub_ns, angles, gt.convention or rig.joint.euler, rig.joint.euler
-            )
-        if mapping.ground_truth is None:
-            note(
-                f"ground truth: {gt.kind} columns {' '.join(gt.columns)}"
-                + (" (Euler in the rig's convention)" if gt.kind == "euler" else "")
-            )
-        if not jo.valid.all():
-            note(
-                f"{int((~jo.valid).sum())} rows have no valid ground truth (NaN "
-                "or not a unit quaternion)"
-            )
-    else:
-        note(
-            "no ground-truth columns; the log can be predicted on but not aligned for training "
-            "(name them in [ground_truth])"
-        )
-    tb = None
-    if targets is not None and tg_pos is not None:
-        q = np.stack([sub.numeric(p).astype(np.float64) for p in tg_pos], axis=1)
-        tb = TargetBatch(log_ns, pub_ns, np.deg2rad(q) if targets.unit == "deg" else q)
 
-    ignored = [
-        k
-        for i, k in enumerate(table.keys)
-        if i
-        not in {p for grp in positions for p in grp}
-        | set(gt_pos or [])
-        | set(tg_pos or [])
-        | ({t_pos} if t_pos is not None else set())
+def _same_as_previous(a: np.ndarray) -> np.ndarray:
+    """Per row: every value equals the row before's (NaN equals NaN); row 0 is False."""
+    flat = a.reshape(len(a), -1)
+    eq = (flat[1:] == flat[:-1]) | (np.isnan(flat[1:]) & np.isnan(flat[:-1]))
+    return np.concatenate([[False], eq.all(axis=1)])
+
+
+def _row_kinds(
+    r: _Reading, field_mT: np.ndarray, gt: np.ndarray | None, t_ns: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """``(magnetic rows, ground-truth rows, counts)``: which rows carry a new magnetic reading
+    and which a new ground-truth value.
+
+    A recorder that writes a row on every update of either stream (the robot's rviz plugin)
+    leaves rows in which only the ground truth changed while the magnetic values repeat the row
+    before: tracker updates, not readings. With ``[text] tracker_rows = "auto"`` the layout is
+    taken to be that when at least 10 % of rows change only the ground truth and at most 1 %
+    change both (the streams update in separate rows); ``true`` / ``false`` decide it.
+    """
+    n = len(field_mT)
+    every = np.ones(n, dtype=bool)
+    setting = r.mapping.text.tracker_rows
+    if gt is None or n < 2 or setting is False:
+        return every, every, {"layout": "every row a reading"}
+    same_mag = _same_as_previous(field_mT)
+    same_gt = _same_as_previous(gt)
+    only_gt = same_mag & ~same_gt
+    both = ~same_mag & ~same_gt
+    both[0] = False
+    counts = {"only_ground_truth": int(only_gt.sum()), "both": int(both.sum())}
+    separate = setting is True or (
+        only_gt.sum() >= max(5, 0.1 * (n - 1)) and both.sum() <= 0.01 * (n - 1)
+    )
+    if not separate:
+        return every, every, {"layout": "every row a reading"} | counts
+    mag_rows = ~only_gt
+    gt_rows = ~same_gt
+    gt_rows[0] = True
+    gap = np.diff(t_ns)[only_gt[1:]]
+    after = (
+        f", {float(np.median(gap)) / 1e6:.3g} ms (median) after the row before" if len(gap) else ""
+    )
+    r.note(
+        f"rows carry updates of one stream each: {int(only_gt.sum())} of {n} rows change only the "
+        f"ground truth{after}, their magnetic values repeating the row before; read as tracker "
+        f"updates, not magnetic readings ({int(mag_rows.sum())} readings remain; set [text] "
+        "tracker_rows = false to read every row as a reading)"
+    )
+    return mag_rows, gt_rows, {"layout": "separate tracker rows"} | counts
+
+
+def _check_reading_times(r: _Reading, t_ns: np.ndarray, key: str | None) -> None:
+    """Readings that share a time cannot be told apart later: say so, or stop if all do."""
+    if len(t_ns) < 2:
+        return
+    equal = int(np.sum(np.diff(t_ns) == 0))
+    if equal == len(t_ns) - 1:
+        raise LogError(
+            f"all {len(t_ns)} magnetic readings have the same time (column {key!r}); they cannot "
+            "be ordered or spaced: fix the time column, or give [time] rate_hz without a column",
+            path=r.path,
+        )
+    if equal:
+        r.note(
+            f"{equal} of {len(t_ns)} magnetic readings have the same time as the reading before "
+            f"(column {key!r}); later stages keep one reading per time, so those {equal} will "
+            "be dropped (give the time column more resolution to keep them)"
+        )
+
+
+def _ground_truth(
+    r: _Reading,
+    gt: GroundTruthMap,
+    arr: np.ndarray,
+    times: _Times,
+    rows: np.ndarray,
+    mapping: Mapping,
+) -> JointOrientationBatch:
+    """Ground truth from its rows: quaternions normalised, Euler angles in rad within a turn."""
+    rig = r.rig
+    log_ns, pub_ns = times.log_ns[rows], times.pub_ns[rows]
+    if gt.kind == "quaternion":
+        quat = arr if gt.order == "xyzw" else arr[:, [1, 2, 3, 0]]
+        jo = joint_orientation_from_quat(log_ns, pub_ns, quat, rig.joint.euler)
+    else:
+        angles = np.deg2rad(arr) if gt.unit == "deg" else arr
+        with np.errstate(invalid="ignore"):
+            wild = np.any(np.abs(angles) > MAX_ANGLE_RAD, axis=1)
+        if wild.any():
+            angles = np.where(wild[:, None], np.nan, angles)
+            r.note(
+                f"{int(wild.sum())} rows have Euler angles beyond a full turn (±360°); not joint "
+                f"angles in {gt.unit}, marked invalid (set [ground_truth] unit if they are "
+                "in another unit)"
+            )
+        jo = joint_orientation_from_euler(
+            log_ns, pub_ns, angles, gt.convention or rig.joint.euler, rig.joint.euler
+        )
+    if mapping.ground_truth is None:
+        r.note(
+            f"ground truth: {gt.kind} columns {' '.join(gt.columns)}"
+            + (" (Euler in the rig's convention)" if gt.kind == "euler" else "")
+        )
+    if not jo.valid.all():
+        r.note(
+            f"{int((~jo.valid).sum())} rows have no valid ground truth (NaN or not a unit "
+            "quaternion)"
+        )
+    return jo
+
+
+def _targets(r: _Reading, sub: Table, cols: _Columns, times: _Times) -> TargetBatch | None:
+    if cols.targets is None or cols.tg_pos is None:
+        return None
+    q = np.stack([sub.numeric(p).astype(np.float64) for p in cols.tg_pos], axis=1)
+    q = np.deg2rad(q) if cols.targets.unit == "deg" else q
+    with np.errstate(invalid="ignore"):
+        wild = np.any(np.abs(q) > MAX_ANGLE_RAD, axis=1)
+    if wild.any():
+        q = np.where(wild[:, None], np.nan, q)
+        r.note(
+            f"{int(wild.sum())} target rows are beyond a full turn (±360°); not joint angles, "
+            "stored as NaN"
+        )
+    return TargetBatch(times.log_ns, times.pub_ns, q)
+
+
+def _ignored_columns(r: _Reading, table: Table, cols: _Columns) -> list[str]:
+    """The columns not imported, said once."""
+    lay = cols.lay
+    used = (
+        {p for grp in cols.positions for p in grp}
+        | set(cols.gt_pos or [])
+        | set(cols.tg_pos or [])
+        | ({cols.t_pos} if cols.t_pos is not None else set())
         | {table.position(x) for x in (lay.stamp, lay.joint_id) if x is not None}
-    ]
+    )
+    ignored = [k for i, k in enumerate(table.keys) if i not in used]
     if ignored:
         what = []
         if lay.position and set(lay.position) <= set(ignored):
@@ -756,36 +1312,5 @@ def read_text_log(
         rest = [k for k in ignored if k not in set(lay.position) | set(lay.euler_alternative or [])]
         if rest:
             what.append(" ".join(rest[:16]) + (" …" if len(rest) > 16 else ""))
-        note("columns not imported: " + "; ".join(what))
-
-    effective = Mapping(
-        text=mapping.text,
-        time=time_map,
-        sensors=[s.model_copy(update={"id": i}) for i, s in zip(ids, sensors, strict=True)],
-        ground_truth=gt,
-        targets=targets,
-        bag=mapping.bag,
-    )
-    details = {
-        "rows": int(n),
-        "columns": table.keys,
-        "ignored_columns": ignored,
-        "time_column": time_key,
-        "time_unit": time_map.unit,
-        "time_wraps": int(len(un.wraps)) if un is not None else 0,
-        "time_restarts": int(len(un.restarts)) if un is not None else 0,
-        "header": table.header_line,
-    }
-    return ImportedData(
-        source_kind=SOURCE_TEXT,
-        header_style=style,
-        mapping=effective,
-        sensor_ids=ids,
-        magnetic=mag,
-        joint_id=chosen_joint,
-        targets=tb,
-        joint_orientation=jo,
-        events=events,
-        notes=notes,
-        details=details,
-    )
+        r.note("columns not imported: " + "; ".join(what))
+    return ignored

@@ -27,6 +27,7 @@ from .noise import IndexedDraws, RenewalProcess
 
 STREAM_DELIVERY = 0x220
 STREAM_DELIVERY_LATENCY = 0x221
+HANDOVER_NS = 20_000  # a ROS callback takes some µs: queued messages reach the host in sequence
 
 
 class BusRosDelivery:
@@ -66,7 +67,12 @@ class BusRosDelivery:
         lat = self.lat0_ns + np.round(
             self._latency.take(full)["u"] * (self.lat1_ns - self.lat0_ns)
         ).astype(np.int64)
-        return np.maximum.accumulate(s + lat)[len(full) - len(m) :]
+        h = np.maximum.accumulate(s + lat)
+        # messages let out of the queue together are handed over one after another
+        i = np.arange(len(h))
+        run_start = np.maximum.accumulate(np.where(np.r_[True, h[1:] != h[:-1]], i, 0))
+        h = np.maximum.accumulate(h + (i - run_start) * HANDOVER_NS)
+        return h[len(full) - len(m) :]
 
     def between(self, w0: int, w1: int) -> tuple[np.ndarray, np.ndarray]:
         """``(conversion index, host arrival ns)`` of every message received in ``[w0, w1)``."""

@@ -1,0 +1,241 @@
+"""Write a simulated session as the robot's own text log, in either of its two header styles.
+
+Roboy's ball-in-socket tools wrote plain text, one row per update, whitespace-separated:
+
+* ``rviz``: its rviz plugin, ``time q.x q.y q.z q.w x y z magnet.x magnet.y magnet.z …`` (one
+  ``magnet.x/y/z`` group per sensor; values as a C++ stream prints them, 6 significant digits),
+* ``training``: its training script, ``qx qy qz qw mx0 my0 mz0 mx1 …`` (Python's ``str`` of each
+  value), here with a leading ``time`` column, and optionally with the header glued to the first
+  data row, as a ``write()`` without a line break left it.
+
+Both write a row whenever either stream updates: a *magnetic row* when a magnetic message
+arrives (its values, and the pose of the row before), and about 0.1 ms later a *tracker row*
+when the tracker has a newer valid pose (the new pose, and the magnetic values of the row
+before), so rows alternate between the streams. The time column is the nanosecond field of the
+host's ROS clock (``ros::Time::now().nsec``), which wraps at 10^9. The ground truth is the
+moving tracker's orientation in the base tracker's frame, from the same row (one clock).
+
+:func:`write_text_log` returns a :class:`TextLogTruth` with what went into every row, so a test
+can import the file exactly as a user's real log and check every figure against it.
+
+Run as a script to turn a recorded simulated log into a text log::
+
+    python -m joint_calib.collect.text_log sim.mcap -o data.log --style rviz
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from joint_calib.rotations import canonical_quat
+
+from .log_format import (
+    TOPIC_MAGNETIC,
+    TOPIC_TRACKER_RELATIVE,
+    TOPIC_TRACKER_STATE,
+    TRACKING_RUNNING_OK,
+    MagneticBatch,
+    TrackerBatch,
+    read_log,
+)
+
+Style = Literal["rviz", "training"]
+STYLES: tuple[Style, ...] = ("rviz", "training")
+NS_FIELD_MODULUS = 10**9  # ros::Time's nsec field counts 0 .. 999 999 999
+TRACKER_ROW_DELAY_NS = (50_000, 200_000)  # a tracker row follows its magnetic row by ~0.1 ms
+_SEED_STREAM = 0x7E47  # the delay draws
+
+
+@dataclass
+class TextLogTruth:
+    """What was written: per row, and per magnetic reading."""
+
+    path: Path
+    style: Style
+    row_time_ns: np.ndarray  # (R,) host clock, absolute
+    magnetic_row: np.ndarray  # (R,) bool: the row carries a newly arrived magnetic message
+    tracker_row: np.ndarray  # (R,) bool: the row carries a newer tracker pose
+    field_mT: np.ndarray  # (M, S, 3) float32: the values of the magnetic rows, in order
+    quat: np.ndarray  # (R, 4) the ground truth written in each row (x, y, z, w)
+    header_glued: bool
+
+    @property
+    def magnetic_time_ns(self) -> np.ndarray:
+        return self.row_time_ns[self.magnetic_row]
+
+    @property
+    def duration_s(self) -> float:
+        """From the first to the last magnetic row."""
+        t = self.magnetic_time_ns
+        return float(t[-1] - t[0]) / 1e9 if len(t) else 0.0
+
+    @property
+    def wraps(self) -> int:
+        """How often the time column wrapped (rows whose ns field is below the row before's)."""
+        ns = self.row_time_ns % NS_FIELD_MODULUS
+        return int(np.sum(np.diff(ns) < 0))
+
+
+def relative_poses(trackers: TrackerBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(quat, position, valid)``: the moving tracker in the base tracker's frame, per poll."""
+    base = Rotation.from_quat(trackers.quat[:, 0])
+    rel = base.inv() * Rotation.from_quat(trackers.quat[:, 1])
+    pos = base.inv().apply(trackers.position_m[:, 1] - trackers.position_m[:, 0])
+    ok = np.asarray(trackers.pose_valid).all(axis=1) & (
+        np.asarray(trackers.tracking_result) == TRACKING_RUNNING_OK
+    ).all(axis=1)
+    return canonical_quat(rel.as_quat()), pos, ok
+
+
+def write_text_log(
+    magnetic: MagneticBatch,
+    poll_time_ns: np.ndarray,
+    pose_quat: np.ndarray,
+    pose_position_m: np.ndarray,
+    pose_valid: np.ndarray,
+    path: str | Path,
+    *,
+    style: Style = "rviz",
+    glue_header: bool = False,
+    seed: int = 0,
+) -> TextLogTruth:
+    """Write magnetic messages (at their ``log_time_ns``, the host's receive time) and tracker
+    polls as one text log; the file's modification time is set to its last row, as when the
+    recorder closed it.
+
+    ``pose_*``: the tracker poses per poll (``relative_poses`` of a :class:`TrackerBatch`).
+    ``glue_header`` (``training`` only): no line break after the header.
+    """
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {STYLES}, got {style!r}")
+    if glue_header and style != "training":
+        raise ValueError("only the training script's header was glued to its first row")
+    path = Path(path)
+    h = np.asarray(magnetic.log_time_ns, np.int64)
+    if len(h) == 0:
+        raise ValueError("no magnetic messages to write")
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, _SEED_STREAM])
+    delay = rng.integers(*TRACKER_ROW_DELAY_NS, len(h))
+    poll = np.asarray(poll_time_ns, np.int64)[np.asarray(pose_valid, bool)]
+    quat = np.asarray(pose_quat, float)[np.asarray(pose_valid, bool)]
+    pos = np.asarray(pose_position_m, float)[np.asarray(pose_valid, bool)]
+    if len(poll) == 0:
+        raise ValueError("no valid tracker pose to write")
+    # the first row holds the newest pose by then (the first pose, if none yet)
+    initial = max(int(np.searchsorted(poll, h[0], side="right")) - 1, 0)
+    # after each magnetic row: the newest valid pose by then, if it is newer than the last one
+    newest = np.searchsorted(poll, h + delay, side="right") - 1
+    before = np.maximum(np.concatenate([[initial], np.maximum.accumulate(newest)[:-1]]), initial)
+    with_pose = newest > before
+    # rows in time order; a magnetic row comes before a tracker row of the same time
+    t_rows = np.concatenate([h, (h + delay)[with_pose]])
+    is_mag = np.concatenate([np.ones(len(h), bool), np.zeros(int(with_pose.sum()), bool)])
+    order = np.lexsort((~is_mag, t_rows))
+    t_rows, is_mag = t_rows[order], is_mag[order]
+    # each row holds the latest of each stream: magnetic message k, pose j
+    k_row = np.cumsum(is_mag) - 1
+    pose_event = np.concatenate([np.full(len(h), -1), newest[with_pose]])[order]
+    j_row = np.maximum.accumulate(pose_event)
+    j_row = np.where(j_row >= 0, j_row, initial)
+    field = np.asarray(magnetic.field_mT, np.float32)
+    s = field.shape[1]
+    q_rows, p_rows, f_rows = quat[j_row], pos[j_row], field[k_row].reshape(len(t_rows), s * 3)
+    ns = (t_rows % NS_FIELD_MODULUS).astype(np.int64)
+    _write_rows(path, style, ns, q_rows, p_rows, f_rows, s, glue_header)
+    os.utime(path, ns=(int(t_rows[-1]), int(t_rows[-1])))
+    tracker_row = np.concatenate([np.zeros(len(h), bool), np.ones(int(with_pose.sum()), bool)])
+    return TextLogTruth(
+        path=path,
+        style=style,
+        row_time_ns=t_rows,
+        magnetic_row=is_mag,
+        tracker_row=tracker_row[order],
+        field_mT=field,
+        quat=q_rows,
+        header_glued=glue_header,
+    )
+
+
+def _write_rows(
+    path: Path,
+    style: Style,
+    ns: np.ndarray,
+    quat: np.ndarray,
+    pos: np.ndarray,
+    field: np.ndarray,
+    sensors: int,
+    glue_header: bool,
+) -> None:
+    """The text itself: each style's header and number formatting (vectorised per column)."""
+    if style == "rviz":
+        header = "time q.x q.y q.z q.w x y z " + " ".join(["magnet.x magnet.y magnet.z"] * sensors)
+        # a C++ stream's default: 6 significant digits; the plugin ended each row with a space
+        cols = [ns.astype(str)] + [
+            np.char.mod("%.6g", c) for c in (*quat.T, *pos.T, *field.astype(np.float64).T)
+        ]
+        end = " \n"
+    else:
+        header = "time qx qy qz qw " + " ".join(f"mx{k} my{k} mz{k}" for k in range(sensors))
+        # Python's str() of each value (the shortest text that reads back the same float)
+        cols = [ns.astype(str)] + [
+            np.array([repr(float(v)) for v in c])
+            for c in (*quat.T, *[np.asarray(f, np.float32) for f in field.T])
+        ]
+        end = "\n"
+    lines = cols[0]
+    for c in cols[1:]:
+        lines = np.char.add(np.char.add(lines, " "), c)
+    body = end.join(lines.tolist()) + end
+    path.write_text(header + ("" if glue_header else "\n") + body)
+
+
+def magnetic_and_poses_of_log(
+    log_path: str | Path,
+) -> tuple[MagneticBatch, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A recorded log's magnetic messages and relative tracker poses, for :func:`write_text_log`."""
+    log = read_log(log_path, topics=[TOPIC_MAGNETIC, TOPIC_TRACKER_RELATIVE, TOPIC_TRACKER_STATE])
+    mag = log.stream(TOPIC_MAGNETIC)
+    rel = log.stream(TOPIC_TRACKER_RELATIVE)
+    state = log.stream(TOPIC_TRACKER_STATE)
+    batch = MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"])
+    return batch, rel.log_time_ns, rel["quat"], rel["position_m"], state["relative_valid"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description="Write a recorded joint-calib log as the robot's text log."
+    )
+    parser.add_argument("log", type=Path, help="a joint-calib log (.mcap), e.g. from collect")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="the text log to write")
+    parser.add_argument("--style", choices=STYLES, default="rviz")
+    parser.add_argument("--glue-header", action="store_true", help="training style only")
+    parser.add_argument("--seed", type=int, default=0, help="draws the tracker rows' delays")
+    args = parser.parse_args(argv)
+    mag, poll, quat, pos, valid = magnetic_and_poses_of_log(args.log)
+    truth = write_text_log(
+        mag,
+        poll,
+        quat,
+        pos,
+        valid,
+        args.output,
+        style=args.style,
+        glue_header=args.glue_header,
+        seed=args.seed,
+    )
+    print(
+        f"wrote {truth.path}: {len(truth.row_time_ns)} rows, {int(truth.magnetic_row.sum())} "
+        f"magnetic, {truth.duration_s:.1f} s, the time column wraps {truth.wraps} times"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
