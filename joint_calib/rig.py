@@ -630,9 +630,37 @@ def default_rig_path() -> Path:
     return Path(str(resources.files("joint_calib") / "rigs" / DEFAULT_RIG_NAME))
 
 
-def load_rig(path: str | Path | None = None) -> Rig:
-    """Load and validate a rig file; ``None`` gives the default simulated left shoulder."""
+def preset_path(name: str | Path) -> Path | None:
+    """A shipped rig (``joint_calib/rigs/NAME.toml``) named without a folder, or None."""
+    name = str(name)
+    if "/" in name or "\\" in name:
+        return None
+    stem = name[: -len(".toml")] if name.endswith(".toml") else name
+    p = Path(str(resources.files("joint_calib") / "rigs" / f"{stem}.toml"))
+    return p if p.is_file() else None
+
+
+def preset_names() -> list[str]:
+    """The shipped rigs' names (``--rig NAME``)."""
+    folder = resources.files("joint_calib") / "rigs"
+    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_rig_path(path: str | Path | None) -> Path:
+    """The rig file ``--rig`` names: a path, or a shipped rig's name; None: the default rig."""
     path = Path(path) if path is not None else default_rig_path()
+    if not path.exists() and (preset := preset_path(path)) is not None:
+        return preset
+    return path
+
+
+def load_rig(path: str | Path | None = None) -> Rig:
+    """Load and validate a rig file; ``None`` gives the default simulated left shoulder.
+
+    A bare name that is no file here names a shipped rig (``sim-roboy-legacy``, see
+    :func:`preset_names`).
+    """
+    path = resolve_rig_path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -656,4 +684,4 @@ def load_rig(path: str | Path | None = None) -> Rig:
 
 def rig_text(path: str | Path | None = None) -> str:
     """The rig file's text as written (for the log's attachment)."""
-    return Path(path or default_rig_path()).read_text(encoding="utf-8")
+    return resolve_rig_path(path).read_text(encoding="utf-8")

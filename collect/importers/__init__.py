@@ -330,73 +330,7 @@ def write_imported(
     )
     ok = False
     try:
-        rig_dict = rig.to_dict()
-        writer.add_metadata(
-            "rig", {"json": json.dumps(rig_dict), "joint": rig.joint.name, "euler": rig.joint.euler}
-        )
-        writer.add_metadata(
-            "session",
-            {
-                "software_version": __version__,
-                "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
-                "start_time_ns": str(start_ns),
-                "command_line": command_line or provenance.command_line(),
-                "host": provenance.host(),
-                "user": provenance.user(),
-                "python": platform.python_version(),
-                "joint": rig.joint.name,
-                "source": "import",
-                "imported_from": record["source_name"],
-                "imported_at_utc": datetime.now(UTC).isoformat(),
-            },
-        )
-        writer.add_metadata(
-            "devices",
-            {
-                "magnetic": json.dumps(
-                    {"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}
-                ),
-                "trackers": json.dumps(
-                    {
-                        "kind": "import",
-                        "base": data.tracker_names[0],
-                        "moving": data.tracker_names[1],
-                    }
-                    if data.trackers is not None
-                    else {"kind": "none"}
-                ),
-                "robot": json.dumps({"kind": "none"}),
-                "sensor_ids": json.dumps(list(data.sensor_ids)),
-                "base_tracker_serial": data.tracker_names[0],
-                "moving_tracker_serial": data.tracker_names[1],
-            },
-        )
-        writer.add_metadata(
-            "import",
-            {
-                "json": json.dumps(record),
-                "source_name": record["source_name"],
-                "source_kind": record["source_kind"],
-                "sha256": record["sha256"],
-                "header_style": record["header_style"],
-                "ground_truth": record["ground_truth"],
-                "mapping_toml": record["mapping_toml"],
-                "mapping_json": json.dumps(record["mapping"]),
-            }
-            | (
-                {
-                    "clock_offset_known_ns": record["clock_offset_known_ns"],
-                    "clock_offset_reason": record["clock_offset_reason"],
-                }
-                if record.get("clock_offset_known_ns") is not None
-                else {}
-            )
-            | (
-                {"time_wrap": json.dumps(record["details"]["time_wrap"])}
-                if record["details"].get("time_wrap")
-                else {}
-            ),
-        )
+        _write_metadata(writer, data, rig, record, start_ns, command_line)
         writer.add_attachment("rig.toml", rig_toml.encode("utf-8"))
         writer.add_attachment("mapping.toml", record["mapping_toml"].encode("utf-8"))
         writer.write_event(
@@ -406,43 +340,7 @@ def write_imported(
         )
         for t_ns, level, text in data.events:
             writer.write_event(int(t_ns), text, level=level)
-        for sl in _blocks(len(mag)):
-            writer.write_magnetic(
-                MagneticBatch(
-                    mag.log_time_ns[sl],
-                    mag.publish_time_ns[sl],
-                    mag.field_mT[sl],
-                    mag.status[sl],
-                    None if mag.temperature_c is None else mag.temperature_c[sl],
-                    None if mag.frame_counter is None else mag.frame_counter[sl],
-                )
-            )
-        if data.targets is not None:
-            b = data.targets
-            for sl in _blocks(len(b)):
-                writer.write_targets(TargetBatch(b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl]))
-        if data.trackers is not None:
-            b = data.trackers
-            for sl in _blocks(len(b)):
-                writer.write_trackers(
-                    TrackerBatch(
-                        b.log_time_ns[sl],
-                        b.publish_time_ns[sl],
-                        b.position_m[sl],
-                        b.quat[sl],
-                        b.pose_valid[sl],
-                        b.connected[sl],
-                        b.tracking_result[sl],
-                    )
-                )
-        if data.joint_orientation is not None:
-            b = data.joint_orientation
-            for sl in _blocks(len(b)):
-                writer.write_joint_orientation(
-                    JointOrientationBatch(
-                        b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl], b.quat[sl], b.valid[sl]
-                    )
-                )
+        _write_streams(writer, data)
         writer.close()
         ok = True
         return dict(writer.message_counts)
@@ -450,6 +348,112 @@ def write_imported(
         if not ok:
             writer.close()
             out.unlink(missing_ok=True)  # never leave half a log behind
+
+
+def _write_metadata(
+    writer: LogWriter,
+    data: ImportedData,
+    rig: Rig,
+    record: dict[str, Any],
+    start_ns: int,
+    command_line: str | None,
+) -> None:
+    writer.add_metadata(
+        "rig",
+        {"json": json.dumps(rig.to_dict()), "joint": rig.joint.name, "euler": rig.joint.euler},
+    )
+    writer.add_metadata(
+        "session",
+        {
+            "software_version": __version__,
+            "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
+            "start_time_ns": str(start_ns),
+            "command_line": command_line or provenance.command_line(),
+            "host": provenance.host(),
+            "user": provenance.user(),
+            "python": platform.python_version(),
+            "joint": rig.joint.name,
+            "source": "import",
+            "imported_from": record["source_name"],
+            "imported_at_utc": datetime.now(UTC).isoformat(),
+        },
+    )
+    trackers = (
+        {"kind": "import", "base": data.tracker_names[0], "moving": data.tracker_names[1]}
+        if data.trackers is not None
+        else {"kind": "none"}
+    )
+    writer.add_metadata(
+        "devices",
+        {
+            "magnetic": json.dumps(
+                {"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}
+            ),
+            "trackers": json.dumps(trackers),
+            "robot": json.dumps({"kind": "none"}),
+            "sensor_ids": json.dumps(list(data.sensor_ids)),
+            "base_tracker_serial": data.tracker_names[0],
+            "moving_tracker_serial": data.tracker_names[1],
+        },
+    )
+    meta: dict[str, Any] = {
+        "json": json.dumps(record),
+        "source_name": record["source_name"],
+        "source_kind": record["source_kind"],
+        "sha256": record["sha256"],
+        "header_style": record["header_style"],
+        "ground_truth": record["ground_truth"],
+        "mapping_toml": record["mapping_toml"],
+        "mapping_json": json.dumps(record["mapping"]),
+    }
+    if record.get("clock_offset_known_ns") is not None:
+        # read by calibrate: the ground truth's clock offset is known, so it is not estimated
+        meta["clock_offset_known_ns"] = record["clock_offset_known_ns"]
+        meta["clock_offset_reason"] = record["clock_offset_reason"]
+    if record["details"].get("time_wrap"):
+        meta["time_wrap"] = json.dumps(record["details"]["time_wrap"])
+    writer.add_metadata("import", meta)
+
+
+def _write_streams(writer: LogWriter, data: ImportedData) -> None:
+    mag = data.magnetic
+    for sl in _blocks(len(mag)):
+        writer.write_magnetic(
+            MagneticBatch(
+                mag.log_time_ns[sl],
+                mag.publish_time_ns[sl],
+                mag.field_mT[sl],
+                mag.status[sl],
+                None if mag.temperature_c is None else mag.temperature_c[sl],
+                None if mag.frame_counter is None else mag.frame_counter[sl],
+            )
+        )
+    if data.targets is not None:
+        b = data.targets
+        for sl in _blocks(len(b)):
+            writer.write_targets(TargetBatch(b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl]))
+    if data.trackers is not None:
+        t = data.trackers
+        for sl in _blocks(len(t)):
+            writer.write_trackers(
+                TrackerBatch(
+                    t.log_time_ns[sl],
+                    t.publish_time_ns[sl],
+                    t.position_m[sl],
+                    t.quat[sl],
+                    t.pose_valid[sl],
+                    t.connected[sl],
+                    t.tracking_result[sl],
+                )
+            )
+    if data.joint_orientation is not None:
+        j = data.joint_orientation
+        for sl in _blocks(len(j)):
+            writer.write_joint_orientation(
+                JointOrientationBatch(
+                    j.log_time_ns[sl], j.publish_time_ns[sl], j.q[sl], j.quat[sl], j.valid[sl]
+                )
+            )
 
 
 # ---- the whole import ----------------------------------------------------------------------------
@@ -473,6 +477,49 @@ def import_source(
     """
     source, out = Path(source), Path(out)
     tell: Say = say or (lambda _line: None)
+    _check_paths(source, out, force)
+    mapping = load_mapping(map_path)
+    base_rig = load_rig(rig_path)
+    data = _read_source(source, mapping, base_rig, rig_path, map_path, joint_id, tell)
+    rig, rig_notes = imported_rig(base_rig, rig_path is not None, data)
+    for note in rig_notes:
+        tell(note)
+    data.notes.extend(rig_notes)
+    if data.joint_orientation is not None:
+        line = (
+            "ground truth arrives as the joint's orientation: stored on /joint/orientation, so "
+            "align uses it directly and skips the mounting calibration"
+        )
+        tell(line)
+        data.notes.append(line)
+
+    import tomli_w
+
+    rig_toml = (
+        Path(rig_path).read_text(encoding="utf-8")
+        if rig_path is not None
+        else tomli_w.dumps(rig.to_dict())
+    )
+    record = _import_record(source, data, map_path, rig_path)
+    counts = write_imported(
+        out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line
+    )
+    t = data.magnetic.log_time_ns
+    return ImportResult(
+        path=out,
+        source=source,
+        source_kind=data.source_kind,
+        header_style=data.header_style,
+        sha256=record["sha256"],
+        message_counts=counts,
+        notes=data.notes,
+        rig=rig,
+        mapping_toml=record["mapping_toml"],
+        duration_s=float(t.max() - t.min()) / 1e9 if len(t) else 0.0,
+    )
+
+
+def _check_paths(source: Path, out: Path, force: bool) -> None:
     if not source.exists():
         raise LogError("no such file or directory; pass a ROS bag or a text log", path=source)
     if out.is_dir():
@@ -483,8 +530,18 @@ def import_source(
         raise LogError("log already exists; choose another -o path or pass --force", path=out)
     if out.exists() and out.resolve() == source.resolve():
         raise LogError("the output would overwrite the source; choose another -o path", path=out)
-    mapping = load_mapping(map_path)
-    base_rig = load_rig(rig_path)
+
+
+def _read_source(
+    source: Path,
+    mapping: Mapping,
+    base_rig: Rig,
+    rig_path: str | Path | None,
+    map_path: str | Path | None,
+    joint_id: int | None,
+    tell: Say,
+) -> ImportedData:
+    """The source read by its kind's reader, checked for readings at rates hardware reaches."""
     kind, open_path = detect_source_kind(source)
     if joint_id is None:
         joint_id = mapping.bag.joint_id
@@ -510,7 +567,6 @@ def import_source(
         )
     if len(data.magnetic) == 0:
         raise LogError("holds no magnetic readings to import", path=source)
-
     # A rate no sensor reaches is a time column read in the wrong unit, not data to keep.
     for what, batch, limit in (
         ("magnetic readings", data.magnetic, MAX_MAGNETIC_RATE_HZ),
@@ -523,28 +579,15 @@ def import_source(
                 "check the time column's unit ([time] unit in a --map file)",
                 path=source,
             )
-    rig, rig_notes = imported_rig(base_rig, rig_path is not None, data)
-    for note in rig_notes:
-        tell(note)
-    data.notes.extend(rig_notes)
-    if data.joint_orientation is not None:
-        line = (
-            "ground truth arrives as the joint's orientation: stored on /joint/orientation, so "
-            "align uses it directly and skips the mounting calibration"
-        )
-        tell(line)
-        data.notes.append(line)
+    return data
 
-    import tomli_w
 
-    rig_toml = (
-        Path(rig_path).read_text(encoding="utf-8")
-        if rig_path is not None
-        else tomli_w.dumps(rig.to_dict())
-    )
+def _import_record(
+    source: Path, data: ImportedData, map_path: str | Path | None, rig_path: str | Path | None
+) -> dict[str, Any]:
+    """Where the log came from and how it was read: the ``import`` metadata's JSON record."""
     digest, files = provenance.sha256_tree(source)
-    mapping_toml = data.mapping.to_toml()
-    record: dict[str, Any] = {
+    return {
         "source_name": source.name,
         "source_path": str(source.resolve()),
         "source_kind": data.source_kind,
@@ -553,7 +596,7 @@ def import_source(
         "header_style": data.header_style,
         "ground_truth": data.ground_truth,
         "mapping": data.mapping.to_dict(),
-        "mapping_toml": mapping_toml,
+        "mapping_toml": data.mapping.to_toml(),
         "mapping_file": str(map_path) if map_path is not None else None,
         "rig_file": str(rig_path) if rig_path is not None else None,
         "joint_id": data.joint_id,
@@ -563,19 +606,3 @@ def import_source(
         "clock_offset_known_ns": data.clock_offset_known_ns,
         "clock_offset_reason": data.clock_offset_reason,
     }
-    counts = write_imported(
-        out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line
-    )
-    t = data.magnetic.log_time_ns
-    return ImportResult(
-        path=out,
-        source=source,
-        source_kind=data.source_kind,
-        header_style=data.header_style,
-        sha256=digest,
-        message_counts=counts,
-        notes=data.notes,
-        rig=rig,
-        mapping_toml=mapping_toml,
-        duration_s=float(t.max() - t.min()) / 1e9 if len(t) else 0.0,
-    )

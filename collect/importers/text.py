@@ -390,10 +390,22 @@ def detect_layout(table: Table) -> Layout:
     low = [k.lower() for k in table.keys]
     base = [n.lower() for n in table.names]
     used: set[int] = set()
+    _detect_clocks(table, lay, low, base, used)
+    _detect_quaternion(table, lay, low, used)
+    _detect_sensors(table, lay, base, used)
+    _detect_rest(table, lay, low, used)
+    lay.style = _style(table, lay)
+    return lay
 
+
+def _detect_clocks(
+    table: Table, lay: Layout, low: list[str], base: list[str], used: set[int]
+) -> None:
+    """The time column, a source stamp and a joint id column."""
     for i, n in enumerate(base):
         if lay.time is None and (m := _RE_TIME.match(n)):
-            lay.time, used = table.keys[i], used | {i}
+            lay.time = table.keys[i]
+            used.add(i)
             unit = m.group("u")
             lay.time_unit = (
                 {"sec": "s", "µs": "us"}.get(unit, unit)
@@ -401,7 +413,8 @@ def detect_layout(table: Table) -> Layout:
                 else ("ns" if n == "%time" else None)
             )
         elif lay.time is None and _RE_TICKS.match(n):
-            lay.time, lay.time_unit, used = table.keys[i], "ticks", used | {i}
+            lay.time, lay.time_unit = table.keys[i], "ticks"
+            used.add(i)
     for name in _STAMP_NAMES:
         if name in low:
             lay.stamp = table.keys[low.index(name)]
@@ -413,15 +426,15 @@ def detect_layout(table: Table) -> Layout:
             used.add(low.index(name))
             break
 
-    # quaternion groups: (prefix, suffix) -> {component: position}
+
+def _detect_quaternion(table: Table, lay: Layout, low: list[str], used: set[int]) -> None:
+    """Quaternion groups, (prefix, suffix) -> {component: position}; unsuffixed, leftmost wins."""
     quats: dict[tuple[str, str], dict[str, int]] = {}
     for i, n in enumerate(low):
         if i not in used and (m := _RE_QUAT.match(n)):
             quats.setdefault((m.group("p"), m.group("s") or ""), {})[m.group("c")] = i
     complete = [(k, v) for k, v in quats.items() if set(v) == set("xyzw")]
-    complete.sort(
-        key=lambda kv: (kv[0][1] != "", min(kv[1].values()))
-    )  # unsuffixed, leftmost first
+    complete.sort(key=lambda kv: (kv[0][1] != "", min(kv[1].values())))
     if complete:
         (_, _), comps = complete[0]
         lay.ground_truth = GroundTruthMap(
@@ -429,16 +442,17 @@ def detect_layout(table: Table) -> Layout:
         )
         used |= set(comps.values())
 
-    # sensors: indexed groups first, then groups repeated by occurrence
+
+def _detect_sensors(table: Table, lay: Layout, base: list[str], used: set[int]) -> None:
+    """Sensor groups: indexed groups first, then groups repeated by occurrence."""
     groups: dict[tuple[str, int], dict[str, int]] = {}
     for i, n in enumerate(base):
         if i in used:
             continue
         m = _RE_AXIS_INDEX.match(n) or _RE_INDEX_AXIS.match(n)
         if m and (m.group("p") or "").rstrip("._") in _MAG_PREFIXES:
-            groups.setdefault(((m.group("p") or "").rstrip("._"), int(m.group("k"))), {})[
-                m.group("a")
-            ] = i
+            key = ((m.group("p") or "").rstrip("._"), int(m.group("k")))
+            groups.setdefault(key, {})[m.group("a")] = i
     occurrences: dict[tuple[str, str], int] = {}
     for i, n in enumerate(base):
         if i in used or any(i in g.values() for g in groups.values()):
@@ -458,32 +472,32 @@ def detect_layout(table: Table) -> Layout:
             + f"; a joint's MagneticSensor message numbers at most {MAX_SENSORS} sensors (uint8 "
             "ids 0-255): name the sensor columns in a mapping file ([[sensors]])"
         )
-    if full:
-        # one family of sensor columns: the prefix with the most complete groups
-        best = max(
-            {p for p, _ in full},
-            key=lambda p: (
-                sum(1 for q, _ in full if q == p),
-                -min(min(v.values()) for (q, _), v in full.items() if q == p),
-            ),
-        )
-        chosen = sorted(((k, v) for (p, k), v in full.items() if p == best), key=lambda kv: kv[0])
-        for k, comps in chosen:
-            lay.sensors.append(
-                SensorMap(
-                    id=k,
-                    x=table.keys[comps["x"]],
-                    y=table.keys[comps["y"]],
-                    z=table.keys[comps["z"]],
-                )
+    if not full:
+        return
+    # one family of sensor columns: the prefix with the most complete groups
+    best = max(
+        {p for p, _ in full},
+        key=lambda p: (
+            sum(1 for q, _ in full if q == p),
+            -min(min(v.values()) for (q, _), v in full.items() if q == p),
+        ),
+    )
+    chosen = sorted(((k, v) for (p, k), v in full.items() if p == best), key=lambda kv: kv[0])
+    for k, comps in chosen:
+        lay.sensors.append(
+            SensorMap(
+                id=k, x=table.keys[comps["x"]], y=table.keys[comps["y"]], z=table.keys[comps["z"]]
             )
-            used |= set(comps.values())
+        )
+        used |= set(comps.values())
 
+
+def _detect_rest(table: Table, lay: Layout, low: list[str], used: set[int]) -> None:
+    """A position (not imported), Euler angles (ground truth or its alternative), targets."""
     for i, n in enumerate(low):
         if i not in used and _RE_POSITION.match(n):
             lay.position.append(table.keys[i])
             used.add(i)
-
     for names in _EULER_SETS:
         if all(n in low for n in names) and not (names[0] == "q0" and "q3" in low):
             cols = [table.keys[low.index(n)] for n in names]
@@ -493,7 +507,6 @@ def detect_layout(table: Table) -> Layout:
             else:
                 lay.euler_alternative = cols
             break
-
     targets: dict[int, int] = {}
     for i, n in enumerate(low):
         if i not in used and (m := _RE_TARGET.match(n)):
@@ -501,9 +514,6 @@ def detect_layout(table: Table) -> Layout:
     if sorted(targets) == [0, 1, 2]:
         lay.targets = TargetsMap(columns=[table.keys[targets[k]] for k in range(3)])
         used |= set(targets.values())
-
-    lay.style = _style(table, lay)
-    return lay
 
 
 def _style(table: Table, lay: Layout) -> str:
@@ -800,21 +810,7 @@ def read_text_log(
         targets=cols.targets,
         bag=mapping.bag,
     )
-    un = times.un
-    details = {
-        "rows": int(len(sub.values)),
-        "magnetic_rows": int(mag_rows.sum()),
-        "row_kinds": row_kinds,
-        "columns": table.keys,
-        "ignored_columns": ignored,
-        "time_column": cols.time_key,
-        "time_unit": times.time_map.unit,
-        "time_wraps": int(len(un.wraps)) if un is not None else 0,
-        "time_restarts": int(len(un.restarts)) if un is not None else 0,
-        "time_wrap": _wrap_record(un, times.time_map) if un is not None and un.why else None,
-        "header": table.header_line,
-        "header_glued": table.glued,
-    }
+    details = _details(sub, table, cols, times, ignored, mag_rows, row_kinds)
     same_rows = jo is not None
     return ImportedData(
         source_kind=SOURCE_TEXT,
@@ -836,6 +832,33 @@ def read_text_log(
             else None
         ),
     )
+
+
+def _details(
+    sub: Table,
+    table: Table,
+    cols: _Columns,
+    times: _Times,
+    ignored: list[str],
+    mag_rows: np.ndarray,
+    row_kinds: dict[str, Any],
+) -> dict[str, Any]:
+    """What the import used and ignored, for the log's ``import`` metadata."""
+    un = times.un
+    return {
+        "rows": int(len(sub.values)),
+        "magnetic_rows": int(mag_rows.sum()),
+        "row_kinds": row_kinds,
+        "columns": table.keys,
+        "ignored_columns": ignored,
+        "time_column": cols.time_key,
+        "time_unit": times.time_map.unit,
+        "time_wraps": int(len(un.wraps)) if un is not None else 0,
+        "time_restarts": int(len(un.restarts)) if un is not None else 0,
+        "time_wrap": _wrap_record(un, times.time_map) if un is not None and un.why else None,
+        "header": table.header_line,
+        "header_glued": table.glued,
+    }
 
 
 def _say_table(r: _Reading, table: Table) -> None:
