@@ -134,8 +134,12 @@ def write_text_log(
     newest = np.searchsorted(poll, h + delay, side="right") - 1
     before = np.maximum(np.concatenate([[initial], np.maximum.accumulate(newest)[:-1]]), initial)
     with_pose = newest > before
+    # tracker rows in the order of their poses, at least 1 ns apart
+    t_pose = (h + delay)[with_pose]
+    step = np.arange(len(t_pose))
+    t_pose = np.maximum.accumulate(t_pose - step) + step
     # rows in time order; a magnetic row comes before a tracker row of the same time
-    t_rows = np.concatenate([h, (h + delay)[with_pose]])
+    t_rows = np.concatenate([h, t_pose])
     is_mag = np.concatenate([np.ones(len(h), bool), np.zeros(int(with_pose.sum()), bool)])
     order = np.lexsort((~is_mag, t_rows))
     t_rows, is_mag = t_rows[order], is_mag[order]

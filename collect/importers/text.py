@@ -628,7 +628,8 @@ def unwrap_counter(raw: np.ndarray, wrap: int | str = "auto") -> Unwrapped:
     to the one leaving the least room above the largest value), ``"none"`` (every backward jump is a
     restart) or the counter's modulus. A
     backward jump is a wrap when adding the modulus gives a forward step no longer than 64
-    typical steps (dropped samples) and less than half the modulus; otherwise it is a restart,
+    typical steps (dropped samples) or 4 times the 99th percentile of the other steps, and less
+    than half the modulus; otherwise it is a restart,
     and everything after it is shifted so that it continues one typical step after the sample
     before the jump.
     """
@@ -660,7 +661,10 @@ def unwrap_counter(raw: np.ndarray, wrap: int | str = "auto") -> Unwrapped:
     is_wrap = np.zeros(len(back), dtype=bool)
     if modulus is not None:
         gap = t[back + 1] + modulus - t[back]
-        is_wrap = (gap > 0) & (gap <= 64 * step) & (gap < modulus / 2)
+        # a plausible step: not beyond 64 typical ones, nor 4 times the longest usual one (rows
+        # of two streams leave a typical step far shorter than the readings' period)
+        longest = float(np.percentile(forward, 99)) if len(forward) else step
+        is_wrap = (gap > 0) & (gap <= max(64 * step, 4 * longest)) & (gap < modulus / 2)
         inc[back[is_wrap]] = modulus
     rs = back[~is_wrap]
     inc[rs] = (t[rs] - t[rs + 1] + step).astype(t.dtype)
