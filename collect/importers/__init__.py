@@ -138,13 +138,14 @@ def joint_orientation_from_quat(
     """Ground truth given as quaternions (x, y, z, w): normalised; q via the
     rig's Euler sequence."""
     quat = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
-    norm = np.linalg.norm(quat, axis=1)
-    valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)  # not a rotation otherwise
-    unit = np.where(
-        valid[:, None],
-        quat / np.where(norm > 0, norm, 1.0)[:, None],
-        np.array([0.0, 0.0, 0.0, 1.0]),
-    )
+    with np.errstate(over="ignore", invalid="ignore"):  # wild values: not a rotation, invalid
+        norm = np.linalg.norm(quat, axis=1)
+        valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)
+        unit = np.where(
+            valid[:, None],
+            quat / np.where(valid & (norm > 0), norm, 1.0)[:, None],
+            np.array([0.0, 0.0, 0.0, 1.0]),
+        )
     unit = canonical_quat(unit)
     q = quat_to_euler(unit, euler)
     q[~valid] = np.nan
@@ -239,7 +240,7 @@ def _looks_like_text(head: bytes) -> bool:
         if exc.start < len(head) - 4:  # a multi-byte character cut at the end is fine
             return False
     lines = [ln for ln in head.splitlines()[:20] if ln.strip()]
-    return any(len(ln.replace(b",", b" ").split()) >= 2 for ln in lines)
+    return any(len(ln.replace(b",", b" ").replace(b";", b" ").split()) >= 2 for ln in lines)
 
 
 # ---- the rig of an imported log --------------------------------------------------------------

@@ -82,6 +82,7 @@ class Table:
     extended: int = 0  # columns beyond the header, named by repeating its last group
     glued: str | None = None  # how a header glued to the first data row was split
     short_rows: int = 0  # rows with fewer columns than the widest (their missing cells are NaN)
+    said: list[str] = field(default_factory=list)  # how the table's shape was read
 
     def position(self, key: str) -> int | None:
         try:
@@ -129,26 +130,22 @@ def _first_lines(path: Path, tm: TextMap) -> list[tuple[int, str]]:
 
 def _read_values(
     path: Path, sep: str | None, data_start: int, tm: TextMap
-) -> tuple[pd.DataFrame, int]:
-    """The data rows as a frame (pandas' C parser) and how many rows are shorter than the widest."""
+) -> tuple[pd.DataFrame, np.ndarray | None]:
+    """The data rows as a frame (pandas' C parser) and, when they differ in length, each row's
+    column count (None when all rows parse to one width)."""
     kwargs: dict[str, Any] = dict(
         header=None, skiprows=data_start, comment=tm.comment, skip_blank_lines=True, engine="c"
     )
     sep_arg = r"\s+" if sep is None else sep
     try:
-        return pd.read_csv(path, sep=sep_arg, **kwargs), 0
+        return pd.read_csv(path, sep=sep_arg, **kwargs), None
     except pd.errors.EmptyDataError:
-        return pd.DataFrame(), 0
+        return pd.DataFrame(), None
     except pd.errors.ParserError:
         pass
     # Rows of different lengths: size the table by the longest row; shorter rows are NaN-padded.
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        widths = [
-            len(_split(ln, sep))
-            for i, ln in enumerate(fh)
-            if i >= data_start and ln.strip() and not ln.lstrip().startswith(tm.comment)
-        ]
-    width = max(widths, default=0)
+    widths = _line_widths(path, sep, data_start, tm)
+    width = int(widths.max()) if len(widths) else 0
     if width > MAX_COLUMNS:
         raise LogError(
             f"a row holds {width} columns, more than the {MAX_COLUMNS} a text log may have",
@@ -160,7 +157,20 @@ def _read_values(
         raise LogError(
             f"cannot parse the text log ({str(exc).splitlines()[0]})", path=path
         ) from None
-    return values, int(sum(w < width for w in widths))
+    return values, widths if len(widths) == len(values) else None
+
+
+def _line_widths(path: Path, sep: str | None, data_start: int, tm: TextMap) -> np.ndarray:
+    """Columns per data line (the lines pandas reads: no blank or comment lines)."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        return np.array(
+            [
+                len(_split(ln, sep))
+                for i, ln in enumerate(fh)
+                if i >= data_start and ln.strip() and not ln.lstrip().startswith(tm.comment)
+            ],
+            dtype=np.int64,
+        )
 
 
 def _header_and_row(
@@ -195,7 +205,10 @@ def _header_and_row(
     ]
     if not cands:
         return tokens, None, None
-    scored = [(_recognised(tokens[: j - 1] + [name]), name, num) for name, num in cands]
+    scored = [
+        ((_recognised(tokens[: j - 1] + [name]), _siblings(name, tokens[: j - 1])), name, num)
+        for name, num in cands
+    ]
     best = max(sc for sc, _, _ in scored)
     top = [(name, num) for sc, name, num in scored if sc == best]
     if len(top) > 1:
@@ -207,6 +220,14 @@ def _header_and_row(
         )
     name, num = top[0]
     return tokens[: j - 1] + [name], [num] + tokens[j:], f"split {stuck!r} as {name} | {num}"
+
+
+def _siblings(name: str, names: list[str]) -> int:
+    """Names of the same shape, one character apart (``mz0``: ``mx0``, ``my0``)."""
+    return sum(
+        len(n) == len(name) and sum(a != b for a, b in zip(n, name, strict=True)) == 1
+        for n in names
+    )
 
 
 def _recognised(names: list[str]) -> int:
@@ -277,16 +298,33 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
             path=path,
         )
     has_header = tm.header and not all(_is_number(t) for t in tokens if t)
-    values, short_rows = _read_values(path, sep, first_no + 1 if has_header else first_no, tm)
+    said: list[str] = []
+    data_sep = sep
+    if has_header and tm.delimiter == "auto" and len(lines) > 1:
+        data_sep = _delimiter(lines[1][1], "auto")
+        if data_sep != sep and len(_split(lines[1][1], data_sep)) > 1:
+            said.append(
+                f"the header is separated by {_sep_name(sep)}, the rows by {_sep_name(data_sep)}"
+            )
+        else:
+            data_sep = sep
+    data_start = first_no + 1 if has_header else first_no
+    values, widths = _read_values(path, data_sep, data_start, tm)
+    short_rows = int(np.sum(widths < widths.max())) if widths is not None and len(widths) else 0
     if not has_header:
         values.columns = list(range(values.shape[1]))
         names = [str(i) for i in range(values.shape[1])]
-        return Table(names, list(names), values, False, None, short_rows=short_rows)
+        return Table(names, list(names), values, False, None, short_rows=short_rows, said=said)
     width = values.shape[1]
     while width > len(tokens) and values.iloc[:, width - 1].isna().all():
         width -= 1  # a trailing delimiter on every row: an empty last column
     values = values.iloc[:, :width]
     names, row, glued = _header_and_row(tokens, width if len(values) else len(tokens), path)
+    if row is None and widths is None and width != len(names) and len(values):
+        widths = _line_widths(path, data_sep, data_start, tm)
+        widths = widths if len(widths) == len(values) else None
+    if row is None and widths is not None:
+        values, width, short_rows = _skip_long_rows(values, widths, names, said)
     if row is not None:
         first_row = pd.DataFrame([[float(v) for v in row]])
         values = pd.concat([first_row, values], ignore_index=True) if len(values) else first_row
@@ -310,7 +348,37 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
         k = seen.get(n, 0)
         keys.append(n if k == 0 else f"{n}#{k}")
         seen[n] = k + 1
-    return Table(keys, names, values, True, first, extended, glued, short_rows)
+    return Table(keys, names, values, True, first, extended, glued, short_rows, said)
+
+
+# At most this share of rows may be longer than the header and be skipped as damaged lines.
+MAX_SKIPPED_ROWS = 0.05
+
+
+def _skip_long_rows(
+    values: pd.DataFrame, widths: np.ndarray, names: list[str], said: list[str]
+) -> tuple[pd.DataFrame, int, int]:
+    """Rows longer than the header when most rows match it and the extra columns are not more
+    sensors: damaged lines (two run together, a split number), skipped with a note. Returns
+    ``(values, width, short rows)``."""
+    width, named = values.shape[1], len(names)
+    if width <= named or _extend_names(names, width) is not None:
+        return values, width, int(np.sum(widths < width))
+    long = widths > named
+    if long.mean() > MAX_SKIPPED_ROWS or np.median(widths) != named:
+        return values, width, int(np.sum(widths < width))
+    rows = np.flatnonzero(long)
+    shown = ", ".join(str(i + 1) for i in rows[:8]) + (" …" if len(rows) > 8 else "")
+    said.append(
+        f"{len(rows)} data row(s) hold more columns than the header's {named} (data rows "
+        f"{shown}): damaged lines, skipped"
+    )
+    kept = values.iloc[~long, :named].reset_index(drop=True)
+    return kept, named, int(np.sum(widths[~long] < named))
+
+
+def _sep_name(sep: str | None) -> str:
+    return {None: "whitespace", ",": "commas", ";": "semicolons", "\t": "tabs"}.get(sep, repr(sep))
 
 
 def _delimiter(line: str, wanted: str) -> str | None:
@@ -780,6 +848,7 @@ def read_text_log(
     _say_table(r, table)
     cols = _columns(r, table)
     sub, chosen_joint = _joint_rows(r, table, cols.lay, joint_id)
+    sub = _rows_with_time(r, sub, cols)
     times = _row_times(r, sub, cols)
     field_mT = _field(r, sub, cols, table)
     gt_raw = (
@@ -789,7 +858,8 @@ def read_text_log(
     )
     mag_rows, gt_rows, row_kinds = _row_kinds(r, field_mT, gt_raw, times.log_ns)
     _check_reading_times(r, times.log_ns[mag_rows], cols.time_key)
-    field32 = field_mT[mag_rows].astype(np.float32)
+    with np.errstate(over="ignore"):  # beyond float32: ±inf, flagged saturated and said
+        field32 = field_mT[mag_rows].astype(np.float32)
     mag = MagneticBatch(
         times.log_ns[mag_rows], times.pub_ns[mag_rows], field32, magnetic_status(field32, rig)
     )
@@ -867,6 +937,8 @@ def _details(
 
 def _say_table(r: _Reading, table: Table) -> None:
     """Notes on how the table's shape was read."""
+    for line in table.said:
+        r.note(line)
     if table.glued:
         r.note(
             f"the header line ran into the first data row ({table.glued}); that row is read as data"
@@ -972,6 +1044,28 @@ def _joint_rows(
     return Table(table.keys, table.names, values, table.has_header, table.header_line), chosen
 
 
+def _rows_with_time(r: _Reading, sub: Table, cols: _Columns) -> Table:
+    """Rows whose time is not a number: a few are damaged lines, skipped; many, an error."""
+    if cols.t_pos is None:
+        return sub
+    bad = ~np.isfinite(sub.numeric(cols.t_pos).astype(float))
+    if not bad.any():
+        return sub
+    first = int(np.flatnonzero(bad)[0])
+    if bad.mean() > MAX_SKIPPED_ROWS or bad.all():
+        raise LogError(
+            f"time column {cols.time_key!r}: {int(bad.sum())} of {len(bad)} rows are not a number "
+            f"(the first: row {first + 1}); name the time column in a mapping ([time] column)",
+            path=r.path,
+        )
+    r.note(
+        f"{int(bad.sum())} row(s) have no number in the time column {cols.time_key!r} (the "
+        f"first: row {first + 1}): damaged lines, skipped"
+    )
+    values = sub.values[~bad].reset_index(drop=True)
+    return Table(sub.keys, sub.names, values, sub.has_header, sub.header_line)
+
+
 def _row_times(r: _Reading, sub: Table, cols: _Columns) -> _Times:
     """Host time of every row (ns): the time column unwrapped and scaled, or evenly spaced."""
     tmap, rig, n = r.mapping.time, r.rig, len(sub.values)
@@ -1018,10 +1112,15 @@ def _column_times(
 ) -> tuple[np.ndarray, bool, Unwrapped]:
     """``(ns per row, absolute?, unwrapping)`` of a time column."""
     key, path, tmap = cols.time_key, r.path, r.mapping.time
-    as_float = raw.astype(float)
-    if not np.all(np.isfinite(as_float)):
-        bad = int(np.flatnonzero(~np.isfinite(as_float))[0])
-        raise LogError(f"time column {key!r}: row {bad + 1} is not a number", path=path)
+    with np.errstate(invalid="ignore", over="ignore"):
+        wild = ~(np.abs(raw.astype(float)) < MAX_TIME_NS)
+    if wild.any():
+        i = int(np.flatnonzero(wild)[0])
+        raise LogError(
+            f"time column {key!r}: row {i + 1} is {float(raw[i]):g}, beyond any time a log's "
+            "clock holds (int64 ns); check the column",
+            path=path,
+        )
     un = unwrap_counter(raw, tmap.wrap)
     unit = cols.time_unit
     if unit is None:
@@ -1043,12 +1142,15 @@ def _column_times(
     else:
         scale = TIME_UNIT_NS[unit]
         rel = un.values.astype(np.float64) * scale
-    far = np.flatnonzero(~(np.abs(rel) < MAX_TIME_NS))
-    if len(far):
+    with np.errstate(invalid="ignore", over="ignore"):
+        far = np.flatnonzero(~(np.abs(raw.astype(float) * scale) < MAX_TIME_NS))
+        span = np.flatnonzero(~(np.abs(rel) < MAX_TIME_NS))
+    if len(far) or len(span):
+        i = int(far[0]) if len(far) else int(span[0])
+        what = f"is {float(raw[i]):g} {unit}" if len(far) else f"reaches {rel[i] / 1e9:g} s"
         raise LogError(
-            f"time column {key!r}: row {int(far[0]) + 1} is {float(raw[far[0]]):g} {unit}, "
-            "beyond what a log's clock holds (int64 ns: about ±146 years); check the column and "
-            "its unit ([time] unit)",
+            f"time column {key!r}: row {i + 1} {what}, beyond what a log's clock holds (int64 "
+            "ns: about ±146 years); check the column and its unit ([time] unit)",
             path=path,
         )
     if unit == "ticks":
@@ -1208,8 +1310,9 @@ def _row_kinds(
     A recorder that writes a row on every update of either stream (the robot's rviz plugin)
     leaves rows in which only the ground truth changed while the magnetic values repeat the row
     before: tracker updates, not readings. With ``[text] tracker_rows = "auto"`` the layout is
-    taken to be that when at least 10 % of rows change only the ground truth and at most 1 %
-    change both (the streams update in separate rows); ``true`` / ``false`` decide it.
+    taken to be that when at least 10 % of rows change only the ground truth and rows changing
+    both are at most a quarter as many (the streams update in rows of their own; counted over
+    pairs of complete rows); ``true`` / ``false`` decide it.
     """
     n = len(field_mT)
     every = np.ones(n, dtype=bool)
@@ -1221,11 +1324,26 @@ def _row_kinds(
     only_gt = same_mag & ~same_gt
     both = ~same_mag & ~same_gt
     both[0] = False
-    counts = {"only_ground_truth": int(only_gt.sum()), "both": int(both.sum())}
-    separate = setting is True or (
-        only_gt.sum() >= max(5, 0.1 * (n - 1)) and both.sum() <= 0.01 * (n - 1)
-    )
+    # the layout is judged on pairs of complete rows (a cut or NaN row changes "everything")
+    complete = np.isfinite(field_mT.reshape(n, -1)).all(axis=1) & np.isfinite(gt).all(axis=1)
+    pair = complete & np.concatenate([[False], complete[:-1]])
+    n_only, n_both = int((only_gt & pair).sum()), int((both & pair).sum())
+    counts = {"only_ground_truth": n_only, "both": n_both}
+    many = n_only >= max(5, 0.1 * (n - 1))
+    separate = setting is True or (many and n_both <= n_only / 4)
     if not separate:
+        if n_only and setting == "auto":
+            why = (
+                f"but {n_both} change both it and the magnetic values, so the streams do not "
+                "update in rows of their own"
+                if many
+                else "too few to tell whether the streams update in rows of their own"
+            )
+            r.note(
+                f"{n_only} of {n} rows change only the ground truth, {why}; every row is read "
+                "as a reading (set [text] tracker_rows = true to read those rows as tracker "
+                "updates)"
+            )
         return every, every, {"layout": "every row a reading"} | counts
     mag_rows = ~only_gt
     gt_rows = ~same_gt
