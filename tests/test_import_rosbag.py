@@ -1,8 +1,8 @@
 """Import of ROS 1 and ROS 2 bags built with rosbags' own writers (sqlite3 and MCAP storage).
 
-The robot's message types are registered from their definitions (MagneticSensor from
-joint-facts.md: ``Header header; uint8 id; uint8[] sensor_id; float32[] x, y, z`` in mT), so the
-bags carry those definitions exactly as a robot's recorder would.
+The robot's message types are registered from their definitions (MagneticSensor from Roboy's
+roboy_middleware_msgs: ``Header header; uint8 id; uint8[] sensor_id; float32[] x, y, z`` in mT),
+so the bags carry those definitions exactly as a robot's recorder would.
 """
 
 from __future__ import annotations
@@ -388,7 +388,7 @@ def test_recorded_mapping_reimports_the_same(tmp_path: Path) -> None:
 
 
 def test_older_three_sensor_joint_with_shuffled_sensor_ids(tmp_path: Path) -> None:
-    """Older rigs had 3 sensors; messages may list sensor ids in any order (joint-facts.md)."""
+    """Older rigs had 3 sensors; messages may list sensor ids in any order."""
     truth = make_truth(sensors=3, seed=7)
     bag = write_bag(tmp_path / "old.bag", truth, ros=1, poses="tf", sensor_order=[2, 0, 1])
     proc = run_cli("import", bag, "-o", tmp_path / "old.mcap", "--joint-id", "0")

@@ -290,7 +290,7 @@ def test_rostopic_csv_of_several_joints(tmp_path: Path) -> None:
     )
     assert log.metadata["import"]["header_style"] == STYLE_ROSTOPIC
     rig = log.meta_json("rig")
-    assert rig["joint"]["id"] == 2 and rig["joint"]["name"] == "head"  # joint-facts.md: id 2 = head
+    assert rig["joint"]["id"] == 2 and rig["joint"]["name"] == "head"  # the robot's ids: 2 = head
 
 
 def test_header_styles_are_detected_from_names() -> None:

@@ -100,7 +100,7 @@ def test_field_agrees_with_independent_magpylib(clean):
     ref = _reference_field_mT(rig.to_dict(), truth.quat[idx])
     # the truth field is the noise-free field of the truth orientation
     np.testing.assert_allclose(truth.field_true_mT[idx], ref, atol=1e-3)
-    # readings = that field + noise + quantisation (joint-facts.md: 0.13 mT/LSB)
+    # readings = that field + noise + quantisation (TLE493D-W2B6 data sheet: 0.13 mT/LSB)
     sigma, lsb = rig.sim.magnetic.noise_mT, rig.magnetic.lsb_mT
     err = np.abs(m.field_mT[idx] - ref)
     assert err.max() <= 5 * sigma + lsb
@@ -136,7 +136,7 @@ def test_field_magnitudes_and_distinct_orientations():
 
     rig = load_rig()
     field = MagnetField(rig)
-    # joint-facts.md: about 5-35 mT at the sensors for this layout
+    # the paper's layout simulated: about 5-35 mT at the sensors
     zero = np.linalg.norm(field.field_mT(np.zeros((1, 3))), axis=-1)
     assert ((zero > 5) & (zero < 40)).all()
     q = sample_inside(rig.limits, np.random.default_rng(0), 400)

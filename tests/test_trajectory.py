@@ -17,7 +17,7 @@ from joint_calib.collect.trajectory import (
 )
 from joint_calib.rig import BoxLimits, PolygonLimits, Range, load_rig, rig_from_dict
 
-TARGET_RATE_HZ = 50.0  # the default rig's target rate (joint-facts.md: every 20 ms)
+TARGET_RATE_HZ = 50.0  # the default rig's target rate (the paper records every 20 ms)
 EPS = 1e-9
 
 
