@@ -23,8 +23,8 @@ import click
     "rig_path",
     type=click.Path(path_type=Path),
     default=None,
-    help="Rig file (TOML) of the joint the data comes from. Default: the built-in rig, its "
-    "sensor count and joint id adapted to the data.",
+    help="Rig file (TOML), or a shipped rig's name, of the joint the data comes from. Default: "
+    "the built-in rig, its sensor count and joint id adapted to the data.",
 )
 @click.option(
     "--map",
@@ -64,8 +64,20 @@ def import_command(
       time q.x q.y q.z q.w x y z magnet.x magnet.y magnet.z ...
       qx qy qz qw mx0 my0 mz0 mx1 my1 mz1 ...
     as are most others (time/t_ms/%time/ticks columns, mx0 / m0x / mag_s0_x / field.x0 sensor
-    axes, quaternion and Euler ground truth, target_q0..2). Wrapping or restarting time counters
-    are unwrapped to monotonic times; a file without time is spaced at the rig's magnetic rate.
+    axes, quaternion and Euler ground truth, target_q0..2).
+
+    \b
+    Each guess is said on a "note:" line and kept in the log's import metadata:
+      - a wrapping time counter is unwrapped with the modulus (powers of two and of ten, e.g.
+        10^9 for ROS's nanosecond field) that makes the steps across its wraps look like the
+        others; a jump back that is no wrap is a restart;
+      - rows that change only the ground truth while the magnetic values repeat the row before
+        are tracker updates, not readings (the robot's rviz plugin wrote a row per update);
+      - a header glued to the first data row is split off; rows with more whole x/y/z groups
+        than the header are more sensors; any other column count mismatch is an error;
+      - a few damaged rows are skipped; readings sharing one time are counted;
+      - ground truth from the readings' own rows marks the log's clock offset as known (zero).
+    The README lists every heuristic with what it assumes and the mapping key that overrides it.
 
     Ground truth that is already the joint's orientation goes to /joint/orientation, and align
     then uses it directly (no mounting calibration). The log records the source's name, sha256
@@ -77,15 +89,24 @@ def import_command(
       joint-calib import shoulder.bag -o shoulder.mcap --joint-id 0
       joint-calib import rosbag2_2024_03_01/ -o session.mcap --rig my-robot.toml
       joint-calib import data0.log -o data0.mcap
+      joint-calib import recordings/legacy-rviz.log -o legacy.mcap
       joint-calib import sensors.csv --map sensors-map.toml -o sensors.mcap
 
     \b
-    A mapping file (every section optional):
+    A mapping file (every section and key optional):
+      [text]
+      delimiter = "auto"    # "auto" | "whitespace" | "," | ";" | "\\t"
+      comment = "#"         # lines starting with it are skipped
+      header = true         # false: columns are named by position "0", "1", ...
+      skip_rows = 0         # lines before the header (or the data)
+      tracker_rows = "auto" # true / false: rows changing only the ground truth are
+                            # tracker updates / readings
       [time]
       column = "ticks"
       unit = "ticks"        # s | ms | us | ns | ticks
       rate_hz = 1000.0
       wrap = 65536          # or "auto" / "none"
+      start = "2024-03-01T12:00:00+00:00"   # where relative times begin
       [[sensors]]
       x = "bx0"
       y = "by0"

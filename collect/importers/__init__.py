@@ -36,7 +36,14 @@ from joint_calib.collect.log_format import (
     TrackerBatch,
 )
 from joint_calib.errors import LogError, RigError
-from joint_calib.rig import MAX_MAGNETIC_RATE_HZ, MAX_TRACKER_RATE_HZ, Rig, load_rig, rig_from_dict
+from joint_calib.rig import (
+    MAX_MAGNETIC_RATE_HZ,
+    MAX_TRACKER_RATE_HZ,
+    Rig,
+    load_rig,
+    rig_from_dict,
+    rig_text,
+)
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
 from joint_calib.sensors import error_value_mask
 
@@ -496,11 +503,7 @@ def import_source(
 
     import tomli_w
 
-    rig_toml = (
-        Path(rig_path).read_text(encoding="utf-8")
-        if rig_path is not None
-        else tomli_w.dumps(rig.to_dict())
-    )
+    rig_toml = rig_text(rig_path) if rig_path is not None else tomli_w.dumps(rig.to_dict())
     record = _import_record(source, data, map_path, rig_path)
     counts = write_imported(
         out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line
