@@ -21,7 +21,7 @@ from joint_calib.collect.log_format import read_log
 from joint_calib.collect.sim import SimRun, simulate
 from joint_calib.collect.text_log import TextLogTruth, relative_poses, write_text_log
 from joint_calib.rig import load_rig, rig_from_dict
-from tests.helpers import cli
+from tests.helpers import RECORDINGS, cli
 
 LEGACY = "sim-roboy-legacy"
 DURATION_S = 150.0
@@ -177,3 +177,26 @@ def _gt_rows(truth: TextLogTruth) -> np.ndarray:
     rows = truth.tracker_row.copy()
     rows[0] = True
     return rows
+
+
+def test_sample_legacy_text_log_imports_like_its_log(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """recordings/legacy-rviz.log is recordings/legacy.mcap as the robot's plugin wrote it."""
+    from joint_calib.collect.log_format import SENSOR_ERROR_VALUE
+
+    out = tmp_path / "legacy.mcap"
+    r = cli(capsys, "import", RECORDINGS / "legacy-rviz.log", "-o", out)
+    assert r.code == 0, r.err
+    got = read_log(out).stream("/magnetic")
+    src = read_log(RECORDINGS / "legacy.mcap", topics=["/magnetic"]).stream("/magnetic")
+    assert len(got) == len(src)
+    np.testing.assert_array_equal(got["field_mT"], src["field_mT"])
+    # times as received by the host, relative (a checkout does not keep the file's mtime)
+    np.testing.assert_array_equal(
+        got.log_time_ns - got.log_time_ns[0], src.log_time_ns - src.log_time_ns[0]
+    )
+    assert "reads as ns" in r.err and "modulus 10^9" in r.err
+    # the TLV493D's 8-bit error value is recognised without a rig that names the part
+    err = np.all(np.isclose(src["field_mT"], -128 * 1.56, atol=0.01), axis=-1)
+    assert err.any() and np.all(got["status"][err] & SENSOR_ERROR_VALUE)

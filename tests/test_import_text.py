@@ -442,10 +442,11 @@ def test_unwrap_finds_binary_and_decimal_moduli_from_regular_steps(
 ) -> None:
     """Auto: the modulus, binary or decimal, whose steps across the wraps look like the rest."""
     steps = np.maximum(np.round(step * (1 + np.asarray(jitter))), 1).astype(np.int64)
-    steps = steps * max(1, modulus // (8 * step * len(steps)))  # wrap a few times at least
+    # span at least 1.5 moduli: the counter wraps and shows its upper half
+    steps = steps * max(1, -(-3 * modulus // (2 * int(steps.sum()))))
     true = (start % modulus) + np.cumsum(np.r_[0, steps])
     raw = true % modulus
-    assume(np.sum(np.diff(raw) < 0) >= 1 and raw.max() >= modulus // 2)
+    assume(np.sum(np.diff(raw) < 0) >= 1 and raw.max() >= modulus // 2)  # always, by the span
     out = unwrap_counter(raw, "auto")
     np.testing.assert_array_equal(out.values, true)
     assert out.modulus == modulus and len(out.restarts) == 0

@@ -45,7 +45,7 @@ from joint_calib.rig import (
     rig_text,
 )
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
-from joint_calib.sensors import error_value_mask
+from joint_calib.sensors import VARIANTS, error_value_mask
 
 from .mapping import Mapping, MappingError, load_mapping
 
@@ -54,6 +54,7 @@ __all__ = [
     "ImportedData",
     "MappingError",
     "detect_source_kind",
+    "error_values_found",
     "import_source",
     "joint_orientation_from_euler",
     "joint_orientation_from_quat",
@@ -123,14 +124,30 @@ class ImportResult:
 # ---- helpers the readers share (vectorised over time) ------------------------------------------
 
 
+def error_values_found(field_mT: np.ndarray, rig: Rig) -> dict[str, np.ndarray]:
+    """Where readings are an error value: the rig's sensor's (its step and readout mode), and
+    every known part's in each readout mode (a log without its rig may be any of them)."""
+    found = {
+        f"{rig.magnetic.sensor} {rig.magnetic.readout_mode}": error_value_mask(
+            field_mT, rig.magnetic.lsb_mT, rig.magnetic.readout_mode
+        )
+    }
+    for part in VARIANTS.values():
+        for mode in part.lsb_mT:
+            key = f"{part.name} {mode}"
+            if key not in found:
+                found[key] = error_value_mask(field_mT, part.step_mT(mode), mode)  # type: ignore[arg-type]
+    return found
+
+
 def magnetic_status(field_mT: np.ndarray, rig: Rig) -> np.ndarray:
-    """SENSOR_* bits per reading and sensor from the values alone: missing, the rig's sensor's
-    error value (its step and readout mode), saturated (at or beyond its range)."""
+    """SENSOR_* bits per reading and sensor from the values alone: missing, an error value (the
+    rig's sensor's, or any known part's), saturated (at or beyond the rig's range)."""
     field_mT = np.asarray(field_mT, dtype=np.float64)
     range_mT = rig.magnetic.range_mT
     status = np.zeros(field_mT.shape[:2], dtype=np.uint32)
     missing = ~np.isfinite(field_mT).all(axis=-1)
-    error = error_value_mask(field_mT, rig.magnetic.lsb_mT, rig.magnetic.readout_mode)
+    error = np.logical_or.reduce(list(error_values_found(field_mT, rig).values()))
     with np.errstate(invalid="ignore"):
         saturated = (np.abs(field_mT) >= range_mT).any(axis=-1) & ~error
     status[missing] |= SENSOR_MISSING

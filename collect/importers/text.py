@@ -38,6 +38,7 @@ from . import (
     SOURCE_TEXT,
     ImportedData,
     Say,
+    error_values_found,
     joint_orientation_from_euler,
     joint_orientation_from_quat,
     magnetic_status,
@@ -849,14 +850,16 @@ def read_text_log(
     cols = _columns(r, table)
     sub, chosen_joint = _joint_rows(r, table, cols.lay, joint_id)
     sub = _rows_with_time(r, sub, cols)
-    times = _row_times(r, sub, cols)
     field_mT = _field(r, sub, cols, table)
     gt_raw = (
         np.stack([sub.numeric(p).astype(np.float64) for p in cols.gt_pos], axis=1)
         if cols.gt_pos is not None
         else None
     )
-    mag_rows, gt_rows, row_kinds = _row_kinds(r, field_mT, gt_raw, times.log_ns)
+    mag_rows, gt_rows, row_kinds = _row_kinds(r, field_mT, gt_raw)
+    times = _row_times(r, sub, cols, mag_rows)
+    if row_kinds["layout"] == "separate tracker rows":
+        _say_row_kinds(r, mag_rows, times.log_ns)
     _check_reading_times(r, times.log_ns[mag_rows], cols.time_key)
     with np.errstate(over="ignore"):  # beyond float32: ±inf, flagged saturated and said
         field32 = field_mT[mag_rows].astype(np.float32)
@@ -1066,15 +1069,16 @@ def _rows_with_time(r: _Reading, sub: Table, cols: _Columns) -> Table:
     return Table(sub.keys, sub.names, values, sub.has_header, sub.header_line)
 
 
-def _row_times(r: _Reading, sub: Table, cols: _Columns) -> _Times:
-    """Host time of every row (ns): the time column unwrapped and scaled, or evenly spaced."""
+def _row_times(r: _Reading, sub: Table, cols: _Columns, mag_rows: np.ndarray) -> _Times:
+    """Host time of every row (ns): the time column unwrapped and scaled, or evenly spaced
+    (``mag_rows``: the rows that are readings, whose spacing tells the time's unit)."""
     tmap, rig, n = r.mapping.time, r.rig, len(sub.values)
     time_map = TimeMap(
         column=cols.time_key, unit=None, rate_hz=tmap.rate_hz, wrap=tmap.wrap, start=tmap.start
     )
     un: Unwrapped | None = None
     if cols.t_pos is not None:
-        t_ns, absolute, un = _column_times(r, sub.numeric(cols.t_pos), cols, time_map)
+        t_ns, absolute, un = _column_times(r, sub.numeric(cols.t_pos), cols, time_map, mag_rows)
     else:
         rate = tmap.rate_hz or rig.magnetic.rate_hz
         r.note(
@@ -1108,7 +1112,7 @@ def _row_times(r: _Reading, sub: Table, cols: _Columns) -> _Times:
 
 
 def _column_times(
-    r: _Reading, raw: np.ndarray, cols: _Columns, time_map: TimeMap
+    r: _Reading, raw: np.ndarray, cols: _Columns, time_map: TimeMap, mag_rows: np.ndarray
 ) -> tuple[np.ndarray, bool, Unwrapped]:
     """``(ns per row, absolute?, unwrapping)`` of a time column."""
     key, path, tmap = cols.time_key, r.path, r.mapping.time
@@ -1124,10 +1128,13 @@ def _column_times(
     un = unwrap_counter(raw, tmap.wrap)
     unit = cols.time_unit
     if unit is None:
-        unit = _guess_unit(un.step)
+        # the readings' spacing (rows of other streams in between would make it look shorter)
+        d = np.diff(un.values[mag_rows].astype(np.float64))
+        spacing = float(np.median(d[d > 0])) if np.any(d > 0) else un.step
+        unit = _guess_unit(spacing)
         r.note(
-            f"time column {key!r} has no unit; its spacing ({un.step:g}) reads as {unit} "
-            "(set [time] unit to change)"
+            f"time column {key!r} has no unit; the readings' spacing ({spacing:g}) reads as "
+            f"{unit} (set [time] unit to change)"
         )
     if unit == "ticks":
         rate = tmap.rate_hz or r.rig.magnetic.rate_hz
@@ -1277,8 +1284,18 @@ def _say_field(r: _Reading, field32: np.ndarray, cols: _Columns) -> None:
             f"sensor(s) {dead} read 0 on every axis in every row (dead or not connected); "
             "imported as they are"
         )
+    own = f"{r.rig.magnetic.sensor} {r.rig.magnetic.readout_mode}"
+    found = error_values_found(field32, r.rig)
+    error = np.logical_or.reduce(list(found.values()))
+    for part, mask in found.items():
+        if part != own and mask.any():
+            r.note(
+                f"{int(mask.sum())} readings hold the {part} error value on every axis: flagged "
+                f"error_value (the rig says {own}; pass a --rig naming magnetic.sensor and "
+                "readout_mode to say which part this is)"
+            )
     with np.errstate(invalid="ignore"):
-        beyond = int(np.sum(np.any(np.abs(field32) >= r.rig.magnetic.range_mT, axis=-1)))
+        beyond = int(np.sum(np.any(np.abs(field32) >= r.rig.magnetic.range_mT, axis=-1) & ~error))
     if beyond:
         r.note(
             f"{beyond} sensor readings reach or exceed the sensor's range (±"
@@ -1302,7 +1319,7 @@ def _same_as_previous(a: np.ndarray) -> np.ndarray:
 
 
 def _row_kinds(
-    r: _Reading, field_mT: np.ndarray, gt: np.ndarray | None, t_ns: np.ndarray
+    r: _Reading, field_mT: np.ndarray, gt: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """``(magnetic rows, ground-truth rows, counts)``: which rows carry a new magnetic reading
     and which a new ground-truth value.
@@ -1348,17 +1365,22 @@ def _row_kinds(
     mag_rows = ~only_gt
     gt_rows = ~same_gt
     gt_rows[0] = True
-    gap = np.diff(t_ns)[only_gt[1:]]
+    return mag_rows, gt_rows, {"layout": "separate tracker rows"} | counts
+
+
+def _say_row_kinds(r: _Reading, mag_rows: np.ndarray, t_ns: np.ndarray) -> None:
+    """The note on tracker-only rows, with how soon they follow the row before."""
+    n, tracker = len(mag_rows), ~mag_rows
+    gap = np.diff(t_ns)[tracker[1:]]
     after = (
         f", {float(np.median(gap)) / 1e6:.3g} ms (median) after the row before" if len(gap) else ""
     )
     r.note(
-        f"rows carry updates of one stream each: {int(only_gt.sum())} of {n} rows change only the "
+        f"rows carry updates of one stream each: {int(tracker.sum())} of {n} rows change only the "
         f"ground truth{after}, their magnetic values repeating the row before; read as tracker "
         f"updates, not magnetic readings ({int(mag_rows.sum())} readings remain; set [text] "
         "tracker_rows = false to read every row as a reading)"
     )
-    return mag_rows, gt_rows, {"layout": "separate tracker rows"} | counts
 
 
 def _check_reading_times(r: _Reading, t_ns: np.ndarray, key: str | None) -> None:
