@@ -665,7 +665,10 @@ def load_rig(path: str | Path | None = None) -> Rig:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise RigError(
-            "no such rig file; pass an existing TOML file or omit --rig for the default", path=path
+            "no such rig file; pass an existing TOML file, a shipped rig's name ("
+            + ", ".join(preset_names())
+            + ") or omit --rig for the default",
+            path=path,
         ) from None
     except OSError as exc:
         raise RigError(f"cannot read rig file ({exc.strerror})", path=path) from None

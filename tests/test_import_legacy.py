@@ -200,3 +200,12 @@ def test_sample_legacy_text_log_imports_like_its_log(
     # the TLV493D's 8-bit error value is recognised without a rig that names the part
     err = np.all(np.isclose(src["field_mT"], -128 * 1.56, atol=0.01), axis=-1)
     assert err.any() and np.all(got["status"][err] & SENSOR_ERROR_VALUE)
+
+
+def test_sample_text_log_is_its_log_written_by_the_script(tmp_path: Path) -> None:
+    """``python -m joint_calib.collect.text_log`` rewrites recordings/legacy-rviz.log exactly."""
+    from joint_calib.collect.text_log import main
+
+    out = tmp_path / "again.log"
+    assert main([str(RECORDINGS / "legacy.mcap"), "-o", str(out), "--seed", "4"]) == 0
+    assert out.read_bytes() == (RECORDINGS / "legacy-rviz.log").read_bytes()

@@ -19,7 +19,7 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.collect.sim import simulate
 from joint_calib.errors import RigError
-from joint_calib.rig import load_rig, preset_names, rig_from_dict
+from joint_calib.rig import load_rig, preset_names, rig_from_dict, rig_text
 
 START = 1_700_000_000_000_000_000
 LEGACY = "sim-roboy-legacy"
@@ -63,6 +63,7 @@ def test_legacy_preset_is_shipped_and_says_what_it_is() -> None:
     assert m.range_mT == sensors.TLV493D_A1B6.range_mT
     assert rig.sim is not None and rig.sim.delivery.kind == "bus-ros"
     assert rig.sim.magnetic.faults.dead_sensors == [2]
+    assert "TLV493D-A1B6" in rig_text(LEGACY)  # by name, as --rig takes it
 
 
 def test_bus_ros_delivery_looks_like_the_robots_host_side(legacy) -> None:
