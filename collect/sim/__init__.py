@@ -8,11 +8,14 @@ benchmarks, quick experiments); the recorder does the same with a writer attache
 
 Truth semantics (for calibrate and the tests):
 
-* ``/sim/truth`` — one row per magnetic reading, dropped ones included; ``true_time_ns`` is the
-  physical instant (host clock) the reading was taken, ``publish_time_ns`` = that +
-  ``magnetic_clock_offset_ns``, ``log_time_ns`` = that + transport delay + jitter;
-  ``q``/``quat`` the true joint orientation then; ``field_true_mT`` the noise-free field;
-  ``injected`` the ``INJECT_*`` bits actually applied to that reading per sensor.
+* ``/sim/truth`` — one row per magnetic reading, dropped ones included (with ``[sim.delivery]
+  kind = "bus-ros"``: one per message the host receives, a repeat carrying the same conversion
+  again); ``true_time_ns`` is the physical instant (host clock) the reading was taken,
+  ``publish_time_ns`` = that + ``magnetic_clock_offset_ns``, ``log_time_ns`` = when the host
+  received it (transport delay + jitter, or the bus and ROS latency); ``q``/``quat`` the true
+  joint orientation then; ``field_true_mT`` the noise-free field; ``injected`` the ``INJECT_*``
+  bits actually applied to that reading per sensor (``INJECT_DEAD`` on every reading of a dead
+  sensor).
 * ``/sim/tracker_truth`` — one row per poll; ``true_time_ns`` = poll − tracker latency (the
   instant the poses describe); ``relative_quat`` = ``X·R(q)·Y`` noise-free; ``injected`` the
   ``TRACKER_INJECT_*`` bits (dropout while lost; jump while the decaying offset after a loss
