@@ -14,11 +14,8 @@ calibration. Tracker poses go to ``/tracker/base`` and ``/tracker/moving`` as if
 
 from __future__ import annotations
 
-import getpass
-import hashlib
 import json
 import platform
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -27,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from joint_calib import __version__
+from joint_calib import __version__, provenance
 from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_MISSING,
@@ -39,8 +36,16 @@ from joint_calib.collect.log_format import (
     TrackerBatch,
 )
 from joint_calib.errors import LogError, RigError
-from joint_calib.rig import MAX_MAGNETIC_RATE_HZ, MAX_TRACKER_RATE_HZ, Rig, load_rig, rig_from_dict
+from joint_calib.rig import (
+    MAX_MAGNETIC_RATE_HZ,
+    MAX_TRACKER_RATE_HZ,
+    Rig,
+    load_rig,
+    rig_from_dict,
+    rig_text,
+)
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
+from joint_calib.sensors import VARIANTS, error_value_mask
 
 from .mapping import Mapping, MappingError, load_mapping
 
@@ -49,6 +54,7 @@ __all__ = [
     "ImportedData",
     "MappingError",
     "detect_source_kind",
+    "error_values_found",
     "import_source",
     "joint_orientation_from_euler",
     "joint_orientation_from_quat",
@@ -58,10 +64,7 @@ __all__ = [
 
 Say = Callable[[str], None]
 
-# The firmware's error reading: -2048 LSB on every axis at 0.13 mT/LSB (TLE493D-W2B6 user manual).
-ERROR_VALUE_MT = -266.24
-
-# Joint names by the id the robot uses in its messages (Roboy's ROS code: ids 0..4).
+# Joint names by the id the robot uses in its messages (ids 0..4 in Roboy's MagneticSensor).
 ROBOT_JOINTS = ("shoulder_left", "shoulder_right", "head", "hand_left", "hand_right")
 
 SOURCE_ROS1 = "ros1-bag"
@@ -86,6 +89,10 @@ class ImportedData:
     events: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, level, text)
     notes: list[str] = field(default_factory=list)  # said to the user, stored in metadata
     details: dict[str, Any] = field(default_factory=dict)  # topics/columns used and ignored
+    # Known offset between the ground truth's and the magnetic readings' clocks (ns), and why;
+    # None: unknown, calibrate estimates it.
+    clock_offset_known_ns: int | None = None
+    clock_offset_reason: str | None = None
 
     @property
     def ground_truth(self) -> str:
@@ -117,15 +124,30 @@ class ImportResult:
 # ---- helpers the readers share (vectorised over time) ------------------------------------------
 
 
-def magnetic_status(field_mT: np.ndarray, range_mT: float) -> np.ndarray:
-    """SENSOR_* bits per reading and sensor from the values alone: missing,
-    error value, saturated."""
+def error_values_found(field_mT: np.ndarray, rig: Rig) -> dict[str, np.ndarray]:
+    """Where readings are an error value: the rig's sensor's (its step and readout mode), and
+    every known part's in each readout mode (a log without its rig may be any of them)."""
+    found = {
+        f"{rig.magnetic.sensor} {rig.magnetic.readout_mode}": error_value_mask(
+            field_mT, rig.magnetic.lsb_mT, rig.magnetic.readout_mode
+        )
+    }
+    for part in VARIANTS.values():
+        for mode in part.lsb_mT:
+            key = f"{part.name} {mode}"
+            if key not in found:
+                found[key] = error_value_mask(field_mT, part.step_mT(mode), mode)  # type: ignore[arg-type]
+    return found
+
+
+def magnetic_status(field_mT: np.ndarray, rig: Rig) -> np.ndarray:
+    """SENSOR_* bits per reading and sensor from the values alone: missing, an error value (the
+    rig's sensor's, or any known part's), saturated (at or beyond the rig's range)."""
     field_mT = np.asarray(field_mT, dtype=np.float64)
+    range_mT = rig.magnetic.range_mT
     status = np.zeros(field_mT.shape[:2], dtype=np.uint32)
     missing = ~np.isfinite(field_mT).all(axis=-1)
-    # -2048 LSB on every axis; z may carry the firmware's sign flip (+266.24 mT) after negation
-    at = np.isclose(field_mT[..., :2], ERROR_VALUE_MT, atol=0.01).all(axis=-1)
-    error = at & np.isclose(np.abs(field_mT[..., 2]), -ERROR_VALUE_MT, atol=0.01)
+    error = np.logical_or.reduce(list(error_values_found(field_mT, rig).values()))
     with np.errstate(invalid="ignore"):
         saturated = (np.abs(field_mT) >= range_mT).any(axis=-1) & ~error
     status[missing] |= SENSOR_MISSING
@@ -140,13 +162,14 @@ def joint_orientation_from_quat(
     """Ground truth given as quaternions (x, y, z, w): normalised; q via the
     rig's Euler sequence."""
     quat = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
-    norm = np.linalg.norm(quat, axis=1)
-    valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)  # not a rotation otherwise
-    unit = np.where(
-        valid[:, None],
-        quat / np.where(norm > 0, norm, 1.0)[:, None],
-        np.array([0.0, 0.0, 0.0, 1.0]),
-    )
+    with np.errstate(over="ignore", invalid="ignore"):  # wild values: not a rotation, invalid
+        norm = np.linalg.norm(quat, axis=1)
+        valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)
+        unit = np.where(
+            valid[:, None],
+            quat / np.where(valid & (norm > 0), norm, 1.0)[:, None],
+            np.array([0.0, 0.0, 0.0, 1.0]),
+        )
     unit = canonical_quat(unit)
     q = quat_to_euler(unit, euler)
     q[~valid] = np.nan
@@ -241,26 +264,7 @@ def _looks_like_text(head: bytes) -> bool:
         if exc.start < len(head) - 4:  # a multi-byte character cut at the end is fine
             return False
     lines = [ln for ln in head.splitlines()[:20] if ln.strip()]
-    return any(len(ln.replace(b",", b" ").split()) >= 2 for ln in lines)
-
-
-def source_sha256(path: Path) -> tuple[str, dict[str, str]]:
-    """sha256 of a file, or of a bag directory (over its files' names and hashes, sorted)."""
-
-    def one(p: Path) -> str:
-        h = hashlib.sha256()
-        with open(p, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        return h.hexdigest()
-
-    if path.is_file():
-        return one(path), {}
-    files = {str(p.relative_to(path)): one(p) for p in sorted(path.rglob("*")) if p.is_file()}
-    total = hashlib.sha256(
-        "".join(f"{name}\0{digest}\n" for name, digest in files.items()).encode()
-    )
-    return total.hexdigest(), files
+    return any(len(ln.replace(b",", b" ").replace(b";", b" ").split()) >= 2 for ln in lines)
 
 
 # ---- the rig of an imported log --------------------------------------------------------------
@@ -351,60 +355,7 @@ def write_imported(
     )
     ok = False
     try:
-        rig_dict = rig.to_dict()
-        writer.add_metadata(
-            "rig", {"json": json.dumps(rig_dict), "joint": rig.joint.name, "euler": rig.joint.euler}
-        )
-        writer.add_metadata(
-            "session",
-            {
-                "software_version": __version__,
-                "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
-                "start_time_ns": str(start_ns),
-                "command_line": command_line or " ".join(sys.argv),
-                "host": platform.node(),
-                "user": _user(),
-                "python": platform.python_version(),
-                "joint": rig.joint.name,
-                "source": "import",
-                "imported_from": record["source_name"],
-                "imported_at_utc": datetime.now(UTC).isoformat(),
-            },
-        )
-        writer.add_metadata(
-            "devices",
-            {
-                "magnetic": json.dumps(
-                    {"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}
-                ),
-                "trackers": json.dumps(
-                    {
-                        "kind": "import",
-                        "base": data.tracker_names[0],
-                        "moving": data.tracker_names[1],
-                    }
-                    if data.trackers is not None
-                    else {"kind": "none"}
-                ),
-                "robot": json.dumps({"kind": "none"}),
-                "sensor_ids": json.dumps(list(data.sensor_ids)),
-                "base_tracker_serial": data.tracker_names[0],
-                "moving_tracker_serial": data.tracker_names[1],
-            },
-        )
-        writer.add_metadata(
-            "import",
-            {
-                "json": json.dumps(record),
-                "source_name": record["source_name"],
-                "source_kind": record["source_kind"],
-                "sha256": record["sha256"],
-                "header_style": record["header_style"],
-                "ground_truth": record["ground_truth"],
-                "mapping_toml": record["mapping_toml"],
-                "mapping_json": json.dumps(record["mapping"]),
-            },
-        )
+        _write_metadata(writer, data, rig, record, start_ns, command_line)
         writer.add_attachment("rig.toml", rig_toml.encode("utf-8"))
         writer.add_attachment("mapping.toml", record["mapping_toml"].encode("utf-8"))
         writer.write_event(
@@ -414,43 +365,7 @@ def write_imported(
         )
         for t_ns, level, text in data.events:
             writer.write_event(int(t_ns), text, level=level)
-        for sl in _blocks(len(mag)):
-            writer.write_magnetic(
-                MagneticBatch(
-                    mag.log_time_ns[sl],
-                    mag.publish_time_ns[sl],
-                    mag.field_mT[sl],
-                    mag.status[sl],
-                    None if mag.temperature_c is None else mag.temperature_c[sl],
-                    None if mag.frame_counter is None else mag.frame_counter[sl],
-                )
-            )
-        if data.targets is not None:
-            b = data.targets
-            for sl in _blocks(len(b)):
-                writer.write_targets(TargetBatch(b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl]))
-        if data.trackers is not None:
-            b = data.trackers
-            for sl in _blocks(len(b)):
-                writer.write_trackers(
-                    TrackerBatch(
-                        b.log_time_ns[sl],
-                        b.publish_time_ns[sl],
-                        b.position_m[sl],
-                        b.quat[sl],
-                        b.pose_valid[sl],
-                        b.connected[sl],
-                        b.tracking_result[sl],
-                    )
-                )
-        if data.joint_orientation is not None:
-            b = data.joint_orientation
-            for sl in _blocks(len(b)):
-                writer.write_joint_orientation(
-                    JointOrientationBatch(
-                        b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl], b.quat[sl], b.valid[sl]
-                    )
-                )
+        _write_streams(writer, data)
         writer.close()
         ok = True
         return dict(writer.message_counts)
@@ -460,11 +375,110 @@ def write_imported(
             out.unlink(missing_ok=True)  # never leave half a log behind
 
 
-def _user() -> str:
-    try:
-        return getpass.getuser()
-    except Exception:  # noqa: BLE001 - no passwd entry in some containers
-        return ""
+def _write_metadata(
+    writer: LogWriter,
+    data: ImportedData,
+    rig: Rig,
+    record: dict[str, Any],
+    start_ns: int,
+    command_line: str | None,
+) -> None:
+    writer.add_metadata(
+        "rig",
+        {"json": json.dumps(rig.to_dict()), "joint": rig.joint.name, "euler": rig.joint.euler},
+    )
+    writer.add_metadata(
+        "session",
+        {
+            "software_version": __version__,
+            "start_time_utc": datetime.fromtimestamp(start_ns / 1e9, UTC).isoformat(),
+            "start_time_ns": str(start_ns),
+            "command_line": command_line or provenance.command_line(),
+            "host": provenance.host(),
+            "user": provenance.user(),
+            "python": platform.python_version(),
+            "joint": rig.joint.name,
+            "source": "import",
+            "imported_from": record["source_name"],
+            "imported_at_utc": datetime.now(UTC).isoformat(),
+        },
+    )
+    trackers = (
+        {"kind": "import", "base": data.tracker_names[0], "moving": data.tracker_names[1]}
+        if data.trackers is not None
+        else {"kind": "none"}
+    )
+    writer.add_metadata(
+        "devices",
+        {
+            "magnetic": json.dumps(
+                {"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}
+            ),
+            "trackers": json.dumps(trackers),
+            "robot": json.dumps({"kind": "none"}),
+            "sensor_ids": json.dumps(list(data.sensor_ids)),
+            "base_tracker_serial": data.tracker_names[0],
+            "moving_tracker_serial": data.tracker_names[1],
+        },
+    )
+    meta: dict[str, Any] = {
+        "json": json.dumps(record),
+        "source_name": record["source_name"],
+        "source_kind": record["source_kind"],
+        "sha256": record["sha256"],
+        "header_style": record["header_style"],
+        "ground_truth": record["ground_truth"],
+        "mapping_toml": record["mapping_toml"],
+        "mapping_json": json.dumps(record["mapping"]),
+    }
+    if record.get("clock_offset_known_ns") is not None:
+        # read by calibrate: the ground truth's clock offset is known, so it is not estimated
+        meta["clock_offset_known_ns"] = record["clock_offset_known_ns"]
+        meta["clock_offset_reason"] = record["clock_offset_reason"]
+    if record["details"].get("time_wrap"):
+        meta["time_wrap"] = json.dumps(record["details"]["time_wrap"])
+    writer.add_metadata("import", meta)
+
+
+def _write_streams(writer: LogWriter, data: ImportedData) -> None:
+    mag = data.magnetic
+    for sl in _blocks(len(mag)):
+        writer.write_magnetic(
+            MagneticBatch(
+                mag.log_time_ns[sl],
+                mag.publish_time_ns[sl],
+                mag.field_mT[sl],
+                mag.status[sl],
+                None if mag.temperature_c is None else mag.temperature_c[sl],
+                None if mag.frame_counter is None else mag.frame_counter[sl],
+            )
+        )
+    if data.targets is not None:
+        b = data.targets
+        for sl in _blocks(len(b)):
+            writer.write_targets(TargetBatch(b.log_time_ns[sl], b.publish_time_ns[sl], b.q[sl]))
+    if data.trackers is not None:
+        t = data.trackers
+        for sl in _blocks(len(t)):
+            writer.write_trackers(
+                TrackerBatch(
+                    t.log_time_ns[sl],
+                    t.publish_time_ns[sl],
+                    t.position_m[sl],
+                    t.quat[sl],
+                    t.pose_valid[sl],
+                    t.connected[sl],
+                    t.tracking_result[sl],
+                )
+            )
+    if data.joint_orientation is not None:
+        j = data.joint_orientation
+        for sl in _blocks(len(j)):
+            writer.write_joint_orientation(
+                JointOrientationBatch(
+                    j.log_time_ns[sl], j.publish_time_ns[sl], j.q[sl], j.quat[sl], j.valid[sl]
+                )
+            )
 
 
 # ---- the whole import ----------------------------------------------------------------------------
@@ -488,6 +502,45 @@ def import_source(
     """
     source, out = Path(source), Path(out)
     tell: Say = say or (lambda _line: None)
+    _check_paths(source, out, force)
+    mapping = load_mapping(map_path)
+    base_rig = load_rig(rig_path)
+    data = _read_source(source, mapping, base_rig, rig_path, map_path, joint_id, tell)
+    rig, rig_notes = imported_rig(base_rig, rig_path is not None, data)
+    for note in rig_notes:
+        tell(note)
+    data.notes.extend(rig_notes)
+    if data.joint_orientation is not None:
+        line = (
+            "ground truth arrives as the joint's orientation: stored on /joint/orientation, so "
+            "align uses it directly and skips the mounting calibration"
+        )
+        tell(line)
+        data.notes.append(line)
+
+    import tomli_w
+
+    rig_toml = rig_text(rig_path) if rig_path is not None else tomli_w.dumps(rig.to_dict())
+    record = _import_record(source, data, map_path, rig_path)
+    counts = write_imported(
+        out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line
+    )
+    t = data.magnetic.log_time_ns
+    return ImportResult(
+        path=out,
+        source=source,
+        source_kind=data.source_kind,
+        header_style=data.header_style,
+        sha256=record["sha256"],
+        message_counts=counts,
+        notes=data.notes,
+        rig=rig,
+        mapping_toml=record["mapping_toml"],
+        duration_s=float(t.max() - t.min()) / 1e9 if len(t) else 0.0,
+    )
+
+
+def _check_paths(source: Path, out: Path, force: bool) -> None:
     if not source.exists():
         raise LogError("no such file or directory; pass a ROS bag or a text log", path=source)
     if out.is_dir():
@@ -498,8 +551,18 @@ def import_source(
         raise LogError("log already exists; choose another -o path or pass --force", path=out)
     if out.exists() and out.resolve() == source.resolve():
         raise LogError("the output would overwrite the source; choose another -o path", path=out)
-    mapping = load_mapping(map_path)
-    base_rig = load_rig(rig_path)
+
+
+def _read_source(
+    source: Path,
+    mapping: Mapping,
+    base_rig: Rig,
+    rig_path: str | Path | None,
+    map_path: str | Path | None,
+    joint_id: int | None,
+    tell: Say,
+) -> ImportedData:
+    """The source read by its kind's reader, checked for readings at rates hardware reaches."""
     kind, open_path = detect_source_kind(source)
     if joint_id is None:
         joint_id = mapping.bag.joint_id
@@ -525,7 +588,6 @@ def import_source(
         )
     if len(data.magnetic) == 0:
         raise LogError("holds no magnetic readings to import", path=source)
-
     # A rate no sensor reaches is a time column read in the wrong unit, not data to keep.
     for what, batch, limit in (
         ("magnetic readings", data.magnetic, MAX_MAGNETIC_RATE_HZ),
@@ -538,28 +600,15 @@ def import_source(
                 "check the time column's unit ([time] unit in a --map file)",
                 path=source,
             )
-    rig, rig_notes = imported_rig(base_rig, rig_path is not None, data)
-    for note in rig_notes:
-        tell(note)
-    data.notes.extend(rig_notes)
-    if data.joint_orientation is not None:
-        line = (
-            "ground truth arrives as the joint's orientation: stored on /joint/orientation, so "
-            "align uses it directly and skips the mounting calibration"
-        )
-        tell(line)
-        data.notes.append(line)
+    return data
 
-    import tomli_w
 
-    rig_toml = (
-        Path(rig_path).read_text(encoding="utf-8")
-        if rig_path is not None
-        else tomli_w.dumps(rig.to_dict())
-    )
-    digest, files = source_sha256(source)
-    mapping_toml = data.mapping.to_toml()
-    record: dict[str, Any] = {
+def _import_record(
+    source: Path, data: ImportedData, map_path: str | Path | None, rig_path: str | Path | None
+) -> dict[str, Any]:
+    """Where the log came from and how it was read: the ``import`` metadata's JSON record."""
+    digest, files = provenance.sha256_tree(source)
+    return {
         "source_name": source.name,
         "source_path": str(source.resolve()),
         "source_kind": data.source_kind,
@@ -568,27 +617,13 @@ def import_source(
         "header_style": data.header_style,
         "ground_truth": data.ground_truth,
         "mapping": data.mapping.to_dict(),
-        "mapping_toml": mapping_toml,
+        "mapping_toml": data.mapping.to_toml(),
         "mapping_file": str(map_path) if map_path is not None else None,
         "rig_file": str(rig_path) if rig_path is not None else None,
         "joint_id": data.joint_id,
         "sensor_ids": list(data.sensor_ids),
         "notes": data.notes,
         "details": data.details,
+        "clock_offset_known_ns": data.clock_offset_known_ns,
+        "clock_offset_reason": data.clock_offset_reason,
     }
-    counts = write_imported(
-        out, data, rig, record, rig_toml=rig_toml, force=force, command_line=command_line
-    )
-    t = data.magnetic.log_time_ns
-    return ImportResult(
-        path=out,
-        source=source,
-        source_kind=data.source_kind,
-        header_style=data.header_style,
-        sha256=digest,
-        message_counts=counts,
-        notes=data.notes,
-        rig=rig,
-        mapping_toml=mapping_toml,
-        duration_s=float(t.max() - t.min()) / 1e9 if len(t) else 0.0,
-    )
