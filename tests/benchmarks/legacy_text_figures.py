@@ -1,6 +1,6 @@
 """Figures of the legacy preset and of its text logs imported as a user's real log.
 
-``python tools/legacy_text_figures.py [--minutes 10] [--seed 1] [--fuzz 300]`` simulates the
+``python tests/benchmarks/legacy_text_figures.py [--minutes 10] [--seed 1] [--fuzz 300]`` simulates the
 ``sim-roboy-legacy`` rig, prints the host-side delivery figures of its magnetic readings, writes
 the session as the robot's text log in both header styles (and the training style with its
 header glued to the first row), imports each with ``joint-calib import`` and no mapping, and
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests.fuzz, run from anywhere
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # tests.fuzz, run from anywhere
 
 
 def delivery(t_ns: np.ndarray, true_ns: np.ndarray) -> dict[str, float]:
