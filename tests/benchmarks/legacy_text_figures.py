@@ -1,14 +1,13 @@
 """Figures of the legacy preset and of its text logs imported as a user's real log.
 
-``python tests/benchmarks/legacy_text_figures.py [--minutes 10] [--seed 1] [--fuzz 300]``
-simulates the ``sim-roboy-legacy`` rig, prints the host-side delivery figures of its magnetic readings, writes
-the session as the robot's text log in both header styles (and the training style with its
-header glued to the first row), imports each with ``joint-calib import`` and no mapping, and
-prints what came back against what was written: duration, wraps and the modulus chosen, the
-largest step (a wrong modulus invents a gap at every wrap), readings against rows. Beside each
-duration it prints the one the next-power-of-two guess (2^30) would have given. ``--fuzz N``
-also runs the text-import fuzz campaign on N inputs and prints its table.
-"""
+``python tests/benchmarks/legacy_text_figures.py [--minutes 10] [--seed 1] [--fuzz 300]`` simulates
+the ``sim-roboy-legacy`` rig, prints the host-side delivery figures of its magnetic readings,
+writes the session as the robot's text log in both header styles (and the training style with its
+header glued to the first row), imports each with ``joint-calib import`` and no mapping, and prints
+what came back against what was written: duration, wraps and the modulus chosen, the largest step
+(a wrong modulus invents a gap at every wrap), readings against rows. Beside each duration it
+prints the one the next-power-of-two guess (2^30) would have given. ``--fuzz N`` also runs the
+text-import fuzz campaign on N inputs and prints its table. """
 
 from __future__ import annotations
 
