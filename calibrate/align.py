@@ -23,8 +23,6 @@ give the same dataset whatever the argument order or the number of workers.
 from __future__ import annotations
 
 import os
-import shlex
-import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -40,9 +38,10 @@ from joint_calib.errors import DatasetError, LogError, UserError
 from joint_calib.rotations import canonical_quat
 
 from .calibration import build_calibration, calibrate_log, default_mounting, entry_for
-from .dataset import Dataset, write_dataset
+from .dataset import Dataset, DatasetArrays, frames_from_arrays, write_dataset
 from .interp import nominal_period_ns, slerp
 from .logs import TRACKER_SETTLE_S, LogData, load_log_data
+from .readings import DEFAULT_EPISODE_GAP_S, episodes, held_targets
 
 GT_MAX_GAP_PERIODS = 3.5
 """Interpolate ground truth only between valid polls at most this many tracker periods apart."""
@@ -50,7 +49,6 @@ DEFAULT_FRACTIONS = (0.7, 0.15, 0.15)
 DEFAULT_GUARD_S = 1.0
 """Guard gap between blocks of different splits: ≥ the longest model window (the paper's LSTM
 sees 5 readings ≈ 77 ms at 65 Hz; sequence models train on windows up to ~1 s)."""
-DEFAULT_EPISODE_GAP_S = 0.5
 
 
 @dataclass
@@ -62,6 +60,7 @@ class AlignedLog:
     joint: dict[str, Any]
     duration_s: float
     warnings: list[str]
+    cleaning: dict[str, Any] | None = None  # what cleaning learned and used (per sensor)
 
 
 def _euler_and_joint(data: LogData) -> tuple[str, dict[str, Any], dict[str, Any] | None]:
@@ -96,65 +95,26 @@ def ground_truth(data: LogData, entry: dict[str, Any], euler: str) -> dict[str, 
     return {"time_ns": t, "q": q, "quat": canonical_quat(joint.as_quat()), "gt_valid": ok}
 
 
-def targets_at(t_cmd: np.ndarray | None, q_cmd: np.ndarray | None, t_ns: np.ndarray) -> np.ndarray:
-    """Newest target published at or before each time (NaN before the first or without targets)."""
-    if t_cmd is None or q_cmd is None or len(t_cmd) == 0:
-        return np.full((len(t_ns), 3), np.nan)
-    k = np.searchsorted(t_cmd, t_ns, side="right") - 1
-    out = q_cmd[np.clip(k, 0, len(t_cmd) - 1)].astype(float)
-    out[k < 0] = np.nan
-    return out
-
-
-def episodes(t_ns: np.ndarray, gap_s: float) -> np.ndarray:
-    """Episode number per sample: a new one after every gap longer than ``gap_s``."""
-    if len(t_ns) == 0:
-        return np.zeros(0, np.int32)
-    brk = np.diff(t_ns) > gap_s * 1e9
-    return np.concatenate([[0], np.cumsum(brk)]).astype(np.int32)
-
-
-def build_frames(
-    data: LogData,
-    entry: dict[str, Any],
-    euler: str,
-    *,
-    episode_gap_s: float = DEFAULT_EPISODE_GAP_S,
-) -> pd.DataFrame:
-    """The rows of one log (``split`` left empty; ``episode_index`` local to the log)."""
-    order = np.argsort(data.mag_t_ns, kind="stable")
-    t_sorted = data.mag_t_ns[order]
-    keep = np.concatenate([[True], np.diff(t_sorted) > 0])  # a duplicate is the same reading again
-    order = order[keep]
+def build_frames(data: LogData, entry: dict[str, Any], euler: str) -> pd.DataFrame:
+    """The rows of one log (``split`` left as train; ``episode_index`` local to the log): its
+    readings (:mod:`~joint_calib.calibrate.readings`) with the ground truth at each."""
+    r = data.readings
     gt = ground_truth(data, entry, euler)
-    s = data.sensor_count
-    field = data.field_mT[order]
-    ok = data.flags.ok[order]
-    t = gt["time_ns"][order]
-    ep = episodes(t, episode_gap_s)
-    starts = np.flatnonzero(np.concatenate([[True], np.diff(ep) > 0]))
-    ep_start_idx = starts[ep]
-    frame_index = np.arange(len(t)) - ep_start_idx
-    cols: dict[str, Any] = {
-        "episode_index": ep,
-        "frame_index": frame_index.astype(np.int64),
-        "time_ns": t.astype(np.int64),
-        "timestamp": (t - t[ep_start_idx]).astype(np.float64) / 1e9,
-        "split": np.full(len(t), "train", dtype=object),
-    }
-    for k in range(s):
-        for a, name in enumerate("xyz"):
-            cols[f"mag_s{k}_{name}"] = field[:, k, a].astype(np.float32)
-        cols[f"mag_s{k}_ok"] = ok[:, k]
-    tq = targets_at(data.target_t_ns, data.target_q, data.mag_log_t_ns[order])
-    for i in range(3):
-        cols[f"target_q{i}"] = tq[:, i]
-    for i in range(3):
-        cols[f"q{i}"] = gt["q"][order, i]
-    for i, c in enumerate("xyzw"):
-        cols[f"quat_{c}"] = gt["quat"][order, i]
-    cols["gt_valid"] = gt["gt_valid"][order]
-    return pd.DataFrame(cols)
+    t = gt["time_ns"].astype(np.int64)
+    arrays = DatasetArrays(
+        episode=r.episode,
+        frame=r.frame,
+        time_ns=t,
+        timestamp=r.timestamp(t),
+        split=np.full(len(t), "train", dtype=object),
+        field_mT=r.field_mT,
+        ok=r.ok,
+        target=r.target,
+        q=gt["q"],
+        quat=gt["quat"],
+        gt_valid=gt["gt_valid"],
+    )
+    return frames_from_arrays(arrays)
 
 
 def align_log(
@@ -167,7 +127,7 @@ def align_log(
 ) -> AlignedLog:
     """Read, check, calibrate (unless ``calibration`` covers the log) and align one log."""
     t0 = time.perf_counter()
-    data = load_log_data(path, settle_s=settle_s)
+    data = load_log_data(path, settle_s=settle_s, episode_gap_s=episode_gap_s)
     t1 = time.perf_counter()
     euler, joint, rig = _euler_and_joint(data)
     entry = entry_for(calibration, data.sha256) if calibration else None
@@ -181,7 +141,7 @@ def align_log(
             error_knot_s=error_knot_s,
         )
     t2 = time.perf_counter()
-    frames = build_frames(data, entry, euler, episode_gap_s=episode_gap_s)
+    frames = build_frames(data, entry, euler)
     entry = {
         **entry,
         "timings_s": {
@@ -192,7 +152,14 @@ def align_log(
         },
     }
     return AlignedLog(
-        Path(path), frames, entry, rig, joint, data.duration_s, list(entry.get("warnings", []))
+        Path(path),
+        frames,
+        entry,
+        rig,
+        joint,
+        data.duration_s,
+        list(entry.get("warnings", [])),
+        data.readings.cleaning.summary(),
     )
 
 
@@ -405,6 +372,7 @@ def align_logs(
                 "episodes": int(a.frames["episode_index"].nunique()),
                 "log_index": i,
                 "split": labels[i] if split == "by-log" else "contiguous",
+                "cleaning": a.cleaning,
                 "gt_valid_percent": round(100 * float(a.frames["gt_valid"].mean()), 3)
                 if len(a.frames)
                 else 0.0,
@@ -459,14 +427,12 @@ def align_logs(
     return ds, cal
 
 
-def command_line() -> str:
-    return "joint-calib " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-
-
 __all__ = [
     "align_logs",
     "align_log",
     "build_frames",
+    "episodes",
+    "held_targets",
     "ground_truth",
     "split_contiguous",
     "split_by_log",

@@ -9,7 +9,6 @@ figure.
 
 from __future__ import annotations
 
-import json
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -19,13 +18,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from joint_calib.errors import LogError, UserError
+from joint_calib.files import dumps_json, load_json, write_text_atomic
 
 from .clock import estimate_clock_offset
 from .logs import LogData
 from .mounting import ERROR_KNOT_S, calibrate_mounting
 
 FORMAT_NAME = "joint-calib-calibration"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
 MIN_CORRELATION = 0.2
 """Below this normalised motion-energy correlation the clock offset is suspect
 (simulated logs: ~0.6-0.8)."""
@@ -288,63 +288,143 @@ def build_calibration(
     }
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return str(obj)
-
-
 def to_json(cal: dict[str, Any]) -> str:
-    return json.dumps(cal, indent=2, default=_json_default) + "\n"
+    return dumps_json(cal)
 
 
-def write_calibration(path: str | Path, cal: dict[str, Any]) -> None:
-    path = Path(path)
-    path.parent.mkdir(
-        parents=True, exist_ok=True
-    )  # like align and predict: -o may name a new folder
-    path.write_text(to_json(cal), encoding="utf-8")
+def write_calibration(path: str | Path, cal: dict[str, Any], *, force: bool = False) -> Path:
+    """Write a calibration file whole (a temporary sibling renamed into place); an existing file
+    is replaced only with ``force``; a missing folder is created."""
+    return write_text_atomic(path, to_json(cal), force=force)
+
+
+# ---- reading ------------------------------------------------------------------------------------
+
+
+def _migrate_v1(cal: dict[str, Any]) -> dict[str, Any]:
+    """Version 1 → 2: v1 entries carry no field model, so a check of the calibration against
+    another log uses its residuals and the joint's limits only; everything else is the same."""
+    return {**cal, "format_version": "2", "migrated_from": "1"}
+
+
+MIGRATIONS = {"1": _migrate_v1}
+READS_VERSIONS = ("1", "2")
 
 
 def read_calibration(path: str | Path) -> dict[str, Any]:
-    """Read and check a calibration file (one-line :class:`CalibrationError` otherwise)."""
+    """Read, check and migrate a calibration file (one-line :class:`CalibrationError`
+    otherwise). This is the one reader of calibration files."""
     path = Path(path)
-    if not path.exists():
-        raise CalibrationError(
-            "no such calibration file; create one with joint-calib calibrate LOG -o FILE", path=path
-        )
-    try:
-        cal = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationError(
-            f"not valid JSON ({exc}); create it with joint-calib calibrate", path=path
-        ) from None
+    cal = load_json(path, what="calibration file", error=CalibrationError)
     if not isinstance(cal, dict) or cal.get("format") != FORMAT_NAME:
         raise CalibrationError(
             f"format is not {FORMAT_NAME!r}; expected a file written by joint-calib calibrate",
             path=path,
         )
-    if str(cal.get("format_version")) != FORMAT_VERSION:
+    version = str(cal.get("format_version", ""))
+    while version != FORMAT_VERSION:
+        step = MIGRATIONS.get(version)
+        if step is None:
+            by = cal.get("software_version")
+            raise CalibrationError(
+                f"written by calibration format version {version or '(none)'}"
+                + (f" (joint-calib {by})" if by else "")
+                + f"; this joint-calib reads versions {', '.join(READS_VERSIONS)}: upgrade "
+                "joint-calib, or re-run this joint-calib's calibrate",
+                path=path,
+            )
+        cal = step(cal)
+        version = str(cal["format_version"])
+    if not isinstance(cal.get("logs"), list) or not all(isinstance(e, dict) for e in cal["logs"]):
+        raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
+    for k, e in enumerate(cal["logs"]):
+        m = e.get("mounting")
+        if m is not None and not _is_mounting(m):
+            raise CalibrationError(
+                f"logs[{k}].mounting: mount_base_quat/mount_moving_quat are not two unit "
+                "quaternions (x, y, z, w); re-run joint-calib calibrate",
+                path=path,
+            )
+    return cal
+
+
+def _is_mounting(m: Any) -> bool:
+    if not isinstance(m, dict):
+        return False
+    try:
+        x = np.asarray(m.get("mount_base_quat"), dtype=float)
+        y = np.asarray(m.get("mount_moving_quat"), dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return (
+        x.shape == (4,)
+        and y.shape == (4,)
+        and bool(np.all(np.isfinite(x)) and np.all(np.isfinite(y)))
+        and abs(np.linalg.norm(x) - 1) < 1e-3
+        and abs(np.linalg.norm(y) - 1) < 1e-3
+    )
+
+
+def find_mounting(data: Any, depth: int = 3) -> tuple[np.ndarray, np.ndarray] | None:
+    """The first dict (breadth-first, ``depth`` levels) holding both mounting quaternions, each
+    normalised; ``None`` if there is none."""
+    level = [data]
+    for _ in range(depth + 1):
+        nxt = []
+        for d in level:
+            if not isinstance(d, dict):
+                continue
+            x, y = d.get("mount_base_quat"), d.get("mount_moving_quat")
+            if x is not None and y is not None:
+                try:
+                    xq, yq = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+                except (TypeError, ValueError):
+                    xq = yq = np.zeros(0)
+                if (
+                    xq.shape == (4,)
+                    and yq.shape == (4,)
+                    and np.all(np.isfinite(xq))
+                    and np.all(np.isfinite(yq))
+                    and np.linalg.norm(xq) > 0
+                    and np.linalg.norm(yq) > 0
+                ):
+                    return xq / np.linalg.norm(xq), yq / np.linalg.norm(yq)
+            nxt += [v for v in d.values() if isinstance(v, dict)]
+        level = nxt
+    return None
+
+
+def read_mounting(path: str | Path) -> tuple[np.ndarray, np.ndarray, str]:
+    """The mounting rotations ``(X, Y, what)`` from a calibration file, a dataset (its directory
+    or ``meta/info.json``: the calibration it embeds) or any JSON holding ``mount_base_quat`` and
+    ``mount_moving_quat`` (e.g. a mounting estimate). One line if there is none."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "meta" / "info.json"
+    data = load_json(path, what="calibration", error=CalibrationError)
+    if isinstance(data, dict) and data.get("format") == FORMAT_NAME:
+        cal = read_calibration(path)
+        m = default_mounting(cal)
+        what = f"calibration {path.name}"
+    elif isinstance(data, dict) and isinstance(data.get("calibration"), dict):
+        m = default_mounting(data["calibration"])  # a dataset's info.json
+        what = f"the calibration of dataset {path.parent.parent.name}"
+    else:
+        m, what = None, f"calibration {path.name}"
+    found = find_mounting(m if m is not None else data)
+    if found is None:
         raise CalibrationError(
-            f"format_version {cal.get('format_version')} is not supported (this joint-calib reads "
-            f"{FORMAT_VERSION}); re-run joint-calib calibrate",
+            "calibration has no mount_base_quat/mount_moving_quat (x, y, z, w); "
+            "pass the file joint-calib calibrate wrote",
             path=path,
         )
-    if not isinstance(cal.get("logs"), list):
-        raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
-    return cal
+    return found[0], found[1], what
 
 
 def entry_for(cal: dict[str, Any], sha256: str) -> dict[str, Any] | None:
     """The calibration entry of a log (matched by content hash), if the file has one."""
     for e in cal.get("logs", []):
-        if e.get("log", {}).get("sha256") == sha256:
+        if isinstance(e, dict) and (e.get("log") or {}).get("sha256") == sha256:
             return e
     return None
 
@@ -352,15 +432,15 @@ def entry_for(cal: dict[str, Any], sha256: str) -> dict[str, Any] | None:
 def default_mounting(cal: dict[str, Any]) -> dict[str, Any] | None:
     """The mounting to reuse for logs the file does not cover: the combined
     one, else the only one."""
-    comb = cal.get("combined", {})
-    if "mount_base_quat" in comb:
+    comb = cal.get("combined") or {}
+    if isinstance(comb, dict) and "mount_base_quat" in comb:
         return {
             "mount_base_quat": comb["mount_base_quat"],
             "mount_moving_quat": comb["mount_moving_quat"],
         }
     for e in cal.get("logs", []):
-        m = e.get("mounting", {})
-        if "mount_base_quat" in m and "skipped" not in m:
+        m = e.get("mounting") if isinstance(e, dict) else None
+        if isinstance(m, dict) and "mount_base_quat" in m and "skipped" not in m:
             return {
                 "mount_base_quat": m["mount_base_quat"],
                 "mount_moving_quat": m["mount_moving_quat"],

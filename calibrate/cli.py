@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -35,10 +34,12 @@ def info(path: Path, as_json: bool) -> None:
       joint-calib info recordings/truncated.mcap --json | jq .recovered
       joint-calib info my-dataset/
     """
+    from joint_calib.files import dumps_json
+
     if path.is_dir():
         summary = dataset_summary(path)
         if as_json:
-            click.echo(json.dumps(summary, indent=2, default=str))
+            click.echo(dumps_json(summary), nl=False)
             return
         _print_dataset_summary(summary)
         return
@@ -50,7 +51,7 @@ def info(path: Path, as_json: bool) -> None:
     summary = summarize_log(log)
     summary["health"] = health_section(log)
     if as_json:
-        click.echo(json.dumps(summary, indent=2, default=str))
+        click.echo(dumps_json(summary), nl=False)
         return
     _print_log_summary(summary)
     _print_health(summary["health"])
@@ -477,6 +478,7 @@ _KNOT_HELP = (
 @click.option(
     "--workers", type=int, default=None, help="Processes (default: all cores, at most one per log)."
 )
+@click.option("--force", is_flag=True, help="Replace an existing calibration file at -o.")
 def calibrate(
     logs: tuple[Path, ...],
     out: Path,
@@ -484,6 +486,7 @@ def calibrate(
     settle_s: float,
     error_knots_s: float,
     workers: int | None,
+    force: bool,
 ) -> None:
     """Estimate the clock offset, the tracker mountings and the robot's response from logs.
 
@@ -504,11 +507,14 @@ def calibrate(
       joint-calib calibrate recordings/clean.mcap -o calibration.json
       joint-calib calibrate a.mcap b.mcap -o calibration.json --json | jq .combined
     """
-    from .align import command_line
+    from joint_calib.files import output_path
+    from joint_calib.provenance import command_line
+
     from .calibration import to_json, write_calibration
     from .dataset import check_output_file
 
     check_output_file(out)  # before the work, not after it
+    output_path(out, force=force)
     cal = calibrate_paths(
         list(logs),
         settle_s=settle_s,
@@ -517,7 +523,7 @@ def calibrate(
         command=command_line(),
         progress=_progress_printer(len(logs), "calibrating"),
     )
-    write_calibration(out, cal)
+    write_calibration(out, cal, force=force)
     if as_json:
         click.echo(to_json(cal), nl=False)
     else:
@@ -609,7 +615,9 @@ def align(
       joint-calib calibrate a.mcap -o cal.json && joint-calib align b.mcap \
 --calibration cal.json -o data/b
     """
-    from .align import align_logs, command_line, parse_fractions
+    from joint_calib.provenance import command_line
+
+    from .align import align_logs, parse_fractions
     from .calibration import read_calibration
     from .dataset import check_output_dir
 

@@ -1,6 +1,6 @@
 """The clock offset between the tracker stream and the magnetic stream, from the data alone.
 
-Convention (BRIEF, "Time and frame semantics"): a magnetic reading with publish time ``p`` shows
+Convention (the log format's time semantics): a magnetic reading with publish time ``p`` shows
 the same physical instant as the tracker poll stamped ``p - offset``; ``offset`` =
 ``tracker_to_magnetic_offset_ns`` = magnetic clock offset − tracker latency.
 

@@ -5,8 +5,13 @@ A dataset is a directory::
     DATASET/
       data/part-00000.parquet   one row per magnetic sample (one file per source log)
       data/part-00001.parquet
-      meta/info.json            self-description (format version, rig, features, sources, splits…)
+      meta/info.json            self-description (format version, rig, features, sources, splits,
+                                what cleaning learned per sensor, and a manifest of every file)
       meta/stats.json           per-feature min/max/mean/std/count on the *train* split only
+
+It is written whole: into a hidden sibling folder that is renamed into place when complete, so a
+reader sees the old dataset or the new one, never a mix. ``meta/info.json`` lists every file with
+its size and sha256; a reader refuses a dataset whose files do not match (one line).
 
 Columns (one row per magnetic sample, the model's input as it arrives on the robot):
 
@@ -26,22 +31,27 @@ quat_x..quat_w     float64        ground-truth joint orientation (x, y, z, w)
 gt_valid           bool           ground truth trustworthy at this sample
 ================== ======== ===== ===========================================================
 
-Readable with nothing but pandas::
+This module owns those names and the mapping between the frames and arrays
+(:class:`DatasetArrays`, :func:`frames_from_arrays`, :func:`arrays_from_frames`); other code builds
+and reads rows through it. Readable with nothing but pandas::
 
     import pandas as pd, json
     frames = pd.read_parquet("DATASET/data")
     info = json.load(open("DATASET/meta/info.json"))
+
+Format versions: 2 adds the file manifest and the per-sensor cleaning figures to ``info.json``;
+a version-1 dataset is read as is (migrated in memory: no manifest to check, the rig's sensor
+step as its figures). A newer version is refused with one line naming both versions.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -49,17 +59,24 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from joint_calib.errors import DatasetError, UserError
+from joint_calib.files import atomic_output, dumps_json, load_json
+
+if TYPE_CHECKING:
+    from .cleaning import SensorFigures
 
 FORMAT_NAME = "joint-calib-dataset"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
+READS_VERSIONS = ("1", "2")
 SPLITS = ("train", "val", "test", "guard")
 
 ANGLE_COLUMNS = ["q0", "q1", "q2"]
 TARGET_COLUMNS = ["target_q0", "target_q1", "target_q2"]
 QUAT_COLUMNS = ["quat_x", "quat_y", "quat_z", "quat_w"]
 INDEX_COLUMNS = ["episode_index", "frame_index", "time_ns", "timestamp", "split"]
+LOG_INDEX_COLUMN = "log_index"
 
 _MAG_RE = re.compile(r"^mag_s(\d+)_(x|y|z|ok)$")
+MAX_INFO_BYTES = 64 << 20  # info.json of a dataset of thousands of logs is a few MB
 
 
 def mag_columns(sensor_count: int) -> list[str]:
@@ -100,6 +117,106 @@ def infer_sensor_count(columns: Any) -> int:
     """Number of sensors from the ``mag_s{k}_*`` column names (0 if none)."""
     ks = {int(m.group(1)) for c in columns if (m := _MAG_RE.match(str(c)))}
     return max(ks) + 1 if ks else 0
+
+
+# ---- arrays <-> frames ------------------------------------------------------------------------
+
+
+@dataclass
+class DatasetArrays:
+    """A dataset's rows as arrays, one row per magnetic reading (the columns of the module table).
+
+    ``frame`` and ``timestamp`` may be left ``None``: :func:`frames_from_arrays` derives them from
+    ``episode`` and ``time_ns`` (rows must then be in time order within each episode).
+    """
+
+    episode: np.ndarray  # (N,) int
+    time_ns: np.ndarray  # (N,) int64
+    split: np.ndarray  # (N,) str: train / val / test / guard
+    field_mT: np.ndarray  # (N, S, 3)
+    ok: np.ndarray  # (N, S) bool
+    target: np.ndarray  # (N, 3) rad, NaN if unknown
+    q: np.ndarray  # (N, 3) rad
+    quat: np.ndarray  # (N, 4) x, y, z, w
+    gt_valid: np.ndarray  # (N,) bool
+    frame: np.ndarray | None = None  # (N,) int64
+    timestamp: np.ndarray | None = None  # (N,) float64 s
+    extra: dict[str, np.ndarray] = field(default_factory=dict)  # e.g. log_index
+
+    def __len__(self) -> int:
+        return len(self.time_ns)
+
+    @property
+    def sensor_count(self) -> int:
+        return int(np.shape(self.field_mT)[1])
+
+    def take(self, index: np.ndarray) -> DatasetArrays:
+        """A subset of the rows (a boolean mask or indices)."""
+
+        def pick(v: np.ndarray | None) -> np.ndarray | None:
+            return None if v is None else np.asarray(v)[index]
+
+        return DatasetArrays(
+            **{k: pick(getattr(self, k)) for k in self.__dataclass_fields__ if k != "extra"},
+            extra={k: np.asarray(v)[index] for k, v in self.extra.items()},
+        )
+
+
+def frames_from_arrays(a: DatasetArrays) -> pd.DataFrame:
+    """The dataset frame of some rows, in the contract's column order (extra columns after)."""
+    from .readings import episode_frames, episode_timestamp
+
+    n, s = len(a), a.sensor_count
+    episode = np.asarray(a.episode, np.int32)
+    time_ns = np.asarray(a.time_ns, np.int64)
+    field_mT = np.asarray(a.field_mT).reshape(n, s, 3)
+    ok = np.asarray(a.ok, bool).reshape(n, s)
+    cols: dict[str, Any] = {
+        "episode_index": episode,
+        "frame_index": episode_frames(episode) if a.frame is None else np.asarray(a.frame),
+        "time_ns": time_ns,
+        "timestamp": episode_timestamp(episode, time_ns)
+        if a.timestamp is None
+        else np.asarray(a.timestamp, np.float64),
+        "split": np.asarray(a.split, dtype=object),
+    }
+    for k in range(s):
+        for i, axis in enumerate("xyz"):
+            cols[f"mag_s{k}_{axis}"] = field_mT[:, k, i].astype(np.float32)
+        cols[f"mag_s{k}_ok"] = ok[:, k]
+    for names, values in (
+        (TARGET_COLUMNS, a.target),
+        (ANGLE_COLUMNS, a.q),
+        (QUAT_COLUMNS, a.quat),
+    ):
+        v = np.asarray(values, np.float64).reshape(n, len(names))
+        for i, name in enumerate(names):
+            cols[name] = v[:, i]
+    cols["gt_valid"] = np.asarray(a.gt_valid, bool)
+    for name, v in a.extra.items():
+        cols[name] = np.asarray(v)
+    return pd.DataFrame(cols)
+
+
+def arrays_from_frames(frames: pd.DataFrame, sensor_count: int | None = None) -> DatasetArrays:
+    """The arrays of a dataset frame (any subset of rows, in the frame's order)."""
+    s = infer_sensor_count(frames.columns) if sensor_count is None else int(sensor_count)
+    n = len(frames)
+    contract = {name for name, _, _ in column_schema(s)}
+    return DatasetArrays(
+        episode=frames["episode_index"].to_numpy(np.int64),
+        frame=frames["frame_index"].to_numpy(np.int64),
+        time_ns=frames["time_ns"].to_numpy(np.int64),
+        timestamp=frames["timestamp"].to_numpy(np.float64),
+        split=frames["split"].to_numpy(object),
+        field_mT=frames[mag_columns(s)].to_numpy(np.float32).reshape(n, s, 3),
+        ok=frames[mag_ok_columns(s)].to_numpy(bool),
+        target=frames[TARGET_COLUMNS].to_numpy(np.float64),
+        q=frames[ANGLE_COLUMNS].to_numpy(np.float64),
+        quat=frames[QUAT_COLUMNS].to_numpy(np.float64),
+        gt_valid=frames["gt_valid"].to_numpy(bool),
+        extra={c: frames[c].to_numpy() for c in frames.columns if c not in contract},
+    )
 
 
 # ---- statistics ---------------------------------------------------------------------------
@@ -226,6 +343,11 @@ class Dataset:
             )
         return self.frames[self.frames["split"].to_numpy() == name]
 
+    def arrays(self, split: str | None = None) -> DatasetArrays:
+        """The rows (of one split) as arrays."""
+        frames = self.frames if split is None else self.split(split)
+        return arrays_from_frames(frames, self.sensor_count)
+
     @property
     def euler(self) -> str:
         joint = self.info.get("joint") or {}
@@ -257,48 +379,76 @@ class Dataset:
         """Rows grouped by episode, each in frame order."""
         return [g for _, g in self.frames.groupby("episode_index", sort=True)]
 
+    def sensor_figures(self) -> SensorFigures:
+        """Per sensor and axis: the quantisation step and noise floor (mT) and the update rate
+        (Hz) that cleaning learned from the source logs (their median over logs), or, for data
+        that carries none, the rig's ``lsb_mT`` with a noise floor of ``step / sqrt(12)``."""
+        from .cleaning import SensorFigures, combine_figures
 
-def _fingerprint(path: Path) -> str:
+        learned = [
+            SensorFigures.from_dict(src["cleaning"]["figures"])
+            for src in self.info.get("source_logs", [])
+            if isinstance(src, dict) and isinstance(src.get("cleaning"), dict)
+        ]
+        learned = [f for f in learned if f.sensor_count == self.sensor_count]
+        if learned:
+            return combine_figures(learned)
+        rig = self.info.get("rig") if isinstance(self.info.get("rig"), dict) else {}
+        mag = rig.get("magnetic", {}) if isinstance(rig, dict) else {}
+        from joint_calib import sensors
+
+        lsb = float(mag.get("lsb_mT", sensors.DEFAULT_LSB_MT))
+        rate = mag.get("rate_hz")
+        source = "the rig's lsb_mT" if "lsb_mT" in mag else "the TLE493D-W2B6 defaults"
+        return SensorFigures.from_rig_facts(
+            self.sensor_count, lsb, float(rate) if rate else None, f"{source} (nothing learned)"
+        )
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fingerprint(path: Path, files: list[Path]) -> tuple[str, dict[str, str]]:
+    """The dataset fingerprint and each data file's sha256 (one pass over the bytes)."""
     h = hashlib.sha256()
     h.update((path / "meta" / "info.json").read_bytes())
-    for f in sorted((path / "data").glob("*.parquet")):
+    shas: dict[str, str] = {}
+    for f in sorted(files):
         h.update(f.name.encode())
+        fh_sha = hashlib.sha256()
         with open(f, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
-    return h.hexdigest()[:16]
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+                fh_sha.update(block)
+        shas[f"data/{f.name}"] = fh_sha.hexdigest()
+    return h.hexdigest()[:16], shas
 
 
 def write_dataset(
     path: str | Path,
-    frames: pd.DataFrame | list[pd.DataFrame],
+    frames: pd.DataFrame | DatasetArrays | list[pd.DataFrame] | list[DatasetArrays],
     info: dict[str, Any],
     *,
     overwrite: bool = True,
 ) -> Dataset:
-    """Validate ``frames`` against the contract, write the dataset directory and return it loaded.
+    """Validate the rows against the contract, write the dataset directory whole, return it loaded.
 
-    ``frames`` may be one DataFrame or a list (one part file each, e.g. one per source log).
-    ``info`` is completed with ``format``, ``format_version``, ``sensor_count``, ``features``,
-    ``row_counts`` and ``software_version`` where it lacks them; stats are computed on the train
-    split. Existing part files in ``path/data`` are replaced.
+    ``frames`` may be one DataFrame or :class:`DatasetArrays`, or a list (one part file each, e.g.
+    one per source log). ``info`` is completed with ``format``, ``format_version``,
+    ``sensor_count``, ``features``, ``row_counts``, ``software_version`` and the file manifest;
+    stats are computed on the train split. The directory appears complete or not at all; an
+    existing dataset is replaced (only with ``overwrite``) once the new one is complete.
     """
     from joint_calib import __version__
 
     path = Path(path)
     parts = frames if isinstance(frames, list) else [frames]
+    parts = [frames_from_arrays(p) if isinstance(p, DatasetArrays) else p for p in parts]
     parts = [p for p in parts if len(p)] or parts[:1]
     if not parts:
         raise DatasetError("no rows to write; the source logs hold no magnetic samples", path=path)
@@ -323,16 +473,24 @@ def write_dataset(
     info.setdefault("software_version", __version__)
     stats = compute_stats(all_frames, sensor_count)
 
-    data_dir, meta_dir = path / "data", path / "meta"
     check_output_dir(path, overwrite=overwrite)
-    data_dir.mkdir(parents=True, exist_ok=True)
-    meta_dir.mkdir(parents=True, exist_ok=True)
-    for old in data_dir.glob("*.parquet"):
-        old.unlink()
-    for i, part in enumerate(parts):
-        pq.write_table(_arrow_table(part), data_dir / f"part-{i:05d}.parquet", compression="zstd")
-    (meta_dir / "info.json").write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
-    (meta_dir / "stats.json").write_text(json.dumps(stats, indent=2, default=_json_default) + "\n")
+    empty_dir = path.is_dir() and not any(path.iterdir())  # an empty -o folder is fine to fill
+    with atomic_output(path, force=overwrite or empty_dir, directory=True) as tmp:
+        (tmp / "data").mkdir()
+        (tmp / "meta").mkdir()
+        manifest: dict[str, dict[str, Any]] = {}
+        for i, part in enumerate(parts):
+            name = f"data/part-{i:05d}.parquet"
+            pq.write_table(_arrow_table(part), tmp / name, compression="zstd")
+            manifest[name] = {"rows": len(part)}
+        (tmp / "meta" / "stats.json").write_text(dumps_json(stats), encoding="utf-8")
+        manifest["meta/stats.json"] = {}
+        for name, entry in manifest.items():
+            entry["bytes"] = (tmp / name).stat().st_size
+            entry["sha256"] = _sha256_file(tmp / name)
+        info["files"] = manifest
+        # written last: a folder without it (or with another run's) is not a dataset
+        (tmp / "meta" / "info.json").write_text(dumps_json(info), encoding="utf-8")
     return load_dataset(path)
 
 
@@ -374,8 +532,42 @@ def check_output_file(path: str | Path, option: str = "-o") -> None:
         )
 
 
+# ---- reading ----------------------------------------------------------------------------------
+
+
+def _migrate_v1(info: dict[str, Any]) -> dict[str, Any]:
+    """Version 1 → 2: v1 had no file manifest (nothing to check) and no cleaning figures
+    (:meth:`Dataset.sensor_figures` falls back to the rig); the columns are the same."""
+    return {**info, "format_version": "2", "migrated_from": "1"}
+
+
+MIGRATIONS = {"1": _migrate_v1}
+"""Per older version, the step to the next one; applied in turn until :data:`FORMAT_VERSION`."""
+
+
+def migrate_info(info: dict[str, Any], *, path: str | Path) -> dict[str, Any]:
+    """``info`` brought to :data:`FORMAT_VERSION`, or one line naming both versions."""
+    version = str(info.get("format_version", ""))
+    while version != FORMAT_VERSION:
+        step = MIGRATIONS.get(version)
+        if step is None:
+            by = info.get("software_version")
+            written = f"written by dataset format version {version or '(none)'}" + (
+                f" (joint-calib {by})" if by else ""
+            )
+            raise DatasetError(
+                f"meta/info.json: {written}; this joint-calib reads versions "
+                f"{', '.join(READS_VERSIONS)}: upgrade joint-calib, or re-create the dataset with "
+                "this joint-calib's align",
+                path=path,
+            )
+        info = step(info)
+        version = str(info["format_version"])
+    return info
+
+
 def read_info(path: str | Path) -> dict[str, Any]:
-    """Read and check ``meta/info.json`` alone (cheap: no Parquet is read)."""
+    """Read, check and migrate ``meta/info.json`` alone (cheap: no Parquet is read)."""
     path = Path(path)
     if not path.exists():
         raise DatasetError(
@@ -388,36 +580,70 @@ def read_info(path: str | Path) -> dict[str, Any]:
     info_path = path / "meta" / "info.json"
     if not info_path.exists():
         raise DatasetError(
-            "missing meta/info.json; not a dataset written by joint-calib align", path=path
-        )
-    try:
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(
-            f"meta/info.json is not valid JSON ({exc}); re-create the dataset", path=path
-        ) from None
-    if not isinstance(info, dict):
-        raise DatasetError("meta/info.json is not a JSON object; re-create the dataset", path=path)
-    version = str(info.get("format_version", ""))
-    if version != FORMAT_VERSION:
-        raise DatasetError(
-            f"meta/info.json: format_version {version or '(none)'} is not supported (this "
-            f"joint-calib reads {FORMAT_VERSION}); "
-            "re-create it with joint-calib align or upgrade joint-calib",
+            "missing meta/info.json; not a (complete) dataset written by joint-calib align",
             path=path,
         )
-    return info
+    info = load_json(info_path, what="meta/info.json", error=DatasetError)
+    if not isinstance(info, dict):
+        raise DatasetError("meta/info.json is not a JSON object; re-create the dataset", path=path)
+    return migrate_info(info, path=path)
+
+
+def _check_manifest(path: Path, info: dict[str, Any], files: list[Path]) -> None:
+    """The data files are exactly the ones info.json lists, with their sizes."""
+    manifest = info.get("files")
+    if manifest is None:  # migrated from version 1: nothing recorded to check
+        return
+    if not isinstance(manifest, dict):
+        raise DatasetError("meta/info.json: 'files' is not an object; re-create it", path=path)
+    listed = {k for k in manifest if k.startswith("data/")}
+    present = {f"data/{f.name}" for f in files}
+    for name in sorted(listed - present):
+        raise DatasetError(
+            f"incomplete dataset: {name} is listed in meta/info.json but missing; "
+            "re-create it with joint-calib align",
+            path=path,
+        )
+    for name in sorted(present - listed):
+        raise DatasetError(
+            f"{name} is not listed in meta/info.json (left by another write?); "
+            "re-create the dataset with joint-calib align",
+            path=path,
+        )
+    for name, entry in manifest.items():
+        f = path / name
+        if not f.is_file():
+            raise DatasetError(f"incomplete dataset: {name} is missing; re-create it", path=path)
+        want = entry.get("bytes") if isinstance(entry, dict) else None
+        if want is not None and f.stat().st_size != want:
+            raise DatasetError(
+                f"{name} has {f.stat().st_size} bytes but meta/info.json says {want} (a partial "
+                "or foreign file); re-create the dataset with joint-calib align",
+                path=path,
+            )
 
 
 def load_dataset(path: str | Path) -> Dataset:
-    """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed or foreign."""
+    """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed, incomplete
+    or foreign."""
     path = Path(path)
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
+    _check_manifest(path, info, files)
     if not files:
         raise DatasetError(
             "data/ holds no .parquet files; re-create the dataset with joint-calib align", path=path
         )
+    fingerprint, shas = _fingerprint(path, files)
+    manifest = info.get("files") or {}
+    for name, sha in shas.items():
+        want = manifest.get(name, {}).get("sha256") if isinstance(manifest, dict) else None
+        if want is not None and want != sha:
+            raise DatasetError(
+                f"{name} does not match the sha256 in meta/info.json (damaged or replaced); "
+                "re-create the dataset with joint-calib align",
+                path=path,
+            )
     try:
         tables = [pq.read_table(f) for f in files]
         frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
@@ -428,15 +654,16 @@ def load_dataset(path: str | Path) -> Dataset:
     sensor_count = int(info.get("sensor_count") or infer_sensor_count(frames.columns))
     frames = _coerce(frames, sensor_count, str(path))
     stats_path = path / "meta" / "stats.json"
+    want = manifest.get("meta/stats.json", {}) if isinstance(manifest, dict) else {}
+    if stats_path.exists() and want.get("sha256") not in (None, _sha256_file(stats_path)):
+        raise DatasetError(
+            "meta/stats.json does not match the sha256 in meta/info.json; re-create the dataset",
+            path=path,
+        )
     if stats_path.exists():
-        try:
-            stats = json.loads(stats_path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise DatasetError(
-                f"meta/stats.json is not valid JSON ({exc}); re-create the dataset", path=path
-            ) from None
+        stats = load_json(stats_path, what="meta/stats.json", error=DatasetError)
+        if not isinstance(stats, dict):
+            raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
     else:
         stats = compute_stats(frames, sensor_count)
-    return Dataset(
-        path=path, frames=frames, info=info, stats=stats, _fingerprint=_fingerprint(path)
-    )
+    return Dataset(path=path, frames=frames, info=info, stats=stats, _fingerprint=fingerprint)

@@ -32,6 +32,8 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.errors import LogError
 
+from .dataset import arrays_from_frames
+
 
 def _stats(err_deg: np.ndarray) -> dict[str, float]:
     err_deg = err_deg[np.isfinite(err_deg)]
@@ -76,22 +78,21 @@ def compare_with_sim_truth(
     meta = log.meta_json("sim_truth") or {}
     euler = meta.get("euler", "xyz")
     offset = int(round(entry["clock"]["offset_ns"]))
+    rows = arrays_from_frames(frames)
     # dataset row -> truth row: time_ns = publish - offset
-    pub = frames["time_ns"].to_numpy() + offset
+    pub = rows.time_ns + offset
     i = np.searchsorted(sim.publish_time_ns, pub)
     i = np.clip(i, 0, len(sim) - 1)
     matched = sim.publish_time_ns[i] == pub
     q_true = Rotation.from_quat(sim["quat"][i])
-    quat_cols = frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy()
-    ours = np.degrees((Rotation.from_quat(quat_cols).inv() * q_true).magnitude())
-    valid = frames["gt_valid"].to_numpy() & matched
+    ours = np.degrees((Rotation.from_quat(rows.quat).inv() * q_true).magnitude())
+    valid = rows.gt_valid & matched
     out: dict[str, Any] = {
         "ours": _stats(ours[valid]),
         "gt_valid_percent": 100 * float(valid.mean()),
     }
-    q_angles = frames[["q0", "q1", "q2"]].to_numpy()
     out["ours_angles_rmse_deg"] = np.degrees(
-        np.sqrt(np.mean((q_angles[valid] - sim["q"][i][valid]) ** 2, axis=0))
+        np.sqrt(np.mean((rows.q[valid] - sim["q"][i][valid]) ** 2, axis=0))
     ).tolist()
 
     # floor: logged relative orientation vs its noise-free truth, valid polls

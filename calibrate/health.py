@@ -8,7 +8,7 @@ Magnetic flags per sensor and sample (bit set in :data:`FLAG_NAMES`):
 * ``missing`` — NaN or the driver's missing bit (NACK, device gone).
 * ``driver_status`` — any other status bit the driver set (parity, a reset before the reading).
 * ``error_value`` — all three axes at the TLE493D's -2048 LSB error value (-266.24 mT at
-  0.13 mT/LSB; joint-facts.md) or the driver's error bit.
+  0.13 mT/LSB; TLE493D-W2B6 user manual) or the driver's error bit.
 * ``saturated`` — an axis at ±range (±160 mT) or the driver's saturation bit.
 * ``frozen`` — the same reading (all three axes bit-identical) for at least
   :data:`FROZEN_MIN_RUN` consecutive samples, or a frame counter that did not advance, or the
@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from joint_calib import sensors
 from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_FROZEN,
@@ -40,7 +41,7 @@ from joint_calib.collect.log_format import (
     TRACKING_RUNNING_OK,
 )
 
-ERROR_VALUE_MT = -266.24
+ERROR_VALUE_MT = sensors.TLE493D_W2B6.error_value_mT("12bit")
 """The TLE493D's constant bad reading: -2048 LSB × 0.13 mT/LSB on every axis."""
 FROZEN_MIN_RUN = 4
 SPIKE_WINDOW = 7
@@ -67,7 +68,7 @@ FLAG_NAMES = {
     FLAG_SPIKE: "spike",
     FLAG_DRIVER: "driver_status",
 }
-_KNOWN_STATUS = SENSOR_MISSING | SENSOR_ERROR_VALUE | SENSOR_SATURATED | SENSOR_FROZEN
+KNOWN_STATUS = SENSOR_MISSING | SENSOR_ERROR_VALUE | SENSOR_SATURATED | SENSOR_FROZEN
 
 TRACKER_INVALID = 1 << 0  # a pose invalid / not connected
 TRACKER_NOT_OK = 1 << 1  # tracking result other than Running_OK
@@ -271,8 +272,9 @@ def magnetic_flags(
     status: np.ndarray | None = None,
     frame_counter: np.ndarray | None = None,
     *,
-    range_mT: float = 160.0,
-    lsb_mT: float = 0.13,
+    range_mT: float = sensors.DEFAULT_RANGE_MT,
+    lsb_mT: float = sensors.DEFAULT_LSB_MT,
+    mode: sensors.ReadoutMode = "12bit",
 ) -> MagneticFlags:
     """Flag every sensor's every reading; see the module docstring for the rules."""
     field_mT = np.asarray(field_mT)
@@ -281,21 +283,26 @@ def magnetic_flags(
     status = np.zeros((n, s), np.uint32) if status is None else np.asarray(status)
     nan = np.isnan(field_mT).any(axis=-1)
     flags[nan | (status & SENSOR_MISSING).astype(bool)] |= FLAG_MISSING
-    err = np.all(np.abs(field_mT - ERROR_VALUE_MT) < 0.5 * lsb_mT, axis=-1)
+    err = sensors.error_value_mask(field_mT, lsb_mT, mode)
     flags[err | (status & SENSOR_ERROR_VALUE).astype(bool)] |= FLAG_ERROR_VALUE
     sat = np.any(np.abs(field_mT) >= range_mT - 0.5 * lsb_mT, axis=-1) & ~err
     flags[sat | (status & SENSOR_SATURATED).astype(bool)] |= FLAG_SATURATED
-    frozen = (
-        _runs_of_repeats(np.where(nan[..., None], np.inf, field_mT), FROZEN_MIN_RUN) & ~nan & ~err
-    )
     if frame_counter is not None and np.any(frame_counter):
+        # where the sensors count their conversions, a frozen reading is one whose counter did
+        # not advance: repeated values alone prove nothing
         fc = np.asarray(frame_counter)
-        stuck = np.zeros((n, s), bool)
-        stuck[1:] = fc[1:] == fc[:-1]
-        frozen |= stuck & ~nan
+        frozen = np.zeros((n, s), bool)
+        frozen[1:] = fc[1:] == fc[:-1]
+        frozen &= ~nan
+    else:
+        frozen = (
+            _runs_of_repeats(np.where(nan[..., None], np.inf, field_mT), FROZEN_MIN_RUN)
+            & ~nan
+            & ~err
+        )
     flags[frozen | (status & SENSOR_FROZEN).astype(bool)] |= FLAG_FROZEN
     # parity/validity errors, a reset just before the reading, bits of a newer driver: not usable
-    flags[(status & ~np.uint32(_KNOWN_STATUS)).astype(bool)] |= FLAG_DRIVER
+    flags[(status & ~np.uint32(KNOWN_STATUS)).astype(bool)] |= FLAG_DRIVER
     usable = flags == 0
     flags[spike_flags(field_mT, usable) & usable] |= FLAG_SPIKE
     return MagneticFlags(flags)
@@ -344,7 +351,7 @@ def tracker_health(
     ``max_speed_rad_s`` bounds how fast the joint can turn (a faster relative orientation is a
     tracking jump). After every tracking loss, polls for ``settle_s`` are marked settling if the
     pose on reacquisition jumped (Vive trackers are known to come back with an offset that then
-    decays, joint-facts.md); reacquisitions that land where the motion predicts are not marked.
+    decays); reacquisitions that land where the motion predicts are not marked.
     """
     t_ns = np.asarray(t_ns, np.int64)
     n = len(t_ns)

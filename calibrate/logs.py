@@ -2,12 +2,12 @@
 
 Logs are read only through :func:`joint_calib.collect.log_format.read_log`. This module decides
 which channels the offline stage needs, says which one is missing in one line, and turns a
-truncated log into a warning that says how much was recovered.
+truncated log into a warning that says how much was recovered. The magnetic readings come from
+:mod:`joint_calib.calibrate.readings` (the one path from a log to rows).
 """
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,11 +21,21 @@ from joint_calib.collect.log_format import (
     TOPIC_TRACKER_RELATIVE,
     TOPIC_TRACKER_STATE,
     Log,
+    Stream,
     read_log,
 )
 from joint_calib.errors import LogError
+from joint_calib.provenance import sha256_file
 
-from .health import MagneticFlags, TrackerHealth, magnetic_flags, stream_health, tracker_health
+from .cleaning import HealthSettings
+from .health import MagneticFlags, TrackerHealth, stream_health, tracker_health
+from .readings import (
+    DEFAULT_EPISODE_GAP_S,
+    Readings,
+    SensorFacts,
+    dedupe_order,
+    readings_from_log,
+)
 
 NEEDED_TOPICS = (
     TOPIC_MAGNETIC,
@@ -55,23 +65,37 @@ class GroundTruthStream:
 
 @dataclass
 class LogData:
-    """What the offline stage uses of one log."""
+    """What the offline stage uses of one log: its readings, ground truth and targets."""
 
     path: Path
     sha256: str
     log: Log
-    mag_t_ns: np.ndarray  # publish (magnetic clock) times
-    mag_log_t_ns: np.ndarray  # receive times
-    field_mT: np.ndarray  # (N, S, 3)
-    flags: MagneticFlags
+    readings: Readings
     truth: GroundTruthStream
     target_t_ns: np.ndarray | None
     target_q: np.ndarray | None
     warnings: list[str] = field(default_factory=list)
 
     @property
+    def mag_t_ns(self) -> np.ndarray:
+        """Sample (publish) times of the readings, on the magnetic clock, increasing."""
+        return self.readings.t_ns
+
+    @property
+    def mag_log_t_ns(self) -> np.ndarray:
+        return self.readings.receive_ns
+
+    @property
+    def field_mT(self) -> np.ndarray:
+        return self.readings.field_mT
+
+    @property
+    def flags(self) -> MagneticFlags:
+        return self.readings.flags
+
+    @property
     def sensor_count(self) -> int:
-        return int(self.field_mT.shape[1])
+        return self.readings.sensor_count
 
     @property
     def duration_s(self) -> float:
@@ -81,8 +105,10 @@ class LogData:
         return {
             "magnetic": {
                 **stream_health(self.mag_t_ns, self.mag_log_t_ns, _rate(self.log, "magnetic")),
+                "duplicates_dropped": self.readings.duplicates,
                 "flagged_percent": round(100 * self.flags.fraction_flagged(), 4),
                 "flags": self.flags.counts(),
+                "cleaning": self.readings.cleaning.summary(),
             },
             "ground_truth": self.truth.health,
             "targets": stream_health(self.target_t_ns) if self.target_t_ns is not None else None,
@@ -95,14 +121,6 @@ def _rate(log: Log, which: str) -> float | None:
     except Exception:  # noqa: BLE001 - a foreign log may have no rig: fall back to the median period
         return None
     return rig.magnetic.rate_hz if which == "magnetic" else rig.trackers.rate_hz
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def recovery_warning(log: Log) -> str | None:
@@ -118,112 +136,33 @@ def recovery_warning(log: Log) -> str | None:
     )
 
 
-def load_log_data(path: str | Path, *, settle_s: float = TRACKER_SETTLE_S) -> LogData:
-    """Read a log and its health; one-line :class:`LogError` if a needed channel is missing."""
+def load_log_data(
+    path: str | Path,
+    *,
+    settle_s: float = TRACKER_SETTLE_S,
+    episode_gap_s: float = DEFAULT_EPISODE_GAP_S,
+    health: HealthSettings | None = None,
+) -> LogData:
+    """Read a log, its readings (cleaned) and its ground truth; one-line :class:`LogError` if a
+    needed channel is missing. ``health`` overrides the thresholds of the log's rig."""
     path = Path(path)
     log = read_log(path, topics=NEEDED_TOPICS)
     warnings = [w for w in [recovery_warning(log)] if w]
-    if TOPIC_MAGNETIC not in log.streams or len(log.streams[TOPIC_MAGNETIC]) == 0:
-        what = (
-            "no /magnetic channel"
-            if TOPIC_MAGNETIC not in log.streams
-            else "an empty /magnetic channel"
-        )
-        raise LogError(
-            f"log has {what}; calibrate/align need the magnetic readings (record "
-            "with joint-calib collect)",
-            path=path,
-        )
-    mag = log.streams[TOPIC_MAGNETIC]
-    field_mT = mag["field_mT"]
-    try:
-        rig = log.rig
-        range_mT, lsb = rig.magnetic.range_mT, rig.magnetic.lsb_mT
-    except Exception:  # noqa: BLE001 - foreign logs: the TLE493D's defaults
-        range_mT, lsb = 160.0, 0.13
-    flags = magnetic_flags(
-        field_mT, mag["status"], mag["frame_counter"], range_mT=range_mT, lsb_mT=lsb
-    )
-
-    has_trackers = (
-        TOPIC_TRACKER_RELATIVE in log.streams and len(log.streams[TOPIC_TRACKER_RELATIVE]) > 0
-    )
-    has_joint = (
-        TOPIC_JOINT_ORIENTATION in log.streams and len(log.streams[TOPIC_JOINT_ORIENTATION]) > 0
-    )
-    if has_joint and not has_trackers:
-        jo = log.streams[TOPIC_JOINT_ORIENTATION]
-        from joint_calib.rotations import continuous_quat
-
-        quat = np.asarray(jo["quat"], float)
-        norm = np.linalg.norm(quat, axis=1)
-        good = np.isfinite(norm) & (np.abs(norm - 1) < 1e-3)
-        quat = np.where(good[:, None], quat / np.where(good, norm, 1)[:, None], [0, 0, 0, 1.0])
-        valid = good & jo["valid"]
-        truth = GroundTruthStream(
-            "joint_orientation",
-            jo.publish_time_ns,
-            continuous_quat(quat),
-            valid,
-            health={
-                "source": TOPIC_JOINT_ORIENTATION,
-                **stream_health(jo.publish_time_ns, jo.log_time_ns),
-                "valid_percent": round(100 * float(valid.mean()), 3),
-            },
-        )
-    elif has_trackers:
-        if TOPIC_TRACKER_STATE not in log.streams:
-            raise LogError(
-                f"log has {TOPIC_TRACKER_RELATIVE} but no {TOPIC_TRACKER_STATE} channel; ground "
-                "truth needs the trackers' validity (record with joint-calib collect)",
-                path=path,
-            )
-        rel, st = log.streams[TOPIC_TRACKER_RELATIVE], log.streams[TOPIC_TRACKER_STATE]
-        if len(st) != len(rel) or np.any(st.publish_time_ns != rel.publish_time_ns):
-            rel, st = _match_state(rel, st)
-        try:
-            max_speed = (
-                1.5 * np.sqrt(3) * log.rig.sim.robot.rate_limit if log.rig.sim is not None else 2.5
-            )
-        except Exception:  # noqa: BLE001
-            max_speed = 2.5
-        th = tracker_health(
-            rel.publish_time_ns,
-            rel["quat"],
-            st["pose_valid"],
-            st["tracking_result"],
-            st["connected"],
-            max_speed_rad_s=max(max_speed, 2.5),
-            settle_s=settle_s,
-        )
-        truth = GroundTruthStream(
-            "trackers",
-            rel.publish_time_ns,
-            th.quat,
-            th.valid,
-            health={
-                "source": TOPIC_TRACKER_RELATIVE,
-                **stream_health(rel.publish_time_ns, rel.log_time_ns, _rate(log, "trackers")),
-                **th.summary,
-            },
-            tracker=th,
-        )
-    else:
-        have = ", ".join(sorted(log.streams)) or "none"
-        raise LogError(
-            f"log has no {TOPIC_TRACKER_RELATIVE} (trackers) and no {TOPIC_JOINT_ORIENTATION} "
-            f"channel (channels: {have}); ground truth needs one of them",
-            path=path,
-        )
+    readings = readings_from_log(log, episode_gap_s=episode_gap_s, health=health)
+    warnings += readings.warnings
+    truth = ground_truth_stream(log, settle_s=settle_s)
     tgt = log.streams.get(TOPIC_TARGET)
+    if tgt is not None and len(tgt):
+        tgt, dups = dedupe_stream(tgt)
+        if dups:
+            warnings.append(
+                f"{path}: {dups} targets were logged twice (same time); each counted once"
+            )
     return LogData(
         path=path,
-        sha256=file_sha256(path),
+        sha256=sha256_file(path),
         log=log,
-        mag_t_ns=mag.publish_time_ns,
-        mag_log_t_ns=mag.log_time_ns,
-        field_mT=field_mT,
-        flags=flags,
+        readings=readings,
         truth=truth,
         target_t_ns=tgt.publish_time_ns if tgt is not None and len(tgt) else None,
         target_q=tgt["q"] if tgt is not None and len(tgt) else None,
@@ -231,11 +170,119 @@ def load_log_data(path: str | Path, *, settle_s: float = TRACKER_SETTLE_S) -> Lo
     )
 
 
-def _match_state(rel: Any, st: Any) -> tuple[Any, Any]:
+def ground_truth_stream(log: Log, *, settle_s: float = TRACKER_SETTLE_S) -> GroundTruthStream:
+    """The orientation stream ground truth comes from: ``/joint/orientation`` where a log has it
+    and no trackers (imported logs), else the trackers' relative orientation with its health."""
+    has_trackers = (
+        TOPIC_TRACKER_RELATIVE in log.streams and len(log.streams[TOPIC_TRACKER_RELATIVE]) > 0
+    )
+    has_joint = (
+        TOPIC_JOINT_ORIENTATION in log.streams and len(log.streams[TOPIC_JOINT_ORIENTATION]) > 0
+    )
+    if has_joint and not has_trackers:
+        return _joint_orientation_truth(log)
+    if has_trackers:
+        return _tracker_truth(log, settle_s)
+    have = ", ".join(sorted(log.streams)) or "none"
+    raise LogError(
+        f"log has no {TOPIC_TRACKER_RELATIVE} (trackers) and no {TOPIC_JOINT_ORIENTATION} "
+        f"channel (channels: {have}); ground truth needs one of them",
+        path=log.path,
+    )
+
+
+def _joint_orientation_truth(log: Log) -> GroundTruthStream:
+    from joint_calib.rotations import continuous_quat
+
+    jo, _ = dedupe_stream(log.streams[TOPIC_JOINT_ORIENTATION])
+    quat = np.asarray(jo["quat"], float)
+    norm = np.linalg.norm(quat, axis=1)
+    good = np.isfinite(norm) & (np.abs(norm - 1) < 1e-3)
+    quat = np.where(good[:, None], quat / np.where(good, norm, 1)[:, None], [0, 0, 0, 1.0])
+    valid = good & jo["valid"]
+    return GroundTruthStream(
+        "joint_orientation",
+        jo.publish_time_ns,
+        continuous_quat(quat),
+        valid,
+        health={
+            "source": TOPIC_JOINT_ORIENTATION,
+            **stream_health(jo.publish_time_ns, jo.log_time_ns),
+            "valid_percent": round(100 * float(valid.mean()), 3),
+        },
+    )
+
+
+def _tracker_truth(log: Log, settle_s: float) -> GroundTruthStream:
+    if TOPIC_TRACKER_STATE not in log.streams:
+        raise LogError(
+            f"log has {TOPIC_TRACKER_RELATIVE} but no {TOPIC_TRACKER_STATE} channel; ground "
+            "truth needs the trackers' validity (record with joint-calib collect)",
+            path=log.path,
+        )
+    rel, st = _paired_trackers(log)
+    try:
+        max_speed = (
+            1.5 * np.sqrt(3) * log.rig.sim.robot.rate_limit if log.rig.sim is not None else 2.5
+        )
+    except Exception:  # noqa: BLE001 - a foreign log's rig may be absent or invalid
+        max_speed = 2.5
+    th = tracker_health(
+        rel.publish_time_ns,
+        rel["quat"],
+        st["pose_valid"],
+        st["tracking_result"],
+        st["connected"],
+        max_speed_rad_s=max(max_speed, 2.5),
+        settle_s=settle_s,
+    )
+    return GroundTruthStream(
+        "trackers",
+        rel.publish_time_ns,
+        th.quat,
+        th.valid,
+        health={
+            "source": TOPIC_TRACKER_RELATIVE,
+            **stream_health(rel.publish_time_ns, rel.log_time_ns, _rate(log, "trackers")),
+            **th.summary,
+        },
+        tracker=th,
+    )
+
+
+def _paired_trackers(log: Log) -> tuple[Stream, Stream]:
+    """Relative poses and tracker states of the same polls, each poll once, in time order."""
+    rel, _ = dedupe_stream(log.streams[TOPIC_TRACKER_RELATIVE])
+    st, _ = dedupe_stream(log.streams[TOPIC_TRACKER_STATE])
+    if len(st) != len(rel) or np.any(st.publish_time_ns != rel.publish_time_ns):
+        rel, st = _match_state(rel, st)
+    return rel, st
+
+
+def dedupe_stream(stream: Stream) -> tuple[Stream, int]:
+    """A stream in publish-time order with each publish time once (a message logged twice, e.g.
+    from a duplicated chunk, is one sample), and how many were dropped."""
+    order, dups = dedupe_order(stream.publish_time_ns)
+    if dups == 0 and np.all(order == np.arange(len(order))):
+        return stream, 0
+    return (
+        Stream(
+            stream.topic,
+            stream.schema,
+            stream.log_time_ns[order],
+            stream.publish_time_ns[order],
+            {
+                k: (v if k in ("serial", "sensor_id") else np.asarray(v)[order])
+                for k, v in stream.columns.items()
+            },
+        ),
+        dups,
+    )
+
+
+def _match_state(rel: Stream, st: Stream) -> tuple[Stream, Stream]:
     """Pair relative poses with tracker states of the same poll (a truncated log
     may cut them apart)."""
-    from joint_calib.collect.log_format import Stream
-
     common, ir, is_ = np.intersect1d(rel.publish_time_ns, st.publish_time_ns, return_indices=True)
     rel2 = Stream(
         rel.topic,
@@ -254,35 +301,28 @@ def _match_state(rel: Any, st: Any) -> tuple[Any, Any]:
     return rel2, st2
 
 
-def health_section(log: Log, *, settle_s: float = TRACKER_SETTLE_S) -> dict[str, Any]:
+def health_section(
+    log: Log, *, settle_s: float = TRACKER_SETTLE_S, health: HealthSettings | None = None
+) -> dict[str, Any]:
     """The offline stage's view of a log's health, for ``joint-calib info LOG``: per stream
-    timing (on the source's own clock), per-sensor flags, tracker validity. Works on any log
-    (sections for absent channels are left out)."""
+    timing (on the source's own clock), per-sensor flags and what cleaning learned, tracker
+    validity. Works on any log (sections for absent channels are left out)."""
     out: dict[str, Any] = {}
-    try:
-        rig = log.rig
-        range_mT, lsb, mag_hz, trk_hz = (
-            rig.magnetic.range_mT,
-            rig.magnetic.lsb_mT,
-            rig.magnetic.rate_hz,
-            rig.trackers.rate_hz,
-        )
-    except Exception:  # noqa: BLE001 - foreign logs: TLE493D defaults, rates from the data
-        range_mT, lsb, mag_hz, trk_hz = 160.0, 0.13, None, None
+    facts = SensorFacts.of_log(log)
+    trk_hz = _rate(log, "trackers")
     mag = log.streams.get(TOPIC_MAGNETIC)
     if mag is not None and len(mag):
-        flags = magnetic_flags(
-            mag["field_mT"], mag["status"], mag["frame_counter"], range_mT=range_mT, lsb_mT=lsb
-        )
+        readings = readings_from_log(log, facts=facts, health=health)
         out["magnetic"] = {
-            **stream_health(mag.publish_time_ns, mag.log_time_ns, mag_hz),
-            "flagged_percent": round(100 * flags.fraction_flagged(), 4),
-            "flags": flags.counts(),
+            **stream_health(mag.publish_time_ns, mag.log_time_ns, facts.rate_hz),
+            "duplicates_dropped": readings.duplicates,
+            "flagged_percent": round(100 * readings.flags.fraction_flagged(), 4),
+            "flags": readings.flags.counts(),
+            "cleaning": readings.cleaning.summary(),
         }
     rel, st = log.streams.get(TOPIC_TRACKER_RELATIVE), log.streams.get(TOPIC_TRACKER_STATE)
     if rel is not None and st is not None and len(rel):
-        if len(st) != len(rel) or np.any(st.publish_time_ns != rel.publish_time_ns):
-            rel, st = _match_state(rel, st)
+        rel, st = _paired_trackers(log)
         th = tracker_health(
             rel.publish_time_ns,
             rel["quat"],

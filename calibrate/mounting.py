@@ -1,6 +1,6 @@
 """The two tracker mounting rotations and the robot's response, from trackers and targets.
 
-Model (BRIEF frames): the relative tracker orientation is ``R_rel(t) = X · R(q(t)) · Y`` with
+Model (the joint's frames): the relative tracker orientation is ``R_rel(t) = X · R(q(t)) · Y`` with
 ``X`` = base tracker → joint base (socket) frame, ``Y`` = moving link (ball) → moving tracker,
 ``R(q)`` the joint rotation in the rig's Euler convention. ``q(t)`` is unknown; what we have is
 the commanded targets. The robot follows them with a dead time ``delay`` (on the tracker clock:
@@ -246,7 +246,7 @@ def euler_from_matrix(m: np.ndarray, seq: str) -> np.ndarray:
     """Joint angles from rotation matrices ``(N, 3, 3)``; closed form for the robot's ``xyz``.
 
     ``R = Rz(q2)·Ry(q1)·Rx(q0)``: q0 = atan2(R21, R22), q1 = atan2(-R20, hypot(R21, R22)),
-    q2 = atan2(R10, R00) (joint-facts.md) — the same angles as scipy's ``as_euler("xyz")`` away
+    q2 = atan2(R10, R00) (robot's) — the same angles as scipy's ``as_euler("xyz")`` away
     from gimbal lock, at a fraction of the cost (this runs in the least-squares loop).
     """
     if seq != "xyz":

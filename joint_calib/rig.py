@@ -176,7 +176,7 @@ class TrajectoryConfig(_Model):
 
 # --- hardware backends (collect on the robot) ----------------------------------------------
 
-# 7-bit I2C addresses of the TLE493D-W2B6 address variants A0..A3 (joint-facts.md).
+# 7-bit I2C addresses of the TLE493D-W2B6 address variants A0..A3 (TLE493D-W2B6 data sheet).
 TLE493D_W2B6_ADDRESSES = {0x35: "A0", 0x22: "A1", 0x78: "A2", 0x44: "A3"}
 
 

@@ -439,9 +439,15 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
     ), r.err
     r = cli(capsys, "calibrate", trunc, "-o", tmp_path / "new" / "c.json")
     assert r.code == 0, r.err
-    assert (
-        json.loads((tmp_path / "new" / "c.json").read_text())["format"] == "joint-calib-calibration"
-    )
+    written = (tmp_path / "new" / "c.json").read_text()
+    assert json.loads(written)["format"] == "joint-calib-calibration"
+    # an existing calibration is kept unless --force; with --force it is replaced whole
+    r = cli(capsys, "calibrate", trunc, "-o", tmp_path / "new" / "c.json")
+    assert r.code == 2 and "already exists; pass --force" in r.error_line
+    assert (tmp_path / "new" / "c.json").read_text() == written
+    r = cli(capsys, "calibrate", trunc, "-o", tmp_path / "new" / "c.json", "--force")
+    assert r.code == 0, r.err
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["c.json"]  # no temp files
     empty = tmp_path / "empty"
     empty.mkdir()
     r = cli(capsys, "align", trunc, "-o", empty)

@@ -9,11 +9,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from joint_calib.calibrate.align import (
-    episodes,
     parse_fractions,
     split_by_log,
     split_contiguous,
-    targets_at,
 )
 from joint_calib.calibrate.calibration import CalibrationError, combine, read_calibration
 from joint_calib.calibrate.clock import correlate_offset, estimate_clock_offset
@@ -37,6 +35,8 @@ from joint_calib.calibrate.mounting import (
     hann_weights,
     robot_response,
 )
+from joint_calib.calibrate.readings import episodes
+from joint_calib.calibrate.readings import held_targets as targets_at
 from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
 from joint_calib.errors import DatasetError
 from joint_calib.rig import load_rig
@@ -444,16 +444,30 @@ def test_calibration_file_errors_are_one_line(tmp_path):
         tmp_path / "missing.json": "no such calibration file",
         tmp_path / "bad.json": "not valid JSON",
         tmp_path / "other.json": "format is not",
-        tmp_path / "v9.json": "format_version 9 is not supported",
+        tmp_path / "v9.json": "written by calibration format version 9 (joint-calib 9.0); "
+        "this joint-calib reads versions 1, 2",
+        tmp_path / "badquat.json": "logs[0].mounting: mount_base_quat/mount_moving_quat are not",
+        tmp_path / "dir.json": "is a directory",
     }
+    (tmp_path / "dir.json").mkdir()
+    (tmp_path / "badquat.json").write_text(
+        '{"format": "joint-calib-calibration", "format_version": "2", "logs": '
+        '[{"mounting": {"mount_base_quat": [0, 0, 0], "mount_moving_quat": [0, 0, 0, 1]}}]}'
+    )
     (tmp_path / "bad.json").write_text("{")
     (tmp_path / "other.json").write_text('{"format": "something"}')
     (tmp_path / "v9.json").write_text(
-        '{"format": "joint-calib-calibration", "format_version": "9", "logs": []}'
+        '{"format": "joint-calib-calibration", "format_version": "9", "logs": [], '
+        '"software_version": "9.0"}'
     )
     for path, needle in cases.items():
         with pytest.raises(CalibrationError) as err:
             read_calibration(path)
         assert (
             needle in str(err.value) and "\n" not in str(err.value) and str(path) in str(err.value)
-        )
+        ), str(err.value)
+    # a version-1 file is read (migrated): it has no field model, the rest is the same
+    v1 = tmp_path / "v1.json"
+    v1.write_text('{"format": "joint-calib-calibration", "format_version": "1", "logs": []}')
+    cal = read_calibration(v1)
+    assert cal["format_version"] == "2" and cal["migrated_from"] == "1"

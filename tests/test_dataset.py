@@ -131,7 +131,7 @@ def test_fingerprint_changes_with_content(tmp_path):
                 (p / "meta").mkdir(parents=True),
                 (p / "meta" / "info.json").write_text('{"format_version": "99"}'),
             ),
-            "format_version 99 is not supported",
+            "written by dataset format version 99; this joint-calib reads versions 1, 2",
         ),
         (
             lambda p: (
@@ -158,6 +158,15 @@ def test_missing_column_is_named(tmp_path):
     write_dataset(tmp_path / "ok", make_frames(50), {})
     part = next((tmp_path / "ok" / "data").glob("*.parquet"))
     pd.read_parquet(part).drop(columns=["gt_valid"]).to_parquet(part)
+    # the manifest in info.json no longer matches: refused before any column is read
+    with pytest.raises(DatasetError, match="part-00000.parquet has .* bytes but meta/info.json"):
+        load_dataset(tmp_path / "ok")
+    # a version-1 dataset (no manifest) with that file: the column is named
+    info_path = tmp_path / "ok" / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["format_version"] = "1"
+    del info["files"]
+    info_path.write_text(json.dumps(info))
     with pytest.raises(DatasetError, match="missing column.*gt_valid"):
         load_dataset(tmp_path / "ok")
 

@@ -24,6 +24,8 @@ import numpy as np
 import pandas as pd
 import rerun as rr
 
+from joint_calib.calibrate.dataset import arrays_from_frames
+
 from .columns import (
     AXIS_COLORS,
     FAULT_COLOR,
@@ -45,24 +47,17 @@ from .geometry import (
 )
 from .log_view import Orientation
 
-ANGLES = ["q0", "q1", "q2"]
-QUAT = ["quat_x", "quat_y", "quat_z", "quat_w"]
-
 
 def ordered_frames(frames: pd.DataFrame) -> pd.DataFrame:
     """Rows in time order (the ``frame`` timeline is the position in this order)."""
-    order = np.argsort(frames["time_ns"].to_numpy(np.int64), kind="stable")
+    order = np.argsort(arrays_from_frames(frames).time_ns, kind="stable")
     return frames.iloc[order].reset_index(drop=True)
 
 
 def dataset_orientation(frames: pd.DataFrame) -> Orientation:
+    rows = arrays_from_frames(frames)
     return Orientation(
-        "truth",
-        "dataset ground truth (quat_*, q*)",
-        frames["time_ns"].to_numpy(np.int64),
-        frames[ANGLES].to_numpy(np.float64),
-        frames[QUAT].to_numpy(np.float64),
-        frames["gt_valid"].to_numpy(bool),
+        "truth", "dataset ground truth (quat_*, q*)", rows.time_ns, rows.q, rows.quat, rows.gt_valid
     )
 
 
@@ -73,19 +68,14 @@ def send_dataset(
     sensor's plot range (over the rows flagged ok)."""
     rec = sender.rec
     rec.log("/joint", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    t = frames["time_ns"].to_numpy(np.int64)
-    field = np.stack(
-        [
-            frames[[f"mag_s{k}_x", f"mag_s{k}_y", f"mag_s{k}_z"]].to_numpy(np.float64)
-            for k in range(sensor_count)
-        ],
-        axis=1,
-    )  # (N, S, 3)
+    rows = arrays_from_frames(frames, sensor_count)
+    t = rows.time_ns
+    field = rows.field_mT.astype(np.float64)  # (N, S, 3)
     mags = magnitude(field)
     ranges: list[tuple[float, float] | None] = []
     for k in range(sensor_count):
         base = f"/magnetic/s{k}"
-        ok = frames[f"mag_s{k}_ok"].to_numpy(bool)
+        ok = rows.ok[:, k]
         series = np.column_stack([field[:, k, :], mags[:, k]])
         rng = robust_range(series, ok)
         ranges.append(rng)
@@ -112,9 +102,9 @@ def send_dataset(
             )
         sender.states(f"/state/sensor_s{k}", t, np.where(ok, "ok", "flagged"))
 
-    gt_valid = frames["gt_valid"].to_numpy(bool)
-    targets = frames[[f"target_q{i}" for i in range(3)]].to_numpy(np.float64)
-    truth = np.where(gt_valid[:, None], frames[ANGLES].to_numpy(np.float64), np.nan)
+    gt_valid = rows.gt_valid
+    targets = rows.target
+    truth = np.where(gt_valid[:, None], rows.q, np.nan)
     for i in range(3):
         if np.any(np.isfinite(targets[:, i])):
             sender.static(
@@ -128,10 +118,8 @@ def send_dataset(
         )
         sender.scalars(f"/angles/q{i}/truth", t, np.degrees(truth[:, i]))
 
-    sender.states("/state/split", t, frames["split"].astype(str).to_numpy())
-    sender.states(
-        "/state/episode", t, np.char.add("episode ", frames["episode_index"].to_numpy().astype(str))
-    )
+    sender.states("/state/split", t, rows.split.astype(str))
+    sender.states("/state/episode", t, np.char.add("episode ", rows.episode.astype(str)))
     sender.states("/state/ground_truth", t, np.where(gt_valid, "valid", "invalid"))
 
     log_socket(rec, geometry)
@@ -139,7 +127,7 @@ def send_dataset(
     sender.send(
         "/joint/ball",
         t,
-        rr.Transform3D.columns(quaternion=safe_quats(frames[QUAT].to_numpy(np.float64))),
+        rr.Transform3D.columns(quaternion=safe_quats(rows.quat)),
     )
     s = min(sensor_count, geometry.sensor_count)
     if s:

@@ -182,13 +182,16 @@ def log_document(
 def dataset_document(
     info: dict[str, Any], *, path: str, frames: pd.DataFrame, geometry_source: str, rig: Rig | None
 ) -> str:
+    from joint_calib.calibrate.dataset import arrays_from_frames
+
     parts = [f"# Dataset `{path}`"]
     counts = info.get("row_counts", {})
+    rows_ = arrays_from_frames(frames)
     parts.append(
         "\n".join(
             [
-                f"- rows: {len(frames)}; episodes: {frames['episode_index'].nunique()}",
-                f"- ground truth valid: {int(frames['gt_valid'].sum())} rows",
+                f"- rows: {len(rows_)}; episodes: {len(np.unique(rows_.episode))}",
+                f"- ground truth valid: {int(rows_.gt_valid.sum())} rows",
                 f"- geometry: {geometry_source}",
                 "- timelines: `log_time` (the dataset's corrected common clock, `time_ns`) and "
                 "`frame` (row number in time order)",
@@ -200,18 +203,45 @@ def dataset_document(
             "## Rows per split",
             _table(["split", "rows"], [[k, v] for k, v in counts.items()]),
         ]
-    ok_cols = [c for c in frames.columns if c.startswith("mag_s") and c.endswith("_ok")]
-    if ok_cols:
-        rows = [
-            [c.removesuffix("_ok").removeprefix("mag_"), int((~frames[c].to_numpy(bool)).sum())]
-            for c in ok_cols
-        ]
+    if rows_.sensor_count:
+        rows = [[f"s{k}", int((~rows_.ok[:, k]).sum())] for k in range(rows_.sensor_count)]
         parts += ["## Flagged samples per sensor", _table(["sensor", "flagged rows"], rows)]
+    cleaning = _cleaning_rows(info)
+    if cleaning:
+        parts += [
+            "## What cleaning learned (per sensor, median over axes)",
+            _table(
+                ["log", "sensor", "step (mT)", "noise (mT)", "rate (Hz)", "frozen run"], cleaning
+            ),
+        ]
     if rig is not None:
         parts.append(rig_section(rig, "the dataset's meta/info.json"))
     rest = {k: v for k, v in info.items() if k not in ("rig", "row_counts", "features")}
     parts += ["## meta/info.json", _kv_table(rest)]
     return "\n\n".join(parts) + "\n"
+
+
+def _cleaning_rows(info: dict[str, Any]) -> list[list[Any]]:
+    """Per source log and sensor: the learned step, noise floor, update rate and the run of
+    identical readings that counts as frozen (meta/info.json ``source_logs[i].cleaning``)."""
+    out: list[list[Any]] = []
+    for i, src in enumerate(info.get("source_logs") or []):
+        fig = (src.get("cleaning") or {}).get("figures") if isinstance(src, dict) else None
+        if not isinstance(fig, dict):
+            continue
+        runs = fig.get("frozen_run") or []
+        for k, (step, noise, rate) in enumerate(
+            zip(
+                fig.get("step_mT", []),
+                fig.get("noise_mT", []),
+                fig.get("rate_hz", []),
+                strict=False,
+            )
+        ):
+            med = [float(np.nanmedian(np.asarray(v, float))) for v in (step, noise, rate)]
+            run = runs[k] if k < len(runs) else None
+            out.append([i, f"s{k}", *med, "counter" if run is None else run])
+    return out
 
 
 def predictions_document(

@@ -26,10 +26,8 @@ entity                               content
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -56,7 +54,6 @@ from joint_calib.collect.log_format import (
     TRACKING_UNINITIALIZED,
     Log,
 )
-from joint_calib.errors import UserError
 from joint_calib.rig import Rig
 from joint_calib.rotations import quat_to_euler
 
@@ -110,8 +107,8 @@ _LOG_LEVELS = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
 
 @dataclass(frozen=True)
 class Mounting:
-    """The two tracker mounting rotations: R_rel = X · R(q) · Y (see the
-    brief's frame semantics)."""
+    """The two tracker mounting rotations: R_rel = X · R(q) · Y (X maps the base
+    tracker's frame to the joint's base, Y the moving link to the moving tracker)."""
 
     base_quat: np.ndarray  # X: base tracker → joint base (socket) frame, (x, y, z, w)
     moving_quat: np.ndarray  # Y: moving link (ball) → moving tracker
@@ -136,60 +133,20 @@ class Orientation:
 
 
 def mounting_from_file(path: str | Path) -> Mounting:
-    """Read a mounting calibration: a JSON object with ``mount_base_quat`` and
-    ``mount_moving_quat``.
+    """Read a mounting calibration through calibrate's reader: the file ``joint-calib calibrate``
+    writes, a dataset (its directory or ``meta/info.json``) or any JSON holding
+    ``mount_base_quat`` and ``mount_moving_quat`` (a mounting estimate, a simulator's truth)."""
+    from joint_calib.calibrate.calibration import read_mounting
 
-    The keys may sit at the top level or a few levels down (e.g. under ``"mounting"`` in a
-    dataset's ``meta/info.json``), so calibrate's ``MountingEstimate.to_dict()`` written as JSON, a
-    dataset (its directory or its info.json) or a simulator's truth all work.
-    """
-    path = Path(path)
-    if path.is_dir():
-        path = path / "meta" / "info.json"
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(
-            "no such calibration file; pass the JSON written by joint-calib calibrate", path=path
-        ) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise UserError(f"calibration is not valid JSON ({exc})", path=path) from None
-    found = _find_mounting(data)
-    if found is None:
-        raise UserError(
-            "calibration has no mount_base_quat/mount_moving_quat (x, y, z, w); "
-            "pass the file joint-calib calibrate wrote",
-            path=path,
-        )
-    return Mounting(found[0], found[1], source=f"calibration {path.name}")
-
-
-def _find_mounting(data: Any, depth: int = 3) -> tuple[np.ndarray, np.ndarray] | None:
-    """The first dict (breadth-first, ``depth`` levels) holding both mounting quaternions."""
-    level = [data]
-    for _ in range(depth + 1):
-        nxt = []
-        for d in level:
-            if not isinstance(d, dict):
-                continue
-            x, y = d.get("mount_base_quat"), d.get("mount_moving_quat")
-            if x is not None and y is not None:
-                xq, yq = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-                if (
-                    xq.shape == (4,)
-                    and yq.shape == (4,)
-                    and np.linalg.norm(xq) > 0
-                    and np.linalg.norm(yq) > 0
-                ):
-                    return xq / np.linalg.norm(xq), yq / np.linalg.norm(yq)
-            nxt += [v for v in d.values() if isinstance(v, dict)]
-        level = nxt
-    return None
+    x, y, what = read_mounting(path)
+    return Mounting(x, y, source=what)
 
 
 def sim_mounting(log: Log) -> Mounting | None:
     """A simulated log's true mounting rotations from its ``sim_truth`` metadata."""
-    found = _find_mounting(log.meta_json("sim_truth"))
+    from joint_calib.calibrate.calibration import find_mounting
+
+    found = find_mounting(log.meta_json("sim_truth"))
     return (
         Mounting(found[0], found[1], source="the simulator's true mounting (sim_truth metadata)")
         if found
