@@ -1,18 +1,54 @@
-"""Cleaning that learns from the log: per sensor and axis step, noise floor and update rate.
+"""Cleaning that learns from the log: what a sensor's readings look like, then what is a fault.
 
-Placeholder for the learned figures: until cleaning learns them, the figures are the rig's
-step (``lsb_mT``), a noise floor of ``step / sqrt(12)`` (the quantisation error alone) and the
-rig's rate.
+Real sensors differ from any simulator: another part, another readout mode, other noise, another
+delivery rate. So ``calibrate`` first learns, per sensor and axis, from the log itself:
+
+* the **quantisation step**: readings of a quantised sensor differ by whole steps, so the step is
+  the smallest change between consecutive readings, confirmed when (almost) every change is a
+  whole multiple of it; a sensor whose changes are not is "unquantised" (step 0);
+* the **noise floor**: the spread of second differences in the stillest tenth of the log (the
+  joint's speed from trackers or targets), ``sqrt(mean((Δ²x)²) / 6)``, never below the
+  quantisation error ``step / sqrt(12)``;
+* the **update rate**: new conversions per second, from the frame counter where the sensor has
+  one, else per axis the changes per second while the joint moves fastest (a lower bound).
+
+Every threshold then scales with what was learned; none is a constant of our simulator:
+
+* ``missing``: NaN, the driver's missing bit, or a sensor whose reading is (almost) constant over
+  the whole log while it is all zero or other sensors change (a dead sensor);
+* ``error_value``: every axis at the part's error code for the log's step and readout mode (and
+  for a part whose step matches the learned one), or the driver's error bit;
+* ``saturated``: an axis at ±range, or the driver's bit;
+* ``frozen``: where the sensors count their conversions, a counter that did not advance (or the
+  driver's bit). Without counters, a run of identical readings that is implausible given the
+  learned step and noise: how long genuine runs get and how they end (one level crossing) is
+  learned from the sensor's own runs, separately while the joint moves and while it is still
+  (the stillest tenth of the log), and a run is frozen when its length together with the jump at
+  its end (a frozen sensor catches up with the field) is less likely than the false-alarm budget
+  allows (``frozen_false_runs`` expected false runs per sensor and log; :func:`frozen_runs`). At
+  1.56 mT steps a joint repeats readings often, so runs must be long or end in a jump; at 0.13 mT
+  with 0.1 mT noise they need not be. A run's first reading is the last good one;
+* ``spike``: a jump out and back, or a robust outlier (Hampel) against the local scale, never
+  smaller than ``spike_min_steps`` learned steps nor ``spike_sigmas`` noise floors
+  (:func:`~joint_calib.calibrate.health.spike_flags`).
+
+The rig's ``[health]`` table overrides any learned figure or threshold (:class:`HealthSettings`).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from joint_calib import sensors
 from joint_calib.collect.log_format import (
+    SENSOR_ERROR_VALUE,
+    SENSOR_FROZEN,
+    SENSOR_MISSING,
+    SENSOR_SATURATED,
     TOPIC_JOINT_ORIENTATION,
     TOPIC_TARGET,
     TOPIC_TRACKER_RELATIVE,
@@ -20,30 +56,97 @@ from joint_calib.collect.log_format import (
     Log,
 )
 
-from .health import MagneticFlags, magnetic_flags
+from .health import (
+    FLAG_DRIVER,
+    FLAG_ERROR_VALUE,
+    FLAG_FROZEN,
+    FLAG_MISSING,
+    FLAG_SATURATED,
+    FLAG_SPIKE,
+    KNOWN_STATUS,
+    MagneticFlags,
+    spike_flags,
+)
 
 NO_RUN = np.iinfo(np.int64).max
 """A frozen-run threshold that never fires (the sensor has counters, or repeats are not judged)."""
+STILL_FRACTION = 0.1
+"""The stillest tenth of a log is where the noise floor is measured."""
+STEP_MULTIPLE_SHARE = 0.9
+"""A sensor is quantised when at least this share of its changes are whole steps (within 5 %)."""
+MIN_CHANGES = 20
+"""Fewer changes than this on an axis (a dead or constant one) leave its step unknown."""
+SPIKE_SCALE_S = 1.0
+"""The local robust scale of the spike test is taken over about this long."""
 
 
 @dataclass(frozen=True)
 class HealthSettings:
-    """Thresholds of the cleaning (the rig's ``[health]`` table)."""
+    """Overrides and thresholds of the cleaning (the rig's ``[health]`` table)."""
+
+    step_mT: float | tuple[float, ...] | None = None
+    noise_mT: float | tuple[float, ...] | None = None
+    spike_sigmas: float = 8.0
+    spike_min_steps: float = 3.0
+    frozen_false_runs: float = 0.01
+    missing_constant_fraction: float = 0.99
+    source: str = "defaults"
+
+    @classmethod
+    def of_rig(cls, rig: Any, source: str = "the rig's [health]") -> HealthSettings:
+        h = getattr(rig, "health", None)
+        if h is None:
+            return cls()
+
+        def tup(v: Any) -> Any:
+            return tuple(float(x) for x in v) if isinstance(v, list | tuple) else v
+
+        return cls(
+            step_mT=tup(h.step_mT),
+            noise_mT=tup(h.noise_mT),
+            spike_sigmas=float(h.spike_sigmas),
+            spike_min_steps=float(h.spike_min_steps),
+            frozen_false_runs=float(h.frozen_false_runs),
+            missing_constant_fraction=float(h.missing_constant_fraction),
+            source=source,
+        )
 
     @classmethod
     def of_log(cls, log: Log) -> HealthSettings:
-        return cls()
+        try:
+            rig = log.rig
+        except Exception:  # noqa: BLE001 - a foreign log may have no (valid) rig: the defaults
+            return cls()
+        return cls.of_rig(rig, "the log's rig [health]")
+
+    def per_sensor(self, key: str, sensor_count: int) -> np.ndarray | None:
+        v = getattr(self, key)
+        if v is None:
+            return None
+        a = np.asarray(v, np.float64).reshape(-1)
+        return np.broadcast_to(a if len(a) > 1 else a[:1], (sensor_count,)).astype(np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "source": self.source,
+            "step_mT": self.step_mT,
+            "noise_mT": self.noise_mT,
+            "spike_sigmas": self.spike_sigmas,
+            "spike_min_steps": self.spike_min_steps,
+            "frozen_false_runs": self.frozen_false_runs,
+            "missing_constant_fraction": self.missing_constant_fraction,
+        }
 
 
 @dataclass
 class SensorFigures:
     """Per sensor and axis: quantisation step and noise floor (mT), update rate (Hz)."""
 
-    step_mT: np.ndarray  # (S, 3)
+    step_mT: np.ndarray  # (S, 3); 0 where the readings are not quantised
     noise_mT: np.ndarray  # (S, 3)
     rate_hz: np.ndarray  # (S, 3)
-    source: str  # "learned" or where the figures came from
-    frozen_run: np.ndarray | None = None  # (S,) shortest implausible run of repeats
+    source: str  # "learned from the log" or where the figures came from
+    frozen_run: np.ndarray | None = None  # (S,) shortest implausible run of identical readings
     missing: np.ndarray | None = None  # (S,) bool: the sensor is dead in this data
 
     @property
@@ -103,8 +206,6 @@ def combine_figures(figures: list[SensorFigures]) -> SensorFigures:
         return figures[0]
 
     def med(key: str) -> np.ndarray:
-        import warnings
-
         stack = np.stack([getattr(f, key) for f in figures])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # a sensor unknown in every log: NaN
@@ -139,6 +240,268 @@ class Cleaning:
         }
 
 
+# ---- learning the figures ---------------------------------------------------------------------
+
+
+def learn_step(field_mT: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """``(S, 3)`` quantisation step per sensor and axis (0: not quantised, NaN: too few changes).
+
+    The smallest change between consecutive usable readings, accepted as the step when at least
+    :data:`STEP_MULTIPLE_SHARE` of all changes are whole multiples of it (within 5 %).
+    """
+    n, s, _ = field_mT.shape
+    out = np.full((s, 3), np.nan)
+    both = usable[1:] & usable[:-1]
+    d = np.abs(np.diff(field_mT.astype(np.float64), axis=0))
+    for k in range(s):
+        for a in range(3):
+            dk = d[both[:, k], k, a]
+            scale = float(np.nanmax(np.abs(field_mT[:, k, a]))) if n else 0.0
+            dk = dk[np.isfinite(dk) & (dk > max(1e-6 * scale, 1e-9))]  # float32 rounding
+            if len(dk) < MIN_CHANGES:
+                continue
+            step = float(dk.min())
+            r = dk / step
+            whole = np.abs(r - np.round(r)) < 0.05
+            if whole.mean() >= STEP_MULTIPLE_SHARE:
+                # refine on the one-step changes (the minimum alone carries float32 rounding)
+                out[k, a] = float(np.median(dk[whole & (np.round(r) == 1)]))
+            else:
+                out[k, a] = 0.0
+    return out
+
+
+def still_mask(speed: np.ndarray, fraction: float = STILL_FRACTION) -> np.ndarray:
+    """The stillest ``fraction`` of the readings (by the joint's speed)."""
+    if len(speed) == 0:
+        return np.zeros(0, bool)
+    return speed <= np.quantile(speed, fraction)
+
+
+def learn_noise(
+    field_mT: np.ndarray, usable: np.ndarray, still: np.ndarray, step: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(noise floor, observed)`` ``(S, 3)``: the observed noise in still stretches from second
+    differences, ``sqrt(mean(Δ²x)² / 6)`` (white noise; a slow drift or a steady motion cancels;
+    the top percent trimmed: a spike is not noise), and the floor ``max(observed, step/sqrt(12))``
+    (below that the quantisation error dominates)."""
+    s = field_mT.shape[1]
+    ok = usable & still[:, None]
+    three = ok[2:] & ok[1:-1] & ok[:-2]
+    x = field_mT.astype(np.float64)
+    d2 = x[2:] - 2 * x[1:-1] + x[:-2]
+    observed = np.full((s, 3), np.nan)
+    for k in range(s):
+        dk = d2[three[:, k], k, :]
+        if len(dk) < MIN_CHANGES:
+            continue
+        sq = dk * dk
+        cut = np.quantile(sq, 0.99, axis=0)
+        trimmed = np.where(sq <= cut, sq, np.nan)
+        observed[k] = np.sqrt(np.nanmean(trimmed, axis=0) / 6)
+    floor = np.fmax(observed, np.nan_to_num(step, nan=0.0) / np.sqrt(12.0))
+    return floor, observed
+
+
+def learn_rate(
+    t_ns: np.ndarray,
+    field_mT: np.ndarray,
+    usable: np.ndarray,
+    frame_counter: np.ndarray | None,
+    speed: np.ndarray,
+) -> np.ndarray:
+    """``(S, 3)`` updates per second: counter advances per second where counters exist, else per
+    axis the changes per second in the fastest fifth of the log (a lower bound)."""
+    n, s, _ = field_mT.shape
+    out = np.full((s, 3), np.nan)
+    if n < 2:
+        return out
+    dt = np.diff(t_ns).astype(np.float64) / 1e9
+    if frame_counter is not None:
+        span = float(t_ns[-1] - t_ns[0]) / 1e9
+        adv = (np.diff(frame_counter.astype(np.int64), axis=0) != 0) & usable[1:] & usable[:-1]
+        if span > 0:
+            out[:] = (adv.sum(axis=0) / span)[:, None]
+        return out
+    fast = speed[1:] >= np.quantile(speed, 0.8)
+    both = usable[1:] & usable[:-1] & fast[:, None]
+    changed = np.diff(field_mT.astype(np.float64), axis=0) != 0
+    for k in range(s):
+        sel = both[:, k]
+        time = float(dt[sel].sum())
+        if time > 0:
+            out[k] = changed[sel, k, :].sum(axis=0) / time
+    return out
+
+
+# ---- the rules ----------------------------------------------------------------------------------
+
+
+def _has_counter(frame_counter: np.ndarray | None, s: int) -> np.ndarray:
+    """Per sensor: do its frame counters count (not absent, not constant over the log)?"""
+    if frame_counter is None or len(frame_counter) < 2:
+        return np.zeros(s, bool)
+    fc = np.asarray(frame_counter)
+    return np.any(fc[1:] != fc[:-1], axis=0)
+
+
+def dead_sensors(
+    field_mT: np.ndarray, usable: np.ndarray, fraction: float
+) -> tuple[np.ndarray, list[str | None]]:
+    """Per sensor: dead (its reading constant over the log while all zero or while another sensor
+    changes), and why."""
+    n, s, _ = field_mT.shape
+    const = np.zeros(s, bool)
+    zero = np.zeros(s, bool)
+    for k in range(s):
+        rows = field_mT[usable[:, k], k, :]
+        if len(rows) == 0:
+            continue
+        values, counts = np.unique(rows, axis=0, return_counts=True)
+        top = int(np.argmax(counts))
+        const[k] = counts[top] >= fraction * len(rows)
+        zero[k] = const[k] and bool(np.all(values[top] == 0))
+    others_change = np.array([bool(np.any(~const[np.arange(s) != k])) for k in range(s)])
+    dead = zero | (const & others_change)
+    why: list[str | None] = [
+        "reads all zeros"
+        if zero[k]
+        else "constant over the whole log while other sensors change"
+        if dead[k]
+        else None
+        for k in range(s)
+    ]
+    return dead, why
+
+
+def saturated_mask(field_mT: np.ndarray, range_mT: float, lsb_mT: float) -> np.ndarray:
+    """An axis at the largest code within the range (``floor(range / step)`` steps, within half
+    a step): where a saturated sensor sticks."""
+    top = np.floor(range_mT / lsb_mT + 1e-9) * lsb_mT if lsb_mT > 0 else range_mT
+    with np.errstate(invalid="ignore"):
+        return np.any(np.abs(field_mT) >= min(top, range_mT) - 0.5 * lsb_mT, axis=-1)
+
+
+def error_value_candidates(facts: Any, learned_step: float) -> list[tuple[float, str]]:
+    """(step, readout mode) pairs whose error code counts as the error value: the log's own, and
+    any part's mode whose step is the one the data show (a log whose rig does not say)."""
+    out = [(float(facts.lsb_mT), str(facts.mode))]
+    if np.isfinite(learned_step) and learned_step > 0:
+        for v in sensors.VARIANTS.values():
+            for mode, step in v.lsb_mT.items():
+                if abs(step / learned_step - 1) < 0.05 and (step, mode) not in out:
+                    out.append((step, mode))
+    return out
+
+
+def frozen_runs(
+    field_mT: np.ndarray,
+    eligible: np.ndarray,
+    moving: np.ndarray,
+    step_mT: np.ndarray,
+    noise_mT: np.ndarray,
+    false_runs: float,
+) -> tuple[np.ndarray, int, dict[str, Any]]:
+    """Frozen readings of one sensor without counters: ``(frozen (N,) bool, shortest run flagged
+    on its length alone while the joint moves, what was learned)``.
+
+    A run is a maximal stretch of identical readings (all three axes). A genuine run ends with the
+    field crossing one quantisation level (or the noise moving it); a frozen sensor catches up at
+    the end with a jump of everything the field did meanwhile. So a run of ``L`` readings ending
+    with a jump ``J`` (to the median of the next three readings, in mT) is frozen when
+    ``S(L) · P(J) · runs < false_runs``, with both learned from this sensor's own runs, separately
+    for runs while the joint moves and while it is still (at coarse steps a still joint repeats
+    its reading for seconds; at fine steps with noise it hardly ever does):
+
+    * ``S(L)``, the chance that a genuine run is at least ``L`` long: empirical up to the 99th
+      percentile of the run lengths, beyond it a geometric tail fitted between the 90th and 99th
+      percentiles (the bulk of the runs, which a few frozen ones do not move);
+    * ``P(J)``, the share of runs (of two or more readings) that end with a jump of at least
+      ``J``, counting only jumps above the largest of two steps and six noise floors (smaller
+      ones are what a level crossing with noise gives: ``P = 1``).
+    """
+    n = len(field_mT)
+    same = np.zeros(n, bool)
+    same[1:] = np.all(field_mT[1:] == field_mT[:-1], axis=-1) & eligible[1:] & eligible[:-1]
+    start = np.flatnonzero(~same)  # every run starts where a reading differs from the one before
+    length = np.diff(np.r_[start, n])
+    cum = np.r_[0, np.cumsum(moving.astype(np.int64))]
+    run_moving = (cum[start + length] - cum[start]) / length >= 0.5
+    # end jump: from the run's value to the median of the next three readings (a spike right
+    # after a run is not its end), largest over the axes, in mT
+    nxt = np.minimum(start + length, n - 1)
+    after = np.stack([field_mT[np.minimum(nxt + j, n - 1)] for j in range(3)])
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        jump = np.nanmax(np.abs(np.nanmedian(after, axis=0) - field_mT[start]), axis=-1)
+    jump = np.where(start + length < n, np.nan_to_num(jump, nan=0.0), 0.0)
+    jump_floor = float(max(2 * np.nanmax(np.nan_to_num(step_mT)), 6 * np.nanmax(noise_mT)))
+    frozen = np.zeros(n, bool)
+    info: dict[str, Any] = {
+        "rule": f"runs of identical readings: S(L) · P(end jump) · runs < {false_runs:g}",
+        "end_jump_floor_mT": round(jump_floor, 4),
+    }
+    min_run = NO_RUN
+    for name, in_class in (("moving", run_moving), ("still", ~run_moving)):
+        judged = eligible[start] & in_class
+        if judged.sum() < MIN_CHANGES:
+            info[name] = "not judged: too few runs"
+            continue
+        hit, class_info, alone = _judge_runs(length, jump, judged, jump_floor, false_runs)
+        mark = np.zeros(n + 1, np.int64)
+        np.add.at(mark, start[hit] + 1, 1)  # the run's first reading is the last good one
+        np.add.at(mark, start[hit] + length[hit], -1)
+        frozen |= np.cumsum(mark[:n]) > 0
+        info[name] = class_info
+        if name == "moving":
+            min_run = alone
+    return frozen, min_run, info
+
+
+def _judge_runs(
+    length: np.ndarray,
+    jump: np.ndarray,
+    judged: np.ndarray,
+    jump_floor: float,
+    false_runs: float,
+) -> tuple[np.ndarray, dict[str, Any], int]:
+    """The runs of one class that are implausible (see :func:`frozen_runs`)."""
+    lj = length[judged]
+    l90, l99 = np.percentile(lj, [90, 99])
+    share2 = (np.count_nonzero(lj >= 2) + 1) / (len(lj) + 2)
+    p_tail = 0.1 ** (1 / (l99 - l90)) if l99 > l90 else share2
+    sorted_l = np.sort(lj)
+
+    def survival(ell: np.ndarray) -> np.ndarray:
+        emp = 1 - np.searchsorted(sorted_l, ell, side="left") / len(sorted_l)
+        tail = 0.01 * p_tail ** np.maximum(ell - l99, 0)
+        return np.where(ell <= l99, np.maximum(emp, 0.01), tail)
+
+    long_jumps = np.sort(jump[judged & (length >= 2)])
+
+    def p_jump(j: np.ndarray) -> np.ndarray:
+        k = len(long_jumps) - np.searchsorted(long_jumps, j, side="left")
+        return np.where(j > jump_floor, (k + 1) / (len(long_jumps) + 2), 1.0)
+
+    runs = int(judged.sum())
+    evidence = survival(length.astype(float)) * p_jump(jump) * runs
+    hit = judged & (length >= 2) & (evidence < false_runs)
+    ells = np.arange(2, int(max(l99, 2)) + 10_000)
+    alone = ells[survival(ells.astype(float)) * runs < false_runs]
+    min_run = int(alone[0]) if len(alone) else NO_RUN
+    return (
+        hit,
+        {
+            "runs": runs,
+            "run_length_p90_p99": [float(l90), float(l99)],
+            "tail_repeat_probability": round(float(p_tail), 4),
+            "min_run_without_jump": None if min_run >= NO_RUN else min_run,
+            "flagged_runs": int(hit.sum()),
+        },
+        min_run,
+    )
+
+
 def clean_readings(
     t_ns: np.ndarray,
     field_mT: np.ndarray,
@@ -149,17 +512,157 @@ def clean_readings(
     facts: Any,
     settings: HealthSettings,
 ) -> Cleaning:
-    """Flag every reading (``(N, S, 3)`` field in sample-time order)."""
-    flags = magnetic_flags(
-        field_mT, status, frame_counter, range_mT=facts.range_mT, lsb_mT=facts.lsb_mT
+    """Learn the sensors' figures from one log's readings (``(N, S, 3)``, sample-time order) and
+    flag every reading by thresholds that scale with them (see the module docstring)."""
+    field_mT = np.asarray(field_mT)
+    n, s, _ = field_mT.shape
+    status = np.asarray(status, np.uint32)
+    flags = np.zeros((n, s), np.uint8)
+    finite = np.isfinite(field_mT).all(axis=-1)
+    missing = ~finite | (status & SENSOR_MISSING).astype(bool)
+    motion = speed if speed is not None else _field_speed(t_ns, field_mT, finite)
+
+    # figures learned from the readings that show no fault a driver or a value can tell
+    plain = finite & ~missing & ((status & np.uint32(KNOWN_STATUS)) == 0)
+    step = learn_step(field_mT, plain)
+    given_step = settings.per_sensor("step_mT", s)
+    if given_step is not None:
+        step = np.repeat(given_step[:, None], 3, axis=1)
+    sensor_step = _sensor_step(step, facts.lsb_mT)
+
+    err = np.zeros((n, s), bool)
+    thresholds: dict[str, Any] = {"settings": settings.to_dict(), "sensors": []}
+    for k in range(s):
+        for lsb, mode in error_value_candidates(facts, sensor_step[k]):
+            err[:, k] |= sensors.error_value_mask(field_mT[:, k], lsb, mode)  # type: ignore[arg-type]
+    err |= (status & SENSOR_ERROR_VALUE).astype(bool)
+    sat = saturated_mask(field_mT, facts.range_mT, facts.lsb_mT) & ~err
+    sat |= (status & SENSOR_SATURATED).astype(bool)
+    dead, dead_why = dead_sensors(field_mT, finite & ~err, settings.missing_constant_fraction)
+    missing |= dead[None, :]
+    flags[missing] |= FLAG_MISSING
+    flags[err] |= FLAG_ERROR_VALUE
+    flags[sat] |= FLAG_SATURATED
+
+    usable_for_noise = plain & ~err & ~sat & ~missing
+    still = still_mask(motion)
+    noise, observed = learn_noise(field_mT, usable_for_noise, still, step)
+    given_noise = settings.per_sensor("noise_mT", s)
+    if given_noise is not None:
+        noise = np.repeat(given_noise[:, None], 3, axis=1)
+    rate = learn_rate(t_ns, field_mT, usable_for_noise, frame_counter, motion)
+    moving = ~still
+
+    # frozen: the counter where it counts, else runs implausible while the joint moves
+    counted = _has_counter(frame_counter, s)
+    frozen = (status & SENSOR_FROZEN).astype(bool)
+    min_runs = np.full(s, NO_RUN)
+    for k in range(s):
+        if dead[k]:
+            rule: dict[str, Any] = {"rule": "not judged: the sensor is missing"}
+        elif counted[k]:
+            fc = np.asarray(frame_counter)[:, k]
+            stuck = np.r_[False, fc[1:] == fc[:-1]] & finite[:, k]
+            frozen[:, k] |= stuck
+            rule = {"rule": "frame counter did not advance"}
+        else:
+            fz, min_runs[k], rule = frozen_runs(
+                field_mT[:, k],
+                finite[:, k] & ~err[:, k] & ~sat[:, k],
+                moving,
+                step[k],
+                noise[k],
+                settings.frozen_false_runs,
+            )
+            frozen[:, k] |= fz
+        thresholds["sensors"].append(
+            {
+                "sensor": k,
+                "missing": dead_why[k],
+                "frozen": rule,
+                "error_value_mT": [
+                    round(sensors.error_value_mT(lsb, mode), 4)  # type: ignore[arg-type]
+                    for lsb, mode in error_value_candidates(facts, sensor_step[k])
+                ],
+                "saturation_mT": round(float(facts.range_mT), 4),
+                "observed_noise_mT": [
+                    None if not np.isfinite(v) else round(v, 5) for v in observed[k]
+                ],
+            }
+        )
+    flags[frozen & ~missing] |= FLAG_FROZEN
+    flags[(status & ~np.uint32(KNOWN_STATUS)).astype(bool)] |= FLAG_DRIVER
+
+    # spikes, against the local robust scale, never below a few learned steps nor below
+    # ``spike_sigmas`` noise floors
+    floor = np.fmax(
+        settings.spike_min_steps * np.nan_to_num(step, nan=facts.lsb_mT),
+        settings.spike_sigmas * np.nan_to_num(noise, nan=facts.lsb_mT / np.sqrt(12.0)),
     )
-    figures = SensorFigures.from_rig_facts(
-        field_mT.shape[1], facts.lsb_mT, facts.rate_hz, f"{facts.source}: step = lsb_mT"
+    window = _samples_per(t_ns, SPIKE_SCALE_S)
+    usable = flags == 0
+    spikes = spike_flags(
+        field_mT,
+        usable,
+        sigmas=settings.spike_sigmas,
+        floor_mT=floor.reshape(-1),
+        scale_window=window,
     )
-    return Cleaning(flags, figures, {})
+    flags[spikes & usable] |= FLAG_SPIKE
+    for k, entry in enumerate(thresholds["sensors"]):
+        entry["spike_floor_mT"] = [round(float(v), 5) for v in floor[k]]
+        entry["spike_sigmas"] = settings.spike_sigmas
+    thresholds["spike_scale_window"] = int(window)
+    thresholds["speed_source"] = "the joint's motion" if speed is not None else "the field itself"
+    figures = SensorFigures(
+        step_mT=step,
+        noise_mT=noise,
+        rate_hz=rate,
+        source="learned from the log"
+        + (
+            f" ({settings.source} overrides)"
+            if given_step is not None or given_noise is not None
+            else ""
+        ),
+        frozen_run=min_runs,
+        missing=dead,
+    )
+    return Cleaning(MagneticFlags(flags), figures, thresholds)
+
+
+def _sensor_step(step: np.ndarray, fallback: float) -> np.ndarray:
+    """One step per sensor: the median over its quantised axes (the rig's where none is)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(np.where(step > 0, step, np.nan), axis=1)
+    return np.where(np.isfinite(med), med, fallback)
+
+
+def _samples_per(t_ns: np.ndarray, seconds: float) -> int:
+    """How many readings come in ``seconds`` (from the median interval), at least 9."""
+    dt = np.diff(np.asarray(t_ns, np.int64))
+    dt = dt[dt > 0]
+    if len(dt) == 0:
+        return 9
+    return int(max(9, round(seconds * 1e9 / float(np.median(dt)))))
+
+
+def _field_speed(t_ns: np.ndarray, field_mT: np.ndarray, finite: np.ndarray) -> np.ndarray:
+    """Without trackers or targets: how fast the field changes (mT/s over all sensors, smoothed),
+    the motion the readings themselves show."""
+    n = len(t_ns)
+    if n < 2:
+        return np.zeros(n)
+    d = np.diff(np.where(finite[..., None], field_mT.astype(np.float64), 0.0), axis=0)
+    both = finite[1:] & finite[:-1]
+    step = np.sqrt(np.where(both[..., None], d * d, 0.0).sum(axis=(1, 2)))
+    return _smoothed_rate(np.asarray(t_ns, np.int64), step, np.asarray(t_ns, np.int64))
 
 
 # ---- how fast the joint moves --------------------------------------------------------------
+
+
+SPEED_SMOOTH_S = 0.2
 
 
 def joint_speed(log: Log, t_ns: np.ndarray) -> np.ndarray | None:
@@ -192,9 +695,6 @@ def joint_speed(log: Log, t_ns: np.ndarray) -> np.ndarray | None:
     return None
 
 
-SPEED_SMOOTH_S = 0.2
-
-
 def _finite_unit(quat: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(np.asarray(quat, np.float64), axis=1)
     return np.isfinite(norm) & (np.abs(norm - 1) < 1e-3)
@@ -204,14 +704,28 @@ def _rotation_speed(t: np.ndarray, quat: np.ndarray, t_query: np.ndarray, rotati
     order, keep = _sorted_unique(t)
     t, quat = np.asarray(t, np.int64)[order][keep], np.asarray(quat)[order][keep]
     r = rotation.from_quat(quat)
-    ang = (r[:-1].inv() * r[1:]).magnitude()
-    return _smoothed_rate(t, ang, t_query)
+    lo, hi, span = _window_ends(t, t_query)
+    return (r[lo].inv() * r[hi]).magnitude() / span
 
 
 def _vector_speed(t: np.ndarray, q: np.ndarray, t_query: np.ndarray) -> np.ndarray:
     order, keep = _sorted_unique(t)
     t, q = np.asarray(t, np.int64)[order][keep], q[order][keep]
-    return _smoothed_rate(t, np.linalg.norm(np.diff(q, axis=0), axis=1), t_query)
+    lo, hi, span = _window_ends(t, t_query)
+    return np.linalg.norm(q[hi] - q[lo], axis=1) / span
+
+
+def _window_ends(t: np.ndarray, t_query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples nearest to ``t_query ± SPEED_SMOOTH_S / 2`` and the time between them (s): the
+    displacement across the window (not the path length, which sums the noise) gives the speed;
+    across a gap it shows no motion rather than a jump."""
+    half = int(SPEED_SMOOTH_S * 1e9 / 2)
+    lo = np.clip(np.searchsorted(t, t_query - half), 0, len(t) - 1)
+    hi = np.clip(np.searchsorted(t, t_query + half, side="right") - 1, 0, len(t) - 1)
+    hi = np.maximum(hi, lo)
+    span = (t[hi] - t[lo]).astype(np.float64) / 1e9
+    gap = span > 2 * SPEED_SMOOTH_S
+    return np.where(gap, lo, lo), np.where(gap, lo, hi), np.where(span > 0, span, np.inf)
 
 
 def _sorted_unique(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -228,6 +742,7 @@ def _smoothed_rate(t: np.ndarray, step: np.ndarray, t_query: np.ndarray) -> np.n
     step = np.where(dt <= SPEED_SMOOTH_S, step, 0.0)  # no distance across gaps
     cum = np.r_[0.0, np.cumsum(step)]
     half = int(SPEED_SMOOTH_S * 1e9 / 2)
-    lo = np.interp((t_query - half).astype(np.float64), t.astype(np.float64), cum)
-    hi = np.interp((t_query + half).astype(np.float64), t.astype(np.float64), cum)
+    tf = t.astype(np.float64)
+    lo = np.interp((t_query - half).astype(np.float64), tf, cum)
+    hi = np.interp((t_query + half).astype(np.float64), tf, cum)
     return (hi - lo) / SPEED_SMOOTH_S

@@ -137,3 +137,55 @@ def compare_with_sim_truth(
     out["nearest_receive_time_no_mounting"] = _stats(nn_raw[nn_ok])
     out["euler"] = euler
     return out
+
+
+def fault_figures(
+    path: str | Path, readings: Any | None = None, *, dead_sensors: tuple[int, ...] = ()
+) -> dict[str, Any]:
+    """How the cleaning's flags of a simulated log compare with the faults the simulator injected.
+
+    Per fault kind (spike, frozen, error value, and a dead sensor where the simulator has them):
+    the share of all sensor readings injected and flagged as that kind (percent), the recall (the
+    share of injected readings flagged at all) and, over readings with nothing injected, the share
+    flagged (false flags). ``dead_sensors`` are sensors whose readings were zeroed after the
+    simulation (a dead sensor made from a log that has none): their readings count as dead only.
+    """
+    from joint_calib.collect import log_format as lf
+
+    from .health import FLAG_ERROR_VALUE, FLAG_FROZEN, FLAG_MISSING, FLAG_SPIKE
+    from .readings import read_readings
+
+    r = readings if readings is not None else read_readings(path)
+    sim = read_log(path, topics=[TOPIC_SIM_TRUTH])
+    if TOPIC_SIM_TRUTH not in sim.streams:
+        raise LogError("not a simulated log (no /sim/truth); nothing to compare with", path=path)
+    truth = sim.streams[TOPIC_SIM_TRUTH]
+    order = np.argsort(truth.publish_time_ns, kind="stable")
+    t = truth.publish_time_ns[order]
+    i = np.clip(np.searchsorted(t, r.t_ns), 0, len(t) - 1)
+    matched = t[i] == r.t_ns
+    injected = np.asarray(truth["injected"])[order][i][matched]
+    flags = r.flags.flags[matched]
+    kinds = [
+        ("spike", lf.INJECT_SPIKE, FLAG_SPIKE),
+        ("frozen", lf.INJECT_FROZEN, FLAG_FROZEN),
+        ("error_value", lf.INJECT_ERROR_VALUE, FLAG_ERROR_VALUE),
+    ]
+    dead_bit = getattr(lf, "INJECT_DEAD", 1 << 4)
+    if hasattr(lf, "INJECT_DEAD") or dead_sensors:
+        kinds.append(("dead", dead_bit, FLAG_MISSING))
+    for k in dead_sensors:
+        injected[:, k] = dead_bit
+    out: dict[str, Any] = {"readings": int(matched.sum()), "sensors": int(flags.shape[1])}
+    for name, bit, flag in kinds:
+        inj = (injected & bit) != 0
+        out[name] = {
+            "injected_percent": 100 * float(inj.mean()),
+            "flagged_percent": 100 * float(((flags & flag) != 0).mean()),
+            "recall": float((flags[inj] != 0).mean()) if inj.any() else None,
+            "recall_as_kind": float(((flags[inj] & flag) != 0).mean()) if inj.any() else None,
+        }
+    clean = injected == 0
+    out["false_flag_percent"] = 100 * float((flags[clean] != 0).mean()) if clean.any() else 0.0
+    out["flagged_percent"] = 100 * float((flags != 0).mean())
+    return out

@@ -1,24 +1,20 @@
-"""Health and cleaning: per-stream timing, per-sample flags for the magnetic and tracker streams.
+"""Health: per-stream timing, the flag bits, the vectorised spike test, tracker validity.
 
 Everything is vectorised over whole streams. Flagged samples are *kept* and marked (the dataset's
 ``mag_s{k}_ok`` is ``False``), never removed: the models must learn to live with faults.
 
-Magnetic flags per sensor and sample (bit set in :data:`FLAG_NAMES`):
+Magnetic flags per sensor and sample (bits in :data:`FLAG_NAMES`): ``missing``,
+``error_value``, ``saturated``, ``frozen``, ``spike``, ``driver_status`` (any other status bit
+the driver set: parity, a reset before the reading). Their rules learn from the log itself
+(the sensors' step, noise floor and update rate): :mod:`joint_calib.calibrate.cleaning`.
 
-* ``missing`` — NaN or the driver's missing bit (NACK, device gone).
-* ``driver_status`` — any other status bit the driver set (parity, a reset before the reading).
-* ``error_value`` — all three axes at the TLE493D's -2048 LSB error value (-266.24 mT at
-  0.13 mT/LSB; TLE493D-W2B6 user manual) or the driver's error bit.
-* ``saturated`` — an axis at ±range (±160 mT) or the driver's saturation bit.
-* ``frozen`` — the same reading (all three axes bit-identical) for at least
-  :data:`FROZEN_MIN_RUN` consecutive samples, or a frame counter that did not advance, or the
-  driver's frozen bit. With 0.1 mT noise on a 0.13 mT LSB, a stationary joint repeats a whole
-  3-axis reading about 4 % of the time, so a run of 4 happens by chance ≈ 6e-5 per sample.
-* ``spike`` — a robust (Hampel) outlier: the reading's distance from a running median of its
-  neighbours, or a pair of opposite jumps in its rate of change, exceeds
-  :data:`SPIKE_SIGMAS` robust standard deviations (MAD × 1.4826) of that residual, where the
-  scale is local (it grows during fast motion) but never below a global floor. Absolute, so it
-  works near zero field, unlike the robot's relative-change rule.
+The spike test (:func:`spike_flags`) is a robust (Hampel) outlier test. A reading is a spike when
+it jumps out and back (two opposite jumps, both above the floor, which the cleaning sets at a few
+learned steps and many noise floors) and stands out from the running median of its neighbours by
+more than the floor; or, alone, when its distance from that median exceeds three times
+``sigmas`` robust standard deviations (MAD × 1.4826) of the residual, where the scale is local
+(it grows during fast motion) but never below the whole log's. Absolute, so it works near zero
+field, unlike the robot's relative-change rule.
 
 Trackers: invalid poses, non-OK tracking results, jumps (the relative orientation moving faster
 than the joint can), settling after a tracking loss, quaternion sign flips.
@@ -43,14 +39,13 @@ from joint_calib.collect.log_format import (
 
 ERROR_VALUE_MT = sensors.TLE493D_W2B6.error_value_mT("12bit")
 """The TLE493D's constant bad reading: -2048 LSB × 0.13 mT/LSB on every axis."""
-FROZEN_MIN_RUN = 4
 SPIKE_WINDOW = 7
 """Running-median window (samples) of the Hampel test."""
 SPIKE_SCALE_WINDOW = 65
-"""Window (samples, ≈ 1 s at 65 Hz) over which the local robust scale of the residual is taken."""
+"""Default window (samples) of the local robust scale; the cleaning passes about 1 s of readings."""
 SPIKE_SIGMAS = 8.0
 SPIKE_FLOOR_MT = 0.5
-"""Smallest spike threshold (mT): a few LSB above the sensor's noise."""
+"""Default floor (mT) of the spike threshold; the cleaning passes a few learned steps per axis."""
 GAP_PERIODS = 1.5
 """An interval longer than this many nominal periods means samples were dropped."""
 
@@ -164,49 +159,34 @@ class MagneticFlags:
         return float(np.mean(self.flags != 0)) if self.flags.size else 0.0
 
 
-def _runs_of_repeats(values: np.ndarray, min_run: int) -> np.ndarray:
-    """``(N, S)`` bool: member of a run of >= ``min_run`` identical consecutive
-    ``(N, S, 3)`` values."""
-    n = values.shape[0]
-    same = np.zeros(values.shape[:2], dtype=bool)  # same[i] = values[i] == values[i-1]
-    if n > 1:
-        same[1:] = np.all(values[1:] == values[:-1], axis=-1)
-    out = np.zeros_like(same)
-    for k in range(same.shape[1]):
-        s = same[:, k]
-        # run starts where a repeat begins: the sample before the first repeat belongs to the run
-        edges = np.diff(np.concatenate([[0], s.astype(np.int8), [0]]))
-        starts, ends = (
-            np.flatnonzero(edges == 1),
-            np.flatnonzero(edges == -1),
-        )  # repeats in [start, end)
-        length = ends - starts + 1
-        keep = length >= min_run
-        if not keep.any():
-            continue
-        mark = np.zeros(n + 1, dtype=np.int32)
-        np.add.at(mark, starts[keep] - 1, 1)
-        np.add.at(mark, ends[keep], -1)
-        out[:, k] = np.cumsum(mark[:n]) > 0
-    return out
-
-
-def running_median(values: np.ndarray, window: int) -> np.ndarray:
+def running_median(values: np.ndarray, window: int, *, everywhere: bool = False) -> np.ndarray:
     """Centred running median over axis 0 of ``(N, C)`` values.
 
-    NaN (already-flagged readings) are first filled with the previous finite value so they take
-    no part as outliers; NaN stays NaN in the output. ``scipy.ndimage.median_filter`` is ~2x
-    faster than pandas' rolling median and needs no window copies.
+    NaN (already-flagged readings) are first filled by linear interpolation between the finite
+    neighbours, so they take no part as outliers and do not bend a ramp (a repeated neighbour
+    would shift the median of a fast motion by a step); NaN stays NaN in the output unless
+    ``everywhere``. ``scipy.ndimage.median_filter`` is ~2x faster than pandas' rolling median and
+    needs no window copies.
     """
     from scipy.ndimage import median_filter
 
     finite = np.isfinite(values)
-    idx = np.where(finite, np.arange(len(values))[:, None], 0)
-    np.maximum.accumulate(idx, axis=0, out=idx)
-    filled = np.take_along_axis(values, idx, axis=0)
-    filled = np.where(np.isfinite(filled), filled, 0.0)  # leading NaNs
-    med = median_filter(filled, size=(window, 1), mode="nearest")
-    return np.where(finite, med, np.nan)
+    med = median_filter(_interpolated(values), size=(window, 1), mode="nearest")
+    return med if everywhere else np.where(finite, med, np.nan)
+
+
+def _interpolated(values: np.ndarray) -> np.ndarray:
+    """``(N, C)`` values with NaN replaced by linear interpolation between finite neighbours
+    (0 for a column without any)."""
+    finite = np.isfinite(values)
+    filled = np.array(values, dtype=np.float64, copy=True)
+    rows = np.arange(len(values))
+    for c in range(values.shape[1]):  # one pass per sensor axis, not per sample
+        good = finite[:, c]
+        if good.all():
+            continue
+        filled[:, c] = np.interp(rows, rows[good], values[good, c]) if good.any() else 0.0
+    return filled
 
 
 def block_scale(values: np.ndarray, block: int) -> np.ndarray:
@@ -232,39 +212,64 @@ def spike_flags(
     usable: np.ndarray,
     *,
     sigmas: float = SPIKE_SIGMAS,
-    floor_mT: float = SPIKE_FLOOR_MT,
+    floor_mT: float | np.ndarray = SPIKE_FLOOR_MT,
     window: int = SPIKE_WINDOW,
     scale_window: int = SPIKE_SCALE_WINDOW,
 ) -> np.ndarray:
     """Hampel spikes on the field and on its rate of change; ``(N, S)`` bool.
 
-    ``usable`` marks readings that take part (already-flagged ones are ignored as neighbours).
+    ``usable`` marks readings that take part (already-flagged ones are ignored as neighbours);
+    ``floor_mT`` is the smallest threshold, one number or one per sensor axis ``(S * 3,)``. Two
+    passes: the second takes its running medians and scales without the first pass's spikes, so
+    a spike's neighbours, whose median it shifted by a step of the motion, are not flagged.
     """
     n, s, _ = field_mT.shape
     x = field_mT.reshape(n, s * 3).astype(np.float64)
     x[~np.repeat(usable, 3, axis=1)] = np.nan
+    floor = np.broadcast_to(np.asarray(floor_mT, np.float64), (s * 3,))
+    first = _spike_pass(x, x, sigmas, floor, window, scale_window).reshape(n, s, 3).any(axis=-1)
+    if not first.any():
+        return first
+    basis = x.copy()
+    basis[np.repeat(first, 3, axis=1)] = np.nan
+    return _spike_pass(x, basis, sigmas, floor, window, scale_window).reshape(n, s, 3).any(axis=-1)
+
+
+def _spike_pass(
+    x: np.ndarray,
+    basis: np.ndarray,
+    sigmas: float,
+    floor: np.ndarray,
+    window: int,
+    scale_window: int,
+) -> np.ndarray:
+    """One pass of the test on ``x`` ``(N, C)``; medians and scales from ``basis``."""
+    c = x.shape[1]
     # 1) distance from a running median of the neighbours (a median ignores one outlier)
-    resid = x - running_median(x, window)
-    absr = np.abs(resid)
+    med = running_median(basis, window, everywhere=True)
+    absr = np.abs(x - med)
+    base_r = np.abs(basis - med)
     # local robust scale: block median of |residual| (≈ MAD); grows during fast motion
-    local = 1.4826 * block_scale(absr, scale_window)
-    glob = 1.4826 * np.nanmedian(absr, axis=0) if np.isfinite(absr).any() else np.zeros(s * 3)
+    local = 1.4826 * block_scale(base_r, scale_window)
+    glob = 1.4826 * np.nanmedian(base_r, axis=0) if np.isfinite(base_r).any() else np.zeros(c)
     scale = np.fmax(local, glob[None, :])
-    thresh = np.fmax(sigmas * scale, floor_mT)
+    thresh = np.fmax(sigmas * scale, floor[None, :])
     field_out = np.nan_to_num(absr, nan=0.0) > np.nan_to_num(thresh, nan=np.inf)
-    # 2) rate of change: a spike is a jump out and a jump back (opposite signs), both large;
-    # a step (e.g. a frozen run ending) is one jump only and is not a spike.
-    d = np.diff(x, axis=0)
-    absd = np.abs(d)
-    dglob = 1.4826 * np.nanmedian(absd, axis=0) if np.isfinite(absd).any() else np.zeros(s * 3)
-    dscale = np.fmax(1.4826 * block_scale(absd, scale_window), dglob[None, :])
-    dthresh = np.fmax(sigmas * dscale, floor_mT)
-    big = np.nan_to_num(absd, nan=0.0) > np.nan_to_num(dthresh, nan=np.inf)
+    # 2) rate of change: a spike is a jump out and a jump back, opposite and both above the floor
+    # (a few steps and many noise floors: no motion of a joint reverses that fast), with a second
+    # difference of twice the floor; a step (e.g. a frozen run ending) is one jump only.
+    xf = _interpolated(x)  # a flagged neighbour is bridged, not a gap that hides the jump back
+    d = np.diff(xf, axis=0)
+    d2 = np.abs(xf[2:] - 2 * xf[1:-1] + xf[:-2])
+    jump = np.abs(d) > floor[None, :]
     rate_out = np.zeros_like(field_out)
-    # sample i (1..n-2): d[i-1] = x[i]-x[i-1] and d[i] = x[i+1]-x[i] both big, opposite signs
-    rate_out[1:-1] = big[:-1] & big[1:] & (np.sign(d[:-1]) == -np.sign(d[1:]))
-    hit = (field_out & rate_out) | (field_out & (absr > 3 * thresh))
-    return hit.reshape(n, s, 3).any(axis=-1)
+    # sample i (1..n-2): d[i-1] = x[i]-x[i-1] and d[i] = x[i+1]-x[i] opposite and large
+    rate_out[1:-1] = (
+        jump[:-1] & jump[1:] & (np.sign(d[:-1]) == -np.sign(d[1:])) & (d2 > 2 * floor[None, :])
+    )
+    out_and_back = rate_out & (np.nan_to_num(absr, nan=0.0) > floor[None, :])
+    # a lone reading far beyond the local robust scale is a spike even without the jump back
+    return out_and_back | (field_out & (absr > 3 * thresh))
 
 
 def magnetic_flags(
@@ -275,37 +280,35 @@ def magnetic_flags(
     range_mT: float = sensors.DEFAULT_RANGE_MT,
     lsb_mT: float = sensors.DEFAULT_LSB_MT,
     mode: sensors.ReadoutMode = "12bit",
+    t_ns: np.ndarray | None = None,
+    speed: np.ndarray | None = None,
+    rate_hz: float | None = None,
 ) -> MagneticFlags:
-    """Flag every sensor's every reading; see the module docstring for the rules."""
+    """Flag every sensor's every reading (``(N, S, 3)``, in time order) by the cleaning's rules
+    (:func:`joint_calib.calibrate.cleaning.clean_readings`, which also says what it learned).
+
+    Without ``t_ns`` the readings are taken as evenly spaced at ``rate_hz`` (default 65 Hz);
+    without ``speed`` the motion is judged from the field itself.
+    """
+    from .cleaning import HealthSettings, clean_readings
+    from .readings import SensorFacts
+
     field_mT = np.asarray(field_mT)
     n, s, _ = field_mT.shape
-    flags = np.zeros((n, s), dtype=np.uint8)
-    status = np.zeros((n, s), np.uint32) if status is None else np.asarray(status)
-    nan = np.isnan(field_mT).any(axis=-1)
-    flags[nan | (status & SENSOR_MISSING).astype(bool)] |= FLAG_MISSING
-    err = sensors.error_value_mask(field_mT, lsb_mT, mode)
-    flags[err | (status & SENSOR_ERROR_VALUE).astype(bool)] |= FLAG_ERROR_VALUE
-    sat = np.any(np.abs(field_mT) >= range_mT - 0.5 * lsb_mT, axis=-1) & ~err
-    flags[sat | (status & SENSOR_SATURATED).astype(bool)] |= FLAG_SATURATED
-    if frame_counter is not None and np.any(frame_counter):
-        # where the sensors count their conversions, a frozen reading is one whose counter did
-        # not advance: repeated values alone prove nothing
-        fc = np.asarray(frame_counter)
-        frozen = np.zeros((n, s), bool)
-        frozen[1:] = fc[1:] == fc[:-1]
-        frozen &= ~nan
-    else:
-        frozen = (
-            _runs_of_repeats(np.where(nan[..., None], np.inf, field_mT), FROZEN_MIN_RUN)
-            & ~nan
-            & ~err
-        )
-    flags[frozen | (status & SENSOR_FROZEN).astype(bool)] |= FLAG_FROZEN
-    # parity/validity errors, a reset just before the reading, bits of a newer driver: not usable
-    flags[(status & ~np.uint32(KNOWN_STATUS)).astype(bool)] |= FLAG_DRIVER
-    usable = flags == 0
-    flags[spike_flags(field_mT, usable) & usable] |= FLAG_SPIKE
-    return MagneticFlags(flags)
+    status = np.zeros((n, s), np.uint32) if status is None else np.asarray(status, np.uint32)
+    if t_ns is None:
+        t_ns = (np.arange(n) * (1e9 / (rate_hz or 65.0))).astype(np.int64)
+    fc = frame_counter if frame_counter is not None and np.any(frame_counter) else None
+    facts = SensorFacts(lsb_mT=lsb_mT, range_mT=range_mT, mode=mode, rate_hz=rate_hz)
+    return clean_readings(
+        np.asarray(t_ns, np.int64),
+        field_mT,
+        status,
+        fc,
+        speed=speed,
+        facts=facts,
+        settings=HealthSettings(),
+    ).flags
 
 
 # ---- trackers ----------------------------------------------------------------------------------

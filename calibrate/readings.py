@@ -41,7 +41,15 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.errors import LogError
 
-from .cleaning import Cleaning, HealthSettings, SensorFigures, clean_readings, joint_speed
+from .cleaning import (
+    Cleaning,
+    HealthSettings,
+    SensorFigures,
+    clean_readings,
+    error_value_candidates,
+    joint_speed,
+    saturated_mask,
+)
 from .health import (
     FLAG_DRIVER,
     FLAG_ERROR_VALUE,
@@ -323,6 +331,14 @@ class LiveReadingCheck:
             else np.full(self.sensor_count, np.iinfo(np.int64).max)
         )
         self.dead = np.zeros(self.sensor_count, bool) if dead is None else np.asarray(dead, bool)
+        # the error codes offline cleaning tests: the log's part and mode, and any part whose step
+        # is the one the data showed
+        steps = (
+            np.full(self.sensor_count, np.nan)
+            if figures is None
+            else np.array([_median_step(row) for row in figures.step_mT])
+        )
+        self._error_codes = [error_value_candidates(self.facts, st) for st in steps]
         self._prev_field: np.ndarray | None = None
         self._prev_counter: np.ndarray | None = None
         self._run = np.ones(self.sensor_count, np.int64)
@@ -361,7 +377,12 @@ class LiveReadingCheck:
         flags = np.zeros(self.sensor_count, np.uint8)
         nan = ~np.isfinite(b).all(axis=-1)
         flags[nan | (st & SENSOR_MISSING).astype(bool) | self.dead] |= FLAG_MISSING
-        err = error_value_rows(b, self.facts)
+        err = np.array(
+            [
+                any(sensors.error_value_mask(b[k], lsb, mode) for lsb, mode in codes)  # type: ignore[arg-type]
+                for k, codes in enumerate(self._error_codes)
+            ]
+        )
         flags[err | (st & SENSOR_ERROR_VALUE).astype(bool)] |= FLAG_ERROR_VALUE
         sat = saturated_rows(b, self.facts) & ~err
         flags[sat | (st & SENSOR_SATURATED).astype(bool)] |= FLAG_SATURATED
@@ -382,12 +403,16 @@ class LiveReadingCheck:
         return (flags == 0) & ~nan
 
 
+def _median_step(row: np.ndarray) -> float:
+    q = row[np.isfinite(row) & (row > 0)]
+    return float(np.median(q)) if len(q) else float("nan")
+
+
 def error_value_rows(field_mT: np.ndarray, facts: SensorFacts) -> np.ndarray:
     """Readings at the sensor's error value (every axis), for the log's step and readout mode."""
     return sensors.error_value_mask(field_mT, facts.lsb_mT, facts.mode)
 
 
 def saturated_rows(field_mT: np.ndarray, facts: SensorFacts) -> np.ndarray:
-    """Readings with an axis at ±range (within half a step)."""
-    with np.errstate(invalid="ignore"):
-        return np.any(np.abs(field_mT) >= facts.range_mT - 0.5 * facts.lsb_mT, axis=-1)
+    """Readings with an axis at the largest code within ±range (within half a step)."""
+    return saturated_mask(field_mT, facts.range_mT, facts.lsb_mT)

@@ -459,6 +459,48 @@ class SimConfig(_Model):
     clock: SimClockConfig = Field(default_factory=SimClockConfig)
 
 
+class HealthConfig(_Model):
+    """``[health]``: overrides of what ``calibrate`` learns from each log to clean its readings.
+
+    By default every figure is learned from the log itself (per sensor and axis: the quantisation
+    step, the noise floor in still stretches, the update rate) and every threshold scales with it;
+    set a key here only to override what the data say. A single number applies to every sensor,
+    a list gives one per sensor (``magnetic.sensor_ids`` order).
+    """
+
+    step_mT: PositiveFloat | list[PositiveFloat] | None = Field(
+        None, description="quantisation step per sensor, mT (default: learned from the log)"
+    )
+    noise_mT: PositiveFloat | list[PositiveFloat] | None = Field(
+        None, description="noise floor per sensor, mT (default: learned in still stretches)"
+    )
+    spike_sigmas: float = Field(
+        8.0, ge=3.0, le=100.0, description="a spike is this many local robust stds off its median"
+    )
+    spike_min_steps: float = Field(
+        3.0, ge=1.0, le=1000.0, description="…and never smaller than this many learned steps"
+    )
+    frozen_false_runs: float = Field(
+        0.01,
+        gt=0.0,
+        le=1.0,
+        description="expected false frozen runs per sensor and log, without frame counters",
+    )
+    missing_constant_fraction: float = Field(
+        0.99,
+        gt=0.5,
+        le=1.0,
+        description="a sensor whose reading is this constant over the log is missing",
+    )
+
+    @field_validator("step_mT", "noise_mT")
+    @classmethod
+    def _finite_list(cls, v: Any) -> Any:
+        if isinstance(v, list) and not v:
+            raise ValueError("expected a number or one number per sensor, got []")
+        return v
+
+
 class Rig(_Model):
     """A validated rig description. Construct with :func:`load_rig`."""
 
@@ -468,6 +510,7 @@ class Rig(_Model):
     magnetic: MagneticConfig = Field(default_factory=MagneticConfig)
     trackers: TrackerConfig = Field(default_factory=TrackerConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
+    health: HealthConfig = Field(default_factory=HealthConfig)
     sim: SimConfig | None = None
 
     @model_validator(mode="after")
@@ -479,6 +522,13 @@ class Rig(_Model):
         )
         if uses_sim and self.sim is None:
             raise ValueError("a 'sim' source or sink needs a [sim] table")
+        for key in ("step_mT", "noise_mT"):
+            v = getattr(self.health, key)
+            if isinstance(v, list) and len(v) != self.magnetic.sensor_count:
+                raise ValueError(
+                    f"health.{key} lists {len(v)} values but magnetic.sensor_ids has "
+                    f"{self.magnetic.sensor_count} sensors; give one number or one per sensor"
+                )
         if (
             self.sim is not None
             and self.magnetic.source == "sim"
