@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 from joint_calib.errors import LogError, UserError
 from joint_calib.files import dumps_json, load_json, write_text_atomic
 
+from .check import check_mounting, own_figures
 from .clock import estimate_clock_offset
 from .logs import LogData
 from .mounting import ERROR_KNOT_S, calibrate_mounting
@@ -56,6 +57,34 @@ def _rot_err_deg(a: list[float], b: list[float]) -> float:
     return float(np.degrees((Rotation.from_quat(a).inv() * Rotation.from_quat(b)).magnitude()))
 
 
+def known_clock_offset(log: Any) -> tuple[float, str] | None:
+    """A clock offset the log itself states (``import`` metadata ``clock_offset_known_ns``, with
+    ``clock_offset_reason``): an importer knows it is zero when ground truth and readings come
+    from the same row of the source. ``None`` where the log states none."""
+    meta = log.metadata.get("import") or {}
+    raw = meta.get("clock_offset_known_ns")
+    if raw is None:
+        return None
+    try:
+        value = log.meta_json("import", "clock_offset_known_ns")
+    except (ValueError, UserError):
+        value = raw
+    try:
+        offset = float(value)
+    except (TypeError, ValueError):
+        raise LogError(
+            f"import metadata clock_offset_known_ns is {raw!r}; expected a number of ns",
+            path=log.path,
+        ) from None
+    if not np.isfinite(offset):
+        raise LogError(
+            f"import metadata clock_offset_known_ns is {raw!r}; expected a finite number of ns",
+            path=log.path,
+        )
+    reason = str(meta.get("clock_offset_reason") or "stated by the log's import metadata")
+    return offset, reason
+
+
 def calibrate_log(
     data: LogData,
     euler: str,
@@ -63,14 +92,18 @@ def calibrate_log(
     mounting: dict[str, Any] | None = None,
     reuse_mounting: bool = False,
     error_knot_s: float | None = ERROR_KNOT_S,
+    given: dict[str, Any] | None = None,
+    trust_given: bool = False,
 ) -> dict[str, Any]:
     """Calibrate one log.
 
     ``mounting`` (X, Y from another calibration) is used when the log cannot determine its own
-    (no targets), or always with ``reuse_mounting`` (then only the clock is estimated).
+    (no targets), or always with ``reuse_mounting`` (then only the clock is estimated); it is then
+    checked against this log (:mod:`~joint_calib.calibrate.check`, using the figures the
+    calibration ``given`` recorded about its own log): a clear mismatch is refused in one line
+    (a warning with ``trust_given``), a moderate one warned about.
     """
     truth = data.truth
-    t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
     warnings: list[str] = list(data.warnings)
     entry: dict[str, Any] = {
         "log": {
@@ -88,18 +121,64 @@ def calibrate_log(
             "(or pass --calibration FILE from a log of the same mounting that has them)",
             path=data.path,
         )
-    # --- clock
+    t_start = time.perf_counter()
+    entry["clock"] = _clock_entry(data, warnings)
+    t_clock = time.perf_counter()
+    entry.update(_mounting_entry(data, euler, mounting, reuse_mounting, error_knot_s, warnings))
+    limits = _limits(data)
+    if "given" in entry["mounting"] or "source" in entry["mounting"]:
+        _check_given(data, entry, given, euler, limits, trust_given, warnings)
+    else:
+        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS)
+    entry["health"] = data.health()
+    entry["timings_s"] = {
+        "clock": round(t_clock - t_start, 3),
+        "mounting": round(time.perf_counter() - t_clock, 3),
+    }
+    entry["warnings"] = warnings
+    check = truth_check(data, entry)
+    if check:
+        entry["truth_check"] = check
+    return entry
+
+
+GT_MAX_GAP_PERIODS = 3.5
+"""Ground truth is interpolated between valid polls at most this many tracker periods apart."""
+
+
+def _limits(data: LogData) -> Any:
+    try:
+        return data.log.rig.limits
+    except Exception:  # noqa: BLE001 - a foreign log's rig may be absent or invalid: no limits
+        return None
+
+
+def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
+    """The tracker → magnetic clock offset: known from the log, else estimated from the data."""
+    truth = data.truth
+    known = known_clock_offset(data.log)
+    if known is not None:
+        warnings.append(
+            f"{data.path}: clock offset known from the log: {known[0] / 1e6:g} ms ({known[1]}); "
+            "not estimated"
+        )
+        return {
+            "offset_ns": known[0],
+            "uncertainty_ns": 0.0,
+            "method": "known from the log (import metadata); not estimated",
+            "known": True,
+            "note": known[1],
+        }
+    t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
     if len(t_ok) < 100:
         raise LogError(
             f"only {len(t_ok)} valid ground-truth samples ({truth.health.get('source')}); "
             "need trackers that were tracking",
             path=data.path,
         )
-    t_start = time.perf_counter()
     try:
-        clock = estimate_clock_offset(
-            t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok
-        ).to_dict()
+        clock = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok)
+        clock = clock.to_dict()
     except ValueError as exc:
         if truth.kind != "joint_orientation":
             raise LogError(
@@ -107,12 +186,7 @@ def calibrate_log(
                 "the joint must move during the log",
                 path=data.path,
             ) from None
-        clock = {
-            "offset_ns": 0.0,
-            "uncertainty_ns": None,
-            "method": "assumed zero",
-            "note": str(exc),
-        }
+        clock = {"offset_ns": 0.0, "uncertainty_ns": None, "method": "assumed zero", "note": None}
         warnings.append(
             f"{data.path}: the motion does not determine the clock offset of "
             f"{truth.health.get('source')} ({exc}); assumed zero"
@@ -126,78 +200,138 @@ def calibrate_log(
         )
     if clock.get("note"):
         warnings.append(f"{data.path}: clock: {clock['note']}")
-    entry["clock"] = clock
-    t_clock = time.perf_counter()
+    return clock
 
-    # --- mounting and robot response
+
+def _mounting_entry(
+    data: LogData,
+    euler: str,
+    mounting: dict[str, Any] | None,
+    reuse_mounting: bool,
+    error_knot_s: float | None,
+    warnings: list[str],
+) -> dict[str, Any]:
+    """``mounting`` (and ``robot_response``) of the entry: skipped, reused or estimated."""
+    truth = data.truth
     if truth.kind == "joint_orientation":
-        entry["mounting"] = {
-            "skipped": (
-                "the log carries /joint/orientation (ground truth already in the joint frame); "
-                "no mounting calibration needed"
-            ),
-            "mount_base_quat": [0.0, 0.0, 0.0, 1.0],
-            "mount_moving_quat": [0.0, 0.0, 0.0, 1.0],
-        }
         warnings.append(
             f"{data.path}: ground truth from /joint/orientation; mounting calibration skipped"
         )
-    elif data.target_t_ns is None or (reuse_mounting and mounting is not None):
-        assert mounting is not None  # checked above
-        entry["mounting"] = {
-            **{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
-            "source": "from the given calibration"
-            + (" (this log has no targets)" if data.target_t_ns is None else ""),
+        return {
+            "mounting": {
+                "skipped": (
+                    "the log carries /joint/orientation (ground truth already in the joint "
+                    "frame); no mounting calibration needed"
+                ),
+                "mount_base_quat": [0.0, 0.0, 0.0, 1.0],
+                "mount_moving_quat": [0.0, 0.0, 0.0, 1.0],
+            }
         }
-    else:
-        try:
-            est = calibrate_mounting(
-                t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s
-            )
-        except ValueError as exc:
-            raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
-        m = est.to_dict()
-        entry["mounting"] = {
-            k: m[k]
-            for k in (
-                "mount_base_quat",
-                "mount_moving_quat",
-                "mount_base_std_deg",
-                "mount_moving_std_deg",
-                "residual_rms_deg",
-                "residual_median_deg",
-                "residual_p95_deg",
-                "tracking_error_rms_deg",
-                "samples",
-                "outlier_percent",
-                "sensitivity",
-                "angle_span_rad",
-                "method",
-                "closed_form",
-            )
+    if data.target_t_ns is None or (reuse_mounting and mounting is not None):
+        assert mounting is not None  # checked by the caller
+        return {
+            "mounting": {
+                **{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
+                "source": "from the given calibration"
+                + (" (this log has no targets)" if data.target_t_ns is None else ""),
+            }
         }
-        entry["robot_response"] = {
+    t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
+    try:
+        est = calibrate_mounting(
+            t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s
+        )
+    except ValueError as exc:
+        raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
+    m = est.to_dict()
+    out = {
+        "mounting": {k: m[k] for k in MOUNTING_KEYS},
+        "robot_response": {
             "delay_s": est.delay_s,
             "delay_std_s": est.delay_std_s,
             "tau_s": est.tau_s,
             "tau_std_s": est.tau_std_s,
             "effective_lag_s": est.delay_s + est.tau_s,
-        }
-        warnings += [f"{data.path}: {w}" for w in est.warnings]
-        if mounting is not None:
-            entry["mounting"]["given"] = {
-                k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")
-            }
-    entry["health"] = data.health()
-    entry["timings_s"] = {
-        "clock": round(t_clock - t_start, 3),
-        "mounting": round(time.perf_counter() - t_clock, 3),
+        },
     }
-    entry["warnings"] = warnings
-    check = truth_check(data, entry)
-    if check:
-        entry["truth_check"] = check
-    return entry
+    warnings += [f"{data.path}: {w}" for w in est.warnings]
+    if mounting is not None:
+        out["mounting"]["given"] = {
+            k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")
+        }
+    return out
+
+
+MOUNTING_KEYS = (
+    "mount_base_quat",
+    "mount_moving_quat",
+    "mount_base_std_deg",
+    "mount_moving_std_deg",
+    "residual_rms_deg",
+    "residual_median_deg",
+    "residual_p95_deg",
+    "tracking_error_rms_deg",
+    "samples",
+    "outlier_percent",
+    "sensitivity",
+    "angle_span_rad",
+    "method",
+    "closed_form",
+)
+
+
+def _check_given(
+    data: LogData,
+    entry: dict[str, Any],
+    given: dict[str, Any] | None,
+    euler: str,
+    limits: Any,
+    trust: bool,
+    warnings: list[str],
+) -> None:
+    """Check a mounting from another calibration against this log; refuse or warn."""
+    if "source" not in entry["mounting"]:  # estimated here (the given one was only a hint)
+        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS)
+        return
+    reference = reference_figures(given) if given else {}
+    result = check_mounting(data, entry, reference, euler, limits, GT_MAX_GAP_PERIODS)
+    entry["mounting_check"] = result
+    if result["verdict"] == "ok":
+        return
+    why = "; ".join(result["reasons"])
+    if result["verdict"] == "refuse" and not trust:
+        raise CalibrationError(
+            f"the given calibration does not fit this log ({why}): the trackers were probably "
+            "mounted differently; calibrate this log itself (leave out --calibration), or pass "
+            "--trust-calibration to use it anyway",
+            path=data.path,
+        )
+    warnings.append(f"{data.path}: the given calibration fits this log poorly ({why})")
+
+
+def reference_figures(cal: dict[str, Any]) -> dict[str, Any]:
+    """What a calibration recorded about its own logs, to check its mounting elsewhere: the first
+    estimated entry's field model, the largest residual and share outside the limits (the most
+    lenient), and its robot response."""
+    est = [
+        e
+        for e in cal.get("logs", [])
+        if isinstance(e, dict) and isinstance(e.get("checks"), dict) and "robot_response" in e
+    ]
+    if not est:
+        return {}
+    checks = [e["checks"] for e in est]
+
+    def most(key: str) -> float | None:
+        vals = [c.get(key) for c in checks if isinstance(c.get(key), int | float)]
+        return max(vals) if vals else None
+
+    return {
+        "field_model": next((c["field_model"] for c in checks if c.get("field_model")), None),
+        "outside_limits_percent": most("outside_limits_percent"),
+        "raw_residual_median_deg": most("raw_residual_median_deg"),
+        "robot_response": est[0]["robot_response"],
+    }
 
 
 def truth_check(data: LogData, entry: dict[str, Any]) -> dict[str, Any] | None:

@@ -8,13 +8,21 @@ from pathlib import Path
 import click
 
 import joint_calib.calibrate._threads  # noqa: F401 - before numpy loads (see the module)
-from joint_calib.collect.summary import summarize_log
+
+from .splits import SPLIT_KINDS
 
 
 @click.command()
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (for scripts).")
-def info(path: Path, as_json: bool) -> None:
+@click.option(
+    "--rig",
+    "rig_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="For a log: a rig file whose [health] table overrides the cleaning (default: the log's).",
+)
+def info(path: Path, as_json: bool, rig_path: Path | None) -> None:
     """Summarise a log (LOG.mcap) or a dataset directory.
 
     For a log: channels, message counts, duration, per-channel rate (median and worst gap), gaps
@@ -25,8 +33,14 @@ def info(path: Path, as_json: bool) -> None:
     sensor the readings flagged as spike, frozen, error value, saturated or missing; the
     trackers' invalid, non-OK, jumping and settling polls and quaternion sign flips.
 
+    The cleaning learns from the log itself: per sensor the quantisation step, the noise floor in
+    still stretches and the update rate, and the thresholds it derived from them (spike floor,
+    frozen-run rule); `--rig FILE` overrides them with that rig's [health] table.
+
     For a dataset (a directory written by joint-calib align): rows and episodes per split,
-    ground-truth coverage, flagged readings per sensor, source logs and their clock offsets.
+    ground-truth coverage, how much of the joint's limits each split covers (and how much of
+    val/test lies beyond train), flagged readings and learned figures per sensor, source logs
+    and their clock offsets.
 
     \b
     Examples:
@@ -44,12 +58,13 @@ def info(path: Path, as_json: bool) -> None:
         _print_dataset_summary(summary)
         return
     from joint_calib.collect.log_format import read_log
+    from joint_calib.collect.summary import summarize_log
 
     from .logs import health_section
 
     log = read_log(path)
     summary = summarize_log(log)
-    summary["health"] = health_section(log)
+    summary["health"] = health_section(log, health=_health_override(rig_path))
     if as_json:
         click.echo(dumps_json(summary), nl=False)
         return
@@ -164,6 +179,8 @@ def _print_health(h: dict) -> None:
             console.print(
                 f"    flagged {s['flagged_percent']:.3f} % of readings: " + "; ".join(parts)
             )
+            if "cleaning" in s:
+                _print_figures(console, s["cleaning"]["figures"], s["cleaning"]["thresholds"])
         if name == "trackers":
             # stricter than the summary's "valid": settling polls after a loss are not ground truth
             console.print(
@@ -174,75 +191,116 @@ def _print_health(h: dict) -> None:
 
 
 def dataset_summary(path: Path) -> dict:
-    """Rows per split, ground-truth coverage, faults and sources of a dataset."""
+    """Rows per split, ground-truth coverage, faults, what cleaning learned and sources."""
     import numpy as np
 
-    from .dataset import SPLITS, load_dataset, mag_ok_columns
+    from .dataset import SPLITS, load_dataset
 
     ds = load_dataset(path)
-    f = ds.frames
-    ok_cols = mag_ok_columns(ds.sensor_count)
+    rows = ds.arrays()
     # a split's duration is the time its contiguous runs of rows span: the guard split (and a split
     # over several episodes) is made of separate runs, and the time between them belongs to others
-    order = f.sort_values(["episode_index", "frame_index"], kind="stable")
-    split_arr = order["split"].to_numpy()
-    same_run = (np.diff(order["episode_index"].to_numpy()) == 0) & (split_arr[1:] == split_arr[:-1])
-    run_dt = np.where(same_run, np.diff(order["timestamp"].to_numpy(np.float64)), 0.0)
+    order = np.lexsort((rows.frame, rows.episode))
+    split_arr, ep, ts = rows.split[order], rows.episode[order], rows.timestamp[order]
+    same_run = (np.diff(ep) == 0) & (split_arr[1:] == split_arr[:-1])
+    run_dt = np.where(same_run, np.diff(ts), 0.0)
     splits = {}
     for name in SPLITS:
-        part = f[f["split"].to_numpy() == name]
-        if not len(part):
+        sel = rows.split == name
+        if not sel.any():
             continue
-        dur = float(run_dt[split_arr[1:] == name].sum())
         splits[name] = {
-            "rows": len(part),
-            "episodes": int(part["episode_index"].nunique()),
-            "duration_s": round(float(dur), 2),
-            "gt_valid_percent": round(100 * float(part["gt_valid"].mean()), 3),
-            "flagged_percent": round(100 * float(1 - part[ok_cols].to_numpy().mean()), 4),
+            "rows": int(sel.sum()),
+            "episodes": int(len(np.unique(rows.episode[sel]))),
+            "duration_s": round(float(run_dt[split_arr[1:] == name].sum()), 2),
+            "gt_valid_percent": round(100 * float(rows.gt_valid[sel].mean()), 3),
+            "flagged_percent": round(100 * float(1 - rows.ok[sel].mean()), 4),
         }
-    ok = f[ok_cols].to_numpy()
     info = ds.info
     cal = info.get("calibration", {})
+    n = len(rows)
+    try:
+        coverage = _split_coverage(ds)
+    except Exception as exc:  # noqa: BLE001 - a dataset without a rig (limits) has no coverage
+        coverage = {"note": f"not computed ({exc})", "warnings": []}
     return {
         "path": str(path),
         "format_version": info.get("format_version"),
         "fingerprint": ds.fingerprint,
         "joint": info.get("joint"),
         "sensor_count": ds.sensor_count,
-        "rows": len(f),
-        "episodes": int(f["episode_index"].nunique()),
-        "gt_valid_percent": round(100 * float(f["gt_valid"].mean()), 3) if len(f) else 0.0,
+        "rows": n,
+        "episodes": int(len(np.unique(rows.episode))),
+        "gt_valid_percent": round(100 * float(rows.gt_valid.mean()), 3) if n else 0.0,
         "splits": splits,
         "split_definition": info.get("split"),
+        "coverage": coverage,
         "flagged_per_sensor_percent": {
-            f"s{k}": round(100 * float(1 - ok[:, k].mean()), 4) for k in range(ok.shape[1])
+            f"s{k}": round(100 * float(1 - rows.ok[:, k].mean()), 4) for k in range(ds.sensor_count)
         },
-        "any_sensor_flagged_percent": round(100 * float((~ok).any(axis=1).mean()), 4)
-        if len(f)
+        "any_sensor_flagged_percent": round(100 * float((~rows.ok).any(axis=1).mean()), 4)
+        if n
         else 0.0,
-        "sources": [
-            {
-                **{
-                    k: s.get(k)
-                    for k in ("path", "duration_s", "rows", "gt_valid_percent", "flagged_percent")
-                },
-                "clock_offset_ms": next(
-                    (
-                        e["clock"]["offset_ns"] / 1e6
-                        for e in cal.get("logs", [])
-                        if e["log"]["sha256"] == s["sha256"]
-                    ),
-                    None,
-                ),
-            }
-            for s in info.get("source_logs", [])
-        ],
+        "sensor_figures": ds.sensor_figures().to_dict(),
+        "sources": [_source_summary(s, cal) for s in info.get("source_logs", [])],
         "software_version": info.get("software_version"),
-        "warnings": info.get("warnings", []),
+        "warnings": [*info.get("warnings", []), *coverage.get("warnings", [])],
         "stats_features": len(ds.stats),
         "rows_check": int(np.sum([v["rows"] for v in splits.values()])),
     }
+
+
+def _split_coverage(ds) -> dict:
+    from .coverage import split_coverage
+
+    return split_coverage(ds)
+
+
+def _source_summary(s: dict, cal: dict) -> dict:
+    entry = next(
+        (e for e in cal.get("logs", []) if (e.get("log") or {}).get("sha256") == s.get("sha256")),
+        {},
+    )
+    clock = entry.get("clock") or {}
+    return {
+        **{
+            k: s.get(k)
+            for k in ("path", "duration_s", "rows", "gt_valid_percent", "flagged_percent", "split")
+        },
+        "clock_offset_ms": clock["offset_ns"] / 1e6 if "offset_ns" in clock else None,
+        "clock_offset_known": bool(clock.get("known", False)),
+    }
+
+
+def _print_figures(console, fig: dict, thresholds: dict | None = None) -> None:
+    """Per sensor: what cleaning learned (median over axes) and the thresholds it used."""
+    import numpy as np
+
+    console.print(f"  sensor figures ({fig.get('source')}):")
+    runs = fig.get("frozen_run") or []
+    missing = fig.get("missing") or []
+    sensors = (thresholds or {}).get("sensors") or []
+    for k, (step, noise, rate) in enumerate(
+        zip(fig["step_mT"], fig["noise_mT"], fig["rate_hz"], strict=False)
+    ):
+        med = [float(np.nanmedian(np.asarray(v, float))) for v in (step, noise, rate)]
+        line = (
+            f"    s{k}: step {med[0]:.4g} mT, noise floor {med[1]:.3g} mT, update rate "
+            f"{med[2]:.1f} Hz"
+        )
+        if k < len(missing) and missing[k]:
+            line += ", MISSING"
+        if k < len(sensors):
+            t = sensors[k]
+            frozen = t.get("frozen", {})
+            line += f"; spike floor {max(t.get('spike_floor_mT', [0])):.3g} mT"
+            line += f"; frozen: {frozen.get('rule', '?')}"
+            moving = frozen.get("moving")
+            if isinstance(moving, dict) and moving.get("min_run_without_jump"):
+                line += f" (moving: runs of {moving['min_run_without_jump']}+)"
+        elif k < len(runs) and runs[k]:
+            line += f"; frozen runs of {runs[k]}+ readings"
+        console.print(line)
 
 
 def _print_dataset_summary(s: dict) -> None:
@@ -277,58 +335,67 @@ def _print_dataset_summary(s: dict) -> None:
             f"split: {sd.get('kind')}, fractions {sd.get('fractions')}, guard {sd.get('guard_s')} "
             f"s, episodes break at gaps > {sd.get('episode_gap_s')} s"
         )
+    cov = s.get("coverage") or {}
+    if cov.get("splits"):
+        console.print(
+            f"limits covered within {cov['within_deg']:g}° of a pose: "
+            + ", ".join(
+                f"{name} {v['limits_covered_percent']:.1f} %"
+                + (
+                    f" ({v['beyond_train_percent']:.1f} % of its poses > {cov['beyond_deg']:g}° "
+                    "from train)"
+                    if "beyond_train_percent" in v
+                    else ""
+                )
+                for name, v in cov["splits"].items()
+            )
+        )
     console.print(
         "flagged readings per sensor: "
         + ", ".join(f"{k} {v:.3f} %" for k, v in s["flagged_per_sensor_percent"].items())
         + f"; any sensor {s['any_sensor_flagged_percent']:.3f} %"
     )
+    _print_figures(console, s["sensor_figures"])
     for src in s["sources"]:
         off = src.get("clock_offset_ms")
         console.print(
             f"  source {src['path']}: {src['duration_s']} s, {src['rows']} rows, "
-            f"gt valid {src['gt_valid_percent']} %"
+            f"split {src.get('split')}, gt valid {src['gt_valid_percent']} %"
             + (f", clock offset {off:.3f} ms" if off is not None else "")
+            + (" (known, not estimated)" if src.get("clock_offset_known") else "")
         )
     for w in s.get("warnings", []):
         console.print(f"[yellow]warning: {w}[/yellow]")
 
 
-# ---- progress ---------------------------------------------------------------------------------
+# ---- progress ----------------------------------------------------------------------------------
 
 
 def _progress_printer(total: int, what: str):
-    """A callback printing one line per finished log (a rich bar on a terminal)."""
-    if sys.stderr.isatty():
-        from rich.progress import Progress
-
-        prog = Progress(transient=True, console=None)
-        prog.start()
-        task = prog.add_task(what, total=total)
-
-        def step(msg: str) -> None:
-            prog.update(task, advance=1, description=msg[:60])
-            if prog.finished:
-                prog.stop()
-
-        return step
+    """A callback printing one line per finished step on stderr (``[k/n] message``)."""
     done = [0]
 
     def step(msg: str) -> None:
         done[0] += 1
-        print(f"[{done[0]}/{total}] {msg}", file=sys.stderr, flush=True)
+        print(f"{what}: {msg}", file=sys.stderr, flush=True)
 
     return step
 
 
 def _calibrate_one(args: tuple) -> dict:
-    from .align import _euler_and_joint
+    from functools import partial
+
+    from .align import _euler_and_joint, _say
     from .calibration import calibrate_log
     from .logs import load_log_data
 
-    path, settle_s, knot = args
-    data = load_log_data(path, settle_s=settle_s)
+    path, kwargs, prefix = args
+    say = partial(_say, prefix) if prefix else (lambda _msg: None)
+    say("reading and cleaning")
+    data = load_log_data(path, settle_s=kwargs["settle_s"], health=kwargs["health"])
+    say(f"{len(data.readings)} readings; clock offset and mounting")
     euler, joint, _ = _euler_and_joint(data)
-    entry = calibrate_log(data, euler, error_knot_s=knot)
+    entry = calibrate_log(data, euler, error_knot_s=kwargs["knot"])
     return {"entry": entry, "joint": joint}
 
 
@@ -340,33 +407,21 @@ def calibrate_paths(
     workers: int | None,
     command: str | None,
     progress=None,
+    health=None,
 ) -> dict:
     """Calibrate logs (in parallel across logs) and build the calibration document."""
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
     from joint_calib.errors import UserError
 
-    from .align import check_common_options
+    from .align import check_common_options, run_per_log
     from .calibration import build_calibration
 
     if not paths:
         raise UserError("no logs given; pass one or more .mcap logs")
     check_common_options(settle_s=settle_s, error_knot_s=knot, workers=workers)
-    args = [(p, settle_s, knot) for p in paths]
-    n = max(1, min(len(paths), workers or os.cpu_count() or 1))
-    results = []
-    if n == 1:
-        for a in args:
-            results.append(_calibrate_one(a))
-            if progress:
-                progress(f"calibrated {a[0]}")
-    else:
-        with ProcessPoolExecutor(max_workers=n) as pool:
-            for a, r in zip(args, pool.map(_calibrate_one, args), strict=True):
-                results.append(r)
-                if progress:
-                    progress(f"calibrated {a[0]}")
+    kwargs = {"settle_s": settle_s, "knot": knot, "health": health}
+    results = run_per_log(
+        _calibrate_one, paths, kwargs, workers=workers, progress=progress, verb="calibrated"
+    )
     joints = {r["joint"]["name"] for r in results}
     if len(joints) > 1:
         raise UserError(
@@ -381,6 +436,23 @@ def calibrate_paths(
         command=command,
         options={"settle_s": settle_s, "error_knot_s": knot},
     )
+
+
+def _health_override(rig_path: Path | None):
+    """The cleaning thresholds of ``--rig FILE`` (its ``[health]`` table), or None (each log's)."""
+    if rig_path is None:
+        return None
+    from joint_calib.rig import load_rig
+
+    from .cleaning import HealthSettings
+
+    return HealthSettings.of_rig(load_rig(rig_path), f"--rig {rig_path} [health]")
+
+
+_RIG_HELP = (
+    "Rig file whose [health] table overrides the cleaning's learned figures and thresholds "
+    "(default: the rig each log carries)."
+)
 
 
 def _print_calibration(cal: dict) -> None:
@@ -468,7 +540,7 @@ _KNOT_HELP = (
     type=click.Path(path_type=Path),
     default=Path("calibration.json"),
     show_default=True,
-    help="Calibration file to write.",
+    help="Calibration file to write (refused if it exists, unless --force).",
 )
 @click.option(
     "--json", "as_json", is_flag=True, help="Also print the calibration as JSON on stdout."
@@ -478,6 +550,7 @@ _KNOT_HELP = (
 @click.option(
     "--workers", type=int, default=None, help="Processes (default: all cores, at most one per log)."
 )
+@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None, help=_RIG_HELP)
 @click.option("--force", is_flag=True, help="Replace an existing calibration file at -o.")
 def calibrate(
     logs: tuple[Path, ...],
@@ -486,6 +559,7 @@ def calibrate(
     settle_s: float,
     error_knots_s: float,
     workers: int | None,
+    rig_path: Path | None,
     force: bool,
 ) -> None:
     """Estimate the clock offset, the tracker mountings and the robot's response from logs.
@@ -494,18 +568,21 @@ def calibrate(
     Per log, from the data alone:
       * the offset between the tracker clock and the magnetic clock (cross-correlation of
         motion energy, refined to sub-millisecond by a field regression), with an uncertainty;
+        a log that states its offset (an import whose ground truth shares the readings' rows)
+        keeps it and says so, without estimating;
       * the mounting rotations X (base tracker → joint base) and Y (moving link → moving
         tracker) in R_rel = X·R(q)·Y, and the robot's response (delay, first-order lag) to the
         commanded targets, by a robust least-squares fit that models the robot's slowly varying
-        tracking error; residuals, and a warning when the motion did not excite every axis.
+        tracking error; residuals, and a warning when the motion did not excite every axis;
+      * what the readings look like (per sensor: step, noise floor, update rate) and the
+        figures `align --calibration` later uses to check this mounting on other logs.
     Logs whose ground truth is already in the joint frame (/joint/orientation, e.g. imported)
-    skip the mounting. The file holds every log and a combined estimate; `joint-calib align
-    --calibration FILE` reuses it.
+    skip the mounting. The file holds every log and a combined estimate.
 
     \b
     Examples:
       joint-calib calibrate recordings/clean.mcap -o calibration.json
-      joint-calib calibrate a.mcap b.mcap -o calibration.json --json | jq .combined
+      joint-calib calibrate recordings/clean.mcap -o calibration.json --force --json | jq .combined
     """
     from joint_calib.files import output_path
     from joint_calib.provenance import command_line
@@ -515,13 +592,15 @@ def calibrate(
 
     check_output_file(out)  # before the work, not after it
     output_path(out, force=force)
+    health = _health_override(rig_path)
     cal = calibrate_paths(
         list(logs),
         settle_s=settle_s,
         knot=error_knots_s or None,
         workers=workers,
         command=command_line(),
-        progress=_progress_printer(len(logs), "calibrating"),
+        progress=_progress_printer(len(logs), "calibrate"),
+        health=health,
     )
     write_calibration(out, cal, force=force)
     if as_json:
@@ -541,27 +620,43 @@ def calibrate(
     "out",
     type=click.Path(path_type=Path),
     required=True,
-    help="Dataset directory to write.",
+    help="Dataset directory to write (refused if it exists, unless --force).",
 )
 @click.option(
     "--calibration",
     "cal_path",
     type=click.Path(path_type=Path),
     default=None,
-    help="Calibration file from joint-calib calibrate. Default: calibrate the given logs now.",
+    help="Calibration file from joint-calib calibrate. Default: calibrate the given logs now. "
+    "Its mounting is checked against each log it did not come from.",
+)
+@click.option(
+    "--trust-calibration",
+    is_flag=True,
+    help="Use --calibration's mounting even where it clearly does not fit a log (a warning "
+    "instead of a refusal).",
 )
 @click.option(
     "--split",
-    type=click.Choice(["contiguous", "by-log"]),
-    default="contiguous",
+    type=click.Choice(list(SPLIT_KINDS)),
+    default="auto",
     show_default=True,
-    help="contiguous: train/val/test blocks in time within each log; by-log: whole logs.",
+    help="interleaved: blocks of --block-s in time, train/val/test in a fixed pattern across each "
+    "log; contiguous: train, val, test blocks in time within each log; by-log: whole logs; "
+    "auto: interleaved for logs under 3 minutes, else contiguous.",
 )
 @click.option(
     "--fractions",
     default="0.7,0.15,0.15",
     show_default=True,
     help="Train,val,test fractions (of time or of logs).",
+)
+@click.option(
+    "--block-s",
+    type=float,
+    default=5.0,
+    show_default=True,
+    help="Length of the interleaved split's blocks (s).",
 )
 @click.option(
     "--guard-s",
@@ -585,18 +680,22 @@ def calibrate(
 @click.option(
     "--workers", type=int, default=None, help="Processes (default: all cores, at most one per log)."
 )
+@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None, help=_RIG_HELP)
 @click.option("--force", is_flag=True, help="Replace an existing dataset at -o.")
 def align(
     logs: tuple[Path, ...],
     out: Path,
     cal_path: Path | None,
+    trust_calibration: bool,
     split: str,
     fractions: str,
+    block_s: float,
     guard_s: float,
     episode_gap_s: float,
     settle_s: float,
     error_knots_s: float,
     workers: int | None,
+    rig_path: Path | None,
     force: bool,
 ) -> None:
     """Turn logs into a Parquet training set: one row per magnetic reading, with ground truth.
@@ -604,41 +703,64 @@ def align(
     Each reading gets the joint orientation from the trackers, interpolated (SLERP) at the
     reading's instant on the calibrated common clock and mapped through the mounting rotations
     (never across tracker gaps); flagged readings are kept with mag_s{k}_ok = False. Splits
-    leave no leakage: contiguous blocks in time (train, val, test, with guard rows between them)
-    or whole logs. Logs are processed in parallel. Load the result with pandas:
-    pd.read_parquet("DATASET/data").
+    leave no leakage: guard rows separate train from val/test rows by at least --guard-s. Logs
+    are processed in parallel and listed in the dataset in the order given; each step is
+    reported on stderr. Load the result with pandas: pd.read_parquet("DATASET/data").
 
     \b
     Examples:
       joint-calib align recordings/clean.mcap -o data/clean
-      joint-calib align a.mcap b.mcap c.mcap --split by-log -o data/abc
-      joint-calib calibrate a.mcap -o cal.json && joint-calib align b.mcap \
---calibration cal.json -o data/b
+      joint-calib align recordings/clean.mcap recordings/faulty.mcap --split by-log \
+--fractions 0.5,0.5,0 -o data/two
+      joint-calib calibrate recordings/clean.mcap -o cal.json && joint-calib align \
+recordings/clean.mcap --calibration cal.json -o data/clean-cal
     """
     from joint_calib.provenance import command_line
 
-    from .align import align_logs, parse_fractions
+    from .align import align_logs, check_align_options
     from .calibration import read_calibration
     from .dataset import check_output_dir
+    from .splits import parse_fractions
 
     fr = parse_fractions(fractions)
-    check_output_dir(out, overwrite=force)  # before the work, not after it
+    paths = list(logs)
+    # every cheap check before the first log is read
+    check_align_options(
+        paths,
+        split=split,
+        fractions=fr,
+        guard_s=guard_s,
+        block_s=block_s,
+        episode_gap_s=episode_gap_s,
+        settle_s=settle_s,
+        error_knot_s=error_knots_s or None,
+        workers=workers,
+    )
+    check_output_dir(out, overwrite=force)
+    _check_output_parent(out)
     cal = read_calibration(cal_path) if cal_path else None
+    health = _health_override(rig_path)
     ds, used = align_logs(
-        list(logs),
+        paths,
         out,
         calibration=cal,
         split=split,
         fractions=fr,
         guard_s=guard_s,
+        block_s=block_s,
         episode_gap_s=episode_gap_s,
         settle_s=settle_s,
         error_knot_s=error_knots_s or None,
         workers=workers,
+        health=health,
+        trust_calibration=trust_calibration,
         command=command_line(),
-        progress=_progress_printer(len(logs), "aligning"),
+        progress=_progress_printer(len(logs), "align"),
+        force=force,
     )
     for w in used.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
+    for w in _coverage_warnings(ds):
         click.echo(f"warning: {w}", err=True)
     rc = ds.info["row_counts"]
     click.echo(
@@ -647,3 +769,21 @@ def align(
         f"{100 * rc['gt_valid'] / max(rc['total'], 1):.2f} %",
         err=True,
     )
+
+
+def _check_output_parent(out: Path) -> None:
+    """A dataset's parent folder must be (or become) a writable folder, checked before work."""
+    from joint_calib.files import output_path
+
+    if out.exists():  # an existing (empty, or with --force a dataset) folder: its parent is fine
+        return
+    output_path(out, force=False)
+
+
+def _coverage_warnings(ds) -> list[str]:
+    try:
+        from .coverage import split_coverage
+
+        return split_coverage(ds).get("warnings", [])
+    except Exception:  # noqa: BLE001 - coverage is advice; a dataset without a rig has none
+        return []

@@ -107,6 +107,21 @@ def _standardise(x: np.ndarray) -> np.ndarray:
     return np.where(good, (x - mu) / (sd if sd > 0 else 1.0), 0.0)
 
 
+FINE = 8
+"""The refinement samples the magnetic series this many times finer than the grid, once."""
+
+
+def _stretches(t: np.ndarray, gap_ns: float) -> list[tuple[int, int]]:
+    """``(first, last)`` times of the stretches of sorted ``t`` that gaps longer than ``gap_ns``
+    separate: the grid covers only these, so memory follows the data, not the time span."""
+    if len(t) == 0:
+        return []
+    cut = np.flatnonzero(np.diff(t) > gap_ns)
+    starts = np.r_[0, cut + 1]
+    ends = np.r_[cut, len(t) - 1]
+    return [(int(t[i]), int(t[j])) for i, j in zip(starts, ends, strict=True)]
+
+
 def correlate_offset(
     t_a: np.ndarray,
     a: np.ndarray,
@@ -118,33 +133,69 @@ def correlate_offset(
 ) -> tuple[float, float]:
     """Offset (ns) maximising corr(a(t), b(t + offset)) and the normalised peak value.
 
-    ``a`` is on the tracker clock, ``b`` on the magnetic clock. Coarse FFT on a grid, then a
-    golden-section search of the continuous-time correlation around the peak.
+    ``a`` is on the tracker clock, ``b`` on the magnetic clock. Coarse FFT on a grid (per stretch
+    of data: a gap longer than twice the search range splits the log, so a log with a day-long
+    gap costs what its data cost), then a golden-section search of the continuous-time
+    correlation in a window of three grid steps around the peak, on the magnetic series sampled
+    once, :data:`FINE` times finer than the grid, and a last search within one fine step that
+    evaluates it exactly (a few whole-log interpolations instead of one per trial shift).
     """
     a_ok, b_ok = np.isfinite(a), np.isfinite(b)
     if a_ok.sum() < 16 or b_ok.sum() < 16:
         raise ValueError("too few samples with motion to correlate")
-    t0 = max(t_a[a_ok][0], t_b[b_ok][0] - max_offset_s * 1e9)
-    t1 = min(t_a[a_ok][-1], t_b[b_ok][-1] + max_offset_s * 1e9)
     h = grid_s * 1e9
-    grid = np.arange(t0, t1, h)
-    if len(grid) < 32:
-        raise ValueError("streams overlap too little in time to correlate")
-    # a on the grid; NaN (gaps) contribute nothing after standardising
-    ag = _standardise(_interp_nan(grid, t_a, a))
     m = int(np.ceil(max_offset_s / grid_s))
-    gb = t0 - m * h + np.arange(len(grid) + 2 * m) * h  # b's grid covers every trial shift
-    bg = _standardise(_interp_nan(gb, t_b, b))
-    nfft = 1 << int(np.ceil(np.log2(len(gb) + len(grid))))
-    corr = np.fft.irfft(np.conj(np.fft.rfft(ag, nfft)) * np.fft.rfft(bg, nfft), nfft)[: 2 * m + 1]
-    # corr[j] = sum_t a(t) b(t + (j - m) h)
+    tb_lo, tb_hi = t_b[b_ok][0] - max_offset_s * 1e9, t_b[b_ok][-1] + max_offset_s * 1e9
+    grids = []
+    for s0, s1 in _stretches(np.asarray(t_a[a_ok], np.int64), 2 * max_offset_s * 1e9):
+        g0, g1 = max(s0, tb_lo), min(s1, tb_hi)
+        if g1 - g0 >= 32 * h:
+            grids.append(np.arange(g0, g1, h))
+    if sum(len(g) for g in grids) < 32:
+        raise ValueError("streams overlap too little in time to correlate")
+    # a on the grids; b on grids that cover every trial shift; NaN (gaps) count as zero after
+    # standardising (over all stretches together)
+    ag = _split_like(_standardise(np.concatenate([_interp_nan(g, t_a, a) for g in grids])), grids)
+    b_grids = [g[0] - m * h + np.arange(len(g) + 2 * m) * h for g in grids]
+    bg = _split_like(
+        _standardise(np.concatenate([_interp_nan(g, t_b, b) for g in b_grids])), b_grids
+    )
+    corr = np.zeros(2 * m + 1)
+    for ak, bk in zip(ag, bg, strict=True):
+        nfft = 1 << int(np.ceil(np.log2(len(bk) + len(ak))))
+        # corr[j] = sum_t a(t) b(t + (j - m) h)
+        corr += np.fft.irfft(np.conj(np.fft.rfft(ak, nfft)) * np.fft.rfft(bk, nfft), nfft)[
+            : 2 * m + 1
+        ]
     j = int(np.argmax(corr))
     coarse = (j - m) * h
-    norm = np.sqrt(np.sum(ag * ag) * np.sum(bg[m : m + len(grid)] ** 2)) or 1.0
+    norm = np.sqrt(
+        sum(float(np.sum(ak * ak)) for ak in ag)
+        * sum(float(np.sum(bk[m : m + len(ak)] ** 2)) for ak, bk in zip(ag, bg, strict=True))
+    )
+    norm = norm or 1.0
+    hf = h / FINE
+    fine = [
+        _interp_nan(g[0] - m * h + np.arange((len(g) + 2 * m) * FINE + 1) * hf, t_b, b)
+        for g in grids
+    ]
+    a_all = np.concatenate(ag)
 
     def neg_corr(off: float) -> float:
-        bb = _standardise(_interp_nan(grid + off, t_b, b))
-        return -float(np.dot(ag, bb))
+        # b(grid_j + off) = fine[FINE j + (off + m h) / hf], linear between the two neighbours;
+        # standardised over the shifted window, as the coarse correlation is
+        pos = (off + m * h) / hf
+        i0 = int(np.floor(pos))
+        f = pos - i0
+        parts = []
+        for ak, fk in zip(ag, fine, strict=True):
+            n = len(ak)
+            lo = fk[i0 : i0 + FINE * n : FINE]
+            hi = fk[i0 + 1 : i0 + 1 + FINE * n : FINE]
+            mix = (1 - f) * lo + f * hi
+            # at the edge of the data one neighbour is outside it: the other one is the value
+            parts.append(np.where(np.isnan(hi), lo, np.where(np.isnan(lo), hi, mix)))
+        return -float(np.dot(a_all, _standardise(np.concatenate(parts))))
 
     res = minimize_scalar(
         neg_corr,
@@ -153,7 +204,26 @@ def correlate_offset(
         options={"xatol": 1e3},
     )  # 1 µs
     best = float(res.x) if res.success else coarse
-    return best, float(-neg_corr(best) / norm)
+
+    def exact(off: float) -> float:
+        bb = _standardise(np.concatenate([_interp_nan(g + off, t_b, b) for g in grids]))
+        return float(np.dot(a_all, bb))
+
+    # the fine samples are exact only on their lattice: the last step, within one lattice step
+    # of the best, evaluates the correlation exactly (a few evaluations, not the whole search)
+    res = minimize_scalar(
+        lambda off: -exact(off),
+        bounds=(best - hf, best + hf),
+        method="bounded",
+        options={"xatol": 1e4},
+    )  # 10 µs
+    if res.success and -res.fun >= exact(best):
+        best = float(res.x)
+    return best, exact(best) / norm
+
+
+def _split_like(values: np.ndarray, parts: list[np.ndarray]) -> list[np.ndarray]:
+    return np.split(values, np.cumsum([len(p) for p in parts])[:-1])
 
 
 def _interp_nan(tq: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:

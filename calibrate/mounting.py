@@ -207,7 +207,13 @@ class ZeroMeanSpline:
     """
 
     def __init__(self, t_s: np.ndarray, knot_s: float, *, taper: bool = True):
+        # a gap longer than two knots is shortened to two: the error on either side is unrelated
+        # anyway, and knots then follow the data, not the time span (a day-long gap would
+        # otherwise ask for 86,400 knots)
         t = np.asarray(t_s, float)
+        dt = np.diff(t)
+        if len(dt) and np.any(dt > 2 * knot_s):
+            t = t[0] + np.r_[0.0, np.cumsum(np.minimum(dt, 2 * knot_s))]
         t0, t1 = t.min(), t.max()
         nk = max(int(np.ceil((t1 - t0) / knot_s)), 1)
         inner = np.linspace(t0, t1, nk + 1)

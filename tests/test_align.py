@@ -219,12 +219,20 @@ def test_by_log_split_in_parallel_and_deterministic(short_logs: list[Path], tmp_
     assert (
         len(cal["logs"]) == 3 and not cal["combined"]["consistent"]
     )  # three seeds, three mountings
-    # same logs in another order, one worker, reusing the calibration: the same dataset
+    # source logs keep the command-line order
+    assert [s["path"] for s in ds.info["source_logs"]] == [str(p) for p in short_logs]
+    # same logs in another order, one worker, reusing the calibration: each log's rows and split
+    # are the same (only their position in the dataset follows the new order)
     ds2, cal2 = align_logs(
         list(reversed(short_logs)), tmp_path / "b", split="by-log", workers=1, calibration=cal
     )
-    pd.testing.assert_frame_equal(ds.frames, ds2.frames)
-    assert [e["clock"] for e in cal2["logs"]] == [e["clock"] for e in cal["logs"]]
+    assert [s["path"] for s in ds2.info["source_logs"]] == [str(p) for p in reversed(short_logs)]
+    for i, path in enumerate(short_logs):
+        j = len(short_logs) - 1 - i
+        a = ds.frames[ds.frames["log_index"] == i].drop(columns=["log_index", "episode_index"])
+        b = ds2.frames[ds2.frames["log_index"] == j].drop(columns=["log_index", "episode_index"])
+        pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True))
+    assert [e["clock"] for e in cal2["logs"]] == [e["clock"] for e in reversed(cal["logs"])]
     assert ds.stats == ds2.stats
     # stats come from the train split only
     train = ds.split("train")
@@ -247,7 +255,10 @@ def test_align_cli_truncated_and_reuse_of_calibration(tmp_path: Path) -> None:
         assert key in entry["mounting"]
 
     out = tmp_path / "ds"
-    res = run_cli("align", trunc, "--calibration", cal_path, "-o", out, "--guard-s", "0.5")
+    res = run_cli(
+        "align", trunc, "--calibration", cal_path, "-o", out, "--guard-s", "0.5",
+        "--split", "contiguous",
+    )  # fmt: skip
     assert res.returncode == 0, res.stderr
     ds = load_dataset(out)
     recovered = read_log(trunc, topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC)
@@ -404,7 +415,7 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
             "align",
             "--split",
             "random",
-        ): "Invalid value for '--split': 'random' is not one of 'contiguous', 'by-log'",
+        ): "Invalid value for '--split': 'random' is not one of 'auto', 'contiguous', 'interleaved', 'by-log'",
     }
     for (command, *opts), needle in cases.items():
         r = cli(capsys, command, trunc, *opts, "-o", tmp_path / f"out-{command}")

@@ -1,0 +1,248 @@
+"""Is a calibration right for this log? Checks of a mounting applied to a log it did not come from.
+
+A rig's mounting changes whenever a tracker is taken off and put back (and the simulated rig draws
+new mountings per seed), so a calibration from another session can put the ground truth tens of
+degrees off without anything looking wrong. Three checks, each against what the calibration's own
+log showed, so no threshold is a constant of our simulator:
+
+* **residuals**: the joint angles the mounting gives, against the robot's response to the
+  commanded targets (delay and lag from the calibration): their median geodesic residual;
+* **limits**: the share of ground-truth poses outside the joint's limits (by more than a few
+  degrees: tracking error and overshoot);
+* **field consistency**: the calibrating log's field as a smooth function of the joint
+  orientation (:class:`FieldModel`, a low-degree Chebyshev polynomial stored in the calibration),
+  evaluated at this log's ground truth: with the right mounting it predicts the readings to within
+  its own misfit, with a wrong one it does not.
+
+A check fails ("refuse") when this log is far beyond the calibration's own figure, and warns when
+it is moderately beyond; :func:`check_mounting` says which, with the figures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .interp import nominal_period_ns, slerp
+
+FIELD_MODEL_DEGREE = 4
+FIELD_MODEL_SAMPLES = 20_000
+LIMIT_TOLERANCE_DEG = 3.0
+"""Poses this far beyond the limits still count as inside (tracking error, overshoot)."""
+REFUSE_RATIO, WARN_RATIO = 3.0, 1.5
+"""A figure this many times the calibration's own (plus its floor) refuses / warns."""
+
+
+def orientation_at(
+    truth_t_ns: np.ndarray,
+    truth_quat: np.ndarray,
+    truth_valid: np.ndarray,
+    t_ns: np.ndarray,
+    entry: dict[str, Any],
+    max_gap_periods: float,
+) -> tuple[Rotation, np.ndarray]:
+    """The joint orientation ``X⁻¹ · R_rel · Y⁻¹`` at magnetic sample times ``t_ns`` (sensor
+    clock) through the entry's clock offset and mounting, and where it is valid."""
+    offset = int(round(entry["clock"]["offset_ns"]))
+    tv, qv = truth_t_ns[truth_valid], truth_quat[truth_valid]
+    quat, ok = slerp(tv, qv, t_ns - offset, max_gap_periods * nominal_period_ns(truth_t_ns))
+    m = entry["mounting"]
+    x, y = Rotation.from_quat(m["mount_base_quat"]), Rotation.from_quat(m["mount_moving_quat"])
+    return x.inv() * Rotation.from_quat(quat) * y.inv(), ok
+
+
+@dataclass
+class FieldModel:
+    """The field of every sensor axis as a Chebyshev polynomial of the joint orientation (its
+    rotation vector about ``ref``, scaled into [-1, 1] by ``centre``/``scale``)."""
+
+    ref_quat: list[float]
+    centre: list[float]
+    scale: list[float]
+    degree: int
+    coef: list[list[float]]  # (terms, S * 3)
+    rms_mT: float  # its misfit on the log it was fitted to
+
+    @classmethod
+    def fit(cls, rot: Rotation, field_mT: np.ndarray, ok: np.ndarray) -> FieldModel | None:
+        from .clock import chebyshev_features, n_terms
+
+        use = np.flatnonzero(ok.all(axis=1))
+        if len(use) < 20 * n_terms(FIELD_MODEL_DEGREE):
+            return None
+        use = use[np.linspace(0, len(use) - 1, min(len(use), FIELD_MODEL_SAMPLES)).astype(int)]
+        r = rot[use]
+        ref = r.mean()
+        u = (ref.inv() * r).as_rotvec()
+        centre = 0.5 * (u.max(axis=0) + u.min(axis=0))
+        scale = np.maximum(0.5 * (u.max(axis=0) - u.min(axis=0)), 1e-6) * 1.05
+        phi = chebyshev_features(np.clip((u - centre) / scale, -1, 1), FIELD_MODEL_DEGREE)
+        y = field_mT[use].reshape(len(use), -1).astype(np.float64)
+        coef, *_ = np.linalg.lstsq(phi, y, rcond=None)
+        rms = float(np.sqrt(np.mean((phi @ coef - y) ** 2)))
+        return cls(
+            ref.as_quat().tolist(),
+            centre.tolist(),
+            scale.tolist(),
+            FIELD_MODEL_DEGREE,
+            coef.tolist(),
+            rms,
+        )
+
+    def residual_rms(self, rot: Rotation, field_mT: np.ndarray, ok: np.ndarray) -> float | None:
+        """RMS (mT) of the readings about the model at orientations ``rot``, over the poses inside
+        the range it was fitted on; ``None`` without enough of them."""
+        from .clock import chebyshev_features
+
+        use = np.flatnonzero(ok.all(axis=1))
+        if len(use) < 100:
+            return None
+        use = use[np.linspace(0, len(use) - 1, min(len(use), FIELD_MODEL_SAMPLES)).astype(int)]
+        u = (Rotation.from_quat(self.ref_quat).inv() * rot[use]).as_rotvec()
+        uc = (u - np.asarray(self.centre)) / np.asarray(self.scale)
+        inside = np.all(np.abs(uc) <= 1, axis=1)  # no extrapolation: only poses it was fitted on
+        if inside.sum() < 100:
+            return None
+        use, uc = use[inside], uc[inside]
+        pred = chebyshev_features(uc, self.degree) @ np.asarray(self.coef)
+        y = field_mT[use].reshape(len(use), -1).astype(np.float64)
+        return float(np.sqrt(np.mean((pred - y) ** 2)))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> FieldModel | None:
+        try:
+            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+        except (KeyError, TypeError):
+            return None
+
+
+def outside_limits_percent(q: np.ndarray, limits: Any) -> float | None:
+    """Share (percent) of joint-angle rows outside the limits by more than
+    :data:`LIMIT_TOLERANCE_DEG`; ``None`` without limits or rows."""
+    if limits is None or len(q) == 0:
+        return None
+    inside = limits.contains(q, tol=np.radians(LIMIT_TOLERANCE_DEG))
+    return 100.0 * float(1 - np.mean(inside))
+
+
+def raw_residual_deg(
+    t_trk_ns: np.ndarray,
+    joint: Rotation,
+    t_cmd_ns: np.ndarray | None,
+    q_cmd: np.ndarray | None,
+    robot: dict[str, Any] | None,
+    euler: str,
+) -> float | None:
+    """Median geodesic angle (deg) between the joint orientations and the robot's response to its
+    targets (the calibration's delay and lag), tracking error included."""
+    if t_cmd_ns is None or q_cmd is None or not robot or len(t_trk_ns) == 0:
+        return None
+    from .mounting import robot_response
+
+    inside = t_trk_ns >= t_cmd_ns[0]
+    if inside.sum() < 100:
+        return None
+    model = robot_response(
+        t_cmd_ns, q_cmd, t_trk_ns[inside], float(robot["delay_s"]), float(robot["tau_s"])
+    )
+    ang = (Rotation.from_euler(euler, model).inv() * joint[inside]).magnitude()
+    return float(np.degrees(np.median(ang)))
+
+
+def own_figures(
+    data: Any, entry: dict[str, Any], euler: str, limits: Any, max_gap_periods: float
+) -> dict[str, Any]:
+    """The figures a calibration records about its own log, for checks on other logs."""
+    truth = data.truth
+    rot, ok = orientation_at(
+        truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, max_gap_periods
+    )
+    model = FieldModel.fit(rot[ok], data.field_mT[ok], data.readings.ok[ok])
+    trk = _tracker_joint(truth, entry)
+    return {
+        "field_model": model.to_dict() if model else None,
+        "outside_limits_percent": outside_limits_percent(rot[ok].as_euler(euler), limits),
+        "raw_residual_median_deg": raw_residual_deg(
+            truth.t_ns[truth.valid],
+            trk,
+            data.target_t_ns,
+            data.target_q,
+            entry.get("robot_response"),
+            euler,
+        ),
+    }
+
+
+def _tracker_joint(truth: Any, entry: dict[str, Any]) -> Rotation:
+    m = entry["mounting"]
+    x, y = Rotation.from_quat(m["mount_base_quat"]), Rotation.from_quat(m["mount_moving_quat"])
+    return x.inv() * Rotation.from_quat(truth.quat[truth.valid]) * y.inv()
+
+
+def check_mounting(
+    data: Any,
+    entry: dict[str, Any],
+    reference: dict[str, Any],
+    euler: str,
+    limits: Any,
+    max_gap_periods: float,
+) -> dict[str, Any]:
+    """Check the mounting in ``entry`` (from another log's calibration, whose own figures are
+    ``reference``) against this log. Returns the figures and a ``verdict``: ``ok``, ``warn`` or
+    ``refuse``, with ``reasons`` in words."""
+    truth = data.truth
+    rot, ok = orientation_at(
+        truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, max_gap_periods
+    )
+    out: dict[str, Any] = {"verdict": "ok", "reasons": []}
+
+    def judge(name: str, here: float | None, own: float | None, floor: float, unit: str) -> None:
+        out[name] = {"this_log": here, "calibration_log": own}
+        if here is None or own is None:
+            return
+        refuse, warn = REFUSE_RATIO * own + floor, WARN_RATIO * own + floor / 2
+        verdict = "refuse" if here > refuse else "warn" if here > warn else "ok"
+        if verdict != "ok":
+            out["reasons"].append(
+                f"{name.replace('_', ' ')} {here:.2f}{unit} against {own:.2f}{unit} on the "
+                "calibration's own log"
+            )
+        if verdict == "refuse" or (verdict == "warn" and out["verdict"] == "ok"):
+            out["verdict"] = verdict
+
+    model = FieldModel.from_dict(reference.get("field_model"))
+    if model is not None and ok.any():
+        here = model.residual_rms(rot[ok], data.field_mT[ok], data.readings.ok[ok])
+        judge("field_misfit", here, model.rms_mT, 2 * float(np.nanmedian(_noise(data))), " mT")
+    judge(
+        "outside_limits",
+        outside_limits_percent(rot[ok].as_euler(euler), limits) if ok.any() else None,
+        reference.get("outside_limits_percent"),
+        5.0,
+        " %",
+    )
+    judge(
+        "target_residual",
+        raw_residual_deg(
+            truth.t_ns[truth.valid],
+            _tracker_joint(truth, entry),
+            data.target_t_ns,
+            data.target_q,
+            reference.get("robot_response"),
+            euler,
+        ),
+        reference.get("raw_residual_median_deg"),
+        2.0,
+        "°",
+    )
+    return out
+
+
+def _noise(data: Any) -> np.ndarray:
+    return np.asarray(data.readings.figures.noise_mT, np.float64)
