@@ -227,7 +227,7 @@ def test_by_log_split_in_parallel_and_deterministic(short_logs: list[Path], tmp_
         list(reversed(short_logs)), tmp_path / "b", split="by-log", workers=1, calibration=cal
     )
     assert [s["path"] for s in ds2.info["source_logs"]] == [str(p) for p in reversed(short_logs)]
-    for i, path in enumerate(short_logs):
+    for i in range(len(short_logs)):
         j = len(short_logs) - 1 - i
         a = ds.frames[ds.frames["log_index"] == i].drop(columns=["log_index", "episode_index"])
         b = ds2.frames[ds2.frames["log_index"] == j].drop(columns=["log_index", "episode_index"])
@@ -415,7 +415,8 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
             "align",
             "--split",
             "random",
-        ): "Invalid value for '--split': 'random' is not one of 'auto', 'contiguous', 'interleaved', 'by-log'",
+        ): "Invalid value for '--split': 'random' is not one of 'auto', 'contiguous', "
+        "'interleaved', 'by-log'",
     }
     for (command, *opts), needle in cases.items():
         r = cli(capsys, command, trunc, *opts, "-o", tmp_path / f"out-{command}")
