@@ -312,15 +312,28 @@ def _check_given(
 def reference_figures(cal: dict[str, Any]) -> dict[str, Any]:
     """What a calibration recorded about its own logs, to check its mounting elsewhere: the first
     estimated entry's field model, the largest residual and share outside the limits (the most
-    lenient), and its robot response."""
+    lenient), and its robot response. A version-1 file recorded no checks: its residual is taken
+    from the mounting fit (p95 plus the tracking error), and the rest is not checked."""
     est = [
         e
         for e in cal.get("logs", [])
-        if isinstance(e, dict) and isinstance(e.get("checks"), dict) and "robot_response" in e
+        if isinstance(e, dict) and "robot_response" in e and isinstance(e.get("mounting"), dict)
     ]
     if not est:
         return {}
-    checks = [e["checks"] for e in est]
+    checks = []
+    for e in est:
+        c = e.get("checks")
+        if isinstance(c, dict):
+            checks.append(c)
+        else:
+            m = e["mounting"]
+            fallback = None
+            if isinstance(m.get("residual_p95_deg"), int | float):
+                fallback = float(m["residual_p95_deg"]) + max(
+                    m.get("tracking_error_rms_deg") or [0]
+                )
+            checks.append({"raw_residual_median_deg": fallback})
 
     def most(key: str) -> float | None:
         vals = [c.get(key) for c in checks if isinstance(c.get(key), int | float)]

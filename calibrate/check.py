@@ -10,9 +10,9 @@ log showed, so no threshold is a constant of our simulator:
 * **limits**: the share of ground-truth poses outside the joint's limits (by more than a few
   degrees: tracking error and overshoot);
 * **field consistency**: the calibrating log's field as a smooth function of the joint
-  orientation (:class:`FieldModel`, a low-degree Chebyshev polynomial stored in the calibration),
-  evaluated at this log's ground truth: with the right mounting it predicts the readings to within
-  its own misfit, with a wrong one it does not.
+  orientation (:class:`FieldModel`, stored in the calibration), evaluated at this log's ground
+  truth near the poses it was fitted on: with the right mounting it predicts this log's readings
+  about as well as its own, with a wrong one it does not.
 
 A check fails ("refuse") when this log is far beyond the calibration's own figure, and warns when
 it is moderately beyond; :func:`check_mounting` says which, with the figures.
@@ -29,7 +29,11 @@ from scipy.spatial.transform import Rotation
 from .interp import nominal_period_ns, slerp
 
 FIELD_MODEL_DEGREE = 4
-FIELD_MODEL_SAMPLES = 20_000
+FIELD_FIT_SAMPLES = 20_000
+FIELD_MODEL_POSES = 500
+"""Poses of the calibrating log kept in the calibration file (where its field model holds)."""
+FIELD_MATCH_DEG = 5.0
+"""The field model is trusted within this angle of a pose it was fitted on."""
 LIMIT_TOLERANCE_DEG = 3.0
 """Poses this far beyond the limits still count as inside (tracking error, overshoot)."""
 REFUSE_RATIO, WARN_RATIO = 3.0, 1.5
@@ -56,24 +60,28 @@ def orientation_at(
 
 @dataclass
 class FieldModel:
-    """The field of every sensor axis as a Chebyshev polynomial of the joint orientation (its
-    rotation vector about ``ref``, scaled into [-1, 1] by ``centre``/``scale``)."""
+    """The calibrating log's field as a smooth function of the joint orientation: per sensor axis a
+    Chebyshev polynomial of the orientation's rotation vector about ``ref_quat`` (scaled into
+    [-1, 1] by ``centre``/``scale``), with a sample of the poses it was fitted on. It is trusted
+    only within :data:`FIELD_MATCH_DEG` of those poses (a polynomial is wild where it saw no
+    data). ``misfit_mT`` is its median misfit on the calibrating log itself."""
 
     ref_quat: list[float]
     centre: list[float]
     scale: list[float]
     degree: int
     coef: list[list[float]]  # (terms, S * 3)
-    rms_mT: float  # its misfit on the log it was fitted to
+    poses: list[list[float]]  # (K, 4) sampled joint orientations it was fitted on
+    misfit_mT: float
 
     @classmethod
     def fit(cls, rot: Rotation, field_mT: np.ndarray, ok: np.ndarray) -> FieldModel | None:
         from .clock import chebyshev_features, n_terms
 
         use = np.flatnonzero(ok.all(axis=1))
-        if len(use) < 20 * n_terms(FIELD_MODEL_DEGREE):
+        if len(use) < 10 * n_terms(FIELD_MODEL_DEGREE):
             return None
-        use = use[np.linspace(0, len(use) - 1, min(len(use), FIELD_MODEL_SAMPLES)).astype(int)]
+        use = use[np.linspace(0, len(use) - 1, min(len(use), FIELD_FIT_SAMPLES)).astype(int)]
         r = rot[use]
         ref = r.mean()
         u = (ref.inv() * r).as_rotvec()
@@ -82,34 +90,42 @@ class FieldModel:
         phi = chebyshev_features(np.clip((u - centre) / scale, -1, 1), FIELD_MODEL_DEGREE)
         y = field_mT[use].reshape(len(use), -1).astype(np.float64)
         coef, *_ = np.linalg.lstsq(phi, y, rcond=None)
-        rms = float(np.sqrt(np.mean((phi @ coef - y) ** 2)))
-        return cls(
+        poses = r[np.linspace(0, len(r) - 1, min(len(r), FIELD_MODEL_POSES)).astype(int)]
+        model = cls(
             ref.as_quat().tolist(),
             centre.tolist(),
             scale.tolist(),
             FIELD_MODEL_DEGREE,
-            coef.tolist(),
-            rms,
+            np.round(coef, 6).tolist(),
+            np.round(poses.as_quat(), 6).tolist(),
+            float("nan"),
         )
+        model.misfit_mT = float(np.median(np.sqrt(np.mean((phi @ coef - y) ** 2, axis=1))))
+        return model
 
-    def residual_rms(self, rot: Rotation, field_mT: np.ndarray, ok: np.ndarray) -> float | None:
-        """RMS (mT) of the readings about the model at orientations ``rot``, over the poses inside
-        the range it was fitted on; ``None`` without enough of them."""
+    def misfit(self, rot: Rotation, field_mT: np.ndarray, ok: np.ndarray) -> float | None:
+        """Median over usable readings within :data:`FIELD_MATCH_DEG` of a fitted pose of the RMS
+        (over sensor axes) of reading minus model (mT); ``None`` with fewer than 100 of them."""
+        from scipy.spatial import cKDTree
+
         from .clock import chebyshev_features
 
         use = np.flatnonzero(ok.all(axis=1))
         if len(use) < 100:
             return None
-        use = use[np.linspace(0, len(use) - 1, min(len(use), FIELD_MODEL_SAMPLES)).astype(int)]
-        u = (Rotation.from_quat(self.ref_quat).inv() * rot[use]).as_rotvec()
-        uc = (u - np.asarray(self.centre)) / np.asarray(self.scale)
-        inside = np.all(np.abs(uc) <= 1, axis=1)  # no extrapolation: only poses it was fitted on
-        if inside.sum() < 100:
+        use = use[np.linspace(0, len(use) - 1, min(len(use), FIELD_FIT_SAMPLES)).astype(int)]
+        q = np.asarray(self.poses, np.float64)
+        tree = cKDTree(np.concatenate([q, -q]))  # q and -q are one rotation
+        d, _ = tree.query(rot[use].as_quat(), distance_upper_bound=_chord(FIELD_MATCH_DEG))
+        near = np.isfinite(d)
+        if near.sum() < 100:
             return None
-        use, uc = use[inside], uc[inside]
+        use = use[near]
+        u = (Rotation.from_quat(self.ref_quat).inv() * rot[use]).as_rotvec()
+        uc = np.clip((u - np.asarray(self.centre)) / np.asarray(self.scale), -1, 1)
         pred = chebyshev_features(uc, self.degree) @ np.asarray(self.coef)
         y = field_mT[use].reshape(len(use), -1).astype(np.float64)
-        return float(np.sqrt(np.mean((pred - y) ** 2)))
+        return float(np.median(np.sqrt(np.mean((pred - y) ** 2, axis=1))))
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -117,9 +133,16 @@ class FieldModel:
     @classmethod
     def from_dict(cls, d: Any) -> FieldModel | None:
         try:
-            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
-        except (KeyError, TypeError):
+            m = cls(**{k: d[k] for k in cls.__dataclass_fields__})
+            np.asarray(m.poses, float).reshape(-1, 4)
+            return m
+        except (KeyError, TypeError, ValueError):
             return None
+
+
+def _chord(deg: float) -> float:
+    """Euclidean distance of unit quaternions ``deg`` apart: ``2 sin(θ / 4)``."""
+    return float(2 * np.sin(np.radians(deg) / 4))
 
 
 def outside_limits_percent(q: np.ndarray, limits: Any) -> float | None:
@@ -218,8 +241,8 @@ def check_mounting(
 
     model = FieldModel.from_dict(reference.get("field_model"))
     if model is not None and ok.any():
-        here = model.residual_rms(rot[ok], data.field_mT[ok], data.readings.ok[ok])
-        judge("field_misfit", here, model.rms_mT, 2 * float(np.nanmedian(_noise(data))), " mT")
+        here = model.misfit(rot[ok], data.field_mT[ok], data.readings.ok[ok])
+        judge("field_misfit", here, model.misfit_mT, 2 * float(np.nanmedian(_noise(data))), " mT")
     judge(
         "outside_limits",
         outside_limits_percent(rot[ok].as_euler(euler), limits) if ok.any() else None,
