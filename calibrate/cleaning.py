@@ -256,7 +256,8 @@ def learn_step(field_mT: np.ndarray, usable: np.ndarray) -> np.ndarray:
     for k in range(s):
         for a in range(3):
             dk = d[both[:, k], k, a]
-            scale = float(np.nanmax(np.abs(field_mT[:, k, a]))) if n else 0.0
+            col = np.abs(field_mT[:, k, a])
+            scale = float(np.nanmax(col)) if np.isfinite(col).any() else 0.0
             dk = dk[np.isfinite(dk) & (dk > max(1e-6 * scale, 1e-9))]  # float32 rounding
             if len(dk) < MIN_CHANGES:
                 continue
@@ -298,7 +299,9 @@ def learn_noise(
         sq = dk * dk
         cut = np.quantile(sq, 0.99, axis=0)
         trimmed = np.where(sq <= cut, sq, np.nan)
-        observed[k] = np.sqrt(np.nanmean(trimmed, axis=0) / 6)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an axis with nothing left: NaN
+            observed[k] = np.sqrt(np.nanmean(trimmed, axis=0) / 6)
     floor = np.fmax(observed, np.nan_to_num(step, nan=0.0) / np.sqrt(12.0))
     return floor, observed
 

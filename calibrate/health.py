@@ -244,6 +244,21 @@ def _spike_pass(
     scale_window: int,
 ) -> np.ndarray:
     """One pass of the test on ``x`` ``(N, C)``; medians and scales from ``basis``."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a sensor with no usable reading: NaN
+        return _spike_test(x, basis, sigmas, floor, window, scale_window)
+
+
+def _spike_test(
+    x: np.ndarray,
+    basis: np.ndarray,
+    sigmas: float,
+    floor: np.ndarray,
+    window: int,
+    scale_window: int,
+) -> np.ndarray:
     c = x.shape[1]
     # 1) distance from a running median of the neighbours (a median ignores one outlier)
     med = running_median(basis, window, everywhere=True)

@@ -304,3 +304,25 @@ def test_outputs_are_whole_or_absent(sessions, tmp_path: Path, capsys, monkeypat
     for command in ("align", "calibrate"):
         r = cli(capsys, command, sessions["a"], "-o", tmp_path / "file" / "x")
         assert r.code == 2 and "is a file, not a folder" in r.error_line
+
+
+def test_cheap_checks_come_before_reading_any_log(tmp_path: Path, capsys, monkeypatch) -> None:
+    """--split by-log's log count, the options and the output path are refused before any log is
+    read (a log that does not exist is never opened)."""
+    import joint_calib.calibrate.logs as logs
+
+    def never(*args, **kwargs):
+        raise AssertionError("a log was read before the cheap checks")
+
+    monkeypatch.setattr(logs, "read_log", never)
+    missing = tmp_path / "nowhere.mcap"
+    for args, needle in (
+        (("--split", "by-log"), "--split by-log needs at least 3 logs for the non-zero fractions"),
+        (("--block-s", "0"), "--block-s 0.0: expected > 0 seconds"),
+        (("--fractions", "0.5,0.5,nan"), "--fractions '0.5,0.5,nan': expected three"),
+    ):
+        r = cli(capsys, "align", missing, *args, "-o", tmp_path / "ds")
+        assert r.code == 2 and needle in r.error_line, r.err
+    (tmp_path / "file").write_text("")
+    r = cli(capsys, "align", missing, "-o", tmp_path / "file" / "ds")
+    assert r.code == 2 and "is a file, not a folder" in r.error_line

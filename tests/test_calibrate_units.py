@@ -37,6 +37,7 @@ from joint_calib.calibrate.mounting import (
 )
 from joint_calib.calibrate.readings import episodes
 from joint_calib.calibrate.readings import held_targets as targets_at
+from joint_calib.calibrate.splits import interleave_pattern, log_split_kind, split_interleaved
 from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
 from joint_calib.errors import DatasetError
 from joint_calib.rig import load_rig
@@ -380,6 +381,64 @@ def test_contiguous_splits_leave_a_guard_between_splits(train, val, guard, durat
     seq = [order[x] for x in labels if x != "guard"]
     assert seq == sorted(seq)
     assert np.array_equal(labels, split_contiguous(t, (train, val, test), guard))  # deterministic
+
+
+def _min_gap_between_splits(t_s: np.ndarray, labels: np.ndarray) -> float:
+    """Smallest time between two rows of different (non-guard) splits: for time-ordered rows it is
+    attained by two neighbours once the guard rows are taken out."""
+    keep = labels != "guard"
+    t, lab = t_s[keep], labels[keep]
+    change = lab[1:] != lab[:-1]
+    return float(np.min(np.diff(t)[change])) if change.any() else np.inf
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    fractions=st.sampled_from([(0.7, 0.15, 0.15), (0.6, 0.2, 0.2), (0.8, 0.2, 0.0), (0.5, 0, 0.5)]),
+    guard=st.floats(0.0, 2.0),
+    block=st.floats(0.5, 10.0),
+    duration=st.floats(5, 200),
+    rate=st.floats(5, 120),
+    jitter=st.floats(0, 0.9),
+    gap_at=st.floats(0, 1),
+    gap_s=st.sampled_from([0.0, 3.0, 1e6]),
+    seed=st.integers(0, 1000),
+)
+def test_interleaved_splits_cannot_leak(
+    fractions, guard, block, duration, rate, jitter, gap_at, gap_s, seed
+):
+    """Any train row and any val/test row of a log are at least the guard apart, whatever the
+    rate, jitter, block length or gaps (a day-long one included), and the labels are the same
+    every time."""
+    rng = np.random.default_rng(seed)
+    t = np.cumsum(rng.uniform(1 - jitter, 1 + jitter, int(duration * rate)) / rate)
+    t[t > gap_at * duration] += gap_s
+    t_ns = (T0 + t * 1e9).astype(np.int64)
+    labels = split_interleaved(t_ns, fractions, guard, block)
+    assert _min_gap_between_splits(t_ns / 1e9, labels) >= guard - 1e-6
+    assert np.array_equal(labels, split_interleaved(t_ns, fractions, guard, block))
+    assert set(labels) <= {"train", "val", "test", "guard"}
+    for k, name in enumerate(("train", "val", "test")):
+        if fractions[k] == 0:
+            assert not (labels == name).any()
+
+
+def test_interleaved_blocks_spread_every_split_over_the_log():
+    pattern = interleave_pattern(40, (0.7, 0.15, 0.15))
+    counts = np.bincount(pattern, minlength=3)
+    assert counts.tolist() == [28, 6, 6]  # the shares, block for block
+    # val and test blocks are spread out: each quarter of the log has some of both
+    for quarter in np.array_split(pattern, 4):
+        assert {1, 2} <= set(quarter.tolist())
+    # on a 60 s log with 5 s blocks: every split is in the first and in the second half
+    t = (T0 + np.arange(0, 60, 1 / 65) * 1e9).astype(np.int64)
+    labels = split_interleaved(t, (0.7, 0.15, 0.15), 1.0, 5.0)
+    for half in np.array_split(labels, 2):
+        assert {"train", "val", "test"} <= set(half.tolist())
+    # --split auto: interleaved for a short log, contiguous for a long one
+    assert log_split_kind("auto", 60) == "interleaved"
+    assert log_split_kind("auto", 600) == "contiguous"
+    assert log_split_kind("contiguous", 60) == "contiguous"
 
 
 def test_split_by_log_is_deterministic_and_fills_every_split():
