@@ -525,18 +525,18 @@ def clean_readings(
     missing = ~finite | (status & SENSOR_MISSING).astype(bool)
     motion = speed if speed is not None else _field_speed(t_ns, field_mT, finite)
 
-    # figures learned from the readings that show no fault a driver or a value can tell
+    # ---- the step, from the readings that show no fault a driver or a value can tell
     plain = finite & ~missing & ((status & np.uint32(KNOWN_STATUS)) == 0)
     step = learn_step(field_mT, plain)
     given_step = settings.per_sensor("step_mT", s)
     if given_step is not None:
         step = np.repeat(given_step[:, None], 3, axis=1)
-    sensor_step = _sensor_step(step, facts.lsb_mT)
+    codes = [error_value_candidates(facts, st) for st in _sensor_step(step, facts.lsb_mT)]
 
+    # ---- faults a value shows: error value, saturation, a dead sensor
     err = np.zeros((n, s), bool)
-    thresholds: dict[str, Any] = {"settings": settings.to_dict(), "sensors": []}
     for k in range(s):
-        for lsb, mode in error_value_candidates(facts, sensor_step[k]):
+        for lsb, mode in codes[k]:
             err[:, k] |= sensors.error_value_mask(field_mT[:, k], lsb, mode)  # type: ignore[arg-type]
     err |= (status & SENSOR_ERROR_VALUE).astype(bool)
     sat = saturated_mask(field_mT, facts.range_mT, facts.lsb_mT) & ~err
@@ -547,6 +547,7 @@ def clean_readings(
     flags[err] |= FLAG_ERROR_VALUE
     flags[sat] |= FLAG_SATURATED
 
+    # ---- noise floor and update rate, from the readings that are left
     usable_for_noise = plain & ~err & ~sat & ~missing
     still = still_mask(motion)
     noise, observed = learn_noise(field_mT, usable_for_noise, still, step)
@@ -554,50 +555,13 @@ def clean_readings(
     if given_noise is not None:
         noise = np.repeat(given_noise[:, None], 3, axis=1)
     rate = learn_rate(t_ns, field_mT, usable_for_noise, frame_counter, motion)
-    moving = ~still
 
-    # frozen: the counter where it counts, else runs implausible while the joint moves
-    counted = _has_counter(frame_counter, s)
-    frozen = (status & SENSOR_FROZEN).astype(bool)
-    min_runs = np.full(s, NO_RUN)
-    for k in range(s):
-        if dead[k]:
-            rule: dict[str, Any] = {"rule": "not judged: the sensor is missing"}
-        elif counted[k]:
-            fc = np.asarray(frame_counter)[:, k]
-            stuck = np.r_[False, fc[1:] == fc[:-1]] & finite[:, k]
-            frozen[:, k] |= stuck
-            rule = {"rule": "frame counter did not advance"}
-        else:
-            fz, min_runs[k], rule = frozen_runs(
-                field_mT[:, k],
-                finite[:, k] & ~err[:, k] & ~sat[:, k],
-                moving,
-                step[k],
-                noise[k],
-                settings.frozen_false_runs,
-            )
-            frozen[:, k] |= fz
-        thresholds["sensors"].append(
-            {
-                "sensor": k,
-                "missing": dead_why[k],
-                "frozen": rule,
-                "error_value_mT": [
-                    round(sensors.error_value_mT(lsb, mode), 4)  # type: ignore[arg-type]
-                    for lsb, mode in error_value_candidates(facts, sensor_step[k])
-                ],
-                "saturation_mT": round(float(facts.range_mT), 4),
-                "observed_noise_mT": [
-                    None if not np.isfinite(v) else round(v, 5) for v in observed[k]
-                ],
-            }
-        )
+    # ---- frozen, then spikes among what is still usable
+    frozen, min_runs, rules = _frozen(
+        field_mT, status, frame_counter, finite & ~err & ~sat, dead, ~still, step, noise, settings
+    )
     flags[frozen & ~missing] |= FLAG_FROZEN
     flags[(status & ~np.uint32(KNOWN_STATUS)).astype(bool)] |= FLAG_DRIVER
-
-    # spikes, against the local robust scale, never below a few learned steps nor below
-    # ``spike_sigmas`` noise floors
     floor = np.fmax(
         settings.spike_min_steps * np.nan_to_num(step, nan=facts.lsb_mT),
         settings.spike_sigmas * np.nan_to_num(noise, nan=facts.lsb_mT / np.sqrt(12.0)),
@@ -612,25 +576,96 @@ def clean_readings(
         scale_window=window,
     )
     flags[spikes & usable] |= FLAG_SPIKE
-    for k, entry in enumerate(thresholds["sensors"]):
-        entry["spike_floor_mT"] = [round(float(v), 5) for v in floor[k]]
-        entry["spike_sigmas"] = settings.spike_sigmas
-    thresholds["spike_scale_window"] = int(window)
-    thresholds["speed_source"] = "the joint's motion" if speed is not None else "the field itself"
+
+    thresholds = _thresholds(settings, facts, dead_why, rules, codes, observed, floor)
+    thresholds.update(
+        spike_scale_window=int(window),
+        speed_source="the joint's motion" if speed is not None else "the field itself",
+    )
+    overridden = given_step is not None or given_noise is not None
     figures = SensorFigures(
         step_mT=step,
         noise_mT=noise,
         rate_hz=rate,
-        source="learned from the log"
-        + (
-            f" ({settings.source} overrides)"
-            if given_step is not None or given_noise is not None
-            else ""
-        ),
+        source="learned from the log" + (f" ({settings.source} overrides)" if overridden else ""),
         frozen_run=min_runs,
         missing=dead,
     )
     return Cleaning(MagneticFlags(flags), figures, thresholds)
+
+
+def _thresholds(
+    settings: HealthSettings,
+    facts: Any,
+    dead_why: list[str | None],
+    rules: list[dict[str, Any]],
+    codes: list[list[tuple[float, str]]],
+    observed: np.ndarray,
+    floor: np.ndarray,
+) -> dict[str, Any]:
+    """What the cleaning used, per sensor (``info``, ``meta/info.json``)."""
+
+    def rounded(values: np.ndarray, digits: int) -> list[float | None]:
+        return [None if not np.isfinite(v) else round(float(v), digits) for v in values]
+
+    return {
+        "settings": settings.to_dict(),
+        "sensors": [
+            {
+                "sensor": k,
+                "missing": dead_why[k],
+                "frozen": rules[k],
+                "error_value_mT": [
+                    round(sensors.error_value_mT(lsb, mode), 4)  # type: ignore[arg-type]
+                    for lsb, mode in codes[k]
+                ],
+                "saturation_mT": round(float(facts.range_mT), 4),
+                "observed_noise_mT": rounded(observed[k], 5),
+                "spike_floor_mT": rounded(floor[k], 5),
+                "spike_sigmas": settings.spike_sigmas,
+            }
+            for k in range(len(rules))
+        ],
+    }
+
+
+def _frozen(
+    field_mT: np.ndarray,
+    status: np.ndarray,
+    frame_counter: np.ndarray | None,
+    eligible: np.ndarray,
+    dead: np.ndarray,
+    moving: np.ndarray,
+    step: np.ndarray,
+    noise: np.ndarray,
+    settings: HealthSettings,
+) -> tuple[np.ndarray, np.ndarray, list[dict[str, Any]]]:
+    """Frozen readings per sensor: the counter where it counts, else implausible runs; the
+    shortest run flagged on its length alone (per sensor), and the rule each sensor got."""
+    n, s, _ = field_mT.shape
+    counted = _has_counter(frame_counter, s)
+    frozen = (status & SENSOR_FROZEN).astype(bool)
+    min_runs = np.full(s, NO_RUN)
+    rules: list[dict[str, Any]] = []
+    for k in range(s):
+        if dead[k]:
+            rules.append({"rule": "not judged: the sensor is missing"})
+        elif counted[k]:
+            fc = np.asarray(frame_counter)[:, k]
+            frozen[:, k] |= np.r_[False, fc[1:] == fc[:-1]] & np.isfinite(field_mT[:, k]).all(-1)
+            rules.append({"rule": "frame counter did not advance"})
+        else:
+            fz, min_runs[k], rule = frozen_runs(
+                field_mT[:, k],
+                eligible[:, k],
+                moving,
+                step[k],
+                noise[k],
+                settings.frozen_false_runs,
+            )
+            frozen[:, k] |= fz
+            rules.append(rule)
+    return frozen, min_runs, rules
 
 
 def _sensor_step(step: np.ndarray, fallback: float) -> np.ndarray:

@@ -174,6 +174,29 @@ def correlate_offset(
         * sum(float(np.sum(bk[m : m + len(ak)] ** 2)) for ak, bk in zip(ag, bg, strict=True))
     )
     norm = norm or 1.0
+    best = _refine(grids, ag, t_b, b, coarse, h, m)
+    return best, _exact_correlation(grids, ag, t_b, b, best) / norm
+
+
+def _exact_correlation(
+    grids: list[np.ndarray], ag: list[np.ndarray], t_b: np.ndarray, b: np.ndarray, off: float
+) -> float:
+    bb = _standardise(np.concatenate([_interp_nan(g + off, t_b, b) for g in grids]))
+    return float(np.dot(np.concatenate(ag), bb))
+
+
+def _refine(
+    grids: list[np.ndarray],
+    ag: list[np.ndarray],
+    t_b: np.ndarray,
+    b: np.ndarray,
+    coarse: float,
+    h: float,
+    m: int,
+) -> float:
+    """The continuous-time correlation's peak within ±1.5 grid steps of ``coarse``: a
+    golden-section search on the magnetic series sampled once :data:`FINE` times finer than the
+    grid, then one within a fine step that evaluates the correlation exactly."""
     hf = h / FINE
     fine = [
         _interp_nan(g[0] - m * h + np.arange((len(g) + 2 * m) * FINE + 1) * hf, t_b, b)
@@ -206,8 +229,7 @@ def correlate_offset(
     best = float(res.x) if res.success else coarse
 
     def exact(off: float) -> float:
-        bb = _standardise(np.concatenate([_interp_nan(g + off, t_b, b) for g in grids]))
-        return float(np.dot(a_all, bb))
+        return _exact_correlation(grids, ag, t_b, b, off)
 
     # the fine samples are exact only on their lattice: the last step, within one lattice step
     # of the best, evaluates the correlation exactly (a few evaluations, not the whole search)
@@ -219,7 +241,7 @@ def correlate_offset(
     )  # 10 µs
     if res.success and -res.fun >= exact(best):
         best = float(res.x)
-    return best, exact(best) / norm
+    return best
 
 
 def _split_like(values: np.ndarray, parts: list[np.ndarray]) -> list[np.ndarray]:

@@ -312,6 +312,18 @@ def _thin(n: int, max_samples: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, max_samples).astype(np.int64))
 
 
+@dataclass
+class _Polls:
+    """The tracker polls the solve uses, with the targets it explains them by."""
+
+    t: np.ndarray  # (N,) int64 tracker times
+    t_s: np.ndarray  # (N,) s since the first
+    rel: Rotation  # (N,) relative tracker orientations
+    t_cmd_ns: np.ndarray
+    q_cmd: np.ndarray
+    euler: str
+
+
 def calibrate_mounting(
     t_trk_ns: np.ndarray,
     rel_quat: np.ndarray,
@@ -328,9 +340,8 @@ def calibrate_mounting(
 
     ``error_knot_s=None`` turns the tracking-error model off (plain robust least squares).
     """
+    # ---- the polls while the targets are known (after the first command)
     t_trk_ns = np.asarray(t_trk_ns, np.int64)
-    rng = np.random.default_rng(seed)
-    # only polls while the targets are known (after the first command)
     inside = t_trk_ns >= t_cmd_ns[0]
     sel = np.flatnonzero(inside)[_thin(int(inside.sum()), max_samples)]
     if len(sel) < 100:
@@ -338,143 +349,22 @@ def calibrate_mounting(
             f"only {len(sel)} valid tracker polls overlap the targets; need at least 100"
         )
     t = t_trk_ns[sel]
-    rel = Rotation.from_quat(rel_quat[sel])
-    t_s = (t - t[0]) / 1e9
-
-    # 1) closed form on a grid of delays (tau = 0): pick the best
-    best = None
-    sub = _thin(len(t), CLOSED_FORM_SAMPLES)  # an initial guess needs few samples
-    for d in delay_grid_s:
-        qm = robot_response(t_cmd_ns, q_cmd, t[sub], float(d), 0.0)
-        x, y, med = closed_form(rel[sub], Rotation.from_euler(euler, qm), rng)
-        if best is None or med < best[3]:
-            best = (x, y, float(d), med)
-    x0, y0, d0, med0 = best
-    closed = {
-        "mount_base_quat": x0.as_quat().tolist(),
-        "mount_moving_quat": y0.as_quat().tolist(),
-        "delay_s": d0,
-        "median_residual_deg": float(np.degrees(med0)),
-    }
-
-    def problem(idx: np.ndarray):
-        """Residual functions over the polls ``idx`` (the coarse pass uses a subsample)."""
-        ti = t[idx]
-        spline = ZeroMeanSpline(t_s[idx], error_knot_s) if error_knot_s else None
-        cache: dict[tuple[float, float], np.ndarray] = {}
-        rel_flat = rel[idx].as_matrix().reshape(-1, 9)
-
-        def response(d: float, tau: float) -> np.ndarray:
-            key = (round(d, 12), round(tau, 12))
-            got = cache.get(key)
-            if got is None:
-                if len(cache) > 32:
-                    cache.clear()
-                got = robot_response(t_cmd_ns, q_cmd, ti, d, tau)
-                cache[key] = got
-            return got
-
-        def raw_residual(p: np.ndarray) -> np.ndarray:
-            x = (x0 * Rotation.from_rotvec(p[0:3])).as_matrix()
-            y = (Rotation.from_rotvec(p[3:6]) * y0).as_matrix()
-            return _wrap(joint_angles(rel_flat, x, y, euler) - response(p[6], p[7]))
-
-        def residual(p: np.ndarray) -> np.ndarray:
-            r = raw_residual(p)
-            if spline is not None:
-                r = r - spline.fit(r)
-            return r.ravel()
-
-        return residual, raw_residual, response
-
-    def robust_scale(r: np.ndarray, floor: float) -> float:
-        return max(3 * 1.4826 * float(np.median(np.abs(r - np.median(r)))), floor)
-
-    # lag ≈ delay + tau on ramps: start tau at a typical value, keep the sum
-    tau_init = min(0.05, d0) if d0 > 0 else 0.02
-    p0 = np.array([0, 0, 0, 0, 0, 0, max(d0 - tau_init, 0.0), tau_init], float)
-    lo = np.array([-np.inf] * 6 + [0.0, 0.0])
-    hi = np.array([np.inf] * 6 + [1.0, 1.0])
-    # coarse pass on a subsample (from degrees off to hundredths), keeping whole stretches of
-    # consecutive polls so the corners that pin the delay and lag are still resolved
-    coarse_idx = _stretches(len(t), COARSE_SAMPLES)
-    residual, _, _ = problem(coarse_idx)
-    sol = least_squares(
-        residual,
-        p0,
-        bounds=(lo, hi),
-        loss="soft_l1",
-        f_scale=robust_scale(residual(p0), 1e-4),
-        x_scale=np.array([1e-2] * 8),
-        diff_step=1e-6,
-        max_nfev=200,
-    )
-    # fine pass on every selected poll, with the scale of the converged residuals
-    residual, raw_residual, response = problem(np.arange(len(t)))
-    f_scale = robust_scale(residual(sol.x), 1e-5)
-    sol = least_squares(
-        residual,
-        sol.x,
-        bounds=(lo, hi),
-        loss="soft_l1",
-        f_scale=f_scale,
-        x_scale=np.array([1e-3] * 8),
-        diff_step=1e-7,
-        max_nfev=200,
-    )
+    polls = _Polls(t, (t - t[0]) / 1e9, Rotation.from_quat(rel_quat[sel]), t_cmd_ns, q_cmd, euler)
+    # ---- 1) closed form on a grid of delays, 2) robust least squares from there
+    x0, y0, closed = _closed_form_start(polls, delay_grid_s, np.random.default_rng(seed))
+    sol, f_scale, raw_residual, response = _solve(polls, x0, y0, closed["delay_s"], error_knot_s)
     p = sol.x
     x = x0 * Rotation.from_rotvec(p[0:3])
     y = Rotation.from_rotvec(p[3:6]) * y0
-
     r = sol.fun.reshape(-1, 3)
-    raw = raw_residual(p)
-    err_fit = raw - r  # the fitted slowly varying tracking error
-    n = len(r)
-    outlier = np.abs(r) > 5 * max(f_scale / 3, 1e-6)
-    # uncertainty: Gauss-Newton covariance, inflated for correlated residuals
-    jac = np.asarray(sol.jac)
-    good = ~outlier.ravel()
-    j = jac[good]
-    rr = r.ravel()[good]
-    dof = max(len(rr) - len(p), 1)
-    s2 = float(rr @ rr) / dof
-    tau_ac = float(np.mean([autocorr_time(r[~outlier[:, k], k]) for k in range(3)]))
-    try:
-        cov = np.linalg.pinv(j.T @ j) * s2 * tau_ac
-    except np.linalg.LinAlgError:
-        cov = np.full((len(p), len(p)), np.nan)
-    std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    # excitation: how much the joint angles move per radian of mounting change, from the plain
-    # (not spline-projected) residuals: the geometry of the motion, not the error model
-    eps = 1e-6
-    base_r = raw_residual(p).ravel()
-    jr = np.empty((base_r.size, 6))
-    for k in range(6):
-        dp = p.copy()
-        dp[k] += eps
-        jr[:, k] = (raw_residual(dp).ravel() - base_r) / eps
-    jr -= jr.mean(axis=0)  # a constant shift of every angle is the zero pose, always determined
-    _, sv, vt = np.linalg.svd(jr / np.sqrt(n), full_matrices=False)
-    q_true_est = (x.inv() * rel * y.inv()).as_euler(euler)
-    span = (np.percentile(q_true_est, 98, axis=0) - np.percentile(q_true_est, 2, axis=0)).tolist()
-    warnings: list[str] = []
-    names = ["X about x", "X about y", "X about z", "Y about x", "Y about y", "Y about z"]
-    if sv[-1] < SENSITIVITY_WARN:
-        weakest = vt[-1]
-        which = names[int(np.argmax(np.abs(weakest)))]
-        warnings.append(
-            "the motion did not excite every axis: the mounting is poorly determined along "
-            f"{which} (sensitivity {sv[-1]:.3f} rad/rad < {SENSITIVITY_WARN}); record a session "
-            "that turns the joint about all three axes"
-        )
-    for k, s in enumerate(span):
-        if s < SPAN_WARN_RAD:
-            warnings.append(
-                f"q{k} spans only {s:.2f} rad (< {SPAN_WARN_RAD}); "
-                "the calibration may be poorly excited"
-            )
+    err_fit = raw_residual(p) - r  # the fitted slowly varying tracking error
+    # ---- uncertainty, excitation, residuals
+    std, outlier = _uncertainty(sol, r, f_scale)
+    sv, vt = _excitation(raw_residual, p, len(r))
+    q_est = (x.inv() * polls.rel * y.inv()).as_euler(euler)
+    span = (np.percentile(q_est, 98, axis=0) - np.percentile(q_est, 2, axis=0)).tolist()
     model = Rotation.from_euler(euler, response(p[6], p[7]) + err_fit)
-    geo = (model.inv() * x.inv() * rel * y.inv()).magnitude()
+    geo = (model.inv() * x.inv() * polls.rel * y.inv()).magnitude()
     return MountingEstimate(
         mount_base_quat=x.as_quat().tolist(),
         mount_moving_quat=y.as_quat().tolist(),
@@ -488,7 +378,7 @@ def calibrate_mounting(
         residual_median_deg=float(np.degrees(np.median(geo))),
         residual_p95_deg=float(np.degrees(np.percentile(geo, 95))),
         tracking_error_rms_deg=np.degrees(np.sqrt(np.mean(err_fit**2, axis=0))).tolist(),
-        samples=int(n),
+        samples=int(len(r)),
         outlier_percent=float(100 * outlier.any(axis=1).mean()),
         sensitivity=sv.tolist(),
         angle_span_rad=span,
@@ -501,6 +391,157 @@ def calibrate_mounting(
                 else ""
             )
         ),
-        warnings=warnings,
+        warnings=_excitation_warnings(sv, vt, span),
         closed_form=closed,
     )
+
+
+def _closed_form_start(
+    polls: _Polls, delay_grid_s: np.ndarray, rng: np.random.Generator
+) -> tuple[Rotation, Rotation, dict[str, Any]]:
+    """The hand-eye closed form on a grid of delays (tau = 0), the best one."""
+    best = None
+    sub = _thin(len(polls.t), CLOSED_FORM_SAMPLES)  # an initial guess needs few samples
+    for d in delay_grid_s:
+        qm = robot_response(polls.t_cmd_ns, polls.q_cmd, polls.t[sub], float(d), 0.0)
+        x, y, med = closed_form(polls.rel[sub], Rotation.from_euler(polls.euler, qm), rng)
+        if best is None or med < best[3]:
+            best = (x, y, float(d), med)
+    x0, y0, d0, med0 = best
+    return (
+        x0,
+        y0,
+        {
+            "mount_base_quat": x0.as_quat().tolist(),
+            "mount_moving_quat": y0.as_quat().tolist(),
+            "delay_s": d0,
+            "median_residual_deg": float(np.degrees(med0)),
+        },
+    )
+
+
+def _problem(
+    polls: _Polls, x0: Rotation, y0: Rotation, idx: np.ndarray, error_knot_s: float | None
+):
+    """Residual functions over the polls ``idx`` (the coarse pass uses a subsample)."""
+    ti = polls.t[idx]
+    spline = ZeroMeanSpline(polls.t_s[idx], error_knot_s) if error_knot_s else None
+    cache: dict[tuple[float, float], np.ndarray] = {}
+    rel_flat = polls.rel[idx].as_matrix().reshape(-1, 9)
+
+    def response(d: float, tau: float) -> np.ndarray:
+        key = (round(d, 12), round(tau, 12))
+        got = cache.get(key)
+        if got is None:
+            if len(cache) > 32:
+                cache.clear()
+            got = robot_response(polls.t_cmd_ns, polls.q_cmd, ti, d, tau)
+            cache[key] = got
+        return got
+
+    def raw_residual(p: np.ndarray) -> np.ndarray:
+        x = (x0 * Rotation.from_rotvec(p[0:3])).as_matrix()
+        y = (Rotation.from_rotvec(p[3:6]) * y0).as_matrix()
+        return _wrap(joint_angles(rel_flat, x, y, polls.euler) - response(p[6], p[7]))
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        r = raw_residual(p)
+        if spline is not None:
+            r = r - spline.fit(r)
+        return r.ravel()
+
+    return residual, raw_residual, response
+
+
+def _robust_scale(r: np.ndarray, floor: float) -> float:
+    return max(3 * 1.4826 * float(np.median(np.abs(r - np.median(r)))), floor)
+
+
+def _solve(polls: _Polls, x0: Rotation, y0: Rotation, d0: float, error_knot_s: float | None):
+    """Coarse then fine robust least squares over X, Y (as corrections), delay and tau."""
+    # lag ≈ delay + tau on ramps: start tau at a typical value, keep the sum
+    tau_init = min(0.05, d0) if d0 > 0 else 0.02
+    p0 = np.array([0, 0, 0, 0, 0, 0, max(d0 - tau_init, 0.0), tau_init], float)
+    lo = np.array([-np.inf] * 6 + [0.0, 0.0])
+    hi = np.array([np.inf] * 6 + [1.0, 1.0])
+    # coarse pass on a subsample (from degrees off to hundredths), keeping whole stretches of
+    # consecutive polls so the corners that pin the delay and lag are still resolved
+    residual, _, _ = _problem(polls, x0, y0, _stretches(len(polls.t), COARSE_SAMPLES), error_knot_s)
+    sol = least_squares(
+        residual,
+        p0,
+        bounds=(lo, hi),
+        loss="soft_l1",
+        f_scale=_robust_scale(residual(p0), 1e-4),
+        x_scale=np.array([1e-2] * 8),
+        diff_step=1e-6,
+        max_nfev=200,
+    )
+    # fine pass on every selected poll, with the scale of the converged residuals
+    residual, raw_residual, response = _problem(
+        polls, x0, y0, np.arange(len(polls.t)), error_knot_s
+    )
+    f_scale = _robust_scale(residual(sol.x), 1e-5)
+    sol = least_squares(
+        residual,
+        sol.x,
+        bounds=(lo, hi),
+        loss="soft_l1",
+        f_scale=f_scale,
+        x_scale=np.array([1e-3] * 8),
+        diff_step=1e-7,
+        max_nfev=200,
+    )
+    return sol, f_scale, raw_residual, response
+
+
+def _uncertainty(sol: Any, r: np.ndarray, f_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton standard deviations, inflated for correlated residuals; and the outliers."""
+    p = sol.x
+    outlier = np.abs(r) > 5 * max(f_scale / 3, 1e-6)
+    good = ~outlier.ravel()
+    j = np.asarray(sol.jac)[good]
+    rr = r.ravel()[good]
+    dof = max(len(rr) - len(p), 1)
+    s2 = float(rr @ rr) / dof
+    tau_ac = float(np.mean([autocorr_time(r[~outlier[:, k], k]) for k in range(3)]))
+    try:
+        cov = np.linalg.pinv(j.T @ j) * s2 * tau_ac
+    except np.linalg.LinAlgError:
+        cov = np.full((len(p), len(p)), np.nan)
+    return np.sqrt(np.clip(np.diag(cov), 0, None)), outlier
+
+
+def _excitation(raw_residual: Any, p: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """How much the joint angles move per radian of mounting change, from the plain (not
+    spline-projected) residuals: the geometry of the motion, not the error model. Singular
+    values and directions of the normalised Jacobian with respect to X and Y."""
+    eps = 1e-6
+    base_r = raw_residual(p).ravel()
+    jr = np.empty((base_r.size, 6))
+    for k in range(6):
+        dp = p.copy()
+        dp[k] += eps
+        jr[:, k] = (raw_residual(dp).ravel() - base_r) / eps
+    jr -= jr.mean(axis=0)  # a constant shift of every angle is the zero pose, always determined
+    _, sv, vt = np.linalg.svd(jr / np.sqrt(n), full_matrices=False)
+    return sv, vt
+
+
+def _excitation_warnings(sv: np.ndarray, vt: np.ndarray, span: list[float]) -> list[str]:
+    warnings: list[str] = []
+    names = ["X about x", "X about y", "X about z", "Y about x", "Y about y", "Y about z"]
+    if sv[-1] < SENSITIVITY_WARN:
+        which = names[int(np.argmax(np.abs(vt[-1])))]
+        warnings.append(
+            "the motion did not excite every axis: the mounting is poorly determined along "
+            f"{which} (sensitivity {sv[-1]:.3f} rad/rad < {SENSITIVITY_WARN}); record a session "
+            "that turns the joint about all three axes"
+        )
+    for k, s in enumerate(span):
+        if s < SPAN_WARN_RAD:
+            warnings.append(
+                f"q{k} spans only {s:.2f} rad (< {SPAN_WARN_RAD}); "
+                "the calibration may be poorly excited"
+            )
+    return warnings
