@@ -140,19 +140,9 @@ def correlate_offset(
     once, :data:`FINE` times finer than the grid, and a last search within one fine step that
     evaluates it exactly (a few whole-log interpolations instead of one per trial shift).
     """
-    a_ok, b_ok = np.isfinite(a), np.isfinite(b)
-    if a_ok.sum() < 16 or b_ok.sum() < 16:
-        raise ValueError("too few samples with motion to correlate")
     h = grid_s * 1e9
     m = int(np.ceil(max_offset_s / grid_s))
-    tb_lo, tb_hi = t_b[b_ok][0] - max_offset_s * 1e9, t_b[b_ok][-1] + max_offset_s * 1e9
-    grids = []
-    for s0, s1 in _stretches(np.asarray(t_a[a_ok], np.int64), 2 * max_offset_s * 1e9):
-        g0, g1 = max(s0, tb_lo), min(s1, tb_hi)
-        if g1 - g0 >= 32 * h:
-            grids.append(np.arange(g0, g1, h))
-    if sum(len(g) for g in grids) < 32:
-        raise ValueError("streams overlap too little in time to correlate")
+    grids = _grids(t_a, a, t_b, b, max_offset_s, grid_s)
     # a on the grids; b on grids that cover every trial shift; NaN (gaps) count as zero after
     # standardising (over all stretches together)
     ag = _split_like(_standardise(np.concatenate([_interp_nan(g, t_a, a) for g in grids])), grids)
@@ -244,21 +234,63 @@ def _refine(
     return best
 
 
+def _grids(
+    t_a: np.ndarray,
+    a: np.ndarray,
+    t_b: np.ndarray,
+    b: np.ndarray,
+    max_offset_s: float,
+    grid_s: float,
+) -> list[np.ndarray]:
+    """The correlation grid, one piece per stretch of data (see :func:`correlate_offset`)."""
+    a_ok, b_ok = np.isfinite(a), np.isfinite(b)
+    if a_ok.sum() < 16 or b_ok.sum() < 16:
+        raise ValueError("too few samples with motion to correlate")
+    h = grid_s * 1e9
+    tb_lo, tb_hi = t_b[b_ok][0] - max_offset_s * 1e9, t_b[b_ok][-1] + max_offset_s * 1e9
+    grids = []
+    for s0, s1 in _stretches(np.asarray(t_a[a_ok], np.int64), 2 * max_offset_s * 1e9):
+        g0, g1 = max(s0, tb_lo), min(s1, tb_hi)
+        if g1 - g0 >= 32 * h:
+            grids.append(np.arange(g0, g1, h))
+    if sum(len(g) for g in grids) < 32:
+        raise ValueError("streams overlap too little in time to correlate")
+    return grids
+
+
+def correlation_at(
+    t_a: np.ndarray,
+    a: np.ndarray,
+    t_b: np.ndarray,
+    b: np.ndarray,
+    offset_ns: float,
+    *,
+    max_offset_s: float = MAX_OFFSET_S,
+    grid_s: float = GRID_S,
+) -> float:
+    """The normalised motion-energy correlation at one offset (as :func:`correlate_offset`'s
+    peak value is)."""
+    grids = _grids(t_a, a, t_b, b, max_offset_s, grid_s)
+    ag = _standardise(np.concatenate([_interp_nan(g, t_a, a) for g in grids]))
+    bb = _standardise(np.concatenate([_interp_nan(g + offset_ns, t_b, b) for g in grids]))
+    norm = np.sqrt(float(np.sum(ag * ag)) * float(np.sum(bb * bb))) or 1.0
+    return float(np.dot(ag, bb)) / norm
+
+
 def _split_like(values: np.ndarray, parts: list[np.ndarray]) -> list[np.ndarray]:
     return np.split(values, np.cumsum([len(p) for p in parts])[:-1])
 
 
 def _interp_nan(tq: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Linear interpolation that propagates NaN from either neighbour and is NaN outside."""
+    """Linear interpolation that propagates NaN from either neighbour and is NaN outside
+    ``[t[0], t[-1])`` (``t`` increasing; numpy's C loop, the hot spot of the clock search)."""
     t = np.asarray(t, float)
     tq = np.asarray(tq, float)
-    i = np.searchsorted(t, tq, side="right") - 1
-    inside = (i >= 0) & (i < len(t) - 1)
-    ic = np.clip(i, 0, max(len(t) - 2, 0))
-    span = t[ic + 1] - t[ic]
-    f = np.where(span > 0, (tq - t[ic]) / np.where(span > 0, span, 1), 0)
-    out = v[ic] * (1 - f) + v[ic + 1] * f
-    return np.where(inside, out, np.nan)
+    if len(t) < 2:
+        return np.full(tq.shape, np.nan)
+    out = np.interp(tq, t, np.asarray(v, float), left=np.nan, right=np.nan)
+    out[tq >= t[-1]] = np.nan
+    return out
 
 
 # ---- field regression ------------------------------------------------------------------------
@@ -436,6 +468,32 @@ def field_regression_offset(
     return offset, std, used, trace, int(degree or 0)
 
 
+PLAUSIBLE_CORRELATION = 0.95
+"""A refined offset far from the correlation peak is kept only where the motion-energy correlation
+is still this share of its peak value (a broad peak of a long, smooth log)."""
+
+
+def _plausible(
+    off: float,
+    coarse: float,
+    ta: np.ndarray,
+    a: np.ndarray,
+    tb: np.ndarray,
+    b: np.ndarray,
+    max_offset_s: float,
+) -> bool:
+    """Is the field regression's offset consistent with the model-free correlation? Near its peak
+    (four grid steps) always; farther only where the correlation is nearly as high as at the peak
+    (a regression that ran away lands where the motion does not line up)."""
+    if abs(off - coarse) <= 4 * GRID_S * 1e9:
+        return True
+    if abs(off - coarse) > max_offset_s * 1e9:
+        return False
+    at_peak = correlation_at(ta, a, tb, b, coarse, max_offset_s=max_offset_s)
+    there = correlation_at(ta, a, tb, b, off, max_offset_s=max_offset_s)
+    return there >= PLAUSIBLE_CORRELATION * at_peak
+
+
 def estimate_clock_offset(
     t_trk: np.ndarray,
     quat_trk: np.ndarray,
@@ -471,7 +529,7 @@ def estimate_clock_offset(
     except (ValueError, np.linalg.LinAlgError, LinAlgError) as exc:
         est.note = f"field regression skipped ({exc}); coarse estimate kept"
         return est
-    if not np.isfinite(off) or abs(off - coarse) > 4 * GRID_S * 1e9:
+    if not np.isfinite(off) or not _plausible(off, coarse, ta, a, tb, b, max_offset_s):
         est.note = (
             f"field regression diverged ({(off - coarse) / 1e6:+.2f} ms from the correlation "
             "peak); coarse kept"
