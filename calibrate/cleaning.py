@@ -360,10 +360,10 @@ def dead_sensors(
         rows = field_mT[usable[:, k], k, :]
         if len(rows) == 0:
             continue
-        values, counts = np.unique(rows, axis=0, return_counts=True)
-        top = int(np.argmax(counts))
-        const[k] = counts[top] >= fraction * len(rows)
-        zero[k] = const[k] and bool(np.all(values[top] == 0))
+        # a reading held by more than half the rows is the per-axis median: no sort of rows needed
+        top = np.median(rows, axis=0)
+        const[k] = np.count_nonzero(np.all(rows == top, axis=1)) >= fraction * len(rows)
+        zero[k] = const[k] and bool(np.all(top == 0))
     others_change = np.array([bool(np.any(~const[np.arange(s) != k])) for k in range(s)])
     dead = zero | (const & others_change)
     why: list[str | None] = [
