@@ -9,7 +9,6 @@ figure.
 
 from __future__ import annotations
 
-import json
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -19,13 +18,15 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from joint_calib.errors import LogError, UserError
+from joint_calib.files import dumps_json, load_json, write_text_atomic
 
+from .check import check_mounting, own_figures
 from .clock import estimate_clock_offset
 from .logs import LogData
 from .mounting import ERROR_KNOT_S, calibrate_mounting
 
 FORMAT_NAME = "joint-calib-calibration"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
 MIN_CORRELATION = 0.2
 """Below this normalised motion-energy correlation the clock offset is suspect
 (simulated logs: ~0.6-0.8)."""
@@ -56,6 +57,34 @@ def _rot_err_deg(a: list[float], b: list[float]) -> float:
     return float(np.degrees((Rotation.from_quat(a).inv() * Rotation.from_quat(b)).magnitude()))
 
 
+def known_clock_offset(log: Any) -> tuple[float, str] | None:
+    """A clock offset the log itself states (``import`` metadata ``clock_offset_known_ns``, with
+    ``clock_offset_reason``): an importer knows it is zero when ground truth and readings come
+    from the same row of the source. ``None`` where the log states none."""
+    meta = log.metadata.get("import") or {}
+    raw = meta.get("clock_offset_known_ns")
+    if raw is None:
+        return None
+    try:
+        value = log.meta_json("import", "clock_offset_known_ns")
+    except (ValueError, UserError):
+        value = raw
+    try:
+        offset = float(value)
+    except (TypeError, ValueError):
+        raise LogError(
+            f"import metadata clock_offset_known_ns is {raw!r}; expected a number of ns",
+            path=log.path,
+        ) from None
+    if not np.isfinite(offset):
+        raise LogError(
+            f"import metadata clock_offset_known_ns is {raw!r}; expected a finite number of ns",
+            path=log.path,
+        )
+    reason = str(meta.get("clock_offset_reason") or "stated by the log's import metadata")
+    return offset, reason
+
+
 def calibrate_log(
     data: LogData,
     euler: str,
@@ -63,14 +92,18 @@ def calibrate_log(
     mounting: dict[str, Any] | None = None,
     reuse_mounting: bool = False,
     error_knot_s: float | None = ERROR_KNOT_S,
+    given: dict[str, Any] | None = None,
+    trust_given: bool = False,
 ) -> dict[str, Any]:
     """Calibrate one log.
 
     ``mounting`` (X, Y from another calibration) is used when the log cannot determine its own
-    (no targets), or always with ``reuse_mounting`` (then only the clock is estimated).
+    (no targets), or always with ``reuse_mounting`` (then only the clock is estimated); it is then
+    checked against this log (:mod:`~joint_calib.calibrate.check`, using the figures the
+    calibration ``given`` recorded about its own log): a clear mismatch is refused in one line
+    (a warning with ``trust_given``), a moderate one warned about.
     """
     truth = data.truth
-    t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
     warnings: list[str] = list(data.warnings)
     entry: dict[str, Any] = {
         "log": {
@@ -88,18 +121,64 @@ def calibrate_log(
             "(or pass --calibration FILE from a log of the same mounting that has them)",
             path=data.path,
         )
-    # --- clock
+    t_start = time.perf_counter()
+    entry["clock"] = _clock_entry(data, warnings)
+    t_clock = time.perf_counter()
+    entry.update(_mounting_entry(data, euler, mounting, reuse_mounting, error_knot_s, warnings))
+    limits = _limits(data)
+    if "given" in entry["mounting"] or "source" in entry["mounting"]:
+        _check_given(data, entry, given, euler, limits, trust_given, warnings)
+    else:
+        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS)
+    entry["health"] = data.health()
+    entry["timings_s"] = {
+        "clock": round(t_clock - t_start, 3),
+        "mounting": round(time.perf_counter() - t_clock, 3),
+    }
+    entry["warnings"] = warnings
+    check = truth_check(data, entry)
+    if check:
+        entry["truth_check"] = check
+    return entry
+
+
+GT_MAX_GAP_PERIODS = 3.5
+"""Ground truth is interpolated between valid polls at most this many tracker periods apart."""
+
+
+def _limits(data: LogData) -> Any:
+    try:
+        return data.log.rig.limits
+    except Exception:  # noqa: BLE001 - a foreign log's rig may be absent or invalid: no limits
+        return None
+
+
+def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
+    """The tracker → magnetic clock offset: known from the log, else estimated from the data."""
+    truth = data.truth
+    known = known_clock_offset(data.log)
+    if known is not None:
+        warnings.append(
+            f"{data.path}: clock offset known from the log: {known[0] / 1e6:g} ms ({known[1]}); "
+            "not estimated"
+        )
+        return {
+            "offset_ns": known[0],
+            "uncertainty_ns": 0.0,
+            "method": "known from the log (import metadata); not estimated",
+            "known": True,
+            "note": known[1],
+        }
+    t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
     if len(t_ok) < 100:
         raise LogError(
             f"only {len(t_ok)} valid ground-truth samples ({truth.health.get('source')}); "
             "need trackers that were tracking",
             path=data.path,
         )
-    t_start = time.perf_counter()
     try:
-        clock = estimate_clock_offset(
-            t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok
-        ).to_dict()
+        clock = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok)
+        clock = clock.to_dict()
     except ValueError as exc:
         if truth.kind != "joint_orientation":
             raise LogError(
@@ -107,12 +186,7 @@ def calibrate_log(
                 "the joint must move during the log",
                 path=data.path,
             ) from None
-        clock = {
-            "offset_ns": 0.0,
-            "uncertainty_ns": None,
-            "method": "assumed zero",
-            "note": str(exc),
-        }
+        clock = {"offset_ns": 0.0, "uncertainty_ns": None, "method": "assumed zero", "note": None}
         warnings.append(
             f"{data.path}: the motion does not determine the clock offset of "
             f"{truth.health.get('source')} ({exc}); assumed zero"
@@ -126,78 +200,151 @@ def calibrate_log(
         )
     if clock.get("note"):
         warnings.append(f"{data.path}: clock: {clock['note']}")
-    entry["clock"] = clock
-    t_clock = time.perf_counter()
+    return clock
 
-    # --- mounting and robot response
+
+def _mounting_entry(
+    data: LogData,
+    euler: str,
+    mounting: dict[str, Any] | None,
+    reuse_mounting: bool,
+    error_knot_s: float | None,
+    warnings: list[str],
+) -> dict[str, Any]:
+    """``mounting`` (and ``robot_response``) of the entry: skipped, reused or estimated."""
+    truth = data.truth
     if truth.kind == "joint_orientation":
-        entry["mounting"] = {
-            "skipped": (
-                "the log carries /joint/orientation (ground truth already in the joint frame); "
-                "no mounting calibration needed"
-            ),
-            "mount_base_quat": [0.0, 0.0, 0.0, 1.0],
-            "mount_moving_quat": [0.0, 0.0, 0.0, 1.0],
-        }
         warnings.append(
             f"{data.path}: ground truth from /joint/orientation; mounting calibration skipped"
         )
-    elif data.target_t_ns is None or (reuse_mounting and mounting is not None):
-        assert mounting is not None  # checked above
-        entry["mounting"] = {
-            **{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
-            "source": "from the given calibration"
-            + (" (this log has no targets)" if data.target_t_ns is None else ""),
+        return {
+            "mounting": {
+                "skipped": (
+                    "the log carries /joint/orientation (ground truth already in the joint "
+                    "frame); no mounting calibration needed"
+                ),
+                "mount_base_quat": [0.0, 0.0, 0.0, 1.0],
+                "mount_moving_quat": [0.0, 0.0, 0.0, 1.0],
+            }
         }
-    else:
-        try:
-            est = calibrate_mounting(
-                t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s
-            )
-        except ValueError as exc:
-            raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
-        m = est.to_dict()
-        entry["mounting"] = {
-            k: m[k]
-            for k in (
-                "mount_base_quat",
-                "mount_moving_quat",
-                "mount_base_std_deg",
-                "mount_moving_std_deg",
-                "residual_rms_deg",
-                "residual_median_deg",
-                "residual_p95_deg",
-                "tracking_error_rms_deg",
-                "samples",
-                "outlier_percent",
-                "sensitivity",
-                "angle_span_rad",
-                "method",
-                "closed_form",
-            )
+    if data.target_t_ns is None or (reuse_mounting and mounting is not None):
+        assert mounting is not None  # checked by the caller
+        return {
+            "mounting": {
+                **{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
+                "source": "from the given calibration"
+                + (" (this log has no targets)" if data.target_t_ns is None else ""),
+            }
         }
-        entry["robot_response"] = {
+    t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
+    try:
+        est = calibrate_mounting(
+            t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s
+        )
+    except ValueError as exc:
+        raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
+    m = est.to_dict()
+    out = {
+        "mounting": {k: m[k] for k in MOUNTING_KEYS},
+        "robot_response": {
             "delay_s": est.delay_s,
             "delay_std_s": est.delay_std_s,
             "tau_s": est.tau_s,
             "tau_std_s": est.tau_std_s,
             "effective_lag_s": est.delay_s + est.tau_s,
-        }
-        warnings += [f"{data.path}: {w}" for w in est.warnings]
-        if mounting is not None:
-            entry["mounting"]["given"] = {
-                k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")
-            }
-    entry["health"] = data.health()
-    entry["timings_s"] = {
-        "clock": round(t_clock - t_start, 3),
-        "mounting": round(time.perf_counter() - t_clock, 3),
+        },
     }
-    entry["warnings"] = warnings
-    check = truth_check(data, entry)
-    if check:
-        entry["truth_check"] = check
-    return entry
+    warnings += [f"{data.path}: {w}" for w in est.warnings]
+    if mounting is not None:
+        out["mounting"]["given"] = {
+            k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")
+        }
+    return out
+
+
+MOUNTING_KEYS = (
+    "mount_base_quat",
+    "mount_moving_quat",
+    "mount_base_std_deg",
+    "mount_moving_std_deg",
+    "residual_rms_deg",
+    "residual_median_deg",
+    "residual_p95_deg",
+    "tracking_error_rms_deg",
+    "samples",
+    "outlier_percent",
+    "sensitivity",
+    "angle_span_rad",
+    "method",
+    "closed_form",
+)
+
+
+def _check_given(
+    data: LogData,
+    entry: dict[str, Any],
+    given: dict[str, Any] | None,
+    euler: str,
+    limits: Any,
+    trust: bool,
+    warnings: list[str],
+) -> None:
+    """Check a mounting from another calibration against this log; refuse or warn."""
+    if "source" not in entry["mounting"]:  # estimated here (the given one was only a hint)
+        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS)
+        return
+    reference = reference_figures(given) if given else {}
+    result = check_mounting(data, entry, reference, euler, limits, GT_MAX_GAP_PERIODS)
+    entry["mounting_check"] = result
+    if result["verdict"] == "ok":
+        return
+    why = "; ".join(result["reasons"])
+    if result["verdict"] == "refuse" and not trust:
+        raise CalibrationError(
+            f"the given calibration does not fit this log ({why}): the trackers were probably "
+            "mounted differently; calibrate this log itself (leave out --calibration), or pass "
+            "--trust-calibration to use it anyway",
+            path=data.path,
+        )
+    warnings.append(f"{data.path}: the given calibration fits this log poorly ({why})")
+
+
+def reference_figures(cal: dict[str, Any]) -> dict[str, Any]:
+    """What a calibration recorded about its own logs, to check its mounting elsewhere: the first
+    estimated entry's field model, the largest residual and share outside the limits (the most
+    lenient), and its robot response. A version-1 file recorded no checks: its residual is taken
+    from the mounting fit (p95 plus the tracking error), and the rest is not checked."""
+    est = [
+        e
+        for e in cal.get("logs", [])
+        if isinstance(e, dict) and "robot_response" in e and isinstance(e.get("mounting"), dict)
+    ]
+    if not est:
+        return {}
+    checks = []
+    for e in est:
+        c = e.get("checks")
+        if isinstance(c, dict):
+            checks.append(c)
+        else:
+            m = e["mounting"]
+            fallback = None
+            if isinstance(m.get("residual_p95_deg"), int | float):
+                fallback = float(m["residual_p95_deg"]) + max(
+                    m.get("tracking_error_rms_deg") or [0]
+                )
+            checks.append({"raw_residual_median_deg": fallback})
+
+    def most(key: str) -> float | None:
+        vals = [c.get(key) for c in checks if isinstance(c.get(key), int | float)]
+        return max(vals) if vals else None
+
+    return {
+        "field_model": next((c["field_model"] for c in checks if c.get("field_model")), None),
+        "outside_limits_percent": most("outside_limits_percent"),
+        "raw_residual_median_deg": most("raw_residual_median_deg"),
+        "robot_response": est[0]["robot_response"],
+    }
 
 
 def truth_check(data: LogData, entry: dict[str, Any]) -> dict[str, Any] | None:
@@ -288,63 +435,143 @@ def build_calibration(
     }
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return str(obj)
-
-
 def to_json(cal: dict[str, Any]) -> str:
-    return json.dumps(cal, indent=2, default=_json_default) + "\n"
+    return dumps_json(cal)
 
 
-def write_calibration(path: str | Path, cal: dict[str, Any]) -> None:
-    path = Path(path)
-    path.parent.mkdir(
-        parents=True, exist_ok=True
-    )  # like align and predict: -o may name a new folder
-    path.write_text(to_json(cal), encoding="utf-8")
+def write_calibration(path: str | Path, cal: dict[str, Any], *, force: bool = False) -> Path:
+    """Write a calibration file whole (a temporary sibling renamed into place); an existing file
+    is replaced only with ``force``; a missing folder is created."""
+    return write_text_atomic(path, to_json(cal), force=force)
+
+
+# ---- reading ------------------------------------------------------------------------------------
+
+
+def _migrate_v1(cal: dict[str, Any]) -> dict[str, Any]:
+    """Version 1 → 2: v1 entries carry no field model, so a check of the calibration against
+    another log uses its residuals and the joint's limits only; everything else is the same."""
+    return {**cal, "format_version": "2", "migrated_from": "1"}
+
+
+MIGRATIONS = {"1": _migrate_v1}
+READS_VERSIONS = ("1", "2")
 
 
 def read_calibration(path: str | Path) -> dict[str, Any]:
-    """Read and check a calibration file (one-line :class:`CalibrationError` otherwise)."""
+    """Read, check and migrate a calibration file (one-line :class:`CalibrationError`
+    otherwise). This is the one reader of calibration files."""
     path = Path(path)
-    if not path.exists():
-        raise CalibrationError(
-            "no such calibration file; create one with joint-calib calibrate LOG -o FILE", path=path
-        )
-    try:
-        cal = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationError(
-            f"not valid JSON ({exc}); create it with joint-calib calibrate", path=path
-        ) from None
+    cal = load_json(path, what="calibration file", error=CalibrationError)
     if not isinstance(cal, dict) or cal.get("format") != FORMAT_NAME:
         raise CalibrationError(
             f"format is not {FORMAT_NAME!r}; expected a file written by joint-calib calibrate",
             path=path,
         )
-    if str(cal.get("format_version")) != FORMAT_VERSION:
+    version = str(cal.get("format_version", ""))
+    while version != FORMAT_VERSION:
+        step = MIGRATIONS.get(version)
+        if step is None:
+            by = cal.get("software_version")
+            raise CalibrationError(
+                f"written by calibration format version {version or '(none)'}"
+                + (f" (joint-calib {by})" if by else "")
+                + f"; this joint-calib reads versions {', '.join(READS_VERSIONS)}: upgrade "
+                "joint-calib, or re-run this joint-calib's calibrate",
+                path=path,
+            )
+        cal = step(cal)
+        version = str(cal["format_version"])
+    if not isinstance(cal.get("logs"), list) or not all(isinstance(e, dict) for e in cal["logs"]):
+        raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
+    for k, e in enumerate(cal["logs"]):
+        m = e.get("mounting")
+        if m is not None and not _is_mounting(m):
+            raise CalibrationError(
+                f"logs[{k}].mounting: mount_base_quat/mount_moving_quat are not two unit "
+                "quaternions (x, y, z, w); re-run joint-calib calibrate",
+                path=path,
+            )
+    return cal
+
+
+def _is_mounting(m: Any) -> bool:
+    if not isinstance(m, dict):
+        return False
+    try:
+        x = np.asarray(m.get("mount_base_quat"), dtype=float)
+        y = np.asarray(m.get("mount_moving_quat"), dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return (
+        x.shape == (4,)
+        and y.shape == (4,)
+        and bool(np.all(np.isfinite(x)) and np.all(np.isfinite(y)))
+        and abs(np.linalg.norm(x) - 1) < 1e-3
+        and abs(np.linalg.norm(y) - 1) < 1e-3
+    )
+
+
+def find_mounting(data: Any, depth: int = 3) -> tuple[np.ndarray, np.ndarray] | None:
+    """The first dict (breadth-first, ``depth`` levels) holding both mounting quaternions, each
+    normalised; ``None`` if there is none."""
+    level = [data]
+    for _ in range(depth + 1):
+        nxt = []
+        for d in level:
+            if not isinstance(d, dict):
+                continue
+            x, y = d.get("mount_base_quat"), d.get("mount_moving_quat")
+            if x is not None and y is not None:
+                try:
+                    xq, yq = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+                except (TypeError, ValueError):
+                    xq = yq = np.zeros(0)
+                if (
+                    xq.shape == (4,)
+                    and yq.shape == (4,)
+                    and np.all(np.isfinite(xq))
+                    and np.all(np.isfinite(yq))
+                    and np.linalg.norm(xq) > 0
+                    and np.linalg.norm(yq) > 0
+                ):
+                    return xq / np.linalg.norm(xq), yq / np.linalg.norm(yq)
+            nxt += [v for v in d.values() if isinstance(v, dict)]
+        level = nxt
+    return None
+
+
+def read_mounting(path: str | Path) -> tuple[np.ndarray, np.ndarray, str]:
+    """The mounting rotations ``(X, Y, what)`` from a calibration file, a dataset (its directory
+    or ``meta/info.json``: the calibration it embeds) or any JSON holding ``mount_base_quat`` and
+    ``mount_moving_quat`` (e.g. a mounting estimate). One line if there is none."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "meta" / "info.json"
+    data = load_json(path, what="calibration", error=CalibrationError)
+    if isinstance(data, dict) and data.get("format") == FORMAT_NAME:
+        cal = read_calibration(path)
+        m = default_mounting(cal)
+        what = f"calibration {path.name}"
+    elif isinstance(data, dict) and isinstance(data.get("calibration"), dict):
+        m = default_mounting(data["calibration"])  # a dataset's info.json
+        what = f"the calibration of dataset {path.parent.parent.name}"
+    else:
+        m, what = None, f"calibration {path.name}"
+    found = find_mounting(m if m is not None else data)
+    if found is None:
         raise CalibrationError(
-            f"format_version {cal.get('format_version')} is not supported (this joint-calib reads "
-            f"{FORMAT_VERSION}); re-run joint-calib calibrate",
+            "calibration has no mount_base_quat/mount_moving_quat (x, y, z, w); "
+            "pass the file joint-calib calibrate wrote",
             path=path,
         )
-    if not isinstance(cal.get("logs"), list):
-        raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
-    return cal
+    return found[0], found[1], what
 
 
 def entry_for(cal: dict[str, Any], sha256: str) -> dict[str, Any] | None:
     """The calibration entry of a log (matched by content hash), if the file has one."""
     for e in cal.get("logs", []):
-        if e.get("log", {}).get("sha256") == sha256:
+        if isinstance(e, dict) and (e.get("log") or {}).get("sha256") == sha256:
             return e
     return None
 
@@ -352,15 +579,15 @@ def entry_for(cal: dict[str, Any], sha256: str) -> dict[str, Any] | None:
 def default_mounting(cal: dict[str, Any]) -> dict[str, Any] | None:
     """The mounting to reuse for logs the file does not cover: the combined
     one, else the only one."""
-    comb = cal.get("combined", {})
-    if "mount_base_quat" in comb:
+    comb = cal.get("combined") or {}
+    if isinstance(comb, dict) and "mount_base_quat" in comb:
         return {
             "mount_base_quat": comb["mount_base_quat"],
             "mount_moving_quat": comb["mount_moving_quat"],
         }
     for e in cal.get("logs", []):
-        m = e.get("mounting", {})
-        if "mount_base_quat" in m and "skipped" not in m:
+        m = e.get("mounting") if isinstance(e, dict) else None
+        if isinstance(m, dict) and "mount_base_quat" in m and "skipped" not in m:
             return {
                 "mount_base_quat": m["mount_base_quat"],
                 "mount_moving_quat": m["mount_moving_quat"],

@@ -32,6 +32,8 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.errors import LogError
 
+from .dataset import arrays_from_frames
+
 
 def _stats(err_deg: np.ndarray) -> dict[str, float]:
     err_deg = err_deg[np.isfinite(err_deg)]
@@ -76,22 +78,21 @@ def compare_with_sim_truth(
     meta = log.meta_json("sim_truth") or {}
     euler = meta.get("euler", "xyz")
     offset = int(round(entry["clock"]["offset_ns"]))
+    rows = arrays_from_frames(frames)
     # dataset row -> truth row: time_ns = publish - offset
-    pub = frames["time_ns"].to_numpy() + offset
+    pub = rows.time_ns + offset
     i = np.searchsorted(sim.publish_time_ns, pub)
     i = np.clip(i, 0, len(sim) - 1)
     matched = sim.publish_time_ns[i] == pub
     q_true = Rotation.from_quat(sim["quat"][i])
-    quat_cols = frames[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy()
-    ours = np.degrees((Rotation.from_quat(quat_cols).inv() * q_true).magnitude())
-    valid = frames["gt_valid"].to_numpy() & matched
+    ours = np.degrees((Rotation.from_quat(rows.quat).inv() * q_true).magnitude())
+    valid = rows.gt_valid & matched
     out: dict[str, Any] = {
         "ours": _stats(ours[valid]),
         "gt_valid_percent": 100 * float(valid.mean()),
     }
-    q_angles = frames[["q0", "q1", "q2"]].to_numpy()
     out["ours_angles_rmse_deg"] = np.degrees(
-        np.sqrt(np.mean((q_angles[valid] - sim["q"][i][valid]) ** 2, axis=0))
+        np.sqrt(np.mean((rows.q[valid] - sim["q"][i][valid]) ** 2, axis=0))
     ).tolist()
 
     # floor: logged relative orientation vs its noise-free truth, valid polls
@@ -135,4 +136,56 @@ def compare_with_sim_truth(
     out["nearest_receive_time_with_our_mounting"] = _stats(nn_cal[nn_ok])
     out["nearest_receive_time_no_mounting"] = _stats(nn_raw[nn_ok])
     out["euler"] = euler
+    return out
+
+
+def fault_figures(
+    path: str | Path, readings: Any | None = None, *, dead_sensors: tuple[int, ...] = ()
+) -> dict[str, Any]:
+    """How the cleaning's flags of a simulated log compare with the faults the simulator injected.
+
+    Per fault kind (spike, frozen, error value, and a dead sensor where the simulator has them):
+    the share of all sensor readings injected and flagged as that kind (percent), the recall (the
+    share of injected readings flagged at all) and, over readings with nothing injected, the share
+    flagged (false flags). ``dead_sensors`` are sensors whose readings were zeroed after the
+    simulation (a dead sensor made from a log that has none): their readings count as dead only.
+    """
+    from joint_calib.collect import log_format as lf
+
+    from .health import FLAG_ERROR_VALUE, FLAG_FROZEN, FLAG_MISSING, FLAG_SPIKE
+    from .readings import read_readings
+
+    r = readings if readings is not None else read_readings(path)
+    sim = read_log(path, topics=[TOPIC_SIM_TRUTH])
+    if TOPIC_SIM_TRUTH not in sim.streams:
+        raise LogError("not a simulated log (no /sim/truth); nothing to compare with", path=path)
+    truth = sim.streams[TOPIC_SIM_TRUTH]
+    order = np.argsort(truth.publish_time_ns, kind="stable")
+    t = truth.publish_time_ns[order]
+    i = np.clip(np.searchsorted(t, r.t_ns), 0, len(t) - 1)
+    matched = t[i] == r.t_ns
+    injected = np.asarray(truth["injected"])[order][i][matched]
+    flags = r.flags.flags[matched]
+    kinds = [
+        ("spike", lf.INJECT_SPIKE, FLAG_SPIKE),
+        ("frozen", lf.INJECT_FROZEN, FLAG_FROZEN),
+        ("error_value", lf.INJECT_ERROR_VALUE, FLAG_ERROR_VALUE),
+    ]
+    dead_bit = getattr(lf, "INJECT_DEAD", 1 << 4)
+    if hasattr(lf, "INJECT_DEAD") or dead_sensors:
+        kinds.append(("dead", dead_bit, FLAG_MISSING))
+    for k in dead_sensors:
+        injected[:, k] = dead_bit
+    out: dict[str, Any] = {"readings": int(matched.sum()), "sensors": int(flags.shape[1])}
+    for name, bit, flag in kinds:
+        inj = (injected & bit) != 0
+        out[name] = {
+            "injected_percent": 100 * float(inj.mean()),
+            "flagged_percent": 100 * float(((flags & flag) != 0).mean()),
+            "recall": float((flags[inj] != 0).mean()) if inj.any() else None,
+            "recall_as_kind": float(((flags[inj] & flag) != 0).mean()) if inj.any() else None,
+        }
+    clean = injected == 0
+    out["false_flag_percent"] = 100 * float((flags[clean] != 0).mean()) if clean.any() else 0.0
+    out["flagged_percent"] = 100 * float((flags != 0).mean())
     return out
