@@ -15,6 +15,8 @@ Everything is vectorised: leading dimensions are batch/time.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -103,15 +105,75 @@ def matrix_to_6d(matrix: np.ndarray) -> np.ndarray:
     return np.concatenate([matrix[..., :, 0], matrix[..., :, 1]], axis=-1)
 
 
+SIXD_EPS = 1e-6
+"""Below this (relative) length a 6D column carries no direction: the map falls back."""
+
+
 def sixd_to_matrix(six: np.ndarray) -> np.ndarray:
-    """6D ``(..., 6)`` → rotation matrices ``(..., 3, 3)`` by Gram–Schmidt (Zhou et al.)."""
+    """6D ``(..., 6)`` → rotation matrices ``(..., 3, 3)`` by Gram–Schmidt (Zhou et al.).
+
+    Total: every input gives a rotation (orthonormal, det +1). Each column is first scaled by its
+    largest entry, so huge values do not overflow. Where the first column has no direction (zero,
+    NaN or infinite) it falls back to the x axis; where the second has none, or is parallel
+    to the first, it falls back to the coordinate axis least aligned with the first column. A
+    network early in training (or a degenerate output) therefore never stops a metric or a stream.
+    """
     six = np.asarray(six, dtype=float)
     a1, a2 = six[..., 0:3], six[..., 3:6]
-    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
+    b1 = _unit_or(a1, np.broadcast_to([1.0, 0.0, 0.0], a1.shape))
+    a2 = _scaled(a2)
     a2p = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = a2p / np.linalg.norm(a2p, axis=-1, keepdims=True)
+    # the axis least aligned with b1 is at least 1/sqrt(3) away from it: always a direction
+    axis = np.eye(3)[np.argmin(np.abs(b1), axis=-1)]
+    axis_p = axis - np.sum(b1 * axis, axis=-1, keepdims=True) * b1
+    b2 = _unit_or(a2p, axis_p, scale=False)  # a2 is scaled: |a2p| is sin(angle) × O(1)
     b3 = np.cross(b1, b2)
     return np.stack([b1, b2, b3], axis=-1)
+
+
+def _scaled(v: np.ndarray) -> np.ndarray:
+    """``v`` divided by its largest absolute entry (non-finite rows become 0: no direction)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.isfinite(v).all(axis=-1, keepdims=True)
+        v = np.where(finite, v, 0.0)
+        m = np.abs(v).max(axis=-1, keepdims=True)
+        return v / np.where(m > 0, m, 1.0)
+
+
+def _unit_or(v: np.ndarray, fallback: np.ndarray, *, scale: bool = True) -> np.ndarray:
+    """``v`` normalised, or ``fallback`` normalised where ``v`` has no direction."""
+    if scale:
+        v = _scaled(v)
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    good = n > SIXD_EPS
+    fb = fallback / np.linalg.norm(fallback, axis=-1, keepdims=True)
+    return np.where(good, v / np.where(good, n, 1.0), fb)
+
+
+def sixd_to_matrix_single(six: np.ndarray) -> np.ndarray:
+    """One 6D vector → ``(3, 3)``: :func:`sixd_to_matrix` in scalar arithmetic (the streaming hot
+    path, ~10× faster than the vectorised call on one vector; the tests keep them equal)."""
+    v = [float(x) for x in six]
+    if not all(math.isfinite(x) for x in v):
+        return sixd_to_matrix(np.asarray(v))
+    m1 = max(abs(v[0]), abs(v[1]), abs(v[2]))
+    m2 = max(abs(v[3]), abs(v[4]), abs(v[5]))
+    if m1 == 0.0 or m2 == 0.0:
+        return sixd_to_matrix(np.asarray(v))
+    a1x, a1y, a1z = v[0] / m1, v[1] / m1, v[2] / m1
+    a2x, a2y, a2z = v[3] / m2, v[4] / m2, v[5] / m2
+    n1 = math.sqrt(a1x * a1x + a1y * a1y + a1z * a1z)
+    if n1 <= SIXD_EPS:
+        return sixd_to_matrix(np.asarray(v))
+    b1x, b1y, b1z = a1x / n1, a1y / n1, a1z / n1
+    d = b1x * a2x + b1y * a2y + b1z * a2z
+    px, py, pz = a2x - d * b1x, a2y - d * b1y, a2z - d * b1z
+    n2 = math.sqrt(px * px + py * py + pz * pz)
+    if n2 <= SIXD_EPS:
+        return sixd_to_matrix(np.asarray(v))
+    b2x, b2y, b2z = px / n2, py / n2, pz / n2
+    b3x, b3y, b3z = b1y * b2z - b1z * b2y, b1z * b2x - b1x * b2z, b1x * b2y - b1y * b2x
+    return np.array([[b1x, b2x, b3x], [b1y, b2y, b3y], [b1z, b2z, b3z]])
 
 
 def relative_rotation(base_quat: np.ndarray, moving_quat: np.ndarray) -> np.ndarray:

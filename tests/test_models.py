@@ -7,10 +7,18 @@ import pytest
 import torch
 
 from joint_calib.train.data import Normalisation
-from joint_calib.train.export import example_inputs, export_model, run_onnx
+from joint_calib.train.dvbf import std_noise
+from joint_calib.train.export import (
+    DVBFGraph,
+    WindowGraph,
+    dvbf_inputs,
+    export_model,
+    run_onnx,
+    window_inputs,
+)
 from joint_calib.train.fast import DVBFEngine, LSTMEngine, MLPEngine
-from joint_calib.train.inference import std_noise
-from joint_calib.train.models import FusionDVBF, build_model
+from joint_calib.train.models import FusionDVBF
+from joint_calib.train.registry import build as build_model
 
 S = 4
 
@@ -23,6 +31,10 @@ def _norm() -> Normalisation:
         np.array([-0.3, -0.7, -0.9]),
         np.array([0.4, 0.3, 0.5]),
     )
+
+
+def example_inputs(m: torch.nn.Module, config: dict, batch: int = 3, seed: int = 0) -> dict:
+    return (dvbf_inputs if m.kind == "dvbf" else window_inputs)(m, batch=batch, seed=seed)
 
 
 def _model(kind: str) -> torch.nn.Module:
@@ -180,14 +192,8 @@ def test_onnx_export_matches_torch_on_fresh_inputs(kind, tmp_path):
     inputs = example_inputs(m, config, batch=5, seed=11)  # not the inputs the export checked
     got = run_onnx(path, {k: v.numpy() for k, v in inputs.items()})
     with torch.inference_mode():
-        if kind == "dvbf":
-            from joint_calib.train.export import _DVBFGraph
-
-            expected = _DVBFGraph(m)(*inputs.values())
-        else:
-            from joint_calib.train.export import _WindowGraph
-
-            expected = _WindowGraph(m)(*inputs.values())
+        graph = DVBFGraph(m) if kind == "dvbf" else WindowGraph(m)
+        expected = graph(*inputs.values())
     for a, b in zip(got, expected, strict=True):
         np.testing.assert_allclose(a, b.numpy(), atol=1e-4, rtol=1e-4)
     rot = got[-1]

@@ -59,8 +59,8 @@ def test_gram_schmidt_gives_a_rotation_and_all_versions_agree(v):
     np.testing.assert_allclose(m[:, 0], v[:3] / np.linalg.norm(v[:3]), atol=1e-12)
     assert abs(np.dot(m[:, 2], v[3:])) < 1e-9 * max(1.0, np.linalg.norm(v[3:]))
     np.testing.assert_allclose(rt.sixd_to_matrix(torch.from_numpy(v)).numpy(), m, atol=1e-10)
-    np.testing.assert_allclose(fast.gram_schmidt(v), m, atol=1e-12)
-    np.testing.assert_allclose(fast.gram_schmidt_batch(v[None])[0], m, atol=1e-12)
+    np.testing.assert_allclose(rot.sixd_to_matrix_single(v), m, atol=1e-12)
+    np.testing.assert_allclose(rot.sixd_to_matrix(v[None])[0], m, atol=1e-12)
 
 
 @settings(max_examples=60, deadline=None)

@@ -580,6 +580,7 @@ def test_train_cli_writes_a_model_dir(ds, tmp_path, capsys):
         "config.json",
         "training_curve.csv",
         "metrics.json",
+        "trained_rows.safetensors",
     }
 
 
@@ -597,16 +598,16 @@ def test_a_dataset_without_valid_train_rows_is_a_dataset_error(tmp_path):
 
 
 def test_spike_augmentation_injects_what_it_says():
-    from joint_calib.train.training import _augment
+    from joint_calib.train.torch_family import augment_spikes
 
     torch.manual_seed(0)
     field = torch.zeros(4000, 5, 4, 3)
-    out, hit = _augment(field, TrainSettings(augment_spikes=0.01, spike_mT=20.0))
+    out, hit = augment_spikes(field, 0.01, 20.0)
     size = out.norm(dim=-1)
     assert hit.float().mean().item() == pytest.approx(0.01, abs=0.002)
     assert ((size > 0) == hit).all()
     assert size[hit].min() >= 10.0 - 1e-4 and size[hit].max() <= 30.0 + 1e-4
-    same, none = _augment(field, TrainSettings(augment_spikes=0.0))
+    same, none = augment_spikes(field, 0.0, 20.0)
     assert same is field and none is None
 
 

@@ -10,7 +10,35 @@ from typing import Any
 
 import click
 
-MODEL_CHOICES = ["mlp", "lstm", "dvbf"]
+from . import registry
+
+
+class ModelKind(click.ParamType):
+    """``--model``: any registered family (checked when parsed, so a family registered after
+    import is accepted; a typo gets "did you mean")."""
+
+    name = "model"
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context | None = None) -> str:
+        return "[" + "|".join(registry.names()) + "]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> str:
+        from joint_calib.errors import UserError
+
+        try:
+            return registry.get(value, error=UserError).name
+        except UserError as exc:
+            self.fail(str(exc), param, ctx)
+
+
+def _model_help() -> str:
+    lines = []
+    for name in registry.names():
+        try:
+            lines.append(f"{name}: {registry.get(name).summary}")
+        except Exception:  # noqa: BLE001 - a broken family must not break --help
+            lines.append(name)
+    return "; ".join(lines) + "."
 
 
 @click.command()
@@ -18,10 +46,10 @@ MODEL_CHOICES = ["mlp", "lstm", "dvbf"]
 @click.option(
     "--model",
     "kind",
-    type=click.Choice(MODEL_CHOICES),
-    default="lstm",
+    type=ModelKind(),
+    default=registry.DEFAULT,
     show_default=True,
-    help="mlp: one reading; lstm: the paper's window LSTM; dvbf: the Fusion DVBF filter.",
+    help=_model_help(),
 )
 @click.option(
     "-o",
@@ -134,14 +162,16 @@ def train(
       joint-calib train data/session --model mlp --epochs 20 --seed 3 -o models/mlp
     """
     from joint_calib.calibrate.dataset import load_dataset
-    from joint_calib.errors import ModelError
 
     from .training import TrainSettings, train_model
 
     arch: dict[str, Any] = {}
     if window is not None:
-        if kind != "lstm":
-            raise click.BadParameter("--window applies to --model lstm only", param_hint="--window")
+        takes = [n for n in registry.names() if "window" in registry.get(n).arch_options]
+        if "window" not in registry.get(kind).arch_options:
+            raise click.BadParameter(
+                f"--window applies to --model {' or '.join(takes)} only", param_hint="--window"
+            )
         arch["window"] = window
     settings = TrainSettings(
         model=kind,
@@ -158,18 +188,11 @@ def train(
         augment_spikes=augment_spikes,
     )
     settings.check()  # before reading the dataset
+    from .model_dir import check_output
 
+    check_output(out, force=force)
     ds = load_dataset(dataset)
-    if out.exists() and not out.is_dir():
-        raise ModelError("exists and is not a directory; choose another -o", path=out)
-    if (out / "meta" / "info.json").exists() or (out / "data").is_dir():
-        # --force replaces a model, never mixes one into a dataset directory
-        raise ModelError("is a dataset directory, not a MODEL_DIR; choose another -o", path=out)
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise ModelError(
-            "MODEL_DIR exists and is not empty; choose another -o or pass --force", path=out
-        )
-    result = train_model(ds, out, settings, progress=not quiet)
+    result = train_model(ds, out, settings, progress=not quiet, force=force)
     m = result.metrics
     test = m["test"].get("geodesic_deg", {})
     click.echo(

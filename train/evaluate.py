@@ -10,8 +10,8 @@ events far enough apart not to interact (``EVENT_SPACING_S``). Kinds:
 * ``spike`` — one sample of one sensor jumps by ``spike_mT`` in a random direction (the paper's
   jump; the simulator's ``spike_size_mT``). Not flagged: what a model does when a flagger misses it.
 * ``frozen`` — one sensor repeats its reading for 0.2–2 s (the hang-up users report). Not flagged.
-* ``error_value`` — one sensor reads -266.24 mT on every axis for 0.3 s, flagged as the driver
-  flags it (``ok = False``).
+* ``error_value`` — one sensor reads its error value (TLE493D: -266.24 mT) on every axis for
+  0.3 s, flagged as the driver flags it (``ok = False``).
 
 Per event: the peak geodesic deviation of the corrupted run's output from the clean run's output
 over the event and ``EVENT_HORIZON_S`` after it, and the mean error increase over that stretch.
@@ -32,13 +32,15 @@ import numpy as np
 import torch
 
 from joint_calib.rotations import geodesic_angle_matrix
+from joint_calib.sensors import DEFAULT_VARIANT
 
 from .data import Rows, position_in_run
 from .inference import predict_rows
 from .metrics import EVAL_WARMUP, accuracy, eval_rows
+from .registry import family_of
 from .streaming import JointEstimator
 
-ERROR_VALUE_MT = -266.24  # joint-facts: -2048 LSB × 0.13 mT/LSB on every axis
+ERROR_VALUE_MT = DEFAULT_VARIANT.error_value_mT()  # -2048 LSB × 0.13 mT/LSB on every axis
 DEFAULT_SPIKE_MT = 20.0  # the simulator's default spike_size_mT
 EVENT_HORIZON_S = 1.0
 EVENT_SPACING_S = 3.0
@@ -236,7 +238,7 @@ def evaluate(
     out["accuracy"] = accuracy(
         pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler
     )
-    if model.kind == "dvbf":
+    if family_of(model).has_uncertainty:
         std = pred.std[idx]
         out["accuracy"]["pred_std_deg"] = {
             "mean": float(np.degrees(np.nanmean(std))),

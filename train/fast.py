@@ -173,27 +173,6 @@ class DVBFEngine:
         return mean.astype(np.float32), var.astype(np.float32)
 
 
-def gram_schmidt(six: np.ndarray) -> np.ndarray:
-    """One 6D vector → ``(3, 3)`` (same map as :func:`joint_calib.rotations.sixd_to_matrix`)."""
-    a1x, a1y, a1z, a2x, a2y, a2z = (float(v) for v in six)
-    n1 = math.sqrt(a1x * a1x + a1y * a1y + a1z * a1z)
-    b1x, b1y, b1z = a1x / n1, a1y / n1, a1z / n1
-    d = b1x * a2x + b1y * a2y + b1z * a2z
-    px, py, pz = a2x - d * b1x, a2y - d * b1y, a2z - d * b1z
-    n2 = math.sqrt(px * px + py * py + pz * pz)
-    b2x, b2y, b2z = px / n2, py / n2, pz / n2
-    b3x, b3y, b3z = b1y * b2z - b1z * b2y, b1z * b2x - b1x * b2z, b1x * b2y - b1y * b2x
-    return np.array([[b1x, b2x, b3x], [b1y, b2y, b3y], [b1z, b2z, b3z]])
-
-
-def gram_schmidt_batch(six: np.ndarray) -> np.ndarray:
-    a1, a2 = six[..., 0:3], six[..., 3:6]
-    b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
-    a2p = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = a2p / np.linalg.norm(a2p, axis=-1, keepdims=True)
-    return np.stack([b1, b2, np.cross(b1, b2)], axis=-1)
-
-
 def matrix_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
     """One rotation matrix → quaternion (x, y, z, w), ``w >= 0`` (Shepperd's method)."""
     m00, m01, m02 = float(r[0, 0]), float(r[0, 1]), float(r[0, 2])

@@ -3,148 +3,406 @@
 ::
 
     MODEL_DIR/
-      model.safetensors     weights and normalisation buffers (no pickle anywhere)
-      config.json           format, model kind, architecture, window, normalisation, joint,
-                            Euler convention, dataset fingerprint, training settings, versions,
-                            sha256 of the weights file
-      training_curve.csv    one row per epoch: losses, validation error in degrees, time
-      metrics.json          the final evaluation (validation and test accuracy)
+      model.safetensors         the model's arrays (weights, normalisation buffers; no pickle)
+      config.json               format, model kind, architecture, window, normalisation, joint and
+                                rig identity, Euler convention, dataset fingerprint, what it
+                                trained on, training settings, versions, and the sha256 of every
+                                other file ("files")
+      trained_rows.safetensors  fingerprints of the train and val rows (see below)
+      training_curve.csv        one row per epoch: losses, validation error in degrees, time
+      metrics.json              the final evaluation (validation and test accuracy)
 
-:func:`load_model` checks all of it and raises :class:`~joint_calib.errors.ModelError` (one
-line, exit 2) for a missing, corrupted or foreign directory.
+The directory is written whole or not at all (:func:`writing`: a hidden temporary sibling renamed
+into place under a lock), so a killed ``train`` leaves no model and a killed ``train --force`` the
+old one. :func:`load_model` refuses with one :class:`~joint_calib.errors.ModelError` line a
+directory that is missing, incomplete, corrupted (any file whose sha256 differs from the manifest;
+a config without the manifest), foreign, of another format version, or whose config holds a value
+of the wrong type or an absurd size; only regular files are read, each within a size bound.
+
+Row fingerprints: each row is named by a 64-bit hash of its time and raw readings
+(:func:`row_ids`). ``config.json`` holds, per split, the row count and the sha256 of the sorted ids
+(the exact identity); ``trained_rows.safetensors`` a bottom-k sketch (the ``SKETCH_ROWS`` smallest
+ids), from which :func:`overlap` estimates what fraction of other rows (``evaluate``'s test rows)
+the model trained or selected on, in memory bounded whatever the dataset's size.
 """
 
 from __future__ import annotations
 
+import csv
 import hashlib
-import json
+import os
+import stat
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import torch
+import numpy as np
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
-from torch import nn
+from safetensors.numpy import load_file, save_file
 
 from joint_calib import __version__
 from joint_calib.errors import ModelError
+from joint_calib.files import atomic_output, check_regular_file, dumps_json, load_json
+from joint_calib.rotations import check_euler_sequence
 
-from .data import Normalisation
-from .models import MODELS, build_model
+from .data import Normalisation, Rows
+from .family import ModelFamily
+from .registry import get
 
 FORMAT_NAME = "joint-calib-model"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 CURVE = "training_curve.csv"
 METRICS = "metrics.json"
+ROWS = "trained_rows.safetensors"
+FILES = (WEIGHTS, ROWS, CURVE, METRICS)  # every one is listed in config.json's "files"
+
+MAX_WEIGHTS_BYTES = 1 << 30  # far above any model here (the LSTM is ~0.5 MB)
+MAX_FILE_BYTES = 64 << 20  # the curve, the metrics, the row sketch
+MAX_SENSORS = 64
+SKETCH_ROWS = 16384  # 128 KiB of ids per split
+
+
+# ---- row fingerprints -----------------------------------------------------------------------
+
+
+def _mix(h: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser, vectorised (uint64 arithmetic wraps, as it should)."""
+    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return h ^ (h >> np.uint64(31))
+
+
+def row_ids(rows: Rows) -> np.ndarray:
+    """A 64-bit id per row from its ``time_ns`` and raw readings (NaN canonical): the same row in
+    a re-split or re-written dataset gets the same id, another row almost surely another."""
+    n = len(rows)
+    f = np.ascontiguousarray(rows.field_mT.reshape(n, -1), dtype=np.float32)
+    f = np.where(np.isnan(f), np.float32(np.nan), f)
+    bits = f.view(np.uint32).astype(np.uint64)
+    h = _mix(rows.time_ns.astype(np.int64).view(np.uint64) + np.uint64(0x9E3779B97F4A7C15))
+    with np.errstate(over="ignore"):
+        for j in range(bits.shape[1]):
+            h = _mix(h ^ (bits[:, j] + np.uint64(j + 1) * np.uint64(0x9E3779B97F4A7C15)))
+    return h
+
+
+def split_fingerprint(rows: Rows, split: str) -> tuple[dict[str, Any], np.ndarray]:
+    """``({rows, sha256}, sketch)`` of one split's rows."""
+    ids = np.unique(row_ids(rows.take(np.flatnonzero(rows.split == split))))
+    return (
+        {"rows": int(len(ids)), "sha256": hashlib.sha256(ids.tobytes()).hexdigest()},
+        ids[:SKETCH_ROWS],
+    )
+
+
+def overlap(ids: np.ndarray, sketch: np.ndarray, total: int) -> float:
+    """Estimated fraction of ``ids`` that are in the set ``sketch`` was drawn from (``total``
+    rows). Exact while the set fitted the sketch; otherwise measured on the ids below the sketch's
+    largest (a uniform sample of both sets)."""
+    if len(ids) == 0 or len(sketch) == 0:
+        return 0.0
+    ids = np.unique(ids)
+    if total > len(sketch):
+        ids = ids[ids <= sketch[-1]]
+        if len(ids) == 0:
+            return 0.0
+    return float(np.isin(ids, sketch, assume_unique=True).mean())
+
+
+# ---- writing --------------------------------------------------------------------------------
+
+
+def is_model_dir(path: str | Path) -> bool:
+    """Whether ``path`` looks like a model directory (a folder holding a config.json)."""
+    path = Path(path)
+    return path.is_dir() and (path / CONFIG).exists()
+
+
+def check_output(path: str | Path, *, force: bool) -> Path:
+    """Cheap checks of a MODEL_DIR output before any work (one line each)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ModelError("exists and is not a directory; choose another -o", path=path)
+    if (path / "meta" / "info.json").exists() or (path / "data").is_dir():
+        raise ModelError("is a dataset directory, not a MODEL_DIR; choose another -o", path=path)
+    if path.is_dir() and any(path.iterdir()):
+        if not force:
+            raise ModelError(
+                "MODEL_DIR exists and is not empty; choose another -o or pass --force", path=path
+            )
+        if not is_model_dir(path):
+            # --force replaces a model, never a folder of something else
+            raise ModelError(
+                "is a non-empty folder that is not a model directory; --force replaces only a "
+                "MODEL_DIR, choose another -o",
+                path=path,
+            )
+    return path
+
+
+@contextmanager
+def writing(path: str | Path, *, force: bool) -> Iterator[Path]:
+    """A temporary folder to write the model into, renamed to ``path`` whole on success."""
+    path = check_output(path, force=force)
+    # an empty folder (made by hand, or by mkdir -p) is replaced like a missing one
+    with atomic_output(path, force=force or path.is_dir(), directory=True) as tmp:
+        yield tmp
+
+
+def _file_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
-def save_model(model_dir: str | Path, model: nn.Module, config: dict[str, Any]) -> Path:
-    """Write weights and config (atomically per file: a Ctrl-C never leaves half a file)."""
-    model_dir = Path(model_dir)
-    model_dir.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-    tmp = model_dir / (WEIGHTS + ".tmp")
+def save_model(
+    tmp_dir: Path,
+    family: ModelFamily,
+    model: Any,
+    config: dict[str, Any],
+    *,
+    arch: dict[str, Any],
+    curve: list[dict[str, Any]],
+    metrics: dict[str, Any],
+    sketches: dict[str, np.ndarray],
+) -> dict[str, Any]:
+    """Write every file of a model directory into ``tmp_dir`` (from :func:`writing`); config.json
+    last, with the sha256 of the others. Returns the config as written."""
+    tmp_dir = Path(tmp_dir)
+    state = {k: np.ascontiguousarray(v) for k, v in family.state(model).items()}
     # one metadata key: safetensors orders several keys at random, and equal weights should give
     # byte-identical files (the sha256 in config.json then names the weights)
-    save_file(state, str(tmp), metadata={"format": f"{FORMAT_NAME}/{model.kind}"})
-    tmp.replace(model_dir / WEIGHTS)
+    save_file(state, str(tmp_dir / WEIGHTS), metadata={"format": f"{FORMAT_NAME}/{family.name}"})
+    save_file(
+        {k: np.ascontiguousarray(v, dtype=np.uint64) for k, v in sketches.items()},
+        str(tmp_dir / ROWS),
+        metadata={"format": f"{FORMAT_NAME}/rows"},
+    )
+    for name in (WEIGHTS, ROWS):  # safetensors writes 0600; the others are 0644 by the umask
+        os.chmod(tmp_dir / name, _file_mode())
+    write_curve(tmp_dir / CURVE, curve)
+    (tmp_dir / METRICS).write_text(dumps_json(metrics), encoding="utf-8")
+    files = {name: _sha256(tmp_dir / name) for name in FILES}
     config = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         **config,
-        "model": model.kind,
-        "architecture": dict(model.arch),
-        "window": int(model.window),
+        "model": family.name,
+        "architecture": dict(arch),
+        "window": int(family.window(arch)),
         "software_version": __version__,
-        "torch_version": torch.__version__,
-        "weights_sha256": _sha256(model_dir / WEIGHTS),
+        "weights_sha256": files[WEIGHTS],
+        "files": files,
     }
-    write_json(model_dir / CONFIG, config)
-    return model_dir
-
-
-def write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=True) + "\n")
-    tmp.replace(path)
-
-
-def read_config(model_dir: str | Path) -> dict[str, Any]:
-    """Read and check ``config.json`` alone."""
-    model_dir = Path(model_dir)
-    if not model_dir.is_dir():
-        raise ModelError(
-            "no such model directory; create one with joint-calib train", path=model_dir
-        )
-    path = model_dir / CONFIG
-    if not path.exists():
-        raise ModelError(
-            f"missing {CONFIG}; not a model directory written by joint-calib train", path=model_dir
-        )
-    try:
-        config = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelError(
-            f"{CONFIG} is not valid JSON ({exc}); re-train or restore the directory", path=model_dir
-        ) from None
-    if not isinstance(config, dict) or config.get("format") != FORMAT_NAME:
-        raise ModelError(
-            f"{CONFIG}: format is not {FORMAT_NAME!r}; this is not a joint-calib model directory",
-            path=model_dir,
-        )
-    if str(config.get("format_version")) != FORMAT_VERSION:
-        raise ModelError(
-            f"{CONFIG}: format_version {config.get('format_version')!r} is not supported (expected "
-            f"{FORMAT_VERSION}); re-train with this joint-calib",
-            path=model_dir,
-        )
-    for key in ("model", "architecture", "sensor_count", "normalisation", "euler"):
-        if key not in config:
-            raise ModelError(f"{CONFIG}: missing key {key!r}; re-train the model", path=model_dir)
-    if config["model"] not in MODELS:
-        raise ModelError(
-            f"{CONFIG}: model {config['model']!r} is unknown; expected one of {', '.join(MODELS)}",
-            path=model_dir,
-        )
+    (tmp_dir / CONFIG).write_text(dumps_json(config), encoding="utf-8")
     return config
 
 
-def load_model(model_dir: str | Path) -> tuple[nn.Module, dict[str, Any]]:
+def write_curve(path: Path, curve: list[dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as fh:
+        if curve:
+            w = csv.DictWriter(fh, fieldnames=list(curve[0]))
+            w.writeheader()
+            w.writerows(curve)
+
+
+# ---- reading --------------------------------------------------------------------------------
+
+
+def _fail(message: str, model_dir: Path) -> ModelError:
+    return ModelError(message, path=model_dir)
+
+
+def _regular(model_dir: Path, name: str, max_bytes: int) -> Path:
+    path = model_dir / name
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        raise _fail(
+            f"incomplete model directory: {name} is missing (training did not finish, or a file "
+            "was removed); re-train",
+            model_dir,
+        ) from None
+    if stat.S_ISLNK(st.st_mode):
+        target = path.resolve()
+        if not target.is_relative_to(model_dir.resolve()):
+            raise _fail(f"{name} is a link out of the model directory; restore the file", model_dir)
+    try:
+        check_regular_file(path, what=f"model file {name}", max_bytes=max_bytes, error=ModelError)
+    except ModelError as exc:
+        raise _fail(str(exc).removeprefix(f"{path}: "), model_dir) from None
+    return path
+
+
+def _check_type(config: dict, key: str, kind: type | tuple, model_dir: Path) -> Any:
+    if key not in config:
+        raise _fail(f"{CONFIG}: missing key {key!r}; re-train the model", model_dir)
+    value = config[key]
+    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+        want = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise _fail(
+            f"{CONFIG}: {key} is {type(value).__name__} {value!r:.40}; expected {want}; "
+            "re-train the model",
+            model_dir,
+        )
+    return value
+
+
+def _normalisation(value: Any, sensor_count: int, model_dir: Path) -> Normalisation:
+    shapes = {
+        "mag_mean": (sensor_count, 3),
+        "mag_std": (sensor_count, 3),
+        "target_mean": (3,),
+        "target_std": (3,),
+    }
+    if not isinstance(value, dict):
+        raise _fail(f"{CONFIG}: normalisation is not an object; re-train the model", model_dir)
+    arrays = {}
+    for key, shape in shapes.items():
+        try:
+            a = np.asarray(value[key], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise _fail(
+                f"{CONFIG}: normalisation.{key} is missing or not numbers; re-train the model",
+                model_dir,
+            ) from None
+        if a.shape != shape or not np.isfinite(a).all() or (key.endswith("std") and (a <= 0).any()):
+            raise _fail(
+                f"{CONFIG}: normalisation.{key} is not {shape} finite numbers"
+                + (" above 0" if key.endswith("std") else "")
+                + "; re-train the model",
+                model_dir,
+            )
+        arrays[key] = a
+    return Normalisation(**arrays)
+
+
+def read_config(model_dir: str | Path) -> dict[str, Any]:
+    """Read and check ``config.json`` (types, bounds, the file manifest) without the weights."""
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        if model_dir.exists():
+            raise _fail(
+                "is not a directory; expected a MODEL_DIR from joint-calib train", model_dir
+            )
+        raise _fail("no such model directory; create one with joint-calib train", model_dir)
+    path = _regular(model_dir, CONFIG, MAX_FILE_BYTES)
+    config = load_json(path, what=f"model {CONFIG}", error=ModelError)
+    if not isinstance(config, dict) or config.get("format") != FORMAT_NAME:
+        raise _fail(
+            f"{CONFIG}: format is not {FORMAT_NAME!r}; this is not a joint-calib model directory",
+            model_dir,
+        )
+    version = config.get("format_version")
+    if str(version) != FORMAT_VERSION:
+        raise _fail(
+            f"{CONFIG}: written in model format {version!r:.20}, this joint-calib reads "
+            f"{FORMAT_VERSION}; re-train with this joint-calib",
+            model_dir,
+        )
+    family = get(_check_type(config, "model", str, model_dir), where=f"{model_dir}: {CONFIG}")
+    s = _check_type(config, "sensor_count", int, model_dir)
+    if not 1 <= s <= MAX_SENSORS:
+        raise _fail(f"{CONFIG}: sensor_count {s} is outside 1..{MAX_SENSORS}", model_dir)
+    try:
+        check_euler_sequence(_check_type(config, "euler", str, model_dir))
+        arch = family.arch(_check_type(config, "architecture", dict, model_dir))
+    except ValueError as exc:
+        raise _fail(f"{CONFIG}: {exc}; re-train the model", model_dir) from None
+    window = _check_type(config, "window", int, model_dir)
+    if window != family.window(arch):
+        raise _fail(
+            f"{CONFIG}: window {window} does not match the architecture's "
+            f"{family.window(arch)}; re-train the model",
+            model_dir,
+        )
+    _normalisation(config.get("normalisation"), s, model_dir)
+    for key in ("joint", "dataset", "trained_rows", "rig"):
+        if key in config and not isinstance(config[key], dict):
+            raise _fail(f"{CONFIG}: {key} is not an object; re-train the model", model_dir)
+    _check_manifest(config, model_dir)
+    return config
+
+
+def _check_manifest(config: dict, model_dir: Path) -> None:
+    files = _check_type(config, "files", dict, model_dir)
+    sha = _check_type(config, "weights_sha256", str, model_dir)
+    for name in FILES:
+        if not isinstance(files.get(name), str):
+            raise _fail(
+                f"{CONFIG}: files lacks the sha256 of {name}; the directory is incomplete or "
+                "edited, re-train",
+                model_dir,
+            )
+    if files[WEIGHTS] != sha:
+        raise _fail(f"{CONFIG}: weights_sha256 and files disagree; re-train", model_dir)
+    for name in FILES:
+        limit = MAX_WEIGHTS_BYTES if name == WEIGHTS else MAX_FILE_BYTES
+        if _sha256(_regular(model_dir, name, limit)) != files[name]:
+            raise _fail(
+                f"{name} does not match the sha256 in {CONFIG} (corrupted or replaced); re-train",
+                model_dir,
+            )
+
+
+def _arrays(model_dir: Path, name: str) -> dict[str, np.ndarray]:
+    try:
+        return load_file(str(model_dir / name))
+    except (SafetensorError, OSError, ValueError, TypeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise _fail(
+            f"{name} is not a readable safetensors file ({first}); re-train", model_dir
+        ) from None
+
+
+def load_model(model_dir: str | Path) -> tuple[Any, dict[str, Any]]:
     """Load a model directory (eval mode, CPU). One-line :class:`ModelError` on any problem."""
     model_dir = Path(model_dir)
     config = read_config(model_dir)
-    weights = model_dir / WEIGHTS
-    if not weights.exists():
-        raise ModelError(
-            f"missing {WEIGHTS}; the training did not finish saving, re-train", path=model_dir
-        )
-    expected = config.get("weights_sha256")
-    if expected and _sha256(weights) != expected:
-        raise ModelError(
-            f"{WEIGHTS} does not match the sha256 in {CONFIG} (corrupted or replaced); re-train",
-            path=model_dir,
-        )
+    family = get(config["model"])
+    arch = family.arch(config["architecture"])
+    norm = _normalisation(config["normalisation"], config["sensor_count"], model_dir)
+    state = _arrays(model_dir, WEIGHTS)
+    for k, v in state.items():
+        if v.dtype.kind == "f" and not np.isfinite(v).all():
+            raise _fail(f"{WEIGHTS}: tensor {k} holds NaN or infinite values; re-train", model_dir)
     try:
-        state = load_file(str(weights))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise ModelError(
-            f"{WEIGHTS} is not a readable safetensors file ({exc}); re-train", path=model_dir
-        ) from None
-    try:
-        norm = Normalisation.from_dict(config["normalisation"])
-        arch = {k: v for k, v in config["architecture"].items()}
-        model = build_model(config["model"], int(config["sensor_count"]), norm, **arch)
-        model.load_state_dict(state, strict=True)
+        model = family.from_state(config["sensor_count"], norm, arch, state)
     except (RuntimeError, KeyError, TypeError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelError(
-            f"{WEIGHTS} does not fit {CONFIG} ({first}); re-train", path=model_dir
+        raise _fail(
+            f"{WEIGHTS} does not fit {CONFIG} ({first:.200}); re-train", model_dir
         ) from None
-    model.eval()
     return model, config
+
+
+def read_sketches(model_dir: str | Path, config: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The train/val row sketches (checked: sorted uint64, within the sketch size)."""
+    model_dir = Path(model_dir)
+    out = {}
+    for split, a in _arrays(model_dir, ROWS).items():
+        if a.dtype != np.uint64 or a.ndim != 1 or len(a) > SKETCH_ROWS or (np.diff(a) <= 0).any():
+            raise _fail(f"{ROWS}: {split} is not a row sketch; re-train", model_dir)
+        out[split] = a
+    return out
+
+
+def read_metrics(model_dir: str | Path) -> dict[str, Any]:
+    model_dir = Path(model_dir)
+    metrics = load_json(
+        _regular(model_dir, METRICS, MAX_FILE_BYTES), what=f"model {METRICS}", error=ModelError
+    )
+    if not isinstance(metrics, dict):
+        raise _fail(f"{METRICS} is not a JSON object; re-train", model_dir)
+    return metrics

@@ -14,7 +14,6 @@ that the flag has been seen before it matters.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 from torch import nn
@@ -404,26 +403,3 @@ class DVBFStep(nn.Module):
         x, okf = m.pre.field(field_mT, ok)
         mean, var = m.step(x, okf, m.pre.target(target_prev), z_prev, started)
         return mean, var, m.dec_y(mean)
-
-
-MODELS: dict[str, type[nn.Module]] = {
-    "mlp": MLPEstimator,
-    "lstm": LSTMEstimator,
-    "dvbf": FusionDVBF,
-}
-
-DEFAULT_ARCH: dict[str, dict[str, Any]] = {
-    "mlp": {"hidden": 256, "layers": 3, "dropout": 0.0, "window": 1},
-    "lstm": {"hidden": 100, "layers": 2, "dropout": 0.2, "window": 5},
-    "dvbf": {"latent": 16, "bases": 16, "hidden": 128, "control": 3, "window": 1},
-}
-
-
-def build_model(
-    kind: str, sensor_count: int, norm: Normalisation | None = None, **arch: Any
-) -> nn.Module:
-    """Construct a model by name with default architecture overridden by ``arch``."""
-    if kind not in MODELS:
-        raise ValueError(f"unknown model {kind!r}; expected one of {', '.join(MODELS)}")
-    full = {**DEFAULT_ARCH[kind], **arch}
-    return MODELS[kind](sensor_count, norm, **full)

@@ -9,15 +9,37 @@ from __future__ import annotations
 
 import torch
 
+from joint_calib.rotations import SIXD_EPS
 
-def sixd_to_matrix(six: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
-    """6D ``(..., 6)`` → rotation matrices ``(..., 3, 3)`` (columns b1, b2, b3)."""
-    a1, a2 = six[..., 0:3], six[..., 3:6]
-    b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(eps)
+
+def sixd_to_matrix(six: torch.Tensor, eps: float = SIXD_EPS) -> torch.Tensor:
+    """6D ``(..., 6)`` → rotation matrices ``(..., 3, 3)`` (columns b1, b2, b3).
+
+    The same total map as :func:`joint_calib.rotations.sixd_to_matrix` (each column scaled by its
+    largest entry; the x axis where the first column has no direction; the axis least aligned with
+    b1 where the second has none or is parallel), in operations that ONNX exports.
+    """
+    a1, a2 = _scaled(six[..., 0:3]), _scaled(six[..., 3:6])
+    n1 = a1.norm(dim=-1, keepdim=True)
+    good1 = n1 > eps
+    ex = torch.zeros_like(a1) + torch.tensor([1.0, 0.0, 0.0], dtype=a1.dtype, device=a1.device)
+    b1 = torch.where(good1, a1 / torch.where(good1, n1, torch.ones_like(n1)), ex)
     a2p = a2 - (b1 * a2).sum(dim=-1, keepdim=True) * b1
-    b2 = a2p / a2p.norm(dim=-1, keepdim=True).clamp_min(eps)
+    axis = torch.nn.functional.one_hot(b1.abs().argmin(dim=-1), 3).to(b1.dtype)
+    axis_p = axis - (b1 * axis).sum(dim=-1, keepdim=True) * b1
+    axis_p = axis_p / axis_p.norm(dim=-1, keepdim=True)
+    n2 = a2p.norm(dim=-1, keepdim=True)
+    good2 = n2 > eps
+    b2 = torch.where(good2, a2p / torch.where(good2, n2, torch.ones_like(n2)), axis_p)
     b3 = torch.cross(b1, b2, dim=-1)
     return torch.stack([b1, b2, b3], dim=-1)
+
+
+def _scaled(v: torch.Tensor) -> torch.Tensor:
+    bad = (torch.isnan(v) | torch.isinf(v)).any(dim=-1, keepdim=True)  # (isfinite: no ONNX op)
+    v = torch.where(bad, torch.zeros_like(v), v)
+    m = v.abs().amax(dim=-1, keepdim=True)
+    return v / torch.where(m > 0, m, torch.ones_like(m))
 
 
 def matrix_to_sixd(matrix: torch.Tensor) -> torch.Tensor:

@@ -1,14 +1,15 @@
-"""Training: train split only, model selection on validation, early stopping, seeded.
+"""Training: train split only, model selection on validation, seeded; any registered family.
 
-The best model (lowest validation geodesic RMSE) is written to ``MODEL_DIR`` every time it
-improves, so a Ctrl-C or a kill at any point leaves the best checkpoint so far; a Ctrl-C also
-ends training cleanly, writes the curve and runs the final evaluation of that checkpoint.
+:func:`train_model` prepares the rows and the train-split normalisation, hands them to the family's
+``fit`` (the torch families run epochs with early stopping, see
+:mod:`joint_calib.train.torch_family`), scores the selected model on val and test, and writes the
+model directory whole (:func:`joint_calib.train.model_dir.writing`): a kill leaves no model, or
+the old one with ``--force``. Ctrl-C ends training early and keeps the best model so far.
 """
 
 from __future__ import annotations
 
 import copy
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -16,33 +17,31 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from joint_calib.calibrate.dataset import Dataset
-from joint_calib.errors import DatasetError, DeviceError, UserError
+from joint_calib.errors import DatasetError, UserError
 
 from . import model_dir as md
-from .data import Normalisation, Rows, chunk_starts, rows_from_dataset, window_ends
+from . import registry
+from .compat import rig_identity
+from .data import Normalisation, Rows, rows_from_dataset
+from .family import FitContext, Fitted, ModelFamily
 from .inference import predict_rows
 from .metrics import accuracy, eval_rows
-from .models import build_model
-from .progress import EpochProgress
-from .rotations_torch import chordal_loss, sixd_to_matrix
+from .progress import TrainProgress
 
-DEFAULT_BATCH = {"mlp": 256, "lstm": 256, "dvbf": 32}
 DEFAULT_THREADS = 1
-"""Torch intra-op threads for training. One, measured: on this 2-core machine shared with other
+"""Torch intra-op threads for training. One, measured: on a 2-core machine shared with other
 jobs (load average ~4) an LSTM step of 256 windows took 98–102 ms on 1 thread and 376–429 ms on 2
 (threads wait for each other when a core is taken away); these small matmuls gain little from a
 second thread even on an idle machine. ``--threads 2`` is there for a dedicated box."""
-DEFAULT_LR = {"mlp": 2e-3, "lstm": 3e-3, "dvbf": 1e-3}  # the paper used 5e-4 for its LSTM
 
 
 @dataclass
 class TrainSettings:
     """Everything that decides a training run (recorded in config.json)."""
 
-    model: str = "lstm"
+    model: str = registry.DEFAULT
     epochs: int = 300
     max_minutes: float | None = None
     seed: int = 0
@@ -69,6 +68,7 @@ class TrainSettings:
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
         back to a default, a negative time budget that ends training before its first step)."""
+        registry.get(self.model, error=UserError, where="--model")
         positive = {
             "--epochs": self.epochs,
             "--batch-size": self.batch_size,
@@ -82,6 +82,8 @@ class TrainSettings:
         for name, value in positive.items():
             if value is not None and not value > 0:
                 raise UserError(f"{name} {value}: expected a value above 0")
+        if self.max_minutes is not None and not math.isfinite(self.max_minutes):
+            raise UserError(f"--max-minutes {self.max_minutes}: expected a finite number")
         if self.seed < 0:
             raise UserError(f"--seed {self.seed}: expected a non-negative integer")
         if not 0 <= self.augment_spikes <= 1:
@@ -89,32 +91,26 @@ class TrainSettings:
                 f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1"
             )
 
-    def resolved(self) -> TrainSettings:
+    def resolved(self, family: ModelFamily | None = None) -> TrainSettings:
+        """Family defaults filled in (batch size, learning rate) and the thread count."""
+        family = family or registry.get(self.model)
         out = copy.deepcopy(self)
-        out.batch_size = out.batch_size or DEFAULT_BATCH[out.model]
-        out.lr = out.lr or DEFAULT_LR[out.model]
+        out.batch_size = out.batch_size or getattr(family, "default_batch", None)
+        out.lr = out.lr or getattr(family, "default_lr", None)
         out.threads = out.threads or DEFAULT_THREADS
         return out
 
 
 @dataclass
 class TrainResult:
-    model: torch.nn.Module
+    model: Any
     config: dict[str, Any]
     curve: list[dict[str, Any]]
     metrics: dict[str, Any]
     stop_reason: str
 
 
-def _device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise DeviceError("--device cuda: no CUDA device is available to torch; use --device cpu")
-    if name not in ("cpu", "cuda"):
-        raise DeviceError(f"--device {name}: expected cpu or cuda")
-    return torch.device(name)
-
-
-def score_split(model: torch.nn.Module, rows: Rows, split: str, euler: str) -> dict[str, Any]:
+def score_split(model: Any, rows: Rows, split: str, euler: str) -> dict[str, Any]:
     """Accuracy of ``model`` on the scored rows of one split (the numbers metrics.json holds)."""
     sub = rows.take(np.flatnonzero(rows.split == split))
     idx = eval_rows(sub, split, model.window)
@@ -124,7 +120,7 @@ def score_split(model: torch.nn.Module, rows: Rows, split: str, euler: str) -> d
     return accuracy(pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler)
 
 
-def _val_rmse(model: torch.nn.Module, rows: Rows, euler: str) -> tuple[float, float]:
+def _val_rmse(model: Any, rows: Rows, euler: str) -> tuple[float, float]:
     acc = score_split(model, rows, "val", euler)
     if not acc["frames"]:
         return math.nan, math.nan
@@ -135,241 +131,132 @@ def _joint_info(ds: Dataset) -> dict[str, Any]:
     joint = ds.info.get("joint")
     if isinstance(joint, dict):
         return {"name": joint.get("name"), "id": joint.get("id"), "euler": ds.euler}
+    return {"name": None, "id": None, "euler": ds.euler}
+
+
+def _arch(family: ModelFamily, st: TrainSettings) -> dict[str, Any]:
     try:
-        j = ds.rig.joint
-        return {"name": j.name, "id": j.id, "euler": j.euler}
-    except Exception:  # a dataset without a rig still trains; the joint is then unnamed
-        return {"name": None, "id": None, "euler": ds.euler}
+        return family.arch(st.arch)
+    except ValueError as exc:
+        raise UserError(f"--model {family.name}: {exc}") from None
 
 
-def train_model(
-    ds: Dataset, out_dir: str | Path, settings: TrainSettings, *, progress: bool = True
-) -> TrainResult:
-    """Train one model on ``ds`` into ``out_dir``; returns the best model and its metrics."""
-    settings.check()
-    st = settings.resolved()
-    out_dir = Path(out_dir)
-    device = _device(st.device)
-    torch.set_num_threads(st.threads)
-    torch.manual_seed(st.seed)
-    rng = np.random.default_rng(st.seed)
-
-    rows = rows_from_dataset(ds)
-    norm = Normalisation.from_dataset(ds)
-    euler = ds.euler
-    model = build_model(st.model, ds.sensor_count, norm, **st.arch).to(device)
-    window = model.window
-    if st.model == "dvbf":
-        n_train = len(chunk_starts(rows, "train", st.chunk, np.random.default_rng(0)))
-        what = f"chunks of {st.chunk} rows"
-    else:
-        n_train = len(window_ends(rows, "train", window))
-        what = f"windows of {window} rows with valid ground truth"
-    if n_train == 0:
-        raise DatasetError(
-            f"the train split holds no {what}; record a longer session or re-split", path=ds.path
-        )
-    if len(eval_rows(rows, "val", window)) == 0:
-        raise DatasetError(
-            "the val split holds no rows with valid ground truth; re-split the dataset",
-            path=ds.path,
-        )
-
-    t = {
-        k: torch.from_numpy(np.ascontiguousarray(getattr(rows, k))).to(device)
-        for k in ("field_mT", "ok", "target", "rotation", "gt_valid")
-    }
-    opt = torch.optim.Adam(model.parameters(), lr=st.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        opt, mode="min", factor=0.5, patience=st.lr_patience
-    )
-
-    base_config: dict[str, Any] = {
+def _base_config(
+    ds: Dataset, rows: Rows, norm: Normalisation, family: ModelFamily, st: TrainSettings
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """config.json's description of the inputs and what the model trains on (+ row sketches)."""
+    trained_rows, sketches = {}, {}
+    for split in ("train", "val"):
+        trained_rows[split], sketches[split] = md.split_fingerprint(rows, split)
+    config = {
         "sensor_count": ds.sensor_count,
         "normalisation": norm.to_dict(),
-        "euler": euler,
+        "euler": ds.euler,
         "joint": _joint_info(ds),
+        "rig": rig_identity(ds.info.get("rig"), ds.info.get("joint"), ds.euler),
+        "needs_targets": family.needs_targets,
+        "has_uncertainty": family.has_uncertainty,
         "inputs": {
             "field": "mT per sensor axis, NaN = missing",
             "ok": "mag_s{k}_ok & finite",
-            "control": "target_q0..2 (DVBF only)",
-            "features": "normalised field (0 where unusable) + ok flags",
+            "control": "target_q0..2" if family.needs_targets else "none",
         },
-        "output": (
-            "6D rotation: first two columns of R, [R00,R10,R20,R01,R11,R21]; Gram-Schmidt to SO(3)"
-        ),
+        "output": "rotation (6D families: first two columns of R, [R00,R10,R20,R01,R11,R21]; "
+        "Gram-Schmidt to SO(3))",
         "dataset": {
             "path": str(ds.path),
             "fingerprint": ds.fingerprint,
             "rows": ds.info.get("row_counts"),
         },
+        "trained_rows": trained_rows,
         "training": asdict(st),
     }
+    return config, sketches
 
-    curve: list[dict[str, Any]] = []
-    best = {"rmse": math.inf, "epoch": 0, "state": None}
-    stop_reason = "max-epochs"
-    step = 0
-    beta = math.nan
+
+def _fit(
+    family: ModelFamily,
+    ds: Dataset,
+    rows: Rows,
+    norm: Normalisation,
+    arch: dict[str, Any],
+    st: TrainSettings,
+    progress: bool,
+) -> Fitted:
     t0 = time.monotonic()
-    deadline = t0 + st.max_minutes * 60 if st.max_minutes else math.inf
-    label = f"train {st.model}"
-    with EpochProgress(st.epochs, label, enabled=progress) as bar:
-        try:
-            for epoch in range(1, st.epochs + 1):
-                model.train()
-                losses: list[float] = []
-                if st.model == "dvbf":
-                    starts = rng.permutation(chunk_starts(rows, "train", st.chunk, rng))
-                    batches = [
-                        starts[i : i + st.batch_size] for i in range(0, len(starts), st.batch_size)
-                    ]
-                else:
-                    ends = rng.permutation(window_ends(rows, "train", window))
-                    batches = [
-                        ends[i : i + st.batch_size] for i in range(0, len(ends), st.batch_size)
-                    ]
-                if st.steps_per_epoch:
-                    batches = batches[: st.steps_per_epoch]
-                for b in batches:
-                    if time.monotonic() > deadline:
-                        break
-                    if st.model == "dvbf":
-                        idx = torch.from_numpy(b[:, None] + np.arange(st.chunk)[None]).to(device)
-                        field, corrupted = _augment(t["field_mT"][idx], st)
-                        beta = min(1.0, 0.01 + step / max(st.kl_anneal_steps, 1))
-                        out = model.loss(
-                            field,
-                            t["ok"][idx],
-                            t["target"][idx],
-                            t["rotation"][idx],
-                            t["gt_valid"][idx],
-                            beta=beta,
-                            alpha=st.alpha,
-                            flag_dropout=st.flag_dropout,
-                            corrupted=corrupted,
-                        )
-                        loss = out["loss"]
-                    else:
-                        idx = torch.from_numpy(b[:, None] + np.arange(-window + 1, 1)[None]).to(
-                            device
-                        )
-                        ok = t["ok"][idx]
-                        if st.flag_dropout > 0:
-                            ok = ok & (torch.rand(ok.shape, device=device) >= st.flag_dropout)
-                        field, _ = _augment(t["field_mT"][idx], st)
-                        r_hat = sixd_to_matrix(model(field, ok))
-                        # b holds only rows with valid gt (window_ends),
-                        # so every term is a real target
-                        loss = chordal_loss(r_hat, t["rotation"][idx[:, -1]]).mean()
-                    if st.max_minutes:
-                        # a known budget: cosine-anneal the learning rate over wall time, so the
-                        # last minutes refine instead of bouncing at the initial rate
-                        frac = min(1.0, (time.monotonic() - t0) / (st.max_minutes * 60))
-                        lr_now = st.lr * (
-                            st.lr_final + (1 - st.lr_final) * 0.5 * (1 + math.cos(math.pi * frac))
-                        )
-                        for group in opt.param_groups:
-                            group["lr"] = lr_now
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), st.grad_clip)
-                    opt.step()
-                    losses.append(float(loss.detach()))
-                    step += 1
-                val_rmse, val_median = _val_rmse(model, rows, euler)
-                if math.isfinite(val_rmse) and not st.max_minutes:
-                    sched.step(val_rmse)
-                improved = math.isfinite(val_rmse) and val_rmse < best["rmse"]
-                if improved:
-                    best.update(rmse=val_rmse, epoch=epoch, state=copy.deepcopy(model.state_dict()))
-                    md.save_model(
-                        out_dir,
-                        _cpu(model),
-                        {
-                            **base_config,
-                            "best_epoch": epoch,
-                            "best_val_geodesic_rmse_deg": val_rmse,
-                        },
-                    )
-                    model.to(device)
-                elapsed = time.monotonic() - t0
-                row = {
-                    "epoch": epoch,
-                    "steps": step,
-                    "train_loss": float(np.mean(losses)) if losses else math.nan,
-                    "val_rmse_deg": val_rmse,
-                    "val_median_deg": val_median,
-                    "best_val_rmse_deg": best["rmse"],
-                    "lr": opt.param_groups[0]["lr"],
-                    "beta": beta,
-                    "elapsed_s": elapsed,
-                    "improved": improved,
-                }
-                curve.append(row)
-                _write_curve(out_dir / md.CURVE, curve)
-                bar.update(epoch, row)
-                if time.monotonic() > deadline:
-                    stop_reason = "time-limit"
-                    break
-                if epoch - best["epoch"] >= st.patience:
-                    stop_reason = "early-stop"
-                    break
-        except KeyboardInterrupt:
-            stop_reason = "interrupted"
-            bar.note("interrupted: keeping the best checkpoint so far")
-    if best["state"] is None:
-        if stop_reason == "interrupted":
-            raise KeyboardInterrupt
-        raise DatasetError(
-            "validation error never became finite; check the dataset's val split", path=ds.path
+    budget = st.max_minutes * 60 if st.max_minutes else None
+    with TrainProgress(
+        f"train {family.name}", epochs=st.epochs, max_seconds=budget, enabled=progress
+    ) as bar:
+        ctx = FitContext(
+            rows=rows,
+            norm=norm,
+            sensor_count=ds.sensor_count,
+            euler=ds.euler,
+            arch=arch,
+            settings=st,
+            deadline=t0 + budget if budget else math.inf,
+            dataset_path=ds.path,
+            score_val=lambda model: _val_rmse(model, rows, ds.euler),
+            progress=bar,
+            t0=t0,
         )
-    model.load_state_dict(best["state"])
-    model = _cpu(model).eval()
-    train_s = time.monotonic() - t0
-    metrics = {
-        "model": st.model,
-        "stop_reason": stop_reason,
-        "best_epoch": best["epoch"],
-        "epochs_run": len(curve),
-        "steps": step,
-        "train_seconds": train_s,
-        "dataset_fingerprint": ds.fingerprint,
-        "val": score_split(model, rows, "val", euler),
-        "test": score_split(model, rows, "test", euler),
-    }
-    config = {
-        **base_config,
-        "best_epoch": best["epoch"],
-        "best_val_geodesic_rmse_deg": best["rmse"],
-        "stop_reason": stop_reason,
-        "train_seconds": train_s,
-    }
-    md.save_model(out_dir, model, config)
-    md.write_json(out_dir / md.METRICS, metrics)
-    return TrainResult(model, md.read_config(out_dir), curve, metrics, stop_reason)
+        fitted = family.fit(ctx)
+    fitted.config.setdefault("train_seconds", time.monotonic() - t0)
+    return fitted
 
 
-def _augment(field: torch.Tensor, st: TrainSettings) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Inject unflagged single-reading jumps (``augment_spikes``) into a batch of raw readings."""
-    if st.augment_spikes <= 0:
-        return field, None
-    hit = torch.rand(field.shape[:-1], device=field.device) < st.augment_spikes
-    direction = torch.randn(field.shape, device=field.device)
-    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-    size = st.spike_mT * (0.5 + torch.rand(field.shape[:-1], device=field.device))
-    return field + (hit * size).unsqueeze(-1) * direction, hit
-
-
-def _cpu(model: torch.nn.Module) -> torch.nn.Module:
-    return model.to("cpu")
-
-
-def _write_curve(path: Path, curve: list[dict[str, Any]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(curve[0]))
-        w.writeheader()
-        w.writerows(curve)
-    tmp.replace(path)
+def train_model(
+    ds: Dataset,
+    out_dir: str | Path,
+    settings: TrainSettings,
+    *,
+    progress: bool = True,
+    force: bool = False,
+) -> TrainResult:
+    """Train one model on ``ds`` into ``out_dir``; returns the selected model and its metrics."""
+    settings.check()
+    family = registry.get(settings.model, error=UserError, where="--model")
+    st = settings.resolved(family)
+    arch = _arch(family, st)
+    with md.writing(out_dir, force=force) as tmp:
+        rows = rows_from_dataset(ds)
+        norm = Normalisation.from_dataset(ds)
+        if len(eval_rows(rows, "val", family.window(arch))) == 0:
+            raise DatasetError(
+                "the val split holds no rows with valid ground truth; re-split the dataset",
+                path=ds.path,
+            )
+        base, sketches = _base_config(ds, rows, norm, family, st)
+        fitted = _fit(family, ds, rows, norm, arch, st, progress)
+        model = fitted.model
+        train_s = fitted.config["train_seconds"]
+        metrics = {
+            "model": family.name,
+            "stop_reason": fitted.stop_reason,
+            "best_epoch": fitted.best_epoch,
+            "epochs_run": len(fitted.curve),
+            "steps": fitted.steps,
+            "train_seconds": train_s,
+            "dataset_fingerprint": ds.fingerprint,
+            "val": score_split(model, rows, "val", ds.euler),
+            "test": score_split(model, rows, "test", ds.euler),
+        }
+        config = {
+            **base,
+            **fitted.config,
+            "best_epoch": fitted.best_epoch,
+            "best_val_geodesic_rmse_deg": fitted.best_val_rmse_deg,
+            "stop_reason": fitted.stop_reason,
+        }
+        config = md.save_model(
+            tmp,
+            family,
+            model,
+            config,
+            arch=arch,
+            curve=fitted.curve,
+            metrics=metrics,
+            sketches=sketches,
+        )
+    return TrainResult(model, config, fitted.curve, metrics, fitted.stop_reason)

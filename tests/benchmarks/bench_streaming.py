@@ -25,7 +25,7 @@ import torch
 
 from joint_calib.train.export import export_model
 from joint_calib.train.model_dir import load_model
-from joint_calib.train.models import build_model
+from joint_calib.train.registry import build as build_model
 from joint_calib.train.streaming import JointEstimator
 from joint_calib.train.synthetic import make_synthetic_dataset
 

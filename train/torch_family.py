@@ -1,0 +1,242 @@
+"""What the neural families share: torch weights ⇄ arrays, and the training loop.
+
+The loop: seeded initialisation and shuffling, Adam, gradient clipping, validation (geodesic RMSE)
+after every epoch, the best epoch kept in memory, early stopping on patience, a wall-clock budget
+with a cosine learning-rate decay over it (``--max-minutes``), or plateau halving without one.
+Ctrl-C ends training and keeps the best epoch so far. A family supplies its batches and its loss.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from abc import abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from joint_calib.errors import DatasetError, DeviceError
+
+from .data import Normalisation, Rows
+from .family import FitContext, Fitted, ModelFamily
+
+
+def torch_device(name: str) -> torch.device:
+    if name not in ("cpu", "cuda"):
+        raise DeviceError(f"--device {name}: expected cpu or cuda")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise DeviceError("--device cuda: no CUDA device is available to torch; use --device cpu")
+    return torch.device(name)
+
+
+def augment_spikes(
+    field_mT: torch.Tensor, probability: float, size_mT: float
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Inject unflagged single-reading jumps (a random direction, 0.5–1.5 × ``size_mT``) into a
+    batch of raw readings ``(…, S, 3)``; returns the batch and where it was hit."""
+    if probability <= 0:
+        return field_mT, None
+    dev = field_mT.device
+    hit = torch.rand(field_mT.shape[:-1], device=dev) < probability
+    direction = torch.randn(field_mT.shape, device=dev)
+    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    size = size_mT * (0.5 + torch.rand(field_mT.shape[:-1], device=dev))
+    return field_mT + (hit * size).unsqueeze(-1) * direction, hit
+
+
+@dataclass
+class _Run:
+    """The loop's state between epochs."""
+
+    model: nn.Module
+    opt: torch.optim.Optimizer
+    sched: Any
+    tensors: dict[str, torch.Tensor]
+    device: torch.device
+    rng: np.random.Generator
+    step: int = 0
+    best_rmse: float = math.inf
+    best_epoch: int = 0
+    best_state: dict[str, torch.Tensor] | None = None
+    curve: list[dict[str, Any]] = field(default_factory=list)
+    extras: dict[str, float] = field(default_factory=dict)  # e.g. the DVBF's KL weight
+
+
+class TorchFamily(ModelFamily):
+    """A family whose model is a torch ``nn.Module`` trained by gradient descent."""
+
+    module: ClassVar[type[nn.Module]]
+    default_batch: ClassVar[int] = 256
+    default_lr: ClassVar[float] = 1e-3
+
+    # ---- the family's pieces ----------------------------------------------------------------
+
+    @abstractmethod
+    def train_items(self, rows: Rows, settings: Any, window: int) -> tuple[int, str]:
+        """How many training items (windows, chunks) the train split holds, and what they are."""
+
+    @abstractmethod
+    def epoch_batches(
+        self, rows: Rows, settings: Any, window: int, rng: np.random.Generator
+    ) -> list[np.ndarray]:
+        """One epoch's shuffled batches (row indices of windows' ends or chunks' starts)."""
+
+    @abstractmethod
+    def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
+        """The loss of one batch (the model is in train mode)."""
+
+    # ---- ModelFamily ------------------------------------------------------------------------
+
+    def build(self, sensor_count: int, norm: Normalisation | None, arch: dict[str, Any]) -> Any:
+        return self.module(sensor_count, norm, **arch)
+
+    def state(self, model: Any) -> dict[str, np.ndarray]:
+        return {k: v.detach().cpu().contiguous().numpy() for k, v in model.state_dict().items()}
+
+    def from_state(
+        self,
+        sensor_count: int,
+        norm: Normalisation | None,
+        arch: dict[str, Any],
+        state: dict[str, np.ndarray],
+    ) -> Any:
+        # shapes first, on the meta device (nothing allocated), so a config whose sizes do not
+        # match the weights is refused before a large model is built
+        with torch.device("meta"):
+            shapes = {k: tuple(v.shape) for k, v in self.build(sensor_count, None, arch)
+                      .state_dict().items()}  # fmt: skip
+        for k, shape in shapes.items():
+            if k not in state:
+                raise ValueError(f"missing tensor {k}")
+            if tuple(state[k].shape) != shape:
+                raise ValueError(f"tensor {k} has shape {tuple(state[k].shape)}, expected {shape}")
+        extra = sorted(set(state) - set(shapes))
+        if extra:
+            raise ValueError(f"unexpected tensor {extra[0]}")
+        model = self.build(sensor_count, norm, arch)
+        model.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state.items()})
+        return model.eval()
+
+    def fit(self, ctx: FitContext) -> Fitted:
+        st = ctx.settings
+        window = self.window(ctx.arch)
+        n, what = self.train_items(ctx.rows, st, window)
+        if n == 0:
+            raise DatasetError(
+                f"the train split holds no {what}; record a longer session or re-split",
+                path=ctx.dataset_path,
+            )
+        run = self._start(ctx)
+        stop_reason = "max-epochs"
+        try:
+            for epoch in range(1, st.epochs + 1):
+                self._epoch(run, ctx, window)
+                row = self._validate(run, ctx, epoch)
+                ctx.progress.update(epoch, row)
+                if time.monotonic() > ctx.deadline:
+                    stop_reason = "time-limit"
+                    break
+                if epoch - run.best_epoch >= st.patience:
+                    stop_reason = "early-stop"
+                    break
+        except KeyboardInterrupt:
+            stop_reason = "interrupted"
+            ctx.progress.note("interrupted: keeping the best epoch so far")
+        if run.best_state is None:
+            if stop_reason == "interrupted":
+                raise KeyboardInterrupt
+            raise DatasetError(
+                "validation error never became finite; check the dataset's val split",
+                path=ctx.dataset_path,
+            )
+        model = run.model.to("cpu")
+        model.load_state_dict(run.best_state)
+        return Fitted(
+            model=model.eval(),
+            stop_reason=stop_reason,
+            best_epoch=run.best_epoch,
+            best_val_rmse_deg=run.best_rmse,
+            curve=run.curve,
+            steps=run.step,
+        )
+
+    # ---- the loop's parts -------------------------------------------------------------------
+
+    def _start(self, ctx: FitContext) -> _Run:
+        st = ctx.settings
+        device = torch_device(st.device)
+        torch.set_num_threads(st.threads)
+        torch.manual_seed(st.seed)
+        model = self.build(ctx.sensor_count, ctx.norm, ctx.arch).to(device)
+        opt = torch.optim.Adam(model.parameters(), lr=st.lr)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt, mode="min", factor=0.5, patience=st.lr_patience
+        )
+        tensors = {
+            k: torch.from_numpy(np.ascontiguousarray(getattr(ctx.rows, k))).to(device)
+            for k in ("field_mT", "ok", "target", "rotation", "gt_valid")
+        }
+        return _Run(model, opt, sched, tensors, device, np.random.default_rng(st.seed))
+
+    def _epoch(self, run: _Run, ctx: FitContext, window: int) -> None:
+        st = ctx.settings
+        run.model.train()
+        losses: list[float] = []
+        batches = self.epoch_batches(ctx.rows, st, window, run.rng)
+        if st.steps_per_epoch:
+            batches = batches[: st.steps_per_epoch]
+        for b in batches:
+            if time.monotonic() > ctx.deadline:
+                break
+            loss = self.batch_loss(run, b, st)
+            if not torch.isfinite(loss):
+                # a degenerate batch (all readings flagged, an exploding step) is skipped, never
+                # fed to Adam: one NaN would poison every weight
+                continue
+            if st.max_minutes:
+                self._cosine_lr(run, ctx)
+            run.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(run.model.parameters(), st.grad_clip)
+            run.opt.step()
+            losses.append(float(loss.detach()))
+            run.step += 1
+            ctx.progress.tick()
+        run.extras["train_loss"] = float(np.mean(losses)) if losses else math.nan
+
+    @staticmethod
+    def _cosine_lr(run: _Run, ctx: FitContext) -> None:
+        # a known budget: anneal the learning rate over wall time, so the last minutes refine
+        # instead of bouncing at the initial rate
+        st = ctx.settings
+        frac = min(1.0, (time.monotonic() - ctx.t0) / (st.max_minutes * 60))
+        lr = st.lr * (st.lr_final + (1 - st.lr_final) * 0.5 * (1 + math.cos(math.pi * frac)))
+        for group in run.opt.param_groups:
+            group["lr"] = lr
+
+    def _validate(self, run: _Run, ctx: FitContext, epoch: int) -> dict[str, Any]:
+        val_rmse, val_median = ctx.score_val(run.model)
+        if math.isfinite(val_rmse) and not ctx.settings.max_minutes:
+            run.sched.step(val_rmse)
+        improved = math.isfinite(val_rmse) and val_rmse < run.best_rmse
+        if improved:
+            run.best_rmse, run.best_epoch = val_rmse, epoch
+            run.best_state = copy.deepcopy(run.model.state_dict())
+        row = {
+            "epoch": epoch,
+            "steps": run.step,
+            "train_loss": run.extras.get("train_loss", math.nan),
+            "val_rmse_deg": val_rmse,
+            "val_median_deg": val_median,
+            "best_val_rmse_deg": run.best_rmse,
+            "lr": run.opt.param_groups[0]["lr"],
+            "beta": run.extras.get("beta", math.nan),
+            "elapsed_s": time.monotonic() - ctx.t0,
+            "improved": improved,
+        }
+        run.curve.append(row)
+        return row

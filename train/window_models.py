@@ -1,0 +1,186 @@
+"""The window families: the single-reading MLP and the paper's window LSTM.
+
+Both map the last ``window`` readings (oldest first) to a 6D rotation and are trained on the
+chordal distance of its Gram–Schmidt matrix to the ground truth, on windows that end at a row with
+valid ground truth and never cross a segment. At a stream's start the window is filled with the
+first reading, in training's batch inference and in the streaming engine alike.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from joint_calib.rotations import sixd_to_matrix, sixd_to_matrix_single
+
+from . import export as ex
+from .data import Rows, position_in_run, window_ends
+from .family import Bound, Prediction
+from .fast import LSTMEngine, MLPEngine
+from .models import LSTMEstimator, MLPEstimator
+from .rotations_torch import chordal_loss
+from .torch_family import TorchFamily, _Run, augment_spikes
+
+
+def window_rows(run_ids: np.ndarray, ends: np.ndarray, window: int) -> np.ndarray:
+    """``(M, window)`` row indices ending at ``ends``, clipped to each run's first row."""
+    pos = position_in_run(run_ids)
+    back = np.minimum(np.arange(window - 1, -1, -1)[None, :], pos[ends][:, None])
+    return ends[:, None] - back
+
+
+class WindowEngine:
+    """Streaming over a window of the last readings (the first one replicated until it fills)."""
+
+    def __init__(self, core: Any, window: int, sensor_count: int):
+        self.core = core  # (W, S, 3) float32, (W, S) bool -> 6D (6,)
+        self.field = np.zeros((window, sensor_count, 3), dtype=np.float32)
+        self.ok = np.zeros((window, sensor_count), dtype=bool)
+        self._count = 0
+
+    def reset(self) -> None:
+        self._count = 0
+
+    def update(
+        self, field_mT: np.ndarray, usable: np.ndarray, target: np.ndarray | None
+    ) -> tuple[np.ndarray, float]:
+        if self._count == 0:
+            self.field[:] = field_mT
+            self.ok[:] = usable
+        else:
+            self.field[:-1] = self.field[1:]
+            self.ok[:-1] = self.ok[1:]
+            self.field[-1] = field_mT
+            self.ok[-1] = usable
+        self._count += 1
+        return sixd_to_matrix_single(self.core(self.field, self.ok)), float("nan")
+
+
+class _TorchWindow:
+    """The torch module itself as a window engine's core (the reference path)."""
+
+    def __init__(self, model: nn.Module):
+        self.model = model
+
+    def __call__(self, field_mT: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            f = torch.from_numpy(field_mT).unsqueeze(0)
+            return self.model(f, torch.from_numpy(ok).unsqueeze(0))[0].numpy()
+
+
+class WindowFamily(TorchFamily):
+    """Shared by the MLP and the LSTM."""
+
+    export_formats: ClassVar[tuple[str, ...]] = ex.FORMATS
+    numpy_core: ClassVar[type]
+
+    def window(self, arch: dict[str, Any]) -> int:
+        return int(arch.get("window", 1))
+
+    def train_items(self, rows: Rows, settings: Any, window: int) -> tuple[int, str]:
+        n = len(window_ends(rows, "train", window))
+        return n, f"windows of {window} rows with valid ground truth"
+
+    def epoch_batches(
+        self, rows: Rows, settings: Any, window: int, rng: np.random.Generator
+    ) -> list[np.ndarray]:
+        ends = rng.permutation(window_ends(rows, "train", window))
+        bs = settings.batch_size
+        return [ends[i : i + bs] for i in range(0, len(ends), bs)]
+
+    def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
+        window = run.model.window
+        t, dev = run.tensors, run.device
+        idx = torch.from_numpy(batch[:, None] + np.arange(-window + 1, 1)[None]).to(dev)
+        ok = t["ok"][idx]
+        if settings.flag_dropout > 0:
+            ok = ok & (torch.rand(ok.shape, device=dev) >= settings.flag_dropout)
+        field, _ = augment_spikes(t["field_mT"][idx], settings.augment_spikes, settings.spike_mT)
+        from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
+
+        r_hat = sixd_to_matrix_t(run.model(field, ok))
+        # every batch row ends at a row with valid ground truth (window_ends): a real target
+        return chordal_loss(r_hat, t["rotation"][idx[:, -1]]).mean()
+
+    @torch.inference_mode()
+    def predict(
+        self,
+        model: Any,
+        rows: Rows,
+        run_ids: np.ndarray,
+        rows_wanted: np.ndarray | None = None,
+        *,
+        batch_size: int = 8192,
+    ) -> Prediction:
+        model.eval()
+        dev = next(model.parameters()).device
+        n = len(rows)
+        rot = np.tile(np.eye(3), (n, 1, 1))
+        std = np.full(n, np.nan)
+        ends = np.arange(n) if rows_wanted is None else rows_wanted
+        for a in range(0, len(ends), batch_size):
+            e = ends[a : a + batch_size]
+            w = window_rows(run_ids, e, model.window)
+            six = model(
+                torch.from_numpy(rows.field_mT[w]).to(dev), torch.from_numpy(rows.ok[w]).to(dev)
+            )
+            rot[e] = sixd_to_matrix(six.double().cpu().numpy())
+        return Prediction(rot, std)
+
+    def engine(self, model: Any) -> WindowEngine:
+        core = self.numpy_core(model)
+        return WindowEngine(core, model.window, model.pre.mag_mean.shape[0])
+
+    def reference_engine(self, model: Any) -> WindowEngine:
+        return WindowEngine(_TorchWindow(model), model.window, model.pre.mag_mean.shape[0])
+
+    def export(self, model: Any, config: dict[str, Any], path: Path, fmt: str) -> Path:
+        return ex.export_graph(ex.WindowGraph(model), ex.window_inputs(model), path, fmt)
+
+
+_SIZES = {
+    "hidden": Bound(int, 1, 4096),
+    "layers": Bound(int, 1, 16),
+    "dropout": Bound(float, 0.0, 0.95),
+}
+
+
+class MLPFamily(WindowFamily):
+    name = "mlp"
+    summary = "one reading at a time (the baseline that motivates sequences)"
+    module = MLPEstimator
+    numpy_core = MLPEngine
+    default_arch: ClassVar[dict[str, Any]] = {
+        "hidden": 256,
+        "layers": 3,
+        "dropout": 0.0,
+        "window": 1,
+    }
+    arch_bounds: ClassVar[dict[str, Bound]] = {**_SIZES, "window": Bound(int, 1, 1)}
+    default_batch = 256
+    default_lr = 2e-3
+
+
+class LSTMFamily(WindowFamily):
+    name = "lstm"
+    summary = "the paper's window LSTM (2 × 100, the 5 most recent readings)"
+    module = LSTMEstimator
+    numpy_core = LSTMEngine
+    default_arch: ClassVar[dict[str, Any]] = {
+        "hidden": 100,
+        "layers": 2,
+        "dropout": 0.2,
+        "window": 5,
+    }
+    arch_bounds: ClassVar[dict[str, Bound]] = {**_SIZES, "window": Bound(int, 1, 1000)}
+    arch_options = ("window",)
+    default_batch = 256
+    default_lr = 3e-3  # the paper used 5e-4
+
+
+MLP = MLPFamily()
+LSTM = LSTMFamily()
