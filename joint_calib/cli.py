@@ -39,8 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "Turn logs into a Parquet training set with calibrated ground truth.",
     ),
     "info": (
-        "joint_calib.calibrate.cli:info",
-        "Summarise a log or a dataset: channels, rates, gaps, faults.",
+        "joint_calib.cli:info",
+        "Summarise a log, a dataset or a model directory.",
     ),
     "train": (
         "joint_calib.train.cli:train",
@@ -124,6 +124,49 @@ def rig(path: str | None, as_json: bool) -> None:
     else:
         click.echo(f"# {path}: valid", err=True)
         click.echo(tomli_w.dumps(loaded.to_dict()), nl=False)
+
+
+def _info_command() -> click.Command:
+    """calibrate's ``info`` (logs, datasets) with model directories sent to train's description;
+    calibrate's options and help are kept as they are, and calibrate never imports train."""
+    from pathlib import Path
+
+    from joint_calib.calibrate.cli import info as summary
+
+    def callback(**kwargs: object) -> object:
+        path = Path(str(kwargs.get("path")))
+        if path.is_dir() and (path / "config.json").exists():
+            from joint_calib.train.cli import model_info
+
+            return model_info(path, bool(kwargs.get("as_json")))
+        return summary.callback(**kwargs)
+
+    import inspect
+
+    text = inspect.cleandoc(summary.help or "").replace(
+        "Summarise a log (LOG.mcap) or a dataset directory.",
+        "Summarise a log (LOG.mcap), a dataset directory or a model directory.",
+    )
+    model_text = (
+        "For a model directory (written by joint-calib train): the model kind and architecture, "
+        "the rig it was trained for, the dataset fingerprint and rows it trained on, how "
+        "training stopped, and its val/test figures, after checking every file against its "
+        "sha256."
+    )
+    body, sep, examples = text.partition("\b\nExamples:")
+    help_text = f"{body.rstrip()}\n\n{model_text}\n\n{sep}{examples}".rstrip()
+    if sep:
+        help_text += "\n  joint-calib info demo/lstm"
+    return click.Command(
+        "info", params=summary.params, callback=callback, help=help_text, short_help=None
+    )
+
+
+def __getattr__(name: str) -> object:
+    # built when first asked for, so `joint-calib --help` imports no stage
+    if name == "info":
+        return _info_command()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -136,3 +136,80 @@ def test_torch_gram_schmidt_has_gradients():
     target = torch.from_numpy(Rotation.random(8, random_state=1).as_matrix())
     rt.chordal_loss(rt.sixd_to_matrix(six), target).sum().backward()
     assert torch.isfinite(six.grad).all() and six.grad.abs().sum() > 0
+
+
+# ---- the 6D map is total: no input gives a non-rotation ---------------------------------------
+
+any_float = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.sampled_from([0.0, -0.0, 1e-300, -1e-300, 5e-324, 1e300, -1e300, 1e308, np.nan, np.inf]),
+)
+any_six = arrays(np.float64, (6,), elements=any_float)
+
+
+@st.composite
+def degenerate_six(draw):
+    """Zero, parallel, NaN or huge columns: what an untrained or diverging head can output."""
+    a1 = draw(arrays(np.float64, (3,), elements=st.floats(-1e3, 1e3, width=64)))
+    kind = draw(st.sampled_from(["zero1", "zero2", "parallel", "antiparallel", "nan", "huge"]))
+    scale = draw(st.floats(1e-12, 1e12))
+    if kind == "zero1":
+        return np.r_[np.zeros(3), a1]
+    if kind == "zero2":
+        return np.r_[a1, np.zeros(3)]
+    if kind in ("parallel", "antiparallel"):
+        return np.r_[a1, (scale if kind == "parallel" else -scale) * a1]
+    if kind == "nan":
+        v = np.r_[a1, a1[::-1]]
+        v[draw(st.integers(0, 5))] = np.nan
+        return v
+    return np.r_[a1, a1[::-1]] * 1e305
+
+
+def assert_rotation(m: np.ndarray, atol: float = 1e-9) -> None:
+    assert m.shape == (3, 3) and np.isfinite(m).all()
+    np.testing.assert_allclose(m.T @ m, np.eye(3), atol=atol)
+    assert np.linalg.det(m) == pytest.approx(1.0, abs=atol)
+
+
+@pytest.mark.filterwarnings("ignore:Gimbal lock")  # a fallback axis may sit at ±90°: still valid
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(any_six, degenerate_six()))
+def test_every_6d_input_gives_a_rotation_in_all_three_versions(v):
+    m = rot.sixd_to_matrix(v)
+    assert_rotation(m)
+    assert_rotation(rot.sixd_to_matrix_single(v))
+    np.testing.assert_allclose(rot.sixd_to_matrix_single(v), m, atol=1e-9)
+    t = rt.sixd_to_matrix(torch.from_numpy(v)).numpy()
+    assert_rotation(t)
+    np.testing.assert_allclose(t, m, atol=1e-9)
+    # and everything downstream of it takes it (the DVBF crash was matrix_to_euler on a det-0 R)
+    assert np.isfinite(rot.matrix_to_euler(m, "xyz")).all()
+    assert np.isfinite(rot.matrix_to_quat(m)).all()
+    assert np.isfinite(fast.matrix_to_euler_xyz(m)).all()
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    arrays(np.float64, (3,), elements=st.floats(-10, 10, width=64)).filter(
+        lambda a: np.linalg.norm(a) > 1e-3
+    ),
+    st.floats(-1e6, 1e6).filter(lambda c: c != 0),
+)
+def test_parallel_columns_keep_the_first_direction(a1, c):
+    m = rot.sixd_to_matrix(np.r_[a1, c * a1])
+    assert_rotation(m)
+    np.testing.assert_allclose(m[:, 0], a1 / np.linalg.norm(a1), atol=1e-12)
+
+
+def test_a_batch_of_degenerate_outputs_is_a_batch_of_rotations_in_float32_torch():
+    six = torch.tensor(
+        [[0.0] * 6, [1.0, 2, 3, 2, 4, 6], [float("nan")] * 6, [3e38, 0, 0, 0, 3e38, 0]],
+        dtype=torch.float32,
+        requires_grad=True,
+    )
+    m = rt.sixd_to_matrix(six)
+    eye = torch.eye(3).expand(4, 3, 3)
+    torch.testing.assert_close(m.transpose(-1, -2) @ m, eye, atol=1e-5, rtol=0)
+    rt.chordal_loss(m, eye).sum().backward()
+    assert torch.isfinite(six.grad).all()  # a degenerate row never poisons the optimiser

@@ -373,7 +373,11 @@ def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
     assert len(df) == n and meta["source_kind"] == "log"
     assert "error_deg" not in df.columns and df["pred_std"].notna().all()
     assert (np.diff(df["time_ns"].to_numpy()) > 0).all()
-    assert "warning" not in r.err  # a complete log
+    assert "truncated" not in r.err  # a complete log
+    # the model is the synthetic joint's, the log the simulated shoulder's: said, not hidden
+    assert "trained on another rig: joint 'synthetic' id 0, this log is joint 'shoulder_left'" in (
+        r.err
+    )
 
 
 def test_predict_cli_on_a_truncated_log_says_how_much_was_recovered(trained, tmp_path, capsys):

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from . import registry
 
@@ -213,7 +213,11 @@ def train(
     metavar="MODEL_DIR... DATASET",
 )
 @click.option(
-    "--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True
+    "--split",
+    type=click.Choice(["train", "val", "test"]),
+    default="test",
+    show_default=True,
+    help="The dataset split to score.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object with every figure.")
 @click.option(
@@ -239,7 +243,14 @@ def train(
     help="Seed for choosing and shaping the events.",
 )
 @click.option("--no-speed", is_flag=True, help="Skip the streaming/batch speed measurement.")
-@click.option("--speed-readings", type=int, default=3000, show_default=True)
+@click.option(
+    "--speed-readings",
+    type=int,
+    default=3000,
+    show_default=True,
+    help="Readings streamed one at a time for the latency figures.",
+)
+@click.option("--quiet", is_flag=True, help="No progress display.")
 def evaluate(
     paths: tuple[Path, ...],
     split: str,
@@ -249,6 +260,7 @@ def evaluate(
     seed: int,
     no_speed: bool,
     speed_readings: int,
+    quiet: bool,
 ) -> None:
     """Evaluate one or more models on a DATASET split: accuracy, robustness, speed.
 
@@ -259,36 +271,25 @@ def evaluate(
     thread (p50/p99 latency, sustained Hz) and batch throughput. With several models the events
     are the same for all and the DVBF/LSTM peak-deviation ratio is reported.
 
+    Under the table, in words: a model trained on another rig (joint, magnet layout), a model not
+    trained on this dataset, and split rows that were the model's own training or validation rows
+    (by row fingerprint; then the figures are not a test). A different sensor count, Euler
+    convention or sensor ids is refused.
+
     \b
     Examples:
-      joint-calib evaluate models/lstm data/session
-      joint-calib evaluate models/lstm models/dvbf data/session --json
-      joint-calib evaluate models/mlp data/session --split val --no-speed --events 0
+      joint-calib evaluate demo/lstm demo/dataset
+      joint-calib evaluate demo/lstm demo/dvbf demo/dataset --json
+      joint-calib evaluate demo/lstm demo/dataset --split val --no-speed --events 0
     """
     if len(paths) < 2:
         raise click.UsageError("expected MODEL_DIR... DATASET (at least one model and one dataset)")
-    from joint_calib.errors import DatasetError, UserError
-
-    # numpy/torch would crash on these far into the run, or quietly skip what was asked for
-    if events < 0:
-        raise UserError(f"--events {events}: expected 0 (skip robustness) or more")
-    if not spike_mT > 0:
-        raise UserError(f"--spike-mT {spike_mT}: expected a jump size above 0 mT")
-    if seed < 0:
-        raise UserError(f"--seed {seed}: expected a non-negative integer")
-    if speed_readings < 1 and not no_speed:
-        raise UserError(
-            f"--speed-readings {speed_readings}: expected at least 1 (or pass --no-speed)"
-        )
-    import numpy as np
-
+    _check_evaluate_options(events, spike_mT, seed, speed_readings, no_speed)
     from joint_calib.calibrate.dataset import load_dataset
+    from joint_calib.errors import DatasetError
 
     from .data import rows_from_dataset
-    from .evaluate import evaluate as run_eval
-    from .evaluate import peak_ratio
     from .model_dir import load_model
-    from .predict import _check_sensors
 
     *model_dirs, dataset = paths
     loaded = [(d, *load_model(d)) for d in model_dirs]  # fail on a bad model before any work
@@ -300,26 +301,57 @@ def evaluate(
             "or re-split the dataset with joint-calib align --fractions",
             path=ds.path,
         )
+    options = dict(
+        with_robustness=events > 0,
+        with_speed=not no_speed,
+        events_per_kind=events,
+        seed=seed,
+        spike_mT=spike_mT,
+        speed_readings=speed_readings,
+    )
+    out = _evaluate_all(loaded, ds, rows, split, options, progress=not quiet)
+    if as_json:
+        from joint_calib.files import dumps_json
+
+        click.echo(dumps_json(out, indent=None if len(loaded) > 1 else 2), nl=False)
+    else:
+        _print_table(out)
+
+
+def _check_evaluate_options(
+    events: int, spike_mT: float, seed: int, speed_readings: int, no_speed: bool
+) -> None:
+    from joint_calib.errors import UserError
+
+    # numpy/torch would crash on these far into the run, or quietly skip what was asked for
+    if events < 0:
+        raise UserError(f"--events {events}: expected 0 (skip robustness) or more")
+    if not spike_mT > 0 or not math.isfinite(spike_mT):
+        raise UserError(f"--spike-mT {spike_mT}: expected a jump size above 0 mT")
+    if seed < 0:
+        raise UserError(f"--seed {seed}: expected a non-negative integer")
+    if speed_readings < 1 and not no_speed:
+        raise UserError(
+            f"--speed-readings {speed_readings}: expected at least 1 (or pass --no-speed)"
+        )
+
+
+def _evaluate_all(
+    loaded: list, ds: Any, rows: Any, split: str, options: dict, *, progress: bool
+) -> dict[str, Any]:
+    from .evaluate import evaluate as run_eval
+    from .evaluate import peak_ratio
+    from .progress import StepProgress
+
     results = []
+    stages = 1 + 3 * options["with_robustness"] + options["with_speed"]
     for d, model, config in loaded:
-        _check_sensors(config, ds.sensor_count, ds.path, "dataset")
-        r = run_eval(
-            model,
-            config,
-            rows,
-            split,
-            ds.euler,
-            with_robustness=events > 0,
-            with_speed=not no_speed,
-            events_per_kind=events,
-            seed=seed,
-            spike_mT=spike_mT,
-            speed_readings=speed_readings,
-        )
+        notes, facts = _model_notes(d, config, ds, rows, split)
+        with StepProgress(f"evaluate {Path(d).name}", stages, enabled=progress) as bar:
+            r = run_eval(model, config, rows, split, ds.euler, step=bar.step, **options)
         r["model_dir"] = str(d)
-        r["trained_on_this_dataset"] = (
-            config.get("dataset", {}).get("fingerprint") == ds.fingerprint
-        )
+        r.update(facts)
+        r["notes"] = notes
         results.append(r)
     out: dict[str, Any] = {
         "dataset": str(ds.path),
@@ -328,20 +360,49 @@ def evaluate(
         "models": results,
     }
     by_kind = {r["model"]: r for r in results}
-    if "dvbf" in by_kind and "lstm" in by_kind and events > 0:
+    if "dvbf" in by_kind and "lstm" in by_kind and options["with_robustness"]:
         out["dvbf_over_lstm_peak_deviation"] = {
             k: peak_ratio(by_kind["dvbf"], by_kind["lstm"], k)
             for k in ("spike", "frozen", "error_value")
         }
-    if as_json:
-        click.echo(json.dumps(out, indent=None if len(results) > 1 else 2, default=float))
-    else:
-        _print_table(out)
+    return out
+
+
+def _model_notes(
+    model_dir: Path, config: dict, ds: Any, rows: Any, split: str
+) -> tuple[list[str], dict[str, Any]]:
+    """What the table must say about this model on this dataset (refusing what cannot be read)."""
+    from . import model_dir as md
+    from .compat import check_compatible
+    from .predict import dataset_identity
+
+    notes = check_compatible(
+        config, dataset_identity(ds), ds.sensor_count, where=ds.path, what="dataset"
+    )
+    same = md._get(config, "dataset", "fingerprint") == ds.fingerprint
+    if not same:
+        notes.append("not trained on this dataset")
+    ids = md.row_ids(rows.take(np.flatnonzero(rows.split == split)))
+    sketches = md.read_sketches(model_dir, config)
+    own = {"test": ("train", "val"), "val": ("train",), "train": ()}[split]
+    overlap = {}
+    for s in own:
+        total = md._get(config, "trained_rows", s, "rows")
+        total = total if isinstance(total, int) else len(sketches.get(s, ()))
+        overlap[s] = md.overlap(ids, sketches.get(s, np.zeros(0, np.uint64)), total)
+        if overlap[s] > 0:
+            notes.append(
+                f"{100 * overlap[s]:.1f} % of these {split} rows were the model's {s} rows (row "
+                f"fingerprints): not a {split} score"
+            )
+    return notes, {"trained_on_this_dataset": same, "overlap_with_trained_rows": overlap}
 
 
 def _fmt(v: Any, digits: int = 3) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
+    if isinstance(v, float) and digits == 0:
+        return f"{v:.0f}"
     if isinstance(v, float):
         if abs(v) >= 100:  # rates and throughputs: decimals there are noise
             return f"{v:.0f}"
@@ -379,7 +440,8 @@ def _print_table(out: dict[str, Any]) -> None:
         row(f"RMSE {q} (°)", lambda r, q=q: a(r)["rmse_deg"][q])
     for k in ("rmse", "mean", "median", "p95", "max"):
         row(f"geodesic {k} (°)", lambda r, k=k: a(r)["geodesic_deg"][k])
-    row("DVBF std mean (°)", lambda r: a(r)["pred_std_deg"]["mean"])
+    if any("pred_std_deg" in r.get("accuracy", {}) for r in models):
+        row("predicted std mean (°)", lambda r: a(r)["pred_std_deg"]["mean"])
     for kind in ("spike", "frozen", "error_value"):
         row(
             f"{kind}: peak deviation mean (°)",
@@ -400,6 +462,9 @@ def _print_table(out: dict[str, Any]) -> None:
     # piped into a file or a CI log: no 80-column wrapping of the labels and the ratio line
     console = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 160)
     console.print(table)
+    for r in models:
+        for note in r.get("notes", []):
+            console.print(f"note: {r['model']} ({r['model_dir']}): {note}", markup=False)
     ratio = out.get("dvbf_over_lstm_peak_deviation")
     if ratio:
         parts = [
@@ -420,14 +485,15 @@ def _print_table(out: dict[str, Any]) -> None:
     "out",
     type=click.Path(path_type=Path),
     default=None,
-    help="Predictions file to write (.parquet). Required with SOURCE.",
+    help="Predictions file to write: .parquet (with metadata; viz reads it) or .csv. "
+    "Required with SOURCE.",
 )
 @click.option(
     "--export",
     "export_fmt",
     type=click.Choice(["onnx", "torchscript"]),
     default=None,
-    help="Also write a deployable model (checked against torch).",
+    help="Also write a deployable model (checked against torch); onnx needs the export extra.",
 )
 @click.option(
     "--export-path",
@@ -435,12 +501,16 @@ def _print_table(out: dict[str, Any]) -> None:
     default=None,
     help="Where to write the export. Default: MODEL_DIR/model.onnx or MODEL_DIR/model.ts.pt.",
 )
+@click.option("--force", is_flag=True, help="Overwrite an existing -o or export file.")
+@click.option("--quiet", is_flag=True, help="No progress display.")
 def predict(
     model_dir: Path,
     source: Path | None,
     out: Path | None,
     export_fmt: str | None,
     export_path: Path | None,
+    force: bool,
+    quiet: bool,
 ) -> None:
     """Predict the joint's orientation for every magnetic sample of a log or a dataset.
 
@@ -448,44 +518,99 @@ def predict(
     directory (then ground truth, split and the geodesic error are included). Each episode / log
     stream is processed like the streaming estimator would see it, one reading after another.
     --export writes an ONNX (onnxruntime) or TorchScript model whose outputs are checked against
-    the torch model before it is reported.
+    the torch model before it is reported; the ONNX file's metadata holds its input contract.
+    Outputs are written whole, and never over an existing file without --force.
 
     \b
     Examples:
-      joint-calib predict models/lstm session.mcap -o predictions.parquet
-      joint-calib predict models/dvbf data/session -o dvbf.parquet
-      joint-calib predict models/lstm --export onnx
+      joint-calib predict demo/lstm demo/session.mcap -o demo/predictions.parquet
+      joint-calib predict demo/lstm demo/dataset -o demo/predictions.csv
+      joint-calib predict demo/lstm --export onnx --export-path demo/lstm.onnx
     """
-    from joint_calib import __version__
-
     from .model_dir import load_model
 
     if source is None and export_fmt is None:
         raise click.UsageError("give SOURCE (a log or dataset) with -o, or --export FORMAT")
     if source is not None and out is None:
         raise click.UsageError("-o/--output is required with SOURCE")
-    from joint_calib.calibrate.dataset import check_output_file
-
     if out is not None:  # before the work, not after it
-        check_output_file(out)
-    if export_path is not None:
-        check_output_file(export_path, "--export-path")
-    model, config = load_model(model_dir)
-    if source is not None:
-        from .predict import predict_dataset, predict_log
-        from .predictions import write_predictions
+        from .predictions import check_suffix
 
+        _output_file(out, force=force, option="-o")
+        check_suffix(out)
+    if export_fmt is not None:
+        from .export import SUFFIX
+
+        export_path = export_path or (model_dir / ("model" + SUFFIX[export_fmt]))
+        _output_file(export_path, force=force, option="--export-path")
+    model, config = load_model(model_dir)
+    if export_fmt is not None:
+        _check_export(config, export_fmt, model_dir)
+    if source is not None:
+        _predict_source(model, config, model_dir, source, out, force=force, progress=not quiet)
+    if export_fmt is not None:
+        from joint_calib.files import atomic_output
+
+        from .export import export_model
+
+        with atomic_output(export_path, force=force, option="--export-path") as tmp:
+            export_model(model, config, tmp, export_fmt)
+        click.echo(
+            f"wrote {export_path}: {export_fmt} export of {config['model']} (outputs match torch)",
+            err=True,
+        )
+
+
+def _output_file(path: Path, *, force: bool, option: str) -> None:
+    from joint_calib.errors import UserError
+    from joint_calib.files import output_path
+
+    if path.is_dir():
+        raise UserError(f"is a directory; {option} names the file to write", path=path)
+    output_path(path, force=force, option=option)
+
+
+def _check_export(config: dict, fmt: str, model_dir: Path) -> None:
+    from joint_calib.errors import ModelError
+
+    family = registry.get(config["model"])
+    if fmt not in family.export_formats:
+        offered = ", ".join(family.export_formats) or "none"
+        raise ModelError(
+            f"model {family.name} has no {fmt} export (it exports: {offered})", path=model_dir
+        )
+    if fmt == "onnx":
+        from joint_calib.errors import require_extra
+
+        require_extra("onnx", extra="export", purpose="--export onnx")
+        require_extra("onnxruntime", extra="export", purpose="--export onnx")
+
+
+def _predict_source(
+    model: Any, config: dict, model_dir: Path, source: Path, out: Path, *, force: bool,
+    progress: bool,
+) -> None:  # fmt: skip
+    from joint_calib import __version__
+
+    from .predict import predict_dataset, predict_log
+    from .predictions import write_predictions
+    from .progress import StepProgress
+
+    warn = lambda m: click.echo(f"warning: {m}", err=True)  # noqa: E731
+    with StepProgress(f"predict {Path(model_dir).name}", 3, enabled=progress) as bar:
+        bar.step(f"reading {source.name}")
         if source.is_dir():
             from joint_calib.calibrate.dataset import load_dataset
 
             ds = load_dataset(source)
-            df = predict_dataset(model, config, ds)
+            bar.step("predicting")
+            df, notes = predict_dataset(model, config, ds)
             kind = "dataset"
         else:
-            df = predict_log(
-                model, config, source, warn=lambda m: click.echo(f"warning: {m}", err=True)
-            )
+            bar.step("predicting")
+            df, notes = predict_log(model, config, source, warn=warn)
             kind = "log"
+        bar.step(f"writing {out.name}")
         meta = {
             "model": config["model"],
             "model_dir": str(model_dir),
@@ -497,20 +622,58 @@ def predict(
             if kind == "dataset"
             else "magnetic log_time (host receive)",
             "model_dataset_fingerprint": config.get("dataset", {}).get("fingerprint"),
+            "notes": notes,
         }
-        write_predictions(out, df, meta)
-        extra = ""
-        if kind == "dataset":
-            test = df[(df["split"] == "test") & df["gt_valid"]]
-            if len(test):
-                extra = f"; test rows median geodesic error {test['error_deg'].median():.3f}°"
-        click.echo(f"wrote {out}: {len(df)} predictions from {kind} {source}{extra}", err=True)
-    if export_fmt is not None:
-        from .export import SUFFIX, export_model
+        write_predictions(out, df, meta, force=force)
+    for note in notes:
+        warn(f"{config['model']} ({model_dir}): {note}")
+    extra = ""
+    if kind == "dataset":
+        test = df[(df["split"] == "test") & df["gt_valid"]]
+        if len(test):
+            extra = f"; test rows median geodesic error {test['error_deg'].median():.3f}°"
+    click.echo(f"wrote {out}: {len(df)} predictions from {kind} {source}{extra}", err=True)
 
-        path = export_path or (model_dir / ("model" + SUFFIX[export_fmt]))
-        export_model(model, config, path, export_fmt)
-        click.echo(
-            f"wrote {path}: {export_fmt} export of {config['model']} (outputs match torch)",
-            err=True,
+
+def model_info(path: Path, as_json: bool) -> None:
+    """``joint-calib info MODEL_DIR``: what the model is, what it was trained on, how it scored."""
+    from joint_calib.files import dumps_json
+
+    from .model_dir import describe
+
+    d = describe(path)
+    if as_json:
+        click.echo(dumps_json(d), nl=False)
+        return
+    m = d["metrics"]
+    joint = d["joint"] if isinstance(d["joint"], dict) else {}
+    lines = [
+        f"{d['path']}: model {d['model']} ({d['summary']})",
+        f"  architecture: {', '.join(f'{k} {v}' for k, v in d['architecture'].items())}; "
+        f"window {d['window']}",
+        f"  joint {joint.get('name')!r} id {joint.get('id')}, Euler {d['euler']!r}, "
+        f"{d['sensor_count']} sensors (ids {d['sensor_ids']}), magnet layout "
+        f"{d['magnet_layout'] or 'not described'}",
+        f"  trained on dataset {d['dataset']['path']} (fingerprint {d['dataset']['fingerprint']}): "
+        f"{d['trained_rows']['train']} train rows, {d['trained_rows']['val']} val rows",
+        f"  training: stop {d['training']['stop_reason']}, best epoch "
+        f"{d['training']['best_epoch']}/{d['training']['epochs_run']}, "
+        f"{_fmt(d['training']['train_seconds'], 0)} s",
+    ]
+    for s in ("val", "test"):
+        lines.append(
+            f"  {s}: geodesic RMSE {_fmt(m[s]['geodesic_rmse_deg'])}°, median "
+            f"{_fmt(m[s]['geodesic_median_deg'])}°, MSE {_fmt(m[s]['mse_rad2'])} rad² over "
+            f"{m[s]['frames']} frames"
         )
+    uses = ["commanded targets"] if d["needs_targets"] else []
+    lines.append(
+        f"  inputs: readings and flags{' + ' + uses[0] if uses else ''}; uncertainty: "
+        f"{'yes' if d['has_uncertainty'] else 'no'}; exports: {', '.join(d['exports']) or 'none'}"
+    )
+    created = d["created"] if isinstance(d["created"], dict) else {}
+    lines.append(
+        f"  written by joint-calib {d['software_version']} at {created.get('utc')}; every file "
+        "matches its sha256"
+    )
+    click.echo("\n".join(lines))

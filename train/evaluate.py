@@ -25,6 +25,7 @@ on one CPU thread (p50/p99/max latency, sustained rate), and batch throughput on
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -116,7 +117,7 @@ def inject(rows: Rows, events: list[Event], spike_mT: float, seed: int) -> Rows:
 
 
 def robustness(
-    model: torch.nn.Module,
+    model: Any,
     rows: Rows,
     split: str,
     *,
@@ -124,6 +125,7 @@ def robustness(
     seed: int = 0,
     spike_mT: float = DEFAULT_SPIKE_MT,
     clean_rotation: np.ndarray | None = None,
+    step: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Injected-fault figures on ``rows`` (already restricted to ``split``)."""
     rate = _rate_hz(rows)
@@ -138,6 +140,8 @@ def robustness(
     err_clean = np.degrees(geodesic_angle_matrix(clean, truth))
     out: dict[str, Any] = {"spike_mT": spike_mT, "horizon_s": EVENT_HORIZON_S, "seed": seed}
     for kind in KINDS:
+        if step is not None:
+            step(f"robustness: {kind.replace('_', ' ')}")
         events = plan_events(rows, split, kind, events_per_kind, seed)
         if not events:
             out[kind] = {"events": 0}
@@ -168,7 +172,7 @@ def robustness(
 
 
 def speed(
-    model: torch.nn.Module,
+    model: Any,
     config: dict,
     rows: Rows,
     *,
@@ -214,7 +218,7 @@ def speed(
 
 
 def evaluate(
-    model: torch.nn.Module,
+    model: Any,
     config: dict,
     rows: Rows,
     split: str,
@@ -226,8 +230,12 @@ def evaluate(
     seed: int = 0,
     spike_mT: float = DEFAULT_SPIKE_MT,
     speed_readings: int = 3000,
+    step: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """All figures for one model on one split of ``rows`` (all dataset rows)."""
+    """All figures for one model on one split of ``rows`` (all dataset rows); ``step`` hears
+    each stage's name as it starts (progress)."""
+    step = step or (lambda what: None)
+    step("accuracy")
     sub = rows.take(np.flatnonzero(rows.split == split))
     idx = eval_rows(sub, split, EVAL_WARMUP + 1)
     out: dict[str, Any] = {"model": model.kind, "split": split}
@@ -257,8 +265,10 @@ def evaluate(
             seed=seed,
             spike_mT=spike_mT,
             clean_rotation=pred.rotation,
+            step=step,
         )
     if with_speed:
+        step("streaming speed")
         out["speed"] = speed(model, config, sub, readings=speed_readings)
     return out
 

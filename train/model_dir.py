@@ -29,11 +29,14 @@ the model trained or selected on, in memory bounded whatever the dataset's size.
 from __future__ import annotations
 
 import csv
+import fcntl
 import hashlib
 import os
+import shutil
 import stat
 from collections.abc import Iterator
 from contextlib import contextmanager
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +47,7 @@ from safetensors.numpy import load_file, save_file
 from joint_calib import __version__
 from joint_calib.errors import ModelError
 from joint_calib.files import atomic_output, check_regular_file, dumps_json, load_json
+from joint_calib.provenance import command_line, host, sha256_file, user
 from joint_calib.rotations import check_euler_sequence
 
 from .data import Normalisation, Rows
@@ -143,10 +147,36 @@ def check_output(path: str | Path, *, force: bool) -> Path:
     return path
 
 
+def _remove_stale_temps(path: Path) -> None:
+    """Remove what a killed writer of ``path`` left: hidden ``.NAME.tmp-PID-…`` folders whose
+    process is gone (a live PID, even a reused one, is left alone)."""
+    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
+        try:
+            pid = int(tmp.name.removeprefix(f".{path.name}.tmp-").split("-")[0])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except (ValueError, PermissionError, OSError):
+            continue
+    lock = path.with_name(f".{path.name}.lock")
+    try:
+        fd = os.open(lock, os.O_RDWR)
+    except OSError:
+        return
+    try:  # a lock file nobody holds is a killed writer's: take it and remove it
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        lock.unlink()
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 @contextmanager
 def writing(path: str | Path, *, force: bool) -> Iterator[Path]:
     """A temporary folder to write the model into, renamed to ``path`` whole on success."""
     path = check_output(path, force=force)
+    _remove_stale_temps(path)
     # an empty folder (made by hand, or by mkdir -p) is replaced like a missing one
     with atomic_output(path, force=force or path.is_dir(), directory=True) as tmp:
         yield tmp
@@ -156,14 +186,6 @@ def _file_mode() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def save_model(
@@ -193,7 +215,7 @@ def save_model(
         os.chmod(tmp_dir / name, _file_mode())
     write_curve(tmp_dir / CURVE, curve)
     (tmp_dir / METRICS).write_text(dumps_json(metrics), encoding="utf-8")
-    files = {name: _sha256(tmp_dir / name) for name in FILES}
+    files = {name: sha256_file(tmp_dir / name) for name in FILES}
     config = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -202,6 +224,12 @@ def save_model(
         "architecture": dict(arch),
         "window": int(family.window(arch)),
         "software_version": __version__,
+        "created": {
+            "utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            "user": user(),
+            "host": host(),
+            "command": command_line(),
+        },
         "weights_sha256": files[WEIGHTS],
         "files": files,
     }
@@ -349,7 +377,7 @@ def _check_manifest(config: dict, model_dir: Path) -> None:
         raise _fail(f"{CONFIG}: weights_sha256 and files disagree; re-train", model_dir)
     for name in FILES:
         limit = MAX_WEIGHTS_BYTES if name == WEIGHTS else MAX_FILE_BYTES
-        if _sha256(_regular(model_dir, name, limit)) != files[name]:
+        if sha256_file(_regular(model_dir, name, limit)) != files[name]:
             raise _fail(
                 f"{name} does not match the sha256 in {CONFIG} (corrupted or replaced); re-train",
                 model_dir,
@@ -406,3 +434,58 @@ def read_metrics(model_dir: str | Path) -> dict[str, Any]:
     if not isinstance(metrics, dict):
         raise _fail(f"{METRICS} is not a JSON object; re-train", model_dir)
     return metrics
+
+
+def _get(d: Any, *keys: str) -> Any:
+    for k in keys:
+        if not isinstance(d, dict):
+            return None
+        d = d.get(k)
+    return d
+
+
+def describe(model_dir: str | Path) -> dict[str, Any]:
+    """What ``joint-calib info MODEL_DIR`` shows: kind, rig, dataset, training, metrics (after
+    the same checks as loading, so a described model is one that loads)."""
+    model_dir = Path(model_dir)
+    _, config = load_model(model_dir)
+    metrics = read_metrics(model_dir)
+    family = get(config["model"])
+    return {
+        "path": str(model_dir),
+        "model": family.name,
+        "summary": family.summary,
+        "architecture": config["architecture"],
+        "window": config["window"],
+        "sensor_count": config["sensor_count"],
+        "euler": config["euler"],
+        "needs_targets": family.needs_targets,
+        "has_uncertainty": family.has_uncertainty,
+        "exports": list(family.export_formats),
+        "joint": _get(config, "rig", "joint") or config.get("joint"),
+        "sensor_ids": _get(config, "rig", "sensor_ids"),
+        "magnet_layout": _get(config, "rig", "magnet_layout"),
+        "dataset": {
+            "path": _get(config, "dataset", "path"),
+            "fingerprint": _get(config, "dataset", "fingerprint"),
+        },
+        "trained_rows": {s: _get(config, "trained_rows", s, "rows") for s in ("train", "val")},
+        "training": {
+            "stop_reason": config.get("stop_reason"),
+            "best_epoch": config.get("best_epoch"),
+            "epochs_run": metrics.get("epochs_run"),
+            "train_seconds": config.get("train_seconds"),
+        },
+        "metrics": {
+            s: {
+                "frames": _get(metrics, s, "frames"),
+                "geodesic_rmse_deg": _get(metrics, s, "geodesic_deg", "rmse"),
+                "geodesic_median_deg": _get(metrics, s, "geodesic_deg", "median"),
+                "mse_rad2": _get(metrics, s, "mse_rad2", "combined"),
+            }
+            for s in ("val", "test")
+        },
+        "software_version": config.get("software_version"),
+        "created": config.get("created"),
+        "files_checked": list(FILES) + [CONFIG],
+    }

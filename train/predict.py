@@ -8,12 +8,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import torch
 
 from joint_calib.calibrate.dataset import Dataset
-from joint_calib.errors import DatasetError, LogError
+from joint_calib.errors import LogError, UserError
 from joint_calib.rotations import geodesic_angle_matrix, matrix_to_euler, matrix_to_quat
+from joint_calib.sensors import DEFAULT_LSB_MT, DEFAULT_RANGE_MT
 
+from . import registry
+from .compat import check_compatible, rig_identity
 from .data import Rows, rows_from_dataset, segment_ids, stream_ids
 from .inference import predict_rows
 from .predictions import predictions_frame
@@ -23,19 +25,13 @@ GAP_RESET_S = 0.5
 filter), as a dataset's episodes do."""
 
 
-def _check_sensors(config: dict[str, Any], sensor_count: int, where: str | Path, what: str) -> None:
-    expected = int(config["sensor_count"])
-    if sensor_count != expected:
-        err = DatasetError if what == "dataset" else LogError
-        raise err(
-            f"{what} has {sensor_count} magnetic sensors but the model was trained on {expected}; "
-            "use a model trained on this joint",
-            path=where,
-        )
+def dataset_identity(ds: Dataset) -> dict[str, Any]:
+    """The rig identity of a dataset (what :func:`check_compatible` compares)."""
+    return rig_identity(ds.info.get("rig"), ds.info.get("joint"), ds.euler)
 
 
 def _frame(
-    model: torch.nn.Module, config: dict, rows: Rows, runs: np.ndarray
+    model: Any, config: dict, rows: Rows, runs: np.ndarray
 ) -> tuple[pd.DataFrame, np.ndarray]:
     pred = predict_rows(model, rows, runs)
     q = matrix_to_euler(pred.rotation, config["euler"])
@@ -46,9 +42,12 @@ def _frame(
     return df, pred.rotation
 
 
-def predict_dataset(model: torch.nn.Module, config: dict, ds: Dataset) -> pd.DataFrame:
-    """One row per dataset row; each episode is one stream (splits do not reset the estimator)."""
-    _check_sensors(config, ds.sensor_count, ds.path, "dataset")
+def predict_dataset(model: Any, config: dict, ds: Dataset) -> tuple[pd.DataFrame, list[str]]:
+    """One row per dataset row; each episode is one stream (splits do not reset the estimator).
+    Also returns the notes on the model's fit to this dataset's rig."""
+    notes = check_compatible(
+        config, dataset_identity(ds), ds.sensor_count, where=ds.path, what="dataset"
+    )
     rows = rows_from_dataset(ds)
     df, rot = _frame(model, config, rows, stream_ids(rows.episode, rows.frame))
     err = np.degrees(geodesic_angle_matrix(rot, rows.rotation.astype(np.float64)))
@@ -56,13 +55,14 @@ def predict_dataset(model: torch.nn.Module, config: dict, ds: Dataset) -> pd.Dat
     df["gt_valid"] = rows.gt_valid
     df["split"] = rows.split.astype(str)
     df["error_deg"] = np.where(rows.gt_valid, err, np.nan)
-    return df
+    return df, notes
 
 
 def rows_from_log(
-    path: str | Path, sensor_count: int, warn: Callable[[str], None] | None = None
-) -> Rows:
-    """Magnetic readings (and held targets) of an MCAP log as :class:`Rows` without ground truth.
+    path: str | Path, warn: Callable[[str], None] | None = None
+) -> tuple[Rows, dict[str, Any]]:
+    """Magnetic readings (and held targets) of an MCAP log as :class:`Rows` without ground truth,
+    and the log's rig identity.
 
     Flags follow the dataset's rules (:func:`joint_calib.calibrate.health.magnetic_flags`), so the
     model sees the inputs it was trained on; targets are the last command sent before each reading.
@@ -82,11 +82,13 @@ def rows_from_log(
     if n == 0:
         raise LogError("channel /magnetic holds no readings; nothing to predict", path=path)
     field = mag["field_mT"].astype(np.float32)
-    _check_sensors({"sensor_count": sensor_count}, field.shape[1], path, "log")
     try:
-        lsb, rng = log.rig.magnetic.lsb_mT, log.rig.magnetic.range_mT
-    except Exception:  # a log without a readable rig: the TLE493D defaults
-        lsb, rng = 0.13, 160.0
+        rig = log.rig
+        lsb, rng = rig.magnetic.lsb_mT, rig.magnetic.range_mT
+        identity = rig_identity(rig.to_dict(), None, rig.joint.euler)
+    except UserError:  # a log without a readable rig: the TLE493D's facts, joint unknown
+        lsb, rng = DEFAULT_LSB_MT, DEFAULT_RANGE_MT
+        identity = rig_identity(None, None, "")
     flags = magnetic_flags(
         field, mag.columns.get("status"), mag.columns.get("frame_counter"), range_mT=rng, lsb_mT=lsb
     )
@@ -103,7 +105,7 @@ def rows_from_log(
     first = np.repeat(starts, np.diff(np.r_[starts, n]))
     frame = np.arange(n) - first
     split = np.full(n, "guard", dtype=object)  # no split: never scored
-    return Rows(
+    rows = Rows(
         field_mT=field,
         ok=flags.ok & np.isfinite(field).all(axis=-1),
         target=target,
@@ -117,16 +119,23 @@ def rows_from_log(
         split=split,
         segment=segment_ids(episode, split, frame),
     )
+    return rows, identity
 
 
 def predict_log(
-    model: torch.nn.Module,
+    model: Any,
     config: dict,
     path: str | Path,
     warn: Callable[[str], None] | None = None,
-) -> pd.DataFrame:
-    """One row per magnetic reading of an MCAP log (time = host receive time); ``warn`` hears
-    about a truncated log."""
-    rows = rows_from_log(path, int(config["sensor_count"]), warn=warn)
+) -> tuple[pd.DataFrame, list[str]]:
+    """One row per magnetic reading of an MCAP log (time = host receive time), and the notes on
+    the model's fit to the log's rig; ``warn`` hears about a truncated log."""
+    rows, identity = rows_from_log(path, warn=warn)
+    notes = check_compatible(config, identity, rows.sensor_count, where=path, what="log")
+    if registry.get(config["model"]).needs_targets and not np.isfinite(rows.target).any():
+        notes.append(
+            f"the log holds no /target commands; model {config['model']} uses them as its "
+            "control input and runs without"
+        )
     df, _ = _frame(model, config, rows, rows.segment)
-    return df
+    return df, notes

@@ -1,6 +1,6 @@
 """The predictions format: what ``joint-calib predict`` writes and ``viz`` (or anyone) reads.
 
-One Parquet file, one row per magnetic sample:
+One Parquet (or CSV) file, one row per magnetic sample:
 
 ============================ ======== ====================================================
 column                       unit     meaning
@@ -16,7 +16,8 @@ error_deg                    deg      geodesic error to the ground truth (NaN wh
 ============================ ======== ====================================================
 
 File metadata (Parquet key-value): ``joint_calib.predictions`` holds a JSON object (model name,
-model dir, source path, software version, …); the same keys also appear flat as strings.
+model dir, source path, software version, …); the same keys also appear flat as strings. A CSV
+holds the same object on its first line, ``# joint_calib.predictions: {…}``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from joint_calib import __version__
-from joint_calib.errors import DatasetError
+from joint_calib.errors import DatasetError, UserError
+from joint_calib.files import atomic_output, json_default, parse_json
 
 FORMAT_NAME = "joint-calib-predictions"
 FORMAT_VERSION = "1"
@@ -55,9 +57,22 @@ TRUTH_COLUMNS = ["q0", "q1", "q2", "gt_valid", "split", "error_deg"]
 _DTYPES = {"episode_index": "int32", "frame_index": "int64", "time_ns": "int64", "gt_valid": "bool"}
 
 
-def write_predictions(path: str | Path, df: pd.DataFrame, meta: dict[str, Any]) -> Path:
-    """Write a predictions table (columns above; truth columns all or none) with its metadata."""
-    path = Path(path)
+SUFFIXES = (".parquet", ".csv")
+
+
+def check_suffix(path: str | Path, option: str = "-o") -> str:
+    """The format a predictions path names (``.parquet`` or ``.csv``), or one line."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in SUFFIXES:
+        raise UserError(
+            f"{option}: {Path(path).name!r} has no .parquet or .csv suffix; name the predictions "
+            "file predictions.parquet (with metadata, for viz) or predictions.csv",
+            path=path,
+        )
+    return suffix
+
+
+def _table(df: pd.DataFrame, meta: dict[str, Any]) -> tuple[pa.Table, dict[str, Any]]:
     missing = [c for c in BASE_COLUMNS if c not in df.columns]
     if missing:
         raise ValueError(f"predictions lack column(s) {', '.join(missing)}")
@@ -81,51 +96,79 @@ def write_predictions(path: str | Path, df: pd.DataFrame, meta: dict[str, Any]) 
         "software_version": __version__,
         **meta,
     }
-    kv = {META_KEY: json.dumps(meta, default=str)}
-    kv.update(
-        {k: (v if isinstance(v, str) else json.dumps(v, default=str)) for k, v in meta.items()}
-    )
-    table = pa.Table.from_arrays(arrays, names=cols).replace_schema_metadata(kv)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    tmp.replace(path)
+    return pa.Table.from_arrays(arrays, names=cols), meta
+
+
+def write_predictions(
+    path: str | Path, df: pd.DataFrame, meta: dict[str, Any], *, force: bool = False
+) -> Path:
+    """Write a predictions table (columns above; truth columns all or none) with its metadata,
+    whole or not at all. ``.parquet`` keeps the metadata in the file's key-value metadata; ``.csv``
+    in a first comment line ``# joint_calib.predictions: {json}``."""
+    path = Path(path)
+    suffix = check_suffix(path)
+    table, meta = _table(df, meta)
+    blob = json.dumps(meta, default=json_default)
+    with atomic_output(path, force=force) as tmp:
+        if suffix == ".csv":
+            with open(tmp, "w", encoding="utf-8", newline="") as fh:
+                fh.write(f"# {META_KEY}: {blob}\n")
+                table.to_pandas().to_csv(fh, index=False)
+        else:
+            kv = {META_KEY: blob}
+            kv.update(
+                {
+                    k: (v if isinstance(v, str) else json.dumps(v, default=json_default))
+                    for k, v in meta.items()
+                }
+            )
+            pq.write_table(table.replace_schema_metadata(kv), tmp, compression="zstd")
     return path
 
 
+def _read_csv(path: Path) -> tuple[pd.DataFrame, bytes | None]:
+    with open(path, encoding="utf-8") as fh:
+        first = fh.readline()
+        prefix = f"# {META_KEY}: "
+        blob = first[len(prefix) :].encode() if first.startswith(prefix) else None
+        df = pd.read_csv(fh if blob is not None else path, dtype={"split": str})
+    return df, blob
+
+
 def read_predictions(path: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """Read a predictions file → ``(DataFrame, metadata)``; one-line error if it is not one."""
+    """Read a predictions file (Parquet or CSV) → ``(DataFrame, metadata)``; one-line error if it
+    is not one."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(
             "no such predictions file; write one with joint-calib predict", path=path
         )
     try:
-        table = pq.read_table(path)
-    except (pa.ArrowException, OSError) as exc:
+        if path.suffix.lower() == ".csv":
+            df, blob = _read_csv(path)
+        else:
+            table = pq.read_table(path)
+            blob = (table.schema.metadata or {}).get(META_KEY.encode())
+            df = table.to_pandas()
+    except (pa.ArrowException, OSError, UnicodeDecodeError, pd.errors.ParserError) as exc:
         raise DatasetError(
-            f"not a readable Parquet file ({exc}); re-run joint-calib predict", path=path
+            f"not a readable predictions file ({str(exc)[:200]}); re-run joint-calib predict",
+            path=path,
         ) from None
-    raw = table.schema.metadata or {}
-    blob = raw.get(META_KEY.encode())
     if blob is None:
         raise DatasetError(
             f"no {META_KEY} metadata; not a predictions file written by joint-calib predict",
             path=path,
         )
-    try:
-        meta = json.loads(blob)
-    except json.JSONDecodeError:
-        raise DatasetError(
-            f"{META_KEY} metadata is not JSON; re-run joint-calib predict", path=path
-        ) from None
+    meta = parse_json(blob, path=path, what=f"{META_KEY} metadata", error=DatasetError)
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{META_KEY} metadata is not a JSON object", path=path)
     if meta.get("format") != FORMAT_NAME or str(meta.get("format_version")) != FORMAT_VERSION:
         raise DatasetError(
             f"predictions format {meta.get('format')!r} v{meta.get('format_version')} is not "
             f"{FORMAT_NAME} v{FORMAT_VERSION}; re-run joint-calib predict",
             path=path,
         )
-    df = table.to_pandas()
     missing = [c for c in BASE_COLUMNS if c not in df.columns]
     if missing:
         raise DatasetError(
