@@ -71,7 +71,8 @@ def test_degenerate_6d_outputs_never_stop_scoring_or_training(demo_mlp, demo, tm
     acc = score_split(model, rows, "val", "xyz")
     assert acc["frames"] > 0 and np.isfinite(acc["geodesic_deg"]["rmse"])
     rot = predict_rows(model, rows.take(np.arange(100))).rotation
-    np.testing.assert_allclose(np.einsum("nji,njk->nik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)  # fmt: skip
+    gram = np.einsum("nji,njk->nik", rot, rot)
+    np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)
     np.testing.assert_allclose(rot, np.broadcast_to(sixd_to_matrix(np.zeros(6)), rot.shape))
 
 
@@ -115,20 +116,24 @@ def test_another_magnet_layout_is_said_on_the_table(demo_mlp, demo, tmp_path, ca
     assert r.code == 0 and "trained on another magnet layout" in r.out
 
 
+def _euler_zyx(info: dict) -> None:
+    info["joint"].update(euler="zyx")
+    info["rig"]["joint"].update(euler="zyx")
+
+
 @pytest.mark.parametrize(
     "edit, words",
     [
-        (
-            lambda info: (info["joint"].update(euler="zyx"), info["rig"]["joint"].update(euler="zyx")),
-            "uses Euler convention 'zyx' but the model was trained with 'xyz'",
-        ),
+        (_euler_zyx, "uses Euler convention 'zyx' but the model was trained with 'xyz'"),
         (
             lambda info: info["rig"]["magnetic"].update(sensor_ids=[4, 5, 6, 7]),
             "has sensor ids [4, 5, 6, 7] but the model was trained on [0, 1, 2, 3]",
         ),
     ],
 )  # fmt: skip
-def test_another_convention_or_other_sensors_are_refused(edit, words, demo_mlp, demo, tmp_path, capsys):  # fmt: skip
+def test_another_convention_or_other_sensors_are_refused(
+    edit, words, demo_mlp, demo, tmp_path, capsys
+):
     other = _variant(demo, tmp_path, "x", edit)
     for cmd in (
         ["evaluate", demo_mlp, other, "--events", "0", "--no-speed"],
@@ -198,7 +203,9 @@ def test_predict_writes_csv_under_csv_and_refuses_other_suffixes(demo_mlp, demo,
     assert not (tmp_path / "p.txt").exists()
 
 
-def test_a_failing_predictions_write_keeps_the_old_file(demo_mlp, demo, tmp_path, capsys, monkeypatch):  # fmt: skip
+def test_a_failing_predictions_write_keeps_the_old_file(
+    demo_mlp, demo, tmp_path, capsys, monkeypatch
+):
     import pyarrow.parquet as pq
 
     out = tmp_path / "p.parquet"
@@ -219,7 +226,9 @@ def test_a_failing_predictions_write_keeps_the_old_file(demo_mlp, demo, tmp_path
 # ---- progress -----------------------------------------------------------------------------------
 
 
-def test_progress_lines_fit_80_columns_and_evaluate_and_predict_show_progress(demo_mlp, demo, tmp_path, capsys):  # fmt: skip
+def test_progress_lines_fit_80_columns_and_evaluate_and_predict_show_progress(
+    demo_mlp, demo, tmp_path, capsys
+):
     r = cli(capsys, "train", demo["dataset"], "--model", "lstm", "--epochs", "2",
             "--steps-per-epoch", "3", "--max-minutes", "5", "-o", tmp_path / "l")  # fmt: skip
     assert r.code == 0, r.err
