@@ -118,6 +118,7 @@ class Readings:
     path: Path | None = None
     duplicates: int = 0  # readings delivered twice (same sample time), dropped
     warnings: list[str] = field(default_factory=list)
+    rig: Any = None  # the log's joint_calib.rig.Rig, None when it carries no valid one
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -263,7 +264,15 @@ def readings_from_log(
         path=log.path,
         duplicates=dups,
         warnings=warnings,
+        rig=_rig_or_none(log),
     )
+
+
+def _rig_or_none(log: Log) -> Any:
+    try:
+        return log.rig
+    except Exception:  # noqa: BLE001 - a foreign log may have no (valid) rig
+        return None
 
 
 def read_readings(

@@ -641,3 +641,22 @@ def test_evaluate_table_is_unwrapped_when_piped_and_rates_carry_no_decimals(trai
     assert any("error_value: error increase near event (°)" in line for line in r.out.splitlines())
     hz = next(line for line in r.out.splitlines() if "stream sustained (Hz)" in line)
     assert "." not in hz
+
+
+def test_no_train_module_loads_collect():
+    # train reads logs only through calibrate (joint_calib.calibrate.readings), never collect
+    import subprocess
+    import sys
+
+    from tests.helpers import REPO
+
+    mods = sorted(
+        f"joint_calib.train.{p.stem}" for p in (REPO / "train").glob("*.py") if p.stem != "__init__"
+    )
+    code = (
+        "import importlib, sys\n"
+        + "".join(f"importlib.import_module({m!r})\n" for m in mods)
+        + "print(sorted(m for m in sys.modules if m.startswith('joint_calib.collect')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert len(mods) > 15 and out.stdout.strip() == "[]", out.stdout

@@ -41,6 +41,19 @@ def _model_help() -> str:
     return "; ".join(lines) + "."
 
 
+def _defaults(attr: str) -> str:
+    """``mlp 256, lstm 256, dvbf 32``: one training default of every family that has it."""
+    out = []
+    for name in registry.names():
+        try:
+            value = getattr(registry.get(name), attr, None)
+        except Exception:  # noqa: BLE001 - a broken family must not break --help
+            continue
+        if value is not None:
+            out.append(f"{name} {value:g}")
+    return ", ".join(out) or "the model's own"
+
+
 @click.command()
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option(
@@ -70,7 +83,7 @@ def _model_help() -> str:
     "--max-minutes",
     type=float,
     default=None,
-    help="Stop after this much training time (best checkpoint kept).",
+    help="Training time budget; the learning rate decays over it and the bar counts it.",
 )
 @click.option(
     "--seed",
@@ -79,18 +92,25 @@ def _model_help() -> str:
     show_default=True,
     help="Seed for initialisation, shuffling and dropout.",
 )
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option(
+    "--device",
+    type=click.Choice(["cpu", "cuda"]),
+    default="cpu",
+    show_default=True,
+    help="Where torch trains (cuda: an NVIDIA GPU torch can see).",
+)
 @click.option(
     "--batch-size",
     type=int,
     default=None,
-    help="Default: 256 windows (mlp, lstm), 32 chunks of 64 rows (dvbf).",
+    help="Training batch. Default per model: " + _defaults("default_batch") + ".",
 )
 @click.option(
     "--lr",
     type=float,
     default=None,
-    help="Adam learning rate. Default: 2e-3 (mlp), 3e-3 (lstm), 1e-3 (dvbf); the paper used 5e-4.",
+    help="Adam learning rate. Default per model: " + _defaults("default_lr") + " (the paper: "
+    "5e-4).",
 )
 @click.option(
     "--patience",
@@ -148,18 +168,22 @@ def train(
     """Train an orientation estimator on DATASET's train split.
 
     Selects on the val split (geodesic RMSE), stops early, and writes MODEL_DIR: model.safetensors,
-    config.json, training_curve.csv and metrics.json (val and test accuracy of the best
-    checkpoint). Ctrl-C stops training and keeps the best checkpoint so far. Frames with invalid
-    ground truth never enter a loss or a metric; windows never cross an episode or split boundary.
+    config.json, trained_rows.safetensors (fingerprints of the train/val rows),
+    training_curve.csv and metrics.json (val and test accuracy of the best checkpoint). Ctrl-C
+    stops training and keeps the best checkpoint so far. Frames with invalid ground truth never
+    enter a loss or a metric; windows never cross an episode or split boundary.
     A run is seeded and reproducible when it stops by epochs or early stopping; with --max-minutes
     the learning rate follows a cosine decay over the wall-clock budget, so where it stops (and
     the schedule) depends on the machine's speed.
 
+    The model directory is written whole when training ends: a killed run leaves none (or, with
+    --force, the previous one). `joint-calib info MODEL_DIR` describes it.
+
     \b
     Examples:
-      joint-calib train data/session --model lstm -o models/lstm
-      joint-calib train data/session --model dvbf --max-minutes 10 -o models/dvbf
-      joint-calib train data/session --model mlp --epochs 20 --seed 3 -o models/mlp
+      joint-calib train demo/dataset --model lstm --max-minutes 2 -o demo/lstm
+      joint-calib train demo/dataset --model dvbf --max-minutes 10 -o demo/dvbf
+      joint-calib train demo/dataset --model mlp --epochs 20 --seed 3 -o demo/mlp
     """
     from joint_calib.calibrate.dataset import load_dataset
 

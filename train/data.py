@@ -19,14 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from joint_calib.calibrate.dataset import (
-    ANGLE_COLUMNS,
-    QUAT_COLUMNS,
-    TARGET_COLUMNS,
-    Dataset,
-    mag_columns,
-    mag_ok_columns,
-)
+from joint_calib.calibrate.dataset import TARGET_COLUMNS, Dataset, arrays_from_frames
 from joint_calib.errors import DatasetError
 from joint_calib.rotations import quat_to_matrix
 
@@ -142,36 +135,36 @@ def position_in_run(ids: np.ndarray) -> np.ndarray:
 
 
 def rows_from_frames(frames: pd.DataFrame, sensor_count: int) -> Rows:
-    """Build :class:`Rows` from dataset frames (any subset of rows; sorted here)."""
+    """Build :class:`Rows` from dataset frames (any subset of rows; sorted here), through the
+    dataset's own arrays mapping (:func:`joint_calib.calibrate.dataset.arrays_from_frames`)."""
     frames = frames.sort_values(["episode_index", "frame_index"], kind="stable")
-    n, s = len(frames), sensor_count
-    field_mT = frames[mag_columns(s)].to_numpy(np.float32).reshape(n, s, 3)
-    ok = frames[mag_ok_columns(s)].to_numpy(bool) & np.isfinite(field_mT).all(axis=-1)
-    gt_valid = frames["gt_valid"].to_numpy(bool)
-    quat = frames[QUAT_COLUMNS].to_numpy(np.float64)
+    a = arrays_from_frames(frames, sensor_count)
+    n = len(a)
+    field_mT = np.asarray(a.field_mT, np.float32)
+    ok = np.asarray(a.ok, bool) & np.isfinite(field_mT).all(axis=-1)
+    quat = np.asarray(a.quat, np.float64)
     good = (
-        gt_valid
+        np.asarray(a.gt_valid, bool)
         & np.isfinite(quat).all(axis=1)
         & (np.linalg.norm(np.nan_to_num(quat), axis=1) > 0.5)
     )
-    gt_valid = gt_valid & good
     rotation = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     if good.any():
         rotation[good] = quat_to_matrix(quat[good])
-    episode = frames["episode_index"].to_numpy(np.int64)
-    frame = frames["frame_index"].to_numpy(np.int64)
-    split = frames["split"].to_numpy(object)
+    episode = np.asarray(a.episode, np.int64)
+    frame = np.asarray(a.frame, np.int64)
+    split = np.asarray(a.split, object)
     return Rows(
         field_mT=field_mT,
         ok=ok,
-        target=frames[TARGET_COLUMNS].to_numpy(np.float32),
+        target=np.asarray(a.target, np.float32),
         rotation=rotation.astype(np.float32),
-        q=frames[ANGLE_COLUMNS].to_numpy(np.float64),
-        gt_valid=gt_valid,
+        q=np.asarray(a.q, np.float64),
+        gt_valid=good,
         episode=episode,
         frame=frame,
-        time_ns=frames["time_ns"].to_numpy(np.int64),
-        timestamp=frames["timestamp"].to_numpy(np.float64),
+        time_ns=np.asarray(a.time_ns, np.int64),
+        timestamp=np.asarray(a.timestamp, np.float64),
         split=split,
         segment=segment_ids(episode, split, frame),
     )

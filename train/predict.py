@@ -10,19 +10,14 @@ import numpy as np
 import pandas as pd
 
 from joint_calib.calibrate.dataset import Dataset
-from joint_calib.errors import LogError, UserError
+from joint_calib.errors import LogError
 from joint_calib.rotations import geodesic_angle_matrix, matrix_to_euler, matrix_to_quat
-from joint_calib.sensors import DEFAULT_LSB_MT, DEFAULT_RANGE_MT
 
 from . import registry
 from .compat import check_compatible, rig_identity
 from .data import Rows, rows_from_dataset, segment_ids, stream_ids
 from .inference import predict_rows
 from .predictions import predictions_frame
-
-GAP_RESET_S = 0.5
-"""In a log, a gap longer than this between magnetic readings starts a new stream (fresh window /
-filter), as a dataset's episodes do."""
 
 
 def dataset_identity(ds: Dataset) -> dict[str, Any]:
@@ -64,60 +59,37 @@ def rows_from_log(
     """Magnetic readings (and held targets) of an MCAP log as :class:`Rows` without ground truth,
     and the log's rig identity.
 
-    Flags follow the dataset's rules (:func:`joint_calib.calibrate.health.magnetic_flags`), so the
-    model sees the inputs it was trained on; targets are the last command sent before each reading.
+    The readings come from :func:`joint_calib.calibrate.readings.read_readings`, the path every
+    stage takes from a log (sample-time order, one row per reading, the dataset's flags, episodes
+    at gaps, the target held at each reading's arrival), so the model sees the inputs it was
+    trained on. ``time_ns`` is the host receive time, the log's own clock (viz draws on it).
     """
-    from joint_calib.calibrate.health import magnetic_flags
-    from joint_calib.collect.log_format import TOPIC_MAGNETIC, TOPIC_TARGET, read_log
+    from joint_calib.calibrate.readings import read_readings
 
-    log = read_log(path, topics=[TOPIC_MAGNETIC, TOPIC_TARGET], require=[TOPIC_MAGNETIC])
-    if warn is not None:  # a truncated log predicts up to its last complete chunk: say how much
-        from joint_calib.calibrate.logs import recovery_warning
-
-        message = recovery_warning(log)
-        if message:
-            warn(message)
-    mag = log.stream(TOPIC_MAGNETIC)
-    n = len(mag)
+    r = read_readings(path, warn=warn)
+    n = len(r)
     if n == 0:
         raise LogError("channel /magnetic holds no readings; nothing to predict", path=path)
-    field = mag["field_mT"].astype(np.float32)
-    try:
-        rig = log.rig
-        lsb, rng = rig.magnetic.lsb_mT, rig.magnetic.range_mT
-        identity = rig_identity(rig.to_dict(), None, rig.joint.euler)
-    except UserError:  # a log without a readable rig: the TLE493D's facts, joint unknown
-        lsb, rng = DEFAULT_LSB_MT, DEFAULT_RANGE_MT
+    if r.rig is not None:
+        identity = rig_identity(r.rig.to_dict(), None, r.rig.joint.euler)
+    else:  # a log without a readable rig: the joint is unknown
         identity = rig_identity(None, None, "")
-    flags = magnetic_flags(
-        field, mag.columns.get("status"), mag.columns.get("frame_counter"), range_mT=rng, lsb_mT=lsb
-    )
-    t = mag.log_time_ns
-    target = np.full((n, 3), np.nan, dtype=np.float32)
-    if TOPIC_TARGET in log.streams and len(log.streams[TOPIC_TARGET]):
-        tg = log.streams[TOPIC_TARGET]
-        i = np.searchsorted(tg.log_time_ns, t, side="right") - 1
-        have = i >= 0
-        target[have] = tg["q"][i[have]]
-    gap = np.r_[False, np.diff(t) > GAP_RESET_S * 1e9]
-    episode = np.cumsum(gap)
-    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
-    first = np.repeat(starts, np.diff(np.r_[starts, n]))
-    frame = np.arange(n) - first
+    identity["sensor_ids"] = [int(i) for i in r.sensor_ids]  # what the log's readings say
     split = np.full(n, "guard", dtype=object)  # no split: never scored
+    episode = r.episode.astype(np.int64)
     rows = Rows(
-        field_mT=field,
-        ok=flags.ok & np.isfinite(field).all(axis=-1),
-        target=target,
+        field_mT=r.field_mT.astype(np.float32),
+        ok=r.ok,
+        target=r.target.astype(np.float32),
         rotation=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
         q=np.full((n, 3), np.nan),
         gt_valid=np.zeros(n, dtype=bool),
         episode=episode,
-        frame=frame,
-        time_ns=t.astype(np.int64),
-        timestamp=(t - t[first]) / 1e9,
+        frame=r.frame.astype(np.int64),
+        time_ns=r.receive_ns.astype(np.int64),
+        timestamp=r.timestamp(),
         split=split,
-        segment=segment_ids(episode, split, frame),
+        segment=segment_ids(episode, split, r.frame),
     )
     return rows, identity
 

@@ -13,7 +13,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from joint_calib.calibrate.dataset import Dataset, write_dataset
+from joint_calib.calibrate.dataset import (
+    Dataset,
+    DatasetArrays,
+    frames_from_arrays,
+    write_dataset,
+)
 from joint_calib.rotations import euler_to_matrix, euler_to_quat
 
 RATE_HZ = 65.0
@@ -87,29 +92,22 @@ def synthetic_frames(
                 valid[mid : mid + 20] = False
         q_out = q.copy()
         q_out[~valid] = rng.uniform(-2, 2, size=(int((~valid).sum()), 3))
-        quat = euler_to_quat(q_out, euler)
         frame = np.arange(n_ep)
-        time_ns = t0 + e * 10**12 + (frame * 1e9 / RATE_HZ).astype(np.int64)
-        cols = {
-            "episode_index": np.full(n_ep, e, dtype=np.int32),
-            "frame_index": frame,
-            "time_ns": time_ns,
-            "timestamp": (time_ns - time_ns[0]) / 1e9,
-            "split": split,
-        }
-        for k in range(sensor_count):
-            for i, ax in enumerate("xyz"):
-                cols[f"mag_s{k}_{ax}"] = field[:, k, i].astype(np.float32)
-            cols[f"mag_s{k}_ok"] = np.ones(n_ep, dtype=bool)
-        for i in range(3):
-            cols[f"target_q{i}"] = target[:, i]
-        for i in range(3):
-            cols[f"q{i}"] = q_out[:, i]
-        for i, c in enumerate("xyzw"):
-            cols[f"quat_{c}"] = quat[:, i]
-        cols["gt_valid"] = valid
-        parts.append(pd.DataFrame(cols))
-    return pd.concat(parts, ignore_index=True)
+        parts.append(
+            DatasetArrays(
+                episode=np.full(n_ep, e, dtype=np.int32),
+                frame=frame,
+                time_ns=t0 + e * 10**12 + (frame * 1e9 / RATE_HZ).astype(np.int64),
+                split=split,
+                field_mT=field.astype(np.float32),
+                ok=np.ones((n_ep, sensor_count), dtype=bool),
+                target=target,
+                q=q_out,
+                quat=euler_to_quat(q_out, euler),
+                gt_valid=valid,
+            )
+        )
+    return pd.concat([frames_from_arrays(p) for p in parts], ignore_index=True)
 
 
 def make_synthetic_dataset(path: str | Path, seconds: float = 60.0, **kwargs) -> Dataset:
