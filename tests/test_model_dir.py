@@ -71,7 +71,7 @@ def test_a_model_dir_without_metrics_is_refused_as_incomplete(mlp_dir, ds, tmp_p
     assert "incomplete model directory: metrics.json is missing" in line
 
 
-@pytest.mark.parametrize("key", ["weights_sha256", "files"])
+@pytest.mark.parametrize("key", ["weights_sha256", "files", "config_sha256"])
 def test_removing_the_checksums_does_not_switch_checking_off(key, mlp_dir, ds, tmp_path, capsys):
     d = _copy(mlp_dir, tmp_path / "m")
     config = json.loads((d / "config.json").read_text())
@@ -250,12 +250,19 @@ def _edit(d: Path, **changes) -> None:
         ({"architecture": [1, 2]}, "architecture is list"),
         ({"normalisation__mag_std": [[0.0] * 3] * 4}, "normalisation.mag_std is not (4, 3)"),
         ({"format_version": "1"}, "written in model format '1', this joint-calib reads 2"),
-        ({"architecture__layers": 2}, "does not fit config.json"),
+        ({"architecture__layers": 2}, "config.json was edited after training"),
+        ({"architecture__layers": 2, "resign": True}, "does not fit config.json"),
+        ({"euler": "zyx"}, "config.json was edited after training"),
+        ({"extra": 1}, "config.json was edited after training"),
     ],
 )
 def test_tampered_configs_are_one_line(change, words, mlp_dir, ds, tmp_path, capsys):
     d = _copy(mlp_dir, tmp_path / "m")
+    change = dict(change)
+    resign = change.pop("resign", False)
     _edit(d, **change)
+    if resign:
+        _resign(d)
     assert words in _one_line_refusal(capsys, d, ds)
 
 
@@ -266,9 +273,18 @@ def _nan_weights(d: Path) -> None:
     first = next(k for k, v in state.items() if v.dtype == np.float32 and v.ndim == 2)
     state[first][0, 0] = np.nan
     save_file(state, str(d / "model.safetensors"))
-    sha = md.sha256_file(d / "model.safetensors")
+    _resign(d)
+
+
+def _resign(d: Path, **changes) -> None:
+    """Make every checksum match again (what a deliberate edit would do): the checks behind the
+    checksums must still hold."""
     c = json.loads((d / "config.json").read_text())
-    c["weights_sha256"] = c["files"]["model.safetensors"] = sha
+    c.update(changes)
+    for name in c["files"]:
+        c["files"][name] = md.sha256_file(d / name)
+    c["weights_sha256"] = c["files"]["model.safetensors"]
+    c["config_sha256"] = md.config_digest(c)
     (d / "config.json").write_text(json.dumps(c))
 
 

@@ -6,8 +6,8 @@
       model.safetensors         the model's arrays (weights, normalisation buffers; no pickle)
       config.json               format, model kind, architecture, window, normalisation, joint and
                                 rig identity, Euler convention, dataset fingerprint, what it
-                                trained on, training settings, versions, and the sha256 of every
-                                other file ("files")
+                                trained on, training settings, versions, the sha256 of every
+                                other file ("files") and of its own content ("config_sha256")
       trained_rows.safetensors  fingerprints of the train and val rows (see below)
       training_curve.csv        one row per epoch: losses, validation error in degrees, time
       metrics.json              the final evaluation (validation and test accuracy)
@@ -31,6 +31,7 @@ from __future__ import annotations
 import csv
 import fcntl
 import hashlib
+import json
 import os
 import shutil
 import stat
@@ -233,8 +234,18 @@ def save_model(
         "weights_sha256": files[WEIGHTS],
         "files": files,
     }
+    config = json.loads(dumps_json(config))  # what a reader will parse (NaN → null)
+    config["config_sha256"] = config_digest(config)
     (tmp_dir / CONFIG).write_text(dumps_json(config), encoding="utf-8")
     return config
+
+
+def config_digest(config: dict[str, Any]) -> str:
+    """sha256 of the config's content without its own digest (canonical JSON: key order and
+    whitespace do not matter, any value does)."""
+    body = {k: v for k, v in config.items() if k != "config_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def write_curve(path: Path, curve: list[dict[str, Any]]) -> None:
@@ -263,7 +274,12 @@ def _regular(model_dir: Path, name: str, max_bytes: int) -> Path:
             model_dir,
         ) from None
     if stat.S_ISLNK(st.st_mode):
-        target = path.resolve()
+        try:
+            target = path.resolve(strict=True)
+        except (OSError, RuntimeError):  # dangling, or a loop
+            raise _fail(
+                f"{name} is a link to nothing readable; restore the file", model_dir
+            ) from None
         if not target.is_relative_to(model_dir.resolve()):
             raise _fail(f"{name} is a link out of the model directory; restore the file", model_dir)
     try:
@@ -360,6 +376,13 @@ def read_config(model_dir: str | Path) -> dict[str, Any]:
         if key in config and not isinstance(config[key], dict):
             raise _fail(f"{CONFIG}: {key} is not an object; re-train the model", model_dir)
     _check_manifest(config, model_dir)
+    # last, so a value of the wrong type or size is named above; here any other edit is caught
+    if _check_type(config, "config_sha256", str, model_dir) != config_digest(config):
+        raise _fail(
+            f"{CONFIG} was edited after training (its content does not match config_sha256); "
+            "restore it or re-train",
+            model_dir,
+        )
     return config
 
 

@@ -35,7 +35,9 @@ from typing import Any, Literal
 Kind = Literal["ok", "clean_error", "traceback", "hang", "silent_wrong"]
 KINDS: tuple[Kind, ...] = ("ok", "clean_error", "traceback", "hang", "silent_wrong")
 
-PROBES: list[str] = []  # module names under tests/fuzz/, e.g. "probe_log_reader"
+PROBES: list[str] = [  # module names under tests/fuzz/, e.g. "probe_log_reader"
+    "probe_model_dir",
+]
 
 
 @dataclass
