@@ -100,7 +100,7 @@ def test_fast_xyz_euler_matches_scipy_and_the_robot_formula(q):
 
 
 def test_robot_convention_is_rz_ry_rx():
-    # joint-facts: R = Rz(q2)·Ry(q1)·Rx(q0) for the robot's "xyz"
+    # the robot's "xyz" (extrinsic x, then y, then z) is R = Rz(q2)·Ry(q1)·Rx(q0)
     q = np.array([0.3, -0.7, 1.1])
     rz = Rotation.from_euler("z", q[2]).as_matrix()
     ry = Rotation.from_euler("y", q[1]).as_matrix()

@@ -83,6 +83,19 @@ class Bound:
         return self.kind(value)
 
 
+class _Silent:
+    """Progress that says nothing (a fit run outside ``train_model``)."""
+
+    def update(self, epoch: int, row: dict[str, Any]) -> None:
+        pass
+
+    def tick(self) -> None:
+        pass
+
+    def note(self, text: str) -> None:
+        pass
+
+
 @dataclass
 class FitContext:
     """What a family's ``fit`` gets: the data, the settings and the budget."""
@@ -96,8 +109,10 @@ class FitContext:
     deadline: float  # time.monotonic() after which fit must return its best model (inf: none)
     dataset_path: Path
     score_val: Callable[[Any], tuple[float, float]]  # model -> (val geodesic RMSE °, median °)
-    progress: Any  # joint_calib.train.progress.TrainProgress
-    t0: float  # time.monotonic() at the start of training
+    dataset: Any = None  # the joint_calib.calibrate.dataset.Dataset (info, rig, sensor figures)
+    progress: Any = field(default_factory=lambda: _Silent())  # .update(epoch, row), .tick(), .note
+
+    t0: float = 0.0  # time.monotonic() at the start of training
 
 
 @dataclass

@@ -199,7 +199,8 @@ def matrix_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
 def matrix_to_euler_xyz(r: np.ndarray) -> np.ndarray:
     """One matrix → the robot's angles for extrinsic "xyz" (R = Rz(q2)·Ry(q1)·Rx(q0)).
 
-    joint-facts: q0 = atan2(R21, R22), q1 = atan2(-R20, sqrt(R21² + R22²)), q2 = atan2(R10, R00).
+    Decomposing ``Rz(q2)·Ry(q1)·Rx(q0)`` entry by entry: q0 = atan2(R21, R22),
+    q1 = atan2(-R20, sqrt(R21² + R22²)), q2 = atan2(R10, R00) (valid for |q1| < 90°).
     """
     r21, r22, r20 = float(r[2, 1]), float(r[2, 2]), float(r[2, 0])
     if abs(r20) > 1.0 - 1e-9:  # gimbal lock (|q1| = 90°, outside any joint's range): scipy decides

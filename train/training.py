@@ -198,6 +198,7 @@ def _fit(
             deadline=t0 + budget if budget else math.inf,
             dataset_path=ds.path,
             score_val=lambda model: _val_rmse(model, rows, ds.euler),
+            dataset=ds,
             progress=bar,
             t0=t0,
         )
