@@ -135,10 +135,13 @@ def _info_command() -> click.Command:
 
     def callback(**kwargs: object) -> object:
         path = Path(str(kwargs.get("path")))
-        if path.is_dir() and (path / "config.json").exists():
-            from joint_calib.train.cli import model_info
+        if path.is_dir():
+            from joint_calib.train.model_dir import is_model_dir
 
-            return model_info(path, bool(kwargs.get("as_json")))
+            if is_model_dir(path):
+                from joint_calib.train.cli import model_info
+
+                return model_info(path, bool(kwargs.get("as_json")))
         return summary.callback(**kwargs)
 
     import inspect

@@ -317,3 +317,11 @@ def _fifo(path: Path) -> None:
 def _dir_in_place(path: Path) -> None:
     path.unlink()
     path.mkdir()
+
+
+def test_info_on_a_half_written_model_dir_says_so(mlp_dir, tmp_path, capsys):
+    d = tmp_path / "half"
+    d.mkdir()
+    shutil.copy(mlp_dir / "model.safetensors", d)
+    r = cli(capsys, "info", d)
+    assert r.code == 2 and "incomplete model directory: config.json is missing" in r.error_line

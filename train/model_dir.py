@@ -121,9 +121,10 @@ def overlap(ids: np.ndarray, sketch: np.ndarray, total: int) -> float:
 
 
 def is_model_dir(path: str | Path) -> bool:
-    """Whether ``path`` looks like a model directory (a folder holding a config.json)."""
+    """Whether ``path`` looks like a model directory (a folder holding config.json or
+    model.safetensors; it may still be incomplete or damaged, which loading then says)."""
     path = Path(path)
-    return path.is_dir() and (path / CONFIG).exists()
+    return path.is_dir() and any(os.path.lexists(path / name) for name in (CONFIG, WEIGHTS))
 
 
 def check_output(path: str | Path, *, force: bool) -> Path:
