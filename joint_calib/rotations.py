@@ -120,6 +120,34 @@ def sixd_to_matrix(six: np.ndarray) -> np.ndarray:
     """
     six = np.asarray(six, dtype=float)
     a1, a2 = six[..., 0:3], six[..., 3:6]
+    # the plain map first (the streaming hot path); rows without a direction are redone below
+    with np.errstate(all="ignore"):
+        n1 = np.linalg.norm(a1, axis=-1, keepdims=True)
+        b1 = a1 / n1
+        a2p = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
+        n2 = np.linalg.norm(a2p, axis=-1, keepdims=True)
+        b2 = a2p / n2
+        m2 = np.abs(a2).max(axis=-1, keepdims=True)
+        # NaN anywhere fails the first test, an infinite or overflowing norm the second, a zero or
+        # underflowing one (squares below the smallest normal float) the third
+        good = (n2 > SIXD_EPS * m2) & np.isfinite(n1 * n2) & (np.minimum(n1, m2) > _TINY)
+    if not good.all():
+        bad = ~good[..., 0]
+        b1[bad], b2[bad] = _careful(a1[bad], a2[bad])
+    return np.stack([b1, b2, _cross(b1, b2)], axis=-1)
+
+
+_I, _J = np.array([1, 2, 0]), np.array([2, 0, 1])
+_TINY = 1e-150  # squares of smaller values underflow: such a column is first rescaled
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of ``(..., 3)`` arrays (about 3× faster on the small arrays of a stream)."""
+    return a[..., _I] * b[..., _J] - a[..., _J] * b[..., _I]
+
+
+def _careful(a1: np.ndarray, a2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gram–Schmidt of ``(M, 3)`` column pairs, with the fallbacks of :func:`sixd_to_matrix`."""
     b1 = _unit_or(a1, np.broadcast_to([1.0, 0.0, 0.0], a1.shape))
     a2 = _scaled(a2)
     a2p = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
@@ -127,8 +155,7 @@ def sixd_to_matrix(six: np.ndarray) -> np.ndarray:
     axis = np.eye(3)[np.argmin(np.abs(b1), axis=-1)]
     axis_p = axis - np.sum(b1 * axis, axis=-1, keepdims=True) * b1
     b2 = _unit_or(a2p, axis_p, scale=False)  # a2 is scaled: |a2p| is sin(angle) × O(1)
-    b3 = np.cross(b1, b2)
-    return np.stack([b1, b2, b3], axis=-1)
+    return b1, b2
 
 
 def _scaled(v: np.ndarray) -> np.ndarray:
@@ -152,25 +179,19 @@ def _unit_or(v: np.ndarray, fallback: np.ndarray, *, scale: bool = True) -> np.n
 
 def sixd_to_matrix_single(six: np.ndarray) -> np.ndarray:
     """One 6D vector → ``(3, 3)``: :func:`sixd_to_matrix` in scalar arithmetic (the streaming hot
-    path, ~10× faster than the vectorised call on one vector; the tests keep them equal)."""
-    v = [float(x) for x in six]
-    if not all(math.isfinite(x) for x in v):
-        return sixd_to_matrix(np.asarray(v))
-    m1 = max(abs(v[0]), abs(v[1]), abs(v[2]))
-    m2 = max(abs(v[3]), abs(v[4]), abs(v[5]))
-    if m1 == 0.0 or m2 == 0.0:
-        return sixd_to_matrix(np.asarray(v))
-    a1x, a1y, a1z = v[0] / m1, v[1] / m1, v[2] / m1
-    a2x, a2y, a2z = v[3] / m2, v[4] / m2, v[5] / m2
+    path, several times faster than the vectorised call on one vector; the tests keep them
+    equal)."""
+    a1x, a1y, a1z, a2x, a2y, a2z = (float(x) for x in six)
     n1 = math.sqrt(a1x * a1x + a1y * a1y + a1z * a1z)
-    if n1 <= SIXD_EPS:
-        return sixd_to_matrix(np.asarray(v))
+    if not _TINY < n1 < math.inf:  # zero, NaN, infinite, over- or underflowing: careful path
+        return sixd_to_matrix(np.asarray(six, dtype=float))
     b1x, b1y, b1z = a1x / n1, a1y / n1, a1z / n1
     d = b1x * a2x + b1y * a2y + b1z * a2z
     px, py, pz = a2x - d * b1x, a2y - d * b1y, a2z - d * b1z
     n2 = math.sqrt(px * px + py * py + pz * pz)
-    if n2 <= SIXD_EPS:
-        return sixd_to_matrix(np.asarray(v))
+    m2 = max(abs(a2x), abs(a2y), abs(a2z))
+    if not (n2 < math.inf and n2 > SIXD_EPS * m2 and m2 > _TINY):
+        return sixd_to_matrix(np.asarray(six, dtype=float))
     b2x, b2y, b2z = px / n2, py / n2, pz / n2
     b3x, b3y, b3z = b1y * b2z - b1z * b2y, b1z * b2x - b1x * b2z, b1x * b2y - b1y * b2x
     return np.array([[b1x, b2x, b3x], [b1y, b2y, b3y], [b1z, b2z, b3z]])
