@@ -50,6 +50,7 @@ class TrainProgress:
         self._progress: Progress | None = None
         self._task: Any = None
         self._last_tick = 0.0
+        self._epoch = 0
 
     def __enter__(self) -> TrainProgress:
         if self.tty:
@@ -65,9 +66,10 @@ class TrainProgress:
         return self
 
     def _fraction_text(self, elapsed: float) -> str:
-        if self.max_seconds:
-            return f"{elapsed / 60:.1f}/{self.max_seconds / 60:.0f} min"
-        return ""
+        if not self.max_seconds:
+            return ""
+        text = f"{min(elapsed, self.max_seconds) / 60:.1f}/{self.max_seconds / 60:.1f} min"
+        return text + (f" ep {self._epoch}" if self._epoch else "")
 
     def tick(self) -> None:
         """Called per optimiser step: moves a time-budget bar (throttled to 4 Hz)."""
@@ -86,12 +88,13 @@ class TrainProgress:
         """After an epoch: its validation error and the best so far."""
         status = f"val {row['val_rmse_deg']:.3f}° best {row['best_val_rmse_deg']:.3f}°"
         elapsed = time.monotonic() - self.t0
+        self._epoch = epoch
         if self._progress is not None:
             if self.max_seconds:
                 self._progress.update(
                     self._task,
                     completed=min(elapsed, self.max_seconds),
-                    done=f"ep {epoch}",
+                    done=self._fraction_text(elapsed),
                     status=status,
                 )
             else:
