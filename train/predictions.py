@@ -100,10 +100,10 @@ def _table(df: pd.DataFrame, meta: dict[str, Any]) -> tuple[pa.Table, dict[str, 
 
 
 def write_predictions(
-    path: str | Path, df: pd.DataFrame, meta: dict[str, Any], *, force: bool = False
+    path: str | Path, df: pd.DataFrame, meta: dict[str, Any], *, force: bool = True
 ) -> Path:
     """Write a predictions table (columns above; truth columns all or none) with its metadata,
-    whole or not at all. ``.parquet`` keeps the metadata in the file's key-value metadata; ``.csv``
+    whole or not at all; ``force=False`` refuses an existing file (``predict`` without --force). ``.parquet`` keeps the metadata in the file's key-value metadata; ``.csv``
     in a first comment line ``# joint_calib.predictions: {json}``."""
     path = Path(path)
     suffix = check_suffix(path)
