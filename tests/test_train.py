@@ -373,7 +373,11 @@ def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
     assert len(df) == n and meta["source_kind"] == "log"
     assert "error_deg" not in df.columns and df["pred_std"].notna().all()
     assert (np.diff(df["time_ns"].to_numpy()) > 0).all()
-    assert "warning" not in r.err  # a complete log
+    assert "truncated" not in r.err  # a complete log
+    # the model is the synthetic joint's, the log the simulated shoulder's: said, not hidden
+    assert "trained on another rig: joint 'synthetic' id 0, this log is joint 'shoulder_left'" in (
+        r.err
+    )
 
 
 def test_predict_cli_on_a_truncated_log_says_how_much_was_recovered(trained, tmp_path, capsys):
@@ -580,6 +584,7 @@ def test_train_cli_writes_a_model_dir(ds, tmp_path, capsys):
         "config.json",
         "training_curve.csv",
         "metrics.json",
+        "trained_rows.safetensors",
     }
 
 
@@ -597,16 +602,16 @@ def test_a_dataset_without_valid_train_rows_is_a_dataset_error(tmp_path):
 
 
 def test_spike_augmentation_injects_what_it_says():
-    from joint_calib.train.training import _augment
+    from joint_calib.train.torch_family import augment_spikes
 
     torch.manual_seed(0)
     field = torch.zeros(4000, 5, 4, 3)
-    out, hit = _augment(field, TrainSettings(augment_spikes=0.01, spike_mT=20.0))
+    out, hit = augment_spikes(field, 0.01, 20.0)
     size = out.norm(dim=-1)
     assert hit.float().mean().item() == pytest.approx(0.01, abs=0.002)
     assert ((size > 0) == hit).all()
     assert size[hit].min() >= 10.0 - 1e-4 and size[hit].max() <= 30.0 + 1e-4
-    same, none = _augment(field, TrainSettings(augment_spikes=0.0))
+    same, none = augment_spikes(field, 0.0, 20.0)
     assert same is field and none is None
 
 
@@ -636,3 +641,22 @@ def test_evaluate_table_is_unwrapped_when_piped_and_rates_carry_no_decimals(trai
     assert any("error_value: error increase near event (°)" in line for line in r.out.splitlines())
     hz = next(line for line in r.out.splitlines() if "stream sustained (Hz)" in line)
     assert "." not in hz
+
+
+def test_no_train_module_loads_collect():
+    # train reads logs only through calibrate (joint_calib.calibrate.readings), never collect
+    import subprocess
+    import sys
+
+    from tests.helpers import REPO
+
+    mods = sorted(
+        f"joint_calib.train.{p.stem}" for p in (REPO / "train").glob("*.py") if p.stem != "__init__"
+    )
+    code = (
+        "import importlib, sys\n"
+        + "".join(f"importlib.import_module({m!r})\n" for m in mods)
+        + "print(sorted(m for m in sys.modules if m.startswith('joint_calib.collect')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert len(mods) > 15 and out.stdout.strip() == "[]", out.stdout

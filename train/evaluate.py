@@ -10,8 +10,8 @@ events far enough apart not to interact (``EVENT_SPACING_S``). Kinds:
 * ``spike`` — one sample of one sensor jumps by ``spike_mT`` in a random direction (the paper's
   jump; the simulator's ``spike_size_mT``). Not flagged: what a model does when a flagger misses it.
 * ``frozen`` — one sensor repeats its reading for 0.2–2 s (the hang-up users report). Not flagged.
-* ``error_value`` — one sensor reads -266.24 mT on every axis for 0.3 s, flagged as the driver
-  flags it (``ok = False``).
+* ``error_value`` — one sensor reads its error value (TLE493D: -266.24 mT) on every axis for
+  0.3 s, flagged as the driver flags it (``ok = False``).
 
 Per event: the peak geodesic deviation of the corrupted run's output from the clean run's output
 over the event and ``EVENT_HORIZON_S`` after it, and the mean error increase over that stretch.
@@ -25,6 +25,7 @@ on one CPU thread (p50/p99/max latency, sustained rate), and batch throughput on
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,13 +33,15 @@ import numpy as np
 import torch
 
 from joint_calib.rotations import geodesic_angle_matrix
+from joint_calib.sensors import DEFAULT_VARIANT
 
 from .data import Rows, position_in_run
 from .inference import predict_rows
 from .metrics import EVAL_WARMUP, accuracy, eval_rows
+from .registry import family_of
 from .streaming import JointEstimator
 
-ERROR_VALUE_MT = -266.24  # TLE493D-W2B6: -2048 LSB × 0.13 mT/LSB on every axis
+ERROR_VALUE_MT = DEFAULT_VARIANT.error_value_mT()  # -2048 LSB × 0.13 mT/LSB on every axis
 DEFAULT_SPIKE_MT = 20.0  # the simulator's default spike_size_mT
 EVENT_HORIZON_S = 1.0
 EVENT_SPACING_S = 3.0
@@ -114,7 +117,7 @@ def inject(rows: Rows, events: list[Event], spike_mT: float, seed: int) -> Rows:
 
 
 def robustness(
-    model: torch.nn.Module,
+    model: Any,
     rows: Rows,
     split: str,
     *,
@@ -122,6 +125,7 @@ def robustness(
     seed: int = 0,
     spike_mT: float = DEFAULT_SPIKE_MT,
     clean_rotation: np.ndarray | None = None,
+    step: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Injected-fault figures on ``rows`` (already restricted to ``split``)."""
     rate = _rate_hz(rows)
@@ -136,6 +140,8 @@ def robustness(
     err_clean = np.degrees(geodesic_angle_matrix(clean, truth))
     out: dict[str, Any] = {"spike_mT": spike_mT, "horizon_s": EVENT_HORIZON_S, "seed": seed}
     for kind in KINDS:
+        if step is not None:
+            step(f"robustness: {kind.replace('_', ' ')}")
         events = plan_events(rows, split, kind, events_per_kind, seed)
         if not events:
             out[kind] = {"events": 0}
@@ -166,7 +172,7 @@ def robustness(
 
 
 def speed(
-    model: torch.nn.Module,
+    model: Any,
     config: dict,
     rows: Rows,
     *,
@@ -212,7 +218,7 @@ def speed(
 
 
 def evaluate(
-    model: torch.nn.Module,
+    model: Any,
     config: dict,
     rows: Rows,
     split: str,
@@ -224,8 +230,12 @@ def evaluate(
     seed: int = 0,
     spike_mT: float = DEFAULT_SPIKE_MT,
     speed_readings: int = 3000,
+    step: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """All figures for one model on one split of ``rows`` (all dataset rows)."""
+    """All figures for one model on one split of ``rows`` (all dataset rows); ``step`` hears
+    each stage's name as it starts (progress)."""
+    step = step or (lambda what: None)
+    step("accuracy")
     sub = rows.take(np.flatnonzero(rows.split == split))
     idx = eval_rows(sub, split, EVAL_WARMUP + 1)
     out: dict[str, Any] = {"model": model.kind, "split": split}
@@ -236,7 +246,7 @@ def evaluate(
     out["accuracy"] = accuracy(
         pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler
     )
-    if model.kind == "dvbf":
+    if family_of(model).has_uncertainty:
         std = pred.std[idx]
         out["accuracy"]["pred_std_deg"] = {
             "mean": float(np.degrees(np.nanmean(std))),
@@ -255,8 +265,10 @@ def evaluate(
             seed=seed,
             spike_mT=spike_mT,
             clean_rotation=pred.rotation,
+            step=step,
         )
     if with_speed:
+        step("streaming speed")
         out["speed"] = speed(model, config, sub, readings=speed_readings)
     return out
 

@@ -35,7 +35,10 @@ from typing import Any, Literal
 Kind = Literal["ok", "clean_error", "traceback", "hang", "silent_wrong"]
 KINDS: tuple[Kind, ...] = ("ok", "clean_error", "traceback", "hang", "silent_wrong")
 
-PROBES: list[str] = ["probe_text_import"]  # module names under tests/fuzz/
+PROBES: list[str] = [  # module names under tests/fuzz/
+    "probe_text_import",
+    "probe_model_dir",
+]
 
 
 @dataclass
