@@ -103,8 +103,9 @@ def write_predictions(
     path: str | Path, df: pd.DataFrame, meta: dict[str, Any], *, force: bool = True
 ) -> Path:
     """Write a predictions table (columns above; truth columns all or none) with its metadata,
-    whole or not at all; ``force=False`` refuses an existing file (``predict`` without --force). ``.parquet`` keeps the metadata in the file's key-value metadata; ``.csv``
-    in a first comment line ``# joint_calib.predictions: {json}``."""
+    whole or not at all; ``force=False`` refuses an existing file (``predict`` without --force).
+    ``.parquet`` keeps the metadata in the file's key-value metadata; ``.csv`` in a first comment
+    line ``# joint_calib.predictions: {json}``."""
     path = Path(path)
     suffix = check_suffix(path)
     table, meta = _table(df, meta)
