@@ -169,7 +169,8 @@ def test_legacy_text_log_through_align_train_evaluate(
     ok = (tt >= gt_t[0]) & (tt <= gt_t[-1])
     pred_rot = Rotation.from_quat(test[[f"pred_quat_{c}" for c in "xyzw"]].to_numpy()[ok])
     rmse = float(np.sqrt(np.mean(np.degrees((pred_rot.inv() * slerp(tt[ok])).magnitude()) ** 2)))
-    assert abs(acc["frames"] - len(test)) <= 10  # evaluate skips a window's first frames
+    # evaluate scores every valid test row but each segment's warm-up readings
+    assert acc["frames"] <= len(test) <= acc["frames"] + acc["warmup_frames"]
     assert abs(rmse - acc["geodesic_deg"]["rmse"]) < 0.02 * acc["geodesic_deg"]["rmse"] + 0.5
 
 
