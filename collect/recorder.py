@@ -477,7 +477,7 @@ class Recorder:
                 self._write(writer, _clip(item, end_ns))
             for ev in self._events(devices):
                 self._write(writer, ev)
-            writer._maybe_flush()
+            writer.maybe_flush()
         for th in threads:
             th.join(timeout=2.0)
         while not q.empty():

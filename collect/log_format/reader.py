@@ -1,0 +1,662 @@
+"""Reading a log into columns: :func:`read_log`.
+
+The file is walked once (:mod:`.scanner`); its chunks are checked against their CRCs and decoded
+in groups of a few MB, so memory follows the columns, not the file. Within a group, message
+offsets come from the chunks' message indexes where those agree with the chunk (else from a walk
+of its records), and each channel's messages are decoded field by field across the group
+(:mod:`.decode`). What the file lacks or could not give is in :attr:`Log.recovery`.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Metadata, Schema
+from mcap.writer import MCAP0_MAGIC
+
+from joint_calib.errors import LogError
+from joint_calib.files import check_regular_file, parse_json
+
+from .container import MESSAGE_HEADER, MESSAGE_HEADER_SIZE
+from .decode import CODECS, CONSTANT_COLUMNS, ChannelDecoder, ShapeError
+from .scanner import (
+    RECORD_HEADER,
+    ChunkRecord,
+    MissingCodec,
+    Problem,
+    Scanner,
+    TopMessage,
+    decompress,
+)
+from .schema import FORMAT_NAME, FORMAT_VERSION, TOPIC_SCHEMAS, schema_problem
+
+GROUP_BYTES = 16 << 20  # uncompressed bytes decoded together: large enough for numpy to pay off
+MAX_CHUNK_BYTES = 1 << 30  # a chunk claiming more is damaged (ours hold 256 KiB)
+_MSG_FIELDS = 22  # channel u16, sequence u32, log time u64, publish time u64
+
+
+@dataclass
+class Stream:
+    """One channel as columns: times plus named arrays with the same first dimension."""
+
+    topic: str
+    schema: str
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.columns[key]
+
+
+@dataclass
+class Recovery:
+    """How much of a log was readable, and what was wrong with the rest."""
+
+    complete: bool  # the file has its summary and footer (the writer finished it)
+    bytes_total: int
+    bytes_read: int  # bytes of the records that were read whole and checked
+    error: str | None = None  # what stopped or spoiled the read, first; None if intact
+    damage: list[str] = field(default_factory=list)  # one line per problem, in file order
+    chunks_read: int = 0
+    chunks_bad: int = 0  # failed their CRC or did not decompress: skipped
+    chunks_duplicate: int = 0  # identical to an earlier chunk: ignored
+    bytes_skipped: int = 0  # unreadable bytes passed over to reach the next good record
+    messages_lost: dict[str, int] = field(default_factory=dict)  # per topic, where known
+    metadata_suspect: bool = False  # the data section's CRC failed where the chunks passed
+
+    @property
+    def fraction(self) -> float:
+        return self.bytes_read / self.bytes_total if self.bytes_total else 0.0
+
+    @property
+    def intact(self) -> bool:
+        """Finished, and nothing in it found damaged."""
+        return self.complete and not self.damage
+
+    def describe(self) -> str:
+        """One line for the user: complete, truncated, or damaged and what was lost."""
+        if self.intact:
+            return "complete"
+        parts = []
+        if not self.complete:
+            parts.append(self.error or "no summary and footer")
+        elif self.error:
+            parts.append(self.error)
+        if self.damage:
+            more = f" (+{len(self.damage) - 1} more)" if len(self.damage) > 1 else ""
+            if self.damage[0] != self.error:
+                parts.append(self.damage[0] + more)
+            elif more:
+                parts.append(more.strip(" ()"))
+        if self.messages_lost:
+            total = sum(self.messages_lost.values())
+            per = ", ".join(f"{t} {n}" for t, n in sorted(self.messages_lost.items()))
+            parts.append(f"lost {total} messages ({per})")
+        parts.append(f"read {100 * self.fraction:.1f} % of the file")
+        return "; ".join(parts)
+
+
+@dataclass
+class Log:
+    """A whole log, read into memory as columns. Build with :func:`read_log`."""
+
+    path: Path
+    streams: dict[str, Stream]
+    metadata: dict[str, dict[str, str]]
+    attachments: dict[str, bytes]
+    recovery: Recovery
+    channel_schemas: dict[str, str]
+
+    def stream(self, topic: str) -> Stream:
+        """A stream by topic, or a :class:`LogError` naming the missing channel."""
+        try:
+            return self.streams[topic]
+        except KeyError:
+            have = ", ".join(sorted(self.streams)) or "none"
+            raise LogError(
+                f"log has no {topic} channel (channels: {have}); "
+                "record it with joint-calib collect",
+                path=self.path,
+            ) from None
+
+    def meta_json(self, name: str, key: str = "json") -> Any:
+        """A metadata entry that holds JSON, decoded (``None`` if absent); one line if damaged."""
+        raw = self.metadata.get(name, {}).get(key)
+        if raw is None:
+            return None
+        return parse_json(raw, path=self.path, what=f"metadata {name}.{key}", error=LogError)
+
+    @property
+    def rig(self):  # -> joint_calib.rig.Rig
+        from joint_calib.rig import rig_from_dict
+
+        data = self.meta_json("rig")
+        if data is None:
+            raise LogError(
+                "log has no 'rig' metadata; it was not written by joint-calib collect",
+                path=self.path,
+            )
+        if not isinstance(data, dict):
+            raise LogError("metadata rig.json is not a JSON object; the log is damaged", path=self.path)
+        return rig_from_dict(data, source=f"{self.path} (rig metadata)")
+
+    @property
+    def is_simulated(self) -> bool:
+        return "/sim/truth" in self.streams or "sim_truth" in self.metadata
+
+    @property
+    def duration_s(self) -> float:
+        starts = [s.log_time_ns[0] for s in self.streams.values() if len(s)]
+        ends = [s.log_time_ns[-1] for s in self.streams.values() if len(s)]
+        return (max(ends) - min(starts)) / 1e9 if starts else 0.0
+
+
+# ---- the read ---------------------------------------------------------------------------------
+
+
+@dataclass
+class _Parts:
+    """What one channel has gathered so far, group by group."""
+
+    log_time: list[np.ndarray] = field(default_factory=list)
+    publish_time: list[np.ndarray] = field(default_factory=list)
+    columns: list[dict[str, np.ndarray]] = field(default_factory=list)
+    undecodable: int = 0
+    fallback: int = 0
+
+
+class _Reader:
+    def __init__(
+        self, path: Path, fh: Any, size: int, topics: set[str] | None, vectorised: bool
+    ) -> None:
+        self.path = path
+        self.scanner = Scanner(fh, size)
+        self.topics = topics
+        self.vectorised = vectorised
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.decoders: dict[int, ChannelDecoder | None] = {}
+        self.parts: dict[int, _Parts] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.attachments: dict[str, bytes] = {}
+        self.seen_chunks: dict[tuple, int] = {}
+        self.problems: list[Problem] = []
+        self.chunks_read = 0
+        self.orphans: dict[int, int] = {}  # messages on a channel id never defined
+        self.read_counts: dict[int, int] = {}  # messages decoded per channel
+        self._buf = np.empty(0, dtype=np.uint8)
+        if self.scanner.summary is not None:
+            for s in self.scanner.summary.schemas.values():
+                self.schemas.setdefault(s.id, s)
+            for c in self.scanner.summary.channels.values():
+                self._add_channel(c)
+
+    # -- definitions
+    def _add_channel(self, ch: Channel) -> None:
+        known = self.channels.get(ch.id)
+        if known is not None:
+            return
+        self.channels[ch.id] = ch
+
+    def _decoder(self, cid: int) -> ChannelDecoder | None:
+        if cid in self.decoders:
+            return self.decoders[cid]
+        ch = self.channels[cid]
+        dec: ChannelDecoder | None = None
+        if self.topics is None or ch.topic in self.topics:
+            schema = self.schemas.get(ch.schema_id)
+            sname = schema.name if schema is not None else ""
+            problem = schema_problem(
+                ch.topic,
+                ch.message_encoding,
+                sname,
+                schema.encoding if schema is not None else "",
+                schema.data if schema is not None else b"",
+            )
+            if problem:
+                raise LogError(
+                    f"channel {ch.topic} {problem}; this is not a joint-calib log channel",
+                    path=self.path,
+                )
+            codec = CODECS.get(sname)
+            dec = ChannelDecoder(codec, vectorised=self.vectorised) if codec is not None else None
+            self.parts.setdefault(cid, _Parts())
+        self.decoders[cid] = dec
+        return dec
+
+    # -- the walk
+    def run(self) -> None:
+        group: list[tuple[ChunkRecord | None, bytes]] = []
+        size = 0
+        top: list[bytes] = []
+        for item in self.scanner.records():
+            if isinstance(item, ChunkRecord):
+                data = self._open_chunk(item)
+                if data is None:
+                    continue
+                group.append((item, data))
+                size += len(data)
+                if size >= GROUP_BYTES:
+                    self._group(group)
+                    group, size = [], 0
+            elif isinstance(item, TopMessage):
+                top.append(item.record)
+                if len(top) >= 4096:
+                    group.append((None, b"".join(top)))
+                    top = []
+            elif isinstance(item, Schema):
+                self.schemas.setdefault(item.id, item)
+            elif isinstance(item, Channel):
+                self._add_channel(item)
+            elif isinstance(item, Metadata):
+                self.metadata[item.name] = dict(item.metadata)
+            elif isinstance(item, Attachment):
+                self.attachments[item.name] = bytes(item.data)
+        if top:
+            group.append((None, b"".join(top)))
+        if group:
+            self._group(group)
+
+    def _open_chunk(self, chunk: ChunkRecord) -> bytes | None:
+        """The chunk's records if it is whole and new; else None, with the reason noted."""
+        lost = chunk.messages_indexed() or None
+        try:
+            data = decompress(chunk, MAX_CHUNK_BYTES)
+        except MissingCodec as exc:
+            raise LogError(str(exc), path=self.path) from None
+        except ValueError as exc:
+            self.problems.append(
+                Problem(chunk.offset, "chunk", f"the chunk at byte {chunk.offset} does not "
+                        f"decompress ({exc}); skipped", lost=lost)  # fmt: skip
+            )
+            return None
+        if chunk.crc != 0:
+            import zlib
+
+            if zlib.crc32(data) != chunk.crc:
+                self.problems.append(
+                    Problem(chunk.offset, "crc", f"the chunk at byte {chunk.offset} fails its "
+                            "CRC; skipped", lost=lost)  # fmt: skip
+                )
+                return None
+        key = chunk.key()
+        first = self.seen_chunks.get(key)
+        if first is not None:
+            self.problems.append(
+                Problem(chunk.offset, "duplicate", f"the chunk at byte {chunk.offset} repeats "
+                        f"the one at byte {first}; ignored")  # fmt: skip
+            )
+            return None
+        self.seen_chunks[key] = chunk.offset
+        self.chunks_read += 1
+        return data
+
+    # -- a group of chunks
+    def _group(self, group: list[tuple[ChunkRecord | None, bytes]]) -> None:
+        total = sum(len(d) for _, d in group)
+        if self._buf.size < total:
+            self._buf = np.empty(max(total, 2 * self._buf.size), dtype=np.uint8)
+        buf = self._buf
+        spans = []
+        base = 0
+        for chunk, data in group:
+            n = len(data)
+            buf[base : base + n] = np.frombuffer(data, dtype=np.uint8)
+            spans.append((base, n, chunk))
+            base += n
+        at, head = self._message_offsets(buf, spans)
+        if at.size == 0:
+            return
+        length = head["len"].astype(np.int64)
+        chan = head["channel"].astype(np.int64)
+        log_t = head["log"].astype(np.int64)
+        pub_t = head["pub"].astype(np.int64)
+        pay_start = at + RECORD_HEADER + _MSG_FIELDS
+        pay_end = at + RECORD_HEADER + length
+        order = np.argsort(chan, kind="stable")
+        bounds = np.flatnonzero(np.diff(chan[order])) + 1
+        for sel in np.split(order, bounds):
+            cid = int(chan[sel[0]])
+            if cid not in self.channels:
+                self.orphans[cid] = self.orphans.get(cid, 0) + sel.size
+                continue
+            dec = self._decoder(cid)
+            if cid not in self.parts:
+                continue  # a channel the caller did not ask for
+            parts = self.parts[cid]
+            cols: dict[str, np.ndarray] = {}
+            keep = None
+            if dec is not None:
+                try:
+                    res = dec.decode(buf, pay_start[sel], pay_end[sel])
+                except ShapeError as exc:
+                    topic = self.channels[cid].topic
+                    raise LogError(
+                        f"channel {topic}: the message at log time {int(log_t[sel][exc.row])} ns "
+                        f"{exc}; this is not a joint-calib log channel",
+                        path=self.path,
+                    ) from None
+                cols, keep = res.columns, res.keep
+                parts.fallback += res.fallback
+                if not keep.all():
+                    parts.undecodable += int((~keep).sum())
+            lt, pt = log_t[sel], pub_t[sel]
+            if keep is not None and not keep.all():
+                lt, pt = lt[keep], pt[keep]
+            parts.log_time.append(lt)
+            parts.publish_time.append(pt)
+            parts.columns.append(cols)
+
+    def _message_offsets(
+        self, buf: np.ndarray, spans: list[tuple[int, int, ChunkRecord | None]]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where each Message record of the group starts, in file order, and its header.
+
+        A chunk's message index is a hint: its offsets are taken when every one holds a Message
+        record of that channel and the records tile the chunk (with only Schema and Channel
+        records between them); otherwise the chunk's records are walked one by one.
+        """
+        offs, cids, which = [], [], []
+        walked: dict[int, np.ndarray] = {}
+        for k, (base, n, chunk) in enumerate(spans):
+            if chunk is None or not chunk.indexes:
+                walked[k] = self._walk(buf, base, n, chunk)
+                continue
+            for cid, entries in chunk.indexes.items():
+                offs.append(entries[:, 1].astype(np.int64) + base)
+                cids.append(np.full(len(entries), cid, dtype=np.int64))
+                which.append(np.full(len(entries), k, dtype=np.int64))
+        if offs:
+            at = np.concatenate(offs)
+            cid = np.concatenate(cids)
+            chunk_no = np.concatenate(which)
+            order = np.argsort(at, kind="stable")
+            at, cid, chunk_no = at[order], cid[order], chunk_no[order]
+            lo = np.array([s[0] for s in spans], dtype=np.int64)[chunk_no]
+            hi = lo + np.array([s[1] for s in spans], dtype=np.int64)[chunk_no]
+            fits = (at >= lo) & (at + MESSAGE_HEADER_SIZE <= hi)
+            bad_chunks = set(np.unique(chunk_no[~fits]).tolist())
+            head = np.zeros(at.size, dtype=MESSAGE_HEADER)
+            head[fits] = _headers(buf, at[fits])
+            end = at + RECORD_HEADER + head["len"].astype(np.int64)
+            wrong = (
+                ~fits
+                | (head["op"] != Opcode.MESSAGE)
+                | (head["len"] < _MSG_FIELDS)
+                | (end > hi)
+                | (head["channel"] != cid)
+            )
+            bad_chunks |= set(np.unique(chunk_no[wrong]).tolist())
+            # what lies between consecutive messages of a chunk must be Schema/Channel records
+            nxt = np.concatenate((at[1:], [0]))
+            last = np.concatenate((chunk_no[1:] != chunk_no[:-1], [True]))
+            nxt[last] = hi[last]
+            gap = np.flatnonzero(end != nxt)
+            first = np.concatenate(([True], chunk_no[1:] != chunk_no[:-1]))
+            lead = np.flatnonzero(first & (at > lo))
+            for a, b, k in [(lo[i], at[i], chunk_no[i]) for i in lead.tolist()] + [
+                (end[i], nxt[i], chunk_no[i]) for i in gap.tolist()
+            ]:
+                if int(k) not in bad_chunks and not self._definitions(buf, int(a), int(b)):
+                    bad_chunks.add(int(k))
+            indexed = {k for k in range(len(spans)) if k not in walked}
+            for k in bad_chunks:
+                base, n, chunk = spans[k]
+                walked[k] = self._walk(buf, base, n, chunk)
+            keep = ~np.isin(chunk_no, list(bad_chunks)) if bad_chunks else np.ones(at.size, bool)
+            at, head = at[keep], head[keep]
+            indexed -= bad_chunks
+        else:
+            at, head = np.zeros(0, np.int64), np.zeros(0, dtype=MESSAGE_HEADER)
+        if walked:
+            extra = np.concatenate(list(walked.values()))
+            at = np.concatenate((at, extra))
+            head = np.concatenate((head, _headers(buf, extra)))
+            order = np.argsort(at, kind="stable")
+            at, head = at[order], head[order]
+        return at, head
+
+    def _definitions(self, buf: np.ndarray, a: int, b: int) -> bool:
+        """Read the Schema/Channel records filling ``buf[a:b]`` exactly; False if it holds
+        anything else (a message the index does not list, overlapping records)."""
+        raw = memoryview(buf)
+        p = a
+        while p < b:
+            if p + RECORD_HEADER > b:
+                return False
+            op, ln = struct.unpack_from("<BQ", raw, p)
+            q = p + RECORD_HEADER + ln
+            if q > b or op == Opcode.MESSAGE:
+                return False
+            if not self._inner_record(op, bytes(raw[p + RECORD_HEADER : q])):
+                return False
+            p = q
+        return True
+
+    def _walk(self, buf: np.ndarray, base: int, n: int, chunk: ChunkRecord | None) -> np.ndarray:
+        """Every record of a chunk, one by one (a chunk without a usable message index)."""
+        raw = memoryview(buf)[base : base + n]
+        out: list[int] = []
+        p = 0
+        while p < n:
+            if p + RECORD_HEADER > n:
+                break
+            op, length = struct.unpack_from("<BQ", raw, p)
+            end = p + RECORD_HEADER + length
+            if end > n or (op == Opcode.MESSAGE and length < _MSG_FIELDS):
+                break
+            if op == Opcode.MESSAGE:
+                out.append(p)
+            else:
+                self._inner_record(op, bytes(raw[p + RECORD_HEADER : end]))
+            p = end
+        if p != n and chunk is not None:
+            self.problems.append(
+                Problem(chunk.offset, "inner", f"the chunk at byte {chunk.offset} holds a broken "
+                        f"record at its byte {p}; its remaining {n - p} bytes skipped")  # fmt: skip
+            )
+        return base + np.asarray(out, dtype=np.int64)
+
+    def _inner_record(self, op: int, body: bytes) -> bool:
+        from . import scanner as sc
+
+        try:
+            if op == Opcode.SCHEMA:
+                s = sc._schema(body)
+                self.schemas.setdefault(s.id, s)
+                return True
+            if op == Opcode.CHANNEL:
+                self._add_channel(sc._channel(body))
+                return True
+        except sc._Bad:
+            return False
+        return False
+
+    # -- the result
+    def streams(self) -> tuple[dict[str, Stream], dict[str, str]]:
+        streams: dict[str, Stream] = {}
+        channel_schemas: dict[str, str] = {}
+        by_topic: dict[str, int] = {}
+        for cid, ch in self.channels.items():
+            schema = self.schemas.get(ch.schema_id)
+            sname = schema.name if schema else ""
+            channel_schemas.setdefault(ch.topic, sname)
+            if self.topics is not None and ch.topic not in self.topics:
+                continue
+            if ch.topic in by_topic:
+                if ch.topic in TOPIC_SCHEMAS:
+                    raise LogError(
+                        f"two channels carry {ch.topic} (ids {by_topic[ch.topic]} and {cid}); "
+                        "a joint-calib log has one per topic",
+                        path=self.path,
+                    )
+                continue
+            by_topic[ch.topic] = cid
+            dec = self._decoder(cid)
+            parts = self.parts.pop(cid, _Parts())
+            log_t = _cat(parts.log_time, np.int64)
+            pub_t = _cat(parts.publish_time, np.int64)
+            columns: dict[str, np.ndarray] = {}
+            if dec is not None:
+                columns = _join_columns(parts.columns, dec)
+            if parts.undecodable:
+                self.problems.append(
+                    Problem(0, "record", f"{parts.undecodable} messages on {ch.topic} do not "
+                            f"decode as {sname}; skipped")  # fmt: skip
+                )
+            order = np.argsort(log_t, kind="stable")
+            if np.any(order != np.arange(order.size)):
+                log_t, pub_t = log_t[order], pub_t[order]
+                columns = {
+                    k: (v if k in CONSTANT_COLUMNS else v[order]) for k, v in columns.items()
+                }
+            streams[ch.topic] = Stream(ch.topic, sname, log_t, pub_t, columns)
+            self.read_counts[cid] = log_t.size
+        return streams, channel_schemas
+
+
+def _headers(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The Message record headers at ``at`` (each whole within ``buf``), as a structured array."""
+    rows = np.lib.stride_tricks.sliding_window_view(buf, MESSAGE_HEADER_SIZE)[at]
+    return rows.view(MESSAGE_HEADER).reshape(-1)
+
+
+def _cat(parts: list[np.ndarray], dtype: Any) -> np.ndarray:
+    if not parts:
+        return np.zeros(0, dtype=dtype)
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def _join_columns(parts: list[dict[str, np.ndarray]], dec: ChannelDecoder) -> dict[str, np.ndarray]:
+    constants = dec.empty_constants()
+    parts = [p for p in parts if p]
+    if not parts:
+        empty = dec.codec.slow([], dec.width or 0)
+        return {**empty, **constants}
+    out = {k: _cat([p[k] for p in parts], parts[0][k].dtype) for k in parts[0]}
+    return {**out, **constants}
+
+
+def read_log(
+    path: str | Path,
+    topics: Iterable[str] | None = None,
+    *,
+    require: Iterable[str] = (),
+    vectorised: bool = True,
+) -> Log:
+    """Read a log into columns. Truncated or damaged logs are read as far as they can be, and
+    :attr:`Log.recovery` says what was lost.
+
+    ``topics`` limits decoding to those channels (faster); ``require`` names channels that must be
+    present, else a one-line :class:`LogError`. ``vectorised=False`` decodes every message with
+    protobuf one at a time (the reference the vectorised path is tested against).
+    """
+    path = check_regular_file(path, what="log file (.mcap)", error=LogError)
+    with open(path, "rb") as fh:
+        head = fh.read(len(MCAP0_MAGIC))
+        if len(head) == 0:
+            raise LogError(
+                "file is empty; expected an MCAP log from joint-calib collect", path=path
+            )
+        if head != MCAP0_MAGIC:
+            raise LogError(
+                "not an MCAP file (bad magic); expected a log from joint-calib collect", path=path
+            )
+        size = fh.seek(0, 2)
+        reader = _Reader(path, fh, size, set(topics) if topics is not None else None, vectorised)
+        reader.run()
+        streams, channel_schemas = reader.streams()
+    rec = _recovery(reader, size)
+    if not reader.channels and not rec.complete and reader.scanner.bytes_good <= 8 + 64:
+        raise LogError(
+            "MCAP file holds no complete record; it was cut off before any data", path=path
+        )
+    fmt = reader.metadata.get("format", {})
+    if fmt and fmt.get("name") == FORMAT_NAME and fmt.get("version") != FORMAT_VERSION:
+        raise LogError(
+            f"log format version {fmt.get('version')} is not supported (this joint-calib reads "
+            f"{FORMAT_VERSION}); upgrade joint-calib",
+            path=path,
+        )
+    log = Log(path, streams, reader.metadata, reader.attachments, rec, channel_schemas)
+    for topic in require:
+        log.stream(topic)
+    return log
+
+
+def _recovery(reader: _Reader, size: int) -> Recovery:
+    sc = reader.scanner
+    problems = sorted(sc.problems + reader.problems, key=lambda p: p.offset)
+    topic = {cid: ch.topic for cid, ch in reader.channels.items()}
+    complete = sc.footer is not None  # the writer finished the file
+    lines = []
+    for p in problems:
+        text = p.text
+        if p.lost:
+            per = ", ".join(f"{topic.get(c, f'channel {c}')} {k}" for c, k in sorted(p.lost.items()))
+            text += f" ({sum(p.lost.values())} messages: {per})"
+        lines.append(text)
+    if sc.summary_problem:
+        lines.insert(0, f"{sc.summary_problem}; read the data section record by record")
+    if reader.orphans:
+        n = sum(reader.orphans.values())
+        lines.append(f"{n} messages on channels the file never defines skipped")
+    if sc.crc_ok is False:
+        lines.append(
+            "the data section fails its CRC although every chunk passed its own: a record "
+            "outside the chunks (metadata, an index or the header) is damaged"
+        )
+    # what was lost, exactly, where the summary's statistics tell
+    lost: dict[str, int] = {}
+    stats = sc.summary.statistics if sc.summary is not None else None
+    if stats is not None:
+        for cid, want in stats.channel_message_counts.items():
+            name = topic.get(cid)
+            if name is None or (reader.topics is not None and name not in reader.topics):
+                continue
+            got = reader.read_counts.get(cid)
+            if got is not None and want > got:
+                lost[name] = want - got
+    truncated = None
+    if not complete:
+        if sc.truncated_at is not None:
+            truncated = (
+                f"truncated: the file ends at byte {size} inside a record that starts at byte "
+                f"{sc.truncated_at} (cut off, as a crash leaves it); read up to its last "
+                "complete chunk"
+            )
+        else:
+            truncated = (
+                f"truncated: the file ends at byte {size} without its summary and footer (the "
+                "writer was stopped between two chunks)"
+            )
+    elif sc.truncated_at is not None:
+        lines.append(
+            f"bytes {sc.truncated_at}–{sc.limit} unreadable (a record runs past the data "
+            "section); skipped"
+        )
+    error = truncated or (lines[0] if lines else None)
+    return Recovery(
+        complete=complete,
+        bytes_total=size,
+        bytes_read=min(size, sc.bytes_good + (size - sc.limit if complete else 0)),
+        error=error,
+        damage=lines,
+        chunks_read=reader.chunks_read,
+        chunks_bad=sum(p.kind in ("crc", "chunk") for p in problems),
+        chunks_duplicate=sum(p.kind == "duplicate" for p in problems),
+        bytes_skipped=sum(p.nbytes for p in problems if p.kind == "skipped")
+        + (sc.limit - sc.truncated_at if complete and sc.truncated_at is not None else 0),
+        messages_lost=lost,
+        metadata_suspect=sc.crc_ok is False,
+    )

@@ -1,0 +1,275 @@
+"""Writing a session's log: :class:`LogWriter`.
+
+Each ``write_*`` call takes a batch (arrays over time), builds all its payloads at once
+(:mod:`.payloads`) and hands them to the MCAP block writer (:mod:`.container`) as one block.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+from foxglove_schemas_protobuf.Log_pb2 import Log as FoxgloveLog
+from mcap_protobuf.schema import register_schema
+from scipy.spatial.transform import Rotation
+
+from joint_calib.errors import LogError
+from joint_calib.rotations import relative_rotation
+
+from . import payloads
+from .batches import (
+    JointOrientationBatch,
+    MagneticBatch,
+    SimTrackerTruthBatch,
+    SimTruthBatch,
+    TargetBatch,
+    TrackerBatch,
+)
+from .container import McapBlockWriter, interleave
+from .schema import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    FRAME_BASE_TRACKER,
+    FRAME_WORLD,
+    PROFILE,
+    TOPIC_EVENTS,
+    TOPIC_JOINT_ORIENTATION,
+    TOPIC_MAGNETIC,
+    TOPIC_SCHEMAS,
+    TOPIC_SIM_TRACKER_TRUTH,
+    TOPIC_SIM_TRUTH,
+    TOPIC_TARGET,
+    TOPIC_TRACKER_BASE,
+    TOPIC_TRACKER_MOVING,
+    TOPIC_TRACKER_RELATIVE,
+    TOPIC_TRACKER_STATE,
+    TRACKER_ROLES,
+    TRACKING_RUNNING_OK,
+)
+from .wire import Rows
+
+_TRACKER_TOPICS = (
+    TOPIC_TRACKER_BASE,
+    TOPIC_TRACKER_MOVING,
+    TOPIC_TRACKER_RELATIVE,
+    TOPIC_TRACKER_STATE,
+)
+
+
+class LogWriter:
+    """Writes one session's log. Use as a context manager; :meth:`close` finishes the file.
+
+    Crash safety: the current chunk is closed, written and ``fsync``-ed at least every
+    ``flush_interval_s`` of wall time (and whenever it reaches ``chunk_size`` bytes), so a crash
+    or power cut loses at most about that much data; :func:`~.reader.read_log` recovers the rest.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        joint_name: str = "joint",
+        joint_id: int = 0,
+        sensor_ids: Iterable[int] = (0, 1, 2, 3),
+        joint_names: Iterable[str] = ("axis0", "axis1", "axis2"),
+        tracker_serials: tuple[str, str] = ("base", "moving"),
+        flush_interval_s: float = 1.0,
+        chunk_size: int = 256 * 1024,
+        overwrite: bool = False,
+    ):
+        self.path = Path(path)
+        mode = "wb" if overwrite else "xb"
+        if self.path.is_dir():
+            raise LogError(
+                "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path
+            )
+        try:
+            self._file: BinaryIO = open(self.path, mode)  # noqa: SIM115 - closed in close()
+        except FileExistsError:
+            raise LogError(
+                "log already exists; choose another -o path or pass --force", path=self.path
+            ) from None
+        except FileNotFoundError:
+            if not self.path.parent.is_dir():
+                raise LogError(
+                    f"output folder {self.path.parent} does not exist; create it first",
+                    path=self.path,
+                ) from None
+            raise LogError(
+                "cannot create the log here; choose another -o path", path=self.path
+            ) from None
+        except OSError as exc:
+            raise LogError(
+                f"cannot create the log ({exc.strerror}); choose a writable -o path", path=self.path
+            ) from None
+        self._writer = McapBlockWriter(self._file, chunk_size=chunk_size)
+        self._writer.start(profile=PROFILE, library=f"joint-calib/{_version()}")
+        self._channels: dict[str, int] = {}
+        self._flush_interval = flush_interval_s
+        self._last_flush = time.monotonic()
+        self.joint_name = joint_name
+        self.joint_id = joint_id
+        self.sensor_ids = list(sensor_ids)
+        self.joint_names = list(joint_names)
+        self.tracker_serials = tracker_serials
+        self.message_counts: dict[str, int] = {}
+        self._closed = False
+        self.add_metadata("format", {"name": FORMAT_NAME, "version": FORMAT_VERSION})
+
+    # -- records
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            schema_id = register_schema(self._writer, TOPIC_SCHEMAS[topic])  # type: ignore[arg-type]
+            cid = self._writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=schema_id
+            )
+            self._channels[topic] = cid
+            self.message_counts[topic] = 0
+        return cid
+
+    def _add(self, topic: str, log_time: np.ndarray, publish_time: np.ndarray, rows: Rows) -> None:
+        cid = self._channel(topic)
+        self._writer.add_messages(np.full(len(rows), cid), log_time, publish_time, rows)
+        self.message_counts[topic] += len(rows)
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        self._writer.add_metadata(
+            name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
+        )
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/toml") -> None:
+        now = time.time_ns()
+        self._writer.add_attachment(
+            create_time=now, log_time=now, name=name, media_type=media_type, data=data
+        )
+
+    # -- streams: every payload of a batch built at once
+    def write_magnetic(self, b: MagneticBatch) -> None:
+        if len(b) == 0:
+            return
+        n, s = b.status.shape
+        temp = (
+            b.temperature_c if b.temperature_c is not None else np.full((n, s), np.nan, np.float32)
+        )
+        fc = b.frame_counter if b.frame_counter is not None else np.zeros((n, s), np.uint32)
+        rows = payloads.magnetic(self.joint_id, self.sensor_ids, b.field_mT, b.status, temp, fc)
+        self._add(TOPIC_MAGNETIC, b.log_time_ns, b.publish_time_ns, rows)
+        self.maybe_flush()
+
+    def write_targets(self, b: TargetBatch) -> None:
+        if len(b) == 0:
+            return
+        q = np.asarray(b.q, dtype=float)
+        if q.shape[1] != len(self.joint_names):
+            raise ValueError(f"targets have {q.shape[1]} joints, the rig names {self.joint_names}")
+        rows = payloads.joint_states(b.publish_time_ns, self.joint_names, q)
+        self._add(TOPIC_TARGET, b.log_time_ns, b.publish_time_ns, rows)
+        self.maybe_flush()
+
+    def write_trackers(self, b: TrackerBatch) -> None:
+        """The base, moving and relative poses and the state of each poll, poll by poll."""
+        if len(b) == 0:
+            return
+        pos, quat = np.asarray(b.position_m, float), np.asarray(b.quat, float)
+        rel_quat = relative_rotation(quat[:, 0], quat[:, 1]).reshape(-1, 4)
+        # moving tracker's position in the base tracker's frame
+        rel_pos = Rotation.from_quat(quat[:, 0]).inv().apply(pos[:, 1] - pos[:, 0]).reshape(-1, 3)
+        ok = np.asarray(b.pose_valid) & (np.asarray(b.tracking_result) == TRACKING_RUNNING_OK)
+        pt = b.publish_time_ns
+        rows = [
+            payloads.poses(FRAME_WORLD, pt, pos[:, 0], quat[:, 0]),
+            payloads.poses(FRAME_WORLD, pt, pos[:, 1], quat[:, 1]),
+            payloads.poses(FRAME_BASE_TRACKER, pt, rel_pos, rel_quat),
+            payloads.tracker_state(
+                TRACKER_ROLES,
+                self.tracker_serials,
+                b.pose_valid,
+                b.connected,
+                b.tracking_result,
+                ok.all(axis=1),
+            ),
+        ]
+        ids = np.array([self._channel(t) for t in _TRACKER_TOPICS])
+        n = len(b)
+        self._writer.add_messages(
+            np.tile(ids, n),
+            np.repeat(np.asarray(b.log_time_ns), 4),
+            np.repeat(np.asarray(pt), 4),
+            interleave(rows),
+        )
+        for t in _TRACKER_TOPICS:
+            self.message_counts[t] += n
+        self.maybe_flush()
+
+    def write_joint_orientation(self, b: JointOrientationBatch) -> None:
+        if len(b) == 0:
+            return
+        rows = payloads.joint_orientation(b.q, b.quat, b.valid)
+        self._add(TOPIC_JOINT_ORIENTATION, b.log_time_ns, b.publish_time_ns, rows)
+        self.maybe_flush()
+
+    def write_sim_truth(self, b: SimTruthBatch) -> None:
+        if len(b) == 0:
+            return
+        rows = payloads.sim_truth(
+            b.true_time_ns, b.q, b.quat, b.injected, b.field_true_mT, b.temperature_c
+        )
+        self._add(TOPIC_SIM_TRUTH, b.log_time_ns, b.publish_time_ns, rows)
+        self.maybe_flush()
+
+    def write_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
+        if len(b) == 0:
+            return
+        rows = payloads.sim_tracker_truth(b.true_time_ns, b.q, b.relative_quat, b.injected)
+        self._add(TOPIC_SIM_TRACKER_TRUTH, b.log_time_ns, b.publish_time_ns, rows)
+        self.maybe_flush()
+
+    def write_event(
+        self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib"
+    ) -> None:
+        level_no = FoxgloveLog.DESCRIPTOR.enum_types_by_name["Level"].values_by_name[level].number
+        msg = FoxgloveLog(level=level_no, message=message, name=name)
+        msg.timestamp.seconds = int(t_ns // 1_000_000_000)
+        msg.timestamp.nanos = int(t_ns % 1_000_000_000)
+        data = msg.SerializeToString()
+        t = np.array([t_ns], dtype=np.int64)
+        self._add(TOPIC_EVENTS, t, t, Rows(np.array([len(data)]), np.frombuffer(data, np.uint8)))
+
+    # -- durability
+    def maybe_flush(self) -> None:
+        """:meth:`flush` if ``flush_interval_s`` of wall time passed since the last one."""
+        if time.monotonic() - self._last_flush >= self._flush_interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to disk (``fsync``)."""
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _version() -> str:
+    from joint_calib import __version__
+
+    return __version__
