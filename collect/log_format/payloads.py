@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .wire import (
+    LEN,
     Rows,
     const_field,
     join,
@@ -22,7 +23,6 @@ from .wire import (
     scalar_varint,
     tag,
     varint_bytes,
-    LEN,
 )
 
 _NS = 1_000_000_000
@@ -96,9 +96,7 @@ def poses(frame: str, t_ns: np.ndarray, position: np.ndarray, quat: np.ndarray) 
 
 
 def _repeated_strings(number: int, values: Sequence[str]) -> bytes:
-    return b"".join(
-        tag(number, LEN) + varint_bytes(len(v.encode())) + v.encode() for v in values
-    )
+    return b"".join(tag(number, LEN) + varint_bytes(len(v.encode())) + v.encode() for v in values)
 
 
 def tracker_state(

@@ -147,7 +147,9 @@ class Log:
                 path=self.path,
             )
         if not isinstance(data, dict):
-            raise LogError("metadata rig.json is not a JSON object; the log is damaged", path=self.path)
+            raise LogError(
+                "metadata rig.json is not a JSON object; the log is damaged", path=self.path
+            )
         return rig_from_dict(data, source=f"{self.path} (rig metadata)")
 
     @property
@@ -276,8 +278,12 @@ class _Reader:
             raise LogError(str(exc), path=self.path) from None
         except ValueError as exc:
             self.problems.append(
-                Problem(chunk.offset, "chunk", f"the chunk at byte {chunk.offset} does not "
-                        f"decompress ({exc}); skipped", lost=lost)  # fmt: skip
+                Problem(
+                    chunk.offset,
+                    "chunk",
+                    f"the chunk at byte {chunk.offset} does not decompress ({exc}); skipped",
+                    lost=lost,
+                )  # fmt: skip
             )
             return None
         if chunk.crc != 0:
@@ -285,16 +291,23 @@ class _Reader:
 
             if zlib.crc32(data) != chunk.crc:
                 self.problems.append(
-                    Problem(chunk.offset, "crc", f"the chunk at byte {chunk.offset} fails its "
-                            "CRC; skipped", lost=lost)  # fmt: skip
+                    Problem(
+                        chunk.offset,
+                        "crc",
+                        f"the chunk at byte {chunk.offset} fails its CRC; skipped",
+                        lost=lost,
+                    )  # fmt: skip
                 )
                 return None
         key = chunk.key()
         first = self.seen_chunks.get(key)
         if first is not None:
             self.problems.append(
-                Problem(chunk.offset, "duplicate", f"the chunk at byte {chunk.offset} repeats "
-                        f"the one at byte {first}; ignored")  # fmt: skip
+                Problem(
+                    chunk.offset,
+                    "duplicate",
+                    f"the chunk at byte {chunk.offset} repeats the one at byte {first}; ignored",
+                )  # fmt: skip
             )
             return None
         self.seen_chunks[key] = chunk.offset
@@ -462,8 +475,12 @@ class _Reader:
             p = end
         if p != n and chunk is not None:
             self.problems.append(
-                Problem(chunk.offset, "inner", f"the chunk at byte {chunk.offset} holds a broken "
-                        f"record at its byte {p}; its remaining {n - p} bytes skipped")  # fmt: skip
+                Problem(
+                    chunk.offset,
+                    "inner",
+                    f"the chunk at byte {chunk.offset} holds a broken "
+                    f"record at its byte {p}; its remaining {n - p} bytes skipped",
+                )  # fmt: skip
             )
         return base + np.asarray(out, dtype=np.int64)
 
@@ -511,8 +528,12 @@ class _Reader:
                 columns = _join_columns(parts.columns, dec)
             if parts.undecodable:
                 self.problems.append(
-                    Problem(0, "record", f"{parts.undecodable} messages on {ch.topic} do not "
-                            f"decode as {sname}; skipped")  # fmt: skip
+                    Problem(
+                        0,
+                        "record",
+                        f"{parts.undecodable} messages on {ch.topic} do not "
+                        f"decode as {sname}; skipped",
+                    )  # fmt: skip
                 )
             order = np.argsort(log_t, kind="stable")
             if np.any(order != np.arange(order.size)):
@@ -603,7 +624,9 @@ def _recovery(reader: _Reader, size: int) -> Recovery:
     for p in problems:
         text = p.text
         if p.lost:
-            per = ", ".join(f"{topic.get(c, f'channel {c}')} {k}" for c, k in sorted(p.lost.items()))
+            per = ", ".join(
+                f"{topic.get(c, f'channel {c}')} {k}" for c, k in sorted(p.lost.items())
+            )
             text += f" ({sum(p.lost.values())} messages: {per})"
         lines.append(text)
     if sc.summary_problem:

@@ -327,14 +327,22 @@ class Scanner:
             except _Bad:
                 continue
             self.problems.append(
-                Problem(p, "opcode", f"the {kind} at byte {p} has a damaged opcode "
-                        f"(0x{op:02x}); read as a {kind}")  # fmt: skip
+                Problem(
+                    p,
+                    "opcode",
+                    f"the {kind} at byte {p} has a damaged opcode (0x{op:02x}); read as a {kind}",
+                )  # fmt: skip
             )
             return item
         if own is None and self._plausible_next(p + RECORD_HEADER + len(body), self.limit):
             self.problems.append(
-                Problem(p, "record", f"a record of unknown opcode 0x{op:02x} at byte {p} "
-                        f"({len(body)} bytes) skipped", nbytes=len(body))  # fmt: skip
+                Problem(
+                    p,
+                    "record",
+                    f"a record of unknown opcode 0x{op:02x} at byte {p} "
+                    f"({len(body)} bytes) skipped",
+                    nbytes=len(body),
+                )  # fmt: skip
             )
             return _Header()  # nothing to take from it
         return None
@@ -360,8 +368,11 @@ class Scanner:
             return None, 0
         item.note = "its length field was damaged"
         self.problems.append(
-            Problem(p, "length", f"the chunk at byte {p} has a damaged length field; "
-                    "measured from its content")  # fmt: skip
+            Problem(
+                p,
+                "length",
+                f"the chunk at byte {p} has a damaged length field; measured from its content",
+            )  # fmt: skip
         )
         return item, end
 
@@ -588,7 +599,9 @@ def decompress(chunk: ChunkRecord, limit: int) -> bytes:
         try:
             import lz4.frame as lz4_frame
         except ImportError:
-            raise MissingCodec("its chunks are lz4-compressed; install lz4 (pip install lz4)") from None
+            raise MissingCodec(
+                "its chunks are lz4-compressed; install lz4 (pip install lz4)"
+            ) from None
         try:
             return lz4_frame.decompress(chunk.data)
         except Exception as exc:  # noqa: BLE001 - lz4 raises RuntimeError for bad frames

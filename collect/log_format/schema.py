@@ -226,9 +226,7 @@ def _messages_in(fds: descriptor_pb2.FileDescriptorSet) -> dict[str, Any]:
     return found
 
 
-def _compare(
-    ours: Any, theirs: dict[str, Any], name: str, seen: set[str], path: str
-) -> str | None:
+def _compare(ours: Any, theirs: dict[str, Any], name: str, seen: set[str], path: str) -> str | None:
     """The first field where the file's message ``name`` differs from ``ours``, else None."""
     if name in seen:
         return None

@@ -17,6 +17,7 @@ scalars, known fields with their declared wire types, ASCII strings) and marks e
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -142,8 +143,18 @@ def varints(values: np.ndarray) -> Rows:
     return Rows(nbytes, groups[keep])
 
 
+@functools.lru_cache(maxsize=4096)
 def varint_bytes(value: int) -> bytes:
-    return varints(np.array([value], dtype=_U64)).data.tobytes()
+    """One non-negative integer as a varint."""
+    out = bytearray()
+    while True:
+        low = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(low | 0x80)
+        else:
+            out.append(low)
+            return bytes(out)
 
 
 def tag(number: int, wire_type: int) -> bytes:

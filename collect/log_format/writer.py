@@ -10,6 +10,7 @@ import json
 import os
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -52,6 +53,8 @@ from .schema import (
     TRACKING_RUNNING_OK,
 )
 from .wire import Rows
+
+MAX_QUEUED = 200_000  # messages queued before they are encoded even without a flush (memory)
 
 _TRACKER_TOPICS = (
     TOPIC_TRACKER_BASE,
@@ -118,6 +121,8 @@ class LogWriter:
         self.joint_names = list(joint_names)
         self.tracker_serials = tracker_serials
         self.message_counts: dict[str, int] = {}
+        self._pending: dict[str, list[Any]] = {}
+        self._pending_rows = 0
         self._closed = False
         self.add_metadata("format", {"name": FORMAT_NAME, "version": FORMAT_VERSION})
 
@@ -130,13 +135,11 @@ class LogWriter:
                 topic=topic, message_encoding="protobuf", schema_id=schema_id
             )
             self._channels[topic] = cid
-            self.message_counts[topic] = 0
         return cid
 
     def _add(self, topic: str, log_time: np.ndarray, publish_time: np.ndarray, rows: Rows) -> None:
         cid = self._channel(topic)
         self._writer.add_messages(np.full(len(rows), cid), log_time, publish_time, rows)
-        self.message_counts[topic] += len(rows)
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         self._writer.add_metadata(
@@ -149,33 +152,79 @@ class LogWriter:
             create_time=now, log_time=now, name=name, media_type=media_type, data=data
         )
 
-    # -- streams: every payload of a batch built at once
-    def write_magnetic(self, b: MagneticBatch) -> None:
-        if len(b) == 0:
+    # -- streams. A batch is queued and encoded with the others of its kind at the next flush
+    # (at least every flush_interval_s, as a chunk would be): one numpy pass over many samples
+    # instead of one per sensor read. What is queued is lost on a kill, as an open chunk is.
+    def _queue(self, kind: str, batch: Any, topics: tuple[str, ...]) -> None:
+        if len(batch) == 0:
             return
-        n, s = b.status.shape
-        temp = (
-            b.temperature_c if b.temperature_c is not None else np.full((n, s), np.nan, np.float32)
-        )
-        fc = b.frame_counter if b.frame_counter is not None else np.zeros((n, s), np.uint32)
-        rows = payloads.magnetic(self.joint_id, self.sensor_ids, b.field_mT, b.status, temp, fc)
-        self._add(TOPIC_MAGNETIC, b.log_time_ns, b.publish_time_ns, rows)
+        self._pending.setdefault(kind, []).append(batch)
+        self._pending_rows += len(batch) * len(topics)
+        for t in topics:
+            self.message_counts[t] = self.message_counts.get(t, 0) + len(batch)
+        if self._pending_rows >= MAX_QUEUED:
+            self._drain()
         self.maybe_flush()
+
+    def write_magnetic(self, b: MagneticBatch) -> None:
+        n, s = np.asarray(b.status).shape
+        b = replace(
+            b,
+            temperature_c=(
+                np.full((n, s), np.nan, np.float32) if b.temperature_c is None else b.temperature_c
+            ),
+            frame_counter=(
+                np.zeros((n, s), np.uint32) if b.frame_counter is None else b.frame_counter
+            ),
+            truth=None,
+        )
+        self._queue("magnetic", b, (TOPIC_MAGNETIC,))
 
     def write_targets(self, b: TargetBatch) -> None:
-        if len(b) == 0:
-            return
         q = np.asarray(b.q, dtype=float)
-        if q.shape[1] != len(self.joint_names):
+        if len(b) and q.shape[1] != len(self.joint_names):
             raise ValueError(f"targets have {q.shape[1]} joints, the rig names {self.joint_names}")
-        rows = payloads.joint_states(b.publish_time_ns, self.joint_names, q)
-        self._add(TOPIC_TARGET, b.log_time_ns, b.publish_time_ns, rows)
-        self.maybe_flush()
+        self._queue("targets", b, (TOPIC_TARGET,))
 
     def write_trackers(self, b: TrackerBatch) -> None:
-        """The base, moving and relative poses and the state of each poll, poll by poll."""
-        if len(b) == 0:
-            return
+        """Each poll: the base, moving and relative poses and the trackers' state."""
+        self._queue("trackers", replace(b, truth=None), _TRACKER_TOPICS)
+
+    def write_joint_orientation(self, b: JointOrientationBatch) -> None:
+        self._queue("joint_orientation", b, (TOPIC_JOINT_ORIENTATION,))
+
+    def write_sim_truth(self, b: SimTruthBatch) -> None:
+        self._queue("sim_truth", b, (TOPIC_SIM_TRUTH,))
+
+    def write_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
+        self._queue("sim_tracker_truth", b, (TOPIC_SIM_TRACKER_TRUTH,))
+
+    def write_event(
+        self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib"
+    ) -> None:
+        level_no = FoxgloveLog.DESCRIPTOR.enum_types_by_name["Level"].values_by_name[level].number
+        msg = FoxgloveLog(level=level_no, message=message, name=name)
+        msg.timestamp.seconds = int(t_ns // 1_000_000_000)
+        msg.timestamp.nanos = int(t_ns % 1_000_000_000)
+        self._queue("events", _Event(int(t_ns), msg.SerializeToString()), (TOPIC_EVENTS,))
+
+    def _drain(self) -> None:
+        """Encode every queued batch, kind by kind in the order the kinds first came."""
+        pending, self._pending, self._pending_rows = self._pending, {}, 0
+        for kind, batches in pending.items():
+            getattr(self, f"_encode_{kind}")(_concat(batches))
+
+    def _encode_magnetic(self, b: MagneticBatch) -> None:
+        rows = payloads.magnetic(
+            self.joint_id, self.sensor_ids, b.field_mT, b.status, b.temperature_c, b.frame_counter
+        )
+        self._add(TOPIC_MAGNETIC, b.log_time_ns, b.publish_time_ns, rows)
+
+    def _encode_targets(self, b: TargetBatch) -> None:
+        rows = payloads.joint_states(b.publish_time_ns, self.joint_names, b.q)
+        self._add(TOPIC_TARGET, b.log_time_ns, b.publish_time_ns, rows)
+
+    def _encode_trackers(self, b: TrackerBatch) -> None:
         pos, quat = np.asarray(b.position_m, float), np.asarray(b.quat, float)
         rel_quat = relative_rotation(quat[:, 0], quat[:, 1]).reshape(-1, 4)
         # moving tracker's position in the base tracker's frame
@@ -196,50 +245,32 @@ class LogWriter:
             ),
         ]
         ids = np.array([self._channel(t) for t in _TRACKER_TOPICS])
-        n = len(b)
         self._writer.add_messages(
-            np.tile(ids, n),
+            np.tile(ids, len(b)),
             np.repeat(np.asarray(b.log_time_ns), 4),
             np.repeat(np.asarray(pt), 4),
             interleave(rows),
         )
-        for t in _TRACKER_TOPICS:
-            self.message_counts[t] += n
-        self.maybe_flush()
 
-    def write_joint_orientation(self, b: JointOrientationBatch) -> None:
-        if len(b) == 0:
-            return
+    def _encode_joint_orientation(self, b: JointOrientationBatch) -> None:
         rows = payloads.joint_orientation(b.q, b.quat, b.valid)
         self._add(TOPIC_JOINT_ORIENTATION, b.log_time_ns, b.publish_time_ns, rows)
-        self.maybe_flush()
 
-    def write_sim_truth(self, b: SimTruthBatch) -> None:
-        if len(b) == 0:
-            return
+    def _encode_sim_truth(self, b: SimTruthBatch) -> None:
         rows = payloads.sim_truth(
             b.true_time_ns, b.q, b.quat, b.injected, b.field_true_mT, b.temperature_c
         )
         self._add(TOPIC_SIM_TRUTH, b.log_time_ns, b.publish_time_ns, rows)
-        self.maybe_flush()
 
-    def write_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
-        if len(b) == 0:
-            return
+    def _encode_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
         rows = payloads.sim_tracker_truth(b.true_time_ns, b.q, b.relative_quat, b.injected)
         self._add(TOPIC_SIM_TRACKER_TRUTH, b.log_time_ns, b.publish_time_ns, rows)
-        self.maybe_flush()
 
-    def write_event(
-        self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib"
-    ) -> None:
-        level_no = FoxgloveLog.DESCRIPTOR.enum_types_by_name["Level"].values_by_name[level].number
-        msg = FoxgloveLog(level=level_no, message=message, name=name)
-        msg.timestamp.seconds = int(t_ns // 1_000_000_000)
-        msg.timestamp.nanos = int(t_ns % 1_000_000_000)
-        data = msg.SerializeToString()
-        t = np.array([t_ns], dtype=np.int64)
-        self._add(TOPIC_EVENTS, t, t, Rows(np.array([len(data)]), np.frombuffer(data, np.uint8)))
+    def _encode_events(self, b: _Event) -> None:
+        data = b.payloads
+        lengths = np.array([len(d) for d in data], dtype=np.int64)
+        rows = Rows(lengths, np.frombuffer(b"".join(data), dtype=np.uint8))
+        self._add(TOPIC_EVENTS, b.log_time_ns, b.log_time_ns, rows)
 
     # -- durability
     def maybe_flush(self) -> None:
@@ -248,7 +279,8 @@ class LogWriter:
             self.flush()
 
     def flush(self) -> None:
-        """Close the open chunk and push it to disk (``fsync``)."""
+        """Write what is queued, close the open chunk and push it to disk (``fsync``)."""
+        self._drain()
         self._writer.flush()
         os.fsync(self._file.fileno())
         self._last_flush = time.monotonic()
@@ -257,6 +289,7 @@ class LogWriter:
         if self._closed:
             return
         self._closed = True
+        self._drain()
         self._writer.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -267,6 +300,40 @@ class LogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@dataclass
+class _Event:
+    """Events, already serialised (they are few and carry free text)."""
+
+    log_time_ns: np.ndarray | int
+    payloads: list[bytes] | bytes
+
+    def __post_init__(self) -> None:
+        if isinstance(self.payloads, bytes):
+            self.log_time_ns = np.array([self.log_time_ns], dtype=np.int64)
+            self.payloads = [self.payloads]
+
+    def __len__(self) -> int:
+        return len(self.payloads)
+
+
+def _concat(batches: list[Any]) -> Any:
+    """One batch from several of the same kind (row-wise)."""
+    if len(batches) == 1:
+        return batches[0]
+    if isinstance(batches[0], _Event):
+        return _Event(
+            np.concatenate([b.log_time_ns for b in batches]),
+            [p for b in batches for p in b.payloads],
+        )
+    first = batches[0]
+    changes = {}
+    for f in fields(first):
+        value = getattr(first, f.name)
+        if isinstance(value, np.ndarray):
+            changes[f.name] = np.concatenate([np.asarray(getattr(b, f.name)) for b in batches])
+    return replace(first, **changes)
 
 
 def _version() -> str:
