@@ -61,17 +61,19 @@ def _print_log_summary(s: dict) -> None:
     from rich.table import Table
 
     console = Console(file=sys.stdout, soft_wrap=True, width=None if sys.stdout.isatty() else 160)
-    state = "complete" if s["complete"] else "TRUNCATED"
+    state = "TRUNCATED" if not s["complete"] else "DAMAGED" if "recovered" in s else "complete"
     console.print(
         f"[bold]{s['path']}[/bold]  {s['bytes'] / 1e6:.2f} MB, {s['duration_s']:.1f} s, {state}"
         + ("  (simulated rig)" if s["simulated"] else "")
     )
-    if not s["complete"]:
+    if "recovered" in s:
         r = s["recovered"]
         console.print(
             f"[yellow]recovered {r['messages']} messages from {100 * r['fraction']:.1f} % of the "
-            f"file (up to its last complete chunk); stopped by: {r['stopped_by']}[/yellow]"
+            f"file: {r['report']}[/yellow]"
         )
+        for line in r["damage"][1:]:
+            console.print(f"[yellow]  also: {line}[/yellow]")
     sess = s.get("session") or {}
     if sess:
         console.print(

@@ -106,16 +106,13 @@ def file_sha256(path: str | Path) -> str:
 
 
 def recovery_warning(log: Log) -> str | None:
-    """One line saying how much of a truncated log was recovered (``None`` if complete)."""
+    """One line saying what of a truncated or damaged log was read (``None`` if intact)."""
     rec = log.recovery
-    if rec.complete:
+    if rec.intact:
         return None
     mag = log.streams.get(TOPIC_MAGNETIC)
     n = len(mag) if mag is not None else 0
-    return (
-        f"{log.path}: log is truncated (no footer); read up to its last complete chunk: "
-        f"{100 * rec.fraction:.1f} % of the file, {log.duration_s:.1f} s, {n} magnetic readings"
-    )
+    return f"{log.path}: {rec.describe()}; {log.duration_s:.1f} s, {n} magnetic readings"
 
 
 def load_log_data(path: str | Path, *, settle_s: float = TRACKER_SETTLE_S) -> LogData:

@@ -68,12 +68,18 @@ def summarize_log(log: Log) -> dict[str, Any]:
         "session": {k: v for k, v in log.metadata.get("session", {}).items()},
         "channels": {},
     }
-    if not rec.complete:
+    if not rec.intact:
         out["recovered"] = {
             "bytes_read": rec.bytes_read,
             "fraction": round(rec.fraction, 4),
             "messages": int(sum(len(s) for s in log.streams.values())),
             "stopped_by": rec.error,
+            "report": rec.describe(),
+            "damage": list(rec.damage),
+            "chunks_bad": rec.chunks_bad,
+            "chunks_duplicate": rec.chunks_duplicate,
+            "bytes_skipped": rec.bytes_skipped,
+            "messages_lost": dict(rec.messages_lost),
         }
     for topic, stream in sorted(log.streams.items()):
         info = {"schema": stream.schema, **stream_timing(stream.log_time_ns)}

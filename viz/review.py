@@ -135,11 +135,8 @@ def build_review(
         if reference
         else "no ground truth: the ball is not drawn"
     ]
-    if isinstance(loaded, Log) and not loaded.recovery.complete:
-        notes.append(
-            f"log is truncated: showing the {100 * loaded.recovery.fraction:.0f} % recovered up to "
-            "its last complete chunk"
-        )
+    if isinstance(loaded, Log) and not loaded.recovery.intact:
+        notes.append(f"log is not whole, showing what was read: {loaded.recovery.describe()}")
     return Review(
         rec, default_blueprint(layout), kind, source, dict(built.sender.rows), notes, timings
     )

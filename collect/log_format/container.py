@@ -43,9 +43,15 @@ from .wire import Rows, join
 
 # Message record: opcode, length, channel id, sequence, log time, publish time, then the payload.
 MESSAGE_HEADER = np.dtype(
-    [("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("seq", "<u4"), ("log", "<u8"),
-     ("pub", "<u8")]
-)  # fmt: skip
+    [
+        ("op", "u1"),
+        ("len", "<u8"),
+        ("channel", "<u2"),
+        ("seq", "<u4"),
+        ("log", "<u8"),
+        ("pub", "<u8"),
+    ]
+)
 MESSAGE_HEADER_SIZE = MESSAGE_HEADER.itemsize  # 31: 9 bytes of record header, 22 of fields
 _INDEX_ENTRY = np.dtype([("t", "<u8"), ("off", "<u8")])
 
@@ -171,8 +177,9 @@ class McapBlockWriter:
         i = 0
         while i < m:
             # the first record that takes the chunk past chunk_size closes it (as mcap does)
-            over = np.searchsorted(ends[i:] - (ends[i - 1] if i else 0), self._chunk_size
-                                   - self._count, side="right")  # fmt: skip
+            over = np.searchsorted(
+                ends[i:] - (ends[i - 1] if i else 0), self._chunk_size - self._count, side="right"
+            )
             j = min(m, i + int(over) + 1)
             self._append(records, i, j, channel, log_t)
             if self._count > self._chunk_size:

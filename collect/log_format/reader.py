@@ -62,17 +62,25 @@ class Stream:
 class Recovery:
     """How much of a log was readable, and what was wrong with the rest."""
 
-    complete: bool  # the file has its summary and footer (the writer finished it)
+    complete: bool  # the file has its footer (the writer finished it)
     bytes_total: int
     bytes_read: int  # bytes of the records that were read whole and checked
     error: str | None = None  # what stopped or spoiled the read, first; None if intact
     damage: list[str] = field(default_factory=list)  # one line per problem, in file order
     chunks_read: int = 0
-    chunks_bad: int = 0  # failed their CRC or did not decompress: skipped
-    chunks_duplicate: int = 0  # identical to an earlier chunk: ignored
+    bad_chunks: list[int] = field(default_factory=list)  # byte offsets: failed a check, skipped
+    duplicate_chunks: list[int] = field(default_factory=list)  # repeats of earlier ones, ignored
     bytes_skipped: int = 0  # unreadable bytes passed over to reach the next good record
     messages_lost: dict[str, int] = field(default_factory=dict)  # per topic, where known
     metadata_suspect: bool = False  # the data section's CRC failed where the chunks passed
+
+    @property
+    def chunks_bad(self) -> int:
+        return len(self.bad_chunks)
+
+    @property
+    def chunks_duplicate(self) -> int:
+        return len(self.duplicate_chunks)
 
     @property
     def fraction(self) -> float:
@@ -90,18 +98,27 @@ class Recovery:
         parts = []
         if not self.complete:
             parts.append(self.error or "no summary and footer")
-        elif self.error:
-            parts.append(self.error)
-        if self.damage:
-            more = f" (+{len(self.damage) - 1} more)" if len(self.damage) > 1 else ""
-            if self.damage[0] != self.error:
-                parts.append(self.damage[0] + more)
-            elif more:
-                parts.append(more.strip(" ()"))
+        if self.bad_chunks:
+            at = ", ".join(str(o) for o in self.bad_chunks[:3])
+            more = ", …" if len(self.bad_chunks) > 3 else ""
+            parts.append(f"{len(self.bad_chunks)} damaged chunk(s) skipped (at byte {at}{more})")
+        if self.duplicate_chunks:
+            parts.append(f"{len(self.duplicate_chunks)} repeated chunk(s) ignored")
+        if self.bytes_skipped:
+            parts.append(f"{self.bytes_skipped} unreadable bytes skipped")
         if self.messages_lost:
             total = sum(self.messages_lost.values())
             per = ", ".join(f"{t} {n}" for t, n in sorted(self.messages_lost.items()))
             parts.append(f"lost {total} messages ({per})")
+        elif self.bad_chunks or self.bytes_skipped:
+            parts.append("what they held is lost")
+        counted = len(self.bad_chunks) + len(self.duplicate_chunks) + bool(self.bytes_skipped)
+        if self.complete and len(self.damage) > counted:
+            first = next(
+                (d for d in self.damage if not d.startswith(("the chunk at", "bytes "))), None
+            )
+            if first:
+                parts.append(first)
         parts.append(f"read {100 * self.fraction:.1f} % of the file")
         return "; ".join(parts)
 
@@ -282,8 +299,9 @@ class _Reader:
                     chunk.offset,
                     "chunk",
                     f"the chunk at byte {chunk.offset} does not decompress ({exc}); skipped",
+                    nbytes=chunk.length,
                     lost=lost,
-                )  # fmt: skip
+                )
             )
             return None
         if chunk.crc != 0:
@@ -295,8 +313,9 @@ class _Reader:
                         chunk.offset,
                         "crc",
                         f"the chunk at byte {chunk.offset} fails its CRC; skipped",
+                        nbytes=chunk.length,
                         lost=lost,
-                    )  # fmt: skip
+                    )
                 )
                 return None
         key = chunk.key()
@@ -307,7 +326,7 @@ class _Reader:
                     chunk.offset,
                     "duplicate",
                     f"the chunk at byte {chunk.offset} repeats the one at byte {first}; ignored",
-                )  # fmt: skip
+                )
             )
             return None
         self.seen_chunks[key] = chunk.offset
@@ -480,7 +499,7 @@ class _Reader:
                     "inner",
                     f"the chunk at byte {chunk.offset} holds a broken "
                     f"record at its byte {p}; its remaining {n - p} bytes skipped",
-                )  # fmt: skip
+                )
             )
         return base + np.asarray(out, dtype=np.int64)
 
@@ -526,6 +545,12 @@ class _Reader:
             columns: dict[str, np.ndarray] = {}
             if dec is not None:
                 columns = _join_columns(parts.columns, dec)
+            if parts.undecodable and log_t.size == 0:
+                raise LogError(
+                    f"channel {ch.topic}: none of its {parts.undecodable} messages decode as "
+                    f"{sname}; this is not a joint-calib log channel",
+                    path=self.path,
+                )
             if parts.undecodable:
                 self.problems.append(
                     Problem(
@@ -533,7 +558,7 @@ class _Reader:
                         "record",
                         f"{parts.undecodable} messages on {ch.topic} do not "
                         f"decode as {sname}; skipped",
-                    )  # fmt: skip
+                    )
                 )
             order = np.argsort(log_t, kind="stable")
             if np.any(order != np.arange(order.size)):
@@ -596,6 +621,7 @@ def read_log(
         size = fh.seek(0, 2)
         reader = _Reader(path, fh, size, set(topics) if topics is not None else None, vectorised)
         reader.run()
+        reader.scanner.find_moved_summary()
         streams, channel_schemas = reader.streams()
     rec = _recovery(reader, size)
     if not reader.channels and not rec.complete and reader.scanner.bytes_good <= 8 + 64:
@@ -629,15 +655,30 @@ def _recovery(reader: _Reader, size: int) -> Recovery:
             )
             text += f" ({sum(p.lost.values())} messages: {per})"
         lines.append(text)
-    if sc.summary_problem:
-        lines.insert(0, f"{sc.summary_problem}; read the data section record by record")
+    skipped = sum(p.nbytes for p in problems if p.kind == "skipped")
+    if complete and sc.truncated_at is not None:
+        lines.append(
+            f"bytes {sc.truncated_at}–{sc.limit} unreadable (a record runs past the data "
+            "section); skipped"
+        )
+        skipped += sc.limit - sc.truncated_at
     if reader.orphans:
         n = sum(reader.orphans.values())
         lines.append(f"{n} messages on channels the file never defines skipped")
-    if sc.crc_ok is False:
+    if sc.summary_moved is not None:
+        was, now = sc.summary_moved
         lines.append(
-            "the data section fails its CRC although every chunk passed its own: a record "
-            "outside the chunks (metadata, an index or the header) is damaged"
+            f"the footer points to byte {was} for the summary, which is at byte {now}: the data "
+            "section changed length"
+        )
+    elif sc.summary_problem:
+        lines.append(f"{sc.summary_problem}; the data section was read record by record")
+    bad = [p for p in problems if p.kind in ("crc", "chunk")]
+    if sc.crc_ok is False and not bad:
+        lines.append(
+            "the data section fails its CRC although every chunk's content passed its own: bytes "
+            "no other check covers (metadata, an index, a chunk's header fields or the file "
+            "header) are damaged"
         )
     # what was lost, exactly, where the summary's statistics tell
     lost: dict[str, int] = {}
@@ -658,28 +699,29 @@ def _recovery(reader: _Reader, size: int) -> Recovery:
                 f"{sc.truncated_at} (cut off, as a crash leaves it); read up to its last "
                 "complete chunk"
             )
+        elif sc.data_end is not None:
+            truncated = (
+                f"the summary and footer after byte {sc.data_end} are damaged or missing; the "
+                "data section before them was read whole"
+            )
         else:
             truncated = (
                 f"truncated: the file ends at byte {size} without its summary and footer (the "
                 "writer was stopped between two chunks)"
             )
-    elif sc.truncated_at is not None:
-        lines.append(
-            f"bytes {sc.truncated_at}–{sc.limit} unreadable (a record runs past the data "
-            "section); skipped"
-        )
-    error = truncated or (lines[0] if lines else None)
+    bytes_read = sc.bytes_good - sum(p.nbytes for p in bad)
+    if complete:
+        bytes_read += size - (sc.data_end or sc.limit)
     return Recovery(
         complete=complete,
         bytes_total=size,
-        bytes_read=min(size, sc.bytes_good + (size - sc.limit if complete else 0)),
-        error=error,
+        bytes_read=min(size, bytes_read),
+        error=truncated or (lines[0] if lines else None),
         damage=lines,
         chunks_read=reader.chunks_read,
-        chunks_bad=sum(p.kind in ("crc", "chunk") for p in problems),
-        chunks_duplicate=sum(p.kind == "duplicate" for p in problems),
-        bytes_skipped=sum(p.nbytes for p in problems if p.kind == "skipped")
-        + (sc.limit - sc.truncated_at if complete and sc.truncated_at is not None else 0),
+        bad_chunks=[p.offset for p in bad],
+        duplicate_chunks=[p.offset for p in problems if p.kind == "duplicate"],
+        bytes_skipped=skipped,
         messages_lost=lost,
         metadata_suspect=sc.crc_ok is False,
     )

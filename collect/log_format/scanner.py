@@ -134,8 +134,14 @@ class ChunkRecord:
     def key(self) -> tuple:
         """What makes two chunks the same chunk."""
         extra = hash(self.data) if self.crc == 0 else 0
-        return (self.crc, self.uncompressed_size, self.start_time, self.end_time, len(self.data),
-                extra)  # fmt: skip
+        return (
+            self.crc,
+            self.uncompressed_size,
+            self.start_time,
+            self.end_time,
+            len(self.data),
+            extra,
+        )
 
     def messages_indexed(self) -> dict[int, int]:
         return {cid: len(ix) for cid, ix in self.indexes.items()}
@@ -176,6 +182,7 @@ class Scanner:
         self.problems: list[Problem] = []
         self.summary: Summary | None = None
         self.summary_problem: str | None = None
+        self.summary_moved: tuple[int, int] | None = None  # (where the footer says, where it is)
         self.footer: Footer | None = None
         self.data_end: int | None = None  # offset just past the DataEnd record
         self.data_crc: int | None = None  # the CRC the DataEnd record holds
@@ -211,17 +218,35 @@ class Scanner:
         if not MAGIC_SIZE <= start <= at:
             self.summary_problem = "the footer points outside the file"
             return
+        problem = self._load_summary(start)
+        if problem:
+            self.summary_problem = problem
+
+    def _load_summary(self, start: int) -> str | None:
+        """Read the summary at ``start`` (None if it holds and parses)."""
+        assert self.footer is not None
+        at = self.footer.offset
         summary = self._read(start, at - start)
-        if crc != 0:
-            check = zlib.crc32(summary)
-            check = zlib.crc32(data[: RECORD_HEADER + 16], check)
-            if check != crc:
-                self.summary_problem = "the summary fails its CRC"
-                return
+        if self.footer.summary_crc != 0:
+            prefix = self._read(at, RECORD_HEADER + 16)
+            if zlib.crc32(prefix, zlib.crc32(summary)) != self.footer.summary_crc:
+                return "the summary fails its CRC"
         try:
             self.summary = _parse_summary(summary)
         except _Bad:
-            self.summary_problem = "the summary does not parse"
+            return "the summary does not parse"
+        return None
+
+    def find_moved_summary(self) -> None:
+        """After the walk: a summary the footer misplaces (the data section grew or shrank) may
+        still sit right after the data end, whole; its CRC says whether it is the one."""
+        if self.summary is not None or self.footer is None or self.data_end is None:
+            return
+        if self.data_end == self.footer.summary_start or self.data_end >= self.footer.offset:
+            return
+        if self._load_summary(self.data_end) is None:
+            self.summary_problem = None
+            self.summary_moved = (self.footer.summary_start, self.data_end)
 
     @property
     def limit(self) -> int:
@@ -318,8 +343,11 @@ class Scanner:
                 pass
         # A damaged opcode, or a record type we do not know: read it as what its body is, if it
         # is one of the records that carry data (a chunk's content is still checked by its CRC).
-        for kind, parse in (("chunk", lambda b: _chunk(p, b)), ("metadata", _metadata),
-                            ("attachment", _attachment)):  # fmt: skip
+        for kind, parse in (
+            ("chunk", lambda b: _chunk(p, b)),
+            ("metadata", _metadata),
+            ("attachment", _attachment),
+        ):
             if parse is own:
                 continue
             try:
@@ -331,7 +359,7 @@ class Scanner:
                     p,
                     "opcode",
                     f"the {kind} at byte {p} has a damaged opcode (0x{op:02x}); read as a {kind}",
-                )  # fmt: skip
+                )
             )
             return item
         if own is None and self._plausible_next(p + RECORD_HEADER + len(body), self.limit):
@@ -342,7 +370,7 @@ class Scanner:
                     f"a record of unknown opcode 0x{op:02x} at byte {p} "
                     f"({len(body)} bytes) skipped",
                     nbytes=len(body),
-                )  # fmt: skip
+                )
             )
             return _Header()  # nothing to take from it
         return None
@@ -372,7 +400,7 @@ class Scanner:
                 p,
                 "length",
                 f"the chunk at byte {p} has a damaged length field; measured from its content",
-            )  # fmt: skip
+            )
         )
         return item, end
 

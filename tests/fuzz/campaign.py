@@ -35,7 +35,7 @@ from typing import Any, Literal
 Kind = Literal["ok", "clean_error", "traceback", "hang", "silent_wrong"]
 KINDS: tuple[Kind, ...] = ("ok", "clean_error", "traceback", "hang", "silent_wrong")
 
-PROBES: list[str] = []  # module names under tests/fuzz/, e.g. "probe_log_reader"
+PROBES: list[str] = ["probe_log_reader"]  # module names under tests/fuzz/
 
 
 @dataclass
