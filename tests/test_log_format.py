@@ -262,3 +262,590 @@ def test_recordings_open_in_the_mcap_reader_and_in_rerun(tmp_path: Path, name: s
         if not chunk.is_static:
             rows[chunk.entity_path] += chunk.num_rows
     assert {t: rows[t] for t in counts} == counts  # one row per message, every channel
+
+
+# ---- the writer: what mcap and protobuf would write, byte for byte -------------------------------
+
+_OPS = st.lists(
+    st.tuples(
+        st.sampled_from(["msgs", "msgs", "msgs", "flush", "metadata", "attachment", "channel"]),
+        st.integers(0, 2**32 - 1),
+    ),
+    min_size=1,
+    max_size=25,
+)
+
+
+def _apply(writer: object, ops: list, *, blocks: bool) -> None:
+    """The same calls on McapBlockWriter (``blocks``) and on mcap's Writer (one message a call)."""
+    from joint_calib.collect.log_format.wire import Rows
+
+    w: object = writer
+    w.start("prof", "lib/1")  # type: ignore[attr-defined]
+    sid = w.register_schema(name="s", encoding="protobuf", data=b"schema")  # type: ignore[attr-defined]
+    channels = [w.register_channel(topic="/a", message_encoding="protobuf", schema_id=sid)]  # type: ignore[attr-defined]
+    for kind, seed in ops:
+        r = np.random.default_rng(seed)
+        if kind == "msgs":
+            n = int(r.integers(1, 200))
+            cid = r.choice(channels, n)
+            t = r.integers(0, 2**62, n)
+            data = [
+                r.integers(0, 256, int(k)).astype(np.uint8).tobytes() for k in r.integers(0, 90, n)
+            ]
+            if blocks:
+                lens = np.array([len(d) for d in data])
+                w.add_messages(cid, t, t + 3, Rows(lens, np.frombuffer(b"".join(data), np.uint8)))  # type: ignore[attr-defined]
+            else:
+                for c, a, d in zip(cid.tolist(), t.tolist(), data, strict=True):
+                    w.add_message(c, a, d, a + 3)  # type: ignore[attr-defined]
+        elif kind == "flush":
+            w.flush()  # type: ignore[attr-defined]
+        elif kind == "metadata":
+            w.add_metadata(f"m{seed % 7}", {"k": str(seed), "json": "[1, 2]"})  # type: ignore[attr-defined]
+        elif kind == "attachment":
+            w.add_attachment(
+                create_time=seed,
+                log_time=seed + 1,
+                name="a.toml",
+                media_type="text/plain",
+                data=bytes(seed % 300),
+            )  # type: ignore[attr-defined]
+        elif kind == "channel" and len(channels) < 5:
+            channels.append(
+                w.register_channel(
+                    topic=f"/c{len(channels)}", message_encoding="protobuf", schema_id=sid
+                )
+            )  # type: ignore[attr-defined]
+    w.finish()  # type: ignore[attr-defined]
+
+
+@settings(max_examples=25, deadline=None)
+@given(ops=_OPS, chunk_size=st.sampled_from([200, 3000, 64 * 1024]))
+def test_block_writer_writes_what_mcaps_writer_writes(ops: list, chunk_size: int) -> None:
+    """Chunks (split where mcap splits them), message indexes, summary, CRCs: the same bytes."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from joint_calib.collect.log_format.container import McapBlockWriter
+
+    ours, theirs = io.BytesIO(), io.BytesIO()
+    _apply(McapBlockWriter(ours, chunk_size=chunk_size), ops, blocks=True)
+    _apply(
+        Writer(
+            theirs, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_data_crcs=True
+        ),
+        ops,
+        blocks=False,
+    )
+    assert ours.getvalue() == theirs.getvalue()
+
+
+def _floats(shape: tuple[int, ...], rng: np.random.Generator, dtype: type) -> np.ndarray:
+    """Values protobuf treats specially among ordinary ones: ±0, NaN, ±inf, tiny and huge."""
+    special = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 1e-40, 3e38, 1.0], dtype=dtype)
+    out = rng.normal(0, 50, shape).astype(dtype)
+    pick = rng.random(shape) < 0.3
+    out[pick] = rng.choice(special, int(pick.sum()))
+    return out
+
+
+def _protobuf_reference(rng: np.random.Generator, n: int, s: int):
+    """Random batches and the payloads protobuf itself serialises for them, per channel."""
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+    from joint_calib.collect.log_format import payloads
+    from joint_calib.collect.log_format.schema import (
+        JointOrientation,
+        MagneticReading,
+        SimTrackerTruth,
+        SimTruth,
+        TrackerState,
+    )
+
+    def stamp(m, t):
+        m.timestamp.seconds, m.timestamp.nanos = int(t // 10**9), int(t % 10**9)
+
+    t = rng.integers(-(2**40), 2**62, n)
+    t[: min(n, 2)] = 0
+    ids = rng.integers(0, 2**32, s).tolist()
+    f = _floats((n, s, 3), rng, np.float32)
+    status = rng.choice([0, 1, 127, 128, 2**31, 2**32 - 1], (n, s)).astype(np.uint32)
+    temp = _floats((n, s), rng, np.float32)
+    fc = rng.integers(0, 2**32, (n, s)).astype(np.uint32)
+    jid = int(rng.choice([0, 1, 300]))
+    q = _floats((n, 3), rng, np.float64)
+    quat = _floats((n, 4), rng, np.float64)
+    names = [str(rng.choice(["", "axis0", "shoulder_left_axis2"])) for _ in range(3)]
+    valid = rng.random((n, 2)) < 0.5
+    results = rng.choice([0, 1, 200, 201, -1, -(2**31)], (n, 2))
+    flag = rng.random(n) < 0.5
+    true_t = rng.integers(-(2**62), 2**62, n)
+    cases = {
+        "magnetic": (
+            payloads.magnetic(jid, ids, f, status, temp, fc),
+            [
+                MagneticReading(
+                    joint_id=jid,
+                    sensor_id=ids,
+                    x=f[i, :, 0].tolist(),
+                    y=f[i, :, 1].tolist(),
+                    z=f[i, :, 2].tolist(),
+                    status=status[i].tolist(),
+                    temperature_c=temp[i].tolist(),
+                    frame_counter=fc[i].tolist(),
+                )
+                for i in range(n)
+            ],
+        ),
+        "joint_states": (payloads.joint_states(t, names, q), []),
+        "poses": (payloads.poses(names[2], t, q, quat), []),
+        "tracker_state": (
+            payloads.tracker_state(
+                ("base", "moving"), (names[0], "LHR-1"), valid, valid[:, ::-1], results, flag
+            ),
+            [
+                TrackerState(
+                    role=("base", "moving"),
+                    serial=(names[0], "LHR-1"),
+                    pose_valid=valid[i].tolist(),
+                    connected=valid[i, ::-1].tolist(),
+                    tracking_result=results[i].tolist(),
+                    relative_valid=bool(flag[i]),
+                )
+                for i in range(n)
+            ],
+        ),
+        "joint_orientation": (
+            payloads.joint_orientation(q, quat, flag),
+            [
+                JointOrientation(q=q[i].tolist(), quat=quat[i].tolist(), valid=bool(flag[i]))
+                for i in range(n)
+            ],
+        ),
+        "sim_truth": (
+            payloads.sim_truth(true_t, q, quat, status, f, temp),
+            [
+                SimTruth(
+                    true_time_ns=int(true_t[i]),
+                    q=q[i].tolist(),
+                    quat=quat[i].tolist(),
+                    injected=status[i].tolist(),
+                    field_true_mT=f[i].reshape(-1).tolist(),
+                    temperature_c=temp[i].tolist(),
+                )
+                for i in range(n)
+            ],
+        ),
+        "sim_tracker_truth": (
+            payloads.sim_tracker_truth(true_t, q, quat, results.astype(np.uint32)),
+            [
+                SimTrackerTruth(
+                    true_time_ns=int(true_t[i]),
+                    q=q[i].tolist(),
+                    relative_quat=quat[i].tolist(),
+                    injected=results[i].astype(np.uint32).tolist(),
+                )
+                for i in range(n)
+            ],
+        ),
+    }
+    for i in range(n):
+        m = JointStates()
+        stamp(m, t[i])
+        for name, v in zip(names, q[i].tolist(), strict=True):
+            m.joints.add(name=name, position=v)
+        cases["joint_states"][1].append(m)
+        p = PoseInFrame(frame_id=names[2])
+        stamp(p, t[i])
+        p.pose.position.x, p.pose.position.y, p.pose.position.z = q[i].tolist()
+        o = p.pose.orientation
+        o.x, o.y, o.z, o.w = quat[i].tolist()
+        cases["poses"][1].append(p)
+    return cases
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 60), sensors=st.integers(0, 6))
+def test_payloads_are_the_bytes_protobuf_serialises(seed: int, n: int, sensors: int) -> None:
+    rng = np.random.default_rng(seed)
+    for name, (rows, messages) in _protobuf_reference(rng, n, sensors).items():
+        want = [m.SerializeToString() for m in messages]
+        assert rows.tolist() == want, name
+
+
+# ---- the reader: the vectorised path equals protobuf's, message by message -----------------------
+
+
+def _wire_fields(data: bytes) -> list[tuple[int, int, bytes]] | None:
+    """(field number, wire type, the field's bytes with its tag) of a serialised message."""
+    from joint_calib.collect.log_format.wire import _varint_at
+
+    out, p = [], 0
+    while p < len(data):
+        t = _varint_at(data, p, len(data))
+        if t is None:
+            return None
+        q = p + t[1]
+        wt = t[0] & 7
+        if wt == 0:
+            v = _varint_at(data, q, len(data))
+            if v is None:
+                return None
+            q += v[1]
+        elif wt in (1, 5):
+            q += 8 if wt == 1 else 4
+        elif wt == 2:
+            v = _varint_at(data, q, len(data))
+            if v is None:
+                return None
+            q += v[1] + v[0]
+        else:
+            return None
+        out.append((t[0] >> 3, wt, data[p:q]))
+        p = q
+    return out
+
+
+def _unpacked(msg: object, number: int, field: bytes) -> bytes:
+    """A packed repeated field written the other legal way: one tagged value per entry."""
+    from google.protobuf.descriptor import FieldDescriptor as FD
+
+    from joint_calib.collect.log_format.wire import _varint_at, tag, varint_bytes
+
+    f = msg.DESCRIPTOR.fields_by_number[number]  # type: ignore[attr-defined]
+    t = _varint_at(field, 0, len(field))
+    ln = _varint_at(field, t[1], len(field))
+    body = field[t[1] + ln[1] :]
+    if f.type in (FD.TYPE_FLOAT, FD.TYPE_DOUBLE):
+        size = 4 if f.type == FD.TYPE_FLOAT else 8
+        wt = 5 if size == 4 else 1
+        return b"".join(tag(number, wt) + body[i : i + size] for i in range(0, len(body), size))
+    out, p = b"", 0
+    while p < len(body):
+        v = _varint_at(body, p, len(body))
+        out += tag(number, 0) + varint_bytes(v[0])
+        p += v[1]
+    return out
+
+
+def _variant(msg: object, rng: np.random.Generator) -> bytes:
+    """A message written in a way protobuf accepts (or not) that is not our canonical layout."""
+    from joint_calib.collect.log_format.wire import tag, varint_bytes
+
+    data = msg.SerializeToString()  # type: ignore[attr-defined]
+    fields = _wire_fields(data) or []
+    kind = int(rng.integers(8))
+    if kind == 0 and len(fields) > 1:  # another field order
+        order = rng.permutation(len(fields))
+        return b"".join(fields[i][2] for i in order)
+    if kind == 1:  # packed vs unpacked
+        out = b""
+        for number, wt, raw in fields:
+            f = msg.DESCRIPTOR.fields_by_number.get(number)  # type: ignore[attr-defined]
+            packable = f is not None and f.is_repeated and f.message_type is None and wt == 2
+            packable = packable and f.type != f.TYPE_STRING
+            out += _unpacked(msg, number, raw) if packable and rng.random() < 0.7 else raw
+        return out
+    if kind == 2:  # an unknown field
+        at = int(rng.integers(len(fields) + 1))
+        extra = tag(int(rng.integers(20, 2000)), 0) + varint_bytes(int(rng.integers(0, 2**40)))
+        return b"".join(f[2] for f in fields[:at]) + extra + b"".join(f[2] for f in fields[at:])
+    if kind == 3 and fields:  # a field twice (last one wins, or the two concatenate)
+        k = int(rng.integers(len(fields)))
+        return data + fields[k][2]
+    if kind == 4 and data:  # cut short
+        return data[: int(rng.integers(len(data)))]
+    if kind == 5 and data:  # a flipped byte
+        b = bytearray(data)
+        b[int(rng.integers(len(b)))] ^= int(rng.integers(1, 256))
+        return bytes(b)
+    if kind == 6 and fields:  # a known field in the wrong wire type
+        number = fields[int(rng.integers(len(fields)))][0]
+        return data + tag(number, 2 if fields[0][1] != 2 else 0) + b"\x01\x01"
+    return b""  # every field at its default
+
+
+def _decode_both(messages: list[bytes], schema: str):
+    from joint_calib.collect.log_format.decode import CODECS, ChannelDecoder, ShapeError
+
+    buf = np.frombuffer(b"".join(messages) + b"\x00", dtype=np.uint8)
+    lens = np.array([len(m) for m in messages], dtype=np.int64)
+    starts = np.cumsum(lens) - lens
+    out = []
+    for vectorised in (True, False):
+        dec = ChannelDecoder(CODECS[schema], vectorised=vectorised)
+        try:
+            r = dec.decode(buf, starts, starts + lens)
+            out.append(("ok", r.keep, r.columns, dec.width, dec.constants))
+        except ShapeError as exc:
+            out.append(("refused", exc.row))
+    return out
+
+
+def _same(a: tuple, b: tuple) -> None:
+    assert a[0] == b[0], (a[0], b[0])
+    if a[0] == "refused":
+        assert a[1] == b[1]
+        return
+    np.testing.assert_array_equal(a[1], b[1])
+    assert a[3] == b[3]
+    assert a[2].keys() == b[2].keys()
+    for k in a[2]:
+        assert a[2][k].dtype == b[2][k].dtype and a[2][k].shape == b[2][k].shape, k
+        np.testing.assert_array_equal(a[2][k], b[2][k], err_msg=k)
+    assert (a[4] or {}).keys() == (b[4] or {}).keys()
+    for k in a[4] or {}:
+        np.testing.assert_array_equal(a[4][k], b[4][k])
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 150),
+    sensors=st.integers(0, 5),
+    unusual=st.sampled_from([0.0, 0.02, 0.3, 1.0]),
+)
+def test_vectorised_decoding_equals_protobufs_on_generated_messages(
+    seed: int, n: int, sensors: int, unusual: float
+) -> None:
+    """Canonical messages (all default values included), and others written in every way
+    protobuf accepts or rejects: another field order, unpacked repeated fields, unknown fields,
+    a field twice, cut short, a flipped byte, a wrong wire type, a sensor count of its own."""
+    rng = np.random.default_rng(seed)
+    for name, (_, messages) in _protobuf_reference(rng, n, sensors).items():
+        if name in ("magnetic", "sim_truth"):
+            for m in messages:
+                if rng.random() < unusual / 2:  # a reading with another sensor count
+                    for field in ("x", "status", "temperature_c", "injected", "field_true_mT"):
+                        if hasattr(m, field) and len(getattr(m, field)):
+                            del getattr(m, field)[-1]
+        payloads = [
+            _variant(m, rng) if rng.random() < unusual else m.SerializeToString() for m in messages
+        ]
+        fast, slow = _decode_both(payloads, messages[0].DESCRIPTOR.full_name)
+        _same(fast, slow)
+
+
+def _read_both(path: Path) -> None:
+    fast, slow = read_log(path), read_log(path, vectorised=False)
+    assert fast.streams.keys() == slow.streams.keys()
+    for topic, a in fast.streams.items():
+        b = slow.streams[topic]
+        np.testing.assert_array_equal(a.log_time_ns, b.log_time_ns)
+        np.testing.assert_array_equal(a.publish_time_ns, b.publish_time_ns)
+        assert a.columns.keys() == b.columns.keys(), topic
+        for key, col in a.columns.items():
+            assert col.dtype == b.columns[key].dtype and col.shape == b.columns[key].shape
+            np.testing.assert_array_equal(col, b.columns[key], err_msg=f"{path} {topic} {key}")
+    assert fast.metadata == slow.metadata and fast.recovery == slow.recovery
+
+
+@pytest.mark.parametrize("name", ["clean.mcap", "faulty.mcap", "truncated.mcap"])
+def test_sample_logs_read_the_same_on_both_paths(name: str) -> None:
+    _read_both(RECORDINGS / name)
+
+
+def test_imported_logs_read_the_same_on_both_paths(tmp_path: Path) -> None:
+    """A log from the text importer and one from the ROS-bag importer."""
+    from joint_calib.collect.importers import import_source
+    from tests.test_import_rosbag import make_truth, write_bag
+
+    rng = np.random.default_rng(4)
+    n = 300
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    field = rng.normal(0, 20, (n, 12))
+    lines = ["time q.x q.y q.z q.w x y z " + " ".join(["magnet.x magnet.y magnet.z"] * 4)]
+    for i in range(n):
+        lines.append(
+            " ".join(map(repr, [i * 0.01, *q[i].tolist(), 0.0, 0.0, 0.0, *field[i].tolist()]))
+        )
+    text = tmp_path / "robot.log"
+    text.write_text("\n".join(lines) + "\n")
+    import_source(text, tmp_path / "from-text.mcap")
+    bag = write_bag(tmp_path / "session.bag", make_truth(n=200), ros=1)
+    import_source(bag, tmp_path / "from-bag.mcap", joint_id=0)
+    for out in ("from-text.mcap", "from-bag.mcap"):
+        log = read_log(tmp_path / out)
+        assert log.recovery.intact and len(log.stream(TOPIC_MAGNETIC)) > 50
+        _read_both(tmp_path / out)
+
+
+# ---- damage: checked chunks, resynchronisation, and a report that says what was lost -------------
+
+
+def _clean() -> tuple[bytes, object]:
+    return (RECORDINGS / "clean.mcap").read_bytes(), read_log(RECORDINGS / "clean.mcap")
+
+
+def _chunks(data: bytes) -> list:
+    from tests.fuzz.mutators import records
+
+    return [r for r in records(data) if r.opcode == 0x06]
+
+
+def _is_subset(log, full) -> None:
+    """Every message read is the pristine one, values and all."""
+    for topic, s in log.streams.items():
+        ref = full.streams[topic]
+        idx = np.searchsorted(ref.log_time_ns, s.log_time_ns)
+        np.testing.assert_array_equal(ref.log_time_ns[idx], s.log_time_ns)
+        for key, col in s.columns.items():
+            want = ref.columns[key] if key in ("sensor_id", "serial") else ref.columns[key][idx]
+            np.testing.assert_array_equal(col, want, err_msg=f"{topic} {key}")
+
+
+def _same_log(log, full) -> None:
+    assert log.streams.keys() == full.streams.keys()
+    for topic, s in full.streams.items():
+        assert len(log.streams[topic]) == len(s), topic
+    _is_subset(log, full)
+
+
+def test_a_chunk_that_fails_its_crc_is_skipped_by_position_and_the_loss_counted(
+    tmp_path: Path,
+) -> None:
+    import zstandard
+    from mcap.stream_reader import CRCValidationError
+
+    data, full = _clean()
+    c = _chunks(data)[len(_chunks(data)) // 2]
+    bad = bytearray(data)
+    bad[c.offset + 9 + 60] ^= 0x10  # one bit of the compressed records
+    path = tmp_path / "bitrot.mcap"
+    path.write_bytes(bytes(bad))
+    log = read_log(path)
+    rec = log.recovery
+    assert rec.complete and not rec.intact and rec.bad_chunks == [c.offset]
+    lost = {t: len(s) - len(log.streams[t]) for t, s in full.streams.items()}
+    assert sum(lost.values()) > 0
+    assert rec.messages_lost == {t: n for t, n in lost.items() if n}  # exactly, per channel
+    assert f"at byte {c.offset}" in rec.describe() and "lost" in rec.describe()
+    _is_subset(log, full)
+    for topic, s in full.streams.items():  # the chunks after the bad one are read
+        assert log.streams[topic].log_time_ns[-1] == s.log_time_ns[-1]
+    # the mcap library's own reader, validating CRCs, refuses the same file outright
+    with open(path, "rb") as fh, pytest.raises((CRCValidationError, zstandard.ZstdError)):
+        for _ in make_reader(fh, validate_crcs=True).iter_messages():
+            pass
+
+
+def test_a_repeated_chunk_yields_no_message_twice(tmp_path: Path) -> None:
+    from tests.fuzz.mutators import _with_indexes
+
+    data, full = _clean()
+    a, b = _with_indexes(data, _chunks(data)[3])
+    path = tmp_path / "twice.mcap"
+    path.write_bytes(data[:b] + data[a:b] + data[b:])
+    log = read_log(path)
+    assert log.recovery.duplicate_chunks == [b]
+    assert "1 repeated chunk(s) ignored" in log.recovery.describe()
+    assert not log.recovery.messages_lost  # the summary was found where it moved to
+    _same_log(log, full)
+
+
+@pytest.mark.parametrize("damage", ["opcode", "length", "shorter length"])
+def test_a_chunk_with_a_damaged_header_is_still_read(tmp_path: Path, damage: str) -> None:
+    import struct
+
+    data, full = _clean()
+    c = _chunks(data)[5]
+    bad = bytearray(data)
+    if damage == "opcode":
+        bad[c.offset] = 0x46
+    else:
+        delta = 1000 if damage == "length" else -1000
+        struct.pack_into("<Q", bad, c.offset + 1, c.length + delta)
+    path = tmp_path / "header.mcap"
+    path.write_bytes(bytes(bad))
+    log = read_log(path)
+    assert not log.recovery.intact
+    assert f"the chunk at byte {c.offset} has a damaged" in " ".join(log.recovery.damage)
+    _same_log(log, full)  # nothing lost: the chunk's content passed its CRC
+
+
+def test_damage_mid_file_is_skipped_and_the_rest_read(tmp_path: Path) -> None:
+    data, full = _clean()
+    chunks = _chunks(data)
+    start = chunks[4].offset - 100
+    bad = bytearray(data)
+    bad[start : chunks[6].offset + 50] = bytes(chunks[6].offset + 50 - start)  # a lost run
+    path = tmp_path / "hole.mcap"
+    path.write_bytes(bytes(bad))
+    rec = read_log(path).recovery
+    log = read_log(path)
+    assert rec.complete and "truncated" not in rec.describe()
+    assert rec.bytes_skipped > 0 and rec.messages_lost
+    assert sum(rec.messages_lost.values()) == sum(
+        len(s) - len(log.streams[t]) for t, s in full.streams.items()
+    )
+    _is_subset(log, full)
+    assert log.stream(TOPIC_MAGNETIC).log_time_ns[-1] == full.stream(TOPIC_MAGNETIC).log_time_ns[-1]
+
+
+def test_damaged_metadata_is_reported_and_its_json_refused_in_one_line(tmp_path: Path) -> None:
+    data, full = _clean()
+    at = data.index(b'"magnetic": {')  # inside the rig's JSON metadata
+    digit = data.index(b'"rate_hz": ', at) + len(b'"rate_hz": ')
+    changed = bytearray(data)
+    changed[digit] = ord("9") if data[digit] != ord("9") else ord("8")
+    path = tmp_path / "digit.mcap"
+    path.write_bytes(bytes(changed))
+    log = read_log(path)
+    assert log.recovery.metadata_suspect and "data section fails its CRC" in log.recovery.describe()
+    broken = bytearray(data)
+    broken[at] = ord("}")
+    path.write_bytes(bytes(broken))
+    with pytest.raises(LogError, match="metadata rig.json is not valid JSON") as err:
+        _ = read_log(path).rig
+    assert "\n" not in str(err.value)
+
+
+def _foreign():
+    from tests.fuzz.mutators import foreign_logs
+
+    return foreign_logs()
+
+
+@pytest.mark.parametrize("foreign", _foreign(), ids=lambda m: m.detail)
+def test_foreign_mcaps_are_refused_naming_the_channel(tmp_path: Path, foreign) -> None:
+    path = tmp_path / "foreign.mcap"
+    path.write_bytes(foreign.data)
+    if not foreign.refuse:
+        log = read_log(path)
+        assert set(log.streams) == set(foreign.extra_topics)
+        assert all(not s.columns for s in log.streams.values())
+        return
+    with pytest.raises(LogError) as err:
+        read_log(path)
+    text = str(err.value)
+    assert "\n" not in text and "not a joint-calib log channel" in text
+    assert any(t in text for t in ("/magnetic", "/target", "/tracker/state")), text
+
+
+def test_an_unchunked_mcap_reads_like_a_chunked_one(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+    from mcap_protobuf.schema import register_schema
+
+    from joint_calib.collect.log_format import MagneticReading
+
+    rng = np.random.default_rng(5)
+    field = rng.normal(0, 20, (40, 3, 3)).astype(np.float32)
+    path = tmp_path / "flat.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh, use_chunking=False)
+        w.start()
+        cid = w.register_channel("/magnetic", "protobuf", register_schema(w, MagneticReading))
+        for i in range(40):
+            m = MagneticReading(sensor_id=[0, 1, 2], x=field[i, :, 0].tolist(),
+                                y=field[i, :, 1].tolist(), z=field[i, :, 2].tolist(),
+                                status=[0, 1, 0])  # fmt: skip
+            w.add_message(cid, T0 + i, m.SerializeToString(), T0 + i)
+        w.finish()
+    log = read_log(path)
+    assert log.recovery.intact
+    np.testing.assert_array_equal(log.stream(TOPIC_MAGNETIC)["field_mT"], field)
+    _read_both(path)

@@ -211,8 +211,9 @@ class McapBlockWriter:
         lo, hi = int(log_t.min()), int(log_t.max())
         st.message_start_time = lo if st.message_count == 0 else min(lo, st.message_start_time)
         st.message_end_time = max(hi, st.message_end_time)
-        ids, counts = np.unique(channel, return_counts=True)
-        for cid, c in zip(ids.tolist(), counts.tolist(), strict=True):
+        ids, first, counts = np.unique(channel, return_index=True, return_counts=True)
+        order = np.argsort(first)  # a channel's count is listed from its first message, as mcap
+        for cid, c in zip(ids[order].tolist(), counts[order].tolist(), strict=True):
             st.channel_message_counts[cid] += c
         st.message_count += len(channel)
 

@@ -52,7 +52,7 @@ def _fixed(msgs: list[Any], attr: str, width: int, dtype: Any, what: str) -> np.
             raise ShapeError(i, f"has {len(r)} {what}, expected {width}")
     return np.fromiter(
         itertools.chain.from_iterable(rows), dtype=dtype, count=width * len(rows)
-    ).reshape(-1, width)
+    ).reshape(len(rows), width)
 
 
 def _scalars(msgs: list[Any], attr: str, dtype: Any) -> np.ndarray:
