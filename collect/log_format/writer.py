@@ -17,10 +17,8 @@ from typing import Any, BinaryIO
 import numpy as np
 from foxglove_schemas_protobuf.Log_pb2 import Log as FoxgloveLog
 from mcap_protobuf.schema import register_schema
-from scipy.spatial.transform import Rotation
 
 from joint_calib.errors import LogError
-from joint_calib.rotations import relative_rotation
 
 from . import payloads
 from .batches import (
@@ -225,6 +223,10 @@ class LogWriter:
         self._add(TOPIC_TARGET, b.log_time_ns, b.publish_time_ns, rows)
 
     def _encode_trackers(self, b: TrackerBatch) -> None:
+        from scipy.spatial.transform import Rotation  # here: reading logs needs no scipy
+
+        from joint_calib.rotations import relative_rotation
+
         pos, quat = np.asarray(b.position_m, float), np.asarray(b.quat, float)
         rel_quat = relative_rotation(quat[:, 0], quat[:, 1]).reshape(-1, 4)
         # moving tracker's position in the base tracker's frame

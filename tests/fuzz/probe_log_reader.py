@@ -178,3 +178,50 @@ def check(item: tuple[int, str, mutators.Mutant]) -> Outcome:
 
 
 PROBE = Probe(name="log_reader", cases=cases, check=check, timeout_s=60.0)
+
+
+def crc_comparison(n: int = 200, seed: int = 0) -> str:
+    """Byte-flip mutants of the sample logs read by ``mcap``'s reader with CRC validation and by
+    ``read_log``: what each rejects or flags, and what ours returns against the pristine log."""
+    import io
+    from collections import Counter
+
+    from mcap.reader import make_reader
+
+    counts: Counter[str] = Counter()
+    with tempfile.TemporaryDirectory(prefix="fuzz-crc-") as tmp:
+        path = Path(tmp) / "flipped.mcap"
+        for case in range(n):
+            rng = np.random.default_rng([seed, case, 7])
+            name = SAMPLES[case % 2]  # the complete logs: their chunks all carry CRCs
+            data, full = pristine(name)
+            m = mutators.flip_bytes(data, rng)
+            try:
+                reader = make_reader(io.BytesIO(m.data), validate_crcs=True)
+                for _ in reader.iter_messages():
+                    pass
+                mcap_rejects = False
+            except Exception:  # noqa: BLE001 - any refusal counts
+                mcap_rejects = True
+            path.write_bytes(m.data)
+            try:
+                got = read_log(path)
+            except UserError:
+                counts["ours: one-line error"] += 1
+                counts["both refuse" if mcap_rejects else "only ours refuses"] += 1
+                continue
+            outcome = compare(got, full, m)
+            counts[f"ours: {outcome.kind}"] += 1
+            flagged = not got.recovery.intact
+            counts["mcap rejects the file"] += mcap_rejects
+            counts["ours flags damage"] += flagged
+            counts["ours skips a chunk by position"] += bool(got.recovery.bad_chunks)
+            counts["mcap rejects, ours says intact"] += mcap_rejects and not flagged
+    rows = [f"| {k} | {v} |" for k, v in sorted(counts.items())]
+    return "\n".join([f"| byte-flip mutants ({n}) | count |", "|---|---|", *rows])
+
+
+if __name__ == "__main__":
+    import sys
+
+    print(crc_comparison(int(sys.argv[1]) if len(sys.argv) > 1 else 200))
