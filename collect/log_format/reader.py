@@ -560,8 +560,8 @@ class _Reader:
                         f"decode as {sname}; skipped",
                     )
                 )
-            order = np.argsort(log_t, kind="stable")
-            if np.any(order != np.arange(order.size)):
+            if log_t.size > 1 and bool(np.any(log_t[1:] < log_t[:-1])):
+                order = np.argsort(log_t, kind="stable")
                 log_t, pub_t = log_t[order], pub_t[order]
                 columns = {
                     k: (v if k in CONSTANT_COLUMNS else v[order]) for k, v in columns.items()

@@ -746,8 +746,16 @@ def _from_template(mat: np.ndarray, slots: list[_Slot], layout: Layout) -> Decod
             d.values[spec.name] = _varint_columns(cols)
             d.present[spec.name] = np.ones(n, bool)
         elif spec.wire in (I64, I32):
-            raw = np.ascontiguousarray(cols).view("<u8" if s.body_len == 8 else "<u4")
-            d.values[spec.name] = raw.reshape(-1).astype(_U64)
+            # a strided view of the column through a one-field record type: one copy, not two
+            kind = np.dtype(
+                {
+                    "names": ["v"],
+                    "formats": ["<u8" if s.body_len == 8 else "<u4"],
+                    "offsets": [s.body_at],
+                    "itemsize": width,
+                }
+            )
+            d.values[spec.name] = mat.reshape(-1).view(kind)["v"].astype(_U64)
             d.present[spec.name] = np.ones(n, bool)
         elif spec.repeated and not spec.packed:
             st = row0 + s.body_at
