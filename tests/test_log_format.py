@@ -604,7 +604,7 @@ def _same(a: tuple, b: tuple) -> None:
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
-    n=st.integers(1, 150),
+    n=st.integers(1, 400),
     sensors=st.integers(0, 5),
     unusual=st.sampled_from([0.0, 0.02, 0.3, 1.0]),
 )

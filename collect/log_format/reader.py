@@ -30,9 +30,12 @@ from .scanner import (
     ChunkRecord,
     MissingCodec,
     Problem,
+    RecordError,
     Scanner,
     TopMessage,
     decompress,
+    parse_channel,
+    parse_schema,
 )
 from .schema import FORMAT_NAME, FORMAT_VERSION, TOPIC_SCHEMAS, schema_problem
 
@@ -504,17 +507,15 @@ class _Reader:
         return base + np.asarray(out, dtype=np.int64)
 
     def _inner_record(self, op: int, body: bytes) -> bool:
-        from . import scanner as sc
-
         try:
             if op == Opcode.SCHEMA:
-                s = sc._schema(body)
+                s = parse_schema(body)
                 self.schemas.setdefault(s.id, s)
                 return True
             if op == Opcode.CHANNEL:
-                self._add_channel(sc._channel(body))
+                self._add_channel(parse_channel(body))
                 return True
-        except sc._Bad:
+        except RecordError:
             return False
         return False
 

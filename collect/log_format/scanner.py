@@ -65,7 +65,7 @@ class MissingCodec(Exception):
     """The file needs a decompressor that is not installed."""
 
 
-class _Bad(Exception):
+class RecordError(Exception):
     """A record body that does not parse as the record it claims to be."""
 
 
@@ -78,7 +78,7 @@ class _Body:
 
     def take(self, n: int) -> bytes:
         if n < 0 or self.at + n > len(self.data):
-            raise _Bad
+            raise RecordError
         out = self.data[self.at : self.at + n]
         self.at += n
         return out
@@ -96,24 +96,24 @@ class _Body:
         try:
             return self.take(self.u32()).decode("utf-8")
         except UnicodeDecodeError:
-            raise _Bad from None
+            raise RecordError from None
 
     def strmap(self) -> dict[str, str]:
         n = self.u32()
         end = self.at + n
         if end > len(self.data):
-            raise _Bad
+            raise RecordError
         out: dict[str, str] = {}
         while self.at < end:
             k = self.text()
             out[k] = self.text()
         if self.at != end:
-            raise _Bad
+            raise RecordError
         return out
 
     def done(self) -> None:
         if self.at != len(self.data):
-            raise _Bad
+            raise RecordError
 
 
 @dataclass
@@ -233,7 +233,7 @@ class Scanner:
                 return "the summary fails its CRC"
         try:
             self.summary = _parse_summary(summary)
-        except _Bad:
+        except RecordError:
             return "the summary does not parse"
         return None
 
@@ -339,7 +339,7 @@ class Scanner:
         if own is not None:
             try:
                 return own(body)
-            except _Bad:
+            except RecordError:
                 pass
         # A damaged opcode, or a record type we do not know: read it as what its body is, if it
         # is one of the records that carry data (a chunk's content is still checked by its CRC).
@@ -352,7 +352,7 @@ class Scanner:
                 continue
             try:
                 item = parse(body)
-            except _Bad:
+            except RecordError:
                 continue
             self.problems.append(
                 Problem(
@@ -392,7 +392,7 @@ class Scanner:
             return None, 0
         try:
             item = _chunk(p, self._read(p + RECORD_HEADER, length))
-        except _Bad:
+        except RecordError:
             return None, 0
         item.note = "its length field was damaged"
         self.problems.append(
@@ -442,7 +442,7 @@ class Scanner:
                         _chunk(q, body)
                     else:
                         _PARSERS[op](body)
-                except _Bad:
+                except RecordError:
                     continue
                 return q
             p += max(n, 1)
@@ -483,17 +483,17 @@ def _header(body: bytes) -> _Header:
     return _Header()
 
 
-def _schema(body: bytes) -> Schema:
+def parse_schema(body: bytes) -> Schema:
     b = _Body(body)
     sid, name, enc = b.u16(), b.text(), b.text()
     data = b.take(b.u32())
     b.done()
     if sid == 0:
-        raise _Bad  # id 0 means "no schema" and is never a record
+        raise RecordError  # id 0 means "no schema" and is never a record
     return Schema(id=sid, name=name, encoding=enc, data=data)
 
 
-def _channel(body: bytes) -> Channel:
+def parse_channel(body: bytes) -> Channel:
     b = _Body(body)
     cid, sid, topic, enc = b.u16(), b.u16(), b.text(), b.text()
     meta = b.strmap()
@@ -503,16 +503,16 @@ def _channel(body: bytes) -> Channel:
 
 def _message(body: bytes) -> bytes:
     if len(body) < 22:
-        raise _Bad
+        raise RecordError
     return body
 
 
 def _message_index(body: bytes) -> _MessageIndex:
     if len(body) < 6:
-        raise _Bad
+        raise RecordError
     cid, n = struct.unpack_from("<HI", body)
     if n % 16 or len(body) != 6 + n:
-        raise _Bad
+        raise RecordError
     return _MessageIndex(cid, np.frombuffer(body, dtype="<u8", offset=6).reshape(-1, 2))
 
 
@@ -525,7 +525,7 @@ def _attachment(body: bytes) -> Attachment:
     crc = b.u32()
     b.done()
     if crc and zlib.crc32(body[:crc_at]) != crc:
-        raise _Bad
+        raise RecordError
     return Attachment(
         create_time=create_time, log_time=log_time, name=name, media_type=media, data=data
     )
@@ -551,7 +551,7 @@ def _chunk(p: int, body: bytes) -> ChunkRecord:
     start, end, size, crc = b.u64(), b.u64(), b.u64(), b.u32()
     comp = b.text()
     if len(comp) > 16:
-        raise _Bad
+        raise RecordError
     n = b.u64()
     data = b.take(n)
     b.done()
@@ -560,8 +560,8 @@ def _chunk(p: int, body: bytes) -> ChunkRecord:
 
 _PARSERS = {
     Opcode.HEADER: _header,
-    Opcode.SCHEMA: _schema,
-    Opcode.CHANNEL: _channel,
+    Opcode.SCHEMA: parse_schema,
+    Opcode.CHANNEL: parse_channel,
     Opcode.MESSAGE: _message,
     Opcode.MESSAGE_INDEX: _message_index,
     Opcode.ATTACHMENT: _attachment,
@@ -582,26 +582,26 @@ def _parse_summary(data: bytes) -> Summary:
     p = 0
     while p < len(data):
         if p + RECORD_HEADER > len(data):
-            raise _Bad
+            raise RecordError
         op, length = struct.unpack_from("<BQ", data, p)
         body = data[p + RECORD_HEADER : p + RECORD_HEADER + length]
         if len(body) != length:
-            raise _Bad
+            raise RecordError
         p += RECORD_HEADER + length
         if op == Opcode.SCHEMA:
-            s = _schema(body)
+            s = parse_schema(body)
             out.schemas[s.id] = s
         elif op == Opcode.CHANNEL:
-            c = _channel(body)
+            c = parse_channel(body)
             out.channels[c.id] = c
         elif op == Opcode.STATISTICS:
             stream = ReadDataStream(io.BytesIO(body))
             try:
                 out.statistics = Statistics.read(stream)
             except Exception:  # noqa: BLE001 - struct errors on a short body
-                raise _Bad from None
+                raise RecordError from None
             if stream.count != length:
-                raise _Bad
+                raise RecordError
     return out
 
 
