@@ -90,10 +90,22 @@ class Rows:
         b = int(starts[j]) if j < len(self) else self.nbytes
         return Rows(self.lengths[i:j], self.data[a:b])
 
+    def take(self, order: np.ndarray) -> Rows:
+        """The rows in another order."""
+        lengths = self.lengths[order]
+        return Rows(lengths, self.data[ragged_index(self.starts()[order], lengths)])
+
     def tolist(self) -> list[bytes]:
         starts = self.starts().tolist()
         raw = self.data.tobytes()
         return [raw[s : s + n] for s, n in zip(starts, self.lengths.tolist(), strict=True)]
+
+
+def concat_rows(parts: list[Rows]) -> Rows:
+    """The rows of every part, one part after the other."""
+    if len(parts) == 1:
+        return parts[0]
+    return Rows(np.concatenate([p.lengths for p in parts]), np.concatenate([p.data for p in parts]))
 
 
 def join(parts: list[Rows]) -> Rows:

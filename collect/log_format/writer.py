@@ -50,9 +50,9 @@ from .schema import (
     TRACKER_ROLES,
     TRACKING_RUNNING_OK,
 )
-from .wire import Rows
+from .wire import Rows, concat_rows
 
-MAX_QUEUED = 200_000  # messages queued before they are encoded even without a flush (memory)
+MAX_QUEUED = 50_000  # messages queued before they are encoded even without a flush (memory)
 
 _TRACKER_TOPICS = (
     TOPIC_TRACKER_BASE,
@@ -121,6 +121,7 @@ class LogWriter:
         self.message_counts: dict[str, int] = {}
         self._pending: dict[str, list[Any]] = {}
         self._pending_rows = 0
+        self._encoded: list[tuple[np.ndarray, np.ndarray, np.ndarray, Rows]] = []
         self._closed = False
         self.add_metadata("format", {"name": FORMAT_NAME, "version": FORMAT_VERSION})
 
@@ -137,7 +138,7 @@ class LogWriter:
 
     def _add(self, topic: str, log_time: np.ndarray, publish_time: np.ndarray, rows: Rows) -> None:
         cid = self._channel(topic)
-        self._writer.add_messages(np.full(len(rows), cid), log_time, publish_time, rows)
+        self._encoded.append((np.full(len(rows), cid), log_time, publish_time, rows))
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         self._writer.add_metadata(
@@ -207,10 +208,26 @@ class LogWriter:
         self._queue("events", _Event(int(t_ns), msg.SerializeToString()), (TOPIC_EVENTS,))
 
     def _drain(self) -> None:
-        """Encode every queued batch, kind by kind in the order the kinds first came."""
+        """Encode every queued batch (kind by kind, channels registered in the order the kinds
+        first came) and write them in order of log time, so a file cut anywhere holds every
+        channel up to about the same instant."""
         pending, self._pending, self._pending_rows = self._pending, {}, 0
+        self._encoded = []
         for kind, batches in pending.items():
             getattr(self, f"_encode_{kind}")(_concat(batches))
+        if not self._encoded:
+            return
+        channel = [np.asarray(e[0]) for e in self._encoded]
+        log_t = [np.asarray(e[1], dtype=np.int64) for e in self._encoded]
+        pub_t = [np.asarray(e[2], dtype=np.int64) for e in self._encoded]
+        rows = [e[3] for e in self._encoded]
+        log_time = np.concatenate(log_t)
+        order = np.argsort(log_time, kind="stable")
+        payloads = concat_rows(rows).take(order)
+        self._writer.add_messages(
+            np.concatenate(channel)[order], log_time[order], np.concatenate(pub_t)[order], payloads
+        )
+        self._encoded = []
 
     def _encode_magnetic(self, b: MagneticBatch) -> None:
         rows = payloads.magnetic(
@@ -247,11 +264,13 @@ class LogWriter:
             ),
         ]
         ids = np.array([self._channel(t) for t in _TRACKER_TOPICS])
-        self._writer.add_messages(
-            np.tile(ids, len(b)),
-            np.repeat(np.asarray(b.log_time_ns), 4),
-            np.repeat(np.asarray(pt), 4),
-            interleave(rows),
+        self._encoded.append(
+            (
+                np.tile(ids, len(b)),
+                np.repeat(np.asarray(b.log_time_ns), 4),
+                np.repeat(np.asarray(pt), 4),
+                interleave(rows),
+            )
         )
 
     def _encode_joint_orientation(self, b: JointOrientationBatch) -> None:
