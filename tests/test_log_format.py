@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections import Counter
@@ -849,3 +850,20 @@ def test_an_unchunked_mcap_reads_like_a_chunked_one(tmp_path: Path) -> None:
     assert log.recovery.intact
     np.testing.assert_array_equal(log.stream(TOPIC_MAGNETIC)["field_mT"], field)
     _read_both(path)
+
+
+def test_info_says_what_a_damaged_log_lost(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    from tests.helpers import cli
+
+    data, full = _clean()
+    c = _chunks(data)[2]
+    bad = bytearray(data)
+    bad[c.offset + 9 + 80] ^= 0x01
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(bad))
+    r = cli(capsys, "info", path)
+    assert r.code == 0
+    assert "DAMAGED" in r.out and f"damaged chunk(s) skipped (at byte {c.offset})" in r.out
+    j = cli(capsys, "info", path, "--json")
+    report = json.loads(j.out)["recovered"]
+    assert report["chunks_bad"] == 1 and sum(report["messages_lost"].values()) > 0

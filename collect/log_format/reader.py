@@ -194,7 +194,6 @@ class _Parts:
     publish_time: list[np.ndarray] = field(default_factory=list)
     columns: list[dict[str, np.ndarray]] = field(default_factory=list)
     undecodable: int = 0
-    fallback: int = 0
 
 
 class _Reader:
@@ -382,7 +381,6 @@ class _Reader:
                         path=self.path,
                     ) from None
                 cols, keep = res.columns, res.keep
-                parts.fallback += res.fallback
                 if not keep.all():
                     parts.undecodable += int((~keep).sum())
             lt, pt = log_t[sel], pub_t[sel]
