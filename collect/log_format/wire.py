@@ -757,6 +757,8 @@ def _from_template(mat: np.ndarray, slots: list[_Slot], layout: Layout) -> Decod
         if spec.wire == VARINT:
             d.values[spec.name] = _varint_columns(cols)
             d.present[spec.name] = np.ones(n, bool)
+            if s.body_len == 10:  # a 10th byte may only carry bit 63
+                d.bad |= cols[:, 9] > 1
         elif spec.wire in (I64, I32):
             # a strided view of the column through a one-field record type: one copy, not two
             kind = np.dtype(
