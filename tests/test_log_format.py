@@ -474,7 +474,7 @@ def test_payloads_are_the_bytes_protobuf_serialises(seed: int, n: int, sensors: 
     rng = np.random.default_rng(seed)
     for name, (rows, messages) in _protobuf_reference(rng, n, sensors).items():
         want = [m.SerializeToString() for m in messages]
-        assert rows.tolist() == want, name
+        assert rows.rows().tolist() == want, name
 
 
 # ---- the reader: the vectorised path equals protobuf's, message by message -----------------------

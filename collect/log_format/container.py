@@ -39,6 +39,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC
 
+from .encode import Masked, hstack
 from .wire import Rows, join
 
 # Message record: opcode, length, channel id, sequence, log time, publish time, then the payload.
@@ -54,13 +55,6 @@ MESSAGE_HEADER = np.dtype(
 )
 MESSAGE_HEADER_SIZE = MESSAGE_HEADER.itemsize  # 31: 9 bytes of record header, 22 of fields
 _INDEX_ENTRY = np.dtype([("t", "<u8"), ("off", "<u8")])
-
-
-def interleave(parts: list[Rows]) -> Rows:
-    """Rows ``a0, b0, c0, a1, b1, …`` from parts ``a, b, c`` of equal length."""
-    n = len(parts[0])
-    lengths = np.stack([p.lengths for p in parts], axis=1).reshape(-1)
-    return Rows(lengths, join(parts).data if n else np.zeros(0, np.uint8))
 
 
 class McapBlockWriter:
@@ -155,10 +149,10 @@ class McapBlockWriter:
         channel_ids: np.ndarray,
         log_time: np.ndarray,
         publish_time: np.ndarray,
-        payloads: Rows,
+        payloads: Rows | Masked,
     ) -> None:
-        """Append ``len(payloads)`` messages in this order (channel ids per message)."""
-        m = len(payloads)
+        """Append the messages in this order (channel ids per message)."""
+        m = payloads.n if isinstance(payloads, Masked) else len(payloads)
         if m == 0:
             return
         channel = np.broadcast_to(np.asarray(channel_ids, dtype=np.uint16), (m,))
@@ -166,12 +160,17 @@ class McapBlockWriter:
         pub_t = np.asarray(publish_time, dtype=np.int64).astype(np.uint64)
         head = np.empty(m, dtype=MESSAGE_HEADER)
         head["op"] = Opcode.MESSAGE
-        head["len"] = payloads.lengths + (MESSAGE_HEADER_SIZE - 9)
+        lengths = payloads.lengths() if isinstance(payloads, Masked) else payloads.lengths
+        head["len"] = lengths + (MESSAGE_HEADER_SIZE - 9)
         head["channel"] = channel
         head["seq"] = 0
         head["log"] = log_t
         head["pub"] = pub_t
-        records = join([Rows.fixed(head.view(np.uint8).reshape(m, -1)), payloads])
+        head_bytes = head.view(np.uint8).reshape(m, -1)
+        if isinstance(payloads, Masked):
+            records = hstack([Masked(head_bytes), payloads]).rows()
+        else:
+            records = join([Rows.fixed(head_bytes), payloads])
         self._statistics(channel, log_t)
         ends = np.cumsum(records.lengths)
         i = 0

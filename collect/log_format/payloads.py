@@ -11,19 +11,19 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .wire import (
-    LEN,
-    Rows,
+from .encode import (
+    Masked,
+    const,
     const_field,
-    join,
+    empty,
+    hstack,
     length_delimited,
     packed_fixed,
     packed_varint,
     scalar_fixed,
     scalar_varint,
-    tag,
-    varint_bytes,
 )
+from .wire import LEN, tag, varint_bytes
 
 _NS = 1_000_000_000
 
@@ -32,11 +32,11 @@ def _rows(arr: np.ndarray, n: int, width: int, dtype: str) -> np.ndarray:
     return np.asarray(arr, dtype=dtype).reshape(n, width)
 
 
-def timestamp(number: int, t_ns: np.ndarray) -> Rows:
+def timestamp(number: int, t_ns: np.ndarray) -> Masked:
     """A google.protobuf.Timestamp field (always present: the writer sets it)."""
     t = np.asarray(t_ns, dtype=np.int64)
     sec, nanos = np.floor_divide(t, _NS), np.mod(t, _NS)
-    body = join([scalar_varint(1, sec, "int64"), scalar_varint(2, nanos, "int32")])
+    body = hstack([scalar_varint(1, sec, "int64"), scalar_varint(2, nanos, "int32")])
     return length_delimited(number, body)
 
 
@@ -47,12 +47,12 @@ def magnetic(
     status: np.ndarray,
     temperature_c: np.ndarray,
     frame_counter: np.ndarray,
-) -> Rows:
+) -> Masked:
     """jointcalib.MagneticReading."""
     n, s = np.asarray(status).shape
     f = np.asarray(field_mT, dtype=np.float32).reshape(n, s, 3)
     ids = np.broadcast_to(np.asarray(list(sensor_ids), dtype=np.uint32), (n, s))
-    return join(
+    return hstack(
         [
             scalar_varint(1, np.full(n, joint_id, dtype=np.uint32), "uint32"),
             packed_varint(2, ids, "uint32"),
@@ -66,7 +66,7 @@ def magnetic(
     )
 
 
-def joint_states(t_ns: np.ndarray, names: Sequence[str], q: np.ndarray) -> Rows:
+def joint_states(t_ns: np.ndarray, names: Sequence[str], q: np.ndarray) -> Masked:
     """foxglove.JointStates: a timestamp and one JointState (name, position) per joint."""
     n, k = np.asarray(q).shape
     per_joint = []
@@ -75,24 +75,24 @@ def joint_states(t_ns: np.ndarray, names: Sequence[str], q: np.ndarray) -> Rows:
         parts = [scalar_fixed(2, np.asarray(q, dtype=np.float64)[:, j], "<f8", always=True)]
         if name:
             parts.insert(0, const_field(n, 1, name.encode()))
-        per_joint.append(length_delimited(2, join(parts)))
-    joints = join(per_joint) if per_joint else Rows.empty(n)
-    return join([timestamp(1, t_ns), joints])
+        per_joint.append(length_delimited(2, hstack(parts)))
+    joints = hstack(per_joint) if per_joint else empty(n)
+    return hstack([timestamp(1, t_ns), joints])
 
 
-def poses(frame: str, t_ns: np.ndarray, position: np.ndarray, quat: np.ndarray) -> Rows:
+def poses(frame: str, t_ns: np.ndarray, position: np.ndarray, quat: np.ndarray) -> Masked:
     """foxglove.PoseInFrame."""
     p = np.asarray(position, dtype=np.float64)
     o = np.asarray(quat, dtype=np.float64)
     n = p.shape[0]
-    pos = join([scalar_fixed(k + 1, p[:, k], "<f8") for k in range(3)])
-    ori = join([scalar_fixed(k + 1, o[:, k], "<f8") for k in range(4)])
-    pose = join([length_delimited(1, pos), length_delimited(2, ori)])
+    pos = hstack([scalar_fixed(k + 1, p[:, k], "<f8") for k in range(3)])
+    ori = hstack([scalar_fixed(k + 1, o[:, k], "<f8") for k in range(4)])
+    pose = hstack([length_delimited(1, pos), length_delimited(2, ori)])
     parts = [timestamp(1, t_ns)]
     if frame:
         parts.append(const_field(n, 2, frame.encode()))
     parts.append(length_delimited(3, pose))
-    return join(parts)
+    return hstack(parts)
 
 
 def _repeated_strings(number: int, values: Sequence[str]) -> bytes:
@@ -106,14 +106,14 @@ def tracker_state(
     connected: np.ndarray,
     tracking_result: np.ndarray,
     relative_valid: np.ndarray,
-) -> Rows:
+) -> Masked:
     """jointcalib.TrackerState."""
     pv = np.asarray(pose_valid, dtype=bool)
     n, k = pv.shape
     strings = _repeated_strings(1, roles) + _repeated_strings(2, serials)
-    return join(
+    return hstack(
         [
-            Rows.const(n, strings),
+            const(n, strings),
             packed_varint(3, pv, "bool"),
             packed_varint(4, np.asarray(connected, dtype=bool).reshape(n, k), "bool"),
             packed_varint(5, np.asarray(tracking_result).astype(np.int32).reshape(n, k), "int32"),
@@ -122,10 +122,10 @@ def tracker_state(
     )
 
 
-def joint_orientation(q: np.ndarray, quat: np.ndarray, valid: np.ndarray) -> Rows:
+def joint_orientation(q: np.ndarray, quat: np.ndarray, valid: np.ndarray) -> Masked:
     """jointcalib.JointOrientation."""
     q = np.asarray(q, dtype=np.float64)
-    return join(
+    return hstack(
         [
             packed_fixed(1, q, "<f8"),
             packed_fixed(2, np.asarray(quat, dtype=np.float64).reshape(len(q), -1), "<f8"),
@@ -141,11 +141,11 @@ def sim_truth(
     injected: np.ndarray,
     field_true_mT: np.ndarray,
     temperature_c: np.ndarray,
-) -> Rows:
+) -> Masked:
     """jointcalib.SimTruth."""
     n = len(true_time_ns)
     inj = np.asarray(injected).reshape(n, -1)
-    return join(
+    return hstack(
         [
             scalar_varint(1, np.asarray(true_time_ns, dtype=np.int64), "int64"),
             packed_fixed(2, np.asarray(q, dtype=np.float64).reshape(n, -1), "<f8"),
@@ -159,10 +159,10 @@ def sim_truth(
 
 def sim_tracker_truth(
     true_time_ns: np.ndarray, q: np.ndarray, relative_quat: np.ndarray, injected: np.ndarray
-) -> Rows:
+) -> Masked:
     """jointcalib.SimTrackerTruth."""
     n = len(true_time_ns)
-    return join(
+    return hstack(
         [
             scalar_varint(1, np.asarray(true_time_ns, dtype=np.int64), "int64"),
             packed_fixed(2, np.asarray(q, dtype=np.float64).reshape(n, -1), "<f8"),

@@ -101,13 +101,6 @@ class Rows:
         return [raw[s : s + n] for s, n in zip(starts, self.lengths.tolist(), strict=True)]
 
 
-def concat_rows(parts: list[Rows]) -> Rows:
-    """The rows of every part, one part after the other."""
-    if len(parts) == 1:
-        return parts[0]
-    return Rows(np.concatenate([p.lengths for p in parts]), np.concatenate([p.data for p in parts]))
-
-
 def join(parts: list[Rows]) -> Rows:
     """Row ``i`` of the result is row ``i`` of every part, concatenated in order."""
     n = len(parts[0])
@@ -129,30 +122,7 @@ def join(parts: list[Rows]) -> Rows:
     return Rows(total, out)
 
 
-def group(rows: Rows, counts: np.ndarray) -> Rows:
-    """Consecutive rows merged: the first ``counts[0]`` rows become row 0, and so on."""
-    ends = np.cumsum(np.asarray(counts, dtype=_I64))
-    edges = np.concatenate(([0], np.cumsum(rows.lengths)))
-    return Rows(edges[ends] - edges[ends - np.asarray(counts, dtype=_I64)], rows.data)
-
-
-# ---- encoding ---------------------------------------------------------------------------------
-
-
-def varints(values: np.ndarray) -> Rows:
-    """Each value (read as uint64) as a base-128 varint."""
-    v = np.asarray(values).astype(_U64, copy=False).reshape(-1)
-    if v.size == 0 or int(v.max()) < 0x80:
-        return Rows(np.ones(v.size, dtype=_I64), v.astype(_U8))
-    nbytes = np.ones(v.size, dtype=_I64)
-    for k in range(1, 10):
-        nbytes += v >= (np.uint64(1) << np.uint64(7 * k))
-    shifts = np.arange(10, dtype=_U64) * np.uint64(7)
-    groups = ((v[:, None] >> shifts) & np.uint64(0x7F)).astype(_U8)
-    more = np.arange(10) < (nbytes[:, None] - 1)
-    groups[more] |= 0x80
-    keep = np.arange(10) < nbytes[:, None]
-    return Rows(nbytes, groups[keep])
+# ---- encoding (one value; whole messages at once are in .encode) ---------------------------
 
 
 @functools.lru_cache(maxsize=4096)
@@ -171,85 +141,6 @@ def varint_bytes(value: int) -> bytes:
 
 def tag(number: int, wire_type: int) -> bytes:
     return varint_bytes(number << 3 | wire_type)
-
-
-def as_varint_u64(values: np.ndarray, kind: str) -> np.ndarray:
-    """The uint64 a field's values are written as (negative ints sign-extended to 64 bits)."""
-    a = np.asarray(values)
-    if kind in ("int32", "int64", "enum"):
-        return a.astype(_I64).view(_U64)
-    if kind == "bool":
-        return a.astype(bool).astype(_U64)
-    return a.astype(_U64)
-
-
-def _omit(rows_present: np.ndarray, content: Rows) -> Rows:
-    if bool(rows_present.all()):
-        return content
-    starts = content.starts()
-    keep = ragged_index(starts[rows_present], content.lengths[rows_present])
-    return Rows(np.where(rows_present, content.lengths, 0), content.data[keep])
-
-
-def scalar_varint(number: int, values: np.ndarray, kind: str) -> Rows:
-    """A singular varint field (left out where the value is 0)."""
-    v = as_varint_u64(values, kind)
-    t = np.frombuffer(tag(number, VARINT), dtype=_U8)
-    body = varints(v)
-    rows = join([Rows.const(len(v), t.tobytes()), body])
-    return _omit(v != 0, rows)
-
-
-def scalar_fixed(number: int, values: np.ndarray, dtype: str, *, always: bool = False) -> Rows:
-    """A singular float/double field, left out where all its bits are zero (as +0.0 is) unless
-    the field has explicit presence (``optional``, ``always``) and is set."""
-    a = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
-    size = a.dtype.itemsize
-    wt = I64 if size == 8 else I32
-    t = np.frombuffer(tag(number, wt), dtype=_U8)
-    mat = np.empty((a.size, t.size + size), dtype=_U8)
-    mat[:, : t.size] = t
-    mat[:, t.size :] = a.view(_U8).reshape(-1, size)
-    if always:
-        return Rows.fixed(mat)
-    present = a.view(np.uint64 if size == 8 else np.uint32) != 0
-    return _omit(present, Rows.fixed(mat))
-
-
-def packed_fixed(number: int, mat: np.ndarray, dtype: str) -> Rows:
-    """A packed repeated float/double field, ``W`` values per message (left out if W == 0)."""
-    a = np.ascontiguousarray(mat, dtype=dtype)
-    n, w = a.shape
-    if w == 0:
-        return Rows.empty(n)
-    head = np.frombuffer(tag(number, LEN) + varint_bytes(w * a.dtype.itemsize), dtype=_U8)
-    out = np.empty((n, head.size + w * a.dtype.itemsize), dtype=_U8)
-    out[:, : head.size] = head
-    out[:, head.size :] = a.view(_U8).reshape(n, -1)
-    return Rows.fixed(out)
-
-
-def packed_varint(number: int, mat: np.ndarray, kind: str) -> Rows:
-    """A packed repeated varint field, ``W`` values per message (left out if W == 0)."""
-    a = np.asarray(mat)
-    n, w = a.shape
-    if w == 0:
-        return Rows.empty(n)
-    body = group(varints(as_varint_u64(a, kind)), np.full(n, w))
-    return length_delimited(number, body)
-
-
-def length_delimited(number: int, content: Rows, *, omit_empty: bool = False) -> Rows:
-    """A LEN field around each row (a sub-message, string or packed body)."""
-    n = len(content)
-    t = Rows.const(n, tag(number, LEN))
-    rows = join([t, varints(content.lengths), content])
-    return _omit(content.lengths > 0, rows) if omit_empty else rows
-
-
-def const_field(n: int, number: int, value: bytes) -> Rows:
-    """The same LEN field in every message (a frame name, a joint name)."""
-    return Rows.const(n, tag(number, LEN) + varint_bytes(len(value)) + value)
 
 
 # ---- decoding ---------------------------------------------------------------------------------

@@ -29,7 +29,8 @@ from .batches import (
     TargetBatch,
     TrackerBatch,
 )
-from .container import McapBlockWriter, interleave
+from .container import McapBlockWriter
+from .encode import Masked, interleave, vstack
 from .schema import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -50,7 +51,6 @@ from .schema import (
     TRACKER_ROLES,
     TRACKING_RUNNING_OK,
 )
-from .wire import Rows, concat_rows
 
 MAX_QUEUED = 50_000  # messages queued before they are encoded even without a flush (memory)
 
@@ -121,7 +121,7 @@ class LogWriter:
         self.message_counts: dict[str, int] = {}
         self._pending: dict[str, list[Any]] = {}
         self._pending_rows = 0
-        self._encoded: list[tuple[np.ndarray, np.ndarray, np.ndarray, Rows]] = []
+        self._encoded: list[tuple[np.ndarray, np.ndarray, np.ndarray, Masked]] = []
         self._closed = False
         self.add_metadata("format", {"name": FORMAT_NAME, "version": FORMAT_VERSION})
 
@@ -136,9 +136,11 @@ class LogWriter:
             self._channels[topic] = cid
         return cid
 
-    def _add(self, topic: str, log_time: np.ndarray, publish_time: np.ndarray, rows: Rows) -> None:
+    def _add(
+        self, topic: str, log_time: np.ndarray, publish_time: np.ndarray, rows: Masked
+    ) -> None:
         cid = self._channel(topic)
-        self._encoded.append((np.full(len(rows), cid), log_time, publish_time, rows))
+        self._encoded.append((np.full(rows.n, cid), log_time, publish_time, rows))
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         self._writer.add_metadata(
@@ -223,7 +225,7 @@ class LogWriter:
         rows = [e[3] for e in self._encoded]
         log_time = np.concatenate(log_t)
         order = np.argsort(log_time, kind="stable")
-        payloads = concat_rows(rows).take(order)
+        payloads = vstack(rows).take(order)
         self._writer.add_messages(
             np.concatenate(channel)[order], log_time[order], np.concatenate(pub_t)[order], payloads
         )
@@ -288,10 +290,13 @@ class LogWriter:
         self._add(TOPIC_SIM_TRACKER_TRUTH, b.log_time_ns, b.publish_time_ns, rows)
 
     def _encode_events(self, b: _Event) -> None:
-        data = b.payloads
-        lengths = np.array([len(d) for d in data], dtype=np.int64)
-        rows = Rows(lengths, np.frombuffer(b"".join(data), dtype=np.uint8))
-        self._add(TOPIC_EVENTS, b.log_time_ns, b.log_time_ns, rows)
+        width = max(len(d) for d in b.payloads)
+        mat = np.zeros((len(b.payloads), width), dtype=np.uint8)
+        mask = np.zeros(mat.shape, dtype=bool)
+        for i, d in enumerate(b.payloads):  # events are few: one row each
+            mat[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
+            mask[i, : len(d)] = True
+        self._add(TOPIC_EVENTS, b.log_time_ns, b.log_time_ns, Masked(mat, mask))
 
     # -- durability
     def maybe_flush(self) -> None:
