@@ -867,3 +867,114 @@ def test_info_says_what_a_damaged_log_lost(tmp_path: Path, capsys: pytest.Captur
     j = cli(capsys, "info", path, "--json")
     report = json.loads(j.out)["recovered"]
     assert report["chunks_bad"] == 1 and sum(report["messages_lost"].values()) > 0
+
+
+def test_log_writer_writes_what_protobuf_and_mcaps_writer_would(tmp_path: Path) -> None:
+    """The whole write path against the reference: each message serialised by protobuf and
+    handed to mcap's writer one by one, in the order the log writer promises (the kinds as they
+    came, the tracker channels poll by poll, then all of a flush by log time)."""
+    import io
+
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    from foxglove_schemas_protobuf.Log_pb2 import Log as FoxgloveLog
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+    from mcap.writer import CompressionType, Writer
+    from mcap_protobuf.schema import register_schema
+
+    from joint_calib import __version__
+    from joint_calib.collect.log_format import (
+        FORMAT_NAME,
+        FORMAT_VERSION,
+        PROFILE,
+        TOPIC_EVENTS,
+        TOPIC_SCHEMAS,
+        TOPIC_TRACKER_BASE,
+        TOPIC_TRACKER_MOVING,
+        MagneticReading,
+        TrackerState,
+    )
+    from joint_calib.rotations import relative_rotation
+
+    rng = np.random.default_rng(9)
+    mag, trk, tgt = _batches(rng, 400, 4)
+    path = tmp_path / "ours.mcap"
+    with LogWriter(
+        path, sensor_ids=range(4), tracker_serials=("A", "B"), flush_interval_s=1e9
+    ) as w:
+        w.write_targets(tgt)
+        w.write_trackers(trk)
+        w.write_magnetic(mag)
+        w.write_event(T0 + 5, "hello", level="WARNING")
+
+    def stamp(m, t):
+        m.timestamp.seconds, m.timestamp.nanos = int(t // 10**9), int(t % 10**9)
+
+    def pose(frame, t, p, q):
+        m = PoseInFrame(frame_id=frame)
+        stamp(m, t)
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = p
+        o = m.pose.orientation
+        o.x, o.y, o.z, o.w = q
+        return m.SerializeToString()
+
+    rel_q = relative_rotation(trk.quat[:, 0], trk.quat[:, 1])
+    rel_p = (
+        Rotation.from_quat(trk.quat[:, 0]).inv().apply(trk.position_m[:, 1] - trk.position_m[:, 0])
+    )
+    ok = trk.pose_valid & (trk.tracking_result == 200)
+    messages: list[tuple[int, str, bytes]] = []
+    for i in range(len(tgt)):
+        m = JointStates()
+        stamp(m, tgt.publish_time_ns[i])
+        for k, v in enumerate(tgt.q[i].tolist()):
+            m.joints.add(name=f"axis{k}", position=v)
+        messages.append((int(tgt.log_time_ns[i]), TOPIC_TARGET, m.SerializeToString()))
+    for i in range(len(trk)):
+        lt, pt = int(trk.log_time_ns[i]), int(trk.publish_time_ns[i])
+        pos, quat = trk.position_m[i].tolist(), trk.quat[i].tolist()
+        messages += [
+            (lt, TOPIC_TRACKER_BASE, pose("tracking_world", pt, pos[0], quat[0])),
+            (lt, TOPIC_TRACKER_MOVING, pose("tracking_world", pt, pos[1], quat[1])),
+            (lt, TOPIC_TRACKER_RELATIVE, pose("tracker_base", pt, rel_p[i].tolist(),
+                                              rel_q[i].tolist())),
+            (lt, TOPIC_TRACKER_STATE, TrackerState(
+                role=("base", "moving"), serial=("A", "B"), pose_valid=trk.pose_valid[i].tolist(),
+                connected=trk.connected[i].tolist(),
+                tracking_result=trk.tracking_result[i].tolist(),
+                relative_valid=bool(ok[i].all())).SerializeToString()),
+        ]  # fmt: skip
+    for i in range(len(mag)):
+        m = MagneticReading(
+            joint_id=0, sensor_id=[0, 1, 2, 3], x=mag.field_mT[i, :, 0].tolist(),
+            y=mag.field_mT[i, :, 1].tolist(), z=mag.field_mT[i, :, 2].tolist(),
+            status=mag.status[i].tolist(), temperature_c=mag.temperature_c[i].tolist(),
+            frame_counter=mag.frame_counter[i].tolist(),
+        )  # fmt: skip
+        messages.append((int(mag.log_time_ns[i]), TOPIC_MAGNETIC, m.SerializeToString()))
+    ev = FoxgloveLog(level=3, message="hello", name="joint-calib")
+    stamp(ev, T0 + 5)
+    messages.append((T0 + 5, TOPIC_EVENTS, ev.SerializeToString()))
+    publish = {TOPIC_TARGET: tgt.publish_time_ns, TOPIC_MAGNETIC: mag.publish_time_ns}
+
+    ref = io.BytesIO()
+    mw = Writer(ref, chunk_size=256 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
+    mw.start(profile=PROFILE, library=f"joint-calib/{__version__}")
+    mw.add_metadata("format", {"name": FORMAT_NAME, "version": FORMAT_VERSION})
+    ids = {}
+    for topic in (TOPIC_TARGET, TOPIC_TRACKER_BASE, TOPIC_TRACKER_MOVING, TOPIC_TRACKER_RELATIVE,
+                  TOPIC_TRACKER_STATE, TOPIC_MAGNETIC, TOPIC_EVENTS):  # fmt: skip
+        ids[topic] = mw.register_channel(
+            topic, "protobuf", register_schema(mw, TOPIC_SCHEMAS[topic])
+        )
+    index = {TOPIC_TARGET: 0, TOPIC_MAGNETIC: 0}
+    for lt, topic, data in sorted(messages, key=lambda m: m[0]):  # stable: ties keep their order
+        if topic in publish:
+            pt = int(publish[topic][index[topic]])
+            index[topic] += 1
+        elif topic == TOPIC_EVENTS:
+            pt = lt
+        else:
+            pt = int(trk.publish_time_ns[np.searchsorted(trk.log_time_ns, lt)])
+        mw.add_message(ids[topic], lt, data, pt)
+    mw.finish()
+    assert path.read_bytes() == ref.getvalue()
