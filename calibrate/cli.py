@@ -72,8 +72,10 @@ def _print_log_summary(s: dict) -> None:
             f"[yellow]recovered {r['messages']} messages from {100 * r['fraction']:.1f} % of the "
             f"file: {r['report']}[/yellow]"
         )
-        for line in r["damage"][1:]:
-            console.print(f"[yellow]  also: {line}[/yellow]")
+        for line in r["damage"][:10]:
+            console.print(f"[yellow]  - {line}[/yellow]")
+        if len(r["damage"]) > 10:
+            console.print(f"[yellow]  … and {len(r['damage']) - 10} more (see --json)[/yellow]")
     sess = s.get("session") or {}
     if sess:
         console.print(
