@@ -978,3 +978,19 @@ def test_log_writer_writes_what_protobuf_and_mcaps_writer_would(tmp_path: Path) 
         mw.add_message(ids[topic], lt, data, pt)
     mw.finish()
     assert path.read_bytes() == ref.getvalue()
+
+
+def test_a_missing_chunk_is_named_from_the_summarys_index(tmp_path: Path) -> None:
+    from tests.fuzz.mutators import _with_indexes
+
+    data, full = _clean()
+    c = _chunks(data)[7]
+    a, b = _with_indexes(data, c)
+    path = tmp_path / "gone.mcap"
+    path.write_bytes(data[:a] + data[b:])
+    log = read_log(path)
+    rec = log.recovery
+    assert any(f"the first at byte {c.offset}" in line for line in rec.damage), rec.damage
+    lost = {t: len(s) - len(log.streams[t]) for t, s in full.streams.items()}
+    assert rec.messages_lost == {t: n for t, n in lost.items() if n} and rec.messages_lost
+    _is_subset(log, full)

@@ -215,6 +215,8 @@ class _Reader:
         self.chunks_read = 0
         self.orphans: dict[int, int] = {}  # messages on a channel id never defined
         self.read_counts: dict[int, int] = {}  # messages decoded per channel
+        self.found_chunks: set[tuple[int, int, int, int]] = set()  # every chunk met, good or not
+        self.found_offsets: set[int] = set()
         self._buf = np.empty(0, dtype=np.uint8)
         if self.scanner.summary is not None:
             for s in self.scanner.summary.schemas.values():
@@ -291,6 +293,9 @@ class _Reader:
     def _open_chunk(self, chunk: ChunkRecord) -> bytes | None:
         """The chunk's records if it is whole and new; else None, with the reason noted."""
         lost = chunk.messages_indexed() or None
+        self.found_chunks.add((chunk.start_time, chunk.end_time, chunk.uncompressed_size,
+                               len(chunk.data)))  # fmt: skip
+        self.found_offsets.add(chunk.offset)
         try:
             data = decompress(chunk, MAX_CHUNK_BYTES)
         except MissingCodec as exc:
@@ -664,6 +669,20 @@ def _recovery(reader: _Reader, size: int) -> Recovery:
     if reader.orphans:
         n = sum(reader.orphans.values())
         lines.append(f"{n} messages on channels the file never defines skipped")
+    if sc.summary is not None and sc.summary.chunks:
+        # by content; by position too where the data section kept its length (a chunk whose
+        # header fields were damaged still sits where the index says)
+        offsets = reader.found_offsets if sc.summary_moved is None else set()
+        missing = [
+            c
+            for c in sc.summary.chunks
+            if c.key() not in reader.found_chunks and c.offset not in offsets
+        ]
+        if missing:
+            lines.append(
+                f"{len(missing)} chunk(s) the summary's index lists are not in the file (the "
+                f"first at byte {missing[0].offset}, {missing[0].length} bytes)"
+            )
     if sc.summary_moved is not None:
         was, now = sc.summary_moved
         lines.append(

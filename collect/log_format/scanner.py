@@ -24,6 +24,7 @@ can say exactly how many messages of each channel were lost.
 
 from __future__ import annotations
 
+import bisect
 import io
 import struct
 import zlib
@@ -159,10 +160,26 @@ class Problem:
 
 
 @dataclass
+class IndexedChunk:
+    """A chunk as the summary's chunk index lists it."""
+
+    offset: int
+    length: int
+    start_time: int
+    end_time: int
+    compressed_size: int
+    uncompressed_size: int
+
+    def key(self) -> tuple[int, int, int, int]:
+        return (self.start_time, self.end_time, self.uncompressed_size, self.compressed_size)
+
+
+@dataclass
 class Summary:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     statistics: Statistics | None = None
+    chunks: list[IndexedChunk] = field(default_factory=list)  # in file order
 
 
 @dataclass
@@ -416,25 +433,62 @@ class Scanner:
 
     def _resync(self, start: int, limit: int) -> int | None:
         """The first offset ≥ ``start`` where a whole record parses and is followed by another
-        (or by the end of the data section)."""
+        (or by the end of the data section). The summary's chunk index, when there is one, says
+        where the next chunk should start: the search goes no further than that, and takes the
+        chunk there if it is whole."""
+        known = self._next_indexed_chunk(start)
+        if known is not None and known < limit:
+            q = self._search(start, known)
+            if q is not None:
+                return q
+            if self._whole_chunk_at(known, limit):
+                return known
+            start = known + 1
+        return self._search(start, limit)
+
+    def _next_indexed_chunk(self, start: int) -> int | None:
+        if self.summary is None or not self.summary.chunks:
+            return None
+        offsets = [c.offset for c in self.summary.chunks]
+        k = bisect.bisect_left(offsets, start)
+        return offsets[k] if k < len(offsets) else None
+
+    def _whole_chunk_at(self, q: int, limit: int) -> bool:
+        head = self._read(q, RECORD_HEADER)
+        if len(head) < RECORD_HEADER:
+            return False
+        op, length = struct.unpack("<BQ", head)
+        end = q + RECORD_HEADER + length
+        if op != Opcode.CHUNK or end > limit or not self._plausible_next(end, limit):
+            return False
+        try:
+            _chunk(q, self._read(q + RECORD_HEADER, length))
+        except RecordError:
+            return False
+        return True
+
+    def _search(self, start: int, limit: int) -> int | None:
+        """The byte search behind :meth:`_resync`, over ``[start, limit)``; a record found
+        must fit before the data section's end, not before ``limit``."""
+        end_of_data = self.limit
         p = start
-        while p < limit - RECORD_HEADER + 1:
-            window = self._read(p, min(_SEARCH_WINDOW + RECORD_HEADER, limit - p))
+        while p < limit:
+            window = self._read(p, min(_SEARCH_WINDOW, limit - p) + RECORD_HEADER)
             buf = np.frombuffer(window, dtype=np.uint8)
-            n = buf.size - RECORD_HEADER + 1
+            n = min(buf.size - RECORD_HEADER + 1, limit - p)
             if n <= 0:
                 break
             ops = buf[:n]
             cand = np.flatnonzero(np.isin(ops, np.array(sorted(_DATA_OPCODES), dtype=np.uint8)))
             if cand.size:
                 lens = buf[cand[:, None] + 1 + np.arange(8)].copy().view("<u8").reshape(-1)
-                room = (limit - (p + cand + RECORD_HEADER)).astype(np.uint64)
+                room = (end_of_data - (p + cand + RECORD_HEADER)).clip(0).astype(np.uint64)
                 cand = cand[lens <= room]
             for c in cand.tolist():
                 q = p + c
                 op, length = struct.unpack("<BQ", self._read(q, RECORD_HEADER))
                 end = q + RECORD_HEADER + length
-                if not self._plausible_next(end, limit):
+                if not self._plausible_next(end, end_of_data):
                     continue
                 body = self._read(q + RECORD_HEADER, length)
                 try:
@@ -602,7 +656,21 @@ def _parse_summary(data: bytes) -> Summary:
                 raise RecordError from None
             if stream.count != length:
                 raise RecordError
+        elif op == Opcode.CHUNK_INDEX:
+            out.chunks.append(_chunk_index(body))
+    out.chunks.sort(key=lambda c: c.offset)
     return out
+
+
+def _chunk_index(body: bytes) -> IndexedChunk:
+    b = _Body(body)
+    start, end, offset, length = b.u64(), b.u64(), b.u64(), b.u64()
+    b.take(b.u32())  # message index offsets per channel
+    b.u64()  # message index length
+    b.text()  # compression
+    compressed, uncompressed = b.u64(), b.u64()
+    b.done()
+    return IndexedChunk(offset, length, start, end, compressed, uncompressed)
 
 
 def decompress(chunk: ChunkRecord, limit: int) -> bytes:
