@@ -40,7 +40,7 @@ from .scanner import (
 from .schema import FORMAT_NAME, FORMAT_VERSION, TOPIC_SCHEMAS, schema_problem
 
 GROUP_BYTES = 16 << 20  # uncompressed bytes decoded together: large enough for numpy to pay off
-MAX_CHUNK_BYTES = 1 << 30  # a chunk claiming more is damaged (ours hold 256 KiB)
+MAX_CHUNK_BYTES = 256 << 20  # a chunk claiming more is damaged (ours hold 256 KiB, mcap's 1 MiB)
 _MSG_FIELDS = 22  # channel u16, sequence u32, log time u64, publish time u64
 
 
