@@ -36,6 +36,7 @@ Kind = Literal["ok", "clean_error", "traceback", "hang", "silent_wrong"]
 KINDS: tuple[Kind, ...] = ("ok", "clean_error", "traceback", "hang", "silent_wrong")
 
 PROBES: list[str] = [  # module names under tests/fuzz/
+    "probe_log_reader",
     "probe_text_import",
     "probe_model_dir",
 ]
