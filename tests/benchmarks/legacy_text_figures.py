@@ -7,7 +7,7 @@ header glued to the first row), imports each with ``joint-calib import`` and no 
 what came back against what was written: duration, wraps and the modulus chosen, the largest step
 (a wrong modulus invents a gap at every wrap), readings against rows. Beside each duration it
 prints the one the next-power-of-two guess (2^30) would have given. ``--fuzz N`` also runs the
-text-import fuzz campaign on N inputs and prints its table. """
+text-import fuzz campaign on N inputs and prints its table."""
 
 from __future__ import annotations
 
