@@ -4,7 +4,7 @@ Serves a sample log with ``joint-calib viz LOG --serve``, opens the served web v
 Chromium (software WebGL through SwiftShader, no GPU needed), waits for it to load the recording
 and saves a screenshot through the DevTools protocol::
 
-    python docs/make_viz_screenshot.py [recordings/faulty.mcap] [docs/viz-default-layout.png]
+    python viz/docs/make_screenshot.py [recordings/faulty.mcap] [viz/docs/default-layout.png]
 
 Needs ``chromium`` (Debian: ``apt-get install chromium``) and the ``websockets`` package (dev
 extra).
@@ -70,7 +70,7 @@ async def capture(ws_url: str, url: str, out: Path) -> None:
 
 def main() -> None:
     log = Path(sys.argv[1] if len(sys.argv) > 1 else "recordings/faulty.mcap")
-    out = Path(sys.argv[2] if len(sys.argv) > 2 else "docs/viz-default-layout.png")
+    out = Path(sys.argv[2] if len(sys.argv) > 2 else "viz/docs/default-layout.png")
     grpc_port, web_port, debug_port = free_port(), free_port(), free_port()
     server = subprocess.Popen(
         [
