@@ -11,7 +11,11 @@ from pathlib import Path
 import click
 
 from joint_calib.errors import LogError
+from joint_calib.files import exclusive_lock, output_path
 from joint_calib.rig import load_rig
+
+STATUS_WIDTH = 80
+"""The live status line fits a standard terminal."""
 
 
 def check_log_name(out: Path) -> None:
@@ -90,23 +94,34 @@ def collect(
       joint-calib collect --rig my-robot.toml --dry-run --duration 10 -o check.mcap
     """
     check_log_name(out)
-    rig = load_rig(rig_path)  # before the heavy imports: a bad rig fails fast
+    from .backends.configs import check_rig
+
+    # Before the heavy imports: a bad rig (its hardware tables too) fails fast.
+    rig, _ = check_rig(load_rig(rig_path), source=rig_path or None)
+    if out.is_dir():
+        raise LogError(
+            "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=out
+        )
+    output_path(out, force=force)
 
     from .recorder import record
 
     cmd = "joint-calib " + " ".join(sys.argv[1:]) if sys.argv else None
-    result = record(
-        rig,
-        out,
-        duration_s=None if duration == 0 else duration,
-        seed=seed,
-        speed=speed,  # type: ignore[arg-type]
-        rig_path=rig_path,
-        force=force,
-        dry_run=dry_run,
-        command_line=cmd,
-        display=None if quiet else _display,
-    )
+    # The log is written in place, chunk by chunk, so that a crash loses at most the last second;
+    # the lock keeps a second writer of the same file out for the whole session.
+    with exclusive_lock(out):
+        result = record(
+            rig,
+            out,
+            duration_s=None if duration == 0 else duration,
+            seed=seed,
+            speed=speed,  # type: ignore[arg-type]
+            rig_path=rig_path,
+            force=force,
+            dry_run=dry_run,
+            command_line=cmd,
+            display=None if quiet else _display,
+        )
     counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
     click.echo(
         f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} "
@@ -123,21 +138,7 @@ def _display(rec) -> Iterator[None]:
     tty = sys.stderr.isatty()
 
     def line() -> str:
-        now = rec.clock.now_ns()
-        # rate over the last 2 s, or over what has been recorded so far
-        # (a 1 s log runs at full rate)
-        window = min(2.0, max(rec.elapsed_s(), 0.1))
-        parts = []
-        for s in rec.stats.values():
-            # On the simulated clock a device may already stand a block ahead of what is written.
-            end = now if rec.clock.realtime or s.last_t_ns is None else s.last_t_ns
-            rate = s.rate(end, window)
-            parts.append(f"{s.name} {s.count} ({rate:.0f}/{s.expected_hz:.0f} Hz, gaps {s.gaps})")
-        rem = rec.remaining_s()
-        when = f"{rec.elapsed_s():6.1f} s" + (
-            f" / {rec.elapsed_s() + rem:.0f} s" if rem is not None else ""
-        )
-        return f"{when} | " + " | ".join(parts) + f" | trackers {rec.tracker_state}"
+        return status_line(rec)
 
     @contextlib.contextmanager
     def every(interval: float, show: Callable[[str], None]) -> Iterator[None]:
@@ -171,3 +172,50 @@ def _display(rec) -> Iterator[None]:
             lambda text: print(text, file=sys.stderr, flush=True),
         ):
             yield
+
+
+SHORT_NAMES = {"magnetic": "mag", "trackers": "trk", "target": "tgt"}
+
+
+def status_line(rec, width: int = STATUS_WIDTH) -> str:
+    """``12.3/60 s  magnetic 65/65  trackers 90/90  target 50/50 Hz  gaps 0  tracking ok``.
+
+    Rates are over the last 2 s (measured/expected); a lost tracker shows as ``moving LOST`` in
+    place of ``tracking ok``. The line is shortened to fit ``width``: short stream names first,
+    then without the gap count, then the measured rates only, and cut as a last resort.
+    """
+    now = rec.clock.now_ns()
+    # rate over the last 2 s, or over what has been recorded so far (a 1 s log runs at full rate)
+    window = min(2.0, max(rec.elapsed_s(), 0.1))
+    rates = []
+    for s in rec.stats.values():
+        # On the simulated clock a device may already stand a block ahead of what is written.
+        end = now if rec.clock.realtime or s.last_t_ns is None else s.last_t_ns
+        rates.append((s.name, f"{s.rate(end, window):.0f}", f"{s.expected_hz:.0f}"))
+    gaps = sum(s.gaps for s in rec.stats.values())
+    rem = rec.remaining_s()
+    when = f"{rec.elapsed_s():.1f}" + (f"/{rec.elapsed_s() + rem:.0f}" if rem is not None else "")
+    state = rec.tracker_state
+    lost = [part.split(":")[0] for part in state.split() if part.endswith(":LOST")]
+    if lost:
+        tracking = f"{'+'.join(lost)} LOST"
+    else:
+        tracking = "tracking -" if state == "-" else "tracking ok"
+
+    def build(short: bool, with_gaps: bool, expected: bool) -> str:
+        streams = "  ".join(
+            f"{SHORT_NAMES.get(n, n) if short else n} {r}" + (f"/{e}" if expected else "")
+            for n, r, e in rates
+        )
+        return f"{when} s  {streams} Hz" + (f"  gaps {gaps}" if with_gaps else "") + f"  {tracking}"
+
+    for args in (
+        (False, True, True),
+        (True, True, True),
+        (True, False, True),
+        (True, False, False),
+    ):
+        text = build(*args)
+        if len(text) <= width:
+            return text
+    return text[: width - 3] + "..."

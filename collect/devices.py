@@ -15,6 +15,11 @@ Every device is a context manager: ``with source: batch = source.read()``. ``rea
 until the next readings are available on the device's :class:`Clock` and returns them as one
 batch (arrays over time); a hardware source typically returns one sample, a simulated source
 running on a :class:`SimClock` returns a whole block at once.
+
+A hardware device is built from its own config (``joint_calib.collect.backends``: one config class
+beside each backend's code, never the whole rig), by :mod:`joint_calib.collect.factory`. Its
+class method :meth:`Device.probe` says what of it this computer sees (``joint-calib devices``),
+as LeRobot's ``Camera.find_cameras`` does.
 """
 
 from __future__ import annotations
@@ -76,6 +81,20 @@ class SimClock(Clock):
 
 
 @dataclass
+class ProbeReport:
+    """What :meth:`Device.probe` found.
+
+    ``report`` holds JSON-ready entries for ``joint-calib devices --json`` (merged one level deep
+    with the other devices' entries), ``lines`` the same for a person, and ``problems`` one line
+    for each thing a rig needs that is missing (``joint-calib devices`` then exits 2).
+    """
+
+    report: dict[str, Any] = field(default_factory=dict)
+    lines: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+
+@dataclass
 class DeviceStatus:
     """A one-line health summary for the live display."""
 
@@ -96,6 +115,15 @@ class Device(ABC):  # noqa: B024 - abstract by intent; subclasses add read()/sen
     @property
     def is_connected(self) -> bool:
         return self._connected
+
+    @classmethod
+    def probe(cls, config: Any | None) -> ProbeReport:
+        """What of this kind of device this computer sees, without configuring anything.
+
+        ``config`` is the device's config from a rig (check that device), or ``None`` (list what
+        can be found without one). A simulated device has nothing to find.
+        """
+        return ProbeReport()
 
     def connect(self) -> None:
         """Open the device. Raise :class:`joint_calib.errors.DeviceError` (one line) if absent."""

@@ -1,4 +1,9 @@
-"""Build the devices a rig names: the one place that maps rig keys to backends."""
+"""Build the devices a rig names: from each backend's own config, through the backends' registry.
+
+:func:`make_device` is the analogue of LeRobot's ``make_cameras_from_configs``: a config in, its
+backend's device out (the device module is imported only then). :func:`make_devices` builds all
+three devices of a rig; the simulated ones come from the digital twin, which needs the whole rig.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,8 @@ from typing import Any
 from joint_calib.errors import RigError
 from joint_calib.rig import Rig
 
-from .devices import Clock, MagneticSource, NullRobotSink, RobotSink, TrackerSource
+from .backends.configs import BackendConfig, DeviceConfigs, backend_of, device_configs
+from .devices import Clock, Device, MagneticSource, NullRobotSink, RobotSink, TrackerSource
 
 
 @dataclass
@@ -22,10 +28,26 @@ class Devices:
         return [self.magnetic, self.trackers, self.robot]
 
 
+def make_device(config: BackendConfig, clock: Clock, **options: Any) -> Device:
+    """The device of ``config``'s backend (not connected); ``options`` go to its constructor."""
+    return backend_of(config).device_class()(config, clock, **options)
+
+
+def _unavailable(key: str, value: str, choices: str) -> RigError:
+    return RigError(f"{key} = {value!r} is not available in this build; use {choices}")
+
+
 def make_devices(
-    rig: Rig, clock: Clock, *, seed: int, block_s: float, dry_run: bool = False
+    rig: Rig,
+    clock: Clock,
+    *,
+    seed: int,
+    block_s: float,
+    dry_run: bool = False,
+    configs: DeviceConfigs | None = None,
 ) -> Devices:
     """Instantiate (not connect) the magnetic source, tracker source and robot sink of ``rig``."""
+    configs = configs or device_configs(rig)
     sim = None
     if "sim" in (rig.magnetic.source, rig.trackers.source, rig.robot.sink):
         from .sim import make_sim_devices
@@ -33,43 +55,27 @@ def make_devices(
         sim = make_sim_devices(rig, seed, clock, block_s)
     world = sim[0].world if sim else None
 
-    if rig.magnetic.source == "sim":
-        magnetic: MagneticSource = sim[0]
-    elif rig.magnetic.source == "tle493d-i2c":
-        from .backends.tle493d import TLE493DMagneticSource
-
-        magnetic = TLE493DMagneticSource(rig, clock)
-    elif rig.magnetic.source == "rosbridge":
-        from .backends.rosbridge import RosbridgeMagneticSource
-
-        magnetic = RosbridgeMagneticSource(rig, clock)
+    if configs.magnetic is not None:
+        magnetic: MagneticSource = make_device(configs.magnetic, clock)  # type: ignore[assignment]
+    elif rig.magnetic.source == "sim":
+        magnetic = sim[0]
     else:
-        raise RigError(
-            f'magnetic.source = {rig.magnetic.source!r} is not available in this build; use "sim"'
-        )
+        raise _unavailable("magnetic.source", rig.magnetic.source, '"sim"')
 
-    if rig.trackers.source == "sim":
-        trackers: TrackerSource = sim[1]
-    elif rig.trackers.source == "openvr":
-        from .backends.openvr_trackers import OpenVRTrackerSource
-
-        trackers = OpenVRTrackerSource(rig, clock)
+    if configs.trackers is not None:
+        trackers: TrackerSource = make_device(configs.trackers, clock)  # type: ignore[assignment]
+    elif rig.trackers.source == "sim":
+        trackers = sim[1]
     else:
-        raise RigError(
-            f'trackers.source = {rig.trackers.source!r} is not available in this build; use "sim"'
-        )
+        raise _unavailable("trackers.source", rig.trackers.source, '"sim"')
 
-    if rig.robot.sink == "rosbridge":
-        # Also under --dry-run: it connects (so the check covers the link) but publishes nothing.
-        from .backends.rosbridge import RosbridgeRobotSink
-
-        robot: RobotSink = RosbridgeRobotSink(rig, clock, dry_run=dry_run)
+    if configs.robot is not None:
+        # Also under --dry-run: it connects (so the check covers the link) but commands nothing.
+        robot: RobotSink = make_device(configs.robot, clock, dry_run=dry_run)  # type: ignore[assignment]
     elif dry_run or rig.robot.sink == "none":
         robot = NullRobotSink()
     elif rig.robot.sink == "sim":
         robot = sim[2]
     else:
-        raise RigError(
-            f'robot.sink = {rig.robot.sink!r} is not available in this build; use "sim" or "none"'
-        )
+        raise _unavailable("robot.sink", rig.robot.sink, '"sim" or "none"')
     return Devices(magnetic, trackers, robot, world)

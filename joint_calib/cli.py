@@ -99,10 +99,13 @@ def cli() -> None:
 @click.argument("path", required=False, type=click.Path(path_type=str))
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of TOML.")
 def rig(path: str | None, as_json: bool) -> None:
-    """Validate a rig file and print it as loaded (all defaults filled in).
+    """Validate a rig file and print it as loaded: every key, with its value or default.
 
     Without PATH, prints the built-in simulated left shoulder: a good starting point for your
-    own rig. A bad file exits with code 2 and one line naming the key and what is expected.
+    own rig. The TOML printed is itself a valid rig file, with what each key means as comments.
+    Hardware tables ([magnetic.i2c], [magnetic.rosbridge], [robot.rosbridge]) are checked by
+    their backends, as `collect` checks them. A bad file exits with code 2 and one line naming
+    the key and what is expected.
 
     \b
     Examples:
@@ -112,18 +115,29 @@ def rig(path: str | None, as_json: bool) -> None:
     """
     import json
 
-    import tomli_w
+    from .collect.backends import BACKENDS
+    from .collect.backends.configs import check_rig
+    from .rig import load_rig
+    from .rig_toml import rig_toml
 
-    from .rig import default_rig_path, load_rig
-
-    loaded = load_rig(path)
+    loaded, configs = check_rig(load_rig(path), source=path)
     if as_json:
         click.echo(json.dumps(loaded.to_dict(), indent=2))
-    elif path is None:
-        click.echo(default_rig_path().read_text(), nl=False)
-    else:
+        return
+    tables = {}
+    for b in BACKENDS:  # every backend's table, documented by its own config class
+        cls = b.config_class()
+        if cls.table is not None:
+            choice = f'{b.kind}.{"sink" if b.kind == "robot" else "source"} = "{b.name}"'
+            tables[cls.where()] = (cls, cls.shared, f"with {choice}: {cls.summary}")
+    title = (
+        f"{path}: valid; {loaded.joint.name}"
+        if path is not None
+        else f"The built-in rig: a simulated {loaded.joint.name} (joint-calib rig > my-rig.toml)"
+    )
+    if path is not None:
         click.echo(f"# {path}: valid", err=True)
-        click.echo(tomli_w.dumps(loaded.to_dict()), nl=False)
+    click.echo(rig_toml(loaded, title=title, tables=tables), nl=False)
 
 
 def main(argv: list[str] | None = None) -> None:

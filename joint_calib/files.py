@@ -22,7 +22,7 @@ import stat
 import tomllib
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from datetime import date, datetime
 from pathlib import Path
 from typing import Any
@@ -246,6 +246,13 @@ def _output_error(exc: OSError, path: Path, option: str) -> UserError:
             f"{option}: not allowed to write here ({exc.strerror}); choose another path", path=path
         )
     return UserError(f"{option}: cannot write ({exc.strerror})", path=path)
+
+
+def exclusive_lock(path: str | Path, *, option: str = "-o") -> AbstractContextManager[None]:
+    """The lock :func:`atomic_output` takes, for an output that must be written in place (a log
+    written chunk by chunk stays readable after a crash): a second writer of the same output gets
+    one line instead of a share of the file."""
+    return _exclusive_lock(Path(path), option=option)
 
 
 @contextmanager

@@ -8,7 +8,7 @@ into one :class:`~joint_calib.errors.RigError` line naming the file, the key and
 
 from __future__ import annotations
 
-import tomllib
+import math
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import RigError, validation_line
+from .files import load_toml, read_text
 from .rotations import ROBOT_EULER, check_euler_sequence
 
 DEFAULT_RIG_NAME = "sim-shoulder-left.toml"
@@ -31,11 +32,65 @@ PositiveVec3 = tuple[PositiveFloat, PositiveFloat, PositiveFloat]
 MAX_MAGNETIC_RATE_HZ = 10_000.0
 MAX_TRACKER_RATE_HZ = 2_000.0
 MAX_TARGET_RATE_HZ = 1_000.0
+# Below one sample a second a stream shows no motion of the joint at all.
+MIN_RATE_HZ = 1.0
+
+# Bounds on what a rig may ask for. They are plausibility bounds, far outside any real joint,
+# so that a typo or a unit slip (deg for rad, ms for s) is an error naming the key instead of a
+# recorder that overflows its nanosecond clock, runs out of memory, or commands a runaway joint.
+MAX_ANGLE_RAD = 2 * math.pi
+"""A joint limit beyond a full turn either way is no ball-and-socket joint."""
+MIN_JOINT_SPEED = 1e-3
+"""rad/s: slower, a 1 rad move takes more than a quarter of an hour."""
+MAX_JOINT_SPEED = 4 * math.pi
+"""rad/s, two turns a second: beyond any tendon- or motor-driven joint (Roboy's: about 1.2)."""
+MAX_DURATION_S = 3600.0
+"""A pause, a fault or a dropout lasting longer than an hour is a unit slip."""
+MAX_DELAY_S = 10.0
+"""Response lags and dead times of a joint, s."""
+MAX_LINK_DELAY_S = 1.0
+"""Latency, jitter and transport delay of a stream, s: beyond it the link is broken, not late."""
+MAX_CLOCK_OFFSET_S = 86_400.0
+"""A simulated clock offset, s (a day)."""
+MIN_PERIOD_S = 0.1
+"""The slow errors and sways of the twin: faster than 10 Hz they are noise, not drift."""
+MAX_EVENT_RATE_HZ = 100.0
+"""Fault and dropout rates, per second: more is no stream at all."""
+MAX_SENSORS = 64
+"""Hall sensors per joint: a TCA9548A switch carries 8 channels × 4 TLE493D-W2B6 addresses = 32."""
+MAX_MAGNETS = 64
+MAX_POLYGON_POINTS = 1000
+MAX_COVERAGE_CANDIDATES = 10_000
+"""Candidates drawn per coverage target; memory grows with it (the default is 64)."""
+MAX_TWIN_SIZE_M = 1.0
+"""Positions and sizes in the twin, m: a joint's ball is centimetres across."""
+MAX_POLARIZATION_T = 5.0
+"""Per axis, T: the strongest permanent magnets (NdFeB N52) reach about 1.5 T."""
+MAX_FIELD_MT = 10_000.0
+"""Fields, ranges, noise and spikes, mT: ten tesla is beyond any Hall sensor's range."""
+MAX_LSB_MT = 10.0
+"""One step of a sensor's reading, mT (the TLE493D's 8-bit short read steps 2.08 mT)."""
+MAX_TEMPERATURE_C = 500.0
+
+Angle = Annotated[float, Field(ge=-MAX_ANGLE_RAD, le=MAX_ANGLE_RAD)]
+JointSpeed = Annotated[float, Field(ge=MIN_JOINT_SPEED, le=MAX_JOINT_SPEED)]
+Delay = Annotated[float, Field(ge=0, le=MAX_DELAY_S)]
+LinkDelay = Annotated[float, Field(ge=0, le=MAX_LINK_DELAY_S)]
+Period = Annotated[float, Field(ge=MIN_PERIOD_S, le=MAX_DURATION_S * 24)]
+EventRate = Annotated[float, Field(ge=0, le=MAX_EVENT_RATE_HZ)]
+TwinLength = Annotated[float, Field(ge=-MAX_TWIN_SIZE_M, le=MAX_TWIN_SIZE_M)]
+TwinSize = Annotated[float, Field(gt=0, le=MAX_TWIN_SIZE_M)]
+Polarization = Annotated[float, Field(ge=-MAX_POLARIZATION_T, le=MAX_POLARIZATION_T)]
+Degrees = Annotated[float, Field(ge=-360.0, le=360.0)]
 
 
 class _Model(BaseModel):
     # Unknown keys are typos until proven otherwise; TOML's nan/inf are never a valid setting.
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+TableModel = _Model
+"""The base of every rig table, also of the tables a hardware backend validates itself."""
 
 
 class Range(_Model):
@@ -64,9 +119,21 @@ class Range(_Model):
 
 
 def _durations(v: Range) -> Range:
-    """A range of durations (s): both ends >= 0."""
+    """A range of durations (s): both ends in [0, MAX_DURATION_S]."""
     if v.min < 0:
         raise ValueError(f"min {v.min} < 0; expected durations >= 0 s")
+    if v.max > MAX_DURATION_S:
+        raise ValueError(f"max {v.max} s; expected durations up to {MAX_DURATION_S:g} s")
+    return v
+
+
+def _angles(v: Range) -> Range:
+    """A range of joint angles (rad): within a full turn either way."""
+    if v.min < -MAX_ANGLE_RAD or v.max > MAX_ANGLE_RAD:
+        raise ValueError(
+            f"[{v.min:g}, {v.max:g}] rad; expected angles within ±{MAX_ANGLE_RAD:.4f} rad (a full "
+            "turn); limits are in rad, not deg"
+        )
     return v
 
 
@@ -86,6 +153,8 @@ class BoxLimits(_Model):
     q0: Range
     q1: Range
     q2: Range
+
+    _q_ranges = field_validator("q0", "q1", "q2")(_angles)
 
     @property
     def q2_range(self) -> Range:
@@ -108,8 +177,12 @@ class PolygonLimits(_Model):
     """A polygon in the (q0, q1) plane plus a range for q2, as the robot describes shoulders."""
 
     kind: Literal["polygon"] = "polygon"
-    q0q1: list[tuple[float, float]] = Field(description="polygon vertices (q0, q1) in rad")
+    q0q1: list[tuple[Angle, Angle]] = Field(
+        max_length=MAX_POLYGON_POINTS, description="polygon vertices (q0, q1) in rad"
+    )
     q2: Range
+
+    _q2_range = field_validator("q2")(_angles)
 
     @field_validator("q0q1")
     @classmethod
@@ -163,12 +236,16 @@ Limits = Annotated[BoxLimits | PolygonLimits, Field(discriminator="kind")]
 
 class TrajectoryConfig(_Model):
     kind: Literal["random-walk", "coverage"] = "random-walk"
-    max_speed: PositiveFloat = Field(0.6, description="bound on each joint's speed, rad/s")
+    max_speed: JointSpeed = Field(0.6, description="bound on each joint's speed, rad/s")
     dwell: Range = Field(
         default_factory=lambda: Range(min=0.0, max=0.5), description="pause at each target, s"
     )
-    target_rate_hz: PositiveFloat = Field(50.0, le=MAX_TARGET_RATE_HZ)
-    coverage_candidates: int = Field(64, ge=1, description="coverage: candidates drawn per target")
+    target_rate_hz: float = Field(
+        50.0, ge=MIN_RATE_HZ, le=MAX_TARGET_RATE_HZ, description="targets sent per second"
+    )
+    coverage_candidates: int = Field(
+        64, ge=1, le=MAX_COVERAGE_CANDIDATES, description="coverage: candidates drawn per target"
+    )
     coverage_grid: int = Field(8, ge=2, le=64, description="coverage: visit-grid cells per angle")
 
     _dwell = field_validator("dwell")(_durations)
@@ -176,122 +253,38 @@ class TrajectoryConfig(_Model):
 
 # --- hardware backends (collect on the robot) ----------------------------------------------
 
-# 7-bit I2C addresses of the TLE493D-W2B6 address variants A0..A3 (joint-facts.md).
-TLE493D_W2B6_ADDRESSES = {0x35: "A0", 0x22: "A1", 0x78: "A2", 0x44: "A3"}
-
-
-class I2CSensorConfig(_Model):
-    """One Hall sensor behind the I2C switch."""
-
-    channel: int = Field(
-        ge=0, le=7, description="switch channel (0..3 on a TCA9546A, 0..7 on a TCA9548A)"
-    )
-    address: int = Field(0x35, ge=0x03, le=0x77, description="7-bit I2C address (W2B6-A0: 0x35)")
-
-
-class I2CConfig(_Model):
-    """``[magnetic.i2c]``: TLE493D sensors on a Linux I2C bus, each behind a
-    TCA954x switch channel."""
-
-    bus: int | str = Field(1, description="bus number (/dev/i2c-N) or device path")
-    switch: Literal["tca9546a", "tca9548a"] = "tca9546a"
-    switch_address: int = Field(0x70, ge=0x70, le=0x77, description="7-bit address of the switch")
-    variant: Literal["W2B6"] = Field(
-        "W2B6", description="TLE493D type (the gen-1 A1B6 is not supported yet)"
-    )
-    sensors: list[I2CSensorConfig] = Field(
-        min_length=1, description="one entry per magnetic.sensor_ids entry, same order"
-    )
-    reset_after: int = Field(
-        5, ge=1, description="consecutive bad readings before the driver resets a sensor"
-    )
-    check_parity: bool = Field(
-        True, description="flag readings whose bus parity / diagnosis bits are wrong"
-    )
-
-    @model_validator(mode="after")
-    def _channels(self) -> I2CConfig:
-        n_channels = 4 if self.switch == "tca9546a" else 8
-        valid = TLE493D_W2B6_ADDRESSES
-        seen: set[tuple[int, int]] = set()
-        for k, s in enumerate(self.sensors):
-            if s.channel >= n_channels:
-                raise ValueError(
-                    f"sensors[{k}].channel {s.channel}: "
-                    f"a {self.switch} has channels 0..{n_channels - 1}"
-                )
-            if s.address not in valid:
-                names = ", ".join(f"{a:#04x} ({n})" for a, n in valid.items())
-                raise ValueError(
-                    f"sensors[{k}].address {s.address:#04x} is not a TLE493D-{self.variant} "
-                    f"address; expected one of {names}"
-                )
-            if s.address == self.switch_address:
-                raise ValueError(
-                    f"sensors[{k}].address {s.address:#04x} collides with switch_address"
-                )
-            if (s.channel, s.address) in seen:
-                raise ValueError(
-                    f"sensors[{k}]: channel {s.channel} address {s.address:#04x} is listed twice"
-                )
-            seen.add((s.channel, s.address))
-        return self
-
-
-class RosbridgeConfig(_Model):
-    """Where the rosbridge websocket server runs (``rosbridge_server``, ROS 1 or ROS 2)."""
-
-    host: str = Field("localhost", min_length=1)
-    port: int = Field(9090, ge=1, le=65535)
-    ros_version: Literal[1, 2] = Field(
-        1, description="stamp layout of published messages: 1 = secs/nsecs, 2 = sec/nanosec"
-    )
-    connect_timeout_s: PositiveFloat = Field(
-        5.0, description="give up at start after this long (exit 2)"
-    )
-    reconnect_max_delay_s: PositiveFloat = Field(
-        5.0, description="cap of the reconnect back-off after a connection loss"
-    )
-
-
-class MagneticRosbridgeConfig(RosbridgeConfig):
-    """``[magnetic.rosbridge]``: the robot's FPGA publishes the readings as ROS messages."""
-
-    topic: str = Field("/roboy/middleware/MagneticSensor", min_length=1)
-    message_type: str = Field("roboy_middleware_msgs/MagneticSensor", min_length=1)
-    joint_id: int | None = Field(
-        None, ge=0, le=255, description="keep messages with this id; default: joint.id"
-    )
-    tracking_loss_topic: str | None = Field(
-        None, description="optional std_msgs/Bool topic, true while a tracker is lost"
-    )
-    tracking_loss_type: str = "std_msgs/Bool"
-
-
-class RobotRosbridgeConfig(RosbridgeConfig):
-    """``[robot.rosbridge]``: joint targets go out as ``sensor_msgs/JointState``."""
-
-    topic: str = Field("/roboy/middleware/JointTarget", min_length=1)
-    message_type: str = Field("sensor_msgs/JointState", min_length=1)
+BackendTable = dict[str, Any]
+"""A hardware backend's own table (``[magnetic.i2c]``, ``[magnetic.rosbridge]``,
+``[robot.rosbridge]``), kept as written. The backend's config class, beside its code in
+``joint_calib.collect.backends``, validates it and fills in its defaults (``joint-calib rig``,
+``collect`` and ``devices`` do so before anything else); every other stage only carries it
+along, so loading a rig never imports the hardware layer."""
 
 
 class MagneticConfig(_Model):
     source: Literal["sim", "tle493d-i2c", "rosbridge", "import"] = (
         "sim"  # "import": joint-calib import
     )
-    rate_hz: PositiveFloat = Field(65.0, le=MAX_MAGNETIC_RATE_HZ)
+    rate_hz: float = Field(
+        65.0, ge=MIN_RATE_HZ, le=MAX_MAGNETIC_RATE_HZ, description="readings per second"
+    )
     # uint32 in the log's MagneticReading
     sensor_ids: list[Annotated[int, Field(ge=0, le=2**32 - 1)]] = Field(
-        default_factory=lambda: [0, 1, 2, 3], min_length=1
+        default_factory=lambda: [0, 1, 2, 3],
+        min_length=1,
+        max_length=MAX_SENSORS,
+        description="the sensors' ids, in the order of their columns",
     )
     negate_z: bool = Field(
         True, description="negate z to make the sensor frame right-handed (robot firmware)"
     )
-    lsb_mT: PositiveFloat = Field(0.13, description="sensitivity, mT per LSB (TLE493D full range)")
-    range_mT: PositiveFloat = Field(160.0, description="saturation, ±mT")
-    # Hardware backends: required by (and only read for) the matching source.
-    i2c: I2CConfig | None = None
-    rosbridge: MagneticRosbridgeConfig | None = None
+    lsb_mT: float = Field(
+        0.13, gt=0, le=MAX_LSB_MT, description="sensitivity, mT per LSB (TLE493D full range)"
+    )
+    range_mT: float = Field(160.0, gt=0, le=MAX_FIELD_MT, description="saturation, ±mT")
+    # Hardware backends' own tables: required by the matching source, validated by its backend.
+    i2c: BackendTable | None = None
+    rosbridge: BackendTable | None = None
 
     @property
     def sensor_count(self) -> int:
@@ -306,17 +299,11 @@ class MagneticConfig(_Model):
 
     @model_validator(mode="after")
     def _backend_table(self) -> MagneticConfig:
-        if self.source == "tle493d-i2c":
-            if self.i2c is None:
-                raise ValueError(
-                    'source "tle493d-i2c" needs a [magnetic.i2c] table (bus, '
-                    "switch_address, [[magnetic.i2c.sensors]])"
-                )
-            if len(self.i2c.sensors) != self.sensor_count:
-                raise ValueError(
-                    f"sensor_ids lists {self.sensor_count} sensors but [[magnetic.i2c.sensors]] "
-                    f"has {len(self.i2c.sensors)}; expected one entry per sensor id, same order"
-                )
+        if self.source == "tle493d-i2c" and self.i2c is None:
+            raise ValueError(
+                'source "tle493d-i2c" needs a [magnetic.i2c] table (bus, '
+                "switch_address, [[magnetic.i2c.sensors]])"
+            )
         if self.source == "rosbridge" and self.rosbridge is None:
             raise ValueError(
                 'source "rosbridge" needs a [magnetic.rosbridge] table (host, port, topic)'
@@ -326,7 +313,12 @@ class MagneticConfig(_Model):
 
 class TrackerConfig(_Model):
     source: Literal["sim", "openvr", "import"] = "sim"  # "import": joint-calib import
-    rate_hz: PositiveFloat = Field(90.0, le=MAX_TRACKER_RATE_HZ)
+    rate_hz: float = Field(
+        90.0,
+        ge=MIN_RATE_HZ,
+        le=MAX_TRACKER_RATE_HZ,
+        description="polls of both trackers per second",
+    )
     base_serial: str = Field(
         "LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)"
     )
@@ -346,14 +338,14 @@ class RobotConfig(_Model):
     joint_names: list[str] = Field(
         default_factory=lambda: ["axis0", "axis1", "axis2"], min_length=3, max_length=3
     )
-    max_speed: PositiveFloat | None = Field(
+    max_speed: JointSpeed | None = Field(
         None,
         description=(
             "speed bound a hardware sink enforces, rad/s per joint; "
             "default 1.1 × trajectory.max_speed"
         ),
     )
-    rosbridge: RobotRosbridgeConfig | None = None
+    rosbridge: BackendTable | None = None
 
     @model_validator(mode="after")
     def _backend_table(self) -> RobotConfig:
@@ -364,43 +356,47 @@ class RobotConfig(_Model):
 
 # --- simulator -----------------------------------------------------------------------------
 
+TwinVec3 = tuple[TwinLength, TwinLength, TwinLength]
+SizeVec3 = tuple[TwinSize, TwinSize, TwinSize]
+DegVec3 = tuple[Degrees, Degrees, Degrees]
+
 
 class MagnetConfig(_Model):
-    position_m: Vec3
-    orientation_deg: Vec3 = Field(description="Euler angles 'xyz' (deg), as in the robot's config")
-    dimension_m: PositiveVec3 = (0.01, 0.01, 0.01)
-    polarization_T: Vec3 = Field(
+    position_m: TwinVec3 = Field(description="centre in the ball frame, m")
+    orientation_deg: DegVec3 = Field(
+        description="Euler angles 'xyz' (deg), as in the robot's config"
+    )
+    dimension_m: SizeVec3 = Field((0.01, 0.01, 0.01), description="cuboid edges, m")
+    polarization_T: tuple[Polarization, Polarization, Polarization] = Field(
         (0.0, 0.0, 1.3), description="magnetic polarization in the magnet's frame, T"
     )
 
 
 class SensorConfig(_Model):
-    position_m: Vec3
-    orientation_deg: Vec3 = Field(
+    position_m: TwinVec3 = Field(description="in the socket frame, m")
+    orientation_deg: DegVec3 = Field(
         (0.0, 0.0, 90.0), description="Euler angles 'xyz' (deg) of the sensor frame"
     )
 
 
 class SimRobotConfig(_Model):
-    lag_s: NonNegFloat = Field(0.08, description="first-order response time constant of the joint")
-    rate_limit: PositiveFloat = Field(1.2, description="max joint speed the robot reaches, rad/s")
-    error_amplitude_rad: NonNegFloat = Field(
-        0.03, description="slowly varying tracking error amplitude"
+    lag_s: Delay = Field(0.08, description="first-order response time constant of the joint")
+    rate_limit: JointSpeed = Field(1.2, description="max joint speed the robot reaches, rad/s")
+    error_amplitude_rad: float = Field(
+        0.03, ge=0, le=math.pi, description="slowly varying tracking error amplitude"
     )
-    error_period_s: PositiveFloat = Field(7.0, description="typical period of that error")
-    delay_s: NonNegFloat = Field(0.02, description="dead time between command and motion")
+    error_period_s: Period = Field(7.0, description="typical period of that error")
+    delay_s: Delay = Field(0.02, description="dead time between command and motion")
 
 
 class SimFaultsConfig(_Model):
-    spike_rate_hz: NonNegFloat = Field(
-        0.0, description="single-sample spikes per second, per sensor"
+    spike_rate_hz: EventRate = Field(0.0, description="single-sample spikes per second, per sensor")
+    spike_size_mT: float = Field(20.0, gt=0, le=MAX_FIELD_MT, description="size of a spike")
+    frozen_rate_hz: EventRate = Field(0.0, description="frozen-reading runs per second, per sensor")
+    frozen_duration_s: Range = Field(
+        default_factory=lambda: Range(min=0.2, max=2.0), description="length of a frozen run, s"
     )
-    spike_size_mT: PositiveFloat = 20.0
-    frozen_rate_hz: NonNegFloat = Field(
-        0.0, description="frozen-reading runs per second, per sensor"
-    )
-    frozen_duration_s: Range = Field(default_factory=lambda: Range(min=0.2, max=2.0))
-    error_value_rate_hz: NonNegFloat = Field(
+    error_value_rate_hz: EventRate = Field(
         0.0, description="-266.24 mT error readings per second, per sensor"
     )
     drop_probability: Probability = Field(
@@ -411,24 +407,36 @@ class SimFaultsConfig(_Model):
 
 
 class SimMagneticConfig(_Model):
-    noise_mT: NonNegFloat = Field(0.1, description="white noise std per axis")
-    temperature_C: float = 25.0
-    temperature_drift_C: NonNegFloat = Field(0.0, description="slow temperature wander amplitude")
+    noise_mT: float = Field(0.1, ge=0, le=MAX_FIELD_MT, description="white noise std per axis")
+    temperature_C: float = Field(
+        25.0, ge=-273.15, le=MAX_TEMPERATURE_C, description="the sensors' temperature"
+    )
+    temperature_drift_C: float = Field(
+        0.0, ge=0, le=MAX_TEMPERATURE_C, description="slow temperature wander amplitude"
+    )
     faults: SimFaultsConfig = Field(default_factory=SimFaultsConfig)
 
 
 class SimTrackerConfig(_Model):
-    orientation_noise_deg: NonNegFloat = 0.02
-    position_noise_m: NonNegFloat = 0.0003
-    latency_s: NonNegFloat = Field(
-        0.022, description="pose age at receive time (literature: ~22 ms)"
+    orientation_noise_deg: float = Field(
+        0.02, ge=0, le=90, description="orientation noise std of each pose, deg"
     )
-    torso_sway_deg: NonNegFloat = Field(1.0, description="slow sway of the base tracker")
-    dropout_rate_hz: NonNegFloat = Field(0.0, description="tracking losses per second, per tracker")
-    dropout_duration_s: Range = Field(default_factory=lambda: Range(min=0.1, max=0.6))
-    jump_deg: NonNegFloat = Field(0.0, description="orientation offset jump after a loss (decays)")
-    jump_decay_s: PositiveFloat = Field(1.5, description="time constant of that jump's decay")
-    torso_sway_period_s: PositiveFloat = Field(6.0, description="typical period of the torso sway")
+    position_noise_m: float = Field(
+        0.0003, ge=0, le=MAX_TWIN_SIZE_M, description="position noise std of each pose, m"
+    )
+    latency_s: LinkDelay = Field(0.022, description="pose age at receive time (literature: ~22 ms)")
+    torso_sway_deg: float = Field(1.0, ge=0, le=90, description="slow sway of the base tracker")
+    dropout_rate_hz: EventRate = Field(0.0, description="tracking losses per second, per tracker")
+    dropout_duration_s: Range = Field(
+        default_factory=lambda: Range(min=0.1, max=0.6), description="length of a loss, s"
+    )
+    jump_deg: float = Field(
+        0.0, ge=0, le=180, description="orientation offset jump after a loss (decays)"
+    )
+    jump_decay_s: float = Field(
+        1.5, ge=1e-3, le=MAX_DURATION_S, description="time constant of that jump's decay"
+    )
+    torso_sway_period_s: Period = Field(6.0, description="typical period of the torso sway")
     mount_random: bool = Field(
         True, description="random mounting rotations per seed (never identity)"
     )
@@ -437,22 +445,27 @@ class SimTrackerConfig(_Model):
 
 
 class SimClockConfig(_Model):
-    magnetic_offset_s: float = Field(0.037, description="magnetic clock minus host clock")
-    magnetic_jitter_s: NonNegFloat = Field(
+    magnetic_offset_s: float = Field(
+        0.037,
+        ge=-MAX_CLOCK_OFFSET_S,
+        le=MAX_CLOCK_OFFSET_S,
+        description="magnetic clock minus host clock",
+    )
+    magnetic_jitter_s: LinkDelay = Field(
         0.0005, description="receive-time jitter of magnetic readings"
     )
-    magnetic_transport_delay_s: NonNegFloat = Field(
+    magnetic_transport_delay_s: LinkDelay = Field(
         0.002, description="reading taken -> received by the host"
     )
-    tracker_jitter_s: NonNegFloat = Field(0.0003, description="poll-time jitter of tracker samples")
+    tracker_jitter_s: LinkDelay = Field(0.0003, description="poll-time jitter of tracker samples")
     random_offset: bool = Field(
         True, description="draw the offset per seed around magnetic_offset_s"
     )
 
 
 class SimConfig(_Model):
-    magnets: list[MagnetConfig] = Field(min_length=1)
-    sensors: list[SensorConfig] = Field(min_length=1)
+    magnets: list[MagnetConfig] = Field(min_length=1, max_length=MAX_MAGNETS)
+    sensors: list[SensorConfig] = Field(min_length=1, max_length=MAX_SENSORS)
     robot: SimRobotConfig = Field(default_factory=SimRobotConfig)
     magnetic: SimMagneticConfig = Field(default_factory=SimMagneticConfig)
     trackers: SimTrackerConfig = Field(default_factory=SimTrackerConfig)
@@ -524,29 +537,21 @@ def default_rig_path() -> Path:
 
 
 def load_rig(path: str | Path | None = None) -> Rig:
-    """Load and validate a rig file; ``None`` gives the default simulated left shoulder."""
+    """Load and validate a rig file; ``None`` gives the default simulated left shoulder.
+
+    Only the rig's own tables are validated here; a hardware backend's table is validated by
+    its backend (``joint_calib.collect.backends.configs.device_configs``), which ``joint-calib
+    rig``, ``collect`` and ``devices`` apply before anything else.
+    """
     path = Path(path) if path is not None else default_rig_path()
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
+    if not path.exists() and not path.is_symlink():
         raise RigError(
             "no such rig file; pass an existing TOML file or omit --rig for the default", path=path
-        ) from None
-    except OSError as exc:
-        raise RigError(f"cannot read rig file ({exc.strerror})", path=path) from None
-    except UnicodeDecodeError:
-        raise RigError(
-            "not a text file; expected a TOML rig file (start from "
-            "`joint-calib rig > my-rig.toml`)",
-            path=path,
-        ) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise RigError(f"not valid TOML: {exc}", path=path) from None
+        )
+    data = load_toml(path, what="rig file (TOML)", error=RigError)
     return rig_from_dict(data, source=path)
 
 
 def rig_text(path: str | Path | None = None) -> str:
     """The rig file's text as written (for the log's attachment)."""
-    return Path(path or default_rig_path()).read_text(encoding="utf-8")
+    return read_text(path or default_rig_path(), what="rig file (TOML)", error=RigError)

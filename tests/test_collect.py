@@ -134,10 +134,9 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
         (["-o", "{tmp}"], "expected a .mcap file name"),
         (["-o", "{tmp}/folder.mcap"], "is a folder"),
         (["-o", "{tmp}/session.txt"], "expected a .mcap file name"),
-        (["-o", "{tmp}/no-such-folder/a.mcap"], "output folder"),
         (
             ["-o", "{tmp}/old.mcap/a.mcap"],
-            "cannot create the log",
+            "is a file, not a folder",
         ),  # a file where a folder should be
     ],
     ids=[
@@ -149,7 +148,6 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
         "folder-no-name",
         "folder",
         "not-mcap",
-        "missing-folder",
         "unwritable",
     ],
 )
@@ -168,6 +166,83 @@ def test_bad_collect_arguments_are_one_line_and_exit_2(
     err = r.err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no partial log left behind
+
+
+def test_a_missing_output_folder_is_created_as_by_every_command(tmp_path, capsys) -> None:
+    out = tmp_path / "new" / "deeper" / "a.mcap"
+    r = cli(capsys, "collect", "--duration", "1", "--speed", "max", "--quiet", "-o", out)
+    assert r.code == 0, r.err
+    assert read_log(out).recovery.complete
+
+
+def test_a_second_writer_of_the_same_log_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "busy.mcap"
+    proc = _start_realtime(out)
+    try:
+        _wait_for_data(out, proc, 0.5)
+        for force in ([], ["--force"]):
+            res = run_cli("collect", "--duration", "1", "--speed", "max", "-o", out, *force)
+            assert res.returncode == 2
+            line = res.stderr.strip().splitlines()
+            assert len(line) == 1, res.stderr
+            assert "already exists" in line[0] or "another joint-calib process" in line[0]
+        # the first writer is untouched: still running, its log still growing
+        size = out.stat().st_size
+        time.sleep(1.5)
+        assert proc.poll() is None and out.stat().st_size > size
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    assert read_log(out).recovery.complete
+
+
+class _Stats:
+    def __init__(self, name, hz, count, gaps, last):
+        self.name, self.expected_hz, self.count, self.gaps, self.last_t_ns = (
+            name,
+            hz,
+            count,
+            gaps,
+            last,
+        )
+
+    def rate(self, now_ns, window_s):
+        return self.expected_hz
+
+
+class _Rec:
+    def __init__(self, elapsed, duration, hz, gaps, state):
+        self.clock = type("C", (), {"realtime": True, "now_ns": lambda self: 0})()
+        self._elapsed, self._duration, self.tracker_state = elapsed, duration, state
+        self.stats = {
+            n: _Stats(n, h, 10**9, gaps, 0)
+            for n, h in zip(("magnetic", "trackers", "target"), hz, strict=True)
+        }
+
+    def elapsed_s(self):
+        return self._elapsed
+
+    def remaining_s(self):
+        return None if self._duration is None else self._duration - self._elapsed
+
+
+@pytest.mark.parametrize(
+    ("elapsed", "duration", "hz", "gaps", "state"),
+    [
+        (12.3, 60, (65, 90, 50), 0, "base:ok moving:ok"),
+        (0.0, None, (65, 90, 50), 0, "-"),
+        (86399.9, 86400, (10000, 2000, 1000), 123456, "base:LOST moving:LOST"),
+        (1e7, None, (10000, 2000, 1000), 10**9, "base:ok moving:LOST"),
+    ],
+)
+def test_the_status_line_fits_80_columns(elapsed, duration, hz, gaps, state) -> None:
+    from joint_calib.collect.cli import status_line
+
+    line = status_line(_Rec(elapsed, duration, hz, gaps, state))
+    assert len(line) <= 80, line
+    assert f"{hz[0]}" in line  # the rates are what it is for
+    if "LOST" in state:
+        assert "LOST" in line
 
 
 def _start_realtime(out: Path, duration: float = 60) -> subprocess.Popen:

@@ -95,7 +95,7 @@ def i2c_session(tmp_path_factory):
             code = int(exit_.value.code or 0)
         finally:
             mp.undo()
-        received = server.received(plant.rig.robot.rosbridge.topic)
+        received = server.received(plant.target_topic)
     yield {"code": code, "out": out, "plant": plant, "received": received, "rig_path": rig_path}
 
 
@@ -189,7 +189,7 @@ def test_each_sensor_fault_is_a_flagged_sample_and_the_session_survives(i2c_sess
     assert np.count_nonzero(status[:, 1] & SENSOR_PARITY) == 1
     assert np.count_nonzero(status[:, 2] & SENSOR_ERROR_VALUE) == 2
     frozen = np.flatnonzero(status[:, 3] & SENSOR_FROZEN)
-    assert len(frozen) == load_rig(i2c_session["rig_path"]).magnetic.i2c.reset_after
+    assert len(frozen) == load_rig(i2c_session["rig_path"]).magnetic.i2c["reset_after"]
     reset = np.flatnonzero(status[:, 3] & SENSOR_RESET)
     assert len(reset) == 1 and reset[0] == frozen[-1] + 1
     # only the injected faults are flagged; every sensor logged until the end
@@ -288,8 +288,8 @@ def test_rosbridge_magnetic_rig_with_a_connection_drop_and_dry_run(tmp_path, mon
             plant.stop()
         assert r.code == 0
         # --dry-run: every source ran, the sink connected, nothing was commanded
-        assert server.received(plant.rig.robot.rosbridge.topic) == []
-        assert plant.rig.robot.rosbridge.topic not in server.advertised
+        assert server.received(plant.target_topic) == []
+        assert plant.target_topic not in server.advertised
     log = read_log(out)
     assert TOPIC_TARGET not in log.streams
     mag, trk = log.stream(TOPIC_MAGNETIC), log.stream(TOPIC_TRACKER_STATE)

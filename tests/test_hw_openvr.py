@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from joint_calib.collect.backends import openvr_trackers as ovr
+from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.devices import SimClock
 from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
 from joint_calib.errors import DeviceError
@@ -25,9 +26,10 @@ def _angle(qa: np.ndarray, qb: np.ndarray) -> float:
 
 
 def _rig(base="LHR-FAKE0BASE", moving="LHR-FAKE0MOVE"):
+    """The tracker source's config of the example robot rig, with these serials."""
     d = load_rig(RIG).to_dict()
     d["trackers"].update(base_serial=base, moving_serial=moving)
-    return rig_from_dict(d)
+    return device_configs(rig_from_dict(d)).trackers
 
 
 # ---- without SteamVR: the real openvr module --------------------------------------------------

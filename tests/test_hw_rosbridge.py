@@ -13,6 +13,7 @@ from joint_calib.collect.backends.rosbridge import (
     stamp_to_ns,
     uint8_array,
 )
+from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.devices import WallClock
 from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
@@ -37,6 +38,14 @@ def _rig(port, **mag):
         )
     d["magnetic"]["rosbridge"].update(mag)
     return rig_from_dict(d)
+
+
+def _source(rig, clock):
+    return RosbridgeMagneticSource(device_configs(rig).magnetic, clock)
+
+
+def _sink(rig, clock, **kw):
+    return RosbridgeRobotSink(device_configs(rig).robot, clock, **kw)
 
 
 @pytest.fixture
@@ -74,7 +83,7 @@ def test_stamps_and_uint8_arrays_of_both_ros_versions():
 
 @pytest.mark.parametrize("ros_version", [1, 2])
 def test_magnetic_messages_of_the_joint_become_readings(server, ros_version):
-    src = RosbridgeMagneticSource(_rig(server.port), WallClock())
+    src = _source(_rig(server.port), WallClock())
     src.connect()
     try:
         assert server.wait_for_subscriber(MAG_TOPIC)
@@ -106,7 +115,7 @@ def test_magnetic_messages_of_the_joint_become_readings(server, ros_version):
 
 
 def test_missing_error_and_saturated_sensors_are_flagged(server):
-    src = RosbridgeMagneticSource(_rig(server.port), WallClock())
+    src = _source(_rig(server.port), WallClock())
     src.connect()
     try:
         assert server.wait_for_subscriber(MAG_TOPIC)
@@ -122,9 +131,7 @@ def test_missing_error_and_saturated_sensors_are_flagged(server):
 
 
 def test_tracking_loss_topic_becomes_events(server):
-    src = RosbridgeMagneticSource(
-        _rig(server.port, tracking_loss_topic="/roboy/tracking_loss"), WallClock()
-    )
+    src = _source(_rig(server.port, tracking_loss_topic="/roboy/tracking_loss"), WallClock())
     src.connect()
     try:
         assert server.wait_for_subscriber("/roboy/tracking_loss")
@@ -142,7 +149,7 @@ def test_tracking_loss_topic_becomes_events(server):
 
 def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
     rig = _rig(server.port)
-    sink = RosbridgeRobotSink(rig, WallClock())
+    sink = _sink(rig, WallClock())
     sink.connect()
     try:
         assert _wait(lambda: TARGET_TOPIC in server.advertised)
@@ -152,25 +159,68 @@ def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
         q = np.array(
             [[0.0, -0.5, -0.5], [0.005, -0.5, -0.5], [0.5, -0.5, -0.5]]
         )  # the last is too fast
-        sent = sink.send(TargetBatch(t, t.copy(), q))
+        sent = []
+        for k in range(3):  # as the recorder does: each target when it falls due
+            time.sleep(0.02)
+            sent.append(sink.send(TargetBatch(t[k : k + 1], t[k : k + 1], q[k : k + 1])).q[0])
         assert _wait(lambda: len(server.received(TARGET_TOPIC)) == 3)
         msgs = [m for _, m in server.received(TARGET_TOPIC)]
     finally:
         sink.disconnect()
     assert [m["name"] for m in msgs] == [list(rig.robot.joint_names)] * 3
     assert [stamp_to_ns(m["header"]["stamp"]) for m in msgs] == t.tolist()
-    np.testing.assert_allclose([m["position"] for m in msgs], sent.q)
-    assert msgs[2]["position"][0] == pytest.approx(
-        0.005 + 0.45 * 0.02
-    )  # clamped by the speed bound
+    np.testing.assert_allclose([m["position"] for m in msgs], sent)
+    # clamped by the speed bound: 0.45 rad/s for at most one target period (20 ms) since the last
+    assert msgs[2]["position"][0] == pytest.approx(0.005 + 0.45 * 0.02)
     events = sink.drain_events()
     assert len(events) == 1 and events[0][1] == "WARNING" and "too fast" in events[0][2]
+
+
+def test_non_finite_targets_are_never_published(server):
+    sink = _sink(_rig(server.port), WallClock())
+    sink.connect()
+    try:
+        assert _wait(lambda: TARGET_TOPIC in server.advertised)
+        for q in ([np.nan, np.nan, -0.5], [0.0, -0.5, -0.5], [np.inf, -0.5, -0.5]):
+            t = np.array([time.time_ns()])
+            sink.send(TargetBatch(t, t.copy(), np.array([q])))
+            time.sleep(0.02)
+        assert _wait(lambda: len(server.received(TARGET_TOPIC)) >= 1)
+        time.sleep(0.1)
+        msgs = [m for _, m in server.received(TARGET_TOPIC)]
+    finally:
+        sink.disconnect()
+    assert [m["position"] for m in msgs] == [[0.0, -0.5, -0.5]]
+    texts = [text for _, _, text in sink.drain_events()]
+    assert sum("target dropped (not finite)" in x for x in texts) == 2
+
+
+def test_a_stamp_beyond_int64_drops_the_message_not_the_recording(server):
+    src = _source(_rig(server.port), WallClock())
+    src.connect()
+    try:
+        assert server.wait_for_subscriber(MAG_TOPIC)
+        bad = magnetic_message(0, [0, 1, 2, 3], np.ones((4, 3)), time.time_ns())
+        bad["header"]["stamp"]["secs"] = 2**64  # a foreign bridge's idea of a time
+        server.publish(MAG_TOPIC, bad)
+        server.publish(MAG_TOPIC, {"id": 0, "sensor_id": "!!", "x": "a"})  # not ours at all
+        good = magnetic_message(0, [0, 1, 2, 3], np.ones((4, 3)), time.time_ns())
+        server.publish(MAG_TOPIC, good)
+        batches = _drain(src, 1)
+        events = src.drain_events()
+    finally:
+        src.disconnect()
+    assert sum(len(b) for b in batches) == 1  # only the good one
+    assert src.dropped == 2
+    texts = [text for _, _, text in events]
+    assert any("beyond the int64 nanoseconds" in x for x in texts)
+    assert all("message dropped" in x for x in texts)
 
 
 def test_connection_loss_is_marked_the_sink_holds_and_both_recover(server):
     rig = _rig(server.port)
     clock = WallClock()
-    src, sink = RosbridgeMagneticSource(rig, clock), RosbridgeRobotSink(rig, clock)
+    src, sink = _source(rig, clock), _sink(rig, clock)
     src.connect()
     sink.connect()
     try:
@@ -214,7 +264,7 @@ def test_unreachable_rosbridge_at_start_is_one_line():
     rig = _rig(free_port())
     t0 = time.monotonic()
     with pytest.raises(DeviceError) as err:
-        RosbridgeMagneticSource(rig, WallClock()).connect()
+        _source(rig, WallClock()).connect()
     assert time.monotonic() - t0 < 6
     text = str(err.value)
     assert (
@@ -225,7 +275,7 @@ def test_unreachable_rosbridge_at_start_is_one_line():
 
 
 def test_dry_run_sink_connects_but_publishes_nothing(server):
-    sink = RosbridgeRobotSink(_rig(server.port), WallClock(), dry_run=True)
+    sink = _sink(_rig(server.port), WallClock(), dry_run=True)
     sink.connect()
     try:
         t = time.time_ns()

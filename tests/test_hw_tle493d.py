@@ -16,6 +16,7 @@ from joint_calib.collect.backends.tle493d import (
     fuse_parity,
     temperature_c,
 )
+from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.devices import SimClock
 from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
@@ -44,7 +45,9 @@ def _rig(**i2c):
 def _source(fields=FIELDS, rig=None, clock=None, **bus_kw):
     bus, devs = make_joint_bus(lambda t: fields, **bus_kw)
     src = TLE493DMagneticSource(
-        rig or _rig(), clock or SimClock(1_000_000_000_000), bus_opener=bus.opener(1)
+        device_configs(rig or _rig()).magnetic,
+        clock or SimClock(1_000_000_000_000),
+        bus_opener=bus.opener(1),
     )
     return src, bus, devs
 
@@ -254,7 +257,7 @@ def test_a_reset_that_is_nacked_is_reported_and_retried_later():
 
 
 def test_missing_bus_switch_or_sensor_is_a_one_line_device_error():
-    rig = _rig()
+    rig = device_configs(_rig()).magnetic
     with pytest.raises(DeviceError, match=r"no I2C bus /dev/i2c-1") as err:
         TLE493DMagneticSource(
             rig, SimClock(), bus_opener=make_joint_bus()[0].opener(expected_bus=7)

@@ -5,8 +5,9 @@ The base tracker (torso) and the moving tracker (upper arm) are found by their s
 Each poll is ONE ``IVRSystem.getDeviceToAbsoluteTrackingPose`` call, so both poses describe the
 same instant; with each pose the driver records ``bPoseIsValid``, ``bDeviceIsConnected`` and
 ``eTrackingResult``. A poll is stamped with the host time of the call (log and publish time);
-the poses themselves are about 22 ms old (joint-facts.md), which calibrate's time alignment
-absorbs. Polls run at ``trackers.rate_hz`` on the recorder's clock.
+the poses themselves are about 22 ms old (Niehorster et al., 2017, "The Accuracy and Precision
+of Position and Orientation Tracking in the HTC Vive Virtual Reality System"), which calibrate's
+time alignment absorbs. Polls run at ``trackers.rate_hz`` on the recorder's clock.
 
 Rotation: OpenVR hands out a float32 3×4 ``[R|t]``. Its 3×3 block is orthonormalised (nearest
 rotation by SVD) and converted by scipy's ``Rotation.from_matrix``, which picks the largest of
@@ -30,11 +31,11 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from joint_calib.errors import DeviceError
-from joint_calib.rig import Rig
+from joint_calib.errors import DeviceError, require_extra
 
-from ..devices import Clock, DeviceStatus, TrackerSource
+from ..devices import Clock, DeviceStatus, ProbeReport, TrackerSource
 from ..log_format import TRACKING_RUNNING_OK, TrackerBatch
+from .configuration_openvr import OpenVRConfig
 from .ticker import Ticker
 
 CLASS_NAMES = {
@@ -101,19 +102,12 @@ vr_shutdown: Callable[[], None] = _real_vr_shutdown
 
 def _openvr() -> Any:
     try:
-        import openvr
-    except ImportError:
-        raise DeviceError(
-            'trackers.source = "openvr" needs the openvr package: '
-            "pip install 'joint-calib[robot]' "
-            '(or set trackers.source = "sim")'
-        ) from None
+        return require_extra("openvr", extra="robot", purpose='trackers.source = "openvr"')
     except OSError as exc:  # the bundled libopenvr_api could not be loaded
         raise DeviceError(
             f'trackers.source = "openvr": cannot load the OpenVR library ({exc}); '
             'set trackers.source = "sim"'
         ) from None
-    return openvr
 
 
 def init_error_message(exc: Exception) -> str:
@@ -228,11 +222,11 @@ def connect_system() -> Any:
 class OpenVRTrackerSource(TrackerSource):
     """The base and moving trackers of the rig, polled together at ``trackers.rate_hz``."""
 
-    def __init__(self, rig: Rig, clock: Clock):
+    def __init__(self, cfg: OpenVRConfig, clock: Clock):
         super().__init__()
-        self.rig, self.clock = rig, clock
-        self.rate_hz = rig.trackers.rate_hz
-        self.serials = (rig.trackers.base_serial, rig.trackers.moving_serial)
+        self.cfg, self.clock = cfg, clock
+        self.rate_hz = cfg.rate_hz
+        self.serials = cfg.serials
         self.system: Any = None
         self.indices: tuple[int, int] | None = None
         self._poses: Any = None
@@ -240,6 +234,55 @@ class OpenVRTrackerSource(TrackerSource):
         self._ticker = Ticker(clock, self.rate_hz)
         self._events: list[tuple[int, str, str]] = []
         self._last_ok: np.ndarray | None = None
+
+    @classmethod
+    def probe(cls, config: OpenVRConfig | None) -> ProbeReport:
+        """Every device SteamVR knows (index, class, serial, tracking), marked with its role in the
+        rig when one is given; a rig's tracker that is not connected is a problem."""
+        try:
+            system = connect_system()
+        except DeviceError as exc:
+            return ProbeReport(
+                report={"trackers": {"error": str(exc)}},
+                lines=[f"Tracked devices: {exc}"],
+                problems=[str(exc)],
+            )
+        try:
+            devices = list_devices(system)
+        finally:
+            vr_shutdown()
+        roles = {}
+        if config is not None:
+            roles = {config.base_serial: "base", config.moving_serial: "moving"}
+        trackers = [
+            {
+                "index": d.index,
+                "class": d.class_name,
+                "serial": d.serial,
+                "connected": d.connected,
+                "pose_valid": d.pose_valid,
+                "tracking_result": d.result_name,
+                "rig_role": roles.get(d.serial, ""),
+            }
+            for d in devices
+        ]
+        lines = [
+            "Tracked devices (SteamVR):",
+            f"  {'index':>5}  {'class':<18} {'serial':<20} {'connected':<9}  {'tracking':<24} rig",
+        ]
+        lines += [
+            f"  {t['index']:>5}  {t['class']:<18} {t['serial']:<20} "
+            f"{'yes' if t['connected'] else 'no':<9}  {t['tracking_result']:<24} {t['rig_role']}"
+            for t in trackers
+        ]
+        if not trackers:
+            lines.append("  (none: switch the trackers on and pair them in SteamVR)")
+        problems = []
+        if config is not None:
+            for role, serial in zip(("base", "moving"), config.serials, strict=True):
+                if not any(t["serial"] == serial and t["connected"] for t in trackers):
+                    problems.append(f"trackers.{role}_serial: tracker {serial} is not connected")
+        return ProbeReport(report={"trackers": trackers}, lines=lines, problems=problems)
 
     def connect(self) -> None:
         openvr = _openvr()

@@ -5,12 +5,15 @@ publishes ``roboy_middleware_msgs/MagneticSensor`` (``Header header; uint8 id; u
 float32[] x, y, z`` in mT, z already negated). :class:`RosbridgeMagneticSource` keeps the messages
 whose ``id`` is the rig's joint, stamps each reading ``publish_time`` = header stamp (the robot's
 clock) and ``log_time`` = receive time (host clock), and flags what the firmware cannot: a
-sensor absent from a message (missing), the -2048 LSB error value, saturation, and long runs of
-bit-identical readings (frozen). An optional ``std_msgs/Bool`` tracking-loss topic becomes events.
+sensor absent from a message (missing), the TLE493D's error value
+(:func:`joint_calib.sensors.error_value_mask`), saturation, and long runs of bit-identical
+readings (frozen). A message that cannot be a reading (a stamp beyond the int64 nanoseconds of
+the log, fields of the wrong type) is dropped and counted on /events; the recording goes on. An
+optional ``std_msgs/Bool`` tracking-loss topic becomes events.
 
 ``robot.sink = "rosbridge"``: :class:`RosbridgeRobotSink` publishes each target as
 ``sensor_msgs/JointState`` with the rig's joint names, after :class:`~.safety.TargetGuard` has
-clamped it to the limits and the speed bound.
+dropped it if not finite, clamped it to the limits and bounded its speed on the send clock.
 
 Connection loss never blocks the recorder: the websocket lives on roslibpy's own thread, the
 source simply has nothing to return while the link is down, and roslibpy reconnects with an
@@ -23,6 +26,7 @@ nothing: the robot holds the last target it received. A rosbridge unreachable at
 from __future__ import annotations
 
 import base64
+import binascii
 import logging
 import threading
 from collections import deque
@@ -30,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from joint_calib.errors import DeviceError
-from joint_calib.rig import Rig, RosbridgeConfig
+from joint_calib.errors import DeviceError, require_extra
+from joint_calib.sensors import error_value_mask
 
-from ..devices import Clock, DeviceStatus, MagneticSource, RobotSink
+from ..devices import Clock, DeviceStatus, MagneticSource, ProbeReport, RobotSink
 from ..log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_FROZEN,
@@ -42,6 +46,7 @@ from ..log_format import (
     MagneticBatch,
     TargetBatch,
 )
+from .configuration_rosbridge import MagneticRosbridgeConfig, RobotRosbridgeConfig, RosbridgeConfig
 from .safety import TargetGuard
 from .tle493d import FROZEN_IDENTICAL_RUN
 
@@ -49,28 +54,35 @@ READ_WAIT_S = 0.05
 """How long :meth:`RosbridgeMagneticSource.read` waits for messages before returning none (the
 recorder's reader thread then checks its stop flag)."""
 INITIAL_RECONNECT_DELAY_S = 0.5
+INT64_MAX = 2**63 - 1
 
 
 def _roslibpy() -> Any:
-    try:
-        import roslibpy
-    except ImportError:
-        raise DeviceError(
-            "the rosbridge backends need roslibpy: pip install 'joint-calib[robot]'"
-        ) from None
-    return roslibpy
+    return require_extra("roslibpy", extra="robot", purpose="the rosbridge backends")
+
+
+class BadMessage(ValueError):
+    """A message that cannot be one of ours (dropped and counted, never raised to the recorder)."""
 
 
 def stamp_to_ns(stamp: Any) -> int | None:
     """ROS 1 ``{secs, nsecs}`` or ROS 2 ``{sec, nanosec}`` → ns; ``None`` for
-    a zero/absent stamp."""
+    a zero/absent stamp.
+
+    Raises :class:`BadMessage` for a stamp that is no time: not integers, or beyond the int64
+    nanoseconds a log holds (a ROS time is uint32 seconds, but a foreign bridge can send anything).
+    """
     if not isinstance(stamp, dict):
         return None
     secs = stamp.get("secs", stamp.get("sec"))
     nsecs = stamp.get("nsecs", stamp.get("nanosec", 0))
     if secs is None:
         return None
-    t = int(secs) * 1_000_000_000 + int(nsecs or 0)
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (secs, nsecs or 0)):
+        raise BadMessage(f"header stamp {stamp!r} is not integer seconds and nanoseconds")
+    t = secs * 1_000_000_000 + (nsecs or 0)
+    if t > INT64_MAX:
+        raise BadMessage(f"header stamp {secs} s is beyond the int64 nanoseconds of a log")
     return t if t > 0 else None
 
 
@@ -82,8 +94,29 @@ def ns_to_stamp(t_ns: int, ros_version: int) -> dict[str, int]:
 def uint8_array(value: Any) -> list[int]:
     """A ``uint8[]`` field: rosbridge (ROS 1) sends base64 text, ROS 2 bridges send a list."""
     if isinstance(value, str):
-        return list(base64.b64decode(value))
-    return [int(v) for v in (value or [])]
+        try:
+            return list(base64.b64decode(value, validate=True))
+        except (binascii.Error, ValueError):
+            raise BadMessage("sensor_id is not base64 uint8[]") from None
+    if value is None:
+        return []
+    if not isinstance(value, list) or not all(
+        isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 255 for v in value
+    ):
+        raise BadMessage("sensor_id is not a uint8[]")
+    return list(value)
+
+
+def _floats(msg: dict[str, Any], key: str) -> np.ndarray:
+    value = msg.get(key)
+    if value is None:
+        return np.zeros(0)
+    if not isinstance(value, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in value
+    ):
+        raise BadMessage(f"{key} is not a float32[]")
+    with np.errstate(over="ignore"):
+        return np.asarray(value, float).astype(np.float32)
 
 
 class _DropSendOnClosed(logging.Filter):
@@ -107,7 +140,7 @@ class RosbridgeLink:
     def __init__(self, cfg: RosbridgeConfig, clock: Clock, what: str):
         self.cfg, self.clock, self.what = cfg, clock, what
         self.ros: Any = None
-        self.url = f"ws://{cfg.host}:{cfg.port}"
+        self.url = cfg.url
         self.events: list[tuple[int, str, str]] = []
         self._lock = threading.Lock()
         self._lost_at: int | None = None
@@ -212,23 +245,21 @@ class RosbridgeLink:
         self.ros = None
 
 
+MAX_BAD_MESSAGE_EVENTS = 10
+"""Dropped messages are reported one by one up to this many, then every 1000th."""
+
+
 class RosbridgeMagneticSource(MagneticSource):
     """``MagneticSensor`` messages of the rig's joint, as they arrive."""
 
-    def __init__(self, rig: Rig, clock: Clock):
+    def __init__(self, cfg: MagneticRosbridgeConfig, clock: Clock):
         super().__init__()
-        if rig.magnetic.rosbridge is None:
-            raise DeviceError(
-                "magnetic.rosbridge: missing; "
-                "the rosbridge source needs a [magnetic.rosbridge] table"
-            )
-        self.rig, self.clock = rig, clock
-        self.cfg = rig.magnetic.rosbridge
-        self.joint_id = self.cfg.joint_id if self.cfg.joint_id is not None else rig.joint.id
-        self.rate_hz = rig.magnetic.rate_hz
-        self.sensor_ids = list(rig.magnetic.sensor_ids)
+        self.cfg, self.clock = cfg, clock
+        self.joint_id = cfg.keep_id
+        self.rate_hz = cfg.rate_hz
+        self.sensor_ids = list(cfg.sensor_ids)
         self._column = {sid: k for k, sid in enumerate(self.sensor_ids)}
-        self.link = RosbridgeLink(self.cfg, clock, "magnetic")
+        self.link = RosbridgeLink(cfg, clock, "magnetic")
         self._queue: deque[tuple[int, int, np.ndarray, np.ndarray, int]] = deque()
         self._cv = threading.Condition()
         self._topics: list[Any] = []
@@ -238,7 +269,13 @@ class RosbridgeMagneticSource(MagneticSource):
         self._tracking_lost: bool | None = None
         self.received = 0
         self.ignored = 0
+        self.dropped = 0
         self._foreign_ids: set[int] = set()
+
+    @classmethod
+    def probe(cls, config: MagneticRosbridgeConfig | None) -> ProbeReport:
+        """Try the link: ``reachable`` or the one-line reason."""
+        return _probe_link(config, "magnetic")
 
     def connect(self) -> None:
         roslibpy = _roslibpy()
@@ -280,7 +317,7 @@ class RosbridgeMagneticSource(MagneticSource):
             self.name,
             state,
             "" if state == "ok" else f"reconnecting to {self.link.url}",
-            {"received": self.received, "losses": self.link.losses},
+            {"received": self.received, "losses": self.link.losses, "dropped": self.dropped},
         )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
@@ -289,43 +326,68 @@ class RosbridgeMagneticSource(MagneticSource):
         return sorted(self.link.drain() + own)
 
     # -- callbacks (roslibpy's thread)
-    def _on_message(self, msg: dict[str, Any]) -> None:
+    def _on_message(self, msg: Any) -> None:
         t_recv = self.clock.now_ns()
         try:
-            joint = int(msg.get("id", -1))
-        except (TypeError, ValueError):
-            joint = -1
-        if joint != self.joint_id:
-            self.ignored += 1
-            if joint not in self._foreign_ids and len(self._foreign_ids) < 16:
-                self._foreign_ids.add(joint)
+            joint = msg.get("id", -1) if isinstance(msg, dict) else -1
+            joint = joint if isinstance(joint, int) and not isinstance(joint, bool) else -1
+            if joint != self.joint_id:
+                self.ignored += 1
+                if joint not in self._foreign_ids and len(self._foreign_ids) < 16:
+                    self._foreign_ids.add(joint)
+                return
+            item = self._parse(msg, t_recv)
+        except BadMessage as exc:
+            self._drop(t_recv, str(exc))
             return
+        with self._cv:
+            self.received += 1
+            self._queue.append(item)
+            self._cv.notify_all()
+
+    def _parse(
+        self, msg: dict[str, Any], t_recv: int
+    ) -> tuple[int, int, np.ndarray, np.ndarray, int]:
         ids = uint8_array(msg.get("sensor_id"))
-        xs, ys, zs = msg.get("x") or [], msg.get("y") or [], msg.get("z") or []
+        xs, ys, zs = _floats(msg, "x"), _floats(msg, "y"), _floats(msg, "z")
         s = len(self.sensor_ids)
         field = np.full((s, 3), np.nan, np.float32)
         present = np.zeros(s, bool)
-        for j, sid in enumerate(ids):
+        n = min(len(ids), len(xs), len(ys), len(zs))
+        for j, sid in enumerate(ids[:n]):
             k = self._column.get(sid)
-            if k is None or j >= min(len(xs), len(ys), len(zs)):
-                continue
-            field[k] = (xs[j], ys[j], zs[j])
-            present[k] = True
+            if k is not None:
+                field[k] = (xs[j], ys[j], zs[j])
+                present[k] = True
         header = msg.get("header") or {}
+        if not isinstance(header, dict):
+            raise BadMessage("header is not a std_msgs/Header")
         t_pub = stamp_to_ns(header.get("stamp")) or t_recv
-        seq = int(header.get("seq", self.received)) & 0xFFFFFFFF
-        status = self._flag(field, present)
+        seq = header.get("seq", self.received)
+        seq = seq & 0xFFFFFFFF if isinstance(seq, int) else self.received & 0xFFFFFFFF
+        # non-finite values (a float32 overflow) are no measurement
+        present &= np.isfinite(field).all(axis=1)
+        field[~present] = np.nan
+        return t_recv, t_pub, field, self._flag(field, present), seq
+
+    def _drop(self, t_ns: int, why: str) -> None:
         with self._cv:
-            self.received += 1
-            self._queue.append((t_recv, t_pub, field, status, seq))
-            self._cv.notify_all()
+            self.dropped += 1
+            n = self.dropped
+            if n <= MAX_BAD_MESSAGE_EVENTS or n % 1000 == 0:
+                self._events.append(
+                    (
+                        t_ns,
+                        "WARNING",
+                        f"magnetic: {self.cfg.topic}: message dropped ({why}); {n} dropped so far",
+                    )
+                )
 
     def _flag(self, field: np.ndarray, present: np.ndarray) -> np.ndarray:
-        m = self.rig.magnetic
         status = np.where(present, 0, SENSOR_MISSING).astype(np.uint32)
-        error = np.all(np.abs(field + 2048 * m.lsb_mT) <= 0.5 * m.lsb_mT, axis=1)
+        error = present & error_value_mask(field, self.cfg.lsb_mT)
         status |= np.where(error, SENSOR_ERROR_VALUE, 0).astype(np.uint32)
-        saturated = np.any(np.abs(field) >= m.range_mT, axis=1) & ~error
+        saturated = present & np.any(np.abs(field) >= self.cfg.range_mT, axis=1) & ~error
         status |= np.where(saturated, SENSOR_SATURATED, 0).astype(np.uint32)
         if self._last_raw is not None:
             same = present & np.all(field == self._last_raw, axis=1)
@@ -336,8 +398,8 @@ class RosbridgeMagneticSource(MagneticSource):
         )
         return status
 
-    def _on_tracking_loss(self, msg: dict[str, Any]) -> None:
-        lost = bool(msg.get("data"))
+    def _on_tracking_loss(self, msg: Any) -> None:
+        lost = bool(msg.get("data")) if isinstance(msg, dict) else False
         t = self.clock.now_ns()
         with self._cv:
             if lost != self._tracking_lost:
@@ -381,21 +443,21 @@ class RosbridgeMagneticSource(MagneticSource):
 
 
 class RosbridgeRobotSink(RobotSink):
-    """Joint targets out as ``sensor_msgs/JointState``, clamped by :class:`TargetGuard` first.
+    """Joint targets out as ``sensor_msgs/JointState``, through :class:`TargetGuard` first.
 
     ``dry_run``: connect (so a setup check covers the link) and run the guard (so clamping shows
     up as events), but never advertise or publish anything."""
 
-    def __init__(self, rig: Rig, clock: Clock, *, dry_run: bool = False):
+    def __init__(self, cfg: RobotRosbridgeConfig, clock: Clock, *, dry_run: bool = False):
         super().__init__()
-        if rig.robot.rosbridge is None:
-            raise DeviceError(
-                "robot.rosbridge: missing; the rosbridge sink needs a [robot.rosbridge] table"
-            )
-        self.rig, self.clock = rig, clock
-        self.cfg = rig.robot.rosbridge
-        self.guard = TargetGuard.for_rig(rig)
-        self.link = RosbridgeLink(self.cfg, clock, "robot")
+        self.cfg, self.clock = cfg, clock
+        self.guard = TargetGuard.from_values(
+            limits=cfg.limits,
+            max_speed=cfg.max_speed,
+            joint_names=cfg.joint_names,
+            target_rate_hz=cfg.target_rate_hz,
+        )
+        self.link = RosbridgeLink(cfg, clock, "robot")
         self.topic: Any = None
         self._events: list[tuple[int, str, str]] = []
         self._lock = threading.Lock()
@@ -404,6 +466,11 @@ class RosbridgeRobotSink(RobotSink):
         self.held = 0
         self._seq = 0
         self.dry_run = dry_run
+
+    @classmethod
+    def probe(cls, config: RobotRosbridgeConfig | None) -> ProbeReport:
+        """Try the link: ``reachable`` or the one-line reason."""
+        return _probe_link(config, "robot")
 
     def connect(self) -> None:
         roslibpy = _roslibpy()
@@ -431,7 +498,7 @@ class RosbridgeRobotSink(RobotSink):
             "url": self.link.url,
             "topic": self.cfg.topic,
             "type": self.cfg.message_type,
-            "joint_names": list(self.rig.robot.joint_names),
+            "joint_names": list(self.cfg.joint_names),
             "max_speed": self.guard.max_speed,
             "dry_run": self.dry_run,
         }
@@ -442,7 +509,7 @@ class RosbridgeRobotSink(RobotSink):
             self.name,
             state,
             "holding the last target" if self._holding else "",
-            {"sent": self.sent, "clamped": self.guard.clamped},
+            {"sent": self.sent, "clamped": self.guard.clamped, "dropped": self.guard.dropped},
         )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
@@ -457,22 +524,26 @@ class RosbridgeRobotSink(RobotSink):
         self._seq += 1
         return {
             "header": header,
-            "name": list(self.rig.robot.joint_names),
+            "name": list(self.cfg.joint_names),
             "position": [float(v) for v in q],
             "velocity": [],
             "effort": [],
         }
 
     def send(self, targets: TargetBatch) -> TargetBatch | None:
-        """Publish ``targets`` after the guard; returns what was (or in a dry run would be)
-        sent, ``None`` while disconnected (nothing sent, the robot holds its last target)."""
+        """Publish ``targets`` through the guard; returns what was (or in a dry run would be)
+        sent, ``None`` while disconnected or when the guard dropped every target.
+
+        Each target's step is bounded by the time since the previous send, so a batch of
+        several targets moves the joint no further than its first would: send targets as they
+        fall due."""
         if len(targets) == 0:
             return None
         roslibpy = _roslibpy()
         if not self.link.is_connected:
             # Hold: the robot keeps the last target it got. Nothing is queued for later (a burst
-            # of stale targets after a reconnect would jerk the joint); the guard's clock moves on
-            # so the first target after the gap is again bounded by the speed limit.
+            # of stale targets after a reconnect would jerk the joint); the guard bounds the
+            # first step after the gap by one target period, so the joint ramps back.
             t = int(targets.publish_time_ns[-1])
             with self._lock:
                 if not self._holding:
@@ -486,10 +557,7 @@ class RosbridgeRobotSink(RobotSink):
                     )
                 self._holding = True
                 self.held += len(targets)
-            if self.guard.last_q is not None:
-                self.guard.last_t_ns = t
             return None
-        safe, events = self.guard.apply(targets)
         with self._lock:
             if self._holding:
                 self._events.append(
@@ -500,17 +568,26 @@ class RosbridgeRobotSink(RobotSink):
                     )
                 )
                 self._holding = False
-            self._events.extend(events)
-        if self.dry_run:
-            return safe
-        for t, q in zip(safe.publish_time_ns.tolist(), safe.q, strict=True):
-            self.topic.publish(roslibpy.Message(self.message(t, q)))
-            self.sent += 1
-        return safe
+        keep = np.zeros(len(targets), bool)
+        out = np.zeros((len(targets), 3))
+        for i, (t, q) in enumerate(zip(targets.publish_time_ns.tolist(), targets.q, strict=True)):
+            safe, events = self.guard.step(int(t), q)  # now, on the monotonic send clock
+            if events:
+                with self._lock:
+                    self._events.extend(events)
+            if safe is None:
+                continue
+            keep[i], out[i] = True, safe
+            if not self.dry_run:
+                self.topic.publish(roslibpy.Message(self.message(int(t), safe)))
+                self.sent += 1
+        if not keep.any():
+            return None
+        return TargetBatch(targets.log_time_ns[keep], targets.publish_time_ns[keep], out[keep])
 
 
 def check_rosbridge(cfg: RosbridgeConfig, clock: Clock, what: str) -> str:
-    """Connect and disconnect (``joint-calib devices``): ``"reachable"`` or the one-line reason."""
+    """Connect and disconnect: ``"reachable"`` or the one-line reason."""
     link = RosbridgeLink(cfg, clock, what)
     try:
         link.connect()
@@ -519,3 +596,16 @@ def check_rosbridge(cfg: RosbridgeConfig, clock: Clock, what: str) -> str:
     finally:
         link.close()
     return "reachable"
+
+
+def _probe_link(config: RosbridgeConfig | None, what: str) -> ProbeReport:
+    if config is None:  # nothing to discover without a rig: a rosbridge has no announcement
+        return ProbeReport()
+    from ..devices import WallClock
+
+    state = check_rosbridge(config, WallClock(), what)
+    return ProbeReport(
+        report={"rosbridge": {what: state}},
+        lines=[f"rosbridge ({what}): {state}"],
+        problems=[] if state == "reachable" else [state],
+    )

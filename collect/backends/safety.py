@@ -2,27 +2,42 @@
 
 The trajectory generator already keeps its targets inside the rig's limits and under its speed
 bound; a hardware sink checks again, itself, so that a bug upstream (or a hand-edited rig) cannot
-drive the joint into its end stops. :class:`TargetGuard` clamps every target into the limits and
-bounds the step from the previously sent target. Every target it had to change is reported on
-/events: the first of a run of clamped targets as a ``WARNING`` with what was asked and what was
-sent, the end of the run as an ``INFO`` with how many targets in a row were clamped (after a
-connection gap the speed bound ramps the joint back onto the trajectory over many targets; one
-line per target would bury everything else).
+drive the joint into its end stops. :class:`TargetGuard`, for every target about to be sent:
+
+* drops a target with a non-finite angle: it is never sent and never becomes "the last target";
+* clamps the target into the limits;
+* bounds the step from the previously *sent* target by ``max_speed`` times the time since that
+  send on the monotonic clock, never by the targets' own stamps: a stall of the process, a burst
+  of late targets or a jump of the stamps moves the joint no faster. The time credited to one
+  step is capped at one target period, so after a pause (a stall, a lost link) the joint ramps
+  back onto the trajectory at ``max_speed`` instead of jumping there in one message.
+
+Every target it had to change or drop is reported on /events: the first of a run as a ``WARNING``
+with what was asked and what was sent, the end of the run as an ``INFO`` with how many targets in
+a row were affected (a ramp after a gap spans many targets; one line per target would bury
+everything else).
 """
 
 from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
 
 import numpy as np
 
 from joint_calib.rig import BoxLimits, PolygonLimits, Rig
 
 from ..log_format import TargetBatch
+from .configs import SPEED_MARGIN, guard_values
 
 Event = tuple[int, str, str]  # (t_ns, level, text), as Device.drain_events() returns them
 
-SPEED_MARGIN = 1.1
-"""Default sink speed bound relative to ``trajectory.max_speed``: generous enough that a valid
-trajectory (and its interpolation round-off) never trips it, tight enough to stop a runaway."""
+__all__ = ["SPEED_MARGIN", "TargetGuard", "clamp_to_limits", "project_to_polygon"]
+
+FAR_RAD = 1e6
+"""Angles beyond this are clipped to it before the polygon projection, whose squared distances
+would overflow for angles near the float range; any such target is far outside every limit."""
 
 
 def project_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
@@ -38,8 +53,9 @@ def project_to_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
 
 
 def clamp_to_limits(q: np.ndarray, limits: BoxLimits | PolygonLimits) -> np.ndarray:
-    """Targets ``(N, 3)`` moved to the nearest point inside ``limits`` (unchanged if inside)."""
-    q = np.array(q, dtype=float, copy=True).reshape(-1, 3)
+    """Finite targets ``(N, 3)`` moved to the nearest point inside ``limits`` (unchanged if
+    inside)."""
+    q = np.clip(np.array(q, dtype=float, copy=True).reshape(-1, 3), -FAR_RAD, FAR_RAD)
     if isinstance(limits, BoxLimits):
         b = limits.bounds()
         return np.clip(q, b[:, 0], b[:, 1])
@@ -51,87 +67,172 @@ def clamp_to_limits(q: np.ndarray, limits: BoxLimits | PolygonLimits) -> np.ndar
     return q
 
 
+class _Run:
+    """A run of consecutive targets the guard changed (or dropped), for one event at each end."""
+
+    def __init__(self, what: str):
+        self.what = what  # "clamped" or "dropped"
+        self.count = 0
+        self.start_ns = 0
+        self.last_ns = 0
+
+    def add(self, t_ns: int) -> bool:
+        """Count a target; True if it opens the run."""
+        first = self.count == 0
+        if first:
+            self.start_ns = t_ns
+        self.count += 1
+        self.last_ns = t_ns
+        return first
+
+    def close(self, t_ns: int, then: str) -> Event | None:
+        if not self.count:
+            return None
+        n, span = self.count, (self.last_ns - self.start_ns) / 1e9
+        self.count = 0
+        return (
+            t_ns,
+            "INFO",
+            f"{n} target{'s' if n > 1 else ''} in a row {self.what} over {span:.2f} s; {then}",
+        )
+
+
 class TargetGuard:
-    """Clamp targets to the rig's limits and bound their speed; report what was changed.
+    """Drop non-finite targets, clamp to the limits, bound the speed on the send clock.
 
     ``max_speed`` (rad/s, per joint) bounds the step between consecutive *sent* targets by
-    ``max_speed × Δt`` of their publish times. The first target after start has no predecessor
-    and is only clamped to the limits.
+    ``max_speed × min(Δt, period_s)``, Δt being the time between their sends on ``clock``
+    (monotonic ns). The first target has no predecessor and is only clamped to the limits.
     """
 
     def __init__(
         self,
         limits: BoxLimits | PolygonLimits,
         max_speed: float,
-        joint_names: list[str] | None = None,
+        joint_names: list[str] | tuple[str, ...] | None = None,
+        *,
+        period_s: float = 0.02,
+        clock: Callable[[], int] = time.monotonic_ns,
     ):
+        if not (math.isfinite(max_speed) and max_speed > 0):
+            raise ValueError(f"max_speed {max_speed!r}: expected a positive, finite speed (rad/s)")
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s {period_s!r}: expected a positive, finite period (s)")
+        if not np.isfinite(limits.bounds()).all():
+            raise ValueError("limits: expected finite joint limits")
         self.limits = limits
         self.max_speed = float(max_speed)
-        self.joint_names = joint_names or ["q0", "q1", "q2"]
+        self.period_ns = int(round(period_s * 1e9))
+        self.joint_names = list(joint_names or ["q0", "q1", "q2"])
+        self.clock = clock
         self.last_q: np.ndarray | None = None
-        self.last_t_ns: int | None = None
+        self.last_send_ns: int | None = None
         self.clamped = 0
-        self._run = 0  # clamped targets in the current run
-        self._run_start_ns = 0
-        self._run_last_ns = 0
+        self.dropped = 0
+        self._clamp_run = _Run("clamped")
+        self._drop_run = _Run("dropped as not finite")
 
     @classmethod
-    def for_rig(cls, rig: Rig) -> TargetGuard:
-        speed = rig.robot.max_speed or SPEED_MARGIN * rig.trajectory.max_speed
-        return cls(rig.limits, speed, list(rig.robot.joint_names))
+    def for_rig(cls, rig: Rig, *, clock: Callable[[], int] = time.monotonic_ns) -> TargetGuard:
+        v = guard_values(rig)
+        return cls.from_values(**v, clock=clock)
 
-    def apply(self, batch: TargetBatch) -> tuple[TargetBatch, list[Event]]:
-        """The batch as it may be sent, and the events about the targets that had to change."""
-        q_in = np.asarray(batch.q, float).reshape(-1, 3)
-        inside = clamp_to_limits(q_in, self.limits)
-        out = np.empty_like(inside)
+    @classmethod
+    def from_values(
+        cls,
+        *,
+        limits: BoxLimits | PolygonLimits,
+        max_speed: float,
+        joint_names: tuple[str, ...],
+        target_rate_hz: float,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> TargetGuard:
+        return cls(limits, max_speed, joint_names, period_s=1.0 / target_rate_hz, clock=clock)
+
+    def _text(self, q: np.ndarray) -> str:
+        return ", ".join(f"{n}={v:+.3f}" for n, v in zip(self.joint_names, q, strict=True))
+
+    def step(
+        self, t_ns: int, q_in: np.ndarray, now_ns: int | None = None
+    ) -> tuple[np.ndarray | None, list[Event]]:
+        """The target to send for ``q_in`` (stamped ``t_ns``) now, or ``None`` to send nothing.
+
+        Call it right before sending: ``now_ns`` (default: the clock) becomes the time of this
+        send, from which the next target's step is bounded.
+        """
+        now = self.clock() if now_ns is None else int(now_ns)
+        q_in = np.asarray(q_in, float).reshape(3)
         events: list[Event] = []
-        # Sequential by nature: each step is bounded relative to the previous *sent* target.
-        for i in range(len(inside)):
-            t = int(batch.publish_time_ns[i])
-            q = inside[i]
-            why = []
-            if not np.allclose(q, q_in[i], rtol=0, atol=1e-12):
-                why.append("outside the limits")
-            if self.last_q is not None and self.last_t_ns is not None:
-                dt = max(t - self.last_t_ns, 0) / 1e9
-                bound = self.max_speed * dt
-                step = np.clip(q - self.last_q, -bound, bound)
-                if np.any(np.abs(step - (q - self.last_q)) > 1e-12):
-                    speed = np.max(np.abs(q - self.last_q)) / dt if dt > 0 else np.inf
-                    why.append(f"too fast ({speed:.2f} rad/s > {self.max_speed:.2f})")
-                q = self.last_q + step
-                if not self.limits.contains(q[None])[0]:
-                    # A non-convex polygon: the bounded step left it; stay where we are.
-                    q = self.last_q.copy()
-            if why:
-                self.clamped += 1
-                if self._run == 0:
-                    want = ", ".join(
-                        f"{n}={v:+.3f}" for n, v in zip(self.joint_names, q_in[i], strict=True)
-                    )
-                    got = ", ".join(f"{v:+.3f}" for v in q)
-                    events.append(
-                        (
-                            t,
-                            "WARNING",
-                            f"target clamped ({'; '.join(why)}): wanted {want} rad, sent {got}",
-                        )
-                    )
-                    self._run_start_ns = t
-                self._run += 1
-                self._run_last_ns = t
-            elif self._run:
-                span = (self._run_last_ns - self._run_start_ns) / 1e9
+        if not np.isfinite(q_in).all():
+            self.dropped += 1
+            if self._drop_run.add(t_ns):
                 events.append(
                     (
-                        t,
-                        "INFO",
-                        f"{self._run} target{'s' if self._run > 1 else ''} in a row clamped over "
-                        f"{span:.2f} s; targets pass unclamped again",
+                        t_ns,
+                        "WARNING",
+                        f"target dropped (not finite): got {self._text(q_in)} rad; nothing sent, "
+                        "the robot holds its last target",
                     )
                 )
-                self._run = 0
-            out[i] = q
-            self.last_q, self.last_t_ns = q.copy(), t
-        return TargetBatch(batch.log_time_ns, batch.publish_time_ns, out), events
+            return None, events
+        end = self._drop_run.close(t_ns, "finite targets again")
+        if end:
+            events.append(end)
+
+        q = clamp_to_limits(q_in, self.limits)[0]
+        why = []
+        if not np.allclose(q, q_in, rtol=0, atol=1e-12):
+            why.append("outside the limits")
+        if self.last_q is not None and self.last_send_ns is not None:
+            dt = min(max(now - self.last_send_ns, 0), self.period_ns) / 1e9
+            bound = self.max_speed * dt
+            step = np.clip(q - self.last_q, -bound, bound)
+            if np.any(np.abs(step - (q - self.last_q)) > 1e-12):
+                elapsed = max(now - self.last_send_ns, 0) / 1e9
+                asked = np.max(np.abs(q - self.last_q)) / elapsed if elapsed > 0 else math.inf
+                why.append(f"too fast ({asked:.2f} rad/s > {self.max_speed:.2f})")
+            q = self.last_q + step
+            if not self.limits.contains(q[None])[0]:
+                # A non-convex polygon: the bounded step left it; stay where we are.
+                q = self.last_q.copy()
+        if why:
+            self.clamped += 1
+            if self._clamp_run.add(t_ns):
+                got = ", ".join(f"{v:+.3f}" for v in q)
+                events.append(
+                    (
+                        t_ns,
+                        "WARNING",
+                        f"target clamped ({'; '.join(why)}): wanted {self._text(q_in)} rad, "
+                        f"sent {got}",
+                    )
+                )
+        else:
+            end = self._clamp_run.close(t_ns, "targets pass unclamped again")
+            if end:
+                events.append(end)
+        self.last_q, self.last_send_ns = q.copy(), now
+        return q, events
+
+    def apply(self, batch: TargetBatch) -> tuple[TargetBatch, list[Event]]:
+        """The batch as it may be sent now, and the events about the targets that had to change.
+
+        Every target of the batch counts as sent at the moment of this call, so only the first
+        may move the joint; send targets one at a time, as they fall due.
+        """
+        q_in = np.asarray(batch.q, float).reshape(-1, 3)
+        keep = np.zeros(len(q_in), bool)
+        out = np.empty_like(q_in)
+        events: list[Event] = []
+        now = self.clock()
+        # Sequential by nature: each step is bounded relative to the previous *sent* target.
+        for i, t in enumerate(batch.publish_time_ns.tolist()):
+            q, ev = self.step(int(t), q_in[i], now)
+            events.extend(ev)
+            if q is not None:
+                keep[i] = True
+                out[i] = q
+        return (
+            TargetBatch(batch.log_time_ns[keep], batch.publish_time_ns[keep], out[keep]),
+            events,
+        )

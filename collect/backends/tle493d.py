@@ -27,9 +27,10 @@ field values alone cannot show. Each reading is stamped with the instant its con
 triggered (``publish_time``, host clock) and the instant it arrived (``log_time``).
 
 Conversion: 12-bit two's complement per axis at the full-range sensitivity (7.7 LSB/mT, i.e.
-``magnetic.lsb_mT`` = 0.13 mT/LSB); temperature 10 bit, used as LSB12 with the two low bits
-zero: T = (t12 - 1180) · 0.24 K + 25 °C. The sensor's frame is left-handed; ``magnetic.negate_z``
-(default true) negates z as the robot's firmware does.
+``magnetic.lsb_mT`` = 0.13 mT/LSB; the sensor's facts are in :mod:`joint_calib.sensors`, and the
+error reading is told apart by :func:`joint_calib.sensors.error_value_mask`); temperature 10 bit,
+used as LSB12 with the two low bits zero: T = (t12 - 1180) · 0.24 K + 25 °C. The sensor's frame
+is left-handed; ``magnetic.negate_z`` (default true) negates z as the robot's firmware does.
 
 Faults are data: a NACK (``OSError`` from smbus), all-0xFF bytes, the all-axes -2048 LSB error
 value, a frozen frame counter (or a long run of bit-identical readings) and wrong parity or
@@ -51,10 +52,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from joint_calib.errors import DeviceError
-from joint_calib.rig import TLE493D_W2B6_ADDRESSES, I2CConfig, Rig
+from joint_calib.errors import DeviceError, require_extra
+from joint_calib.sensors import TLE493D_W2B6, error_value_mask
 
-from ..devices import Clock, DeviceStatus, MagneticSource
+from ..devices import Clock, DeviceStatus, MagneticSource, ProbeReport
 from ..log_format import (
     SENSOR_ERROR_VALUE,
     SENSOR_FROZEN,
@@ -65,6 +66,7 @@ from ..log_format import (
     SENSOR_STATUS_NAMES,
     MagneticBatch,
 )
+from .configuration_tle493d import TLE493D_W2B6_ADDRESSES, TLE493DConfig
 from .ticker import Ticker
 
 # ---- register map (W2B6) ---------------------------------------------------------------------
@@ -75,13 +77,15 @@ REG_MOD2 = 0x13
 REGISTER_COUNT = 0x17  # 0x00..0x16
 DATA_BYTES = 7  # 0x00..0x06: field, temperature, diagnosis
 
-DIAG_P = 0x80
-DIAG_FF = 0x40
-DIAG_CF = 0x20
-DIAG_T = 0x10
-DIAG_PD3 = 0x08
-DIAG_PD0 = 0x04
-DIAG_FRM = 0x03
+_DIAG = {name: mask for name, (reg, mask) in TLE493D_W2B6.diagnosis_bits.items()}
+assert {reg for reg, _ in TLE493D_W2B6.diagnosis_bits.values()} == {REG_DIAG}
+DIAG_P = _DIAG["P"]
+DIAG_FF = _DIAG["FF"]
+DIAG_CF = _DIAG["CF"]
+DIAG_T = _DIAG["T"]
+DIAG_PD3 = _DIAG["PD3"]
+DIAG_PD0 = _DIAG["PD0"]
+DIAG_FRM = _DIAG["FRM"]
 
 CONFIG_TRIG_AFTER_05 = 0b10 << 4
 CONFIG_CP = 0x01
@@ -94,7 +98,6 @@ MOD2_PRD_MASK = 0xE0
 IICADR_BITS = {0x35: 0b00, 0x22: 0b01, 0x78: 0b10, 0x44: 0b11}  # W2B6-A0..A3
 assert set(IICADR_BITS) == set(TLE493D_W2B6_ADDRESSES)
 
-ERROR_LSB = -2048  # all three axes at this value: the sensor's error reading
 TEMP_LSB12_K = 0.24
 TEMP_OFFSET_LSB12 = 1180
 TEMP_REF_C = 25.0
@@ -121,10 +124,12 @@ class SMBusLike(Protocol):
     def close(self) -> None: ...
 
 
-def _open_smbus(bus: int | str) -> SMBusLike:
-    from smbus2 import SMBus
+def _smbus2() -> Any:
+    return require_extra("smbus2", extra="robot", purpose='magnetic.source = "tle493d-i2c"')
 
-    return SMBus(bus)
+
+def _open_smbus(bus: int | str) -> SMBusLike:
+    return _smbus2().SMBus(bus)
 
 
 # The seam the tests replace: how a bus is opened. The code above it is the code on the robot.
@@ -133,9 +138,7 @@ open_bus: Callable[[int | str], SMBusLike] = _open_smbus
 
 def _read_block(bus: SMBusLike, address: int, n: int) -> bytes:
     """A plain I2C read of ``n`` bytes (the 1-byte read protocol: no register pointer)."""
-    from smbus2 import i2c_msg
-
-    msg = i2c_msg.read(address, n)
+    msg = _smbus2().i2c_msg.read(address, n)
     bus.i2c_rdwr(msg)
     return bytes(msg)
 
@@ -249,8 +252,8 @@ class TLE493D:
         address: int,
         clock: Clock,
         *,
-        lsb_mT: float = 0.13,
-        range_mT: float = 160.0,
+        lsb_mT: float = TLE493D_W2B6.step_mT("12bit"),
+        range_mT: float = TLE493D_W2B6.range_mT,
         negate_z: bool = True,
         check_parity: bool = True,
     ):
@@ -364,11 +367,11 @@ class TLE493D:
             # Floating bus or a device that answers with nothing: no measurement at all.
             self._last_raw = None
             return SensorReading(np.full(3, np.nan), np.nan, frame, SENSOR_ERROR_VALUE, trigger_ns)
-        if np.all(dec["raw"] == ERROR_LSB):
-            status |= SENSOR_ERROR_VALUE
         field = raw * self.lsb_mT
         if self.negate_z:
             field[2] = -field[2]
+        if error_value_mask(field, self.lsb_mT):
+            status |= SENSOR_ERROR_VALUE
         if not status & SENSOR_ERROR_VALUE and np.any(np.abs(field) >= self.range_mT):
             status |= SENSOR_SATURATED
         if self._last_frame is not None and frame == self._last_frame:
@@ -407,17 +410,16 @@ class TLE493DMagneticSource(MagneticSource):
     """All sensors of the joint read in turn at ``magnetic.rate_hz`` on the recorder's clock."""
 
     def __init__(
-        self, rig: Rig, clock: Clock, *, bus_opener: Callable[[int | str], SMBusLike] | None = None
+        self,
+        cfg: TLE493DConfig,
+        clock: Clock,
+        *,
+        bus_opener: Callable[[int | str], SMBusLike] | None = None,
     ):
         super().__init__()
-        if rig.magnetic.i2c is None:
-            raise DeviceError(
-                "magnetic.i2c: missing; the tle493d-i2c source needs a [magnetic.i2c] table"
-            )
-        self.cfg: I2CConfig = rig.magnetic.i2c
-        self.rig, self.clock = rig, clock
-        self.rate_hz = rig.magnetic.rate_hz
-        self.sensor_ids = list(rig.magnetic.sensor_ids)
+        self.cfg, self.clock = cfg, clock
+        self.rate_hz = cfg.rate_hz
+        self.sensor_ids = list(cfg.sensor_ids)
         self._open = bus_opener
         self.bus: SMBusLike | None = None
         self.switch: TCA954x | None = None
@@ -430,6 +432,16 @@ class TLE493DMagneticSource(MagneticSource):
         self._ticker = Ticker(clock, self.rate_hz)
         self.resets = 0
 
+    @classmethod
+    def probe(cls, config: TLE493DConfig | None) -> ProbeReport:
+        """Scan the rig's bus channel by channel (read-only probes) and check its sensors.
+
+        Without a rig nothing is scanned: a probe writes the switch's control byte, and an
+        unknown bus may hold something else at that address."""
+        if config is None:
+            return ProbeReport()
+        return _probe_bus(config, open_bus)
+
     def _where(self, k: int) -> str:
         s = self.cfg.sensors[k]
         return f"sensor {self.sensor_ids[k]} (channel {s.channel}, address {s.address:#04x})"
@@ -437,7 +449,7 @@ class TLE493DMagneticSource(MagneticSource):
     def connect(self) -> None:
         bus_name = bus_path(self.cfg.bus)
         self.bus = open_bus_checked(self.cfg.bus, self._open or open_bus)
-        channels = 4 if self.cfg.switch == "tca9546a" else 8
+        channels = self.cfg.channels
         self.switch = TCA954x(self.bus, self.cfg.switch_address, channels)
         try:
             self.switch.select(None)
@@ -448,7 +460,7 @@ class TLE493DMagneticSource(MagneticSource):
                 f"{self.cfg.switch_address:#04x} on {bus_name}; check the wiring or the address "
                 "(joint-calib devices lists what answers)"
             ) from None
-        m = self.rig.magnetic
+        m = self.cfg
         self.sensors = [
             TLE493D(
                 self.bus,
@@ -517,8 +529,8 @@ class TLE493DMagneticSource(MagneticSource):
                 for i, s in zip(self.sensor_ids, self.cfg.sensors, strict=True)
             ],
             "mode": "master-controlled, 1-byte read, ADC trigger after 05h",
-            "lsb_mT": self.rig.magnetic.lsb_mT,
-            "negate_z": self.rig.magnetic.negate_z,
+            "lsb_mT": self.cfg.lsb_mT,
+            "negate_z": self.cfg.negate_z,
         }
 
     def status(self) -> DeviceStatus:
@@ -684,3 +696,47 @@ def scan_bus(
     finally:
         handle.close()
     return found
+
+
+def _probe_bus(cfg: TLE493DConfig, opener: Callable[[int | str], SMBusLike]) -> ProbeReport:
+    try:
+        open_bus_checked(cfg.bus, opener).close()
+    except DeviceError as exc:
+        return ProbeReport(
+            report={"i2c": {"bus": cfg.bus, "error": str(exc)}},
+            lines=[f"I2C: {exc}"],
+            problems=[str(exc)],
+        )
+    found = scan_bus(opener, cfg.bus, cfg.switch_address, cfg.channels)
+    configured = [
+        {"sensor_id": sid, "channel": s.channel, "address": f"{s.address:#04x}"}
+        | {"found": (s.channel, s.address) in found}
+        for sid, s in zip(cfg.sensor_ids, cfg.sensors, strict=True)
+    ]
+    where = ", ".join(f"channel {c}: {a:#04x}" for c, a in found) or "none"
+    lines = [
+        f"I2C bus {cfg.bus}, {cfg.switch} at {cfg.switch_address:#04x}: TLE493D found on {where}"
+    ]
+    lines += [
+        f"  sensor {s['sensor_id']}: channel {s['channel']} address {s['address']}: "
+        f"{'ok' if s['found'] else 'MISSING'}"
+        for s in configured
+    ]
+    return ProbeReport(
+        report={
+            "i2c": {
+                "bus": cfg.bus,
+                "switch": cfg.switch,
+                "switch_address": f"{cfg.switch_address:#04x}",
+                "found": [{"channel": c, "address": f"{a:#04x}"} for c, a in found],
+                "configured": configured,
+            }
+        },
+        lines=lines,
+        problems=[
+            f"magnetic.i2c.sensors: sensor {s['sensor_id']} (channel {s['channel']}, "
+            f"address {s['address']}) does not answer"
+            for s in configured
+            if not s["found"]
+        ],
+    )

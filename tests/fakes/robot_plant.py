@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from joint_calib.collect.backends.configs import check_rig
 from joint_calib.collect.log_format import TargetBatch
 from joint_calib.collect.sim import SimWorld
 from joint_calib.rig import Rig, load_rig, rig_from_dict
@@ -51,6 +52,8 @@ class RobotPlant:
     """A simulated robot behind honest fakes of rosbridge, OpenVR and the I2C bus."""
 
     def __init__(self, rig: Rig, server: RosbridgeServer, *, seed: int = 11):
+        # The rig with its hardware tables' defaults filled in, and those tables' configs.
+        rig, self.configs = check_rig(rig)
         # The hardware rig has no [sim] table: the plant borrows the default rig's physics.
         twin = rig.to_dict() | {"sim": load_rig().to_dict()["sim"]}
         self.rig = rig
@@ -59,8 +62,8 @@ class RobotPlant:
         self.world.sink_connected = True  # the joint moves only as commanded
         self.server = server
         self.commands = 0
-        if rig.robot.rosbridge is not None:
-            server.on_publish(rig.robot.rosbridge.topic, self._on_target)
+        if self.target_topic is not None:
+            server.on_publish(self.target_topic, self._on_target)
         self.vr: FakeVRSystem = make_system(
             BASE_SERIAL, MOVING_SERIAL, pose_fn=world_pose_fn(self.world)
         )
@@ -88,8 +91,20 @@ class RobotPlant:
             self._field_cache = (t_ns, f)
             return f
 
+    @property
+    def target_topic(self) -> str | None:
+        """Where the robot listens for joint targets (``[robot.rosbridge]``), if anywhere."""
+        cfg = self.configs.tables.get("robot.rosbridge")
+        return cfg.topic if cfg is not None else None
+
+    @property
+    def magnetic_topic(self) -> str | None:
+        """Where the firmware publishes MagneticSensor messages (``[magnetic.rosbridge]``)."""
+        cfg = self.configs.tables.get("magnetic.rosbridge")
+        return cfg.topic if cfg is not None else None
+
     def i2c(self) -> EmulatedI2CBus:
-        cfg = self.rig.magnetic.i2c
+        cfg = self.configs.tables.get("magnetic.i2c")
         assert cfg is not None
         self.bus, self.sensors = make_joint_bus(
             self.field_at,
@@ -106,11 +121,12 @@ class RobotPlant:
 
         install(monkeypatch, self.vr)
         if self.rig.magnetic.source == "tle493d-i2c":
-            monkeypatch.setattr(tle493d, "open_bus", self.i2c().opener(self.rig.magnetic.i2c.bus))
+            bus = self.configs.tables["magnetic.i2c"].bus
+            monkeypatch.setattr(tle493d, "open_bus", self.i2c().opener(bus))
 
     # -- the robot's firmware publishing MagneticSensor (rosbridge magnetic source)
     def start_firmware(self, rate_hz: float = 100.0, clock_offset_ns: int = -25_000_000) -> None:
-        cfg = self.rig.magnetic.rosbridge
+        cfg = self.configs.tables.get("magnetic.rosbridge")
         assert cfg is not None
 
         def run() -> None:

@@ -1,0 +1,170 @@
+"""Each hardware backend's config: its own rig table, validated by the backend, not by the rig.
+
+A rig names a backend by its source (``magnetic.source = "tle493d-i2c"``) and carries the backend's
+table (``[magnetic.i2c]``) as written. :class:`BackendConfig` is the base of the config class each
+backend keeps beside its code (``configuration_<backend>.py``, as LeRobot's cameras do): the fields
+of its table, plus the few keys it takes from the rest of the rig (its :attr:`~BackendConfig.shared`
+fields, such as the sensor ids or the joint's limits). The device receives that one object, never
+the whole rig.
+
+:func:`device_configs` turns a rig into the configs of its devices through the registry in
+:mod:`joint_calib.collect.backends`; every hardware table present is validated, used or not, so
+a mistake in it is one :class:`~joint_calib.errors.RigError` line naming the file and the key.
+The rig itself (``joint_calib.rig``) never imports this layer: ``train`` and ``calibrate`` load rigs
+without the hardware code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Self
+
+from pydantic import ValidationError
+
+from joint_calib.errors import RigError, validation_line
+from joint_calib.rig import Rig, TableModel
+
+from . import BACKENDS, Backend
+
+SPEED_MARGIN = 1.1
+"""Default speed bound of a hardware sink relative to ``trajectory.max_speed``: generous enough
+that a valid trajectory (and its interpolation round-off) never trips it, tight enough to stop a
+runaway."""
+
+
+def guard_values(rig: Rig) -> dict[str, Any]:
+    """What a hardware sink's :class:`~.safety.TargetGuard` takes from the rig."""
+    return {
+        "joint_names": tuple(rig.robot.joint_names),
+        "limits": rig.limits,
+        "max_speed": rig.robot.max_speed or SPEED_MARGIN * rig.trajectory.max_speed,
+        "target_rate_hz": rig.trajectory.target_rate_hz,
+    }
+
+
+class BackendConfig(TableModel):
+    """A backend's configuration: its rig table's fields and its :attr:`shared` fields."""
+
+    kind: ClassVar[str]
+    """The rig section the backend serves: ``"magnetic"``, ``"trackers"`` or ``"robot"``."""
+    table: ClassVar[str | None] = None
+    """Its own table in that section (``"i2c"`` for ``[magnetic.i2c]``), if it has one."""
+    shared: ClassVar[tuple[str, ...]] = ()
+    """Fields filled in from the rest of the rig (validated there), never written in the table."""
+    summary: ClassVar[str] = ""
+    """What the backend talks to, in a few words (``joint-calib rig`` shows it)."""
+
+    @classmethod
+    def rig_values(cls, rig: Rig) -> dict[str, Any]:
+        """The :attr:`shared` fields' values in ``rig`` (by default: same-named section keys)."""
+        section = getattr(rig, cls.kind)
+        return {name: getattr(section, name) for name in cls.shared}
+
+    @classmethod
+    def where(cls) -> str:
+        return f"{cls.kind}.{cls.table}" if cls.table else cls.kind
+
+    @classmethod
+    def from_rig(cls, rig: Rig, *, source: str | Path | None = None) -> Self:
+        """Validate the backend's table of ``rig`` (one line naming the key, or the config)."""
+        raw = getattr(getattr(rig, cls.kind), cls.table) if cls.table else None
+        raw = dict(raw or {})
+        clash = sorted(set(raw) & set(cls.shared))
+        if clash:
+            raise RigError(
+                f"{cls.where()}.{clash[0]}: unknown key; it belongs in [{cls.kind}] "
+                "(`joint-calib rig` prints every key of the default rig)",
+                path=source,
+            )
+        try:
+            return cls.model_validate(cls.rig_values(rig) | raw)
+        except ValidationError as err:
+            raise RigError(_line(cls, err), path=source) from None
+
+    def table_dict(self) -> dict[str, Any]:
+        """The table as a rig file holds it, every default filled in."""
+        return self.model_dump(mode="json", exclude=set(self.shared), exclude_none=True)
+
+
+def _line(cls: type[BackendConfig], err: ValidationError) -> str:
+    def unknown(loc: tuple[Any, ...]) -> str:
+        keys = ", ".join(k for k in cls.model_fields if k not in cls.shared)
+        return f"unknown key; [{cls.where()}] has {keys}"
+
+    text = validation_line(err, unknown_key=unknown)
+    first = err.errors()[0]["loc"]
+    if not first:  # a check across keys: its message names them
+        return text
+    if first[0] in cls.shared:  # validated in the rig already; only a cross-check lands here
+        return f"{cls.kind}.{text}"
+    return f"{cls.where()}.{text}"
+
+
+@dataclass(frozen=True)
+class DeviceConfigs:
+    """The configs of a rig's hardware devices; ``None`` for a simulated (or absent) one."""
+
+    magnetic: BackendConfig | None = None
+    trackers: BackendConfig | None = None
+    robot: BackendConfig | None = None
+    tables: dict[str, BackendConfig] = field(default_factory=dict)
+    """Every hardware table of the rig, validated, by its place (``"magnetic.i2c"``)."""
+
+    def in_use(self) -> list[BackendConfig]:
+        return [c for c in (self.trackers, self.magnetic, self.robot) if c is not None]
+
+
+def _selected(rig: Rig) -> dict[str, str]:
+    return {
+        "magnetic": rig.magnetic.source,
+        "trackers": rig.trackers.source,
+        "robot": rig.robot.sink,
+    }
+
+
+def backend_of(config: BackendConfig) -> Backend:
+    for b in BACKENDS:
+        if b.config_class() is type(config):
+            return b
+    raise LookupError(f"no backend is registered for {type(config).__name__}")
+
+
+def device_configs(rig: Rig, *, source: str | Path | None = None) -> DeviceConfigs:
+    """Validate every hardware table of ``rig``; the configs of the devices it selects.
+
+    ``source`` (the rig file) names the file in errors.
+    """
+    chosen: dict[str, BackendConfig] = {}
+    tables: dict[str, BackendConfig] = {}
+    for kind, name in _selected(rig).items():
+        for backend in BACKENDS:
+            if backend.kind != kind:
+                continue
+            cls = backend.config_class()
+            present = cls.table is not None and getattr(getattr(rig, kind), cls.table) is not None
+            if backend.name == name or present:
+                config = cls.from_rig(rig, source=source)
+                if cls.table is not None and present:
+                    tables.setdefault(cls.where(), config)
+                if backend.name == name:
+                    chosen[kind] = config
+    return DeviceConfigs(**chosen, tables=tables)
+
+
+def complete_rig(rig: Rig, configs: DeviceConfigs | None = None) -> Rig:
+    """``rig`` with every hardware table's defaults filled in (what a log's metadata keeps)."""
+    configs = configs or device_configs(rig)
+    updates: dict[str, dict[str, Any]] = {}
+    for where, config in configs.tables.items():
+        kind, table = where.split(".")
+        updates.setdefault(kind, {})[table] = config.table_dict()
+    return rig.model_copy(
+        update={k: getattr(rig, k).model_copy(update=v) for k, v in updates.items()}
+    )
+
+
+def check_rig(rig: Rig, *, source: str | Path | None = None) -> tuple[Rig, DeviceConfigs]:
+    """Validate ``rig`` fully: the rig completed with its tables' defaults, and its configs."""
+    configs = device_configs(rig, source=source)
+    return complete_rig(rig, configs), configs

@@ -1,0 +1,121 @@
+"""``[magnetic.rosbridge]`` and ``[robot.rosbridge]``: the configs of the rosbridge backends
+(:mod:`.rosbridge`), a websocket to the robot's ``rosbridge_server`` (ROS 1 or ROS 2)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, model_validator
+
+from joint_calib.rig import Limits, Rig
+
+from .configs import BackendConfig, guard_values
+
+Seconds = Annotated[float, Field(gt=0, le=600)]
+
+
+class RosbridgeConfig(BackendConfig):
+    """Where the rosbridge websocket server runs."""
+
+    host: str = Field("localhost", min_length=1, description="the robot's rosbridge host")
+    port: int = Field(9090, ge=1, le=65535, description="its websocket port")
+    ros_version: Literal[1, 2] = Field(
+        1, description="stamp layout of published messages: 1 = secs/nsecs, 2 = sec/nanosec"
+    )
+    connect_timeout_s: Seconds = Field(5.0, description="give up at start after this long (exit 2)")
+    reconnect_max_delay_s: Seconds = Field(
+        5.0, description="cap of the reconnect back-off after a connection loss"
+    )
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+
+class MagneticRosbridgeConfig(RosbridgeConfig):
+    """``[magnetic.rosbridge]``: the robot's FPGA publishes the readings as ROS messages."""
+
+    kind = "magnetic"
+    table = "rosbridge"
+    shared = ("sensor_ids", "rate_hz", "lsb_mT", "range_mT", "rig_joint_id")
+    summary = (
+        "the robot's MagneticSensor messages through a rosbridge websocket (host, port, topic)"
+    )
+
+    # from [magnetic] and [joint]
+    sensor_ids: tuple[int, ...]
+    rate_hz: float
+    lsb_mT: float
+    range_mT: float
+    rig_joint_id: int
+
+    # [magnetic.rosbridge]
+    topic: str = Field("/roboy/middleware/MagneticSensor", min_length=1, description="ROS topic")
+    message_type: str = Field(
+        "roboy_middleware_msgs/MagneticSensor", min_length=1, description="its message type"
+    )
+    joint_id: int | None = Field(
+        None, ge=0, le=255, description="keep messages with this id; default: joint.id"
+    )
+    tracking_loss_topic: str | None = Field(
+        None, min_length=1, description="optional std_msgs/Bool topic, true while a tracker is lost"
+    )
+    tracking_loss_type: str = Field("std_msgs/Bool", min_length=1, description="its message type")
+
+    @classmethod
+    def rig_values(cls, rig: Rig) -> dict[str, Any]:
+        m = rig.magnetic
+        return {
+            "sensor_ids": m.sensor_ids,
+            "rate_hz": m.rate_hz,
+            "lsb_mT": m.lsb_mT,
+            "range_mT": m.range_mT,
+            "rig_joint_id": rig.joint.id,
+        }
+
+    @property
+    def keep_id(self) -> int:
+        """The joint id of the messages this source keeps."""
+        return self.joint_id if self.joint_id is not None else self.rig_joint_id
+
+    @model_validator(mode="after")
+    def _uint8_ids(self) -> MagneticRosbridgeConfig:
+        # MagneticSensor carries uint8 id and uint8[] sensor_id (roboy_middleware_msgs)
+        if max(self.sensor_ids) > 255:
+            raise ValueError(
+                f"magnetic.sensor_ids: {max(self.sensor_ids)} does not fit the MagneticSensor "
+                "message's uint8 sensor_id; expected ids 0..255 with magnetic.source = "
+                '"rosbridge"'
+            )
+        if self.keep_id > 255:
+            raise ValueError(
+                f"joint.id {self.keep_id} does not fit the MagneticSensor message's uint8 id; "
+                "set magnetic.rosbridge.joint_id (0..255)"
+            )
+        return self
+
+
+class RobotRosbridgeConfig(RosbridgeConfig):
+    """``[robot.rosbridge]``: joint targets go out as ``sensor_msgs/JointState``, through the
+    sink's :class:`~.safety.TargetGuard` (limits and speed bound from the rest of the rig)."""
+
+    kind = "robot"
+    table = "rosbridge"
+    shared = ("joint_names", "limits", "max_speed", "target_rate_hz")
+    summary = "joint targets out as sensor_msgs/JointState through rosbridge (host, port, topic)"
+
+    # from [robot], [limits] and [trajectory]
+    joint_names: tuple[str, str, str]
+    limits: Limits
+    max_speed: float
+    target_rate_hz: float
+
+    # [robot.rosbridge]
+    topic: str = Field("/roboy/middleware/JointTarget", min_length=1, description="ROS topic")
+    message_type: str = Field(
+        "sensor_msgs/JointState", min_length=1, description="its message type"
+    )
+
+    @classmethod
+    def rig_values(cls, rig: Rig) -> dict[str, Any]:
+        return guard_values(rig)
