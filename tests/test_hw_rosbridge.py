@@ -7,13 +7,13 @@ import time
 import numpy as np
 import pytest
 
+from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.backends.rosbridge import (
     RosbridgeMagneticSource,
     RosbridgeRobotSink,
     stamp_to_ns,
     uint8_array,
 )
-from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.devices import WallClock
 from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from joint_calib.collect.backends import tle493d
+from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.backends.tle493d import (
     CONFIG_TRIG_AFTER_05,
     TLE493DMagneticSource,
@@ -16,7 +17,6 @@ from joint_calib.collect.backends.tle493d import (
     fuse_parity,
     temperature_c,
 )
-from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.devices import SimClock
 from joint_calib.collect.log_format import (
     SENSOR_ERROR_VALUE,
