@@ -481,7 +481,9 @@ class Rig(_Model):
     magnetic: MagneticConfig = Field(default_factory=MagneticConfig)
     trackers: TrackerConfig = Field(default_factory=TrackerConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
-    sim: SimConfig | None = None
+    sim: SimConfig | None = Field(
+        None, description='the digital twin (magnets, sensors, physics), for a "sim" source or sink'
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> Rig:

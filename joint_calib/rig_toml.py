@@ -143,6 +143,7 @@ def rig_toml(
     for key, info in Rig.model_fields.items():
         value = data.get(key)
         if value is None:
+            out += ["", *_comments(f"[{key}] (optional, unset): {info.description or ''}")]
             continue
         model = _model_of(info.annotation)
         if key == "limits":

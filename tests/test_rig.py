@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -13,7 +17,7 @@ from hypothesis import strategies as st
 
 from joint_calib.errors import RigError
 from joint_calib.rig import PolygonLimits, default_rig_path, load_rig, points_in_polygon
-from tests.helpers import run_cli
+from tests.helpers import cli, run_cli
 
 
 def _default() -> dict:
@@ -141,8 +145,194 @@ def test_missing_and_non_toml_rig(tmp_path: Path) -> None:
     with pytest.raises(RigError, match="not a text file") as err:
         load_rig(binary)
     assert "\n" not in str(err.value)
-    with pytest.raises(RigError, match="cannot read rig file"):
+    with pytest.raises(RigError, match="is a directory"):
         load_rig(tmp_path)  # a folder
+
+
+def test_only_regular_files_are_read_and_deep_nesting_is_one_line(tmp_path: Path) -> None:
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)  # reading it would wait forever for a writer
+    zero = tmp_path / "zero.toml"
+    zero.symlink_to("/dev/zero")  # reading it would never end
+    for path in (fifo, zero):
+        with pytest.raises(RigError, match="not a regular file"):
+            load_rig(path)
+    deep = tmp_path / "deep.toml"
+    deep.write_text(default_rig_path().read_text() + "\nx = " + "[" * 500 + "]" * 500 + "\n")
+    with pytest.raises(RigError) as err:
+        load_rig(deep)
+    assert "\n" not in str(err.value) and "nested" in str(err.value)
+
+
+# Rigs that `joint-calib rig` once called valid and `collect` crashed on: each is refused by
+# name, in the units the key is in.
+def _set(path: str, value):
+    def mutate(d):
+        node = d
+        *parents, last = path.split(".")
+        for key in parents:
+            node = node[int(key)] if key.isdigit() else node[key]
+        node[last] = value
+
+    return mutate
+
+
+SIMULATOR_CRASHES = [
+    ("sim.clock.magnetic_offset_s", 1e18),
+    ("sim.clock.magnetic_offset_s", -1e300),
+    ("sim.clock.magnetic_transport_delay_s", 1e9),
+    ("sim.robot.delay_s", 1e18),
+    ("sim.robot.lag_s", 1e300),
+    ("sim.trackers.latency_s", 1e18),
+    ("sim.trackers.torso_sway_period_s", 1e-320),
+    ("sim.robot.error_period_s", 1e-320),
+    ("sim.trackers.orientation_noise_deg", 1e300),
+    ("sim.trackers.torso_sway_deg", 1e300),
+    ("sim.trackers.dropout_rate_hz", 1e6),
+    ("sim.magnetic.faults.spike_rate_hz", 1e18),
+    ("trajectory.coverage_candidates", 10**9),
+    ("trajectory.max_speed", 1e-9),
+    ("trajectory.max_speed", 1e308),
+    ("trajectory.target_rate_hz", 1e-320),
+    ("magnetic.rate_hz", 1e-320),
+    ("magnetic.lsb_mT", 1e300),
+    ("robot.max_speed", 1e308),
+    ("limits.q2", [-1e308, 1e308]),
+    ("limits.q0q1", [[-1e308, -1e308], [1e308, -1e308], [0.0, 1e308]]),
+    ("sim.magnets.0.position_m", [1e300, 0.0, 0.0]),
+    ("sim.magnets.0.polarization_T", [0.0, 0.0, 1e300]),
+]
+
+
+@pytest.mark.parametrize(
+    ("key", "value"), SIMULATOR_CRASHES, ids=[f"{k}={v}" for k, v in SIMULATOR_CRASHES]
+)
+def test_what_the_simulator_cannot_run_is_refused_by_name(
+    tmp_path: Path, capsys: pytest.CaptureFixture, key: str, value
+) -> None:
+    data = _default()
+    _set(key, value)(data)
+    path = _write(tmp_path, data)
+    named = key.split(".0.")[0]
+    rig = cli(capsys, "rig", path)
+    collect = cli(
+        capsys, "collect", "--rig", path, "--speed", "max", "--duration", "2", "--quiet",
+        "-o", tmp_path / "x.mcap",
+    )  # fmt: skip
+    for r in (rig, collect):
+        assert r.code == 2
+        assert named in r.error_line and str(path) in r.error_line, r.error_line
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_the_box_limits_and_speeds_a_sink_enforces_are_bounded(tmp_path: Path) -> None:
+    data = _default()
+    data["limits"] = {"kind": "box", "q0": [-1000.0, 1.0], "q1": [-1, 1], "q2": [-1, 1]}
+    with pytest.raises(RigError, match=r"limits\.q0: .*full turn"):
+        load_rig(_write(tmp_path, data))
+    data = _default()
+    data["robot"]["max_speed"] = float("inf")
+    with pytest.raises(RigError, match="robot.max_speed"):
+        load_rig(_write(tmp_path, data))
+
+
+def test_hardware_tables_are_validated_by_their_backends(tmp_path, capsys) -> None:
+    rig_file = Path("joint_calib/rigs/robot-shoulder-left.toml")
+    data = tomllib.loads(rig_file.read_text())
+    data["magnetic"]["i2c"]["sensors"][1]["channel"] = 6  # a TCA9546A has channels 0..3
+    path = _write(tmp_path, data)
+    load_rig(path)  # the rig alone does not read [magnetic.i2c] ...
+    r = cli(capsys, "rig", path)  # ... its backend does, wherever the rig is checked
+    assert r.code == 2
+    assert "magnetic.i2c.sensors[1].channel 6: a tca9546a has channels 0..3" in r.error_line
+    data = tomllib.loads(rig_file.read_text())
+    data["robot"]["rosbridge"]["prot"] = 9090
+    r = cli(capsys, "rig", _write(tmp_path, data))
+    assert r.code == 2 and "robot.rosbridge.prot: unknown key" in r.error_line
+    data = tomllib.loads(rig_file.read_text())
+    data["magnetic"]["i2c"]["rate_hz"] = 100.0  # belongs in [magnetic]
+    r = cli(capsys, "rig", _write(tmp_path, data))
+    assert r.code == 2 and "magnetic.i2c.rate_hz: unknown key; it belongs in [magnetic]" in (
+        r.error_line
+    )
+    # a table the rig does not use is checked too: flipping the source must not reveal typos
+    data = tomllib.loads(rig_file.read_text())
+    data["magnetic"]["source"] = "sim"
+    data["sim"] = _default()["sim"]
+    data["trackers"]["source"] = data["robot"]["sink"] = "sim"
+    data["magnetic"]["i2c"]["switch"] = "tca9999"
+    r = cli(capsys, "rig", _write(tmp_path, data))
+    assert r.code == 2 and "magnetic.i2c.switch" in r.error_line
+
+
+def test_loading_a_rig_never_imports_the_hardware_layer() -> None:
+    code = (
+        "import sys; from joint_calib.rig import load_rig; "
+        "load_rig('joint_calib/rigs/robot-shoulder-left.toml'); "
+        "print(sorted(m for m in sys.modules if m.startswith('joint_calib.collect')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+SHIPPED = sorted(Path("joint_calib/rigs").glob("*.toml")) + [Path("recordings/rigs/faulty.toml")]
+
+
+def _keys(model, data, prefix=""):
+    """Every key of ``data`` (a rig as JSON) and every unset optional key of ``model``, as
+    (dotted path, what its line in the printed file starts with)."""
+    from joint_calib.rig_toml import _is_list_of_models, _limits_model, _model_of
+
+    for key, info in model.model_fields.items():
+        sub = _model_of(info.annotation)
+        value = data.get(key)
+        path = f"{prefix}{key}"
+        if value is None:
+            if path in ("magnetic.i2c", "magnetic.rosbridge", "robot.rosbridge"):
+                yield path, f"# [{path}]"  # a hardware table: its backend documents it
+            elif not info.is_required():
+                yield path, f"# [{key}] (optional" if not prefix else f"# {key} (optional"
+        elif _is_list_of_models(info.annotation):
+            for item in value:
+                yield from _keys(sub, item, path + ".")
+        elif isinstance(value, dict) and path in ("magnetic.i2c", "magnetic.rosbridge"):
+            yield path, f"[{path}]"
+        elif isinstance(value, dict) and path == "robot.rosbridge":
+            yield path, f"[{path}]"
+        elif isinstance(value, dict) and sub is not None and sub.__name__ != "Range":
+            sub = _limits_model(value) if key == "limits" else sub
+            yield from _keys(sub, value, path + ".")
+        else:
+            yield path, f"{key} ="
+
+
+@pytest.mark.parametrize("rig_file", [None, *SHIPPED], ids=lambda p: p.name if p else "default")
+def test_rig_prints_a_valid_rig_with_every_key(tmp_path, capsys, rig_file) -> None:
+    from joint_calib.rig import Rig
+
+    args = [rig_file] if rig_file else []
+    printed = cli(capsys, "rig", *args)
+    assert printed.code == 0
+    as_json = json.loads(cli(capsys, "rig", *args, "--json").out)
+    again = tmp_path / "printed.toml"
+    again.write_text(printed.out)
+    # the printed file is itself a rig that `joint-calib rig` accepts, and the same rig
+    assert json.loads(cli(capsys, "rig", again, "--json").out) == as_json
+    # every key of every table present is printed (an unset optional one as a comment)
+    lines = printed.out.splitlines()
+    for path, start in _keys(Rig, as_json):
+        assert any(ln.startswith(start) for ln in lines), f"{path} missing"
+    for where in ("magnetic.i2c", "magnetic.rosbridge", "robot.rosbridge"):
+        section, table = where.split(".")
+        value = as_json.get(section, {}).get(table)
+        for key, item in (value or {}).items():
+            start = (
+                f"[[{where}.{key}]]"
+                if isinstance(item, list) and item and isinstance(item[0], dict)
+                else f"{key} ="
+            )
+            assert any(ln.startswith(start) for ln in lines), (where, key)
+    assert all(len(ln) <= 100 for ln in lines)
 
 
 @settings(max_examples=50, deadline=None)

@@ -128,14 +128,20 @@ def _delete(data: Any, path: tuple) -> None:
 
 
 def _number(rng: random.Random, old: Any) -> Any:
+    """Extreme values, far scalings (unit slips), near scalings and small perturbations: a rig
+    that is still valid but asks the simulator for something unusual is the interesting case."""
     r = rng.random()
-    if r < 0.5:
+    if r < 0.3 or not isinstance(old, int | float) or isinstance(old, bool):
         return rng.choice(NUMBERS)
-    if isinstance(old, int | float) and not isinstance(old, bool):
-        if r < 0.8:
-            return old * 10.0 ** rng.randint(-300, 300)
-        return -old if old else rng.choice([-1, 1])
-    return rng.choice(NUMBERS)
+    if r < 0.45:
+        return old * 10.0 ** rng.randint(-300, 300)
+    if r < 0.8:
+        new = old * 10.0 ** rng.randint(-4, 4)
+    elif r < 0.95:
+        new = old * rng.uniform(0.5, 2.0)
+    else:
+        new = -old if old else rng.choice([-1, 1])
+    return int(new) if isinstance(old, int) and abs(new) < 2**63 else new
 
 
 def _value(rng: random.Random, old: Any) -> Any:
@@ -172,8 +178,8 @@ def mutate(rng: random.Random, data: dict[str, Any]) -> str:
     """One structural mutation of ``data`` in place; returns what it did."""
     leaves = [(p, v) for p, v in _leaves(data) if p]
     kind = rng.choices(
-        ["value", "value", "value", "value", "delete", "unknown", "table", "grow", "source"],
-        k=1,
+        ["value", "delete", "unknown", "table", "grow", "source"],
+        weights=[60, 10, 7, 5, 10, 8],
     )[0]
     if kind == "delete" and leaves:
         path, _ = rng.choice(leaves)
@@ -291,7 +297,7 @@ def case(seed: int) -> RigCase:
     if rng.random() < 0.15:
         data["trajectory"]["kind"] = "coverage"
     done = []
-    for _ in range(rng.choice([0, 1, 1, 1, 2, 3]) if r < 0.2 else rng.choice([1, 1, 2, 3])):
+    for _ in range(rng.choice([0, 1, 1, 1, 1, 2, 2, 3])):
         trial = copy.deepcopy(data)
         what = mutate(rng, trial)
         if _serialisable(trial):
