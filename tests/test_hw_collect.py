@@ -113,6 +113,7 @@ def test_the_hardware_log_has_every_channel_at_its_rate(i2c_session, capsys):
         (TOPIC_TRACKER_STATE, rig.trackers.rate_hz),
     ):
         s = log.stream(topic)
+        print(f"{topic}: {_rate(s.log_time_ns):.2f} Hz (rig: {rate:g} Hz), {len(s)} messages")
         assert _at_rate(s.log_time_ns, rate), (topic, _rate(s.log_time_ns))
         assert (s.log_time_ns[-1] - s.log_time_ns[0]) / 1e9 > SESSION_S - 0.3
     # a hardware log is not a simulated one, but carries the same metadata
@@ -230,6 +231,9 @@ def test_align_treats_the_hardware_log_like_a_simulated_one(i2c_session, tmp_pat
     # 12 s of real-time data on a shared machine: within 3 ms, or within 4 of calibrate's own
     # reported standard errors when the session was noisier than that
     tolerance = max(3e6, 4 * clock["uncertainty_ns"])
+    truth = -i2c_session["plant"].vr.latency_ns
+    found, sigma = clock["offset_ns"] / 1e6, clock["uncertainty_ns"] / 1e6
+    print(f"clock offset found {found:.2f} ms ± {sigma:.2f} ms; behind the fakes {truth / 1e6} ms")
     assert clock["offset_ns"] == pytest.approx(-i2c_session["plant"].vr.latency_ns, abs=tolerance)
 
 
@@ -333,3 +337,29 @@ def test_devices_command_with_a_rig_checks_every_link(tmp_path, monkeypatch, cap
             r.err.strip()
             == "error: magnetic.i2c.sensors: sensor 2 (channel 2, address 0x35) does not answer"
         )
+
+
+@pytest.mark.parametrize(
+    ("module", "rig", "what"),
+    [
+        ("smbus2", I2C_RIG, 'magnetic.source = "tle493d-i2c"'),
+        ("openvr", I2C_RIG, 'trackers.source = "openvr"'),
+        ("roslibpy", ROS_RIG, "the rosbridge backends"),
+    ],
+)
+def test_a_missing_hardware_package_is_one_line_naming_the_extra(
+    tmp_path, monkeypatch, capsys, module, rig, what
+):
+    import sys
+
+    monkeypatch.setitem(sys.modules, module, None)  # as if never installed
+    server = RosbridgeServer(free_port())  # never started: nothing should get that far
+    rig_path = write_rig(hardware_rig_dict(rig, server), tmp_path / "r.toml")
+    RobotPlant(load_rig(rig_path), server).install(monkeypatch)  # the rest of the robot is there
+    out = tmp_path / "x.mcap"
+    r = cli(capsys, "collect", "--rig", rig_path, "--duration", "1", "-o", out, "--quiet")
+    assert r.code == 2
+    assert what in r.error_line and f"'{module}'" in r.error_line
+    assert "pip install 'joint-calib[robot]'" in r.error_line
+    assert not out.exists()
+    server.close()

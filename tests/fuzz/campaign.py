@@ -35,7 +35,11 @@ from typing import Any, Literal
 Kind = Literal["ok", "clean_error", "traceback", "hang", "silent_wrong"]
 KINDS: tuple[Kind, ...] = ("ok", "clean_error", "traceback", "hang", "silent_wrong")
 
-PROBES: list[str] = []  # module names under tests/fuzz/, e.g. "probe_log_reader"
+PROBES: list[str] = [  # module names under tests/fuzz/, e.g. "probe_log_reader"
+    "probe_rig_loader",
+    "probe_safety_guard",
+    "probe_realtime_sessions",
+]
 
 
 @dataclass
@@ -51,6 +55,7 @@ class Probe:
     cases: Callable[[int, int], Iterator[Any]]  # (seed, n) -> n inputs
     check: Callable[[Any], Outcome]  # runs one input, returns what happened
     timeout_s: float = 20.0
+    summary: Callable[[], str] | None = None  # a line of the probe's own counts, after a run
 
 
 class _Hang(Exception):
@@ -181,6 +186,10 @@ def main(argv: list[str] | None = None) -> int:
             if tally.counts[kind]:
                 print(f"  first {kind}: {tally.examples[kind]}", file=sys.stderr)
     print(table(tallies))
+    for name in names:
+        probe = importlib.import_module(f"tests.fuzz.{name}").PROBE
+        if probe.summary is not None:
+            print(probe.summary())
     bad = sum(t.counts[k] for t in tallies for k in ("traceback", "hang", "silent_wrong"))
     return 1 if bad else 0
 
