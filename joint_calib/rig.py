@@ -60,6 +60,9 @@ MAX_SENSORS = 64
 """Hall sensors per joint: a TCA9548A switch carries 8 channels × 4 TLE493D-W2B6 addresses = 32."""
 MAX_MAGNETS = 64
 MAX_POLYGON_POINTS = 1000
+POLYGON_GRID = 64
+MIN_POLYGON_COVER = 0.01
+"""A polygon limit must cover this share of its bounding box (the default shoulder: 82 %)."""
 MAX_COVERAGE_CANDIDATES = 10_000
 """Candidates drawn per coverage target; memory grows with it (the default is 64)."""
 MAX_TWIN_SIZE_M = 1.0
@@ -193,6 +196,18 @@ class PolygonLimits(_Model):
         x, y = pts[:, 0], pts[:, 1]
         if abs(0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y)) < 1e-12:
             raise ValueError("polygon has zero area; expected at least 3 non-collinear points")
+        # Targets are drawn uniformly in the bounding box and kept when inside (even-odd rule):
+        # a sliver or a self-intersecting outline that covers almost none of its box has no
+        # inside to draw from.
+        g = (np.arange(POLYGON_GRID) + 0.5) / POLYGON_GRID
+        gx, gy = np.meshgrid(x.min() + g * np.ptp(x), y.min() + g * np.ptp(y))
+        inside = points_in_polygon(np.c_[gx.ravel(), gy.ravel()], pts).mean()
+        if inside < MIN_POLYGON_COVER:
+            raise ValueError(
+                f"the polygon covers {100 * inside:.2g} % of its bounding box; expected a simple "
+                f"outline of the joint's range covering at least {100 * MIN_POLYGON_COVER:g} % "
+                "(is it self-intersecting, or a sliver?)"
+            )
         return v
 
     def bounds(self) -> np.ndarray:

@@ -86,6 +86,9 @@ def _mutations() -> list[tuple[str, callable, str]]:
     def negative_sensor_id(d):
         d["magnetic"]["sensor_ids"] = [-1, 1, 2, 3]
 
+    def sliver_polygon(d):  # an L of thin arms: almost none of its bounding box is inside
+        d["limits"]["q0q1"] = [[0, 0], [6, 0], [6, 0.01], [0.01, 0.01], [0.01, 6], [0, 6]]
+
     def sensor_count_mismatch(d):
         d["magnetic"]["sensor_ids"] = [0, 1, 2]  # the [[sim.sensors]] table still has four
 
@@ -104,6 +107,7 @@ def _mutations() -> list[tuple[str, callable, str]]:
         ("zero magnet size", flat_magnet, "sim.magnets[0].dimension_m"),
         ("negative sensor id", negative_sensor_id, "magnetic.sensor_ids[0]"),
         ("sensor count mismatch", sensor_count_mismatch, "magnetic.sensor_ids"),
+        ("sliver polygon", sliver_polygon, "limits.q0q1"),
     ]
 
 
