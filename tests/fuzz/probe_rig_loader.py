@@ -299,7 +299,10 @@ def case(seed: int) -> RigCase:
     done = []
     for _ in range(rng.choice([0, 1, 1, 1, 1, 2, 2, 3])):
         trial = copy.deepcopy(data)
-        what = mutate(rng, trial)
+        try:
+            what = mutate(rng, trial)
+        except (TypeError, KeyError, IndexError, AttributeError):
+            continue  # an earlier mutation replaced the table this one wanted to edit
         if _serialisable(trial):
             data = trial
             done.append(what)
