@@ -126,7 +126,11 @@ def _rig(server: RosbridgeServer, c: SafetyCase) -> Rig:
     d["trajectory"]["target_rate_hz"] = c.rate_hz
     d["trajectory"]["max_speed"] = min(c.max_speed, d["trajectory"]["max_speed"])
     d["robot"]["rosbridge"].update(
-        host=server.host, port=server.port, connect_timeout_s=3.0, reconnect_max_delay_s=0.5
+        # a loaded machine can take seconds to accept a local websocket; that is not the guard's
+        host=server.host,
+        port=server.port,
+        connect_timeout_s=30.0,
+        reconnect_max_delay_s=0.5,
     )
     return rig_from_dict(d)
 

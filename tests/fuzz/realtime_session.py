@@ -30,6 +30,15 @@ I2C_RIG = "joint_calib/rigs/robot-shoulder-left.toml"
 TOPIC = "/roboy/middleware/JointTarget"
 
 
+def _robot_rig(port: int) -> dict[str, Any]:
+    """The example robot rig pointed at the fake robot, patient with a loaded machine."""
+    from tests.fakes.robot_plant import hardware_rig_dict
+
+    d = hardware_rig_dict(I2C_RIG, SimpleNamespace(host="127.0.0.1", port=port))
+    d["robot"]["rosbridge"]["connect_timeout_s"] = 30.0
+    return d
+
+
 def _record_sends(log: list[list[float]]) -> None:
     """Log every send the guard lets out, with the send-clock time it bounded it by."""
     from joint_calib.collect.backends.safety import TargetGuard
@@ -72,10 +81,11 @@ def run_collect(port: int, seed: int, duration: float, out: Path) -> int:
     from joint_calib.cli import main
     from joint_calib.collect import recorder
     from joint_calib.rig import load_rig
-    from tests.fakes.robot_plant import RobotPlant, hardware_rig_dict, write_rig
+    from tests.fakes.robot_plant import RobotPlant, write_rig
 
-    robot = SimpleNamespace(host="127.0.0.1", port=port, on_publish=lambda *a: None)
-    rig_path = write_rig(hardware_rig_dict(I2C_RIG, robot), out / "robot.toml")
+    rig_path = write_rig(_robot_rig(port), out / "robot.toml")
+    # the joint's targets go to the fake robot in the prober; here they move nothing
+    robot = SimpleNamespace(on_publish=lambda *a: None)
     plant = RobotPlant(load_rig(rig_path), robot)  # type: ignore[arg-type]
     mp = pytest.MonkeyPatch()
     plant.install(mp)
@@ -95,11 +105,10 @@ def run_sink(port: int, seed: int, duration: float, out: Path) -> int:
     from joint_calib.collect.devices import WallClock
     from joint_calib.collect.log_format import TargetBatch
     from joint_calib.rig import load_rig
-    from tests.fakes.robot_plant import hardware_rig_dict, write_rig
+    from tests.fakes.robot_plant import write_rig
     from tests.fuzz.probe_safety_guard import case
 
-    d = hardware_rig_dict(I2C_RIG, SimpleNamespace(host="127.0.0.1", port=port))
-    rig = load_rig(write_rig(d, out / "robot.toml"))
+    rig = load_rig(write_rig(_robot_rig(port), out / "robot.toml"))
     sink = RosbridgeRobotSink(device_configs(rig).robot, WallClock())
     sink.connect()
     end = time.monotonic() + duration
