@@ -146,6 +146,7 @@ class RosbridgeLink:
         self._lost_at: int | None = None
         self.losses = 0
         self._closing = False
+        self._closed = threading.Event()
 
     def connect(self) -> None:
         roslibpy = _roslibpy()
@@ -194,6 +195,7 @@ class RosbridgeLink:
 
     def _on_close(self, *_: Any) -> None:
         if self._closing:
+            self._closed.set()
             return
         t = self.clock.now_ns()
         with self._lock:
@@ -236,11 +238,20 @@ class RosbridgeLink:
         self._closing = True
         if self.ros is None:
             return
-        try:
-            if self.ros.is_connected:
-                self.ros.close(timeout=2)
-        except Exception:  # noqa: BLE001 - a link that is already gone closes as well as it can
-            pass
+        if self.ros.is_connected:
+            # The close frame goes out after every message published before it. Its wait is on
+            # the wall clock: if this process was stopped meanwhile (SIGSTOP, a stalled machine),
+            # the wait runs out before roslibpy's thread had a turn, so give it one more.
+            for _ in range(2):
+                try:
+                    self.ros.close(timeout=2)
+                    break
+                except Exception:  # noqa: BLE001 - a link that is gone closes as well as it can
+                    if not self.ros.is_connected:
+                        break
+            # close() returns once the close frame is queued; the messages before it are sent
+            # when the server has answered it (a process that exits sooner loses them)
+            self._closed.wait(2)
         self._give_up()
         self.ros = None
 
