@@ -222,3 +222,22 @@ def test_a_batch_sent_at_once_moves_no_further_than_its_first_target():
 def test_the_guard_refuses_a_speed_that_bounds_nothing(speed):
     with pytest.raises(ValueError, match="max_speed"):
         TargetGuard(RIG.limits, speed)
+
+
+def test_a_target_after_a_late_send_waits_a_little_instead_of_being_clamped():
+    clock = FakeClock()
+    guard = TargetGuard.for_rig(RIG, clock=clock)  # 0.45 rad/s, 50 Hz
+    guard.step(0, np.array([0.0, -0.5, -0.5]))
+    clock.t += PERIOD_NS - 4_000_000  # the previous send was 4 ms late: this one comes early
+    q = np.array([0.4 * 0.02, -0.5, -0.5])  # a valid step at 0.4 rad/s over a whole period
+    wait = guard.pace_s(q)
+    assert 0 < wait <= 0.25 * PERIOD_NS / 1e9
+    assert wait == pytest.approx(0.4 * 0.02 / 0.45 - 0.016)
+    clock.t += int(np.ceil(wait * 1e9))
+    out, events = guard.step(PERIOD_NS, q)
+    np.testing.assert_array_equal(out, q)
+    assert events == []
+    # a burst (no time since the last send) or a runaway target: no waiting, clamped
+    assert guard.pace_s(q + [0.008, 0, 0]) == 0.0
+    assert guard.pace_s(np.array([1.0, -0.5, -0.5])) == 0.0
+    assert guard.pace_s(np.array([np.nan, -0.5, -0.5])) == 0.0

@@ -29,6 +29,7 @@ import base64
 import binascii
 import logging
 import threading
+import time
 from collections import deque
 from typing import Any
 
@@ -582,6 +583,9 @@ class RosbridgeRobotSink(RobotSink):
         keep = np.zeros(len(targets), bool)
         out = np.zeros((len(targets), 3))
         for i, (t, q) in enumerate(zip(targets.publish_time_ns.tolist(), targets.q, strict=True)):
+            wait = self.guard.pace_s(q)  # a few ms at most, after a late send
+            if wait > 0:
+                time.sleep(wait)
             safe, events = self.guard.step(int(t), q)  # now, on the monotonic send clock
             if events:
                 with self._lock:

@@ -10,7 +10,10 @@ drive the joint into its end stops. :class:`TargetGuard`, for every target about
   send on the monotonic clock, never by the targets' own stamps: a stall of the process, a burst
   of late targets or a jump of the stamps moves the joint no faster. The time credited to one
   step is capped at one target period, so after a pause (a stall, a lost link) the joint ramps
-  back onto the trajectory at ``max_speed`` instead of jumping there in one message.
+  back onto the trajectory at ``max_speed`` instead of jumping there in one message. A target
+  that would pass after a wait of a few milliseconds (it follows a late send, so it comes early)
+  is held back that long by the sink (:meth:`TargetGuard.pace_s`) rather than clamped, so a
+  valid trajectory reaches the robot whole on a busy computer too.
 
 Every target it had to change or drop is reported on /events: the first of a run as a ``WARNING``
 with what was asked and what was sent, the end of the run as an ``INFO`` with how many targets in
@@ -34,6 +37,10 @@ from .configs import SPEED_MARGIN, guard_values
 Event = tuple[int, str, str]  # (t_ns, level, text), as Device.drain_events() returns them
 
 __all__ = ["SPEED_MARGIN", "TargetGuard", "clamp_to_limits", "project_to_polygon"]
+
+MAX_PACE = 0.25
+"""A sink may hold a target back by up to this share of a target period so that it passes the
+speed bound whole (see :meth:`TargetGuard.pace_s`)."""
 
 FAR_RAD = 1e6
 """Angles beyond this are clipped to it before the polygon projection, whose squared distances
@@ -148,6 +155,27 @@ class TargetGuard:
         clock: Callable[[], int] = time.monotonic_ns,
     ) -> TargetGuard:
         return cls(limits, max_speed, joint_names, period_s=1.0 / target_rate_hz, clock=clock)
+
+    def pace_s(self, q_in: np.ndarray, now_ns: int | None = None) -> float:
+        """How long to wait before sending ``q_in`` so that its step passes unclamped.
+
+        A send that follows a late one comes early by the lateness, and a valid trajectory's step
+        then asks for a little more than ``max_speed`` over that shorter interval: waiting the
+        difference sends it whole instead of clamping it. Only up to :data:`MAX_PACE` of a period;
+        beyond that (a burst, a runaway target) it is 0 and :meth:`step` clamps.
+        """
+        if self.last_q is None or self.last_send_ns is None:
+            return 0.0
+        q = np.asarray(q_in, float).reshape(3)
+        if not np.isfinite(q).all():
+            return 0.0
+        now = self.clock() if now_ns is None else int(now_ns)
+        need = float(np.max(np.abs(clamp_to_limits(q, self.limits)[0] - self.last_q)))
+        need /= self.max_speed
+        wait = need - max(now - self.last_send_ns, 0) / 1e9
+        if wait <= 0 or need > self.period_ns / 1e9 or wait > MAX_PACE * self.period_ns / 1e9:
+            return 0.0
+        return wait
 
     def _text(self, q: np.ndarray) -> str:
         return ", ".join(f"{n}={v:+.3f}" for n, v in zip(self.joint_names, q, strict=True))
