@@ -44,3 +44,14 @@ def test_the_oracle_catches_what_the_old_guard_let_through() -> None:
     recv = [(k * 10**9, {"position": v}) for k, v in enumerate(q)]
     sent = [(k * 10**9, np.array(v)) for k, v in enumerate(q)]
     assert violations(recv, sent, [np.array(v) for v in q], limits, 10.0, 0.02)["outside"] == 1
+
+
+def test_a_real_time_session_stopped_twice_sends_nothing_bad() -> None:
+    """One session of :mod:`tests.fuzz.probe_realtime_sessions` (the campaign runs many):
+    `collect` in real time against the hardware fakes, hostile targets, two SIGSTOP stalls."""
+    from tests.fuzz.probe_realtime_sessions import PROBE as SESSIONS
+    from tests.fuzz.probe_realtime_sessions import Session
+
+    s = Session("collect, two stalls", "collect", 3, 3.0, [(0.5, 1.5), (1.2, 0.4)])
+    outcome = guarded(SESSIONS.check, SESSIONS.timeout_s)(s)
+    assert outcome.kind == "ok", outcome.detail
