@@ -138,6 +138,14 @@ class TargetGuard:
         self.dropped = 0
         self._clamp_run = _Run("clamped")
         self._drop_run = _Run("dropped as not finite")
+        self._last_clamp: tuple[bytes, np.ndarray] | None = None
+
+    def _clamped(self, q: np.ndarray) -> np.ndarray:
+        """``clamp_to_limits`` of one target, remembered for the next call (pace, then step)."""
+        key = q.tobytes()
+        if self._last_clamp is None or self._last_clamp[0] != key:
+            self._last_clamp = (key, clamp_to_limits(q, self.limits)[0])
+        return self._last_clamp[1].copy()
 
     @classmethod
     def for_rig(cls, rig: Rig, *, clock: Callable[[], int] = time.monotonic_ns) -> TargetGuard:
@@ -170,7 +178,7 @@ class TargetGuard:
         if not np.isfinite(q).all():
             return 0.0
         now = self.clock() if now_ns is None else int(now_ns)
-        need = float(np.max(np.abs(clamp_to_limits(q, self.limits)[0] - self.last_q)))
+        need = float(np.max(np.abs(self._clamped(q) - self.last_q)))
         need /= self.max_speed
         wait = need - max(now - self.last_send_ns, 0) / 1e9
         if wait <= 0 or need > self.period_ns / 1e9 or wait > MAX_PACE * self.period_ns / 1e9:
@@ -207,7 +215,7 @@ class TargetGuard:
         if end:
             events.append(end)
 
-        q = clamp_to_limits(q_in, self.limits)[0]
+        q = self._clamped(q_in)
         why = []
         if not np.allclose(q, q_in, rtol=0, atol=1e-12):
             why.append("outside the limits")
