@@ -113,7 +113,8 @@ def test_the_hardware_log_has_every_channel_at_its_rate(i2c_session, capsys):
         (TOPIC_TRACKER_STATE, rig.trackers.rate_hz),
     ):
         s = log.stream(topic)
-        print(f"{topic}: {_rate(s.log_time_ns):.2f} Hz (rig: {rate:g} Hz), {len(s)} messages")
+        with capsys.disabled():  # the figures, with -s
+            print(f"{topic}: {_rate(s.log_time_ns):.2f} Hz (rig: {rate:g} Hz), {len(s)} messages")
         assert _at_rate(s.log_time_ns, rate), (topic, _rate(s.log_time_ns))
         assert (s.log_time_ns[-1] - s.log_time_ns[0]) / 1e9 > SESSION_S - 0.3
     # a hardware log is not a simulated one, but carries the same metadata
