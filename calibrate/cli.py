@@ -287,7 +287,11 @@ def _print_figures(console, fig: dict, thresholds: dict | None = None) -> None:
     for k, (step, noise, rate) in enumerate(
         zip(fig["step_mT"], fig["noise_mT"], fig["rate_hz"], strict=False)
     ):
-        med = [float(np.nanmedian(np.asarray(v, float))) for v in (step, noise, rate)]
+        # a missing sensor learned nothing: NaN, said as such, without numpy's all-NaN warning
+        med = [
+            float(np.nanmedian(a)) if np.isfinite(a := np.asarray(v, float)).any() else np.nan
+            for v in (step, noise, rate)
+        ]
         line = (
             f"    s{k}: step {med[0]:.4g} mT, noise floor {med[1]:.3g} mT, update rate "
             f"{med[2]:.1f} Hz"
