@@ -46,7 +46,7 @@ from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_quat
 from joint_calib.viz.columns import state_changes
 from joint_calib.viz.log_view import Mounting, sensor_status_labels, tracker_state_labels
-from tests.helpers import REPO, CliResult, cli, run_cli
+from tests.helpers import RECORDINGS, REPO, CliResult, cli, run_cli
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 T0 = 1_760_000_000_000_000_000
@@ -446,7 +446,9 @@ def test_bad_inputs_are_one_line_errors(tmp_path, sim_log, capsys):
     assert "info.json" in run(str(empty_dir), "--save", str(tmp_path / "x.rrd"))
     log_path, _ = sim_log
     assert ".rrd" in run(str(log_path), "--save", str(tmp_path / "x.txt"))
-    assert "does not exist" in run(str(log_path), "--save", str(tmp_path / "no" / "x.rrd"))
+    under_a_file = tmp_path / "x.txt"
+    under_a_file.write_text("a file, not a folder")
+    assert "is a file, not a folder" in run(str(log_path), "-o", str(under_a_file / "x.rrd"))
     bad_cal = tmp_path / "cal.json"
     bad_cal.write_text('{"x": 1}')
     assert "mount_base_quat" in run(
@@ -476,7 +478,7 @@ def test_spawn_without_a_display_says_what_to_do_instead(sim_log):
         env=env,
     )
     line = _error_line(CliResult(proc.returncode, proc.stdout, proc.stderr))
-    assert "--serve" in line and "--save" in line
+    assert "--serve" in line and "-o OUT.rrd" in line
 
 
 # ---- datasets and predictions ----------------------------------------------------------------
@@ -861,3 +863,124 @@ def test_sample_logs_convert_with_one_row_per_message(name, tmp_path):
         )  # the faults are there to see
     else:
         assert not log.recovery.complete and "truncated" in proc.stderr
+
+
+# ---- the output option: -o (alias --save), --force, whole or absent ----------------------------
+
+
+def _leftovers(folder: Path) -> list[str]:
+    """Hidden temporary or lock files an interrupted write would leave."""
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def test_output_refuses_to_overwrite_without_force_and_creates_a_missing_folder(tmp_path, capsys):
+    log_path = RECORDINGS / "faulty.mcap"
+    out = tmp_path / "new" / "folder" / "faulty.rrd"
+    first = cli(capsys, "viz", log_path, "-o", out)
+    assert first.code == 0, first.err
+    before = out.read_bytes()
+    refused = _error_line(cli(capsys, "viz", log_path, "--save", out))
+    assert "already exists" in refused and "--force" in refused
+    assert out.read_bytes() == before  # untouched
+    again = cli(capsys, "viz", log_path, "--save", out, "--force")  # --save is -o's alias
+    assert again.code == 0, again.err
+    assert read_rrd(out)[0] == read_rrd(tmp_path / "new" / "folder" / "faulty.rrd")[0]
+    assert _leftovers(out.parent) == []
+
+
+def test_output_checks_come_before_the_conversion(tmp_path, capsys, monkeypatch):
+    """A bad -o fails at once: the (slow) conversion of the log never starts."""
+    import joint_calib.viz.review as review
+
+    def never(*args, **kwargs):
+        raise AssertionError("the log was converted before -o was checked")
+
+    monkeypatch.setattr(review, "build_review", never)
+    log_path = RECORDINGS / "faulty.mcap"
+    existing = tmp_path / "old.rrd"
+    existing.write_bytes(b"old")
+    assert "already exists" in _error_line(cli(capsys, "viz", log_path, "-o", existing))
+    assert ".rrd" in _error_line(cli(capsys, "viz", log_path, "-o", tmp_path / "x.png"))
+    assert "folder" in _error_line(cli(capsys, "viz", log_path, "-o", tmp_path))
+    assert existing.read_bytes() == b"old"
+
+
+def test_a_full_disk_is_one_line_and_leaves_the_old_recording(tmp_path, capsys, monkeypatch):
+    """The SDK's own file sink hangs on a full disk; the bytes are written here instead, so
+    ENOSPC is one line, no temporary file stays and the old output survives."""
+    import errno
+
+    import joint_calib.viz.review as review
+
+    log_path = RECORDINGS / "faulty.mcap"
+    out = tmp_path / "faulty.rrd"
+    out.write_bytes(b"the old recording")
+
+    def full_disk(fh, data):
+        fh.write(data[: len(data) // 2])
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(review, "write_all", full_disk)
+    line = _error_line(cli(capsys, "viz", log_path, "-o", out, "--force"))
+    assert "no space left" in line
+    assert out.read_bytes() == b"the old recording"
+    assert _leftovers(tmp_path) == []
+
+
+def _mount_tmpfs(where: Path, *options: str) -> bool:
+    where.mkdir()
+    opts = ",".join(("size=256k", *options))
+    proc = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(where)], capture_output=True
+    )
+    return proc.returncode == 0
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 256 KiB file system (needs the right to mount; skipped elsewhere)."""
+    where = tmp_path / "small"
+    if not _mount_tmpfs(where):
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    yield where
+    subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def test_a_really_full_disk_does_not_hang(small_disk):
+    """On a real full file system (the recording is 3 MB, the disk 256 KiB), in a subprocess with
+    a timeout: the SDK's file sink used to hang here."""
+    out = small_disk / "faulty.rrd"
+    proc = run_cli("viz", RECORDINGS / "faulty.mcap", "-o", out, timeout=60, cwd=REPO)
+    line = _error_line(CliResult(proc.returncode, proc.stdout, proc.stderr))
+    assert "no space left" in line
+    assert list(small_disk.iterdir()) == []
+
+
+def test_a_read_only_folder_is_one_line(tmp_path, capsys):
+    import os
+
+    if os.geteuid() == 0:  # root writes anywhere: use a read-only file system instead
+        folder = tmp_path / "ro"
+        if not _mount_tmpfs(folder, "ro"):
+            pytest.skip("cannot mount a read-only tmpfs here")
+    else:
+        folder = tmp_path / "ro"
+        folder.mkdir()
+        folder.chmod(0o555)
+    try:
+        line = _error_line(cli(capsys, "viz", RECORDINGS / "faulty.mcap", "-o", folder / "f.rrd"))
+        assert "not writable" in line or "not allowed" in line
+    finally:
+        if os.geteuid() == 0:
+            subprocess.run(["umount", "-l", str(folder)], capture_output=True)
+        else:
+            folder.chmod(0o755)
+
+
+def test_serve_web_port_is_not_rosbridges(capsys):
+    from joint_calib.viz.cli import DEFAULT_WEB_PORT, viz
+
+    option = next(p for p in viz.params if p.name == "web_port")
+    assert option.default == DEFAULT_WEB_PORT != 9090
+    assert DEFAULT_WEB_PORT != next(p for p in viz.params if p.name == "grpc_port").default
+    assert str(DEFAULT_WEB_PORT) in cli(capsys, "viz", "--help").out

@@ -13,6 +13,10 @@ import click
 
 from joint_calib.errors import UserError
 
+DEFAULT_WEB_PORT = 9877
+"""--serve's web viewer port: next to the gRPC port 9876, and not Rerun's own default 9090, which
+is rosbridge's port too, so a viewer and a robot's rosbridge server can run on one computer."""
+
 
 class _Progress:
     """Step lines on stderr with the elapsed time; a live spinner instead when stderr is a TTY."""
@@ -70,15 +74,17 @@ def _progress(message: str) -> None:
     ),
 )
 @click.option(
+    "-o",
     "--save",
     "save_path",
     type=click.Path(path_type=Path),
     default=None,
     help=(
-        "Write the recording to this .rrd file (headless). Default when no mode is given: "
-        "SOURCE with .rrd."
+        "Write the recording to this .rrd file (headless; --save is the same option). Default "
+        "when no mode is given: SOURCE with .rrd. A missing folder is created."
     ),
 )
+@click.option("--force", is_flag=True, help="Overwrite an existing .rrd file.")
 @click.option("--spawn", is_flag=True, help="Open the native Rerun viewer (needs a display).")
 @click.option(
     "--serve",
@@ -94,7 +100,10 @@ def _progress(message: str) -> None:
     "--grpc-port", default=9876, show_default=True, help="--serve/--spawn: port of the data server."
 )
 @click.option(
-    "--web-port", default=9090, show_default=True, help="--serve: port of the web viewer."
+    "--web-port",
+    default=DEFAULT_WEB_PORT,
+    show_default=True,
+    help="--serve: port of the web viewer (not 9090, which rosbridge servers use).",
 )
 def viz(
     source: Path,
@@ -102,6 +111,7 @@ def viz(
     calibration: Path | None,
     rig_path: Path | None,
     save_path: Path | None,
+    force: bool,
     spawn: bool,
     serve: bool,
     host: str | None,
@@ -117,35 +127,39 @@ def viz(
 
     \b
     Examples:
-      joint-calib viz session.mcap --save session.rrd   # then: rerun session.rrd
-      joint-calib viz session.mcap --spawn              # native viewer (needs a display)
-      joint-calib viz session.mcap --serve              # browser, e.g. on a robot without a screen
-      joint-calib viz data/ds --predictions pred.parquet --save review.rrd
+      joint-calib viz demo/session.mcap -o demo/session.rrd    # then: rerun demo/session.rrd
+      joint-calib viz demo/session.mcap --spawn                # native viewer (needs a display)
+      joint-calib viz demo/session.mcap --serve                # browser, e.g. on a robot
+      joint-calib viz demo/dataset --predictions demo/predictions.parquet -o demo/review.rrd
     """
-    from .review import build_review, save_review, serve_review, spawn_review
+    from .review import (
+        build_review,
+        check_save_path,
+        save_review,
+        serve_review,
+        spawn_review,
+    )
 
     modes = [
-        m
-        for m, on in (("--save", save_path is not None), ("--spawn", spawn), ("--serve", serve))
-        if on
+        m for m, on in (("-o", save_path is not None), ("--spawn", spawn), ("--serve", serve)) if on
     ]
     if len(modes) > 1:
-        raise click.UsageError(
-            f"choose one of --save, --spawn, --serve (got {' and '.join(modes)})"
-        )
+        raise click.UsageError(f"choose one of -o, --spawn, --serve (got {' and '.join(modes)})")
     if not modes:
         save_path = (
             source.with_suffix(".rrd")
             if not source.is_dir()
             else source.parent / f"{source.name}.rrd"
         )
+    if save_path is not None:  # before the (slow) conversion: suffix, overwrite, folder
+        check_save_path(save_path, force=force)
     if spawn:
         from .review import has_display
 
         if not has_display():  # fail before the (slow) conversion
             raise UserError(
                 "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
-                "use --serve to view in a browser or --save OUT.rrd"
+                "use --serve to view in a browser or -o OUT.rrd"
             )
 
     t0 = time.perf_counter()
@@ -164,7 +178,7 @@ def viz(
     for note in review.notes:
         _progress(note)
     if save_path is not None:
-        out = save_review(review, save_path)
+        out = save_review(review, save_path, force=force)
         size = out.stat().st_size / 1e6
         click.echo(f"wrote {out} ({rows} rows, {size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
         click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")

@@ -33,6 +33,7 @@ from joint_calib.collect.log_format import (
     read_log,
 )
 from joint_calib.errors import LogError, RigError, UserError
+from joint_calib.files import atomic_output, output_path
 from joint_calib.rig import Rig, load_rig
 
 from .blueprint import Layout, default_blueprint
@@ -282,21 +283,42 @@ def _add_predictions(built: _Built, path: Path) -> Layout:
 # ---- sinks ---------------------------------------------------------------------------------
 
 
-def save_review(review: Review, out: str | Path) -> Path:
-    """Write the recording and its default layout to ``out`` (an ``.rrd``), atomically."""
+def check_save_path(out: str | Path, *, force: bool) -> Path:
+    """Refuse a bad ``-o`` before any work: not ``.rrd``, exists without ``--force``, under a
+    file, in a folder we cannot write (a missing folder is created)."""
     out = Path(out)
+    if out.is_dir():
+        raise UserError("-o: is a folder; give the recording's file name, e.g. OUT.rrd", path=out)
     if out.suffix != ".rrd":
-        raise UserError("output must end in .rrd (a Rerun recording)", path=out)
-    if not out.parent.exists():
-        raise UserError(
-            "output folder does not exist; create it or choose another --save path", path=out
-        )
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    review.rec.save(tmp, default_blueprint=review.blueprint)
+        raise UserError("-o: output must end in .rrd (a Rerun recording)", path=out)
+    return output_path(out, force=force, option="-o")
+
+
+def save_review(review: Review, out: str | Path, *, force: bool = False) -> Path:
+    """Write the recording and its default layout to ``out`` (an ``.rrd``), whole or not at all.
+
+    The SDK's own file sink logs a full disk and then hangs; here the SDK encodes into memory
+    (the recording is buffered there anyway) and this process writes the bytes, so a full disk
+    or a read-only folder is one line and leaves no partial or temporary file, and an existing
+    output survives any failure.
+    """
+    out = check_save_path(out, force=force)
+    stream = review.rec.binary_stream()  # the buffered recording moves into this sink
+    review.rec.send_blueprint(review.blueprint, make_active=False, make_default=True)
     review.rec.flush()
-    review.rec.disconnect()  # closes the file sink: the footer (chunk index) is written now
-    os.replace(tmp, out)
+    data = stream.read(flush=True) or b""
+    review.rec.disconnect()  # ends the stream: its footer (chunk index) comes last
+    data += stream.read(flush=True) or b""
+    with atomic_output(out, force=force, option="-o") as tmp, open(tmp, "wb") as fh:
+        write_all(fh, data)
     return out
+
+
+def write_all(fh: Any, data: bytes) -> None:
+    """Write ``data`` in slices (one seam where tests put a full disk)."""
+    view = memoryview(data)
+    for start in range(0, len(view), 1 << 22):
+        fh.write(view[start : start + (1 << 22)])
 
 
 def has_display() -> bool:
@@ -311,14 +333,14 @@ def spawn_review(review: Review, *, port: int = 9876) -> None:
     if not has_display():
         raise UserError(
             "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
-            "use --serve to view in a browser or --save OUT.rrd"
+            "use --serve to view in a browser or -o OUT.rrd"
         )
     try:
         review.rec.spawn(port=port, default_blueprint=review.blueprint)
     except Exception as exc:  # noqa: BLE001 - the SDK raises plain RuntimeError/OSError variants
         raise UserError(
             f"cannot start the Rerun viewer ({exc}); "
-            "use --save OUT.rrd and open it with `rerun OUT.rrd`"
+            "use -o OUT.rrd and open it with `rerun OUT.rrd`"
         ) from None
     review.rec.flush()
 
@@ -345,7 +367,7 @@ def serve_review(
     *,
     host: str,
     grpc_port: int = 9876,
-    web_port: int = 9090,
+    web_port: int = 9877,
     open_browser: bool = False,
 ) -> Served:
     """Serve the recording over gRPC and a web viewer over HTTP; returns the URLs to open.
