@@ -17,6 +17,7 @@ topic              schema                     content
 /events            foxglove.Log               notable events (clamped targets, gaps, …)
 /sim/truth         jointcalib.SimTruth        simulated rigs only: true angles per reading
 /sim/tracker_truth jointcalib.SimTrackerTruth simulated rigs only: truth per tracker poll
+/estimate/<joint>  jointcalib.JointEstimate   ``joint-calib estimate``: every published estimate
 ================== ========================== ============================================
 
 Times: every message has ``log_time`` = host receive time and ``publish_time`` = the source's own
@@ -69,6 +70,7 @@ TOPIC_JOINT_ORIENTATION = "/joint/orientation"
 TOPIC_EVENTS = "/events"
 TOPIC_SIM_TRUTH = "/sim/truth"
 TOPIC_SIM_TRACKER_TRUTH = "/sim/tracker_truth"
+TOPIC_ESTIMATE_PREFIX = "/estimate/"  # + joint name: one channel per joint a live session served
 
 FRAME_WORLD = "tracking_world"
 FRAME_BASE_TRACKER = "tracker_base"
@@ -173,6 +175,19 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("relative_quat", "double", True),  # noise-free base→moving tracker orientation
         ("injected", "uint32", True),  # TRACKER_INJECT_* bits per tracker (base, moving)
     ],
+    # One estimate as `joint-calib estimate` published it. log_time = when it left the process,
+    # publish_time = its stamp (the reading's sample time on the source's clock).
+    "JointEstimate": [
+        ("status", "string", False),  # ESTIMATE_STATUSES; only "ok"/"degraded" carry angles
+        ("q", "double", True),  # joint angles (rad), rig convention; NaN when invalid
+        ("quat", "double", True),  # (x, y, z, w); NaN when invalid
+        ("std_rad", "double", False),  # the model's own uncertainty; NaN where it has none
+        ("sensors_used", "uint32", False),  # sensors that entered the model
+        ("sensor_flags", "uint32", True),  # per sensor: the live check's fault bits, 0 = usable
+        ("reading_time_ns", "int64", False),  # host receive time of the reading (0: none)
+        ("error_deg", "double", False),  # geodesic error against a live reference; NaN: none
+        ("seq", "uint32", False),  # per joint, counts every published estimate
+    ],
 }
 
 
@@ -203,6 +218,11 @@ TrackerState = _CLASSES["TrackerState"]
 JointOrientation = _CLASSES["JointOrientation"]
 SimTruth = _CLASSES["SimTruth"]
 SimTrackerTruth = _CLASSES["SimTrackerTruth"]
+JointEstimate = _CLASSES["JointEstimate"]
+ESTIMATE_STATUSES = ("ok", "degraded", "stale", "flagged")
+"""ok: every sensor usable; degraded: some flagged (the model's fault handling ran); stale: no
+reading for longer than the watchdog time; flagged: every sensor flagged for that long. The last
+two are invalid: no angles."""
 
 TOPIC_SCHEMAS: dict[str, type] = {
     TOPIC_MAGNETIC: MagneticReading,
@@ -216,6 +236,17 @@ TOPIC_SCHEMAS: dict[str, type] = {
     TOPIC_SIM_TRUTH: SimTruth,
     TOPIC_SIM_TRACKER_TRUTH: SimTrackerTruth,
 }
+
+
+def estimate_topic(joint: str) -> str:
+    """The log channel of one joint's published estimates."""
+    return TOPIC_ESTIMATE_PREFIX + joint
+
+
+def _schema_of(topic: str) -> type:
+    if topic.startswith(TOPIC_ESTIMATE_PREFIX):
+        return JointEstimate
+    return TOPIC_SCHEMAS[topic]
 
 
 # ---- batches: what sources hand to the recorder (arrays over time) -----------------------------
@@ -291,6 +322,26 @@ class SimTruthBatch:
     injected: np.ndarray  # (N, S) uint32
     field_true_mT: np.ndarray  # (N, S, 3)
     temperature_c: np.ndarray  # (N, S)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
+@dataclass
+class EstimateBatch:
+    """``N`` published estimates of one joint (see the ``JointEstimate`` schema)."""
+
+    log_time_ns: np.ndarray  # (N,) when each left the process (host clock)
+    publish_time_ns: np.ndarray  # (N,) its stamp: the reading's sample time
+    status: np.ndarray  # (N,) str, ESTIMATE_STATUSES
+    q: np.ndarray  # (N, 3) rad, NaN when invalid
+    quat: np.ndarray  # (N, 4)
+    std_rad: np.ndarray  # (N,)
+    sensors_used: np.ndarray  # (N,)
+    sensor_flags: np.ndarray  # (N, S) uint32
+    reading_time_ns: np.ndarray  # (N,) int64
+    error_deg: np.ndarray  # (N,)
+    seq: np.ndarray  # (N,)
 
     def __len__(self) -> int:
         return len(self.log_time_ns)
@@ -382,7 +433,7 @@ class LogWriter:
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            schema_id = register_schema(self._writer, TOPIC_SCHEMAS[topic])
+            schema_id = register_schema(self._writer, _schema_of(topic))
             cid = self._writer.register_channel(
                 topic=topic, message_encoding="protobuf", schema_id=schema_id
             )
@@ -537,6 +588,32 @@ class LogWriter:
                 b.publish_time_ns[i],
                 msg.SerializeToString(),
             )
+        self._maybe_flush()
+
+    def write_estimates(self, joint: str, b: EstimateBatch) -> None:
+        """One joint's published estimates on ``/estimate/<joint>``."""
+        if len(b) == 0:
+            return
+        topic = estimate_topic(joint)
+        q, quat = np.asarray(b.q, float).tolist(), np.asarray(b.quat, float).tolist()
+        flags = np.asarray(b.sensor_flags, np.uint32).tolist()
+        status = [str(v) for v in b.status]
+        std, err = np.asarray(b.std_rad, float).tolist(), np.asarray(b.error_deg, float).tolist()
+        used, seq = np.asarray(b.sensors_used).tolist(), np.asarray(b.seq).tolist()
+        recv = np.asarray(b.reading_time_ns, np.int64).tolist()
+        for i in range(len(b)):
+            msg = JointEstimate(
+                status=status[i],
+                q=q[i],
+                quat=quat[i],
+                std_rad=std[i],
+                sensors_used=int(used[i]),
+                sensor_flags=flags[i],
+                reading_time_ns=recv[i],
+                error_deg=err[i],
+                seq=int(seq[i]) & 0xFFFFFFFF,
+            )
+            self._add(topic, b.log_time_ns[i], b.publish_time_ns[i], msg.SerializeToString())
         self._maybe_flush()
 
     def write_event(
@@ -791,6 +868,22 @@ def _decode_sim_tracker_truth(msgs: list[Any]) -> dict[str, np.ndarray]:
     }
 
 
+def _decode_estimate(msgs: list[Any]) -> dict[str, np.ndarray]:
+    n = len(msgs)
+    s = len(msgs[0].sensor_flags) if n else 0
+    return {
+        "status": np.array([m.status for m in msgs], dtype=object),
+        "q": _fixed(msgs, "q", 3, float),
+        "quat": _fixed(msgs, "quat", 4, float),
+        "std_rad": _scalars(msgs, "std_rad", float),
+        "sensors_used": _scalars(msgs, "sensors_used", np.uint32),
+        "sensor_flags": _fixed(msgs, "sensor_flags", s, np.uint32).reshape(n, s),
+        "reading_time_ns": _scalars(msgs, "reading_time_ns", np.int64),
+        "error_deg": _scalars(msgs, "error_deg", float),
+        "seq": _scalars(msgs, "seq", np.uint32),
+    }
+
+
 def _decode_events(msgs: list[Any]) -> dict[str, np.ndarray]:
     return {
         "level": np.array([m.level for m in msgs], dtype=np.int32),
@@ -808,10 +901,13 @@ _DECODERS = {
     "jointcalib.SimTruth": _decode_sim_truth,
     "jointcalib.SimTrackerTruth": _decode_sim_tracker_truth,
     "foxglove.Log": _decode_events,
+    "jointcalib.JointEstimate": _decode_estimate,
 }
 # Columns that describe the channel rather than each message (not reordered by time).
 _CONSTANT_COLUMNS = {"sensor_id", "serial"}
-_CLASS_BY_SCHEMA = {cls.DESCRIPTOR.full_name: cls for cls in TOPIC_SCHEMAS.values()}
+_CLASS_BY_SCHEMA = {
+    cls.DESCRIPTOR.full_name: cls for cls in (*TOPIC_SCHEMAS.values(), JointEstimate)
+}
 
 
 _MAGIC = b"\x89MCAP0\r\n"

@@ -1,0 +1,295 @@
+"""Rosbridge for a live session: one shared MagneticSensor subscription, and the estimates out.
+
+:class:`SharedMagneticSubscription` subscribes once to the robot's
+``roboy_middleware_msgs/MagneticSensor`` topic and hands each message to the joint whose
+``joint_id`` it carries (the robot publishes every body part on that one topic, told apart by
+``id``: head 2, shoulder_left 0, shoulder_right 1, hand_left 4, hand_right 3). Each joint's
+:class:`DemuxMagneticSource` parses, stamps and flags its messages exactly as
+:class:`~.rosbridge.RosbridgeMagneticSource` does for ``joint-calib collect``.
+
+:class:`JointStatePublisher` publishes ``sensor_msgs/JointState`` (and a
+``diagnostic_msgs/DiagnosticArray`` beside it) without ever blocking its caller: messages go to
+roslibpy's own network thread, and while the link is down they are dropped and counted, never
+queued, so a reconnect never releases a burst of stale estimates. roslibpy reconnects on its own
+(back-off capped at ``reconnect_max_delay_s``); the loss and the return are events.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from joint_calib.errors import DeviceError
+from joint_calib.rig import MagneticRosbridgeConfig, Rig, RosbridgeConfig
+
+from ..devices import Clock, DeviceStatus
+from .rosbridge import RosbridgeLink, RosbridgeMagneticSource, _roslibpy, ns_to_stamp
+
+DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "stale": 3}
+"""``diagnostic_msgs/DiagnosticStatus`` levels: OK 0, WARN 1, ERROR 2, STALE 3."""
+
+
+class SharedMagneticSubscription:
+    """One link and one subscription to the MagneticSensor topic, for every joint at once."""
+
+    def __init__(self, cfg: MagneticRosbridgeConfig, clock: Clock):
+        self.cfg, self.clock = cfg, clock
+        self.link = RosbridgeLink(cfg, clock, "magnetic")
+        self._joints: dict[int, DemuxMagneticSource] = {}
+        self._topic: Any = None
+        self._lock = threading.Lock()
+        self.foreign = 0  # messages of ids no joint of this session has
+        self.foreign_ids: set[int] = set()
+        self.received = 0
+
+    @property
+    def url(self) -> str:
+        return self.link.url
+
+    def source(self, rig: Rig) -> DemuxMagneticSource:
+        """The source of one joint (``magnetic.rosbridge.joint_id``, else ``joint.id``)."""
+        src = DemuxMagneticSource(rig, self.clock, self)
+        with self._lock:
+            if src.joint_id in self._joints:
+                other = self._joints[src.joint_id].rig.joint.name
+                raise DeviceError(
+                    f"joints {other!r} and {rig.joint.name!r} both read MagneticSensor id "
+                    f"{src.joint_id}; give each joint its own joint.id"
+                )
+            self._joints[src.joint_id] = src
+        return src
+
+    def connect(self) -> None:
+        roslibpy = _roslibpy()
+        self.link.connect()
+        self._topic = roslibpy.Topic(
+            self.link.ros, self.cfg.topic, self.cfg.message_type, queue_length=0
+        )
+        self._topic.subscribe(self._on_message)
+
+    def disconnect(self) -> None:
+        if self._topic is not None:
+            try:
+                self._topic.unsubscribe()
+            except Exception:  # noqa: BLE001 - a link that is gone unsubscribes as well as it can
+                pass
+            self._topic = None
+        self.link.close()
+
+    def __enter__(self) -> SharedMagneticSubscription:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.disconnect()
+
+    def _on_message(self, msg: dict[str, Any]) -> None:
+        self.received += 1
+        try:
+            joint = int(msg.get("id", -1))
+        except (TypeError, ValueError):
+            joint = -1
+        src = self._joints.get(joint)
+        if src is None:
+            self.foreign += 1
+            if len(self.foreign_ids) < 16:
+                self.foreign_ids.add(joint)
+            return
+        src._on_message(msg)
+
+
+class DemuxMagneticSource(RosbridgeMagneticSource):
+    """One joint's readings from a :class:`SharedMagneticSubscription` (no link of its own)."""
+
+    def __init__(self, rig: Rig, clock: Clock, shared: SharedMagneticSubscription):
+        super().__init__(rig, clock)
+        self.shared = shared
+        self.link = shared.link
+
+    def connect(self) -> None:  # the shared subscription connects once for every joint
+        self._connected = True
+
+    def disconnect(self) -> None:
+        self._connected = False
+
+    def describe(self) -> dict[str, Any]:
+        return super().describe() | {"shared_subscription": True}
+
+    def drain_events(self) -> list[tuple[int, str, str]]:
+        # the link's own events (lost, reconnected) are the session's, not one joint's
+        with self._cv:
+            own, self._events = self._events, []
+        return own
+
+
+class JointStatePublisher:
+    """Estimates out as ``sensor_msgs/JointState``, never blocking and never stale.
+
+    ``link``: an existing :class:`~.rosbridge.RosbridgeLink` to share (the magnetic source's,
+    when both talk to the same rosbridge), else one of its own from ``cfg``.
+    """
+
+    def __init__(
+        self,
+        cfg: RosbridgeConfig,
+        clock: Clock,
+        *,
+        link: RosbridgeLink | None = None,
+        ros_version: int | None = None,
+    ):
+        self.cfg, self.clock = cfg, clock
+        self.own_link = link is None
+        self.link = link or RosbridgeLink(cfg, clock, "estimates")
+        self.ros_version = int(ros_version or cfg.ros_version)
+        self._topics: dict[str, str] = {}  # topic -> message type
+        self._lock = threading.Lock()
+        self._was_connected = True
+        self._events: list[tuple[int, str, str]] = []
+        self.sent = 0
+        self.dropped = 0
+        self._count = 0
+
+    @property
+    def url(self) -> str:
+        return self.link.url
+
+    def connect(self) -> None:
+        if self.own_link:
+            self.link.connect()
+        # after a reconnect the bridge has forgotten our topics: advertise them again at once
+        self.link.ros.factory.on("ready", self._advertise_all)
+
+    def advertise(self, topic: str, message_type: str) -> None:
+        self._topics[topic] = message_type
+        self._send({"op": "advertise", "topic": topic, "type": message_type, "queue_size": 1})
+
+    def _advertise_all(self, proto: Any = None) -> None:
+        for topic, message_type in self._topics.items():
+            self._send(
+                {"op": "advertise", "topic": topic, "type": message_type, "queue_size": 1}, proto
+            )
+
+    def _proto(self) -> Any:
+        # roslibpy's protocol object of the live connection (None while it is down)
+        return getattr(self.link.ros.factory, "_proto", None) if self.link.ros else None
+
+    def _send(self, payload: dict[str, Any], proto: Any = None) -> bool:
+        """Send now or not at all: roslibpy's own ``send_on_ready`` queues while the link is
+        down and sends the backlog on reconnect, stale estimates included."""
+        from roslibpy import Message
+
+        proto = proto or self._proto()
+        if proto is None:
+            return False
+        with self._lock:
+            self._count += 1
+            payload["id"] = f"{payload['op']}:{payload['topic']}:{self._count}"
+        proto.send_ros_message(Message(payload))
+        return True
+
+    def disconnect(self) -> None:
+        for topic in list(self._topics):
+            self._send({"op": "unadvertise", "topic": topic})
+        self._topics.clear()
+        if self.own_link:
+            self.link.close()
+
+    def __enter__(self) -> JointStatePublisher:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.disconnect()
+
+    def status(self) -> DeviceStatus:
+        ok = self.link.is_connected
+        return DeviceStatus(
+            "publisher",
+            "ok" if ok else "lost",
+            "" if ok else f"reconnecting to {self.url}; estimates dropped meanwhile",
+            {"sent": self.sent, "dropped": self.dropped},
+        )
+
+    def drain_events(self) -> list[tuple[int, str, str]]:
+        with self._lock:
+            own, self._events = self._events, []
+        return sorted((self.link.drain() if self.own_link else []) + own)
+
+    # -- messages
+    def header(self, stamp_ns: int, seq: int, frame_id: str = "") -> dict[str, Any]:
+        header: dict[str, Any] = {"stamp": ns_to_stamp(stamp_ns, self.ros_version)}
+        if self.ros_version == 1:
+            header["seq"] = int(seq) & 0xFFFFFFFF
+        header["frame_id"] = frame_id
+        return header
+
+    def joint_state(
+        self, stamp_ns: int, seq: int, names: list[str], position: list[float] | None
+    ) -> dict[str, Any]:
+        """A JointState: ``position`` empty when the estimate is invalid (ROS: "empty when not
+        available"), so a consumer cannot take a stale value for a current one."""
+        return {
+            "header": self.header(stamp_ns, seq),
+            "name": list(names),
+            "position": [float(v) for v in position] if position is not None else [],
+            "velocity": [],
+            "effort": [],
+        }
+
+    def diagnostic(
+        self,
+        stamp_ns: int,
+        seq: int,
+        *,
+        joint: str,
+        joint_id: int,
+        status: str,
+        message: str,
+        values: dict[str, Any],
+    ) -> dict[str, Any]:
+        """A DiagnosticArray of one DiagnosticStatus: the estimate's status and uncertainty."""
+        return {
+            "header": self.header(stamp_ns, seq),
+            "status": [
+                {
+                    "level": DIAGNOSTIC_LEVELS.get(status, 2),
+                    "name": f"{joint} estimate",
+                    "message": message,
+                    "hardware_id": f"joint id {joint_id}",
+                    "values": [{"key": k, "value": str(v)} for k, v in values.items()],
+                }
+            ],
+        }
+
+    def publish(self, topic: str, message: dict[str, Any]) -> bool:
+        """Hand ``message`` to the network thread; ``False`` (dropped) while the link is down."""
+        if topic not in self._topics:
+            raise DeviceError(f"publisher: topic {topic} was not advertised")
+        connected = self.link.is_connected and self._proto() is not None
+        if connected != self._was_connected:
+            self._note_link(connected)
+        if not (connected and self._send({"op": "publish", "topic": topic, "msg": message})):
+            with self._lock:
+                self.dropped += 1
+            return False
+        with self._lock:
+            self.sent += 1
+        return True
+
+    def _note_link(self, connected: bool) -> None:
+        t = self.clock.now_ns()
+        with self._lock:
+            if connected:
+                self._events.append(
+                    (t, "INFO", f"estimates: rosbridge {self.url} back; publishing again")
+                )
+            else:
+                self._events.append(
+                    (
+                        t,
+                        "WARNING",
+                        f"estimates: rosbridge {self.url} lost; estimates are dropped, not "
+                        "queued, until it is back",
+                    )
+                )
+        self._was_connected = connected

@@ -1,0 +1,470 @@
+"""The live estimation loop: readings in one at a time, estimates out, never stale.
+
+``train`` knows models, not devices. A :class:`JointLoop` sees one joint's readings as
+:class:`Reading` values and hands every estimate to a publisher and to observers (a recorder, a
+viewer), all plain callables; a :class:`LiveSession` runs the joints side by side, each pulling
+from its :class:`ReadingSource`, with one watchdog over all of them. The top floor
+(``joint_calib.live``) adapts collect's device sources and the rosbridge publisher to these
+interfaces, so this module imports nothing from ``collect``.
+
+Fail safe, never stale:
+
+* A reading's flagged sensors (the live reading check of :mod:`joint_calib.calibrate.readings`)
+  go through the model's own fault handling (:class:`~.streaming.JointEstimator`), never as raw
+  values; an estimate from a partly flagged reading is ``degraded``.
+* No reading for longer than the watchdog time, or every sensor flagged for that long: the joint's
+  estimate is published as invalid (``stale`` / ``flagged``, no angles), at the rig's nominal
+  rate while it lasts, with an event at the start and at the end. The last good value is never
+  repeated.
+* A gap longer than the dataset's episode gap starts a fresh estimator stream, exactly as
+  ``predict`` and ``evaluate`` start a new stream at a gap.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from .streaming import JointEstimator
+
+DEFAULT_WATCHDOG_PERIODS = 10
+"""Default watchdog time in nominal reading periods of the rig (65 Hz: 154 ms)."""
+MIN_WATCHDOG_S = 0.05
+"""The watchdog never fires faster than this, whatever the rate (scheduling noise alone)."""
+RESET_GAP_S = 0.5
+"""A gap longer than this between readings starts a new estimator stream: the gap at which a
+dataset starts a new episode (``joint-calib align --episode-gap-s``'s default) and ``predict``
+a new stream, so the live estimates match theirs."""
+WATCHDOG_TICK_S = 0.005
+STATUS_WINDOW_S = 2.0
+
+VALID_STATUSES = ("ok", "degraded")
+INVALID_STATUSES = ("stale", "flagged")
+
+
+class ReadingCheck(Protocol):
+    """The causal fault check of one joint's readings (``calibrate.readings.LiveReadingCheck``)."""
+
+    flags: np.ndarray
+
+    def update(
+        self,
+        field_mT: np.ndarray,
+        status: np.ndarray | None = None,
+        frame_counter: np.ndarray | None = None,
+    ) -> np.ndarray: ...
+
+    def reset(self) -> None: ...
+
+
+@dataclass(slots=True)
+class Reading:
+    """One reading of every sensor of a joint, as a source delivered it."""
+
+    receive_ns: int  # host clock (ns since the epoch) when this process got it
+    sample_ns: int  # the source's own sample time (the message's stamp)
+    field_mT: np.ndarray  # (S, 3), NaN where missing
+    status: np.ndarray | None = None  # (S,) the driver's status bits (read by the check)
+    frame_counter: np.ndarray | None = None  # (S,)
+    target: np.ndarray | None = None  # (3,) commanded angles (rad) when known (DVBF input)
+    reference_quat: np.ndarray | None = None  # (4,) the true orientation when known (simulator)
+
+
+class ReadingSource(Protocol):
+    """Where one joint's readings come from. ``read`` blocks for at most about 0.1 s and returns
+    the readings that arrived (possibly none), oldest first."""
+
+    def read(self) -> Sequence[Reading]: ...
+
+
+@dataclass(slots=True)
+class LiveEstimate:
+    """One published estimate of one joint."""
+
+    joint: str
+    seq: int
+    status: str  # "ok", "degraded" (valid); "stale", "flagged" (invalid: no angles)
+    sample_ns: int  # the stamp: the reading's sample time (invalid: extrapolated on its clock)
+    receive_ns: int  # when its reading arrived (invalid: when it was declared)
+    q: np.ndarray | None  # (3,) rad, the rig's Euler convention; None when invalid
+    quat: np.ndarray | None  # (4,) x, y, z, w
+    std_rad: float  # the model's own uncertainty; NaN where it has none
+    sensors_used: int
+    sensor_flags: np.ndarray  # (S,) the check's fault bits per sensor, 0 = usable
+    error_deg: float = math.nan  # against the reading's reference orientation, when it has one
+    reason: str = ""  # why it is invalid
+    has_reading: bool = True  # False for the watchdog's invalid estimates
+    sent_ns: int = 0  # when the publisher handed it on (set after publishing)
+
+    @property
+    def valid(self) -> bool:
+        return self.status in VALID_STATUSES
+
+
+Publisher = Callable[[LiveEstimate], None]
+"""Sends an estimate out of the process; must not block (a lost link drops, never queues)."""
+Observer = Callable[[LiveEstimate], None]
+"""Sees every estimate after it was published (recorder, viewer); must not block."""
+EventSink = Callable[[int, str, str], None]
+"""``(t_ns, level, text)``: a watchdog event for the log."""
+
+
+def watchdog_time_s(rate_hz: float, override_s: float | None = None) -> float:
+    """The watchdog time: ``override_s`` or :data:`DEFAULT_WATCHDOG_PERIODS` nominal periods."""
+    if override_s is not None:
+        if not (math.isfinite(override_s) and override_s > 0):
+            raise ValueError(f"watchdog time {override_s} s: expected a positive number")
+        return float(override_s)
+    return max(MIN_WATCHDOG_S, DEFAULT_WATCHDOG_PERIODS / float(rate_hz))
+
+
+def geodesic_deg(quat_a: np.ndarray, quat_b: np.ndarray) -> float:
+    """Angle (deg) between two unit quaternions."""
+    d = abs(float(np.dot(quat_a, quat_b))) / (
+        float(np.linalg.norm(quat_a)) * float(np.linalg.norm(quat_b))
+    )
+    return math.degrees(2.0 * math.acos(min(1.0, d)))
+
+
+class JointStats:
+    """Counters of one joint for the status line and the session's summary."""
+
+    def __init__(self, sensor_count: int):
+        self.readings = 0
+        self.published = 0
+        self.invalid = 0
+        self.flagged_readings = np.zeros(sensor_count, np.int64)  # readings with sensor k flagged
+        self.current_flagged = np.zeros(sensor_count, bool)
+        self.latency_ns: list[int] = []  # reading received -> estimate handed on, every reading
+        self.errors_deg: list[float] = []  # against the reference, every valid estimate with one
+        self.max_gap_ns = 0
+        self._recent: deque[tuple[int, int, float]] = deque()  # (receive_ns, latency_ns, error)
+        self.invalid_episodes = 0
+
+    def add(self, est: LiveEstimate, gap_ns: int | None) -> None:
+        if est.has_reading:
+            self.readings += 1
+            lat = est.sent_ns - est.receive_ns
+            self.latency_ns.append(lat)
+            flagged = est.sensor_flags != 0
+            self.flagged_readings += flagged
+            self.current_flagged = flagged
+            if gap_ns is not None:
+                self.max_gap_ns = max(self.max_gap_ns, gap_ns)
+            self._recent.append((est.receive_ns, lat, est.error_deg if est.valid else math.nan))
+            if est.valid and math.isfinite(est.error_deg):
+                self.errors_deg.append(est.error_deg)
+        self.published += 1
+        self.invalid += not est.valid
+
+    def recent(self, now_ns: int, window_s: float = STATUS_WINDOW_S) -> dict[str, float]:
+        """Rate (Hz), latency p50/p99 (ms) and median error (deg) over the last ``window_s``."""
+        start = now_ns - int(window_s * 1e9)
+        while self._recent and self._recent[0][0] < start:
+            self._recent.popleft()
+        if not self._recent:
+            return {"rate_hz": 0.0, "p50_ms": math.nan, "p99_ms": math.nan, "error_deg": math.nan}
+        lat = np.array([r[1] for r in self._recent], float) / 1e6
+        err = np.array([r[2] for r in self._recent], float)
+        err = err[np.isfinite(err)]
+        return {
+            "rate_hz": len(self._recent) / window_s,
+            "p50_ms": float(np.percentile(lat, 50)),
+            "p99_ms": float(np.percentile(lat, 99)),
+            "error_deg": float(np.median(err)) if len(err) else math.nan,
+        }
+
+
+class JointLoop:
+    """One joint: every reading through the check and the model, watched by a watchdog."""
+
+    def __init__(
+        self,
+        name: str,
+        estimator: JointEstimator,
+        check: ReadingCheck,
+        *,
+        rate_hz: float,
+        watchdog_s: float | None = None,
+        publisher: Publisher | None = None,
+        observers: Sequence[Observer] = (),
+        events: EventSink | None = None,
+        clock: Callable[[], int] = time.time_ns,
+        reset_gap_s: float = RESET_GAP_S,
+    ):
+        self.name = name
+        self.estimator = estimator
+        self.check = check
+        self.sensor_count = estimator.sensor_count
+        self.rate_hz = float(rate_hz)
+        self.watchdog_s = watchdog_time_s(rate_hz, watchdog_s)
+        self._watchdog_ns = int(round(self.watchdog_s * 1e9))
+        self._period_ns = int(round(1e9 / self.rate_hz))
+        self._reset_gap_ns = int(round(reset_gap_s * 1e9))
+        self.publisher = publisher
+        self.observers = list(observers)
+        self.events = events
+        self.clock = clock
+        self.stats = JointStats(self.sensor_count)
+        self._lock = threading.Lock()
+        self._seq = 0
+        self.started_ns = clock()
+        self._last_receive_ns: int | None = None
+        self._last_sample_ns: int | None = None
+        self._last_usable_ns: int | None = None
+        self._invalid_since_ns: int | None = None  # the current invalid stretch started here
+        self._invalid_status = ""
+        self._last_invalid_sent_ns = 0
+        self.status = "starting"
+
+    # -- readings (the joint's own thread)
+    def on_reading(self, r: Reading) -> LiveEstimate:
+        with self._lock:
+            gap = None if self._last_receive_ns is None else r.receive_ns - self._last_receive_ns
+            if gap is not None and gap > self._reset_gap_ns:
+                self.estimator.reset()
+                self.check.reset()
+            ok = self.check.update(r.field_mT, r.status, r.frame_counter)
+            flags = np.asarray(self.check.flags, np.uint32).copy()
+            e = self.estimator.update(r.field_mT, ok=ok, target=r.target)
+            self._last_receive_ns, self._last_sample_ns = r.receive_ns, r.sample_ns
+            if e.sensors_used > 0:
+                self._last_usable_ns = r.receive_ns
+            usable_since = self._last_usable_ns if self._last_usable_ns is not None else None
+            flagged_for = r.receive_ns - (
+                usable_since if usable_since is not None else self.started_ns
+            )
+            if e.sensors_used == 0 and flagged_for >= self._watchdog_ns:
+                est = self._invalid(
+                    "flagged",
+                    f"every sensor flagged for {flagged_for / 1e9:.2f} s",
+                    r.sample_ns,
+                    r.receive_ns,
+                    flags,
+                    has_reading=True,
+                )
+            else:
+                status = "ok" if e.sensors_used == self.sensor_count else "degraded"
+                err = (
+                    geodesic_deg(e.quat, r.reference_quat)
+                    if r.reference_quat is not None
+                    else math.nan
+                )
+                est = LiveEstimate(
+                    self.name,
+                    self._seq,
+                    status,
+                    r.sample_ns,
+                    r.receive_ns,
+                    e.q,
+                    e.quat,
+                    float(e.std),
+                    int(e.sensors_used),
+                    flags,
+                    err,
+                )
+                self._valid_again(r.receive_ns)
+            self._emit(est, gap)
+            return est
+
+    # -- the watchdog (the session's watchdog thread)
+    def check_watchdog(self, now_ns: int) -> LiveEstimate | None:
+        """Publish an invalid estimate when no reading came for the watchdog time (and again
+        every nominal period while none comes)."""
+        with self._lock:
+            last = self._last_receive_ns if self._last_receive_ns is not None else self.started_ns
+            quiet = now_ns - last
+            if quiet < self._watchdog_ns:
+                return None
+            if self._invalid_since_ns is not None and self._invalid_status == "stale":
+                if now_ns - self._last_invalid_sent_ns < self._period_ns:
+                    return None
+            # the stamp on the source's clock: its last sample time plus the time since
+            sample = (self._last_sample_ns + quiet) if self._last_sample_ns is not None else now_ns
+            what = "since the start" if self._last_receive_ns is None else "for"
+            est = self._invalid(
+                "stale",
+                f"no readings {what} {quiet / 1e9:.2f} s",
+                sample,
+                now_ns,
+                np.zeros(self.sensor_count, np.uint32),
+                has_reading=False,
+            )
+            self._emit(est, None)
+            return est
+
+    # -- internals (under the lock)
+    def _invalid(
+        self,
+        status: str,
+        reason: str,
+        sample_ns: int,
+        receive_ns: int,
+        flags: np.ndarray,
+        *,
+        has_reading: bool,
+    ) -> LiveEstimate:
+        if self._invalid_since_ns is None or self._invalid_status != status:
+            if self.events is not None:
+                self.events(
+                    receive_ns,
+                    "WARNING",
+                    f"{self.name}: {reason} (watchdog {self.watchdog_s:.3g} s); "
+                    "publishing invalid estimates",
+                )
+            if self._invalid_since_ns is None:
+                self.stats.invalid_episodes += 1
+                self._invalid_since_ns = receive_ns
+            self._invalid_status = status
+        self._last_invalid_sent_ns = receive_ns
+        return LiveEstimate(
+            self.name,
+            self._seq,
+            status,
+            sample_ns,
+            receive_ns,
+            None,
+            None,
+            math.nan,
+            0,
+            flags,
+            reason=reason,
+            has_reading=has_reading,
+        )
+
+    def _valid_again(self, t_ns: int) -> None:
+        if self._invalid_since_ns is None:
+            return
+        if self.events is not None:
+            lasted = (t_ns - self._invalid_since_ns) / 1e9
+            self.events(
+                t_ns,
+                "INFO",
+                f"{self.name}: estimates valid again after {lasted:.2f} s {self._invalid_status}",
+            )
+        self._invalid_since_ns = None
+        self._invalid_status = ""
+
+    def _emit(self, est: LiveEstimate, gap: int | None) -> None:
+        self._seq += 1
+        if self.publisher is not None:
+            self.publisher(est)
+        est.sent_ns = self.clock()
+        self.status = est.status
+        self.stats.add(est, gap)
+        for observe in self.observers:
+            observe(est)
+
+
+@dataclass
+class SessionResult:
+    wall_s: float
+    stopped_by: str  # "duration", "signal", "error"
+    stats: dict[str, JointStats] = field(default_factory=dict)
+
+
+class LiveSession:
+    """Every joint in its own thread, pulling from its source; one watchdog thread over all.
+
+    ``run`` returns when ``stop`` is set or ``duration_s`` has passed; an exception in any thread
+    stops the others and is raised here.
+    """
+
+    def __init__(
+        self,
+        loops: Sequence[JointLoop],
+        sources: Sequence[ReadingSource],
+        *,
+        clock: Callable[[], int] = time.time_ns,
+        tick_s: float = WATCHDOG_TICK_S,
+    ):
+        if len(loops) != len(sources):
+            raise ValueError("one source per joint")
+        self.loops, self.sources = list(loops), list(sources)
+        self.clock = clock
+        self.tick_s = tick_s
+        self.errors: list[BaseException] = []
+
+    def run(
+        self,
+        stop: threading.Event,
+        *,
+        duration_s: float | None = None,
+        on_tick: Callable[[], Any] | None = None,
+        tick_every_s: float = 0.5,
+    ) -> SessionResult:
+        t0 = time.monotonic()
+        end = None if duration_s is None else t0 + duration_s
+        for loop in self.loops:  # the watchdog counts from here, not from loading the models
+            loop.started_ns = self.clock()
+        threads = [
+            threading.Thread(target=self._guard(self._pump, loop, src, stop), daemon=True)
+            for loop, src in zip(self.loops, self.sources, strict=True)
+        ]
+        threads.append(threading.Thread(target=self._guard(self._watch, stop), daemon=True))
+        for th, loop in zip(threads, [*self.loops, None], strict=True):
+            th.name = f"estimate-{loop.name}" if loop is not None else "estimate-watchdog"
+            th.start()
+        stopped_by = "signal"
+        try:
+            while not stop.is_set():
+                wait = tick_every_s if end is None else min(tick_every_s, end - time.monotonic())
+                if wait <= 0 or stop.wait(wait):
+                    if not stop.is_set():
+                        stopped_by = "duration"
+                    break
+                if on_tick is not None:
+                    on_tick()
+        finally:
+            stop.set()
+            for th in threads:
+                th.join(timeout=5)
+        if self.errors:
+            raise self.errors[0]
+        return SessionResult(
+            time.monotonic() - t0, stopped_by, {lp.name: lp.stats for lp in self.loops}
+        )
+
+    def _guard(self, fn: Callable[..., None], *args: Any) -> Callable[[], None]:
+        stop = args[-1]
+
+        def run() -> None:
+            try:
+                fn(*args)
+            except BaseException as exc:  # noqa: BLE001 - raised again in run()
+                self.errors.append(exc)
+                stop.set()
+
+        return run
+
+    @staticmethod
+    def _pump(loop: JointLoop, source: ReadingSource, stop: threading.Event) -> None:
+        while not stop.is_set():
+            for reading in source.read():
+                loop.on_reading(reading)
+
+    def _watch(self, stop: threading.Event) -> None:
+        while not stop.wait(self.tick_s):
+            now = self.clock()
+            for loop in self.loops:
+                loop.check_watchdog(now)
+
+
+def latency_summary(stats: Iterable[JointStats]) -> dict[str, float]:
+    """p50 / p99 / max latency (ms) over every reading of every joint."""
+    lat = np.concatenate([np.asarray(s.latency_ns, float) for s in stats] or [np.zeros(0)]) / 1e6
+    if not len(lat):
+        return {"readings": 0, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
+    return {
+        "readings": int(len(lat)),
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "max_ms": float(lat.max()),
+    }
