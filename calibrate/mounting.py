@@ -1,6 +1,6 @@
 """The two tracker mounting rotations and the robot's response, from trackers and targets.
 
-Model (BRIEF frames): the relative tracker orientation is ``R_rel(t) = X · R(q(t)) · Y`` with
+Model (the joint's frames): the relative tracker orientation is ``R_rel(t) = X · R(q(t)) · Y`` with
 ``X`` = base tracker → joint base (socket) frame, ``Y`` = moving link (ball) → moving tracker,
 ``R(q)`` the joint rotation in the rig's Euler convention. ``q(t)`` is unknown; what we have is
 the commanded targets. The robot follows them with a dead time ``delay`` (on the tracker clock:
