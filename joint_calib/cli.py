@@ -56,6 +56,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "joint_calib.train.cli:predict",
         "Predict orientations for a log or dataset; export ONNX/TorchScript.",
     ),
+    "estimate": (
+        "joint_calib.live.cli:estimate",
+        "Run trained models on the joints' live readings and publish their orientations.",
+    ),
     "viz": (
         "joint_calib.viz.cli:viz",
         "Review a log, a dataset or predictions in Rerun (--save, --spawn, --serve).",

@@ -42,6 +42,9 @@ RESET_GAP_S = 0.5
 """A gap longer than this between readings starts a new estimator stream: the gap at which a
 dataset starts a new episode (``joint-calib align --episode-gap-s``'s default) and ``predict``
 a new stream, so the live estimates match theirs."""
+STARTUP_GRACE_S = 2.0
+"""Before a joint's first reading its estimates are invalid (there is none yet), but a warning
+waits this long: connecting a source takes a moment."""
 WATCHDOG_TICK_S = 0.005
 STATUS_WINDOW_S = 2.0
 
@@ -221,6 +224,7 @@ class JointLoop:
         self._last_usable_ns: int | None = None
         self._invalid_since_ns: int | None = None  # the current invalid stretch started here
         self._invalid_status = ""
+        self._announced = False  # the current invalid stretch has had its warning
         self._last_invalid_sent_ns = 0
         self.status = "starting"
 
@@ -288,14 +292,17 @@ class JointLoop:
                     return None
             # the stamp on the source's clock: its last sample time plus the time since
             sample = (self._last_sample_ns + quiet) if self._last_sample_ns is not None else now_ns
-            what = "since the start" if self._last_receive_ns is None else "for"
+            first = self._last_receive_ns is None
             est = self._invalid(
                 "stale",
-                f"no readings {what} {quiet / 1e9:.2f} s",
+                f"no readings since the start for {quiet / 1e9:.2f} s"
+                if first
+                else f"no readings for {quiet / 1e9:.2f} s",
                 sample,
                 now_ns,
                 np.zeros(self.sensor_count, np.uint32),
                 has_reading=False,
+                announce=not first or quiet >= STARTUP_GRACE_S * 1e9,
             )
             self._emit(est, None)
             return est
@@ -310,19 +317,22 @@ class JointLoop:
         flags: np.ndarray,
         *,
         has_reading: bool,
+        announce: bool = True,
     ) -> LiveEstimate:
         if self._invalid_since_ns is None or self._invalid_status != status:
-            if self.events is not None:
-                self.events(
-                    receive_ns,
-                    "WARNING",
-                    f"{self.name}: {reason} (watchdog {self.watchdog_s:.3g} s); "
-                    "publishing invalid estimates",
-                )
             if self._invalid_since_ns is None:
                 self.stats.invalid_episodes += 1
                 self._invalid_since_ns = receive_ns
             self._invalid_status = status
+            self._announced = False
+        if announce and not self._announced and self.events is not None:
+            self.events(
+                receive_ns,
+                "WARNING",
+                f"{self.name}: {reason} (watchdog {self.watchdog_s:.3g} s); "
+                "publishing invalid estimates",
+            )
+            self._announced = True
         self._last_invalid_sent_ns = receive_ns
         return LiveEstimate(
             self.name,
@@ -342,7 +352,7 @@ class JointLoop:
     def _valid_again(self, t_ns: int) -> None:
         if self._invalid_since_ns is None:
             return
-        if self.events is not None:
+        if self._announced and self.events is not None:
             lasted = (t_ns - self._invalid_since_ns) / 1e9
             self.events(
                 t_ns,
@@ -351,6 +361,7 @@ class JointLoop:
             )
         self._invalid_since_ns = None
         self._invalid_status = ""
+        self._announced = False
 
     def _emit(self, est: LiveEstimate, gap: int | None) -> None:
         self._seq += 1

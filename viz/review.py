@@ -39,6 +39,7 @@ from joint_calib.rig import Rig, load_rig
 from .blueprint import Layout, default_blueprint
 from .columns import FrameIndex, Sender
 from .document import dataset_document, log_document, predictions_document
+from .estimate_view import read_estimates, send_estimates
 from .geometry import JointGeometry, geometry_from_rig
 from .log_view import (
     VIEWED_TOPICS,
@@ -177,6 +178,10 @@ def _build_log(
         rec.send_recording_start_time_nanos(min(starts))
     progress("sending streams to rerun")
     ranges = send_log(sender, log, rig=rig, geometry=geometry, orientations=orientations)
+    estimates = read_estimates(log)  # a live session's published estimates, when it has them
+    estimate_error = send_estimates(
+        sender, estimates, geometry, orientations[0] if orientations else None
+    )
     doc = log_document(
         log,
         rig=rig,
@@ -194,6 +199,7 @@ def _build_log(
         sensor_count=sensor_count,
         has_world=TOPIC_TRACKER_BASE in log.streams or TOPIC_TRACKER_MOVING in log.streams,
         has_events=TOPIC_EVENTS in log.streams,
+        has_error=estimate_error,
         documents=("session",),
         sensor_ranges=tuple(ranges),
         title=log.path.name,
@@ -273,7 +279,7 @@ def _add_predictions(built: _Built, path: Path) -> Layout:
         sensor_count=layout.sensor_count,
         has_world=layout.has_world,
         has_events=layout.has_events,
-        has_error=error is not None or "pred_std" in df.columns,
+        has_error=layout.has_error or error is not None or "pred_std" in df.columns,
         documents=(*layout.documents, "predictions"),
         sensor_ranges=layout.sensor_ranges,
         title=layout.title,

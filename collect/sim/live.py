@@ -28,6 +28,8 @@ BLOCK_S = 0.25
 LEAD_S = 0.3
 """How far ahead of the wall clock the simulation runs (more than a block, so a block is always
 ready before its first reading is due, with room for a busy machine)."""
+START_DELAY_S = 0.2
+"""The simulated session starts this long after the rig is built: time to connect the rest."""
 
 
 @dataclass
@@ -125,8 +127,10 @@ class PacedSimRig:
         self.rig, self.seed = rig, int(seed)
         self.block_ns = int(round(block_s * 1e9))
         self.lead_ns = int(round(lead_s * 1e9))
-        # start a little ahead, so the first block is ready when its first reading is due
-        self.start_ns = int(start_ns if start_ns is not None else time.time_ns() + self.lead_ns)
+        # start a little later, so the first blocks are ready when the first reading is due
+        self.start_ns = int(
+            start_ns if start_ns is not None else time.time_ns() + START_DELAY_S * 1e9
+        )
         self.clock = SimClock(self.start_ns)
         self.magnetic, self.trackers, self.sink = make_sim_devices(
             rig, self.seed, self.clock, block_s, start_ns=self.start_ns

@@ -1,0 +1,271 @@
+"""``joint-calib estimate``: every joint's trained model on its live readings, estimates out."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import click
+
+from joint_calib.errors import UserError
+
+from .plan import Plan, default_topic, load_deployment, parse_rosbridge, parse_topics
+
+
+@dataclass
+class Options:
+    """Everything of the command line but the joints (also used by tests and benchmarks)."""
+
+    out: Path | None = None
+    force: bool = False
+    duration_s: float | None = None
+    seed: int = 0
+    watchdog_s: float | None = None
+    publish: bool = True
+    rosbridge: str | None = None
+    topics: dict[str, str] = field(default_factory=dict)
+    trackers: bool | None = None  # None: the simulated rig's, not hardware's
+    report: bool = False
+    calibration: Path | None = None
+    as_json: bool = False
+    quiet: bool = False
+    viewer: str | None = None  # "serve" | "spawn"
+    host: str | None = None
+    grpc_port: int = 9876
+    web_port: int = 9877
+
+
+@click.command("estimate")
+@click.option(
+    "--rig",
+    "rigs",
+    multiple=True,
+    type=click.Path(path_type=str),
+    help="A joint's rig file; repeat with a --model after each (default: the simulated shoulder).",
+)
+@click.option(
+    "--model",
+    "models",
+    multiple=True,
+    type=click.Path(path_type=str),
+    help="The model directory (joint-calib train) for the --rig before it.",
+)
+@click.option(
+    "--deploy",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="A deployment TOML naming every joint (rig, model) instead of --rig/--model.",
+)
+@click.option(
+    "-o",
+    "out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Record the session: inputs, estimates, events (one log per joint when several).",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing -o log.")
+@click.option(
+    "--duration", type=float, default=None, help="Stop after S seconds (default: until Ctrl-C)."
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Simulated rigs: the seed.")
+@click.option(
+    "--watchdog-s",
+    type=float,
+    default=None,
+    help="Invalid after this long without usable readings (default: 10 reading periods).",
+)
+@click.option("--no-publish", is_flag=True, help="Publish nothing (review, tests, recording).")
+@click.option(
+    "--rosbridge",
+    default=None,
+    help="HOST[:PORT] to publish to (default: the rigs' rosbridge; none for a simulated rig).",
+)
+@click.option(
+    "--topic",
+    "topics",
+    multiple=True,
+    help="[KIND=]TOPIC: where a model kind's estimates go (default: the robot's topics).",
+)
+@click.option(
+    "--trackers/--no-trackers",
+    default=None,
+    help="Read and record the rig's trackers (default: on for simulated rigs, off for hardware).",
+)
+@click.option(
+    "--report", is_flag=True, help="At the end: accuracy (needs -o for trackers), latency, faults."
+)
+@click.option(
+    "--calibration",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="--report: the calibration (joint-calib calibrate) mapping the trackers to the joint.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the session's summary as JSON.")
+@click.option("--quiet", is_flag=True, help="No live status lines (warnings still show).")
+@click.option("--serve", is_flag=True, help="Stream to a Rerun web viewer as it runs.")
+@click.option("--spawn", is_flag=True, help="Stream to a native Rerun viewer (needs a display).")
+@click.option("--host", default=None, help="--serve: host name in the printed URL.")
+@click.option("--grpc-port", default=9876, show_default=True, help="--serve/--spawn: data port.")
+@click.option("--web-port", default=9877, show_default=True, help="--serve: web viewer port.")
+def estimate(
+    rigs: tuple[str, ...],
+    models: tuple[str, ...],
+    deploy: Path | None,
+    out: Path | None,
+    force: bool,
+    duration: float | None,
+    seed: int,
+    watchdog_s: float | None,
+    no_publish: bool,
+    rosbridge: str | None,
+    topics: tuple[str, ...],
+    trackers: bool | None,
+    report: bool,
+    calibration: Path | None,
+    as_json: bool,
+    quiet: bool,
+    serve: bool,
+    spawn: bool,
+    host: str | None,
+    grpc_port: int,
+    web_port: int,
+) -> None:
+    """Estimate every joint's orientation live and publish it as sensor_msgs/JointState.
+
+    One process serves every joint: each rig's magnetic readings (sim, tle493d-i2c or
+    rosbridge, where one MagneticSensor subscription serves all joints by id) go one at a time
+    through that joint's model. Each estimate is published over rosbridge on the model kind's
+    topic (the robot's by default: /roboy/pinky/sensing/lstm_joint_states,
+    …/dvbf_joint_states, /external_joint_states), named by the rig's robot.joint_names, with the
+    reading's sample time as its stamp, and a diagnostic_msgs/DiagnosticArray on TOPIC/status
+    with its status and uncertainty. A joint without usable readings for the watchdog time is
+    published as invalid (empty position), never with its last value.
+
+    \b
+    Examples:
+      joint-calib estimate --model demo/lstm                        # the simulated joint
+      joint-calib estimate --model demo/lstm --duration 60 -o demo/live.mcap --report
+      joint-calib estimate --rig joint_calib/rigs/robot-shoulder-left-rosbridge.toml \\
+          --model models/shoulder_left --rosbridge robot.local:9090
+      joint-calib estimate --deploy robot-estimate.toml -o live.mcap
+    """
+    if serve and spawn:
+        raise click.UsageError("choose one of --serve, --spawn")
+    if no_publish and rosbridge:
+        raise click.UsageError("--no-publish and --rosbridge contradict each other")
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise UserError(f"--duration {duration}: expected a positive number of seconds")
+    if watchdog_s is not None and not (math.isfinite(watchdog_s) and 0 < watchdog_s <= 60):
+        raise UserError(f"--watchdog-s {watchdog_s}: expected seconds in (0, 60]")
+    if calibration is not None and not report:
+        raise click.UsageError("--calibration is for --report; add --report")
+    if rosbridge is not None:
+        parse_rosbridge(rosbridge)
+    opts = Options(
+        out=out,
+        force=force,
+        duration_s=duration,
+        seed=seed,
+        watchdog_s=watchdog_s,
+        publish=not no_publish,
+        rosbridge=rosbridge,
+        topics=parse_topics(topics),
+        trackers=trackers,
+        report=report,
+        calibration=calibration,
+        as_json=as_json,
+        quiet=quiet or as_json,
+        viewer="serve" if serve else "spawn" if spawn else None,
+        host=host,
+        grpc_port=grpc_port,
+        web_port=web_port,
+    )
+    if deploy is not None:
+        if rigs or models:
+            raise click.UsageError("give the joints either with --deploy or with --rig/--model")
+        plan = load_deployment(deploy)
+    else:
+        from .plan import plan_from_options
+
+        plan = plan_from_options(rigs, models)
+    summary = run_estimate(plan, opts)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2, default=_json_default, allow_nan=False))
+    else:
+        from .report import summary_text
+
+        click.echo(summary_text(summary))
+
+
+def _json_default(obj: Any) -> Any:
+    from joint_calib.files import json_default
+
+    return json_default(obj)
+
+
+class _Stop:
+    """SIGINT/SIGTERM set the stop event (main thread only; handlers restored after)."""
+
+    def __init__(self, stop: threading.Event):
+        self.stop = stop
+        self.signalled = False
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, *_: Any) -> None:
+        self.signalled = True
+        self.stop.set()
+
+    def __enter__(self) -> _Stop:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def run_estimate(
+    plan: Plan, opts: Options, *, stop: threading.Event | None = None
+) -> dict[str, Any]:
+    """Run one session; returns its summary. ``stop`` (optional) ends it from another thread."""
+    from .session import Session
+
+    # a waiting joint thread must get the interpreter soon after its reading arrives, even while
+    # another thread computes (the default switch interval is 5 ms, the whole latency budget)
+    old_interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    stop = stop or threading.Event()
+    try:
+        session = Session(plan, opts)
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(_Stop(stop))
+            session.prepare(
+                stack
+            )  # models, checks, devices, links, logs: fail here, publish nothing
+            result = session.run(stop)
+        return session.summary(result)
+    finally:
+        sys.setswitchinterval(old_interval)
+
+
+def topic_for(kind: str, opts: Options, plan: Plan) -> str:
+    for table in (opts.topics, plan.topics):
+        if kind in table:
+            return table[kind]
+        if "*" in table:
+            return table["*"]
+    return default_topic(kind)
+
+
+def now_ns() -> int:
+    return time.time_ns()

@@ -1,0 +1,230 @@
+"""What a session did: per joint readings, estimates, latency, faults, and accuracy.
+
+Accuracy is ``evaluate``'s figures (:func:`joint_calib.train.metrics.accuracy`: the paper's MSE
+over the Euler angles, RMSE in degrees, the geodesic error) of the published estimates against
+
+* the simulator's truth at each reading (simulated rigs), and
+* the trackers, after calibration (``--report`` with ``-o``): the session's own log is calibrated
+  as ``joint-calib calibrate`` would (or mapped through ``--calibration``), its ground truth
+  taken at each reading's sample time, exactly as ``align`` builds a dataset's.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from joint_calib.collect.log_format import TOPIC_SIM_TRUTH, estimate_topic, read_log
+from joint_calib.rotations import quat_to_matrix
+from joint_calib.train.live import SessionResult, latency_summary
+from joint_calib.train.metrics import accuracy
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def matched_accuracy(
+    est_t: np.ndarray,
+    est_quat: np.ndarray,
+    ref_t: np.ndarray,
+    ref_quat: np.ndarray,
+    ref_q: np.ndarray,
+    ref_valid: np.ndarray,
+    euler: str,
+) -> dict[str, Any]:
+    """``accuracy`` of the valid estimates whose stamp has a valid reference at the same
+    sample time."""
+    ok = np.isfinite(est_quat).all(axis=1)
+    order = np.argsort(ref_t, kind="stable")
+    rt = ref_t[order]
+    k = np.clip(np.searchsorted(rt, est_t), 0, max(len(rt) - 1, 0))
+    if not len(rt):
+        return {"frames": 0}
+    hit = ok & (rt[k] == est_t)
+    idx = order[k[hit]]
+    good = ref_valid[idx]
+    idx = idx[good]
+    est = est_quat[hit][good]
+    if not len(idx):
+        return {"frames": 0}
+    return accuracy(quat_to_matrix(est), quat_to_matrix(ref_quat[idx]), ref_q[idx], euler)
+
+
+def log_accuracy(path: Path, joint: str, euler: str, calibration: Path | None) -> dict[str, Any]:
+    """Accuracy of a session log's estimates: against the simulator's truth when the log has
+    it, and against the calibrated trackers when it has trackers."""
+    out: dict[str, Any] = {}
+    topic = estimate_topic(joint)
+    log = read_log(path, topics=[topic, TOPIC_SIM_TRUTH], require=[topic])
+    est = log.stream(topic)
+    if TOPIC_SIM_TRUTH in log.streams and len(log.streams[TOPIC_SIM_TRUTH]):
+        st = log.streams[TOPIC_SIM_TRUTH]
+        out["vs_simulator_truth"] = matched_accuracy(
+            est.publish_time_ns,
+            est["quat"],
+            st.publish_time_ns,
+            st["quat"],
+            st["q"],
+            np.ones(len(st), bool),
+            euler,
+        )
+    out["vs_trackers"] = tracker_accuracy(path, est, euler, calibration)
+    return out
+
+
+def tracker_accuracy(path: Path, est: Any, euler: str, calibration: Path | None) -> dict[str, Any]:
+    """Against the trackers, after calibration (the session's own, or ``calibration``'s)."""
+    from joint_calib.calibrate.align import ground_truth
+    from joint_calib.calibrate.calibration import (
+        calibrate_log,
+        default_mounting,
+        entry_for,
+        read_calibration,
+    )
+    from joint_calib.calibrate.logs import load_log_data
+    from joint_calib.errors import UserError
+
+    try:
+        data = load_log_data(path)
+        if calibration is not None:
+            cal = read_calibration(calibration)
+            entry = entry_for(cal, data.sha256) or calibrate_log(
+                data, euler, mounting=default_mounting(cal), reuse_mounting=True
+            )
+            source = f"calibration {calibration}"
+        else:
+            entry = calibrate_log(data, euler)
+            source = "this session's own calibration"
+        gt = ground_truth(data, entry, euler)
+    except UserError as exc:
+        return {"frames": 0, "unavailable": str(exc)}
+    acc = matched_accuracy(
+        est.publish_time_ns, est["quat"], data.mag_t_ns, gt["quat"], gt["q"], gt["gt_valid"], euler
+    )
+    acc["calibration"] = source
+    return acc
+
+
+def _error_figures(errors: list[float]) -> dict[str, Any] | None:
+    if not errors:
+        return None
+    e = np.asarray(errors, float)
+    return {
+        "frames": len(e),
+        "median": float(np.median(e)),
+        "rmse": float(np.sqrt(np.mean(e**2))),
+        "p95": float(np.percentile(e, 95)),
+        "max": float(e.max()),
+    }
+
+
+def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
+    joints: dict[str, Any] = {}
+    for j in session.joints:
+        st = j.loop.stats
+        received = getattr(j.source, "received", st.readings)
+        lat = latency_summary([st])
+        flagged = {
+            f"s{sid}": int(n)
+            for sid, n in zip(j.plan.rig.magnetic.sensor_ids, st.flagged_readings, strict=True)
+        }
+        entry: dict[str, Any] = {
+            "model": j.kind,
+            "model_dir": str(j.plan.model_dir),
+            "topic": j.topic,
+            "joint_names": list(j.plan.rig.robot.joint_names),
+            "watchdog_s": j.loop.watchdog_s,
+            "readings_received": int(received),
+            "readings_estimated": int(st.readings),
+            "readings_skipped": int(received - st.readings),
+            "estimates_published": int(st.published),
+            "estimates_invalid": int(st.invalid),
+            "invalid_episodes": int(st.invalid_episodes),
+            "rate_hz": st.readings / result.wall_s if result.wall_s > 0 else 0.0,
+            "latency_ms": {k: lat[k] for k in ("p50_ms", "p99_ms", "max_ms")},
+            "max_gap_ms": st.max_gap_ns / 1e6,
+            "flagged_readings": flagged,
+            "error_vs_reference_deg": _error_figures(st.errors_deg),
+            "notes": j.notes,
+        }
+        if j.plan.rig.magnetic.source == "sim":
+            entry["reference"] = "the simulator's truth at each reading"
+        path = session.log_paths.get(j.name)
+        if path is not None:
+            entry["log"] = str(path)
+            if session.opts.report:
+                entry["accuracy"] = log_accuracy(
+                    path, j.name, j.plan.rig.joint.euler, session.opts.calibration
+                )
+        joints[j.name] = entry
+    pub = session.publisher
+    return _finite(
+        {
+            "wall_s": result.wall_s,
+            "stopped_by": result.stopped_by,
+            "latency_ms": latency_summary([j.loop.stats for j in session.joints]),
+            "published": {
+                "url": session.publish_url,
+                "sent": pub.sent if pub is not None else 0,
+                "dropped": pub.dropped if pub is not None else 0,
+            },
+            "joints": joints,
+            "notes": session.notes,
+        }
+    )
+
+
+def _fmt(x: Any, spec: str = ".3f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def summary_text(summary: dict[str, Any]) -> str:
+    """The summary as a few lines per joint (what --report prints; --json prints it all)."""
+    lines = [
+        f"session: {summary['wall_s']:.1f} s, stopped by {summary['stopped_by']}; "
+        f"latency over every reading p50 {_fmt(summary['latency_ms']['p50_ms'])} / p99 "
+        f"{_fmt(summary['latency_ms']['p99_ms'])} / max {_fmt(summary['latency_ms']['max_ms'])} ms"
+    ]
+    pub = summary["published"]
+    if pub["url"]:
+        lines.append(f"published to {pub['url']}: {pub['sent']} messages, {pub['dropped']} dropped")
+    for name, j in summary["joints"].items():
+        lat = j["latency_ms"]
+        lines.append(
+            f"{name} ({j['model']}): {j['readings_estimated']} readings at {j['rate_hz']:.1f} Hz, "
+            f"{j['readings_skipped']} skipped; {j['estimates_published']} estimates, "
+            f"{j['estimates_invalid']} invalid in {j['invalid_episodes']} stretches; latency "
+            f"p50 {_fmt(lat['p50_ms'])} / p99 {_fmt(lat['p99_ms'])} ms; max gap "
+            f"{_fmt(j['max_gap_ms'], '.0f')} ms (watchdog {j['watchdog_s'] * 1e3:.0f} ms)"
+        )
+        flagged = {k: v for k, v in j["flagged_readings"].items() if v}
+        if flagged:
+            lines.append(f"  flagged readings per sensor: {flagged}")
+        err = j.get("error_vs_reference_deg")
+        if err:
+            lines.append(
+                f"  geodesic error vs {j.get('reference', 'reference')}: median "
+                f"{err['median']:.3f}° rmse {err['rmse']:.3f}° p95 {err['p95']:.3f}°"
+            )
+        for what, acc in (j.get("accuracy") or {}).items():
+            if acc.get("frames"):
+                g, mse = acc["geodesic_deg"], acc["mse_rad2"]["combined"]
+                extra = f" ({acc['calibration']})" if "calibration" in acc else ""
+                lines.append(
+                    f"  {what.replace('_', ' ')}{extra}: {acc['frames']} estimates, MSE "
+                    f"{mse:.3g} rad², geodesic rmse {g['rmse']:.3f}° median {g['median']:.3f}° "
+                    f"p95 {g['p95']:.3f}°"
+                )
+            elif "unavailable" in acc:
+                lines.append(f"  {what.replace('_', ' ')}: unavailable ({acc['unavailable']})")
+        if "log" in j:
+            lines.append(f"  log: {j['log']}")
+    return "\n".join(lines)

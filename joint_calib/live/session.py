@@ -1,0 +1,365 @@
+"""One estimate session: the joints' models, sources, publisher and logs wired together.
+
+Order of the start, so that a bad start publishes nothing and leaves no log: options and output
+paths, then every model (loaded and checked against its rig), then the devices and links
+(unreachable rosbridge: one line), then the logs, then the loops start.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from joint_calib.errors import UserError
+from joint_calib.train.live import (
+    JointLoop,
+    LiveSession,
+    SessionResult,
+    latency_summary,
+    watchdog_time_s,
+)
+
+from .cli import Options, topic_for
+from .plan import JointPlan, Plan, parse_rosbridge
+
+
+@dataclass
+class _Joint:
+    plan: JointPlan
+    name: str
+    estimator: Any
+    kind: str
+    notes: list[str]
+    source: Any = None
+    publisher: Any = None
+    topic: str | None = None
+    loop: JointLoop | None = None
+    tracker_source: Any = None
+
+
+def reading_check(rig: Any) -> Any:
+    """The causal fault check of a rig's readings, by the rules offline cleaning uses."""
+    from joint_calib.calibrate.readings import LiveReadingCheck, SensorFacts
+
+    return LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig))
+
+
+def check_model_fits(config: dict[str, Any], joint: JointPlan) -> list[str]:
+    """Refuse a model trained for another rig (sensor count, ids, Euler convention): one line.
+
+    The check is the one ``evaluate`` and ``predict`` make; what it only warns about (another
+    joint's name or id, another magnet layout) comes back as notes."""
+    from joint_calib.train.compat import check_compatible, rig_identity
+
+    rig = joint.rig
+    identity = rig_identity(rig.to_dict(), None, rig.joint.euler)
+    where = joint.rig_path or "the default rig"
+    return check_compatible(
+        config,
+        identity,
+        rig.magnetic.sensor_count,
+        where=f"{where} (with {joint.model_dir})",
+        what="rig",
+    )
+
+
+class Session:
+    def __init__(self, plan: Plan, opts: Options):
+        self.plan, self.opts = plan, opts
+        self.joints: list[_Joint] = []
+        self.recorder: Any = None
+        self.display: Any = None
+        self.viewer: Any = None
+        self.publisher: Any = None
+        self.shared: dict[tuple, Any] = {}
+        self.start_ns = 0
+        self.log_paths: dict[str, Path] = {}
+        self.notes: list[str] = []
+        self.publish_url: str | None = None
+
+    # -- start
+    def prepare(self, stack: contextlib.ExitStack) -> None:
+        from joint_calib.train.streaming import JointEstimator
+
+        from .record import SessionRecorder, check_log_paths
+
+        opts = self.opts
+        names = [j.rig.joint.name for j in self.plan.joints]
+        if opts.out is not None:
+            self.log_paths = check_log_paths(opts.out, names, force=opts.force)
+        if opts.calibration is not None:
+            from joint_calib.files import check_regular_file
+
+            check_regular_file(opts.calibration, what="calibration file")
+        for jp in self.plan.joints:
+            if jp.watchdog_s is not None or self.plan.watchdog_s is not None:
+                watchdog_time_s(jp.rig.magnetic.rate_hz, jp.watchdog_s or self.plan.watchdog_s)
+            est = JointEstimator.load(jp.model_dir, threads=1)
+            notes = check_model_fits(est.config, jp)
+            self.joints.append(_Joint(jp, jp.rig.joint.name, est, est.kind, notes))
+            for n in notes:
+                self.notes.append(f"{jp.rig.joint.name}: {n}")
+        if opts.out is not None:
+            self.recorder = SessionRecorder(self.log_paths, force=opts.force)
+        self._make_sources()
+        self._make_publisher()
+        # connect: subscriptions first (they may also carry the publisher's link), then sources
+        for sub in self.shared.values():
+            stack.enter_context(sub)
+        for j in self.joints:
+            j.source.connect()
+            stack.callback(j.source.disconnect)
+            if j.tracker_source is not None:
+                j.tracker_source.connect()
+                stack.callback(j.tracker_source.disconnect)
+        if self.publisher is not None:
+            self.publisher.connect()
+            stack.callback(self.publisher.disconnect)
+            done: set[str] = set()
+            for j in self.joints:
+                j.publisher.advertise(done)
+        self.start_ns = time.time_ns()
+        if self.recorder is not None:
+            self._open_logs()
+            self.recorder.start()
+            stack.callback(self._close_logs)
+        if opts.viewer is not None:
+            from joint_calib.viz.live_view import LiveViewer
+
+            self.viewer = LiveViewer(
+                [(j.name, j.plan.rig) for j in self.joints],
+                mode=opts.viewer,
+                host=opts.host,
+                grpc_port=opts.grpc_port,
+                web_port=opts.web_port,
+            )
+            stack.callback(self.viewer.close)
+        self._make_loops()
+
+    def _tee(self, name: str) -> Any:
+        rec = self.recorder.tee(name) if self.recorder is not None else None
+        view = self.viewer
+        if rec is None:
+            return lambda item: view.add(name, item) if view is not None else None
+
+        def tee(item: Any) -> None:
+            rec(item)
+            if self.viewer is not None:
+                self.viewer.add(name, item)
+
+        return tee
+
+    def _make_sources(self) -> None:
+        from .sources import DeviceReadings, SimReadings, magnetic_source
+
+        for i, j in enumerate(self.joints):
+            rig = j.plan.rig
+            tee = self._tee(j.name)
+            if rig.magnetic.source == "sim":
+                with_trackers = self.opts.trackers is not False and rig.trackers.source == "sim"
+                j.source = SimReadings(rig, self.opts.seed + i, tee, with_trackers=with_trackers)
+            else:
+                j.source = DeviceReadings(magnetic_source(rig, self.shared), tee)
+                if self.opts.trackers and rig.trackers.source == "openvr":
+                    from .sources import TrackerPump
+
+                    j.tracker_source = TrackerPump(rig, tee)
+                elif self.opts.trackers and rig.trackers.source != "openvr":
+                    raise UserError(
+                        f"--trackers: {rig.joint.name}'s rig reads trackers from "
+                        f"{rig.trackers.source!r}; a live session reads OpenVR trackers"
+                    )
+
+    def _publish_target(self) -> tuple[str, int, int] | None:
+        """(host, port, ros_version) to publish to, or None."""
+        if not self.opts.publish:
+            return None
+        text = self.opts.rosbridge or self.plan.rosbridge
+        if text is not None:
+            host, port = parse_rosbridge(text)
+            version = next(
+                (
+                    j.plan.rig.magnetic.rosbridge.ros_version
+                    for j in self.joints
+                    if j.plan.rig.magnetic.rosbridge is not None
+                ),
+                1,
+            )
+            return host, port, version
+        for j in self.joints:
+            for cfg in (j.plan.rig.magnetic.rosbridge, j.plan.rig.robot.rosbridge):
+                if cfg is not None:
+                    return cfg.host, cfg.port, cfg.ros_version
+        return None
+
+    def _make_publisher(self) -> None:
+        from .publish import EstimatePublisher
+
+        target = self._publish_target()
+        if target is None:
+            if self.opts.publish:
+                self.notes.append(
+                    "estimates are not published: no rosbridge in the rigs; pass --rosbridge "
+                    "HOST:PORT to publish (or --no-publish to say so)"
+                )
+            return
+        from joint_calib.collect.backends.rosbridge_live import JointStatePublisher
+        from joint_calib.collect.devices import WallClock
+        from joint_calib.rig import RosbridgeConfig
+
+        host, port, version = target
+        shared = next((s for (h, p, _), s in self.shared.items() if (h, p) == (host, port)), None)
+        if shared is not None:
+            self.publisher = JointStatePublisher(
+                shared.cfg, WallClock(), link=shared.link, ros_version=version
+            )
+        else:
+            cfg = RosbridgeConfig(host=host, port=port, ros_version=version)
+            self.publisher = JointStatePublisher(cfg, WallClock())
+        self.publish_url = self.publisher.url
+        for j in self.joints:
+            j.topic = topic_for(j.kind, self.opts, self.plan)
+            rig = j.plan.rig
+            j.publisher = EstimatePublisher(
+                self.publisher,
+                topic=j.topic,
+                joint=j.name,
+                joint_id=rig.joint.id,
+                names=list(rig.robot.joint_names),
+                sensor_ids=list(rig.magnetic.sensor_ids),
+                kind=j.kind,
+            )
+
+    def _open_logs(self) -> None:
+        for j in self.joints:
+            src = j.source
+            world = getattr(src, "world", None)
+            self.recorder.open(
+                j.name,
+                j.plan.rig,
+                rig_path=j.plan.rig_path,
+                devices={
+                    "magnetic": src.describe(),
+                    "trackers": {
+                        "read": bool(getattr(src, "sim", None) and src.sim.with_trackers)
+                        or j.tracker_source is not None
+                    },
+                    "robot": {"backend": "not commanded"},
+                },
+                estimate=self._estimate_metadata(j),
+                sim_truth=world.sim_truth_metadata() if world is not None else None,
+                start_ns=self.start_ns,
+                seed=self.opts.seed + self.joints.index(j) if world is not None else None,
+            )
+
+    def _estimate_metadata(self, j: _Joint) -> dict[str, Any]:
+        cfg = j.estimator.config
+        return {
+            "model": j.kind,
+            "model_dir": str(j.plan.model_dir),
+            "model_dataset_fingerprint": (cfg.get("dataset") or {}).get("fingerprint"),
+            "topic": j.topic,
+            "published_to": self.publish_url,
+            "watchdog_s": watchdog_time_s(
+                j.plan.rig.magnetic.rate_hz,
+                j.plan.watchdog_s or self.plan.watchdog_s or self.opts.watchdog_s,
+            ),
+            "notes": j.notes,
+        }
+
+    def _close_logs(self) -> None:
+        self.recorder.close(time.time_ns(), self._stopped_by)
+
+    _stopped_by = "error"
+
+    def _event(self, joint: str | None) -> Any:
+        def on_event(t_ns: int, level: str, text: str) -> None:
+            if self.recorder is not None:
+                self.recorder.event(joint, t_ns, level, text)
+            if self.display is not None:
+                self.display.note(f"{level}: {text}")
+
+        return on_event
+
+    def _make_loops(self) -> None:
+        for j in self.joints:
+            rig = j.plan.rig
+            observers = []
+            if self.recorder is not None:
+                observers.append(self.recorder.observer(j.name))
+            if self.viewer is not None:
+                observers.append(lambda est, v=self.viewer: v.add_estimate(est))
+            j.loop = JointLoop(
+                j.name,
+                j.estimator,
+                reading_check(rig),
+                rate_hz=rig.magnetic.rate_hz,
+                watchdog_s=j.plan.watchdog_s or self.plan.watchdog_s or self.opts.watchdog_s,
+                publisher=j.publisher,
+                observers=observers,
+                events=self._event(j.name),
+            )
+
+    # -- run
+    def run(self, stop: threading.Event) -> SessionResult:
+        from .display import StatusDisplay
+
+        self.display = StatusDisplay(
+            [j.loop for j in self.joints],
+            [j.kind for j in self.joints],
+            [j.plan.rig.magnetic.sensor_ids for j in self.joints],
+            quiet=self.opts.quiet,
+        )
+        for note in self.notes:
+            self.display.note(f"note: {note}")
+        self.display.note(self._start_line())
+        for url in self.viewer.urls if self.viewer is not None else ():
+            self.display.note(url)
+        session = LiveSession([j.loop for j in self.joints], [j.source for j in self.joints])
+        with self.display:
+            try:
+                result = session.run(stop, duration_s=self.opts.duration_s, on_tick=self._tick)
+            except BaseException:
+                self._stopped_by = "error"
+                raise
+        self._stopped_by = result.stopped_by
+        return result
+
+    def _start_line(self) -> str:
+        where = f"publishing to {self.publish_url}" if self.publish_url else "not publishing"
+        logs = (
+            f"; recording {', '.join(map(str, self.log_paths.values()))}" if self.log_paths else ""
+        )
+        joints = ", ".join(f"{j.name} ({j.kind})" for j in self.joints)
+        return f"estimating {joints}; {where}{logs}; Ctrl-C stops"
+
+    def _tick(self) -> None:
+        if self.publisher is not None:
+            for ev in self.publisher.drain_events():
+                self._event(None)(*ev)
+        for sub in self.shared.values():
+            for ev in sub.link.drain():
+                self._event(None)(*ev)
+        if self.recorder is not None and self.recorder.error is not None:
+            raise self.recorder.error
+        self.display.tick()
+        if self.viewer is not None:
+            self.viewer.flush()
+
+    # -- the end
+    def summary(self, result: SessionResult) -> dict[str, Any]:
+        from .report import session_summary
+
+        return session_summary(self, result)
+
+
+def finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+__all__ = ["Session", "latency_summary"]

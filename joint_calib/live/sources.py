@@ -1,0 +1,207 @@
+"""The joints' readings, from collect's sources to the live loop's :class:`Reading` values.
+
+Each adapter is a :class:`~joint_calib.train.live.ReadingSource` for one joint: ``read()`` blocks
+briefly and returns the readings that arrived. Everything a source delivers (readings with their
+status bits and, for the simulator, its truth; tracker polls; commanded targets; device events)
+is also handed to ``tee`` as collect's own batches, so the session log holds the inputs exactly as
+``joint-calib collect`` writes them.
+
+* ``sim``: :class:`~joint_calib.collect.sim.live.PacedSimRig`, the simulated joint on its random
+  walk in real time; each reading carries the simulator's true orientation as its reference.
+* ``tle493d-i2c``: collect's I2C driver, one poll per reading.
+* ``rosbridge``: one shared subscription per rosbridge topic
+  (:mod:`joint_calib.collect.backends.rosbridge_live`), demultiplexed by ``joint_id`` into one
+  source per joint.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from joint_calib.collect.devices import MagneticSource, WallClock
+from joint_calib.collect.log_format import MagneticBatch, TargetBatch
+from joint_calib.errors import RigError
+from joint_calib.rig import Rig
+from joint_calib.train.live import Reading
+
+Tee = Callable[[Any], None]
+"""Receives every batch (and ``(t_ns, level, text)`` event) a joint's devices delivered."""
+
+
+def readings_of(
+    batch: MagneticBatch,
+    targets: tuple[np.ndarray, np.ndarray] | None = None,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+) -> list[Reading]:
+    """One :class:`Reading` per row of ``batch``; ``targets`` = (receive times, angles) to hold
+    the newest command before each reading; ``reference`` = (sample times, quaternions)."""
+    n = len(batch)
+    out = []
+    fc = batch.frame_counter
+    for i in range(n):
+        target = None
+        if targets is not None and len(targets[0]):
+            k = int(np.searchsorted(targets[0], batch.log_time_ns[i], side="right")) - 1
+            if k >= 0:
+                target = targets[1][k]
+        ref = None
+        if reference is not None and len(reference[0]):
+            k = int(np.searchsorted(reference[0], batch.publish_time_ns[i]))
+            if k < len(reference[0]) and reference[0][k] == batch.publish_time_ns[i]:
+                ref = reference[1][k]
+        out.append(
+            Reading(
+                int(batch.log_time_ns[i]),
+                int(batch.publish_time_ns[i]),
+                batch.field_mT[i],
+                batch.status[i],
+                fc[i] if fc is not None else None,
+                target,
+                ref,
+            )
+        )
+    return out
+
+
+class SimReadings:
+    """A simulated joint in real time (see :mod:`joint_calib.collect.sim.live`)."""
+
+    def __init__(self, rig: Rig, seed: int, tee: Tee, *, with_trackers: bool = True):
+        from joint_calib.collect.sim.live import PacedSimRig
+
+        self.sim = PacedSimRig(rig, seed, with_trackers=with_trackers)
+        self.tee = tee
+        self.received = 0
+        self._targets_t = np.zeros(0, np.int64)
+        self._targets_q = np.zeros((0, 3))
+
+    @property
+    def world(self) -> Any:
+        return self.sim.world
+
+    def describe(self) -> dict[str, Any]:
+        return self.sim.describe()
+
+    def connect(self) -> None:
+        self.sim.connect()
+
+    def disconnect(self) -> None:
+        self.sim.disconnect()
+
+    def read(self) -> Sequence[Reading]:
+        due = self.sim.read(timeout_s=0.1)
+        if due.targets is not None and len(due.targets):
+            self.tee(due.targets)
+            self._hold_targets(due.targets)
+        if due.trackers is not None:
+            self.tee(due.trackers)
+        for event in due.events or ():
+            self.tee(event)
+        mag = due.magnetic
+        if mag is None:
+            return []
+        self.tee(mag)
+        if len(mag) == 0:
+            return []
+        truth = mag.truth
+        reference = (truth.publish_time_ns, truth.quat) if truth is not None else None
+        out = readings_of(mag, (self._targets_t, self._targets_q), reference)
+        self.received += len(out)
+        return out
+
+    def _hold_targets(self, targets: TargetBatch) -> None:
+        # the newest few suffice: readings come after the targets released with them
+        self._targets_t = np.concatenate([self._targets_t[-8:], targets.log_time_ns])
+        self._targets_q = np.concatenate([self._targets_q[-8:], targets.q])
+
+
+class DeviceReadings:
+    """A collect :class:`MagneticSource` (I2C driver, or one joint of a shared rosbridge
+    subscription): each batch it returns becomes readings."""
+
+    def __init__(self, source: MagneticSource, tee: Tee):
+        self.source = source
+        self.tee = tee
+        self.received = 0
+
+    def describe(self) -> dict[str, Any]:
+        return self.source.describe()
+
+    def connect(self) -> None:
+        self.source.connect()
+
+    def disconnect(self) -> None:
+        self.source.disconnect()
+
+    def read(self) -> Sequence[Reading]:
+        batch = self.source.read()
+        for event in self.source.drain_events():
+            self.tee(event)
+        if batch is None or len(batch) == 0:
+            return []
+        self.tee(batch)
+        out = readings_of(batch)
+        self.received += len(out)
+        return out
+
+
+def magnetic_source(rig: Rig, shared: dict[tuple, Any]) -> MagneticSource:
+    """The hardware magnetic source of ``rig``; rosbridge joints share one subscription per
+    (host, port, topic) in ``shared``."""
+    source = rig.magnetic.source
+    clock = WallClock()
+    if source == "tle493d-i2c":
+        from joint_calib.collect.backends.tle493d import TLE493DMagneticSource
+
+        return TLE493DMagneticSource(rig, clock)
+    if source == "rosbridge":
+        from joint_calib.collect.backends.rosbridge_live import SharedMagneticSubscription
+
+        cfg = rig.magnetic.rosbridge
+        key = (cfg.host, cfg.port, cfg.topic)
+        if key not in shared:
+            shared[key] = SharedMagneticSubscription(cfg, clock)
+        return shared[key].source(rig)
+    raise RigError(
+        f"magnetic.source = {source!r} cannot feed a live estimate; use sim, tle493d-i2c or "
+        "rosbridge"
+    )
+
+
+class TrackerPump:
+    """A rig's OpenVR trackers, read on their own thread and handed to ``tee`` (recorded)."""
+
+    def __init__(self, rig: Rig, tee: Tee):
+        from joint_calib.collect.backends.openvr_trackers import OpenVRTrackerSource
+
+        self.source = OpenVRTrackerSource(rig, WallClock())
+        self.tee = tee
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    def connect(self) -> None:
+        self.source.connect()
+        self._thread = threading.Thread(target=self._run, name="trackers", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                batch = self.source.read()
+                if batch is not None and len(batch):
+                    self.tee(batch)
+                for event in self.source.drain_events():
+                    self.tee(event)
+        except BaseException as exc:  # noqa: BLE001 - the session reports it
+            self.error = exc
+
+    def disconnect(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self.source.disconnect()
