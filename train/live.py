@@ -235,20 +235,24 @@ class JointLoop:
             if gap is not None and gap > self._reset_gap_ns:
                 self.estimator.reset()
                 self.check.reset()
+                self._last_usable_ns = None  # nothing usable in the new stream yet
             ok = self.check.update(r.field_mT, r.status, r.frame_counter)
             flags = np.asarray(self.check.flags, np.uint32).copy()
             e = self.estimator.update(r.field_mT, ok=ok, target=r.target)
             self._last_receive_ns, self._last_sample_ns = r.receive_ns, r.sample_ns
             if e.sensors_used > 0:
                 self._last_usable_ns = r.receive_ns
-            usable_since = self._last_usable_ns if self._last_usable_ns is not None else None
-            flagged_for = r.receive_ns - (
-                usable_since if usable_since is not None else self.started_ns
-            )
-            if e.sensors_used == 0 and flagged_for >= self._watchdog_ns:
+            # every sensor flagged: the model's fault handling answers from what it saw before,
+            # for at most the watchdog time; with nothing usable in this stream yet, it has
+            # nothing to answer from
+            usable = self._last_usable_ns
+            flagged_for = r.receive_ns - usable if usable is not None else None
+            if e.sensors_used == 0 and (flagged_for is None or flagged_for >= self._watchdog_ns):
                 est = self._invalid(
                     "flagged",
-                    f"every sensor flagged for {flagged_for / 1e9:.2f} s",
+                    f"every sensor flagged for {flagged_for / 1e9:.2f} s"
+                    if flagged_for is not None
+                    else "every sensor flagged, no usable reading yet",
                     r.sample_ns,
                     r.receive_ns,
                     flags,

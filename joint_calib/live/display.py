@@ -89,8 +89,8 @@ class StatusDisplay:
             click.echo("\n".join(self.lines()), err=True)
 
     def note(self, text: str) -> None:
-        """An event line, printed above the live lines."""
-        if self.quiet and not text.startswith(("WARNING", "ERROR")):
+        """An event line, printed above the live lines (``--quiet``: warnings and notes only)."""
+        if self.quiet and not text.startswith(("WARNING", "ERROR", "note")):
             return
         with self._lock:
             if self._live is not None:

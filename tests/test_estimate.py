@@ -1,0 +1,481 @@
+"""`joint-calib estimate`: the simulated joint, the robot over a local rosbridge server, the
+watchdog, clean stops and refusals, the session's log and its review.
+
+The rosbridge server and the robot's firmware are the fakes in ``tests/fakes/`` (a real websocket
+server speaking rosbridge's JSON protocol); the estimate process is the real command, in this
+process (``cli``) or as a subprocess where signals or exit codes are the point.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+
+from joint_calib.collect.log_format import (
+    TOPIC_EVENTS,
+    TOPIC_MAGNETIC,
+    TOPIC_SIM_TRUTH,
+    TOPIC_TARGET,
+    TOPIC_TRACKER_RELATIVE,
+    estimate_topic,
+    read_log,
+)
+from joint_calib.collect.sim import simulate
+from joint_calib.rig import load_rig, rig_from_dict
+from tests.fakes.magnetic_firmware import TOPIC as MAGNETIC_TOPIC
+from tests.fakes.magnetic_firmware import FakeJoint, FakeMagneticFirmware
+from tests.fakes.rosbridge_server import RosbridgeServer, free_port
+from tests.helpers import REPO, CliResult, cli, run_cli
+
+# the robot's body parts and their MagneticSensor ids (Roboy's estimator node)
+PARTS = {"shoulder_left": 0, "shoulder_right": 1, "head": 2, "hand_right": 3, "hand_left": 4}
+LSTM_TOPIC = "/roboy/pinky/sensing/lstm_joint_states"
+
+
+def robot_rig(tmp: Path, name: str, port: int, **magnetic) -> Path:
+    """The default rig as one of the robot's joints whose readings come over rosbridge."""
+    d = load_rig().to_dict()
+    d["joint"].update(name=name, id=PARTS[name])
+    d["robot"]["joint_names"] = [f"{name}_axis{i}" for i in range(3)]
+    d["magnetic"]["source"] = "rosbridge"
+    d["magnetic"]["rosbridge"] = {"host": "127.0.0.1", "port": port, "connect_timeout_s": 2.0}
+    d["magnetic"].update(magnetic)
+    rig_from_dict(d)  # valid
+    path = tmp / f"{name}.toml"
+    path.write_text(tomli_w.dumps(d))
+    return path
+
+
+def stamp_ns(msg: dict) -> int:
+    st = msg["header"]["stamp"]
+    return st["secs"] * 1_000_000_000 + st["nsecs"]
+
+
+def part_of(msg: dict) -> str:
+    return msg["name"][0].rsplit("_axis", 1)[0]
+
+
+class Robot:
+    """The fake rosbridge server with the robot's firmware on it, and what reached it."""
+
+    def __init__(self, tmp: Path, parts: list[str], field: np.ndarray, **rig_kw):
+        self.server = RosbridgeServer().start()
+        self.rigs = [robot_rig(tmp, p, self.server.port, **rig_kw) for p in parts]
+        self.parts = parts
+        self.firmware = FakeMagneticFirmware(
+            self.server, [FakeJoint(PARTS[p], [0, 1, 2, 3], field) for p in parts]
+        )
+        self.states: list[tuple[int, dict]] = []
+        self.status: list[tuple[int, dict]] = []
+        self.server.on_publish(LSTM_TOPIC, lambda t, m: self.states.append((t, m)))
+        self.server.on_publish(LSTM_TOPIC + "/status", lambda t, m: self.status.append((t, m)))
+
+    def args(self, model: Path) -> list[str]:
+        out: list[str] = []
+        for r in self.rigs:
+            out += ["--rig", str(r), "--model", str(model)]
+        return out
+
+    def start_when_subscribed(self) -> None:
+        assert self.server.wait_for_subscriber(MAGNETIC_TOPIC, 30)
+        self.firmware.start()
+
+    def close(self) -> None:
+        self.firmware.stop()
+        self.server.close()
+
+
+@pytest.fixture(scope="module")
+def field() -> np.ndarray:
+    return simulate(load_rig(), 5, 20.0).magnetic.field_mT
+
+
+def run_in_thread(capsys, args: list[str]) -> tuple[threading.Thread, dict]:
+    box: dict = {}
+
+    def go() -> None:
+        box["result"] = cli(capsys, *args)
+
+    th = threading.Thread(target=go, daemon=True)
+    th.start()
+    return th, box
+
+
+# ---- the simulated default -------------------------------------------------------------------
+
+
+def test_simulated_joint_works_out_of_the_box_and_records_everything(
+    trained_lstm, tmp_path, capsys
+):
+    log_path = tmp_path / "live.mcap"
+    r = cli(
+        capsys, "estimate", "--model", trained_lstm, "--duration", "3", "-o", log_path, "--json"
+    )
+    assert r.code == 0, r.err
+    s = json.loads(r.out)
+    j = s["joints"]["shoulder_left"]
+    assert j["readings_estimated"] >= 150 and j["readings_skipped"] == 0
+    assert "not published" in r.err  # no rosbridge in the simulated rig: said, not an error
+    log = read_log(log_path)
+    mag, est = log.stream(TOPIC_MAGNETIC), log.stream(estimate_topic("shoulder_left"))
+    # the inputs exactly as collect writes them, and one estimate per reading
+    for topic in (TOPIC_SIM_TRUTH, TOPIC_TARGET, TOPIC_TRACKER_RELATIVE, TOPIC_EVENTS):
+        assert len(log.stream(topic)), topic
+    with_reading = est["reading_time_ns"] > 0
+    assert with_reading.sum() == len(mag) == j["readings_estimated"]
+    np.testing.assert_array_equal(np.sort(est.publish_time_ns[with_reading]), mag.publish_time_ns)
+    assert set(est["status"][with_reading]) <= {"ok", "degraded"}
+    assert np.isfinite(est["q"][with_reading]).all()
+    assert (est.log_time_ns[with_reading] >= est["reading_time_ns"][with_reading]).all()
+    assert log.rig.joint.name == "shoulder_left" and log.meta_json("estimate")["model"] == "lstm"
+    # the live error against the simulator's truth is the report's, from the log
+    errs = est["error_deg"][with_reading]
+    assert np.isfinite(errs).all()
+    assert j["error_vs_reference_deg"]["median"] == pytest.approx(np.median(errs), rel=1e-6)
+    # every later stage reads the session's log as any other log
+    info = run_cli("info", log_path, timeout=120, cwd=REPO)
+    assert info.returncode == 0, info.stderr
+
+
+def test_report_scores_the_estimates_as_evaluate_does(trained_lstm, tmp_path, capsys):
+    log_path = tmp_path / "live.mcap"
+    r = cli(
+        capsys,
+        "estimate",
+        "--model",
+        trained_lstm,
+        "--duration",
+        "4",
+        "-o",
+        log_path,
+        "--report",
+        "--json",
+    )
+    assert r.code == 0, r.err
+    acc = json.loads(r.out)["joints"]["shoulder_left"]["accuracy"]
+    truth = acc["vs_simulator_truth"]
+    assert truth["frames"] > 200 and set(truth) >= {"mse_rad2", "rmse_deg", "geodesic_deg"}
+    trackers = acc["vs_trackers"]  # the trackers through the session's own calibration
+    assert trackers["frames"] > 100, trackers
+    # the trackers' ground truth is the simulator's truth up to tracker noise and calibration
+    assert abs(trackers["geodesic_deg"]["median"] - truth["geodesic_deg"]["median"]) < 1.0
+
+
+def test_viz_draws_a_sessions_estimates_against_the_truth(trained_lstm, tmp_path, capsys):
+    import rerun.chunk as rrc
+
+    log_path = tmp_path / "live.mcap"
+    assert (
+        cli(capsys, "estimate", "--model", trained_lstm, "--duration", "2", "-o", log_path).code
+        == 0
+    )
+    out = tmp_path / "live.rrd"
+    r = cli(capsys, "viz", log_path, "-o", out)
+    assert r.code == 0, r.err
+    rows: dict[str, int] = {}
+    for chunk in rrc.RrdReader(out).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    est = read_log(log_path).stream(estimate_topic("shoulder_left"))
+    assert rows["/angles/q0/estimated"] == len(est)
+    assert rows["/error/estimate_deg"] == len(est)
+    assert rows["/joint/ball_estimated"] == int(np.isfinite(est["quat"]).all(axis=1).sum())
+
+
+def test_sigterm_stops_cleanly_with_a_whole_log(trained_lstm, tmp_path):
+    log_path = tmp_path / "live.mcap"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "joint_calib",
+            "estimate",
+            "--model",
+            str(trained_lstm),
+            "-o",
+            str(log_path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (
+            log_path.exists() and log_path.stat().st_size > 50_000
+        ):
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "stopped by signal" in out
+    log = read_log(log_path)
+    assert log.recovery.complete  # finished, footer and all
+    assert "session stopped (signal)" in list(log.stream(TOPIC_EVENTS)["message"])
+
+
+# ---- the robot over rosbridge ----------------------------------------------------------------
+
+
+def test_five_joints_share_one_subscription_and_publish_joint_states(
+    trained_lstm, tmp_path, capsys, field
+):
+    robot = Robot(tmp_path, list(PARTS), field)
+    try:
+        th, box = run_in_thread(
+            capsys, ["estimate", *robot.args(trained_lstm), "--duration", "4", "--json"]
+        )
+        robot.start_when_subscribed()
+        th.join(60)
+    finally:
+        robot.close()
+    r: CliResult = box["result"]
+    assert r.code == 0, r.err
+    subs = [op for op in robot.server.ops if op.get("op") == "subscribe"]
+    assert [op["topic"] for op in subs] == [MAGNETIC_TOPIC]  # one subscription for all joints
+    summary = json.loads(r.out)
+    sent = {(jid, st) for jid, st, _ in robot.firmware.sent}
+    by_part: dict[str, list[dict]] = {}
+    for _, msg in robot.states:
+        by_part.setdefault(part_of(msg), []).append(msg)
+    assert set(by_part) == set(PARTS)
+    assert summary["published"]["dropped"] == 0
+    for part, msgs in by_part.items():
+        j = summary["joints"][part]
+        valid = [m for m in msgs if m["position"]]
+        assert j["readings_skipped"] == 0
+        assert len(valid) == j["estimates_published"] - j["estimates_invalid"]
+        for m in valid:
+            # a valid sensor_msgs/JointState: the rig's names, three angles, the reading's stamp
+            assert m["name"] == [f"{part}_axis{i}" for i in range(3)]
+            assert len(m["position"]) == 3 and all(np.isfinite(m["position"]))
+            assert m["velocity"] == [] and m["effort"] == []
+            assert (PARTS[part], stamp_ns(m)) in sent  # a reading of this joint's id
+        stamps = [stamp_ns(m) for m in valid]
+        assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+        # no reading skipped: every one the firmware sent for this id while the session ran
+        # came back as an estimate with its stamp
+        ours = sorted(st for jid, st, _ in robot.firmware.sent if jid == PARTS[part])
+        ran = [st for st in ours if stamps[0] <= st <= stamps[-1]]
+        assert set(ran) <= {stamp_ns(m) for m in msgs}
+    diag = [m for _, m in robot.status]
+    assert diag and all(m["status"][0]["hardware_id"].startswith("joint id ") for m in diag)
+
+
+def test_a_quiet_joint_and_an_all_flagged_joint_go_invalid_and_recover(
+    trained_lstm, tmp_path, capsys, field
+):
+    parts = ["shoulder_left", "shoulder_right", "head"]
+    robot = Robot(tmp_path, parts, field)
+    try:
+        th, box = run_in_thread(
+            capsys,
+            [
+                "estimate",
+                *robot.args(trained_lstm),
+                "--duration",
+                "9",
+                "--json",
+                "-o",
+                str(tmp_path / "live.mcap"),
+            ],
+        )
+        robot.start_when_subscribed()
+        time.sleep(2.0)
+        cut_at = time.time_ns()
+        robot.firmware.cut(PARTS["shoulder_left"], 2.0)
+        time.sleep(3.0)
+        flag_at = time.time_ns()
+        robot.firmware.flag_all(PARTS["shoulder_right"], 2.0)
+        th.join(60)
+    finally:
+        robot.close()
+    r = box["result"]
+    assert r.code == 0, r.err
+    watchdog_ns = json.loads(r.out)["joints"]["shoulder_left"]["watchdog_s"] * 1e9
+    slack = 0.25e9  # the server's and the process's scheduling on a shared machine
+
+    def timeline(part):
+        return [(t, bool(m["position"])) for t, m in robot.states if part_of(m) == part]
+
+    for part, t_fault in (("shoulder_left", cut_at), ("shoulder_right", flag_at)):
+        tl = timeline(part)
+        during = [(t, ok) for t, ok in tl if t_fault + watchdog_ns + slack < t < t_fault + 1.9e9]
+        assert during and not any(ok for _, ok in during), part  # invalid all along
+        first_bad = next(t for t, ok in tl if t > t_fault and not ok)
+        assert first_bad - t_fault <= watchdog_ns + slack, part
+        after = [ok for t, ok in tl if t > t_fault + 2.5e9]
+        assert after and all(after[-20:]), part  # recovered
+    # the third joint never noticed
+    assert all(ok for t, ok in timeline("head") if t > cut_at - 1e9)
+    events = read_log(tmp_path / "live-shoulder_left.mcap").stream(TOPIC_EVENTS)["message"]
+    assert any("no readings" in e for e in events) and any("valid again" in e for e in events)
+    events = read_log(tmp_path / "live-shoulder_right.mcap").stream(TOPIC_EVENTS)["message"]
+    assert any("every sensor flagged" in e for e in events)
+    flagged = [m for _, m in robot.status if m["status"][0]["name"] == "shoulder_right estimate"]
+    assert any(m["status"][0]["level"] == 2 for m in flagged)  # ERROR while every sensor flagged
+
+
+def test_a_lost_link_drops_estimates_and_comes_back_without_stalling_the_joints(
+    trained_lstm, tmp_path, capsys
+):
+    """The simulated joint publishing to rosbridge: the link drops for a moment; the joint keeps
+    estimating every reading, nothing is queued for later, publishing resumes."""
+    server = RosbridgeServer().start()
+    got: list[tuple[int, dict]] = []
+    server.on_publish(LSTM_TOPIC, lambda t, m: got.append((t, m)))
+    try:
+        th, box = run_in_thread(
+            capsys,
+            [
+                "estimate",
+                "--model",
+                str(trained_lstm),
+                "--duration",
+                "6",
+                "--json",
+                "--rosbridge",
+                f"127.0.0.1:{server.port}",
+            ],
+        )
+        deadline = time.monotonic() + 30
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        dropped_at = time.time_ns()
+        server.drop_clients()
+        th.join(60)
+    finally:
+        server.close()
+    r = box["result"]
+    assert r.code == 0, r.err
+    s = json.loads(r.out)
+    j = s["joints"]["shoulder_left"]
+    assert j["readings_skipped"] == 0 and j["rate_hz"] > 55  # the joint never stalled
+    assert s["published"]["dropped"] > 0  # while the link was down
+    later = [(t, m) for t, m in got if t > dropped_at + 0.3e9]
+    assert later, "publishing resumed after the reconnect"
+    # nothing stale came through after the reconnect: each stamp is about its arrival time
+    ages = [t - stamp_ns(m) for t, m in later]
+    assert max(ages) < 0.5e9
+    assert "rosbridge" in r.err and "lost" in r.err
+
+
+# ---- refusals: one line, exit 2, nothing published -----------------------------------------
+
+
+def test_wrong_rig_model_is_refused_before_anything_is_published(
+    trained_lstm, tmp_path, capsys, field
+):
+    robot = Robot(tmp_path, ["shoulder_left"], field, sensor_ids=[0, 1, 2, 7])
+    try:
+        r = cli(capsys, "estimate", *robot.args(trained_lstm), "--duration", "2")
+    finally:
+        robot.close()
+    line = r.error_line
+    assert r.code == 2 and "sensor ids" in line and "model" in line
+    assert not [op for op in robot.server.ops if op.get("op") in ("advertise", "publish")]
+
+    d = load_rig().to_dict()
+    d["joint"]["euler"] = "zyx"
+    other = tmp_path / "zyx.toml"
+    other.write_text(tomli_w.dumps(d))
+    r = cli(capsys, "estimate", "--rig", other, "--model", trained_lstm, "--duration", "1")
+    assert r.code == 2 and "Euler" in r.error_line
+
+
+def test_missing_model_dir_and_unreachable_rosbridge_are_one_line(tmp_path, capsys, trained_lstm):
+    r = cli(capsys, "estimate", "--model", tmp_path / "nope", "--duration", "1")
+    assert r.code == 2 and "no such model directory" in r.error_line
+    port = free_port()  # nothing listens here
+    rig = robot_rig(tmp_path, "head", port)
+    t0 = time.monotonic()
+    r = cli(capsys, "estimate", "--rig", rig, "--model", trained_lstm, "--duration", "1")
+    assert r.code == 2 and "cannot reach rosbridge" in r.error_line
+    assert time.monotonic() - t0 < 20
+    r = cli(
+        capsys,
+        "estimate",
+        "--model",
+        trained_lstm,
+        "--duration",
+        "1",
+        "--rosbridge",
+        f"127.0.0.1:{port}",
+    )
+    assert r.code == 2 and "cannot reach rosbridge" in r.error_line
+
+
+def test_bad_options_are_one_line(tmp_path, capsys, trained_lstm):
+    existing = tmp_path / "x.mcap"
+    existing.write_bytes(b"old")
+    cases = [
+        (["--model", trained_lstm, "-o", existing], "already exists"),
+        (["--model", trained_lstm, "-o", tmp_path / "x.txt"], ".mcap"),
+        (["--model", trained_lstm, "--watchdog-s", "0"], "--watchdog-s"),
+        (["--model", trained_lstm, "--topic", "no-slash"], "--topic"),
+        (["--model", trained_lstm, "--rosbridge", "host:notaport"], "--rosbridge"),
+        (["--model", trained_lstm, "--model", trained_lstm], "--rig"),
+        (["--rig", "a.toml"], "--model"),
+    ]
+    for args, want in cases:
+        r = cli(capsys, "estimate", *args, "--duration", "1")
+        assert r.code == 2 and want in r.error_line, (args, r.err)
+    assert existing.read_bytes() == b"old"
+
+
+def test_a_deployment_file_names_every_joint(tmp_path, capsys, trained_lstm, field):
+    robot = Robot(tmp_path, ["head", "hand_left"], field)
+    dep = tmp_path / "robot.toml"
+    dep.write_text(
+        "watchdog_s = 0.3\n"
+        f'[publish]\nrosbridge = "127.0.0.1:{robot.server.port}"\n'
+        'topics = { lstm = "/estimates" }\n'
+        + "".join(f'[[joint]]\nrig = "{r.name}"\nmodel = "{trained_lstm}"\n' for r in robot.rigs)
+    )
+    got: list[dict] = []
+    robot.server.on_publish("/estimates", lambda t, m: got.append(m))
+    try:
+        th, box = run_in_thread(capsys, ["estimate", "--deploy", dep, "--duration", "3", "--json"])
+        robot.start_when_subscribed()
+        th.join(60)
+    finally:
+        robot.close()
+    r = box["result"]
+    assert r.code == 0, r.err
+    s = json.loads(r.out)
+    assert {j["watchdog_s"] for j in s["joints"].values()} == {0.3}
+    assert {part_of(m) for m in got} == {"head", "hand_left"}
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[joint]]\nmodel = "m"\nrigg = "x"\n')
+    r = cli(capsys, "estimate", "--deploy", bad)
+    assert r.code == 2 and "rigg" in r.error_line
+
+
+def test_status_lines_fit_80_columns(trained_lstm):
+    from joint_calib.calibrate.readings import LiveReadingCheck
+    from joint_calib.live.display import StatusDisplay
+    from joint_calib.train.live import JointLoop
+    from joint_calib.train.streaming import JointEstimator
+
+    loop = JointLoop(
+        "a_very_long_joint_name_indeed",
+        JointEstimator.load(trained_lstm),
+        LiveReadingCheck(4),
+        rate_hz=65,
+    )
+    loop.stats.current_flagged[:] = True
+    display = StatusDisplay([loop], ["physics"], [[10, 11, 12, 13]], quiet=True)
+    assert all(len(line) <= 80 for line in display.lines())

@@ -1,0 +1,211 @@
+"""The live loop on its own (``joint_calib.train.live``), on a clock the tests move by hand.
+
+A real trained model streams the readings; what is checked is what a control loop relies on:
+every reading is estimated once, flagged sensors never reach the model as values, a joint without
+usable readings is published invalid (no angles) within the watchdog time and again at its rate,
+never with its last value, and it recovers when readings return.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from joint_calib.calibrate.readings import LiveReadingCheck, SensorFacts
+from joint_calib.collect.log_format import SENSOR_MISSING
+from joint_calib.collect.sim import simulate
+from joint_calib.rig import load_rig
+from joint_calib.train.live import (
+    DEFAULT_WATCHDOG_PERIODS,
+    JointLoop,
+    LiveEstimate,
+    Reading,
+    watchdog_time_s,
+)
+from joint_calib.train.streaming import JointEstimator
+
+RATE_HZ = 65.0
+PERIOD_NS = int(1e9 / RATE_HZ)
+T0 = 1_800_000_000_000_000_000
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = T0
+
+    def __call__(self) -> int:
+        return self.t
+
+
+@pytest.fixture(scope="module")
+def readings() -> tuple[np.ndarray, np.ndarray]:
+    run = simulate(load_rig(), 11, 4.0)
+    return run.magnetic.field_mT, run.magnetic.truth.quat
+
+
+def make_loop(model_dir, clock, **kw):
+    rig = load_rig()
+    est = JointEstimator.load(model_dir)
+    check = LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig))
+    published: list[LiveEstimate] = []
+    events: list[tuple[int, str, str]] = []
+    loop = JointLoop(
+        "shoulder_left",
+        est,
+        check,
+        rate_hz=RATE_HZ,
+        publisher=published.append,
+        events=lambda t, lvl, txt: events.append((t, lvl, txt)),
+        clock=clock,
+        **kw,
+    )
+    return loop, published, events
+
+
+def feed(loop, clock, field, k, *, status=None, quat=None):
+    clock.t += PERIOD_NS
+    r = Reading(
+        clock.t,
+        clock.t + 37_000_000,
+        field[k],
+        status if status is not None else np.zeros(field.shape[1], np.uint32),
+        None,
+        None,
+        quat[k] if quat is not None else None,
+    )
+    return loop.on_reading(r)
+
+
+def test_watchdog_time_defaults_to_ten_reading_periods():
+    assert watchdog_time_s(65.0) == pytest.approx(DEFAULT_WATCHDOG_PERIODS / 65.0)
+    assert watchdog_time_s(65.0, 0.3) == 0.3
+    with pytest.raises(ValueError):
+        watchdog_time_s(65.0, 0.0)
+
+
+def test_every_reading_is_estimated_once_and_matches_the_batch_model(trained_lstm, readings):
+    """The loop's estimates are the streaming estimator's, reading for reading (no skip)."""
+    field, quat = readings
+    clock = Clock()
+    loop, published, _ = make_loop(trained_lstm, clock)
+    ref = JointEstimator.load(trained_lstm)
+    for k in range(200):
+        est = feed(loop, clock, field, k, quat=quat)
+        want = ref.update(field[k], ok=np.ones(4, bool))
+        assert est.valid and est.status == "ok" and est.sensors_used == 4
+        np.testing.assert_allclose(est.q, want.q, atol=1e-9)
+        assert est.sample_ns == clock.t + 37_000_000  # the stamp is the sample time
+        assert math.isfinite(est.error_deg)
+    assert [e.seq for e in published] == list(range(200))
+    assert loop.stats.readings == 200 and len(loop.stats.latency_ns) == 200
+
+
+def test_silence_is_invalid_within_the_watchdog_time_and_again_at_the_rate(trained_lstm, readings):
+    field, _ = readings
+    clock = Clock()
+    loop, published, events = make_loop(trained_lstm, clock)
+    for k in range(20):
+        feed(loop, clock, field, k)
+    last = clock.t
+    step = 1_000_000  # the watchdog thread's tick, 1 ms here
+    while clock.t < last + loop._watchdog_ns - step:
+        clock.t += step
+        assert loop.check_watchdog(clock.t) is None  # still within the watchdog time
+    while not published[-1].status == "stale":
+        clock.t += step
+        loop.check_watchdog(clock.t)
+    assert clock.t - last <= loop._watchdog_ns + step
+    first = published[-1]
+    assert first.q is None and first.quat is None and not first.valid and not first.has_reading
+    # the stamp moves on with the sensor clock, not the last reading's
+    assert first.sample_ns == last + 37_000_000 + (clock.t - last)
+    assert events[-1][1] == "WARNING" and "no readings" in events[-1][2]
+    n = len(published)
+    for _ in range(1000):  # one more second of silence: invalid again at the nominal rate
+        clock.t += step
+        loop.check_watchdog(clock.t)
+    again = published[n:]
+    assert 60 <= len(again) <= 66 and all(e.status == "stale" for e in again)
+    est = feed(loop, clock, field, 21)  # readings return: valid at once, one event says so
+    assert est.valid and "valid again" in events[-1][2]
+
+
+def test_all_sensors_flagged_goes_through_the_model_then_invalid(trained_lstm, readings):
+    """Flagged sensors are zeroed with their flags by the model's fault handling (degraded);
+    every sensor flagged for the watchdog time: invalid, then valid again."""
+    field, _ = readings
+    clock = Clock()
+    loop, published, events = make_loop(trained_lstm, clock)
+    for k in range(20):
+        feed(loop, clock, field, k)
+    one = np.array([SENSOR_MISSING, 0, 0, 0], np.uint32)
+    est = feed(loop, clock, field, 20, status=one)
+    assert est.status == "degraded" and est.sensors_used == 3 and est.sensor_flags[0]
+    every = np.full(4, SENSOR_MISSING, np.uint32)
+    start = clock.t  # noqa: F841 - the last usable reading's time, for the reader
+    statuses = []
+    for k in range(21, 60):
+        statuses.append(feed(loop, clock, field, k, status=every).status)
+    first_invalid = statuses.index("flagged")
+    # until the watchdog time has passed since the last usable reading (at ``start``), the
+    # model's fault handling answers (degraded: no sensor used); from then on: invalid
+    assert set(statuses[:first_invalid]) == {"degraded"}
+    assert first_invalid == math.ceil(loop._watchdog_ns / PERIOD_NS) - 1
+    assert all(s == "flagged" for s in statuses[first_invalid:])
+    assert all(e.q is None for e in published if e.status == "flagged")
+    assert any("every sensor flagged" in e[2] for e in events)
+    est = feed(loop, clock, field, 60)
+    assert est.status == "ok" and "valid again" in events[-1][2]
+
+
+def test_a_gap_longer_than_an_episode_gap_starts_a_fresh_stream(trained_lstm, readings):
+    field, _ = readings
+    clock = Clock()
+    loop, _, _ = make_loop(trained_lstm, clock)
+    for k in range(30):
+        feed(loop, clock, field, k)
+    clock.t += 600_000_000  # 0.6 s: a new episode in a dataset, a new stream in predict
+    est = feed(loop, clock, field, 100)
+    fresh = JointEstimator.load(trained_lstm).update(field[100], ok=np.ones(4, bool))
+    np.testing.assert_allclose(est.q, fresh.q, atol=1e-9)
+
+
+@settings(
+    max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    gaps_ms=st.lists(st.integers(1, 400), min_size=5, max_size=60),
+    flagged=st.lists(st.booleans(), min_size=60, max_size=60),
+)
+def test_never_stale(trained_lstm, readings, gaps_ms, flagged):
+    """For any arrival pattern (gaps, all-flagged readings) and a watchdog ticking every ms:
+    a published estimate carries angles only if a reading with a usable sensor arrived within
+    the watchdog time; after the watchdog time without one, everything published is invalid."""
+    field, _ = readings
+    clock = Clock()
+    loop, published, _ = make_loop(trained_lstm, clock)
+    every = np.full(4, SENSOR_MISSING, np.uint32)
+    last_usable = None
+    checked = 0
+    for k, gap in enumerate(gaps_ms):
+        target = clock.t + gap * 1_000_000
+        while clock.t + 1_000_000 < target:
+            clock.t += 1_000_000
+            loop.check_watchdog(clock.t)
+        clock.t = target - PERIOD_NS  # feed() adds one period
+        est = feed(loop, clock, field, k, status=every if flagged[k] else None)
+        if not flagged[k]:
+            last_usable = clock.t
+        for e in published[checked:]:
+            if e.valid:
+                assert e.has_reading and last_usable is not None
+                assert e.receive_ns - last_usable < loop._watchdog_ns or not flagged[k]
+            else:
+                assert e.q is None and e.quat is None
+        checked = len(published)
+        if last_usable is not None and clock.t - last_usable >= loop._watchdog_ns + PERIOD_NS:
+            assert not est.valid
