@@ -1,0 +1,343 @@
+"""Live estimation: latency from a reading's receive time to its estimate leaving the process.
+
+    python tests/benchmarks/bench_estimate.py [--model DIR] [--duration 30] [--mode MODE]
+
+``--mode sim`` (default): ``joint-calib estimate`` with five simulated joints (head,
+shoulder_left, shoulder_right, hand_left, hand_right) at 65 Hz each, LSTM models, nothing
+published: p50 / p99 / max latency over every reading, readings skipped.
+
+``--mode rosbridge``: the same five joints over the local websocket rosbridge server of
+``tests/fakes`` (the robot's firmware publishing every joint on one MagneticSensor topic, one
+shared subscription in the estimate process, JointState published back to the server): the same
+latency figures, the end-to-end time from the firmware's message to the JointState reaching the
+server, and a check of every JointState (valid JSON, the rig's names, the joint's id, the
+reading's stamp).
+
+``--mode accuracy``: the live geodesic error of the simulated default against the simulator's
+truth next to what ``joint-calib evaluate`` reports for the same model on a dataset of the same
+rig, collected here (``--seed``, ``--duration`` seconds, the whole log as the test split): once
+with the live joint on the same seed (the same trajectory), once on the next seed.
+
+Baseline beside the latency: the streaming estimator alone (``JointEstimator.update`` on one
+thread, the cost the loop cannot go below) and the 5 ms budget. Without ``--model`` a model of
+the paper's LSTM architecture is trained for a few steps (latency does not depend on the
+weights). Run it on a quiet machine: timings on a shared one measure the neighbours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from joint_calib.collect.log_format import estimate_topic, read_log  # noqa: E402
+from joint_calib.rig import load_rig  # noqa: E402
+
+PARTS = {"shoulder_left": 0, "shoulder_right": 1, "head": 2, "hand_right": 3, "hand_left": 4}
+BUDGET_P99_MS = 5.0
+LSTM_TOPIC = "/roboy/pinky/sensing/lstm_joint_states"
+
+
+def jc(*args: object, timeout: float = 900) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "joint_calib", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+    )
+
+
+def ensure_model(work: Path, seed: int) -> Path:
+    model = work / "lstm"
+    if (model / "config.json").exists():
+        return model
+    log, ds = work / "session.mcap", work / "dataset"
+    for args in (
+        ("collect", "--duration", 60, "--seed", seed, "--speed", "max", "--force", "-o", log),
+        ("align", log, "--force", "-o", ds),
+        (
+            "train",
+            ds,
+            "--model",
+            "lstm",
+            "--epochs",
+            2,
+            "--steps-per-epoch",
+            30,
+            "--force",
+            "--quiet",
+            "-o",
+            model,
+        ),
+    ):
+        p = jc(*args)
+        if p.returncode != 0:
+            sys.exit(f"{args[0]} failed: {p.stderr}")
+    return model
+
+
+def rig_file(work: Path, name: str, *, rate_hz: float, rosbridge_port: int | None) -> Path:
+    d = load_rig().to_dict()
+    d["joint"].update(name=name, id=PARTS[name])
+    d["robot"]["joint_names"] = [f"{name}_axis{i}" for i in range(3)]
+    d["magnetic"]["rate_hz"] = rate_hz
+    if rosbridge_port is not None:
+        d["magnetic"]["source"] = "rosbridge"
+        d["magnetic"]["rosbridge"] = {"host": "127.0.0.1", "port": rosbridge_port}
+    path = work / f"{name}.toml"
+    path.write_text(tomli_w.dumps(d))
+    return path
+
+
+def estimator_alone(model: Path, n: int = 3000) -> dict[str, float]:
+    """The baseline: JointEstimator.update alone, one thread, simulated readings."""
+    from joint_calib.collect.sim import simulate
+    from joint_calib.train.streaming import JointEstimator
+
+    est = JointEstimator.load(model, threads=1)
+    field = simulate(load_rig(), 9, n / 65 + 1).magnetic.field_mT[:n]
+    ok = np.ones(field.shape[1], bool)
+    lat = []
+    for f in field:
+        t = time.perf_counter_ns()
+        est.update(f, ok=ok)
+        lat.append(time.perf_counter_ns() - t)
+    lat_ms = np.array(lat) / 1e6
+    return {"p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99))}
+
+
+def log_latency(paths: list[Path]) -> dict[str, float]:
+    """Receive → sent (ms) of every estimate with a reading, from the session's logs."""
+    lat = []
+    for p in paths:
+        log = read_log(p)
+        name = log.rig.joint.name
+        est = log.stream(estimate_topic(name))
+        has = est["reading_time_ns"] > 0
+        lat.append((est.log_time_ns[has] - est["reading_time_ns"][has]) / 1e6)
+    lat_ms = np.concatenate(lat)
+    return {
+        "readings": int(len(lat_ms)),
+        "p50_ms": float(np.percentile(lat_ms, 50)),
+        "p99_ms": float(np.percentile(lat_ms, 99)),
+        "max_ms": float(lat_ms.max()),
+    }
+
+
+def print_latency(summary: dict, baseline: dict, title: str) -> None:
+    lat = summary["latency_ms"]
+    print(f"\n{title}")
+    print(
+        f"  {'joint':<15} {'readings':>8} {'skipped':>7} {'rate Hz':>8} {'p50 ms':>7} "
+        f"{'p99 ms':>7} {'max ms':>7} {'invalid':>7}"
+    )
+    for name, j in summary["joints"].items():
+        jl = j["latency_ms"]
+        print(
+            f"  {name:<15} {j['readings_estimated']:>8} {j['readings_skipped']:>7} "
+            f"{j['rate_hz']:>8.1f} {jl['p50_ms']:>7.3f} {jl['p99_ms']:>7.3f} {jl['max_ms']:>7.2f} "
+            f"{j['estimates_invalid']:>7}"
+        )
+    ok = "within" if lat["p99_ms"] <= BUDGET_P99_MS else "OVER"
+    print(
+        f"  all joints: {lat['readings']} readings, p50 {lat['p50_ms']:.3f} ms, p99 "
+        f"{lat['p99_ms']:.3f} ms ({ok} the {BUDGET_P99_MS:g} ms budget), max {lat['max_ms']:.2f} ms"
+    )
+    print(
+        f"  baseline, the streaming estimator alone on one thread: p50 {baseline['p50_ms']:.3f} "
+        f"ms, p99 {baseline['p99_ms']:.3f} ms"
+    )
+
+
+def mode_sim(model: Path, work: Path, duration: float, rate: float) -> dict:
+    dep = work / "five.toml"
+    rigs = [rig_file(work, p, rate_hz=rate, rosbridge_port=None) for p in PARTS]
+    dep.write_text("".join(f'[[joint]]\nrig = "{r}"\nmodel = "{model}"\n' for r in rigs))
+    p = jc(
+        "estimate",
+        "--deploy",
+        dep,
+        "--no-publish",
+        "--duration",
+        duration,
+        "--json",
+        timeout=duration + 120,
+    )
+    if p.returncode != 0:
+        sys.exit(f"estimate failed: {p.stderr}")
+    return json.loads(p.stdout)
+
+
+def mode_rosbridge(model: Path, work: Path, duration: float, rate: float) -> tuple[dict, dict]:
+    from joint_calib.collect.sim import simulate
+    from tests.fakes.magnetic_firmware import TOPIC, FakeJoint, FakeMagneticFirmware
+    from tests.fakes.rosbridge_server import RosbridgeServer
+
+    server = RosbridgeServer().start()
+    field = simulate(load_rig(), 5, 30.0).magnetic.field_mT
+    rigs = [rig_file(work, p, rate_hz=rate, rosbridge_port=server.port) for p in PARTS]
+    got: list[tuple[int, dict]] = []
+    server.on_publish(LSTM_TOPIC, lambda t, m: got.append((t, m)))
+    firmware = FakeMagneticFirmware(
+        server, [FakeJoint(PARTS[p], [0, 1, 2, 3], field) for p in PARTS], rate_hz=rate
+    )
+    out = work / "rb.mcap"
+    args = [
+        sys.executable,
+        "-m",
+        "joint_calib",
+        "estimate",
+        "--duration",
+        str(duration),
+        "--json",
+        "-o",
+        str(out),
+        "--force",
+    ]
+    for r in rigs:
+        args += ["--rig", str(r), "--model", str(model)]
+    proc = subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
+    )
+    try:
+        if not server.wait_for_subscriber(TOPIC, 60):
+            sys.exit(f"no subscription: {proc.stderr.read() if proc.stderr else ''}")
+        firmware.start()
+        stdout, stderr = proc.communicate(timeout=duration + 120)
+    finally:
+        firmware.stop()
+        server.close()
+    if proc.returncode != 0:
+        sys.exit(f"estimate failed: {stderr}")
+    summary = json.loads(stdout)
+    sent = {(jid, st): t for jid, st, t in firmware.sent}
+    checks = {"messages": len(got), "valid": 0, "bad_names": 0, "bad_stamps": 0, "invalid": 0}
+    e2e = []
+    for t, m in got:
+        part = m["name"][0].rsplit("_axis", 1)[0]
+        st = m["header"]["stamp"]["secs"] * 1_000_000_000 + m["header"]["stamp"]["nsecs"]
+        if m["name"] != [f"{part}_axis{i}" for i in range(3)] or part not in PARTS:
+            checks["bad_names"] += 1
+            continue
+        if not m["position"]:
+            checks["invalid"] += 1
+            continue
+        if len(m["position"]) != 3 or (PARTS[part], st) not in sent:
+            checks["bad_stamps"] += 1
+            continue
+        checks["valid"] += 1
+        e2e.append((t - sent[(PARTS[part], st)]) / 1e6)
+    e2e_ms = np.array(e2e)
+    checks["end_to_end_ms"] = {
+        "p50_ms": float(np.percentile(e2e_ms, 50)),
+        "p99_ms": float(np.percentile(e2e_ms, 99)),
+    }
+    checks["firmware_late_periods"] = firmware.late
+    checks["subscriptions"] = sum(1 for op in server.ops if op.get("op") == "subscribe")
+    return summary, checks
+
+
+def accuracy_pair(model: Path, work: Path, duration: float, seed: int, live_seed: int) -> None:
+    """evaluate on a dataset of ``duration`` s of the default rig (seed ``seed``, the whole log
+    as the test split) beside the live session on the simulated default (seed ``live_seed``)."""
+    log, dataset = work / f"eval-seed{seed}.mcap", work / f"eval-seed{seed}-{duration:g}s"
+    for args in (
+        ("collect", "--duration", duration, "--seed", seed, "--speed", "max", "--force", "-o", log),
+        ("align", log, "--force", "--fractions", "0,0,1", "-o", dataset),
+    ):
+        p = jc(*args)
+        if p.returncode != 0:
+            sys.exit(f"{args[0]} failed: {p.stderr}")
+    ev = jc("evaluate", model, dataset, "--json", "--events", 0, "--no-speed", "--quiet")
+    if ev.returncode != 0:
+        sys.exit(f"evaluate failed: {ev.stderr}")
+    ref = json.loads(ev.stdout)["models"][0]["accuracy"]
+    out = work / f"live-seed{live_seed}.mcap"
+    p = jc(
+        "estimate", "--model", model, "--no-publish", "--duration", duration,
+        "--seed", live_seed, "-o", out, "--force", "--report", "--json",
+        timeout=duration + 300,
+    )  # fmt: skip
+    if p.returncode != 0:
+        sys.exit(f"estimate failed: {p.stderr}")
+    live = json.loads(p.stdout)["joints"]["shoulder_left"]["accuracy"]["vs_simulator_truth"]
+    same = "the same trajectory" if seed == live_seed else "another trajectory"
+    print(
+        f"\nlive vs evaluate, {duration:g} s each: dataset seed {seed}, live seed {live_seed} "
+        f"({same}); model {model}"
+    )
+    print(f"  {'':<34} {'median °':>9} {'rmse °':>9} {'p95 °':>9} {'MSE rad²':>10} {'frames':>7}")
+    rows = (("evaluate (dataset, all test)", ref), ("estimate (live, vs sim truth)", live))
+    for what, acc in rows:
+        g = acc["geodesic_deg"]
+        print(
+            f"  {what:<34} {g['median']:>9.3f} {g['rmse']:>9.3f} {g['p95']:>9.3f} "
+            f"{acc['mse_rad2']['combined']:>10.3g} {acc['frames']:>7}"
+        )
+    for k in ("median", "rmse"):
+        r = live["geodesic_deg"][k] / ref["geodesic_deg"][k]
+        print(f"  geodesic {k}: live / evaluate = {r:.3f} (within 10 %: {abs(r - 1) <= 0.10})")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mode", choices=["sim", "rosbridge", "accuracy", "all"], default="sim")
+    ap.add_argument("--model", type=Path, default=None, help="an LSTM model directory")
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds per session")
+    ap.add_argument("--rate", type=float, default=65.0, help="readings per second per joint")
+    ap.add_argument("--seed", type=int, default=7, help="--mode accuracy: the sim seed")
+    ap.add_argument("--work", type=Path, default=None, help="keep files here")
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench-estimate-"))
+    work.mkdir(parents=True, exist_ok=True)
+    model = args.model or ensure_model(work, 1)
+    print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (1 min)")
+    baseline = estimator_alone(model)
+    if args.mode in ("sim", "all"):
+        s = mode_sim(model, work, args.duration, args.rate)
+        print_latency(
+            s,
+            baseline,
+            f"five simulated joints at {args.rate:g} Hz, in one process, nothing published",
+        )
+    if args.mode in ("rosbridge", "all"):
+        s, checks = mode_rosbridge(model, work, args.duration, args.rate)
+        print_latency(
+            s,
+            baseline,
+            f"five joints over the local rosbridge server at {args.rate:g}"
+            " Hz, one MagneticSensor subscription, JointState published",
+        )
+        print(
+            f"  JointState messages at the server: {checks['messages']} ({checks['valid']} "
+            f"valid with the joint's names and a reading's stamp of its id, "
+            f"{checks['invalid']} invalid, {checks['bad_names']} with wrong names, "
+            f"{checks['bad_stamps']} with a stamp no reading of that id had); "
+            f"subscriptions: {checks['subscriptions']}"
+        )
+        e = checks["end_to_end_ms"]
+        print(
+            f"  end to end, firmware's message sent -> JointState at the server: p50 "
+            f"{e['p50_ms']:.2f} ms, p99 {e['p99_ms']:.2f} ms (the fake firmware was late "
+            f"{checks['firmware_late_periods']} periods)"
+        )
+    if args.mode in ("accuracy", "all"):
+        accuracy_pair(model, work, args.duration, args.seed, args.seed)
+        accuracy_pair(model, work, args.duration, args.seed, args.seed + 1)
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
