@@ -34,7 +34,6 @@ class Options:
     topics: dict[str, str] = field(default_factory=dict)
     trackers: bool | None = None  # None: the simulated rig's, not hardware's
     report: bool = False
-    calibration: Path | None = None
     as_json: bool = False
     quiet: bool = False
     viewer: str | None = None  # "serve" | "spawn"
@@ -106,7 +105,7 @@ class Options:
     "--calibration",
     type=click.Path(path_type=Path),
     default=None,
-    help="--report: the calibration (joint-calib calibrate) mapping the trackers to the joint.",
+    help="The joint's calibration (joint-calib calibrate): live error against its trackers.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the session's summary as JSON.")
 @click.option("--quiet", is_flag=True, help="No live status lines (warnings still show).")
@@ -154,7 +153,7 @@ def estimate(
       joint-calib estimate --model demo/lstm                        # the simulated joint
       joint-calib estimate --model demo/lstm --duration 60 -o demo/live.mcap --report
       joint-calib estimate --rig joint_calib/rigs/robot-shoulder-left-rosbridge.toml \\
-          --model models/shoulder_left --rosbridge robot.local:9090
+          --model models/lstm                                        # on the robot
       joint-calib estimate --deploy robot-estimate.toml -o live.mcap
     """
     if serve and spawn:
@@ -165,8 +164,6 @@ def estimate(
         raise UserError(f"--duration {duration}: expected a positive number of seconds")
     if watchdog_s is not None and not (math.isfinite(watchdog_s) and 0 < watchdog_s <= 60):
         raise UserError(f"--watchdog-s {watchdog_s}: expected seconds in (0, 60]")
-    if calibration is not None and not report:
-        raise click.UsageError("--calibration is for --report; add --report")
     if rosbridge is not None:
         parse_rosbridge(rosbridge)
     opts = Options(
@@ -180,7 +177,6 @@ def estimate(
         topics=parse_topics(topics),
         trackers=trackers,
         report=report,
-        calibration=calibration,
         as_json=as_json,
         quiet=quiet or as_json,
         viewer="serve" if serve else "spawn" if spawn else None,
@@ -196,6 +192,12 @@ def estimate(
         from .plan import plan_from_options
 
         plan = plan_from_options(rigs, models)
+    if calibration is not None:
+        if len(plan.joints) > 1:
+            raise click.UsageError(
+                "--calibration is one joint's; with several joints name each one's in --deploy"
+            )
+        plan.joints[0].calibration = calibration
     summary = run_estimate(plan, opts)
     if as_json:
         click.echo(json.dumps(summary, indent=2, default=_json_default, allow_nan=False))

@@ -20,8 +20,12 @@ from joint_calib.train.live import JointLoop
 WIDTH = 80
 
 
-def joint_line(loop: JointLoop, kind: str, now_ns: int, sensor_ids: Sequence[int]) -> str:
+def joint_line(
+    loop: JointLoop, kind: str, now_ns: int, sensor_ids: Sequence[int], reference: Any = None
+) -> str:
     r = loop.stats.recent(now_ns)
+    if math.isnan(r["error_deg"]) and reference is not None:
+        r["error_deg"] = reference.recent_median()  # against the trackers
     flagged = [str(s) for s, f in zip(sensor_ids, loop.stats.current_flagged, strict=True) if f]
     flag = "s" + ",".join(flagged) if flagged else "-"
     lat = "-" if math.isnan(r["p50_ms"]) else f"{r['p50_ms']:.2f}/{r['p99_ms']:.2f}ms"
@@ -42,10 +46,12 @@ class StatusDisplay:
         kinds: Sequence[str],
         sensor_ids: Sequence[Sequence[int]],
         *,
+        references: Sequence[Any] | None = None,
         quiet: bool = False,
         plain_every_s: float = 10.0,
     ):
         self.loops, self.kinds, self.sensor_ids = list(loops), list(kinds), list(sensor_ids)
+        self.references = list(references) if references is not None else [None] * len(self.loops)
         self.quiet = quiet
         self.plain_every_s = plain_every_s
         self._last_plain = time.monotonic()
@@ -63,10 +69,8 @@ class StatusDisplay:
         now = time.time_ns()
         header = f"{'joint':<14} {'model':<6} {'rate':>7} {'latency p50/p99':<17} {'flagged':<14}"
         header = f"{header} {'error':<10} state"
-        return [header[:WIDTH]] + [
-            joint_line(lp, k, now, ids)
-            for lp, k, ids in zip(self.loops, self.kinds, self.sensor_ids, strict=True)
-        ]
+        rows = zip(self.loops, self.kinds, self.sensor_ids, self.references, strict=True)
+        return [header[:WIDTH]] + [joint_line(lp, k, now, ids, ref) for lp, k, ids, ref in rows]
 
     def __enter__(self) -> StatusDisplay:
         if self._live is not None:

@@ -13,6 +13,7 @@ file naming every joint of the robot::
     [[joint]]
     rig = "rigs/shoulder_left.toml"      # paths relative to this file
     model = "models/shoulder_left_lstm"
+    calibration = "cal/shoulder_left.json"   # optional: live error against its trackers
 
     [[joint]]
     rig = "rigs/head.toml"
@@ -55,6 +56,7 @@ class JointPlan:
     rig_path: Path | None  # None: the default simulated rig
     model_dir: Path
     watchdog_s: float | None = None
+    calibration: Path | None = None  # maps this joint's trackers to the joint (live error)
 
 
 @dataclass
@@ -74,6 +76,7 @@ class _Joint(_Model):
     rig: str | None = Field(None, description="rig file; default the simulated left shoulder")
     model: str = Field(min_length=1, description="model directory (joint-calib train)")
     watchdog_s: float | None = Field(None, gt=0, le=60)
+    calibration: str | None = Field(None, description="calibration.json of this joint")
 
 
 class _Publish(_Model):
@@ -98,7 +101,7 @@ def load_deployment(path: str | Path) -> Plan:
             err,
             unknown_key=lambda loc: (
                 "unknown key; expected watchdog_s, [publish] (rosbridge, topics) and "
-                "[[joint]] tables with rig, model, watchdog_s"
+                "[[joint]] tables with rig, model, watchdog_s, calibration"
             ),
         )
         raise UserError(line, path=path) from None
@@ -106,7 +109,8 @@ def load_deployment(path: str | Path) -> Plan:
     joints = []
     for j in dep.joint:
         rig_path = (base / j.rig) if j.rig is not None else None
-        joints.append(JointPlan(load_rig(rig_path), rig_path, base / j.model, j.watchdog_s))
+        cal = base / j.calibration if j.calibration is not None else None
+        joints.append(JointPlan(load_rig(rig_path), rig_path, base / j.model, j.watchdog_s, cal))
     plan = Plan(
         joints,
         dep.publish.rosbridge,

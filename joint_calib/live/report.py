@@ -153,6 +153,9 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
             "max_gap_ms": st.max_gap_ns / 1e6,
             "flagged_readings": flagged,
             "error_vs_reference_deg": _error_figures(st.errors_deg),
+            "error_vs_trackers_live_deg": _error_figures(j.reference.all_errors)
+            if j.reference is not None
+            else None,
             "notes": j.notes,
         }
         if j.plan.rig.magnetic.source == "sim":
@@ -162,7 +165,7 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
             entry["log"] = str(path)
             if session.opts.report:
                 entry["accuracy"] = log_accuracy(
-                    path, j.name, j.plan.rig.joint.euler, session.opts.calibration
+                    path, j.name, j.plan.rig.joint.euler, j.plan.calibration
                 )
         joints[j.name] = entry
     pub = session.publisher
@@ -213,6 +216,12 @@ def summary_text(summary: dict[str, Any]) -> str:
             lines.append(
                 f"  geodesic error vs {j.get('reference', 'reference')}: median "
                 f"{err['median']:.3f}° rmse {err['rmse']:.3f}° p95 {err['p95']:.3f}°"
+            )
+        live = j.get("error_vs_trackers_live_deg")
+        if live:
+            lines.append(
+                f"  geodesic error vs the trackers (live, through the calibration): median "
+                f"{live['median']:.3f}° rmse {live['rmse']:.3f}° p95 {live['p95']:.3f}°"
             )
         for what, acc in (j.get("accuracy") or {}).items():
             if acc.get("frames"):

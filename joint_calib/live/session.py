@@ -40,6 +40,7 @@ class _Joint:
     topic: str | None = None
     loop: JointLoop | None = None
     tracker_source: Any = None
+    reference: Any = None  # TrackerReference when the joint has a calibration
 
 
 def reading_check(rig: Any) -> Any:
@@ -92,16 +93,17 @@ class Session:
         names = [j.rig.joint.name for j in self.plan.joints]
         if opts.out is not None:
             self.log_paths = check_log_paths(opts.out, names, force=opts.force)
-        if opts.calibration is not None:
-            from joint_calib.files import check_regular_file
-
-            check_regular_file(opts.calibration, what="calibration file")
         for jp in self.plan.joints:
             if jp.watchdog_s is not None or self.plan.watchdog_s is not None:
                 watchdog_time_s(jp.rig.magnetic.rate_hz, jp.watchdog_s or self.plan.watchdog_s)
             est = JointEstimator.load(jp.model_dir, threads=1)
             notes = check_model_fits(est.config, jp)
-            self.joints.append(_Joint(jp, jp.rig.joint.name, est, est.kind, notes))
+            joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes)
+            if jp.calibration is not None:
+                from .reference import TrackerReference
+
+                joint.reference = TrackerReference.from_file(jp.calibration)
+            self.joints.append(joint)
             for n in notes:
                 self.notes.append(f"{jp.rig.joint.name}: {n}")
         if opts.out is not None:
@@ -141,16 +143,16 @@ class Session:
             stack.callback(self.viewer.close)
         self._make_loops()
 
-    def _tee(self, name: str) -> Any:
-        rec = self.recorder.tee(name) if self.recorder is not None else None
-        view = self.viewer
-        if rec is None:
-            return lambda item: view.add(name, item) if view is not None else None
+    def _tee(self, j: _Joint) -> Any:
+        rec = self.recorder.tee(j.name) if self.recorder is not None else None
 
         def tee(item: Any) -> None:
-            rec(item)
+            if rec is not None:
+                rec(item)
             if self.viewer is not None:
-                self.viewer.add(name, item)
+                self.viewer.add(j.name, item)
+            if j.reference is not None:
+                j.reference.add(item)
 
         return tee
 
@@ -159,7 +161,7 @@ class Session:
 
         for i, j in enumerate(self.joints):
             rig = j.plan.rig
-            tee = self._tee(j.name)
+            tee = self._tee(j)
             if rig.magnetic.source == "sim":
                 with_trackers = self.opts.trackers is not False and rig.trackers.source == "sim"
                 j.source = SimReadings(rig, self.opts.seed + i, tee, with_trackers=with_trackers)
@@ -200,6 +202,8 @@ class Session:
     def _make_publisher(self) -> None:
         from .publish import EstimatePublisher
 
+        for j in self.joints:
+            j.topic = topic_for(j.kind, self.opts, self.plan)
         target = self._publish_target()
         if target is None:
             if self.opts.publish:
@@ -223,7 +227,6 @@ class Session:
             self.publisher = JointStatePublisher(cfg, WallClock())
         self.publish_url = self.publisher.url
         for j in self.joints:
-            j.topic = topic_for(j.kind, self.opts, self.plan)
             rig = j.plan.rig
             j.publisher = EstimatePublisher(
                 self.publisher,
@@ -293,7 +296,9 @@ class Session:
             if self.recorder is not None:
                 observers.append(self.recorder.observer(j.name))
             if self.viewer is not None:
-                observers.append(lambda est, v=self.viewer: v.add_estimate(est))
+                observers.append(self.viewer.add_estimate)
+            if j.reference is not None:
+                observers.append(j.reference.add_estimate)
             j.loop = JointLoop(
                 j.name,
                 j.estimator,
@@ -313,6 +318,7 @@ class Session:
             [j.loop for j in self.joints],
             [j.kind for j in self.joints],
             [j.plan.rig.magnetic.sensor_ids for j in self.joints],
+            references=[j.reference for j in self.joints],
             quiet=self.opts.quiet,
         )
         for note in self.notes:
@@ -347,6 +353,12 @@ class Session:
                 self._event(None)(*ev)
         if self.recorder is not None and self.recorder.error is not None:
             raise self.recorder.error
+        for j in self.joints:
+            if j.reference is not None:
+                j.reference.update()
+            err = getattr(j.tracker_source, "error", None)
+            if err is not None:
+                raise err
         self.display.tick()
         if self.viewer is not None:
             self.viewer.flush()
