@@ -20,9 +20,9 @@ import threading
 from typing import Any
 
 from joint_calib.errors import DeviceError
-from joint_calib.rig import MagneticRosbridgeConfig, Rig, RosbridgeConfig
 
 from ..devices import Clock, DeviceStatus
+from .configuration_rosbridge import MagneticRosbridgeConfig, RosbridgeConfig
 from .rosbridge import RosbridgeLink, RosbridgeMagneticSource, _roslibpy, ns_to_stamp
 
 DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "stale": 3}
@@ -46,14 +46,15 @@ class SharedMagneticSubscription:
     def url(self) -> str:
         return self.link.url
 
-    def source(self, rig: Rig) -> DemuxMagneticSource:
-        """The source of one joint (``magnetic.rosbridge.joint_id``, else ``joint.id``)."""
-        src = DemuxMagneticSource(rig, self.clock, self)
+    def source(self, cfg: MagneticRosbridgeConfig, joint: str) -> DemuxMagneticSource:
+        """The source of one joint: the messages whose ``id`` is ``cfg.keep_id``
+        (``magnetic.rosbridge.joint_id``, else ``joint.id``)."""
+        src = DemuxMagneticSource(cfg, self.clock, self, joint)
         with self._lock:
             if src.joint_id in self._joints:
-                other = self._joints[src.joint_id].rig.joint.name
+                other = self._joints[src.joint_id].joint
                 raise DeviceError(
-                    f"joints {other!r} and {rig.joint.name!r} both read MagneticSensor id "
+                    f"joints {other!r} and {joint!r} both read MagneticSensor id "
                     f"{src.joint_id}; give each joint its own joint.id"
                 )
             self._joints[src.joint_id] = src
@@ -85,10 +86,8 @@ class SharedMagneticSubscription:
 
     def _on_message(self, msg: dict[str, Any]) -> None:
         self.received += 1
-        try:
-            joint = int(msg.get("id", -1))
-        except (TypeError, ValueError):
-            joint = -1
+        joint = msg.get("id", -1) if isinstance(msg, dict) else -1
+        joint = joint if isinstance(joint, int) and not isinstance(joint, bool) else -1
         src = self._joints.get(joint)
         if src is None:
             self.foreign += 1
@@ -101,9 +100,16 @@ class SharedMagneticSubscription:
 class DemuxMagneticSource(RosbridgeMagneticSource):
     """One joint's readings from a :class:`SharedMagneticSubscription` (no link of its own)."""
 
-    def __init__(self, rig: Rig, clock: Clock, shared: SharedMagneticSubscription):
-        super().__init__(rig, clock)
+    def __init__(
+        self,
+        cfg: MagneticRosbridgeConfig,
+        clock: Clock,
+        shared: SharedMagneticSubscription,
+        joint: str,
+    ):
+        super().__init__(cfg, clock)
         self.shared = shared
+        self.joint = joint
         self.link = shared.link
 
     def connect(self) -> None:  # the shared subscription connects once for every joint

@@ -166,11 +166,11 @@ class Session:
                 with_trackers = self.opts.trackers is not False and rig.trackers.source == "sim"
                 j.source = SimReadings(rig, self.opts.seed + i, tee, with_trackers=with_trackers)
             else:
-                j.source = DeviceReadings(magnetic_source(rig, self.shared), tee)
+                j.source = DeviceReadings(magnetic_source(rig, self.shared, j.plan.rig_path), tee)
                 if self.opts.trackers and rig.trackers.source == "openvr":
                     from .sources import TrackerPump
 
-                    j.tracker_source = TrackerPump(rig, tee)
+                    j.tracker_source = TrackerPump(rig, tee, j.plan.rig_path)
                 elif self.opts.trackers and rig.trackers.source != "openvr":
                     raise UserError(
                         f"--trackers: {rig.joint.name}'s rig reads trackers from "
@@ -181,22 +181,16 @@ class Session:
         """(host, port, ros_version) to publish to, or None."""
         if not self.opts.publish:
             return None
+        from joint_calib.collect.backends.configs import device_configs
+
+        rigs = [device_configs(j.plan.rig, source=j.plan.rig_path) for j in self.joints]
+        links = [c for d in rigs for c in (d.magnetic, d.robot) if hasattr(c, "ros_version")]
         text = self.opts.rosbridge or self.plan.rosbridge
         if text is not None:
             host, port = parse_rosbridge(text)
-            version = next(
-                (
-                    j.plan.rig.magnetic.rosbridge.ros_version
-                    for j in self.joints
-                    if j.plan.rig.magnetic.rosbridge is not None
-                ),
-                1,
-            )
-            return host, port, version
-        for j in self.joints:
-            for cfg in (j.plan.rig.magnetic.rosbridge, j.plan.rig.robot.rosbridge):
-                if cfg is not None:
-                    return cfg.host, cfg.port, cfg.ros_version
+            return host, port, links[0].ros_version if links else 1
+        if links:
+            return links[0].host, links[0].port, links[0].ros_version
         return None
 
     def _make_publisher(self) -> None:
@@ -212,9 +206,9 @@ class Session:
                     "HOST:PORT to publish (or --no-publish to say so)"
                 )
             return
+        from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
         from joint_calib.collect.backends.rosbridge_live import JointStatePublisher
         from joint_calib.collect.devices import WallClock
-        from joint_calib.rig import RosbridgeConfig
 
         host, port, version = target
         shared = next((s for (h, p, _), s in self.shared.items() if (h, p) == (host, port)), None)

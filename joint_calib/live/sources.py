@@ -149,23 +149,24 @@ class DeviceReadings:
         return out
 
 
-def magnetic_source(rig: Rig, shared: dict[tuple, Any]) -> MagneticSource:
+def magnetic_source(rig: Rig, shared: dict[tuple, Any], rig_path: Any = None) -> MagneticSource:
     """The hardware magnetic source of ``rig``; rosbridge joints share one subscription per
     (host, port, topic) in ``shared``."""
+    from joint_calib.collect.backends.configs import device_configs
+    from joint_calib.collect.factory import make_device
+
     source = rig.magnetic.source
     clock = WallClock()
+    cfg = device_configs(rig, source=rig_path).magnetic
     if source == "tle493d-i2c":
-        from joint_calib.collect.backends.tle493d import TLE493DMagneticSource
-
-        return TLE493DMagneticSource(rig, clock)
+        return make_device(cfg, clock)  # type: ignore[return-value]
     if source == "rosbridge":
         from joint_calib.collect.backends.rosbridge_live import SharedMagneticSubscription
 
-        cfg = rig.magnetic.rosbridge
         key = (cfg.host, cfg.port, cfg.topic)
         if key not in shared:
             shared[key] = SharedMagneticSubscription(cfg, clock)
-        return shared[key].source(rig)
+        return shared[key].source(cfg, rig.joint.name)
     raise RigError(
         f"magnetic.source = {source!r} cannot feed a live estimate; use sim, tle493d-i2c or "
         "rosbridge"
@@ -175,10 +176,12 @@ def magnetic_source(rig: Rig, shared: dict[tuple, Any]) -> MagneticSource:
 class TrackerPump:
     """A rig's OpenVR trackers, read on their own thread and handed to ``tee`` (recorded)."""
 
-    def __init__(self, rig: Rig, tee: Tee):
-        from joint_calib.collect.backends.openvr_trackers import OpenVRTrackerSource
+    def __init__(self, rig: Rig, tee: Tee, rig_path: Any = None):
+        from joint_calib.collect.backends.configs import device_configs
+        from joint_calib.collect.factory import make_device
 
-        self.source = OpenVRTrackerSource(rig, WallClock())
+        cfg = device_configs(rig, source=rig_path).trackers
+        self.source = make_device(cfg, WallClock())
         self.tee = tee
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
