@@ -607,7 +607,9 @@ def write_predictions_for(
         err[:5] = np.nan
         err[~frames["gt_valid"].to_numpy()] = np.nan
         df["error_deg"] = err
-    write_predictions(path, df, {"model": "lstm", "model_dir": "models/x", "source": "synthetic"})
+    write_predictions(
+        path, df, {"model": "lstm", "model_dir": "models/x", "source": "synthetic"}, force=True
+    )
     return quat
 
 
