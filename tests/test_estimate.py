@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -479,3 +480,53 @@ def test_status_lines_fit_80_columns(trained_lstm):
     loop.stats.current_flagged[:] = True
     display = StatusDisplay([loop], ["physics"], [[10, 11, 12, 13]], quiet=True)
     assert all(len(line) <= 80 for line in display.lines())
+
+
+def test_hardware_trackers_are_read_and_recorded_with_trackers(
+    trained_lstm, tmp_path, capsys, field, monkeypatch
+):
+    """A robot joint over rosbridge with its OpenVR trackers (the fake IVRSystem at the driver's
+    seam): --trackers records their polls in the session log beside the readings."""
+    from scipy.spatial.transform import Rotation
+
+    from tests.fakes.fake_openvr import constant_pose_fn, install, make_system
+
+    base, moving = Rotation.from_euler("xyz", [0, 0, 0]), Rotation.from_euler("xyz", [10, 20, 30])
+    install(
+        monkeypatch,
+        make_system("LHR-BASE0001", "LHR-MOVE0001", pose_fn=constant_pose_fn(base, moving)),
+    )
+    robot = Robot(tmp_path, ["shoulder_left"], field)
+    d = tomllib.loads(robot.rigs[0].read_text())
+    d["trackers"] = {
+        "source": "openvr",
+        "base_serial": "LHR-BASE0001",
+        "moving_serial": "LHR-MOVE0001",
+    }
+    robot.rigs[0].write_text(tomli_w.dumps(d))
+    log_path = tmp_path / "live.mcap"
+    try:
+        th, box = run_in_thread(
+            capsys,
+            [
+                "estimate",
+                *robot.args(trained_lstm),
+                "--duration",
+                "3",
+                "--trackers",
+                "-o",
+                str(log_path),
+                "--no-publish",
+            ],
+        )
+        robot.start_when_subscribed()
+        th.join(60)
+    finally:
+        robot.close()
+    assert box["result"].code == 0, box["result"].err
+    log = read_log(log_path)
+    rel = log.stream(TOPIC_TRACKER_RELATIVE)
+    assert len(rel) > 100  # ~90 Hz for the session
+    want = (base.inv() * moving).as_quat()
+    assert np.allclose(np.abs(rel["quat"] @ want), 1.0, atol=1e-5)
+    assert len(log.stream(estimate_topic("shoulder_left"))) > 100
