@@ -530,3 +530,59 @@ def test_hardware_trackers_are_read_and_recorded_with_trackers(
     want = (base.inv() * moving).as_quat()
     assert np.allclose(np.abs(rel["quat"] @ want), 1.0, atol=1e-5)
     assert len(log.stream(estimate_topic("shoulder_left"))) > 100
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the viewer's --save, stopped
+def test_serve_streams_the_session_to_a_viewer_as_it_runs(trained_lstm, tmp_path):
+    """--serve: a Rerun viewer connected while the joint runs receives its estimates live."""
+    import shutil
+
+    import rerun.chunk as rrc
+
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    grpc_port, web_port, viewer_port = free_port(), free_port(), free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "joint_calib", "estimate", "--model", str(trained_lstm),
+         "--duration", "15", "--quiet", "--serve", "--host", "localhost",
+         "--grpc-port", str(grpc_port), "--web-port", str(web_port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )  # fmt: skip
+    got = tmp_path / "live.rrd"
+    try:
+        line = ""
+        while "native viewer: rerun " not in line:
+            line = proc.stderr.readline()
+            assert line, proc.stderr.read()
+        url = line.split("native viewer: rerun ", 1)[1].strip()
+        viewer = subprocess.Popen(
+            [rerun, url, "--save", str(got), "--port", str(viewer_port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            rows = 0
+            for _ in range(40):
+                time.sleep(0.5)
+                if got.exists() and got.stat().st_size:
+                    try:
+                        rows = sum(
+                            c.num_rows
+                            for c in rrc.RrdReader(got).stream()
+                            if c.entity_path == "/live/shoulder_left/q0/estimated"
+                            and not c.is_static
+                        )
+                    except Exception:  # noqa: BLE001 - a partly written file
+                        continue
+                    if rows > 65:  # more than a second of estimates arrived while it ran
+                        break
+        finally:
+            viewer.send_signal(signal.SIGTERM)
+            viewer.wait(10)
+        assert rows > 65
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0

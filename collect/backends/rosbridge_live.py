@@ -37,6 +37,7 @@ class SharedMagneticSubscription:
         self.link = RosbridgeLink(cfg, clock, "magnetic")
         self._joints: dict[int, DemuxMagneticSource] = {}
         self._topic: Any = None
+        self._loss: Any = None
         self._lock = threading.Lock()
         self.foreign = 0  # messages of ids no joint of this session has
         self.foreign_ids: set[int] = set()
@@ -67,14 +68,20 @@ class SharedMagneticSubscription:
             self.link.ros, self.cfg.topic, self.cfg.message_type, queue_length=0
         )
         self._topic.subscribe(self._on_message)
+        if self.cfg.tracking_loss_topic:  # the robot's tracking-loss flag: an event of every joint
+            self._loss = roslibpy.Topic(
+                self.link.ros, self.cfg.tracking_loss_topic, self.cfg.tracking_loss_type
+            )
+            self._loss.subscribe(self._on_tracking_loss)
 
     def disconnect(self) -> None:
-        if self._topic is not None:
-            try:
-                self._topic.unsubscribe()
-            except Exception:  # noqa: BLE001 - a link that is gone unsubscribes as well as it can
-                pass
-            self._topic = None
+        for topic in (self._topic, self._loss):
+            if topic is not None:
+                try:
+                    topic.unsubscribe()
+                except Exception:  # noqa: BLE001 - a link that is gone unsubscribes as it can
+                    pass
+        self._topic = self._loss = None
         self.link.close()
 
     def __enter__(self) -> SharedMagneticSubscription:
@@ -83,6 +90,10 @@ class SharedMagneticSubscription:
 
     def __exit__(self, *exc: object) -> None:
         self.disconnect()
+
+    def _on_tracking_loss(self, msg: Any) -> None:
+        for src in list(self._joints.values()):
+            src._on_tracking_loss(msg)
 
     def _on_message(self, msg: dict[str, Any]) -> None:
         self.received += 1

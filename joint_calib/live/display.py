@@ -92,9 +92,10 @@ class StatusDisplay:
             self._last_plain = time.monotonic()
             click.echo("\n".join(self.lines()), err=True)
 
-    def note(self, text: str) -> None:
-        """An event line, printed above the live lines (``--quiet``: warnings and notes only)."""
-        if self.quiet and not text.startswith(("WARNING", "ERROR", "note")):
+    def note(self, text: str, *, always: bool = False) -> None:
+        """An event line, printed above the live lines (``--quiet``: warnings, notes and
+        ``always`` lines only)."""
+        if self.quiet and not always and not text.startswith(("WARNING", "ERROR", "note")):
             return
         with self._lock:
             if self._live is not None:

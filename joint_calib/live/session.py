@@ -319,7 +319,7 @@ class Session:
             self.display.note(f"note: {note}")
         self.display.note(self._start_line())
         for url in self.viewer.urls if self.viewer is not None else ():
-            self.display.note(url)
+            self.display.note(url, always=True)
         session = LiveSession([j.loop for j in self.joints], [j.source for j in self.joints])
         with self.display:
             try:
