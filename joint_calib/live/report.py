@@ -145,6 +145,8 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
             "readings_received": int(received),
             "readings_estimated": int(st.readings),
             "readings_skipped": int(received - st.readings),
+            # messages the source refused as malformed (counted, one event each, never guessed)
+            "readings_refused": int(getattr(getattr(j.source, "source", None), "dropped", 0)),
             "estimates_published": int(st.published),
             "estimates_invalid": int(st.invalid),
             "invalid_episodes": int(st.invalid_episodes),

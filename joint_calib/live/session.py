@@ -8,7 +8,6 @@ paths, then every model (loaded and checked against its rig), then the devices a
 from __future__ import annotations
 
 import contextlib
-import math
 import threading
 import time
 from dataclasses import dataclass
@@ -20,7 +19,6 @@ from joint_calib.train.live import (
     JointLoop,
     LiveSession,
     SessionResult,
-    latency_summary,
     watchdog_time_s,
 )
 
@@ -70,6 +68,9 @@ def check_model_fits(config: dict[str, Any], joint: JointPlan) -> list[str]:
 
 
 class Session:
+    """Built by :meth:`prepare` (inside the caller's exit stack, which undoes it in reverse),
+    run by :meth:`run`, summed up by :meth:`summary`."""
+
     def __init__(self, plan: Plan, opts: Options):
         self.plan, self.opts = plan, opts
         self.joints: list[_Joint] = []
@@ -362,10 +363,3 @@ class Session:
         from .report import session_summary
 
         return session_summary(self, result)
-
-
-def finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-__all__ = ["Session", "latency_summary"]
