@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections import Counter
@@ -473,7 +474,7 @@ def test_payloads_are_the_bytes_protobuf_serialises(seed: int, n: int, sensors: 
     rng = np.random.default_rng(seed)
     for name, (rows, messages) in _protobuf_reference(rng, n, sensors).items():
         want = [m.SerializeToString() for m in messages]
-        assert rows.tolist() == want, name
+        assert rows.rows().tolist() == want, name
 
 
 # ---- the reader: the vectorised path equals protobuf's, message by message -----------------------
@@ -604,7 +605,7 @@ def _same(a: tuple, b: tuple) -> None:
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
-    n=st.integers(1, 150),
+    n=st.integers(1, 400),
     sensors=st.integers(0, 5),
     unusual=st.sampled_from([0.0, 0.02, 0.3, 1.0]),
 )
@@ -849,3 +850,20 @@ def test_an_unchunked_mcap_reads_like_a_chunked_one(tmp_path: Path) -> None:
     assert log.recovery.intact
     np.testing.assert_array_equal(log.stream(TOPIC_MAGNETIC)["field_mT"], field)
     _read_both(path)
+
+
+def test_info_says_what_a_damaged_log_lost(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    from tests.helpers import cli
+
+    data, full = _clean()
+    c = _chunks(data)[2]
+    bad = bytearray(data)
+    bad[c.offset + 9 + 80] ^= 0x01
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(bad))
+    r = cli(capsys, "info", path)
+    assert r.code == 0
+    assert "DAMAGED" in r.out and f"damaged chunk(s) skipped (at byte {c.offset})" in r.out
+    j = cli(capsys, "info", path, "--json")
+    report = json.loads(j.out)["recovered"]
+    assert report["chunks_bad"] == 1 and sum(report["messages_lost"].values()) > 0
