@@ -228,11 +228,13 @@ class LogWriter:
             ).SerializeToString()
             for i in range(len(b))
         ]
-        lengths = np.array([len(d) for d in data], dtype=np.int64)
-        rows = Rows(lengths, np.frombuffer(b"".join(data), dtype=np.uint8))
-        self._add(topic, np.asarray(b.log_time_ns), np.asarray(b.publish_time_ns), rows)
-        self.message_counts[topic] = self.message_counts.get(topic, 0) + len(b)
-        self.maybe_flush()
+        rows = _Serialised(
+            np.asarray(b.log_time_ns, np.int64),
+            np.asarray(b.publish_time_ns, np.int64),
+            np.full(len(b), topic, dtype=object),
+            np.array(data, dtype=object),
+        )
+        self._queue("serialised", rows, (topic,))
 
     def write_event(
         self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib"
@@ -323,6 +325,17 @@ class LogWriter:
         rows = payloads.sim_tracker_truth(b.true_time_ns, b.q, b.relative_quat, b.injected)
         self._add(TOPIC_SIM_TRACKER_TRUTH, b.log_time_ns, b.publish_time_ns, rows)
 
+    def _encode_serialised(self, b: _Serialised) -> None:
+        for topic in dict.fromkeys(b.topic.tolist()):
+            sel = np.flatnonzero(b.topic == topic)
+            data = [b.payloads[i] for i in sel.tolist()]
+            mat = np.zeros((len(data), max(len(d) for d in data)), dtype=np.uint8)
+            mask = np.zeros(mat.shape, dtype=bool)
+            for i, d in enumerate(data):
+                mat[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
+                mask[i, : len(d)] = True
+            self._add(topic, b.log_time_ns[sel], b.publish_time_ns[sel], Masked(mat, mask))
+
     def _encode_events(self, b: _Event) -> None:
         width = max(len(d) for d in b.payloads)
         mat = np.zeros((len(b.payloads), width), dtype=np.uint8)
@@ -360,6 +373,19 @@ class LogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@dataclass
+class _Serialised:
+    """Messages already serialised, with their topic per row (a live session's estimates)."""
+
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    topic: np.ndarray  # (N,) object
+    payloads: np.ndarray  # (N,) object: bytes
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
 
 
 @dataclass
