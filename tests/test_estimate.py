@@ -291,6 +291,10 @@ def test_a_quiet_joint_and_an_all_flagged_joint_go_invalid_and_recover(
                 "--json",
                 "-o",
                 str(tmp_path / "live.mcap"),
+                # 0.5 s: the fake firmware shares this machine's cores and may itself stall for
+                # a tenth of a second; the loop's exact bound is checked in test_live_loop
+                "--watchdog-s",
+                "0.5",
             ],
         )
         robot.start_when_subscribed()

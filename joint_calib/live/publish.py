@@ -53,10 +53,14 @@ class EstimatePublisher:
                 done.add(topic)
 
     def __call__(self, est: LiveEstimate) -> None:
+        """The JointState: the estimate itself (its latency is measured up to here)."""
         position = [float(v) for v in est.q] if est.valid and est.q is not None else None
         self.publisher.publish(
             self.topic, self.publisher.joint_state(est.sample_ns, est.seq, self.names, position)
         )
+
+    def status(self, est: LiveEstimate) -> None:
+        """The DiagnosticArray beside it (status, uncertainty, flagged sensors)."""
         flagged = [sid for sid, f in zip(self.sensor_ids, est.sensor_flags, strict=True) if f]
         values: dict[str, Any] = {
             "model": self.kind,

@@ -287,7 +287,7 @@ class Session:
     def _make_loops(self) -> None:
         for j in self.joints:
             rig = j.plan.rig
-            observers = []
+            observers = [j.publisher.status] if j.publisher is not None else []
             if self.recorder is not None:
                 observers.append(self.recorder.observer(j.name))
             if self.viewer is not None:

@@ -340,4 +340,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from joint_calib.errors import UserError
+
+    try:
+        main()
+    except UserError as exc:  # a bad --model or --work: one line, as the command would say it
+        sys.exit(f"error: {exc}")
