@@ -9,6 +9,7 @@ in one place: :mod:`.schema` (channels, status bits, the protobuf messages, what
 """
 
 from .batches import (
+    EstimateBatch,
     JointOrientationBatch,
     MagneticBatch,
     SimTrackerTruthBatch,
@@ -18,6 +19,7 @@ from .batches import (
 )
 from .reader import Log, Recovery, Stream, read_log
 from .schema import (
+    ESTIMATE_STATUSES,
     FORMAT_NAME,
     FORMAT_VERSION,
     FRAME_BASE_TRACKER,
@@ -38,6 +40,7 @@ from .schema import (
     SENSOR_RESET,
     SENSOR_SATURATED,
     SENSOR_STATUS_NAMES,
+    TOPIC_ESTIMATE_PREFIX,
     TOPIC_EVENTS,
     TOPIC_JOINT_ORIENTATION,
     TOPIC_MAGNETIC,
@@ -58,15 +61,24 @@ from .schema import (
     TRACKING_RUNNING_OK,
     TRACKING_RUNNING_OUT_OF_RANGE,
     TRACKING_UNINITIALIZED,
+    JointEstimate,
     JointOrientation,
     MagneticReading,
     SimTrackerTruth,
     SimTruth,
     TrackerState,
+    estimate_topic,
+    topic_schema,
 )
 from .writer import LogWriter
 
 __all__ = [
+    "ESTIMATE_STATUSES",
+    "EstimateBatch",
+    "JointEstimate",
+    "TOPIC_ESTIMATE_PREFIX",
+    "estimate_topic",
+    "topic_schema",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "FRAME_BASE_TRACKER",

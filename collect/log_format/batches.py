@@ -93,3 +93,23 @@ class SimTrackerTruthBatch:
 
     def __len__(self) -> int:
         return len(self.log_time_ns)
+
+
+@dataclass
+class EstimateBatch:
+    """``N`` published estimates of one joint (the ``JointEstimate`` schema)."""
+
+    log_time_ns: np.ndarray  # (N,) when each left the process (host clock)
+    publish_time_ns: np.ndarray  # (N,) its stamp: the reading's sample time
+    status: np.ndarray  # (N,) str, ESTIMATE_STATUSES
+    q: np.ndarray  # (N, 3) rad, NaN when invalid
+    quat: np.ndarray  # (N, 4)
+    std_rad: np.ndarray  # (N,)
+    sensors_used: np.ndarray  # (N,)
+    sensor_flags: np.ndarray  # (N, S) uint32
+    reading_time_ns: np.ndarray  # (N,) int64
+    error_deg: np.ndarray  # (N,)
+    seq: np.ndarray  # (N,)
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)

@@ -153,6 +153,20 @@ def slow_sim_tracker_truth(msgs: list[Any], _: int) -> Columns:
     }
 
 
+def slow_estimate(msgs: list[Any], s: int) -> Columns:
+    return {
+        "status": np.array([m.status for m in msgs], dtype=object),
+        "q": _fixed(msgs, "q", JOINT_AXES, float, "angles"),
+        "quat": _fixed(msgs, "quat", 4, float, "quaternion values"),
+        "std_rad": _scalars(msgs, "std_rad", float),
+        "sensors_used": _scalars(msgs, "sensors_used", np.uint32),
+        "sensor_flags": _fixed(msgs, "sensor_flags", s, np.uint32, "sensor flags"),
+        "reading_time_ns": _scalars(msgs, "reading_time_ns", np.int64),
+        "error_deg": _scalars(msgs, "error_deg", float),
+        "seq": _scalars(msgs, "seq", np.uint32),
+    }
+
+
 def slow_events(msgs: list[Any], _: int) -> Columns:
     return {
         "level": np.array([m.level for m in msgs], dtype=np.int32),
@@ -246,6 +260,10 @@ def _width_sim_truth(first: Any) -> int:
     return len(first.injected)
 
 
+def _width_estimate(first: Any) -> int:
+    return len(first.sensor_flags)
+
+
 def _constants_magnetic(first: Any | None) -> Columns:
     return {"sensor_id": np.array(first.sensor_id if first is not None else [], dtype=np.uint32)}
 
@@ -304,6 +322,7 @@ CODECS: dict[str, ChannelCodec] = {
         ChannelCodec("jointcalib.SimTruth", slow_sim_truth, fast_sim_truth, _width_sim_truth),
         ChannelCodec("jointcalib.SimTrackerTruth", slow_sim_tracker_truth, fast_sim_tracker_truth),
         ChannelCodec("foxglove.Log", slow_events),
+        ChannelCodec("jointcalib.JointEstimate", slow_estimate, width_of=_width_estimate),
     )
 }
 

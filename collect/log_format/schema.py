@@ -15,6 +15,7 @@ topic              schema                     content
 /events            foxglove.Log               notable events (clamped targets, gaps, …)
 /sim/truth         jointcalib.SimTruth        simulated rigs only: true angles per reading
 /sim/tracker_truth jointcalib.SimTrackerTruth simulated rigs only: truth per tracker poll
+/estimate/<joint>  jointcalib.JointEstimate   ``joint-calib estimate``: every published estimate
 ================== ========================== ============================================
 
 Times: every message has ``log_time`` = host receive time and ``publish_time`` = the source's own
@@ -48,6 +49,7 @@ TOPIC_JOINT_ORIENTATION = "/joint/orientation"
 TOPIC_EVENTS = "/events"
 TOPIC_SIM_TRUTH = "/sim/truth"
 TOPIC_SIM_TRACKER_TRUTH = "/sim/tracker_truth"
+TOPIC_ESTIMATE_PREFIX = "/estimate/"  # + joint name: one channel per joint a live session served
 
 FRAME_WORLD = "tracking_world"
 FRAME_BASE_TRACKER = "tracker_base"
@@ -155,6 +157,19 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
         ("relative_quat", "double", True),  # noise-free base→moving tracker orientation
         ("injected", "uint32", True),  # TRACKER_INJECT_* bits per tracker (base, moving)
     ],
+    # One estimate as `joint-calib estimate` published it. log_time = when it left the process,
+    # publish_time = its stamp (the reading's sample time on the source's clock).
+    "JointEstimate": [
+        ("status", "string", False),  # ESTIMATE_STATUSES; only "ok"/"degraded" carry angles
+        ("q", "double", True),  # joint angles (rad), rig convention; NaN when invalid
+        ("quat", "double", True),  # (x, y, z, w); NaN when invalid
+        ("std_rad", "double", False),  # the model's own uncertainty; NaN where it has none
+        ("sensors_used", "uint32", False),  # sensors that entered the model
+        ("sensor_flags", "uint32", True),  # per sensor: the live check's fault bits, 0 = usable
+        ("reading_time_ns", "int64", False),  # host receive time of the reading (0: none)
+        ("error_deg", "double", False),  # geodesic error against a live reference; NaN: none
+        ("seq", "uint32", False),  # per joint, counts every published estimate
+    ],
 }
 
 
@@ -185,6 +200,11 @@ TrackerState = _CLASSES["TrackerState"]
 JointOrientation = _CLASSES["JointOrientation"]
 SimTruth = _CLASSES["SimTruth"]
 SimTrackerTruth = _CLASSES["SimTrackerTruth"]
+JointEstimate = _CLASSES["JointEstimate"]
+ESTIMATE_STATUSES = ("ok", "degraded", "stale", "flagged")
+"""ok: every sensor usable; degraded: some flagged (the model's fault handling ran); stale: no
+reading for longer than the watchdog time; flagged: every sensor flagged for that long. The last
+two are invalid: no angles."""
 
 TOPIC_SCHEMAS: dict[str, type] = {
     TOPIC_MAGNETIC: MagneticReading,
@@ -198,7 +218,21 @@ TOPIC_SCHEMAS: dict[str, type] = {
     TOPIC_SIM_TRUTH: SimTruth,
     TOPIC_SIM_TRACKER_TRUTH: SimTrackerTruth,
 }
-CLASS_BY_SCHEMA: dict[str, type] = {cls.DESCRIPTOR.full_name: cls for cls in TOPIC_SCHEMAS.values()}
+CLASS_BY_SCHEMA: dict[str, type] = {
+    cls.DESCRIPTOR.full_name: cls for cls in (*TOPIC_SCHEMAS.values(), JointEstimate)
+}
+
+
+def estimate_topic(joint: str) -> str:
+    """The log channel of one joint's published estimates."""
+    return TOPIC_ESTIMATE_PREFIX + joint
+
+
+def topic_schema(topic: str) -> type | None:
+    """The message class joint-calib writes on ``topic`` (None for a topic not of ours)."""
+    if topic.startswith(TOPIC_ESTIMATE_PREFIX):
+        return JointEstimate
+    return TOPIC_SCHEMAS.get(topic)
 
 
 # ---- is a channel ours? ----------------------------------------------------------------------
@@ -271,7 +305,7 @@ def schema_problem(
     A channel on one of our topics must carry protobuf with our schema name, and every field its
     schema shares with ours (by number) must have our type, so the values decode as we mean them.
     """
-    cls = TOPIC_SCHEMAS.get(topic)
+    cls = topic_schema(topic)
     want = cls.DESCRIPTOR.full_name if cls is not None else schema_name
     if cls is None and schema_name not in CLASS_BY_SCHEMA:
         return None  # a channel we do not read: carried as times only

@@ -22,6 +22,7 @@ from joint_calib.errors import LogError
 
 from . import payloads
 from .batches import (
+    EstimateBatch,
     JointOrientationBatch,
     MagneticBatch,
     SimTrackerTruthBatch,
@@ -40,7 +41,6 @@ from .schema import (
     TOPIC_EVENTS,
     TOPIC_JOINT_ORIENTATION,
     TOPIC_MAGNETIC,
-    TOPIC_SCHEMAS,
     TOPIC_SIM_TRACKER_TRUTH,
     TOPIC_SIM_TRUTH,
     TOPIC_TARGET,
@@ -50,6 +50,9 @@ from .schema import (
     TOPIC_TRACKER_STATE,
     TRACKER_ROLES,
     TRACKING_RUNNING_OK,
+    JointEstimate,
+    estimate_topic,
+    topic_schema,
 )
 
 MAX_QUEUED = 50_000  # messages queued before they are encoded even without a flush (memory)
@@ -129,7 +132,7 @@ class LogWriter:
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            schema_id = register_schema(self._writer, TOPIC_SCHEMAS[topic])  # type: ignore[arg-type]
+            schema_id = register_schema(self._writer, topic_schema(topic))  # type: ignore[arg-type]
             cid = self._writer.register_channel(
                 topic=topic, message_encoding="protobuf", schema_id=schema_id
             )
@@ -199,6 +202,39 @@ class LogWriter:
 
     def write_sim_tracker_truth(self, b: SimTrackerTruthBatch) -> None:
         self._queue("sim_tracker_truth", b, (TOPIC_SIM_TRACKER_TRUTH,))
+
+    def write_estimates(self, joint: str, b: EstimateBatch) -> None:
+        """One joint's published estimates on ``/estimate/<joint>`` (a live session's few
+        messages per reading, serialised one by one as events are)."""
+        if len(b) == 0:
+            return
+        topic = estimate_topic(joint)
+        q, quat = np.asarray(b.q, float).tolist(), np.asarray(b.quat, float).tolist()
+        flags = np.asarray(b.sensor_flags, np.uint32).tolist()
+        std, err = np.asarray(b.std_rad, float).tolist(), np.asarray(b.error_deg, float).tolist()
+        used, seq = np.asarray(b.sensors_used).tolist(), np.asarray(b.seq).tolist()
+        recv = np.asarray(b.reading_time_ns, np.int64).tolist()
+        data = [
+            JointEstimate(
+                status=str(b.status[i]),
+                q=q[i],
+                quat=quat[i],
+                std_rad=std[i],
+                sensors_used=int(used[i]),
+                sensor_flags=flags[i],
+                reading_time_ns=recv[i],
+                error_deg=err[i],
+                seq=int(seq[i]) & 0xFFFFFFFF,
+            ).SerializeToString()
+            for i in range(len(b))
+        ]
+        rows = _Serialised(
+            np.asarray(b.log_time_ns, np.int64),
+            np.asarray(b.publish_time_ns, np.int64),
+            np.full(len(b), topic, dtype=object),
+            np.array(data, dtype=object),
+        )
+        self._queue("serialised", rows, (topic,))
 
     def write_event(
         self, t_ns: int, message: str, *, level: str = "INFO", name: str = "joint-calib"
@@ -289,6 +325,17 @@ class LogWriter:
         rows = payloads.sim_tracker_truth(b.true_time_ns, b.q, b.relative_quat, b.injected)
         self._add(TOPIC_SIM_TRACKER_TRUTH, b.log_time_ns, b.publish_time_ns, rows)
 
+    def _encode_serialised(self, b: _Serialised) -> None:
+        for topic in dict.fromkeys(b.topic.tolist()):
+            sel = np.flatnonzero(b.topic == topic)
+            data = [b.payloads[i] for i in sel.tolist()]
+            mat = np.zeros((len(data), max(len(d) for d in data)), dtype=np.uint8)
+            mask = np.zeros(mat.shape, dtype=bool)
+            for i, d in enumerate(data):
+                mat[i, : len(d)] = np.frombuffer(d, dtype=np.uint8)
+                mask[i, : len(d)] = True
+            self._add(topic, b.log_time_ns[sel], b.publish_time_ns[sel], Masked(mat, mask))
+
     def _encode_events(self, b: _Event) -> None:
         width = max(len(d) for d in b.payloads)
         mat = np.zeros((len(b.payloads), width), dtype=np.uint8)
@@ -326,6 +373,19 @@ class LogWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@dataclass
+class _Serialised:
+    """Messages already serialised, with their topic per row (a live session's estimates)."""
+
+    log_time_ns: np.ndarray
+    publish_time_ns: np.ndarray
+    topic: np.ndarray  # (N,) object
+    payloads: np.ndarray  # (N,) object: bytes
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
 
 
 @dataclass
