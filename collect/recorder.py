@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import getpass
+import inspect
 import json
 import math
 import platform
@@ -43,7 +44,11 @@ from .trajectory import make_trajectory
 Speed = Literal["realtime", "max"]
 
 MAX_SPEED_BLOCK_S = 1.0
-"""Block length in ``--speed max``: each device produces this much simulated time per step."""
+"""Block length in ``--speed max``: the window each simulated device reads at a time."""
+MAX_SPEED_STEP_WINDOWS = 10
+"""Windows per lock-step step in ``--speed max``: devices that can read several windows in one
+pass (the simulated ones) produce this many at once, the same samples as one window at a time, for
+a tenth of the per-call cost; the last step reads only the windows up to the end."""
 REALTIME_BLOCK_S = 0.02
 """Block length of simulated devices in real time (they pace themselves to the wall clock)."""
 
@@ -390,19 +395,31 @@ class Recorder:
         rate = self.rig.trajectory.target_rate_hz
         k = 0
         block_ns = int(self.block_s * 1e9)
+        sources = (devices.trackers, devices.magnetic)
+        step = MAX_SPEED_STEP_WINDOWS if all(_reads_windows(d) for d in sources) else 1
         t_block = self.start_ns
         while t_block < end_ns and not stop.event.is_set():
-            t_next = min(t_block + block_ns, end_ns)
-            # Devices always produce whole blocks, so command the whole block (the last one may
-            # overrun the end); what lies past the end is clipped before writing.
-            k_next = int(np.ceil((t_block + block_ns - self.start_ns) * rate / 1e9 - 1e-9))
+            windows = min(step, -(-(end_ns - t_block) // block_ns))  # none past the end
+            t_step = t_block + windows * block_ns
+            t_next = min(t_step, end_ns)
+            # Devices always produce whole windows, so command them whole (the last may overrun
+            # the end); what lies past the end is clipped before writing.
+            k_next = int(np.ceil((t_step - self.start_ns) * rate / 1e9 - 1e-9))
             targets = self._targets(trajectory, k, k_next)
             k = k_next
             sent = devices.robot.send(targets)
             if sent is not None:
                 self._write(writer, _clip(sent, end_ns))
-            # Devices read the block ending at t_next (the simulated clock advances as they "wait").
-            for item in (devices.trackers.read(), devices.magnetic.read()):
+            # Devices read the windows ending at t_step (the simulated clock advances as they
+            # "wait").
+            if step > 1:
+                items = (
+                    devices.trackers.read(windows=windows),
+                    devices.magnetic.read(windows=windows),
+                )
+            else:
+                items = (devices.trackers.read(), devices.magnetic.read())
+            for item in items:
                 self._write(writer, _clip(item, end_ns))
             for ev in self._events(devices):
                 self._write(writer, ev)
@@ -484,6 +501,14 @@ class Recorder:
             self._write(writer, _clip(q.get_nowait(), end_ns))
         if errors:
             raise errors[0]
+
+
+def _reads_windows(device: Any) -> bool:
+    """Whether a source's ``read`` takes ``windows`` (several windows in one pass)."""
+    try:
+        return "windows" in inspect.signature(device.read).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _clip(item: Any, end_ns: int | None) -> Any:

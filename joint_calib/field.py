@@ -10,14 +10,18 @@ magnet's pose is rotated about the origin: position ``R·p``, orientation ``R·R
 field is returned in each sensor's own (right-handed) frame, in mT — what the robot's firmware
 publishes after it has negated the TLE493D's z axis, so the simulator never negates anything.
 
-One magpylib call evaluates a whole block of orientations: every magnet gets a path of ``N``
-poses and the static sensors are broadcast along it.
+One call of magpylib's functional cuboid field evaluates a whole block of orientations: a row
+per magnet, orientation and sensor. It computes what ``magpylib.getB`` computes for the magnet
+objects on a path of ``N`` poses and the static sensors, operation for operation (the same
+quaternions, the same kernel, each magnet's field turned into each sensor's frame and then summed
+in magnet order), so the result is the same to the last bit, without the object interface's
+per-call checks and tiling, which cost more than the field itself at a block of 65 orientations.
 """
 
 from __future__ import annotations
 
-import magpylib as magpy
 import numpy as np
+from magpylib.func import cuboid_field
 from scipy.spatial.transform import Rotation
 
 from joint_calib.rig import Rig
@@ -31,22 +35,26 @@ class MagnetField:
         if rig.sim is None:
             raise ValueError("the rig has no [sim] table")
         self.euler = rig.joint.euler
-        self._mag_pos = np.array([m.position_m for m in rig.sim.magnets], dtype=float)
+        magnets, sensors = rig.sim.magnets, rig.sim.sensors
+        self._mag_pos = np.array([m.position_m for m in magnets], dtype=float)
         self._mag_rot = [
-            Rotation.from_euler("xyz", m.orientation_deg, degrees=True) for m in rig.sim.magnets
+            Rotation.from_euler("xyz", m.orientation_deg, degrees=True) for m in magnets
         ]
-        self._magnets = [
-            magpy.magnet.Cuboid(polarization=m.polarization_T, dimension=m.dimension_m)
-            for m in rig.sim.magnets
-        ]
-        self._sensors = [
-            magpy.Sensor(
-                position=s.position_m,
-                orientation=Rotation.from_euler("xyz", s.orientation_deg, degrees=True),
+        self._dimension = np.array([m.dimension_m for m in magnets], dtype=float)
+        self._polarization = np.array([m.polarization_T for m in magnets], dtype=float)
+        # as magpylib places a sensor: its position added to a zero pixel offset
+        self._sensor_pos = np.zeros(3) + np.array([s.position_m for s in sensors], dtype=float)
+        # the field is turned into a sensor's frame by the inverse of its orientation as magpylib
+        # stores it (from_quat of the given rotation's quaternion); an unrotated one is left be
+        self._sensor_inv: list[Rotation | None] = []
+        for sensor in sensors:
+            stored = Rotation.from_quat(
+                Rotation.from_euler("xyz", sensor.orientation_deg, degrees=True).as_quat()
             )
-            for s in rig.sim.sensors
-        ]
-        self.sensor_count = len(self._sensors)
+            unrotated = bool(np.all(stored.as_quat() == np.array([0, 0, 0, 1.0])))
+            self._sensor_inv.append(None if unrotated else stored.inv())
+        self.magnet_count = len(magnets)
+        self.sensor_count = len(sensors)
 
     def field_mT(self, q: np.ndarray) -> np.ndarray:
         """Field at the sensors for joint angles ``q`` ``(N, 3)`` rad → ``(N, S, 3)`` mT."""
@@ -55,14 +63,32 @@ class MagnetField:
 
     def field_rot_mT(self, joint: Rotation) -> np.ndarray:
         """Field for joint rotations (a :class:`Rotation` of length ``N``) → ``(N, S, 3)`` mT."""
-        n = len(joint) if not joint.single else 1
-        if n == 0:
-            return np.zeros((0, self.sensor_count, 3))
         if joint.single:
             joint = Rotation.concatenate([joint])
-        for magnet, pos, rot in zip(self._magnets, self._mag_pos, self._mag_rot, strict=True):
-            magnet.position = joint.apply(pos)
-            magnet.orientation = joint * rot
-        b = magpy.getB(self._magnets, self._sensors, sumup=True)
-        # getB squeezes length-1 axes; restore (N, S, 3)
-        return np.asarray(b, dtype=float).reshape(n, self.sensor_count, 3) * 1e3
+        n, m, s = len(joint), self.magnet_count, self.sensor_count
+        if n == 0:
+            return np.zeros((0, s, 3))
+        # each magnet turned about the ball centre: position R·p, orientation R·R_magnet
+        position = np.empty((m, n, 3))
+        quat = np.empty((m, n, 4))
+        for k in range(m):
+            position[k] = joint.apply(self._mag_pos[k])
+            quat[k] = (joint * self._mag_rot[k]).as_quat()
+        # rows: magnet, orientation, sensor (magpylib's order; each row is computed alone). The
+        # orientations go in as magpylib's setter stores them: from_quat of the composed quaternion.
+        b = cuboid_field(
+            "B",
+            observers=np.tile(self._sensor_pos, (m * n, 1)),
+            dimensions=np.repeat(self._dimension, n * s, axis=0),
+            polarizations=np.repeat(self._polarization, n * s, axis=0),
+            positions=np.repeat(position.reshape(-1, 3), s, axis=0),
+            orientations=Rotation.from_quat(np.repeat(quat.reshape(-1, 4), s, axis=0)),
+            squeeze=False,
+        ).reshape(m, n, s, 3)
+        for j, inv in enumerate(self._sensor_inv):  # into each sensor's frame, magnet by magnet
+            if inv is not None:
+                b[:, :, j] = inv.apply(b[:, :, j].reshape(-1, 3)).reshape(m, n, 3)
+        total = b[0].copy()
+        for k in range(1, m):  # summed in magnet order, as numpy's sum over the first axis does
+            total += b[k]
+        return total * 1e3

@@ -7,6 +7,10 @@ a :class:`~joint_calib.collect.devices.WallClock` a source paces itself to real 
 :class:`~joint_calib.collect.devices.SimClock` it returns at once. Samples are indexed from the
 session start and every random draw is addressed by sample index
 (:mod:`joint_calib.collect.sim.noise`), so the data do not depend on the block length.
+``read(windows=n)`` returns the next ``n`` windows in one vectorised pass, the very samples ``n``
+calls of ``read()`` return (``--speed max`` uses it: the per-call cost is paid once per ``n``);
+the few look-backs that start from a window's first sample (the hold of a frozen sensor, the
+decay of a tracker's jump after a loss) are still taken window by window.
 
 What a driver could see is flagged in the readings' ``status``; what was *done* is in the truth
 (``batch.truth``): a spike is invisible to a driver and so never flagged; a frozen sensor is
@@ -23,7 +27,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from joint_calib.rotations import canonical_quat
+from joint_calib.rotations import canonical_quat, euler_to_rotation
 from joint_calib.sensors import code_limit, error_code, quantise
 from joint_calib.sensors import variant as hall_variant
 
@@ -62,9 +66,20 @@ TEMPERATURE_PERIOD_S = 300.0  # the temperature wanders over minutes
 JUMP_FLAG_MIN_DEG = 0.01  # truth flags a jump while its residual offset is above the noise
 
 
-def _window_bounds(start_ns: int, k: int, block_ns: int) -> tuple[int, int]:
+def _window_bounds(start_ns: int, k: int, block_ns: int, windows: int = 1) -> tuple[int, int]:
     w0 = start_ns + k * block_ns
-    return w0, w0 + block_ns
+    return w0, w0 + windows * block_ns
+
+
+def _by_window(t_ns: np.ndarray, w0: int, window_ns: int | None) -> list[slice]:
+    """Slices of the sorted times ``t_ns`` (in ``[w0, …)``) that fall in consecutive windows of
+    ``window_ns`` from ``w0``: the samples one ``read()`` each would have returned."""
+    if window_ns is None or len(t_ns) == 0:
+        return [slice(0, len(t_ns))]
+    last = int((int(t_ns[-1]) - w0) // window_ns)
+    edges = np.searchsorted(t_ns, w0 + window_ns * np.arange(1, last + 1), side="left")
+    bounds = [0, *edges.tolist(), len(t_ns)]
+    return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
 
 
 class SimMagneticSource(MagneticSource):
@@ -198,16 +213,19 @@ class SimMagneticSource(MagneticSource):
             out, self._events = self._events, []
         return out
 
-    def read(self) -> MagneticBatch:
+    def read(self, windows: int = 1) -> MagneticBatch:
+        """The readings received in the next ``windows`` windows of ``block_s`` (waits until the
+        last one ends); the same as that many one-window reads."""
         start = self.world.ensure_started()
-        w0, w1 = _window_bounds(start, self._window, self.block_ns)
+        w0, w1 = _window_bounds(start, self._window, self.block_ns, windows)
         self.clock.sleep_until(w1)
-        self._window += 1
-        return self.readings_between(w0, w1)
+        self._window += windows
+        return self.readings_between(w0, w1, window_ns=self.block_ns)
 
-    def readings_between(self, w0: int, w1: int) -> MagneticBatch:
+    def readings_between(self, w0: int, w1: int, window_ns: int | None = None) -> MagneticBatch:
         """Every reading received in ``[w0, w1)`` (host ns), in order. Call with
-        consecutive windows."""
+        consecutive windows. With ``window_ns``: what consecutive calls for windows of that
+        length from ``w0`` return."""
         start = self.world.ensure_started()
         if self.via_bus:
             if self._bus is None:
@@ -219,7 +237,9 @@ class SimMagneticSource(MagneticSource):
                     self.period_ns,
                 )
             n, log_t = self._bus.between(w0, w1)
-            return self._readings(n, self.sample_time_ns(n), log_t)
+            return self._readings(
+                n, self.sample_time_ns(n), log_t, _by_window(log_t, w0, window_ns)
+            )
         base = start + self.world.magnetic_phase_ns + self.world.magnetic_transport_delay_ns
         n_lo = max(0, int(np.floor((w0 - base - self.period_ns) / self.period_ns)) - 1)
         n_hi = max(0, int(np.ceil((w1 - base) / self.period_ns)) + 1)
@@ -228,14 +248,16 @@ class SimMagneticSource(MagneticSource):
         t_phys = self.sample_time_ns(n)
         log_t = self._log_time_ns(n, d["jitter"], t_phys)
         sel = (log_t >= w0) & (log_t < w1)
-        return self._readings(n[sel], t_phys[sel], log_t[sel])
+        log_t = log_t[sel]
+        return self._readings(n[sel], t_phys[sel], log_t, _by_window(log_t, w0, window_ns))
 
     def _clean(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """Readings as the sensor converts them, before freezing / error values / drops."""
         d = self._draws.take(idx)
         t = self.sample_time_ns(idx)
         q = self.world.joint_angles(t)
-        b_true = self.world.field.field_mT(q)
+        rot = euler_to_rotation(q, self.world.euler)  # once for the field and the truth
+        b_true = self.world.field.field_rot_mT(rot)
         noisy = b_true + self.noise_mT * d["noise"]
         spike = d["spike_u"] < self.p_spike
         if spike.any():
@@ -252,6 +274,7 @@ class SimMagneticSource(MagneticSource):
         temp_rep = 25.0 + np.round((temp_true - 25.0) / TEMP_LSB_K) * TEMP_LSB_K
         return {
             "q": q,
+            "quat": canonical_quat(rot.as_quat()),
             "b_true": b_true,
             "raw": raw,
             "spike": spike,
@@ -326,11 +349,18 @@ class SimMagneticSource(MagneticSource):
         )
         return inside[idx - e0]
 
-    def _readings(self, idx: np.ndarray, t_phys: np.ndarray, log_t: np.ndarray) -> MagneticBatch:
+    def _readings(
+        self, idx: np.ndarray, t_phys: np.ndarray, log_t: np.ndarray, windows: list[slice]
+    ) -> MagneticBatch:
         s = self.sensor_count
         world = self.world
         pub = t_phys + world.magnetic_clock_offset_ns
-        frozen, held = self._frozen(idx)
+        if self.frozen_max_samples == 0 or len(windows) < 2:
+            frozen, held = self._frozen(idx)
+        else:  # the hold looks back from each window's first reading
+            parts = [self._frozen(idx[w]) for w in windows]
+            frozen = np.concatenate([p[0] for p in parts])
+            held = np.concatenate([p[1] for p in parts])
         need = np.unique(np.concatenate([idx, held[frozen]])) if frozen.any() else idx
         clean = self._clean(need)
         at = np.searchsorted(need, idx)
@@ -358,13 +388,12 @@ class SimMagneticSource(MagneticSource):
         injected[dead] |= INJECT_DEAD
         injected[dropped] |= INJECT_DROPPED
 
-        q = clean["q"][at]
         truth = SimTruthBatch(
             log_time_ns=log_t,
             publish_time_ns=pub,
             true_time_ns=t_phys,
-            q=q,
-            quat=world.joint_quat(q),
+            q=clean["q"][at],
+            quat=clean["quat"][at],
             injected=injected,
             field_true_mT=clean["b_true"][at].astype(np.float32),
             temperature_c=clean["temp_true"][at].astype(np.float32),
@@ -491,15 +520,18 @@ class SimTrackerSource(TrackerSource):
         jit = np.minimum(jitter * self.jitter_ns, 0.4 * self.period_ns).astype(np.int64)
         return start + np.round(np.asarray(m) * self.period_ns).astype(np.int64) + jit
 
-    def read(self) -> TrackerBatch:
+    def read(self, windows: int = 1) -> TrackerBatch:
+        """The polls in the next ``windows`` windows of ``block_s`` (waits until the last one
+        ends); the same as that many one-window reads."""
         start = self.world.ensure_started()
-        w0, w1 = _window_bounds(start, self._window, self.block_ns)
+        w0, w1 = _window_bounds(start, self._window, self.block_ns, windows)
         self.clock.sleep_until(w1)
-        self._window += 1
-        return self.polls_between(w0, w1)
+        self._window += windows
+        return self.polls_between(w0, w1, window_ns=self.block_ns)
 
-    def polls_between(self, w0: int, w1: int) -> TrackerBatch:
-        """Every poll in ``[w0, w1)`` (host ns). Call with consecutive windows."""
+    def polls_between(self, w0: int, w1: int, window_ns: int | None = None) -> TrackerBatch:
+        """Every poll in ``[w0, w1)`` (host ns). Call with consecutive windows. With
+        ``window_ns``: what consecutive calls for windows of that length from ``w0`` return."""
         start = self.world.ensure_started()
         m_lo = max(0, int(np.floor((w0 - start) / self.period_ns)) - 1)
         m_hi = max(0, int(np.ceil((w1 - start) / self.period_ns)) + 1)
@@ -507,7 +539,10 @@ class SimTrackerSource(TrackerSource):
         d = self._draws.range(m_lo, m_hi)
         poll = self.poll_time_ns(m, d["jitter"])
         sel = (poll >= w0) & (poll < w1)
-        return self._polls_at(poll[sel], {k: v[sel] for k, v in d.items()})
+        poll = poll[sel]
+        return self._polls_at(
+            poll, {k: v[sel] for k, v in d.items()}, _by_window(poll, w0, window_ns)
+        )
 
     def _loss(self, j: int, t_rel: np.ndarray) -> dict[str, np.ndarray]:
         """Dropout state of tracker ``j`` at poll times ``t_rel`` (s since start)."""
@@ -546,7 +581,9 @@ class SimTrackerSource(TrackerSource):
             ]
         return out
 
-    def _polls_at(self, poll: np.ndarray, d: dict[str, np.ndarray]) -> TrackerBatch:
+    def _polls_at(
+        self, poll: np.ndarray, d: dict[str, np.ndarray], windows: list[slice]
+    ) -> TrackerBatch:
         world, cfg = self.world, self.cfg
         n = len(poll)
         true_t = poll - world.tracker_latency_ns
@@ -573,7 +610,11 @@ class SimTrackerSource(TrackerSource):
         injected = np.zeros((n, 2), np.uint32)
         sigma = np.radians(cfg.orientation_noise_deg)
         for j, rot in enumerate((poses["base"], poses["moving"])):
-            loss = self._loss(j, t_rel)
+            if self.cfg.dropout_rate_hz <= 0 or len(windows) < 2:
+                loss = self._loss(j, t_rel)
+            else:  # the decay after a loss looks back from each window's first poll
+                parts = [self._loss(j, t_rel[w]) for w in windows]
+                loss = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
             noisy = (
                 Rotation.from_rotvec(loss["jump"])
                 * Rotation.from_rotvec(sigma * d["rot"][:, j])
