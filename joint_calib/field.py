@@ -25,7 +25,7 @@ from magpylib.func import cuboid_field
 from scipy.spatial.transform import Rotation
 
 from joint_calib.rig import Rig
-from joint_calib.rotations import euler_to_rotation
+from joint_calib.rotations import compose_quat, euler_to_rotation
 
 
 class MagnetField:
@@ -37,9 +37,9 @@ class MagnetField:
         self.euler = rig.joint.euler
         magnets, sensors = rig.sim.magnets, rig.sim.sensors
         self._mag_pos = np.array([m.position_m for m in magnets], dtype=float)
-        self._mag_rot = [
-            Rotation.from_euler("xyz", m.orientation_deg, degrees=True) for m in magnets
-        ]
+        self._mag_quat = np.array(
+            [Rotation.from_euler("xyz", m.orientation_deg, degrees=True).as_quat() for m in magnets]
+        )
         self._dimension = np.array([m.dimension_m for m in magnets], dtype=float)
         self._polarization = np.array([m.polarization_T for m in magnets], dtype=float)
         # as magpylib places a sensor: its position added to a zero pixel offset
@@ -69,11 +69,8 @@ class MagnetField:
         if n == 0:
             return np.zeros((0, s, 3))
         # each magnet turned about the ball centre: position R·p, orientation R·R_magnet
-        position = np.empty((m, n, 3))
-        quat = np.empty((m, n, 4))
-        for k in range(m):
-            position[k] = joint.apply(self._mag_pos[k])
-            quat[k] = (joint * self._mag_rot[k]).as_quat()
+        position = np.stack([joint.apply(p) for p in self._mag_pos])
+        quat = compose_quat(joint.as_quat()[None], self._mag_quat[:, None])  # (M, N, 4)
         # rows: magnet, orientation, sensor (magpylib's order; each row is computed alone). The
         # orientations go in as magpylib's setter stores them: from_quat of the composed quaternion.
         b = cuboid_field(

@@ -253,3 +253,33 @@ def geodesic_angle_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def wrap_angle(x: np.ndarray) -> np.ndarray:
     """Wrap angles (rad) to ``[-π, π)``: the difference of two Euler angles, taken the short way."""
     return (np.asarray(x, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def compose_quat(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Quaternions ``(..., 4)`` of ``p · q`` (apply ``q``, then ``p``): the Hamilton product,
+    normalised.
+
+    The same arithmetic, in the same order, as :class:`Rotation`'s ``*`` on rotations that hold
+    ``p`` and ``q``, so the result is the same to the last bit (the tests keep them equal), at a
+    fraction of its cost: scipy's composition takes about half a microsecond per rotation, which
+    the simulator, composing thousands of rotations per simulated second, cannot afford.
+    Broadcasts like numpy (one rotation with many).
+    """
+    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    px, py, pz, pw = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qx, qy, qz, qw = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
+    out[..., 0] = pw * qx + qw * px + (py * qz - pz * qy)
+    out[..., 1] = pw * qy + qw * py + (pz * qx - px * qz)
+    out[..., 2] = pw * qz + qw * pz + (px * qy - py * qx)
+    out[..., 3] = pw * qw - px * qx - py * qy - pz * qz
+    x, y, z, w = out[..., 0], out[..., 1], out[..., 2], out[..., 3]
+    out /= np.sqrt(x * x + y * y + z * z + w * w)[..., None]
+    return out
+
+
+def rotation_of_quat(quat: np.ndarray) -> Rotation:
+    """A :class:`Rotation` holding exactly the unit quaternions ``quat`` ``(N, 4)``, e.g. those of
+    :func:`compose_quat` (``Rotation.from_quat`` would normalise them once more, which can move the
+    last bit and so every result computed from them)."""
+    return Rotation(np.asarray(quat, dtype=float).reshape(-1, 4), normalize=False)

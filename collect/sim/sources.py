@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from joint_calib.rotations import canonical_quat, euler_to_rotation
+from joint_calib.rotations import canonical_quat, compose_quat, euler_to_rotation
 from joint_calib.sensors import code_limit, error_code, quantise
 from joint_calib.sensors import variant as hall_variant
 
@@ -615,12 +615,14 @@ class SimTrackerSource(TrackerSource):
             else:  # the decay after a loss looks back from each window's first poll
                 parts = [self._loss(j, t_rel[w]) for w in windows]
                 loss = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-            noisy = (
-                Rotation.from_rotvec(loss["jump"])
-                * Rotation.from_rotvec(sigma * d["rot"][:, j])
-                * rot
+            noisy = compose_quat(
+                compose_quat(
+                    Rotation.from_rotvec(loss["jump"]).as_quat(),
+                    Rotation.from_rotvec(sigma * d["rot"][:, j]).as_quat(),
+                ),
+                rot.as_quat(),
             )
-            quat[:, j] = canonical_quat(noisy.as_quat())
+            quat[:, j] = canonical_quat(noisy)
             valid[:, j] = ~loss["lost"]
             result[:, j] = loss["result"]
             injected[loss["lost"], j] |= TRACKER_INJECT_DROPOUT

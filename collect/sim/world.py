@@ -37,7 +37,13 @@ from scipy.spatial.transform import Rotation
 
 from joint_calib.field import MagnetField
 from joint_calib.rig import Rig
-from joint_calib.rotations import canonical_quat, euler_to_quat, euler_to_rotation
+from joint_calib.rotations import (
+    canonical_quat,
+    compose_quat,
+    euler_to_quat,
+    euler_to_rotation,
+    rotation_of_quat,
+)
 from joint_calib.sensors import error_value_mT
 
 from ..devices import Clock
@@ -238,6 +244,9 @@ class SimWorld:
         self.base_position0 = np.array(
             [rng.uniform(-0.5, 0.5), rng.uniform(1.1, 1.5), rng.uniform(-0.5, 0.5)]
         )
+        self._mount_base_q = self.mount_base.as_quat()
+        self._mount_moving_q = self.mount_moving.as_quat()
+        self._base_rotation0_q = self.base_rotation0.as_quat()
         self.joint_in_base_tracker_m = _unit(rng) * rng.uniform(0.12, 0.25)
         self.moving_tracker_in_ball_m = _unit(rng) * rng.uniform(0.15, 0.30)
 
@@ -403,9 +412,14 @@ class SimWorld:
         q = self.joint_angles(t)
         t_rel = (t - self.start_ns) * 1e-9
         rq = euler_to_rotation(q, self.euler)
-        base = Rotation.from_rotvec(self.sway_rotation(t_rel)) * self.base_rotation0
-        relative = self.mount_base * rq * self.mount_moving
-        moving = base * relative
+        # compositions on quaternions (bit for bit Rotation's *, without its cost per call)
+        base_q = compose_quat(
+            Rotation.from_rotvec(self.sway_rotation(t_rel)).as_quat(), self._base_rotation0_q
+        )
+        relative_q = compose_quat(
+            compose_quat(self._mount_base_q, rq.as_quat()), self._mount_moving_q
+        )
+        base = rotation_of_quat(base_q)
         p_base = self.base_position0 + self.sway_position(t_rel)
         arm = self.joint_in_base_tracker_m + self.mount_base.apply(
             rq.apply(self.moving_tracker_in_ball_m)
@@ -414,8 +428,8 @@ class SimWorld:
         return {
             "q": q,
             "base": base,
-            "moving": moving,
-            "relative": relative,
+            "moving": rotation_of_quat(compose_quat(base_q, relative_q)),
+            "relative": rotation_of_quat(relative_q),
             "position_m": np.stack([p_base, p_moving], axis=1),
         }
 
