@@ -9,7 +9,7 @@ the recorder asks for 20 ms or 1 s blocks, and the sources can run in any thread
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,30 +54,45 @@ class IndexedDraws:
             self._cache.move_to_end(c)
         return got
 
-    def take(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        """Draws for arbitrary sample indices ``idx`` (any order, repeats allowed)."""
+    def take(self, idx: np.ndarray, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """Draws for arbitrary sample indices ``idx`` (any order, repeats allowed); only
+        ``keys`` if given."""
         idx = np.asarray(idx, dtype=np.int64)
         if np.any(idx < 0):
             raise ValueError("sample indices must be >= 0")
+        n = len(idx)
+        if n and int(idx[-1]) - int(idx[0]) == n - 1 and bool(np.all(idx[1:] > idx[:-1])):
+            return self.range(int(idx[0]), int(idx[-1]) + 1, keys)  # consecutive: slices
         chunks = idx // self.chunk
         out: dict[str, np.ndarray] | None = None
         for c in np.unique(chunks):
             data = self._chunk(int(c))
+            names = list(data) if keys is None else list(keys)
             sel = chunks == c
             local = idx[sel] - c * self.chunk
             if out is None:
-                out = {
-                    k: np.empty((len(idx),) + v.shape[1:], dtype=v.dtype) for k, v in data.items()
-                }
-            for k, v in data.items():
-                out[k][sel] = v[local]
+                out = {k: np.empty((n,) + data[k].shape[1:], dtype=data[k].dtype) for k in names}
+            for k in names:
+                out[k][sel] = data[k][local]
         if out is None:  # empty request: shapes from a probe chunk
-            data = self._chunk(0)
-            out = {k: v[:0].copy() for k, v in data.items()}
+            return self.range(0, 0, keys)
         return out
 
-    def range(self, n0: int, n1: int) -> dict[str, np.ndarray]:
-        return self.take(np.arange(max(n0, 0), max(n1, 0), dtype=np.int64))
+    def range(self, n0: int, n1: int, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """Draws for samples ``n0 … n1 − 1`` (copies of the chunks' slices); only ``keys`` if
+        given."""
+        n0, n1 = max(n0, 0), max(n1, 0)
+        if n1 <= n0:
+            data = self._chunk(0)
+            return {k: data[k][:0].copy() for k in (data if keys is None else keys)}
+        parts = []
+        for c in range(n0 // self.chunk, (n1 - 1) // self.chunk + 1):
+            data = self._chunk(c)
+            a, b = max(n0 - c * self.chunk, 0), min(n1 - c * self.chunk, self.chunk)
+            parts.append({k: data[k][a:b] for k in (data if keys is None else keys)})
+        if len(parts) == 1:
+            return {k: v.copy() for k, v in parts[0].items()}
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 @dataclass

@@ -244,7 +244,7 @@ class SimMagneticSource(MagneticSource):
         n_lo = max(0, int(np.floor((w0 - base - self.period_ns) / self.period_ns)) - 1)
         n_hi = max(0, int(np.ceil((w1 - base) / self.period_ns)) + 1)
         n = np.arange(n_lo, n_hi, dtype=np.int64)
-        d = self._draws.range(n_lo, n_hi)
+        d = self._draws.range(n_lo, n_hi, ("jitter",))
         t_phys = self.sample_time_ns(n)
         log_t = self._log_time_ns(n, d["jitter"], t_phys)
         sel = (log_t >= w0) & (log_t < w1)
@@ -253,7 +253,7 @@ class SimMagneticSource(MagneticSource):
 
     def _clean(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """Readings as the sensor converts them, before freezing / error values / drops."""
-        d = self._draws.take(idx)
+        d = self._draws.take(idx, ("noise", "spike_u", "spike_dir", "spike_scale"))
         t = self.sample_time_ns(idx)
         q = self.world.joint_angles(t)
         rot = euler_to_rotation(q, self.world.euler)  # once for the field and the truth
@@ -296,7 +296,7 @@ class SimMagneticSource(MagneticSource):
         look = 2 * max_samples + 1
         e0 = max(0, int(idx[0]) - look)
         e1 = int(idx[-1]) + 1
-        d = self._draws.range(e0, e1)
+        d = self._draws.range(e0, e1, (u, length))
         m = e1 - e0
         starts = d[u] < p
         lengths = np.maximum(
@@ -373,7 +373,7 @@ class SimMagneticSource(MagneticSource):
             raw[fr, fs] = clean["raw"][h_at[fr, fs], fs]
             temp_rep[fr, fs] = clean["temp_rep"][h_at[fr, fs], fs]
             counter[fr, fs] = self.counter_start[fs] + held[fr, fs]
-        d = self._draws.take(idx)
+        d = self._draws.take(idx, ("drop_u",))
         error = self._error_runs(idx) & ~frozen
         raw[error] = self.error_code
         dead = np.broadcast_to(self.dead[None, :], raw.shape[:2])

@@ -128,7 +128,13 @@ class RobotResponse:
                 u_prev = cmd
                 continue
             dt = (t - t_prev) * 1e-9
-            x = [_advance(x_prev[j], u_prev[j], dt, tau, r, lim) for j in range(3)]
+            x0, x1, x2 = x_prev
+            u0, u1, u2 = u_prev
+            x = [
+                _advance(x0, u0, dt, tau, r, lim),
+                _advance(x1, u1, dt, tau, r, lim),
+                _advance(x2, u2, dt, tau, r, lim),
+            ]
             starts.append(t)
             xs.append(x)
             us.append(cmd)
