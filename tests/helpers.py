@@ -55,3 +55,39 @@ def cli(capsys: pytest.CaptureFixture[str], *args: object) -> CliResult:
         main([str(a) for a in args])
     out, err = capsys.readouterr()
     return CliResult(int(exit_.value.code or 0), out, err)
+
+
+def assert_same_session_data(a: Path, b: Path, hint: str = "") -> None:
+    """Two logs of the same rig and seed hold the same data, bit for bit: every stream, every
+    column, times counted from each session's start (a session starts at the wall clock)."""
+    import json
+
+    import numpy as np
+
+    from joint_calib.collect.log_format import read_log
+
+    la, lb = read_log(a), read_log(b)
+    t0a, t0b = (int(x.metadata["session"]["start_time_ns"]) for x in (la, lb))
+    assert {t: len(s) for t, s in la.streams.items()} == {
+        t: len(s) for t, s in lb.streams.items()
+    }, hint
+    for topic, sa in la.streams.items():
+        sb = lb.streams[topic]
+        np.testing.assert_array_equal(sa.log_time_ns - t0a, sb.log_time_ns - t0b, f"{topic} {hint}")
+        np.testing.assert_array_equal(
+            sa.publish_time_ns - t0a, sb.publish_time_ns - t0b, f"{topic} {hint}"
+        )
+        assert set(sa.columns) == set(sb.columns), topic
+        for key, x in sa.columns.items():
+            y = sb.columns[key]
+            if key.endswith("time_ns"):
+                x, y = x - t0a, y - t0b
+            if x.dtype == object:
+                assert list(x) == list(y), f"{topic} {key} {hint}"
+            else:
+                np.testing.assert_array_equal(x, y, f"{topic} {key} {hint}")
+    truth_a, truth_b = (
+        {k: v for k, v in json.loads(x.metadata["sim_truth"]["json"]).items() if k != "start_ns"}
+        for x in (la, lb)
+    )
+    assert truth_a == truth_b, hint

@@ -35,7 +35,7 @@ from joint_calib.collect.log_format import (
     read_log,
 )
 from joint_calib.rig import load_rig
-from tests.helpers import RECORDINGS, cli, run_cli
+from tests.helpers import RECORDINGS, assert_same_session_data, cli, run_cli
 
 
 def test_every_channel_at_its_configured_rate(sim_log: Path) -> None:
@@ -409,10 +409,11 @@ def test_truncated_recording_is_a_prefix_of_its_session(tmp_path: Path) -> None:
     assert summary["recovered"]["messages"] == sum(len(s) for s in cut.streams.values())
 
 
-@pytest.mark.parametrize("name", ["clean.mcap", "faulty.mcap"])
+@pytest.mark.parametrize("name", ["clean.mcap", "faulty.mcap", "legacy.mcap"])
 def test_recordings_are_what_the_current_code_makes(tmp_path: Path, name: str) -> None:
-    """Deterministic from their seeds: regenerating gives the committed data (else rerun
-    `python recordings/make_recordings.py` after changing the simulator)."""
+    """Deterministic from their seeds, to the last bit: regenerating gives the committed data,
+    every column of every stream (else rerun `python recordings/make_recordings.py` after
+    changing the simulator). So a change made for speed alone cannot change the data."""
     import importlib.util
 
     from joint_calib.collect.recorder import record
@@ -432,26 +433,42 @@ def test_recordings_are_what_the_current_code_makes(tmp_path: Path, name: str) -
         speed="max",
         rig_path=rig_path,
     )
-    old, fresh = read_log(RECORDINGS / name), read_log(fresh_path)
-    t0_old, t0_fresh = (int(x.metadata["session"]["start_time_ns"]) for x in (old, fresh))
     hint = f"recordings/{name} is stale: run python recordings/make_recordings.py"
-    assert {t: len(s) for t, s in old.streams.items()} == {
-        t: len(s) for t, s in fresh.streams.items()
-    }, hint
-    a, b = old.stream(TOPIC_MAGNETIC), fresh.stream(TOPIC_MAGNETIC)
-    np.testing.assert_allclose(
-        a.publish_time_ns - t0_old, b.publish_time_ns - t0_fresh, atol=1e3, err_msg=hint
-    )
-    np.testing.assert_array_equal(a["status"], b["status"], err_msg=hint)
-    lsb = load_rig(rig_path).magnetic.lsb_mT
-    np.testing.assert_allclose(
-        a["field_mT"], b["field_mT"], atol=lsb + 1e-4, err_msg=hint
-    )  # a rounding tie at most
-    rel_a, rel_b = (
-        old.stream(TOPIC_TRACKER_RELATIVE)["quat"],
-        fresh.stream(TOPIC_TRACKER_RELATIVE)["quat"],
-    )
-    np.testing.assert_allclose(np.abs(np.sum(rel_a * rel_b, axis=1)), 1.0, atol=1e-9, err_msg=hint)
+    assert_same_session_data(RECORDINGS / name, fresh_path, hint)
+
+
+def test_max_speed_steps_of_several_windows_write_the_same_log(tmp_path: Path, monkeypatch) -> None:
+    """`--speed max` reads ten device windows per step: the log is the one that a window at a
+    time writes, on rigs whose faults look back from a window's start (long chains of frozen
+    readings, tracker losses with decaying jumps), with the bus delivery, and at rates so low
+    that a window holds a single sample, for a length that is no multiple of the step."""
+    from joint_calib.collect import recorder
+    from joint_calib.rig import resolve_rig_path, rig_from_dict
+
+    legacy = resolve_rig_path("sim-roboy-legacy")
+    faults = {"spike_rate_hz": 2.0, "frozen_rate_hz": 1.5, "error_value_rate_hz": 1.0}
+    for base, seed, rates in ((None, 21, None), (legacy, 22, None), (None, 23, (1.5, 1.2))):
+        d = load_rig(base).to_dict()
+        d["sim"]["trackers"].update({"dropout_rate_hz": 0.5, "jump_deg": 3.0})
+        if rates:
+            d["magnetic"]["rate_hz"], d["trackers"]["rate_hz"] = rates
+        else:
+            d["sim"]["magnetic"]["faults"].update(faults, drop_probability=0.05)
+        rig = rig_from_dict(d)
+        logs = []
+        for step in (1, recorder.MAX_SPEED_STEP_WINDOWS):
+            monkeypatch.setattr(recorder, "MAX_SPEED_STEP_WINDOWS", step)
+            logs.append(tmp_path / f"{seed}-{step}.mcap")
+            recorder.record(rig, logs[-1], duration_s=23.7 if not rates else 41.3, seed=seed,
+                            speed="max")  # fmt: skip
+        log = read_log(logs[0])
+        tracker = log.stream(TOPIC_SIM_TRACKER_TRUTH)["injected"]
+        assert (tracker & TRACKER_INJECT_DROPOUT).any(), seed
+        if not rates:
+            injected = log.stream(TOPIC_SIM_TRUTH)["injected"]
+            assert (injected & INJECT_FROZEN).any() and (injected & INJECT_DROPPED).any()
+            assert (tracker & TRACKER_INJECT_JUMP).any()
+        assert_same_session_data(*logs, hint=f"rig {base or 'default'}, rates {rates}")
 
 
 def test_rig_attachment_agrees_with_the_rig_that_ran(tmp_path: Path) -> None:

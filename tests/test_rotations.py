@@ -213,3 +213,37 @@ def test_a_batch_of_degenerate_outputs_is_a_batch_of_rotations_in_float32_torch(
     torch.testing.assert_close(m.transpose(-1, -2) @ m, eye, atol=1e-5, rtol=0)
     rt.chordal_loss(m, eye).sum().backward()
     assert torch.isfinite(six.grad).all()  # a degenerate row never poisons the optimiser
+
+
+quat_batches = (
+    st.integers(1, 40)
+    .flatmap(
+        lambda n: arrays(np.float64, (n, 4), elements=st.floats(-10, 10, allow_nan=False, width=64))
+    )
+    .filter(lambda q: (np.linalg.norm(q, axis=1) > 1e-3).all())
+)
+
+
+@settings(max_examples=80, deadline=None)
+@given(quat_batches, quat_batches, quats)
+def test_compose_quat_is_scipys_composition_to_the_last_bit(p, q, single):
+    """The simulator's data depend on it: same arithmetic, same order, same bits."""
+    n = min(len(p), len(q))
+    a, b, s = Rotation.from_quat(p[:n]), Rotation.from_quat(q[:n]), Rotation.from_quat(single)
+    for x, y in ((a, b), (a, s), (s, a), (s, s)):
+        got = rot.compose_quat(x.as_quat(), y.as_quat())
+        np.testing.assert_array_equal(got, (x * y).as_quat())
+    # one rotation against many along a leading axis, as the field composes each magnet
+    got = rot.compose_quat(a.as_quat()[None], np.stack([s.as_quat(), s.inv().as_quat()])[:, None])
+    np.testing.assert_array_equal(got[0], (a * s).as_quat())
+    np.testing.assert_array_equal(got[1], (a * s.inv()).as_quat())
+
+
+@settings(max_examples=40, deadline=None)
+@given(quat_batches)
+def test_rotation_of_quat_keeps_the_quaternions_bit_for_bit(p):
+    unit = rot.compose_quat(Rotation.from_quat(p).as_quat(), np.array([0.0, 0.0, 0.0, 1.0]))
+    held = rot.rotation_of_quat(unit)
+    np.testing.assert_array_equal(held.as_quat(), unit)
+    v = np.array([0.3, -1.2, 2.0])
+    np.testing.assert_allclose(held.apply(v), Rotation.from_quat(unit).apply(v), atol=1e-12)

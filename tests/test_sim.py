@@ -10,6 +10,8 @@ import time
 import magpylib as magpy
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from joint_calib.collect.devices import SimClock, WallClock
@@ -479,3 +481,53 @@ def test_sim_truth_metadata_is_json_and_complete(faulty):
     assert meta["seed"] == 5
     assert meta["magnetic"]["faults"]["spike_rate_hz"] == FAULTS["spike_rate_hz"]
     assert meta["robot"]["lag_s"] == load_rig().sim.robot.lag_s
+
+
+def _object_interface_field_mT(rig, joint: Rotation) -> np.ndarray:
+    """magpylib's object interface: the magnets on a path of the joint's poses, the sensors
+    static, summed over the magnets (what the simulator computed before its faster call)."""
+    sim = rig.sim
+    magnets = [
+        magpy.magnet.Cuboid(polarization=m.polarization_T, dimension=m.dimension_m)
+        for m in sim.magnets
+    ]
+    sensors = [
+        magpy.Sensor(
+            position=s.position_m,
+            orientation=Rotation.from_euler("xyz", s.orientation_deg, degrees=True),
+        )
+        for s in sim.sensors
+    ]
+    for cube, m in zip(magnets, sim.magnets, strict=True):
+        cube.position = joint.apply(np.array(m.position_m, dtype=float))
+        cube.orientation = joint * Rotation.from_euler("xyz", m.orientation_deg, degrees=True)
+    b = magpy.getB(magnets, sensors, sumup=True)
+    return np.asarray(b, dtype=float).reshape(len(joint), len(sensors), 3) * 1e3
+
+
+def _variant_rigs():
+    """The default rig, one with a single magnet and an unrotated sensor, and the legacy rig."""
+    from joint_calib.rig import resolve_rig_path
+
+    d = load_rig().to_dict()
+    d["sim"]["magnets"] = d["sim"]["magnets"][:1]
+    d["sim"]["sensors"][0]["orientation_deg"] = [0.0, 0.0, 0.0]
+    return [load_rig(), rig_from_dict(d), load_rig(resolve_rig_path("sim-roboy-legacy"))]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 200), st.integers(0, 2**32 - 1))
+def test_field_is_magpylibs_object_interface_to_the_last_bit(n, seed):
+    """One functional call per block computes what the object interface computes, bit for bit,
+    for any block length, one orientation included (the logged data must not change with how
+    they are computed)."""
+    from joint_calib.collect.sim import MagnetField
+
+    joint = Rotation.from_euler("xyz", np.random.default_rng(seed).uniform(-3, 3, (n, 3)))
+    for rig in _variant_rigs():
+        got = MagnetField(rig).field_rot_mT(joint)
+        np.testing.assert_array_equal(got, _object_interface_field_mT(rig, joint))
+        one = joint[:1]
+        np.testing.assert_array_equal(
+            MagnetField(rig).field_rot_mT(one), _object_interface_field_mT(rig, one)
+        )

@@ -82,6 +82,21 @@ def _by_window(t_ns: np.ndarray, w0: int, window_ns: int | None) -> list[slice]:
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
 
 
+def _lone_sample(windows: list[slice]) -> bool:
+    """Does one of several windows hold a single sample? scipy turns a lone vector differently
+    from one in a batch (in the last bit), so such windows are computed one by one."""
+    return len(windows) > 1 and min(w.stop - w.start for w in windows) < 2
+
+
+def _each_window(compute: Any, windows: list[slice], *arrays: np.ndarray) -> Any:
+    """``compute(*rows, windows=[all rows])`` for each window's rows, concatenated along time."""
+    from . import concat_batches
+
+    return concat_batches(
+        [compute(*(a[w] for a in arrays), windows=[slice(0, w.stop - w.start)]) for w in windows]
+    )
+
+
 class SimMagneticSource(MagneticSource):
     """All Hall sensors of the joint (the rig's part and readout mode behind the robot's firmware).
 
@@ -237,9 +252,18 @@ class SimMagneticSource(MagneticSource):
                     self.period_ns,
                 )
             n, log_t = self._bus.between(w0, w1)
-            return self._readings(
-                n, self.sample_time_ns(n), log_t, _by_window(log_t, w0, window_ns)
-            )
+            t_phys = self.sample_time_ns(n)
+        else:
+            n, t_phys, log_t = self._received(w0, w1)
+        windows = _by_window(log_t, w0, window_ns)
+        if _lone_sample(windows):
+            return _each_window(self._readings, windows, n, t_phys, log_t)
+        return self._readings(n, t_phys, log_t, windows)
+
+    def _received(self, w0: int, w1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Conversions delivered directly: index, physical time, host receive time in
+        ``[w0, w1)``."""
+        start = self.world.ensure_started()
         base = start + self.world.magnetic_phase_ns + self.world.magnetic_transport_delay_ns
         n_lo = max(0, int(np.floor((w0 - base - self.period_ns) / self.period_ns)) - 1)
         n_hi = max(0, int(np.ceil((w1 - base) / self.period_ns)) + 1)
@@ -248,8 +272,7 @@ class SimMagneticSource(MagneticSource):
         t_phys = self.sample_time_ns(n)
         log_t = self._log_time_ns(n, d["jitter"], t_phys)
         sel = (log_t >= w0) & (log_t < w1)
-        log_t = log_t[sel]
-        return self._readings(n[sel], t_phys[sel], log_t, _by_window(log_t, w0, window_ns))
+        return n[sel], t_phys[sel], log_t[sel]
 
     def _clean(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """Readings as the sensor converts them, before freezing / error values / drops."""
@@ -540,9 +563,17 @@ class SimTrackerSource(TrackerSource):
         poll = self.poll_time_ns(m, d["jitter"])
         sel = (poll >= w0) & (poll < w1)
         poll = poll[sel]
-        return self._polls_at(
-            poll, {k: v[sel] for k, v in d.items()}, _by_window(poll, w0, window_ns)
-        )
+        d = {k: v[sel] for k, v in d.items()}
+        windows = _by_window(poll, w0, window_ns)
+        if _lone_sample(windows):
+            keys = list(d)
+            return _each_window(
+                lambda p, *v, windows: self._polls_at(p, dict(zip(keys, v, strict=True)), windows),
+                windows,
+                poll,
+                *(d[k] for k in keys),
+            )
+        return self._polls_at(poll, d, windows)
 
     def _loss(self, j: int, t_rel: np.ndarray) -> dict[str, np.ndarray]:
         """Dropout state of tracker ``j`` at poll times ``t_rel`` (s since start)."""
