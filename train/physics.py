@@ -1,0 +1,547 @@
+"""The physics estimator: fit the joint's geometry to data, then invert the field per reading.
+
+No neural network. Two steps:
+
+1. **Geometry fit** (:func:`fit_geometry`). Starting from the rig's nominal layout, a robust
+   nonlinear least-squares fit (``scipy.optimize.least_squares``, trust-region reflective, soft-L1
+   loss) to the train split's readings at their ground-truth orientations adjusts every magnet's
+   position, orientation and polarisation and every sensor's position, small rotation, per-axis
+   gain and offset. The Jacobian is analytic in the field and its spatial gradient
+   (:mod:`joint_calib.field`), vectorised over readings, magnets and sensors. Each parameter has a
+   Gaussian prior at its nominal value with a manufacturing tolerance (:data:`PRIOR_SIGMA`), so a
+   few seconds of data give a well-posed fit and parameters the data cannot see stay nominal.
+2. **Per-reading inversion** (:class:`PhysicsEstimator`). Each reading's orientation is the
+   maximum-likelihood fit of the fitted field model to its usable sensors: Levenberg–Marquardt on
+   the rotation (body-frame updates ``R·exp([δ]×)``), with Huber weights so that one spiking
+   sensor cannot drag the estimate, and the covariance ``(Jᵀ Σ⁻¹ J)⁻¹`` from the Jacobian at the
+   solution. Offline, all readings are solved at once, each started from the nearest pose (in the
+   whitened field) of a table that covers the limits and a margin beyond them; streaming, each
+   reading starts from the previous estimate and falls back to the table when that fit is poor.
+
+The robot's own code searched a field pre-sampled on a sphere with the nominal geometry; this one
+fits the geometry and inverts the analytic field, so it extrapolates beyond the poses it was fitted
+on as far as the geometry is right.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from joint_calib.field import (
+    Geometry,
+    MagnetTerms,
+    field_jacobian,
+    field_mT,
+    magnet_terms,
+    sensor_frame,
+    skew,
+    socket_field_mT,
+)
+from joint_calib.rig import Rig
+from joint_calib.rotations import euler_to_matrix
+
+# Prior std of each parameter about its nominal value: tolerances of a hand-assembled joint (a
+# printed ball and socket, glued magnets, a soldered PCB). NdFeB N45 grades span about ±3 % in
+# remanence; the Hall sensors' sensitivity tolerance is of the same order (TLE493D-W2B6 data
+# sheet); offsets of a few LSB.
+PRIOR_SIGMA: dict[str, float] = {
+    "magnet_position_m": 1e-3,
+    "magnet_rotation_rad": math.radians(3.0),
+    "magnet_strength": 0.05,
+    "sensor_position_m": 1e-3,
+    "sensor_rotation_rad": math.radians(3.0),
+    "sensor_gain": 0.05,
+    "sensor_offset_mT": 1.0,
+}
+
+HUBER_K = 3.0
+"""Residuals beyond this many σ get Huber weights in the per-reading fit (a spike on one sensor
+is then down-weighted instead of dragging the estimate). At 3σ the loss in efficiency on Gaussian
+noise is well under 1 %."""
+
+TABLE_MARGIN_RAD = 0.35
+TABLE_STEP_RAD = 0.08
+"""The start table covers the limits' bounding box widened by 20° on each side, on a 4.6° grid:
+the nearest table pose lies within the Gauss–Newton basin, inside the limits and beyond."""
+
+LM_ITERATIONS = 12
+STEP_TOL_RAD = 1e-9
+RESTART_CHI2 = 25.0
+"""Streaming: a warm-started fit whose χ² per usable axis exceeds this restarts from the table
+(after a jump, a reset, or a first reading)."""
+
+
+# ---- the geometry's parameters --------------------------------------------------------------
+
+
+def _right_jacobian(w: np.ndarray) -> np.ndarray:
+    """SO(3) right Jacobian ``(…, 3, 3)``: ``exp(w + dw) ≈ exp(w) exp(J_r(w) dw)``."""
+    w = np.asarray(w, dtype=float)
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = skew(w)
+    small = th < 1e-8
+    th_s = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1 - np.cos(th_s)) / th_s**2)
+    b = np.where(small, 1.0 / 6.0, (th_s - np.sin(th_s)) / th_s**3)
+    return np.eye(3) - a * k + b * (k @ k)
+
+
+def _expm(w: np.ndarray) -> np.ndarray:
+    w = np.asarray(w, dtype=float)
+    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape[:-1] + (3, 3))
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each parameter sits in the fit vector ``θ`` (each scaled by its prior std)."""
+
+    magnets: int
+    sensors: int
+
+    @property
+    def size(self) -> int:
+        return 7 * self.magnets + 12 * self.sensors
+
+    def split(self, theta: np.ndarray) -> dict[str, np.ndarray]:
+        m, s = self.magnets, self.sensors
+        t = np.asarray(theta, dtype=float)
+        i = 0
+        out = {}
+        for name, shape in (
+            ("magnet_position_m", (m, 3)),
+            ("magnet_rotation_rad", (m, 3)),
+            ("magnet_strength", (m,)),
+            ("sensor_position_m", (s, 3)),
+            ("sensor_rotation_rad", (s, 3)),
+            ("sensor_gain", (s, 3)),
+            ("sensor_offset_mT", (s, 3)),
+        ):
+            n = int(np.prod(shape))
+            out[name] = t[i : i + n].reshape(shape) * PRIOR_SIGMA[name]
+            i += n
+        return out
+
+    def apply(self, nominal: Geometry, theta: np.ndarray) -> Geometry:
+        d = self.split(theta)
+        return nominal.replace(
+            magnet_position_m=nominal.magnet_position_m + d["magnet_position_m"],
+            magnet_rotation=nominal.magnet_rotation @ _expm(d["magnet_rotation_rad"]),
+            magnet_polarization_T=nominal.magnet_polarization_T
+            * (1.0 + d["magnet_strength"])[:, None],
+            sensor_position_m=nominal.sensor_position_m + d["sensor_position_m"],
+            sensor_rotation=nominal.sensor_rotation @ _expm(d["sensor_rotation_rad"]),
+            sensor_gain=nominal.sensor_gain * (1.0 + d["sensor_gain"]),
+            sensor_offset_mT=nominal.sensor_offset_mT + d["sensor_offset_mT"],
+        )
+
+
+def parameter_jacobian(
+    geom: Geometry,
+    rotation: np.ndarray,
+    terms: MagnetTerms,
+    layout: Layout,
+    theta: np.ndarray,
+    strength: np.ndarray,
+) -> np.ndarray:
+    """``d reading / d θ`` ``(N, S, 3, P)`` at ``geom`` (= ``layout.apply(nominal, θ)``).
+
+    ``strength`` ``(M,)`` is ``1 + κ`` (the current polarisation over the nominal one). Closed
+    forms per reading ``n``, magnet ``m``, sensor ``s``, with ``P_s = diag(g) R_sᵀ R`` and the
+    magnet-frame field ``b`` and gradient ``G``: magnet position ``−P_s R_m G R_mᵀ``; magnet turn
+    ``P_s R_m (−[b]× + G [u]×)``; strength ``P_s R_m b / (1+κ)``; sensor position
+    ``P_s Σ_m R_m G R_mᵀ Rᵀ``; sensor turn ``diag(g) [v]×``; gain ``diag(v)``; offset ``I``
+    (``v`` = the field in the sensor's frame). Turns are chained through the right Jacobian.
+    """
+    rot = np.asarray(rotation, dtype=float).reshape(-1, 3, 3)
+    n, m, s = len(rot), geom.magnet_count, geom.sensor_count
+    rm, rs, g = geom.magnet_rotation, geom.sensor_rotation, geom.sensor_gain
+    d = layout.split(theta)
+    p_s = g[None, :, :, None] * np.einsum("sji,njk->nsik", rs, rot)  # (N, S, 3, 3)
+    grad_ball = np.einsum("mij,nmsjk,mlk->nmsil", rm, terms.grad, rm)  # R_m G R_m^T
+    jac = np.zeros((n, s, 3, layout.size))
+    col = 0
+
+    def put(block: np.ndarray, name: str, width: int) -> None:
+        nonlocal col
+        jac[..., col : col + width] = block * PRIOR_SIGMA[name]
+        col += width
+
+    # magnet positions: (N, M, S, 3, 3) -> (N, S, 3, M*3)
+    blk = -np.einsum("nsij,nmsjk->nsimk", p_s, grad_ball)
+    put(blk.reshape(n, s, 3, m * 3), "magnet_position_m", m * 3)
+    # magnet turns, chained with the right Jacobian of the parameter's rotation vector
+    inner = -skew(terms.b) + terms.grad @ skew(terms.u)  # (N, M, S, 3, 3)
+    blk = np.einsum(
+        "nsij,mjk,nmskl,mlq->nsimq", p_s, rm, inner, _right_jacobian(d["magnet_rotation_rad"])
+    )
+    put(blk.reshape(n, s, 3, m * 3), "magnet_rotation_rad", m * 3)
+    # magnet strengths
+    v_ball = np.einsum("mij,nmsj->nmsi", rm, terms.b) / strength[None, :, None, None]
+    blk = np.einsum("nsij,nmsj->nsim", p_s, v_ball)
+    put(blk, "magnet_strength", m)
+    # sensor positions (block-diagonal in s)
+    dx = np.einsum("nsij,nsjk,nlk->nsil", p_s, grad_ball.sum(axis=1), rot)  # (N, S, 3, 3)
+    blk = np.zeros((n, s, 3, s, 3))
+    blk[:, np.arange(s), :, np.arange(s), :] = np.moveaxis(dx, 1, 0)
+    put(blk.reshape(n, s, 3, s * 3), "sensor_position_m", s * 3)
+    # sensor turns, gains, offsets (block-diagonal in s)
+    v = sensor_frame(geom, socket_field_mT(geom, rot, terms).sum(axis=1))  # (N, S, 3) pre-gain
+    turn = g[None, :, :, None] * skew(v) @ _right_jacobian(d["sensor_rotation_rad"])[None]
+    blk = np.zeros((n, s, 3, s, 3))
+    blk[:, np.arange(s), :, np.arange(s), :] = np.moveaxis(turn, 1, 0)
+    put(blk.reshape(n, s, 3, s * 3), "sensor_rotation_rad", s * 3)
+    v_gain = v * (g / (1.0 + d["sensor_gain"]))  # d(g0 (1+γ) v) / dγ = g0 v
+    blk = np.zeros((n, s, 3, s, 3))
+    for a in range(3):
+        blk[:, np.arange(s), a, np.arange(s), a] = v_gain[:, :, a]
+    put(blk.reshape(n, s, 3, s * 3), "sensor_gain", s * 3)
+    blk = np.zeros((n, s, 3, s, 3))
+    for a in range(3):
+        blk[:, np.arange(s), a, np.arange(s), a] = 1.0
+    put(blk.reshape(n, s, 3, s * 3), "sensor_offset_mT", s * 3)
+    assert col == layout.size
+    return jac
+
+
+# ---- the geometry fit ------------------------------------------------------------------------
+
+
+@dataclass
+class GeometryFit:
+    geometry: Geometry
+    theta: np.ndarray
+    readings: int
+    residual_std_mT: np.ndarray  # (S, 3) robust std of the fit's residuals
+    nominal_residual_std_mT: np.ndarray  # (S, 3) the same for the nominal geometry
+    cost: float
+    evaluations: int
+    seconds: float
+    message: str
+
+    def summary(self) -> dict[str, Any]:
+        d = Layout(self.geometry.magnet_count, self.geometry.sensor_count).split(self.theta)
+        return {
+            "readings": self.readings,
+            "residual_std_mT": float(np.sqrt(np.mean(self.residual_std_mT**2))),
+            "nominal_residual_std_mT": float(np.sqrt(np.mean(self.nominal_residual_std_mT**2))),
+            "max_magnet_shift_mm": float(np.abs(d["magnet_position_m"]).max() * 1e3),
+            "max_sensor_shift_mm": float(np.abs(d["sensor_position_m"]).max() * 1e3),
+            "max_turn_deg": float(
+                np.degrees(
+                    max(
+                        np.linalg.norm(d["magnet_rotation_rad"], axis=-1).max(),
+                        np.linalg.norm(d["sensor_rotation_rad"], axis=-1).max(),
+                    )
+                )
+            ),
+            "strength_pct": (d["magnet_strength"] * 100).tolist(),
+            "max_gain_dev_pct": float(np.abs(d["sensor_gain"]).max() * 100),
+            "max_offset_mT": float(np.abs(d["sensor_offset_mT"]).max()),
+            "evaluations": self.evaluations,
+            "seconds": self.seconds,
+            "message": self.message,
+        }
+
+
+def robust_std(resid: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Per sensor axis ``1.4826 · MAD`` of ``(N, S, 3)`` residuals over usable rows."""
+    r = np.where(ok[..., None], resid, np.nan)
+    med = np.nanmedian(r, axis=0)
+    return 1.4826 * np.nanmedian(np.abs(r - med), axis=0)
+
+
+def fit_geometry(
+    nominal: Geometry,
+    rotation: np.ndarray,
+    field_mT_: np.ndarray,
+    ok: np.ndarray,
+    sigma_mT: np.ndarray,
+    *,
+    max_evaluations: int = 40,
+    loss: str = "soft_l1",
+    f_scale: float = 3.0,
+    progress=None,  # noqa: ANN001  callable(str) or None
+) -> GeometryFit:
+    """Fit the geometry to readings ``(N, S, 3)`` at known rotations ``(N, 3, 3)``.
+
+    Residuals are whitened by ``sigma_mT`` ``(S, 3)``; flagged sensors contribute nothing; the
+    prior adds one unit residual per parameter (``θ`` is in units of :data:`PRIOR_SIGMA`).
+    """
+    import time
+
+    t0 = time.monotonic()
+    rot = np.asarray(rotation, dtype=float).reshape(-1, 3, 3)
+    y = np.asarray(field_mT_, dtype=float)
+    ok = np.asarray(ok, dtype=bool) & np.isfinite(y).all(axis=-1)
+    y = np.where(ok[..., None], y, 0.0)
+    layout = Layout(nominal.magnet_count, nominal.sensor_count)
+    w = np.where(ok[..., None], 1.0 / np.asarray(sigma_mT)[None], 0.0)  # (N, S, 3)
+    cache: dict[bytes, tuple[Geometry, MagnetTerms]] = {}
+
+    def state(theta: np.ndarray) -> tuple[Geometry, MagnetTerms]:
+        key = theta.tobytes()
+        if key not in cache:
+            cache.clear()
+            geom = layout.apply(nominal, theta)
+            cache[key] = (geom, magnet_terms(geom, rot, gradient=True))
+        return cache[key]
+
+    def model(geom: Geometry, terms: MagnetTerms) -> np.ndarray:
+        total = socket_field_mT(geom, rot, terms).sum(axis=1)
+        return geom.sensor_gain * sensor_frame(geom, total) + geom.sensor_offset_mT
+
+    def fun(theta: np.ndarray) -> np.ndarray:
+        geom, terms = state(theta)
+        r = (model(geom, terms) - y) * w
+        return np.concatenate([r.reshape(-1), theta])
+
+    def jac(theta: np.ndarray) -> np.ndarray:
+        geom, terms = state(theta)
+        strength = 1.0 + layout.split(theta)["magnet_strength"]
+        j = parameter_jacobian(geom, rot, terms, layout, theta, strength) * w[..., None]
+        if progress is not None:
+            progress(f"geometry fit: cost {0.5 * np.sum(fun(theta) ** 2):.4g}")
+        return np.concatenate([j.reshape(-1, layout.size), np.eye(layout.size)])
+
+    theta0 = np.zeros(layout.size)
+    nominal_resid = model(*state(theta0)) - y
+    res = least_squares(
+        fun,
+        theta0,
+        jac=jac,
+        method="trf",
+        loss=loss,
+        f_scale=f_scale,
+        x_scale=1.0,
+        max_nfev=max_evaluations,
+        xtol=1e-10,
+        ftol=1e-10,
+        gtol=1e-10,
+    )
+    geom, terms = state(res.x)
+    resid = model(geom, terms) - y
+    return GeometryFit(
+        geometry=geom,
+        theta=res.x,
+        readings=len(rot),
+        residual_std_mT=robust_std(resid, ok),
+        nominal_residual_std_mT=robust_std(nominal_resid, ok),
+        cost=float(res.cost),
+        evaluations=int(res.nfev),
+        seconds=time.monotonic() - t0,
+        message=str(res.message),
+    )
+
+
+# ---- per-reading inversion -------------------------------------------------------------------
+
+
+@dataclass
+class Solution:
+    rotation: np.ndarray  # (N, 3, 3)
+    cov: np.ndarray  # (N, 3, 3) rad², body frame; inf where unobservable
+    chi2: np.ndarray  # (N,) Σ (r/σ)² over usable axes at the solution
+    dof: np.ndarray  # (N,) usable axes
+    iterations: int
+
+    @property
+    def std_rad(self) -> np.ndarray:
+        """Geodesic RMS spread ``sqrt(trace cov)``."""
+        return np.sqrt(np.trace(self.cov, axis1=-2, axis2=-1))
+
+
+def _huber_weights(r: np.ndarray) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= HUBER_K, 1.0, HUBER_K / np.maximum(a, 1e-300))
+
+
+def _huber_cost(r: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    a = np.abs(r)
+    rho = np.where(a <= HUBER_K, 0.5 * a**2, HUBER_K * a - 0.5 * HUBER_K**2)
+    return (rho * mask).reshape(len(r), -1).sum(axis=1)
+
+
+@dataclass
+class PhysicsEstimator:
+    """Per-reading maximum-likelihood orientation under a (fitted) geometry and noise model."""
+
+    geometry: Geometry
+    sigma_mT: np.ndarray  # (S, 3) the noise per axis used to weight residuals
+    euler: str
+    box: np.ndarray  # (3, 2) limits' bounding box, rad (for the start table)
+    _table_q: np.ndarray | None = field(default=None, repr=False)
+    _table_field: np.ndarray | None = field(default=None, repr=False)
+    _trees: dict[bytes, cKDTree] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def for_rig(cls, rig: Rig, geometry: Geometry, sigma_mT: np.ndarray) -> PhysicsEstimator:
+        return cls(
+            geometry, np.asarray(sigma_mT, dtype=float), rig.joint.euler, rig.limits.bounds()
+        )
+
+    @property
+    def sensor_count(self) -> int:
+        return self.geometry.sensor_count
+
+    # -- the start table
+    def _table(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._table_q is None:
+            axes = [
+                np.arange(lo - TABLE_MARGIN_RAD, hi + TABLE_MARGIN_RAD + 1e-9, TABLE_STEP_RAD)
+                for lo, hi in self.box
+            ]
+            q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            self._table_q = q
+            self._table_field = field_mT(self.geometry, euler_to_matrix(q, self.euler))
+        return self._table_q, self._table_field  # type: ignore[return-value]
+
+    def start(self, field_: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Rotations ``(N, 3, 3)`` of the nearest table poses in the whitened field, per pattern
+        of usable sensors (one tree per pattern, cached)."""
+        q_tab, f_tab = self._table()
+        n = len(field_)
+        out = np.empty((n, 3))
+        pattern = np.packbits(ok, axis=1)
+        keys, inverse = np.unique(pattern, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        for k, key in enumerate(keys):
+            rows = np.flatnonzero(inverse == k)
+            mask = ok[rows[0]]
+            if not mask.any():
+                out[rows] = q_tab[len(q_tab) // 2]
+                continue
+            tkey = key.tobytes()
+            if tkey not in self._trees:
+                self._trees[tkey] = cKDTree(
+                    (f_tab[:, mask] / self.sigma_mT[mask]).reshape(len(f_tab), -1)
+                )
+            x = (field_[rows][:, mask] / self.sigma_mT[mask]).reshape(len(rows), -1)
+            _, nearest = self._trees[tkey].query(x, k=1)
+            out[rows] = q_tab[nearest]
+        return euler_to_matrix(out, self.euler)
+
+    # -- Levenberg-Marquardt on SO(3), all readings at once
+    def solve(
+        self,
+        field_: np.ndarray,
+        ok: np.ndarray,
+        start: np.ndarray | None = None,
+        *,
+        iterations: int = LM_ITERATIONS,
+    ) -> Solution:
+        """Fit each reading ``(N, S, 3)`` mT with usable sensors ``ok`` ``(N, S)``."""
+        y = np.asarray(field_, dtype=float).reshape(-1, self.sensor_count, 3)
+        ok = np.asarray(ok, dtype=bool).reshape(len(y), -1) & np.isfinite(y).all(axis=-1)
+        y = np.where(ok[..., None], y, 0.0)
+        n = len(y)
+        rot = self.start(y, ok) if start is None else np.array(start, dtype=float)
+        mask = np.broadcast_to(ok[..., None], y.shape).astype(float)
+        inv_s = 1.0 / self.sigma_mT
+
+        def evaluate(r: np.ndarray, rows: np.ndarray):  # noqa: ANN202
+            f, j = field_jacobian(self.geometry, r)
+            res = (f - y[rows]) * inv_s * mask[rows]
+            jac = j * (inv_s * mask[rows])[..., None]
+            return res, jac
+
+        res, jac = evaluate(rot, np.arange(n))
+        cost = _huber_cost(res, mask)
+        lam = np.full(n, 1e-3)
+        active = np.ones(n, dtype=bool)
+        done = 0
+        for it in range(iterations):
+            idx = np.flatnonzero(active)
+            if len(idx) == 0:
+                break
+            done = it + 1
+            r_a = res[idx].reshape(len(idx), -1)
+            j_a = jac[idx].reshape(len(idx), -1, 3)
+            w = _huber_weights(r_a)
+            h = np.einsum("nak,na,nal->nkl", j_a, w, j_a)
+            g = np.einsum("nak,na,na->nk", j_a, w, r_a)
+            damp = h + lam[idx, None, None] * (
+                np.eye(3) * np.maximum(np.trace(h, axis1=1, axis2=2)[:, None, None] / 3, 1e-12)
+            )
+            delta = -np.linalg.solve(damp, g[..., None])[..., 0]
+            cand = rot[idx] @ _expm(delta)
+            res_c, jac_c = evaluate(cand, idx)
+            cost_c = _huber_cost(res_c, mask[idx])
+            better = cost_c <= cost[idx]
+            acc = idx[better]
+            rot[acc], res[acc], jac[acc], cost[acc] = (
+                cand[better],
+                res_c[better],
+                jac_c[better],
+                cost_c[better],
+            )
+            lam[acc] = np.maximum(lam[acc] / 3.0, 1e-9)
+            lam[idx[~better]] *= 4.0
+            step = np.linalg.norm(delta, axis=1)
+            converged = (better & (step < STEP_TOL_RAD)) | (lam[idx] > 1e6)
+            active[idx[converged]] = False
+        j_f = jac.reshape(n, -1, 3)
+        info = np.einsum("nak,nal->nkl", j_f, j_f)
+        cov = _inverse_or_inf(info)
+        chi2 = np.sum(res.reshape(n, -1) ** 2, axis=1)
+        return Solution(rot, cov, chi2, 3 * ok.sum(axis=1), done)
+
+    def estimate(self, field_: np.ndarray, ok: np.ndarray) -> Solution:
+        """Offline: every reading from the start table; readings without a usable sensor keep
+        the previous reading's estimate (identity for the first) and an infinite covariance."""
+        sol = self.solve(field_, ok)
+        ok_any = (np.asarray(ok, dtype=bool) & np.isfinite(field_).all(axis=-1)).any(axis=1)
+        if not ok_any.all():
+            idx = np.where(ok_any, np.arange(len(ok_any)), -1)
+            idx = np.maximum.accumulate(idx)
+            prev = np.where(idx >= 0, idx, 0)
+            sol.rotation = np.where((idx >= 0)[:, None, None], sol.rotation[prev], np.eye(3)[None])
+            sol.cov[~ok_any] = np.inf
+        return sol
+
+
+def _inverse_or_inf(info: np.ndarray) -> np.ndarray:
+    vals, vecs = np.linalg.eigh(info)
+    good = vals[:, :1] > 1e-12 * np.maximum(vals[:, -1:], 1e-300)
+    inv = np.where(good, 1.0 / np.maximum(vals, 1e-300), np.inf)
+    cov = np.einsum("nik,nk,njk->nij", vecs, np.where(np.isfinite(inv), inv, 0.0), vecs)
+    cov[~good[:, 0]] = np.inf
+    return cov
+
+
+class PhysicsStream:
+    """Streaming inversion: warm-started from the previous estimate, restarting from the table
+    when the warm fit is poor (χ² per usable axis above :data:`RESTART_CHI2`)."""
+
+    def __init__(self, estimator: PhysicsEstimator):
+        self.estimator = estimator
+        self._prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def update(self, field_: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, float]:
+        """One reading ``(S, 3)``, ``(S,)`` → rotation ``(3, 3)`` and geodesic std (rad)."""
+        est = self.estimator
+        f = np.asarray(field_, dtype=float)[None]
+        o = np.asarray(ok, dtype=bool)[None] & np.isfinite(f).all(axis=-1)
+        if not o.any():
+            rot = self._prev if self._prev is not None else np.eye(3)
+            return rot, math.inf
+        sol = None
+        if self._prev is not None:
+            sol = est.solve(f, o, self._prev[None])
+            if sol.chi2[0] > RESTART_CHI2 * max(int(sol.dof[0]), 1):
+                cold = est.solve(f, o)
+                if cold.chi2[0] < sol.chi2[0]:
+                    sol = cold
+        else:
+            sol = est.solve(f, o)
+        self._prev = sol.rotation[0]
+        return sol.rotation[0], float(sol.std_rad[0])
