@@ -54,6 +54,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "joint_calib.train.cli:predict",
         "Predict orientations for a log or dataset; export ONNX/TorchScript.",
     ),
+    "bound": (
+        "joint_calib.train.bound_cli:bound",
+        "Cramér–Rao bound of the orientation for a rig's layout and noise (a design tool).",
+    ),
     "viz": (
         "joint_calib.viz.cli:viz",
         "Review a log, a dataset or predictions in Rerun (--save, --spawn, --serve).",

@@ -93,6 +93,11 @@ class ReadingNoise:
         return cls.constant(s, noise, rig.magnetic.lsb_mT, source)
 
 
+def noise_for_dataset(ds) -> ReadingNoise:  # noqa: ANN001  (a calibrate Dataset)
+    """The noise model for a dataset's readings: its rig's noise and quantisation step."""
+    return ReadingNoise.from_rig(ds.rig, ds.sensor_count)
+
+
 def fisher_information(
     jacobian: np.ndarray, sigma_mT: np.ndarray, ok: np.ndarray | None = None
 ) -> np.ndarray:
@@ -195,7 +200,9 @@ class BoundMap:
         out["worst_pose_rad"] = self.q[worst].tolist()
         axis = np.abs(self.bound.worst_axis[finite])
         counts = np.bincount(np.argmax(axis, axis=1), minlength=3)
-        out["weakest_axis_share"] = {a: float(c / counts.sum()) for a, c in zip(AXES, counts)}
+        out["weakest_axis_share"] = {
+            a: float(c / counts.sum()) for a, c in zip(AXES, counts, strict=True)
+        }
         median = float(np.median(rms[finite]))
         bad = ~finite | (rms > bad_factor * median)
         out["bad_factor"] = bad_factor

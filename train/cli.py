@@ -304,6 +304,11 @@ def evaluate(
         "split": split,
         "models": results,
     }
+    from .references import references, standing
+
+    out["references"] = references(ds, rows, split)
+    for r in results:
+        r["standing"] = standing(r.get("accuracy", {}), out["references"])
     by_kind = {r["model"]: r for r in results}
     if "dvbf" in by_kind and "lstm" in by_kind and events > 0:
         out["dvbf_over_lstm_peak_deviation"] = {
@@ -386,6 +391,9 @@ def _print_table(out: dict[str, Any]) -> None:
             if v
         ]
         console.print("DVBF / LSTM peak output deviation — " + "; ".join(parts))
+    from .references import print_references
+
+    print_references(console, out)
 
 
 @click.command()

@@ -1,0 +1,192 @@
+"""Where a model stands: the baselines and the Cramér–Rao bound on the rows it is scored on.
+
+``evaluate`` adds these to every table and ``--json``; ``train`` closes with one line from them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from joint_calib.calibrate.dataset import Dataset
+
+from .baselines import fit_baselines, label
+from .bound import ReadingNoise, bound_at, noise_for_dataset, rig_geometry, summary
+from .data import Rows
+from .metrics import EVAL_WARMUP, accuracy, eval_rows
+
+
+def scored_rows(rows: Rows, split: str) -> tuple[Rows, np.ndarray]:
+    """The split's rows and, within them, the rows every model is scored on."""
+    sub = rows.take(np.flatnonzero(rows.split == split))
+    return sub, eval_rows(sub, split, EVAL_WARMUP + 1)
+
+
+def bound_reference(
+    ds: Dataset, sub: Rows, idx: np.ndarray, noise: ReadingNoise | None = None
+) -> dict[str, Any]:
+    """The one-reading bound at the scored rows' ground-truth poses (flagged sensors left out)."""
+    from joint_calib.errors import UserError
+
+    try:
+        rig = ds.rig
+        geom, note = rig_geometry(rig, ds.sensor_count)
+        noise = noise or noise_for_dataset(ds)
+    except (UserError, ValueError) as exc:
+        return {"available": False, "reason": str(exc)}
+    b = bound_at(geom, sub.rotation[idx].astype(np.float64), noise, sub.ok[idx])
+    return {
+        "available": True,
+        **summary(b.rms_rad),
+        "noise": noise.describe(),
+        "sigma_mT": float(np.sqrt(np.mean(noise.sigma_mT**2))),
+        "geometry": note,
+    }
+
+
+def references(ds: Dataset, rows: Rows, split: str) -> dict[str, Any]:
+    """Baselines (fitted on train, set on val) and the bound, on ``split``'s scored rows."""
+    sub, idx = scored_rows(rows, split)
+    feats, fitted = fit_baselines(rows)
+    out: dict[str, Any] = {"split": split, "frames": int(len(idx)), "baselines": []}
+    if len(idx) == 0:
+        return out
+    x = feats(sub.field_mT[idx], sub.ok[idx])
+    truth, q = sub.rotation[idx].astype(np.float64), sub.q[idx]
+    for b in fitted:
+        out["baselines"].append(
+            {
+                "name": b.name,
+                "label": label(b),
+                "setting": b.setting,
+                "val_geodesic_rmse_deg": b.val_rmse_deg,
+                "accuracy": accuracy(b.predict(x), truth, q, ds.euler),
+            }
+        )
+    out["bound"] = bound_reference(ds, sub, idx)
+    return out
+
+
+def _rmse(acc: dict[str, Any]) -> float:
+    return float(acc.get("geodesic_deg", {}).get("rmse", math.nan))
+
+
+def standing(model_accuracy: dict[str, Any], refs: dict[str, Any]) -> dict[str, Any]:
+    """A model's RMSE against each baseline and the bound (same rows)."""
+    rmse = _rmse(model_accuracy)
+    out: dict[str, Any] = {"geodesic_rmse_deg": rmse, "beats": {}}
+    for b in refs.get("baselines", []):
+        out["beats"][b["name"]] = bool(rmse < _rmse(b["accuracy"]))
+    bound = refs.get("bound", {})
+    if bound.get("available") and bound.get("rms_deg"):
+        out["over_bound"] = rmse / bound["rms_deg"]
+    return out
+
+
+def standing_text(kind: str, model_accuracy: dict[str, Any], refs: dict[str, Any]) -> str:
+    """One clause for ``train``'s closing line: the bound ratio and the baselines beaten."""
+    rmse = _rmse(model_accuracy)
+    parts = []
+    bound = refs.get("bound", {})
+    if bound.get("available") and bound.get("rms_deg"):
+        ratio = rmse / bound["rms_deg"]
+        parts.append(f"{ratio:.2f}× the one-reading bound ({bound['rms_deg']:.3f}°)")
+    base = {b["name"]: b for b in refs.get("baselines", [])}
+    knn = base.get("knn")
+    if knn is not None:
+        k_rmse = _rmse(knn["accuracy"])
+        if rmse < k_rmse:
+            others = [
+                f"{b['label']} {_rmse(b['accuracy']):.3g}°" for b in base.values() if b is not knn
+            ]
+            parts.append(
+                f"beats {knn['label']} ({k_rmse:.3g}°)"
+                + (f", {', '.join(others)}" if others else "")
+            )
+        else:
+            parts.append(f"does NOT beat {knn['label']} ({k_rmse:.3g}°) on the same rows")
+    return "; ".join(parts)
+
+
+def flags(models: list[dict[str, Any]], refs: dict[str, Any]) -> list[str]:
+    """Lines in words under the table: models that do not beat kNN, models below the bound."""
+    lines = []
+    base = {b["name"]: b for b in refs.get("baselines", [])}
+    knn = base.get("knn")
+    bound = refs.get("bound", {})
+    for r in models:
+        acc = r.get("accuracy", {})
+        if not acc.get("frames"):
+            continue
+        name, rmse = r.get("label") or r["model"], _rmse(acc)
+        if knn is not None and not rmse < _rmse(knn["accuracy"]):
+            lines.append(
+                f"{name} does not beat {knn['label']} on these rows: geodesic RMSE {rmse:.3g}° "
+                f"vs {_rmse(knn['accuracy']):.3g}° — it has learned less than a lookup table of "
+                "its own training data"
+            )
+        if bound.get("available") and bound.get("rms_deg") and rmse < bound["rms_deg"]:
+            lines.append(
+                f"{name} is below the one-reading bound ({rmse / bound['rms_deg']:.2f}×): it "
+                "uses the history of readings, which one reading's bound does not cover"
+            )
+    if not bound.get("available", True):
+        lines.append(f"no bound: {bound.get('reason')}")
+    return lines
+
+
+def print_references(console: Any, out: dict[str, Any]) -> None:
+    """The models beside the baselines and the bound, one row each, then the flags."""
+    from pathlib import Path
+
+    from rich.markup import escape
+    from rich.table import Table
+
+    from .cli import _fmt
+
+    refs = out.get("references")
+    if not refs:
+        return
+    table = Table(
+        title=f"beside the baselines and the bound — {refs['frames']} rows of split "
+        f"{refs['split']}",
+        title_justify="left",
+    )
+    for col in ("estimator", "geodesic RMSE (°)", "median (°)", "p95 (°)", "MSE (rad²)", "/ bound"):
+        table.add_column(col, justify="left" if col == "estimator" else "right")
+    bound = refs.get("bound", {})
+    b_rms = bound.get("rms_deg") if bound.get("available") else None
+
+    def add(name: str, acc: dict[str, Any]) -> None:
+        g = acc.get("geodesic_deg", {})
+        ratio = g.get("rmse") / b_rms if b_rms and g.get("rmse") is not None else None
+        table.add_row(
+            name,
+            _fmt(g.get("rmse")),
+            _fmt(g.get("median")),
+            _fmt(g.get("p95")),
+            _fmt(acc.get("mse_rad2", {}).get("combined")),
+            "–" if ratio is None else f"{ratio:.2f}×",
+        )
+
+    for r in out["models"]:
+        name = Path(r["model_dir"]).name if "model_dir" in r else r["model"]
+        add(r["model"] if name == r["model"] else f"{r['model']} ({name})", r.get("accuracy", {}))
+    for b in refs.get("baselines", []):
+        add(f"baseline: {b['label']}", b["accuracy"])
+    if b_rms:
+        table.add_row(
+            "bound: Cramér–Rao, one reading",
+            _fmt(b_rms),
+            _fmt(bound.get("median_deg")),
+            _fmt(bound.get("p95_deg")),
+            "–",
+            "1.00×",
+        )
+    console.print(table)
+    if b_rms:
+        console.print(escape(f"bound: noise {bound['noise']}; layout: {bound['geometry']}"))
+    for line in flags(out["models"], refs):
+        console.print(escape(line))
