@@ -27,7 +27,7 @@ from joint_calib.rotations import geodesic_angle_matrix
 
 from .data import MIN_STD, Rows
 
-KNN_K = (1, 2, 3, 5, 8, 13, 21)
+KNN_K = (1, 2, 3, 5, 8, 13, 21, 34, 55)
 RIDGE_ALPHA = (1e-6, 1e-4, 1e-2, 1.0, 1e2)  # × the number of train rows
 MAX_REFERENCE_ROWS = 200_000
 """kNN and ridge fit on at most this many train rows (evenly spaced): a 1-hour log's train split

@@ -93,9 +93,15 @@ class ReadingNoise:
         return cls.constant(s, noise, rig.magnetic.lsb_mT, source)
 
 
+def noise_for_info(info: dict[str, Any], rig: Rig, sensor_count: int) -> ReadingNoise:
+    """The noise model for a dataset's readings (``info`` = its ``meta/info.json``): its rig's
+    noise and quantisation step."""
+    return ReadingNoise.from_rig(rig, sensor_count)
+
+
 def noise_for_dataset(ds) -> ReadingNoise:  # noqa: ANN001  (a calibrate Dataset)
-    """The noise model for a dataset's readings: its rig's noise and quantisation step."""
-    return ReadingNoise.from_rig(ds.rig, ds.sensor_count)
+    """:func:`noise_for_info` of a loaded dataset."""
+    return noise_for_info(ds.info, ds.rig, ds.sensor_count)
 
 
 def fisher_information(

@@ -199,9 +199,16 @@ def train(
         f"wrote {out}: {kind}, best epoch {m['best_epoch']}/{m['epochs_run']} "
         f"({m['stop_reason']}), {m['train_seconds']:.0f} s; test geodesic RMSE "
         f"{test.get('rmse', math.nan):.3f}°, MSE "
-        f"{m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²",
+        f"{m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²" + _standing(kind, m),
         err=True,
     )
+
+
+def _standing(kind: str, metrics: dict[str, Any]) -> str:
+    from .references import standing_text
+
+    text = standing_text(kind, metrics.get("test", {}), metrics.get("references", {}))
+    return f"; {text}" if text else ""
 
 
 @click.command()

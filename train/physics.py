@@ -72,7 +72,7 @@ TABLE_STEP_RAD = 0.08
 the nearest table pose lies within the Gauss–Newton basin, inside the limits and beyond."""
 
 LM_ITERATIONS = 12
-STEP_TOL_RAD = 1e-9
+STEP_TOL_RAD = 1e-7
 RESTART_CHI2 = 25.0
 """Streaming: a warm-started fit whose χ² per usable axis exceeds this restarts from the table
 (after a jump, a reset, or a first reading)."""
@@ -484,7 +484,8 @@ class PhysicsEstimator:
             lam[acc] = np.maximum(lam[acc] / 3.0, 1e-9)
             lam[idx[~better]] *= 4.0
             step = np.linalg.norm(delta, axis=1)
-            converged = (better & (step < STEP_TOL_RAD)) | (lam[idx] > 1e6)
+            # a step this small changes nothing that is reported, accepted or not
+            converged = (step < STEP_TOL_RAD) | (lam[idx] > 1e6)
             active[idx[converged]] = False
         j_f = jac.reshape(n, -1, 3)
         info = np.einsum("nak,nal->nkl", j_f, j_f)

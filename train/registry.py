@@ -20,6 +20,7 @@ FAMILIES: dict[str, str] = {
     "mlp": "joint_calib.train.window_models:MLP",
     "lstm": "joint_calib.train.window_models:LSTM",
     "dvbf": "joint_calib.train.dvbf:DVBF",
+    "physics": "joint_calib.train.physics_family:PHYSICS",
 }
 
 DEFAULT = "lstm"

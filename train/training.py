@@ -242,6 +242,11 @@ def train_model(
             "val": score_split(model, rows, "val", ds.euler),
             "test": score_split(model, rows, "test", ds.euler),
         }
+        from .references import references, standing
+
+        # where the model stands: baselines and the bound on the test rows it was scored on
+        metrics["references"] = references(ds, rows, "test")
+        metrics["standing"] = standing(metrics["test"], metrics["references"])
         config = {
             **base,
             **fitted.config,
