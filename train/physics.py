@@ -73,6 +73,11 @@ the nearest table pose lies within the Gauss–Newton basin, inside the limits a
 
 LM_ITERATIONS = 12
 STEP_TOL_RAD = 1e-7
+OUTLIER_CHI2 = 4.0
+"""A fit whose χ² per usable axis exceeds this (an RMS residual of 2σ; under the noise model alone
+a χ²₉ above 36 has a probability below 1e-4) is tried again without each sensor in turn."""
+MIN_SENSORS_LEFT = 2
+"""Leave-one-out refits keep at least this many sensors (six equations for three unknowns)."""
 RESTART_CHI2 = 25.0
 """Streaming: a warm-started fit whose χ² per usable axis exceeds this restarts from the table
 (after a jump, a reset, or a first reading)."""
@@ -493,10 +498,37 @@ class PhysicsEstimator:
         chi2 = np.sum(res.reshape(n, -1) ** 2, axis=1)
         return Solution(rot, cov, chi2, 3 * ok.sum(axis=1), done)
 
+    def solve_robust(
+        self, field_: np.ndarray, ok: np.ndarray, start: np.ndarray | None = None
+    ) -> Solution:
+        """:meth:`solve`, then, for readings whose fit is poor (χ² per usable axis above
+        :data:`OUTLIER_CHI2`), a refit without each usable sensor in turn; the best of those
+        replaces the full fit when it explains the remaining sensors well. One unflagged faulty
+        sensor (a spike, a frozen reading) is then left out instead of bending the estimate."""
+        y = np.asarray(field_, dtype=float).reshape(-1, self.sensor_count, 3)
+        ok = np.asarray(ok, dtype=bool).reshape(len(y), -1) & np.isfinite(y).all(axis=-1)
+        sol = self.solve(y, ok, start)
+        per_axis = sol.chi2 / np.maximum(sol.dof, 1)
+        poor = np.flatnonzero((per_axis > OUTLIER_CHI2) & (ok.sum(axis=1) > MIN_SENSORS_LEFT))
+        if len(poor) == 0:
+            return sol
+        best = per_axis[poor].copy()
+        for s in range(self.sensor_count):
+            ok_s = ok[poor].copy()
+            ok_s[:, s] = False
+            fit = self.solve(y[poor], ok_s, sol.rotation[poor])
+            score = fit.chi2 / np.maximum(fit.dof, 1)
+            take = (score < best) & ok[poor, s] & (score < OUTLIER_CHI2)
+            rows = poor[take]
+            best[take] = score[take]
+            sol.rotation[rows], sol.cov[rows] = fit.rotation[take], fit.cov[take]
+            sol.chi2[rows], sol.dof[rows] = fit.chi2[take], fit.dof[take]
+        return sol
+
     def estimate(self, field_: np.ndarray, ok: np.ndarray) -> Solution:
         """Offline: every reading from the start table; readings without a usable sensor keep
         the previous reading's estimate (identity for the first) and an infinite covariance."""
-        sol = self.solve(field_, ok)
+        sol = self.solve_robust(field_, ok)
         ok_any = (np.asarray(ok, dtype=bool) & np.isfinite(field_).all(axis=-1)).any(axis=1)
         if not ok_any.all():
             idx = np.where(ok_any, np.arange(len(ok_any)), -1)
@@ -514,35 +546,3 @@ def _inverse_or_inf(info: np.ndarray) -> np.ndarray:
     cov = np.einsum("nik,nk,njk->nij", vecs, np.where(np.isfinite(inv), inv, 0.0), vecs)
     cov[~good[:, 0]] = np.inf
     return cov
-
-
-class PhysicsStream:
-    """Streaming inversion: warm-started from the previous estimate, restarting from the table
-    when the warm fit is poor (χ² per usable axis above :data:`RESTART_CHI2`)."""
-
-    def __init__(self, estimator: PhysicsEstimator):
-        self.estimator = estimator
-        self._prev: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self._prev = None
-
-    def update(self, field_: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, float]:
-        """One reading ``(S, 3)``, ``(S,)`` → rotation ``(3, 3)`` and geodesic std (rad)."""
-        est = self.estimator
-        f = np.asarray(field_, dtype=float)[None]
-        o = np.asarray(ok, dtype=bool)[None] & np.isfinite(f).all(axis=-1)
-        if not o.any():
-            rot = self._prev if self._prev is not None else np.eye(3)
-            return rot, math.inf
-        sol = None
-        if self._prev is not None:
-            sol = est.solve(f, o, self._prev[None])
-            if sol.chi2[0] > RESTART_CHI2 * max(int(sol.dof[0]), 1):
-                cold = est.solve(f, o)
-                if cold.chi2[0] < sol.chi2[0]:
-                    sol = cold
-        else:
-            sol = est.solve(f, o)
-        self._prev = sol.rotation[0]
-        return sol.rotation[0], float(sol.std_rad[0])

@@ -45,12 +45,12 @@ class PhysicsModel:
         previous row's estimate in the same run (what the streaming engine's warm start does)."""
         est = self.estimator
         f = np.asarray(field_mT, dtype=float)
-        sol = est.solve(f, ok)
+        sol = est.solve_robust(f, ok)
         dof = np.maximum(sol.dof, 1)
         poor = np.flatnonzero(sol.chi2 > RESTART_CHI2 * dof)
         poor = poor[(poor > 0) & (run_ids[np.maximum(poor - 1, 0)] == run_ids[poor])]
         if len(poor):
-            warm = est.solve(f[poor], ok[poor], sol.rotation[poor - 1])
+            warm = est.solve_robust(f[poor], ok[poor], sol.rotation[poor - 1])
             better = warm.chi2 < sol.chi2[poor]
             rows = poor[better]
             sol.rotation[rows] = warm.rotation[better]
@@ -80,9 +80,9 @@ class PhysicsEngine:
         if not ok.any():
             return (np.eye(3) if self._prev is None else self._prev.copy()), math.inf
         f = np.asarray(field_mT, dtype=float)[None]
-        sol = None if self._prev is None else est.solve(f, ok, self._prev[None])
+        sol = None if self._prev is None else est.solve_robust(f, ok, self._prev[None])
         if sol is None or sol.chi2[0] > RESTART_CHI2 * max(int(sol.dof[0]), 1):
-            cold = est.solve(f, ok)  # first reading, or the warm fit is poor: from the table
+            cold = est.solve_robust(f, ok)  # first reading, or the warm fit is poor: from the table
             if sol is None or cold.chi2[0] < sol.chi2[0]:
                 sol = cold
         self._prev = sol.rotation[0]

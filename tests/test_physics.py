@@ -1,0 +1,247 @@
+"""The field model's functional path and Jacobians, the geometry fit, the per-reading inversion
+and the physics model family (train, evaluate, predict, stream) on data whose truth is known."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from joint_calib import field as fm
+from joint_calib.field import Geometry, MagnetField, field_jacobian, field_mT, magnet_terms
+from joint_calib.rig import load_rig
+from joint_calib.rotations import euler_to_matrix, geodesic_angle_matrix
+from joint_calib.train.bound import ReadingNoise, bound_at
+from joint_calib.train.data import rows_from_dataset, stream_ids
+from joint_calib.train.inference import predict_rows
+from joint_calib.train.model_dir import load_model
+from joint_calib.train.physics import Layout, PhysicsEstimator, fit_geometry, parameter_jacobian
+from joint_calib.train.streaming import JointEstimator
+from tests.helpers import cli
+from tests.physics_data import make_physics_dataset, perturbed, smooth_path
+
+RIG = load_rig()
+NOMINAL = Geometry.from_rig(RIG)
+SIGMA = math.hypot(0.1, RIG.magnetic.lsb_mT / math.sqrt(12))
+
+
+def _poses(n: int, seed: int, margin: float = 0.0) -> np.ndarray:
+    box = RIG.limits.bounds() + np.array([-margin, margin])
+    return np.random.default_rng(seed).uniform(box[:, 0], box[:, 1], (n, 3))
+
+
+def _rms_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.sqrt(np.mean(geodesic_angle_matrix(a, b) ** 2))))
+
+
+# ---- the field model ----------------------------------------------------------------------------
+
+
+def test_functional_field_equals_magpylib_objects_and_applies_gains_and_offsets():
+    q = _poses(300, 0)
+    rot = euler_to_matrix(q, RIG.joint.euler)
+    objects = MagnetField(RIG).field_mT(q)
+    assert np.ptp(objects) > 20  # many different readings
+    np.testing.assert_allclose(field_mT(NOMINAL, rot), objects, atol=1e-9)
+    gain = np.random.default_rng(1).uniform(0.9, 1.1, (4, 3))
+    offset = np.random.default_rng(2).uniform(-2, 2, (4, 3))
+    tuned = NOMINAL.replace(sensor_gain=gain, sensor_offset_mT=offset)
+    np.testing.assert_allclose(field_mT(tuned, rot), gain * objects + offset, atol=1e-9)
+    assert field_mT(NOMINAL, np.zeros((0, 3, 3))).shape == (0, 4, 3)
+
+
+def test_gradient_is_curl_and_divergence_free_and_does_not_depend_on_the_step(monkeypatch):
+    rot = euler_to_matrix(_poses(100, 3), RIG.joint.euler)
+    g = magnet_terms(NOMINAL, rot, gradient=True).grad
+    scale = np.abs(g).max()
+    # outside the magnets B is a potential field: its gradient is symmetric (curl 0), traceless
+    assert np.abs(np.trace(g, axis1=-2, axis2=-1)).max() < 1e-6 * scale
+    assert np.abs(g - np.swapaxes(g, -1, -2)).max() < 1e-6 * scale
+    monkeypatch.setattr(fm, "GRADIENT_STEP_M", fm.GRADIENT_STEP_M / 10)
+    g_fine = magnet_terms(NOMINAL, rot, gradient=True).grad
+    assert np.abs(g_fine - g).max() < 1e-5 * scale
+
+
+def test_rotation_jacobian_matches_finite_turns_of_the_ball():
+    rot = euler_to_matrix(_poses(50, 4, margin=0.3), RIG.joint.euler)
+    _, jac = field_jacobian(NOMINAL, rot)
+    h = 1e-6
+    for k in range(3):
+        turn = Rotation.from_rotvec(h * np.eye(3)[k]).as_matrix()
+        num = (field_mT(NOMINAL, rot @ turn) - field_mT(NOMINAL, rot @ turn.T)) / (2 * h)
+        np.testing.assert_allclose(jac[..., k], num, atol=1e-6 * np.abs(num).max())
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_parameter_jacobian_matches_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    layout = Layout(NOMINAL.magnet_count, NOMINAL.sensor_count)
+    theta = rng.normal(size=layout.size)
+    rot = euler_to_matrix(_poses(8, seed), RIG.joint.euler)
+    geom = layout.apply(NOMINAL, theta)
+    terms = magnet_terms(geom, rot, gradient=True)
+    strength = 1 + layout.split(theta)["magnet_strength"]
+    jac = parameter_jacobian(geom, rot, terms, layout, theta, strength)
+    h = 1e-5
+    for k in rng.choice(layout.size, 12, replace=False):
+        e = np.zeros(layout.size)
+        e[k] = h
+        num = (
+            field_mT(layout.apply(NOMINAL, theta + e), rot)
+            - field_mT(layout.apply(NOMINAL, theta - e), rot)
+        ) / (2 * h)
+        np.testing.assert_allclose(jac[..., k], num, atol=1e-5 * max(np.abs(num).max(), 1e-3))
+
+
+# ---- the geometry fit and the inversion ---------------------------------------------------------
+
+
+def _readings(geom: Geometry, q: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rot = euler_to_matrix(q, RIG.joint.euler)
+    rng = np.random.default_rng(seed)
+    return rot, field_mT(geom, rot) + SIGMA * rng.normal(size=(len(q), geom.sensor_count, 3))
+
+
+def test_a_few_seconds_of_data_recover_a_joint_built_off_its_drawing():
+    rng = np.random.default_rng(5)
+    true = perturbed(NOMINAL, rng)  # every magnet and sensor off by about its tolerance
+    # 10 s of motion at 65 Hz
+    q_fit = smooth_path(650, RIG.limits.bounds(), rng)
+    rot_fit, y_fit = _readings(true, q_fit, 6)
+    ok = np.ones(y_fit.shape[:2], dtype=bool)
+    sigma = np.full((4, 3), SIGMA)
+    fit = fit_geometry(NOMINAL, rot_fit, y_fit, ok, sigma)
+    assert fit.residual_std_mT.mean() < 1.15 * SIGMA  # the noise, no misfit left
+    assert fit.nominal_residual_std_mT.mean() > 10 * SIGMA  # the drawing is far off
+
+    q_test = _poses(800, 7)
+    rot_test, y_test = _readings(true, q_test, 8)
+    ok_test = np.ones((len(q_test), 4), dtype=bool)
+    bound = bound_at(true, rot_test, ReadingNoise.constant(4, SIGMA, 0.0, "test"))
+    bound_rms = math.degrees(math.sqrt(np.mean(bound.rms_rad**2)))
+    fitted = PhysicsEstimator.for_rig(RIG, fit.geometry, sigma).estimate(y_test, ok_test)
+    nominal = PhysicsEstimator.for_rig(RIG, NOMINAL, sigma).estimate(y_test, ok_test)
+    assert _rms_deg(fitted.rotation, rot_test) < 1.2 * bound_rms
+    assert _rms_deg(nominal.rotation, rot_test) > 5 * bound_rms
+    # the reported covariance is the bound at the estimate
+    std = math.degrees(math.sqrt(np.mean(fitted.std_rad**2)))
+    assert std == pytest.approx(bound_rms, rel=0.1)
+
+
+def test_the_physics_model_extrapolates_to_poses_it_was_not_fitted_on():
+    rng = np.random.default_rng(9)
+    true = perturbed(NOMINAL, rng, scale=0.5)
+    q = _poses(3000, 10, margin=0.25)
+    inside = q[:, 2] > np.median(q[:, 2])  # fit on one half of q2, test on the other
+    rot, y = _readings(true, q, 11)
+    ok = np.ones(y.shape[:2], dtype=bool)
+    sigma = np.full((4, 3), SIGMA)
+    fit = fit_geometry(NOMINAL, rot[inside][:1000], y[inside][:1000], ok[:1000], sigma)
+    est = PhysicsEstimator.for_rig(RIG, fit.geometry, sigma)
+    held_in = np.flatnonzero(inside)[1000:1800]
+    out = np.flatnonzero(~inside)[:800]
+    err_in = _rms_deg(est.estimate(y[held_in], ok[held_in]).rotation, rot[held_in])
+    err_out = _rms_deg(est.estimate(y[out], ok[out]).rotation, rot[out])
+    assert err_out < 2 * err_in
+
+
+def test_one_unflagged_faulty_sensor_is_left_out_of_the_estimate():
+    q = _poses(300, 12)
+    rot, y = _readings(NOMINAL, q, 13)
+    ok = np.ones(y.shape[:2], dtype=bool)
+    bad = y.copy()
+    bad[:, 2] += 20.0 / math.sqrt(3)  # a 20 mT jump on sensor 2, not flagged
+    est = PhysicsEstimator.for_rig(RIG, NOMINAL, np.full((4, 3), SIGMA))
+    clean_err = _rms_deg(est.estimate(y, ok).rotation, rot)
+    robust = est.estimate(bad, ok)
+    assert _rms_deg(robust.rotation, rot) < 2 * clean_err
+    assert _rms_deg(est.solve(bad, ok).rotation, rot) > 10 * clean_err  # without leaving it out
+    # flagging a sensor is the same as leaving it out
+    flagged = ok.copy()
+    flagged[:, 2] = False
+    assert _rms_deg(est.estimate(bad, flagged).rotation, rot) < 2 * clean_err
+
+
+# ---- the family through the commands ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def phys_ds(tmp_path_factory):
+    true = perturbed(NOMINAL, np.random.default_rng(14), scale=0.7)
+    return make_physics_dataset(
+        tmp_path_factory.mktemp("phys") / "ds", seconds=90, geometry=true, seed=15
+    )
+
+
+@pytest.fixture(scope="module")
+def phys_model(phys_ds, tmp_path_factory):
+    from joint_calib.train.training import TrainSettings, train_model
+
+    out = tmp_path_factory.mktemp("pm") / "physics"
+    settings = TrainSettings(model="physics", arch={"fit_seconds": 10.0})
+    return out, train_model(phys_ds, out, settings, progress=False)
+
+
+def test_physics_trains_on_seconds_and_beats_every_baseline(phys_model, phys_ds):
+    out, result = phys_model
+    m = result.metrics
+    fit = result.config["geometry_fit"]
+    assert fit["readings"] <= 10 * 65 + 1 and fit["span_s"] <= 10.0
+    refs = m["references"]
+    bound = refs["bound"]["rms_deg"]
+    assert m["test"]["geodesic_deg"]["rmse"] < 1.5 * bound
+    assert all(m["standing"]["beats"].values()) and set(m["standing"]["beats"]) == {
+        "train-mean",
+        "ridge",
+        "knn",
+    }
+    assert m["standing"]["over_bound"] == pytest.approx(
+        m["test"]["geodesic_deg"]["rmse"] / bound
+    )
+
+
+def test_physics_streams_what_the_batch_path_predicts_and_reloads(phys_model, phys_ds):
+    out, _ = phys_model
+    model, config = load_model(out)
+    rows = rows_from_dataset(phys_ds).take(np.arange(300))
+    ok = rows.ok.copy()
+    ok[100:104] = False  # a reading without any usable sensor holds the last estimate
+    rows = rows.with_field(rows.field_mT, ok)
+    est = JointEstimator(model, config)
+    got = [est.update(rows.field_mT[i], rows.ok[i], rows.target[i]) for i in range(len(rows))]
+    batch = predict_rows(model, rows, stream_ids(rows.episode, rows.frame))
+    np.testing.assert_allclose(np.array([g.rotation for g in got]), batch.rotation, atol=1e-6)
+    std = np.array([g.std for g in got])
+    assert np.isinf(std[100:104]).all() and np.isinf(batch.std[100:104]).all()
+    np.testing.assert_allclose(std[:100], batch.std[:100], rtol=1e-5)
+    assert 0 < np.median(std[:100]) < math.radians(1)
+
+
+def test_physics_through_the_command_line(phys_model, phys_ds, tmp_path, capsys):
+    out, _ = phys_model
+    r = cli(capsys, "evaluate", out, phys_ds.path, "--json", "--events", "3", "--no-speed")
+    assert r.code == 0, r.err
+    res = json.loads(r.out)
+    names = [b["name"] for b in res["references"]["baselines"]]
+    assert names == ["train-mean", "ridge", "knn"]
+    assert res["references"]["bound"]["available"]
+    assert res["models"][0]["standing"]["beats"]["knn"]
+    r = cli(capsys, "predict", out, phys_ds.path, "-o", tmp_path / "p.parquet")
+    assert r.code == 0, r.err
+    r = cli(capsys, "predict", out, "--export", "onnx", "--export-path", tmp_path / "m.onnx")
+    assert r.code == 2 and "physics has no onnx export" in r.error_line
+
+
+def test_physics_on_a_dataset_without_a_rig_is_one_line(tmp_path, capsys):
+    from joint_calib.train.synthetic import make_synthetic_dataset
+
+    ds = make_synthetic_dataset(tmp_path / "syn", seconds=20, seed=1)
+    r = cli(capsys, "train", ds.path, "--model", "physics", "-o", tmp_path / "m")
+    assert r.code == 2 and "needs the rig's magnet and sensor layout" in r.error_line
+    assert not (tmp_path / "m").exists()
