@@ -21,6 +21,9 @@ FAMILIES: dict[str, str] = {
     "lstm": "joint_calib.train.window_models:LSTM",
     "dvbf": "joint_calib.train.dvbf:DVBF",
     "physics": "joint_calib.train.physics_family:PHYSICS",
+    "mlp+physics": "joint_calib.train.prior:MLP_PHYSICS",
+    "lstm+physics": "joint_calib.train.prior:LSTM_PHYSICS",
+    "dvbf+physics": "joint_calib.train.prior:DVBF_PHYSICS",
 }
 
 DEFAULT = "lstm"
