@@ -373,7 +373,11 @@ def test_predict_cli_on_an_mcap_log(trained, tmp_path, capsys):
     assert len(df) == n and meta["source_kind"] == "log"
     assert "error_deg" not in df.columns and df["pred_std"].notna().all()
     assert (np.diff(df["time_ns"].to_numpy()) > 0).all()
-    assert "warning" not in r.err  # a complete log
+    assert "truncated" not in r.err  # a complete log
+    # the model is the synthetic joint's, the log the simulated shoulder's: said, not hidden
+    assert "trained on another rig: joint 'synthetic' id 0, this log is joint 'shoulder_left'" in (
+        r.err
+    )
 
 
 def test_predict_cli_on_a_truncated_log_says_how_much_was_recovered(trained, tmp_path, capsys):
@@ -637,3 +641,22 @@ def test_evaluate_table_is_unwrapped_when_piped_and_rates_carry_no_decimals(trai
     assert any("error_value: error increase near event (°)" in line for line in r.out.splitlines())
     hz = next(line for line in r.out.splitlines() if "stream sustained (Hz)" in line)
     assert "." not in hz
+
+
+def test_no_train_module_loads_collect():
+    # train reads logs only through calibrate (joint_calib.calibrate.readings), never collect
+    import subprocess
+    import sys
+
+    from tests.helpers import REPO
+
+    mods = sorted(
+        f"joint_calib.train.{p.stem}" for p in (REPO / "train").glob("*.py") if p.stem != "__init__"
+    )
+    code = (
+        "import importlib, sys\n"
+        + "".join(f"importlib.import_module({m!r})\n" for m in mods)
+        + "print(sorted(m for m in sys.modules if m.startswith('joint_calib.collect')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert len(mods) > 15 and out.stdout.strip() == "[]", out.stdout
