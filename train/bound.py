@@ -93,15 +93,28 @@ class ReadingNoise:
         return cls.constant(s, noise, rig.magnetic.lsb_mT, source)
 
 
-def noise_for_info(info: dict[str, Any], rig: Rig, sensor_count: int) -> ReadingNoise:
-    """The noise model for a dataset's readings (``info`` = its ``meta/info.json``): its rig's
-    noise and quantisation step."""
-    return ReadingNoise.from_rig(rig, sensor_count)
-
-
 def noise_for_dataset(ds) -> ReadingNoise:  # noqa: ANN001  (a calibrate Dataset)
-    """:func:`noise_for_info` of a loaded dataset."""
-    return noise_for_info(ds.info, ds.rig, ds.sensor_count)
+    """The noise model for a dataset's readings: what ``calibrate`` learned from its logs (each
+    sensor axis' quantisation step and noise floor), else the rig's noise and ``lsb_mT``.
+
+    A learned noise floor is the readings' whole spread in still stretches, quantisation
+    included, and is zero where the noise is below one step (the readings do not change); the
+    error against the truth is then the rounding error, so each axis' std is
+    ``max(floor, step/√12)``."""
+    rig_noise = ReadingNoise.from_rig(ds.rig, ds.sensor_count)
+    learned = any(
+        isinstance(src, dict) and isinstance(src.get("cleaning"), dict)
+        for src in ds.info.get("source_logs", [])
+    )
+    if not learned:
+        return rig_noise
+    figures = ds.sensor_figures()
+    step = np.where(np.isfinite(figures.step_mT), figures.step_mT, rig_noise.step_mT)
+    floor = np.where(np.isfinite(figures.noise_mT), figures.noise_mT, rig_noise.sigma_mT)
+    total = np.maximum(floor, step / math.sqrt(12.0))
+    return ReadingNoise(
+        np.sqrt(np.maximum(total**2 - step**2 / 12.0, 0.0)), step, "learned by calibrate"
+    )
 
 
 def fisher_information(

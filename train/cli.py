@@ -11,6 +11,7 @@ import click
 import numpy as np
 
 from . import registry
+from .schedule import DEFAULT_WEIGHT_DECAY
 
 
 class ModelKind(click.ParamType):
@@ -145,6 +146,29 @@ def _defaults(attr: str) -> str:
     help="Probability per sensor reading of an injected unflagged jump (10–30 mT) in the training "
     "inputs, labels untouched; teaches robustness to spikes. 0 = the paper's training.",
 )
+@click.option(
+    "--weight-decay",
+    type=float,
+    default=DEFAULT_WEIGHT_DECAY,
+    show_default=True,
+    help="AdamW's decoupled weight decay.",
+)
+@click.option(
+    "--input-noise",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Uniform noise added to training readings, in quantisation steps (the step calibrate "
+    "learned per sensor axis); 0 = none.",
+)
+@click.option(
+    "--search",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Random-search N settings (learning rate, weight decay, batch, input noise, width) on "
+    "val within --max-minutes, then train the best on the rest of the budget.",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing MODEL_DIR.")
 @click.option("--quiet", is_flag=True, help="No progress display.")
 def train(
@@ -162,6 +186,9 @@ def train(
     steps_per_epoch: int | None,
     threads: int | None,
     augment_spikes: float,
+    weight_decay: float,
+    input_noise: float,
+    search: int,
     force: bool,
     quiet: bool,
 ) -> None:
@@ -210,6 +237,9 @@ def train(
         threads=threads,
         arch=arch,
         augment_spikes=augment_spikes,
+        weight_decay=weight_decay,
+        input_noise=input_noise,
+        search=search,
     )
     settings.check()  # before reading the dataset
     from .model_dir import check_output

@@ -24,6 +24,7 @@ from .fast import DVBFEngine
 from .models import FusionDVBF
 from .rotations_torch import geodesic_angle
 from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
+from .schedule import input_noise, kl_weight
 from .torch_family import TorchFamily, _Run, augment_spikes
 
 STD_SAMPLES = 16
@@ -163,7 +164,8 @@ class DVBFFamily(TorchFamily):
         field, corrupted = augment_spikes(
             t["field_mT"][idx], settings.augment_spikes, settings.spike_mT
         )
-        beta = min(1.0, 0.01 + run.step / max(settings.kl_anneal_steps, 1))
+        field = input_noise(field, t.get("input_step_mT"), settings.input_noise)
+        beta = kl_weight(run.step, settings, run.extras["t0"])
         run.extras["beta"] = beta
         out = run.model.loss(
             field,

@@ -131,21 +131,20 @@ class PhysicsFamily(ModelFamily):
         return np.sort(idx)
 
     def fit(self, ctx: FitContext) -> Fitted:
-        from joint_calib.calibrate.dataset import read_info
-        from joint_calib.rig import rig_from_dict
+        from joint_calib.calibrate.dataset import load_dataset
 
-        from .bound import noise_for_info, rig_geometry
+        from .bound import noise_for_dataset, rig_geometry
 
-        info = read_info(ctx.dataset_path)
-        if not isinstance(info.get("rig"), dict):
+        ds = load_dataset(ctx.dataset_path)
+        if not isinstance(ds.info.get("rig"), dict):
             raise DatasetError(
                 "meta/info.json has no 'rig': --model physics needs the rig's magnet and sensor "
                 "layout; re-create the dataset with joint-calib align",
                 path=ctx.dataset_path,
             )
-        rig = rig_from_dict(info["rig"], source=f"{ctx.dataset_path}/meta/info.json (rig)")
+        rig = ds.rig
         nominal, note = rig_geometry(rig, ctx.sensor_count)
-        noise = noise_for_info(info, rig, ctx.sensor_count)
+        noise = noise_for_dataset(ds)
         idx = self.fit_rows(ctx.rows, ctx.arch)
         if len(idx) < 10:
             raise DatasetError(

@@ -147,12 +147,22 @@ class PriorFamily(ModelFamily):
             self.base.name, phys, self.base.build(sensor_count + PRIOR_SENSORS, None, arch)
         )
 
-    def fit(self, ctx: FitContext) -> Fitted:
+    def _physics(self, ctx: FitContext) -> tuple[Fitted, Prediction]:
+        # --search fits the base family several times on the same rows: fit the physics once
+        cached = getattr(self, "_fit_cache", None)
+        if cached is not None and cached[0] is ctx.rows:
+            return cached[1], cached[2]
         phys_fit = PHYSICS.fit(replace(ctx, arch=PHYSICS.arch({})))
-        physics = phys_fit.model
         rows = ctx.rows
         want = np.flatnonzero(np.isin(rows.split, ("train", "val")))
-        pred = PHYSICS.predict(physics, rows, rows.segment, want)
+        pred = PHYSICS.predict(phys_fit.model, rows, rows.segment, want)
+        self._fit_cache = (ctx.rows, phys_fit, pred)
+        return phys_fit, pred
+
+    def fit(self, ctx: FitContext) -> Fitted:
+        phys_fit, pred = self._physics(ctx)
+        physics = phys_fit.model
+        rows = ctx.rows
         ctx.progress.note(
             f"physics prior: val {phys_fit.best_val_rmse_deg:.3f}°; training the "
             f"{self.base.name} on it"

@@ -21,6 +21,7 @@ from torch import nn
 
 from joint_calib.errors import DatasetError, DeviceError
 
+from . import schedule
 from .data import Normalisation, Rows
 from .family import FitContext, Fitted, ModelFamily
 
@@ -140,7 +141,9 @@ class TorchFamily(ModelFamily):
                 if time.monotonic() > ctx.deadline:
                     stop_reason = "time-limit"
                     break
-                if epoch - run.best_epoch >= st.patience:
+                if schedule.may_stop(
+                    epoch, run.best_epoch, int(run.extras["patience"]), st, ctx.t0
+                ):
                     stop_reason = "early-stop"
                     break
         except KeyboardInterrupt:
@@ -172,15 +175,21 @@ class TorchFamily(ModelFamily):
         torch.set_num_threads(st.threads)
         torch.manual_seed(st.seed)
         model = self.build(ctx.sensor_count, ctx.norm, ctx.arch).to(device)
-        opt = torch.optim.Adam(model.parameters(), lr=st.lr)
+        opt = torch.optim.AdamW(model.parameters(), lr=st.lr, weight_decay=st.weight_decay)
+        items, _ = self.train_items(ctx.rows, st, self.window(ctx.arch))
+        stop, plateau = schedule.patience_epochs(st, schedule.steps_per_epoch(items, st))
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            opt, mode="min", factor=0.5, patience=st.lr_patience
+            opt, mode="min", factor=0.5, patience=plateau
         )
         tensors = {
             k: torch.from_numpy(np.ascontiguousarray(getattr(ctx.rows, k))).to(device)
             for k in ("field_mT", "ok", "target", "rotation", "gt_valid")
         }
-        return _Run(model, opt, sched, tensors, device, np.random.default_rng(st.seed))
+        step = schedule.quantisation_step(ctx.dataset_path, ctx.sensor_count)
+        tensors["input_step_mT"] = torch.from_numpy(step.astype(np.float32)).to(device)
+        run = _Run(model, opt, sched, tensors, device, np.random.default_rng(st.seed))
+        run.extras.update(patience=float(stop), t0=ctx.t0)
+        return run
 
     def _epoch(self, run: _Run, ctx: FitContext, window: int) -> None:
         st = ctx.settings

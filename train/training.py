@@ -29,6 +29,7 @@ from .family import FitContext, Fitted, ModelFamily
 from .inference import predict_rows
 from .metrics import accuracy, eval_rows
 from .progress import TrainProgress
+from .schedule import DEFAULT_WEIGHT_DECAY
 
 DEFAULT_THREADS = 1
 """Torch intra-op threads for training. One, measured: on a 2-core machine shared with other
@@ -64,6 +65,11 @@ class TrainSettings:
     kl_anneal_steps: int = 3000  # DVBF: steps for the KL weight to rise from 0.01 to 1
     threads: int | None = None
     arch: dict[str, Any] = field(default_factory=dict)
+    # joint_calib.train.schedule: AdamW's decoupled weight decay; uniform input noise in units of
+    # the learned quantisation step; --search trials (0 = train once with these settings)
+    weight_decay: float = DEFAULT_WEIGHT_DECAY
+    input_noise: float = 1.0
+    search: int = 0
 
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
@@ -86,6 +92,18 @@ class TrainSettings:
             raise UserError(f"--max-minutes {self.max_minutes}: expected a finite number")
         if self.seed < 0:
             raise UserError(f"--seed {self.seed}: expected a non-negative integer")
+        for name, value in (
+            ("--weight-decay", self.weight_decay),
+            ("--input-noise", self.input_noise),
+        ):
+            if not (value >= 0 and math.isfinite(value)):
+                raise UserError(f"{name} {value}: expected a number >= 0")
+        if self.search < 0:
+            raise UserError(f"--search {self.search}: expected 0 (no search) or more trials")
+        if self.search and not self.max_minutes:
+            raise UserError(
+                f"--search {self.search}: give --max-minutes, the time the trials share"
+            )
         if not 0 <= self.augment_spikes <= 1:
             raise UserError(
                 f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1"
@@ -201,7 +219,12 @@ def _fit(
             progress=bar,
             t0=t0,
         )
-        fitted = family.fit(ctx)
+        if st.search:
+            from .search import fit_with_search
+
+            fitted = fit_with_search(family, ctx)
+        else:
+            fitted = family.fit(ctx)
     fitted.config.setdefault("train_seconds", time.monotonic() - t0)
     return fitted
 
@@ -230,6 +253,7 @@ def train_model(
         base, sketches = _base_config(ds, rows, norm, family, st)
         fitted = _fit(family, ds, rows, norm, arch, st, progress)
         model = fitted.model
+        arch = fitted.config.pop("architecture_searched", arch)  # --search may change it
         train_s = fitted.config["train_seconds"]
         metrics = {
             "model": family.name,

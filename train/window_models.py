@@ -23,6 +23,7 @@ from .family import Bound, Prediction
 from .fast import LSTMEngine, MLPEngine
 from .models import LSTMEstimator, MLPEstimator
 from .rotations_torch import chordal_loss
+from .schedule import input_noise
 from .torch_family import TorchFamily, _Run, augment_spikes
 
 
@@ -100,6 +101,7 @@ class WindowFamily(TorchFamily):
         if settings.flag_dropout > 0:
             ok = ok & (torch.rand(ok.shape, device=dev) >= settings.flag_dropout)
         field, _ = augment_spikes(t["field_mT"][idx], settings.augment_spikes, settings.spike_mT)
+        field = input_noise(field, t.get("input_step_mT"), settings.input_noise)
         from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
 
         r_hat = sixd_to_matrix_t(run.model(field, ok))

@@ -1,0 +1,106 @@
+"""Training that does not give up: patience in optimiser steps, budgets that are used, weight
+decay, input noise at the readings' own quantisation step, and a KL warm-up that fits the budget.
+
+Why: an epoch is a unit of data, not of learning. On 90 s of readings an epoch is ~10 steps, so
+"15 epochs without improvement" stopped every model after a few seconds, while on 30 minutes it is
+~300 steps. So:
+
+* **patience** counts at least :data:`MIN_PATIENCE_STEPS` optimiser steps (``--patience`` epochs
+  or that many steps, whichever is longer); the learning-rate plateau halving likewise counts at
+  least a third of it;
+* with a **time budget** (``--max-minutes``) the learning rate follows a cosine over the budget and
+  early stopping waits until :data:`BUDGET_BEFORE_STOP` of it has passed: the low-rate end of the
+  schedule is where a regression net gains its last digits;
+* **input noise**: every training reading gets a uniform error of ±½ the quantisation step that
+  ``calibrate`` learned for its sensor axis (``--input-noise`` × that), so a network cannot fit the
+  quantisation lattice of its training set; **weight decay** (AdamW, decoupled) regularises the
+  rest;
+* the DVBF's **KL weight** rises over :data:`KL_BUDGET_SHARE` of the budget (or its step count
+  without one, whichever ends first), so short runs do not spend their time before the ELBO is
+  whole.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+MIN_PATIENCE_STEPS = 2000
+BUDGET_BEFORE_STOP = 0.6
+KL_BUDGET_SHARE = 0.2
+DEFAULT_WEIGHT_DECAY = 1e-2
+"""AdamW's decoupled decay (per step, × the learning rate): mild for ~10⁵ parameters, and the
+search tries 0–0.1."""
+
+
+def patience_epochs(settings: Any, steps_per_epoch: int) -> tuple[int, int]:
+    """(early-stop, learning-rate plateau) patience in epochs for this epoch size."""
+    per = max(int(steps_per_epoch), 1)
+    stop = max(int(settings.patience), math.ceil(MIN_PATIENCE_STEPS / per))
+    plateau = max(int(settings.lr_patience), math.ceil(MIN_PATIENCE_STEPS / 3 / per))
+    return stop, plateau
+
+
+def steps_per_epoch(items: int, settings: Any) -> int:
+    per = math.ceil(max(items, 1) / max(int(settings.batch_size or 1), 1))
+    return min(per, settings.steps_per_epoch) if settings.steps_per_epoch else per
+
+
+def may_stop(epoch: int, best_epoch: int, patience: int, settings: Any, t0: float) -> bool:
+    """Early stopping: ``patience`` epochs without improvement, and with a budget not before
+    :data:`BUDGET_BEFORE_STOP` of it has passed."""
+    if epoch - best_epoch < patience:
+        return False
+    if settings.max_minutes:
+        return time.monotonic() - t0 >= BUDGET_BEFORE_STOP * settings.max_minutes * 60
+    return True
+
+
+@functools.lru_cache(maxsize=8)
+def _dataset_steps(path: str, mtime: float, sensor_count: int) -> tuple[tuple[float, ...], ...]:
+    from joint_calib.calibrate.dataset import load_dataset
+
+    try:
+        step = load_dataset(path).sensor_figures().step_mT
+    except Exception:  # noqa: BLE001 - a dataset without figures trains without input noise
+        return tuple(tuple(0.0 for _ in range(3)) for _ in range(sensor_count))
+    out = np.zeros((sensor_count, 3))
+    k = min(sensor_count, len(step))
+    out[:k] = np.nan_to_num(step[:k], nan=0.0)  # extra (pseudo-)sensors are not quantised
+    return tuple(tuple(float(v) for v in row) for row in out)
+
+
+def quantisation_step(dataset_path: Path, sensor_count: int) -> np.ndarray:
+    """``(S, 3)`` mT: the learned step per sensor axis (0 where none or unknown)."""
+    p = Path(dataset_path)
+    info = p / "meta" / "info.json"
+    mtime = info.stat().st_mtime if info.exists() else 0.0
+    return np.array(_dataset_steps(str(p), mtime, sensor_count))
+
+
+def input_noise(field_mT: torch.Tensor, step_mT: torch.Tensor | None, scale: float) -> torch.Tensor:
+    """Readings ``(…, S, 3)`` plus a uniform error of ±``scale``/2 quantisation steps."""
+    if step_mT is None or scale <= 0:
+        return field_mT
+    import torch
+
+    u = torch.rand(field_mT.shape, device=field_mT.device, dtype=field_mT.dtype) - 0.5
+    return field_mT + u * (scale * step_mT)
+
+
+def kl_weight(step: int, settings: Any, t0: float) -> float:
+    """The DVBF's KL weight: from 0.01 to 1 over ``kl_anneal_steps`` or
+    :data:`KL_BUDGET_SHARE` of the budget, whichever ends first."""
+    by_steps = step / max(settings.kl_anneal_steps, 1)
+    if settings.max_minutes:
+        by_time = (time.monotonic() - t0) / (KL_BUDGET_SHARE * settings.max_minutes * 60)
+        by_steps = max(by_steps, by_time)
+    return min(1.0, 0.01 + by_steps)
