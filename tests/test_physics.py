@@ -201,9 +201,7 @@ def test_physics_trains_on_seconds_and_beats_every_baseline(phys_model, phys_ds)
         "ridge",
         "knn",
     }
-    assert m["standing"]["over_bound"] == pytest.approx(
-        m["test"]["geodesic_deg"]["rmse"] / bound
-    )
+    assert m["standing"]["over_bound"] == pytest.approx(m["test"]["geodesic_deg"]["rmse"] / bound)
 
 
 def test_physics_streams_what_the_batch_path_predicts_and_reloads(phys_model, phys_ds):
