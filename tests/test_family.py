@@ -164,7 +164,7 @@ def test_the_choices_and_defaults_come_from_the_registry(toy_registered, ds, tmp
     r = cli(capsys, "train", ds.path, "--model", "lstn", "-o", tmp_path / "m")
     assert r.code == 2 and "did you mean 'lstm'" in r.error_line
     r = cli(capsys, "train", ds.path, "--model", "toy", "--window", "3", "-o", tmp_path / "m")
-    assert r.code == 2 and "--window applies to --model lstm only" in r.error_line
+    assert r.code == 2 and "--window applies to --model lstm" in r.error_line  # (and its kin)
     assert not (tmp_path / "m").exists()
 
 
