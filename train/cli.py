@@ -76,9 +76,9 @@ def _defaults(attr: str) -> str:
 @click.option(
     "--epochs",
     type=int,
-    default=300,
-    show_default=True,
-    help="Upper bound on epochs (early stopping ends sooner).",
+    default=None,
+    help="Upper bound on epochs (early stopping ends sooner). Default: 300, or none with "
+    "--max-minutes (the budget ends training: small datasets have short epochs).",
 )
 @click.option(
     "--max-minutes",
@@ -175,7 +175,7 @@ def train(
     dataset: Path,
     kind: str,
     out: Path,
-    epochs: int,
+    epochs: int | None,
     max_minutes: float | None,
     seed: int,
     device: str,

@@ -97,7 +97,7 @@ class TrainProgress:
             else:
                 self._progress.update(self._task, completed=epoch, status=status)
         elif self.enabled:
-            of = f"{epoch}/{self.epochs}"
+            of = f"{epoch}/{self.epochs}" if self.epochs else str(epoch)
             budget = f" of {self.max_seconds:.0f}" if self.max_seconds else ""
             line = (
                 f"{self.label} epoch {of}: loss {row['train_loss']:.4g}, {status}, "

@@ -38,12 +38,16 @@ jobs (load average ~4) an LSTM step of 256 windows took 98–102 ms on 1 thread 
 second thread even on an idle machine. ``--threads 2`` is there for a dedicated box."""
 
 
+DEFAULT_EPOCHS = 300
+UNBOUNDED_EPOCHS = 10**9
+
+
 @dataclass
 class TrainSettings:
     """Everything that decides a training run (recorded in config.json)."""
 
     model: str = registry.DEFAULT
-    epochs: int = 300
+    epochs: int | None = 300  # None: 300, or no bound with a time budget (see resolved)
     max_minutes: float | None = None
     seed: int = 0
     device: str = "cpu"
@@ -116,6 +120,8 @@ class TrainSettings:
         out.batch_size = out.batch_size or getattr(family, "default_batch", None)
         out.lr = out.lr or getattr(family, "default_lr", None)
         out.threads = out.threads or DEFAULT_THREADS
+        if out.epochs is None:  # a budget ends training; an epoch cap would end small data early
+            out.epochs = UNBOUNDED_EPOCHS if out.max_minutes else DEFAULT_EPOCHS
         return out
 
 
@@ -204,7 +210,10 @@ def _fit(
     t0 = time.monotonic()
     budget = st.max_minutes * 60 if st.max_minutes else None
     with TrainProgress(
-        f"train {family.name}", epochs=st.epochs, max_seconds=budget, enabled=progress
+        f"train {family.name}",
+        epochs=st.epochs if st.epochs < UNBOUNDED_EPOCHS else 0,
+        max_seconds=budget,
+        enabled=progress,
     ) as bar:
         ctx = FitContext(
             rows=rows,
