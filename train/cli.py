@@ -147,6 +147,13 @@ def _defaults(attr: str) -> str:
     "inputs, labels untouched; teaches robustness to spikes. 0 = the paper's training.",
 )
 @click.option(
+    "--fit-seconds",
+    type=float,
+    default=None,
+    help="physics: fit the geometry on the train split's first S seconds only (default: "
+    "readings spread over the whole split).",
+)
+@click.option(
     "--weight-decay",
     type=float,
     default=DEFAULT_WEIGHT_DECAY,
@@ -186,6 +193,7 @@ def train(
     steps_per_epoch: int | None,
     threads: int | None,
     augment_spikes: float,
+    fit_seconds: float | None,
     weight_decay: float,
     input_noise: float,
     search: int,
@@ -224,6 +232,10 @@ def train(
                 f"--window applies to --model {' or '.join(takes)} only", param_hint="--window"
             )
         arch["window"] = window
+    if fit_seconds is not None:
+        if "fit_seconds" not in registry.get(kind).arch_options:
+            raise click.BadParameter("--fit-seconds applies to --model physics only")
+        arch["fit_seconds"] = fit_seconds
     settings = TrainSettings(
         model=kind,
         epochs=epochs,

@@ -53,7 +53,14 @@ class Normalisation:
                 return 0.0, 1.0
             return float(st["mean"]), max(float(st["std"]), MIN_STD)
 
-        mag = np.array([[moments(f"mag_s{k}_{a}", True) for a in "xyz"] for k in range(s)])
+        # a sensor dead through the whole train split (flagged everywhere, e.g. one that reads
+        # all zeros) is only ever fed zeroed: it gets (0, 1); at least one sensor must be alive
+        alive = [
+            all((stats.get(f"mag_s{k}_{a}") or {}).get("count") for a in "xyz") for k in range(s)
+        ]
+        mag = np.array(
+            [[moments(f"mag_s{k}_{a}", not any(alive)) for a in "xyz"] for k in range(s)]
+        )
         tgt = np.array([moments(c, False) for c in TARGET_COLUMNS])
         return cls(mag[..., 0], mag[..., 1], tgt[:, 0], tgt[:, 1])
 

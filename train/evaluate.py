@@ -248,6 +248,7 @@ def evaluate(
     )
     if family_of(model).has_uncertainty:
         std = pred.std[idx]
+        std = np.where(np.isinf(std), np.nan, std)  # no usable sensor: no spread to average
         out["accuracy"]["pred_std_deg"] = {
             "mean": float(np.degrees(np.nanmean(std))),
             "median": float(np.degrees(np.nanmedian(std))),

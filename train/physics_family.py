@@ -101,6 +101,7 @@ class PhysicsFamily(ModelFamily):
         "fit_readings": Bound(int, 10, 200_000),
     }
     has_uncertainty = True
+    arch_options = ("fit_seconds",)
 
     def build(self, sensor_count: int, norm: Normalisation | None, arch: dict[str, Any]) -> Any:
         from joint_calib.rig import load_rig
