@@ -94,19 +94,22 @@ def standing_text(kind: str, model_accuracy: dict[str, Any], refs: dict[str, Any
         ratio = rmse / bound["rms_deg"]
         parts.append(f"{ratio:.2f}× the one-reading bound ({bound['rms_deg']:.3f}°)")
     base = {b["name"]: b for b in refs.get("baselines", [])}
-    knn = base.get("knn")
-    if knn is not None:
-        k_rmse = _rmse(knn["accuracy"])
-        if rmse < k_rmse:
-            others = [
-                f"{b['label']} {_rmse(b['accuracy']):.3g}°" for b in base.values() if b is not knn
-            ]
-            parts.append(
-                f"beats {knn['label']} ({k_rmse:.3g}°)"
-                + (f", {', '.join(others)}" if others else "")
-            )
-        else:
-            parts.append(f"does NOT beat {knn['label']} ({k_rmse:.3g}°) on the same rows")
+    beaten = [b for b in base.values() if rmse < _rmse(b["accuracy"])]
+    unbeaten = [b for b in base.values() if not rmse < _rmse(b["accuracy"])]
+    if "knn" in base and not rmse < _rmse(base["knn"]["accuracy"]):
+        parts.append(
+            f"does NOT beat {base['knn']['label']} ({_rmse(base['knn']['accuracy']):.3g}°) on "
+            "the same rows"
+        )
+        unbeaten = [b for b in unbeaten if b["name"] != "knn"]
+    if beaten:
+        parts.append(
+            "beats " + ", ".join(f"{b['label']} ({_rmse(b['accuracy']):.3g}°)" for b in beaten)
+        )
+    if unbeaten:
+        parts.append(
+            "not " + ", ".join(f"{b['label']} ({_rmse(b['accuracy']):.3g}°)" for b in unbeaten)
+        )
     return "; ".join(parts)
 
 

@@ -232,18 +232,16 @@ def part_extrapolation(work: Path, minutes: float, workers: int) -> None:
     tr, te = quat[f["split"] == "train"], quat[f["split"] == "test"]
     d, _ = cKDTree(tr).query(te, k=1)
     far = float(np.mean(np.degrees(4 * np.arcsin(np.clip(d / 2, 0, 1))) > 5.0))
-    kinds = ["physics", "mlp", "lstm", "dvbf"]
+    kinds = ["physics", "mlp", "lstm", "dvbf", "mlp+physics", "lstm+physics", "dvbf+physics"]
     jobs = jobs_for(ds_path, work / "extrapolation-models", minutes, kinds)
     metrics = train_all(jobs, workers)
     print("\n== extrapolation: test = q2 below its 15th percentile, absent from train "
           f"({100 * far:.0f} % of test poses farther than 5° from every train pose)")  # fmt: skip
-    print(f"{'model':<10}{'in region (val) °':>19}{'outside (test) °':>18}{'ratio':>8}")
+    print(f"{'model':<14}{'in region (val) °':>19}{'outside (test) °':>18}{'ratio':>8}")
     for k, m in zip(kinds, metrics, strict=True):
         a, b = _rmse(m["val"]), _rmse(m["test"])
-        print(
-            f"{k:<10}{a:>19.3f}{b:>18.3f}{b / a:>7.2f}×"
-            + ("  (target ≤ 2×)" if k == "physics" else "")
-        )
+        target = "  (target ≤ 2×)" if k == "physics" else ""
+        print(f"{k:<14}{a:>19.3f}{b:>18.3f}{b / a:>7.2f}×{target}")
 
 
 def part_small(work: Path, minutes: float, workers: int) -> None:

@@ -1,0 +1,102 @@
+"""Training that does not give up on small data: patience in steps, budgets used whole, input
+noise at the learned quantisation step, and ``--search`` within the budget."""
+
+from __future__ import annotations
+
+import json
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from joint_calib.train import schedule
+from joint_calib.train.model_dir import load_model
+from joint_calib.train.synthetic import make_synthetic_dataset
+from joint_calib.train.training import TrainSettings
+from tests.helpers import cli
+
+
+def test_patience_counts_steps_not_epochs():
+    st = TrainSettings(patience=15, lr_patience=4)
+    # 90 s of readings: ~10 steps per epoch -> 200 epochs of patience; 30 min: the given 15
+    assert schedule.patience_epochs(st, 10) == (200, 67)
+    assert schedule.patience_epochs(st, 400) == (15, 4)
+    assert (
+        schedule.steps_per_epoch(2000, SimpleNamespace(batch_size=256, steps_per_epoch=None)) == 8
+    )
+
+
+def test_a_budget_is_used_before_early_stopping():
+    st = TrainSettings(max_minutes=1.0)
+    t0 = time.monotonic()
+    assert not schedule.may_stop(100, 1, 15, st, t0)  # patience gone, but the budget is young
+    assert schedule.may_stop(100, 1, 15, st, t0 - 40)  # past 60 % of it
+    assert not schedule.may_stop(10, 1, 15, st, t0 - 40)
+    assert schedule.may_stop(100, 1, 15, TrainSettings(), t0)  # no budget: patience alone
+
+
+def test_input_noise_is_uniform_within_half_a_step():
+    torch.manual_seed(0)
+    field = torch.zeros(20000, 2, 3)
+    step = torch.tensor([[0.13, 0.13, 0.13], [1.56, 1.56, 0.0]])
+    noisy = schedule.input_noise(field, step, 1.0)
+    assert (noisy.abs() <= step / 2 + 1e-7).all()
+    assert noisy[:, 1, 2].abs().max() == 0  # an axis without a step gets none
+    std = noisy.std(dim=0)
+    torch.testing.assert_close(std[0], step[0] / np.sqrt(12), rtol=0.03, atol=0)
+    assert schedule.input_noise(field, step, 0.0) is field
+
+
+def test_the_kl_weight_rises_within_a_fifth_of_the_budget():
+    st = TrainSettings(max_minutes=1.0, kl_anneal_steps=10**6)
+    t0 = time.monotonic()
+    assert schedule.kl_weight(0, st, t0) == pytest.approx(0.01, abs=1e-3)
+    assert schedule.kl_weight(0, st, t0 - 12.5) == 1.0  # 12.5 s > 20 % of 60 s
+    assert schedule.kl_weight(5 * 10**5, TrainSettings(kl_anneal_steps=10**6), t0) == 0.51
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "syn", seconds=30, seed=3)
+
+
+def test_search_tries_settings_within_the_budget_and_keeps_a_loadable_model(ds, tmp_path, capsys):
+    out = tmp_path / "m"
+    t = time.monotonic()
+    r = cli(capsys, "train", ds.path, "--model", "mlp", "--search", "2", "--max-minutes", "0.7",
+            "-o", out)  # fmt: skip
+    assert r.code == 0, r.err
+    assert time.monotonic() - t < 0.7 * 60 + 30  # the budget, plus scoring and writing
+    assert "trial 1/2" in r.err and "trial 2/2" in r.err
+    config = json.loads((out / "config.json").read_text())
+    trials = config["search"]["trials"]
+    assert len(trials) == 2 and all(np.isfinite(t["val_geodesic_rmse_deg"]) for t in trials)
+    assert trials[0]["lr"] == 2e-3  # trial 0 is the given settings
+    assert config["architecture"] == config["search"]["best"]["arch"]
+    model, _ = load_model(out)  # the saved architecture is the searched one
+    assert model.arch["hidden"] == config["search"]["best"]["arch"]["hidden"]
+
+
+def test_a_budget_is_not_cut_short_by_the_epoch_cap(ds, tmp_path, capsys):
+    out = tmp_path / "m"
+    r = cli(capsys, "train", ds.path, "--model", "mlp", "--max-minutes", "0.4", "-o", out)
+    assert r.code == 0, r.err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["stop_reason"] == "time-limit" and metrics["epochs_run"] > 300
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--search", "2"], "--search 2: give --max-minutes"),
+        (["--search", "-1"], "--search -1: expected 0"),
+        (["--weight-decay", "-1"], "--weight-decay -1.0: expected a number >= 0"),
+        (["--input-noise", "nan"], "--input-noise nan: expected a number >= 0"),
+    ],
+)
+def test_bad_training_settings_are_one_line(args, words, ds, tmp_path, capsys):
+    r = cli(capsys, "train", ds.path, "--model", "mlp", *args, "-o", tmp_path / "m")
+    assert r.code == 2 and words in r.error_line
+    assert not (tmp_path / "m").exists()
