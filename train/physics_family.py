@@ -136,7 +136,7 @@ class PhysicsFamily(ModelFamily):
 
         from .bound import noise_for_dataset, rig_geometry
 
-        ds = load_dataset(ctx.dataset_path)
+        ds = ctx.dataset if ctx.dataset is not None else load_dataset(ctx.dataset_path)
         if not isinstance(ds.info.get("rig"), dict):
             raise DatasetError(
                 "meta/info.json has no 'rig': --model physics needs the rig's magnet and sensor "

@@ -78,9 +78,21 @@ def _dataset_steps(path: str, mtime: float, sensor_count: int) -> tuple[tuple[fl
     return tuple(tuple(float(v) for v in row) for row in out)
 
 
-def quantisation_step(dataset_path: Path, sensor_count: int) -> np.ndarray:
-    """``(S, 3)`` mT: the learned step per sensor axis (0 where none or unknown)."""
-    p = Path(dataset_path)
+def quantisation_step(ctx: Any) -> np.ndarray:
+    """``(S, 3)`` mT for a fit context: the step per sensor axis that ``calibrate`` learned (the
+    rig's LSB where it learned none), 0 for sensors beyond the dataset's (a prior's pseudo-sensors)
+    and where unknown."""
+    sensor_count = ctx.sensor_count
+    if getattr(ctx, "dataset", None) is not None:
+        try:
+            step = np.asarray(ctx.dataset.sensor_figures().step_mT, dtype=float)
+        except Exception:  # noqa: BLE001 - a dataset without figures trains without input noise
+            return np.zeros((sensor_count, 3))
+        out = np.zeros((sensor_count, 3))
+        k = min(sensor_count, len(step))
+        out[:k] = np.nan_to_num(step[:k], nan=0.0)
+        return out
+    p = Path(ctx.dataset_path)
     info = p / "meta" / "info.json"
     mtime = info.stat().st_mtime if info.exists() else 0.0
     return np.array(_dataset_steps(str(p), mtime, sensor_count))

@@ -185,7 +185,7 @@ class TorchFamily(ModelFamily):
             k: torch.from_numpy(np.ascontiguousarray(getattr(ctx.rows, k))).to(device)
             for k in ("field_mT", "ok", "target", "rotation", "gt_valid")
         }
-        step = schedule.quantisation_step(ctx.dataset_path, ctx.sensor_count)
+        step = schedule.quantisation_step(ctx)
         tensors["input_step_mT"] = torch.from_numpy(step.astype(np.float32)).to(device)
         run = _Run(model, opt, sched, tensors, device, np.random.default_rng(st.seed))
         run.extras.update(patience=float(stop), t0=ctx.t0)
