@@ -243,3 +243,29 @@ def test_physics_on_a_dataset_without_a_rig_is_one_line(tmp_path, capsys):
     r = cli(capsys, "train", ds.path, "--model", "physics", "-o", tmp_path / "m")
     assert r.code == 2 and "needs the rig's magnet and sensor layout" in r.error_line
     assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("base", ["mlp", "lstm", "dvbf"])
+def test_a_network_on_the_physics_prior_is_never_worse_on_val_and_streams(base, phys_ds, tmp_path):
+    from joint_calib.train.training import TrainSettings, train_model
+
+    out = tmp_path / base
+    settings = TrainSettings(model=f"{base}+physics", max_minutes=0.2, seed=1)
+    result = train_model(phys_ds, out, settings, progress=False)
+    prior = result.config["prior"]
+    assert result.metrics["val"]["geodesic_deg"]["rmse"] <= prior[
+        "physics_val_geodesic_rmse_deg"
+    ] * (1 + 1e-9)
+    model, config = load_model(out)
+    assert model.use_net == prior["network_kept"]
+    rows = rows_from_dataset(phys_ds).take(np.arange(120))
+    est = JointEstimator(model, config)
+    got = np.array([est.update(rows.field_mT[i], rows.ok[i], rows.target[i]).rotation
+                    for i in range(len(rows))])  # fmt: skip
+    batch = predict_rows(model, rows, stream_ids(rows.episode, rows.frame))
+    np.testing.assert_allclose(got, batch.rotation, atol=1e-5)
+    # a switched-off network answers with the physics estimate itself
+    model.use_net = False
+    alone = predict_rows(model, rows, stream_ids(rows.episode, rows.frame))
+    phys = predict_rows(model.physics, rows, stream_ids(rows.episode, rows.frame))
+    np.testing.assert_allclose(alone.rotation, phys.rotation, atol=1e-12)

@@ -8,8 +8,10 @@ estimate ``R_p`` then enters the learned model as an input feature and as its st
   like the real sensors, so the MLP and LSTM see them as features and the DVBF fuses them like any
   sensor;
 * output — the network predicts the correction ``R_c = R_pᵀ R`` and the estimate is ``R_p R_c``.
-  Every network's head starts at the identity, so training starts from the physics estimate and
-  keeps what val says improves on it (a window or a filter can average noise over readings).
+  Every network's head starts at the identity, so training starts from the physics estimate; a
+  network whose best val error is not below the physics estimate's own is switched off (the model
+  then answers with the prior alone, and ``config.json`` says so), so the composite is never worse
+  on val than the physics model it started from.
 
 Nothing else changes: the base family's training loop, streaming engine and checks run on the
 augmented readings. Exports are refused (the prior is not a graph).
@@ -40,11 +42,12 @@ class PriorModel:
 
     window: int
 
-    def __init__(self, base: str, physics: PhysicsModel, net: Any):
+    def __init__(self, base: str, physics: PhysicsModel, net: Any, use_net: bool = True):
         self.kind = f"{base}+physics"
         self.base = base
         self.physics = physics
         self.net = net
+        self.use_net = bool(use_net)  # False: val said the network does not improve on the prior
         self.window = int(net.window)
         self._cache: OrderedDict[bytes, Any] = OrderedDict()
 
@@ -104,6 +107,7 @@ class PriorEngine:
     def __init__(self, model: PriorModel, inner: Any):
         self.physics = PhysicsEngine(model.physics)
         self.inner = inner
+        self.use_net = model.use_net
         self.own_std = model.base != "dvbf"
 
     def reset(self) -> None:
@@ -114,6 +118,8 @@ class PriorEngine:
         self, field_mT: np.ndarray, usable: np.ndarray, target: np.ndarray | None
     ) -> tuple[np.ndarray, float]:
         r_p, std_p = self.physics.update(field_mT, usable, target)
+        if not self.use_net:
+            return r_p, std_p
         f = np.concatenate([np.asarray(field_mT, np.float32), _pseudo(r_p[None])[0]])
         u = np.concatenate([usable, np.full(PRIOR_SENSORS, math.isfinite(std_p))])
         r_c, std_c = self.inner.update(f, u, target)
@@ -177,11 +183,19 @@ class PriorFamily(ModelFamily):
             score_val=lambda net: ctx.score_val(PriorModel(self.base.name, physics, net)),
         )
         fitted = self.base.fit(inner_ctx)
-        fitted.model = PriorModel(self.base.name, physics, fitted.model)
+        kept = fitted.best_val_rmse_deg < phys_fit.best_val_rmse_deg
+        fitted.model = PriorModel(self.base.name, physics, fitted.model, use_net=kept)
+        if not kept:
+            ctx.progress.note(
+                f"the {self.base.name} (val {fitted.best_val_rmse_deg:.3f}°) does not improve on "
+                f"the physics prior (val {phys_fit.best_val_rmse_deg:.3f}°): keeping the prior"
+            )
+            fitted.best_val_rmse_deg = phys_fit.best_val_rmse_deg
         fitted.config = {
             **fitted.config,
             "prior": {
                 "physics_val_geodesic_rmse_deg": phys_fit.best_val_rmse_deg,
+                "network_kept": kept,
                 "geometry_fit": phys_fit.config.get("geometry_fit"),
             },
         }
@@ -198,6 +212,8 @@ class PriorFamily(ModelFamily):
             back = np.arange(model.window)
             need = np.unique(np.clip(np.asarray(rows_wanted)[:, None] - back[None], 0, None))
         pred = model.prior(rows, run_ids, need)
+        if not model.use_net:
+            return Prediction(pred.rotation.copy(), pred.std.copy())
         aug = augmented(rows, pred.rotation, np.isfinite(pred.std))
         inner = self.base.predict(model.net, aug, run_ids, rows_wanted)
         rot = np.einsum("nij,njk->nik", pred.rotation, inner.rotation)
@@ -212,6 +228,7 @@ class PriorFamily(ModelFamily):
 
     def state(self, model: Any) -> dict[str, np.ndarray]:
         out = {f"physics.{k}": v for k, v in PHYSICS.state(model.physics).items()}
+        out["use_net"] = np.array([1 if model.use_net else 0], dtype=np.uint8)
         return out | {f"net.{k}": v for k, v in self.base.state(model.net).items()}
 
     def from_state(
@@ -223,12 +240,16 @@ class PriorFamily(ModelFamily):
     ) -> Any:
         phys = {k[8:]: v for k, v in state.items() if k.startswith("physics.")}
         net = {k[4:]: v for k, v in state.items() if k.startswith("net.")}
-        other = sorted(k for k in state if not k.startswith(("physics.", "net.")))
+        other = sorted(
+            k for k in state if not k.startswith(("physics.", "net.")) and k != "use_net"
+        )
         if other:
             raise ValueError(f"unexpected tensor {other[0]}")
+        if "use_net" not in state or np.asarray(state["use_net"]).shape != (1,):
+            raise ValueError("missing tensor use_net")
         physics = PHYSICS.from_state(sensor_count, None, PHYSICS.arch({}), phys)
         inner = self.base.from_state(sensor_count + PRIOR_SENSORS, None, arch, net)
-        return PriorModel(self.base.name, physics, inner)
+        return PriorModel(self.base.name, physics, inner, bool(np.asarray(state["use_net"])[0]))
 
     def describe(self, arch: dict[str, Any]) -> str:
         return f"{self.base.describe(arch)}, on the physics model's estimate"
