@@ -227,7 +227,7 @@ def part_extrapolation(work: Path, minutes: float, workers: int) -> None:
     ds_path = region_split(work)
     ds = load_dataset(ds_path)
     f = ds.frames
-    quat = f[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy()
+    quat = f[["quat_x", "quat_y", "quat_z", "quat_w"]].to_numpy().copy()
     quat *= np.sign(quat[:, 3:4] + 1e-12)
     tr, te = quat[f["split"] == "train"], quat[f["split"] == "test"]
     d, _ = cKDTree(tr).query(te, k=1)
