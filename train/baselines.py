@@ -17,6 +17,7 @@ table of its own training data.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,7 +63,8 @@ class Features:
         f = rows.field_mT[index].astype(np.float64)
         ok = rows.ok[index]
         x = np.where(ok[..., None], f, np.nan)
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():  # a sensor dead all through train: mean 0, std 1
+            warnings.simplefilter("ignore", RuntimeWarning)
             mean = np.nan_to_num(np.nanmean(x, axis=0))
             std = np.nan_to_num(np.nanstd(x, axis=0), nan=1.0)
         return cls(mean, np.maximum(std, MIN_STD))

@@ -26,6 +26,7 @@ on as far as the geometry is right.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -258,8 +259,10 @@ class GeometryFit:
 def robust_std(resid: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Per sensor axis ``1.4826 · MAD`` of ``(N, S, 3)`` residuals over usable rows."""
     r = np.where(ok[..., None], resid, np.nan)
-    med = np.nanmedian(r, axis=0)
-    return 1.4826 * np.nanmedian(np.abs(r - med), axis=0)
+    with warnings.catch_warnings():  # a sensor never usable: NaN, the noise model stands
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(r, axis=0)
+        return 1.4826 * np.nanmedian(np.abs(r - med), axis=0)
 
 
 def fit_geometry(
