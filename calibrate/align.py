@@ -376,7 +376,7 @@ def _assign_splits(
             [a.entry["log"]["sha256"] for a in aligned], [a.duration_s for a in aligned], fractions
         )
     else:
-        kinds = [log_split_kind(split, a.duration_s) for a in aligned]
+        kinds = [log_split_kind(split, a.duration_s, fractions, block_s) for a in aligned]
     ep_offset = 0
     for i, a in enumerate(aligned):
         f = a.frames

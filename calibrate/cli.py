@@ -651,7 +651,8 @@ def calibrate(
     show_default=True,
     help="interleaved: blocks of --block-s in time, train/val/test in a fixed pattern across each "
     "log; contiguous: train, val, test blocks in time within each log; by-log: whole logs; "
-    "auto: interleaved for logs under 3 minutes, else contiguous.",
+    "auto: interleaved for logs under 3 minutes (if their blocks reach every split), else "
+    "contiguous.",
 )
 @click.option(
     "--fractions",

@@ -179,11 +179,26 @@ def check_by_log_count(n_logs: int, fractions: tuple[float, float, float]) -> No
         )
 
 
-def log_split_kind(kind: str, duration_s: float) -> str:
-    """The split a log gets under ``kind`` (``auto``: by its duration)."""
-    if kind == "auto":
-        return "interleaved" if duration_s < AUTO_INTERLEAVED_BELOW_S else "contiguous"
-    return kind
+def log_split_kind(
+    kind: str,
+    duration_s: float,
+    fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
+    block_s: float = DEFAULT_BLOCK_S,
+) -> str:
+    """The split a log gets under ``kind`` (``auto``: by its duration). A log too short for its
+    blocks to reach every non-empty split (10 s of 5 s blocks: both go to train) is contiguous,
+    which always gives every split its share."""
+    import math
+
+    import numpy as np
+
+    if kind != "auto":
+        return kind
+    if duration_s >= AUTO_INTERLEAVED_BELOW_S:
+        return "contiguous"
+    blocks = max(math.ceil(duration_s / max(block_s, 1e-9)), 1)
+    reached = set(np.unique(interleave_pattern(blocks, fractions)).tolist())
+    return "interleaved" if set(wanted_splits(fractions)) <= reached else "contiguous"
 
 
 def split_log_rows(
@@ -206,5 +221,6 @@ RULES = {
     "to the split furthest below its share); rows within guard_s/2 of a boundary between splits "
     "are 'guard'",
     "by-log": "whole logs, in sha256 order, to the split furthest below its share",
-    "auto": f"per log: interleaved under {AUTO_INTERLEAVED_BELOW_S:g} s, else contiguous",
+    "auto": f"per log: interleaved under {AUTO_INTERLEAVED_BELOW_S:g} s where its blocks reach "
+    "every split, else contiguous",
 }

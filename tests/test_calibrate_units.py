@@ -37,7 +37,12 @@ from joint_calib.calibrate.mounting import (
 )
 from joint_calib.calibrate.readings import episodes
 from joint_calib.calibrate.readings import held_targets as targets_at
-from joint_calib.calibrate.splits import interleave_pattern, log_split_kind, split_interleaved
+from joint_calib.calibrate.splits import (
+    interleave_pattern,
+    log_split_kind,
+    split_interleaved,
+    split_log_rows,
+)
 from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE
 from joint_calib.errors import DatasetError
 from joint_calib.rig import load_rig
@@ -439,6 +444,12 @@ def test_interleaved_blocks_spread_every_split_over_the_log():
     assert log_split_kind("auto", 60) == "interleaved"
     assert log_split_kind("auto", 600) == "contiguous"
     assert log_split_kind("contiguous", 60) == "contiguous"
+    # a log whose 5 s blocks would all go to train (10 s) is contiguous, so val and test get rows
+    assert log_split_kind("auto", 10) == "contiguous"
+    assert log_split_kind("auto", 10, block_s=1.0) == "interleaved"
+    t = (T0 + np.arange(0, 10, 1 / 65) * 1e9).astype(np.int64)
+    kind = log_split_kind("auto", 10)
+    assert {"train", "val", "test"} <= set(split_log_rows(kind, t, (0.7, 0.15, 0.15), 1.0, 5.0))
 
 
 def test_split_by_log_is_deterministic_and_fills_every_split():
