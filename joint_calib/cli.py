@@ -46,7 +46,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "train": (
         "joint_calib.train.cli:train",
-        "Train an orientation estimator (mlp, lstm, dvbf) on a dataset.",
+        "Train an orientation estimator (mlp, lstm, dvbf, physics, …) on a dataset.",
     ),
     "evaluate": (
         "joint_calib.train.cli:evaluate",
@@ -56,13 +56,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "joint_calib.train.cli:predict",
         "Predict orientations for a log or dataset; export ONNX/TorchScript.",
     ),
+    "bound": (
+        "joint_calib.train.bound_cli:bound",
+        "Cramér–Rao bound of the orientation for a rig's layout and noise (a design tool).",
+    ),
     "estimate": (
         "joint_calib.live.cli:estimate",
         "Run trained models on the joints' live readings and publish their orientations.",
     ),
     "viz": (
         "joint_calib.viz.cli:viz",
-        "Review a log, a dataset or predictions in Rerun (--save, --spawn, --serve).",
+        "Review a log, a dataset or predictions in Rerun (-o FILE.rrd, --spawn, --serve).",
     ),
 }
 

@@ -11,6 +11,7 @@ import click
 import numpy as np
 
 from . import registry
+from .schedule import DEFAULT_WEIGHT_DECAY
 
 
 class ModelKind(click.ParamType):
@@ -75,9 +76,9 @@ def _defaults(attr: str) -> str:
 @click.option(
     "--epochs",
     type=int,
-    default=300,
-    show_default=True,
-    help="Upper bound on epochs (early stopping ends sooner).",
+    default=None,
+    help="Upper bound on epochs (early stopping ends sooner). Default: 300, or none with "
+    "--max-minutes (the budget ends training: small datasets have short epochs).",
 )
 @click.option(
     "--max-minutes",
@@ -145,13 +146,43 @@ def _defaults(attr: str) -> str:
     help="Probability per sensor reading of an injected unflagged jump (10–30 mT) in the training "
     "inputs, labels untouched; teaches robustness to spikes. 0 = the paper's training.",
 )
+@click.option(
+    "--fit-seconds",
+    type=float,
+    default=None,
+    help="physics: fit the geometry on the train split's first S seconds only (default: "
+    "readings spread over the whole split).",
+)
+@click.option(
+    "--weight-decay",
+    type=float,
+    default=DEFAULT_WEIGHT_DECAY,
+    show_default=True,
+    help="AdamW's decoupled weight decay.",
+)
+@click.option(
+    "--input-noise",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Uniform noise added to training readings, in quantisation steps (the step calibrate "
+    "learned per sensor axis); 0 = none.",
+)
+@click.option(
+    "--search",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Random-search N settings (learning rate, weight decay, batch, input noise, width) on "
+    "val within --max-minutes, then train the best on the rest of the budget.",
+)
 @click.option("--force", is_flag=True, help="Overwrite an existing MODEL_DIR.")
 @click.option("--quiet", is_flag=True, help="No progress display.")
 def train(
     dataset: Path,
     kind: str,
     out: Path,
-    epochs: int,
+    epochs: int | None,
     max_minutes: float | None,
     seed: int,
     device: str,
@@ -162,6 +193,10 @@ def train(
     steps_per_epoch: int | None,
     threads: int | None,
     augment_spikes: float,
+    fit_seconds: float | None,
+    weight_decay: float,
+    input_noise: float,
+    search: int,
     force: bool,
     quiet: bool,
 ) -> None:
@@ -197,6 +232,10 @@ def train(
                 f"--window applies to --model {' or '.join(takes)} only", param_hint="--window"
             )
         arch["window"] = window
+    if fit_seconds is not None:
+        if "fit_seconds" not in registry.get(kind).arch_options:
+            raise click.BadParameter("--fit-seconds applies to --model physics only")
+        arch["fit_seconds"] = fit_seconds
     settings = TrainSettings(
         model=kind,
         epochs=epochs,
@@ -210,6 +249,9 @@ def train(
         threads=threads,
         arch=arch,
         augment_spikes=augment_spikes,
+        weight_decay=weight_decay,
+        input_noise=input_noise,
+        search=search,
     )
     settings.check()  # before reading the dataset
     from .model_dir import check_output
@@ -223,9 +265,16 @@ def train(
         f"wrote {out}: {kind}, best epoch {m['best_epoch']}/{m['epochs_run']} "
         f"({m['stop_reason']}), {m['train_seconds']:.0f} s; test geodesic RMSE "
         f"{test.get('rmse', math.nan):.3f}°, MSE "
-        f"{m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²",
+        f"{m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²" + _standing(kind, m),
         err=True,
     )
+
+
+def _standing(kind: str, metrics: dict[str, Any]) -> str:
+    from .references import standing_text
+
+    text = standing_text(kind, metrics.get("test", {}), metrics.get("references", {}))
+    return f"; {text}" if text else ""
 
 
 @click.command()
@@ -383,6 +432,11 @@ def _evaluate_all(
         "split": split,
         "models": results,
     }
+    from .references import references, standing
+
+    out["references"] = references(ds, rows, split)
+    for r in results:
+        r["standing"] = standing(r.get("accuracy", {}), out["references"])
     by_kind = {r["model"]: r for r in results}
     if "dvbf" in by_kind and "lstm" in by_kind and options["with_robustness"]:
         out["dvbf_over_lstm_peak_deviation"] = {
@@ -498,6 +552,9 @@ def _print_table(out: dict[str, Any]) -> None:
             if v
         ]
         console.print("DVBF / LSTM peak output deviation — " + "; ".join(parts))
+    from .references import print_references
+
+    print_references(console, out)
 
 
 @click.command()

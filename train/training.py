@@ -29,6 +29,7 @@ from .family import FitContext, Fitted, ModelFamily
 from .inference import predict_rows
 from .metrics import accuracy, eval_rows
 from .progress import TrainProgress
+from .schedule import DEFAULT_WEIGHT_DECAY
 
 DEFAULT_THREADS = 1
 """Torch intra-op threads for training. One, measured: on a 2-core machine shared with other
@@ -37,12 +38,16 @@ jobs (load average ~4) an LSTM step of 256 windows took 98–102 ms on 1 thread 
 second thread even on an idle machine. ``--threads 2`` is there for a dedicated box."""
 
 
+DEFAULT_EPOCHS = 300
+UNBOUNDED_EPOCHS = 10**9
+
+
 @dataclass
 class TrainSettings:
     """Everything that decides a training run (recorded in config.json)."""
 
     model: str = registry.DEFAULT
-    epochs: int = 300
+    epochs: int | None = 300  # None: 300, or no bound with a time budget (see resolved)
     max_minutes: float | None = None
     seed: int = 0
     device: str = "cpu"
@@ -64,6 +69,11 @@ class TrainSettings:
     kl_anneal_steps: int = 3000  # DVBF: steps for the KL weight to rise from 0.01 to 1
     threads: int | None = None
     arch: dict[str, Any] = field(default_factory=dict)
+    # joint_calib.train.schedule: AdamW's decoupled weight decay; uniform input noise in units of
+    # the learned quantisation step; --search trials (0 = train once with these settings)
+    weight_decay: float = DEFAULT_WEIGHT_DECAY
+    input_noise: float = 1.0
+    search: int = 0
 
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
@@ -86,6 +96,18 @@ class TrainSettings:
             raise UserError(f"--max-minutes {self.max_minutes}: expected a finite number")
         if self.seed < 0:
             raise UserError(f"--seed {self.seed}: expected a non-negative integer")
+        for name, value in (
+            ("--weight-decay", self.weight_decay),
+            ("--input-noise", self.input_noise),
+        ):
+            if not (value >= 0 and math.isfinite(value)):
+                raise UserError(f"{name} {value}: expected a number >= 0")
+        if self.search < 0:
+            raise UserError(f"--search {self.search}: expected 0 (no search) or more trials")
+        if self.search and not self.max_minutes:
+            raise UserError(
+                f"--search {self.search}: give --max-minutes, the time the trials share"
+            )
         if not 0 <= self.augment_spikes <= 1:
             raise UserError(
                 f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1"
@@ -98,6 +120,8 @@ class TrainSettings:
         out.batch_size = out.batch_size or getattr(family, "default_batch", None)
         out.lr = out.lr or getattr(family, "default_lr", None)
         out.threads = out.threads or DEFAULT_THREADS
+        if out.epochs is None:  # a budget ends training; an epoch cap would end small data early
+            out.epochs = UNBOUNDED_EPOCHS if out.max_minutes else DEFAULT_EPOCHS
         return out
 
 
@@ -186,7 +210,10 @@ def _fit(
     t0 = time.monotonic()
     budget = st.max_minutes * 60 if st.max_minutes else None
     with TrainProgress(
-        f"train {family.name}", epochs=st.epochs, max_seconds=budget, enabled=progress
+        f"train {family.name}",
+        epochs=st.epochs if st.epochs < UNBOUNDED_EPOCHS else 0,
+        max_seconds=budget,
+        enabled=progress,
     ) as bar:
         ctx = FitContext(
             rows=rows,
@@ -202,7 +229,12 @@ def _fit(
             progress=bar,
             t0=t0,
         )
-        fitted = family.fit(ctx)
+        if st.search:
+            from .search import fit_with_search
+
+            fitted = fit_with_search(family, ctx)
+        else:
+            fitted = family.fit(ctx)
     fitted.config.setdefault("train_seconds", time.monotonic() - t0)
     return fitted
 
@@ -231,6 +263,7 @@ def train_model(
         base, sketches = _base_config(ds, rows, norm, family, st)
         fitted = _fit(family, ds, rows, norm, arch, st, progress)
         model = fitted.model
+        arch = fitted.config.pop("architecture_searched", arch)  # --search may change it
         train_s = fitted.config["train_seconds"]
         metrics = {
             "model": family.name,
@@ -243,6 +276,11 @@ def train_model(
             "val": score_split(model, rows, "val", ds.euler),
             "test": score_split(model, rows, "test", ds.euler),
         }
+        from .references import references, standing
+
+        # where the model stands: baselines and the bound on the test rows it was scored on
+        metrics["references"] = references(ds, rows, "test")
+        metrics["standing"] = standing(metrics["test"], metrics["references"])
         config = {
             **base,
             **fitted.config,
