@@ -330,6 +330,7 @@ def align_logs(
         _worker, paths, kwargs, workers=workers, progress=progress, verb="aligned"
     )
     _check_one_joint(aligned)
+    _return_freed_memory()
     kinds = _assign_splits(aligned, split, fractions, guard_s, block_s)
     cal = build_calibration(
         [a.entry for a in aligned],
@@ -349,6 +350,20 @@ def align_logs(
         progress(f"writing {out}")
     ds = write_dataset(out, [a.frames for a in aligned], info, overwrite=force)
     return ds, cal
+
+
+def _return_freed_memory() -> None:
+    """Hand the heap that reading and cleaning freed back to the OS before the rows are written.
+
+    Reading an hour's log leaves ~250 MB of freed, fragmented heap that glibc keeps; writing then
+    adds its own copies on top (peak RSS ~600 MB instead of ~520 MB). Not glibc: nothing to do."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _check_one_joint(aligned: list[AlignedLog]) -> None:

@@ -491,6 +491,8 @@ def write_dataset(
         info["files"] = manifest
         # written last: a folder without it (or with another run's) is not a dataset
         (tmp / "meta" / "info.json").write_text(dumps_json(info), encoding="utf-8")
+    # the coerced copies go before the dataset is read back: an hour's rows are ~100 MB a copy
+    del parts, all_frames, split_values
     return load_dataset(path)
 
 

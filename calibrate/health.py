@@ -243,12 +243,28 @@ def _spike_pass(
     window: int,
     scale_window: int,
 ) -> np.ndarray:
-    """One pass of the test on ``x`` ``(N, C)``; medians and scales from ``basis``."""
+    """One pass of the test on ``x`` ``(N, C)``; medians and scales from ``basis``.
+
+    The test is column by column, so it runs a sensor (three columns) at a time: at once, an
+    hour's log would hold a dozen ``(N, C)`` float temporaries, a few hundred MB."""
     import warnings
 
+    any_finite = bool(np.isfinite(basis).any())
+    out = np.empty(x.shape, bool)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a sensor with no usable reading: NaN
-        return _spike_test(x, basis, sigmas, floor, window, scale_window)
+        for a in range(0, x.shape[1], 3):
+            cols = slice(a, a + 3)
+            out[:, cols] = _spike_test(
+                np.ascontiguousarray(x[:, cols]),
+                np.ascontiguousarray(basis[:, cols]),
+                sigmas,
+                floor[cols],
+                window,
+                scale_window,
+                any_finite,
+            )
+    return out
 
 
 def _spike_test(
@@ -258,7 +274,10 @@ def _spike_test(
     floor: np.ndarray,
     window: int,
     scale_window: int,
+    any_finite: bool,
 ) -> np.ndarray:
+    """The test on some columns; ``any_finite``: whether any column of the whole log has a
+    usable reading (else the global scale is 0)."""
     c = x.shape[1]
     # 1) distance from a running median of the neighbours (a median ignores one outlier)
     med = running_median(basis, window, everywhere=True)
@@ -266,7 +285,7 @@ def _spike_test(
     base_r = np.abs(basis - med)
     # local robust scale: block median of |residual| (≈ MAD); grows during fast motion
     local = 1.4826 * block_scale(base_r, scale_window)
-    glob = 1.4826 * np.nanmedian(base_r, axis=0) if np.isfinite(base_r).any() else np.zeros(c)
+    glob = 1.4826 * np.nanmedian(base_r, axis=0) if any_finite else np.zeros(c)
     scale = np.fmax(local, glob[None, :])
     thresh = np.fmax(sigmas * scale, floor[None, :])
     field_out = np.nan_to_num(absr, nan=0.0) > np.nan_to_num(thresh, nan=np.inf)
