@@ -46,7 +46,7 @@ def info(path: Path, as_json: bool, rig_path: Path | None) -> None:
     Examples:
       joint-calib info recordings/clean.mcap
       joint-calib info recordings/truncated.mcap --json | jq .recovered
-      joint-calib info my-dataset/
+      joint-calib info demo/dataset
     """
     from joint_calib.files import dumps_json
 
@@ -589,8 +589,8 @@ def calibrate(
 
     \b
     Examples:
-      joint-calib calibrate recordings/clean.mcap -o calibration.json
-      joint-calib calibrate recordings/clean.mcap -o calibration.json --force --json | jq .combined
+      joint-calib calibrate recordings/clean.mcap -o CALIBRATION.json
+      joint-calib calibrate demo/session.mcap -o CALIBRATION.json --force --json | jq .combined
     """
     from joint_calib.files import output_path
     from joint_calib.provenance import command_line
@@ -718,11 +718,12 @@ def align(
 
     \b
     Examples:
-      joint-calib align recordings/clean.mcap -o data/clean
+      joint-calib align demo/session.mcap --force -o demo/dataset
+      joint-calib align recordings/clean.mcap -o DATASET
       joint-calib align recordings/clean.mcap recordings/faulty.mcap --split by-log \
---fractions 0.5,0.5,0 -o data/two
-      joint-calib calibrate recordings/clean.mcap -o cal.json && joint-calib align \
-recordings/clean.mcap --calibration cal.json -o data/clean-cal
+--fractions 0.5,0.5,0 -o TWO-LOGS
+      joint-calib calibrate recordings/clean.mcap -o CALIBRATION.json && joint-calib align \
+recordings/clean.mcap --calibration CALIBRATION.json -o DATASET
     """
     from joint_calib.provenance import command_line
 

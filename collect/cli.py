@@ -89,9 +89,10 @@ def collect(
 
     \b
     Examples:
-      joint-calib collect --duration 60 --seed 3 --speed max -o a.mcap
-      joint-calib collect --rig my-robot.toml --duration 900 -o session.mcap
-      joint-calib collect --rig my-robot.toml --dry-run --duration 10 -o check.mcap
+      joint-calib collect --duration 300 --seed 1 --speed max --force -o demo/session.mcap
+      joint-calib collect --rig sim-roboy-legacy --duration 600 --speed max -o LEGACY.mcap
+      joint-calib collect --rig MY-ROBOT.toml --dry-run --duration 10 -o CHECK.mcap
+      joint-calib collect --rig MY-ROBOT.toml --duration 900 -o SESSION.mcap
     """
     check_log_name(out)
     from .backends.configs import check_rig

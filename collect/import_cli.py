@@ -86,11 +86,10 @@ def import_command(
 
     \b
     Examples:
-      joint-calib import shoulder.bag -o shoulder.mcap --joint-id 0
-      joint-calib import rosbag2_2024_03_01/ -o session.mcap --rig my-robot.toml
-      joint-calib import data0.log -o data0.mcap
-      joint-calib import recordings/legacy-rviz.log -o legacy.mcap
-      joint-calib import sensors.csv --map sensors-map.toml -o sensors.mcap
+      joint-calib import recordings/legacy-rviz.log -o LEGACY.mcap   # the robot's text log
+      joint-calib import SHOULDER.bag -o SHOULDER.mcap --joint-id 0  # ROS 1 bag
+      joint-calib import ROSBAG2_DIR/ -o SESSION.mcap --rig MY-ROBOT.toml   # ROS 2 bag
+      joint-calib import SENSORS.csv --map SENSORS-MAP.toml -o SENSORS.mcap
 
     \b
     A mapping file (every section and key optional):

@@ -111,9 +111,12 @@ def cli() -> None:
 
     \b
     The pipeline, on the simulated rig (no hardware needed):
-      joint-calib collect --duration 60 --speed max -o session.mcap
-      joint-calib info session.mcap
-    Run any command with --help for its options.
+      joint-calib collect --duration 300 --seed 1 --speed max -o demo/session.mcap
+      joint-calib info demo/session.mcap
+      joint-calib align demo/session.mcap -o demo/dataset
+      joint-calib train demo/dataset --model lstm --max-minutes 2 -o demo/lstm
+    Run any command with --help for its options; its examples use the paths the README's
+    main command writes under demo/, the sample logs in recordings/, and CAPITALS for yours.
     """
 
 
@@ -131,9 +134,10 @@ def rig(path: str | None, as_json: bool) -> None:
 
     \b
     Examples:
-      joint-calib rig > my-rig.toml          # start your own rig from the default
-      joint-calib rig my-rig.toml            # check it; prints it with every default filled in
-      joint-calib rig my-rig.toml --json     # the same as JSON (as stored in a log's metadata)
+      joint-calib rig > MY-RIG.toml          # start your own rig from the default
+      joint-calib rig MY-RIG.toml            # check it; prints it with every default filled in
+      joint-calib rig MY-RIG.toml --json     # the same as JSON (as stored in a log's metadata)
+      joint-calib rig sim-roboy-legacy       # a shipped rig, by name (joint_calib/rigs/)
     """
     import json
 
@@ -155,7 +159,7 @@ def rig(path: str | None, as_json: bool) -> None:
     title = (
         f"{path}: valid; {loaded.joint.name}"
         if path is not None
-        else f"The built-in rig: a simulated {loaded.joint.name} (joint-calib rig > my-rig.toml)"
+        else f"The built-in rig: a simulated {loaded.joint.name} (joint-calib rig > MY-RIG.toml)"
     )
     if path is not None:
         click.echo(f"# {path}: valid", err=True)

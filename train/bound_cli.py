@@ -92,12 +92,12 @@ def bound(
     \b
     Examples:
       joint-calib bound                                  # the built-in rig's layout
-      joint-calib rig > my-rig.toml                      # then edit its [[sim.magnets]] ...
-      joint-calib bound --rig my-rig.toml                # ... and see what that layout allows
+      joint-calib rig > MY-RIG.toml                      # then edit its [[sim.magnets]] ...
+      joint-calib bound --rig MY-RIG.toml                # ... and see what that layout allows
       joint-calib bound --rig sim-roboy-legacy           # 1.56 mT steps, three sensors
       joint-calib bound demo/dataset                     # plus the test split's poses
       joint-calib bound --noise-mT 0.2 --json            # twice the noise, machine-readable
-      joint-calib bound --rig my-rig.toml -o map.parquet
+      joint-calib bound --rig MY-RIG.toml -o MAP.parquet
     """
     from joint_calib.errors import UserError
     from joint_calib.files import output_path

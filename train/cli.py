@@ -216,9 +216,10 @@ def train(
 
     \b
     Examples:
-      joint-calib train demo/dataset --model lstm --max-minutes 2 -o demo/lstm
-      joint-calib train demo/dataset --model dvbf --max-minutes 10 -o demo/dvbf
-      joint-calib train demo/dataset --model mlp --epochs 20 --seed 3 -o demo/mlp
+      joint-calib train demo/dataset --model lstm --max-minutes 2 --force -o demo/lstm
+      joint-calib train demo/dataset --model dvbf --max-minutes 10 -o DVBF_MODEL
+      joint-calib train demo/dataset --model mlp --epochs 20 --seed 3 -o MLP_MODEL
+      joint-calib train demo/dataset --model physics -o PHYSICS_MODEL
     """
     from joint_calib.calibrate.dataset import load_dataset
 
@@ -352,7 +353,7 @@ def evaluate(
     \b
     Examples:
       joint-calib evaluate demo/lstm demo/dataset
-      joint-calib evaluate demo/lstm demo/dvbf demo/dataset --json
+      joint-calib evaluate demo/lstm DVBF_MODEL demo/dataset --json   # after training DVBF_MODEL
       joint-calib evaluate demo/lstm demo/dataset --split val --no-speed --events 0
     """
     if len(paths) < 2:
@@ -604,9 +605,9 @@ def predict(
 
     \b
     Examples:
-      joint-calib predict demo/lstm demo/session.mcap -o demo/predictions.parquet
-      joint-calib predict demo/lstm demo/dataset -o demo/predictions.csv
-      joint-calib predict demo/lstm --export onnx --export-path demo/lstm.onnx
+      joint-calib predict demo/lstm demo/session.mcap --force -o demo/predictions.parquet
+      joint-calib predict demo/lstm demo/dataset -o PREDICTIONS.csv
+      joint-calib predict demo/lstm --export onnx --export-path LSTM.onnx
     """
     from .model_dir import load_model
 

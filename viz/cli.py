@@ -127,10 +127,11 @@ def viz(
 
     \b
     Examples:
-      joint-calib viz demo/session.mcap -o demo/session.rrd    # then: rerun demo/session.rrd
+      joint-calib viz demo/session.mcap -o SESSION.rrd         # then: rerun SESSION.rrd
       joint-calib viz demo/session.mcap --spawn                # native viewer (needs a display)
       joint-calib viz demo/session.mcap --serve                # browser, e.g. on a robot
-      joint-calib viz demo/dataset --predictions demo/predictions.parquet -o demo/review.rrd
+      joint-calib viz demo/session.mcap -p demo/predictions.parquet --force -o demo/review.rrd
+      joint-calib viz demo/dataset --predictions demo/predictions.parquet -o DATASET.rrd
     """
     from .review import (
         build_review,

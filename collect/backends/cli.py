@@ -34,8 +34,8 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
     \b
     Examples:
       joint-calib devices
-      joint-calib devices --rig my-robot.toml
-      joint-calib devices --rig my-robot.toml --json
+      joint-calib devices --rig joint_calib/rigs/robot-shoulder-left.toml
+      joint-calib devices --rig MY-ROBOT.toml --json     # your copy, serials filled in
     """
     from joint_calib.rig import load_rig
 

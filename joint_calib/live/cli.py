@@ -151,10 +151,10 @@ def estimate(
     \b
     Examples:
       joint-calib estimate --model demo/lstm                        # the simulated joint
-      joint-calib estimate --model demo/lstm --duration 60 -o demo/live.mcap --report
+      joint-calib estimate --model demo/lstm --duration 15 --force -o demo/live.mcap --report
       joint-calib estimate --rig joint_calib/rigs/robot-shoulder-left-rosbridge.toml \\
-          --model models/lstm                                        # on the robot
-      joint-calib estimate --deploy robot-estimate.toml -o live.mcap
+          --model MODEL_DIR                                          # on the robot
+      joint-calib estimate --deploy ROBOT-ESTIMATE.toml -o LIVE.mcap  # every joint
     """
     if serve and spawn:
         raise click.UsageError("choose one of --serve, --spawn")
