@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 import joint_calib.calibrate._threads  # noqa: F401 - before numpy loads (see the module)
+from joint_calib.options import output_option, rig_option
 
 from .splits import SPLIT_KINDS
 
@@ -15,12 +16,8 @@ from .splits import SPLIT_KINDS
 @click.command()
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (for scripts).")
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="For a log: a rig file whose [health] table overrides the cleaning (default: the log's).",
+@rig_option(
+    "For a log: a rig file whose [health] table overrides the cleaning (default: the log's).",
 )
 def info(path: Path, as_json: bool, rig_path: Path | None) -> None:
     """Summarise a log (LOG.mcap) or a dataset directory.
@@ -541,14 +538,9 @@ _KNOT_HELP = (
 
 @click.command()
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option(
-    "-o",
-    "--output",
-    "out",
-    type=click.Path(path_type=Path),
+@output_option(
+    "Calibration file to write (refused if it exists, unless --force).",
     default=Path("calibration.json"),
-    show_default=True,
-    help="Calibration file to write (refused if it exists, unless --force).",
 )
 @click.option(
     "--json", "as_json", is_flag=True, help="Also print the calibration as JSON on stdout."
@@ -622,13 +614,9 @@ def calibrate(
 
 @click.command()
 @click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option(
-    "-o",
-    "--output",
-    "out",
-    type=click.Path(path_type=Path),
+@output_option(
+    "Dataset directory to write (refused if it exists, unless --force).",
     required=True,
-    help="Dataset directory to write (refused if it exists, unless --force).",
 )
 @click.option(
     "--calibration",

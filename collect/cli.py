@@ -12,6 +12,7 @@ import click
 
 from joint_calib.errors import LogError
 from joint_calib.files import exclusive_lock, output_path
+from joint_calib.options import output_option, rig_option, seed_option
 from joint_calib.rig import load_rig
 
 STATUS_WIDTH = 80
@@ -27,12 +28,8 @@ def check_log_name(out: Path) -> None:
 
 
 @click.command()
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Rig file (TOML). Default: the built-in simulated left shoulder.",
+@rig_option(
+    "Rig file (TOML). Default: the built-in simulated left shoulder.",
 )
 @click.option(
     "--duration",
@@ -41,13 +38,7 @@ def check_log_name(out: Path) -> None:
     show_default=True,
     help="Seconds to record; 0 = until Ctrl-C (real time only).",
 )
-@click.option(
-    "--seed",
-    type=int,
-    default=0,
-    show_default=True,
-    help="Seed for the trajectory and the simulator.",
-)
+@seed_option("Seed for the trajectory and the simulator.")
 @click.option(
     "--speed",
     type=click.Choice(["realtime", "max"]),
@@ -55,13 +46,9 @@ def check_log_name(out: Path) -> None:
     show_default=True,
     help="'max' runs a simulated rig as fast as the machine allows (simulated clock).",
 )
-@click.option(
-    "-o",
-    "--output",
-    "out",
-    type=click.Path(path_type=Path),
+@output_option(
+    "The log to write (.mcap).",
     required=True,
-    help="The log to write (.mcap).",
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing log.")
 @click.option(

@@ -7,23 +7,17 @@ from pathlib import Path
 
 import click
 
+from joint_calib.options import output_option, rig_option
+
 
 @click.command("import")
 @click.argument("source", type=click.Path(path_type=Path))
-@click.option(
-    "-o",
-    "--output",
-    "out",
-    type=click.Path(path_type=Path),
+@output_option(
+    "The log to write (.mcap).",
     required=True,
-    help="The log to write (.mcap).",
 )
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Rig file (TOML), or a shipped rig's name, of the joint the data comes from. Default: "
+@rig_option(
+    "Rig file (TOML), or a shipped rig's name, of the joint the data comes from. Default: "
     "the built-in rig, its sensor count and joint id adapted to the data.",
 )
 @click.option(

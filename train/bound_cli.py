@@ -9,15 +9,13 @@ from typing import Any
 
 import click
 
+from joint_calib.options import output_option, rig_option
+
 
 @click.command()
 @click.argument("dataset", type=click.Path(path_type=Path), required=False)
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Rig file whose [[sim.magnets]], [[sim.sensors]], limits and noise to use. Default: "
+@rig_option(
+    "Rig file whose [[sim.magnets]], [[sim.sensors]], limits and noise to use. Default: "
     "DATASET's rig, or the built-in rig without DATASET.",
 )
 @click.option(
@@ -56,13 +54,8 @@ import click
     help="A pose is badly observable when its bound exceeds this multiple of the median.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object with every figure.")
-@click.option(
-    "-o",
-    "--output",
-    "out",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Also write the map, one row per grid pose (.parquet or .csv).",
+@output_option(
+    "Also write the map, one row per grid pose (.parquet or .csv).",
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing -o file.")
 def bound(

@@ -10,6 +10,8 @@ from typing import Any
 import click
 import numpy as np
 
+from joint_calib.options import output_option, seed_option
+
 from . import registry
 from .schedule import DEFAULT_WEIGHT_DECAY
 
@@ -65,13 +67,9 @@ def _defaults(attr: str) -> str:
     show_default=True,
     help=_model_help(),
 )
-@click.option(
-    "-o",
-    "--output",
-    "out",
-    type=click.Path(path_type=Path),
+@output_option(
+    "MODEL_DIR to write.",
     required=True,
-    help="MODEL_DIR to write.",
 )
 @click.option(
     "--epochs",
@@ -86,13 +84,7 @@ def _defaults(attr: str) -> str:
     default=None,
     help="Training time budget; the learning rate decays over it and the bar counts it.",
 )
-@click.option(
-    "--seed",
-    type=int,
-    default=0,
-    show_default=True,
-    help="Seed for initialisation, shuffling and dropout.",
-)
+@seed_option("Seed for initialisation, shuffling and dropout.")
 @click.option(
     "--device",
     type=click.Choice(["cpu", "cuda"]),
@@ -309,13 +301,7 @@ def _standing(kind: str, metrics: dict[str, Any]) -> str:
     show_default=True,
     help="Size of the injected single-sample jumps.",
 )
-@click.option(
-    "--seed",
-    type=int,
-    default=0,
-    show_default=True,
-    help="Seed for choosing and shaping the events.",
-)
+@seed_option("Seed for choosing and shaping the events.")
 @click.option("--no-speed", is_flag=True, help="Skip the streaming/batch speed measurement.")
 @click.option(
     "--speed-readings",
@@ -561,14 +547,9 @@ def _print_table(out: dict[str, Any]) -> None:
 @click.command()
 @click.argument("model_dir", type=click.Path(path_type=Path))
 @click.argument("source", type=click.Path(path_type=Path), required=False)
-@click.option(
-    "-o",
-    "--output",
-    "out",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Predictions file to write: .parquet (with metadata; viz reads it) or .csv. "
-    "Required with SOURCE.",
+@output_option(
+    "Predictions file to write: .parquet (with metadata; viz reads it) or .csv. Required with "
+    "SOURCE."
 )
 @click.option(
     "--export",

@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from joint_calib.errors import UserError
+from joint_calib.options import output_option, rig_option
 
 DEFAULT_WEB_PORT = 9877
 """--serve's web viewer port: next to the gRPC port 9876, and not Rerun's own default 9090, which
@@ -63,26 +64,19 @@ def _progress(message: str) -> None:
     "log's relative tracker orientation into joint angles. Default: the simulator's true "
     "mounting for simulated logs, else the raw relative orientation.",
 )
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help=(
+@rig_option(
+    (
         "Rig file for the geometry and Euler convention. Default: "
         "the rig the log or dataset carries."
     ),
 )
-@click.option(
-    "-o",
-    "--save",
-    "save_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help=(
+@output_option(
+    (
         "Write the recording to this .rrd file (headless; --save is the same option). Default "
         "when no mode is given: SOURCE with .rrd. A missing folder is created."
     ),
+    dest="save_path",
+    aliases=("--save",),
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing .rrd file.")
 @click.option("--spawn", is_flag=True, help="Open the native Rerun viewer (needs a display).")

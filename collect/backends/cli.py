@@ -9,17 +9,14 @@ from typing import Any
 import click
 
 from joint_calib.errors import DeviceError
+from joint_calib.options import rig_option
 
 from ..devices import ProbeReport
 
 
 @click.command()
-@click.option(
-    "--rig",
-    "rig_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Rig file: mark its trackers, and check its I2C sensors and rosbridge links.",
+@rig_option(
+    "Rig file: mark its trackers, and check its I2C sensors and rosbridge links.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
 def devices(rig_path: Path | None, as_json: bool) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 import click
 
 from joint_calib.errors import UserError
+from joint_calib.options import output_option
 
 from .plan import Plan, default_topic, load_deployment, parse_rosbridge, parse_topics
 
@@ -63,12 +64,8 @@ class Options:
     default=None,
     help="A deployment TOML naming every joint (rig, model) instead of --rig/--model.",
 )
-@click.option(
-    "-o",
-    "out",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Record the session: inputs, estimates, events (one log per joint when several).",
+@output_option(
+    "Record the session: inputs, estimates, events (one log per joint when several).",
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing -o log.")
 @click.option(
