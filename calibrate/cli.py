@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -460,6 +462,29 @@ _RIG_HELP = (
 )
 
 
+def _fit_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The options calibrate and align share: how the mounting and clock are fitted."""
+    for option in reversed(
+        [
+            click.option(
+                "--settle-s", type=float, default=3.0, show_default=True, help=_SETTLE_HELP
+            ),
+            click.option(
+                "--error-knots-s", type=float, default=1.0, show_default=True, help=_KNOT_HELP
+            ),
+            click.option(
+                "--workers",
+                type=int,
+                default=None,
+                help="Processes (default: all cores, at most one per log).",
+            ),
+            rig_option(_RIG_HELP),
+        ]
+    ):
+        command = option(command)
+    return command
+
+
 def _print_calibration(cal: dict) -> None:
     console = _console()
     for e in cal["logs"]:
@@ -545,12 +570,7 @@ _KNOT_HELP = (
 @click.option(
     "--json", "as_json", is_flag=True, help="Also print the calibration as JSON on stdout."
 )
-@click.option("--settle-s", type=float, default=3.0, show_default=True, help=_SETTLE_HELP)
-@click.option("--error-knots-s", type=float, default=1.0, show_default=True, help=_KNOT_HELP)
-@click.option(
-    "--workers", type=int, default=None, help="Processes (default: all cores, at most one per log)."
-)
-@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None, help=_RIG_HELP)
+@_fit_options
 @click.option("--force", is_flag=True, help="Replace an existing calibration file at -o.")
 def calibrate(
     logs: tuple[Path, ...],
@@ -672,12 +692,7 @@ def calibrate(
     show_default=True,
     help="A magnetic gap longer than this starts a new episode.",
 )
-@click.option("--settle-s", type=float, default=3.0, show_default=True, help=_SETTLE_HELP)
-@click.option("--error-knots-s", type=float, default=1.0, show_default=True, help=_KNOT_HELP)
-@click.option(
-    "--workers", type=int, default=None, help="Processes (default: all cores, at most one per log)."
-)
-@click.option("--rig", "rig_path", type=click.Path(path_type=Path), default=None, help=_RIG_HELP)
+@_fit_options
 @click.option("--force", is_flag=True, help="Replace an existing dataset at -o.")
 def align(
     logs: tuple[Path, ...],

@@ -18,7 +18,6 @@ import json
 import math
 import platform
 import queue
-import signal
 import sys
 import threading
 import time
@@ -35,6 +34,7 @@ import tomli_w
 from joint_calib import __version__
 from joint_calib.errors import LogError, UserError
 from joint_calib.rig import Rig, default_rig_path, load_rig, rig_text
+from joint_calib.signals import StopOnSignal
 
 from .devices import Clock, SimClock, WallClock
 from .factory import Devices, make_devices
@@ -114,29 +114,6 @@ def _user() -> str:
         return getpass.getuser()
     except Exception:  # noqa: BLE001 - no passwd entry in some containers
         return ""
-
-
-class _Stop:
-    """Stop flag set by SIGINT/SIGTERM (restores the previous handlers on exit)."""
-
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        self.reason = "duration"
-        self._old: dict[int, Any] = {}
-
-    def _handler(self, signum: int, frame: Any) -> None:
-        self.reason = "signal"
-        self.event.set()
-
-    def __enter__(self) -> _Stop:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
 
 
 def record(
@@ -255,7 +232,7 @@ class Recorder:
             self.rig, self.clock, seed=self.seed, block_s=self.block_s, dry_run=self.dry_run
         )
         self.devices = devices
-        with contextlib.ExitStack() as stack, _Stop() as stop:
+        with contextlib.ExitStack() as stack, StopOnSignal(reason="duration") as stop:
             # Connect everything BEFORE the log exists: a missing device leaves no partial log.
             for dev in devices.all():
                 stack.enter_context(dev)
@@ -389,7 +366,7 @@ class Recorder:
         )
 
     def _run_lockstep(
-        self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop
+        self, writer: LogWriter, devices: Devices, trajectory: Any, stop: StopOnSignal
     ) -> None:
         end_ns = self._end_ns()
         rate = self.rig.trajectory.target_rate_hz
@@ -427,7 +404,7 @@ class Recorder:
             t_block = t_next
 
     def _run_threads(
-        self, writer: LogWriter, devices: Devices, trajectory: Any, stop: _Stop
+        self, writer: LogWriter, devices: Devices, trajectory: Any, stop: StopOnSignal
     ) -> None:
         end_ns = self._end_ns()
         q: queue.Queue = queue.Queue(maxsize=10000)

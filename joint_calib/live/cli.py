@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import signal
 import sys
 import threading
 import time
@@ -17,6 +16,7 @@ import click
 
 from joint_calib.errors import UserError
 from joint_calib.options import output_option
+from joint_calib.signals import StopOnSignal
 
 from .plan import Plan, default_topic, load_deployment, parse_rosbridge, parse_topics
 
@@ -210,29 +210,6 @@ def _json_default(obj: Any) -> Any:
     return json_default(obj)
 
 
-class _Stop:
-    """SIGINT/SIGTERM set the stop event (main thread only; handlers restored after)."""
-
-    def __init__(self, stop: threading.Event):
-        self.stop = stop
-        self.signalled = False
-        self._old: dict[int, Any] = {}
-
-    def _handler(self, *_: Any) -> None:
-        self.signalled = True
-        self.stop.set()
-
-    def __enter__(self) -> _Stop:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 def run_estimate(
     plan: Plan, opts: Options, *, stop: threading.Event | None = None
 ) -> dict[str, Any]:
@@ -247,7 +224,7 @@ def run_estimate(
     try:
         session = Session(plan, opts)
         with contextlib.ExitStack() as stack:
-            stack.enter_context(_Stop(stop))
+            stack.enter_context(StopOnSignal(stop))
             session.prepare(
                 stack
             )  # models, checks, devices, links, logs: fail here, publish nothing
