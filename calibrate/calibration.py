@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from joint_calib.errors import LogError, UserError
 from joint_calib.files import dumps_json, load_json, write_text_atomic
+from joint_calib.rotations import compose
 
 from .check import check_mounting, own_figures
 from .clock import estimate_clock_offset
@@ -387,7 +388,7 @@ def combine(entries: list[dict[str, Any]]) -> dict[str, Any]:
         var = np.array([np.mean(np.square(e["mounting"][f"{key}_std_deg"])) for e in est])
         w = 1.0 / np.maximum(var, 1e-12)
         mean = Rotation.from_matrix(np.einsum("i,ijk->jk", w / w.sum(), rots.as_matrix()))
-        dev = np.degrees((mean.inv() * rots).magnitude())
+        dev = np.degrees(compose(mean.inv(), rots).magnitude())
         std = float(np.sqrt(1.0 / w.sum()))
         tol = np.maximum(0.1, 5 * np.sqrt(var))
         consistent &= bool(np.all(dev <= tol))

@@ -26,6 +26,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from joint_calib.rotations import compose
+
 from .interp import nominal_period_ns, slerp
 
 FIELD_MODEL_DEGREE = 4
@@ -55,7 +57,7 @@ def orientation_at(
     quat, ok = slerp(tv, qv, t_ns - offset, max_gap_periods * nominal_period_ns(truth_t_ns))
     m = entry["mounting"]
     x, y = Rotation.from_quat(m["mount_base_quat"]), Rotation.from_quat(m["mount_moving_quat"])
-    return x.inv() * Rotation.from_quat(quat) * y.inv(), ok
+    return compose(x.inv(), Rotation.from_quat(quat), y.inv()), ok
 
 
 @dataclass
@@ -174,7 +176,7 @@ def raw_residual_deg(
     model = robot_response(
         t_cmd_ns, q_cmd, t_trk_ns[inside], float(robot["delay_s"]), float(robot["tau_s"])
     )
-    ang = (Rotation.from_euler(euler, model).inv() * joint[inside]).magnitude()
+    ang = compose(Rotation.from_euler(euler, model).inv(), joint[inside]).magnitude()
     return float(np.degrees(np.median(ang)))
 
 
@@ -205,7 +207,7 @@ def own_figures(
 def _tracker_joint(truth: Any, entry: dict[str, Any]) -> Rotation:
     m = entry["mounting"]
     x, y = Rotation.from_quat(m["mount_base_quat"]), Rotation.from_quat(m["mount_moving_quat"])
-    return x.inv() * Rotation.from_quat(truth.quat[truth.valid]) * y.inv()
+    return compose(x.inv(), Rotation.from_quat(truth.quat[truth.valid]), y.inv())
 
 
 def check_mounting(

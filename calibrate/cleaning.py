@@ -55,6 +55,7 @@ from joint_calib.collect.log_format import (
     TOPIC_TRACKER_STATE,
     Log,
 )
+from joint_calib.rotations import compose
 
 from .health import (
     FLAG_DRIVER,
@@ -743,7 +744,7 @@ def _rotation_speed(t: np.ndarray, quat: np.ndarray, t_query: np.ndarray, rotati
     t, quat = np.asarray(t, np.int64)[order][keep], np.asarray(quat)[order][keep]
     r = rotation.from_quat(quat)
     lo, hi, span = _window_ends(t, t_query)
-    return (r[lo].inv() * r[hi]).magnitude() / span
+    return compose(r[lo].inv(), r[hi]).magnitude() / span
 
 
 def _vector_speed(t: np.ndarray, q: np.ndarray, t_query: np.ndarray) -> np.ndarray:

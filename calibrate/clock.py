@@ -32,6 +32,8 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.optimize import minimize_scalar
 from scipy.spatial.transform import Rotation
 
+from joint_calib.rotations import compose
+
 from .interp import nominal_period_ns, slerp
 
 GRID_S = 0.005
@@ -75,7 +77,7 @@ def tracker_motion_energy(
     if len(t_ns) < 2:
         return np.zeros(0, np.int64), np.zeros(0)
     r = Rotation.from_quat(quat)
-    ang = (r[:-1].inv() * r[1:]).magnitude()
+    ang = compose(r[:-1].inv(), r[1:]).magnitude()
     dt = np.diff(t_ns).astype(float)
     speed = np.where((dt > 0) & (dt <= max_gap_ns), ang / np.where(dt > 0, dt, 1) * 1e9, np.nan)
     return t_ns[:-1] + np.diff(t_ns) // 2, speed

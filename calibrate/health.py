@@ -36,6 +36,7 @@ from joint_calib.collect.log_format import (
     SENSOR_SATURATED,
     TRACKING_RUNNING_OK,
 )
+from joint_calib.rotations import compose
 
 ERROR_VALUE_MT = sensors.TLE493D_W2B6.error_value_mT("12bit")
 """The TLE493D's constant bad reading: -2048 LSB × 0.13 mT/LSB on every axis."""
@@ -367,7 +368,7 @@ def angular_speed(t_ns: np.ndarray, quat: np.ndarray) -> np.ndarray:
     if len(t_ns) < 2:
         return np.zeros(0)
     r = Rotation.from_quat(quat)
-    ang = (r[:-1].inv() * r[1:]).magnitude()
+    ang = compose(r[:-1].inv(), r[1:]).magnitude()
     dt = np.diff(t_ns).astype(np.float64) / 1e9
     return ang / np.where(dt > 0, dt, np.nan)
 
@@ -416,7 +417,7 @@ def tracker_health(
     if len(good) > 1:
         tg = t_ns[good]
         r = Rotation.from_quat(quat[good])
-        ang = (r[:-1].inv() * r[1:]).magnitude()
+        ang = compose(r[:-1].inv(), r[1:]).magnitude()
         dt = np.diff(tg) / 1e9
         jump = ang > max_speed_rad_s * dt + 5 * noise_rad
         flags[good[1:][jump]] |= TRACKER_JUMP

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from joint_calib.rotations import compose
+
 
 def bracket(
     t_src: np.ndarray, t_query: np.ndarray, max_gap_ns: float
@@ -51,8 +53,8 @@ def slerp(
         return out, ok
     r0 = Rotation.from_quat(quat_src[i])
     r1 = Rotation.from_quat(quat_src[i + 1])
-    delta = (r0.inv() * r1).as_rotvec()
-    out = (r0 * Rotation.from_rotvec(delta * frac[:, None])).as_quat()
+    delta = compose(r0.inv(), r1).as_rotvec()
+    out = compose(r0, Rotation.from_rotvec(delta * frac[:, None])).as_quat()
     return out, ok
 
 

@@ -46,6 +46,8 @@ from scipy.optimize import least_squares
 from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
+from joint_calib.rotations import compose
+
 from .interp import autocorr_time
 
 MAX_SAMPLES = 25_000
@@ -173,18 +175,18 @@ def closed_form(
     n = len(rel)
     i = rng.integers(0, n, pairs)
     j = rng.integers(0, n, pairs)
-    dj = joint[i].inv() * joint[j]
+    dj = compose(joint[i].inv(), joint[j])
     keep = dj.magnitude() > min_angle
     if keep.sum() < 10:
         keep = dj.magnitude() > 0.05
     i, j, dj = i[keep], j[keep], dj[keep]
-    dr = rel[i].inv() * rel[j]
+    dr = compose(rel[i].inv(), rel[j])
     # rotvec(dr) = Y⁻¹ rotvec(dj)
     y_inv = _kabsch(dj.as_rotvec(), dr.as_rotvec())
     y = y_inv.inv()
-    x = _chordal_mean(rel * y.inv() * joint.inv())
-    y = _chordal_mean(joint.inv() * x.inv() * rel)
-    x = _chordal_mean(rel * y.inv() * joint.inv())
+    x = _chordal_mean(compose(rel, y.inv(), joint.inv()))
+    y = _chordal_mean(compose(joint.inv(), x.inv(), rel))
+    x = _chordal_mean(compose(rel, y.inv(), joint.inv()))
     resid = (x.inv() * rel * y.inv() * joint.inv()).magnitude()
     return x, y, float(np.median(resid))
 

@@ -278,6 +278,18 @@ def compose_quat(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return out
 
 
+def compose(*rotations: Rotation) -> Rotation:
+    """``a * b * c …`` of :class:`Rotation` objects (each single or of one common length N),
+    through :func:`compose_quat`: the same result to the last bit, at about half the cost of
+    scipy's ``*`` on long arrays (calibration composes a few hundred thousand rotations a pass)."""
+    quat = rotations[0].as_quat()
+    for r in rotations[1:]:
+        quat = compose_quat(quat, r.as_quat())
+    if all(r.single for r in rotations):
+        return Rotation(quat, normalize=False)
+    return rotation_of_quat(quat)
+
+
 def rotation_of_quat(quat: np.ndarray) -> Rotation:
     """A :class:`Rotation` holding exactly the unit quaternions ``quat`` ``(N, 4)``, e.g. those of
     :func:`compose_quat` (``Rotation.from_quat`` would normalise them once more, which can move the

@@ -247,3 +247,18 @@ def test_rotation_of_quat_keeps_the_quaternions_bit_for_bit(p):
     np.testing.assert_array_equal(held.as_quat(), unit)
     v = np.array([0.3, -1.2, 2.0])
     np.testing.assert_allclose(held.apply(v), Rotation.from_quat(unit).apply(v), atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(quat_batches, quat_batches, quats)
+def test_compose_of_rotations_is_scipys_product_to_the_last_bit(p, q, single):
+    """Calibration composes through it: its datasets must not move by a bit."""
+    n = min(len(p), len(q))
+    a, b, s = Rotation.from_quat(p[:n]), Rotation.from_quat(q[:n]), Rotation.from_quat(single)
+    for parts in ((a, b), (s.inv(), a, s.inv()), (a.inv(), b), (s, s), (s, a, b.inv())):
+        want = parts[0]
+        for r in parts[1:]:
+            want = want * r
+        got = rot.compose(*parts)
+        np.testing.assert_array_equal(got.as_quat(), want.as_quat())
+        assert got.single == want.single

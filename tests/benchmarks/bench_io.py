@@ -98,7 +98,7 @@ def ensure_log(path: Path, duration_s: float) -> Path:
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.mcap")
     print(f"generating a {duration_s:.0f} s simulated log at {path} (once) …", flush=True)
     run([PY, "-m", "joint_calib", "collect", "--duration", f"{duration_s:g}", "--seed", "1",
          "--speed", "max", "-o", str(tmp), "--force"])  # fmt: skip
