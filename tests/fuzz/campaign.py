@@ -146,12 +146,15 @@ def run_probe(probe: Probe, n: int, seed: int) -> Tally:
     tally = Tally(probe.name)
     run = guarded(probe.check, probe.timeout_s)
     t0 = time.perf_counter()
-    for case in probe.cases(seed, n):
+    for i, case in enumerate(probe.cases(seed, n)):
         outcome = run(case)
         tally.counts[outcome.kind] += 1
         if outcome.kind == "ok" and outcome.lost:
             tally.lost.append(outcome.lost)
-        tally.examples.setdefault(outcome.kind, outcome.detail[:300])
+        detail = outcome.detail
+        if len(detail) > 600:  # the start says where, the end what was raised
+            detail = f"{detail[:250]} … {detail[-350:]}"
+        tally.examples.setdefault(outcome.kind, f"case {i}: {detail}")
     tally.seconds = time.perf_counter() - t0
     return tally
 

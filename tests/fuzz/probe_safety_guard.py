@@ -35,6 +35,7 @@ from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.backends.rosbridge import RosbridgeRobotSink, stamp_to_ns
 from joint_calib.collect.devices import WallClock
 from joint_calib.collect.log_format import TargetBatch
+from joint_calib.errors import UserError
 from joint_calib.rig import Rig, load_rig, rig_from_dict
 from tests.fakes.rosbridge_server import RosbridgeServer
 from tests.fuzz.campaign import Outcome, Probe
@@ -219,7 +220,12 @@ def check(c: SafetyCase) -> Outcome:
     sink = RosbridgeRobotSink(cfg, WallClock())
     record = _Recorded(sink)
     before = len(srv.received(TOPIC))
-    sink.connect()
+    try:
+        sink.connect()
+    except UserError as exc:  # what a user sees: one line, exit 2, and nothing was sent
+        if srv.received(TOPIC)[before:]:
+            return Outcome("silent_wrong", f"{c.label}: sent although connect failed")
+        return Outcome("clean_error", f"{c.label}: {exc}")
     returned: list[np.ndarray] = []
     try:
         deadline = time.monotonic() + 5
