@@ -5,10 +5,15 @@ The world is simulated in lock-step blocks on a simulated clock a little ahead o
 time), and every sample is released when the wall clock reaches its receive time (``log_time``).
 So a consumer sees readings arrive one by one at the rig's rate, as from the robot, while the
 simulation costs a few per cent of a core per joint.
+
+The simulation runs in a child process per joint, as the robot runs outside the estimating
+process: in the same interpreter its block computations hold the GIL for milliseconds at a time,
+which the estimates of every joint waited for (a 30 ms p99 latency with five joints).
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import threading
 import time
 from dataclasses import dataclass, fields, replace
@@ -29,7 +34,9 @@ LEAD_S = 0.3
 """How far ahead of the wall clock the simulation runs (more than a block, so a block is always
 ready before its first reading is due, with room for a busy machine)."""
 START_DELAY_S = 0.2
-"""The simulated session starts this long after the rig is built: time to connect the rest."""
+"""The simulated session starts this long after its process is ready: time to connect the rest."""
+START_TIMEOUT_S = 60.0
+"""How long ``connect()`` waits for the simulation process to be ready (imports, magpylib)."""
 
 
 @dataclass
@@ -103,13 +110,87 @@ class _Pending:
         return parts[0] if len(parts) == 1 else concat_batches(parts)
 
 
+class _SimWorld:
+    """What the estimating process needs of the child's world: its ``sim_truth`` metadata."""
+
+    def __init__(self, metadata: dict[str, Any]):
+        self._metadata = metadata
+
+    def sim_truth_metadata(self) -> dict[str, Any]:
+        return self._metadata
+
+
+class _Simulation:
+    """The joint's world, devices and trajectory, generating blocks ahead of the wall clock (in
+    the child process)."""
+
+    def __init__(self, rig: Rig, seed: int, block_s: float, with_trackers: bool, start_ns: int):
+        self.rig, self.start_ns, self.with_trackers = rig, start_ns, with_trackers
+        self.block_ns = int(round(block_s * 1e9))
+        self.clock = SimClock(start_ns)
+        self.magnetic, self.trackers, self.sink = make_sim_devices(
+            rig, seed, self.clock, block_s, start_ns=start_ns
+        )
+        self.trajectory = make_trajectory(rig, seed)
+        self.devices = [self.magnetic, self.sink] + ([self.trackers] if with_trackers else [])
+        self._k = 0
+        self.generated_ns = start_ns
+
+    def block(self) -> tuple[Any, ...]:
+        """One block: (targets sent, tracker polls, magnetic readings, events, generated up to)."""
+        period_ns = 1e9 / self.rig.trajectory.target_rate_hz
+        t_next = self.generated_ns + self.block_ns
+        k_next = int(np.ceil((t_next - self.start_ns) / period_ns - 1e-9))
+        tk = self.start_ns + np.round(np.arange(self._k, k_next) * period_ns).astype(np.int64)
+        targets = TargetBatch(tk, tk.copy(), self.trajectory.targets((tk - self.start_ns) / 1e9))
+        self._k = k_next
+        sent = self.sink.send(targets)
+        trackers = self.trackers.read() if self.with_trackers else None
+        magnetic = self.magnetic.read()
+        events = [
+            e for dev in (self.magnetic, self.trackers, self.sink) for e in dev.drain_events()
+        ]
+        self.generated_ns = t_next
+        return sent, trackers, magnetic, events, t_next
+
+
+def _simulate(
+    conn: Any, rig: Rig, seed: int, block_s: float, lead_s: float, with_trackers: bool
+) -> None:
+    """The child process: build the world, say hello (start time, metadata), then send blocks
+    ``lead_s`` ahead of the wall clock until told to stop or the parent is gone."""
+    try:
+        start_ns = time.time_ns() + int(START_DELAY_S * 1e9)
+        sim = _Simulation(rig, seed, block_s, with_trackers, start_ns)
+        for dev in sim.devices:
+            dev.connect()
+        conn.send(("hello", start_ns, sim.magnetic.world.sim_truth_metadata()))
+        lead_ns = int(round(lead_s * 1e9))
+        while True:
+            while sim.generated_ns < time.time_ns() + lead_ns:
+                conn.send(("block", *sim.block()))
+            wait = (sim.generated_ns - lead_ns - time.time_ns()) / 1e9
+            if conn.poll(max(0.005, min(wait, block_s))):
+                break  # "stop" (or the parent closed its end)
+    except (BrokenPipeError, EOFError, KeyboardInterrupt):
+        return  # the parent is gone or interrupted: nothing to report to
+    except BaseException as exc:  # noqa: BLE001 - surfaced by the parent's read()
+        try:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        except (BrokenPipeError, OSError):
+            pass
+    finally:
+        conn.close()
+
+
 class PacedSimRig:
     """One simulated joint (its world, magnetic source, trackers and robot) on the wall clock.
 
     ``read()`` blocks until the next reading is due (or ``timeout_s``) and returns everything due
     by then; readings are stamped as the simulated devices stamp them (``log_time`` = receive time
     on the host clock, ``publish_time`` = the sensor clock), so a log of them is a log as
-    ``joint-calib collect`` writes it.
+    ``joint-calib collect`` writes it. The simulation itself runs in a child process (started on
+    construction, so that several joints start at once); ``connect()`` waits until it is ready.
     """
 
     def __init__(
@@ -117,7 +198,6 @@ class PacedSimRig:
         rig: Rig,
         seed: int = 0,
         *,
-        start_ns: int | None = None,
         block_s: float = BLOCK_S,
         lead_s: float = LEAD_S,
         with_trackers: bool = True,
@@ -125,43 +205,54 @@ class PacedSimRig:
         if rig.sim is None:
             raise ValueError("a simulated rig needs a [sim] table")
         self.rig, self.seed = rig, int(seed)
-        self.block_ns = int(round(block_s * 1e9))
-        self.lead_ns = int(round(lead_s * 1e9))
-        # start a little later, so the first blocks are ready when the first reading is due
-        self.start_ns = int(
-            start_ns if start_ns is not None else time.time_ns() + START_DELAY_S * 1e9
-        )
-        self.clock = SimClock(self.start_ns)
-        self.magnetic, self.trackers, self.sink = make_sim_devices(
-            rig, self.seed, self.clock, block_s, start_ns=self.start_ns
-        )
-        self.world = self.magnetic.world
         self.with_trackers = with_trackers
-        self.trajectory = make_trajectory(rig, self.seed)
-        self._k = 0
-        self._generated_ns = self.start_ns
+        self.world: _SimWorld | None = None
+        self.start_ns: int | None = None
         self._mag, self._trk, self._tgt = _Pending(), _Pending(), _Pending()
         self._events: list[tuple[int, str, str]] = []
         self._cv = threading.Condition()
-        self._stop = threading.Event()
+        self._stopping = False
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
+        # spawn: a fork of a process with threads (rosbridge, other joints) can inherit held locks
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_simulate,
+            args=(child, rig, self.seed, block_s, lead_s, with_trackers),
+            name=f"sim-{rig.joint.name}",
+            daemon=True,
+        )
+        self._proc.start()
+        child.close()
 
     # -- lifecycle
     def connect(self) -> None:
-        devices = [self.magnetic, self.sink] + ([self.trackers] if self.with_trackers else [])
-        for dev in devices:
-            dev.connect()
-        self._generate_until(self.start_ns + self.lead_ns)  # the first blocks, before any wait
-        self._thread = threading.Thread(target=self._run, name="sim-rig", daemon=True)
+        if not self._conn.poll(START_TIMEOUT_S):
+            self.disconnect()
+            raise RuntimeError(f"the simulated {self.rig.joint.name} did not start")
+        kind, *rest = self._receive()
+        if kind != "hello":
+            self.disconnect()
+            raise RuntimeError(f"the simulated {self.rig.joint.name} failed: {rest[0]}")
+        self.start_ns, metadata = rest
+        self.world = _SimWorld(metadata)
+        self._thread = threading.Thread(target=self._pump, name="sim-rig", daemon=True)
         self._thread.start()
 
     def disconnect(self) -> None:
-        self._stop.set()
+        self._stopping = True
+        try:
+            self._conn.send("stop")
+        except (BrokenPipeError, OSError):
+            pass
+        self._proc.join(timeout=5)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=5)
         if self._thread is not None:
             self._thread.join(timeout=5)
-        for dev in (self.magnetic, self.trackers, self.sink):
-            dev.disconnect()
+        self._conn.close()
 
     def __enter__(self) -> PacedSimRig:
         self.connect()
@@ -178,42 +269,32 @@ class PacedSimRig:
             "trackers": self.with_trackers,
         }
 
-    # -- the simulation, ahead of the wall clock
-    def _generate_until(self, t_ns: int) -> None:
-        rate = self.rig.trajectory.target_rate_hz
-        period_ns = 1e9 / rate
-        while self._generated_ns < t_ns and not self._stop.is_set():
-            t_next = self._generated_ns + self.block_ns
-            k_next = int(np.ceil((t_next - self.start_ns) / period_ns - 1e-9))
-            tk = self.start_ns + np.round(np.arange(self._k, k_next) * period_ns).astype(np.int64)
-            targets = TargetBatch(
-                tk, tk.copy(), self.trajectory.targets((tk - self.start_ns) / 1e9)
-            )
-            self._k = k_next
-            sent = self.sink.send(targets)
-            trackers = self.trackers.read() if self.with_trackers else None
-            magnetic = self.magnetic.read()
-            events = [
-                e for dev in (self.magnetic, self.trackers, self.sink) for e in dev.drain_events()
-            ]
-            with self._cv:
-                self._tgt.add(sent)
-                self._trk.add(trackers)
-                self._mag.add(magnetic)
-                self._events.extend(events)
-                self._generated_ns = t_next
-                self._cv.notify_all()
-
-    def _run(self) -> None:
+    # -- the simulation's blocks, as they come
+    def _receive(self) -> tuple[Any, ...]:
         try:
-            while not self._stop.is_set():
-                self._generate_until(time.time_ns() + self.lead_ns)
-                wait = (self._generated_ns - self.lead_ns - time.time_ns()) / 1e9
-                self._stop.wait(max(0.005, min(wait, self.block_ns / 1e9)))
-        except BaseException as exc:  # noqa: BLE001 - surfaced by read()
-            self.error = exc
+            return self._conn.recv()
+        except (EOFError, OSError):
+            return ("error", "its process ended")
+
+    def _pump(self) -> None:
+        while not self._stopping:
+            message = self._receive()
+            if message[0] == "block":
+                sent, trackers, magnetic, events, _ = message[1:]
+                with self._cv:
+                    self._tgt.add(sent)
+                    self._trk.add(trackers)
+                    self._mag.add(magnetic)
+                    self._events.extend(events)
+                    self._cv.notify_all()
+                continue
+            if not self._stopping:
+                self.error = RuntimeError(
+                    f"the simulated {self.rig.joint.name} failed: {message[-1]}"
+                )
             with self._cv:
                 self._cv.notify_all()
+            return
 
     # -- the consumer
     def read(self, timeout_s: float = 0.1) -> Due:
