@@ -148,6 +148,84 @@ def test_transition_mixture_weights_form_a_convex_combination():
     torch.testing.assert_close(m.predict(z, u), expected)
 
 
+def _reference_run(m: FusionDVBF, field, ok, target, *, sample: bool) -> dict:
+    """The filter as first written: one ``predict`` + ``fuse`` per step (the recursion in
+    :meth:`FusionDVBF.run` now computes everything independent of ``z_{t-1}`` up front)."""
+    x, okf = m.pre.field(field, ok)
+    u = m.pre.target(target)
+    mu, logvar = m.measure(x)
+    bsz, steps = x.shape[0], x.shape[1]
+    var_w = torch.exp(m.trans_logvar)
+    z = x.new_zeros(bsz, m.latent)
+    out = {k: [] for k in ("mean", "var", "z", "prior_mean", "prior_var")}
+    for t in range(steps):
+        if t == 0:
+            p_mean, p_var = x.new_zeros(bsz, m.latent), x.new_ones(bsz, m.latent)
+        else:
+            p_mean, p_var = m.predict(z, u[:, t - 1]), var_w.expand(bsz, -1)
+        mean, var = m.fuse(p_mean, p_var, mu[:, t], logvar[:, t], okf[:, t])
+        z = mean + var.sqrt() * torch.randn_like(mean) if sample else mean
+        for k, v in zip(out, (mean, var, z, p_mean, p_var), strict=True):
+            out[k].append(v)
+    return {k: torch.stack(v, dim=1) for k, v in out.items()}
+
+
+def _filter_inputs(m: FusionDVBF, b: int, t: int, seed: int) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    field = m.pre.mag_mean + m.pre.mag_std * torch.randn(b, t, S, 3, generator=g)
+    ok = torch.rand(b, t, S, generator=g) > 0.3  # flagged sensors
+    ok[0, min(2, t - 1)] = False  # a reading with no usable sensor: the posterior is the prior
+    field[-1, t // 2, 1] = float("nan")  # a missing axis: that sensor is left out
+    target = torch.randn(b, t, 3, generator=g)
+    target[1 % b, t - 1] = float("nan")  # unknown control
+    return field, ok, target
+
+
+@pytest.mark.parametrize(
+    "b, t, dtype",
+    # 40 steps in float64: this random, unstable transition grows the state to ~10³, where float32
+    # rounding alone (differently ordered sums) differs by more than 1e-5
+    [(5, 9, torch.float32), (2, 1, torch.float32), (3, 40, torch.float64)],
+)
+def test_dvbf_filter_equals_the_step_by_step_recursion(b, t, dtype):
+    m = _model("dvbf").to(dtype)
+    field, ok, target = (v.to(dtype) if v.is_floating_point() else v
+                         for v in _filter_inputs(m, b, t, seed=t))  # fmt: skip
+    got = m.run(field, ok, target, sample=False)
+    want = _reference_run(m, field, ok, target, sample=False)
+    for k, v in want.items():
+        assert got[k].shape == v.shape, k
+        torch.testing.assert_close(got[k], v, atol=1e-5, rtol=1e-5, msg=k)
+    # …and so are the gradients that training takes through it
+    g = torch.Generator().manual_seed(0)
+    weights = {k: torch.randn(v.shape, generator=g, dtype=dtype) for k, v in want.items()}
+    grads = []
+    for r in (got, want):
+        m.zero_grad(set_to_none=True)
+        sum((r[k] * w).sum() for k, w in weights.items()).backward()
+        # a parameter the graph does not reach (the transition noise in a one-step run) may hold
+        # a zero gradient instead of none
+        grads.append({n: p.grad if p.grad is not None else torch.zeros_like(p)
+                      for n, p in m.named_parameters()})  # fmt: skip
+    for n in grads[1]:
+        torch.testing.assert_close(grads[0][n], grads[1][n], atol=1e-5, rtol=1e-4, msg=n)
+
+
+def test_dvbf_sampled_filter_has_the_reference_shapes_and_is_finite():
+    m = _model("dvbf").train()
+    field, ok, target = _filter_inputs(m, 4, 7, seed=2)
+    torch.manual_seed(0)
+    got = m.run(field, ok, target, sample=True)
+    torch.manual_seed(0)
+    want = _reference_run(m, field, ok, target, sample=True)
+    for k, v in want.items():
+        assert got[k].shape == v.shape and torch.isfinite(got[k]).all(), k
+    # the variances and the first step's prior do not depend on the draws
+    torch.testing.assert_close(got["var"], want["var"])
+    torch.testing.assert_close(got["prior_var"], want["prior_var"])
+    torch.testing.assert_close(got["prior_mean"][:, 0], want["prior_mean"][:, 0])
+
+
 @pytest.mark.parametrize("kind", ["mlp", "lstm"])
 def test_numpy_window_engines_match_torch(kind):
     m = _model(kind)

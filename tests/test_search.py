@@ -84,7 +84,11 @@ def test_a_budget_is_not_cut_short_by_the_epoch_cap(ds, tmp_path, capsys):
     r = cli(capsys, "train", ds.path, "--model", "mlp", "--max-minutes", "0.4", "-o", out)
     assert r.code == 0, r.err
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["stop_reason"] == "time-limit" and metrics["epochs_run"] > 300
+    assert metrics["epochs_run"] > 300  # past the default cap without a budget
+    # the budget ends it, or patience (2000 steps without a better val error) once 60 % of it
+    # has passed: on 30 s of readings a fast machine can get there
+    assert metrics["stop_reason"] in ("time-limit", "early-stop")
+    assert metrics["train_seconds"] >= schedule.BUDGET_BEFORE_STOP * 0.4 * 60
 
 
 @pytest.mark.parametrize(
@@ -94,9 +98,46 @@ def test_a_budget_is_not_cut_short_by_the_epoch_cap(ds, tmp_path, capsys):
         (["--search", "-1"], "--search -1: expected 0"),
         (["--weight-decay", "-1"], "--weight-decay -1.0: expected a number >= 0"),
         (["--input-noise", "nan"], "--input-noise nan: expected a number >= 0"),
+        (["--average-epochs", "-1"], "--average-epochs -1.0: expected a number >= 0"),
     ],
 )
 def test_bad_training_settings_are_one_line(args, words, ds, tmp_path, capsys):
     r = cli(capsys, "train", ds.path, "--model", "mlp", *args, "-o", tmp_path / "m")
     assert r.code == 2 and words in r.error_line
     assert not (tmp_path / "m").exists()
+
+
+def test_validation_is_throttled_under_a_budget_only():
+    run = SimpleNamespace(val_done=time.monotonic(), val_seconds=5.0)  # a slow validation just now
+    assert schedule.validate_now(run, TrainSettings())  # no budget: every epoch (deterministic)
+    assert not schedule.validate_now(run, TrainSettings(max_minutes=1.0))
+    run.val_done -= 5.0 * (1 / schedule.VAL_SHARE - 1)  # the training time it may take a share of
+    assert schedule.validate_now(run, TrainSettings(max_minutes=1.0))
+
+
+def test_the_weights_average_is_what_is_validated_and_kept(ds, tmp_path, monkeypatch):
+    from joint_calib.train.torch_family import TorchFamily
+    from joint_calib.train.training import train_model
+
+    seen = {}  # epoch -> (averaged weights, raw weights) when validated
+    real = TorchFamily._validate
+
+    def spy(self, run, ctx, epoch):
+        assert run.average is not None
+        seen[epoch] = tuple(
+            {k: v.detach().clone() for k, v in m.state_dict().items()}
+            for m in (run.average, run.model)
+        )
+        return real(self, run, ctx, epoch)
+
+    monkeypatch.setattr(TorchFamily, "_validate", spy)
+    st = TrainSettings(model="mlp", epochs=4, steps_per_epoch=6, threads=1, average_epochs=2)
+    r = train_model(ds, tmp_path / "m", st, progress=False)
+    assert sorted(seen) == [1, 2, 3, 4]  # no budget: every epoch validated
+    average, raw = seen[r.config["best_epoch"]]
+    model, config = load_model(tmp_path / "m")
+    assert config["training"]["average_epochs"] == 2
+    kept = model.state_dict()
+    for k, v in average.items():
+        torch.testing.assert_close(kept[k], v, rtol=0, atol=0)
+    assert any(not torch.equal(kept[k], raw[k]) for k in raw)

@@ -184,7 +184,8 @@ def test_ctrl_c_keeps_the_best_checkpoint(ds, tmp_path, monkeypatch):
     r = train_model(
         ds, tmp_path / "m", TrainSettings(model="mlp", epochs=10, steps_per_epoch=5), progress=False
     )
-    assert r.stop_reason == "interrupted" and r.metrics["epochs_run"] == 2
+    # three epochs trained, the third's validation interrupted: the best of the first two is kept
+    assert r.stop_reason == "interrupted" and r.metrics["epochs_run"] == 3
     model, config = load_model(tmp_path / "m")
     assert config["stop_reason"] == "interrupted" and config["best_epoch"] in (1, 2)
 

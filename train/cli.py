@@ -169,6 +169,14 @@ def _defaults(attr: str) -> str:
     "learned per sensor axis); 0 = none.",
 )
 @click.option(
+    "--average-epochs",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Validate and keep an exponential moving average of the weights over about this many "
+    "epochs (the learned models, +physics ones included); 0 = the weights as trained.",
+)
+@click.option(
     "--search",
     type=int,
     default=0,
@@ -196,6 +204,7 @@ def train(
     fit_seconds: float | None,
     weight_decay: float,
     input_noise: float,
+    average_epochs: float,
     search: int,
     force: bool,
     quiet: bool,
@@ -251,6 +260,7 @@ def train(
         augment_spikes=augment_spikes,
         weight_decay=weight_decay,
         input_noise=input_noise,
+        average_epochs=average_epochs,
         search=search,
     )
     settings.check()  # before reading the dataset

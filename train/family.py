@@ -126,6 +126,7 @@ class Fitted:
     curve: list[dict[str, Any]] = field(default_factory=list)  # one row per epoch / iteration
     steps: int = 0
     config: dict[str, Any] = field(default_factory=dict)  # extra keys for config.json
+    epochs: int = 0  # epochs run (0: one per curve row)
 
 
 class ModelFamily(ABC):

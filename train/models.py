@@ -298,24 +298,43 @@ class FusionDVBF(nn.Module):
             okf = okf * (torch.rand_like(okf) >= flag_dropout).to(okf.dtype)
         u = self.pre.target(target)
         mu, logvar = self.measure(x)  # measurements do not depend on the state: all at once
-        bsz, steps = x.shape[0], x.shape[1]
+        bsz, steps, z_dim = x.shape[0], x.shape[1], self.latent
+        # Everything but the transition mean is known before the recursion, so it is computed for
+        # all t at once and the loop holds only what depends on z_{t-1} (a handful of ops per
+        # step instead of ~30: the loop's per-op overhead dominated training and filtering).
+        # The sensors' precision and information (the fusion's sums over sensors):
+        prec_i = torch.exp(-logvar) * okf.unsqueeze(-1)
+        prec_s, info_s = prec_i.sum(dim=-2), (prec_i * mu).sum(dim=-2)  # (B, T, Z)
         var_w = torch.exp(self.trans_logvar)
-        z = x.new_zeros(bsz, self.latent)
-        means, vars_, zs, pmeans, pvars = [], [], [], [], []
-        for t in range(steps):
-            if t == 0:
-                p_mean = x.new_zeros(bsz, self.latent)
-                p_var = x.new_ones(bsz, self.latent)
-            else:
-                p_mean = self.predict(z, u[:, t - 1])
-                p_var = var_w.expand(bsz, -1)
-            m, v = self.fuse(p_mean, p_var, mu[:, t], logvar[:, t], okf[:, t])
-            z = m + v.sqrt() * torch.randn_like(m) if sample else m
+        prior_var = torch.cat(
+            [x.new_ones(bsz, 1, z_dim), var_w.expand(bsz, steps - 1, z_dim)], dim=1
+        )
+        var = 1.0 / (1.0 / prior_var + prec_s)  # the posterior variance does not depend on z
+        noise = var.sqrt() * torch.randn_like(var) if sample else None
+        # the transition's z-independent parts for every t: the mixing logits' control term and
+        # B_k u + c_k for every base; A_k z for all bases is one matmul with A laid out (Z, K·Z)
+        w_z, w_u = self.mix.weight[:, :z_dim], self.mix.weight[:, z_dim:]
+        mix_u = u @ w_u.T + self.mix.bias  # (B, T, K)
+        bu_c = torch.einsum("btc,kic->btki", u, self.B) + self.c  # (B, T, K, Z)
+        a_flat = self.A.permute(2, 0, 1).reshape(z_dim, -1)  # [j, k·Z + i] = A[k, i, j]
+        bases = self.A.shape[0]
+        # per-step views by unbind, not indexing: the backward of x[:, t] writes a zero tensor of
+        # x's full size for every t (quadratic in T), unbind's backward stacks once
+        var_t, info_t, mix_t, bu_t = (v.unbind(1) for v in (var, info_s, mix_u, bu_c))
+        noise_t = noise.unbind(1) if sample else None
+        m = var_t[0] * info_t[0]  # t = 0: the N(0, I) prior
+        z = m + noise_t[0] if sample else m
+        means, zs, pmeans = [m], [z], [x.new_zeros(bsz, z_dim)]
+        for t in range(1, steps):
+            alpha = torch.softmax(z @ w_z.T + mix_t[t - 1], dim=-1)
+            h = (z @ a_flat).view(bsz, bases, z_dim) + bu_t[t - 1]
+            # A(z,u) z + B(z,u) u + c(z,u); a broadcast product and sum beats bmm's small batches
+            pred = (alpha.unsqueeze(-1) * h).sum(dim=1)
+            m = var_t[t] * (pred / var_w + info_t[t])
+            z = m + noise_t[t] if sample else m
             means.append(m)
-            vars_.append(v)
             zs.append(z)
-            pmeans.append(p_mean)
-            pvars.append(p_var)
+            pmeans.append(pred)
         st = lambda xs: torch.stack(xs, dim=1)  # noqa: E731
         return {
             "x": x,
@@ -323,10 +342,10 @@ class FusionDVBF(nn.Module):
             "mu": mu,
             "logvar": logvar,
             "mean": st(means),
-            "var": st(vars_),
+            "var": var,
             "z": st(zs),
             "prior_mean": st(pmeans),
-            "prior_var": st(pvars),
+            "prior_var": prior_var,
         }
 
     def loss(

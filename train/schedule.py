@@ -36,6 +36,8 @@ if TYPE_CHECKING:
 MIN_PATIENCE_STEPS = 2000
 BUDGET_BEFORE_STOP = 0.6
 KL_BUDGET_SHARE = 0.2
+VAL_SHARE = 0.1
+"""With a time budget, validation takes at most about this share of the training time."""
 DEFAULT_WEIGHT_DECAY = 1e-2
 """AdamW's decoupled decay (per step, × the learning rate): mild for ~10⁵ parameters, and the
 search tries 0–0.1."""
@@ -52,6 +54,16 @@ def patience_epochs(settings: Any, steps_per_epoch: int) -> tuple[int, int]:
 def steps_per_epoch(items: int, settings: Any) -> int:
     per = math.ceil(max(items, 1) / max(int(settings.batch_size or 1), 1))
     return min(per, settings.steps_per_epoch) if settings.steps_per_epoch else per
+
+
+def validate_now(run: Any, settings: Any) -> bool:
+    """Validate after this epoch? Always without a budget (runs that stop by epochs stay
+    deterministic); with one, as soon as the time since the last validation is
+    1/:data:`VAL_SHARE` times its duration, so short epochs (a DVBF's ~40 steps against a filter
+    run over the whole val split) do not spend most of the budget on validation."""
+    if not settings.max_minutes:
+        return True
+    return time.monotonic() - run.val_done >= run.val_seconds * (1.0 / VAL_SHARE - 1.0)
 
 
 def may_stop(epoch: int, best_epoch: int, patience: int, settings: Any, t0: float) -> bool:

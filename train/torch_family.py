@@ -34,6 +34,13 @@ def torch_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def _fused(device: torch.device) -> dict[str, bool]:
+    # AdamW's fused kernel: one op per step instead of ~10 per parameter tensor (about 3 ms of a
+    # 10 ms MLP step on one CPU thread); torch has it for the CPU since 2.4
+    major, minor = (int(v) for v in torch.__version__.split(".")[:2])
+    return {"fused": True} if (major, minor) >= (2, 4) and device.type in ("cpu", "cuda") else {}
+
+
 def augment_spikes(
     field_mT: torch.Tensor, probability: float, size_mT: float
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -60,11 +67,16 @@ class _Run:
     device: torch.device
     rng: np.random.Generator
     step: int = 0
+    epochs: int = 0
+    val_seconds: float = 0.0  # the last validation's duration, and when it ended
+    val_done: float = -math.inf
     best_rmse: float = math.inf
     best_epoch: int = 0
     best_state: dict[str, torch.Tensor] | None = None
     curve: list[dict[str, Any]] = field(default_factory=list)
     extras: dict[str, float] = field(default_factory=dict)  # e.g. the DVBF's KL weight
+    average: nn.Module | None = None  # the weights' exponential moving average (validated, kept)
+    average_decay: float = 0.0
 
 
 class TorchFamily(ModelFamily):
@@ -136,9 +148,13 @@ class TorchFamily(ModelFamily):
         try:
             for epoch in range(1, st.epochs + 1):
                 self._epoch(run, ctx, window)
+                run.epochs = epoch
+                out_of_time = time.monotonic() > ctx.deadline
+                if not (out_of_time or epoch == st.epochs or schedule.validate_now(run, st)):
+                    continue  # a short epoch under a budget: validation would dominate
                 row = self._validate(run, ctx, epoch)
                 ctx.progress.update(epoch, row)
-                if time.monotonic() > ctx.deadline:
+                if out_of_time:
                     stop_reason = "time-limit"
                     break
                 if schedule.may_stop(
@@ -165,6 +181,7 @@ class TorchFamily(ModelFamily):
             best_val_rmse_deg=run.best_rmse,
             curve=run.curve,
             steps=run.step,
+            epochs=run.epochs,
         )
 
     # ---- the loop's parts -------------------------------------------------------------------
@@ -175,7 +192,9 @@ class TorchFamily(ModelFamily):
         torch.set_num_threads(st.threads)
         torch.manual_seed(st.seed)
         model = self.build(ctx.sensor_count, ctx.norm, ctx.arch).to(device)
-        opt = torch.optim.AdamW(model.parameters(), lr=st.lr, weight_decay=st.weight_decay)
+        opt = torch.optim.AdamW(
+            model.parameters(), lr=st.lr, weight_decay=st.weight_decay, **_fused(device)
+        )
         items, _ = self.train_items(ctx.rows, st, self.window(ctx.arch))
         stop, plateau = schedule.patience_epochs(st, schedule.steps_per_epoch(items, st))
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -189,7 +208,20 @@ class TorchFamily(ModelFamily):
         tensors["input_step_mT"] = torch.from_numpy(step.astype(np.float32)).to(device)
         run = _Run(model, opt, sched, tensors, device, np.random.default_rng(st.seed))
         run.extras.update(patience=float(stop), t0=ctx.t0)
+        horizon = st.average_epochs * schedule.steps_per_epoch(items, st)
+        if horizon >= 2:
+            run.average = copy.deepcopy(model).eval()
+            run.average_decay = 1.0 - 1.0 / horizon
         return run
+
+    @staticmethod
+    @torch.no_grad()
+    def _update_average(run: _Run) -> None:
+        # (1 + t) / (10 + t): the first steps are not averaged with the random initialisation
+        decay = min(run.average_decay, (1.0 + run.step) / (10.0 + run.step))
+        torch._foreach_lerp_(
+            list(run.average.parameters()), list(run.model.parameters()), 1.0 - decay
+        )
 
     def _epoch(self, run: _Run, ctx: FitContext, window: int) -> None:
         st = ctx.settings
@@ -210,8 +242,11 @@ class TorchFamily(ModelFamily):
                 self._cosine_lr(run, ctx)
             run.opt.zero_grad(set_to_none=True)
             loss.backward()
+            # torch picks its foreach kernels where it has them for the device
             torch.nn.utils.clip_grad_norm_(run.model.parameters(), st.grad_clip)
             run.opt.step()
+            if run.average is not None:
+                self._update_average(run)
             losses.append(float(loss.detach()))
             run.step += 1
             ctx.progress.tick()
@@ -228,13 +263,17 @@ class TorchFamily(ModelFamily):
             group["lr"] = lr
 
     def _validate(self, run: _Run, ctx: FitContext, epoch: int) -> dict[str, Any]:
-        val_rmse, val_median = ctx.score_val(run.model)
+        t_val = time.monotonic()
+        scored = run.average if run.average is not None else run.model
+        val_rmse, val_median = ctx.score_val(scored)
+        run.val_done = time.monotonic()
+        run.val_seconds = run.val_done - t_val
         if math.isfinite(val_rmse) and not ctx.settings.max_minutes:
             run.sched.step(val_rmse)
         improved = math.isfinite(val_rmse) and val_rmse < run.best_rmse
         if improved:
             run.best_rmse, run.best_epoch = val_rmse, epoch
-            run.best_state = copy.deepcopy(run.model.state_dict())
+            run.best_state = copy.deepcopy(scored.state_dict())
         row = {
             "epoch": epoch,
             "steps": run.step,

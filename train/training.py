@@ -70,10 +70,13 @@ class TrainSettings:
     threads: int | None = None
     arch: dict[str, Any] = field(default_factory=dict)
     # joint_calib.train.schedule: AdamW's decoupled weight decay; uniform input noise in units of
-    # the learned quantisation step; --search trials (0 = train once with these settings)
+    # the learned quantisation step; --search trials (0 = train once with these settings); the
+    # horizon in epochs of the weights' exponential moving average that is validated and kept
+    # (torch families; 0 = the raw weights)
     weight_decay: float = DEFAULT_WEIGHT_DECAY
     input_noise: float = 1.0
     search: int = 0
+    average_epochs: float = 0.0
 
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
@@ -99,6 +102,7 @@ class TrainSettings:
         for name, value in (
             ("--weight-decay", self.weight_decay),
             ("--input-noise", self.input_noise),
+            ("--average-epochs", self.average_epochs),
         ):
             if not (value >= 0 and math.isfinite(value)):
                 raise UserError(f"{name} {value}: expected a number >= 0")
@@ -269,7 +273,7 @@ def train_model(
             "model": family.name,
             "stop_reason": fitted.stop_reason,
             "best_epoch": fitted.best_epoch,
-            "epochs_run": len(fitted.curve),
+            "epochs_run": fitted.epochs or len(fitted.curve),
             "steps": fitted.steps,
             "train_seconds": train_s,
             "dataset_fingerprint": ds.fingerprint,
