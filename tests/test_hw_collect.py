@@ -157,12 +157,17 @@ def test_the_log_matches_the_physical_truth_behind_the_fakes(i2c_session):
     log = read_log(i2c_session["out"])
     # trackers: the logged relative orientation is X·R(q)·Y of the joint 22 ms before each poll
     rel = log.stream(TOPIC_TRACKER_RELATIVE)
-    t = rel.log_time_ns - plant.vr.latency_ns
-    q = world.joint_angles(t)
+    # the poll is stamped just before the call: each logged pose is the one of the first call at
+    # or after its stamp (on a busy machine the call can come milliseconds later)
+    calls = np.array(plant.vr.call_times_ns, np.int64)
+    called = calls[np.minimum(np.searchsorted(calls, rel.log_time_ns), len(calls) - 1)]
+    gap_ms = (called - rel.log_time_ns) / 1e6
+    assert (gap_ms >= 0).all() and np.median(gap_ms) < 1.0 and gap_ms.max() < 50
+    q = world.joint_angles(called - plant.vr.latency_ns)
     truth = world.mount_base * euler_to_rotation(q, world.euler) * world.mount_moving
     err = (Rotation.from_quat(rel["quat"]).inv() * truth).magnitude()
-    # float32 matrices; the poll is stamped just before the call (microseconds of motion)
-    assert np.median(np.degrees(err)) < 1e-3 and np.degrees(err).max() < 0.05
+    # float32 matrices: the same orientation to a thousandth of a degree
+    assert np.median(np.degrees(err)) < 1e-4 and np.degrees(err).max() < 1e-3
     # magnets: each good reading is stamped with the instant the chip converted it (one stamp for
     # the four chips read in turn: off by a fraction of the poll, never by a whole poll) ...
     mag = log.stream(TOPIC_MAGNETIC)

@@ -45,6 +45,7 @@ class FakeVRSystem:
     latency_ns: int = 22_000_000  # poses describe the instant ~22 ms before the call
     calls: int = 0
     last_call_ns: int = 0
+    call_times_ns: list[int] = field(default_factory=list)  # when each pose query came
     shutdowns: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -75,6 +76,7 @@ class FakeVRSystem:
             self.calls += 1
             t = self.clock()
             self.last_call_ns = t
+            self.call_times_ns.append(t)
         poses = trackedDevicePoseArray
         if not isinstance(poses, ctypes.Array):
             poses = (openvr.TrackedDevicePose_t * openvr.k_unMaxTrackedDeviceCount)()
