@@ -738,8 +738,7 @@ recordings/clean.mcap --calibration CALIBRATION.json -o DATASET
     fr = parse_fractions(fractions)
     paths = list(logs)
     # every cheap check before the first log is read
-    check_align_options(
-        paths,
+    options = dict(
         split=split,
         fractions=fr,
         guard_s=guard_s,
@@ -749,6 +748,7 @@ recordings/clean.mcap --calibration CALIBRATION.json -o DATASET
         error_knot_s=error_knots_s or None,
         workers=workers,
     )
+    check_align_options(paths, **options)
     check_output_dir(out, overwrite=force)
     _check_output_parent(out)
     cal = read_calibration(cal_path) if cal_path else None
@@ -757,14 +757,7 @@ recordings/clean.mcap --calibration CALIBRATION.json -o DATASET
         paths,
         out,
         calibration=cal,
-        split=split,
-        fractions=fr,
-        guard_s=guard_s,
-        block_s=block_s,
-        episode_gap_s=episode_gap_s,
-        settle_s=settle_s,
-        error_knot_s=error_knots_s or None,
-        workers=workers,
+        **options,
         health=health,
         trust_calibration=trust_calibration,
         command=command_line(),

@@ -31,6 +31,18 @@ def run_cli(
     )
 
 
+def start_cli(*args: object, cwd: Path | None = REPO) -> subprocess.Popen:
+    """Start ``joint-calib ARGS`` as a user would, its stdout and stderr piped (text), for tests
+    that talk to it or signal it while it runs."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "joint_calib", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=cwd,
+    )
+
+
 @dataclass
 class CliResult:
     code: int

@@ -7,7 +7,6 @@ import os
 import platform
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -35,7 +34,7 @@ from joint_calib.collect.log_format import (
     read_log,
 )
 from joint_calib.rig import load_rig
-from tests.helpers import RECORDINGS, assert_same_session_data, cli, run_cli
+from tests.helpers import RECORDINGS, assert_same_session_data, cli, run_cli, start_cli
 
 
 def test_every_channel_at_its_configured_rate(sim_log: Path) -> None:
@@ -246,21 +245,7 @@ def test_the_status_line_fits_80_columns(elapsed, duration, hz, gaps, state) -> 
 
 
 def _start_realtime(out: Path, duration: float = 60) -> subprocess.Popen:
-    return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "joint_calib",
-            "collect",
-            "--duration",
-            str(duration),
-            "-o",
-            str(out),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    return start_cli("collect", "--duration", duration, "-o", out, cwd=None)
 
 
 def _wait_for_data(out: Path, proc: subprocess.Popen, seconds: float) -> None:

@@ -35,7 +35,7 @@ from joint_calib.rig import load_rig, rig_from_dict
 from tests.fakes.magnetic_firmware import TOPIC as MAGNETIC_TOPIC
 from tests.fakes.magnetic_firmware import FakeJoint, FakeMagneticFirmware
 from tests.fakes.rosbridge_server import RosbridgeServer, free_port
-from tests.helpers import REPO, CliResult, cli, run_cli
+from tests.helpers import REPO, CliResult, cli, run_cli, start_cli
 
 # the robot's body parts and their MagneticSensor ids (Roboy's estimator node)
 PARTS = {"shoulder_left": 0, "shoulder_right": 1, "head": 2, "hand_right": 3, "hand_left": 4}
@@ -194,22 +194,7 @@ def test_viz_draws_a_sessions_estimates_against_the_truth(trained_lstm, tmp_path
 
 def test_sigterm_stops_cleanly_with_a_whole_log(trained_lstm, tmp_path):
     log_path = tmp_path / "live.mcap"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "joint_calib",
-            "estimate",
-            "--model",
-            str(trained_lstm),
-            "-o",
-            str(log_path),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-    )
+    proc = start_cli("estimate", "--model", trained_lstm, "-o", log_path)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not (
@@ -545,14 +530,9 @@ def test_serve_streams_the_session_to_a_viewer_as_it_runs(trained_lstm, tmp_path
 
     rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
     grpc_port, web_port, viewer_port = free_port(), free_port(), free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "joint_calib", "estimate", "--model", str(trained_lstm),
-         "--duration", "15", "--quiet", "--serve", "--host", "localhost",
-         "--grpc-port", str(grpc_port), "--web-port", str(web_port)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
+    proc = start_cli(
+        "estimate", "--model", trained_lstm, "--duration", "15", "--quiet", "--serve",
+        "--host", "localhost", "--grpc-port", grpc_port, "--web-port", web_port,
     )  # fmt: skip
     got = tmp_path / "live.rrd"
     try:

@@ -46,7 +46,7 @@ from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_quat
 from joint_calib.viz.columns import state_changes
 from joint_calib.viz.log_view import Mounting, sensor_status_labels, tracker_state_labels
-from tests.helpers import RECORDINGS, REPO, CliResult, cli, run_cli
+from tests.helpers import RECORDINGS, REPO, CliResult, cli, run_cli, start_cli
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 T0 = 1_760_000_000_000_000_000
@@ -744,26 +744,10 @@ def test_serve_hands_the_whole_recording_to_a_browser_and_stops_on_sigterm(sim_l
 
     log_path, made = sim_log
     grpc_port, web_port, viewer_port = _free_port(), _free_port(), _free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "joint_calib",
-            "viz",
-            str(log_path),
-            "--serve",
-            "--host",
-            "localhost",
-            "--grpc-port",
-            str(grpc_port),
-            "--web-port",
-            str(web_port),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-    )
+    proc = start_cli(
+        "viz", log_path, "--serve", "--host", "localhost", "--grpc-port", grpc_port,
+        "--web-port", web_port,
+    )  # fmt: skip
     try:
         line = ""
         while "open http" not in line:
