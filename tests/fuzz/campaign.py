@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         tally = run_probe(module.PROBE, args.inputs, args.seed)
         tallies.append(tally)
         print(f"{tally.name}: {tally.tried} inputs in {tally.seconds:.1f} s", file=sys.stderr)
-        for kind in ("traceback", "hang", "silent_wrong"):
+        for kind in ("clean_error", "traceback", "hang", "silent_wrong"):
             if tally.counts[kind]:
                 print(f"  first {kind}: {tally.examples[kind]}", file=sys.stderr)
     print(table(tallies))
