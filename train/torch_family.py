@@ -219,9 +219,8 @@ class TorchFamily(ModelFamily):
     def _update_average(run: _Run) -> None:
         # (1 + t) / (10 + t): the first steps are not averaged with the random initialisation
         decay = min(run.average_decay, (1.0 + run.step) / (10.0 + run.step))
-        torch._foreach_lerp_(
-            list(run.average.parameters()), list(run.model.parameters()), 1.0 - decay
-        )
+        for averaged, current in zip(run.average.parameters(), run.model.parameters(), strict=True):
+            averaged.lerp_(current, 1.0 - decay)
 
     def _epoch(self, run: _Run, ctx: FitContext, window: int) -> None:
         st = ctx.settings

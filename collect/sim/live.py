@@ -127,9 +127,8 @@ class _Simulation:
     def __init__(self, rig: Rig, seed: int, block_s: float, with_trackers: bool, start_ns: int):
         self.rig, self.start_ns, self.with_trackers = rig, start_ns, with_trackers
         self.block_ns = int(round(block_s * 1e9))
-        self.clock = SimClock(start_ns)
         self.magnetic, self.trackers, self.sink = make_sim_devices(
-            rig, seed, self.clock, block_s, start_ns=start_ns
+            rig, seed, SimClock(start_ns), block_s, start_ns=start_ns
         )
         self.trajectory = make_trajectory(rig, seed)
         self.devices = [self.magnetic, self.sink] + ([self.trackers] if with_trackers else [])
@@ -137,7 +136,7 @@ class _Simulation:
         self.generated_ns = start_ns
 
     def block(self) -> tuple[Any, ...]:
-        """One block: (targets sent, tracker polls, magnetic readings, events, generated up to)."""
+        """One block: (targets sent, tracker polls, magnetic readings, events)."""
         period_ns = 1e9 / self.rig.trajectory.target_rate_hz
         t_next = self.generated_ns + self.block_ns
         k_next = int(np.ceil((t_next - self.start_ns) / period_ns - 1e-9))
@@ -151,20 +150,21 @@ class _Simulation:
             e for dev in (self.magnetic, self.trackers, self.sink) for e in dev.drain_events()
         ]
         self.generated_ns = t_next
-        return sent, trackers, magnetic, events, t_next
+        return sent, trackers, magnetic, events
 
 
 def _simulate(
     conn: Any, rig: Rig, seed: int, block_s: float, lead_s: float, with_trackers: bool
 ) -> None:
-    """The child process: build the world, say hello (start time, metadata), then send blocks
-    ``lead_s`` ahead of the wall clock until told to stop or the parent is gone."""
+    """The child process: build the world, say hello (its sim_truth metadata, which holds the
+    start time), then send blocks ``lead_s`` ahead of the wall clock until told to stop or the
+    parent is gone."""
     try:
         start_ns = time.time_ns() + int(START_DELAY_S * 1e9)
         sim = _Simulation(rig, seed, block_s, with_trackers, start_ns)
         for dev in sim.devices:
             dev.connect()
-        conn.send(("hello", start_ns, sim.magnetic.world.sim_truth_metadata()))
+        conn.send(("hello", sim.magnetic.world.sim_truth_metadata()))
         lead_ns = int(round(lead_s * 1e9))
         while True:
             while sim.generated_ns < time.time_ns() + lead_ns:
@@ -207,7 +207,6 @@ class PacedSimRig:
         self.rig, self.seed = rig, int(seed)
         self.with_trackers = with_trackers
         self.world: _SimWorld | None = None
-        self.start_ns: int | None = None
         self._mag, self._trk, self._tgt = _Pending(), _Pending(), _Pending()
         self._events: list[tuple[int, str, str]] = []
         self._cv = threading.Condition()
@@ -235,8 +234,7 @@ class PacedSimRig:
         if kind != "hello":
             self.disconnect()
             raise RuntimeError(f"the simulated {self.rig.joint.name} failed: {rest[0]}")
-        self.start_ns, metadata = rest
-        self.world = _SimWorld(metadata)
+        self.world = _SimWorld(rest[0])  # its metadata holds the session's start_ns
         self._thread = threading.Thread(target=self._pump, name="sim-rig", daemon=True)
         self._thread.start()
 
@@ -280,7 +278,7 @@ class PacedSimRig:
         while not self._stopping:
             message = self._receive()
             if message[0] == "block":
-                sent, trackers, magnetic, events, _ = message[1:]
+                sent, trackers, magnetic, events = message[1:]
                 with self._cv:
                     self._tgt.add(sent)
                     self._trk.add(trackers)
