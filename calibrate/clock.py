@@ -395,8 +395,9 @@ def field_regression_offset(
     ref = None
     scale = centre = None
 
-    def coefficient(offset: float) -> tuple[float, float]:
-        """The dB/dt coefficient c (s) at ``offset`` and its block-jackknife std."""
+    def coefficient(offset: float) -> tuple[float, np.ndarray, np.ndarray]:
+        """The dB/dt coefficient c (s) at ``offset``, with the numerator and denominator sums of
+        each contiguous block (for the jackknife)."""
         nonlocal used, ref, scale, centre, degree
         tq = t_mag[keep] - np.int64(round(offset))
         quat, qok = slerp(t_trk, quat_trk, tq, trk_gap)
@@ -434,40 +435,90 @@ def field_regression_offset(
         num = np.sum(g_perp * y_perp, axis=1)
         den = np.sum(g_perp * g_perp, axis=1)
         c = num.sum() / den.sum()
-        # block jackknife over contiguous stretches (residuals are correlated in time)
+        # contiguous stretches: residuals are correlated in time, so blocks, not samples, are
+        # what the jackknife leaves out
         k = min(blocks, max(2, used // 50))
         parts = np.array_split(np.arange(used), k)
         nb = np.array([num[p].sum() for p in parts])
         db = np.array([den[p].sum() for p in parts])
-        loo = (num.sum() - nb) / (den.sum() - db)
-        return float(c), float(np.sqrt((k - 1) / k * np.sum((loo - loo.mean()) ** 2)))
+        return float(c), nb, db
 
     # Root of c(offset) = 0 by the secant method. c = offset - true offset: slope +1 in theory,
     # but the polynomial absorbs part of dB/dt and noise in dB/dt dilutes it (slope ~ 0.5 at
-    # degree 17), so a plain fixed-point step converges only linearly; the secant also measures
-    # the slope, which turns the jackknife std of c into the std of the offset.
+    # degree 17 on a long log, under 0.1 on a few seconds of motion that seldom revisits an
+    # orientation in another direction), so a plain fixed-point step converges only linearly.
+    evals: list[tuple[float, float, np.ndarray, np.ndarray]] = []
+
+    def evaluate(x: float) -> float:
+        c, nb, db = coefficient(x)
+        evals.append((x, c, nb, db))
+        trace.append(x)
+        return c
+
     x0 = float(offset0_ns)
-    c0, s0 = coefficient(x0)
-    trace.append(x0)
+    c0 = evaluate(x0)
     slope = TYPICAL_SLOPE
     x1 = x0 - c0 / slope * 1e9
     for _ in range(max(iterations, 1)):
-        c1, s1 = coefficient(x1)
-        trace.append(x1)
+        c1 = evaluate(x1)
         if x1 != x0 and c1 != c0:
             slope = (c1 - c0) / ((x1 - x0) / 1e9)
-        slope = min(max(slope, 0.05), 2.0)  # c must grow with the offset; guard against noise
+        slope = min(max(slope, MIN_SLOPE), 2.0)  # c must grow with the offset; guard noise
         x2 = x1 - c1 / slope * 1e9
-        std = s1 / abs(slope) * 1e9
         step = abs(x2 - x1)
         x0, c0, x1 = x1, c1, x2
         # c is linear in the offset to well within the noise over a few ms: a small secant
         # step needs no further evaluation
         if step < SECANT_ACCEPT_NS:
             break
-    offset = x1
+    offset, std = _jackknifed_root(evals, x1)
+    # The slope sets the uncertainty (std = std(c) / slope), and a slope read off two trial
+    # offsets closer together than the noise is itself noise: widen the baseline and refit.
+    near = [e[0] for e in evals if abs(e[0] - offset) <= LINE_HALF_WIDTH_NS]
+    baseline = max(SLOPE_BASELINE_NS, 6 * std if np.isfinite(std) else 0.0)
+    if len(near) < 2 or max(near) - min(near) < baseline:
+        side = 1.0 if offset - min(near or [offset]) >= max(near or [offset]) - offset else -1.0
+        evaluate(offset + side * min(baseline, LINE_HALF_WIDTH_NS))
+        offset, std = _jackknifed_root(evals, offset)
     trace.append(offset)
     return offset, std, used, trace, int(degree or 0)
+
+
+MIN_SLOPE = 0.01
+"""The smallest dc/d(offset) believed: below it the motion does not determine the offset."""
+SLOPE_BASELINE_NS = 1e6
+"""The narrowest spread of trial offsets the slope is read over (wider where the offset is
+uncertain: six of its standard deviations)."""
+LINE_HALF_WIDTH_NS = 15e6
+"""Trial offsets this close to the root enter the line fit (c is linear over tens of ms)."""
+
+
+def _jackknifed_root(
+    evals: list[tuple[float, float, np.ndarray, np.ndarray]], guess: float
+) -> tuple[float, float]:
+    """The root of the straight line through the coefficients at the trial offsets near ``guess``,
+    and its block-jackknife std: each block left out in turn refits the line, so the noise of the
+    slope enters the uncertainty along with that of c."""
+    near = [e for e in evals if abs(e[0] - guess) <= LINE_HALF_WIDTH_NS] or evals[-1:]
+    x = np.array([e[0] for e in near]) / 1e9
+    nb = np.stack([e[2] for e in near])  # (trials, blocks)
+    db = np.stack([e[3] for e in near])
+    if len(near) < 2 or np.ptp(x) == 0:
+        c = nb.sum(axis=1)[0] / db.sum(axis=1)[0]
+        return float(x[0] * 1e9 - c / TYPICAL_SLOPE * 1e9), float("nan")
+
+    def root(c: np.ndarray) -> np.ndarray:
+        # least-squares line per column of c (trials, fits), then where it crosses zero
+        xm = x.mean()
+        b = ((x - xm)[:, None] * (c - c.mean(axis=0))).sum(axis=0) / np.sum((x - xm) ** 2)
+        b = np.maximum(b, MIN_SLOPE)
+        return xm - c.mean(axis=0) / b
+
+    full = root((nb.sum(axis=1) / db.sum(axis=1))[:, None])[0]
+    k = nb.shape[1]
+    loo = root((nb.sum(axis=1, keepdims=True) - nb) / (db.sum(axis=1, keepdims=True) - db))
+    std = np.sqrt((k - 1) / k * np.sum((loo - loo.mean()) ** 2))
+    return float(full * 1e9), float(std * 1e9)
 
 
 PLAUSIBLE_CORRELATION = 0.95

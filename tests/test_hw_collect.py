@@ -39,7 +39,7 @@ from tests.helpers import cli, run_cli
 
 I2C_RIG = "joint_calib/rigs/robot-shoulder-left.toml"
 ROS_RIG = "joint_calib/rigs/robot-shoulder-left-rosbridge.toml"
-SESSION_S = 12.0  # long enough for calibrate to pin the clock offset down (~0.7 ms)
+SESSION_S = 20.0  # calibrate pins the clock offset to ~2 ms in 20 s of random walk
 DURATION_S = 4.0
 
 
@@ -64,7 +64,7 @@ def _later(delay_s: float, fn) -> threading.Timer:
 
 @pytest.fixture(scope="module")
 def i2c_session(tmp_path_factory):
-    """One 12 s real-time session of the I2C rig, with every sensor fault injected early on."""
+    """One 20 s real-time session of the I2C rig, with every sensor fault injected early on."""
     mp = pytest.MonkeyPatch()
     tmp = tmp_path_factory.mktemp("hw")
     with RosbridgeServer() as server:
@@ -231,16 +231,47 @@ def test_align_treats_the_hardware_log_like_a_simulated_one(i2c_session, tmp_pat
     assert ok[~flagged].mean() > 0.99
     # ground truth wherever the trackers were polled without a gap (a loaded machine stalls some)
     assert frames["gt_valid"].mean() > 0.85
-    # the clock offset calibrate finds is the one behind the fakes: the magnetic readings are
-    # stamped when the chip converted them, the tracker poses are 22 ms old at each poll
+    # the clock offset calibrate finds is the one behind the fakes: the tracker poses are 22 ms
+    # old at each poll, and each stamp is off by the time until the fake sampled its physics
     clock = cal["logs"][0]["clock"]
-    # 12 s of real-time data on a shared machine: within 3 ms, or within 4 of calibrate's own
-    # reported standard errors when the session was noisier than that
-    tolerance = max(3e6, 4 * clock["uncertainty_ns"])
-    truth = -i2c_session["plant"].vr.latency_ns
+    truth_ns, nominal_ns, spread_ns = _offset_behind_the_fakes(i2c_session["plant"], log)
+    # within 3 ms, or 4 of calibrate's own standard errors where the motion pinned it down less;
+    # plus the spread of the four chips' conversions around their one stamp, which calibrate
+    # cannot see (it weighs the chips by how fast their fields change, not equally)
+    tolerance = max(3e6, 4 * clock["uncertainty_ns"]) + spread_ns
     found, sigma = clock["offset_ns"] / 1e6, clock["uncertainty_ns"] / 1e6
-    print(f"clock offset found {found:.2f} ms ± {sigma:.2f} ms; behind the fakes {truth / 1e6} ms")
-    assert clock["offset_ns"] == pytest.approx(-i2c_session["plant"].vr.latency_ns, abs=tolerance)
+    print(
+        f"clock offset found {found:.2f} ms ± {sigma:.2f} ms; in the data {truth_ns / 1e6:.2f} ms"
+        f" (the fake's latency {nominal_ns / 1e6:g} ms; chips ±{spread_ns / 1e6:.2f} ms)"
+    )
+    assert clock["offset_ns"] == pytest.approx(truth_ns, abs=tolerance)
+
+
+def _offset_behind_the_fakes(plant: RobotPlant, log) -> tuple[float, float, float]:
+    """The tracker-to-magnetic clock offset the fakes put into this log, the nominal one, and
+    how far the chips' mean conversion times lie from the readings' stamp (the largest).
+
+    Nominally it is minus the fake OpenVR latency. But each stamp is taken just before its
+    call, and the fake samples its physics later inside the call: a thread that loses the
+    interpreter in between (a busy machine, the 5 ms switch interval) samples milliseconds late.
+    The fakes record when they sampled, so the offset actually in the data is measured here:
+    the mean lag of the tracker poses behind their stamps minus that of the magnetic readings.
+    """
+    rel = log.stream(TOPIC_TRACKER_RELATIVE)
+    calls = np.array(plant.vr.call_times_ns, np.int64)
+    called = calls[np.minimum(np.searchsorted(calls, rel.log_time_ns), len(calls) - 1)]
+    tracker_lag = np.mean(called - plant.vr.latency_ns - rel.log_time_ns)
+    mag = log.stream(TOPIC_MAGNETIC)
+    lags = []
+    for k, chip in enumerate(plant.sensors):
+        conv = np.array(chip.conversion_times, np.int64)
+        pub = mag.publish_time_ns[mag["status"][:, k] == 0]
+        j = np.clip(np.searchsorted(conv, pub), 1, len(conv) - 1)
+        nearest = np.where(np.abs(conv[j] - pub) < np.abs(conv[j - 1] - pub), conv[j], conv[j - 1])
+        lags.append(nearest - pub)
+    magnetic_lag = np.mean(np.concatenate(lags))
+    spread = max(abs(np.mean(lag) - magnetic_lag) for lag in lags)
+    return float(tracker_lag - magnetic_lag), float(-plant.vr.latency_ns), float(spread)
 
 
 def test_the_recorder_connects_before_the_log_exists_missing_i2c_bus(tmp_path):
