@@ -142,9 +142,10 @@ def align_log(
     health: HealthSettings | None = None,
     trust_calibration: bool = False,
     report: Report | None = None,
+    threads: int = 1,
 ) -> AlignedLog:
     """Read, check, calibrate (unless ``calibration`` covers the log) and align one log;
-    ``report`` hears each phase as it starts."""
+    ``report`` hears each phase as it starts; ``threads``: the cores it may use."""
     say = report or (lambda _msg: None)
     t0 = time.perf_counter()
     say("reading and cleaning")
@@ -166,6 +167,7 @@ def align_log(
             error_knot_s=error_knot_s,
             given=calibration,
             trust_given=trust_calibration,
+            threads=threads,
         )
     t2 = time.perf_counter()
     say("ground truth")
@@ -267,8 +269,11 @@ def run_per_log(
     each, at most ``workers``); results in the order the logs were given. With ``progress``,
     each log's phases are printed on stderr as ``[i/n] LOG: phase`` and each end is reported."""
     n = len(paths)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    n_workers = max(1, min(n, workers or cores or 1))
+    # cores left over (fewer logs than cores) go to the logs' own threads
+    kwargs = {**kwargs, "threads": max(1, (cores or 1) // n_workers)}
     args = [(p, kwargs, f"[{i + 1}/{n}] {p}" if progress else "") for i, p in enumerate(paths)]
-    n_workers = max(1, min(n, workers or os.cpu_count() or 1))
     results: dict[int, Any] = {}
     if n_workers == 1:
         for i, a in enumerate(args):

@@ -10,6 +10,8 @@ figure.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -21,7 +23,7 @@ from joint_calib.errors import LogError, UserError
 from joint_calib.files import dumps_json, load_json, write_text_atomic
 from joint_calib.rotations import compose
 
-from .check import check_mounting, own_figures
+from .check import check_mounting, own_figures, tracker_residual
 from .clock import estimate_clock_offset
 from .logs import LogData
 from .mounting import ERROR_KNOT_S, calibrate_mounting
@@ -95,8 +97,9 @@ def calibrate_log(
     error_knot_s: float | None = ERROR_KNOT_S,
     given: dict[str, Any] | None = None,
     trust_given: bool = False,
+    threads: int = 1,
 ) -> dict[str, Any]:
-    """Calibrate one log.
+    """Calibrate one log (``threads``: how many cores it may use).
 
     ``mounting`` (X, Y from another calibration) is used when the log cannot determine its own
     (no targets), or always with ``reuse_mounting`` (then only the clock is estimated); it is then
@@ -123,18 +126,37 @@ def calibrate_log(
             path=data.path,
         )
     t_start = time.perf_counter()
-    entry["clock"] = _clock_entry(data, warnings)
+    # The clock and the mountings are independent (trackers against the magnetic readings,
+    # trackers against the targets); with a core to spare they run side by side (numpy and BLAS
+    # release the interpreter in their heavy parts).
+    clock_warnings: list[str] = []
+    with ThreadPoolExecutor(max_workers=1) if threads > 1 else nullcontext() as pool:
+        clock = pool.submit(_clock_entry, data, clock_warnings) if pool else None
+        mounting_warnings: list[str] = []
+        t_mount = time.perf_counter()
+        mounted = _mounting_entry(
+            data, euler, mounting, reuse_mounting, error_knot_s, mounting_warnings
+        )
+        t_mounted = time.perf_counter()
+        # the part of the log's own figures that needs no clock, while the clock still runs
+        own = "source" not in mounted["mounting"]
+        residual = tracker_residual(data, mounted, euler) if own and clock else None
+        entry["clock"] = clock.result() if clock else _clock_entry(data, clock_warnings)
     t_clock = time.perf_counter()
-    entry.update(_mounting_entry(data, euler, mounting, reuse_mounting, error_knot_s, warnings))
+    entry.update(mounted)
+    warnings += clock_warnings + mounting_warnings
     limits = _limits(data)
     if "given" in entry["mounting"] or "source" in entry["mounting"]:
-        _check_given(data, entry, given, euler, limits, trust_given, warnings)
+        _check_given(data, entry, given, euler, limits, trust_given, warnings, residual)
     else:
-        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS)
+        entry["checks"] = own_figures(
+            data, entry, euler, limits, GT_MAX_GAP_PERIODS, tracker_residual_deg=residual
+        )
     entry["health"] = data.health()
     entry["timings_s"] = {
-        "clock": round(t_clock - t_start, 3),
-        "mounting": round(time.perf_counter() - t_clock, 3),
+        "clock": round(t_clock - (t_start if clock else t_mounted), 3),
+        "mounting": round(t_mounted - t_mount, 3),
+        "checks": round(time.perf_counter() - t_clock, 3),
     }
     entry["warnings"] = warnings
     check = truth_check(data, entry)
@@ -289,10 +311,13 @@ def _check_given(
     limits: Any,
     trust: bool,
     warnings: list[str],
+    residual: float | None = None,
 ) -> None:
     """Check a mounting from another calibration against this log; refuse or warn."""
     if "source" not in entry["mounting"]:  # estimated here (the given one was only a hint)
-        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS)
+        entry["checks"] = own_figures(
+            data, entry, euler, limits, GT_MAX_GAP_PERIODS, tracker_residual_deg=residual
+        )
         return
     reference = reference_figures(given) if given else {}
     result = check_mounting(data, entry, reference, euler, limits, GT_MAX_GAP_PERIODS)

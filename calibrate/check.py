@@ -181,27 +181,44 @@ def raw_residual_deg(
 
 
 def own_figures(
-    data: Any, entry: dict[str, Any], euler: str, limits: Any, max_gap_periods: float
+    data: Any,
+    entry: dict[str, Any],
+    euler: str,
+    limits: Any,
+    max_gap_periods: float,
+    *,
+    tracker_residual_deg: float | None = None,
 ) -> dict[str, Any]:
-    """The figures a calibration records about its own log, for checks on other logs."""
+    """The figures a calibration records about its own log, for checks on other logs
+    (``tracker_residual_deg``: :func:`tracker_residual` if already computed)."""
     truth = data.truth
     rot, ok = orientation_at(
         truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, max_gap_periods
     )
     model = FieldModel.fit(rot[ok], data.field_mT[ok], data.readings.ok[ok])
-    trk = _tracker_joint(truth, entry)
     return {
         "field_model": model.to_dict() if model else None,
         "outside_limits_percent": outside_limits_percent(rot[ok].as_euler(euler), limits),
-        "raw_residual_median_deg": raw_residual_deg(
-            truth.t_ns[truth.valid],
-            trk,
-            data.target_t_ns,
-            data.target_q,
-            entry.get("robot_response"),
-            euler,
+        "raw_residual_median_deg": (
+            tracker_residual(data, entry, euler)
+            if tracker_residual_deg is None
+            else tracker_residual_deg
         ),
     }
+
+
+def tracker_residual(data: Any, entry: dict[str, Any], euler: str) -> float | None:
+    """The trackers' joint orientation against the robot's response to its targets (median,
+    degrees): needs the mounting and the response of ``entry``, not the clock offset."""
+    truth = data.truth
+    return raw_residual_deg(
+        truth.t_ns[truth.valid],
+        _tracker_joint(truth, entry),
+        data.target_t_ns,
+        data.target_q,
+        entry.get("robot_response"),
+        euler,
+    )
 
 
 def _tracker_joint(truth: Any, entry: dict[str, Any]) -> Rotation:

@@ -402,7 +402,7 @@ def _calibrate_one(args: tuple) -> dict:
     data = load_log_data(path, settle_s=kwargs["settle_s"], health=kwargs["health"])
     say(f"{len(data.readings)} readings; clock offset and mounting")
     euler, joint, _ = _euler_and_joint(data)
-    entry = calibrate_log(data, euler, error_knot_s=kwargs["knot"])
+    entry = calibrate_log(data, euler, error_knot_s=kwargs["knot"], threads=kwargs["threads"])
     return {"entry": entry, "joint": joint}
 
 
