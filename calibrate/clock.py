@@ -29,7 +29,6 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
-from scipy.optimize import minimize_scalar
 from scipy.spatial.transform import Rotation
 
 from joint_calib.rotations import compose
@@ -189,6 +188,10 @@ def _refine(
     """The continuous-time correlation's peak within ±1.5 grid steps of ``coarse``: a
     golden-section search on the magnetic series sampled once :data:`FINE` times finer than the
     grid, then one within a fine step that evaluates the correlation exactly."""
+    # scipy.optimize costs 60 ms to import: not on the path of the commands that only read a
+    # calibration (viz, info)
+    from scipy.optimize import minimize_scalar
+
     hf = h / FINE
     fine = [
         _interp_nan(g[0] - m * h + np.arange((len(g) + 2 * m) * FINE + 1) * hf, t_b, b)

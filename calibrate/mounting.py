@@ -40,10 +40,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import sparse
-from scipy.interpolate import BSpline
-from scipy.optimize import least_squares
-from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
 from joint_calib.rotations import compose
@@ -209,6 +205,12 @@ class ZeroMeanSpline:
     """
 
     def __init__(self, t_s: np.ndarray, knot_s: float, *, taper: bool = True):
+        # scipy's sparse, interpolate and optimize cost ~80 ms to import: loaded where a fit
+        # runs, not by every command that reads a calibration
+        from scipy import sparse
+        from scipy.interpolate import BSpline
+        from scipy.sparse.linalg import splu
+
         # a gap longer than two knots is shortened to two: the error on either side is unrelated
         # anyway, and knots then follow the data, not the time span (a day-long gap would
         # otherwise ask for 86,400 knots)
@@ -461,6 +463,8 @@ def _robust_scale(r: np.ndarray, floor: float) -> float:
 
 def _solve(polls: _Polls, x0: Rotation, y0: Rotation, d0: float, error_knot_s: float | None):
     """Coarse then fine robust least squares over X, Y (as corrections), delay and tau."""
+    from scipy.optimize import least_squares  # see ZeroMeanSpline
+
     # lag ≈ delay + tau on ramps: start tau at a typical value, keep the sum
     tau_init = min(0.05, d0) if d0 > 0 else 0.02
     p0 = np.array([0, 0, 0, 0, 0, 0, max(d0 - tau_init, 0.0), tau_init], float)
