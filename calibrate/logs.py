@@ -8,6 +8,7 @@ truncated log into a warning that says how much was recovered. The magnetic read
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -143,6 +144,18 @@ def load_log_data(
     """Read a log, its readings (cleaned) and its ground truth; one-line :class:`LogError` if a
     needed channel is missing. ``health`` overrides the thresholds of the log's rig."""
     path = Path(path)
+    # the file's hash (a log's identity in the calibration) is read while the log is decoded:
+    # hashlib releases the interpreter, and the pages are in the cache for the reader either way
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        sha256 = pool.submit(sha256_file, path)
+        data = _load(path, settle_s=settle_s, episode_gap_s=episode_gap_s, health=health)
+        data.sha256 = sha256.result()
+    return data
+
+
+def _load(
+    path: Path, *, settle_s: float, episode_gap_s: float, health: HealthSettings | None
+) -> LogData:
     log = read_log(path, topics=NEEDED_TOPICS)
     warnings = [w for w in [recovery_warning(log)] if w]
     readings = readings_from_log(log, episode_gap_s=episode_gap_s, health=health)
@@ -157,7 +170,7 @@ def load_log_data(
             )
     return LogData(
         path=path,
-        sha256=sha256_file(path),
+        sha256="",
         log=log,
         readings=readings,
         truth=truth,
