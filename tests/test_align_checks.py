@@ -195,6 +195,24 @@ def _dump(cal: dict, path: Path) -> Path:
     return path
 
 
+def test_the_clock_beside_the_mounting_gives_the_same_calibration(sessions) -> None:
+    """With a core to spare calibrate runs the clock offset in a thread beside the mounting fit;
+    the entry is the same, field for field, as when they run one after the other."""
+    from joint_calib.calibrate.align import _euler_and_joint
+    from joint_calib.calibrate.calibration import calibrate_log
+    from joint_calib.calibrate.logs import load_log_data
+
+    data = load_log_data(sessions["a"])
+    euler = _euler_and_joint(data)[0]
+    one, two = (calibrate_log(data, euler, threads=n) for n in (1, 2))
+    for entry in (one, two):
+        assert set(entry.pop("timings_s")) == {"clock", "mounting", "checks"}
+    assert json.dumps(one, sort_keys=True, default=str) == json.dumps(
+        two, sort_keys=True, default=str
+    )
+    assert one["clock"]["uncertainty_ns"] > 0 and "mount_base_std_deg" in one["mounting"]
+
+
 def test_known_zero_offset_is_kept_and_said(sessions, tmp_path: Path, capsys) -> None:
     """Ground truth from the same rows as the readings (an import of a text log): the offset is
     known to be zero, so calibrate keeps it instead of estimating one."""

@@ -14,7 +14,7 @@ from joint_calib.calibrate.align import (
     split_contiguous,
 )
 from joint_calib.calibrate.calibration import CalibrationError, combine, read_calibration
-from joint_calib.calibrate.clock import correlate_offset, estimate_clock_offset
+from joint_calib.calibrate.clock import _jackknifed_root, correlate_offset, estimate_clock_offset
 from joint_calib.calibrate.health import (
     ERROR_VALUE_MT,
     FLAG_DRIVER,
@@ -127,6 +127,43 @@ def test_clock_offset_recovered_to_sub_millisecond(synthetic_session):
     assert abs(err_ms) < 0.3  # the field regression: a fraction of the 15 ms magnetic period
     assert 0 < est.uncertainty_ns < 1e6
     assert "field regression" in est.method
+
+
+@given(
+    slope=st.floats(0.02, 2.0),
+    root_ms=st.floats(-50, 50),
+    trials_ms=st.lists(st.floats(-10, 10), min_size=2, max_size=4, unique=True),
+    weights=st.lists(st.floats(0.1, 10), min_size=3, max_size=16),
+)
+@settings(max_examples=60, deadline=None)
+def test_the_root_of_a_line_every_block_agrees_on_is_exact(slope, root_ms, trials_ms, weights):
+    """Blocks whose dB/dt coefficients all lie on one line c = slope * (x - root): the line fit
+    finds the root, and leaving any block out changes nothing, so the jackknife std is zero."""
+    xs = [(root_ms + t) * 1e6 for t in trials_ms]
+    if np.ptp(xs) < 1e5:
+        return
+    w = np.array(weights)
+    evals = [
+        (x, slope * (x - root_ms * 1e6) / 1e9, w * slope * (x - root_ms * 1e6) / 1e9, w) for x in xs
+    ]
+    root, std = _jackknifed_root(evals, xs[-1])
+    assert root == pytest.approx(root_ms * 1e6, abs=1.0)  # ns
+    assert std == pytest.approx(0.0, abs=1.0)
+
+
+@given(
+    roots_ms=st.lists(st.floats(-5, 5), min_size=4, max_size=16),
+    slope=st.floats(0.02, 2.0),
+)
+@settings(max_examples=60, deadline=None)
+def test_the_roots_jackknife_is_the_standard_error_of_the_blocks(roots_ms, slope):
+    """Equal blocks that each cross zero at their own offset: the fitted root is their mean and
+    the jackknife std its standard error, whatever the slope (it cancels in the root)."""
+    r = np.array(roots_ms) * 1e6
+    evals = [(x, 0.0, slope * (x - r) / 1e9, np.ones(len(r))) for x in (-3e6, 4e6)]
+    root, std = _jackknifed_root(evals, 0.0)
+    assert root == pytest.approx(r.mean(), abs=1.0)
+    assert std == pytest.approx(np.std(r, ddof=1) / np.sqrt(len(r)), rel=1e-6, abs=1.0)
 
 
 def test_correlation_finds_a_pure_shift():
