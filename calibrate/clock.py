@@ -397,11 +397,12 @@ def field_regression_offset(
     used = 0
     ref = None
     scale = centre = None
+    n_blocks = 0
 
     def coefficient(offset: float) -> tuple[float, np.ndarray, np.ndarray]:
         """The dB/dt coefficient c (s) at ``offset``, with the numerator and denominator sums of
         each contiguous block (for the jackknife)."""
-        nonlocal used, ref, scale, centre, degree
+        nonlocal used, ref, scale, centre, degree, n_blocks
         tq = t_mag[keep] - np.int64(round(offset))
         quat, qok = slerp(t_trk, quat_trk, tq, trk_gap)
         idx = keep[qok]
@@ -439,9 +440,10 @@ def field_regression_offset(
         den = np.sum(g_perp * g_perp, axis=1)
         c = num.sum() / den.sum()
         # contiguous stretches: residuals are correlated in time, so blocks, not samples, are
-        # what the jackknife leaves out
-        k = min(blocks, max(2, used // 50))
-        parts = np.array_split(np.arange(used), k)
+        # what the jackknife leaves out; as many at every trial offset (the fit lines up their
+        # sums), though the samples that overlap valid poses can change by a few
+        n_blocks = n_blocks or min(blocks, max(2, used // 50))
+        parts = np.array_split(np.arange(used), n_blocks)
         nb = np.array([num[p].sum() for p in parts])
         db = np.array([den[p].sum() for p in parts])
         return float(c), nb, db
@@ -478,10 +480,14 @@ def field_regression_offset(
     # The slope sets the uncertainty (std = std(c) / slope), and a slope read off two trial
     # offsets closer together than the noise is itself noise: widen the baseline and refit.
     near = [e[0] for e in evals if abs(e[0] - offset) <= LINE_HALF_WIDTH_NS]
-    baseline = max(SLOPE_BASELINE_NS, 6 * std if np.isfinite(std) else 0.0)
-    if len(near) < 2 or max(near) - min(near) < baseline:
-        side = 1.0 if offset - min(near or [offset]) >= max(near or [offset]) - offset else -1.0
-        evaluate(offset + side * min(baseline, LINE_HALF_WIDTH_NS))
+    width = min(max(SLOPE_BASELINE_NS, 6 * std if np.isfinite(std) else 0.0), LINE_HALF_WIDTH_NS)
+    if not near:  # the secant's last trials all lie far off: two fresh ones around the root
+        evaluate(offset - width / 2)
+        evaluate(offset + width / 2)
+        offset, std = _jackknifed_root(evals, offset)
+    elif max(near) - min(near) < width:  # one more on the side the trials leave open
+        side = 1.0 if offset - min(near) >= max(near) - offset else -1.0
+        evaluate(offset + side * width)
         offset, std = _jackknifed_root(evals, offset)
     trace.append(offset)
     return offset, std, used, trace, int(degree or 0)
