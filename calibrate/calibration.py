@@ -125,44 +125,47 @@ def calibrate_log(
             "(or pass --calibration FILE from a log of the same mounting that has them)",
             path=data.path,
         )
-    t_start = time.perf_counter()
     # The clock and the mountings are independent (trackers against the magnetic readings,
     # trackers against the targets); with a core to spare they run side by side (numpy and BLAS
     # release the interpreter in their heavy parts).
     clock_warnings: list[str] = []
+    mounting_warnings: list[str] = []
     with ThreadPoolExecutor(max_workers=1) if threads > 1 else nullcontext() as pool:
-        clock = pool.submit(_clock_entry, data, clock_warnings) if pool else None
-        mounting_warnings: list[str] = []
-        t_mount = time.perf_counter()
-        mounted = _mounting_entry(
-            data, euler, mounting, reuse_mounting, error_knot_s, mounting_warnings
+        clock = pool.submit(_timed, _clock_entry, data, clock_warnings) if pool else None
+        mounted, mounting_s = _timed(
+            _mounting_entry, data, euler, mounting, reuse_mounting, error_knot_s, mounting_warnings
         )
-        t_mounted = time.perf_counter()
-        # the part of the log's own figures that needs no clock, while the clock still runs
+        # the part of the log's own figures that needs no clock (while the clock still runs)
         own = "source" not in mounted["mounting"]
-        residual = tracker_residual(data, mounted, euler) if own and clock else None
-        entry["clock"] = clock.result() if clock else _clock_entry(data, clock_warnings)
-    t_clock = time.perf_counter()
+        residual = tracker_residual(data, mounted, euler) if own else None
+        entry["clock"], clock_s = (
+            clock.result() if clock else _timed(_clock_entry, data, clock_warnings)
+        )
+    t_checks = time.perf_counter()
     entry.update(mounted)
     warnings += clock_warnings + mounting_warnings
     limits = _limits(data)
     if "given" in entry["mounting"] or "source" in entry["mounting"]:
         _check_given(data, entry, given, euler, limits, trust_given, warnings, residual)
     else:
-        entry["checks"] = own_figures(
-            data, entry, euler, limits, GT_MAX_GAP_PERIODS, tracker_residual_deg=residual
-        )
+        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS, residual)
     entry["health"] = data.health()
     entry["timings_s"] = {
-        "clock": round(t_clock - (t_start if clock else t_mounted), 3),
-        "mounting": round(t_mounted - t_mount, 3),
-        "checks": round(time.perf_counter() - t_clock, 3),
+        "clock": round(clock_s, 3),
+        "mounting": round(mounting_s, 3),
+        "checks": round(time.perf_counter() - t_checks, 3),
     }
     entry["warnings"] = warnings
     check = truth_check(data, entry)
     if check:
         entry["truth_check"] = check
     return entry
+
+
+def _timed(fn: Any, *args: Any) -> tuple[Any, float]:
+    """``fn(*args)`` and the seconds it took."""
+    t = time.perf_counter()
+    return fn(*args), time.perf_counter() - t
 
 
 GT_MAX_GAP_PERIODS = 3.5
@@ -311,13 +314,12 @@ def _check_given(
     limits: Any,
     trust: bool,
     warnings: list[str],
-    residual: float | None = None,
+    residual: float | None,
 ) -> None:
-    """Check a mounting from another calibration against this log; refuse or warn."""
+    """Check a mounting from another calibration against this log; refuse or warn
+    (``residual``: :func:`~.check.tracker_residual` where the mounting was estimated here)."""
     if "source" not in entry["mounting"]:  # estimated here (the given one was only a hint)
-        entry["checks"] = own_figures(
-            data, entry, euler, limits, GT_MAX_GAP_PERIODS, tracker_residual_deg=residual
-        )
+        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS, residual)
         return
     reference = reference_figures(given) if given else {}
     result = check_mounting(data, entry, reference, euler, limits, GT_MAX_GAP_PERIODS)

@@ -186,11 +186,11 @@ def own_figures(
     euler: str,
     limits: Any,
     max_gap_periods: float,
-    *,
-    tracker_residual_deg: float | None = None,
+    tracker_residual_deg: float | None,
 ) -> dict[str, Any]:
     """The figures a calibration records about its own log, for checks on other logs
-    (``tracker_residual_deg``: :func:`tracker_residual` if already computed)."""
+    (``tracker_residual_deg``: :func:`tracker_residual` of the entry, computed by the caller
+    while the clock offset is still being estimated)."""
     truth = data.truth
     rot, ok = orientation_at(
         truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, max_gap_periods
@@ -199,11 +199,7 @@ def own_figures(
     return {
         "field_model": model.to_dict() if model else None,
         "outside_limits_percent": outside_limits_percent(rot[ok].as_euler(euler), limits),
-        "raw_residual_median_deg": (
-            tracker_residual(data, entry, euler)
-            if tracker_residual_deg is None
-            else tracker_residual_deg
-        ),
+        "raw_residual_median_deg": tracker_residual_deg,
     }
 
 

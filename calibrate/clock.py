@@ -392,8 +392,6 @@ def field_regression_offset(
     keep = np.flatnonzero(dvalid)
     if len(keep) > max_samples:  # evenly thinned: keeps every part of the log
         keep = keep[np.linspace(0, len(keep) - 1, max_samples).astype(int)]
-    trace: list[float] = []
-    std = float("nan")
     used = 0
     ref = None
     scale = centre = None
@@ -452,12 +450,11 @@ def field_regression_offset(
     # but the polynomial absorbs part of dB/dt and noise in dB/dt dilutes it (slope ~ 0.5 at
     # degree 17 on a long log, under 0.1 on a few seconds of motion that seldom revisits an
     # orientation in another direction), so a plain fixed-point step converges only linearly.
-    evals: list[tuple[float, float, np.ndarray, np.ndarray]] = []
+    evals: list[tuple[float, np.ndarray, np.ndarray]] = []  # trial offset, block sums
 
     def evaluate(x: float) -> float:
         c, nb, db = coefficient(x)
-        evals.append((x, c, nb, db))
-        trace.append(x)
+        evals.append((x, nb, db))
         return c
 
     x0 = float(offset0_ns)
@@ -489,7 +486,7 @@ def field_regression_offset(
         side = 1.0 if offset - min(near) >= max(near) - offset else -1.0
         evaluate(offset + side * width)
         offset, std = _jackknifed_root(evals, offset)
-    trace.append(offset)
+    trace = [e[0] for e in evals] + [offset]  # every trial offset, then the result
     return offset, std, used, trace, int(degree or 0)
 
 
@@ -503,15 +500,15 @@ LINE_HALF_WIDTH_NS = 15e6
 
 
 def _jackknifed_root(
-    evals: list[tuple[float, float, np.ndarray, np.ndarray]], guess: float
+    evals: list[tuple[float, np.ndarray, np.ndarray]], guess: float
 ) -> tuple[float, float]:
     """The root of the straight line through the coefficients at the trial offsets near ``guess``,
     and its block-jackknife std: each block left out in turn refits the line, so the noise of the
     slope enters the uncertainty along with that of c."""
     near = [e for e in evals if abs(e[0] - guess) <= LINE_HALF_WIDTH_NS] or evals[-1:]
     x = np.array([e[0] for e in near]) / 1e9
-    nb = np.stack([e[2] for e in near])  # (trials, blocks)
-    db = np.stack([e[3] for e in near])
+    nb = np.stack([e[1] for e in near])  # (trials, blocks): the numerator's and the
+    db = np.stack([e[2] for e in near])  # denominator's sums of each block
     if len(near) < 2 or np.ptp(x) == 0:
         c = nb.sum(axis=1)[0] / db.sum(axis=1)[0]
         return float(x[0] * 1e9 - c / TYPICAL_SLOPE * 1e9), float("nan")

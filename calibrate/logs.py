@@ -148,36 +148,28 @@ def load_log_data(
     # hashlib releases the interpreter, and the pages are in the cache for the reader either way
     with ThreadPoolExecutor(max_workers=1) as pool:
         sha256 = pool.submit(sha256_file, path)
-        data = _load(path, settle_s=settle_s, episode_gap_s=episode_gap_s, health=health)
-        data.sha256 = sha256.result()
-    return data
-
-
-def _load(
-    path: Path, *, settle_s: float, episode_gap_s: float, health: HealthSettings | None
-) -> LogData:
-    log = read_log(path, topics=NEEDED_TOPICS)
-    warnings = [w for w in [recovery_warning(log)] if w]
-    readings = readings_from_log(log, episode_gap_s=episode_gap_s, health=health)
-    warnings += readings.warnings
-    truth = ground_truth_stream(log, settle_s=settle_s)
-    tgt = log.streams.get(TOPIC_TARGET)
-    if tgt is not None and len(tgt):
-        tgt, dups = dedupe_stream(tgt)
-        if dups:
-            warnings.append(
-                f"{path}: {dups} targets were logged twice (same time); each counted once"
-            )
-    return LogData(
-        path=path,
-        sha256="",
-        log=log,
-        readings=readings,
-        truth=truth,
-        target_t_ns=tgt.publish_time_ns if tgt is not None and len(tgt) else None,
-        target_q=tgt["q"] if tgt is not None and len(tgt) else None,
-        warnings=warnings,
-    )
+        log = read_log(path, topics=NEEDED_TOPICS)
+        warnings = [w for w in [recovery_warning(log)] if w]
+        readings = readings_from_log(log, episode_gap_s=episode_gap_s, health=health)
+        warnings += readings.warnings
+        truth = ground_truth_stream(log, settle_s=settle_s)
+        tgt = log.streams.get(TOPIC_TARGET)
+        if tgt is not None and len(tgt):
+            tgt, dups = dedupe_stream(tgt)
+            if dups:
+                warnings.append(
+                    f"{path}: {dups} targets were logged twice (same time); each counted once"
+                )
+        return LogData(
+            path=path,
+            sha256=sha256.result(),
+            log=log,
+            readings=readings,
+            truth=truth,
+            target_t_ns=tgt.publish_time_ns if tgt is not None and len(tgt) else None,
+            target_q=tgt["q"] if tgt is not None and len(tgt) else None,
+            warnings=warnings,
+        )
 
 
 def ground_truth_stream(log: Log, *, settle_s: float = TRACKER_SETTLE_S) -> GroundTruthStream:

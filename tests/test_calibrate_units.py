@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -140,12 +140,9 @@ def test_the_root_of_a_line_every_block_agrees_on_is_exact(slope, root_ms, trial
     """Blocks whose dB/dt coefficients all lie on one line c = slope * (x - root): the line fit
     finds the root, and leaving any block out changes nothing, so the jackknife std is zero."""
     xs = [(root_ms + t) * 1e6 for t in trials_ms]
-    if np.ptp(xs) < 1e5:
-        return
+    assume(np.ptp(xs) >= 1e5)  # trial offsets at least 0.1 ms apart
     w = np.array(weights)
-    evals = [
-        (x, slope * (x - root_ms * 1e6) / 1e9, w * slope * (x - root_ms * 1e6) / 1e9, w) for x in xs
-    ]
+    evals = [(x, w * slope * (x - root_ms * 1e6) / 1e9, w) for x in xs]
     root, std = _jackknifed_root(evals, xs[-1])
     assert root == pytest.approx(root_ms * 1e6, abs=1.0)  # ns
     assert std == pytest.approx(0.0, abs=1.0)
@@ -160,7 +157,7 @@ def test_the_roots_jackknife_is_the_standard_error_of_the_blocks(roots_ms, slope
     """Equal blocks that each cross zero at their own offset: the fitted root is their mean and
     the jackknife std its standard error, whatever the slope (it cancels in the root)."""
     r = np.array(roots_ms) * 1e6
-    evals = [(x, 0.0, slope * (x - r) / 1e9, np.ones(len(r))) for x in (-3e6, 4e6)]
+    evals = [(x, slope * (x - r) / 1e9, np.ones(len(r))) for x in (-3e6, 4e6)]
     root, std = _jackknifed_root(evals, 0.0)
     assert root == pytest.approx(r.mean(), abs=1.0)
     assert std == pytest.approx(np.std(r, ddof=1) / np.sqrt(len(r)), rel=1e-6, abs=1.0)

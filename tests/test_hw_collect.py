@@ -159,8 +159,7 @@ def test_the_log_matches_the_physical_truth_behind_the_fakes(i2c_session):
     rel = log.stream(TOPIC_TRACKER_RELATIVE)
     # the poll is stamped just before the call: each logged pose is the one of the first call at
     # or after its stamp (on a busy machine the call can come milliseconds later)
-    calls = np.array(plant.vr.call_times_ns, np.int64)
-    called = calls[np.minimum(np.searchsorted(calls, rel.log_time_ns), len(calls) - 1)]
+    called = _call_of_each_poll(plant, rel.log_time_ns)
     gap_ms = (called - rel.log_time_ns) / 1e6
     assert (gap_ms >= 0).all() and np.median(gap_ms) < 1.0 and gap_ms.max() < 50
     q = world.joint_angles(called - plant.vr.latency_ns)
@@ -172,13 +171,9 @@ def test_the_log_matches_the_physical_truth_behind_the_fakes(i2c_session):
     # the four chips read in turn: off by a fraction of the poll, never by a whole poll) ...
     mag = log.stream(TOPIC_MAGNETIC)
     good = np.all(mag["status"] == 0, axis=1)
-    for k, chip in enumerate(plant.sensors):
-        conv = np.array(chip.conversion_times)
-        pub = mag.publish_time_ns[mag["status"][:, k] == 0]
-        j = np.clip(np.searchsorted(conv, pub), 1, len(conv) - 1)
-        err_ms = np.minimum(np.abs(conv[j] - pub), np.abs(conv[j - 1] - pub)) / 1e6
-        period_ms = 1e3 / 65
-        assert np.median(err_ms) < period_ms / 3, k
+    period_ms = 1e3 / 65
+    for k, lag in enumerate(_conversion_lags(plant, mag)):
+        assert np.median(np.abs(lag) / 1e6) < period_ms / 3, k
     # ... and is the field at the sensor then (0.13 mT LSB, 0.8 LSB of noise)
     field = world.field.field_mT(world.joint_angles(mag.publish_time_ns[good]))
     diff = np.abs(mag["field_mT"][good] - field)
@@ -258,10 +253,24 @@ def _offset_behind_the_fakes(plant: RobotPlant, log) -> tuple[float, float, floa
     the mean lag of the tracker poses behind their stamps minus that of the magnetic readings.
     """
     rel = log.stream(TOPIC_TRACKER_RELATIVE)
-    calls = np.array(plant.vr.call_times_ns, np.int64)
-    called = calls[np.minimum(np.searchsorted(calls, rel.log_time_ns), len(calls) - 1)]
+    called = _call_of_each_poll(plant, rel.log_time_ns)
     tracker_lag = np.mean(called - plant.vr.latency_ns - rel.log_time_ns)
-    mag = log.stream(TOPIC_MAGNETIC)
+    lags = _conversion_lags(plant, log.stream(TOPIC_MAGNETIC))
+    magnetic_lag = np.mean(np.concatenate(lags))
+    spread = max(abs(np.mean(lag) - magnetic_lag) for lag in lags)
+    return float(tracker_lag - magnetic_lag), float(-plant.vr.latency_ns), float(spread)
+
+
+def _call_of_each_poll(plant: RobotPlant, stamps_ns: np.ndarray) -> np.ndarray:
+    """When the fake OpenVR was called for each poll: the first call at or after its stamp (the
+    poll is stamped just before the call)."""
+    calls = np.array(plant.vr.call_times_ns, np.int64)
+    return calls[np.minimum(np.searchsorted(calls, stamps_ns), len(calls) - 1)]
+
+
+def _conversion_lags(plant: RobotPlant, mag) -> list[np.ndarray]:
+    """Per chip, for each of its good readings: its nearest conversion's time minus the
+    reading's stamp (ns)."""
     lags = []
     for k, chip in enumerate(plant.sensors):
         conv = np.array(chip.conversion_times, np.int64)
@@ -269,9 +278,7 @@ def _offset_behind_the_fakes(plant: RobotPlant, log) -> tuple[float, float, floa
         j = np.clip(np.searchsorted(conv, pub), 1, len(conv) - 1)
         nearest = np.where(np.abs(conv[j] - pub) < np.abs(conv[j - 1] - pub), conv[j], conv[j - 1])
         lags.append(nearest - pub)
-    magnetic_lag = np.mean(np.concatenate(lags))
-    spread = max(abs(np.mean(lag) - magnetic_lag) for lag in lags)
-    return float(tracker_lag - magnetic_lag), float(-plant.vr.latency_ns), float(spread)
+    return lags
 
 
 def test_the_recorder_connects_before_the_log_exists_missing_i2c_bus(tmp_path):

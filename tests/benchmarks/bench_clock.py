@@ -1,9 +1,10 @@
 """Benchmark: how well calibrate's clock offset and its stated uncertainty hold on short logs.
 
 Records ``--logs`` simulated logs of each ``--seconds`` (default rig, seeds 1..N, cached under
-/tmp/jc-bench/clock), estimates the tracker → magnetic offset of each as calibrate does, and
-prints against the simulator's injected offset: the RMS error, the median stated uncertainty and
-the RMS of error / uncertainty (1 when the uncertainty is honest; above 1 it understates).
+/tmp/jc-bench by bench_align's ``log_path``), estimates the tracker → magnetic offset of each as
+calibrate does, and prints against the simulator's injected offset: the RMS error, the median
+stated uncertainty and the RMS of error / uncertainty (1 when the uncertainty is honest; above 1
+it understates).
 
     python tests/benchmarks/bench_clock.py                       # 16 logs of 12 s and of 40 s
     python tests/benchmarks/bench_clock.py --seconds 20 --logs 8
@@ -20,21 +21,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-CACHE = Path("/tmp/jc-bench/clock")
-
-
-def log_path(seconds: float, seed: int) -> Path:
-    path = CACHE / f"{seconds:g}s-seed{seed}.mcap"
-    if not path.exists():
-        from joint_calib.collect.recorder import record
-        from joint_calib.rig import load_rig
-
-        CACHE.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".partial.mcap")
-        record(load_rig(), tmp, duration_s=seconds, seed=seed, speed="max", force=True)
-        tmp.rename(path)
-    return path
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(
@@ -46,13 +32,14 @@ def main() -> None:
 
     from joint_calib.calibrate.clock import estimate_clock_offset
     from joint_calib.calibrate.logs import load_log_data
+    from tests.benchmarks.bench_align import log_path
 
     print("| log length | logs | RMS error | median ± | RMS error/± | max abs error/± |")
     print("|---|---|---|---|---|---|")
     for seconds in args.seconds:
         err, sigma = [], []
         for seed in range(1, args.logs + 1):
-            data = load_log_data(log_path(seconds, seed))
+            data = load_log_data(log_path(seconds / 60, seed))
             truth = data.log.meta_json("sim_truth")["tracker_to_magnetic_offset_ns"]
             gt = data.truth
             est = estimate_clock_offset(
