@@ -28,10 +28,9 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from joint_calib.errors import DatasetError, LogError, UserError
 from joint_calib.rotations import canonical_quat
@@ -43,9 +42,8 @@ from .calibration import (
     default_mounting,
     entry_for,
 )
-from .check import orientation_at
+from .check import joint_orientation
 from .cleaning import HealthSettings
-from .dataset import Dataset, DatasetArrays, frames_from_arrays, write_dataset
 from .logs import TRACKER_SETTLE_S, LogData, load_log_data
 from .readings import DEFAULT_EPISODE_GAP_S, episodes, held_targets
 from .splits import (
@@ -62,6 +60,11 @@ from .splits import (
     split_interleaved,
     split_log_rows,
 )
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from .dataset import Dataset
 
 Report = Callable[[str], None]
 
@@ -98,10 +101,7 @@ def _euler_and_joint(data: LogData) -> tuple[str, dict[str, Any], dict[str, Any]
 def ground_truth(data: LogData, entry: dict[str, Any], euler: str) -> dict[str, np.ndarray]:
     """Ground truth at every magnetic reading of ``data`` given its calibration ``entry``."""
     offset = int(round(entry["clock"]["offset_ns"]))
-    truth = data.truth
-    joint, ok = orientation_at(
-        truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, GT_MAX_GAP_PERIODS
-    )
+    joint, ok = joint_orientation(data, entry, GT_MAX_GAP_PERIODS)
     return {
         "time_ns": data.mag_t_ns - offset,
         "q": joint.as_euler(euler),
@@ -113,6 +113,8 @@ def ground_truth(data: LogData, entry: dict[str, Any], euler: str) -> dict[str, 
 def build_frames(data: LogData, entry: dict[str, Any], euler: str) -> pd.DataFrame:
     """The rows of one log (``split`` left as train; ``episode_index`` local to the log): its
     readings (:mod:`~joint_calib.calibrate.readings`) with the ground truth at each."""
+    from .dataset import DatasetArrays, frames_from_arrays
+
     r = data.readings
     gt = ground_truth(data, entry, euler)
     t = gt["time_ns"].astype(np.int64)
@@ -311,6 +313,7 @@ def align_logs(
     force: bool = True,
 ) -> tuple[Dataset, dict[str, Any]]:
     """Align logs into a dataset at ``out``; returns the dataset and the calibration used."""
+    _import_meanwhile("joint_calib.calibrate.dataset")
     paths = [Path(p) for p in paths]
     check_align_options(
         paths,
@@ -353,8 +356,20 @@ def align_logs(
     info.update(command=command, ground_truth=_ground_truth_info(aligned, settle_s))
     if progress:
         progress(f"writing {out}")
+    from .dataset import write_dataset
+
     ds = write_dataset(out, [a.frames for a in aligned], info, overwrite=force)
     return ds, cal
+
+
+def _import_meanwhile(module: str) -> None:
+    """Import ``module`` in a thread while the logs are read: the dataset writer's pandas and
+    pyarrow take ~0.35 s to import, and reading spends most of its time outside the interpreter
+    (zstd, numpy). Whoever imports it first waits on Python's per-module lock, never twice."""
+    import importlib
+    import threading
+
+    threading.Thread(target=importlib.import_module, args=(module,), daemon=True).start()
 
 
 def _return_freed_memory() -> None:

@@ -60,6 +60,29 @@ def orientation_at(
     return compose(x.inv(), Rotation.from_quat(quat), y.inv()), ok
 
 
+def joint_orientation(
+    data: Any, entry: dict[str, Any], max_gap_periods: float
+) -> tuple[Rotation, np.ndarray]:
+    """:func:`orientation_at` the log's readings, computed once per clock offset and mounting:
+    the log's own figures, the check of a given mounting and the ground truth all need it (about
+    a quarter of a second per hour of log)."""
+    m = entry["mounting"]
+    key = (
+        int(round(entry["clock"]["offset_ns"])),
+        tuple(m["mount_base_quat"]),
+        tuple(m["mount_moving_quat"]),
+        float(max_gap_periods),
+    )
+    if data.memo.get("joint_orientation", (None,))[0] != key:
+        truth = data.truth
+        rot, ok = orientation_at(
+            truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, max_gap_periods
+        )
+        data.memo["joint_orientation"] = (key, rot, ok)
+    _, rot, ok = data.memo["joint_orientation"]
+    return rot, ok
+
+
 @dataclass
 class FieldModel:
     """The calibrating log's field as a smooth function of the joint orientation: per sensor axis a
@@ -191,10 +214,7 @@ def own_figures(
     """The figures a calibration records about its own log, for checks on other logs
     (``tracker_residual_deg``: :func:`tracker_residual` of the entry, computed by the caller
     while the clock offset is still being estimated)."""
-    truth = data.truth
-    rot, ok = orientation_at(
-        truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, max_gap_periods
-    )
+    rot, ok = joint_orientation(data, entry, max_gap_periods)
     model = FieldModel.fit(rot[ok], data.field_mT[ok], data.readings.ok[ok])
     return {
         "field_model": model.to_dict() if model else None,
@@ -235,9 +255,7 @@ def check_mounting(
     ``reference``) against this log. Returns the figures and a ``verdict``: ``ok``, ``warn`` or
     ``refuse``, with ``reasons`` in words."""
     truth = data.truth
-    rot, ok = orientation_at(
-        truth.t_ns, truth.quat, truth.valid, data.mag_t_ns, entry, max_gap_periods
-    )
+    rot, ok = joint_orientation(data, entry, max_gap_periods)
     out: dict[str, Any] = {"verdict": "ok", "reasons": []}
 
     def judge(name: str, here: float | None, own: float | None, floor: float, unit: str) -> None:

@@ -76,6 +76,8 @@ class LogData:
     target_t_ns: np.ndarray | None
     target_q: np.ndarray | None
     warnings: list[str] = field(default_factory=list)
+    # results derived from the log that several stages need (one per kind, see check.py)
+    memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def mag_t_ns(self) -> np.ndarray:
