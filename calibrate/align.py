@@ -313,7 +313,6 @@ def align_logs(
     force: bool = True,
 ) -> tuple[Dataset, dict[str, Any]]:
     """Align logs into a dataset at ``out``; returns the dataset and the calibration used."""
-    _import_meanwhile("joint_calib.calibrate.dataset")
     paths = [Path(p) for p in paths]
     check_align_options(
         paths,
@@ -360,16 +359,6 @@ def align_logs(
 
     ds = write_dataset(out, [a.frames for a in aligned], info, overwrite=force)
     return ds, cal
-
-
-def _import_meanwhile(module: str) -> None:
-    """Import ``module`` in a thread while the logs are read: the dataset writer's pandas and
-    pyarrow take ~0.35 s to import, and reading spends most of its time outside the interpreter
-    (zstd, numpy). Whoever imports it first waits on Python's per-module lock, never twice."""
-    import importlib
-    import threading
-
-    threading.Thread(target=importlib.import_module, args=(module,), daemon=True).start()
 
 
 def _return_freed_memory() -> None:
