@@ -165,6 +165,8 @@ def test_the_choices_and_defaults_come_from_the_registry(toy_registered, ds, tmp
     assert r.code == 2 and "did you mean 'lstm'" in r.error_line
     r = cli(capsys, "train", ds.path, "--model", "toy", "--window", "3", "-o", tmp_path / "m")
     assert r.code == 2 and "--window applies to --model lstm" in r.error_line  # (and its kin)
+    r = cli(capsys, "train", ds.path, "--model", "dvbf", "--dropout", "0.2", "-o", tmp_path / "m")
+    assert r.code == 2 and "--dropout applies to --model mlp or lstm" in r.error_line
     assert not (tmp_path / "m").exists()
 
 

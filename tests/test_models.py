@@ -291,8 +291,10 @@ def test_torchscript_export_round_trips(tmp_path):
 
 
 def test_lstm_is_the_papers_architecture():
+    # the paper's layers, width and window; its dropout 0.2 is an option, not the default
     m = build_model("lstm", S)
-    assert (m.lstm.num_layers, m.lstm.hidden_size, m.lstm.dropout, m.window) == (2, 100, 0.2, 5)
+    assert (m.lstm.num_layers, m.lstm.hidden_size, m.lstm.dropout, m.window) == (2, 100, 0.0, 5)
+    assert build_model("lstm", S, dropout=0.2).lstm.dropout == 0.2
     assert m.lstm.input_size == S * 4  # 3 axes + 1 ok flag per sensor
     assert m.head.out_features == 6
     d = build_model("dvbf", S)

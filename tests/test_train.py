@@ -16,6 +16,7 @@ import pandas as pd
 import pytest
 import torch
 from safetensors.torch import load_file
+from scipy.spatial.transform import Rotation
 
 from joint_calib.calibrate.dataset import load_dataset, write_dataset
 from joint_calib.errors import ModelError, UserError
@@ -483,6 +484,7 @@ def test_train_cli_refuses_a_non_empty_model_dir(trained, ds, capsys):
         ["--patience", "0"],
         ["--seed", "-1"],
         ["--augment-spikes", "1.5"],
+        ["--dropout", "1.5"],
     ],
 )
 def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
@@ -661,3 +663,37 @@ def test_no_train_module_loads_collect():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert len(mods) > 15 and out.stdout.strip() == "[]", out.stdout
+
+
+def test_readings_flagged_on_purpose_weigh_less_in_the_window_loss():
+    """Flag dropout teaches what to do without a sensor; a reading it flagged counts
+    ``DROPPED_WEIGHT`` in the loss (its error is several times a whole reading's, and at full
+    weight it took the capacity whole readings need); a reading the data flagged counts 1."""
+    from types import SimpleNamespace
+
+    from joint_calib.train import window_models as wm
+
+    torch.manual_seed(0)
+    n, s = 64, 4
+    model = wm.MLP.build(s, None, wm.MLP.arch({}))
+    rotation = torch.from_numpy(Rotation.random(n, random_state=1).as_matrix().astype(np.float32))
+    ok = torch.ones(n, s, dtype=torch.bool)
+    ok[: n // 2] = False  # flagged in the data: nothing left for dropout to flag
+    tensors = {"field_mT": torch.randn(n, s, 3), "ok": ok, "rotation": rotation}
+    run = SimpleNamespace(model=model, tensors=tensors, device=torch.device("cpu"))
+    settings = SimpleNamespace(flag_dropout=0.0, augment_spikes=0.0, spike_mT=20.0, input_noise=0.0)
+    batch = np.arange(n)
+    with torch.no_grad():
+        # every sensor flagged in the data: the plain mean of the per-reading losses
+        none_ok = SimpleNamespace(
+            **{**vars(run), "tensors": {**tensors, "ok": torch.zeros_like(ok)}}
+        )
+        per_reading = [
+            wm.MLP.batch_loss(none_ok, batch[i : i + 1], settings).item() for i in range(n)
+        ]
+        every_sensor_dropped = wm.MLP.batch_loss(
+            run, batch, SimpleNamespace(**{**vars(settings), "flag_dropout": 1.0})
+        ).item()
+    weights = np.where(np.arange(n) < n // 2, 1.0, wm.DROPPED_WEIGHT)
+    assert every_sensor_dropped == pytest.approx(np.mean(weights * per_reading), rel=1e-5)
+    assert 0 < wm.DROPPED_WEIGHT < 1

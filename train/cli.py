@@ -119,6 +119,13 @@ def _defaults(attr: str) -> str:
     help="LSTM window (readings); the paper's 5 by default. Same in training and inference.",
 )
 @click.option(
+    "--dropout",
+    type=float,
+    default=None,
+    help="Dropout between the MLP's or the LSTM's layers (default 0: the paper's LSTM used 0.2, "
+    "which cost 3x the error on 30 simulated minutes).",
+)
+@click.option(
     "--steps-per-epoch",
     type=int,
     default=None,
@@ -190,6 +197,7 @@ def train(
     lr: float | None,
     patience: int,
     window: int | None,
+    dropout: float | None,
     steps_per_epoch: int | None,
     threads: int | None,
     augment_spikes: float,
@@ -227,17 +235,16 @@ def train(
     from .training import TrainSettings, train_model
 
     arch: dict[str, Any] = {}
-    if window is not None:
-        takes = [n for n in registry.names() if "window" in registry.get(n).arch_options]
-        if "window" not in registry.get(kind).arch_options:
+    for key, value in (("window", window), ("dropout", dropout), ("fit_seconds", fit_seconds)):
+        if value is None:
+            continue
+        option = "--" + key.replace("_", "-")
+        if key not in registry.get(kind).arch_options:
+            takes = [n for n in registry.names() if key in registry.get(n).arch_options]
             raise click.BadParameter(
-                f"--window applies to --model {' or '.join(takes)} only", param_hint="--window"
+                f"{option} applies to --model {' or '.join(takes)} only", param_hint=option
             )
-        arch["window"] = window
-    if fit_seconds is not None:
-        if "fit_seconds" not in registry.get(kind).arch_options:
-            raise click.BadParameter("--fit-seconds applies to --model physics only")
-        arch["fit_seconds"] = fit_seconds
+        arch[key] = value
     settings = TrainSettings(
         model=kind,
         epochs=epochs,

@@ -144,8 +144,11 @@ class DVBFFamily(TorchFamily):
         "control": Bound(int, 3, 3),
         "window": Bound(int, 1, 1),
     }
-    default_batch = 32  # chunks of settings.chunk rows
-    default_lr = 1e-3
+    # chunks of settings.chunk rows. 30 simulated minutes, 5 min of CPU training, chunks of 16:
+    # 1e-3 left 8.2x the bound (5,500 steps of 32 chunks of 64 rows: as bad), 3e-3 4.0x (128
+    # chunks), 5e-3 2.2x and 1e-2 1.94x (64 chunks, twice the steps), 2e-2 3.1x
+    default_batch = 64
+    default_lr = 1e-2
 
     def train_items(self, rows: Rows, settings: Any, window: int) -> tuple[int, str]:
         n = len(chunk_starts(rows, "train", settings.chunk, np.random.default_rng(0)))

@@ -97,7 +97,9 @@ class MLPEstimator(nn.Module):
 
 
 class LSTMEstimator(nn.Module):
-    """The paper's LSTM: the last ``window`` readings, 2 layers × 100, dropout 0.2, 6D output."""
+    """The paper's LSTM: the last ``window`` readings, 2 layers × 100, 6D output (the paper's
+    dropout 0.2 is an option; the family's default is 0, see
+    :mod:`joint_calib.train.window_models`)."""
 
     kind = "lstm"
 
@@ -107,7 +109,7 @@ class LSTMEstimator(nn.Module):
         norm: Normalisation | None = None,
         hidden: int = 100,
         layers: int = 2,
-        dropout: float = 0.2,
+        dropout: float = 0.0,
         window: int = 5,
     ):
         super().__init__()

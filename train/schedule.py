@@ -34,7 +34,10 @@ if TYPE_CHECKING:
     import torch
 
 MIN_PATIENCE_STEPS = 2000
-BUDGET_BEFORE_STOP = 0.6
+BUDGET_BEFORE_STOP = 0.9
+"""With a time budget, early stopping waits until this share of it has passed, where the cosine
+is down to 4 % of the starting rate. At 0.6 (the rate still at 35 %) the MLP stopped after 187 s
+of 300 on 30 simulated minutes with a noisy val curve, at 2.75x the bound; trained through, 1.9x."""
 KL_BUDGET_SHARE = 0.2
 VAL_SHARE = 0.1
 """With a time budget, validation takes at most about this share of the training time."""

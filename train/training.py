@@ -47,7 +47,7 @@ class TrainSettings:
     """Everything that decides a training run (recorded in config.json)."""
 
     model: str = registry.DEFAULT
-    epochs: int | None = 300  # None: 300, or no bound with a time budget (see resolved)
+    epochs: int | None = None  # None: 300, or no bound with a time budget (see resolved)
     max_minutes: float | None = None
     seed: int = 0
     device: str = "cpu"
@@ -64,7 +64,9 @@ class TrainSettings:
     spike_mT: float = 20.0
     grad_clip: float = 5.0
     steps_per_epoch: int | None = None
-    chunk: int = 64  # DVBF: rows per training sequence (~1 s at 65 Hz)
+    # DVBF: rows per training sequence (~0.25 s at 65 Hz; 64 rows cost 25 % more per row, and
+    # gained nothing: the filter is scored on whole episodes either way)
+    chunk: int = 16
     alpha: float = 1e-3  # DVBF: weight of Σ‖μ_i‖²
     kl_anneal_steps: int = 3000  # DVBF: steps for the KL weight to rise from 0.01 to 1
     threads: int | None = None
@@ -95,6 +97,9 @@ class TrainSettings:
         for name, value in positive.items():
             if value is not None and not value > 0:
                 raise UserError(f"{name} {value}: expected a value above 0")
+        dropout = self.arch.get("dropout")
+        if dropout is not None and not 0 <= dropout < 1:
+            raise UserError(f"--dropout {dropout}: expected a fraction from 0 up to 1 (0 = none)")
         if self.max_minutes is not None and not math.isfinite(self.max_minutes):
             raise UserError(f"--max-minutes {self.max_minutes}: expected a finite number")
         if self.seed < 0:

@@ -26,6 +26,13 @@ from .rotations_torch import chordal_loss
 from .schedule import input_noise
 from .torch_family import TorchFamily, _Run, augment_spikes
 
+DROPPED_WEIGHT = 0.1
+"""Loss weight of a training reading that flag dropout flagged a sensor of. Measured on 30
+simulated minutes (default rig, 5 min of MLP training): at weight 1, 5 % flag dropout cost the
+whole readings 0.19° instead of 0.14° test RMSE (a reading without a sensor errs several times
+more, and its squared error took the capacity); at 0.1 they got 0.15°, and one sensor flagged on
+every test reading still gave 0.39–0.50° (without flag dropout: 8.7–10.7°)."""
+
 
 def window_rows(run_ids: np.ndarray, ends: np.ndarray, window: int) -> np.ndarray:
     """``(M, window)`` row indices ending at ``ends``, clipped to each run's first row."""
@@ -98,15 +105,19 @@ class WindowFamily(TorchFamily):
         t, dev = run.tensors, run.device
         idx = torch.from_numpy(batch[:, None] + np.arange(-window + 1, 1)[None]).to(dev)
         ok = t["ok"][idx]
+        weight = None
         if settings.flag_dropout > 0:
-            ok = ok & (torch.rand(ok.shape, device=dev) >= settings.flag_dropout)
+            kept = torch.rand(ok.shape, device=dev) >= settings.flag_dropout
+            weight = torch.where((ok & ~kept).any(dim=(1, 2)), DROPPED_WEIGHT, 1.0)
+            ok = ok & kept
         field, _ = augment_spikes(t["field_mT"][idx], settings.augment_spikes, settings.spike_mT)
         field = input_noise(field, t.get("input_step_mT"), settings.input_noise)
         from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
 
         r_hat = sixd_to_matrix_t(run.model(field, ok))
         # every batch row ends at a row with valid ground truth (window_ends): a real target
-        return chordal_loss(r_hat, t["rotation"][idx[:, -1]]).mean()
+        loss = chordal_loss(r_hat, t["rotation"][idx[:, -1]])
+        return (loss if weight is None else loss * weight).mean()
 
     @torch.inference_mode()
     def predict(
@@ -163,8 +174,11 @@ class MLPFamily(WindowFamily):
         "window": 1,
     }
     arch_bounds: ClassVar[dict[str, Bound]] = {**_SIZES, "window": Bound(int, 1, 1)}
-    default_batch = 256
-    default_lr = 2e-3
+    arch_options = ("dropout",)
+    # 30 simulated minutes, 5 min of CPU training: 1024 / 5e-3 gave 1.40x the bound, 1024 / 3e-3
+    # 1.46x, 256 / 2e-3 1.94x (a one-thread step of 1024 costs ~3.5 of 256: more readings a second)
+    default_batch = 1024
+    default_lr = 5e-3
 
 
 class LSTMFamily(WindowFamily):
@@ -175,13 +189,17 @@ class LSTMFamily(WindowFamily):
     default_arch: ClassVar[dict[str, Any]] = {
         "hidden": 100,
         "layers": 2,
-        "dropout": 0.2,
+        # the paper's 0.2 regularises what needs no regularising on minutes of readings: on 30
+        # simulated minutes it left 4.99x the bound against 1.69x without (5 min of CPU training)
+        "dropout": 0.0,
         "window": 5,
     }
     arch_bounds: ClassVar[dict[str, Bound]] = {**_SIZES, "window": Bound(int, 1, 1000)}
-    arch_options = ("window",)
-    default_batch = 256
-    default_lr = 3e-3  # the paper used 5e-4
+    arch_options = ("window", "dropout")
+    default_batch = 256  # an LSTM step costs in proportion: 1024 gave a quarter of the steps
+    # the paper used 5e-4; on 30 simulated minutes, 5 min of CPU training: 3e-3 gave 1.69x the
+    # bound, 5e-3 1.55x, 8e-3 1.46x
+    default_lr = 8e-3
 
 
 MLP = MLPFamily()
