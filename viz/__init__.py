@@ -12,15 +12,6 @@
 Everything time-varying goes through ``rr.send_columns`` (whole columns, never per-row calls).
 """
 
-from typing import Any
+from .review import Review, build_review, save_review, serve_review, spawn_review
 
 __all__ = ["Review", "build_review", "save_review", "serve_review", "spawn_review"]
-
-
-def __getattr__(name: str) -> Any:
-    # on first use, not at import: ``viz`` reads the log while rerun loads (see reading.py)
-    if name in __all__:
-        from . import review
-
-        return getattr(review, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -127,11 +127,6 @@ def viz(
       joint-calib viz demo/session.mcap -p demo/predictions.parquet --force -o demo/review.rrd
       joint-calib viz demo/dataset --predictions demo/predictions.parquet -o DATASET.rrd
     """
-    prefetch = None
-    if source.is_file():  # read while rerun and pandas import (see viz/reading.py)
-        from .reading import LogPrefetch
-
-        prefetch = LogPrefetch(source)
     from .review import (
         build_review,
         check_save_path,
@@ -165,10 +160,8 @@ def viz(
     t0 = time.perf_counter()
     progress = _Progress()
     try:
-        if prefetch is not None:
-            progress(f"reading log {source}")
         review = build_review(
-            prefetch.result() if prefetch is not None else source,
+            source,
             predictions=predictions,
             calibration=calibration,
             rig_path=rig_path,

@@ -87,6 +87,20 @@ TRACKING_RESULT_NAMES = {
     TRACKING_RUNNING_OUT_OF_RANGE: "Running_OutOfRange",
     TRACKING_FALLBACK_ROTATION_ONLY: "Fallback_RotationOnly",
 }
+VIEWED_TOPICS = (
+    TOPIC_MAGNETIC,
+    TOPIC_TARGET,
+    TOPIC_TRACKER_BASE,
+    TOPIC_TRACKER_MOVING,
+    TOPIC_TRACKER_RELATIVE,
+    TOPIC_TRACKER_STATE,
+    TOPIC_JOINT_ORIENTATION,
+    TOPIC_EVENTS,
+    TOPIC_SIM_TRUTH,
+)
+"""The channels the review decodes; others (/sim/tracker_truth) are listed in the session page
+but not decoded, which saves a seventh of the reading time of a simulated log."""
+
 # foxglove.Log levels → Rerun text log levels
 _LOG_LEVELS = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
 

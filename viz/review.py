@@ -30,6 +30,7 @@ from joint_calib.collect.log_format import (
     TOPIC_TRACKER_BASE,
     TOPIC_TRACKER_MOVING,
     Log,
+    read_log,
 )
 from joint_calib.errors import LogError, RigError, UserError
 from joint_calib.files import atomic_output, output_path
@@ -41,6 +42,7 @@ from .document import dataset_document, log_document, predictions_document
 from .estimate_view import read_estimates, send_estimates
 from .geometry import JointGeometry, geometry_from_rig
 from .log_view import (
+    VIEWED_TOPICS,
     Mounting,
     Orientation,
     log_orientations,
@@ -48,7 +50,6 @@ from .log_view import (
     send_log,
     sim_mounting,
 )
-from .reading import read_viewed
 
 APPLICATION_ID = "joint-calib"
 
@@ -114,7 +115,7 @@ def build_review(
             loaded = load_dataset(source)
         else:
             progress(f"reading log {source}")
-            loaded = read_viewed(source)
+            loaded = read_log(source, topics=VIEWED_TOPICS)
     timings["read"] = time.perf_counter() - t0
     if isinstance(loaded, Log):
         kind, source = "log", loaded.path
