@@ -31,9 +31,12 @@ def test_patience_counts_steps_not_epochs():
 def test_a_budget_is_used_before_early_stopping():
     st = TrainSettings(max_minutes=1.0)
     t0 = time.monotonic()
+    late = 60 * schedule.BUDGET_BEFORE_STOP
+    assert 0.5 < schedule.BUDGET_BEFORE_STOP < 1  # the cosine's low-rate end is trained
     assert not schedule.may_stop(100, 1, 15, st, t0)  # patience gone, but the budget is young
-    assert schedule.may_stop(100, 1, 15, st, t0 - 40)  # past 60 % of it
-    assert not schedule.may_stop(10, 1, 15, st, t0 - 40)
+    assert not schedule.may_stop(100, 1, 15, st, t0 - (late - 3))  # not yet
+    assert schedule.may_stop(100, 1, 15, st, t0 - (late + 1))  # past BUDGET_BEFORE_STOP of it
+    assert not schedule.may_stop(10, 1, 15, st, t0 - (late + 1))
     assert schedule.may_stop(100, 1, 15, TrainSettings(), t0)  # no budget: patience alone
 
 
@@ -73,7 +76,10 @@ def test_search_tries_settings_within_the_budget_and_keeps_a_loadable_model(ds, 
     config = json.loads((out / "config.json").read_text())
     trials = config["search"]["trials"]
     assert len(trials) == 2 and all(np.isfinite(t["val_geodesic_rmse_deg"]) for t in trials)
-    assert trials[0]["lr"] == 2e-3  # trial 0 is the given settings
+    from joint_calib.train.window_models import MLP
+
+    assert trials[0]["lr"] == MLP.default_lr  # trial 0 is the given settings (the defaults)
+    assert trials[0]["batch_size"] == MLP.default_batch
     assert config["architecture"] == config["search"]["best"]["arch"]
     model, _ = load_model(out)  # the saved architecture is the searched one
     assert model.arch["hidden"] == config["search"]["best"]["arch"]["hidden"]

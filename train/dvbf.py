@@ -113,8 +113,11 @@ class DVBFTorchStream:
         x, okf = m.pre.field(torch.from_numpy(field_mT)[None], torch.from_numpy(usable)[None])
         mean, var = m.step(x, okf, self.u_prev, z, started)
         six = m.dec_y(mean)
-        r_mean = sixd_to_matrix_t(six)
-        ang = geodesic_angle(sixd_to_matrix_t(m.dec_y(mean + var.sqrt() * self.eps)), r_mean)
+        # in float64: arccos of a float32 trace near 3 resolves ~3e-4 rad, as much as a
+        # confident filter's whole spread
+        r_mean = sixd_to_matrix_t(six.double())
+        samples = m.dec_y(mean + var.sqrt() * self.eps).double()
+        ang = geodesic_angle(sixd_to_matrix_t(samples), r_mean)
         self.z = mean
         u = torch.full((1, 3), float("nan")) if target is None else torch.as_tensor(target)[None]
         self.u_prev = m.pre.target(u.float())
@@ -205,10 +208,10 @@ class DVBFFamily(TorchFamily):
             idx = sel[a : a + batch_size]
             m = torch.from_numpy(mean[idx]).to(dev)
             six = model.dec_y(m)
-            r_mean = sixd_to_matrix_t(six)
+            r_mean = sixd_to_matrix_t(six.double())  # float64: see DVBFTorchStream.update
             rot[idx] = sixd_to_matrix(six.double().cpu().numpy())
             zs = m[:, None, :] + torch.from_numpy(var[idx]).to(dev).sqrt()[:, None, :] * eps[None]
-            ang = geodesic_angle(sixd_to_matrix_t(model.dec_y(zs)), r_mean[:, None])
+            ang = geodesic_angle(sixd_to_matrix_t(model.dec_y(zs).double()), r_mean[:, None])
             std[idx] = torch.sqrt((ang.double() ** 2).mean(-1)).cpu().numpy()
         return Prediction(rot, std)
 
