@@ -176,7 +176,8 @@ class MLPFamily(WindowFamily):
     arch_bounds: ClassVar[dict[str, Bound]] = {**_SIZES, "window": Bound(int, 1, 1)}
     arch_options = ("dropout",)
     # 30 simulated minutes, 5 min of CPU training: 1024 / 5e-3 gave 1.40x the bound, 1024 / 3e-3
-    # 1.46x, 256 / 2e-3 1.94x (a one-thread step of 1024 costs ~3.5 of 256: more readings a second)
+    # 1.46x; before DROPPED_WEIGHT, 256 / 2e-3 1.94x and 1024 / 3e-3 1.87x (a one-thread step of
+    # 1024 costs ~3.5 of 256: more readings a second)
     default_batch = 1024
     default_lr = 5e-3
 
