@@ -112,18 +112,18 @@ class DVBFTorchStream:
         started = torch.full((1, 1), 0.0 if self.z is None else 1.0)
         x, okf = m.pre.field(torch.from_numpy(field_mT)[None], torch.from_numpy(usable)[None])
         mean, var = m.step(x, okf, self.u_prev, z, started)
-        six = m.dec_y(mean)
         # in float64: arccos of a float32 trace near 3 resolves ~3e-4 rad, as much as a
         # confident filter's whole spread
-        r_mean = sixd_to_matrix_t(six.double())
+        six = m.dec_y(mean).double()
+        r_mean = sixd_to_matrix_t(six)
         samples = m.dec_y(mean + var.sqrt() * self.eps).double()
         ang = geodesic_angle(sixd_to_matrix_t(samples), r_mean)
         self.z = mean
         u = torch.full((1, 3), float("nan")) if target is None else torch.as_tensor(target)[None]
         self.u_prev = m.pre.target(u.float())
         # the rotation in float64 from the 6D (a float32 matrix is orthonormal to ~1e-7 only)
-        rot = sixd_to_matrix(six[0].double().numpy())
-        return rot, float(torch.sqrt((ang.double() ** 2).mean()))
+        rot = sixd_to_matrix(six[0].numpy())
+        return rot, float(torch.sqrt((ang**2).mean()))
 
 
 class DVBFFamily(TorchFamily):
@@ -207,12 +207,12 @@ class DVBFFamily(TorchFamily):
         for a in range(0, len(sel), batch_size):
             idx = sel[a : a + batch_size]
             m = torch.from_numpy(mean[idx]).to(dev)
-            six = model.dec_y(m)
-            r_mean = sixd_to_matrix_t(six.double())  # float64: see DVBFTorchStream.update
-            rot[idx] = sixd_to_matrix(six.double().cpu().numpy())
+            six = model.dec_y(m).double()  # float64: see DVBFTorchStream.update
+            r_mean = sixd_to_matrix_t(six)
+            rot[idx] = sixd_to_matrix(six.cpu().numpy())
             zs = m[:, None, :] + torch.from_numpy(var[idx]).to(dev).sqrt()[:, None, :] * eps[None]
             ang = geodesic_angle(sixd_to_matrix_t(model.dec_y(zs).double()), r_mean[:, None])
-            std[idx] = torch.sqrt((ang.double() ** 2).mean(-1)).cpu().numpy()
+            std[idx] = torch.sqrt((ang**2).mean(-1)).cpu().numpy()
         return Prediction(rot, std)
 
     def engine(self, model: Any) -> DVBFStream:

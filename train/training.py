@@ -97,9 +97,13 @@ class TrainSettings:
         for name, value in positive.items():
             if value is not None and not value > 0:
                 raise UserError(f"{name} {value}: expected a value above 0")
+        # the family's own bound, named as the option (the arch check would say --model)
         dropout = self.arch.get("dropout")
-        if dropout is not None and not 0 <= dropout < 1:
-            raise UserError(f"--dropout {dropout}: expected a fraction from 0 up to 1 (0 = none)")
+        bound = registry.get(self.model).arch_bounds.get("dropout")
+        if dropout is not None and bound is not None and not bound.lo <= dropout <= bound.hi:
+            raise UserError(
+                f"--dropout {dropout}: expected {bound.lo:g} to {bound.hi:g} (0 = none)"
+            )
         if self.max_minutes is not None and not math.isfinite(self.max_minutes):
             raise UserError(f"--max-minutes {self.max_minutes}: expected a finite number")
         if self.seed < 0:
