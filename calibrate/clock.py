@@ -8,9 +8,11 @@ Two stages:
 
 1. **Motion-energy cross-correlation** (model-free, coarse). The trackers' relative angular speed
    and the magnetic field's rate of change both peak when the joint moves fast; their normalised
-   cross-correlation on a 5 ms grid (FFT) peaks at the offset. The peak is refined on the
-   *continuous-time* correlation (the magnetic series is re-interpolated at every trial shift)
-   by bounded golden-section search, so it is not tied to the grid.
+   cross-correlation on a 5 ms grid (FFT) peaks at the offset. Where this is the answer (no
+   field regression), the peak is refined on the *continuous-time* correlation (the magnetic
+   series is re-interpolated at every trial shift) by bounded golden-section search, so it is
+   not tied to the grid; as the regression's start, the grid's peak interpolated by a parabola
+   is as good (the motion-energy peak's own bias is larger: 22 ms on a simulated hour).
 2. **Field regression** (fine, sub-millisecond). With the right offset the field is a function
    of the orientation alone, ``B(p) = f(R(p - offset))``. A residual offset ``ε`` adds a
    velocity-dependent term: ``B ≈ f(R) - ε·dB/dt``. Fitting ``f`` as a polynomial of the
@@ -42,7 +44,7 @@ JACKKNIFE_BLOCKS = 16
 MAX_REGRESSION_SAMPLES = 12_000
 TYPICAL_SLOPE = 0.6  # dc/d(offset) at high degree (the dB/dt term is diluted, see below)
 SECANT_ACCEPT_NS = 5e5
-FEATURE_BLOCK = 4096
+FEATURE_BLOCK = 2048
 
 
 @dataclass
@@ -89,9 +91,9 @@ def magnetic_motion_energy(
     t_ns = np.asarray(t_ns, np.int64)
     if len(t_ns) < 2:
         return np.zeros(0, np.int64), np.zeros(0)
-    d = np.diff(field_mT.astype(np.float64), axis=0)  # (N-1, S, 3)
+    d = np.subtract(field_mT[1:], field_mT[:-1], dtype=np.float64)  # (N-1, S, 3)
     both = ok[1:] & ok[:-1]
-    sq = np.where(both, np.sum(d * d, axis=-1), 0.0).sum(axis=1)
+    sq = np.where(both, np.einsum("nsk,nsk->ns", d, d), 0.0).sum(axis=1)
     n_ok = both.sum(axis=1)
     dt = np.diff(t_ns).astype(float)
     good = (n_ok > 0) & (dt > 0) & (dt <= max_gap_ns)
@@ -131,6 +133,7 @@ def correlate_offset(
     *,
     max_offset_s: float = MAX_OFFSET_S,
     grid_s: float = GRID_S,
+    continuous: bool = True,
 ) -> tuple[float, float]:
     """Offset (ns) maximising corr(a(t), b(t + offset)) and the normalised peak value.
 
@@ -140,6 +143,10 @@ def correlate_offset(
     correlation in a window of three grid steps around the peak, on the magnetic series sampled
     once, :data:`FINE` times finer than the grid, and a last search within one fine step that
     evaluates it exactly (a few whole-log interpolations instead of one per trial shift).
+    ``continuous=False`` stops at the grid's peak, interpolated by a parabola through its
+    neighbours: the start of the field regression, which the search's precision would not help
+    (the motion-energy peak itself can sit several grid steps from the offset: 22 ms on a
+    simulated hour), at a fifth of the cost on long logs.
     """
     h = grid_s * 1e9
     m = int(np.ceil(max_offset_s / grid_s))
@@ -165,8 +172,23 @@ def correlate_offset(
         * sum(float(np.sum(bk[m : m + len(ak)] ** 2)) for ak, bk in zip(ag, bg, strict=True))
     )
     norm = norm or 1.0
-    best = _refine(grids, ag, t_b, b, coarse, h, m)
+    if continuous:
+        best = _refine(grids, ag, t_b, b, coarse, h, m)
+    else:
+        best = coarse + _parabola_peak(corr, j) * h
     return best, _exact_correlation(grids, ag, t_b, b, best) / norm
+
+
+def _parabola_peak(corr: np.ndarray, j: int) -> float:
+    """The vertex of the parabola through ``corr[j - 1 : j + 2]`` relative to ``j`` (grid steps,
+    within ±0.5); 0 at the ends of the search range or on a flat top."""
+    if j == 0 or j == len(corr) - 1:
+        return 0.0
+    lo, mid, hi = corr[j - 1], corr[j], corr[j + 1]
+    curv = lo - 2.0 * mid + hi
+    if not curv < 0:
+        return 0.0
+    return float(np.clip(0.5 * (lo - hi) / curv, -0.5, 0.5))
 
 
 def _exact_correlation(
@@ -315,12 +337,16 @@ def chebyshev_features(u: np.ndarray, degree: int) -> np.ndarray:
     conditioned up to degree ~20, where monomials would not.
     """
     t = [np.polynomial.chebyshev.chebvander(u[:, d], degree) for d in range(u.shape[1])]
-    cols = []
+    # written in place: a list of column blocks and their concatenation would hold the matrix
+    # twice, at the clock search's peak of memory
+    out = np.empty((len(u), n_terms(degree, u.shape[1])))
+    c = 0
     for i in range(degree + 1):
         for j in range(degree + 1 - i):
-            tij = t[0][:, i] * t[1][:, j]
-            cols.append(tij[:, None] * t[2][:, : degree + 1 - i - j])
-    return np.concatenate(cols, axis=1)
+            k = degree + 1 - i - j
+            np.multiply((t[0][:, i] * t[1][:, j])[:, None], t[2][:, :k], out=out[:, c : c + k])
+            c += k
+    return out
 
 
 def choose_degree(samples: int, max_degree: int = MAX_POLY_DEGREE, per_term: int = 2) -> int:
@@ -342,27 +368,25 @@ def orientation_features(
     return u, ref
 
 
-def _field_derivative(
-    t_ns: np.ndarray, field_mT: np.ndarray, ok: np.ndarray, max_gap_ns: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Central-difference dB/dt (mT/s) at each sample, ``(N, S, 3)``; and where it is valid."""
+def _derivative_rows(t_ns: np.ndarray, ok: np.ndarray, max_gap_ns: float) -> np.ndarray:
+    """The samples where a central difference of the field is valid: the sample and both
+    neighbours usable on every sensor, within ``2 · max_gap_ns``."""
     n = len(t_ns)
-    deriv = np.full(field_mT.shape, np.nan)
-    valid = np.zeros(n, bool)
     if n < 3:
-        return deriv, valid
-    span = (t_ns[2:] - t_ns[:-2]).astype(float)
-    d = (field_mT[2:].astype(float) - field_mT[:-2].astype(float)) / (span / 1e9)[:, None, None]
-    good = (
-        ok[2:].all(axis=1)
-        & ok[:-2].all(axis=1)
-        & ok[1:-1].all(axis=1)
-        & (span > 0)
-        & (span <= 2 * max_gap_ns)
-    )
-    deriv[1:-1] = d
-    valid[1:-1] = good
-    return deriv, valid
+        return np.zeros(0, np.int64)
+    span = t_ns[2:] - t_ns[:-2]
+    all_ok = ok.all(axis=1)
+    good = all_ok[2:] & all_ok[:-2] & all_ok[1:-1] & (span > 0) & (span <= 2 * max_gap_ns)
+    return np.flatnonzero(good) + 1
+
+
+def _field_derivative(t_ns: np.ndarray, field_mT: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Central-difference dB/dt (mT/s) at ``rows`` (inner samples), ``(len(rows), S, 3)``: only
+    where the regression uses it (the whole log's, in float64, would be the clock search's
+    largest array)."""
+    span_s = (t_ns[rows + 1] - t_ns[rows - 1]).astype(float) / 1e9
+    diff = field_mT[rows + 1].astype(float) - field_mT[rows - 1]
+    return diff / span_s[:, None, None]
 
 
 def field_regression_offset(
@@ -388,10 +412,10 @@ def field_regression_offset(
     """
     trk_gap = 3.5 * nominal_period_ns(t_trk)
     mag_gap = 1.6 * nominal_period_ns(t_mag)
-    deriv, dvalid = _field_derivative(t_mag, field_mT, ok, mag_gap)
-    keep = np.flatnonzero(dvalid)
+    keep = _derivative_rows(t_mag, ok, mag_gap)
     if len(keep) > max_samples:  # evenly thinned: keeps every part of the log
         keep = keep[np.linspace(0, len(keep) - 1, max_samples).astype(int)]
+    deriv = _field_derivative(t_mag, field_mT, keep)
     used = 0
     ref = None
     scale = centre = None
@@ -414,7 +438,7 @@ def field_regression_offset(
             degree = degree or choose_degree(used)
         uc = np.clip((u - centre) / scale, -1, 1)
         y = field_mT[idx].reshape(used, -1).astype(float)
-        g = deriv[idx].reshape(used, -1)
+        g = deriv[qok].reshape(used, -1)
         yg = np.concatenate([y, g], axis=1)
         # normal equations (a QR of this tall matrix costs ~30x more), accumulated over row
         # blocks so the feature matrix (20k x 1140 doubles would be 180 MB) never exists whole;
@@ -426,6 +450,7 @@ def field_regression_offset(
             phi = chebyshev_features(uc[a : a + FEATURE_BLOCK], degree)
             gram += phi.T @ phi
             rhs += phi.T @ yg[a : a + FEATURE_BLOCK]
+            del phi  # before the next block's: one block's features alive at a time
         gram[np.diag_indices_from(gram)] += 1e-10 * np.trace(gram) / len(gram)
         coef = cho_solve(cho_factor(gram), rhs)
         resid = yg.copy()
@@ -570,7 +595,9 @@ def estimate_clock_offset(
     mag_gap = 3.5 * nominal_period_ns(t_mag)
     ta, a = tracker_motion_energy(t_trk, quat_trk, trk_gap)
     tb, b = magnetic_motion_energy(t_mag, field_mT, ok, mag_gap)
-    coarse, peak = correlate_offset(ta, a, tb, b, max_offset_s=max_offset_s)
+    # the regression starts from the grid's peak; the continuous-time search runs only where the
+    # correlation is the answer (no regression, or one that failed)
+    coarse, peak = correlate_offset(ta, a, tb, b, max_offset_s=max_offset_s, continuous=not refine)
     est = ClockEstimate(
         offset_ns=coarse,
         uncertainty_ns=GRID_S * 1e9 / 2,
@@ -581,22 +608,26 @@ def estimate_clock_offset(
     )
     if not refine:
         return est
+
+    def coarse_kept(note: str) -> ClockEstimate:
+        est.offset_ns, est.coarse_peak = correlate_offset(ta, a, tb, b, max_offset_s=max_offset_s)
+        est.coarse_offset_ns, est.note = est.offset_ns, note
+        return est
+
     try:
         off, std, used, trace, degree = field_regression_offset(
             t_trk, quat_trk, t_mag, field_mT, ok, coarse
         )
     except (ValueError, np.linalg.LinAlgError, LinAlgError) as exc:
-        est.note = f"field regression skipped ({exc}); coarse estimate kept"
-        return est
+        return coarse_kept(f"field regression skipped ({exc}); coarse estimate kept")
     if not np.isfinite(off) or not _plausible(off, coarse, ta, a, tb, b, max_offset_s):
-        est.note = (
+        return coarse_kept(
             f"field regression diverged ({(off - coarse) / 1e6:+.2f} ms from the correlation "
             "peak); coarse kept"
         )
-        return est
     est.offset_ns, est.uncertainty_ns, est.samples, est.iterations = off, std, used, trace
     est.method = (
-        "motion-energy cross-correlation (continuous-time, golden-section) refined by field "
+        "motion-energy cross-correlation (grid peak, parabolic) refined by field "
         f"regression (B = Chebyshev polynomial of degree {degree} in the orientation + c·dB/dt, "
         "block jackknife)"
     )
