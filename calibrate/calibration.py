@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -23,10 +23,10 @@ from joint_calib.errors import LogError, UserError
 from joint_calib.files import dumps_json, load_json, write_text_atomic
 from joint_calib.rotations import compose
 
-from .check import check_mounting, own_figures, tracker_residual
-from .clock import estimate_clock_offset
-from .logs import LogData
 from .mounting import ERROR_KNOT_S, calibrate_mounting
+
+if TYPE_CHECKING:
+    from .logs import LogData
 
 FORMAT_NAME = "joint-calib-calibration"
 FORMAT_VERSION = "2"
@@ -107,6 +107,10 @@ def calibrate_log(
     calibration ``given`` recorded about its own log): a clear mismatch is refused in one line
     (a warning with ``trust_given``), a moderate one warned about.
     """
+    # the computing modules only where a log is calibrated: viz and info read a calibration's
+    # mounting through this module and need none of them
+    from .check import own_figures, tracker_residual
+
     truth = data.truth
     warnings: list[str] = list(data.warnings)
     entry: dict[str, Any] = {
@@ -203,6 +207,8 @@ def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
             path=data.path,
         )
     try:
+        from .clock import estimate_clock_offset
+
         clock = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok)
         clock = clock.to_dict()
     except ValueError as exc:
@@ -318,6 +324,8 @@ def _check_given(
 ) -> None:
     """Check a mounting from another calibration against this log; refuse or warn
     (``residual``: :func:`~.check.tracker_residual` where the mounting was estimated here)."""
+    from .check import check_mounting, own_figures
+
     if "source" not in entry["mounting"]:  # estimated here (the given one was only a hint)
         entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS, residual)
         return

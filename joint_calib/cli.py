@@ -11,6 +11,8 @@ import difflib
 import importlib
 import os
 import sys
+import threading
+from typing import NoReturn
 
 import click
 
@@ -213,32 +215,59 @@ def __getattr__(name: str) -> object:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: user errors become one line on stderr and exit code 2."""
+    """Console entry point: user errors become one line on stderr and exit code 2.
+
+    With ``argv`` (a call from Python: tests, scripts) it ends in :class:`SystemExit`; as the
+    process's own entry point (``argv`` None) it ends the process (see :func:`_end`)."""
+    fast = argv is None
+
+    def _exit(code: int) -> NoReturn:
+        _end(code, fast=fast)
+
     try:
         cli.main(args=argv, prog_name="joint-calib", standalone_mode=False)
     except UserError as err:
         click.echo(f"error: {err}", err=True)
-        sys.exit(err.exit_code)
+        _exit(err.exit_code)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
-        sys.exit(130)
+        _exit(130)
     except click.UsageError as err:
         # one line like every other user error, naming where the options are explained
         cmd = err.ctx.command_path if err.ctx is not None else "joint-calib"
         click.echo(f"error: {err.format_message()} (see {cmd} --help)", err=True)
-        sys.exit(2)
+        _exit(2)
     except click.ClickException as err:
         err.show()
-        sys.exit(err.exit_code)
+        _exit(err.exit_code)
     except click.exceptions.Exit as err:
-        sys.exit(err.exit_code)
+        _exit(err.exit_code)
     except BrokenPipeError:
         _quiet_broken_pipe()
+    _exit(0)
+
+
+def _end(code: int, *, fast: bool) -> NoReturn:
+    """Exit with ``code``; ``fast``: end the process once the exit handlers have run and the
+    output is out, without the interpreter's teardown of every loaded module. With rerun,
+    pandas and scipy loaded that teardown takes about 0.15 s, a tenth of a short command (viz
+    of a 10-minute log) and pure waste, as the process's memory goes back to the system at
+    once. Where another Python thread is still alive, the normal exit, which waits for it."""
     try:
         sys.stdout.flush()
     except BrokenPipeError:
         _quiet_broken_pipe()
-    sys.exit(0)
+    if not fast or threading.active_count() > 1 or sys.flags.inspect:
+        sys.exit(code)
+    import atexit
+
+    atexit._run_exitfuncs()  # rerun's flush, logging's, temporary folders' clean-up
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _quiet_broken_pipe()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _rich_pipe_safe() -> None:

@@ -73,3 +73,17 @@ def test_a_closed_pipe_is_not_an_error() -> None:
     err = proc.stderr.read().decode() if proc.stderr else ""
     assert proc.wait(timeout=60) == 0, err
     assert "Traceback" not in err and "Exception ignored" not in err
+
+
+def test_the_console_entry_ends_fast_without_losing_output_or_exit_code(capsys) -> None:
+    # the process skips the interpreter's teardown once its exit handlers ran: what a command
+    # printed must all be there, byte for byte what the in-process call prints, and its code
+    import json
+
+    res = run_cli("info", RECORDINGS / "clean.mcap", "--json")
+    assert res.returncode == 0, res.stderr
+    inproc = cli(capsys, "info", RECORDINGS / "clean.mcap", "--json")
+    assert inproc.code == 0
+    assert json.loads(res.stdout) == json.loads(inproc.out)
+    bad = run_cli("info", RECORDINGS / "no-such.mcap")
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and bad.stdout == ""

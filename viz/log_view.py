@@ -55,7 +55,7 @@ from joint_calib.collect.log_format import (
     Log,
 )
 from joint_calib.rig import Rig
-from joint_calib.rotations import quat_to_euler
+from joint_calib.rotations import compose, quat_to_euler
 
 from .columns import (
     AXIS_COLORS,
@@ -117,7 +117,7 @@ class Mounting:
     def joint_rotation(self, relative_quat: np.ndarray) -> Rotation:
         """R(q) = X⁻¹ · R_rel · Y⁻¹ for each relative tracker orientation."""
         x, y = Rotation.from_quat(self.base_quat), Rotation.from_quat(self.moving_quat)
-        return x.inv() * Rotation.from_quat(safe_quats(relative_quat)) * y.inv()
+        return compose(x.inv(), Rotation.from_quat(safe_quats(relative_quat)), y.inv())
 
 
 @dataclass
@@ -247,19 +247,13 @@ def tracker_state_labels(
     connected: np.ndarray, pose_valid: np.ndarray, result: np.ndarray
 ) -> np.ndarray:
     """Per-poll label of one tracker: "disconnected", "pose invalid: <result>" or the result."""
-    names = np.array(
-        [TRACKING_RESULT_NAMES.get(int(r), f"result {int(r)}") for r in np.unique(result)],
-        dtype=object,
-    )
-    lookup = dict(zip(np.unique(result).tolist(), names, strict=True))
-    res = (
-        np.array([lookup[r] for r in np.asarray(result).tolist()], dtype=object)
-        if len(result)
-        else np.array([], object)
-    )
-    labels = np.where(np.asarray(pose_valid, bool), res, "pose invalid: " + res.astype(str))
-    labels = np.where(np.asarray(connected, bool), labels, "disconnected")
-    return labels.astype(str)
+    uniq, inv = np.unique(np.asarray(result), return_inverse=True)
+    names = [TRACKING_RESULT_NAMES.get(int(r), f"result {int(r)}") for r in uniq]
+    # every label the polls can have, then one index per poll (no per-poll Python)
+    table = np.array([*names, *(f"pose invalid: {n}" for n in names), "disconnected"], dtype=str)
+    idx = np.where(np.asarray(pose_valid, bool), inv.reshape(-1), inv.reshape(-1) + len(uniq))
+    idx = np.where(np.asarray(connected, bool), idx, 2 * len(uniq))
+    return table[idx]
 
 
 def send_log(
