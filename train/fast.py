@@ -25,12 +25,17 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().numpy().astype(np.float32).copy()
 
 
+# exp(-x) overflows float32 below x = -88.7 (a warning on every such step of a live loop); from
+# -80 down the results are 0 and -80·e^-80 ≈ -1e-33 either way
+_EXP_FLOOR = np.float32(-80.0)
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-x))
+    return 1.0 / (1.0 + np.exp(-np.maximum(x, _EXP_FLOOR)))
 
 
 def _silu(x: np.ndarray) -> np.ndarray:
-    return x / (1.0 + np.exp(-x))
+    return x / (1.0 + np.exp(-np.maximum(x, _EXP_FLOOR)))
 
 
 class _Pre:
