@@ -206,9 +206,9 @@ def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
             "need trackers that were tracking",
             path=data.path,
         )
-    try:
-        from .clock import estimate_clock_offset
+    from .clock import estimate_clock_offset
 
+    try:
         clock = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok)
         clock = clock.to_dict()
     except ValueError as exc:

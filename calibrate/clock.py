@@ -146,7 +146,7 @@ def correlate_offset(
     ``continuous=False`` stops at the grid's peak, interpolated by a parabola through its
     neighbours: the start of the field regression, which the search's precision would not help
     (the motion-energy peak itself can sit several grid steps from the offset: 22 ms on a
-    simulated hour), at a fifth of the cost on long logs.
+    simulated hour), at about a third of the cost on long logs (0.17 s against 0.57 s there).
     """
     h = grid_s * 1e9
     m = int(np.ceil(max_offset_s / grid_s))

@@ -251,7 +251,7 @@ def tracker_state_labels(
     names = [TRACKING_RESULT_NAMES.get(int(r), f"result {int(r)}") for r in uniq]
     # every label the polls can have, then one index per poll (no per-poll Python)
     table = np.array([*names, *(f"pose invalid: {n}" for n in names), "disconnected"], dtype=str)
-    idx = np.where(np.asarray(pose_valid, bool), inv.reshape(-1), inv.reshape(-1) + len(uniq))
+    idx = np.where(np.asarray(pose_valid, bool), inv, inv + len(uniq))
     idx = np.where(np.asarray(connected, bool), idx, 2 * len(uniq))
     return table[idx]
 
