@@ -69,9 +69,11 @@ def cli(capsys: pytest.CaptureFixture[str], *args: object) -> CliResult:
     return CliResult(int(exit_.value.code or 0), out, err)
 
 
-def assert_same_session_data(a: Path, b: Path, hint: str = "") -> None:
+def assert_same_session_data(a: Path, b: Path, hint: str = "", *, float_tol: float = 0.0) -> None:
     """Two logs of the same rig and seed hold the same data, bit for bit: every stream, every
-    column, times counted from each session's start (a session starts at the wall clock)."""
+    column, times counted from each session's start (a session starts at the wall clock).
+    ``float_tol`` > 0 lets float columns differ by that much, relative and absolute: for logs
+    written on another CPU, whose SIMD width can change a sum's last bit."""
     import json
 
     import numpy as np
@@ -96,10 +98,34 @@ def assert_same_session_data(a: Path, b: Path, hint: str = "") -> None:
                 x, y = x - t0a, y - t0b
             if x.dtype == object:
                 assert list(x) == list(y), f"{topic} {key} {hint}"
+            elif float_tol > 0 and x.dtype.kind == "f":
+                np.testing.assert_allclose(
+                    x, y, rtol=float_tol, atol=float_tol, err_msg=f"{topic} {key} {hint}"
+                )
             else:
                 np.testing.assert_array_equal(x, y, f"{topic} {key} {hint}")
     truth_a, truth_b = (
         {k: v for k, v in json.loads(x.metadata["sim_truth"]["json"]).items() if k != "start_ns"}
         for x in (la, lb)
     )
-    assert truth_a == truth_b, hint
+    if float_tol > 0:
+        assert _close(truth_a, truth_b, float_tol), hint
+    else:
+        assert truth_a == truth_b, hint
+
+
+def _close(a: object, b: object, tol: float) -> bool:
+    """JSON values equal, floats to ``tol`` (relative and absolute)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], tol) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y, tol) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) or isinstance(b, float):
+        import math
+
+        return (
+            isinstance(a, int | float)
+            and isinstance(b, int | float)
+            and math.isclose(a, b, rel_tol=tol, abs_tol=tol)
+        )
+    return a == b

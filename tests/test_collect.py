@@ -396,9 +396,10 @@ def test_truncated_recording_is_a_prefix_of_its_session(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("name", ["clean.mcap", "faulty.mcap", "legacy.mcap"])
 def test_recordings_are_what_the_current_code_makes(tmp_path: Path, name: str) -> None:
-    """Deterministic from their seeds, to the last bit: regenerating gives the committed data,
-    every column of every stream (else rerun `python recordings/make_recordings.py` after
-    changing the simulator). So a change made for speed alone cannot change the data."""
+    """Deterministic from their seeds: regenerating gives the committed data (floats to 1e-12,
+    the rest to the bit), every column of every stream (else rerun `python
+    recordings/make_recordings.py` after changing the simulator). So a change made for speed
+    alone cannot change the data."""
     import importlib.util
 
     from joint_calib.collect.recorder import record
@@ -419,7 +420,10 @@ def test_recordings_are_what_the_current_code_makes(tmp_path: Path, name: str) -
         rig_path=rig_path,
     )
     hint = f"recordings/{name} is stale: run python recordings/make_recordings.py"
-    assert_same_session_data(RECORDINGS / name, fresh_path, hint)
+    # the committed files were written on another machine: an AVX2 CPU regenerates 14 of 16,200
+    # tracker positions one ulp apart from the AVX-512 one that wrote them, so floats agree to
+    # 1e-12 (a picometre, a pico-mT), everything else to the bit
+    assert_same_session_data(RECORDINGS / name, fresh_path, hint, float_tol=1e-12)
 
 
 def test_max_speed_steps_of_several_windows_write_the_same_log(tmp_path: Path, monkeypatch) -> None:

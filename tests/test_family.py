@@ -78,7 +78,7 @@ class ToyFamily(ModelFamily):
         ctx.progress.update(1, row)
         return Fitted(model, "converged", 1, rmse, [row], steps=1)
 
-    def predict(self, model, rows, run_ids, rows_wanted=None):  # noqa: ANN001
+    def predict(self, model, rows, run_ids, rows_wanted=None, *, with_std=True):  # noqa: ANN001
         six = model.features(rows.field_mT, rows.ok) @ model.weights
         return Prediction(sixd_to_matrix(six.astype(np.float64)), np.full(len(rows), np.nan))
 

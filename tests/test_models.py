@@ -17,7 +17,7 @@ from joint_calib.train.export import (
     window_inputs,
 )
 from joint_calib.train.fast import DVBFEngine, LSTMEngine, MLPEngine
-from joint_calib.train.models import FusionDVBF
+from joint_calib.train.models import FusionDVBF, _TransitionScan
 from joint_calib.train.registry import build as build_model
 
 S = 4
@@ -209,6 +209,30 @@ def test_dvbf_filter_equals_the_step_by_step_recursion(b, t, dtype):
                       for n, p in m.named_parameters()})  # fmt: skip
     for n in grads[1]:
         torch.testing.assert_close(grads[0][n], grads[1][n], atol=1e-5, rtol=1e-4, msg=n)
+
+
+@pytest.mark.parametrize("with_noise", [True, False])
+def test_transition_scan_backward_matches_finite_differences(with_noise):
+    # the hand-written backward of the filter's recursion, against torch's numerical Jacobian: every
+    # input (the sampled noise too, whose gradient reaches the posterior variance) and all three
+    # outputs
+    g = torch.Generator().manual_seed(3)
+    b, t, k, z = 2, 5, 3, 4
+    r = lambda *shape, s=1.0: s * torch.randn(*shape, generator=g, dtype=torch.float64)  # noqa: E731
+    inputs = [
+        r(b, z),
+        r(z, k + k * z, s=0.5),
+        r(b, t, k),
+        r(b, t, k, z),
+        r(b, t, z).abs() + 0.1,  # the posterior variance
+        r(z).abs() + 0.5,  # the transition noise
+        r(b, t, z),
+        r(b, t, z, s=0.1) if with_noise else None,
+    ]
+    for v in inputs:
+        if v is not None:
+            v.requires_grad_(True)
+    assert torch.autograd.gradcheck(_TransitionScan.apply, inputs, atol=1e-6, rtol=1e-5)
 
 
 def test_dvbf_sampled_filter_has_the_reference_shapes_and_is_finite():

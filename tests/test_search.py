@@ -52,12 +52,18 @@ def test_input_noise_is_uniform_within_half_a_step():
     assert schedule.input_noise(field, step, 0.0) is field
 
 
-def test_the_kl_weight_rises_within_a_fifth_of_the_budget():
-    st = TrainSettings(max_minutes=1.0, kl_anneal_steps=10**6)
+def test_the_kl_weight_rises_within_a_fifth_of_the_budget_to_its_setting():
+    st = TrainSettings(max_minutes=1.0, kl_anneal_steps=10**6, kl_weight=1.0)
     t0 = time.monotonic()
     assert schedule.kl_weight(0, st, t0) == pytest.approx(0.01, abs=1e-3)
     assert schedule.kl_weight(0, st, t0 - 12.5) == 1.0  # 12.5 s > 20 % of 60 s
-    assert schedule.kl_weight(5 * 10**5, TrainSettings(kl_anneal_steps=10**6), t0) == 0.51
+    by_steps = TrainSettings(kl_anneal_steps=10**6, kl_weight=1.0)
+    assert schedule.kl_weight(5 * 10**5, by_steps, t0) == 0.51
+    # the default stops below the ELBO's 1, and holds there
+    default = TrainSettings(max_minutes=1.0)
+    assert default.kl_weight == schedule.DEFAULT_KL_WEIGHT < 1.0
+    assert schedule.kl_weight(0, default, t0 - 12.5) == schedule.DEFAULT_KL_WEIGHT
+    assert schedule.kl_weight(10**9, default, t0) == schedule.DEFAULT_KL_WEIGHT
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +111,8 @@ def test_a_budget_is_not_cut_short_by_the_epoch_cap(ds, tmp_path, capsys):
         (["--weight-decay", "-1"], "--weight-decay -1.0: expected a number >= 0"),
         (["--input-noise", "nan"], "--input-noise nan: expected a number >= 0"),
         (["--average-epochs", "-1"], "--average-epochs -1.0: expected a number >= 0"),
+        (["--kl-weight", "0"], "--kl-weight 0.0: expected a weight above 0 and at most 1"),
+        (["--kl-weight", "1.5"], "--kl-weight 1.5: expected a weight above 0 and at most 1"),
     ],
 )
 def test_bad_training_settings_are_one_line(args, words, ds, tmp_path, capsys):
@@ -119,6 +127,12 @@ def test_validation_is_throttled_under_a_budget_only():
     assert not schedule.validate_now(run, TrainSettings(max_minutes=1.0))
     run.val_done -= 5.0 * (1 / schedule.VAL_SHARE - 1)  # the training time it may take a share of
     assert schedule.validate_now(run, TrainSettings(max_minutes=1.0))
+    # a fast validation still waits for its share of the budget between checkpoints
+    quick = SimpleNamespace(val_done=time.monotonic() - 1.0, val_seconds=0.01)
+    assert schedule.validate_now(quick, TrainSettings())
+    assert not schedule.validate_now(quick, TrainSettings(max_minutes=1.0))  # 1 s < 1.5 s
+    quick.val_done -= schedule.VAL_GAP_SHARE * 60
+    assert schedule.validate_now(quick, TrainSettings(max_minutes=1.0))
 
 
 def test_the_weights_average_is_what_is_validated_and_kept(ds, tmp_path, monkeypatch):

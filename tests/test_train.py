@@ -10,11 +10,14 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from safetensors.torch import load_file
 from scipy.spatial.transform import Rotation
 
@@ -22,8 +25,10 @@ from joint_calib.calibrate.dataset import load_dataset, write_dataset
 from joint_calib.errors import ModelError, UserError
 from joint_calib.rotations import euler_to_quat, geodesic_angle_matrix
 from joint_calib.train import evaluate as ev
+from joint_calib.train import training
 from joint_calib.train.data import (
     chunk_starts,
+    position_in_run,
     rows_from_dataset,
     segments_of,
     stream_ids,
@@ -100,6 +105,49 @@ def test_scored_rows_exclude_invalid_gt_and_warmup(ds):
         assert not np.isin(np.arange(a, a + EVAL_WARMUP), idx).any()
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 300), min_size=1, max_size=6),
+    window=st.integers(1, 9),
+    invalid=st.sets(st.integers(0, 1799), max_size=40),
+)
+def test_val_pieces_score_every_row_once_with_its_history(lengths, window, invalid):
+    # model selection filters val in pieces side by side; each scored row must still be scored
+    # exactly once, with min(burn-in, its position in the segment) readings of its own segment
+    # before it in its run
+    seg = np.repeat(np.arange(len(lengths)), lengths)
+    n = len(seg)
+    gt = np.ones(n, dtype=bool)
+    gt[[i for i in invalid if i < n]] = False
+    sub = SimpleNamespace(segment=seg, split=np.full(n, "val"), gt_valid=gt)
+    piece_rows, burn_rows = 50, 8
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(training, "VAL_PIECE_ROWS", piece_rows)
+        mp.setattr(training, "VAL_BURN_IN_ROWS", burn_rows)
+        index, runs, wanted = training.val_pieces(sub, window)
+    np.testing.assert_array_equal(np.sort(index[wanted]), eval_rows(sub, "val", window))
+    assert len(np.unique(index[wanted])) == len(wanted)
+    pos = position_in_run(seg)
+    run_pos = position_in_run(runs)
+    for k in wanted:
+        a = k - run_pos[k]  # the run's first position
+        history = index[a : k + 1]
+        assert (np.diff(history) == 1).all() and (seg[history] == seg[index[k]]).all()
+        assert run_pos[k] >= min(max(burn_rows, window - 1), pos[index[k]])
+    assert np.bincount(runs).max() <= piece_rows + max(burn_rows, window - 1)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "lstm"])
+def test_val_in_pieces_scores_window_models_as_whole_segments_do(trained, ds, kind, monkeypatch):
+    monkeypatch.setattr(training, "VAL_PIECE_ROWS", 50)
+    monkeypatch.setattr(training, "VAL_BURN_IN_ROWS", 8)
+    model, _ = load_model(trained[kind][0])
+    rows = rows_from_dataset(ds)
+    whole = training.score_split(model, rows, "val", ds.euler)["geodesic_deg"]
+    pieces = training._val_scorer(rows, ds.euler)(model)
+    assert pieces == pytest.approx((whole["rmse"], whole["median"]), rel=1e-9)
+
+
 # ---- training -----------------------------------------------------------------------------------
 
 
@@ -173,15 +221,20 @@ def test_ctrl_c_keeps_the_best_checkpoint(ds, tmp_path, monkeypatch):
     import joint_calib.train.training as tr
 
     calls = {"n": 0}
-    real = tr._val_rmse
+    real = tr._val_scorer
 
     def interrupting(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(*a, **k)
+        score = real(*a, **k)
 
-    monkeypatch.setattr(tr, "_val_rmse", interrupting)
+        def scored(model):  # noqa: ANN001, ANN202
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise KeyboardInterrupt
+            return score(model)
+
+        return scored
+
+    monkeypatch.setattr(tr, "_val_scorer", interrupting)
     r = train_model(
         ds, tmp_path / "m", TrainSettings(model="mlp", epochs=10, steps_per_epoch=5), progress=False
     )
@@ -262,14 +315,30 @@ def test_streaming_matches_batch_and_survives_bad_readings(trained, ds, kind, ba
     got = [est.update(sub.field_mT[i], sub.ok[i], sub.target[i]) for i in range(len(sub))]
     batch = predict_rows(est.model, sub, stream_ids(sub.episode, sub.frame))
     rot = np.array([g.rotation for g in got])
-    np.testing.assert_allclose(rot, batch.rotation, atol=2e-5)
+    # a DVBF trained for 36 steps has a transition that amplifies (|eigenvalue| ~1.1): float32
+    # rounding, which differs between two correct orders of the same sums, grows ~10 % a reading
+    # and tells the filters apart after ~180 readings (its own float32 and float64 runs differ by
+    # 0.09 at 300). So the two are compared over the first 120 readings, which hold every injected
+    # fault (readings 40–81) and its aftermath; the rest must be valid rotations
+    same = 120 if kind == "dvbf" else len(sub)
+    np.testing.assert_allclose(rot[:same], batch.rotation[:same], atol=2e-5)
+    np.testing.assert_allclose(
+        np.einsum("nji,njk->nik", rot, rot), np.tile(np.eye(3), (len(rot), 1, 1)), atol=1e-6
+    )
     assert all(np.isfinite(g.q).all() and np.isfinite(g.quat).all() for g in got)
     assert got[80].sensors_used == 0 and got[40].sensors_used == 3 and got[81].sensors_used == 3
     if kind == "dvbf":
         stds = np.array([g.std for g in got])
-        np.testing.assert_allclose(stds, batch.std, atol=1e-4, rtol=1e-3)
-        # no usable sensor → a pure prediction step → less certain than the readings around it
-        assert stds[80] > stds[79]
+        np.testing.assert_allclose(stds[:same], batch.std[:same], atol=1e-4, rtol=1e-3)
+        # no usable sensor → a pure prediction step: the posterior is the transition's, wider in
+        # every latent direction than where sensors were fused (the decoded spread also depends
+        # on the decoder's slope at each estimate, so it is the latent variance that is checked)
+        from joint_calib.train.dvbf import dvbf_filter
+
+        _, var = dvbf_filter(est.model, sub, stream_ids(sub.episode, sub.frame))
+        var_w = torch.exp(est.model.trans_logvar).detach().numpy()
+        np.testing.assert_allclose(var[80], var_w, rtol=1e-6)
+        assert (var[80] > var[79]).all() and (var[80] > var[82]).all()
     else:
         assert np.isnan(got[0].std)
     # quaternion and angles describe the same rotation as the matrix

@@ -13,7 +13,7 @@ import numpy as np
 from joint_calib.options import output_option, seed_option
 
 from . import registry
-from .schedule import DEFAULT_WEIGHT_DECAY
+from .schedule import DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
 
 
 class ModelKind(click.ParamType):
@@ -168,6 +168,15 @@ def _defaults(attr: str) -> str:
     "learned per sensor axis); 0 = none.",
 )
 @click.option(
+    "--kl-weight",
+    type=float,
+    default=DEFAULT_KL_WEIGHT,
+    show_default=True,
+    help="dvbf: the KL term's weight once warmed up; 1 is the exact ELBO, lower lets the "
+    "posterior sharpen to what the sensors resolve (on 30 simulated minutes, 5 minutes of "
+    "training: 1 left 2.35x the bound, 0.03 1.77x).",
+)
+@click.option(
     "--average-epochs",
     type=float,
     default=0.0,
@@ -204,6 +213,7 @@ def train(
     fit_seconds: float | None,
     weight_decay: float,
     input_noise: float,
+    kl_weight: float,
     average_epochs: float,
     search: int,
     force: bool,
@@ -260,6 +270,7 @@ def train(
         augment_spikes=augment_spikes,
         weight_decay=weight_decay,
         input_noise=input_noise,
+        kl_weight=kl_weight,
         average_epochs=average_epochs,
         search=search,
     )

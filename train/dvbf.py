@@ -1,7 +1,8 @@
 """The Fusion DVBF family: a filter over the readings, with the commanded targets as control.
 
 Training runs the ELBO on chunks of ``settings.chunk`` consecutive rows of one segment with the KL
-weight annealed from 0.01 to 1 over ``kl_anneal_steps``; inference runs the deterministic filter
+weight rising from 0.01 over ``kl_anneal_steps`` to ``settings.kl_weight``
+(:func:`~joint_calib.train.schedule.kl_weight`); inference runs the deterministic filter
 (posterior means) from the N(0, I) prior at each run's start. The uncertainty of an estimate is the
 RMS geodesic spread of rotations decoded from fixed posterior samples (:func:`std_noise`), so it
 is deterministic.
@@ -37,6 +38,7 @@ def std_noise(latent: int) -> torch.Tensor:
     return torch.randn(STD_SAMPLES, latent, generator=g)
 
 
+@torch.inference_mode()
 def dvbf_filter(
     model: FusionDVBF, rows: Rows, run_ids: np.ndarray, device: torch.device | str = "cpu"
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -132,6 +134,7 @@ class DVBFFamily(TorchFamily):
     module = FusionDVBF
     needs_targets = True
     has_uncertainty = True
+    uses_kl_weight = True
     export_formats: ClassVar[tuple[str, ...]] = ex.FORMATS
     default_arch: ClassVar[dict[str, Any]] = {
         "latent": 16,
@@ -194,6 +197,7 @@ class DVBFFamily(TorchFamily):
         run_ids: np.ndarray,
         rows_wanted: np.ndarray | None = None,
         *,
+        with_std: bool = True,
         batch_size: int = 8192,
     ) -> Prediction:
         model.eval()
@@ -210,6 +214,8 @@ class DVBFFamily(TorchFamily):
             six = model.dec_y(m).double()  # float64: see DVBFTorchStream.update
             r_mean = sixd_to_matrix_t(six)
             rot[idx] = sixd_to_matrix(six.cpu().numpy())
+            if not with_std:
+                continue
             zs = m[:, None, :] + torch.from_numpy(var[idx]).to(dev).sqrt()[:, None, :] * eps[None]
             ang = geodesic_angle(sixd_to_matrix_t(model.dec_y(zs).double()), r_mean[:, None])
             std[idx] = torch.sqrt((ang**2).mean(-1)).cpu().numpy()

@@ -140,6 +140,7 @@ class ModelFamily(ABC):
     has_uncertainty: ClassVar[bool] = False
     export_formats: ClassVar[tuple[str, ...]] = ()
     arch_options: ClassVar[tuple[str, ...]] = ()  # arch keys the CLI may set (e.g. "window")
+    uses_kl_weight: ClassVar[bool] = False  # whether settings.kl_weight means something (--search)
 
     # ---- architecture -----------------------------------------------------------------------
 
@@ -178,9 +179,12 @@ class ModelFamily(ABC):
         rows: Rows,
         run_ids: np.ndarray,
         rows_wanted: np.ndarray | None = None,
+        *,
+        with_std: bool = True,
     ) -> Prediction:
         """Orientation for every row (or ``rows_wanted``); each run of ``run_ids`` starts afresh.
-        Rows not wanted may hold anything but must still be rotations."""
+        Rows not wanted may hold anything but must still be rotations. ``with_std=False`` may
+        leave ``std`` NaN (model selection scores the rotations only)."""
 
     @abstractmethod
     def engine(self, model: Any) -> Engine:

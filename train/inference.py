@@ -24,10 +24,12 @@ def predict_rows(
     run_ids: np.ndarray | None = None,
     *,
     rows_wanted: np.ndarray | None = None,
+    with_std: bool = True,
 ) -> Prediction:
-    """Orientation for every row (or the rows in ``rows_wanted``) of ``rows``."""
+    """Orientation for every row (or the rows in ``rows_wanted``) of ``rows``; ``with_std=False``
+    spares a family the uncertainty (NaN then)."""
     n = len(rows)
     if n == 0:
         return Prediction(np.zeros((0, 3, 3)), np.zeros(0))
     run_ids = rows.segment if run_ids is None else run_ids
-    return family_of(model).predict(model, rows, run_ids, rows_wanted)
+    return family_of(model).predict(model, rows, run_ids, rows_wanted, with_std=with_std)

@@ -170,6 +170,86 @@ def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
     )
 
 
+def _no_steps(z0: torch.Tensor, *_: object) -> tuple[torch.Tensor, ...]:
+    """The scan of a one-step sequence: nothing after t = 0."""
+    empty = z0.new_zeros(z0.shape[0], 0, z0.shape[-1])
+    return empty, empty, empty
+
+
+class _TransitionScan(torch.autograd.Function):
+    """The filter's recursion over ``t = 1 … T-1`` with a hand-written backward pass.
+
+    Per step: ``[logits | A·z] = z_{t-1} W``, ``α = softmax(logits + mix_t)``,
+    ``pred = Σ_k α_k (A_k z + B_k u + c_k)``, ``m_t = var_t (pred / σ_w² + info_t)``,
+    ``z_t = m_t + noise_t``: the fusion's arithmetic in the streaming engines' order, since a
+    filter whose transition amplifies (an early or poorly trained one) turns any change of
+    rounding into a different estimate a few hundred readings later.
+    Why by hand: autograd recorded ~10 small ops per step, and their bookkeeping cost more than
+    their arithmetic (7 of a training step's 26 ms on one CPU thread, now 4); here the backward is
+    a dozen kernels per step, and the weights' gradient one matmul over all steps. Without a
+    gradient to take (inference), nothing is kept for the backward.
+    Returns ``(m, z, pred)``, each ``(B, T-1, Z)``.
+    """
+
+    @staticmethod
+    def forward(ctx, z0, w, mix, bu, var, var_w, info, noise):  # noqa: ANN001, ANN205 - torch's
+        bsz, steps, k = mix.shape
+        z_dim = z0.shape[-1]
+        keep = any(ctx.needs_input_grad)
+        z = z0
+        prev, alphas, hs, preds, means, zs = [], [], [], [], [], []
+        for j in range(steps):
+            out = z @ w
+            alpha = torch.softmax(out[:, :k] + mix[:, j], dim=-1)
+            h = out[:, k:].view(bsz, k, z_dim) + bu[:, j]
+            pred = (alpha.unsqueeze(-1) * h).sum(dim=1)
+            m = var[:, j] * (pred / var_w + info[:, j])
+            if keep:
+                prev.append(z)
+                alphas.append(alpha)
+                hs.append(h)
+            z = m + noise[:, j] if noise is not None else m
+            preds.append(pred)
+            means.append(m)
+            zs.append(z)
+        st = lambda xs: torch.stack(xs, dim=1)  # noqa: E731
+        pred_all = st(preds)
+        if keep:
+            ctx.save_for_backward(w, var, var_w, info, st(prev), st(alphas), st(hs), pred_all)
+        ctx.has_noise = noise is not None
+        return st(means), st(zs), pred_all
+
+    @staticmethod
+    def backward(ctx, g_m, g_z, g_pred):  # noqa: ANN001, ANN205 - torch's signature
+        w, var, var_w, info, prev, alpha, h, pred = ctx.saved_tensors
+        bsz, steps, k = alpha.shape
+        c1 = var / var_w  # dm/dpred
+        carry = torch.zeros_like(prev[:, 0])  # dL/dz_t from the steps after t
+        g_zs, g_ms, g_outs = [], [], []
+        for j in reversed(range(steps)):
+            gz = carry if g_z is None else g_z[:, j] + carry
+            gm = gz if g_m is None else gz + g_m[:, j]
+            gp = gm * c1[:, j] if g_pred is None else torch.addcmul(g_pred[:, j], gm, c1[:, j])
+            a = alpha[:, j]
+            gh = a.unsqueeze(-1) * gp.unsqueeze(1)  # (B, K, Z)
+            ga = (h[:, j] * gp.unsqueeze(1)).sum(dim=-1)  # (B, K)
+            gl = a * (ga - (a * ga).sum(dim=-1, keepdim=True))  # through the softmax
+            g_out = torch.cat([gl, gh.flatten(1)], dim=1)
+            carry = g_out @ w.T
+            g_zs.append(gz)
+            g_ms.append(gm)
+            g_outs.append(g_out)
+        st = lambda xs: torch.stack(xs[::-1], dim=1)  # noqa: E731
+        g_z_all, g_m_all, g_out_all = st(g_zs), st(g_ms), st(g_outs)
+        g_w = prev.reshape(-1, prev.shape[-1]).T @ g_out_all.reshape(-1, g_out_all.shape[-1])
+        g_mix = g_out_all[..., :k]
+        g_bu = g_out_all[..., k:].unflatten(-1, (k, -1))
+        g_noise = g_z_all if ctx.has_noise else None
+        g_var = g_m_all * (pred / var_w + info)
+        g_var_w = -(g_m_all * c1 * pred / var_w).sum(dim=(0, 1))
+        return carry, g_w, g_mix, g_bu, g_var, g_var_w, g_m_all * var, g_noise
+
+
 class FusionDVBF(nn.Module):
     """Fusion Deep Variational Bayes Filter (Karl et al. 2017; the paper's §3.3).
 
@@ -319,34 +399,29 @@ class FusionDVBF(nn.Module):
         mix_u = u @ w_u.T + self.mix.bias  # (B, T, K)
         bu_c = torch.einsum("btc,kic->btki", u, self.B) + self.c  # (B, T, K, Z)
         a_flat = self.A.permute(2, 0, 1).reshape(z_dim, -1)  # [j, k·Z + i] = A[k, i, j]
-        bases = self.A.shape[0]
-        # per-step views by unbind, not indexing: the backward of x[:, t] writes a zero tensor of
-        # x's full size for every t (quadratic in T), unbind's backward stacks once
-        var_t, info_t, mix_t, bu_t = (v.unbind(1) for v in (var, info_s, mix_u, bu_c))
-        noise_t = noise.unbind(1) if sample else None
-        m = var_t[0] * info_t[0]  # t = 0: the N(0, I) prior
-        z = m + noise_t[0] if sample else m
-        means, zs, pmeans = [m], [z], [x.new_zeros(bsz, z_dim)]
-        for t in range(1, steps):
-            alpha = torch.softmax(z @ w_z.T + mix_t[t - 1], dim=-1)
-            h = (z @ a_flat).view(bsz, bases, z_dim) + bu_t[t - 1]
-            # A(z,u) z + B(z,u) u + c(z,u); a broadcast product and sum beats bmm's small batches
-            pred = (alpha.unsqueeze(-1) * h).sum(dim=1)
-            m = var_t[t] * (pred / var_w + info_t[t])
-            z = m + noise_t[t] if sample else m
-            means.append(m)
-            zs.append(z)
-            pmeans.append(pred)
-        st = lambda xs: torch.stack(xs, dim=1)  # noqa: E731
+        m0 = var[:, 0] * info_s[:, 0]  # t = 0: the N(0, I) prior
+        z0 = m0 + noise[:, 0] if sample else m0
+        scan = _TransitionScan.apply if steps > 1 else _no_steps
+        means_r, zs_r, preds_r = scan(
+            z0,
+            torch.cat([w_z.T, a_flat], dim=1),
+            mix_u[:, :-1],
+            bu_c[:, :-1],
+            var[:, 1:],
+            var_w,
+            info_s[:, 1:],
+            noise[:, 1:] if sample else None,
+        )
+        cat = lambda first, rest: torch.cat([first.unsqueeze(1), rest], dim=1)  # noqa: E731
         return {
             "x": x,
             "okf": okf,
             "mu": mu,
             "logvar": logvar,
-            "mean": st(means),
+            "mean": cat(m0, means_r),
             "var": var,
-            "z": st(zs),
-            "prior_mean": st(pmeans),
+            "z": cat(z0, zs_r),
+            "prior_mean": cat(x.new_zeros(bsz, z_dim), preds_r),
             "prior_var": prior_var,
         }
 

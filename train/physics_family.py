@@ -193,7 +193,13 @@ class PhysicsFamily(ModelFamily):
     # ---- inference ---------------------------------------------------------------------------
 
     def predict(
-        self, model: Any, rows: Rows, run_ids: np.ndarray, rows_wanted: np.ndarray | None = None
+        self,
+        model: Any,
+        rows: Rows,
+        run_ids: np.ndarray,
+        rows_wanted: np.ndarray | None = None,
+        *,
+        with_std: bool = True,
     ) -> Prediction:
         n = len(rows)
         rot = np.tile(np.eye(3), (n, 1, 1))

@@ -139,6 +139,7 @@ class PriorFamily(ModelFamily):
         self.arch_bounds = dict(base.arch_bounds)  # type: ignore[misc]
         self.arch_options = base.arch_options  # type: ignore[misc]
         self.needs_targets = base.needs_targets  # type: ignore[misc]
+        self.uses_kl_weight = base.uses_kl_weight  # type: ignore[misc]
         self.default_batch = getattr(base, "default_batch", None)
         self.default_lr = getattr(base, "default_lr", None)
 
@@ -202,7 +203,13 @@ class PriorFamily(ModelFamily):
         return fitted
 
     def predict(
-        self, model: Any, rows: Rows, run_ids: np.ndarray, rows_wanted: np.ndarray | None = None
+        self,
+        model: Any,
+        rows: Rows,
+        run_ids: np.ndarray,
+        rows_wanted: np.ndarray | None = None,
+        *,
+        with_std: bool = True,
     ) -> Prediction:
         # the window needs the prior of every row it looks at: solve the runs' rows it touches
         from .window_models import WindowFamily
@@ -215,7 +222,7 @@ class PriorFamily(ModelFamily):
         if not model.use_net:
             return Prediction(pred.rotation.copy(), pred.std.copy())
         aug = augmented(rows, pred.rotation, np.isfinite(pred.std))
-        inner = self.base.predict(model.net, aug, run_ids, rows_wanted)
+        inner = self.base.predict(model.net, aug, run_ids, rows_wanted, with_std=with_std)
         rot = np.einsum("nij,njk->nik", pred.rotation, inner.rotation)
         std = inner.std if model.base == "dvbf" else pred.std
         return Prediction(rot, std)

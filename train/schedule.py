@@ -41,6 +41,17 @@ of 300 on 30 simulated minutes with a noisy val curve, at 2.75x the bound; train
 KL_BUDGET_SHARE = 0.2
 VAL_SHARE = 0.1
 """With a time budget, validation takes at most about this share of the training time."""
+VAL_GAP_SHARE = 1 / 40
+"""With a time budget, validations are at least this share of it apart (7.5 s of 5 minutes).
+Along the cosine the val error keeps falling (a DVBF's improved at 61 of its 67 checkpoints in
+four 5-minute runs), so more checkpoints would choose among nearly the same weights."""
+DEFAULT_KL_WEIGHT = 0.03
+"""The DVBF's KL weight once warmed up (a β-weighted ELBO). At 1, the KL's −log σ²_q term keeps
+the posterior as wide as the transition noise, against p(y | z), which wants it as sharp as the
+sensors allow. On 30 simulated minutes after 5 minutes of CPU training (seed 0): 1 left 2.35x the
+bound, 0.3 1.86x, 0.1 1.79x, 0.03 1.77x; over seeds 0–2, 0.1 gave 1.79–2.23x and 0.03
+1.77–2.02x. The transition still earns its keep at 0.03: the filter's test error was 0.198°,
+each reading filtered alone (from the prior) 0.281°."""
 DEFAULT_WEIGHT_DECAY = 1e-2
 """AdamW's decoupled decay (per step, × the learning rate): mild for ~10⁵ parameters, and the
 search tries 0–0.1."""
@@ -62,11 +73,13 @@ def steps_per_epoch(items: int, settings: Any) -> int:
 def validate_now(run: Any, settings: Any) -> bool:
     """Validate after this epoch? Always without a budget (runs that stop by epochs stay
     deterministic); with one, as soon as the time since the last validation is
-    1/:data:`VAL_SHARE` times its duration, so short epochs (a DVBF's ~40 steps against a filter
-    run over the whole val split) do not spend most of the budget on validation."""
+    1/:data:`VAL_SHARE` times its duration and at least :data:`VAL_GAP_SHARE` of the budget, so
+    short epochs (a DVBF's 80 steps, 2.5 s) do not spend the budget on validation: at every epoch,
+    its 0.3 s would take 11 %."""
     if not settings.max_minutes:
         return True
-    return time.monotonic() - run.val_done >= run.val_seconds * (1.0 / VAL_SHARE - 1.0)
+    gap = max(run.val_seconds * (1.0 / VAL_SHARE - 1.0), VAL_GAP_SHARE * settings.max_minutes * 60)
+    return time.monotonic() - run.val_done >= gap
 
 
 def may_stop(epoch: int, best_epoch: int, patience: int, settings: Any, t0: float) -> bool:
@@ -124,10 +137,11 @@ def input_noise(field_mT: torch.Tensor, step_mT: torch.Tensor | None, scale: flo
 
 
 def kl_weight(step: int, settings: Any, t0: float) -> float:
-    """The DVBF's KL weight: from 0.01 to 1 over ``kl_anneal_steps`` or
-    :data:`KL_BUDGET_SHARE` of the budget, whichever ends first."""
+    """The DVBF's KL weight: rising from 0.01 by 1 over ``kl_anneal_steps`` or
+    :data:`KL_BUDGET_SHARE` of the budget (whichever is faster), held at ``settings.kl_weight``
+    (:data:`DEFAULT_KL_WEIGHT`) once there."""
     by_steps = step / max(settings.kl_anneal_steps, 1)
     if settings.max_minutes:
         by_time = (time.monotonic() - t0) / (KL_BUDGET_SHARE * settings.max_minutes * 60)
         by_steps = max(by_steps, by_time)
-    return min(1.0, 0.01 + by_steps)
+    return min(float(settings.kl_weight), 0.01 + by_steps)

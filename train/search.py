@@ -2,9 +2,10 @@
 
 The budget (``--max-minutes``) is shared: :data:`SEARCH_SHARE` of it goes to ``N`` short trials
 (trial 0 is the given settings; the others draw the learning rate, weight decay, batch size, input
-noise and the family's width and dropout around them, seeded by ``--seed``), the rest to training
-the best trial's settings afresh with a full schedule. The model kept is whichever of the two has
-the lower validation error; every trial is recorded in ``config.json`` (``search``).
+noise, the DVBF's KL weight and the family's width and dropout around them, seeded by ``--seed``),
+the rest to training the best trial's settings afresh with a full schedule. The model kept is
+whichever of the two has the lower validation error; every trial is recorded in ``config.json``
+(``search``).
 
 A family without those knobs (the physics model fits in closed form) trains once.
 """
@@ -32,6 +33,8 @@ def _draw(family: ModelFamily, base: Any, arch: dict[str, Any], rng: np.random.G
     st.weight_decay = float(rng.choice([0.0, 1e-3, 1e-2, 1e-1]))
     st.batch_size = int(max(8, round(base.batch_size * rng.choice([0.5, 1.0, 2.0]))))
     st.input_noise = float(rng.choice([0.0, 1.0, 2.0]))
+    if family.uses_kl_weight:
+        st.kl_weight = float(rng.choice([0.03, 0.1, 0.3, 1.0]))
     new = dict(arch)
     bounds = family.arch_bounds
     if "hidden" in arch:
@@ -44,7 +47,7 @@ def _draw(family: ModelFamily, base: Any, arch: dict[str, Any], rng: np.random.G
 
 
 def _describe(st: Any, arch: dict[str, Any]) -> dict[str, Any]:
-    keys = ("lr", "weight_decay", "batch_size", "input_noise")
+    keys = ("lr", "weight_decay", "batch_size", "input_noise", "kl_weight")
     return {k: getattr(st, k) for k in keys} | {"arch": dict(arch)}
 
 
@@ -76,7 +79,7 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
         fitted = family.fit(t_ctx)
         val = fitted.best_val_rmse_deg
         trials.append(_describe(t_st, t_arch) | {"val_geodesic_rmse_deg": val})
-        ctx.progress.note(f"trial {i + 1}/{n}: val {val:.3f}° ({_short(t_st, t_arch)})")
+        ctx.progress.note(f"trial {i + 1}/{n}: val {val:.3f}° ({_short(family, t_st, t_arch)})")
         if math.isfinite(val) and (best is None or val < best[0]):
             best = (val, fitted, t_st, t_arch)
     if best is None:
@@ -108,8 +111,10 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
     return fitted
 
 
-def _short(st: Any, arch: dict[str, Any]) -> str:
+def _short(family: ModelFamily, st: Any, arch: dict[str, Any]) -> str:
     parts = [f"lr {st.lr:.2g}", f"wd {st.weight_decay:g}", f"batch {st.batch_size}"]
     parts.append(f"noise {st.input_noise:g}")
+    if family.uses_kl_weight:
+        parts.append(f"kl {st.kl_weight:g}")
     parts += [f"{k} {arch[k]}" for k in ("hidden", "dropout") if k in arch]
     return ", ".join(parts)

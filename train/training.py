@@ -24,12 +24,12 @@ from joint_calib.errors import DatasetError, UserError
 from . import model_dir as md
 from . import registry
 from .compat import rig_identity
-from .data import Normalisation, Rows, rows_from_dataset
+from .data import Normalisation, Rows, position_in_run, rows_from_dataset
 from .family import FitContext, Fitted, ModelFamily
 from .inference import predict_rows
 from .metrics import accuracy, eval_rows
 from .progress import TrainProgress
-from .schedule import DEFAULT_WEIGHT_DECAY
+from .schedule import DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
 
 DEFAULT_THREADS = 1
 """Torch intra-op threads for training. One, measured: on a 2-core machine shared with other
@@ -68,7 +68,8 @@ class TrainSettings:
     # gained nothing: the filter is scored on whole episodes either way)
     chunk: int = 16
     alpha: float = 1e-3  # DVBF: weight of Σ‖μ_i‖²
-    kl_anneal_steps: int = 3000  # DVBF: steps for the KL weight to rise from 0.01 to 1
+    kl_anneal_steps: int = 3000  # DVBF: steps for the KL weight to rise by 1 from 0.01
+    kl_weight: float = DEFAULT_KL_WEIGHT  # DVBF: where the KL weight stops (1 = the ELBO)
     threads: int | None = None
     arch: dict[str, Any] = field(default_factory=dict)
     # joint_calib.train.schedule: AdamW's decoupled weight decay; uniform input noise in units of
@@ -115,6 +116,10 @@ class TrainSettings:
         ):
             if not (value >= 0 and math.isfinite(value)):
                 raise UserError(f"{name} {value}: expected a number >= 0")
+        if not 0 < self.kl_weight <= 1:
+            raise UserError(
+                f"--kl-weight {self.kl_weight}: expected a weight above 0 and at most 1 (the ELBO)"
+            )
         if self.search < 0:
             raise UserError(f"--search {self.search}: expected 0 (no search) or more trials")
         if self.search and not self.max_minutes:
@@ -157,11 +162,65 @@ def score_split(model: Any, rows: Rows, split: str, euler: str) -> dict[str, Any
     return accuracy(pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler)
 
 
-def _val_rmse(model: Any, rows: Rows, euler: str) -> tuple[float, float]:
-    acc = score_split(model, rows, "val", euler)
-    if not acc["frames"]:
-        return math.nan, math.nan
-    return acc["geodesic_deg"]["rmse"], acc["geodesic_deg"]["median"]
+VAL_PIECE_ROWS = 512
+"""Model selection filters val in runs of this many rows, side by side (see :func:`val_pieces`)."""
+VAL_BURN_IN_ROWS = 64
+"""Readings each val piece (after a segment's first) is filtered from before its first scored row:
+about a second at 65 Hz, so a filter has forgotten where it started. On the 30 simulated minutes'
+val block (17,485 readings), six trained DVBFs scored the same on pieces as on the whole segment
+to 1e-7°."""
+
+
+def val_pieces(sub: Rows, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How model selection runs the split in ``sub``: ``(index, runs, wanted)``.
+
+    A filter reads a segment one reading after the other: a DVBF scored a val block of 17,485
+    readings in 2 s, 10 % of a 5-minute budget. So the segments are cut into pieces of
+    :data:`VAL_PIECE_ROWS` that run side by side as separate streams (``sub.take(index)`` with
+    ``runs``), each from :data:`VAL_BURN_IN_ROWS` readings before its start (a segment's first
+    piece from its true start). Every scored row (``eval_rows``) is scored once, at ``wanted``
+    (positions in ``index``), with the history a filter needs; the final val and test figures
+    still run on whole segments.
+    """
+    n = len(sub.segment)
+    if n == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty
+    scored = np.zeros(n, dtype=bool)
+    scored[eval_rows(sub, sub.split[0], window)] = True
+    pos = position_in_run(sub.segment)
+    starts = np.flatnonzero(pos % VAL_PIECE_ROWS == 0)
+    stops = np.r_[starts[1:], n]
+    burn = np.minimum(pos[starts], max(VAL_BURN_IN_ROWS, window - 1))
+    pieces = zip(starts - burn, stops, strict=True)
+    index = np.concatenate([np.arange(a, b) for a, b in pieces])
+    lengths = stops - starts + burn
+    runs = np.repeat(np.arange(len(starts)), lengths)
+    in_burn = position_in_run(runs) < np.repeat(burn, lengths)
+    wanted = np.flatnonzero(~in_burn & scored[index])
+    return index, runs, wanted
+
+
+def _val_scorer(rows: Rows, euler: str) -> Any:
+    """``model → (val geodesic RMSE °, median °)`` on the val pieces (cut once per window)."""
+    sub = rows.take(np.flatnonzero(rows.split == "val"))
+    cache: dict[int, tuple[Rows, np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def score(model: Any) -> tuple[float, float]:
+        window = int(model.window)
+        if window not in cache:
+            index, runs, wanted = val_pieces(sub, window)
+            cache[window] = (sub.take(index), runs, wanted, index[wanted])
+        pieces, runs, wanted, truth = cache[window]
+        if len(wanted) == 0:
+            return math.nan, math.nan
+        pred = predict_rows(model, pieces, runs, rows_wanted=wanted, with_std=False)
+        acc = accuracy(
+            pred.rotation[wanted], sub.rotation[truth].astype(np.float64), sub.q[truth], euler
+        )
+        return acc["geodesic_deg"]["rmse"], acc["geodesic_deg"]["median"]
+
+    return score
 
 
 def _joint_info(ds: Dataset) -> dict[str, Any]:
@@ -237,7 +296,7 @@ def _fit(
             settings=st,
             deadline=t0 + budget if budget else math.inf,
             dataset_path=ds.path,
-            score_val=lambda model: _val_rmse(model, rows, ds.euler),
+            score_val=_val_scorer(rows, ds.euler),
             dataset=ds,
             progress=bar,
             t0=t0,

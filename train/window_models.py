@@ -127,6 +127,7 @@ class WindowFamily(TorchFamily):
         run_ids: np.ndarray,
         rows_wanted: np.ndarray | None = None,
         *,
+        with_std: bool = True,
         batch_size: int = 8192,
     ) -> Prediction:
         model.eval()
