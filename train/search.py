@@ -46,8 +46,9 @@ def _draw(family: ModelFamily, base: Any, arch: dict[str, Any], rng: np.random.G
     return st, family.arch(new)
 
 
-def _describe(st: Any, arch: dict[str, Any]) -> dict[str, Any]:
-    keys = ("lr", "weight_decay", "batch_size", "input_noise", "kl_weight")
+def _describe(family: ModelFamily, st: Any, arch: dict[str, Any]) -> dict[str, Any]:
+    keys = ("lr", "weight_decay", "batch_size", "input_noise")
+    keys += ("kl_weight",) if family.uses_kl_weight else ()
     return {k: getattr(st, k) for k in keys} | {"arch": dict(arch)}
 
 
@@ -78,7 +79,7 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
         t_ctx = replace(ctx, settings=t_st, arch=t_arch, t0=start, deadline=start + per_trial)
         fitted = family.fit(t_ctx)
         val = fitted.best_val_rmse_deg
-        trials.append(_describe(t_st, t_arch) | {"val_geodesic_rmse_deg": val})
+        trials.append(_describe(family, t_st, t_arch) | {"val_geodesic_rmse_deg": val})
         ctx.progress.note(f"trial {i + 1}/{n}: val {val:.3f}° ({_short(family, t_st, t_arch)})")
         if math.isfinite(val) and (best is None or val < best[0]):
             best = (val, fitted, t_st, t_arch)
@@ -102,7 +103,7 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
         "architecture_searched": dict(b_arch),
         "search": {
             "trials": trials,
-            "best": _describe(b_st, b_arch),
+            "best": _describe(family, b_st, b_arch),
             "final_val_geodesic_rmse_deg": final_val,
             "kept": "final" if fitted.best_val_rmse_deg == final_val else "trial",
         },
