@@ -135,6 +135,22 @@ def test_validation_is_throttled_under_a_budget_only():
     assert schedule.validate_now(quick, TrainSettings(max_minutes=1.0))
 
 
+def test_the_weights_average_defaults_per_model_and_0_turns_it_off():
+    from joint_calib.train import registry
+
+    mlp = registry.get("mlp")
+    assert mlp.default_average_epochs > 0
+    assert TrainSettings(model="mlp").resolved().average_epochs == mlp.default_average_epochs
+    # a +physics model trains its base family's network: the base's default
+    assert TrainSettings(model="mlp+physics").resolved().average_epochs == (
+        mlp.default_average_epochs
+    )
+    assert TrainSettings(model="mlp", average_epochs=0).resolved().average_epochs == 0
+    assert TrainSettings(model="mlp", average_epochs=1.5).resolved().average_epochs == 1.5
+    for name in registry.names():
+        assert TrainSettings(model=name).resolved().average_epochs >= 0
+
+
 def test_the_weights_average_is_what_is_validated_and_kept(ds, tmp_path, monkeypatch):
     from joint_calib.train.torch_family import TorchFamily
     from joint_calib.train.training import train_model

@@ -47,7 +47,10 @@ from tests.helpers import RECORDINGS, cli
 QUICK = {
     "mlp": dict(epochs=3, steps_per_epoch=25),
     "lstm": dict(epochs=3, steps_per_epoch=25),
-    "dvbf": dict(epochs=3, steps_per_epoch=12, kl_anneal_steps=1),
+    # the weights as trained: the average of a 36-step run is another barely trained filter,
+    # whose float32 rounding already tells the two engines apart by 1e-4 at readings 90-92 of the
+    # streaming comparison below (see there)
+    "dvbf": dict(epochs=3, steps_per_epoch=12, kl_anneal_steps=1, average_epochs=0),
 }
 
 
@@ -766,3 +769,45 @@ def test_readings_flagged_on_purpose_weigh_less_in_the_window_loss():
     weights = np.where(np.arange(n) < n // 2, 1.0, wm.DROPPED_WEIGHT)
     assert every_sensor_dropped == pytest.approx(np.mean(weights * per_reading), rel=1e-5)
     assert 0 < wm.DROPPED_WEIGHT < 1
+
+
+def test_an_lstm_is_trained_on_every_step_of_its_window():
+    """Each step's output is scored against its own reading's orientation (the LSTM is causal:
+    step t is the window cut after t), the last weighing ``LAST_STEP_WEIGHT``, a row without
+    ground truth nothing."""
+    from joint_calib.train import window_models as wm
+    from joint_calib.train.rotations_torch import chordal_loss
+    from joint_calib.train.rotations_torch import sixd_to_matrix as sixd_to_matrix_t
+
+    torch.manual_seed(0)
+    n, s, window = 40, 3, 5
+    model = wm.LSTM.build(s, None, wm.LSTM.arch({"window": window}))
+    with torch.no_grad():  # a head far from its identity start, so that the steps differ
+        model.head.weight.normal_(std=0.5)
+    rotation = torch.from_numpy(Rotation.random(n, random_state=2).as_matrix().astype(np.float32))
+    gt_valid = torch.ones(n, dtype=torch.bool)
+    gt_valid[[10, 21, 22]] = False
+    tensors = {
+        "field_mT": torch.randn(n, s, 3) * 20,
+        "ok": torch.ones(n, s, dtype=torch.bool),
+        "rotation": rotation,
+        "gt_valid": gt_valid,
+    }
+    run = SimpleNamespace(model=model, tensors=tensors, device=torch.device("cpu"))
+    settings = SimpleNamespace(flag_dropout=0.0, augment_spikes=0.0, spike_mT=20.0, input_noise=0.0)
+    ends = np.array([12, 20, 25, 30, 39])  # windows over the invalid rows, none ending on one
+    with torch.no_grad():
+        got = wm.LSTM.batch_loss(run, ends, settings).item()
+        total = weights = 0.0
+        for end in ends:
+            rows = np.arange(end - window + 1, end + 1)
+            for t, row in enumerate(rows):
+                if not gt_valid[row]:
+                    continue
+                cut = rows[: t + 1]
+                six = model(tensors["field_mT"][cut][None], tensors["ok"][cut][None])
+                w = wm.LAST_STEP_WEIGHT if t == window - 1 else 1.0
+                total += w * chordal_loss(sixd_to_matrix_t(six), rotation[row][None]).item()
+                weights += w
+    assert got == pytest.approx(total / weights, rel=1e-5)
+    assert wm.LAST_STEP_WEIGHT >= 1

@@ -179,10 +179,10 @@ def _defaults(attr: str) -> str:
 @click.option(
     "--average-epochs",
     type=float,
-    default=0.0,
-    show_default=True,
+    default=None,
     help="Validate and keep an exponential moving average of the weights over about this many "
-    "epochs (the learned models, +physics ones included); 0 = the weights as trained.",
+    "epochs (the learned models, +physics ones included); 0 = the weights as trained. Default "
+    "per model: " + _defaults("default_average_epochs") + ".",
 )
 @click.option(
     "--search",
@@ -214,7 +214,7 @@ def train(
     weight_decay: float,
     input_noise: float,
     kl_weight: float,
-    average_epochs: float,
+    average_epochs: float | None,
     search: int,
     force: bool,
     quiet: bool,

@@ -155,6 +155,8 @@ class DVBFFamily(TorchFamily):
     # chunks), 5e-3 2.2x and 1e-2 1.94x (64 chunks, twice the steps), 2e-2 3.1x
     default_batch = 64
     default_lr = 1e-2
+    # the weights' average over 3 epochs (~230 steps): 1.77x the bound without, 1.70x with
+    default_average_epochs = 3.0
 
     def train_items(self, rows: Rows, settings: Any, window: int) -> tuple[int, str]:
         n = len(chunk_starts(rows, "train", settings.chunk, np.random.default_rng(0)))

@@ -73,8 +73,8 @@ class MLPEstimator(nn.Module):
         self,
         sensor_count: int,
         norm: Normalisation | None = None,
-        hidden: int = 256,
-        layers: int = 3,
+        hidden: int = 192,
+        layers: int = 4,
         dropout: float = 0.0,
         window: int = 1,
     ):
@@ -94,6 +94,10 @@ class MLPEstimator(nn.Module):
         """``(B, W, S, 3)``, ``(B, W, S)`` → 6D ``(B, 6)`` from the last reading of the window."""
         x, okf = self.pre.field(field_mT[:, -1], ok[:, -1])
         return self.head(self.body(torch.cat([x.flatten(1), okf], dim=-1)))
+
+    def outputs(self, field_mT: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+        """The outputs training scores, ``(B, 1, 6)``: the last reading's alone."""
+        return self(field_mT, ok).unsqueeze(1)
 
 
 class LSTMEstimator(nn.Module):
@@ -129,9 +133,15 @@ class LSTMEstimator(nn.Module):
     def forward(self, field_mT: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
         """``(B, W, S, 3)``, ``(B, W, S)`` → 6D ``(B, 6)`` for the window's last reading."""
         x, okf = self.pre.field(field_mT, ok)
-        feats = torch.cat([x.flatten(2), okf], dim=-1)
-        out, _ = self.lstm(feats)
+        out, _ = self.lstm(torch.cat([x.flatten(2), okf], dim=-1))
         return self.head(out[:, -1])
+
+    def outputs(self, field_mT: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+        """The outputs training scores, ``(B, W, 6)``: the head on every step of the window, each
+        an estimate of its own reading's orientation from the readings up to it."""
+        x, okf = self.pre.field(field_mT, ok)
+        out, _ = self.lstm(torch.cat([x.flatten(2), okf], dim=-1))
+        return self.head(out)
 
 
 def _init_head(head: nn.Linear) -> None:

@@ -142,6 +142,7 @@ class PriorFamily(ModelFamily):
         self.uses_kl_weight = base.uses_kl_weight  # type: ignore[misc]
         self.default_batch = getattr(base, "default_batch", None)
         self.default_lr = getattr(base, "default_lr", None)
+        self.default_average_epochs = getattr(base, "default_average_epochs", 0.0)
 
     export_formats: ClassVar[tuple[str, ...]] = ()
 

@@ -85,6 +85,8 @@ class TorchFamily(ModelFamily):
     module: ClassVar[type[nn.Module]]
     default_batch: ClassVar[int] = 256
     default_lr: ClassVar[float] = 1e-3
+    default_average_epochs: ClassVar[float] = 0.0
+    """``--average-epochs`` when not given (0: the weights as trained)."""
 
     # ---- the family's pieces ----------------------------------------------------------------
 

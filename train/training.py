@@ -79,7 +79,7 @@ class TrainSettings:
     weight_decay: float = DEFAULT_WEIGHT_DECAY
     input_noise: float = 1.0
     search: int = 0
-    average_epochs: float = 0.0
+    average_epochs: float | None = None  # None: the family's default_average_epochs
 
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
@@ -114,7 +114,7 @@ class TrainSettings:
             ("--input-noise", self.input_noise),
             ("--average-epochs", self.average_epochs),
         ):
-            if not (value >= 0 and math.isfinite(value)):
+            if value is not None and not (value >= 0 and math.isfinite(value)):
                 raise UserError(f"{name} {value}: expected a number >= 0")
         if not 0 < self.kl_weight <= 1:
             raise UserError(
@@ -132,11 +132,14 @@ class TrainSettings:
             )
 
     def resolved(self, family: ModelFamily | None = None) -> TrainSettings:
-        """Family defaults filled in (batch size, learning rate) and the thread count."""
+        """Family defaults filled in (batch size, learning rate, weight averaging) and the thread
+        count."""
         family = family or registry.get(self.model)
         out = copy.deepcopy(self)
         out.batch_size = out.batch_size or getattr(family, "default_batch", None)
         out.lr = out.lr or getattr(family, "default_lr", None)
+        if out.average_epochs is None:
+            out.average_epochs = float(getattr(family, "default_average_epochs", 0.0))
         out.threads = out.threads or DEFAULT_THREADS
         if out.epochs is None:  # a budget ends training; an epoch cap would end small data early
             out.epochs = UNBOUNDED_EPOCHS if out.max_minutes else DEFAULT_EPOCHS

@@ -2,7 +2,8 @@
 
 Both map the last ``window`` readings (oldest first) to a 6D rotation and are trained on the
 chordal distance of its Gram–Schmidt matrix to the ground truth, on windows that end at a row with
-valid ground truth and never cross a segment. At a stream's start the window is filled with the
+valid ground truth and never cross a segment; the LSTM on its output at every step of the window
+(:data:`LAST_STEP_WEIGHT`). At a stream's start the window is filled with the
 first reading, in training's batch inference and in the streaming engine alike.
 """
 
@@ -32,6 +33,14 @@ simulated minutes (default rig, 5 min of MLP training): at weight 1, 5 % flag dr
 whole readings 0.19° instead of 0.14° test RMSE (a reading without a sensor errs several times
 more, and its squared error took the capacity); at 0.1 they got 0.15°, and one sensor flagged on
 every test reading still gave 0.39–0.50° (without flag dropout: 8.7–10.7°)."""
+LAST_STEP_WEIGHT = 4.0
+"""An LSTM is trained on the head's output at every step of its window, each against its own
+reading's orientation (5 targets per window instead of 1: the map from readings to orientation is
+learned from 5× the examples at nearly the same cost); the last step, the one in use, weighs this
+many times an earlier one (half the loss with a window of 5). Measured on 30 simulated minutes
+(default rig, 5 min of CPU training, seed 0, learning rate 0.012, weights averaged over 3 epochs):
+the last output alone 1.59x the bound; every output 1.49x at weight 1, 1.49x at 4 (seeds 1 and 2:
+1.52x and 1.67x, the loss still falling when the budget ends)."""
 
 
 def window_rows(run_ids: np.ndarray, ends: np.ndarray, window: int) -> np.ndarray:
@@ -101,23 +110,38 @@ class WindowFamily(TorchFamily):
         return [ends[i : i + bs] for i in range(0, len(ends), bs)]
 
     def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
+        """The chordal loss of the model's scored outputs (``outputs``: the last reading's, or
+        every step of an LSTM's window), the last weighing :data:`LAST_STEP_WEIGHT` earlier steps'
+        (those with valid ground truth) and any that has seen a reading flag dropout flagged
+        :data:`DROPPED_WEIGHT`; normalised by the windows' weights without dropout, so the
+        single-output case is the batch mean of the per-window losses."""
         window = run.model.window
         t, dev = run.tensors, run.device
         idx = torch.from_numpy(batch[:, None] + np.arange(-window + 1, 1)[None]).to(dev)
         ok = t["ok"][idx]
-        weight = None
+        dropped = None
         if settings.flag_dropout > 0:
             kept = torch.rand(ok.shape, device=dev) >= settings.flag_dropout
-            weight = torch.where((ok & ~kept).any(dim=(1, 2)), DROPPED_WEIGHT, 1.0)
+            dropped = (ok & ~kept).any(dim=2)  # (B, W)
             ok = ok & kept
         field, _ = augment_spikes(t["field_mT"][idx], settings.augment_spikes, settings.spike_mT)
         field = input_noise(field, t.get("input_step_mT"), settings.input_noise)
         from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
 
-        r_hat = sixd_to_matrix_t(run.model(field, ok))
-        # every batch row ends at a row with valid ground truth (window_ends): a real target
-        loss = chordal_loss(r_hat, t["rotation"][idx[:, -1]])
-        return (loss if weight is None else loss * weight).mean()
+        six = run.model.outputs(field, ok)  # (B, K, 6) for the window's last K rows
+        k = six.shape[1]
+        rows = idx[:, window - k :]
+        loss = chordal_loss(sixd_to_matrix_t(six), t["rotation"][rows])  # (B, K)
+        # every window ends at a row with valid ground truth (window_ends); earlier rows may not
+        steps = torch.ones(k, device=dev)
+        steps[-1] = LAST_STEP_WEIGHT if k > 1 else 1.0
+        scored = steps * (t["gt_valid"][rows] if k > 1 else torch.ones_like(loss))
+        weight = scored
+        if dropped is not None:
+            # an output has seen every reading before it in the window
+            seen = dropped.cumsum(dim=1)[:, window - k :] > 0
+            weight = scored * torch.where(seen, DROPPED_WEIGHT, 1.0)
+        return (loss * weight).sum() / scored.sum()
 
     @torch.inference_mode()
     def predict(
@@ -168,19 +192,27 @@ class MLPFamily(WindowFamily):
     summary = "one reading at a time (the baseline that motivates sequences)"
     module = MLPEstimator
     numpy_core = MLPEngine
+    # 4 × 192 rather than 3 × 256: 16 % fewer multiply-adds a step, and steadier. On 30 simulated
+    # minutes, 5 min of CPU training on an AVX2 CPU (lr 8e-3, weights averaged over 3 epochs),
+    # seeds 0/1/2: 3 × 256 1.42x/1.56x/1.70x the bound, 4 × 192 1.48x/1.48x/1.46x; 5 × 160 1.46x
+    # (seed 0)
     default_arch: ClassVar[dict[str, Any]] = {
-        "hidden": 256,
-        "layers": 3,
+        "hidden": 192,
+        "layers": 4,
         "dropout": 0.0,
         "window": 1,
     }
     arch_bounds: ClassVar[dict[str, Bound]] = {**_SIZES, "window": Bound(int, 1, 1)}
     arch_options = ("dropout",)
-    # 30 simulated minutes, 5 min of CPU training: 1024 / 5e-3 gave 1.40x the bound, 1024 / 3e-3
-    # 1.46x; before DROPPED_WEIGHT, 256 / 2e-3 1.94x and 1024 / 3e-3 1.87x (a one-thread step of
-    # 1024 costs ~3.5 of 256: more readings a second)
+    # 30 simulated minutes, 5 min of CPU training (an AVX-512 CPU): 1024 / 5e-3 gave 1.40x the
+    # bound, 1024 / 3e-3 1.46x; before DROPPED_WEIGHT, 256 / 2e-3 1.94x and 1024 / 3e-3 1.87x (a
+    # one-thread step of 1024 costs ~3.5 of 256: more readings a second). On an AVX2 CPU with
+    # ~2/3 of the steps, the weights averaged over 3 epochs (3 × 256, seed 0): 5e-3 1.49x, 8e-3
+    # 1.42x, 0.012 1.52x
     default_batch = 1024
-    default_lr = 5e-3
+    default_lr = 8e-3
+    # the weights' average over 3 epochs (240 steps): 1.53x the bound without, 1.49x with (5e-3)
+    default_average_epochs = 3.0
 
 
 class LSTMFamily(WindowFamily):
@@ -198,10 +230,15 @@ class LSTMFamily(WindowFamily):
     }
     arch_bounds: ClassVar[dict[str, Bound]] = {**_SIZES, "window": Bound(int, 1, 1000)}
     arch_options = ("window", "dropout")
-    default_batch = 256  # an LSTM step costs in proportion: 1024 gave a quarter of the steps
-    # the paper used 5e-4; on 30 simulated minutes, 5 min of CPU training: 3e-3 gave 1.69x the
-    # bound, 5e-3 1.55x, 8e-3 1.46x
-    default_lr = 8e-3
+    default_batch = 256  # an LSTM step costs in proportion: 1024 gave a quarter of the steps;
+    # 128 (with every step of the window trained) 1.55x the bound against 256's 1.49x
+    # the paper used 5e-4; on 30 simulated minutes, 5 min of CPU training (an AVX-512 CPU):
+    # 3e-3 gave 1.69x the bound, 5e-3 1.55x, 8e-3 1.46x; on an AVX2 CPU with half the steps,
+    # with the weights averaged over 3 epochs: 8e-3 1.91x (not averaged), 0.012 1.59x, 0.016 1.57x
+    default_lr = 1.2e-2
+    # the weights' average over 3 epochs: 1.70x the bound without, 1.59x with (lr 0.012, the
+    # last output trained alone); over 8 epochs 1.62x
+    default_average_epochs = 3.0
 
 
 MLP = MLPFamily()
