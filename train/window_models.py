@@ -110,11 +110,12 @@ class WindowFamily(TorchFamily):
         return [ends[i : i + bs] for i in range(0, len(ends), bs)]
 
     def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
-        """The chordal loss of the model's scored outputs (``outputs``: the last reading's, or
-        every step of an LSTM's window), the last weighing :data:`LAST_STEP_WEIGHT` earlier steps'
-        (those with valid ground truth) and any that has seen a reading flag dropout flagged
-        :data:`DROPPED_WEIGHT`; normalised by the windows' weights without dropout, so the
-        single-output case is the batch mean of the per-window losses."""
+        """The chordal loss of the model's scored outputs (``outputs``: the last reading's alone,
+        or an LSTM's at every step of its window). An earlier step counts 1 where its row has
+        valid ground truth, the last :data:`LAST_STEP_WEIGHT`; an output that has seen a reading
+        that flag dropout flagged counts :data:`DROPPED_WEIGHT` of that. The sum is divided by
+        the weights without dropout, so a single output gives the batch mean of the windows'
+        losses."""
         window = run.model.window
         t, dev = run.tensors, run.device
         idx = torch.from_numpy(batch[:, None] + np.arange(-window + 1, 1)[None]).to(dev)
