@@ -132,16 +132,18 @@ class LSTMEstimator(nn.Module):
 
     def forward(self, field_mT: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
         """``(B, W, S, 3)``, ``(B, W, S)`` → 6D ``(B, 6)`` for the window's last reading."""
-        x, okf = self.pre.field(field_mT, ok)
-        out, _ = self.lstm(torch.cat([x.flatten(2), okf], dim=-1))
-        return self.head(out[:, -1])
+        return self.head(self._steps(field_mT, ok)[:, -1])
 
     def outputs(self, field_mT: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
         """The outputs training scores, ``(B, W, 6)``: the head on every step of the window, each
         an estimate of its own reading's orientation from the readings up to it."""
+        return self.head(self._steps(field_mT, ok))
+
+    def _steps(self, field_mT: torch.Tensor, ok: torch.Tensor) -> torch.Tensor:
+        """The top layer's output at every step of the window, ``(B, W, hidden)``."""
         x, okf = self.pre.field(field_mT, ok)
         out, _ = self.lstm(torch.cat([x.flatten(2), okf], dim=-1))
-        return self.head(out)
+        return out
 
 
 def _init_head(head: nn.Linear) -> None:
