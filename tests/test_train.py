@@ -751,7 +751,12 @@ def test_readings_flagged_on_purpose_weigh_less_in_the_window_loss():
     rotation = torch.from_numpy(Rotation.random(n, random_state=1).as_matrix().astype(np.float32))
     ok = torch.ones(n, s, dtype=torch.bool)
     ok[: n // 2] = False  # flagged in the data: nothing left for dropout to flag
-    tensors = {"field_mT": torch.randn(n, s, 3), "ok": ok, "rotation": rotation}
+    tensors = {
+        "field_mT": torch.randn(n, s, 3),
+        "ok": ok,
+        "rotation": rotation,
+        "gt_valid": torch.ones(n, dtype=torch.bool),
+    }
     run = SimpleNamespace(model=model, tensors=tensors, device=torch.device("cpu"))
     settings = SimpleNamespace(flag_dropout=0.0, augment_spikes=0.0, spike_mT=20.0, input_noise=0.0)
     batch = np.arange(n)

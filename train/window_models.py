@@ -134,9 +134,10 @@ class WindowFamily(TorchFamily):
         rows = idx[:, window - k :]
         loss = chordal_loss(sixd_to_matrix_t(six), t["rotation"][rows])  # (B, K)
         # every window ends at a row with valid ground truth (window_ends); earlier rows may not
+        # (a single output's weight cancels against its own sum: the batch mean)
         steps = torch.ones(k, device=dev)
-        steps[-1] = LAST_STEP_WEIGHT if k > 1 else 1.0
-        scored = steps * (t["gt_valid"][rows] if k > 1 else torch.ones_like(loss))
+        steps[-1] = LAST_STEP_WEIGHT
+        scored = steps * t["gt_valid"][rows]
         weight = scored
         if dropped is not None:
             # an output has seen every reading before it in the window
