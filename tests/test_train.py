@@ -557,6 +557,7 @@ def test_train_cli_refuses_a_non_empty_model_dir(trained, ds, capsys):
         ["--seed", "-1"],
         ["--augment-spikes", "1.5"],
         ["--dropout", "1.5"],
+        ["--clip-ratio", "-1"],
     ],
 )
 def test_train_cli_bad_settings_are_exit_2_one_line(opts, ds, tmp_path, capsys):
@@ -816,3 +817,58 @@ def test_an_lstm_is_trained_on_every_step_of_its_window():
                 weights += w
     assert got == pytest.approx(total / weights, rel=1e-5)
     assert wm.LAST_STEP_WEIGHT >= 1
+
+
+def test_a_gradient_spike_is_clipped_to_a_multiple_of_the_recent_norms():
+    from joint_calib.train.torch_family import CLIP_WARMUP_STEPS, TorchFamily, _Run
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(8, 4)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+
+    def run_with(ratio):
+        run = _Run(model, opt, None, {}, torch.device("cpu"), np.random.default_rng(0))
+        return run, SimpleNamespace(grad_clip=5.0, grad_clip_ratio=ratio)
+
+    def set_grad(norm, direction=None):
+        g = torch.randn(4 * 8 + 4) if direction is None else direction.clone()
+        g *= norm / g.norm()
+        model.weight.grad = g[:32].reshape(4, 8).clone()
+        model.bias.grad = g[32:].clone()
+        return g
+
+    def grad_now():
+        return torch.cat([model.weight.grad.flatten(), model.bias.grad])
+
+    run, st = run_with(4.0)
+    rng = np.random.default_rng(1)
+    norms = rng.uniform(0.8, 1.2, 60)
+    for n in norms:  # ordinary steps: left as they are
+        set_grad(float(n))
+        assert TorchFamily._clip(run, st)
+        assert grad_now().norm().item() == pytest.approx(n, rel=1e-5)
+    assert run.clipped_steps == 0 and 0.8 < run.grad_norm_avg < 1.2
+    average = run.grad_norm_avg
+    g = set_grad(300.0)  # one batch 300 x the others: cut to 4 x their average, same direction
+    assert TorchFamily._clip(run, st)
+    assert grad_now().norm().item() == pytest.approx(4 * average, rel=1e-5)
+    assert torch.allclose(grad_now() / grad_now().norm(), g / g.norm(), atol=1e-6)
+    assert run.clipped_steps == 1
+    # the average moves by what was applied (4 x, ~+7 % after 61 steps), not by the spike (300 x
+    # would raise it ~7-fold, and the next limit with it)
+    assert average < run.grad_norm_avg < average * 1.2
+
+    run, st = run_with(0.0)  # off: only the fixed clip
+    for n in norms[: CLIP_WARMUP_STEPS + 5]:
+        set_grad(float(n))
+        TorchFamily._clip(run, st)
+    set_grad(300.0)
+    assert TorchFamily._clip(run, st)
+    assert grad_now().norm().item() == pytest.approx(5.0, rel=1e-5)
+
+    before = model.weight.detach().clone()
+    set_grad(1.0)
+    model.weight.grad[0, 0] = float("nan")  # a non-finite gradient: the step is skipped
+    assert not TorchFamily._clip(run, st)
+    assert model.weight.grad is None and model.bias.grad is None
+    assert torch.equal(model.weight, before)

@@ -135,7 +135,9 @@ def _defaults(attr: str) -> str:
     "--threads",
     type=int,
     default=None,
-    help="Torch CPU threads for training. Default: 1 (faster than 2 on a shared 2-core machine).",
+    help="Torch CPU threads for training. Default: 1, the safe choice on a shared machine (on a "
+    "busy 2-core one, 2 threads ran 4x slower); on a machine left to the training, 2 threads make "
+    "an LSTM step about 1.4x faster.",
 )
 @click.option(
     "--augment-spikes",
@@ -185,6 +187,14 @@ def _defaults(attr: str) -> str:
     "per model: " + _defaults("default_average_epochs") + ".",
 )
 @click.option(
+    "--clip-ratio",
+    type=float,
+    default=4.0,
+    show_default=True,
+    help="Clip each step's gradient norm to this many times the running average of the norms "
+    "before it, so that one unlucky batch cannot throw the weights out of their basin; 0 = off.",
+)
+@click.option(
     "--search",
     type=int,
     default=0,
@@ -215,6 +225,7 @@ def train(
     input_noise: float,
     kl_weight: float,
     average_epochs: float | None,
+    clip_ratio: float,
     search: int,
     force: bool,
     quiet: bool,
@@ -272,6 +283,7 @@ def train(
         input_noise=input_noise,
         kl_weight=kl_weight,
         average_epochs=average_epochs,
+        grad_clip_ratio=clip_ratio,
         search=search,
     )
     settings.check()  # before reading the dataset

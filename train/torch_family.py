@@ -25,6 +25,11 @@ from . import schedule
 from .data import Normalisation, Rows
 from .family import FitContext, Fitted, ModelFamily
 
+CLIP_HORIZON_STEPS = 100
+"""Horizon of the gradient norms' running average that the relative clip compares against."""
+CLIP_WARMUP_STEPS = 10
+"""Steps before the relative clip acts (the average of fewer says little)."""
+
 
 def torch_device(name: str) -> torch.device:
     if name not in ("cpu", "cuda"):
@@ -77,6 +82,9 @@ class _Run:
     extras: dict[str, float] = field(default_factory=dict)  # e.g. the DVBF's KL weight
     average: nn.Module | None = None  # the weights' exponential moving average (validated, kept)
     average_decay: float = 0.0
+    grad_norm_avg: float = 0.0  # the clipped gradient norms' running average (bias-corrected)
+    grad_norms: int = 0
+    clipped_steps: int = 0
 
 
 class TorchFamily(ModelFamily):
@@ -243,8 +251,8 @@ class TorchFamily(ModelFamily):
                 self._cosine_lr(run, ctx)
             run.opt.zero_grad(set_to_none=True)
             loss.backward()
-            # torch picks its foreach kernels where it has them for the device
-            torch.nn.utils.clip_grad_norm_(run.model.parameters(), st.grad_clip)
+            if not self._clip(run, st):
+                continue
             run.opt.step()
             if run.average is not None:
                 self._update_average(run)
@@ -252,6 +260,35 @@ class TorchFamily(ModelFamily):
             run.step += 1
             ctx.progress.tick()
         run.extras["train_loss"] = float(np.mean(losses)) if losses else math.nan
+
+    @staticmethod
+    def _clip(run: _Run, st: Any) -> bool:
+        """Clip the gradient's norm to ``st.grad_clip`` and to ``st.grad_clip_ratio`` × the
+        running average of the norms before it; False (skip the step) where it is not finite.
+
+        Why relative: the fixed clip is far above these losses' norms (1e-3 to 3e-2 once
+        under way), while a rare batch sends the norm to 10–30 × its average, and Adam's step at
+        a high learning rate throws the weights out of their basin. Measured on 30 simulated
+        minutes (default rig, MLP, 5 min on 2 threads, ~21,000 steps): without it one such step
+        at ~6,000 took the val error from 0.26° to 0.9–4.5° and left 1.66–1.71x the bound;
+        clipped at 4 × the average, 1.45x, with 36 steps clipped."""
+        limit = st.grad_clip
+        if st.grad_clip_ratio > 0 and run.grad_norms >= CLIP_WARMUP_STEPS:
+            limit = min(limit, st.grad_clip_ratio * run.grad_norm_avg)
+        # torch picks its foreach kernels where it has them for the device
+        norm = float(torch.nn.utils.clip_grad_norm_(run.model.parameters(), limit))
+        if not math.isfinite(norm):
+            run.opt.zero_grad(set_to_none=True)
+            return False
+        run.clipped_steps += norm > limit
+        run.grad_norms += 1
+        # the average of what was applied: a spike does not raise the next step's limit
+        decay = 1.0 - 1.0 / CLIP_HORIZON_STEPS
+        raw = (1.0 - decay ** (run.grad_norms - 1)) * run.grad_norm_avg
+        run.grad_norm_avg = (decay * raw + (1 - decay) * min(norm, limit)) / (
+            1.0 - decay**run.grad_norms
+        )
+        return True
 
     @staticmethod
     def _cosine_lr(run: _Run, ctx: FitContext) -> None:

@@ -32,10 +32,11 @@ from .progress import TrainProgress
 from .schedule import DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
 
 DEFAULT_THREADS = 1
-"""Torch intra-op threads for training. One, measured: on a 2-core machine shared with other
-jobs (load average ~4) an LSTM step of 256 windows took 98–102 ms on 1 thread and 376–429 ms on 2
-(threads wait for each other when a core is taken away); these small matmuls gain little from a
-second thread even on an idle machine. ``--threads 2`` is there for a dedicated box."""
+"""Torch intra-op threads for training. One, since it is the safe choice, measured on a 2-core
+machine: shared with other jobs (load average ~4), an LSTM step of 256 windows took 98–102 ms on
+1 thread and 376–429 ms on 2 (threads wait for each other when a core is taken away). On the same
+kind of machine left idle, 2 threads are faster: an LSTM step 27 ms instead of 38, an MLP step of
+1024 readings 14 instead of 19. ``--threads 2`` is for such a dedicated box."""
 
 
 DEFAULT_EPOCHS = 300
@@ -63,6 +64,9 @@ class TrainSettings:
     augment_spikes: float = 0.0
     spike_mT: float = 20.0
     grad_clip: float = 5.0
+    # Each step's gradient norm is also clipped to this many times the running average of the
+    # norms before it (joint_calib.train.torch_family.CLIP_HORIZON_STEPS); 0 = the fixed clip alone
+    grad_clip_ratio: float = 4.0
     steps_per_epoch: int | None = None
     # DVBF: rows per training sequence (~0.25 s at 65 Hz; 64 rows cost 25 % more per row, and
     # gained nothing: the filter is scored on whole episodes either way)
@@ -113,6 +117,7 @@ class TrainSettings:
             ("--weight-decay", self.weight_decay),
             ("--input-noise", self.input_noise),
             ("--average-epochs", self.average_epochs),
+            ("--clip-ratio", self.grad_clip_ratio),
         ):
             if value is not None and not (value >= 0 and math.isfinite(value)):
                 raise UserError(f"{name} {value}: expected a number >= 0")

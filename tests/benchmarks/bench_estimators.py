@@ -1,7 +1,7 @@
 """Every estimator against the Cramér–Rao bound, the baselines, extrapolation and small data.
 
     python tests/benchmarks/bench_estimators.py [--work /tmp/jc_estimators] [--minutes 5]
-        [--jobs 2] [--parts main,mc,extrapolation,small]
+        [--jobs 2] [--threads N] [--parts main,mc,extrapolation,small]
 
 Parts (datasets and models are cached in --work; delete it to regenerate):
 
@@ -19,8 +19,10 @@ Parts (datasets and models are cached in --work; delete it to regenerate):
   ships it, else the default rig): each learned model with ``--search 4`` and the physics model
   against kNN on the same test rows, with the training time.
 
-Trainings run ``--jobs`` at a time (one torch thread each); the machine's load is printed at the
-start and the end, since the time budgets make the figures depend on it.
+Trainings run ``--jobs`` at a time with ``--threads`` torch threads each (default: the cores
+shared out among the jobs, so ``--jobs 1`` on a 2-core machine trains each model alone on both,
+as ``train --threads 2`` does); the machine's load is printed at the start and the end, since the
+time budgets make the figures depend on it.
 """
 
 from __future__ import annotations
@@ -70,13 +72,14 @@ def session(work: Path, name: str, seconds: int, seed: int, rig: str | None = No
 
 
 def _train(job: dict[str, Any]) -> dict[str, Any]:
-    """One training in its own process (one torch thread), returning metrics.json."""
+    """One training in its own process (``settings["threads"]`` torch threads), returning
+    metrics.json."""
     import torch
 
     from joint_calib.calibrate.dataset import load_dataset
     from joint_calib.train.training import TrainSettings, train_model
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(job["settings"].get("threads", 1))
     out = Path(job["out"])
     if (out / "metrics.json").exists() and not job.get("retrain"):
         return json.loads((out / "metrics.json").read_text())
@@ -85,9 +88,10 @@ def _train(job: dict[str, Any]) -> dict[str, Any]:
     return result.metrics
 
 
-def train_all(jobs: list[dict[str, Any]], workers: int) -> list[dict[str, Any]]:
+def train_all(jobs: list[dict[str, Any]], workers: int, threads: int = 1) -> list[dict[str, Any]]:
     import multiprocessing as mp
 
+    jobs = [{**j, "settings": {**j["settings"], "threads": threads}} for j in jobs]
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
         return list(pool.map(_train, jobs))
 
@@ -108,6 +112,7 @@ def _row(name: str, m: dict[str, Any]) -> dict[str, Any]:
         "knn": _rmse(knn["accuracy"]) if knn else math.nan,
         "knn_label": knn["label"] if knn else "kNN",
         "seconds": m.get("train_seconds", math.nan),
+        "steps": m.get("steps"),
         "stop": m.get("stop_reason", ""),
     }
 
@@ -129,14 +134,14 @@ def jobs_for(ds: Path, root: Path, minutes: float, kinds: list[str], **extra: An
 # ---- parts ----------------------------------------------------------------------------------
 
 
-def part_main(work: Path, minutes: float, workers: int) -> dict[str, Any]:
+def part_main(work: Path, minutes: float, workers: int, threads: int) -> dict[str, Any]:
     ds = session(work, "default-30min", 1800, 11)
     kinds = ["physics", "mlp", "lstm", "dvbf", "mlp+physics", "lstm+physics", "dvbf+physics"]
     jobs = jobs_for(ds, work / "main-models", minutes, kinds, fit_seconds=60.0)
-    rows = [_row(k, m) for k, m in zip(kinds, train_all(jobs, workers), strict=True)]
+    rows = [_row(k, m) for k, m in zip(kinds, train_all(jobs, workers, threads), strict=True)]
     print(f"\n== default rig, 30 simulated min, ≤ {minutes:g} min CPU training each (test split)")
     print(f"{'model':<14}{'RMSE °':>9}{'bound °':>9}{'ratio':>8}{'target':>8}  met{'kNN °':>9}"
-          f"{'train s':>9}  stop")  # fmt: skip
+          f"{'train s':>9}{'steps':>8}  stop")  # fmt: skip
     for r in rows:
         base = r["model"].split("+")[0]
         target = TARGET[base]
@@ -144,7 +149,8 @@ def part_main(work: Path, minutes: float, workers: int) -> dict[str, Any]:
         note = " (below the one-reading bound: uses history)" if r["ratio"] < 1 else ""
         cells = [f"{r['model']:<14}", f"{r['rmse']:>9.3f}", f"{r['bound']:>9.3f}"]
         cells += [f"{r['ratio']:>7.2f}×", f"{target:>7.1f}×", f"  {met:<3}", f"{r['knn']:>9.3f}"]
-        cells += [f"{r['seconds']:>9.0f}", f"  {r['stop']}{note}"]
+        steps = f"{r['steps']:,}" if r["steps"] else "-"
+        cells += [f"{r['seconds']:>9.0f}", f"{steps:>8}", f"  {r['stop']}{note}"]
         print("".join(cells))
     print("physics: geometry fitted on the first 60 s of the train split")
     return {"dataset": str(ds), "rows": rows}
@@ -219,7 +225,7 @@ def region_split(work: Path) -> Path:
     return out
 
 
-def part_extrapolation(work: Path, minutes: float, workers: int) -> None:
+def part_extrapolation(work: Path, minutes: float, workers: int, threads: int) -> None:
     from scipy.spatial import cKDTree
 
     from joint_calib.calibrate.dataset import load_dataset
@@ -234,7 +240,7 @@ def part_extrapolation(work: Path, minutes: float, workers: int) -> None:
     far = float(np.mean(np.degrees(4 * np.arcsin(np.clip(d / 2, 0, 1))) > 5.0))
     kinds = ["physics", "mlp", "lstm", "dvbf", "mlp+physics", "lstm+physics", "dvbf+physics"]
     jobs = jobs_for(ds_path, work / "extrapolation-models", minutes, kinds)
-    metrics = train_all(jobs, workers)
+    metrics = train_all(jobs, workers, threads)
     print("\n== extrapolation: test = q2 below its 15th percentile, absent from train "
           f"({100 * far:.0f} % of test poses farther than 5° from every train pose)")  # fmt: skip
     print(f"{'model':<14}{'in region (val) °':>19}{'outside (test) °':>18}{'ratio':>8}")
@@ -244,7 +250,7 @@ def part_extrapolation(work: Path, minutes: float, workers: int) -> None:
         print(f"{k:<14}{a:>19.3f}{b:>18.3f}{b / a:>7.2f}×{target}")
 
 
-def part_small(work: Path, minutes: float, workers: int) -> None:
+def part_small(work: Path, minutes: float, workers: int, threads: int) -> None:
     from joint_calib.rig import default_rig_path
 
     legacy = default_rig_path().parent / "sim-roboy-legacy.toml"
@@ -253,7 +259,7 @@ def part_small(work: Path, minutes: float, workers: int) -> None:
     ds = session(work, name, 90, 5, rig)
     kinds = ["physics", "mlp", "lstm", "dvbf"]
     jobs = jobs_for(ds, work / f"{name}-models", minutes, kinds, search=4)
-    metrics = train_all(jobs, workers)
+    metrics = train_all(jobs, workers, threads)
     which = "the legacy preset (TLV493D 8-bit, 1.56 mT steps, 3 sensors)" if rig else "default rig"
     print(f"\n== small data: 90 simulated s of {which}, learned models with --search 4 in ≤ "
           f"{minutes:g} min")  # fmt: skip
@@ -269,21 +275,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/jc_estimators"))
     ap.add_argument("--minutes", type=float, default=5.0)
-    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--jobs", type=int, default=2, help="trainings at a time")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="torch threads per training (default: cores/jobs)"
+    )
     ap.add_argument("--parts", default="main,mc,extrapolation,small")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     parts = args.parts.split(",")
+    threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
     print(f"start: {uptime()}")
+    print(f"trainings: {args.jobs} at a time, {threads} torch thread(s) each")
     t = time.perf_counter()
     if "main" in parts:
-        part_main(args.work, args.minutes, args.jobs)
+        part_main(args.work, args.minutes, args.jobs, threads)
     if "mc" in parts:
         part_mc(args.work)
     if "extrapolation" in parts:
-        part_extrapolation(args.work, args.minutes, args.jobs)
+        part_extrapolation(args.work, args.minutes, args.jobs, threads)
     if "small" in parts:
-        part_small(args.work, args.minutes, args.jobs)
+        part_small(args.work, args.minutes, args.jobs, threads)
     print(f"\nend: {uptime()}; {time.perf_counter() - t:.0f} s in all")
 
 
