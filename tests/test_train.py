@@ -847,8 +847,8 @@ def test_a_gradient_spike_is_clipped_to_a_multiple_of_the_recent_norms():
         set_grad(float(n))
         assert TorchFamily._clip(run, st)
         assert grad_now().norm().item() == pytest.approx(n, rel=1e-5)
-    assert run.clipped_steps == 0 and 0.8 < run.grad_norm_avg < 1.2
-    average = run.grad_norm_avg
+    average = TorchFamily.grad_norm_average(run)
+    assert run.clipped_steps == 0 and 0.8 < average < 1.2
     g = set_grad(300.0)  # one batch 300 x the others: cut to 4 x their average, same direction
     assert TorchFamily._clip(run, st)
     assert grad_now().norm().item() == pytest.approx(4 * average, rel=1e-5)
@@ -856,7 +856,7 @@ def test_a_gradient_spike_is_clipped_to_a_multiple_of_the_recent_norms():
     assert run.clipped_steps == 1
     # the average moves by what was applied (4 x, ~+7 % after 61 steps), not by the spike (300 x
     # would raise it ~7-fold, and the next limit with it)
-    assert average < run.grad_norm_avg < average * 1.2
+    assert average < TorchFamily.grad_norm_average(run) < average * 1.2
 
     run, st = run_with(0.0)  # off: only the fixed clip
     for n in norms[: CLIP_WARMUP_STEPS + 5]:

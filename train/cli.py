@@ -13,7 +13,7 @@ import numpy as np
 from joint_calib.options import output_option, seed_option
 
 from . import registry
-from .schedule import DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
+from .schedule import DEFAULT_CLIP_RATIO, DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
 
 
 class ModelKind(click.ParamType):
@@ -189,7 +189,7 @@ def _defaults(attr: str) -> str:
 @click.option(
     "--clip-ratio",
     type=float,
-    default=4.0,
+    default=DEFAULT_CLIP_RATIO,
     show_default=True,
     help="Clip each step's gradient norm to this many times the running average of the norms "
     "before it, so that one unlucky batch cannot throw the weights out of their basin; 0 = off.",

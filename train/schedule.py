@@ -55,6 +55,9 @@ each reading filtered alone (from the prior) 0.281°."""
 DEFAULT_WEIGHT_DECAY = 1e-2
 """AdamW's decoupled decay (per step, × the learning rate): mild for ~10⁵ parameters, and the
 search tries 0–0.1."""
+DEFAULT_CLIP_RATIO = 4.0
+"""Each step's gradient norm is clipped to this many times the running average of the norms
+applied before it (see :meth:`joint_calib.train.torch_family.TorchFamily._clip`)."""
 
 
 def patience_epochs(settings: Any, steps_per_epoch: int) -> tuple[int, int]:

@@ -82,9 +82,9 @@ class _Run:
     extras: dict[str, float] = field(default_factory=dict)  # e.g. the DVBF's KL weight
     average: nn.Module | None = None  # the weights' exponential moving average (validated, kept)
     average_decay: float = 0.0
-    grad_norm_avg: float = 0.0  # the clipped gradient norms' running average (bias-corrected)
+    grad_norm_ema: float = 0.0  # the applied gradient norms' running average (not bias-corrected)
     grad_norms: int = 0
-    clipped_steps: int = 0
+    clipped_steps: int = 0  # steps the relative clip cut (config.json)
 
 
 class TorchFamily(ModelFamily):
@@ -192,6 +192,7 @@ class TorchFamily(ModelFamily):
             curve=run.curve,
             steps=run.step,
             epochs=run.epochs,
+            config={"clipped_steps": run.clipped_steps},
         )
 
     # ---- the loop's parts -------------------------------------------------------------------
@@ -274,7 +275,7 @@ class TorchFamily(ModelFamily):
         clipped at 4 × the average, 1.45x, with 36 steps clipped."""
         limit = st.grad_clip
         if st.grad_clip_ratio > 0 and run.grad_norms >= CLIP_WARMUP_STEPS:
-            limit = min(limit, st.grad_clip_ratio * run.grad_norm_avg)
+            limit = min(limit, st.grad_clip_ratio * TorchFamily.grad_norm_average(run))
         # torch picks its foreach kernels where it has them for the device
         norm = float(torch.nn.utils.clip_grad_norm_(run.model.parameters(), limit))
         if not math.isfinite(norm):
@@ -284,11 +285,15 @@ class TorchFamily(ModelFamily):
         run.grad_norms += 1
         # the average of what was applied: a spike does not raise the next step's limit
         decay = 1.0 - 1.0 / CLIP_HORIZON_STEPS
-        raw = (1.0 - decay ** (run.grad_norms - 1)) * run.grad_norm_avg
-        run.grad_norm_avg = (decay * raw + (1 - decay) * min(norm, limit)) / (
-            1.0 - decay**run.grad_norms
-        )
+        run.grad_norm_ema = decay * run.grad_norm_ema + (1.0 - decay) * min(norm, limit)
         return True
+
+    @staticmethod
+    def grad_norm_average(run: _Run) -> float:
+        """The applied gradient norms' running average, bias-corrected (as Adam's moments are:
+        the first steps are not averaged with the 0 it starts from)."""
+        decay = 1.0 - 1.0 / CLIP_HORIZON_STEPS
+        return run.grad_norm_ema / (1.0 - decay**run.grad_norms) if run.grad_norms else 0.0
 
     @staticmethod
     def _cosine_lr(run: _Run, ctx: FitContext) -> None:

@@ -29,7 +29,7 @@ from .family import FitContext, Fitted, ModelFamily
 from .inference import predict_rows
 from .metrics import accuracy, eval_rows
 from .progress import TrainProgress
-from .schedule import DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
+from .schedule import DEFAULT_CLIP_RATIO, DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
 
 DEFAULT_THREADS = 1
 """Torch intra-op threads for training. One, since it is the safe choice, measured on a 2-core
@@ -64,9 +64,9 @@ class TrainSettings:
     augment_spikes: float = 0.0
     spike_mT: float = 20.0
     grad_clip: float = 5.0
-    # Each step's gradient norm is also clipped to this many times the running average of the
-    # norms before it (joint_calib.train.torch_family.CLIP_HORIZON_STEPS); 0 = the fixed clip alone
-    grad_clip_ratio: float = 4.0
+    # each step's gradient norm is also clipped to this many times the running average of the
+    # norms before it (joint_calib.train.schedule.DEFAULT_CLIP_RATIO); 0 = the fixed clip alone
+    grad_clip_ratio: float = DEFAULT_CLIP_RATIO
     steps_per_epoch: int | None = None
     # DVBF: rows per training sequence (~0.25 s at 65 Hz; 64 rows cost 25 % more per row, and
     # gained nothing: the filter is scored on whole episodes either way)
