@@ -847,7 +847,7 @@ def test_a_gradient_spike_is_clipped_to_a_multiple_of_the_recent_norms():
         set_grad(float(n))
         assert TorchFamily._clip(run, st)
         assert grad_now().norm().item() == pytest.approx(n, rel=1e-5)
-    average = TorchFamily.grad_norm_average(run)
+    average = run.grad_norm_average()
     assert run.clipped_steps == 0 and 0.8 < average < 1.2
     g = set_grad(300.0)  # one batch 300 x the others: cut to 4 x their average, same direction
     assert TorchFamily._clip(run, st)
@@ -856,7 +856,7 @@ def test_a_gradient_spike_is_clipped_to_a_multiple_of_the_recent_norms():
     assert run.clipped_steps == 1
     # the average moves by what was applied (4 x, ~+7 % after 61 steps), not by the spike (300 x
     # would raise it ~7-fold, and the next limit with it)
-    assert average < TorchFamily.grad_norm_average(run) < average * 1.2
+    assert average < run.grad_norm_average() < average * 1.2
 
     run, st = run_with(0.0)  # off: only the fixed clip
     for n in norms[: CLIP_WARMUP_STEPS + 5]:

@@ -27,6 +27,7 @@ from .family import FitContext, Fitted, ModelFamily
 
 CLIP_HORIZON_STEPS = 100
 """Horizon of the gradient norms' running average that the relative clip compares against."""
+_CLIP_DECAY = 1.0 - 1.0 / CLIP_HORIZON_STEPS
 CLIP_WARMUP_STEPS = 10
 """Steps before the relative clip acts (the average of fewer says little)."""
 
@@ -85,6 +86,11 @@ class _Run:
     grad_norm_ema: float = 0.0  # the applied gradient norms' running average (not bias-corrected)
     grad_norms: int = 0
     clipped_steps: int = 0  # steps the relative clip cut (config.json)
+
+    def grad_norm_average(self) -> float:
+        """The applied gradient norms' running average, bias-corrected (as Adam's moments are:
+        the first steps are not averaged with the 0 it starts from)."""
+        return self.grad_norm_ema / (1.0 - _CLIP_DECAY**self.grad_norms) if self.grad_norms else 0.0
 
 
 class TorchFamily(ModelFamily):
@@ -275,7 +281,7 @@ class TorchFamily(ModelFamily):
         clipped at 4 × the average, 1.45x, with 36 steps clipped."""
         limit = st.grad_clip
         if st.grad_clip_ratio > 0 and run.grad_norms >= CLIP_WARMUP_STEPS:
-            limit = min(limit, st.grad_clip_ratio * TorchFamily.grad_norm_average(run))
+            limit = min(limit, st.grad_clip_ratio * run.grad_norm_average())
         # torch picks its foreach kernels where it has them for the device
         norm = float(torch.nn.utils.clip_grad_norm_(run.model.parameters(), limit))
         if not math.isfinite(norm):
@@ -284,16 +290,8 @@ class TorchFamily(ModelFamily):
         run.clipped_steps += norm > limit
         run.grad_norms += 1
         # the average of what was applied: a spike does not raise the next step's limit
-        decay = 1.0 - 1.0 / CLIP_HORIZON_STEPS
-        run.grad_norm_ema = decay * run.grad_norm_ema + (1.0 - decay) * min(norm, limit)
+        run.grad_norm_ema = _CLIP_DECAY * run.grad_norm_ema + (1.0 - _CLIP_DECAY) * min(norm, limit)
         return True
-
-    @staticmethod
-    def grad_norm_average(run: _Run) -> float:
-        """The applied gradient norms' running average, bias-corrected (as Adam's moments are:
-        the first steps are not averaged with the 0 it starts from)."""
-        decay = 1.0 - 1.0 / CLIP_HORIZON_STEPS
-        return run.grad_norm_ema / (1.0 - decay**run.grad_norms) if run.grad_norms else 0.0
 
     @staticmethod
     def _cosine_lr(run: _Run, ctx: FitContext) -> None:
