@@ -51,14 +51,23 @@ def build_tree() -> dict[str, str]:
 def main() -> int:
     prefixes = build_tree()
     run = subprocess.run(
-        [sys.executable, "-m", "mypy", "--config-file", str(REPO / "pyproject.toml"),
-         "-p", "joint_calib"],
-        cwd=TREE, capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "mypy",
+            "--config-file",
+            str(REPO / "pyproject.toml"),
+            "-p",
+            "joint_calib",
+        ],
+        cwd=TREE,
+        capture_output=True,
+        text=True,
     )
     for line in (run.stdout + run.stderr).splitlines():
         for installed, repo in prefixes.items():  # longest (stage) prefixes first
             if line.startswith(installed):
-                line = repo + line[len(installed):]
+                line = repo + line[len(installed) :]
                 break
         print(line)
     return run.returncode
