@@ -8,11 +8,15 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from joint_calib.errors import UserError
 from joint_calib.options import output_option, rig_option
+
+if TYPE_CHECKING:
+    from .review import Review
 
 DEFAULT_WEB_PORT = 9877
 """--serve's web viewer port: next to the gRPC port 9876, and not Rerun's own default 9090, which
@@ -127,13 +131,25 @@ def viz(
       joint-calib viz demo/session.mcap -p demo/predictions.parquet --force -o demo/review.rrd
       joint-calib viz demo/dataset --predictions demo/predictions.parquet -o DATASET.rrd
     """
-    from .review import (
-        build_review,
-        check_save_path,
-        save_review,
-        serve_review,
-        spawn_review,
-    )
+    save_path = _output_path(source, save_path, spawn=spawn, serve=serve, force=force)
+    t0 = time.perf_counter()
+    review = _build(source, predictions, calibration, rig_path)
+    for note in review.notes:
+        _progress(note)
+    if save_path is not None:
+        _save(review, save_path, force=force, t0=t0)
+    elif spawn:
+        _spawn(review, port=grpc_port)
+    else:
+        _serve(review, source, host=host or socket.gethostname(), grpc=grpc_port, web=web_port)
+
+
+def _output_path(
+    source: Path, save_path: Path | None, *, spawn: bool, serve: bool, force: bool
+) -> Path | None:
+    """The .rrd to write (None for --spawn and --serve), every check done before the (slow)
+    conversion: one mode at most, the file's suffix, overwrite and folder, a display to spawn on."""
+    from .review import check_save_path, has_display
 
     modes = [
         m for m, on in (("-o", save_path is not None), ("--spawn", spawn), ("--serve", serve)) if on
@@ -146,21 +162,25 @@ def viz(
             if not source.is_dir()
             else source.parent / f"{source.name}.rrd"
         )
-    if save_path is not None:  # before the (slow) conversion: suffix, overwrite, folder
+    if save_path is not None:
         check_save_path(save_path, force=force)
-    if spawn:
-        from .review import has_display
+    if spawn and not has_display():
+        raise UserError(
+            "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
+            "use --serve to view in a browser or -o OUT.rrd"
+        )
+    return save_path
 
-        if not has_display():  # fail before the (slow) conversion
-            raise UserError(
-                "no display ($DISPLAY and $WAYLAND_DISPLAY are unset); "
-                "use --serve to view in a browser or -o OUT.rrd"
-            )
 
-    t0 = time.perf_counter()
+def _build(
+    source: Path, predictions: Path | None, calibration: Path | None, rig_path: Path | None
+) -> Review:
+    """The review of SOURCE, a step line per stage on stderr (a spinner on a TTY)."""
+    from .review import build_review
+
     progress = _Progress()
     try:
-        review = build_review(
+        return build_review(
             source,
             predictions=predictions,
             calibration=calibration,
@@ -169,26 +189,34 @@ def viz(
         )
     finally:
         progress.done()
+
+
+def _save(review: Review, save_path: Path, *, force: bool, t0: float) -> None:
+    from .review import save_review
+
+    out = save_review(review, save_path, force=force)
+    size = out.stat().st_size / 1e6
     rows = sum(review.rows.values())
-    for note in review.notes:
-        _progress(note)
-    if save_path is not None:
-        out = save_review(review, save_path, force=force)
-        size = out.stat().st_size / 1e6
-        click.echo(f"wrote {out} ({rows} rows, {size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
-        click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")
-    elif spawn:
-        spawn_review(review, port=grpc_port)
-        click.echo(f"sent {rows} rows to the Rerun viewer")
-    else:
-        served = serve_review(
-            review, host=host or socket.gethostname(), grpc_port=grpc_port, web_port=web_port
-        )
-        click.echo(f"serving {source.name}: open {served.web_url}")
-        click.echo(f"native viewer: rerun {served.grpc_url}")
-        click.echo("press Ctrl-C to stop")
-        sys.stdout.flush()
-        _serve_until_stopped()
+    click.echo(f"wrote {out} ({rows} rows, {size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+    click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")
+
+
+def _spawn(review: Review, *, port: int) -> None:
+    from .review import spawn_review
+
+    spawn_review(review, port=port)
+    click.echo(f"sent {sum(review.rows.values())} rows to the Rerun viewer")
+
+
+def _serve(review: Review, source: Path, *, host: str, grpc: int, web: int) -> None:
+    from .review import serve_review
+
+    served = serve_review(review, host=host, grpc_port=grpc, web_port=web)
+    click.echo(f"serving {source.name}: open {served.web_url}")
+    click.echo(f"native viewer: rerun {served.grpc_url}")
+    click.echo("press Ctrl-C to stop")
+    sys.stdout.flush()
+    _serve_until_stopped()
 
 
 def _serve_until_stopped() -> None:
