@@ -92,7 +92,23 @@ def log_document(
 ) -> str:
     """The session page: what was recorded, how healthy it is, and where every figure came from."""
     s = summarize_log(log)
-    parts = [f"# Session log `{log.path.name}`"]
+    parts = [f"# Session log `{log.path.name}`", _log_overview(log, rig, shown, geometry_source)]
+    parts += _channels_section(log, s)
+    if "sensor_faults" in s:
+        parts += _faults_section(s["sensor_faults"])
+    if "trackers" in s:
+        parts += _trackers_section(s["trackers"])
+    parts.append(rig_section(rig, rig_source))
+    parts += _metadata_sections(log)
+    if log.attachments:
+        parts += [
+            "## Attachments",
+            "\n".join(f"- `{n}` ({len(b)} bytes)" for n, b in sorted(log.attachments.items())),
+        ]
+    return "\n\n".join(parts) + "\n"
+
+
+def _log_overview(log: Log, rig: Rig, shown: list[str], geometry_source: str) -> str:
     status = (
         "complete"
         if log.recovery.complete
@@ -101,19 +117,20 @@ def log_document(
             f"({log.recovery.error})"
         )
     )
-    parts.append(
-        "\n".join(
-            [
-                f"- joint: **{rig.joint.name}**, {'simulated' if log.is_simulated else 'real'} rig",
-                f"- duration: {log.duration_s:.1f} s; file {status}",
-                "- ball orientation in the 3D view: "
-                f"**{shown[0] if shown else 'none (no ground truth in this log)'}**",
-                *[f"- also plotted: {o}" for o in shown[1:]],
-                f"- geometry: {geometry_source}",
-                "- timelines: `log_time` (host receive time) and `frame` (magnetic sample number)",
-            ]
-        )
+    return "\n".join(
+        [
+            f"- joint: **{rig.joint.name}**, {'simulated' if log.is_simulated else 'real'} rig",
+            f"- duration: {log.duration_s:.1f} s; file {status}",
+            "- ball orientation in the 3D view: "
+            f"**{shown[0] if shown else 'none (no ground truth in this log)'}**",
+            *[f"- also plotted: {o}" for o in shown[1:]],
+            f"- geometry: {geometry_source}",
+            "- timelines: `log_time` (host receive time) and `frame` (magnetic sample number)",
+        ]
     )
+
+
+def _channels_section(log: Log, s: dict[str, Any]) -> list[str]:
     rows = [
         [
             topic,
@@ -129,32 +146,39 @@ def log_document(
     rows += [
         [topic, log.channel_schemas[topic], "(not shown)", None, None, None] for topic in skipped
     ]
-    parts += [
+    return [
         "## Channels",
         _table(["topic", "schema", "messages", "rate (Hz)", "gaps", "worst gap (ms)"], rows),
     ]
-    if "sensor_faults" in s:
-        names = [n for n in next(iter(s["sensor_faults"].values()), {}) if n != "any"]
-        rows = [
-            [f"s{k} (id {sid})", *[f[n] for n in names], f["any"]]
-            for k, (sid, f) in enumerate(s["sensor_faults"].items())
-        ]
-        parts += [
-            "## Sensor faults (readings with status bits set)",
-            _table(["sensor", *names, "any"], rows),
-        ]
-    if "trackers" in s:
-        t = s["trackers"]
-        rows = [
-            [role, t[role]["serial"], t[role]["valid_percent"], t[role]["results"]]
-            for role in ("base", "moving")
-        ]
-        parts += [
-            "## Trackers",
-            _table(["tracker", "serial", "valid %", "tracking results (count)"], rows),
-            f"Both valid (relative pose usable): {t['both_valid_percent']} %",
-        ]
-    parts.append(rig_section(rig, rig_source))
+
+
+def _faults_section(faults: dict[Any, Any]) -> list[str]:
+    names = [n for n in next(iter(faults.values()), {}) if n != "any"]
+    rows = [
+        [f"s{k} (id {sid})", *[f[n] for n in names], f["any"]]
+        for k, (sid, f) in enumerate(faults.items())
+    ]
+    return [
+        "## Sensor faults (readings with status bits set)",
+        _table(["sensor", *names, "any"], rows),
+    ]
+
+
+def _trackers_section(t: dict[str, Any]) -> list[str]:
+    rows = [
+        [role, t[role]["serial"], t[role]["valid_percent"], t[role]["results"]]
+        for role in ("base", "moving")
+    ]
+    return [
+        "## Trackers",
+        _table(["tracker", "serial", "valid %", "tracking results (count)"], rows),
+        f"Both valid (relative pose usable): {t['both_valid_percent']} %",
+    ]
+
+
+def _metadata_sections(log: Log) -> list[str]:
+    """The session and device records, the simulator's truth, then any other metadata record."""
+    parts: list[str] = []
     for name in ("session", "devices"):
         md = log.metadata.get(name)
         if md:
@@ -171,12 +195,7 @@ def log_document(
             f"## Metadata `{name}`",
             _kv_table({k: _decoded(v) for k, v in log.metadata[name].items()}),
         ]
-    if log.attachments:
-        parts += [
-            "## Attachments",
-            "\n".join(f"- `{n}` ({len(b)} bytes)" for n, b in sorted(log.attachments.items())),
-        ]
-    return "\n\n".join(parts) + "\n"
+    return parts
 
 
 def dataset_document(
