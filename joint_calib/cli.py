@@ -175,6 +175,9 @@ def _info_command() -> click.Command:
 
     from joint_calib.calibrate.cli import info as summary
 
+    summarise = summary.callback
+    assert summarise is not None  # a click command always has its function
+
     def callback(**kwargs: object) -> object:
         path = Path(str(kwargs.get("path")))
         if path.is_dir():
@@ -183,8 +186,9 @@ def _info_command() -> click.Command:
             if is_model_dir(path):
                 from joint_calib.train.cli import model_info
 
-                return model_info(path, bool(kwargs.get("as_json")))
-        return summary.callback(**kwargs)
+                model_info(path, bool(kwargs.get("as_json")))
+                return None
+        return summarise(**kwargs)
 
     import inspect
 

@@ -335,7 +335,8 @@ def _send_magnetic(
                         marker_sizes=[3],
                     ),
                 )
-                rail = 0.95 * ranges[k][1] if ranges[k] else None
+                span = ranges[k]
+                rail = 0.95 * span[1] if span else None
                 sender.scalars(
                     f"/magnetic/s{k}/injected",
                     truth.log_time_ns[hit],

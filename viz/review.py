@@ -105,17 +105,17 @@ def build_review(
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or str(uuid.uuid4()))
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    loaded: Any = None if isinstance(source, str | Path) else source
-    if loaded is None:
-        source = Path(source)
-        if source.is_dir():
+    loaded: Any = source
+    if isinstance(source, str | Path):
+        path = Path(source)
+        if path.is_dir():
             from joint_calib.calibrate.dataset import load_dataset
 
-            progress(f"reading dataset {source}")
-            loaded = load_dataset(source)
+            progress(f"reading dataset {path}")
+            loaded = load_dataset(path)
         else:
-            progress(f"reading log {source}")
-            loaded = read_log(source, topics=VIEWED_TOPICS)
+            progress(f"reading log {path}")
+            loaded = read_log(path, topics=VIEWED_TOPICS)
     timings["read"] = time.perf_counter() - t0
     if isinstance(loaded, Log):
         kind, source = "log", loaded.path
@@ -306,7 +306,7 @@ def save_review(review: Review, out: str | Path, *, force: bool = False) -> Path
     output survives any failure.
     """
     out = check_save_path(out, force=force)
-    stream = review.rec.binary_stream()  # the buffered recording moves into this sink
+    stream = rr.binary_stream(review.rec)  # the buffered recording moves into this sink
     review.rec.send_blueprint(review.blueprint, make_active=False, make_default=True)
     review.rec.flush()
     data = stream.read(flush=True) or b""

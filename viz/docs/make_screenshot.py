@@ -90,6 +90,7 @@ def main() -> None:
         stdout=subprocess.PIPE,
         text=True,
     )
+    assert server.stdout is not None  # stdout=PIPE
     chrome = None
     try:
         line = ""
