@@ -125,12 +125,15 @@ def test_a_submodule_importing_its_own_package_init_is_a_circle(tmp_path: Path) 
     assert main(["--check", "--root", str(root)]) == 1
 
 
-def test_a_circle_through_a_lazy_import_is_found(tmp_path: Path) -> None:
+def test_a_circle_through_lazy_and_type_only_imports_is_found(tmp_path: Path) -> None:
     files = {
         **CLEAN,
         "calibrate/clean.py": "from .health import score\n",
         "calibrate/health.py": "def score():\n    from . import report\n",
-        "calibrate/report.py": "def out():\n    from joint_calib.calibrate.clean import x\n",
+        "calibrate/report.py": (
+            "from typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n"
+            "    from joint_calib.calibrate.clean import x\n"
+        ),
     }
     found = problems(_tree(tmp_path, files))["circle"]
     assert found == [
