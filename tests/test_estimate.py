@@ -457,7 +457,7 @@ def test_a_deployment_file_names_every_joint(tmp_path, capsys, trained_lstm, fie
 def test_status_lines_fit_80_columns(trained_lstm):
     from joint_calib.calibrate.readings import LiveReadingCheck
     from joint_calib.live.display import StatusDisplay
-    from joint_calib.train.live import JointLoop
+    from joint_calib.live.loop import JointLoop
     from joint_calib.train.streaming import JointEstimator
 
     loop = JointLoop(

@@ -1,4 +1,4 @@
-"""The live loop on its own (``joint_calib.train.live``), on a clock the tests move by hand.
+"""The live loop on its own (``joint_calib.live.loop``), on a clock the tests move by hand.
 
 A real trained model streams the readings; what is checked is what a control loop relies on:
 every reading is estimated once, flagged sensors never reach the model as values, a joint without
@@ -18,14 +18,14 @@ from hypothesis import strategies as st
 from joint_calib.calibrate.readings import LiveReadingCheck, SensorFacts
 from joint_calib.collect.log_format import SENSOR_MISSING
 from joint_calib.collect.sim import simulate
-from joint_calib.rig import load_rig
-from joint_calib.train.live import (
+from joint_calib.live.loop import (
     DEFAULT_WATCHDOG_PERIODS,
     JointLoop,
     LiveEstimate,
     Reading,
     watchdog_time_s,
 )
+from joint_calib.rig import load_rig
 from joint_calib.train.streaming import JointEstimator
 
 RATE_HZ = 65.0

@@ -20,7 +20,7 @@ import math
 import socket
 import threading
 import uuid
-from typing import Any
+from typing import Any, Protocol
 from urllib.parse import quote
 
 import numpy as np
@@ -30,11 +30,21 @@ import rerun.blueprint as rrb
 from joint_calib.collect.log_format import MagneticBatch
 from joint_calib.errors import UserError
 from joint_calib.rig import Rig
-from joint_calib.train.live import LiveEstimate
 
 from .review import APPLICATION_ID, has_display, port_is_free
 
 TIMELINE = "log_time"
+
+
+class Estimate(Protocol):
+    """What the viewer reads of a published estimate (``joint_calib.live.loop.LiveEstimate``):
+    described here, so that viz reads the live session without importing it."""
+
+    joint: str
+    receive_ns: int
+    q: np.ndarray | None
+    status: str
+    error_deg: float
 
 
 def _blueprint(joints: list[tuple[str, Rig]]) -> rrb.Blueprint:
@@ -121,7 +131,7 @@ class LiveViewer:
             with self._lock:
                 self._mag[joint].append(item)
 
-    def add_estimate(self, est: LiveEstimate) -> None:
+    def add_estimate(self, est: Estimate) -> None:
         with self._lock:
             self._est[est.joint].append((est.receive_ns, est.q, est.status, est.error_deg))
 

@@ -624,3 +624,6 @@ def _probe_link(config: RosbridgeConfig | None, what: str) -> ProbeReport:
         lines=[f"rosbridge ({what}): {state}"],
         problems=[] if state == "reachable" else [state],
     )
+
+
+roslibpy_module = _roslibpy

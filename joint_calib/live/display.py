@@ -15,7 +15,7 @@ from typing import Any
 
 import click
 
-from joint_calib.train.live import JointLoop
+from .loop import JointLoop
 
 WIDTH = 80
 

@@ -16,8 +16,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from joint_calib.train.live import LiveEstimate
-
+from .loop import LiveEstimate
 from .plan import STATUS_SUFFIX
 
 JOINT_STATE = "sensor_msgs/JointState"

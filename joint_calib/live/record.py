@@ -31,7 +31,8 @@ from joint_calib.collect.log_format import (
 from joint_calib.errors import LogError
 from joint_calib.files import output_path
 from joint_calib.rig import Rig, load_rig, rig_text
-from joint_calib.train.live import LiveEstimate
+
+from .loop import LiveEstimate
 
 FLUSH_ESTIMATES_S = 0.2
 

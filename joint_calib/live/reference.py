@@ -21,7 +21,8 @@ from scipy.spatial.transform import Rotation
 from joint_calib.collect.log_format import TRACKING_RUNNING_OK, TrackerBatch
 from joint_calib.errors import UserError
 from joint_calib.rotations import relative_rotation
-from joint_calib.train.live import LiveEstimate
+
+from .loop import LiveEstimate
 
 MAX_GAP_POLLS = 3.5
 KEEP_POLLS = 2048

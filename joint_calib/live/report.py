@@ -19,8 +19,9 @@ import numpy as np
 
 from joint_calib.collect.log_format import TOPIC_SIM_TRUTH, estimate_topic, read_log
 from joint_calib.rotations import quat_to_matrix
-from joint_calib.train.live import SessionResult, latency_summary
 from joint_calib.train.metrics import accuracy
+
+from .loop import SessionResult, latency_summary
 
 
 def _finite(x: Any) -> Any:

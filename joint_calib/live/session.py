@@ -15,14 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from joint_calib.errors import UserError
-from joint_calib.train.live import (
+
+from .cli import Options, topic_for
+from .loop import (
     JointLoop,
     LiveSession,
     SessionResult,
     watchdog_time_s,
 )
-
-from .cli import Options, topic_for
 from .plan import JointPlan, Plan, parse_rosbridge
 
 
@@ -208,8 +208,9 @@ class Session:
                 )
             return
         from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
-        from joint_calib.collect.backends.rosbridge_live import JointStatePublisher
         from joint_calib.collect.devices import WallClock
+
+        from .rosbridge import JointStatePublisher
 
         host, port, version = target
         shared = next((s for (h, p, _), s in self.shared.items() if (h, p) == (host, port)), None)

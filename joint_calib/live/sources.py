@@ -26,7 +26,8 @@ from joint_calib.collect.devices import MagneticSource, WallClock
 from joint_calib.collect.log_format import MagneticBatch, TargetBatch
 from joint_calib.errors import RigError
 from joint_calib.rig import Rig
-from joint_calib.train.live import Reading
+
+from .loop import Reading
 
 Tee = Callable[[Any], None]
 """Receives every batch (and ``(t_ns, level, text)`` event) a joint's devices delivered."""
@@ -71,7 +72,7 @@ class SimReadings:
     """A simulated joint in real time (see :mod:`joint_calib.collect.sim.live`)."""
 
     def __init__(self, rig: Rig, seed: int, tee: Tee, *, with_trackers: bool = True):
-        from joint_calib.collect.sim.live import PacedSimRig
+        from .sim import PacedSimRig
 
         self.sim = PacedSimRig(rig, seed, with_trackers=with_trackers)
         self.tee = tee
@@ -161,7 +162,7 @@ def magnetic_source(rig: Rig, shared: dict[tuple, Any], rig_path: Any = None) ->
     if source == "tle493d-i2c":
         return make_device(cfg, clock)  # type: ignore[return-value]
     if source == "rosbridge":
-        from joint_calib.collect.backends.rosbridge_live import SharedMagneticSubscription
+        from .rosbridge import SharedMagneticSubscription
 
         key = (cfg.host, cfg.port, cfg.topic)
         if key not in shared:

@@ -21,12 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from joint_calib.collect.devices import SimClock
+from joint_calib.collect.log_format import MagneticBatch, TargetBatch, TrackerBatch
+from joint_calib.collect.sim import concat_batches, make_sim_devices
+from joint_calib.collect.trajectory import make_trajectory
 from joint_calib.rig import Rig
-
-from ..devices import SimClock
-from ..log_format import MagneticBatch, TargetBatch, TrackerBatch
-from ..trajectory import make_trajectory
-from . import concat_batches, make_sim_devices
 
 BLOCK_S = 0.25
 """Simulated time per lock-step block."""

@@ -32,7 +32,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .streaming import JointEstimator
+from joint_calib.train.streaming import JointEstimator
 
 DEFAULT_WATCHDOG_PERIODS = 10
 """Default watchdog time in nominal reading periods of the rig (65 Hz: 154 ms)."""
