@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import sys
-import threading
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,31 +11,9 @@ import click
 
 from joint_calib.errors import UserError
 from joint_calib.options import output_option
-from joint_calib.signals import StopOnSignal
 
-from .plan import Plan, default_topic, load_deployment, parse_rosbridge, parse_topics
-
-
-@dataclass
-class Options:
-    """Everything of the command line but the joints (also used by tests and benchmarks)."""
-
-    out: Path | None = None
-    force: bool = False
-    duration_s: float | None = None
-    seed: int = 0
-    watchdog_s: float | None = None
-    publish: bool = True
-    rosbridge: str | None = None
-    topics: dict[str, str] = field(default_factory=dict)
-    trackers: bool | None = None  # None: the simulated rig's, not hardware's
-    report: bool = False
-    as_json: bool = False
-    quiet: bool = False
-    viewer: str | None = None  # "serve" | "spawn"
-    host: str | None = None
-    grpc_port: int = 9876
-    web_port: int = 9877
+from .options import Options
+from .plan import Plan, load_deployment, parse_rosbridge, parse_topics
 
 
 @click.command("estimate")
@@ -115,24 +88,8 @@ def estimate(
     rigs: tuple[str, ...],
     models: tuple[str, ...],
     deploy: Path | None,
-    out: Path | None,
-    force: bool,
-    duration: float | None,
-    seed: int,
-    watchdog_s: float | None,
-    no_publish: bool,
-    rosbridge: str | None,
-    topics: tuple[str, ...],
-    trackers: bool | None,
-    report: bool,
     calibration: Path | None,
-    as_json: bool,
-    quiet: bool,
-    serve: bool,
-    spawn: bool,
-    host: str | None,
-    grpc_port: int,
-    web_port: int,
+    **flags: Any,
 ) -> None:
     """Estimate every joint's orientation live and publish it as sensor_msgs/JointState.
 
@@ -153,17 +110,42 @@ def estimate(
           --model MODEL_DIR                                          # on the robot
       joint-calib estimate --deploy ROBOT-ESTIMATE.toml -o LIVE.mcap  # every joint
     """
-    if serve and spawn:
-        raise click.UsageError("choose one of --serve, --spawn")
-    if no_publish and rosbridge:
-        raise click.UsageError("--no-publish and --rosbridge contradict each other")
-    if duration is not None and not (math.isfinite(duration) and duration > 0):
-        raise UserError(f"--duration {duration}: expected a positive number of seconds")
-    if watchdog_s is not None and not (math.isfinite(watchdog_s) and 0 < watchdog_s <= 60):
-        raise UserError(f"--watchdog-s {watchdog_s}: expected seconds in (0, 60]")
-    if rosbridge is not None:
-        parse_rosbridge(rosbridge)
-    opts = Options(
+    opts = command_options(**flags)
+    plan = command_plan(rigs, models, deploy, calibration)
+    from .session import run_estimate
+
+    summary = run_estimate(plan, opts)
+    if opts.as_json:
+        click.echo(json.dumps(summary, indent=2, default=_json_default, allow_nan=False))
+    else:
+        from .report import summary_text
+
+        click.echo(summary_text(summary))
+
+
+def command_options(
+    *,
+    out: Path | None,
+    force: bool,
+    duration: float | None,
+    seed: int,
+    watchdog_s: float | None,
+    no_publish: bool,
+    rosbridge: str | None,
+    topics: tuple[str, ...],
+    trackers: bool | None,
+    report: bool,
+    as_json: bool,
+    quiet: bool,
+    serve: bool,
+    spawn: bool,
+    host: str | None,
+    grpc_port: int,
+    web_port: int,
+) -> Options:
+    """The command line's flags, checked, as the session's :class:`Options`."""
+    _check_flags(serve, spawn, no_publish, rosbridge, duration, watchdog_s)
+    return Options(
         out=out,
         force=force,
         duration_s=duration,
@@ -181,6 +163,32 @@ def estimate(
         grpc_port=grpc_port,
         web_port=web_port,
     )
+
+
+def _check_flags(
+    serve: bool,
+    spawn: bool,
+    no_publish: bool,
+    rosbridge: str | None,
+    duration: float | None,
+    watchdog_s: float | None,
+) -> None:
+    if serve and spawn:
+        raise click.UsageError("choose one of --serve, --spawn")
+    if no_publish and rosbridge:
+        raise click.UsageError("--no-publish and --rosbridge contradict each other")
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise UserError(f"--duration {duration}: expected a positive number of seconds")
+    if watchdog_s is not None and not (math.isfinite(watchdog_s) and 0 < watchdog_s <= 60):
+        raise UserError(f"--watchdog-s {watchdog_s}: expected seconds in (0, 60]")
+    if rosbridge is not None:
+        parse_rosbridge(rosbridge)
+
+
+def command_plan(
+    rigs: tuple[str, ...], models: tuple[str, ...], deploy: Path | None, calibration: Path | None
+) -> Plan:
+    """The joints: from ``--deploy``, else from the ``--rig``/``--model`` pairs."""
     if deploy is not None:
         if rigs or models:
             raise click.UsageError("give the joints either with --deploy or with --rig/--model")
@@ -195,53 +203,10 @@ def estimate(
                 "--calibration is one joint's; with several joints name each one's in --deploy"
             )
         plan.joints[0].calibration = calibration
-    summary = run_estimate(plan, opts)
-    if as_json:
-        click.echo(json.dumps(summary, indent=2, default=_json_default, allow_nan=False))
-    else:
-        from .report import summary_text
-
-        click.echo(summary_text(summary))
+    return plan
 
 
 def _json_default(obj: Any) -> Any:
     from joint_calib.files import json_default
 
     return json_default(obj)
-
-
-def run_estimate(
-    plan: Plan, opts: Options, *, stop: threading.Event | None = None
-) -> dict[str, Any]:
-    """Run one session; returns its summary. ``stop`` (optional) ends it from another thread."""
-    from .session import Session
-
-    # a waiting joint thread must get the interpreter soon after its reading arrives, even while
-    # another thread computes (the default switch interval is 5 ms, the whole latency budget)
-    old_interval = sys.getswitchinterval()
-    sys.setswitchinterval(0.0005)
-    stop = stop or threading.Event()
-    try:
-        session = Session(plan, opts)
-        with contextlib.ExitStack() as stack:
-            stack.enter_context(StopOnSignal(stop))
-            session.prepare(
-                stack
-            )  # models, checks, devices, links, logs: fail here, publish nothing
-            result = session.run(stop)
-        return session.summary(result)
-    finally:
-        sys.setswitchinterval(old_interval)
-
-
-def topic_for(kind: str, opts: Options, plan: Plan) -> str:
-    for table in (opts.topics, plan.topics):
-        if kind in table:
-            return table[kind]
-        if "*" in table:
-            return table["*"]
-    return default_topic(kind)
-
-
-def now_ns() -> int:
-    return time.time_ns()

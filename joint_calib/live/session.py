@@ -8,6 +8,7 @@ paths, then every model (loaded and checked against its rig), then the devices a
 from __future__ import annotations
 
 import contextlib
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -15,15 +16,43 @@ from pathlib import Path
 from typing import Any
 
 from joint_calib.errors import UserError
+from joint_calib.signals import StopOnSignal
 
-from .cli import Options, topic_for
-from .loop import (
-    JointLoop,
-    LiveSession,
-    SessionResult,
-    watchdog_time_s,
-)
-from .plan import JointPlan, Plan, parse_rosbridge
+from .loop import JointLoop, LiveSession, SessionResult, watchdog_time_s
+from .options import Options
+from .plan import JointPlan, Plan, default_topic, parse_rosbridge
+
+
+def run_estimate(
+    plan: Plan, opts: Options, *, stop: threading.Event | None = None
+) -> dict[str, Any]:
+    """Run one session; returns its summary. ``stop`` (optional) ends it from another thread."""
+    # a waiting joint thread must get the interpreter soon after its reading arrives, even while
+    # another thread computes (the default switch interval is 5 ms, the whole latency budget)
+    old_interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    stop = stop or threading.Event()
+    try:
+        session = Session(plan, opts)
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(StopOnSignal(stop))
+            session.prepare(
+                stack
+            )  # models, checks, devices, links, logs: fail here, publish nothing
+            result = session.run(stop)
+        return session.summary(result)
+    finally:
+        sys.setswitchinterval(old_interval)
+
+
+def topic_for(kind: str, opts: Options, plan: Plan) -> str:
+    """Where a model kind's estimates go: the command line's, the plan's, else the robot's."""
+    for table in (opts.topics, plan.topics):
+        if kind in table:
+            return table[kind]
+        if "*" in table:
+            return table["*"]
+    return default_topic(kind)
 
 
 @dataclass
