@@ -4,6 +4,7 @@ From the command line (``--rig FILE --model DIR``, repeated in pairs) or from a 
 file naming every joint of the robot::
 
     # robot-estimate.toml
+    version = 1                          # optional; the format version
     watchdog_s = 0.2                     # optional; default 10 nominal reading periods
 
     [publish]
@@ -25,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from joint_calib.errors import UserError, validation_line
 from joint_calib.files import load_toml
@@ -68,43 +69,70 @@ class Plan:
     source: str = "command line"
 
 
-class _Model(BaseModel):
+DEPLOYMENT_VERSION = 1
+"""The deployment file's format version (``version = 1``; a file without one is of version 1)."""
+
+
+class _Table(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-class _Joint(_Model):
+class DeploymentJoint(_Table):
+    """A ``[[joint]]`` table: paths relative to the deployment file."""
+
     rig: str | None = Field(None, description="rig file; default the simulated left shoulder")
     model: str = Field(min_length=1, description="model directory (joint-calib train)")
     watchdog_s: float | None = Field(None, gt=0, le=60)
     calibration: str | None = Field(None, description="calibration.json of this joint")
 
 
-class _Publish(_Model):
+class DeploymentPublish(_Table):
+    """The ``[publish]`` table."""
+
     rosbridge: str | None = Field(None, min_length=1)
     topics: dict[str, str] = Field(default_factory=dict)
 
 
-class _Deployment(_Model):
+class Deployment(_Table):
+    """The deployment file (``robot-estimate.toml``), as written."""
+
+    version: int = Field(DEPLOYMENT_VERSION, strict=True, description="format version")
     watchdog_s: float | None = Field(None, gt=0, le=60)
-    publish: _Publish = Field(default_factory=_Publish)
-    joint: list[_Joint] = Field(min_length=1)
+    publish: DeploymentPublish = Field(default_factory=lambda: DeploymentPublish())
+    joint: list[DeploymentJoint] = Field(min_length=1)
+
+    @field_validator("version")
+    @classmethod
+    def _known_version(cls, v: int) -> int:
+        if v != DEPLOYMENT_VERSION:
+            raise ValueError(
+                f"{v} is not a version this joint-calib reads ({DEPLOYMENT_VERSION}); "
+                "upgrade joint-calib"
+            )
+        return v
 
 
-def load_deployment(path: str | Path) -> Plan:
-    """Read and check a deployment file; paths in it are relative to the file."""
+def read_deployment(path: str | Path) -> Deployment:
+    """The deployment file as written; a bad one is one line naming the file and the key."""
     path = Path(path)
     data = load_toml(path, what="deployment file")
     try:
-        dep = _Deployment.model_validate(data)
+        return Deployment.model_validate(data)
     except ValidationError as err:
         line = validation_line(
             err,
             unknown_key=lambda loc: (
-                "unknown key; expected watchdog_s, [publish] (rosbridge, topics) and "
+                "unknown key; expected version, watchdog_s, [publish] (rosbridge, topics) and "
                 "[[joint]] tables with rig, model, watchdog_s, calibration"
             ),
         )
         raise UserError(line, path=path) from None
+
+
+def load_deployment(path: str | Path) -> Plan:
+    """Read and check a deployment file, its rigs loaded; paths in it are relative to the file."""
+    path = Path(path)
+    dep = read_deployment(path)
     base = path.parent
     joints = []
     for j in dep.joint:
