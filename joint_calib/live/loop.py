@@ -424,8 +424,8 @@ class LiveSession:
             for loop, src in zip(self.loops, self.sources, strict=True)
         ]
         threads.append(threading.Thread(target=self._guard(self._watch, stop), daemon=True))
-        for th, loop in zip(threads, [*self.loops, None], strict=True):
-            th.name = f"estimate-{loop.name}" if loop is not None else "estimate-watchdog"
+        for th, named in zip(threads, [*self.loops, None], strict=True):
+            th.name = f"estimate-{named.name}" if named is not None else "estimate-watchdog"
             th.start()
         stopped_by = "signal"
         try:

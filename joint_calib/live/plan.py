@@ -80,24 +80,26 @@ class _Table(BaseModel):
 class DeploymentJoint(_Table):
     """A ``[[joint]]`` table: paths relative to the deployment file."""
 
-    rig: str | None = Field(None, description="rig file; default the simulated left shoulder")
+    rig: str | None = Field(
+        default=None, description="rig file; default the simulated left shoulder"
+    )
     model: str = Field(min_length=1, description="model directory (joint-calib train)")
-    watchdog_s: float | None = Field(None, gt=0, le=60)
-    calibration: str | None = Field(None, description="calibration.json of this joint")
+    watchdog_s: float | None = Field(default=None, gt=0, le=60)
+    calibration: str | None = Field(default=None, description="calibration.json of this joint")
 
 
 class DeploymentPublish(_Table):
     """The ``[publish]`` table."""
 
-    rosbridge: str | None = Field(None, min_length=1)
+    rosbridge: str | None = Field(default=None, min_length=1)
     topics: dict[str, str] = Field(default_factory=dict)
 
 
 class Deployment(_Table):
     """The deployment file (``robot-estimate.toml``), as written."""
 
-    version: int = Field(DEPLOYMENT_VERSION, strict=True, description="format version")
-    watchdog_s: float | None = Field(None, gt=0, le=60)
+    version: int = Field(default=DEPLOYMENT_VERSION, strict=True, description="format version")
+    watchdog_s: float | None = Field(default=None, gt=0, le=60)
     publish: DeploymentPublish = Field(default_factory=lambda: DeploymentPublish())
     joint: list[DeploymentJoint] = Field(min_length=1)
 

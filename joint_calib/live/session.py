@@ -36,9 +36,8 @@ def run_estimate(
         session = Session(plan, opts)
         with contextlib.ExitStack() as stack:
             stack.enter_context(StopOnSignal(stop))
-            session.prepare(
-                stack
-            )  # models, checks, devices, links, logs: fail here, publish nothing
+            # models, checks, devices, links, logs: fail here, publish nothing
+            session.prepare(stack)
             result = session.run(stop)
         return session.summary(result)
     finally:
@@ -62,9 +61,9 @@ class _Joint:
     estimator: Any
     kind: str
     notes: list[str]
+    topic: str  # where its estimates go (when published)
     source: Any = None
     publisher: Any = None
-    topic: str | None = None
     loop: JointLoop | None = None
     tracker_source: Any = None
     reference: Any = None  # TrackerReference when the joint has a calibration
@@ -103,6 +102,7 @@ class Session:
     def __init__(self, plan: Plan, opts: Options):
         self.plan, self.opts = plan, opts
         self.joints: list[_Joint] = []
+        self.loops: list[JointLoop] = []  # the joints' loops, in order (made last by prepare)
         self.recorder: Any = None
         self.display: Any = None
         self.viewer: Any = None
@@ -128,7 +128,8 @@ class Session:
                 watchdog_time_s(jp.rig.magnetic.rate_hz, jp.watchdog_s or self.plan.watchdog_s)
             est = JointEstimator.load(jp.model_dir, threads=1)
             notes = check_model_fits(est.config, jp)
-            joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes)
+            topic = topic_for(est.kind, opts, self.plan)
+            joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes, topic)
             if jp.calibration is not None:
                 from .reference import TrackerReference
 
@@ -212,9 +213,10 @@ class Session:
         if not self.opts.publish:
             return None
         from joint_calib.collect.backends.configs import device_configs
+        from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
 
         rigs = [device_configs(j.plan.rig, source=j.plan.rig_path) for j in self.joints]
-        links = [c for d in rigs for c in (d.magnetic, d.robot) if hasattr(c, "ros_version")]
+        links = [c for d in rigs for c in (d.magnetic, d.robot) if isinstance(c, RosbridgeConfig)]
         text = self.opts.rosbridge or self.plan.rosbridge
         if text is not None:
             host, port = parse_rosbridge(text)
@@ -226,8 +228,6 @@ class Session:
     def _make_publisher(self) -> None:
         from .publish import EstimatePublisher
 
-        for j in self.joints:
-            j.topic = topic_for(j.kind, self.opts, self.plan)
         target = self._publish_target()
         if target is None:
             if self.opts.publish:
@@ -248,7 +248,10 @@ class Session:
                 shared.cfg, WallClock(), link=shared.link, ros_version=version
             )
         else:
-            cfg = RosbridgeConfig(host=host, port=port, ros_version=version)
+            # validated as a rig's table is (the same defaults, a bad version one error)
+            cfg = RosbridgeConfig.model_validate(
+                {"host": host, "port": port, "ros_version": version}
+            )
             self.publisher = JointStatePublisher(cfg, WallClock())
         self.publish_url = self.publisher.url
         for j in self.joints:
@@ -334,13 +337,14 @@ class Session:
                 observers=observers,
                 events=self._event(j.name),
             )
+            self.loops.append(j.loop)
 
     # -- run
     def run(self, stop: threading.Event) -> SessionResult:
         from .display import StatusDisplay
 
         self.display = StatusDisplay(
-            [j.loop for j in self.joints],
+            self.loops,
             [j.kind for j in self.joints],
             [j.plan.rig.magnetic.sensor_ids for j in self.joints],
             references=[j.reference for j in self.joints],
@@ -351,7 +355,7 @@ class Session:
         self.display.note(self._start_line())
         for url in self.viewer.urls if self.viewer is not None else ():
             self.display.note(url, always=True)
-        session = LiveSession([j.loop for j in self.joints], [j.source for j in self.joints])
+        session = LiveSession(self.loops, [j.source for j in self.joints])
         with self.display:
             try:
                 result = session.run(stop, duration_s=self.opts.duration_s, on_tick=self._tick)

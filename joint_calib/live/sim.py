@@ -308,7 +308,7 @@ class PacedSimRig:
                 if due is None and now < deadline:
                     self._cv.wait(min(0.05, (deadline - now) / 1e9))
                     continue
-            if now >= deadline:
+            if due is None or now >= deadline:  # (no reading due: only past the deadline)
                 with self._cv:
                     return self._release(now)
             # sleep to the next reading's receive time; short sleeps are precise to ~0.1 ms

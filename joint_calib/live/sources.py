@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from joint_calib.collect.devices import MagneticSource, WallClock
+from joint_calib.collect.devices import MagneticSource, TrackerSource, WallClock
 from joint_calib.collect.log_format import MagneticBatch, TargetBatch
 from joint_calib.errors import RigError
 from joint_calib.rig import Rig
@@ -154,14 +154,15 @@ def magnetic_source(rig: Rig, shared: dict[tuple, Any], rig_path: Any = None) ->
     """The hardware magnetic source of ``rig``; rosbridge joints share one subscription per
     (host, port, topic) in ``shared``."""
     from joint_calib.collect.backends.configs import device_configs
+    from joint_calib.collect.backends.configuration_rosbridge import MagneticRosbridgeConfig
     from joint_calib.collect.factory import make_device
 
     source = rig.magnetic.source
     clock = WallClock()
     cfg = device_configs(rig, source=rig_path).magnetic
-    if source == "tle493d-i2c":
-        return make_device(cfg, clock)  # type: ignore[return-value]
-    if source == "rosbridge":
+    if source == "tle493d-i2c" and cfg is not None:
+        return cast(MagneticSource, make_device(cfg, clock))  # the magnetic backend's device
+    if source == "rosbridge" and isinstance(cfg, MagneticRosbridgeConfig):
         from .rosbridge import SharedMagneticSubscription
 
         key = (cfg.host, cfg.port, cfg.topic)
@@ -182,7 +183,9 @@ class TrackerPump:
         from joint_calib.collect.factory import make_device
 
         cfg = device_configs(rig, source=rig_path).trackers
-        self.source = make_device(cfg, WallClock())
+        if cfg is None:
+            raise RigError(f"{rig.joint.name}: its rig has no tracker device to read")
+        self.source = cast(TrackerSource, make_device(cfg, WallClock()))  # the trackers' device
         self.tee = tee
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
