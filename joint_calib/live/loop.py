@@ -1,17 +1,18 @@
 """The live estimation loop: readings in one at a time, estimates out, never stale.
 
-``train`` knows models, not devices. A :class:`JointLoop` sees one joint's readings as
+The loop knows models, not devices. A :class:`JointLoop` sees one joint's readings as
 :class:`Reading` values and hands every estimate to a publisher and to observers (a recorder, a
 viewer), all plain callables; a :class:`LiveSession` runs the joints side by side, each pulling
-from its :class:`ReadingSource`, with one watchdog over all of them. The top floor
-(``joint_calib.live``) adapts collect's device sources and the rosbridge publisher to these
-interfaces, so this module imports nothing from ``collect``.
+from its :class:`ReadingSource`, with one watchdog over all of them. :mod:`.sources` and
+:mod:`.rosbridge` adapt collect's device sources and the rosbridge publisher to these interfaces,
+so this module imports nothing from ``collect``.
 
 Fail safe, never stale:
 
 * A reading's flagged sensors (the live reading check of :mod:`joint_calib.calibrate.readings`)
-  go through the model's own fault handling (:class:`~.streaming.JointEstimator`), never as raw
-  values; an estimate from a partly flagged reading is ``degraded``.
+  go through the model's own fault handling
+  (:class:`~joint_calib.train.streaming.JointEstimator`), never as raw values; an estimate
+  from a partly flagged reading is ``degraded``.
 * No reading for longer than the watchdog time, or every sensor flagged for that long: the joint's
   estimate is published as invalid (``stale`` / ``flagged``, no angles), at the rig's nominal
   rate while it lasts, with an event at the start and at the end. The last good value is never

@@ -4,8 +4,9 @@
 ``roboy_middleware_msgs/MagneticSensor`` topic and hands each message to the joint whose
 ``joint_id`` it carries (the robot publishes every body part on that one topic, told apart by
 ``id``: head 2, shoulder_left 0, shoulder_right 1, hand_left 4, hand_right 3). Each joint's
-:class:`DemuxMagneticSource` parses, stamps and flags its messages exactly as
-:class:`~.rosbridge.RosbridgeMagneticSource` does for ``joint-calib collect``.
+:class:`DemuxMagneticSource` parses, stamps and flags its messages exactly as collect's
+:class:`~joint_calib.collect.backends.rosbridge.RosbridgeMagneticSource` does for
+``joint-calib collect``.
 
 :class:`JointStatePublisher` publishes ``sensor_msgs/JointState`` (and a
 ``diagnostic_msgs/DiagnosticArray`` beside it) without ever blocking its caller: messages go to
@@ -149,8 +150,9 @@ class DemuxMagneticSource(RosbridgeMagneticSource):
 class JointStatePublisher:
     """Estimates out as ``sensor_msgs/JointState``, never blocking and never stale.
 
-    ``link``: an existing :class:`~.rosbridge.RosbridgeLink` to share (the magnetic source's,
-    when both talk to the same rosbridge), else one of its own from ``cfg``.
+    ``link``: an existing :class:`~joint_calib.collect.backends.rosbridge.RosbridgeLink` to
+    share (the magnetic source's, when both talk to the same rosbridge), else one of its own
+    from ``cfg``.
     """
 
     def __init__(

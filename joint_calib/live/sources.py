@@ -1,17 +1,16 @@
 """The joints' readings, from collect's sources to the live loop's :class:`Reading` values.
 
-Each adapter is a :class:`~joint_calib.train.live.ReadingSource` for one joint: ``read()`` blocks
-briefly and returns the readings that arrived. Everything a source delivers (readings with their
+Each adapter is a :class:`~.loop.ReadingSource` for one joint: ``read()`` blocks briefly and
+returns the readings that arrived. Everything a source delivers (readings with their
 status bits and, for the simulator, its truth; tracker polls; commanded targets; device events)
 is also handed to ``tee`` as collect's own batches, so the session log holds the inputs exactly as
 ``joint-calib collect`` writes them.
 
-* ``sim``: :class:`~joint_calib.collect.sim.live.PacedSimRig`, the simulated joint on its random
-  walk in real time; each reading carries the simulator's true orientation as its reference.
+* ``sim``: :class:`~.sim.PacedSimRig`, the simulated joint on its random walk in real time;
+  each reading carries the simulator's true orientation as its reference.
 * ``tle493d-i2c``: collect's I2C driver, one poll per reading.
-* ``rosbridge``: one shared subscription per rosbridge topic
-  (:mod:`joint_calib.collect.backends.rosbridge_live`), demultiplexed by ``joint_id`` into one
-  source per joint.
+* ``rosbridge``: one shared subscription per rosbridge topic (:mod:`.rosbridge`),
+  demultiplexed by ``joint_id`` into one source per joint.
 """
 
 from __future__ import annotations
@@ -69,7 +68,7 @@ def readings_of(
 
 
 class SimReadings:
-    """A simulated joint in real time (see :mod:`joint_calib.collect.sim.live`)."""
+    """A simulated joint in real time (see :mod:`.sim`)."""
 
     def __init__(self, rig: Rig, seed: int, tee: Tee, *, with_trackers: bool = True):
         from .sim import PacedSimRig
