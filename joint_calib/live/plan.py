@@ -100,7 +100,7 @@ class Deployment(_Table):
 
     version: int = Field(default=DEPLOYMENT_VERSION, strict=True, description="format version")
     watchdog_s: float | None = Field(default=None, gt=0, le=60)
-    publish: DeploymentPublish = Field(default_factory=lambda: DeploymentPublish())
+    publish: DeploymentPublish = Field(default_factory=DeploymentPublish)
     joint: list[DeploymentJoint] = Field(min_length=1)
 
     @field_validator("version")
