@@ -8,6 +8,7 @@ paths, then every model (loaded and checked against its rig), then the devices a
 from __future__ import annotations
 
 import contextlib
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -15,15 +16,42 @@ from pathlib import Path
 from typing import Any
 
 from joint_calib.errors import UserError
-from joint_calib.train.live import (
-    JointLoop,
-    LiveSession,
-    SessionResult,
-    watchdog_time_s,
-)
+from joint_calib.signals import StopOnSignal
 
-from .cli import Options, topic_for
-from .plan import JointPlan, Plan, parse_rosbridge
+from .loop import JointLoop, LiveSession, SessionResult, watchdog_time_s
+from .options import Options
+from .plan import JointPlan, Plan, default_topic, parse_rosbridge
+
+
+def run_estimate(
+    plan: Plan, opts: Options, *, stop: threading.Event | None = None
+) -> dict[str, Any]:
+    """Run one session; returns its summary. ``stop`` (optional) ends it from another thread."""
+    # a waiting joint thread must get the interpreter soon after its reading arrives, even while
+    # another thread computes (the default switch interval is 5 ms, the whole latency budget)
+    old_interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    stop = stop or threading.Event()
+    try:
+        session = Session(plan, opts)
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(StopOnSignal(stop))
+            # models, checks, devices, links, logs: fail here, publish nothing
+            session.prepare(stack)
+            result = session.run(stop)
+        return session.summary(result)
+    finally:
+        sys.setswitchinterval(old_interval)
+
+
+def topic_for(kind: str, opts: Options, plan: Plan) -> str:
+    """Where a model kind's estimates go: the command line's, the plan's, else the robot's."""
+    for table in (opts.topics, plan.topics):
+        if kind in table:
+            return table[kind]
+        if "*" in table:
+            return table["*"]
+    return default_topic(kind)
 
 
 @dataclass
@@ -33,9 +61,9 @@ class _Joint:
     estimator: Any
     kind: str
     notes: list[str]
+    topic: str  # where its estimates go (when published)
     source: Any = None
     publisher: Any = None
-    topic: str | None = None
     loop: JointLoop | None = None
     tracker_source: Any = None
     reference: Any = None  # TrackerReference when the joint has a calibration
@@ -74,6 +102,7 @@ class Session:
     def __init__(self, plan: Plan, opts: Options):
         self.plan, self.opts = plan, opts
         self.joints: list[_Joint] = []
+        self.loops: list[JointLoop] = []  # the joints' loops, in order (made last by prepare)
         self.recorder: Any = None
         self.display: Any = None
         self.viewer: Any = None
@@ -99,7 +128,8 @@ class Session:
                 watchdog_time_s(jp.rig.magnetic.rate_hz, jp.watchdog_s or self.plan.watchdog_s)
             est = JointEstimator.load(jp.model_dir, threads=1)
             notes = check_model_fits(est.config, jp)
-            joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes)
+            topic = topic_for(est.kind, opts, self.plan)
+            joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes, topic)
             if jp.calibration is not None:
                 from .reference import TrackerReference
 
@@ -183,9 +213,10 @@ class Session:
         if not self.opts.publish:
             return None
         from joint_calib.collect.backends.configs import device_configs
+        from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
 
         rigs = [device_configs(j.plan.rig, source=j.plan.rig_path) for j in self.joints]
-        links = [c for d in rigs for c in (d.magnetic, d.robot) if hasattr(c, "ros_version")]
+        links = [c for d in rigs for c in (d.magnetic, d.robot) if isinstance(c, RosbridgeConfig)]
         text = self.opts.rosbridge or self.plan.rosbridge
         if text is not None:
             host, port = parse_rosbridge(text)
@@ -197,8 +228,6 @@ class Session:
     def _make_publisher(self) -> None:
         from .publish import EstimatePublisher
 
-        for j in self.joints:
-            j.topic = topic_for(j.kind, self.opts, self.plan)
         target = self._publish_target()
         if target is None:
             if self.opts.publish:
@@ -208,8 +237,9 @@ class Session:
                 )
             return
         from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
-        from joint_calib.collect.backends.rosbridge_live import JointStatePublisher
         from joint_calib.collect.devices import WallClock
+
+        from .rosbridge import JointStatePublisher
 
         host, port, version = target
         shared = next((s for (h, p, _), s in self.shared.items() if (h, p) == (host, port)), None)
@@ -218,7 +248,10 @@ class Session:
                 shared.cfg, WallClock(), link=shared.link, ros_version=version
             )
         else:
-            cfg = RosbridgeConfig(host=host, port=port, ros_version=version)
+            # validated as a rig's table is (the same defaults, a bad version one error)
+            cfg = RosbridgeConfig.model_validate(
+                {"host": host, "port": port, "ros_version": version}
+            )
             self.publisher = JointStatePublisher(cfg, WallClock())
         self.publish_url = self.publisher.url
         for j in self.joints:
@@ -304,13 +337,14 @@ class Session:
                 observers=observers,
                 events=self._event(j.name),
             )
+            self.loops.append(j.loop)
 
     # -- run
     def run(self, stop: threading.Event) -> SessionResult:
         from .display import StatusDisplay
 
         self.display = StatusDisplay(
-            [j.loop for j in self.joints],
+            self.loops,
             [j.kind for j in self.joints],
             [j.plan.rig.magnetic.sensor_ids for j in self.joints],
             references=[j.reference for j in self.joints],
@@ -321,7 +355,7 @@ class Session:
         self.display.note(self._start_line())
         for url in self.viewer.urls if self.viewer is not None else ():
             self.display.note(url, always=True)
-        session = LiveSession([j.loop for j in self.joints], [j.source for j in self.joints])
+        session = LiveSession(self.loops, [j.source for j in self.joints])
         with self.display:
             try:
                 result = session.run(stop, duration_s=self.opts.duration_s, on_tick=self._tick)

@@ -1,32 +1,32 @@
 """The joints' readings, from collect's sources to the live loop's :class:`Reading` values.
 
-Each adapter is a :class:`~joint_calib.train.live.ReadingSource` for one joint: ``read()`` blocks
-briefly and returns the readings that arrived. Everything a source delivers (readings with their
+Each adapter is a :class:`~.loop.ReadingSource` for one joint: ``read()`` blocks briefly and
+returns the readings that arrived. Everything a source delivers (readings with their
 status bits and, for the simulator, its truth; tracker polls; commanded targets; device events)
 is also handed to ``tee`` as collect's own batches, so the session log holds the inputs exactly as
 ``joint-calib collect`` writes them.
 
-* ``sim``: :class:`~joint_calib.collect.sim.live.PacedSimRig`, the simulated joint on its random
-  walk in real time; each reading carries the simulator's true orientation as its reference.
+* ``sim``: :class:`~.sim.PacedSimRig`, the simulated joint on its random walk in real time;
+  each reading carries the simulator's true orientation as its reference.
 * ``tle493d-i2c``: collect's I2C driver, one poll per reading.
-* ``rosbridge``: one shared subscription per rosbridge topic
-  (:mod:`joint_calib.collect.backends.rosbridge_live`), demultiplexed by ``joint_id`` into one
-  source per joint.
+* ``rosbridge``: one shared subscription per rosbridge topic (:mod:`.rosbridge`),
+  demultiplexed by ``joint_id`` into one source per joint.
 """
 
 from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from joint_calib.collect.devices import MagneticSource, WallClock
+from joint_calib.collect.devices import MagneticSource, TrackerSource, WallClock
 from joint_calib.collect.log_format import MagneticBatch, TargetBatch
 from joint_calib.errors import RigError
 from joint_calib.rig import Rig
-from joint_calib.train.live import Reading
+
+from .loop import Reading
 
 Tee = Callable[[Any], None]
 """Receives every batch (and ``(t_ns, level, text)`` event) a joint's devices delivered."""
@@ -68,10 +68,10 @@ def readings_of(
 
 
 class SimReadings:
-    """A simulated joint in real time (see :mod:`joint_calib.collect.sim.live`)."""
+    """A simulated joint in real time (see :mod:`.sim`)."""
 
     def __init__(self, rig: Rig, seed: int, tee: Tee, *, with_trackers: bool = True):
-        from joint_calib.collect.sim.live import PacedSimRig
+        from .sim import PacedSimRig
 
         self.sim = PacedSimRig(rig, seed, with_trackers=with_trackers)
         self.tee = tee
@@ -153,15 +153,16 @@ def magnetic_source(rig: Rig, shared: dict[tuple, Any], rig_path: Any = None) ->
     """The hardware magnetic source of ``rig``; rosbridge joints share one subscription per
     (host, port, topic) in ``shared``."""
     from joint_calib.collect.backends.configs import device_configs
+    from joint_calib.collect.backends.configuration_rosbridge import MagneticRosbridgeConfig
     from joint_calib.collect.factory import make_device
 
     source = rig.magnetic.source
     clock = WallClock()
     cfg = device_configs(rig, source=rig_path).magnetic
-    if source == "tle493d-i2c":
-        return make_device(cfg, clock)  # type: ignore[return-value]
-    if source == "rosbridge":
-        from joint_calib.collect.backends.rosbridge_live import SharedMagneticSubscription
+    if source == "tle493d-i2c" and cfg is not None:
+        return cast(MagneticSource, make_device(cfg, clock))  # the magnetic backend's device
+    if source == "rosbridge" and isinstance(cfg, MagneticRosbridgeConfig):
+        from .rosbridge import SharedMagneticSubscription
 
         key = (cfg.host, cfg.port, cfg.topic)
         if key not in shared:
@@ -181,7 +182,9 @@ class TrackerPump:
         from joint_calib.collect.factory import make_device
 
         cfg = device_configs(rig, source=rig_path).trackers
-        self.source = make_device(cfg, WallClock())
+        if cfg is None:
+            raise RigError(f"{rig.joint.name}: its rig has no tracker device to read")
+        self.source = cast(TrackerSource, make_device(cfg, WallClock()))  # the trackers' device
         self.tee = tee
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

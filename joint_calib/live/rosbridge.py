@@ -4,8 +4,9 @@
 ``roboy_middleware_msgs/MagneticSensor`` topic and hands each message to the joint whose
 ``joint_id`` it carries (the robot publishes every body part on that one topic, told apart by
 ``id``: head 2, shoulder_left 0, shoulder_right 1, hand_left 4, hand_right 3). Each joint's
-:class:`DemuxMagneticSource` parses, stamps and flags its messages exactly as
-:class:`~.rosbridge.RosbridgeMagneticSource` does for ``joint-calib collect``.
+:class:`DemuxMagneticSource` parses, stamps and flags its messages exactly as collect's
+:class:`~joint_calib.collect.backends.rosbridge.RosbridgeMagneticSource` does for
+``joint-calib collect``.
 
 :class:`JointStatePublisher` publishes ``sensor_msgs/JointState`` (and a
 ``diagnostic_msgs/DiagnosticArray`` beside it) without ever blocking its caller: messages go to
@@ -19,11 +20,18 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+from joint_calib.collect.backends.configuration_rosbridge import (
+    MagneticRosbridgeConfig,
+    RosbridgeConfig,
+)
+from joint_calib.collect.backends.rosbridge import (
+    RosbridgeLink,
+    RosbridgeMagneticSource,
+    ns_to_stamp,
+    roslibpy_module,
+)
+from joint_calib.collect.devices import Clock, DeviceStatus
 from joint_calib.errors import DeviceError
-
-from ..devices import Clock, DeviceStatus
-from .configuration_rosbridge import MagneticRosbridgeConfig, RosbridgeConfig
-from .rosbridge import RosbridgeLink, RosbridgeMagneticSource, _roslibpy, ns_to_stamp
 
 DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "stale": 3}
 """``diagnostic_msgs/DiagnosticStatus`` levels: OK 0, WARN 1, ERROR 2, STALE 3."""
@@ -62,7 +70,7 @@ class SharedMagneticSubscription:
         return src
 
     def connect(self) -> None:
-        roslibpy = _roslibpy()
+        roslibpy = roslibpy_module()
         self.link.connect()
         self._topic = roslibpy.Topic(
             self.link.ros, self.cfg.topic, self.cfg.message_type, queue_length=0
@@ -142,8 +150,9 @@ class DemuxMagneticSource(RosbridgeMagneticSource):
 class JointStatePublisher:
     """Estimates out as ``sensor_msgs/JointState``, never blocking and never stale.
 
-    ``link``: an existing :class:`~.rosbridge.RosbridgeLink` to share (the magnetic source's,
-    when both talk to the same rosbridge), else one of its own from ``cfg``.
+    ``link``: an existing :class:`~joint_calib.collect.backends.rosbridge.RosbridgeLink` to
+    share (the magnetic source's, when both talk to the same rosbridge), else one of its own
+    from ``cfg``.
     """
 
     def __init__(

@@ -21,12 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from joint_calib.collect.devices import SimClock
+from joint_calib.collect.log_format import MagneticBatch, TargetBatch, TrackerBatch
+from joint_calib.collect.sim import concat_batches, make_sim_devices
+from joint_calib.collect.trajectory import make_trajectory
 from joint_calib.rig import Rig
-
-from ..devices import SimClock
-from ..log_format import MagneticBatch, TargetBatch, TrackerBatch
-from ..trajectory import make_trajectory
-from . import concat_batches, make_sim_devices
 
 BLOCK_S = 0.25
 """Simulated time per lock-step block."""
@@ -309,7 +308,7 @@ class PacedSimRig:
                 if due is None and now < deadline:
                     self._cv.wait(min(0.05, (deadline - now) / 1e9))
                     continue
-            if now >= deadline:
+            if due is None or now >= deadline:  # (no reading due: only past the deadline)
                 with self._cv:
                     return self._release(now)
             # sleep to the next reading's receive time; short sleeps are precise to ~0.1 ms
