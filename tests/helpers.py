@@ -129,3 +129,30 @@ def _close(a: object, b: object, tol: float) -> bool:
             and math.isclose(a, b, rel_tol=tol, abs_tol=tol)
         )
     return a == b
+
+
+def magpylib_objects_field_mT(rig, joint):
+    """magpylib's object interface: the magnets on a path of the joint's poses (a ``Rotation`` of
+    length N), the sensors static, summed over the magnets: ``(N, S, 3)`` mT, the reference the
+    functional field path is held to."""
+    import magpylib as magpy
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    sim = rig.sim
+    magnets = [
+        magpy.magnet.Cuboid(polarization=m.polarization_T, dimension=m.dimension_m)
+        for m in sim.magnets
+    ]
+    sensors = [
+        magpy.Sensor(
+            position=s.position_m,
+            orientation=Rotation.from_euler("xyz", s.orientation_deg, degrees=True),
+        )
+        for s in sim.sensors
+    ]
+    for cube, m in zip(magnets, sim.magnets, strict=True):
+        cube.position = joint.apply(np.array(m.position_m, dtype=float))
+        cube.orientation = joint * Rotation.from_euler("xyz", m.orientation_deg, degrees=True)
+    b = magpy.getB(magnets, sensors, sumup=True)
+    return np.asarray(b, dtype=float).reshape(len(joint), len(sensors), 3) * 1e3

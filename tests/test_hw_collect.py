@@ -175,7 +175,7 @@ def test_the_log_matches_the_physical_truth_behind_the_fakes(i2c_session):
     for k, lag in enumerate(_conversion_lags(plant, mag)):
         assert np.median(np.abs(lag) / 1e6) < period_ms / 3, k
     # ... and is the field at the sensor then (0.13 mT LSB, 0.8 LSB of noise)
-    field = world.field.field_mT(world.joint_angles(mag.publish_time_ns[good]))
+    field = world.field_at_angles_mT(world.joint_angles(mag.publish_time_ns[good]))
     diff = np.abs(mag["field_mT"][good] - field)
     assert np.median(diff) < 0.15 and np.percentile(diff, 90) < 0.4
     assert np.ptp(field) > 5  # the joint moved

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from joint_calib import field as fm
-from joint_calib.field import Geometry, MagnetField, field_jacobian, field_mT, magnet_terms
+from joint_calib.field import Geometry, field_jacobian, field_mT, magnet_terms
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_matrix, geodesic_angle_matrix
 from joint_calib.train.bound import ReadingNoise, bound_at
@@ -22,7 +22,7 @@ from joint_calib.train.inference import predict_rows
 from joint_calib.train.model_dir import load_model
 from joint_calib.train.physics import Layout, PhysicsEstimator, fit_geometry, parameter_jacobian
 from joint_calib.train.streaming import JointEstimator
-from tests.helpers import cli
+from tests.helpers import cli, magpylib_objects_field_mT
 from tests.physics_data import make_physics_dataset, perturbed, smooth_path
 
 RIG = load_rig()
@@ -45,7 +45,7 @@ def _rms_deg(a: np.ndarray, b: np.ndarray) -> float:
 def test_functional_field_equals_magpylib_objects_and_applies_gains_and_offsets():
     q = _poses(300, 0)
     rot = euler_to_matrix(q, RIG.joint.euler)
-    objects = MagnetField(RIG).field_mT(q)
+    objects = magpylib_objects_field_mT(RIG, Rotation.from_matrix(rot))
     assert np.ptp(objects) > 20  # many different readings
     np.testing.assert_allclose(field_mT(NOMINAL, rot), objects, atol=1e-9)
     gain = np.random.default_rng(1).uniform(0.9, 1.1, (4, 3))

@@ -30,10 +30,11 @@ from joint_calib.collect.log_format import (
     TRACKING_RUNNING_OUT_OF_RANGE,
     TargetBatch,
 )
-from joint_calib.collect.sim import RobotResponse, make_sim_devices, simulate
+from joint_calib.collect.sim import RobotResponse, SimWorld, make_sim_devices, simulate
 from joint_calib.collect.trajectory import make_trajectory, sample_inside
 from joint_calib.rig import load_rig, rig_from_dict
 from joint_calib.rotations import geodesic_angle
+from tests.helpers import magpylib_objects_field_mT
 
 START = 1_700_000_000_000_000_000
 FAULTS = {
@@ -134,15 +135,13 @@ def test_logged_field_agrees_with_magpylib_of_the_logged_truth_and_geometry(sim_
 
 
 def test_field_magnitudes_and_distinct_orientations():
-    from joint_calib.collect.sim import MagnetField
-
     rig = load_rig()
-    field = MagnetField(rig)
+    field = SimWorld(rig, seed=0)
     # the paper's layout simulated: about 5-35 mT at the sensors
-    zero = np.linalg.norm(field.field_mT(np.zeros((1, 3))), axis=-1)
+    zero = np.linalg.norm(field.field_at_angles_mT(np.zeros((1, 3))), axis=-1)
     assert ((zero > 5) & (zero < 40)).all()
     q = sample_inside(rig.limits, np.random.default_rng(0), 400)
-    b = field.field_mT(q)
+    b = field.field_at_angles_mT(q)
     mag = np.linalg.norm(b, axis=-1)
     assert 5 < np.median(mag) < 40
     assert mag.max() < rig.magnetic.range_mT  # no saturation inside the limits
@@ -483,28 +482,6 @@ def test_sim_truth_metadata_is_json_and_complete(faulty):
     assert meta["robot"]["lag_s"] == load_rig().sim.robot.lag_s
 
 
-def _object_interface_field_mT(rig, joint: Rotation) -> np.ndarray:
-    """magpylib's object interface: the magnets on a path of the joint's poses, the sensors
-    static, summed over the magnets (what the simulator computed before its faster call)."""
-    sim = rig.sim
-    magnets = [
-        magpy.magnet.Cuboid(polarization=m.polarization_T, dimension=m.dimension_m)
-        for m in sim.magnets
-    ]
-    sensors = [
-        magpy.Sensor(
-            position=s.position_m,
-            orientation=Rotation.from_euler("xyz", s.orientation_deg, degrees=True),
-        )
-        for s in sim.sensors
-    ]
-    for cube, m in zip(magnets, sim.magnets, strict=True):
-        cube.position = joint.apply(np.array(m.position_m, dtype=float))
-        cube.orientation = joint * Rotation.from_euler("xyz", m.orientation_deg, degrees=True)
-    b = magpy.getB(magnets, sensors, sumup=True)
-    return np.asarray(b, dtype=float).reshape(len(joint), len(sensors), 3) * 1e3
-
-
 def _variant_rigs():
     """The default rig, one with a single magnet and an unrotated sensor, and the legacy rig."""
     from joint_calib.rig import resolve_rig_path
@@ -517,17 +494,14 @@ def _variant_rigs():
 
 @settings(max_examples=25, deadline=None)
 @given(st.integers(1, 200), st.integers(0, 2**32 - 1))
-def test_field_is_magpylibs_object_interface_to_the_last_bit(n, seed):
-    """One functional call per block computes what the object interface computes, bit for bit,
-    for any block length, one orientation included (the logged data must not change with how
-    they are computed)."""
-    from joint_calib.collect.sim import MagnetField
-
+def test_field_is_magpylibs_object_interface(n, seed):
+    """The simulator's field (the functional path on the rig's geometry) is what magpylib's
+    object interface computes, to 1e-9 relative, for any block length, one orientation included."""
     joint = Rotation.from_euler("xyz", np.random.default_rng(seed).uniform(-3, 3, (n, 3)))
     for rig in _variant_rigs():
-        got = MagnetField(rig).field_rot_mT(joint)
-        np.testing.assert_array_equal(got, _object_interface_field_mT(rig, joint))
-        one = joint[:1]
-        np.testing.assert_array_equal(
-            MagnetField(rig).field_rot_mT(one), _object_interface_field_mT(rig, one)
-        )
+        world = SimWorld(rig, seed=0)
+        for rot in (joint, joint[:1]):
+            want = magpylib_objects_field_mT(rig, rot)
+            got = world.field_mT(rot)
+            assert got.shape == want.shape
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())

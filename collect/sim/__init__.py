@@ -29,7 +29,6 @@ from typing import Any
 
 import numpy as np
 
-from joint_calib.field import MagnetField
 from joint_calib.rig import Rig
 
 from ..devices import Clock, SimClock
@@ -38,7 +37,6 @@ from .sources import SimMagneticSource, SimRobotSink, SimTrackerSource
 from .world import RobotResponse, SimWorld
 
 __all__ = [
-    "MagnetField",
     "RobotResponse",
     "SimMagneticSource",
     "SimRobotSink",

@@ -280,7 +280,7 @@ class SimMagneticSource(MagneticSource):
         t = self.sample_time_ns(idx)
         q = self.world.joint_angles(t)
         rot = euler_to_rotation(q, self.world.euler)  # once for the field and the truth
-        b_true = self.world.field.field_rot_mT(rot)
+        b_true = self.world.field_mT(rot)
         noisy = b_true + self.noise_mT * d["noise"]
         spike = d["spike_u"] < self.p_spike
         if spike.any():

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from joint_calib.field import MagnetField
+from joint_calib.field import Geometry, field_mT
 from joint_calib.rig import Rig
 from joint_calib.rotations import (
     canonical_quat,
@@ -221,7 +221,7 @@ class SimWorld:
         self.start_ns: int | None = int(start_ns) if start_ns is not None else None
         self.command_wait_s = float(command_wait_s)
         self.euler = rig.joint.euler
-        self.field = MagnetField(rig)
+        self.geometry = Geometry.from_rig(rig)  # the magnets and sensors, for the field
         self._cv = threading.Condition()
         self._events: list[tuple[int, str, str]] = []
 
@@ -404,6 +404,16 @@ class SimWorld:
             self._ensure_commands(int(t.max()))
             x = self.robot.state(t)
         return x + self.tracking_error((t - self.start_ns) * 1e-9)
+
+    def field_mT(self, joint: Rotation) -> np.ndarray:
+        """Noise-free field ``(N, S, 3)`` mT at the sensors for joint rotations (length ``N``)."""
+        return field_mT(self.geometry, joint.as_matrix())
+
+    def field_at_angles_mT(self, q: np.ndarray) -> np.ndarray:
+        """Noise-free field ``(N, S, 3)`` mT for joint angles ``q`` ``(N, 3)`` rad."""
+        return self.field_mT(
+            euler_to_rotation(np.asarray(q, dtype=float).reshape(-1, 3), self.euler)
+        )
 
     def joint_quat(self, q: np.ndarray) -> np.ndarray:
         return euler_to_quat(q, self.euler)

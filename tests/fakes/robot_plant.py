@@ -87,7 +87,7 @@ class RobotPlant:
             if self._field_cache is not None and abs(self._field_cache[0] - t_ns) < 1_000_000:
                 return self._field_cache[1]
             q = self.world.joint_angles(np.array([t_ns], np.int64))
-            f = self.world.field.field_mT(q)[0]
+            f = self.world.field_at_angles_mT(q)[0]
             self._field_cache = (t_ns, f)
             return f
 
