@@ -3,9 +3,11 @@
 A rig names a backend by its source (``magnetic.source = "tle493d-i2c"``) and carries the backend's
 table (``[magnetic.i2c]``) as written. :class:`BackendConfig` is the base of the config class each
 backend keeps beside its code (``configuration_<backend>.py``, as LeRobot's cameras do): the fields
-of its table, plus the few keys it takes from the rest of the rig (its :attr:`~BackendConfig.shared`
-fields, such as the sensor ids or the joint's limits). The device receives that one object, never
-the whole rig.
+of its table, plus the few values it takes from the rest of the rig, each a typed field declared
+with :func:`rig_field` and the rig attribute it reads (``sensor_ids: tuple[int, ...] =
+rig_field(lambda rig: rig.magnetic.sensor_ids)``), so a misspelt or mistyped one is a type error.
+:meth:`BackendConfig.rig_values` is the one function that fills them. The device receives that one
+object, never the whole rig.
 
 :func:`device_configs` turns a rig into the configs of its devices through the registry in
 :mod:`joint_calib.collect.backends`; every hardware table present is validated, used or not, so
@@ -16,11 +18,12 @@ without the hardware code.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, Self, TypeVar, cast
 
-from pydantic import ValidationError
+from pydantic import Field, ValidationError
 
 from joint_calib.errors import RigError, validation_line
 from joint_calib.rig import Rig, TableModel
@@ -33,14 +36,29 @@ that a valid trajectory (and its interpolation round-off) never trips it, tight 
 runaway."""
 
 
-def guard_values(rig: Rig) -> dict[str, Any]:
-    """What a hardware sink's :class:`~.safety.TargetGuard` takes from the rig."""
-    return {
-        "joint_names": tuple(rig.robot.joint_names),
-        "limits": rig.limits,
-        "max_speed": rig.robot.max_speed or SPEED_MARGIN * rig.trajectory.max_speed,
-        "target_rate_hz": rig.trajectory.target_rate_hz,
-    }
+def guard_max_speed(rig: Rig) -> float:
+    """The speed bound of a hardware sink's :class:`~.safety.TargetGuard`, rad/s."""
+    return rig.robot.max_speed or SPEED_MARGIN * rig.trajectory.max_speed
+
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class RigField:
+    """Marks a config field filled from the rest of the rig, and how to read it there."""
+
+    get: Callable[[Rig], object]
+
+
+def rig_field(get: Callable[[Rig], T]) -> T:
+    """A required config field whose value is ``get(rig)``, never written in the backend's table.
+
+    Typed as the value ``get`` returns, so ``field: X = rig_field(...)`` is checked against ``X``.
+    """
+    info = Field()
+    info.metadata.append(RigField(get))
+    return cast(T, info)
 
 
 class BackendConfig(TableModel):
@@ -51,15 +69,29 @@ class BackendConfig(TableModel):
     table: ClassVar[str | None] = None
     """Its own table in that section (``"i2c"`` for ``[magnetic.i2c]``), if it has one."""
     shared: ClassVar[tuple[str, ...]] = ()
-    """Fields filled in from the rest of the rig (validated there), never written in the table."""
+    """The fields filled from the rest of the rig (its :func:`rig_field` fields), in order."""
     summary: ClassVar[str] = ""
     """What the backend talks to, in a few words (``joint-calib rig`` shows it)."""
 
     @classmethod
-    def rig_values(cls, rig: Rig) -> dict[str, Any]:
-        """The :attr:`shared` fields' values in ``rig`` (by default: same-named section keys)."""
-        section = getattr(rig, cls.kind)
-        return {name: getattr(section, name) for name in cls.shared}
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        super().__pydantic_init_subclass__(**kwargs)
+        cls.shared = tuple(cls.rig_getters())
+
+    @classmethod
+    def rig_getters(cls) -> dict[str, Callable[[Rig], object]]:
+        """Each :func:`rig_field` field and how it reads the rig."""
+        return {
+            name: marker.get
+            for name, info in cls.model_fields.items()
+            for marker in info.metadata
+            if isinstance(marker, RigField)
+        }
+
+    @classmethod
+    def rig_values(cls, rig: Rig) -> dict[str, object]:
+        """The values of the :func:`rig_field` fields in ``rig`` (the one place they are filled)."""
+        return {name: get(rig) for name, get in cls.rig_getters().items()}
 
     @classmethod
     def where(cls) -> str:

@@ -3,7 +3,7 @@ it reads. OpenVR needs no table of its own: SteamVR finds the trackers by serial
 
 from __future__ import annotations
 
-from .configs import BackendConfig
+from .configs import BackendConfig, rig_field
 
 
 class OpenVRConfig(BackendConfig):
@@ -11,12 +11,12 @@ class OpenVRConfig(BackendConfig):
 
     kind = "trackers"
     table = None
-    shared = ("rate_hz", "base_serial", "moving_serial")
     summary = "HTC Vive trackers through SteamVR, found by serial"
 
-    rate_hz: float
-    base_serial: str
-    moving_serial: str
+    # from [trackers]
+    rate_hz: float = rig_field(lambda rig: rig.trackers.rate_hz)
+    base_serial: str = rig_field(lambda rig: rig.trackers.base_serial)
+    moving_serial: str = rig_field(lambda rig: rig.trackers.moving_serial)
 
     @property
     def serials(self) -> tuple[str, str]:

@@ -3,13 +3,13 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from joint_calib.rig import Limits, Rig
+from joint_calib.rig import Limits
 
-from .configs import BackendConfig, guard_values
+from .configs import BackendConfig, guard_max_speed, rig_field
 
 Seconds = Annotated[float, Field(gt=0, le=600)]
 
@@ -37,17 +37,16 @@ class MagneticRosbridgeConfig(RosbridgeConfig):
 
     kind = "magnetic"
     table = "rosbridge"
-    shared = ("sensor_ids", "rate_hz", "lsb_mT", "range_mT", "rig_joint_id")
     summary = (
         "the robot's MagneticSensor messages through a rosbridge websocket (host, port, topic)"
     )
 
     # from [magnetic] and [joint]
-    sensor_ids: tuple[int, ...]
-    rate_hz: float
-    lsb_mT: float
-    range_mT: float
-    rig_joint_id: int
+    sensor_ids: tuple[int, ...] = rig_field(lambda rig: tuple(rig.magnetic.sensor_ids))
+    rate_hz: float = rig_field(lambda rig: rig.magnetic.rate_hz)
+    lsb_mT: float = rig_field(lambda rig: rig.magnetic.lsb_mT)
+    range_mT: float = rig_field(lambda rig: rig.magnetic.range_mT)
+    rig_joint_id: int = rig_field(lambda rig: rig.joint.id)
 
     # [magnetic.rosbridge]
     topic: str = Field("/roboy/middleware/MagneticSensor", min_length=1, description="ROS topic")
@@ -61,17 +60,6 @@ class MagneticRosbridgeConfig(RosbridgeConfig):
         None, min_length=1, description="optional std_msgs/Bool topic, true while a tracker is lost"
     )
     tracking_loss_type: str = Field("std_msgs/Bool", min_length=1, description="its message type")
-
-    @classmethod
-    def rig_values(cls, rig: Rig) -> dict[str, Any]:
-        m = rig.magnetic
-        return {
-            "sensor_ids": m.sensor_ids,
-            "rate_hz": m.rate_hz,
-            "lsb_mT": m.lsb_mT,
-            "range_mT": m.range_mT,
-            "rig_joint_id": rig.joint.id,
-        }
 
     @property
     def keep_id(self) -> int:
@@ -101,21 +89,16 @@ class RobotRosbridgeConfig(RosbridgeConfig):
 
     kind = "robot"
     table = "rosbridge"
-    shared = ("joint_names", "limits", "max_speed", "target_rate_hz")
     summary = "joint targets out as sensor_msgs/JointState through rosbridge (host, port, topic)"
 
     # from [robot], [limits] and [trajectory]
-    joint_names: tuple[str, str, str]
-    limits: Limits
-    max_speed: float
-    target_rate_hz: float
+    joint_names: tuple[str, str, str] = rig_field(lambda rig: tuple(rig.robot.joint_names))
+    limits: Limits = rig_field(lambda rig: rig.limits)
+    max_speed: float = rig_field(guard_max_speed)
+    target_rate_hz: float = rig_field(lambda rig: rig.trajectory.target_rate_hz)
 
     # [robot.rosbridge]
     topic: str = Field("/roboy/middleware/JointTarget", min_length=1, description="ROS topic")
     message_type: str = Field(
         "sensor_msgs/JointState", min_length=1, description="its message type"
     )
-
-    @classmethod
-    def rig_values(cls, rig: Rig) -> dict[str, Any]:
-        return guard_values(rig)

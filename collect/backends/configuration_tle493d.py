@@ -12,7 +12,7 @@ from pydantic import Field, model_validator
 
 from joint_calib.rig import MAX_SENSORS, TableModel
 
-from .configs import BackendConfig
+from .configs import BackendConfig, rig_field
 
 TLE493D_W2B6_ADDRESSES = {0x35: "A0", 0x22: "A1", 0x78: "A2", 0x44: "A3"}
 """7-bit I2C addresses of the W2B6's address variants A0..A3 (TLE493D-W2B6 user manual, IICadr)."""
@@ -34,15 +34,15 @@ class TLE493DConfig(BackendConfig):
 
     kind = "magnetic"
     table = "i2c"
-    shared = ("sensor_ids", "rate_hz", "negate_z", "lsb_mT", "range_mT")
     summary = "TLE493D-W2B6 sensors on a Linux I2C bus, one per channel of a TCA954x switch"
 
     # from [magnetic]
-    sensor_ids: tuple[int, ...]
-    rate_hz: float
-    negate_z: bool
-    lsb_mT: float
-    range_mT: float
+    sensor_ids: tuple[int, ...] = rig_field(lambda rig: tuple(rig.magnetic.sensor_ids))
+    rate_hz: float = rig_field(lambda rig: rig.magnetic.rate_hz)
+    negate_z: bool = rig_field(lambda rig: rig.magnetic.negate_z)
+    lsb_mT: float = rig_field(lambda rig: rig.magnetic.lsb_mT)
+    range_mT: float = rig_field(lambda rig: rig.magnetic.range_mT)
+    readout_mode: Literal["12bit", "8bit"] = rig_field(lambda rig: rig.magnetic.readout_mode)
 
     # [magnetic.i2c]
     bus: Annotated[int, Field(ge=0, le=1023)] | Annotated[str, Field(min_length=1)] = Field(

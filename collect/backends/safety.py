@@ -32,7 +32,7 @@ import numpy as np
 from joint_calib.rig import BoxLimits, PolygonLimits, Rig
 
 from ..log_format import TargetBatch
-from .configs import SPEED_MARGIN, guard_values
+from .configs import SPEED_MARGIN, guard_max_speed
 
 Event = tuple[int, str, str]  # (t_ns, level, text), as Device.drain_events() returns them
 
@@ -149,8 +149,13 @@ class TargetGuard:
 
     @classmethod
     def for_rig(cls, rig: Rig, *, clock: Callable[[], int] = time.monotonic_ns) -> TargetGuard:
-        v = guard_values(rig)
-        return cls.from_values(**v, clock=clock)
+        return cls.from_values(
+            limits=rig.limits,
+            max_speed=guard_max_speed(rig),
+            joint_names=tuple(rig.robot.joint_names),
+            target_rate_hz=rig.trajectory.target_rate_hz,
+            clock=clock,
+        )
 
     @classmethod
     def from_values(
