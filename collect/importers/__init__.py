@@ -16,19 +16,14 @@ from __future__ import annotations
 
 import json
 import platform
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from joint_calib import __version__, provenance
 from joint_calib.collect.log_format import (
-    SENSOR_ERROR_VALUE,
-    SENSOR_MISSING,
-    SENSOR_SATURATED,
     JointOrientationBatch,
     LogWriter,
     MagneticBatch,
@@ -44,12 +39,28 @@ from joint_calib.rig import (
     rig_from_dict,
     rig_text,
 )
-from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
-from joint_calib.sensors import VARIANTS, error_value_mask
 
+from .imported import (
+    ROBOT_JOINTS,
+    SOURCE_ROS1,
+    SOURCE_ROS2,
+    SOURCE_TEXT,
+    ImportedData,
+    Say,
+    error_values_found,
+    joint_orientation_from_euler,
+    joint_orientation_from_quat,
+    magnetic_status,
+)
 from .mapping import Mapping, MappingError, load_mapping
+from .record import IMPORT_RECORD_VERSION, ImportRecord, import_metadata, read_import_record
 
 __all__ = [
+    "ROBOT_JOINTS",
+    "SOURCE_ROS1",
+    "SOURCE_ROS2",
+    "SOURCE_TEXT",
+    "ImportRecord",
     "ImportResult",
     "ImportedData",
     "MappingError",
@@ -59,52 +70,9 @@ __all__ = [
     "joint_orientation_from_euler",
     "joint_orientation_from_quat",
     "magnetic_status",
+    "read_import_record",
     "write_imported",
 ]
-
-Say = Callable[[str], None]
-
-# Joint names by the id the robot uses in its messages (ids 0..4 in Roboy's MagneticSensor).
-ROBOT_JOINTS = ("shoulder_left", "shoulder_right", "head", "hand_left", "hand_right")
-
-SOURCE_ROS1 = "ros1-bag"
-SOURCE_ROS2 = "ros2-bag"
-SOURCE_TEXT = "text"
-
-
-@dataclass
-class ImportedData:
-    """What a reader found, as arrays over time, ready to be written as a log."""
-
-    source_kind: str  # SOURCE_*
-    header_style: str  # how the source was laid out (detected or "mapping")
-    mapping: Mapping  # the mapping actually used (detected parts filled in)
-    sensor_ids: list[int]
-    magnetic: MagneticBatch
-    joint_id: int | None = None  # joint id the magnetic readings were filtered by
-    targets: TargetBatch | None = None
-    trackers: TrackerBatch | None = None
-    tracker_names: tuple[str, str] = ("base", "moving")
-    joint_orientation: JointOrientationBatch | None = None
-    events: list[tuple[int, str, str]] = field(default_factory=list)  # (t_ns, level, text)
-    notes: list[str] = field(default_factory=list)  # said to the user, stored in metadata
-    details: dict[str, Any] = field(default_factory=dict)  # topics/columns used and ignored
-    # Known offset between the ground truth's and the magnetic readings' clocks (ns), and why;
-    # None: unknown, calibrate estimates it.
-    clock_offset_known_ns: int | None = None
-    clock_offset_reason: str | None = None
-
-    @property
-    def ground_truth(self) -> str:
-        parts = [
-            name
-            for name, b in (
-                ("joint_orientation", self.joint_orientation),
-                ("trackers", self.trackers),
-            )
-            if b is not None and len(b)
-        ]
-        return "+".join(parts) or "none"
 
 
 @dataclass
@@ -119,81 +87,6 @@ class ImportResult:
     rig: Rig
     mapping_toml: str
     duration_s: float
-
-
-# ---- helpers the readers share (vectorised over time) ------------------------------------------
-
-
-def error_values_found(field_mT: np.ndarray, rig: Rig) -> dict[str, np.ndarray]:
-    """Where readings are an error value: the rig's sensor's (its step and readout mode), and
-    every known part's in each readout mode (a log without its rig may be any of them)."""
-    found = {
-        f"{rig.magnetic.sensor} {rig.magnetic.readout_mode}": error_value_mask(
-            field_mT, rig.magnetic.lsb_mT, rig.magnetic.readout_mode
-        )
-    }
-    for part in VARIANTS.values():
-        for mode in part.lsb_mT:
-            key = f"{part.name} {mode}"
-            if key not in found:
-                found[key] = error_value_mask(field_mT, part.step_mT(mode), mode)  # type: ignore[arg-type]
-    return found
-
-
-def magnetic_status(field_mT: np.ndarray, rig: Rig) -> np.ndarray:
-    """SENSOR_* bits per reading and sensor from the values alone: missing, an error value (the
-    rig's sensor's, or any known part's), saturated (at or beyond the rig's range)."""
-    field_mT = np.asarray(field_mT, dtype=np.float64)
-    range_mT = rig.magnetic.range_mT
-    status = np.zeros(field_mT.shape[:2], dtype=np.uint32)
-    missing = ~np.isfinite(field_mT).all(axis=-1)
-    error = np.logical_or.reduce(list(error_values_found(field_mT, rig).values()))
-    with np.errstate(invalid="ignore"):
-        saturated = (np.abs(field_mT) >= range_mT).any(axis=-1) & ~error
-    status[missing] |= SENSOR_MISSING
-    status[error] |= SENSOR_ERROR_VALUE
-    status[saturated & ~missing] |= SENSOR_SATURATED
-    return status
-
-
-def joint_orientation_from_quat(
-    log_ns: np.ndarray, pub_ns: np.ndarray, quat: np.ndarray, euler: str
-) -> JointOrientationBatch:
-    """Ground truth given as quaternions (x, y, z, w): normalised; q via the
-    rig's Euler sequence."""
-    quat = np.asarray(quat, dtype=np.float64).reshape(-1, 4)
-    with np.errstate(over="ignore", invalid="ignore"):  # wild values: not a rotation, invalid
-        norm = np.linalg.norm(quat, axis=1)
-        valid = np.isfinite(quat).all(axis=1) & (norm > 0.5) & (norm < 1.5)
-        unit = np.where(
-            valid[:, None],
-            quat / np.where(valid & (norm > 0), norm, 1.0)[:, None],
-            np.array([0.0, 0.0, 0.0, 1.0]),
-        )
-    unit = canonical_quat(unit)
-    q = quat_to_euler(unit, euler)
-    q[~valid] = np.nan
-    unit[~valid] = np.nan
-    return JointOrientationBatch(
-        np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, unit, valid
-    )
-
-
-def joint_orientation_from_euler(
-    log_ns: np.ndarray, pub_ns: np.ndarray, angles: np.ndarray, source_seq: str, rig_seq: str
-) -> JointOrientationBatch:
-    """Ground truth given as Euler angles (rad) in ``source_seq``; stored in
-    the rig's convention."""
-    angles = np.asarray(angles, dtype=np.float64).reshape(-1, 3)
-    valid = np.isfinite(angles).all(axis=1)
-    safe = np.where(valid[:, None], angles, 0.0)
-    quat = euler_to_quat(safe, source_seq)
-    q = safe.copy() if source_seq == rig_seq else quat_to_euler(quat, rig_seq)
-    q[~valid] = np.nan
-    quat[~valid] = np.nan
-    return JointOrientationBatch(
-        np.asarray(log_ns, np.int64), np.asarray(pub_ns, np.int64), q, quat, valid
-    )
 
 
 # ---- what kind of source is this ----------------------------------------------------------------
@@ -334,7 +227,7 @@ def write_imported(
     out: Path,
     data: ImportedData,
     rig: Rig,
-    record: dict[str, Any],
+    record: ImportRecord,
     *,
     rig_toml: str,
     force: bool = False,
@@ -357,11 +250,10 @@ def write_imported(
     try:
         _write_metadata(writer, data, rig, record, start_ns, command_line)
         writer.add_attachment("rig.toml", rig_toml.encode("utf-8"))
-        writer.add_attachment("mapping.toml", record["mapping_toml"].encode("utf-8"))
+        writer.add_attachment("mapping.toml", record.mapping_toml.encode("utf-8"))
         writer.write_event(
             start_ns,
-            f"imported from {record['source_name']} ({record['source_kind']}, "
-            f"{record['header_style']})",
+            f"imported from {record.source_name} ({record.source_kind}, {record.header_style})",
         )
         for t_ns, level, text in data.events:
             writer.write_event(int(t_ns), text, level=level)
@@ -379,7 +271,7 @@ def _write_metadata(
     writer: LogWriter,
     data: ImportedData,
     rig: Rig,
-    record: dict[str, Any],
+    record: ImportRecord,
     start_ns: int,
     command_line: str | None,
 ) -> None:
@@ -399,7 +291,7 @@ def _write_metadata(
             "python": platform.python_version(),
             "joint": rig.joint.name,
             "source": "import",
-            "imported_from": record["source_name"],
+            "imported_from": record.source_name,
             "imported_at_utc": datetime.now(UTC).isoformat(),
         },
     )
@@ -412,7 +304,7 @@ def _write_metadata(
         "devices",
         {
             "magnetic": json.dumps(
-                {"kind": "import", "from": record["source_kind"], "joint_id": data.joint_id}
+                {"kind": "import", "from": record.source_kind, "joint_id": data.joint_id}
             ),
             "trackers": json.dumps(trackers),
             "robot": json.dumps({"kind": "none"}),
@@ -421,23 +313,7 @@ def _write_metadata(
             "moving_tracker_serial": data.tracker_names[1],
         },
     )
-    meta: dict[str, Any] = {
-        "json": json.dumps(record),
-        "source_name": record["source_name"],
-        "source_kind": record["source_kind"],
-        "sha256": record["sha256"],
-        "header_style": record["header_style"],
-        "ground_truth": record["ground_truth"],
-        "mapping_toml": record["mapping_toml"],
-        "mapping_json": json.dumps(record["mapping"]),
-    }
-    if record.get("clock_offset_known_ns") is not None:
-        # read by calibrate: the ground truth's clock offset is known, so it is not estimated
-        meta["clock_offset_known_ns"] = record["clock_offset_known_ns"]
-        meta["clock_offset_reason"] = record["clock_offset_reason"]
-    if record["details"].get("time_wrap"):
-        meta["time_wrap"] = json.dumps(record["details"]["time_wrap"])
-    writer.add_metadata("import", meta)
+    writer.add_metadata("import", import_metadata(record))
 
 
 def _write_streams(writer: LogWriter, data: ImportedData) -> None:
@@ -531,11 +407,11 @@ def import_source(
         source=source,
         source_kind=data.source_kind,
         header_style=data.header_style,
-        sha256=record["sha256"],
+        sha256=record.sha256,
         message_counts=counts,
         notes=data.notes,
         rig=rig,
-        mapping_toml=record["mapping_toml"],
+        mapping_toml=record.mapping_toml,
         duration_s=float(t.max() - t.min()) / 1e9 if len(t) else 0.0,
     )
 
@@ -605,25 +481,28 @@ def _read_source(
 
 def _import_record(
     source: Path, data: ImportedData, map_path: str | Path | None, rig_path: str | Path | None
-) -> dict[str, Any]:
-    """Where the log came from and how it was read: the ``import`` metadata's JSON record."""
+) -> ImportRecord:
+    """Where the log came from and how it was read: the ``import`` metadata's record."""
+    if data.details is None:
+        raise ValueError("a reader hands back what it used and ignored (ImportedData.details)")
     digest, files = provenance.sha256_tree(source)
-    return {
-        "source_name": source.name,
-        "source_path": str(source.resolve()),
-        "source_kind": data.source_kind,
-        "sha256": digest,
-        "files_sha256": files,
-        "header_style": data.header_style,
-        "ground_truth": data.ground_truth,
-        "mapping": data.mapping.to_dict(),
-        "mapping_toml": data.mapping.to_toml(),
-        "mapping_file": str(map_path) if map_path is not None else None,
-        "rig_file": str(rig_path) if rig_path is not None else None,
-        "joint_id": data.joint_id,
-        "sensor_ids": list(data.sensor_ids),
-        "notes": data.notes,
-        "details": data.details,
-        "clock_offset_known_ns": data.clock_offset_known_ns,
-        "clock_offset_reason": data.clock_offset_reason,
-    }
+    return ImportRecord(
+        version=IMPORT_RECORD_VERSION,
+        source_name=source.name,
+        source_path=str(source.resolve()),
+        source_kind=data.source_kind,
+        sha256=digest,
+        files_sha256=files,
+        header_style=data.header_style,
+        ground_truth=data.ground_truth,
+        mapping=data.mapping.to_dict(),
+        mapping_toml=data.mapping.to_toml(),
+        mapping_file=str(map_path) if map_path is not None else None,
+        rig_file=str(rig_path) if rig_path is not None else None,
+        joint_id=data.joint_id,
+        sensor_ids=list(data.sensor_ids),
+        notes=data.notes,
+        details=data.details,
+        clock_offset_known_ns=data.clock_offset_known_ns,
+        clock_offset_reason=data.clock_offset_reason,
+    )

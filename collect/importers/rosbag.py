@@ -41,7 +41,7 @@ from joint_calib.collect.log_format import (
 from joint_calib.errors import LogError
 from joint_calib.rig import Rig
 
-from . import (
+from .imported import (
     SOURCE_ROS1,
     ImportedData,
     Say,
@@ -50,6 +50,7 @@ from . import (
     magnetic_status,
 )
 from .mapping import BagMap, Mapping, MappingError
+from .record import BagDetails
 
 MAGNETIC_SENSOR_TYPE = "roboy_middleware_msgs/msg/MagneticSensor"
 MAGNETIC_SENSOR_MSG = """\
@@ -277,15 +278,15 @@ def _read_open_bag(
             )
         }
     )
-    details = {
-        "topics": roles.topics,
-        "magnetic_topics": roles.magnetic,
-        "target_topic": roles.target,
-        "ground_truth_topic": roles.ground_truth,
-        "tracker_frames": sorted(got.series),
-        "ignored_topics": roles.ignored,
-        "joint_ids_present": present,
-    }
+    details = BagDetails(
+        topics=roles.topics,
+        magnetic_topics=roles.magnetic,
+        target_topic=roles.target,
+        ground_truth_topic=roles.ground_truth,
+        tracker_frames=sorted(got.series),
+        ignored_topics=roles.ignored,
+        joint_ids_present=present,
+    )
     if jo is None and trackers is None:
         note(
             "no ground truth (no joint-state topic, no tracker poses); "

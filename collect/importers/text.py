@@ -34,7 +34,7 @@ from joint_calib.collect.log_format import JointOrientationBatch, MagneticBatch,
 from joint_calib.errors import LogError
 from joint_calib.rig import Rig
 
-from . import (
+from .imported import (
     SOURCE_TEXT,
     ImportedData,
     Say,
@@ -54,6 +54,7 @@ from .mapping import (
     TextMap,
     TimeMap,
 )
+from .record import RowKinds, TextDetails, TimeWrap
 
 STYLE_TIME_Q_MAGNET = "time q.x q.y q.z q.w x y z magnet.x magnet.y magnet.z ..."
 STYLE_Q_MXYZ = "qx qy qz qw mx0 my0 mz0 ..."
@@ -858,7 +859,7 @@ def read_text_log(
     )
     mag_rows, gt_rows, row_kinds = _row_kinds(r, field_mT, gt_raw)
     times = _row_times(r, sub, cols, mag_rows)
-    if row_kinds["layout"] == "separate tracker rows":
+    if row_kinds.layout == "separate tracker rows":
         _say_row_kinds(r, mag_rows, times.log_ns)
     _check_reading_times(r, times.log_ns[mag_rows], cols.time_key)
     with np.errstate(over="ignore"):  # beyond float32: ±inf, flagged saturated and said
@@ -918,24 +919,24 @@ def _details(
     times: _Times,
     ignored: list[str],
     mag_rows: np.ndarray,
-    row_kinds: dict[str, Any],
-) -> dict[str, Any]:
+    row_kinds: RowKinds,
+) -> TextDetails:
     """What the import used and ignored, for the log's ``import`` metadata."""
     un = times.un
-    return {
-        "rows": int(len(sub.values)),
-        "magnetic_rows": int(mag_rows.sum()),
-        "row_kinds": row_kinds,
-        "columns": table.keys,
-        "ignored_columns": ignored,
-        "time_column": cols.time_key,
-        "time_unit": times.time_map.unit,
-        "time_wraps": int(len(un.wraps)) if un is not None else 0,
-        "time_restarts": int(len(un.restarts)) if un is not None else 0,
-        "time_wrap": _wrap_record(un, times.time_map) if un is not None and un.why else None,
-        "header": table.header_line,
-        "header_glued": table.glued,
-    }
+    return TextDetails(
+        rows=int(len(sub.values)),
+        magnetic_rows=int(mag_rows.sum()),
+        row_kinds=row_kinds,
+        columns=table.keys,
+        ignored_columns=ignored,
+        time_column=cols.time_key,
+        time_unit=times.time_map.unit,
+        time_wraps=int(len(un.wraps)) if un is not None else 0,
+        time_restarts=int(len(un.restarts)) if un is not None else 0,
+        time_wrap=_wrap_record(un, times.time_map) if un is not None and un.why else None,
+        header=table.header_line,
+        header_glued=table.glued,
+    )
 
 
 def _say_table(r: _Reading, table: Table) -> None:
@@ -1227,15 +1228,15 @@ def _time_events(r: _Reading, un: Unwrapped, log_ns: np.ndarray, key: str | None
         )
 
 
-def _wrap_record(un: Unwrapped, time_map: TimeMap) -> dict[str, Any]:
+def _wrap_record(un: Unwrapped, time_map: TimeMap) -> TimeWrap:
     """How the time counter's modulus was chosen, for the import metadata."""
-    return {
-        "modulus": un.modulus,
-        "wraps": int(len(un.wraps)),
-        "unit": time_map.unit,
-        "why": un.why,
-        "candidates_median_step": {str(m): v for m, v in un.candidates.items()},
-    }
+    return TimeWrap(
+        modulus=un.modulus,
+        wraps=int(len(un.wraps)),
+        unit=time_map.unit,
+        why=un.why,
+        candidates_median_step={str(m): v for m, v in un.candidates.items()},
+    )
 
 
 def _field(r: _Reading, sub: Table, cols: _Columns, table: Table) -> np.ndarray:
@@ -1320,7 +1321,7 @@ def _same_as_previous(a: np.ndarray) -> np.ndarray:
 
 def _row_kinds(
     r: _Reading, field_mT: np.ndarray, gt: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+) -> tuple[np.ndarray, np.ndarray, RowKinds]:
     """``(magnetic rows, ground-truth rows, counts)``: which rows carry a new magnetic reading
     and which a new ground-truth value.
 
@@ -1335,7 +1336,7 @@ def _row_kinds(
     every = np.ones(n, dtype=bool)
     setting = r.mapping.text.tracker_rows
     if gt is None or n < 2 or setting is False:
-        return every, every, {"layout": "every row a reading"}
+        return every, every, RowKinds(layout="every row a reading")
     same_mag = _same_as_previous(field_mT)
     same_gt = _same_as_previous(gt)
     only_gt = same_mag & ~same_gt
@@ -1345,7 +1346,6 @@ def _row_kinds(
     complete = np.isfinite(field_mT.reshape(n, -1)).all(axis=1) & np.isfinite(gt).all(axis=1)
     pair = complete & np.concatenate([[False], complete[:-1]])
     n_only, n_both = int((only_gt & pair).sum()), int((both & pair).sum())
-    counts = {"only_ground_truth": n_only, "both": n_both}
     many = n_only >= max(5, 0.1 * (n - 1))
     separate = setting is True or (many and n_both <= n_only / 4)
     if not separate:
@@ -1361,11 +1361,19 @@ def _row_kinds(
                 "as a reading (set [text] tracker_rows = true to read those rows as tracker "
                 "updates)"
             )
-        return every, every, {"layout": "every row a reading"} | counts
+        return (
+            every,
+            every,
+            RowKinds(layout="every row a reading", only_ground_truth=n_only, both=n_both),
+        )
     mag_rows = ~only_gt
     gt_rows = ~same_gt
     gt_rows[0] = True
-    return mag_rows, gt_rows, {"layout": "separate tracker rows"} | counts
+    return (
+        mag_rows,
+        gt_rows,
+        RowKinds(layout="separate tracker rows", only_ground_truth=n_only, both=n_both),
+    )
 
 
 def _say_row_kinds(r: _Reading, mag_rows: np.ndarray, t_ns: np.ndarray) -> None:

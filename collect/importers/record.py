@@ -1,0 +1,161 @@
+"""The ``import`` metadata of an imported log: where it came from and how it was read.
+
+:class:`ImportRecord` is the record's typed model (versioned, unknown keys refused), beside its
+one writer (:func:`import_metadata`, the flat ``import`` metadata map the log holds, the whole
+record as JSON under ``json``) and its one reader (:func:`read_import_record`). Records written
+before the version field (version 1) read through :func:`migrate`, the one migration path.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal, Protocol
+
+from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
+
+from joint_calib.errors import LogError, validation_line
+
+IMPORT_RECORD_VERSION = 2
+"""2: the record states its version; 1 (no ``version`` key): the same fields otherwise."""
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RowKinds(_Record):
+    """How a text log's rows were read: every row a reading, or tracker rows of their own."""
+
+    layout: str
+    only_ground_truth: int | None = None  # rows that change only the ground truth
+    both: int | None = None  # rows that change it and the magnetic values
+
+
+class TimeWrap(_Record):
+    """How a wrapping time counter's modulus was chosen."""
+
+    modulus: int | None
+    wraps: int
+    unit: str | None
+    why: str
+    candidates_median_step: dict[str, float]  # modulus -> median step across its wraps
+
+
+class TextDetails(_Record):
+    """What a text import used and ignored."""
+
+    rows: int
+    magnetic_rows: int
+    row_kinds: RowKinds
+    columns: list[str]
+    ignored_columns: list[str]
+    time_column: str | None
+    time_unit: str | None  # None: no time column, samples spaced at a rate
+    time_wraps: int
+    time_restarts: int
+    time_wrap: TimeWrap | None
+    header: str | None
+    header_glued: str | None
+
+
+class BagDetails(_Record):
+    """Which topics a bag import used and ignored."""
+
+    topics: dict[str, str]  # topic -> message type
+    magnetic_topics: list[str]
+    target_topic: str | None
+    ground_truth_topic: str | None
+    tracker_frames: list[str]
+    ignored_topics: list[str]
+    joint_ids_present: list[int]
+
+
+class ImportRecord(_Record):
+    """The ``import`` metadata's record (its JSON under the ``json`` key)."""
+
+    version: Literal[2] = IMPORT_RECORD_VERSION
+    source_name: str
+    source_path: str
+    source_kind: str  # SOURCE_* of :mod:`.imported`
+    sha256: str
+    files_sha256: dict[str, str]  # a directory (ROS 2 bag): each file's own hash; a file: {}
+    header_style: str
+    ground_truth: str
+    mapping: dict[str, JsonValue]  # the mapping used, as Mapping.to_dict writes it
+    mapping_toml: str
+    mapping_file: str | None
+    rig_file: str | None
+    joint_id: int | None
+    sensor_ids: list[int]
+    notes: list[str]
+    details: TextDetails | BagDetails
+    clock_offset_known_ns: int | None = None
+    clock_offset_reason: str | None = None
+
+
+_UNION_TAGS = ("TextDetails", "BagDetails")
+
+
+def migrate(raw: dict[str, JsonValue]) -> dict[str, JsonValue]:
+    """A record of any earlier version as the current version's fields (1 → 2: the version)."""
+    version = raw.get("version", 1)
+    if version == 1:
+        raw = {**raw, "version": 2}
+    return raw
+
+
+def import_metadata(record: ImportRecord) -> dict[str, str]:
+    """The log's flat ``import`` metadata: a few fields on their own (calibrate reads the clock
+    offset there) and the whole record as JSON."""
+    meta = {
+        "json": record.model_dump_json(exclude_unset=True),
+        "source_name": record.source_name,
+        "source_kind": record.source_kind,
+        "sha256": record.sha256,
+        "header_style": record.header_style,
+        "ground_truth": record.ground_truth,
+        "mapping_toml": record.mapping_toml,
+        "mapping_json": json.dumps(record.mapping),
+    }
+    if record.clock_offset_known_ns is not None:
+        meta["clock_offset_known_ns"] = json.dumps(record.clock_offset_known_ns)
+        reason = record.clock_offset_reason
+        meta["clock_offset_reason"] = reason if reason is not None else json.dumps(None)
+    details = record.details
+    if isinstance(details, TextDetails) and details.time_wrap is not None:
+        meta["time_wrap"] = details.time_wrap.model_dump_json()
+    return meta
+
+
+class _Log(Protocol):
+    @property
+    def path(self) -> Path: ...
+
+    @property
+    def metadata(self) -> dict[str, dict[str, str]]: ...
+
+
+def read_import_record(log: _Log) -> ImportRecord | None:
+    """The record of an imported log; ``None`` for a log that was not imported."""
+    meta = log.metadata.get("import")
+    if meta is None:
+        return None
+    try:
+        raw = json.loads(meta["json"])
+        if not isinstance(raw, dict):
+            raise ValueError("not a JSON object")
+        return ImportRecord.model_validate(migrate(raw))
+    except KeyError:
+        raise LogError(
+            "import metadata has no json record; re-import the source", path=log.path
+        ) from None
+    except ValidationError as err:
+        line = validation_line(err, unknown_key=lambda loc: "unknown key", skip=_UNION_TAGS)
+        raise LogError(
+            f"import metadata json: {line}; re-import the source", path=log.path
+        ) from None
+    except ValueError as exc:
+        raise LogError(
+            f"import metadata json: {exc}; re-import the source", path=log.path
+        ) from None
