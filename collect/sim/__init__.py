@@ -33,6 +33,7 @@ from joint_calib.rig import Rig
 
 from ..devices import Clock, SimClock
 from ..log_format import MagneticBatch, TargetBatch, TrackerBatch
+from .batches import concat_batches
 from .sources import SimMagneticSource, SimRobotSink, SimTrackerSource
 from .world import RobotResponse, SimWorld
 
@@ -69,21 +70,6 @@ def make_sim_devices(
     trackers = SimTrackerSource(world, clock, block_s)
     sink = SimRobotSink(world)
     return magnetic, trackers, sink
-
-
-def concat_batches(batches: list[Any]) -> Any:
-    """Concatenate batches of one dataclass type along time (their ``truth`` too)."""
-    if not batches:
-        raise ValueError("nothing to concatenate")
-    first = batches[0]
-    changes: dict[str, Any] = {}
-    for f in fields(first):
-        v = getattr(first, f.name)
-        if isinstance(v, np.ndarray):
-            changes[f.name] = np.concatenate([getattr(b, f.name) for b in batches])
-        elif f.name == "truth" and v is not None:
-            changes[f.name] = concat_batches([b.truth for b in batches])
-    return replace(first, **changes)
 
 
 @dataclass

@@ -52,6 +52,7 @@ from ..log_format import (
     TargetBatch,
     TrackerBatch,
 )
+from .batches import concat_batches
 from .delivery import BusRosDelivery
 from .noise import IndexedDraws, PoissonEvents, SmoothSignal, rng_for
 from .world import SimWorld
@@ -90,8 +91,6 @@ def _lone_sample(windows: list[slice]) -> bool:
 
 def _each_window(compute: Any, windows: list[slice], *arrays: np.ndarray) -> Any:
     """``compute(*rows, windows=[all rows])`` for each window's rows, concatenated along time."""
-    from . import concat_batches
-
     return concat_batches(
         [compute(*(a[w] for a in arrays), windows=[slice(0, w.stop - w.start)]) for w in windows]
     )
