@@ -58,7 +58,7 @@ INITIAL_RECONNECT_DELAY_S = 0.5
 INT64_MAX = 2**63 - 1
 
 
-def _roslibpy() -> Any:
+def roslibpy_module() -> Any:
     return require_extra("roslibpy", extra="robot", purpose="the rosbridge backends")
 
 
@@ -150,7 +150,7 @@ class RosbridgeLink:
         self._closed = threading.Event()
 
     def connect(self) -> None:
-        roslibpy = _roslibpy()
+        roslibpy = roslibpy_module()
         from roslibpy.core import RosTimeoutError
 
         for name in ("twisted", "roslibpy"):
@@ -290,7 +290,7 @@ class RosbridgeMagneticSource(MagneticSource):
         return _probe_link(config, "magnetic")
 
     def connect(self) -> None:
-        roslibpy = _roslibpy()
+        roslibpy = roslibpy_module()
         self.link.connect()
         topic = roslibpy.Topic(self.link.ros, self.cfg.topic, self.cfg.message_type, queue_length=0)
         topic.subscribe(self._on_message)
@@ -485,7 +485,7 @@ class RosbridgeRobotSink(RobotSink):
         return _probe_link(config, "robot")
 
     def connect(self) -> None:
-        roslibpy = _roslibpy()
+        roslibpy = roslibpy_module()
         self.link.connect()
         if not self.dry_run:
             self.topic = roslibpy.Topic(
@@ -551,7 +551,7 @@ class RosbridgeRobotSink(RobotSink):
         fall due."""
         if len(targets) == 0:
             return None
-        roslibpy = _roslibpy()
+        roslibpy = roslibpy_module()
         if not self.link.is_connected:
             # Hold: the robot keeps the last target it got. Nothing is queued for later (a burst
             # of stale targets after a reconnect would jerk the joint); the guard bounds the

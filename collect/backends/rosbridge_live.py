@@ -23,7 +23,7 @@ from joint_calib.errors import DeviceError
 
 from ..devices import Clock, DeviceStatus
 from .configuration_rosbridge import MagneticRosbridgeConfig, RosbridgeConfig
-from .rosbridge import RosbridgeLink, RosbridgeMagneticSource, _roslibpy, ns_to_stamp
+from .rosbridge import RosbridgeLink, RosbridgeMagneticSource, ns_to_stamp, roslibpy_module
 
 DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "stale": 3}
 """``diagnostic_msgs/DiagnosticStatus`` levels: OK 0, WARN 1, ERROR 2, STALE 3."""
@@ -62,7 +62,7 @@ class SharedMagneticSubscription:
         return src
 
     def connect(self) -> None:
-        roslibpy = _roslibpy()
+        roslibpy = roslibpy_module()
         self.link.connect()
         self._topic = roslibpy.Topic(
             self.link.ros, self.cfg.topic, self.cfg.message_type, queue_length=0
