@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import sys
 from pathlib import Path
 
@@ -9,40 +10,9 @@ import click
 
 from joint_calib.options import output_option, rig_option
 
+from .render import messages_line, wrote_line
 
-@click.command("import")
-@click.argument("source", type=click.Path(path_type=Path))
-@output_option(
-    "The log to write (.mcap).",
-    required=True,
-)
-@rig_option(
-    "Rig file (TOML), or a shipped rig's name, of the joint the data comes from. Default: "
-    "the built-in rig, its sensor count and joint id adapted to the data.",
-)
-@click.option(
-    "--map",
-    "map_path",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Mapping file (TOML) saying what columns/topics mean. Default: detect them.",
-)
-@click.option(
-    "--joint-id",
-    type=click.IntRange(0, 255),
-    default=None,
-    help="Keep this joint's MagneticSensor messages (0 = shoulder_left … 4 = hand_right). "
-    "Default: the rig's joint.id with --rig, else the only id in the data.",
-)
-@click.option("--force", is_flag=True, help="Overwrite an existing log.")
-def import_command(
-    source: Path,
-    out: Path,
-    rig_path: Path | None,
-    map_path: Path | None,
-    joint_id: int | None,
-    force: bool,
-) -> None:
+IMPORT_HELP = inspect.cleandoc(
     """Import a ROS bag or a text/CSV log into a joint-calib log (MCAP).
 
     SOURCE is a ROS 1 .bag, a ROS 2 bag (its directory with metadata.yaml; sqlite3 or MCAP
@@ -113,8 +83,45 @@ def import_command(
       base = "tracker_base"
       moving = "tracker_arm"
     """
-    from .cli import check_log_name
+)
+"""``joint-calib import --help``: kept here so that the command itself stays a few lines."""
+
+
+@click.command("import", help=IMPORT_HELP)
+@click.argument("source", type=click.Path(path_type=Path))
+@output_option(
+    "The log to write (.mcap).",
+    required=True,
+)
+@rig_option(
+    "Rig file (TOML), or a shipped rig's name, of the joint the data comes from. Default: "
+    "the built-in rig, its sensor count and joint id adapted to the data.",
+)
+@click.option(
+    "--map",
+    "map_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Mapping file (TOML) saying what columns/topics mean. Default: detect them.",
+)
+@click.option(
+    "--joint-id",
+    type=click.IntRange(0, 255),
+    default=None,
+    help="Keep this joint's MagneticSensor messages (0 = shoulder_left … 4 = hand_right). "
+    "Default: the rig's joint.id with --rig, else the only id in the data.",
+)
+@click.option("--force", is_flag=True, help="Overwrite an existing log.")
+def import_command(
+    source: Path,
+    out: Path,
+    rig_path: Path | None,
+    map_path: Path | None,
+    joint_id: int | None,
+    force: bool,
+) -> None:
     from .importers import import_source
+    from .log_paths import check_log_name
 
     check_log_name(out)
 
@@ -132,11 +139,6 @@ def import_command(
         say=say,
         command_line=cmd,
     )
-    counts = ", ".join(f"{k} {v}" for k, v in sorted(result.message_counts.items()))
-    click.echo(
-        f"wrote {result.path} ({result.path.stat().st_size / 1e6:.2f} MB): {result.duration_s:.1f} "
-        f"s of {result.rig.joint.name} from {result.source.name} ({result.source_kind}, "
-        f"{result.header_style})",
-        err=True,
-    )
-    click.echo(f"messages: {counts}", err=True)
+    how = f"from {result.source.name} ({result.source_kind}, {result.header_style})"
+    click.echo(wrote_line(result.path, result.duration_s, result.rig.joint.name, how), err=True)
+    click.echo(messages_line(result.message_counts), err=True)

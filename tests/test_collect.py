@@ -235,7 +235,7 @@ class _Rec:
     ],
 )
 def test_the_status_line_fits_80_columns(elapsed, duration, hz, gaps, state) -> None:
-    from joint_calib.collect.cli import status_line
+    from joint_calib.collect.status_display import status_line
 
     line = status_line(_Rec(elapsed, duration, hz, gaps, state))
     assert len(line) <= 80, line

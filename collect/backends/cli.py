@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import click
 
 from joint_calib.errors import DeviceError
 from joint_calib.options import rig_option
-
-from ..devices import ProbeReport
 
 
 @click.command()
@@ -34,42 +31,20 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
       joint-calib devices --rig joint_calib/rigs/robot-shoulder-left.toml
       joint-calib devices --rig MY-ROBOT.toml --json     # your copy, serials filled in
     """
-    from joint_calib.rig import load_rig
+    from .probing import probe_devices
 
-    from . import backend
-    from .configs import backend_of, device_configs
-
-    probes: list[ProbeReport] = []
-    if rig_path is None:
-        # Without a rig, only what can be discovered safely: SteamVR's list of devices.
-        openvr = backend("trackers", "openvr")
-        assert openvr is not None
-        probes.append(openvr.device_class().probe(None))
-    else:
-        configs = device_configs(load_rig(rig_path), source=rig_path)
-        probes += [backend_of(c).device_class().probe(c) for c in configs.in_use()]
-
-    report: dict[str, Any] = {}
-    problems: list[str] = []
-    for p in probes:
-        for key, value in p.report.items():
-            if isinstance(value, dict) and isinstance(report.get(key), dict):
-                report[key] |= value
-            else:
-                report[key] = value
-        problems += p.problems
-
+    found = probe_devices(rig_path)
     if as_json:
-        click.echo(json.dumps(report, indent=2))
-    elif not report:
+        click.echo(json.dumps(found.report, indent=2))
+    elif not found.report:
         click.echo(
             f"{rig_path}: every source and sink of this rig is simulated or off; "
             "no hardware to check"
         )
     else:
-        for p in probes:
-            for line in p.lines:
-                click.echo(line)
+        for line in found.lines:
+            click.echo(line)
+    problems = found.problems
     if problems:
         raise DeviceError(
             problems[0] + (f" (+{len(problems) - 1} more, see above)" if len(problems) > 1 else "")
