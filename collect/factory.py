@@ -57,14 +57,14 @@ def make_devices(
 
     if configs.magnetic is not None:
         magnetic: MagneticSource = make_device(configs.magnetic, clock)  # type: ignore[assignment]
-    elif rig.magnetic.source == "sim":
+    elif sim is not None and rig.magnetic.source == "sim":
         magnetic = sim[0]
     else:
         raise _unavailable("magnetic.source", rig.magnetic.source, '"sim"')
 
     if configs.trackers is not None:
         trackers: TrackerSource = make_device(configs.trackers, clock)  # type: ignore[assignment]
-    elif rig.trackers.source == "sim":
+    elif sim is not None and rig.trackers.source == "sim":
         trackers = sim[1]
     else:
         raise _unavailable("trackers.source", rig.trackers.source, '"sim"')
@@ -74,7 +74,7 @@ def make_devices(
         robot: RobotSink = make_device(configs.robot, clock, dry_run=dry_run)  # type: ignore[assignment]
     elif dry_run or rig.robot.sink == "none":
         robot = NullRobotSink()
-    elif rig.robot.sink == "sim":
+    elif sim is not None and rig.robot.sink == "sim":
         robot = sim[2]
     else:
         raise _unavailable("robot.sink", rig.robot.sink, '"sim" or "none"')

@@ -249,10 +249,13 @@ class Recorder:
             self.start_ns = self.clock.now_ns()
             self.wall_start = time.monotonic()
             self._write_metadata(writer, devices)
-            if self._external_stop is not None:
-                threading.Thread(
-                    target=lambda: (self._external_stop.wait(), stop.event.set()), daemon=True
-                ).start()
+            if (external := self._external_stop) is not None:
+
+                def stop_when_asked() -> None:
+                    external.wait()
+                    stop.event.set()
+
+                threading.Thread(target=stop_when_asked, daemon=True).start()
             ctx = display(self) if display else contextlib.nullcontext()
             with ctx:
                 try:
@@ -265,8 +268,8 @@ class Recorder:
                     self.error = exc
                     raise
             end_ns = self.clock.now_ns()
-            if self._end_ns() is not None:  # the simulated clock may stand at a block's end
-                end_ns = min(end_ns, self._end_ns())
+            if (planned := self._end_ns()) is not None:  # the simulated clock may stand at a
+                end_ns = min(end_ns, planned)  # block's end
             writer.write_event(end_ns, f"session stopped ({stop.reason})")
         return RecordResult(
             path=self.path,
@@ -369,6 +372,7 @@ class Recorder:
         self, writer: LogWriter, devices: Devices, trajectory: Any, stop: StopOnSignal
     ) -> None:
         end_ns = self._end_ns()
+        assert end_ns is not None  # --speed max runs for a duration (checked in __init__)
         rate = self.rig.trajectory.target_rate_hz
         k = 0
         block_ns = int(self.block_s * 1e9)
@@ -390,10 +394,7 @@ class Recorder:
             # Devices read the windows ending at t_step (the simulated clock advances as they
             # "wait").
             if step > 1:
-                items = (
-                    devices.trackers.read(windows=windows),
-                    devices.magnetic.read(windows=windows),
-                )
+                items = tuple(_read_windows(d, windows) for d in sources)
             else:
                 items = (devices.trackers.read(), devices.magnetic.read())
             for item in items:
@@ -478,6 +479,11 @@ class Recorder:
             self._write(writer, _clip(q.get_nowait(), end_ns))
         if errors:
             raise errors[0]
+
+
+def _read_windows(device: Any, windows: int) -> Any:
+    """``device.read(windows=windows)`` of a source that takes it (:func:`_reads_windows`)."""
+    return device.read(windows=windows)
 
 
 def _reads_windows(device: Any) -> bool:

@@ -84,6 +84,7 @@ def segments_inside(
         convex = isinstance(limits, BoxLimits) or polygon_is_convex(np.asarray(limits.q0q1))
     if convex:
         return inside
+    assert isinstance(limits, PolygonLimits), "a box is convex"
     poly = np.asarray(limits.q0q1, dtype=float)
     a = np.asarray(start, dtype=float)[:2]
     b = ends[:, :2]

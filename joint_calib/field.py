@@ -57,6 +57,10 @@ def _euler_deg(values: list) -> np.ndarray:
     return Rotation.from_euler("xyz", np.asarray(values, dtype=float), degrees=True).as_matrix()
 
 
+_NOMINAL = np.empty((0, 3))
+"""Stands for a :class:`Geometry`'s gains or offsets left out: the nominal ones (ones, zeros)."""
+
+
 @dataclass(frozen=True)
 class Geometry:
     """The joint's magnets and sensors as arrays, SI units (what the physics estimator fits).
@@ -72,14 +76,14 @@ class Geometry:
     magnet_polarization_T: np.ndarray  # (M, 3) in the magnet's frame
     sensor_position_m: np.ndarray  # (S, 3) socket frame
     sensor_rotation: np.ndarray  # (S, 3, 3) socket frame <- sensor frame
-    sensor_gain: np.ndarray = field(default=None)  # type: ignore[assignment]  # (S, 3)
-    sensor_offset_mT: np.ndarray = field(default=None)  # type: ignore[assignment]  # (S, 3)
+    sensor_gain: np.ndarray = field(default_factory=lambda: _NOMINAL)  # (S, 3)
+    sensor_offset_mT: np.ndarray = field(default_factory=lambda: _NOMINAL)  # (S, 3)
 
     def __post_init__(self) -> None:
         s = len(self.sensor_position_m)
-        if self.sensor_gain is None:
+        if self.sensor_gain is _NOMINAL:
             object.__setattr__(self, "sensor_gain", np.ones((s, 3)))
-        if self.sensor_offset_mT is None:
+        if self.sensor_offset_mT is _NOMINAL:
             object.__setattr__(self, "sensor_offset_mT", np.zeros((s, 3)))
         for name in self.__dataclass_fields__:
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
@@ -198,6 +202,10 @@ def rotation_jacobian(geom: Geometry, joint_rotation: np.ndarray, terms: MagnetT
     ball, turns the other way).
     """
     rot = np.asarray(joint_rotation, dtype=float).reshape(-1, 3, 3)
+    if terms.grad is None:
+        raise ValueError(
+            "rotation_jacobian needs the field's gradient: magnet_terms(gradient=True)"
+        )
     rm = geom.magnet_rotation
     v = np.einsum("mij,nmsj->nmsi", rm, terms.b)
     g_ball = np.einsum("mij,nmsjk,mlk->nmsil", rm, terms.grad, rm)  # R_m G R_m^T

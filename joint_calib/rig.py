@@ -144,8 +144,10 @@ def _angles(v: Range) -> Range:
 
 class JointConfig(_Model):
     name: str = Field(min_length=1)
-    id: int = Field(0, ge=0, le=255, description="joint id in the robot's messages (0..4)")
-    euler: str = Field(ROBOT_EULER, description="scipy Euler sequence applied to (q0, q1, q2)")
+    id: int = Field(default=0, ge=0, le=255, description="joint id in the robot's messages (0..4)")
+    euler: str = Field(
+        default=ROBOT_EULER, description="scipy Euler sequence applied to (q0, q1, q2)"
+    )
 
     @field_validator("euler")
     @classmethod
@@ -253,17 +255,22 @@ Limits = Annotated[BoxLimits | PolygonLimits, Field(discriminator="kind")]
 
 class TrajectoryConfig(_Model):
     kind: Literal["random-walk", "coverage"] = "random-walk"
-    max_speed: JointSpeed = Field(0.6, description="bound on each joint's speed, rad/s")
+    max_speed: JointSpeed = Field(default=0.6, description="bound on each joint's speed, rad/s")
     dwell: Range = Field(
         default_factory=lambda: Range(min=0.0, max=0.5), description="pause at each target, s"
     )
     target_rate_hz: float = Field(
-        50.0, ge=MIN_RATE_HZ, le=MAX_TARGET_RATE_HZ, description="targets sent per second"
+        default=50.0, ge=MIN_RATE_HZ, le=MAX_TARGET_RATE_HZ, description="targets sent per second"
     )
     coverage_candidates: int = Field(
-        64, ge=1, le=MAX_COVERAGE_CANDIDATES, description="coverage: candidates drawn per target"
+        default=64,
+        ge=1,
+        le=MAX_COVERAGE_CANDIDATES,
+        description="coverage: candidates drawn per target",
     )
-    coverage_grid: int = Field(8, ge=2, le=64, description="coverage: visit-grid cells per angle")
+    coverage_grid: int = Field(
+        default=8, ge=2, le=64, description="coverage: visit-grid cells per angle"
+    )
 
     _dwell = field_validator("dwell")(_durations)
 
@@ -283,7 +290,7 @@ class MagneticConfig(_Model):
         "sim"  # "import": joint-calib import
     )
     rate_hz: float = Field(
-        65.0, ge=MIN_RATE_HZ, le=MAX_MAGNETIC_RATE_HZ, description="readings per second"
+        default=65.0, ge=MIN_RATE_HZ, le=MAX_MAGNETIC_RATE_HZ, description="readings per second"
     )
     # uint32 in the log's MagneticReading
     sensor_ids: list[Annotated[int, Field(ge=0, le=2**32 - 1)]] = Field(
@@ -293,22 +300,23 @@ class MagneticConfig(_Model):
         description="the sensors' ids, in the order of their columns",
     )
     negate_z: bool = Field(
-        True, description="negate z to make the sensor frame right-handed (robot firmware)"
+        default=True, description="negate z to make the sensor frame right-handed (robot firmware)"
     )
     sensor: Literal["TLE493D-W2B6", "TLV493D-A1B6"] = Field(
-        "TLE493D-W2B6", description="the Hall sensor part (its steps, range and error value)"
+        default="TLE493D-W2B6",
+        description="the Hall sensor part (its steps, range and error value)",
     )
     readout_mode: Literal["12bit", "8bit"] = Field(
-        "12bit", description="12bit: the full read; 8bit: the fast read of the top 8 bits"
+        default="12bit", description="12bit: the full read; 8bit: the fast read of the top 8 bits"
     )
     lsb_mT: float = Field(
-        DEFAULT_LSB_MT,
+        default=DEFAULT_LSB_MT,
         gt=0,
         le=MAX_LSB_MT,
         description="mT per step; default: the sensor's step in readout_mode",
     )
     range_mT: float = Field(
-        DEFAULT_RANGE_MT,
+        default=DEFAULT_RANGE_MT,
         gt=0,
         le=MAX_FIELD_MT,
         description="saturation, ±mT; default: the sensor's range",
@@ -378,16 +386,16 @@ class MagneticConfig(_Model):
 class TrackerConfig(_Model):
     source: Literal["sim", "openvr", "import"] = "sim"  # "import": joint-calib import
     rate_hz: float = Field(
-        90.0,
+        default=90.0,
         ge=MIN_RATE_HZ,
         le=MAX_TRACKER_RATE_HZ,
         description="polls of both trackers per second",
     )
     base_serial: str = Field(
-        "LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)"
+        default="LHR-SIM0BASE", min_length=1, description="tracker on the base link (torso)"
     )
     moving_serial: str = Field(
-        "LHR-SIM0MOVE", min_length=1, description="tracker on the moving link (arm)"
+        default="LHR-SIM0MOVE", min_length=1, description="tracker on the moving link (arm)"
     )
 
     @model_validator(mode="after")
@@ -403,7 +411,7 @@ class RobotConfig(_Model):
         default_factory=lambda: ["axis0", "axis1", "axis2"], min_length=3, max_length=3
     )
     max_speed: JointSpeed | None = Field(
-        None,
+        default=None,
         description=(
             "speed bound a hardware sink enforces, rad/s per joint; "
             "default 1.1 × trajectory.max_speed"
@@ -430,45 +438,53 @@ class MagnetConfig(_Model):
     orientation_deg: DegVec3 = Field(
         description="Euler angles 'xyz' (deg), as in the robot's config"
     )
-    dimension_m: SizeVec3 = Field((0.01, 0.01, 0.01), description="cuboid edges, m")
+    dimension_m: SizeVec3 = Field(default=(0.01, 0.01, 0.01), description="cuboid edges, m")
     polarization_T: tuple[Polarization, Polarization, Polarization] = Field(
-        (0.0, 0.0, 1.3), description="magnetic polarization in the magnet's frame, T"
+        default=(0.0, 0.0, 1.3), description="magnetic polarization in the magnet's frame, T"
     )
 
 
 class SensorConfig(_Model):
     position_m: TwinVec3 = Field(description="in the socket frame, m")
     orientation_deg: DegVec3 = Field(
-        (0.0, 0.0, 90.0), description="Euler angles 'xyz' (deg) of the sensor frame"
+        default=(0.0, 0.0, 90.0), description="Euler angles 'xyz' (deg) of the sensor frame"
     )
 
 
 class SimRobotConfig(_Model):
-    lag_s: Delay = Field(0.08, description="first-order response time constant of the joint")
-    rate_limit: JointSpeed = Field(1.2, description="max joint speed the robot reaches, rad/s")
-    error_amplitude_rad: float = Field(
-        0.03, ge=0, le=math.pi, description="slowly varying tracking error amplitude"
+    lag_s: Delay = Field(
+        default=0.08, description="first-order response time constant of the joint"
     )
-    error_period_s: Period = Field(7.0, description="typical period of that error")
-    delay_s: Delay = Field(0.02, description="dead time between command and motion")
+    rate_limit: JointSpeed = Field(
+        default=1.2, description="max joint speed the robot reaches, rad/s"
+    )
+    error_amplitude_rad: float = Field(
+        default=0.03, ge=0, le=math.pi, description="slowly varying tracking error amplitude"
+    )
+    error_period_s: Period = Field(default=7.0, description="typical period of that error")
+    delay_s: Delay = Field(default=0.02, description="dead time between command and motion")
 
 
 class SimFaultsConfig(_Model):
-    spike_rate_hz: EventRate = Field(0.0, description="single-sample spikes per second, per sensor")
-    spike_size_mT: float = Field(20.0, gt=0, le=MAX_FIELD_MT, description="size of a spike")
-    frozen_rate_hz: EventRate = Field(0.0, description="frozen-reading runs per second, per sensor")
+    spike_rate_hz: EventRate = Field(
+        default=0.0, description="single-sample spikes per second, per sensor"
+    )
+    spike_size_mT: float = Field(default=20.0, gt=0, le=MAX_FIELD_MT, description="size of a spike")
+    frozen_rate_hz: EventRate = Field(
+        default=0.0, description="frozen-reading runs per second, per sensor"
+    )
     frozen_duration_s: Range = Field(
         default_factory=lambda: Range(min=0.2, max=2.0), description="length of a frozen run, s"
     )
     error_value_rate_hz: EventRate = Field(
-        0.0, description="runs of the sensor's error value per second, per sensor"
+        default=0.0, description="runs of the sensor's error value per second, per sensor"
     )
     error_value_duration_s: Range = Field(
         default_factory=lambda: Range(min=0.0, max=0.0),
         description="length of each error-value run, s (0: one reading)",
     )
     drop_probability: Probability = Field(
-        0.0, description="probability that a whole reading is lost"
+        default=0.0, description="probability that a whole reading is lost"
     )
     dead_sensors: list[Annotated[int, Field(ge=0)]] = Field(
         default_factory=list,
@@ -499,9 +515,15 @@ class SimDeliveryConfig(_Model):
     """
 
     kind: Literal["direct", "bus-ros"] = "direct"
-    interval_mean_s: PositiveFloat = Field(0.030, le=10.0, description="mean publish interval")
-    interval_std_s: PositiveFloat = Field(0.017, le=10.0, description="std of publish intervals")
-    max_interval_s: PositiveFloat = Field(0.110, le=60.0, description="longest publish interval")
+    interval_mean_s: PositiveFloat = Field(
+        default=0.030, le=10.0, description="mean publish interval"
+    )
+    interval_std_s: PositiveFloat = Field(
+        default=0.017, le=10.0, description="std of publish intervals"
+    )
+    max_interval_s: PositiveFloat = Field(
+        default=0.110, le=60.0, description="longest publish interval"
+    )
     latency_s: Range = Field(
         default_factory=lambda: Range(min=0.002, max=0.010),
         description="bus + ROS latency of each message, s (uniform)",
@@ -522,38 +544,46 @@ class SimDeliveryConfig(_Model):
 
 
 class SimMagneticConfig(_Model):
-    noise_mT: float = Field(0.1, ge=0, le=MAX_FIELD_MT, description="white noise std per axis")
+    noise_mT: float = Field(
+        default=0.1, ge=0, le=MAX_FIELD_MT, description="white noise std per axis"
+    )
     temperature_C: float = Field(
-        25.0, ge=-273.15, le=MAX_TEMPERATURE_C, description="the sensors' temperature"
+        default=25.0, ge=-273.15, le=MAX_TEMPERATURE_C, description="the sensors' temperature"
     )
     temperature_drift_C: float = Field(
-        0.0, ge=0, le=MAX_TEMPERATURE_C, description="slow temperature wander amplitude"
+        default=0.0, ge=0, le=MAX_TEMPERATURE_C, description="slow temperature wander amplitude"
     )
     faults: SimFaultsConfig = Field(default_factory=SimFaultsConfig)
 
 
 class SimTrackerConfig(_Model):
     orientation_noise_deg: float = Field(
-        0.02, ge=0, le=90, description="orientation noise std of each pose, deg"
+        default=0.02, ge=0, le=90, description="orientation noise std of each pose, deg"
     )
     position_noise_m: float = Field(
-        0.0003, ge=0, le=MAX_TWIN_SIZE_M, description="position noise std of each pose, m"
+        default=0.0003, ge=0, le=MAX_TWIN_SIZE_M, description="position noise std of each pose, m"
     )
-    latency_s: LinkDelay = Field(0.022, description="pose age at receive time (literature: ~22 ms)")
-    torso_sway_deg: float = Field(1.0, ge=0, le=90, description="slow sway of the base tracker")
-    dropout_rate_hz: EventRate = Field(0.0, description="tracking losses per second, per tracker")
+    latency_s: LinkDelay = Field(
+        default=0.022, description="pose age at receive time (literature: ~22 ms)"
+    )
+    torso_sway_deg: float = Field(
+        default=1.0, ge=0, le=90, description="slow sway of the base tracker"
+    )
+    dropout_rate_hz: EventRate = Field(
+        default=0.0, description="tracking losses per second, per tracker"
+    )
     dropout_duration_s: Range = Field(
         default_factory=lambda: Range(min=0.1, max=0.6), description="length of a loss, s"
     )
     jump_deg: float = Field(
-        0.0, ge=0, le=180, description="orientation offset jump after a loss (decays)"
+        default=0.0, ge=0, le=180, description="orientation offset jump after a loss (decays)"
     )
     jump_decay_s: float = Field(
-        1.5, ge=1e-3, le=MAX_DURATION_S, description="time constant of that jump's decay"
+        default=1.5, ge=1e-3, le=MAX_DURATION_S, description="time constant of that jump's decay"
     )
-    torso_sway_period_s: Period = Field(6.0, description="typical period of the torso sway")
+    torso_sway_period_s: Period = Field(default=6.0, description="typical period of the torso sway")
     mount_random: bool = Field(
-        True, description="random mounting rotations per seed (never identity)"
+        default=True, description="random mounting rotations per seed (never identity)"
     )
 
     _dropout_duration = field_validator("dropout_duration_s")(_durations)
@@ -561,20 +591,22 @@ class SimTrackerConfig(_Model):
 
 class SimClockConfig(_Model):
     magnetic_offset_s: float = Field(
-        0.037,
+        default=0.037,
         ge=-MAX_CLOCK_OFFSET_S,
         le=MAX_CLOCK_OFFSET_S,
         description="magnetic clock minus host clock",
     )
     magnetic_jitter_s: LinkDelay = Field(
-        0.0005, description="receive-time jitter of magnetic readings"
+        default=0.0005, description="receive-time jitter of magnetic readings"
     )
     magnetic_transport_delay_s: LinkDelay = Field(
-        0.002, description="reading taken -> received by the host"
+        default=0.002, description="reading taken -> received by the host"
     )
-    tracker_jitter_s: LinkDelay = Field(0.0003, description="poll-time jitter of tracker samples")
+    tracker_jitter_s: LinkDelay = Field(
+        default=0.0003, description="poll-time jitter of tracker samples"
+    )
     random_offset: bool = Field(
-        True, description="draw the offset per seed around magnetic_offset_s"
+        default=True, description="draw the offset per seed around magnetic_offset_s"
     )
 
 
@@ -608,25 +640,31 @@ class HealthConfig(_Model):
     """
 
     step_mT: PositiveFloat | list[PositiveFloat] | None = Field(
-        None, description="quantisation step per sensor, mT (default: learned from the log)"
+        default=None, description="quantisation step per sensor, mT (default: learned from the log)"
     )
     noise_mT: PositiveFloat | list[PositiveFloat] | None = Field(
-        None, description="noise floor per sensor, mT (default: learned in still stretches)"
+        default=None, description="noise floor per sensor, mT (default: learned in still stretches)"
     )
     spike_sigmas: float = Field(
-        8.0, ge=3.0, le=100.0, description="a spike is this many local robust stds off its median"
+        default=8.0,
+        ge=3.0,
+        le=100.0,
+        description="a spike is this many local robust stds off its median",
     )
     spike_min_steps: float = Field(
-        3.0, ge=1.0, le=1000.0, description="…and never smaller than this many learned steps"
+        default=3.0,
+        ge=1.0,
+        le=1000.0,
+        description="…and never smaller than this many learned steps",
     )
     frozen_false_runs: float = Field(
-        0.01,
+        default=0.01,
         gt=0.0,
         le=1.0,
         description="expected false frozen runs per sensor and log, without frame counters",
     )
     missing_constant_fraction: float = Field(
-        0.99,
+        default=0.99,
         gt=0.5,
         le=1.0,
         description="a sensor whose reading is this constant over the log is missing",
@@ -651,7 +689,8 @@ class Rig(_Model):
     robot: RobotConfig = Field(default_factory=RobotConfig)
     health: HealthConfig = Field(default_factory=HealthConfig)
     sim: SimConfig | None = Field(
-        None, description='the digital twin (magnets, sensors, physics), for a "sim" source or sink'
+        default=None,
+        description='the digital twin (magnets, sensors, physics), for a "sim" source or sink',
     )
 
     @model_validator(mode="after")

@@ -113,7 +113,7 @@ def table_lines(
         sub = _model_of(info.annotation)
         if sub is Range:
             lines += _line(key, [value["min"], value["max"]], doc)
-        elif _is_list_of_models(info.annotation):
+        elif sub is not None and _is_list_of_models(info.annotation):
             for item in value:
                 later.append(table_lines(sub_name, sub, item, header=f"[[{sub_name}]]"))
         elif sub is not None and isinstance(value, dict):

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from joint_calib.rig import Limits
+from joint_calib.rig import Limits, Rig
 
 from .configs import BackendConfig, guard_max_speed, rig_field
 
@@ -83,6 +83,11 @@ class MagneticRosbridgeConfig(RosbridgeConfig):
         return self
 
 
+def _joint_names(rig: Rig) -> tuple[str, str, str]:
+    first, second, third = rig.robot.joint_names  # the rig holds exactly three
+    return (first, second, third)
+
+
 class RobotRosbridgeConfig(RosbridgeConfig):
     """``[robot.rosbridge]``: joint targets go out as ``sensor_msgs/JointState``, through the
     sink's :class:`~.safety.TargetGuard` (limits and speed bound from the rest of the rig)."""
@@ -92,7 +97,7 @@ class RobotRosbridgeConfig(RosbridgeConfig):
     summary = "joint targets out as sensor_msgs/JointState through rosbridge (host, port, topic)"
 
     # from [robot], [limits] and [trajectory]
-    joint_names: tuple[str, str, str] = rig_field(lambda rig: tuple(rig.robot.joint_names))
+    joint_names: tuple[str, str, str] = rig_field(_joint_names)
     limits: Limits = rig_field(lambda rig: rig.limits)
     max_speed: float = rig_field(guard_max_speed)
     target_rate_hz: float = rig_field(lambda rig: rig.trajectory.target_rate_hz)

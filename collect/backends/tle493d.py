@@ -561,7 +561,12 @@ class TLE493DMagneticSource(MagneticSource):
             [r.trigger_ns is not None and not r.status & SENSOR_MISSING for r in readings]
         )
         fresh = have & np.array([r.fresh for r in readings])
-        trig = [r.trigger_ns for r, ok in zip(readings, fresh, strict=True) if ok]
+        # fresh readings have a trigger time (``have``)
+        trig = [
+            r.trigger_ns
+            for r, ok in zip(readings, fresh, strict=True)
+            if ok and r.trigger_ns is not None
+        ]
         publish = int(np.median(trig)) if trig else log_t
         self._supervise(status[0], log_t)
         # After a NACK a sensor's next reading is the conversion its last good read started, a

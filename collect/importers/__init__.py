@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import platform
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -208,7 +209,7 @@ def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, l
 def _rate_hz(t_ns: np.ndarray) -> float | None:
     if len(t_ns) < 2:
         return None
-    dt = np.diff(np.asarray(t_ns, np.int64))
+    dt: np.ndarray = np.diff(np.asarray(t_ns, np.int64))
     dt = dt[dt > 0]
     return round(1e9 / float(np.median(dt)), 3) if len(dt) else None
 
@@ -218,7 +219,7 @@ def _rate_hz(t_ns: np.ndarray) -> float | None:
 _BLOCK = 20000  # rows per writer call (the writer flushes between calls)
 
 
-def _blocks(n: int):
+def _blocks(n: int) -> Iterator[slice]:
     for i in range(0, n, _BLOCK):
         yield slice(i, min(n, i + _BLOCK))
 

@@ -136,7 +136,7 @@ def joint_orientation_from_euler(
     """Ground truth given as Euler angles (rad) in ``source_seq``; stored in
     the rig's convention."""
     angles = np.asarray(angles, dtype=np.float64).reshape(-1, 3)
-    valid = np.isfinite(angles).all(axis=1)
+    valid = np.asarray(np.isfinite(angles).all(axis=1))
     safe = np.where(valid[:, None], angles, 0.0)
     quat = euler_to_quat(safe, source_seq)
     q = safe.copy() if source_seq == rig_seq else quat_to_euler(quat, rig_seq)

@@ -87,12 +87,14 @@ class _Model(BaseModel):
 
 
 class TextMap(_Model):
-    delimiter: str = Field("auto", description='"auto", "whitespace", or the separator character')
-    comment: str = Field("#", max_length=1)
+    delimiter: str = Field(
+        default="auto", description='"auto", "whitespace", or the separator character'
+    )
+    comment: str = Field(default="#", max_length=1)
     header: bool = True
-    skip_rows: int = Field(0, ge=0)
+    skip_rows: int = Field(default=0, ge=0)
     tracker_rows: bool | Literal["auto"] = Field(
-        "auto",
+        default="auto",
         description="rows that change only the ground truth are tracker updates, not readings",
     )
 
@@ -106,10 +108,14 @@ class TextMap(_Model):
 
 class TimeMap(_Model):
     column: str | None = None
-    unit: TimeUnit | None = Field(None, description="default: guessed from the name or the spacing")
+    unit: TimeUnit | None = Field(
+        default=None, description="default: guessed from the name or the spacing"
+    )
     rate_hz: Annotated[float, Field(gt=0)] | None = None
     wrap: int | Literal["auto", "none"] = "auto"
-    start: str | int | None = Field(None, description="ISO 8601 time or ns since the Unix epoch")
+    start: str | int | None = Field(
+        default=None, description="ISO 8601 time or ns since the Unix epoch"
+    )
 
     @field_validator("wrap")
     @classmethod
@@ -120,7 +126,7 @@ class TimeMap(_Model):
 
 
 class SensorMap(_Model):
-    id: int | None = Field(None, ge=0, le=255)
+    id: int | None = Field(default=None, ge=0, le=255)
     x: str
     y: str
     z: str
@@ -157,21 +163,21 @@ class TargetsMap(_Model):
 
 
 class BagMap(_Model):
-    joint_id: int | None = Field(None, ge=0, le=255)
+    joint_id: int | None = Field(default=None, ge=0, le=255)
     magnetic_topic: str | None = None
     target_topic: str | None = None
-    target_names: list[str] | None = Field(None, min_length=3, max_length=3)
+    target_names: list[str] | None = Field(default=None, min_length=3, max_length=3)
     ground_truth_topic: str | None = None
-    ground_truth_names: list[str] | None = Field(None, min_length=3, max_length=3)
+    ground_truth_names: list[str] | None = Field(default=None, min_length=3, max_length=3)
     ground_truth_unit: AngleUnit = "rad"
     ground_truth_convention: str | None = Field(
-        None, description="Euler sequence of a JointState ground truth; default: the rig's"
+        default=None, description="Euler sequence of a JointState ground truth; default: the rig's"
     )
     base: str | None = None
     moving: str | None = None
     header_stamps: bool = True
     max_pair_gap_s: Annotated[float, Field(gt=0)] = Field(
-        0.05, description="base and moving poses further apart than this are not paired"
+        default=0.05, description="base and moving poses further apart than this are not paired"
     )
 
     @field_validator("ground_truth_convention")
@@ -185,7 +191,7 @@ class Mapping(_Model):
 
     text: TextMap = Field(default_factory=TextMap)
     time: TimeMap = Field(default_factory=TimeMap)
-    sensors: list[SensorMap] | None = Field(None, min_length=1, max_length=256)
+    sensors: list[SensorMap] | None = Field(default=None, min_length=1, max_length=256)
     ground_truth: GroundTruthMap | None = None
     targets: TargetsMap | None = None
     bag: BagMap = Field(default_factory=BagMap)

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
 
 from joint_calib.errors import LogError, validation_line
 
-IMPORT_RECORD_VERSION = 2
+IMPORT_RECORD_VERSION: Literal[2] = 2
 """2: the record states its version; 1 (no ``version`` key): the same fields otherwise."""
 
 

@@ -345,7 +345,8 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
             '[[sensors]] x = "0" …)',
             path=path,
         )
-    keys, seen = [], {}
+    keys: list[str] = []
+    seen: dict[str, int] = {}
     for n in names:
         k = seen.get(n, 0)
         keys.append(n if k == 0 else f"{n}#{k}")

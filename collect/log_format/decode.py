@@ -394,7 +394,9 @@ class ChannelDecoder:
         except ShapeError as exc:
             raise ShapeError(int(rows[exc.row]), str(exc)) from None
 
-    def _first(self, buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, keep: np.ndarray):
+    def _first(
+        self, buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, keep: np.ndarray
+    ) -> None:
         first = None
         for i in range(starts.size):
             first = self._parse(buf[starts[i] : ends[i]].tobytes())

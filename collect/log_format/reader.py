@@ -410,9 +410,9 @@ class _Reader:
             if chunk is None or not chunk.indexes:
                 walked[k] = self._walk(buf, base, n, chunk)
                 continue
-            for cid, entries in chunk.indexes.items():
+            for channel_id, entries in chunk.indexes.items():
                 offs.append(entries[:, 1].astype(np.int64) + base)
-                cids.append(np.full(len(entries), cid, dtype=np.int64))
+                cids.append(np.full(len(entries), channel_id, dtype=np.int64))
                 which.append(np.full(len(entries), k, dtype=np.int64))
         if offs:
             at = np.concatenate(offs)
@@ -467,7 +467,7 @@ class _Reader:
     def _definitions(self, buf: np.ndarray, a: int, b: int) -> bool:
         """Read the Schema/Channel records filling ``buf[a:b]`` exactly; False if it holds
         anything else (a message the index does not list, overlapping records)."""
-        raw = memoryview(buf)
+        raw = buf.data
         p = a
         while p < b:
             if p + RECORD_HEADER > b:
@@ -483,7 +483,7 @@ class _Reader:
 
     def _walk(self, buf: np.ndarray, base: int, n: int, chunk: ChunkRecord | None) -> np.ndarray:
         """Every record of a chunk, one by one (a chunk without a usable message index)."""
-        raw = memoryview(buf)[base : base + n]
+        raw = buf.data[base : base + n]
         out: list[int] = []
         p = 0
         while p < n:

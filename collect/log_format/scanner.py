@@ -28,7 +28,7 @@ import bisect
 import io
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import BinaryIO
 
@@ -612,7 +612,7 @@ def _chunk(p: int, body: bytes) -> ChunkRecord:
     return ChunkRecord(p, RECORD_HEADER + len(body), start, end, size, crc, comp, data)
 
 
-_PARSERS = {
+_PARSERS: dict[int, Callable[[bytes], object]] = {
     Opcode.HEADER: _header,
     Opcode.SCHEMA: parse_schema,
     Opcode.CHANNEL: parse_channel,

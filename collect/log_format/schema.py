@@ -33,7 +33,7 @@ from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log as FoxgloveLog
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from google.protobuf.message import DecodeError
+from google.protobuf.message import DecodeError, Message
 
 FORMAT_NAME = "joint-calib-log"
 FORMAT_VERSION = "1"
@@ -173,7 +173,11 @@ _MESSAGES: dict[str, list[tuple[str, str, bool]]] = {
 }
 
 
-def _build_messages() -> dict[str, type]:
+MessageClass = type[Message]
+"""A protobuf message class (its ``DESCRIPTOR`` describes the schema)."""
+
+
+def _build_messages() -> dict[str, MessageClass]:
     fdp = descriptor_pb2.FileDescriptorProto(
         name="jointcalib/log.proto", package="jointcalib", syntax="proto3"
     )
@@ -206,7 +210,7 @@ ESTIMATE_STATUSES = ("ok", "degraded", "stale", "flagged")
 reading for longer than the watchdog time; flagged: every sensor flagged for that long. The last
 two are invalid: no angles."""
 
-TOPIC_SCHEMAS: dict[str, type] = {
+TOPIC_SCHEMAS: dict[str, MessageClass] = {
     TOPIC_MAGNETIC: MagneticReading,
     TOPIC_TARGET: JointStates,
     TOPIC_TRACKER_BASE: PoseInFrame,
@@ -218,7 +222,7 @@ TOPIC_SCHEMAS: dict[str, type] = {
     TOPIC_SIM_TRUTH: SimTruth,
     TOPIC_SIM_TRACKER_TRUTH: SimTrackerTruth,
 }
-CLASS_BY_SCHEMA: dict[str, type] = {
+CLASS_BY_SCHEMA: dict[str, MessageClass] = {
     cls.DESCRIPTOR.full_name: cls for cls in (*TOPIC_SCHEMAS.values(), JointEstimate)
 }
 
@@ -228,7 +232,7 @@ def estimate_topic(joint: str) -> str:
     return TOPIC_ESTIMATE_PREFIX + joint
 
 
-def topic_schema(topic: str) -> type | None:
+def topic_schema(topic: str) -> MessageClass | None:
     """The message class joint-calib writes on ``topic`` (None for a topic not of ours)."""
     if topic.startswith(TOPIC_ESTIMATE_PREFIX):
         return JointEstimate

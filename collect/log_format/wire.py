@@ -499,7 +499,8 @@ def decode(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, layout: Layout
     for name, chunks in parts.items():
         owner = np.concatenate([c[0] for c in chunks])
         order = np.argsort(owner, kind="stable")  # each message's entries in their file order
-        d.entries[name] = tuple(np.concatenate([c[k] for c in chunks])[order] for k in range(3))
+        merged = [np.concatenate([c[k] for c in chunks])[order] for k in range(3)]
+        d.entries[name] = (merged[0], merged[1], merged[2])
     for spec in layout.by_name.values():
         if spec.kind == "string":
             _check_ascii(d, spec)
@@ -680,7 +681,8 @@ def _from_template(mat: np.ndarray, slots: list[_Slot], layout: Layout) -> Decod
     for name, parts in entries.items():
         owner = np.concatenate([p[0] for p in parts])
         order = np.argsort(owner, kind="stable")
-        d.entries[name] = tuple(np.concatenate([p[k] for p in parts])[order] for k in range(3))
+        merged = [np.concatenate([p[k] for p in parts])[order] for k in range(3)]
+        d.entries[name] = (merged[0], merged[1], merged[2])
     for spec in layout.by_name.values():
         if spec.kind != "message" or spec.message is None or spec.name in d.subs:
             continue
@@ -712,10 +714,11 @@ def _interleave(parts: list[Decoded], flat: np.ndarray, layout: Layout) -> Decod
         ).reshape(-1)
     for name in {name for p in parts for name in p.ranges}:
         zero = (np.zeros(n, _I64), np.zeros(n, _I64))
-        d.ranges[name] = tuple(
+        start, end = (
             np.stack([p.ranges.get(name, zero)[j] for p in parts], axis=1).reshape(-1)
             for j in range(2)
         )
+        d.ranges[name] = (start, end)
     return d
 
 

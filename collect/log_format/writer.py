@@ -87,13 +87,13 @@ class LogWriter:
         overwrite: bool = False,
     ):
         self.path = Path(path)
-        mode = "wb" if overwrite else "xb"
         if self.path.is_dir():
             raise LogError(
                 "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path
             )
         try:
-            self._file: BinaryIO = open(self.path, mode)  # noqa: SIM115 - closed in close()
+            # closed in close()
+            self._file: BinaryIO = open(self.path, "wb") if overwrite else open(self.path, "xb")  # noqa: SIM115
         except FileExistsError:
             raise LogError(
                 "log already exists; choose another -o path or pass --force", path=self.path
@@ -243,7 +243,7 @@ class LogWriter:
         msg = FoxgloveLog(level=level_no, message=message, name=name)
         msg.timestamp.seconds = int(t_ns // 1_000_000_000)
         msg.timestamp.nanos = int(t_ns % 1_000_000_000)
-        self._queue("events", _Event(int(t_ns), msg.SerializeToString()), (TOPIC_EVENTS,))
+        self._queue("events", _Event.one(int(t_ns), msg.SerializeToString()), (TOPIC_EVENTS,))
 
     def _drain(self) -> None:
         """Encode every queued batch (kind by kind, channels registered in the order the kinds
@@ -268,6 +268,7 @@ class LogWriter:
         self._encoded = []
 
     def _encode_magnetic(self, b: MagneticBatch) -> None:
+        assert b.temperature_c is not None and b.frame_counter is not None  # write_magnetic
         rows = payloads.magnetic(
             self.joint_id, self.sensor_ids, b.field_mT, b.status, b.temperature_c, b.frame_counter
         )
@@ -392,13 +393,12 @@ class _Serialised:
 class _Event:
     """Events, already serialised (they are few and carry free text)."""
 
-    log_time_ns: np.ndarray | int
-    payloads: list[bytes] | bytes
+    log_time_ns: np.ndarray
+    payloads: list[bytes]
 
-    def __post_init__(self) -> None:
-        if isinstance(self.payloads, bytes):
-            self.log_time_ns = np.array([self.log_time_ns], dtype=np.int64)
-            self.payloads = [self.payloads]
+    @classmethod
+    def one(cls, log_time_ns: int, payload: bytes) -> _Event:
+        return cls(np.array([log_time_ns], dtype=np.int64), [payload])
 
     def __len__(self) -> int:
         return len(self.payloads)

@@ -657,8 +657,9 @@ class SimTrackerSource(TrackerSource):
             result[:, j] = loss["result"]
             injected[loss["lost"], j] |= TRACKER_INJECT_DROPOUT
             injected[loss["jumping"], j] |= TRACKER_INJECT_JUMP
-        if self._last_pos is None:
+        if self._last_pos is None or self._last_quat is None:
             self._last_pos, self._last_quat = pos[0].copy(), quat[0].copy()
+        last_pos, last_quat = self._last_pos, self._last_quat
         # during a loss OpenVR keeps reporting the last pose it had (bPoseIsValid = false)
         for j in range(2):
             idx = np.where(valid[:, j], np.arange(n), -1)
@@ -668,8 +669,8 @@ class SimTrackerSource(TrackerSource):
             from_here = lost & (last >= 0)
             pos[from_here, j] = pos[last[from_here], j]
             quat[from_here, j] = quat[last[from_here], j]
-            pos[from_prev, j] = self._last_pos[j]
-            quat[from_prev, j] = self._last_quat[j]
+            pos[from_prev, j] = last_pos[j]
+            quat[from_prev, j] = last_quat[j]
             self._note_events(poll, valid[:, j], result[:, j], j)
         self._last_pos, self._last_quat = pos[-1].copy(), quat[-1].copy()
         self._last_valid = valid[-1].copy()

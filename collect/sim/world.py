@@ -111,7 +111,9 @@ class RobotResponse:
             self.x_init = u[0].copy()
         tau, r = self.tau, self.rate
         lim = r * tau
-        starts, xs, us = [], [], []
+        starts: list[int] = []
+        xs: list[list[float]] = []
+        us: list[list[float]] = []
         if self._start.n:
             t_prev = int(self._start.data[-1])
             x_prev = self._x.data[-1].tolist()
@@ -396,14 +398,14 @@ class SimWorld:
     # -- truth
     def joint_angles(self, t_ns: np.ndarray) -> np.ndarray:
         """True joint angles ``(N, 3)`` rad at host times ``t_ns`` (waits for the commands)."""
-        self.ensure_started()
+        start_ns = self.ensure_started()
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         if len(t) == 0:
             return np.zeros((0, 3))
         with self._cv:
             self._ensure_commands(int(t.max()))
             x = self.robot.state(t)
-        return x + self.tracking_error((t - self.start_ns) * 1e-9)
+        return x + self.tracking_error((t - start_ns) * 1e-9)
 
     def field_mT(self, joint: Rotation) -> np.ndarray:
         """Noise-free field ``(N, S, 3)`` mT at the sensors for joint rotations (length ``N``)."""
@@ -426,7 +428,7 @@ class SimWorld:
         """
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         q = self.joint_angles(t)
-        t_rel = (t - self.start_ns) * 1e-9
+        t_rel = (t - self.ensure_started()) * 1e-9
         rq = euler_to_rotation(q, self.euler)
         # compositions on quaternions (bit for bit Rotation's *, without its cost per call)
         base_q = compose_quat(
