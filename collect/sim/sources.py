@@ -52,6 +52,7 @@ from ..log_format import (
     TargetBatch,
     TrackerBatch,
 )
+from .batches import concat_batches
 from .delivery import BusRosDelivery
 from .noise import IndexedDraws, PoissonEvents, SmoothSignal, rng_for
 from .world import SimWorld
@@ -90,8 +91,6 @@ def _lone_sample(windows: list[slice]) -> bool:
 
 def _each_window(compute: Any, windows: list[slice], *arrays: np.ndarray) -> Any:
     """``compute(*rows, windows=[all rows])`` for each window's rows, concatenated along time."""
-    from . import concat_batches
-
     return concat_batches(
         [compute(*(a[w] for a in arrays), windows=[slice(0, w.stop - w.start)]) for w in windows]
     )
@@ -280,7 +279,7 @@ class SimMagneticSource(MagneticSource):
         t = self.sample_time_ns(idx)
         q = self.world.joint_angles(t)
         rot = euler_to_rotation(q, self.world.euler)  # once for the field and the truth
-        b_true = self.world.field.field_rot_mT(rot)
+        b_true = self.world.field_mT(rot)
         noisy = b_true + self.noise_mT * d["noise"]
         spike = d["spike_u"] < self.p_spike
         if spike.any():
@@ -658,8 +657,9 @@ class SimTrackerSource(TrackerSource):
             result[:, j] = loss["result"]
             injected[loss["lost"], j] |= TRACKER_INJECT_DROPOUT
             injected[loss["jumping"], j] |= TRACKER_INJECT_JUMP
-        if self._last_pos is None:
+        if self._last_pos is None or self._last_quat is None:
             self._last_pos, self._last_quat = pos[0].copy(), quat[0].copy()
+        last_pos, last_quat = self._last_pos, self._last_quat
         # during a loss OpenVR keeps reporting the last pose it had (bPoseIsValid = false)
         for j in range(2):
             idx = np.where(valid[:, j], np.arange(n), -1)
@@ -669,8 +669,8 @@ class SimTrackerSource(TrackerSource):
             from_here = lost & (last >= 0)
             pos[from_here, j] = pos[last[from_here], j]
             quat[from_here, j] = quat[last[from_here], j]
-            pos[from_prev, j] = self._last_pos[j]
-            quat[from_prev, j] = self._last_quat[j]
+            pos[from_prev, j] = last_pos[j]
+            quat[from_prev, j] = last_quat[j]
             self._note_events(poll, valid[:, j], result[:, j], j)
         self._last_pos, self._last_quat = pos[-1].copy(), quat[-1].copy()
         self._last_valid = valid[-1].copy()

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from joint_calib.field import MagnetField
+from joint_calib.field import Geometry, field_mT
 from joint_calib.rig import Rig
 from joint_calib.rotations import (
     canonical_quat,
@@ -111,7 +111,9 @@ class RobotResponse:
             self.x_init = u[0].copy()
         tau, r = self.tau, self.rate
         lim = r * tau
-        starts, xs, us = [], [], []
+        starts: list[int] = []
+        xs: list[list[float]] = []
+        us: list[list[float]] = []
         if self._start.n:
             t_prev = int(self._start.data[-1])
             x_prev = self._x.data[-1].tolist()
@@ -221,7 +223,7 @@ class SimWorld:
         self.start_ns: int | None = int(start_ns) if start_ns is not None else None
         self.command_wait_s = float(command_wait_s)
         self.euler = rig.joint.euler
-        self.field = MagnetField(rig)
+        self.geometry = Geometry.from_rig(rig)  # the magnets and sensors, for the field
         self._cv = threading.Condition()
         self._events: list[tuple[int, str, str]] = []
 
@@ -396,14 +398,24 @@ class SimWorld:
     # -- truth
     def joint_angles(self, t_ns: np.ndarray) -> np.ndarray:
         """True joint angles ``(N, 3)`` rad at host times ``t_ns`` (waits for the commands)."""
-        self.ensure_started()
+        start_ns = self.ensure_started()
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         if len(t) == 0:
             return np.zeros((0, 3))
         with self._cv:
             self._ensure_commands(int(t.max()))
             x = self.robot.state(t)
-        return x + self.tracking_error((t - self.start_ns) * 1e-9)
+        return x + self.tracking_error((t - start_ns) * 1e-9)
+
+    def field_mT(self, joint: Rotation) -> np.ndarray:
+        """Noise-free field ``(N, S, 3)`` mT at the sensors for joint rotations (length ``N``)."""
+        return field_mT(self.geometry, joint.as_matrix())
+
+    def field_at_angles_mT(self, q: np.ndarray) -> np.ndarray:
+        """Noise-free field ``(N, S, 3)`` mT for joint angles ``q`` ``(N, 3)`` rad."""
+        return self.field_mT(
+            euler_to_rotation(np.asarray(q, dtype=float).reshape(-1, 3), self.euler)
+        )
 
     def joint_quat(self, q: np.ndarray) -> np.ndarray:
         return euler_to_quat(q, self.euler)
@@ -416,7 +428,7 @@ class SimWorld:
         """
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
         q = self.joint_angles(t)
-        t_rel = (t - self.start_ns) * 1e-9
+        t_rel = (t - self.ensure_started()) * 1e-9
         rq = euler_to_rotation(q, self.euler)
         # compositions on quaternions (bit for bit Rotation's *, without its cost per call)
         base_q = compose_quat(
