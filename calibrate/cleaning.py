@@ -68,6 +68,7 @@ from .health import (
     MagneticFlags,
     spike_flags,
 )
+from .settings import HealthSettings, SensorFacts
 
 NO_RUN = np.iinfo(np.int64).max
 """A frozen-run threshold that never fires (the sensor has counters, or repeats are not judged)."""
@@ -79,64 +80,6 @@ MIN_CHANGES = 20
 """Fewer changes than this on an axis (a dead or constant one) leave its step unknown."""
 SPIKE_SCALE_S = 1.0
 """The local robust scale of the spike test is taken over about this long."""
-
-
-@dataclass(frozen=True)
-class HealthSettings:
-    """Overrides and thresholds of the cleaning (the rig's ``[health]`` table)."""
-
-    step_mT: float | tuple[float, ...] | None = None
-    noise_mT: float | tuple[float, ...] | None = None
-    spike_sigmas: float = 8.0
-    spike_min_steps: float = 3.0
-    frozen_false_runs: float = 0.01
-    missing_constant_fraction: float = 0.99
-    source: str = "defaults"
-
-    @classmethod
-    def of_rig(cls, rig: Any, source: str = "the rig's [health]") -> HealthSettings:
-        h = getattr(rig, "health", None)
-        if h is None:
-            return cls()
-
-        def tup(v: Any) -> Any:
-            return tuple(float(x) for x in v) if isinstance(v, list | tuple) else v
-
-        return cls(
-            step_mT=tup(h.step_mT),
-            noise_mT=tup(h.noise_mT),
-            spike_sigmas=float(h.spike_sigmas),
-            spike_min_steps=float(h.spike_min_steps),
-            frozen_false_runs=float(h.frozen_false_runs),
-            missing_constant_fraction=float(h.missing_constant_fraction),
-            source=source,
-        )
-
-    @classmethod
-    def of_log(cls, log: Log) -> HealthSettings:
-        try:
-            rig = log.rig
-        except Exception:  # noqa: BLE001 - a foreign log may have no (valid) rig: the defaults
-            return cls()
-        return cls.of_rig(rig, "the log's rig [health]")
-
-    def per_sensor(self, key: str, sensor_count: int) -> np.ndarray | None:
-        v = getattr(self, key)
-        if v is None:
-            return None
-        a = np.asarray(v, np.float64).reshape(-1)
-        return np.broadcast_to(a if len(a) > 1 else a[:1], (sensor_count,)).astype(np.float64)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "source": self.source,
-            "step_mT": self.step_mT,
-            "noise_mT": self.noise_mT,
-            "spike_sigmas": self.spike_sigmas,
-            "spike_min_steps": self.spike_min_steps,
-            "frozen_false_runs": self.frozen_false_runs,
-            "missing_constant_fraction": self.missing_constant_fraction,
-        }
 
 
 @dataclass
@@ -785,3 +728,39 @@ def _smoothed_rate(t: np.ndarray, step: np.ndarray, t_query: np.ndarray) -> np.n
     lo = np.interp((t_query - half).astype(np.float64), tf, cum)
     hi = np.interp((t_query + half).astype(np.float64), tf, cum)
     return (hi - lo) / SPEED_SMOOTH_S
+
+
+def magnetic_flags(
+    field_mT: np.ndarray,
+    status: np.ndarray | None = None,
+    frame_counter: np.ndarray | None = None,
+    *,
+    range_mT: float = sensors.DEFAULT_RANGE_MT,
+    lsb_mT: float = sensors.DEFAULT_LSB_MT,
+    mode: sensors.ReadoutMode = "12bit",
+    t_ns: np.ndarray | None = None,
+    speed: np.ndarray | None = None,
+    rate_hz: float | None = None,
+) -> MagneticFlags:
+    """Flag every sensor's every reading (``(N, S, 3)``, in time order) by the cleaning's rules
+    (:func:`joint_calib.calibrate.cleaning.clean_readings`, which also says what it learned).
+
+    Without ``t_ns`` the readings are taken as evenly spaced at ``rate_hz`` (default 65 Hz);
+    without ``speed`` the motion is judged from the field itself.
+    """
+    field_mT = np.asarray(field_mT)
+    n, s, _ = field_mT.shape
+    status = np.zeros((n, s), np.uint32) if status is None else np.asarray(status, np.uint32)
+    if t_ns is None:
+        t_ns = (np.arange(n) * (1e9 / (rate_hz or 65.0))).astype(np.int64)
+    fc = frame_counter if frame_counter is not None and np.any(frame_counter) else None
+    facts = SensorFacts(lsb_mT=lsb_mT, range_mT=range_mT, mode=mode, rate_hz=rate_hz)
+    return clean_readings(
+        np.asarray(t_ns, np.int64),
+        field_mT,
+        status,
+        fc,
+        speed=speed,
+        facts=facts,
+        settings=HealthSettings(),
+    ).flags

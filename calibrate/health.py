@@ -307,45 +307,6 @@ def _spike_test(
     return out_and_back | (field_out & (absr > 3 * thresh))
 
 
-def magnetic_flags(
-    field_mT: np.ndarray,
-    status: np.ndarray | None = None,
-    frame_counter: np.ndarray | None = None,
-    *,
-    range_mT: float = sensors.DEFAULT_RANGE_MT,
-    lsb_mT: float = sensors.DEFAULT_LSB_MT,
-    mode: sensors.ReadoutMode = "12bit",
-    t_ns: np.ndarray | None = None,
-    speed: np.ndarray | None = None,
-    rate_hz: float | None = None,
-) -> MagneticFlags:
-    """Flag every sensor's every reading (``(N, S, 3)``, in time order) by the cleaning's rules
-    (:func:`joint_calib.calibrate.cleaning.clean_readings`, which also says what it learned).
-
-    Without ``t_ns`` the readings are taken as evenly spaced at ``rate_hz`` (default 65 Hz);
-    without ``speed`` the motion is judged from the field itself.
-    """
-    from .cleaning import HealthSettings, clean_readings
-    from .readings import SensorFacts
-
-    field_mT = np.asarray(field_mT)
-    n, s, _ = field_mT.shape
-    status = np.zeros((n, s), np.uint32) if status is None else np.asarray(status, np.uint32)
-    if t_ns is None:
-        t_ns = (np.arange(n) * (1e9 / (rate_hz or 65.0))).astype(np.int64)
-    fc = frame_counter if frame_counter is not None and np.any(frame_counter) else None
-    facts = SensorFacts(lsb_mT=lsb_mT, range_mT=range_mT, mode=mode, rate_hz=rate_hz)
-    return clean_readings(
-        np.asarray(t_ns, np.int64),
-        field_mT,
-        status,
-        fc,
-        speed=speed,
-        facts=facts,
-        settings=HealthSettings(),
-    ).flags
-
-
 # ---- trackers ----------------------------------------------------------------------------------
 
 

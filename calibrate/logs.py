@@ -28,7 +28,6 @@ from joint_calib.collect.log_format import (
 from joint_calib.errors import LogError
 from joint_calib.provenance import sha256_file
 
-from .cleaning import HealthSettings
 from .health import MagneticFlags, TrackerHealth, stream_health, tracker_health
 from .readings import (
     DEFAULT_EPISODE_GAP_S,
@@ -36,7 +35,9 @@ from .readings import (
     SensorFacts,
     dedupe_order,
     readings_from_log,
+    recovery_warning,
 )
+from .settings import HealthSettings
 
 NEEDED_TOPICS = (
     TOPIC_MAGNETIC,
@@ -124,16 +125,6 @@ def _rate(log: Log, which: str) -> float | None:
     except Exception:  # noqa: BLE001 - a foreign log may have no rig: fall back to the median period
         return None
     return rig.magnetic.rate_hz if which == "magnetic" else rig.trackers.rate_hz
-
-
-def recovery_warning(log: Log) -> str | None:
-    """One line saying what of a truncated or damaged log was read (``None`` if intact)."""
-    rec = log.recovery
-    if rec.intact:
-        return None
-    mag = log.streams.get(TOPIC_MAGNETIC)
-    n = len(mag) if mag is not None else 0
-    return f"{log.path}: {rec.describe()}; {log.duration_s:.1f} s, {n} magnetic readings"
 
 
 def load_log_data(

@@ -43,7 +43,6 @@ from joint_calib.errors import LogError
 
 from .cleaning import (
     Cleaning,
-    HealthSettings,
     SensorFigures,
     clean_readings,
     error_value_candidates,
@@ -59,6 +58,7 @@ from .health import (
     KNOWN_STATUS,
     MagneticFlags,
 )
+from .settings import HealthSettings, SensorFacts
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -75,37 +75,6 @@ READINGS_TOPICS = (
 )
 """What :func:`read_readings` decodes: the readings, the targets, and what shows the joint's motion
 (cleaning judges repeated readings by how fast the joint moved)."""
-
-
-@dataclass
-class SensorFacts:
-    """What the log says about its sensors (from its rig), or the TLE493D-W2B6 defaults."""
-
-    lsb_mT: float = sensors.DEFAULT_LSB_MT
-    range_mT: float = sensors.DEFAULT_RANGE_MT
-    mode: sensors.ReadoutMode = "12bit"
-    rate_hz: float | None = None
-    source: str = "defaults (TLE493D-W2B6, 12-bit): the log carries no rig"
-
-    @classmethod
-    def of_log(cls, log: Log) -> SensorFacts:
-        try:
-            rig = log.rig
-        except Exception:  # noqa: BLE001 - a foreign log may have no (valid) rig
-            return cls()
-        return cls.of_rig(rig)
-
-    @classmethod
-    def of_rig(cls, rig: Any) -> SensorFacts:
-        m = rig.magnetic
-        mode = getattr(m, "readout_mode", None) or getattr(m, "mode", None) or "12bit"
-        return cls(
-            lsb_mT=float(m.lsb_mT),
-            range_mT=float(m.range_mT),
-            mode="8bit" if str(mode).startswith("8") else "12bit",
-            rate_hz=float(m.rate_hz),
-            source="the log's rig",
-        )
 
 
 @dataclass
@@ -283,6 +252,16 @@ def _rig_or_none(log: Log) -> Any:
         return None
 
 
+def recovery_warning(log: Log) -> str | None:
+    """One line saying what of a truncated or damaged log was read (``None`` if intact)."""
+    rec = log.recovery
+    if rec.intact:
+        return None
+    mag = log.streams.get(TOPIC_MAGNETIC)
+    n = len(mag) if mag is not None else 0
+    return f"{log.path}: {rec.describe()}; {log.duration_s:.1f} s, {n} magnetic readings"
+
+
 def read_readings(
     path: str | Path,
     *,
@@ -292,8 +271,6 @@ def read_readings(
 ) -> Readings:
     """Read a log's readings (``predict`` on a log, ``viz``); ``warn`` hears about a truncated
     log and about readings delivered twice."""
-    from .logs import recovery_warning
-
     log = read_log(path, topics=READINGS_TOPICS, require=[TOPIC_MAGNETIC])
     readings = readings_from_log(log, episode_gap_s=episode_gap_s, health=health)
     if warn is not None:

@@ -14,6 +14,7 @@ from joint_calib.calibrate.align import (
     split_contiguous,
 )
 from joint_calib.calibrate.calibration import CalibrationError, combine, read_calibration
+from joint_calib.calibrate.cleaning import magnetic_flags
 from joint_calib.calibrate.clock import _jackknifed_root, correlate_offset, estimate_clock_offset
 from joint_calib.calibrate.health import (
     ERROR_VALUE_MT,
@@ -24,7 +25,6 @@ from joint_calib.calibrate.health import (
     FLAG_SPIKE,
     TRACKER_JUMP,
     TRACKER_SETTLING,
-    magnetic_flags,
     stream_health,
     tracker_health,
 )
