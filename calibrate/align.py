@@ -31,21 +31,28 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pydantic import JsonValue
 
 from joint_calib.errors import DatasetError, LogError, UserError
 from joint_calib.rotations import canonical_quat
 
 from .calibration import (
     GT_MAX_GAP_PERIODS,
+    Calibration,
+    CalibrationEntry,
+    GivenCalibration,
+    JointRef,
     build_calibration,
     calibrate_log,
     default_mounting,
     entry_for,
 )
+from .calibration_model import plain
 from .check import joint_orientation
-from .cleaning import HealthSettings
+from .dataset_info import Column, DatasetInfo, GroundTruthInfo, SourceLog, SplitInfo
 from .logs import TRACKER_SETTLE_S, LogData, load_log_data
 from .readings import DEFAULT_EPISODE_GAP_S, episodes, held_targets
+from .settings import HealthSettings
 from .splits import (
     DEFAULT_BLOCK_S,
     DEFAULT_FRACTIONS,
@@ -73,34 +80,33 @@ Report = Callable[[str], None]
 class AlignedLog:
     path: Path
     frames: pd.DataFrame  # episode_index local to the log; no split yet
-    entry: dict[str, Any]  # calibration entry
+    entry: CalibrationEntry
     rig: dict[str, Any] | None
-    joint: dict[str, Any]
+    joint: JointRef
     duration_s: float
     warnings: list[str]
     cleaning: dict[str, Any] | None = None  # what cleaning learned and used (per sensor)
 
 
-def _euler_and_joint(data: LogData) -> tuple[str, dict[str, Any], dict[str, Any] | None]:
+def euler_and_joint(data: LogData) -> tuple[str, JointRef, dict[str, Any] | None]:
+    """A log's Euler convention, its joint and its rig (as a dict; ``None`` for a log without a
+    rig, whose joint is taken from the simulator's truth or the defaults)."""
     try:
         rig = data.log.rig
     except UserError:
         sim = data.log.meta_json("sim_truth") or {}
-        return (
-            sim.get("euler", "xyz"),
-            {"name": "joint", "id": 0, "euler": sim.get("euler", "xyz")},
-            None,
-        )
+        euler = str(sim.get("euler", "xyz"))
+        return euler, JointRef(name="joint", id=0, euler=euler), None
     return (
         rig.joint.euler,
-        {"name": rig.joint.name, "id": rig.joint.id, "euler": rig.joint.euler},
+        JointRef(name=rig.joint.name, id=rig.joint.id, euler=rig.joint.euler),
         rig.to_dict(),
     )
 
 
-def ground_truth(data: LogData, entry: dict[str, Any], euler: str) -> dict[str, np.ndarray]:
+def ground_truth(data: LogData, entry: CalibrationEntry, euler: str) -> dict[str, np.ndarray]:
     """Ground truth at every magnetic reading of ``data`` given its calibration ``entry``."""
-    offset = int(round(entry["clock"]["offset_ns"]))
+    offset = int(round(entry.clock.offset_ns))
     joint, ok = joint_orientation(data, entry, GT_MAX_GAP_PERIODS)
     return {
         "time_ns": data.mag_t_ns - offset,
@@ -110,7 +116,7 @@ def ground_truth(data: LogData, entry: dict[str, Any], euler: str) -> dict[str, 
     }
 
 
-def build_frames(data: LogData, entry: dict[str, Any], euler: str) -> pd.DataFrame:
+def build_frames(data: LogData, entry: CalibrationEntry, euler: str) -> pd.DataFrame:
     """The rows of one log (``split`` left as train; ``episode_index`` local to the log): its
     readings (:mod:`~joint_calib.calibrate.readings`) with the ground truth at each."""
     from .dataset import DatasetArrays, frames_from_arrays
@@ -137,7 +143,7 @@ def build_frames(data: LogData, entry: dict[str, Any], euler: str) -> pd.DataFra
 def align_log(
     path: str | Path,
     *,
-    calibration: dict[str, Any] | None = None,
+    calibration: Calibration | None = None,
     settle_s: float = TRACKER_SETTLE_S,
     episode_gap_s: float = DEFAULT_EPISODE_GAP_S,
     error_knot_s: float | None = 1.0,
@@ -153,7 +159,7 @@ def align_log(
     say("reading and cleaning")
     data = load_log_data(path, settle_s=settle_s, episode_gap_s=episode_gap_s, health=health)
     t1 = time.perf_counter()
-    euler, joint, rig = _euler_and_joint(data)
+    euler, joint, rig = euler_and_joint(data)
     entry = entry_for(calibration, data.sha256) if calibration else None
     if entry is None:
         fallback = default_mounting(calibration) if calibration else None
@@ -174,15 +180,16 @@ def align_log(
     t2 = time.perf_counter()
     say("ground truth")
     frames = build_frames(data, entry, euler)
-    entry = {
-        **entry,
-        "timings_s": {
-            "read_and_health": round(t1 - t0, 3),
-            "calibrate": round(t2 - t1, 3),
-            "ground_truth": round(time.perf_counter() - t2, 3),
-            **entry.get("timings_s", {}),
-        },
-    }
+    entry = entry.model_copy(
+        update={
+            "timings_s": {
+                "read_and_health": round(t1 - t0, 3),
+                "calibrate": round(t2 - t1, 3),
+                "ground_truth": round(time.perf_counter() - t2, 3),
+                **entry.timings_s,
+            }
+        }
+    )
     return AlignedLog(
         Path(path),
         frames,
@@ -190,7 +197,7 @@ def align_log(
         rig,
         joint,
         data.duration_s,
-        list(entry.get("warnings", [])),
+        list(entry.warnings),
         data.readings.cleaning.summary(),
     )
 
@@ -249,13 +256,14 @@ def check_align_options(
         seen[key] = Path(p)
 
 
-def _say(prefix: str, message: str) -> None:
+def say(prefix: str, message: str) -> None:
+    """Print one phase of a log's work on stderr: ``PREFIX: message``."""
     print(f"{prefix}: {message}", file=sys.stderr, flush=True)
 
 
-def _worker(args: tuple) -> AlignedLog:
+def _worker(args: tuple[Path, dict[str, Any], str]) -> AlignedLog:
     path, kwargs, prefix = args
-    return align_log(path, **kwargs, report=partial(_say, prefix) if prefix else None)
+    return align_log(path, **kwargs, report=partial(say, prefix) if prefix else None)
 
 
 def run_per_log(
@@ -293,11 +301,133 @@ def run_per_log(
     return [results[i] for i in range(n)]
 
 
+def _calibrate_one(args: tuple[Path, dict[str, Any], str]) -> tuple[CalibrationEntry, JointRef]:
+    path, kwargs, prefix = args
+    report = partial(say, prefix) if prefix else (lambda _msg: None)
+    report("reading and cleaning")
+    data = load_log_data(path, settle_s=kwargs["settle_s"], health=kwargs["health"])
+    report(f"{len(data.readings)} readings; clock offset and mounting")
+    euler, joint, _ = euler_and_joint(data)
+    entry = calibrate_log(data, euler, error_knot_s=kwargs["knot"], threads=kwargs["threads"])
+    return entry, joint
+
+
+def calibrate_paths(
+    paths: list[Path],
+    *,
+    settle_s: float,
+    knot: float | None,
+    workers: int | None,
+    command: str | None,
+    progress: Report | None = None,
+    health: HealthSettings | None = None,
+) -> Calibration:
+    """Calibrate logs (in parallel across logs) and build the calibration document."""
+    if not paths:
+        raise UserError("no logs given; pass one or more .mcap logs")
+    check_common_options(settle_s=settle_s, error_knot_s=knot, workers=workers)
+    kwargs = {"settle_s": settle_s, "knot": knot, "health": health}
+    results: list[tuple[CalibrationEntry, JointRef]] = run_per_log(
+        _calibrate_one, paths, kwargs, workers=workers, progress=progress, verb="calibrated"
+    )
+    joints = {joint.name for _, joint in results}
+    if len(joints) > 1:
+        raise UserError(
+            f"logs are of different joints ({', '.join(sorted(joints))}); "
+            "calibrate one joint at a time"
+        )
+    j = results[0][1]
+    return build_calibration(
+        [entry for entry, _ in results],
+        euler=j.euler,
+        joint=j.name,
+        command=command,
+        options={"settle_s": settle_s, "error_knot_s": knot},
+    )
+
+
+def calibrate_files(
+    paths: list[Path],
+    out: Path,
+    *,
+    settle_s: float,
+    knot: float | None,
+    workers: int | None,
+    rig_path: Path | None,
+    force: bool,
+    command: str | None,
+    progress: Report | None = None,
+) -> Calibration:
+    """``joint-calib calibrate``: check ``out`` before the work, calibrate the logs (with the
+    ``[health]`` of ``rig_path`` if given), write the calibration file and return it."""
+    from joint_calib.files import output_path
+
+    from .calibration import write_calibration
+    from .dataset import check_output_file
+
+    check_output_file(out)  # before the work, not after it
+    output_path(out, force=force)
+    cal = calibrate_paths(
+        paths,
+        settle_s=settle_s,
+        knot=knot,
+        workers=workers,
+        command=command,
+        progress=progress,
+        health=HealthSettings.of_rig_file(rig_path),
+    )
+    write_calibration(out, cal, force=force)
+    return cal
+
+
+def align_files(
+    paths: list[Path],
+    out: Path,
+    *,
+    cal_path: Path | None,
+    rig_path: Path | None,
+    options: dict[str, Any],
+    trust_calibration: bool,
+    force: bool,
+    command: str | None,
+    progress: Report | None = None,
+) -> tuple[Dataset, Calibration]:
+    """``joint-calib align``: every cheap check (``options`` of :func:`check_align_options`, the
+    output folder, the calibration file) before the first log is read, then :func:`align_logs`."""
+    from .calibration import read_calibration
+    from .dataset import check_output_dir
+
+    check_align_options(paths, **options)
+    check_output_dir(out, overwrite=force)
+    _check_output_parent(out)
+    cal = read_calibration(cal_path) if cal_path else None
+    return align_logs(
+        paths,
+        out,
+        calibration=cal,
+        **options,
+        health=HealthSettings.of_rig_file(rig_path),
+        trust_calibration=trust_calibration,
+        command=command,
+        progress=progress,
+        force=force,
+    )
+
+
+def _check_output_parent(out: Path) -> None:
+    """A dataset's parent folder must be (or become) a writable folder, checked before work."""
+    from joint_calib.files import output_path
+
+    if out.exists():  # an existing (empty, or with --force a dataset) folder: its parent is fine
+        return
+    output_path(out, force=False)
+
+
 def align_logs(
     paths: Sequence[str | Path],
     out: str | Path,
     *,
-    calibration: dict[str, Any] | None = None,
+    calibration: Calibration | None = None,
     split: str = "auto",
     fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
     guard_s: float = DEFAULT_GUARD_S,
@@ -311,7 +441,7 @@ def align_logs(
     command: str | None = None,
     progress: Report | None = None,
     force: bool = True,
-) -> tuple[Dataset, dict[str, Any]]:
+) -> tuple[Dataset, Calibration]:
     """Align logs into a dataset at ``out``; returns the dataset and the calibration used."""
     paths = [Path(p) for p in paths]
     check_align_options(
@@ -341,18 +471,18 @@ def align_logs(
     kinds = _assign_splits(aligned, split, fractions, guard_s, block_s)
     cal = build_calibration(
         [a.entry for a in aligned],
-        euler=aligned[0].joint["euler"],
-        joint=aligned[0].joint["name"],
+        euler=aligned[0].joint.euler,
+        joint=aligned[0].joint.name,
         command=command,
         options={"settle_s": settle_s, "error_knot_s": error_knot_s},
     )
     if calibration is not None:
-        cal["given_calibration"] = {
-            "created_utc": calibration.get("created_utc"),
-            "software_version": calibration.get("software_version"),
-        }
+        cal.given_calibration = GivenCalibration(
+            created_utc=calibration.created_utc, software_version=calibration.software_version
+        )
     info = _dataset_info(aligned, cal, kinds, split, fractions, guard_s, block_s, episode_gap_s)
-    info.update(command=command, ground_truth=_ground_truth_info(aligned, settle_s))
+    info.command = command
+    info.ground_truth = _ground_truth_info(aligned, settle_s)
     if progress:
         progress(f"writing {out}")
     from .dataset import write_dataset
@@ -378,10 +508,10 @@ def _return_freed_memory() -> None:
 def _check_one_joint(aligned: list[AlignedLog]) -> None:
     first = aligned[0]
     for a in aligned[1:]:
-        if a.joint["name"] != first.joint["name"] or a.frames.shape[1] != first.frames.shape[1]:
+        if a.joint.name != first.joint.name or a.frames.shape[1] != first.frames.shape[1]:
             raise DatasetError(
-                f"{a.path} is of joint {a.joint['name']!r} with {a.frames.shape[1]} columns but "
-                f"{first.path} of {first.joint['name']!r} with {first.frames.shape[1]}; "
+                f"{a.path} is of joint {a.joint.name!r} with {a.frames.shape[1]} columns but "
+                f"{first.path} of {first.joint.name!r} with {first.frames.shape[1]}; "
                 "align one joint per dataset"
             )
 
@@ -397,7 +527,7 @@ def _assign_splits(
     return each log's split kind (or its whole-log split under ``by-log``)."""
     if split == "by-log":
         kinds = split_by_log(
-            [a.entry["log"]["sha256"] for a in aligned], [a.duration_s for a in aligned], fractions
+            [a.entry.log.sha256 for a in aligned], [a.duration_s for a in aligned], fractions
         )
     else:
         kinds = [log_split_kind(split, a.duration_s, fractions, block_s) for a in aligned]
@@ -416,73 +546,80 @@ def _assign_splits(
     return kinds
 
 
-def _source_log(i: int, a: AlignedLog, kind: str) -> dict[str, Any]:
+def _source_log(i: int, a: AlignedLog, kind: str) -> SourceLog:
     f = a.frames
     ok = f[[c for c in f.columns if c.endswith("_ok")]].to_numpy()
-    return {
-        "path": str(a.path),
-        "sha256": a.entry["log"]["sha256"],
-        "duration_s": round(a.duration_s, 3),
-        "complete": a.entry["log"]["complete"],
-        "rows": len(f),
-        "episodes": int(f["episode_index"].nunique()),
-        "log_index": i,
-        "split": kind,
-        "cleaning": a.cleaning,
-        "gt_valid_percent": round(100 * float(f["gt_valid"].mean()), 3) if len(f) else 0.0,
-        "flagged_percent": round(100 * float(1 - ok.mean()), 4) if len(f) else 0.0,
-    }
+    cleaning = plain(a.cleaning)
+    return SourceLog(
+        path=str(a.path),
+        sha256=a.entry.log.sha256,
+        duration_s=round(a.duration_s, 3),
+        complete=a.entry.log.complete,
+        rows=len(f),
+        episodes=int(f["episode_index"].nunique()),
+        log_index=i,
+        split=kind,
+        cleaning=cleaning if isinstance(cleaning, dict) else None,
+        gt_valid_percent=round(100 * float(f["gt_valid"].mean()), 3) if len(f) else 0.0,
+        flagged_percent=round(100 * float(1 - ok.mean()), 4) if len(f) else 0.0,
+    )
 
 
 def _dataset_info(
     aligned: list[AlignedLog],
-    cal: dict[str, Any],
+    cal: Calibration,
     kinds: list[str],
     split: str,
     fractions: tuple[float, float, float],
     guard_s: float,
     block_s: float,
     episode_gap_s: float,
-) -> dict[str, Any]:
+) -> DatasetInfo:
     from joint_calib import __version__
 
     first = aligned[0]
-    return {
-        "joint": first.joint,
-        "rig": first.rig,
-        "sensor_count": first.frames.columns.str.match(r"^mag_s\d+_ok$").sum(),
-        "source_logs": [_source_log(i, a, kinds[i]) for i, a in enumerate(aligned)],
-        "calibration": cal,
-        "split": {
-            "kind": split,
-            "fractions": {"train": fractions[0], "val": fractions[1], "test": fractions[2]},
-            "guard_s": guard_s if split != "by-log" else 0.0,
-            "block_s": block_s if split in ("interleaved", "auto") else None,
-            "episode_gap_s": episode_gap_s,
-            "rule": RULES[split],
-            "per_log": kinds,
-        },
-        "extra_columns": [
-            {"name": "log_index", "dtype": "int16", "unit": "", "meaning": "index into source_logs"}
+    return DatasetInfo(
+        joint=first.joint,
+        rig=_json_object(first.rig) if first.rig is not None else None,
+        sensor_count=int(first.frames.columns.str.match(r"^mag_s\d+_ok$").sum()),
+        source_logs=[_source_log(i, a, kinds[i]) for i, a in enumerate(aligned)],
+        calibration=cal,
+        split=SplitInfo(
+            kind=split,
+            fractions={"train": fractions[0], "val": fractions[1], "test": fractions[2]},
+            guard_s=guard_s if split != "by-log" else 0.0,
+            block_s=block_s if split in ("interleaved", "auto") else None,
+            episode_gap_s=episode_gap_s,
+            rule=RULES[split],
+            per_log=kinds,
+        ),
+        extra_columns=[
+            Column(name="log_index", dtype="int16", unit="", meaning="index into source_logs")
         ],
-        "software_version": __version__,
-        "warnings": cal["warnings"],
-    }
+        software_version=__version__,
+        warnings=cal.warnings,
+    )
 
 
-def _ground_truth_info(aligned: list[AlignedLog], settle_s: float) -> dict[str, Any]:
-    return {
-        "source": sorted({a.entry["ground_truth_source"] for a in aligned}),
-        "interpolation": (
+def _json_object(value: object) -> dict[str, JsonValue]:
+    out = plain(value)
+    assert isinstance(out, dict)
+    return out
+
+
+def _ground_truth_info(aligned: list[AlignedLog], settle_s: float) -> GroundTruthInfo:
+    return GroundTruthInfo(
+        source=sorted({a.entry.ground_truth_source for a in aligned}),
+        interpolation=(
             f"SLERP between valid polls at most {GT_MAX_GAP_PERIODS} tracker periods apart"
         ),
-        "tracker_settle_s": settle_s,
-        "time_ns": (
+        tracker_settle_s=settle_s,
+        time_ns=(
             "magnetic publish time minus the calibrated tracker_to_magnetic_offset_ns (common "
             "tracker/host clock)"
         ),
-        "targets": "newest target published at or before the reading's receive time",
-    }
+        targets="newest target published at or before the reading's receive time",
+    )
 
 
 __all__ = [

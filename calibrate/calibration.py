@@ -10,26 +10,48 @@ figure.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
+from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
-from joint_calib.errors import LogError, UserError
+from joint_calib.errors import LogError, UserError, validation_line
 from joint_calib.files import dumps_json, load_json, write_text_atomic
 from joint_calib.rotations import compose
 
+from .calibration_model import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MIGRATIONS,
+    READS_VERSIONS,
+    Calibration,
+    CalibrationEntry,
+    ClockEntry,
+    Combined,
+    GivenCalibration,
+    JointRef,
+    LogRef,
+    Mounting,
+    MountingCheck,
+    MountingPair,
+    OwnFigures,
+    Reference,
+    RobotResponse,
+    TruthCheck,
+    plain,
+)
 from .mounting import ERROR_KNOT_S, calibrate_mounting
+from .versions import Raw, migrate
 
 if TYPE_CHECKING:
     from .logs import LogData
 
-FORMAT_NAME = "joint-calib-calibration"
-FORMAT_VERSION = "2"
 MIN_CORRELATION = 0.2
 """Below this normalised motion-energy correlation the clock offset is suspect
 (simulated logs: ~0.6-0.8)."""
@@ -92,13 +114,13 @@ def calibrate_log(
     data: LogData,
     euler: str,
     *,
-    mounting: dict[str, Any] | None = None,
+    mounting: MountingPair | None = None,
     reuse_mounting: bool = False,
     error_knot_s: float | None = ERROR_KNOT_S,
-    given: dict[str, Any] | None = None,
+    given: Calibration | None = None,
     trust_given: bool = False,
     threads: int = 1,
-) -> dict[str, Any]:
+) -> CalibrationEntry:
     """Calibrate one log (``threads``: how many cores it may use).
 
     ``mounting`` (X, Y from another calibration) is used when the log cannot determine its own
@@ -113,16 +135,13 @@ def calibrate_log(
 
     truth = data.truth
     warnings: list[str] = list(data.warnings)
-    entry: dict[str, Any] = {
-        "log": {
-            "path": str(data.path),
-            "sha256": data.sha256,
-            "duration_s": round(data.duration_s, 3),
-            "complete": data.log.recovery.complete,
-            "recovered_fraction": round(data.log.recovery.fraction, 4),
-        },
-        "ground_truth_source": truth.kind,
-    }
+    log = LogRef(
+        path=str(data.path),
+        sha256=data.sha256,
+        duration_s=round(data.duration_s, 3),
+        complete=data.log.recovery.complete,
+        recovered_fraction=round(data.log.recovery.fraction, 4),
+    )
     if truth.kind != "joint_orientation" and data.target_t_ns is None and mounting is None:
         raise LogError(
             "log has no /target channel; the mounting calibration needs the commanded targets "
@@ -136,37 +155,50 @@ def calibrate_log(
     mounting_warnings: list[str] = []
     with ThreadPoolExecutor(max_workers=1) if threads > 1 else nullcontext() as pool:
         clock = pool.submit(_timed, _clock_entry, data, clock_warnings) if pool else None
-        mounted, mounting_s = _timed(
+        (mounted, response), mounting_s = _timed(
             _mounting_entry, data, euler, mounting, reuse_mounting, error_knot_s, mounting_warnings
         )
         # the part of the log's own figures that needs no clock (while the clock still runs)
-        own = "source" not in mounted["mounting"]
-        residual = tracker_residual(data, mounted, euler) if own else None
-        entry["clock"], clock_s = (
+        own = mounted.source is None
+        residual = tracker_residual(data, mounted, response, euler) if own else None
+        clock_entry, clock_s = (
             clock.result() if clock else _timed(_clock_entry, data, clock_warnings)
         )
     t_checks = time.perf_counter()
-    entry.update(mounted)
+    entry = CalibrationEntry(
+        log=log, ground_truth_source=truth.kind, clock=clock_entry, mounting=mounted
+    )
+    if response is not None:
+        entry.robot_response = response
     warnings += clock_warnings + mounting_warnings
     limits = _limits(data)
-    if "given" in entry["mounting"] or "source" in entry["mounting"]:
+    if mounted.given is not None or mounted.source is not None:
         _check_given(data, entry, given, euler, limits, trust_given, warnings, residual)
     else:
-        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS, residual)
-    entry["health"] = data.health()
-    entry["timings_s"] = {
+        entry.checks = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS, residual)
+    entry.health = _json_object(data.health())
+    entry.timings_s = {
         "clock": round(clock_s, 3),
         "mounting": round(mounting_s, 3),
         "checks": round(time.perf_counter() - t_checks, 3),
     }
-    entry["warnings"] = warnings
+    entry.warnings = warnings
     check = truth_check(data, entry)
     if check:
-        entry["truth_check"] = check
+        entry.truth_check = check
     return entry
 
 
-def _timed(fn: Any, *args: Any) -> tuple[Any, float]:
+def _json_object(value: object) -> Raw:
+    out = plain(value)
+    assert isinstance(out, dict)
+    return out
+
+
+_R = TypeVar("_R")
+
+
+def _timed(fn: Callable[..., _R], *args: Any) -> tuple[_R, float]:
     """``fn(*args)`` and the seconds it took."""
     t = time.perf_counter()
     return fn(*args), time.perf_counter() - t
@@ -183,7 +215,7 @@ def _limits(data: LogData) -> Any:
         return None
 
 
-def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
+def _clock_entry(data: LogData, warnings: list[str]) -> ClockEntry:
     """The tracker → magnetic clock offset: known from the log, else estimated from the data."""
     truth = data.truth
     known = known_clock_offset(data.log)
@@ -192,13 +224,13 @@ def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
             f"{data.path}: clock offset known from the log: {known[0] / 1e6:g} ms ({known[1]}); "
             "not estimated"
         )
-        return {
-            "offset_ns": known[0],
-            "uncertainty_ns": 0.0,
-            "method": "known from the log (import metadata); not estimated",
-            "known": True,
-            "note": known[1],
-        }
+        return ClockEntry(
+            offset_ns=known[0],
+            uncertainty_ns=0.0,
+            method="known from the log (import metadata); not estimated",
+            known=True,
+            note=known[1],
+        )
     t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
     if len(t_ok) < 100:
         raise LogError(
@@ -209,8 +241,8 @@ def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
     from .clock import estimate_clock_offset
 
     try:
-        clock = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok)
-        clock = clock.to_dict()
+        est = estimate_clock_offset(t_ok, q_ok, data.mag_t_ns, data.field_mT, data.flags.ok)
+        clock = ClockEntry.model_validate(plain(est.to_dict()))
     except ValueError as exc:
         if truth.kind != "joint_orientation":
             raise LogError(
@@ -218,56 +250,58 @@ def _clock_entry(data: LogData, warnings: list[str]) -> dict[str, Any]:
                 "the joint must move during the log",
                 path=data.path,
             ) from None
-        clock = {"offset_ns": 0.0, "uncertainty_ns": None, "method": "assumed zero", "note": None}
+        clock = ClockEntry(offset_ns=0.0, uncertainty_ns=None, method="assumed zero", note=None)
         warnings.append(
             f"{data.path}: the motion does not determine the clock offset of "
             f"{truth.health.get('source')} ({exc}); assumed zero"
         )
-    peak = clock.get("coarse_peak")
+    peak = clock.coarse_peak
     if peak is not None and peak < MIN_CORRELATION:
         warnings.append(
             f"{data.path}: the motion-energy correlation between the streams is weak (peak "
             f"{peak:.2f} < {MIN_CORRELATION}); "
             "the clock offset may be wrong — record a session with more motion"
         )
-    if clock.get("note"):
-        warnings.append(f"{data.path}: clock: {clock['note']}")
+    if clock.note:
+        warnings.append(f"{data.path}: clock: {clock.note}")
     return clock
+
+
+IDENTITY = [0.0, 0.0, 0.0, 1.0]
 
 
 def _mounting_entry(
     data: LogData,
     euler: str,
-    mounting: dict[str, Any] | None,
+    mounting: MountingPair | None,
     reuse_mounting: bool,
     error_knot_s: float | None,
     warnings: list[str],
-) -> dict[str, Any]:
+) -> tuple[Mounting, RobotResponse | None]:
     """``mounting`` (and ``robot_response``) of the entry: skipped, reused or estimated."""
     truth = data.truth
     if truth.kind == "joint_orientation":
         warnings.append(
             f"{data.path}: ground truth from /joint/orientation; mounting calibration skipped"
         )
-        return {
-            "mounting": {
-                "skipped": (
-                    "the log carries /joint/orientation (ground truth already in the joint "
-                    "frame); no mounting calibration needed"
-                ),
-                "mount_base_quat": [0.0, 0.0, 0.0, 1.0],
-                "mount_moving_quat": [0.0, 0.0, 0.0, 1.0],
-            }
-        }
+        skipped = Mounting(
+            skipped=(
+                "the log carries /joint/orientation (ground truth already in the joint "
+                "frame); no mounting calibration needed"
+            ),
+            mount_base_quat=IDENTITY,
+            mount_moving_quat=IDENTITY,
+        )
+        return skipped, None
     if data.target_t_ns is None or (reuse_mounting and mounting is not None):
         assert mounting is not None  # checked by the caller
-        return {
-            "mounting": {
-                **{k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")},
-                "source": "from the given calibration"
-                + (" (this log has no targets)" if data.target_t_ns is None else ""),
-            }
-        }
+        reused = Mounting(
+            mount_base_quat=mounting.mount_base_quat,
+            mount_moving_quat=mounting.mount_moving_quat,
+            source="from the given calibration"
+            + (" (this log has no targets)" if data.target_t_ns is None else ""),
+        )
+        return reused, None
     t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
     try:
         est = calibrate_mounting(
@@ -275,23 +309,19 @@ def _mounting_entry(
         )
     except ValueError as exc:
         raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
-    m = est.to_dict()
-    out = {
-        "mounting": {k: m[k] for k in MOUNTING_KEYS},
-        "robot_response": {
-            "delay_s": est.delay_s,
-            "delay_std_s": est.delay_std_s,
-            "tau_s": est.tau_s,
-            "tau_std_s": est.tau_std_s,
-            "effective_lag_s": est.delay_s + est.tau_s,
-        },
-    }
+    m = _json_object(est.to_dict())
+    estimated = Mounting.model_validate({k: m[k] for k in MOUNTING_KEYS})
+    response = RobotResponse(
+        delay_s=est.delay_s,
+        delay_std_s=est.delay_std_s,
+        tau_s=est.tau_s,
+        tau_std_s=est.tau_std_s,
+        effective_lag_s=est.delay_s + est.tau_s,
+    )
     warnings += [f"{data.path}: {w}" for w in est.warnings]
     if mounting is not None:
-        out["mounting"]["given"] = {
-            k: mounting[k] for k in ("mount_base_quat", "mount_moving_quat")
-        }
-    return out
+        estimated.given = mounting.pair()
+    return estimated, response
 
 
 MOUNTING_KEYS = (
@@ -314,8 +344,8 @@ MOUNTING_KEYS = (
 
 def _check_given(
     data: LogData,
-    entry: dict[str, Any],
-    given: dict[str, Any] | None,
+    entry: CalibrationEntry,
+    given: Calibration | None,
     euler: str,
     limits: Any,
     trust: bool,
@@ -326,16 +356,17 @@ def _check_given(
     (``residual``: :func:`~.check.tracker_residual` where the mounting was estimated here)."""
     from .check import check_mounting, own_figures
 
-    if "source" not in entry["mounting"]:  # estimated here (the given one was only a hint)
-        entry["checks"] = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS, residual)
+    assert entry.mounting is not None
+    if entry.mounting.source is None:  # estimated here (the given one was only a hint)
+        entry.checks = own_figures(data, entry, euler, limits, GT_MAX_GAP_PERIODS, residual)
         return
-    reference = reference_figures(given) if given else {}
+    reference = reference_figures(given) if given else Reference()
     result = check_mounting(data, entry, reference, euler, limits, GT_MAX_GAP_PERIODS)
-    entry["mounting_check"] = result
-    if result["verdict"] == "ok":
+    entry.mounting_check = result
+    if result.verdict == "ok":
         return
-    why = "; ".join(result["reasons"])
-    if result["verdict"] == "refuse" and not trust:
+    why = "; ".join(result.reasons)
+    if result.verdict == "refuse" and not trust:
         raise CalibrationError(
             f"the given calibration does not fit this log ({why}): the trackers were probably "
             "mounted differently; calibrate this log itself (leave out --calibration), or pass "
@@ -345,137 +376,126 @@ def _check_given(
     warnings.append(f"{data.path}: the given calibration fits this log poorly ({why})")
 
 
-def reference_figures(cal: dict[str, Any]) -> dict[str, Any]:
+def reference_figures(cal: Calibration) -> Reference:
     """What a calibration recorded about its own logs, to check its mounting elsewhere: the first
     estimated entry's field model, the largest residual and share outside the limits (the most
     lenient), and its robot response. A version-1 file recorded no checks: its residual is taken
     from the mounting fit (p95 plus the tracking error), and the rest is not checked."""
-    est = [
-        e
-        for e in cal.get("logs", [])
-        if isinstance(e, dict) and "robot_response" in e and isinstance(e.get("mounting"), dict)
-    ]
+    est = [e for e in cal.logs if e.robot_response is not None and e.mounting is not None]
     if not est:
-        return {}
-    checks = []
+        return Reference()
+    checks: list[OwnFigures] = []
     for e in est:
-        c = e.get("checks")
-        if isinstance(c, dict):
-            checks.append(c)
+        if e.checks is not None:
+            checks.append(e.checks)
         else:
-            m = e["mounting"]
+            assert e.mounting is not None
+            m = e.mounting
             fallback = None
-            if isinstance(m.get("residual_p95_deg"), int | float):
-                fallback = float(m["residual_p95_deg"]) + max(
-                    m.get("tracking_error_rms_deg") or [0]
-                )
-            checks.append({"raw_residual_median_deg": fallback})
+            if m.residual_p95_deg is not None:
+                fallback = float(m.residual_p95_deg) + max(m.tracking_error_rms_deg or [0])
+            checks.append(OwnFigures(raw_residual_median_deg=fallback))
 
-    def most(key: str) -> float | None:
-        vals = [c.get(key) for c in checks if isinstance(c.get(key), int | float)]
+    def most(values: list[float | None]) -> float | None:
+        vals = [v for v in values if v is not None]
         return max(vals) if vals else None
 
-    return {
-        "field_model": next((c["field_model"] for c in checks if c.get("field_model")), None),
-        "outside_limits_percent": most("outside_limits_percent"),
-        "raw_residual_median_deg": most("raw_residual_median_deg"),
-        "robot_response": est[0]["robot_response"],
-    }
+    return Reference(
+        field_model=next((c.field_model for c in checks if c.field_model), None),
+        outside_limits_percent=most([c.outside_limits_percent for c in checks]),
+        raw_residual_median_deg=most([c.raw_residual_median_deg for c in checks]),
+        robot_response=est[0].robot_response,
+    )
 
 
-def truth_check(data: LogData, entry: dict[str, Any]) -> dict[str, Any] | None:
+def truth_check(data: LogData, entry: CalibrationEntry) -> TruthCheck | None:
     """For simulated logs: the estimates against what the simulator injected."""
     sim = data.log.meta_json("sim_truth")
     if not sim:
         return None
-    out: dict[str, Any] = {
-        "note": "simulated log: estimates compared with the simulator's injected values"
-    }
+    out = TruthCheck(note="simulated log: estimates compared with the simulator's injected values")
     if "tracker_to_magnetic_offset_ns" in sim:
-        out["clock_offset_error_ms"] = (
-            entry["clock"]["offset_ns"] - sim["tracker_to_magnetic_offset_ns"]
+        out.clock_offset_error_ms = (
+            entry.clock.offset_ns - sim["tracker_to_magnetic_offset_ns"]
         ) / 1e6
-        out["true_clock_offset_ns"] = sim["tracker_to_magnetic_offset_ns"]
-    mnt = entry.get("mounting", {})
-    if "skipped" not in mnt and "mount_base_quat" in sim:
-        out["mount_base_error_deg"] = _rot_err_deg(mnt["mount_base_quat"], sim["mount_base_quat"])
-        out["mount_moving_error_deg"] = _rot_err_deg(
-            mnt["mount_moving_quat"], sim["mount_moving_quat"]
-        )
-    rr, robot = entry.get("robot_response"), sim.get("robot", {})
+        out.true_clock_offset_ns = sim["tracker_to_magnetic_offset_ns"]
+    mnt = entry.mounting
+    if mnt is not None and mnt.skipped is None and "mount_base_quat" in sim:
+        out.mount_base_error_deg = _rot_err_deg(mnt.mount_base_quat, sim["mount_base_quat"])
+        out.mount_moving_error_deg = _rot_err_deg(mnt.mount_moving_quat, sim["mount_moving_quat"])
+    rr, robot = entry.robot_response, sim.get("robot", {})
     if rr and "delay_s" in robot:
         true_delay = robot["delay_s"] + sim.get("tracker_latency_ns", 0) / 1e9
-        out["delay_error_s"] = rr["delay_s"] - true_delay
-        out["tau_error_s"] = rr["tau_s"] - robot.get("lag_s", 0.0)
+        out.delay_error_s = rr.delay_s - true_delay
+        out.tau_error_s = rr.tau_s - robot.get("lag_s", 0.0)
     return out
 
 
-def combine(entries: list[dict[str, Any]]) -> dict[str, Any]:
+def combine(entries: Sequence[CalibrationEntry]) -> Combined:
     """Precision-weighted mean of the logs' mounting rotations, with a consistency check."""
-    est = [e for e in entries if "mounting" in e and "mount_base_std_deg" in e["mounting"]]
-    out: dict[str, Any] = {"logs": len(entries), "mounting_logs": len(est)}
+    est = [e.mounting for e in entries if e.mounting is not None and e.mounting.estimated]
+    out = Combined(logs=len(entries), mounting_logs=len(est))
     if not est:
         return out
-    result: dict[str, Any] = {}
     consistent = True
+    spreads: list[float] = []
     for key in ("mount_base", "mount_moving"):
-        rots = Rotation.from_quat([e["mounting"][f"{key}_quat"] for e in est])
-        var = np.array([np.mean(np.square(e["mounting"][f"{key}_std_deg"])) for e in est])
+        rots = Rotation.from_quat([getattr(m, f"{key}_quat") for m in est])
+        var = np.array([np.mean(np.square(getattr(m, f"{key}_std_deg"))) for m in est])
         w = 1.0 / np.maximum(var, 1e-12)
         mean = Rotation.from_matrix(np.einsum("i,ijk->jk", w / w.sum(), rots.as_matrix()))
         dev = np.degrees(compose(mean.inv(), rots).magnitude())
-        std = float(np.sqrt(1.0 / w.sum()))
         tol = np.maximum(0.1, 5 * np.sqrt(var))
         consistent &= bool(np.all(dev <= tol))
-        result[f"{key}_quat"] = mean.as_quat().tolist()
-        result[f"{key}_std_deg"] = std
-        result[f"{key}_spread_deg"] = float(dev.max())
-    out.update(result)
-    out["consistent"] = consistent
-    out["method"] = "precision-weighted chordal mean of the per-log estimates"
+        setattr(out, f"{key}_quat", mean.as_quat().tolist())
+        setattr(out, f"{key}_std_deg", float(np.sqrt(1.0 / w.sum())))
+        setattr(out, f"{key}_spread_deg", float(dev.max()))
+        spreads.append(float(dev.max()))
+    out.consistent = consistent
+    out.method = "precision-weighted chordal mean of the per-log estimates"
     if not consistent and len(est) > 1:
-        out["warning"] = (
-            "the logs' mounting rotations disagree beyond their uncertainties (spread "
-            f"{max(result['mount_base_spread_deg'], result['mount_moving_spread_deg']):.2f}°): "
+        out.warning = (
+            f"the logs' mounting rotations disagree beyond their uncertainties (spread "
+            f"{max(spreads):.2f}°): "
             "they were not recorded with the same mounting; align uses each log's own estimate"
         )
     return out
 
 
 def build_calibration(
-    entries: list[dict[str, Any]],
+    entries: list[CalibrationEntry],
     *,
     euler: str,
     joint: str,
     command: str | None = None,
-    options: dict[str, Any] | None = None,
-) -> dict[str, Any]:
+    options: dict[str, float | None] | None = None,
+) -> Calibration:
     from joint_calib import __version__
 
     combined = combine(entries)
-    warnings = [w for e in entries for w in e.get("warnings", [])]
-    if combined.get("warning"):
-        warnings.append(combined["warning"])
-    return {
-        "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        "software_version": __version__,
-        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-        "command": command,
-        "joint": {"name": joint, "euler": euler},
-        "conventions": CONVENTIONS,
-        "options": options or {},
-        "logs": entries,
-        "combined": combined,
-        "warnings": warnings,
-    }
+    warnings = [w for e in entries for w in e.warnings]
+    if combined.warning:
+        warnings.append(combined.warning)
+    return Calibration(
+        format=FORMAT_NAME,
+        format_version=FORMAT_VERSION,
+        software_version=__version__,
+        created_utc=datetime.now(UTC).isoformat(timespec="seconds"),
+        command=command,
+        joint=JointRef(name=joint, euler=euler),
+        conventions=CONVENTIONS,
+        options=options or {},
+        logs=entries,
+        combined=combined,
+        warnings=warnings,
+    )
 
 
-def to_json(cal: dict[str, Any]) -> str:
-    return dumps_json(cal)
+def to_json(cal: Calibration) -> str:
+    return dumps_json(cal.to_json_dict())
 
 
-def write_calibration(path: str | Path, cal: dict[str, Any], *, force: bool = False) -> Path:
+def write_calibration(path: str | Path, cal: Calibration, *, force: bool = False) -> Path:
     """Write a calibration file whole (a temporary sibling renamed into place); an existing file
     is replaced only with ``force``; a missing folder is created."""
     return write_text_atomic(path, to_json(cal), force=force)
@@ -484,43 +504,34 @@ def write_calibration(path: str | Path, cal: dict[str, Any], *, force: bool = Fa
 # ---- reading ------------------------------------------------------------------------------------
 
 
-def _migrate_v1(cal: dict[str, Any]) -> dict[str, Any]:
-    """Version 1 → 2: v1 entries carry no field model, so a check of the calibration against
-    another log uses its residuals and the joint's limits only; everything else is the same."""
-    return {**cal, "format_version": "2", "migrated_from": "1"}
+def _too_new(path: Path) -> Callable[[str, object], Exception]:
+    def refuse(version: str, by: object) -> Exception:
+        return CalibrationError(
+            f"written by calibration format version {version or '(none)'}"
+            + (f" (joint-calib {by})" if by else "")
+            + f"; this joint-calib reads versions {', '.join(READS_VERSIONS)}: upgrade "
+            "joint-calib, or re-run this joint-calib's calibrate",
+            path=path,
+        )
+
+    return refuse
 
 
-MIGRATIONS = {"1": _migrate_v1}
-READS_VERSIONS = ("1", "2")
-
-
-def read_calibration(path: str | Path) -> dict[str, Any]:
-    """Read, check and migrate a calibration file (one-line :class:`CalibrationError`
-    otherwise). This is the one reader of calibration files."""
+def calibration_from_json(raw: object, *, path: str | Path) -> Calibration:
+    """A calibration's JSON object checked, migrated and typed (one-line
+    :class:`CalibrationError` naming ``path`` and the field otherwise)."""
     path = Path(path)
-    cal = load_json(path, what="calibration file", error=CalibrationError)
-    if not isinstance(cal, dict) or cal.get("format") != FORMAT_NAME:
+    if not isinstance(raw, dict) or raw.get("format") != FORMAT_NAME:
         raise CalibrationError(
             f"format is not {FORMAT_NAME!r}; expected a file written by joint-calib calibrate",
             path=path,
         )
-    version = str(cal.get("format_version", ""))
-    while version != FORMAT_VERSION:
-        step = MIGRATIONS.get(version)
-        if step is None:
-            by = cal.get("software_version")
-            raise CalibrationError(
-                f"written by calibration format version {version or '(none)'}"
-                + (f" (joint-calib {by})" if by else "")
-                + f"; this joint-calib reads versions {', '.join(READS_VERSIONS)}: upgrade "
-                "joint-calib, or re-run this joint-calib's calibrate",
-                path=path,
-            )
-        cal = step(cal)
-        version = str(cal["format_version"])
-    if not isinstance(cal.get("logs"), list) or not all(isinstance(e, dict) for e in cal["logs"]):
+    raw = migrate(raw, current=FORMAT_VERSION, steps=MIGRATIONS, refuse=_too_new(path))
+    logs = raw.get("logs")
+    if not isinstance(logs, list) or not all(isinstance(e, dict) for e in logs):
         raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
-    for k, e in enumerate(cal["logs"]):
+    for k, e in enumerate(logs):
+        assert isinstance(e, dict)
         m = e.get("mounting")
         if m is not None and not _is_mounting(m):
             raise CalibrationError(
@@ -528,7 +539,27 @@ def read_calibration(path: str | Path) -> dict[str, Any]:
                 "quaternions (x, y, z, w); re-run joint-calib calibrate",
                 path=path,
             )
-    return cal
+    try:
+        return Calibration.model_validate(raw)
+    except ValidationError as err:
+        raise CalibrationError(_one_line(err), path=path) from None
+
+
+def _one_line(err: ValidationError) -> str:
+    return validation_line(
+        err,
+        unknown_key=lambda loc: (
+            "unknown key (a file of another joint-calib?); re-run this joint-calib's calibrate"
+        ),
+    )
+
+
+def read_calibration(path: str | Path) -> Calibration:
+    """Read, check and migrate a calibration file (one-line :class:`CalibrationError`
+    otherwise). This is the one reader of calibration files."""
+    path = Path(path)
+    raw = load_json(path, what="calibration file", error=CalibrationError)
+    return calibration_from_json(raw, path=path)
 
 
 def _is_mounting(m: Any) -> bool:
@@ -549,8 +580,8 @@ def _is_mounting(m: Any) -> bool:
 
 
 def find_mounting(data: Any, depth: int = 3) -> tuple[np.ndarray, np.ndarray] | None:
-    """The first dict (breadth-first, ``depth`` levels) holding both mounting quaternions, each
-    normalised; ``None`` if there is none."""
+    """The first JSON object (breadth-first, ``depth`` levels) holding both mounting
+    quaternions, each normalised; ``None`` if there is none."""
     level = [data]
     for _ in range(depth + 1):
         nxt = []
@@ -585,16 +616,17 @@ def read_mounting(path: str | Path) -> tuple[np.ndarray, np.ndarray, str]:
     if path.is_dir():
         path = path / "meta" / "info.json"
     data = load_json(path, what="calibration", error=CalibrationError)
+    m: MountingPair | None = None
     if isinstance(data, dict) and data.get("format") == FORMAT_NAME:
-        cal = read_calibration(path)
-        m = default_mounting(cal)
+        m = default_mounting(calibration_from_json(data, path=path))
         what = f"calibration {path.name}"
     elif isinstance(data, dict) and isinstance(data.get("calibration"), dict):
-        m = default_mounting(data["calibration"])  # a dataset's info.json
+        # a dataset's info.json
+        m = default_mounting(calibration_from_json(data["calibration"], path=path))
         what = f"the calibration of dataset {path.parent.parent.name}"
     else:
-        m, what = None, f"calibration {path.name}"
-    found = find_mounting(m if m is not None else data)
+        what = f"calibration {path.name}"
+    found = find_mounting(m.to_json_dict() if m is not None else data)
     if found is None:
         raise CalibrationError(
             "calibration has no mount_base_quat/mount_moving_quat (x, y, z, w); "
@@ -604,28 +636,43 @@ def read_mounting(path: str | Path) -> tuple[np.ndarray, np.ndarray, str]:
     return found[0], found[1], what
 
 
-def entry_for(cal: dict[str, Any], sha256: str) -> dict[str, Any] | None:
+def entry_for(cal: Calibration, sha256: str) -> CalibrationEntry | None:
     """The calibration entry of a log (matched by content hash), if the file has one."""
-    for e in cal.get("logs", []):
-        if isinstance(e, dict) and (e.get("log") or {}).get("sha256") == sha256:
-            return e
-    return None
+    return next((e for e in cal.logs if e.log.sha256 == sha256), None)
 
 
-def default_mounting(cal: dict[str, Any]) -> dict[str, Any] | None:
+def default_mounting(cal: Calibration) -> MountingPair | None:
     """The mounting to reuse for logs the file does not cover: the combined
     one, else the only one."""
-    comb = cal.get("combined") or {}
-    if isinstance(comb, dict) and "mount_base_quat" in comb:
-        return {
-            "mount_base_quat": comb["mount_base_quat"],
-            "mount_moving_quat": comb["mount_moving_quat"],
-        }
-    for e in cal.get("logs", []):
-        m = e.get("mounting") if isinstance(e, dict) else None
-        if isinstance(m, dict) and "mount_base_quat" in m and "skipped" not in m:
-            return {
-                "mount_base_quat": m["mount_base_quat"],
-                "mount_moving_quat": m["mount_moving_quat"],
-            }
+    combined = cal.combined.pair()
+    if combined is not None:
+        return combined
+    for e in cal.logs:
+        if e.mounting is not None and e.mounting.skipped is None:
+            return e.mounting.pair()
     return None
+
+
+def clock_offsets_ns(cal: Calibration) -> list[float]:
+    """Every log's clock offset (ns), in the file's order."""
+    return [e.clock.offset_ns for e in cal.logs]
+
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "Calibration",
+    "CalibrationEntry",
+    "ClockEntry",
+    "Combined",
+    "GivenCalibration",
+    "JointRef",
+    "LogRef",
+    "Mounting",
+    "MountingCheck",
+    "MountingPair",
+    "OwnFigures",
+    "Reference",
+    "RobotResponse",
+    "TruthCheck",
+]

@@ -28,6 +28,16 @@ from scipy.spatial.transform import Rotation
 
 from joint_calib.rotations import compose
 
+from .calibration_model import (
+    CalibrationEntry,
+    Judged,
+    MountingCheck,
+    MountingPair,
+    OwnFigures,
+    Reference,
+    RobotResponse,
+    plain,
+)
 from .interp import nominal_period_ns, slerp
 
 FIELD_MODEL_DEGREE = 4
@@ -47,30 +57,36 @@ def orientation_at(
     truth_quat: np.ndarray,
     truth_valid: np.ndarray,
     t_ns: np.ndarray,
-    entry: dict[str, Any],
+    entry: CalibrationEntry,
     max_gap_periods: float,
 ) -> tuple[Rotation, np.ndarray]:
     """The joint orientation ``X⁻¹ · R_rel · Y⁻¹`` at magnetic sample times ``t_ns`` (sensor
     clock) through the entry's clock offset and mounting, and where it is valid."""
-    offset = int(round(entry["clock"]["offset_ns"]))
+    offset = int(round(entry.clock.offset_ns))
     tv, qv = truth_t_ns[truth_valid], truth_quat[truth_valid]
     quat, ok = slerp(tv, qv, t_ns - offset, max_gap_periods * nominal_period_ns(truth_t_ns))
-    m = entry["mounting"]
-    x, y = Rotation.from_quat(m["mount_base_quat"]), Rotation.from_quat(m["mount_moving_quat"])
+    m = _mounting(entry)
+    x, y = Rotation.from_quat(m.mount_base_quat), Rotation.from_quat(m.mount_moving_quat)
     return compose(x.inv(), Rotation.from_quat(quat), y.inv()), ok
 
 
+def _mounting(entry: CalibrationEntry) -> MountingPair:
+    if entry.mounting is None:
+        raise ValueError(f"the calibration entry of {entry.log.path} has no mounting")
+    return entry.mounting
+
+
 def joint_orientation(
-    data: Any, entry: dict[str, Any], max_gap_periods: float
+    data: Any, entry: CalibrationEntry, max_gap_periods: float
 ) -> tuple[Rotation, np.ndarray]:
     """:func:`orientation_at` the log's readings, computed once per clock offset and mounting:
     the log's own figures, the check of a given mounting and the ground truth all need it (about
     a quarter of a second per hour of log)."""
-    m = entry["mounting"]
+    m = _mounting(entry)
     key = (
-        int(round(entry["clock"]["offset_ns"])),
-        tuple(m["mount_base_quat"]),
-        tuple(m["mount_moving_quat"]),
+        int(round(entry.clock.offset_ns)),
+        tuple(m.mount_base_quat),
+        tuple(m.mount_moving_quat),
         float(max_gap_periods),
     )
     if data.memo.get("joint_orientation", (None,))[0] != key:
@@ -184,7 +200,7 @@ def raw_residual_deg(
     joint: Rotation,
     t_cmd_ns: np.ndarray | None,
     q_cmd: np.ndarray | None,
-    robot: dict[str, Any] | None,
+    robot: RobotResponse | None,
     euler: str,
 ) -> float | None:
     """Median geodesic angle (deg) between the joint orientations and the robot's response to its
@@ -197,7 +213,7 @@ def raw_residual_deg(
     if inside.sum() < 100:
         return None
     model = robot_response(
-        t_cmd_ns, q_cmd, t_trk_ns[inside], float(robot["delay_s"]), float(robot["tau_s"])
+        t_cmd_ns, q_cmd, t_trk_ns[inside], float(robot.delay_s), float(robot.tau_s)
     )
     ang = compose(Rotation.from_euler(euler, model).inv(), joint[inside]).magnitude()
     return float(np.degrees(np.median(ang)))
@@ -205,81 +221,84 @@ def raw_residual_deg(
 
 def own_figures(
     data: Any,
-    entry: dict[str, Any],
+    entry: CalibrationEntry,
     euler: str,
     limits: Any,
     max_gap_periods: float,
     tracker_residual_deg: float | None,
-) -> dict[str, Any]:
+) -> OwnFigures:
     """The figures a calibration records about its own log, for checks on other logs
     (``tracker_residual_deg``: :func:`tracker_residual` of the entry, computed by the caller
     while the clock offset is still being estimated)."""
     rot, ok = joint_orientation(data, entry, max_gap_periods)
     model = FieldModel.fit(rot[ok], data.field_mT[ok], data.readings.ok[ok])
-    return {
-        "field_model": model.to_dict() if model else None,
-        "outside_limits_percent": outside_limits_percent(rot[ok].as_euler(euler), limits),
-        "raw_residual_median_deg": tracker_residual_deg,
-    }
+    return OwnFigures(
+        field_model=plain(model.to_dict()) if model else None,
+        outside_limits_percent=outside_limits_percent(rot[ok].as_euler(euler), limits),
+        raw_residual_median_deg=tracker_residual_deg,
+    )
 
 
-def tracker_residual(data: Any, entry: dict[str, Any], euler: str) -> float | None:
+def tracker_residual(
+    data: Any, mounting: MountingPair, response: RobotResponse | None, euler: str
+) -> float | None:
     """The trackers' joint orientation against the robot's response to its targets (median,
-    degrees): needs the mounting and the response of ``entry``, not the clock offset."""
+    degrees): needs a log's mounting and response, not its clock offset."""
     truth = data.truth
     return raw_residual_deg(
         truth.t_ns[truth.valid],
-        _tracker_joint(truth, entry),
+        _tracker_joint(truth, mounting),
         data.target_t_ns,
         data.target_q,
-        entry.get("robot_response"),
+        response,
         euler,
     )
 
 
-def _tracker_joint(truth: Any, entry: dict[str, Any]) -> Rotation:
-    m = entry["mounting"]
-    x, y = Rotation.from_quat(m["mount_base_quat"]), Rotation.from_quat(m["mount_moving_quat"])
+def _tracker_joint(truth: Any, m: MountingPair) -> Rotation:
+    x, y = Rotation.from_quat(m.mount_base_quat), Rotation.from_quat(m.mount_moving_quat)
     return compose(x.inv(), Rotation.from_quat(truth.quat[truth.valid]), y.inv())
 
 
 def check_mounting(
     data: Any,
-    entry: dict[str, Any],
-    reference: dict[str, Any],
+    entry: CalibrationEntry,
+    reference: Reference,
     euler: str,
     limits: Any,
     max_gap_periods: float,
-) -> dict[str, Any]:
+) -> MountingCheck:
     """Check the mounting in ``entry`` (from another log's calibration, whose own figures are
     ``reference``) against this log. Returns the figures and a ``verdict``: ``ok``, ``warn`` or
     ``refuse``, with ``reasons`` in words."""
     truth = data.truth
     rot, ok = joint_orientation(data, entry, max_gap_periods)
-    out: dict[str, Any] = {"verdict": "ok", "reasons": []}
+    out = MountingCheck()
 
     def judge(name: str, here: float | None, own: float | None, floor: float, unit: str) -> None:
-        out[name] = {"this_log": here, "calibration_log": own}
+        setattr(out, name, Judged(this_log=here, calibration_log=own))
         if here is None or own is None:
             return
         refuse, warn = REFUSE_RATIO * own + floor, WARN_RATIO * own + floor / 2
         verdict = "refuse" if here > refuse else "warn" if here > warn else "ok"
         if verdict != "ok":
-            out["reasons"].append(
+            out.reasons.append(
                 f"{name.replace('_', ' ')} {here:.2f}{unit} against {own:.2f}{unit} on the "
                 "calibration's own log"
             )
-        if verdict == "refuse" or (verdict == "warn" and out["verdict"] == "ok"):
-            out["verdict"] = verdict
+        if verdict == "refuse" or (verdict == "warn" and out.verdict == "ok"):
+            out.verdict = verdict
 
-    model = FieldModel.from_dict(reference.get("field_model"))
+    out.verdict = "ok"  # written even where every figure is fine
+    out.reasons = []
+    model = FieldModel.from_dict(reference.field_model)
     if model is not None and ok.any():
         here = model.misfit(rot[ok], data.field_mT[ok], data.readings.ok[ok])
         judge("field_misfit", here, model.misfit_mT, 2 * float(np.nanmedian(_noise(data))), " mT")
     judge(
         "outside_limits",
         outside_limits_percent(rot[ok].as_euler(euler), limits) if ok.any() else None,
-        reference.get("outside_limits_percent"),
+        reference.outside_limits_percent,
         5.0,
         " %",
     )
@@ -287,13 +306,13 @@ def check_mounting(
         "target_residual",
         raw_residual_deg(
             truth.t_ns[truth.valid],
-            _tracker_joint(truth, entry),
+            _tracker_joint(truth, _mounting(entry)),
             data.target_t_ns,
             data.target_q,
-            reference.get("robot_response"),
+            reference.robot_response,
             euler,
         ),
-        reference.get("raw_residual_median_deg"),
+        reference.raw_residual_median_deg,
         2.0,
         "°",
     )

@@ -66,7 +66,7 @@ def split_coverage(
         "splits": {},
         "warnings": [],
     }
-    kinds = {str(k) for k in (ds.info.get("split") or {}).get("per_log", [])}
+    kinds = set(ds.info.split.per_log) if ds.info.split is not None else set()
     train_tree = None
     for name in ("train", "val", "test"):
         poses = _thin(rows.quat[good & (rows.split == name)], MAX_POSES)

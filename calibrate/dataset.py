@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -57,16 +58,26 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+from pydantic import ValidationError
 
-from joint_calib.errors import DatasetError, UserError
+from joint_calib.errors import DatasetError, UserError, validation_line
 from joint_calib.files import atomic_output, dumps_json, load_json
+
+from .dataset_info import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MIGRATIONS,
+    READS_VERSIONS,
+    Column,
+    DatasetInfo,
+    ManifestEntry,
+    RowCounts,
+)
+from .versions import migrate
 
 if TYPE_CHECKING:
     from .cleaning import SensorFigures
 
-FORMAT_NAME = "joint-calib-dataset"
-FORMAT_VERSION = "2"
-READS_VERSIONS = ("1", "2")
 SPLITS = ("train", "val", "test", "guard")
 
 ANGLE_COLUMNS = ["q0", "q1", "q2"]
@@ -108,9 +119,9 @@ def column_schema(sensor_count: int) -> list[tuple[str, str, str]]:
     return cols
 
 
-def feature_list(sensor_count: int) -> list[dict[str, str]]:
+def feature_list(sensor_count: int) -> list[Column]:
     """The ``features`` entry of info.json: name, dtype and unit of every column."""
-    return [{"name": n, "dtype": d, "unit": u} for n, d, u in column_schema(sensor_count)]
+    return [Column(name=n, dtype=d, unit=u) for n, d, u in column_schema(sensor_count)]
 
 
 def infer_sensor_count(columns: Any) -> int:
@@ -323,13 +334,13 @@ class Dataset:
 
     path: Path
     frames: pd.DataFrame
-    info: dict[str, Any]
+    info: DatasetInfo
     stats: dict[str, dict[str, float]]
     _fingerprint: str = field(default="", repr=False)
 
     @property
     def sensor_count(self) -> int:
-        return int(self.info.get("sensor_count", infer_sensor_count(self.frames.columns)))
+        return self.info.sensor_count or infer_sensor_count(self.frames.columns)
 
     @property
     def mag_columns(self) -> list[str]:
@@ -350,20 +361,14 @@ class Dataset:
 
     @property
     def euler(self) -> str:
-        joint = self.info.get("joint") or {}
-        if isinstance(joint, dict) and joint.get("euler"):
-            return str(joint["euler"])
-        rig = self.info.get("rig")
-        if isinstance(rig, dict):
-            return str(rig.get("joint", {}).get("euler", "xyz"))
-        return "xyz"
+        return self.info.euler
 
     @cached_property
     def rig(self):  # -> joint_calib.rig.Rig
         from joint_calib.rig import rig_from_dict
 
-        data = self.info.get("rig")
-        if not isinstance(data, dict):
+        data = self.info.rig
+        if data is None:
             raise DatasetError(
                 "meta/info.json has no 'rig'; re-create the dataset with joint-calib align",
                 path=self.path,
@@ -386,22 +391,25 @@ class Dataset:
         from .cleaning import SensorFigures, combine_figures
 
         learned = [
-            SensorFigures.from_dict(src["cleaning"]["figures"])
-            for src in self.info.get("source_logs", [])
-            if isinstance(src, dict) and isinstance(src.get("cleaning"), dict)
+            SensorFigures.from_dict(src.cleaning["figures"])
+            for src in self.info.source_logs
+            if src.cleaning is not None
         ]
         learned = [f for f in learned if f.sensor_count == self.sensor_count]
         if learned:
             return combine_figures(learned)
-        rig = self.info.get("rig") if isinstance(self.info.get("rig"), dict) else {}
-        mag = rig.get("magnetic", {}) if isinstance(rig, dict) else {}
+        mag = (self.info.rig or {}).get("magnetic")
+        mag = mag if isinstance(mag, dict) else {}
         from joint_calib import sensors
 
-        lsb = float(mag.get("lsb_mT", sensors.DEFAULT_LSB_MT))
+        lsb = float(mag.get("lsb_mT", sensors.DEFAULT_LSB_MT))  # type: ignore[arg-type]
         rate = mag.get("rate_hz")
         source = "the rig's lsb_mT" if "lsb_mT" in mag else "the TLE493D-W2B6 defaults"
         return SensorFigures.from_rig_facts(
-            self.sensor_count, lsb, float(rate) if rate else None, f"{source} (nothing learned)"
+            self.sensor_count,
+            lsb,
+            float(rate) if isinstance(rate, int | float) and rate else None,
+            f"{source} (nothing learned)",
         )
 
 
@@ -432,7 +440,7 @@ def _fingerprint(path: Path, files: list[Path]) -> tuple[str, dict[str, str]]:
 def write_dataset(
     path: str | Path,
     frames: pd.DataFrame | DatasetArrays | list[pd.DataFrame] | list[DatasetArrays],
-    info: dict[str, Any],
+    info: DatasetInfo | dict[str, object],
     *,
     overwrite: bool = True,
 ) -> Dataset:
@@ -452,25 +460,28 @@ def write_dataset(
     parts = [p for p in parts if len(p)] or parts[:1]
     if not parts:
         raise DatasetError("no rows to write; the source logs hold no magnetic samples", path=path)
-    sensor_count = int(info.get("sensor_count") or infer_sensor_count(parts[0].columns))
+    info = _info_to_write(info, path)
+    sensor_count = int(info.sensor_count or infer_sensor_count(parts[0].columns))
     if sensor_count <= 0:
         raise DatasetError("no mag_s{k}_x/_y/_z columns; expected at least one sensor", path=path)
     parts = [_coerce(p, sensor_count, str(path)) for p in parts]
     all_frames = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
 
-    info = dict(info)
-    info.setdefault("format", FORMAT_NAME)
-    info["format_version"] = FORMAT_VERSION
-    info["sensor_count"] = sensor_count
-    info.setdefault("features", feature_list(sensor_count))
+    info = info.model_copy(deep=True)
+    info.format = FORMAT_NAME
+    info.format_version = FORMAT_VERSION
+    info.sensor_count = sensor_count
+    if "features" not in info.model_fields_set:
+        info.features = feature_list(sensor_count)
     split_values = all_frames["split"].to_numpy()
-    info["row_counts"] = {
-        "total": len(all_frames),
+    info.row_counts = RowCounts(
+        total=len(all_frames),
         **{s: int(np.count_nonzero(split_values == s)) for s in SPLITS},
-        "gt_valid": int(all_frames["gt_valid"].sum()),
-        "episodes": int(all_frames["episode_index"].nunique()),
-    }
-    info.setdefault("software_version", __version__)
+        gt_valid=int(all_frames["gt_valid"].sum()),
+        episodes=int(all_frames["episode_index"].nunique()),
+    )
+    if info.software_version is None:
+        info.software_version = __version__
     stats = compute_stats(all_frames, sensor_count)
 
     check_output_dir(path, overwrite=overwrite)
@@ -478,19 +489,23 @@ def write_dataset(
     with atomic_output(path, force=overwrite or empty_dir, directory=True) as tmp:
         (tmp / "data").mkdir()
         (tmp / "meta").mkdir()
-        manifest: dict[str, dict[str, Any]] = {}
+        rows: dict[str, int | None] = {}
         for i, part in enumerate(parts):
             name = f"data/part-{i:05d}.parquet"
             pq.write_table(_arrow_table(part), tmp / name, compression="zstd")
-            manifest[name] = {"rows": len(part)}
+            rows[name] = len(part)
         (tmp / "meta" / "stats.json").write_text(dumps_json(stats), encoding="utf-8")
-        manifest["meta/stats.json"] = {}
-        for name, entry in manifest.items():
-            entry["bytes"] = (tmp / name).stat().st_size
-            entry["sha256"] = _sha256_file(tmp / name)
-        info["files"] = manifest
+        rows["meta/stats.json"] = None
+        info.files = {
+            name: ManifestEntry(
+                **({"rows": n} if n is not None else {}),
+                bytes=(tmp / name).stat().st_size,
+                sha256=_sha256_file(tmp / name),
+            )
+            for name, n in rows.items()
+        }
         # written last: a folder without it (or with another run's) is not a dataset
-        (tmp / "meta" / "info.json").write_text(dumps_json(info), encoding="utf-8")
+        (tmp / "meta" / "info.json").write_text(dumps_json(info.to_json_dict()), encoding="utf-8")
     # the coerced copies go before the dataset is read back: an hour's rows are ~100 MB a copy
     del parts, all_frames, split_values
     return load_dataset(path)
@@ -537,38 +552,53 @@ def check_output_file(path: str | Path, option: str = "-o") -> None:
 # ---- reading ----------------------------------------------------------------------------------
 
 
-def _migrate_v1(info: dict[str, Any]) -> dict[str, Any]:
-    """Version 1 → 2: v1 had no file manifest (nothing to check) and no cleaning figures
-    (:meth:`Dataset.sensor_figures` falls back to the rig); the columns are the same."""
-    return {**info, "format_version": "2", "migrated_from": "1"}
+def _too_new(path: str | Path) -> Callable[[str, object], Exception]:
+    def refuse(version: str, by: object) -> Exception:
+        written = f"written by dataset format version {version or '(none)'}" + (
+            f" (joint-calib {by})" if by else ""
+        )
+        return DatasetError(
+            f"meta/info.json: {written}; this joint-calib reads versions "
+            f"{', '.join(READS_VERSIONS)}: upgrade joint-calib, or re-create the dataset with "
+            "this joint-calib's align",
+            path=path,
+        )
+
+    return refuse
 
 
-MIGRATIONS = {"1": _migrate_v1}
-"""Per older version, the step to the next one; applied in turn until :data:`FORMAT_VERSION`."""
+def info_from_json(raw: object, *, path: str | Path) -> DatasetInfo:
+    """``meta/info.json``'s object migrated to :data:`FORMAT_VERSION` and typed, or one line
+    naming the file and the field."""
+    if not isinstance(raw, dict):
+        raise DatasetError("meta/info.json is not a JSON object; re-create the dataset", path=path)
+    raw = migrate(raw, current=FORMAT_VERSION, steps=MIGRATIONS, refuse=_too_new(path))
+    try:
+        return DatasetInfo.model_validate(raw)
+    except ValidationError as err:
+        line = validation_line(
+            err,
+            unknown_key=lambda loc: (
+                "unknown key (written by another joint-calib?); re-create the dataset with "
+                "this joint-calib's align"
+            ),
+        )
+        raise DatasetError(f"meta/info.json: {line}", path=path) from None
 
 
-def migrate_info(info: dict[str, Any], *, path: str | Path) -> dict[str, Any]:
-    """``info`` brought to :data:`FORMAT_VERSION`, or one line naming both versions."""
-    version = str(info.get("format_version", ""))
-    while version != FORMAT_VERSION:
-        step = MIGRATIONS.get(version)
-        if step is None:
-            by = info.get("software_version")
-            written = f"written by dataset format version {version or '(none)'}" + (
-                f" (joint-calib {by})" if by else ""
-            )
-            raise DatasetError(
-                f"meta/info.json: {written}; this joint-calib reads versions "
-                f"{', '.join(READS_VERSIONS)}: upgrade joint-calib, or re-create the dataset with "
-                "this joint-calib's align",
-                path=path,
-            )
-        info = step(info)
-        version = str(info["format_version"])
-    return info
+def _info_to_write(info: DatasetInfo | dict[str, object], path: Path) -> DatasetInfo:
+    """What a writer passed: the record, or its JSON object (checked like a file's)."""
+    if isinstance(info, DatasetInfo):
+        return info
+    from .calibration_model import plain
+
+    raw = plain(info)
+    if isinstance(raw, dict):
+        raw.setdefault("format_version", FORMAT_VERSION)
+    return info_from_json(raw, path=path)
 
 
-def read_info(path: str | Path) -> dict[str, Any]:
+def read_info(path: str | Path) -> DatasetInfo:
     """Read, check and migrate ``meta/info.json`` alone (cheap: no Parquet is read)."""
     path = Path(path)
     if not path.exists():
@@ -585,19 +615,15 @@ def read_info(path: str | Path) -> dict[str, Any]:
             "missing meta/info.json; not a (complete) dataset written by joint-calib align",
             path=path,
         )
-    info = load_json(info_path, what="meta/info.json", error=DatasetError)
-    if not isinstance(info, dict):
-        raise DatasetError("meta/info.json is not a JSON object; re-create the dataset", path=path)
-    return migrate_info(info, path=path)
+    raw = load_json(info_path, what="meta/info.json", error=DatasetError)
+    return info_from_json(raw, path=path)
 
 
-def _check_manifest(path: Path, info: dict[str, Any], files: list[Path]) -> None:
+def _check_manifest(path: Path, info: DatasetInfo, files: list[Path]) -> None:
     """The data files are exactly the ones info.json lists, with their sizes."""
-    manifest = info.get("files")
+    manifest = info.files
     if manifest is None:  # migrated from version 1: nothing recorded to check
         return
-    if not isinstance(manifest, dict):
-        raise DatasetError("meta/info.json: 'files' is not an object; re-create it", path=path)
     listed = {k for k in manifest if k.startswith("data/")}
     present = {f"data/{f.name}" for f in files}
     for name in sorted(listed - present):
@@ -616,7 +642,7 @@ def _check_manifest(path: Path, info: dict[str, Any], files: list[Path]) -> None
         f = path / name
         if not f.is_file():
             raise DatasetError(f"incomplete dataset: {name} is missing; re-create it", path=path)
-        want = entry.get("bytes") if isinstance(entry, dict) else None
+        want = entry.bytes
         if want is not None and f.stat().st_size != want:
             raise DatasetError(
                 f"{name} has {f.stat().st_size} bytes but meta/info.json says {want} (a partial "
@@ -637,9 +663,10 @@ def load_dataset(path: str | Path) -> Dataset:
             "data/ holds no .parquet files; re-create the dataset with joint-calib align", path=path
         )
     fingerprint, shas = _fingerprint(path, files)
-    manifest = info.get("files") or {}
+    manifest = info.files or {}
     for name, sha in shas.items():
-        want = manifest.get(name, {}).get("sha256") if isinstance(manifest, dict) else None
+        listed = manifest.get(name)
+        want = listed.sha256 if listed is not None else None
         if want is not None and want != sha:
             raise DatasetError(
                 f"{name} does not match the sha256 in meta/info.json (damaged or replaced); "
@@ -653,11 +680,12 @@ def load_dataset(path: str | Path) -> Dataset:
         raise DatasetError(
             f"cannot read data/*.parquet ({exc}); re-create the dataset", path=path
         ) from None
-    sensor_count = int(info.get("sensor_count") or infer_sensor_count(frames.columns))
+    sensor_count = info.sensor_count or infer_sensor_count(frames.columns)
     frames = _coerce(frames, sensor_count, str(path))
     stats_path = path / "meta" / "stats.json"
-    want = manifest.get("meta/stats.json", {}) if isinstance(manifest, dict) else {}
-    if stats_path.exists() and want.get("sha256") not in (None, _sha256_file(stats_path)):
+    stats_entry = manifest.get("meta/stats.json")
+    stats_sha = stats_entry.sha256 if stats_entry is not None else None
+    if stats_path.exists() and stats_sha not in (None, _sha256_file(stats_path)):
         raise DatasetError(
             "meta/stats.json does not match the sha256 in meta/info.json; re-create the dataset",
             path=path,

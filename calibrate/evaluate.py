@@ -32,6 +32,7 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.errors import LogError
 
+from .calibration_model import CalibrationEntry
 from .dataset import arrays_from_frames
 
 
@@ -54,7 +55,7 @@ def _stats(err_deg: np.ndarray) -> dict[str, float]:
 
 
 def compare_with_sim_truth(
-    log_path: str | Path, frames: pd.DataFrame, entry: dict[str, Any]
+    log_path: str | Path, frames: pd.DataFrame, entry: CalibrationEntry
 ) -> dict[str, Any]:
     """Errors of one log's dataset rows against the simulator's truth (see the module docstring).
 
@@ -77,7 +78,7 @@ def compare_with_sim_truth(
     sim, mag = log.streams[TOPIC_SIM_TRUTH], log.streams[TOPIC_MAGNETIC]
     meta = log.meta_json("sim_truth") or {}
     euler = meta.get("euler", "xyz")
-    offset = int(round(entry["clock"]["offset_ns"]))
+    offset = int(round(entry.clock.offset_ns))
     rows = arrays_from_frames(frames)
     # dataset row -> truth row: time_ns = publish - offset
     pub = rows.time_ns + offset
@@ -118,8 +119,10 @@ def compare_with_sim_truth(
     )
 
     # the robot's method: nearest tracker poll by receive time
-    m = entry["mounting"]
-    x, y = Rotation.from_quat(m["mount_base_quat"]), Rotation.from_quat(m["mount_moving_quat"])
+    m = entry.mounting
+    if m is None:
+        raise ValueError(f"the calibration entry of {entry.log.path} has no mounting")
+    x, y = Rotation.from_quat(m.mount_base_quat), Rotation.from_quat(m.mount_moving_quat)
     order = np.argsort(mag.publish_time_ns, kind="stable")
     mp = mag.publish_time_ns[order]
     at = np.clip(np.searchsorted(mp, pub), 0, len(mp) - 1)

@@ -5,6 +5,7 @@ another at call time."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -45,6 +46,15 @@ class HealthSettings:
             missing_constant_fraction=float(h.missing_constant_fraction),
             source=source,
         )
+
+    @classmethod
+    def of_rig_file(cls, rig_path: Path | None) -> HealthSettings | None:
+        """The thresholds of ``--rig FILE`` (its ``[health]`` table), or None (each log's)."""
+        if rig_path is None:
+            return None
+        from joint_calib.rig import load_rig
+
+        return cls.of_rig(load_rig(rig_path), f"--rig {rig_path} [health]")
 
     @classmethod
     def of_log(cls, log: Log) -> HealthSettings:

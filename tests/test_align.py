@@ -52,12 +52,12 @@ def short_logs(tmp_path_factory) -> list[Path]:
 
 
 def _print_figures(name: str, a, cmp: dict) -> None:
-    tc = a.entry["truth_check"]
+    tc = a.entry.truth_check
     nn, raw = cmp["nearest_receive_time_with_our_mounting"], cmp["nearest_receive_time_no_mounting"]
     print(
-        f"\n[{name}] clock offset error {tc['clock_offset_error_ms']:+.3f} ms (± "
-        f"{a.entry['clock']['uncertainty_ns'] / 1e6:.3f}); mount X "
-        f"{tc['mount_base_error_deg']:.4f}°, Y {tc['mount_moving_error_deg']:.4f}°\n[{name}] "
+        f"\n[{name}] clock offset error {tc.clock_offset_error_ms:+.3f} ms (± "
+        f"{a.entry.clock.uncertainty_ns / 1e6:.3f}); mount X "
+        f"{tc.mount_base_error_deg:.4f}°, Y {tc.mount_moving_error_deg:.4f}°\n[{name}] "
         f"ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}° (tracker-noise floor "
         f"{cmp['floor_median_deg']:.4f}°, ratio {cmp['ratio_to_floor']:.2f}), p99 "
         f"{cmp['ours']['p99_deg']:.4f}°\n[{name}] nearest neighbour on receive time (robot's "
@@ -69,9 +69,9 @@ def _print_figures(name: str, a, cmp: dict) -> None:
 def test_must_show_ground_truth_accuracy(aligned_sim) -> None:
     a, cmp = aligned_sim
     _print_figures("sim 60 s seed 3", a, cmp)
-    tc = a.entry["truth_check"]
-    assert abs(tc["clock_offset_error_ms"]) < 1.0  # magnetic period is ~15 ms
-    assert tc["mount_base_error_deg"] < 0.3 and tc["mount_moving_error_deg"] < 0.3
+    tc = a.entry.truth_check
+    assert abs(tc.clock_offset_error_ms) < 1.0  # magnetic period is ~15 ms
+    assert tc.mount_base_error_deg < 0.3 and tc.mount_moving_error_deg < 0.3
     assert cmp["ours"]["median_deg"] <= 1.5 * cmp["floor_median_deg"]
     assert cmp["ours"]["p99_deg"] < 1.0
     assert cmp["gt_valid_percent"] > 99
@@ -80,9 +80,9 @@ def test_must_show_ground_truth_accuracy(aligned_sim) -> None:
         cmp["ours"]["median_deg"] * 5 < cmp["nearest_receive_time_with_our_mounting"]["median_deg"]
     )
     # the uncertainty the file reports is honest: the true error is within 4 sigma
-    assert abs(tc["clock_offset_error_ms"]) < 4 * a.entry["clock"]["uncertainty_ns"] / 1e6 + 0.05
+    assert abs(tc.clock_offset_error_ms) < 4 * a.entry.clock.uncertainty_ns / 1e6 + 0.05
     # the robot response was found too (delay includes the 22 ms tracker latency)
-    assert abs(tc["delay_error_s"]) < 0.005 and abs(tc["tau_error_s"]) < 0.005
+    assert abs(tc.delay_error_s) < 0.005 and abs(tc.tau_error_s) < 0.005
 
 
 def test_dataset_rows_are_every_magnetic_reading(aligned_sim, sim_log: Path) -> None:
@@ -91,7 +91,7 @@ def test_dataset_rows_are_every_magnetic_reading(aligned_sim, sim_log: Path) -> 
     f = a.frames
     assert len(f) == len(log.stream(TOPIC_MAGNETIC))
     assert np.all(np.diff(f["time_ns"].to_numpy()) > 0)
-    offset = a.entry["clock"]["offset_ns"]
+    offset = a.entry.clock.offset_ns
     np.testing.assert_array_equal(
         f["time_ns"].to_numpy() + int(round(offset)),
         np.sort(log.stream(TOPIC_MAGNETIC).publish_time_ns),
@@ -148,7 +148,7 @@ def test_faulty_log_ground_truth_avoids_tracker_losses() -> None:
     print(
         f"\nfaulty.mcap ground truth: median {cmp['ours']['median_deg']:.4f}°, p99 "
         f"{cmp['ours']['p99_deg']:.4f}°, valid {cmp['gt_valid_percent']:.1f} % of rows; clock "
-        f"error {a.entry['truth_check']['clock_offset_error_ms']:+.3f} ms"
+        f"error {a.entry.truth_check.clock_offset_error_ms:+.3f} ms"
     )
     # rows whose instant falls inside a tracking loss never claim valid ground truth
     t = a.frames["time_ns"].to_numpy()
@@ -156,7 +156,7 @@ def test_faulty_log_ground_truth_avoids_tracker_losses() -> None:
     inside_loss = lost[k] & lost[k - 1]
     assert inside_loss.any() and not a.frames["gt_valid"].to_numpy()[inside_loss].any()
     assert cmp["ours"]["p99_deg"] < 1.0
-    assert abs(a.entry["truth_check"]["clock_offset_error_ms"]) < 1.0
+    assert abs(a.entry.truth_check.clock_offset_error_ms) < 1.0
     # flagged readings are kept, not removed
     assert len(a.frames) == len(
         read_log(RECORDINGS / "faulty.mcap", topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC)
@@ -192,14 +192,14 @@ def test_joint_orientation_log_skips_mounting(sim_log: Path, tmp_path: Path) -> 
             )
         )
     a = align_log(out)
-    assert a.entry["ground_truth_source"] == "joint_orientation"
-    assert "skipped" in a.entry["mounting"]
+    assert a.entry.ground_truth_source == "joint_orientation"
+    assert a.entry.mounting.skipped is not None
     assert any("mounting calibration skipped" in w for w in a.warnings)
-    assert abs(a.entry["truth_check"]["clock_offset_error_ms"]) < 1.0
+    assert abs(a.entry.truth_check.clock_offset_error_ms) < 1.0
     cmp_sim = read_log(sim_log, topics=[TOPIC_SIM_TRUTH]).stream(TOPIC_SIM_TRUTH)
     i = np.searchsorted(
         cmp_sim.publish_time_ns,
-        a.frames["time_ns"].to_numpy() + int(round(a.entry["clock"]["offset_ns"])),
+        a.frames["time_ns"].to_numpy() + int(round(a.entry.clock.offset_ns)),
     )
     err = np.degrees(
         (
@@ -216,23 +216,21 @@ def test_by_log_split_in_parallel_and_deterministic(short_logs: list[Path], tmp_
     assert set(ds.frames["split"]) == {"train", "val", "test"}
     per_log = ds.frames.groupby("log_index")["split"].nunique()
     assert (per_log == 1).all()  # whole logs
-    assert (
-        len(cal["logs"]) == 3 and not cal["combined"]["consistent"]
-    )  # three seeds, three mountings
+    assert len(cal.logs) == 3 and not cal.combined.consistent  # three seeds, three mountings
     # source logs keep the command-line order
-    assert [s["path"] for s in ds.info["source_logs"]] == [str(p) for p in short_logs]
+    assert [s.path for s in ds.info.source_logs] == [str(p) for p in short_logs]
     # same logs in another order, one worker, reusing the calibration: each log's rows and split
     # are the same (only their position in the dataset follows the new order)
     ds2, cal2 = align_logs(
         list(reversed(short_logs)), tmp_path / "b", split="by-log", workers=1, calibration=cal
     )
-    assert [s["path"] for s in ds2.info["source_logs"]] == [str(p) for p in reversed(short_logs)]
+    assert [s.path for s in ds2.info.source_logs] == [str(p) for p in reversed(short_logs)]
     for i in range(len(short_logs)):
         j = len(short_logs) - 1 - i
         a = ds.frames[ds.frames["log_index"] == i].drop(columns=["log_index", "episode_index"])
         b = ds2.frames[ds2.frames["log_index"] == j].drop(columns=["log_index", "episode_index"])
         pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True))
-    assert [e["clock"] for e in cal2["logs"]] == [e["clock"] for e in reversed(cal["logs"])]
+    assert [e.clock for e in cal2.logs] == [e.clock for e in reversed(cal.logs)]
     assert ds.stats == ds2.stats
     # stats come from the train split only
     train = ds.split("train")
@@ -264,11 +262,8 @@ def test_align_cli_truncated_and_reuse_of_calibration(tmp_path: Path) -> None:
     recovered = read_log(trunc, topics=[TOPIC_MAGNETIC]).stream(TOPIC_MAGNETIC)
     assert not read_log(trunc, topics=[]).recovery.complete
     assert len(ds.frames) == len(recovered) > 100  # every reading up to the last complete chunk
-    assert ds.info["calibration"]["logs"][0]["clock"]["offset_ns"] == entry["clock"]["offset_ns"]
-    assert (
-        ds.info["split"]["guard_s"] == 0.5
-        and ds.info["source_logs"][0]["sha256"] == entry["log"]["sha256"]
-    )
+    assert ds.info.calibration.logs[0].clock.offset_ns == entry["clock"]["offset_ns"]
+    assert ds.info.split.guard_s == 0.5 and ds.info.source_logs[0].sha256 == entry["log"]["sha256"]
     # two boundaries (train|val, val|test), each with one run of guard rows spanning ~0.5 s
     labels = ds.frames["split"].to_numpy()
     t = ds.frames["time_ns"].to_numpy() / 1e9
@@ -387,17 +382,17 @@ def test_log_without_targets_names_the_channel(short_logs: list[Path], tmp_path:
         res.returncode == 2 and "no /target channel" in res.stderr and "--calibration" in res.stderr
     )
     # with a calibration of the same session it aligns, reusing the mounting, estimating the clock
+    from joint_calib.calibrate.align import calibrate_paths
     from joint_calib.calibrate.calibration import read_calibration, write_calibration
-    from joint_calib.calibrate.cli import calibrate_paths
 
     cal_path = tmp_path / "cal.json"
     write_calibration(
         cal_path, calibrate_paths([short_logs[0]], settle_s=3.0, knot=1.0, workers=1, command=None)
     )
     ds, _ = align_logs([out], tmp_path / "ds", calibration=read_calibration(cal_path))
-    entry = ds.info["calibration"]["logs"][0]
-    assert "given calibration" in entry["mounting"]["source"]
-    assert abs(entry["truth_check"]["clock_offset_error_ms"]) < 1.0
+    entry = ds.info.calibration.logs[0]
+    assert "given calibration" in entry.mounting.source
+    assert abs(entry.truth_check.clock_offset_error_ms) < 1.0
     assert ds.frames["gt_valid"].mean() > 0.95
 
 

@@ -12,9 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from joint_calib.calibrate.align import align_log, align_logs
+from joint_calib.calibrate.align import align_log, align_logs, calibrate_paths
 from joint_calib.calibrate.calibration import CalibrationError, read_calibration
-from joint_calib.calibrate.cli import calibrate_paths
 from joint_calib.calibrate.dataset import load_dataset
 from joint_calib.collect.log_format import (
     TOPIC_MAGNETIC,
@@ -125,8 +124,8 @@ def test_another_sessions_calibration_is_refused(sessions, tmp_path: Path, capsy
         tmp_path / "b",
     )
     assert r.code == 0 and "fits this log poorly" in r.err
-    check = load_dataset(tmp_path / "b").info["calibration"]["logs"][0]["mounting_check"]
-    assert check["verdict"] == "refuse" and check["target_residual"]["this_log"] > 10
+    check = load_dataset(tmp_path / "b").info.calibration.logs[0].mounting_check
+    assert check.verdict == "refuse" and check.target_residual.this_log > 10
     # the calibration's own log is not checked against itself, and is accepted
     r = cli(capsys, "align", sessions["a"], "--calibration", cal_path, "-o", tmp_path / "a")
     assert r.code == 0 and "fits this log poorly" not in r.err
@@ -134,14 +133,14 @@ def test_another_sessions_calibration_is_refused(sessions, tmp_path: Path, capsy
 
 def test_a_calibration_of_the_same_mounting_is_accepted(sessions, tmp_path: Path) -> None:
     cal = calibrate_paths([sessions["fixed1"]], settle_s=3.0, knot=1.0, workers=1, command=None)
-    own = cal["logs"][0]["checks"]
-    assert own["field_model"] and own["raw_residual_median_deg"] < 5
+    own = cal.logs[0].checks
+    assert own.field_model and own.raw_residual_median_deg < 5
     a = align_log(sessions["fixed2"], calibration=cal)
-    check = a.entry["mounting_check"]
-    assert check["verdict"] == "ok", check
-    assert check["target_residual"]["this_log"] < 2 * check["target_residual"]["calibration_log"]
+    check = a.entry.mounting_check
+    assert check.verdict == "ok", check
+    assert check.target_residual.this_log < 2 * check.target_residual.calibration_log
     # a version-1 calibration (no field model recorded) still gets the other two checks
-    old = {**cal, "format_version": "1"}
+    old = {**cal.to_json_dict(), "format_version": "1"}
     for e in old["logs"]:
         e.pop("checks")
     with pytest.raises(CalibrationError, match="does not fit this log"):
@@ -168,17 +167,21 @@ def test_field_model_tells_a_wrong_mounting_from_the_right_one(sim_log: Path) ->
         FieldModel.fit(rot[fit], data.field_mT[fit], data.readings.ok[fit]).to_dict()
     )
     right = model.misfit(rot[rest], data.field_mT[rest], data.readings.ok[rest])
-    m = entry["mounting"]
-    turned = {
-        **entry,
-        "mounting": {
-            **m,
-            "mount_moving_quat": (
-                Rotation.from_rotvec([0, 0, np.radians(10)])
-                * Rotation.from_quat(m["mount_moving_quat"])
-            ).as_quat(),
-        },
-    }
+    m = entry.mounting
+    turned = entry.model_copy(
+        update={
+            "mounting": m.model_copy(
+                update={
+                    "mount_moving_quat": (
+                        Rotation.from_rotvec([0, 0, np.radians(10)])
+                        * Rotation.from_quat(m.mount_moving_quat)
+                    )
+                    .as_quat()
+                    .tolist()
+                }
+            )
+        }
+    )
     rot2, _ = orientation_at(tr.t_ns, tr.quat, tr.valid, data.mag_t_ns, turned, GT_MAX_GAP_PERIODS)
     wrong = model.misfit(rot2[rest], data.field_mT[rest], data.readings.ok[rest])
     print(
@@ -198,19 +201,20 @@ def _dump(cal: dict, path: Path) -> Path:
 def test_the_clock_beside_the_mounting_gives_the_same_calibration(sessions) -> None:
     """With a core to spare calibrate runs the clock offset in a thread beside the mounting fit;
     the entry is the same, field for field, as when they run one after the other."""
-    from joint_calib.calibrate.align import _euler_and_joint
+    from joint_calib.calibrate.align import euler_and_joint
     from joint_calib.calibrate.calibration import calibrate_log
     from joint_calib.calibrate.logs import load_log_data
 
     data = load_log_data(sessions["a"])
-    euler = _euler_and_joint(data)[0]
+    euler = euler_and_joint(data)[0]
     one, two = (calibrate_log(data, euler, threads=n) for n in (1, 2))
     for entry in (one, two):
-        assert set(entry.pop("timings_s")) == {"clock", "mounting", "checks"}
-    assert json.dumps(one, sort_keys=True, default=str) == json.dumps(
-        two, sort_keys=True, default=str
+        assert set(entry.timings_s) == {"clock", "mounting", "checks"}
+    one_, two_ = (e.model_dump(mode="json", exclude={"timings_s"}) for e in (one, two))
+    assert json.dumps(one_, sort_keys=True, default=str) == json.dumps(
+        two_, sort_keys=True, default=str
     )
-    assert one["clock"]["uncertainty_ns"] > 0 and "mount_base_std_deg" in one["mounting"]
+    assert one.clock.uncertainty_ns > 0 and one.mounting.mount_base_std_deg is not None
 
 
 def test_known_zero_offset_is_kept_and_said(sessions, tmp_path: Path, capsys) -> None:
@@ -276,7 +280,7 @@ def test_day_long_gap_and_a_zero_stamp_cost_what_the_data_cost(sessions, tmp_pat
         assert len(a.frames) == len(src.stream(TOPIC_MAGNETIC))
         assert a.frames["gt_valid"].mean() > 0.9
         # the same clock offset as without the gap (within a fraction of a millisecond)
-        err, base = (x.entry["truth_check"]["clock_offset_error_ms"] for x in (a, plain))
+        err, base = (x.entry.truth_check.clock_offset_error_ms for x in (a, plain))
         assert abs(err - base) < 0.3, (path.name, err, base)
 
 
@@ -289,7 +293,7 @@ def test_messages_logged_twice_give_the_same_rows(sessions, tmp_path: Path) -> N
             b.frames[col].to_numpy(float), a.frames[col].to_numpy(float), atol=1e-3, err_msg=col
         )
     assert any("delivered twice" in w for w in b.warnings)
-    assert b.entry["truth_check"]["mount_base_error_deg"] < 0.3
+    assert b.entry.truth_check.mount_base_error_deg < 0.3
 
 
 def test_outputs_are_whole_or_absent(sessions, tmp_path: Path, capsys, monkeypatch) -> None:

@@ -13,7 +13,15 @@ from joint_calib.calibrate.align import (
     split_by_log,
     split_contiguous,
 )
-from joint_calib.calibrate.calibration import CalibrationError, combine, read_calibration
+from joint_calib.calibrate.calibration import (
+    CalibrationEntry,
+    CalibrationError,
+    ClockEntry,
+    LogRef,
+    Mounting,
+    combine,
+    read_calibration,
+)
 from joint_calib.calibrate.cleaning import magnetic_flags
 from joint_calib.calibrate.clock import _jackknifed_root, correlate_offset, estimate_clock_offset
 from joint_calib.calibrate.health import (
@@ -520,28 +528,31 @@ def test_autocorrelation_time_of_white_and_smooth_noise():
 
 
 def _entry(x_rotvec, y_rotvec, std_deg):
-    return {
-        "mounting": {
-            "mount_base_quat": Rotation.from_rotvec(x_rotvec).as_quat().tolist(),
-            "mount_moving_quat": Rotation.from_rotvec(y_rotvec).as_quat().tolist(),
-            "mount_base_std_deg": [std_deg] * 3,
-            "mount_moving_std_deg": [std_deg] * 3,
-        }
-    }
+    return CalibrationEntry(
+        log=LogRef(path="a.mcap", sha256="0" * 64, duration_s=60.0),
+        ground_truth_source="trackers",
+        clock=ClockEntry(offset_ns=0.0),
+        mounting=Mounting(
+            mount_base_quat=Rotation.from_rotvec(x_rotvec).as_quat().tolist(),
+            mount_moving_quat=Rotation.from_rotvec(y_rotvec).as_quat().tolist(),
+            mount_base_std_deg=[std_deg] * 3,
+            mount_moving_std_deg=[std_deg] * 3,
+        ),
+    )
 
 
 def test_combined_mounting_is_weighted_and_checked():
     small = np.radians(0.02)
     same = [_entry([0.5, 0, 0], [0, 1.0, 0], 0.01), _entry([0.5 + small, 0, 0], [0, 1.0, 0], 0.03)]
     comb = combine(same)
-    assert comb["consistent"] and "warning" not in comb
-    got = Rotation.from_quat(comb["mount_base_quat"]).as_rotvec()[0]
+    assert comb.consistent and comb.warning is None
+    got = Rotation.from_quat(comb.mount_base_quat).as_rotvec()[0]
     assert 0.5 < got < 0.5 + small / 2  # pulled towards the more precise log
-    assert comb["mount_base_std_deg"] < 0.01
+    assert comb.mount_base_std_deg < 0.01
     apart = combine(
         [_entry([0.5, 0, 0], [0, 1.0, 0], 0.01), _entry([0.9, 0, 0], [0, 1.0, 0], 0.01)]
     )
-    assert not apart["consistent"] and "disagree" in apart["warning"]
+    assert not apart.consistent and "disagree" in apart.warning
 
 
 def test_calibration_file_errors_are_one_line(tmp_path):
@@ -575,4 +586,4 @@ def test_calibration_file_errors_are_one_line(tmp_path):
     v1 = tmp_path / "v1.json"
     v1.write_text('{"format": "joint-calib-calibration", "format_version": "1", "logs": []}')
     cal = read_calibration(v1)
-    assert cal["format_version"] == "2" and cal["migrated_from"] == "1"
+    assert cal.format_version == "2" and cal.migrated_from == "1"

@@ -61,7 +61,7 @@ def test_round_trip_preserves_rows_dtypes_and_info(tmp_path):
     )
     back = load_dataset(tmp_path / "ds")
     expected = pd.concat(frames, ignore_index=True)
-    assert len(back.frames) == 450 == ds.info["row_counts"]["total"]
+    assert len(back.frames) == 450 == ds.info.row_counts.total
     for name, dtype, _ in column_schema(4):
         col = back.frames[name]
         if dtype == "string":
@@ -77,9 +77,9 @@ def test_round_trip_preserves_rows_dtypes_and_info(tmp_path):
     assert back.sensor_count == 4
     assert back.euler == "xyz"
     assert back.rig.joint.name == rig.joint.name
-    assert back.info["format_version"] == FORMAT_VERSION
-    assert back.info["row_counts"]["train"] == len(back.split("train"))
-    assert [f["name"] for f in back.info["features"]][:5] == [
+    assert back.info.format_version == FORMAT_VERSION
+    assert back.info.row_counts.train == len(back.split("train"))
+    assert [f.name for f in back.info.features][:5] == [
         "episode_index",
         "frame_index",
         "time_ns",
@@ -189,4 +189,4 @@ def test_round_trip_property(tmp_path_factory, n, sensors, seed):
     np.testing.assert_array_equal(
         ds.frames[mag_columns(sensors)].to_numpy(), df[mag_columns(sensors)].to_numpy(np.float32)
     )
-    assert ds.info["row_counts"]["total"] == n
+    assert ds.info.row_counts.total == n

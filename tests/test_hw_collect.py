@@ -228,13 +228,13 @@ def test_align_treats_the_hardware_log_like_a_simulated_one(i2c_session, tmp_pat
     assert frames["gt_valid"].mean() > 0.85
     # the clock offset calibrate finds is the one behind the fakes: the tracker poses are 22 ms
     # old at each poll, and each stamp is off by the time until the fake sampled its physics
-    clock = cal["logs"][0]["clock"]
+    clock = cal.logs[0].clock
     truth_ns, nominal_ns, spread_ns = _offset_behind_the_fakes(i2c_session["plant"], log)
     # within 3 ms, or 4 of calibrate's own standard errors where the motion pinned it down less;
     # plus the spread of the four chips' conversions around their one stamp, which calibrate
     # cannot see (it weighs the chips by how fast their fields change, not equally)
-    tolerance = max(3e6, 4 * clock["uncertainty_ns"]) + spread_ns
-    found, sigma = clock["offset_ns"] / 1e6, clock["uncertainty_ns"] / 1e6
+    tolerance = max(3e6, 4 * clock.uncertainty_ns) + spread_ns
+    found, sigma = clock.offset_ns / 1e6, clock.uncertainty_ns / 1e6
     print(
         f"clock offset found {found:.2f} ms ± {sigma:.2f} ms; in the data {truth_ns / 1e6:.2f} ms"
         f" (the fake's latency {nominal_ns / 1e6:g} ms; chips ±{spread_ns / 1e6:.2f} ms)"

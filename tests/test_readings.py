@@ -65,7 +65,7 @@ def test_readings_are_the_dataset_rows(sim_log: Path) -> None:
     np.testing.assert_array_equal(rows.ok, r.ok)
     np.testing.assert_array_equal(rows.target, r.target)
     np.testing.assert_array_equal(rows.episode, r.episode)
-    offset = int(round(a.entry["clock"]["offset_ns"]))
+    offset = int(round(a.entry.clock.offset_ns))
     np.testing.assert_array_equal(rows.time_ns + offset, r.t_ns)
 
 
@@ -167,7 +167,7 @@ def test_sensor_figures_fall_back_to_the_rig(tmp_path: Path) -> None:
 def test_a_dataset_is_written_whole_and_files_are_checked(tmp_path: Path) -> None:
     ds = write_dataset(tmp_path / "ds", [_arrays(50, 2, 1), _arrays(30, 2, 2)], {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no temp folder, no lock left
-    assert set(ds.info["files"]) == {
+    assert set(ds.info.files) == {
         "data/part-00000.parquet",
         "data/part-00001.parquet",
         "meta/stats.json",

@@ -81,7 +81,7 @@ def test_degenerate_6d_outputs_never_stop_scoring_or_training(demo_mlp, demo, tm
 
 def _variant(demo, tmp_path: Path, name: str, edit) -> Path:
     ds = load_dataset(demo["dataset"])
-    info = json.loads(json.dumps(ds.info))
+    info = ds.info.to_json_dict()
     edit(info)
     return write_dataset(tmp_path / name, ds.frames.copy(), info).path
 

@@ -532,7 +532,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory):
     path = tmp_path_factory.mktemp("vizds") / "ds"
     frames = make_dataset_frames()
     rig = load_rig()
-    ds = write_dataset(path, frames, {"rig": rig.to_dict(), "sources": ["synthetic"]})
+    ds = write_dataset(path, frames, {"rig": rig.to_dict(), "source": "synthetic"})
     return ds
 
 

@@ -102,10 +102,7 @@ def noise_for_dataset(ds) -> ReadingNoise:  # noqa: ANN001  (a calibrate Dataset
     error against the truth is then the rounding error, so each axis' std is
     ``max(floor, step/√12)``."""
     rig_noise = ReadingNoise.from_rig(ds.rig, ds.sensor_count)
-    learned = any(
-        isinstance(src, dict) and isinstance(src.get("cleaning"), dict)
-        for src in ds.info.get("source_logs", [])
-    )
+    learned = any(src.cleaning is not None for src in ds.info.source_logs)
     if not learned:
         return rig_noise
     figures = ds.sensor_figures()

@@ -137,7 +137,7 @@ class PhysicsFamily(ModelFamily):
         from .bound import noise_for_dataset, rig_geometry
 
         ds = ctx.dataset if ctx.dataset is not None else load_dataset(ctx.dataset_path)
-        if not isinstance(ds.info.get("rig"), dict):
+        if ds.info.rig is None:
             raise DatasetError(
                 "meta/info.json has no 'rig': --model physics needs the rig's magnet and sensor "
                 "layout; re-create the dataset with joint-calib align",

@@ -22,7 +22,8 @@ from .predictions import predictions_frame
 
 def dataset_identity(ds: Dataset) -> dict[str, Any]:
     """The rig identity of a dataset (what :func:`check_compatible` compares)."""
-    return rig_identity(ds.info.get("rig"), ds.info.get("joint"), ds.euler)
+    joint = ds.info.joint.to_json_dict() if ds.info.joint is not None else None
+    return rig_identity(ds.info.rig, joint, ds.euler)
 
 
 def _frame(

@@ -232,9 +232,9 @@ def _val_scorer(rows: Rows, euler: str) -> Any:
 
 
 def _joint_info(ds: Dataset) -> dict[str, Any]:
-    joint = ds.info.get("joint")
-    if isinstance(joint, dict):
-        return {"name": joint.get("name"), "id": joint.get("id"), "euler": ds.euler}
+    joint = ds.info.joint
+    if joint is not None:
+        return {"name": joint.name, "id": joint.id, "euler": ds.euler}
     return {"name": None, "id": None, "euler": ds.euler}
 
 
@@ -257,7 +257,11 @@ def _base_config(
         "normalisation": norm.to_dict(),
         "euler": ds.euler,
         "joint": _joint_info(ds),
-        "rig": rig_identity(ds.info.get("rig"), ds.info.get("joint"), ds.euler),
+        "rig": rig_identity(
+            ds.info.rig,
+            ds.info.joint.to_json_dict() if ds.info.joint is not None else None,
+            ds.euler,
+        ),
         "needs_targets": family.needs_targets,
         "has_uncertainty": family.has_uncertainty,
         "inputs": {
@@ -270,7 +274,7 @@ def _base_config(
         "dataset": {
             "path": str(ds.path),
             "fingerprint": ds.fingerprint,
-            "rows": ds.info.get("row_counts"),
+            "rows": ds.info.row_counts.to_json_dict() if ds.info.row_counts else None,
         },
         "trained_rows": trained_rows,
         "training": asdict(st),

@@ -40,17 +40,15 @@ class TrackerReference:
 
     @classmethod
     def from_file(cls, path: Path) -> TrackerReference:
-        from joint_calib.calibrate.calibration import default_mounting, read_calibration
+        from joint_calib.calibrate.calibration import (
+            clock_offsets_ns,
+            default_mounting,
+            read_calibration,
+        )
 
         cal = read_calibration(path)
         m = default_mounting(cal)
-        offsets = [
-            e["clock"]["offset_ns"]
-            for e in cal.get("logs", [])
-            if isinstance(e, dict)
-            and isinstance(e.get("clock"), dict)
-            and "offset_ns" in e["clock"]
-        ]
+        offsets = clock_offsets_ns(cal)
         if m is None or not offsets:
             raise UserError(
                 "--calibration: holds no mounting and clock offset; pass the file joint-calib "
@@ -58,8 +56,8 @@ class TrackerReference:
                 path=path,
             )
         return cls(
-            np.asarray(m["mount_base_quat"]),
-            np.asarray(m["mount_moving_quat"]),
+            np.asarray(m.mount_base_quat),
+            np.asarray(m.mount_moving_quat),
             int(np.median(offsets)),
         )
 

@@ -1,0 +1,120 @@
+"""What ``joint-calib info`` reports: a log's summary with calibrate's view of its health, and a
+dataset's rows per split, coverage, faults, learned figures and sources. Plain JSON-ready
+summaries (``info --json`` prints them as they are; :mod:`~joint_calib.calibrate.render` prints
+them for people)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .calibration_model import Calibration
+from .dataset import SPLITS, Dataset, load_dataset
+from .dataset_info import SourceLog
+from .settings import HealthSettings
+
+
+def log_summary(path: Path, *, health: HealthSettings | None = None) -> dict[str, Any]:
+    """A log's channels, rates, gaps and faults, with calibrate's ``health`` section."""
+    from joint_calib.collect.log_format import read_log
+    from joint_calib.collect.summary import summarize_log
+
+    from .logs import health_section
+
+    log = read_log(path)
+    summary = summarize_log(log)
+    summary["health"] = health_section(log, health=health)
+    return summary
+
+
+def dataset_summary(path: Path) -> dict[str, Any]:
+    """Rows per split, ground-truth coverage, faults, what cleaning learned and sources."""
+    ds = load_dataset(path)
+    rows = ds.arrays()
+    info = ds.info
+    n = len(rows)
+    try:
+        coverage = _split_coverage(ds)
+    except Exception as exc:  # noqa: BLE001 - a dataset without a rig (limits) has no coverage
+        coverage = {"note": f"not computed ({exc})", "warnings": []}
+    splits = _split_rows(ds)
+    return {
+        "path": str(path),
+        "format_version": info.format_version,
+        "fingerprint": ds.fingerprint,
+        "joint": info.joint.to_json_dict() if info.joint is not None else None,
+        "sensor_count": ds.sensor_count,
+        "rows": n,
+        "episodes": int(len(np.unique(rows.episode))),
+        "gt_valid_percent": round(100 * float(rows.gt_valid.mean()), 3) if n else 0.0,
+        "splits": splits,
+        "split_definition": info.split.to_json_dict() if info.split is not None else None,
+        "coverage": coverage,
+        "flagged_per_sensor_percent": {
+            f"s{k}": round(100 * float(1 - rows.ok[:, k].mean()), 4) for k in range(ds.sensor_count)
+        },
+        "any_sensor_flagged_percent": round(100 * float((~rows.ok).any(axis=1).mean()), 4)
+        if n
+        else 0.0,
+        "sensor_figures": ds.sensor_figures().to_dict(),
+        "sources": [_source_summary(s, info.calibration) for s in info.source_logs],
+        "software_version": info.software_version,
+        "warnings": [*info.warnings, *coverage.get("warnings", [])],
+        "stats_features": len(ds.stats),
+        "rows_check": int(np.sum([v["rows"] for v in splits.values()])),
+    }
+
+
+def _split_rows(ds: Dataset) -> dict[str, dict[str, Any]]:
+    """Per split: rows, episodes, duration, ground-truth and flagged shares."""
+    rows = ds.arrays()
+    # a split's duration is the time its contiguous runs of rows span: the guard split (and a split
+    # over several episodes) is made of separate runs, and the time between them belongs to others
+    order = np.lexsort((rows.frame, rows.episode))
+    split_arr, ep, ts = rows.split[order], rows.episode[order], rows.timestamp[order]
+    same_run = (np.diff(ep) == 0) & (split_arr[1:] == split_arr[:-1])
+    run_dt = np.where(same_run, np.diff(ts), 0.0)
+    splits = {}
+    for name in SPLITS:
+        sel = rows.split == name
+        if not sel.any():
+            continue
+        splits[name] = {
+            "rows": int(sel.sum()),
+            "episodes": int(len(np.unique(rows.episode[sel]))),
+            "duration_s": round(float(run_dt[split_arr[1:] == name].sum()), 2),
+            "gt_valid_percent": round(100 * float(rows.gt_valid[sel].mean()), 3),
+            "flagged_percent": round(100 * float(1 - rows.ok[sel].mean()), 4),
+        }
+    return splits
+
+
+def _split_coverage(ds: Dataset) -> dict[str, Any]:
+    from .coverage import split_coverage
+
+    return split_coverage(ds)
+
+
+def coverage_warnings(ds: Dataset) -> list[str]:
+    """The coverage's warnings about a dataset's splits (none for a dataset without a rig)."""
+    try:
+        warnings: list[str] = _split_coverage(ds).get("warnings", [])
+    except Exception:  # noqa: BLE001 - coverage is advice; a dataset without a rig has none
+        return []
+    return warnings
+
+
+def _source_summary(s: SourceLog, cal: Calibration | None) -> dict[str, Any]:
+    entry = next((e for e in cal.logs if e.log.sha256 == s.sha256), None) if cal else None
+    return {
+        "path": s.path,
+        "duration_s": s.duration_s,
+        "rows": s.rows,
+        "gt_valid_percent": s.gt_valid_percent,
+        "flagged_percent": s.flagged_percent,
+        "split": s.split,
+        "clock_offset_ms": entry.clock.offset_ns / 1e6 if entry is not None else None,
+        "clock_offset_known": entry.clock.known if entry is not None else False,
+    }
