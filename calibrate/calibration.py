@@ -303,6 +303,7 @@ def _mounting_entry(
         )
         return reused, None
     t_ok, q_ok = truth.t_ns[truth.valid], truth.quat[truth.valid]
+    assert data.target_q is not None  # read with the targets' times
     try:
         est = calibrate_mounting(
             t_ok, q_ok, data.target_t_ns, data.target_q, euler, error_knot_s=error_knot_s

@@ -10,14 +10,14 @@ and for later checks, typed as JSON values.
 from __future__ import annotations
 
 import json
-from typing import Literal
+from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 
 from .versions import migrate, step_to
 
-FORMAT_NAME = "joint-calib-calibration"
-FORMAT_VERSION = "2"
+FORMAT_NAME: Final = "joint-calib-calibration"
+FORMAT_VERSION: Final = "2"
 READS_VERSIONS = ("1", "2")
 MIGRATIONS = {
     "1": step_to(
@@ -158,10 +158,13 @@ class Judged(Record):
     calibration_log: float | None
 
 
+Verdict = Literal["ok", "warn", "refuse"]
+
+
 class MountingCheck(Record):
     """A given mounting checked against a log it did not come from."""
 
-    verdict: Literal["ok", "warn", "refuse"] = "ok"
+    verdict: Verdict = "ok"
     reasons: list[str] = Field(default_factory=list)
     field_misfit: Judged | None = None
     outside_limits: Judged | None = None

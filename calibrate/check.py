@@ -36,6 +36,7 @@ from .calibration_model import (
     OwnFigures,
     Reference,
     RobotResponse,
+    Verdict,
     plain,
 )
 from .interp import nominal_period_ns, slerp
@@ -137,7 +138,7 @@ class FieldModel:
             centre.tolist(),
             scale.tolist(),
             FIELD_MODEL_DEGREE,
-            np.round(coef, 6).tolist(),
+            np.round(np.asarray(coef), 6).tolist(),
             np.round(poses.as_quat(), 6).tolist(),
             float("nan"),
         )
@@ -280,7 +281,7 @@ def check_mounting(
         if here is None or own is None:
             return
         refuse, warn = REFUSE_RATIO * own + floor, WARN_RATIO * own + floor / 2
-        verdict = "refuse" if here > refuse else "warn" if here > warn else "ok"
+        verdict: Verdict = "refuse" if here > refuse else "warn" if here > warn else "ok"
         if verdict != "ok":
             out.reasons.append(
                 f"{name.replace('_', ' ')} {here:.2f}{unit} against {own:.2f}{unit} on the "

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -69,6 +69,9 @@ from .health import (
     spike_flags,
 )
 from .settings import HealthSettings, SensorFacts
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 NO_RUN = np.iinfo(np.int64).max
 """A frozen-run threshold that never fires (the sensor has counters, or repeats are not judged)."""
@@ -626,7 +629,7 @@ def _samples_per(t_ns: np.ndarray, seconds: float) -> int:
     dt = dt[dt > 0]
     if len(dt) == 0:
         return 9
-    return int(max(9, round(seconds * 1e9 / float(np.median(dt)))))
+    return int(max(9, round(seconds * 1e9 / float(np.median(dt.astype(np.float64))))))
 
 
 def _field_speed(t_ns: np.ndarray, field_mT: np.ndarray, finite: np.ndarray) -> np.ndarray:
@@ -682,7 +685,9 @@ def _finite_unit(quat: np.ndarray) -> np.ndarray:
     return np.isfinite(norm) & (np.abs(norm - 1) < 1e-3)
 
 
-def _rotation_speed(t: np.ndarray, quat: np.ndarray, t_query: np.ndarray, rotation) -> np.ndarray:
+def _rotation_speed(
+    t: np.ndarray, quat: np.ndarray, t_query: np.ndarray, rotation: type[Rotation]
+) -> np.ndarray:
     order, keep = _sorted_unique(t)
     t, quat = np.asarray(t, np.int64)[order][keep], np.asarray(quat)[order][keep]
     r = rotation.from_quat(quat)

@@ -375,7 +375,7 @@ def _derivative_rows(t_ns: np.ndarray, ok: np.ndarray, max_gap_ns: float) -> np.
     if n < 3:
         return np.zeros(0, np.int64)
     span = t_ns[2:] - t_ns[:-2]
-    all_ok = ok.all(axis=1)
+    all_ok = np.asarray(ok.all(axis=1))
     good = all_ok[2:] & all_ok[:-2] & all_ok[1:-1] & (span > 0) & (span <= 2 * max_gap_ns)
     return np.flatnonzero(good) + 1
 

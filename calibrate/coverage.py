@@ -10,9 +10,12 @@ in a mean error.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 COVERAGE_DEG = 5.0
 EXTRAPOLATION_DEG = 10.0
@@ -23,7 +26,7 @@ MAX_POSES = 50_000
 """Poses per split used for the nearest-neighbour search (evenly thinned beyond)."""
 
 
-def _tree(quat: np.ndarray):
+def _tree(quat: np.ndarray) -> cKDTree:
     """A KD-tree over unit quaternions and their negatives (q and -q are one rotation)."""
     from scipy.spatial import cKDTree
 

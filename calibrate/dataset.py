@@ -164,12 +164,22 @@ class DatasetArrays:
     def take(self, index: np.ndarray) -> DatasetArrays:
         """A subset of the rows (a boolean mask or indices)."""
 
-        def pick(v: np.ndarray | None) -> np.ndarray | None:
-            return None if v is None else np.asarray(v)[index]
+        def pick(v: np.ndarray) -> np.ndarray:
+            return np.asarray(v)[index]
 
         return DatasetArrays(
-            **{k: pick(getattr(self, k)) for k in self.__dataclass_fields__ if k != "extra"},
-            extra={k: np.asarray(v)[index] for k, v in self.extra.items()},
+            episode=pick(self.episode),
+            time_ns=pick(self.time_ns),
+            split=pick(self.split),
+            field_mT=pick(self.field_mT),
+            ok=pick(self.ok),
+            target=pick(self.target),
+            q=pick(self.q),
+            quat=pick(self.quat),
+            gt_valid=pick(self.gt_valid),
+            frame=None if self.frame is None else pick(self.frame),
+            timestamp=None if self.timestamp is None else pick(self.timestamp),
+            extra={k: pick(v) for k, v in self.extra.items()},
         )
 
 
@@ -391,9 +401,9 @@ class Dataset:
         from .cleaning import SensorFigures, combine_figures
 
         learned = [
-            SensorFigures.from_dict(src.cleaning["figures"])
+            SensorFigures.from_dict(figures)
             for src in self.info.source_logs
-            if src.cleaning is not None
+            if src.cleaning is not None and isinstance(figures := src.cleaning.get("figures"), dict)
         ]
         learned = [f for f in learned if f.sensor_count == self.sensor_count]
         if learned:

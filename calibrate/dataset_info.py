@@ -9,15 +9,15 @@ cleaning's summary.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Final, Literal
 
 from pydantic import Field, JsonValue
 
 from .calibration_model import Calibration, JointRef, Record
 from .versions import step_to
 
-FORMAT_NAME = "joint-calib-dataset"
-FORMAT_VERSION = "2"
+FORMAT_NAME: Final = "joint-calib-dataset"
+FORMAT_VERSION: Final = "2"
 READS_VERSIONS = ("1", "2")
 MIGRATIONS = {
     "1": step_to(

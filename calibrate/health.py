@@ -228,12 +228,15 @@ def spike_flags(
     x = field_mT.reshape(n, s * 3).astype(np.float64)
     x[~np.repeat(usable, 3, axis=1)] = np.nan
     floor = np.broadcast_to(np.asarray(floor_mT, np.float64), (s * 3,))
-    first = _spike_pass(x, x, sigmas, floor, window, scale_window).reshape(n, s, 3).any(axis=-1)
+    first = np.asarray(
+        _spike_pass(x, x, sigmas, floor, window, scale_window).reshape(n, s, 3).any(axis=-1)
+    )
     if not first.any():
         return first
     basis = x.copy()
     basis[np.repeat(first, 3, axis=1)] = np.nan
-    return _spike_pass(x, basis, sigmas, floor, window, scale_window).reshape(n, s, 3).any(axis=-1)
+    second = _spike_pass(x, basis, sigmas, floor, window, scale_window).reshape(n, s, 3)
+    return np.asarray(second.any(axis=-1))
 
 
 def _spike_pass(

@@ -74,7 +74,7 @@ def nominal_period_ns(t_ns: np.ndarray) -> float:
     """Median positive interval of a stream (ns); 0 if it has fewer than two samples."""
     dt = np.diff(np.asarray(t_ns, np.int64))
     dt = dt[dt > 0]
-    return float(np.median(dt)) if len(dt) else 0.0
+    return float(np.median(dt.astype(np.float64))) if len(dt) else 0.0
 
 
 def autocorr_time(x: np.ndarray, max_lag: int | None = None) -> float:

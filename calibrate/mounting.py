@@ -36,6 +36,7 @@ two axes only) raises an excitation warning naming the weakest direction.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -45,6 +46,9 @@ from scipy.spatial.transform import Rotation
 from joint_calib.rotations import compose
 
 from .interp import autocorr_time
+
+Residual = Callable[[np.ndarray], np.ndarray]
+"""Residuals of the fit at a parameter vector (X, Y corrections, delay, tau)."""
 
 MAX_SAMPLES = 25_000
 CLOSED_FORM_SAMPLES = 5_000
@@ -411,6 +415,7 @@ def _closed_form_start(
         x, y, med = closed_form(polls.rel[sub], Rotation.from_euler(polls.euler, qm), rng)
         if best is None or med < best[3]:
             best = (x, y, float(d), med)
+    assert best is not None  # the grid is never empty
     x0, y0, d0, med0 = best
     return (
         x0,
@@ -426,7 +431,7 @@ def _closed_form_start(
 
 def _problem(
     polls: _Polls, x0: Rotation, y0: Rotation, idx: np.ndarray, error_knot_s: float | None
-):
+) -> tuple[Residual, Residual, Callable[[float, float], np.ndarray]]:
     """Residual functions over the polls ``idx`` (the coarse pass uses a subsample)."""
     ti = polls.t[idx]
     spline = ZeroMeanSpline(polls.t_s[idx], error_knot_s) if error_knot_s else None
@@ -461,7 +466,9 @@ def _robust_scale(r: np.ndarray, floor: float) -> float:
     return max(3 * 1.4826 * float(np.median(np.abs(r - np.median(r)))), floor)
 
 
-def _solve(polls: _Polls, x0: Rotation, y0: Rotation, d0: float, error_knot_s: float | None):
+def _solve(
+    polls: _Polls, x0: Rotation, y0: Rotation, d0: float, error_knot_s: float | None
+) -> tuple[Any, float, Residual, Callable[[float, float], np.ndarray]]:
     """Coarse then fine robust least squares over X, Y (as corrections), delay and tau."""
     from scipy.optimize import least_squares  # see ZeroMeanSpline
 

@@ -123,7 +123,7 @@ def episodes(t_ns: np.ndarray, gap_s: float) -> np.ndarray:
     """Episode number per sample (time-ordered): a new one after every gap longer than ``gap_s``."""
     if len(t_ns) == 0:
         return np.zeros(0, np.int32)
-    brk = np.diff(np.asarray(t_ns, np.int64)) > gap_s * 1e9
+    brk = np.diff(np.asarray(t_ns, np.int64)).astype(np.float64) > gap_s * 1e9
     return np.concatenate([[0], np.cumsum(brk)]).astype(np.int32)
 
 

@@ -66,7 +66,9 @@ def wanted_splits(fractions: tuple[float, float, float]) -> list[int]:
     return [k for k in range(3) if fractions[k] > 0]
 
 
-def guard_boundaries(t_ns: np.ndarray, which: np.ndarray, edges: np.ndarray, guard_s: float):
+def guard_boundaries(
+    t_ns: np.ndarray, which: np.ndarray, edges: np.ndarray, guard_s: float
+) -> np.ndarray:
     """Labels with ``guard`` rows within ``guard_s / 2`` of every boundary ``edges[i]`` (ns)
     where ``which`` (0 train, 1 val, 2 test; time-ordered rows) changes between rows i, i+1."""
     import numpy as np

@@ -70,6 +70,7 @@ def dataset_summary(path: Path) -> dict[str, Any]:
 def _split_rows(ds: Dataset) -> dict[str, dict[str, Any]]:
     """Per split: rows, episodes, duration, ground-truth and flagged shares."""
     rows = ds.arrays()
+    assert rows.frame is not None and rows.timestamp is not None  # read from the frames
     # a split's duration is the time its contiguous runs of rows span: the guard split (and a split
     # over several episodes) is made of separate runs, and the time between them belongs to others
     order = np.lexsort((rows.frame, rows.episode))
