@@ -239,7 +239,7 @@ def test_align_treats_the_hardware_log_like_a_simulated_one(i2c_session, tmp_pat
         f"clock offset found {found:.2f} ms ± {sigma:.2f} ms; in the data {truth_ns / 1e6:.2f} ms"
         f" (the fake's latency {nominal_ns / 1e6:g} ms; chips ±{spread_ns / 1e6:.2f} ms)"
     )
-    assert clock["offset_ns"] == pytest.approx(truth_ns, abs=tolerance)
+    assert clock.offset_ns == pytest.approx(truth_ns, abs=tolerance)
 
 
 def _offset_behind_the_fakes(plant: RobotPlant, log) -> tuple[float, float, float]:
