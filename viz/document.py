@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from joint_calib.calibrate.dataset_info import DatasetInfo
 from joint_calib.collect.log_format import Log
 from joint_calib.collect.summary import summarize_log
 from joint_calib.rig import Rig
@@ -180,12 +181,12 @@ def log_document(
 
 
 def dataset_document(
-    info: dict[str, Any], *, path: str, frames: pd.DataFrame, geometry_source: str, rig: Rig | None
+    info: DatasetInfo, *, path: str, frames: pd.DataFrame, geometry_source: str, rig: Rig | None
 ) -> str:
     from joint_calib.calibrate.dataset import arrays_from_frames
 
     parts = [f"# Dataset `{path}`"]
-    counts = info.get("row_counts", {})
+    counts = info.row_counts.to_json_dict() if info.row_counts is not None else {}
     rows_ = arrays_from_frames(frames)
     parts.append(
         "\n".join(
@@ -216,17 +217,19 @@ def dataset_document(
         ]
     if rig is not None:
         parts.append(rig_section(rig, "the dataset's meta/info.json"))
-    rest = {k: v for k, v in info.items() if k not in ("rig", "row_counts", "features")}
+    rest = {
+        k: v for k, v in info.to_json_dict().items() if k not in ("rig", "row_counts", "features")
+    }
     parts += ["## meta/info.json", _kv_table(rest)]
     return "\n\n".join(parts) + "\n"
 
 
-def _cleaning_rows(info: dict[str, Any]) -> list[list[Any]]:
+def _cleaning_rows(info: DatasetInfo) -> list[list[Any]]:
     """Per source log and sensor: the learned step, noise floor, update rate and the run of
     identical readings that counts as frozen (meta/info.json ``source_logs[i].cleaning``)."""
     out: list[list[Any]] = []
-    for i, src in enumerate(info.get("source_logs") or []):
-        fig = (src.get("cleaning") or {}).get("figures") if isinstance(src, dict) else None
+    for i, src in enumerate(info.source_logs):
+        fig: Any = (src.cleaning or {}).get("figures")  # the cleaning's summary, open JSON
         if not isinstance(fig, dict):
             continue
         runs = fig.get("frozen_run") or []

@@ -223,11 +223,7 @@ def _build_dataset(
     progress("sending rows to rerun")
     ranges = send_dataset(sender, frames, ds.sensor_count, geometry)
     doc = dataset_document(
-        ds.info.to_json_dict(),
-        path=str(ds.path),
-        frames=frames,
-        geometry_source=geometry.source,
-        rig=rig,
+        ds.info, path=str(ds.path), frames=frames, geometry_source=geometry.source, rig=rig
     )
     rec.log(
         "/metadata/dataset", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True
