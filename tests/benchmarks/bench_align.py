@@ -114,7 +114,7 @@ def main() -> None:
 
         ds = load_dataset(out)
         rows = len(ds.frames)
-        entry = ds.info["calibration"]["logs"][0]
+        entry = ds.info.calibration.logs[0]
         frames = ds.frames
 
     print()
@@ -133,26 +133,23 @@ def main() -> None:
         f"peak memory of the align process: {rss_child:.0f} MB RSS (goal < 1024 MB); "
         f"rows written {rows}"
     )
-    print(
-        "align phases (s): "
-        + ", ".join(f"{k} {v:.2f}" for k, v in entry.get("timings_s", {}).items())
-    )
+    print("align phases (s): " + ", ".join(f"{k} {v:.2f}" for k, v in entry.timings_s.items()))
     if args.no_accuracy:
         return
     from joint_calib.calibrate.evaluate import compare_with_sim_truth
 
     cmp = compare_with_sim_truth(path, frames, entry)
-    tc = entry["truth_check"]
+    tc = entry.truth_check
     nn, raw = cmp["nearest_receive_time_with_our_mounting"], cmp["nearest_receive_time_no_mounting"]
     print()
     print(
-        f"clock offset: {entry['clock']['offset_ns'] / 1e6:+.4f} ms ± "
-        f"{entry['clock']['uncertainty_ns'] / 1e6:.4f}, error vs truth "
-        f"{tc['clock_offset_error_ms']:+.4f} ms (bar: 1 ms)"
+        f"clock offset: {entry.clock.offset_ns / 1e6:+.4f} ms ± "
+        f"{entry.clock.uncertainty_ns / 1e6:.4f}, error vs truth "
+        f"{tc.clock_offset_error_ms:+.4f} ms (bar: 1 ms)"
     )
     print(
-        f"mounting: X error {tc['mount_base_error_deg']:.4f}°, Y error "
-        f"{tc['mount_moving_error_deg']:.4f}° (bar: 0.3°)"
+        f"mounting: X error {tc.mount_base_error_deg:.4f}°, Y error "
+        f"{tc.mount_moving_error_deg:.4f}° (bar: 0.3°)"
     )
     print(
         f"ground truth vs /sim/truth: median {cmp['ours']['median_deg']:.4f}°, p99 "
@@ -172,8 +169,8 @@ def main() -> None:
                 "ratio": wall / floor_s,
                 "peak_rss_mb": rss_child,
                 "messages": n_msgs,
-                "clock_error_ms": tc["clock_offset_error_ms"],
-                "mount_errors_deg": [tc["mount_base_error_deg"], tc["mount_moving_error_deg"]],
+                "clock_error_ms": tc.clock_offset_error_ms,
+                "mount_errors_deg": [tc.mount_base_error_deg, tc.mount_moving_error_deg],
                 "gt_median_deg": cmp["ours"]["median_deg"],
                 "gt_p99_deg": cmp["ours"]["p99_deg"],
                 "floor_deg": cmp["floor_median_deg"],

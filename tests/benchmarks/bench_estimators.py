@@ -219,8 +219,9 @@ def region_split(work: Path) -> Path:
         guard[max(0, c - 64) : c + 66] = True
     split[guard] = "guard"
     f["split"] = split
-    info = {k: v for k, v in ds.info.items() if k in ("joint", "rig", "source_logs", "calibration")}
-    info["split"] = {"kind": "region", "test": "q2 below its 15th percentile"}
+    keep = ("joint", "rig", "source_logs", "calibration")
+    info = {k: v for k, v in ds.info.to_json_dict().items() if k in keep}
+    info["split"] = {"kind": "region", "rule": "test: q2 below its 15th percentile"}
     write_dataset(out, f, info)
     return out
 

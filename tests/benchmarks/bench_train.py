@@ -76,10 +76,10 @@ def main() -> None:
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(dataset(args.cache))
-    rc = ds.info["row_counts"]
+    rc = ds.info.row_counts
     print(
-        f"dataset {ds.path}: {rc['total']} rows (train {rc['train']}, val {rc['val']}, test "
-        f"{rc['test']}), gt valid {rc['gt_valid']}; {os.cpu_count()} CPU cores, "
+        f"dataset {ds.path}: {rc.total} rows (train {rc.train}, val {rc.val}, test "
+        f"{rc.test}), gt valid {rc.gt_valid}; {os.cpu_count()} CPU cores, "
         f"load average {os.getloadavg()[0]:.2f}"
     )
     rows = rows_from_dataset(ds)
