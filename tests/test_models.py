@@ -290,7 +290,7 @@ def test_numpy_dvbf_engine_matches_torch_filter():
 def test_onnx_export_matches_torch_on_fresh_inputs(kind, tmp_path):
     m = _model(kind)
     config = {"sensor_count": S}
-    path = export_model(m, config, tmp_path / f"{kind}.onnx", "onnx")
+    path = export_model(m, tmp_path / f"{kind}.onnx", "onnx")
     inputs = example_inputs(m, config, batch=5, seed=11)  # not the inputs the export checked
     got = run_onnx(path, {k: v.numpy() for k, v in inputs.items()})
     with torch.inference_mode():
@@ -307,7 +307,7 @@ def test_onnx_export_matches_torch_on_fresh_inputs(kind, tmp_path):
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_torchscript_export_round_trips(tmp_path):
     m = _model("lstm")
-    path = export_model(m, {"sensor_count": S}, tmp_path / "lstm.ts.pt", "torchscript")
+    path = export_model(m, tmp_path / "lstm.ts.pt", "torchscript")
     loaded = torch.jit.load(str(path))
     inputs = example_inputs(m, {"sensor_count": S}, batch=2, seed=5)
     with torch.no_grad():

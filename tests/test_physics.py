@@ -191,8 +191,8 @@ def phys_model(phys_ds, tmp_path_factory):
 def test_physics_trains_on_seconds_and_beats_every_baseline(phys_model, phys_ds):
     out, result = phys_model
     m = result.metrics
-    fit = result.config["geometry_fit"]
-    assert fit["readings"] <= 10 * 65 + 1 and fit["span_s"] <= 10.0
+    fit = result.config.geometry_fit
+    assert fit is not None and fit.readings <= 10 * 65 + 1 and fit.span_s <= 10.0
     refs = m["references"]
     bound = refs["bound"]["rms_deg"]
     assert m["test"]["geodesic_deg"]["rmse"] < 1.5 * bound
@@ -252,12 +252,13 @@ def test_a_network_on_the_physics_prior_is_never_worse_on_val_and_streams(base, 
     out = tmp_path / base
     settings = TrainSettings(model=f"{base}+physics", max_minutes=0.2, seed=1)
     result = train_model(phys_ds, out, settings, progress=False)
-    prior = result.config["prior"]
-    assert result.metrics["val"]["geodesic_deg"]["rmse"] <= prior[
-        "physics_val_geodesic_rmse_deg"
-    ] * (1 + 1e-9)
+    prior = result.config.prior
+    assert prior is not None
+    assert result.metrics["val"]["geodesic_deg"]["rmse"] <= prior.physics_val_geodesic_rmse_deg * (
+        1 + 1e-9
+    )
     model, config = load_model(out)
-    assert model.use_net == prior["network_kept"]
+    assert model.use_net == prior.network_kept
     rows = rows_from_dataset(phys_ds).take(np.arange(120))
     est = JointEstimator(model, config)
     got = np.array([est.update(rows.field_mT[i], rows.ok[i], rows.target[i]).rotation

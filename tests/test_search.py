@@ -170,9 +170,9 @@ def test_the_weights_average_is_what_is_validated_and_kept(ds, tmp_path, monkeyp
     st = TrainSettings(model="mlp", epochs=4, steps_per_epoch=6, threads=1, average_epochs=2)
     r = train_model(ds, tmp_path / "m", st, progress=False)
     assert sorted(seen) == [1, 2, 3, 4]  # no budget: every epoch validated
-    average, raw = seen[r.config["best_epoch"]]
+    average, raw = seen[r.config.best_epoch]
     model, config = load_model(tmp_path / "m")
-    assert config["training"]["average_epochs"] == 2
+    assert config.training.average_epochs == 2
     kept = model.state_dict()
     for k, v in average.items():
         torch.testing.assert_close(kept[k], v, rtol=0, atol=0)

@@ -192,8 +192,8 @@ def test_training_is_seeded_and_reproducible(ds, tmp_path):
     a = train_model(ds, tmp_path / "a", TrainSettings(seed=3, **kw), progress=False)
     b = train_model(ds, tmp_path / "b", TrainSettings(seed=3, **kw), progress=False)
     c = train_model(ds, tmp_path / "c", TrainSettings(seed=4, **kw), progress=False)
-    assert a.config["weights_sha256"] == b.config["weights_sha256"]
-    assert a.config["weights_sha256"] != c.config["weights_sha256"]
+    assert a.config.weights_sha256 == b.config.weights_sha256
+    assert a.config.weights_sha256 != c.config.weights_sha256
 
 
 def test_invalid_ground_truth_never_enters_the_loss(ds, tmp_path):
@@ -244,7 +244,7 @@ def test_ctrl_c_keeps_the_best_checkpoint(ds, tmp_path, monkeypatch):
     # three epochs trained, the third's validation interrupted: the best of the first two is kept
     assert r.stop_reason == "interrupted" and r.metrics["epochs_run"] == 3
     model, config = load_model(tmp_path / "m")
-    assert config["stop_reason"] == "interrupted" and config["best_epoch"] in (1, 2)
+    assert config.stop_reason == "interrupted" and config.best_epoch in (1, 2)
 
 
 # ---- model directory errors ---------------------------------------------------------------------
@@ -692,7 +692,7 @@ def test_spike_augmentation_injects_what_it_says():
 
 
 def test_evaluate_table_is_unwrapped_when_piped_and_rates_carry_no_decimals(trained, ds, capsys):
-    from joint_calib.train.cli import _fmt
+    from joint_calib.train.render import figure as _fmt
 
     assert (_fmt(8135.787), _fmt(12.74373), _fmt(0.00103), _fmt(float("nan")), _fmt(1132)) == (
         "8136",
@@ -820,14 +820,14 @@ def test_an_lstm_is_trained_on_every_step_of_its_window():
 
 
 def test_a_gradient_spike_is_clipped_to_a_multiple_of_the_recent_norms():
-    from joint_calib.train.torch_family import CLIP_WARMUP_STEPS, TorchFamily, _Run
+    from joint_calib.train.torch_family import CLIP_WARMUP_STEPS, TorchFamily, TrainingRun
 
     torch.manual_seed(0)
     model = torch.nn.Linear(8, 4)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
 
     def run_with(ratio):
-        run = _Run(model, opt, None, {}, torch.device("cpu"), np.random.default_rng(0))
+        run = TrainingRun(model, opt, None, {}, torch.device("cpu"), np.random.default_rng(0))
         return run, SimpleNamespace(grad_clip=5.0, grad_clip_ratio=ratio)
 
     def set_grad(norm, direction=None):

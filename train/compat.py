@@ -15,41 +15,43 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
 
 from joint_calib.errors import DatasetError, LogError
 
+from .model_config import JointName, ModelConfig, RigIdentity
 
-def rig_identity(rig: dict[str, Any] | None, joint: dict[str, Any] | None, euler: str) -> dict:
-    """The identity of a rig (``Rig.to_dict()`` or None) with its joint entry and Euler order."""
-    rig = rig if isinstance(rig, dict) else {}
-    joint = joint if isinstance(joint, dict) else (rig.get("joint") or {})
-    magnetic = rig.get("magnetic") if isinstance(rig.get("magnetic"), dict) else {}
-    sim = rig.get("sim") if isinstance(rig.get("sim"), dict) else {}
-    magnets = sim.get("magnets")
+
+def _table(value: object) -> dict[str, object]:
+    return value if isinstance(value, dict) else {}
+
+
+def rig_identity(rig: object, joint: object, euler: str) -> RigIdentity:
+    """The identity of a rig (``Rig.to_dict()`` or None, as a dataset's info holds it) with its
+    joint entry (None: the rig's) and Euler order."""
+    table = _table(rig)
+    entry = _table(joint) if isinstance(joint, dict) else _table(table.get("joint"))
+    magnets = _table(table.get("sim")).get("magnets")
     layout = (
         hashlib.sha256(json.dumps(magnets, sort_keys=True).encode()).hexdigest()[:16]
         if magnets
         else None
     )
-    ids = magnetic.get("sensor_ids")
-    return {
-        "joint": {"name": joint.get("name"), "id": joint.get("id")},
-        "euler": euler,
-        "sensor_ids": list(ids) if isinstance(ids, list) else None,
-        "magnet_layout": layout,
-    }
+    ids = _table(table.get("magnetic")).get("sensor_ids")
+    return RigIdentity(
+        joint=JointName.model_validate({"name": entry.get("name"), "id": entry.get("id")}),
+        euler=euler,
+        sensor_ids=list(ids) if isinstance(ids, list) else None,
+        magnet_layout=layout,
+    )
 
 
-def _fmt_joint(j: Any) -> str:
-    if not isinstance(j, dict):
-        return "an unnamed joint"
-    return f"joint {j.get('name')!r} id {j.get('id')}"
+def _fmt_joint(j: JointName) -> str:
+    return f"joint {j.name!r} id {j.id}"
 
 
 def check_compatible(
-    config: dict[str, Any],
-    identity: dict[str, Any],
+    config: ModelConfig,
+    identity: RigIdentity,
     sensor_count: int,
     *,
     where: str | Path,
@@ -60,38 +62,36 @@ def check_compatible(
     ``what`` is "dataset" or "log" (the error's class and wording follow it).
     """
     err = DatasetError if what == "dataset" else LogError
-    expected = int(config["sensor_count"])
+    expected = config.sensor_count
     if sensor_count != expected:
         raise err(
             f"{what} has {sensor_count} magnetic sensors but the model was trained on {expected}; "
             "use a model trained on this joint",
             path=where,
         )
-    trained = config.get("rig") if isinstance(config.get("rig"), dict) else {}
-    if identity.get("euler") and config.get("euler") != identity["euler"]:
+    trained = config.rig
+    if identity.euler and config.euler != identity.euler:
         raise err(
-            f"{what} uses Euler convention {identity['euler']!r} but the model was trained with "
-            f"{config.get('euler')!r}; its angles would mean something else, use a model trained "
+            f"{what} uses Euler convention {identity.euler!r} but the model was trained with "
+            f"{config.euler!r}; its angles would mean something else, use a model trained "
             "on this joint",
             path=where,
         )
-    ids_model, ids_here = trained.get("sensor_ids"), identity.get("sensor_ids")
-    known = isinstance(ids_model, list) and isinstance(ids_here, list)
-    if known and list(ids_model) != list(ids_here):
+    ids_model, ids_here = trained.sensor_ids, identity.sensor_ids
+    if ids_model is not None and ids_here is not None and ids_model != ids_here:
         raise err(
             f"{what} has sensor ids {ids_here} but the model was trained on {ids_model}; the "
             "inputs would be other sensors, use a model trained on this joint",
             path=where,
         )
     notes = []
-    j_model, j_here = trained.get("joint"), identity.get("joint")
-    if isinstance(j_model, dict) and isinstance(j_here, dict):
-        if (j_model.get("name"), j_model.get("id")) != (j_here.get("name"), j_here.get("id")):
-            notes.append(
-                f"trained on another rig: {_fmt_joint(j_model)}, this {what} is "
-                f"{_fmt_joint(j_here)}; the errors are not this joint's"
-            )
-    lay_model, lay_here = trained.get("magnet_layout"), identity.get("magnet_layout")
+    j_model, j_here = trained.joint, identity.joint
+    if (j_model.name, j_model.id) != (j_here.name, j_here.id):
+        notes.append(
+            f"trained on another rig: {_fmt_joint(j_model)}, this {what} is "
+            f"{_fmt_joint(j_here)}; the errors are not this joint's"
+        )
+    lay_model, lay_here = trained.magnet_layout, identity.magnet_layout
     if lay_model and lay_here and lay_model != lay_here:
         notes.append(
             f"trained on another magnet layout than this {what}'s; the model reads a field it "

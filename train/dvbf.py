@@ -26,7 +26,7 @@ from .models import FusionDVBF
 from .rotations_torch import geodesic_angle
 from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
 from .schedule import input_noise, kl_weight
-from .torch_family import TorchFamily, _Run, augment_spikes
+from .torch_family import TorchFamily, TrainingRun, augment_spikes
 
 STD_SAMPLES = 16
 """Latent samples per reading used to turn the posterior into an orientation spread."""
@@ -169,7 +169,7 @@ class DVBFFamily(TorchFamily):
         bs = settings.batch_size
         return [starts[i : i + bs] for i in range(0, len(starts), bs)]
 
-    def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
+    def batch_loss(self, run: TrainingRun, batch: np.ndarray, settings: Any) -> torch.Tensor:
         t = run.tensors
         idx = torch.from_numpy(batch[:, None] + np.arange(settings.chunk)[None]).to(run.device)
         field, corrupted = augment_spikes(
@@ -229,7 +229,7 @@ class DVBFFamily(TorchFamily):
     def reference_engine(self, model: Any) -> DVBFTorchStream:
         return DVBFTorchStream(model)
 
-    def export(self, model: Any, config: dict[str, Any], path: Path, fmt: str) -> Path:
+    def export(self, model: Any, path: Path, fmt: str) -> Path:
         return ex.export_graph(ex.DVBFGraph(model), ex.dvbf_inputs(model), path, fmt)
 
 

@@ -38,6 +38,7 @@ from joint_calib.sensors import DEFAULT_VARIANT
 from .data import Rows, position_in_run
 from .inference import predict_rows
 from .metrics import EVAL_WARMUP, accuracy, eval_rows
+from .model_config import ModelConfig
 from .registry import family_of
 from .streaming import JointEstimator
 
@@ -173,7 +174,7 @@ def robustness(
 
 def speed(
     model: Any,
-    config: dict,
+    config: ModelConfig,
     rows: Rows,
     *,
     readings: int = 3000,
@@ -219,7 +220,7 @@ def speed(
 
 def evaluate(
     model: Any,
-    config: dict,
+    config: ModelConfig,
     rows: Rows,
     split: str,
     euler: str,

@@ -222,7 +222,7 @@ def run_onnx(path: str | Path, inputs: dict[str, np.ndarray]) -> list[np.ndarray
     return sess.run(None, {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in inputs.items()})
 
 
-def export_model(model: Any, config: dict[str, Any], path: str | Path, fmt: str = "onnx") -> Path:
+def export_model(model: Any, path: str | Path, fmt: str = "onnx") -> Path:
     """Export through the model's family (an error if the family has no such export)."""
     from .registry import family_of
 
@@ -230,4 +230,4 @@ def export_model(model: Any, config: dict[str, Any], path: str | Path, fmt: str 
     if fmt not in family.export_formats:
         offered = ", ".join(family.export_formats) or "none"
         raise ModelError(f"model {family.name} has no {fmt} export (it exports: {offered})")
-    return family.export(model, config, Path(path), fmt)
+    return family.export(model, Path(path), fmt)

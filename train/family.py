@@ -21,7 +21,7 @@ it asks the family:
   family's own framework, for checks);
 * ``state(model)`` / ``from_state(sensor_count, norm, arch, state)`` — what ``model.safetensors``
   holds (named numpy arrays; no pickle anywhere) and back;
-* ``export_formats`` / ``export(model, config, path, fmt)`` — deployable graphs, if any.
+* ``export_formats`` / ``export(model, path, fmt)`` — deployable graphs, if any.
 
 A model object exposes ``kind`` (the family's name) and ``window`` (int); nothing else is assumed.
 """
@@ -40,6 +40,7 @@ import numpy as np
 from joint_calib.errors import ModelError, UserError
 
 from .data import Normalisation, Rows
+from .fit_records import FitRecord
 
 
 @dataclass
@@ -125,8 +126,9 @@ class Fitted:
     best_val_rmse_deg: float = math.nan
     curve: list[dict[str, Any]] = field(default_factory=list)  # one row per epoch / iteration
     steps: int = 0
-    config: dict[str, Any] = field(default_factory=dict)  # extra keys for config.json
+    config: FitRecord = field(default_factory=FitRecord)  # what config.json records of the fit
     epochs: int = 0  # epochs run (0: one per curve row)
+    arch_searched: dict[str, Any] | None = None  # --search: the architecture that won
 
 
 class ModelFamily(ABC):
@@ -210,7 +212,7 @@ class ModelFamily(ABC):
 
     # ---- optional ---------------------------------------------------------------------------
 
-    def export(self, model: Any, config: dict[str, Any], path: Path, fmt: str) -> Path:
+    def export(self, model: Any, path: Path, fmt: str) -> Path:
         """Write a deployable model (checked against this family's own outputs)."""
         raise ModelError(f"model {self.name} has no {fmt} export (it exports: none)")
 

@@ -35,28 +35,36 @@ import json
 import os
 import shutil
 import stat
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
 from joint_calib import __version__
-from joint_calib.errors import ModelError
+from joint_calib.errors import ModelError, validation_line
 from joint_calib.files import atomic_output, check_regular_file, dumps_json, load_json
 from joint_calib.provenance import command_line, host, sha256_file, user
 from joint_calib.rotations import check_euler_sequence
 
-from .data import Normalisation, Rows
+from .data import Rows
 from .family import ModelFamily
+from .model_config import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MAX_SENSORS,
+    Created,
+    ModelConfig,
+    SplitRows,
+    TrainingRecord,
+)
 from .registry import get
 
-FORMAT_NAME = "joint-calib-model"
-FORMAT_VERSION = "2"
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 CURVE = "training_curve.csv"
@@ -66,7 +74,6 @@ FILES = (WEIGHTS, ROWS, CURVE, METRICS)  # every one is listed in config.json's 
 
 MAX_WEIGHTS_BYTES = 1 << 30  # far above any model here (the LSTM is ~0.5 MB)
 MAX_FILE_BYTES = 64 << 20  # the curve, the metrics, the row sketch
-MAX_SENSORS = 64
 SKETCH_ROWS = 16384  # 128 KiB of ids per split
 
 
@@ -94,11 +101,11 @@ def row_ids(rows: Rows) -> np.ndarray:
     return h
 
 
-def split_fingerprint(rows: Rows, split: str) -> tuple[dict[str, Any], np.ndarray]:
-    """``({rows, sha256}, sketch)`` of one split's rows."""
+def split_fingerprint(rows: Rows, split: str) -> tuple[SplitRows, np.ndarray]:
+    """``(SplitRows(rows, sha256), sketch)`` of one split's rows."""
     ids = np.unique(row_ids(rows.take(np.flatnonzero(rows.split == split))))
     return (
-        {"rows": int(len(ids)), "sha256": hashlib.sha256(ids.tobytes()).hexdigest()},
+        SplitRows(rows=int(len(ids)), sha256=hashlib.sha256(ids.tobytes()).hexdigest()),
         ids[:SKETCH_ROWS],
     )
 
@@ -194,15 +201,15 @@ def save_model(
     tmp_dir: Path,
     family: ModelFamily,
     model: Any,
-    config: dict[str, Any],
+    record: TrainingRecord,
     *,
     arch: dict[str, Any],
     curve: list[dict[str, Any]],
     metrics: dict[str, Any],
     sketches: dict[str, np.ndarray],
-) -> dict[str, Any]:
+) -> ModelConfig:
     """Write every file of a model directory into ``tmp_dir`` (from :func:`writing`); config.json
-    last, with the sha256 of the others. Returns the config as written."""
+    last, with the sha256 of the others. Returns the config as a reader will read it."""
     tmp_dir = Path(tmp_dir)
     state = {k: np.ascontiguousarray(v) for k, v in family.state(model).items()}
     # one metadata key: safetensors orders several keys at random, and equal weights should give
@@ -218,32 +225,38 @@ def save_model(
     write_curve(tmp_dir / CURVE, curve)
     (tmp_dir / METRICS).write_text(dumps_json(metrics), encoding="utf-8")
     files = {name: sha256_file(tmp_dir / name) for name in FILES}
-    config = {
-        "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        **config,
-        "model": family.name,
-        "architecture": dict(arch),
-        "window": int(family.window(arch)),
-        "software_version": __version__,
-        "created": {
-            "utc": datetime.now(UTC).isoformat(timespec="seconds"),
-            "user": user(),
-            "host": host(),
-            "command": command_line(),
-        },
-        "weights_sha256": files[WEIGHTS],
-        "files": files,
-    }
-    config = json.loads(dumps_json(config))  # what a reader will parse (NaN → null)
-    config["config_sha256"] = config_digest(config)
-    (tmp_dir / CONFIG).write_text(dumps_json(config), encoding="utf-8")
-    return config
+    config = ModelConfig(
+        **dict(record),
+        model=family.name,
+        architecture=dict(arch),
+        window=int(family.window(arch)),
+        software_version=__version__,
+        created=Created(
+            utc=datetime.now(UTC).isoformat(timespec="seconds"),
+            user=user(),
+            host=host(),
+            command=command_line(),
+        ),
+        weights_sha256=files[WEIGHTS],
+        files=files,
+        config_sha256="",
+    )
+    # what a reader will parse (NaN → null); a family's record with nothing in it is left out
+    absent = {k for k in _OPTIONAL_RECORDS if getattr(config, k) is None}
+    raw = json.loads(dumps_json(config.model_dump(exclude=absent)))
+    raw["config_sha256"] = config_digest(raw)
+    (tmp_dir / CONFIG).write_text(dumps_json(raw), encoding="utf-8")
+    return parse_config(raw)
 
 
-def config_digest(config: dict[str, Any]) -> str:
+_OPTIONAL_RECORDS = ("migrated_from", "clipped_steps", "geometry_fit", "prior", "search")
+"""Keys written only where they hold something (another family's record is not written as null)."""
+
+
+def config_digest(config: dict[str, object]) -> str:
     """sha256 of the config's content without its own digest (canonical JSON: key order and
-    whitespace do not matter, any value does)."""
+    whitespace do not matter, any value does). Of the JSON object as written, before any
+    migration: the digest names the file's content."""
     body = {k: v for k, v in config.items() if k != "config_sha256"}
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return hashlib.sha256(text.encode()).hexdigest()
@@ -290,52 +303,75 @@ def _regular(model_dir: Path, name: str, max_bytes: int) -> Path:
     return path
 
 
-def _check_type(config: dict, key: str, kind: type | tuple, model_dir: Path) -> Any:
-    if key not in config:
-        raise _fail(f"{CONFIG}: missing key {key!r}; re-train the model", model_dir)
-    value = config[key]
-    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
-        want = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
-        raise _fail(
-            f"{CONFIG}: {key} is {type(value).__name__} {value!r:.40}; expected {want}; "
-            "re-train the model",
-            model_dir,
-        )
-    return value
+def _migrate_v2(raw: dict[str, object]) -> dict[str, object]:
+    """Format 2 → 3: the rig identity became required (older 2s hold only the dataset's joint)."""
+    out = {**raw, "format_version": "3", "migrated_from": "2"}
+    if "rig" not in out:
+        joint = raw.get("joint")
+        name = joint if isinstance(joint, dict) else {}
+        out["rig"] = {
+            "joint": {"name": name.get("name"), "id": name.get("id")},
+            "euler": raw.get("euler"),
+        }
+    return out
 
 
-def _normalisation(value: Any, sensor_count: int, model_dir: Path) -> Normalisation:
-    shapes = {
-        "mag_mean": (sensor_count, 3),
-        "mag_std": (sensor_count, 3),
-        "target_mean": (3,),
-        "target_std": (3,),
-    }
-    if not isinstance(value, dict):
-        raise _fail(f"{CONFIG}: normalisation is not an object; re-train the model", model_dir)
-    arrays = {}
-    for key, shape in shapes.items():
-        try:
-            a = np.asarray(value[key], dtype=np.float64)
-        except (KeyError, TypeError, ValueError):
+MIGRATIONS: dict[str, Callable[[dict[str, object]], dict[str, object]]] = {"2": _migrate_v2}
+"""Per older version, the step to the next one; applied in turn until :data:`FORMAT_VERSION`."""
+
+
+def migrate(raw: dict[str, object], where: Path) -> dict[str, object]:
+    """``raw`` brought to :data:`FORMAT_VERSION`, or one line naming both versions."""
+    version = str(raw.get("format_version"))
+    while version != FORMAT_VERSION:
+        step = MIGRATIONS.get(version)
+        if step is None:
             raise _fail(
-                f"{CONFIG}: normalisation.{key} is missing or not numbers; re-train the model",
-                model_dir,
-            ) from None
-        if a.shape != shape or not np.isfinite(a).all() or (key.endswith("std") and (a <= 0).any()):
-            raise _fail(
-                f"{CONFIG}: normalisation.{key} is not {shape} finite numbers"
-                + (" above 0" if key.endswith("std") else "")
-                + "; re-train the model",
-                model_dir,
+                f"{CONFIG}: written in model format {raw.get('format_version')!r:.20}, this "
+                f"joint-calib reads {', '.join([*MIGRATIONS, FORMAT_VERSION])}; re-train with "
+                "this joint-calib",
+                where,
             )
-        arrays[key] = a
-    return Normalisation(**arrays)
+        raw = step(raw)
+        version = str(raw["format_version"])
+    return raw
 
 
-def read_config(model_dir: str | Path) -> dict[str, Any]:
-    """Read and check ``config.json`` (types, bounds, the file manifest) without the weights."""
-    model_dir = Path(model_dir)
+_UNKNOWN = ("extra_forbidden", "unexpected_keyword_argument")
+_TAGS = {"int", "float", "str", "bool", "none"}
+
+
+def _field(loc: tuple[int | str, ...]) -> str:
+    """``rig.joint.id``: the key path the user wrote (pydantic's union tags left out)."""
+    return ".".join(str(k) for k in loc if not (isinstance(k, str) and k in _TAGS))
+
+
+def _config_error(err: ValidationError, model_dir: Path) -> ModelError:
+    """One line naming config.json and the field: ``missing key 'x'``, ``x is str '4'; expected
+    a valid integer``, ``x: unknown key``."""
+    first = err.errors()[0]
+    key, kind = _field(first["loc"]), first["type"]
+    if kind == "missing":
+        text = f"missing key {key!r}"
+    elif kind in _UNKNOWN:
+        text = f"{key}: unknown key, not one this joint-calib writes"
+    elif kind.endswith("_type") or kind.endswith("_parsing") or kind == "literal_error":
+        value = first.get("input")
+        want = first["msg"].removeprefix("Input should be ")
+        text = f"{key} is {type(value).__name__} {value!r:.40}; expected {want}"
+    else:
+        text = validation_line(err, unknown_key=lambda loc: "unknown key")
+    return _fail(f"{CONFIG}: {text}; re-train the model", model_dir)
+
+
+def parse_config(raw: dict[str, object]) -> ModelConfig:
+    """The typed config of a JSON object of the current format (strict: ``"4"`` is no integer,
+    as in the file). Raises pydantic's ValidationError."""
+    return ModelConfig.model_validate_json(json.dumps(raw), strict=True)
+
+
+def _raw_config(model_dir: Path) -> dict[str, object]:
+    """config.json as JSON (a regular file within its size bound, an object of this format)."""
     if not model_dir.is_dir():
         if model_dir.exists():
             raise _fail(
@@ -343,61 +379,74 @@ def read_config(model_dir: str | Path) -> dict[str, Any]:
             )
         raise _fail("no such model directory; create one with joint-calib train", model_dir)
     path = _regular(model_dir, CONFIG, MAX_FILE_BYTES)
-    config = load_json(path, what=f"model {CONFIG}", error=ModelError)
-    if not isinstance(config, dict) or config.get("format") != FORMAT_NAME:
+    raw = load_json(path, what=f"model {CONFIG}", error=ModelError)
+    if not isinstance(raw, dict) or raw.get("format") != FORMAT_NAME:
         raise _fail(
             f"{CONFIG}: format is not {FORMAT_NAME!r}; this is not a joint-calib model directory",
             model_dir,
         )
-    version = config.get("format_version")
-    if str(version) != FORMAT_VERSION:
+    return raw
+
+
+def _check_family(config: ModelConfig, model_dir: Path) -> None:
+    """What the types cannot say: a registered family, its architecture's keys and bounds, the
+    window it implies, the Euler sequence, the normalisation's shapes."""
+    family = get(config.model, where=f"{model_dir}: {CONFIG}")
+    if not 1 <= config.sensor_count <= MAX_SENSORS:
         raise _fail(
-            f"{CONFIG}: written in model format {version!r:.20}, this joint-calib reads "
-            f"{FORMAT_VERSION}; re-train with this joint-calib",
-            model_dir,
+            f"{CONFIG}: sensor_count {config.sensor_count} is outside 1..{MAX_SENSORS}", model_dir
         )
-    family = get(_check_type(config, "model", str, model_dir), where=f"{model_dir}: {CONFIG}")
-    s = _check_type(config, "sensor_count", int, model_dir)
-    if not 1 <= s <= MAX_SENSORS:
-        raise _fail(f"{CONFIG}: sensor_count {s} is outside 1..{MAX_SENSORS}", model_dir)
     try:
-        check_euler_sequence(_check_type(config, "euler", str, model_dir))
-        arch = family.arch(_check_type(config, "architecture", dict, model_dir))
+        check_euler_sequence(config.euler)
+        arch = family.arch(config.architecture)
+        config.normalisation.check(config.sensor_count)
     except ValueError as exc:
         raise _fail(f"{CONFIG}: {exc}; re-train the model", model_dir) from None
-    window = _check_type(config, "window", int, model_dir)
-    if window != family.window(arch):
+    if config.window != family.window(arch):
         raise _fail(
-            f"{CONFIG}: window {window} does not match the architecture's "
+            f"{CONFIG}: window {config.window} does not match the architecture's "
             f"{family.window(arch)}; re-train the model",
             model_dir,
         )
-    _normalisation(config.get("normalisation"), s, model_dir)
-    for key in ("joint", "dataset", "trained_rows", "rig"):
-        if key in config and not isinstance(config[key], dict):
-            raise _fail(f"{CONFIG}: {key} is not an object; re-train the model", model_dir)
+
+
+def read_config(model_dir: str | Path) -> ModelConfig:
+    """Read and check ``config.json`` (types, bounds, the file manifest) without the weights; an
+    older format is migrated (in memory: the files stay as written)."""
+    model_dir = Path(model_dir)
+    raw = _raw_config(model_dir)
+    try:
+        config = parse_config(migrate(raw, model_dir))
+    except ValidationError as exc:
+        if exc.errors()[0]["type"] in _UNKNOWN and raw.get("config_sha256") != config_digest(raw):
+            raise _edited(model_dir) from None  # an edit, not a config from another joint-calib
+        raise _config_error(exc, model_dir) from None
+    _check_family(config, model_dir)
     _check_manifest(config, model_dir)
     # last, so a value of the wrong type or size is named above; here any other edit is caught
-    if _check_type(config, "config_sha256", str, model_dir) != config_digest(config):
-        raise _fail(
-            f"{CONFIG} was edited after training (its content does not match config_sha256); "
-            "restore it or re-train",
-            model_dir,
-        )
+    if config.config_sha256 != config_digest(raw):
+        raise _edited(model_dir)
     return config
 
 
-def _check_manifest(config: dict, model_dir: Path) -> None:
-    files = _check_type(config, "files", dict, model_dir)
-    sha = _check_type(config, "weights_sha256", str, model_dir)
+def _edited(model_dir: Path) -> ModelError:
+    return _fail(
+        f"{CONFIG} was edited after training (its content does not match config_sha256); "
+        "restore it or re-train",
+        model_dir,
+    )
+
+
+def _check_manifest(config: ModelConfig, model_dir: Path) -> None:
+    files = config.files
     for name in FILES:
-        if not isinstance(files.get(name), str):
+        if name not in files:
             raise _fail(
                 f"{CONFIG}: files lacks the sha256 of {name}; the directory is incomplete or "
                 "edited, re-train",
                 model_dir,
             )
-    if files[WEIGHTS] != sha:
+    if files[WEIGHTS] != config.weights_sha256:
         raise _fail(f"{CONFIG}: weights_sha256 and files disagree; re-train", model_dir)
     for name in FILES:
         limit = MAX_WEIGHTS_BYTES if name == WEIGHTS else MAX_FILE_BYTES
@@ -418,19 +467,18 @@ def _arrays(model_dir: Path, name: str) -> dict[str, np.ndarray]:
         ) from None
 
 
-def load_model(model_dir: str | Path) -> tuple[Any, dict[str, Any]]:
+def load_model(model_dir: str | Path) -> tuple[Any, ModelConfig]:
     """Load a model directory (eval mode, CPU). One-line :class:`ModelError` on any problem."""
     model_dir = Path(model_dir)
     config = read_config(model_dir)
-    family = get(config["model"])
-    arch = family.arch(config["architecture"])
-    norm = _normalisation(config["normalisation"], config["sensor_count"], model_dir)
+    family = get(config.model)
+    arch = family.arch(config.architecture)
     state = _arrays(model_dir, WEIGHTS)
     for k, v in state.items():
         if v.dtype.kind == "f" and not np.isfinite(v).all():
             raise _fail(f"{WEIGHTS}: tensor {k} holds NaN or infinite values; re-train", model_dir)
     try:
-        model = family.from_state(config["sensor_count"], norm, arch, state)
+        model = family.from_state(config.sensor_count, config.norm(), arch, state)
     except (RuntimeError, KeyError, TypeError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise _fail(
@@ -439,7 +487,7 @@ def load_model(model_dir: str | Path) -> tuple[Any, dict[str, Any]]:
     return model, config
 
 
-def read_sketches(model_dir: str | Path, config: dict[str, Any]) -> dict[str, np.ndarray]:
+def read_sketches(model_dir: str | Path, config: ModelConfig) -> dict[str, np.ndarray]:
     """The train/val row sketches (checked: sorted uint64, within the sketch size)."""
     model_dir = Path(model_dir)
     out = {}
@@ -460,12 +508,14 @@ def read_metrics(model_dir: str | Path) -> dict[str, Any]:
     return metrics
 
 
-def _get(d: Any, *keys: str) -> Any:
+def _figure(metrics: dict[str, Any], *keys: str) -> Any:
+    """A figure in metrics.json (None where that split or figure is absent)."""
+    node: Any = metrics
     for k in keys:
-        if not isinstance(d, dict):
+        if not isinstance(node, dict):
             return None
-        d = d.get(k)
-    return d
+        node = node.get(k)
+    return node
 
 
 def describe(model_dir: str | Path) -> dict[str, Any]:
@@ -474,42 +524,39 @@ def describe(model_dir: str | Path) -> dict[str, Any]:
     model_dir = Path(model_dir)
     _, config = load_model(model_dir)
     metrics = read_metrics(model_dir)
-    family = get(config["model"])
+    family = get(config.model)
     return {
         "path": str(model_dir),
         "model": family.name,
         "summary": family.summary,
-        "architecture": config["architecture"],
-        "window": config["window"],
-        "sensor_count": config["sensor_count"],
-        "euler": config["euler"],
+        "architecture": config.architecture,
+        "window": config.window,
+        "sensor_count": config.sensor_count,
+        "euler": config.euler,
         "needs_targets": family.needs_targets,
         "has_uncertainty": family.has_uncertainty,
         "exports": list(family.export_formats),
-        "joint": _get(config, "rig", "joint") or config.get("joint"),
-        "sensor_ids": _get(config, "rig", "sensor_ids"),
-        "magnet_layout": _get(config, "rig", "magnet_layout"),
-        "dataset": {
-            "path": _get(config, "dataset", "path"),
-            "fingerprint": _get(config, "dataset", "fingerprint"),
-        },
-        "trained_rows": {s: _get(config, "trained_rows", s, "rows") for s in ("train", "val")},
+        "joint": config.rig.joint.model_dump(),
+        "sensor_ids": config.rig.sensor_ids,
+        "magnet_layout": config.rig.magnet_layout,
+        "dataset": {"path": config.dataset.path, "fingerprint": config.dataset.fingerprint},
+        "trained_rows": {s: config.trained_row_count(s) for s in ("train", "val")},
         "training": {
-            "stop_reason": config.get("stop_reason"),
-            "best_epoch": config.get("best_epoch"),
+            "stop_reason": config.stop_reason,
+            "best_epoch": config.best_epoch,
             "epochs_run": metrics.get("epochs_run"),
-            "train_seconds": config.get("train_seconds"),
+            "train_seconds": config.train_seconds,
         },
         "metrics": {
             s: {
-                "frames": _get(metrics, s, "frames"),
-                "geodesic_rmse_deg": _get(metrics, s, "geodesic_deg", "rmse"),
-                "geodesic_median_deg": _get(metrics, s, "geodesic_deg", "median"),
-                "mse_rad2": _get(metrics, s, "mse_rad2", "combined"),
+                "frames": _figure(metrics, s, "frames"),
+                "geodesic_rmse_deg": _figure(metrics, s, "geodesic_deg", "rmse"),
+                "geodesic_median_deg": _figure(metrics, s, "geodesic_deg", "median"),
+                "mse_rad2": _figure(metrics, s, "mse_rad2", "combined"),
             }
             for s in ("val", "test")
         },
-        "software_version": config.get("software_version"),
-        "created": config.get("created"),
+        "software_version": config.software_version,
+        "created": config.created.model_dump(),
         "files_checked": list(FILES) + [CONFIG],
     }

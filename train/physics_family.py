@@ -20,6 +20,7 @@ from joint_calib.errors import DatasetError
 
 from .data import Normalisation, Rows
 from .family import Bound, FitContext, Fitted, ModelFamily, Prediction
+from .fit_records import FitRecord, GeometryFit
 from .physics import RESTART_CHI2, Geometry, PhysicsEstimator, fit_geometry
 
 _GEOMETRY_KEYS = tuple(Geometry.__dataclass_fields__)
@@ -187,7 +188,7 @@ class PhysicsFamily(ModelFamily):
             best_val_rmse_deg=rmse,
             curve=[row],
             steps=fit.evaluations,
-            config={"geometry_fit": summary},
+            config=FitRecord(geometry_fit=GeometryFit.model_validate(summary)),
         )
 
     # ---- inference ---------------------------------------------------------------------------

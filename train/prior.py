@@ -29,6 +29,7 @@ import numpy as np
 
 from .data import Normalisation, Rows
 from .family import FitContext, Fitted, ModelFamily, Prediction
+from .fit_records import PriorRecord
 from .physics_family import PHYSICS, PhysicsEngine, PhysicsModel
 
 PRIOR_SENSORS = 2
@@ -193,14 +194,15 @@ class PriorFamily(ModelFamily):
                 f"the physics prior (val {phys_fit.best_val_rmse_deg:.3f}°): keeping the prior"
             )
             fitted.best_val_rmse_deg = phys_fit.best_val_rmse_deg
-        fitted.config = {
-            **fitted.config,
-            "prior": {
-                "physics_val_geodesic_rmse_deg": phys_fit.best_val_rmse_deg,
-                "network_kept": kept,
-                "geometry_fit": phys_fit.config.get("geometry_fit"),
-            },
-        }
+        fitted.config = fitted.config.model_copy(
+            update={
+                "prior": PriorRecord(
+                    physics_val_geodesic_rmse_deg=phys_fit.best_val_rmse_deg,
+                    network_kept=kept,
+                    geometry_fit=phys_fit.config.geometry_fit,
+                )
+            }
+        )
         return fitted
 
     def predict(

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from .family import FitContext, Fitted, ModelFamily
+from .fit_records import SearchRecord, SearchSetting, SearchTrial
 
 SEARCH_SHARE = 0.5
 MIN_TRIAL_S = 10.0
@@ -98,16 +99,17 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
         ctx.progress.note(f"best settings trained for {left:.0f} s: val {final_val:.3f}°")
         if math.isfinite(final_val) and final_val <= val:
             fitted, val = final, final_val
-    fitted.config = {
-        **fitted.config,
-        "architecture_searched": dict(b_arch),
-        "search": {
-            "trials": trials,
-            "best": _describe(family, b_st, b_arch),
-            "final_val_geodesic_rmse_deg": final_val,
-            "kept": "final" if fitted.best_val_rmse_deg == final_val else "trial",
-        },
-    }
+    fitted.arch_searched = dict(b_arch)
+    fitted.config = fitted.config.model_copy(
+        update={
+            "search": SearchRecord(
+                trials=[SearchTrial.model_validate(t) for t in trials],
+                best=SearchSetting.model_validate(_describe(family, b_st, b_arch)),
+                final_val_geodesic_rmse_deg=final_val,
+                kept="final" if fitted.best_val_rmse_deg == final_val else "trial",
+            ),
+        }
+    )
     fitted.best_val_rmse_deg = val
     return fitted
 

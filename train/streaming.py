@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from joint_calib.errors import UserError
 
 from .fast import matrix_to_euler_xyz, matrix_to_quat_xyzw
+from .model_config import ModelConfig
 from .model_dir import load_model
 from .registry import get
 
@@ -55,7 +56,7 @@ class JointEstimator:
     def __init__(
         self,
         model: Any,
-        config: dict,
+        config: ModelConfig,
         *,
         threads: int | None = None,
         backend: str = "numpy",
@@ -66,7 +67,7 @@ class JointEstimator:
             torch.set_num_threads(threads)  # process-wide in torch; a control loop wants 1
         if backend not in ("numpy", "torch"):
             raise UserError(f"backend {backend!r}: expected 'numpy' or 'torch'")
-        self.family = get(config.get("model", getattr(model, "kind", None)))
+        self.family = get(config.model)
         if hasattr(model, "eval"):
             model.eval()
         self.model = model
@@ -74,8 +75,8 @@ class JointEstimator:
         self.backend = backend
         self.kind: str = self.family.name
         self.window: int = int(model.window)
-        self.sensor_count: int = int(config["sensor_count"])
-        self.euler: str = str(config["euler"])
+        self.sensor_count: int = config.sensor_count
+        self.euler: str = config.euler
         self._fast_euler = self.euler == "xyz"
         self._engine = (
             self.family.engine(model) if backend == "numpy" else self.family.reference_engine(model)

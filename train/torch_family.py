@@ -24,6 +24,7 @@ from joint_calib.errors import DatasetError, DeviceError
 from . import schedule
 from .data import Normalisation, Rows
 from .family import FitContext, Fitted, ModelFamily
+from .fit_records import FitRecord
 
 CLIP_HORIZON_STEPS = 100
 """Horizon of the gradient norms' running average that the relative clip compares against."""
@@ -63,7 +64,7 @@ def augment_spikes(
 
 
 @dataclass
-class _Run:
+class TrainingRun:
     """The loop's state between epochs."""
 
     model: nn.Module
@@ -115,7 +116,7 @@ class TorchFamily(ModelFamily):
         """One epoch's shuffled batches (row indices of windows' ends or chunks' starts)."""
 
     @abstractmethod
-    def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
+    def batch_loss(self, run: TrainingRun, batch: np.ndarray, settings: Any) -> torch.Tensor:
         """The loss of one batch (the model is in train mode)."""
 
     # ---- ModelFamily ------------------------------------------------------------------------
@@ -198,12 +199,12 @@ class TorchFamily(ModelFamily):
             curve=run.curve,
             steps=run.step,
             epochs=run.epochs,
-            config={"clipped_steps": run.clipped_steps},
+            config=FitRecord(clipped_steps=run.clipped_steps),
         )
 
     # ---- the loop's parts -------------------------------------------------------------------
 
-    def _start(self, ctx: FitContext) -> _Run:
+    def _start(self, ctx: FitContext) -> TrainingRun:
         st = ctx.settings
         device = torch_device(st.device)
         torch.set_num_threads(st.threads)
@@ -223,7 +224,7 @@ class TorchFamily(ModelFamily):
         }
         step = schedule.quantisation_step(ctx)
         tensors["input_step_mT"] = torch.from_numpy(step.astype(np.float32)).to(device)
-        run = _Run(model, opt, sched, tensors, device, np.random.default_rng(st.seed))
+        run = TrainingRun(model, opt, sched, tensors, device, np.random.default_rng(st.seed))
         run.extras.update(patience=float(stop), t0=ctx.t0)
         horizon = st.average_epochs * schedule.steps_per_epoch(items, st)
         if horizon >= 2:
@@ -233,13 +234,13 @@ class TorchFamily(ModelFamily):
 
     @staticmethod
     @torch.no_grad()
-    def _update_average(run: _Run) -> None:
+    def _update_average(run: TrainingRun) -> None:
         # (1 + t) / (10 + t): the first steps are not averaged with the random initialisation
         decay = min(run.average_decay, (1.0 + run.step) / (10.0 + run.step))
         for averaged, current in zip(run.average.parameters(), run.model.parameters(), strict=True):
             averaged.lerp_(current, 1.0 - decay)
 
-    def _epoch(self, run: _Run, ctx: FitContext, window: int) -> None:
+    def _epoch(self, run: TrainingRun, ctx: FitContext, window: int) -> None:
         st = ctx.settings
         run.model.train()
         losses: list[float] = []
@@ -269,7 +270,7 @@ class TorchFamily(ModelFamily):
         run.extras["train_loss"] = float(np.mean(losses)) if losses else math.nan
 
     @staticmethod
-    def _clip(run: _Run, st: Any) -> bool:
+    def _clip(run: TrainingRun, st: Any) -> bool:
         """Clip the gradient's norm to ``st.grad_clip`` and to ``st.grad_clip_ratio`` × the
         running average of the norms before it; False (skip the step) where it is not finite.
 
@@ -294,7 +295,7 @@ class TorchFamily(ModelFamily):
         return True
 
     @staticmethod
-    def _cosine_lr(run: _Run, ctx: FitContext) -> None:
+    def _cosine_lr(run: TrainingRun, ctx: FitContext) -> None:
         # a known budget: anneal the learning rate over wall time, so the last minutes refine
         # instead of bouncing at the initial rate
         st = ctx.settings
@@ -303,7 +304,7 @@ class TorchFamily(ModelFamily):
         for group in run.opt.param_groups:
             group["lr"] = lr
 
-    def _validate(self, run: _Run, ctx: FitContext, epoch: int) -> dict[str, Any]:
+    def _validate(self, run: TrainingRun, ctx: FitContext, epoch: int) -> dict[str, Any]:
         t_val = time.monotonic()
         scored = run.average if run.average is not None else run.model
         val_rmse, val_median = ctx.score_val(scored)

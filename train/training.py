@@ -9,16 +9,15 @@ the old one with ``--force``. Ctrl-C ends training early and keeps the best mode
 
 from __future__ import annotations
 
-import copy
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from joint_calib.calibrate.dataset import Dataset
+from joint_calib.calibrate.dataset import Dataset, load_dataset
 from joint_calib.errors import DatasetError, UserError
 
 from . import model_dir as md
@@ -28,133 +27,24 @@ from .data import Normalisation, Rows, position_in_run, rows_from_dataset
 from .family import FitContext, Fitted, ModelFamily
 from .inference import predict_rows
 from .metrics import accuracy, eval_rows
+from .model_config import (
+    DatasetRef,
+    InputContract,
+    ModelConfig,
+    NormalisationValues,
+    TrainedJoint,
+    TrainedRows,
+    TrainingRecord,
+)
 from .progress import TrainProgress
-from .schedule import DEFAULT_CLIP_RATIO, DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
-
-DEFAULT_THREADS = 1
-"""Torch intra-op threads for training. One, since it is the safe choice, measured on a 2-core
-machine: shared with other jobs (load average ~4), an LSTM step of 256 windows took 98–102 ms on
-1 thread and 376–429 ms on 2 (threads wait for each other when a core is taken away). On the same
-kind of machine left idle, 2 threads are faster: an LSTM step 27 ms instead of 38, an MLP step of
-1024 readings 14 instead of 19. ``--threads 2`` is for such a dedicated box."""
-
-
-DEFAULT_EPOCHS = 300
-UNBOUNDED_EPOCHS = 10**9
-
-
-@dataclass
-class TrainSettings:
-    """Everything that decides a training run (recorded in config.json)."""
-
-    model: str = registry.DEFAULT
-    epochs: int | None = None  # None: 300, or no bound with a time budget (see resolved)
-    max_minutes: float | None = None
-    seed: int = 0
-    device: str = "cpu"
-    batch_size: int | None = None
-    lr: float | None = None
-    patience: int = 15
-    lr_patience: int = 4
-    lr_final: float = 0.02  # with --max-minutes: cosine decay over the time budget to lr × this
-    flag_dropout: float = 0.05
-    # Probability per sensor and reading of an injected, unflagged jump (a random direction,
-    # 0.5–1.5 × spike_mT) in the training inputs, labels untouched: teaches robustness to spikes.
-    # 0 = the paper's training (off by default).
-    augment_spikes: float = 0.0
-    spike_mT: float = 20.0
-    grad_clip: float = 5.0
-    # each step's gradient norm is also clipped to this many times the running average of the
-    # norms before it (joint_calib.train.schedule.DEFAULT_CLIP_RATIO); 0 = the fixed clip alone
-    grad_clip_ratio: float = DEFAULT_CLIP_RATIO
-    steps_per_epoch: int | None = None
-    # DVBF: rows per training sequence (~0.25 s at 65 Hz; 64 rows cost 25 % more per row, and
-    # gained nothing: the filter is scored on whole episodes either way)
-    chunk: int = 16
-    alpha: float = 1e-3  # DVBF: weight of Σ‖μ_i‖²
-    kl_anneal_steps: int = 3000  # DVBF: steps for the KL weight to rise by 1 from 0.01
-    kl_weight: float = DEFAULT_KL_WEIGHT  # DVBF: where the KL weight stops (1 = the ELBO)
-    threads: int | None = None
-    arch: dict[str, Any] = field(default_factory=dict)
-    # joint_calib.train.schedule: AdamW's decoupled weight decay; uniform input noise in units of
-    # the learned quantisation step; --search trials (0 = train once with these settings); the
-    # horizon in epochs of the weights' exponential moving average that is validated and kept
-    # (torch families; 0 = the raw weights)
-    weight_decay: float = DEFAULT_WEIGHT_DECAY
-    input_noise: float = 1.0
-    search: int = 0
-    average_epochs: float | None = None  # None: the family's default_average_epochs
-
-    def check(self) -> None:
-        """Refuse settings that would crash torch or silently mean something else (a 0 that falls
-        back to a default, a negative time budget that ends training before its first step)."""
-        registry.get(self.model, error=UserError, where="--model")
-        positive = {
-            "--epochs": self.epochs,
-            "--batch-size": self.batch_size,
-            "--lr": self.lr,
-            "--patience": self.patience,
-            "--steps-per-epoch": self.steps_per_epoch,
-            "--threads": self.threads,
-            "--max-minutes": self.max_minutes,
-            "--window": self.arch.get("window"),
-        }
-        for name, value in positive.items():
-            if value is not None and not value > 0:
-                raise UserError(f"{name} {value}: expected a value above 0")
-        # the family's own bound, named as the option (the arch check would say --model)
-        dropout = self.arch.get("dropout")
-        bound = registry.get(self.model).arch_bounds.get("dropout")
-        if dropout is not None and bound is not None and not bound.lo <= dropout <= bound.hi:
-            raise UserError(
-                f"--dropout {dropout}: expected {bound.lo:g} to {bound.hi:g} (0 = none)"
-            )
-        if self.max_minutes is not None and not math.isfinite(self.max_minutes):
-            raise UserError(f"--max-minutes {self.max_minutes}: expected a finite number")
-        if self.seed < 0:
-            raise UserError(f"--seed {self.seed}: expected a non-negative integer")
-        for name, value in (
-            ("--weight-decay", self.weight_decay),
-            ("--input-noise", self.input_noise),
-            ("--average-epochs", self.average_epochs),
-            ("--clip-ratio", self.grad_clip_ratio),
-        ):
-            if value is not None and not (value >= 0 and math.isfinite(value)):
-                raise UserError(f"{name} {value}: expected a number >= 0")
-        if not 0 < self.kl_weight <= 1:
-            raise UserError(
-                f"--kl-weight {self.kl_weight}: expected a weight above 0 and at most 1 (the ELBO)"
-            )
-        if self.search < 0:
-            raise UserError(f"--search {self.search}: expected 0 (no search) or more trials")
-        if self.search and not self.max_minutes:
-            raise UserError(
-                f"--search {self.search}: give --max-minutes, the time the trials share"
-            )
-        if not 0 <= self.augment_spikes <= 1:
-            raise UserError(
-                f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1"
-            )
-
-    def resolved(self, family: ModelFamily | None = None) -> TrainSettings:
-        """Family defaults filled in (batch size, learning rate, weight averaging) and the thread
-        count."""
-        family = family or registry.get(self.model)
-        out = copy.deepcopy(self)
-        out.batch_size = out.batch_size or getattr(family, "default_batch", None)
-        out.lr = out.lr or getattr(family, "default_lr", None)
-        if out.average_epochs is None:
-            out.average_epochs = float(getattr(family, "default_average_epochs", 0.0))
-        out.threads = out.threads or DEFAULT_THREADS
-        if out.epochs is None:  # a budget ends training; an epoch cap would end small data early
-            out.epochs = UNBOUNDED_EPOCHS if out.max_minutes else DEFAULT_EPOCHS
-        return out
+from .references import references, standing
+from .settings import UNBOUNDED_EPOCHS, TrainSettings
 
 
 @dataclass
 class TrainResult:
     model: Any
-    config: dict[str, Any]
+    config: ModelConfig
     curve: list[dict[str, Any]]
     metrics: dict[str, Any]
     stop_reason: str
@@ -231,11 +121,13 @@ def _val_scorer(rows: Rows, euler: str) -> Any:
     return score
 
 
-def _joint_info(ds: Dataset) -> dict[str, Any]:
+def _joint_info(ds: Dataset) -> TrainedJoint:
     joint = ds.info.get("joint")
     if isinstance(joint, dict):
-        return {"name": joint.get("name"), "id": joint.get("id"), "euler": ds.euler}
-    return {"name": None, "id": None, "euler": ds.euler}
+        return TrainedJoint.model_validate(
+            {"name": joint.get("name"), "id": joint.get("id"), "euler": ds.euler}
+        )
+    return TrainedJoint(euler=ds.euler)
 
 
 def _arch(family: ModelFamily, st: TrainSettings) -> dict[str, Any]:
@@ -245,37 +137,47 @@ def _arch(family: ModelFamily, st: TrainSettings) -> dict[str, Any]:
         raise UserError(f"--model {family.name}: {exc}") from None
 
 
-def _base_config(
-    ds: Dataset, rows: Rows, norm: Normalisation, family: ModelFamily, st: TrainSettings
-) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """config.json's description of the inputs and what the model trains on (+ row sketches)."""
-    trained_rows, sketches = {}, {}
-    for split in ("train", "val"):
-        trained_rows[split], sketches[split] = md.split_fingerprint(rows, split)
-    config = {
-        "sensor_count": ds.sensor_count,
-        "normalisation": norm.to_dict(),
-        "euler": ds.euler,
-        "joint": _joint_info(ds),
-        "rig": rig_identity(ds.info.get("rig"), ds.info.get("joint"), ds.euler),
-        "needs_targets": family.needs_targets,
-        "has_uncertainty": family.has_uncertainty,
-        "inputs": {
-            "field": "mT per sensor axis, NaN = missing",
-            "ok": "mag_s{k}_ok & finite",
-            "control": "target_q0..2" if family.needs_targets else "none",
-        },
-        "output": "rotation (6D families: first two columns of R, [R00,R10,R20,R01,R11,R21]; "
+def _trained_rows(rows: Rows) -> tuple[TrainedRows, dict[str, np.ndarray]]:
+    """The train and val rows' fingerprints for config.json, and their sketches."""
+    train, train_sketch = md.split_fingerprint(rows, "train")
+    val, val_sketch = md.split_fingerprint(rows, "val")
+    return TrainedRows(train=train, val=val), {"train": train_sketch, "val": val_sketch}
+
+
+def _record(
+    ds: Dataset,
+    norm: Normalisation,
+    family: ModelFamily,
+    st: TrainSettings,
+    trained_rows: TrainedRows,
+    fitted: Fitted,
+) -> TrainingRecord:
+    """config.json's description of the inputs, what the model trained on and how it ended."""
+    return TrainingRecord(
+        **dict(fitted.config),
+        sensor_count=ds.sensor_count,
+        normalisation=NormalisationValues.model_validate(norm.to_dict()),
+        euler=ds.euler,
+        joint=_joint_info(ds),
+        rig=rig_identity(ds.info.get("rig"), ds.info.get("joint"), ds.euler),
+        needs_targets=family.needs_targets,
+        has_uncertainty=family.has_uncertainty,
+        inputs=InputContract(
+            field="mT per sensor axis, NaN = missing",
+            ok="mag_s{k}_ok & finite",
+            control="target_q0..2" if family.needs_targets else "none",
+        ),
+        output="rotation (6D families: first two columns of R, [R00,R10,R20,R01,R11,R21]; "
         "Gram-Schmidt to SO(3))",
-        "dataset": {
-            "path": str(ds.path),
-            "fingerprint": ds.fingerprint,
-            "rows": ds.info.get("row_counts"),
-        },
-        "trained_rows": trained_rows,
-        "training": asdict(st),
-    }
-    return config, sketches
+        dataset=DatasetRef(
+            path=str(ds.path), fingerprint=ds.fingerprint, rows=ds.info.get("row_counts")
+        ),
+        trained_rows=trained_rows,
+        training=st,
+        best_epoch=fitted.best_epoch,
+        best_val_geodesic_rmse_deg=fitted.best_val_rmse_deg,
+        stop_reason=fitted.stop_reason,
+    )
 
 
 def _fit(
@@ -315,7 +217,8 @@ def _fit(
             fitted = fit_with_search(family, ctx)
         else:
             fitted = family.fit(ctx)
-    fitted.config.setdefault("train_seconds", time.monotonic() - t0)
+    if fitted.config.train_seconds is None:
+        fitted.config.train_seconds = time.monotonic() - t0
     return fitted
 
 
@@ -340,11 +243,11 @@ def train_model(
                 "the val split holds no rows with valid ground truth; re-split the dataset",
                 path=ds.path,
             )
-        base, sketches = _base_config(ds, rows, norm, family, st)
+        trained_rows, sketches = _trained_rows(rows)
         fitted = _fit(family, ds, rows, norm, arch, st, progress)
         model = fitted.model
-        arch = fitted.config.pop("architecture_searched", arch)  # --search may change it
-        train_s = fitted.config["train_seconds"]
+        arch = fitted.arch_searched or arch  # --search may change it
+        train_s = fitted.config.train_seconds
         metrics = {
             "model": family.name,
             "stop_reason": fitted.stop_reason,
@@ -356,26 +259,32 @@ def train_model(
             "val": score_split(model, rows, "val", ds.euler),
             "test": score_split(model, rows, "test", ds.euler),
         }
-        from .references import references, standing
-
         # where the model stands: baselines and the bound on the test rows it was scored on
         metrics["references"] = references(ds, rows, "test")
         metrics["standing"] = standing(metrics["test"], metrics["references"])
-        config = {
-            **base,
-            **fitted.config,
-            "best_epoch": fitted.best_epoch,
-            "best_val_geodesic_rmse_deg": fitted.best_val_rmse_deg,
-            "stop_reason": fitted.stop_reason,
-        }
         config = md.save_model(
             tmp,
             family,
             model,
-            config,
+            _record(ds, norm, family, st, trained_rows, fitted),
             arch=arch,
             curve=fitted.curve,
             metrics=metrics,
             sketches=sketches,
         )
     return TrainResult(model, config, fitted.curve, metrics, fitted.stop_reason)
+
+
+def train_dataset(
+    dataset: str | Path,
+    out_dir: str | Path,
+    settings: TrainSettings,
+    *,
+    progress: bool = True,
+    force: bool = False,
+) -> TrainResult:
+    """``train``'s work: the settings and the output checked before the dataset is read, then
+    :func:`train_model` on it."""
+    settings.check()
+    md.check_output(out_dir, force=force)
+    return train_model(load_dataset(dataset), out_dir, settings, progress=progress, force=force)

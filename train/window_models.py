@@ -25,7 +25,7 @@ from .fast import LSTMEngine, MLPEngine
 from .models import LSTMEstimator, MLPEstimator
 from .rotations_torch import chordal_loss
 from .schedule import input_noise
-from .torch_family import TorchFamily, _Run, augment_spikes
+from .torch_family import TorchFamily, TrainingRun, augment_spikes
 
 DROPPED_WEIGHT = 0.1
 """Loss weight of a training reading that flag dropout flagged a sensor of. Measured on 30
@@ -109,7 +109,7 @@ class WindowFamily(TorchFamily):
         bs = settings.batch_size
         return [ends[i : i + bs] for i in range(0, len(ends), bs)]
 
-    def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
+    def batch_loss(self, run: TrainingRun, batch: np.ndarray, settings: Any) -> torch.Tensor:
         """The chordal loss of the model's scored outputs (``outputs``: the last reading's alone,
         or an LSTM's at every step of its window). An earlier step counts 1 where its row has
         valid ground truth, the last :data:`LAST_STEP_WEIGHT`; an output that has seen a reading
@@ -178,7 +178,7 @@ class WindowFamily(TorchFamily):
     def reference_engine(self, model: Any) -> WindowEngine:
         return WindowEngine(_TorchWindow(model), model.window, model.pre.mag_mean.shape[0])
 
-    def export(self, model: Any, config: dict[str, Any], path: Path, fmt: str) -> Path:
+    def export(self, model: Any, path: Path, fmt: str) -> Path:
         return ex.export_graph(ex.WindowGraph(model), ex.window_inputs(model), path, fmt)
 
 

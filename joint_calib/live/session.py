@@ -21,6 +21,7 @@ from joint_calib.train.live import (
     SessionResult,
     watchdog_time_s,
 )
+from joint_calib.train.model_config import ModelConfig
 
 from .cli import Options, topic_for
 from .plan import JointPlan, Plan, parse_rosbridge
@@ -48,7 +49,7 @@ def reading_check(rig: Any) -> Any:
     return LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig))
 
 
-def check_model_fits(config: dict[str, Any], joint: JointPlan) -> list[str]:
+def check_model_fits(config: ModelConfig, joint: JointPlan) -> list[str]:
     """Refuse a model trained for another rig (sensor count, ids, Euler convention): one line.
 
     The check is the one ``evaluate`` and ``predict`` make; what it only warns about (another
@@ -260,7 +261,7 @@ class Session:
         return {
             "model": j.kind,
             "model_dir": str(j.plan.model_dir),
-            "model_dataset_fingerprint": (cfg.get("dataset") or {}).get("fingerprint"),
+            "model_dataset_fingerprint": cfg.dataset_fingerprint,
             "topic": j.topic,
             "published_to": self.publish_url,
             "watchdog_s": watchdog_time_s(

@@ -85,7 +85,7 @@ def _time(fn, n: int, warmup: int = 300) -> dict[str, float]:
 def _onnx_stream(model, config, path: Path, field, ok, target):
     import onnxruntime as ort
 
-    export_model(model, config, path, "onnx")
+    export_model(model, path, "onnx")
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
@@ -140,7 +140,7 @@ def main() -> None:
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="jc_bench_onnx_"))
     for kind, (model, config, origin) in _models(args.models).items():
-        s = int(config["sensor_count"])
+        s = config.sensor_count
         n = args.readings + 300
         field, ok, target = _readings(n, s, model.pre.mag_mean.numpy(), model.pre.mag_std.numpy())
         for backend in ("numpy", "torch"):

@@ -1,0 +1,81 @@
+"""What a model family's ``fit`` records of itself in ``config.json``: typed, every key declared.
+
+The torch loop's clipped steps, the physics family's geometry fit, a ``+physics`` family's prior,
+``--search``'s trials. Below the families (which fill it) and the model directory's typed config
+(which holds it), importing neither.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict
+
+ArchValue = int | float | str | bool
+"""An architecture value: each family names its keys and bounds them (``ModelFamily.arch``)."""
+
+
+class Record(BaseModel):
+    """A part of ``config.json``: every key declared, none unknown."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class GeometryFit(Record):
+    """The physics family's least-squares fit of the rig's geometry (what it found, how long)."""
+
+    readings: int
+    residual_std_mT: float | None
+    nominal_residual_std_mT: float | None
+    max_magnet_shift_mm: float | None
+    max_sensor_shift_mm: float | None
+    max_turn_deg: float | None
+    strength_pct: list[float | None]
+    max_gain_dev_pct: float | None
+    max_offset_mT: float | None
+    evaluations: int
+    seconds: float
+    message: str
+    layout: str
+    span_s: float | None
+    noise: str
+
+
+class PriorRecord(Record):
+    """A ``+physics`` family: the prior alone on val, and whether the network was kept."""
+
+    physics_val_geodesic_rmse_deg: float | None
+    network_kept: bool
+    geometry_fit: GeometryFit | None = None
+
+
+class SearchSetting(Record):
+    """One setting ``--search`` tried (``kl_weight`` for the families that use it)."""
+
+    lr: float
+    weight_decay: float
+    batch_size: int
+    input_noise: float
+    kl_weight: float | None = None
+    arch: dict[str, ArchValue]
+
+
+class SearchTrial(SearchSetting):
+    val_geodesic_rmse_deg: float | None
+
+
+class SearchRecord(Record):
+    trials: list[SearchTrial]
+    best: SearchSetting
+    final_val_geodesic_rmse_deg: float | None
+    kept: Literal["final", "trial"]
+
+
+class FitRecord(Record):
+    """What a family's ``fit`` adds to ``config.json`` (None where a family has no such thing)."""
+
+    train_seconds: float | None = None  # None: ``train`` measures it around ``fit``
+    clipped_steps: int | None = None  # torch families: steps the relative clip shortened
+    geometry_fit: GeometryFit | None = None  # physics
+    prior: PriorRecord | None = None  # the +physics families
+    search: SearchRecord | None = None  # --search
