@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -53,47 +52,53 @@ def train_line(out: Path, kind: str, m: dict[str, Any]) -> str:
 
 # ---- evaluate -------------------------------------------------------------------------------
 
-Getter = Callable[[dict[str, Any]], Any]
+Figure = tuple[str, tuple[str, ...]]
+"""A table row: its label and where its figure is in a model's result."""
 
 
-def _accuracy_rows() -> list[tuple[str, Getter]]:
-    def a(r: dict[str, Any]) -> Any:
-        return r["accuracy"]
-
-    rows: list[tuple[str, Getter]] = [("frames scored", lambda r: a(r)["frames"])]
+def _accuracy_rows() -> list[Figure]:
+    rows: list[Figure] = [("frames scored", ("accuracy", "frames"))]
     for q in ("q0", "q1", "q2", "combined"):
-        rows.append((f"MSE {q} (rad²)", lambda r, q=q: a(r)["mse_rad2"][q]))
+        rows.append((f"MSE {q} (rad²)", ("accuracy", "mse_rad2", q)))
     for q in ("q0", "q1", "q2"):
-        rows.append((f"RMSE {q} (°)", lambda r, q=q: a(r)["rmse_deg"][q]))
+        rows.append((f"RMSE {q} (°)", ("accuracy", "rmse_deg", q)))
     for k in ("rmse", "mean", "median", "p95", "max"):
-        rows.append((f"geodesic {k} (°)", lambda r, k=k: a(r)["geodesic_deg"][k]))
+        rows.append((f"geodesic {k} (°)", ("accuracy", "geodesic_deg", k)))
     return rows
 
 
-def _robustness_and_speed_rows() -> list[tuple[str, Getter]]:
-    rows: list[tuple[str, Getter]] = []
+def _robustness_and_speed_rows() -> list[Figure]:
+    rows: list[Figure] = []
     for kind in ("spike", "frozen", "error_value"):
         rows += [
             (
                 f"{kind}: peak deviation mean (°)",
-                lambda r, kind=kind: r["robustness"][kind]["peak_deviation_deg"]["mean"],
+                ("robustness", kind, "peak_deviation_deg", "mean"),
             ),
-            (
-                f"{kind}: peak deviation max (°)",
-                lambda r, kind=kind: r["robustness"][kind]["peak_deviation_deg"]["max"],
-            ),
+            (f"{kind}: peak deviation max (°)", ("robustness", kind, "peak_deviation_deg", "max")),
             (
                 f"{kind}: error increase near event (°)",
-                lambda r, kind=kind: r["robustness"][kind]["event_error_increase_deg"],
+                ("robustness", kind, "event_error_increase_deg"),
             ),
         ]
     rows += [
-        ("stream p50 (ms, 1 thread)", lambda r: r["speed"]["latency_ms"]["p50"]),
-        ("stream p99 (ms, 1 thread)", lambda r: r["speed"]["latency_ms"]["p99"]),
-        ("stream sustained (Hz)", lambda r: r["speed"]["sustained_hz"]),
-        ("batch (readings/s, 1 thread)", lambda r: r["speed"]["batch_readings_per_s"]),
+        ("stream p50 (ms, 1 thread)", ("speed", "latency_ms", "p50")),
+        ("stream p99 (ms, 1 thread)", ("speed", "latency_ms", "p99")),
+        ("stream sustained (Hz)", ("speed", "sustained_hz")),
+        ("batch (readings/s, 1 thread)", ("speed", "batch_readings_per_s")),
     ]
     return rows
+
+
+def _cell(r: dict[str, Any], keys: tuple[str, ...]) -> str:
+    """The figure at ``keys`` in one model's result, ``–`` where it has none."""
+    node: Any = r
+    try:
+        for k in keys:
+            node = node[k]
+    except (KeyError, TypeError):
+        return "–"
+    return figure(node)
 
 
 def evaluation_table(out: dict[str, Any]) -> Table:
@@ -108,15 +113,9 @@ def evaluation_table(out: dict[str, Any]) -> Table:
         )
     rows = _accuracy_rows()
     if any("pred_std_deg" in r.get("accuracy", {}) for r in models):
-        rows.append(("predicted std mean (°)", lambda r: r["accuracy"]["pred_std_deg"]["mean"]))
-    for label, getter in rows + _robustness_and_speed_rows():
-        vals = []
-        for r in models:
-            try:
-                vals.append(figure(getter(r)))
-            except (KeyError, TypeError):
-                vals.append("–")
-        table.add_row(label, *vals)
+        rows.append(("predicted std mean (°)", ("accuracy", "pred_std_deg", "mean")))
+    for label, keys in rows + _robustness_and_speed_rows():
+        table.add_row(label, *(_cell(r, keys) for r in models))
     return table
 
 
@@ -270,25 +269,7 @@ def print_bound(r: dict[str, Any]) -> None:
         f"{deg(lim['bad_threshold_deg'])}): {100 * lim['bad_fraction']:.1f} % of the limits"
         + (f", {lim['unobservable']} poses not observable at all" if lim["unobservable"] else "")
     )
-    table = Table(
-        title="regions (a 3×3×3 partition of the limits), worst first", title_justify="left"
-    )
-    for col in ("q0 (rad)", "q1 (rad)", "q2 (rad)", "poses", "median (°)", "p95 (°)", "bad"):
-        table.add_column(col, justify="right")
-    regions = lim["regions"]
-    for reg in regions[:5] + ([None] + regions[-1:] if len(regions) > 6 else regions[5:]):
-        if reg is None:
-            table.add_row("…", "", "", "", "", "", "")
-            continue
-        lo, hi = reg["q_min_rad"], reg["q_max_rad"]
-        table.add_row(
-            *(f"{a:+.2f} … {b:+.2f}" for a, b in zip(lo, hi, strict=True)),
-            str(reg["poses"]),
-            f"{reg['median_deg']:.3f}",
-            f"{reg['p95_deg']:.3f}",
-            f"{100 * reg['bad_fraction']:.0f} %",
-        )
-    con.print(table)
+    con.print(_regions_table(lim["regions"]))
     d = r.get("dataset")
     if d:
         if d.get("available"):
@@ -307,3 +288,25 @@ def print_bound(r: dict[str, Any]) -> None:
             say(f"at the dataset's poses: no bound ({d['reason']})")
     if r.get("map_file"):
         say(f"wrote {r['map_file']}: {lim['poses']} poses")
+
+
+def _regions_table(regions: list[dict[str, Any]]) -> Table:
+    """The worst five regions of the limits, then the best (the rest elided)."""
+    table = Table(
+        title="regions (a 3×3×3 partition of the limits), worst first", title_justify="left"
+    )
+    for col in ("q0 (rad)", "q1 (rad)", "q2 (rad)", "poses", "median (°)", "p95 (°)", "bad"):
+        table.add_column(col, justify="right")
+    for reg in regions[:5] + ([None] + regions[-1:] if len(regions) > 6 else regions[5:]):
+        if reg is None:
+            table.add_row("…", "", "", "", "", "", "")
+            continue
+        lo, hi = reg["q_min_rad"], reg["q_max_rad"]
+        table.add_row(
+            *(f"{a:+.2f} … {b:+.2f}" for a, b in zip(lo, hi, strict=True)),
+            str(reg["poses"]),
+            f"{reg['median_deg']:.3f}",
+            f"{reg['p95_deg']:.3f}",
+            f"{100 * reg['bad_fraction']:.0f} %",
+        )
+    return table
