@@ -325,3 +325,59 @@ def test_info_on_a_half_written_model_dir_says_so(mlp_dir, tmp_path, capsys):
     shutil.copy(mlp_dir / "model.safetensors", d)
     r = cli(capsys, "info", d)
     assert r.code == 2 and "incomplete model directory: config.json is missing" in r.error_line
+
+
+# ---- config.json's typed model: round trip, migration, unknown keys --------------------------
+
+
+def test_config_round_trips_through_its_typed_model(mlp_dir):
+    raw = json.loads((mlp_dir / "config.json").read_text())
+    config = md.read_config(mlp_dir)
+    assert config.format_version == md.FORMAT_VERSION and config.migrated_from is None
+    assert isinstance(config.training, TrainSettings) and config.training.model == "mlp"
+    assert config.trained_row_count("train") == raw["trained_rows"]["train"]["rows"] > 0
+    assert config.norm().mag_mean.shape == (config.sensor_count, 3)
+    # what the model dumps is what the file holds, and reads back equal
+    absent = set(md.ModelConfig.model_fields) - raw.keys()  # another family's records
+    assert absent <= {"migrated_from", "clipped_steps", "geometry_fit", "prior", "search"}
+    assert json.loads(config.model_dump_json(exclude=absent)) == raw
+    assert md.parse_config(json.loads(config.model_dump_json())) == config
+    assert md.config_digest(raw) == config.config_sha256
+
+
+def test_a_format_2_config_is_migrated_and_loads(mlp_dir, ds, tmp_path, capsys):
+    # what an older joint-calib wrote: format 2, no rig identity (only the dataset's joint)
+    d = _copy(mlp_dir, tmp_path / "v2")
+    c = json.loads((d / "config.json").read_text())
+    c["format_version"] = "2"
+    del c["rig"]
+    _write_signed(d, c)
+    model, config = load_model(d)
+    assert config.format_version == "3" and config.migrated_from == "2"
+    assert (config.rig.joint.name, config.rig.joint.id) == (config.joint.name, config.joint.id)
+    assert config.rig.sensor_ids is None and config.rig.magnet_layout is None
+    assert json.loads((d / "config.json").read_text())["format_version"] == "2"  # not rewritten
+    r = cli(capsys, "evaluate", d, ds.path, "--events", "0", "--no-speed", "--json")
+    assert r.code == 0, r.err
+
+
+@pytest.mark.parametrize("where", ["top", "nested"])
+def test_an_unknown_key_is_refused_in_one_line_naming_the_file_and_the_key(
+    where, mlp_dir, ds, tmp_path, capsys
+):
+    d = _copy(mlp_dir, tmp_path / "m")
+    c = json.loads((d / "config.json").read_text())
+    if where == "top":
+        c["learning_rate_schedule"] = "cosine"
+        key = "learning_rate_schedule"
+    else:
+        c["training"]["momentum"] = 0.9
+        key = "training.momentum"
+    _write_signed(d, c)  # signed: a config from another writer, not an edit
+    line = _one_line_refusal(capsys, d, ds)
+    assert f"config.json: {key}: unknown key" in line
+
+
+def _write_signed(d: Path, c: dict) -> None:
+    c["config_sha256"] = md.config_digest(c)
+    (d / "config.json").write_text(json.dumps(c))
