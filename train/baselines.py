@@ -111,7 +111,9 @@ def _mean_baseline(r_tr: np.ndarray, r_va: np.ndarray) -> Baseline:
     return Baseline("train-mean", {}, val, lambda x: np.broadcast_to(mean, (len(x), 3, 3)).copy())
 
 
-def _ridge_baseline(x_tr, r_tr, x_va, r_va) -> Baseline:  # noqa: ANN001
+def _ridge_baseline(
+    x_tr: np.ndarray, r_tr: np.ndarray, x_va: np.ndarray, r_va: np.ndarray
+) -> Baseline:
     a = np.concatenate([x_tr, np.ones((len(x_tr), 1))], axis=1)
     y = r_tr.reshape(len(r_tr), 9)
     gram, rhs = a.T @ a, a.T @ y
@@ -140,7 +142,9 @@ def _knn_mean(r_tr: np.ndarray, nearest: np.ndarray) -> np.ndarray:
     return project_to_rotation(r_tr[nearest].mean(axis=1))
 
 
-def _knn_baseline(x_tr, r_tr, x_va, r_va) -> Baseline:  # noqa: ANN001
+def _knn_baseline(
+    x_tr: np.ndarray, r_tr: np.ndarray, x_va: np.ndarray, r_va: np.ndarray
+) -> Baseline:
     tree = cKDTree(x_tr)
     ks = [k for k in KNN_K if k <= len(x_tr)] or [1]
     best_k, best_err = ks[0], float("nan")

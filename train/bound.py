@@ -22,13 +22,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from joint_calib.field import Geometry, field_jacobian
 from joint_calib.rig import Rig
 from joint_calib.rotations import euler_to_matrix
+
+if TYPE_CHECKING:
+    from joint_calib.calibrate.dataset import Dataset
 
 MIN_SENSORS = 2
 """Readings with fewer usable sensors are not scored by the bound: one 3-axis sensor gives three
@@ -78,7 +81,9 @@ class ReadingNoise:
         }
 
     @classmethod
-    def constant(cls, sensor_count: int, noise_mT: float, step_mT: float, source: str):
+    def constant(
+        cls, sensor_count: int, noise_mT: float, step_mT: float, source: str
+    ) -> ReadingNoise:
         shape = (sensor_count, 3)
         return cls(np.full(shape, float(noise_mT)), np.full(shape, float(step_mT)), source)
 
@@ -93,7 +98,7 @@ class ReadingNoise:
         return cls.constant(s, noise, rig.magnetic.lsb_mT, source)
 
 
-def noise_for_dataset(ds) -> ReadingNoise:  # noqa: ANN001  (a calibrate Dataset)
+def noise_for_dataset(ds: Dataset) -> ReadingNoise:
     """The noise model for a dataset's readings: what ``calibrate`` learned from its logs (each
     sensor axis' quantisation step and noise floor), else the rig's noise and ``lsb_mT``.
 

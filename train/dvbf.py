@@ -11,7 +11,7 @@ is deterministic.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch
@@ -178,7 +178,7 @@ class DVBFFamily(TorchFamily):
         field = input_noise(field, t.get("input_step_mT"), settings.input_noise)
         beta = kl_weight(run.step, settings, run.extras["t0"])
         run.extras["beta"] = beta
-        out = run.model.loss(
+        out = cast(FusionDVBF, run.model).loss(
             field,
             t["ok"][idx],
             t["target"][idx],

@@ -32,7 +32,7 @@ from torch import nn
 
 from joint_calib.errors import ModelError, require_extra
 
-from .models import DVBFStep
+from .models import DVBFStep, FusionDVBF, LSTMEstimator, MLPEstimator
 from .rotations_torch import sixd_to_matrix
 
 FORMATS = ("onnx", "torchscript")
@@ -40,14 +40,16 @@ SUFFIX = {"onnx": ".onnx", "torchscript": ".ts.pt"}
 TOLERANCE = 1e-4
 CONTRACT_KEY = "joint_calib.contract"
 
+WindowModel = MLPEstimator | LSTMEstimator
+
 
 class WindowGraph(nn.Module):
     """MLP / LSTM: a window of raw readings → 6D and the rotation."""
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: WindowModel):
         super().__init__()
-        self.model = model
-        self.outputs = ["sixd", "rotation"]
+        self.model: WindowModel = model
+        self.outputs: list[str] = ["sixd", "rotation"]
 
     def forward(
         self, field_mT: torch.Tensor, ok: torch.Tensor
@@ -77,10 +79,10 @@ class WindowGraph(nn.Module):
 class DVBFGraph(nn.Module):
     """DVBF: one filter update with its feedback state."""
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: FusionDVBF):
         super().__init__()
         self.step = DVBFStep(model)
-        self.outputs = ["z_mean", "z_var", "sixd", "rotation"]
+        self.outputs: list[str] = ["z_mean", "z_var", "sixd", "rotation"]
 
     def forward(self, field_mT, ok, target_prev, z_prev, started):  # noqa: ANN001 - traced
         mean, var, six = self.step(field_mT, ok, target_prev, z_prev, started)
@@ -112,7 +114,7 @@ class DVBFGraph(nn.Module):
         }
 
 
-def window_inputs(model: nn.Module, batch: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+def window_inputs(model: WindowModel, batch: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
     """Plausible window inputs around the train-split means (one flagged, one NaN sensor)."""
     g = torch.Generator().manual_seed(seed)
     s = int(model.pre.mag_mean.shape[0])
@@ -125,7 +127,7 @@ def window_inputs(model: nn.Module, batch: int = 3, seed: int = 0) -> dict[str, 
     return {"field_mT": field, "ok": ok}
 
 
-def dvbf_inputs(model: nn.Module, batch: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+def dvbf_inputs(model: FusionDVBF, batch: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
     """Plausible filter-step inputs (one flagged, one NaN sensor, one first reading)."""
     g = torch.Generator().manual_seed(seed)
     s = model.sensor_count
@@ -144,7 +146,9 @@ def dvbf_inputs(model: nn.Module, batch: int = 3, seed: int = 0) -> dict[str, to
     }
 
 
-def export_graph(graph: nn.Module, inputs: dict[str, torch.Tensor], path: Path, fmt: str) -> Path:
+def export_graph(
+    graph: WindowGraph | DVBFGraph, inputs: dict[str, torch.Tensor], path: Path, fmt: str
+) -> Path:
     """Write ``graph`` as ``fmt`` to ``path`` (whole or not at all: the caller's atomic temporary
     path) and check it reproduces torch's outputs on ``inputs``."""
     if fmt not in FORMATS:
@@ -180,7 +184,7 @@ def export_graph(graph: nn.Module, inputs: dict[str, torch.Tensor], path: Path, 
     return path
 
 
-def _write_onnx(graph: nn.Module, args: tuple, names: list[str], path: Path) -> None:
+def _write_onnx(graph: WindowGraph | DVBFGraph, args: tuple, names: list[str], path: Path) -> None:
     import onnx
 
     dyn = {n: {0: "batch"} for n in names + graph.outputs}

@@ -39,7 +39,7 @@ def _silu(x: np.ndarray) -> np.ndarray:
 
 
 class _Pre:
-    def __init__(self, model: torch.nn.Module):
+    def __init__(self, model: MLPEstimator | LSTMEstimator | FusionDVBF):
         self.mean = _np(model.pre.mag_mean)
         self.inv_std = 1.0 / _np(model.pre.mag_std)
         self.t_mean = _np(model.pre.target_mean)

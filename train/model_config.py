@@ -9,7 +9,7 @@ keys and bounds the family checks (:meth:`~joint_calib.train.family.ModelFamily.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Final, Literal
 
 import numpy as np
 from pydantic import Field
@@ -18,8 +18,8 @@ from .data import Normalisation
 from .fit_records import ArchValue, FitRecord, Record
 from .settings import TrainSettings
 
-FORMAT_NAME = "joint-calib-model"
-FORMAT_VERSION = "3"
+FORMAT_NAME: Final = "joint-calib-model"
+FORMAT_VERSION: Final = "3"
 MAX_SENSORS = 64
 
 

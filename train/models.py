@@ -28,6 +28,12 @@ IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 class Preprocess(nn.Module):
     """Normalise readings and targets with the train-split stats; zero what is unusable."""
 
+    # buffers (register_buffer), declared for the type checker
+    mag_mean: torch.Tensor
+    mag_std: torch.Tensor
+    target_mean: torch.Tensor
+    target_std: torch.Tensor
+
     def __init__(self, sensor_count: int, norm: Normalisation | None = None):
         super().__init__()
         s = sensor_count
@@ -146,9 +152,10 @@ class LSTMEstimator(nn.Module):
         return out
 
 
-def _init_head(head: nn.Linear) -> None:
+def _init_head(head: nn.Module) -> None:
     # Start at the identity rotation with small weights: the first steps are not spent escaping
     # a degenerate 6D (two parallel columns make Gram–Schmidt ill-conditioned).
+    assert isinstance(head, nn.Linear)  # a 6D head is the last Linear of its MLP
     nn.init.normal_(head.weight, std=1e-3)
     with torch.no_grad():
         head.bias.copy_(torch.tensor(IDENTITY_6D))
@@ -412,7 +419,7 @@ class FusionDVBF(nn.Module):
         bu_c = torch.einsum("btc,kic->btki", u, self.B) + self.c  # (B, T, K, Z)
         a_flat = self.A.permute(2, 0, 1).reshape(z_dim, -1)  # [j, k·Z + i] = A[k, i, j]
         m0 = var[:, 0] * info_s[:, 0]  # t = 0: the N(0, I) prior
-        z0 = m0 + noise[:, 0] if sample else m0
+        z0 = m0 + noise[:, 0] if noise is not None else m0
         scan = _TransitionScan.apply if steps > 1 else _no_steps
         means_r, zs_r, preds_r = scan(
             z0,
@@ -422,7 +429,7 @@ class FusionDVBF(nn.Module):
             var[:, 1:],
             var_w,
             info_s[:, 1:],
-            noise[:, 1:] if sample else None,
+            noise[:, 1:] if noise is not None else None,
         )
         cat = lambda first, rest: torch.cat([first.unsqueeze(1), rest], dim=1)  # noqa: E731
         return {

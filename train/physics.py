@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -170,7 +171,9 @@ def parameter_jacobian(
     rm, rs, g = geom.magnet_rotation, geom.sensor_rotation, geom.sensor_gain
     d = layout.split(theta)
     p_s = g[None, :, :, None] * np.einsum("sji,njk->nsik", rs, rot)  # (N, S, 3, 3)
-    grad_ball = np.einsum("mij,nmsjk,mlk->nmsil", rm, terms.grad, rm)  # R_m G R_m^T
+    grad = terms.grad
+    assert grad is not None  # the terms of field_jacobian's callers hold the gradient
+    grad_ball = np.einsum("mij,nmsjk,mlk->nmsil", rm, grad, rm)  # R_m G R_m^T
     jac = np.zeros((n, s, 3, layout.size))
     col = 0
 
@@ -275,7 +278,7 @@ def fit_geometry(
     max_evaluations: int = 40,
     loss: str = "soft_l1",
     f_scale: float = 3.0,
-    progress=None,  # noqa: ANN001  callable(str) or None
+    progress: Callable[[str], None] | None = None,
 ) -> GeometryFit:
     """Fit the geometry to readings ``(N, S, 3)`` at known rotations ``(N, 3, 3)``.
 
@@ -453,7 +456,7 @@ class PhysicsEstimator:
         mask = np.broadcast_to(ok[..., None], y.shape).astype(float)
         inv_s = 1.0 / self.sigma_mT
 
-        def evaluate(r: np.ndarray, rows: np.ndarray):  # noqa: ANN202
+        def evaluate(r: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             f, j = field_jacobian(self.geometry, r)
             res = (f - y[rows]) * inv_s * mask[rows]
             jac = j * (inv_s * mask[rows])[..., None]

@@ -21,7 +21,7 @@ from joint_calib.errors import DatasetError
 from .data import Normalisation, Rows
 from .family import Bound, FitContext, Fitted, ModelFamily, Prediction
 from .fit_records import FitRecord, GeometryFit
-from .physics import RESTART_CHI2, Geometry, PhysicsEstimator, fit_geometry
+from .physics import RESTART_CHI2, Geometry, PhysicsEstimator, Solution, fit_geometry
 
 _GEOMETRY_KEYS = tuple(Geometry.__dataclass_fields__)
 
@@ -41,7 +41,7 @@ class PhysicsModel:
     def geometry(self) -> Geometry:
         return self.estimator.geometry
 
-    def solve_rows(self, field_mT: np.ndarray, ok: np.ndarray, run_ids: np.ndarray):  # noqa: ANN201
+    def solve_rows(self, field_mT: np.ndarray, ok: np.ndarray, run_ids: np.ndarray) -> Solution:
         """Every row from the start table; rows whose fit is poor are tried again from the
         previous row's estimate in the same run (what the streaming engine's warm start does)."""
         est = self.estimator

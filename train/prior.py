@@ -57,7 +57,9 @@ class PriorModel:
             self.net.eval()
         return self
 
-    def prior(self, rows: Rows, run_ids: np.ndarray, rows_wanted: np.ndarray | None = None):  # noqa: ANN201
+    def prior(
+        self, rows: Rows, run_ids: np.ndarray, rows_wanted: np.ndarray | None = None
+    ) -> Prediction:
         """The physics estimate for ``rows`` (cached by content: training scores the same val
         rows every epoch)."""
         h = hashlib.blake2b(digest_size=16)

@@ -27,7 +27,9 @@ SEARCH_SHARE = 0.5
 MIN_TRIAL_S = 10.0
 
 
-def _draw(family: ModelFamily, base: Any, arch: dict[str, Any], rng: np.random.Generator):  # noqa: ANN202
+def _draw(
+    family: ModelFamily, base: Any, arch: dict[str, Any], rng: np.random.Generator
+) -> tuple[Any, dict[str, Any]]:
     """One trial's settings and architecture, around the given ones."""
     st = copy.deepcopy(base)
     st.lr = float(base.lr * np.exp(rng.uniform(np.log(0.3), np.log(3.0))))
@@ -48,7 +50,7 @@ def _draw(family: ModelFamily, base: Any, arch: dict[str, Any], rng: np.random.G
 
 
 def _describe(family: ModelFamily, st: Any, arch: dict[str, Any]) -> dict[str, Any]:
-    keys = ("lr", "weight_decay", "batch_size", "input_noise")
+    keys: tuple[str, ...] = ("lr", "weight_decay", "batch_size", "input_noise")
     keys += ("kl_weight",) if family.uses_kl_weight else ()
     return {k: getattr(st, k) for k in keys} | {"arch": dict(arch)}
 

@@ -87,13 +87,13 @@ class TrainSettings:
             "--steps-per-epoch": self.steps_per_epoch,
             "--threads": self.threads,
             "--max-minutes": self.max_minutes,
-            "--window": self.arch.get("window"),
+            "--window": _number(self.arch.get("window")),
         }
         for name, value in positive.items():
             if value is not None and not value > 0:
                 raise UserError(f"{name} {value}: expected a value above 0")
         # the family's own bound, named as the option (the arch check would say --model)
-        dropout = self.arch.get("dropout")
+        dropout = _number(self.arch.get("dropout"))
         bound = registry.get(self.model).arch_bounds.get("dropout")
         if dropout is not None and bound is not None and not bound.lo <= dropout <= bound.hi:
             raise UserError(
@@ -139,3 +139,9 @@ class TrainSettings:
         if out.epochs is None:  # a budget ends training; an epoch cap would end small data early
             out.epochs = UNBOUNDED_EPOCHS if out.max_minutes else DEFAULT_EPOCHS
         return out
+
+
+def _number(value: ArchValue | None) -> float | None:
+    """An architecture option as the command line sets it (a number); anything else is left to
+    the family's own check (:meth:`ModelFamily.arch`)."""
+    return value if isinstance(value, int | float) else None

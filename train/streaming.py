@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -108,7 +108,7 @@ class JointEstimator:
             if o.shape != (self.sensor_count,):
                 raise UserError(f"ok has shape {o.shape}; expected ({self.sensor_count},)")
             usable &= o
-        return f, usable
+        return f, cast(np.ndarray, usable)  # .all(axis=1) of a 2-D array: an array
 
     def update(
         self, field_mT: np.ndarray, ok: np.ndarray | None = None, target: np.ndarray | None = None

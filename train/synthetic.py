@@ -9,6 +9,7 @@ use the simulator (``collect`` → ``align``) for anything that claims physical 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -110,7 +111,7 @@ def synthetic_frames(
     return pd.concat([frames_from_arrays(p) for p in parts], ignore_index=True)
 
 
-def make_synthetic_dataset(path: str | Path, seconds: float = 60.0, **kwargs) -> Dataset:
+def make_synthetic_dataset(path: str | Path, seconds: float = 60.0, **kwargs: Any) -> Dataset:
     """Write :func:`synthetic_frames` as a dataset directory and return it loaded."""
     frames = synthetic_frames(seconds, **kwargs)
     info = {

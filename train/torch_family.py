@@ -41,11 +41,11 @@ def torch_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _fused(device: torch.device) -> dict[str, bool]:
+def _fused(device: torch.device) -> bool | None:
     # AdamW's fused kernel: one op per step instead of ~10 per parameter tensor (about 3 ms of a
     # 10 ms MLP step on one CPU thread); torch has it for the CPU since 2.4
     major, minor = (int(v) for v in torch.__version__.split(".")[:2])
-    return {"fused": True} if (major, minor) >= (2, 4) and device.type in ("cpu", "cuda") else {}
+    return True if (major, minor) >= (2, 4) and device.type in ("cpu", "cuda") else None
 
 
 def augment_spikes(
@@ -211,7 +211,7 @@ class TorchFamily(ModelFamily):
         torch.manual_seed(st.seed)
         model = self.build(ctx.sensor_count, ctx.norm, ctx.arch).to(device)
         opt = torch.optim.AdamW(
-            model.parameters(), lr=st.lr, weight_decay=st.weight_decay, **_fused(device)
+            model.parameters(), lr=st.lr, weight_decay=st.weight_decay, fused=_fused(device)
         )
         items, _ = self.train_items(ctx.rows, st, self.window(ctx.arch))
         stop, plateau = schedule.patience_epochs(st, schedule.steps_per_epoch(items, st))
@@ -236,6 +236,8 @@ class TorchFamily(ModelFamily):
     @torch.no_grad()
     def _update_average(run: TrainingRun) -> None:
         # (1 + t) / (10 + t): the first steps are not averaged with the random initialisation
+        if run.average is None:  # no averaging asked for
+            return
         decay = min(run.average_decay, (1.0 + run.step) / (10.0 + run.step))
         for averaged, current in zip(run.average.parameters(), run.model.parameters(), strict=True):
             averaged.lerp_(current, 1.0 - decay)

@@ -193,7 +193,7 @@ def _fit(
     budget = st.max_minutes * 60 if st.max_minutes else None
     with TrainProgress(
         f"train {family.name}",
-        epochs=st.epochs if st.epochs < UNBOUNDED_EPOCHS else 0,
+        epochs=st.epochs if st.epochs is not None and st.epochs < UNBOUNDED_EPOCHS else 0,
         max_seconds=budget,
         enabled=progress,
     ) as bar:
@@ -248,7 +248,7 @@ def train_model(
         model = fitted.model
         arch = fitted.arch_searched or arch  # --search may change it
         train_s = fitted.config.train_seconds
-        metrics = {
+        metrics: dict[str, Any] = {
             "model": family.name,
             "stop_reason": fitted.stop_reason,
             "best_epoch": fitted.best_epoch,

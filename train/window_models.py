@@ -10,7 +10,7 @@ first reading, in training's batch inference and in the streaming engine alike.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch
@@ -116,7 +116,8 @@ class WindowFamily(TorchFamily):
         that flag dropout flagged counts :data:`DROPPED_WEIGHT` of that. The sum is divided by
         the weights without dropout, so a single output gives the batch mean of the windows'
         losses."""
-        window = run.model.window
+        model = cast(MLPEstimator | LSTMEstimator, run.model)  # this family's model
+        window = model.window
         t, dev = run.tensors, run.device
         idx = torch.from_numpy(batch[:, None] + np.arange(-window + 1, 1)[None]).to(dev)
         ok = t["ok"][idx]
@@ -129,7 +130,7 @@ class WindowFamily(TorchFamily):
         field = input_noise(field, t.get("input_step_mT"), settings.input_noise)
         from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
 
-        six = run.model.outputs(field, ok)  # (B, K, 6) for the window's last K rows
+        six = model.outputs(field, ok)  # (B, K, 6) for the window's last K rows
         k = six.shape[1]
         rows = idx[:, window - k :]
         loss = chordal_loss(sixd_to_matrix_t(six), t["rotation"][rows])  # (B, K)
