@@ -12,6 +12,10 @@
       training_curve.csv        one row per epoch: losses, validation error in degrees, time
       metrics.json              the final evaluation (validation and test accuracy)
 
+``config.json`` is read and written as :class:`~joint_calib.train.model_config.ModelConfig`
+(:func:`read_config` returns it; format :data:`FORMAT_VERSION`, an older format brought to it by
+:func:`migrate` in memory, the file left as written; its digest is of the file's own content).
+
 The directory is written whole or not at all (:func:`writing`: a hidden temporary sibling renamed
 into place under a lock), so a killed ``train`` leaves no model and a killed ``train --force`` the
 old one. :func:`load_model` refuses with one :class:`~joint_calib.errors.ModelError` line a
@@ -54,6 +58,7 @@ from joint_calib.rotations import check_euler_sequence
 
 from .data import Rows
 from .family import ModelFamily
+from .fit_records import ArchValue
 from .model_config import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -203,7 +208,7 @@ def save_model(
     model: Any,
     record: TrainingRecord,
     *,
-    arch: dict[str, Any],
+    arch: dict[str, ArchValue],
     curve: list[dict[str, Any]],
     metrics: dict[str, Any],
     sketches: dict[str, np.ndarray],
