@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from joint_calib.train.export import export_model
+from joint_calib.train.model_config import ModelConfig
 from joint_calib.train.model_dir import load_model
 from joint_calib.train.registry import build as build_model
 from joint_calib.train.streaming import JointEstimator
@@ -32,7 +33,7 @@ from joint_calib.train.synthetic import make_synthetic_dataset
 PAPER_HZ = 37.0
 
 
-def _models(models_dir: Path | None) -> dict[str, tuple[torch.nn.Module, dict, str]]:
+def _models(models_dir: Path | None) -> dict[str, tuple[torch.nn.Module, ModelConfig, str]]:
     out = {}
     tmp = Path(tempfile.mkdtemp(prefix="jc_bench_stream_"))
     ds = None
@@ -48,7 +49,8 @@ def _models(models_dir: Path | None) -> dict[str, tuple[torch.nn.Module, dict, s
 
         torch.manual_seed(0)
         model = build_model(kind, ds.sensor_count, Normalisation.from_dataset(ds)).eval()
-        config = {"sensor_count": ds.sensor_count, "euler": "xyz", "model": kind}
+        # the three fields the streaming estimator reads (an untrained model has no directory)
+        config = ModelConfig.model_construct(sensor_count=ds.sensor_count, euler="xyz", model=kind)
         out[kind] = (model, config, "untrained, default architecture")
     return out
 
