@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, SerializerFunctionWrapHandler, model_serializer
 
 ArchValue = int | float | str | bool
 """An architecture value: each family names its keys and bounds them (``ModelFamily.arch``)."""
@@ -56,8 +56,15 @@ class SearchSetting(Record):
     weight_decay: float
     batch_size: int
     input_noise: float
-    kl_weight: float | None = None
+    kl_weight: float | None = None  # the families that use it (and only they write it)
     arch: dict[str, ArchValue]
+
+    @model_serializer(mode="wrap")
+    def _without_unused_kl_weight(self, handler: SerializerFunctionWrapHandler) -> object:
+        out = handler(self)
+        if self.kl_weight is None and isinstance(out, dict):
+            out.pop("kl_weight", None)
+        return out
 
 
 class SearchTrial(SearchSetting):

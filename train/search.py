@@ -49,10 +49,15 @@ def _draw(
     return st, family.arch(new)
 
 
-def _describe(family: ModelFamily, st: Any, arch: dict[str, Any]) -> dict[str, Any]:
-    keys: tuple[str, ...] = ("lr", "weight_decay", "batch_size", "input_noise")
-    keys += ("kl_weight",) if family.uses_kl_weight else ()
-    return {k: getattr(st, k) for k in keys} | {"arch": dict(arch)}
+def _describe(family: ModelFamily, st: Any, arch: dict[str, Any]) -> SearchSetting:
+    return SearchSetting(
+        lr=st.lr,
+        weight_decay=st.weight_decay,
+        batch_size=st.batch_size,
+        input_noise=st.input_noise,
+        kl_weight=st.kl_weight if family.uses_kl_weight else None,
+        arch=dict(arch),
+    )
 
 
 def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
@@ -70,7 +75,7 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
         per_trial = SEARCH_SHARE * budget / n
         ctx.progress.note(f"--search: {n} trials fit the budget ({per_trial:.0f} s each)")
     rng = np.random.default_rng([st.seed, 0x5EA2C4])
-    trials: list[dict[str, Any]] = []
+    trials: list[SearchTrial] = []
     best: tuple[float, Fitted, Any, dict[str, Any]] | None = None
     for i in range(n):
         t_st, t_arch = (
@@ -82,7 +87,9 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
         t_ctx = replace(ctx, settings=t_st, arch=t_arch, t0=start, deadline=start + per_trial)
         fitted = family.fit(t_ctx)
         val = fitted.best_val_rmse_deg
-        trials.append(_describe(family, t_st, t_arch) | {"val_geodesic_rmse_deg": val})
+        trials.append(
+            SearchTrial(**dict(_describe(family, t_st, t_arch)), val_geodesic_rmse_deg=val)
+        )
         ctx.progress.note(f"trial {i + 1}/{n}: val {val:.3f}° ({_short(family, t_st, t_arch)})")
         if math.isfinite(val) and (best is None or val < best[0]):
             best = (val, fitted, t_st, t_arch)
@@ -105,8 +112,8 @@ def fit_with_search(family: ModelFamily, ctx: FitContext) -> Fitted:
     fitted.config = fitted.config.model_copy(
         update={
             "search": SearchRecord(
-                trials=[SearchTrial.model_validate(t) for t in trials],
-                best=SearchSetting.model_validate(_describe(family, b_st, b_arch)),
+                trials=trials,
+                best=_describe(family, b_st, b_arch),
                 final_val_geodesic_rmse_deg=final_val,
                 kept="final" if fitted.best_val_rmse_deg == final_val else "trial",
             ),
