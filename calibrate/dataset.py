@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import hashlib
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -450,7 +450,7 @@ def _fingerprint(path: Path, files: list[Path]) -> tuple[str, dict[str, str]]:
 def write_dataset(
     path: str | Path,
     frames: pd.DataFrame | DatasetArrays | list[pd.DataFrame] | list[DatasetArrays],
-    info: DatasetInfo | dict[str, object],
+    info: DatasetInfo | Mapping[str, object],
     *,
     overwrite: bool = True,
 ) -> Dataset:
@@ -596,7 +596,7 @@ def info_from_json(raw: object, *, path: str | Path) -> DatasetInfo:
         raise DatasetError(f"meta/info.json: {line}", path=path) from None
 
 
-def _info_to_write(info: DatasetInfo | dict[str, object], path: Path) -> DatasetInfo:
+def _info_to_write(info: DatasetInfo | Mapping[str, object], path: Path) -> DatasetInfo:
     """What a writer passed: the record, or its JSON object (checked like a file's)."""
     if isinstance(info, DatasetInfo):
         return info

@@ -10,7 +10,7 @@ first reading, in training's batch inference and in the streaming engine alike.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from .fast import LSTMEngine, MLPEngine
 from .models import LSTMEstimator, MLPEstimator
 from .rotations_torch import chordal_loss
 from .schedule import input_noise
-from .torch_family import TorchFamily, _Run, augment_spikes
+from .torch_family import TorchFamily, TrainingRun, augment_spikes
 
 DROPPED_WEIGHT = 0.1
 """Loss weight of a training reading that flag dropout flagged a sensor of. Measured on 30
@@ -109,14 +109,15 @@ class WindowFamily(TorchFamily):
         bs = settings.batch_size
         return [ends[i : i + bs] for i in range(0, len(ends), bs)]
 
-    def batch_loss(self, run: _Run, batch: np.ndarray, settings: Any) -> torch.Tensor:
+    def batch_loss(self, run: TrainingRun, batch: np.ndarray, settings: Any) -> torch.Tensor:
         """The chordal loss of the model's scored outputs (``outputs``: the last reading's alone,
         or an LSTM's at every step of its window). An earlier step counts 1 where its row has
         valid ground truth, the last :data:`LAST_STEP_WEIGHT`; an output that has seen a reading
         that flag dropout flagged counts :data:`DROPPED_WEIGHT` of that. The sum is divided by
         the weights without dropout, so a single output gives the batch mean of the windows'
         losses."""
-        window = run.model.window
+        model = cast(MLPEstimator | LSTMEstimator, run.model)  # this family's model
+        window = model.window
         t, dev = run.tensors, run.device
         idx = torch.from_numpy(batch[:, None] + np.arange(-window + 1, 1)[None]).to(dev)
         ok = t["ok"][idx]
@@ -129,7 +130,7 @@ class WindowFamily(TorchFamily):
         field = input_noise(field, t.get("input_step_mT"), settings.input_noise)
         from .rotations_torch import sixd_to_matrix as sixd_to_matrix_t
 
-        six = run.model.outputs(field, ok)  # (B, K, 6) for the window's last K rows
+        six = model.outputs(field, ok)  # (B, K, 6) for the window's last K rows
         k = six.shape[1]
         rows = idx[:, window - k :]
         loss = chordal_loss(sixd_to_matrix_t(six), t["rotation"][rows])  # (B, K)
@@ -178,7 +179,7 @@ class WindowFamily(TorchFamily):
     def reference_engine(self, model: Any) -> WindowEngine:
         return WindowEngine(_TorchWindow(model), model.window, model.pre.mag_mean.shape[0])
 
-    def export(self, model: Any, config: dict[str, Any], path: Path, fmt: str) -> Path:
+    def export(self, model: Any, path: Path, fmt: str) -> Path:
         return ex.export_graph(ex.WindowGraph(model), ex.window_inputs(model), path, fmt)
 
 
