@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 from joint_calib.errors import LogError, UserError, validation_line
 from joint_calib.files import dumps_json, load_json, write_text_atomic
 from joint_calib.rotations import compose
+from joint_calib.versions import Raw, migrate
 
 from .calibration_model import (
     FORMAT_NAME,
@@ -47,7 +48,6 @@ from .calibration_model import (
     plain,
 )
 from .mounting import ERROR_KNOT_S, calibrate_mounting
-from .versions import Raw, migrate
 
 if TYPE_CHECKING:
     from .logs import LogData

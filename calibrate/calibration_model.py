@@ -14,7 +14,7 @@ from typing import Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 
-from .versions import migrate, step_to
+from joint_calib.versions import migrate, step_to
 
 FORMAT_NAME: Final = "joint-calib-calibration"
 FORMAT_VERSION: Final = "2"

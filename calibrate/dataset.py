@@ -62,6 +62,7 @@ from pydantic import ValidationError
 
 from joint_calib.errors import DatasetError, UserError, validation_line
 from joint_calib.files import atomic_output, dumps_json, load_json
+from joint_calib.versions import migrate
 
 from .dataset_info import (
     FORMAT_NAME,
@@ -73,7 +74,6 @@ from .dataset_info import (
     ManifestEntry,
     RowCounts,
 )
-from .versions import migrate
 
 if TYPE_CHECKING:
     from .cleaning import SensorFigures

@@ -13,8 +13,9 @@ from typing import Final, Literal
 
 from pydantic import Field, JsonValue
 
+from joint_calib.versions import step_to
+
 from .calibration_model import Calibration, JointRef, Record
-from .versions import step_to
 
 FORMAT_NAME: Final = "joint-calib-dataset"
 FORMAT_VERSION: Final = "2"

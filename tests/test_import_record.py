@@ -66,3 +66,13 @@ def test_an_unknown_key_is_one_line_naming_the_log(imported):
         read_import_record(_with_json(log, raw))
     assert "import metadata json" in str(err.value) and "\n" not in str(err.value)
     assert str(imported) in str(err.value)
+
+
+def test_a_newer_record_is_refused_naming_both_versions(imported):
+    log = read_log(imported)
+    raw = json.loads(log.metadata["import"]["json"]) | {"version": 3}
+    with pytest.raises(LogError) as err:
+        read_import_record(_with_json(log, raw))
+    message = str(err.value)
+    assert "version 3" in message and f"reads ({IMPORT_RECORD_VERSION})" in message
+    assert "\n" not in message and str(imported) in message

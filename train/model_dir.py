@@ -50,7 +50,7 @@ from pydantic import ValidationError
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
 
-from joint_calib import __version__
+from joint_calib import __version__, versions
 from joint_calib.errors import ModelError, validation_line
 from joint_calib.files import atomic_output, check_regular_file, dumps_json, load_json
 from joint_calib.provenance import command_line, host, sha256_file, user
@@ -327,19 +327,16 @@ MIGRATIONS: dict[str, Callable[[dict[str, object]], dict[str, object]]] = {"2": 
 
 def migrate(raw: dict[str, object], where: Path) -> dict[str, object]:
     """``raw`` brought to :data:`FORMAT_VERSION`, or one line naming both versions."""
-    version = str(raw.get("format_version"))
-    while version != FORMAT_VERSION:
-        step = MIGRATIONS.get(version)
-        if step is None:
-            raise _fail(
-                f"{CONFIG}: written in model format {raw.get('format_version')!r:.20}, this "
-                f"joint-calib reads {', '.join([*MIGRATIONS, FORMAT_VERSION])}; re-train with "
-                "this joint-calib",
-                where,
-            )
-        raw = step(raw)
-        version = str(raw["format_version"])
-    return raw
+
+    def refuse(version: str, software_version: object) -> Exception:
+        return _fail(
+            f"{CONFIG}: written in model format {raw.get('format_version')!r:.20}, this "
+            f"joint-calib reads {', '.join([*MIGRATIONS, FORMAT_VERSION])}; re-train with "
+            "this joint-calib",
+            where,
+        )
+
+    return versions.migrate(raw, current=FORMAT_VERSION, steps=MIGRATIONS, refuse=refuse)
 
 
 _UNKNOWN = ("extra_forbidden", "unexpected_keyword_argument")

@@ -14,6 +14,7 @@ from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
 
+from joint_calib import versions
 from joint_calib.errors import LogError, validation_line
 
 IMPORT_RECORD_VERSION: Literal[2] = 2
@@ -99,10 +100,20 @@ _UNION_TAGS = ("TextDetails", "BagDetails")
 
 def migrate(raw: dict[str, JsonValue]) -> dict[str, JsonValue]:
     """A record of any earlier version as the current version's fields (1 → 2: the version)."""
-    version = raw.get("version", 1)
-    if version == 1:
-        raw = {**raw, "version": 2}
-    return raw
+
+    def refuse(version: str, software_version: object) -> Exception:
+        return ValueError(
+            f"version {version:.20} is not one this joint-calib reads ({IMPORT_RECORD_VERSION})"
+        )
+
+    return versions.migrate(
+        raw,
+        current=str(IMPORT_RECORD_VERSION),
+        steps={"1": lambda old: {**old, "version": IMPORT_RECORD_VERSION}},
+        refuse=refuse,
+        key="version",
+        absent="1",
+    )
 
 
 def import_metadata(record: ImportRecord) -> dict[str, str]:
