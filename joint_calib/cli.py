@@ -130,9 +130,9 @@ def rig(path: str | None, as_json: bool) -> None:
 
     Without PATH, prints the built-in simulated left shoulder: a good starting point for your
     own rig. The TOML printed is itself a valid rig file, with what each key means as comments.
-    Hardware tables ([magnetic.i2c], [magnetic.rosbridge], [robot.rosbridge]) are checked by
-    their backends, as `collect` checks them. A bad file exits with code 2 and one line naming
-    the key and what is expected.
+    Hardware tables ([magnetic.i2c], [magnetic.rosbridge], [robot.rosbridge], any registered
+    backend's) are checked by their backends, as `collect` checks them. A bad file exits with
+    code 2 and one line naming the key and what is expected.
 
     \b
     Examples:
@@ -146,17 +146,17 @@ def rig(path: str | None, as_json: bool) -> None:
     from .collect.backends import BACKENDS
     from .collect.backends.configs import check_rig
     from .rig import load_rig
-    from .rig_toml import rig_toml
+    from .rig_toml import Table, rig_toml
 
     loaded, configs = check_rig(load_rig(path), source=path)
     if as_json:
         click.echo(json.dumps(loaded.to_dict(), indent=2))
         return
-    tables = {}
+    tables: dict[str, Table] = {}
     for b in BACKENDS:  # every backend's table, documented by its own config class
         cls = b.config_class()
         if cls.table is not None:
-            choice = f'{b.kind}.{"sink" if b.kind == "robot" else "source"} = "{b.name}"'
+            choice = f'{b.kind}.{getattr(loaded, b.kind).selector} = "{b.name}"'
             tables[cls.where()] = (cls, cls.shared, f"with {choice}: {cls.summary}")
     title = (
         f"{path}: valid; {loaded.joint.name}"

@@ -9,12 +9,22 @@ into one :class:`~joint_calib.errors.RigError` line naming the file, the key and
 from __future__ import annotations
 
 import math
+import re
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainValidator,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from .errors import RigError, validation_line
 from .files import load_toml, read_text
@@ -277,18 +287,71 @@ class TrajectoryConfig(_Model):
 
 # --- hardware backends (collect on the robot) ----------------------------------------------
 
-BackendTable = dict[str, Any]
+BACKEND_NAME = r"^[a-z][a-z0-9]*(-[a-z0-9]+)*$"
+"""What a hardware backend's name looks like (``tle493d-i2c``): the value of ``magnetic.source``,
+``trackers.source`` or ``robot.sink`` that selects it."""
+
+
+def _table(value: Any) -> dict[str, Any]:
+    # a section's extra key is a backend's table or a typo: a scalar is refused as unknown
+    if isinstance(value, list):  # [[kind.name]], an array of tables
+        raise PydanticCustomError("dict_type", "Input should be a valid dictionary")
+    if not isinstance(value, dict):
+        raise PydanticCustomError("extra_forbidden", "Extra inputs are not permitted")
+    return value
+
+
+BackendTable = Annotated[dict[str, Any], PlainValidator(_table)]
 """A hardware backend's own table (``[magnetic.i2c]``, ``[magnetic.rosbridge]``,
-``[robot.rosbridge]``), kept as written. The backend's config class, beside its code in
-``joint_calib.collect.backends``, validates it and fills in its defaults (``joint-calib rig``,
-``collect`` and ``devices`` do so before anything else); every other stage only carries it
-along, so loading a rig never imports the hardware layer."""
+``[robot.rosbridge]``, or a new backend's), kept as written. The backend's config class, beside
+its code in ``joint_calib.collect.backends``, validates it and fills in its defaults
+(``joint-calib rig``, ``collect`` and ``devices`` do so before anything else); every other stage
+only carries it along, so loading a rig never imports the hardware layer."""
 
 
-class MagneticConfig(_Model):
-    source: Literal["sim", "tle493d-i2c", "rosbridge", "import"] = (
-        "sim"  # "import": joint-calib import
-    )
+class DeviceSection(_Model):
+    """A rig section one device serves (``[magnetic]``, ``[trackers]``, ``[robot]``).
+
+    Its :attr:`selector` key (``source`` or ``sink``) names one of :attr:`own` (the rig's own
+    choices, the simulator and friends) or a hardware backend (a :data:`BACKEND_NAME`); which
+    backends exist, and which tables they read, only the hardware layer knows. Every other table
+    in the section is kept as written (:meth:`tables`) for the backend that reads it; a scalar
+    key the section does not have is refused as unknown.
+    """
+
+    model_config = ConfigDict(extra="allow", frozen=True, allow_inf_nan=False)
+    __pydantic_extra__: dict[str, BackendTable] = Field(init=False)
+
+    selector: ClassVar[str] = "source"
+    own: ClassVar[tuple[str, ...]] = ("sim", "import")
+
+    @property
+    def selected(self) -> str:
+        """The value of :attr:`selector`: one of :attr:`own` or a backend's name."""
+        return str(getattr(self, self.selector))
+
+    def tables(self) -> dict[str, dict[str, Any]]:
+        """The section's hardware tables as written, by name (``{"i2c": {...}}``)."""
+        return dict(self.model_extra or {})
+
+    def table(self, name: str) -> dict[str, Any] | None:
+        return self.tables().get(name)
+
+    @field_validator("source", "sink", check_fields=False)
+    @classmethod
+    def _choice(cls, value: str) -> str:
+        if value in cls.own or re.fullmatch(BACKEND_NAME, value):
+            return value
+        quoted = ", ".join(repr(c) for c in cls.own)
+        raise ValueError(
+            f"expected {quoted} or a hardware backend's name (lowercase letters, digits and "
+            f"'-'), got {value!r}"
+        )
+
+
+class MagneticConfig(DeviceSection):
+    # "import": joint-calib import; else a magnetic backend ("tle493d-i2c", "rosbridge", ...)
+    source: str = "sim"
     rate_hz: float = Field(
         default=65.0, ge=MIN_RATE_HZ, le=MAX_MAGNETIC_RATE_HZ, description="readings per second"
     )
@@ -321,9 +384,6 @@ class MagneticConfig(_Model):
         le=MAX_FIELD_MT,
         description="saturation, ±mT; default: the sensor's range",
     )
-    # Hardware backends' own tables: required by the matching source, validated by its backend.
-    i2c: BackendTable | None = None
-    rosbridge: BackendTable | None = None
 
     @property
     def sensor_count(self) -> int:
@@ -369,22 +429,10 @@ class MagneticConfig(_Model):
         out.setdefault("range_mT", part.range_mT)
         return out
 
-    @model_validator(mode="after")
-    def _backend_table(self) -> MagneticConfig:
-        if self.source == "tle493d-i2c" and self.i2c is None:
-            raise ValueError(
-                'source "tle493d-i2c" needs a [magnetic.i2c] table (bus, '
-                "switch_address, [[magnetic.i2c.sensors]])"
-            )
-        if self.source == "rosbridge" and self.rosbridge is None:
-            raise ValueError(
-                'source "rosbridge" needs a [magnetic.rosbridge] table (host, port, topic)'
-            )
-        return self
 
-
-class TrackerConfig(_Model):
-    source: Literal["sim", "openvr", "import"] = "sim"  # "import": joint-calib import
+class TrackerConfig(DeviceSection):
+    # "import": joint-calib import; else a tracker backend ("openvr", ...)
+    source: str = "sim"
     rate_hz: float = Field(
         default=90.0,
         ge=MIN_RATE_HZ,
@@ -405,8 +453,12 @@ class TrackerConfig(_Model):
         return self
 
 
-class RobotConfig(_Model):
-    sink: Literal["sim", "none", "rosbridge"] = "sim"
+class RobotConfig(DeviceSection):
+    selector = "sink"
+    own = ("sim", "none")
+
+    # else a robot backend ("rosbridge", ...)
+    sink: str = "sim"
     joint_names: list[str] = Field(
         default_factory=lambda: ["axis0", "axis1", "axis2"], min_length=3, max_length=3
     )
@@ -417,13 +469,6 @@ class RobotConfig(_Model):
             "default 1.1 × trajectory.max_speed"
         ),
     )
-    rosbridge: BackendTable | None = None
-
-    @model_validator(mode="after")
-    def _backend_table(self) -> RobotConfig:
-        if self.sink == "rosbridge" and self.rosbridge is None:
-            raise ValueError('sink "rosbridge" needs a [robot.rosbridge] table (host, port, topic)')
-        return self
 
 
 # --- simulator -----------------------------------------------------------------------------

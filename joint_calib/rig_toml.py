@@ -86,9 +86,9 @@ def table_lines(
 ) -> list[str]:
     """``[name]`` (or ``header``) and its keys; sub-tables follow their parent's keys.
 
-    ``tables`` names sub-tables kept as plain dicts in ``model`` (a hardware backend's table)
-    with the model that documents them, the keys of it to leave out, and a note shown when the
-    table is absent.
+    ``tables`` names sub-tables kept as plain dicts beside ``model``'s keys (a hardware backend's
+    table, ``"magnetic.i2c"``) with the model that documents them, the keys of it to leave out,
+    and a note shown when the table is absent; they follow the keys, by name.
     """
     tables = tables or {}
     lines = [header or f"[{name}]"]
@@ -99,13 +99,6 @@ def table_lines(
         value = data.get(key)
         doc = info.description
         sub_name = f"{name}.{key}"
-        if sub_name in tables:
-            sub_model, sub_skip, note = tables[sub_name]
-            if value is not None:
-                later.append(table_lines(sub_name, sub_model, value, skip=sub_skip))
-            else:
-                lines += _comments(f"[{sub_name}]: {note}")
-            continue
         if value is None:
             if not info.is_required():
                 lines += _comments(f"{key} (optional, unset): {doc or ''}".rstrip(": "))
@@ -122,6 +115,14 @@ def table_lines(
             later.append(table_lines(sub_name, sub, value))
         else:
             lines += _line(key, value, doc)
+    # the section's hardware tables (not fields of its model), after its keys, by name
+    for sub_name in sorted(t for t in tables if t.rpartition(".")[0] == name):
+        sub_model, sub_skip, note = tables[sub_name]
+        value = data.get(sub_name.rpartition(".")[2])
+        if value is not None:
+            later.append(table_lines(sub_name, sub_model, value, skip=sub_skip))
+        else:
+            lines += _comments(f"[{sub_name}]: {note}")
     for block in later:
         lines += ["", *block]
     return lines

@@ -10,6 +10,8 @@ class OpenVRConfig(BackendConfig):
     """Both Vive trackers' serials and the poll rate, from ``[trackers]``."""
 
     kind = "trackers"
+    name = "openvr"
+    device = ".openvr_trackers:OpenVRTrackerSource"
     table = None
     summary = "HTC Vive trackers through SteamVR, found by serial"
 

@@ -36,7 +36,10 @@ class MagneticRosbridgeConfig(RosbridgeConfig):
     """``[magnetic.rosbridge]``: the robot's FPGA publishes the readings as ROS messages."""
 
     kind = "magnetic"
+    name = "rosbridge"
+    device = ".rosbridge:RosbridgeMagneticSource"
     table = "rosbridge"
+    table_keys = "host, port, topic"
     summary = (
         "the robot's MagneticSensor messages through a rosbridge websocket (host, port, topic)"
     )
@@ -93,7 +96,10 @@ class RobotRosbridgeConfig(RosbridgeConfig):
     sink's :class:`~.safety.TargetGuard` (limits and speed bound from the rest of the rig)."""
 
     kind = "robot"
+    name = "rosbridge"
+    device = ".rosbridge:RosbridgeRobotSink"
     table = "rosbridge"
+    table_keys = "host, port, topic"
     summary = "joint targets out as sensor_msgs/JointState through rosbridge (host, port, topic)"
 
     # from [robot], [limits] and [trajectory]

@@ -33,7 +33,10 @@ class TLE493DConfig(BackendConfig):
     """``[magnetic.i2c]``, plus the ``[magnetic]`` keys the driver reads."""
 
     kind = "magnetic"
+    name = "tle493d-i2c"
+    device = ".tle493d:TLE493DMagneticSource"
     table = "i2c"
+    table_keys = "bus, switch_address, [[magnetic.i2c.sensors]]"
     summary = "TLE493D-W2B6 sensors on a Linux I2C bus, one per channel of a TCA954x switch"
 
     # from [magnetic]
