@@ -159,9 +159,9 @@ def magnetic_source(rig: Rig, shared: dict[tuple, Any], rig_path: Any = None) ->
     source = rig.magnetic.source
     clock = WallClock()
     cfg = device_configs(rig, source=rig_path).magnetic
-    if source == "tle493d-i2c" and cfg is not None:
+    if cfg is not None and not isinstance(cfg, MagneticRosbridgeConfig):
         return cast(MagneticSource, make_device(cfg, clock))  # the magnetic backend's device
-    if source == "rosbridge" and isinstance(cfg, MagneticRosbridgeConfig):
+    if isinstance(cfg, MagneticRosbridgeConfig):
         from .rosbridge import SharedMagneticSubscription
 
         key = (cfg.host, cfg.port, cfg.topic)
@@ -169,8 +169,8 @@ def magnetic_source(rig: Rig, shared: dict[tuple, Any], rig_path: Any = None) ->
             shared[key] = SharedMagneticSubscription(cfg, clock)
         return shared[key].source(cfg, rig.joint.name)
     raise RigError(
-        f"magnetic.source = {source!r} cannot feed a live estimate; use sim, tle493d-i2c or "
-        "rosbridge"
+        f"magnetic.source = {source!r} cannot feed a live estimate; use sim or a magnetic "
+        "backend (tle493d-i2c, rosbridge, ...)"
     )
 
 
