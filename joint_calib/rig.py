@@ -12,7 +12,7 @@ import math
 import re
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import (
@@ -320,7 +320,8 @@ class DeviceSection(_Model):
     """
 
     model_config = ConfigDict(extra="allow", frozen=True, allow_inf_nan=False)
-    __pydantic_extra__: dict[str, BackendTable] = Field(init=False)
+    if not TYPE_CHECKING:  # pydantic validates each extra key's value as a table (>= 2.7)
+        __pydantic_extra__: dict[str, BackendTable]
 
     selector: ClassVar[str] = "source"
     own: ClassVar[tuple[str, ...]] = ("sim", "import")
