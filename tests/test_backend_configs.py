@@ -3,6 +3,7 @@ function."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ from pydantic import TypeAdapter
 from joint_calib.collect.backends import BACKENDS
 from joint_calib.collect.backends.configs import BackendConfig, device_configs
 from joint_calib.collect.backends.configuration_tle493d import TLE493DConfig
+from joint_calib.errors import RigError
 from joint_calib.rig import load_rig, rig_from_dict
 
 RIGS = sorted((Path(__file__).resolve().parents[1] / "joint_calib" / "rigs").glob("*.toml"))
@@ -32,14 +34,18 @@ def test_every_rig_field_of_every_backend_config_is_filled_from_the_rig(
         assert info.is_required(), f"{cls.__name__}.{name} has a default the rig would hide"
         TypeAdapter(info.annotation).validate_python(value)
     # a rig field is never a table key: the table of a rig file cannot set it
-    table = cls.model_validate(values | _minimal_table(cls, rig)).table_dict()
-    assert not set(table) & set(cls.shared)
-
-
-def _minimal_table(cls: type[BackendConfig], rig) -> dict:
-    if cls.table == "i2c":
-        return {"sensors": [{"channel": k} for k in range(rig.magnetic.sensor_count)]}
-    return {}
+    assert not set(cls.own_keys()) & set(cls.shared)
+    if cls.table is None:
+        return
+    if getattr(rig, cls.kind).table(cls.table) is not None:
+        assert not set(cls.from_rig(rig).table_dict()) & set(cls.shared)
+    for key in cls.shared:
+        data = rig.to_dict()
+        data[cls.kind][cls.table] = {key: 1}
+        with pytest.raises(
+            RigError, match=rf"{re.escape(cls.where())}\.{key}: unknown key; it belongs"
+        ):
+            cls.from_rig(rig_from_dict(data))
 
 
 def test_readout_mode_reaches_the_tle493d_config():

@@ -132,9 +132,11 @@ def test_the_registry_decides_names_and_tables(hold, tmp_path) -> None:
 
     with pytest.raises(RigError) as err:
         device_configs(load_rig(p := _rig(tmp_path, name)), source=p)
+    names = sorted(b.name for b in BACKENDS if b.kind == "magnetic")  # test-hold among them
+    assert "test-hold" in names and "tle493d-i2c" in names
+    choices = ", ".join(repr(n) for n in ["sim", "import", *names[:-1]])
     assert str(err.value) == (
-        f"{p}: magnetic.source: unknown source 'tset-hold'; expected 'sim', 'import', "
-        "'rosbridge', 'test-hold' or 'tle493d-i2c'"
+        f"{p}: magnetic.source: unknown source 'tset-hold'; expected {choices} or {names[-1]!r}"
     )
 
     def table(d):
@@ -142,9 +144,11 @@ def test_the_registry_decides_names_and_tables(hold, tmp_path) -> None:
 
     with pytest.raises(RigError) as err:
         device_configs(load_rig(p := _rig(tmp_path, table)), source=p)
+    tables = sorted(b.config.where() for b in BACKENDS if b.kind == "magnetic" and b.config.table)
+    assert "magnetic.hold" in tables and "magnetic.i2c" in tables
     assert str(err.value) == (
         f"{p}: magnetic.held: unknown key; no registered backend reads a [magnetic.held] table "
-        "(the tables of [magnetic]: [magnetic.hold], [magnetic.i2c], [magnetic.rosbridge])"
+        f"(the tables of [magnetic]: {', '.join(f'[{t}]' for t in tables)})"
     )
 
     def no_table(d):
