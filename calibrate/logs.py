@@ -32,12 +32,11 @@ from .health import MagneticFlags, TrackerHealth, stream_health, tracker_health
 from .readings import (
     DEFAULT_EPISODE_GAP_S,
     Readings,
-    SensorFacts,
     dedupe_order,
     readings_from_log,
     recovery_warning,
 )
-from .settings import HealthSettings
+from .settings import HealthSettings, SensorFacts
 
 NEEDED_TOPICS = (
     TOPIC_MAGNETIC,

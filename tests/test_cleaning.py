@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from joint_calib.calibrate.cleaning import (
-    HealthSettings,
     clean_readings,
     joint_speed,
     learn_step,
 )
 from joint_calib.calibrate.evaluate import fault_figures
 from joint_calib.calibrate.health import FLAG_MISSING
-from joint_calib.calibrate.readings import SensorFacts, read_readings
+from joint_calib.calibrate.readings import read_readings
+from joint_calib.calibrate.settings import HealthSettings, SensorFacts
 from joint_calib.collect.log_format import read_log
 from joint_calib.errors import RigError
 from joint_calib.rig import load_rig, rig_from_dict

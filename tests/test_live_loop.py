@@ -15,7 +15,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from joint_calib.calibrate.readings import LiveReadingCheck, SensorFacts
+from joint_calib.calibrate.readings import LiveReadingCheck
+from joint_calib.calibrate.settings import SensorFacts
 from joint_calib.collect.log_format import SENSOR_MISSING
 from joint_calib.collect.sim import simulate
 from joint_calib.live.loop import (

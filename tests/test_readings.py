@@ -22,10 +22,10 @@ from joint_calib.calibrate.dataset import (
 from joint_calib.calibrate.health import FLAG_SPIKE
 from joint_calib.calibrate.readings import (
     LiveReadingCheck,
-    SensorFacts,
     read_readings,
     readings_from_log,
 )
+from joint_calib.calibrate.settings import SensorFacts
 from joint_calib.collect.log_format import TOPIC_MAGNETIC, TOPIC_TARGET, read_log
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_quat

@@ -72,7 +72,8 @@ class _Joint:
 
 def reading_check(rig: Any) -> Any:
     """The causal fault check of a rig's readings, by the rules offline cleaning uses."""
-    from joint_calib.calibrate.readings import LiveReadingCheck, SensorFacts
+    from joint_calib.calibrate.readings import LiveReadingCheck
+    from joint_calib.calibrate.settings import SensorFacts
 
     return LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig))
 

@@ -76,8 +76,8 @@ def record_session(rig, path: Path, minutes: float, seed: int) -> Path:
 def coarse(readings, log_path: Path, *, drop_counters: bool, dead: int | None):
     """The same readings cleaned again as a driver without counters would log them, and with one
     sensor reading all zeros."""
-    from joint_calib.calibrate.cleaning import HealthSettings, clean_readings, joint_speed
-    from joint_calib.calibrate.readings import SensorFacts
+    from joint_calib.calibrate.cleaning import clean_readings, joint_speed
+    from joint_calib.calibrate.settings import HealthSettings, SensorFacts
     from joint_calib.collect.log_format import read_log
 
     log = read_log(log_path)
