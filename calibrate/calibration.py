@@ -83,31 +83,13 @@ def _rot_err_deg(a: list[float], b: list[float]) -> float:
 
 
 def known_clock_offset(log: Any) -> tuple[float, str] | None:
-    """A clock offset the log itself states (``import`` metadata ``clock_offset_known_ns``, with
-    ``clock_offset_reason``): an importer knows it is zero when ground truth and readings come
-    from the same row of the source. ``None`` where the log states none."""
-    meta = log.metadata.get("import") or {}
-    raw = meta.get("clock_offset_known_ns")
-    if raw is None:
+    """A clock offset an imported log states (its import record's owner reads it); ``None``
+    where the log states none."""
+    if "import" not in log.metadata:  # a recorded log: no importer module loaded for it
         return None
-    try:
-        value = log.meta_json("import", "clock_offset_known_ns")
-    except (ValueError, UserError):
-        value = raw
-    try:
-        offset = float(value)
-    except (TypeError, ValueError):
-        raise LogError(
-            f"import metadata clock_offset_known_ns is {raw!r}; expected a number of ns",
-            path=log.path,
-        ) from None
-    if not np.isfinite(offset):
-        raise LogError(
-            f"import metadata clock_offset_known_ns is {raw!r}; expected a finite number of ns",
-            path=log.path,
-        )
-    reason = str(meta.get("clock_offset_reason") or "stated by the log's import metadata")
-    return offset, reason
+    from joint_calib.collect.importers.record import stated_clock_offset
+
+    return stated_clock_offset(log)
 
 
 def calibrate_log(

@@ -9,13 +9,14 @@ before the version field (version 1) read through :func:`migrate`, the one migra
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
 
 from joint_calib import versions
-from joint_calib.errors import LogError, validation_line
+from joint_calib.errors import LogError, UserError, validation_line
 
 IMPORT_RECORD_VERSION: Literal[2] = 2
 """2: the record states its version; 1 (no ``version`` key): the same fields otherwise."""
@@ -116,6 +117,12 @@ def migrate(raw: dict[str, JsonValue]) -> dict[str, JsonValue]:
     )
 
 
+CLOCK_OFFSET_KEY = "clock_offset_known_ns"
+CLOCK_REASON_KEY = "clock_offset_reason"
+"""The flat ``import`` metadata keys of a clock offset the importer knows (calibrate reads them
+there, so a log from another writer that states only these is honoured too)."""
+
+
 def import_metadata(record: ImportRecord) -> dict[str, str]:
     """The log's flat ``import`` metadata: a few fields on their own (calibrate reads the clock
     offset there) and the whole record as JSON."""
@@ -130,9 +137,9 @@ def import_metadata(record: ImportRecord) -> dict[str, str]:
         "mapping_json": json.dumps(record.mapping),
     }
     if record.clock_offset_known_ns is not None:
-        meta["clock_offset_known_ns"] = json.dumps(record.clock_offset_known_ns)
+        meta[CLOCK_OFFSET_KEY] = json.dumps(record.clock_offset_known_ns)
         reason = record.clock_offset_reason
-        meta["clock_offset_reason"] = reason if reason is not None else json.dumps(None)
+        meta[CLOCK_REASON_KEY] = reason if reason is not None else json.dumps(None)
     details = record.details
     if isinstance(details, TextDetails) and details.time_wrap is not None:
         meta["time_wrap"] = details.time_wrap.model_dump_json()
@@ -145,6 +152,37 @@ class _Log(Protocol):
 
     @property
     def metadata(self) -> dict[str, dict[str, str]]: ...
+
+    def meta_json(self, name: str, key: str = "json") -> object: ...
+
+
+def stated_clock_offset(log: _Log) -> tuple[float, str] | None:
+    """A clock offset the log itself states (``import`` metadata ``clock_offset_known_ns``, with
+    ``clock_offset_reason``): an importer knows it is zero when ground truth and readings come
+    from the same row of the source. ``None`` where the log states none."""
+    meta = log.metadata.get("import") or {}
+    raw = meta.get(CLOCK_OFFSET_KEY)
+    if raw is None:
+        return None
+    try:
+        value = log.meta_json("import", CLOCK_OFFSET_KEY)
+    except (ValueError, UserError):
+        value = raw
+    try:
+        # any JSON value: a non-number is the error below
+        offset = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise LogError(
+            f"import metadata {CLOCK_OFFSET_KEY} is {raw!r}; expected a number of ns",
+            path=log.path,
+        ) from None
+    if not math.isfinite(offset):
+        raise LogError(
+            f"import metadata {CLOCK_OFFSET_KEY} is {raw!r}; expected a finite number of ns",
+            path=log.path,
+        )
+    reason = str(meta.get(CLOCK_REASON_KEY) or "stated by the log's import metadata")
+    return offset, reason
 
 
 def read_import_record(log: _Log) -> ImportRecord | None:
