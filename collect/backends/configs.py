@@ -177,11 +177,20 @@ class DeviceConfigs:
 
 @dataclass(frozen=True)
 class Backend:
-    """One registry entry: which rig choice selects which config class and device class."""
+    """One registry entry: which rig choice selects which config class and device class (both
+    read from the config class, which declares them)."""
 
-    kind: str  # the rig section: "magnetic", "trackers" or "robot"
-    name: str  # its value of magnetic.source / trackers.source / robot.sink
     config: type[BackendConfig]
+
+    @property
+    def kind(self) -> str:
+        """The rig section: ``"magnetic"``, ``"trackers"`` or ``"robot"``."""
+        return self.config.kind
+
+    @property
+    def name(self) -> str:
+        """Its value of ``magnetic.source`` / ``trackers.source`` / ``robot.sink``."""
+        return self.config.name
 
     @property
     def device(self) -> str:
@@ -219,7 +228,7 @@ def register(cls: type[BackendConfig]) -> Backend:
     for b in BACKENDS:
         if b.kind == kind and (b.name == name or (cls.table and b.config.table == cls.table)):
             raise TypeError(f"{cls.__name__}: {kind} backend {name!r} clashes with {b.name!r}")
-    entry = Backend(kind, name, cls)
+    entry = Backend(cls)
     BACKENDS.append(entry)
     return entry
 
