@@ -874,6 +874,37 @@ def test_output_refuses_to_overwrite_without_force_and_creates_a_missing_folder(
     assert _leftovers(out.parent) == []
 
 
+def test_a_recording_is_written_while_it_is_built_and_equals_the_buffered_one(
+    tmp_path, monkeypatch
+):
+    """`viz -o` streams: the log's streams are on disk before the build ends (the recording is
+    never held whole in memory), and the file holds what the buffered path saves, row for row."""
+    import joint_calib.viz.review as review
+
+    log_path = RECORDINGS / "faulty.mcap"
+    out = tmp_path / "streamed.rrd"
+    sizes: list[int] = []
+    send_estimates = review.send_estimates
+
+    def after_the_streams(sender, *args, **kwargs):  # called once every stream has been sent
+        sender.rec.flush()
+        sizes.extend(p.stat().st_size for p in tmp_path.glob(".streamed.rrd.tmp-*"))
+        return send_estimates(sender, *args, **kwargs)
+
+    monkeypatch.setattr(review, "send_estimates", after_the_streams)
+    streamed, written = review.write_review(log_path, out, recording_id="same")
+    assert written == out and len(sizes) == 1 and sizes[0] > out.stat().st_size // 2
+    buffered = review.save_review(
+        review.build_review(log_path, recording_id="same"), tmp_path / "buffered.rrd"
+    )
+    assert streamed.rows == review.build_review(log_path).rows
+    (rows, values, static), (rows_b, values_b, static_b) = read_rrd(out), read_rrd(buffered)
+    assert rows == rows_b and static == static_b
+    for entity, got in values.items():  # the same values; the order of chunks may differ
+        assert sorted(map(repr, got)) == sorted(map(repr, values_b[entity])), entity
+    assert _leftovers(tmp_path) == []
+
+
 def test_output_checks_come_before_the_conversion(tmp_path, capsys, monkeypatch):
     """A bad -o fails at once: the (slow) conversion of the log never starts."""
     import joint_calib.viz.review as review
@@ -892,8 +923,9 @@ def test_output_checks_come_before_the_conversion(tmp_path, capsys, monkeypatch)
 
 
 def test_a_full_disk_is_one_line_and_leaves_the_old_recording(tmp_path, capsys, monkeypatch):
-    """The SDK's own file sink hangs on a full disk; the bytes are written here instead, so
-    ENOSPC is one line, no temporary file stays and the old output survives."""
+    """The SDK's file sink writes into a pipe and this process writes the output file, so a full
+    disk (here: half of a write, then ENOSPC) is one line, no temporary file stays and the old
+    output survives."""
     import errno
 
     import joint_calib.viz.review as review

@@ -133,12 +133,13 @@ def viz(
     """
     save_path = _output_path(source, save_path, spawn=spawn, serve=serve, force=force)
     t0 = time.perf_counter()
+    if save_path is not None:
+        _save(source, predictions, calibration, rig_path, save_path, force=force, t0=t0)
+        return
     review = _build(source, predictions, calibration, rig_path)
     for note in review.notes:
         _progress(note)
-    if save_path is not None:
-        _save(review, save_path, force=force, t0=t0)
-    elif spawn:
+    if spawn:
         _spawn(review, port=grpc_port)
     else:
         _serve(review, source, host=host or socket.gethostname(), grpc=grpc_port, web=web_port)
@@ -191,10 +192,34 @@ def _build(
         progress.done()
 
 
-def _save(review: Review, save_path: Path, *, force: bool, t0: float) -> None:
-    from .review import save_review
+def _save(
+    source: Path,
+    predictions: Path | None,
+    calibration: Path | None,
+    rig_path: Path | None,
+    save_path: Path,
+    *,
+    force: bool,
+    t0: float,
+) -> None:
+    """The review of SOURCE encoded straight into SAVE_PATH while it is built."""
+    from .review import write_review
 
-    out = save_review(review, save_path, force=force)
+    progress = _Progress()
+    try:
+        review, out = write_review(
+            source,
+            save_path,
+            force=force,
+            predictions=predictions,
+            calibration=calibration,
+            rig_path=rig_path,
+            progress=progress,
+        )
+    finally:
+        progress.done()
+    for note in review.notes:
+        _progress(note)
     size = out.stat().st_size / 1e6
     rows = sum(review.rows.values())
     click.echo(f"wrote {out} ({rows} rows, {size:.1f} MB) in {time.perf_counter() - t0:.1f} s")

@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from joint_calib.calibrate.dataset_info import DatasetInfo
 from joint_calib.collect.log_format import Log
 from joint_calib.collect.summary import summarize_log
 from joint_calib.rig import Rig
+
+if TYPE_CHECKING:  # pandas costs a review of a log ~50 MB it never uses
+    import pandas as pd
 
 
 def _fmt(v: Any, digits: int = 3) -> str:

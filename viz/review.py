@@ -4,23 +4,29 @@
 :class:`rerun.RecordingStream` through ``send_columns`` and picks the default layout;
 :func:`save_review`, :func:`spawn_review` and :func:`serve_review` then hand the buffered
 recording, with its layout, to a file, a native viewer or a browser.
+
+:func:`write_review` is the file path without the buffer: the SDK encodes the recording into the
+output's temporary sibling while it is built, so a long log's review never holds the whole
+recording (as messages, then as bytes) beside the log's arrays.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import sys
+import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 from urllib.parse import quote
 
 import numpy as np
-import pandas as pd
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -84,6 +90,11 @@ def _quiet(_: str) -> None:
     pass
 
 
+def new_recording(recording_id: str | None = None) -> rr.RecordingStream:
+    """A recording stream of this application (buffered until a sink is set)."""
+    return rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or str(uuid.uuid4()))
+
+
 def build_review(
     source: str | Path | Log | Any,
     *,
@@ -92,6 +103,7 @@ def build_review(
     rig_path: str | Path | None = None,
     recording_id: str | None = None,
     progress: Progress = _quiet,
+    recording: rr.RecordingStream | None = None,
 ) -> Review:
     """Build the review recording of ``source``: an ``.mcap`` log or a dataset directory (a path),
     or an already loaded :class:`~joint_calib.collect.log_format.Log` /
@@ -100,9 +112,10 @@ def build_review(
     ``predictions`` adds a prediction file's angles, error and a second ball. ``calibration`` (a
     JSON with ``mount_base_quat``/``mount_moving_quat``) maps a real log's relative tracker
     orientation to joint angles. ``rig_path`` overrides the rig the source carries (geometry,
-    Euler convention). Raises :class:`UserError` subclasses for bad input.
+    Euler convention). ``recording`` is a stream to send into (one with its sink already set);
+    by default a new, buffered one. Raises :class:`UserError` subclasses for bad input.
     """
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or str(uuid.uuid4()))
+    rec = recording if recording is not None else new_recording(recording_id)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     loaded: Any = source
@@ -251,6 +264,8 @@ def check_overlap(pred_ns: np.ndarray, source_ns: np.ndarray, path: str, pred_so
 
 
 def _add_predictions(built: _Built, path: Path) -> Layout:
+    import pandas as pd
+
     from joint_calib.train.predictions import read_predictions
 
     from .predictions_view import check_predictions, prediction_error, send_predictions
@@ -315,6 +330,84 @@ def save_review(review: Review, out: str | Path, *, force: bool = False) -> Path
     with atomic_output(out, force=force, option="-o") as tmp, open(tmp, "wb") as fh:
         write_all(fh, data)
     return out
+
+
+def write_review(
+    source: str | Path | Log | Any,
+    out: str | Path,
+    *,
+    force: bool = False,
+    predictions: str | Path | None = None,
+    calibration: str | Path | None = None,
+    rig_path: str | Path | None = None,
+    recording_id: str | None = None,
+    progress: Progress = _quiet,
+) -> tuple[Review, Path]:
+    """Build the review of ``source`` straight into ``out`` (an ``.rrd``), whole or not at all.
+
+    The SDK encodes each stream as it is sent, into the output's temporary sibling, so memory
+    holds the log's arrays and what is being encoded, never the whole recording
+    (:func:`build_review` + :func:`save_review` hold it twice: as messages, then as bytes). The
+    output lock is taken before any work, so a second writer of ``out`` is refused at once. A
+    failure at any point (bad input, a full disk, Ctrl-C) removes the temporary file and leaves
+    an existing ``out`` as it was.
+    """
+    out = check_save_path(out, force=force)
+    rec = new_recording(recording_id)
+    with atomic_output(out, force=force, option="-o") as tmp, open(tmp, "wb") as fh:
+        sink = _PipeSink(rec, fh)
+        try:
+            review = build_review(
+                source,
+                predictions=predictions,
+                calibration=calibration,
+                rig_path=rig_path,
+                progress=progress,
+                recording=rec,
+            )
+            rec.send_blueprint(review.blueprint, make_active=False, make_default=True)
+        except BaseException:
+            sink.close(raise_errors=False)
+            raise
+        sink.close()
+    return review, out
+
+
+class _PipeSink:
+    """The SDK's file sink, writing into a pipe that this process drains into ``fh``.
+
+    The SDK's own sink on a regular file reports a failed write (a full disk) only as log lines
+    on stderr and a failed flush; through a pipe, every write to the output is this process's,
+    so a full disk is an ``OSError`` here (one line upstream) and the SDK never sees it: the
+    pipe is drained to its end whatever happens, so the SDK's writer never blocks on it.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, fh: BinaryIO) -> None:
+        self.rec, self.fh = rec, fh
+        self.error: OSError | None = None
+        self._dir = tempfile.mkdtemp(prefix="joint-calib-viz-")
+        self._fifo = os.path.join(self._dir, "recording.rrd")
+        os.mkfifo(self._fifo, 0o600)
+        self._thread = threading.Thread(target=self._pump, name="rrd-writer", daemon=True)
+        self._thread.start()
+        rec.save(self._fifo)  # opens the pipe's write end; the footer comes on disconnect
+
+    def _pump(self) -> None:
+        with open(self._fifo, "rb") as pipe:
+            while chunk := pipe.read(1 << 20):
+                if self.error is None:
+                    try:
+                        write_all(self.fh, chunk)
+                    except OSError as exc:  # keep draining: a blocked SDK writer would hang
+                        self.error = exc
+
+    def close(self, *, raise_errors: bool = True) -> None:
+        """End the stream (its footer), wait until the pipe is drained, remove the pipe."""
+        self.rec.disconnect()
+        self._thread.join()
+        shutil.rmtree(self._dir, ignore_errors=True)
+        if raise_errors and self.error is not None:
+            raise self.error
 
 
 def write_all(fh: Any, data: bytes) -> None:

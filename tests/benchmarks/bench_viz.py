@@ -1,13 +1,14 @@
-"""How long `joint-calib viz LOG --save OUT.rrd` takes on a 1-hour simulated log, beside the \
-baseline.
+"""How long `joint-calib viz LOG --save OUT.rrd` takes on a 1-hour simulated log, and its peak \
+memory, beside the baseline.
 
 Prints, for the same log:
 
 * reading the log (``joint_calib.collect.log_format.read_log``: the floor; viz needs every \
 message decoded),
 * building the review (all streams through ``rr.send_columns``) and saving it,
-* the whole command end to end (a fresh process, as a user runs it),
-* plain ``rerun mcap convert`` (Rerun's own MCAP → RRD converter: generic decoding, no layout).
+* the whole command end to end (a fresh process, as a user runs it): seconds and peak RSS,
+* plain ``rerun mcap convert`` (Rerun's own MCAP → RRD converter: generic decoding, no layout),
+  the same two figures; the two commands run interleaved, ``--rounds`` times each.
 
 The log is generated once with the recorder at ``--speed max`` and cached at
 ``/tmp/jc-bench/sim-1h.mcap`` (shared with the calibrate benchmark; reused when present).
@@ -52,12 +53,27 @@ def rerun_exe() -> str:
     return shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
 
 
+def measured(cmd: list[str], what: str) -> tuple[float, float]:
+    """Seconds and peak RSS (MB) of one run of ``cmd`` (this child's own, from wait4)."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert proc.stderr is not None
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"{what} failed: {err.decode(errors='replace')[-2000:]}")
+    return seconds, usage.ru_maxrss / 1024  # KiB on Linux
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--duration", type=float, default=3600.0, help="log length to generate, s")
     ap.add_argument("--log", type=Path, default=None, help="use this log instead of the cached one")
+    ap.add_argument("--rounds", type=int, default=2, help="interleaved runs of each command")
     args = ap.parse_args()
     log_path = args.log or ensure_log(
         BENCH_DIR / ("sim-1h.mcap" if args.duration == 3600 else f"sim-{args.duration:.0f}s.mcap"),
@@ -69,6 +85,13 @@ def main() -> None:
 
     out_dir = Path(tempfile.mkdtemp(prefix="bench-viz-"))
     try:
+        # first, while this process is small: a child's peak RSS starts at its parent's
+        viz_cmd = [sys.executable, "-m", "joint_calib", "viz", str(log_path), "--force"]
+        convert_cmd = [rerun_exe(), "mcap", "convert", str(log_path), "-o"]
+        cli_runs, convert_runs = [], []
+        for _ in range(args.rounds):  # interleaved: both see the same machine load
+            cli_runs.append(measured([*viz_cmd, "--save", str(out_dir / "cli.rrd")], "viz"))
+            convert_runs.append(measured([*convert_cmd, str(out_dir / "convert.rrd")], "convert"))
         t0 = time.perf_counter()
         log = read_log(log_path)
         t_read = time.perf_counter() - t0
@@ -86,36 +109,9 @@ def main() -> None:
         size_viz = out.stat().st_size
         del review, log
 
-        t0 = time.perf_counter()
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "joint_calib",
-                "viz",
-                str(log_path),
-                "--save",
-                str(out_dir / "cli.rrd"),
-            ],
-            capture_output=True,
-            text=True,
-        )
-        t_cli = time.perf_counter() - t0
-        if proc.returncode != 0:
-            sys.exit(f"joint-calib viz failed: {proc.stderr}")
-
-        t0 = time.perf_counter()
-        proc = subprocess.run(
-            [rerun_exe(), "mcap", "convert", str(log_path), "-o", str(out_dir / "convert.rrd")],
-            capture_output=True,
-            text=True,
-        )
-        t_convert = time.perf_counter() - t0
-        if proc.returncode != 0:
-            sys.exit(f"rerun mcap convert failed: {proc.stderr[-2000:]}")
         size_convert = (out_dir / "convert.rrd").stat().st_size
         verify = subprocess.run(
-            [rerun_exe(), "rrd", "verify", str(out)], capture_output=True, text=True
+            [rerun_exe(), "rrd", "verify", str(out_dir / "cli.rrd")], capture_output=True, text=True
         )
     finally:
         shutil.rmtree(out_dir, ignore_errors=True)
@@ -126,8 +122,14 @@ def main() -> None:
     print(f"{'read_log (decode every message; the floor)':<46} {t_read:8.1f}")
     print(f"{'viz: send_columns, every stream (in memory)':<46} {t_build:8.1f}")
     print(f"{'viz: save .rrd (flush + footer)':<46} {t_save:8.1f}")
-    print(f"{'joint-calib viz LOG --save OUT.rrd (process)':<46} {t_cli:8.1f}")
-    print(f"{'baseline: rerun mcap convert LOG -o OUT.rrd':<46} {t_convert:8.1f}")
+    for k, ((t_cli, rss_cli), (t_conv, rss_conv)) in enumerate(
+        zip(cli_runs, convert_runs, strict=True)
+    ):
+        print(
+            f"round {k + 1}: joint-calib viz LOG --save OUT.rrd {t_cli:6.1f} s {rss_cli:6.0f} MB"
+            f"  | baseline rerun mcap convert {t_conv:6.1f} s {rss_conv:6.0f} MB"
+            f"  | ratio {t_cli / t_conv:4.2f}x time, {rss_cli / rss_conv:4.2f}x peak RSS"
+        )
     print(
         f"rows sent by viz: {rows}; rrd {size_viz / 1e6:.0f} MB (viz) "
         f"vs {size_convert / 1e6:.0f} MB (mcap convert)"
