@@ -284,3 +284,73 @@ def test_scan_lists_what_answers_without_writing_to_sensors():
     found = tle493d.scan_bus(bus.opener(), 1, 0x70, 4)
     assert found == [(0, 0x35), (1, 0x35), (3, 0x22)]
     assert all(d.configures == 0 for d in devs)
+
+
+# ---- the 8-bit fast read -----------------------------------------------------------------------
+
+
+def _rig_8bit(**magnetic):
+    d = load_rig(RIG).to_dict()
+    d["magnetic"]["readout_mode"] = "8bit"
+    d["magnetic"].pop("lsb_mT", None)  # follows the mode: the W2B6's 8-bit step
+    d["magnetic"].update(magnetic)
+    return rig_from_dict(d)
+
+
+def test_the_8bit_mode_reads_the_msb_registers_with_the_8bit_step():
+    """The same true field read in both modes: each within one step of its mode, none
+    saturated; the 8-bit read is the fast read of 0x00..0x02 only, and the 12-bit read is
+    unchanged (the issue's failure: 12-bit codes times the 8-bit step, [20.8, 41.6, -62.4])."""
+    step8 = tle493d.TLE493D_W2B6.step_mT("8bit")
+    assert step8 == pytest.approx(16 * 0.13)  # MSBs of the 12-bit code (user manual)
+    rig8 = _rig_8bit()
+    assert device_configs(rig8).magnetic.readout_mode == "8bit"
+    src8, _, devs8 = _source(rig=rig8)
+    src8.connect()
+    for d in devs8:
+        assert d.regs[0x10] & 0x30 == tle493d.CONFIG_TRIG_BEFORE_MSB  # the read starts the ADC
+    b8 = _reads(src8, 3)[-1]
+    src12, _, devs12 = _source()
+    src12.connect()
+    b12 = _reads(src12, 3)[-1]
+    assert not np.any(b8.status & SENSOR_SATURATED) and not np.any(b12.status)
+    assert np.all(b8.status == 0)
+    err8 = np.abs(b8.field_mT[0] - FIELDS)
+    assert err8.max() < step8, err8  # within one 8-bit step on every axis
+    np.testing.assert_allclose(b12.field_mT[0], FIELDS, atol=1e-4)  # 12 bit: exact, as before
+    # the fast read truncates the 12-bit code (the MSBs), so the error is below one step
+    # but not centred: z = -3.9 mT is 30 codes of the chip's left-handed z, 1 × 2.08 mT negated
+    np.testing.assert_allclose(b8.field_mT[0, 0], [0.0, 2.08, -2.08], atol=1e-4)
+    # every axis a whole number of 8-bit steps: the codes, not 12-bit values scaled
+    np.testing.assert_allclose(b8.field_mT[0] / step8, np.round(b8.field_mT[0] / step8), atol=1e-4)
+    # the fast read: 3 bytes per poll (after the configuration's full-register reads)
+    assert set(devs8[0].read_lengths[2:]) == {tle493d.FAST_BYTES}
+    assert set(devs12[0].read_lengths[2:]) == {tle493d.DATA_BYTES}
+    assert np.all(np.isnan(b8.temperature_c))
+
+
+def test_the_8bit_error_code_is_flagged():
+    src, _, devs = _source(rig=_rig_8bit())
+    src.connect()
+    devs[1].inject("error_value", 1)
+    b = _reads(src, 3)
+    bits = np.array([x.status[0, 1] for x in b])
+    assert np.any(bits & SENSOR_ERROR_VALUE)
+
+
+def test_the_rate_each_mode_allows_and_devices_report_the_mode():
+    from joint_calib.collect.backends.configuration_tle493d import max_rate_hz
+    from joint_calib.errors import RigError
+
+    fast, full = max_rate_hz("8bit", 4), max_rate_hz("12bit", 4)
+    assert fast > 1.5 * full  # 3 bytes a read instead of 7
+    with pytest.raises((RigError, ValueError), match="magnetic.rate_hz"):
+        device_configs(_rig_8bit(rate_hz=round(fast) + 50))
+    cfg = device_configs(_rig_8bit(rate_hz=round(full) + 50)).magnetic  # only the fast read can
+    assert cfg.rate_hz > full
+    bus, _ = make_joint_bus()
+    report = tle493d._probe_bus(cfg, bus.opener())
+    assert report.report["i2c"]["readout_mode"] == "8bit"
+    assert any("8-bit fast read" in line and "2.08 mT/step" in line for line in report.lines)
+    src, _, _ = _source(rig=_rig_8bit())
+    assert src.describe()["readout_mode"] == "8bit"

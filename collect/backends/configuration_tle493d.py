@@ -18,6 +18,26 @@ TLE493D_W2B6_ADDRESSES = {0x35: "A0", 0x22: "A1", 0x78: "A2", 0x44: "A3"}
 """7-bit I2C addresses of the W2B6's address variants A0..A3 (TLE493D-W2B6 user manual, IICadr)."""
 SWITCH_CHANNELS = {"tca9546a": 4, "tca9548a": 8}
 """Channels of each I2C switch (TI TCA9546A / TCA9548A data sheets)."""
+I2C_CLOCK_HZ = 400_000
+"""Fast-mode I2C, as the robot's buses run."""
+READ_BYTES = {"12bit": 7, "8bit": 3}
+"""Bytes a poll reads per readout mode (1-byte read protocol, from register 0x00): 12 bits read
+0x00..0x06 (MSBs, temperature, LSB nibbles, diagnosis), the 8-bit fast read only the MSB
+registers Bx[11:4], By[11:4], Bz[11:4] at 0x00..0x02 (TLE493D-W2B6 user manual)."""
+_CLOCKS_PER_BYTE = 9  # 8 data bits and the acknowledge
+
+
+def poll_clocks(readout_mode: str) -> int:
+    """I2C clocks one sensor costs per poll: selecting its switch channel (address + control
+    byte) and the read itself (address + data bytes)."""
+    return _CLOCKS_PER_BYTE * (2 + 1 + READ_BYTES[readout_mode])
+
+
+def max_rate_hz(readout_mode: str, sensors: int) -> float:
+    """The highest poll rate the bus allows for ``sensors`` in a readout mode (bus time only:
+    every sensor read in turn, then the switch deselected)."""
+    clocks = sensors * poll_clocks(readout_mode) + _CLOCKS_PER_BYTE * 2
+    return I2C_CLOCK_HZ / clocks
 
 
 class I2CSensorConfig(TableModel):
@@ -100,6 +120,18 @@ class TLE493DConfig(BackendConfig):
                     "is listed twice"
                 )
             seen.add((s.channel, s.address))
+        limit = max_rate_hz(self.readout_mode, len(self.sensors))
+        if self.rate_hz > limit:
+            raise ValueError(
+                f"magnetic.rate_hz {self.rate_hz:g}: {len(self.sensors)} sensors read in "
+                f"{self.readout_mode} mode on a {I2C_CLOCK_HZ // 1000} kHz bus allow at most "
+                f"{limit:.0f} Hz; lower the rate"
+                + (
+                    ' or use readout_mode = "8bit" (the fast read)'
+                    if self.readout_mode == "12bit"
+                    else ""
+                )
+            )
         if len(self.sensors) != len(self.sensor_ids):
             raise ValueError(
                 f"magnetic.sensor_ids lists {len(self.sensor_ids)} sensors but "

@@ -32,6 +32,16 @@ error reading is told apart by :func:`joint_calib.sensors.error_value_mask`); te
 used as LSB12 with the two low bits zero: T = (t12 - 1180) · 0.24 K + 25 °C. The sensor's frame
 is left-handed; ``magnetic.negate_z`` (default true) negates z as the robot's firmware does.
 
+``magnetic.readout_mode = "8bit"``: the fast read. Each poll reads only the three MSB registers
+0x00..0x02 (3 bytes instead of 7, so a poll costs about half the bus time and the rate may go
+higher, see :func:`~.configuration_tle493d.max_rate_hz`), each an 8-bit two's complement code,
+decoded with the 8-bit step (``magnetic.lsb_mT`` of that mode: 16 × 0.13 = 2.08 mT on the
+W2B6). The ADC is triggered when a read starts at 0x00 (TRIG = 01), since a 3-byte read never
+passes 05h; the read returns the conversion the previous read started. The fast read carries no
+temperature, frame counter or parity: those are NaN / 0 / not checked, and a run of identical
+readings is not taken for a frozen ADC (at 2 mT steps a still joint repeats its reading for
+seconds; calibrate judges runs by what it learns from the log).
+
 Faults are data: a NACK (``OSError`` from smbus), all-0xFF bytes, the all-axes -2048 LSB error
 value, a frozen frame counter (or a long run of bit-identical readings) and wrong parity or
 diagnosis bits each set ``SENSOR_*`` bits of that sensor in that sample; the other sensors keep
@@ -53,7 +63,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from joint_calib.errors import DeviceError, require_extra
-from joint_calib.sensors import TLE493D_W2B6, error_value_mask
+from joint_calib.sensors import TLE493D_W2B6, ReadoutMode, error_value_mask
 
 from ..devices import Clock, DeviceStatus, MagneticSource, ProbeReport
 from ..log_format import (
@@ -66,7 +76,13 @@ from ..log_format import (
     SENSOR_STATUS_NAMES,
     MagneticBatch,
 )
-from .configuration_tle493d import TLE493D_W2B6_ADDRESSES, TLE493DConfig
+from .configuration_tle493d import (
+    I2C_CLOCK_HZ,
+    READ_BYTES,
+    TLE493D_W2B6_ADDRESSES,
+    TLE493DConfig,
+    max_rate_hz,
+)
 from .ticker import Ticker
 
 # ---- register map (W2B6) ---------------------------------------------------------------------
@@ -75,7 +91,8 @@ REG_CONFIG = 0x10
 REG_MOD1 = 0x11
 REG_MOD2 = 0x13
 REGISTER_COUNT = 0x17  # 0x00..0x16
-DATA_BYTES = 7  # 0x00..0x06: field, temperature, diagnosis
+DATA_BYTES = READ_BYTES["12bit"]  # 0x00..0x06: field, temperature, diagnosis
+FAST_BYTES = READ_BYTES["8bit"]  # 0x00..0x02: the MSBs of Bx, By, Bz
 
 _DIAG = {name: mask for name, (reg, mask) in TLE493D_W2B6.diagnosis_bits.items()}
 assert {reg for reg, _ in TLE493D_W2B6.diagnosis_bits.values()} == {REG_DIAG}
@@ -88,6 +105,7 @@ DIAG_PD0 = _DIAG["PD0"]
 DIAG_FRM = _DIAG["FRM"]
 
 CONFIG_TRIG_AFTER_05 = 0b10 << 4
+CONFIG_TRIG_BEFORE_MSB = 0b01 << 4  # the fast read never reaches 05h
 CONFIG_CP = 0x01
 MOD1_FP = 0x80
 MOD1_PR_1BYTE = 0x10
@@ -102,8 +120,8 @@ TEMP_LSB12_K = 0.24
 TEMP_OFFSET_LSB12 = 1180
 TEMP_REF_C = 25.0
 
-I2C_CLOCK_HZ = 400_000  # fast-mode I2C, as the robot's buses run
 TRIGGER_AFTER_NS = round(7 * 9 / I2C_CLOCK_HZ * 1e9)  # address + 0x00..0x05, 9 clocks a byte
+TRIGGER_BEFORE_MSB_NS = round(1 * 9 / I2C_CLOCK_HZ * 1e9)  # after the address byte
 RECOVERY_ADDRESS = 0x7F  # address byte 0xFF (0x7F + read bit): makes a hung sensor release SDA
 FROZEN_IDENTICAL_RUN = 25
 """Bit-identical raw readings in a row that count as frozen even if FRM moves: with ~1 LSB of
@@ -206,6 +224,14 @@ def decode_w2b6(data: bytes | np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+def decode_w2b6_fast(data: bytes | np.ndarray) -> np.ndarray:
+    """The 8-bit fast read (MSB registers 0x00..0x02, shape ``(..., ≥3)``) → ``(..., 3)`` codes,
+    8-bit two's complement (vectorised)."""
+    d = np.asarray(bytearray(data) if isinstance(data, bytes | bytearray) else data, np.int32)
+    msb = d[..., :3] & 0xFF
+    return np.where(msb >= 0x80, msb - 0x100, msb)
+
+
 def temperature_c(temp12: np.ndarray) -> np.ndarray:
     return (np.asarray(temp12, float) - TEMP_OFFSET_LSB12) * TEMP_LSB12_K + TEMP_REF_C
 
@@ -256,6 +282,7 @@ class TLE493D:
         range_mT: float = TLE493D_W2B6.range_mT,
         negate_z: bool = True,
         check_parity: bool = True,
+        readout_mode: ReadoutMode = "12bit",
     ):
         if address not in IICADR_BITS:
             raise ValueError(f"address {address:#04x} is not a TLE493D-W2B6 address")
@@ -272,6 +299,8 @@ class TLE493D:
             negate_z,
             check_parity,
         )
+        self.readout_mode: ReadoutMode = readout_mode
+        self.fast = readout_mode == "8bit"
         self.mod1 = 0
         self.config = 0
         self._last_frame: int | None = None
@@ -299,13 +328,13 @@ class TLE493D:
         if fp != (mod1 >> 7):
             mod1 = (mod1 & 0x7F) | (fp << 7)
             self.bus.write_i2c_block_data(self.address, REG_MOD1, [mod1])
-        config = CONFIG_TRIG_AFTER_05
+        config = CONFIG_TRIG_BEFORE_MSB if self.fast else CONFIG_TRIG_AFTER_05
         config |= config_parity(regs, config)
         self.bus.write_i2c_block_data(self.address, REG_CONFIG, [config])
-        # This read passes 05h and so starts the first conversion.
+        # This read starts at 0x00 and passes 05h, so it starts the first conversion either way.
         t0 = self.clock.now_ns()
         regs = _read_block(self.bus, self.address, REGISTER_COUNT)
-        self._trigger_ns = t0 + TRIGGER_AFTER_NS
+        self._trigger_ns = t0 + (TRIGGER_BEFORE_MSB_NS if self.fast else TRIGGER_AFTER_NS)
         if regs[REG_MOD1] != mod1 or regs[REG_CONFIG] != config:
             raise SensorInitError(
                 f"read back MOD1 {regs[REG_MOD1]:#04x} / Config {regs[REG_CONFIG]:#04x}, "
@@ -344,16 +373,18 @@ class TLE493D:
         try:
             self.switch.select(self.channel)
             t0 = self.clock.now_ns()
-            data = _read_block(self.bus, self.address, DATA_BYTES)
+            data = _read_block(self.bus, self.address, FAST_BYTES if self.fast else DATA_BYTES)
         except OSError:
             self._last_read_ok = False
             return SensorReading(np.full(3, np.nan), np.nan, 0, SENSOR_MISSING, None, False)
-        # The chip starts the next conversion once 05h is out: the address byte and six data
-        # bytes after t0. Stamped from t0, not from "after the call", which a busy interpreter
-        # can delay by milliseconds.
-        self._trigger_ns = t0 + TRIGGER_AFTER_NS
+        # The chip starts the next conversion once 05h is out (the address byte and six data
+        # bytes after t0), or in the fast read right after the address byte. Stamped from t0,
+        # not from "after the call", which a busy interpreter can delay by milliseconds.
+        self._trigger_ns = t0 + (TRIGGER_BEFORE_MSB_NS if self.fast else TRIGGER_AFTER_NS)
         self._last_read_ok = True
-        reading = self._interpret(data, trigger)
+        reading = (
+            self._interpret_fast(data, trigger) if self.fast else self._interpret(data, trigger)
+        )
         reading.fresh = fresh
         return reading
 
@@ -390,6 +421,22 @@ class TLE493D:
                 status |= SENSOR_PARITY
         temp = float(temperature_c(dec["temp12"]))
         return SensorReading(field, temp, frame, status, trigger_ns)
+
+    def _interpret_fast(self, data: bytes, trigger_ns: int | None) -> SensorReading:
+        """The 8-bit fast read: three MSB codes, no temperature, counter or parity."""
+        if all(b == 0xFF for b in data):
+            # A floating bus reads 0xFF; a real field of -1 code on every axis is told apart
+            # by nothing in the fast read, so it is taken for the bus fault it usually is.
+            return SensorReading(np.full(3, np.nan), np.nan, 0, SENSOR_ERROR_VALUE, trigger_ns)
+        field = decode_w2b6_fast(data).astype(float) * self.lsb_mT
+        if self.negate_z:
+            field[2] = -field[2]
+        status = 0
+        if error_value_mask(field, self.lsb_mT, "8bit"):
+            status |= SENSOR_ERROR_VALUE
+        elif np.any(np.abs(field) >= self.range_mT):
+            status |= SENSOR_SATURATED
+        return SensorReading(field, float("nan"), 0, status, trigger_ns)
 
 
 # ---- the magnetic source ------------------------------------------------------------------------
@@ -472,6 +519,7 @@ class TLE493DMagneticSource(MagneticSource):
                 range_mT=m.range_mT,
                 negate_z=m.negate_z,
                 check_parity=self.cfg.check_parity,
+                readout_mode=m.readout_mode,
             )
             for s in self.cfg.sensors
         ]
@@ -528,8 +576,10 @@ class TLE493DMagneticSource(MagneticSource):
                 {"id": i, "channel": s.channel, "address": s.address}
                 for i, s in zip(self.sensor_ids, self.cfg.sensors, strict=True)
             ],
-            "mode": "master-controlled, 1-byte read, ADC trigger after 05h",
+            "mode": readout_text(self.cfg),
+            "readout_mode": self.cfg.readout_mode,
             "lsb_mT": self.cfg.lsb_mT,
+            "max_rate_hz": round(max_rate_hz(self.cfg.readout_mode, len(self.cfg.sensors)), 1),
             "negate_z": self.cfg.negate_z,
         }
 
@@ -630,6 +680,19 @@ class TLE493DMagneticSource(MagneticSource):
             )
 
 
+def readout_text(cfg: TLE493DConfig) -> str:
+    """The readout in use, in words (``describe``, ``joint-calib devices``)."""
+    if cfg.readout_mode == "8bit":
+        how = "8-bit fast read of the MSB registers 0x00-0x02, ADC trigger before the first MSB"
+    else:
+        how = "12-bit read of 0x00-0x06, ADC trigger after 05h"
+    return (
+        f"master-controlled, 1-byte read protocol, {how}: {cfg.lsb_mT:g} mT/step, "
+        f"up to {max_rate_hz(cfg.readout_mode, len(cfg.sensors)):.0f} Hz for "
+        f"{len(cfg.sensors)} sensors"
+    )
+
+
 def bus_path(bus: int | str) -> str:
     return bus if isinstance(bus, str) else f"/dev/i2c-{bus}"
 
@@ -720,7 +783,9 @@ def _probe_bus(cfg: TLE493DConfig, opener: Callable[[int | str], SMBusLike]) -> 
     ]
     where = ", ".join(f"channel {c}: {a:#04x}" for c, a in found) or "none"
     lines = [
-        f"I2C bus {cfg.bus}, {cfg.switch} at {cfg.switch_address:#04x}: TLE493D found on {where}"
+        f"I2C bus {cfg.bus}, {cfg.switch} at {cfg.switch_address:#04x}: TLE493D found on {where}",
+        f"  readout: {readout_text(cfg)} (magnetic.readout_mode = {cfg.readout_mode!r}, "
+        f"magnetic.rate_hz = {cfg.rate_hz:g})",
     ]
     lines += [
         f"  sensor {s['sensor_id']}: channel {s['channel']} address {s['address']}: "
@@ -735,6 +800,10 @@ def _probe_bus(cfg: TLE493DConfig, opener: Callable[[int | str], SMBusLike]) -> 
                 "switch_address": f"{cfg.switch_address:#04x}",
                 "found": [{"channel": c, "address": f"{a:#04x}"} for c, a in found],
                 "configured": configured,
+                "readout_mode": cfg.readout_mode,
+                "lsb_mT": cfg.lsb_mT,
+                "rate_hz": cfg.rate_hz,
+                "max_rate_hz": round(max_rate_hz(cfg.readout_mode, len(cfg.sensors)), 1),
             }
         },
         lines=lines,

@@ -8,6 +8,13 @@ reads follow the 1-byte or 2-byte read protocol per MOD1.PR; a master-controlled
 started when a read passes register 05h (TRIG = 10) or before the first MSB (TRIG = 01); the
 diagnosis byte carries the bus parity P, FF/CF, PD0/PD3 and a 2-bit frame counter.
 
+Both readouts come from the one register file, as on the chip (TLE493D-W2B6 user manual): a
+conversion is 12-bit two's complement at 0.13 mT/LSB, stored as Bx/By/Bz[11:4] in 0x00..0x02 and
+the low nibbles in 0x04/0x05. The 12-bit read takes 0x00..0x06; the 8-bit fast read takes only the
+MSB registers 0x00..0x02, i.e. the 12-bit code shifted right by 4 (16 × 0.13 = 2.08 mT a step),
+with TRIG = 01 so that the read itself starts the next conversion. :attr:`EmulatedTLE493D.
+read_lengths` records how many bytes each read took.
+
 Faults are scheduled per sensor (:meth:`EmulatedTLE493D.inject`): ``nack`` (n transactions
 NACKed), ``frozen`` (the ADC hangs: no new conversions, frame counter stuck, until the sensor is
 re-configured), ``error_value`` (n conversions at -2048 LSB on every axis), ``ff`` (n reads return
@@ -76,6 +83,7 @@ class EmulatedTLE493D:
         self.conversion_times: list[int] = []  # when each conversion happened (the chip's truth)
         self.configures = 0
         self.reads = 0
+        self.read_lengths: list[int] = []
         self.power_on()
 
     # -- lifecycle
@@ -158,6 +166,7 @@ class EmulatedTLE493D:
     def read(self, n: int) -> bytes:
         self._check_present()
         self.reads += 1
+        self.read_lengths.append(n)
         start = 0 if self.one_byte_read else self.pointer
         regs = bytes(self.regs)
         out = bytearray(regs[(start + i) % len(regs)] for i in range(n))
