@@ -20,6 +20,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,7 @@ from joint_calib.errors import LogError, RigError
 from joint_calib.rig import (
     MAX_MAGNETIC_RATE_HZ,
     MAX_TRACKER_RATE_HZ,
+    MIN_RATE_HZ,
     Rig,
     load_rig,
     rig_from_dict,
@@ -188,11 +190,9 @@ def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, l
     d["magnetic"]["sensor_ids"] = list(data.sensor_ids)
     d["trackers"]["source"] = "import"
     d["robot"]["sink"] = "none"
-    rate = _rate_hz(data.magnetic.publish_time_ns)
-    if rate:
-        d["magnetic"]["rate_hz"] = rate
-    if data.trackers is not None and (trate := _rate_hz(data.trackers.publish_time_ns)):
-        d["trackers"]["rate_hz"] = trate
+    _inferred_rate(d, "magnetic", data.magnetic.publish_time_ns, MAX_MAGNETIC_RATE_HZ, notes)
+    if data.trackers is not None:
+        _inferred_rate(d, "trackers", data.trackers.publish_time_ns, MAX_TRACKER_RATE_HZ, notes)
     jid = data.joint_id if data.joint_id is not None else base.joint.id
     if jid != base.joint.id and jid < len(ROBOT_JOINTS):
         d["joint"]["name"] = ROBOT_JOINTS[jid]
@@ -203,7 +203,34 @@ def imported_rig(base: Rig, rig_given: bool, data: ImportedData) -> tuple[Rig, l
             f"the default rig has {base.magnetic.sensor_count} sensors; the imported rig lists the "
             f"source's {n} (ids {data.sensor_ids})"
         )
-    return rig_from_dict(d, source="default rig (adapted for import)"), notes
+    try:
+        return rig_from_dict(d, source="default rig (adapted for import)"), notes
+    except RigError as exc:
+        # every value inferred above is checked, so this is a value the source set oddly: say
+        # which, and that a rig of the user's own sets it
+        raise LogError(
+            f"the rig inferred from the source is not valid ({exc}); pass --rig with that key "
+            "set for this hardware"
+        ) from None
+
+
+def _inferred_rate(
+    d: dict[str, Any], section: str, t_ns: np.ndarray, limit: float, notes: list[str]
+) -> None:
+    """``d[section]["rate_hz"]`` from the stream's median spacing, when the rig takes it: a rate
+    outside what the rig allows (a still log read with few readings, a time column misread)
+    keeps the default and is said, naming the key that sets it."""
+    rate = _rate_hz(t_ns)
+    if not rate:
+        return
+    if MIN_RATE_HZ <= rate <= limit:
+        d[section]["rate_hz"] = rate
+        return
+    notes.append(
+        f"the {section} stream's median spacing gives {rate:g} Hz, outside the "
+        f"{MIN_RATE_HZ:g}-{limit:g} Hz a rig's {section}.rate_hz allows; the imported rig keeps "
+        f"{d[section]['rate_hz']:g} Hz (pass --rig with {section}.rate_hz to set it)"
+    )
 
 
 def _rate_hz(t_ns: np.ndarray) -> float | None:

@@ -22,7 +22,7 @@ segment is shifted to continue one sample period after the last good time. Both 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -85,6 +85,7 @@ class Table:
     glued: str | None = None  # how a header glued to the first data row was split
     short_rows: int = 0  # rows with fewer columns than the widest (their missing cells are NaN)
     said: list[str] = field(default_factory=list)  # how the table's shape was read
+    short: np.ndarray | None = None  # per row: fewer columns than the table (None: not known)
 
     def position(self, key: str) -> int | None:
         try:
@@ -312,11 +313,20 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
             data_sep = sep
     data_start = first_no + 1 if has_header else first_no
     values, widths = _read_values(path, data_sep, data_start, tm)
-    short_rows = int(np.sum(widths < widths.max())) if widths is not None and len(widths) else 0
     if not has_header:
+        short = _short_rows(values, widths, values.shape[1], path, data_sep, data_start, tm)
         values.columns = list(range(values.shape[1]))
         names = [str(i) for i in range(values.shape[1])]
-        return Table(names, list(names), values, False, None, short_rows=short_rows, said=said)
+        return Table(
+            names,
+            list(names),
+            values,
+            False,
+            None,
+            short_rows=int(short.sum()) if short is not None else 0,
+            said=said,
+            short=short,
+        )
     width = values.shape[1]
     while width > len(tokens) and values.iloc[:, width - 1].isna().all():
         width -= 1  # a trailing delimiter on every row: an empty last column
@@ -326,11 +336,13 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
         widths = _line_widths(path, data_sep, data_start, tm)
         widths = widths if len(widths) == len(values) else None
     if row is None and widths is not None:
-        values, width, short_rows = _skip_long_rows(values, widths, names, said)
+        values, width, widths = _skip_long_rows(values, widths, names, said)
+    short = _short_rows(values, widths, width, path, data_sep, data_start, tm)
     if row is not None:
         first_row = pd.DataFrame([[float(v) for v in row]])
         values = pd.concat([first_row, values], ignore_index=True) if len(values) else first_row
         width = values.shape[1]
+        short = None if short is None else np.r_[False, short]
     if len(values) == 0:
         raise LogError("text log has a header but no data rows", path=path)
     values.columns = list(range(width))
@@ -351,7 +363,29 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
         k = seen.get(n, 0)
         keys.append(n if k == 0 else f"{n}#{k}")
         seen[n] = k + 1
-    return Table(keys, names, values, True, first, extended, glued, short_rows, said)
+    short_rows = int(short.sum()) if short is not None else 0
+    return Table(keys, names, values, True, first, extended, glued, short_rows, said, short)
+
+
+def _short_rows(
+    values: pd.DataFrame,
+    widths: np.ndarray | None,
+    width: int,
+    path: Path,
+    sep: str | None,
+    data_start: int,
+    tm: TextMap,
+) -> np.ndarray | None:
+    """Per row: does it hold fewer columns than the table (a line cut short)? pandas pads a
+    short row with NaN without a word, so where the last column has an empty cell the lines are
+    counted once more (only then: a second pass over a big file costs time)."""
+    if widths is None and len(values) and values.shape[1]:
+        if not values.iloc[:, min(width, values.shape[1]) - 1].isna().any():
+            return np.zeros(len(values), bool)
+        widths = _line_widths(path, sep, data_start, tm)
+    if widths is None or len(widths) != len(values):
+        return None
+    return np.asarray(widths < width)
 
 
 # At most this share of rows may be longer than the header and be skipped as damaged lines.
@@ -360,16 +394,16 @@ MAX_SKIPPED_ROWS = 0.05
 
 def _skip_long_rows(
     values: pd.DataFrame, widths: np.ndarray, names: list[str], said: list[str]
-) -> tuple[pd.DataFrame, int, int]:
+) -> tuple[pd.DataFrame, int, np.ndarray]:
     """Rows longer than the header when most rows match it and the extra columns are not more
     sensors: damaged lines (two run together, a split number), skipped with a note. Returns
-    ``(values, width, short rows)``."""
+    ``(values, width, the kept rows' widths)``."""
     width, named = values.shape[1], len(names)
     if width <= named or _extend_names(names, width) is not None:
-        return values, width, int(np.sum(widths < width))
+        return values, width, widths
     long = widths > named
     if long.mean() > MAX_SKIPPED_ROWS or np.median(widths) != named:
-        return values, width, int(np.sum(widths < width))
+        return values, width, widths
     rows = np.flatnonzero(long)
     shown = ", ".join(str(i + 1) for i in rows[:8]) + (" …" if len(rows) > 8 else "")
     said.append(
@@ -377,7 +411,7 @@ def _skip_long_rows(
         f"{shown}): damaged lines, skipped"
     )
     kept = values.iloc[~long, :named].reset_index(drop=True)
-    return kept, named, int(np.sum(widths[~long] < named))
+    return kept, named, widths[~long]
 
 
 def _sep_name(sep: str | None) -> str:
@@ -849,6 +883,7 @@ def read_text_log(
             path=path,
         )
     _say_table(r, table)
+    table = _drop_truncated_rows(r, table)
     cols = _columns(r, table)
     sub, chosen_joint = _joint_rows(r, table, cols.lay, joint_id)
     sub = _rows_with_time(r, sub, cols)
@@ -954,11 +989,31 @@ def _say_table(r: _Reading, table: Table) -> None:
             f"{table.extended // 3} more sensor(s), named "
             + " ".join(table.names[-table.extended :])
         )
-    if table.short_rows:
+
+
+def _drop_truncated_rows(r: _Reading, table: Table) -> Table:
+    """Rows with fewer columns than the others: a line cut short (a recorder stopped mid-write,
+    most often the last line). A few are dropped, counted in a note; many are kept, their
+    missing cells NaN (a file whose rows differ in shape by design), also said."""
+    if not table.short_rows:
+        return table
+    n = len(table.values)
+    short = table.short
+    if short is None or short.mean() > MAX_SKIPPED_ROWS or short.all():
         r.note(
-            f"{table.short_rows} of {len(table.values)} rows have fewer columns than the widest; "
+            f"{table.short_rows} of {n} rows have fewer columns than the widest; "
             "their missing cells read as NaN (missing values)"
         )
+        return table
+    rows = np.flatnonzero(short)
+    shown = ", ".join(str(i + 1) for i in rows[:8]) + (" …" if len(rows) > 8 else "")
+    last = " (the last line, cut off)" if rows[-1] == n - 1 and len(rows) == 1 else ""
+    r.note(
+        f"{len(rows)} of {n} data rows hold fewer columns than the others' "
+        f"{table.values.shape[1]} (data row(s) {shown}{last}): truncated, dropped"
+    )
+    values = table.values[~short].reset_index(drop=True)
+    return replace(table, values=values, short_rows=0, short=np.zeros(len(values), bool))
 
 
 def _columns(r: _Reading, table: Table) -> _Columns:
@@ -1268,24 +1323,17 @@ def _field(r: _Reading, sub: Table, cols: _Columns, table: Table) -> np.ndarray:
 
 def _say_field(r: _Reading, field32: np.ndarray, cols: _Columns) -> None:
     """Notes on what the readings look like: unit, dead sensors, values out of range."""
+    live = _say_dead(r, field32, cols)
     finite = np.isfinite(field32)
-    if finite.all(-1).any():
-        median = float(np.median(np.linalg.norm(field32[finite.all(-1)].astype(float), axis=-1)))
+    # the unit is judged on the live sensors alone: a dead one's zeros say nothing about it
+    rows = field32[:, live][finite[:, live].all(-1)] if live.any() else field32[:0, 0]
+    if len(rows):
+        median = float(np.median(np.linalg.norm(rows.astype(float), axis=-1)))
         if not 0.05 <= median <= 500:
             r.note(
-                f"median field magnitude is {median:.4g} mT, far from the 5-35 mT of such joints; "
-                "check the sensors' unit (set unit in [[sensors]])"
+                f"median field magnitude of the live sensors is {median:.4g} mT, far from the "
+                "5-35 mT of such joints; check the sensors' unit (set unit in [[sensors]])"
             )
-    dead = [
-        cols.ids[k]
-        for k in range(field32.shape[1])
-        if len(field32) > 1 and np.all(field32[:, k] == 0)
-    ]
-    if dead:
-        r.note(
-            f"sensor(s) {dead} read 0 on every axis in every row (dead or not connected); "
-            "imported as they are"
-        )
     own = f"{r.rig.magnetic.sensor} {r.rig.magnetic.readout_mode}"
     found = error_values_found(field32, r.rig)
     error = np.logical_or.reduce(list(found.values()))
@@ -1311,6 +1359,56 @@ def _say_field(r: _Reading, field32: np.ndarray, cols: _Columns) -> None:
             )
             + " (mT)"
         )
+
+
+def _say_dead(r: _Reading, field32: np.ndarray, cols: _Columns) -> np.ndarray:
+    """Name every dead sensor (0 on every axis in every row with numbers), every sensor that
+    reads one constant while others change, and every axis that reads one constant while its
+    sensor's other axes change; ``(S,)`` bool: the sensors that read something."""
+    n, s, _ = field32.shape
+    live = np.ones(s, bool)
+    if n < 2:
+        return live
+    zero, const, axes = [], [], []
+    for k in range(s):
+        v = field32[:, k]
+        ok = np.isfinite(v).all(-1)
+        if ok.sum() < 2:
+            continue
+        v = v[ok]
+        still = np.all(v == v[0], axis=0)  # (3,) per axis: one value in every row
+        if still.all() and np.all(v[0] == 0):
+            zero.append(cols.ids[k])
+            live[k] = False
+        elif still.all():
+            const.append(cols.ids[k])
+        elif still.any():
+            names = "/".join(a for a, c in zip("xyz", still, strict=True) if c)
+            values = "/".join(f"{v[0, i]:g}" for i in range(3) if still[i])
+            axes.append(f"sensor {cols.ids[k]}'s {names} axis ({values} mT)")
+    if zero:
+        r.note(
+            f"sensor(s) {zero} read 0 on every axis in every row (dead or not connected); "
+            "imported as they are"
+        )
+    if const and (len(const) < s - len(zero) or not live.any()):
+        r.note(
+            f"sensor(s) {const} read one value in every row while other sensors change (stuck "
+            "or dead); imported as they are"
+        )
+    elif const:
+        r.note(
+            f"every live sensor ({const}) reads one value in every row: the joint never moved, "
+            "or the sensors are stuck"
+        )
+    if axes:
+        r.note(
+            "one value in every row on "
+            + "; ".join(axes)
+            + " while the sensor's other axes change (a dead axis); imported as it is, calibrate "
+            "flags that axis missing"
+        )
+    return live
 
 
 def _same_as_previous(a: np.ndarray) -> np.ndarray:
@@ -1348,12 +1446,23 @@ def _row_kinds(
     pair = complete & np.concatenate([[False], complete[:-1]])
     n_only, n_both = int((only_gt & pair).sum()), int((both & pair).sum())
     many = n_only >= max(5, 0.1 * (n - 1))
-    separate = setting is True or (many and n_both <= n_only / 4)
+    # rows left as readings: those that change the magnetic values or nothing at all (a reading
+    # equal to the one before). Where the readings never change (a still joint, dead sensors)
+    # nearly every row changes only the ground truth, and the values cannot tell a tracker row
+    # from a reading: a layout that would leave almost no readings is not taken.
+    readings_left = int((~only_gt & pair).sum())
+    enough = readings_left >= max(5, MIN_READING_ROWS_SHARE * n_only)
+    separate = setting is True or (many and n_both <= n_only / 4 and enough)
     if not separate:
         if n_only and setting == "auto":
+            changed = int((~same_mag & pair).sum())
             why = (
                 f"but {n_both} change both it and the magnetic values, so the streams do not "
                 "update in rows of their own"
+                if many and n_both > n_only / 4
+                else f"but only {readings_left} rows would be left as readings (the magnetic "
+                f"values change in {changed} rows: a still joint or dead sensors), so the "
+                "values cannot tell the streams apart"
                 if many
                 else "too few to tell whether the streams update in rows of their own"
             )
@@ -1375,6 +1484,12 @@ def _row_kinds(
         gt_rows,
         RowKinds(layout="separate tracker rows", only_ground_truth=n_only, both=n_both),
     )
+
+
+MIN_READING_ROWS_SHARE = 0.1
+"""Rows left as readings, per tracker-only row, below which the rows are not split by stream: a
+tracker polled 8 times as often as the readings arrive (250 Hz against 33 Hz, the fastest Vive
+polling and the legacy logs' rate) still leaves one in eight."""
 
 
 def _say_row_kinds(r: _Reading, mag_rows: np.ndarray, t_ns: np.ndarray) -> None:
