@@ -15,7 +15,9 @@ delivery rate. So ``calibrate`` first learns, per sensor and axis, from the log 
 Every threshold then scales with what was learned; none is a constant of our simulator:
 
 * ``missing``: NaN, the driver's missing bit, or a sensor whose reading is (almost) constant over
-  the whole log while it is all zero or other sensors change (a dead sensor);
+  the whole log while it is all zero or other sensors change (a dead sensor); per axis, an axis
+  whose reading is (almost) constant (zero included) while its sensor's other axes change (a
+  dead axis: that axis is missing, and so the sensor's reading, which models take whole);
 * ``error_value``: every axis at the part's error code for the log's step and readout mode (and
   for a part whose step matches the learned one), or the driver's error bit;
 * ``saturated``: an axis at ±range, or the driver's bit;
@@ -95,6 +97,18 @@ class SensorFigures:
     source: str  # "learned from the log" or where the figures came from
     frozen_run: np.ndarray | None = None  # (S,) shortest implausible run of identical readings
     missing: np.ndarray | None = None  # (S,) bool: the sensor is dead in this data
+    missing_axes: np.ndarray | None = None  # (S, 3) bool: a dead axis of a live sensor
+
+    @property
+    def unusable(self) -> np.ndarray | None:
+        """``(S,)`` bool: sensors whose readings are missing throughout (dead, or with a dead
+        axis), what the live check flags missing on every reading."""
+        if self.missing is None and self.missing_axes is None:
+            return None
+        dead = np.zeros(self.sensor_count, bool) if self.missing is None else self.missing
+        if self.missing_axes is not None:
+            dead = dead | np.asarray(self.missing_axes, bool).any(axis=1)
+        return dead
 
     @property
     def sensor_count(self) -> int:
@@ -123,6 +137,8 @@ class SensorFigures:
             out["frozen_run"] = [None if v >= NO_RUN else int(v) for v in self.frozen_run]
         if self.missing is not None:
             out["missing"] = [bool(v) for v in self.missing]
+        if self.missing_axes is not None:
+            out["missing_axes"] = np.asarray(self.missing_axes, bool).tolist()
         return out
 
     @classmethod
@@ -134,6 +150,7 @@ class SensorFigures:
 
         fr = d.get("frozen_run")
         miss = d.get("missing")
+        axes = d.get("missing_axes")
         return cls(
             step_mT=arr("step_mT"),
             noise_mT=arr("noise_mT"),
@@ -143,6 +160,7 @@ class SensorFigures:
             if fr is None
             else np.array([NO_RUN if v is None else int(v) for v in fr], np.int64),
             missing=None if miss is None else np.asarray(miss, bool),
+            missing_axes=None if axes is None else np.asarray(axes, bool).reshape(-1, 3),
         )
 
 
@@ -160,6 +178,7 @@ def combine_figures(figures: list[SensorFigures]) -> SensorFigures:
 
     runs = [f.frozen_run for f in figures if f.frozen_run is not None]
     miss = [f.missing for f in figures if f.missing is not None]
+    axes = [f.missing_axes for f in figures if f.missing_axes is not None]
     return SensorFigures(
         step_mT=med("step_mT"),
         noise_mT=med("noise_mT"),
@@ -167,6 +186,7 @@ def combine_figures(figures: list[SensorFigures]) -> SensorFigures:
         source=f"median over {len(figures)} logs of: {figures[0].source}",
         frozen_run=np.max(np.stack(runs), axis=0) if runs else None,
         missing=np.all(np.stack(miss), axis=0) if miss else None,
+        missing_axes=np.all(np.stack(axes), axis=0) if axes else None,
     )
 
 
@@ -324,12 +344,57 @@ def dead_sensors(
     return dead, why
 
 
-def saturated_mask(field_mT: np.ndarray, range_mT: float, lsb_mT: float) -> np.ndarray:
+def dead_axes(
+    field_mT: np.ndarray, usable: np.ndarray, fraction: float, dead: np.ndarray
+) -> tuple[np.ndarray, list[str | None]]:
+    """``(S, 3)`` bool per axis: dead (one value, zero included, in at least ``fraction`` of the
+    sensor's usable readings while another axis of that sensor changes), and why, per sensor.
+    Sensors already dead as a whole are left to :func:`dead_sensors`."""
+    n, s, _ = field_mT.shape
+    out = np.zeros((s, 3), bool)
+    why: list[str | None] = [None] * s
+    for k in range(s):
+        rows = field_mT[usable[:, k], k, :]
+        if dead[k] or len(rows) < 2:
+            continue
+        top = np.median(rows, axis=0)  # a value held by most rows is the median
+        held = np.count_nonzero(rows == top[None, :], axis=0) >= fraction * len(rows)
+        if held.any() and not held.all():
+            out[k] = held
+            names = ", ".join(
+                f"{a} at {float(top[i]):g} mT" for i, a in enumerate("xyz") if held[i]
+            )
+            moving = ", ".join(a for i, a in enumerate("xyz") if not held[i])
+            why[k] = f"axis {names} in every reading while {moving} change (a dead axis)"
+    return out, why
+
+
+def _error_on_live_axes(
+    field_mT: np.ndarray, dead_axes: np.ndarray, codes: list[tuple[float, str]]
+) -> np.ndarray:
+    """``(N,)`` one sensor's readings at an error code on every axis but its dead ones (the same
+    tolerance as :func:`joint_calib.sensors.error_value_mask`: half a step, z by magnitude
+    since a driver may negate it)."""
+    out = np.zeros(len(field_mT), bool)
+    x = np.asarray(field_mT, np.float64)
+    for lsb, mode in codes:
+        e = sensors.error_value_mT(lsb, mode)  # type: ignore[arg-type]
+        with np.errstate(invalid="ignore"):
+            near = np.abs(x - e) <= 0.5 * abs(lsb)
+            near[:, 2] = np.abs(np.abs(x[:, 2]) - abs(e)) <= 0.5 * abs(lsb)
+        out |= (near | dead_axes[None, :]).all(axis=1)
+    return out
+
+
+def saturated_mask(
+    field_mT: np.ndarray, range_mT: float, lsb_mT: float, *, per_axis: bool = False
+) -> np.ndarray:
     """An axis at the largest code within the range (``floor(range / step)`` steps, within half
-    a step): where a saturated sensor sticks."""
+    a step): where a saturated sensor sticks. Per reading (any axis), or per axis."""
     top = np.floor(range_mT / lsb_mT + 1e-9) * lsb_mT if lsb_mT > 0 else range_mT
     with np.errstate(invalid="ignore"):
-        return np.any(np.abs(field_mT) >= min(top, range_mT) - 0.5 * lsb_mT, axis=-1)
+        at = np.abs(field_mT) >= min(top, range_mT) - 0.5 * lsb_mT
+    return at if per_axis else np.any(at, axis=-1)
 
 
 def error_value_candidates(facts: Any, learned_step: float) -> list[tuple[float, str]]:
@@ -486,9 +551,16 @@ def clean_readings(
         for lsb, mode in codes[k]:
             err[:, k] |= sensors.error_value_mask(field_mT[:, k], lsb, mode)  # type: ignore[arg-type]
     err |= (status & SENSOR_ERROR_VALUE).astype(bool)
+    dead, dead_why = dead_sensors(field_mT, finite & ~err, settings.missing_constant_fraction)
+    axes_dead, axes_why = dead_axes(
+        field_mT, finite & ~err, settings.missing_constant_fraction, dead
+    )
+    dead_why = [w if w is not None else a for w, a in zip(dead_why, axes_why, strict=True)]
+    for k in np.flatnonzero(axes_dead.any(axis=1) & ~axes_dead.all(axis=1)):
+        # a dead axis cannot show the error code: the code on every other axis is the error
+        err[:, k] |= _error_on_live_axes(field_mT[:, k], axes_dead[k], codes[k])
     sat = saturated_mask(field_mT, facts.range_mT, facts.lsb_mT) & ~err
     sat |= (status & SENSOR_SATURATED).astype(bool)
-    dead, dead_why = dead_sensors(field_mT, finite & ~err, settings.missing_constant_fraction)
     missing |= dead[None, :]
     flags[missing] |= FLAG_MISSING
     flags[err] |= FLAG_ERROR_VALUE
@@ -523,6 +595,21 @@ def clean_readings(
         scale_window=window,
     )
     flags[spikes & usable] |= FLAG_SPIKE
+    # a dead axis: missing on that axis; the sensor's reading as a whole is missing too, but its
+    # other axes keep their own flags (judged above as for any sensor)
+    axis_flags = None
+    if axes_dead.any():
+        axis_flags = np.repeat(flags[:, :, None], 3, axis=2)
+        # saturation is an axis's own: only the axis at the range carries it
+        at_range = saturated_mask(field_mT, facts.range_mT, facts.lsb_mT, per_axis=True)
+        # the driver's bit: on the axes at the range, on every axis where none is
+        own = (status & SENSOR_SATURATED).astype(bool)[..., None]
+        own = own & (at_range | ~at_range.any(axis=-1, keepdims=True))
+        sat_axis = (at_range | own) & ~err[..., None]
+        axis_flags &= np.uint8(~FLAG_SATURATED & 0xFF)
+        axis_flags[sat_axis] |= FLAG_SATURATED
+        axis_flags[:, axes_dead] |= FLAG_MISSING
+        flags[:, axes_dead.any(axis=1)] |= FLAG_MISSING
 
     thresholds = _thresholds(settings, facts, dead_why, rules, codes, observed, floor)
     thresholds.update(
@@ -537,8 +624,9 @@ def clean_readings(
         source="learned from the log" + (f" ({settings.source} overrides)" if overridden else ""),
         frozen_run=min_runs,
         missing=dead,
+        missing_axes=axes_dead,
     )
-    return Cleaning(MagneticFlags(flags), figures, thresholds)
+    return Cleaning(MagneticFlags(flags, axes_dead, axis_flags), figures, thresholds)
 
 
 def _thresholds(

@@ -268,7 +268,7 @@ recordings/clean.mcap --calibration CALIBRATION.json -o DATASET
     from .align import align_files
     from .render import dataset_written, progress_printer
     from .splits import parse_fractions
-    from .summary import coverage_warnings
+    from .summary import dataset_warnings
 
     # split, fractions, guard_s, block_s, episode_gap_s and the fit options (settle_s, ...)
     options.update(
@@ -286,6 +286,6 @@ recordings/clean.mcap --calibration CALIBRATION.json -o DATASET
         command=command_line(),
         progress=progress_printer(len(logs), "align"),
     )
-    for w in [*used.warnings, *coverage_warnings(ds)]:
+    for w in [*used.warnings, *dataset_warnings(ds, out)]:
         click.echo(f"warning: {w}", err=True)
     click.echo(dataset_written(out, ds), err=True)

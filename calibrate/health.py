@@ -137,23 +137,46 @@ def stream_health(
 
 @dataclass
 class MagneticFlags:
-    """Per sensor and sample flags, ``(N, S)`` uint8 of ``FLAG_*`` bits."""
+    """Per sensor and sample flags, ``(N, S)`` uint8 of ``FLAG_*`` bits.
+
+    ``missing_axes`` ``(S, 3)`` bool: axes that read one constant while their sensor's other axes
+    change (a dead axis). Such an axis is ``missing`` on every reading; so is its sensor's
+    reading as a whole in ``flags`` (a model takes a sensor's three axes together, so it cannot
+    use the other two alone). ``axis_flags`` ``(N, S, 3)`` are the flags per axis: the sensor's
+    other flags on every axis, ``missing`` on the dead axes only."""
 
     flags: np.ndarray
+    missing_axes: np.ndarray | None = None
+    axis_flags: np.ndarray | None = None
 
     @property
     def ok(self) -> np.ndarray:
         """``(N, S)`` bool, ``True`` where the reading is usable."""
         return self.flags == 0
 
-    def counts(self) -> dict[str, dict[str, int]]:
-        out: dict[str, dict[str, int]] = {}
+    def per_axis(self) -> np.ndarray:
+        """``(N, S, 3)`` uint8 flags of each axis (the sensor's flags where none were given)."""
+        if self.axis_flags is not None:
+            return self.axis_flags
+        return np.repeat(self.flags[:, :, None], 3, axis=2)
+
+    def counts(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        axes = self.per_axis() if self.missing_axes is not None else None
         for k in range(self.flags.shape[1]):
             col = self.flags[:, k]
             out[f"s{k}"] = {
                 name: int(np.count_nonzero(col & bit)) for bit, name in FLAG_NAMES.items()
             }
             out[f"s{k}"]["any"] = int(np.count_nonzero(col))
+            if axes is not None and self.missing_axes is not None and self.missing_axes[k].any():
+                out[f"s{k}"]["axes"] = {
+                    a: {
+                        "missing": int(np.count_nonzero(axes[:, k, i] & FLAG_MISSING)),
+                        "any": int(np.count_nonzero(axes[:, k, i])),
+                    }
+                    for i, a in enumerate("xyz")
+                }
         return out
 
     def fraction_flagged(self) -> float:

@@ -339,7 +339,7 @@ class LiveReadingCheck:
             facts=facts,
             figures=figures,
             frozen_run=figures.frozen_run,
-            dead=figures.missing,
+            dead=figures.unusable,  # a dead axis makes its sensor's reading missing, as offline
         )
 
     def reset(self) -> None:

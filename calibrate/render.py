@@ -25,6 +25,7 @@ def print_log_summary(s: dict[str, Any]) -> None:
     _print_channels(console, s["channels"])
     _print_trackers_and_faults(console, s)
     print_health(s["health"])
+    _print_usability(console, s.get("usability") or {})
 
 
 def _print_log_header(console: Console, s: dict[str, Any]) -> None:
@@ -221,6 +222,13 @@ def print_dataset_summary(s: dict[str, Any]) -> None:
         )
     for w in s.get("warnings", []):
         console.print(f"[yellow]warning: {w}[/yellow]")
+    _print_usability(console, s.get("usability") or {})
+
+
+def _print_usability(console: Console, u: dict[str, Any]) -> None:
+    """One line when no model can be trained on it (nothing when it is usable)."""
+    if u and not u.get("usable", True) and u.get("line"):
+        console.print(f"[yellow]cannot train a model on it: {u['line']}[/yellow]")
 
 
 def _print_splits(console: Console, splits: dict[str, Any]) -> None:

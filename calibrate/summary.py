@@ -26,7 +26,44 @@ def log_summary(path: Path, *, health: HealthSettings | None = None) -> dict[str
     log = read_log(path)
     summary = summarize_log(log)
     summary["health"] = health_section(log, health=health)
+    summary["usability"] = _log_usability(log, summary["health"])
     return summary
+
+
+def _log_usability(log: Any, health: dict[str, Any]) -> dict[str, Any]:
+    """Whether a model can learn from the log (:func:`~.usable.usability`), from its readings
+    as recorded, the flags cleaning gave them and the ground truth's span."""
+    from joint_calib.collect.log_format import TOPIC_MAGNETIC
+    from joint_calib.errors import UserError
+
+    from .logs import ground_truth_stream
+    from .usable import usability
+
+    mag = log.streams.get(TOPIC_MAGNETIC)
+    if mag is None or not len(mag):
+        return {"usable": False, "line": "the log has no magnetic readings", "reasons": []}
+    field_mT = np.asarray(mag["field_mT"])
+    s = field_mT.shape[1]
+    flags = health.get("magnetic", {}).get("flags", {})
+    count = max(len(mag), 1)
+    share = np.array([flags.get(f"s{k}", {}).get("any", 0) / count for k in range(s)])
+    figures = health.get("magnetic", {}).get("cleaning", {}).get("figures", {})
+    axes = figures.get("missing_axes")
+    try:
+        gt = ground_truth_stream(log)
+        quat, valid = gt.quat, gt.valid
+    except UserError:
+        quat = valid = None
+    t = mag.publish_time_ns
+    return usability(
+        duration_s=float(t.max() - t.min()) / 1e9,
+        quat=quat,
+        gt_valid=valid,
+        field_mT=field_mT,
+        flagged_share=share,
+        sensor_ids=[int(i) for i in mag.columns.get("sensor_id", np.arange(s))],
+        missing_axes=None if axes is None else np.asarray(axes, bool),
+    )
 
 
 def dataset_summary(path: Path) -> dict[str, Any]:
@@ -59,6 +96,7 @@ def dataset_summary(path: Path) -> dict[str, Any]:
         if n
         else 0.0,
         "sensor_figures": ds.sensor_figures().to_dict(),
+        "usability": dataset_usability(ds),
         "sources": [_source_summary(s, info.calibration) for s in info.source_logs],
         "software_version": info.software_version,
         "warnings": [*info.warnings, *coverage.get("warnings", [])],
@@ -96,6 +134,38 @@ def _split_coverage(ds: Dataset) -> dict[str, Any]:
     from .coverage import split_coverage
 
     return split_coverage(ds)
+
+
+def dataset_usability(ds: Dataset) -> dict[str, Any]:
+    """Whether a model can learn from the dataset (:func:`~.usable.usability`)."""
+    from .usable import usability
+
+    rows = ds.arrays()
+    n, s = len(rows), ds.sensor_count
+    ok = np.asarray(rows.ok, bool).reshape(n, s)
+    t = np.asarray(rows.time_ns, np.int64)
+    figures = ds.sensor_figures()
+    magnetic = (ds.info.rig or {}).get("magnetic")
+    given = magnetic.get("sensor_ids") if isinstance(magnetic, dict) else None
+    ids = [int(i) for i in given] if isinstance(given, list) and len(given) == s else list(range(s))
+    return usability(
+        duration_s=float(t.max() - t.min()) / 1e9 if n else 0.0,
+        quat=np.asarray(rows.quat, np.float64),
+        gt_valid=np.asarray(rows.gt_valid, bool),
+        field_mT=np.asarray(rows.field_mT).reshape(n, s, 3),
+        flagged_share=1 - ok.mean(axis=0) if n else np.ones(s),
+        sensor_ids=ids,
+        missing_axes=figures.missing_axes,
+    )
+
+
+def dataset_warnings(ds: Dataset, where: str | Path) -> list[str]:
+    """What ``align`` warns about a dataset it wrote: its coverage, and one line when no model
+    can be trained on it."""
+    from .usable import cannot_train_line
+
+    line = cannot_train_line(str(where), dataset_usability(ds))
+    return [*coverage_warnings(ds), *([line] if line else [])]
 
 
 def coverage_warnings(ds: Dataset) -> list[str]:
