@@ -143,3 +143,48 @@ def test_info_states_learned_figures_per_sensor(capsys) -> None:
     assert r.code == 0
     assert "sensor figures (learned from the log)" in r.out
     assert "s0: step 0.13 mT, noise floor" in r.out and "frame counter did not advance" in r.out
+
+
+def test_a_dead_axis_is_missing_on_that_axis_and_for_the_models_and_the_live_check() -> None:
+    """One axis at a constant (0, or a stuck value) while its sensor's other axes move: missing
+    on that axis every reading, the other axes keep their own flags, and the sensor's reading is
+    missing as a whole for what takes a sensor's three axes together (models, the live check)."""
+    from joint_calib.calibrate.cleaning import SensorFigures
+    from joint_calib.calibrate.readings import LiveReadingCheck
+
+    n = 3000
+    t = np.arange(n) * 10_000_000
+    ph = np.arange(n) / 100.0
+    base = np.stack([np.sin(ph + k) * 20 + 5 * np.cos(3 * ph) for k in range(9)], axis=1)
+    field = np.round(base / 0.13) * 0.13
+    field = field.reshape(n, 3, 3).astype(np.float32)
+    for stuck in (0.0, 7.8):
+        f = field.copy()
+        f[:, 1, 2] = stuck  # sensor 1's z
+        c = clean_readings(
+            t,
+            f,
+            np.zeros((n, 3), np.uint32),
+            None,
+            speed=None,
+            facts=SensorFacts(),
+            settings=HealthSettings(),
+        )
+        axes = c.flags.per_axis()
+        assert c.figures.missing_axes is not None
+        np.testing.assert_array_equal(c.figures.missing_axes[1], [False, False, True])
+        assert not c.figures.missing_axes[[0, 2]].any() and not c.figures.missing.any()
+        assert np.all(axes[:, 1, 2] & FLAG_MISSING)
+        assert not np.any(axes[:, 1, :2] & FLAG_MISSING)
+        assert np.mean(axes[:, 1, :2] != 0) < 0.01
+        assert np.all(c.flags.flags[:, 1] & FLAG_MISSING)  # the reading as a whole
+        assert np.mean(c.flags.flags[:, [0, 2]] != 0) < 0.01
+        counts = c.flags.counts()["s1"]["axes"]
+        assert counts["z"]["missing"] == n and counts["x"]["missing"] == 0
+        assert "dead axis" in c.thresholds["sensors"][1]["missing"]
+        # the figures travel through info.json, and the live check flags the sensor missing
+        fig = SensorFigures.from_dict(json.loads(json.dumps(c.figures.to_dict())))
+        np.testing.assert_array_equal(fig.missing_axes, c.figures.missing_axes)
+        live = LiveReadingCheck.from_figures(fig)
+        ok = live.update(f[10])
+        assert ok.tolist() == [True, False, True] and live.flags[1] & FLAG_MISSING
