@@ -38,6 +38,7 @@ KINDS: tuple[Kind, ...] = ("ok", "clean_error", "traceback", "hang", "silent_wro
 PROBES: list[str] = [  # module names under tests/fuzz/
     "probe_log_reader",
     "probe_text_import",
+    "probe_legacy_edits",
     "probe_model_dir",
     "probe_rig_loader",
     "probe_safety_guard",
