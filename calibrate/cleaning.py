@@ -556,9 +556,9 @@ def clean_readings(
         field_mT, finite & ~err, settings.missing_constant_fraction, dead
     )
     dead_why = [w if w is not None else a for w, a in zip(dead_why, axes_why, strict=True)]
-    for k in np.flatnonzero(axes_dead.any(axis=1) & ~axes_dead.all(axis=1)):
+    for j in np.flatnonzero(axes_dead.any(axis=1) & ~axes_dead.all(axis=1)).tolist():
         # a dead axis cannot show the error code: the code on every other axis is the error
-        err[:, k] |= _error_on_live_axes(field_mT[:, k], axes_dead[k], codes[k])
+        err[:, j] |= _error_on_live_axes(field_mT[:, j], axes_dead[j], codes[j])
     sat = saturated_mask(field_mT, facts.range_mT, facts.lsb_mT) & ~err
     sat |= (status & SENSOR_SATURATED).astype(bool)
     missing |= dead[None, :]

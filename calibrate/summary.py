@@ -49,11 +49,13 @@ def _log_usability(log: Any, health: dict[str, Any]) -> dict[str, Any]:
     share = np.array([flags.get(f"s{k}", {}).get("any", 0) / count for k in range(s)])
     figures = health.get("magnetic", {}).get("cleaning", {}).get("figures", {})
     axes = figures.get("missing_axes")
+    quat: np.ndarray | None = None
+    valid: np.ndarray | None = None
     try:
         gt = ground_truth_stream(log)
         quat, valid = gt.quat, gt.valid
     except UserError:
-        quat = valid = None
+        pass
     t = mag.publish_time_ns
     return usability(
         duration_s=float(t.max() - t.min()) / 1e9,
@@ -147,7 +149,9 @@ def dataset_usability(ds: Dataset) -> dict[str, Any]:
     figures = ds.sensor_figures()
     magnetic = (ds.info.rig or {}).get("magnetic")
     given = magnetic.get("sensor_ids") if isinstance(magnetic, dict) else None
-    ids = [int(i) for i in given] if isinstance(given, list) and len(given) == s else list(range(s))
+    ids = list(range(s))
+    if isinstance(given, list) and len(given) == s and all(isinstance(i, int) for i in given):
+        ids = [int(i) for i in given if isinstance(i, int)]
     return usability(
         duration_s=float(t.max() - t.min()) / 1e9 if n else 0.0,
         quat=np.asarray(rows.quat, np.float64),
