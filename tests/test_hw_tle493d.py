@@ -354,3 +354,6 @@ def test_the_rate_each_mode_allows_and_devices_report_the_mode():
     assert any("8-bit fast read" in line and "2.08 mT/step" in line for line in report.lines)
     src, _, _ = _source(rig=_rig_8bit())
     assert src.describe()["readout_mode"] == "8bit"
+    # without the bus (joint-calib devices on a laptop) the configured mode is still shown
+    away = tle493d._probe_bus(cfg, make_joint_bus()[0].opener(expected_bus=7))
+    assert away.problems and any("8-bit fast read" in line for line in away.lines)

@@ -771,8 +771,8 @@ def _probe_bus(cfg: TLE493DConfig, opener: Callable[[int | str], SMBusLike]) -> 
         open_bus_checked(cfg.bus, opener).close()
     except DeviceError as exc:
         return ProbeReport(
-            report={"i2c": {"bus": cfg.bus, "error": str(exc)}},
-            lines=[f"I2C: {exc}"],
+            report={"i2c": {"bus": cfg.bus, "error": str(exc), "readout_mode": cfg.readout_mode}},
+            lines=[f"I2C: {exc}", f"  readout configured: {readout_text(cfg)}"],
             problems=[str(exc)],
         )
     found = scan_bus(opener, cfg.bus, cfg.switch_address, cfg.channels)
