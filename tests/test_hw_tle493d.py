@@ -316,13 +316,16 @@ def test_the_8bit_mode_reads_the_msb_registers_with_the_8bit_step():
     assert not np.any(b8.status & SENSOR_SATURATED) and not np.any(b12.status)
     assert np.all(b8.status == 0)
     err8 = np.abs(b8.field_mT[0] - FIELDS)
-    assert err8.max() < step8, err8  # within one 8-bit step on every axis
+    # the centre of the step each truncated code stands for: at most half a step off on every
+    # axis (1.04 mT), so also within the 1.56 mT step of the TLV493D's fast read
+    assert err8.max() <= step8 / 2 + 1e-4, err8  # (float32 readings)
     np.testing.assert_allclose(b12.field_mT[0], FIELDS, atol=1e-4)  # 12 bit: exact, as before
-    # the fast read truncates the 12-bit code (the MSBs), so the error is below one step
-    # but not centred: z = -3.9 mT is 30 codes of the chip's left-handed z, 1 × 2.08 mT negated
-    np.testing.assert_allclose(b8.field_mT[0, 0], [0.0, 2.08, -2.08], atol=1e-4)
-    # every axis a whole number of 8-bit steps: the codes, not 12-bit values scaled
-    np.testing.assert_allclose(b8.field_mT[0] / step8, np.round(b8.field_mT[0] / step8), atol=1e-4)
+    # the fast read truncates the 12-bit code (the MSBs): z = -3.9 mT is +30 codes of the chip's
+    # left-handed z, MSB 1, i.e. [2.08, 4.16) mT, read at its centre 3.12 mT and negated
+    np.testing.assert_allclose(b8.field_mT[0, 0], [1.04, 3.12, -3.12], atol=1e-4)
+    # every axis a code and a half of 8-bit steps: the codes, not 12-bit values scaled
+    half = b8.field_mT[0] / step8 - 0.5 * np.array([1, 1, -1])
+    np.testing.assert_allclose(half, np.round(half), atol=1e-4)
     # the fast read: 3 bytes per poll (after the configuration's full-register reads)
     assert set(devs8[0].read_lengths[2:]) == {tle493d.FAST_BYTES}
     assert set(devs12[0].read_lengths[2:]) == {tle493d.DATA_BYTES}

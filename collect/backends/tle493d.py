@@ -36,8 +36,10 @@ is left-handed; ``magnetic.negate_z`` (default true) negates z as the robot's fi
 0x00..0x02 (3 bytes instead of 7, so a poll costs about half the bus time and the rate may go
 higher, see :func:`~.configuration_tle493d.max_rate_hz`), each an 8-bit two's complement code,
 decoded with the 8-bit step (``magnetic.lsb_mT`` of that mode: 16 × 0.13 = 2.08 mT on the
-W2B6). The ADC is triggered when a read starts at 0x00 (TRIG = 01), since a 3-byte read never
-passes 05h; the read returns the conversion the previous read started. The fast read carries no
+W2B6) at the centre of the step the code stands for (the MSBs truncate the 12-bit code, so the
+code's lower edge would be up to a whole step low; the centre is at most half a step off).
+The ADC is triggered when a read starts at 0x00 (TRIG = 01), since a 3-byte read never passes
+05h; the read returns the conversion the previous read started. The fast read carries no
 temperature, frame counter or parity: those are NaN / 0 / not checked, and a run of identical
 readings is not taken for a frozen ADC (at 2 mT steps a still joint repeats its reading for
 seconds; calibrate judges runs by what it learns from the log).
@@ -428,7 +430,8 @@ class TLE493D:
             # A floating bus reads 0xFF; a real field of -1 code on every axis is told apart
             # by nothing in the fast read, so it is taken for the bus fault it usually is.
             return SensorReading(np.full(3, np.nan), np.nan, 0, SENSOR_ERROR_VALUE, trigger_ns)
-        field = decode_w2b6_fast(data).astype(float) * self.lsb_mT
+        code = decode_w2b6_fast(data)
+        field = code.astype(float) * self.lsb_mT
         if self.negate_z:
             field[2] = -field[2]
         status = 0
@@ -436,6 +439,11 @@ class TLE493D:
             status |= SENSOR_ERROR_VALUE
         elif np.any(np.abs(field) >= self.range_mT):
             status |= SENSOR_SATURATED
+        else:
+            # The MSBs are the 12-bit code shifted right by 4 (rounded towards minus infinity):
+            # the field lies in [code, code + 1) steps, so its centre is the unbiased reading
+            # (at most half a step off, 1.04 mT on the W2B6, instead of up to a whole step).
+            field += np.array([0.5, 0.5, -0.5 if self.negate_z else 0.5]) * self.lsb_mT
         return SensorReading(field, float("nan"), 0, status, trigger_ns)
 
 
