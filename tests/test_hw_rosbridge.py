@@ -23,11 +23,19 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.errors import DeviceError
 from joint_calib.rig import load_rig, rig_from_dict
-from tests.fakes.rosbridge_server import RosbridgeServer, free_port, magnetic_message
+from tests.fakes.rosbridge_server import (
+    RosbridgeServer,
+    free_port,
+    joint_state_message,
+    magnetic_message,
+)
 
 RIG = "joint_calib/rigs/robot-shoulder-left-rosbridge.toml"
 MAG_TOPIC = "/roboy/middleware/MagneticSensor"
 TARGET_TOPIC = "/roboy/middleware/JointTarget"
+STATE_TOPIC = "/roboy/pinky/control/cardsflow_joint_states"
+NAMES = ["shoulder_left_axis0", "shoulder_left_axis1", "shoulder_left_axis2"]
+START = [0.0, -0.5, -0.5]
 
 
 def _rig(port, **mag):
@@ -51,6 +59,7 @@ def _sink(rig, clock, **kw):
 @pytest.fixture
 def server():
     with RosbridgeServer() as srv:
+        srv.latch(STATE_TOPIC, joint_state_message(NAMES, START))  # where the robot's joint is
         yield srv
 
 
@@ -173,7 +182,8 @@ def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
     # clamped by the speed bound: 0.45 rad/s for at most one target period (20 ms) since the last
     assert msgs[2]["position"][0] == pytest.approx(0.005 + 0.45 * 0.02)
     events = sink.drain_events()
-    assert len(events) == 1 and events[0][1] == "WARNING" and "too fast" in events[0][2]
+    assert "starting from the joint state" in events[0][2]
+    assert len(events) == 2 and events[1][1] == "WARNING" and "too fast" in events[1][2]
 
 
 def test_non_finite_targets_are_never_published(server):
@@ -213,7 +223,7 @@ def test_a_stamp_beyond_int64_drops_the_message_not_the_recording(server):
     assert sum(len(b) for b in batches) == 1  # only the good one
     assert src.dropped == 2
     texts = [text for _, _, text in events]
-    assert any("beyond the int64 nanoseconds" in x for x in texts)
+    assert any("outside a ROS time" in x for x in texts)
     assert all("message dropped" in x for x in texts)
 
 
@@ -257,7 +267,7 @@ def test_connection_loss_is_marked_the_sink_holds_and_both_recover(server):
     assert "reconnected" in src_events[1][2] and "gap" in src_events[1][2]
     texts = [text for _, _, text in sink_events]
     assert any("not commanding, the robot holds its last target" in x for x in texts)
-    assert any("commanding again" in x for x in texts)
+    assert any("rosbridge back; ramping from the last target the robot got" in x for x in texts)
 
 
 def test_unreachable_rosbridge_at_start_is_one_line():

@@ -26,6 +26,13 @@ class RosbridgeConfig(BackendConfig):
     reconnect_max_delay_s: Seconds = Field(
         5.0, description="cap of the reconnect back-off after a connection loss"
     )
+    max_round_trip_s: float = Field(
+        0.1,
+        gt=0,
+        le=10,
+        description="while a websocket ping waits longer than this for its pong, nothing is "
+        "sent (targets, estimates): dropped and logged, never queued for a burst",
+    )
 
     @property
     def url(self) -> str:
@@ -113,3 +120,20 @@ class RobotRosbridgeConfig(RosbridgeConfig):
     message_type: str = Field(
         "sensor_msgs/JointState", min_length=1, description="its message type"
     )
+    state_topic: str | None = Field(
+        "/roboy/pinky/control/cardsflow_joint_states",
+        min_length=1,
+        description="the robot's measured sensor_msgs/JointState: a session starts from it",
+    )
+    start_speed: float | None = Field(
+        None,
+        gt=0,
+        description="without a joint state: start at the first target and ramp from it at "
+        "this speed (rad/s); unset: refuse to move without the robot's joint state",
+    )
+
+    @property
+    def ramp_speed(self) -> float:
+        """How fast the sink ramps onto the trajectory (at a session's start, after a stall):
+        the speed bound itself."""
+        return self.max_speed

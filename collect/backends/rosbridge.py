@@ -27,10 +27,11 @@ from __future__ import annotations
 
 import base64
 import binascii
+import json
 import logging
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from typing import Any
 
 import numpy as np
@@ -63,7 +64,17 @@ def roslibpy_module() -> Any:
 
 
 class BadMessage(ValueError):
-    """A message that cannot be one of ours (dropped and counted, never raised to the recorder)."""
+    """A message that cannot be one of ours (dropped and counted, never raised to the recorder).
+
+    ``kind`` names the fault for the counts a session reports (one count per kind)."""
+
+    def __init__(self, text: str, kind: str = "malformed field"):
+        super().__init__(text)
+        self.kind = kind
+
+
+ROS_SECS_MAX = 2**32 - 1
+"""A ROS time's seconds are a uint32 (ROS 1 ``time``; ROS 2 ``builtin_interfaces/Time`` int32)."""
 
 
 def stamp_to_ns(stamp: Any) -> int | None:
@@ -80,11 +91,26 @@ def stamp_to_ns(stamp: Any) -> int | None:
     if secs is None:
         return None
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in (secs, nsecs or 0)):
-        raise BadMessage(f"header stamp {stamp!r} is not integer seconds and nanoseconds")
+        raise BadMessage(
+            f"header stamp {_excerpt(stamp)} is not integer seconds and nanoseconds", "bad stamp"
+        )
+    # nanoseconds outside one second and seconds beyond a ROS time are no stamp (10^18 ns would
+    # otherwise pass for a time in 2001, and 2^40 s overflow every consumer's int64)
+    if not (0 <= (nsecs or 0) < 1_000_000_000 and 0 <= secs <= ROS_SECS_MAX):
+        raise BadMessage(
+            f"header stamp {_excerpt(stamp)} is outside a ROS time (secs 0..2^32-1, nsecs "
+            "0..999999999)",
+            "bad stamp",
+        )
     t = secs * 1_000_000_000 + (nsecs or 0)
-    if t > INT64_MAX:
+    if t > INT64_MAX:  # pragma: no cover - 2^32 s fit in int64 ns
         raise BadMessage(f"header stamp {secs} s is beyond the int64 nanoseconds of a log")
     return t if t > 0 else None
+
+
+def _excerpt(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def ns_to_stamp(t_ns: int, ros_version: int) -> dict[str, int]:
@@ -98,13 +124,13 @@ def uint8_array(value: Any) -> list[int]:
         try:
             return list(base64.b64decode(value, validate=True))
         except (binascii.Error, ValueError):
-            raise BadMessage("sensor_id is not base64 uint8[]") from None
+            raise BadMessage("sensor_id is not base64 uint8[]", "bad sensor_id") from None
     if value is None:
         return []
     if not isinstance(value, list) or not all(
         isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 255 for v in value
     ):
-        raise BadMessage("sensor_id is not a uint8[]")
+        raise BadMessage("sensor_id is not a uint8[]", "bad sensor_id")
     return list(value)
 
 
@@ -115,9 +141,13 @@ def _floats(msg: dict[str, Any], key: str) -> np.ndarray:
     if not isinstance(value, list) or not all(
         isinstance(v, int | float) and not isinstance(v, bool) for v in value
     ):
-        raise BadMessage(f"{key} is not a float32[]")
+        raise BadMessage(f"{key} is not a float32[]", f"bad {key}")
+    try:
+        as_float = np.asarray(value, float)
+    except OverflowError:  # a JSON integer beyond every float (10^400)
+        raise BadMessage(f"{key} holds a number beyond the float range", f"bad {key}") from None
     with np.errstate(over="ignore"):
-        return np.asarray(value, float).astype(np.float32)
+        return as_float.astype(np.float32)
 
 
 class _DropSendOnClosed(logging.Filter):
@@ -148,6 +178,15 @@ class RosbridgeLink:
         self.losses = 0
         self._closing = False
         self._closed = threading.Event()
+        # frames that are no rosbridge message, by kind (counted here, never a traceback)
+        self.malformed: Counter[str] = Counter()
+        # the link's round trip: websocket pings in flight (seq -> monotonic send ns)
+        self.max_round_trip_ns = int(round(cfg.max_round_trip_s * 1e9))
+        self._ping_seq = 0
+        self._pings: dict[int, int] = {}
+        self.acked_seq = 0
+        self.round_trip_ns: int | None = None
+        self._ack_hooks: list[Any] = []
 
     def connect(self) -> None:
         roslibpy = roslibpy_module()
@@ -178,6 +217,8 @@ class RosbridgeLink:
             ) from None
         f.on("close", self._on_close)
         f.on("ready", self._on_ready)
+        if getattr(f, "_proto", None) is not None:
+            self._guard(f._proto)
 
     def _give_up(self) -> None:
         """Stop roslibpy's background reconnect attempts (both transports)."""
@@ -212,9 +253,12 @@ class RosbridgeLink:
                     )
                 )
 
-    def _on_ready(self, *_: Any) -> None:
+    def _on_ready(self, proto: Any = None, *_: Any) -> None:
         t = self.clock.now_ns()
+        if proto is not None:
+            self._guard(proto)
         with self._lock:
+            self._pings.clear()  # pings of the old connection are never answered
             if self._lost_at is not None:
                 gap = (t - self._lost_at) / 1e9
                 self.events.append(
@@ -229,6 +273,119 @@ class RosbridgeLink:
     @property
     def is_connected(self) -> bool:
         return self.ros is not None and bool(self.ros.is_connected) and self._lost_at is None
+
+    # -- the seam between the websocket and roslibpy
+    def _guard(self, proto: Any) -> None:
+        """Parse each frame before roslibpy does: a frame that is not JSON, not an object or of
+        an op nobody handles is counted by kind and dropped (roslibpy would log a traceback per
+        frame on the user's terminal); a handler's failure likewise. Pongs answer our pings."""
+        if getattr(proto, "_joint_calib_guarded", False):
+            return
+        from roslibpy.core import Message
+
+        handlers = getattr(proto, "_message_handlers", None)
+        if handlers is None:  # pragma: no cover - another roslibpy layout: keep its own
+            return
+
+        def on_message(payload: bytes, is_binary: bool = False) -> None:
+            if is_binary:
+                self._malformed("binary frame")
+                return
+            try:
+                message = json.loads(payload.decode("utf8"))
+            except (UnicodeDecodeError, ValueError, RecursionError):
+                self._malformed("not JSON")
+                return
+            if not isinstance(message, dict):
+                self._malformed("not a JSON object")
+                return
+            handler = handlers.get(message.get("op"))
+            if handler is None:
+                self._malformed("unknown op")
+                return
+            try:
+                handler(Message(message))
+            except Exception as exc:  # noqa: BLE001 - a frame must not stop the link
+                self._malformed(f"unreadable {message.get('op')} ({type(exc).__name__})")
+
+        proto.onMessage = on_message
+        proto.onPong = self._on_pong
+        proto._joint_calib_guarded = True
+
+    def _malformed(self, kind: str) -> None:
+        t = self.clock.now_ns()
+        with self._lock:
+            self.malformed[kind] += 1
+            n = self.malformed[kind]
+            if n <= MAX_BAD_MESSAGE_EVENTS or n % 1000 == 0:
+                self.events.append(
+                    (t, "WARNING", f"{self.what}: frame dropped ({kind}); {n} of this kind so far")
+                )
+
+    # -- the round trip: does the link drain?
+    def _network_thread(self, fn: Any, *args: Any) -> None:
+        f = self.ros.factory
+        if hasattr(f, "stopTrying"):
+            from twisted.internet import reactor
+
+            reactor.callFromThread(fn, *args)
+        else:  # pragma: no cover - the asyncio transport
+            f.manager.loop.call_soon_threadsafe(fn, *args)
+
+    def ping(self) -> int | None:
+        """Send a websocket ping after everything sent so far; its pong says the robot's
+        rosbridge has read all of it. Returns the ping's sequence number (None: no link)."""
+        proto = getattr(self.ros.factory, "_proto", None) if self.ros is not None else None
+        if proto is None or not self.is_connected:
+            return None
+        with self._lock:
+            self._ping_seq += 1
+            seq = self._ping_seq
+            self._pings[seq] = time.monotonic_ns()
+
+        def send() -> None:
+            try:
+                proto.sendPing(seq.to_bytes(8, "big"))
+            except Exception:  # noqa: BLE001 - a closing link answers no ping; the loss is an event
+                pass
+
+        self._network_thread(send)
+        return seq
+
+    def _on_pong(self, payload: bytes) -> None:
+        if len(payload) != 8:
+            return
+        seq = int.from_bytes(payload, "big")
+        now = time.monotonic_ns()
+        with self._lock:
+            sent = self._pings.get(seq)
+            if sent is None:
+                return
+            # frames arrive in order: every earlier ping is answered too
+            for s in [s for s in self._pings if s <= seq]:
+                del self._pings[s]
+            self.acked_seq = max(self.acked_seq, seq)
+            self.round_trip_ns = now - sent
+            hooks = list(self._ack_hooks)
+        for hook in hooks:
+            hook(seq)
+
+    def on_ack(self, hook: Any) -> None:
+        """Call ``hook(seq)`` (on the network thread) when ping ``seq`` is answered."""
+        self._ack_hooks.append(hook)
+
+    def unanswered_s(self, now_ns: int | None = None) -> float:
+        """How long the oldest unanswered ping has waited (0.0: none waits)."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        with self._lock:
+            oldest = min(self._pings.values(), default=None)
+        return 0.0 if oldest is None else max(now - oldest, 0) / 1e9
+
+    def drains(self, now_ns: int | None = None) -> bool:
+        """Whether the link carries what is sent: no ping unanswered for longer than
+        ``max_round_trip_s``. While it does not, a sender drops (never queues) what it would
+        send, so a stalled robot does not get a burst of stale messages when it wakes up."""
+        return self.unanswered_s(now_ns) * 1e9 <= self.max_round_trip_ns
 
     def drain(self) -> list[tuple[int, str, str]]:
         with self._lock:
@@ -457,8 +614,23 @@ class RosbridgeMagneticSource(MagneticSource):
 class RosbridgeRobotSink(RobotSink):
     """Joint targets out as ``sensor_msgs/JointState``, through :class:`TargetGuard` first.
 
-    ``dry_run``: connect (so a setup check covers the link) and run the guard (so clamping shows
-    up as events), but never advertise or publish anything."""
+    Bounded as the robot receives them, not only as they leave:
+
+    * **Start.** A session starts where the joint is: the robot's measured joint state
+      (``state_topic``), from which the guard ramps onto the trajectory at the trajectory's speed.
+      Without one it refuses to move (:class:`DeviceError` at connect), unless the rig sets
+      ``start_speed``: then the first target goes out alone and the guard ramps from it at that
+      speed.
+    * **A link that does not drain.** Every target is followed by a websocket ping; while a ping
+      waits longer than ``max_round_trip_s`` for its pong, new targets are dropped, not queued,
+      and the drop is logged. When the pongs are back (the robot's rosbridge has read everything),
+      the guard holds still for as long as the targets still in flight at the stall take at the
+      ramp speed (they arrive as a burst) and ramps on from the last target the robot got.
+    * **A lost link.** Nothing is sent (the robot holds its last target); back, the guard ramps
+      from the last target the robot acknowledged.
+
+    ``dry_run``: connect (so a setup check covers the link and the joint state) and run the guard
+    (so clamping shows up as events), but never advertise or publish anything."""
 
     def __init__(self, cfg: RobotRosbridgeConfig, clock: Clock, *, dry_run: bool = False):
         super().__init__()
@@ -471,13 +643,24 @@ class RosbridgeRobotSink(RobotSink):
         )
         self.link = RosbridgeLink(cfg, clock, "robot")
         self.topic: Any = None
+        self.state: Any = None
         self._events: list[tuple[int, str, str]] = []
         self._lock = threading.Lock()
         self._holding = False
         self.sent = 0
         self.held = 0
+        self.stall_drops = 0
+        self.stalls = 0
         self._seq = 0
         self.dry_run = dry_run
+        self.measured: np.ndarray | None = None  # the robot's last joint state (rad)
+        self._measured_ns = 0
+        self._state_cv = threading.Condition()
+        self._ramp_first: float | None = None  # no state: ramp from the first target at this
+        self._inflight: dict[int, np.ndarray] = {}  # ping seq -> the target it follows
+        self.acked: np.ndarray | None = None  # the last target the robot's rosbridge has read
+        self._stall: tuple[int, np.ndarray | None] | None = None  # (since ns, acked then)
+        self.last_sent: np.ndarray | None = None
 
     @classmethod
     def probe(cls, config: RobotRosbridgeConfig | None) -> ProbeReport:
@@ -487,20 +670,95 @@ class RosbridgeRobotSink(RobotSink):
     def connect(self) -> None:
         roslibpy = roslibpy_module()
         self.link.connect()
-        if not self.dry_run:
-            self.topic = roslibpy.Topic(
-                self.link.ros, self.cfg.topic, self.cfg.message_type, queue_size=1
-            )
-            self.topic.advertise()
+        try:
+            self.link.on_ack(self._on_ack)
+            if not self.dry_run:
+                self.topic = roslibpy.Topic(
+                    self.link.ros, self.cfg.topic, self.cfg.message_type, queue_size=1
+                )
+                self.topic.advertise()
+            self._start_state(roslibpy)
+        except BaseException:
+            self.disconnect()
+            raise
         self._connected = True
 
+    def _start_state(self, roslibpy: Any) -> None:
+        """Where the session starts from: the robot's joint state, else ``start_speed``'s ramp
+        from the first target, else a refusal."""
+        cfg, names = self.cfg, ", ".join(self.cfg.joint_names)
+        if cfg.state_topic is not None:
+            self.state = roslibpy.Topic(
+                self.link.ros, cfg.state_topic, "sensor_msgs/JointState", queue_length=1
+            )
+            self.state.subscribe(self._on_state)
+            with self._state_cv:
+                self._state_cv.wait_for(
+                    lambda: self.measured is not None, timeout=cfg.connect_timeout_s
+                )
+                q = None if self.measured is None else self.measured.copy()
+            if q is not None:
+                self.guard.start_ramp(q, cfg.ramp_speed)
+                self._event(
+                    "INFO",
+                    f"robot: starting from the joint state on {cfg.state_topic} "
+                    f"({self.guard._text(q)} rad), ramping at {cfg.ramp_speed:.2f} rad/s",
+                )
+                return
+        where = (
+            f"no sensor_msgs/JointState naming {names} on {cfg.state_topic} within "
+            f"{cfg.connect_timeout_s:g} s"
+            if cfg.state_topic is not None
+            else "no robot.rosbridge.state_topic"
+        )
+        if cfg.start_speed is None:
+            raise DeviceError(
+                f"robot: {where}, so the sink does not know where the joint is and will not move "
+                "it; start the robot's joint-state publisher, fix robot.rosbridge.state_topic, or "
+                "set robot.rosbridge.start_speed (rad/s) to start at the first target and ramp "
+                "from it"
+            )
+        self._ramp_first = min(cfg.start_speed, cfg.max_speed)
+        self._event(
+            "WARNING",
+            f"robot: {where}; the first target is sent as it is and the joint ramps from it at "
+            f"start_speed {self._ramp_first:.2f} rad/s",
+        )
+
+    def _on_state(self, msg: Any) -> None:
+        """The robot's measured joint state (roslibpy's thread): our three joints, by name."""
+        try:
+            names, pos = msg.get("name"), msg.get("position")
+            index = {n: k for k, n in enumerate(names)} if isinstance(names, list) else {}
+            q = np.array([pos[index[n]] for n in self.cfg.joint_names], float)
+        except (AttributeError, KeyError, IndexError, TypeError, ValueError, OverflowError):
+            return  # not our joints' state
+        if not np.isfinite(q).all():
+            return
+        with self._state_cv:
+            self.measured, self._measured_ns = q, time.monotonic_ns()
+            self._state_cv.notify_all()
+
+    def _on_ack(self, seq: int) -> None:
+        with self._lock:
+            done = [s for s in self._inflight if s <= seq]
+            if done:
+                self.acked = self._inflight[max(done)]
+            for s in done:
+                del self._inflight[s]
+
+    def _event(self, level: str, text: str) -> None:
+        with self._lock:
+            self._events.append((self.clock.now_ns(), level, text))
+
     def disconnect(self) -> None:
-        if self.topic is not None:
-            try:
-                self.topic.unadvertise()
-            except Exception:  # noqa: BLE001
-                pass
-            self.topic = None
+        for topic, op in ((self.topic, "unadvertise"), (self.state, "unsubscribe")):
+            if topic is not None:
+                try:
+                    getattr(topic, op)()
+                except Exception:  # noqa: BLE001
+                    pass
+        self.topic = self.state = None
         self.link.close()
         self._connected = False
 
@@ -512,16 +770,27 @@ class RosbridgeRobotSink(RobotSink):
             "type": self.cfg.message_type,
             "joint_names": list(self.cfg.joint_names),
             "max_speed": self.guard.max_speed,
+            "state_topic": self.cfg.state_topic,
+            "start_speed": self.cfg.start_speed,
+            "max_round_trip_s": self.cfg.max_round_trip_s,
             "dry_run": self.dry_run,
         }
 
     def status(self) -> DeviceStatus:
         state = "ok" if self.link.is_connected else "lost"
+        detail = "holding the last target" if self._holding else ""
+        if self._stall is not None:
+            detail = "link not draining; targets dropped"
         return DeviceStatus(
             self.name,
             state,
-            "holding the last target" if self._holding else "",
-            {"sent": self.sent, "clamped": self.guard.clamped, "dropped": self.guard.dropped},
+            detail,
+            {
+                "sent": self.sent,
+                "clamped": self.guard.clamped,
+                "dropped": self.guard.dropped,
+                "stall_drops": self.stall_drops,
+            },
         )
 
     def drain_events(self) -> list[tuple[int, str, str]]:
@@ -542,9 +811,61 @@ class RosbridgeRobotSink(RobotSink):
             "effort": [],
         }
 
+    def _resume_from(self) -> np.ndarray | None:
+        """The last target the robot got (acknowledged), else its measured state."""
+        with self._lock:
+            if self.acked is not None:
+                return self.acked.copy()
+        with self._state_cv:
+            return None if self.measured is None else self.measured.copy()
+
+    def _drains(self, t_ns: int) -> bool:
+        """Whether targets may go out now; opens and closes a stall (drops, the ramp after)."""
+        if self.dry_run:
+            return True
+        drains = self.link.drains()
+        with self._lock:
+            stall = self._stall
+            if not drains:
+                if stall is None:
+                    self.stalls += 1
+                    self._stall = (t_ns, None if self.acked is None else self.acked.copy())
+                    self._events.append(
+                        (
+                            t_ns,
+                            "WARNING",
+                            f"robot: the link does not drain (a ping unanswered for "
+                            f"{self.link.unanswered_s():.2f} s > max_round_trip_s "
+                            f"{self.cfg.max_round_trip_s:g} s); targets dropped, not queued",
+                        )
+                    )
+                return False
+            if stall is None:
+                return True
+            self._stall = None
+            since, acked_then = stall
+            last = self.last_sent
+        # everything sent before the stall has reached the robot's rosbridge now, as a burst:
+        # hold still as long as that burst's motion takes at the ramp speed, then ramp on
+        speed = self.cfg.ramp_speed
+        burst = 0.0
+        if last is not None and acked_then is not None:
+            burst = float(np.max(np.abs(last - acked_then)))
+        start = self._resume_from()
+        if start is not None:
+            hold = time.monotonic_ns() + int(round(burst / speed * 1e9))
+            self.guard.start_ramp(start, speed, hold_until_ns=hold)
+        self._event(
+            "INFO",
+            f"robot: the link drains again after {(t_ns - since) / 1e9:.2f} s; holding "
+            f"{burst / speed:.2f} s, then ramping from the last target the robot got",
+        )
+        return True
+
     def send(self, targets: TargetBatch) -> TargetBatch | None:
         """Publish ``targets`` through the guard; returns what was (or in a dry run would be)
-        sent, ``None`` while disconnected or when the guard dropped every target.
+        sent, ``None`` while disconnected, while the link does not drain or when the guard
+        dropped every target.
 
         Each target's step is bounded by the time since the previous send, so a batch of
         several targets moves the joint no further than its first would: send targets as they
@@ -554,8 +875,7 @@ class RosbridgeRobotSink(RobotSink):
         roslibpy = roslibpy_module()
         if not self.link.is_connected:
             # Hold: the robot keeps the last target it got. Nothing is queued for later (a burst
-            # of stale targets after a reconnect would jerk the joint); the guard bounds the
-            # first step after the gap by one target period, so the joint ramps back.
+            # of stale targets after a reconnect would jerk the joint).
             t = int(targets.publish_time_ns[-1])
             with self._lock:
                 if not self._holding:
@@ -571,18 +891,22 @@ class RosbridgeRobotSink(RobotSink):
                 self.held += len(targets)
             return None
         with self._lock:
-            if self._holding:
-                self._events.append(
-                    (
-                        int(targets.publish_time_ns[0]),
-                        "INFO",
-                        "robot: rosbridge back; commanding again",
-                    )
-                )
-                self._holding = False
+            back = self._holding
+            self._holding = False
+            if back:  # the old connection's pings are never answered
+                self._inflight.clear()
+        if back:
+            start = self._resume_from()
+            if start is not None:
+                self.guard.start_ramp(start, self.cfg.ramp_speed)
+            self._event("INFO", "robot: rosbridge back; ramping from the last target the robot got")
         keep = np.zeros(len(targets), bool)
         out = np.zeros((len(targets), 3))
         for i, (t, q) in enumerate(zip(targets.publish_time_ns.tolist(), targets.q, strict=True)):
+            if not self._drains(int(t)):
+                with self._lock:
+                    self.stall_drops += 1
+                continue
             wait = self.guard.pace_s(q)  # a few ms at most, after a late send
             if wait > 0:
                 time.sleep(wait)
@@ -592,10 +916,18 @@ class RosbridgeRobotSink(RobotSink):
                     self._events.extend(events)
             if safe is None:
                 continue
+            if self._ramp_first is not None:  # no joint state: ramp from the first target
+                self.guard.start_ramp(safe, self._ramp_first)
+                self._ramp_first = None
             keep[i], out[i] = True, safe
             if not self.dry_run:
                 self.topic.publish(roslibpy.Message(self.message(int(t), safe)))
                 self.sent += 1
+                self.last_sent = safe.copy()
+                seq = self.link.ping()
+                if seq is not None:
+                    with self._lock:
+                        self._inflight[seq] = safe.copy()
         if not keep.any():
             return None
         return TargetBatch(targets.log_time_ns[keep], targets.publish_time_ns[keep], out[keep])

@@ -109,7 +109,8 @@ class TargetGuard:
 
     ``max_speed`` (rad/s, per joint) bounds the step between consecutive *sent* targets by
     ``max_speed × min(Δt, period_s)``, Δt being the time between their sends on ``clock``
-    (monotonic ns). The first target has no predecessor and is only clamped to the limits.
+    (monotonic ns). Without a predecessor the first target is only clamped to the limits; a sink
+    gives it one with :meth:`start_ramp` (the robot's measured state), and ramps from there.
     """
 
     def __init__(
@@ -134,6 +135,8 @@ class TargetGuard:
         self.clock = clock
         self.last_q: np.ndarray | None = None
         self.last_send_ns: int | None = None
+        self.ramp_speed: float | None = None  # while ramping onto the trajectory: its bound
+        self.hold_until_ns: int | None = None  # no motion before this (a burst's worth of time)
         self.clamped = 0
         self.dropped = 0
         self._clamp_run = _Run("clamped")
@@ -169,6 +172,26 @@ class TargetGuard:
     ) -> TargetGuard:
         return cls(limits, max_speed, joint_names, period_s=1.0 / target_rate_hz, clock=clock)
 
+    @property
+    def speed(self) -> float:
+        """The bound on the next step: the ramp's while ramping, else ``max_speed``."""
+        return self.ramp_speed if self.ramp_speed is not None else self.max_speed
+
+    def start_ramp(
+        self, q_from: np.ndarray, speed: float, *, hold_until_ns: int | None = None
+    ) -> None:
+        """Move on from ``q_from`` (where the robot is, or the last target it got) at ``speed``
+        until a target passes unclamped; no motion at all before ``hold_until_ns``."""
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"ramp speed {speed!r}: expected a positive, finite speed (rad/s)")
+        q = np.asarray(q_from, float).reshape(3)
+        if not np.isfinite(q).all():
+            raise ValueError("ramp start: expected finite angles")
+        self.last_q = clamp_to_limits(q, self.limits)[0]
+        self.last_send_ns = self.clock()
+        self.ramp_speed = min(float(speed), self.max_speed)
+        self.hold_until_ns = hold_until_ns
+
     def pace_s(self, q_in: np.ndarray, now_ns: int | None = None) -> float:
         """How long to wait before sending ``q_in`` so that its step passes unclamped.
 
@@ -184,11 +207,17 @@ class TargetGuard:
             return 0.0
         now = self.clock() if now_ns is None else int(now_ns)
         need = float(np.max(np.abs(self._clamped(q) - self.last_q)))
-        need /= self.max_speed
-        wait = need - max(now - self.last_send_ns, 0) / 1e9
+        need /= self.speed
+        wait = need - max(now - self._since_ns(), 0) / 1e9
         if wait <= 0 or need > self.period_ns / 1e9 or wait > MAX_PACE * self.period_ns / 1e9:
             return 0.0
         return wait
+
+    def _since_ns(self) -> int:
+        """The time the next step's bound counts from: the last send, or the end of a hold."""
+        assert self.last_send_ns is not None
+        hold = self.hold_until_ns
+        return self.last_send_ns if hold is None else max(self.last_send_ns, hold)
 
     def _text(self, q: np.ndarray) -> str:
         return ", ".join(f"{n}={v:+.3f}" for n, v in zip(self.joint_names, q, strict=True))
@@ -225,13 +254,18 @@ class TargetGuard:
         if not np.allclose(q, q_in, rtol=0, atol=1e-12):
             why.append("outside the limits")
         if self.last_q is not None and self.last_send_ns is not None:
-            dt = min(max(now - self.last_send_ns, 0), self.period_ns) / 1e9
-            bound = self.max_speed * dt
+            since = self._since_ns()
+            speed = self.speed
+            dt = min(max(now - since, 0), self.period_ns) / 1e9
+            bound = speed * dt
             step = np.clip(q - self.last_q, -bound, bound)
             if np.any(np.abs(step - (q - self.last_q)) > 1e-12):
-                elapsed = max(now - self.last_send_ns, 0) / 1e9
+                elapsed = max(now - since, 0) / 1e9
                 asked = np.max(np.abs(q - self.last_q)) / elapsed if elapsed > 0 else math.inf
-                why.append(f"too fast ({asked:.2f} rad/s > {self.max_speed:.2f})")
+                what = "ramping onto the trajectory" if self.ramp_speed is not None else "too fast"
+                why.append(f"{what} ({asked:.2f} rad/s > {speed:.2f})")
+            elif self.ramp_speed is not None and (self.hold_until_ns or 0) <= now:
+                self.ramp_speed = None  # on the trajectory again: its own bound from here
             q = self.last_q + step
             if not self.limits.contains(q[None])[0]:
                 # A non-convex polygon: the bounded step left it; stay where we are.

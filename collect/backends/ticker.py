@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import threading
+import time
+from collections.abc import Callable
+
 from ..devices import Clock
 
 MAX_BEHIND_S = 0.25
@@ -31,3 +35,52 @@ class Ticker:
         self.clock.sleep_until(tick)
         self.next_ns = tick + self.period_ns
         return tick
+
+
+WALL_STEP_S = 0.5
+"""A disagreement between the wall clock and :class:`SteadyWallClock` that grows by more than this
+is a step of the wall clock (NTP, a user), reported as an event; drift is far slower."""
+
+
+class SteadyWallClock(Clock):
+    """Host time for a real-time session: the wall clock read once at the start, then carried on
+    by the monotonic clock.
+
+    Stamps are still ns since the Unix epoch (the log's ``log_time``), but every duration and rate
+    kept on this clock (pacing, a session's length, watchdogs) runs on monotonic time: a step of
+    the wall clock (NTP, a user setting the date) neither stops the streams nor ends a session
+    early. :meth:`wall_step_s` tells how far the wall clock has stepped since the last look, so the
+    caller can log it as an event.
+    """
+
+    realtime = True
+
+    def __init__(
+        self,
+        wall_ns: Callable[[], int] = time.time_ns,
+        mono_ns: Callable[[], int] = time.monotonic_ns,
+    ):
+        self._wall, self._mono = wall_ns, mono_ns
+        self._base = wall_ns() - mono_ns()
+        self._seen_offset = 0
+
+    def now_ns(self) -> int:
+        return self._base + self._mono()
+
+    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
+        delay = (t_ns - self.now_ns()) / 1e9
+        if delay <= 0:
+            return not (stop and stop.is_set())
+        if stop is None:
+            time.sleep(delay)
+            return True
+        return not stop.wait(delay)
+
+    def wall_step_s(self) -> float:
+        """How far the wall clock stepped since the last call (0.0 when it did not)."""
+        offset = self._wall() - self.now_ns()
+        step = offset - self._seen_offset
+        if abs(step) <= WALL_STEP_S * 1e9:
+            return 0.0
+        self._seen_offset = offset
+        return step / 1e9

@@ -25,7 +25,7 @@ from joint_calib.rig import Rig, load_rig, rig_from_dict
 
 from .emulated_tle493d import EmulatedI2CBus, EmulatedTLE493D, make_joint_bus
 from .fake_openvr import FakeVRSystem, install, make_system, world_pose_fn
-from .rosbridge_server import RosbridgeServer, magnetic_message
+from .rosbridge_server import RosbridgeServer, joint_state_message, magnetic_message
 
 BASE_SERIAL, MOVING_SERIAL = "LHR-1A2B3C4D", "LHR-5E6F7A8B"
 
@@ -64,6 +64,9 @@ class RobotPlant:
         self.commands = 0
         if self.target_topic is not None:
             server.on_publish(self.target_topic, self._on_target)
+            # the robot's measured joint state, where a session starts from
+            if (state := self.state_topic) is not None:
+                server.latch(state, self.joint_state)
         self.vr: FakeVRSystem = make_system(
             BASE_SERIAL, MOVING_SERIAL, pose_fn=world_pose_fn(self.world)
         )
@@ -96,6 +99,18 @@ class RobotPlant:
         """Where the robot listens for joint targets (``[robot.rosbridge]``), if anywhere."""
         cfg = self.configs.tables.get("robot.rosbridge")
         return cfg.topic if cfg is not None else None
+
+    @property
+    def state_topic(self) -> str | None:
+        """Where the robot publishes its measured joint state (``[robot.rosbridge]``)."""
+        cfg = self.configs.tables.get("robot.rosbridge")
+        return getattr(cfg, "state_topic", None)
+
+    def joint_state(self) -> dict[str, Any]:
+        """The joint's measured state now, as the robot publishes it."""
+        t = time.time_ns()
+        q = self.world.joint_angles(np.array([t], np.int64))[0]
+        return joint_state_message(list(self.rig.robot.joint_names), q, t)
 
     @property
     def magnetic_topic(self) -> str | None:

@@ -49,6 +49,7 @@ class RosbridgeServer:
         self._hooks: dict[str, list[Callable[[int, dict[str, Any]], None]]] = defaultdict(list)
         self.connections = 0
         self._lock = threading.Lock()
+        self._latched: dict[str, Any] = {}  # topic -> message, or a function making it
 
     # -- lifecycle (thread-safe, blocking)
     def _call(self, coro: Any, timeout: float = 10.0) -> Any:
@@ -118,6 +119,10 @@ class RosbridgeServer:
                 elif op == "subscribe":
                     self.subscribed[topic] = msg.get("type", "")
                     self._subs[topic].add(ws)
+                    if topic in self._latched:  # a latched topic's last message, at once
+                        latched = self._latched[topic]
+                        body = latched() if callable(latched) else latched
+                        await ws.send(json.dumps({"op": "publish", "topic": topic, "msg": body}))
                 elif op == "unsubscribe":
                     self._subs[topic].discard(ws)
                 elif op == "publish":
@@ -147,6 +152,27 @@ class RosbridgeServer:
             for ws in list(self._subs.get(topic, ())):
                 try:
                     await ws.send(out)
+                    n += 1
+                except Exception:  # noqa: BLE001
+                    pass
+            return n
+
+        return self._call(go())
+
+    def latch(self, topic: str, msg: dict[str, Any] | Callable[[], dict[str, Any]]) -> int:
+        """Keep ``msg`` (or what ``msg()`` returns at the time) for every later subscriber, as a
+        latched ROS topic does, and publish it now."""
+        self._latched[topic] = msg
+        return self.publish(topic, msg() if callable(msg) else msg)
+
+    def send_raw(self, text: str) -> int:
+        """Send a raw websocket text frame (any garbage) to every client."""
+
+        async def go() -> int:
+            n = 0
+            for ws in list(self._clients):
+                try:
+                    await ws.send(text)
                     n += 1
                 except Exception:  # noqa: BLE001
                     pass
@@ -203,4 +229,16 @@ def magnetic_message(
         "x": [r[0] for r in f],
         "y": [r[1] for r in f],
         "z": [r[2] for r in f],
+    }
+
+
+def joint_state_message(names: list[str], q: Any, stamp_ns: int | None = None) -> dict[str, Any]:
+    """A ``sensor_msgs/JointState`` (ROS 1 stamp) as rosbridge serialises it."""
+    secs, nsecs = divmod(int(time.time_ns() if stamp_ns is None else stamp_ns), 1_000_000_000)
+    return {
+        "header": {"stamp": {"secs": secs, "nsecs": nsecs}, "frame_id": "", "seq": 0},
+        "name": list(names),
+        "position": [float(v) for v in q],
+        "velocity": [],
+        "effort": [],
     }
