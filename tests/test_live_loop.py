@@ -135,9 +135,9 @@ def test_silence_is_invalid_within_the_watchdog_time_and_again_at_the_rate(train
     assert est.valid and "valid again" in events[-1][2]
 
 
-def test_all_sensors_flagged_goes_through_the_model_then_invalid(trained_lstm, readings):
-    """Flagged sensors are zeroed with their flags by the model's fault handling (degraded);
-    every sensor flagged for the watchdog time: invalid, then valid again."""
+def test_no_usable_sensor_is_invalid_at_once_then_valid_again(trained_lstm, readings):
+    """Flagged sensors are zeroed with their flags by the model's fault handling (degraded); a
+    reading with every sensor flagged is invalid at once (no angles), then valid again."""
     field, _ = readings
     clock = Clock()
     loop, published, events = make_loop(trained_lstm, clock)
@@ -147,20 +147,120 @@ def test_all_sensors_flagged_goes_through_the_model_then_invalid(trained_lstm, r
     est = feed(loop, clock, field, 20, status=one)
     assert est.status == "degraded" and est.sensors_used == 3 and est.sensor_flags[0]
     every = np.full(4, SENSOR_MISSING, np.uint32)
-    start = clock.t  # noqa: F841 - the last usable reading's time, for the reader
-    statuses = []
-    for k in range(21, 60):
-        statuses.append(feed(loop, clock, field, k, status=every).status)
-    first_invalid = statuses.index("flagged")
-    # until the watchdog time has passed since the last usable reading (at ``start``), the
-    # model's fault handling answers (degraded: no sensor used); from then on: invalid
-    assert set(statuses[:first_invalid]) == {"degraded"}
-    assert first_invalid == math.ceil(loop._watchdog_ns / PERIOD_NS) - 1
-    assert all(s == "flagged" for s in statuses[first_invalid:])
+    statuses = [feed(loop, clock, field, k, status=every).status for k in range(21, 30)]
+    assert statuses == ["flagged"] * 9
     assert all(e.q is None for e in published if e.status == "flagged")
-    assert any("every sensor flagged" in e[2] for e in events)
-    est = feed(loop, clock, field, 60)
+    assert not any(e.valid and e.sensors_used == 0 for e in published)
+    assert any("no usable sensor" in e[2] for e in events)
+    assert loop.stats.no_usable_sensor == 9
+    est = feed(loop, clock, field, 30)
     assert est.status == "ok" and "valid again" in events[-1][2]
+
+
+def test_a_non_finite_model_output_is_invalid_never_a_default_rotation(trained_lstm, readings):
+    field, _ = readings
+    clock = Clock()
+    loop, published, _ = make_loop(trained_lstm, clock)
+    feed(loop, clock, field, 0)
+    inner = loop.estimator._engine.update
+
+    def overflowing(f, usable, u):  # what weights that overflow give: the 6D map's fallback
+        rot, std = inner(f, usable, u)
+        return np.eye(3), float("nan")
+
+    loop.estimator._engine.update = overflowing
+    est = feed(loop, clock, field, 1)
+    assert est.status == "fault" and est.q is None and not est.valid
+    assert loop.stats.model_faults == 1
+
+
+def _stamp_reading(field, receive_ns, sample_ns):
+    return Reading(receive_ns, sample_ns, field, np.zeros(field.shape[0], np.uint32))
+
+
+def test_stamps_that_cannot_be_next_are_refused_counted_and_logged(trained_lstm, readings):
+    field, _ = readings
+    clock = Clock()
+    loop, published, events = make_loop(trained_lstm, clock)
+    t = clock.t
+    cases = [
+        (t + 1, t, True),
+        (t + 2, t, False),  # repeated
+        (t + 3, t - 5, False),  # before the previous
+        (t + 4, t + 4 + 1_000 * 10**9, False),  # 1000 s ahead
+        (t + 5, -1, False),
+        (t + 6, t + 6, True),
+    ]
+    for receive, sample, ok in cases:
+        clock.t = receive
+        got = loop.on_reading(_stamp_reading(field[0], receive, sample))
+        assert (got is not None) == ok
+    assert dict(loop.stats.refused) == {
+        "stamp repeated": 1,
+        "stamp before the previous": 1,
+        "stamp in the future": 1,
+        "stamp not a time": 1,
+    }
+    assert sum("reading refused" in e[2] for e in events) == 4
+    assert len(published) == 2
+
+
+def test_an_estimate_older_than_the_watchdog_when_ready_is_dropped(trained_lstm, readings):
+    field, _ = readings
+    clock = Clock()
+    loop, published, _ = make_loop(trained_lstm, clock)
+    for k in range(5):
+        feed(loop, clock, field, k)
+    # a backlog on the link: the readings of the last second arrive now, all at once
+    n = len(published)
+    last_sample = published[-1].sample_ns
+    clock.t += 10**9
+    for k in range(5):
+        clock.t += 1_000
+        r = _stamp_reading(field[5 + k], clock.t, last_sample + (k + 1) * PERIOD_NS)
+        assert loop.on_reading(r) is None
+    assert len(published) == n and loop.stats.stale_dropped == 5
+    # and one processed long after it arrived
+    r = _stamp_reading(field[20], clock.t + PERIOD_NS, clock.t + PERIOD_NS + 37_000_000)
+    clock.t += PERIOD_NS + loop._watchdog_ns + 1
+    assert loop.on_reading(r) is None and loop.stats.stale_dropped == 6
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    steps=st.lists(
+        st.tuples(
+            st.integers(1, 60_000_000),  # receive step, ns
+            st.one_of(
+                st.integers(-(10**10), 10**9),  # stamp step: back, repeated, jumps ahead
+                st.sampled_from([0, -1, 10**12, 2**62]),
+            ),
+        ),
+        min_size=2,
+        max_size=50,
+    )
+)
+def test_published_stamps_only_move_forward_and_stay_near_the_clock(trained_lstm, readings, steps):
+    """Whatever the stamps do: what goes out has stamps strictly increasing per joint, never
+    further ahead of the host clock than the bound, and every refusal is counted."""
+    field, _ = readings
+    clock = Clock()
+    loop, published, _ = make_loop(trained_lstm, clock)
+    sample = clock.t + 37_000_000
+    for k, (dr, ds) in enumerate(steps):
+        clock.t += dr
+        sample += ds
+        loop.on_reading(_stamp_reading(field[k], clock.t, sample))
+    stamps = [e.sample_ns for e in published if e.has_reading]
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert all(
+        e.sample_ns <= e.receive_ns + loop._max_future_ns for e in published if e.has_reading
+    )
+    assert all(e.sample_ns > 0 for e in published)
+    estimated = len(stamps) + loop.stats.stale_dropped
+    assert estimated + sum(loop.stats.refused.values()) == len(steps)
 
 
 def test_a_gap_longer_than_an_episode_gap_starts_a_fresh_stream(trained_lstm, readings):
@@ -184,8 +284,8 @@ def test_a_gap_longer_than_an_episode_gap_starts_a_fresh_stream(trained_lstm, re
 )
 def test_never_stale(trained_lstm, readings, gaps_ms, flagged):
     """For any arrival pattern (gaps, all-flagged readings) and a watchdog ticking every ms:
-    a published estimate carries angles only if a reading with a usable sensor arrived within
-    the watchdog time; after the watchdog time without one, everything published is invalid."""
+    a published estimate carries angles only from a reading with a usable sensor; after the
+    watchdog time without one, everything published is invalid."""
     field, _ = readings
     clock = Clock()
     loop, published, _ = make_loop(trained_lstm, clock)
@@ -203,8 +303,7 @@ def test_never_stale(trained_lstm, readings, gaps_ms, flagged):
             last_usable = clock.t
         for e in published[checked:]:
             if e.valid:
-                assert e.has_reading and last_usable is not None
-                assert e.receive_ns - last_usable < loop._watchdog_ns or not flagged[k]
+                assert e.has_reading and last_usable is not None and e.sensors_used > 0
             else:
                 assert e.q is None and e.quat is None
         checked = len(published)

@@ -57,6 +57,8 @@ READ_WAIT_S = 0.05
 recorder's reader thread then checks its stop flag)."""
 INITIAL_RECONNECT_DELAY_S = 0.5
 INT64_MAX = 2**63 - 1
+PING_EVERY_NS = 10_000_000
+"""A sender pings the link at most this often (ns): a stall is seen within this of its start."""
 
 
 def roslibpy_module() -> Any:
@@ -338,10 +340,15 @@ class RosbridgeLink:
         proto = getattr(self.ros.factory, "_proto", None) if self.ros is not None else None
         if proto is None or not self.is_connected:
             return None
+        now = time.monotonic_ns()
         with self._lock:
+            # one ping in flight per PING_EVERY_S is enough to see a stall that soon after
+            newest = max(self._pings.values(), default=None)
+            if newest is not None and now - newest < PING_EVERY_NS:
+                return None
             self._ping_seq += 1
             seq = self._ping_seq
-            self._pings[seq] = time.monotonic_ns()
+            self._pings[seq] = now
 
         def send() -> None:
             try:
@@ -439,6 +446,7 @@ class RosbridgeMagneticSource(MagneticSource):
         self.received = 0
         self.ignored = 0
         self.dropped = 0
+        self.dropped_kinds: Counter[str] = Counter()  # messages dropped, by what was wrong
         self._foreign_ids: set[int] = set()
 
     @classmethod
@@ -507,7 +515,7 @@ class RosbridgeMagneticSource(MagneticSource):
                 return
             item = self._parse(msg, t_recv)
         except BadMessage as exc:
-            self._drop(t_recv, str(exc))
+            self._drop(t_recv, str(exc), exc.kind)
             return
         with self._cv:
             self.received += 1
@@ -530,7 +538,7 @@ class RosbridgeMagneticSource(MagneticSource):
                 present[k] = True
         header = msg.get("header") or {}
         if not isinstance(header, dict):
-            raise BadMessage("header is not a std_msgs/Header")
+            raise BadMessage("header is not a std_msgs/Header", "bad header")
         t_pub = stamp_to_ns(header.get("stamp")) or t_recv
         seq = header.get("seq", self.received)
         seq = seq & 0xFFFFFFFF if isinstance(seq, int) else self.received & 0xFFFFFFFF
@@ -539,9 +547,10 @@ class RosbridgeMagneticSource(MagneticSource):
         field[~present] = np.nan
         return t_recv, t_pub, field, self._flag(field, present), seq
 
-    def _drop(self, t_ns: int, why: str) -> None:
+    def _drop(self, t_ns: int, why: str, kind: str = "malformed field") -> None:
         with self._cv:
             self.dropped += 1
+            self.dropped_kinds[kind] += 1
             n = self.dropped
             if n <= MAX_BAD_MESSAGE_EVENTS or n % 1000 == 0:
                 self._events.append(

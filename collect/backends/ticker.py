@@ -59,10 +59,13 @@ class SteadyWallClock(Clock):
         self,
         wall_ns: Callable[[], int] = time.time_ns,
         mono_ns: Callable[[], int] = time.monotonic_ns,
+        *,
+        base_ns: int | None = None,
     ):
         self._wall, self._mono = wall_ns, mono_ns
-        self._base = wall_ns() - mono_ns()
-        self._seen_offset = 0
+        # base_ns: share another clock's time base (several devices of one process)
+        self._base = wall_ns() - mono_ns() if base_ns is None else int(base_ns)
+        self._seen_offset = self._wall() - self.now_ns()
 
     def now_ns(self) -> int:
         return self._base + self._mono()

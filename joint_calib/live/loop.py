@@ -7,16 +7,25 @@ from its :class:`ReadingSource`, with one watchdog over all of them. :mod:`.sour
 :mod:`.rosbridge` adapt collect's device sources and the rosbridge publisher to these interfaces,
 so this module imports nothing from ``collect``.
 
-Fail safe, never stale:
+Fail safe, never stale, never invented:
 
+* A reading's stamp is checked against the joint's previous one: a stamp that is not a finite
+  time, that lies before (or on) the previous one, or further ahead of this host's clock than
+  :data:`MAX_FUTURE_S` is refused: no estimate, counted by kind, an event.
+* A reading with no usable sensor gives an invalid estimate at once (``flagged``), and a model
+  whose output is not finite (a NaN that the 6D map would turn into a default rotation) an
+  invalid one (``fault``): never a value the sensors did not measure.
+* An estimate whose reading is older than the watchdog time when it would leave is dropped, not
+  published (counted): its age is the time since the reading arrived plus how much later than
+  the joint's fastest delivery it arrived (a backlog on the link).
 * A reading's flagged sensors (the live reading check of :mod:`joint_calib.calibrate.readings`)
   go through the model's own fault handling
   (:class:`~joint_calib.train.streaming.JointEstimator`), never as raw values; an estimate
   from a partly flagged reading is ``degraded``.
-* No reading for longer than the watchdog time, or every sensor flagged for that long: the joint's
-  estimate is published as invalid (``stale`` / ``flagged``, no angles), at the rig's nominal
-  rate while it lasts, with an event at the start and at the end. The last good value is never
-  repeated.
+* No reading for longer than the watchdog time: the joint's estimate is published as invalid
+  (``stale``, no angles), at the rig's nominal rate while it lasts, with an event at the start and
+  at the end. The last good value is never repeated. The watchdog counts on the monotonic clock
+  (:func:`steady_ns`), so a step of the wall clock neither fires nor silences it.
 * A gap longer than the dataset's episode gap starts a fresh estimator stream, exactly as
   ``predict`` and ``evaluate`` start a new stream at a gap.
 """
@@ -26,7 +35,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -49,8 +58,32 @@ waits this long: connecting a source takes a moment."""
 WATCHDOG_TICK_S = 0.005
 STATUS_WINDOW_S = 2.0
 
+MAX_FUTURE_S = 1.0
+"""A reading stamped further ahead of this host's clock than this is refused (the robot's clock
+is expected in sync with the host's to well within it: NTP or chrony on both)."""
+OFFSET_WINDOW_S = 10.0
+"""The joint's fastest delivery (receive time minus stamp) is the minimum over this long: a
+backlog on the link (a stalled robot-side bridge) shows as readings arriving later than that."""
+MAX_REFUSAL_EVENTS = 10
+"""Refused readings are reported one by one up to this many per kind, then every 1000th."""
+
 VALID_STATUSES = ("ok", "degraded")
-INVALID_STATUSES = ("stale", "flagged")
+INVALID_STATUSES = ("stale", "flagged", "fault")
+
+STEADY_BASE_NS = time.time_ns() - time.monotonic_ns()
+
+
+def steady_ns() -> int:
+    """This process's host clock for durations: ns since the epoch at the start, then monotonic
+    (a wall-clock step moves neither watchdogs nor latencies)."""
+    return STEADY_BASE_NS + time.monotonic_ns()
+
+
+def default_rotation(rot: np.ndarray) -> bool:
+    """Whether a model's rotation is the 6D map's fallback for a non-finite output: an exact
+    signed permutation of the axes (a network's real output never lands on one exactly)."""
+    r = np.asarray(rot, float)
+    return bool(not np.isfinite(r).all() or np.isin(r, (-1.0, 0.0, 1.0)).all())
 
 
 class ReadingCheck(Protocol):
@@ -94,7 +127,7 @@ class LiveEstimate:
 
     joint: str
     seq: int
-    status: str  # "ok", "degraded" (valid); "stale", "flagged" (invalid: no angles)
+    status: str  # "ok", "degraded" (valid); "stale", "flagged", "fault" (invalid: no angles)
     sample_ns: int  # the stamp: the reading's sample time (invalid: extrapolated on its clock)
     receive_ns: int  # when its reading arrived (invalid: when it was declared)
     q: np.ndarray | None  # (3,) rad, the rig's Euler convention; None when invalid
@@ -151,6 +184,10 @@ class JointStats:
         self.max_gap_ns = 0
         self._recent: deque[tuple[int, int, float]] = deque()  # (receive_ns, latency_ns, error)
         self.invalid_episodes = 0
+        self.refused: Counter[str] = Counter()  # readings refused, by why (stamp checks)
+        self.stale_dropped = 0  # estimates too old to leave when they were ready
+        self.no_usable_sensor = 0  # readings with no usable sensor (invalid at once)
+        self.model_faults = 0  # non-finite model outputs (invalid)
 
     def add(self, est: LiveEstimate, gap_ns: int | None) -> None:
         if est.has_reading:
@@ -200,8 +237,9 @@ class JointLoop:
         publisher: Publisher | None = None,
         observers: Sequence[Observer] = (),
         events: EventSink | None = None,
-        clock: Callable[[], int] = time.time_ns,
+        clock: Callable[[], int] = steady_ns,
         reset_gap_s: float = RESET_GAP_S,
+        max_future_s: float = MAX_FUTURE_S,
     ):
         self.name = name
         self.estimator = estimator
@@ -228,10 +266,67 @@ class JointLoop:
         self._announced = False  # the current invalid stretch has had its warning
         self._last_invalid_sent_ns = 0
         self.status = "starting"
+        self._max_future_ns = int(round(max_future_s * 1e9))
+        self._accepted_sample_ns: int | None = None  # the last stamp let through
+        # (receive ns, receive - stamp) of recent readings, a running minimum over the window
+        self._delivery: deque[tuple[int, int]] = deque()
 
     # -- readings (the joint's own thread)
-    def on_reading(self, r: Reading) -> LiveEstimate:
+    def _refusal(self, r: Reading) -> tuple[str, str] | None:
+        """(kind, text) when the reading's stamp cannot be this joint's next one."""
+        t = r.sample_ns
+        if not isinstance(t, int | np.integer) or isinstance(t, bool):
+            if not (isinstance(t, float) and math.isfinite(t)):
+                return "stamp not finite", f"stamp {t!r} is no time"
+            t = int(t)
+        if t <= 0:
+            return "stamp not a time", f"stamp {t} ns is no time"
+        if t > r.receive_ns + self._max_future_ns:
+            return (
+                "stamp in the future",
+                f"stamp {(t - r.receive_ns) / 1e9:.3g} s ahead of this host's clock "
+                f"(more than {self._max_future_ns / 1e9:g} s; is the robot's clock in sync?)",
+            )
+        last = self._accepted_sample_ns
+        if last is not None and t < last:
+            return (
+                "stamp before the previous",
+                f"stamp {(last - t) / 1e9:.3g} s before the previous",
+            )
+        if last is not None and t == last:
+            return "stamp repeated", "the previous reading's stamp again"
+        return None
+
+    def _refuse(self, kind: str, text: str, t_ns: int) -> None:
+        self.stats.refused[kind] += 1
+        n = self.stats.refused[kind]
+        if self.events is not None and (n <= MAX_REFUSAL_EVENTS or n % 1000 == 0):
+            self.events(
+                t_ns, "WARNING", f"{self.name}: reading refused ({text}); {n} {kind} so far"
+            )
+
+    def _late_ns(self, r: Reading) -> int:
+        """How much later than the joint's fastest recent delivery this reading arrived."""
+        offset = r.receive_ns - int(r.sample_ns)
+        d = self._delivery
+        while d and d[-1][1] >= offset:  # a running minimum: keep increasing offsets only
+            d.pop()
+        d.append((r.receive_ns, offset))
+        horizon = r.receive_ns - int(OFFSET_WINDOW_S * 1e9)
+        while len(d) > 1 and d[0][0] < horizon:
+            d.popleft()
+        return max(offset - d[0][1], 0)
+
+    def on_reading(self, r: Reading) -> LiveEstimate | None:
+        """The estimate of one reading, or ``None``: its stamp was refused, or it is too old
+        to leave (both counted)."""
         with self._lock:
+            refused = self._refusal(r)
+            if refused is not None:
+                self._refuse(*refused, r.receive_ns)
+                return None
+            self._accepted_sample_ns = int(r.sample_ns)
+            late = self._late_ns(r)
             gap = None if self._last_receive_ns is None else r.receive_ns - self._last_receive_ns
             if gap is not None and gap > self._reset_gap_ns:
                 self.estimator.reset()
@@ -243,17 +338,23 @@ class JointLoop:
             self._last_receive_ns, self._last_sample_ns = r.receive_ns, r.sample_ns
             if e.sensors_used > 0:
                 self._last_usable_ns = r.receive_ns
-            # every sensor flagged: the model's fault handling answers from what it saw before,
-            # for at most the watchdog time; with nothing usable in this stream yet, it has
-            # nothing to answer from
-            usable = self._last_usable_ns
-            flagged_for = r.receive_ns - usable if usable is not None else None
-            if e.sensors_used == 0 and (flagged_for is None or flagged_for >= self._watchdog_ns):
+            finite = bool(np.isfinite(e.q).all() and np.isfinite(e.quat).all())
+            if e.sensors_used == 0:
+                # no usable sensor: whatever the model answers, it did not measure it
+                self.stats.no_usable_sensor += 1
                 est = self._invalid(
                     "flagged",
-                    f"every sensor flagged for {flagged_for / 1e9:.2f} s"
-                    if flagged_for is not None
-                    else "every sensor flagged, no usable reading yet",
+                    "no usable sensor in the reading",
+                    r.sample_ns,
+                    r.receive_ns,
+                    flags,
+                    has_reading=True,
+                )
+            elif not finite or default_rotation(e.rotation):
+                self.stats.model_faults += 1
+                est = self._invalid(
+                    "fault",
+                    "the model's output is not finite",
                     r.sample_ns,
                     r.receive_ns,
                     flags,
@@ -280,6 +381,20 @@ class JointLoop:
                     err,
                 )
                 self._valid_again(r.receive_ns)
+            # too old to leave: dropped, not published (nothing stale goes out as current)
+            age = self.clock() - r.receive_ns + late
+            if age > self._watchdog_ns:
+                self.stats.stale_dropped += 1
+                self._seq += 1
+                n = self.stats.stale_dropped
+                if self.events is not None and (n <= MAX_REFUSAL_EVENTS or n % 1000 == 0):
+                    self.events(
+                        r.receive_ns,
+                        "WARNING",
+                        f"{self.name}: estimate dropped, its reading {age / 1e9:.3g} s old "
+                        f"(watchdog {self.watchdog_s:.3g} s); {n} dropped so far",
+                    )
+                return None
             self._emit(est, gap)
             return est
 
@@ -398,7 +513,7 @@ class LiveSession:
         loops: Sequence[JointLoop],
         sources: Sequence[ReadingSource],
         *,
-        clock: Callable[[], int] = time.time_ns,
+        clock: Callable[[], int] = steady_ns,
         tick_s: float = WATCHDOG_TICK_S,
     ):
         if len(loops) != len(sources):

@@ -145,9 +145,15 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
             "watchdog_s": j.loop.watchdog_s,
             "readings_received": int(received),
             "readings_estimated": int(st.readings),
-            "readings_skipped": int(received - st.readings),
+            # neither estimated nor accounted for below (refused, dropped as stale)
+            "readings_skipped": int(
+                received - st.readings - sum(st.refused.values()) - st.stale_dropped
+            ),
             # messages the source refused as malformed (counted, one event each, never guessed)
             "readings_refused": int(getattr(getattr(j.source, "source", None), "dropped", 0)),
+            # every input that gave no valid estimate, by what was wrong with it
+            "malformed": _malformed(j, st),
+            "estimates_dropped_stale": int(st.stale_dropped),
             "estimates_published": int(st.published),
             "estimates_invalid": int(st.invalid),
             "invalid_episodes": int(st.invalid_episodes),
@@ -181,11 +187,45 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
                 "url": session.publish_url,
                 "sent": pub.sent if pub is not None else 0,
                 "dropped": pub.dropped if pub is not None else 0,
+                "dropped_link_not_draining": getattr(pub, "stalled", 0) if pub is not None else 0,
             },
+            # frames off the links that are no rosbridge message at all, by kind
+            "link_frames_dropped": _link_frames(session),
             "joints": joints,
             "notes": session.notes,
         }
     )
+
+
+def _malformed(j: Any, st: Any) -> dict[str, int]:
+    """A joint's refused inputs by kind: the source's malformed messages, the loop's refused
+    stamps, readings without a usable sensor and non-finite model outputs."""
+    out: dict[str, int] = {}
+    source = getattr(j.source, "source", None)
+    for kind, n in dict(getattr(source, "dropped_kinds", {})).items():
+        out[kind] = out.get(kind, 0) + int(n)
+    for kind, n in st.refused.items():
+        out[kind] = out.get(kind, 0) + int(n)
+    if st.no_usable_sensor:
+        out["no usable sensor"] = int(st.no_usable_sensor)
+    if st.model_faults:
+        out["model output not finite"] = int(st.model_faults)
+    return out
+
+
+def _link_frames(session: Any) -> dict[str, int]:
+    links = {id(sub.link): sub.link for sub in session.shared.values()}
+    pub = session.publisher
+    if pub is not None:
+        links[id(pub.link)] = pub.link
+    out: dict[str, int] = {}
+    for link in links.values():
+        for kind, n in dict(getattr(link, "malformed", {})).items():
+            out[kind] = out.get(kind, 0) + int(n)
+    foreign = sum(getattr(sub, "foreign", 0) for sub in session.shared.values())
+    if foreign:
+        out["another joint's id"] = int(foreign)
+    return out
 
 
 def _fmt(x: Any, spec: str = ".3f") -> str:
@@ -201,7 +241,13 @@ def summary_text(summary: dict[str, Any]) -> str:
     ]
     pub = summary["published"]
     if pub["url"]:
-        lines.append(f"published to {pub['url']}: {pub['sent']} messages, {pub['dropped']} dropped")
+        stalled = pub.get("dropped_link_not_draining", 0)
+        lines.append(
+            f"published to {pub['url']}: {pub['sent']} messages, {pub['dropped']} dropped"
+            + (f" ({stalled} while the link did not drain)" if stalled else "")
+        )
+    if summary.get("link_frames_dropped"):
+        lines.append(f"frames dropped off the links: {summary['link_frames_dropped']}")
     for name, j in summary["joints"].items():
         lat = j["latency_ms"]
         lines.append(
@@ -214,6 +260,13 @@ def summary_text(summary: dict[str, Any]) -> str:
         flagged = {k: v for k, v in j["flagged_readings"].items() if v}
         if flagged:
             lines.append(f"  flagged readings per sensor: {flagged}")
+        if j.get("malformed"):
+            lines.append(f"  inputs refused or invalid, by kind: {j['malformed']}")
+        if j.get("estimates_dropped_stale"):
+            lines.append(
+                f"  {j['estimates_dropped_stale']} estimates dropped: their reading was older than "
+                "the watchdog time when they were ready"
+            )
         err = j.get("error_vs_reference_deg")
         if err:
             lines.append(

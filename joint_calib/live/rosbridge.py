@@ -11,8 +11,11 @@
 :class:`JointStatePublisher` publishes ``sensor_msgs/JointState`` (and a
 ``diagnostic_msgs/DiagnosticArray`` beside it) without ever blocking its caller: messages go to
 roslibpy's own network thread, and while the link is down they are dropped and counted, never
-queued, so a reconnect never releases a burst of stale estimates. roslibpy reconnects on its own
-(back-off capped at ``reconnect_max_delay_s``); the loss and the return are events.
+queued, so a reconnect never releases a burst of stale estimates; likewise while the link does not
+drain (a websocket ping unanswered for longer than ``max_round_trip_s``: the robot's bridge is
+stalled), so a bridge that wakes up does not receive a backlog of old estimates. roslibpy
+reconnects on its own (back-off capped at ``reconnect_max_delay_s``); the loss and the return are
+events.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from joint_calib.collect.backends.rosbridge import (
 from joint_calib.collect.devices import Clock, DeviceStatus
 from joint_calib.errors import DeviceError
 
-DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "stale": 3}
+DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "fault": 2, "stale": 3}
 """``diagnostic_msgs/DiagnosticStatus`` levels: OK 0, WARN 1, ERROR 2, STALE 3."""
 
 
@@ -170,9 +173,11 @@ class JointStatePublisher:
         self._topics: dict[str, str] = {}  # topic -> message type
         self._lock = threading.Lock()
         self._was_connected = True
+        self._was_draining = True
         self._events: list[tuple[int, str, str]] = []
         self.sent = 0
         self.dropped = 0
+        self.stalled = 0  # dropped while the link did not drain
         self._count = 0
 
     @property
@@ -294,13 +299,39 @@ class JointStatePublisher:
         connected = self.link.is_connected and self._proto() is not None
         if connected != self._was_connected:
             self._note_link(connected)
-        if not (connected and self._send({"op": "publish", "topic": topic, "msg": message})):
+        drains = self.link.drains()
+        if connected and drains != self._was_draining:
+            self._note_drain(drains)
+        if not (
+            connected and drains and self._send({"op": "publish", "topic": topic, "msg": message})
+        ):
             with self._lock:
                 self.dropped += 1
+                self.stalled += connected and not drains
             return False
+        self.link.ping()  # its pong says the bridge has read this message
         with self._lock:
             self.sent += 1
         return True
+
+    def _note_drain(self, drains: bool) -> None:
+        t = self.clock.now_ns()
+        with self._lock:
+            if drains:
+                self._events.append(
+                    (t, "INFO", f"estimates: rosbridge {self.url} drains again; publishing")
+                )
+            else:
+                self._events.append(
+                    (
+                        t,
+                        "WARNING",
+                        f"estimates: rosbridge {self.url} does not drain (a ping unanswered for "
+                        f"{self.link.unanswered_s():.2f} s > max_round_trip_s "
+                        f"{self.cfg.max_round_trip_s:g} s); estimates are dropped, not queued",
+                    )
+                )
+        self._was_draining = drains
 
     def _note_link(self, connected: bool) -> None:
         t = self.clock.now_ns()

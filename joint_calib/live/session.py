@@ -239,22 +239,22 @@ class Session:
                 )
             return
         from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
-        from joint_calib.collect.devices import WallClock
 
         from .rosbridge import JointStatePublisher
+        from .sources import live_clock
 
         host, port, version = target
         shared = next((s for (h, p, _), s in self.shared.items() if (h, p) == (host, port)), None)
         if shared is not None:
             self.publisher = JointStatePublisher(
-                shared.cfg, WallClock(), link=shared.link, ros_version=version
+                shared.cfg, live_clock(), link=shared.link, ros_version=version
             )
         else:
             # validated as a rig's table is (the same defaults, a bad version one error)
             cfg = RosbridgeConfig.model_validate(
                 {"host": host, "port": port, "ros_version": version}
             )
-            self.publisher = JointStatePublisher(cfg, WallClock())
+            self.publisher = JointStatePublisher(cfg, live_clock())
         self.publish_url = self.publisher.url
         for j in self.joints:
             rig = j.plan.rig

@@ -13,9 +13,12 @@ which the estimates of every joint waited for (a 30 ms p99 latency with five joi
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import signal
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
@@ -157,7 +160,11 @@ def _simulate(
 ) -> None:
     """The child process: build the world, say hello (its sim_truth metadata, which holds the
     start time), then send blocks ``lead_s`` ahead of the wall clock until told to stop or the
-    parent is gone."""
+    parent is gone.
+
+    The terminal's Ctrl-C reaches the whole process group; the parent stops this process (its
+    "stop"), so the child ignores SIGINT instead of dying under the parent's feet."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         start_ns = time.time_ns() + int(START_DELAY_S * 1e9)
         sim = _Simulation(rig, seed, block_s, with_trackers, start_ns)
@@ -180,6 +187,20 @@ def _simulate(
             pass
     finally:
         conn.close()
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored while a child process starts, so that it inherits the disposition from its
+    first instruction (a Ctrl-C during its imports would otherwise kill it)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 class PacedSimRig:
@@ -221,7 +242,8 @@ class PacedSimRig:
             name=f"sim-{rig.joint.name}",
             daemon=True,
         )
-        self._proc.start()
+        with _sigint_ignored():
+            self._proc.start()
         child.close()
 
     # -- lifecycle

@@ -21,12 +21,20 @@ from typing import Any, cast
 
 import numpy as np
 
-from joint_calib.collect.devices import MagneticSource, TrackerSource, WallClock
+from joint_calib.collect.backends.ticker import SteadyWallClock
+from joint_calib.collect.devices import MagneticSource, TrackerSource
 from joint_calib.collect.log_format import MagneticBatch, TargetBatch
 from joint_calib.errors import RigError
 from joint_calib.rig import Rig
 
-from .loop import Reading
+from .loop import STEADY_BASE_NS, Reading
+
+
+def live_clock() -> SteadyWallClock:
+    """The devices' clock: the loop's own time base (:func:`.loop.steady_ns`), so receive times
+    and the watchdog agree and a wall-clock step moves neither."""
+    return SteadyWallClock(base_ns=STEADY_BASE_NS)
+
 
 Tee = Callable[[Any], None]
 """Receives every batch (and ``(t_ns, level, text)`` event) a joint's devices delivered."""
@@ -157,7 +165,7 @@ def magnetic_source(rig: Rig, shared: dict[tuple, Any], rig_path: Any = None) ->
     from joint_calib.collect.factory import make_device
 
     source = rig.magnetic.source
-    clock = WallClock()
+    clock = live_clock()
     cfg = device_configs(rig, source=rig_path).magnetic
     if cfg is not None and not isinstance(cfg, MagneticRosbridgeConfig):
         return cast(MagneticSource, make_device(cfg, clock))  # the magnetic backend's device
@@ -184,7 +192,7 @@ class TrackerPump:
         cfg = device_configs(rig, source=rig_path).trackers
         if cfg is None:
             raise RigError(f"{rig.joint.name}: its rig has no tracker device to read")
-        self.source = cast(TrackerSource, make_device(cfg, WallClock()))  # the trackers' device
+        self.source = cast(TrackerSource, make_device(cfg, live_clock()))  # the trackers' device
         self.tee = tee
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
