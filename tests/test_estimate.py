@@ -8,7 +8,10 @@ process (``cli``) or as a subprocess where signals or exit codes are the point.
 
 from __future__ import annotations
 
+import base64
 import json
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -589,3 +592,164 @@ def test_serve_streams_the_session_to_a_viewer_as_it_runs(trained_lstm, tmp_path
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=30)
     assert proc.returncode == 0
+
+
+# ---- what cannot pass for an estimate (issue: safe at the robot's end of the wire) -----------
+
+
+def test_ctrl_c_in_a_terminal_stops_every_joint_and_prints_the_report(trained_lstm, tmp_path):
+    """The terminal's Ctrl-C reaches the whole process group, the simulators' child processes
+    included: they ignore it, the parent stops them and reports."""
+    log_path = tmp_path / "live.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "joint_calib", "estimate", "--model", str(trained_lstm), "-o"]
+        + [str(log_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        start_new_session=True,  # its own process group, as a shell's foreground job
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (
+            log_path.exists() and log_path.stat().st_size > 50_000
+        ):
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)  # what the terminal does on Ctrl-C
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "failed" not in err, err
+    assert "stopped by signal" in out
+    assert read_log(log_path).recovery.complete
+
+
+def _garbage_firmware(server, stop, joint_id, start_ns):
+    """The robot's link at its worst: every malformed kind, interleaved with good readings."""
+    from tests.fakes.rosbridge_server import magnetic_message
+
+    good = np.full((4, 3), 10.0)
+    k = 0
+    while not stop.is_set():
+        t = time.time_ns()
+        msg = magnetic_message(joint_id, [0, 1, 2, 3], good + 0.01 * (k % 7), t, seq=k)
+        kind = k % 12
+        if kind == 1:
+            msg.pop("x")  # no x: no sensor usable
+        elif kind == 2:
+            msg["sensor_id"] = base64.b64encode(bytes([9, 10, 11, 12])).decode()  # unknown ids
+        elif kind == 3:
+            msg["x"] = [1e38] * 4  # saturated: no sensor usable
+        elif kind == 4:
+            msg["header"]["stamp"] = {"secs": 0, "nsecs": 10**18}  # nsecs beyond a second
+        elif kind == 5:
+            msg["header"]["stamp"] = {"secs": 2**62, "nsecs": 0}  # near int64 ns
+        elif kind == 6:
+            msg["header"]["stamp"]["secs"] += 1000  # 1000 s in the future
+        elif kind == 7:
+            msg["header"]["stamp"]["secs"] -= 5  # before the previous
+        elif kind == 8:
+            server.send_raw("this is not json")
+        elif kind == 9:
+            server.send_raw('{"op": "no-such-op"}')
+        elif kind == 10:
+            huge = "1" + "0" * 400  # a JSON integer beyond every float
+            server.send_raw(
+                f'{{"op": "publish", "topic": "{MAGNETIC_TOPIC}", "msg": {{"id": {joint_id}, '
+                f'"x": [{huge}], "y": [1], "z": [1], "sensor_id": [0]}}}}'
+            )
+        if kind not in (8, 9, 10):
+            server.publish(MAGNETIC_TOPIC, msg)
+        k += 1
+        stop.wait(1 / 65)
+
+
+def test_every_malformed_kind_over_rosbridge_is_counted_and_never_a_valid_estimate(
+    trained_lstm, tmp_path, capsys
+):
+    server = RosbridgeServer().start()
+    states: list[tuple[int, dict]] = []
+    server.on_publish(LSTM_TOPIC, lambda t, m: states.append((t, m)))
+    rig = robot_rig(tmp_path, "shoulder_left", server.port)
+    stop = threading.Event()
+    try:
+        th, box = run_in_thread(
+            capsys,
+            ["estimate", "--rig", str(rig), "--model", str(trained_lstm), "--duration", "4"]
+            + ["--json", "-o", str(tmp_path / "live.mcap")],
+        )
+        assert server.wait_for_subscriber(MAGNETIC_TOPIC, 30)
+        feeder = threading.Thread(
+            target=_garbage_firmware, args=(server, stop, 0, time.time_ns()), daemon=True
+        )
+        feeder.start()
+        th.join(60)
+    finally:
+        stop.set()
+        server.close()
+    r = box["result"]
+    assert r.code == 0, r.err
+    assert "Traceback" not in r.err, r.err
+    summary = json.loads(r.out)
+    j = summary["joints"]["shoulder_left"]
+    kinds = j["malformed"]
+    for kind in (
+        "no usable sensor",
+        "bad stamp",
+        "stamp in the future",
+        "stamp before the previous",
+        "bad x",
+    ):
+        assert kinds.get(kind, 0) > 0, (kind, kinds)
+    frames = summary["link_frames_dropped"]
+    assert frames.get("not JSON", 0) > 0 and frames.get("unknown op", 0) > 0, frames
+    valid = [m for _, m in states if m["position"]]
+    assert valid
+    stamps = [stamp_ns(m) for m in valid]
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert all(np.isfinite(m["position"]).all() for m in valid)
+    assert all(m["header"]["stamp"]["secs"] < 2**32 for _, m in states)
+    # the log holds the same, and reads back
+    log = read_log(tmp_path / "live.mcap")
+    assert log.recovery.complete
+
+
+def _overflowing_model(src: Path, dst: Path) -> Path:
+    """The model with its weights scaled past float32 (inf), signed again as if trained so."""
+    from safetensors.numpy import load_file, save_file
+
+    from joint_calib.train import model_dir as md
+
+    shutil.copytree(src, dst)
+    state = load_file(str(dst / "model.safetensors"))
+    with np.errstate(over="ignore"):
+        state = {
+            k: (v * np.float32(3e38)).astype(v.dtype) if v.dtype == np.float32 else v
+            for k, v in state.items()
+        }
+    save_file(state, str(dst / "model.safetensors"))
+    c = json.loads((dst / "config.json").read_text())
+    c["files"] = {name: md.sha256_file(dst / name) for name in md.FILES}
+    c["weights_sha256"] = c["files"]["model.safetensors"]
+    c["config_sha256"] = md.config_digest(c)
+    (dst / "config.json").write_text(json.dumps(c, indent=2))
+    return dst
+
+
+def test_a_model_whose_weights_overflow_publishes_nothing_valid(trained_lstm, tmp_path, capsys):
+    model = _overflowing_model(trained_lstm, tmp_path / "overflow")
+    r = cli(
+        capsys, "estimate", "--model", model, "--duration", "2", "--json", "-o", tmp_path / "o.mcap"
+    )
+    assert "Traceback" not in r.err
+    if r.code == 2:  # refused on load: one line
+        assert len([ln for ln in r.err.splitlines() if ln.startswith("error: ")]) == 1
+        return
+    assert r.code == 0, r.err
+    j = json.loads(r.out)["joints"]["shoulder_left"]
+    assert j["estimates_published"] > 0 and j["estimates_invalid"] == j["estimates_published"]
+    assert j["malformed"]["model output not finite"] > 0
