@@ -236,6 +236,10 @@ class Recorder:
             # Connect everything BEFORE the log exists: a missing device leaves no partial log.
             for dev in devices.all():
                 stack.enter_context(dev)
+            # a robot that told its sink where the joint is: the trajectory starts there
+            start_q = getattr(devices.robot, "start_q", None)
+            if start_q is not None and hasattr(trajectory, "start_at"):
+                trajectory.start_at(start_q)
             writer = LogWriter(
                 self.path,
                 joint_name=self.rig.joint.name,

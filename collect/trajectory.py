@@ -139,6 +139,18 @@ class Trajectory(ABC):
         self._cur = start
         self._waypoints = 1
 
+    def start_at(self, q: np.ndarray) -> bool:
+        """Start from ``q`` (the robot's measured joint state) instead of the seed's first point,
+        so a session on hardware begins where the joint is. Only before any target was asked
+        for, and only from inside the limits; returns whether it did."""
+        q = np.asarray(q, dtype=float).reshape(3)
+        with self._lock:
+            if self._n != 1 or not np.isfinite(q).all() or not self.limits.contains(q[None])[0]:
+                return False
+            self._q[0] = q
+            self._cur = q.copy()
+        return True
+
     # -- subclasses choose the next target
     def _first_point(self) -> np.ndarray:
         return self._inside(1)[0]

@@ -9,7 +9,7 @@ from pydantic import Field, model_validator
 
 from joint_calib.rig import Limits, Rig
 
-from .configs import BackendConfig, guard_max_speed, rig_field
+from .configs import SPEED_MARGIN, BackendConfig, guard_max_speed, rig_field
 
 Seconds = Annotated[float, Field(gt=0, le=600)]
 
@@ -135,5 +135,6 @@ class RobotRosbridgeConfig(RosbridgeConfig):
     @property
     def ramp_speed(self) -> float:
         """How fast the sink ramps onto the trajectory (at a session's start, after a stall):
-        the speed bound itself."""
-        return self.max_speed
+        the speed bound less its margin (:data:`~.configs.SPEED_MARGIN`), the trajectory's own
+        speed by default, so that delivery jitter does not carry a ramp over the bound."""
+        return self.max_speed / SPEED_MARGIN

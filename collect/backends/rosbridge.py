@@ -626,7 +626,8 @@ class RosbridgeRobotSink(RobotSink):
     Bounded as the robot receives them, not only as they leave:
 
     * **Start.** A session starts where the joint is: the robot's measured joint state
-      (``state_topic``), from which the guard ramps onto the trajectory at the trajectory's speed.
+      (``state_topic``, :attr:`start_q`; the recorder starts its trajectory there), from which
+      the guard ramps onto the trajectory at ``ramp_speed``.
       Without one it refuses to move (:class:`DeviceError` at connect), unless the rig sets
       ``start_speed``: then the first target goes out alone and the guard ramps from it at that
       speed.
@@ -663,6 +664,7 @@ class RosbridgeRobotSink(RobotSink):
         self._seq = 0
         self.dry_run = dry_run
         self.measured: np.ndarray | None = None  # the robot's last joint state (rad)
+        self.start_q: np.ndarray | None = None  # where the joint was at connect (measured)
         self._measured_ns = 0
         self._state_cv = threading.Condition()
         self._ramp_first: float | None = None  # no state: ramp from the first target at this
@@ -707,6 +709,7 @@ class RosbridgeRobotSink(RobotSink):
                 )
                 q = None if self.measured is None else self.measured.copy()
             if q is not None:
+                self.start_q = q
                 self.guard.start_ramp(q, cfg.ramp_speed)
                 self._event(
                     "INFO",

@@ -57,14 +57,16 @@ class SteadyWallClock(Clock):
 
     def __init__(
         self,
-        wall_ns: Callable[[], int] = time.time_ns,
+        wall_ns: Callable[[], int] | None = None,
         mono_ns: Callable[[], int] = time.monotonic_ns,
         *,
         base_ns: int | None = None,
     ):
-        self._wall, self._mono = wall_ns, mono_ns
+        # the wall clock looked up at each call, so a test can step it in-process
+        self._wall = wall_ns or (lambda: time.time_ns())
+        self._mono = mono_ns
         # base_ns: share another clock's time base (several devices of one process)
-        self._base = wall_ns() - mono_ns() if base_ns is None else int(base_ns)
+        self._base = self._wall() - mono_ns() if base_ns is None else int(base_ns)
         self._seen_offset = self._wall() - self.now_ns()
 
     def now_ns(self) -> int:

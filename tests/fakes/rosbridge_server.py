@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import math
 import socket
 import threading
 import time
@@ -242,3 +243,72 @@ def joint_state_message(names: list[str], q: Any, stamp_ns: int | None = None) -
         "velocity": [],
         "effort": [],
     }
+
+
+def _robot_process(argv: list[str] | None = None) -> int:
+    """``python -m tests.fakes.rosbridge_server --port P --out FILE [--state-topic T --names
+    a,b,c --start q0,q1,q2] [--target-topic T] [--estimate-topic T]``: the robot's end of the
+    wire in a process of its own (so a prober can freeze it with SIGSTOP, TCP staying up).
+
+    It records what arrives with its own monotonic receive clock and wall clock: joint targets on
+    ``--target-topic`` and estimates on ``--estimate-topic``; it serves the robot's measured joint
+    state, latched, as the last target it received (a robot that follows exactly), starting at
+    ``--start``. On SIGTERM it writes ``{"targets": [[mono_ns, wall_ns, stamp_ns, q0, q1, q2],
+    ...], "estimates": [[mono_ns, wall_ns, stamp_ns, valid, name0], ...]}`` to ``--out``."""
+    import argparse
+    import signal
+    import sys
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--port", type=int, required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--target-topic", default="/roboy/middleware/JointTarget")
+    ap.add_argument("--state-topic", default="/roboy/pinky/control/cardsflow_joint_states")
+    ap.add_argument(
+        "--names", default="shoulder_left_axis0,shoulder_left_axis1,shoulder_left_axis2"
+    )
+    ap.add_argument("--start", default="0.0,-0.5,-0.5")
+    ap.add_argument("--estimate-topic", default=None)
+    a = ap.parse_args(argv)
+    names = a.names.split(",")
+    last = [float(v) for v in a.start.split(",")]
+    targets: list[list[float]] = []
+    estimates: list[list[Any]] = []
+
+    def stamp(msg: dict[str, Any]) -> int:
+        st = (msg.get("header") or {}).get("stamp") or {}
+        return int(st.get("secs", st.get("sec", 0))) * 1_000_000_000 + int(
+            st.get("nsecs", st.get("nanosec", 0))
+        )
+
+    def on_target(t_wall: int, msg: dict[str, Any]) -> None:
+        q = [float(v) for v in msg["position"]]
+        targets.append([time.monotonic_ns(), t_wall, stamp(msg), *q])
+        last[:] = q
+
+    def on_estimate(t_wall: int, msg: dict[str, Any]) -> None:
+        name = (msg.get("name") or [""])[0]
+        pos = msg.get("position") or []
+        finite = bool(pos) and all(isinstance(v, int | float) and math.isfinite(v) for v in pos)
+        estimates.append([time.monotonic_ns(), t_wall, stamp(msg), bool(pos), finite, name])
+
+    server = RosbridgeServer(a.port)
+    server.on_publish(a.target_topic, on_target)
+    if a.estimate_topic:
+        server.on_publish(a.estimate_topic, on_estimate)
+    server.start()
+    server.latch(a.state_topic, lambda: joint_state_message(names, last))
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    print(f"ready {server.port}", flush=True)
+    while not done.wait(0.1):
+        pass
+    with open(a.out, "w") as f:
+        json.dump({"targets": targets, "estimates": estimates}, f)
+    server.close()
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_robot_process())

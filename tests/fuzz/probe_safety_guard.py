@@ -37,11 +37,12 @@ from joint_calib.collect.devices import WallClock
 from joint_calib.collect.log_format import TargetBatch
 from joint_calib.errors import UserError
 from joint_calib.rig import Rig, load_rig, rig_from_dict
-from tests.fakes.rosbridge_server import RosbridgeServer
+from tests.fakes.rosbridge_server import RosbridgeServer, joint_state_message
 from tests.fuzz.campaign import Outcome, Probe
 
 RIG = "joint_calib/rigs/robot-shoulder-left.toml"
 TOPIC = "/roboy/middleware/JointTarget"
+STATE_TOPIC = "/roboy/pinky/control/cardsflow_joint_states"
 ROBOT_WINDOW_S = 0.1
 """Spans shorter than this at the receiver measure the websocket's jitter, not the joint."""
 WILD = [math.nan, math.inf, -math.inf, 1e300, -1e300, 1e308, -1e308, 5.0, -5.0, 1000.0]
@@ -167,6 +168,17 @@ def server() -> RosbridgeServer:
             import atexit
 
             _SERVER = RosbridgeServer().start()
+            # the robot's measured joint state, where each session starts: the last target it
+            # received (a robot that follows exactly), first a point inside every case's limits
+            names = list(load_rig(RIG).robot.joint_names)
+            srv = _SERVER
+
+            def state() -> dict[str, Any]:
+                got = srv.received(TOPIC)
+                q = got[-1][1]["position"] if got else [-0.3, -0.6, -0.8]
+                return joint_state_message(names, q)
+
+            _SERVER.latch(STATE_TOPIC, state)
             atexit.register(_SERVER.close)
         return _SERVER
 
