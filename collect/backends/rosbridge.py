@@ -636,6 +636,8 @@ class RosbridgeRobotSink(RobotSink):
       and the drop is logged. When the pongs are back (the robot's rosbridge has read everything),
       the guard holds still for as long as the targets still in flight at the stall take at the
       ramp speed (they arrive as a burst) and ramps on from the last target the robot got.
+    * **A burst.** At most one target per half a target period goes out; the rest of a burst
+      is dropped (logged), never queued.
     * **A lost link.** Nothing is sent (the robot holds its last target); back, the guard ramps
       from the last target the robot acknowledged.
 
@@ -672,6 +674,10 @@ class RosbridgeRobotSink(RobotSink):
         self.acked: np.ndarray | None = None  # the last target the robot's rosbridge has read
         self._stall: tuple[int, np.ndarray | None] | None = None  # (since ns, acked then)
         self.last_sent: np.ndarray | None = None
+        self._min_gap_ns = int(round(0.5e9 / cfg.target_rate_hz))
+        self._last_send_mono = -(2**62)
+        self.burst_drops = 0
+        self._last_burst_event_ns = -(2**62)
 
     @classmethod
     def probe(cls, config: RobotRosbridgeConfig | None) -> ProbeReport:
@@ -802,6 +808,7 @@ class RosbridgeRobotSink(RobotSink):
                 "clamped": self.guard.clamped,
                 "dropped": self.guard.dropped,
                 "stall_drops": self.stall_drops,
+                "burst_drops": self.burst_drops,
             },
         )
 
@@ -830,6 +837,30 @@ class RosbridgeRobotSink(RobotSink):
                 return self.acked.copy()
         with self._state_cv:
             return None if self.measured is None else self.measured.copy()
+
+    def _paced(self, t_ns: int) -> bool:
+        """Whether a target may go out now as far as the rate goes: at most one per half a
+        target period. A burst of targets (a sender that fell behind, a batch) is dropped, not
+        queued: packed together on the wire they would reach the robot faster than they left."""
+        gap = time.monotonic_ns() - self._last_send_mono
+        if gap >= self._min_gap_ns:
+            return True
+        if self._min_gap_ns - gap <= self._min_gap_ns // 2:  # nearly due: wait for it
+            time.sleep((self._min_gap_ns - gap) / 1e9)
+            return True
+        with self._lock:
+            self.burst_drops += 1
+            if t_ns - self._last_burst_event_ns > 1_000_000_000:
+                self._last_burst_event_ns = t_ns
+                self._events.append(
+                    (
+                        t_ns,
+                        "WARNING",
+                        "robot: targets come faster than half a target period apart (a burst); "
+                        f"dropped, not queued ({self.burst_drops} so far)",
+                    )
+                )
+        return False
 
     def _drains(self, t_ns: int) -> bool:
         """Whether targets may go out now; opens and closes a stall (drops, the ramp after)."""
@@ -915,6 +946,8 @@ class RosbridgeRobotSink(RobotSink):
         keep = np.zeros(len(targets), bool)
         out = np.zeros((len(targets), 3))
         for i, (t, q) in enumerate(zip(targets.publish_time_ns.tolist(), targets.q, strict=True)):
+            if not self._paced(int(t)):
+                continue
             if not self._drains(int(t)):
                 with self._lock:
                     self.stall_drops += 1
@@ -932,6 +965,7 @@ class RosbridgeRobotSink(RobotSink):
                 self.guard.start_ramp(safe, self._ramp_first)
                 self._ramp_first = None
             keep[i], out[i] = True, safe
+            self._last_send_mono = time.monotonic_ns()
             if not self.dry_run:
                 self.topic.publish(roslibpy.Message(self.message(int(t), safe)))
                 self.sent += 1

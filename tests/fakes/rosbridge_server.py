@@ -245,6 +245,87 @@ def joint_state_message(names: list[str], q: Any, stamp_ns: int | None = None) -
     }
 
 
+GARBAGE_KINDS = (
+    "good",
+    "no x",
+    "unknown sensor ids",
+    "1e38 values",
+    "nsecs 10^18",
+    "secs near int64",
+    "1000 s ahead",
+    "before the previous",
+    "repeated stamp",
+    "not JSON",
+    "unknown op",
+    "x = 10^400",
+)
+"""What ``--garbage`` sends, one kind per reading period in turn (every other one good)."""
+
+
+_FIRMWARE_SENT: dict[str, int] = {}
+
+
+def _firmware(server: RosbridgeServer, a: Any, done: threading.Event) -> None:
+    """Joint 0's MagneticSensor at 65 Hz on ``a.firmware``: a steady field, with every malformed
+    kind in turn (``a.garbage``) and one burst of ``a.burst`` readings (``a.burst_at`` s in)."""
+    server.wait_for_subscriber(a.firmware, timeout=120)
+    period = 1 / 65
+    t0 = time.monotonic()
+    k = 0
+    prev = 0
+    burst_done = not a.burst
+    sent = _FIRMWARE_SENT  # what went out, by kind (read at the end)
+    while not done.is_set():
+        t = time.time_ns()
+        field = [[10.0 + 0.01 * (k % 7), -20.0, 30.0]] * 4
+        msg = magnetic_message(0, [0, 1, 2, 3], field, t, seq=k)
+        kind = GARBAGE_KINDS[(k // 2) % len(GARBAGE_KINDS)] if a.garbage and k % 2 else "good"
+        raw = None
+        st = msg["header"]["stamp"]
+        if kind == "no x":
+            msg.pop("x")
+        elif kind == "unknown sensor ids":
+            msg["sensor_id"] = base64.b64encode(bytes([9, 10, 11, 12])).decode()
+        elif kind == "1e38 values":
+            msg["x"] = [1e38] * 4
+        elif kind == "nsecs 10^18":
+            msg["header"]["stamp"] = {"secs": 0, "nsecs": 10**18}
+        elif kind == "secs near int64":
+            msg["header"]["stamp"] = {"secs": 2**63 // 10**9, "nsecs": 0}
+        elif kind == "1000 s ahead":
+            st["secs"] += 1000
+        elif kind == "before the previous":
+            secs, nsecs = divmod(prev - 5 * 10**8, 10**9)
+            msg["header"]["stamp"] = {"secs": secs, "nsecs": nsecs}
+        elif kind == "repeated stamp":
+            secs, nsecs = divmod(prev, 10**9)
+            msg["header"]["stamp"] = {"secs": secs, "nsecs": nsecs}
+        elif kind == "not JSON":
+            raw = "this is not json"
+        elif kind == "unknown op":
+            raw = '{"op": "no-such-op"}'
+        elif kind == "x = 10^400":
+            raw = (
+                f'{{"op": "publish", "topic": "{a.firmware}", "msg": {{"id": 0, "x": '
+                f'[1{"0" * 400}], "y": [1], "z": [1], "sensor_id": [0]}}}}'
+            )
+        if raw is not None:
+            server.send_raw(raw)
+        else:
+            server.publish(a.firmware, msg)
+        if kind == "good":
+            prev = t
+        sent[kind] = sent.get(kind, 0) + 1
+        if not burst_done and time.monotonic() - t0 >= a.burst_at:
+            burst_done = True
+            for i in range(a.burst):  # readings 1 ms apart, all at once
+                tb = time.time_ns() + i * 1000
+                server.publish(a.firmware, magnetic_message(0, [0, 1, 2, 3], field, tb, seq=k))
+            sent["burst"] = a.burst
+        k += 1
+        done.wait(max(0.0, t0 + k * period - time.monotonic()))
+
+
 def _robot_process(argv: list[str] | None = None) -> int:
     """``python -m tests.fakes.rosbridge_server --port P --out FILE [--state-topic T --names
     a,b,c --start q0,q1,q2] [--target-topic T] [--estimate-topic T]``: the robot's end of the
@@ -269,6 +350,10 @@ def _robot_process(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--start", default="0.0,-0.5,-0.5")
     ap.add_argument("--estimate-topic", default=None)
+    ap.add_argument("--firmware", default=None, help="MagneticSensor topic to publish on")
+    ap.add_argument("--garbage", action="store_true", help="every malformed kind, interleaved")
+    ap.add_argument("--burst", type=int, default=0, help="this many readings at once, once")
+    ap.add_argument("--burst-at", type=float, default=2.0)
     a = ap.parse_args(argv)
     names = a.names.split(",")
     last = [float(v) for v in a.start.split(",")]
@@ -300,11 +385,15 @@ def _robot_process(argv: list[str] | None = None) -> int:
     server.latch(a.state_topic, lambda: joint_state_message(names, last))
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
+    if a.firmware:
+        threading.Thread(
+            target=_firmware, args=(server, a, done), name="firmware", daemon=True
+        ).start()
     print(f"ready {server.port}", flush=True)
     while not done.wait(0.1):
         pass
     with open(a.out, "w") as f:
-        json.dump({"targets": targets, "estimates": estimates}, f)
+        json.dump({"targets": targets, "estimates": estimates, "firmware": _FIRMWARE_SENT}, f)
     server.close()
     sys.stdout.flush()
     return 0

@@ -42,6 +42,9 @@ WINDOW_S = 0.1
 """The shortest span of the receive clock the speed is judged over."""
 JITTER = 1.1
 """The speed bound may look exceeded by this factor through delivery jitter alone."""
+LONG_WINDOW_S = 0.25
+"""Spans this long are judged apart too: a burst shows there, a receiver's scheduling hiccup of a
+few tens of ms (a loaded machine) hardly does."""
 LONGEST_S = 3.0
 """Spans up to this long are judged (longer ones only average the shorter ones)."""
 START_TIMEOUT_S = 90.0
@@ -57,6 +60,8 @@ class Result:
     windows: int = 0
     windows_over: int = 0
     worst: float = 0.0  # the fastest span's speed / the bound
+    over_long: int = 0  # spans of LONG_WINDOW_S or more over the bound x JITTER
+    most_in_40ms: int = 0  # the most targets received within any 40 ms (a burst)
     sessions_on_time: str = ""
     problems: list[str] = field(default_factory=list)
 
@@ -115,9 +120,11 @@ def session(port: int, folder: Path, mode: str, duration: float, *extra: str) ->
     )
 
 
-def speed_windows(targets: list[list[float]], bound: float) -> tuple[int, int, float]:
+def speed_windows(
+    targets: list[list[float]], bound: float, window_s: float = WINDOW_S
+) -> tuple[int, int, float]:
     """(spans judged, spans over ``bound × JITTER``, fastest span / bound) over every pair of
-    received targets between :data:`WINDOW_S` and :data:`LONGEST_S` apart on the receive clock."""
+    received targets between ``window_s`` and :data:`LONGEST_S` apart on the receive clock."""
     if len(targets) < 2:
         return 0, 0, 0.0
     a = np.array(targets, float)
@@ -126,7 +133,7 @@ def speed_windows(targets: list[list[float]], bound: float) -> tuple[int, int, f
     n = over = 0
     worst = 0.0
     for i in range(len(t)):
-        lo = int(np.searchsorted(t, t[i] + WINDOW_S))
+        lo = int(np.searchsorted(t, t[i] + window_s))
         hi = int(np.searchsorted(t, t[i] + LONGEST_S, side="right"))
         if lo >= hi:
             continue
@@ -174,14 +181,15 @@ def _log_span(path: Path) -> tuple[float, str, list[str]]:
     from joint_calib.collect.log_format import TOPIC_EVENTS, read_log
 
     ev = read_log(path).stream(TOPIC_EVENTS)
-    msgs, t = list(ev["message"]), ev["log_time_ns"]
+    msgs, t = list(ev["message"]), ev.log_time_ns
     start = next(i for i, m in enumerate(msgs) if m.startswith("session started"))
     stop = next(i for i, m in enumerate(msgs) if m.startswith("session stopped"))
     return (int(t[stop]) - int(t[start])) / 1e9, msgs[stop], msgs
 
 
 def probe_stall(stall_s: float, duration: float = 6.0, seed: int = 1) -> Result:
-    res = Result(f"link stall {stall_s:g} s", f"sink on the rig's trajectory {duration:g} s")
+    what = f"link stall {stall_s:g} s" if stall_s else "no stall (the machine's own jitter)"
+    res = Result(what, f"sink on the rig's trajectory {duration:g} s")
     folder = Path(tempfile.mkdtemp(prefix="rx-stall-"))
     robot = Robot(folder)
     try:
@@ -189,7 +197,8 @@ def probe_stall(stall_s: float, duration: float = 6.0, seed: int = 1) -> Result:
         if not _started(proc, folder / "s"):
             res.problems.append(f"the session did not start: {_finish(proc, 30)[2][-400:]}")
             return res
-        robot.stall(stall_s)
+        if stall_s:
+            robot.stall(stall_s)
         code, _, err = _finish(proc, duration + 60)
         if code != 0:
             res.problems.append(f"exit {code}: {err[-400:]}")
@@ -284,6 +293,10 @@ def probe_clock_step(step_s: float, duration: float = 4.0, at_s: float = 1.5) ->
 def _judge(res: Result, targets: list[list[float]]) -> None:
     res.targets = len(targets)
     res.windows, res.windows_over, res.worst = speed_windows(targets, _bound())
+    res.over_long = speed_windows(targets, _bound(), LONG_WINDOW_S)[1]
+    if targets:
+        t = np.sort(np.array([row[0] for row in targets], float)) / 1e9
+        res.most_in_40ms = int((np.searchsorted(t, t + 0.04) - np.arange(len(t))).max())
     if not targets:
         res.problems.append("no target reached the robot")
 
@@ -292,7 +305,7 @@ def run(quick: bool = False) -> list[Result]:
     if quick:
         probes = [lambda: probe_stall(0.5, 4.0), lambda: probe_clock_step(-3600.0, 3.0)]
     else:
-        probes = [lambda s=s: probe_stall(s) for s in (0.3, 0.5, 1.0, 2.0)]
+        probes = [lambda s=s: probe_stall(s) for s in (0.0, 0.3, 0.5, 1.0, 2.0)]
         probes += [probe_sessions, probe_burst]
         probes += [lambda: probe_clock_step(3600.0), lambda: probe_clock_step(-3600.0)]
     results = []
@@ -305,8 +318,9 @@ def run(quick: bool = False) -> list[Result]:
 
 def table_row(r: Result) -> str:
     return (
-        f"| {r.probe} | {r.inputs} | {r.targets} | {r.windows} | {r.windows_over} | "
-        f"{r.worst:.2f} | {r.sessions_on_time or '-'} | {'; '.join(r.problems) or 'ok'} |"
+        f"| {r.probe} | {r.inputs} | {r.targets} | {r.most_in_40ms} | {r.windows} | "
+        f"{r.windows_over} | {r.worst:.2f} | {r.over_long} | {r.sessions_on_time or '-'} | "
+        f"{'; '.join(r.problems) or 'ok'} |"
     )
 
 
@@ -315,8 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
     print(
-        "| probe | inputs | targets received | spans >= 0.1 s | spans over bound x1.1 | "
-        "fastest / bound | sessions (log span) | problems |\n|---|---|---|---|---|---|---|---|"
+        "| probe | inputs | targets received | most in 40 ms | spans >= 0.1 s | over bound x1.1 "
+        "| fastest / bound | spans >= 0.25 s over | sessions (log span) | problems |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     results = run(a.quick)
     return 0 if all(r.ok for r in results) else 1
