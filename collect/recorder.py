@@ -2,8 +2,9 @@
 
 One recorder for the simulated rig and the robot. In real time (the default, and the only mode
 for hardware) each source runs in its own thread, blocking on its device, and feeds one writer
-through a queue; the targets are commanded on a wall-clock tick. ``--speed max`` runs the very
-same steps in lock-step blocks on a simulated clock, as fast as the machine allows.
+through a queue; the targets are commanded on a tick of the host's clock, kept on monotonic
+time (a step of the wall clock is logged, never a reason to stop or to stall). ``--speed max``
+runs the very same steps in lock-step blocks on a simulated clock, as fast as the machine allows.
 
 Crash safety comes from the writer (chunks closed and fsync-ed every second); SIGINT/SIGTERM stop
 cleanly: the file is finished and a summary printed.
@@ -36,7 +37,8 @@ from joint_calib.errors import LogError, UserError
 from joint_calib.rig import Rig, default_rig_path, load_rig, rig_text
 from joint_calib.signals import StopOnSignal
 
-from .devices import Clock, SimClock, WallClock
+from .backends.ticker import SteadyWallClock
+from .devices import Clock, SimClock
 from .factory import Devices, make_devices
 from .log_format import TRACKING_RUNNING_OK, LogWriter, MagneticBatch, TargetBatch, TrackerBatch
 from .trajectory import make_trajectory
@@ -50,7 +52,9 @@ MAX_SPEED_STEP_WINDOWS = 10
 pass (the simulated ones) produce this many at once, the same samples as one window at a time, for
 a tenth of the per-call cost; the last step reads only the windows up to the end."""
 REALTIME_BLOCK_S = 0.02
-"""Block length of simulated devices in real time (they pace themselves to the wall clock)."""
+"""Block length of simulated devices in real time (they pace themselves to the host's clock)."""
+WALL_CHECK_NS = 200_000_000
+"""How often a real-time session looks for a step of the wall clock."""
 
 
 @dataclass
@@ -204,7 +208,8 @@ class Recorder:
         self.force = force
         self.dry_run = dry_run
         self.command_line = command_line
-        self.clock: Clock = WallClock() if speed == "realtime" else SimClock()
+        # real time keeps every duration on the monotonic clock (a wall-clock step is an event)
+        self.clock: Clock = SteadyWallClock() if speed == "realtime" else SimClock()
         self.block_s = REALTIME_BLOCK_S if speed == "realtime" else MAX_SPEED_BLOCK_S
         self._devices = devices
         self._external_stop = stop_event
@@ -462,8 +467,21 @@ class Recorder:
         ]
         for th in threads:
             th.start()
+        next_wall_check = 0
         while True:
             now = self.clock.now_ns()
+            if isinstance(self.clock, SteadyWallClock) and now >= next_wall_check:
+                next_wall_check = now + WALL_CHECK_NS
+                if step := self.clock.wall_step_s():
+                    self._write(
+                        writer,
+                        (
+                            now,
+                            "WARNING",
+                            f"the host's wall clock stepped by {step:+.3f} s; the session keeps "
+                            "its time (pacing, duration, log_time) on the monotonic clock",
+                        ),
+                    )
             if end_ns is not None and now >= end_ns:
                 stop.event.set()
             if stop.event.is_set() and q.empty():
