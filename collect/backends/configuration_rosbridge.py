@@ -9,9 +9,12 @@ from pydantic import Field, model_validator
 
 from joint_calib.rig import Limits, Rig
 
-from .configs import SPEED_MARGIN, BackendConfig, guard_max_speed, rig_field
+from .configs import BackendConfig, guard_max_speed, rig_field
 
 Seconds = Annotated[float, Field(gt=0, le=600)]
+
+RAMP_SHARE = 0.8
+"""A ramp's speed as a share of the sink's speed bound."""
 
 
 class RosbridgeConfig(BackendConfig):
@@ -135,6 +138,6 @@ class RobotRosbridgeConfig(RosbridgeConfig):
     @property
     def ramp_speed(self) -> float:
         """How fast the sink ramps onto the trajectory (at a session's start, after a stall):
-        the speed bound less its margin (:data:`~.configs.SPEED_MARGIN`), the trajectory's own
-        speed by default, so that delivery jitter does not carry a ramp over the bound."""
-        return self.max_speed / SPEED_MARGIN
+        :data:`RAMP_SHARE` of the speed bound, so that delivery jitter (targets bunched on the
+        way) does not carry a ramp, which runs at its speed all along, over the bound."""
+        return RAMP_SHARE * self.max_speed

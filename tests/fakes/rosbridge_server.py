@@ -263,6 +263,7 @@ GARBAGE_KINDS = (
 
 
 _FIRMWARE_SENT: dict[str, int] = {}
+_UNUSABLE_STAMPS: list[int] = []
 
 
 def _firmware(server: RosbridgeServer, a: Any, done: threading.Event) -> None:
@@ -315,6 +316,8 @@ def _firmware(server: RosbridgeServer, a: Any, done: threading.Event) -> None:
             server.publish(a.firmware, msg)
         if kind == "good":
             prev = t
+        elif kind in ("no x", "unknown sensor ids", "1e38 values"):
+            _UNUSABLE_STAMPS.append(t)  # readings no sensor of which can be used
         sent[kind] = sent.get(kind, 0) + 1
         if not burst_done and time.monotonic() - t0 >= a.burst_at:
             burst_done = True
@@ -393,7 +396,15 @@ def _robot_process(argv: list[str] | None = None) -> int:
     while not done.wait(0.1):
         pass
     with open(a.out, "w") as f:
-        json.dump({"targets": targets, "estimates": estimates, "firmware": _FIRMWARE_SENT}, f)
+        json.dump(
+            {
+                "targets": targets,
+                "estimates": estimates,
+                "firmware": _FIRMWARE_SENT,
+                "unusable_stamps": _UNUSABLE_STAMPS,
+            },
+            f,
+        )
     server.close()
     sys.stdout.flush()
     return 0

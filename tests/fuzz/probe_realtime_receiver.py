@@ -73,14 +73,14 @@ class Result:
 class Robot:
     """The fake robot's process."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, extra: list[str] | None = None):
         from tests.fakes.rosbridge_server import free_port
 
         self.port = free_port()
         self.out = folder / "robot.json"
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "tests.fakes.rosbridge_server", "--port", str(self.port)]
-            + ["--out", str(self.out)],
+            + ["--out", str(self.out), *(extra or [])],
             cwd=REPO,
             env=ENV,
             stdout=subprocess.PIPE,

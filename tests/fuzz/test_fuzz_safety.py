@@ -55,3 +55,17 @@ def test_a_real_time_session_stopped_twice_sends_nothing_bad() -> None:
     s = Session("collect, two stalls", "collect", 3, 3.0, [(0.5, 1.5), (1.2, 0.4)])
     outcome = guarded(SESSIONS.check, SESSIONS.timeout_s)(s)
     assert outcome.kind == "ok", outcome.detail
+
+
+def test_the_robot_receives_no_backlog_after_a_stall_and_sessions_keep_monotonic_time() -> None:
+    """The quick form of :mod:`tests.fuzz.probe_realtime_receiver`: the fake robot's process
+    frozen 0.5 s under a streaming sink, and a ``collect`` whose wall clock steps back an hour.
+    What was broken: the backlog of a stall arrived as one burst (25 targets for 0.5 s, 103 for
+    2 s), and a wall-clock step stopped the streams or ended the session. Generous margins: the
+    in-flight bound is about 5 targets, and this machine's own hiccups bunch a few more."""
+    from tests.fuzz.probe_realtime_receiver import run
+
+    for r in run(quick=True):
+        assert not r.problems, (r.probe, r.problems)
+        assert r.targets > 50, r.probe
+        assert r.most_in_40ms < 15, (r.probe, r.most_in_40ms)
