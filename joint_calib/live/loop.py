@@ -334,7 +334,9 @@ class JointLoop:
                 self._last_usable_ns = None  # nothing usable in the new stream yet
             ok = self.check.update(r.field_mT, r.status, r.frame_counter)
             flags = np.asarray(self.check.flags, np.uint32).copy()
-            e = self.estimator.update(r.field_mT, ok=ok, target=r.target)
+            # a model whose sums overflow is caught below (not finite: "fault"), not warned about
+            with np.errstate(over="ignore", invalid="ignore"):
+                e = self.estimator.update(r.field_mT, ok=ok, target=r.target)
             self._last_receive_ns, self._last_sample_ns = r.receive_ns, r.sample_ns
             if e.sensors_used > 0:
                 self._last_usable_ns = r.receive_ns

@@ -55,6 +55,12 @@ def small_model(folder: Path) -> Path:
     return folder / "lstm"
 
 
+def _huge(v: np.ndarray) -> np.ndarray:
+    if v.dtype != np.float32 or not np.abs(v).max() > 0:
+        return v
+    return (v / np.abs(v).max() * np.float32(3e38)).astype(np.float32)
+
+
 def overflowing_model(src: Path, dst: Path) -> Path:
     """The model with its weights scaled past float32, signed again as if trained so."""
     from safetensors.numpy import load_file, save_file
@@ -63,11 +69,8 @@ def overflowing_model(src: Path, dst: Path) -> Path:
 
     shutil.copytree(src, dst)
     state = load_file(str(dst / "model.safetensors"))
-    with np.errstate(over="ignore"):
-        state = {
-            k: (v * np.float32(3e38)).astype(v.dtype) if v.dtype == np.float32 else v
-            for k, v in state.items()
-        }
+    # finite weights (the loader's own check passes) that overflow float32 in the first sum
+    state = {k: _huge(v) if not k.startswith("pre.") else v for k, v in state.items()}
     save_file(state, str(dst / "model.safetensors"))
     c = json.loads((dst / "config.json").read_text())
     c["files"] = {name: md.sha256_file(dst / name) for name in md.FILES}
