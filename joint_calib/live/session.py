@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from joint_calib.errors import UserError
 from joint_calib.signals import StopOnSignal
 from joint_calib.train.model_config import ModelConfig
@@ -128,7 +130,9 @@ class Session:
         for jp in self.plan.joints:
             if jp.watchdog_s is not None or self.plan.watchdog_s is not None:
                 watchdog_time_s(jp.rig.magnetic.rate_hz, jp.watchdog_s or self.plan.watchdog_s)
-            est = JointEstimator.load(jp.model_dir, threads=1)
+            # weights that overflow when combined are caught per estimate ("fault"), not warned
+            with np.errstate(over="ignore", invalid="ignore"):
+                est = JointEstimator.load(jp.model_dir, threads=1)
             notes = check_model_fits(est.config, jp)
             topic = topic_for(est.kind, opts, self.plan)
             joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes, topic)

@@ -28,6 +28,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -109,8 +110,16 @@ def probe(
         proc = subprocess.Popen(
             cmd, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
-        if stall_s:
-            threading.Timer(4.0, robot.stall, (stall_s,)).start()
+        if stall_s:  # 2 s into the session (its log exists once everything is connected)
+
+            def freeze() -> None:
+                end = time.monotonic() + 120
+                while not (folder / "live.mcap").exists() and time.monotonic() < end:
+                    time.sleep(0.05)
+                time.sleep(2.0)
+                robot.stall(stall_s)
+
+            threading.Thread(target=freeze, daemon=True).start()
         out, err = proc.communicate(timeout=180)
     finally:
         rec = robot.stop()
@@ -158,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     model = a.model or small_model(work)
     rows = [
         probe("every malformed kind", model, garbage=True),
-        probe("robot's rosbridge frozen 2 s", model, stall_s=2.0),
+        *(probe(f"robot's rosbridge frozen {s:g} s", model, stall_s=s) for s in (0.5, 2.0)),
         probe("a burst of 10,000 readings", model, burst=10_000),
         probe("re-signed overflowing model", overflowing_model(model, work / "overflow")),
     ]
