@@ -188,6 +188,7 @@ class RosbridgeLink:
         self._pings: dict[int, int] = {}
         self.acked_seq = 0
         self.round_trip_ns: int | None = None
+        self._round_trips: deque[int] = deque(maxlen=16)
         self._ack_hooks: list[Any] = []
 
     def connect(self) -> None:
@@ -373,9 +374,17 @@ class RosbridgeLink:
                 del self._pings[s]
             self.acked_seq = max(self.acked_seq, seq)
             self.round_trip_ns = now - sent
+            self._round_trips.append(now - sent)
             hooks = list(self._ack_hooks)
         for hook in hooks:
             hook(seq)
+
+    def typical_round_trip_ns(self) -> int:
+        """The median of the last 16 round trips (0 before any): the link's usual delay, which a
+        single stall does not move."""
+        with self._lock:
+            trips = sorted(self._round_trips)
+        return trips[len(trips) // 2] if trips else 0
 
     def on_ack(self, hook: Any) -> None:
         """Call ``hook(seq)`` (on the network thread) when ping ``seq`` is answered."""

@@ -17,7 +17,8 @@ Fail safe, never stale, never invented:
   invalid one (``fault``): never a value the sensors did not measure.
 * An estimate whose reading is older than the watchdog time when it would leave is dropped, not
   published (counted): its age is the time since the reading arrived plus how much later than
-  the joint's fastest delivery it arrived (a backlog on the link).
+  the joint's fastest delivery it arrived (a backlog on the link), plus the publisher's usual
+  round trip (the way out).
 * A reading's flagged sensors (the live reading check of :mod:`joint_calib.calibrate.readings`)
   go through the model's own fault handling
   (:class:`~joint_calib.train.streaming.JointEstimator`), never as raw values; an estimate
@@ -240,6 +241,7 @@ class JointLoop:
         clock: Callable[[], int] = steady_ns,
         reset_gap_s: float = RESET_GAP_S,
         max_future_s: float = MAX_FUTURE_S,
+        link_delay_ns: Callable[[], int] | None = None,
     ):
         self.name = name
         self.estimator = estimator
@@ -267,6 +269,8 @@ class JointLoop:
         self._last_invalid_sent_ns = 0
         self.status = "starting"
         self._max_future_ns = int(round(max_future_s * 1e9))
+        # the publisher's link's usual round trip: an estimate must still be fresh on arrival
+        self.link_delay_ns = link_delay_ns
         self._accepted_sample_ns: int | None = None  # the last stamp let through
         # (receive ns, receive - stamp) of recent readings, a running minimum over the window
         self._delivery: deque[tuple[int, int]] = deque()
@@ -385,6 +389,8 @@ class JointLoop:
                 self._valid_again(r.receive_ns)
             # too old to leave: dropped, not published (nothing stale goes out as current)
             age = self.clock() - r.receive_ns + late
+            if self.link_delay_ns is not None:
+                age += max(int(self.link_delay_ns() or 0), 0)
             if age > self._watchdog_ns:
                 self.stats.stale_dropped += 1
                 self._seq += 1

@@ -342,8 +342,12 @@ class Session:
                 publisher=j.publisher,
                 observers=observers,
                 events=self._event(j.name),
+                link_delay_ns=self._link_delay_ns() if j.publisher is not None else None,
             )
             self.loops.append(j.loop)
+
+    def _link_delay_ns(self) -> Any:
+        return self.publisher.link.typical_round_trip_ns
 
     # -- run
     def run(self, stop: threading.Event) -> SessionResult:
