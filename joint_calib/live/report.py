@@ -157,7 +157,10 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
             "estimates_published": int(st.published),
             "estimates_invalid": int(st.invalid),
             "invalid_episodes": int(st.invalid_episodes),
-            "rate_hz": st.readings / result.wall_s if result.wall_s > 0 else 0.0,
+            # readings through the model per second (those dropped as too old included)
+            "rate_hz": (st.readings + st.stale_dropped) / result.wall_s
+            if result.wall_s > 0
+            else 0.0,
             "latency_ms": {k: lat[k] for k in ("p50_ms", "p99_ms", "max_ms")},
             "max_gap_ms": st.max_gap_ns / 1e6,
             "flagged_readings": flagged,
