@@ -475,3 +475,22 @@ def test_rig_attachment_agrees_with_the_rig_that_ran(tmp_path: Path) -> None:
     log = read_log(out, topics=[])
     attached = rig_from_dict(tomllib.loads(log.attachments["rig.toml"].decode()))
     assert attached == log.rig == changed
+
+
+def test_the_real_time_clock_keeps_monotonic_time_and_reports_a_wall_step():
+    """collect's real-time clock: stamps since the epoch, durations on the monotonic clock; a
+    step of the wall clock moves neither, and is reported once (an event in the log)."""
+    from joint_calib.collect.backends.ticker import SteadyWallClock
+
+    wall, mono = [1_800_000_000_000_000_000], [5_000_000_000]
+    clock = SteadyWallClock(lambda: wall[0], lambda: mono[0])
+    t0 = clock.now_ns()
+    assert t0 == wall[0]
+    mono[0] += 1_000_000_000
+    wall[0] += 1_000_000_000
+    assert clock.now_ns() - t0 == 1_000_000_000 and clock.wall_step_s() == 0.0
+    wall[0] -= 3600 * 1_000_000_000  # the user sets the clock back an hour
+    mono[0] += 20_000_000
+    assert clock.now_ns() - t0 == 1_020_000_000  # durations unmoved
+    assert clock.wall_step_s() == pytest.approx(-3600.02)
+    assert clock.wall_step_s() == 0.0  # reported once

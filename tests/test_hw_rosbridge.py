@@ -295,3 +295,69 @@ def test_dry_run_sink_connects_but_publishes_nothing(server):
         sink.disconnect()
     assert out is not None and server.connections == 1
     assert TARGET_TOPIC not in server.advertised and server.received(TARGET_TOPIC) == []
+
+
+def test_without_the_robot_s_joint_state_the_sink_refuses_to_move():
+    with RosbridgeServer() as srv:  # no joint state on the topic
+        rig = _rig(srv.port)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceError) as err:
+            _sink(rig, WallClock()).connect()
+        assert time.monotonic() - t0 < 10
+    text = str(err.value)
+    assert "\n" not in text and "will not move it" in text and "start_speed" in text
+
+
+def test_with_start_speed_and_no_state_the_first_target_goes_out_then_a_slow_ramp():
+    with RosbridgeServer() as srv:
+        d = _rig(srv.port).to_dict()
+        d["robot"]["rosbridge"]["start_speed"] = 0.05
+        sink = _sink(rig_from_dict(d), WallClock())
+        sink.connect()
+        try:
+            assert _wait(lambda: TARGET_TOPIC in srv.advertised)
+            for k in range(4):
+                t = np.array([time.time_ns()])
+                q = [0.0 + 0.5 * k, -0.5, -0.5]  # far steps: only 0.05 rad/s may pass
+                sink.send(TargetBatch(t, t.copy(), np.array([q])))
+                time.sleep(0.025)
+            assert _wait(lambda: len(srv.received(TARGET_TOPIC)) == 4)
+            got = np.array([m["position"] for _, m in srv.received(TARGET_TOPIC)])
+        finally:
+            sink.disconnect()
+    assert got[0].tolist() == START  # the first as it is
+    assert np.abs(np.diff(got[:, 0])).max() <= 0.05 * 0.02 + 1e-12  # then the start speed
+
+
+def test_a_link_that_does_not_drain_drops_targets_then_holds_and_ramps(server, monkeypatch):
+    sink = _sink(_rig(server.port), WallClock())
+    sink.connect()
+    try:
+        assert _wait(lambda: TARGET_TOPIC in server.advertised)
+        q = np.array([START])
+
+        def send() -> None:
+            t = np.array([time.time_ns()])
+            sink.send(TargetBatch(t, t.copy(), q))
+            time.sleep(0.021)
+
+        send()
+        assert _wait(lambda: len(server.received(TARGET_TOPIC)) == 1)
+        monkeypatch.setattr(sink.link, "drains", lambda now_ns=None: False)  # a stalled bridge
+        for _ in range(5):
+            send()
+        time.sleep(0.1)
+        assert len(server.received(TARGET_TOPIC)) == 1 and sink.stall_drops == 5
+        monkeypatch.undo()
+        q = np.array([[0.5, -0.5, -0.5]])  # the trajectory moved on meanwhile
+        for _ in range(3):
+            send()
+        assert _wait(lambda: len(server.received(TARGET_TOPIC)) == 4)
+        got = [m["position"][0] for _, m in server.received(TARGET_TOPIC)]
+        texts = [text for _, _, text in sink.drain_events()]
+    finally:
+        sink.disconnect()
+    assert any("does not drain" in x and "dropped, not queued" in x for x in texts)
+    assert any("drains again" in x for x in texts)
+    # ramped from the last target the robot got, at the ramp speed (0.8 x 0.45 rad/s)
+    assert np.abs(np.diff(got)).max() <= 0.8 * 0.45 * 0.02 + 1e-9
