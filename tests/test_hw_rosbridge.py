@@ -23,11 +23,19 @@ from joint_calib.collect.log_format import (
 )
 from joint_calib.errors import DeviceError
 from joint_calib.rig import load_rig, rig_from_dict
-from tests.fakes.rosbridge_server import RosbridgeServer, free_port, magnetic_message
+from tests.fakes.rosbridge_server import (
+    RosbridgeServer,
+    free_port,
+    joint_state_message,
+    magnetic_message,
+)
 
 RIG = "joint_calib/rigs/robot-shoulder-left-rosbridge.toml"
 MAG_TOPIC = "/roboy/middleware/MagneticSensor"
 TARGET_TOPIC = "/roboy/middleware/JointTarget"
+STATE_TOPIC = "/roboy/pinky/control/cardsflow_joint_states"
+NAMES = ["shoulder_left_axis0", "shoulder_left_axis1", "shoulder_left_axis2"]
+START = [0.0, -0.5, -0.5]
 
 
 def _rig(port, **mag):
@@ -51,6 +59,7 @@ def _sink(rig, clock, **kw):
 @pytest.fixture
 def server():
     with RosbridgeServer() as srv:
+        srv.latch(STATE_TOPIC, joint_state_message(NAMES, START))  # where the robot's joint is
         yield srv
 
 
@@ -173,7 +182,8 @@ def test_targets_go_out_as_joint_state_with_the_rig_joint_names(server):
     # clamped by the speed bound: 0.45 rad/s for at most one target period (20 ms) since the last
     assert msgs[2]["position"][0] == pytest.approx(0.005 + 0.45 * 0.02)
     events = sink.drain_events()
-    assert len(events) == 1 and events[0][1] == "WARNING" and "too fast" in events[0][2]
+    assert "starting from the joint state" in events[0][2]
+    assert len(events) == 2 and events[1][1] == "WARNING" and "too fast" in events[1][2]
 
 
 def test_non_finite_targets_are_never_published(server):
@@ -213,7 +223,7 @@ def test_a_stamp_beyond_int64_drops_the_message_not_the_recording(server):
     assert sum(len(b) for b in batches) == 1  # only the good one
     assert src.dropped == 2
     texts = [text for _, _, text in events]
-    assert any("beyond the int64 nanoseconds" in x for x in texts)
+    assert any("outside a ROS time" in x for x in texts)
     assert all("message dropped" in x for x in texts)
 
 
@@ -257,7 +267,7 @@ def test_connection_loss_is_marked_the_sink_holds_and_both_recover(server):
     assert "reconnected" in src_events[1][2] and "gap" in src_events[1][2]
     texts = [text for _, _, text in sink_events]
     assert any("not commanding, the robot holds its last target" in x for x in texts)
-    assert any("commanding again" in x for x in texts)
+    assert any("rosbridge back; ramping from the last target the robot got" in x for x in texts)
 
 
 def test_unreachable_rosbridge_at_start_is_one_line():
@@ -285,3 +295,69 @@ def test_dry_run_sink_connects_but_publishes_nothing(server):
         sink.disconnect()
     assert out is not None and server.connections == 1
     assert TARGET_TOPIC not in server.advertised and server.received(TARGET_TOPIC) == []
+
+
+def test_without_the_robot_s_joint_state_the_sink_refuses_to_move():
+    with RosbridgeServer() as srv:  # no joint state on the topic
+        rig = _rig(srv.port)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceError) as err:
+            _sink(rig, WallClock()).connect()
+        assert time.monotonic() - t0 < 10
+    text = str(err.value)
+    assert "\n" not in text and "will not move it" in text and "start_speed" in text
+
+
+def test_with_start_speed_and_no_state_the_first_target_goes_out_then_a_slow_ramp():
+    with RosbridgeServer() as srv:
+        d = _rig(srv.port).to_dict()
+        d["robot"]["rosbridge"]["start_speed"] = 0.05
+        sink = _sink(rig_from_dict(d), WallClock())
+        sink.connect()
+        try:
+            assert _wait(lambda: TARGET_TOPIC in srv.advertised)
+            for k in range(4):
+                t = np.array([time.time_ns()])
+                q = [0.0 + 0.5 * k, -0.5, -0.5]  # far steps: only 0.05 rad/s may pass
+                sink.send(TargetBatch(t, t.copy(), np.array([q])))
+                time.sleep(0.025)
+            assert _wait(lambda: len(srv.received(TARGET_TOPIC)) == 4)
+            got = np.array([m["position"] for _, m in srv.received(TARGET_TOPIC)])
+        finally:
+            sink.disconnect()
+    assert got[0].tolist() == START  # the first as it is
+    assert np.abs(np.diff(got[:, 0])).max() <= 0.05 * 0.02 + 1e-12  # then the start speed
+
+
+def test_a_link_that_does_not_drain_drops_targets_then_holds_and_ramps(server, monkeypatch):
+    sink = _sink(_rig(server.port), WallClock())
+    sink.connect()
+    try:
+        assert _wait(lambda: TARGET_TOPIC in server.advertised)
+        q = np.array([START])
+
+        def send() -> None:
+            t = np.array([time.time_ns()])
+            sink.send(TargetBatch(t, t.copy(), q))
+            time.sleep(0.021)
+
+        send()
+        assert _wait(lambda: len(server.received(TARGET_TOPIC)) == 1)
+        monkeypatch.setattr(sink.link, "drains", lambda now_ns=None: False)  # a stalled bridge
+        for _ in range(5):
+            send()
+        time.sleep(0.1)
+        assert len(server.received(TARGET_TOPIC)) == 1 and sink.stall_drops == 5
+        monkeypatch.undo()
+        q = np.array([[0.5, -0.5, -0.5]])  # the trajectory moved on meanwhile
+        for _ in range(3):
+            send()
+        assert _wait(lambda: len(server.received(TARGET_TOPIC)) == 4)
+        got = [m["position"][0] for _, m in server.received(TARGET_TOPIC)]
+        texts = [text for _, _, text in sink.drain_events()]
+    finally:
+        sink.disconnect()
+    assert any("does not drain" in x and "dropped, not queued" in x for x in texts)
+    assert any("drains again" in x for x in texts)
+    # ramped from the last target the robot got, at the ramp speed (0.8 x 0.45 rad/s)
+    assert np.abs(np.diff(got)).max() <= 0.8 * 0.45 * 0.02 + 1e-9

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from joint_calib.errors import UserError
 from joint_calib.signals import StopOnSignal
 from joint_calib.train.model_config import ModelConfig
@@ -128,7 +130,9 @@ class Session:
         for jp in self.plan.joints:
             if jp.watchdog_s is not None or self.plan.watchdog_s is not None:
                 watchdog_time_s(jp.rig.magnetic.rate_hz, jp.watchdog_s or self.plan.watchdog_s)
-            est = JointEstimator.load(jp.model_dir, threads=1)
+            # weights that overflow when combined are caught per estimate ("fault"), not warned
+            with np.errstate(over="ignore", invalid="ignore"):
+                est = JointEstimator.load(jp.model_dir, threads=1)
             notes = check_model_fits(est.config, jp)
             topic = topic_for(est.kind, opts, self.plan)
             joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes, topic)
@@ -239,22 +243,22 @@ class Session:
                 )
             return
         from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
-        from joint_calib.collect.devices import WallClock
 
         from .rosbridge import JointStatePublisher
+        from .sources import live_clock
 
         host, port, version = target
         shared = next((s for (h, p, _), s in self.shared.items() if (h, p) == (host, port)), None)
         if shared is not None:
             self.publisher = JointStatePublisher(
-                shared.cfg, WallClock(), link=shared.link, ros_version=version
+                shared.cfg, live_clock(), link=shared.link, ros_version=version
             )
         else:
             # validated as a rig's table is (the same defaults, a bad version one error)
             cfg = RosbridgeConfig.model_validate(
                 {"host": host, "port": port, "ros_version": version}
             )
-            self.publisher = JointStatePublisher(cfg, WallClock())
+            self.publisher = JointStatePublisher(cfg, live_clock())
         self.publish_url = self.publisher.url
         for j in self.joints:
             rig = j.plan.rig
@@ -338,8 +342,12 @@ class Session:
                 publisher=j.publisher,
                 observers=observers,
                 events=self._event(j.name),
+                link_delay_ns=self._link_delay_ns() if j.publisher is not None else None,
             )
             self.loops.append(j.loop)
+
+    def _link_delay_ns(self) -> Any:
+        return self.publisher.link.typical_round_trip_ns
 
     # -- run
     def run(self, stop: threading.Event) -> SessionResult:

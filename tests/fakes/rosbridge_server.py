@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import math
 import socket
 import threading
 import time
@@ -49,6 +50,7 @@ class RosbridgeServer:
         self._hooks: dict[str, list[Callable[[int, dict[str, Any]], None]]] = defaultdict(list)
         self.connections = 0
         self._lock = threading.Lock()
+        self._latched: dict[str, Any] = {}  # topic -> message, or a function making it
 
     # -- lifecycle (thread-safe, blocking)
     def _call(self, coro: Any, timeout: float = 10.0) -> Any:
@@ -118,6 +120,10 @@ class RosbridgeServer:
                 elif op == "subscribe":
                     self.subscribed[topic] = msg.get("type", "")
                     self._subs[topic].add(ws)
+                    if topic in self._latched:  # a latched topic's last message, at once
+                        latched = self._latched[topic]
+                        body = latched() if callable(latched) else latched
+                        await ws.send(json.dumps({"op": "publish", "topic": topic, "msg": body}))
                 elif op == "unsubscribe":
                     self._subs[topic].discard(ws)
                 elif op == "publish":
@@ -147,6 +153,27 @@ class RosbridgeServer:
             for ws in list(self._subs.get(topic, ())):
                 try:
                     await ws.send(out)
+                    n += 1
+                except Exception:  # noqa: BLE001
+                    pass
+            return n
+
+        return self._call(go())
+
+    def latch(self, topic: str, msg: dict[str, Any] | Callable[[], dict[str, Any]]) -> int:
+        """Keep ``msg`` (or what ``msg()`` returns at the time) for every later subscriber, as a
+        latched ROS topic does, and publish it now."""
+        self._latched[topic] = msg
+        return self.publish(topic, msg() if callable(msg) else msg)
+
+    def send_raw(self, text: str) -> int:
+        """Send a raw websocket text frame (any garbage) to every client."""
+
+        async def go() -> int:
+            n = 0
+            for ws in list(self._clients):
+                try:
+                    await ws.send(text)
                     n += 1
                 except Exception:  # noqa: BLE001
                     pass
@@ -204,3 +231,184 @@ def magnetic_message(
         "y": [r[1] for r in f],
         "z": [r[2] for r in f],
     }
+
+
+def joint_state_message(names: list[str], q: Any, stamp_ns: int | None = None) -> dict[str, Any]:
+    """A ``sensor_msgs/JointState`` (ROS 1 stamp) as rosbridge serialises it."""
+    secs, nsecs = divmod(int(time.time_ns() if stamp_ns is None else stamp_ns), 1_000_000_000)
+    return {
+        "header": {"stamp": {"secs": secs, "nsecs": nsecs}, "frame_id": "", "seq": 0},
+        "name": list(names),
+        "position": [float(v) for v in q],
+        "velocity": [],
+        "effort": [],
+    }
+
+
+GARBAGE_KINDS = (
+    "good",
+    "no x",
+    "unknown sensor ids",
+    "1e38 values",
+    "nsecs 10^18",
+    "secs near int64",
+    "1000 s ahead",
+    "before the previous",
+    "repeated stamp",
+    "not JSON",
+    "unknown op",
+    "x = 10^400",
+)
+"""What ``--garbage`` sends, one kind per reading period in turn (every other one good)."""
+
+
+_FIRMWARE_SENT: dict[str, int] = {}
+_UNUSABLE_STAMPS: list[int] = []
+
+
+def _firmware(server: RosbridgeServer, a: Any, done: threading.Event) -> None:
+    """Joint 0's MagneticSensor at 65 Hz on ``a.firmware``: a steady field, with every malformed
+    kind in turn (``a.garbage``) and one burst of ``a.burst`` readings (``a.burst_at`` s in)."""
+    server.wait_for_subscriber(a.firmware, timeout=120)
+    period = 1 / 65
+    t0 = time.monotonic()
+    k = 0
+    prev = 0
+    burst_done = not a.burst
+    sent = _FIRMWARE_SENT  # what went out, by kind (read at the end)
+    while not done.is_set():
+        t = time.time_ns()
+        field = [[10.0 + 0.01 * (k % 7), -20.0, 30.0]] * 4
+        msg = magnetic_message(0, [0, 1, 2, 3], field, t, seq=k)
+        kind = GARBAGE_KINDS[(k // 2) % len(GARBAGE_KINDS)] if a.garbage and k % 2 else "good"
+        raw = None
+        st = msg["header"]["stamp"]
+        if kind == "no x":
+            msg.pop("x")
+        elif kind == "unknown sensor ids":
+            msg["sensor_id"] = base64.b64encode(bytes([9, 10, 11, 12])).decode()
+        elif kind == "1e38 values":
+            msg["x"] = [1e38] * 4
+        elif kind == "nsecs 10^18":
+            msg["header"]["stamp"] = {"secs": 0, "nsecs": 10**18}
+        elif kind == "secs near int64":
+            msg["header"]["stamp"] = {"secs": 2**63 // 10**9, "nsecs": 0}
+        elif kind == "1000 s ahead":
+            st["secs"] += 1000
+        elif kind == "before the previous":
+            secs, nsecs = divmod(prev - 5 * 10**8, 10**9)
+            msg["header"]["stamp"] = {"secs": secs, "nsecs": nsecs}
+        elif kind == "repeated stamp":
+            secs, nsecs = divmod(prev, 10**9)
+            msg["header"]["stamp"] = {"secs": secs, "nsecs": nsecs}
+        elif kind == "not JSON":
+            raw = "this is not json"
+        elif kind == "unknown op":
+            raw = '{"op": "no-such-op"}'
+        elif kind == "x = 10^400":
+            raw = (
+                f'{{"op": "publish", "topic": "{a.firmware}", "msg": {{"id": 0, "x": '
+                f'[1{"0" * 400}], "y": [1], "z": [1], "sensor_id": [0]}}}}'
+            )
+        if raw is not None:
+            server.send_raw(raw)
+        else:
+            server.publish(a.firmware, msg)
+        if kind == "good":
+            prev = t
+        elif kind in ("no x", "unknown sensor ids", "1e38 values"):
+            _UNUSABLE_STAMPS.append(t)  # readings no sensor of which can be used
+        sent[kind] = sent.get(kind, 0) + 1
+        if not burst_done and time.monotonic() - t0 >= a.burst_at:
+            burst_done = True
+            for i in range(a.burst):  # readings 1 ms apart, all at once
+                tb = time.time_ns() + i * 1000
+                server.publish(a.firmware, magnetic_message(0, [0, 1, 2, 3], field, tb, seq=k))
+            sent["burst"] = a.burst
+        k += 1
+        done.wait(max(0.0, t0 + k * period - time.monotonic()))
+
+
+def _robot_process(argv: list[str] | None = None) -> int:
+    """``python -m tests.fakes.rosbridge_server --port P --out FILE [--state-topic T --names
+    a,b,c --start q0,q1,q2] [--target-topic T] [--estimate-topic T]``: the robot's end of the
+    wire in a process of its own (so a prober can freeze it with SIGSTOP, TCP staying up).
+
+    It records what arrives with its own monotonic receive clock and wall clock: joint targets on
+    ``--target-topic`` and estimates on ``--estimate-topic``; it serves the robot's measured joint
+    state, latched, as the last target it received (a robot that follows exactly), starting at
+    ``--start``. On SIGTERM it writes ``{"targets": [[mono_ns, wall_ns, stamp_ns, q0, q1, q2],
+    ...], "estimates": [[mono_ns, wall_ns, stamp_ns, valid, name0], ...]}`` to ``--out``."""
+    import argparse
+    import signal
+    import sys
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--port", type=int, required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--target-topic", default="/roboy/middleware/JointTarget")
+    ap.add_argument("--state-topic", default="/roboy/pinky/control/cardsflow_joint_states")
+    ap.add_argument(
+        "--names", default="shoulder_left_axis0,shoulder_left_axis1,shoulder_left_axis2"
+    )
+    ap.add_argument("--start", default="0.0,-0.5,-0.5")
+    ap.add_argument("--estimate-topic", default=None)
+    ap.add_argument("--firmware", default=None, help="MagneticSensor topic to publish on")
+    ap.add_argument("--garbage", action="store_true", help="every malformed kind, interleaved")
+    ap.add_argument("--burst", type=int, default=0, help="this many readings at once, once")
+    ap.add_argument("--burst-at", type=float, default=2.0)
+    a = ap.parse_args(argv)
+    names = a.names.split(",")
+    last = [float(v) for v in a.start.split(",")]
+    targets: list[list[float]] = []
+    estimates: list[list[Any]] = []
+
+    def stamp(msg: dict[str, Any]) -> int:
+        st = (msg.get("header") or {}).get("stamp") or {}
+        return int(st.get("secs", st.get("sec", 0))) * 1_000_000_000 + int(
+            st.get("nsecs", st.get("nanosec", 0))
+        )
+
+    def on_target(t_wall: int, msg: dict[str, Any]) -> None:
+        q = [float(v) for v in msg["position"]]
+        targets.append([time.monotonic_ns(), t_wall, stamp(msg), *q])
+        last[:] = q
+
+    def on_estimate(t_wall: int, msg: dict[str, Any]) -> None:
+        name = (msg.get("name") or [""])[0]
+        pos = msg.get("position") or []
+        finite = bool(pos) and all(isinstance(v, int | float) and math.isfinite(v) for v in pos)
+        estimates.append([time.monotonic_ns(), t_wall, stamp(msg), bool(pos), finite, name])
+
+    server = RosbridgeServer(a.port)
+    server.on_publish(a.target_topic, on_target)
+    if a.estimate_topic:
+        server.on_publish(a.estimate_topic, on_estimate)
+    server.start()
+    server.latch(a.state_topic, lambda: joint_state_message(names, last))
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    if a.firmware:
+        threading.Thread(
+            target=_firmware, args=(server, a, done), name="firmware", daemon=True
+        ).start()
+    print(f"ready {server.port}", flush=True)
+    while not done.wait(0.1):
+        pass
+    with open(a.out, "w") as f:
+        json.dump(
+            {
+                "targets": targets,
+                "estimates": estimates,
+                "firmware": _FIRMWARE_SENT,
+                "unusable_stamps": _UNUSABLE_STAMPS,
+            },
+            f,
+        )
+    server.close()
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_robot_process())
