@@ -62,6 +62,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "joint_calib.train.bound_cli:bound",
         "Cramér–Rao bound of the orientation for a rig's layout and noise (a design tool).",
     ),
+    "design": (
+        "joint_calib.train.design_cli:design",
+        "Search a magnet layout for the smallest bound that survives manufacturing tolerance.",
+    ),
     "estimate": (
         "joint_calib.live.cli:estimate",
         "Run trained models on the joints' live readings and publish their orientations.",
