@@ -21,8 +21,9 @@ Jacobian (all drawn builds in one magpylib call; the field's spatial gradient by
 differences). The winner is then re-scored with :func:`joint_calib.train.bound.bound_map` on
 the fine grid ``bound`` uses, from the rig file as written, so the figures reported are the ones
 ``joint-calib bound --rig FOUND.toml`` prints, and its constraints are re-checked there on the
-fine grid for every drawn build; a winner that fails is replaced by the next best candidate
-that passes.
+fine grid for every drawn build. Where the fine grid finds a field peak (or a weak spot) the
+coarse one missed, the search's ceiling (floor) is moved by that overshoot and the polish resumes
+from the winner: the margin is learned from the layout, not set, and reported.
 
 The optimiser is scipy's differential evolution seeded with the start layout, then a
 Nelder–Mead polish (``scipy.optimize``).
@@ -43,7 +44,7 @@ from scipy.optimize import differential_evolution, minimize
 from scipy.spatial.transform import Rotation
 
 from joint_calib.errors import UserError
-from joint_calib.field import Geometry, skew
+from joint_calib.field import Geometry, field_mT, skew
 from joint_calib.files import write_text_atomic
 from joint_calib.rig import Rig, load_rig, resolve_rig_path, rig_from_dict
 from joint_calib.rig_toml import rig_toml
@@ -332,7 +333,9 @@ class Space:
 _CORNERS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=float)
 
 
-def box_gap_m(c1: np.ndarray, r1: np.ndarray, h1: np.ndarray, c2, r2, h2) -> float:
+def box_gap_m(
+    c1: np.ndarray, r1: np.ndarray, h1: np.ndarray, c2: np.ndarray, r2: np.ndarray, h2: np.ndarray
+) -> float:
     """A lower bound on the gap between two oriented boxes (centre, rotation box→frame, half
     edges), negative when they overlap: the largest separation over the 15 axes of the
     separating-axis test (Gottschalk et al., "OBBTree", SIGGRAPH 1996). Two boxes overlap exactly
@@ -524,9 +527,21 @@ class Objective:
     options: DesignOptions
     range_mT: float
     evaluations: int = 0
+    saturation_mT: float = math.nan  # the search's ceiling (set from range_mT, then learned)
+    floor_mT: float = math.nan  # the search's floor (the constraint's, then learned)
     best: float = math.inf
     best_x: np.ndarray | None = None
     history: list[tuple[float, np.ndarray]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.saturation_mT):
+            self.saturation_mT = self.range_mT * (1 - SATURATION_MARGIN)
+        if math.isnan(self.floor_mT):
+            self.floor_mT = self.options.constraints.floor_mT
+
+    def restart(self) -> None:
+        """Forget the best so far (after the search's ceiling or floor changed)."""
+        self.best, self.best_x, self.history = math.inf, None, []
 
     def violation(self, layout: Layout) -> tuple[float, np.ndarray | None]:
         """Summed geometric violation (mm); when there is none, also the figure per build."""
@@ -536,9 +551,8 @@ class Objective:
         if v > 0:
             return v, None
         reading, jac = batched_field_jacobian(layout, self.builds, self.rotation)
-        limit = self.range_mT * (1 - SATURATION_MARGIN)
-        over = max(0.0, float(np.abs(reading).max()) - limit) / self.range_mT
-        under = max(0.0, c.floor_mT - float(np.linalg.norm(reading, axis=-1).min()))
+        over = max(0.0, float(np.abs(reading).max()) - self.saturation_mT) / self.range_mT
+        under = max(0.0, self.floor_mT - float(np.linalg.norm(reading, axis=-1).min()))
         under /= max(c.floor_mT, 1e-9)
         figs = figure_of(
             bound_rms_rad(jac, self.sigma_mT), self.options.figure, self.options.bad_factor
@@ -665,9 +679,18 @@ nearly all overlapping or outside it, and teach the search nothing)."""
 POPULATION_PER_PARAMETER = 3
 """scipy's ``popsize``: members per searched parameter (18 for three magnets: 54 members)."""
 
-DE_SHARE = 0.7
+DE_SHARE = 0.85
 """Share of ``--evaluations`` spent by differential evolution; the rest polishes its best
-candidate by Nelder–Mead."""
+candidate by Nelder–Mead (and, where the fine grid finds a peak the coarse one missed, repairs
+it: :data:`REPAIR_ROUNDS`)."""
+
+REPAIR_ROUNDS = 3
+"""Where the winner saturates (or drops below the floor) on the fine grid, the search's ceiling
+(floor) is moved by the overshoot the fine grid found and the polish resumes from the winner, at
+most this many times; the ceiling and floor so learned are reported."""
+
+REPAIR_SHARE = 0.05
+"""Share of ``--evaluations`` each repair round may spend."""
 
 
 def _quiet(_: str) -> None:
@@ -684,7 +707,9 @@ class SearchRun:
     seconds: float
 
 
-def _initial_population(space: Space, x0: np.ndarray, size: int, rng) -> np.ndarray:
+def _initial_population(
+    space: Space, x0: np.ndarray, size: int, rng: np.random.Generator
+) -> np.ndarray:
     lo, hi = np.array(space.bounds()).T
     spread = np.zeros_like(x0)
     m = space.start.magnet_count
@@ -761,19 +786,24 @@ def search(
         )
     left = evaluations - objective.evaluations
     if left > 10 and objective.best_x is not None:
-        minimize(
-            objective,
-            objective.best_x,
-            method="Nelder-Mead",
-            bounds=space.bounds(),
-            options={"maxfev": left, "adaptive": True, "xatol": 1e-3, "fatol": 1e-6},
-        )
-        progress(
-            f"  polished: best {_value_text(objective.best, opts.figure)} after "
-            f"{objective.evaluations} evaluations"
-        )
+        polish(objective, objective.best_x, left, progress)
     candidates = [x for _, x in reversed(objective.history)]
     return SearchRun(space, objective, candidates, time.process_time() - t0)
+
+
+def polish(objective: Objective, x0: np.ndarray, evaluations: int, progress: Progress) -> None:
+    """Nelder–Mead (adaptive to the dimension) from ``x0`` for at most ``evaluations``."""
+    minimize(
+        objective,
+        x0,
+        method="Nelder-Mead",
+        bounds=objective.space.bounds(),
+        options={"maxfev": evaluations, "adaptive": True, "xatol": 1e-3, "fatol": 1e-6},
+    )
+    progress(
+        f"  polished: best {_value_text(objective.best, objective.options.figure)} after "
+        f"{objective.evaluations} evaluations"
+    )
 
 
 def _value_text(value: float, figure: str) -> str:
@@ -920,26 +950,13 @@ def design(
     final_seed = int(np.random.SeedSequence(opts.seed).spawn(4)[3].generate_state(1)[0])
     found: Layout | None = None
     found_score: Score | None = None
-    checked = 0
     for n in order:
-        run = runs[n]
         builds = draw_builds(
             opts.tolerance, n, len(start.sensor_position_m), opts.tolerance.final_builds, final_seed
         )
-        for x in run.candidates[:5]:
-            if run.objective(x) >= PENALTY:
-                continue
-            cand = Layout.from_rig(layout_rig(rig, run.space.decode(x)))
-            checked += 1
-            score = score_layout(rig, cand, noise, opts, builds)
-            if score.passes(c, range_mT):
-                found, found_score = cand, score
-                break
-            notes.append(
-                f"a {n}-magnet candidate failed the fine-grid check (max field "
-                f"{score.max_field_mT:.1f} mT, min {score.min_field_mT:.2f} mT); took the next"
-            )
-        if found is not None:
+        checked = fine_checked(rig, runs[n], noise, opts, builds, range_mT, notes, progress)
+        if checked is not None:
+            found, found_score = checked
             break
     start_builds = draw_builds(
         opts.tolerance,
@@ -972,7 +989,11 @@ def design(
         evaluations=evaluations,
         cpu_seconds=0.0,
         counts={n: runs[n].objective.best for n in runs},
-        settings=_settings(opts, range_mT),
+        settings=_settings(opts, range_mT)
+        | {
+            "search_ceiling_mT": {n: r.objective.saturation_mT for n, r in runs.items()},
+            "search_floor_mT": {n: r.objective.floor_mT for n, r in runs.items()},
+        },
         notes=notes,
     )
     if out is not None:
@@ -987,6 +1008,65 @@ def design(
         )
     result.cpu_seconds = time.process_time() - t0
     return result
+
+
+def fine_fields(rig: Rig, layout: Layout, builds: Builds, step_rad: float) -> tuple[float, float]:
+    """The largest |axis| and the smallest |B| (mT) over the fine grid and every build."""
+    rotation = euler_to_matrix(limits_grid(rig, step_rad), rig.joint.euler)
+    peak, low = 0.0, math.inf
+    for geom in built_geometries(layout, builds):
+        f = field_mT(geom, rotation)
+        peak = max(peak, float(np.abs(f).max()))
+        low = min(low, float(np.linalg.norm(f, axis=-1).min()))
+    return peak, low
+
+
+def fine_checked(
+    rig: Rig,
+    run: SearchRun,
+    noise: ReadingNoise,
+    opts: DesignOptions,
+    builds: Builds,
+    range_mT: float,
+    notes: list[str],
+    progress: Progress,
+) -> tuple[Layout, Score] | None:
+    """The search's best, as written, if it keeps every constraint on the fine grid for every
+    drawn build; else the search's ceiling (floor) is moved by what the fine grid found beyond
+    the coarse one and the polish resumes from it (:data:`REPAIR_ROUNDS`). None: nothing kept."""
+    c, obj = opts.constraints, run.objective
+    n = run.space.start.magnet_count
+    step = math.radians(opts.fine_deg)
+    for round_ in range(REPAIR_ROUNDS + 1):
+        if obj.best_x is None or obj.best >= PENALTY:
+            break
+        x = obj.best_x
+        cand = Layout.from_rig(layout_rig(rig, run.space.decode(x)))
+        if any(v > 0 for v in geometric_violations(cand, c).values()):
+            break  # rounding to the file's digits broke a wall: nothing to repair by fields
+        peak, low = fine_fields(rig, cand, builds, step)
+        if peak <= range_mT and low >= c.floor_mT:
+            if round_:
+                notes.append(
+                    f"the coarse grid missed field peaks: the search's ceiling was learned as "
+                    f"{obj.saturation_mT:.1f} mT and its floor as {obj.floor_mT:.2f} mT "
+                    f"({round_} repair round{'s' if round_ > 1 else ''})"
+                )
+            return cand, score_layout(rig, cand, noise, opts, builds)
+        if round_ == REPAIR_ROUNDS:
+            break
+        if peak > range_mT:
+            obj.saturation_mT *= range_mT / peak * (1 - 0.005)
+        if low < c.floor_mT:
+            obj.floor_mT *= min(4.0, c.floor_mT / max(low, 1e-9)) * 1.005
+        progress(
+            f"  the fine grid finds {low:.2f}–{peak:.1f} mT: search ceiling now "
+            f"{obj.saturation_mT:.1f} mT, floor {obj.floor_mT:.2f} mT; polishing again"
+        )
+        obj.restart()
+        polish(obj, x, max(50, int(opts.evaluations * REPAIR_SHARE)), progress)
+    notes.append(f"no {n}-magnet candidate kept every constraint on the fine grid")
+    return None
 
 
 def _settings(opts: DesignOptions, range_mT: float) -> dict[str, Any]:

@@ -116,7 +116,7 @@ def viz(
     grpc_port: int,
     web_port: int,
 ) -> None:
-    """Review SOURCE (an .mcap log or a dataset directory) in Rerun.
+    """Review SOURCE (an .mcap log, a dataset directory or a rig .toml) in Rerun.
 
     One recording with timelines on the log's clock (log_time) and the magnetic sample number
     (frame), and a default layout: the ball (oriented by the ground truth) and the sensors in 3D,
@@ -130,6 +130,7 @@ def viz(
       joint-calib viz demo/session.mcap --serve                # browser, e.g. on a robot
       joint-calib viz demo/session.mcap -p demo/predictions.parquet --force -o demo/review.rrd
       joint-calib viz demo/dataset --predictions demo/predictions.parquet -o DATASET.rrd
+      joint-calib viz LAYOUT-RIG.toml -o LAYOUT.rrd           # a layout and its bound map
     """
     save_path = _output_path(source, save_path, spawn=spawn, serve=serve, force=force)
     t0 = time.perf_counter()
@@ -177,6 +178,11 @@ def _build(
 ) -> Review:
     """The review of SOURCE, a step line per stage on stderr (a spinner on a TTY)."""
     from .review import build_review
+
+    if source.suffix == ".toml":  # a rig file: its layout and bound map (joint-calib design)
+        from .design_view import build_design_review
+
+        return build_design_review(source)
 
     progress = _Progress()
     try:
