@@ -188,3 +188,22 @@ def test_bad_input_is_one_line(capsys, tmp_path, args: list[str], words: str) ->
 def test_a_non_toml_output_is_refused(capsys, tmp_path) -> None:
     r = cli(capsys, "design", "-o", tmp_path / "x.json")
     assert r.code == 2 and ".toml" in r.error_line
+
+
+def test_viz_draws_a_rigs_layout_and_its_bound_map(capsys, tmp_path) -> None:
+    from joint_calib.field import Geometry
+    from joint_calib.train.bound import bound_map
+    from joint_calib.viz.design_view import OUTSIDE, band_images, colour
+
+    bmap = bound_map(RIG, Geometry.from_rig(RIG), NOISE, math.radians(8))
+    bands, top = band_images(RIG, bmap)
+    assert top == pytest.approx(np.degrees(bmap.bound.rms_rad).max())
+    pixels = np.concatenate([img.reshape(-1, 3) for img, _ in bands])
+    assert (pixels == colour(np.array(top), top)).all(axis=1).any()  # the worst cell is drawn
+    assert (pixels == OUTSIDE).all(axis=1).any()  # the polygon leaves cells outside the limits
+    lo, hi = bands[0][1][0], bands[-1][1][1]
+    assert (lo, hi) == pytest.approx(tuple(RIG.limits.bounds()[2]))  # bands cover q2's range
+    out = tmp_path / "layout.rrd"
+    r = cli(capsys, "viz", "joint_calib/rigs/sim-shoulder-left.toml", "-o", out)
+    assert r.code == 0, r.err
+    assert out.stat().st_size > 10_000

@@ -857,7 +857,7 @@ def rig_file_text(rig: Rig, header: list[str]) -> str:
         import tomli_w
 
         return comments + "\n" + tomli_w.dumps(rig.to_dict())
-    title = "A layout found by joint-calib design (see the lines below)"
+    title = "A layout found by joint-calib design (see the lines above)"
     return comments + rig_toml(rig, title=title)
 
 
@@ -966,6 +966,12 @@ def design(
         final_seed,
     )
     start_score = score_layout(rig, start, noise, opts, start_builds)
+    if not start_score.passes(c, range_mT):
+        notes.append(
+            f"the start layout itself breaks a constraint on the fine grid under tolerance "
+            f"(field {start_score.min_field_mT:.2f}–{start_score.max_field_mT:.1f} mT against "
+            f"a floor of {c.floor_mT:g} mT and a range of ±{range_mT:g} mT)"
+        )
     if found is None or found_score is None:
         if not start_score.passes(c, range_mT):
             raise UserError(
@@ -979,7 +985,7 @@ def design(
     new_rig = layout_rig(rig, found)
     evaluations = sum(r.objective.evaluations for r in runs.values())
     result = DesignResult(
-        rig=str(rig_path) if rig_path is not None else "built-in",
+        rig=str(rig_path) if rig_path is not None else "the built-in rig",
         out=out,
         figure=opts.figure,
         start=start,
