@@ -689,7 +689,7 @@ REPAIR_ROUNDS = 3
 (floor) is moved by the overshoot the fine grid found and the polish resumes from the winner, at
 most this many times; the ceiling and floor so learned are reported."""
 
-REPAIR_SHARE = 0.05
+REPAIR_SHARE = 0.08
 """Share of ``--evaluations`` each repair round may spend."""
 
 
@@ -1069,8 +1069,14 @@ def fine_checked(
             f"  the fine grid finds {low:.2f}–{peak:.1f} mT: search ceiling now "
             f"{obj.saturation_mT:.1f} mT, floor {obj.floor_mT:.2f} mT; polishing again"
         )
+        # the search's record under the new ceiling and floor: the best of it that keeps them
+        # (an earlier, less daring candidate) is where the polish resumes
+        past = [xp for _, xp in reversed(obj.history)]
         obj.restart()
-        polish(obj, x, max(50, int(opts.evaluations * REPAIR_SHARE)), progress)
+        for xp in past:
+            obj(xp)
+        start_x = obj.best_x if obj.best_x is not None and obj.best < PENALTY else x
+        polish(obj, start_x, max(50, int(opts.evaluations * REPAIR_SHARE)), progress)
     notes.append(f"no {n}-magnet candidate kept every constraint on the fine grid")
     return None
 
