@@ -12,8 +12,11 @@ Both write a row whenever either stream updates: a *magnetic row* when a magneti
 arrives (its values, and the pose of the row before), and about 0.1 ms later a *tracker row*
 when the tracker has a newer valid pose (the new pose, and the magnetic values of the row
 before), so rows alternate between the streams. The time column is the nanosecond field of the
-host's ROS clock (``ros::Time::now().nsec``), which wraps at 10^9. The ground truth is the
-moving tracker's orientation in the base tracker's frame, from the same row (one clock).
+host's ROS clock (``ros::Time::now().nsec``), which wraps at 10^9. The ground truth is a
+tracker's pose from the same row (one clock), with the trackers' mounting rotations still in it,
+as on the robot: the moving tracker in the base tracker's frame (``--truth tracker-relative``, the
+default) or in the tracking system's world frame (``--truth tracker-world``, as the robot's 2018
+script read one tracker in ``/world``). Neither is the joint's orientation.
 
 :func:`write_text_log` returns a :class:`TextLogTruth` with what went into every row, so a test
 can import the file exactly as a user's real log and check every figure against it.
@@ -38,6 +41,7 @@ from joint_calib.rotations import canonical_quat
 
 from .log_format import (
     TOPIC_MAGNETIC,
+    TOPIC_TRACKER_MOVING,
     TOPIC_TRACKER_RELATIVE,
     TOPIC_TRACKER_STATE,
     TRACKING_RUNNING_OK,
@@ -48,6 +52,8 @@ from .log_format import (
 
 Style = Literal["rviz", "training"]
 STYLES: tuple[Style, ...] = ("rviz", "training")
+Truth = Literal["tracker-relative", "tracker-world"]
+TRUTHS: tuple[Truth, ...] = ("tracker-relative", "tracker-world")
 NS_FIELD_MODULUS = 10**9  # ros::Time's nsec field counts 0 .. 999 999 999
 TRACKER_ROW_DELAY_NS = (50_000, 200_000)  # a tracker row follows its magnetic row by ~0.1 ms
 _SEED_STREAM = 0x7E47  # the delay draws
@@ -92,6 +98,14 @@ def relative_poses(trackers: TrackerBatch) -> tuple[np.ndarray, np.ndarray, np.n
         np.asarray(trackers.tracking_result) == TRACKING_RUNNING_OK
     ).all(axis=1)
     return canonical_quat(rel.as_quat()), pos, ok
+
+
+def world_poses(trackers: TrackerBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(quat, position, valid)``: the moving tracker in the tracking system's world frame."""
+    ok = np.asarray(trackers.pose_valid)[:, 1] & (
+        np.asarray(trackers.tracking_result)[:, 1] == TRACKING_RUNNING_OK
+    )
+    return canonical_quat(np.asarray(trackers.quat[:, 1], float)), trackers.position_m[:, 1], ok
 
 
 def write_text_log(
@@ -201,15 +215,26 @@ def _write_rows(
 
 
 def magnetic_and_poses_of_log(
-    log_path: str | Path,
+    log_path: str | Path, truth: Truth = "tracker-relative"
 ) -> tuple[MagneticBatch, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A recorded log's magnetic messages and relative tracker poses, for :func:`write_text_log`."""
-    log = read_log(log_path, topics=[TOPIC_MAGNETIC, TOPIC_TRACKER_RELATIVE, TOPIC_TRACKER_STATE])
+    """A recorded log's magnetic messages and tracker poses, for :func:`write_text_log`: the
+    moving tracker relative to the base tracker, or (``tracker-world``) in the world frame."""
+    if truth not in TRUTHS:
+        raise ValueError(f"truth must be one of {TRUTHS}, got {truth!r}")
+    pose_topic = TOPIC_TRACKER_RELATIVE if truth == "tracker-relative" else TOPIC_TRACKER_MOVING
+    log = read_log(log_path, topics=[TOPIC_MAGNETIC, pose_topic, TOPIC_TRACKER_STATE])
     mag = log.stream(TOPIC_MAGNETIC)
-    rel = log.stream(TOPIC_TRACKER_RELATIVE)
+    pose = log.stream(pose_topic)
     state = log.stream(TOPIC_TRACKER_STATE)
     batch = MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"])
-    return batch, rel.log_time_ns, rel["quat"], rel["position_m"], state["relative_valid"]
+    valid = (
+        state["relative_valid"]
+        if truth == "tracker-relative"
+        else np.asarray(state["pose_valid"])[:, 1]
+        & (np.asarray(state["tracking_result"])[:, 1] == TRACKING_RUNNING_OK)
+    )
+    quat = canonical_quat(np.asarray(pose["quat"], float))
+    return batch, pose.log_time_ns, quat, pose["position_m"], valid
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,8 +246,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--style", choices=STYLES, default="rviz")
     parser.add_argument("--glue-header", action="store_true", help="training style only")
     parser.add_argument("--seed", type=int, default=0, help="draws the tracker rows' delays")
+    parser.add_argument(
+        "--truth",
+        choices=TRUTHS,
+        default="tracker-relative",
+        help="the ground truth's frame: the moving tracker in the base tracker's or the world's",
+    )
     args = parser.parse_args(argv)
-    mag, poll, quat, pos, valid = magnetic_and_poses_of_log(args.log)
+    mag, poll, quat, pos, valid = magnetic_and_poses_of_log(args.log, args.truth)
     truth = write_text_log(
         mag,
         poll,
@@ -236,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"wrote {truth.path}: {len(truth.row_time_ns)} rows, {int(truth.magnetic_row.sum())} "
-        f"magnetic, {truth.duration_s:.1f} s, the time column wraps {truth.wraps} times"
+        f"magnetic, {truth.duration_s:.1f} s, the time column wraps {truth.wraps} times; ground "
+        f"truth: {args.truth} (a tracker's pose, mounting rotations in it)"
     )
     return 0
 

@@ -656,6 +656,39 @@ class SimClockConfig(_Model):
     )
 
 
+class SimImperfectionsConfig(_Model):
+    """How the simulated joint differs from its drawing (``[[sim.magnets]]``, ``[[sim.sensors]]``
+    stay the nominal layout): per seed, each magnet is moved by up to ``magnet_displacement_m``
+    and turned by up to ``magnet_turn_deg`` (uniform directions and sizes), and each sensor axis
+    reads ``(1 + g)·B + o`` with ``|g| <= sensor_gain`` and ``|o| <= sensor_offset_mT`` (uniform;
+    the earth's field and nearby iron, gain errors of a few %). All zero: the drawing exactly."""
+
+    magnet_displacement_m: float = Field(
+        default=0.0, ge=0, le=0.01, description="largest shift of a magnet from its nominal centre"
+    )
+    magnet_turn_deg: float = Field(
+        default=0.0, ge=0, le=45, description="largest turn of a magnet from its nominal pose"
+    )
+    sensor_offset_mT: float = Field(
+        default=0.0, ge=0, le=MAX_FIELD_MT, description="largest constant offset per sensor axis"
+    )
+    sensor_gain: float = Field(
+        default=0.0, ge=0, le=0.5, description="largest relative gain error per sensor axis"
+    )
+
+    @property
+    def any(self) -> bool:
+        return any(
+            v > 0
+            for v in (
+                self.magnet_displacement_m,
+                self.magnet_turn_deg,
+                self.sensor_offset_mT,
+                self.sensor_gain,
+            )
+        )
+
+
 class SimConfig(_Model):
     magnets: list[MagnetConfig] = Field(min_length=1, max_length=MAX_MAGNETS)
     sensors: list[SensorConfig] = Field(min_length=1, max_length=MAX_SENSORS)
@@ -664,6 +697,7 @@ class SimConfig(_Model):
     trackers: SimTrackerConfig = Field(default_factory=SimTrackerConfig)
     clock: SimClockConfig = Field(default_factory=SimClockConfig)
     delivery: SimDeliveryConfig = Field(default_factory=SimDeliveryConfig)
+    imperfections: SimImperfectionsConfig = Field(default_factory=SimImperfectionsConfig)
 
     @model_validator(mode="after")
     def _dead_in_range(self) -> SimConfig:

@@ -79,11 +79,16 @@ def test_rviz_style_time_q_magnet_without_mapping(tmp_path: Path) -> None:
         mag.log_time_ns, t_ns - t_ns[-1] + MTIME_NS
     )  # ends at the file's mtime
     np.testing.assert_array_equal(mag.publish_time_ns, mag.log_time_ns)
-    jo = log.stream("/joint/orientation")
-    np.testing.assert_array_equal(jo.log_time_ns, mag.log_time_ns)
-    np.testing.assert_allclose(jo["quat"], canonical_quat(q), atol=1e-12)
-    np.testing.assert_allclose(jo["q"], quat_to_euler(q, "xyz"), atol=1e-12)
-    assert jo["valid"].all()
+    # a quaternion with a position is a tracker's pose (metres from the origin: the world's),
+    # stored as the trackers' poses with a base at the origin, never as the joint's orientation
+    assert "/joint/orientation" not in log.streams
+    assert log.metadata["import"]["ground_truth_frame"] == "tracker-world"
+    assert any(s.startswith("ground truth frame: tracker-world (a quaternion with") for s in said)
+    rel = log.stream("/tracker/relative")
+    np.testing.assert_array_equal(rel.log_time_ns, mag.log_time_ns)
+    np.testing.assert_allclose(rel["quat"], canonical_quat(q), atol=1e-12)
+    np.testing.assert_allclose(log.stream("/tracker/moving")["position_m"], pos, atol=1e-12)
+    assert log.stream("/tracker/state")["relative_valid"].all()
     meta = log.metadata["import"]
     assert meta["header_style"] == STYLE_TIME_Q_MAGNET
     mapping = tomllib.loads(meta["mapping_toml"])
@@ -119,9 +124,12 @@ def test_training_style_q_mxyz_without_time(tmp_path: Path) -> None:
     period = np.diff(mag.log_time_ns)
     assert np.abs(period - 1e9 / 65).max() <= 1  # ns rounding only
     assert mag.log_time_ns[-1] == MTIME_NS
+    # random quaternions without a position lie mostly outside the joint's limits: a tracker's
     np.testing.assert_allclose(
-        log.stream("/joint/orientation")["quat"], canonical_quat(q), atol=1e-12
+        log.stream("/tracker/relative")["quat"], canonical_quat(q), atol=1e-12
     )
+    assert log.metadata["import"]["ground_truth_frame"] == "tracker-world"
+    assert "within the joint's limits" in proc.stderr
     assert log.metadata["import"]["header_style"] == STYLE_Q_MXYZ
     rig = log.meta_json("rig")
     assert rig["magnetic"]["sensor_ids"] == [0, 1, 2]
@@ -248,9 +256,12 @@ def test_quaternion_order_wxyz_and_no_header_by_position(tmp_path: Path) -> None
     mapping = tmp_path / "m.toml"
     mapping.write_text(
         '[time]\nrate_hz = 100.0\n[[sensors]]\nx = "4"\ny = "5"\nz = "6"\n[ground_truth]\nkind = '
-        '"quaternion"\ncolumns = ["0", "1", "2", "3"]\norder = "wxyz"\n'
+        '"quaternion"\ncolumns = ["0", "1", "2", "3"]\norder = "wxyz"\n[truth]\nframe = "joint"\n'
     )
-    log = read_log(import_source(src, tmp_path / "o.mcap", map_path=mapping).path)
+    said: list[str] = []
+    log = read_log(import_source(src, tmp_path / "o.mcap", map_path=mapping, say=said.append).path)
+    # the mapping's [truth] frame wins over the data (these poses are outside the limits)
+    assert any("ground truth frame: joint (as the mapping's [truth] frame says" in s for s in said)
     np.testing.assert_allclose(
         log.stream("/joint/orientation")["quat"], canonical_quat(q), atol=1e-12
     )

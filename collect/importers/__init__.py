@@ -7,9 +7,13 @@ log says where it came from in its ``import`` metadata (file name, sha256, the m
 detected header style). Readers live in :mod:`.rosbag` and :mod:`.text`; both hand back an
 :class:`ImportedData` (arrays over time) that :func:`write_imported` turns into the log.
 
-Ground truth that arrives already as the joint's orientation (a joint-state topic, a quaternion
-column) goes to ``/joint/orientation``; calibrate/align use it directly and skip the mounting
-calibration. Tracker poses go to ``/tracker/base`` and ``/tracker/moving`` as if recorded.
+Every import states its ground truth's frame (``ground_truth_frame`` of the import record:
+``joint``, ``tracker-world`` or ``tracker-relative``), decided by the reader from the data and
+the mapping (``[truth] frame``) and said in one note. Ground truth in the joint's frame (a
+joint-state topic, joint angles) goes to ``/joint/orientation``, which calibrate/align use
+directly; a tracker's pose, the mounting rotations still in it, goes to ``/tracker/base`` and
+``/tracker/moving`` as if recorded (a world frame as a base at the origin), for calibrate to find
+the joint's frame.
 """
 
 from __future__ import annotations
@@ -387,11 +391,11 @@ def import_source(
     for note in rig_notes:
         tell(note)
     data.notes.extend(rig_notes)
-    if data.joint_orientation is not None:
-        line = (
-            "ground truth arrives as the joint's orientation: stored on /joint/orientation, so "
-            "align uses it directly and skips the mounting calibration"
-        )
+    if data.truth_frame is None and (data.joint_orientation is not None or data.trackers):
+        # a reader that did not decide: what it stored says it (a joint topic, or trackers)
+        data.truth_frame = "joint" if data.joint_orientation is not None else "tracker-relative"
+        data.truth_frame_why = "from what the source holds"
+        line = f"ground truth frame: {data.truth_frame} ({data.truth_frame_why})"
         tell(line)
         data.notes.append(line)
 
@@ -506,4 +510,6 @@ def _import_record(
         details=data.details,
         clock_offset_known_ns=data.clock_offset_known_ns,
         clock_offset_reason=data.clock_offset_reason,
+        ground_truth_frame=data.truth_frame,
+        ground_truth_frame_why=data.truth_frame_why,
     )

@@ -24,7 +24,7 @@ from joint_calib.rig import Rig
 from joint_calib.rotations import canonical_quat, euler_to_quat, quat_to_euler
 from joint_calib.sensors import VARIANTS, error_value_mask
 
-from .mapping import Mapping
+from .mapping import Mapping, TruthFrame
 from .record import BagDetails, TextDetails
 
 Say = Callable[[str], None]
@@ -58,6 +58,9 @@ class ImportedData:
     # None: unknown, calibrate estimates it.
     clock_offset_known_ns: int | None = None
     clock_offset_reason: str | None = None
+    # The ground truth's frame (TRUTH_FRAMES of .mapping) and how it was decided; None: no truth.
+    truth_frame: TruthFrame | None = None
+    truth_frame_why: str | None = None
 
     @property
     def ground_truth(self) -> str:

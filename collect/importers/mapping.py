@@ -40,6 +40,12 @@ Example for a text log (all keys shown; units in comments)::
     columns = ["target_q0", "target_q1", "target_q2"]
     unit = "rad"
 
+    [truth]
+    frame = "tracker-relative"  # the ground truth's frame (default: decided from the data):
+                                # "joint" (already the joint's orientation), "tracker-world"
+                                # (one tracker's absolute pose), "tracker-relative" (a moving
+                                # tracker in a base tracker's frame)
+
 and for a ROS bag::
 
     [bag]
@@ -157,6 +163,18 @@ class GroundTruthMap(_Model):
         return self
 
 
+TruthFrame = Literal["joint", "tracker-world", "tracker-relative"]
+"""Which frame a log's ground truth is in: the joint's own (socket → ball), or a tracker's pose
+with the two mounting rotations still in it (world or base tracker → moving tracker)."""
+TRUTH_FRAMES: tuple[TruthFrame, ...] = typing.get_args(TruthFrame)
+
+
+class TruthMap(_Model):
+    frame: TruthFrame | None = Field(
+        default=None, description="the ground truth's frame; default: decided from the data"
+    )
+
+
 class TargetsMap(_Model):
     columns: list[str] = Field(min_length=3, max_length=3)
     unit: AngleUnit = "rad"
@@ -194,6 +212,7 @@ class Mapping(_Model):
     sensors: list[SensorMap] | None = Field(default=None, min_length=1, max_length=256)
     ground_truth: GroundTruthMap | None = None
     targets: TargetsMap | None = None
+    truth: TruthMap | None = None
     bag: BagMap = Field(default_factory=BagMap)
 
     def to_toml(self) -> str:

@@ -18,8 +18,16 @@ from pydantic import BaseModel, ConfigDict, JsonValue, ValidationError
 from joint_calib import versions
 from joint_calib.errors import LogError, UserError, validation_line
 
-IMPORT_RECORD_VERSION: Literal[2] = 2
-"""2: the record states its version; 1 (no ``version`` key): the same fields otherwise."""
+IMPORT_RECORD_VERSION: Literal[3] = 3
+"""3: the record states its ground truth's frame; 2: the record states its version; 1 (no
+``version`` key): the same fields otherwise."""
+
+FRAME_BEFORE_V3 = (
+    "recorded before import records stated a frame: read as before, /joint/orientation as the "
+    "joint's orientation and trackers as the trackers' poses; re-import the source to have its "
+    "frame decided from the data"
+)
+"""What an older record's ground-truth frame means (it was never decided, only assumed)."""
 
 
 class _Record(BaseModel):
@@ -76,7 +84,7 @@ class BagDetails(_Record):
 class ImportRecord(_Record):
     """The ``import`` metadata's record (its JSON under the ``json`` key)."""
 
-    version: Literal[2] = IMPORT_RECORD_VERSION
+    version: Literal[3] = IMPORT_RECORD_VERSION
     source_name: str
     source_path: str
     source_kind: str  # SOURCE_* of :mod:`.imported`
@@ -94,13 +102,18 @@ class ImportRecord(_Record):
     details: TextDetails | BagDetails
     clock_offset_known_ns: int | None = None
     clock_offset_reason: str | None = None
+    # the ground truth's frame (TRUTH_FRAMES of .mapping: joint, tracker-world, tracker-relative),
+    # None where the source has none, and how it was decided
+    ground_truth_frame: Literal["joint", "tracker-world", "tracker-relative"] | None = None
+    ground_truth_frame_why: str | None = None
 
 
 _UNION_TAGS = ("TextDetails", "BagDetails")
 
 
 def migrate(raw: dict[str, JsonValue]) -> dict[str, JsonValue]:
-    """A record of any earlier version as the current version's fields (1 → 2: the version)."""
+    """A record of any earlier version as the current version's fields (1 → 2: the version;
+    2 → 3: the ground truth's frame, as earlier versions treated it, said so)."""
 
     def refuse(version: str, software_version: object) -> Exception:
         return ValueError(
@@ -110,13 +123,28 @@ def migrate(raw: dict[str, JsonValue]) -> dict[str, JsonValue]:
     return versions.migrate(
         raw,
         current=str(IMPORT_RECORD_VERSION),
-        steps={"1": lambda old: {**old, "version": IMPORT_RECORD_VERSION}},
+        steps={"1": lambda old: {**old, "version": 2}, "2": _frame_as_before},
         refuse=refuse,
         key="version",
         absent="1",
     )
 
 
+def _frame_as_before(old: dict[str, JsonValue]) -> dict[str, JsonValue]:
+    gt = str(old.get("ground_truth") or "")
+    frame = (
+        "joint" if "joint_orientation" in gt else "tracker-relative" if "trackers" in gt else None
+    )
+    return {
+        **old,
+        "version": 3,
+        "ground_truth_frame": frame,
+        "ground_truth_frame_why": FRAME_BEFORE_V3 if frame is not None else None,
+    }
+
+
+GROUND_TRUTH_FRAME_KEY = "ground_truth_frame"
+"""The flat ``import`` metadata key of the ground truth's frame (``none`` where it has none)."""
 CLOCK_OFFSET_KEY = "clock_offset_known_ns"
 CLOCK_REASON_KEY = "clock_offset_reason"
 """The flat ``import`` metadata keys of a clock offset the importer knows (calibrate reads them
@@ -133,6 +161,7 @@ def import_metadata(record: ImportRecord) -> dict[str, str]:
         "sha256": record.sha256,
         "header_style": record.header_style,
         "ground_truth": record.ground_truth,
+        GROUND_TRUTH_FRAME_KEY: record.ground_truth_frame or "none",
         "mapping_toml": record.mapping_toml,
         "mapping_json": json.dumps(record.mapping),
     }
@@ -208,3 +237,12 @@ def read_import_record(log: _Log) -> ImportRecord | None:
         raise LogError(
             f"import metadata json: {exc}; re-import the source", path=log.path
         ) from None
+
+
+def ground_truth_frame(log: _Log) -> tuple[str | None, str | None]:
+    """``(frame, why)`` of an imported log's ground truth (``None, None`` for a log that was not
+    imported, or whose source had no ground truth); an older record's as it was treated."""
+    record = read_import_record(log)
+    if record is None:
+        return None, None
+    return record.ground_truth_frame, record.ground_truth_frame_why

@@ -49,7 +49,7 @@ from .imported import (
     joint_orientation_from_quat,
     magnetic_status,
 )
-from .mapping import BagMap, Mapping, MappingError
+from .mapping import BagMap, Mapping, MappingError, TruthFrame
 from .record import BagDetails
 
 MAGNETIC_SENSOR_TYPE = "roboy_middleware_msgs/msg/MagneticSensor"
@@ -260,7 +260,10 @@ def _read_open_bag(
     got = _scan_messages(reader, path, bm, roles)
     joint_id, present, mag, sensor_ids = _joint_magnetic(got, roles, joint_id, rig, path, note)
     targets, jo = _bag_ground_truth(got, roles, bm, rig, path)
-    trackers, names = _trackers(got.series, bm, rig, note, path, map_path, have_gt=jo is not None)
+    trackers, names, tracker_frame = _trackers(
+        got.series, bm, rig, note, path, map_path, have_gt=jo is not None
+    )
+    frame = bag_truth_frame(mapping, map_path, jo, trackers, tracker_frame, note)
 
     effective = mapping.model_copy(
         update={
@@ -305,6 +308,8 @@ def _read_open_bag(
         joint_orientation=jo,
         notes=notes,
         details=details,
+        truth_frame=frame[0] if frame else None,
+        truth_frame_why=frame[1] if frame else None,
     )
 
 
@@ -689,12 +694,14 @@ def _trackers(
     map_path: str | Path,
     *,
     have_gt: bool,
-) -> tuple[TrackerBatch | None, tuple[str, str]]:
-    """The base and moving tracker poses (the mapping's, else recognised), paired in time."""
+) -> tuple[TrackerBatch | None, tuple[str, str], TruthFrame | None]:
+    """The base and moving tracker poses (the mapping's, else recognised), paired in time, and
+    the frame they give the ground truth in."""
     picked = _pick_trackers(series, bm, rig, note, path, map_path, have_gt=have_gt)
     if picked is None:
-        return None, ("base", "moving")
-    return _tracker_batch(*picked, bm, note)
+        return None, ("base", "moving"), None
+    batch, names = _tracker_batch(picked[0], picked[1], bm, note)
+    return batch, names, picked[2]
 
 
 def _pick_trackers(
@@ -706,8 +713,8 @@ def _pick_trackers(
     map_path: str | Path,
     *,
     have_gt: bool,
-) -> tuple[PoseSeries | None, PoseSeries] | None:
-    """``(base or None for a fixed frame, moving)``; None when no tracker is imported."""
+) -> tuple[PoseSeries | None, PoseSeries, TruthFrame] | None:
+    """``(base or None for a fixed frame, moving, frame)``; None when no tracker is imported."""
     if not series:
         return None
     cands = ", ".join(sorted(series)) or "none"
@@ -757,14 +764,13 @@ def _pick_trackers(
             f"trackers: moving = {moving.key} is given in the base frame {base.key}; "
             "the base pose is identity"
         )
-        base = None
+        return None, moving, "tracker-relative"
     else:
         note(
             f"trackers: base = {base.key}, moving = {moving.key} (both in "
             f"{moving.parent or 'one frame'})"
         )
-
-    return base, moving
+    return base, moving, "tracker-relative" if base is not None else "tracker-world"
 
 
 def _tracker_batch(
@@ -869,3 +875,45 @@ def _sample_poses(
     q = np.where(exact1[:, None], quat[i1], np.where(exact0[:, None], quat[i0], q))
     p = np.where(exact1[:, None], pos[i1], np.where(exact0[:, None], pos[i0], p))
     return p, q, valid
+
+
+def bag_truth_frame(
+    mapping: Mapping,
+    map_path: str | Path,
+    jo: JointOrientationBatch | None,
+    trackers: TrackerBatch | None,
+    tracker_frame: TruthFrame | None,
+    note: Say,
+) -> tuple[TruthFrame, str] | None:
+    """The bag's ground-truth frame and why, said in one note: ``[truth] frame`` if the mapping
+    gives it; else a joint-state (or declared) ground-truth topic is the joint's, and tracker
+    poses are relative to a base tracker, or in the fixed frame they are given in (world) when
+    there is no base."""
+    given = mapping.truth.frame if mapping.truth is not None else None
+    if jo is None and trackers is None:
+        return None
+    frame: TruthFrame
+    if given is not None:
+        frame, why = given, f"as the mapping's [truth] frame says ({map_path})"
+    elif jo is not None:
+        frame = "joint"
+        why = "a joint-state ground-truth topic ([bag] ground_truth_topic) is the joint's own"
+    else:
+        frame = tracker_frame or "tracker-relative"
+        why = (
+            "the moving tracker's pose relative to the base tracker"
+            if frame == "tracker-relative"
+            else "the moving tracker's pose in the fixed frame it is given in (no base tracker)"
+        )
+    note(
+        f"ground truth frame: {frame} ({why})"
+        + (
+            "; stored on /joint/orientation, so align skips the mounting calibration"
+            if frame == "joint" and jo is not None
+            else ""
+            if frame == "joint"
+            else "; not the joint's orientation: calibrate finds the mounting rotations to "
+            "the joint's frame"
+        )
+    )
+    return frame, why

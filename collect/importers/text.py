@@ -30,7 +30,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from joint_calib.collect.log_format import JointOrientationBatch, MagneticBatch, TargetBatch
+from joint_calib.collect.log_format import (
+    TRACKING_RUNNING_OK,
+    TRACKING_RUNNING_OUT_OF_RANGE,
+    JointOrientationBatch,
+    MagneticBatch,
+    TargetBatch,
+    TrackerBatch,
+)
 from joint_calib.errors import LogError
 from joint_calib.rig import Rig
 
@@ -53,6 +60,8 @@ from .mapping import (
     TargetsMap,
     TextMap,
     TimeMap,
+    TruthFrame,
+    TruthMap,
 )
 from .record import RowKinds, TextDetails, TimeWrap
 
@@ -870,8 +879,13 @@ def read_text_log(
     )
     _say_field(r, field32, cols)
     jo = None
+    trackers = None
+    frame: TruthFrameInfo | None = None
     if gt_raw is not None and cols.gt is not None:
         jo = _ground_truth(r, cols.gt, gt_raw[gt_rows], times, gt_rows, mapping)
+        frame = truth_frame_of_text(r, jo, cols.gt, _positions(sub, cols, gt_rows), mapping)
+        if frame.frame != "joint":
+            trackers, jo = tracker_truth(jo, frame), None
     else:
         r.note(
             "no ground-truth columns; the log can be predicted on but not aligned for training "
@@ -887,10 +901,11 @@ def read_text_log(
         ],
         ground_truth=cols.gt,
         targets=cols.targets,
+        truth=TruthMap(frame=frame.frame) if frame is not None else mapping.truth,
         bag=mapping.bag,
     )
     details = _details(sub, table, cols, times, ignored, mag_rows, row_kinds)
-    same_rows = jo is not None
+    same_rows = jo is not None or trackers is not None
     return ImportedData(
         source_kind=SOURCE_TEXT,
         header_style=cols.style,
@@ -900,6 +915,10 @@ def read_text_log(
         joint_id=chosen_joint,
         targets=tb,
         joint_orientation=jo,
+        trackers=trackers,
+        tracker_names=("world" if frame and frame.frame == "tracker-world" else "base", "moving"),
+        truth_frame=frame.frame if frame is not None else None,
+        truth_frame_why=frame.why if frame is not None else None,
         events=r.events,
         notes=r.notes,
         details=details,
@@ -1490,3 +1509,132 @@ def _ignored_columns(r: _Reading, table: Table, cols: _Columns) -> list[str]:
             what.append(" ".join(rest[:16]) + (" …" if len(rest) > 16 else ""))
         r.note("columns not imported: " + "; ".join(what))
     return ignored
+
+
+# ---- the ground truth's frame -------------------------------------------------------------------
+
+TRACKER_RELATIVE_MAX_M = 0.8
+"""A tracker pose whose position stays within this distance of its origin (median) is taken to be
+relative to a base tracker on the same robot (the two are about an arm's length apart); beyond, to
+be in a tracking system's world frame (SteamVR's origin is on the floor, metres from a tracker).
+``[truth] frame`` overrides it."""
+INSIDE_LIMITS_SHARE = 0.9
+"""A quaternion without a position is the joint's orientation when at least this share of its
+poses lies within the rig's joint limits (within :data:`LIMITS_TOLERANCE_RAD`); a tracker's pose,
+mounting rotations in it, lies mostly outside them. ``[truth] frame`` overrides it."""
+LIMITS_TOLERANCE_RAD = 0.1
+
+
+@dataclass
+class TruthFrameInfo:
+    """The ground truth's frame, how it was decided, and the tracker positions (if any)."""
+
+    frame: TruthFrame
+    why: str
+    position_m: np.ndarray | None = None  # (N, 3) per ground-truth row
+
+
+def _positions(sub: Table, cols: _Columns, rows: np.ndarray) -> np.ndarray | None:
+    """The ``x y z`` columns beside a quaternion, at the ground-truth rows (None if absent)."""
+    names = cols.lay.position
+    if len(names) != 3 or cols.gt is None or cols.gt.kind != "quaternion":
+        return None
+    at = [sub.position(c) for c in names]
+    if any(p is None for p in at):
+        return None
+    return np.stack([sub.numeric(p).astype(np.float64) for p in at], axis=1)[rows]  # type: ignore[arg-type]
+
+
+def truth_frame_of_text(
+    r: _Reading,
+    jo: JointOrientationBatch,
+    gt: GroundTruthMap,
+    position_m: np.ndarray | None,
+    mapping: Mapping,
+) -> TruthFrameInfo:
+    """Which frame the text's ground truth is in (``[truth] frame``, else from the data), said in
+    one note: Euler angles are a joint's; a quaternion with a position is a tracker's pose (world
+    or relative by its distance from the origin); a bare quaternion is the joint's when its poses
+    lie within the joint's limits."""
+    given = mapping.truth.frame if mapping.truth is not None else None
+    if given is not None:
+        why = f"as the mapping's [truth] frame says ({r.map_path})"
+    elif gt.kind == "euler":
+        given, why = "joint", "Euler angles are the joint's own angles"
+    elif position_m is not None:
+        dist = np.linalg.norm(position_m, axis=1)
+        med = float(np.nanmedian(dist)) if np.isfinite(dist).any() else float("nan")
+        given = "tracker-relative" if med <= TRACKER_RELATIVE_MAX_M else "tracker-world"
+        why = (
+            "a quaternion with a position is a tracker's pose; its position is "
+            f"{med:.2f} m from the origin (median), "
+            + (
+                f"within {TRACKER_RELATIVE_MAX_M} m: relative to a base tracker"
+                if given == "tracker-relative"
+                else f"beyond {TRACKER_RELATIVE_MAX_M} m: in the tracking system's world frame"
+            )
+        )
+    else:
+        inside = _share_inside_limits(r.rig, jo)
+        if inside >= INSIDE_LIMITS_SHARE:
+            given = "joint"
+            why = (
+                f"{100 * inside:.0f} % of its poses lie within the joint's limits as the joint's "
+                "orientation"
+            )
+        else:
+            given = "tracker-world"
+            why = (
+                f"only {100 * inside:.0f} % of its poses lie within the joint's limits as the "
+                "joint's orientation: a tracker's pose (no position to tell a world frame from a "
+                "base tracker's; world assumed)"
+            )
+    if given == "joint":
+        line = (
+            f"ground truth frame: joint ({why}); stored on /joint/orientation, so align skips "
+            "the mounting calibration (set [truth] frame in a --map file if it is a tracker's "
+            "pose)"
+        )
+    else:
+        line = (
+            f"ground truth frame: {given} ({why}); stored as the trackers' poses, not as the "
+            "joint's orientation: calibrate finds the mounting rotations to the joint's frame "
+            "(set [truth] frame in a --map file to change)"
+        )
+    r.note(line)
+    return TruthFrameInfo(given, why, position_m)
+
+
+def _share_inside_limits(rig: Rig, jo: JointOrientationBatch) -> float:
+    """The share of valid poses within the rig's limits (with a small tolerance)."""
+    q = np.asarray(jo.q, float)[np.asarray(jo.valid, bool)]
+    if len(q) == 0:
+        return 0.0
+    return float(np.mean(rig.limits.contains(q, LIMITS_TOLERANCE_RAD)))
+
+
+def tracker_truth(jo: JointOrientationBatch, frame: TruthFrameInfo) -> TrackerBatch:
+    """A tracker-frame ground truth as the trackers' poll: a base at the origin (the base
+    tracker, or the world frame itself) and the moving tracker's pose."""
+    n = len(jo.log_time_ns)
+    valid = np.asarray(jo.valid, bool)
+    quat = np.stack(
+        [np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.where(valid[:, None], jo.quat, [0, 0, 0, 1.0])],
+        axis=1,
+    )
+    pos = frame.position_m if frame.position_m is not None else np.zeros((n, 3))
+    pos = np.where(np.isfinite(pos), pos, 0.0)
+    position = np.stack([np.zeros((n, 3)), pos], axis=1)
+    pose_valid = np.stack([np.ones(n, bool), valid], axis=1)
+    result = np.where(pose_valid, TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE).astype(
+        np.int32
+    )
+    return TrackerBatch(
+        jo.log_time_ns,
+        jo.publish_time_ns,
+        position,
+        quat,
+        pose_valid,
+        np.ones((n, 2), bool),
+        result,
+    )

@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from joint_calib.field import Geometry, field_mT
-from joint_calib.rig import Rig
+from joint_calib.rig import Rig, SimImperfectionsConfig
 from joint_calib.rotations import (
     canonical_quat,
     compose_quat,
@@ -54,6 +54,7 @@ from .noise import SmoothSignal, rng_for
 STREAM_WORLD = 0x100
 STREAM_ROBOT_ERROR = 0x101
 STREAM_SWAY = 0x102
+STREAM_IMPERFECTIONS = 0x103
 
 MIN_MOUNT_ANGLE_DEG = 20.0  # random mounts are redrawn until at least this far from identity
 
@@ -197,6 +198,30 @@ def _random_mount(rng: np.random.Generator) -> Rotation:
             return rot
 
 
+def imperfect_geometry(
+    nominal: Geometry, imp: SimImperfectionsConfig, rng: np.random.Generator
+) -> Geometry:
+    """The nominal geometry with each magnet moved and turned and each sensor axis given a gain
+    and an offset, uniformly within the ``imp`` bounds (the nominal one itself when all are 0)."""
+    if not imp.any:
+        return nominal
+    m, s = nominal.magnet_count, nominal.sensor_count
+    shift = np.stack([_unit(rng) for _ in range(m)]) * (
+        imp.magnet_displacement_m * np.cbrt(rng.uniform(size=(m, 1)))  # uniform in the ball
+    )
+    turn = np.stack([_unit(rng) for _ in range(m)]) * np.radians(
+        imp.magnet_turn_deg * rng.uniform(size=(m, 1))
+    )
+    gain = 1.0 + imp.sensor_gain * rng.uniform(-1.0, 1.0, (s, 3))
+    offset = imp.sensor_offset_mT * rng.uniform(-1.0, 1.0, (s, 3))
+    return nominal.replace(
+        magnet_position_m=nominal.magnet_position_m + shift,
+        magnet_rotation=Rotation.from_rotvec(turn).as_matrix() @ nominal.magnet_rotation,
+        sensor_gain=gain,
+        sensor_offset_mT=offset,
+    )
+
+
 def _unit(rng: np.random.Generator) -> np.ndarray:
     v = rng.normal(size=3)
     return v / np.linalg.norm(v)
@@ -223,7 +248,12 @@ class SimWorld:
         self.start_ns: int | None = int(start_ns) if start_ns is not None else None
         self.command_wait_s = float(command_wait_s)
         self.euler = rig.joint.euler
-        self.geometry = Geometry.from_rig(rig)  # the magnets and sensors, for the field
+        self.nominal_geometry = Geometry.from_rig(rig)  # the drawing
+        # the joint as built: the drawing with [sim.imperfections] (its own random stream, so the
+        # other draws do not depend on it)
+        self.geometry = imperfect_geometry(
+            self.nominal_geometry, self.sim.imperfections, rng_for(seed, STREAM_IMPERFECTIONS)
+        )
         self._cv = threading.Condition()
         self._events: list[tuple[int, str, str]] = []
 
@@ -518,6 +548,11 @@ class SimWorld:
                 "temperature_drift_C": sim.magnetic.temperature_drift_C,
                 "faults": sim.magnetic.faults.model_dump(mode="json"),
                 "delivery": sim.delivery.model_dump(mode="json"),
+            },
+            "imperfections": {
+                **sim.imperfections.model_dump(mode="json"),
+                # the joint as built (the rig's [[sim.magnets]]/[[sim.sensors]] are the drawing)
+                **({"geometry": self.geometry.to_dict()} if sim.imperfections.any else {}),
             },
             "devices": self._device_truth,
             "truth_channels": {
