@@ -5,7 +5,9 @@ One row per magnetic reading — the model's input as it will arrive on the robo
 * ``time_ns`` = the reading's publish time minus the calibrated clock offset: the instant it shows
   on the common (tracker/host) clock.
 * Ground truth = the relative tracker orientation SLERP-interpolated at ``time_ns`` between the
-  two valid polls around it, mapped into the joint frame, ``R(q) = X⁻¹ · R_rel · Y⁻¹``. Never
+  two valid polls around it, mapped into the joint frame, ``R(q) = X⁻¹ · R_rel · Y⁻¹`` (the
+  mounting from the targets, or from the field on a nominal layout). Where neither identifies the
+  mounting, it stays in the tracker's frame, and the dataset says so (``ground_truth.frame``). Never
   across a gap: if the bracketing valid polls are more than :data:`GT_MAX_GAP_PERIODS` tracker
   periods apart (a tracking loss, a settling tracker, a dropped stretch) the row keeps
   ``gt_valid = False`` and the nearest orientation as a placeholder.
@@ -608,7 +610,18 @@ def _json_object(value: object) -> dict[str, JsonValue]:
 
 
 def _ground_truth_info(aligned: list[AlignedLog], settle_s: float) -> GroundTruthInfo:
+    frames = {a.entry.frame or "joint" for a in aligned}
+    if len(frames) > 1:
+        raise DatasetError(
+            "the logs' ground truth is in different frames ("
+            + "; ".join(f"{a.path}: {a.entry.frame}" for a in aligned)
+            + "): align logs whose mounting can be identified, or those whose cannot, apart"
+        )
+    frame = frames.pop()
+    notes = sorted({a.entry.frame_note for a in aligned if a.entry.frame_note})
     return GroundTruthInfo(
+        frame=frame,  # type: ignore[arg-type]
+        frame_note="; ".join(notes) or None,
         source=sorted({a.entry.ground_truth_source for a in aligned}),
         interpolation=(
             f"SLERP between valid polls at most {GT_MAX_GAP_PERIODS} tracker periods apart"

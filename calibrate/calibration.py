@@ -124,31 +124,54 @@ def calibrate_log(
         complete=data.log.recovery.complete,
         recovered_fraction=round(data.log.recovery.fraction, 4),
     )
-    if truth.kind != "joint_orientation" and data.target_t_ns is None and mounting is None:
-        raise LogError(
-            "log has no /target channel; the mounting calibration needs the commanded targets "
-            "(or pass --calibration FILE from a log of the same mounting that has them)",
-            path=data.path,
-        )
-    # The clock and the mountings are independent (trackers against the magnetic readings,
-    # trackers against the targets); with a core to spare they run side by side (numpy and BLAS
-    # release the interpreter in their heavy parts).
+    source_frame = log_truth_frame(data)
     clock_warnings: list[str] = []
     mounting_warnings: list[str] = []
-    with ThreadPoolExecutor(max_workers=1) if threads > 1 else nullcontext() as pool:
-        clock = pool.submit(_timed, _clock_entry, data, clock_warnings) if pool else None
+    from_field = (
+        truth.kind != "joint_orientation"
+        and source_frame != "joint"
+        and data.target_t_ns is None
+        and mounting is None
+    )
+    if from_field:
+        # No targets: the field finds the mounting, at the readings' times (clock first).
+        clock_entry, clock_s = _timed(_clock_entry, data, clock_warnings)
         (mounted, response), mounting_s = _timed(
-            _mounting_entry, data, euler, mounting, reuse_mounting, error_knot_s, mounting_warnings
+            _field_mounting_entry, data, clock_entry, mounting_warnings
         )
-        # the part of the log's own figures that needs no clock (while the clock still runs)
-        own = mounted.source is None
-        residual = tracker_residual(data, mounted, response, euler) if own else None
-        clock_entry, clock_s = (
-            clock.result() if clock else _timed(_clock_entry, data, clock_warnings)
-        )
+        residual = None
+    else:
+        # The clock and the mountings are independent (trackers against the magnetic readings,
+        # trackers against the targets); with a core to spare they run side by side (numpy and
+        # BLAS release the interpreter in their heavy parts).
+        with ThreadPoolExecutor(max_workers=1) if threads > 1 else nullcontext() as pool:
+            clock = pool.submit(_timed, _clock_entry, data, clock_warnings) if pool else None
+            (mounted, response), mounting_s = _timed(
+                _mounting_entry,
+                data,
+                euler,
+                mounting,
+                reuse_mounting,
+                error_knot_s,
+                mounting_warnings,
+                source_frame,
+            )
+            # the part of the log's own figures that needs no clock (while the clock still runs)
+            own = mounted.source is None
+            residual = tracker_residual(data, mounted, response, euler) if own else None
+            clock_entry, clock_s = (
+                clock.result() if clock else _timed(_clock_entry, data, clock_warnings)
+            )
     t_checks = time.perf_counter()
+    frame, frame_note = _written_frame(source_frame, mounted)
     entry = CalibrationEntry(
-        log=log, ground_truth_source=truth.kind, clock=clock_entry, mounting=mounted
+        log=log,
+        ground_truth_source=truth.kind,
+        source_frame=source_frame,
+        frame=frame,
+        frame_note=frame_note,
+        clock=clock_entry,
+        mounting=mounted,
     )
     if response is not None:
         entry.robot_response = response
@@ -259,9 +282,20 @@ def _mounting_entry(
     reuse_mounting: bool,
     error_knot_s: float | None,
     warnings: list[str],
+    source_frame: str | None = None,
 ) -> tuple[Mounting, RobotResponse | None]:
     """``mounting`` (and ``robot_response``) of the entry: skipped, reused or estimated."""
     truth = data.truth
+    if truth.kind != "joint_orientation" and source_frame == "joint":
+        # trackers whose pose the import was told is the joint's ([truth] frame = "joint")
+        warnings.append(
+            f"{data.path}: ground truth stated in the joint's frame; mounting calibration skipped"
+        )
+        return Mounting(
+            skipped="the import states the ground truth is in the joint's frame",
+            mount_base_quat=IDENTITY,
+            mount_moving_quat=IDENTITY,
+        ), None
     if truth.kind == "joint_orientation":
         warnings.append(
             f"{data.path}: ground truth from /joint/orientation; mounting calibration skipped"
@@ -294,6 +328,7 @@ def _mounting_entry(
         raise LogError(f"mounting calibration failed ({exc})", path=data.path) from None
     m = _json_object(est.to_dict())
     estimated = Mounting.model_validate({k: m[k] for k in MOUNTING_KEYS})
+    estimated.identified_by = "targets"
     response = RobotResponse(
         delay_s=est.delay_s,
         delay_std_s=est.delay_std_s,
@@ -323,6 +358,100 @@ MOUNTING_KEYS = (
     "method",
     "closed_form",
 )
+
+
+def log_truth_frame(data: LogData) -> str | None:
+    """The frame a log's ground truth comes in: what its import record states (an older
+    record's as it was treated); a recorded log's trackers are relative poses, its joint topic
+    the joint's."""
+    if "import" in data.log.metadata:
+        from joint_calib.collect.importers.record import ground_truth_frame
+
+        frame, _ = ground_truth_frame(data.log)
+        if frame is not None:
+            return frame
+    return "joint" if data.truth.kind == "joint_orientation" else "tracker-relative"
+
+
+def _written_frame(source_frame: str | None, mounted: Mounting) -> tuple[str | None, str]:
+    """The frame align writes the ground truth in, and why."""
+    if source_frame == "joint":
+        return "joint", "the ground truth comes in the joint's frame"
+    if mounted.identified_by == "field":
+        return "joint", "mounting rotations identified from the field on the nominal layout"
+    if mounted.identified_by == "targets":
+        return "joint", "mounting rotations identified from the commanded targets"
+    if mounted.source is not None:
+        return "joint", f"mounting rotations {mounted.source}"
+    return source_frame, (
+        f"the mounting rotations could not be identified ({mounted.skipped}); the ground truth "
+        f"stays in the tracker's frame ({source_frame}), not the joint's"
+    )
+
+
+def _field_mounting_entry(
+    data: LogData, clock: ClockEntry, warnings: list[str]
+) -> tuple[Mounting, RobotResponse | None]:
+    """The mounting from the field on the rig's nominal layout (no targets); where it cannot be
+    identified (no layout, or one the readings do not fit), identity, saying why."""
+    from .interp import nominal_period_ns, slerp
+    from .mounting import calibrate_mounting_from_field
+
+    def kept(why: str, fit: Raw | None = None) -> tuple[Mounting, None]:
+        warnings.append(
+            f"{data.path}: the mounting rotations cannot be identified ({why}); the ground truth "
+            "stays in the tracker's frame, not the joint's"
+        )
+        out = Mounting(skipped=why, mount_base_quat=IDENTITY, mount_moving_quat=IDENTITY)
+        if fit is not None:
+            out.field_fit = fit
+        return out, None
+
+    try:
+        rig = data.log.rig
+    except UserError:
+        rig = None
+    if rig is None or rig.sim is None:
+        return kept(
+            "the log has no commanded targets and its rig no nominal layout ([[sim.magnets]], "
+            "[[sim.sensors]]); import or align with a rig that has one (--rig)"
+        )
+    from joint_calib.field import Geometry
+
+    truth = data.truth
+    quat, ok_gt = slerp(
+        truth.t_ns[truth.valid],
+        truth.quat[truth.valid],
+        data.mag_t_ns - int(round(clock.offset_ns)),
+        GT_MAX_GAP_PERIODS * nominal_period_ns(truth.t_ns),
+    )
+    ok = np.asarray(data.readings.ok, bool) & ok_gt[:, None]
+    step = float(rig.magnetic.lsb_mT)  # the step in the readout mode
+    try:
+        est = calibrate_mounting_from_field(
+            quat,
+            data.field_mT,
+            ok,
+            Geometry.from_rig(rig),
+            bounds=rig.limits.bounds(),
+            noise_floor_mT=step / np.sqrt(12),
+        )
+    except ValueError as exc:
+        return kept(f"the field fit failed: {exc}")
+    fit = _json_object({k: v for k, v in est.to_dict().items() if "quat" not in k})
+    if not est.identified:
+        return kept("; ".join(est.warnings), fit)
+    warnings += [f"{data.path}: {w}" for w in est.warnings]
+    return Mounting(
+        mount_base_quat=est.mount_base_quat,
+        mount_moving_quat=est.mount_moving_quat,
+        mount_base_std_deg=est.mount_base_std_deg,
+        mount_moving_std_deg=est.mount_moving_std_deg,
+        samples=est.samples,
+        method=est.method,
+        identified_by="field",
+        field_fit=fit,
+    ), None
 
 
 def _check_given(

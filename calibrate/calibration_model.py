@@ -120,6 +120,8 @@ class Mounting(MountingPair):
     skipped: str | None = None
     source: str | None = None
     given: MountingPair | None = None
+    identified_by: Literal["targets", "field"] | None = None
+    field_fit: JsonValue = None  # the field fit's figures (identified_by "field", or tried)
 
     @property
     def estimated(self) -> bool:
@@ -183,11 +185,20 @@ class TruthCheck(Record):
     tau_error_s: float | None = None
 
 
+Frame = Literal["joint", "tracker-world", "tracker-relative"]
+"""The frame a log's ground truth is in (as imported or recorded), and the one align writes."""
+
+
 class CalibrationEntry(Record):
-    """One log's calibration."""
+    """One log's calibration (``source_frame``: its ground truth's frame as it came;
+    ``frame``: the frame align writes it in, the joint's unless the mounting could not be
+    identified, and ``frame_note`` why)."""
 
     log: LogRef
     ground_truth_source: str
+    source_frame: Frame | None = None
+    frame: Frame | None = None
+    frame_note: str | None = None
     clock: ClockEntry
     mounting: Mounting | None = None
     robot_response: RobotResponse | None = None

@@ -93,6 +93,18 @@ class GroundTruthInfo(Record):
     tracker_settle_s: float | None = None
     time_ns: str | None = None
     targets: str | None = None
+    frame: Literal["joint", "tracker-world", "tracker-relative"] | None = None
+    """The frame the rows' ground truth is in: the joint's (socket → ball), or a tracker's pose
+    where the mounting rotations could not be identified (then a model trained on it predicts
+    the tracker's orientation, not joint angles). None: a dataset written before frames were
+    stated (its ground truth was taken as the joint's)."""
+    frame_note: str | None = None
+
+
+def dataset_frame(info: DatasetInfo) -> str:
+    """The frame of a dataset's ground truth: ``joint`` unless it states a tracker's."""
+    gt = info.ground_truth
+    return gt.frame if gt is not None and gt.frame is not None else "joint"
 
 
 class DatasetInfo(Record):

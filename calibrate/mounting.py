@@ -558,3 +558,327 @@ def _excitation_warnings(sv: np.ndarray, vt: np.ndarray, span: list[float]) -> l
                 "the calibration may be poorly excited"
             )
     return warnings
+
+
+# ---- the mounting from the field: no targets, a nominal layout --------------------------------
+#
+# The field at the sensors depends on the socket-to-ball rotation only, R = X⁻¹ · R_gt · Y⁻¹, so
+# once the layout is near a nominal one the two mounting rotations are identifiable from the
+# readings and the tracker poses alone. Solve:
+#
+# 1. **Look-up**: the nominal field on a dense set of rotations (inside the joint's limits, with
+#    a margin, where the joint can be), and each reading's nearest one: a rough R_i per reading.
+# 2. **Robust hand-eye** on ``R_gt,i = X · R_i · Y``: relative motions of pairs are conjugated by
+#    X (or Y⁻¹), so their rotation angles must agree (a free outlier test); Kabsch on the
+#    rotation vectors of the consistent pairs, then chordal means over the samples that fit.
+# 3. **Least squares** on the readings: X, Y and a gain and an offset per sensor axis (the earth's
+#    field and nearby iron, gain errors of a few %), robust (soft_l1), analytic Jacobian.
+
+FIELD_SAMPLES = 2500
+"""Readings the field fit uses (spread over the log): ~0.1 s per field evaluation."""
+LOOKUP_ROTATIONS = 40_000
+LOOKUP_MARGIN_RAD = 0.3
+"""The look-up covers the limits' box widened by this (the tracking error, the limits' slack)."""
+LAYOUT_PRIOR_M = 0.003
+LAYOUT_PRIOR_DEG = 5.0
+"""How far each magnet may sit from the drawing (1 sigma of the fit's prior): a few mm, a few
+degrees. The prior also pins the gauge: turning every magnet together is the same as turning the
+moving mounting Y, so the data alone cannot tell them apart; the prior takes the smallest turn."""
+MIN_FIELD_R2 = 0.9
+"""The field fit identifies the frame when the fitted field explains at least this share of the
+readings' variance (median over the sensor axes; a layout that is not the joint's explains far
+less). Reported as ``field_r2``."""
+
+
+@dataclass
+class FieldMountingEstimate:
+    """The mounting rotations from the field (angles in degrees where named ``_deg``)."""
+
+    mount_base_quat: list[float]
+    mount_moving_quat: list[float]
+    mount_base_std_deg: list[float]
+    mount_moving_std_deg: list[float]
+    sensor_gain: list[list[float]]  # (S, 3), 1 for a sensor not used
+    sensor_offset_mT: list[list[float]]  # (S, 3)
+    field_residual_rms_mT: list[float | None]  # per sensor, None for one not used
+    noise_floor_mT: float  # the readings' own floor (quantisation and noise)
+    field_r2: float
+    magnet_shift_mm: list[float]  # the fitted layout's distance from the drawing, per magnet
+    magnet_turn_deg: list[float]
+    layout_fitted: bool  # the magnets' poses were fitted (they predicted held-out readings better)
+    held_out_residual_mT: dict[str, float | None]  # median |residual|: nominal vs fitted layout
+    sensors_used: list[int]
+    samples: int
+    lookup_inlier_percent: float
+    identified: bool
+    method: str
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def X(self) -> Rotation:
+        return Rotation.from_quat(self.mount_base_quat)
+
+    @property
+    def Y(self) -> Rotation:
+        return Rotation.from_quat(self.mount_moving_quat)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def lookup_rotations(bounds: np.ndarray | None, n: int, rng: np.random.Generator) -> Rotation:
+    """``n`` rotations where the joint can be: Euler angles uniform in ``bounds`` (3, 2) widened
+    by :data:`LOOKUP_MARGIN_RAD` (``xyz``), or uniform on SO(3) without limits."""
+    if bounds is None:
+        return Rotation.random(n, random_state=rng)
+    lo, hi = bounds[:, 0] - LOOKUP_MARGIN_RAD, bounds[:, 1] + LOOKUP_MARGIN_RAD
+    return Rotation.from_euler("xyz", rng.uniform(lo, hi, (n, 3)))
+
+
+def robust_hand_eye(
+    a: Rotation, b: Rotation, rng: np.random.Generator, pairs: int = 6000
+) -> tuple[Rotation, Rotation, np.ndarray]:
+    """``(X, Y, inlier)`` for ``a ≈ X · b · Y`` where some ``b`` are wrong (look-up mistakes)."""
+    n = len(a)
+    i, j = rng.integers(0, n, pairs), rng.integers(0, n, pairs)
+    da, db = compose(a[i], a[j].inv()), compose(b[i], b[j].inv())  # da = X db X⁻¹
+    ea, eb = compose(a[i].inv(), a[j]), compose(b[i].inv(), b[j])  # ea = Y⁻¹ eb Y
+    ang_a, ang_b = da.magnitude(), db.magnitude()
+    keep = (np.abs(ang_a - ang_b) < np.radians(4.0)) & (ang_b > 0.2) & (ang_b < np.pi - 0.2)
+    if keep.sum() < 20:
+        raise ValueError("the field look-up found too few consistent poses")
+
+    def kabsch_robust(src: np.ndarray, dst: np.ndarray) -> Rotation:
+        w = np.ones(len(src))
+        for _ in range(3):
+            m = _kabsch(src, dst, w)
+            err = np.linalg.norm(dst - m.apply(src), axis=1)
+            w = (err <= max(3 * float(np.median(err)), 1e-3)).astype(float)
+        return m
+
+    x = kabsch_robust(db[keep].as_rotvec(), da[keep].as_rotvec())
+    y = kabsch_robust(eb[keep].as_rotvec(), ea[keep].as_rotvec()).inv()
+    inlier = np.ones(n, bool)
+    for _ in range(4):
+        resid = compose(x.inv(), a, y.inv(), b.inv()).magnitude()
+        inlier = resid <= max(3 * float(np.median(resid)), np.radians(5.0))
+        x = _chordal_mean(compose(a[inlier], y.inv(), b[inlier].inv()))
+        y = _chordal_mean(compose(b[inlier].inv(), x.inv(), a[inlier]))
+    return x, y, inlier
+
+
+def _field_residual(
+    geom: Any, rel: Rotation, x: Rotation, y: Rotation, gain: np.ndarray, offset: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted readings ``(N, S, 3)`` and their Jacobian ``(N, S, 3, 6)`` w.r.t. corrections
+    ``X·exp(δX)``, ``exp(δY)·Y`` (mT/rad), with the given gains and offsets."""
+    from joint_calib.field import field_jacobian
+
+    r0 = compose(x.inv(), rel, y.inv())
+    m = r0.as_matrix()
+    f, jb = field_jacobian(geom, m)  # body-frame turn R → R·exp([δ]×)
+    # X·exp(δX): R → exp(−δX)·R = R·exp(−Rᵀ δX);  exp(δY)·Y: R → R·exp(−δY)
+    jx = -np.einsum("nsij,nkj->nsik", jb, m)
+    jy = -jb
+    pred = gain * f + offset
+    jac = np.concatenate([jx, jy], axis=-1) * gain[None, :, :, None]
+    return pred, jac
+
+
+def calibrate_mounting_from_field(
+    rel_quat: np.ndarray,
+    field_mT: np.ndarray,
+    ok: np.ndarray,
+    geometry: Any,
+    *,
+    bounds: np.ndarray | None = None,
+    noise_floor_mT: float = 0.1,
+    seed: int = 0,
+    max_samples: int = FIELD_SAMPLES,
+    min_r2: float = MIN_FIELD_R2,
+    layout: bool = True,
+) -> FieldMountingEstimate:
+    """Solve ``field(geometry, X⁻¹ · R_rel · Y⁻¹)·gain + offset ≈ readings`` for X, Y and a gain
+    and offset per sensor axis (``rel_quat`` (N, 4): the tracker orientation at each reading;
+    ``ok`` (N, S): readings to use; ``bounds``: the joint limits' box, where the look-up looks).
+    """
+    from scipy.optimize import least_squares  # see ZeroMeanSpline
+    from scipy.spatial import cKDTree
+
+    from joint_calib.field import field_mT as model_field
+
+    rng = np.random.default_rng(seed)
+    field_mT = np.asarray(field_mT, float)
+    ok = np.asarray(ok, bool) & np.isfinite(field_mT).all(axis=-1)
+    ok &= np.isfinite(rel_quat).all(axis=1)[:, None]
+    # sensors that read something: a dead one (all zeros, or constant) carries no pose
+    moving = np.nanstd(np.where(ok[..., None], field_mT, np.nan), axis=0).max(axis=-1) > 0
+    used = np.flatnonzero((ok.mean(axis=0) >= 0.5) & np.nan_to_num(moving, nan=0.0).astype(bool))
+    if len(used) == 0:
+        raise ValueError("no sensor reads a changing field")
+    rows = np.flatnonzero(ok[:, used].all(axis=1))
+    if len(rows) < 200:
+        raise ValueError(f"only {len(rows)} readings with every live sensor valid; need 200")
+    rest = rows
+    rows = rows[_thin(len(rows), max_samples)]
+    # readings the fit does not see: they choose between the nominal and the fitted layout
+    held = np.setdiff1d(rest, rows)
+    held = held[_thin(len(held), max_samples // 2)] if len(held) >= 100 else rows
+    rel = Rotation.from_quat(np.asarray(rel_quat, float)[rows])
+    y_read = field_mT[rows][:, used]  # (N, U, 3)
+    geom = geometry.replace(
+        magnet_position_m=geometry.magnet_position_m,
+        sensor_position_m=geometry.sensor_position_m[used],
+        sensor_rotation=geometry.sensor_rotation[used],
+        sensor_gain=np.ones((len(used), 3)),
+        sensor_offset_mT=np.zeros((len(used), 3)),
+    )
+    # ---- 1) look-up of a rough joint rotation per reading
+    grid = lookup_rotations(bounds, LOOKUP_ROTATIONS, rng)
+    tree = cKDTree(model_field(geom, grid.as_matrix()).reshape(len(grid), -1))
+    _, nearest = tree.query(y_read.reshape(len(rows), -1))
+    # ---- 2) robust hand-eye on R_rel = X · R · Y
+    x, y, inlier = robust_hand_eye(rel, grid[nearest], rng)
+    # ---- 3) least squares on the readings: X, Y, gain and offset per axis, then (``layout``)
+    # each magnet's pose too, held near the drawing by a prior of LAYOUT_PRIOR_M / _DEG
+    s, n_mag = len(used), geom.magnet_count
+    n_lin = 6 + 6 * s
+
+    def unpack(p: np.ndarray) -> tuple[Rotation, Rotation, np.ndarray, np.ndarray, Any]:
+        gain = 1.0 + p[6 : 6 + 3 * s].reshape(s, 3)
+        offset = p[6 + 3 * s : n_lin].reshape(s, 3)
+        g = geom
+        if len(p) > n_lin:
+            lay = p[n_lin:].reshape(2, n_mag, 3)
+            g = geom.replace(
+                magnet_position_m=geom.magnet_position_m + LAYOUT_PRIOR_M * lay[0],
+                magnet_rotation=Rotation.from_rotvec(
+                    np.radians(LAYOUT_PRIOR_DEG) * lay[1]
+                ).as_matrix()
+                @ geom.magnet_rotation,
+            )
+        return x * Rotation.from_rotvec(p[0:3]), Rotation.from_rotvec(p[3:6]) * y, gain, offset, g
+
+    def predict(p: np.ndarray, at: Rotation = rel) -> np.ndarray:
+        xx, yy, gain, offset, g = unpack(p)
+        return model_field(g, compose(xx.inv(), at, yy.inv()).as_matrix()) * gain + offset
+
+    rel_held = Rotation.from_quat(np.asarray(rel_quat, float)[held])
+    y_held = field_mT[held][:, used]
+
+    def held_out(p: np.ndarray) -> np.ndarray:
+        """|residual| per held-out reading (mean over its axes)."""
+        return np.abs(predict(p, rel_held) - y_held).reshape(len(held), -1).mean(axis=1)
+
+    prior_w = [1.0]  # weight of the layout prior: the data residuals' scale
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        r = (predict(p) - y_read).ravel()
+        return np.concatenate([r, prior_w[0] * p[n_lin:]]) if len(p) > n_lin else r
+
+    def jac(p: np.ndarray) -> np.ndarray:
+        xx, yy, gain, offset, g = unpack(p)
+        pred, j_rot = _field_residual(g, rel, xx, yy, gain, offset)
+        raw = (pred - offset) / gain  # the field before gains
+        n = len(rows)
+        j_gain = np.zeros((n, s, 3, s, 3))
+        j_off = np.zeros((n, s, 3, s, 3))
+        ia, ib = np.arange(s)[:, None], np.arange(3)[None, :]
+        j_gain[:, ia, ib, ia, ib] = raw
+        j_off[:, ia, ib, ia, ib] = 1.0
+        cols = [
+            j_rot.reshape(n * s * 3, 6),
+            j_gain.reshape(n * s * 3, -1),
+            j_off.reshape(n * s * 3, -1),
+        ]
+        k = len(p) - n_lin
+        if k == 0:
+            return np.concatenate(cols, axis=1)
+        h = 1e-3
+        j_lay = np.empty((n * s * 3, k))
+        for c in range(k):  # the layout's columns by central differences
+            dp = np.zeros_like(p)
+            dp[n_lin + c] = h
+            j_lay[:, c] = (predict(p + dp) - predict(p - dp)).ravel() / (2 * h)
+        top = np.concatenate(cols + [j_lay], axis=1)
+        bottom = np.concatenate([np.zeros((k, n_lin)), prior_w[0] * np.eye(k)], axis=1)
+        return np.concatenate([top, bottom], axis=0)
+
+    p0 = np.zeros(n_lin)
+    f_scale = max(3 * 1.4826 * float(np.median(np.abs(fun(p0)))), noise_floor_mT)
+    sol = least_squares(fun, p0, jac=jac, loss="soft_l1", f_scale=f_scale, max_nfev=30)
+    f_scale = max(3 * 1.4826 * float(np.median(np.abs(sol.fun))), noise_floor_mT)
+    sol = least_squares(fun, sol.x, jac=jac, loss="soft_l1", f_scale=f_scale, max_nfev=30)
+    layout_used = False
+    held_nominal = held_out(sol.x)
+    held_layout = None
+    if layout:
+        prior_w[0] = max(1.4826 * float(np.median(np.abs(sol.fun))), noise_floor_mT)
+        p1 = np.concatenate([sol.x, np.zeros(6 * n_mag)])
+        sol_l = least_squares(fun, p1, jac=jac, loss="soft_l1", f_scale=f_scale, max_nfev=25)
+        held_layout = held_out(sol_l.x)
+        # the fitted layout is kept when it predicts unseen readings better by more than twice
+        # the standard error of the difference (more parameters always fit the seen ones better)
+        d = held_nominal - held_layout
+        if d.mean() > 2 * d.std() / np.sqrt(len(d)):
+            sol, layout_used = sol_l, True
+    xx, yy, gain, offset, fitted = unpack(sol.x)
+    r = sol.fun[: len(rows) * s * 3].reshape(len(rows), s, 3)
+    # ---- figures: uncertainty, residual per sensor, share of the variance explained
+    jm = np.asarray(sol.jac)
+    dof = max(r.size - len(sol.x), 1)
+    s2 = float(np.sum(r**2)) / dof
+    cov = np.linalg.pinv(jm.T @ jm) * s2  # with the layout prior: its gauge is pinned
+    std = np.sqrt(np.clip(np.diag(cov)[:6], 0, None))
+    var = y_read.reshape(len(rows), -1).var(axis=0)
+    r2_axes = 1 - (r.reshape(len(rows), -1) ** 2).mean(axis=0) / np.maximum(var, 1e-12)
+    r2 = float(np.median(r2_axes))
+    rms = np.sqrt((r**2).mean(axis=(0, 2)))
+    n_sensors = field_mT.shape[1]
+    gains, offsets = np.ones((n_sensors, 3)), np.zeros((n_sensors, 3))
+    gains[used], offsets[used] = gain, offset
+    per_sensor: list[float | None] = [None] * n_sensors
+    for k, u in enumerate(used):
+        per_sensor[u] = float(rms[k])
+    identified = r2 >= min_r2
+    warnings = []
+    if not identified:
+        warnings.append(
+            f"the nominal layout explains only {100 * r2:.0f} % of the readings' variance "
+            f"(< {100 * min_r2:.0f} %): it is not this joint's, so the field does not identify "
+            "the mounting rotations"
+        )
+    return FieldMountingEstimate(
+        mount_base_quat=xx.as_quat().tolist(),
+        mount_moving_quat=yy.as_quat().tolist(),
+        mount_base_std_deg=np.degrees(std[0:3]).tolist(),
+        mount_moving_std_deg=np.degrees(std[3:6]).tolist(),
+        sensor_gain=gains.tolist(),
+        sensor_offset_mT=offsets.tolist(),
+        field_residual_rms_mT=per_sensor,
+        noise_floor_mT=float(noise_floor_mT),
+        field_r2=r2,
+        magnet_shift_mm=(
+            1e3 * np.linalg.norm(fitted.magnet_position_m - geom.magnet_position_m, axis=1)
+        ).tolist(),
+        magnet_turn_deg=np.degrees(
+            Rotation.from_matrix(
+                fitted.magnet_rotation @ np.swapaxes(geom.magnet_rotation, 1, 2)
+            ).magnitude()
+        ).tolist(),
+        layout_fitted=layout_used,
+        held_out_residual_mT={
+            "nominal_layout": float(held_nominal.mean()),
+            "fitted_layout": float(held_layout.mean()) if held_layout is not None else None,
+        },
+        sensors_used=[int(u) for u in used],
+        samples=int(len(rows)),
+        lookup_inlier_percent=float(100 * inlier.mean()),
+        identified=identified,
+        method=(
+            "field look-up on the nominal layout, robust hand-eye on R_rel = X·R·Y, then robust "
+            "least squares (soft_l1) of field(X⁻¹·R_rel·Y⁻¹)·gain + offset against the readings "
+            f"({len(rows)} readings, sensors {[int(u) for u in used]})"
+        ),
+        warnings=warnings,
+    )
