@@ -626,6 +626,15 @@ class FieldMountingEstimate:
         return asdict(self)
 
 
+def predicted_field(geometry: Any, x: Rotation, y: Rotation, rel: Rotation) -> np.ndarray:
+    """The readings ``(N, S, 3)`` mT the geometry predicts for tracker orientations ``rel`` through
+    the mountings: ``field(geometry, X⁻¹ · R_rel · Y⁻¹)``. Turning the magnets by ``G_b`` and the
+    sensors by ``G_s`` with ``X → X·G_s⁻¹``, ``Y → G_b·Y`` predicts the same (the gauge)."""
+    from joint_calib.field import field_mT as model_field
+
+    return model_field(geometry, compose(x.inv(), rel, y.inv()).as_matrix())
+
+
 def lookup_rotations(bounds: np.ndarray | None, n: int, rng: np.random.Generator) -> Rotation:
     """``n`` rotations where the joint can be: Euler angles uniform in ``bounds`` (3, 2) widened
     by :data:`LOOKUP_MARGIN_RAD` (``xyz``), or uniform on SO(3) without limits."""
@@ -712,8 +721,13 @@ def calibrate_mounting_from_field(
     ok = np.asarray(ok, bool) & np.isfinite(field_mT).all(axis=-1)
     ok &= np.isfinite(rel_quat).all(axis=1)[:, None]
     # sensors that read something: a dead one (all zeros, or constant) carries no pose
-    moving = np.nanstd(np.where(ok[..., None], field_mT, np.nan), axis=0).max(axis=-1) > 0
-    used = np.flatnonzero((ok.mean(axis=0) >= 0.5) & np.nan_to_num(moving, nan=0.0).astype(bool))
+    moving = np.array(
+        [
+            ok[:, k].any() and bool(np.ptp(field_mT[ok[:, k], k], axis=0).max() > 0)
+            for k in range(field_mT.shape[1])
+        ]
+    )
+    used = np.flatnonzero((ok.mean(axis=0) >= 0.5) & moving)
     if len(used) == 0:
         raise ValueError("no sensor reads a changing field")
     rows = np.flatnonzero(ok[:, used].all(axis=1))
@@ -761,7 +775,7 @@ def calibrate_mounting_from_field(
 
     def predict(p: np.ndarray, at: Rotation = rel) -> np.ndarray:
         xx, yy, gain, offset, g = unpack(p)
-        return model_field(g, compose(xx.inv(), at, yy.inv()).as_matrix()) * gain + offset
+        return predicted_field(g, xx, yy, at) * gain + offset
 
     rel_held = Rotation.from_quat(np.asarray(rel_quat, float)[held])
     y_held = field_mT[held][:, used]

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from .calibration_model import Calibration, Mounting, RobotResponse, TruthCheck
+from .dataset_info import dataset_frame
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -43,6 +44,9 @@ def _print_log_header(console: Console, s: dict[str, Any]) -> None:
             console.print(f"[yellow]  - {line}[/yellow]")
         if len(r["damage"]) > 10:
             console.print(f"[yellow]  … and {len(r['damage']) - 10} more (see --json)[/yellow]")
+    gf = s.get("ground_truth_frame")
+    if gf and gf.get("frame"):
+        console.print(f"ground truth frame: {gf['frame']} ({gf.get('why')})")
     sess = s.get("session") or {}
     if sess:
         console.print(
@@ -201,7 +205,8 @@ def print_dataset_summary(s: dict[str, Any]) -> None:
     )
     console.print(
         f"{s['rows']} rows in {s['episodes']} episodes; "
-        f"ground truth valid on {s['gt_valid_percent']:.2f} %"
+        f"ground truth valid on {s['gt_valid_percent']:.2f} %, in the "
+        + _frame_words(s.get("ground_truth_frame") or "joint")
     )
     _print_splits(console, s["splits"])
     _print_split_definition(console, s.get("split_definition") or {}, s.get("coverage") or {})
@@ -263,6 +268,15 @@ def _print_split_definition(console: Console, sd: dict[str, Any], cov: dict[str,
         )
 
 
+def _frame_words(frame: str) -> str:
+    return (
+        "joint's frame"
+        if frame == "joint"
+        else f"tracker's frame ({frame}: the mounting rotations are not identified, so it is "
+        "not the joint's orientation)"
+    )
+
+
 def dataset_written(out: Path, ds: Dataset) -> str:
     """The line ``align`` ends with: rows, episodes and splits written, ground-truth share."""
     rc = ds.info.row_counts
@@ -271,7 +285,8 @@ def dataset_written(out: Path, ds: Dataset) -> str:
     return (
         f"wrote {out}: {rc.total} rows in {rc.episodes} episodes (train {rc.train}, val "
         f"{rc.val}, test {rc.test}, guard {rc.guard}); ground truth valid on "
-        f"{100 * rc.gt_valid / max(rc.total, 1):.2f} %"
+        f"{100 * rc.gt_valid / max(rc.total, 1):.2f} %, in the "
+        + _frame_words(dataset_frame(ds.info))
     )
 
 
@@ -302,8 +317,12 @@ def print_calibration(cal: Calibration) -> None:
             + f"  ({c.method.split(' (')[0]}"
             + (" + field regression)" if "field regression" in c.method else ")")
         )
+        if e.frame is not None:
+            console.print(f"  ground truth frame: {e.frame} ({e.frame_note})")
         if m is not None and m.skipped is not None:
             console.print(f"  mounting: skipped — {m.skipped}")
+        elif m is not None and m.identified_by == "field":
+            _print_field_mounting(console, m)
         elif m is not None and m.estimated and e.robot_response is not None:
             _print_mounting(console, m, e.robot_response)
         else:
@@ -339,6 +358,26 @@ def _print_mounting(console: Console, m: Mounting, rr: RobotResponse) -> None:
         "tracking error RMS "
         + "/".join(f"{v:.2f}" for v in m.tracking_error_rms_deg or [])
         + "° (q0/q1/q2)"
+    )
+
+
+def _print_field_mounting(console: Console, m: Mounting) -> None:
+    fit = m.field_fit if isinstance(m.field_fit, dict) else {}
+    for name, q, std in (
+        ("X (base→socket)", m.mount_base_quat, m.mount_base_std_deg),
+        ("Y (ball→moving tracker)", m.mount_moving_quat, m.mount_moving_std_deg),
+    ):
+        console.print(f"  mount {name} quat {_q(q)} ± {max(std or [0.0]):.4f}° (from the field)")
+    res = fit.get("field_residual_rms_mT") or []
+    console.print(
+        "  field residual RMS per sensor: "
+        + ", ".join(
+            f"s{k} {v:.2f} mT" if isinstance(v, int | float) else f"s{k} unused"
+            for k, v in enumerate(res)
+        )
+        + f" (floor {fit.get('noise_floor_mT', 0.0):.2f} mT); explains "
+        f"{100 * float(fit.get('field_r2') or 0.0):.1f} % of the variance"
+        + ("; magnets' poses fitted" if fit.get("layout_fitted") else "")
     )
 
 

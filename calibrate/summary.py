@@ -12,7 +12,7 @@ import numpy as np
 
 from .calibration_model import Calibration
 from .dataset import SPLITS, Dataset, load_dataset
-from .dataset_info import SourceLog
+from .dataset_info import SourceLog, dataset_frame
 from .settings import HealthSettings
 
 
@@ -26,7 +26,21 @@ def log_summary(path: Path, *, health: HealthSettings | None = None) -> dict[str
     log = read_log(path)
     summary = summarize_log(log)
     summary["health"] = health_section(log, health=health)
+    summary["ground_truth_frame"] = _log_frame(log)
     return summary
+
+
+def _log_frame(log: Any) -> dict[str, str | None] | None:
+    """The frame an imported log's ground truth is in, and why (None: not imported)."""
+    if "import" not in log.metadata:
+        return None
+    from joint_calib.collect.importers.record import ground_truth_frame
+
+    try:
+        frame, why = ground_truth_frame(log)
+    except Exception:  # noqa: BLE001 - a damaged record: info still shows the rest
+        return None
+    return {"frame": frame, "why": why}
 
 
 def dataset_summary(path: Path) -> dict[str, Any]:
@@ -49,6 +63,7 @@ def dataset_summary(path: Path) -> dict[str, Any]:
         "rows": n,
         "episodes": int(len(np.unique(rows.episode))),
         "gt_valid_percent": round(100 * float(rows.gt_valid.mean()), 3) if n else 0.0,
+        "ground_truth_frame": dataset_frame(info),
         "splits": splits,
         "split_definition": info.split.to_json_dict() if info.split is not None else None,
         "coverage": coverage,

@@ -59,6 +59,10 @@ class DatasetRef(Record):
     path: str | None = None
     fingerprint: str | None = None
     rows: dict[str, int] | None = None  # row count per split, as the dataset's info holds it
+    # the frame of the ground truth it trained on ("joint", or a tracker's: the model then
+    # predicts a tracker's orientation, not joint angles); None: trained before frames were
+    # stated, its ground truth taken as the joint's
+    ground_truth_frame: str | None = None
 
 
 class InputContract(Record):

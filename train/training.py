@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from joint_calib.calibrate.dataset import Dataset, load_dataset
+from joint_calib.calibrate.dataset_info import dataset_frame
 from joint_calib.errors import DatasetError, UserError
 
 from . import model_dir as md
@@ -175,6 +176,7 @@ def _record(
             path=str(ds.path),
             fingerprint=ds.fingerprint,
             rows=ds.info.row_counts.model_dump(exclude_unset=True) if ds.info.row_counts else None,
+            ground_truth_frame=dataset_frame(ds.info),
         ),
         trained_rows=trained_rows,
         training=st,

@@ -77,6 +77,14 @@ from .plan import Plan, load_deployment, parse_rosbridge, parse_topics
     default=None,
     help="The joint's calibration (joint-calib calibrate): live error against its trackers.",
 )
+@click.option(
+    "--frame",
+    type=click.Choice(["joint", "tracker"]),
+    default="joint",
+    show_default=True,
+    help="tracker: publish a model trained on ground truth left in a tracker's frame (its "
+    "positions are then a tracker's orientation, not the joint's angles).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the session's summary as JSON.")
 @click.option("--quiet", is_flag=True, help="No live status lines (warnings still show).")
 @click.option("--serve", is_flag=True, help="Stream to a Rerun web viewer as it runs.")
@@ -142,6 +150,7 @@ def command_options(
     host: str | None,
     grpc_port: int,
     web_port: int,
+    frame: str = "joint",
 ) -> Options:
     """The command line's flags, checked, as the session's :class:`Options`."""
     _check_flags(serve, spawn, no_publish, rosbridge, duration, watchdog_s)
@@ -162,6 +171,7 @@ def command_options(
         host=host,
         grpc_port=grpc_port,
         web_port=web_port,
+        frame=frame,
     )
 
 

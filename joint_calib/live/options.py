@@ -30,3 +30,4 @@ class Options:
     host: str | None = None
     grpc_port: int = 9876
     web_port: int = 9877
+    frame: str = "joint"  # "tracker": publish a model trained in a tracker's frame anyway

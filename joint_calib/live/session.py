@@ -129,7 +129,10 @@ class Session:
             if jp.watchdog_s is not None or self.plan.watchdog_s is not None:
                 watchdog_time_s(jp.rig.magnetic.rate_hz, jp.watchdog_s or self.plan.watchdog_s)
             est = JointEstimator.load(jp.model_dir, threads=1)
-            notes = check_model_fits(est.config, jp)
+            notes = [
+                *check_model_frame(est.config, jp, opts.frame),
+                *check_model_fits(est.config, jp),
+            ]
             topic = topic_for(est.kind, opts, self.plan)
             joint = _Joint(jp, jp.rig.joint.name, est, est.kind, notes, topic)
             if jp.calibration is not None:
@@ -296,6 +299,7 @@ class Session:
             "model": j.kind,
             "model_dir": str(j.plan.model_dir),
             "model_dataset_fingerprint": cfg.dataset_fingerprint,
+            "frame": getattr(cfg.dataset, "ground_truth_frame", None) or "joint",
             "topic": j.topic,
             "published_to": self.publish_url,
             "watchdog_s": watchdog_time_s(
@@ -372,7 +376,7 @@ class Session:
         logs = (
             f"; recording {', '.join(map(str, self.log_paths.values()))}" if self.log_paths else ""
         )
-        joints = ", ".join(f"{j.name} ({j.kind})" for j in self.joints)
+        joints = ", ".join(f"{j.name} ({j.kind}, {_frame_of(j)})" for j in self.joints)
         return f"estimating {joints}; {where}{logs}; Ctrl-C stops"
 
     def _tick(self) -> None:
@@ -399,3 +403,26 @@ class Session:
         from .report import session_summary
 
         return session_summary(self, result)
+
+
+def _frame_of(j: Any) -> str:
+    """What the joint's published positions are: joint angles, or a tracker's orientation."""
+    trained = getattr(j.estimator.config.dataset, "ground_truth_frame", None) or "joint"
+    return "joint angles" if trained == "joint" else f"{trained} orientation"
+
+
+def check_model_frame(config: Any, jp: Any, frame: str) -> list[str]:
+    """The frame the model's positions are in, as a note; a model trained on ground truth left in
+    a tracker's frame is refused unless ``frame == "tracker"`` (its output is not joint angles,
+    and a controller closing its loop on them would drive the joint elsewhere)."""
+    trained = getattr(config.dataset, "ground_truth_frame", None) or "joint"
+    if trained == "joint":
+        return []
+    if frame != "tracker":
+        raise UserError(
+            f"{jp.model_dir}: the model was trained on ground truth in a tracker's frame "
+            f"({trained}: the mounting rotations were not identified), so its output is not the "
+            "joint's angles; align with targets or a rig with a nominal layout and retrain, or "
+            "pass --frame tracker to publish the tracker's orientation anyway"
+        )
+    return [f"publishing a tracker's orientation ({trained}), not joint angles (--frame tracker)"]
