@@ -233,8 +233,7 @@ def magnetic_and_poses_of_log(
         else np.asarray(state["pose_valid"])[:, 1]
         & (np.asarray(state["tracking_result"])[:, 1] == TRACKING_RUNNING_OK)
     )
-    quat = canonical_quat(np.asarray(pose["quat"], float))
-    return batch, pose.log_time_ns, quat, pose["position_m"], valid
+    return batch, pose.log_time_ns, pose["quat"], pose["position_m"], valid
 
 
 def main(argv: list[str] | None = None) -> int:

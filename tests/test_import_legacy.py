@@ -93,7 +93,12 @@ def test_legacy_text_log_imports_as_written(
 
     # the ground truth of the same rows, one clock: a known zero offset for calibrate
     assert meta["clock_offset_known_ns"] == "0" and "one clock" in meta["clock_offset_reason"]
-    jo = log.stream("/joint/orientation")
+    # a tracker's pose, never the joint's orientation: stored as the trackers', frame stated
+    # (the training style has no position: its poses lie outside the joint's limits)
+    assert "/joint/orientation" not in log.streams
+    frame = "tracker-relative" if name == "rviz" else "tracker-world"
+    assert meta["ground_truth_frame"] == frame and f"ground truth frame: {frame}" in r.err
+    jo = log.stream("/tracker/relative")
     gt_rows = _gt_rows(truth)
     np.testing.assert_array_equal(jo.log_time_ns, truth.row_time_ns[gt_rows])
     err = (

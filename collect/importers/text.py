@@ -1561,7 +1561,7 @@ def truth_frame_of_text(
         why = f"as the mapping's [truth] frame says ({r.map_path})"
     elif gt.kind == "euler":
         given, why = "joint", "Euler angles are the joint's own angles"
-    elif position_m is not None:
+    elif position_m is not None and _moves(position_m):
         dist = np.linalg.norm(position_m, axis=1)
         med = float(np.nanmedian(dist)) if np.isfinite(dist).any() else float("nan")
         given = "tracker-relative" if med <= TRACKER_RELATIVE_MAX_M else "tracker-world"
@@ -1603,6 +1603,16 @@ def truth_frame_of_text(
         )
     r.note(line)
     return TruthFrameInfo(given, why, position_m)
+
+
+POSITION_STILL_M = 1e-3
+"""A position column that never moves by more than this is no tracker's (a tracker on the moving
+link moves with it): filled in, e.g. zeros; the quaternion is then judged by the joint's limits."""
+
+
+def _moves(position_m: np.ndarray) -> bool:
+    finite = position_m[np.isfinite(position_m).all(axis=1)]
+    return len(finite) > 1 and float(np.ptp(finite, axis=0).max()) > POSITION_STILL_M
 
 
 def _share_inside_limits(rig: Rig, jo: JointOrientationBatch) -> float:
