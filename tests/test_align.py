@@ -377,10 +377,13 @@ def test_log_without_targets_names_the_channel(short_logs: list[Path], tmp_path:
                 st["tracking_result"],
             )
         )
+    # no targets and no readable rig (no nominal layout): the mounting cannot be identified, so
+    # the ground truth stays in the tracker's frame, said (test_frames: from the field)
     res = run_cli("calibrate", out, "-o", tmp_path / "c.json")
-    assert (
-        res.returncode == 2 and "no /target channel" in res.stderr and "--calibration" in res.stderr
-    )
+    assert res.returncode == 0, res.stderr
+    own = json.loads((tmp_path / "c.json").read_text())["logs"][0]
+    assert own["frame"] == "tracker-relative" and "no commanded targets" in own["frame_note"]
+    assert "cannot be identified" in res.stderr and "--rig" in res.stderr
     # with a calibration of the same session it aligns, reusing the mounting, estimating the clock
     from joint_calib.calibrate.align import calibrate_paths
     from joint_calib.calibrate.calibration import read_calibration, write_calibration

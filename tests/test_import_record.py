@@ -70,9 +70,9 @@ def test_an_unknown_key_is_one_line_naming_the_log(imported):
 
 def test_a_newer_record_is_refused_naming_both_versions(imported):
     log = read_log(imported)
-    raw = json.loads(log.metadata["import"]["json"]) | {"version": 3}
+    raw = json.loads(log.metadata["import"]["json"]) | {"version": IMPORT_RECORD_VERSION + 1}
     with pytest.raises(LogError) as err:
         read_import_record(_with_json(log, raw))
     message = str(err.value)
-    assert "version 3" in message and f"reads ({IMPORT_RECORD_VERSION})" in message
+    assert f"version {IMPORT_RECORD_VERSION + 1}" in message and f"reads ({IMPORT_RECORD_VERSION})" in message
     assert "\n" not in message and str(imported) in message

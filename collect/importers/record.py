@@ -136,10 +136,10 @@ def _frame_as_before(old: dict[str, JsonValue]) -> dict[str, JsonValue]:
         "joint" if "joint_orientation" in gt else "tracker-relative" if "trackers" in gt else None
     )
     return {
-        **old,
-        "version": 3,
         "ground_truth_frame": frame,
         "ground_truth_frame_why": FRAME_BEFORE_V3 if frame is not None else None,
+        **old,
+        "version": 3,
     }
 
 
@@ -242,6 +242,19 @@ def read_import_record(log: _Log) -> ImportRecord | None:
 def ground_truth_frame(log: _Log) -> tuple[str | None, str | None]:
     """``(frame, why)`` of an imported log's ground truth (``None, None`` for a log that was not
     imported, or whose source had no ground truth); an older record's as it was treated."""
+    meta = log.metadata.get("import")
+    if meta is None:
+        return None, None
+    if "json" not in meta:  # another writer's flat keys only: the frame if it states one
+        flat = meta.get(GROUND_TRUTH_FRAME_KEY)
+        return (
+            (flat, "stated by the log's import metadata")
+            if flat not in (None, "none")
+            else (
+                None,
+                None,
+            )
+        )
     record = read_import_record(log)
     if record is None:
         return None, None
