@@ -620,7 +620,7 @@ def _ground_truth_info(aligned: list[AlignedLog], settle_s: float) -> GroundTrut
     frame = frames.pop()
     notes = sorted({a.entry.frame_note for a in aligned if a.entry.frame_note})
     return GroundTruthInfo(
-        frame=frame,  # type: ignore[arg-type]
+        frame=frame,
         frame_note="; ".join(notes) or None,
         source=sorted({a.entry.ground_truth_source for a in aligned}),
         interpolation=(

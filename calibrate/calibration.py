@@ -35,6 +35,7 @@ from .calibration_model import (
     CalibrationEntry,
     ClockEntry,
     Combined,
+    Frame,
     GivenCalibration,
     JointRef,
     LogRef,
@@ -360,7 +361,7 @@ MOUNTING_KEYS = (
 )
 
 
-def log_truth_frame(data: LogData) -> str | None:
+def log_truth_frame(data: LogData) -> Frame | None:
     """The frame a log's ground truth comes in: what its import record states (an older
     record's as it was treated); a recorded log's trackers are relative poses, its joint topic
     the joint's."""
@@ -368,12 +369,12 @@ def log_truth_frame(data: LogData) -> str | None:
         from joint_calib.collect.importers.record import ground_truth_frame
 
         frame, _ = ground_truth_frame(data.log)
-        if frame is not None:
-            return frame
+        if frame in ("joint", "tracker-world", "tracker-relative"):
+            return frame  # type: ignore[return-value]
     return "joint" if data.truth.kind == "joint_orientation" else "tracker-relative"
 
 
-def _written_frame(source_frame: str | None, mounted: Mounting) -> tuple[str | None, str]:
+def _written_frame(source_frame: Frame | None, mounted: Mounting) -> tuple[Frame | None, str]:
     """The frame align writes the ground truth in, and why."""
     if source_frame == "joint":
         return "joint", "the ground truth comes in the joint's frame"

@@ -368,15 +368,16 @@ def _print_field_mounting(console: Console, m: Mounting) -> None:
         ("Y (ball→moving tracker)", m.mount_moving_quat, m.mount_moving_std_deg),
     ):
         console.print(f"  mount {name} quat {_q(q)} ± {max(std or [0.0]):.4f}° (from the field)")
-    res = fit.get("field_residual_rms_mT") or []
+    res = fit.get("field_residual_rms_mT")
+    floor, r2 = fit.get("noise_floor_mT"), fit.get("field_r2")
     console.print(
         "  field residual RMS per sensor: "
         + ", ".join(
             f"s{k} {v:.2f} mT" if isinstance(v, int | float) else f"s{k} unused"
-            for k, v in enumerate(res)
+            for k, v in enumerate(res if isinstance(res, list) else [])
         )
-        + f" (floor {fit.get('noise_floor_mT', 0.0):.2f} mT); explains "
-        f"{100 * float(fit.get('field_r2') or 0.0):.1f} % of the variance"
+        + f" (floor {floor if isinstance(floor, int | float) else 0.0:.2f} mT); explains "
+        f"{100 * (r2 if isinstance(r2, int | float) else 0.0):.1f} % of the variance"
         + ("; magnets' poses fitted" if fit.get("layout_fitted") else "")
     )
 
