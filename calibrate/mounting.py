@@ -584,6 +584,7 @@ LAYOUT_PRIOR_DEG = 5.0
 """How far each magnet may sit from the drawing (1 sigma of the fit's prior): a few mm, a few
 degrees. The prior also pins the gauge: turning every magnet together is the same as turning the
 moving mounting Y, so the data alone cannot tell them apart; the prior takes the smallest turn."""
+LAYOUT_NFEV = 25
 MIN_FIELD_R2 = 0.9
 """The field fit identifies the frame when the fitted field explains at least this share of the
 readings' variance (median over the sensor axes; a layout that is not the joint's explains far
@@ -829,7 +830,9 @@ def calibrate_mounting_from_field(
     if layout:
         prior_w[0] = max(1.4826 * float(np.median(np.abs(sol.fun))), noise_floor_mT)
         p1 = np.concatenate([sol.x, np.zeros(6 * n_mag)])
-        sol_l = least_squares(fun, p1, jac=jac, loss="soft_l1", f_scale=f_scale, max_nfev=25)
+        sol_l = least_squares(
+            fun, p1, jac=jac, loss="soft_l1", f_scale=f_scale, max_nfev=LAYOUT_NFEV
+        )
         held_layout = held_out(sol_l.x)
         # the fitted layout is kept when it predicts unseen readings better by more than twice
         # the standard error of the difference (more parameters always fit the seen ones better)

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from joint_calib.calibrate.dataset import Dataset, load_dataset
+from joint_calib.calibrate.dataset_info import dataset_frame
 from joint_calib.errors import DatasetError, UserError
 
 from . import model_dir as md
@@ -93,6 +94,7 @@ def evaluate_models(
     out: dict[str, Any] = {
         "dataset": str(ds.path),
         "fingerprint": ds.fingerprint,
+        "ground_truth_frame": dataset_frame(ds.info),
         "split": split,
         "models": results,
     }

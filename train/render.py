@@ -104,7 +104,12 @@ def _cell(r: dict[str, Any], keys: tuple[str, ...]) -> str:
 def evaluation_table(out: dict[str, Any]) -> Table:
     """One column per model, one row per figure (``–`` where a model has none)."""
     models = out["models"]
-    table = Table(title=f"{out['dataset']} — split {out['split']}", title_justify="left")
+    frame = out.get("ground_truth_frame") or "joint"
+    table = Table(
+        title=f"{out['dataset']} — split {out['split']} — ground truth in the "
+        + ("joint's frame" if frame == "joint" else f"tracker's frame ({frame}), not joint angles"),
+        title_justify="left",
+    )
     table.add_column("figure")
     for r in models:
         name = Path(r["model_dir"]).name
