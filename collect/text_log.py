@@ -71,6 +71,7 @@ class TextLogTruth:
     field_mT: np.ndarray  # (M, S, 3) float32: the values of the magnetic rows, in order
     quat: np.ndarray  # (R, 4) the ground truth written in each row (x, y, z, w)
     header_glued: bool
+    static_row: np.ndarray | None = None  # (R,) bool: a static reference tracker's pose row
 
     @property
     def magnetic_time_ns(self) -> np.ndarray:
@@ -119,13 +120,17 @@ def write_text_log(
     style: Style = "rviz",
     glue_header: bool = False,
     seed: int = 0,
+    static_pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TextLogTruth:
     """Write magnetic messages (at their ``log_time_ns``, the host's receive time) and tracker
     polls as one text log; the file's modification time is set to its last row, as when the
     recorder closed it.
 
     ``pose_*``: the tracker poses per poll (``relative_poses`` of a :class:`TrackerBatch`).
-    ``glue_header`` (``training`` only): no line break after the header.
+    ``glue_header`` (``training`` only): no line break after the header. ``static_pose``
+    ``(quat (4,), position (3,))``: a static reference tracker in the same pose columns, its row
+    right after each tracker row (the rows alternate between the two trackers, told apart only
+    by their poses, as in one of the robot's files); the poses are then both world poses.
     """
     if style not in STYLES:
         raise ValueError(f"style must be one of {STYLES}, got {style!r}")
@@ -164,21 +169,81 @@ def write_text_log(
     j_row = np.where(j_row >= 0, j_row, initial)
     field = np.asarray(magnetic.field_mT, np.float32)
     s = field.shape[1]
-    q_rows, p_rows, f_rows = quat[j_row], pos[j_row], field[k_row].reshape(len(t_rows), s * 3)
+    q_rows, p_rows = quat[j_row], pos[j_row]
+    tracker_row = np.concatenate([np.zeros(len(h), bool), np.ones(int(with_pose.sum()), bool)])[
+        order
+    ]
+    static_row = None
+    if static_pose is not None:
+        keep = np.asarray(pose_valid, bool)
+        sq, sp = np.asarray(static_pose[0], float), np.asarray(static_pose[1], float)
+        if sq.ndim == 2:  # per poll, as the polls: the same polls' static poses
+            sq, sp = sq[keep][j_row], sp[keep][j_row]
+        else:
+            sq, sp = np.tile(sq, (len(j_row), 1)), np.tile(sp, (len(j_row), 1))
+        t_rows, is_mag, k_row, q_rows, p_rows, tracker_row, static_row = _with_static_rows(
+            t_rows, is_mag, k_row, q_rows, p_rows, tracker_row, (sq, sp)
+        )
+    f_rows = field[k_row].reshape(len(t_rows), s * 3)
     ns = (t_rows % NS_FIELD_MODULUS).astype(np.int64)
     _write_rows(path, style, ns, q_rows, p_rows, f_rows, s, glue_header)
     os.utime(path, ns=(int(t_rows[-1]), int(t_rows[-1])))
-    tracker_row = np.concatenate([np.zeros(len(h), bool), np.ones(int(with_pose.sum()), bool)])
     return TextLogTruth(
         path=path,
         style=style,
         row_time_ns=t_rows,
         magnetic_row=is_mag,
-        tracker_row=tracker_row[order],
+        tracker_row=tracker_row,
         field_mT=field,
         quat=q_rows,
         header_glued=glue_header,
+        static_row=static_row,
     )
+
+
+def _with_static_rows(
+    t_rows: np.ndarray,
+    is_mag: np.ndarray,
+    k_row: np.ndarray,
+    q_rows: np.ndarray,
+    p_rows: np.ndarray,
+    tracker_row: np.ndarray,
+    static_pose: tuple[np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, ...]:
+    """A static tracker's row after each tracker row (same magnetic values; ``static_pose``:
+    its pose per row), and the rows after it (until the next tracker row) holding that pose."""
+    after = np.flatnonzero(tracker_row)
+    n = len(t_rows) + len(after)
+    # position of every old row in the new order, and of each inserted row
+    ins = np.zeros(len(t_rows), np.int64)
+    ins[after] = 1
+    new_pos = np.arange(len(t_rows)) + np.concatenate([[0], np.cumsum(ins)[:-1]])
+    static_at = new_pos[after] + 1
+    t = np.empty(n, np.int64)
+    t[new_pos] = t_rows
+    t[static_at] = t_rows[after] + 20_000  # 20 µs after the moving tracker's row
+    t = np.maximum.accumulate(t - np.arange(n)) + np.arange(n)  # strictly increasing
+    mag = np.zeros(n, bool)
+    mag[new_pos] = is_mag
+    k = np.empty(n, np.int64)
+    k[new_pos] = k_row
+    k[static_at] = k_row[after]
+    sq, sp = static_pose
+    q = np.empty((n, 4))
+    p = np.empty((n, 3))
+    q[new_pos], p[new_pos] = q_rows, p_rows
+    q[static_at], p[static_at] = sq[after], sp[after]
+    # the rows after a static row (until the next tracker row) hold the static pose
+    static = np.zeros(n, bool)
+    static[static_at] = True
+    trk = np.zeros(n, bool)
+    trk[new_pos] = tracker_row
+    holds_static = np.maximum.accumulate(
+        np.where(static, np.arange(n), -1)
+    ) > np.maximum.accumulate(np.where(trk, np.arange(n), -1))
+    last_static = np.maximum.accumulate(np.where(static, np.arange(n), 0))
+    q[holds_static], p[holds_static] = q[last_static[holds_static]], p[last_static[holds_static]]
+    return t, mag, k, q, p, trk | static, static
 
 
 def _write_rows(
@@ -236,6 +301,15 @@ def magnetic_and_poses_of_log(
     return batch, pose.log_time_ns, pose["quat"], pose["position_m"], valid
 
 
+def static_pose_of_log(log_path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """The base tracker's world pose per poll (the legacy preset's base does not sway) as a
+    static reference tracker's, with its own noise."""
+    from .log_format import TOPIC_TRACKER_BASE
+
+    base = read_log(log_path, topics=[TOPIC_TRACKER_BASE]).stream(TOPIC_TRACKER_BASE)
+    return np.asarray(base["quat"], float), np.asarray(base["position_m"], float)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description="Write a recorded joint-calib log as the robot's text log."
@@ -251,8 +325,16 @@ def main(argv: list[str] | None = None) -> int:
         default="tracker-relative",
         help="the ground truth's frame: the moving tracker in the base tracker's or the world's",
     )
+    parser.add_argument(
+        "--static-tracker",
+        action="store_true",
+        help="rows alternate between the moving tracker and a static reference tracker (the base "
+        "tracker's pose) in one pose column group, both world poses",
+    )
     args = parser.parse_args(argv)
-    mag, poll, quat, pos, valid = magnetic_and_poses_of_log(args.log, args.truth)
+    truth_kind: Truth = "tracker-world" if args.static_tracker else args.truth
+    mag, poll, quat, pos, valid = magnetic_and_poses_of_log(args.log, truth_kind)
+    static = static_pose_of_log(args.log) if args.static_tracker else None
     truth = write_text_log(
         mag,
         poll,
@@ -263,11 +345,13 @@ def main(argv: list[str] | None = None) -> int:
         style=args.style,
         glue_header=args.glue_header,
         seed=args.seed,
+        static_pose=static,
     )
     print(
         f"wrote {truth.path}: {len(truth.row_time_ns)} rows, {int(truth.magnetic_row.sum())} "
         f"magnetic, {truth.duration_s:.1f} s, the time column wraps {truth.wraps} times; ground "
-        f"truth: {args.truth} (a tracker's pose, mounting rotations in it)"
+        f"truth: {truth_kind} (a tracker's pose, mounting rotations in it)"
+        + (", interleaved with a static tracker's rows" if static is not None else "")
     )
     return 0
 

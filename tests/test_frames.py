@@ -201,3 +201,39 @@ def test_field_fit_follows_the_gauge(session: SimRun) -> None:
     x_true = session.world.mount_base * g_s.inv()
     assert np.degrees((x_true.inv() * est.X).magnitude()) < 1.0
     assert est.identified and est.sensors_used == [0, 1]  # the dead sensor is not used
+
+
+def test_interleaved_static_tracker_is_split_and_its_relative_pose_aligned(
+    session: SimRun, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Rows alternating between the moving tracker and a static one in one pose column group
+    (no id column): told apart by their poses, the relative pose is the ground truth."""
+    quat, pos, valid = world_poses(session.trackers)
+    trk = session.trackers
+    src = tmp_path / "two.log"
+    truth = write_text_log(
+        session.magnetic,
+        trk.log_time_ns,
+        quat,
+        pos,
+        valid,
+        src,
+        seed=2,
+        static_pose=(trk.quat[:, 0], trk.position_m[:, 0]),
+    )
+    assert truth.static_row is not None and 0.3 < truth.static_row.mean() < 0.5
+    log, ds = tmp_path / "two.mcap", tmp_path / "ds"
+    r = cli(capsys, "import", src, "-o", log, "--rig", LEGACY)
+    assert r.code == 0, r.err
+    assert "two trackers interleaved in one pose column group" in r.err
+    m = read_log(log)
+    assert m.metadata["import"]["ground_truth_frame"] == "tracker-relative"
+    mag = m.stream("/magnetic")
+    dur = (mag.log_time_ns[-1] - mag.log_time_ns[0]) / 1e9
+    assert abs(dur - truth.duration_s) <= 1e-3 * truth.duration_s
+    rel = Rotation.from_quat(m.stream("/tracker/relative")["quat"])
+    jumps = np.degrees((rel[1:].inv() * rel[:-1]).magnitude())
+    assert np.mean(jumps > 5) < 0.01  # one tracker, not two alternating
+    assert len(rel) == int((truth.tracker_row & ~truth.static_row).sum()) + 1
+    assert cli(capsys, "align", log, "-o", ds).code == 0
+    assert np.median(_gt_error_deg(session, ds)) < 1.0

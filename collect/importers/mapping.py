@@ -45,6 +45,8 @@ Example for a text log (all keys shown; units in comments)::
                                 # "joint" (already the joint's orientation), "tracker-world"
                                 # (one tracker's absolute pose), "tracker-relative" (a moving
                                 # tracker in a base tracker's frame)
+    interleaved = "auto"        # true: rows alternate between a moving and a static tracker
+                                # in one pose column group (told apart by their poses)
 
 and for a ROS bag::
 
@@ -172,6 +174,10 @@ TRUTH_FRAMES: tuple[TruthFrame, ...] = typing.get_args(TruthFrame)
 class TruthMap(_Model):
     frame: TruthFrame | None = Field(
         default=None, description="the ground truth's frame; default: decided from the data"
+    )
+    interleaved: bool | Literal["auto"] = Field(
+        default="auto",
+        description="the pose columns alternate between a moving and a static tracker",
     )
 
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy.spatial.transform import Rotation
 
 from joint_calib.collect.log_format import (
     TRACKING_RUNNING_OK,
@@ -883,7 +884,9 @@ def read_text_log(
     frame: TruthFrameInfo | None = None
     if gt_raw is not None and cols.gt is not None:
         jo = _ground_truth(r, cols.gt, gt_raw[gt_rows], times, gt_rows, mapping)
-        frame = truth_frame_of_text(r, jo, cols.gt, _positions(sub, cols, gt_rows), mapping)
+        positions = _positions(sub, cols, gt_rows)
+        static = interleaved_static_rows(r, jo, positions, mapping)
+        frame = truth_frame_of_text(r, jo, cols.gt, positions, mapping, static)
         if frame.frame != "joint":
             trackers, jo = tracker_truth(jo, frame), None
     else:
@@ -1532,6 +1535,7 @@ class TruthFrameInfo:
     frame: TruthFrame
     why: str
     position_m: np.ndarray | None = None  # (N, 3) per ground-truth row
+    static: np.ndarray | None = None  # (N,) bool: a static reference tracker's row
 
 
 def _positions(sub: Table, cols: _Columns, rows: np.ndarray) -> np.ndarray | None:
@@ -1551,6 +1555,7 @@ def truth_frame_of_text(
     gt: GroundTruthMap,
     position_m: np.ndarray | None,
     mapping: Mapping,
+    static: np.ndarray | None = None,
 ) -> TruthFrameInfo:
     """Which frame the text's ground truth is in (``[truth] frame``, else from the data), said in
     one note: Euler angles are a joint's; a quaternion with a position is a tracker's pose (world
@@ -1559,6 +1564,9 @@ def truth_frame_of_text(
     given = mapping.truth.frame if mapping.truth is not None else None
     if given is not None:
         why = f"as the mapping's [truth] frame says ({r.map_path})"
+    elif static is not None:
+        given = "tracker-relative"
+        why = "the moving tracker relative to the static one it is interleaved with"
     elif gt.kind == "euler":
         given, why = "joint", "Euler angles are the joint's own angles"
     elif position_m is not None and _moves(position_m):
@@ -1602,7 +1610,7 @@ def truth_frame_of_text(
             "(set [truth] frame in a --map file to change)"
         )
     r.note(line)
-    return TruthFrameInfo(given, why, position_m)
+    return TruthFrameInfo(given, why, position_m, static)
 
 
 POSITION_STILL_M = 1e-3
@@ -1625,7 +1633,10 @@ def _share_inside_limits(rig: Rig, jo: JointOrientationBatch) -> float:
 
 def tracker_truth(jo: JointOrientationBatch, frame: TruthFrameInfo) -> TrackerBatch:
     """A tracker-frame ground truth as the trackers' poll: a base at the origin (the base
-    tracker, or the world frame itself) and the moving tracker's pose."""
+    tracker, or the world frame itself) and the moving tracker's pose; with interleaved rows,
+    the static tracker's newest pose as the base at each of the moving tracker's rows."""
+    if frame.static is not None and frame.position_m is not None:
+        return _interleaved_trackers(jo, frame.position_m, frame.static)
     n = len(jo.log_time_ns)
     valid = np.asarray(jo.valid, bool)
     quat = np.stack(
@@ -1642,6 +1653,98 @@ def tracker_truth(jo: JointOrientationBatch, frame: TruthFrameInfo) -> TrackerBa
     return TrackerBatch(
         jo.log_time_ns,
         jo.publish_time_ns,
+        position,
+        quat,
+        pose_valid,
+        np.ones((n, 2), bool),
+        result,
+    )
+
+
+INTERLEAVED_MIN_SHARE = 0.2
+"""A static tracker interleaved with the moving one holds at least this share of the pose rows
+(and the moving one as much): the two alternate. ``[truth] interleaved`` overrides detection."""
+
+
+def interleaved_static_rows(
+    r: _Reading, jo: JointOrientationBatch, position_m: np.ndarray | None, mapping: Mapping
+) -> np.ndarray | None:
+    """The rows of a static reference tracker interleaved with the moving one in the same pose
+    columns (no id column), or None. Told apart by the data: the static tracker's rows share one
+    pose (position and orientation, within their own noise), the moving tracker never comes near
+    its position (two trackers cannot be in one place), and the two alternate through the log.
+    Said in one note."""
+    want = mapping.truth.interleaved if mapping.truth is not None else "auto"
+    if want is False or position_m is None:
+        return None
+    valid = np.asarray(jo.valid, bool) & np.isfinite(position_m).all(axis=1)
+    n = int(valid.sum())
+    if n < 20:
+        return None
+    p = position_m[valid]
+    # the modal position on a 1 cm grid: a tracker standing still fills one cell
+    cells, inverse, counts = np.unique(
+        np.floor(p / 0.01).astype(np.int64), axis=0, return_inverse=True, return_counts=True
+    )
+    in_mode = inverse.ravel() == int(np.argmax(counts))
+    centre = np.median(p[in_mode], axis=0)
+    dist = np.linalg.norm(p - centre, axis=1)
+    spread = max(float(np.percentile(dist[in_mode], 99)), 1e-4)
+    near = dist <= 3 * spread
+    q = np.asarray(jo.quat, float)[valid]
+    mean_q = Rotation.from_quat(q[near]).mean()
+    ang = (Rotation.from_quat(q) * mean_q.inv()).magnitude()
+    ang_spread = max(float(np.percentile(ang[near], 99)), 1e-4)
+    static = near & (ang <= 3 * ang_spread)
+    share = float(static.mean())
+    far = float(dist[~static].min()) if (~static).any() else 0.0
+    switches = int(np.count_nonzero(np.diff(static.astype(np.int8))))
+    found = (
+        INTERLEAVED_MIN_SHARE <= share <= 1 - INTERLEAVED_MIN_SHARE
+        and far > 10 * spread  # the moving tracker stays clear of the static one's place
+        and switches >= INTERLEAVED_MIN_SHARE * n
+    )
+    if not found and want == "auto":
+        return None
+    if not found and not 0 < share < 1:
+        raise MappingError(
+            "[truth] interleaved = true, but no static tracker's pose repeats in the pose "
+            "columns; remove the key",
+            path=r.map_path,
+        )
+    out = np.zeros(len(valid), bool)
+    out[np.flatnonzero(valid)] = static
+    r.note(
+        f"ground truth: two trackers interleaved in one pose column group: {int(static.sum())} of "
+        f"{n} pose rows are a static tracker's (one pose: position within {1e3 * spread:.1f} mm, "
+        f"orientation within {np.degrees(ang_spread):.2f}°; the other tracker never within "
+        f"{far:.2f} m of it; {switches} alternations); the moving tracker relative to it is the "
+        "ground truth (set [truth] interleaved = false to read one tracker)"
+    )
+    return out
+
+
+def _interleaved_trackers(
+    jo: JointOrientationBatch, position_m: np.ndarray, static: np.ndarray
+) -> TrackerBatch:
+    """The moving tracker's rows, each with the static tracker's newest pose as the base."""
+    moving = np.flatnonzero(~static)
+    st = np.flatnonzero(static)
+    k = np.searchsorted(st, moving) - 1
+    base = st[np.maximum(k, 0)]  # before the first static row: the first one
+    n = len(moving)
+    valid = np.asarray(jo.valid, bool)
+    quat = np.stack([jo.quat[base], jo.quat[moving]], axis=1)
+    quat = np.where(np.isfinite(quat), quat, np.array([0.0, 0.0, 0.0, 1.0]))
+    pos = np.where(np.isfinite(position_m), position_m, 0.0)
+    position = np.stack([pos[base], pos[moving]], axis=1)
+    pose_valid = np.stack([valid[base], valid[moving]], axis=1)
+    result = np.where(pose_valid, TRACKING_RUNNING_OK, TRACKING_RUNNING_OUT_OF_RANGE).astype(
+        np.int32
+    )
+    return TrackerBatch(
+        jo.log_time_ns[moving],
+        jo.publish_time_ns[moving],
         position,
         quat,
         pose_valid,
