@@ -74,5 +74,8 @@ def test_a_newer_record_is_refused_naming_both_versions(imported):
     with pytest.raises(LogError) as err:
         read_import_record(_with_json(log, raw))
     message = str(err.value)
-    assert f"version {IMPORT_RECORD_VERSION + 1}" in message and f"reads ({IMPORT_RECORD_VERSION})" in message
+    assert (
+        f"version {IMPORT_RECORD_VERSION + 1}" in message
+        and f"reads ({IMPORT_RECORD_VERSION})" in message
+    )
     assert "\n" not in message and str(imported) in message
