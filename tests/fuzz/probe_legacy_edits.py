@@ -232,7 +232,10 @@ def check(c: Case) -> Outcome:
         failed, _, err = run_cli(["import", str(src), "-o", str(out)])
         if failed is None:
             log = read_log(out)
-            mag, jo = log.stream("/magnetic"), log.streams.get("/joint/orientation")
+            # the text's quaternion is a tracker's pose: imported as the trackers' (a base at
+            # the origin), the joint's frame only when it is the joint's
+            mag = log.stream("/magnetic")
+            jo = log.streams.get("/joint/orientation") or log.streams.get("/tracker/relative")
             outcome = judge(
                 c,
                 mag["field_mT"],
