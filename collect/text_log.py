@@ -12,8 +12,11 @@ Both write a row whenever either stream updates: a *magnetic row* when a magneti
 arrives (its values, and the pose of the row before), and about 0.1 ms later a *tracker row*
 when the tracker has a newer valid pose (the new pose, and the magnetic values of the row
 before), so rows alternate between the streams. The time column is the nanosecond field of the
-host's ROS clock (``ros::Time::now().nsec``), which wraps at 10^9. The ground truth is the
-moving tracker's orientation in the base tracker's frame, from the same row (one clock).
+host's ROS clock (``ros::Time::now().nsec``), which wraps at 10^9. The ground truth is a
+tracker's pose from the same row (one clock), with the trackers' mounting rotations still in it,
+as on the robot: the moving tracker in the base tracker's frame (``--truth tracker-relative``, the
+default) or in the tracking system's world frame (``--truth tracker-world``, as the robot's 2018
+script read one tracker in ``/world``). Neither is the joint's orientation.
 
 :func:`write_text_log` returns a :class:`TextLogTruth` with what went into every row, so a test
 can import the file exactly as a user's real log and check every figure against it.
@@ -38,6 +41,7 @@ from joint_calib.rotations import canonical_quat
 
 from .log_format import (
     TOPIC_MAGNETIC,
+    TOPIC_TRACKER_MOVING,
     TOPIC_TRACKER_RELATIVE,
     TOPIC_TRACKER_STATE,
     TRACKING_RUNNING_OK,
@@ -48,6 +52,8 @@ from .log_format import (
 
 Style = Literal["rviz", "training"]
 STYLES: tuple[Style, ...] = ("rviz", "training")
+Truth = Literal["tracker-relative", "tracker-world"]
+TRUTHS: tuple[Truth, ...] = ("tracker-relative", "tracker-world")
 NS_FIELD_MODULUS = 10**9  # ros::Time's nsec field counts 0 .. 999 999 999
 TRACKER_ROW_DELAY_NS = (50_000, 200_000)  # a tracker row follows its magnetic row by ~0.1 ms
 _SEED_STREAM = 0x7E47  # the delay draws
@@ -65,6 +71,7 @@ class TextLogTruth:
     field_mT: np.ndarray  # (M, S, 3) float32: the values of the magnetic rows, in order
     quat: np.ndarray  # (R, 4) the ground truth written in each row (x, y, z, w)
     header_glued: bool
+    static_row: np.ndarray | None = None  # (R,) bool: a static reference tracker's pose row
 
     @property
     def magnetic_time_ns(self) -> np.ndarray:
@@ -94,6 +101,14 @@ def relative_poses(trackers: TrackerBatch) -> tuple[np.ndarray, np.ndarray, np.n
     return canonical_quat(rel.as_quat()), pos, ok
 
 
+def world_poses(trackers: TrackerBatch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(quat, position, valid)``: the moving tracker in the tracking system's world frame."""
+    ok = np.asarray(trackers.pose_valid)[:, 1] & (
+        np.asarray(trackers.tracking_result)[:, 1] == TRACKING_RUNNING_OK
+    )
+    return canonical_quat(np.asarray(trackers.quat[:, 1], float)), trackers.position_m[:, 1], ok
+
+
 def write_text_log(
     magnetic: MagneticBatch,
     poll_time_ns: np.ndarray,
@@ -105,13 +120,17 @@ def write_text_log(
     style: Style = "rviz",
     glue_header: bool = False,
     seed: int = 0,
+    static_pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TextLogTruth:
     """Write magnetic messages (at their ``log_time_ns``, the host's receive time) and tracker
     polls as one text log; the file's modification time is set to its last row, as when the
     recorder closed it.
 
     ``pose_*``: the tracker poses per poll (``relative_poses`` of a :class:`TrackerBatch`).
-    ``glue_header`` (``training`` only): no line break after the header.
+    ``glue_header`` (``training`` only): no line break after the header. ``static_pose``
+    ``(quat (4,), position (3,))``: a static reference tracker in the same pose columns, its row
+    right after each tracker row (the rows alternate between the two trackers, told apart only
+    by their poses, as in one of the robot's files); the poses are then both world poses.
     """
     if style not in STYLES:
         raise ValueError(f"style must be one of {STYLES}, got {style!r}")
@@ -150,21 +169,81 @@ def write_text_log(
     j_row = np.where(j_row >= 0, j_row, initial)
     field = np.asarray(magnetic.field_mT, np.float32)
     s = field.shape[1]
-    q_rows, p_rows, f_rows = quat[j_row], pos[j_row], field[k_row].reshape(len(t_rows), s * 3)
+    q_rows, p_rows = quat[j_row], pos[j_row]
+    tracker_row = np.concatenate([np.zeros(len(h), bool), np.ones(int(with_pose.sum()), bool)])[
+        order
+    ]
+    static_row = None
+    if static_pose is not None:
+        keep = np.asarray(pose_valid, bool)
+        sq, sp = np.asarray(static_pose[0], float), np.asarray(static_pose[1], float)
+        if sq.ndim == 2:  # per poll, as the polls: the same polls' static poses
+            sq, sp = sq[keep][j_row], sp[keep][j_row]
+        else:
+            sq, sp = np.tile(sq, (len(j_row), 1)), np.tile(sp, (len(j_row), 1))
+        t_rows, is_mag, k_row, q_rows, p_rows, tracker_row, static_row = _with_static_rows(
+            t_rows, is_mag, k_row, q_rows, p_rows, tracker_row, (sq, sp)
+        )
+    f_rows = field[k_row].reshape(len(t_rows), s * 3)
     ns = (t_rows % NS_FIELD_MODULUS).astype(np.int64)
     _write_rows(path, style, ns, q_rows, p_rows, f_rows, s, glue_header)
     os.utime(path, ns=(int(t_rows[-1]), int(t_rows[-1])))
-    tracker_row = np.concatenate([np.zeros(len(h), bool), np.ones(int(with_pose.sum()), bool)])
     return TextLogTruth(
         path=path,
         style=style,
         row_time_ns=t_rows,
         magnetic_row=is_mag,
-        tracker_row=tracker_row[order],
+        tracker_row=tracker_row,
         field_mT=field,
         quat=q_rows,
         header_glued=glue_header,
+        static_row=static_row,
     )
+
+
+def _with_static_rows(
+    t_rows: np.ndarray,
+    is_mag: np.ndarray,
+    k_row: np.ndarray,
+    q_rows: np.ndarray,
+    p_rows: np.ndarray,
+    tracker_row: np.ndarray,
+    static_pose: tuple[np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, ...]:
+    """A static tracker's row after each tracker row (same magnetic values; ``static_pose``:
+    its pose per row), and the rows after it (until the next tracker row) holding that pose."""
+    after = np.flatnonzero(tracker_row)
+    n = len(t_rows) + len(after)
+    # position of every old row in the new order, and of each inserted row
+    ins = np.zeros(len(t_rows), np.int64)
+    ins[after] = 1
+    new_pos = np.arange(len(t_rows)) + np.concatenate([[0], np.cumsum(ins)[:-1]])
+    static_at = new_pos[after] + 1
+    t = np.empty(n, np.int64)
+    t[new_pos] = t_rows
+    t[static_at] = t_rows[after] + 20_000  # 20 µs after the moving tracker's row
+    t = np.maximum.accumulate(t - np.arange(n)) + np.arange(n)  # strictly increasing
+    mag = np.zeros(n, bool)
+    mag[new_pos] = is_mag
+    k = np.empty(n, np.int64)
+    k[new_pos] = k_row
+    k[static_at] = k_row[after]
+    sq, sp = static_pose
+    q = np.empty((n, 4))
+    p = np.empty((n, 3))
+    q[new_pos], p[new_pos] = q_rows, p_rows
+    q[static_at], p[static_at] = sq[after], sp[after]
+    # the rows after a static row (until the next tracker row) hold the static pose
+    static = np.zeros(n, bool)
+    static[static_at] = True
+    trk = np.zeros(n, bool)
+    trk[new_pos] = tracker_row
+    holds_static = np.maximum.accumulate(
+        np.where(static, np.arange(n), -1)
+    ) > np.maximum.accumulate(np.where(trk, np.arange(n), -1))
+    last_static = np.maximum.accumulate(np.where(static, np.arange(n), 0))
+    q[holds_static], p[holds_static] = q[last_static[holds_static]], p[last_static[holds_static]]
+    return t, mag, k, q, p, trk | static, static
 
 
 def _write_rows(
@@ -201,15 +280,34 @@ def _write_rows(
 
 
 def magnetic_and_poses_of_log(
-    log_path: str | Path,
+    log_path: str | Path, truth: Truth = "tracker-relative"
 ) -> tuple[MagneticBatch, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A recorded log's magnetic messages and relative tracker poses, for :func:`write_text_log`."""
-    log = read_log(log_path, topics=[TOPIC_MAGNETIC, TOPIC_TRACKER_RELATIVE, TOPIC_TRACKER_STATE])
+    """A recorded log's magnetic messages and tracker poses, for :func:`write_text_log`: the
+    moving tracker relative to the base tracker, or (``tracker-world``) in the world frame."""
+    if truth not in TRUTHS:
+        raise ValueError(f"truth must be one of {TRUTHS}, got {truth!r}")
+    pose_topic = TOPIC_TRACKER_RELATIVE if truth == "tracker-relative" else TOPIC_TRACKER_MOVING
+    log = read_log(log_path, topics=[TOPIC_MAGNETIC, pose_topic, TOPIC_TRACKER_STATE])
     mag = log.stream(TOPIC_MAGNETIC)
-    rel = log.stream(TOPIC_TRACKER_RELATIVE)
+    pose = log.stream(pose_topic)
     state = log.stream(TOPIC_TRACKER_STATE)
     batch = MagneticBatch(mag.log_time_ns, mag.publish_time_ns, mag["field_mT"], mag["status"])
-    return batch, rel.log_time_ns, rel["quat"], rel["position_m"], state["relative_valid"]
+    valid = (
+        state["relative_valid"]
+        if truth == "tracker-relative"
+        else np.asarray(state["pose_valid"])[:, 1]
+        & (np.asarray(state["tracking_result"])[:, 1] == TRACKING_RUNNING_OK)
+    )
+    return batch, pose.log_time_ns, pose["quat"], pose["position_m"], valid
+
+
+def static_pose_of_log(log_path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """The base tracker's world pose per poll (the legacy preset's base does not sway) as a
+    static reference tracker's, with its own noise."""
+    from .log_format import TOPIC_TRACKER_BASE
+
+    base = read_log(log_path, topics=[TOPIC_TRACKER_BASE]).stream(TOPIC_TRACKER_BASE)
+    return np.asarray(base["quat"], float), np.asarray(base["position_m"], float)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,8 +319,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--style", choices=STYLES, default="rviz")
     parser.add_argument("--glue-header", action="store_true", help="training style only")
     parser.add_argument("--seed", type=int, default=0, help="draws the tracker rows' delays")
+    parser.add_argument(
+        "--truth",
+        choices=TRUTHS,
+        default="tracker-relative",
+        help="the ground truth's frame: the moving tracker in the base tracker's or the world's",
+    )
+    parser.add_argument(
+        "--static-tracker",
+        action="store_true",
+        help="rows alternate between the moving tracker and a static reference tracker (the base "
+        "tracker's pose) in one pose column group, both world poses",
+    )
     args = parser.parse_args(argv)
-    mag, poll, quat, pos, valid = magnetic_and_poses_of_log(args.log)
+    truth_kind: Truth = "tracker-world" if args.static_tracker else args.truth
+    mag, poll, quat, pos, valid = magnetic_and_poses_of_log(args.log, truth_kind)
+    static = static_pose_of_log(args.log) if args.static_tracker else None
     truth = write_text_log(
         mag,
         poll,
@@ -233,10 +345,13 @@ def main(argv: list[str] | None = None) -> int:
         style=args.style,
         glue_header=args.glue_header,
         seed=args.seed,
+        static_pose=static,
     )
     print(
         f"wrote {truth.path}: {len(truth.row_time_ns)} rows, {int(truth.magnetic_row.sum())} "
-        f"magnetic, {truth.duration_s:.1f} s, the time column wraps {truth.wraps} times"
+        f"magnetic, {truth.duration_s:.1f} s, the time column wraps {truth.wraps} times; ground "
+        f"truth: {truth_kind} (a tracker's pose, mounting rotations in it)"
+        + (", interleaved with a static tracker's rows" if static is not None else "")
     )
     return 0
 
