@@ -205,10 +205,11 @@ JointOrientation = _CLASSES["JointOrientation"]
 SimTruth = _CLASSES["SimTruth"]
 SimTrackerTruth = _CLASSES["SimTrackerTruth"]
 JointEstimate = _CLASSES["JointEstimate"]
-ESTIMATE_STATUSES = ("ok", "degraded", "stale", "flagged")
+ESTIMATE_STATUSES = ("ok", "degraded", "stale", "flagged", "fault")
 """ok: every sensor usable; degraded: some flagged (the model's fault handling ran); stale: no
-reading for longer than the watchdog time; flagged: every sensor flagged for that long. The last
-two are invalid: no angles."""
+reading for longer than the watchdog time; flagged: every sensor flagged for that long, or no
+usable sensor in the reading; fault: the model's output was not finite. The last three are
+invalid: no angles."""
 
 TOPIC_SCHEMAS: dict[str, MessageClass] = {
     TOPIC_MAGNETIC: MagneticReading,
