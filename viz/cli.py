@@ -134,13 +134,15 @@ def viz(
     """
     save_path = _output_path(source, save_path, spawn=spawn, serve=serve, force=force)
     t0 = time.perf_counter()
-    if save_path is not None:
+    if save_path is not None and source.suffix != ".toml":  # a rig's layout review is small
         _save(source, predictions, calibration, rig_path, save_path, force=force, t0=t0)
         return
     review = _build(source, predictions, calibration, rig_path)
     for note in review.notes:
         _progress(note)
-    if spawn:
+    if save_path is not None:
+        _save_built(review, save_path, force=force, t0=t0)
+    elif spawn:
         _spawn(review, port=grpc_port)
     else:
         _serve(review, source, host=host or socket.gethostname(), grpc=grpc_port, web=web_port)
@@ -229,6 +231,15 @@ def _save(
     size = out.stat().st_size / 1e6
     rows = sum(review.rows.values())
     click.echo(f"wrote {out} ({rows} rows, {size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+    click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")
+
+
+def _save_built(review: Review, save_path: Path, *, force: bool, t0: float) -> None:
+    from .review import save_review
+
+    out = save_review(review, save_path, force=force)
+    size = out.stat().st_size / 1e6
+    click.echo(f"wrote {out} ({size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
     click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")
 
 
