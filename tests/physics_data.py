@@ -41,6 +41,40 @@ def perturbed(geom: Geometry, rng: np.random.Generator, scale: float = 1.0) -> G
     return layout.apply(geom, scale * rng.normal(size=layout.size))
 
 
+def built_off_drawing(
+    geom: Geometry,
+    rng: np.random.Generator,
+    *,
+    shift_m: float = 3e-3,
+    turn_deg: float = 5.0,
+    offset_mT: float = 2.0,
+    gain: float = 0.05,
+    coupling: float = 0.01,
+) -> Geometry:
+    """A joint as built, not as drawn: each magnet moved by up to ``shift_m`` and turned by up to
+    ``turn_deg`` (random directions), each sensor axis offset by up to ``offset_mT`` and its gain
+    off by up to ``gain`` (relative), with a cross-axis coupling of up to ``coupling``."""
+    from scipy.spatial.transform import Rotation
+
+    from joint_calib.train.physics import coupling_matrix
+
+    m, s = geom.magnet_count, geom.sensor_count
+
+    def vectors(k: int, top: float) -> np.ndarray:
+        v = rng.normal(size=(k, 3))
+        return v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0, top, (k, 1))
+
+    turns = Rotation.from_rotvec(vectors(m, np.radians(turn_deg))).as_matrix()
+    return geom.replace(
+        magnet_position_m=geom.magnet_position_m + vectors(m, shift_m),
+        magnet_rotation=geom.magnet_rotation @ turns,
+        sensor_rotation=geom.sensor_rotation
+        @ coupling_matrix(rng.uniform(-coupling, coupling, (s, 3))),
+        sensor_gain=geom.sensor_gain * (1 + rng.uniform(-gain, gain, (s, 3))),
+        sensor_offset_mT=geom.sensor_offset_mT + rng.uniform(-offset_mT, offset_mT, (s, 3)),
+    )
+
+
 def physics_frames(
     seconds: float,
     *,

@@ -106,11 +106,17 @@ def noise_for_dataset(ds: Dataset) -> ReadingNoise:
     included, and is zero where the noise is below one step (the readings do not change); the
     error against the truth is then the rounding error, so each axis' std is
     ``max(floor, step/√12)``."""
-    rig_noise = ReadingNoise.from_rig(ds.rig, ds.sensor_count)
+    figures = ds.sensor_figures()
+    if ds.info.rig is None:  # no rig to ask: the dataset's own figures (learned, or defaults)
+        step0 = np.nan_to_num(figures.step_mT, nan=0.0)
+        floor = np.nan_to_num(figures.noise_mT, nan=0.0)
+        white = np.sqrt(np.maximum(floor**2 - step0**2 / 12.0, 0.0))  # the floor holds the step
+        rig_noise = ReadingNoise(white, step0, figures.source)
+    else:
+        rig_noise = ReadingNoise.from_rig(ds.rig, ds.sensor_count)
     learned = any(src.cleaning is not None for src in ds.info.source_logs)
     if not learned:
         return rig_noise
-    figures = ds.sensor_figures()
     step = np.where(np.isfinite(figures.step_mT), figures.step_mT, rig_noise.step_mT)
     floor = np.where(np.isfinite(figures.noise_mT), figures.noise_mT, rig_noise.sigma_mT)
     total = np.maximum(floor, step / math.sqrt(12.0))
@@ -288,12 +294,16 @@ def rig_geometry(rig: Rig, sensor_count: int | None = None) -> tuple[Geometry, s
         geom, note = Geometry.from_rig(rig), "the rig's [[sim.magnets]] and [[sim.sensors]]"
     else:
         geom = Geometry.from_rig(load_rig())
-        note = "the default rig's layout (this rig has no [[sim.magnets]]; pass --rig to choose)"
+        note = (
+            "the default rig's layout (this rig has no [[sim.magnets]]; `train --rig` or "
+            "`bound --rig` chooses one)"
+        )
     if sensor_count is not None and geom.sensor_count != sensor_count:
         from joint_calib.errors import RigError
 
         raise RigError(
             f"the layout ({note}) has {geom.sensor_count} sensors but the data has "
-            f"{sensor_count}; pass --rig with a [[sim.sensors]] table per sensor"
+            f"{sensor_count}; give `train --rig` or `bound --rig` a rig with a [[sim.sensors]] "
+            "table per sensor"
         )
     return geom, note

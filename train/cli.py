@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from joint_calib.options import output_option, seed_option
+from joint_calib.options import output_option, rig_option, seed_option
 
 from . import registry
 from .fit_records import ArchValue
@@ -155,6 +155,12 @@ def _defaults(attr: str) -> str:
     help="physics: fit the geometry on the train split's first S seconds only (default: "
     "readings spread over the whole split).",
 )
+@rig_option(
+    "physics models: the rig file (or shipped rig's name) whose [[sim.magnets]] and "
+    "[[sim.sensors]] the geometry fit starts from, for a dataset whose rig has none. Default: "
+    "the dataset's rig, else a layout fitted from the data (multi-start, chosen on val).",
+    dest="rig",
+)
 @click.option(
     "--weight-decay",
     type=float,
@@ -226,6 +232,7 @@ def train(dataset: Path, out: Path, force: bool, quiet: bool, **options: Any) ->
       joint-calib train demo/dataset --model dvbf --max-minutes 10 -o DVBF_MODEL
       joint-calib train demo/dataset --model mlp --epochs 20 --seed 3 -o MLP_MODEL
       joint-calib train demo/dataset --model physics -o PHYSICS_MODEL
+      joint-calib train LEGACY_DATASET --model physics --rig sim-roboy-legacy -o PHYSICS_MODEL
     """
     from .render import train_line
     from .training import train_dataset
@@ -257,8 +264,13 @@ def _settings(options: dict[str, Any]) -> TrainSettings:
                 f"{option} applies to --model {' or '.join(takes)} only", param_hint=option
             )
         arch[key] = value
+    rig = options.pop("rig")
     return TrainSettings(
-        model=kind, arch=arch, grad_clip_ratio=options.pop("clip_ratio"), **options
+        model=kind,
+        arch=arch,
+        grad_clip_ratio=options.pop("clip_ratio"),
+        rig=str(rig) if rig is not None else None,
+        **options,
     )
 
 

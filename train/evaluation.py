@@ -18,6 +18,7 @@ from .compat import check_compatible
 from .data import Rows, rows_from_dataset
 from .evaluate import evaluate, peak_ratio
 from .model_dir import ModelConfig, load_model
+from .physics_family import bound_layout
 from .predict import dataset_identity
 from .progress import StepProgress
 from .references import references, standing
@@ -96,7 +97,11 @@ def evaluate_models(
         "split": split,
         "models": results,
     }
-    out["references"] = references(ds, rows, split)
+    # the bound for the geometry the first physics model fitted (a nominal layout is only a start)
+    layout = next(
+        (g for d, model, _ in loaded if (g := bound_layout(model, str(d))) is not None), None
+    )
+    out["references"] = references(ds, rows, split, layout)
     for r in results:
         r["standing"] = standing(r.get("accuracy", {}), out["references"])
     by_kind = {r["model"]: r for r in results}

@@ -129,6 +129,7 @@ class Fitted:
     config: FitRecord = field(default_factory=FitRecord)  # what config.json records of the fit
     epochs: int = 0  # epochs run (0: one per curve row)
     arch_searched: dict[str, Any] | None = None  # --search: the architecture that won
+    report: dict[str, Any] | None = None  # metrics.json's fit_report (the physics fit), if any
 
 
 class ModelFamily(ABC):

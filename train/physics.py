@@ -52,7 +52,8 @@ from joint_calib.rotations import euler_to_matrix
 # Prior std of each parameter about its nominal value: tolerances of a hand-assembled joint (a
 # printed ball and socket, glued magnets, a soldered PCB). NdFeB N45 grades span about ±3 % in
 # remanence; the Hall sensors' sensitivity tolerance is of the same order (TLE493D-W2B6 data
-# sheet); offsets of a few LSB.
+# sheet), their cross-axis sensitivity ("orthogonality error") about 1 % (TLV493D-A1B6 data
+# sheet); offsets of a few LSB (and the earth's field, 0.05 mT, or nearby iron on top).
 PRIOR_SIGMA: dict[str, float] = {
     "magnet_position_m": 1e-3,
     "magnet_rotation_rad": math.radians(3.0),
@@ -60,8 +61,28 @@ PRIOR_SIGMA: dict[str, float] = {
     "sensor_position_m": 1e-3,
     "sensor_rotation_rad": math.radians(3.0),
     "sensor_gain": 0.05,
+    "sensor_coupling": 0.02,
     "sensor_offset_mT": 1.0,
 }
+
+LOOSE_SIGMA: dict[str, float] = {
+    "magnet_position_m": 10e-3,
+    "magnet_rotation_rad": 1.0,
+    "magnet_strength": 0.5,
+    "sensor_position_m": 10e-3,
+    "sensor_rotation_rad": 1.0,
+    "sensor_gain": 0.5,
+    "sensor_coupling": 0.05,
+    "sensor_offset_mT": 5.0,
+}
+"""The prior when nobody wrote the layout down (a data-driven start, :mod:`.physics_init`): it
+only keeps the fit away from degenerate corners (a magnet inside a sensor), the data decide."""
+
+QUANT_SOFTNESS = 0.1
+"""The noise inside a quantisation interval is at least this fraction of the step: a reading's
+likelihood is flat inside its step and falls off over ``0.1 step`` beyond its edges, so the
+model's own misfit (a few % of the field) never meets a hard wall where the sensor's noise is far
+below one step (the TLV493D's 8-bit mode: 1.56 mT steps, readings frozen between them)."""
 
 HUBER_K = 3.0
 """Residuals beyond this many σ get Huber weights in the per-reading fit (a spike on one sensor
@@ -84,6 +105,9 @@ RESTART_CHI2 = 25.0
 """Streaming: a warm-started fit whose χ² per usable axis exceeds this restarts from the table
 (after a jump, a reset, or a first reading)."""
 
+_PAIRS = ((0, 1), (0, 2), (1, 2))
+"""The cross-axis couplings of a sensor: the off-diagonal pairs of a symmetric matrix."""
+
 
 # ---- the geometry's parameters --------------------------------------------------------------
 
@@ -105,34 +129,80 @@ def _expm(w: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape[:-1] + (3, 3))
 
 
+def coupling_matrix(k: np.ndarray) -> np.ndarray:
+    """``(S, 3)`` couplings (xy, xz, yz) → ``(S, 3, 3)`` symmetric ``I + K`` (zero diagonal K)."""
+    k = np.asarray(k, dtype=float)
+    out = np.tile(np.eye(3), k.shape[:-1] + (1, 1))
+    for c, (i, j) in enumerate(_PAIRS):
+        out[..., i, j] += k[..., c]
+        out[..., j, i] += k[..., c]
+    return out
+
+
+PARAMETER_BLOCKS = (
+    "magnet_position_m",
+    "magnet_rotation_rad",
+    "magnet_strength",
+    "sensor_position_m",
+    "sensor_rotation_rad",
+    "sensor_gain",
+    "sensor_coupling",
+    "sensor_offset_mT",
+)
+
+
 @dataclass(frozen=True)
 class Layout:
-    """Where each parameter sits in the fit vector ``θ`` (each scaled by its prior std)."""
+    """Where each parameter sits in the fit vector ``θ`` (each scaled by its prior std).
+
+    A sensor reads ``g ⊙ ((I + K) R_sᵀ B) + o``: per-axis gain ``g``, a symmetric cross-axis
+    coupling ``K`` (the antisymmetric part is a turn, already in ``R_s``) and an offset ``o``. The
+    fitted geometry keeps ``R_s (I + K)`` as its ``sensor_rotation`` (then not orthogonal), so
+    the field model, the bound and the inversion use the coupling without knowing of it.
+    """
 
     magnets: int
     sensors: int
+    sigma: dict[str, float] = field(default_factory=lambda: dict(PRIOR_SIGMA))
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        m, s = self.magnets, self.sensors
+        return {
+            "magnet_position_m": (m, 3),
+            "magnet_rotation_rad": (m, 3),
+            "magnet_strength": (m,),
+            "sensor_position_m": (s, 3),
+            "sensor_rotation_rad": (s, 3),
+            "sensor_gain": (s, 3),
+            "sensor_coupling": (s, 3),
+            "sensor_offset_mT": (s, 3),
+        }
 
     @property
     def size(self) -> int:
-        return 7 * self.magnets + 12 * self.sensors
+        return 7 * self.magnets + 15 * self.sensors
 
     def split(self, theta: np.ndarray) -> dict[str, np.ndarray]:
-        m, s = self.magnets, self.sensors
         t = np.asarray(theta, dtype=float)
         i = 0
         out = {}
-        for name, shape in (
-            ("magnet_position_m", (m, 3)),
-            ("magnet_rotation_rad", (m, 3)),
-            ("magnet_strength", (m,)),
-            ("sensor_position_m", (s, 3)),
-            ("sensor_rotation_rad", (s, 3)),
-            ("sensor_gain", (s, 3)),
-            ("sensor_offset_mT", (s, 3)),
-        ):
+        for name, shape in self.shapes().items():
             n = int(np.prod(shape))
-            out[name] = t[i : i + n].reshape(shape) * PRIOR_SIGMA[name]
+            out[name] = t[i : i + n].reshape(shape) * self.sigma[name]
             i += n
+        return out
+
+    def names(self) -> list[str]:
+        """One name per entry of ``θ`` (``magnet0.position_m.x`` …), in order."""
+        out = []
+        for name, shape in self.shapes().items():
+            who, _, what = name.partition("_")
+            for k in range(shape[0]):
+                if len(shape) == 1:
+                    out.append(f"{who}{k}.{what}")
+                    continue
+                axes = ("xy", "xz", "yz") if name == "sensor_coupling" else ("x", "y", "z")
+                out.extend(f"{who}{k}.{what}.{a}" for a in axes)
         return out
 
     def apply(self, nominal: Geometry, theta: np.ndarray) -> Geometry:
@@ -143,7 +213,9 @@ class Layout:
             magnet_polarization_T=nominal.magnet_polarization_T
             * (1.0 + d["magnet_strength"])[:, None],
             sensor_position_m=nominal.sensor_position_m + d["sensor_position_m"],
-            sensor_rotation=nominal.sensor_rotation @ _expm(d["sensor_rotation_rad"]),
+            sensor_rotation=nominal.sensor_rotation
+            @ _expm(d["sensor_rotation_rad"])
+            @ coupling_matrix(d["sensor_coupling"]),
             sensor_gain=nominal.sensor_gain * (1.0 + d["sensor_gain"]),
             sensor_offset_mT=nominal.sensor_offset_mT + d["sensor_offset_mT"],
         )
@@ -160,16 +232,20 @@ def parameter_jacobian(
     """``d reading / d θ`` ``(N, S, 3, P)`` at ``geom`` (= ``layout.apply(nominal, θ)``).
 
     ``strength`` ``(M,)`` is ``1 + κ`` (the current polarisation over the nominal one). Closed
-    forms per reading ``n``, magnet ``m``, sensor ``s``, with ``P_s = diag(g) R_sᵀ R`` and the
-    magnet-frame field ``b`` and gradient ``G``: magnet position ``−P_s R_m G R_mᵀ``; magnet turn
+    forms per reading ``n``, magnet ``m``, sensor ``s``, with ``P_s = diag(g) M_sᵀ R``
+    (``M_s = R_s (I + K)``, the geometry's ``sensor_rotation``) and the magnet-frame field ``b``
+    and gradient ``G``: magnet position ``−P_s R_m G R_mᵀ``; magnet turn
     ``P_s R_m (−[b]× + G [u]×)``; strength ``P_s R_m b / (1+κ)``; sensor position
-    ``P_s Σ_m R_m G R_mᵀ Rᵀ``; sensor turn ``diag(g) [v]×``; gain ``diag(v)``; offset ``I``
-    (``v`` = the field in the sensor's frame). Turns are chained through the right Jacobian.
+    ``P_s Σ_m R_m G R_mᵀ Rᵀ``; sensor turn ``diag(g) (I + K) [w]×``; coupling ``k_ij``:
+    ``g_i w_j`` on axis i and ``g_j w_i`` on axis j; gain ``diag(v)``; offset ``I`` (``w`` the
+    field in the sensor's frame before coupling, ``v = (I + K) w``). Turns are chained through the
+    right Jacobian.
     """
     rot = np.asarray(rotation, dtype=float).reshape(-1, 3, 3)
     n, m, s = len(rot), geom.magnet_count, geom.sensor_count
     rm, rs, g = geom.magnet_rotation, geom.sensor_rotation, geom.sensor_gain
     d = layout.split(theta)
+    sig = layout.sigma
     p_s = g[None, :, :, None] * np.einsum("sji,njk->nsik", rs, rot)  # (N, S, 3, 3)
     grad = terms.grad
     assert grad is not None  # the terms of field_jacobian's callers hold the gradient
@@ -179,8 +255,14 @@ def parameter_jacobian(
 
     def put(block: np.ndarray, name: str, width: int) -> None:
         nonlocal col
-        jac[..., col : col + width] = block * PRIOR_SIGMA[name]
+        jac[..., col : col + width] = block * sig[name]
         col += width
+
+    def diagonal(values: np.ndarray) -> np.ndarray:
+        """``(N, S, 3, 3)`` per-sensor blocks → ``(N, S, 3, S*3)`` block-diagonal in s."""
+        blk = np.zeros((n, s, 3, s, 3))
+        blk[:, np.arange(s), :, np.arange(s), :] = np.moveaxis(values, 1, 0)
+        return blk.reshape(n, s, 3, s * 3)
 
     # magnet positions: (N, M, S, 3, 3) -> (N, S, 3, M*3)
     blk = -np.einsum("nsij,nmsjk->nsimk", p_s, grad_ball)
@@ -197,26 +279,96 @@ def parameter_jacobian(
     put(blk, "magnet_strength", m)
     # sensor positions (block-diagonal in s)
     dx = np.einsum("nsij,nsjk,nlk->nsil", p_s, grad_ball.sum(axis=1), rot)  # (N, S, 3, 3)
-    blk = np.zeros((n, s, 3, s, 3))
-    blk[:, np.arange(s), :, np.arange(s), :] = np.moveaxis(dx, 1, 0)
-    put(blk.reshape(n, s, 3, s * 3), "sensor_position_m", s * 3)
-    # sensor turns, gains, offsets (block-diagonal in s)
+    put(diagonal(dx), "sensor_position_m", s * 3)
+    # sensor turns, couplings, gains, offsets (block-diagonal in s)
     v = sensor_frame(geom, socket_field_mT(geom, rot, terms).sum(axis=1))  # (N, S, 3) pre-gain
-    turn = g[None, :, :, None] * skew(v) @ _right_jacobian(d["sensor_rotation_rad"])[None]
-    blk = np.zeros((n, s, 3, s, 3))
-    blk[:, np.arange(s), :, np.arange(s), :] = np.moveaxis(turn, 1, 0)
-    put(blk.reshape(n, s, 3, s * 3), "sensor_rotation_rad", s * 3)
+    c = coupling_matrix(d["sensor_coupling"])  # (S, 3, 3)
+    w = np.einsum("sij,nsj->nsi", np.linalg.inv(c), v)  # before the coupling
+    turn = g[None, :, :, None] * (c[None] @ skew(w)) @ _right_jacobian(d["sensor_rotation_rad"])
+    put(diagonal(turn), "sensor_rotation_rad", s * 3)
     v_gain = v * (g / (1.0 + d["sensor_gain"]))  # d(g0 (1+γ) v) / dγ = g0 v
-    blk = np.zeros((n, s, 3, s, 3))
+    gain = np.zeros((n, s, 3, 3))
     for a in range(3):
-        blk[:, np.arange(s), a, np.arange(s), a] = v_gain[:, :, a]
-    put(blk.reshape(n, s, 3, s * 3), "sensor_gain", s * 3)
-    blk = np.zeros((n, s, 3, s, 3))
-    for a in range(3):
-        blk[:, np.arange(s), a, np.arange(s), a] = 1.0
-    put(blk.reshape(n, s, 3, s * 3), "sensor_offset_mT", s * 3)
+        gain[:, :, a, a] = v_gain[:, :, a]
+    put(diagonal(gain), "sensor_gain", s * 3)
+    coup = np.zeros((n, s, 3, 3))
+    for k, (i, j) in enumerate(_PAIRS):
+        coup[:, :, i, k] = g[None, :, i] * w[:, :, j]
+        coup[:, :, j, k] = g[None, :, j] * w[:, :, i]
+    put(diagonal(coup), "sensor_coupling", s * 3)
+    put(diagonal(np.broadcast_to(np.eye(3), (n, s, 3, 3))), "sensor_offset_mT", s * 3)
     assert col == layout.size
     return jac
+
+
+# ---- readings that are quantisation intervals ------------------------------------------------
+
+
+def interval_residual(
+    e: np.ndarray, step: np.ndarray, noise: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened residual ``r`` and ``dr/de`` of model-minus-reading errors ``e``, for readings
+    that are rounded to ``step`` after Gaussian noise of std ``noise`` (broadcast to ``e``).
+
+    The reading says the field was inside its step: its likelihood is
+    ``P(e) = Φ((q/2 − e)/σ) − Φ((−q/2 − e)/σ)`` and ``r = sign(e) √(2 (log P(0) − log P(e)))``, so
+    ``Σ r²`` is the negative log-likelihood (least squares minimises it exactly). Inside the step
+    ``r ≈ 0`` (the interval says nothing more); far outside it ``r ≈ (|e| − q/2)/σ``. A step of 0
+    is a point reading: ``r = e/σ``.
+    """
+    e = np.asarray(e, dtype=float)
+    q = np.broadcast_to(np.asarray(step, dtype=float), e.shape)
+    sig = np.broadcast_to(np.asarray(noise, dtype=float), e.shape)
+    point = q <= 0
+    ae = np.abs(e)
+    h = np.where(point, 1.0, q / (2 * sig))
+    a = h - ae / sig
+    b = -h - ae / sig
+    log_p = _log_diff_ndtr(a, b)
+    log_p0 = _log_diff_ndtr(h, -h)
+    excess = np.maximum(2.0 * (log_p0 - log_p), 0.0)
+    r_abs = np.sqrt(excess)
+    # dL/d|e| with L = −log P: (φ(a) − φ(b)) / (σ P)
+    log_phi = -0.5 * np.log(2 * np.pi)
+    d_l = (np.exp(log_phi - 0.5 * a**2 - log_p) - np.exp(log_phi - 0.5 * b**2 - log_p)) / sig
+    # near e = 0: r ≈ √L''(0) e, L''(0) = 2 h φ(h) / (σ² P(0))
+    curv = np.sqrt(2 * h * np.exp(log_phi - 0.5 * h**2 - log_p0)) / sig
+    tiny = r_abs < 1e-6
+    dr = np.where(tiny, curv, d_l / np.where(tiny, 1.0, r_abs))
+    r = np.sign(e) * np.where(tiny, curv * ae, r_abs)
+    r = np.where(point, e / sig, r)
+    dr = np.where(point, 1.0 / sig, dr)
+    return r, dr
+
+
+def _log_diff_ndtr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``log(Φ(a) − Φ(b))`` for ``a > b``, accurate in both tails (the upper tail by symmetry)."""
+    from scipy.special import log_ndtr
+
+    upper = b > 0  # Φ(a) − Φ(b) = Φ(−b) − Φ(−a): keep both arguments in the lower tail
+    hi = np.where(upper, -b, a)
+    lo = np.where(upper, -a, b)
+    l_hi, l_lo = log_ndtr(hi), log_ndtr(lo)
+    return l_hi + np.log1p(-np.exp(np.minimum(l_lo - l_hi, -1e-300)))
+
+
+def data_step(field_mT_: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Each sensor axis' quantisation step ``(S, 3)`` learned from the readings themselves: the
+    median gap between the distinct values the axis took (0: readings that are not quantised,
+    whose distinct values are as many as the readings)."""
+    y = np.asarray(field_mT_, dtype=float)
+    s = y.shape[1]
+    out = np.zeros((s, 3))
+    for k in range(s):
+        for a in range(3):
+            v = y[ok[:, k], k, a]
+            v = v[np.isfinite(v)]
+            u = np.unique(np.round(v, 9))
+            if len(u) < 3 or len(u) > 0.5 * len(v):
+                continue
+            gaps = np.diff(u)
+            out[k, a] = float(np.median(gaps[gaps > 1e-9]))
+    return out
 
 
 # ---- the geometry fit ------------------------------------------------------------------------
@@ -233,13 +385,17 @@ class GeometryFit:
     evaluations: int
     seconds: float
     message: str
+    theta_std: np.ndarray | None = None  # (P,) in units of the prior std (Gauss–Newton)
+    layout: Layout | None = None
+    chi2: np.ndarray | None = None  # (N,) Σ r² per fitted reading at the solution
 
     def summary(self) -> dict[str, Any]:
-        d = Layout(self.geometry.magnet_count, self.geometry.sensor_count).split(self.theta)
+        layout = self.layout or Layout(self.geometry.magnet_count, self.geometry.sensor_count)
+        d = layout.split(self.theta)
         return {
             "readings": self.readings,
-            "residual_std_mT": float(np.sqrt(np.mean(self.residual_std_mT**2))),
-            "nominal_residual_std_mT": float(np.sqrt(np.mean(self.nominal_residual_std_mT**2))),
+            "residual_std_mT": float(np.sqrt(np.nanmean(self.residual_std_mT**2))),
+            "nominal_residual_std_mT": float(np.sqrt(np.nanmean(self.nominal_residual_std_mT**2))),
             "max_magnet_shift_mm": float(np.abs(d["magnet_position_m"]).max() * 1e3),
             "max_sensor_shift_mm": float(np.abs(d["sensor_position_m"]).max() * 1e3),
             "max_turn_deg": float(
@@ -258,6 +414,37 @@ class GeometryFit:
             "message": self.message,
         }
 
+    def parameters(self) -> list[dict[str, Any]]:
+        """Every fitted parameter: its name, its change from the start and that change's std
+        (SI units, rotations in degrees, gains and strengths in %)."""
+        layout = self.layout or Layout(self.geometry.magnet_count, self.geometry.sensor_count)
+        names = layout.names()
+        scale = np.concatenate(
+            [np.full(int(np.prod(sh)), layout.sigma[k]) for k, sh in layout.shapes().items()]
+        )
+        unit = {
+            "position_m": ("mm", 1e3),
+            "rotation_rad": ("°", math.degrees(1.0)),
+            "strength": ("%", 100.0),
+            "gain": ("%", 100.0),
+            "coupling": ("%", 100.0),
+            "offset_mT": ("mT", 1.0),
+        }
+        std = self.theta_std if self.theta_std is not None else np.full(len(names), np.nan)
+        out = []
+        for i, name in enumerate(names):
+            what = name.split(".")[1]
+            u, f = unit[what]
+            out.append(
+                {
+                    "name": name,
+                    "change": float(self.theta[i] * scale[i] * f),
+                    "std": float(std[i] * scale[i] * f),
+                    "unit": u,
+                }
+            )
+        return out
+
 
 def robust_std(resid: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Per sensor axis ``1.4826 · MAD`` of ``(N, S, 3)`` residuals over usable rows."""
@@ -275,6 +462,8 @@ def fit_geometry(
     ok: np.ndarray,
     sigma_mT: np.ndarray,
     *,
+    step_mT: np.ndarray | None = None,
+    layout: Layout | None = None,
     max_evaluations: int = 40,
     loss: str = "soft_l1",
     f_scale: float = 3.0,
@@ -282,8 +471,10 @@ def fit_geometry(
 ) -> GeometryFit:
     """Fit the geometry to readings ``(N, S, 3)`` at known rotations ``(N, 3, 3)``.
 
-    Residuals are whitened by ``sigma_mT`` ``(S, 3)``; flagged sensors contribute nothing; the
-    prior adds one unit residual per parameter (``θ`` is in units of :data:`PRIOR_SIGMA`).
+    Residuals are whitened by ``sigma_mT`` ``(S, 3)`` (the noise); with ``step_mT`` ``(S, 3)``
+    each reading is the interval of its quantisation step (:func:`interval_residual`, noise at
+    least :data:`QUANT_SOFTNESS` × step), else a point. Flagged sensors contribute nothing; the
+    prior adds one unit residual per parameter (``θ`` is in units of the layout's prior std).
     """
     import time
 
@@ -292,8 +483,17 @@ def fit_geometry(
     y = np.asarray(field_mT_, dtype=float)
     ok = np.asarray(ok, dtype=bool) & np.isfinite(y).all(axis=-1)
     y = np.where(ok[..., None], y, 0.0)
-    layout = Layout(nominal.magnet_count, nominal.sensor_count)
-    w = np.where(ok[..., None], 1.0 / np.asarray(sigma_mT)[None], 0.0)  # (N, S, 3)
+    layout = layout or Layout(nominal.magnet_count, nominal.sensor_count)
+    sigma = np.broadcast_to(np.asarray(sigma_mT, dtype=float), (nominal.sensor_count, 3))
+    step = (
+        np.zeros_like(sigma)
+        if step_mT is None
+        else np.broadcast_to(np.asarray(step_mT, dtype=float), sigma.shape)
+    )
+    # inside a step the noise is what it is beside the rounding (σ² = noise² + q²/12)
+    noise = np.sqrt(np.maximum(sigma**2 - step**2 / 12.0, 0.0))
+    noise = np.where(step > 0, np.maximum(noise, QUANT_SOFTNESS * step), sigma)
+    mask = np.where(ok[..., None], 1.0, 0.0)  # (N, S, 1)
     cache: dict[bytes, tuple[Geometry, MagnetTerms]] = {}
 
     def state(theta: np.ndarray) -> tuple[Geometry, MagnetTerms]:
@@ -308,15 +508,19 @@ def fit_geometry(
         total = socket_field_mT(geom, rot, terms).sum(axis=1)
         return geom.sensor_gain * sensor_frame(geom, total) + geom.sensor_offset_mT
 
-    def fun(theta: np.ndarray) -> np.ndarray:
+    def whitened(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         geom, terms = state(theta)
-        r = (model(geom, terms) - y) * w
-        return np.concatenate([r.reshape(-1), theta])
+        r, dr = interval_residual(model(geom, terms) - y, step, noise)
+        return r * mask, dr * mask
+
+    def fun(theta: np.ndarray) -> np.ndarray:
+        return np.concatenate([whitened(theta)[0].reshape(-1), theta])
 
     def jac(theta: np.ndarray) -> np.ndarray:
         geom, terms = state(theta)
         strength = 1.0 + layout.split(theta)["magnet_strength"]
-        j = parameter_jacobian(geom, rot, terms, layout, theta, strength) * w[..., None]
+        j = parameter_jacobian(geom, rot, terms, layout, theta, strength)
+        j = j * whitened(theta)[1][..., None]
         if progress is not None:
             progress(f"geometry fit: cost {0.5 * np.sum(fun(theta) ** 2):.4g}")
         return np.concatenate([j.reshape(-1, layout.size), np.eye(layout.size)])
@@ -338,6 +542,16 @@ def fit_geometry(
     )
     geom, terms = state(res.x)
     resid = model(geom, terms) - y
+    r_fit = whitened(res.x)[0]
+    chi2 = np.sum(r_fit.reshape(len(rot), -1) ** 2, axis=1)
+    # Gauss–Newton covariance of θ (the robust loss's Jacobian), inflated by the misfit
+    jj = res.jac.T @ res.jac
+    dof = max(int(mask.sum()) * 3 - layout.size, 1)
+    inflate = max(1.0, float(np.sum(r_fit**2)) / dof)
+    try:
+        theta_std = np.sqrt(np.clip(np.diag(np.linalg.inv(jj)), 0.0, None) * inflate)
+    except np.linalg.LinAlgError:
+        theta_std = np.full(layout.size, np.nan)
     return GeometryFit(
         geometry=geom,
         theta=res.x,
@@ -348,6 +562,9 @@ def fit_geometry(
         evaluations=int(res.nfev),
         seconds=time.monotonic() - t0,
         message=str(res.message),
+        theta_std=theta_std,
+        layout=layout,
+        chi2=chi2,
     )
 
 

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -21,9 +22,219 @@ from joint_calib.errors import DatasetError
 from .data import Normalisation, Rows
 from .family import Bound, FitContext, Fitted, ModelFamily, Prediction
 from .fit_records import FitRecord, GeometryFit
-from .physics import RESTART_CHI2, Geometry, PhysicsEstimator, Solution, fit_geometry
+from .physics import (
+    LOOSE_SIGMA,
+    RESTART_CHI2,
+    Geometry,
+    Layout,
+    PhysicsEstimator,
+    Solution,
+    data_step,
+    fit_geometry,
+)
+from .physics import GeometryFit as FitGeometry
+
+if TYPE_CHECKING:
+    from joint_calib.calibrate.dataset import Dataset
+
+    from .bound import ReadingNoise
 
 _GEOMETRY_KEYS = tuple(Geometry.__dataclass_fields__)
+
+INIT_READINGS = 600
+"""Train readings the data-driven starts are fitted on (the best is then refitted on all)."""
+INIT_KEEP = 2
+"""Random starts fitted per magnet count (the lowest residual after the linear sensor solve)."""
+INIT_EVALUATIONS = 25
+"""Least-squares evaluations per start."""
+INIT_SCORED = 4
+"""Fitted starts (lowest train cost first) scored on val; the best on val is kept."""
+WORST_POSES = 5
+"""Poses the fit report names as the worst fitted."""
+
+
+@dataclass
+class StartLayout:
+    """Where the geometry fit starts: a nominal layout and what it is, or None (from the data);
+    the limits' box for the inversion's start table (None: from the data)."""
+
+    geometry: Geometry | None
+    note: str
+    box: np.ndarray | None
+
+
+def nominal_layout(ds: Dataset, rig_option: str | None, sensor_count: int) -> StartLayout:
+    """``train --rig FILE``'s layout, else the dataset's rig's, else none (a data-driven start).
+    A rig without ``[[sim.magnets]]`` and ``[[sim.sensors]]`` has no layout to start from."""
+    from joint_calib.errors import RigError
+    from joint_calib.rig import load_rig
+
+    if rig_option is not None:
+        rig = load_rig(rig_option)
+        if rig.sim is None:
+            raise RigError(
+                "--rig: this rig has no [sim] table with [[sim.magnets]] and [[sim.sensors]]; "
+                "give a rig that has the joint's layout, or leave --rig out to fit one from the "
+                "data",
+                path=rig_option,
+            )
+        where = f"--rig {rig_option}"
+    elif ds.info.rig is not None and ds.rig.sim is not None:
+        rig, where = ds.rig, "the dataset's rig"
+    else:
+        box = ds.rig.limits.bounds() if ds.info.rig is not None else None
+        return StartLayout(None, "no layout given", box)
+    geom = Geometry.from_rig(rig)
+    if geom.sensor_count != sensor_count:
+        raise RigError(
+            f"the layout of {where} has {geom.sensor_count} sensors but the data has "
+            f"{sensor_count}; give --rig a rig with a [[sim.sensors]] table per sensor",
+            path=rig_option if rig_option is not None else ds.path,
+        )
+    return StartLayout(
+        geom, f"from the nominal layout of {where} ([[sim.magnets]], [[sim.sensors]])",
+        rig.limits.bounds(),
+    )  # fmt: skip
+
+
+def data_box(rows: Rows) -> np.ndarray:
+    """The limits' box ``(3, 2)`` when no rig gives one: the train poses' angle range."""
+    sel = (rows.split == "train") & rows.gt_valid
+    q = rows.q[sel].astype(np.float64)
+    if len(q) == 0:
+        return np.array([[-1.0, 1.0]] * 3)
+    return np.stack([q.min(axis=0), q.max(axis=0)], axis=1)
+
+
+def fit_noise(ds: Dataset, y: np.ndarray, ok: np.ndarray) -> tuple[ReadingNoise, np.ndarray]:
+    """The noise model, with each sensor axis' quantisation step learned from the fit readings
+    themselves (:func:`~joint_calib.train.physics.data_step`); where the readings show no step,
+    the step calibrate learned (or the rig's)."""
+    from .bound import ReadingNoise, noise_for_dataset
+
+    noise = noise_for_dataset(ds)
+    own = data_step(y, ok)
+    step = np.where(own > 0, own, noise.step_mT)
+    source = noise.source + ", quantisation step learned from the train readings"
+    return ReadingNoise(noise.noise_mT, step, source), step
+
+
+def refuse_if_useless(rows: Rows, val_rmse: float, path: Any, note: str) -> None:
+    """One line instead of a model that does no better on val than the train split's mean
+    orientation (a joint that barely moves, or a layout the data cannot pin down)."""
+    from joint_calib.rotations import geodesic_angle_matrix
+
+    from .baselines import project_to_rotation
+
+    tr = (rows.split == "train") & rows.gt_valid
+    va = (rows.split == "val") & rows.gt_valid
+    r_tr, r_va = rows.rotation[tr].astype(np.float64), rows.rotation[va].astype(np.float64)
+    if len(r_tr) == 0 or len(r_va) == 0:
+        return
+    mean = project_to_rotation(r_tr.mean(axis=0)[None])[0]
+    mean_rmse = float(np.degrees(np.sqrt(np.mean(geodesic_angle_matrix(r_va, mean) ** 2))))
+    spread = float(np.degrees(np.sqrt(np.mean(geodesic_angle_matrix(r_tr, mean) ** 2))))
+    if math.isfinite(val_rmse) and val_rmse < mean_rmse:
+        return
+    raise DatasetError(
+        f"the physics model cannot be fitted here: its val error {val_rmse:.3g}° is no better "
+        f"than the train mean orientation's {mean_rmse:.3g}° (the train poses spread "
+        f"{spread:.3g}° about their mean; {note}); use a learned model or give --rig a "
+        "nominal layout",
+        path=path,
+    )
+
+
+def fit_report(
+    fit: FitGeometry,
+    noise: ReadingNoise,
+    sigma: np.ndarray,
+    rows: Rows,
+    idx: np.ndarray,
+    note: str,
+) -> dict[str, Any]:
+    """What the fit found and how well: every parameter with its std, the residual per sensor
+    against its noise floor, the poses where it fits worst (metrics.json's ``fit_report``)."""
+    res = fit.residual_std_mT
+    sensors = []
+    for k in range(res.shape[0]):
+        r_k = float(np.sqrt(np.nanmean(res[k] ** 2))) if np.isfinite(res[k]).any() else None
+        floor = float(np.sqrt(np.mean(noise.sigma_mT[k] ** 2)))
+        sensors.append(
+            {
+                "sensor": k,
+                "residual_std_mT": r_k,
+                "noise_floor_mT": floor,
+                "over_floor": (r_k / floor) if r_k is not None and floor > 0 else None,
+                "step_mT": float(np.mean(noise.step_mT[k])),
+            }
+        )
+    worst = []
+    if fit.chi2 is not None and len(fit.chi2):
+        dof = np.maximum(3 * (rows.ok[idx]).sum(axis=1), 1)
+        per_axis = fit.chi2 / dof
+        t0 = rows.time_ns[idx].min()
+        for i in np.argsort(-per_axis)[:WORST_POSES]:
+            worst.append(
+                {
+                    "episode": int(rows.episode[idx[i]]),
+                    "time_s": float((rows.time_ns[idx[i]] - t0) / 1e9),
+                    "q_deg": np.degrees(rows.q[idx[i]].astype(np.float64)).round(2).tolist(),
+                    "chi2_per_axis": float(per_axis[i]),
+                }
+            )
+    return {
+        "layout": note,
+        "magnets": fit.geometry.magnet_count,
+        "sensors": sensors,
+        "parameters": fit.parameters(),
+        "worst_poses": worst,
+        "noise": noise.describe(),
+    }
+
+
+def report_lines(report: dict[str, Any]) -> list[str]:
+    """The fit report in a few lines (what ``train`` prints)."""
+    lines = [f"geometry fit ({report['layout']}; {report['magnets']} magnet(s)):"]
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for p in report["parameters"]:
+        who, what = p["name"].split(".")[:2]
+        groups.setdefault(f"{who} {what}", []).append(p)
+    per: dict[str, list[str]] = {}
+    for key, ps in groups.items():
+        who, what = key.split(" ")
+        big = max(ps, key=lambda p: abs(p["change"]))
+        std = max(p["std"] for p in ps)
+        per.setdefault(who, []).append(f"{what} {big['change']:+.3g} ± {std:.2g} {big['unit']}")
+    for who, parts in per.items():
+        lines.append(f"  {who}: largest change " + ", ".join(parts))
+    for s in report["sensors"]:
+        r = s["residual_std_mT"]
+        lines.append(
+            f"  sensor {s['sensor']}: residual {r if r is not None else math.nan:.3g} mT against "
+            f"a noise floor of {s['noise_floor_mT']:.3g} mT (step {s['step_mT']:.3g} mT)"
+        )
+    if report["worst_poses"]:
+        w = report["worst_poses"][0]
+        lines.append(
+            f"  worst fitted pose: episode {w['episode']} at {w['time_s']:.1f} s, q "
+            f"{w['q_deg']}°, χ² per axis {w['chi2_per_axis']:.3g}"
+        )
+    return lines
+
+
+def bound_layout(model: Any, where: str = "this model") -> tuple[Geometry, str] | None:
+    """The geometry a physics model fitted, for the bound row (which then says so)."""
+    geom = fitted_layout(model)
+    return None if geom is None else (geom, f"the geometry {where}'s physics fit found")
+
+
+def fitted_layout(model: Any) -> Geometry | None:
+    """The geometry a physics model (or a ``+physics`` model's prior) fitted; None for others."""
+    if isinstance(model, PhysicsModel):
+        return model.geometry
+    physics = getattr(model, "physics", None)
+    return physics.geometry if isinstance(physics, PhysicsModel) else None
 
 
 class PhysicsModel:
@@ -94,13 +305,20 @@ class PhysicsFamily(ModelFamily):
     name = "physics"
     summary = (
         "no neural network: the rig's geometry fitted to the train split, the field inverted per "
-        "reading (extrapolates; needs the rig's magnet/sensor layout)"
+        "reading (extrapolates; from the rig's magnet/sensor layout, --rig, or one fitted from "
+        "the data)"
     )
-    default_arch: ClassVar[dict[str, Any]] = {"fit_seconds": 0.0, "fit_readings": 4000}
+    default_arch: ClassVar[dict[str, Any]] = {
+        "fit_seconds": 0.0,
+        "fit_readings": 4000,
+        "init_starts": 24,
+    }
     arch_bounds: ClassVar[dict[str, Bound]] = {
         "fit_seconds": Bound(float, 0.0, 1e7),
         "fit_readings": Bound(int, 10, 200_000),
+        "init_starts": Bound(int, 1, 1000),
     }
+    uses_rig = True  # train --rig: the nominal layout the fit starts from
     has_uncertainty = True
     arch_options = ("fit_seconds",)
 
@@ -135,18 +353,8 @@ class PhysicsFamily(ModelFamily):
     def fit(self, ctx: FitContext) -> Fitted:
         from joint_calib.calibrate.dataset import load_dataset
 
-        from .bound import noise_for_dataset, rig_geometry
-
         ds = ctx.dataset if ctx.dataset is not None else load_dataset(ctx.dataset_path)
-        if ds.info.rig is None:
-            raise DatasetError(
-                "meta/info.json has no 'rig': --model physics needs the rig's magnet and sensor "
-                "layout; re-create the dataset with joint-calib align",
-                path=ctx.dataset_path,
-            )
-        rig = ds.rig
-        nominal, note = rig_geometry(rig, ctx.sensor_count)
-        noise = noise_for_dataset(ds)
+        start = nominal_layout(ds, getattr(ctx.settings, "rig", None), ctx.sensor_count)
         idx = self.fit_rows(ctx.rows, ctx.arch)
         if len(idx) < 10:
             raise DatasetError(
@@ -155,18 +363,23 @@ class PhysicsFamily(ModelFamily):
                 path=ctx.dataset_path,
             )
         r = ctx.rows
-        ctx.progress.note(f"fitting the geometry to {len(idx)} train readings ({note})")
-        fit = fit_geometry(
-            nominal,
-            r.rotation[idx].astype(np.float64),
-            r.field_mT[idx].astype(np.float64),
-            r.ok[idx],
-            noise.sigma_mT,
-        )
+        rot = r.rotation[idx].astype(np.float64)
+        y = r.field_mT[idx].astype(np.float64)
+        ok = r.ok[idx] & np.isfinite(y).all(axis=-1)
+        noise, step = fit_noise(ds, y, ok)
+        euler = ds.euler
+        box = start.box if start.box is not None else data_box(r)
+        if start.geometry is not None:
+            ctx.progress.note(f"fitting the geometry to {len(idx)} train readings ({start.note})")
+            fit = fit_geometry(start.geometry, rot, y, ok, noise.sigma_mT, step_mT=step)
+            note = start.note
+        else:
+            fit, note = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box)
         # residuals above the noise are misfit the per-reading fit must not over-trust
         sigma = np.maximum(noise.sigma_mT, np.nan_to_num(fit.residual_std_mT, nan=0.0))
-        model = PhysicsModel(fit.geometry, sigma, rig.joint.euler, rig.limits.bounds())
+        model = PhysicsModel(fit.geometry, sigma, euler, box)
         rmse, median = ctx.score_val(model)
+        refuse_if_useless(r, rmse, ctx.dataset_path, note)
         seconds = time.monotonic() - ctx.t0
         span = (r.time_ns[idx[-1]] - r.time_ns[idx[0]]) / 1e9
         row = {
@@ -180,6 +393,9 @@ class PhysicsFamily(ModelFamily):
             "improved": True,
         }
         ctx.progress.update(1, row)
+        report = fit_report(fit, noise, sigma, r, idx, note)
+        for line in report_lines(report):
+            ctx.progress.note(line)
         summary = fit.summary() | {"layout": note, "span_s": span, "noise": noise.describe()}
         return Fitted(
             model=model,
@@ -189,7 +405,58 @@ class PhysicsFamily(ModelFamily):
             curve=[row],
             steps=fit.evaluations,
             config=FitRecord(geometry_fit=GeometryFit.model_validate(summary)),
+            report=report,
         )
+
+    def _fit_from_data(
+        self,
+        ctx: FitContext,
+        rot: np.ndarray,
+        y: np.ndarray,
+        ok: np.ndarray,
+        noise: ReadingNoise,
+        step: np.ndarray,
+        euler: str,
+        box: np.ndarray,
+    ) -> tuple[FitGeometry, str]:
+        """No layout written down: multi-start (:mod:`.physics_init`) on a sample of the fit
+        readings, the candidates scored on val, the best refitted on every fit reading."""
+        from .physics_init import fit_from_data, shipped_starts
+
+        arch = ctx.arch
+        sample = np.linspace(0, len(rot) - 1, min(len(rot), INIT_READINGS)).round().astype(int)
+        sample = np.unique(sample)
+        sigma = noise.sigma_mT
+        ctx.progress.note(
+            f"no magnet/sensor layout: {arch['init_starts']} random starts and the shipped rigs' "
+            f"layouts with {y.shape[1]} sensors, on {len(sample)} train readings (give "
+            "--rig FILE for a nominal layout)"
+        )
+        fits = fit_from_data(
+            rot[sample], y[sample], ok[sample], sigma, step,
+            draws=arch["init_starts"], keep=INIT_KEEP, evaluations=INIT_EVALUATIONS,
+            seed=ctx.settings.seed, extra=shipped_starts(y.shape[1]),
+            say=ctx.progress.note,
+        )  # fmt: skip
+        best = None
+        for fit, st in fits[:INIT_SCORED]:
+            model = PhysicsModel(fit.geometry, np.maximum(sigma, fit.residual_std_mT), euler, box)
+            val = ctx.score_val(model)[0]
+            ctx.progress.note(f"  candidate {st.label}: val {val:.3g}°")
+            if best is None or val < best[0]:
+                best = (val, fit, st)
+        assert best is not None
+        _, fit0, st = best
+        fit = fit_geometry(
+            fit0.geometry, rot, y, ok, sigma, step_mT=step,
+            layout=Layout(fit0.geometry.magnet_count, fit0.geometry.sensor_count,
+                          dict(LOOSE_SIGMA)),
+        )  # fmt: skip
+        note = (
+            f"no layout given: a data-driven start ({st.label}, best on val of "
+            f"{len(fits)} fitted starts)"
+        )
+        return fit, note
 
     # ---- inference ---------------------------------------------------------------------------
 

@@ -133,6 +133,7 @@ class PriorFamily(ModelFamily):
     """``<base>+physics`` for a base family (its architecture, settings and engine)."""
 
     has_uncertainty = True
+    uses_rig = True  # train --rig: the physics prior's nominal layout
 
     def __init__(self, base: ModelFamily):
         self.base = base
@@ -196,6 +197,7 @@ class PriorFamily(ModelFamily):
                 f"the physics prior (val {phys_fit.best_val_rmse_deg:.3f}°): keeping the prior"
             )
             fitted.best_val_rmse_deg = phys_fit.best_val_rmse_deg
+        fitted.report = phys_fit.report
         fitted.config = fitted.config.model_copy(
             update={
                 "prior": PriorRecord(

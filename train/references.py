@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from joint_calib.calibrate.dataset import Dataset
+from joint_calib.field import Geometry
 
 from .baselines import fit_baselines, label
 from .bound import ReadingNoise, bound_at, noise_for_dataset, rig_geometry, summary
@@ -25,14 +26,21 @@ def scored_rows(rows: Rows, split: str) -> tuple[Rows, np.ndarray]:
 
 
 def bound_reference(
-    ds: Dataset, sub: Rows, idx: np.ndarray, noise: ReadingNoise | None = None
+    ds: Dataset,
+    sub: Rows,
+    idx: np.ndarray,
+    noise: ReadingNoise | None = None,
+    geometry: tuple[Geometry, str] | None = None,
 ) -> dict[str, Any]:
-    """The one-reading bound at the scored rows' ground-truth poses (flagged sensors left out)."""
+    """The one-reading bound at the scored rows' ground-truth poses (flagged sensors left out),
+    for ``geometry`` (a fitted one and what it is), else the dataset's rig's layout."""
     from joint_calib.errors import UserError
 
     try:
-        rig = ds.rig
-        geom, note = rig_geometry(rig, ds.sensor_count)
+        if geometry is not None:
+            geom, note = geometry
+        else:
+            geom, note = rig_geometry(ds.rig, ds.sensor_count)
         noise = noise or noise_for_dataset(ds)
     except (UserError, ValueError) as exc:
         return {"available": False, "reason": str(exc)}
@@ -46,8 +54,11 @@ def bound_reference(
     }
 
 
-def references(ds: Dataset, rows: Rows, split: str) -> dict[str, Any]:
-    """Baselines (fitted on train, set on val) and the bound, on ``split``'s scored rows."""
+def references(
+    ds: Dataset, rows: Rows, split: str, geometry: tuple[Geometry, str] | None = None
+) -> dict[str, Any]:
+    """Baselines (fitted on train, set on val) and the bound, on ``split``'s scored rows (the
+    bound for ``geometry`` where one is given, see :func:`bound_reference`)."""
     sub, idx = scored_rows(rows, split)
     feats, fitted = fit_baselines(rows)
     out: dict[str, Any] = {"split": split, "frames": int(len(idx)), "baselines": []}
@@ -65,7 +76,7 @@ def references(ds: Dataset, rows: Rows, split: str) -> dict[str, Any]:
                 "accuracy": accuracy(b.predict(x), truth, q, ds.euler),
             }
         )
-    out["bound"] = bound_reference(ds, sub, idx)
+    out["bound"] = bound_reference(ds, sub, idx, geometry=geometry)
     return out
 
 

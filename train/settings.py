@@ -74,6 +74,9 @@ class TrainSettings:
     input_noise: float = 1.0
     search: int = 0
     average_epochs: float | None = None  # None: the family's default_average_epochs
+    # the physics families: --rig FILE, the nominal magnet/sensor layout the geometry fit starts
+    # from for a dataset whose rig has none (None: the dataset's rig, else fitted from the data)
+    rig: str | None = None
 
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
@@ -121,6 +124,13 @@ class TrainSettings:
             raise UserError(
                 f"--search {self.search}: give --max-minutes, the time the trials share"
             )
+        if self.rig is not None:
+            if not getattr(registry.get(self.model), "uses_rig", False):
+                takes = [n for n in registry.names() if getattr(registry.get(n), "uses_rig", False)]
+                raise UserError(f"--rig applies to --model {' or '.join(takes)} only")
+            from joint_calib.rig import load_rig
+
+            load_rig(self.rig)  # a rig file that does not load: its one line, before any work
         if not 0 <= self.augment_spikes <= 1:
             raise UserError(
                 f"--augment-spikes {self.augment_spikes}: expected a probability between 0 and 1"

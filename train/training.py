@@ -264,7 +264,11 @@ def train_model(
             "test": score_split(model, rows, "test", ds.euler),
         }
         # where the model stands: baselines and the bound on the test rows it was scored on
-        metrics["references"] = references(ds, rows, "test")
+        from .physics_family import bound_layout
+
+        metrics["references"] = references(ds, rows, "test", bound_layout(model))
+        if fitted.report is not None:
+            metrics["fit_report"] = fitted.report
         metrics["standing"] = standing(metrics["test"], metrics["references"])
         config = md.save_model(
             tmp,
