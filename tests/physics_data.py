@@ -124,13 +124,20 @@ def physics_frames(
 
 
 def make_physics_dataset(
-    path: str | Path, seconds: float = 60.0, *, rig: Rig | None = None, **kwargs
+    path: str | Path,
+    seconds: float = 60.0,
+    *,
+    rig: Rig | None = None,
+    with_rig: bool = True,
+    **kwargs,
 ) -> Dataset:
+    """``with_rig=False``: a dataset that says nothing of its rig (no layout, no step)."""
     rig = rig or load_rig()
     frames = physics_frames(seconds, rig=rig, **kwargs)
-    info = {
+    info: dict = {
         "joint": {"name": rig.joint.name, "id": rig.joint.id, "euler": rig.joint.euler},
-        "rig": rig.to_dict(),
         "source": "tests.physics_data (the field model plus noise)",
     }
+    if with_rig:
+        info["rig"] = rig.to_dict()
     return write_dataset(path, frames, info)

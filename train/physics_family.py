@@ -49,6 +49,10 @@ INIT_EVALUATIONS = 25
 """Least-squares evaluations per start."""
 INIT_SCORED = 4
 """Fitted starts (lowest train cost first) scored on val; the best on val is kept."""
+MISFIT_RATIO = 3.0
+"""A nominal layout whose fit leaves a median residual above this many times the noise per axis
+does not explain the readings; the data-driven starts are then tried too (the better on val is
+kept, and the report says which)."""
 WORST_POSES = 5
 """Poses the fit report names as the worst fitted."""
 
@@ -223,10 +227,19 @@ def report_lines(report: dict[str, Any]) -> list[str]:
     return lines
 
 
-def bound_layout(model: Any, where: str = "this model") -> tuple[Geometry, str] | None:
-    """The geometry a physics model fitted, for the bound row (which then says so)."""
-    geom = fitted_layout(model)
-    return None if geom is None else (geom, f"the geometry {where}'s physics fit found")
+def bound_layout(
+    model: Any, where: str = "this model"
+) -> tuple[Geometry, str, ReadingNoise] | None:
+    """The geometry a physics model fitted and its noise per axis (the step it learned from the
+    readings ⊕ the noise), for the bound row (which then says so); None for other models."""
+    from .bound import ReadingNoise
+
+    phys = model if isinstance(model, PhysicsModel) else getattr(model, "physics", None)
+    if not isinstance(phys, PhysicsModel):
+        return None
+    sigma = phys.estimator.sigma_mT
+    noise = ReadingNoise(sigma, np.zeros_like(sigma), f"the per-axis σ {where}'s physics fit used")
+    return phys.geometry, f"the geometry {where}'s physics fit found", noise
 
 
 def fitted_layout(model: Any) -> Geometry | None:
@@ -375,10 +388,21 @@ class PhysicsFamily(ModelFamily):
             note = start.note
         else:
             fit, note = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box)
-        # residuals above the noise are misfit the per-reading fit must not over-trust
-        sigma = np.maximum(noise.sigma_mT, np.nan_to_num(fit.residual_std_mT, nan=0.0))
-        model = PhysicsModel(fit.geometry, sigma, euler, box)
-        rmse, median = ctx.score_val(model)
+        model, (rmse, median) = self._scored(ctx, fit, noise, euler, box)
+        misfit = float(np.nanmedian(fit.residual_std_mT / noise.sigma_mT))
+        if start.geometry is not None and not misfit <= MISFIT_RATIO:
+            # the nominal layout does not explain the readings (a layout not as drawn, ground
+            # truth in another frame): try the data-driven starts too and keep the better on val
+            ctx.progress.note(
+                f"the nominal layout leaves residuals {misfit:.3g}× the noise: trying a layout "
+                "fitted from the data as well"
+            )
+            fit2, note2 = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box)
+            model2, (rmse2, median2) = self._scored(ctx, fit2, noise, euler, box)
+            if rmse2 < rmse:
+                fit, note, model, rmse, median = fit2, note2, model2, rmse2, median2
+            else:
+                note += f" (a data-driven layout did worse on val: {rmse2:.3g}°)"
         refuse_if_useless(r, rmse, ctx.dataset_path, note)
         seconds = time.monotonic() - ctx.t0
         span = (r.time_ns[idx[-1]] - r.time_ns[idx[0]]) / 1e9
@@ -393,7 +417,7 @@ class PhysicsFamily(ModelFamily):
             "improved": True,
         }
         ctx.progress.update(1, row)
-        report = fit_report(fit, noise, sigma, r, idx, note)
+        report = fit_report(fit, noise, model.estimator.sigma_mT, r, idx, note)
         for line in report_lines(report):
             ctx.progress.note(line)
         summary = fit.summary() | {"layout": note, "span_s": span, "noise": noise.describe()}
@@ -407,6 +431,15 @@ class PhysicsFamily(ModelFamily):
             config=FitRecord(geometry_fit=GeometryFit.model_validate(summary)),
             report=report,
         )
+
+    @staticmethod
+    def _scored(
+        ctx: FitContext, fit: FitGeometry, noise: ReadingNoise, euler: str, box: np.ndarray
+    ) -> tuple[PhysicsModel, tuple[float, float]]:
+        # residuals above the noise are misfit the per-reading fit must not over-trust
+        sigma = np.maximum(noise.sigma_mT, np.nan_to_num(fit.residual_std_mT, nan=0.0))
+        model = PhysicsModel(fit.geometry, sigma, euler, box)
+        return model, ctx.score_val(model)
 
     def _fit_from_data(
         self,

@@ -30,15 +30,17 @@ def bound_reference(
     sub: Rows,
     idx: np.ndarray,
     noise: ReadingNoise | None = None,
-    geometry: tuple[Geometry, str] | None = None,
+    geometry: tuple[Geometry, str, ReadingNoise] | None = None,
 ) -> dict[str, Any]:
     """The one-reading bound at the scored rows' ground-truth poses (flagged sensors left out),
-    for ``geometry`` (a fitted one and what it is), else the dataset's rig's layout."""
+    for ``geometry`` (a fitted one, what it is and the noise it was fitted with), else the
+    dataset's rig's layout."""
     from joint_calib.errors import UserError
 
     try:
         if geometry is not None:
-            geom, note = geometry
+            geom, note, fitted_noise = geometry
+            noise = noise or fitted_noise
         else:
             geom, note = rig_geometry(ds.rig, ds.sensor_count)
         noise = noise or noise_for_dataset(ds)
@@ -55,7 +57,10 @@ def bound_reference(
 
 
 def references(
-    ds: Dataset, rows: Rows, split: str, geometry: tuple[Geometry, str] | None = None
+    ds: Dataset,
+    rows: Rows,
+    split: str,
+    geometry: tuple[Geometry, str, ReadingNoise] | None = None,
 ) -> dict[str, Any]:
     """Baselines (fitted on train, set on val) and the bound, on ``split``'s scored rows (the
     bound for ``geometry`` where one is given, see :func:`bound_reference`)."""

@@ -1,0 +1,201 @@
+"""The physics model on a joint nobody measured: readings as quantisation intervals, cross-axis
+coupling, a nominal layout from ``train --rig``, the fit report, the refusal, and the gauge (the
+whole layout turned together with the frames changes no prediction and no bound)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from joint_calib.errors import DatasetError, RigError
+from joint_calib.field import Geometry, field_mT
+from joint_calib.rig import load_rig
+from joint_calib.rotations import euler_to_matrix, geodesic_angle_matrix
+from joint_calib.train.bound import ReadingNoise, bound_at
+from joint_calib.train.data import rows_from_dataset
+from joint_calib.train.physics import PhysicsEstimator, data_step, fit_geometry, interval_residual
+from tests.helpers import cli
+from tests.physics_data import built_off_drawing, make_physics_dataset, smooth_path
+
+LEGACY = load_rig("sim-roboy-legacy")
+NOMINAL = Geometry.from_rig(LEGACY)
+LSB = LEGACY.magnetic.lsb_mT  # 1.56 mT: the TLV493D's 8-bit read
+NOISE = 0.1
+
+
+def _quantised(geom: Geometry, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    rot = euler_to_matrix(smooth_path(n, LEGACY.limits.bounds(), rng), LEGACY.joint.euler)
+    y = field_mT(geom, rot) + NOISE * rng.normal(size=(n, geom.sensor_count, 3))
+    return rot, np.round(y / LSB) * LSB
+
+
+def _rms_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.sqrt(np.mean(geodesic_angle_matrix(a, b) ** 2))))
+
+
+# ---- readings that are intervals ------------------------------------------------------------
+
+
+def test_a_reading_inside_its_step_has_almost_no_residual_and_the_slope_is_exact():
+    e = np.linspace(-4, 4, 81)
+    r, dr = interval_residual(e, LSB, 0.1 * LSB)
+    inside = np.abs(e) < 0.3 * LSB
+    assert np.abs(r[inside]).max() < 0.05  # the interval says nothing more
+    far = np.abs(e) > 2 * LSB
+    np.testing.assert_allclose(np.abs(r[far]), (np.abs(e[far]) - LSB / 2) / (0.1 * LSB), rtol=0.1)
+    h = 1e-6
+    num = interval_residual(e + h, LSB, 0.1 * LSB)[0] - interval_residual(e - h, LSB, 0.1 * LSB)[0]
+    np.testing.assert_allclose(dr, num / (2 * h), atol=1e-5 * np.abs(dr).max())
+    # a step of 0 is a point reading
+    r0, dr0 = interval_residual(e, 0.0, 0.5)
+    np.testing.assert_allclose(r0, e / 0.5)
+    np.testing.assert_allclose(dr0, 2.0)
+
+
+def test_the_step_is_learned_from_the_readings():
+    _, y = _quantised(NOMINAL, 2000, 1)
+    ok = np.ones(y.shape[:2], dtype=bool)
+    np.testing.assert_allclose(data_step(y, ok), LSB, rtol=1e-6)
+    raw = y + np.random.default_rng(2).normal(0, 0.3, y.shape)  # not quantised
+    assert np.all(data_step(raw, ok) == 0)
+
+
+def test_a_legacy_joint_built_off_its_drawing_fits_to_its_bound_from_quantised_readings():
+    true = built_off_drawing(NOMINAL, np.random.default_rng(3))  # ≤3 mm, ≤5°, ≤2 mT, ±5 %
+    rot, y = _quantised(true, 1200, 4)
+    ok = np.ones(y.shape[:2], dtype=bool)
+    sigma = np.full((3, 3), math.hypot(NOISE, LSB / math.sqrt(12)))
+    fit = fit_geometry(NOMINAL, rot, y, ok, sigma, step_mT=data_step(y, ok))
+    assert fit.theta_std is not None and np.isfinite(fit.theta_std).all()
+    names = [p["name"] for p in fit.parameters()]
+    assert "sensor2.coupling.yz" in names and "magnet0.position_m.x" in names
+    rot_t, y_t = _quantised(true, 600, 5)
+    ok_t = np.ones(y_t.shape[:2], dtype=bool)
+    b = bound_at(true, rot_t, ReadingNoise.constant(3, NOISE, LSB, "test"))
+    bound = math.degrees(math.sqrt(np.mean(b.rms_rad**2)))
+    got = PhysicsEstimator.for_rig(LEGACY, fit.geometry, sigma).estimate(y_t, ok_t).rotation
+    nominal = PhysicsEstimator.for_rig(LEGACY, NOMINAL, sigma).estimate(y_t, ok_t).rotation
+    assert _rms_deg(got, rot_t) < 1.5 * bound
+    assert _rms_deg(nominal, rot_t) > 5 * bound
+
+
+# ---- the gauge ------------------------------------------------------------------------------
+
+
+def _turned(geom: Geometry, g: np.ndarray) -> Geometry:
+    """The whole layout turned by ``g`` about the ball's centre: magnets and sensors together."""
+    return geom.replace(
+        magnet_position_m=geom.magnet_position_m @ g.T,
+        magnet_rotation=g @ geom.magnet_rotation,
+        sensor_position_m=geom.sensor_position_m @ g.T,
+        sensor_rotation=g @ geom.sensor_rotation,
+    )
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_turning_the_layout_with_the_frames_changes_no_prediction_and_no_bound(seed):
+    rng = np.random.default_rng(seed)
+    geom = built_off_drawing(NOMINAL, rng)
+    g = Rotation.random(random_state=rng).as_matrix()
+    turned = _turned(geom, g)
+    q = rng.uniform(*LEGACY.limits.bounds().T, (40, 3))
+    rot = euler_to_matrix(q, LEGACY.joint.euler)
+    rot_g = g @ rot @ g.T  # the same poses in the turned frames
+    np.testing.assert_allclose(field_mT(turned, rot_g), field_mT(geom, rot), atol=1e-9)
+    y = field_mT(geom, rot) + NOISE * rng.normal(size=(40, 3, 3))
+    ok = np.ones((40, 3), dtype=bool)
+    sigma = np.full((3, 3), 0.3)
+    start = rot @ Rotation.from_rotvec(rng.normal(0, 0.05, (40, 3))).as_matrix()
+    est = PhysicsEstimator.for_rig(LEGACY, geom, sigma)
+    est_g = PhysicsEstimator.for_rig(LEGACY, turned, sigma)
+    sol = est.solve(y, ok, start)
+    sol_g = est_g.solve(y, ok, g @ start @ g.T)
+    np.testing.assert_allclose(sol_g.rotation, g @ sol.rotation @ g.T, atol=1e-6)
+    np.testing.assert_allclose(sol_g.std_rad, sol.std_rad, rtol=1e-6)
+    noise = ReadingNoise.constant(3, NOISE, LSB, "test")
+    np.testing.assert_allclose(
+        bound_at(turned, rot_g, noise).rms_rad, bound_at(geom, rot, noise).rms_rad, rtol=1e-6
+    )
+
+
+# ---- through train ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rigless(tmp_path_factory):
+    """A legacy joint built off its drawing, in a dataset that says nothing of its rig."""
+    true = built_off_drawing(NOMINAL, np.random.default_rng(6))
+    path = tmp_path_factory.mktemp("rigless") / "ds"
+    return make_physics_dataset(path, 25, rig=LEGACY, with_rig=False, geometry=true, seed=7)
+
+
+def test_train_rig_gives_the_nominal_layout_and_the_report_says_what_was_fitted(
+    rigless, tmp_path, capsys
+):
+    out = tmp_path / "m"
+    r = cli(capsys, "train", rigless.path, "--model", "physics", "--rig", "sim-roboy-legacy",
+            "-o", out)  # fmt: skip
+    assert r.code == 0, r.err
+    assert "from the nominal layout of --rig sim-roboy-legacy" in r.err
+    m = json.loads((out / "metrics.json").read_text())
+    rep = m["fit_report"]
+    assert rep["layout"].startswith("from the nominal layout of --rig sim-roboy-legacy")
+    assert len(rep["sensors"]) == 3 and all(
+        s["step_mT"] == pytest.approx(LSB) for s in rep["sensors"]
+    )
+    assert all(s["over_floor"] < 1.5 for s in rep["sensors"])  # the noise, no misfit left
+    assert all(math.isfinite(p["std"]) and p["std"] > 0 for p in rep["parameters"])
+    assert len(rep["worst_poses"]) == 5
+    bound = m["references"]["bound"]
+    assert bound["available"] and "physics fit found" in bound["geometry"]
+    assert m["test"]["geodesic_deg"]["rmse"] < 1.5 * bound["rms_deg"]
+    assert m["standing"]["beats"]["knn"]
+    # evaluate's bound row names the layout it used: the model's fitted geometry
+    r = cli(capsys, "evaluate", out, rigless.path, "--json", "--events", "0", "--no-speed")
+    assert r.code == 0, r.err
+    assert (
+        f"the geometry {out}'s physics fit found"
+        in json.loads(r.out)["references"]["bound"]["geometry"]
+    )
+
+
+def test_rig_errors_name_options_that_exist(rigless, tmp_path, capsys):
+    r = cli(capsys, "train", rigless.path, "--model", "mlp", "--rig", "sim-roboy-legacy",
+            "-o", tmp_path / "m")  # fmt: skip
+    assert r.code == 2 and "--rig applies to --model physics or" in r.error_line
+    r = cli(capsys, "train", rigless.path, "--model", "physics", "--rig", "no-such-rig",
+            "-o", tmp_path / "m")  # fmt: skip
+    assert r.code == 2 and "no such rig file" in r.error_line
+    r = cli(capsys, "train", rigless.path, "--model", "physics", "--rig", "sim-shoulder-left",
+            "-o", tmp_path / "m")  # fmt: skip
+    assert r.code == 2 and "has 4 sensors but the data has 3" in r.error_line
+    assert "give --rig a rig" in r.error_line  # the option it names exists
+    assert not (tmp_path / "m").exists()
+
+
+def test_a_model_no_better_than_the_train_mean_is_refused_in_one_line(rigless):
+    from joint_calib.train.physics_family import refuse_if_useless
+
+    rows = rows_from_dataset(rigless)
+    refuse_if_useless(rows, 1.0, rigless.path, "a note")  # better than the mean: kept
+    with pytest.raises(DatasetError) as exc:
+        refuse_if_useless(rows, 90.0, rigless.path, "a note")
+    msg = str(exc.value)
+    assert "cannot be fitted here" in msg and "train mean" in msg and "\n" not in msg
+
+
+def test_a_rig_without_a_layout_is_one_line(rigless, tmp_path):
+    from joint_calib.train.physics_family import nominal_layout
+
+    path = "robot-shoulder-left"  # the real robot's rig: hardware, no simulator twin
+    with pytest.raises(RigError) as exc:
+        nominal_layout(rigless, path, 3)
+    assert "has no [sim] table" in str(exc.value) and "leave --rig out" in str(exc.value)
