@@ -236,13 +236,30 @@ def test_physics_through_the_command_line(phys_model, phys_ds, tmp_path, capsys)
     assert r.code == 2 and "physics has no onnx export" in r.error_line
 
 
-def test_physics_on_a_dataset_without_a_rig_is_one_line(tmp_path, capsys):
-    from joint_calib.train.synthetic import make_synthetic_dataset
+def test_without_a_layout_the_fit_starts_from_the_data_and_finds_the_joint():
+    """No rig, no --rig: random starts (their sensor frames solved linearly) and the shipped
+    designs' layouts, each fitted; the best explains the readings to their noise."""
+    from joint_calib.train.physics_init import fit_from_data, shipped_starts
 
-    ds = make_synthetic_dataset(tmp_path / "syn", seconds=20, seed=1)
-    r = cli(capsys, "train", ds.path, "--model", "physics", "-o", tmp_path / "m")
-    assert r.code == 2 and "needs the rig's magnet and sensor layout" in r.error_line
-    assert not (tmp_path / "m").exists()
+    legacy = load_rig("sim-roboy-legacy")
+    true = perturbed(Geometry.from_rig(legacy), np.random.default_rng(20), scale=0.7)
+    rng = np.random.default_rng(21)
+    rot = euler_to_matrix(smooth_path(250, legacy.limits.bounds(), rng), legacy.joint.euler)
+    y = field_mT(true, rot) + SIGMA * rng.normal(size=(250, 3, 3))
+    ok = np.ones((400, 3), dtype=bool)
+    starts = shipped_starts(3)
+    labels = [label for _, label in starts]
+    assert "sim-roboy-legacy's layout, sensors [0, 1, 2]" in labels
+    assert "sim-shoulder-left's layout, sensors [0, 1, 3]" in labels  # a subset of a design
+    assert all(g.sensor_count == 3 for g, _ in starts)
+    sigma = np.full((3, 3), SIGMA)
+    fits = fit_from_data(rot, y, ok, sigma, None, draws=3, keep=1, evaluations=20, seed=0,
+                         extra=starts[:1])  # fmt: skip
+    assert len(fits) == 3 + 1  # one random start per magnet count, and the design
+    (best, start), *others = fits
+    assert start.label == labels[0]  # chosen by its cost, not by its name
+    assert best.residual_std_mT.mean() < 3 * SIGMA
+    assert all(best.residual_std_mT.mean() < 0.5 * f.residual_std_mT.mean() for f, _ in others)
 
 
 @pytest.mark.parametrize("base", ["mlp", "lstm", "dvbf"])

@@ -16,6 +16,14 @@ from joint_calib.options import output_option, rig_option
     "DATASET's rig, or the built-in rig without DATASET.",
 )
 @click.option(
+    "--model",
+    "model_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="A physics model directory: bound the geometry its fit found (and its noise) instead "
+    "of the rig's nominal layout.",
+)
+@click.option(
     "--split",
     type=click.Choice(["train", "val", "test"]),
     default="test",
@@ -58,6 +66,7 @@ from joint_calib.options import output_option, rig_option
 def bound(
     dataset: Path | None,
     rig_path: Path | None,
+    model_dir: Path | None,
     split: str,
     noise_mT: float | None,
     step_mT: float | None,
@@ -88,11 +97,12 @@ def bound(
       joint-calib bound demo/dataset                     # plus the test split's poses
       joint-calib bound --noise-mT 0.2 --json            # twice the noise, machine-readable
       joint-calib bound --rig MY-RIG.toml -o MAP.parquet
+      joint-calib bound demo/dataset --model PHYSICS_MODEL   # the layout a physics fit found
     """
     from .bound_report import BoundOptions, bound_report
 
     opts = BoundOptions(split, noise_mT, step_mT, grid_deg, bad_factor)
-    result = bound_report(dataset, rig_path, opts, out=out, force=force)
+    result = bound_report(dataset, rig_path, opts, out=out, force=force, model_dir=model_dir)
     if as_json:
         from joint_calib.files import dumps_json
 

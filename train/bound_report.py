@@ -62,6 +62,22 @@ def _noise(
     return noise
 
 
+def _fitted(model_dir: Path) -> tuple[Any, str, ReadingNoise]:
+    """``--model``: the geometry and noise a physics model fitted (one line for another kind)."""
+    from .model_dir import load_model
+    from .physics_family import bound_layout
+
+    model, config = load_model(model_dir)
+    layout = bound_layout(model, str(model_dir))
+    if layout is None:
+        raise UserError(
+            f"--model: this is a {config.model} model, which fits no geometry; give a physics "
+            "model (train --model physics) or leave --model out",
+            path=model_dir,
+        )
+    return layout
+
+
 def bound_report(
     dataset: Path | None,
     rig_path: Path | None,
@@ -69,17 +85,26 @@ def bound_report(
     *,
     out: Path | None = None,
     force: bool = False,
+    model_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Every figure ``bound`` prints; with ``out``, the map written there (.parquet or .csv)."""
+    """Every figure ``bound`` prints; with ``out``, the map written there (.parquet or .csv);
+    with ``model_dir``, for the geometry that physics model fitted instead of a rig's layout."""
     opts.check()
     if out is not None:
         if out.suffix not in (".parquet", ".csv"):
             raise UserError("-o: expected a .parquet or .csv file", path=out)
         output_path(out, force=force)
     ds = load_dataset(dataset) if dataset is not None else None
-    rig = load_rig(rig_path) if (rig_path is not None or ds is None) else ds.rig
-    geom, note = rig_geometry(rig, ds.sensor_count if ds is not None else None)
+    fitted = _fitted(model_dir) if model_dir is not None else None
+    no_rig = ds is not None and ds.info.rig is None and rig_path is None
+    rig = load_rig(rig_path) if (rig_path is not None or ds is None or no_rig) else ds.rig
+    if fitted is not None:
+        geom, note, fitted_noise = fitted
+    else:
+        geom, note = rig_geometry(rig, ds.sensor_count if ds is not None else None)
     noise = _noise(rig, ds, geom.sensor_count, opts, own=rig_path is None)
+    if fitted is not None and opts.noise_mT is None and opts.step_mT is None:
+        noise = fitted_noise
     result: dict[str, Any] = {
         "rig": str(rig_path) if rig_path else (f"{dataset} (its rig)" if ds else "built-in"),
         "layout": note,
@@ -102,7 +127,7 @@ def bound_report(
                 path=ds.path,
             )
         result["dataset"] = {"path": str(ds.path), "split": opts.split} | bound_reference(
-            ds, sub, idx, noise
+            ds, sub, idx, noise, (geom, note, noise) if fitted is not None else None
         )
     if out is not None:
         frame = bmap.frame()

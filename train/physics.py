@@ -249,7 +249,7 @@ def parameter_jacobian(
     p_s = g[None, :, :, None] * np.einsum("sji,njk->nsik", rs, rot)  # (N, S, 3, 3)
     grad = terms.grad
     assert grad is not None  # the terms of field_jacobian's callers hold the gradient
-    grad_ball = np.einsum("mij,nmsjk,mlk->nmsil", rm, grad, rm)  # R_m G R_m^T
+    grad_ball = np.einsum("mij,nmsjk,mlk->nmsil", rm, grad, rm, optimize=True)  # R_m G R_mᵀ
     jac = np.zeros((n, s, 3, layout.size))
     col = 0
 
@@ -270,7 +270,12 @@ def parameter_jacobian(
     # magnet turns, chained with the right Jacobian of the parameter's rotation vector
     inner = -skew(terms.b) + terms.grad @ skew(terms.u)  # (N, M, S, 3, 3)
     blk = np.einsum(
-        "nsij,mjk,nmskl,mlq->nsimq", p_s, rm, inner, _right_jacobian(d["magnet_rotation_rad"])
+        "nsij,mjk,nmskl,mlq->nsimq",
+        p_s,
+        rm,
+        inner,
+        _right_jacobian(d["magnet_rotation_rad"]),
+        optimize=True,
     )
     put(blk.reshape(n, s, 3, m * 3), "magnet_rotation_rad", m * 3)
     # magnet strengths
@@ -278,7 +283,7 @@ def parameter_jacobian(
     blk = np.einsum("nsij,nmsj->nsim", p_s, v_ball)
     put(blk, "magnet_strength", m)
     # sensor positions (block-diagonal in s)
-    dx = np.einsum("nsij,nsjk,nlk->nsil", p_s, grad_ball.sum(axis=1), rot)  # (N, S, 3, 3)
+    dx = np.einsum("nsij,nsjk,nlk->nsil", p_s, grad_ball.sum(axis=1), rot, optimize=True)
     put(diagonal(dx), "sensor_position_m", s * 3)
     # sensor turns, couplings, gains, offsets (block-diagonal in s)
     v = sensor_frame(geom, socket_field_mT(geom, rot, terms).sum(axis=1))  # (N, S, 3) pre-gain
@@ -379,8 +384,8 @@ class GeometryFit:
     geometry: Geometry
     theta: np.ndarray
     readings: int
-    residual_std_mT: np.ndarray  # (S, 3) robust std of the fit's residuals
-    nominal_residual_std_mT: np.ndarray  # (S, 3) the same for the nominal geometry
+    residual_std_mT: np.ndarray  # (S, 3) trimmed RMS of the fit's residuals (trimmed_rms)
+    nominal_residual_std_mT: np.ndarray  # (S, 3) the same for the start geometry
     cost: float
     evaluations: int
     seconds: float
@@ -446,13 +451,21 @@ class GeometryFit:
         return out
 
 
-def robust_std(resid: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """Per sensor axis ``1.4826 · MAD`` of ``(N, S, 3)`` residuals over usable rows."""
-    r = np.where(ok[..., None], resid, np.nan)
-    with warnings.catch_warnings():  # a sensor never usable: NaN, the noise model stands
+TRIM_QUANTILE = 0.99
+"""The residual figures leave out each axis' worst 1 % (spikes, the odd reading the robust loss
+down-weighted): a trimmed RMS, not a MAD, since quantised residuals are nearly uniform and a
+MAD's Gaussian factor would overstate their spread by 28 %."""
+
+
+def trimmed_rms(resid: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Per sensor axis, the RMS of ``(N, S, 3)`` residuals over usable rows, the largest
+    ``1 − TRIM_QUANTILE`` of them left out; NaN for a sensor never usable."""
+    r = np.abs(np.where(ok[..., None], resid, np.nan))
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(r, axis=0)
-        return 1.4826 * np.nanmedian(np.abs(r - med), axis=0)
+        top = np.nanquantile(r, TRIM_QUANTILE, axis=0)
+        kept = np.where(r <= top[None], r, np.nan)
+        return np.sqrt(np.nanmean(kept**2, axis=0))
 
 
 def fit_geometry(
@@ -556,8 +569,8 @@ def fit_geometry(
         geometry=geom,
         theta=res.x,
         readings=len(rot),
-        residual_std_mT=robust_std(resid, ok),
-        nominal_residual_std_mT=robust_std(nominal_resid, ok),
+        residual_std_mT=trimmed_rms(resid, ok),
+        nominal_residual_std_mT=trimmed_rms(nominal_resid, ok),
         cost=float(res.cost),
         evaluations=int(res.nfev),
         seconds=time.monotonic() - t0,
