@@ -246,7 +246,7 @@ def test_without_a_layout_the_fit_starts_from_the_data_and_finds_the_joint():
     rng = np.random.default_rng(21)
     rot = euler_to_matrix(smooth_path(250, legacy.limits.bounds(), rng), legacy.joint.euler)
     y = field_mT(true, rot) + SIGMA * rng.normal(size=(250, 3, 3))
-    ok = np.ones((400, 3), dtype=bool)
+    ok = np.ones((250, 3), dtype=bool)
     starts = shipped_starts(3)
     labels = [label for _, label in starts]
     assert "sim-roboy-legacy's layout, sensors [0, 1, 2]" in labels

@@ -209,7 +209,8 @@ def report_lines(report: dict[str, Any]) -> list[str]:
         who, what = key.split(" ")
         big = max(ps, key=lambda p: abs(p["change"]))
         std = max(p["std"] for p in ps)
-        per.setdefault(who, []).append(f"{what} {big['change']:+.3g} ± {std:.2g} {big['unit']}")
+        label = what.removesuffix("_mT").removesuffix("_rad").removesuffix("_m")
+        per.setdefault(who, []).append(f"{label} {big['change']:+.3g} ± {std:.2g} {big['unit']}")
     for who, parts in per.items():
         lines.append(f"  {who}: largest change " + ", ".join(parts))
     for s in report["sensors"]:
