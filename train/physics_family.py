@@ -162,7 +162,7 @@ def fit_report(
     res = fit.residual_std_mT
     sensors = []
     for k in range(res.shape[0]):
-        r_k = float(np.sqrt(np.nanmean(res[k] ** 2))) if np.isfinite(res[k]).any() else None
+        r_k = float(np.sqrt(np.nanmean(res[k] ** 2))) if np.isfinite(res[k]).all() else None
         floor = float(np.sqrt(np.mean(noise.sigma_mT[k] ** 2)))
         sensors.append(
             {
@@ -215,6 +215,12 @@ def report_lines(report: dict[str, Any]) -> list[str]:
         lines.append(f"  {who}: largest change " + ", ".join(parts))
     for s in report["sensors"]:
         r = s["residual_std_mT"]
+        if r is None or not math.isfinite(r):
+            lines.append(
+                f"  sensor {s['sensor']}: never usable in the fitted readings (its parameters "
+                "stay at their prior)"
+            )
+            continue
         lines.append(
             f"  sensor {s['sensor']}: residual {r if r is not None else math.nan:.3g} mT against "
             f"a noise floor of {s['noise_floor_mT']:.3g} mT (step {s['step_mT']:.3g} mT)"
