@@ -524,7 +524,9 @@ def fit_geometry(
     def whitened(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         geom, terms = state(theta)
         r, dr = interval_residual(model(geom, terms) - y, step, noise)
-        return r * mask, dr * mask
+        # a field that is not finite (a sensor on a magnet's edge) is a large, flat misfit
+        bad = ~np.isfinite(r) | ~np.isfinite(dr)
+        return np.where(bad, 1e3, r) * mask, np.where(bad, 0.0, dr) * mask
 
     def fun(theta: np.ndarray) -> np.ndarray:
         return np.concatenate([whitened(theta)[0].reshape(-1), theta])
@@ -533,7 +535,7 @@ def fit_geometry(
         geom, terms = state(theta)
         strength = 1.0 + layout.split(theta)["magnet_strength"]
         j = parameter_jacobian(geom, rot, terms, layout, theta, strength)
-        j = j * whitened(theta)[1][..., None]
+        j = np.nan_to_num(j * whitened(theta)[1][..., None], nan=0.0, posinf=0.0, neginf=0.0)
         if progress is not None:
             progress(f"geometry fit: cost {0.5 * np.sum(fun(theta) ** 2):.4g}")
         return np.concatenate([j.reshape(-1, layout.size), np.eye(layout.size)])
@@ -776,9 +778,11 @@ class PhysicsEstimator:
 
 
 def _inverse_or_inf(info: np.ndarray) -> np.ndarray:
+    finite = np.isfinite(info).all(axis=(1, 2))  # a geometry whose field is NaN somewhere
+    info = np.where(finite[:, None, None], info, np.eye(3))
     vals, vecs = np.linalg.eigh(info)
     good = vals[:, :1] > 1e-12 * np.maximum(vals[:, -1:], 1e-300)
     inv = np.where(good, 1.0 / np.maximum(vals, 1e-300), np.inf)
     cov = np.einsum("nik,nk,njk->nij", vecs, np.where(np.isfinite(inv), inv, 0.0), vecs)
-    cov[~good[:, 0]] = np.inf
+    cov[~good[:, 0] | ~finite] = np.inf
     return cov

@@ -143,8 +143,9 @@ def refuse_if_useless(rows: Rows, val_rmse: float, path: Any, note: str) -> None
     raise DatasetError(
         f"the physics model cannot be fitted here: its val error {val_rmse:.3g}° is no better "
         f"than the train mean orientation's {mean_rmse:.3g}° (the train poses spread "
-        f"{spread:.3g}° about their mean; {note}); use a learned model or give --rig a "
-        "nominal layout",
+        f"{spread:.3g}° about their mean; {note}): the joint barely moves, the layout cannot "
+        "be pinned down, or the ground truth is not the joint's orientation (a tracker's pose); "
+        "use a learned model or give --rig a nominal layout",
         path=path,
     )
 
@@ -482,6 +483,7 @@ class PhysicsFamily(ModelFamily):
         for fit, st in fits[:INIT_SCORED]:
             model = PhysicsModel(fit.geometry, np.maximum(sigma, fit.residual_std_mT), euler, box)
             val = ctx.score_val(model)[0]
+            val = val if math.isfinite(val) else math.inf
             ctx.progress.note(f"  candidate {st.label}: val {val:.3g}°")
             if best is None or val < best[0]:
                 best = (val, fit, st)
