@@ -69,7 +69,7 @@ def test_the_step_is_learned_from_the_readings():
 
 def test_a_legacy_joint_built_off_its_drawing_fits_to_its_bound_from_quantised_readings():
     true = built_off_drawing(NOMINAL, np.random.default_rng(3))  # ≤3 mm, ≤5°, ≤2 mT, ±5 %
-    rot, y = _quantised(true, 1200, 4)
+    rot, y = _quantised(true, 700, 4)
     ok = np.ones(y.shape[:2], dtype=bool)
     sigma = np.full((3, 3), math.hypot(NOISE, LSB / math.sqrt(12)))
     fit = fit_geometry(NOMINAL, rot, y, ok, sigma, step_mT=data_step(y, ok))
