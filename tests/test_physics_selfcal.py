@@ -165,6 +165,14 @@ def test_train_rig_gives_the_nominal_layout_and_the_report_says_what_was_fitted(
         f"the geometry {out}'s physics fit found"
         in json.loads(r.out)["references"]["bound"]["geometry"]
     )
+    # and bound maps it, the dataset's poses included; a model that fits no geometry is one line
+    r = cli(capsys, "bound", rigless.path, "--model", out, "--json", "--grid-deg", "12")
+    assert r.code == 0, r.err
+    res = json.loads(r.out)
+    assert res["layout"] == f"the geometry {out}'s physics fit found"
+    assert res["dataset"]["rms_deg"] == pytest.approx(bound["rms_deg"], rel=1e-6)
+    r = cli(capsys, "bound", "--model", rigless.path)
+    assert r.code == 2
 
 
 def test_rig_errors_name_options_that_exist(rigless, tmp_path, capsys):
