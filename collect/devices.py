@@ -53,7 +53,7 @@ class WallClock(Clock):
         return time.time_ns()
 
     def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
-        delay = (t_ns - time.time_ns()) / 1e9
+        delay = (t_ns - self.now_ns()) / 1e9  # on this clock's own time (a subclass may move it)
         if delay <= 0:
             return not (stop and stop.is_set())
         if stop is None:

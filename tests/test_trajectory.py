@@ -43,6 +43,10 @@ def limits_strategy(draw: st.DrawFn) -> BoxLimits | PolygonLimits:
         hull = pts[ConvexHull(pts).vertices]
     except Exception:  # noqa: BLE001 - degenerate draw (collinear points)
         hull = centre + np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5]])
+    x, y = hull[:, 0], hull[:, 1]
+    area = 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
+    if area < 0.05 * np.ptp(x) * np.ptp(y):  # a sliver, which the rig refuses as a joint range
+        hull = centre + np.array([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5]])
     return PolygonLimits(q0q1=[tuple(p) for p in hull.tolist()], q2=q2)
 
 

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
 
-from ..devices import Clock
+from ..devices import Clock, WallClock
 
 MAX_BEHIND_S = 0.25
 """A poller that wakes up late catches up on the ticks it missed (a busy interpreter delays a
@@ -42,7 +41,7 @@ WALL_STEP_S = 0.5
 is a step of the wall clock (NTP, a user), reported as an event; drift is far slower."""
 
 
-class SteadyWallClock(Clock):
+class SteadyWallClock(WallClock):
     """Host time for a real-time session: the wall clock read once at the start, then carried on
     by the monotonic clock.
 
@@ -71,15 +70,6 @@ class SteadyWallClock(Clock):
 
     def now_ns(self) -> int:
         return self._base + self._mono()
-
-    def sleep_until(self, t_ns: int, stop: threading.Event | None = None) -> bool:
-        delay = (t_ns - self.now_ns()) / 1e9
-        if delay <= 0:
-            return not (stop and stop.is_set())
-        if stop is None:
-            time.sleep(delay)
-            return True
-        return not stop.wait(delay)
 
     def wall_step_s(self) -> float:
         """How far the wall clock stepped since the last call (0.0 when it did not)."""
