@@ -21,6 +21,9 @@ def output_option(
     aliases: tuple[str, ...] = (),
 ) -> Decorator:
     """``-o/--output PATH``: what the command writes (``dest`` names the parameter)."""
+    # no ``default=None`` passed: since click 8.3 an explicit None is a value, which satisfies
+    # ``required`` and let a missing -o reach the command as None (a traceback, not a usage error)
+    extra: dict[str, Any] = {} if default is None else {"default": default, "show_default": True}
     return click.option(
         "-o",
         "--output",
@@ -28,9 +31,8 @@ def output_option(
         dest,
         type=click.Path(path_type=Path),
         required=required,
-        default=default,
-        show_default=default is not None,
         help=help,
+        **extra,
     )
 
 
