@@ -226,6 +226,9 @@ def main(argv: list[str] | None = None) -> None:
     fast = argv is None
 
     def _exit(code: int) -> NoReturn:
+        from .files import release_all_output_locks
+
+        release_all_output_locks()  # a command's outputs are its own until it ends (files.py)
         _end(code, fast=fast)
 
     try:

@@ -13,12 +13,15 @@ the old output untouched.
 
 from __future__ import annotations
 
+import atexit
 import errno
 import fcntl
 import json
 import os
 import shutil
 import stat
+import sys
+import threading
 import tomllib
 import uuid
 from collections.abc import Iterator
@@ -165,14 +168,57 @@ def _finite(obj: Any) -> Any:
 # ---- outputs -------------------------------------------------------------------------------------
 
 
-def output_path(path: str | Path, *, force: bool, option: str = "-o", what: str = "output") -> Path:
-    """Check an output path before any work: refuse to overwrite without ``--force``.
+def check_output_target(
+    path: str | Path, *, directory: bool | None = None, option: str = "-o"
+) -> None:
+    """Refuse what an output must never replace or write through, seen with ``lstat`` (nothing is
+    opened, so a FIFO cannot hang us): a symbolic link (writing through it would overwrite the file
+    it points to, a dangling one would create a file elsewhere), a device, FIFO or socket, and a
+    folder where a file is written (``directory`` False) or a file where a folder is."""
+    path = Path(path)
+    try:
+        st = os.lstat(path)
+    except (FileNotFoundError, NotADirectoryError):  # a parent that is a file: said by the caller
+        return
+    except OSError as exc:
+        raise UserError(f"{option}: cannot check the path ({exc.strerror})", path=path) from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UserError(
+            f"{option}: is a symbolic link; outputs are never written through a link (it would "
+            "replace the file it points to): give the real path or remove the link",
+            path=path,
+        )
+    if stat.S_ISDIR(st.st_mode):
+        if directory is False:
+            raise UserError(f"{option}: is a folder; give a file name", path=path)
+    elif not stat.S_ISREG(st.st_mode):
+        raise UserError(
+            f"{option}: is a device, FIFO or socket, not a file; choose another path", path=path
+        )
+    elif directory:
+        raise UserError(f"{option}: is a file, not a folder; choose another path", path=path)
 
-    A missing parent folder is created (every command treats it the same way); a parent that is a
-    file, or a folder we cannot write to, is one line naming the option.
+
+def output_path(
+    path: str | Path,
+    *,
+    force: bool,
+    option: str = "-o",
+    what: str = "output",
+    directory: bool | None = None,
+    lock: bool = True,
+) -> Path:
+    """Check an output path before any work, and take its lock.
+
+    Refuses to overwrite without ``--force`` and what :func:`check_output_target` refuses. A missing
+    parent folder is created (every command treats it the same way); a parent that is a file, or a
+    folder we cannot write to, is one line naming the option. With ``lock`` the output's lock is
+    taken now and held until the output is written (:func:`atomic_output`, a log writer's close) or
+    the process ends, so a second writer is refused at once, before either has done any work.
     """
     path = Path(path)
-    if path.exists() and not force:
+    check_output_target(path, directory=directory, option=option)
+    if os.path.lexists(path) and not force:
         raise UserError(f"{option}: already exists; pass --force to overwrite it", path=path)
     parent = path.parent if str(path.parent) else Path(".")
     for p in [parent, *parent.parents]:
@@ -192,6 +238,8 @@ def output_path(path: str | Path, *, force: bool, option: str = "-o", what: str 
         raise UserError(
             f"{option}: the folder {parent} is not writable; choose another path", path=path
         )
+    if lock:
+        acquire_output_lock(path, option=option)
     return path
 
 
@@ -204,28 +252,35 @@ def atomic_output(
     Yields a temporary sibling path (a file, or an empty folder when ``directory``) to write into.
     On a clean exit it is synced and renamed into place (an existing output is replaced only then,
     and only with ``force``); on any error it is removed and the old output stays. An exclusive lock
-    refuses a second writer of the same output with one line instead of letting one silently win.
+    (taken here, or already by :func:`output_path`) refuses a second writer of the same output.
+    A folder replaces the old one in one atomic exchange, so a kill at any instant leaves the old
+    or the new folder at ``path``.
     """
-    path = output_path(path, force=force, option=option)
-    with _exclusive_lock(path, option=option):
+    path = output_path(path, force=force, option=option, directory=directory)
+    with exclusive_lock(path, option=option):
+        recover_output(path)
         # checked again under the lock: another writer may have finished in between
-        if path.exists() and not force:
+        check_output_target(path, directory=directory, option=option)
+        if os.path.lexists(path) and not force:
             raise UserError(f"{option}: already exists; pass --force to overwrite it", path=path)
-        if path.exists() and path.is_dir() != directory:
-            kind = "a folder" if path.is_dir() else "a file"
-            raise UserError(f"{option}: is {kind}; choose another path", path=path)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        tmp = temp_sibling(path)
         try:
             if directory:
                 tmp.mkdir()
             yield tmp
             _sync(tmp)
+            check_output_target(path, directory=directory, option=option)
             _replace(tmp, path)
+        except UserError:
+            _remove(tmp)
+            raise
         except OSError as exc:
             _remove(tmp)
-            raise _output_error(exc, path, option) from None
-        except BaseException:
+            raise output_error(exc, path, option) from None
+        except BaseException as exc:
             _remove(tmp)
+            if _is_disk_full(exc):  # a library's own error type around ENOSPC (safetensors)
+                raise output_error(OSError(errno.ENOSPC, "no space"), path, option) from None
             raise
 
 
@@ -235,59 +290,179 @@ def write_text_atomic(path: str | Path, text: str, *, force: bool, option: str =
     return Path(path)
 
 
-def _output_error(exc: OSError, path: Path, option: str) -> UserError:
-    if exc.errno == errno.ENOSPC:
-        return UserError(
-            f"{option}: no space left on the device; nothing was written, free space and retry",
-            path=path,
+def temp_sibling(path: Path) -> Path:
+    """The hidden name an output is written under before its rename (``.NAME.tmp-PID-…``)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def _is_disk_full(exc: BaseException) -> bool:
+    if isinstance(exc, OSError):
+        return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    text = str(exc)
+    return "No space left on device" in text or "StorageFull" in text
+
+
+def output_error(
+    exc: BaseException,
+    path: Path,
+    option: str = "-o",
+    *,
+    kept: str | None = None,
+    error: type[UserError] = UserError,
+) -> UserError:
+    """One line for a failed write; ``kept`` says what is left (default: the old output)."""
+    left = kept or "nothing was written, any old output is untouched"
+    if _is_disk_full(exc):
+        return error(
+            f"{option}: no space left on the device; {left}; free space and retry", path=path
         )
-    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
-        return UserError(
-            f"{option}: not allowed to write here ({exc.strerror}); choose another path", path=path
+    errno_ = getattr(exc, "errno", None)
+    strerror = getattr(exc, "strerror", None) or str(exc)[:200]
+    if errno_ in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return error(
+            f"{option}: not allowed to write here ({strerror}); choose another path", path=path
         )
-    return UserError(f"{option}: cannot write ({exc.strerror})", path=path)
+    if errno_ == errno.EFBIG:
+        return error(
+            f"{option}: file too large for this file system ({strerror}); {left}", path=path
+        )
+    return error(f"{option}: cannot write ({strerror}); {left}", path=path)
 
 
-def exclusive_lock(path: str | Path, *, option: str = "-o") -> AbstractContextManager[None]:
-    """The lock :func:`atomic_output` takes, for an output that must be written in place (a log
-    written chunk by chunk stays readable after a crash): a second writer of the same output gets
-    one line instead of a share of the file."""
-    return _exclusive_lock(Path(path), option=option)
+# Locks this process holds, by the output's absolute path: (lock file descriptor, thread). A
+# command takes the lock when it first checks its output and keeps it until the output is written,
+# so the same thread may take it again (re-entrant); another thread or process is refused.
+_HELD: dict[str, tuple[int, int]] = {}
+_HELD_GUARD = threading.Lock()
 
 
-@contextmanager
-def _exclusive_lock(path: Path, *, option: str) -> Iterator[None]:
+def _lock_key(path: Path) -> str:
+    return os.path.abspath(path)
+
+
+def acquire_output_lock(path: str | Path, *, option: str = "-o") -> None:
+    """Take ``path``'s exclusive lock (a ``.NAME.lock`` sibling, ``flock``), or one line saying
+    another process (or thread) is writing it. A no-op where this thread already holds it."""
+    path = Path(path)
+    key = _lock_key(path)
+    with _HELD_GUARD:
+        held = _HELD.get(key)
+        if held is not None:
+            if held[1] == threading.get_ident():
+                return
+            raise _busy(path, option)
+        fd = _flock(path, option)
+        _HELD[key] = (fd, threading.get_ident())
+        if len(_HELD) == 1:
+            atexit.register(release_all_output_locks)
+
+
+def release_output_lock(path: str | Path) -> None:
+    """Give ``path``'s lock back (from any thread); a no-op where it is not held."""
+    with _HELD_GUARD:
+        held = _HELD.pop(_lock_key(Path(path)), None)
+    if held is None:
+        return
+    try:
+        os.unlink(Path(path).with_name(f".{Path(path).name}.lock"))
+    except OSError:
+        pass
+    os.close(held[0])
+
+
+def release_all_output_locks() -> None:
+    """Every lock this process holds given back (a command's end; also at exit)."""
+    for key in list(_HELD):
+        release_output_lock(key)
+
+
+def _busy(path: Path, option: str) -> UserError:
+    return UserError(
+        f"{option}: another joint-calib process is writing this output; "
+        "wait for it or choose another path",
+        path=path,
+    )
+
+
+def _flock(path: Path, option: str) -> int:
     lock_path = path.with_name(f".{path.name}.lock")
     while True:
         try:
-            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
         except OSError as exc:
-            raise _output_error(exc, path, option) from None
+            raise output_error(exc, path, option) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise UserError(
-                f"{option}: another joint-calib process is writing this output; "
-                "wait for it or choose another path",
-                path=path,
-            ) from None
+            raise _busy(path, option) from None
         # the previous holder may have unlinked the lock file after we opened it: lock the live one
         try:
             same = os.fstat(fd).st_ino == os.stat(lock_path).st_ino
         except FileNotFoundError:
             same = False
         if same:
-            break
+            return fd
         os.close(fd)
+
+
+def exclusive_lock(path: str | Path, *, option: str = "-o") -> AbstractContextManager[None]:
+    """The lock :func:`atomic_output` takes, for an output that must be written in place (a log
+    written chunk by chunk stays readable after a crash): a second writer of the same output gets
+    one line instead of a share of the file. Re-entrant for this thread; released on exit."""
+    return _exclusive_lock(Path(path), option=option)
+
+
+@contextmanager
+def _exclusive_lock(path: Path, *, option: str) -> Iterator[None]:
+    acquire_output_lock(path, option=option)
     try:
         yield
     finally:
-        try:
-            os.unlink(lock_path)
-        except OSError:
-            pass
-        os.close(fd)
+        release_output_lock(path)
+
+
+def _dead(pid_of: Path, prefix: str) -> bool:
+    """Whether the writer whose PID is in ``pid_of``'s name after ``prefix`` is gone (a live
+    PID, even a reused one, is left alone)."""
+    try:
+        pid = int(pid_of.name.removeprefix(prefix).split("-")[0])
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (ValueError, OSError):
+        return False
+    return False
+
+
+def recover_output(path: str | Path) -> None:
+    """Tidy what a killed writer of ``path`` left, never deleting the only copy (call under the
+    lock). Where ``path`` is gone, a killed replacement's old copy (``.NAME.old-…``) is put back;
+    a temporary (``.NAME.tmp-…``) is removed only while ``path`` exists, as it may otherwise be
+    the only (new) copy."""
+    path = Path(path)
+    old_prefix, tmp_prefix = f".{path.name}.old-", f".{path.name}.tmp-"
+    for old in sorted(path.parent.glob(f"{glob_escape(old_prefix)}*")):
+        if not _dead(old, old_prefix):
+            continue
+        if not os.path.lexists(path):
+            try:
+                os.rename(old, path)
+            except OSError:
+                continue
+        else:
+            _remove(old)
+    if not os.path.lexists(path):
+        return
+    for tmp in path.parent.glob(f"{glob_escape(tmp_prefix)}*"):
+        if _dead(tmp, tmp_prefix):
+            _remove(tmp)
+
+
+def glob_escape(text: str) -> str:
+    import glob
+
+    return glob.escape(text)
 
 
 def _sync(p: Path) -> None:
@@ -297,9 +472,41 @@ def _sync(p: Path) -> None:
             os.fsync(fh.fileno())
 
 
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``); False where the system or
+    file system has no such call."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd = -100
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 def _replace(tmp: Path, path: Path) -> None:
-    if tmp.is_dir() and path.exists():
-        # two renames: a reader sees the old folder, briefly none, then the new one; never a mix
+    if tmp.is_dir() and os.path.lexists(path):
+        # one atomic swap: at every instant either the old or the new folder is at path; the old
+        # one, now at tmp, is deleted after (a kill then leaves a stale temp, path stays whole)
+        if _exchange(tmp, path):
+            fsync_dir(path.parent)
+            shutil.rmtree(tmp, ignore_errors=True)
+            return
+        # no exchange here: two renames; a kill in between leaves .NAME.old-…, which the next
+        # writer (recover_output) puts back
         old = path.with_name(f".{path.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         os.rename(path, old)
         try:
@@ -307,13 +514,14 @@ def _replace(tmp: Path, path: Path) -> None:
         except OSError:
             os.rename(old, path)
             raise
+        fsync_dir(path.parent)
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
-def _fsync_dir(d: Path) -> None:
+def fsync_dir(d: Path) -> None:
     try:
         fd = os.open(d, os.O_RDONLY)
     except OSError:
@@ -327,7 +535,7 @@ def _fsync_dir(d: Path) -> None:
 
 
 def _remove(p: Path) -> None:
-    if p.is_dir():
+    if p.is_dir() and not p.is_symlink():
         shutil.rmtree(p, ignore_errors=True)
     else:
         try:

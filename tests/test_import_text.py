@@ -388,14 +388,13 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
     _one_error(r, "nope.toml", "no such mapping file")
     assert not out.exists()
 
-    # where the log goes: a name that is not .mcap, a folder, a folder that is not there, a file
-    # standing where a folder should be
+    # where the log goes: a name that is not .mcap, a folder, a file standing where a folder
+    # should be (a folder that is not there is made, as by every other command: below)
     (tmp_path / "logs.mcap").mkdir()
     for bad, message in (
         (tmp_path / "o.txt", "expected a .mcap file name"),
         (tmp_path / "logs.mcap", "is a folder"),
-        (tmp_path / "nope" / "o.mcap", "output folder"),
-        (src / "o.mcap", "cannot create the log"),
+        (src / "o.mcap", "is a file, not a folder"),
     ):
         r = cli(capsys, "import", src, "-o", bad)
         _one_error(r, str(bad), message)
@@ -408,6 +407,10 @@ def test_text_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
         "us.log",
         "w.log",
     ]
+    made = tmp_path / "new" / "deeper" / "o.mcap"
+    r = cli(capsys, "import", src, "-o", made)
+    assert r.code == 0, r.err
+    assert read_log(made).recovery.complete
 
 
 # ---- the unwrapping itself -----------------------------------------------------------------------

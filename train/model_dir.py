@@ -33,11 +33,9 @@ the model trained or selected on, in memory bounded whatever the dataset's size.
 from __future__ import annotations
 
 import csv
-import fcntl
 import hashlib
 import json
 import os
-import shutil
 import stat
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -52,7 +50,14 @@ from safetensors.numpy import load_file, save_file
 
 from joint_calib import __version__, versions
 from joint_calib.errors import ModelError, validation_line
-from joint_calib.files import atomic_output, check_regular_file, dumps_json, load_json
+from joint_calib.files import (
+    atomic_output,
+    check_output_target,
+    check_regular_file,
+    dumps_json,
+    load_json,
+    output_path,
+)
 from joint_calib.provenance import command_line, host, sha256_file, user
 from joint_calib.rotations import check_euler_sequence
 
@@ -140,8 +145,10 @@ def is_model_dir(path: str | Path) -> bool:
 
 
 def check_output(path: str | Path, *, force: bool) -> Path:
-    """Cheap checks of a MODEL_DIR output before any work (one line each)."""
+    """Cheap checks of a MODEL_DIR output before any work (one line each); takes the output's
+    lock, held until the model is written, so a second ``train -o`` of it is refused at once."""
     path = Path(path)
+    check_output_target(path, directory=True)
     if path.exists() and not path.is_dir():
         raise ModelError("exists and is not a directory; choose another -o", path=path)
     if (path / "meta" / "info.json").exists() or (path / "data").is_dir():
@@ -158,39 +165,14 @@ def check_output(path: str | Path, *, force: bool) -> Path:
                 "MODEL_DIR, choose another -o",
                 path=path,
             )
+    output_path(path, force=True, directory=True)  # the parent folder and the lock
     return path
-
-
-def _remove_stale_temps(path: Path) -> None:
-    """Remove what a killed writer of ``path`` left: hidden ``.NAME.tmp-PID-…`` folders whose
-    process is gone (a live PID, even a reused one, is left alone)."""
-    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
-        try:
-            pid = int(tmp.name.removeprefix(f".{path.name}.tmp-").split("-")[0])
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            shutil.rmtree(tmp, ignore_errors=True)
-        except (ValueError, PermissionError, OSError):
-            continue
-    lock = path.with_name(f".{path.name}.lock")
-    try:
-        fd = os.open(lock, os.O_RDWR)
-    except OSError:
-        return
-    try:  # a lock file nobody holds is a killed writer's: take it and remove it
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        lock.unlink()
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 @contextmanager
 def writing(path: str | Path, *, force: bool) -> Iterator[Path]:
     """A temporary folder to write the model into, renamed to ``path`` whole on success."""
     path = check_output(path, force=force)
-    _remove_stale_temps(path)
     # an empty folder (made by hand, or by mkdir -p) is replaced like a missing one
     with atomic_output(path, force=force or path.is_dir(), directory=True) as tmp:
         yield tmp

@@ -32,6 +32,7 @@ from joint_calib.collect.log_format import (
     TrackerBatch,
 )
 from joint_calib.errors import LogError, RigError
+from joint_calib.files import output_path
 from joint_calib.rig import (
     MAX_MAGNETIC_RATE_HZ,
     MAX_TRACKER_RATE_HZ,
@@ -246,6 +247,7 @@ def write_imported(
         joint_names=rig.robot.joint_names,
         tracker_serials=data.tracker_names,
         overwrite=force,
+        in_place=False,  # an import can be re-run: -o holds the old log or the whole new one
     )
     ok = False
     try:
@@ -264,8 +266,7 @@ def write_imported(
         return dict(writer.message_counts)
     finally:
         if not ok:
-            writer.close()
-            out.unlink(missing_ok=True)  # never leave half a log behind
+            writer.abort()  # never leave half a log behind; an old log at -o stays
 
 
 def _write_metadata(
@@ -428,6 +429,8 @@ def _check_paths(source: Path, out: Path, force: bool) -> None:
         raise LogError("log already exists; choose another -o path or pass --force", path=out)
     if out.exists() and out.resolve() == source.resolve():
         raise LogError("the output would overwrite the source; choose another -o path", path=out)
+    # a missing folder is made, as every command does; links, devices refused; the lock taken now
+    output_path(out, force=force, directory=False)
 
 
 def _read_source(

@@ -6,6 +6,7 @@ Each ``write_*`` call takes a batch (arrays over time), builds all its payloads 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -18,6 +19,7 @@ import numpy as np
 from foxglove_schemas_protobuf.Log_pb2 import Log as FoxgloveLog
 from mcap_protobuf.schema import register_schema
 
+from joint_calib import files
 from joint_calib.errors import LogError
 
 from . import payloads
@@ -71,6 +73,15 @@ class LogWriter:
     Crash safety: the current chunk is closed, written and ``fsync``-ed at least every
     ``flush_interval_s`` of wall time (and whenever it reaches ``chunk_size`` bytes), so a crash
     or power cut loses at most about that much data; :func:`~.reader.read_log` recovers the rest.
+
+    Where the log goes: a new log is written in place (``in_place``, a live recording: what a
+    crash leaves is at ``path``, readable); one that replaces an existing log (``overwrite``), or
+    any log with ``in_place`` False (an import, which can be re-run), is written to a hidden
+    sibling and renamed over ``path`` by :meth:`close`, so the old log stays whole until the new
+    one is. A symbolic link, device, FIFO or folder at ``path`` is refused (nothing is opened
+    through it), the output's lock (:func:`~joint_calib.files.acquire_output_lock`) is held until
+    :meth:`close`, and a write that fails (a full disk) is one :class:`LogError` line: the old log
+    untouched, no partial new one left, except a live recording's own data, kept and said so.
     """
 
     def __init__(
@@ -85,33 +96,14 @@ class LogWriter:
         flush_interval_s: float = 1.0,
         chunk_size: int = 256 * 1024,
         overwrite: bool = False,
+        in_place: bool = True,
     ):
         self.path = Path(path)
-        if self.path.is_dir():
-            raise LogError(
-                "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=self.path
-            )
-        try:
-            # closed in close()
-            self._file: BinaryIO = open(self.path, "wb") if overwrite else open(self.path, "xb")  # noqa: SIM115
-        except FileExistsError:
-            raise LogError(
-                "log already exists; choose another -o path or pass --force", path=self.path
-            ) from None
-        except FileNotFoundError:
-            if not self.path.parent.is_dir():
-                raise LogError(
-                    f"output folder {self.path.parent} does not exist; create it first",
-                    path=self.path,
-                ) from None
-            raise LogError(
-                "cannot create the log here; choose another -o path", path=self.path
-            ) from None
-        except OSError as exc:
-            raise LogError(
-                f"cannot create the log ({exc.strerror}); choose a writable -o path", path=self.path
-            ) from None
-        self._writer = McapBlockWriter(self._file, chunk_size=chunk_size)
+        self._in_place = in_place
+        self._closed = True  # until the file is open: close() and abort() do nothing
+        self._open(overwrite)
+        self._synced_messages = 0  # messages known to be on disk (the last fsync)
+        self._writer = McapBlockWriter(_Guarded(self._file, self), chunk_size=chunk_size)
         self._writer.start(profile=PROFILE, library=f"joint-calib/{_version()}")
         self._channels: dict[str, int] = {}
         self._flush_interval = flush_interval_s
@@ -125,8 +117,75 @@ class LogWriter:
         self._pending: dict[str, list[Any]] = {}
         self._pending_rows = 0
         self._encoded: list[tuple[np.ndarray, np.ndarray, np.ndarray, Masked]] = []
-        self._closed = False
         self.add_metadata("format", {"name": FORMAT_NAME, "version": FORMAT_VERSION})
+
+    def _open(self, overwrite: bool) -> None:
+        path = self.path
+        if path.is_dir() and not path.is_symlink():
+            raise LogError(
+                "is a folder; give the log's file name, e.g. -o FOLDER/session.mcap", path=path
+            )
+        files.check_output_target(path, directory=False)
+        files.acquire_output_lock(path)
+        try:
+            exists = os.path.lexists(path)
+            if exists and not overwrite:
+                raise LogError(
+                    "log already exists; choose another -o path or pass --force", path=path
+                )
+            self._target = path if (self._in_place and not exists) else files.temp_sibling(path)
+            # O_EXCL + O_NOFOLLOW: never opens through a link, a FIFO or a file made meanwhile
+            flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+            try:
+                fd = os.open(self._target, flags, 0o666)
+            except FileExistsError:
+                raise LogError(
+                    "log already exists; choose another -o path or pass --force", path=path
+                ) from None
+            except FileNotFoundError:
+                raise LogError(
+                    f"output folder {path.parent} does not exist; create it first", path=path
+                ) from None
+            except OSError as exc:
+                raise files.output_error(exc, path) from None
+            self._file: BinaryIO = os.fdopen(fd, "wb")
+        except BaseException:
+            files.release_output_lock(path)
+            raise
+        self._closed = False
+
+    def _failed(self, exc: BaseException) -> LogError:
+        """Discard a log whose write failed (a full disk) and say so in one line: a replacement's
+        temporary is removed (the old log untouched); a new log in place is kept only if it holds
+        recorded data (a live session cannot be re-run), else removed."""
+        kept = None
+        keep = self._target == self.path and self._synced_messages > 0
+        self._discard(keep=keep)
+        if keep:
+            kept = (
+                f"the log keeps the {self._synced_messages} messages recorded before (it reads "
+                "as truncated)"
+            )
+        return files.output_error(exc, self.path, kept=kept, error=LogError)  # type: ignore[return-value]
+
+    def _discard(self, *, keep: bool = False) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        if not keep:
+            try:
+                os.unlink(self._target)
+            except OSError:
+                pass
+        files.release_output_lock(self.path)
+
+    def abort(self) -> None:
+        """Stop without a log: what was written is removed (an old log at the path stays)."""
+        self._discard()
 
     # -- records
     def _channel(self, topic: str) -> int:
@@ -354,26 +413,73 @@ class LogWriter:
 
     def flush(self) -> None:
         """Write what is queued, close the open chunk and push it to disk (``fsync``)."""
-        self._drain()
-        self._writer.flush()
-        os.fsync(self._file.fileno())
-        self._last_flush = time.monotonic()
-
-    def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
+        self._drain()
+        self._writer.flush()
+        self._fsync()
+        self._synced_messages = sum(self.message_counts.values()) - self._pending_rows
+        self._last_flush = time.monotonic()
+
+    def _fsync(self) -> None:
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def close(self) -> None:
+        """Finish the log (and rename it over the old one, where it replaces one)."""
+        if self._closed:
+            return
         self._drain()
         self._writer.finish()
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        self._fsync()
+        self._closed = True
         self._file.close()
+        try:
+            if self._target != self.path:
+                files.check_output_target(self.path, directory=False)
+                os.replace(self._target, self.path)
+            files.fsync_dir(self.path.parent)
+        except BaseException:
+            if self._target != self.path:
+                with contextlib.suppress(OSError):
+                    os.unlink(self._target)
+            raise
+        finally:
+            files.release_output_lock(self.path)
 
     def __enter__(self) -> LogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class _Guarded:
+    """The file as the block writer sees it: a failed write (a full disk) ends the log through
+    :meth:`LogWriter._failed`, one line, instead of an ``OSError`` traceback."""
+
+    def __init__(self, file: BinaryIO, owner: LogWriter):
+        self._f, self._owner = file, owner
+
+    def write(self, data: bytes | memoryview) -> int:
+        if self._owner._closed:
+            raise LogError("the log was closed after a failed write", path=self._owner.path)
+        try:
+            return self._f.write(data)
+        except OSError as exc:
+            raise self._owner._failed(exc) from None
+
+    def flush(self) -> None:
+        try:
+            self._f.flush()
+        except OSError as exc:
+            raise self._owner._failed(exc) from None
+
+    def tell(self) -> int:
+        return self._f.tell()
 
 
 @dataclass
