@@ -418,9 +418,9 @@ def _check_output_parent(out: Path) -> None:
     """A dataset's parent folder must be (or become) a writable folder, checked before work."""
     from joint_calib.files import output_path
 
-    if out.exists():  # an existing (empty, or with --force a dataset) folder: its parent is fine
-        return
-    output_path(out, force=False)
+    # existence and --force are checked by the caller; here a link or device at -o is refused and
+    # the output's lock taken, held until the dataset is written: a second align of it is refused
+    output_path(out, force=True, directory=True)
 
 
 def align_logs(
