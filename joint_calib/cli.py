@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         cli.main(args=argv, prog_name="joint-calib", standalone_mode=False)
     except UserError as err:
-        click.echo(f"error: {err}", err=True)
+        click.echo(f"{'interrupted' if err.exit_code == 130 else 'error'}: {err}", err=True)
         _exit(err.exit_code)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)

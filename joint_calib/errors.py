@@ -43,6 +43,12 @@ class ModelError(UserError):
     """A model directory is corrupted or foreign."""
 
 
+class Interrupted(UserError):
+    """Ctrl-C ended a command: one line saying what it kept, exit code 130 (128 + SIGINT)."""
+
+    exit_code = 130
+
+
 class DeviceError(UserError):
     """Hardware (trackers, sensors, robot) is missing or unreachable."""
 

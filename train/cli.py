@@ -204,15 +204,24 @@ def _defaults(attr: str) -> str:
     "val within --max-minutes, then train the best on the rest of the budget.",
 )
 @click.option("--force", is_flag=True, help="Overwrite an existing MODEL_DIR.")
+@click.option(
+    "--keep-partial",
+    is_flag=True,
+    help="On Ctrl-C, replace an existing MODEL_DIR (--force) with the best epoch so far "
+    "(default: the existing model is kept).",
+)
 @click.option("--quiet", is_flag=True, help="No progress display.")
-def train(dataset: Path, out: Path, force: bool, quiet: bool, **options: Any) -> None:
+def train(
+    dataset: Path, out: Path, force: bool, keep_partial: bool, quiet: bool, **options: Any
+) -> None:
     """Train an orientation estimator on DATASET's train split.
 
     Selects on the val split (geodesic RMSE), stops early, and writes MODEL_DIR: model.safetensors,
     config.json, trained_rows.safetensors (fingerprints of the train/val rows),
     training_curve.csv and metrics.json (val and test accuracy of the best checkpoint). Ctrl-C
-    stops training and keeps the best checkpoint so far. Frames with invalid ground truth never
-    enter a loss or a metric; windows never cross an episode or split boundary.
+    stops training (exit 130): the best checkpoint so far is written, marked interrupted, where
+    no model was; an existing model (--force) is kept unless --keep-partial. Frames with invalid
+    ground truth never enter a loss or a metric; windows never cross an episode or split boundary.
     A run is seeded and reproducible when it stops by epochs or early stopping; with --max-minutes
     the learning rate follows a cosine decay over the wall-clock budget, so where it stops (and
     the schedule) depends on the machine's speed.
@@ -231,8 +240,18 @@ def train(dataset: Path, out: Path, force: bool, quiet: bool, **options: Any) ->
     from .training import train_dataset
 
     settings = _settings(options)
-    result = train_dataset(dataset, out, settings, progress=not quiet, force=force)
+    result = train_dataset(
+        dataset, out, settings, progress=not quiet, force=force, keep_partial=keep_partial
+    )
     click.echo(train_line(out, settings.model, result.metrics), err=True)
+    if result.interrupted:
+        from joint_calib.errors import Interrupted
+
+        raise Interrupted(
+            f"training stopped by Ctrl-C; {out} holds the best epoch so far "
+            f"({result.metrics['best_epoch']} of {result.metrics['epochs_run']}), marked "
+            "interrupted in its config.json"
+        )
 
 
 ARCH_OPTIONS = ("window", "dropout", "fit_seconds")

@@ -23,6 +23,10 @@ FORMAT_VERSION: Final = "3"
 MAX_SENSORS = 64
 
 
+MIN_NORM_STD = 1e-6  # the smallest plausible spread of a normalised input or output
+MAX_NORM = 1e6  # the largest plausible mean or spread (mT, rad)
+
+
 class SplitRows(Record):
     """One split's rows: their count and the sha256 of their sorted row ids."""
 
@@ -104,6 +108,16 @@ class NormalisationValues(Record):
             ):
                 above = " above 0" if key.endswith("std") else ""
                 raise ValueError(f"normalisation.{key} is not {shape} finite numbers{above}")
+            # fields in mT and angles in rad: a spread below 1e-6 (far under any sensor's
+            # resolution) or a value past 1e6 is a damaged file, and would turn every
+            # prediction into garbage (x / 1e-300 = inf) without an error
+            bad = (np.abs(a) > MAX_NORM) | ((a < MIN_NORM_STD) if key.endswith("std") else False)
+            if bad.any():
+                raise ValueError(
+                    f"normalisation.{key}: {int(bad.sum())} of {a.size} values outside "
+                    f"[{MIN_NORM_STD:g}, {MAX_NORM:g}] (e.g. {a[bad].flat[0]:.3g}); not a "
+                    "trained model's, re-train"
+                )
 
 
 class Created(Record):
@@ -132,6 +146,9 @@ class TrainingRecord(FitRecord):
     best_epoch: int
     best_val_geodesic_rmse_deg: float | None
     stop_reason: str
+    # Ctrl-C ended the run: the best epoch so far, not a finished training (train --keep-partial,
+    # or no model there before); False in models written before the flag
+    interrupted: bool = False
 
 
 class ModelConfig(TrainingRecord):

@@ -451,9 +451,18 @@ def _arrays(model_dir: Path, name: str) -> dict[str, np.ndarray]:
         ) from None
 
 
+MAX_WEIGHT = 1e6  # beyond any weight, bias or fitted parameter of our families (float32 range)
+
+
 def load_model(model_dir: str | Path) -> tuple[Any, ModelConfig]:
     """Load a model directory (eval mode, CPU). One-line :class:`ModelError` on any problem."""
     model_dir = Path(model_dir)
+    if (model_dir / "meta" / "info.json").is_file() and not is_model_dir(model_dir):
+        raise _fail(
+            "is a dataset, not a MODEL_DIR: the model comes first (joint-calib evaluate "
+            "MODEL_DIR DATASET, predict MODEL_DIR SOURCE); are the arguments swapped?",
+            model_dir,
+        )
     config = read_config(model_dir)
     family = get(config.model)
     arch = family.arch(config.architecture)
@@ -461,6 +470,14 @@ def load_model(model_dir: str | Path) -> tuple[Any, ModelConfig]:
     for k, v in state.items():
         if v.dtype.kind == "f" and not np.isfinite(v).all():
             raise _fail(f"{WEIGHTS}: tensor {k} holds NaN or infinite values; re-train", model_dir)
+        if v.dtype.kind == "f" and v.size:
+            big = np.abs(v) > MAX_WEIGHT
+            if big.any():  # no trained network or fitted geometry holds such values
+                raise _fail(
+                    f"{WEIGHTS}: tensor {k}: {int(big.sum())} of {v.size} values beyond "
+                    f"±{MAX_WEIGHT:g} (e.g. {float(v[big].flat[0]):.3g}); damaged, re-train",
+                    model_dir,
+                )
     try:
         model = family.from_state(config.sensor_count, config.norm(), arch, state)
     except (RuntimeError, KeyError, TypeError, ValueError) as exc:
@@ -527,6 +544,7 @@ def describe(model_dir: str | Path) -> dict[str, Any]:
         "trained_rows": {s: config.trained_row_count(s) for s in ("train", "val")},
         "training": {
             "stop_reason": config.stop_reason,
+            "interrupted": config.interrupted,
             "best_epoch": config.best_epoch,
             "epochs_run": metrics.get("epochs_run"),
             "train_seconds": config.train_seconds,

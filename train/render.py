@@ -207,7 +207,12 @@ def model_info_text(d: dict[str, Any]) -> str:
         f"{d['trained_rows']['train']} train rows, {d['trained_rows']['val']} val rows",
         f"  training: stop {d['training']['stop_reason']}, best epoch "
         f"{d['training']['best_epoch']}/{d['training']['epochs_run']}, "
-        f"{figure(d['training']['train_seconds'], 0)} s",
+        f"{figure(d['training']['train_seconds'], 0)} s"
+        + (
+            " — INTERRUPTED by Ctrl-C: the best epoch so far, not a finished run"
+            if d["training"].get("interrupted")
+            else ""
+        ),
     ]
     for s in ("val", "test"):
         lines.append(

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from joint_calib.calibrate.dataset import Dataset, load_dataset
-from joint_calib.errors import DatasetError, UserError
+from joint_calib.errors import DatasetError, Interrupted, UserError
 
 from . import model_dir as md
 from . import registry
@@ -48,6 +48,13 @@ class TrainResult:
     curve: list[dict[str, Any]]
     metrics: dict[str, Any]
     stop_reason: str
+
+    @property
+    def interrupted(self) -> bool:
+        return self.stop_reason == INTERRUPTED
+
+
+INTERRUPTED = "interrupted"  # the stop reason of a run ended by Ctrl-C (train/torch_family.py)
 
 
 def score_split(model: Any, rows: Rows, split: str, euler: str) -> dict[str, Any]:
@@ -181,6 +188,7 @@ def _record(
         best_epoch=fitted.best_epoch,
         best_val_geodesic_rmse_deg=fitted.best_val_rmse_deg,
         stop_reason=fitted.stop_reason,
+        interrupted=fitted.stop_reason == INTERRUPTED,
     )
 
 
@@ -233,12 +241,48 @@ def train_model(
     *,
     progress: bool = True,
     force: bool = False,
+    keep_partial: bool = False,
 ) -> TrainResult:
-    """Train one model on ``ds`` into ``out_dir``; returns the selected model and its metrics."""
+    """Train one model on ``ds`` into ``out_dir``; returns the selected model and its metrics.
+
+    Ctrl-C never passes for a finished run: a model interrupted before its first epoch, or one that
+    would replace an existing model (``force``) without ``keep_partial``, is not written (the old
+    model stays) and :class:`Interrupted` says so; otherwise the best epoch so far is written,
+    marked ``interrupted`` in its config, and the result says so (``TrainResult.interrupted``)."""
     settings.check()
     family = registry.get(settings.model, error=UserError, where="--model")
     st = settings.resolved(family)
     arch = _arch(family, st)
+    existed = md.is_model_dir(Path(out_dir))
+    kept = f"the model at {out_dir} is untouched" if existed else "nothing was written"
+    try:
+        return _train_into(
+            ds, out_dir, family, st, arch, force, existed and not keep_partial, progress
+        )
+    except KeyboardInterrupt:
+        raise Interrupted(f"training stopped before a model was ready; {kept}") from None
+    except _KeepOld as stop:
+        raise Interrupted(
+            f"training stopped at epoch {stop.epochs}; {kept}, the partial model discarded "
+            "(pass --keep-partial to keep the best epoch so far instead)"
+        ) from None
+
+
+class _KeepOld(Exception):
+    def __init__(self, epochs: int):
+        self.epochs = epochs
+
+
+def _train_into(
+    ds: Dataset,
+    out_dir: str | Path,
+    family: ModelFamily,
+    st: TrainSettings,
+    arch: dict[str, Any],
+    force: bool,
+    keep_old: bool,
+    progress: bool,
+) -> TrainResult:
     with md.writing(out_dir, force=force) as tmp:
         rows = rows_from_dataset(ds)
         norm = Normalisation.from_dataset(ds)
@@ -249,6 +293,8 @@ def train_model(
             )
         trained_rows, sketches = _trained_rows(rows)
         fitted = _fit(family, ds, rows, norm, arch, st, progress)
+        if keep_old and fitted.stop_reason == INTERRUPTED:
+            raise _KeepOld(fitted.epochs or len(fitted.curve))
         model = fitted.model
         arch = fitted.arch_searched or arch  # --search may change it
         train_s = fitted.config.train_seconds
@@ -286,9 +332,16 @@ def train_dataset(
     *,
     progress: bool = True,
     force: bool = False,
+    keep_partial: bool = False,
 ) -> TrainResult:
     """``train``'s work: the settings and the output checked before the dataset is read, then
     :func:`train_model` on it."""
     settings.check()
     md.check_output(out_dir, force=force)
-    return train_model(load_dataset(dataset), out_dir, settings, progress=progress, force=force)
+    try:
+        ds = load_dataset(dataset)
+    except KeyboardInterrupt:
+        raise Interrupted("stopped while reading the dataset; nothing was written") from None
+    return train_model(
+        ds, out_dir, settings, progress=progress, force=force, keep_partial=keep_partial
+    )

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from joint_calib.errors import DeviceError
+from joint_calib.errors import DeviceError, UserError
 from joint_calib.options import rig_option
 
 
@@ -33,7 +33,12 @@ def devices(rig_path: Path | None, as_json: bool) -> None:
     """
     from .probing import probe_devices
 
-    found = probe_devices(rig_path)
+    try:
+        found = probe_devices(rig_path)
+    except UserError as err:
+        if as_json:  # --json is always JSON on stdout, a failure too (an optional package missing)
+            click.echo(json.dumps({"error": str(err)}, indent=2))
+        raise
     if as_json:
         click.echo(json.dumps(found.report, indent=2))
     elif not found.report:

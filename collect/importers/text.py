@@ -130,6 +130,34 @@ def _first_lines(path: Path, tm: TextMap) -> list[tuple[int, str]]:
     return lines
 
 
+_DECIMAL_COMMA = re.compile(r"(?<![\d.,])-?\d+,\d+(?![\d.,])")
+
+
+def _decimal_commas(lines: list[tuple[int, str]], sep: str, named: int, width: int) -> str | None:
+    """A column-count mismatch that decimal commas (``0,25``: a locale's export) explain, said as
+    such rather than blamed on the header."""
+    if len(lines) < 2:
+        return None
+    line_no, row = lines[1]
+    found = _DECIMAL_COMMA.findall(row)
+    if not found:
+        return None
+    example = found[0]
+    if sep != ",":  # a comma inside a number of a file not separated by commas
+        return (
+            f"line {line_no + 1} writes numbers with decimal commas (e.g. {example!r}); "
+            "joint-calib reads decimal points: convert the file (e.g. sed 's/,/./g') and import "
+            "it again"
+        )
+    if width > named:
+        return (
+            f"the header names {named} columns but the data rows have {width}: decimal commas "
+            f"in a comma-separated file (e.g. {example!r} on line {line_no + 1})? Export it with "
+            "decimal points, or with ';' between the columns"
+        )
+    return None
+
+
 def _read_values(
     path: Path, sep: str | None, data_start: int, tm: TextMap
 ) -> tuple[pd.DataFrame, np.ndarray | None]:
@@ -339,6 +367,9 @@ def read_table(path: Path, text: Mapping | None = None) -> Table:
     if longer is not None:
         names, extended = longer, width - len(names)
     elif len(names) != width:
+        hint = _decimal_commas(lines, sep, len(names), width)
+        if hint:
+            raise LogError(hint, path=path)
         raise LogError(
             f"the header names {len(names)} columns but the data rows have {width}; fix the "
             "header, or describe the columns by position in a mapping ([text] header = false, "
