@@ -87,3 +87,57 @@ def test_the_console_entry_ends_fast_without_losing_output_or_exit_code(capsys) 
     assert json.loads(res.stdout) == json.loads(inproc.out)
     bad = run_cli("info", RECORDINGS / "no-such.mcap")
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and bad.stdout == ""
+
+
+# ---- what a new user hits first (issue: tracebacks and surprises) --------------------------------
+
+
+def test_a_missing_required_output_is_a_usage_error(capsys, tmp_path) -> None:
+    # click 8.3 took an explicit default=None for a value: -o reached the command as None
+    for args in (
+        ("train", tmp_path),
+        ("align", RECORDINGS / "clean.mcap"),
+        ("collect",),
+        ("import", RECORDINGS / "legacy-rviz.log"),
+    ):
+        r = cli(capsys, *args)
+        assert r.code == 2, (args, r.err)
+        assert "Missing option '-o' / '--output'" in r.error_line, (args, r.err)
+        assert "Traceback" not in r.err
+
+
+def test_devices_json_is_json_even_when_it_fails(capsys, tmp_path) -> None:
+    import json
+
+    r = cli(capsys, "devices", "--json", "--rig", tmp_path / "nope.toml")
+    assert r.code == 2
+    assert "no such rig file" in json.loads(r.out)["error"]
+
+
+def test_a_dataset_given_as_the_model_says_the_arguments_are_swapped(capsys, tmp_path) -> None:
+    ds = tmp_path / "dataset"
+    (ds / "meta").mkdir(parents=True)
+    (ds / "meta" / "info.json").write_text("{}")
+    r = cli(capsys, "evaluate", ds, tmp_path / "model")
+    assert r.code == 2 and "arguments swapped" in r.error_line, r.err
+    r = cli(capsys, "predict", ds, RECORDINGS / "clean.mcap", "-o", tmp_path / "p.csv")
+    assert r.code == 2 and "arguments swapped" in r.error_line, r.err
+
+
+def test_decimal_commas_are_named_not_blamed_on_the_header(capsys, tmp_path) -> None:
+    for name, sep in (("semi.csv", ";"), ("ws.log", " ")):
+        src = tmp_path / name
+        header = sep.join(["time", "q.x", "q.y", "q.z", "q.w", "mx", "my", "mz"])
+        row = sep.join(["1,0", "0,1", "0,2", "0,3", "0,9", "1,5", "2,5", "3,5"])
+        src.write_text(f"{header}\n{row}\n{row}\n")
+        r = cli(capsys, "import", src, "-o", tmp_path / "out.mcap")
+        assert r.code == 2, r.err
+        assert "decimal commas" in r.error_line and "'1,0'" in r.error_line, r.err
+        assert "header names" not in r.error_line
+
+
+def test_import_makes_a_missing_output_folder_like_every_command(capsys, tmp_path) -> None:
+    out = tmp_path / "not" / "yet" / "there.mcap"
+    r = cli(capsys, "import", RECORDINGS / "legacy-rviz.log", "-o", out)
+    assert r.code == 0, r.err
+    assert out.is_file()

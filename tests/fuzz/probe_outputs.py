@@ -8,7 +8,7 @@ Kinds of target (each with ``--force``, so that only the path itself can stop th
 * ``fifo`` — a FIFO (no hang; it must stay a FIFO),
 * ``device`` — a character device node (``mknod``, as root; else the cell is skipped),
 * ``wrong_kind`` — a foreign folder where a file is written, or a file where a folder is,
-* ``concurrent`` — a second writer started while the first holds the output (one is refused),
+* ``concurrent`` — a second writer run while the first holds the output (it is refused),
 * ``kill`` — SIGKILL at instants through a ``--force`` run over an old output: ``-o`` stays whole
   (old or new) and the next run succeeds (clean-up never deletes the only copy),
 * ``full_disk`` / ``full_disk_new`` — a full file system (a tiny tmpfs in a user namespace, where
@@ -363,19 +363,25 @@ def _check_wrong_kind(
 def _check_concurrent(
     c: Command, f: Fixtures, d: Path, out: Path, elsewhere: Path
 ) -> tuple[str, str]:
+    """A second writer while the first holds the output: the first is started, stopped (SIGSTOP)
+    the moment its lock file appears, the second run to its end, then the first resumed. The
+    second must be refused at once; both saying they wrote the output is a silent loss."""
     _copy(f.references[c.name], out)
     lock = d / f".{out.name}.lock"
     a = subprocess.Popen(
-        c.args(f, out, True), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        c.args(f, out, False), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
     t0 = time.monotonic()
     while not lock.exists() and a.poll() is None and time.monotonic() - t0 < TIMEOUT_S:
-        time.sleep(0.02)
+        time.sleep(0.005)
     if a.poll() is not None:
         _, err = a.communicate()
         return "traceback", f"the first writer ended before taking the lock: {err[-300:]}"
-    b = _run(c.args(f, out, False))
-    b_end_while_a_ran = a.poll() is None
+    os.kill(a.pid, signal.SIGSTOP)
+    try:
+        b = _run(c.args(f, out, False))
+    finally:
+        os.kill(a.pid, signal.SIGCONT)
     a_out, a_err = a.communicate(timeout=TIMEOUT_S)
     ra = subprocess.CompletedProcess(a.args, a.returncode, a_out, a_err)
     for r in (ra, b):
@@ -385,11 +391,9 @@ def _check_concurrent(
     if not valid(c.name, out, f):
         return "data_lost", "no whole output after two writers"
     if ra.returncode == 0 and b.returncode == 0:
-        if b_end_while_a_ran:
-            return "silent_wrong", "both writers said they wrote the output"
-        return "ok", "the second ran after the first ended"
+        return "silent_wrong", "both writers said they wrote the output"
     if ra.returncode == 0 and "another joint-calib process" in b.stderr:
-        return "ok", "second writer refused"
+        return "ok", "second writer refused at once"
     return "clean_error", (b.stderr or ra.stderr).strip().splitlines()[-1][:300]
 
 
@@ -503,14 +507,16 @@ def run(
             cell = run_cell(COMMANDS[name], kind, f, root / "cells")
             cells.append(cell)
             log(
-                f"{name:9s} {kind:13s} {cell.result:12s} {time.monotonic() - t0:5.1f} s  {cell.detail}"
+                f"{name:9s} {kind:13s} {cell.result:12s} {time.monotonic() - t0:5.1f} s  "
+                f"{cell.detail}"
             )
     return cells
 
 
 def table(cells: list[Cell]) -> str:
     rows = [
-        "| command | cells | correct | clean error | traceback | hang | silent wrong | data lost | skipped |"
+        "| command | cells | correct | clean error | traceback | hang | silent wrong "
+        "| data lost | skipped |"
     ]
     rows.append("|" + "---|" * 9)
     names = list(dict.fromkeys(c.command for c in cells))
