@@ -9,6 +9,7 @@ figure.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -515,6 +516,7 @@ def calibration_from_json(raw: object, *, path: str | Path) -> Calibration:
         raise CalibrationError("has no 'logs' list; re-run joint-calib calibrate", path=path)
     for k, e in enumerate(logs):
         assert isinstance(e, dict)
+        _check_offset(e, k, path)
         m = e.get("mounting")
         if m is not None and not _is_mounting(m):
             raise CalibrationError(
@@ -526,6 +528,26 @@ def calibration_from_json(raw: object, *, path: str | Path) -> Calibration:
         return Calibration.model_validate(raw)
     except ValidationError as err:
         raise CalibrationError(_one_line(err), path=path) from None
+
+
+MAX_OFFSET_NS = 2**62  # a clock offset that keeps ns-since-epoch timestamps within int64
+
+
+def _check_offset(entry: dict, k: int, path: Path) -> None:
+    """``clock.offset_ns`` a finite number that int64 time stamps can take (NaN, inf, 1e300 or a
+    string would fail deep inside align instead of here)."""
+    clock = entry.get("clock")
+    if not isinstance(clock, dict) or "offset_ns" not in clock:
+        return  # the model says what is missing
+    v = clock["offset_ns"]
+    ok = isinstance(v, int | float) and not isinstance(v, bool)
+    if not ok or not math.isfinite(v) or abs(v) >= MAX_OFFSET_NS:
+        shown = repr(v)[:40]
+        raise CalibrationError(
+            f"logs[{k}].clock.offset_ns: {shown} is not a finite number of nanoseconds within "
+            f"±{MAX_OFFSET_NS:.2g}; re-run joint-calib calibrate",
+            path=path,
+        )
 
 
 def _one_line(err: ValidationError) -> str:

@@ -661,6 +661,70 @@ def _check_manifest(path: Path, info: DatasetInfo, files: list[Path]) -> None:
             )
 
 
+def _range_mT(info: DatasetInfo) -> float:
+    """The sensors' saturation (±mT) as the dataset's rig states it; without a readable rig, the
+    largest field any rig may state."""
+    from joint_calib.errors import RigError
+    from joint_calib.rig import MAX_FIELD_MT, rig_from_dict
+
+    if info.rig is None:
+        return MAX_FIELD_MT
+    try:
+        return float(rig_from_dict(info.rig, source="meta/info.json (rig)").magnetic.range_mT)
+    except (RigError, AttributeError):
+        return MAX_FIELD_MT
+
+
+# A reading flagged ok may sit a little past the nominal saturation (offsets, the mounting's
+# own field), never twice as far: beyond that it is a damaged or edited file, not a sensor's.
+RANGE_MARGIN = 2.0
+
+
+def check_values(
+    frames: pd.DataFrame, sensor_count: int, range_mT: float, where: str | Path
+) -> None:
+    """What the rows claim, checked before any model trusts it (one line naming the column and
+    the count): finite ground truth wherever ``gt_valid``, finite readings within the sensor's
+    range wherever ``mag_s{k}_ok``, time never running backwards within an episode."""
+    gt = frames["gt_valid"].to_numpy(dtype=bool)
+    for col in [*ANGLE_COLUMNS, *QUAT_COLUMNS]:
+        bad = gt & ~np.isfinite(frames[col].to_numpy(dtype=np.float64))
+        if bad.any():
+            raise DatasetError(
+                f"data: column {col}: {int(bad.sum())} rows with gt_valid true hold NaN or "
+                "infinite ground truth; re-create the dataset with joint-calib align (or mark "
+                "those rows gt_valid false)",
+                path=where,
+            )
+    limit = RANGE_MARGIN * range_mT
+    for k in range(sensor_count):
+        ok = frames[f"mag_s{k}_ok"].to_numpy(dtype=bool)
+        for axis in "xyz":
+            col = f"mag_s{k}_{axis}"
+            v = frames[col].to_numpy(dtype=np.float64)
+            bad = ok & ~(np.abs(v) <= limit)  # NaN compares false: counted too
+            if bad.any():
+                raise DatasetError(
+                    f"data: column {col}: {int(bad.sum())} readings flagged ok are not finite or "
+                    f"lie beyond {limit:g} mT ({RANGE_MARGIN:g}× the sensor's ±{range_mT:g} mT "
+                    f"range; e.g. {v[bad][0]:.3g}); re-create the dataset with joint-calib align",
+                    path=where,
+                )
+    ep = frames["episode_index"].to_numpy()
+    t = frames["time_ns"].to_numpy()
+    if len(t) > 1:
+        order = np.lexsort((frames["frame_index"].to_numpy(), ep))
+        same = ep[order][1:] == ep[order][:-1]
+        back = same & (np.diff(t[order]) < 0)
+        if back.any():
+            first = int(ep[order][1:][back][0])
+            raise DatasetError(
+                f"data: column time_ns: runs backwards {int(back.sum())} times within episodes "
+                f"(first in episode {first}); re-create the dataset with joint-calib align",
+                path=where,
+            )
+
+
 def load_dataset(path: str | Path) -> Dataset:
     """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed, incomplete
     or foreign."""
@@ -686,12 +750,15 @@ def load_dataset(path: str | Path) -> Dataset:
     try:
         tables = [pq.read_table(f) for f in files]
         frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
-    except (pa.ArrowException, OSError) as exc:
+    except (pa.ArrowException, OSError, ValueError, TypeError) as exc:
+        # the first line only: Arrow's message goes on with the whole schema (dozens of lines)
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise DatasetError(
-            f"cannot read data/*.parquet ({exc}); re-create the dataset", path=path
+            f"cannot read data/*.parquet ({first}); re-create the dataset", path=path
         ) from None
     sensor_count = info.sensor_count or infer_sensor_count(frames.columns)
     frames = _coerce(frames, sensor_count, str(path))
+    check_values(frames, sensor_count, _range_mT(info), path)
     stats_path = path / "meta" / "stats.json"
     stats_entry = manifest.get("meta/stats.json")
     stats_sha = stats_entry.sha256 if stats_entry is not None else None

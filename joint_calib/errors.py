@@ -24,7 +24,20 @@ class UserError(Exception):
     def __init__(self, message: str, *, path: str | Path | None = None):
         self.path = str(path) if path is not None else None
         text = f"{self.path}: {message}" if self.path else message
-        super().__init__(text)
+        super().__init__(short(text))
+
+
+MAX_MESSAGE = 600  # characters of one error line; an input quoted in it is cut to fit
+
+
+def short(text: str, limit: int = MAX_MESSAGE) -> str:
+    """``text`` as one line of at most about ``limit`` characters: an error quotes a short excerpt
+    of the input, never megabytes of it (a huge rig value, Arrow's schema dump)."""
+    text = " ".join(text.split()) if "\n" in text or "\r" in text else text
+    if len(text) <= limit:
+        return text
+    tail = limit // 4
+    return f"{text[: limit - tail]} … ({len(text) - limit} characters cut) … {text[-tail:]}"
 
 
 class RigError(UserError):
@@ -73,7 +86,7 @@ def validation_line(
     elif kind == "missing":
         msg = "required key is missing"
     elif "input" in first and kind != "value_error":
-        msg = f"{msg} (got {first['input']!r})"
+        msg = f"{msg} (got {short(repr(first['input']), 80)})"
     more = f" (+{err.error_count() - 1} more)" if err.error_count() > 1 else ""
     key = _location(loc, set(skip))
     if not key:  # a check across tables; its message names the keys itself

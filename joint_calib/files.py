@@ -93,6 +93,8 @@ def parse_toml(text: str, *, path: str | Path | None, what: str, error: type = U
         raise error(f"not valid TOML: {exc}", path=path) from None
     except RecursionError:
         raise error(f"nested too deeply to be a {what}", path=path) from None
+    except ValueError as exc:  # an integer of thousands of digits (Python's int-string limit)
+        raise error(f"not a {what}: {str(exc)[:120]}", path=path) from None
     _check_nesting(data, path=path, what=what, error=error)
     return data
 
@@ -111,6 +113,8 @@ def parse_json(
         raise error(f"{what} is not valid JSON ({exc}); the file is damaged", path=path) from None
     except RecursionError:
         raise error(f"{what} is nested too deeply", path=path) from None
+    except ValueError as exc:  # an integer of thousands of digits (Python's int-string limit)
+        raise error(f"{what} is not valid JSON ({str(exc)[:120]})", path=path) from None
     _check_nesting(data, path=path, what=what, error=error)
     return data
 

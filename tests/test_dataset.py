@@ -52,7 +52,8 @@ def make_frames(n: int = 200, sensors: int = 4, seed: int = 0, episode: int = 0)
 
 def test_round_trip_preserves_rows_dtypes_and_info(tmp_path):
     frames = [make_frames(300, seed=1, episode=0), make_frames(150, seed=2, episode=1)]
-    frames[0].loc[5, "mag_s2_y"] = np.nan  # a missing reading survives as NaN
+    frames[0].loc[5, "mag_s2_y"] = np.nan  # a missing reading (flagged not ok) survives as NaN
+    frames[0].loc[5, "mag_s2_ok"] = False
     rig = load_rig()
     ds = write_dataset(
         tmp_path / "ds",
@@ -103,7 +104,7 @@ def test_round_trip_preserves_rows_dtypes_and_info(tmp_path):
 def test_stats_use_train_split_ok_samples_only(tmp_path):
     df = make_frames(400, seed=3)
     # values outside train, and flagged values inside train, must not move the stats
-    df.loc[df["split"] != "train", "mag_s0_x"] = 1e6
+    df.loc[df["split"] != "train", "mag_s0_x"] = 1e4  # far off, yet a reading a rig may state
     df.loc[0, "mag_s0_x"], df.loc[0, "mag_s0_ok"] = -266.24, False
     ds = write_dataset(tmp_path / "ds", df, {})
     train = df[(df["split"] == "train") & df["mag_s0_ok"]]
