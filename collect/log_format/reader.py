@@ -9,6 +9,7 @@ of its records), and each channel's messages are decoded field by field across t
 
 from __future__ import annotations
 
+import os
 import struct
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -41,6 +42,27 @@ from .schema import FORMAT_NAME, FORMAT_VERSION, TOPIC_SCHEMAS, schema_problem
 
 GROUP_BYTES = 16 << 20  # uncompressed bytes decoded together: large enough for numpy to pay off
 MAX_CHUNK_BYTES = 256 << 20  # a chunk claiming more is damaged (ours hold 256 KiB, mcap's 1 MiB)
+# Decoded records per byte on disk: our zstd chunks of sensor readings shrink 3-6×; a log that
+# expands 64× is repeated records (a decompression bomb), whose columns would fill the memory.
+MAX_EXPANSION = 64
+MIN_DECODED_BUDGET = 64 << 20  # whatever the ratio, a small file may decode to this much
+DEFAULT_MAX_DECODED_MB = 4096  # the ceiling on what one log may decode to, overridable:
+MAX_DECODED_ENV = "JOINT_CALIB_MAX_DECODED_MB"
+
+
+def decoded_budget(file_size: int) -> int:
+    """How many bytes of records a log of ``file_size`` bytes may decode to: ``MAX_EXPANSION``
+    times its size (at least ``MIN_DECODED_BUDGET``), never more than the ceiling, which
+    ``$JOINT_CALIB_MAX_DECODED_MB`` sets (default ``DEFAULT_MAX_DECODED_MB``)."""
+    raw = os.environ.get(MAX_DECODED_ENV, "")
+    try:
+        ceiling_mb = float(raw) if raw.strip() else DEFAULT_MAX_DECODED_MB
+    except ValueError:
+        raise LogError(f"${MAX_DECODED_ENV}={raw[:40]!r}: expected a number of megabytes") from None
+    ceiling = int(max(ceiling_mb, 1) * (1 << 20))
+    return min(ceiling, max(MAX_EXPANSION * file_size, MIN_DECODED_BUDGET))
+
+
 _MSG_FIELDS = 22  # channel u16, sequence u32, log time u64, publish time u64
 
 
@@ -218,6 +240,9 @@ class _Reader:
         self.found_chunks: set[tuple[int, int, int, int]] = set()  # every chunk met, good or not
         self.found_offsets: set[int] = set()
         self._buf = np.empty(0, dtype=np.uint8)
+        self.file_size = size
+        self.budget = decoded_budget(size)
+        self.decoded = 0  # bytes of records decompressed so far
         if self.scanner.summary is not None:
             for s in self.scanner.summary.schemas.values():
                 self.schemas.setdefault(s.id, s)
@@ -273,6 +298,7 @@ class _Reader:
                     self._group(group)
                     group, size = [], 0
             elif isinstance(item, TopMessage):
+                self._spend(len(item.record))
                 top.append(item.record)
                 if len(top) >= 4096:
                     group.append((None, b"".join(top)))
@@ -296,6 +322,8 @@ class _Reader:
         self.found_chunks.add((chunk.start_time, chunk.end_time, chunk.uncompressed_size,
                                len(chunk.data)))  # fmt: skip
         self.found_offsets.add(chunk.offset)
+        if chunk.uncompressed_size > self.budget - self.decoded:
+            self._spend(chunk.uncompressed_size)  # refused before it is decompressed
         try:
             data = decompress(chunk, MAX_CHUNK_BYTES)
         except MissingCodec as exc:
@@ -338,7 +366,21 @@ class _Reader:
             return None
         self.seen_chunks[key] = chunk.offset
         self.chunks_read += 1
+        self._spend(len(data))
         return data
+
+    def _spend(self, nbytes: int) -> None:
+        """Count decoded bytes against :func:`decoded_budget`: one line, before the columns of a
+        decompression bomb fill the memory."""
+        self.decoded += nbytes
+        if self.decoded > self.budget:
+            raise LogError(
+                f"decodes to more than {self.budget >> 20} MB of records from "
+                f"{self.file_size / (1 << 20):.1f} MB on disk (at most {MAX_EXPANSION}× its size, "
+                f"ceiling ${MAX_DECODED_ENV}); repeated records, not a recording: refused (raise "
+                f"${MAX_DECODED_ENV} if it is a real log)",
+                path=self.path,
+            )
 
     # -- a group of chunks
     def _group(self, group: list[tuple[ChunkRecord | None, bytes]]) -> None:
