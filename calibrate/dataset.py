@@ -725,6 +725,78 @@ def check_values(
             )
 
 
+SAMPLE_ROWS = 262_144  # rows a summary reads of a large dataset (info): evenly spread batches
+
+
+@dataclass
+class SampleCounts:
+    """A large dataset's exact row counts, read from two narrow columns (the rest is sampled)."""
+
+    rows: int
+    episodes: int
+    split_rows: dict[str, int]
+    split_episodes: dict[str, int]
+    sampled_rows: int
+
+
+def load_dataset_sample(
+    path: str | Path, max_rows: int = SAMPLE_ROWS
+) -> tuple[Dataset, SampleCounts | None]:
+    """A dataset for a summary: the whole one (and ``None``) when it holds at most ``max_rows``
+    rows; else its metadata, exact counts (rows, splits, episodes: from the Parquet footers and
+    the ``split`` and ``episode_index`` columns alone) and a sample of about ``max_rows`` rows in
+    batches spread over the files (``info`` of 10^7 rows in seconds, in bounded memory)."""
+    path = Path(path)
+    info = read_info(path)
+    files = sorted((path / "data").glob("*.parquet"))
+    _check_manifest(path, info, files)
+    try:
+        parquet = [pq.ParquetFile(f) for f in files]
+        total = sum(p.metadata.num_rows for p in parquet)
+    except (pa.ArrowException, OSError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise DatasetError(f"cannot read data/*.parquet ({first})", path=path) from None
+    if total <= max_rows:
+        return load_dataset(path), None
+    fingerprint, _ = _fingerprint(path, files)
+    try:
+        narrow = pa.concat_tables(
+            [pq.read_table(f, columns=["split", "episode_index"]) for f in files]
+        )
+        split = narrow.column("split").combine_chunks().dictionary_encode()
+        names = [str(v) for v in split.dictionary.to_pylist()]
+        codes = split.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+        ep = narrow.column("episode_index").to_numpy().astype(np.int64)
+        per_group = max(1, max_rows // max(1, sum(p.num_row_groups for p in parquet)))
+        batches = []
+        for p in parquet:
+            for g in range(p.num_row_groups):
+                batches.append(next(p.iter_batches(batch_size=per_group, row_groups=[g])))
+        frames = pa.Table.from_batches(batches).to_pandas()
+    except (pa.ArrowException, OSError, StopIteration, KeyError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise DatasetError(f"cannot read data/*.parquet ({first})", path=path) from None
+    sensor_count = info.sensor_count or infer_sensor_count(frames.columns)
+    frames = _coerce(frames, sensor_count, str(path))
+    n_ep = int(ep.max()) + 1 if len(ep) and ep.min() >= 0 else 0
+    pair = np.bincount(codes * max(n_ep, 1) + ep.clip(0), minlength=len(names) * max(n_ep, 1))
+    pair = pair.reshape(len(names), max(n_ep, 1))
+    counts = SampleCounts(
+        rows=total,
+        episodes=int((pair.sum(axis=0) > 0).sum()),
+        split_rows={n: int(pair[i].sum()) for i, n in enumerate(names)},
+        split_episodes={n: int((pair[i] > 0).sum()) for i, n in enumerate(names)},
+        sampled_rows=len(frames),
+    )
+    stats_path = path / "meta" / "stats.json"
+    stats = load_json(stats_path, what="meta/stats.json", error=DatasetError)
+    if not isinstance(stats, dict):
+        raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
+    return Dataset(
+        path=path, frames=frames, info=info, stats=stats, _fingerprint=fingerprint
+    ), counts
+
+
 def load_dataset(path: str | Path) -> Dataset:
     """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed, incomplete
     or foreign."""

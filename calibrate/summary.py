@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .calibration_model import Calibration
-from .dataset import SPLITS, Dataset, load_dataset
+from .dataset import SPLITS, Dataset, load_dataset_sample
 from .dataset_info import SourceLog
 from .settings import HealthSettings
 
@@ -30,8 +30,32 @@ def log_summary(path: Path, *, health: HealthSettings | None = None) -> dict[str
 
 
 def dataset_summary(path: Path) -> dict[str, Any]:
-    """Rows per split, ground-truth coverage, faults, what cleaning learned and sources."""
-    ds = load_dataset(path)
+    """Rows per split, ground-truth coverage, faults, what cleaning learned and sources.
+
+    A large dataset is summarised from its metadata, exact counts and a sample of its rows
+    (:func:`load_dataset_sample`): the shares, durations and coverage are then the sample's,
+    and ``sampled`` says so."""
+    ds, counts = load_dataset_sample(path)
+    summary = _dataset_summary(ds, path)
+    if counts is None:
+        return summary
+    for name, split in summary["splits"].items():
+        sampled = max(split["rows"], 1)
+        split["duration_s"] = round(split["duration_s"] * counts.split_rows[name] / sampled, 2)
+        split["rows"] = counts.split_rows[name]
+        split["episodes"] = counts.split_episodes[name]
+    summary["rows"] = counts.rows
+    summary["episodes"] = counts.episodes
+    summary["rows_check"] = int(sum(counts.split_rows.values()))
+    summary["sampled"] = {
+        "rows": counts.sampled_rows,
+        "of": counts.rows,
+        "note": "shares, durations and coverage are estimated from these rows",
+    }
+    return summary
+
+
+def _dataset_summary(ds: Dataset, path: Path) -> dict[str, Any]:
     rows = ds.arrays()
     info = ds.info
     n = len(rows)

@@ -200,9 +200,13 @@ def _fit(
     arch: dict[str, Any],
     st: TrainSettings,
     progress: bool,
+    started: float | None = None,
 ) -> Fitted:
     t0 = time.monotonic()
     budget = st.max_minutes * 60 if st.max_minutes else None
+    # --max-minutes counts from the command's start (``started``): reading the dataset and
+    # preparing the rows spend the same budget as the epochs
+    begin = t0 if started is None else min(started, t0)
     with TrainProgress(
         f"train {family.name}",
         epochs=st.epochs if st.epochs is not None and st.epochs < UNBOUNDED_EPOCHS else 0,
@@ -216,7 +220,7 @@ def _fit(
             euler=ds.euler,
             arch=arch,
             settings=st,
-            deadline=t0 + budget if budget else math.inf,
+            deadline=begin + budget if budget else math.inf,
             dataset_path=ds.path,
             score_val=_val_scorer(rows, ds.euler),
             dataset=ds,
@@ -242,8 +246,10 @@ def train_model(
     progress: bool = True,
     force: bool = False,
     keep_partial: bool = False,
+    started: float | None = None,
 ) -> TrainResult:
     """Train one model on ``ds`` into ``out_dir``; returns the selected model and its metrics.
+    ``started`` (``time.monotonic()``): where the ``--max-minutes`` budget began (default: now).
 
     Ctrl-C never passes for a finished run: a model interrupted before its first epoch, or one that
     would replace an existing model (``force``) without ``keep_partial``, is not written (the old
@@ -257,7 +263,7 @@ def train_model(
     kept = f"the model at {out_dir} is untouched" if existed else "nothing was written"
     try:
         return _train_into(
-            ds, out_dir, family, st, arch, force, existed and not keep_partial, progress
+            ds, out_dir, family, st, arch, force, existed and not keep_partial, progress, started
         )
     except KeyboardInterrupt:
         raise Interrupted(f"training stopped before a model was ready; {kept}") from None
@@ -282,6 +288,7 @@ def _train_into(
     force: bool,
     keep_old: bool,
     progress: bool,
+    started: float | None,
 ) -> TrainResult:
     with md.writing(out_dir, force=force) as tmp:
         rows = rows_from_dataset(ds)
@@ -292,7 +299,7 @@ def _train_into(
                 path=ds.path,
             )
         trained_rows, sketches = _trained_rows(rows)
-        fitted = _fit(family, ds, rows, norm, arch, st, progress)
+        fitted = _fit(family, ds, rows, norm, arch, st, progress, started)
         if keep_old and fitted.stop_reason == INTERRUPTED:
             raise _KeepOld(fitted.epochs or len(fitted.curve))
         model = fitted.model
@@ -336,6 +343,7 @@ def train_dataset(
 ) -> TrainResult:
     """``train``'s work: the settings and the output checked before the dataset is read, then
     :func:`train_model` on it."""
+    started = time.monotonic()
     settings.check()
     md.check_output(out_dir, force=force)
     try:
@@ -343,5 +351,11 @@ def train_dataset(
     except KeyboardInterrupt:
         raise Interrupted("stopped while reading the dataset; nothing was written") from None
     return train_model(
-        ds, out_dir, settings, progress=progress, force=force, keep_partial=keep_partial
+        ds,
+        out_dir,
+        settings,
+        progress=progress,
+        force=force,
+        keep_partial=keep_partial,
+        started=started,
     )
