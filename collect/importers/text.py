@@ -133,7 +133,9 @@ def _first_lines(path: Path, tm: TextMap) -> list[tuple[int, str]]:
 _DECIMAL_COMMA = re.compile(r"(?<![\d.,])-?\d+,\d+(?![\d.,])")
 
 
-def _decimal_commas(lines: list[tuple[int, str]], sep: str, named: int, width: int) -> str | None:
+def _decimal_commas(
+    lines: list[tuple[int, str]], sep: str | None, named: int, width: int
+) -> str | None:
     """A column-count mismatch that decimal commas (``0,25``: a locale's export) explain, said as
     such rather than blamed on the header."""
     if len(lines) < 2:

@@ -103,7 +103,7 @@ class LogWriter:
         self._closed = True  # until the file is open: close() and abort() do nothing
         self._open(overwrite)
         self._synced_messages = 0  # messages known to be on disk (the last fsync)
-        self._writer = McapBlockWriter(_Guarded(self._file, self), chunk_size=chunk_size)
+        self._writer = McapBlockWriter(_Guarded(self._file, self), chunk_size=chunk_size)  # type: ignore[arg-type]
         self._writer.start(profile=PROFILE, library=f"joint-calib/{_version()}")
         self._channels: dict[str, int] = {}
         self._flush_interval = flush_interval_s

@@ -436,10 +436,13 @@ def _check_full_disk(new: bool):
         _copy(f.references[c.name], old)
         target = disk / f"out{c.suffix}"
         state = d / "after"
+        # room for the old output (and the file system's own blocks), then filled to the brim
+        old_bytes = sum(p.stat().st_size for p in ([old] if old.is_file() else old.rglob("*")))
+        size_k = (old_bytes >> 10) + 512
         argv = " ".join(f"'{a}'" for a in c.args(f, target, False))
         script = f"""
 set -u
-mount -t tmpfs -o size=1m none '{disk}' || exit 99
+mount -t tmpfs -o size={size_k}k none '{disk}' || exit 99
 {"" if new else f"cp -a '{old}' '{target}'"}
 dd if=/dev/zero of='{disk}/.fill' bs=4k >/dev/null 2>&1
 {argv} >'{d}/stdout' 2>'{d}/stderr'
