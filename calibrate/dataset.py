@@ -726,6 +726,7 @@ def check_values(
 
 
 SAMPLE_ROWS = 262_144  # rows a summary reads of a large dataset (info): evenly spread batches
+SAMPLE_GROUPS = 8  # row groups they come from (each costs a decompression of its columns)
 
 
 @dataclass
@@ -743,13 +744,16 @@ def load_dataset_sample(
     path: str | Path, max_rows: int = SAMPLE_ROWS
 ) -> tuple[Dataset, SampleCounts | None]:
     """A dataset for a summary: the whole one (and ``None``) when it holds at most ``max_rows``
-    rows; else its metadata, exact counts (rows, splits, episodes: from the Parquet footers and
-    the ``split`` and ``episode_index`` columns alone) and a sample of about ``max_rows`` rows in
-    batches spread over the files (``info`` of 10^7 rows in seconds, in bounded memory)."""
+    rows; else its metadata, exact counts (info.json's row counts, or the ``split`` and
+    ``episode_index`` columns alone) and a sample of about ``max_rows`` rows in batches spread
+    over the files, without the readings' own columns (``info`` of 10^7 rows in seconds, in
+    bounded memory). The sampled dataset has no fingerprint (that hashes every byte)."""
     path = Path(path)
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
     _check_manifest(path, info, files)
+    if not files:
+        return load_dataset(path), None  # which says what is wrong
     try:
         parquet = [pq.ParquetFile(f) for f in files]
         total = sum(p.metadata.num_rows for p in parquet)
@@ -758,43 +762,70 @@ def load_dataset_sample(
         raise DatasetError(f"cannot read data/*.parquet ({first})", path=path) from None
     if total <= max_rows:
         return load_dataset(path), None
-    fingerprint, _ = _fingerprint(path, files)
+    sensor_count = info.sensor_count or 0
+    # the readings themselves are skipped: the summary's figures come from the flags, the ground
+    # truth and info.json, and random floats are most of the bytes to decompress
+    skip = set(mag_columns(sensor_count))
+    recorded = info.row_counts
+    exact = recorded is not None and recorded.total == total
     try:
-        narrow = pa.concat_tables(
-            [pq.read_table(f, columns=["split", "episode_index"]) for f in files]
-        )
-        split = narrow.column("split").combine_chunks().dictionary_encode()
-        names = [str(v) for v in split.dictionary.to_pylist()]
-        codes = split.indices.to_numpy(zero_copy_only=False).astype(np.int64)
-        ep = narrow.column("episode_index").to_numpy().astype(np.int64)
-        per_group = max(1, max_rows // max(1, sum(p.num_row_groups for p in parquet)))
+        columns = [c for c in parquet[0].schema_arrow.names if c not in skip]
+        if not exact:  # a dataset written before row_counts: the two narrow columns
+            narrow = pa.concat_tables(
+                [
+                    pq.read_table(f, columns=["split", "episode_index"], read_dictionary=["split"])
+                    for f in files
+                ]
+            )
+            split = narrow.column("split").combine_chunks()
+            names = [str(v) for v in split.dictionary.to_pylist()]
+            codes = split.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+            ep = narrow.column("episode_index").to_numpy().astype(np.int64)
+        groups = [(p, g) for p in parquet for g in range(p.num_row_groups)]
+        picks = np.unique(np.linspace(0, len(groups) - 1, min(len(groups), SAMPLE_GROUPS)).round())
+        per_group = max(1, max_rows // len(picks))
         batches = []
-        for p in parquet:
-            for g in range(p.num_row_groups):
-                batches.append(next(p.iter_batches(batch_size=per_group, row_groups=[g])))
+        for i in picks.astype(int).tolist():
+            pf, g = groups[i]
+            batches.append(
+                next(pf.iter_batches(batch_size=per_group, row_groups=[g], columns=columns))
+            )
         frames = pa.Table.from_batches(batches).to_pandas()
     except (pa.ArrowException, OSError, StopIteration, KeyError) as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise DatasetError(f"cannot read data/*.parquet ({first})", path=path) from None
-    sensor_count = info.sensor_count or infer_sensor_count(frames.columns)
+    for c in sorted(skip):
+        frames[c] = np.float32(np.nan)
+    sensor_count = sensor_count or infer_sensor_count(frames.columns)
     frames = _coerce(frames, sensor_count, str(path))
-    n_ep = int(ep.max()) + 1 if len(ep) and ep.min() >= 0 else 0
-    pair = np.bincount(codes * max(n_ep, 1) + ep.clip(0), minlength=len(names) * max(n_ep, 1))
-    pair = pair.reshape(len(names), max(n_ep, 1))
-    counts = SampleCounts(
-        rows=total,
-        episodes=int((pair.sum(axis=0) > 0).sum()),
-        split_rows={n: int(pair[i].sum()) for i, n in enumerate(names)},
-        split_episodes={n: int((pair[i] > 0).sum()) for i, n in enumerate(names)},
-        sampled_rows=len(frames),
-    )
-    stats_path = path / "meta" / "stats.json"
-    stats = load_json(stats_path, what="meta/stats.json", error=DatasetError)
+    if exact:
+        assert recorded is not None
+        split_rows = {n: int(getattr(recorded, n)) for n in SPLITS if getattr(recorded, n)}
+        s_split = frames["split"].to_numpy()
+        s_ep = frames["episode_index"].to_numpy()
+        counts = SampleCounts(
+            rows=total,
+            episodes=int(recorded.episodes),
+            split_rows=split_rows,
+            # the sample's episodes per split: a floor where a split spans more
+            split_episodes={n: int(len(np.unique(s_ep[s_split == n]))) for n in split_rows},
+            sampled_rows=len(frames),
+        )
+    else:
+        n_ep = int(ep.max()) + 1 if len(ep) and ep.min() >= 0 else 1
+        pair = np.bincount(codes * n_ep + ep.clip(0), minlength=len(names) * n_ep)
+        pair = pair.reshape(len(names), n_ep)
+        counts = SampleCounts(
+            rows=total,
+            episodes=int((pair.sum(axis=0) > 0).sum()),
+            split_rows={n: int(pair[i].sum()) for i, n in enumerate(names) if pair[i].sum()},
+            split_episodes={n: int((pair[i] > 0).sum()) for i, n in enumerate(names)},
+            sampled_rows=len(frames),
+        )
+    stats = load_json(path / "meta" / "stats.json", what="meta/stats.json", error=DatasetError)
     if not isinstance(stats, dict):
         raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
-    return Dataset(
-        path=path, frames=frames, info=info, stats=stats, _fingerprint=fingerprint
-    ), counts
+    return Dataset(path=path, frames=frames, info=info, stats=stats), counts
 
 
 def load_dataset(path: str | Path) -> Dataset:

@@ -197,7 +197,7 @@ def print_dataset_summary(s: dict[str, Any]) -> None:
     j = s.get("joint") or {}
     console.print(
         f"[bold]{s['path']}[/bold]  dataset format {s['format_version']}, fingerprint "
-        f"{s['fingerprint']}, joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors"
+        f"{s['fingerprint'] or 'not computed (a sampled summary)'}, joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors"
     )
     console.print(
         f"{s['rows']} rows in {s['episodes']} episodes; "

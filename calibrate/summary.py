@@ -39,11 +39,13 @@ def dataset_summary(path: Path) -> dict[str, Any]:
     summary = _dataset_summary(ds, path)
     if counts is None:
         return summary
+    dt = _typical_step_s(ds)
     for name, split in summary["splits"].items():
-        sampled = max(split["rows"], 1)
-        split["duration_s"] = round(split["duration_s"] * counts.split_rows[name] / sampled, 2)
-        split["rows"] = counts.split_rows[name]
-        split["episodes"] = counts.split_episodes[name]
+        rows = counts.split_rows.get(name, split["rows"])
+        split["duration_s"] = round(rows * dt, 2)  # the sample's runs have gaps between them
+        split["rows"] = rows
+        split["episodes"] = counts.split_episodes.get(name, split["episodes"])
+    summary["fingerprint"] = None  # not computed: it hashes every byte (load the dataset for it)
     summary["rows"] = counts.rows
     summary["episodes"] = counts.episodes
     summary["rows_check"] = int(sum(counts.split_rows.values()))
@@ -53,6 +55,16 @@ def dataset_summary(path: Path) -> dict[str, Any]:
         "note": "shares, durations and coverage are estimated from these rows",
     }
     return summary
+
+
+def _typical_step_s(ds: Dataset) -> float:
+    """The median time between consecutive rows of an episode, in the sample."""
+    rows = ds.arrays()
+    assert rows.frame is not None and rows.timestamp is not None
+    order = np.lexsort((rows.frame, rows.episode))
+    dt = np.diff(rows.timestamp[order])[np.diff(rows.episode[order]) == 0]
+    dt = dt[dt > 0]
+    return float(np.median(dt)) if len(dt) else 0.0
 
 
 def _dataset_summary(ds: Dataset, path: Path) -> dict[str, Any]:
