@@ -191,3 +191,65 @@ def test_round_trip_property(tmp_path_factory, n, sensors, seed):
         ds.frames[mag_columns(sensors)].to_numpy(), df[mag_columns(sensors)].to_numpy(np.float32)
     )
     assert ds.info.row_counts.total == n
+
+
+# ---- rows checked on load; large datasets summarised from a sample -------------------------------
+
+
+def _edited(tmp_path, edit) -> str:  # type: ignore[no-untyped-def]
+    """A dataset whose rows were edited after align wrote it (info.json's hashes updated too, as
+    an editing user would), loaded: the one error line."""
+    import pyarrow.parquet as pq
+
+    from joint_calib.calibrate.dataset import _fingerprint, load_dataset
+
+    ds = write_dataset(tmp_path / "ds", make_frames(300), {})
+    f = sorted((ds.path / "data").glob("*.parquet"))[0]
+    df = pq.read_table(f).to_pandas()
+    edit(df)
+    df.to_parquet(f)
+    info = json.loads((ds.path / "meta" / "info.json").read_text())
+    _, shas = _fingerprint(ds.path, [f])
+    info["files"][f"data/{f.name}"].update(bytes=f.stat().st_size, sha256=shas[f"data/{f.name}"])
+    (ds.path / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError) as err:
+        load_dataset(ds.path)
+    assert "\n" not in str(err.value) and len(str(err.value)) < 600
+    return str(err.value)
+
+
+def test_nan_ground_truth_marked_valid_is_refused(tmp_path):
+    def edit(df):  # type: ignore[no-untyped-def]
+        df.loc[df.index[df["gt_valid"]][:7], "q1"] = np.nan
+
+    assert "column q1: 7 rows with gt_valid true hold NaN" in _edited(tmp_path, edit)
+
+
+def test_readings_beyond_the_sensor_range_flagged_ok_are_refused(tmp_path):
+    def edit(df):  # type: ignore[no-untyped-def]
+        ok = df.index[df["mag_s1_ok"]][:3]
+        df["mag_s1_z"] = df["mag_s1_z"].astype(np.float32)
+        df.loc[ok, "mag_s1_z"] = np.float32(3e38)
+
+    line = _edited(tmp_path, edit)
+    assert "column mag_s1_z: 3 readings flagged ok" in line and "3e+38" in line
+
+
+def test_time_running_backwards_in_an_episode_is_refused(tmp_path):
+    def edit(df):  # type: ignore[no-untyped-def]
+        df.loc[100, "time_ns"] = df.loc[10, "time_ns"]
+
+    assert "column time_ns: runs backwards 1 times" in _edited(tmp_path, edit)
+
+
+def test_a_large_dataset_is_summarised_from_metadata_and_a_sample(tmp_path):
+    from joint_calib.calibrate.dataset import load_dataset_sample
+
+    frames = make_frames(3000)
+    write_dataset(tmp_path / "ds", frames, {})
+    ds, counts = load_dataset_sample(tmp_path / "ds", max_rows=400)
+    assert counts is not None and counts.sampled_rows <= 400 and len(ds.frames) <= 400
+    want = frames["split"].value_counts().to_dict()
+    assert counts.rows == 3000 and counts.split_rows == want  # exact, from info.json
+    full, none = load_dataset_sample(tmp_path / "ds", max_rows=10_000)
+    assert none is None and len(full.frames) == 3000  # small: the whole dataset, as before
