@@ -275,6 +275,7 @@ def atomic_output(
             _sync(tmp)
             check_output_target(path, directory=directory, option=option)
             _replace(tmp, path)
+            recover_output(path)  # a killed writer's temporaries: superseded now, not the only copy
         except UserError:
             _remove(tmp)
             raise
