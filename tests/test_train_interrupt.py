@@ -83,3 +83,25 @@ def test_ctrl_c_before_any_epoch_writes_nothing(capsys, monkeypatch, dataset, tm
     assert r.code == 130, r.err
     assert "nothing was written" in r.err
     assert not out.exists()
+
+
+def test_max_minutes_counts_from_the_command_start(monkeypatch, dataset, tmp_path) -> None:
+    from joint_calib.train import training
+    from joint_calib.train.settings import TrainSettings
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fit(self, ctx):  # type: ignore[no-untyped-def]
+        seen["deadline"], seen["t0"] = ctx.deadline, ctx.t0
+        raise Stop
+
+    monkeypatch.setattr(TorchFamily, "fit", fit)
+    with pytest.raises(Stop):
+        training.train_dataset(
+            dataset, tmp_path / "m", TrainSettings(model="mlp", max_minutes=1), progress=False
+        )
+    # the budget began before the dataset was read: less than a minute is left when fit starts
+    assert seen["deadline"] < seen["t0"] + 60
