@@ -713,11 +713,12 @@ def check_values(
     ep = frames["episode_index"].to_numpy()
     t = frames["time_ns"].to_numpy()
     if len(t) > 1:
-        order = np.lexsort((frames["frame_index"].to_numpy(), ep))
-        same = ep[order][1:] == ep[order][:-1]
-        back = same & (np.diff(t[order]) < 0)
+        # consecutive stored rows of one episode (each part file holds its episodes in time
+        # order; a part may reuse another's episode numbers)
+        same = ep[1:] == ep[:-1]
+        back = same & (np.diff(t) < 0)
         if back.any():
-            first = int(ep[order][1:][back][0])
+            first = int(ep[1:][back][0])
             raise DatasetError(
                 f"data: column time_ns: runs backwards {int(back.sum())} times within episodes "
                 f"(first in episode {first}); re-create the dataset with joint-calib align",
