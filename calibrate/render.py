@@ -195,9 +195,10 @@ def print_dataset_summary(s: dict[str, Any]) -> None:
     """A dataset's summary (:func:`~.summary.dataset_summary`) for people."""
     console = _console()
     j = s.get("joint") or {}
+    fingerprint = s["fingerprint"] or "not computed (a sampled summary)"
     console.print(
         f"[bold]{s['path']}[/bold]  dataset format {s['format_version']}, fingerprint "
-        f"{s['fingerprint'] or 'not computed (a sampled summary)'}, joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors"
+        f"{fingerprint}, joint {j.get('name')} ({j.get('euler')}), {s['sensor_count']} sensors"
     )
     console.print(
         f"{s['rows']} rows in {s['episodes']} episodes; "
