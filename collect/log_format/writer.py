@@ -442,10 +442,12 @@ class LogWriter:
                 files.check_output_target(self.path, directory=False)
                 os.replace(self._target, self.path)
             files.fsync_dir(self.path.parent)
-        except BaseException:
+        except BaseException as exc:
             if self._target != self.path:
                 with contextlib.suppress(OSError):
                     os.unlink(self._target)
+            if isinstance(exc, OSError):  # the rename failed: one line, the old log untouched
+                raise files.output_error(exc, self.path, error=LogError) from None
             raise
         finally:
             files.release_output_lock(self.path)
