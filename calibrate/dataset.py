@@ -347,6 +347,8 @@ class Dataset:
     info: DatasetInfo
     stats: dict[str, dict[str, float]]
     _fingerprint: str = field(default="", repr=False)
+    # rows of the whole dataset where only part of it was loaded (load_dataset's max_rows)
+    rows_on_disk: int | None = None
 
     @property
     def sensor_count(self) -> int:
@@ -829,9 +831,14 @@ def load_dataset_sample(
     return Dataset(path=path, frames=frames, info=info, stats=stats), counts
 
 
-def load_dataset(path: str | Path) -> Dataset:
+def load_dataset(path: str | Path, *, max_rows: int | None = None) -> Dataset:
     """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed, incomplete
-    or foreign."""
+    or foreign.
+
+    ``max_rows`` (a memory budget): a dataset with more rows is loaded as evenly spread blocks
+    (row groups) of about that many rows in all, each block its own episode so that no window
+    spans a gap; ``rows_on_disk`` then says how many the whole one holds. The fingerprint and
+    the hashes are of the whole dataset."""
     path = Path(path)
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
@@ -851,9 +858,13 @@ def load_dataset(path: str | Path) -> Dataset:
                 "re-create the dataset with joint-calib align",
                 path=path,
             )
+    rows_on_disk = None
     try:
-        tables = [pq.read_table(f) for f in files]
-        frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
+        if max_rows is not None:
+            frames, rows_on_disk = _spread_blocks(files, max_rows)
+        else:
+            tables = [pq.read_table(f) for f in files]
+            frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
     except (pa.ArrowException, OSError, ValueError, TypeError) as exc:
         # the first line only: Arrow's message goes on with the whole schema (dozens of lines)
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
@@ -877,4 +888,40 @@ def load_dataset(path: str | Path) -> Dataset:
             raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
     else:
         stats = compute_stats(frames, sensor_count)
-    return Dataset(path=path, frames=frames, info=info, stats=stats, _fingerprint=fingerprint)
+    return Dataset(
+        path=path,
+        frames=frames,
+        info=info,
+        stats=stats,
+        _fingerprint=fingerprint,
+        rows_on_disk=rows_on_disk,
+    )
+
+
+def _spread_blocks(files: list[Path], max_rows: int) -> tuple[pd.DataFrame, int | None]:
+    """All rows if at most ``max_rows``; else whole row groups spread evenly over the files, about
+    ``max_rows`` rows in all (at least one group, cut to ``max_rows``), each one a new episode."""
+    parquet = [pq.ParquetFile(f) for f in files]
+    total = sum(p.metadata.num_rows for p in parquet)
+    if total <= max_rows:
+        return pd.concat([p.read().to_pandas() for p in parquet], ignore_index=True), None
+    groups = [
+        (p, g, p.metadata.row_group(g).num_rows) for p in parquet for g in range(p.num_row_groups)
+    ]
+    per_group = max(1, total // len(groups))
+    want = max(1, min(len(groups), max_rows // per_group))
+    picks = np.unique(np.linspace(0, len(groups) - 1, want).round().astype(int))
+    parts = []
+    episodes = 0
+    for i in picks.tolist():
+        p, g, _ = groups[i]
+        part = p.read_row_group(g).to_pandas().iloc[:max_rows]
+        ep = part["episode_index"].to_numpy().astype(np.int64)
+        # a new episode per (block, episode): windows never span the rows left out between blocks
+        _, inverse = np.unique(ep, return_inverse=True)
+        part["episode_index"] = (episodes + inverse).astype(np.int32)
+        episodes += int(inverse.max()) + 1 if len(inverse) else 0
+        parts.append(part)
+        if sum(len(x) for x in parts) >= max_rows:
+            break
+    return pd.concat(parts, ignore_index=True), total

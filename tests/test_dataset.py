@@ -253,3 +253,14 @@ def test_a_large_dataset_is_summarised_from_metadata_and_a_sample(tmp_path):
     assert counts.rows == 3000 and counts.split_rows == want  # exact, from info.json
     full, none = load_dataset_sample(tmp_path / "ds", max_rows=10_000)
     assert none is None and len(full.frames) == 3000  # small: the whole dataset, as before
+
+
+def test_a_dataset_over_a_memory_budget_loads_spread_blocks(tmp_path):
+    from joint_calib.calibrate.dataset import load_dataset
+
+    write_dataset(tmp_path / "ds", [make_frames(300, episode=0), make_frames(300, episode=1)], {})
+    part = load_dataset(tmp_path / "ds", max_rows=350)
+    assert part.rows_on_disk == 600 and len(part.frames) <= 350
+    whole = load_dataset(tmp_path / "ds", max_rows=600)
+    assert whole.rows_on_disk is None and len(whole.frames) == 600
+    assert part.fingerprint == whole.fingerprint  # the dataset's, not the part's

@@ -105,3 +105,15 @@ def test_max_minutes_counts_from_the_command_start(monkeypatch, dataset, tmp_pat
         )
     # the budget began before the dataset was read: less than a minute is left when fit starts
     assert seen["deadline"] < seen["t0"] + 60
+
+
+def test_train_loads_no_more_rows_than_its_memory_budget(monkeypatch, dataset, tmp_path) -> None:
+    from joint_calib.train import training
+    from joint_calib.train.settings import TrainSettings
+
+    monkeypatch.setattr(training, "memory_budget_rows", lambda: 2000)
+    result = training.train_dataset(
+        dataset, tmp_path / "m", TrainSettings(model="mlp", epochs=1), progress=False
+    )
+    assert "trained on 2000 of the dataset's 3900 rows" in result.notes[0]
+    assert result.config.trained_row_count("train") < 2000

@@ -243,6 +243,8 @@ def train(
     result = train_dataset(
         dataset, out, settings, progress=not quiet, force=force, keep_partial=keep_partial
     )
+    for note in result.notes:
+        click.echo(f"note: {note}", err=True)
     click.echo(train_line(out, settings.model, result.metrics), err=True)
     if result.interrupted:
         from joint_calib.errors import Interrupted

@@ -10,8 +10,9 @@ the old one with ``--force``. Ctrl-C ends training early and keeps the best mode
 from __future__ import annotations
 
 import math
+import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,7 @@ class TrainResult:
     curve: list[dict[str, Any]]
     metrics: dict[str, Any]
     stop_reason: str
+    notes: list[str] = field(default_factory=list)  # what train decided for the user to know
 
     @property
     def interrupted(self) -> bool:
@@ -55,6 +57,28 @@ class TrainResult:
 
 
 INTERRUPTED = "interrupted"  # the stop reason of a run ended by Ctrl-C (train/torch_family.py)
+
+# What training holds per dataset row, all copies together (frames, rows, tensors, windows): about
+# 1 KB, as 10^7 rows peaked at 9.9 GB. With the budget it sets how many rows are loaded.
+BYTES_PER_ROW = 1024
+MEMORY_ENV = "JOINT_CALIB_TRAIN_MEMORY_MB"
+
+
+def memory_budget_rows() -> int:
+    """Rows train may load: ``$JOINT_CALIB_TRAIN_MEMORY_MB`` (default: half the machine's
+    memory) over :data:`BYTES_PER_ROW`."""
+    raw = os.environ.get(MEMORY_ENV, "").strip()
+    if raw:
+        try:
+            budget = float(raw) * (1 << 20)
+        except ValueError:
+            raise UserError(f"${MEMORY_ENV}={raw[:40]!r}: expected a number of megabytes") from None
+    else:
+        try:
+            budget = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2
+        except (ValueError, OSError, AttributeError):
+            budget = 8 << 30
+    return max(10_000, int(budget // BYTES_PER_ROW))
 
 
 def score_split(model: Any, rows: Rows, split: str, euler: str) -> dict[str, Any]:
@@ -347,10 +371,10 @@ def train_dataset(
     settings.check()
     md.check_output(out_dir, force=force)
     try:
-        ds = load_dataset(dataset)
+        ds = load_dataset(dataset, max_rows=memory_budget_rows())
     except KeyboardInterrupt:
         raise Interrupted("stopped while reading the dataset; nothing was written") from None
-    return train_model(
+    result = train_model(
         ds,
         out_dir,
         settings,
@@ -359,3 +383,9 @@ def train_dataset(
         keep_partial=keep_partial,
         started=started,
     )
+    if ds.rows_on_disk is not None:
+        result.notes.append(
+            f"trained on {len(ds.frames)} of the dataset's {ds.rows_on_disk} rows (evenly spread "
+            f"blocks): the memory budget, ${MEMORY_ENV}, holds no more"
+        )
+    return result
