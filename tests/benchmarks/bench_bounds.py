@@ -6,13 +6,15 @@ Each figure runs in a fresh child process and reports its peak RSS (``ru_maxrss`
 
 * ``bomb``: a ~2 MB log of one magnetic message repeated (zstd shrinks it thousands of times),
   read by ``joint-calib info``: refused in one line, memory bounded by the decoded-size budget;
-* ``info``: ``joint-calib info`` of a dataset of ``--rows`` rows: metadata and a sample only.
+* ``info``: ``joint-calib info`` of a dataset of ``--rows`` rows: metadata and a sample only;
+* ``train``: ``train --max-minutes 1`` on it under a memory budget (``--train-memory-mb``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -75,7 +77,9 @@ def make_dataset(path: Path, rows: int) -> None:
         "frame_index": np.arange(rows, dtype=np.int64),
         "time_ns": np.arange(rows, dtype=np.int64) * 15_000_000,
         "timestamp": np.arange(rows) * 0.015,
-        "split": np.where(np.arange(rows) % 10 < 7, "train", "test").astype(object),
+        "split": np.array(["train"] * 7 + ["val", "test", "test"], dtype=object)[
+            np.arange(rows) % 10
+        ],
     }
     for k in range(4):
         for a in "xyz":
@@ -115,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rows", type=int, default=10_000_000)
     parser.add_argument("--bomb-messages", type=int, default=32_000_000)
-    parser.add_argument("--only", choices=["bomb", "info"], default=None)
+    parser.add_argument("--only", choices=["bomb", "info", "train"], default=None)
+    parser.add_argument("--train-memory-mb", type=float, default=2048)
     parser.add_argument("--keep", type=Path, default=None)
     args = parser.parse_args(argv)
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench-bounds-"))
@@ -134,6 +139,27 @@ def main(argv: list[str] | None = None) -> int:
             make_dataset(ds, args.rows)
         out["rows"] = args.rows
         out["dataset_info"] = measured([*cli, "info", str(ds)])
+    if args.only in (None, "train"):
+        ds = root / "dataset"
+        if not ds.exists():
+            make_dataset(ds, args.rows)
+        os.environ["JOINT_CALIB_TRAIN_MEMORY_MB"] = str(args.train_memory_mb)
+        out["train_memory_mb"] = args.train_memory_mb
+        out["train_max_minutes_1"] = measured(
+            [
+                *cli,
+                "train",
+                str(ds),
+                "--model",
+                "mlp",
+                "--max-minutes",
+                "1",
+                "--quiet",
+                "--force",
+                "-o",
+                str(root / "model"),
+            ]  # fmt: skip
+        )
     print(json.dumps(out, indent=2))
     return 0
 
