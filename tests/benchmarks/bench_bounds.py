@@ -78,7 +78,7 @@ def make_dataset(path: Path, rows: int) -> None:
         "time_ns": np.arange(rows, dtype=np.int64) * 15_000_000,
         "timestamp": np.arange(rows) * 0.015,
         "split": np.array(["train"] * 7 + ["val", "test", "test"], dtype=object)[
-            np.arange(rows) % 10
+            (np.arange(rows) // 10_000) % 10  # contiguous runs, as align splits
         ],
     }
     for k in range(4):
