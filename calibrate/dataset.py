@@ -347,6 +347,8 @@ class Dataset:
     info: DatasetInfo
     stats: dict[str, dict[str, float]]
     _fingerprint: str = field(default="", repr=False)
+    # rows of the whole dataset where only part of it was loaded (load_dataset's max_rows)
+    rows_on_disk: int | None = None
 
     @property
     def sensor_count(self) -> int:
@@ -661,9 +663,182 @@ def _check_manifest(path: Path, info: DatasetInfo, files: list[Path]) -> None:
             )
 
 
-def load_dataset(path: str | Path) -> Dataset:
+def _range_mT(info: DatasetInfo) -> float:
+    """The sensors' saturation (±mT) as the dataset's rig states it; without a readable rig, the
+    largest field any rig may state."""
+    from joint_calib.errors import RigError
+    from joint_calib.rig import MAX_FIELD_MT, rig_from_dict
+
+    if info.rig is None:
+        return MAX_FIELD_MT
+    try:
+        return float(rig_from_dict(info.rig, source="meta/info.json (rig)").magnetic.range_mT)
+    except (RigError, AttributeError):
+        return MAX_FIELD_MT
+
+
+# A reading flagged ok may sit a little past the nominal saturation (offsets, the mounting's
+# own field), never twice as far: beyond that it is a damaged or edited file, not a sensor's.
+RANGE_MARGIN = 2.0
+
+
+def check_values(
+    frames: pd.DataFrame, sensor_count: int, range_mT: float, where: str | Path
+) -> None:
+    """What the rows claim, checked before any model trusts it (one line naming the column and
+    the count): finite ground truth wherever ``gt_valid``, finite readings within the sensor's
+    range wherever ``mag_s{k}_ok``, time never running backwards within an episode."""
+    gt = frames["gt_valid"].to_numpy(dtype=bool)
+    for col in [*ANGLE_COLUMNS, *QUAT_COLUMNS]:
+        bad = gt & ~np.isfinite(frames[col].to_numpy(dtype=np.float64))
+        if bad.any():
+            raise DatasetError(
+                f"data: column {col}: {int(bad.sum())} rows with gt_valid true hold NaN or "
+                "infinite ground truth; re-create the dataset with joint-calib align (or mark "
+                "those rows gt_valid false)",
+                path=where,
+            )
+    limit = RANGE_MARGIN * range_mT
+    for k in range(sensor_count):
+        ok = frames[f"mag_s{k}_ok"].to_numpy(dtype=bool)
+        for axis in "xyz":
+            col = f"mag_s{k}_{axis}"
+            v = frames[col].to_numpy(dtype=np.float64)
+            bad = ok & ~(np.abs(v) <= limit)  # NaN compares false: counted too
+            if bad.any():
+                raise DatasetError(
+                    f"data: column {col}: {int(bad.sum())} readings flagged ok are not finite or "
+                    f"lie beyond {limit:g} mT ({RANGE_MARGIN:g}× the sensor's ±{range_mT:g} mT "
+                    f"range; e.g. {v[bad][0]:.3g}); re-create the dataset with joint-calib align",
+                    path=where,
+                )
+    ep = frames["episode_index"].to_numpy()
+    t = frames["time_ns"].to_numpy()
+    if len(t) > 1:
+        # consecutive stored rows of one episode (each part file holds its episodes in time
+        # order; a part may reuse another's episode numbers)
+        same = ep[1:] == ep[:-1]
+        back = same & (np.diff(t) < 0)
+        if back.any():
+            first = int(ep[1:][back][0])
+            raise DatasetError(
+                f"data: column time_ns: runs backwards {int(back.sum())} times within episodes "
+                f"(first in episode {first}); re-create the dataset with joint-calib align",
+                path=where,
+            )
+
+
+SAMPLE_ROWS = 262_144  # rows a summary reads of a large dataset (info): evenly spread batches
+SAMPLE_GROUPS = 8  # row groups they come from (each costs a decompression of its columns)
+
+
+@dataclass
+class SampleCounts:
+    """A large dataset's exact row counts, read from two narrow columns (the rest is sampled)."""
+
+    rows: int
+    episodes: int
+    split_rows: dict[str, int]
+    split_episodes: dict[str, int]
+    sampled_rows: int
+
+
+def load_dataset_sample(
+    path: str | Path, max_rows: int = SAMPLE_ROWS
+) -> tuple[Dataset, SampleCounts | None]:
+    """A dataset for a summary: the whole one (and ``None``) when it holds at most ``max_rows``
+    rows; else its metadata, exact counts (info.json's row counts, or the ``split`` and
+    ``episode_index`` columns alone) and a sample of about ``max_rows`` rows in batches spread
+    over the files, without the readings' own columns (``info`` of 10^7 rows in seconds, in
+    bounded memory). The sampled dataset has no fingerprint (that hashes every byte)."""
+    path = Path(path)
+    info = read_info(path)
+    files = sorted((path / "data").glob("*.parquet"))
+    _check_manifest(path, info, files)
+    if not files:
+        return load_dataset(path), None  # which says what is wrong
+    try:
+        parquet = [pq.ParquetFile(f) for f in files]
+        total = sum(p.metadata.num_rows for p in parquet)
+    except (pa.ArrowException, OSError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise DatasetError(f"cannot read data/*.parquet ({first})", path=path) from None
+    if total <= max_rows:
+        return load_dataset(path), None
+    sensor_count = info.sensor_count or 0
+    # the readings themselves are skipped: the summary's figures come from the flags, the ground
+    # truth and info.json, and random floats are most of the bytes to decompress
+    skip = set(mag_columns(sensor_count))
+    recorded = info.row_counts
+    exact = recorded is not None and recorded.total == total
+    try:
+        columns = [c for c in parquet[0].schema_arrow.names if c not in skip]
+        if not exact:  # a dataset written before row_counts: the two narrow columns
+            narrow = pa.concat_tables(
+                [
+                    pq.read_table(f, columns=["split", "episode_index"], read_dictionary=["split"])
+                    for f in files
+                ]
+            )
+            split = narrow.column("split").combine_chunks()
+            names = [str(v) for v in split.dictionary.to_pylist()]
+            codes = split.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+            ep = narrow.column("episode_index").to_numpy().astype(np.int64)
+        groups = [(p, g) for p in parquet for g in range(p.num_row_groups)]
+        picks = np.unique(np.linspace(0, len(groups) - 1, min(len(groups), SAMPLE_GROUPS)).round())
+        per_group = max(1, max_rows // len(picks))
+        batches = []
+        for i in picks.astype(int).tolist():
+            pf, g = groups[i]
+            batches.append(
+                next(pf.iter_batches(batch_size=per_group, row_groups=[g], columns=columns))
+            )
+        frames = pa.Table.from_batches(batches).to_pandas()
+    except (pa.ArrowException, OSError, StopIteration, KeyError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise DatasetError(f"cannot read data/*.parquet ({first})", path=path) from None
+    for c in sorted(skip):
+        frames[c] = np.float32(np.nan)
+    sensor_count = sensor_count or infer_sensor_count(frames.columns)
+    frames = _coerce(frames, sensor_count, str(path))
+    if exact:
+        assert recorded is not None
+        split_rows = {n: int(getattr(recorded, n)) for n in SPLITS if getattr(recorded, n)}
+        s_split = frames["split"].to_numpy()
+        s_ep = frames["episode_index"].to_numpy()
+        counts = SampleCounts(
+            rows=total,
+            episodes=int(recorded.episodes),
+            split_rows=split_rows,
+            # the sample's episodes per split: a floor where a split spans more
+            split_episodes={n: int(len(np.unique(s_ep[s_split == n]))) for n in split_rows},
+            sampled_rows=len(frames),
+        )
+    else:
+        n_ep = int(ep.max()) + 1 if len(ep) and ep.min() >= 0 else 1
+        pair = np.bincount(codes * n_ep + ep.clip(0), minlength=len(names) * n_ep)
+        pair = pair.reshape(len(names), n_ep)
+        counts = SampleCounts(
+            rows=total,
+            episodes=int((pair.sum(axis=0) > 0).sum()),
+            split_rows={n: int(pair[i].sum()) for i, n in enumerate(names) if pair[i].sum()},
+            split_episodes={n: int((pair[i] > 0).sum()) for i, n in enumerate(names)},
+            sampled_rows=len(frames),
+        )
+    stats = load_json(path / "meta" / "stats.json", what="meta/stats.json", error=DatasetError)
+    if not isinstance(stats, dict):
+        raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
+    return Dataset(path=path, frames=frames, info=info, stats=stats), counts
+
+
+def load_dataset(path: str | Path, *, max_rows: int | None = None) -> Dataset:
     """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed, incomplete
-    or foreign."""
+    or foreign.
+
+    ``max_rows`` (a memory budget): a dataset with more rows is loaded as evenly spread blocks
+    (row groups) of about that many rows in all, each block its own episode so that no window
+    spans a gap; ``rows_on_disk`` then says how many the whole one holds. The fingerprint and
+    the hashes are of the whole dataset."""
     path = Path(path)
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
@@ -683,15 +858,22 @@ def load_dataset(path: str | Path) -> Dataset:
                 "re-create the dataset with joint-calib align",
                 path=path,
             )
+    rows_on_disk = None
     try:
-        tables = [pq.read_table(f) for f in files]
-        frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
-    except (pa.ArrowException, OSError) as exc:
+        if max_rows is not None:
+            frames, rows_on_disk = _spread_blocks(files, max_rows)
+        else:
+            tables = [pq.read_table(f) for f in files]
+            frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
+    except (pa.ArrowException, OSError, ValueError, TypeError) as exc:
+        # the first line only: Arrow's message goes on with the whole schema (dozens of lines)
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise DatasetError(
-            f"cannot read data/*.parquet ({exc}); re-create the dataset", path=path
+            f"cannot read data/*.parquet ({first}); re-create the dataset", path=path
         ) from None
     sensor_count = info.sensor_count or infer_sensor_count(frames.columns)
     frames = _coerce(frames, sensor_count, str(path))
+    check_values(frames, sensor_count, _range_mT(info), path)
     stats_path = path / "meta" / "stats.json"
     stats_entry = manifest.get("meta/stats.json")
     stats_sha = stats_entry.sha256 if stats_entry is not None else None
@@ -706,4 +888,40 @@ def load_dataset(path: str | Path) -> Dataset:
             raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
     else:
         stats = compute_stats(frames, sensor_count)
-    return Dataset(path=path, frames=frames, info=info, stats=stats, _fingerprint=fingerprint)
+    return Dataset(
+        path=path,
+        frames=frames,
+        info=info,
+        stats=stats,
+        _fingerprint=fingerprint,
+        rows_on_disk=rows_on_disk,
+    )
+
+
+def _spread_blocks(files: list[Path], max_rows: int) -> tuple[pd.DataFrame, int | None]:
+    """All rows if at most ``max_rows``; else whole row groups spread evenly over the files, about
+    ``max_rows`` rows in all (at least one group, cut to ``max_rows``), each one a new episode."""
+    parquet = [pq.ParquetFile(f) for f in files]
+    total = sum(p.metadata.num_rows for p in parquet)
+    if total <= max_rows:
+        return pd.concat([p.read().to_pandas() for p in parquet], ignore_index=True), None
+    groups = [
+        (p, g, p.metadata.row_group(g).num_rows) for p in parquet for g in range(p.num_row_groups)
+    ]
+    per_group = max(1, total // len(groups))
+    want = max(1, min(len(groups), max_rows // per_group))
+    picks = np.unique(np.linspace(0, len(groups) - 1, want).round().astype(int))
+    parts = []
+    episodes = 0
+    for i in picks.tolist():
+        p, g, _ = groups[i]
+        part = p.read_row_group(g).to_pandas().iloc[:max_rows]
+        ep = part["episode_index"].to_numpy().astype(np.int64)
+        # a new episode per (block, episode): windows never span the rows left out between blocks
+        _, inverse = np.unique(ep, return_inverse=True)
+        part["episode_index"] = (episodes + inverse).astype(np.int32)
+        episodes += int(inverse.max()) + 1 if len(inverse) else 0
+        parts.append(part)
+        if sum(len(x) for x in parts) >= max_rows:
+            break
+    return pd.concat(parts, ignore_index=True), total

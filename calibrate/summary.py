@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .calibration_model import Calibration
-from .dataset import SPLITS, Dataset, load_dataset
+from .dataset import SPLITS, Dataset, load_dataset_sample
 from .dataset_info import SourceLog, dataset_frame
 from .settings import HealthSettings
 
@@ -83,8 +83,44 @@ def _log_usability(log: Any, health: dict[str, Any]) -> dict[str, Any]:
 
 
 def dataset_summary(path: Path) -> dict[str, Any]:
-    """Rows per split, ground-truth coverage, faults, what cleaning learned and sources."""
-    ds = load_dataset(path)
+    """Rows per split, ground-truth coverage, faults, what cleaning learned and sources.
+
+    A large dataset is summarised from its metadata, exact counts and a sample of its rows
+    (:func:`load_dataset_sample`): the shares, durations and coverage are then the sample's,
+    and ``sampled`` says so."""
+    ds, counts = load_dataset_sample(path)
+    summary = _dataset_summary(ds, path)
+    if counts is None:
+        return summary
+    dt = _typical_step_s(ds)
+    for name, split in summary["splits"].items():
+        rows = counts.split_rows.get(name, split["rows"])
+        split["duration_s"] = round(rows * dt, 2)  # the sample's runs have gaps between them
+        split["rows"] = rows
+        split["episodes"] = counts.split_episodes.get(name, split["episodes"])
+    summary["fingerprint"] = None  # not computed: it hashes every byte (load the dataset for it)
+    summary["rows"] = counts.rows
+    summary["episodes"] = counts.episodes
+    summary["rows_check"] = int(sum(counts.split_rows.values()))
+    summary["sampled"] = {
+        "rows": counts.sampled_rows,
+        "of": counts.rows,
+        "note": "shares, durations and coverage are estimated from these rows",
+    }
+    return summary
+
+
+def _typical_step_s(ds: Dataset) -> float:
+    """The median time between consecutive rows of an episode, in the sample."""
+    rows = ds.arrays()
+    assert rows.frame is not None and rows.timestamp is not None
+    order = np.lexsort((rows.frame, rows.episode))
+    dt = np.diff(rows.timestamp[order])[np.diff(rows.episode[order]) == 0]
+    dt = dt[dt > 0]
+    return float(np.median(dt)) if len(dt) else 0.0
+
+
+def _dataset_summary(ds: Dataset, path: Path) -> dict[str, Any]:
     rows = ds.arrays()
     info = ds.info
     n = len(rows)

@@ -230,12 +230,15 @@ def main(argv: list[str] | None = None) -> None:
     fast = argv is None
 
     def _exit(code: int) -> NoReturn:
+        from .files import release_all_output_locks
+
+        release_all_output_locks()  # a command's outputs are its own until it ends (files.py)
         _end(code, fast=fast)
 
     try:
         cli.main(args=argv, prog_name="joint-calib", standalone_mode=False)
     except UserError as err:
-        click.echo(f"error: {err}", err=True)
+        click.echo(f"{'interrupted' if err.exit_code == 130 else 'error'}: {err}", err=True)
         _exit(err.exit_code)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)

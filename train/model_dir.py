@@ -33,11 +33,9 @@ the model trained or selected on, in memory bounded whatever the dataset's size.
 from __future__ import annotations
 
 import csv
-import fcntl
 import hashlib
 import json
 import os
-import shutil
 import stat
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -52,7 +50,14 @@ from safetensors.numpy import load_file, save_file
 
 from joint_calib import __version__, versions
 from joint_calib.errors import ModelError, validation_line
-from joint_calib.files import atomic_output, check_regular_file, dumps_json, load_json
+from joint_calib.files import (
+    atomic_output,
+    check_output_target,
+    check_regular_file,
+    dumps_json,
+    load_json,
+    output_path,
+)
 from joint_calib.provenance import command_line, host, sha256_file, user
 from joint_calib.rotations import check_euler_sequence
 
@@ -140,8 +145,10 @@ def is_model_dir(path: str | Path) -> bool:
 
 
 def check_output(path: str | Path, *, force: bool) -> Path:
-    """Cheap checks of a MODEL_DIR output before any work (one line each)."""
+    """Cheap checks of a MODEL_DIR output before any work (one line each); takes the output's
+    lock, held until the model is written, so a second ``train -o`` of it is refused at once."""
     path = Path(path)
+    check_output_target(path, directory=True)
     if path.exists() and not path.is_dir():
         raise ModelError("exists and is not a directory; choose another -o", path=path)
     if (path / "meta" / "info.json").exists() or (path / "data").is_dir():
@@ -158,39 +165,14 @@ def check_output(path: str | Path, *, force: bool) -> Path:
                 "MODEL_DIR, choose another -o",
                 path=path,
             )
+    output_path(path, force=True, directory=True)  # the parent folder and the lock
     return path
-
-
-def _remove_stale_temps(path: Path) -> None:
-    """Remove what a killed writer of ``path`` left: hidden ``.NAME.tmp-PID-…`` folders whose
-    process is gone (a live PID, even a reused one, is left alone)."""
-    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
-        try:
-            pid = int(tmp.name.removeprefix(f".{path.name}.tmp-").split("-")[0])
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            shutil.rmtree(tmp, ignore_errors=True)
-        except (ValueError, PermissionError, OSError):
-            continue
-    lock = path.with_name(f".{path.name}.lock")
-    try:
-        fd = os.open(lock, os.O_RDWR)
-    except OSError:
-        return
-    try:  # a lock file nobody holds is a killed writer's: take it and remove it
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        lock.unlink()
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 @contextmanager
 def writing(path: str | Path, *, force: bool) -> Iterator[Path]:
     """A temporary folder to write the model into, renamed to ``path`` whole on success."""
     path = check_output(path, force=force)
-    _remove_stale_temps(path)
     # an empty folder (made by hand, or by mkdir -p) is replaced like a missing one
     with atomic_output(path, force=force or path.is_dir(), directory=True) as tmp:
         yield tmp
@@ -469,9 +451,18 @@ def _arrays(model_dir: Path, name: str) -> dict[str, np.ndarray]:
         ) from None
 
 
+MAX_WEIGHT = 1e6  # beyond any weight, bias or fitted parameter of our families (float32 range)
+
+
 def load_model(model_dir: str | Path) -> tuple[Any, ModelConfig]:
     """Load a model directory (eval mode, CPU). One-line :class:`ModelError` on any problem."""
     model_dir = Path(model_dir)
+    if (model_dir / "meta" / "info.json").is_file() and not is_model_dir(model_dir):
+        raise _fail(
+            "is a dataset, not a MODEL_DIR: the model comes first (joint-calib evaluate "
+            "MODEL_DIR DATASET, predict MODEL_DIR SOURCE); are the arguments swapped?",
+            model_dir,
+        )
     config = read_config(model_dir)
     family = get(config.model)
     arch = family.arch(config.architecture)
@@ -479,6 +470,14 @@ def load_model(model_dir: str | Path) -> tuple[Any, ModelConfig]:
     for k, v in state.items():
         if v.dtype.kind == "f" and not np.isfinite(v).all():
             raise _fail(f"{WEIGHTS}: tensor {k} holds NaN or infinite values; re-train", model_dir)
+        if v.dtype.kind == "f" and v.size:
+            big = np.abs(v) > MAX_WEIGHT
+            if big.any():  # no trained network or fitted geometry holds such values
+                raise _fail(
+                    f"{WEIGHTS}: tensor {k}: {int(big.sum())} of {v.size} values beyond "
+                    f"±{MAX_WEIGHT:g} (e.g. {float(v[big].flat[0]):.3g}); damaged, re-train",
+                    model_dir,
+                )
     try:
         model = family.from_state(config.sensor_count, config.norm(), arch, state)
     except (RuntimeError, KeyError, TypeError, ValueError) as exc:
@@ -545,6 +544,7 @@ def describe(model_dir: str | Path) -> dict[str, Any]:
         "trained_rows": {s: config.trained_row_count(s) for s in ("train", "val")},
         "training": {
             "stop_reason": config.stop_reason,
+            "interrupted": config.interrupted,
             "best_epoch": config.best_epoch,
             "epochs_run": metrics.get("epochs_run"),
             "train_seconds": config.train_seconds,

@@ -10,8 +10,9 @@ the old one with ``--force``. Ctrl-C ends training early and keeps the best mode
 from __future__ import annotations
 
 import math
+import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ import numpy as np
 
 from joint_calib.calibrate.dataset import Dataset, load_dataset
 from joint_calib.calibrate.dataset_info import dataset_frame
-from joint_calib.errors import DatasetError, UserError
+from joint_calib.errors import DatasetError, Interrupted, UserError
 
 from . import model_dir as md
 from . import registry
@@ -49,6 +50,36 @@ class TrainResult:
     curve: list[dict[str, Any]]
     metrics: dict[str, Any]
     stop_reason: str
+    notes: list[str] = field(default_factory=list)  # what train decided for the user to know
+
+    @property
+    def interrupted(self) -> bool:
+        return self.stop_reason == INTERRUPTED
+
+
+INTERRUPTED = "interrupted"  # the stop reason of a run ended by Ctrl-C (train/torch_family.py)
+
+# What training holds per dataset row, all copies together (frames, rows, tensors, windows): about
+# 1 KB, as 10^7 rows peaked at 9.9 GB. With the budget it sets how many rows are loaded.
+BYTES_PER_ROW = 1024
+MEMORY_ENV = "JOINT_CALIB_TRAIN_MEMORY_MB"
+
+
+def memory_budget_rows() -> int:
+    """Rows train may load: ``$JOINT_CALIB_TRAIN_MEMORY_MB`` (default: half the machine's
+    memory) over :data:`BYTES_PER_ROW`."""
+    raw = os.environ.get(MEMORY_ENV, "").strip()
+    if raw:
+        try:
+            budget = float(raw) * (1 << 20)
+        except ValueError:
+            raise UserError(f"${MEMORY_ENV}={raw[:40]!r}: expected a number of megabytes") from None
+    else:
+        try:
+            budget = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2
+        except (ValueError, OSError, AttributeError):
+            budget = 8 << 30
+    return max(10_000, int(budget // BYTES_PER_ROW))
 
 
 def score_split(model: Any, rows: Rows, split: str, euler: str) -> dict[str, Any]:
@@ -183,6 +214,7 @@ def _record(
         best_epoch=fitted.best_epoch,
         best_val_geodesic_rmse_deg=fitted.best_val_rmse_deg,
         stop_reason=fitted.stop_reason,
+        interrupted=fitted.stop_reason == INTERRUPTED,
     )
 
 
@@ -194,9 +226,13 @@ def _fit(
     arch: dict[str, Any],
     st: TrainSettings,
     progress: bool,
+    started: float | None = None,
 ) -> Fitted:
     t0 = time.monotonic()
     budget = st.max_minutes * 60 if st.max_minutes else None
+    # --max-minutes counts from the command's start (``started``): reading the dataset and
+    # preparing the rows spend the same budget as the epochs
+    begin = t0 if started is None else min(started, t0)
     with TrainProgress(
         f"train {family.name}",
         epochs=st.epochs if st.epochs is not None and st.epochs < UNBOUNDED_EPOCHS else 0,
@@ -210,7 +246,7 @@ def _fit(
             euler=ds.euler,
             arch=arch,
             settings=st,
-            deadline=t0 + budget if budget else math.inf,
+            deadline=begin + budget if budget else math.inf,
             dataset_path=ds.path,
             score_val=_val_scorer(rows, ds.euler),
             dataset=ds,
@@ -235,12 +271,51 @@ def train_model(
     *,
     progress: bool = True,
     force: bool = False,
+    keep_partial: bool = False,
+    started: float | None = None,
 ) -> TrainResult:
-    """Train one model on ``ds`` into ``out_dir``; returns the selected model and its metrics."""
+    """Train one model on ``ds`` into ``out_dir``; returns the selected model and its metrics.
+    ``started`` (``time.monotonic()``): where the ``--max-minutes`` budget began (default: now).
+
+    Ctrl-C never passes for a finished run: a model interrupted before its first epoch, or one that
+    would replace an existing model (``force``) without ``keep_partial``, is not written (the old
+    model stays) and :class:`Interrupted` says so; otherwise the best epoch so far is written,
+    marked ``interrupted`` in its config, and the result says so (``TrainResult.interrupted``)."""
     settings.check()
     family = registry.get(settings.model, error=UserError, where="--model")
     st = settings.resolved(family)
     arch = _arch(family, st)
+    existed = md.is_model_dir(Path(out_dir))
+    kept = f"the model at {out_dir} is untouched" if existed else "nothing was written"
+    try:
+        return _train_into(
+            ds, out_dir, family, st, arch, force, existed and not keep_partial, progress, started
+        )
+    except KeyboardInterrupt:
+        raise Interrupted(f"training stopped before a model was ready; {kept}") from None
+    except _KeepOld as stop:
+        raise Interrupted(
+            f"training stopped at epoch {stop.epochs}; {kept}, the partial model discarded "
+            "(pass --keep-partial to keep the best epoch so far instead)"
+        ) from None
+
+
+class _KeepOld(Exception):
+    def __init__(self, epochs: int):
+        self.epochs = epochs
+
+
+def _train_into(
+    ds: Dataset,
+    out_dir: str | Path,
+    family: ModelFamily,
+    st: TrainSettings,
+    arch: dict[str, Any],
+    force: bool,
+    keep_old: bool,
+    progress: bool,
+    started: float | None,
+) -> TrainResult:
     with md.writing(out_dir, force=force) as tmp:
         rows = rows_from_dataset(ds)
         norm = Normalisation.from_dataset(ds)
@@ -250,7 +325,9 @@ def train_model(
                 path=ds.path,
             )
         trained_rows, sketches = _trained_rows(rows)
-        fitted = _fit(family, ds, rows, norm, arch, st, progress)
+        fitted = _fit(family, ds, rows, norm, arch, st, progress, started)
+        if keep_old and fitted.stop_reason == INTERRUPTED:
+            raise _KeepOld(fitted.epochs or len(fitted.curve))
         model = fitted.model
         arch = fitted.arch_searched or arch  # --search may change it
         train_s = fitted.config.train_seconds
@@ -292,9 +369,29 @@ def train_dataset(
     *,
     progress: bool = True,
     force: bool = False,
+    keep_partial: bool = False,
 ) -> TrainResult:
     """``train``'s work: the settings and the output checked before the dataset is read, then
     :func:`train_model` on it."""
+    started = time.monotonic()
     settings.check()
     md.check_output(out_dir, force=force)
-    return train_model(load_dataset(dataset), out_dir, settings, progress=progress, force=force)
+    try:
+        ds = load_dataset(dataset, max_rows=memory_budget_rows())
+    except KeyboardInterrupt:
+        raise Interrupted("stopped while reading the dataset; nothing was written") from None
+    result = train_model(
+        ds,
+        out_dir,
+        settings,
+        progress=progress,
+        force=force,
+        keep_partial=keep_partial,
+        started=started,
+    )
+    if ds.rows_on_disk is not None:
+        result.notes.append(
+            f"trained on {len(ds.frames)} of the dataset's {ds.rows_on_disk} rows (evenly spread "
+            f"blocks): the memory budget, ${MEMORY_ENV}, holds no more"
+        )
+    return result
