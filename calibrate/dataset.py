@@ -749,8 +749,8 @@ def load_dataset_sample(
     """A dataset for a summary: the whole one (and ``None``) when it holds at most ``max_rows``
     rows; else its metadata, exact counts (info.json's row counts, or the ``split`` and
     ``episode_index`` columns alone) and a sample of about ``max_rows`` rows in batches spread
-    over the files, without the readings' own columns (``info`` of 10^7 rows in seconds, in
-    bounded memory). The sampled dataset has no fingerprint (that hashes every byte)."""
+    over the files (``info`` of 10^7 rows in seconds, in bounded memory). The sampled dataset
+    has no fingerprint (that hashes every byte)."""
     path = Path(path)
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
@@ -766,13 +766,12 @@ def load_dataset_sample(
     if total <= max_rows:
         return load_dataset(path), None
     sensor_count = info.sensor_count or 0
-    # the readings themselves are skipped: the summary's figures come from the flags, the ground
-    # truth and info.json, and random floats are most of the bytes to decompress
-    skip = set(mag_columns(sensor_count))
+    # the sample keeps the readings: whether a sensor or an axis reads one value throughout (the
+    # summary's usability line) is judged from them, and a sample's worth decompresses quickly
     recorded = info.row_counts
     exact = recorded is not None and recorded.total == total
     try:
-        columns = [c for c in parquet[0].schema_arrow.names if c not in skip]
+        columns = list(parquet[0].schema_arrow.names)
         if not exact:  # a dataset written before row_counts: the two narrow columns
             narrow = pa.concat_tables(
                 [
@@ -797,8 +796,6 @@ def load_dataset_sample(
     except (pa.ArrowException, OSError, StopIteration, KeyError) as exc:
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise DatasetError(f"cannot read data/*.parquet ({first})", path=path) from None
-    for c in sorted(skip):
-        frames[c] = np.float32(np.nan)
     sensor_count = sensor_count or infer_sensor_count(frames.columns)
     frames = _coerce(frames, sensor_count, str(path))
     if exact:

@@ -253,6 +253,12 @@ def test_a_large_dataset_is_summarised_from_metadata_and_a_sample(tmp_path):
     assert counts.rows == 3000 and counts.split_rows == want  # exact, from info.json
     full, none = load_dataset_sample(tmp_path / "ds", max_rows=10_000)
     assert none is None and len(full.frames) == 3000  # small: the whole dataset, as before
+    # the sample's readings are the dataset's own rows (the usability line judges them)
+    sample_t = ds.frames["time_ns"].to_numpy()
+    rows = full.frames.set_index("time_ns").loc[sample_t]
+    cols = [c for c in full.frames.columns if c.startswith("mag_s") and not c.endswith("_ok")]
+    assert cols
+    np.testing.assert_array_equal(ds.frames[cols].to_numpy(), rows[cols].to_numpy())
 
 
 def test_a_dataset_over_a_memory_budget_loads_spread_blocks(tmp_path):
