@@ -15,6 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from joint_calib.calibrate.cleaning import SensorFigures
 from joint_calib.calibrate.readings import LiveReadingCheck
 from joint_calib.calibrate.settings import SensorFacts
 from joint_calib.collect.log_format import SENSOR_MISSING
@@ -26,6 +27,7 @@ from joint_calib.live.loop import (
     Reading,
     watchdog_time_s,
 )
+from joint_calib.live.session import reading_check
 from joint_calib.rig import load_rig
 from joint_calib.train.streaming import JointEstimator
 
@@ -309,3 +311,22 @@ def test_never_stale(trained_lstm, readings, gaps_ms, flagged):
         checked = len(published)
         if last_usable is not None and clock.t - last_usable >= loop._watchdog_ns + PERIOD_NS:
             assert not est.valid
+
+
+def test_a_sensor_axis_dead_in_training_is_missing_live(trained_lstm, readings):
+    """The model directory keeps what cleaning learned from its training data, and the live
+    check flags by it: an axis dead there makes its sensor missing here, as the model saw it."""
+    from types import SimpleNamespace
+
+    config = JointEstimator.load(trained_lstm).config
+    assert config.dataset.sensor_figures  # training recorded the figures
+    figures = SensorFigures.from_dict(config.dataset.sensor_figures)
+    axes = np.zeros((figures.sensor_count, 3), bool)
+    axes[1, 1] = True  # sensor 1's y read one constant while x and z moved
+    figures.missing_axes = axes
+    dead_y = SimpleNamespace(dataset=SimpleNamespace(sensor_figures=figures.to_dict()))
+    rig, field = load_rig(), readings[0]
+    assert reading_check(rig, config).update(field[0]).all()  # this training data: all alive
+    ok = reading_check(rig, dead_y).update(field[0])
+    assert not ok[1] and np.delete(ok, 1).all()
+    assert reading_check(rig).update(field[0]).all()  # an older model: the rig's rules alone

@@ -9,7 +9,7 @@ keys and bounds the family checks (:meth:`~joint_calib.train.family.ModelFamily.
 
 from __future__ import annotations
 
-from typing import Final, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 from pydantic import Field
@@ -67,6 +67,10 @@ class DatasetRef(Record):
     # predicts a tracker's orientation, not joint angles); None: trained before frames were
     # stated, its ground truth taken as the joint's
     ground_truth_frame: str | None = None
+    # what cleaning learned from its readings (steps, noise, frozen runs, dead sensors and axes,
+    # calibrate's SensorFigures.to_dict): the live check flags readings by the same figures, so a
+    # sensor or axis that was dead in training is missing live too; None: written before them
+    sensor_figures: dict[str, Any] | None = None
 
 
 class InputContract(Record):

@@ -208,6 +208,7 @@ def _record(
             fingerprint=ds.fingerprint,
             rows=ds.info.row_counts.model_dump(exclude_unset=True) if ds.info.row_counts else None,
             ground_truth_frame=dataset_frame(ds.info),
+            sensor_figures=ds.sensor_figures().to_dict(),
         ),
         trained_rows=trained_rows,
         training=st,

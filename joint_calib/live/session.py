@@ -72,12 +72,21 @@ class _Joint:
     reference: Any = None  # TrackerReference when the joint has a calibration
 
 
-def reading_check(rig: Any) -> Any:
-    """The causal fault check of a rig's readings, by the rules offline cleaning uses."""
+def reading_check(rig: Any, config: ModelConfig | None = None) -> Any:
+    """The causal fault check of a rig's readings, by the rules offline cleaning uses, and by
+    what cleaning learned from the model's training data where its directory holds it (its
+    steps and frozen runs; a sensor or axis dead there is missing here, as the model saw it)."""
+    from joint_calib.calibrate.cleaning import SensorFigures
     from joint_calib.calibrate.readings import LiveReadingCheck
     from joint_calib.calibrate.settings import SensorFacts
 
-    return LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig))
+    facts = SensorFacts.of_rig(rig)
+    learned = config.dataset.sensor_figures if config is not None else None
+    if learned:
+        figures = SensorFigures.from_dict(learned)
+        if figures.sensor_count == rig.magnetic.sensor_count:
+            return LiveReadingCheck.from_figures(figures, facts=facts)
+    return LiveReadingCheck(rig.magnetic.sensor_count, facts=facts)
 
 
 def check_model_fits(config: ModelConfig, joint: JointPlan) -> list[str]:
@@ -340,7 +349,7 @@ class Session:
             j.loop = JointLoop(
                 j.name,
                 j.estimator,
-                reading_check(rig),
+                reading_check(rig, j.estimator.config),
                 rate_hz=rig.magnetic.rate_hz,
                 watchdog_s=j.plan.watchdog_s or self.plan.watchdog_s or self.opts.watchdog_s,
                 publisher=j.publisher,
