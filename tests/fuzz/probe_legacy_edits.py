@@ -14,8 +14,11 @@ edits (:data:`EDITS`):
 * ``counter wrapping at 2^32``: the time column a free-running µs counter of 32 bits that wraps
   during the session.
 
-Two interleaved trackers in one column group are a separate importer feature and not edited
-here yet.
+* ``interleaved trackers``: a static reference tracker's rows between the moving one's, in the
+  same ``q.x … z`` columns and with no id column (each 20 µs after a moving tracker's row, its
+  pose constant and metres away; the magnetic rows after it repeat its pose, as the plugin wrote
+  every column's latest value). The ground truth must then be the moving tracker's pose
+  relative to the static one, at the moving rows only.
 
 The oracle (:func:`judge`): every imported reading is one written (values exact, float32, the
 zeroed columns zero), at a time written (relative to the first reading, within 1 µs), none lost
@@ -108,6 +111,7 @@ class Case:
     cut_last: int | None = None  # characters of the last line kept
     may_lose_last: bool = False
     notes_needed: list[str] = field(default_factory=list)
+    truth_row: np.ndarray | None = None  # (R,) bool: rows a ground truth may be at (None: all)
 
     @property
     def label(self) -> str:
@@ -137,6 +141,46 @@ def _fresh() -> Case:
 
 
 # ---- edits: (case, rng) -> None ------------------------------------------------------------
+
+
+STATIC_POSITION_M = ("2.1", "0.9", "-1.6")  # the reference tracker, metres from the moving one
+STATIC_EULER_DEG = (20.0, -35.0, 60.0)
+STATIC_AFTER_NS = 20_000
+
+
+def e_interleaved_trackers(c: Case, rng: np.random.Generator) -> None:
+    """A static tracker's row after every moving tracker's row, in the same pose columns."""
+    from scipy.spatial.transform import Rotation
+
+    static = Rotation.from_euler("xyz", STATIC_EULER_DEG, degrees=True)
+    pose = [f"{v:.6g}" for v in static.as_quat()] + list(STATIC_POSITION_M)
+    rows, field, magnetic, times, quat, truth = [], [], [], [], [], []
+    latest: list[str] | None = None  # the pose columns of the newest tracker row
+    for i, r in enumerate(c.rows):
+        if c.magnetic_row[i]:
+            rows.append([r[0], *(latest or r[1:8]), *r[8:]])
+        else:
+            rows.append(list(r))
+        field.append(c.field[i])
+        magnetic.append(c.magnetic_row[i])
+        times.append(c.row_time_ns[i])
+        truth.append(True)  # a reading's row repeats a pose: the first one may be imported
+        # the moving tracker's pose seen from the static one, as the import must give it
+        quat.append((static.inv() * Rotation.from_quat(c.quat[i])).as_quat())
+        if not c.magnetic_row[i]:
+            after = c.row_time_ns[i] + STATIC_AFTER_NS
+            if i + 1 < len(c.rows) and after >= c.row_time_ns[i + 1]:
+                after = (c.row_time_ns[i] + c.row_time_ns[i + 1]) // 2
+            stamp = (int(r[0]) + int(after - c.row_time_ns[i])) % 10**9
+            rows.append([str(stamp), *pose, *r[8:]])
+            field.append(c.field[i])
+            magnetic.append(False)
+            times.append(after)
+            truth.append(False)
+            quat.append(np.full(4, np.nan))
+            latest = pose
+    c.rows, c.field, c.magnetic_row = rows, np.asarray(field), np.asarray(magnetic)
+    c.row_time_ns, c.quat, c.truth_row = np.asarray(times), np.asarray(quat), np.asarray(truth)
 
 
 def e_crlf(c: Case, rng: np.random.Generator) -> None:
@@ -185,6 +229,7 @@ def e_counter_wrap_2_32(c: Case, rng: np.random.Generator) -> None:
 
 
 EDITS: dict[str, Callable[[Case, np.random.Generator], None]] = {
+    "interleaved trackers": e_interleaved_trackers,  # first: the edits below see its rows
     "crlf": e_crlf,
     "tabs": e_tabs,
     "truncated last line": e_truncated_last_line,
@@ -302,10 +347,12 @@ def judge(
     j = _match(np.asarray(jo_t, np.int64) - int(t_ns[0]), rows_t, c.time_tolerance_ns)
     if np.any(j < 0):
         return Outcome("silent_wrong", f"{c.label}: ground truth at a time no row has")
+    if c.truth_row is not None and not c.truth_row[j].all():
+        return Outcome("silent_wrong", f"{c.label}: ground truth at a static tracker's row")
     err = np.degrees(
         (Rotation.from_quat(jo_quat).inv() * Rotation.from_quat(c.quat[j])).magnitude()
     )
-    if err.max() > 0.05:
+    if not np.all(err <= 0.05):  # (NaN: a row that has no ground truth)
         return Outcome(
             "silent_wrong", f"{c.label}: ground truth {err.max():.3g}° from the row's quaternion"
         )
