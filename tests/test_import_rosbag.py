@@ -121,6 +121,7 @@ def write_bag(
     joint_state_gt: bool = True,
     trackers: bool = True,
     frame_names: tuple[str, str] = ("tracker_base", "tracker_arm"),
+    one_topic: bool = False,
 ) -> Path:
     """Write ``truth`` as a bag: joint 0 plus another joint's readings, targets,
     ground truth, poses."""
@@ -228,10 +229,16 @@ def write_bag(
                 c_tf = writer.add_connection("/tf", TFMessage.__msgtype__, typestore=store)
             else:
                 typ = PoseStamped if poses == "pose" else TransformStamped
-                conns = [
-                    writer.add_connection(f"/vive/{name}/pose", typ.__msgtype__, typestore=store)
-                    for name, _, _ in frames
-                ]
+                if one_topic:  # every tracker on one topic, told apart by child_frame_id only
+                    c_one = writer.add_connection("/vive/poses", typ.__msgtype__, typestore=store)
+                    conns = [c_one for _ in frames]
+                else:
+                    conns = [
+                        writer.add_connection(
+                            f"/vive/{name}/pose", typ.__msgtype__, typestore=store
+                        )
+                        for name, _, _ in frames
+                    ]
             for i in range(len(truth.pose_log)):
                 stamped = []
                 for name, p, q in frames:
@@ -481,6 +488,40 @@ def test_trackers_that_cannot_be_told_apart_need_a_mapping(
     log = read_log(import_source(bag2, tmp_path / "gt.mcap", joint_id=0, say=said.append).path)
     assert "/tracker/base" not in log.streams and "/joint/orientation" in log.streams
     assert any("cannot tell base from moving" in line for line in said)
+
+
+def test_one_transform_topic_carrying_two_trackers_is_split_and_the_still_one_is_the_base(
+    tmp_path: Path,
+) -> None:
+    """One TransformStamped topic for every tracked device, told apart by child_frame_id only
+    (names without a base/moving hint): one tracker per child frame, the one standing still is
+    the base, and the ground truth is the moving tracker relative to it."""
+    truth = make_truth(seed=6)
+    m = len(truth.pose_log)
+    rng = np.random.default_rng(6)
+    truth.base_pos = np.array([2.0, 0.9, -1.5]) + rng.normal(0, 2e-4, (m, 3))  # Vive jitter
+    still = Rotation.from_euler("xyz", [20, -35, 60], degrees=True)
+    jitter = Rotation.from_rotvec(rng.normal(0, 2e-4, (m, 3)))
+    truth.base_quat = (still * jitter).as_quat()
+    names = ("LHR-0A1B2C3D", "LHR-9F8E7D6C")
+    bag = write_bag(
+        tmp_path / "r2",
+        truth,
+        ros=2,
+        poses="transform",
+        joint_state_gt=False,
+        frame_names=names,
+        one_topic=True,
+    )
+    said: list[str] = []
+    log = read_log(import_source(bag, tmp_path / "x.mcap", joint_id=0, say=said.append).path)
+    assert any("carries 2 child frames" in line for line in said), said
+    assert any(f"{names[0]} stands still" in line for line in said), said
+    assert log.stream("/tracker/state")["serial"].tolist() == list(names)
+    rel = log.stream("/tracker/relative")["quat"]
+    want = relative_rotation(truth.base_quat, truth.moving_quat)
+    assert (Rotation.from_quat(rel).inv() * Rotation.from_quat(want)).magnitude().max() < 1e-9
+    assert log.metadata["import"]["ground_truth_frame"] == "tracker-relative"
 
 
 def test_bag_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from joint_calib.collect.log_format import (
     TRACKING_RUNNING_OK,
@@ -111,6 +112,9 @@ class PoseSeries:
     pub_ns: list[int] = field(default_factory=list)
     pose: list[tuple[float, ...]] = field(default_factory=list)  # px, py, pz, qx, qy, qz, qw
     topic: str = ""
+    child: list[str] = field(
+        default_factory=list
+    )  # a TransformStamped topic's child frame per pose
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         p = np.asarray(self.pose, dtype=np.float64).reshape(-1, 7)
@@ -258,6 +262,7 @@ def _read_open_bag(
 
     roles = _bag_roles(reader, path, bm, note, map_path)
     got = _scan_messages(reader, path, bm, roles)
+    got.series = split_child_frames(got.series, note)
     joint_id, present, mag, sensor_ids = _joint_magnetic(got, roles, joint_id, rig, path, note)
     targets, jo = _bag_ground_truth(got, roles, bm, rig, path)
     trackers, names, tracker_frame = _trackers(
@@ -499,7 +504,38 @@ def _add_pose_message(
         p, o = msg.pose.position, msg.pose.orientation
     else:
         p, o = msg.transform.translation, msg.transform.rotation
+        s.child.append(str(msg.child_frame_id).lstrip("/"))
     _add_pose(s, t_log, pub, p.x, p.y, p.z, o.x, o.y, o.z, o.w)
+
+
+def split_child_frames(series: dict[str, PoseSeries], note: Say) -> dict[str, PoseSeries]:
+    """A TransformStamped topic whose messages name several child frames carries several
+    trackers (one topic for every tracked device): one series per child frame, named by it
+    (as a tf child frame is), so a mapping names it and the base and moving are told apart."""
+    out: dict[str, PoseSeries] = {}
+    for key, s in series.items():
+        names = sorted(set(s.child))
+        if len(names) < 2 or len(s.child) != len(s.log_ns):
+            out[key] = s
+            continue
+        child = np.asarray(s.child)
+        for name in names:
+            sel = np.flatnonzero(child == name).tolist()
+            split_key = name if name not in series and name not in out else f"{s.topic}:{name}"
+            out[split_key] = PoseSeries(
+                split_key,
+                s.parent,
+                [s.log_ns[i] for i in sel],
+                [s.pub_ns[i] for i in sel],
+                [s.pose[i] for i in sel],
+                topic=s.topic,
+                child=[name] * len(sel),
+            )
+        note(
+            f"pose topic {s.topic} carries {len(names)} child frames ({', '.join(names)}): "
+            "one tracker each, named by its child frame ([bag] base / moving name them)"
+        )
+    return out
 
 
 def _joint_magnetic(
@@ -735,7 +771,7 @@ def _pick_trackers(
                 f"bag.moving: name the moving tracker too (poses: {cands})", path=map_path
             )
     else:
-        base, moving = _auto_trackers(series, rig)
+        base, moving = _auto_trackers(series, rig, note)
         if moving is None:
             if have_gt:
                 note(
@@ -814,7 +850,7 @@ def _tracker_batch(
 
 
 def _auto_trackers(
-    series: dict[str, PoseSeries], rig: Rig
+    series: dict[str, PoseSeries], rig: Rig, note: Say
 ) -> tuple[PoseSeries | None, PoseSeries | None]:
     vals = [s for s in series.values() if not _NOT_TRACKER_HINT.search(s.key)]
     by_serial = {
@@ -835,6 +871,46 @@ def _auto_trackers(
         return None, trackerish[0]
     if len(bases) == 1 and len(trackerish) == 2:
         return bases[0], next(s for s in trackerish if s is not bases[0])
+    if len(trackerish) == 2:
+        return _static_and_moving(trackerish[0], trackerish[1], note)
+    return None, None
+
+
+STATIC_RATIO = 10.0
+"""Of two pose streams named alike, the base is the one whose poses spread less than a tenth of
+the other's, in position and in orientation (a reference tracker standing still beside one on
+the moving link); anything closer is not told apart and needs [bag] base / moving."""
+
+
+def _spread(s: PoseSeries) -> tuple[float, float]:
+    """``(m, deg)``: the 98th-percentile distance of a stream's positions from their median, and of
+    its orientations from their mean."""
+    _, _, pos, quat = s.arrays()
+    ok = np.isfinite(pos).all(1) & np.isfinite(quat).all(1) & (np.linalg.norm(quat, axis=1) > 0)
+    if ok.sum() < 2:
+        return float("nan"), float("nan")
+    pos, quat = pos[ok], quat[ok] / np.linalg.norm(quat[ok], axis=1, keepdims=True)
+    d = np.linalg.norm(pos - np.median(pos, axis=0), axis=1)
+    rot = Rotation.from_quat(quat)
+    ang = np.degrees((rot.mean().inv() * rot).magnitude())
+    return float(np.percentile(d, 98)), float(np.percentile(ang, 98))
+
+
+def _static_and_moving(
+    a: PoseSeries, b: PoseSeries, note: Say
+) -> tuple[PoseSeries | None, PoseSeries | None]:
+    (pa, aa), (pb, ab) = _spread(a), _spread(b)
+    for base, moving, (pm, am), (ps, as_) in (
+        (a, b, (pb, ab), (pa, aa)),
+        (b, a, (pa, aa), (pb, ab)),
+    ):
+        if pm > STATIC_RATIO * ps and am > STATIC_RATIO * as_:
+            note(
+                f"trackers told apart by motion: {base.key} stands still (poses within "
+                f"{ps * 1e3:.1f} mm, {as_:.2f}°), {moving.key} moves ({pm * 1e3:.0f} mm, "
+                f"{am:.1f}°); set [bag] base and moving to change"
+            )
+            return base, moving
     return None, None
 
 
