@@ -99,9 +99,10 @@ def test_rviz_style_time_q_magnet_without_mapping(tmp_path: Path) -> None:
         "magnet.x#3",
     ]
     assert mapping["ground_truth"]["columns"] == ["q.x", "q.y", "q.z", "q.w"]
-    assert json.loads(meta["json"])["details"]["ignored_columns"] == ["x", "y", "z"]
+    # the position is the moving tracker's: imported, so not listed as left out
+    assert json.loads(meta["json"])["details"]["ignored_columns"] == []
     assert any("more columns than the header" in s for s in said)
-    assert any("a position, not needed" in s for s in said)
+    assert not any("a position, not needed" in s for s in said)
 
 
 def test_training_style_q_mxyz_without_time(tmp_path: Path) -> None:

@@ -963,7 +963,7 @@ def read_text_log(
             "(name them in [ground_truth])"
         )
     tb = _targets(r, sub, cols, times)
-    ignored = _ignored_columns(r, table, cols)
+    ignored = _ignored_columns(r, table, cols, position_used=trackers is not None)
     effective = Mapping(
         text=mapping.text,
         time=times.time_map,
@@ -1638,8 +1638,10 @@ def _targets(r: _Reading, sub: Table, cols: _Columns, times: _Times) -> TargetBa
     return TargetBatch(times.log_ns, times.pub_ns, q)
 
 
-def _ignored_columns(r: _Reading, table: Table, cols: _Columns) -> list[str]:
-    """The columns not imported, said once."""
+def _ignored_columns(
+    r: _Reading, table: Table, cols: _Columns, *, position_used: bool = False
+) -> list[str]:
+    """The columns not imported, said once (a tracker's pose keeps its position: not listed)."""
     lay = cols.lay
     used = (
         {p for grp in cols.positions for p in grp}
@@ -1649,6 +1651,8 @@ def _ignored_columns(r: _Reading, table: Table, cols: _Columns) -> list[str]:
         | {table.position(x) for x in (lay.stamp, lay.joint_id) if x is not None}
     )
     ignored = [k for i, k in enumerate(table.keys) if i not in used]
+    if position_used and lay.position:
+        ignored = [k for k in ignored if k not in set(lay.position)]
     if ignored:
         what = []
         if lay.position and set(lay.position) <= set(ignored):
