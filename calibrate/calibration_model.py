@@ -1,4 +1,4 @@
-"""The typed records of ``calibration.json`` (format version 2), owned by
+"""The typed records of ``calibration.json`` (format version 3), owned by
 :mod:`~joint_calib.calibrate.calibration` (its one writer and reader).
 
 Every record refuses a key it does not know. Keys a file leaves out stay out when it is written
@@ -17,14 +17,20 @@ from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 from joint_calib.versions import migrate, step_to
 
 FORMAT_NAME: Final = "joint-calib-calibration"
-FORMAT_VERSION: Final = "2"
-READS_VERSIONS = ("1", "2")
+FORMAT_VERSION: Final = "3"
+READS_VERSIONS = ("1", "2", "3")
 MIGRATIONS = {
     "1": step_to(
         "2",
         "Version 1 → 2: v1 entries carry no field model, so a check of the calibration against "
         "another log uses its residuals and the joint's limits only; everything else is the same.",
-    )
+    ),
+    "2": step_to(
+        "3",
+        "Version 2 → 3: v2 entries state no ground-truth frame and no way their mounting was "
+        "identified: their ground truth was a recorded session's trackers, mapped to the joint's "
+        "frame by a mounting fitted to the targets; everything else is the same.",
+    ),
 }
 """Per older version, the step to the next one; applied in turn until :data:`FORMAT_VERSION`."""
 
@@ -252,7 +258,7 @@ class Calibration(Record):
     """A calibration file: every log's entry and their combined mounting."""
 
     format: Literal["joint-calib-calibration"] = FORMAT_NAME
-    format_version: Literal["2"] = FORMAT_VERSION
+    format_version: Literal["3"] = FORMAT_VERSION
     software_version: str | None = None
     created_utc: str | None = None
     command: str | None = None

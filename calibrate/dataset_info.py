@@ -1,4 +1,4 @@
-"""The typed record of a dataset's ``meta/info.json`` (format version 2), owned by
+"""The typed record of a dataset's ``meta/info.json`` (format version 3), owned by
 :mod:`~joint_calib.calibrate.dataset` (its one writer and reader).
 
 Unknown keys are refused; keys a file leaves out stay out when it is written again. The rig is
@@ -18,14 +18,19 @@ from joint_calib.versions import step_to
 from .calibration_model import Calibration, JointRef, Record
 
 FORMAT_NAME: Final = "joint-calib-dataset"
-FORMAT_VERSION: Final = "2"
-READS_VERSIONS = ("1", "2")
+FORMAT_VERSION: Final = "3"
+READS_VERSIONS = ("1", "2", "3")
 MIGRATIONS = {
     "1": step_to(
         "2",
         "Version 1 → 2: v1 had no file manifest (nothing to check) and no cleaning figures "
         "(Dataset.sensor_figures falls back to the rig); the columns are the same.",
-    )
+    ),
+    "2": step_to(
+        "3",
+        "Version 2 → 3: v2 states no frame of its ground truth, which was then always the "
+        "joint's; the columns are the same.",
+    ),
 }
 """Per older version, the step to the next one; applied in turn until :data:`FORMAT_VERSION`."""
 
@@ -111,7 +116,7 @@ class DatasetInfo(Record):
     """``meta/info.json``: what the dataset is, where its rows came from, how they were split."""
 
     format: Literal["joint-calib-dataset"] = FORMAT_NAME
-    format_version: Literal["2"] = FORMAT_VERSION
+    format_version: Literal["3"] = FORMAT_VERSION
     software_version: str | None = None
     command: str | None = None
     joint: JointRef | None = None

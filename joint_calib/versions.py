@@ -20,10 +20,12 @@ R = TypeVar("R", bound=Mapping[str, object])
 
 def step_to(version: str, note: str) -> Step:
     """A step that only renames the version: the older files hold a subset of the newer fields
-    (``note`` says what they lack, for the reader of the code); ``migrated_from`` records it."""
+    (``note`` says what they lack, for the reader of the code); ``migrated_from`` records the
+    version the file was written in (the first step's, through a chain of them)."""
 
     def step(raw: Raw) -> Raw:
-        return {**raw, "format_version": version, "migrated_from": raw.get("format_version")}
+        written = raw.get("migrated_from") or raw.get("format_version")
+        return {**raw, "format_version": version, "migrated_from": written}
 
     step.__doc__ = note
     return step

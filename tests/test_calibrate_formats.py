@@ -126,13 +126,13 @@ def test_a_version_1_calibration_is_migrated(tmp_path: Path) -> None:
     path = tmp_path / "v1.json"
     path.write_text(json.dumps(_v1_calibration()))
     cal = read_calibration(path)
-    assert cal.format_version == "2" and cal.migrated_from == "1"
+    assert cal.format_version == "3" and cal.migrated_from == "1"
     e = cal.logs[0]
     assert e.clock.offset_ns == 1.5e6 and e.checks is None
     assert e.mounting is not None and e.mounting.estimated
-    # written again it is a version-2 file that says where it came from
-    again = read_calibration(write_calibration(tmp_path / "v2.json", cal))
-    assert again == cal and json.loads((tmp_path / "v2.json").read_text())["format_version"] == "2"
+    # written again it is a current-version file that says where it came from
+    again = read_calibration(write_calibration(tmp_path / "v3.json", cal))
+    assert again == cal and json.loads((tmp_path / "v3.json").read_text())["format_version"] == "3"
 
 
 def test_a_version_1_calibration_embedded_in_a_dataset_is_migrated() -> None:

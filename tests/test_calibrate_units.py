@@ -586,4 +586,4 @@ def test_calibration_file_errors_are_one_line(tmp_path):
     v1 = tmp_path / "v1.json"
     v1.write_text('{"format": "joint-calib-calibration", "format_version": "1", "logs": []}')
     cal = read_calibration(v1)
-    assert cal.format_version == "2" and cal.migrated_from == "1"
+    assert cal.format_version == "3" and cal.migrated_from == "1"
