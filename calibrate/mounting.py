@@ -62,13 +62,30 @@ SPAN_WARN_RAD = 0.3
 
 
 @dataclass
-class MountingEstimate:
-    """Result of the mounting calibration (angles in degrees where named ``_deg``)."""
+class MountingRotations:
+    """The two mounting rotations and their uncertainty, however they were found."""
 
     mount_base_quat: list[float]  # X (x, y, z, w)
     mount_moving_quat: list[float]  # Y
     mount_base_std_deg: list[float]  # 1-sigma per rotation-vector axis of X's correction
     mount_moving_std_deg: list[float]
+
+    @property
+    def X(self) -> Rotation:
+        return Rotation.from_quat(self.mount_base_quat)
+
+    @property
+    def Y(self) -> Rotation:
+        return Rotation.from_quat(self.mount_moving_quat)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class MountingEstimate(MountingRotations):
+    """Result of the mounting calibration from targets (angles in degrees where named ``_deg``)."""
+
     delay_s: float
     delay_std_s: float
     tau_s: float
@@ -84,17 +101,6 @@ class MountingEstimate:
     method: str
     warnings: list[str] = field(default_factory=list)
     closed_form: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def X(self) -> Rotation:
-        return Rotation.from_quat(self.mount_base_quat)
-
-    @property
-    def Y(self) -> Rotation:
-        return Rotation.from_quat(self.mount_moving_quat)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 # ---- robot response --------------------------------------------------------------------------
@@ -592,13 +598,9 @@ less). Reported as ``field_r2``."""
 
 
 @dataclass
-class FieldMountingEstimate:
+class FieldMountingEstimate(MountingRotations):
     """The mounting rotations from the field (angles in degrees where named ``_deg``)."""
 
-    mount_base_quat: list[float]
-    mount_moving_quat: list[float]
-    mount_base_std_deg: list[float]
-    mount_moving_std_deg: list[float]
     sensor_gain: list[list[float]]  # (S, 3), 1 for a sensor not used
     sensor_offset_mT: list[list[float]]  # (S, 3)
     field_residual_rms_mT: list[float | None]  # per sensor, None for one not used
@@ -614,17 +616,6 @@ class FieldMountingEstimate:
     identified: bool
     method: str
     warnings: list[str] = field(default_factory=list)
-
-    @property
-    def X(self) -> Rotation:
-        return Rotation.from_quat(self.mount_base_quat)
-
-    @property
-    def Y(self) -> Rotation:
-        return Rotation.from_quat(self.mount_moving_quat)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def predicted_field(geometry: Any, x: Rotation, y: Rotation, rel: Rotation) -> np.ndarray:
