@@ -7,11 +7,14 @@ is much faster. Tests import these from here, never from ``conftest``.
 
 from __future__ import annotations
 
+import json
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -156,3 +159,28 @@ def magpylib_objects_field_mT(rig, joint):
         cube.orientation = joint * Rotation.from_euler("xyz", m.orientation_deg, degrees=True)
     b = magpy.getB(magnets, sensors, sumup=True)
     return np.asarray(b, dtype=float).reshape(len(joint), len(sensors), 3) * 1e3
+
+
+def _huge(v: np.ndarray) -> np.ndarray:
+    if v.dtype != np.float32 or not np.abs(v).max() > 0:
+        return v
+    return (v / np.abs(v).max() * np.float32(3e38)).astype(np.float32)
+
+
+def overflowing_model(src: Path, dst: Path) -> Path:
+    """The model with its weights scaled past float32, signed again as if trained so."""
+    from safetensors.numpy import load_file, save_file
+
+    from joint_calib.train import model_dir as md
+
+    shutil.copytree(src, dst)
+    state = load_file(str(dst / "model.safetensors"))
+    # finite weights (the loader's own check passes) that overflow float32 in the first sum
+    state = {k: _huge(v) if not k.startswith("pre.") else v for k, v in state.items()}
+    save_file(state, str(dst / "model.safetensors"))
+    c = json.loads((dst / "config.json").read_text())
+    c["files"] = {name: md.sha256_file(dst / name) for name in md.FILES}
+    c["weights_sha256"] = c["files"]["model.safetensors"]
+    c["config_sha256"] = md.config_digest(c)
+    (dst / "config.json").write_text(json.dumps(c, indent=2))
+    return dst

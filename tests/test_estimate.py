@@ -38,7 +38,7 @@ from joint_calib.rig import load_rig, rig_from_dict
 from tests.fakes.magnetic_firmware import TOPIC as MAGNETIC_TOPIC
 from tests.fakes.magnetic_firmware import FakeJoint, FakeMagneticFirmware
 from tests.fakes.rosbridge_server import RosbridgeServer, free_port
-from tests.helpers import REPO, CliResult, cli, run_cli, start_cli
+from tests.helpers import REPO, CliResult, cli, overflowing_model, run_cli, start_cli
 
 # the robot's body parts and their MagneticSensor ids (Roboy's estimator node)
 PARTS = {"shoulder_left": 0, "shoulder_right": 1, "head": 2, "hand_right": 3, "hand_left": 4}
@@ -546,7 +546,6 @@ def test_hardware_trackers_are_read_and_recorded_with_trackers(
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the viewer's --save, stopped
 def test_serve_streams_the_session_to_a_viewer_as_it_runs(trained_lstm, tmp_path):
     """--serve: a Rerun viewer connected while the joint runs receives its estimates live."""
-    import shutil
 
     import rerun.chunk as rrc
 
@@ -718,33 +717,8 @@ def test_every_malformed_kind_over_rosbridge_is_counted_and_never_a_valid_estima
     assert log.recovery.complete
 
 
-def _huge(v: np.ndarray) -> np.ndarray:
-    if v.dtype != np.float32 or not np.abs(v).max() > 0:
-        return v
-    return (v / np.abs(v).max() * np.float32(3e38)).astype(np.float32)
-
-
-def _overflowing_model(src: Path, dst: Path) -> Path:
-    """The model with its weights scaled past float32 (inf), signed again as if trained so."""
-    from safetensors.numpy import load_file, save_file
-
-    from joint_calib.train import model_dir as md
-
-    shutil.copytree(src, dst)
-    state = load_file(str(dst / "model.safetensors"))
-    # finite weights (the loader's own check passes) that overflow float32 in the first sum
-    state = {k: _huge(v) if not k.startswith("pre.") else v for k, v in state.items()}
-    save_file(state, str(dst / "model.safetensors"))
-    c = json.loads((dst / "config.json").read_text())
-    c["files"] = {name: md.sha256_file(dst / name) for name in md.FILES}
-    c["weights_sha256"] = c["files"]["model.safetensors"]
-    c["config_sha256"] = md.config_digest(c)
-    (dst / "config.json").write_text(json.dumps(c, indent=2))
-    return dst
-
-
 def test_a_model_whose_weights_overflow_publishes_nothing_valid(trained_lstm, tmp_path, capsys):
-    model = _overflowing_model(trained_lstm, tmp_path / "overflow")
+    model = overflowing_model(trained_lstm, tmp_path / "overflow")
     r = cli(
         capsys, "estimate", "--model", model, "--duration", "2", "--json", "-o", tmp_path / "o.mcap"
     )

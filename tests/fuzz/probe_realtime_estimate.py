@@ -32,11 +32,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import tomli_w
 
 from tests.fuzz.probe_realtime_receiver import ENV, Robot
-from tests.helpers import REPO
+from tests.helpers import REPO, overflowing_model
 
 MAGNETIC_TOPIC = "/roboy/middleware/MagneticSensor"
 LSTM_TOPIC = "/roboy/pinky/sensing/lstm_joint_states"
@@ -54,31 +53,6 @@ def small_model(folder: Path) -> Path:
     settings = TrainSettings(model="lstm", epochs=2, steps_per_epoch=20)
     train_model(ds, folder / "lstm", settings, progress=False)
     return folder / "lstm"
-
-
-def _huge(v: np.ndarray) -> np.ndarray:
-    if v.dtype != np.float32 or not np.abs(v).max() > 0:
-        return v
-    return (v / np.abs(v).max() * np.float32(3e38)).astype(np.float32)
-
-
-def overflowing_model(src: Path, dst: Path) -> Path:
-    """The model with its weights scaled past float32, signed again as if trained so."""
-    from safetensors.numpy import load_file, save_file
-
-    from joint_calib.train import model_dir as md
-
-    shutil.copytree(src, dst)
-    state = load_file(str(dst / "model.safetensors"))
-    # finite weights (the loader's own check passes) that overflow float32 in the first sum
-    state = {k: _huge(v) if not k.startswith("pre.") else v for k, v in state.items()}
-    save_file(state, str(dst / "model.safetensors"))
-    c = json.loads((dst / "config.json").read_text())
-    c["files"] = {name: md.sha256_file(dst / name) for name in md.FILES}
-    c["weights_sha256"] = c["files"]["model.safetensors"]
-    c["config_sha256"] = md.config_digest(c)
-    (dst / "config.json").write_text(json.dumps(c, indent=2))
-    return dst
 
 
 def _rig(folder: Path, port: int) -> Path:
