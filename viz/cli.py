@@ -228,18 +228,21 @@ def _save(
         progress.done()
     for note in review.notes:
         _progress(note)
-    size = out.stat().st_size / 1e6
-    rows = sum(review.rows.values())
-    click.echo(f"wrote {out} ({rows} rows, {size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
-    click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")
+    _wrote(review, out, t0)
 
 
 def _save_built(review: Review, save_path: Path, *, force: bool, t0: float) -> None:
     from .review import save_review
 
-    out = save_review(review, save_path, force=force)
-    size = out.stat().st_size / 1e6
-    click.echo(f"wrote {out} ({size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+    _wrote(review, save_review(review, save_path, force=force), t0)
+
+
+def _wrote(review: Review, out: Path, t0: float) -> None:
+    """What was written: its rows (a layout review sends none), size and time, how to open it."""
+    size = f"{out.stat().st_size / 1e6:.1f} MB"
+    rows = sum(review.rows.values())
+    what = size if review.kind == "design" else f"{rows} rows, {size}"
+    click.echo(f"wrote {out} ({what}) in {time.perf_counter() - t0:.1f} s")
     click.echo(f"open it with: rerun {out}   (or drag it into https://rerun.io/viewer)")
 
 
