@@ -35,7 +35,7 @@ import tomli_w
 from joint_calib import __version__
 from joint_calib.errors import LogError, UserError
 from joint_calib.rig import Rig, default_rig_path, load_rig, rig_text
-from joint_calib.signals import StopOnSignal
+from joint_calib.signals import StopOnSignal, quick_thread_switching
 
 from .backends.ticker import SteadyWallClock
 from .devices import Clock, SimClock
@@ -238,6 +238,10 @@ class Recorder:
         )
         self.devices = devices
         with contextlib.ExitStack() as stack, StopOnSignal(reason="duration") as stop:
+            if self.speed == "realtime":
+                # the network thread writes each target as soon as it is handed over, even while
+                # the simulated sensors compute in another thread
+                stack.enter_context(quick_thread_switching())
             # Connect everything BEFORE the log exists: a missing device leaves no partial log.
             for dev in devices.all():
                 stack.enter_context(dev)

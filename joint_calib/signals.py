@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
+import sys
 import threading
+from collections.abc import Iterator
 from typing import Any
 
 
@@ -31,3 +34,20 @@ class StopOnSignal:
         for sig, old in self._old.items():
             signal.signal(sig, old)
         self._old.clear()
+
+
+REAL_TIME_SWITCH_INTERVAL_S = 0.0005
+"""The interpreter's thread switch interval while a real-time session runs (Python's default is
+5 ms: a thread woken by a reading, or the network thread holding a target to write, would wait
+that long whenever another thread computes)."""
+
+
+@contextlib.contextmanager
+def quick_thread_switching(interval_s: float = REAL_TIME_SWITCH_INTERVAL_S) -> Iterator[None]:
+    """While entered, a waiting thread gets the interpreter within ``interval_s``."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(interval_s)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)

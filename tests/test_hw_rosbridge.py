@@ -361,3 +361,31 @@ def test_a_link_that_does_not_drain_drops_targets_then_holds_and_ramps(server, m
     assert any("drains again" in x for x in texts)
     # ramped from the last target the robot got, at the ramp speed (0.8 x 0.45 rad/s)
     assert np.abs(np.diff(got)).max() <= 0.8 * 0.45 * 0.02 + 1e-9
+
+
+def _no_delay(link) -> bool:
+    import socket
+
+    proto = getattr(link.ros.factory, "_proto", None)
+    if proto is None or proto.transport is None:
+        return False
+    sock = proto.transport.getHandle()
+    return bool(sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+
+
+def test_the_link_sends_each_frame_at_once_before_and_after_a_reconnect(server):
+    """Nagle's algorithm off (TCP_NODELAY) on every connection a link makes: with it on (what
+    roslibpy leaves), the ping after a target waits for the target's delayed ACK and the next
+    target waits behind the ping, so targets reach the robot in bunches tens of ms late."""
+    rig = _rig(server.port)
+    sink = _sink(rig, WallClock())
+    sink.connect()
+    try:
+        assert _wait(lambda: _no_delay(sink.link))
+        server.stop()
+        assert _wait(lambda: not sink.link.is_connected)
+        server.start()
+        assert _wait(lambda: sink.link.is_connected, timeout=10)
+        assert _wait(lambda: _no_delay(sink.link))  # the new connection's socket too
+    finally:
+        sink.disconnect()

@@ -222,6 +222,7 @@ class RosbridgeLink:
         f.on("ready", self._on_ready)
         if getattr(f, "_proto", None) is not None:
             self._guard(f._proto)
+            self._network_thread(self._no_delay, f._proto)
 
     def _give_up(self) -> None:
         """Stop roslibpy's background reconnect attempts (both transports)."""
@@ -260,6 +261,7 @@ class RosbridgeLink:
         t = self.clock.now_ns()
         if proto is not None:
             self._guard(proto)
+            self._no_delay(proto)
         with self._lock:
             self._pings.clear()  # pings of the old connection are never answered
             if self._lost_at is not None:
@@ -272,6 +274,21 @@ class RosbridgeLink:
                     )
                 )
                 self._lost_at = None
+
+    def _no_delay(self, proto: Any) -> None:
+        """TCP_NODELAY on the link's socket (on the network thread, at each connect). roslibpy's
+        client leaves Nagle's algorithm on, so the small ping after a target waits for the
+        target's delayed ACK, and the next target waits behind it: every few targets reached the
+        robot some 25 ms late (measured at a receiver in another process), bunching deliveries
+        beyond the speed bound's jitter allowance. A control link sends each frame at once."""
+        transport = getattr(proto, "transport", None)
+        set_no_delay = getattr(transport, "setTcpNoDelay", None)
+        if set_no_delay is None:  # pragma: no cover - another transport: nothing to set
+            return
+        try:
+            set_no_delay(True)
+        except OSError:  # pragma: no cover - not a TCP socket (a test double)
+            pass
 
     @property
     def is_connected(self) -> bool:
@@ -397,11 +414,15 @@ class RosbridgeLink:
             oldest = min(self._pings.values(), default=None)
         return 0.0 if oldest is None else max(now - oldest, 0) / 1e9
 
-    def drains(self, now_ns: int | None = None) -> bool:
+    def drains(self, now_ns: int | None = None, *, bound_ns: int | None = None) -> bool:
         """Whether the link carries what is sent: no ping unanswered for longer than
-        ``max_round_trip_s``. While it does not, a sender drops (never queues) what it would
-        send, so a stalled robot does not get a burst of stale messages when it wakes up."""
-        return self.unanswered_s(now_ns) * 1e9 <= self.max_round_trip_ns
+        ``max_round_trip_s`` (or a sender's own tighter ``bound_ns``). While it does not, a
+        sender drops (never queues) what it would send, so a stalled robot does not get a burst
+        of stale messages when it wakes up."""
+        bound = self.max_round_trip_ns
+        if bound_ns is not None:
+            bound = min(bound_ns, bound)
+        return self.unanswered_s(now_ns) * 1e9 <= bound
 
     def drain(self) -> list[tuple[int, str, str]]:
         with self._lock:

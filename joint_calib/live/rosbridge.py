@@ -165,8 +165,14 @@ class JointStatePublisher:
         *,
         link: RosbridgeLink | None = None,
         ros_version: int | None = None,
+        drain_bound_s: float | None = None,
     ):
         self.cfg, self.clock = cfg, clock
+        # an estimate is worth sending only if it can arrive within the watchdog time: the session
+        # sets a bound tighter than the link's own, so fewer estimates go into a socket whose
+        # robot has just frozen (they would arrive late, all at once, when it wakes)
+        self.drain_bound_s = min(cfg.max_round_trip_s, drain_bound_s or cfg.max_round_trip_s)
+        self._drain_bound_ns = int(round(self.drain_bound_s * 1e9))
         self.own_link = link is None
         self.link = link or RosbridgeLink(cfg, clock, "estimates")
         self.ros_version = int(ros_version or cfg.ros_version)
@@ -299,7 +305,7 @@ class JointStatePublisher:
         connected = self.link.is_connected and self._proto() is not None
         if connected != self._was_connected:
             self._note_link(connected)
-        drains = self.link.drains()
+        drains = self.link.drains(bound_ns=self._drain_bound_ns)
         if connected and drains != self._was_draining:
             self._note_drain(drains)
         if not (
@@ -327,8 +333,8 @@ class JointStatePublisher:
                         t,
                         "WARNING",
                         f"estimates: rosbridge {self.url} does not drain (a ping unanswered for "
-                        f"{self.link.unanswered_s():.2f} s > max_round_trip_s "
-                        f"{self.cfg.max_round_trip_s:g} s); estimates are dropped, not queued",
+                        f"{self.link.unanswered_s():.3f} s > {self.drain_bound_s:.3g} s); "
+                        "estimates are dropped, not queued",
                     )
                 )
         self._was_draining = drains

@@ -8,7 +8,6 @@ paths, then every model (loaded and checked against its rig), then the devices a
 from __future__ import annotations
 
 import contextlib
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -18,12 +17,16 @@ from typing import Any
 import numpy as np
 
 from joint_calib.errors import UserError
-from joint_calib.signals import StopOnSignal
+from joint_calib.signals import StopOnSignal, quick_thread_switching
 from joint_calib.train.model_config import ModelConfig
 
 from .loop import JointLoop, LiveSession, SessionResult, watchdog_time_s
 from .options import Options
 from .plan import JointPlan, Plan, default_topic, parse_rosbridge
+
+PUBLISH_DRAIN_SHARE = 0.25
+"""Estimates are dropped while a ping waits longer than this share of the shortest watchdog time
+(65 Hz: 38 ms) or the link's own ``max_round_trip_s``, whichever is shorter."""
 
 
 def run_estimate(
@@ -32,10 +35,8 @@ def run_estimate(
     """Run one session; returns its summary. ``stop`` (optional) ends it from another thread."""
     # a waiting joint thread must get the interpreter soon after its reading arrives, even while
     # another thread computes (the default switch interval is 5 ms, the whole latency budget)
-    old_interval = sys.getswitchinterval()
-    sys.setswitchinterval(0.0005)
     stop = stop or threading.Event()
-    try:
+    with quick_thread_switching():
         session = Session(plan, opts)
         with contextlib.ExitStack() as stack:
             stack.enter_context(StopOnSignal(stop))
@@ -43,8 +44,6 @@ def run_estimate(
             session.prepare(stack)
             result = session.run(stop)
         return session.summary(result)
-    finally:
-        sys.setswitchinterval(old_interval)
 
 
 def topic_for(kind: str, opts: Options, plan: Plan) -> str:
@@ -260,17 +259,20 @@ class Session:
         from .sources import live_clock
 
         host, port, version = target
+        # a link that has not answered for a share of the shortest watchdog time is stalled for
+        # estimates: what would be sent into it could arrive too late to be used
+        bound = min(self._watchdog_s(j) for j in self.joints) * PUBLISH_DRAIN_SHARE
         shared = next((s for (h, p, _), s in self.shared.items() if (h, p) == (host, port)), None)
         if shared is not None:
             self.publisher = JointStatePublisher(
-                shared.cfg, live_clock(), link=shared.link, ros_version=version
+                shared.cfg, live_clock(), link=shared.link, ros_version=version, drain_bound_s=bound
             )
         else:
             # validated as a rig's table is (the same defaults, a bad version one error)
             cfg = RosbridgeConfig.model_validate(
                 {"host": host, "port": port, "ros_version": version}
             )
-            self.publisher = JointStatePublisher(cfg, live_clock())
+            self.publisher = JointStatePublisher(cfg, live_clock(), drain_bound_s=bound)
         self.publish_url = self.publisher.url
         for j in self.joints:
             rig = j.plan.rig
@@ -315,12 +317,15 @@ class Session:
             "frame": getattr(cfg.dataset, "ground_truth_frame", None) or "joint",
             "topic": j.topic,
             "published_to": self.publish_url,
-            "watchdog_s": watchdog_time_s(
-                j.plan.rig.magnetic.rate_hz,
-                j.plan.watchdog_s or self.plan.watchdog_s or self.opts.watchdog_s,
-            ),
+            "watchdog_s": self._watchdog_s(j),
             "notes": j.notes,
         }
+
+    def _watchdog_s(self, j: Any) -> float:
+        return watchdog_time_s(
+            j.plan.rig.magnetic.rate_hz,
+            j.plan.watchdog_s or self.plan.watchdog_s or self.opts.watchdog_s,
+        )
 
     def _close_logs(self) -> None:
         self.recorder.close(time.time_ns(), self._stopped_by)
