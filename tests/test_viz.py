@@ -45,7 +45,12 @@ from joint_calib.collect.log_format import (
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_quat
 from joint_calib.viz.columns import state_changes
-from joint_calib.viz.log_view import Mounting, sensor_status_labels, tracker_state_labels
+from joint_calib.viz.log_view import (
+    VIEWED_TOPICS,
+    Mounting,
+    sensor_status_labels,
+    tracker_state_labels,
+)
 from tests.helpers import RECORDINGS, REPO, CliResult, cli, run_cli, start_cli
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
@@ -880,18 +885,19 @@ def test_a_recording_is_written_while_it_is_built_and_equals_the_buffered_one(
     """`viz -o` streams: the log's streams are on disk before the build ends (the recording is
     never held whole in memory), and the file holds what the buffered path saves, row for row."""
     import joint_calib.viz.review as review
+    from joint_calib.viz.log_view import WindowedLog
 
     log_path = RECORDINGS / "faulty.mcap"
     out = tmp_path / "streamed.rrd"
     sizes: list[int] = []
-    send_estimates = review.send_estimates
+    finish = WindowedLog.finish
 
-    def after_the_streams(sender, *args, **kwargs):  # called once every stream has been sent
-        sender.rec.flush()
+    def after_the_windows(self):  # called once every window has been sent
+        self.sender.rec.flush()
         sizes.extend(p.stat().st_size for p in tmp_path.glob(".streamed.rrd.tmp-*"))
-        return send_estimates(sender, *args, **kwargs)
+        return finish(self)
 
-    monkeypatch.setattr(review, "send_estimates", after_the_streams)
+    monkeypatch.setattr(WindowedLog, "finish", after_the_windows)
     streamed, written = review.write_review(log_path, out, recording_id="same")
     assert written == out and len(sizes) == 1 and sizes[0] > out.stat().st_size // 2
     buffered = review.save_review(
@@ -903,6 +909,54 @@ def test_a_recording_is_written_while_it_is_built_and_equals_the_buffered_one(
     for entity, got in values.items():  # the same values; the order of chunks may differ
         assert sorted(map(repr, got)) == sorted(map(repr, values_b[entity])), entity
     assert _leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("window_s", [0.37, 7.0])
+def test_a_log_sent_in_time_windows_equals_the_whole_log_sent_at_once(
+    tmp_path, monkeypatch, window_s
+):
+    """`viz -o` reads and sends a log window by window; with many short windows (boundaries
+    through fault runs, state changes and tracker polls) the file holds what the log read whole
+    gives: the same entities, rows, values and both timelines, no row dropped or repeated."""
+    import joint_calib.viz.review as review
+    from joint_calib.viz.log_view import WindowedLog
+
+    log_path = RECORDINGS / "faulty.mcap"
+    windows: list[int] = []
+    send = WindowedLog.send
+
+    def counted(self, streams):
+        windows.append(sum(len(s) for s in streams.values()))
+        return send(self, streams)
+
+    monkeypatch.setattr(WindowedLog, "send", counted)
+    streamed, out = review.write_review(
+        log_path, tmp_path / "windows.rrd", recording_id="same", window_s=window_s
+    )
+    assert len(windows) >= 5 and sum(windows) > 0  # a window holds a chunk (3 s here) at least
+    whole = review.build_review(read_log(log_path, topics=VIEWED_TOPICS), recording_id="same")
+    buffered = review.save_review(whole, tmp_path / "whole.rrd")
+    assert streamed.rows == whole.rows
+    (rows, values, static), (rows_b, values_b, static_b) = read_rrd(out), read_rrd(buffered)
+    assert rows == rows_b and static == static_b
+    assert set(values) == set(values_b)
+    for entity, got in values.items():  # the order of chunks differs: compare as multisets
+        assert sorted(map(repr, got)) == sorted(map(repr, values_b[entity])), entity
+    assert _static_values(out) == _static_values(buffered)  # the session page, paths, layout
+
+
+def _static_values(path: Path) -> dict[str, str]:
+    """Each static entity's last logged components, as text."""
+    out: dict[str, str] = {}
+    for chunk in rrc.RrdReader(path).stream():
+        if chunk.is_static and not chunk.entity_path.startswith("/__"):
+            batch = chunk.to_record_batch()
+            comps = [
+                f.name for f in batch.schema if (f.metadata or {}).get(b"rerun:kind") == b"data"
+            ]
+            for c in comps:
+                out[f"{chunk.entity_path}:{c}"] = repr(batch.column(c).to_pylist()[-1])
+    return out
 
 
 def test_output_checks_come_before_the_conversion(tmp_path, capsys, monkeypatch):

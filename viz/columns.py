@@ -32,48 +32,85 @@ PREDICTED_COLOR = (80, 220, 255)
 
 @dataclass
 class FrameIndex:
-    """Maps times to the magnetic sample number (the ``frame`` timeline)."""
+    """Maps times to the magnetic sample number (the ``frame`` timeline).
+
+    A window of a longer log holds its own magnetic samples in ``reference_ns`` and counts the
+    earlier ones in ``before``; ``no_samples`` says whether the whole source has none (then a
+    stream's frame is its row number), which an empty window cannot tell.
+    """
 
     reference_ns: np.ndarray  # sorted magnetic sample times
+    before: int = 0  # magnetic samples before the first of reference_ns
+    no_samples: bool | None = None  # None: the source has none if reference_ns is empty
 
-    def frames(self, time_ns: np.ndarray) -> np.ndarray:
-        if len(self.reference_ns) == 0:
-            return np.arange(len(time_ns), dtype=np.int64)
+    def frames(self, time_ns: np.ndarray, first_row: int = 0) -> np.ndarray:
+        none = len(self.reference_ns) == 0 if self.no_samples is None else self.no_samples
+        if none:
+            return np.arange(first_row, first_row + len(time_ns), dtype=np.int64)
         idx = (
             np.searchsorted(self.reference_ns, np.asarray(time_ns, dtype=np.int64), side="right")
             - 1
+            + self.before
         )
         return np.clip(idx, 0, None).astype(np.int64)
 
 
 @dataclass
 class Sender:
-    """Wraps a recording: sends columns on both timelines and counts the rows per entity."""
+    """Wraps a recording: sends columns on both timelines and counts the rows per entity.
+
+    A stream may come in pieces (a log read window by window): a state lane then goes on from
+    its last label, the frame numbers go on from the rows sent, and (with ``once``) a static
+    archetype is sent once per entity, not once per piece.
+    """
 
     rec: rr.RecordingStream
     frames: FrameIndex
     rows: dict[str, int] = field(default_factory=dict)
+    last_state: dict[str, str] = field(default_factory=dict)
+    once: bool = False
+    statics: set[tuple[str, str]] = field(default_factory=set)
 
-    def indexes(self, time_ns: np.ndarray) -> list[rr.TimeColumn]:
+    def indexes(
+        self, time_ns: np.ndarray, frames: np.ndarray | None = None, first_row: int = 0
+    ) -> list[rr.TimeColumn]:
         t = np.asarray(time_ns, dtype=np.int64)
         return [
             rr.TimeColumn(TIMELINE_TIME, timestamp=t.view("datetime64[ns]")),
-            rr.TimeColumn(TIMELINE_FRAME, sequence=self.frames.frames(t)),
+            rr.TimeColumn(
+                TIMELINE_FRAME,
+                sequence=self.frames.frames(t, first_row) if frames is None else frames,
+            ),
         ]
 
     def send(
-        self, entity: str, time_ns: np.ndarray, columns: rr.ComponentColumnList | Sequence
+        self,
+        entity: str,
+        time_ns: np.ndarray,
+        columns: rr.ComponentColumnList | Sequence,
+        *,
+        frames: np.ndarray | None = None,
     ) -> None:
+        """``frames``: the rows' frame numbers where they were worked out earlier (rows kept
+        from earlier windows), else from :attr:`frames`."""
         n = len(time_ns)
         if n == 0:
             return
-        self.rec.send_columns(entity, indexes=self.indexes(time_ns), columns=columns)
-        self.rows[entity] = self.rows.get(entity, 0) + n
+        first = self.rows.get(entity, 0)
+        self.rec.send_columns(entity, indexes=self.indexes(time_ns, frames, first), columns=columns)
+        self.rows[entity] = first + n
 
-    def scalars(self, entity: str, time_ns: np.ndarray, values: np.ndarray) -> None:
+    def scalars(
+        self,
+        entity: str,
+        time_ns: np.ndarray,
+        values: np.ndarray,
+        *,
+        frames: np.ndarray | None = None,
+    ) -> None:
         """``values`` is ``(N,)`` or ``(N, K)``: K series drawn in one plot entity."""
         v = np.asarray(values, dtype=np.float64)
-        self.send(entity, time_ns, rr.Scalars.columns(scalars=v))
+        self.send(entity, time_ns, rr.Scalars.columns(scalars=v), frames=frames)
 
     def states(self, entity: str, time_ns: np.ndarray, labels: np.ndarray) -> None:
         """A state lane: only the rows where the label changes are sent (run-length)."""
@@ -82,9 +119,16 @@ class Sender:
             return
         change = np.ones(len(labels), dtype=bool)
         change[1:] = labels[1:] != labels[:-1]
+        if entity in self.last_state:
+            change[0] = labels[0] != self.last_state[entity]
+        self.last_state[entity] = str(labels[-1])
         self.send(entity, np.asarray(time_ns)[change], rr.StateChange.columns(state=labels[change]))
 
     def static(self, entity: str, archetype: rr.AsComponents) -> None:
+        key = (entity, type(archetype).__name__)
+        if self.once and key in self.statics:
+            return
+        self.statics.add(key)
         self.rec.log(entity, archetype, static=True)
 
 

@@ -26,7 +26,8 @@ entity                               content
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,7 @@ from joint_calib.collect.log_format import (
     TRACKING_RUNNING_OUT_OF_RANGE,
     TRACKING_UNINITIALIZED,
     Log,
+    Stream,
 )
 from joint_calib.rig import Rig
 from joint_calib.rotations import compose, quat_to_euler
@@ -65,6 +67,7 @@ from .columns import (
     TARGET_COLOR,
     TRACKERS_COLOR,
     TRUTH_COLOR,
+    FrameIndex,
     Sender,
     magnitude,
     on_rail,
@@ -161,70 +164,89 @@ def log_orientations(log: Log, euler: str, mounting: Mounting | None) -> list[Or
     the relative orientation mapped through ``mounting`` (a calibration, or the simulator's true
     mounting), else the raw relative orientation, which still holds both mounting rotations.
     """
+    present = {t for t, st in log.streams.items() if len(st)}
+    state = log.streams.get(TOPIC_TRACKER_STATE)
+    return stream_orientations(
+        log.streams,
+        euler,
+        mounting,
+        present,
+        lambda t: _relative_valid(state, t),
+    )
+
+
+def stream_orientations(
+    streams: dict[str, Stream],
+    euler: str,
+    mounting: Mounting | None,
+    present: set[str],
+    relative_valid: Callable[[np.ndarray], np.ndarray],
+) -> list[Orientation]:
+    """:func:`log_orientations` of ``streams`` (a whole log or one window of it): which series
+    there are follows ``present`` (the topics with rows anywhere in the log); a window without
+    a series' rows gives it empty."""
     out: list[Orientation] = []
-    if TOPIC_SIM_TRUTH in log.streams and len(log.streams[TOPIC_SIM_TRUTH]):
-        st = log.streams[TOPIC_SIM_TRUTH]
+    if TOPIC_SIM_TRUTH in present:
+        st = streams.get(TOPIC_SIM_TRUTH)
         out.append(
-            Orientation(
-                "truth",
-                "simulator truth",
-                st.log_time_ns,
-                st["q"],
-                st["quat"],
-                np.ones(len(st), bool),
+            _orientation("truth", "simulator truth", st, "quat", lambda s: np.ones(len(s), bool))
+        )
+    if TOPIC_JOINT_ORIENTATION in present and not out:
+        jo = streams.get(TOPIC_JOINT_ORIENTATION)
+        out.append(
+            _orientation(
+                "truth", "joint orientation (/joint/orientation)", jo, "quat", lambda s: s["valid"]
             )
         )
-    if TOPIC_JOINT_ORIENTATION in log.streams and len(log.streams[TOPIC_JOINT_ORIENTATION]):
-        jo = log.streams[TOPIC_JOINT_ORIENTATION]
-        if not out:
-            out.append(
-                Orientation(
-                    "truth",
-                    "joint orientation (/joint/orientation)",
-                    jo.log_time_ns,
-                    jo["q"],
-                    jo["quat"],
-                    jo["valid"],
-                )
-            )
-    if TOPIC_TRACKER_RELATIVE in log.streams and len(log.streams[TOPIC_TRACKER_RELATIVE]):
-        rel = log.streams[TOPIC_TRACKER_RELATIVE]
-        valid = _relative_valid(log, rel.log_time_ns)
+    if TOPIC_TRACKER_RELATIVE in present:
+        rel = streams.get(TOPIC_TRACKER_RELATIVE)
+        rows = rel is not None and len(rel) > 0
+        valid = relative_valid(rel.log_time_ns) if rows and rel is not None else np.zeros(0, bool)
         if mounting is not None:
-            rot = mounting.joint_rotation(rel["quat"])
-            quat = rot.as_quat()
+            key, label = "trackers", f"trackers via {mounting.source}"
+        else:
+            key = "trackers_uncalibrated"
+            label = (
+                "trackers, uncalibrated: raw relative orientation (still holds "
+                "both mounting rotations)"
+            )
+        if rows and rel is not None:
+            if mounting is not None:
+                quat = mounting.joint_rotation(rel["quat"]).as_quat()
+            else:
+                quat = safe_quats(rel["quat"])
             out.append(
-                Orientation(
-                    "trackers",
-                    f"trackers via {mounting.source}",
-                    rel.log_time_ns,
-                    quat_to_euler(quat, euler),
-                    quat,
-                    valid,
-                )
+                Orientation(key, label, rel.log_time_ns, quat_to_euler(quat, euler), quat, valid)
             )
         else:
-            quat = safe_quats(rel["quat"])
-            out.append(
-                Orientation(
-                    "trackers_uncalibrated",
-                    "trackers, uncalibrated: raw relative orientation (still holds "
-                    "both mounting rotations)",
-                    rel.log_time_ns,
-                    quat_to_euler(quat, euler),
-                    quat,
-                    valid,
-                )
-            )
+            out.append(_orientation(key, label, None, "quat", lambda s: s.log_time_ns))
     return out
 
 
-def _relative_valid(log: Log, time_ns: np.ndarray) -> np.ndarray:
-    st = log.streams.get(TOPIC_TRACKER_STATE)
+def _orientation(
+    key: str,
+    label: str,
+    st: Stream | None,
+    quat: str,
+    valid: Callable[[Stream], np.ndarray],
+) -> Orientation:
+    if st is None or len(st) == 0:
+        return Orientation(
+            key, label, np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool)
+        )
+    return Orientation(key, label, st.log_time_ns, st["q"], st[quat], valid(st))
+
+
+def _relative_valid(st: Stream | None, time_ns: np.ndarray) -> np.ndarray:
     if st is None or len(st) == 0:
         return np.ones(len(time_ns), bool)
-    idx = np.clip(np.searchsorted(st.log_time_ns, time_ns, side="right") - 1, 0, len(st) - 1)
-    return st["relative_valid"][idx]
+    return _latest(st.log_time_ns, st["relative_valid"], time_ns)
+
+
+def _latest(state_ns: np.ndarray, valid: np.ndarray, time_ns: np.ndarray) -> np.ndarray:
+    """The state at or before each time (the first state for a time before them all)."""
+    idx = np.clip(np.searchsorted(state_ns, time_ns, side="right") - 1, 0, len(state_ns) - 1)
+    return valid[idx]
 
 
 def sensor_status_labels(status: np.ndarray) -> np.ndarray:
@@ -270,19 +292,19 @@ def send_log(
         "/world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True
     )  # OpenVR's tracking space is y-up
     rec.log("/joint", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # socket PCB in the xy plane
-    ranges = _send_magnetic(sender, log, geometry)
-    _send_targets(sender, log)
+    ranges = _send_magnetic(sender, log.streams, geometry)
+    _send_targets(sender, log.streams)
     _send_orientations(sender, orientations, geometry)
-    _send_trackers(sender, log, rig)
-    _send_events(sender, log)
+    _send_trackers(sender, log.streams, rig)
+    _send_events(sender, log.streams)
     return ranges
 
 
 def _send_magnetic(
-    sender: Sender, log: Log, geometry: JointGeometry
+    sender: Sender, streams: dict[str, Stream], geometry: JointGeometry
 ) -> list[tuple[float, float] | None]:
     """Each sensor's field, faults and state; returns each sensor's plot range (good readings)."""
-    mag = log.streams.get(TOPIC_MAGNETIC)
+    mag = streams.get(TOPIC_MAGNETIC)
     if mag is None or len(mag) == 0:
         return []
     t = mag.log_time_ns
@@ -296,45 +318,21 @@ def _send_magnetic(
         rng = robust_range(series, status[:, k] == 0)
         ranges.append(rng)
         rail = 0.95 * rng[1] if rng else None
-        sender.static(
-            f"{base}/field",
-            rr.SeriesLines(
-                names=[f"s{k} x", f"s{k} y", f"s{k} z", f"s{k} |B|"],
-                colors=[*AXIS_COLORS, MAGNITUDE_COLOR],
-                widths=[1, 1, 1, 1.5],
-            ),
-        )
+        sender.static(f"{base}/field", _field_lines(k))
         sender.scalars(f"{base}/field", t, series)
         bad = status[:, k] != 0
         if np.any(bad):
-            sender.static(
-                f"{base}/faults",
-                rr.SeriesPoints(
-                    names=[f"s{k} fault (status ≠ 0)"],
-                    colors=[FAULT_COLOR],
-                    markers=["cross"],
-                    marker_sizes=[4],
-                ),
-            )
+            sender.static(f"{base}/faults", _fault_points(k))
             sender.scalars(f"{base}/faults", t[bad], on_rail(mags[bad, k], rail))
         sender.states(f"/state/sensor_s{k}", t, sensor_status_labels(status[:, k]))
-    truth = log.streams.get(TOPIC_SIM_TRUTH)
+    truth = streams.get(TOPIC_SIM_TRUTH)
     if truth is not None and len(truth) and truth["injected"].size:
         inj = truth["injected"]
         true_mag = magnitude(truth["field_true_mT"])
         for k in range(min(inj.shape[1], field.shape[1])):
             hit = inj[:, k] != 0
             if np.any(hit):
-                kinds = "/".join(INJECT_NAMES.values())
-                sender.static(
-                    f"/magnetic/s{k}/injected",
-                    rr.SeriesPoints(
-                        names=[f"s{k} injected ({kinds})"],
-                        colors=[INJECTED_COLOR],
-                        markers=["diamond"],
-                        marker_sizes=[3],
-                    ),
-                )
+                sender.static(f"/magnetic/s{k}/injected", _injected_points(k))
                 span = ranges[k]
                 rail = 0.95 * span[1] if span else None
                 sender.scalars(
@@ -342,7 +340,14 @@ def _send_magnetic(
                     truth.log_time_ns[hit],
                     on_rail(true_mag[hit, k], rail),
                 )
-    # Field arrows at the sensors, in the socket frame: one row per reading, S arrows each.
+    _send_field_arrows(sender, t, field, geometry)
+    return ranges
+
+
+def _send_field_arrows(
+    sender: Sender, t: np.ndarray, field: np.ndarray, geometry: JointGeometry
+) -> None:
+    """Field arrows at the sensors, in the socket frame: one row per reading, S arrows each."""
     s = min(field.shape[1], geometry.sensor_count)
     if s:
         vec = np.nan_to_num(field_in_socket_frame(geometry, field)) * FIELD_ARROW_M_PER_MT
@@ -354,11 +359,37 @@ def _send_magnetic(
             "/joint/socket/field", rr.Arrows3D.from_fields(colors=[(255, 220, 80)], radii=[0.0003])
         )
         sender.send("/joint/socket/field", t, cols)
-    return ranges
 
 
-def _send_targets(sender: Sender, log: Log) -> None:
-    tg = log.streams.get(TOPIC_TARGET)
+def _field_lines(k: int) -> rr.SeriesLines:
+    return rr.SeriesLines(
+        names=[f"s{k} x", f"s{k} y", f"s{k} z", f"s{k} |B|"],
+        colors=[*AXIS_COLORS, MAGNITUDE_COLOR],
+        widths=[1, 1, 1, 1.5],
+    )
+
+
+def _fault_points(k: int) -> rr.SeriesPoints:
+    return rr.SeriesPoints(
+        names=[f"s{k} fault (status ≠ 0)"],
+        colors=[FAULT_COLOR],
+        markers=["cross"],
+        marker_sizes=[4],
+    )
+
+
+def _injected_points(k: int) -> rr.SeriesPoints:
+    kinds = "/".join(INJECT_NAMES.values())
+    return rr.SeriesPoints(
+        names=[f"s{k} injected ({kinds})"],
+        colors=[INJECTED_COLOR],
+        markers=["diamond"],
+        marker_sizes=[3],
+    )
+
+
+def _send_targets(sender: Sender, streams: dict[str, Stream]) -> None:
+    tg = streams.get(TOPIC_TARGET)
     if tg is None or len(tg) == 0:
         return
     deg = np.degrees(tg["q"])
@@ -378,7 +409,7 @@ ORIENTATION_COLORS = {
 
 
 def _send_orientations(
-    sender: Sender, orientations: list[Orientation], geometry: JointGeometry
+    sender: Sender, orientations: list[Orientation], geometry: JointGeometry, *, first: bool = True
 ) -> None:
     """Angles of every ground-truth series, and the ball oriented by the first (best) one."""
     for o in orientations:
@@ -394,19 +425,23 @@ def _send_orientations(
                 ),
             )
             sender.scalars(f"/angles/q{i}/{o.key}", o.time_ns, deg[:, i])
-    log_socket(sender.rec, geometry)
+    if first:  # a log sent window by window draws the socket and the ball once
+        log_socket(sender.rec, geometry)
     if orientations:
         best = orientations[0]
-        log_ball(sender.rec, geometry, "/joint/ball", label=f"ball · {best.label}")
+        if first:
+            log_ball(sender.rec, geometry, "/joint/ball", label=f"ball · {best.label}")
         sender.send(
             "/joint/ball", best.time_ns, rr.Transform3D.columns(quaternion=safe_quats(best.quat))
         )
 
 
-def _send_trackers(sender: Sender, log: Log, rig: Rig) -> None:
+def _send_trackers(
+    sender: Sender, streams: dict[str, Stream], rig: Rig, *, paths: bool = True
+) -> None:
     serials = {"base": rig.trackers.base_serial, "moving": rig.trackers.moving_serial}
     for role, topic in (("base", TOPIC_TRACKER_BASE), ("moving", TOPIC_TRACKER_MOVING)):
-        st = log.streams.get(topic)
+        st = streams.get(topic)
         if st is None or len(st) == 0:
             continue
         entity = f"/world/tracker_{role}"
@@ -425,16 +460,9 @@ def _send_trackers(sender: Sender, log: Log, rig: Rig) -> None:
             st.log_time_ns,
             rr.Transform3D.columns(translation=st["position_m"], quaternion=safe_quats(st["quat"])),
         )
-        # A decimated path of the tracker through the session (≤ 4000 points): where it went.
-        step = max(1, len(st) // 4000)
-        path = st["position_m"][::step]
-        path = path[np.all(np.isfinite(path), axis=1)]
-        if len(path) > 1:
-            sender.static(
-                f"/world/paths/{role}",
-                rr.LineStrips3D([path], colors=[(120, 120, 140)], radii=0.001),
-            )
-    rel = log.streams.get(TOPIC_TRACKER_RELATIVE)
+        if paths:
+            send_path(sender, role, st["position_m"])
+    rel = streams.get(TOPIC_TRACKER_RELATIVE)
     if rel is not None and len(rel):
         entity = "/world/tracker_base/relative"
         sender.static(
@@ -452,7 +480,7 @@ def _send_trackers(sender: Sender, log: Log, rig: Rig) -> None:
                 vectors=np.nan_to_num(rel["position_m"]), origins=np.zeros_like(rel["position_m"])
             ),
         )
-    st = log.streams.get(TOPIC_TRACKER_STATE)
+    st = streams.get(TOPIC_TRACKER_STATE)
     if st is not None and len(st):
         for k, role in enumerate(TRACKER_ROLES):
             sender.states(
@@ -469,11 +497,223 @@ def _send_trackers(sender: Sender, log: Log, rig: Rig) -> None:
         )
 
 
-def _send_events(sender: Sender, log: Log) -> None:
-    ev = log.streams.get(TOPIC_EVENTS)
+def send_path(sender: Sender, role: str, position_m: np.ndarray) -> None:
+    """A decimated path of the tracker through the session (≤ 4000 points): where it went."""
+    step = max(1, len(position_m) // 4000)
+    path = position_m[::step]
+    path = path[np.all(np.isfinite(path), axis=1)]
+    if len(path) > 1:
+        sender.static(
+            f"/world/paths/{role}",
+            rr.LineStrips3D([path], colors=[(120, 120, 140)], radii=0.001),
+        )
+
+
+def _send_events(sender: Sender, streams: dict[str, Stream]) -> None:
+    ev = streams.get(TOPIC_EVENTS)
     if ev is None or len(ev) == 0:
         return
     levels = [_LOG_LEVELS.get(int(v), "INFO") for v in ev["level"].tolist()]
     sender.send(
         "/events", ev.log_time_ns, rr.TextLog.columns(text=ev["message"].astype(str), level=levels)
     )
+
+
+class WindowedLog:
+    """Sends a log window by window (:class:`~joint_calib.collect.log_format.LogWindows`), as
+    :func:`send_log` sends it whole: the same entities, rows and timelines.
+
+    Each window's rows go out as they come. What needs the whole log waits for :meth:`finish`,
+    from what is kept (small beside the log's arrays): each sensor's plot range (from the
+    magnetic field and status) and the fault and injection markers drawn on its rail, the
+    trackers' paths (their positions), and, for the session page, every stream's times with the
+    few columns it counts. ``present`` (the topics with rows anywhere in the log, from the
+    summary's statistics) says which orientation series there are before their first row.
+    """
+
+    def __init__(
+        self,
+        sender: Sender,
+        *,
+        rig: Rig,
+        geometry: JointGeometry,
+        mounting: Mounting | None,
+        present: set[str],
+    ) -> None:
+        self.sender, self.rig, self.geometry = sender, rig, geometry
+        self.mounting, self.present = mounting, present
+        self.first = True
+        self.started = False
+        self.mag_before = 0  # magnetic samples in the windows sent
+        self.sensor_count: int | None = None
+        self.faults: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+        self.injected: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.positions: dict[str, list[np.ndarray]] = {}
+        self.state: tuple[np.ndarray, np.ndarray] | None = None  # the last tracker state seen
+        self.kept: dict[str, _KeptStream] = {}
+        self.orientation_labels: list[str] = []
+        self._window: dict[str, Stream] = {}
+        sender.once = True
+
+    def send(self, streams: dict[str, Stream]) -> None:
+        """One window's streams (each in log-time order, every row later than the last
+        window's)."""
+        sender, rec = self.sender, self.sender.rec
+        mag = streams.get(TOPIC_MAGNETIC)
+        ref = mag.log_time_ns if mag is not None else np.zeros(0, np.int64)
+        sender.frames = FrameIndex(
+            ref, before=self.mag_before, no_samples=TOPIC_MAGNETIC not in self.present
+        )
+        if self.first:
+            rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
+            rec.log("/joint", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        starts = [int(s.log_time_ns[0]) for s in streams.values() if len(s)]
+        if starts and not self.started:  # the first rows of the log are in this window
+            rec.send_recording_start_time_nanos(min(starts))
+            self.started = True
+        self._window = streams
+        self._magnetic(streams)
+        _send_targets(sender, streams)
+        orientations = stream_orientations(
+            streams, self.rig.joint.euler, self.mounting, self.present, self._relative_valid
+        )
+        self.orientation_labels = [o.label for o in orientations]
+        _send_orientations(sender, orientations, self.geometry, first=self.first)
+        _send_trackers(sender, streams, self.rig, paths=False)
+        for role, topic in (("base", TOPIC_TRACKER_BASE), ("moving", TOPIC_TRACKER_MOVING)):
+            st = streams.get(topic)
+            if st is not None and len(st):
+                self.positions.setdefault(role, []).append(st["position_m"])
+        st = streams.get(TOPIC_TRACKER_STATE)
+        if st is not None and len(st):
+            self.state = (st.log_time_ns[-1:], st["relative_valid"][-1:])
+        _send_events(sender, streams)
+        for topic, stream in streams.items():
+            self.kept.setdefault(topic, _KeptStream(stream.schema)).add(stream)
+        self.mag_before += len(ref)
+        self.first = False
+
+    def _relative_valid(self, time_ns: np.ndarray) -> np.ndarray:
+        """Whether the tracker state at or before each time had both poses valid; that state
+        may be the last of an earlier window."""
+        st = self._window.get(TOPIC_TRACKER_STATE)
+        times, valid = self.state if self.state is not None else (None, None)
+        if st is not None and len(st):
+            times = st.log_time_ns if times is None else np.concatenate((times, st.log_time_ns))
+            valid = (
+                st["relative_valid"]
+                if valid is None
+                else np.concatenate((valid, st["relative_valid"]))
+            )
+        if times is None or valid is None:
+            return np.ones(len(time_ns), bool)
+        return _latest(times, valid, time_ns)
+
+    def _magnetic(self, streams: dict[str, Stream]) -> None:
+        sender = self.sender
+        mag = streams.get(TOPIC_MAGNETIC)
+        if mag is not None and len(mag):
+            t = mag.log_time_ns
+            field = mag["field_mT"].astype(np.float64)  # (N, S, 3)
+            status = mag["status"]
+            mags = magnitude(field)
+            if self.sensor_count is None:
+                self.sensor_count = field.shape[1]
+            for k in range(field.shape[1]):
+                base = f"/magnetic/s{k}"
+                sender.static(f"{base}/field", _field_lines(k))
+                sender.scalars(f"{base}/field", t, np.column_stack([field[:, k, :], mags[:, k]]))
+                bad = status[:, k] != 0
+                if np.any(bad):  # drawn on the plot's rail, which the whole log sets: at the end
+                    self.faults.setdefault(k, []).append(
+                        (t[bad], sender.frames.frames(t[bad]), mags[bad, k])
+                    )
+                sender.states(f"/state/sensor_s{k}", t, sensor_status_labels(status[:, k]))
+            _send_field_arrows(sender, t, field, self.geometry)
+        truth = streams.get(TOPIC_SIM_TRUTH)
+        if truth is not None and len(truth) and truth["injected"].size:
+            hit = truth["injected"] != 0
+            rows = np.any(hit, axis=1)
+            if np.any(rows):
+                t = truth.log_time_ns[rows]
+                true_mag = magnitude(truth["field_true_mT"][rows])
+                self.injected.append((t, sender.frames.frames(t), true_mag, hit[rows]))
+
+    def finish(self) -> tuple[list[tuple[float, float] | None], dict[str, Stream]]:
+        """What needs the whole log: each sensor's plot range (returned), the fault and
+        injection markers on it, the trackers' paths; and the log's streams as kept (times,
+        and the columns the session page counts)."""
+        sender = self.sender
+        kept = {topic: k.stream(topic) for topic, k in self.kept.items()}
+        ranges: list[tuple[float, float] | None] = []
+        mag = kept.get(TOPIC_MAGNETIC)
+        if mag is not None and len(mag) and self.sensor_count is not None:
+            field = mag["field_mT"].astype(np.float64)
+            mags = magnitude(field)
+            status = mag["status"]
+            for k in range(field.shape[1]):
+                series = np.column_stack([field[:, k, :], mags[:, k]])
+                ranges.append(robust_range(series, status[:, k] == 0))
+            del field, mags, series
+            for k, found in sorted(self.faults.items()):
+                span = ranges[k]
+                rail = 0.95 * span[1] if span else None
+                sender.static(f"/magnetic/s{k}/faults", _fault_points(k))
+                t, frames, values = (np.concatenate(x) for x in zip(*found, strict=True))
+                sender.scalars(f"/magnetic/s{k}/faults", t, on_rail(values, rail), frames=frames)
+            if self.injected:
+                t, frames, true_mag, hit = (
+                    np.concatenate(x) for x in zip(*self.injected, strict=True)
+                )
+                for k in range(min(hit.shape[1], self.sensor_count)):
+                    if np.any(hit[:, k]):
+                        sender.static(f"/magnetic/s{k}/injected", _injected_points(k))
+                        span = ranges[k]
+                        rail = 0.95 * span[1] if span else None
+                        sel = hit[:, k]
+                        sender.scalars(
+                            f"/magnetic/s{k}/injected",
+                            t[sel],
+                            on_rail(true_mag[sel, k], rail),
+                            frames=frames[sel],
+                        )
+        for role, parts in self.positions.items():
+            send_path(sender, role, np.concatenate(parts))
+        return ranges, kept
+
+
+# the columns of each stream that the session page counts (joint_calib.collect.summary)
+_KEPT_COLUMNS = {
+    TOPIC_MAGNETIC: ("field_mT", "status", "sensor_id"),
+    TOPIC_TRACKER_STATE: ("pose_valid", "tracking_result", "relative_valid", "serial"),
+}
+
+
+@dataclass
+class _KeptStream:
+    schema: str
+    log_time: list[np.ndarray] = field(default_factory=list)
+    publish_time: list[np.ndarray] = field(default_factory=list)
+    columns: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    constants: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def add(self, stream: Stream) -> None:
+        self.log_time.append(stream.log_time_ns)
+        self.publish_time.append(stream.publish_time_ns)
+        for name in _KEPT_COLUMNS.get(stream.topic, ()):
+            if name not in stream.columns:
+                continue
+            if name in ("sensor_id", "serial"):  # one value per channel, not per row
+                self.constants[name] = stream[name]
+            else:
+                self.columns.setdefault(name, []).append(stream[name])
+
+    def stream(self, topic: str) -> Stream:
+        columns = {k: np.concatenate(v) for k, v in self.columns.items()}
+        return Stream(
+            topic,
+            self.schema,
+            np.concatenate(self.log_time),
+            np.concatenate(self.publish_time),
+            {**columns, **self.constants},
+        )

@@ -12,6 +12,7 @@ recording (as messages, then as bytes) beside the log's arrays.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import socket
@@ -31,13 +32,17 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from joint_calib.collect.log_format import (
+    TOPIC_ESTIMATE_PREFIX,
     TOPIC_EVENTS,
     TOPIC_MAGNETIC,
     TOPIC_TRACKER_BASE,
     TOPIC_TRACKER_MOVING,
     Log,
+    LogWindows,
+    Recovery,
     read_log,
 )
+from joint_calib.collect.log_format.reader import WINDOW_S
 from joint_calib.errors import LogError, RigError, UserError
 from joint_calib.files import atomic_output, output_path
 from joint_calib.rig import Rig, load_rig
@@ -51,6 +56,7 @@ from .log_view import (
     VIEWED_TOPICS,
     Mounting,
     Orientation,
+    WindowedLog,
     log_orientations,
     mounting_from_file,
     send_log,
@@ -342,6 +348,7 @@ def write_review(
     rig_path: str | Path | None = None,
     recording_id: str | None = None,
     progress: Progress = _quiet,
+    window_s: float = WINDOW_S,
 ) -> tuple[Review, Path]:
     """Build the review of ``source`` straight into ``out`` (an ``.rrd``), whole or not at all.
 
@@ -351,26 +358,126 @@ def write_review(
     output lock is taken before any work, so a second writer of ``out`` is refused at once. A
     failure at any point (bad input, a full disk, Ctrl-C) removes the temporary file and leaves
     an existing ``out`` as it was.
+
+    A log file is read and sent in windows of ``window_s`` seconds of log time
+    (:class:`~joint_calib.collect.log_format.LogWindows`), so memory holds one window's arrays,
+    not the log's.
     """
     out = check_save_path(out, force=force)
     rec = new_recording(recording_id)
     with atomic_output(out, force=force, option="-o") as tmp, open(tmp, "wb") as fh:
         sink = _PipeSink(rec, fh)
         try:
-            review = build_review(
-                source,
-                predictions=predictions,
-                calibration=calibration,
-                rig_path=rig_path,
-                progress=progress,
-                recording=rec,
-            )
+            windows = _log_windows(source, predictions, window_s)
+            if windows is not None:
+                with windows:
+                    review = _review_log_windows(
+                        rec, windows, calibration=calibration, rig_path=rig_path, progress=progress
+                    )
+            else:
+                review = build_review(
+                    source,
+                    predictions=predictions,
+                    calibration=calibration,
+                    rig_path=rig_path,
+                    progress=progress,
+                    recording=rec,
+                )
             rec.send_blueprint(review.blueprint, make_active=False, make_default=True)
         except BaseException:
             sink.close(raise_errors=False)
             raise
         sink.close()
     return review, out
+
+
+def _log_windows(
+    source: str | Path | Log | Any, predictions: str | Path | None, window_s: float
+) -> LogWindows | None:
+    """The log ``source`` read in time windows, where its review can be sent that way: a log
+    file with a summary that indexes its chunks and metadata, no predictions and no published
+    estimates (both are compared with the whole ground truth). Else None: read whole."""
+    if predictions is not None or not isinstance(source, str | Path) or Path(source).is_dir():
+        return None
+    windows = LogWindows(source, topics=VIEWED_TOPICS, window_s=window_s)
+    if not windows.windowed or any(
+        t.startswith(TOPIC_ESTIMATE_PREFIX) for t in windows.channel_schemas
+    ):
+        windows.close()
+        return None
+    return windows
+
+
+def _review_log_windows(
+    rec: rr.RecordingStream,
+    windows: LogWindows,
+    *,
+    calibration: Any,
+    rig_path: Any,
+    progress: Progress,
+) -> Review:
+    """:func:`build_review` of a log read window by window (:class:`WindowedLog`): each window
+    is sent, then freed; the session page and the layout come at the end."""
+    t0 = time.perf_counter()
+    head = Log(
+        windows.path,
+        {},
+        windows.metadata,
+        {},
+        Recovery(complete=True, bytes_total=windows.size, bytes_read=0),
+        windows.channel_schemas,
+    )
+    rig, rig_source = _resolve_rig(lambda: head.rig, rig_path, "the log's rig metadata")
+    if rig is None:
+        rig, rig_source = load_rig(None), "the default rig (the log carries no rig metadata)"
+    geometry = geometry_from_rig(rig, source=f"rig from {rig_source}")
+    mounting: Mounting | None = (
+        mounting_from_file(calibration) if calibration is not None else sim_mounting(head)
+    )
+    present = {t for t, n in windows.message_counts.items() if n > 0}
+    sender = Sender(rec, FrameIndex(np.zeros(0, np.int64)))
+    streamer = WindowedLog(sender, rig=rig, geometry=geometry, mounting=mounting, present=present)
+    rec.send_recording_name(windows.path.name)
+    progress(f"reading log {windows.path} and sending it to rerun, window by window")
+    for window in windows:
+        streamer.send(window.streams)
+        del window
+    ranges, kept = streamer.finish()
+    assert windows.log is not None
+    log = dataclasses.replace(windows.log, streams=kept)
+    doc = log_document(
+        log,
+        rig=rig,
+        rig_source=rig_source,
+        shown=streamer.orientation_labels,
+        geometry_source=geometry.source,
+    )
+    rec.log(
+        "/metadata/session", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True
+    )
+    mag = kept.get(TOPIC_MAGNETIC)
+    sensor_count = (
+        mag["field_mT"].shape[1] if mag is not None and len(mag) else rig.magnetic.sensor_count
+    )
+    layout = Layout(
+        sensor_count=sensor_count,
+        has_world=TOPIC_TRACKER_BASE in kept or TOPIC_TRACKER_MOVING in kept,
+        has_events=TOPIC_EVENTS in kept,
+        has_error=False,  # no published estimates: those logs are read whole
+        documents=("session",),
+        sensor_ranges=tuple(ranges),
+        title=windows.path.name,
+    )
+    labels = streamer.orientation_labels
+    notes = [
+        f"ball orientation: {labels[0]}" if labels else "no ground truth: the ball is not drawn"
+    ]
+    if not log.recovery.intact:
+        notes.append(f"log is not whole, showing what was read: {log.recovery.describe()}")
+    timings = {"read+send": time.perf_counter() - t0}
+    return Review(
+        rec, default_blueprint(layout), "log", windows.path, dict(sender.rows), notes, timings
+    )
 
 
 class _PipeSink:

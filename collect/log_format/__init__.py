@@ -17,7 +17,7 @@ from .batches import (
     TargetBatch,
     TrackerBatch,
 )
-from .reader import Log, Recovery, Stream, read_log
+from .reader import Log, LogWindows, Recovery, Stream, Window, read_log
 from .schema import (
     ESTIMATE_STATUSES,
     FORMAT_NAME,
@@ -93,6 +93,7 @@ __all__ = [
     "JointOrientation",
     "JointOrientationBatch",
     "Log",
+    "LogWindows",
     "LogWriter",
     "MagneticBatch",
     "MagneticReading",
@@ -134,5 +135,6 @@ __all__ = [
     "TargetBatch",
     "TrackerBatch",
     "TrackerState",
+    "Window",
     "read_log",
 ]

@@ -9,16 +9,18 @@ of its records), and each channel's messages are decoded field by field across t
 
 from __future__ import annotations
 
+import io
 import os
 import struct
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Metadata, Schema
+from mcap.records import Attachment, Channel, Metadata, MetadataIndex, Schema
 from mcap.writer import MCAP0_MAGIC
 
 from joint_calib.errors import LogError
@@ -215,7 +217,6 @@ class _Parts:
     log_time: list[np.ndarray] = field(default_factory=list)
     publish_time: list[np.ndarray] = field(default_factory=list)
     columns: list[dict[str, np.ndarray]] = field(default_factory=list)
-    undecodable: int = 0
 
 
 class _Reader:
@@ -237,6 +238,11 @@ class _Reader:
         self.chunks_read = 0
         self.orphans: dict[int, int] = {}  # messages on a channel id never defined
         self.read_counts: dict[int, int] = {}  # messages decoded per channel
+        self.undecodable: dict[int, int] = {}  # messages per channel that did not decode
+        self.group_bytes = GROUP_BYTES
+        self.bound: int | None = None  # rows before this log time were given out (windows)
+        self.late = 0  # rows that came after the window their time belongs to was given out
+        self.outside_chunks = False  # messages outside chunks: no index says when they are
         self.found_chunks: set[tuple[int, int, int, int]] = set()  # every chunk met, good or not
         self.found_offsets: set[int] = set()
         self._buf = np.empty(0, dtype=np.uint8)
@@ -284,20 +290,29 @@ class _Reader:
 
     # -- the walk
     def run(self) -> None:
+        for _ in self.walk():
+            pass
+
+    def walk(self, flush: Callable[[ChunkRecord], bool] | None = None) -> Iterator[None]:
+        """Read the file's records in order, decoding chunks group by group into :attr:`parts`;
+        yields after each group. ``flush(chunk)``, asked of every chunk met, ends a group early
+        (a time window is due)."""
         group: list[tuple[ChunkRecord | None, bytes]] = []
         size = 0
         top: list[bytes] = []
         for item in self.scanner.records():
             if isinstance(item, ChunkRecord):
+                due = flush is not None and flush(item)
                 data = self._open_chunk(item)
-                if data is None:
-                    continue
-                group.append((item, data))
-                size += len(data)
-                if size >= GROUP_BYTES:
+                if data is not None:
+                    group.append((item, data))
+                    size += len(data)
+                if group and (size >= self.group_bytes or due):
                     self._group(group)
                     group, size = [], 0
+                    yield
             elif isinstance(item, TopMessage):
+                self.outside_chunks = True
                 self._spend(len(item.record))
                 top.append(item.record)
                 if len(top) >= 4096:
@@ -315,6 +330,7 @@ class _Reader:
             group.append((None, b"".join(top)))
         if group:
             self._group(group)
+            yield
 
     def _open_chunk(self, chunk: ChunkRecord) -> bytes | None:
         """The chunk's records if it is whole and new; else None, with the reason noted."""
@@ -429,7 +445,7 @@ class _Reader:
                     ) from None
                 cols, keep = res.columns, res.keep
                 if not keep.all():
-                    parts.undecodable += int((~keep).sum())
+                    self.undecodable[cid] = self.undecodable.get(cid, 0) + int((~keep).sum())
             lt, pt = log_t[sel], pub_t[sel]
             if keep is not None and not keep.all():
                 lt, pt = lt[keep], pt[keep]
@@ -565,14 +581,11 @@ class _Reader:
         return False
 
     # -- the result
-    def streams(self) -> tuple[dict[str, Stream], dict[str, str]]:
-        streams: dict[str, Stream] = {}
-        channel_schemas: dict[str, str] = {}
+    def _selected(self) -> list[tuple[str, int, str]]:
+        """The decoded channels as (topic, channel id, schema name), one per topic."""
+        out: list[tuple[str, int, str]] = []
         by_topic: dict[str, int] = {}
         for cid, ch in self.channels.items():
-            schema = self.schemas.get(ch.schema_id)
-            sname = schema.name if schema else ""
-            channel_schemas.setdefault(ch.topic, sname)
             if self.topics is not None and ch.topic not in self.topics:
                 continue
             if ch.topic in by_topic:
@@ -584,37 +597,92 @@ class _Reader:
                     )
                 continue
             by_topic[ch.topic] = cid
-            dec = self._decoder(cid)
-            parts = self.parts.pop(cid, _Parts())
+            self._decoder(cid)
+            schema = self.schemas.get(ch.schema_id)
+            out.append((ch.topic, cid, schema.name if schema else ""))
+        return out
+
+    def channel_schemas(self) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for ch in self.channels.values():
+            schema = self.schemas.get(ch.schema_id)
+            out.setdefault(ch.topic, schema.name if schema else "")
+        return out
+
+    def take(self, bound: int | None = None) -> dict[str, Stream]:
+        """The rows decoded so far with a log time before ``bound`` (all of them when None), one
+        stream per channel that has any, each in log-time order; later rows stay for the next
+        call. Rows that sort before an earlier call's bound (a chunk that starts before the
+        summary's index says) come in this call, counted in :attr:`late`."""
+        streams: dict[str, Stream] = {}
+        for topic, cid, sname in self._selected():
+            dec = self.decoders.get(cid)
+            parts = self.parts.get(cid)
+            if parts is None or not parts.log_time:
+                continue
             log_t = _cat(parts.log_time, np.int64)
             pub_t = _cat(parts.publish_time, np.int64)
             columns: dict[str, np.ndarray] = {}
             if dec is not None:
                 columns = _join_columns(parts.columns, dec)
-            if parts.undecodable and log_t.size == 0:
-                raise LogError(
-                    f"channel {ch.topic}: none of its {parts.undecodable} messages decode as "
-                    f"{sname}; this is not a joint-calib log channel",
-                    path=self.path,
-                )
-            if parts.undecodable:
-                self.problems.append(
-                    Problem(
-                        0,
-                        "record",
-                        f"{parts.undecodable} messages on {ch.topic} do not "
-                        f"decode as {sname}; skipped",
-                    )
-                )
             if log_t.size > 1 and bool(np.any(log_t[1:] < log_t[:-1])):
                 order = np.argsort(log_t, kind="stable")
                 log_t, pub_t = log_t[order], pub_t[order]
                 columns = {
                     k: (v if k in CONSTANT_COLUMNS else v[order]) for k, v in columns.items()
                 }
-            streams[ch.topic] = Stream(ch.topic, sname, log_t, pub_t, columns)
-            self.read_counts[cid] = log_t.size
-        return streams, channel_schemas
+            rest = _Parts()
+            if bound is not None:
+                n = int(np.searchsorted(log_t, bound, side="left"))
+                if n < log_t.size:  # copies: a view would keep the whole group's arrays alive
+                    rest.log_time.append(log_t[n:].copy())
+                    rest.publish_time.append(pub_t[n:].copy())
+                    rest.columns.append(
+                        {k: v[n:].copy() for k, v in columns.items() if k not in CONSTANT_COLUMNS}
+                    )
+                log_t, pub_t = log_t[:n], pub_t[:n]
+                columns = {k: (v if k in CONSTANT_COLUMNS else v[:n]) for k, v in columns.items()}
+            self.parts[cid] = rest
+            if self.bound is not None:
+                self.late += int(np.searchsorted(log_t, self.bound, side="left"))
+            if log_t.size == 0:
+                continue
+            self.read_counts[cid] = self.read_counts.get(cid, 0) + log_t.size
+            streams[topic] = Stream(topic, sname, log_t, pub_t, columns)
+        if bound is not None:
+            self.bound = bound if self.bound is None else max(self.bound, bound)
+        return streams
+
+    def streams(self, taken: dict[str, Stream] | None = None) -> dict[str, Stream]:
+        """Every decoded channel: what :meth:`take` has left (an empty stream for a channel
+        without rows); one line for a channel none of whose messages decode."""
+        rows = self.take(None) if taken is None else taken
+        streams: dict[str, Stream] = {}
+        for topic, cid, sname in self._selected():
+            dec = self.decoders.get(cid)
+            undecodable = self.undecodable.get(cid, 0)
+            if undecodable and not self.read_counts.get(cid):
+                raise LogError(
+                    f"channel {topic}: none of its {undecodable} messages decode as "
+                    f"{sname}; this is not a joint-calib log channel",
+                    path=self.path,
+                )
+            if undecodable:
+                self.problems.append(
+                    Problem(
+                        0,
+                        "record",
+                        f"{undecodable} messages on {topic} do not decode as {sname}; skipped",
+                    )
+                )
+            got = rows.get(topic)
+            if got is None:
+                empty = np.zeros(0, np.int64)
+                columns = _join_columns([], dec) if dec is not None else {}
+                got = Stream(topic, sname, empty, empty.copy(), columns)
+            streams[topic] = got
+            self.read_counts.setdefault(cid, 0)
+        return streams
 
 
 def _headers(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
@@ -655,36 +723,242 @@ def read_log(
     """
     path = check_regular_file(path, what="log file (.mcap)", error=LogError)
     with open(path, "rb") as fh:
-        head = fh.read(len(MCAP0_MAGIC))
-        if len(head) == 0:
-            raise LogError(
-                "file is empty; expected an MCAP log from joint-calib collect", path=path
-            )
-        if head != MCAP0_MAGIC:
-            raise LogError(
-                "not an MCAP file (bad magic); expected a log from joint-calib collect", path=path
-            )
+        _check_magic(fh, path)
         size = fh.seek(0, 2)
         reader = _Reader(path, fh, size, set(topics) if topics is not None else None, vectorised)
         reader.run()
         reader.scanner.find_moved_summary()
-        streams, channel_schemas = reader.streams()
-    rec = _recovery(reader, size)
-    if not reader.channels and not rec.complete and reader.scanner.bytes_good <= 8 + 64:
+        streams = reader.streams()
+    log = _finish(reader, size, streams, path)
+    for topic in require:
+        log.stream(topic)
+    return log
+
+
+# ---- the read in time windows ------------------------------------------------------------------
+
+WINDOW_S = 60.0  # log seconds a window holds by default (viz's memory against its speed)
+
+
+@dataclass
+class Window:
+    """Every decoded message of a log with a log time in ``[start_ns, end_ns)``, as streams
+    (only the channels with a row there; the last window also holds, empty, the decoded
+    channels that had none). ``None`` bounds are open: the first window starts with the log,
+    the last one ends with it."""
+
+    start_ns: int | None
+    end_ns: int | None
+    streams: dict[str, Stream]
+    last: bool = False
+
+
+class LogWindows:
+    """A log read in windows of log time: ``for window in LogWindows(path): ...``, then
+    :attr:`log` is the :class:`Log` without its rows (its ``streams`` empty): metadata,
+    attachments, :class:`Recovery` and the channels' schemas, as :func:`read_log` gives them.
+
+    Memory holds one window's rows and the chunks that reach into the next one, not the log.
+    The windows partition the log: each row comes in exactly one, in log-time order, and the
+    windows of a channel, concatenated, are what :func:`read_log` reads (same rows, same order,
+    same checks: damage recovery, :func:`decoded_budget`). A window is due when the summary's
+    chunk index says that no chunk still to come starts before its end; a file without a
+    usable summary and chunk index, or with a chunk the index does not list, is held and given
+    whole in the last window. :attr:`metadata` is the file's metadata before the first window
+    (through the summary's metadata index; else from the walk, when the log comes whole).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        topics: Iterable[str] | None = None,
+        *,
+        window_s: float = WINDOW_S,
+        vectorised: bool = True,
+    ) -> None:
+        self.path = check_regular_file(path, what="log file (.mcap)", error=LogError)
+        self.window_ns = max(1, int(window_s * 1e9))
+        self._fh = open(self.path, "rb")  # noqa: SIM115 - closed when the windows end
+        try:
+            _check_magic(self._fh, self.path)
+            self.size = self._fh.seek(0, 2)
+            self._reader = _Reader(
+                self.path, self._fh, self.size, set(topics) if topics is not None else None,
+                vectorised,
+            )  # fmt: skip
+            self._plan = self._chunk_plan()
+            indexed = self._indexed_metadata() if self._plan is not None else None
+            if indexed is None:
+                self._plan = None
+            self.metadata: dict[str, dict[str, str]] = indexed or {}
+            _check_version(self.metadata, self.path)
+        except BaseException:
+            self._fh.close()
+            raise
+        self.log: Log | None = None
+
+    @property
+    def windowed(self) -> bool:
+        """Whether windows come before the end (else the log comes whole, in the last one)."""
+        return self._plan is not None
+
+    @property
+    def message_counts(self) -> dict[str, int]:
+        """Messages per topic as the summary's statistics count them (empty without them)."""
+        sc = self._reader.scanner
+        stats = sc.summary.statistics if sc.summary is not None else None
+        if stats is None:
+            return {}
+        out: dict[str, int] = {}
+        for cid, n in stats.channel_message_counts.items():
+            ch = self._reader.channels.get(cid)
+            if ch is not None:
+                out[ch.topic] = out.get(ch.topic, 0) + n
+        return out
+
+    @property
+    def channel_schemas(self) -> dict[str, str]:
+        """Each channel's schema name, as far as the file has defined them (the summary's
+        channels before the first window, all of them after the last)."""
+        return self._reader.channel_schemas()
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def __enter__(self) -> LogWindows:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._fh.close()
+
+    def _chunk_plan(self) -> tuple[np.ndarray, np.ndarray, dict[int, tuple]] | None:
+        """The summary's chunks as (offsets, the earliest start at or after each, keys)."""
+        sc = self._reader.scanner
+        if sc.summary is None or not sc.summary.chunks or sc.summary.statistics is None:
+            return None
+        chunks = sc.summary.chunks  # in file order
+        offsets = np.array([c.offset for c in chunks], dtype=np.int64)
+        starts = np.array([c.start_time for c in chunks], dtype=np.int64)
+        later = np.minimum.accumulate(starts[::-1])[::-1]
+        later = np.concatenate((later, [np.iinfo(np.int64).max]))
+        return offsets, later, {c.offset: c.key() for c in chunks}
+
+    def _indexed_metadata(self) -> dict[str, dict[str, str]] | None:
+        """The metadata records the summary's metadata index points to (None if any of them
+        cannot be read: then the log comes whole, metadata from the walk)."""
+        sc = self._reader.scanner
+        assert sc.footer is not None
+        start, end = sc.footer.summary_start, sc.footer.offset
+        raw = sc._read(start, end - start)
+        out: dict[str, dict[str, str]] = {}
+        indexed = 0
+        p = 0
+        try:
+            while p + RECORD_HEADER <= len(raw):
+                op, length = struct.unpack_from("<BQ", raw, p)
+                body = raw[p + RECORD_HEADER : p + RECORD_HEADER + length]
+                p += RECORD_HEADER + length
+                if op != Opcode.METADATA_INDEX:
+                    continue
+                indexed += 1
+                index = MetadataIndex.read(ReadDataStream(io.BytesIO(body)))
+                record = sc._read(index.offset, index.length)
+                rop, rlen = struct.unpack_from("<BQ", record, 0)
+                if rop != Opcode.METADATA or RECORD_HEADER + rlen != len(record):
+                    return None
+                meta = Metadata.read(ReadDataStream(io.BytesIO(record[RECORD_HEADER:])))
+                out[meta.name] = dict(meta.metadata)
+        except Exception:  # noqa: BLE001 - struct and mcap errors on a damaged index
+            return None
+        stats = sc.summary.statistics if sc.summary is not None else None
+        if stats is None or stats.metadata_count != indexed:
+            return None  # a writer that does not index its metadata
+        return out
+
+    def _due(self, chunk: ChunkRecord) -> bool:
+        """Whether a window ends before ``chunk``: no chunk from it on starts before the next
+        window's end. A chunk the summary does not list holds every row to the end."""
+        plan = self._plan
+        if plan is None:
+            return False
+        offsets, later, keys = plan
+        found = (chunk.start_time, chunk.end_time, chunk.uncompressed_size, len(chunk.data))
+        if keys.get(chunk.offset) != found or self._reader.outside_chunks:
+            self._plan = None
+            return False
+        k = int(np.searchsorted(offsets, chunk.offset, side="right"))
+        return int(later[k]) >= self._next_end()
+
+    def _next_end(self) -> int:
+        r = self._reader
+        if r.bound is not None:
+            return r.bound + self.window_ns
+        assert self._plan is not None
+        return int(self._plan[1][0]) + self.window_ns
+
+    def _watermark(self) -> int | None:
+        """The log time before which every row has been decoded, after the last group."""
+        plan = self._plan
+        if plan is None or self._reader.outside_chunks:
+            return None
+        offsets, later, _ = plan
+        k = int(np.searchsorted(offsets, self._last, side="right"))
+        return int(later[k])
+
+    def __iter__(self) -> Iterator[Window]:
+        r = self._reader
+        self._last = -1
+        start: int | None = None
+
+        def flush(chunk: ChunkRecord) -> bool:
+            self._last = chunk.offset  # a group decoded now ends with this chunk
+            return self._due(chunk)
+
+        try:
+            for _ in r.walk(flush):
+                mark = self._watermark()
+                if mark is not None and mark >= self._next_end():
+                    streams = r.take(mark)
+                    yield Window(start, mark, streams)
+                    start = mark
+                    del streams
+            r.scanner.find_moved_summary()
+            streams = r.streams(r.take(None))
+            self.log = _finish(r, self.size, {}, self.path)
+            yield Window(start, None, streams, last=True)
+        finally:
+            self._fh.close()
+
+
+def _check_magic(fh: Any, path: Path) -> None:
+    head = fh.read(len(MCAP0_MAGIC))
+    if len(head) == 0:
+        raise LogError("file is empty; expected an MCAP log from joint-calib collect", path=path)
+    if head != MCAP0_MAGIC:
         raise LogError(
-            "MCAP file holds no complete record; it was cut off before any data", path=path
+            "not an MCAP file (bad magic); expected a log from joint-calib collect", path=path
         )
-    fmt = reader.metadata.get("format", {})
+
+
+def _check_version(metadata: dict[str, dict[str, str]], path: Path) -> None:
+    fmt = metadata.get("format", {})
     if fmt and fmt.get("name") == FORMAT_NAME and fmt.get("version") != FORMAT_VERSION:
         raise LogError(
             f"log format version {fmt.get('version')} is not supported (this joint-calib reads "
             f"{FORMAT_VERSION}); upgrade joint-calib",
             path=path,
         )
-    log = Log(path, streams, reader.metadata, reader.attachments, rec, channel_schemas)
-    for topic in require:
-        log.stream(topic)
-    return log
+
+
+def _finish(reader: _Reader, size: int, streams: dict[str, Stream], path: Path) -> Log:
+    """The :class:`Log` of a finished walk, with the checks every read ends with."""
+    rec = _recovery(reader, size)
+    if not reader.channels and not rec.complete and reader.scanner.bytes_good <= 8 + 64:
+        raise LogError(
+            "MCAP file holds no complete record; it was cut off before any data", path=path
+        )
+    _check_version(reader.metadata, path)
+    return Log(path, streams, reader.metadata, reader.attachments, rec, reader.channel_schemas())
 
 
 def _recovery(reader: _Reader, size: int) -> Recovery:
@@ -708,6 +982,11 @@ def _recovery(reader: _Reader, size: int) -> Recovery:
             "section); skipped"
         )
         skipped += sc.limit - sc.truncated_at
+    if reader.late:
+        lines.append(
+            f"{reader.late} messages lie in a chunk that starts before the time the summary's "
+            "index gives it; they were given after the time window they belong to"
+        )
     if reader.orphans:
         n = sum(reader.orphans.values())
         lines.append(f"{n} messages on channels the file never defines skipped")
