@@ -21,10 +21,12 @@ from joint_calib.collect.log_format import (
     TOPIC_TARGET,
     TOPIC_TRACKER_RELATIVE,
     TOPIC_TRACKER_STATE,
+    LogWindows,
     LogWriter,
     MagneticBatch,
     TargetBatch,
     TrackerBatch,
+    Window,
     read_log,
 )
 from joint_calib.errors import LogError
@@ -994,3 +996,135 @@ def test_a_missing_chunk_is_named_from_the_summarys_index(tmp_path: Path) -> Non
     lost = {t: len(s) - len(log.streams[t]) for t, s in full.streams.items()}
     assert rec.messages_lost == {t: n for t, n in lost.items() if n} and rec.messages_lost
     _is_subset(log, full)
+
+
+# ---- the read in time windows ------------------------------------------------------------------
+
+
+def _windowed(path: Path, window_s: float, topics=None):
+    """Every window of ``path`` (checked to partition the log's time), and the final Log."""
+    with LogWindows(path, topics, window_s=window_s) as windows:
+        got = list(windows)
+        assert windows.log is not None
+        log = windows.log
+    assert got and got[-1].last and all(not w.last for w in got[:-1])
+    for before, after in zip(got, got[1:], strict=False):  # adjoining, in time order
+        assert before.end_ns is not None and before.end_ns == after.start_ns
+    for w in got:
+        for s in w.streams.values():
+            if len(s):
+                assert w.start_ns is None or s.log_time_ns[0] >= w.start_ns
+                assert w.end_ns is None or s.log_time_ns[-1] < w.end_ns
+    return got, log, windows
+
+
+def _concatenated(windows: list[Window], full) -> None:
+    """The windows of each channel, concatenated, are the whole-log read: rows, order, values."""
+    topics = set().union(*(w.streams for w in windows))
+    assert topics == set(full.streams)
+    for topic, ref in full.streams.items():
+        parts = [w.streams[topic] for w in windows if topic in w.streams]
+        for name in ("log_time_ns", "publish_time_ns"):
+            got = np.concatenate([getattr(p, name) for p in parts])
+            np.testing.assert_array_equal(got, getattr(ref, name), err_msg=f"{topic} {name}")
+        for key, col in ref.columns.items():
+            if key in ("sensor_id", "serial"):  # one value per channel, in every window
+                for p in parts:
+                    np.testing.assert_array_equal(p.columns[key], col, err_msg=f"{topic} {key}")
+                continue
+            got = np.concatenate([p.columns[key] for p in parts])
+            assert got.dtype == col.dtype and got.shape == col.shape, (topic, key)
+            np.testing.assert_array_equal(got, col, err_msg=f"{topic} {key}")
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    blocks=st.integers(1, 8),
+    n=st.integers(1, 80),
+    window_s=st.sampled_from([0.001, 0.3, 1.0, 4.0, 1000.0]),
+    chunk_size=st.sampled_from([1500, 6000, 64 * 1024]),
+    ties=st.booleans(),
+)
+def test_time_windows_concatenate_to_the_whole_log_read(
+    tmp_path: Path,
+    seed: int,
+    blocks: int,
+    n: int,
+    window_s: float,
+    chunk_size: int,
+    ties: bool,
+) -> None:
+    """Chunks that overlap in time (each kind of stream is written a block at a time), repeated
+    times (a window boundary through equal stamps) and windows shorter than a chunk: each row
+    comes once, in the window of its time, and the windows make up read_log's streams."""
+    rng = np.random.default_rng(seed)
+    path = tmp_path / f"w-{seed}-{blocks}-{n}-{chunk_size}.mcap"
+    with LogWriter(path, sensor_ids=range(3), chunk_size=chunk_size, overwrite=True) as w:
+        for b in range(blocks):
+            mag, trk, tgt = _batches(rng, n, 3, t0=T0 + b * 1_000_000_000)
+            if ties:  # stamps repeat: equal times across a window's end stay in one window
+                mag.log_time_ns = mag.log_time_ns // 50_000_000 * 50_000_000
+            w.write_magnetic(mag)
+            w.write_trackers(trk)
+            w.write_targets(tgt)
+    full = read_log(path)
+    got, log, windows = _windowed(path, window_s)
+    assert windows.windowed
+    _concatenated(got, full)
+    assert log.recovery == full.recovery and log.recovery.intact
+    assert log.metadata == full.metadata == windows.metadata
+    assert log.channel_schemas == full.channel_schemas
+    if window_s <= 0.3 and chunk_size == 1500 and blocks * n > 100:
+        assert len(got) > 2  # more than one window holds rows
+
+
+def test_time_windows_of_the_sample_logs_and_a_topic_filter(tmp_path: Path) -> None:
+    for name in ("clean.mcap", "faulty.mcap"):
+        full = read_log(RECORDINGS / name)
+        got, log, _ = _windowed(RECORDINGS / name, 2.0)
+        assert len(got) > 3
+        _concatenated(got, full)
+        assert log.recovery == full.recovery
+    topics = [TOPIC_MAGNETIC, TOPIC_TRACKER_STATE]
+    got, _, _ = _windowed(RECORDINGS / "clean.mcap", 2.0, topics)
+    _concatenated(got, read_log(RECORDINGS / "clean.mcap", topics=topics))
+
+
+def test_a_log_without_its_summary_comes_whole_in_one_window(tmp_path: Path) -> None:
+    """A truncated log has no chunk index to say when a window is whole: its rows wait for the
+    end, and they and its recovery are read_log's."""
+    data = (RECORDINGS / "clean.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    full = read_log(cut)
+    got, log, windows = _windowed(cut, 1.0)
+    assert not windows.windowed and len(got) == 1 and windows.metadata == {}
+    _concatenated(got, full)
+    assert log.recovery == full.recovery and not log.recovery.complete
+    assert log.metadata == full.metadata
+
+
+def test_a_damaged_chunk_in_a_windowed_read_is_lost_as_in_the_whole_read(tmp_path: Path) -> None:
+    data, _ = _clean()
+    c = _chunks(data)[len(_chunks(data)) // 2]
+    bad = bytearray(data)
+    bad[c.offset + 9 + 60] ^= 0x10  # one bit of the compressed records: fails its CRC
+    path = tmp_path / "bitrot.mcap"
+    path.write_bytes(bytes(bad))
+    full = read_log(path)
+    got, log, windows = _windowed(path, 1.0)
+    assert windows.windowed and len(got) > 3
+    _concatenated(got, full)
+    assert log.recovery == full.recovery and log.recovery.bad_chunks == [c.offset]
+    assert sum(log.recovery.messages_lost.values()) > 0
+
+
+def test_a_decompression_bomb_is_refused_in_windows_too(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("JOINT_CALIB_MAX_DECODED_MB", "1")
+    with pytest.raises(LogError, match="decodes to more than"):
+        read_log(RECORDINGS / "clean.mcap")
+    with pytest.raises(LogError, match="decodes to more than"):
+        _windowed(RECORDINGS / "clean.mcap", 1.0)

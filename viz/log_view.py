@@ -27,7 +27,7 @@ entity                               content
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -497,9 +497,10 @@ def _send_trackers(
         )
 
 
-def send_path(sender: Sender, role: str, position_m: np.ndarray) -> None:
-    """A decimated path of the tracker through the session (≤ 4000 points): where it went."""
-    step = max(1, len(position_m) // 4000)
+def send_path(sender: Sender, role: str, position_m: np.ndarray, step: int | None = None) -> None:
+    """A decimated path of the tracker through the session (≤ 4000 points): where it went;
+    ``step=1`` where the rows are decimated already."""
+    step = _path_step(len(position_m)) if step is None else step
     path = position_m[::step]
     path = path[np.all(np.isfinite(path), axis=1)]
     if len(path) > 1:
@@ -538,21 +539,23 @@ class WindowedLog:
         rig: Rig,
         geometry: JointGeometry,
         mounting: Mounting | None,
-        present: set[str],
+        counts: dict[str, int],
     ) -> None:
         self.sender, self.rig, self.geometry = sender, rig, geometry
-        self.mounting, self.present = mounting, present
+        self.mounting, self.counts = mounting, counts
+        self.present = {topic for topic, n in counts.items() if n > 0}
         self.first = True
         self.started = False
         self.mag_before = 0  # magnetic samples in the windows sent
         self.sensor_count: int | None = None
         self.faults: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
         self.injected: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-        self.positions: dict[str, list[np.ndarray]] = {}
+        self.positions: dict[str, tuple[int, int, list[np.ndarray]]] = {}  # step, rows, kept
         self.state: tuple[np.ndarray, np.ndarray] | None = None  # the last tracker state seen
         self.kept: dict[str, _KeptStream] = {}
         self.orientation_labels: list[str] = []
         self._window: dict[str, Stream] = {}
+        self.field = _Growing(counts.get(TOPIC_MAGNETIC, 0))
         sender.once = True
 
     def send(self, streams: dict[str, Stream]) -> None:
@@ -582,14 +585,22 @@ class WindowedLog:
         _send_trackers(sender, streams, self.rig, paths=False)
         for role, topic in (("base", TOPIC_TRACKER_BASE), ("moving", TOPIC_TRACKER_MOVING)):
             st = streams.get(topic)
-            if st is not None and len(st):
-                self.positions.setdefault(role, []).append(st["position_m"])
+            if st is not None and len(st):  # the path's rows: every step-th of the log
+                step, rows, path = self.positions.setdefault(
+                    role, (_path_step(self.counts.get(topic, 0)), 0, [])
+                )
+                first = -rows % step
+                path.append(st["position_m"][first::step])
+                self.positions[role] = (step, rows + len(st), path)
         st = streams.get(TOPIC_TRACKER_STATE)
         if st is not None and len(st):
             self.state = (st.log_time_ns[-1:], st["relative_valid"][-1:])
         _send_events(sender, streams)
         for topic, stream in streams.items():
-            self.kept.setdefault(topic, _KeptStream(stream.schema)).add(stream)
+            kept = self.kept.get(topic)
+            if kept is None:
+                kept = self.kept[topic] = _KeptStream(stream.schema, self.counts.get(topic, 0))
+            kept.add(stream)
         self.mag_before += len(ref)
         self.first = False
 
@@ -619,6 +630,7 @@ class WindowedLog:
             mags = magnitude(field)
             if self.sensor_count is None:
                 self.sensor_count = field.shape[1]
+            self.field.add(mag["field_mT"])  # float32, as read: the plot ranges' input
             for k in range(field.shape[1]):
                 base = f"/magnetic/s{k}"
                 sender.static(f"{base}/field", _field_lines(k))
@@ -646,15 +658,16 @@ class WindowedLog:
         sender = self.sender
         kept = {topic: k.stream(topic) for topic, k in self.kept.items()}
         ranges: list[tuple[float, float] | None] = []
-        mag = kept.get(TOPIC_MAGNETIC)
-        if mag is not None and len(mag) and self.sensor_count is not None:
-            field = mag["field_mT"].astype(np.float64)
-            mags = magnitude(field)
-            status = mag["status"]
-            for k in range(field.shape[1]):
-                series = np.column_stack([field[:, k, :], mags[:, k]])
+        if self.sensor_count is not None:
+            field, status = self.field.array(), kept[TOPIC_MAGNETIC]["status"]
+            for k in range(self.sensor_count):  # one sensor at a time: the log's field is big
+                axes = field[:, k, :].astype(np.float64)
+                series = np.column_stack([axes, magnitude(axes)])
+                del axes
                 ranges.append(robust_range(series, status[:, k] == 0))
-            del field, mags, series
+                del series
+            del field
+            self.field = _Growing(0)
             for k, found in sorted(self.faults.items()):
                 span = ranges[k]
                 rail = 0.95 * span[1] if span else None
@@ -677,43 +690,83 @@ class WindowedLog:
                             on_rail(true_mag[sel, k], rail),
                             frames=frames[sel],
                         )
-        for role, parts in self.positions.items():
-            send_path(sender, role, np.concatenate(parts))
+        for role, (step, rows, parts) in self.positions.items():
+            path = np.concatenate(parts)
+            if _path_step(rows) != step:  # the summary counted other rows (a damaged log)
+                path = path[:: max(1, _path_step(rows) // step)]
+            send_path(sender, role, path, step=1)
         return ranges, kept
 
 
 # the columns of each stream that the session page counts (joint_calib.collect.summary)
 _KEPT_COLUMNS = {
-    TOPIC_MAGNETIC: ("field_mT", "status", "sensor_id"),
+    TOPIC_MAGNETIC: ("status", "sensor_id"),
     TOPIC_TRACKER_STATE: ("pose_valid", "tracking_result", "relative_valid", "serial"),
 }
 
 
-@dataclass
+def _path_step(rows: int) -> int:
+    """Every how many rows a tracker's path takes: ≤ 4000 points over the session."""
+    return max(1, rows // 4000)
+
+
+class _Growing:
+    """Rows gathered window by window into one array, sized at first to the rows expected (the
+    summary's count), so the whole is never copied at the end."""
+
+    def __init__(self, expect: int) -> None:
+        self.expect = expect
+        self.data: np.ndarray | None = None
+        self.n = 0
+
+    def add(self, rows: np.ndarray) -> None:
+        if self.data is None:
+            self.data = np.empty((max(self.expect, len(rows)), *rows.shape[1:]), rows.dtype)
+        if self.n + len(rows) > len(self.data):
+            size = max(2 * len(self.data), self.n + len(rows))
+            grown = np.empty((size, *rows.shape[1:]), self.data.dtype)
+            grown[: self.n] = self.data[: self.n]
+            self.data = grown
+        self.data[self.n : self.n + len(rows)] = rows
+        self.n += len(rows)
+
+    def array(self) -> np.ndarray:
+        assert self.data is not None
+        return self.data[: self.n]
+
+
+# the columns of each stream that the session page counts (joint_calib.collect.summary)
+_KEPT_COLUMNS = {
+    TOPIC_MAGNETIC: ("status", "sensor_id"),
+    TOPIC_TRACKER_STATE: ("pose_valid", "tracking_result", "relative_valid", "serial"),
+}
+
+
 class _KeptStream:
-    schema: str
-    log_time: list[np.ndarray] = field(default_factory=list)
-    publish_time: list[np.ndarray] = field(default_factory=list)
-    columns: dict[str, list[np.ndarray]] = field(default_factory=dict)
-    constants: dict[str, np.ndarray] = field(default_factory=dict)
+    def __init__(self, schema: str, expect: int) -> None:
+        self.schema, self.expect = schema, expect
+        self.log_time = _Growing(expect)
+        self.publish_time = _Growing(expect)
+        self.columns: dict[str, _Growing] = {}
+        self.constants: dict[str, np.ndarray] = {}
 
     def add(self, stream: Stream) -> None:
-        self.log_time.append(stream.log_time_ns)
-        self.publish_time.append(stream.publish_time_ns)
+        self.log_time.add(stream.log_time_ns)
+        self.publish_time.add(stream.publish_time_ns)
         for name in _KEPT_COLUMNS.get(stream.topic, ()):
             if name not in stream.columns:
                 continue
             if name in ("sensor_id", "serial"):  # one value per channel, not per row
                 self.constants[name] = stream[name]
             else:
-                self.columns.setdefault(name, []).append(stream[name])
+                self.columns.setdefault(name, _Growing(self.expect)).add(stream[name])
 
     def stream(self, topic: str) -> Stream:
-        columns = {k: np.concatenate(v) for k, v in self.columns.items()}
+        columns = {k: v.array() for k, v in self.columns.items()}
         return Stream(
             topic,
             self.schema,
-            np.concatenate(self.log_time),
-            np.concatenate(self.publish_time),
+            self.log_time.array(),
+            self.publish_time.array(),
             {**columns, **self.constants},
         )

@@ -434,9 +434,10 @@ def _review_log_windows(
     mounting: Mounting | None = (
         mounting_from_file(calibration) if calibration is not None else sim_mounting(head)
     )
-    present = {t for t, n in windows.message_counts.items() if n > 0}
     sender = Sender(rec, FrameIndex(np.zeros(0, np.int64)))
-    streamer = WindowedLog(sender, rig=rig, geometry=geometry, mounting=mounting, present=present)
+    streamer = WindowedLog(
+        sender, rig=rig, geometry=geometry, mounting=mounting, counts=windows.message_counts
+    )
     rec.send_recording_name(windows.path.name)
     progress(f"reading log {windows.path} and sending it to rerun, window by window")
     for window in windows:
@@ -455,9 +456,8 @@ def _review_log_windows(
     rec.log(
         "/metadata/session", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True
     )
-    mag = kept.get(TOPIC_MAGNETIC)
     sensor_count = (
-        mag["field_mT"].shape[1] if mag is not None and len(mag) else rig.magnetic.sensor_count
+        streamer.sensor_count if streamer.sensor_count is not None else rig.magnetic.sensor_count
     )
     layout = Layout(
         sensor_count=sensor_count,
