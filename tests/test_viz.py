@@ -945,6 +945,34 @@ def test_a_log_sent_in_time_windows_equals_the_whole_log_sent_at_once(
     assert _static_values(out) == _static_values(buffered)  # the session page, paths, layout
 
 
+def test_an_interrupt_between_windows_leaves_the_old_recording_and_no_temporary(
+    tmp_path, monkeypatch
+):
+    """Ctrl-C while the windows are being sent (part of the recording already in the temporary
+    sibling): the old output stays as it was, and no temporary, lock or pipe is left."""
+    import joint_calib.viz.review as review
+    from joint_calib.viz.log_view import WindowedLog
+
+    out = tmp_path / "faulty.rrd"
+    out.write_bytes(b"the old recording")
+    sent: list[int] = []
+    send = WindowedLog.send
+
+    def interrupted(self, streams):
+        if len(sent) == 3:
+            self.sender.rec.flush()
+            assert any(p.stat().st_size > 0 for p in tmp_path.glob(".faulty.rrd.tmp-*"))
+            raise KeyboardInterrupt
+        sent.append(1)
+        return send(self, streams)
+
+    monkeypatch.setattr(WindowedLog, "send", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        review.write_review(RECORDINGS / "faulty.mcap", out, force=True, window_s=1.0)
+    assert out.read_bytes() == b"the old recording"
+    assert _leftovers(tmp_path) == []
+
+
 def _static_values(path: Path) -> dict[str, str]:
     """Each static entity's last logged components, as text."""
     out: dict[str, str] = {}
