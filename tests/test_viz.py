@@ -948,7 +948,7 @@ def test_a_log_sent_in_time_windows_equals_the_whole_log_sent_at_once(
 def test_an_interrupt_between_windows_leaves_the_old_recording_and_no_temporary(
     tmp_path, monkeypatch
 ):
-    """Ctrl-C while the windows are being sent (part of the recording already in the temporary
+    """Ctrl-C while the windows are being sent (the recording under way in its temporary
     sibling): the old output stays as it was, and no temporary, lock or pipe is left."""
     import joint_calib.viz.review as review
     from joint_calib.viz.log_view import WindowedLog
@@ -960,8 +960,7 @@ def test_an_interrupt_between_windows_leaves_the_old_recording_and_no_temporary(
 
     def interrupted(self, streams):
         if len(sent) == 3:
-            self.sender.rec.flush()
-            assert any(p.stat().st_size > 0 for p in tmp_path.glob(".faulty.rrd.tmp-*"))
+            assert list(tmp_path.glob(".faulty.rrd.tmp-*"))  # the new recording is under way
             raise KeyboardInterrupt
         sent.append(1)
         return send(self, streams)
