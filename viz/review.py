@@ -7,7 +7,9 @@ recording, with its layout, to a file, a native viewer or a browser.
 
 :func:`write_review` is the file path without the buffer: the SDK encodes the recording into the
 output's temporary sibling while it is built, so a long log's review never holds the whole
-recording (as messages, then as bytes) beside the log's arrays.
+recording (as messages, then as bytes); and a log file is read and sent in windows of log time
+(:class:`~joint_calib.collect.log_format.LogWindows`, :class:`~.log_view.WindowedLog`), so it
+never holds the log's arrays either: one window's, and what the end needs (a few columns).
 """
 
 from __future__ import annotations

@@ -742,10 +742,10 @@ WINDOW_S = 60.0  # log seconds a window holds by default (viz's memory against i
 
 @dataclass
 class Window:
-    """Every decoded message of a log with a log time in ``[start_ns, end_ns)``, as streams
-    (only the channels with a row there; the last window also holds, empty, the decoded
-    channels that had none). ``None`` bounds are open: the first window starts with the log,
-    the last one ends with it."""
+    """Every decoded message of a log with a log time in ``[start_ns, end_ns)``, as streams: the
+    channels with a row there; the last window holds every decoded channel (empty where it has
+    no row left), as :func:`read_log` lists them. ``None`` bounds are open: the first window
+    starts with the log, the last one ends with it."""
 
     start_ns: int | None
     end_ns: int | None
