@@ -918,10 +918,38 @@ def test_a_log_sent_in_time_windows_equals_the_whole_log_sent_at_once(
     """`viz -o` reads and sends a log window by window; with many short windows (boundaries
     through fault runs, state changes and tracker polls) the file holds what the log read whole
     gives: the same entities, rows, values and both timelines, no row dropped or repeated."""
+    windows = _windowed_equals_whole(RECORDINGS / "faulty.mcap", tmp_path, monkeypatch, window_s)
+    assert len(windows) >= 5 and sum(windows) > 0  # a window holds a chunk (3 s here) at least
+
+
+def test_windows_of_a_real_log_and_of_one_without_magnetic_readings(tmp_path, monkeypatch):
+    """A real rig's log (no simulator truth: the trackers' raw orientation is the ball's) and a
+    log without /magnetic (each stream's frame is then its row number, counted across windows)
+    are sent window by window as they are sent whole."""
+    real = tmp_path / "real.mcap"
+    write_log(real, duration_s=30.0, with_truth=False)
+    assert len(_windowed_equals_whole(real, tmp_path / "a", monkeypatch, 1.0)) >= 3
+    rng = np.random.default_rng(5)
+    bare = tmp_path / "trackers-only.mcap"
+    with LogWriter(bare, chunk_size=4096) as w:
+        for b in range(10):
+            t = T0 + b * 1_000_000_000 + np.arange(90) * 11_000_000
+            pos = rng.normal(0, 1, (90, 2, 3))
+            quat = Rotation.random(180, random_state=b).as_quat().reshape(90, 2, 4)
+            valid = rng.random((90, 2)) > 0.1
+            result = np.full((90, 2), TRACKING_RUNNING_OK, np.int32)
+            w.write_trackers(TrackerBatch(t, t, pos, quat, valid, np.ones((90, 2), bool), result))
+            w.write_targets(TargetBatch(t, t, rng.uniform(-1, 1, (90, 3))))
+    assert len(_windowed_equals_whole(bare, tmp_path / "b", monkeypatch, 1.0)) >= 5
+
+
+def _windowed_equals_whole(log_path: Path, folder: Path, monkeypatch, window_s: float) -> list:
+    """Write ``log_path``'s review window by window and whole; assert they hold the same; return
+    the rows of each window sent."""
     import joint_calib.viz.review as review
     from joint_calib.viz.log_view import WindowedLog
 
-    log_path = RECORDINGS / "faulty.mcap"
+    folder.mkdir(exist_ok=True)
     windows: list[int] = []
     send = WindowedLog.send
 
@@ -931,18 +959,19 @@ def test_a_log_sent_in_time_windows_equals_the_whole_log_sent_at_once(
 
     monkeypatch.setattr(WindowedLog, "send", counted)
     streamed, out = review.write_review(
-        log_path, tmp_path / "windows.rrd", recording_id="same", window_s=window_s
+        log_path, folder / "windows.rrd", recording_id="same", window_s=window_s
     )
-    assert len(windows) >= 5 and sum(windows) > 0  # a window holds a chunk (3 s here) at least
+    monkeypatch.setattr(WindowedLog, "send", send)
     whole = review.build_review(read_log(log_path, topics=VIEWED_TOPICS), recording_id="same")
-    buffered = review.save_review(whole, tmp_path / "whole.rrd")
-    assert streamed.rows == whole.rows
+    buffered = review.save_review(whole, folder / "whole.rrd")
+    assert streamed.rows == whole.rows and sum(whole.rows.values()) > 0
     (rows, values, static), (rows_b, values_b, static_b) = read_rrd(out), read_rrd(buffered)
     assert rows == rows_b and static == static_b
     assert set(values) == set(values_b)
     for entity, got in values.items():  # the order of chunks differs: compare as multisets
         assert sorted(map(repr, got)) == sorted(map(repr, values_b[entity])), entity
     assert _static_values(out) == _static_values(buffered)  # the session page, paths, layout
+    return windows
 
 
 def test_an_interrupt_between_windows_leaves_the_old_recording_and_no_temporary(
