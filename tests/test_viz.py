@@ -45,7 +45,12 @@ from joint_calib.collect.log_format import (
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_quat
 from joint_calib.viz.columns import state_changes
-from joint_calib.viz.log_view import Mounting, sensor_status_labels, tracker_state_labels
+from joint_calib.viz.log_view import (
+    VIEWED_TOPICS,
+    Mounting,
+    sensor_status_labels,
+    tracker_state_labels,
+)
 from tests.helpers import RECORDINGS, REPO, CliResult, cli, run_cli, start_cli
 
 RERUN = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
@@ -880,18 +885,19 @@ def test_a_recording_is_written_while_it_is_built_and_equals_the_buffered_one(
     """`viz -o` streams: the log's streams are on disk before the build ends (the recording is
     never held whole in memory), and the file holds what the buffered path saves, row for row."""
     import joint_calib.viz.review as review
+    from joint_calib.viz.log_view import WindowedLog
 
     log_path = RECORDINGS / "faulty.mcap"
     out = tmp_path / "streamed.rrd"
     sizes: list[int] = []
-    send_estimates = review.send_estimates
+    finish = WindowedLog.finish
 
-    def after_the_streams(sender, *args, **kwargs):  # called once every stream has been sent
-        sender.rec.flush()
+    def after_the_windows(self):  # called once every window has been sent
+        self.sender.rec.flush()
         sizes.extend(p.stat().st_size for p in tmp_path.glob(".streamed.rrd.tmp-*"))
-        return send_estimates(sender, *args, **kwargs)
+        return finish(self)
 
-    monkeypatch.setattr(review, "send_estimates", after_the_streams)
+    monkeypatch.setattr(WindowedLog, "finish", after_the_windows)
     streamed, written = review.write_review(log_path, out, recording_id="same")
     assert written == out and len(sizes) == 1 and sizes[0] > out.stat().st_size // 2
     buffered = review.save_review(
@@ -903,6 +909,110 @@ def test_a_recording_is_written_while_it_is_built_and_equals_the_buffered_one(
     for entity, got in values.items():  # the same values; the order of chunks may differ
         assert sorted(map(repr, got)) == sorted(map(repr, values_b[entity])), entity
     assert _leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("window_s", [0.37, 7.0])
+def test_a_log_sent_in_time_windows_equals_the_whole_log_sent_at_once(
+    tmp_path, monkeypatch, window_s
+):
+    """`viz -o` reads and sends a log window by window; with many short windows (boundaries
+    through fault runs, state changes and tracker polls) the file holds what the log read whole
+    gives: the same entities, rows, values and both timelines, no row dropped or repeated."""
+    windows = _windowed_equals_whole(RECORDINGS / "faulty.mcap", tmp_path, monkeypatch, window_s)
+    assert len(windows) >= 5 and sum(windows) > 0  # a window holds a chunk (3 s here) at least
+
+
+def test_windows_of_a_real_log_and_of_one_without_magnetic_readings(tmp_path, monkeypatch):
+    """A real rig's log (no simulator truth: the trackers' raw orientation is the ball's) and a
+    log without /magnetic (each stream's frame is then its row number, counted across windows)
+    are sent window by window as they are sent whole."""
+    real = tmp_path / "real.mcap"
+    write_log(real, duration_s=30.0, with_truth=False)
+    assert len(_windowed_equals_whole(real, tmp_path / "a", monkeypatch, 1.0)) >= 3
+    rng = np.random.default_rng(5)
+    bare = tmp_path / "trackers-only.mcap"
+    with LogWriter(bare, chunk_size=4096) as w:
+        for b in range(10):
+            t = T0 + b * 1_000_000_000 + np.arange(90) * 11_000_000
+            pos = rng.normal(0, 1, (90, 2, 3))
+            quat = Rotation.random(180, random_state=b).as_quat().reshape(90, 2, 4)
+            valid = rng.random((90, 2)) > 0.1
+            result = np.full((90, 2), TRACKING_RUNNING_OK, np.int32)
+            w.write_trackers(TrackerBatch(t, t, pos, quat, valid, np.ones((90, 2), bool), result))
+            w.write_targets(TargetBatch(t, t, rng.uniform(-1, 1, (90, 3))))
+    assert len(_windowed_equals_whole(bare, tmp_path / "b", monkeypatch, 1.0)) >= 5
+
+
+def _windowed_equals_whole(log_path: Path, folder: Path, monkeypatch, window_s: float) -> list:
+    """Write ``log_path``'s review window by window and whole; assert they hold the same; return
+    the rows of each window sent."""
+    import joint_calib.viz.review as review
+    from joint_calib.viz.log_view import WindowedLog
+
+    folder.mkdir(exist_ok=True)
+    windows: list[int] = []
+    send = WindowedLog.send
+
+    def counted(self, streams):
+        windows.append(sum(len(s) for s in streams.values()))
+        return send(self, streams)
+
+    monkeypatch.setattr(WindowedLog, "send", counted)
+    streamed, out = review.write_review(
+        log_path, folder / "windows.rrd", recording_id="same", window_s=window_s
+    )
+    monkeypatch.setattr(WindowedLog, "send", send)
+    whole = review.build_review(read_log(log_path, topics=VIEWED_TOPICS), recording_id="same")
+    buffered = review.save_review(whole, folder / "whole.rrd")
+    assert streamed.rows == whole.rows and sum(whole.rows.values()) > 0
+    (rows, values, static), (rows_b, values_b, static_b) = read_rrd(out), read_rrd(buffered)
+    assert rows == rows_b and static == static_b
+    assert set(values) == set(values_b)
+    for entity, got in values.items():  # the order of chunks differs: compare as multisets
+        assert sorted(map(repr, got)) == sorted(map(repr, values_b[entity])), entity
+    assert _static_values(out) == _static_values(buffered)  # the session page, paths, layout
+    return windows
+
+
+def test_an_interrupt_between_windows_leaves_the_old_recording_and_no_temporary(
+    tmp_path, monkeypatch
+):
+    """Ctrl-C while the windows are being sent (the recording under way in its temporary
+    sibling): the old output stays as it was, and no temporary, lock or pipe is left."""
+    import joint_calib.viz.review as review
+    from joint_calib.viz.log_view import WindowedLog
+
+    out = tmp_path / "faulty.rrd"
+    out.write_bytes(b"the old recording")
+    sent: list[int] = []
+    send = WindowedLog.send
+
+    def interrupted(self, streams):
+        if len(sent) == 3:
+            assert list(tmp_path.glob(".faulty.rrd.tmp-*"))  # the new recording is under way
+            raise KeyboardInterrupt
+        sent.append(1)
+        return send(self, streams)
+
+    monkeypatch.setattr(WindowedLog, "send", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        review.write_review(RECORDINGS / "faulty.mcap", out, force=True, window_s=1.0)
+    assert out.read_bytes() == b"the old recording"
+    assert _leftovers(tmp_path) == []
+
+
+def _static_values(path: Path) -> dict[str, str]:
+    """Each static entity's last logged components, as text."""
+    out: dict[str, str] = {}
+    for chunk in rrc.RrdReader(path).stream():
+        if chunk.is_static and not chunk.entity_path.startswith("/__"):
+            batch = chunk.to_record_batch()
+            comps = [
+                f.name for f in batch.schema if (f.metadata or {}).get(b"rerun:kind") == b"data"
+            ]
+            for c in comps:
+                out[f"{chunk.entity_path}:{c}"] = repr(batch.column(c).to_pylist()[-1])
+    return out
 
 
 def test_output_checks_come_before_the_conversion(tmp_path, capsys, monkeypatch):
