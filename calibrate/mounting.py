@@ -607,7 +607,11 @@ class FieldMountingEstimate(MountingRotations):
     noise_floor_mT: float  # the readings' own floor (quantisation and noise)
     field_r2: float
     magnet_shift_mm: list[float]  # the fitted layout's distance from the drawing, per magnet
-    magnet_turn_deg: list[float]
+    magnet_turn_deg: list[float]  # (both in the ball frame best fitted to the magnets)
+    # the fitted magnets' common turn R* (rotation vector, degrees), moved into Y: the ball frame
+    # is the drawing's best fitted to the magnets (ball_frame_turn), the one frame the readings
+    # identify; Y as the fit's prior pinned the gauge is R*·Y
+    ball_frame_turn_deg: list[float]
     layout_fitted: bool  # the magnets' poses were fitted (they predicted held-out readings better)
     held_out_residual_mT: dict[str, float | None]  # median |residual|: nominal vs fitted layout
     sensors_used: list[int]
@@ -625,6 +629,45 @@ def predicted_field(geometry: Any, x: Rotation, y: Rotation, rel: Rotation) -> n
     from joint_calib.field import field_mT as model_field
 
     return model_field(geometry, compose(x.inv(), rel, y.inv()).as_matrix())
+
+
+def moment_directions(geometry: Any) -> np.ndarray:
+    """Each magnet's moment direction ``(M, 3)`` in the ball frame (its polarisation, turned)."""
+    u = np.einsum("mij,mj->mi", geometry.magnet_rotation, geometry.magnet_polarization_T)
+    return u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+
+
+def ball_frame_turn(
+    nominal: Any,
+    fitted: Any,
+    *,
+    position_sigma_m: float = LAYOUT_PRIOR_M,
+    turn_sigma_deg: float = LAYOUT_PRIOR_DEG,
+) -> Rotation:
+    """The turn ``R*`` that best puts the drawing's magnets onto the fitted (or built) ones:
+    ``R*`` minimises ``Σ_m |R p_m − p'_m|²/σ_p² + |R u_m − u'_m|²/σ_θ²`` over the magnets'
+    positions ``p`` and moment directions ``u`` about the ball's centre (weighted Kabsch, in the
+    metric of how far a magnet may sit from the drawing: ``position_sigma_m``, ``turn_sigma_deg``).
+
+    This defines the ball's frame when the magnets are not where the drawing puts them: the
+    drawing's frame, best fitted to the actual magnets. It is the only definition the readings
+    can tell: turning every magnet by ``G`` and the moving mounting ``Y → G·Y`` predicts the same
+    readings, so only ``R*⁻¹·Y`` (with the magnets turned back by ``R*``) is identifiable."""
+    a = np.concatenate([nominal.magnet_position_m, moment_directions(nominal)])
+    b = np.concatenate([fitted.magnet_position_m, moment_directions(fitted)])
+    m = nominal.magnet_count
+    w = np.r_[np.full(m, position_sigma_m**-2.0), np.full(m, np.radians(turn_sigma_deg) ** -2.0)]
+    return _kabsch(a, b, w)
+
+
+def magnets_turned(geometry: Any, turn: Rotation) -> Any:
+    """The geometry with every magnet turned by ``turn`` about the ball's centre (the gauge's
+    ball side: with ``Y → turn·Y`` it predicts the same readings)."""
+    g = turn.as_matrix()
+    return geometry.replace(
+        magnet_position_m=geometry.magnet_position_m @ g.T,
+        magnet_rotation=g @ geometry.magnet_rotation,
+    )
 
 
 def lookup_rotations(bounds: np.ndarray | None, n: int, rng: np.random.Generator) -> Rotation:
@@ -838,6 +881,27 @@ def calibrate_mounting_from_field(
     s2 = float(np.sum(r**2)) / dof
     cov = np.linalg.pinv(jm.T @ jm) * s2  # with the layout prior: its gauge is pinned
     std = np.sqrt(np.clip(np.diag(cov)[:6], 0, None))
+    # ---- the gauge: the fitted magnets' common turn R* goes into Y (the ball frame is the
+    # drawing's, best fitted to the magnets; see ball_frame_turn), and Y's uncertainty is that
+    # of R*⁻¹·Y, which no turn of the layout changes (the prior's share of it drops out)
+    turn = Rotation.identity()
+    if layout_used:
+
+        def gauge_fixed_y(p: np.ndarray) -> Rotation:
+            _, y_p, _, _, g_p = unpack(p)
+            return ball_frame_turn(geom, g_p).inv() * y_p
+
+        turn = ball_frame_turn(geom, fitted)
+        yy = turn.inv() * yy
+        fitted = magnets_turned(fitted, turn.inv())
+        h = 1e-4
+        jy = np.empty((3, len(sol.x)))
+        for c in range(len(sol.x)):
+            dp = np.zeros_like(sol.x)
+            dp[c] = h
+            up, down = gauge_fixed_y(sol.x + dp), gauge_fixed_y(sol.x - dp)
+            jy[:, c] = ((up * down.inv()).as_rotvec()) / (2 * h)
+        std[3:6] = np.sqrt(np.clip(np.diag(jy @ cov @ jy.T), 0, None))
     var = y_read.reshape(len(rows), -1).var(axis=0)
     r2_axes = 1 - (r.reshape(len(rows), -1) ** 2).mean(axis=0) / np.maximum(var, 1e-12)
     r2 = float(np.median(r2_axes))
@@ -859,6 +923,7 @@ def calibrate_mounting_from_field(
     return FieldMountingEstimate(
         mount_base_quat=xx.as_quat().tolist(),
         mount_moving_quat=yy.as_quat().tolist(),
+        ball_frame_turn_deg=np.degrees(turn.as_rotvec()).tolist(),
         mount_base_std_deg=np.degrees(std[0:3]).tolist(),
         mount_moving_std_deg=np.degrees(std[3:6]).tolist(),
         sensor_gain=gains.tolist(),

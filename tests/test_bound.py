@@ -10,7 +10,11 @@ import numpy as np
 import pandas as pd
 import pytest
 import tomli_w
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 
+from joint_calib.calibrate.mounting import magnets_turned, predicted_field
 from joint_calib.field import Geometry, field_mT
 from joint_calib.rig import load_rig
 from joint_calib.rotations import euler_to_matrix, geodesic_angle_matrix
@@ -157,3 +161,32 @@ def test_bound_refuses_to_overwrite_without_force(tmp_path, capsys):
     assert r.code == 2 and "--force" in r.error_line and out.read_text() == "keep"
     assert cli(capsys, "bound", "--grid-deg", "10", "-o", out, "--force").code == 0
     assert len(pd.read_parquet(out)) > 10
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_the_bound_is_invariant_to_the_mounting_gauge(seed):
+    """Magnets turned by G_b with Y → G_b·Y, sensors by G_s with X → X·G_s⁻¹: the tracker poses
+    predict the same readings, and the bound at the joint rotation the mountings then give
+    (R → G_s·R·G_b⁻¹) is the same at every pose: no layout's frame is better informed."""
+    rng = np.random.default_rng(seed)
+    g_b, g_s, x, y = Rotation.random(4, random_state=rng)
+    geom = GEOM.replace(sensor_gain=1 + rng.uniform(-0.05, 0.05, (GEOM.sensor_count, 3)))
+    turned = magnets_turned(geom, g_b)
+    turned = turned.replace(
+        sensor_position_m=g_s.apply(turned.sensor_position_m),
+        sensor_rotation=g_s.as_matrix() @ turned.sensor_rotation,
+    )
+    rot = Rotation.from_matrix(euler_to_matrix(_poses(12, seed % 1000), RIG.joint.euler))
+    rel = x * rot * y
+    x_g, y_g = x * g_s.inv(), g_b * y
+    np.testing.assert_allclose(
+        predicted_field(turned, x_g, y_g, rel), predicted_field(geom, x, y, rel), atol=1e-9
+    )
+    rot_g = x_g.inv() * rel * y_g.inv()
+    np.testing.assert_allclose(rot_g.as_matrix(), (g_s * rot * g_b.inv()).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(
+        bound_at(turned, rot_g.as_matrix(), NOISE).rms_rad,
+        bound_at(geom, rot.as_matrix(), NOISE).rms_rad,
+        rtol=1e-6,
+    )

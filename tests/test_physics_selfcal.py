@@ -13,6 +13,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from joint_calib.calibrate.mounting import (
+    ball_frame_turn,
+    calibrate_mounting_from_field,
+    magnets_turned,
+    predicted_field,
+)
 from joint_calib.errors import DatasetError, RigError
 from joint_calib.field import Geometry, field_mT
 from joint_calib.rig import load_rig
@@ -124,6 +130,53 @@ def test_turning_the_layout_with_the_frames_changes_no_prediction_and_no_bound(s
     np.testing.assert_allclose(
         bound_at(turned, rot_g, noise).rms_rad, bound_at(geom, rot, noise).rms_rad, rtol=1e-6
     )
+
+
+# ---- the ball's frame when the magnets are not where the drawing puts them --------------------
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_the_ball_frame_turns_with_the_magnets(seed):
+    """R* (the drawing best fitted to the magnets) follows any turn of the magnets: so R*⁻¹·Y,
+    what the readings identify, is the same whichever gauge the fit lands in."""
+    rng = np.random.default_rng(seed)
+    true = built_off_drawing(NOMINAL, rng)
+    g = Rotation.random(random_state=rng)
+    r_star = ball_frame_turn(NOMINAL, true)
+    turned = ball_frame_turn(NOMINAL, magnets_turned(true, g))
+    assert np.degrees(((g * r_star).inv() * turned).magnitude()) < 1e-6
+    assert np.degrees(ball_frame_turn(NOMINAL, NOMINAL).magnitude()) < 1e-9
+    # turned back by R*, the magnets have no common turn left
+    back = magnets_turned(true, r_star.inv())
+    assert np.degrees(ball_frame_turn(NOMINAL, back).magnitude()) < 1e-6
+
+
+def test_the_moving_mounting_is_recovered_in_the_ball_frame_best_fitted_to_the_magnets():
+    """Magnets moved ≤ 3 mm and turned ≤ 5°, gains and offsets off, unknown X and Y: the field
+    fit finds Y in the ball frame the drawing best fits (R*⁻¹·Y_true) within 1°, which the
+    readings identify; the raw Y (the gauge wherever the prior left it) is not judged."""
+    rng = np.random.default_rng(11)
+    true = built_off_drawing(NOMINAL, rng, coupling=0.0)
+    x, y = Rotation.random(2, random_state=rng)
+    n = 1500
+    rot = Rotation.from_matrix(
+        euler_to_matrix(smooth_path(n, LEGACY.limits.bounds(), rng), LEGACY.joint.euler)
+    )
+    rel = x * rot * y
+    b = predicted_field(true, x, y, rel) + NOISE * rng.normal(size=(n, 3, 3))
+    b = np.floor(b / LSB + 0.5) * LSB
+    ok = np.ones((n, 3), dtype=bool)
+    ok[:, 2] = False  # the legacy preset's dead sensor
+    est = calibrate_mounting_from_field(
+        rel.as_quat(), b, ok, NOMINAL, bounds=LEGACY.limits.bounds(),
+        noise_floor_mT=LSB / math.sqrt(12), max_samples=1000,
+    )  # fmt: skip
+    r_true = ball_frame_turn(NOMINAL, true)
+    assert est.identified and est.layout_fitted
+    assert np.degrees((x.inv() * est.X).magnitude()) < 0.5
+    assert np.degrees(((r_true.inv() * y).inv() * est.Y).magnitude()) < 1.0
+    assert max(est.mount_moving_std_deg) < 1.0  # the gauge's share is gone from Y's std
 
 
 # ---- through train ----------------------------------------------------------------------------
