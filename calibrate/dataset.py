@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -349,6 +350,8 @@ class Dataset:
     _fingerprint: str = field(default="", repr=False)
     # rows of the whole dataset where only part of it was loaded (load_dataset's max_rows)
     rows_on_disk: int | None = None
+    # where that part was cut short by load_dataset's ``until`` (the time to read it), not max_rows
+    cut_by_time: bool = False
 
     @property
     def sensor_count(self) -> int:
@@ -828,14 +831,22 @@ def load_dataset_sample(
     return Dataset(path=path, frames=frames, info=info, stats=stats), counts
 
 
-def load_dataset(path: str | Path, *, max_rows: int | None = None) -> Dataset:
+def load_dataset(
+    path: str | Path,
+    *,
+    max_rows: int | None = None,
+    until: float | None = None,
+    clock: Callable[[], float] = time.monotonic,
+) -> Dataset:
     """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed, incomplete
     or foreign.
 
     ``max_rows`` (a memory budget): a dataset with more rows is loaded as evenly spread blocks
     (row groups) of about that many rows in all, each block its own episode so that no window
-    spans a gap; ``rows_on_disk`` then says how many the whole one holds. The fingerprint and
-    the hashes are of the whole dataset."""
+    spans a gap; ``rows_on_disk`` then says how many the whole one holds. ``until`` (a time on
+    ``clock``): no block is read after it (one at least), the blocks read in an order whose every
+    prefix is spread over the whole (``cut_by_time`` then). The fingerprint and the hashes are of
+    the whole dataset."""
     path = Path(path)
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
@@ -856,9 +867,10 @@ def load_dataset(path: str | Path, *, max_rows: int | None = None) -> Dataset:
                 path=path,
             )
     rows_on_disk = None
+    cut_by_time = False
     try:
-        if max_rows is not None:
-            frames, rows_on_disk = _spread_blocks(files, max_rows)
+        if max_rows is not None or until is not None:
+            frames, rows_on_disk, cut_by_time = _spread_blocks(files, max_rows, until, clock)
         else:
             tables = [pq.read_table(f) for f in files]
             frames = pd.concat([t.to_pandas() for t in tables], ignore_index=True)
@@ -892,33 +904,73 @@ def load_dataset(path: str | Path, *, max_rows: int | None = None) -> Dataset:
         stats=stats,
         _fingerprint=fingerprint,
         rows_on_disk=rows_on_disk,
+        cut_by_time=cut_by_time,
     )
 
 
-def _spread_blocks(files: list[Path], max_rows: int) -> tuple[pd.DataFrame, int | None]:
-    """All rows if at most ``max_rows``; else whole row groups spread evenly over the files, about
-    ``max_rows`` rows in all (at least one group, cut to ``max_rows``), each one a new episode."""
+def _spread_blocks(
+    files: list[Path], max_rows: int | None, until: float | None, clock: Callable[[], float]
+) -> tuple[pd.DataFrame, int | None, bool]:
+    """All rows if at most ``max_rows`` and read before ``until``; else whole row groups spread
+    evenly over the files, about ``max_rows`` rows in all (at least one group, cut to
+    ``max_rows``), each one a new episode; and whether ``until`` cut it short."""
     parquet = [pq.ParquetFile(f) for f in files]
     total = sum(p.metadata.num_rows for p in parquet)
-    if total <= max_rows:
-        return pd.concat([p.read().to_pandas() for p in parquet], ignore_index=True), None
+    limit = total if max_rows is None else max_rows
+    if total <= limit and until is None:
+        return pd.concat([p.read().to_pandas() for p in parquet], ignore_index=True), None, False
     groups = [
         (p, g, p.metadata.row_group(g).num_rows) for p in parquet for g in range(p.num_row_groups)
     ]
-    per_group = max(1, total // len(groups))
-    want = max(1, min(len(groups), max_rows // per_group))
-    picks = np.unique(np.linspace(0, len(groups) - 1, want).round().astype(int))
+    if total <= limit:
+        picks = np.arange(len(groups))
+    else:
+        per_group = max(1, total // len(groups))
+        want = max(1, min(len(groups), limit // per_group))
+        picks = np.unique(np.linspace(0, len(groups) - 1, want).round().astype(int))
+    read: dict[int, pd.DataFrame] = {}
+    loaded = 0
+    cut_by_time = False
+    for i in _interleaved(len(picks)):
+        if read and until is not None and clock() > until:
+            cut_by_time = True
+            break
+        p, g, _ = groups[int(picks[i])]
+        # never more than max_rows in all, however uneven the row groups
+        read[i] = p.read_row_group(g).to_pandas().iloc[: limit - loaded]
+        loaded += len(read[i])
+        if loaded >= limit:
+            break
+    if loaded == total:  # all of it, in time
+        return pd.concat([read[i] for i in sorted(read)], ignore_index=True), None, False
     parts = []
     episodes = 0
-    for i in picks.tolist():
-        p, g, _ = groups[i]
-        part = p.read_row_group(g).to_pandas().iloc[:max_rows]
+    for i in sorted(read):
+        part = read[i]
         ep = part["episode_index"].to_numpy().astype(np.int64)
         # a new episode per (block, episode): windows never span the rows left out between blocks
         _, inverse = np.unique(ep, return_inverse=True)
         part["episode_index"] = (episodes + inverse).astype(np.int32)
         episodes += int(inverse.max()) + 1 if len(inverse) else 0
         parts.append(part)
-        if sum(len(x) for x in parts) >= max_rows:
-            break
-    return pd.concat(parts, ignore_index=True), total
+    return pd.concat(parts, ignore_index=True), total, cut_by_time
+
+
+def _interleaved(n: int) -> list[int]:
+    """``0 … n-1`` in an order whose every prefix is spread over all of them (the van der Corput
+    sequence: 0, n/2, n/4, 3n/4, …), so blocks read until a deadline are spread too."""
+    out: list[int] = []
+    seen: set[int] = set()
+    i = 0
+    while len(out) < n:
+        v, f, k = 0.0, 0.5, i
+        while k:
+            v += f * (k & 1)
+            k >>= 1
+            f /= 2
+        j = min(n - 1, int(v * n))
+        if j not in seen:
+            seen.add(j)
+            out.append(j)
+        i += 1
+    return out

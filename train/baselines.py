@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -28,11 +28,19 @@ from joint_calib.rotations import geodesic_angle_matrix
 
 from .data import MIN_STD, Rows
 
+if TYPE_CHECKING:
+    from .schedule import Budget
+
 KNN_K = (1, 2, 3, 5, 8, 13, 21, 34, 55)
 RIDGE_ALPHA = (1e-6, 1e-4, 1e-2, 1.0, 1e2)  # × the number of train rows
 MAX_REFERENCE_ROWS = 200_000
 """kNN and ridge fit on at most this many train rows (evenly spaced): a 1-hour log's train split
 fits whole; longer ones are thinned rather than making evaluation slow."""
+PROBE_ROWS = 512
+"""Under a time budget, val rows timed through kNN before choosing how many of them set ``k``."""
+PROBE_TRAIN_ROWS = 4096
+"""Under a time budget, train rows the references are fitted on first, timed, before sizing the
+train subsample (the Gram matrix alone took 0.3–9 s on 163,767 rows of a loaded 2-core machine)."""
 
 NAMES = {"train-mean": "train mean", "ridge": "ridge", "knn": "kNN"}
 
@@ -81,6 +89,10 @@ class Baseline:
     setting: dict[str, Any]
     val_rmse_deg: float
     predict: Any = field(repr=False)  # callable(X) -> (N, 3, 3)
+    val_rows: int = 0  # val rows its setting was chosen on
+    val_rows_available: int = 0  # of the split's (fewer under a time budget)
+    train_rows: int = 0  # train rows it was fitted on (at most MAX_REFERENCE_ROWS)
+    train_rows_available: int = 0
 
 
 def _thin(index: np.ndarray, limit: int) -> np.ndarray:
@@ -89,20 +101,46 @@ def _thin(index: np.ndarray, limit: int) -> np.ndarray:
     return index[np.linspace(0, len(index) - 1, limit).round().astype(int)]
 
 
-def fit_baselines(rows: Rows) -> tuple[Features, list[Baseline]]:
-    """Fit the three references on ``rows``' train split, settings chosen on its val split."""
-    train = _thin(np.flatnonzero((rows.split == "train") & rows.gt_valid), MAX_REFERENCE_ROWS)
-    val = np.flatnonzero((rows.split == "val") & rows.gt_valid)
-    if len(train) == 0:
+def fit_baselines(rows: Rows, budget: Budget | None = None) -> tuple[Features, list[Baseline]]:
+    """Fit the three references on ``rows``' train split, settings chosen on its val split.
+    Under ``budget`` both are evenly spread subsamples sized to the time left: half of it for the
+    train rows (timed on :data:`PROBE_TRAIN_ROWS` first), the rest for kNN's choice of ``k``."""
+    train_all = np.flatnonzero((rows.split == "train") & rows.gt_valid)
+    val_all = np.flatnonzero((rows.split == "val") & rows.gt_valid)
+    if len(train_all) == 0:
         return Features(np.zeros((rows.sensor_count, 3)), np.ones((rows.sensor_count, 3))), []
-    feats = Features.from_rows(rows, train)
-    x_tr = feats(rows.field_mT[train], rows.ok[train])
-    r_tr = rows.rotation[train].astype(np.float64)
+    train = _thin(train_all, MAX_REFERENCE_ROWS)
+    bounded = budget is not None and budget.bounded
+    if budget is not None and bounded and len(train) > PROBE_TRAIN_ROWS:
+        # the standardisation, the tree and ridge's Gram matrix grow with the train rows
+        t = budget.clock()
+        _fit_on(rows, _thin(train, PROBE_TRAIN_ROWS))
+        rate = (budget.clock() - t) / PROBE_TRAIN_ROWS
+        train = _thin(train, budget.rows_for(budget.left() / 2, rate, len(train), PROBE_TRAIN_ROWS))
+    feats, x_tr, r_tr, tree = _fit_on(rows, train)
+    val = val_all
+    if budget is not None and bounded and len(val_all) > PROBE_ROWS:
+        # kNN's choice of k dominates (55 neighbours a val row): time it on a few, then size
+        probe = _thin(val_all, PROBE_ROWS)
+        t = budget.clock()
+        tree.query(feats(rows.field_mT[probe], rows.ok[probe]), k=max(KNN_K))
+        rate = (budget.clock() - t) / len(probe)
+        val = _thin(val_all, budget.rows_for(budget.left(), rate, len(val_all), PROBE_ROWS))
     x_va = feats(rows.field_mT[val], rows.ok[val]) if len(val) else x_tr[:0]
     r_va = rows.rotation[val].astype(np.float64)
     out = [_mean_baseline(r_tr, r_va), _ridge_baseline(x_tr, r_tr, x_va, r_va)]
-    out.append(_knn_baseline(x_tr, r_tr, x_va, r_va))
+    out.append(_knn_baseline(x_tr, r_tr, x_va, r_va, tree))
+    for b in out:
+        b.val_rows, b.val_rows_available = len(val), len(val_all)
+        b.train_rows, b.train_rows_available = len(train), len(train_all)
     return feats, out
+
+
+def _fit_on(rows: Rows, train: np.ndarray) -> tuple[Features, np.ndarray, np.ndarray, cKDTree]:
+    """The standardisation, the features and orientations of ``train`` and kNN's tree."""
+    feats = Features.from_rows(rows, train)
+    x_tr = feats(rows.field_mT[train], rows.ok[train])
+    return feats, x_tr, rows.rotation[train].astype(np.float64), cKDTree(x_tr)
 
 
 def _mean_baseline(r_tr: np.ndarray, r_va: np.ndarray) -> Baseline:
@@ -143,9 +181,8 @@ def _knn_mean(r_tr: np.ndarray, nearest: np.ndarray) -> np.ndarray:
 
 
 def _knn_baseline(
-    x_tr: np.ndarray, r_tr: np.ndarray, x_va: np.ndarray, r_va: np.ndarray
+    x_tr: np.ndarray, r_tr: np.ndarray, x_va: np.ndarray, r_va: np.ndarray, tree: cKDTree
 ) -> Baseline:
-    tree = cKDTree(x_tr)
     ks = [k for k in KNN_K if k <= len(x_tr)] or [1]
     best_k, best_err = ks[0], float("nan")
     if len(x_va):

@@ -13,7 +13,7 @@ import numpy as np
 from joint_calib.calibrate.dataset import Dataset
 from joint_calib.field import Geometry
 
-from .baselines import fit_baselines, label
+from .baselines import Baseline, Features, fit_baselines, label
 from .bound import ReadingNoise, bound_at, noise_for_dataset, rig_geometry, summary
 from .data import Rows
 from .metrics import EVAL_WARMUP, accuracy, eval_rows
@@ -61,12 +61,22 @@ def references(
     rows: Rows,
     split: str,
     geometry: tuple[Geometry, str, ReadingNoise] | None = None,
+    *,
+    scored: np.ndarray | None = None,
+    fitted_baselines: tuple[Features, list[Baseline]] | None = None,
 ) -> dict[str, Any]:
     """Baselines (fitted on train, set on val) and the bound, on ``split``'s scored rows (the
-    bound for ``geometry`` where one is given, see :func:`bound_reference`)."""
+    bound for ``geometry`` where one is given, see :func:`bound_reference`). ``scored``: only
+    these of the split's rows (positions among them: a model's subsample under a time budget);
+    ``fitted_baselines``: :func:`fit_baselines`'s result, where it is already at hand."""
     sub, idx = scored_rows(rows, split)
-    feats, fitted = fit_baselines(rows)
+    available = len(idx)
+    if scored is not None:
+        idx = np.asarray(scored, dtype=np.int64)
+    feats, fitted = fitted_baselines or fit_baselines(rows)
     out: dict[str, Any] = {"split": split, "frames": int(len(idx)), "baselines": []}
+    if scored is not None and len(idx) < available:
+        out["rows_available"] = int(available)
     if len(idx) == 0:
         return out
     x = feats(sub.field_mT[idx], sub.ok[idx])
@@ -78,10 +88,21 @@ def references(
                 "label": label(b),
                 "setting": b.setting,
                 "val_geodesic_rmse_deg": b.val_rmse_deg,
+                **_cut(b),
                 "accuracy": accuracy(b.predict(x), truth, q, ds.euler),
             }
         )
     out["bound"] = bound_reference(ds, sub, idx, geometry=geometry)
+    return out
+
+
+def _cut(b: Baseline) -> dict[str, int]:
+    """The rows a baseline was fitted and set on, where they are part of the split's."""
+    out: dict[str, int] = {}
+    if b.train_rows < b.train_rows_available:
+        out |= {"train_rows": b.train_rows, "train_rows_available": b.train_rows_available}
+    if b.val_rows < b.val_rows_available:
+        out |= {"val_rows": b.val_rows, "val_rows_available": b.val_rows_available}
     return out
 
 

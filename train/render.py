@@ -41,10 +41,13 @@ def train_line(out: Path, kind: str, m: dict[str, Any]) -> str:
     """``train``'s closing line: where it stopped, the test error, where the model stands."""
     test = m["test"].get("geodesic_deg", {})
     text = standing_text(kind, m.get("test", {}), m.get("references", {}))
+    # a figure on a subsample says so where it is read
+    part = m["test"].get("rows_available")
+    on = f" (on {m['test']['frames']} of {part} rows)" if part else ""
     return (
         f"wrote {out}: {kind}, best epoch {m['best_epoch']}/{m['epochs_run']} "
         f"({m['stop_reason']}), {m['train_seconds']:.0f} s; test geodesic RMSE "
-        f"{test.get('rmse', math.nan):.3f}°, MSE "
+        f"{test.get('rmse', math.nan):.3f}°{on}, MSE "
         f"{m['test'].get('mse_rad2', {}).get('combined', math.nan):.3g} rad²"
         + (f"; {text}" if text else "")
     )

@@ -25,6 +25,8 @@ from __future__ import annotations
 import functools
 import math
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -58,6 +60,66 @@ search tries 0–0.1."""
 DEFAULT_CLIP_RATIO = 4.0
 """Each step's gradient norm is clipped to this many times the running average of the norms
 applied before it (see :meth:`joint_calib.train.torch_family.TorchFamily._clip`)."""
+
+
+LOAD_SHARE = 0.25
+"""With a time budget, train reads no dataset block after this share of it has passed (blocks
+read in an order spread over the dataset: :func:`~joint_calib.calibrate.dataset.load_dataset`)."""
+FINISH_SHARE = 0.15
+"""With a time budget, the fit ends this share of it (at least :data:`MIN_FINISH_SECONDS`) before
+the budget does: scoring val and test, fitting the baselines and the bound run in what is left.
+On an aligned hour (234,000 rows, 2 loaded cores) those took 31 s whole; under a budget each one
+scores as many evenly spread rows as its share of the rest allows, and says so."""
+MIN_FINISH_SECONDS = 3.0
+VAL_PASS_SHARE = 0.03
+"""With a time budget, one model-selection pass over val takes at most about this share of the
+fit's time (1.6 s of a 1-minute run): a larger val split is scored on evenly spread pieces of it,
+the same pieces every pass. The 2 × 10^5 val rows of a 10^7-row dataset's memory-bounded sample
+took 25 s a pass with an LSTM."""
+
+
+@dataclass
+class Budget:
+    """Where ``--max-minutes`` began and ends on ``clock`` (``end`` inf: no budget). One object
+    for everything after loading, so the fit, the scoring, the baselines and the bound read the
+    same deadline (and a test can drive them with a clock of its own)."""
+
+    start: float
+    end: float = math.inf
+    clock: Callable[[], float] = field(default=time.monotonic)
+
+    @classmethod
+    def of(cls, max_minutes: float | None, start: float | None = None) -> Budget:
+        begin = time.monotonic() if start is None else start
+        return cls(begin, begin + max_minutes * 60 if max_minutes else math.inf)
+
+    @property
+    def bounded(self) -> bool:
+        return math.isfinite(self.end)
+
+    def left(self) -> float:
+        return self.end - self.clock()
+
+    def fit_end(self) -> float:
+        """When the fit must return its model: the finish's share before the end."""
+        if not self.bounded:
+            return math.inf
+        return self.end - max(MIN_FINISH_SECONDS, FINISH_SHARE * (self.end - self.start))
+
+    def rows_for(self, seconds: float, seconds_per_row: float, available: int, floor: int) -> int:
+        """Rows of a task at ``seconds_per_row`` that fit in ``seconds`` (all without a budget,
+        never fewer than ``floor`` where there are that many)."""
+        if not self.bounded or not seconds_per_row > 0 or not math.isfinite(seconds_per_row):
+            return available
+        fit = int(max(seconds, 0.0) / seconds_per_row)
+        return int(min(available, max(floor, fit)))
+
+
+def spread(n: int, k: int) -> np.ndarray:
+    """``k`` evenly spaced indices of ``n`` items (all where ``k >= n``), first and last kept."""
+    if k >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max(k, 1)).round().astype(np.int64))
 
 
 def patience_epochs(settings: Any, steps_per_epoch: int) -> tuple[int, int]:

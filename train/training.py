@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ from joint_calib.errors import DatasetError, Interrupted, UserError
 
 from . import model_dir as md
 from . import registry
+from .baselines import Baseline, fit_baselines
 from .compat import rig_identity
 from .data import Normalisation, Rows, position_in_run, rows_from_dataset
 from .family import FitContext, Fitted, ModelFamily
@@ -40,6 +41,7 @@ from .model_config import (
 )
 from .progress import TrainProgress
 from .references import references, standing
+from .schedule import LOAD_SHARE, VAL_PASS_SHARE, Budget, spread
 from .settings import UNBOUNDED_EPOCHS, TrainSettings
 
 
@@ -59,37 +61,87 @@ class TrainResult:
 
 INTERRUPTED = "interrupted"  # the stop reason of a run ended by Ctrl-C (train/torch_family.py)
 
-# What training holds per dataset row, all copies together (frames, rows, tensors, windows): about
-# 1 KB, as 10^7 rows peaked at 9.9 GB. With the budget it sets how many rows are loaded.
 BYTES_PER_ROW = 1024
+"""What training holds per loaded dataset row, all copies together (frames, rows, tensors, windows,
+the finish's subsamples): peak RSS of ``train --model lstm`` against the rows loaded, measured
+(see tests/benchmarks/bench_train_budget.py)."""
+BASE_MB = 700
+"""Train's peak RSS before any row: the interpreter, torch, the model and the baselines' fixed
+share (measured the same way)."""
+DEFAULT_MEMORY_MB = 4096
+"""The default ceiling, or half the machine's memory where that is less: a lab laptop's share."""
 MEMORY_ENV = "JOINT_CALIB_TRAIN_MEMORY_MB"
+MIN_ROWS = 10_000
 
 
-def memory_budget_rows() -> int:
-    """Rows train may load: ``$JOINT_CALIB_TRAIN_MEMORY_MB`` (default: half the machine's
-    memory) over :data:`BYTES_PER_ROW`."""
+@dataclass(frozen=True)
+class MemoryBudget:
+    """The peak memory train aims to stay under and where that figure came from."""
+
+    megabytes: float
+    source: str
+
+    @property
+    def rows(self) -> int:
+        """Dataset rows that fit: the budget less :data:`BASE_MB`, over :data:`BYTES_PER_ROW`."""
+        return max(MIN_ROWS, int((self.megabytes - BASE_MB) * (1 << 20) // BYTES_PER_ROW))
+
+
+def memory_budget() -> MemoryBudget:
+    """``$JOINT_CALIB_TRAIN_MEMORY_MB``, else :data:`DEFAULT_MEMORY_MB` or half the machine's
+    memory, whichever is less."""
     raw = os.environ.get(MEMORY_ENV, "").strip()
     if raw:
         try:
-            budget = float(raw) * (1 << 20)
+            mb = float(raw)
         except ValueError:
-            raise UserError(f"${MEMORY_ENV}={raw[:40]!r}: expected a number of megabytes") from None
-    else:
-        try:
-            budget = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2
-        except (ValueError, OSError, AttributeError):
-            budget = 8 << 30
-    return max(10_000, int(budget // BYTES_PER_ROW))
+            mb = math.nan
+        if not (math.isfinite(mb) and mb > 0):
+            raise UserError(f"${MEMORY_ENV}={raw[:40]!r}: expected a number of megabytes above 0")
+        return MemoryBudget(mb, f"${MEMORY_ENV}")
+    try:
+        half = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2 / (1 << 20)
+    except (ValueError, OSError, AttributeError):
+        half = math.inf
+    return MemoryBudget(
+        min(half, DEFAULT_MEMORY_MB),
+        f"the default, min(half the RAM, {DEFAULT_MEMORY_MB} MB); set ${MEMORY_ENV} to change it",
+    )
 
 
-def score_split(model: Any, rows: Rows, split: str, euler: str) -> dict[str, Any]:
-    """Accuracy of ``model`` on the scored rows of one split (the numbers metrics.json holds)."""
+def memory_budget_rows() -> int:
+    """Rows train may load (:func:`memory_budget`)."""
+    return memory_budget().rows
+
+
+def score_split(
+    model: Any, rows: Rows, split: str, euler: str, *, limit: int | None = None
+) -> dict[str, Any]:
+    """Accuracy of ``model`` on the scored rows of one split (the numbers metrics.json holds); on
+    about ``limit`` of them (evenly spread pieces, see :func:`spread_pieces`) where it has more,
+    marked ``subsampled`` with ``rows_available``."""
+    return _score(model, rows, split, euler, limit)[0]
+
+
+def _score(
+    model: Any, rows: Rows, split: str, euler: str, limit: int | None
+) -> tuple[dict[str, Any], np.ndarray]:
+    """:func:`score_split`'s figures and the rows they are on (positions in the split's rows)."""
     sub = rows.take(np.flatnonzero(rows.split == split))
     idx = eval_rows(sub, split, model.window)
     if len(idx) == 0:
-        return {"frames": 0}
-    pred = predict_rows(model, sub, sub.segment, rows_wanted=idx)
-    return accuracy(pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler)
+        return {"frames": 0}, idx
+    if limit is None or len(idx) <= limit:
+        pred = predict_rows(model, sub, sub.segment, rows_wanted=idx)
+        acc = accuracy(pred.rotation[idx], sub.rotation[idx].astype(np.float64), sub.q[idx], euler)
+        return acc, idx
+    index, runs, wanted = spread_pieces(*val_pieces(sub, model.window), limit)
+    pred = predict_rows(model, sub.take(index), runs, rows_wanted=wanted)
+    truth = index[wanted]
+    acc = accuracy(
+        pred.rotation[wanted], sub.rotation[truth].astype(np.float64), sub.q[truth], euler
+    )
+    return acc | {"rows_available": int(len(idx)), "subsampled": True}, truth
 
 
 VAL_PIECE_ROWS = 512
@@ -131,26 +183,74 @@ def val_pieces(sub: Rows, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return index, runs, wanted
 
 
-def _val_scorer(rows: Rows, euler: str) -> Any:
-    """``model → (val geodesic RMSE °, median °)`` on the val pieces (cut once per window)."""
-    sub = rows.take(np.flatnonzero(rows.split == "val"))
-    cache: dict[int, tuple[Rows, np.ndarray, np.ndarray, np.ndarray]] = {}
+def spread_pieces(
+    index: np.ndarray, runs: np.ndarray, wanted: np.ndarray, limit: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`val_pieces`'s ``(index, runs, wanted)`` cut to evenly spread whole pieces holding
+    about ``limit`` scored rows (each piece keeps its burn-in); unchanged where they hold fewer."""
+    if len(wanted) <= limit:
+        return index, runs, wanted
+    n_runs = int(runs[-1]) + 1
+    have = np.flatnonzero(np.bincount(runs[wanted], minlength=n_runs))
+    k = max(1, round(len(have) * limit / len(wanted)))
+    keep = np.zeros(n_runs, dtype=bool)
+    keep[have[spread(len(have), k)]] = True
+    mask = keep[runs]
+    position = np.cumsum(mask) - 1
+    return index[mask], runs[mask], position[wanted[mask[wanted]]]
 
-    def score(model: Any) -> tuple[float, float]:
+
+PROBE_ROWS = 1024
+"""Under a time budget, scored rows timed before a task is sized to the time it has."""
+SPEED_MARGIN = 1.5
+"""A task sized from a timed probe is given this much more time per row than the probe took
+(a final score computes the uncertainty too; the machine may be shared)."""
+
+
+class _ValScorer:
+    """``model → (val geodesic RMSE °, median °)`` on the val pieces (cut once per window); under
+    a budget on as many evenly spread pieces as :data:`~.schedule.VAL_PASS_SHARE` of the fit's
+    time scores. It keeps the seconds a scored row took (the final scores are sized from it)."""
+
+    def __init__(self, rows: Rows, euler: str, budget: Budget):
+        self.sub = rows.take(np.flatnonzero(rows.split == "val"))
+        self.euler = euler
+        self.budget = budget
+        self.cache: dict[int, tuple[Rows, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.seconds_per_row = math.nan
+        self.rows_scored = self.rows_available = 0
+
+    def _pieces(self, model: Any, window: int) -> tuple[Rows, np.ndarray, np.ndarray, np.ndarray]:
+        index, runs, wanted = val_pieces(self.sub, window)
+        self.rows_available = len(wanted)
+        budget = self.budget
+        if budget.bounded and len(wanted) > PROBE_ROWS:
+            probe = spread_pieces(index, runs, wanted, PROBE_ROWS)
+            t = budget.clock()
+            predict_rows(model, self.sub.take(probe[0]), probe[1], rows_wanted=probe[2],
+                         with_std=False)  # fmt: skip
+            rate = (budget.clock() - t) / max(len(probe[2]), 1)
+            seconds = VAL_PASS_SHARE * (budget.fit_end() - budget.start)
+            limit = budget.rows_for(seconds, rate, len(wanted), PROBE_ROWS)
+            index, runs, wanted = spread_pieces(index, runs, wanted, limit)
+        self.rows_scored = len(wanted)
+        return self.sub.take(index), runs, wanted, index[wanted]
+
+    def __call__(self, model: Any) -> tuple[float, float]:
         window = int(model.window)
-        if window not in cache:
-            index, runs, wanted = val_pieces(sub, window)
-            cache[window] = (sub.take(index), runs, wanted, index[wanted])
-        pieces, runs, wanted, truth = cache[window]
+        if window not in self.cache:
+            self.cache[window] = self._pieces(model, window)
+        pieces, runs, wanted, truth = self.cache[window]
         if len(wanted) == 0:
             return math.nan, math.nan
+        t = self.budget.clock()
         pred = predict_rows(model, pieces, runs, rows_wanted=wanted, with_std=False)
+        self.seconds_per_row = (self.budget.clock() - t) / len(wanted)
+        sub = self.sub
         acc = accuracy(
-            pred.rotation[wanted], sub.rotation[truth].astype(np.float64), sub.q[truth], euler
+            pred.rotation[wanted], sub.rotation[truth].astype(np.float64), sub.q[truth], self.euler
         )
         return acc["geodesic_deg"]["rmse"], acc["geodesic_deg"]["median"]
-
-    return score
 
 
 def _joint_info(ds: Dataset) -> TrainedJoint:
@@ -227,17 +327,20 @@ def _fit(
     arch: dict[str, Any],
     st: TrainSettings,
     progress: bool,
-    started: float | None = None,
+    budget: Budget,
+    scorer: _ValScorer,
 ) -> Fitted:
     t0 = time.monotonic()
-    budget = st.max_minutes * 60 if st.max_minutes else None
-    # --max-minutes counts from the command's start (``started``): reading the dataset and
-    # preparing the rows spend the same budget as the epochs
-    begin = t0 if started is None else min(started, t0)
+    fit_end = budget.fit_end()
+    fit_st = st
+    if budget.bounded:
+        # the fit's schedule (cosine, early-stop wait, validation gaps) spans the fit's own time:
+        # the budget from the command's start, less what loading took and the finish's share
+        fit_st = replace(st, max_minutes=max(fit_end - t0, 1e-3) / 60)
     with TrainProgress(
         f"train {family.name}",
         epochs=st.epochs if st.epochs is not None and st.epochs < UNBOUNDED_EPOCHS else 0,
-        max_seconds=budget,
+        max_seconds=budget.end - t0 if budget.bounded else None,
         enabled=progress,
     ) as bar:
         ctx = FitContext(
@@ -246,10 +349,10 @@ def _fit(
             sensor_count=ds.sensor_count,
             euler=ds.euler,
             arch=arch,
-            settings=st,
-            deadline=begin + budget if budget else math.inf,
+            settings=fit_st,
+            deadline=fit_end,
             dataset_path=ds.path,
-            score_val=_val_scorer(rows, ds.euler),
+            score_val=scorer,
             dataset=ds,
             progress=bar,
             t0=t0,
@@ -265,6 +368,81 @@ def _fit(
     return fitted
 
 
+def _finish(
+    model: Any, ds: Dataset, rows: Rows, budget: Budget, scorer: _ValScorer
+) -> tuple[dict[str, Any], list[str]]:
+    """Val and test figures, the baselines and the bound, in what the budget has left: each on
+    as many evenly spread rows as its share allows (all without a budget), the test figures of
+    the model and the references on the same rows. Returns the metrics and what was cut."""
+    from .physics_family import bound_layout
+
+    geometry = bound_layout(model)
+    euler = ds.euler
+    if not budget.bounded:
+        val = score_split(model, rows, "val", euler)
+        test = score_split(model, rows, "test", euler)
+        return {"val": val, "test": test, "references": references(ds, rows, "test", geometry)}, []
+    clock = budget.clock
+    rate = scorer.seconds_per_row * SPEED_MARGIN
+    if not math.isfinite(rate):  # no val pass timed (a fit that scores no val): time one now
+        t = clock()
+        score_split(model, rows, "val", euler, limit=PROBE_ROWS)
+        rate = (clock() - t) / PROBE_ROWS * SPEED_MARGIN
+    n_val = len(eval_rows(rows.take(np.flatnonzero(rows.split == "val")), "val", model.window))
+    val = score_split(
+        model,
+        rows,
+        "val",
+        euler,
+        limit=budget.rows_for(0.2 * budget.left(), rate, n_val, PROBE_ROWS),
+    )
+    now = clock()
+    fitted = fit_baselines(rows, Budget(now, now + 0.3 * budget.left(), clock))
+    # the references' time per test row, from a probe on the rows the model would score first
+    test_sub = rows.take(np.flatnonzero(rows.split == "test"))
+    n_test = len(eval_rows(test_sub, "test", model.window))
+    ref_rate = 0.0
+    if n_test > PROBE_ROWS:
+        probe = _score(model, rows, "test", euler, PROBE_ROWS)[1]
+        t = clock()
+        references(ds, rows, "test", geometry, scored=probe, fitted_baselines=fitted)
+        ref_rate = (clock() - t) / max(len(probe), 1) * SPEED_MARGIN
+    # what is left, less a margin for writing the model directory
+    limit = budget.rows_for(0.85 * budget.left(), rate + ref_rate, n_test, PROBE_ROWS)
+    test, truth = _score(model, rows, "test", euler, limit)
+    refs = references(
+        ds, rows, "test", geometry, scored=truth if test.get("subsampled") else None,
+        fitted_baselines=fitted,
+    )  # fmt: skip
+    notes = _subsample_notes(val, test, fitted[1], scorer)
+    return {"val": val, "test": test, "references": refs}, notes
+
+
+def _subsample_notes(
+    val: dict[str, Any], test: dict[str, Any], baselines: list[Baseline], scorer: _ValScorer
+) -> list[str]:
+    """One line naming every figure computed on part of its rows under the budget."""
+    cut = []
+    if scorer.rows_scored < scorer.rows_available:
+        cut.append(f"model selection on {scorer.rows_scored} of {scorer.rows_available} val rows")
+    for name, acc in (("val", val), ("test (model, baselines and bound)", test)):
+        if acc.get("subsampled"):
+            cut.append(f"{name} scored on {acc['frames']} of {acc['rows_available']} rows")
+    if baselines and baselines[0].train_rows < baselines[0].train_rows_available:
+        b = baselines[0]
+        cut.append(f"baselines fitted on {b.train_rows} of {b.train_rows_available} train rows")
+    if baselines and baselines[0].val_rows < baselines[0].val_rows_available:
+        b = baselines[0]
+        cut.append(f"baseline settings chosen on {b.val_rows} of {b.val_rows_available} val rows")
+    if not cut:
+        return []
+    return [
+        "--max-minutes left time for evenly spread subsamples only: "
+        + "; ".join(cut)
+        + " (a longer budget scores more)"
+    ]
+
+
 def train_model(
     ds: Dataset,
     out_dir: str | Path,
@@ -274,9 +452,11 @@ def train_model(
     force: bool = False,
     keep_partial: bool = False,
     started: float | None = None,
+    budget: Budget | None = None,
 ) -> TrainResult:
     """Train one model on ``ds`` into ``out_dir``; returns the selected model and its metrics.
-    ``started`` (``time.monotonic()``): where the ``--max-minutes`` budget began (default: now).
+    ``started`` (``time.monotonic()``): where the ``--max-minutes`` budget began (default: now);
+    ``budget``: the budget itself (its clock too), instead.
 
     Ctrl-C never passes for a finished run: a model interrupted before its first epoch, or one that
     would replace an existing model (``force``) without ``keep_partial``, is not written (the old
@@ -288,9 +468,10 @@ def train_model(
     arch = _arch(family, st)
     existed = md.is_model_dir(Path(out_dir))
     kept = f"the model at {out_dir} is untouched" if existed else "nothing was written"
+    budget = budget or Budget.of(st.max_minutes, started)
     try:
         return _train_into(
-            ds, out_dir, family, st, arch, force, existed and not keep_partial, progress, started
+            ds, out_dir, family, st, arch, force, existed and not keep_partial, progress, budget
         )
     except KeyboardInterrupt:
         raise Interrupted(f"training stopped before a model was ready; {kept}") from None
@@ -315,7 +496,7 @@ def _train_into(
     force: bool,
     keep_old: bool,
     progress: bool,
-    started: float | None,
+    budget: Budget,
 ) -> TrainResult:
     with md.writing(out_dir, force=force) as tmp:
         rows = rows_from_dataset(ds)
@@ -326,12 +507,14 @@ def _train_into(
                 path=ds.path,
             )
         trained_rows, sketches = _trained_rows(rows)
-        fitted = _fit(family, ds, rows, norm, arch, st, progress, started)
+        scorer = _ValScorer(rows, ds.euler, budget)
+        fitted = _fit(family, ds, rows, norm, arch, st, progress, budget, scorer)
         if keep_old and fitted.stop_reason == INTERRUPTED:
             raise _KeepOld(fitted.epochs or len(fitted.curve))
         model = fitted.model
         arch = fitted.arch_searched or arch  # --search may change it
         train_s = fitted.config.train_seconds
+        scores, notes = _finish(model, ds, rows, budget, scorer)
         metrics: dict[str, Any] = {
             "model": family.name,
             "stop_reason": fitted.stop_reason,
@@ -340,13 +523,16 @@ def _train_into(
             "steps": fitted.steps,
             "train_seconds": train_s,
             "dataset_fingerprint": ds.fingerprint,
-            "val": score_split(model, rows, "val", ds.euler),
-            "test": score_split(model, rows, "test", ds.euler),
+            "val": scores["val"],
+            "test": scores["test"],
         }
         # where the model stands: baselines and the bound on the test rows it was scored on
-        from .physics_family import bound_layout
-
-        metrics["references"] = references(ds, rows, "test", bound_layout(model))
+        metrics["references"] = scores["references"]
+        if scorer.rows_scored < scorer.rows_available:
+            metrics["val_selection_rows"] = {
+                "scored": scorer.rows_scored,
+                "available": scorer.rows_available,
+            }
         if fitted.report is not None:
             metrics["fit_report"] = fitted.report
         metrics["standing"] = standing(metrics["test"], metrics["references"])
@@ -360,7 +546,7 @@ def _train_into(
             metrics=metrics,
             sketches=sketches,
         )
-    return TrainResult(model, config, fitted.curve, metrics, fitted.stop_reason)
+    return TrainResult(model, config, fitted.curve, metrics, fitted.stop_reason, notes)
 
 
 def train_dataset(
@@ -373,12 +559,16 @@ def train_dataset(
     keep_partial: bool = False,
 ) -> TrainResult:
     """``train``'s work: the settings and the output checked before the dataset is read, then
-    :func:`train_model` on it."""
+    :func:`train_model` on it. Under ``--max-minutes`` the budget starts here: no more rows are
+    read than the memory budget holds, nor after :data:`~.schedule.LOAD_SHARE` of the time."""
     started = time.monotonic()
     settings.check()
     md.check_output(out_dir, force=force)
+    mem = memory_budget()
+    budget = Budget.of(settings.max_minutes, started)
+    until = started + LOAD_SHARE * (budget.end - started) if budget.bounded else None
     try:
-        ds = load_dataset(dataset, max_rows=memory_budget_rows())
+        ds = load_dataset(dataset, max_rows=memory_budget_rows(), until=until)
     except KeyboardInterrupt:
         raise Interrupted("stopped while reading the dataset; nothing was written") from None
     result = train_model(
@@ -388,11 +578,18 @@ def train_dataset(
         progress=progress,
         force=force,
         keep_partial=keep_partial,
-        started=started,
+        budget=budget,
     )
     if ds.rows_on_disk is not None:
-        result.notes.append(
+        why = (
+            f"--max-minutes left {LOAD_SHARE:.0%} of its time for reading the dataset"
+            if ds.cut_by_time
+            else f"the memory budget, {mem.megabytes:.0f} MB ({mem.source}), holds about "
+            f"{mem.rows} rows"
+        )
+        result.notes.insert(
+            0,
             f"trained on {len(ds.frames)} of the dataset's {ds.rows_on_disk} rows (evenly spread "
-            f"blocks): the memory budget, ${MEMORY_ENV}, holds no more"
+            f"blocks): {why}",
         )
     return result
