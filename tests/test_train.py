@@ -39,6 +39,7 @@ from joint_calib.train.inference import predict_rows
 from joint_calib.train.metrics import EVAL_WARMUP, eval_rows
 from joint_calib.train.model_dir import load_model
 from joint_calib.train.predictions import read_predictions, write_predictions
+from joint_calib.train.schedule import Budget
 from joint_calib.train.streaming import JointEstimator
 from joint_calib.train.synthetic import make_synthetic_dataset, synthetic_frames
 from joint_calib.train.training import TrainSettings, train_model
@@ -147,8 +148,28 @@ def test_val_in_pieces_scores_window_models_as_whole_segments_do(trained, ds, ki
     model, _ = load_model(trained[kind][0])
     rows = rows_from_dataset(ds)
     whole = training.score_split(model, rows, "val", ds.euler)["geodesic_deg"]
-    pieces = training._val_scorer(rows, ds.euler)(model)
+    pieces = training._ValScorer(rows, ds.euler, Budget(0.0))(model)
     assert pieces == pytest.approx((whole["rmse"], whole["median"]), rel=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "lstm"])
+def test_a_subsampled_score_is_the_whole_segments_score_on_its_rows(trained, ds, kind, monkeypatch):
+    """Under a budget val/test are scored on spread pieces: for a window model each scored row
+    gets the estimate it gets in its whole segment, and the figure says how many of how many."""
+    from joint_calib.train.metrics import accuracy
+
+    monkeypatch.setattr(training, "VAL_PIECE_ROWS", 50)
+    model, _ = load_model(trained[kind][0])
+    rows = rows_from_dataset(ds)
+    acc, truth = training._score(model, rows, "test", ds.euler, 120)
+    sub = rows.take(np.flatnonzero(rows.split == "test"))
+    every = eval_rows(sub, "test", model.window)
+    assert acc["subsampled"] and acc["rows_available"] == len(every)
+    assert 60 <= acc["frames"] == len(truth) <= 180 and np.isin(truth, every).all()
+    whole = predict_rows(model, sub, sub.segment, rows_wanted=truth)
+    same = accuracy(whole.rotation[truth], sub.rotation[truth].astype(np.float64), sub.q[truth],
+                    ds.euler)  # fmt: skip
+    assert acc["geodesic_deg"]["rmse"] == pytest.approx(same["geodesic_deg"]["rmse"], rel=1e-6)
 
 
 # ---- training -----------------------------------------------------------------------------------
@@ -224,20 +245,15 @@ def test_ctrl_c_keeps_the_best_checkpoint(ds, tmp_path, monkeypatch):
     import joint_calib.train.training as tr
 
     calls = {"n": 0}
-    real = tr._val_scorer
 
-    def interrupting(*a, **k):
-        score = real(*a, **k)
-
-        def scored(model):  # noqa: ANN001, ANN202
+    class Interrupting(tr._ValScorer):
+        def __call__(self, model):  # noqa: ANN001, ANN204
             calls["n"] += 1
             if calls["n"] == 3:
                 raise KeyboardInterrupt
-            return score(model)
+            return super().__call__(model)
 
-        return scored
-
-    monkeypatch.setattr(tr, "_val_scorer", interrupting)
+    monkeypatch.setattr(tr, "_ValScorer", Interrupting)
     r = train_model(
         ds, tmp_path / "m", TrainSettings(model="mlp", epochs=10, steps_per_epoch=5), progress=False
     )

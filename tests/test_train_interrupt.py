@@ -231,6 +231,10 @@ def test_scoring_and_the_references_are_sized_to_the_time_left(
     assert f"of {m['test']['rows_available']} rows" in note
     on_disk = json.loads((tmp_path / "m" / "metrics.json").read_text())
     assert on_disk["test"]["subsampled"] is True
+    from joint_calib.train.render import train_line
+
+    line = train_line(tmp_path / "m", "mlp", m)
+    assert f"(on {m['test']['frames']} of {m['test']['rows_available']} rows)" in line
 
 
 def test_a_budget_with_time_to_spare_scores_every_row(monkeypatch, dataset, tmp_path) -> None:

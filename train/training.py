@@ -61,13 +61,16 @@ class TrainResult:
 
 INTERRUPTED = "interrupted"  # the stop reason of a run ended by Ctrl-C (train/torch_family.py)
 
-BYTES_PER_ROW = 1024
+BYTES_PER_ROW = 1200
 """What training holds per loaded dataset row, all copies together (frames, rows, tensors, windows,
-the finish's subsamples): peak RSS of ``train --model lstm`` against the rows loaded, measured
-(see tests/benchmarks/bench_train_budget.py)."""
-BASE_MB = 700
+whole-split scoring): the slope of ``train --model lstm``'s peak RSS against the rows loaded.
+Measured (GNU time): 234,000 rows 960 MB, 10^6 rows 1,790 MB with ``--epochs 1`` (every val and
+test row scored), 1,136 B a row; under ``--max-minutes`` (scoring on subsamples) 234,000 rows
+903 MB, 10^6 1,236 MB, 1.81 × 10^6 1,451 MB, ~450 B a row."""
+BASE_MB = 800
 """Train's peak RSS before any row: the interpreter, torch, the model and the baselines' fixed
-share (measured the same way)."""
+share (the intercept of the same measurements: 707 MB scoring everything, ~800 MB under a
+budget)."""
 DEFAULT_MEMORY_MB = 4096
 """The default ceiling, or half the machine's memory where that is less: a lab laptop's share."""
 MEMORY_ENV = "JOINT_CALIB_TRAIN_MEMORY_MB"
