@@ -243,12 +243,21 @@ def train(
       joint-calib train demo/dataset --model physics -o PHYSICS_MODEL
       joint-calib train LEGACY_DATASET --model physics --rig sim-roboy-legacy -o PHYSICS_MODEL
     """
+    import time
+
+    started = time.monotonic()  # --max-minutes counts from here, before torch is imported
     from .render import train_line
     from .training import train_dataset
 
     settings = _settings(options)
     result = train_dataset(
-        dataset, out, settings, progress=not quiet, force=force, keep_partial=keep_partial
+        dataset,
+        out,
+        settings,
+        progress=not quiet,
+        force=force,
+        keep_partial=keep_partial,
+        started=started,
     )
     for note in result.notes:
         click.echo(f"note: {note}", err=True)

@@ -62,9 +62,12 @@ DEFAULT_CLIP_RATIO = 4.0
 applied before it (see :meth:`joint_calib.train.torch_family.TorchFamily._clip`)."""
 
 
-LOAD_SHARE = 0.25
+LOAD_SHARE = 0.1
 """With a time budget, train reads no dataset block after this share of it has passed (blocks
-read in an order spread over the dataset: :func:`~joint_calib.calibrate.dataset.load_dataset`)."""
+read in an order spread over the dataset: :func:`~joint_calib.calibrate.dataset.load_dataset`).
+What follows grows with the rows read (checks, row arrays, fingerprints, tensors, the first
+epoch's batches): on a 10^7-row dataset at a load average of 8 on 2 cores, 15.7 s of reading
+2.7 × 10^6 rows was followed by 14 s of that, and a quarter of a minute left the fit 28 s."""
 FINISH_SHARE = 0.15
 """With a time budget, the fit ends this share of it (at least :data:`MIN_FINISH_SECONDS`) before
 the budget does: scoring val and test, fitting the baselines and the bound run in what is left.

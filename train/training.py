@@ -560,11 +560,13 @@ def train_dataset(
     progress: bool = True,
     force: bool = False,
     keep_partial: bool = False,
+    started: float | None = None,
 ) -> TrainResult:
     """``train``'s work: the settings and the output checked before the dataset is read, then
-    :func:`train_model` on it. Under ``--max-minutes`` the budget starts here: no more rows are
-    read than the memory budget holds, nor after :data:`~.schedule.LOAD_SHARE` of the time."""
-    started = time.monotonic()
+    :func:`train_model` on it. Under ``--max-minutes`` the budget starts at ``started`` (default:
+    here): no more rows are read than the memory budget holds, nor after
+    :data:`~.schedule.LOAD_SHARE` of the time."""
+    started = time.monotonic() if started is None else started
     settings.check()
     md.check_output(out_dir, force=force)
     mem = memory_budget()

@@ -116,9 +116,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     args.cache.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    ds = tiled_dataset(
-        args.source or source_dataset(args.cache), args.rows, args.cache / f"tiled-{args.rows}"
-    )
+    ds = args.cache / f"tiled-{args.rows}"
+    if not (ds / "meta" / "info.json").exists():
+        tiled_dataset(args.source or source_dataset(args.cache), args.rows, ds)
     print(f"dataset {ds} ({args.rows} rows) ready in {time.perf_counter() - t:.0f} s")
     from joint_calib.train.training import MEMORY_ENV, memory_budget
 
