@@ -111,7 +111,9 @@ def fit_baselines(rows: Rows, budget: Budget | None = None) -> tuple[Features, l
         return Features(np.zeros((rows.sensor_count, 3)), np.ones((rows.sensor_count, 3))), []
     train = _thin(train_all, MAX_REFERENCE_ROWS)
     bounded = budget is not None and budget.bounded
-    if budget is not None and bounded and len(train) > PROBE_TRAIN_ROWS:
+    if budget is not None and bounded and len(train) > PROBE_TRAIN_ROWS and budget.left() <= 0:
+        train = _thin(train, PROBE_TRAIN_ROWS)  # out of time: the floor, unprobed
+    elif budget is not None and bounded and len(train) > PROBE_TRAIN_ROWS:
         # the standardisation, the tree and ridge's Gram matrix grow with the train rows
         t = budget.clock()
         _fit_on(rows, _thin(train, PROBE_TRAIN_ROWS))

@@ -405,7 +405,7 @@ def _finish(
     test_sub = rows.take(np.flatnonzero(rows.split == "test"))
     n_test = len(eval_rows(test_sub, "test", model.window))
     ref_rate = 0.0
-    if n_test > PROBE_ROWS:
+    if n_test > PROBE_ROWS and budget.left() > 0:  # out of time: the floor, unprobed
         probe = _score(model, rows, "test", euler, PROBE_ROWS)[1]
         t = clock()
         references(ds, rows, "test", geometry, scored=probe, fitted_baselines=fitted)
