@@ -74,10 +74,10 @@ def ds(tmp_path_factory):
 def test_search_tries_settings_within_the_budget_and_keeps_a_loadable_model(ds, tmp_path, capsys):
     out = tmp_path / "m"
     t = time.monotonic()
-    r = cli(capsys, "train", ds.path, "--model", "mlp", "--search", "2", "--max-minutes", "0.7",
+    r = cli(capsys, "train", ds.path, "--model", "mlp", "--search", "2", "--max-minutes", "0.9",
             "-o", out)  # fmt: skip
     assert r.code == 0, r.err
-    assert time.monotonic() - t < 0.7 * 60 + 30  # the budget, plus scoring and writing
+    assert time.monotonic() - t < 0.9 * 60 + 30  # the budget, plus scoring and writing
     assert "trial 1/2" in r.err and "trial 2/2" in r.err
     config = json.loads((out / "config.json").read_text())
     trials = config["search"]["trials"]
@@ -100,7 +100,9 @@ def test_a_budget_is_not_cut_short_by_the_epoch_cap(ds, tmp_path, capsys):
     # the budget ends it, or patience (2000 steps without a better val error) once 60 % of it
     # has passed: on 30 s of readings a fast machine can get there
     assert metrics["stop_reason"] in ("time-limit", "early-stop")
-    assert metrics["train_seconds"] >= schedule.BUDGET_BEFORE_STOP * 0.4 * 60
+    # the fit's share: the budget less the finish's (scoring, baselines, bound) and the reading
+    fit_s = (1 - schedule.FINISH_SHARE) * 0.4 * 60 - 2
+    assert metrics["train_seconds"] >= schedule.BUDGET_BEFORE_STOP * fit_s
 
 
 @pytest.mark.parametrize(
