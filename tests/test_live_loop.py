@@ -168,12 +168,23 @@ def test_a_non_finite_model_output_is_invalid_never_a_default_rotation(trained_l
 
     def overflowing(f, usable, u):  # what weights that overflow give: the 6D map's fallback
         rot, std = inner(f, usable, u)
+        np.float32(3e38) * np.float32(10.0)  # the model's sums overflow on the way there
         return np.eye(3), float("nan")
 
     loop.estimator._engine.update = overflowing
     est = feed(loop, clock, field, 1)
     assert est.status == "fault" and est.q is None and not est.valid
     assert loop.stats.model_faults == 1
+    # the estimator said so itself: NaN out, never the axis-aligned stand-in
+    e = loop.estimator.update(field[2])
+    assert not e.finite and np.isnan(e.q).all() and np.isnan(e.quat).all()
+    # an engine that answers a rotation that is not finite is the same fault
+    loop.estimator._engine.update = lambda f, usable, u: (np.full((3, 3), np.nan), 0.0)
+    assert feed(loop, clock, field, 3).status == "fault" and loop.stats.model_faults == 2
+    # and a real rotation that happens to be axis-aligned is an estimate, not a fault
+    loop.estimator._engine.update = lambda f, usable, u: (np.eye(3), float("nan"))
+    est = feed(loop, clock, field, 4)
+    assert est.valid and np.allclose(est.quat, [0, 0, 0, 1]) and loop.stats.model_faults == 2
 
 
 def _stamp_reading(field, receive_ns, sample_ns):

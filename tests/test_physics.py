@@ -99,6 +99,98 @@ def test_parameter_jacobian_matches_finite_differences(seed):
         np.testing.assert_allclose(jac[..., k], num, atol=1e-5 * max(np.abs(num).max(), 1e-3))
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_closed_form_reading_field_equals_the_batch_field_and_its_jacobian(seed):
+    """The streaming path's field (its gradient in closed form) is the batch path's (magpylib's
+    core, a central-difference gradient), on a fitted-looking geometry: gains, couplings,
+    offsets, magnets and sensors off their drawing, poses beyond the limits."""
+    from joint_calib.train.physics import ReadingField
+
+    rng = np.random.default_rng(seed)
+    layout = Layout(NOMINAL.magnet_count, NOMINAL.sensor_count)
+    geom = layout.apply(NOMINAL, rng.normal(size=layout.size))
+    rot = euler_to_matrix(_poses(60, seed + 30, margin=0.4), RIG.joint.euler)
+    f_ref, j_ref = field_jacobian(geom, rot)
+    model = ReadingField(geom)
+    got = [model(r) for r in rot]
+    f, j = np.array([g[0] for g in got]), np.array([g[1] for g in got])
+    np.testing.assert_allclose(f, f_ref, rtol=0, atol=1e-10 * np.abs(f_ref).max())
+    # the reference's gradient is a central difference: ~1e-8 relative (GRADIENT_STEP_M)
+    np.testing.assert_allclose(j, j_ref, rtol=0, atol=1e-6 * np.abs(j_ref).max())
+    # and the closed form matches finite turns of the ball itself
+    h = 1e-6
+    for k in range(3):
+        turn = Rotation.from_rotvec(h * np.eye(3)[k]).as_matrix()
+        num = np.array([(model(r @ turn)[0] - model(r @ turn.T)[0]) / (2 * h) for r in rot[:10]])
+        np.testing.assert_allclose(j[:10, ..., k], num, atol=1e-6 * np.abs(num).max())
+
+
+def _stream(est: JointEstimator, y: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    return np.array([est.update(y[i], ok[i]).rotation for i in range(len(y))])
+
+
+def test_streaming_tracks_with_a_few_steps_agrees_with_the_full_fit_and_refits_after_a_reset():
+    """On a smooth trajectory nearly every reading is answered by the tracked Gauss–Newton
+    steps, and each agrees with the batch path's full fit (what evaluate runs) far inside the
+    noise; a reset, a jump and an unflagged faulty sensor each go to the full fit, which gives
+    the batch path's answer there too."""
+    from joint_calib.train.model_config import ModelConfig
+    from joint_calib.train.physics_family import PhysicsModel
+
+    rng = np.random.default_rng(40)
+    true = perturbed(NOMINAL, rng, scale=0.5)
+    q = smooth_path(600, RIG.limits.bounds(), rng)
+    rot, y = _readings(true, q, 41)
+    ok = np.ones(y.shape[:2], dtype=bool)
+    model = PhysicsModel(true, np.full((4, 3), SIGMA), RIG.joint.euler, RIG.limits.bounds())
+    config = ModelConfig.model_construct(sensor_count=4, euler=RIG.joint.euler, model="physics")
+    est = JointEstimator(model, config)
+    engine = est._engine
+    got = _stream(est, y, ok)
+    batch = model.solve_rows(y, ok, np.zeros(len(y), int)).rotation
+    noise = np.median(geodesic_angle_matrix(batch, rot))
+    agree = geodesic_angle_matrix(got, batch)
+    assert agree.max() < 1e-3 * noise  # the same estimates, not merely as good ones
+    assert engine.full_fits == 1 and engine.fast_fits == len(y) - 1  # the first reading only
+    # after a reset the next reading is a full fit (from the start table), and agrees
+    est.reset()
+    again = est.update(y[300], ok[300]).rotation
+    assert engine.full_fits == 2
+    assert geodesic_angle_matrix(again[None], batch[300:301])[0] < 1e-3 * noise
+    # a jump (a reading from elsewhere on the path) is a poor tracked fit: the full fit runs
+    jump = est.update(y[10], ok[10]).rotation
+    assert engine.full_fits == 3
+    assert geodesic_angle_matrix(jump[None], batch[10:11])[0] < 1e-3 * noise
+    # an unflagged spike on one sensor: the full fit leaves that sensor out, as the batch does
+    bad = y[11:40].copy()
+    bad[5, 2] += 20.0 / math.sqrt(3)
+    fits_before = engine.full_fits
+    spiked = _stream(est, bad, ok[11:40])
+    assert engine.full_fits == fits_before + 1
+    robust = model.estimator.solve_robust(bad[5:6], ok[11:12]).rotation
+    assert geodesic_angle_matrix(spiked[5:6], robust)[0] < 1e-3 * noise
+    assert geodesic_angle_matrix(spiked[5:6], rot[16:17])[0] < 5 * noise
+
+
+def test_a_physics_fit_that_is_not_finite_is_reported_never_a_rotation():
+    """A geometry whose field overflows: the estimator says the output is not a number."""
+    from joint_calib.train.model_config import ModelConfig
+    from joint_calib.train.physics_family import PhysicsModel
+
+    huge = NOMINAL.replace(magnet_polarization_T=NOMINAL.magnet_polarization_T * 1e308)
+    model = PhysicsModel(huge, np.full((4, 3), SIGMA), RIG.joint.euler, RIG.limits.bounds())
+    config = ModelConfig.model_construct(sensor_count=4, euler=RIG.joint.euler, model="physics")
+    est = JointEstimator(model, config)
+    _, y = _readings(NOMINAL, _poses(3, 50), 51)
+    for i in range(3):
+        e = est.update(y[i], np.ones(4, dtype=bool))
+        assert not e.finite and np.isnan(e.q).all() and np.isnan(e.rotation).all()
+    # the same estimator on a sane geometry answers finite estimates
+    sane = PhysicsModel(NOMINAL, np.full((4, 3), SIGMA), RIG.joint.euler, RIG.limits.bounds())
+    e = JointEstimator(sane, config).update(y[0], np.ones(4, dtype=bool))
+    assert e.finite and np.isfinite(e.q).all()
+
+
 # ---- the geometry fit and the inversion ---------------------------------------------------------
 
 
@@ -217,7 +309,8 @@ def test_physics_streams_what_the_batch_path_predicts_and_reloads(phys_model, ph
     np.testing.assert_allclose(np.array([g.rotation for g in got]), batch.rotation, atol=1e-6)
     std = np.array([g.std for g in got])
     assert np.isinf(std[100:104]).all() and np.isinf(batch.std[100:104]).all()
-    np.testing.assert_allclose(std[:100], batch.std[:100], rtol=1e-5)
+    # the streamed std is taken at the last (linearised, < 1e-4 rad) step: 1e-4 relative apart
+    np.testing.assert_allclose(std[:100], batch.std[:100], rtol=1e-3)
     assert 0 < np.median(std[:100]) < math.radians(1)
 
 

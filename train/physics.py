@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -621,7 +621,7 @@ class PhysicsEstimator:
     box: np.ndarray  # (3, 2) limits' bounding box, rad (for the start table)
     _table_q: np.ndarray | None = field(default=None, repr=False)
     _table_field: np.ndarray | None = field(default=None, repr=False)
-    _trees: dict[bytes, cKDTree] = field(default_factory=dict, repr=False)
+    _trees: dict[bytes, tuple[cKDTree | None, np.ndarray]] = field(default_factory=dict, repr=False)
 
     @classmethod
     def for_rig(cls, rig: Rig, geometry: Geometry, sigma_mT: np.ndarray) -> PhysicsEstimator:
@@ -662,12 +662,17 @@ class PhysicsEstimator:
                 continue
             tkey = key.tobytes()
             if tkey not in self._trees:
-                self._trees[tkey] = cKDTree(
-                    (f_tab[:, mask] / self.sigma_mT[mask]).reshape(len(f_tab), -1)
-                )
+                data = (f_tab[:, mask] / self.sigma_mT[mask]).reshape(len(f_tab), -1)
+                # a pose where the field is not finite (a sensor on a magnet's edge) is no start
+                keep = np.flatnonzero(np.isfinite(data).all(axis=1))
+                self._trees[tkey] = (cKDTree(data[keep]) if len(keep) else None, keep)
+            tree, keep = self._trees[tkey]
+            if tree is None:
+                out[rows] = q_tab[len(q_tab) // 2]
+                continue
             x = (field_[rows][:, mask] / self.sigma_mT[mask]).reshape(len(rows), -1)
-            _, nearest = self._trees[tkey].query(x, k=1)
-            out[rows] = q_tab[nearest]
+            _, nearest = tree.query(np.nan_to_num(x, nan=0.0, posinf=1e300, neginf=-1e300), k=1)
+            out[rows] = q_tab[keep[nearest]]
         return euler_to_matrix(out, self.euler)
 
     # -- Levenberg-Marquardt on SO(3), all readings at once
@@ -786,3 +791,328 @@ def _inverse_or_inf(info: np.ndarray) -> np.ndarray:
     cov = np.einsum("nik,nk,njk->nij", vecs, np.where(np.isfinite(inv), inv, 0.0), vecs)
     cov[~good[:, 0] | ~finite] = np.inf
     return cov
+
+
+# ---- one reading at a time: the streaming fast path -----------------------------------------
+
+_CORNER_SIGNS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+_PARITY = np.prod(_CORNER_SIGNS, axis=1)  # (8,) the sign of each corner in the field's sums
+_NEXT, _LAST = np.array([1, 2, 0]), np.array([2, 0, 1])  # the other two axes of each axis
+# third derivatives T_aab = −(d_a / r) / (r + d_c), c the axis neither a nor b: one per (a, c)
+_QA = np.array([0, 0, 1, 1, 2, 2])
+_QC = np.array([1, 2, 0, 2, 0, 1])
+_LEVI = np.zeros((3, 9))  # skew(v) = (v @ _LEVI).reshape(3, 3)
+for _c, (_a, _b) in enumerate(((1, 2), (2, 0), (0, 1))):
+    _LEVI[_c, _a * 3 + _b], _LEVI[_c, _b * 3 + _a] = -1.0, 1.0
+
+
+def _corner_terms() -> tuple[np.ndarray, np.ndarray]:
+    """How the 13 corner sums (``K_aa``, ``ln(r + d_a)``, the six ``T_aab``, ``T_xyz``) make the
+    field ``b = K J`` ``(3, 13, 3 [J])`` and the symmetric third-derivative tensor
+    ``T_ijk`` ``(27, 13)`` (``T_aaa = −T_abb − T_acc``: K's trace is constant outside)."""
+    b = np.zeros((3, 13, 3))
+    for a in range(3):
+        b[a, a, a] = 1.0  # K_aa J_a
+        for other in (_NEXT[a], _LAST[a]):
+            c = 3 - a - other
+            b[a, 3 + c, other] = -1.0  # K_ab = −ln(r + d_c)
+    pair = {(int(a), int(c)): 6 + k for k, (a, c) in enumerate(zip(_QA, _QC, strict=True))}
+    t = np.zeros((3, 3, 3, 13))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                axes = sorted((i, j, k))
+                if len(set(axes)) == 3:
+                    t[i, j, k, 12] = 1.0
+                elif len(set(axes)) == 2:
+                    a = axes[1]  # the repeated axis
+                    other = axes[0] if axes[2] == a else axes[2]
+                    t[i, j, k, pair[(a, 3 - a - other)]] = 1.0
+                else:  # T_aaa = −T_bba − T_cca
+                    a = i
+                    for other in (_NEXT[a], _LAST[a]):
+                        t[i, j, k, pair[(other, 3 - a - other)]] = -1.0
+    return b, t.reshape(27, 13)
+
+
+_B_OF_SUMS, _T_OF_SUMS = _corner_terms()
+
+
+class ReadingField:
+    """One orientation's readings ``(S, 3)`` mT and their Jacobian ``(S, 3, 3)`` mT/rad in closed
+    form: the model of :func:`joint_calib.field.field_jacobian`, every constant of the geometry
+    laid out once, for the streaming path.
+
+    A uniformly polarised cuboid's field is a sum over its eight corners of ``K(d) J / 4π``
+    (``d`` the sensor's offset from a corner, ``r = |d|``): ``K_aa = atan(d_b d_c / (d_a r))``,
+    ``K_ab = −ln(r + d_c)`` (Yang 1990; Camacho 2013). ``K`` is a Hessian, so its spatial
+    derivatives are the symmetric third derivatives ``T_aab = −(d_a / r) / (r + d_c)``,
+    ``T_xyz = −1 / r``, ``T_aaa = −T_abb − T_acc``: the field's gradient in closed form where
+    ``field_jacobian`` takes a central difference (they agree to 1e-7 relative; a test keeps
+    them so). ``ln(r + d)`` and ``1 / (r + d)`` are taken in their cancellation-free forms where
+    ``d < 0``. Everything after the 13 corner sums is linear in them with constant coefficients
+    (the polarisations, the magnets' turns), so one matrix product gives the ball-frame field and
+    its gradient at every sensor: ~50 µs per orientation against ~0.6 ms through magpylib's core,
+    whose per-call checks and mirroring dominate at 7 × M × S points.
+    """
+
+    def __init__(self, geom: Geometry):
+        m = geom.magnet_count
+        self.sensor_position = np.ascontiguousarray(geom.sensor_position_m)  # (S, 3)
+        self.magnet_position = np.ascontiguousarray(geom.magnet_position_m)[:, None, :]  # (M,1,3)
+        self.magnet_rotation = np.ascontiguousarray(geom.magnet_rotation)  # (M, 3, 3)
+        corners = _CORNER_SIGNS[None] * geom.magnet_dimension_m[:, None, :] / 2.0  # (M, 8, 3)
+        self.corners = np.ascontiguousarray(corners.transpose(2, 0, 1))[:, :, :, None]
+        pol = geom.magnet_polarization_T * (1e3 / (4.0 * np.pi))  # (M, 3) mT, with the 1/4π
+        rm = geom.magnet_rotation
+        # ball-frame field v_a = Σ_m R_m[a, i] b_i, b_i = Σ_n B[i, n, j] J_j sums_n
+        field_part = np.einsum("mai,inj,mj->anm", rm, _B_OF_SUMS, pol)  # (3, 13, M)
+        # ball-frame gradient Σ_m R_m G R_mᵀ, G_ik = Σ_j T_ijk J_j
+        t = _T_OF_SUMS.reshape(3, 3, 3, 13)
+        grad_part = np.einsum("mai,ijkn,mj,mbk->abnm", rm, t, pol, rm).reshape(9, 13, m)
+        both = np.concatenate([field_part, grad_part])  # (12, 13, M)
+        # the corners' signs folded in: (12, 13 · M · 8) against the terms laid out (13, M, 8, S)
+        self.combine = np.ascontiguousarray(
+            (both[:, :, :, None] * _PARITY[None, None, None, :]).reshape(12, -1)
+        )
+        self.sensor_rotation_t = np.ascontiguousarray(geom.sensor_rotation.transpose(0, 2, 1))
+        self.gain = np.ascontiguousarray(geom.sensor_gain)
+        self.gain_j = self.gain[..., None]
+        self.offset = np.ascontiguousarray(geom.sensor_offset_mT)
+        self.sensor_count = geom.sensor_count
+        self._terms = np.empty((13,) + (m, 8, geom.sensor_count))
+
+    def __call__(self, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Readings ``(S, 3)`` and ``d reading / d δ`` ``(S, 3, 3)`` for a body-frame turn
+        ``R → R·exp([δ]×)`` (as :func:`joint_calib.field.rotation_jacobian`)."""
+        y = self.sensor_position @ rotation  # (S, 3): Rᵀ x_s, the sensors in the ball frame
+        u = (y[None] - self.magnet_position) @ self.magnet_rotation  # (M, S, 3) magnet frames
+        d = u.transpose(2, 0, 1)[:, :, None, :] - self.corners  # (3, M, 8, S)
+        d2 = d * d
+        r = np.sqrt(d2[0] + d2[1] + d2[2])
+        rd = r + np.abs(d)
+        rho2 = d2[_NEXT] + d2[_LAST]  # r² − d_a² without the cancellation
+        neg = d < 0
+        out = self._terms
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_rd = np.log(rd)
+            out[3:6] = np.where(neg, np.log(rho2) - log_rd, log_rd)  # ln(r + d)
+            inv = np.where(neg, rd / rho2, 1.0 / rd)  # 1 / (r + d)
+            np.arctan(d[_NEXT] * d[_LAST] / (d * r), out=out[0:3])
+            np.multiply(d[_QA] / r, inv[_QC], out=out[6:12])
+            np.divide(1.0, r, out=out[12])
+        out[6:13] *= -1.0
+        both = self.combine @ out.reshape(-1, out.shape[-1])  # (12, S)
+        v = both[0:3].T  # (S, 3) ball-frame field
+        g_ball = both[3:12].T.reshape(-1, 3, 3)
+        # the magnet turns with the ball, the sensor (seen from the ball) the other way
+        d_ball = g_ball @ (y @ _LEVI).reshape(-1, 3, 3) - (v @ _LEVI).reshape(-1, 3, 3)
+        to_sensor = self.sensor_rotation_t @ rotation  # (S, 3, 3): M_sᵀ R
+        reading = self.gain * (to_sensor @ v[..., None])[..., 0] + self.offset
+        return reading, self.gain_j * (to_sensor @ d_ball)
+
+
+TRACK_STEPS = 3
+"""Streaming: Gauss–Newton steps from the previous reading's estimate (its field and Jacobian
+kept, so the first step costs no evaluation). At 65 Hz the joint turns a few mrad between
+readings and the steps converge quadratically from there while no axis is Huber-weighted; where
+one is, the iteration converges linearly and goes on, up to :data:`LM_ITERATIONS` in all."""
+TRACK_TOL_RAD = 1e-6
+"""A tracked fit has converged when its last step is below this: what is left is far below
+any noise (0.1° is 1.7e-3 rad). Where some axis is Huber-weighted the iteration converges
+linearly, so the step must be this small."""
+TRACK_TOL_QUADRATIC_RAD = 1e-4
+"""... and where none is (the Gauss–Newton iteration converges quadratically), a step below this
+leaves an error of the order of its square, 1e-8 rad: the step is then taken on the
+linearisation without evaluating the field again (one evaluation per reading instead of two)."""
+
+
+def _huber_cost_single(r: np.ndarray) -> float:
+    """:func:`_huber_cost` of one reading's whitened residuals (zero on unusable axes)."""
+    a = np.abs(r)
+    return float(np.where(a <= HUBER_K, 0.5 * a * a, HUBER_K * a - 0.5 * HUBER_K**2).sum())
+
+
+def _damped_step(h: np.ndarray, g: np.ndarray, lam: float) -> list[float] | None:
+    """``−(H + λ tr(H)/3 I)⁻¹ g`` for one reading's ``3 × 3`` ``H`` (Cramer's rule in scalar
+    arithmetic: a tenth of ``np.linalg.solve``'s call on one system); None if singular."""
+    (a, b, c), (d, e, f), (p, q, r) = h.tolist()
+    add = lam * max((a + e + r) / 3.0, 1e-12)
+    a, e, r = a + add, e + add, r + add
+    g0, g1, g2 = g.tolist()
+    c0, c1, c2 = e * r - f * q, f * p - d * r, d * q - e * p  # cofactors of the first row
+    det = a * c0 + b * c1 + c * c2
+    if not (det != 0.0 and math.isfinite(det)):
+        return None
+    inv = 1.0 / det
+    return [
+        -inv * (c0 * g0 + (c * q - b * r) * g1 + (b * f - c * e) * g2),
+        -inv * (c1 * g0 + (a * r - c * p) * g1 + (c * d - a * f) * g2),
+        -inv * (c2 * g0 + (b * p - a * q) * g1 + (a * e - b * d) * g2),
+    ]
+
+
+def _spread(info: np.ndarray) -> float:
+    """``sqrt(trace(info⁻¹))`` of one reading's ``3 × 3`` information (the geodesic spread), as
+    :func:`_inverse_or_inf` gives it: ∞ where an eigenvalue is below 1e-12 of the largest."""
+    (a, b, c), (d, e, f), (p, q, r) = info.tolist()
+    c0, c1, c2 = e * r - f * q, f * p - d * r, d * q - e * p
+    det = a * c0 + b * c1 + c * c2
+    tr = a + e + r
+    # λ_min ≥ det / tr², so this keeps well inside _inverse_or_inf's 1e-12; the rest go there
+    if math.isfinite(det) and tr > 0 and det > 1e-9 * tr**3:
+        return math.sqrt((c0 + (a * r - c * p) + (a * e - b * d)) / det)
+    cov = _inverse_or_inf(info[None])[0]
+    return float(np.sqrt(cov[0, 0] + cov[1, 1] + cov[2, 2]))
+
+
+def _expm_single(w: Sequence[float]) -> np.ndarray:
+    """``exp([w]×)`` of one rotation vector (Rodrigues' formula in scalar arithmetic: the
+    streaming path's turn, several times faster than scipy's on one vector)."""
+    x, y, z = w
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-24:
+        a, b = 1.0, 0.5
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
+
+
+@dataclass
+class ReadingFit:
+    """One reading's fit: its rotation, the field and Jacobian there (the next reading's warm
+    start reuses them), χ², the usable axes, the geodesic spread, and whether it converged."""
+
+    rotation: np.ndarray  # (3, 3)
+    field: np.ndarray  # (S, 3) mT, the model at ``rotation``
+    jacobian: np.ndarray  # (S, 3, 3)
+    chi2: float
+    dof: int
+    std: float  # rad, sqrt(trace cov); inf where unobservable
+    converged: bool
+    iterations: int
+
+    @property
+    def per_axis(self) -> float:
+        return self.chi2 / max(self.dof, 1)
+
+    @property
+    def finite(self) -> bool:
+        return bool(np.isfinite(self.rotation).all() and math.isfinite(self.chi2))
+
+
+class ReadingSolver:
+    """:meth:`PhysicsEstimator.solve` / :meth:`~PhysicsEstimator.solve_robust` for one reading
+    on :class:`ReadingField`: the same Huber-weighted cost, damping, acceptance and stopping
+    rules, without the batch path's per-call array set-up."""
+
+    def __init__(self, estimator: PhysicsEstimator):
+        self.estimator = estimator
+        self.field = ReadingField(estimator.geometry)
+        self.inv_sigma = 1.0 / np.asarray(estimator.sigma_mT, dtype=float)
+        self.sensor_count = estimator.sensor_count
+
+    def evaluate(self, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.field(rotation)
+
+    def solve(
+        self,
+        y: np.ndarray,
+        ok: np.ndarray,
+        rotation: np.ndarray,
+        at: tuple[np.ndarray, np.ndarray] | None = None,
+        *,
+        iterations: int = LM_ITERATIONS,
+        tol: float = STEP_TOL_RAD,
+        tol_quadratic: float | None = None,
+    ) -> ReadingFit:
+        """Levenberg–Marquardt from ``rotation`` (whose field and Jacobian ``at`` may be given)
+        on readings ``y`` ``(S, 3)`` (zero where not ``ok``), usable sensors ``ok`` ``(S,)``.
+
+        It stops at a step below ``tol`` (below ``tol_quadratic`` where no axis is
+        Huber-weighted), taken on the linearisation (``f + J δ``, ``J`` kept) instead of a new
+        evaluation: what that leaves out is of the order of the step squared."""
+        tol_q = tol if tol_quadratic is None else tol_quadratic
+        scale = self.inv_sigma * ok[:, None]  # (S, 3) whitening, 0 on unusable sensors
+        scale_j = scale[..., None]
+        rot = rotation
+        f, j = self.field(rot) if at is None else at
+        res = ((f - y) * scale).reshape(-1)
+        jm = (j * scale_j).reshape(-1, 3)
+        cost = _huber_cost_single(res)
+        lam = 1e-3
+        step = math.inf
+        done = 0
+        for it in range(iterations):
+            done = it + 1
+            a = np.abs(res)
+            stop = tol
+            if a.max() <= HUBER_K:
+                h = jm.T @ jm
+                g = jm.T @ res
+                stop = tol_q
+            else:
+                jw = jm.T * np.where(a <= HUBER_K, 1.0, HUBER_K / np.maximum(a, 1e-300))
+                h = jw @ jm
+                g = jw @ res
+            delta = _damped_step(h, g, lam)
+            if delta is None:
+                break
+            step = math.sqrt(delta[0] * delta[0] + delta[1] * delta[1] + delta[2] * delta[2])
+            cand = rot @ _expm_single(delta)
+            if step < stop:  # converged: the last, tiny step on the linearisation
+                d = np.asarray(delta)
+                f = f + j @ d
+                rot = cand
+                res = res + jm @ d
+                break
+            f_c, j_c = self.field(cand)
+            res_c = ((f_c - y) * scale).reshape(-1)
+            cost_c = _huber_cost_single(res_c)
+            if cost_c <= cost:
+                rot, f, j, res, cost = cand, f_c, j_c, res_c, cost_c
+                jm = (j * scale_j).reshape(-1, 3)
+                lam = max(lam / 3.0, 1e-9)
+            else:
+                lam *= 4.0
+            if lam > 1e6:
+                break
+        return ReadingFit(
+            rot, f, j, float(res @ res), 3 * int(ok.sum()), _spread(jm.T @ jm), step < stop, done
+        )
+
+    def solve_robust(
+        self,
+        y: np.ndarray,
+        ok: np.ndarray,
+        rotation: np.ndarray,
+        at: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> ReadingFit:
+        """:meth:`solve`, then, where the fit is poor, a refit without each usable sensor in turn
+        (as :meth:`PhysicsEstimator.solve_robust`)."""
+        fit = self.solve(y, ok, rotation, at)
+        if not (fit.per_axis > OUTLIER_CHI2 and int(ok.sum()) > MIN_SENSORS_LEFT):
+            return fit
+        best, best_score = fit, fit.per_axis
+        for s in range(self.sensor_count):
+            if not ok[s]:
+                continue
+            ok_s = ok.copy()
+            ok_s[s] = False
+            alt = self.solve(y, ok_s, fit.rotation, (fit.field, fit.jacobian))
+            score = alt.per_axis
+            if score < best_score and score < OUTLIER_CHI2:
+                best, best_score = alt, score
+        return best
+
+    def cold(self, y: np.ndarray, ok: np.ndarray) -> ReadingFit:
+        """From the start table's nearest pose (a first reading, or a warm fit that is poor)."""
+        start = self.estimator.start(y[None], ok[None])[0]
+        return self.solve_robust(y, ok, start)

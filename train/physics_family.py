@@ -23,11 +23,17 @@ from .data import Normalisation, Rows
 from .family import Bound, FitContext, Fitted, ModelFamily, Prediction
 from .fit_records import FitRecord, GeometryFit
 from .physics import (
+    LM_ITERATIONS,
     LOOSE_SIGMA,
+    OUTLIER_CHI2,
     RESTART_CHI2,
+    TRACK_STEPS,
+    TRACK_TOL_QUADRATIC_RAD,
+    TRACK_TOL_RAD,
     Geometry,
     Layout,
     PhysicsEstimator,
+    ReadingFit,
     Solution,
     data_step,
     fit_geometry,
@@ -292,11 +298,11 @@ class PhysicsModel:
         return sol
 
 
-class PhysicsEngine:
-    """Streaming: each reading warm-started from the previous estimate (two or three iterations);
-    a first reading or a poor fit starts from the table; a reading without a usable sensor holds
-    the previous estimate (std ∞). Agrees with the batch path: both keep the better of the two
-    starts wherever the first is poor."""
+class PhysicsBatchEngine:
+    """Streaming through the batch path's solver, one reading at a time (the reference engine,
+    ``backend="torch"``, and the streaming benchmark's baseline): each reading warm-started from
+    the previous estimate; a first reading or a poor fit starts from the table; a reading
+    without a usable sensor holds the previous estimate (std ∞)."""
 
     def __init__(self, model: PhysicsModel):
         self.model = model
@@ -320,6 +326,87 @@ class PhysicsEngine:
                 sol = cold
         self._prev = sol.rotation[0]
         return sol.rotation[0].copy(), float(sol.std_rad[0])
+
+
+class PhysicsEngine:
+    """Streaming at the control loop's rate: :data:`~.physics.TRACK_STEPS` Gauss–Newton steps
+    (damped as the first steps of Levenberg–Marquardt) from the previous reading's estimate, on
+    the closed-form field and Jacobian (:class:`~.physics.ReadingField`), the previous
+    reading's field and Jacobian reused for the first step. The full fit (Levenberg–Marquardt to
+    convergence, a refit without each sensor, the start table) runs only after a reset (a first
+    reading, a gap), on a fit that did not converge in those steps, or on a poor one: χ² per
+    usable axis above :data:`~.physics.OUTLIER_CHI2`, in units of the noise the geometry fit
+    left (each axis' σ is the larger of the sensor's noise and the fit's residual), where the
+    batch path would refit without a sensor too. The same decisions as the batch path, so both
+    give the same estimates (a test checks it); a reading without a usable sensor holds the
+    previous estimate (std ∞). A fit that is not finite (a geometry whose field overflows)
+    answers a NaN rotation, never a made-up one."""
+
+    def __init__(self, model: PhysicsModel):
+        from .physics import ReadingSolver
+
+        self.model = model
+        est = model.estimator
+        s = est.sensor_count
+        # the start table and the k-d trees of every reading with all sensors or all but one
+        # usable, now rather than on the first reading of a session (a geometry whose field
+        # overflows is answered per reading, as not finite)
+        with np.errstate(all="ignore"):
+            self.solver = ReadingSolver(est)
+            patterns = np.vstack([np.ones((1, s), bool), ~np.eye(s, dtype=bool)])
+            _, f_tab = est._table()
+            est.start(np.nan_to_num(f_tab[:1]).repeat(len(patterns), axis=0), patterns)
+        self._prev: ReadingFit | None = None
+        self._y = np.zeros((s, 3))
+        self.fast_fits = 0  # readings the tracked steps answered
+        self.full_fits = 0  # readings the full fit answered
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def update(
+        self, field_mT: np.ndarray, usable: np.ndarray, target: np.ndarray | None
+    ) -> tuple[np.ndarray, float]:
+        ok = np.asarray(usable, dtype=bool)
+        prev = self._prev
+        if not ok.any():
+            return (np.eye(3) if prev is None else prev.rotation.copy()), math.inf
+        y = self._y
+        np.copyto(y, field_mT)
+        y[~ok] = 0.0
+        with np.errstate(all="ignore"):  # a fit that is not finite is answered as NaN below
+            sol = self._fit(y, ok, prev)
+        if not sol.finite:
+            self._prev = None
+            return np.full((3, 3), np.nan), math.nan
+        self._prev = sol
+        return sol.rotation.copy(), sol.std
+
+    def _fit(self, y: np.ndarray, ok: np.ndarray, prev: ReadingFit | None) -> ReadingFit:
+        solver = self.solver
+        if prev is not None:
+            track = solver.solve(
+                y, ok, prev.rotation, (prev.field, prev.jacobian),
+                iterations=TRACK_STEPS, tol=TRACK_TOL_RAD, tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
+            )  # fmt: skip
+            if track.finite and track.per_axis <= OUTLIER_CHI2:
+                if not track.converged:  # on, from where the steps got (Huber-weighted axes
+                    # converge linearly): the same iteration, not the whole fit again
+                    track = solver.solve(
+                        y, ok, track.rotation, (track.field, track.jacobian),
+                        iterations=LM_ITERATIONS - TRACK_STEPS, tol=TRACK_TOL_RAD,
+                        tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
+                    )  # fmt: skip
+                if track.finite and track.converged and track.per_axis <= OUTLIER_CHI2:
+                    self.fast_fits += 1
+                    return track
+        self.full_fits += 1
+        sol = None if prev is None else solver.solve_robust(y, ok, prev.rotation)
+        if sol is None or not sol.finite or sol.chi2 > RESTART_CHI2 * max(sol.dof, 1):
+            cold = solver.cold(y, ok)  # first reading, or the warm fit is poor: from the table
+            if sol is None or not sol.finite or cold.chi2 < sol.chi2:
+                sol = cold
+        return sol
 
 
 class PhysicsFamily(ModelFamily):
@@ -535,6 +622,9 @@ class PhysicsFamily(ModelFamily):
 
     def engine(self, model: Any) -> PhysicsEngine:
         return PhysicsEngine(model)
+
+    def reference_engine(self, model: Any) -> PhysicsBatchEngine:
+        return PhysicsBatchEngine(model)
 
     # ---- the model directory -----------------------------------------------------------------
 

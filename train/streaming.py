@@ -15,10 +15,17 @@ start), the filter's posterior for the DVBF. A flagged (``ok=False``) or missing
 never fed as a value: window models see it zeroed with its flag cleared, the DVBF leaves it out of
 the fusion product (a reading with no usable sensor is a pure prediction step). ``reset()``
 starts a new stream (after a gap, a reset of the sensors, a new session).
+
+A model output that is not a number is reported as such: ``e.finite`` is False and ``q``,
+``quat`` and ``rotation`` are NaN (never a stand-in rotation). The estimator knows it from the
+engine itself: a rotation that is not finite (the physics engine's answer to a fit that is not),
+or an overflow or invalid operation in the engine's own arithmetic (weights or inputs whose sums
+overflow float32; the 6D map would otherwise turn the NaN into an axis-aligned rotation).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -43,6 +50,7 @@ class Estimate:
     rotation: np.ndarray  # (3, 3)
     std: float  # rad: RMS orientation spread under the model's uncertainty; NaN if it has none
     sensors_used: int  # usable sensors in this reading
+    finite: bool = True  # False: the model's output was not a number (q, quat, rotation NaN)
 
 
 class JointEstimator:
@@ -81,6 +89,7 @@ class JointEstimator:
         self._engine = (
             self.family.engine(model) if backend == "numpy" else self.family.reference_engine(model)
         )
+        self._arithmetic_fault = False
 
     @classmethod
     def load(
@@ -121,11 +130,24 @@ class JointEstimator:
         """
         f, usable = self._reading(field_mT, ok)
         u = None if target is None else np.asarray(target, dtype=np.float32).reshape(3)
-        rot, std = self._engine.update(f, usable, u)
+        self._arithmetic_fault = False
+        with np.errstate(over="call", invalid="call", call=self._fault):
+            rot, std = self._engine.update(f, usable, u)
+        used = int(usable.sum())
+        if self._arithmetic_fault or not np.isfinite(rot).all():
+            nan = math.nan
+            return Estimate(
+                q=np.full(3, nan), quat=np.full(4, nan), rotation=np.full((3, 3), nan),
+                std=nan, sensors_used=used, finite=False,
+            )  # fmt: skip
         quat = matrix_to_quat_xyzw(rot)
         q = (
             matrix_to_euler_xyz(rot)
             if self._fast_euler
             else Rotation.from_matrix(rot).as_euler(self.euler)
         )
-        return Estimate(q=q, quat=quat, rotation=rot, std=std, sensors_used=int(usable.sum()))
+        return Estimate(q=q, quat=quat, rotation=rot, std=std, sensors_used=used)
+
+    def _fault(self, kind: str, flag: int) -> None:
+        """numpy's call on an overflow or invalid operation inside the engine's update."""
+        self._arithmetic_fault = True

@@ -80,13 +80,6 @@ def steady_ns() -> int:
     return STEADY_BASE_NS + time.monotonic_ns()
 
 
-def default_rotation(rot: np.ndarray) -> bool:
-    """Whether a model's rotation is the 6D map's fallback for a non-finite output: an exact
-    signed permutation of the axes (a network's real output never lands on one exactly)."""
-    r = np.asarray(rot, float)
-    return bool(not np.isfinite(r).all() or np.isin(r, (-1.0, 0.0, 1.0)).all())
-
-
 class ReadingCheck(Protocol):
     """The causal fault check of one joint's readings (``calibrate.readings.LiveReadingCheck``)."""
 
@@ -344,7 +337,7 @@ class JointLoop:
             self._last_receive_ns, self._last_sample_ns = r.receive_ns, r.sample_ns
             if e.sensors_used > 0:
                 self._last_usable_ns = r.receive_ns
-            finite = bool(np.isfinite(e.q).all() and np.isfinite(e.quat).all())
+            finite = e.finite  # the estimator's own word: NaN out, never a stand-in rotation
             if e.sensors_used == 0:
                 # no usable sensor: whatever the model answers, it did not measure it
                 self.stats.no_usable_sensor += 1
@@ -356,7 +349,7 @@ class JointLoop:
                     flags,
                     has_reading=True,
                 )
-            elif not finite or default_rotation(e.rotation):
+            elif not finite:
                 self.stats.model_faults += 1
                 est = self._invalid(
                     "fault",

@@ -186,6 +186,8 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
             "wall_s": result.wall_s,
             "stopped_by": result.stopped_by,
             "latency_ms": latency_summary([j.loop.stats for j in session.joints]),
+            # the same over the joints of each model kind (a slow kind shows as itself)
+            "latency_by_model_ms": latency_by_model(session.joints),
             "published": {
                 "url": session.publish_url,
                 "sent": pub.sent if pub is not None else 0,
@@ -198,6 +200,15 @@ def session_summary(session: Any, result: SessionResult) -> dict[str, Any]:
             "notes": session.notes,
         }
     )
+
+
+def latency_by_model(joints: Any) -> dict[str, dict[str, float]]:
+    """Per model kind (``lstm``, ``physics``, ``mlp+physics`` …): readings, p50 / p99 / max
+    latency (ms) over every reading of every joint running that kind."""
+    kinds: dict[str, list[Any]] = {}
+    for j in joints:
+        kinds.setdefault(str(j.kind), []).append(j.loop.stats)
+    return {kind: latency_summary(stats) for kind, stats in sorted(kinds.items())}
 
 
 def _malformed(j: Any, st: Any) -> dict[str, int]:
@@ -242,6 +253,11 @@ def summary_text(summary: dict[str, Any]) -> str:
         f"latency over every reading p50 {_fmt(summary['latency_ms']['p50_ms'])} / p99 "
         f"{_fmt(summary['latency_ms']['p99_ms'])} / max {_fmt(summary['latency_ms']['max_ms'])} ms"
     ]
+    for kind, lat in (summary.get("latency_by_model_ms") or {}).items():
+        lines.append(
+            f"  {kind}: {lat.get('readings', 0)} readings, p50 {_fmt(lat.get('p50_ms'))} / p99 "
+            f"{_fmt(lat.get('p99_ms'))} / max {_fmt(lat.get('max_ms'))} ms"
+        )
     pub = summary["published"]
     if pub["url"]:
         stalled = pub.get("dropped_link_not_draining", 0)
