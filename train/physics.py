@@ -871,23 +871,33 @@ class ReadingField:
         t = _T_OF_SUMS.reshape(3, 3, 3, 13)
         grad_part = np.einsum("mai,ijkn,mj,mbk->abnm", rm, t, pol, rm).reshape(9, 13, m)
         both = np.concatenate([field_part, grad_part])  # (12, 13, M)
+        both[:, 6:13] *= -1.0  # the terms are computed as d_a / r / (r + d_c) and 1 / r
         # the corners' signs folded in: (12, 13 · M · 8) against the terms laid out (13, M, 8, S)
         self.combine = np.ascontiguousarray(
             (both[:, :, :, None] * _PARITY[None, None, None, :]).reshape(12, -1)
         )
-        self.sensor_rotation_t = np.ascontiguousarray(geom.sensor_rotation.transpose(0, 2, 1))
-        self.gain = np.ascontiguousarray(geom.sensor_gain)
-        self.gain_j = self.gain[..., None]
+        # d[a, m, c, s] = Σ_j R_m[j, a] y_s[j] − (R_mᵀ p_m + corner_mc)_a: one product for all
+        self.to_corners = np.ascontiguousarray(
+            np.broadcast_to(rm.transpose(2, 0, 1)[:, :, None, :], (3, m, 8, 3)).reshape(-1, 3)
+        )
+        local = np.einsum("mja,mj->am", rm, geom.magnet_position_m)  # R_mᵀ p_m
+        self.corner_offset = (local[:, :, None] + corners.transpose(2, 0, 1)).reshape(-1, 1)
+        self.shape = (3, m, 8, geom.sensor_count)
+        self.sensor_position_t = np.ascontiguousarray(geom.sensor_position_m.T)  # (3, S)
+        # gain ⊙ M_sᵀ, M_s the (coupled) sensor rotation
+        self.sensor_map = np.ascontiguousarray(
+            geom.sensor_gain[:, :, None] * geom.sensor_rotation.transpose(0, 2, 1)
+        )
         self.offset = np.ascontiguousarray(geom.sensor_offset_mT)
         self.sensor_count = geom.sensor_count
         self._terms = np.empty((13,) + (m, 8, geom.sensor_count))
+        self._both = np.empty((geom.sensor_count, 3, 4))
 
     def __call__(self, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Readings ``(S, 3)`` and ``d reading / d δ`` ``(S, 3, 3)`` for a body-frame turn
         ``R → R·exp([δ]×)`` (as :func:`joint_calib.field.rotation_jacobian`)."""
-        y = self.sensor_position @ rotation  # (S, 3): Rᵀ x_s, the sensors in the ball frame
-        u = (y[None] - self.magnet_position) @ self.magnet_rotation  # (M, S, 3) magnet frames
-        d = u.transpose(2, 0, 1)[:, :, None, :] - self.corners  # (3, M, 8, S)
+        y_t = rotation.T @ self.sensor_position_t  # (3, S): Rᵀ x_s, the sensors in the ball frame
+        d = (self.to_corners @ y_t - self.corner_offset).reshape(self.shape)  # (3, M, 8, S)
         d2 = d * d
         r = np.sqrt(d2[0] + d2[1] + d2[2])
         rd = r + np.abs(d)
@@ -901,15 +911,18 @@ class ReadingField:
             np.arctan(d[_NEXT] * d[_LAST] / (d * r), out=out[0:3])
             np.multiply(d[_QA] / r, inv[_QC], out=out[6:12])
             np.divide(1.0, r, out=out[12])
-        out[6:13] *= -1.0
         both = self.combine @ out.reshape(-1, out.shape[-1])  # (12, S)
         v = both[0:3].T  # (S, 3) ball-frame field
         g_ball = both[3:12].T.reshape(-1, 3, 3)
         # the magnet turns with the ball, the sensor (seen from the ball) the other way
-        d_ball = g_ball @ (y @ _LEVI).reshape(-1, 3, 3) - (v @ _LEVI).reshape(-1, 3, 3)
-        to_sensor = self.sensor_rotation_t @ rotation  # (S, 3, 3): M_sᵀ R
-        reading = self.gain * (to_sensor @ v[..., None])[..., 0] + self.offset
-        return reading, self.gain_j * (to_sensor @ d_ball)
+        cols = self._both
+        cols[:, :, 0] = v
+        np.subtract(
+            g_ball @ (y_t.T @ _LEVI).reshape(-1, 3, 3), (v @ _LEVI).reshape(-1, 3, 3),
+            out=cols[:, :, 1:],
+        )  # fmt: skip
+        mapped = (self.sensor_map @ rotation) @ cols  # (S, 3, 4): gain ⊙ M_sᵀ R [v | d_ball]
+        return mapped[:, :, 0] + self.offset, mapped[:, :, 1:]
 
 
 TRACK_STEPS = 3

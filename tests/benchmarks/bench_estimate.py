@@ -16,7 +16,9 @@ reading's stamp).
 ``--mode accuracy``: the live geodesic error of the simulated default against the simulator's
 truth next to what ``joint-calib evaluate`` reports for the same model on a dataset of the same
 rig, collected here (``--seed``, ``--duration`` seconds, the whole log as the test split): once
-with the live joint on the same seed (the same trajectory), once on the next seed.
+with the live joint on the same seed (the same trajectory), once on the next seed; with the live
+session's latency overall and per model kind (``--model`` may be any kind: a physics model
+directory gives issue #29's one-joint physics figures).
 
 Baseline beside the latency: the streaming estimator alone (``JointEstimator.update`` on one
 thread, the cost the loop cannot go below) and the 5 ms budget. Without ``--model`` a model of
@@ -272,23 +274,48 @@ def accuracy_pair(model: Path, work: Path, duration: float, seed: int, live_seed
     )  # fmt: skip
     if p.returncode != 0:
         sys.exit(f"estimate failed: {p.stderr}")
-    live = json.loads(p.stdout)["joints"]["shoulder_left"]["accuracy"]["vs_simulator_truth"]
+    session = json.loads(p.stdout)
+    accuracy = session["joints"]["shoulder_left"]["accuracy"]
+    live = accuracy["vs_simulator_truth"]
+    # evaluate's reference is the dataset's ground truth (the trackers through align's
+    # calibration): the live log's estimates against its own trackers, calibrated the same way,
+    # are the like-for-like figure; the simulator's truth has no tracker or calibration error
+    live_trk = accuracy.get("vs_trackers") or {}
     same = "the same trajectory" if seed == live_seed else "another trajectory"
     print(
         f"\nlive vs evaluate, {duration:g} s each: dataset seed {seed}, live seed {live_seed} "
         f"({same}); model {model}"
     )
     print(f"  {'':<34} {'median °':>9} {'rmse °':>9} {'p95 °':>9} {'MSE rad²':>10} {'frames':>7}")
-    rows = (("evaluate (dataset, all test)", ref), ("estimate (live, vs sim truth)", live))
+    rows = [("evaluate (dataset, all test)", ref)]
+    if live_trk.get("frames"):
+        rows.append(("estimate (live, vs trackers, calib.)", live_trk))
+    rows.append(("estimate (live, vs sim truth)", live))
     for what, acc in rows:
         g = acc["geodesic_deg"]
         print(
             f"  {what:<34} {g['median']:>9.3f} {g['rmse']:>9.3f} {g['p95']:>9.3f} "
             f"{acc['mse_rad2']['combined']:>10.3g} {acc['frames']:>7}"
         )
-    for k in ("median", "rmse"):
-        r = live["geodesic_deg"][k] / ref["geodesic_deg"][k]
-        print(f"  geodesic {k}: live / evaluate = {r:.3f} (within 10 %: {abs(r - 1) <= 0.10})")
+    for label, acc in (("vs trackers", live_trk), ("vs sim truth", live)):
+        if not acc.get("frames"):
+            continue
+        for k in ("median", "rmse"):
+            r = acc["geodesic_deg"][k] / ref["geodesic_deg"][k]
+            print(
+                f"  geodesic {k}: live ({label}) / evaluate = {r:.3f} (within 5 %: "
+                f"{abs(r - 1) <= 0.05}, 10 %: {abs(r - 1) <= 0.10})"
+            )
+    lat = session["latency_ms"]
+    print(
+        f"  live latency (receive -> estimate handed on), {lat['readings']} readings: p50 "
+        f"{lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, max {lat['max_ms']:.2f} ms"
+    )
+    for kind, k_lat in (session.get("latency_by_model_ms") or {}).items():
+        print(
+            f"    {kind}: p50 {k_lat['p50_ms']:.3f} ms, p99 {k_lat['p99_ms']:.3f} ms, max "
+            f"{k_lat['max_ms']:.2f} ms"
+        )
 
 
 def main() -> None:
