@@ -130,10 +130,10 @@ def _stream(est: JointEstimator, y: np.ndarray, ok: np.ndarray) -> np.ndarray:
 
 
 def test_streaming_tracks_with_a_few_steps_agrees_with_the_full_fit_and_refits_after_a_reset():
-    """On a smooth trajectory nearly every reading is answered by the tracked Gauss–Newton
-    steps, and each agrees with the batch path's full fit (what evaluate runs) far inside the
-    noise; a reset, a jump and an unflagged faulty sensor each go to the full fit, which gives
-    the batch path's answer there too."""
+    """On a smooth trajectory every reading after the first is answered by the tracked
+    Gauss–Newton steps, each the batch path's full fit (what evaluate runs) far inside the
+    noise; a reset and a jump go to the full fit, which gives the batch path's answer there too;
+    an unflagged faulty sensor is left out as the batch path leaves it out."""
     from joint_calib.train.model_config import ModelConfig
     from joint_calib.train.physics_family import PhysicsModel
 
@@ -157,19 +157,27 @@ def test_streaming_tracks_with_a_few_steps_agrees_with_the_full_fit_and_refits_a
     again = est.update(y[300], ok[300]).rotation
     assert engine.full_fits == 2
     assert geodesic_angle_matrix(again[None], batch[300:301])[0] < 1e-3 * noise
-    # a jump (a reading from elsewhere on the path) is a poor tracked fit: the full fit runs
+    # a jump (a reading from elsewhere on the path): the same answer as the batch path's
     jump = est.update(y[10], ok[10]).rotation
-    assert engine.full_fits == 3
     assert geodesic_angle_matrix(jump[None], batch[10:11])[0] < 1e-3 * noise
-    # an unflagged spike on one sensor: the full fit leaves that sensor out, as the batch does
+    # two sensors off: no fit without one sensor is good either, so the full fit runs
+    fits_before = engine.full_fits
+    two_off = y[11].copy()
+    two_off[1:3] += 20.0
+    assert est.update(two_off, ok[11]).finite and engine.full_fits == fits_before + 1
+    est.update(y[10], ok[10])
+    # an unflagged sensor off by 20 mT for a stretch: each reading leaves it out, as the batch
+    # path does, by the tracked steps without each sensor (no full fit per reading)
     bad = y[11:40].copy()
-    bad[5, 2] += 20.0 / math.sqrt(3)
+    bad[5:15, 2] += 20.0 / math.sqrt(3)
     fits_before = engine.full_fits
     spiked = _stream(est, bad, ok[11:40])
-    assert engine.full_fits == fits_before + 1
-    robust = model.estimator.solve_robust(bad[5:6], ok[11:12]).rotation
-    assert geodesic_angle_matrix(spiked[5:6], robust)[0] < 1e-3 * noise
-    assert geodesic_angle_matrix(spiked[5:6], rot[16:17])[0] < 5 * noise
+    assert engine.full_fits == fits_before
+    robust = model.estimator.solve_robust(bad[5:15], ok[11:21]).rotation
+    assert geodesic_angle_matrix(spiked[5:15], robust).max() < 1e-3 * noise
+    assert np.median(geodesic_angle_matrix(spiked[5:15], rot[16:26])) < 3 * noise
+    # and the readings after it are tracked again
+    assert geodesic_angle_matrix(spiked[15:], batch[26:40]).max() < 1e-3 * noise
 
 
 def test_a_physics_fit_that_is_not_finite_is_reported_never_a_rotation():

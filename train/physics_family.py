@@ -25,6 +25,7 @@ from .fit_records import FitRecord, GeometryFit
 from .physics import (
     LM_ITERATIONS,
     LOOSE_SIGMA,
+    MIN_SENSORS_LEFT,
     OUTLIER_CHI2,
     RESTART_CHI2,
     TRACK_STEPS,
@@ -332,15 +333,19 @@ class PhysicsEngine:
     """Streaming at the control loop's rate: :data:`~.physics.TRACK_STEPS` Gauss–Newton steps
     (damped as the first steps of Levenberg–Marquardt) from the previous reading's estimate, on
     the closed-form field and Jacobian (:class:`~.physics.ReadingField`), the previous
-    reading's field and Jacobian reused for the first step. The full fit (Levenberg–Marquardt to
-    convergence, a refit without each sensor, the start table) runs only after a reset (a first
-    reading, a gap), on a fit that did not converge in those steps, or on a poor one: χ² per
-    usable axis above :data:`~.physics.OUTLIER_CHI2`, in units of the noise the geometry fit
-    left (each axis' σ is the larger of the sensor's noise and the fit's residual), where the
-    batch path would refit without a sensor too. The same decisions as the batch path, so both
-    give the same estimates (a test checks it); a reading without a usable sensor holds the
-    previous estimate (std ∞). A fit that is not finite (a geometry whose field overflows)
-    answers a NaN rotation, never a made-up one."""
+    reading's field and Jacobian reused for the first step; where Huber-weighted axes make the
+    iteration converge linearly it goes on, to at most :data:`~.physics.LM_ITERATIONS`.
+
+    A converged fit that is poor (χ² per usable axis above :data:`~.physics.OUTLIER_CHI2`, in
+    units of the noise the geometry fit left: each axis' σ is the larger of the sensor's noise
+    and the fit's residual) is refitted without each sensor in turn, as the batch path does,
+    with the same steps from the previous estimate: a spiking or frozen sensor costs a few
+    evaluations per reading. The full fit (Levenberg–Marquardt, the refits without a sensor,
+    the start table) runs only after a reset (a first reading, a gap), on a fit that does not
+    converge, or where no refit is good. The same decisions as the batch path, so both give the
+    same estimates (a test checks it); a reading without a usable sensor holds the previous
+    estimate (std ∞). A fit that is not finite (a geometry whose field overflows) answers a NaN
+    rotation, never a made-up one."""
 
     def __init__(self, model: PhysicsModel):
         from .physics import ReadingSolver
@@ -389,17 +394,24 @@ class PhysicsEngine:
                 y, ok, prev.rotation, (prev.field, prev.jacobian),
                 iterations=TRACK_STEPS, tol=TRACK_TOL_RAD, tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
             )  # fmt: skip
-            if track.finite and track.per_axis <= OUTLIER_CHI2:
-                if not track.converged:  # on, from where the steps got (Huber-weighted axes
-                    # converge linearly): the same iteration, not the whole fit again
-                    track = solver.solve(
-                        y, ok, track.rotation, (track.field, track.jacobian),
-                        iterations=LM_ITERATIONS - TRACK_STEPS, tol=TRACK_TOL_RAD,
-                        tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
-                    )  # fmt: skip
-                if track.finite and track.converged and track.per_axis <= OUTLIER_CHI2:
+            if track.finite and not track.converged:  # on, from where the steps got (Huber-
+                # weighted axes converge linearly): the same iteration, not the whole fit again
+                track = solver.solve(
+                    y, ok, track.rotation, (track.field, track.jacobian),
+                    iterations=LM_ITERATIONS - TRACK_STEPS, tol=TRACK_TOL_RAD,
+                    tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
+                )  # fmt: skip
+            if track.finite and track.converged:
+                if track.per_axis <= OUTLIER_CHI2:
                     self.fast_fits += 1
                     return track
+                if int(ok.sum()) > MIN_SENSORS_LEFT:
+                    # poor: a sensor off (a spike, a frozen value) that the batch path would
+                    # leave out; the same steps without each sensor in turn first
+                    alt = self._without_one(y, ok, prev)
+                    if alt is not None:
+                        self.fast_fits += 1
+                        return alt
         self.full_fits += 1
         sol = None if prev is None else solver.solve_robust(y, ok, prev.rotation)
         if sol is None or not sol.finite or sol.chi2 > RESTART_CHI2 * max(sol.dof, 1):
@@ -407,6 +419,23 @@ class PhysicsEngine:
             if sol is None or not sol.finite or cold.chi2 < sol.chi2:
                 sol = cold
         return sol
+
+    def _without_one(self, y: np.ndarray, ok: np.ndarray, prev: ReadingFit) -> ReadingFit | None:
+        """The best converged fit without one sensor whose χ² per axis is below
+        :data:`~.physics.OUTLIER_CHI2` (the batch path's choice), from the previous estimate;
+        None if there is none."""
+        best: ReadingFit | None = None
+        for s in np.flatnonzero(ok):
+            ok_s = ok.copy()
+            ok_s[s] = False
+            fit = self.solver.solve(
+                y, ok_s, prev.rotation, (prev.field, prev.jacobian),
+                tol=TRACK_TOL_RAD, tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
+            )  # fmt: skip
+            good = fit.finite and fit.converged and fit.per_axis < OUTLIER_CHI2
+            if good and (best is None or fit.per_axis < best.per_axis):
+                best = fit
+        return best
 
 
 class PhysicsFamily(ModelFamily):
