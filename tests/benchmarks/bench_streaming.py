@@ -208,6 +208,18 @@ def bench_physics(model_dir: Path, readings: int, seed: int = 9) -> None:
             t = time.perf_counter_ns()
             est.update(field[i], ok[i])
             reset[name].append(time.perf_counter_ns() - t)
+    # an unflagged sensor off by 20 mT for 300 readings (a frozen or spiking sensor the reading
+    # check has not flagged): each reading is refitted without it
+    off: dict[str, list[int]] = {"before": [], "after": []}
+    bad = field[: min(n, 300)].copy()
+    bad[:, min(2, field.shape[1] - 1)] += np.float32(20.0 / np.sqrt(3.0))
+    for est in (before, after):
+        est.reset()
+    for i in range(len(bad)):
+        for name, est in (("before", before), ("after", after)):
+            t = time.perf_counter_ns()
+            est.update(bad[i], ok[i])
+            off[name].append(time.perf_counter_ns() - t)
     batch = model.solve_rows(field.astype(float), ok, np.zeros(n, int)).rotation
     engine = after._engine
     print(
@@ -230,6 +242,12 @@ def bench_physics(model_dir: Path, readings: int, seed: int = 9) -> None:
         r = _stats(reset[name])
         print(
             f"  {name:6} first reading after a reset ({len(reset[name])}×): p50 "
+            f"{r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.2f} ms"
+        )
+    for name in ("before", "after"):
+        r = _stats(off[name])
+        print(
+            f"  {name:6} one sensor off by 20 mT, unflagged ({len(off[name])} readings): p50 "
             f"{r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, max {r['max_ms']:.2f} ms"
         )
     print(
