@@ -394,6 +394,17 @@ class PhysicsEngine:
                 y, ok, prev.rotation, (prev.field, prev.jacobian),
                 iterations=TRACK_STEPS, tol=TRACK_TOL_RAD, tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
             )  # fmt: skip
+            if track.finite and track.converged and track.per_axis <= OUTLIER_CHI2:
+                self.fast_fits += 1
+                return track
+            if track.finite and track.per_axis > OUTLIER_CHI2 and ok.sum() > MIN_SENSORS_LEFT:
+                # poor: a sensor off (a spike, a frozen value) that the batch path would leave
+                # out; the same steps without each sensor in turn (the outlier's Huber weight
+                # would make the fit with it converge slowly, to a poor fit)
+                alt = self._without_one(y, ok, prev)
+                if alt is not None:
+                    self.fast_fits += 1
+                    return alt
             if track.finite and not track.converged:  # on, from where the steps got (Huber-
                 # weighted axes converge linearly): the same iteration, not the whole fit again
                 track = solver.solve(
@@ -401,17 +412,9 @@ class PhysicsEngine:
                     iterations=LM_ITERATIONS - TRACK_STEPS, tol=TRACK_TOL_RAD,
                     tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
                 )  # fmt: skip
-            if track.finite and track.converged:
-                if track.per_axis <= OUTLIER_CHI2:
+                if track.finite and track.converged and track.per_axis <= OUTLIER_CHI2:
                     self.fast_fits += 1
                     return track
-                if int(ok.sum()) > MIN_SENSORS_LEFT:
-                    # poor: a sensor off (a spike, a frozen value) that the batch path would
-                    # leave out; the same steps without each sensor in turn first
-                    alt = self._without_one(y, ok, prev)
-                    if alt is not None:
-                        self.fast_fits += 1
-                        return alt
         self.full_fits += 1
         sol = None if prev is None else solver.solve_robust(y, ok, prev.rotation)
         if sol is None or not sol.finite or sol.chi2 > RESTART_CHI2 * max(sol.dof, 1):
@@ -430,12 +433,17 @@ class PhysicsEngine:
             ok_s[s] = False
             fit = self.solver.solve(
                 y, ok_s, prev.rotation, (prev.field, prev.jacobian),
-                tol=TRACK_TOL_RAD, tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
+                iterations=TRACK_STEPS, tol=TRACK_TOL_RAD, tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
             )  # fmt: skip
             good = fit.finite and fit.converged and fit.per_axis < OUTLIER_CHI2
             if good and (best is None or fit.per_axis < best.per_axis):
                 best = fit
-        return best
+        if best is None:
+            return None
+        # the sensor left out must not fit there: else the fit with every sensor is good too
+        # (a reading the steps had not reached yet), and that is the batch path's answer
+        everyone = np.sum(((best.field - y) * self.solver.inv_sigma)[ok] ** 2)
+        return best if everyone > OUTLIER_CHI2 * 3 * int(ok.sum()) else None
 
 
 class PhysicsFamily(ModelFamily):
