@@ -341,3 +341,35 @@ def test_a_sensor_axis_dead_in_training_is_missing_live(trained_lstm, readings):
     ok = reading_check(rig, dead_y).update(field[0])
     assert not ok[1] and np.delete(ok, 1).all()
     assert reading_check(rig).update(field[0]).all()  # an older model: the rig's rules alone
+
+
+def test_the_report_gives_latency_per_model_kind(trained_lstm, readings):
+    """Joints of two kinds: each kind's figures are over its own joints' readings only."""
+    from types import SimpleNamespace
+
+    from joint_calib.live.report import latency_by_model, summary_text
+
+    field, _ = readings
+    joints = []
+    for kind, n in (("lstm", 5), ("physics", 3), ("lstm", 4)):
+        clock = Clock()
+        loop, _, _ = make_loop(trained_lstm, clock)
+        for k in range(n):
+            feed(loop, clock, field, k)
+        loop.stats.latency_ns[:] = [1_000_000 * (1 + (kind == "physics"))] * n  # 1 or 2 ms
+        joints.append(SimpleNamespace(kind=kind, loop=loop))
+    got = latency_by_model(joints)
+    assert set(got) == {"lstm", "physics"}
+    assert got["lstm"]["readings"] == 9 and got["physics"]["readings"] == 3
+    assert got["lstm"]["p99_ms"] == pytest.approx(1.0) and got["physics"]["p50_ms"] == 2.0
+    text = summary_text(
+        {
+            "wall_s": 1.0,
+            "stopped_by": "duration",
+            "latency_ms": {"p50_ms": 1.0, "p99_ms": 2.0, "max_ms": 2.0},
+            "latency_by_model_ms": got,
+            "published": {"url": None},
+            "joints": {},
+        }
+    )
+    assert "physics: 3 readings, p50 2.000" in text and "lstm: 9 readings" in text
