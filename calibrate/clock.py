@@ -337,9 +337,15 @@ def chebyshev_features(u: np.ndarray, degree: int) -> np.ndarray:
     conditioned up to degree ~20, where monomials would not.
     """
     t = [np.polynomial.chebyshev.chebvander(u[:, d], degree) for d in range(u.shape[1])]
+    return _features(t, degree)
+
+
+def _features(t: list[np.ndarray], degree: int) -> np.ndarray:
+    """:func:`chebyshev_features` from each variable's Chebyshev values (columns ``T_0 …``, at
+    least ``degree + 1`` of them)."""
     # written in place: a list of column blocks and their concatenation would hold the matrix
     # twice, at the clock search's peak of memory
-    out = np.empty((len(u), n_terms(degree, u.shape[1])))
+    out = np.empty((len(t[0]), n_terms(degree, len(t))))
     c = 0
     for i in range(degree + 1):
         for j in range(degree + 1 - i):
@@ -347,6 +353,92 @@ def chebyshev_features(u: np.ndarray, degree: int) -> np.ndarray:
             np.multiply((t[0][:, i] * t[1][:, j])[:, None], t[2][:, :k], out=out[:, c : c + k])
             c += k
     return out
+
+
+def _features_t(t: list[np.ndarray], degree: int) -> np.ndarray:
+    """:func:`_features` transposed, ``(terms, samples)``: each term's row is written whole (the
+    clock's hot loop; the same products in the same order, so the same values)."""
+    out = np.empty((n_terms(degree, len(t)), len(t[0])))
+    t2 = np.ascontiguousarray(t[2][:, : degree + 1].T)
+    c = 0
+    for i in range(degree + 1):
+        for j in range(degree + 1 - i):
+            k = degree + 1 - i - j
+            np.multiply((t[0][:, i] * t[1][:, j])[None, :], t2[:k], out=out[c : c + k])
+            c += k
+    return out
+
+
+def _term_degrees(degree: int) -> np.ndarray:
+    """``(i, j, k)`` of each column of :func:`chebyshev_features` (3 variables), in its order."""
+    return np.array(
+        [
+            (i, j, k)
+            for i in range(degree + 1)
+            for j in range(degree + 1 - i)
+            for k in range(degree + 1 - i - j)
+        ],
+        np.intp,
+    ).reshape(-1, 3)
+
+
+class ChebyshevGram:
+    """The Gram matrix ``Φᵀ·Φ`` of :func:`chebyshev_features` (3 variables) from the moments
+    ``M[p, q, r] = Σ T_p(u0)·T_q(u1)·T_r(u2)`` up to twice the degree, instead of from ``Φ``.
+
+    ``T_a·T_b = (T_{a+b} + T_{|a-b|}) / 2``, so every entry of the Gram matrix is an average of
+    eight moments: the moments cost ``35² · 35`` per sample at degree 17 where ``Φᵀ·Φ`` costs
+    ``1140² / 2`` (15× fewer operations), and the matrix is gathered from them. The same matrix
+    to rounding (relative differences ~1e-16). Built once per degree and reused by every trial
+    of the clock search (:meth:`reset` between them)."""
+
+    def __init__(self, degree: int) -> None:
+        self.degree = degree
+        terms = _term_degrees(degree)
+        s, n = degree + 1, 2 * degree + 1
+        # the (j, k) pairs of the last two variables, those of the first term (i = 0) in order;
+        # every term's pair is one of them
+        pairs = terms[terms[:, 0] == 0][:, 1:]
+        npair = len(pairs)
+        slot = np.full((s, s), -1, np.intp)
+        slot[pairs[:, 0], pairs[:, 1]] = np.arange(npair)
+        b, c = pairs[:, 0], pairs[:, 1]
+        # moments contracted over the last two variables' products: (p, pair, pair')
+        self._pair_sum = ((b[:, None] + b[None, :]) * s + c[:, None]) * s + c[None, :]
+        self._pair_diff = (np.abs(b[:, None] - b[None, :]) * s + c[:, None]) * s + c[None, :]
+        a, t = terms[:, 0], slot[terms[:, 1], terms[:, 2]]
+        cell = t[:, None] * npair + t[None, :]
+        self._sum = (a[:, None] + a[None, :]) * npair * npair + cell
+        self._diff = np.abs(a[:, None] - a[None, :]) * npair * npair + cell
+        k = np.arange(s)
+        self._k_sum, self._k_diff = k[:, None] + k[None, :], np.abs(k[:, None] - k[None, :])
+        self.moments = np.zeros((n * n, n))
+
+    def reset(self) -> None:
+        self.moments[:] = 0.0
+
+    def add(self, t: list[np.ndarray]) -> None:
+        """Add samples, given each variable's Chebyshev values ``T_0 … T_{2·degree}``."""
+        n = 2 * self.degree + 1
+        w = (t[0][:, :n, None] * t[1][:, None, :n]).reshape(len(t[0]), n * n)
+        self.moments += w.T @ t[2][:, :n]
+
+    def matrix(self) -> np.ndarray:
+        """The Gram matrix of the samples added so far."""
+        n, s = 2 * self.degree + 1, self.degree + 1
+        m = self.moments.reshape(n, n, n)
+        # halve the products one variable at a time: the last (p, q, k, k'), then the middle
+        # (p, pair, pair'), then the first (term, term')
+        last = m[:, :, self._k_sum]
+        last += m[:, :, self._k_diff]
+        last = last.reshape(n, n * s * s)
+        pair = last[:, self._pair_sum]
+        pair += last[:, self._pair_diff]
+        flat = pair.reshape(-1)
+        gram = flat[self._sum]
+        gram += flat[self._diff]
+        gram *= 0.125
+        return gram
 
 
 def choose_degree(samples: int, max_degree: int = MAX_POLY_DEGREE, per_term: int = 2) -> int:
@@ -420,11 +512,12 @@ def field_regression_offset(
     ref = None
     scale = centre = None
     n_blocks = 0
+    gram_of: ChebyshevGram | None = None
 
     def coefficient(offset: float) -> tuple[float, np.ndarray, np.ndarray]:
         """The dB/dt coefficient c (s) at ``offset``, with the numerator and denominator sums of
         each contiguous block (for the jackknife)."""
-        nonlocal used, ref, scale, centre, degree, n_blocks
+        nonlocal used, ref, scale, centre, degree, n_blocks, gram_of
         tq = t_mag[keep] - np.int64(round(offset))
         quat, qok = slerp(t_trk, quat_trk, tq, trk_gap)
         idx = keep[qok]
@@ -441,23 +534,29 @@ def field_regression_offset(
         g = deriv[qok].reshape(used, -1)
         yg = np.concatenate([y, g], axis=1)
         # normal equations (a QR of this tall matrix costs ~30x more), accumulated over row
-        # blocks so the feature matrix (20k x 1140 doubles would be 180 MB) never exists whole;
-        # Chebyshev products keep the Gram matrix well conditioned, a tiny ridge guards
-        # against empty directions
-        m = n_terms(degree)
-        gram, rhs = np.zeros((m, m)), np.zeros((m, yg.shape[1]))
+        # blocks so the feature matrix (20k x 1140 doubles would be 180 MB) never exists whole,
+        # the Gram matrix from the moments (ChebyshevGram: 15x fewer operations than Φᵀ·Φ);
+        # Chebyshev products keep it well conditioned, a tiny ridge guards against empty
+        # directions
+        if gram_of is None or gram_of.degree != degree:
+            gram_of = ChebyshevGram(degree)
+        gram_of.reset()
+        rhs = np.zeros((n_terms(degree), yg.shape[1]))
         for a in range(0, used, FEATURE_BLOCK):
-            phi = chebyshev_features(uc[a : a + FEATURE_BLOCK], degree)
-            gram += phi.T @ phi
-            rhs += phi.T @ yg[a : a + FEATURE_BLOCK]
-            del phi  # before the next block's: one block's features alive at a time
+            ub = uc[a : a + FEATURE_BLOCK]
+            t = [np.polynomial.chebyshev.chebvander(ub[:, d], 2 * degree) for d in range(3)]
+            gram_of.add(t)
+            phi_t = _features_t(t, degree)  # (terms, block)
+            rhs += phi_t @ yg[a : a + FEATURE_BLOCK]
+            del phi_t  # before the next block's: one block's features alive at a time
+        gram = gram_of.matrix()
         gram[np.diag_indices_from(gram)] += 1e-10 * np.trace(gram) / len(gram)
         coef = cho_solve(cho_factor(gram), rhs)
         resid = yg.copy()
         for a in range(0, used, FEATURE_BLOCK):
-            resid[a : a + FEATURE_BLOCK] -= (
-                chebyshev_features(uc[a : a + FEATURE_BLOCK], degree) @ coef
-            )
+            ub = uc[a : a + FEATURE_BLOCK]
+            t = [np.polynomial.chebyshev.chebvander(ub[:, d], degree) for d in range(3)]
+            resid[a : a + FEATURE_BLOCK] -= _features_t(t, degree).T @ coef
         y_perp, g_perp = resid[:, : y.shape[1]], resid[:, y.shape[1] :]
         num = np.sum(g_perp * y_perp, axis=1)
         den = np.sum(g_perp * g_perp, axis=1)

@@ -463,3 +463,60 @@ def test_bad_options_and_foreign_output_dirs_exit_2_before_any_work(tmp_path: Pa
     r = cli(capsys, "align", trunc, "-o", empty)
     assert r.code == 0, r.err
     assert len(load_dataset(empty).frames) > 100
+
+
+# ---- the clock search's Gram matrix from moments: the same numbers as the plain one -----------
+
+
+@pytest.mark.parametrize("degree", [2, 7, 17])
+def test_clock_gram_from_moments_is_the_feature_gram(degree: int) -> None:
+    from joint_calib.calibrate.clock import ChebyshevGram, chebyshev_features
+
+    rng = np.random.default_rng(degree)
+    u = np.clip(rng.normal(0, 0.45, (3000, 3)), -1, 1)
+    gram = ChebyshevGram(degree)
+    for a in range(0, len(u), 1000):  # added in blocks, as the search adds them
+        gram.add(
+            [np.polynomial.chebyshev.chebvander(u[a : a + 1000, d], 2 * degree) for d in (0, 1, 2)]
+        )
+    phi = chebyshev_features(u, degree)
+    want = phi.T @ phi
+    got = gram.matrix()
+    assert got.shape == want.shape
+    assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max()
+    gram.reset()
+    assert not gram.matrix().any()
+
+
+def test_clock_offset_as_with_the_plain_normal_equations(sim_log: Path, monkeypatch) -> None:
+    """The fast Gram matrix changes the clock search's cost, not its answer: the offset and its
+    uncertainty agree with those of ``Φᵀ·Φ`` to float noise."""
+    from joint_calib.calibrate import clock
+
+    class PlainGram:
+        def __init__(self, degree: int) -> None:
+            self.degree = degree
+            self.g = np.zeros((clock.n_terms(degree),) * 2)
+
+        def reset(self) -> None:
+            self.g[:] = 0.0
+
+        def add(self, t: list[np.ndarray]) -> None:
+            phi = clock.chebyshev_features(
+                np.stack([v[:, 1] for v in t], axis=1), self.degree
+            )  # T_1(u) = u
+            self.g += phi.T @ phi
+
+        def matrix(self) -> np.ndarray:
+            return self.g.copy()
+
+    data = load_log_data(sim_log)
+    truth = data.truth
+    args = (truth.t_ns[truth.valid], truth.quat[truth.valid], data.mag_t_ns, data.field_mT)
+    fast = clock.estimate_clock_offset(*args, data.flags.ok)
+    monkeypatch.setattr(clock, "ChebyshevGram", PlainGram)
+    plain = clock.estimate_clock_offset(*args, data.flags.ok)
+    assert "field regression" in fast.method and fast.method == plain.method
+    assert len(fast.iterations) == len(plain.iterations)
+    assert abs(fast.offset_ns - plain.offset_ns) < 1.0  # ns: float noise against a ~0.1 ms std
+    assert fast.uncertainty_ns == pytest.approx(plain.uncertainty_ns, rel=1e-6)

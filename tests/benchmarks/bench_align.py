@@ -10,14 +10,24 @@ nearest-neighbour on receive time (the robot repository's method) beside it.
     python tests/benchmarks/bench_align.py            # 1-hour log, cached under /tmp/jc-bench
     python tests/benchmarks/bench_align.py --minutes 10 --seed 3
 
-The log is generated once with the recorder (``--speed max``) and cached.
+The log is generated once with the recorder (``--speed max``: a simulated hour in ~10 s) and
+cached.
+
+Against a baseline checkout (another worktree with its own environment), several log lengths,
+interleaved rounds (floor, baseline, candidate, in turn) and each process's own peak RSS; the two
+datasets of each log are compared column by column (they must agree to float noise):
+
+    python tests/benchmarks/bench_align.py --minutes 10 30 60 --rounds 3 \
+        --baseline /path/to/base-checkout/.venv/bin/python --no-accuracy
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -30,10 +40,10 @@ sys.path.insert(0, str(REPO))
 CACHE = Path("/tmp/jc-bench")
 
 
-def log_path(minutes: float, seed: int) -> Path:
-    CACHE.mkdir(parents=True, exist_ok=True)
+def log_path(minutes: float, seed: int, cache: Path = CACHE) -> Path:
+    cache.mkdir(parents=True, exist_ok=True)
     name = f"sim-1h-seed{seed}.mcap" if minutes == 60 else f"sim-{minutes:g}min-seed{seed}.mcap"
-    path = CACHE / name
+    path = cache / name
     if not path.exists():
         from joint_calib.collect.recorder import record
         from joint_calib.rig import load_rig
@@ -59,15 +69,130 @@ def io_floor(path: Path) -> tuple[float, int]:
     return time.perf_counter() - t, n
 
 
+def run_align(python: str, path: Path, out: Path) -> tuple[float, float]:
+    """``PYTHON -m joint_calib align PATH -o OUT --workers 1`` in a fresh process, exactly as a
+    user runs it (imports included): its wall time (s) and its own peak RSS (MB)."""
+    cmd = [python, "-m", "joint_calib", "align", str(path), "-o", str(out), "--workers", "1"]
+    t = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
+    _pid, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    _out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise SystemExit(f"{python} align {path} failed:\n{err.decode()[-2000:]}")
+    return wall, usage.ru_maxrss / 1024
+
+
+def dataset_difference(a: Path, b: Path) -> dict[str, float]:
+    """Largest absolute difference per column of two datasets of the same log (0 = identical;
+    a different row count or column set is reported as infinite)."""
+    import numpy as np
+
+    from joint_calib.calibrate.dataset import load_dataset
+
+    fa, fb = load_dataset(a).frames, load_dataset(b).frames
+    if len(fa) != len(fb) or list(fa.columns) != list(fb.columns):
+        return {"shape": float("inf")}
+    out: dict[str, float] = {}
+    for c in fa.columns:
+        x, y = fa[c].to_numpy(), fb[c].to_numpy()
+        if x.dtype.kind in "fiub":
+            d = np.abs(x.astype(float) - y.astype(float))
+            out[c] = float(np.nanmax(d)) if len(d) else 0.0
+            if not np.array_equal(np.isnan(x.astype(float)), np.isnan(y.astype(float))):
+                out[c] = float("inf")
+        else:
+            out[c] = 0.0 if np.array_equal(x, y) else float("inf")
+    return out
+
+
+def compare(args: argparse.Namespace) -> None:
+    """Interleaved rounds per log length: the floor, the baseline's align, the candidate's."""
+    load = os.getloadavg()
+    print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}", flush=True)
+    rows = []
+    for minutes in args.minutes:
+        path = log_path(minutes, args.seed, args.cache)
+        floors, base, cand = [], [], []
+        with tempfile.TemporaryDirectory() as tmp:
+            for r in range(args.rounds):
+                floors.append(io_floor(path)[0])
+                runs = [("candidate", sys.executable, cand)]
+                if args.baseline:
+                    runs.insert(0, ("baseline", args.baseline, base))
+                for name, python, sink in runs if r % 2 == 0 else runs[::-1]:
+                    out = Path(tmp) / f"{name}-{r}"
+                    sink.append(run_align(python, path, out))
+                print(
+                    f"{minutes:g} min round {r + 1}: floor {floors[-1]:.2f} s"
+                    + (f", baseline {base[-1][0]:.2f} s {base[-1][1]:.0f} MB" if base else "")
+                    + f", candidate {cand[-1][0]:.2f} s {cand[-1][1]:.0f} MB"
+                    + f"  (load {os.getloadavg()[0]:.2f})",
+                    flush=True,
+                )
+            diff = (
+                dataset_difference(Path(tmp) / "baseline-0", Path(tmp) / "candidate-0")
+                if base
+                else {}
+            )
+        floor = statistics.median(floors)
+        row = {
+            "minutes": minutes,
+            "floor_s": floor,
+            "candidate_s": statistics.median(w for w, _ in cand),
+            "candidate_ratio": statistics.median(w for w, _ in cand) / floor,
+            "candidate_rss_mb": max(m for _, m in cand),
+        }
+        if base:
+            row.update(
+                baseline_s=statistics.median(w for w, _ in base),
+                baseline_ratio=statistics.median(w for w, _ in base) / floor,
+                baseline_rss_mb=max(m for _, m in base),
+                max_difference={k: v for k, v in diff.items() if v},
+            )
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    load = os.getloadavg()
+    print(f"load average at end: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    print()
+    print(
+        "minutes  floor s  "
+        + ("baseline s (x floor, MB)  " if args.baseline else "")
+        + "candidate s (x floor, MB)"
+    )
+    for row in rows:
+        line = f"{row['minutes']:7g}  {row['floor_s']:7.2f}  "
+        if args.baseline:
+            line += (
+                f"{row['baseline_s']:7.2f} ({row['baseline_ratio']:.2f}x, "
+                f"{row['baseline_rss_mb']:4.0f})          "
+            )
+        line += (
+            f"{row['candidate_s']:7.2f} ({row['candidate_ratio']:.2f}x, "
+            f"{row['candidate_rss_mb']:4.0f})"
+        )
+        print(line)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--minutes", type=float, nargs="+", default=[60.0])
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--cache", type=Path, default=CACHE, help="folder of the generated logs")
     ap.add_argument("--no-accuracy", action="store_true", help="skip the truth comparison")
+    ap.add_argument(
+        "--baseline",
+        help="python of a baseline checkout's environment: interleaved rounds against it",
+    )
+    ap.add_argument("--rounds", type=int, default=1, help="interleaved rounds per log length")
     args = ap.parse_args()
-    path = log_path(args.minutes, args.seed)
+    if args.baseline or len(args.minutes) > 1 or args.rounds > 1:
+        compare(args)
+        return
+    path = log_path(args.minutes[0], args.seed, args.cache)
     size_mb = path.stat().st_size / 1e6
 
     floor_s, n_msgs = io_floor(path)
@@ -118,7 +243,7 @@ def main() -> None:
         frames = ds.frames
 
     print()
-    print(f"log: {path} ({size_mb:.1f} MB, {n_msgs} messages, {args.minutes:g} min)")
+    print(f"log: {path} ({size_mb:.1f} MB, {n_msgs} messages, {args.minutes[0]:g} min)")
     print(
         f"I/O floor  (mcap reader, iterate all messages, no decode): {floor_s:7.2f} s   "
         f"{n_msgs / floor_s:10.0f} msg/s"
