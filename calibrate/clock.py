@@ -420,8 +420,12 @@ class ChebyshevGram:
     def add(self, t: list[np.ndarray]) -> None:
         """Add samples, given each variable's Chebyshev values ``T_0 … T_{2·degree}``."""
         n = 2 * self.degree + 1
-        w = (t[0][:, :n, None] * t[1][:, None, :n]).reshape(len(t[0]), n * n)
-        self.moments += w.T @ t[2][:, :n]
+        m = self.moments.reshape(n, n, n)
+        # (values, samples) rows, contiguous: BLAS takes the products without copies
+        t0, t1, t2 = (np.ascontiguousarray(v[:, :n].T) for v in t)
+        for p in range(n):  # only p + q + r <= 2·degree is ever used: a third of the cube
+            k = n - p
+            m[p, :k, :k] += (t1[:k] * t0[p]) @ t2[:k].T
 
     def matrix(self) -> np.ndarray:
         """The Gram matrix of the samples added so far."""

@@ -57,21 +57,23 @@ def log_path(minutes: float, seed: int, cache: Path = CACHE) -> Path:
     return path
 
 
-def io_floor(path: Path) -> tuple[float, int]:
-    """Seconds to iterate every message with the mcap reader (records only, no protobuf decode)."""
+def io_floor(path: Path) -> tuple[float, int, float]:
+    """Seconds to iterate every message with the mcap reader (records only, no protobuf decode),
+    the message count, and the CPU seconds it took."""
     from mcap.reader import make_reader
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     n = 0
     with open(path, "rb") as fh:
         for _schema, _channel, _message in make_reader(fh).iter_messages():
             n += 1
-    return time.perf_counter() - t, n
+    return time.perf_counter() - t, n, time.process_time() - c
 
 
-def run_align(python: str, path: Path, out: Path) -> tuple[float, float]:
+def run_align(python: str, path: Path, out: Path) -> tuple[float, float, float]:
     """``PYTHON -m joint_calib align PATH -o OUT --workers 1`` in a fresh process, exactly as a
-    user runs it (imports included): its wall time (s) and its own peak RSS (MB)."""
+    user runs it (imports included): its wall time (s), its own peak RSS (MB) and its CPU time
+    (s, user + system: what a busy machine's load does not inflate)."""
     cmd = [python, "-m", "joint_calib", "align", str(path), "-o", str(out), "--workers", "1"]
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
@@ -81,7 +83,7 @@ def run_align(python: str, path: Path, out: Path) -> tuple[float, float]:
     _out, err = proc.communicate()
     if proc.returncode != 0:
         raise SystemExit(f"{python} align {path} failed:\n{err.decode()[-2000:]}")
-    return wall, usage.ru_maxrss / 1024
+    return wall, usage.ru_maxrss / 1024, usage.ru_utime + usage.ru_stime
 
 
 def dataset_difference(a: Path, b: Path) -> dict[str, float]:
@@ -114,10 +116,13 @@ def compare(args: argparse.Namespace) -> None:
     rows = []
     for minutes in args.minutes:
         path = log_path(minutes, args.seed, args.cache)
-        floors, base, cand = [], [], []
+        floors: list[tuple[float, float]] = []
+        base: list[tuple[float, float, float]] = []
+        cand: list[tuple[float, float, float]] = []
         with tempfile.TemporaryDirectory() as tmp:
             for r in range(args.rounds):
-                floors.append(io_floor(path)[0])
+                f_wall, _, f_cpu = io_floor(path)
+                floors.append((f_wall, f_cpu))
                 runs = [("candidate", sys.executable, cand)]
                 if args.baseline:
                     runs.insert(0, ("baseline", args.baseline, base))
@@ -125,10 +130,16 @@ def compare(args: argparse.Namespace) -> None:
                     out = Path(tmp) / f"{name}-{r}"
                     sink.append(run_align(python, path, out))
                 print(
-                    f"{minutes:g} min round {r + 1}: floor {floors[-1]:.2f} s"
-                    + (f", baseline {base[-1][0]:.2f} s {base[-1][1]:.0f} MB" if base else "")
-                    + f", candidate {cand[-1][0]:.2f} s {cand[-1][1]:.0f} MB"
-                    + f"  (load {os.getloadavg()[0]:.2f})",
+                    f"{minutes:g} min round {r + 1}: floor {floors[-1][0]:.2f} s "
+                    f"(cpu {floors[-1][1]:.2f})"
+                    + (
+                        f", baseline {base[-1][0]:.2f} s (cpu {base[-1][2]:.2f}) "
+                        f"{base[-1][1]:.0f} MB"
+                        if base
+                        else ""
+                    )
+                    + f", candidate {cand[-1][0]:.2f} s (cpu {cand[-1][2]:.2f}) "
+                    f"{cand[-1][1]:.0f} MB" + f"  (load {os.getloadavg()[0]:.2f})",
                     flush=True,
                 )
             diff = (
@@ -136,19 +147,23 @@ def compare(args: argparse.Namespace) -> None:
                 if base
                 else {}
             )
-        floor = statistics.median(floors)
+        floor = statistics.median(w for w, _ in floors)
+        floor_cpu = statistics.median(c for _, c in floors)
         row = {
             "minutes": minutes,
             "floor_s": floor,
-            "candidate_s": statistics.median(w for w, _ in cand),
-            "candidate_ratio": statistics.median(w for w, _ in cand) / floor,
-            "candidate_rss_mb": max(m for _, m in cand),
+            "floor_cpu_s": floor_cpu,
+            "candidate_s": statistics.median(w for w, _, _ in cand),
+            "candidate_ratio": statistics.median(w for w, _, _ in cand) / floor,
+            "candidate_cpu_ratio": statistics.median(c for _, _, c in cand) / floor_cpu,
+            "candidate_rss_mb": max(m for _, m, _ in cand),
         }
         if base:
             row.update(
-                baseline_s=statistics.median(w for w, _ in base),
-                baseline_ratio=statistics.median(w for w, _ in base) / floor,
-                baseline_rss_mb=max(m for _, m in base),
+                baseline_s=statistics.median(w for w, _, _ in base),
+                baseline_ratio=statistics.median(w for w, _, _ in base) / floor,
+                baseline_cpu_ratio=statistics.median(c for _, _, c in base) / floor_cpu,
+                baseline_rss_mb=max(m for _, m, _ in base),
                 max_difference={k: v for k, v in diff.items() if v},
             )
         rows.append(row)
@@ -158,19 +173,19 @@ def compare(args: argparse.Namespace) -> None:
     print()
     print(
         "minutes  floor s  "
-        + ("baseline s (x floor, MB)  " if args.baseline else "")
-        + "candidate s (x floor, MB)"
+        + ("baseline s (x floor, x floor's cpu, MB)  " if args.baseline else "")
+        + "candidate s (x floor, x floor's cpu, MB)"
     )
     for row in rows:
         line = f"{row['minutes']:7g}  {row['floor_s']:7.2f}  "
         if args.baseline:
             line += (
                 f"{row['baseline_s']:7.2f} ({row['baseline_ratio']:.2f}x, "
-                f"{row['baseline_rss_mb']:4.0f})          "
+                f"{row['baseline_cpu_ratio']:.2f}x, {row['baseline_rss_mb']:4.0f})  "
             )
         line += (
             f"{row['candidate_s']:7.2f} ({row['candidate_ratio']:.2f}x, "
-            f"{row['candidate_rss_mb']:4.0f})"
+            f"{row['candidate_cpu_ratio']:.2f}x, {row['candidate_rss_mb']:4.0f})"
         )
         print(line)
 
@@ -195,8 +210,8 @@ def main() -> None:
     path = log_path(args.minutes[0], args.seed, args.cache)
     size_mb = path.stat().st_size / 1e6
 
-    floor_s, n_msgs = io_floor(path)
-    floor_s2, _ = io_floor(path)  # warm cache both times: take the faster
+    floor_s, n_msgs, _ = io_floor(path)
+    floor_s2, _, _ = io_floor(path)  # warm cache both times: take the faster
     floor_s = min(floor_s, floor_s2)
 
     from joint_calib.collect.log_format import read_log
