@@ -126,7 +126,7 @@ class FieldModel:
         use = use[np.linspace(0, len(use) - 1, min(len(use), FIELD_FIT_SAMPLES)).astype(int)]
         r = rot[use]
         ref = r.mean()
-        u = (ref.inv() * r).as_rotvec()
+        u = compose(ref.inv(), r).as_rotvec()
         centre = 0.5 * (u.max(axis=0) + u.min(axis=0))
         scale = np.maximum(0.5 * (u.max(axis=0) - u.min(axis=0)), 1e-6) * 1.05
         phi = chebyshev_features(np.clip((u - centre) / scale, -1, 1), FIELD_MODEL_DEGREE)
@@ -163,7 +163,7 @@ class FieldModel:
         if near.sum() < 100:
             return None
         use = use[near]
-        u = (Rotation.from_quat(self.ref_quat).inv() * rot[use]).as_rotvec()
+        u = compose(Rotation.from_quat(self.ref_quat).inv(), rot[use]).as_rotvec()
         uc = np.clip((u - np.asarray(self.centre)) / np.asarray(self.scale), -1, 1)
         pred = chebyshev_features(uc, self.degree) @ np.asarray(self.coef)
         y = field_mT[use].reshape(len(use), -1).astype(np.float64)

@@ -460,7 +460,7 @@ def orientation_features(
     r = Rotation.from_quat(quat)
     if ref is None:
         ref = r.mean()
-    u = (ref.inv() * r).as_rotvec()
+    u = compose(ref.inv(), r).as_rotvec()
     return u, ref
 
 

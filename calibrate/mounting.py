@@ -193,7 +193,7 @@ def closed_form(
     x = _chordal_mean(compose(rel, y.inv(), joint.inv()))
     y = _chordal_mean(compose(joint.inv(), x.inv(), rel))
     x = _chordal_mean(compose(rel, y.inv(), joint.inv()))
-    resid = (x.inv() * rel * y.inv() * joint.inv()).magnitude()
+    resid = compose(x.inv(), rel, y.inv(), joint.inv()).magnitude()  # = x⁻¹·rel·y⁻¹·joint⁻¹
     return x, y, float(np.median(resid))
 
 
@@ -375,10 +375,10 @@ def calibrate_mounting(
     # ---- uncertainty, excitation, residuals
     std, outlier = _uncertainty(sol, r, f_scale)
     sv, vt = _excitation(raw_residual, p, len(r))
-    q_est = (x.inv() * polls.rel * y.inv()).as_euler(euler)
+    q_est = compose(x.inv(), polls.rel, y.inv()).as_euler(euler)
     span = (np.percentile(q_est, 98, axis=0) - np.percentile(q_est, 2, axis=0)).tolist()
     model = Rotation.from_euler(euler, response(p[6], p[7]) + err_fit)
-    geo = (model.inv() * x.inv() * polls.rel * y.inv()).magnitude()
+    geo = compose(model.inv(), x.inv(), polls.rel, y.inv()).magnitude()
     return MountingEstimate(
         mount_base_quat=x.as_quat().tolist(),
         mount_moving_quat=y.as_quat().tolist(),
