@@ -26,7 +26,6 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -293,6 +292,9 @@ def run_per_log(
             if progress:
                 progress(f"{verb} {a[0]}")
     else:
+        # only here: one log (the common case) pays no process pool's import
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
         with ProcessPoolExecutor(max_workers=n_workers) as pool:
             futures = {pool.submit(worker, a): i for i, a in enumerate(args)}
             for fut in as_completed(futures):

@@ -45,6 +45,7 @@ MAX_REGRESSION_SAMPLES = 12_000
 TYPICAL_SLOPE = 0.6  # dc/d(offset) at high degree (the dB/dt term is diluted, see below)
 SECANT_ACCEPT_NS = 5e5
 FEATURE_BLOCK = 2048
+GRAM_ROWS = 256
 
 
 @dataclass
@@ -406,10 +407,8 @@ class ChebyshevGram:
         # moments contracted over the last two variables' products: (p, pair, pair')
         self._pair_sum = ((b[:, None] + b[None, :]) * s + c[:, None]) * s + c[None, :]
         self._pair_diff = (np.abs(b[:, None] - b[None, :]) * s + c[:, None]) * s + c[None, :]
-        a, t = terms[:, 0], slot[terms[:, 1], terms[:, 2]]
-        cell = t[:, None] * npair + t[None, :]
-        self._sum = (a[:, None] + a[None, :]) * npair * npair + cell
-        self._diff = np.abs(a[:, None] - a[None, :]) * npair * npair + cell
+        # each term's first degree and its pair: where its row of the matrix lies in the moments
+        self._a, self._t, self._npair = terms[:, 0], slot[terms[:, 1], terms[:, 2]], npair
         k = np.arange(s)
         self._k_sum, self._k_diff = k[:, None] + k[None, :], np.abs(k[:, None] - k[None, :])
         self.moments = np.zeros((n * n, n))
@@ -439,8 +438,15 @@ class ChebyshevGram:
         pair = last[:, self._pair_sum]
         pair += last[:, self._pair_diff]
         flat = pair.reshape(-1)
-        gram = flat[self._sum]
-        gram += flat[self._diff]
+        a, t, npair = self._a, self._t, self._npair
+        gram = np.empty((len(a), len(a)))
+        # gathered in row blocks: their indices are made as they are used, so neither they nor
+        # the matrix's temporaries (1140² each at degree 17) are held at the search's peak
+        for r in range(0, len(a), GRAM_ROWS):
+            ar, cell = a[r : r + GRAM_ROWS, None], t[r : r + GRAM_ROWS, None] * npair + t
+            rows = gram[r : r + GRAM_ROWS]
+            np.take(flat, (ar + a) * (npair * npair) + cell, out=rows)
+            rows += flat[np.abs(ar - a) * (npair * npair) + cell]
         gram *= 0.125
         return gram
 
