@@ -39,7 +39,7 @@ from .calibration_model import (
     Verdict,
     plain,
 )
-from .interp import nominal_period_ns, slerp
+from .interp import euler_rotation, nominal_period_ns, slerp
 
 FIELD_MODEL_DEGREE = 4
 FIELD_FIT_SAMPLES = 20_000
@@ -216,7 +216,7 @@ def raw_residual_deg(
     model = robot_response(
         t_cmd_ns, q_cmd, t_trk_ns[inside], float(robot.delay_s), float(robot.tau_s)
     )
-    ang = compose(Rotation.from_euler(euler, model).inv(), joint[inside]).magnitude()
+    ang = compose(euler_rotation(euler, model).inv(), joint[inside]).magnitude()
     return float(np.degrees(np.median(ang)))
 
 

@@ -98,3 +98,47 @@ def autocorr_time(x: np.ndarray, max_lag: int | None = None) -> float:
     neg = np.flatnonzero(acf <= 0)
     stop = neg[0] if len(neg) else len(acf)
     return float(max(1.0, 2.0 * acf[1:stop].sum() + 1.0))
+
+
+def euler_rotation(seq: str, angles: np.ndarray) -> Rotation:
+    """``Rotation.from_euler(seq, angles)`` (radians, ``(N, 3)``) in numpy: the same arithmetic
+    in the same order as scipy's (one elementary quaternion per axis, composed left to right for
+    an intrinsic sequence, right to left for an extrinsic one), so the same quaternions to the
+    last bit (a test keeps them equal), at about an eighth of scipy 1.17's cost, which is ~3 µs a
+    rotation: the mounting's closed form converts 70,000 of them per log. Anything else (one
+    rotation, another shape, a sequence scipy would refuse) goes to scipy as it is."""
+    a = np.asarray(angles)
+    lower = seq.lower()
+    if (
+        a.ndim != 2
+        or a.shape[1] != 3
+        or a.dtype != np.float64
+        or len(seq) != 3
+        or not (seq.islower() or seq.isupper())
+        or set(lower) - set("xyz")
+        or lower[0] == lower[1]
+        or lower[1] == lower[2]
+    ):
+        return Rotation.from_euler(seq, angles)
+    quat = _elementary_quat("xyz".index(lower[0]), a[:, 0])
+    for k in (1, 2):
+        step = _elementary_quat("xyz".index(lower[k]), a[:, k])
+        quat = _compose_raw(quat, step) if seq.isupper() else _compose_raw(step, quat)
+    return Rotation(quat, normalize=False, copy=False)
+
+
+def _elementary_quat(axis: int, angle: np.ndarray) -> np.ndarray:
+    quat = np.zeros((len(angle), 4))
+    quat[:, 3] = np.cos(angle / 2.0)
+    quat[:, axis] = np.sin(angle / 2.0)
+    return quat
+
+
+def _compose_raw(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The Hamilton product ``p · q`` as scipy's ``from_euler`` forms it (not normalised)."""
+    cross = np.cross(p[:, :3], q[:, :3])
+    out = np.empty_like(p)
+    for k in range(3):
+        out[:, k] = p[:, 3] * q[:, k] + q[:, 3] * p[:, k] + cross[:, k]
+    out[:, 3] = p[:, 3] * q[:, 3] - p[:, 0] * q[:, 0] - p[:, 1] * q[:, 1] - p[:, 2] * q[:, 2]
+    return out

@@ -45,7 +45,7 @@ from scipy.spatial.transform import Rotation
 
 from joint_calib.rotations import compose
 
-from .interp import autocorr_time
+from .interp import autocorr_time, euler_rotation
 
 Residual = Callable[[np.ndarray], np.ndarray]
 """Residuals of the fit at a parameter vector (X, Y corrections, delay, tau)."""
@@ -377,7 +377,7 @@ def calibrate_mounting(
     sv, vt = _excitation(raw_residual, p, len(r))
     q_est = compose(x.inv(), polls.rel, y.inv()).as_euler(euler)
     span = (np.percentile(q_est, 98, axis=0) - np.percentile(q_est, 2, axis=0)).tolist()
-    model = Rotation.from_euler(euler, response(p[6], p[7]) + err_fit)
+    model = euler_rotation(euler, response(p[6], p[7]) + err_fit)
     geo = compose(model.inv(), x.inv(), polls.rel, y.inv()).magnitude()
     return MountingEstimate(
         mount_base_quat=x.as_quat().tolist(),
@@ -418,7 +418,7 @@ def _closed_form_start(
     sub = _thin(len(polls.t), CLOSED_FORM_SAMPLES)  # an initial guess needs few samples
     for d in delay_grid_s:
         qm = robot_response(polls.t_cmd_ns, polls.q_cmd, polls.t[sub], float(d), 0.0)
-        x, y, med = closed_form(polls.rel[sub], Rotation.from_euler(polls.euler, qm), rng)
+        x, y, med = closed_form(polls.rel[sub], euler_rotation(polls.euler, qm), rng)
         if best is None or med < best[3]:
             best = (x, y, float(d), med)
     assert best is not None  # the grid is never empty

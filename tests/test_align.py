@@ -520,3 +520,22 @@ def test_clock_offset_as_with_the_plain_normal_equations(sim_log: Path, monkeypa
     assert len(fast.iterations) == len(plain.iterations)
     assert abs(fast.offset_ns - plain.offset_ns) < 1.0  # ns: float noise against a ~0.1 ms std
     assert fast.uncertainty_ns == pytest.approx(plain.uncertainty_ns, rel=1e-6)
+
+
+@pytest.mark.parametrize("seq", ["xyz", "XYZ", "zyx", "ZXZ", "yxz"])
+def test_euler_rotation_is_scipys_to_the_last_bit(seq: str) -> None:
+    """The mounting's fast Euler conversion: the same quaternions as scipy's, bit for bit, so
+    the calibration is what it was; shapes and sequences it does not handle go to scipy."""
+    from joint_calib.calibrate.interp import euler_rotation
+
+    rng = np.random.default_rng(len(seq) + ord(seq[0]))
+    angles = rng.uniform(-7, 7, (20_000, 3))
+    np.testing.assert_array_equal(
+        euler_rotation(seq, angles).as_quat(), Rotation.from_euler(seq, angles).as_quat()
+    )
+    one = angles[0]
+    np.testing.assert_array_equal(
+        euler_rotation(seq, one).as_quat(), Rotation.from_euler(seq, one).as_quat()
+    )
+    with pytest.raises(ValueError):
+        euler_rotation("xxz", angles)  # scipy's own refusal
