@@ -225,10 +225,21 @@ def block_scale(values: np.ndarray, block: int) -> np.ndarray:
     padded[:n] = values
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks are expected: NaN scale
-        med = np.nanmedian(padded.reshape(nb, block, c), axis=1)
+        med = _nanmedian_blocks(padded.reshape(nb, block, c))
         ext = np.pad(med, ((1, 1), (0, 0)), constant_values=np.nan)
         wide = np.nanmax(np.stack([ext[:-2], ext[1:-1], ext[2:]]), axis=0)
     return np.repeat(wide, block, axis=0)[:n]
+
+
+def _nanmedian_blocks(x: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(x, axis=1)`` of ``(blocks, n, C)``: blocks without NaN by ``np.median`` (the
+    same middle values: numpy's NaN-aware median of short rows goes through masked arrays, ~5x
+    slower), the few with NaN (flagged readings, the padded last block) by ``np.nanmedian``."""
+    has_nan = np.isnan(x).any(axis=(1, 2))
+    out = np.median(x, axis=1)
+    if has_nan.any():
+        out[has_nan] = np.nanmedian(x[has_nan], axis=1)
+    return out
 
 
 def spike_flags(
