@@ -539,3 +539,21 @@ def test_euler_rotation_is_scipys_to_the_last_bit(seq: str) -> None:
     )
     with pytest.raises(ValueError):
         euler_rotation("xxz", angles)  # scipy's own refusal
+
+
+def test_block_medians_are_numpys_nan_aware_ones() -> None:
+    """The spike test's fast block medians: ``np.nanmedian``'s values exactly, blocks with and
+    without NaN (flagged readings, an all-NaN block, odd and even block lengths)."""
+    from joint_calib.calibrate.health import _nanmedian_blocks
+
+    rng = np.random.default_rng(5)
+    for block in (6, 7, 64):
+        x = np.abs(rng.standard_normal((400, block, 6)))
+        x[rng.random(x.shape) < 2e-4] = np.nan
+        x[3] = np.nan
+        with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+            want = np.nanmedian(x, axis=1)
+        with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+            got = _nanmedian_blocks(x)
+        np.testing.assert_array_equal(got, want)
+        assert np.isnan(got[3]).all() and np.isfinite(got[0]).all()
