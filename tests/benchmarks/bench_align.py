@@ -2,10 +2,11 @@
 
 Prints wall time, peak memory (RSS of this process and its workers), messages/s, and beside them
 the time to merely iterate the same log's messages with the ``mcap`` reader (no decoding) — the
-floor any reader of this file pays. Goal: within 1.5× of that floor and under 1 GB. Then the
-accuracy figures on the same log: clock offset and mounting errors against the simulator's
-truth, ground-truth error against ``/sim/truth`` and its ratio to the tracker-noise floor, and
-nearest-neighbour on receive time (the robot repository's method) beside it.
+floor any reader of this file pays. Goals (issue 29): at most 1.0× that floor on a 10-minute log,
+0.5× on a 30-minute one, and under 600 MB on an hour's. Then the accuracy figures on the same
+log: clock offset and mounting errors against the simulator's truth, ground-truth error against
+``/sim/truth`` and its ratio to the tracker-noise floor, and nearest-neighbour on receive time
+(the robot repository's method) beside it.
 
     python tests/benchmarks/bench_align.py            # 1-hour log, cached under /tmp/jc-bench
     python tests/benchmarks/bench_align.py --minutes 10 --seed 3
@@ -267,10 +268,10 @@ def main() -> None:
     print(
         "align      (joint-calib align: read + health + calibrate + ground truth + write): "
         f"{wall:7.2f} s   {n_msgs / wall:10.0f} msg/s   = {wall / floor_s:.2f}x the "
-        "I/O floor (goal <= 1.5x)"
+        "I/O floor (goal <= 1.0x at 10 min, 0.5x at 30 min)"
     )
     print(
-        f"peak memory of the align process: {rss_child:.0f} MB RSS (goal < 1024 MB); "
+        f"peak memory of the align process: {rss_child:.0f} MB RSS (goal < 600 MB on an hour); "
         f"rows written {rows}"
     )
     print("align phases (s): " + ", ".join(f"{k} {v:.2f}" for k, v in entry.timings_s.items()))
