@@ -519,7 +519,9 @@ def test_clock_offset_as_with_the_plain_normal_equations(sim_log: Path, monkeypa
     assert "field regression" in fast.method and fast.method == plain.method
     assert len(fast.iterations) == len(plain.iterations)
     assert abs(fast.offset_ns - plain.offset_ns) < 1.0  # ns: float noise against a ~0.1 ms std
-    assert fast.uncertainty_ns == pytest.approx(plain.uncertainty_ns, rel=1e-6)
+    # the std is the spread of leave-one-block-out roots, differences of near-equal sums: the
+    # Gram matrix's rounding (and BLAS's summation order) moves it by ~1e-6 of itself
+    assert fast.uncertainty_ns == pytest.approx(plain.uncertainty_ns, rel=1e-4)
 
 
 @pytest.mark.parametrize("seq", ["xyz", "XYZ", "zyx", "ZXZ", "yxz"])
