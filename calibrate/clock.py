@@ -388,10 +388,11 @@ class ChebyshevGram:
     ``M[p, q, r] = Σ T_p(u0)·T_q(u1)·T_r(u2)`` up to twice the degree, instead of from ``Φ``.
 
     ``T_a·T_b = (T_{a+b} + T_{|a-b|}) / 2``, so every entry of the Gram matrix is an average of
-    eight moments: the moments cost ``35² · 35`` per sample at degree 17 where ``Φᵀ·Φ`` costs
-    ``1140² / 2`` (15× fewer operations), and the matrix is gathered from them. The same matrix
-    to rounding (relative differences ~1e-16). Built once per degree and reused by every trial
-    of the clock search (:meth:`reset` between them)."""
+    eight moments, and only those with ``p + q + r <= 2·degree`` are needed: at degree 17 they
+    cost ~15,000 products per sample where ``Φᵀ·Φ`` costs ``1140² / 2`` (40× fewer), and the
+    matrix is gathered from them. The same matrix to rounding (relative differences ~1e-16).
+    Built once per degree and reused by every trial of the clock search (:meth:`reset` between
+    them)."""
 
     def __init__(self, degree: int) -> None:
         self.degree = degree
@@ -545,7 +546,7 @@ def field_regression_offset(
         yg = np.concatenate([y, g], axis=1)
         # normal equations (a QR of this tall matrix costs ~30x more), accumulated over row
         # blocks so the feature matrix (20k x 1140 doubles would be 180 MB) never exists whole,
-        # the Gram matrix from the moments (ChebyshevGram: 15x fewer operations than Φᵀ·Φ);
+        # the Gram matrix from the moments (ChebyshevGram: 40x fewer operations than Φᵀ·Φ);
         # Chebyshev products keep it well conditioned, a tiny ridge guards against empty
         # directions
         if gram_of is None or gram_of.degree != degree:
