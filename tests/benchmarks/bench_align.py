@@ -110,8 +110,25 @@ def dataset_difference(a: Path, b: Path) -> dict[str, float]:
     return out
 
 
+def compile_sources(python: str) -> str:
+    """Byte-compile the checkout that ``python`` imports ``joint_calib`` from, as an installed
+    package is (pip compiles at install; an editable one caches on first import): what the
+    project's own modules cost to import then, not to compile. The sandbox these benchmarks
+    grew up in sets ``PYTHONDONTWRITEBYTECODE``, which otherwise recompiles ~90 modules per run
+    (~0.6 s of CPU, a fixed cost only a short log notices). Returns the checkout's root."""
+    code = "import joint_calib, pathlib; print(pathlib.Path(joint_calib.__file__).parents[1])"
+    root = subprocess.run([python, "-c", code], capture_output=True, text=True, check=True)
+    top = Path(root.stdout.strip())
+    dirs = [str(top / d) for d in ("joint_calib", "collect", "calibrate", "train", "viz")]
+    subprocess.run([python, "-m", "compileall", "-q", *dirs], check=True, capture_output=True)
+    return str(top)
+
+
 def compare(args: argparse.Namespace) -> None:
     """Interleaved rounds per log length: the floor, the baseline's align, the candidate's."""
+    if not args.no_compile:
+        for python in [sys.executable, *([args.baseline] if args.baseline else [])]:
+            print(f"byte-compiled {compile_sources(python)}", flush=True)
     load = os.getloadavg()
     print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}", flush=True)
     rows = []
@@ -204,6 +221,11 @@ def main() -> None:
         help="python of a baseline checkout's environment: interleaved rounds against it",
     )
     ap.add_argument("--rounds", type=int, default=1, help="interleaved rounds per log length")
+    ap.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="leave the checkouts' bytecode as it is (see compile_sources)",
+    )
     args = ap.parse_args()
     if args.baseline or len(args.minutes) > 1 or args.rounds > 1:
         compare(args)
