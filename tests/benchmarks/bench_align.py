@@ -71,13 +71,13 @@ def io_floor(path: Path) -> tuple[float, int, float]:
     return time.perf_counter() - t, n, time.process_time() - c
 
 
-def run_align(python: str, path: Path, out: Path) -> tuple[float, float, float]:
+def run_align(python: str, path: Path, out: Path, cwd: Path = REPO) -> tuple[float, float, float]:
     """``PYTHON -m joint_calib align PATH -o OUT --workers 1`` in a fresh process, exactly as a
     user runs it (imports included): its wall time (s), its own peak RSS (MB) and its CPU time
     (s, user + system: what a busy machine's load does not inflate)."""
     cmd = [python, "-m", "joint_calib", "align", str(path), "-o", str(out), "--workers", "1"]
     t = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=cwd)
     _pid, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
     proc.returncode = os.waitstatus_to_exitcode(status)
@@ -110,25 +110,33 @@ def dataset_difference(a: Path, b: Path) -> dict[str, float]:
     return out
 
 
-def compile_sources(python: str) -> str:
-    """Byte-compile the checkout that ``python`` imports ``joint_calib`` from, as an installed
-    package is (pip compiles at install; an editable one caches on first import): what the
-    project's own modules cost to import then, not to compile. The sandbox these benchmarks
-    grew up in sets ``PYTHONDONTWRITEBYTECODE``, which otherwise recompiles ~90 modules per run
-    (~0.6 s of CPU, a fixed cost only a short log notices). Returns the checkout's root."""
+def checkout_root(python: str) -> Path:
+    """The checkout ``python`` imports ``joint_calib`` from (asked from outside any checkout: run
+    inside one, ``-m joint_calib`` would find that one's top-level folder first). Each align
+    runs from its own root."""
     code = "import joint_calib, pathlib; print(pathlib.Path(joint_calib.__file__).parents[1])"
-    root = subprocess.run([python, "-c", code], capture_output=True, text=True, check=True)
-    top = Path(root.stdout.strip())
+    out = subprocess.run([python, "-c", code], capture_output=True, text=True, check=True, cwd="/")
+    return Path(out.stdout.strip())
+
+
+def compile_sources(python: str, top: Path) -> None:
+    """Byte-compile the checkout ``top`` as an installed package is (pip compiles at install; an
+    editable one caches on first import): what the project's own modules cost to import then,
+    not to compile. The sandbox these benchmarks grew up in sets ``PYTHONDONTWRITEBYTECODE``,
+    which otherwise recompiles ~90 modules per run (~0.6 s of CPU, a fixed cost only a short log
+    notices)."""
     dirs = [str(top / d) for d in ("joint_calib", "collect", "calibrate", "train", "viz")]
     subprocess.run([python, "-m", "compileall", "-q", *dirs], check=True, capture_output=True)
-    return str(top)
 
 
 def compare(args: argparse.Namespace) -> None:
     """Interleaved rounds per log length: the floor, the baseline's align, the candidate's."""
-    if not args.no_compile:
-        for python in [sys.executable, *([args.baseline] if args.baseline else [])]:
-            print(f"byte-compiled {compile_sources(python)}", flush=True)
+    pythons = [sys.executable] + ([args.baseline] if args.baseline else [])
+    roots = {p: checkout_root(p) for p in pythons}
+    for python, top in roots.items():
+        if not args.no_compile:
+            compile_sources(python, top)
+        print(f"{python}: {top}" + ("" if args.no_compile else " (byte-compiled)"), flush=True)
     load = os.getloadavg()
     print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}", flush=True)
     rows = []
@@ -146,7 +154,7 @@ def compare(args: argparse.Namespace) -> None:
                     runs.insert(0, ("baseline", args.baseline, base))
                 for name, python, sink in runs if r % 2 == 0 else runs[::-1]:
                     out = Path(tmp) / f"{name}-{r}"
-                    sink.append(run_align(python, path, out))
+                    sink.append(run_align(python, path, out, roots[python]))
                 print(
                     f"{minutes:g} min round {r + 1}: floor {floors[-1][0]:.2f} s "
                     f"(cpu {floors[-1][1]:.2f})"
