@@ -518,9 +518,11 @@ def test_clock_offset_as_with_the_plain_normal_equations(sim_log: Path, monkeypa
     plain = clock.estimate_clock_offset(*args, data.flags.ok)
     assert "field regression" in fast.method and fast.method == plain.method
     assert len(fast.iterations) == len(plain.iterations)
-    assert abs(fast.offset_ns - plain.offset_ns) < 1.0  # ns: float noise against a ~0.1 ms std
-    # the std is the spread of leave-one-block-out roots, differences of near-equal sums: the
-    # Gram matrix's rounding (and BLAS's summation order) moves it by ~1e-6 of itself
+    # float noise: the Gram matrices agree to ~1e-16, which the degree-17 fit's conditioning
+    # amplifies to ~1 ns in the offset on this minute of data (0.06 ns on ten minutes), far
+    # below its ~0.16 ms std; the std (a spread of leave-one-block-out roots, differences of
+    # near-equal sums) moves by ~1e-6 of itself
+    assert abs(fast.offset_ns - plain.offset_ns) < 1e-4 * plain.uncertainty_ns
     assert fast.uncertainty_ns == pytest.approx(plain.uncertainty_ns, rel=1e-4)
 
 
