@@ -344,7 +344,16 @@ def test_a_quiet_joint_and_an_all_flagged_joint_go_invalid_and_recover(
     inside = [ok for t, ok in tl if flag_after + off <= t < flag_at + 2e9 + off]
     assert inside and not any(inside)
     assert recovered(tl, "shoulder_right", flag_after + 2e9 + off + 5e8)
-    assert summary["joints"]["shoulder_right"]["malformed"]["no usable sensor"] >= len(inside)
+    # each estimate of a flagged reading (its stamp one the firmware sent) counted as such; the
+    # watchdog's own invalid estimates in a stall of this machine are stamped between readings
+    sent = {stamp for jid, stamp, _ in robot.firmware.sent if jid == PARTS["shoulder_right"]}
+    flagged_readings = [
+        t for t, ok in tl if flag_after + off <= t < flag_at + 2e9 + off and t in sent
+    ]
+    assert flagged_readings
+    assert summary["joints"]["shoulder_right"]["malformed"]["no usable sensor"] >= len(
+        flagged_readings
+    )
     # the third joint never had a reason to be flagged (a stall of this machine may make it
     # stale for a moment, which is the watchdog's business)
     head = [m for _, m in robot.status if m["status"][0]["name"] == "head estimate"]
