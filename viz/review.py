@@ -176,9 +176,9 @@ def _resolve_rig(
         return None, "none"
 
 
-def _build_log(
-    rec: rr.RecordingStream, log: Log, *, calibration: Any, rig_path: Any, progress: Progress
-) -> _Built:
+def _log_frames(log: Log, rig_path: Any, calibration: Any) -> tuple[Any, str, Any, Mounting | None]:
+    """A log's rig (the given one, its metadata's, else the default), its geometry, and the
+    mounting its trackers are read through (the calibration's, else the simulator's)."""
     rig, rig_source = _resolve_rig(lambda: log.rig, rig_path, "the log's rig metadata")
     if rig is None:
         rig, rig_source = load_rig(None), "the default rig (the log carries no rig metadata)"
@@ -186,6 +186,13 @@ def _build_log(
     mounting: Mounting | None = (
         mounting_from_file(calibration) if calibration is not None else sim_mounting(log)
     )
+    return rig, rig_source, geometry, mounting
+
+
+def _build_log(
+    rec: rr.RecordingStream, log: Log, *, calibration: Any, rig_path: Any, progress: Progress
+) -> _Built:
+    rig, rig_source, geometry, mounting = _log_frames(log, rig_path, calibration)
     orientations = log_orientations(log, rig.joint.euler, mounting)
     mag = log.streams.get(TOPIC_MAGNETIC)
     frames_ref = np.sort(mag.log_time_ns) if mag is not None else np.array([], np.int64)
@@ -429,13 +436,7 @@ def _review_log_windows(
         Recovery(complete=True, bytes_total=windows.size, bytes_read=0),
         windows.channel_schemas,
     )
-    rig, rig_source = _resolve_rig(lambda: head.rig, rig_path, "the log's rig metadata")
-    if rig is None:
-        rig, rig_source = load_rig(None), "the default rig (the log carries no rig metadata)"
-    geometry = geometry_from_rig(rig, source=f"rig from {rig_source}")
-    mounting: Mounting | None = (
-        mounting_from_file(calibration) if calibration is not None else sim_mounting(head)
-    )
+    rig, rig_source, geometry, mounting = _log_frames(head, rig_path, calibration)
     sender = Sender(rec, FrameIndex(np.zeros(0, np.int64)))
     streamer = WindowedLog(
         sender, rig=rig, geometry=geometry, mounting=mounting, counts=windows.message_counts
