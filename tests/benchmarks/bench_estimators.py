@@ -1,15 +1,18 @@
 """Every estimator against the Cramér–Rao bound, the baselines, extrapolation and small data.
 
     python tests/benchmarks/bench_estimators.py [--work /tmp/jc_estimators] [--minutes 5]
-        [--jobs 2] [--threads N] [--parts main,mc,extrapolation,small]
+        [--jobs 2] [--threads N] [--parts main,mc,extrapolation,small] [--seeds 11,4242,...]
+        [--kinds physics,mlp,lstm,dvbf,...]
 
 Parts (datasets and models are cached in --work; delete it to regenerate):
 
-* ``main`` — the default rig, 30 simulated minutes (``collect --seed 11``, ``align``). Each of
-  mlp, lstm, dvbf and their ``+physics`` variants trains for at most ``--minutes`` of CPU time; the
-  physics model is fitted on the train split's first 60 s. Per model: test geodesic RMSE, the
-  one-reading bound at the same rows, their ratio against the target (MLP and LSTM ≤ 1.5×, DVBF ≤
-  2×, physics ≤ 1.5×), kNN on the same rows, and the training time.
+* ``main`` — the default rig, 30 simulated minutes (``collect --seed 11``, ``align``; each of
+  ``--seeds`` is its own session, so one run shows whether a figure holds on another trajectory).
+  Each of mlp, lstm, dvbf and their ``+physics`` variants (or ``--kinds``) trains for at most
+  ``--minutes`` of wall-clock time (``train --max-minutes``); the physics model is fitted on the
+  train split's first 60 s. Per model: test geodesic RMSE, the one-reading bound at the same rows,
+  their ratio against the target (MLP and LSTM ≤ 1.5×, DVBF ≤ 2×, physics ≤ 1.2×), kNN on the
+  same rows, and the training time; with several seeds, a last table of every ratio by seed.
 * ``mc`` — the bound checked by a Monte Carlo of the physics estimator (its fitted geometry, 30
   test poses, 400 noise-only perturbations each, started at the truth), and with twice the noise.
 * ``extrapolation`` — the same log re-split so that the test block is the region q2 below its 15th
@@ -40,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-TARGET = {"mlp": 1.5, "lstm": 1.5, "dvbf": 2.0, "physics": 1.5}
+TARGET = {"mlp": 1.5, "lstm": 1.5, "dvbf": 2.0, "physics": 1.2}
 LEARNED = ("mlp", "lstm", "dvbf")
 
 
@@ -134,12 +137,25 @@ def jobs_for(ds: Path, root: Path, minutes: float, kinds: list[str], **extra: An
 # ---- parts ----------------------------------------------------------------------------------
 
 
-def part_main(work: Path, minutes: float, workers: int, threads: int) -> dict[str, Any]:
-    ds = session(work, "default-30min", 1800, 11)
-    kinds = ["physics", "mlp", "lstm", "dvbf", "mlp+physics", "lstm+physics", "dvbf+physics"]
-    jobs = jobs_for(ds, work / "main-models", minutes, kinds, fit_seconds=60.0)
+MAIN_KINDS = ["physics", "mlp", "lstm", "dvbf", "mlp+physics", "lstm+physics", "dvbf+physics"]
+MAIN_SEED = 11  # the benchmark's own session; its dataset and models keep their cache names
+
+
+def part_main(
+    work: Path,
+    minutes: float,
+    workers: int,
+    threads: int,
+    seed: int = MAIN_SEED,
+    kinds: list[str] | None = None,
+) -> dict[str, Any]:
+    tag = "" if seed == MAIN_SEED else f"-s{seed}"
+    ds = session(work, f"default-30min{tag}", 1800, seed)
+    kinds = kinds or MAIN_KINDS
+    jobs = jobs_for(ds, work / f"main-models{tag}", minutes, kinds, fit_seconds=60.0)
     rows = [_row(k, m) for k, m in zip(kinds, train_all(jobs, workers, threads), strict=True)]
-    print(f"\n== default rig, 30 simulated min, ≤ {minutes:g} min CPU training each (test split)")
+    print(f"\n== default rig, 30 simulated min (seed {seed}), ≤ {minutes:g} min training each "
+          "(test split)")  # fmt: skip
     print(f"{'model':<14}{'RMSE °':>9}{'bound °':>9}{'ratio':>8}{'target':>8}  met{'kNN °':>9}"
           f"{'train s':>9}{'steps':>8}  stop")  # fmt: skip
     for r in rows:
@@ -153,7 +169,20 @@ def part_main(work: Path, minutes: float, workers: int, threads: int) -> dict[st
         cells += [f"{r['seconds']:>9.0f}", f"{steps:>8}", f"  {r['stop']}{note}"]
         print("".join(cells))
     print("physics: geometry fitted on the first 60 s of the train split")
-    return {"dataset": str(ds), "rows": rows}
+    return {"dataset": str(ds), "seed": seed, "rows": rows}
+
+
+def print_seeds(runs: list[dict[str, Any]]) -> None:
+    """Every model's ratio to the bound on every seed, the target beside it."""
+    seeds = [r["seed"] for r in runs]
+    print("\n== ratio to the one-reading bound by seed (default rig, 30 simulated min each)")
+    print(f"{'model':<14}" + "".join(f"{f'seed {s}':>11}" for s in seeds) + f"{'target':>9}  met")
+    for i, row in enumerate(runs[0]["rows"]):
+        ratios = [r["rows"][i]["ratio"] for r in runs]
+        target = TARGET[row["model"].split("+")[0]]
+        met = "yes" if all(x <= target for x in ratios) else "NO"
+        cells = "".join(f"{x:>10.2f}×" for x in ratios)
+        print(f"{row['model']:<14}{cells}{target:>8.1f}×  {met}")
 
 
 def part_mc(work: Path) -> None:
@@ -281,6 +310,12 @@ def main() -> None:
         "--threads", type=int, default=None, help="torch threads per training (default: cores/jobs)"
     )
     ap.add_argument("--parts", default="main,mc,extrapolation,small")
+    ap.add_argument(
+        "--seeds",
+        default=str(MAIN_SEED),
+        help="the main part's sessions, comma-separated (one 30-min session each)",
+    )
+    ap.add_argument("--kinds", default=",".join(MAIN_KINDS), help="the main part's models")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     parts = args.parts.split(",")
@@ -289,7 +324,11 @@ def main() -> None:
     print(f"trainings: {args.jobs} at a time, {threads} torch thread(s) each")
     t = time.perf_counter()
     if "main" in parts:
-        part_main(args.work, args.minutes, args.jobs, threads)
+        kinds = [k for k in args.kinds.split(",") if k]
+        seeds = [int(x) for x in args.seeds.split(",") if x]
+        runs = [part_main(args.work, args.minutes, args.jobs, threads, s, kinds) for s in seeds]
+        if len(runs) > 1:
+            print_seeds(runs)
     if "mc" in parts:
         part_mc(args.work)
     if "extrapolation" in parts:
