@@ -72,7 +72,7 @@ from .splits import (
 if TYPE_CHECKING:
     import pandas as pd
 
-    from .dataset import Dataset
+    from .dataset import Dataset, DatasetArrays
 
 Report = Callable[[str], None]
 
@@ -80,13 +80,20 @@ Report = Callable[[str], None]
 @dataclass
 class AlignedLog:
     path: Path
-    frames: pd.DataFrame  # episode_index local to the log; no split yet
+    rows: DatasetArrays  # episode local to the log; split "train" until the splits are assigned
     entry: CalibrationEntry
     rig: dict[str, Any] | None
     joint: JointRef
     duration_s: float
     warnings: list[str]
     cleaning: dict[str, Any] | None = None  # what cleaning learned and used (per sensor)
+
+    @property
+    def frames(self) -> pd.DataFrame:
+        """The rows as the dataset's frame (made on each call; ``align`` itself never needs it)."""
+        from .dataset import frames_from_arrays
+
+        return frames_from_arrays(self.rows)
 
 
 def euler_and_joint(data: LogData) -> tuple[str, JointRef, dict[str, Any] | None]:
@@ -120,12 +127,19 @@ def ground_truth(data: LogData, entry: CalibrationEntry, euler: str) -> dict[str
 def build_frames(data: LogData, entry: CalibrationEntry, euler: str) -> pd.DataFrame:
     """The rows of one log (``split`` left as train; ``episode_index`` local to the log): its
     readings (:mod:`~joint_calib.calibrate.readings`) with the ground truth at each."""
-    from .dataset import DatasetArrays, frames_from_arrays
+    from .dataset import frames_from_arrays
+
+    return frames_from_arrays(build_rows(data, entry, euler))
+
+
+def build_rows(data: LogData, entry: CalibrationEntry, euler: str) -> DatasetArrays:
+    """:func:`build_frames` as arrays."""
+    from .dataset import DatasetArrays
 
     r = data.readings
     gt = ground_truth(data, entry, euler)
     t = gt["time_ns"].astype(np.int64)
-    arrays = DatasetArrays(
+    return DatasetArrays(
         episode=r.episode,
         frame=r.frame,
         time_ns=t,
@@ -138,7 +152,6 @@ def build_frames(data: LogData, entry: CalibrationEntry, euler: str) -> pd.DataF
         quat=gt["quat"],
         gt_valid=gt["gt_valid"],
     )
-    return frames_from_arrays(arrays)
 
 
 def align_log(
@@ -180,7 +193,7 @@ def align_log(
         )
     t2 = time.perf_counter()
     say("ground truth")
-    frames = build_frames(data, entry, euler)
+    rows = build_rows(data, entry, euler)
     entry = entry.model_copy(
         update={
             "timings_s": {
@@ -193,7 +206,7 @@ def align_log(
     )
     return AlignedLog(
         Path(path),
-        frames,
+        rows,
         entry,
         rig,
         joint,
@@ -491,7 +504,7 @@ def align_logs(
         progress(f"writing {out}")
     from .dataset import write_dataset
 
-    ds = write_dataset(out, [a.frames for a in aligned], info, overwrite=force)
+    ds = write_dataset(out, [a.rows for a in aligned], info, overwrite=force)
     return ds, cal
 
 
@@ -509,13 +522,19 @@ def _return_freed_memory() -> None:
         pass
 
 
+def _column_count(rows: DatasetArrays) -> int:
+    """Columns of the rows' frame: five index columns, four per sensor, 11 of targets and
+    ground truth, and the extra ones."""
+    return 16 + 4 * rows.sensor_count + len(rows.extra)
+
+
 def _check_one_joint(aligned: list[AlignedLog]) -> None:
     first = aligned[0]
     for a in aligned[1:]:
-        if a.joint.name != first.joint.name or a.frames.shape[1] != first.frames.shape[1]:
+        if a.joint.name != first.joint.name or _column_count(a.rows) != _column_count(first.rows):
             raise DatasetError(
-                f"{a.path} is of joint {a.joint.name!r} with {a.frames.shape[1]} columns but "
-                f"{first.path} of {first.joint.name!r} with {first.frames.shape[1]}; "
+                f"{a.path} is of joint {a.joint.name!r} with {_column_count(a.rows)} columns but "
+                f"{first.path} of {first.joint.name!r} with {_column_count(first.rows)}; "
                 "align one joint per dataset"
             )
 
@@ -537,35 +556,38 @@ def _assign_splits(
         kinds = [log_split_kind(split, a.duration_s, fractions, block_s) for a in aligned]
     ep_offset = 0
     for i, a in enumerate(aligned):
-        f = a.frames
-        f["episode_index"] = (f["episode_index"].to_numpy() + ep_offset).astype(np.int32)
-        ep_offset = int(f["episode_index"].max()) + 1 if len(f) else ep_offset
-        t = f["time_ns"].to_numpy()
-        f["split"] = (
-            kinds[i]
+        r = a.rows
+        n = len(r)
+        r.episode = (np.asarray(r.episode, np.int32) + ep_offset).astype(np.int32)
+        ep_offset = int(r.episode.max()) + 1 if n else ep_offset
+        t = np.asarray(r.time_ns, np.int64)
+        labels = (
+            np.full(n, kinds[i], dtype=object)
             if split == "by-log"
-            else split_log_rows(kinds[i], t, fractions, guard_s, block_s)
+            else np.asarray(split_log_rows(kinds[i], t, fractions, guard_s, block_s), object)
         )
-        f["log_index"] = np.int16(i)
+        r.split = labels
+        r.extra["log_index"] = np.full(n, i, dtype=np.int16)
     return kinds
 
 
 def _source_log(i: int, a: AlignedLog, kind: str) -> SourceLog:
-    f = a.frames
-    ok = f[[c for c in f.columns if c.endswith("_ok")]].to_numpy()
+    r = a.rows
+    n = len(r)
+    ok = np.asarray(r.ok, bool).reshape(n, r.sensor_count)
     cleaning = plain(a.cleaning)
     return SourceLog(
         path=str(a.path),
         sha256=a.entry.log.sha256,
         duration_s=round(a.duration_s, 3),
         complete=a.entry.log.complete,
-        rows=len(f),
-        episodes=int(f["episode_index"].nunique()),
+        rows=n,
+        episodes=len(np.unique(r.episode)),
         log_index=i,
         split=kind,
         cleaning=cleaning if isinstance(cleaning, dict) else None,
-        gt_valid_percent=round(100 * float(f["gt_valid"].mean()), 3) if len(f) else 0.0,
-        flagged_percent=round(100 * float(1 - ok.mean()), 4) if len(f) else 0.0,
+        gt_valid_percent=round(100 * float(np.mean(np.asarray(r.gt_valid, bool))), 3) if n else 0.0,
+        flagged_percent=round(100 * float(1 - ok.mean()), 4) if n else 0.0,
     )
 
 
@@ -585,7 +607,7 @@ def _dataset_info(
     return DatasetInfo(
         joint=first.joint,
         rig=_json_object(first.rig) if first.rig is not None else None,
-        sensor_count=int(first.frames.columns.str.match(r"^mag_s\d+_ok$").sum()),
+        sensor_count=first.rows.sensor_count,
         source_logs=[_source_log(i, a, kinds[i]) for i, a in enumerate(aligned)],
         calibration=cal,
         split=SplitInfo(
@@ -641,6 +663,7 @@ __all__ = [
     "align_logs",
     "align_log",
     "build_frames",
+    "build_rows",
     "episodes",
     "held_targets",
     "ground_truth",

@@ -54,14 +54,21 @@ def limit_samples(limits: Any, euler: str, n: int = LIMIT_SAMPLES, seed: int = 0
 
 
 def split_coverage(
-    ds: Any, *, within_deg: float = COVERAGE_DEG, beyond_deg: float = EXTRAPOLATION_DEG
+    ds: Any,
+    *,
+    within_deg: float = COVERAGE_DEG,
+    beyond_deg: float = EXTRAPOLATION_DEG,
+    limits: bool = True,
 ) -> dict[str, Any]:
     """Per split, the covered fraction of the limits (within ``within_deg`` of a pose); per
     evaluation split, the share of poses beyond ``beyond_deg`` of every train pose; warnings.
-    Needs the dataset's rig (its limits)."""
+    Needs the dataset's rig (its limits). ``limits=False``: only the train-distance shares and
+    the warnings (all ``align`` prints; the limits' samples and each split's own tree are most
+    of the cost on a short log), the rig still required."""
     rows = ds.arrays()
     good = rows.gt_valid & np.isfinite(rows.quat).all(axis=1)
-    samples = limit_samples(ds.rig.limits, ds.euler)
+    rig_limits = ds.rig.limits  # no rig: no coverage (raises), with or without the samples
+    samples = limit_samples(rig_limits, ds.euler) if limits else None
     chord = _chord(within_deg)
     out: dict[str, Any] = {
         "within_deg": within_deg,
@@ -75,12 +82,11 @@ def split_coverage(
         poses = _thin(rows.quat[good & (rows.split == name)], MAX_POSES)
         if len(poses) == 0:
             continue
-        tree = _tree(poses)
-        d, _ = tree.query(samples, distance_upper_bound=chord)
-        entry: dict[str, Any] = {
-            "poses": int(np.count_nonzero(good & (rows.split == name))),
-            "limits_covered_percent": round(100 * float(np.mean(np.isfinite(d))), 2),
-        }
+        entry: dict[str, Any] = {"poses": int(np.count_nonzero(good & (rows.split == name)))}
+        tree = _tree(poses) if samples is not None or name == "train" else None
+        if samples is not None and tree is not None:
+            d, _ = tree.query(samples, distance_upper_bound=chord)
+            entry["limits_covered_percent"] = round(100 * float(np.mean(np.isfinite(d))), 2)
         if name == "train":
             train_tree = tree
         elif train_tree is not None:

@@ -56,7 +56,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 from pydantic import ValidationError
@@ -77,7 +76,12 @@ from .dataset_info import (
 )
 
 if TYPE_CHECKING:
+    import pandas as pd
+
     from .cleaning import SensorFigures
+
+# pandas (~0.2 s to import) is loaded where frames are made: ``align`` builds, checks and writes
+# its rows as arrays (pyarrow straight from numpy) and never needs it
 
 SPLITS = ("train", "val", "test", "guard")
 
@@ -186,6 +190,13 @@ class DatasetArrays:
 
 def frames_from_arrays(a: DatasetArrays) -> pd.DataFrame:
     """The dataset frame of some rows, in the contract's column order (extra columns after)."""
+    import pandas as pd
+
+    return pd.DataFrame(array_columns(a))
+
+
+def array_columns(a: DatasetArrays) -> dict[str, np.ndarray]:
+    """The columns of :func:`frames_from_arrays` as numpy arrays, by name, in the same order."""
     from .readings import episode_frames, episode_timestamp
 
     n, s = len(a), a.sensor_count
@@ -217,14 +228,39 @@ def frames_from_arrays(a: DatasetArrays) -> pd.DataFrame:
     cols["gt_valid"] = np.asarray(a.gt_valid, bool)
     for name, v in a.extra.items():
         cols[name] = np.asarray(v)
-    return pd.DataFrame(cols)
+    return cols
 
 
-def arrays_from_frames(frames: pd.DataFrame, sensor_count: int | None = None) -> DatasetArrays:
-    """The arrays of a dataset frame (any subset of rows, in the frame's order)."""
-    s = infer_sensor_count(frames.columns) if sensor_count is None else int(sensor_count)
+def arrays_from_frames(
+    frames: pd.DataFrame | Mapping[str, np.ndarray], sensor_count: int | None = None
+) -> DatasetArrays:
+    """The arrays of a dataset frame (any subset of rows, in the frame's order), or of its
+    columns by name."""
+    names = list(frames) if isinstance(frames, Mapping) else frames.columns
+    s = infer_sensor_count(names) if sensor_count is None else int(sensor_count)
     n = len(frames)
     contract = {name for name, _, _ in column_schema(s)}
+    if isinstance(frames, Mapping):  # columns by name (a written dataset not yet made a frame)
+        cols: Mapping[str, np.ndarray] = frames
+        n = len(cols["time_ns"])
+
+        def block(names: list[str], dtype: Any) -> np.ndarray:
+            return np.stack([np.asarray(cols[c], dtype) for c in names], axis=1).reshape(n, -1)
+
+        return DatasetArrays(
+            episode=np.asarray(cols["episode_index"], np.int64),
+            frame=np.asarray(cols["frame_index"], np.int64),
+            time_ns=np.asarray(cols["time_ns"], np.int64),
+            timestamp=np.asarray(cols["timestamp"], np.float64),
+            split=np.asarray(cols["split"], object),
+            field_mT=block(mag_columns(s), np.float32).reshape(n, s, 3),
+            ok=block(mag_ok_columns(s), bool),
+            target=block(TARGET_COLUMNS, np.float64),
+            q=block(ANGLE_COLUMNS, np.float64),
+            quat=block(QUAT_COLUMNS, np.float64),
+            gt_valid=np.asarray(cols["gt_valid"], bool),
+            extra={c: np.asarray(v) for c, v in cols.items() if c not in contract},
+        )
     return DatasetArrays(
         episode=frames["episode_index"].to_numpy(np.int64),
         frame=frames["frame_index"].to_numpy(np.int64),
@@ -244,15 +280,25 @@ def arrays_from_frames(frames: pd.DataFrame, sensor_count: int | None = None) ->
 # ---- statistics ---------------------------------------------------------------------------
 
 
-def compute_stats(frames: pd.DataFrame, sensor_count: int) -> dict[str, dict[str, float]]:
+def compute_stats(
+    frames: pd.DataFrame | Mapping[str, np.ndarray], sensor_count: int
+) -> dict[str, dict[str, float]]:
     """Per-feature min/max/mean/std/count over the train split.
 
     Magnetic features count only samples flagged ok (an error value of -266 mT would otherwise
     wreck a normalisation); angles and quaternions count only rows with valid ground truth.
     NaNs are ignored; a feature with no usable value gets count 0 and NaN moments (JSON null).
     """
-    train = frames[frames["split"] == "train"]
+    if isinstance(frames, Mapping):  # columns by name
+        keep = np.asarray(frames["split"]) == "train"
+        train: Any = {c: np.asarray(v)[keep] for c, v in frames.items()}
+    else:
+        train = frames[frames["split"] == "train"]
     out: dict[str, dict[str, float]] = {}
+
+    def col(name: str, dtype: Any = None) -> np.ndarray:
+        v = train[name]
+        return np.asarray(v, dtype) if isinstance(v, np.ndarray) else v.to_numpy(dtype)
 
     def describe(values: np.ndarray) -> dict[str, float]:
         v = np.asarray(values, dtype=np.float64)
@@ -268,23 +314,69 @@ def compute_stats(frames: pd.DataFrame, sensor_count: int) -> dict[str, dict[str
         }
 
     for k in range(sensor_count):
-        ok = train[f"mag_s{k}_ok"].to_numpy(bool)
+        ok = col(f"mag_s{k}_ok", bool)
         for a in "xyz":
             name = f"mag_s{k}_{a}"
-            out[name] = describe(train[name].to_numpy()[ok])
+            out[name] = describe(col(name)[ok])
     for name in TARGET_COLUMNS:
-        out[name] = describe(train[name].to_numpy())
-    valid = train["gt_valid"].to_numpy(bool)
+        out[name] = describe(col(name))
+    valid = col("gt_valid", bool)
     for name in ANGLE_COLUMNS + QUAT_COLUMNS:
-        out[name] = describe(train[name].to_numpy()[valid])
+        out[name] = describe(col(name)[valid])
     return out
 
 
 # ---- validation -------------------------------------------------------------------------------
 
 
+def _coerce_columns(
+    cols: Mapping[str, np.ndarray], sensor_count: int, where: str
+) -> dict[str, np.ndarray]:
+    """:func:`_coerce` of columns made from arrays (:func:`array_columns`): the same checks and
+    casts, with no frame (numpy arrays hold no missing integers or booleans)."""
+    schema = column_schema(sensor_count)
+    missing = [n for n, _, _ in schema if n not in cols]
+    if missing:
+        more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
+        raise DatasetError(
+            f"missing column(s) {', '.join(missing[:3])}{more}; expected the columns of dataset "
+            f"format {FORMAT_VERSION} (see calibrate.dataset.column_schema)",
+            path=where,
+        )
+    out: dict[str, np.ndarray] = {}
+    for name, dtype, _ in schema:
+        col = np.asarray(cols[name])
+        if dtype == "string":
+            values = col.astype(str).astype(object)
+            bad = ~np.isin(values, SPLITS)
+            if bad.any():
+                raise DatasetError(
+                    f"column split has value {values[bad][0]!r}; "
+                    f"expected one of {', '.join(SPLITS)}",
+                    path=where,
+                )
+            out[name] = values
+        elif dtype == "bool" or dtype.startswith("int"):
+            if col.dtype.kind not in "biu":  # floats or objects may hold NaN: the frame's checks
+                import pandas as pd
+
+                return _columns_of(_coerce(pd.DataFrame(dict(cols)), sensor_count, where))
+            out[name] = col.astype(dtype, copy=False)
+        else:
+            out[name] = col.astype(dtype, copy=False)
+    for c in [c for c in cols if c not in out]:  # extra columns, after the contract ones
+        out[c] = np.asarray(cols[c])
+    return out
+
+
+def _columns_of(frames: pd.DataFrame) -> dict[str, np.ndarray]:
+    return {str(c): frames[c].to_numpy() for c in frames.columns}
+
+
 def _coerce(frames: pd.DataFrame, sensor_count: int, where: str) -> pd.DataFrame:
     """Check every contract column is present, cast to the contract dtypes, order columns."""
+    import pandas as pd
+
     schema = column_schema(sensor_count)
     missing = [n for n, _, _ in schema if n not in frames.columns]
     if missing:
@@ -327,13 +419,53 @@ def _coerce(frames: pd.DataFrame, sensor_count: int, where: str) -> pd.DataFrame
     return pd.DataFrame(out, index=pd.RangeIndex(len(frames)))
 
 
-def _arrow_table(frames: pd.DataFrame) -> pa.Table:
-    arrays, names = [], []
-    for c in frames.columns:
-        v = frames[c].to_numpy()
-        arrays.append(pa.array(v, type=pa.string()) if c == "split" else pa.array(v))
-        names.append(c)
-    return pa.Table.from_arrays(arrays, names=names)
+def _arrow_table(cols: Mapping[str, np.ndarray]) -> pa.Table:
+    """The columns as an Arrow table, each built from its numpy buffers: ``pa.array`` would
+    import pandas (to ask whether the array is one of its types), ~0.2 s for ``align``."""
+    return pa.Table.from_arrays(
+        [_arrow_array(np.asarray(v)) for v in cols.values()], names=list(cols)
+    )
+
+
+_ARROW_TYPES = {
+    "i1": pa.int8(),
+    "i2": pa.int16(),
+    "i4": pa.int32(),
+    "i8": pa.int64(),
+    "u1": pa.uint8(),
+    "u2": pa.uint16(),
+    "u4": pa.uint32(),
+    "u8": pa.uint64(),
+    "f4": pa.float32(),
+    "f8": pa.float64(),
+}
+
+
+def _arrow_array(v: np.ndarray) -> pa.Array:
+    """One column without nulls, as ``pa.array`` makes it (NaN stays a value, as there)."""
+    n = len(v)
+    if v.dtype == bool:
+        bits = np.packbits(v.astype(np.uint8), bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), n, [None, pa.py_buffer(bits)])
+    if v.dtype.kind in "OU":  # the split labels: str
+        values = v.astype(str)
+        words, index = np.unique(values, return_inverse=True)
+        raw = [w.encode("utf-8") for w in words.tolist()]
+        size = np.array([len(b) for b in raw], dtype=np.int64)[index.reshape(-1)]
+        offsets = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(size, out=offsets[1:])
+        if offsets[-1] >= 2**31:
+            return pa.array(values.astype(object), type=pa.string())
+        data = b"".join(raw[i] for i in index.reshape(-1).tolist())
+        return pa.Array.from_buffers(
+            pa.string(),
+            n,
+            [None, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(data)],
+        )
+    kind = _ARROW_TYPES.get(v.dtype.str[1:]) if v.dtype.isnative else None
+    if kind is None:
+        return pa.array(v)
+    return pa.Array.from_buffers(kind, n, [None, pa.py_buffer(np.ascontiguousarray(v))])
 
 
 # ---- the dataset --------------------------------------------------------------------------
@@ -341,10 +473,12 @@ def _arrow_table(frames: pd.DataFrame) -> pa.Table:
 
 @dataclass
 class Dataset:
-    """A loaded dataset. Build with :func:`load_dataset` (or :func:`write_dataset`)."""
+    """A loaded dataset. Build with :func:`load_dataset` (or :func:`write_dataset`).
+
+    Its rows are a pandas frame (:attr:`frames`) or, as :func:`write_dataset` returns them, the
+    coerced columns by name, made a frame on first use (``align`` never imports pandas)."""
 
     path: Path
-    frames: pd.DataFrame
     info: DatasetInfo
     stats: dict[str, dict[str, float]]
     _fingerprint: str = field(default="", repr=False)
@@ -352,10 +486,27 @@ class Dataset:
     rows_on_disk: int | None = None
     # where that part was cut short by load_dataset's ``until`` (the time to read it), not max_rows
     cut_by_time: bool = False
+    _frames: pd.DataFrame | None = field(default=None, repr=False)
+    _columns: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def frames(self) -> pd.DataFrame:
+        """The rows, one per magnetic reading, in the contract's column order."""
+        if self._frames is None:
+            import pandas as pd
+
+            cols = self._columns or {}
+            n = len(next(iter(cols.values()))) if cols else 0
+            self._frames = pd.DataFrame(cols, index=pd.RangeIndex(n))
+            self._columns = None
+        return self._frames
 
     @property
     def sensor_count(self) -> int:
-        return self.info.sensor_count or infer_sensor_count(self.frames.columns)
+        columns = list(self._columns) if self._frames is None and self._columns else None
+        return self.info.sensor_count or infer_sensor_count(
+            columns if columns is not None else self.frames.columns
+        )
 
     @property
     def mag_columns(self) -> list[str]:
@@ -371,6 +522,13 @@ class Dataset:
 
     def arrays(self, split: str | None = None) -> DatasetArrays:
         """The rows (of one split) as arrays."""
+        if self._frames is None and self._columns is not None:
+            rows = arrays_from_frames(self._columns, self.sensor_count)
+            if split is None:
+                return rows
+            if split not in SPLITS:
+                self.split(split)  # the one-line refusal
+            return rows.take(np.asarray(rows.split) == split)
         frames = self.frames if split is None else self.split(split)
         return arrays_from_frames(frames, self.sensor_count)
 
@@ -470,17 +628,23 @@ def write_dataset(
     from joint_calib import __version__
 
     path = Path(path)
-    parts = frames if isinstance(frames, list) else [frames]
-    parts = [frames_from_arrays(p) if isinstance(p, DatasetArrays) else p for p in parts]
-    parts = [p for p in parts if len(p)] or parts[:1]
+    given = frames if isinstance(frames, list) else [frames]
+    # every part as columns by name; a frame is coerced by pandas, arrays without it
+    parts = [array_columns(p) if isinstance(p, DatasetArrays) else p for p in given]
+    parts = [p for p in parts if len(_rows_of(p))] or parts[:1]
     if not parts:
         raise DatasetError("no rows to write; the source logs hold no magnetic samples", path=path)
     info = _info_to_write(info, path)
-    sensor_count = int(info.sensor_count or infer_sensor_count(parts[0].columns))
+    sensor_count = int(info.sensor_count or infer_sensor_count(_names_of(parts[0])))
     if sensor_count <= 0:
         raise DatasetError("no mag_s{k}_x/_y/_z columns; expected at least one sensor", path=path)
-    parts = [_coerce(p, sensor_count, str(path)) for p in parts]
-    all_frames = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+    cols = [
+        _coerce_columns(p, sensor_count, str(path))
+        if isinstance(p, dict)
+        else _columns_of(_coerce(p, sensor_count, str(path)))
+        for p in parts
+    ]
+    all_frames = _concat_columns(cols)
 
     info = info.model_copy(deep=True)
     info.format = FORMAT_NAME
@@ -488,12 +652,12 @@ def write_dataset(
     info.sensor_count = sensor_count
     if "features" not in info.model_fields_set:
         info.features = feature_list(sensor_count)
-    split_values = all_frames["split"].to_numpy()
+    split_values = all_frames["split"]
     info.row_counts = RowCounts(
-        total=len(all_frames),
+        total=len(split_values),
         **{s: int(np.count_nonzero(split_values == s)) for s in SPLITS},
         gt_valid=int(all_frames["gt_valid"].sum()),
-        episodes=int(all_frames["episode_index"].nunique()),
+        episodes=len(np.unique(all_frames["episode_index"])),
     )
     if info.software_version is None:
         info.software_version = __version__
@@ -505,10 +669,10 @@ def write_dataset(
         (tmp / "data").mkdir()
         (tmp / "meta").mkdir()
         rows: dict[str, int | None] = {}
-        for i, part in enumerate(parts):
+        for i, part in enumerate(cols):
             name = f"data/part-{i:05d}.parquet"
             pq.write_table(_arrow_table(part), tmp / name, compression="zstd")
-            rows[name] = len(part)
+            rows[name] = len(part["time_ns"])
         (tmp / "meta" / "stats.json").write_text(dumps_json(stats), encoding="utf-8")
         rows["meta/stats.json"] = None
         info.files = {
@@ -521,9 +685,31 @@ def write_dataset(
         }
         # written last: a folder without it (or with another run's) is not a dataset
         (tmp / "meta" / "info.json").write_text(dumps_json(info.to_json_dict()), encoding="utf-8")
-    # the coerced copies go before the dataset is read back: an hour's rows are ~100 MB a copy
-    del parts, all_frames, split_values
-    return load_dataset(path)
+    # the coerced parts go before the dataset is checked as read: an hour's rows are ~100 MB a
+    # copy; their joined columns are the rows the files hold (what load_dataset would read back)
+    del parts, cols, split_values
+    return load_dataset(path, _written=all_frames)
+
+
+def _rows_of(part: pd.DataFrame | Mapping[str, np.ndarray]) -> Any:
+    return part["time_ns"] if isinstance(part, Mapping) else part
+
+
+def _names_of(part: pd.DataFrame | Mapping[str, np.ndarray]) -> list[str]:
+    return list(part) if isinstance(part, Mapping) else [str(c) for c in part.columns]
+
+
+def _concat_columns(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The parts' columns one after another (``pd.concat``: a column some part lacks is NaN)."""
+    if len(parts) == 1:
+        return parts[0]
+    names = list(dict.fromkeys(c for p in parts for c in p))
+    if any(list(p) != names for p in parts):
+        import pandas as pd
+
+        frame = pd.concat([pd.DataFrame(p) for p in parts], ignore_index=True)
+        return _columns_of(frame)
+    return {c: np.concatenate([p[c] for p in parts]) for c in names}
 
 
 def check_output_dir(path: str | Path, *, overwrite: bool = False) -> None:
@@ -686,14 +872,22 @@ RANGE_MARGIN = 2.0
 
 
 def check_values(
-    frames: pd.DataFrame, sensor_count: int, range_mT: float, where: str | Path
+    frames: pd.DataFrame | Mapping[str, np.ndarray],
+    sensor_count: int,
+    range_mT: float,
+    where: str | Path,
 ) -> None:
     """What the rows claim, checked before any model trusts it (one line naming the column and
     the count): finite ground truth wherever ``gt_valid``, finite readings within the sensor's
-    range wherever ``mag_s{k}_ok``, time never running backwards within an episode."""
-    gt = frames["gt_valid"].to_numpy(dtype=bool)
+    range wherever ``mag_s{k}_ok``, time never running backwards within an episode. ``frames``:
+    a frame or its columns by name."""
+
+    def column(name: str, dtype: Any = None) -> np.ndarray:
+        return np.asarray(frames[name], dtype)
+
+    gt = column("gt_valid", bool)
     for col in [*ANGLE_COLUMNS, *QUAT_COLUMNS]:
-        bad = gt & ~np.isfinite(frames[col].to_numpy(dtype=np.float64))
+        bad = gt & ~np.isfinite(column(col, np.float64))
         if bad.any():
             raise DatasetError(
                 f"data: column {col}: {int(bad.sum())} rows with gt_valid true hold NaN or "
@@ -703,10 +897,10 @@ def check_values(
             )
     limit = RANGE_MARGIN * range_mT
     for k in range(sensor_count):
-        ok = frames[f"mag_s{k}_ok"].to_numpy(dtype=bool)
+        ok = column(f"mag_s{k}_ok", bool)
         for axis in "xyz":
             col = f"mag_s{k}_{axis}"
-            v = frames[col].to_numpy(dtype=np.float64)
+            v = column(col, np.float64)
             bad = ok & ~(np.abs(v) <= limit)  # NaN compares false: counted too
             if bad.any():
                 raise DatasetError(
@@ -715,8 +909,8 @@ def check_values(
                     f"range; e.g. {v[bad][0]:.3g}); re-create the dataset with joint-calib align",
                     path=where,
                 )
-    ep = frames["episode_index"].to_numpy()
-    t = frames["time_ns"].to_numpy()
+    ep = column("episode_index")
+    t = column("time_ns")
     if len(t) > 1:
         # consecutive stored rows of one episode (each part file holds its episodes in time
         # order; a part may reuse another's episode numbers)
@@ -828,7 +1022,7 @@ def load_dataset_sample(
     stats = load_json(path / "meta" / "stats.json", what="meta/stats.json", error=DatasetError)
     if not isinstance(stats, dict):
         raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
-    return Dataset(path=path, frames=frames, info=info, stats=stats), counts
+    return Dataset(path=path, info=info, stats=stats, _frames=frames), counts
 
 
 def load_dataset(
@@ -837,6 +1031,7 @@ def load_dataset(
     max_rows: int | None = None,
     until: float | None = None,
     clock: Callable[[], float] = time.monotonic,
+    _written: dict[str, np.ndarray] | None = None,
 ) -> Dataset:
     """Load a dataset directory; one-line :class:`DatasetError` if missing, malformed, incomplete
     or foreign.
@@ -846,7 +1041,8 @@ def load_dataset(
     spans a gap; ``rows_on_disk`` then says how many the whole one holds. ``until`` (a time on
     ``clock``): no block is read after it (one at least), the blocks read in an order whose every
     prefix is spread over the whole (``cut_by_time`` then). The fingerprint and the hashes are of
-    the whole dataset."""
+    the whole dataset. (``_written``: the coerced columns :func:`write_dataset` just wrote there,
+    taken for the files' rows instead of reading them back.)"""
     path = Path(path)
     info = read_info(path)
     files = sorted((path / "data").glob("*.parquet"))
@@ -868,6 +1064,18 @@ def load_dataset(
             )
     rows_on_disk = None
     cut_by_time = False
+    if _written is not None:
+        sensor_count = info.sensor_count or infer_sensor_count(list(_written))
+        check_values(_written, sensor_count, _range_mT(info), path)
+        return Dataset(
+            path=path,
+            info=info,
+            stats=_stats(path, manifest, _written, sensor_count),
+            _fingerprint=fingerprint,
+            _columns=_written,
+        )
+    import pandas as pd
+
     try:
         if max_rows is not None or until is not None:
             frames, rows_on_disk, cut_by_time = _spread_blocks(files, max_rows, until, clock)
@@ -883,6 +1091,24 @@ def load_dataset(
     sensor_count = info.sensor_count or infer_sensor_count(frames.columns)
     frames = _coerce(frames, sensor_count, str(path))
     check_values(frames, sensor_count, _range_mT(info), path)
+    return Dataset(
+        path=path,
+        info=info,
+        stats=_stats(path, manifest, frames, sensor_count),
+        _fingerprint=fingerprint,
+        rows_on_disk=rows_on_disk,
+        cut_by_time=cut_by_time,
+        _frames=frames,
+    )
+
+
+def _stats(
+    path: Path,
+    manifest: Mapping[str, ManifestEntry],
+    frames: pd.DataFrame | Mapping[str, np.ndarray],
+    sensor_count: int,
+) -> dict[str, dict[str, float]]:
+    """meta/stats.json, checked against the manifest (computed from ``frames`` if absent)."""
     stats_path = path / "meta" / "stats.json"
     stats_entry = manifest.get("meta/stats.json")
     stats_sha = stats_entry.sha256 if stats_entry is not None else None
@@ -897,15 +1123,7 @@ def load_dataset(
             raise DatasetError("meta/stats.json is not a JSON object; re-create it", path=path)
     else:
         stats = compute_stats(frames, sensor_count)
-    return Dataset(
-        path=path,
-        frames=frames,
-        info=info,
-        stats=stats,
-        _fingerprint=fingerprint,
-        rows_on_disk=rows_on_disk,
-        cut_by_time=cut_by_time,
-    )
+    return stats
 
 
 def _spread_blocks(
@@ -916,6 +1134,8 @@ def _spread_blocks(
     ``max_rows``), each one a new episode; and whether ``until`` cut it short."""
     parquet = [pq.ParquetFile(f) for f in files]
     total = sum(p.metadata.num_rows for p in parquet)
+    import pandas as pd
+
     limit = total if max_rows is None else max_rows
     if total <= limit and until is None:
         return pd.concat([p.read().to_pandas() for p in parquet], ignore_index=True), None, False

@@ -183,10 +183,10 @@ def _split_rows(ds: Dataset) -> dict[str, dict[str, Any]]:
     return splits
 
 
-def _split_coverage(ds: Dataset) -> dict[str, Any]:
+def _split_coverage(ds: Dataset, *, limits: bool = True) -> dict[str, Any]:
     from .coverage import split_coverage
 
-    return split_coverage(ds)
+    return split_coverage(ds, limits=limits)
 
 
 def dataset_usability(ds: Dataset) -> dict[str, Any]:
@@ -226,7 +226,7 @@ def dataset_warnings(ds: Dataset, where: str | Path) -> list[str]:
 def coverage_warnings(ds: Dataset) -> list[str]:
     """The coverage's warnings about a dataset's splits (none for a dataset without a rig)."""
     try:
-        warnings: list[str] = _split_coverage(ds).get("warnings", [])
+        warnings: list[str] = _split_coverage(ds, limits=False).get("warnings", [])
     except Exception:  # noqa: BLE001 - coverage is advice; a dataset without a rig has none
         return []
     return warnings

@@ -561,3 +561,35 @@ def test_block_medians_are_numpys_nan_aware_ones() -> None:
             got = _nanmedian_blocks(x)
         np.testing.assert_array_equal(got, want)
         assert np.isnan(got[3]).all() and np.isfinite(got[0]).all()
+
+
+def test_align_leaves_pandas_and_the_coverage_samples_unloaded(tmp_path):
+    """A short log's align pays no import it does not use: it writes its rows as arrays, so
+    pandas (~0.2 s of a 10-minute log's ~2 s) is never imported; and the coverage it warns
+    about is the train-distance share alone, the same warnings as the full coverage's."""
+    import subprocess
+    import sys
+
+    from joint_calib.calibrate.coverage import split_coverage
+
+    out = tmp_path / "ds"
+    code = (
+        "import sys, joint_calib.cli as c\n"
+        "try:\n"
+        f"    c.main(['align', {str(RECORDINGS / 'clean.mcap')!r}, '-o', {str(out)!r}])\n"
+        "except SystemExit as e:\n"
+        "    print('exit', e.code, 'pandas' in sys.modules)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.stdout.split() == ["exit", "0", "False"], res.stdout + res.stderr
+    ds = load_dataset(out)
+    full, lean = split_coverage(ds), split_coverage(ds, limits=False)
+    assert lean["warnings"] == full["warnings"]
+    for name, entry in lean["splits"].items():
+        assert (
+            "limits_covered_percent" not in entry
+            and "limits_covered_percent" in full["splits"][name]
+        )
+        assert {
+            k: v for k, v in full["splits"][name].items() if k != "limits_covered_percent"
+        } == entry

@@ -270,3 +270,54 @@ def test_a_dataset_over_a_memory_budget_loads_spread_blocks(tmp_path):
     whole = load_dataset(tmp_path / "ds", max_rows=600)
     assert whole.rows_on_disk is None and len(whole.frames) == 600
     assert part.fingerprint == whole.fingerprint  # the dataset's, not the part's
+
+
+def test_rows_written_as_arrays_match_the_frames_path_byte_for_byte(tmp_path):
+    """align writes its rows as arrays (no pandas): the same files as the frame path, and the
+    returned dataset's rows, stats and arrays are those the files hold when read back."""
+    from joint_calib.calibrate.dataset import arrays_from_frames
+
+    frames = [make_frames(300, seed=3, episode=0), make_frames(120, seed=4, episode=1)]
+    frames[0].loc[7, "mag_s1_x"] = np.nan
+    frames[0].loc[7, "mag_s1_ok"] = False
+    for i, f in enumerate(frames):
+        f["log_index"] = np.int16(i)
+    info = {"rig": load_rig().to_dict(), "joint": {"name": "shoulder_left", "euler": "xyz"}}
+    by_frames = write_dataset(tmp_path / "frames", frames, info)
+    arrays = [arrays_from_frames(f, 4) for f in frames]
+    by_arrays = write_dataset(tmp_path / "arrays", arrays, info)
+    for name in ("part-00000.parquet", "part-00001.parquet"):
+        a = (tmp_path / "frames" / "data" / name).read_bytes()
+        assert a == (tmp_path / "arrays" / "data" / name).read_bytes(), name
+    assert by_arrays.stats == by_frames.stats
+    assert by_arrays.info.row_counts == by_frames.info.row_counts
+    assert by_arrays.fingerprint == load_dataset(tmp_path / "arrays").fingerprint
+    # the rows as arrays before any frame is made, then as the frame, equal what is on disk
+    back = load_dataset(tmp_path / "arrays")
+    for split in (None, "train", "val"):
+        got, want = by_arrays.arrays(split), back.arrays(split)
+        assert len(got) == len(want) > 0
+        for field in ("episode", "time_ns", "field_mT", "ok", "quat", "gt_valid", "split"):
+            np.testing.assert_array_equal(getattr(got, field), getattr(want, field), field)
+        np.testing.assert_array_equal(got.extra["log_index"], want.extra["log_index"])
+    pd.testing.assert_frame_equal(by_arrays.frames, back.frames)
+    assert by_arrays.sensor_count == 4
+
+
+def test_rows_written_as_arrays_are_checked_like_frames(tmp_path):
+    """The arrays path refuses what the frame path refuses (a bad split label, a reading flagged
+    ok beyond the sensor's range) with the same line."""
+    from joint_calib.calibrate.dataset import arrays_from_frames
+
+    info = {"rig": load_rig().to_dict(), "joint": {"name": "shoulder_left", "euler": "xyz"}}
+    bad_split = make_frames(50)
+    bad_split.loc[3, "split"] = "holdout"
+    far = make_frames(50, seed=1)
+    far.loc[4, "mag_s0_x"], far.loc[4, "mag_s0_ok"] = 1e6, True
+    for k, frame in enumerate((bad_split, far)):
+        lines = []
+        for what, rows in (("frames", frame), ("arrays", arrays_from_frames(frame, 4))):
+            with pytest.raises(DatasetError) as err:
+                write_dataset(tmp_path / f"{what}{k}", rows, info)
+            lines.append(str(err.value).replace(f"{what}{k}", "DS"))
+        assert lines[0] == lines[1]
