@@ -123,13 +123,16 @@ def robot_response(
     """
     t = np.asarray(t_cmd_ns, np.int64)
     u = np.asarray(q_cmd, float).reshape(-1, 3)
-    tq = np.asarray(t_query_ns, np.int64) - np.int64(round(delay_s * 1e9))
+    if len(t) == 0 or tau_s <= 1e-6:
+        return response_at(t, u, None, t_query_ns, delay_s, tau_s)
+    return response_at(t, u, response_state(t, u, tau_s, block), t_query_ns, delay_s, tau_s)
+
+
+def response_state(t: np.ndarray, u: np.ndarray, tau_s: float, block: int = 4096) -> np.ndarray:
+    """The state at each command's start, ``(n, 3)``, for :func:`robot_response`: it depends on
+    ``tau`` alone (the delay only shifts the queries), so a solve that varies the delay reuses
+    it. ``t`` int64 ns, ``u`` ``(n, 3)`` float, ``n >= 1``, ``tau_s > 1e-6``."""
     n = len(t)
-    if n == 0:
-        return np.full((len(tq), 3), np.nan)
-    if tau_s <= 1e-6:
-        k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 1)
-        return u[k]
     dt = np.diff(t).astype(float) / 1e9
     # clipping a at 1e-8 changes the state by < 1e-8 of a gap that has already decayed, and
     # keeps the cumulative products of a block above ~1e-300
@@ -144,6 +147,26 @@ def robot_response(
         # x[s+i+1] = p[i] x[s] + sum_{j<=i} (1-a[s+j]) u[s+j] prod_{l=j+1..i} a[s+l]
         w = (1 - aa)[:, None] * u[s:e] / p[:, None]
         x[s + 1 : e + 1] = p[:, None] * (x[s] + np.cumsum(w, axis=0))
+    return x
+
+
+def response_at(
+    t: np.ndarray,
+    u: np.ndarray,
+    x: np.ndarray | None,
+    t_query_ns: np.ndarray,
+    delay_s: float,
+    tau_s: float,
+) -> np.ndarray:
+    """:func:`robot_response` at the queries from the state ``x`` of :func:`response_state`
+    (``None`` where ``tau_s <= 1e-6``: the held command itself)."""
+    n = len(t)
+    tq = np.asarray(t_query_ns, np.int64) - np.int64(round(delay_s * 1e9))
+    if n == 0:
+        return np.full((len(tq), 3), np.nan)
+    if tau_s <= 1e-6 or x is None:
+        k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 1)
+        return u[k]
     k = np.searchsorted(t, tq, side="right") - 1
     before = k < 0
     k = np.clip(k, 0, n - 1)
@@ -442,7 +465,13 @@ def _problem(
     ti = polls.t[idx]
     spline = ZeroMeanSpline(polls.t_s[idx], error_knot_s) if error_knot_s else None
     cache: dict[tuple[float, float], np.ndarray] = {}
+    # the finite-difference Jacobian moves one parameter at a time: a step in the delay or tau
+    # leaves the angles (X, Y) as they were, a step in the delay or X, Y the state (tau)
+    states: dict[float, np.ndarray | None] = {}
+    angles: dict[bytes, np.ndarray] = {}
     rel_flat = polls.rel[idx].as_matrix().reshape(-1, 9)
+    t_cmd = np.asarray(polls.t_cmd_ns, np.int64)
+    q_cmd = np.asarray(polls.q_cmd, float).reshape(-1, 3)
 
     def response(d: float, tau: float) -> np.ndarray:
         key = (round(d, 12), round(tau, 12))
@@ -450,14 +479,30 @@ def _problem(
         if got is None:
             if len(cache) > 32:
                 cache.clear()
-            got = robot_response(polls.t_cmd_ns, polls.q_cmd, ti, d, tau)
+            state = states.get(tau, False)
+            if state is False:
+                if len(states) > 8:
+                    states.clear()
+                state = response_state(t_cmd, q_cmd, tau) if len(t_cmd) and tau > 1e-6 else None
+                states[tau] = state
+            got = response_at(t_cmd, q_cmd, state, ti, d, tau)  # = robot_response(...)
             cache[key] = got
         return got
 
+    def joint_part(p: np.ndarray) -> np.ndarray:
+        key = p[0:6].tobytes()
+        got = angles.get(key)
+        if got is None:
+            if len(angles) > 8:
+                angles.clear()
+            x = (x0 * Rotation.from_rotvec(p[0:3])).as_matrix()
+            y = (Rotation.from_rotvec(p[3:6]) * y0).as_matrix()
+            got = joint_angles(rel_flat, x, y, polls.euler)
+            angles[key] = got
+        return got
+
     def raw_residual(p: np.ndarray) -> np.ndarray:
-        x = (x0 * Rotation.from_rotvec(p[0:3])).as_matrix()
-        y = (Rotation.from_rotvec(p[3:6]) * y0).as_matrix()
-        return _wrap(joint_angles(rel_flat, x, y, polls.euler) - response(p[6], p[7]))
+        return _wrap(joint_part(p) - response(p[6], p[7]))
 
     def residual(p: np.ndarray) -> np.ndarray:
         r = raw_residual(p)
