@@ -189,13 +189,25 @@ def running_median(values: np.ndarray, window: int, *, everywhere: bool = False)
     NaN (already-flagged readings) are first filled by linear interpolation between the finite
     neighbours, so they take no part as outliers and do not bend a ramp (a repeated neighbour
     would shift the median of a fast motion by a step); NaN stays NaN in the output unless
-    ``everywhere``. ``scipy.ndimage.median_filter`` is ~2x faster than pandas' rolling median and
-    needs no window copies.
+    ``everywhere``. The ends repeat the first and last value (``scipy.ndimage.median_filter``'s
+    ``mode="nearest"``). An odd window's median is one of its values, picked by ``np.partition``
+    from the windows of a strided view: the same value as ``median_filter`` picks, as fast on the
+    cleaning's three columns at a time, without scipy.ndimage's ~35 ms import; an even window
+    (whose rank and centre are scipy's conventions) goes to scipy.
     """
-    from scipy.ndimage import median_filter
-
     finite = np.isfinite(values)
-    med = median_filter(_interpolated(values), size=(window, 1), mode="nearest")
+    filled = _interpolated(values)
+    if window % 2 == 0 or window < 1 or len(filled) == 0:
+        from scipy.ndimage import median_filter
+
+        med = median_filter(filled, size=(window, 1), mode="nearest")
+    else:
+        from numpy.lib.stride_tricks import sliding_window_view
+
+        h = window // 2
+        padded = np.concatenate([filled[:1].repeat(h, 0), filled, filled[-1:].repeat(h, 0)])
+        windows = sliding_window_view(padded, window, axis=0)  # (N, C, window), no copy
+        med = np.ascontiguousarray(np.partition(windows, h, axis=-1)[..., h])
     return med if everywhere else np.where(finite, med, np.nan)
 
 

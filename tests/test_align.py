@@ -593,3 +593,27 @@ def test_align_leaves_pandas_and_the_coverage_samples_unloaded(tmp_path):
         assert {
             k: v for k, v in full["splits"][name].items() if k != "limits_covered_percent"
         } == entry
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 7, 8, 4000])
+def test_running_median_is_scipys_median_filter(n: int) -> None:
+    """The spike test's running median (numpy, no scipy.ndimage import): exactly the values of
+    ``median_filter(mode="nearest")`` for odd windows, at the ends, with NaN (interpolated over,
+    NaN again unless ``everywhere``), infinities and a column with no finite value; an even
+    window is still scipy's own."""
+    from scipy.ndimage import median_filter
+
+    from joint_calib.calibrate.health import _interpolated, running_median
+
+    rng = np.random.default_rng(n)
+    x = rng.normal(0, 5, (n, 4)).round(1)  # ties, as quantised readings have
+    x[:: max(n // 7, 2), 0] = np.nan
+    x[n // 2, 1] = np.inf
+    x[0, 2] = -np.inf
+    x[:, 3] = np.nan
+    for window in (1, 3, 7, 9, 6):
+        want = median_filter(_interpolated(x), size=(window, 1), mode="nearest")
+        got = running_median(x, window, everywhere=True)
+        np.testing.assert_array_equal(got, want, err_msg=f"window {window}")
+        masked = running_median(x, window)
+        np.testing.assert_array_equal(masked, np.where(np.isfinite(x), want, np.nan))
