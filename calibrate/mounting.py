@@ -238,10 +238,9 @@ class ZeroMeanSpline:
     """
 
     def __init__(self, t_s: np.ndarray, knot_s: float, *, taper: bool = True):
-        # scipy's sparse, interpolate and optimize cost ~80 ms to import: loaded where a fit
-        # runs, not by every command that reads a calibration
+        # scipy's sparse and optimize cost ~80 ms to import: loaded where a fit runs, not by
+        # every command that reads a calibration
         from scipy import sparse
-        from scipy.interpolate import BSpline
         from scipy.sparse.linalg import splu
 
         # a gap longer than two knots is shortened to two: the error on either side is unrelated
@@ -255,7 +254,7 @@ class ZeroMeanSpline:
         nk = max(int(np.ceil((t1 - t0) / knot_s)), 1)
         inner = np.linspace(t0, t1, nk + 1)
         knots = np.concatenate([[t0] * 3, inner, [t1] * 3])
-        self.basis = BSpline.design_matrix(np.clip(t, t0, t1), knots, 3).tocsc()
+        self.basis = bspline_design_matrix(np.clip(t, t0, t1), knots, 3).tocsc()
         a = (self.basis.T @ self.basis).tocsc()
         ridge = 1e-9 * max(float(a.diagonal().mean()), 1e-12)
         self._lu = splu((a + ridge * sparse.identity(a.shape[0], format="csc")).tocsc())
@@ -271,6 +270,36 @@ class ZeroMeanSpline:
         # exact constraint hᵀBc = 0 (the μ → ∞ limit of a Sherman–Morrison penalty)
         c = c - np.outer(self._aw, (self._w @ c) / self._waw)
         return self.basis @ c
+
+
+def bspline_design_matrix(x: np.ndarray, knots: np.ndarray, k: int) -> Any:
+    """``scipy.interpolate.BSpline.design_matrix(x, knots, k)`` (a CSR array ``(N, nt − k − 1)``)
+    for sorted ``knots`` and ``x`` within ``[knots[k], knots[-k-1]]``, bit for bit: the same
+    de Boor–Cox recurrence (FITPACK's ``fpbspl``), in the same order, for all ``x`` at once,
+    without scipy.interpolate's ~40 ms import."""
+    from scipy.sparse import csr_array
+
+    x = np.asarray(x, float)
+    t = np.asarray(knots, float)
+    n = len(t) - k - 1
+    # the interval t[l] <= x < t[l+1], the last one for x at the right end
+    lo = np.clip(np.searchsorted(t, x, side="right") - 1, k, n - 1)
+    h = np.zeros((len(x), k + 1))
+    h[:, 0] = 1.0
+    for j in range(1, k + 1):
+        hh = h[:, :j].copy()
+        h[:, 0] = 0.0
+        for i in range(1, j + 1):
+            right, left = t[lo + i], t[lo + i - j]
+            span = right - left
+            nonzero = span != 0  # a repeated knot: that basis function is zero there
+            f = np.where(nonzero, hh[:, i - 1] / np.where(nonzero, span, 1.0), 0.0)
+            h[:, i - 1] = h[:, i - 1] + f * (right - x)
+            h[:, i] = f * (x - left)
+    int_dtype = np.int32 if len(x) * (k + 1) < np.iinfo(np.int32).max else np.int64
+    indices = ((lo - k).astype(int_dtype)[:, None] + np.arange(k + 1, dtype=int_dtype)).ravel()
+    indptr = np.arange(0, (len(x) + 1) * (k + 1), k + 1, dtype=int_dtype)
+    return csr_array((h.ravel(), indices, indptr), shape=(len(x), n))
 
 
 def hann_weights(t: np.ndarray) -> np.ndarray:

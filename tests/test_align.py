@@ -563,10 +563,11 @@ def test_block_medians_are_numpys_nan_aware_ones() -> None:
         assert np.isnan(got[3]).all() and np.isfinite(got[0]).all()
 
 
-def test_align_leaves_pandas_and_the_coverage_samples_unloaded(tmp_path):
+def test_align_imports_only_what_it_uses_and_warns_from_the_lean_coverage(tmp_path):
     """A short log's align pays no import it does not use: it writes its rows as arrays, so
-    pandas (~0.2 s of a 10-minute log's ~2 s) is never imported; and the coverage it warns
-    about is the train-distance share alone, the same warnings as the full coverage's."""
+    pandas (~0.2 s of a 10-minute log's ~2 s) is never imported, nor scipy.ndimage and
+    scipy.interpolate (the running median and the spline basis are numpy's); and the coverage
+    it warns about is the train-distance share alone, the same warnings as the full one's."""
     import subprocess
     import sys
 
@@ -578,10 +579,11 @@ def test_align_leaves_pandas_and_the_coverage_samples_unloaded(tmp_path):
         "try:\n"
         f"    c.main(['align', {str(RECORDINGS / 'clean.mcap')!r}, '-o', {str(out)!r}])\n"
         "except SystemExit as e:\n"
-        "    print('exit', e.code, 'pandas' in sys.modules)\n"
+        "    unused = ('pandas', 'scipy.ndimage', 'scipy.interpolate')\n"
+        "    print('exit', e.code, *[m for m in unused if m in sys.modules])\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert res.stdout.split() == ["exit", "0", "False"], res.stdout + res.stderr
+    assert res.stdout.split() == ["exit", "0"], res.stdout + res.stderr
     ds = load_dataset(out)
     full, lean = split_coverage(ds), split_coverage(ds, limits=False)
     assert lean["warnings"] == full["warnings"]
@@ -617,3 +619,25 @@ def test_running_median_is_scipys_median_filter(n: int) -> None:
         np.testing.assert_array_equal(got, want, err_msg=f"window {window}")
         masked = running_median(x, window)
         np.testing.assert_array_equal(masked, np.where(np.isfinite(x), want, np.nan))
+
+
+def test_bspline_design_matrix_is_scipys_bit_for_bit() -> None:
+    """The tracking-error spline's basis (no scipy.interpolate import): the same CSR array as
+    ``BSpline.design_matrix``, value for value, at the knots, at both ends and between, for the
+    clamped knots the spline uses and for repeated inner knots."""
+    from scipy.interpolate import BSpline
+
+    from joint_calib.calibrate.mounting import bspline_design_matrix
+
+    rng = np.random.default_rng(5)
+    clamped = np.concatenate([[0.0] * 3, np.linspace(0, 60, 61), [60.0] * 3])
+    repeated = np.array([0, 0, 0, 0, 1, 2, 2, 3, 5, 5, 5, 6, 6, 6, 6], float)
+    for knots in (clamped, repeated):
+        lo, hi = knots[3], knots[-4]
+        x = np.sort(np.r_[rng.uniform(lo, hi, 3000), knots[3:-3], lo, hi])
+        want = BSpline.design_matrix(x, knots, 3)
+        got = bspline_design_matrix(x, knots, 3)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got.data, want.data)
+        np.testing.assert_array_equal(got.indices, want.indices)
+        np.testing.assert_array_equal(got.indptr, want.indptr)
