@@ -296,8 +296,9 @@ def bspline_design_matrix(x: np.ndarray, knots: np.ndarray, k: int) -> Any:
             f = np.where(nonzero, hh[:, i - 1] / np.where(nonzero, span, 1.0), 0.0)
             h[:, i - 1] = h[:, i - 1] + f * (right - x)
             h[:, i] = f * (x - left)
-    int_dtype = np.int32 if len(x) * (k + 1) < np.iinfo(np.int32).max else np.int64
-    indices = ((lo - k).astype(int_dtype)[:, None] + np.arange(k + 1, dtype=int_dtype)).ravel()
+    int_dtype: Any = np.int32 if len(x) * (k + 1) < np.iinfo(np.int32).max else np.int64
+    first = np.asarray(lo - k, dtype=int_dtype)
+    indices = (first[:, None] + np.arange(k + 1, dtype=int_dtype)[None, :]).ravel()
     indptr = np.arange(0, (len(x) + 1) * (k + 1), k + 1, dtype=int_dtype)
     return csr_array((h.ravel(), indices, indptr), shape=(len(x), n))
 
@@ -508,12 +509,13 @@ def _problem(
         if got is None:
             if len(cache) > 32:
                 cache.clear()
-            state = states.get(tau, False)
-            if state is False:
+            if tau not in states:
                 if len(states) > 8:
                     states.clear()
-                state = response_state(t_cmd, q_cmd, tau) if len(t_cmd) and tau > 1e-6 else None
-                states[tau] = state
+                states[tau] = (
+                    response_state(t_cmd, q_cmd, tau) if len(t_cmd) and tau > 1e-6 else None
+                )
+            state = states[tau]
             got = response_at(t_cmd, q_cmd, state, ti, d, tau)  # = robot_response(...)
             cache[key] = got
         return got
