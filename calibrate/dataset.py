@@ -347,6 +347,10 @@ def _coerce_columns(
     for name, dtype, _ in schema:
         col = np.asarray(cols[name])
         if dtype == "string":
+            codes = _split_codes(col)
+            if codes is not None:  # every label one of SPLITS (the common case): no conversion
+                out[name] = np.array(SPLITS, dtype=object)[codes]
+                continue
             values = col.astype(str).astype(object)
             bad = ~np.isin(values, SPLITS)
             if bad.any():
@@ -367,6 +371,15 @@ def _coerce_columns(
     for c in [c for c in cols if c not in out]:  # extra columns, after the contract ones
         out[c] = np.asarray(cols[c])
     return out
+
+
+def _split_codes(values: np.ndarray) -> np.ndarray | None:
+    """Each value's index in :data:`SPLITS` (int8), or None if some value is not one of them:
+    a few elementwise comparisons, ~10x faster than converting an hour's labels to ``str``."""
+    codes = np.full(len(values), -1, dtype=np.int8)
+    for i, label in enumerate(SPLITS):
+        codes[np.asarray(values == label, dtype=bool)] = i
+    return None if (codes < 0).any() else codes
 
 
 def _columns_of(frames: pd.DataFrame) -> dict[str, np.ndarray]:
@@ -448,19 +461,21 @@ def _arrow_array(v: np.ndarray) -> pa.Array:
         bits = np.packbits(v.astype(np.uint8), bitorder="little")
         return pa.Array.from_buffers(pa.bool_(), n, [None, pa.py_buffer(bits)])
     if v.dtype.kind in "OU":  # the split labels: str
-        values = v.astype(str)
-        words, index = np.unique(values, return_inverse=True)
-        raw = [w.encode("utf-8") for w in words.tolist()]
-        size = np.array([len(b) for b in raw], dtype=np.int64)[index.reshape(-1)]
-        offsets = np.zeros(n + 1, dtype=np.int64)
+        codes = _split_codes(v)
+        if codes is None or n * 8 >= 2**31:  # other strings (a frame's extra column)
+            return pa.array(v.astype(str).astype(object), type=pa.string())
+        words = [w.encode("utf-8") for w in SPLITS]
+        width = max(len(w) for w in words)
+        table = np.zeros((len(words), width), np.uint8)
+        for i, w in enumerate(words):
+            table[i, : len(w)] = np.frombuffer(w, np.uint8)
+        size = np.array([len(w) for w in words], dtype=np.int64)[codes]
+        offsets = np.zeros(n + 1, dtype=np.int32)
         np.cumsum(size, out=offsets[1:])
-        if offsets[-1] >= 2**31:
-            return pa.array(values.astype(object), type=pa.string())
-        data = b"".join(raw[i] for i in index.reshape(-1).tolist())
+        # each row's label, its bytes one after another (row-major: the labels in row order)
+        data = table[codes][size[:, None] > np.arange(width)].tobytes()
         return pa.Array.from_buffers(
-            pa.string(),
-            n,
-            [None, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(data)],
+            pa.string(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data)]
         )
     kind = _ARROW_TYPES.get(v.dtype.str[1:]) if v.dtype.isnative else None
     if kind is None:
