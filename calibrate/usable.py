@@ -30,6 +30,8 @@ def joint_motion_deg(quat: np.ndarray, valid: np.ndarray) -> float | None:
     their mean (degrees; a single glitch does not count as motion). None without two valid."""
     from scipy.spatial.transform import Rotation
 
+    from joint_calib.rotations import compose
+
     q = np.asarray(quat, np.float64)
     good = np.asarray(valid, bool) & np.isfinite(q).all(axis=1)
     good &= np.abs(np.linalg.norm(np.nan_to_num(q), axis=1) - 1) < 1e-3
@@ -37,7 +39,8 @@ def joint_motion_deg(quat: np.ndarray, valid: np.ndarray) -> float | None:
         return None
     r = Rotation.from_quat(q[good])
     mean = r.mean()
-    return float(np.degrees(np.percentile((mean.inv() * r).magnitude(), 99)))
+    # compose: scipy's ``*`` to the last bit, at a fraction of its cost on an hour's rows
+    return float(np.degrees(np.percentile(compose(mean.inv(), r).magnitude(), 99)))
 
 
 def sensor_reasons(
