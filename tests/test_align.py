@@ -561,3 +561,83 @@ def test_block_medians_are_numpys_nan_aware_ones() -> None:
             got = _nanmedian_blocks(x)
         np.testing.assert_array_equal(got, want)
         assert np.isnan(got[3]).all() and np.isfinite(got[0]).all()
+
+
+def test_align_imports_only_what_it_uses_and_warns_from_the_lean_coverage(tmp_path):
+    """A short log's align pays no import it does not use: it writes its rows as arrays, so
+    pandas (~0.2 s of a 10-minute log's ~2 s) is never imported, nor scipy.ndimage and
+    scipy.interpolate (the running median and the spline basis are numpy's); and the coverage
+    it warns about is the train-distance share alone, the same warnings as the full one's."""
+    import subprocess
+    import sys
+
+    from joint_calib.calibrate.coverage import split_coverage
+
+    out = tmp_path / "ds"
+    code = (
+        "import sys, joint_calib.cli as c\n"
+        "try:\n"
+        f"    c.main(['align', {str(RECORDINGS / 'clean.mcap')!r}, '-o', {str(out)!r}])\n"
+        "except SystemExit as e:\n"
+        "    unused = ('pandas', 'scipy.ndimage', 'scipy.interpolate')\n"
+        "    print('exit', e.code, *[m for m in unused if m in sys.modules])\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.stdout.split() == ["exit", "0"], res.stdout + res.stderr
+    ds = load_dataset(out)
+    full, lean = split_coverage(ds), split_coverage(ds, limits=False)
+    assert lean["warnings"] == full["warnings"]
+    for name, entry in lean["splits"].items():
+        assert (
+            "limits_covered_percent" not in entry
+            and "limits_covered_percent" in full["splits"][name]
+        )
+        assert {
+            k: v for k, v in full["splits"][name].items() if k != "limits_covered_percent"
+        } == entry
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 7, 8, 4000])
+def test_running_median_is_scipys_median_filter(n: int) -> None:
+    """The spike test's running median (numpy, no scipy.ndimage import): exactly the values of
+    ``median_filter(mode="nearest")`` for odd windows, at the ends, with NaN (interpolated over,
+    NaN again unless ``everywhere``), infinities and a column with no finite value; an even
+    window is still scipy's own."""
+    from scipy.ndimage import median_filter
+
+    from joint_calib.calibrate.health import _interpolated, running_median
+
+    rng = np.random.default_rng(n)
+    x = rng.normal(0, 5, (n, 4)).round(1)  # ties, as quantised readings have
+    x[:: max(n // 7, 2), 0] = np.nan
+    x[n // 2, 1] = np.inf
+    x[0, 2] = -np.inf
+    x[:, 3] = np.nan
+    for window in (1, 3, 7, 9, 6):
+        want = median_filter(_interpolated(x), size=(window, 1), mode="nearest")
+        got = running_median(x, window, everywhere=True)
+        np.testing.assert_array_equal(got, want, err_msg=f"window {window}")
+        masked = running_median(x, window)
+        np.testing.assert_array_equal(masked, np.where(np.isfinite(x), want, np.nan))
+
+
+def test_bspline_design_matrix_is_scipys_bit_for_bit() -> None:
+    """The tracking-error spline's basis (no scipy.interpolate import): the same CSR array as
+    ``BSpline.design_matrix``, value for value, at the knots, at both ends and between, for the
+    clamped knots the spline uses and for repeated inner knots."""
+    from scipy.interpolate import BSpline
+
+    from joint_calib.calibrate.mounting import bspline_design_matrix
+
+    rng = np.random.default_rng(5)
+    clamped = np.concatenate([[0.0] * 3, np.linspace(0, 60, 61), [60.0] * 3])
+    repeated = np.array([0, 0, 0, 0, 1, 2, 2, 3, 5, 5, 5, 6, 6, 6, 6], float)
+    for knots in (clamped, repeated):
+        lo, hi = knots[3], knots[-4]
+        x = np.sort(np.r_[rng.uniform(lo, hi, 3000), knots[3:-3], lo, hi])
+        want = BSpline.design_matrix(x, knots, 3)
+        got = bspline_design_matrix(x, knots, 3)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got.data, want.data)
+        np.testing.assert_array_equal(got.indices, want.indices)
+        np.testing.assert_array_equal(got.indptr, want.indptr)
