@@ -325,6 +325,11 @@ class LiveReadingCheck:
             else np.array([_median_step(row) for row in figures.step_mT])
         )
         self._error_codes = [error_value_candidates(self.facts, st) for st in steps]
+        # the live hot path: one test over all sensors where they share their codes (the usual)
+        shared = self._error_codes[0] if self._error_codes else None
+        self._shared_codes = (
+            shared if all(c == shared for c in self._error_codes) and shared else None
+        )
         self._prev_field: np.ndarray | None = None
         self._prev_counter: np.ndarray | None = None
         self._run = np.ones(self.sensor_count, np.int64)
@@ -363,12 +368,17 @@ class LiveReadingCheck:
         flags = np.zeros(self.sensor_count, np.uint8)
         nan = ~np.isfinite(b).all(axis=-1)
         flags[nan | (st & SENSOR_MISSING).astype(bool) | self.dead] |= FLAG_MISSING
-        err = np.array(
-            [
-                any(sensors.error_value_mask(b[k], lsb, mode) for lsb, mode in codes)  # type: ignore[arg-type]
-                for k, codes in enumerate(self._error_codes)
-            ]
-        )
+        if self._shared_codes is not None:  # every sensor the same codes: one vectorised test
+            err = np.zeros(self.sensor_count, bool)
+            for lsb, mode in self._shared_codes:
+                err |= sensors.error_value_mask(b, lsb, mode)  # type: ignore[arg-type]
+        else:
+            err = np.array(
+                [
+                    any(sensors.error_value_mask(b[k], lsb, mode) for lsb, mode in codes)  # type: ignore[arg-type]
+                    for k, codes in enumerate(self._error_codes)
+                ]
+            )
         flags[err | (st & SENSOR_ERROR_VALUE).astype(bool)] |= FLAG_ERROR_VALUE
         sat = saturated_rows(b, self.facts) & ~err
         flags[sat | (st & SENSOR_SATURATED).astype(bool)] |= FLAG_SATURATED

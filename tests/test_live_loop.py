@@ -373,3 +373,199 @@ def test_the_report_gives_latency_per_model_kind(trained_lstm, readings):
         }
     )
     assert "physics: 3 readings, p50 2.000" in text and "lstm: 9 readings" in text
+
+
+# -- joints estimated together (one thread, one batched update for the joints with a reading)
+
+
+def _joint_reading(field, k, t_ns, status=None):
+    s = field.shape[1]
+    return Reading(
+        t_ns, t_ns + 37_000_000, field[k], status if status is not None else np.zeros(s, np.uint32)
+    )
+
+
+def test_joints_estimated_together_equal_each_joint_alone(trained_lstm, readings):
+    """Five joints (four stacked LSTMs and one on the torch engine, which runs alone), fed
+    together in rounds where some have no reading: every estimate equals the one the same joint's
+    own loop gives one reading at a time, to float32 rounding; flags, status and seq alike."""
+    from joint_calib.live.loop import estimate_together
+    from joint_calib.train.streaming import EstimatorGroup
+
+    field, _ = readings
+    clock = Clock()
+    together = [make_loop(trained_lstm, clock)[0] for _ in range(4)]
+    alone = [make_loop(trained_lstm, clock)[0] for _ in range(4)]
+    torch_est = JointEstimator.load(trained_lstm, backend="torch")
+    for pair in (together, alone):
+        lp = make_loop(trained_lstm, clock)[0]
+        lp.estimator = (
+            JointEstimator.load(trained_lstm, backend="torch") if pair is together else torch_est
+        )
+        pair.append(lp)
+    group = EstimatorGroup([lp.estimator for lp in together])
+    assert len(group.stacks) == 1 and group.stacks[0][0] == [0, 1, 2, 3]
+    flagged = np.zeros(4, np.uint32)
+    flagged[2] = SENSOR_MISSING
+    compared = 0
+    for k in range(120):
+        clock.t += PERIOD_NS
+        due = [j for j in range(5) if (k + j) % 4 != 0 or k < 5]  # a joint without a reading
+        rs = [
+            _joint_reading(
+                field, (k + 40 * j) % len(field), clock.t, flagged if (k + j) % 9 == 0 else None
+            )
+            for j in due
+        ]
+        got = estimate_together([together[j] for j in due], rs, group, due)
+        for j, r, g in zip(due, rs, got, strict=True):
+            want = alone[j].on_reading(r)
+            assert g is not None and want is not None
+            assert (g.status, g.seq, g.sensors_used) == (want.status, want.seq, want.sensors_used)
+            np.testing.assert_array_equal(g.sensor_flags, want.sensor_flags)
+            np.testing.assert_allclose(g.q, want.q, atol=2e-5)
+            compared += 1
+    assert compared > 400
+    assert any(lp.stats.readings < 120 for lp in together)  # some rounds went without a joint
+    assert [lp.stats.readings for lp in together] == [lp.stats.readings for lp in alone]
+
+
+def test_a_fault_in_one_stacked_joint_is_that_joints_alone(trained_lstm, readings):
+    """Weights whose sums overflow in one joint of a stack: that joint's estimate is a fault;
+    the other joints of the same batched update are valid and equal their own loops'."""
+    from joint_calib.live.loop import estimate_together
+    from joint_calib.train.streaming import EstimatorGroup
+
+    field, _ = readings
+    clock = Clock()
+    loops = [make_loop(trained_lstm, clock)[0] for _ in range(3)]
+    alone = make_loop(trained_lstm, clock)[0]
+    core = loops[1].estimator._engine.core
+    w_ih, w_hh, b = core.layers[0]
+    core.layers[0] = (w_ih * np.float32(3e38), w_hh, b)  # overflows float32 on every reading
+    group = EstimatorGroup([lp.estimator for lp in loops])
+    for k in range(5):
+        clock.t += PERIOD_NS
+        rs = [_joint_reading(field, k, clock.t) for _ in loops]
+        got = estimate_together(loops, rs, group, [0, 1, 2])
+        want = alone.on_reading(rs[0])
+        assert got[1].status == "fault" and got[1].q is None
+        for g in (got[0], got[2]):
+            assert g.valid
+            np.testing.assert_allclose(g.q, want.q, atol=2e-5)
+    assert loops[1].stats.model_faults == 5 and loops[0].stats.model_faults == 0
+
+
+class _Arriving:
+    """A source whose readings arrive from another thread, as one rosbridge joint's do."""
+
+    pending = True
+
+    def __init__(self) -> None:
+        import threading
+
+        self._lock = threading.Lock()
+        self._items: list[Reading] = []
+        self._wake = None
+
+    def wake_on(self, wake) -> None:
+        self._wake = wake
+
+    def arrive(self, r: Reading) -> None:
+        with self._lock:
+            self._items.append(r)
+        if self._wake is not None:
+            self._wake()
+
+    def read_pending(self) -> list[Reading]:
+        with self._lock:
+            out, self._items = self._items, []
+        return out
+
+    def read(self) -> list[Reading]:  # pragma: no cover - the session reads them together
+        return self.read_pending()
+
+
+class _Outbox:
+    def __init__(self) -> None:
+        self.held = False
+        self.flushes = 0
+        self.sent_in_hold: list[int] = []
+
+    def hold(self) -> None:
+        self.held = True
+
+    def flush(self) -> None:
+        self.held = False
+        self.flushes += 1
+
+
+def test_a_joint_without_readings_does_not_hold_up_the_others(trained_lstm, readings):
+    """Two joints on one estimating thread: one joint's readings stop (its board went quiet).
+    The other's are all estimated and published, valid, each handed on through the outbox
+    before it is stamped sent; the quiet one is published invalid (stale) by the same thread's
+    watchdog, never with its last value."""
+    import threading
+    import time
+
+    from joint_calib.live.loop import LiveSession, steady_ns
+
+    field, _ = readings
+    rig = load_rig()
+    outbox = _Outbox()
+    published: dict[str, list[LiveEstimate]] = {"a": [], "b": []}
+
+    def publisher(name):
+        def publish(est: LiveEstimate) -> None:
+            if est.has_reading:  # (the watchdog's own invalid estimates go out at once)
+                assert outbox.held  # held with the batch, handed on at its flush
+                assert est.sent_ns == 0  # stamped sent only once handed on
+            published[name].append(est)
+
+        return publish
+
+    loops = [
+        JointLoop(
+            name,
+            JointEstimator.load(trained_lstm),
+            LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig)),
+            rate_hz=RATE_HZ,
+            watchdog_s=0.1,
+            publisher=publisher(name),
+        )
+        for name in ("a", "b")
+    ]
+    sources = [_Arriving(), _Arriving()]
+    session = LiveSession(loops, sources, outbox=outbox)
+    assert session.together == [0, 1]  # one estimating thread for both
+    stop = threading.Event()
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(r=session.run(stop, duration_s=30)))
+    runner.start()
+    n = 60
+    for k in range(n):
+        t = steady_ns()
+        sources[0].arrive(_joint_reading(field, k, t))
+        if k < 10:
+            sources[1].arrive(_joint_reading(field, k, t))
+        time.sleep(1 / RATE_HZ)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and (
+        loops[0].stats.readings < n or not any(e.status == "stale" for e in published["b"])
+    ):
+        time.sleep(0.01)
+    stop.set()
+    runner.join(10)
+    a, b = published["a"], published["b"]
+    a_read = [e for e in a if e.has_reading]
+    assert len(a_read) + loops[0].stats.stale_dropped == n  # every reading of the busy joint
+    assert (
+        all(e.valid for e in a_read) and loops[0].stats.readings + loops[0].stats.stale_dropped == n
+    )
+    assert [e.sample_ns for e in a_read] == sorted(e.sample_ns for e in a_read)
+    assert sum(e.has_reading for e in b) + loops[1].stats.stale_dropped == 10
+    stale = [e for e in b if e.status == "stale"]
+    assert stale and all(e.q is None and not e.valid for e in stale)
+    assert all(e.sent_ns >= e.receive_ns for e in a_read)
+    assert outbox.flushes >= len(a_read) // 2
+    assert result["r"].stopped_by == "signal"

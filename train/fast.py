@@ -57,6 +57,22 @@ class _Pre:
         return np.where(np.isnan(v), 0.0, v).astype(np.float32)
 
 
+class _StackedPre:
+    """The preprocessing of several joints' models, stacked (joint first)."""
+
+    def __init__(self, pres: list[_Pre]):
+        self.mean = np.stack([p.mean for p in pres])[:, None]  # (K, 1, S, 3): over the window
+        self.inv_std = np.stack([p.inv_std for p in pres])[:, None]
+
+    def field(self, f: np.ndarray, usable: np.ndarray) -> np.ndarray:
+        """``(K, W, S, 3)`` (or ``(K, S, 3)``) → normalised, 0 where unusable (NaN-safe)."""
+        mean, inv_std = (
+            (self.mean, self.inv_std) if f.ndim == 4 else (self.mean[:, 0], self.inv_std[:, 0])
+        )
+        x = (np.where(usable[..., None], f, mean) - mean) * inv_std
+        return x.astype(np.float32, copy=False)
+
+
 class MLPEngine:
     def __init__(self, model: MLPEstimator):
         self.pre = _Pre(model)
@@ -74,6 +90,35 @@ class MLPEngine:
         for w, b in self.layers:
             h = _silu(h @ w + b)
         return h @ self.head[0] + self.head[1]
+
+    def batch_key(self) -> tuple:
+        """Engines of equal keys run together (:class:`StackedMLP`): the same layer shapes."""
+        return ("mlp", self.pre.mean.shape, *(w.shape for w, _ in self.layers), self.head[0].shape)
+
+
+class StackedMLP:
+    """Several joints' MLPs of one architecture (each its own weights) as one stack: a batched
+    matmul per layer, ``(K, 1, F) @ (K, F, D)``, for every joint at once."""
+
+    def __init__(self, engines: list[MLPEngine]):
+        self.pre = _StackedPre([e.pre for e in engines])
+        self.layers = [
+            (
+                np.stack([e.layers[k][0] for e in engines]),
+                np.stack([e.layers[k][1] for e in engines]),
+            )
+            for k in range(len(engines[0].layers))
+        ]
+        self.head = (np.stack([e.head[0] for e in engines]), np.stack([e.head[1] for e in engines]))
+
+    def __call__(self, field: np.ndarray, usable: np.ndarray) -> np.ndarray:
+        """Windows ``(K, W, S, 3)``, ``(K, W, S)`` → 6D ``(K, 6)``, each from its last reading."""
+        k = field.shape[0]
+        x = self.pre.field(field[:, -1], usable[:, -1])
+        h = np.concatenate([x.reshape(k, -1), usable[:, -1].astype(np.float32)], axis=1)[:, None]
+        for w, b in self.layers:
+            h = _silu(h @ w + b[:, None])
+        return (h @ self.head[0])[:, 0] + self.head[1]
 
 
 class LSTMEngine:
@@ -112,6 +157,52 @@ class LSTMEngine:
                 out[t] = hs
             seq = out
         return seq[-1] @ self.head[0] + self.head[1]
+
+    def batch_key(self) -> tuple:
+        """Engines of equal keys run together (:class:`StackedLSTM`): the same layer shapes."""
+        shapes = tuple(w.shape for layer in self.layers for w in layer[:2])
+        return ("lstm", self.pre.mean.shape, shapes, self.head[0].shape)
+
+
+class StackedLSTM:
+    """Several joints' LSTMs of one architecture (each its own weights) as one stack: per layer
+    one batched input projection ``(K, W, F) @ (K, F, 4H)`` and per step one batched recurrence
+    ``(K, 1, H) @ (K, H, 4H)``, for every joint at once (the same maths as :class:`LSTMEngine`,
+    whose Python overhead per step, not its arithmetic, is the cost of a reading)."""
+
+    def __init__(self, engines: list[LSTMEngine]):
+        self.pre = _StackedPre([e.pre for e in engines])
+        self.hidden = engines[0].hidden
+        self.layers = [
+            tuple(np.stack([e.layers[k][i] for e in engines]) for i in range(3))
+            for k in range(len(engines[0].layers))
+        ]
+        self.head = (np.stack([e.head[0] for e in engines]), np.stack([e.head[1] for e in engines]))
+
+    def __call__(self, field: np.ndarray, usable: np.ndarray) -> np.ndarray:
+        """Windows ``(K, W, S, 3)``, ``(K, W, S)`` → 6D ``(K, 6)`` for each last reading."""
+        k, w_len = field.shape[:2]
+        x = self.pre.field(field, usable)
+        seq = np.concatenate(
+            [x.reshape(k, w_len, -1), usable.astype(np.float32)], axis=2
+        )  # (K, W, F)
+        hid = self.hidden
+        h3 = 3 * hid
+        for w_ih, w_hh, b in self.layers:
+            gates_in = seq @ w_ih + b[:, None]  # (K, W, 4H)
+            out = np.empty((k, w_len, hid), dtype=np.float32)
+            hs = None
+            c = None
+            for t in range(w_len):
+                g = gates_in[:, t] if hs is None else gates_in[:, t] + (hs[:, None] @ w_hh)[:, 0]
+                s = _sigmoid(g[:, :h3])
+                cand = np.tanh(g[:, h3:])
+                i, f, o = s[:, :hid], s[:, hid : 2 * hid], s[:, 2 * hid :]
+                c = i * cand if c is None else f * c + i * cand
+                hs = o * np.tanh(c)
+                out[:, t] = hs
+            seq = out
+        return (seq[:, -1:] @ self.head[0])[:, 0] + self.head[1]
 
 
 class DVBFEngine:

@@ -34,6 +34,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from joint_calib.errors import UserError
+from joint_calib.rotations import sixd_to_matrix_single
 
 from .fast import matrix_to_euler_xyz, matrix_to_quat_xyzw
 from .model_config import ModelConfig
@@ -133,7 +134,10 @@ class JointEstimator:
         self._arithmetic_fault = False
         with np.errstate(over="call", invalid="call", call=self._fault):
             rot, std = self._engine.update(f, usable, u)
-        used = int(usable.sum())
+        return self._estimate(rot, std, int(usable.sum()))
+
+    def _estimate(self, rot: np.ndarray, std: float, used: int) -> Estimate:
+        """The estimate of the engine's rotation (NaN where it or its arithmetic was not finite)."""
         if self._arithmetic_fault or not np.isfinite(rot).all():
             nan = math.nan
             return Estimate(
@@ -151,3 +155,89 @@ class JointEstimator:
     def _fault(self, kind: str, flag: int) -> None:
         """numpy's call on an overflow or invalid operation inside the engine's update."""
         self._arithmetic_fault = True
+
+
+class EstimatorGroup:
+    """Several joints' estimators updated together: one reading each for any of them at once.
+
+    Window models of one architecture (equal layer shapes, each joint its own weights) run as
+    one stack, a batched matmul per layer across the joints, instead of one small matmul per
+    joint and step (a 2 x 100 LSTM on a window of 5 costs ~140 µs per reading, nearly all of it
+    Python overhead per step: five joints stacked cost little more than one). Every other
+    estimator (the DVBF's filter, physics, an architecture alone in the group, the torch
+    backend) updates on its own, as :meth:`JointEstimator.update`. The estimates equal those of
+    one update at a time to float32 rounding (the tests hold them to it); a numpy overflow or
+    invalid operation anywhere in a stack recomputes its joints one by one, so a model whose
+    arithmetic fails is a ``fault`` of its own joint only, exactly as alone.
+    """
+
+    def __init__(self, estimators: list[JointEstimator]):
+        from .window_models import WindowEngine, stack_windows
+
+        self.estimators = list(estimators)
+        by_key: dict[tuple, list[int]] = {}
+        for i, est in enumerate(self.estimators):
+            key_of = getattr(est._engine, "batch_key", None) if est.backend == "numpy" else None
+            key = key_of() if key_of is not None else None
+            if key is not None:
+                by_key.setdefault(key, []).append(i)
+        self._windows = {
+            i: cast(WindowEngine, est._engine) for i, est in enumerate(self.estimators)
+        }  # (read only for the stacked members: their engines are window engines)
+        self.stacks = [
+            (members, stack_windows([self._windows[i] for i in members]))
+            for members in by_key.values()
+            if len(members) > 1
+        ]
+        self._stacked = {i for members, _ in self.stacks for i in members}
+
+    def update(
+        self,
+        pending: list[int],
+        fields: list[np.ndarray],
+        oks: list[np.ndarray | None],
+        targets: list[np.ndarray | None] | None = None,
+    ) -> list[Estimate]:
+        """One reading for each estimator in ``pending`` (indices into the group, each at most
+        once): ``fields[k]``, ``oks[k]``, ``targets[k]`` are ``pending[k]``'s. Returns their
+        estimates in the same order."""
+        targets = targets if targets is not None else [None] * len(pending)
+        if len(set(pending)) != len(pending):
+            raise ValueError("EstimatorGroup.update: one reading per estimator at a time")
+        out: dict[int, Estimate] = {}
+        where = {i: k for k, i in enumerate(pending)}
+        for members, core in self.stacks:
+            due = [i for i in members if i in where]
+            if len(due) < 2:
+                continue  # one joint alone runs its own engine (cheaper than the stack)
+            used = {}
+            for i in due:
+                est, k = self.estimators[i], where[i]
+                f, usable = est._reading(fields[k], oks[k])
+                self._windows[i].push(f, usable)
+                used[i] = int(usable.sum())
+            engines = [self._windows[i] for i in members]
+            fault = False
+
+            def on_fault(kind: str, flag: int) -> None:
+                nonlocal fault
+                fault = True
+
+            # every member's window (the ones without a reading unchanged; their rows unused)
+            with np.errstate(over="call", invalid="call", call=on_fault):
+                six = core(np.stack([e.field for e in engines]), np.stack([e.ok for e in engines]))
+            for row, i in enumerate(members):
+                if i not in used:
+                    continue
+                est = self.estimators[i]
+                est._arithmetic_fault = False
+                with np.errstate(over="call", invalid="call", call=est._fault):
+                    if fault:  # somewhere in the stack: this joint's window alone says whose
+                        rot, std = self._windows[i].estimate()
+                    else:
+                        rot, std = sixd_to_matrix_single(six[row]), math.nan
+                out[i] = est._estimate(rot, std, used[i])
+        for k, i in enumerate(pending):
+            if i not in out:
+                out[i] = self.estimators[i].update(fields[k], ok=oks[k], target=targets[k])
+        return [out[i] for i in pending]

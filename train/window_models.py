@@ -21,7 +21,7 @@ from joint_calib.rotations import sixd_to_matrix, sixd_to_matrix_single
 from . import export as ex
 from .data import Rows, position_in_run, window_ends
 from .family import Bound, Prediction
-from .fast import LSTMEngine, MLPEngine
+from .fast import LSTMEngine, MLPEngine, StackedLSTM, StackedMLP
 from .models import LSTMEstimator, MLPEstimator
 from .rotations_torch import chordal_loss
 from .schedule import input_noise
@@ -65,6 +65,11 @@ class WindowEngine:
     def update(
         self, field_mT: np.ndarray, usable: np.ndarray, target: np.ndarray | None
     ) -> tuple[np.ndarray, float]:
+        self.push(field_mT, usable)
+        return self.estimate()
+
+    def push(self, field_mT: np.ndarray, usable: np.ndarray) -> None:
+        """The reading into the window (the first one fills it)."""
         if self._count == 0:
             self.field[:] = field_mT
             self.ok[:] = usable
@@ -74,7 +79,24 @@ class WindowEngine:
             self.field[-1] = field_mT
             self.ok[-1] = usable
         self._count += 1
+
+    def estimate(self) -> tuple[np.ndarray, float]:
+        """The rotation of the window as it stands."""
         return sixd_to_matrix_single(self.core(self.field, self.ok)), float("nan")
+
+    def batch_key(self) -> tuple | None:
+        """Engines of equal keys can run as one stack (:func:`stack_windows`); None: alone."""
+        key = getattr(self.core, "batch_key", None)
+        return None if key is None else (key(), self.field.shape)
+
+
+def stack_windows(engines: list[WindowEngine]) -> Any:
+    """One core computing every engine's window at once (engines of one :meth:`batch_key`):
+    ``core(fields (K, W, S, 3), ok (K, W, S)) -> 6D (K, 6)``."""
+    cores = [e.core for e in engines]
+    if isinstance(cores[0], LSTMEngine):
+        return StackedLSTM(cast(list[LSTMEngine], cores))
+    return StackedMLP(cast(list[MLPEngine], cores))
 
 
 class _TorchWindow:

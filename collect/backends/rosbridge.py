@@ -32,6 +32,7 @@ import logging
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -59,6 +60,38 @@ INITIAL_RECONNECT_DELAY_S = 0.5
 INT64_MAX = 2**63 - 1
 PING_EVERY_NS = 10_000_000
 """A sender pings the link at most this often (ns): a stall is seen within this of its start."""
+
+
+def _json_codec() -> Any:
+    """autobahn's own JSON codec (roslibpy depends on autobahn, autobahn on ujson): ~3x the
+    standard library's on a MagneticSensor frame; else the standard library's."""
+    try:
+        import ujson
+
+        return ujson
+    except ImportError:  # pragma: no cover - an autobahn without it
+        return json
+
+
+_fast_json: Any = _json_codec()
+
+
+def decode_frame(payload: bytes) -> Any:
+    """A rosbridge frame's JSON, by the fast codec; what it refuses goes to the standard
+    library, whose verdict (and error) stands, so a frame reads exactly as ``json.loads`` would
+    read it (the tests hold the two equal on the malformed kinds the fakes send)."""
+    try:
+        return _fast_json.loads(payload)
+    except (ValueError, OverflowError, RecursionError):
+        return json.loads(payload.decode("utf8"))
+
+
+def encode_message(message: dict[str, Any]) -> bytes:
+    """A rosbridge message as a frame's bytes (plain JSON types only: what the live publisher
+    and the robot sink build), by the fast codec."""
+    return _fast_json.dumps(message, ensure_ascii=False, escape_forward_slashes=False).encode(
+        "utf8"
+    )
 
 
 def roslibpy_module() -> Any:
@@ -201,6 +234,11 @@ class RosbridgeLink:
                 logger.addFilter(_FILTER)
         self.ros = roslibpy.Ros(host=self.cfg.host, port=self.cfg.port)
         f = self.ros.factory
+        set_options = getattr(f, "setProtocolOptions", None)  # autobahn's (the twisted transport)
+        if set_options is not None:
+            # autobahn checks every incoming frame's UTF-8 in Python, byte state by byte state;
+            # the JSON decoder checks it anyway (a frame that is not UTF-8 is "not JSON")
+            set_options(utf8validateIncoming=False)
         # Back-off: roslibpy's default (1 s growing to an hour) is far too slow for a session.
         f.initialDelay = INITIAL_RECONNECT_DELAY_S
         f.maxDelay = self.cfg.reconnect_max_delay_s
@@ -312,7 +350,7 @@ class RosbridgeLink:
                 self._malformed("binary frame")
                 return
             try:
-                message = json.loads(payload.decode("utf8"))
+                message = decode_frame(payload)
             except (UnicodeDecodeError, ValueError, RecursionError):
                 self._malformed("not JSON")
                 return
@@ -341,6 +379,10 @@ class RosbridgeLink:
                 self.events.append(
                     (t, "WARNING", f"{self.what}: frame dropped ({kind}); {n} of this kind so far")
                 )
+
+    def call_on_network_thread(self, fn: Any, *args: Any) -> None:
+        """Run ``fn(*args)`` on the link's network thread (soon, in the order of calls)."""
+        self._network_thread(fn, *args)
 
     # -- the round trip: does the link drain?
     def _network_thread(self, fn: Any, *args: Any) -> None:
@@ -478,6 +520,9 @@ class RosbridgeMagneticSource(MagneticSource):
         self.dropped = 0
         self.dropped_kinds: Counter[str] = Counter()  # messages dropped, by what was wrong
         self._foreign_ids: set[int] = set()
+        # called (on the network thread) after each reading is queued: a live session estimating
+        # several joints on one thread wakes it, instead of one thread per joint waiting
+        self.on_pending: Callable[[], None] | None = None
 
     @classmethod
     def probe(cls, config: MagneticRosbridgeConfig | None) -> ProbeReport:
@@ -551,6 +596,9 @@ class RosbridgeMagneticSource(MagneticSource):
             self.received += 1
             self._queue.append(item)
             self._cv.notify_all()
+        wake = self.on_pending
+        if wake is not None:
+            wake()
 
     def _parse(
         self, msg: dict[str, Any], t_recv: int
@@ -626,9 +674,13 @@ class RosbridgeMagneticSource(MagneticSource):
 
     # -- reading
     def read(self) -> MagneticBatch:
+        return self.read_pending(READ_WAIT_S)
+
+    def read_pending(self, wait_s: float = 0.0) -> MagneticBatch:
+        """What has arrived, waiting at most ``wait_s`` for something (0: return at once)."""
         with self._cv:
-            if not self._queue:
-                self._cv.wait(READ_WAIT_S)
+            if not self._queue and wait_s > 0:
+                self._cv.wait(wait_s)
             items = list(self._queue)
             self._queue.clear()
         s = len(self.sensor_ids)

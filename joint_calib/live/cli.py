@@ -85,6 +85,12 @@ from .plan import Plan, load_deployment, parse_rosbridge, parse_topics
     help="tracker: publish a model trained on ground truth left in a tracker's frame (its "
     "positions are then a tracker's orientation, not the joint's angles).",
 )
+@click.option(
+    "--thread-per-joint",
+    is_flag=True,
+    help="Estimate each rosbridge joint on its own thread (default: the joints of one "
+    "subscription on one thread, those with a reading pending in one batched update).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the session's summary as JSON.")
 @click.option("--quiet", is_flag=True, help="No live status lines (warnings still show).")
 @click.option("--serve", is_flag=True, help="Stream to a Rerun web viewer as it runs.")
@@ -151,6 +157,7 @@ def command_options(
     grpc_port: int,
     web_port: int,
     frame: str = "joint",
+    thread_per_joint: bool = False,
 ) -> Options:
     """The command line's flags, checked, as the session's :class:`Options`."""
     _check_flags(serve, spawn, no_publish, rosbridge, duration, watchdog_s)
@@ -172,6 +179,7 @@ def command_options(
         grpc_port=grpc_port,
         web_port=web_port,
         frame=frame,
+        together=not thread_per_joint,
     )
 
 

@@ -33,17 +33,18 @@ Fail safe, never stale, never invented:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 
-from joint_calib.train.streaming import JointEstimator
+from joint_calib.train.streaming import EstimatorGroup, JointEstimator
 
 DEFAULT_WATCHDOG_PERIODS = 10
 """Default watchdog time in nominal reading periods of the rig (65 Hz: 154 ms)."""
@@ -57,6 +58,9 @@ STARTUP_GRACE_S = 2.0
 """Before a joint's first reading its estimates are invalid (there is none yet), but a warning
 waits this long: connecting a source takes a moment."""
 WATCHDOG_TICK_S = 0.005
+READ_WAIT_S = 0.1
+"""The estimating thread of joints estimated together looks at its stop flag this often (and at
+their watchdogs every :data:`WATCHDOG_TICK_S`)."""
 STATUS_WINDOW_S = 2.0
 
 MAX_FUTURE_S = 1.0
@@ -113,6 +117,59 @@ class ReadingSource(Protocol):
     the readings that arrived (possibly none), oldest first."""
 
     def read(self) -> Sequence[Reading]: ...
+
+
+class PendingSource(ReadingSource, Protocol):
+    """A source that can also be estimated with others on one thread (:class:`LiveSession`):
+    where ``pending`` is true, ``read_pending`` returns at once what has arrived, and
+    ``wake_on(wake)`` has it call ``wake()`` from its own thread whenever a reading arrives."""
+
+    pending: bool
+
+    def read_pending(self) -> Sequence[Reading]: ...
+
+    def wake_on(self, wake: Callable[[], None]) -> None: ...
+
+
+class Outbox(Protocol):
+    """A publisher's way out that can hold what several estimates send and hand it on at once
+    (one wake-up of the network thread for a batch instead of one per message)."""
+
+    def hold(self) -> None: ...
+
+    def flush(self) -> None: ...
+
+
+class Wake:
+    """Set from any thread (a reading arrived); waited on by the one estimating thread."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition(threading.Lock())
+        self._set = False
+
+    def __call__(self) -> None:
+        with self._cv:
+            if not self._set:
+                self._set = True
+                self._cv.notify()
+
+    def wait(self, timeout_s: float) -> bool:
+        with self._cv:
+            if not self._set:
+                self._cv.wait(timeout_s)
+            was, self._set = self._set, False
+            return was
+
+
+@dataclass(slots=True)
+class _Admitted:
+    """A reading let through to the model, with what its estimate needs from before."""
+
+    reading: Reading
+    late_ns: int
+    gap: int | None
+    ok: np.ndarray
+    flags: np.ndarray
 
 
 @dataclass(slots=True)
@@ -318,91 +375,109 @@ class JointLoop:
         """The estimate of one reading, or ``None``: its stamp was refused, or it is too old
         to leave (both counted)."""
         with self._lock:
-            refused = self._refusal(r)
-            if refused is not None:
-                self._refuse(*refused, r.receive_ns)
+            p = self._admit(r)
+            if p is None:
                 return None
-            self._accepted_sample_ns = int(r.sample_ns)
-            late = self._late_ns(r)
-            gap = None if self._last_receive_ns is None else r.receive_ns - self._last_receive_ns
-            if gap is not None and gap > self._reset_gap_ns:
-                self.estimator.reset()
-                self.check.reset()
-                self._last_usable_ns = None  # nothing usable in the new stream yet
-            ok = self.check.update(r.field_mT, r.status, r.frame_counter)
-            flags = np.asarray(self.check.flags, np.uint32).copy()
             # a model whose sums overflow is caught below (not finite: "fault"), not warned about
             with np.errstate(over="ignore", invalid="ignore"):
-                e = self.estimator.update(r.field_mT, ok=ok, target=r.target)
-            self._last_receive_ns, self._last_sample_ns = r.receive_ns, r.sample_ns
-            if e.sensors_used > 0:
-                self._last_usable_ns = r.receive_ns
-            finite = e.finite  # the estimator's own word: NaN out, never a stand-in rotation
-            if e.sensors_used == 0:
-                # no usable sensor: whatever the model answers, it did not measure it
-                self.stats.no_usable_sensor += 1
-                est = self._invalid(
-                    "flagged",
-                    "no usable sensor in the reading",
-                    r.sample_ns,
-                    r.receive_ns,
-                    flags,
-                    has_reading=True,
-                )
-            elif not finite:
-                self.stats.model_faults += 1
-                est = self._invalid(
-                    "fault",
-                    "the model's output is not finite",
-                    r.sample_ns,
-                    r.receive_ns,
-                    flags,
-                    has_reading=True,
-                )
-            else:
-                status = "ok" if e.sensors_used == self.sensor_count else "degraded"
-                err = (
-                    geodesic_deg(e.quat, r.reference_quat)
-                    if r.reference_quat is not None
-                    else math.nan
-                )
-                est = LiveEstimate(
-                    self.name,
-                    self._seq,
-                    status,
-                    r.sample_ns,
-                    r.receive_ns,
-                    e.q,
-                    e.quat,
-                    float(e.std),
-                    int(e.sensors_used),
-                    flags,
-                    err,
-                )
-                self._valid_again(r.receive_ns)
-            # too old to leave: dropped, not published (nothing stale goes out as current)
-            age = self.clock() - r.receive_ns + late
-            if self.link_delay_ns is not None:
-                age += max(int(self.link_delay_ns() or 0), 0)
-            if age > self._watchdog_ns:
-                self.stats.stale_dropped += 1
-                self._seq += 1
-                n = self.stats.stale_dropped
-                if self.events is not None and (n <= MAX_REFUSAL_EVENTS or n % 1000 == 0):
-                    self.events(
-                        r.receive_ns,
-                        "WARNING",
-                        f"{self.name}: estimate dropped, its reading {age / 1e9:.3g} s old "
-                        f"(watchdog {self.watchdog_s:.3g} s); {n} dropped so far",
-                    )
-                return None
-            self._emit(est, gap)
+                e = self.estimator.update(r.field_mT, ok=p.ok, target=r.target)
+            est = self._judge(p, e)
+            if est is not None:
+                self._emit(est, p.gap)
             return est
+
+    def _admit(self, r: Reading) -> _Admitted | None:
+        """The reading's stamp checked, the stream reset after a gap, the reading check run:
+        what the model is to be fed, or ``None`` (refused, counted). Under the lock."""
+        refused = self._refusal(r)
+        if refused is not None:
+            self._refuse(*refused, r.receive_ns)
+            return None
+        self._accepted_sample_ns = int(r.sample_ns)
+        late = self._late_ns(r)
+        gap = None if self._last_receive_ns is None else r.receive_ns - self._last_receive_ns
+        if gap is not None and gap > self._reset_gap_ns:
+            self.estimator.reset()
+            self.check.reset()
+            self._last_usable_ns = None  # nothing usable in the new stream yet
+        ok = self.check.update(r.field_mT, r.status, r.frame_counter)
+        flags = np.asarray(self.check.flags, np.uint32).copy()
+        return _Admitted(r, late, gap, ok, flags)
+
+    def _judge(self, p: _Admitted, e: Any) -> LiveEstimate | None:
+        """The model's estimate ``e`` of an admitted reading as the joint's estimate: invalid
+        where no sensor was usable or the output not finite; ``None`` where it is too old to
+        leave (dropped, counted). Under the lock."""
+        r, late, flags = p.reading, p.late_ns, p.flags
+        self._last_receive_ns, self._last_sample_ns = r.receive_ns, r.sample_ns
+        if e.sensors_used > 0:
+            self._last_usable_ns = r.receive_ns
+        finite = e.finite  # the estimator's own word: NaN out, never a stand-in rotation
+        if e.sensors_used == 0:
+            # no usable sensor: whatever the model answers, it did not measure it
+            self.stats.no_usable_sensor += 1
+            est = self._invalid(
+                "flagged",
+                "no usable sensor in the reading",
+                r.sample_ns,
+                r.receive_ns,
+                flags,
+                has_reading=True,
+            )
+        elif not finite:
+            self.stats.model_faults += 1
+            est = self._invalid(
+                "fault",
+                "the model's output is not finite",
+                r.sample_ns,
+                r.receive_ns,
+                flags,
+                has_reading=True,
+            )
+        else:
+            status = "ok" if e.sensors_used == self.sensor_count else "degraded"
+            err = (
+                geodesic_deg(e.quat, r.reference_quat) if r.reference_quat is not None else math.nan
+            )
+            est = LiveEstimate(
+                self.name,
+                self._seq,
+                status,
+                r.sample_ns,
+                r.receive_ns,
+                e.q,
+                e.quat,
+                float(e.std),
+                int(e.sensors_used),
+                flags,
+                err,
+            )
+            self._valid_again(r.receive_ns)
+        # too old to leave: dropped, not published (nothing stale goes out as current)
+        age = self.clock() - r.receive_ns + late
+        if self.link_delay_ns is not None:
+            age += max(int(self.link_delay_ns() or 0), 0)
+        if age > self._watchdog_ns:
+            self.stats.stale_dropped += 1
+            self._seq += 1
+            n = self.stats.stale_dropped
+            if self.events is not None and (n <= MAX_REFUSAL_EVENTS or n % 1000 == 0):
+                self.events(
+                    r.receive_ns,
+                    "WARNING",
+                    f"{self.name}: estimate dropped, its reading {age / 1e9:.3g} s old "
+                    f"(watchdog {self.watchdog_s:.3g} s); {n} dropped so far",
+                )
+            return None
+        return est
 
     # -- the watchdog (the session's watchdog thread)
     def check_watchdog(self, now_ns: int) -> LiveEstimate | None:
         """Publish an invalid estimate when no reading came for the watchdog time (and again
         every nominal period while none comes)."""
+        recent = self._last_receive_ns  # read without the lock: a quick "not yet" (it only grows)
+        if recent is not None and now_ns - recent < self._watchdog_ns:
+            return None
         with self._lock:
             last = self._last_receive_ns if self._last_receive_ns is not None else self.started_ns
             quiet = now_ns - last
@@ -489,10 +564,69 @@ class JointLoop:
         if self.publisher is not None:
             self.publisher(est)
         est.sent_ns = self.clock()
+        self._sent(est, gap)
+
+    def _sent(self, est: LiveEstimate, gap: int | None) -> None:
+        """Counted and observed, once handed on (``est.sent_ns`` set)."""
         self.status = est.status
         self.stats.add(est, gap)
         for observe in self.observers:
             observe(est)
+
+
+def estimate_together(
+    loops: Sequence[JointLoop],
+    readings: Sequence[Reading],
+    group: EstimatorGroup,
+    members: Sequence[int],
+    outbox: Outbox | None = None,
+) -> list[LiveEstimate | None]:
+    """One reading each for several joints at once: ``loops[k]`` gets ``readings[k]``, its
+    estimator being ``members[k]`` of ``group``. Every rule of :meth:`JointLoop.on_reading`
+    holds per joint (its stamp check, the reading check, a reset after a gap, invalid where
+    flagged or not finite, dropped when too old to leave); the models run as one batched
+    update (:class:`~joint_calib.train.streaming.EstimatorGroup`), then every estimate is
+    published, the outbox (if any) hands them on at once, and only then are they stamped sent
+    and observed: their latency runs to the hand-on, not to a queue."""
+    with contextlib.ExitStack() as locks:
+        for lp in loops:
+            locks.enter_context(lp._lock)
+        admitted = [lp._admit(r) for lp, r in zip(loops, readings, strict=True)]
+        due = [k for k, p in enumerate(admitted) if p is not None]
+        with np.errstate(over="ignore", invalid="ignore"):
+            models = group.update(
+                [members[k] for k in due],
+                [readings[k].field_mT for k in due],
+                [admitted[k].ok for k in due],  # type: ignore[union-attr]
+                [readings[k].target for k in due],
+            )
+        out: list[LiveEstimate | None] = [None] * len(loops)
+        for k, e in zip(due, models, strict=True):
+            out[k] = loops[k]._judge(admitted[k], e)  # type: ignore[arg-type]
+        sending = [k for k, est in enumerate(out) if est is not None]
+        if outbox is not None:
+            outbox.hold()
+        try:
+            for k in sending:
+                lp, est = loops[k], out[k]
+                lp._seq += 1
+                if lp.publisher is not None:
+                    lp.publisher(est)  # type: ignore[arg-type]
+        finally:
+            if outbox is not None:
+                outbox.flush()
+        now = loops[0].clock() if loops else 0
+        if outbox is not None:
+            outbox.hold()  # what the observers send (the status beside each estimate) likewise
+        try:
+            for k in sending:
+                est = out[k]
+                est.sent_ns = now  # type: ignore[union-attr]
+                loops[k]._sent(est, admitted[k].gap)  # type: ignore[arg-type, union-attr]
+        finally:
+            if outbox is not None:
+                outbox.flush()
+        return out
 
 
 @dataclass
@@ -503,7 +637,15 @@ class SessionResult:
 
 
 class LiveSession:
-    """Every joint in its own thread, pulling from its source; one watchdog thread over all.
+    """The joints pulling from their sources; one watchdog thread over all.
+
+    ``together`` (default): the joints whose sources are :class:`PendingSource` (those of one
+    rosbridge subscription, whose readings arrive in the same instant) share one estimating
+    thread, which wakes when any of them has a reading and estimates every joint with one
+    pending in one batched update (:func:`estimate_together`; a joint without a reading is not
+    waited for), handing what they publish on through ``outbox`` at once. Every other joint,
+    and every joint with ``together=False``, runs in its own thread (one wake-up and one update
+    per reading).
 
     ``run`` returns when ``stop`` is set or ``duration_s`` has passed; an exception in any thread
     stops the others and is raised here.
@@ -516,6 +658,8 @@ class LiveSession:
         *,
         clock: Callable[[], int] = steady_ns,
         tick_s: float = WATCHDOG_TICK_S,
+        together: bool = True,
+        outbox: Outbox | None = None,
     ):
         if len(loops) != len(sources):
             raise ValueError("one source per joint")
@@ -523,6 +667,11 @@ class LiveSession:
         self.clock = clock
         self.tick_s = tick_s
         self.errors: list[BaseException] = []
+        self.outbox = outbox
+        pending = [
+            k for k, src in enumerate(self.sources) if together and getattr(src, "pending", False)
+        ]
+        self.together = pending if len(pending) > 1 else []
 
     def run(
         self,
@@ -537,12 +686,32 @@ class LiveSession:
         for loop in self.loops:  # the watchdog counts from here, not from loading the models
             loop.started_ns = self.clock()
         threads = [
-            threading.Thread(target=self._guard(self._pump, loop, src, stop), daemon=True)
-            for loop, src in zip(self.loops, self.sources, strict=True)
+            threading.Thread(
+                target=self._guard(self._pump, loop, src, stop),
+                name=f"estimate-{loop.name}",
+                daemon=True,
+            )
+            for k, (loop, src) in enumerate(zip(self.loops, self.sources, strict=True))
+            if k not in self.together
         ]
-        threads.append(threading.Thread(target=self._guard(self._watch, stop), daemon=True))
-        for th, named in zip(threads, [*self.loops, None], strict=True):
-            th.name = f"estimate-{named.name}" if named is not None else "estimate-watchdog"
+        if self.together:
+            threads.append(
+                threading.Thread(
+                    target=self._guard(self._pump_together, self.together, stop),
+                    name="estimate-joints",
+                    daemon=True,
+                )
+            )
+        watched = [lp for k, lp in enumerate(self.loops) if k not in self.together]
+        if watched:  # the joints estimated together are watched by their own thread
+            threads.append(
+                threading.Thread(
+                    target=self._guard(self._watch, watched, stop),
+                    name="estimate-watchdog",
+                    daemon=True,
+                )
+            )
+        for th in threads:
             th.start()
         stopped_by = "signal"
         try:
@@ -582,10 +751,43 @@ class LiveSession:
             for reading in source.read():
                 loop.on_reading(reading)
 
-    def _watch(self, stop: threading.Event) -> None:
+    def _pump_together(self, joints: list[int], stop: threading.Event) -> None:
+        loops = [self.loops[k] for k in joints]
+        sources = [cast(PendingSource, self.sources[k]) for k in joints]
+        group = EstimatorGroup([lp.estimator for lp in loops])
+        wake = Wake()
+        for src in sources:
+            src.wake_on(wake)
+        queues: list[deque[Reading]] = [deque() for _ in joints]
+        # this thread is also the joints' watchdog (every tick, between readings): a second
+        # thread would contend for their locks and the interpreter at every tick, and while
+        # this one is busy in a joint's update the watchdog would wait for its lock anyway
+        next_tick = time.monotonic() + self.tick_s
+        while not stop.is_set():
+            wake.wait(min(max(next_tick - time.monotonic(), 0.0), READ_WAIT_S))
+            if time.monotonic() >= next_tick:
+                now = self.clock()
+                for lp in loops:
+                    lp.check_watchdog(now)
+                next_tick = time.monotonic() + self.tick_s
+            for q, src in zip(queues, sources, strict=True):
+                q.extend(src.read_pending())
+            # one reading per joint per round, oldest first: a burst of one joint's readings
+            # interleaves with the others' instead of holding them up
+            while any(queues):  # what was taken is estimated, at a stop too
+                due = [k for k, q in enumerate(queues) if q]
+                estimate_together(
+                    [loops[k] for k in due],
+                    [queues[k].popleft() for k in due],
+                    group,
+                    due,
+                    self.outbox,
+                )
+
+    def _watch(self, loops: list[JointLoop], stop: threading.Event) -> None:
         while not stop.wait(self.tick_s):
             now = self.clock()
-            for loop in self.loops:
+            for loop in loops:
                 loop.check_watchdog(now)
 
 

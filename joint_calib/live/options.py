@@ -31,3 +31,4 @@ class Options:
     grpc_port: int = 9876
     web_port: int = 9877
     frame: str = "joint"  # "tracker": publish a model trained in a tracker's frame anyway
+    together: bool = True  # the joints of one subscription on one thread, batched (loop.py)

@@ -35,6 +35,8 @@ from joint_calib.rig import Rig, load_rig, rig_text
 from .loop import LiveEstimate
 
 FLUSH_ESTIMATES_S = 0.2
+WRITE_EVERY_S = 0.02
+"""The writer thread takes what the joints queued this often."""
 
 
 def log_paths(out: Path, joints: list[str]) -> dict[str, Path]:
@@ -158,12 +160,18 @@ class SessionRecorder:
         last_flush = time.monotonic()
         try:
             while True:
-                try:
-                    joint, item = self._queue.get(timeout=0.05)
-                    self._write(joint, item)
-                except queue.Empty:
-                    if self._stop.is_set():
+                # the queue is drained every WRITE_EVERY_S, not waited on: a waiting writer is
+                # woken by every estimate and batch a joint hands it (hundreds a second), each
+                # wake-up a switch of the interpreter away from the estimating thread
+                stopping = self._stop.wait(WRITE_EVERY_S)
+                while True:
+                    try:
+                        joint, item = self._queue.get_nowait()
+                    except queue.Empty:
                         break
+                    self._write(joint, item)
+                if stopping:
+                    break
                 if time.monotonic() - last_flush >= FLUSH_ESTIMATES_S:
                     self._flush_estimates()
                     last_flush = time.monotonic()

@@ -30,11 +30,28 @@ from joint_calib.collect.backends.configuration_rosbridge import (
 from joint_calib.collect.backends.rosbridge import (
     RosbridgeLink,
     RosbridgeMagneticSource,
+    encode_message,
     ns_to_stamp,
     roslibpy_module,
 )
 from joint_calib.collect.devices import Clock, DeviceStatus
 from joint_calib.errors import DeviceError
+
+
+def _send_frames(held: list[tuple[Any, dict[str, Any]]]) -> None:
+    """On the network thread: each held message encoded and written, in order. A connection
+    that closed meanwhile takes nothing (the loss is the link's event; nothing is queued)."""
+    for proto, payload in held:
+        frame = encode_message(payload)
+        send = getattr(proto, "sendMessage", None)  # autobahn's, on its own thread: at once
+        try:
+            if send is not None:
+                send(frame, isBinary=False)
+            else:  # pragma: no cover - the asyncio transport
+                proto.send_message(frame)
+        except Exception:  # noqa: BLE001 - a closing link sends nothing more
+            return
+
 
 DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "fault": 2, "stale": 3}
 """``diagnostic_msgs/DiagnosticStatus`` levels: OK 0, WARN 1, ERROR 2, STALE 3."""
@@ -185,6 +202,8 @@ class JointStatePublisher:
         self.dropped = 0
         self.stalled = 0  # dropped while the link did not drain
         self._count = 0
+        self._held: list[tuple[Any, dict[str, Any]]] | None = None
+        self._ping_held = False
 
     @property
     def url(self) -> str:
@@ -212,17 +231,38 @@ class JointStatePublisher:
 
     def _send(self, payload: dict[str, Any], proto: Any = None) -> bool:
         """Send now or not at all: roslibpy's own ``send_on_ready`` queues while the link is
-        down and sends the backlog on reconnect, stale estimates included."""
-        from roslibpy import Message
-
+        down and sends the backlog on reconnect, stale estimates included. While held
+        (:meth:`hold`), the message waits for :meth:`flush`, which hands everything held to the
+        network thread at once; there it is encoded (the JSON off the estimating thread)."""
         proto = proto or self._proto()
         if proto is None:
             return False
         with self._lock:
             self._count += 1
             payload["id"] = f"{payload['op']}:{payload['topic']}:{self._count}"
-        proto.send_ros_message(Message(payload))
+            if self._held is not None:
+                self._held.append((proto, payload))
+                return True
+        proto.send_message(encode_message(payload))  # to the network thread
         return True
+
+    def hold(self) -> None:
+        """Hold what is published from now until :meth:`flush` (one thread's batch)."""
+        with self._lock:
+            if self._held is None:
+                self._held = []
+                self._ping_held = False
+
+    def flush(self) -> None:
+        """Hand everything held to the network thread in one call, in order, and ping after it
+        (the pong says the bridge has read all of it)."""
+        with self._lock:
+            held, self._held = self._held, None
+            ping = self._ping_held
+        if held:
+            self.link.call_on_network_thread(_send_frames, held)
+        if ping:
+            self.link.ping()
 
     def disconnect(self) -> None:
         for topic in list(self._topics):
@@ -315,9 +355,13 @@ class JointStatePublisher:
                 self.dropped += 1
                 self.stalled += connected and not drains
             return False
-        self.link.ping()  # its pong says the bridge has read this message
         with self._lock:
             self.sent += 1
+            held = self._held is not None
+            if held:
+                self._ping_held = True  # after the held messages, not before them
+        if not held:
+            self.link.ping()  # its pong says the bridge has read this message
         return True
 
     def _note_drain(self, drains: bool) -> None:

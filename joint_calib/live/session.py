@@ -383,7 +383,12 @@ class Session:
         self.display.note(self._start_line())
         for url in self.viewer.urls if self.viewer is not None else ():
             self.display.note(url, always=True)
-        session = LiveSession(self.loops, [j.source for j in self.joints])
+        session = LiveSession(
+            self.loops,
+            [j.source for j in self.joints],
+            together=self.opts.together,
+            outbox=self.publisher,
+        )
         with self.display:
             try:
                 result = session.run(stop, duration_s=self.opts.duration_s, on_tick=self._tick)

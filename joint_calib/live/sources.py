@@ -146,7 +146,24 @@ class DeviceReadings:
         self.source.disconnect()
 
     def read(self) -> Sequence[Reading]:
-        batch = self.source.read()
+        return self._readings(self.source.read())
+
+    @property
+    def pending(self) -> bool:
+        """Whether the device can say at once what has arrived (:meth:`read_pending`)."""
+        return callable(getattr(self.source, "read_pending", None)) and hasattr(
+            self.source, "on_pending"
+        )
+
+    def read_pending(self) -> Sequence[Reading]:
+        """What has arrived, at once (a device with ``read_pending``: one rosbridge joint)."""
+        return self._readings(self.source.read_pending())  # type: ignore[attr-defined]
+
+    def wake_on(self, wake: Callable[[], None]) -> None:
+        """Have the device call ``wake()`` whenever a reading arrives."""
+        self.source.on_pending = wake  # type: ignore[attr-defined]
+
+    def _readings(self, batch: MagneticBatch | None) -> Sequence[Reading]:
         for event in self.source.drain_events():
             self.tee(event)
         if batch is None or len(batch) == 0:

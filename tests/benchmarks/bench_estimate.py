@@ -38,17 +38,18 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import tomli_w
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from joint_calib.collect.log_format import estimate_topic, read_log  # noqa: E402
+from joint_calib.live.plan import default_topic  # noqa: E402
 from joint_calib.rig import load_rig  # noqa: E402
 
 PARTS = {"shoulder_left": 0, "shoulder_right": 1, "head": 2, "hand_right": 3, "hand_left": 4}
 BUDGET_P99_MS = 5.0
-LSTM_TOPIC = "/roboy/pinky/sensing/lstm_joint_states"
 
 
 def jc(*args: object, timeout: float = 900) -> subprocess.CompletedProcess:
@@ -103,7 +104,7 @@ def rig_file(work: Path, name: str, *, rate_hz: float, rosbridge_port: int | Non
     return path
 
 
-def estimator_alone(model: Path, n: int = 3000) -> dict[str, float]:
+def estimator_alone(model: Path, n: int = 3000) -> tuple[str, dict[str, float]]:
     """The baseline: JointEstimator.update alone, one thread, simulated readings."""
     from joint_calib.collect.sim import simulate
     from joint_calib.train.streaming import JointEstimator
@@ -117,7 +118,10 @@ def estimator_alone(model: Path, n: int = 3000) -> dict[str, float]:
         est.update(f, ok=ok)
         lat.append(time.perf_counter_ns() - t)
     lat_ms = np.array(lat) / 1e6
-    return {"p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99))}
+    return est.kind, {
+        "p50_ms": float(np.percentile(lat_ms, 50)),
+        "p99_ms": float(np.percentile(lat_ms, 99)),
+    }
 
 
 def log_latency(paths: list[Path]) -> dict[str, float]:
@@ -182,7 +186,31 @@ def mode_sim(model: Path, work: Path, duration: float, rate: float) -> dict:
     return json.loads(p.stdout)
 
 
-def mode_rosbridge(model: Path, work: Path, duration: float, rate: float) -> tuple[dict, dict]:
+def estimate_command(variant: str, baseline_repo: Path | None) -> tuple[list[str], Path]:
+    """The estimate command of a variant, and where it runs: ``here`` (this checkout, joints of
+    one subscription batched on one thread), ``per-joint`` (this checkout, a thread per joint),
+    ``baseline`` (``--baseline-repo``'s checkout and its interpreter: its code as it stands)."""
+    if variant == "baseline":
+        if baseline_repo is None:
+            sys.exit("--variants baseline needs --baseline-repo DIR (another checkout)")
+        py = baseline_repo / ".venv" / "bin" / "python"
+        return [str(py if py.exists() else sys.executable), "-m", "joint_calib", "estimate"], (
+            baseline_repo
+        )
+    extra = ["--thread-per-joint"] if variant == "per-joint" else []
+    return [sys.executable, "-m", "joint_calib", "estimate", *extra], REPO
+
+
+def mode_rosbridge(
+    model: Path,
+    work: Path,
+    duration: float,
+    rate: float,
+    *,
+    kind: str = "lstm",
+    variant: str = "here",
+    baseline_repo: Path | None = None,
+) -> tuple[dict, dict]:
     from joint_calib.collect.sim import simulate
     from tests.fakes.magnetic_firmware import TOPIC, FakeJoint, FakeMagneticFirmware
     from tests.fakes.rosbridge_server import RosbridgeServer
@@ -191,16 +219,14 @@ def mode_rosbridge(model: Path, work: Path, duration: float, rate: float) -> tup
     field = simulate(load_rig(), 5, 30.0).magnetic.field_mT
     rigs = [rig_file(work, p, rate_hz=rate, rosbridge_port=server.port) for p in PARTS]
     got: list[tuple[int, dict]] = []
-    server.on_publish(LSTM_TOPIC, lambda t, m: got.append((t, m)))
+    server.on_publish(default_topic(kind), lambda t, m: got.append((t, m)))
     firmware = FakeMagneticFirmware(
         server, [FakeJoint(PARTS[p], [0, 1, 2, 3], field) for p in PARTS], rate_hz=rate
     )
     out = work / "rb.mcap"
+    command, cwd = estimate_command(variant, baseline_repo)
     args = [
-        sys.executable,
-        "-m",
-        "joint_calib",
-        "estimate",
+        *command,
         "--duration",
         str(duration),
         "--json",
@@ -211,12 +237,20 @@ def mode_rosbridge(model: Path, work: Path, duration: float, rate: float) -> tup
     for r in rigs:
         args += ["--rig", str(r), "--model", str(model)]
     proc = subprocess.Popen(
-        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd
     )
     try:
         if not server.wait_for_subscriber(TOPIC, 60):
             sys.exit(f"no subscription: {proc.stderr.read() if proc.stderr else ''}")
         firmware.start()
+        # the estimate process's CPU in its steady state (its start and model loading left out)
+        est_proc = psutil.Process(proc.pid)
+        cpu0 = est_proc.cpu_times()
+        n0 = len(firmware.sent)
+        time.sleep(max(duration * 0.7, 0.5))
+        cpu1 = est_proc.cpu_times()
+        est_threads = est_proc.num_threads()
+        n1 = len(firmware.sent)
         stdout, stderr = proc.communicate(timeout=duration + 120)
     finally:
         firmware.stop()
@@ -241,12 +275,31 @@ def mode_rosbridge(model: Path, work: Path, duration: float, rate: float) -> tup
             continue
         checks["valid"] += 1
         e2e.append((t - sent[(PARTS[part], st)]) / 1e6)
+    # every reading the firmware sent while the joint's estimates flowed has its JointState
+    published: dict[int, list[int]] = {}
+    for _, m in got:
+        part = m["name"][0].rsplit("_axis", 1)[0]
+        if part in PARTS and m["position"]:
+            st = m["header"]["stamp"]["secs"] * 1_000_000_000 + m["header"]["stamp"]["nsecs"]
+            published.setdefault(PARTS[part], []).append(st)
+    have = {(jid, st) for jid, sts in published.items() for st in sts}
+    checks["missing"] = sum(
+        1
+        for jid, st, _ in firmware.sent
+        if jid in published
+        and min(published[jid]) <= st <= max(published[jid])
+        and (jid, st) not in have
+    )
     e2e_ms = np.array(e2e)
     checks["end_to_end_ms"] = {
         "p50_ms": float(np.percentile(e2e_ms, 50)),
         "p99_ms": float(np.percentile(e2e_ms, 99)),
     }
     checks["firmware_late_periods"] = firmware.late
+    cpu_s = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
+    checks["cpu_ms_per_reading"] = 1e3 * cpu_s / max(n1 - n0, 1)
+    checks["cpu_system_share"] = (cpu1.system - cpu0.system) / max(cpu_s, 1e-9)
+    checks["threads"] = est_threads
     checks["subscriptions"] = sum(1 for op in server.ops if op.get("op") == "subscribe")
     return summary, checks
 
@@ -318,51 +371,124 @@ def accuracy_pair(model: Path, work: Path, duration: float, seed: int, live_seed
         )
 
 
+def print_rosbridge_checks(checks: dict) -> None:
+    print(
+        f"  JointState messages at the server: {checks['messages']} ({checks['valid']} "
+        f"valid with the joint's names and a reading's stamp of its id, "
+        f"{checks['invalid']} invalid, {checks['bad_names']} with wrong names, "
+        f"{checks['bad_stamps']} with a stamp no reading of that id had); "
+        f"subscriptions: {checks['subscriptions']}"
+    )
+    e = checks["end_to_end_ms"]
+    print(
+        f"  end to end, firmware's message sent -> JointState at the server: p50 "
+        f"{e['p50_ms']:.2f} ms, p99 {e['p99_ms']:.2f} ms (the fake firmware was late "
+        f"{checks['firmware_late_periods']} periods); the estimate process's CPU "
+        f"{checks['cpu_ms_per_reading']:.3f} ms per reading ({checks['cpu_system_share']:.0%} "
+        f"in the kernel), {checks['threads']} threads"
+    )
+
+
+def rosbridge_line(kind: str, variant: str, s: dict, checks: dict) -> str:
+    """One interleaved run as one line of the comparison."""
+    lat, e = s["latency_ms"], checks["end_to_end_ms"]
+    skipped = sum(j["readings_skipped"] or 0 for j in s["joints"].values())
+    stale = sum(j["estimates_dropped_stale"] for j in s["joints"].values())
+    estimated = sum(j["readings_estimated"] for j in s["joints"].values())
+    return (
+        f"  {kind:<8} {variant:<10} {os.getloadavg()[0]:>5.2f} {estimated:>6} {skipped:>4} "
+        f"{stale:>5} {checks['missing']:>7} {lat['p50_ms']:>7.2f} {lat['p99_ms']:>7.2f} "
+        f"{lat['max_ms']:>7.1f} {e['p50_ms']:>7.2f} {e['p99_ms']:>7.2f} "
+        f"{checks['valid']:>6}/{checks['messages']:<6} {checks['cpu_ms_per_reading']:>6.3f}"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mode", choices=["sim", "rosbridge", "accuracy", "all"], default="sim")
-    ap.add_argument("--model", type=Path, default=None, help="an LSTM model directory")
+    ap.add_argument(
+        "--model",
+        type=Path,
+        action="append",
+        default=None,
+        help="a model directory (repeat for several kinds; default: a small LSTM trained here)",
+    )
     ap.add_argument("--duration", type=float, default=30.0, help="seconds per session")
     ap.add_argument("--rate", type=float, default=65.0, help="readings per second per joint")
     ap.add_argument("--seed", type=int, default=7, help="--mode accuracy: the sim seed")
     ap.add_argument("--work", type=Path, default=None, help="keep files here")
+    ap.add_argument(
+        "--variants",
+        default="here",
+        help="--mode rosbridge: comma-separated, run interleaved: here (this checkout, joints "
+        "batched on one thread), per-joint (this checkout, --thread-per-joint), baseline "
+        "(--baseline-repo's checkout)",
+    )
+    ap.add_argument("--baseline-repo", type=Path, default=None, help="another checkout")
+    ap.add_argument("--rounds", type=int, default=1, help="--mode rosbridge: rounds of variants")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench-estimate-"))
     work.mkdir(parents=True, exist_ok=True)
-    model = args.model or ensure_model(work, 1)
+    models = args.model or [ensure_model(work, 1)]
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not set(variants) <= {"here", "per-joint", "baseline"}:
+        sys.exit(f"--variants {args.variants}: expected here, per-joint, baseline")
     print(f"machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} (1 min)")
-    baseline = estimator_alone(model)
-    if args.mode in ("sim", "all"):
-        s = mode_sim(model, work, args.duration, args.rate)
-        print_latency(
-            s,
-            baseline,
-            f"five simulated joints at {args.rate:g} Hz, in one process, nothing published",
+    for model in models:
+        kind, baseline = estimator_alone(model)
+        print(
+            f"{kind} ({model}): the streaming estimator alone on one thread, p50 "
+            f"{baseline['p50_ms']:.3f} ms, p99 {baseline['p99_ms']:.3f} ms"
         )
+        if args.mode in ("sim", "all"):
+            s = mode_sim(model, work, args.duration, args.rate)
+            print_latency(
+                s,
+                baseline,
+                f"five simulated joints at {args.rate:g} Hz, in one process, nothing published",
+            )
     if args.mode in ("rosbridge", "all"):
-        s, checks = mode_rosbridge(model, work, args.duration, args.rate)
-        print_latency(
-            s,
-            baseline,
-            f"five joints over the local rosbridge server at {args.rate:g}"
-            " Hz, one MagneticSensor subscription, JointState published",
+        runs = [(m, v) for m in models for v in variants]
+        single = len(runs) == 1 and args.rounds == 1
+        lines = []
+        for r in range(args.rounds):
+            for model, variant in runs:
+                kind, baseline = estimator_alone(model, 300)
+                s, checks = mode_rosbridge(
+                    model,
+                    work,
+                    args.duration,
+                    args.rate,
+                    kind=kind,
+                    variant=variant,
+                    baseline_repo=args.baseline_repo,
+                )
+                if single:
+                    print_latency(
+                        s,
+                        baseline,
+                        f"five joints over the local rosbridge server at {args.rate:g}"
+                        " Hz, one MagneticSensor subscription, JointState published",
+                    )
+                    print_rosbridge_checks(checks)
+                lines.append(rosbridge_line(kind, variant, s, checks))
+                print(f"round {r + 1}: {lines[-1].strip()}", flush=True)
+        print(
+            f"\nfive joints over the local rosbridge server at {args.rate:g} Hz, "
+            f"{args.duration:g} s per run, runs interleaved in this order; latency in ms:"
         )
         print(
-            f"  JointState messages at the server: {checks['messages']} ({checks['valid']} "
-            f"valid with the joint's names and a reading's stamp of its id, "
-            f"{checks['invalid']} invalid, {checks['bad_names']} with wrong names, "
-            f"{checks['bad_stamps']} with a stamp no reading of that id had); "
-            f"subscriptions: {checks['subscriptions']}"
+            f"  {'kind':<8} {'variant':<10} {'load':>5} {'estim.':>6} {'skip':>4} {'stale':>5} "
+            f"{'missing':>7} "
+            f"{'p50':>7} {'p99':>7} {'max':>7} {'e2e p50':>7} {'e2e p99':>7} "
+            f"{'valid/JointStates':<13} {'CPU ms/reading':>6}"
         )
-        e = checks["end_to_end_ms"]
-        print(
-            f"  end to end, firmware's message sent -> JointState at the server: p50 "
-            f"{e['p50_ms']:.2f} ms, p99 {e['p99_ms']:.2f} ms (the fake firmware was late "
-            f"{checks['firmware_late_periods']} periods)"
-        )
+        for line in lines:
+            print(line)
     if args.mode in ("accuracy", "all"):
-        accuracy_pair(model, work, args.duration, args.seed, args.seed)
-        accuracy_pair(model, work, args.duration, args.seed, args.seed + 1)
+        for model in models:
+            accuracy_pair(model, work, args.duration, args.seed, args.seed)
+            accuracy_pair(model, work, args.duration, args.seed, args.seed + 1)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -86,6 +86,8 @@ class FakeMagneticFirmware:
                 time.sleep((due - now) / 1e9)
             elif now - due > self.period_ns:
                 self.late += 1
+            # every joint's reading of this period, then sent together (one frame each)
+            batch = []
             for j in self.joints:
                 now = time.time_ns()
                 if now < self._cut_until.get(j.joint_id, 0):
@@ -102,6 +104,9 @@ class FakeMagneticFirmware:
                     ros_version=self.ros_version,
                     seq=k,
                 )
-                self.server.publish(self.topic, msg)
-                self.sent.append((j.joint_id, stamp, time.time_ns()))
+                batch.append((j.joint_id, stamp, msg))
+            if batch:
+                sent_at = self.server.publish_many(self.topic, [m for _, _, m in batch])
+                for (joint_id, stamp, _), t in zip(batch, sent_at, strict=True):
+                    self.sent.append((joint_id, stamp, t))
             k += 1

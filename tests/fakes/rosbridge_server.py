@@ -160,6 +160,26 @@ class RosbridgeServer:
 
         return self._call(go())
 
+    def publish_many(self, topic: str, msgs: list[dict[str, Any]]) -> list[int]:
+        """Send each of ``msgs`` (one websocket frame each, in order) to every client subscribed
+        to ``topic``, in one turn of the server's loop (a robot's bridge relays the messages of
+        one instant together); returns each message's send time (ns, the wall clock)."""
+
+        async def go() -> list[int]:
+            sent = []
+            subs = list(self._subs.get(topic, ()))
+            for msg in msgs:
+                out = json.dumps({"op": "publish", "topic": topic, "msg": msg})
+                for ws in subs:
+                    try:
+                        await ws.send(out)
+                    except Exception:  # noqa: BLE001
+                        pass
+                sent.append(time.time_ns())
+            return sent
+
+        return self._call(go())
+
     def latch(self, topic: str, msg: dict[str, Any] | Callable[[], dict[str, Any]]) -> int:
         """Keep ``msg`` (or what ``msg()`` returns at the time) for every later subscriber, as a
         latched ROS topic does, and publish it now."""
