@@ -410,6 +410,46 @@ def test_a_lost_link_drops_estimates_and_comes_back_without_stalling_the_joints(
     assert "rosbridge" in r.err and "lost" in r.err
 
 
+def test_a_held_batch_leaves_at_its_flush_in_order_and_another_threads_at_once():
+    """The publisher's outbox: what the estimating thread publishes while it holds goes out at
+    its flush, in order; what another thread publishes meanwhile goes out at once."""
+    from joint_calib.collect.backends.configuration_rosbridge import RosbridgeConfig
+    from joint_calib.live.rosbridge import JointStatePublisher
+    from joint_calib.live.sources import live_clock
+
+    server = RosbridgeServer().start()
+    topic = "/test/joint_states"
+    try:
+        cfg = RosbridgeConfig.model_validate({"host": "127.0.0.1", "port": server.port})
+        pub = JointStatePublisher(cfg, live_clock())
+        with pub:
+            pub.advertise(topic, "sensor_msgs/JointState")
+            names = ["a_axis0", "a_axis1", "a_axis2"]
+            pub.hold()
+            for k in range(3):
+                assert pub.publish(topic, pub.joint_state(1_000 + k, k, names, [0.1 * k] * 3))
+            other = threading.Thread(
+                target=pub.publish, args=(topic, pub.joint_state(9_000, 9, names, None))
+            )
+            other.start()
+            other.join(10)
+
+            def stamps() -> list[int]:
+                return [stamp_ns(m) for _, m in server.received(topic)]
+
+            deadline = time.monotonic() + 20
+            while not stamps() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert stamps() == [9_000]  # the other thread's, at once; the held ones wait
+            pub.flush()
+            while len(stamps()) < 4 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert stamps() == [9_000, 1_000, 1_001, 1_002]
+            assert [m["position"] for _, m in server.received(topic)][1] == [0.0] * 3
+    finally:
+        server.close()
+
+
 # ---- refusals: one line, exit 2, nothing published -----------------------------------------
 
 

@@ -203,6 +203,7 @@ class JointStatePublisher:
         self.stalled = 0  # dropped while the link did not drain
         self._count = 0
         self._held: list[tuple[Any, dict[str, Any]]] | None = None
+        self._holder = 0  # the thread whose batch is held
         self._ping_held = False
 
     @property
@@ -240,23 +241,27 @@ class JointStatePublisher:
         with self._lock:
             self._count += 1
             payload["id"] = f"{payload['op']}:{payload['topic']}:{self._count}"
-            if self._held is not None:
+            if self._held is not None and self._holder == threading.get_ident():
                 self._held.append((proto, payload))
                 return True
         proto.send_message(encode_message(payload))  # to the network thread
         return True
 
     def hold(self) -> None:
-        """Hold what is published from now until :meth:`flush` (one thread's batch)."""
+        """Hold what this thread publishes from now until its :meth:`flush` (one thread's batch;
+        another thread's messages go out as they come)."""
         with self._lock:
             if self._held is None:
                 self._held = []
+                self._holder = threading.get_ident()
                 self._ping_held = False
 
     def flush(self) -> None:
         """Hand everything held to the network thread in one call, in order, and ping after it
         (the pong says the bridge has read all of it)."""
         with self._lock:
+            if self._held is None or self._holder != threading.get_ident():
+                return  # nothing held by this thread
             held, self._held = self._held, None
             ping = self._ping_held
         if held:
@@ -357,7 +362,7 @@ class JointStatePublisher:
             return False
         with self._lock:
             self.sent += 1
-            held = self._held is not None
+            held = self._held is not None and self._holder == threading.get_ident()
             if held:
                 self._ping_held = True  # after the held messages, not before them
         if not held:
