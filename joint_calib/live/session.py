@@ -8,6 +8,7 @@ paths, then every model (loaded and checked against its rig), then the devices a
 from __future__ import annotations
 
 import contextlib
+import gc
 import threading
 import time
 from dataclasses import dataclass
@@ -156,6 +157,14 @@ class Session:
                 self.notes.append(f"{jp.rig.joint.name}: {n}")
         if opts.out is not None:
             self.recorder = SessionRecorder(self.log_paths, force=opts.force)
+        # the interpreter's full collection scans every object alive: with torch and five LSTM
+        # joints loaded (some 370,000 objects) one took 0.14-0.35 s here, every joint's estimates
+        # waiting for it, whenever enough of a long session's objects have survived. Frozen now,
+        # before any device is connected, the collections scan only what the session allocates
+        # (undone when it ends)
+        gc.collect()
+        gc.freeze()
+        stack.callback(gc.unfreeze)
         self._make_sources()
         self._make_publisher()
         # connect: subscriptions first (they may also carry the publisher's link), then sources
