@@ -260,3 +260,103 @@ def test_a_rig_without_a_layout_is_one_line(rigless, tmp_path):
     with pytest.raises(RigError) as exc:
         nominal_layout(rigless, path, 3)
     assert "has no [sim] table" in str(exc.value) and "leave --rig out" in str(exc.value)
+
+
+# ---- no layout at all, a tracker's frame --------------------------------------------------------
+
+
+def _in_tracker_frame(geom: Geometry, x: np.ndarray, y: np.ndarray) -> Geometry:
+    """The layout as the trackers see it: sensors in the base tracker's frame (turned by ``x``),
+    magnets in the moving tracker's (by ``y⁻¹``): it reads at ``x R y`` what ``geom`` reads at
+    the joint's ``R``."""
+    return magnets_turned(
+        geom.replace(
+            sensor_position_m=geom.sensor_position_m @ x.T,
+            sensor_rotation=x @ geom.sensor_rotation,
+        ),
+        Rotation.from_matrix(y.T),
+    )
+
+
+def test_in_a_tracker_frame_the_train_poses_are_the_start_table():
+    """Ground truth a tracker's pose (``X R Y``): the angles' box covers nearly all of SO(3),
+    where a layout's field repeats itself (two live 8-bit sensors). The model whose start table
+    is the train poses finds the unseen rows, the box's table many wrong poses; the table is
+    part of the model's state and comes back from it."""
+    from joint_calib.train.physics_family import PHYSICS, PhysicsModel
+
+    rng = np.random.default_rng(12)
+    true = built_off_drawing(NOMINAL, rng)
+    x, y = Rotation.random(2, random_state=rng).as_matrix()
+    seen = _in_tracker_frame(true, x, y)
+    euler = LEGACY.joint.euler
+
+    def session(n: int) -> tuple[np.ndarray, np.ndarray]:
+        r = euler_to_matrix(smooth_path(n, LEGACY.limits.bounds(), rng), euler)
+        np.testing.assert_allclose(field_mT(seen, x @ r @ y), field_mT(true, r), atol=1e-9)
+        b = field_mT(true, r) + NOISE * rng.normal(size=(n, 3, 3))
+        return x @ r @ y, np.round(b / LSB) * LSB
+
+    rot_tr, _ = session(3000)
+    rot, b = session(400)
+    from joint_calib.rotations import matrix_to_euler
+
+    q_tr = matrix_to_euler(rot_tr, euler)
+    box = np.stack([q_tr.min(axis=0), q_tr.max(axis=0)], axis=1)
+    sigma = np.full((3, 3), math.hypot(NOISE, LSB / math.sqrt(12)))
+    model = PhysicsModel(seen, sigma, euler, box, q_tr)
+    ok = np.ones((400, 3), dtype=bool)
+    ok[:, 2] = False  # the legacy preset's dead sensor
+    got = model.solve_rows(b, ok, np.zeros(400, dtype=int)).rotation
+    err = np.degrees(geodesic_angle_matrix(got, rot))
+    assert np.sqrt(np.mean(err**2)) < 4.0 and np.median(err) < 2.0  # two 8-bit sensors
+    # the same layout from the box's table: wrong poses that fit as well
+    in_box = PhysicsModel(seen, sigma, euler, box).solve_rows(b, ok, np.zeros(400, dtype=int))
+    assert _rms_deg(in_box.rotation, rot) > 3 * np.sqrt(np.mean(err**2))
+    state = PHYSICS.state(model)
+    np.testing.assert_array_equal(state["start_table_q"], q_tr)
+    back = PHYSICS.from_state(3, None, PHYSICS.arch({}), state)
+    np.testing.assert_allclose(back.solve_rows(b, ok, np.zeros(400, dtype=int)).rotation, got)
+    del state["start_table_q"]  # a model directory from before: the limits' box, as it was
+    assert PHYSICS.from_state(3, None, PHYSICS.arch({}), state).estimator.poses is None
+
+
+def test_a_row_with_one_usable_sensor_keeps_the_pose_nearest_the_previous_one():
+    """Three readings for three angles: several poses fit a row with one sensor exactly. The
+    batch path keeps the one nearest the previous row's estimate; the nearest start in the
+    table alone jumps between them."""
+    from joint_calib.train.physics_family import PhysicsModel
+
+    rng = np.random.default_rng(0)
+    rot = euler_to_matrix(smooth_path(600, LEGACY.limits.bounds(), rng), LEGACY.joint.euler)
+    y = field_mT(NOMINAL, rot) + NOISE * rng.normal(size=(600, 3, 3))
+    ok = np.ones((600, 3), dtype=bool)
+    ok[:, 2] = False  # the legacy preset's dead sensor
+    ok[200:400, 1] = False  # and one flagged for a stretch: sensor 0 alone
+    model = PhysicsModel(NOMINAL, np.full((3, 3), NOISE), LEGACY.joint.euler,
+                         LEGACY.limits.bounds())  # fmt: skip
+    alone = slice(200, 400)
+    table = _rms_deg(model.estimator.solve_robust(y, ok).rotation[alone], rot[alone])
+    kept = _rms_deg(model.solve_rows(y, ok, np.zeros(600, dtype=int)).rotation[alone], rot[alone])
+    assert kept < 2.0 and kept < 0.2 * table
+    # a new run has no previous row: its first row is the table's
+    runs = np.r_[np.zeros(300, dtype=int), np.ones(300, dtype=int)]
+    first = model.solve_rows(y, ok, runs).rotation[300]
+    np.testing.assert_allclose(first, model.estimator.solve_robust(y, ok).rotation[300])
+
+
+def test_a_physics_model_kNN_beats_on_val_is_refused_in_one_line(rigless, monkeypatch):
+    from joint_calib.train import physics_family
+    from joint_calib.train.physics_family import refuse_if_knn_does_better
+
+    rows = rows_from_dataset(rigless)
+    refuse_if_knn_does_better(rows, 0.01, rigless.path, "a note")  # better than kNN: kept
+    with pytest.raises(DatasetError) as exc:
+        refuse_if_knn_does_better(rows, 80.0, rigless.path, "a note")
+    msg = str(exc.value)
+    assert "cannot be fitted here" in msg and "kNN" in msg and "\n" not in msg
+    assert "found only roughly" in msg  # this joint moves
+    monkeypatch.setattr(physics_family, "BARELY_MOVES_DEG", 1e3)
+    with pytest.raises(DatasetError) as exc:
+        refuse_if_knn_does_better(rows, 80.0, rigless.path, "a note")
+    assert "the joint barely moves" in str(exc.value)

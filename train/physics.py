@@ -619,6 +619,7 @@ class PhysicsEstimator:
     sigma_mT: np.ndarray  # (S, 3) the noise per axis used to weight residuals
     euler: str
     box: np.ndarray  # (3, 2) limits' bounding box, rad (for the start table)
+    poses: np.ndarray | None = None  # (P, 3) angles, rad: the start table instead of the box
     _table_q: np.ndarray | None = field(default=None, repr=False)
     _table_field: np.ndarray | None = field(default=None, repr=False)
     _trees: dict[bytes, tuple[cKDTree | None, np.ndarray]] = field(default_factory=dict, repr=False)
@@ -635,6 +636,11 @@ class PhysicsEstimator:
 
     # -- the start table
     def _table(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._table_q is None and self.poses is not None:
+            # the poses the joint was seen in (a tracker's frame: the box of its angles is
+            # nearly all of SO(3), and the field repeats itself across it)
+            self._table_q = np.asarray(self.poses, dtype=float).reshape(-1, 3)
+            self._table_field = field_mT(self.geometry, euler_to_matrix(self._table_q, self.euler))
         if self._table_q is None:
             axes = [
                 np.arange(lo - TABLE_MARGIN_RAD, hi + TABLE_MARGIN_RAD + 1e-9, TABLE_STEP_RAD)
@@ -645,12 +651,14 @@ class PhysicsEstimator:
             self._table_field = field_mT(self.geometry, euler_to_matrix(q, self.euler))
         return self._table_q, self._table_field  # type: ignore[return-value]
 
-    def start(self, field_: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    def start(self, field_: np.ndarray, ok: np.ndarray, nearest_k: int = 1) -> np.ndarray:
         """Rotations ``(N, 3, 3)`` of the nearest table poses in the whitened field, per pattern
-        of usable sensors (one tree per pattern, cached)."""
+        of usable sensors (one tree per pattern, cached); ``(N, k, 3, 3)``, nearest first, for
+        ``nearest_k`` > 1."""
         q_tab, f_tab = self._table()
         n = len(field_)
-        out = np.empty((n, 3))
+        k_n = max(int(nearest_k), 1)
+        out = np.empty((n, k_n, 3))
         pattern = np.packbits(ok, axis=1)
         keys, inverse = np.unique(pattern, axis=0, return_inverse=True)
         inverse = inverse.reshape(-1)
@@ -671,9 +679,15 @@ class PhysicsEstimator:
                 out[rows] = q_tab[len(q_tab) // 2]
                 continue
             x = (field_[rows][:, mask] / self.sigma_mT[mask]).reshape(len(rows), -1)
-            _, nearest = tree.query(np.nan_to_num(x, nan=0.0, posinf=1e300, neginf=-1e300), k=1)
+            x = np.nan_to_num(x, nan=0.0, posinf=1e300, neginf=-1e300)
+            _, nearest = tree.query(x, k=min(k_n, len(keep)))
+            nearest = np.asarray(nearest).reshape(len(rows), -1)
+            nearest = np.concatenate(
+                [nearest, nearest[:, -1:].repeat(k_n - nearest.shape[1], 1)], 1
+            )
             out[rows] = q_tab[keep[nearest]]
-        return euler_to_matrix(out, self.euler)
+        rot = euler_to_matrix(out.reshape(-1, 3), self.euler).reshape(n, k_n, 3, 3)
+        return rot[:, 0] if nearest_k == 1 else rot
 
     # -- Levenberg-Marquardt on SO(3), all readings at once
     def solve(

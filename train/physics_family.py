@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from joint_calib.calibrate.dataset_info import dataset_frame
 from joint_calib.errors import DatasetError
 
 from .data import Normalisation, Rows
@@ -60,8 +61,17 @@ MISFIT_RATIO = 3.0
 """A nominal layout whose fit leaves a median residual above this many times the noise per axis
 does not explain the readings; the data-driven starts are then tried too (the better on val is
 kept, and the report says which)."""
+BARELY_MOVES_DEG = 15.0
+"""Train poses spread less than this (RMS about their mean) are a joint that barely moves, in the
+line that refuses a physics model kNN beats."""
 WORST_POSES = 5
 """Poses the fit report names as the worst fitted."""
+ONE_SENSOR_STARTS = 8
+"""Nearest table poses a row with one usable sensor is fitted from (its poses that fit exactly;
+the one nearest the previous estimate is kept)."""
+TABLE_POSES = 20_000
+"""At most this many train poses (spread evenly over the split) make the inversion's start table
+where the limits' box is not the joint's (no layout given, or a tracker's frame)."""
 
 
 @dataclass
@@ -117,6 +127,20 @@ def data_box(rows: Rows) -> np.ndarray:
     return np.stack([q.min(axis=0), q.max(axis=0)], axis=1)
 
 
+def train_poses(rows: Rows, euler: str) -> np.ndarray:
+    """The train split's poses (valid ground truth), at most :data:`TABLE_POSES` spread evenly,
+    as angles ``(P, 3)``: the start table where the limits' box is not the joint's reachable
+    set. In a tracker's frame the box of the angles is nearly all of SO(3), over which a layout's
+    field repeats itself, so the nearest field in the box is often a wrong pose; the poses the
+    joint was seen in are where it goes."""
+    from joint_calib.rotations import matrix_to_euler
+
+    sel = np.flatnonzero((rows.split == "train") & rows.gt_valid)
+    if len(sel) > TABLE_POSES:
+        sel = sel[np.linspace(0, len(sel) - 1, TABLE_POSES).round().astype(int)]
+    return matrix_to_euler(rows.rotation[sel].astype(np.float64), euler)
+
+
 def fit_noise(ds: Dataset, y: np.ndarray, ok: np.ndarray) -> tuple[ReadingNoise, np.ndarray]:
     """The noise model, with each sensor axis' quantisation step learned from the fit readings
     themselves (:func:`~joint_calib.train.physics.data_step`); where the readings show no step,
@@ -153,6 +177,37 @@ def refuse_if_useless(rows: Rows, val_rmse: float, path: Any, note: str) -> None
         f"{spread:.3g}° about their mean; {note}): the joint barely moves, the layout cannot "
         "be pinned down, or the ground truth is not the joint's orientation (a tracker's pose); "
         "use a learned model or give --rig a nominal layout",
+        path=path,
+    )
+
+
+def refuse_if_knn_does_better(rows: Rows, val_rmse: float, path: Any, note: str) -> None:
+    """One line instead of a physics model that does no better on val than kNN, the lookup of
+    the train poses by their readings: a joint that barely moves (every val pose is near a train
+    pose, and a fitted layout's error is then more than a lookup's), or a fit that found a layout
+    only roughly (a short log). kNN's val figure is the one its ``k`` was chosen on."""
+    from joint_calib.rotations import geodesic_angle_matrix
+
+    from .baselines import fit_baselines, project_to_rotation
+
+    _, refs = fit_baselines(rows)
+    knn = next((b for b in refs if b.name == "knn"), None)
+    if knn is None or not math.isfinite(knn.val_rmse_deg) or val_rmse < knn.val_rmse_deg:
+        return
+    tr = (rows.split == "train") & rows.gt_valid
+    r_tr = rows.rotation[tr].astype(np.float64)
+    mean = project_to_rotation(r_tr.mean(axis=0)[None])[0]
+    spread = float(np.degrees(np.sqrt(np.mean(geodesic_angle_matrix(r_tr, mean) ** 2))))
+    why = (
+        f"the joint barely moves (the train poses spread {spread:.3g}° about their mean): a "
+        "lookup of the train poses does better than a fitted layout"
+        if spread < BARELY_MOVES_DEG
+        else f"the layout was found only roughly (the train poses spread {spread:.3g}°; record "
+        "a longer session or give --rig a nominal layout)"
+    )
+    raise DatasetError(
+        f"the physics model cannot be fitted here: its val error {val_rmse:.3g}° does not beat "
+        f"kNN's {knn.val_rmse_deg:.3g}° ({note}): {why}; use a learned model",
         path=path,
     )
 
@@ -271,10 +326,18 @@ class PhysicsModel:
     kind = "physics"
     window = 1
 
-    def __init__(self, geometry: Geometry, sigma_mT: np.ndarray, euler: str, box: np.ndarray):
+    def __init__(
+        self,
+        geometry: Geometry,
+        sigma_mT: np.ndarray,
+        euler: str,
+        box: np.ndarray,
+        poses: np.ndarray | None = None,
+    ):
         self.estimator = PhysicsEstimator(
-            geometry, np.asarray(sigma_mT, dtype=float), euler, np.asarray(box, dtype=float)
-        )
+            geometry, np.asarray(sigma_mT, dtype=float), euler, np.asarray(box, dtype=float),
+            None if poses is None else np.asarray(poses, dtype=float).reshape(-1, 3),
+        )  # fmt: skip
 
     @property
     def geometry(self) -> Geometry:
@@ -282,9 +345,13 @@ class PhysicsModel:
 
     def solve_rows(self, field_mT: np.ndarray, ok: np.ndarray, run_ids: np.ndarray) -> Solution:
         """Every row from the start table; rows whose fit is poor are tried again from the
-        previous row's estimate in the same run (what the streaming engine's warm start does)."""
+        previous row's estimate in the same run (what the streaming engine's warm start does).
+        A row with one usable sensor (three readings for three angles: several poses fit it
+        exactly) follows its run from the previous row's estimate, as streaming does, instead
+        of jumping to whichever pose the table offers."""
         est = self.estimator
         f = np.asarray(field_mT, dtype=float)
+        ok = np.asarray(ok, dtype=bool) & np.isfinite(f).all(axis=-1)
         sol = est.solve_robust(f, ok)
         dof = np.maximum(sol.dof, 1)
         poor = np.flatnonzero(sol.chi2 > RESTART_CHI2 * dof)
@@ -296,7 +363,37 @@ class PhysicsModel:
             sol.rotation[rows] = warm.rotation[better]
             sol.cov[rows] = warm.cov[better]
             sol.chi2[rows] = warm.chi2[better]
+        self._follow_one_sensor_rows(sol, f, ok, run_ids)
         return sol
+
+    def _follow_one_sensor_rows(
+        self, sol: Solution, f: np.ndarray, ok: np.ndarray, run_ids: np.ndarray
+    ) -> None:
+        """Rows with one usable sensor: every pose that fits it exactly from the
+        :data:`ONE_SENSOR_STARTS` nearest table poses (and the row's own fit), the one nearest
+        the previous row's estimate in the same run kept (the joint moves continuously; its
+        previous pose says which of the poses the three readings allow it is in)."""
+        est = self.estimator
+        rows = np.flatnonzero(ok.sum(axis=1) == 1)
+        if len(rows) == 0:
+            return
+        k = ONE_SENSOR_STARTS
+        starts = est.start(f[rows], ok[rows], k)  # (r, k, 3, 3)
+        fits = est.solve(np.repeat(f[rows], k, axis=0), np.repeat(ok[rows], k, axis=0),
+                         starts.reshape(-1, 3, 3))  # fmt: skip
+        rot = np.concatenate([sol.rotation[rows, None], fits.rotation.reshape(-1, k, 3, 3)], 1)
+        cov = np.concatenate([sol.cov[rows, None], fits.cov.reshape(-1, k, 3, 3)], 1)
+        chi2 = np.c_[sol.chi2[rows], fits.chi2.reshape(-1, k)]
+        good = chi2 <= OUTLIER_CHI2 * np.maximum(sol.dof[rows], 1)[:, None]
+        good[:, 0] |= ~good.any(axis=1)  # none fits: the row's own fit stays
+        for i, r in enumerate(rows):
+            if r == 0 or run_ids[r - 1] != run_ids[r]:
+                continue
+            prev = sol.rotation[r - 1]
+            # cos of the angle to the previous estimate: trace(prevᵀ R)
+            near = np.einsum("ij,kij->k", prev, rot[i])
+            c = int(np.argmax(np.where(good[i], near, -np.inf)))
+            sol.rotation[r], sol.cov[r], sol.chi2[r] = rot[i, c], cov[i, c], chi2[i, c]
 
 
 class PhysicsBatchEngine:
@@ -514,13 +611,23 @@ class PhysicsFamily(ModelFamily):
         noise, step = fit_noise(ds, y, ok)
         euler = ds.euler
         box = start.box if start.box is not None else data_box(r)
+        frame = dataset_frame(ds.info)
+        # the start table: the limits' box where a layout and the joint's frame make it the
+        # joint's; else the poses the joint was seen in
+        poses = train_poses(r, euler) if start.geometry is None or frame != "joint" else None
+        if frame != "joint":
+            ctx.progress.note(
+                f"ground truth in the tracker's frame ({frame}): the layout is fitted in the "
+                "trackers' frames (sensors in the base's, magnets in the moving tracker's) and "
+                "the model estimates the tracker's pose, not the joint's angles"
+            )
         if start.geometry is not None:
             ctx.progress.note(f"fitting the geometry to {len(idx)} train readings ({start.note})")
             fit = fit_geometry(start.geometry, rot, y, ok, noise.sigma_mT, step_mT=step)
             note = start.note
         else:
-            fit, note = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box)
-        model, (rmse, median) = self._scored(ctx, fit, noise, euler, box)
+            fit, note = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box, poses)
+        model, (rmse, median) = self._scored(ctx, fit, noise, euler, box, poses)
         misfit = float(np.nanmedian(fit.residual_std_mT / noise.sigma_mT))
         if start.geometry is not None and not misfit <= MISFIT_RATIO:
             # the nominal layout does not explain the readings (a layout not as drawn, ground
@@ -529,13 +636,16 @@ class PhysicsFamily(ModelFamily):
                 f"the nominal layout leaves residuals {misfit:.3g}× the noise: trying a layout "
                 "fitted from the data as well"
             )
-            fit2, note2 = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box)
-            model2, (rmse2, median2) = self._scored(ctx, fit2, noise, euler, box)
+            fit2, note2 = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box, poses)
+            model2, (rmse2, median2) = self._scored(ctx, fit2, noise, euler, box, poses)
             if rmse2 < rmse:
                 fit, note, model, rmse, median = fit2, note2, model2, rmse2, median2
             else:
                 note += f" (a data-driven layout did worse on val: {rmse2:.3g}°)"
         refuse_if_useless(r, rmse, ctx.dataset_path, note)
+        if getattr(ctx.settings, "model", self.name) == self.name:
+            # the model itself must beat the lookup; a network's prior (``+physics``) need not
+            refuse_if_knn_does_better(r, rmse, ctx.dataset_path, note)
         seconds = time.monotonic() - ctx.t0
         span = (r.time_ns[idx[-1]] - r.time_ns[idx[0]]) / 1e9
         row = {
@@ -566,11 +676,16 @@ class PhysicsFamily(ModelFamily):
 
     @staticmethod
     def _scored(
-        ctx: FitContext, fit: FitGeometry, noise: ReadingNoise, euler: str, box: np.ndarray
+        ctx: FitContext,
+        fit: FitGeometry,
+        noise: ReadingNoise,
+        euler: str,
+        box: np.ndarray,
+        poses: np.ndarray | None,
     ) -> tuple[PhysicsModel, tuple[float, float]]:
         # residuals above the noise are misfit the per-reading fit must not over-trust
         sigma = np.maximum(noise.sigma_mT, np.nan_to_num(fit.residual_std_mT, nan=0.0))
-        model = PhysicsModel(fit.geometry, sigma, euler, box)
+        model = PhysicsModel(fit.geometry, sigma, euler, box, poses)
         return model, ctx.score_val(model)
 
     def _fit_from_data(
@@ -583,19 +698,20 @@ class PhysicsFamily(ModelFamily):
         step: np.ndarray,
         euler: str,
         box: np.ndarray,
+        poses: np.ndarray | None,
     ) -> tuple[FitGeometry, str]:
         """No layout written down: multi-start (:mod:`.physics_init`) on a sample of the fit
         readings, the candidates scored on val, the best refitted on every fit reading."""
-        from .physics_init import fit_from_data, shipped_starts
+        from .physics_init import STARTS_PER_PURSUIT, fit_from_data, shipped_starts
 
         arch = ctx.arch
         sample = np.linspace(0, len(rot) - 1, min(len(rot), INIT_READINGS)).round().astype(int)
         sample = np.unique(sample)
         sigma = noise.sigma_mT
         ctx.progress.note(
-            f"no magnet/sensor layout: {arch['init_starts']} random starts and the shipped rigs' "
-            f"layouts with {y.shape[1]} sensors, on {len(sample)} train readings (give "
-            "--rig FILE for a nominal layout)"
+            f"no magnet/sensor layout: {max(1, arch['init_starts'] // STARTS_PER_PURSUIT)} "
+            f"dipole pursuit(s) and the shipped rigs' layouts with {y.shape[1]} sensors, on "
+            f"{len(sample)} train readings (give --rig FILE for a nominal layout)"
         )
         fits = fit_from_data(
             rot[sample], y[sample], ok[sample], sigma, step,
@@ -605,7 +721,9 @@ class PhysicsFamily(ModelFamily):
         )  # fmt: skip
         best = None
         for fit, st in fits[:INIT_SCORED]:
-            model = PhysicsModel(fit.geometry, np.maximum(sigma, fit.residual_std_mT), euler, box)
+            model = PhysicsModel(
+                fit.geometry, np.maximum(sigma, fit.residual_std_mT), euler, box, poses
+            )
             val = ctx.score_val(model)[0]
             val = val if math.isfinite(val) else math.inf
             ctx.progress.note(f"  candidate {st.label}: val {val:.3g}°")
@@ -622,6 +740,15 @@ class PhysicsFamily(ModelFamily):
             f"no layout given: a data-driven start ({st.label}, best on val of "
             f"{len(fits)} fitted starts)"
         )
+        refit = PhysicsModel(
+            fit.geometry, np.maximum(sigma, fit.residual_std_mT), euler, box, poses
+        )
+        val = ctx.score_val(refit)[0]
+        if not val <= best[0]:  # the refit on every reading did worse on val: the start's fit
+            ctx.progress.note(
+                f"  refitted on {len(rot)} readings: val {val:.3g}°, kept the start's"
+            )
+            return fit0, note + " (its fit on the sample: the refit did worse on val)"
         return fit, note
 
     # ---- inference ---------------------------------------------------------------------------
@@ -671,6 +798,8 @@ class PhysicsFamily(ModelFamily):
         out["sigma_mT"] = np.asarray(est.sigma_mT)
         out["limits_box"] = np.asarray(est.box)
         out["euler_ascii"] = np.frombuffer(est.euler.encode("ascii"), dtype=np.uint8).copy()
+        if est.poses is not None:
+            out["start_table_q"] = np.asarray(est.poses)
         return out
 
     def from_state(
@@ -690,7 +819,8 @@ class PhysicsFamily(ModelFamily):
         for k in sorted(expected):
             if k not in state:
                 raise ValueError(f"missing tensor {k}")
-        extra = sorted(set(state) - expected)
+        optional = {"start_table_q"}  # absent: the start table is the limits' box
+        extra = sorted(set(state) - expected - optional)
         if extra:
             raise ValueError(f"unexpected tensor {extra[0]}")
         geom = Geometry(**{k: np.asarray(state[f"geometry.{k}"]) for k in _GEOMETRY_KEYS})
@@ -712,8 +842,11 @@ class PhysicsFamily(ModelFamily):
             raise ValueError(f"the geometry has {s} sensors, the config {sensor_count}")
         if state["sigma_mT"].shape != (s, 3) or state["limits_box"].shape != (3, 2):
             raise ValueError("tensor sigma_mT or limits_box has the wrong shape")
+        poses = state.get("start_table_q")
+        if poses is not None and (poses.ndim != 2 or poses.shape[1] != 3 or not len(poses)):
+            raise ValueError(f"tensor start_table_q has shape {poses.shape}")
         euler = check_euler_sequence(bytes(np.asarray(state["euler_ascii"])).decode("ascii"))
-        return PhysicsModel(geom, state["sigma_mT"], euler, state["limits_box"])
+        return PhysicsModel(geom, state["sigma_mT"], euler, state["limits_box"], poses)
 
     def describe(self, arch: dict[str, Any]) -> str:
         span = f"first {arch['fit_seconds']:g} s" if arch["fit_seconds"] else "the whole split"
