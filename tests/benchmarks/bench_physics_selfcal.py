@@ -18,6 +18,8 @@ ball frame the drawing best fits to the true magnets (``ball_frame_turn``: the o
 readings identify) and raw, and physics against the bound from the TRUE geometry on the same test
 rows; ``lab-norig`` against kNN on the same rows, and the frame the model says it works in.
 
+Then (part ``short``) two 90 s legacy text logs with no rig, one where the joint barely moves.
+
     python tests/benchmarks/bench_physics_selfcal.py [--seconds 600] [--out DIR] [--skip a,b,c,logs]
 """
 
@@ -172,6 +174,7 @@ def lab_parts(out: Path, seconds: float, seed: int, skip: set[str]) -> dict:
             res[part] = r
             continue
         r |= standing(model)
+        r["beats_knn"] = r["test_rmse_deg"] < r["knn_deg"]  # evaluate's rows: the same for both
         r["train_says"] = [
             ln for ln in p.stderr.splitlines() if "no layout" in ln or "frame" in ln
         ][:3]
@@ -199,12 +202,55 @@ def lab_parts(out: Path, seconds: float, seed: int, skip: set[str]) -> dict:
     return res
 
 
+def short_parts(out: Path, seed: int) -> dict:
+    """Must-show (c): legacy-style text logs of 90 s with no rig (a tracker's frame, no layout),
+    one where the joint moves and one where it barely does (``max_speed`` 0.003 rad/s): physics
+    beats kNN on the same test rows or says in one line why it cannot be fitted."""
+    res: dict = {}
+    preset = (ROOT / "joint_calib/rigs/sim-roboy-legacy.toml").read_text()
+    imp = preset[preset.index("[sim.imperfections]") :]
+    perturbed = preset.replace(
+        imp,
+        "[sim.imperfections]\nmagnet_displacement_m = 0.003\nmagnet_turn_deg = 5.0\n"
+        "sensor_offset_mT = 2.0\nsensor_gain = 0.05\n",
+    )
+    still = perturbed.replace("max_speed = 0.6 ", "max_speed = 0.003 ")
+    assert still != perturbed
+    for part, text in (("90s", perturbed), ("90s-still", still)):
+        rig_file = out / f"{part}.toml"
+        rig_file.write_text(text)
+        mcap, log = out / f"{part}.mcap", out / f"{part}.log"
+        imp_log, ds_path, model = (
+            out / f"{part}-imp.mcap",
+            out / f"ds-{part}",
+            out / f"physics-{part}",
+        )
+        run("collect", "--rig", rig_file, "--duration", 90, "--speed", "max", "--seed", seed,
+            "-o", mcap, "--force", "--quiet")  # fmt: skip
+        subprocess.run([sys.executable, "-m", "joint_calib.collect.text_log", str(mcap), "-o",
+                        str(log), "--style", "rviz"], check=True, capture_output=True)  # fmt: skip
+        run("import", log, "-o", imp_log, "--force")
+        run("align", imp_log, "-o", ds_path, "--force")
+        p = run("train", ds_path, "--model", "physics", "-o", model, "--force")
+        if p.returncode != 0:
+            res[part] = {"refused": p.stderr.strip().splitlines()[-1]}
+        else:
+            res[part] = standing(model)
+            s = res[part]
+            s["beats_knn"] = s["test_rmse_deg"] < s["knn_deg"]
+            s["beats_train_mean"] = s["test_rmse_deg"] < s["train_mean_deg"]
+        print("   ", json.dumps(res[part]))
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_physics"))
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--skip", default="", help="comma list of parts to skip: a,b,c,logs")
+    ap.add_argument(
+        "--skip", default="", help="comma list of parts to skip: a,b,c,logs,lab,lab-norig,short"
+    )
     a = ap.parse_args()
     skip = set(a.skip.split(","))
     from joint_calib.calibrate.dataset import load_dataset
@@ -264,6 +310,8 @@ def main() -> None:
                 print("   ", json.dumps(results[name]))
             else:
                 results[name] = {"refused": p.stderr.strip().splitlines()[-1]}
+    if "short" not in skip:
+        results |= short_parts(out, a.seed)
     if "lab" not in skip or "lab-norig" not in skip:
         results |= lab_parts(out, a.seconds, a.seed, skip)
     (out / "results.json").write_text(json.dumps(results, indent=2))
