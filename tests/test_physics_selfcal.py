@@ -321,28 +321,47 @@ def test_in_a_tracker_frame_the_train_poses_are_the_start_table():
     assert PHYSICS.from_state(3, None, PHYSICS.arch({}), state).estimator.poses is None
 
 
-def test_a_row_with_one_usable_sensor_keeps_the_pose_nearest_the_previous_one():
-    """Three readings for three angles: several poses fit a row with one sensor exactly. The
-    batch path keeps the one nearest the previous row's estimate; the nearest start in the
-    table alone jumps between them."""
+def test_a_row_with_one_usable_sensor_takes_the_train_pose_nearest_the_last_well_posed_one():
+    """Three 8-bit readings for three angles, through a layout that is not quite the joint's
+    (the nominal one, the joint built off its drawing): the exact fits of a row with one sensor
+    scatter. With the train poses as the table, such a row takes the one of its reading's
+    nearest train poses that is nearest the run's last estimate from two sensors (std ∞: the
+    reading alone does not identify it), which over four joints errs less than the row's own
+    fit from the table."""
+    from joint_calib.rotations import matrix_to_euler
     from joint_calib.train.physics_family import PhysicsModel
 
-    rng = np.random.default_rng(0)
-    rot = euler_to_matrix(smooth_path(600, LEGACY.limits.bounds(), rng), LEGACY.joint.euler)
-    y = field_mT(NOMINAL, rot) + NOISE * rng.normal(size=(600, 3, 3))
-    ok = np.ones((600, 3), dtype=bool)
-    ok[:, 2] = False  # the legacy preset's dead sensor
-    ok[200:400, 1] = False  # and one flagged for a stretch: sensor 0 alone
-    model = PhysicsModel(NOMINAL, np.full((3, 3), NOISE), LEGACY.joint.euler,
-                         LEGACY.limits.bounds())  # fmt: skip
-    alone = slice(200, 400)
-    table = _rms_deg(model.estimator.solve_robust(y, ok).rotation[alone], rot[alone])
-    kept = _rms_deg(model.solve_rows(y, ok, np.zeros(600, dtype=int)).rotation[alone], rot[alone])
-    assert kept < 2.0 and kept < 0.2 * table
-    # a new run has no previous row: its first row is the table's
-    runs = np.r_[np.zeros(300, dtype=int), np.ones(300, dtype=int)]
-    first = model.solve_rows(y, ok, runs).rotation[300]
-    np.testing.assert_allclose(first, model.estimator.solve_robust(y, ok).rotation[300])
+    euler = LEGACY.joint.euler
+    sigma = np.full((3, 3), math.hypot(NOISE, LSB / math.sqrt(12)))
+    alone = slice(200, 260)
+    kept, own = [], []
+    for seed in range(4):
+        true = built_off_drawing(NOMINAL, np.random.default_rng(100 + seed))
+        train, _ = _quantised(true, 4000, 10 + seed)
+        model = PhysicsModel(NOMINAL, sigma, euler, LEGACY.limits.bounds(),
+                             matrix_to_euler(train, euler))  # fmt: skip
+        rot, y = _quantised(true, 600, 20 + seed)
+        ok = np.ones((600, 3), dtype=bool)
+        ok[:, 2] = False  # the legacy preset's dead sensor
+        ok[alone, 1] = False  # and one flagged for a second: sensor 0 alone
+        sol = model.solve_rows(y, ok, np.zeros(600, dtype=int))
+        fit = model.estimator.solve_robust(y, ok)
+        kept.append(geodesic_angle_matrix(sol.rotation[alone], rot[alone]))
+        own.append(geodesic_angle_matrix(fit.rotation[alone], rot[alone]))
+        assert np.isinf(sol.std_rad[alone]).all() and np.isfinite(sol.std_rad[:200]).all()
+    rms = [float(np.sqrt(np.mean(np.concatenate(e) ** 2))) for e in (kept, own)]
+    assert rms[0] < 0.6 * rms[1]
+    # a new run has no well-posed row before it: its rows with one sensor keep their own fit
+    runs = np.r_[np.zeros(230, dtype=int), np.ones(370, dtype=int)]
+    split = model.solve_rows(y, ok, runs)
+    np.testing.assert_allclose(split.rotation[230:260], fit.rotation[230:260])
+    np.testing.assert_allclose(split.rotation[200:230], sol.rotation[200:230])
+    # the limits' box as the table (a layout in the joint's frame): every row its own fit
+    boxed = PhysicsModel(NOMINAL, sigma, euler, LEGACY.limits.bounds())
+    np.testing.assert_allclose(
+        boxed.solve_rows(y, ok, np.zeros(600, dtype=int)).rotation[alone],
+        boxed.estimator.solve_robust(y, ok).rotation[alone],
+    )
 
 
 def test_a_physics_model_kNN_beats_on_val_is_refused_in_one_line(rigless, monkeypatch):

@@ -66,9 +66,9 @@ BARELY_MOVES_DEG = 15.0
 line that refuses a physics model kNN beats."""
 WORST_POSES = 5
 """Poses the fit report names as the worst fitted."""
-ONE_SENSOR_STARTS = 8
-"""Nearest table poses a row with one usable sensor is fitted from (its poses that fit exactly;
-the one nearest the previous estimate is kept)."""
+ONE_SENSOR_STARTS = 32
+"""Train poses whose field is nearest a row with one usable sensor, among which the one nearest
+the last well-posed estimate is kept."""
 TABLE_POSES = 20_000
 """At most this many train poses (spread evenly over the split) make the inversion's start table
 where the limits' box is not the joint's (no layout given, or a tracker's frame)."""
@@ -320,6 +320,15 @@ def fitted_layout(model: Any) -> Geometry | None:
     return physics.geometry if isinstance(physics, PhysicsModel) else None
 
 
+def _model(
+    fit: FitGeometry, sigma: np.ndarray, euler: str, box: np.ndarray, poses: np.ndarray | None
+) -> PhysicsModel:
+    """The model of a geometry fit: residuals above the noise are misfit the per-reading fit
+    must not over-trust (a sensor the fit never used, residual NaN, keeps its noise)."""
+    s = np.maximum(sigma, np.nan_to_num(fit.residual_std_mT, nan=0.0))
+    return PhysicsModel(fit.geometry, s, euler, box, poses)
+
+
 class PhysicsModel:
     """A fitted geometry and noise model; inverted per reading by :class:`PhysicsEstimator`."""
 
@@ -346,9 +355,9 @@ class PhysicsModel:
     def solve_rows(self, field_mT: np.ndarray, ok: np.ndarray, run_ids: np.ndarray) -> Solution:
         """Every row from the start table; rows whose fit is poor are tried again from the
         previous row's estimate in the same run (what the streaming engine's warm start does).
-        A row with one usable sensor (three readings for three angles: several poses fit it
-        exactly) follows its run from the previous row's estimate, as streaming does, instead
-        of jumping to whichever pose the table offers."""
+        With the train poses as the table, a row with one usable sensor takes the train pose
+        its reading and the run's last well-posed estimate agree on
+        (:meth:`_follow_one_sensor_rows`)."""
         est = self.estimator
         f = np.asarray(field_mT, dtype=float)
         ok = np.asarray(ok, dtype=bool) & np.isfinite(f).all(axis=-1)
@@ -369,31 +378,32 @@ class PhysicsModel:
     def _follow_one_sensor_rows(
         self, sol: Solution, f: np.ndarray, ok: np.ndarray, run_ids: np.ndarray
     ) -> None:
-        """Rows with one usable sensor: every pose that fits it exactly from the
-        :data:`ONE_SENSOR_STARTS` nearest table poses (and the row's own fit), the one nearest
-        the previous row's estimate in the same run kept (the joint moves continuously; its
-        previous pose says which of the poses the three readings allow it is in)."""
+        """Rows with one usable sensor, where the start table is the poses the joint was seen
+        in: three readings for three angles, and a fit that is not fitted in the whole space,
+        so the exact solutions scatter (several poses fit, the 1.56 mT steps blur each). Of
+        the :data:`ONE_SENSOR_STARTS` train poses whose field is nearest the reading, the one
+        nearest the estimate of the run's last row with two sensors or more is kept, with an
+        infinite covariance (the reading alone does not identify it). Without such a row
+        before it in its run, a row keeps its own fit."""
         est = self.estimator
-        rows = np.flatnonzero(ok.sum(axis=1) == 1)
+        if est.poses is None:
+            return  # the limits' box: each row's own fit, as before
+        single = ok.sum(axis=1) == 1
+        rows = np.flatnonzero(single)
         if len(rows) == 0:
             return
-        k = ONE_SENSOR_STARTS
-        starts = est.start(f[rows], ok[rows], k)  # (r, k, 3, 3)
-        fits = est.solve(np.repeat(f[rows], k, axis=0), np.repeat(ok[rows], k, axis=0),
-                         starts.reshape(-1, 3, 3))  # fmt: skip
-        rot = np.concatenate([sol.rotation[rows, None], fits.rotation.reshape(-1, k, 3, 3)], 1)
-        cov = np.concatenate([sol.cov[rows, None], fits.cov.reshape(-1, k, 3, 3)], 1)
-        chi2 = np.c_[sol.chi2[rows], fits.chi2.reshape(-1, k)]
-        good = chi2 <= OUTLIER_CHI2 * np.maximum(sol.dof[rows], 1)[:, None]
-        good[:, 0] |= ~good.any(axis=1)  # none fits: the row's own fit stays
-        for i, r in enumerate(rows):
-            if r == 0 or run_ids[r - 1] != run_ids[r]:
-                continue
-            prev = sol.rotation[r - 1]
-            # cos of the angle to the previous estimate: trace(prevᵀ R)
-            near = np.einsum("ij,kij->k", prev, rot[i])
-            c = int(np.argmax(np.where(good[i], near, -np.inf)))
-            sol.rotation[r], sol.cov[r], sol.chi2[r] = rot[i, c], cov[i, c], chi2[i, c]
+        i = np.arange(len(f))
+        first = np.maximum.accumulate(np.where(np.r_[True, run_ids[1:] != run_ids[:-1]], i, 0))
+        last = np.maximum.accumulate(np.where(~single, i, -1))
+        ref = last[rows]
+        rows, ref = rows[ref >= first[rows]], ref[ref >= first[rows]]
+        if len(rows) == 0:
+            return
+        near = est.start(f[rows], ok[rows], ONE_SENSOR_STARTS)  # (r, k, 3, 3)
+        # the cosine of the angle to the reference: trace(refᵀ R)
+        cos = np.einsum("nij,nkij->nk", sol.rotation[ref], near)
+        sol.rotation[rows] = near[np.arange(len(rows)), np.argmax(cos, axis=1)]
+        sol.cov[rows] = np.inf
 
 
 class PhysicsBatchEngine:
@@ -624,9 +634,9 @@ class PhysicsFamily(ModelFamily):
         if start.geometry is not None:
             ctx.progress.note(f"fitting the geometry to {len(idx)} train readings ({start.note})")
             fit = fit_geometry(start.geometry, rot, y, ok, noise.sigma_mT, step_mT=step)
-            note = start.note
+            note, used = start.note, np.arange(len(idx))
         else:
-            fit, note = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box, poses)
+            fit, note, used = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box, poses)
         model, (rmse, median) = self._scored(ctx, fit, noise, euler, box, poses)
         misfit = float(np.nanmedian(fit.residual_std_mT / noise.sigma_mT))
         if start.geometry is not None and not misfit <= MISFIT_RATIO:
@@ -636,10 +646,13 @@ class PhysicsFamily(ModelFamily):
                 f"the nominal layout leaves residuals {misfit:.3g}× the noise: trying a layout "
                 "fitted from the data as well"
             )
-            fit2, note2 = self._fit_from_data(ctx, rot, y, ok, noise, step, euler, box, poses)
+            fit2, note2, used2 = self._fit_from_data(
+                ctx, rot, y, ok, noise, step, euler, box, poses
+            )
             model2, (rmse2, median2) = self._scored(ctx, fit2, noise, euler, box, poses)
             if rmse2 < rmse:
                 fit, note, model, rmse, median = fit2, note2, model2, rmse2, median2
+                used = used2
             else:
                 note += f" (a data-driven layout did worse on val: {rmse2:.3g}°)"
         refuse_if_useless(r, rmse, ctx.dataset_path, note)
@@ -659,7 +672,7 @@ class PhysicsFamily(ModelFamily):
             "improved": True,
         }
         ctx.progress.update(1, row)
-        report = fit_report(fit, noise, model.estimator.sigma_mT, r, idx, note)
+        report = fit_report(fit, noise, model.estimator.sigma_mT, r, idx[used], note)
         for line in report_lines(report):
             ctx.progress.note(line)
         summary = fit.summary() | {"layout": note, "span_s": span, "noise": noise.describe()}
@@ -683,9 +696,7 @@ class PhysicsFamily(ModelFamily):
         box: np.ndarray,
         poses: np.ndarray | None,
     ) -> tuple[PhysicsModel, tuple[float, float]]:
-        # residuals above the noise are misfit the per-reading fit must not over-trust
-        sigma = np.maximum(noise.sigma_mT, np.nan_to_num(fit.residual_std_mT, nan=0.0))
-        model = PhysicsModel(fit.geometry, sigma, euler, box, poses)
+        model = _model(fit, noise.sigma_mT, euler, box, poses)
         return model, ctx.score_val(model)
 
     def _fit_from_data(
@@ -699,9 +710,10 @@ class PhysicsFamily(ModelFamily):
         euler: str,
         box: np.ndarray,
         poses: np.ndarray | None,
-    ) -> tuple[FitGeometry, str]:
+    ) -> tuple[FitGeometry, str, np.ndarray]:
         """No layout written down: multi-start (:mod:`.physics_init`) on a sample of the fit
-        readings, the candidates scored on val, the best refitted on every fit reading."""
+        readings, the candidates scored on val, the best refitted on every fit reading (kept if
+        val agrees); with the fit readings (indices into ``rot``) the fit was made on."""
         from .physics_init import STARTS_PER_PURSUIT, fit_from_data, shipped_starts
 
         arch = ctx.arch
@@ -721,10 +733,7 @@ class PhysicsFamily(ModelFamily):
         )  # fmt: skip
         best = None
         for fit, st in fits[:INIT_SCORED]:
-            model = PhysicsModel(
-                fit.geometry, np.maximum(sigma, fit.residual_std_mT), euler, box, poses
-            )
-            val = ctx.score_val(model)[0]
+            val = ctx.score_val(_model(fit, sigma, euler, box, poses))[0]
             val = val if math.isfinite(val) else math.inf
             ctx.progress.note(f"  candidate {st.label}: val {val:.3g}°")
             if best is None or val < best[0]:
@@ -740,16 +749,13 @@ class PhysicsFamily(ModelFamily):
             f"no layout given: a data-driven start ({st.label}, best on val of "
             f"{len(fits)} fitted starts)"
         )
-        refit = PhysicsModel(
-            fit.geometry, np.maximum(sigma, fit.residual_std_mT), euler, box, poses
-        )
-        val = ctx.score_val(refit)[0]
+        val = ctx.score_val(_model(fit, sigma, euler, box, poses))[0]
         if not val <= best[0]:  # the refit on every reading did worse on val: the start's fit
             ctx.progress.note(
                 f"  refitted on {len(rot)} readings: val {val:.3g}°, kept the start's"
             )
-            return fit0, note + " (its fit on the sample: the refit did worse on val)"
-        return fit, note
+            return fit0, note + " (its fit on the sample: the refit did worse on val)", sample
+        return fit, note, np.arange(len(rot))
 
     # ---- inference ---------------------------------------------------------------------------
 
