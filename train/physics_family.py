@@ -56,7 +56,9 @@ INIT_KEEP = 2
 INIT_EVALUATIONS = 25
 """Least-squares evaluations per start."""
 INIT_SCORED = 4
-"""Fitted starts (lowest train cost first) scored on val; the best on val is kept."""
+"""Fitted starts (lowest train cost first) scored on val."""
+INIT_REFITS = 2
+"""Of those, the best on val refitted on every fit reading; val chooses among all."""
 MISFIT_RATIO = 3.0
 """A nominal layout whose fit leaves a median residual above this many times the noise per axis
 does not explain the readings; the data-driven starts are then tried too (the better on val is
@@ -731,31 +733,31 @@ class PhysicsFamily(ModelFamily):
             seed=ctx.settings.seed, extra=shipped_starts(y.shape[1]),
             say=ctx.progress.note,
         )  # fmt: skip
-        best = None
+        scored = []
         for fit, st in fits[:INIT_SCORED]:
             val = ctx.score_val(_model(fit, sigma, euler, box, poses))[0]
             val = val if math.isfinite(val) else math.inf
             ctx.progress.note(f"  candidate {st.label}: val {val:.3g}°")
-            if best is None or val < best[0]:
-                best = (val, fit, st)
-        assert best is not None
-        _, fit0, st = best
-        fit = fit_geometry(
-            fit0.geometry, rot, y, ok, sigma, step_mT=step,
-            layout=Layout(fit0.geometry.magnet_count, fit0.geometry.sensor_count,
-                          dict(LOOSE_SIGMA)),
-        )  # fmt: skip
+            scored.append((val, fit, st, sample, "its fit on the sample"))
+        # a start's val after 25 evaluations on the sample says little of its refit's: the
+        # INIT_REFITS best are refitted on every fit reading, and val chooses among all
+        scored.sort(key=lambda c: c[0])
+        for _, fit0, st, _, _ in scored[:INIT_REFITS]:
+            fit = fit_geometry(
+                fit0.geometry, rot, y, ok, sigma, step_mT=step,
+                layout=Layout(fit0.geometry.magnet_count, fit0.geometry.sensor_count,
+                              dict(LOOSE_SIGMA)),
+            )  # fmt: skip
+            val = ctx.score_val(_model(fit, sigma, euler, box, poses))[0]
+            val = val if math.isfinite(val) else math.inf
+            ctx.progress.note(f"  {st.label} refitted on {len(rot)} readings: val {val:.3g}°")
+            scored.append((val, fit, st, np.arange(len(rot)), "refitted on every fit reading"))
+        val, fit, st, used, how = min(scored, key=lambda c: c[0])
         note = (
-            f"no layout given: a data-driven start ({st.label}, best on val of "
+            f"no layout given: a data-driven start ({st.label}, {how}; best on val of "
             f"{len(fits)} fitted starts)"
         )
-        val = ctx.score_val(_model(fit, sigma, euler, box, poses))[0]
-        if not val <= best[0]:  # the refit on every reading did worse on val: the start's fit
-            ctx.progress.note(
-                f"  refitted on {len(rot)} readings: val {val:.3g}°, kept the start's"
-            )
-            return fit0, note + " (its fit on the sample: the refit did worse on val)", sample
-        return fit, note, np.arange(len(rot))
+        return fit, note, used
 
     # ---- inference ---------------------------------------------------------------------------
 
