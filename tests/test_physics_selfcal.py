@@ -260,3 +260,122 @@ def test_a_rig_without_a_layout_is_one_line(rigless, tmp_path):
     with pytest.raises(RigError) as exc:
         nominal_layout(rigless, path, 3)
     assert "has no [sim] table" in str(exc.value) and "leave --rig out" in str(exc.value)
+
+
+# ---- no layout at all, a tracker's frame --------------------------------------------------------
+
+
+def _in_tracker_frame(geom: Geometry, x: np.ndarray, y: np.ndarray) -> Geometry:
+    """The layout as the trackers see it: sensors in the base tracker's frame (turned by ``x``),
+    magnets in the moving tracker's (by ``y⁻¹``): it reads at ``x R y`` what ``geom`` reads at
+    the joint's ``R``."""
+    return magnets_turned(
+        geom.replace(
+            sensor_position_m=geom.sensor_position_m @ x.T,
+            sensor_rotation=x @ geom.sensor_rotation,
+        ),
+        Rotation.from_matrix(y.T),
+    )
+
+
+def test_in_a_tracker_frame_the_train_poses_are_the_start_table():
+    """Ground truth a tracker's pose (``X R Y``): the angles' box covers nearly all of SO(3),
+    where a layout's field repeats itself (two live 8-bit sensors). The model whose start table
+    is the train poses finds the unseen rows, the box's table many wrong poses; the table is
+    part of the model's state and comes back from it."""
+    from joint_calib.train.physics_family import PHYSICS, PhysicsModel
+
+    rng = np.random.default_rng(12)
+    true = built_off_drawing(NOMINAL, rng)
+    x, y = Rotation.random(2, random_state=rng).as_matrix()
+    seen = _in_tracker_frame(true, x, y)
+    euler = LEGACY.joint.euler
+
+    def session(n: int) -> tuple[np.ndarray, np.ndarray]:
+        r = euler_to_matrix(smooth_path(n, LEGACY.limits.bounds(), rng), euler)
+        np.testing.assert_allclose(field_mT(seen, x @ r @ y), field_mT(true, r), atol=1e-9)
+        b = field_mT(true, r) + NOISE * rng.normal(size=(n, 3, 3))
+        return x @ r @ y, np.round(b / LSB) * LSB
+
+    rot_tr, _ = session(3000)
+    rot, b = session(400)
+    from joint_calib.rotations import matrix_to_euler
+
+    q_tr = matrix_to_euler(rot_tr, euler)
+    box = np.stack([q_tr.min(axis=0), q_tr.max(axis=0)], axis=1)
+    sigma = np.full((3, 3), math.hypot(NOISE, LSB / math.sqrt(12)))
+    model = PhysicsModel(seen, sigma, euler, box, q_tr)
+    ok = np.ones((400, 3), dtype=bool)
+    ok[:, 2] = False  # the legacy preset's dead sensor
+    got = model.solve_rows(b, ok, np.zeros(400, dtype=int)).rotation
+    err = np.degrees(geodesic_angle_matrix(got, rot))
+    assert np.sqrt(np.mean(err**2)) < 4.0 and np.median(err) < 2.0  # two 8-bit sensors
+    # the same layout from the box's table: wrong poses that fit as well
+    in_box = PhysicsModel(seen, sigma, euler, box).solve_rows(b, ok, np.zeros(400, dtype=int))
+    assert _rms_deg(in_box.rotation, rot) > 3 * np.sqrt(np.mean(err**2))
+    state = PHYSICS.state(model)
+    np.testing.assert_array_equal(state["start_table_q"], q_tr)
+    back = PHYSICS.from_state(3, None, PHYSICS.arch({}), state)
+    np.testing.assert_allclose(back.solve_rows(b, ok, np.zeros(400, dtype=int)).rotation, got)
+    del state["start_table_q"]  # a model directory from before: the limits' box, as it was
+    assert PHYSICS.from_state(3, None, PHYSICS.arch({}), state).estimator.poses is None
+
+
+def test_a_row_with_one_usable_sensor_takes_the_train_pose_nearest_the_last_well_posed_one():
+    """Three 8-bit readings for three angles, through a layout that is not quite the joint's
+    (the nominal one, the joint built off its drawing): the exact fits of a row with one sensor
+    scatter. With the train poses as the table, such a row takes the one of its reading's
+    nearest train poses that is nearest the run's last estimate from two sensors (std ∞: the
+    reading alone does not identify it), which over four joints errs less than the row's own
+    fit from the table."""
+    from joint_calib.rotations import matrix_to_euler
+    from joint_calib.train.physics_family import PhysicsModel
+
+    euler = LEGACY.joint.euler
+    sigma = np.full((3, 3), math.hypot(NOISE, LSB / math.sqrt(12)))
+    alone = slice(200, 260)
+    kept, own = [], []
+    for seed in range(4):
+        true = built_off_drawing(NOMINAL, np.random.default_rng(100 + seed))
+        train, _ = _quantised(true, 4000, 10 + seed)
+        model = PhysicsModel(NOMINAL, sigma, euler, LEGACY.limits.bounds(),
+                             matrix_to_euler(train, euler))  # fmt: skip
+        rot, y = _quantised(true, 600, 20 + seed)
+        ok = np.ones((600, 3), dtype=bool)
+        ok[:, 2] = False  # the legacy preset's dead sensor
+        ok[alone, 1] = False  # and one flagged for a second: sensor 0 alone
+        sol = model.solve_rows(y, ok, np.zeros(600, dtype=int))
+        fit = model.estimator.solve_robust(y, ok)
+        kept.append(geodesic_angle_matrix(sol.rotation[alone], rot[alone]))
+        own.append(geodesic_angle_matrix(fit.rotation[alone], rot[alone]))
+        assert np.isinf(sol.std_rad[alone]).all() and np.isfinite(sol.std_rad[:200]).all()
+    rms = [float(np.sqrt(np.mean(np.concatenate(e) ** 2))) for e in (kept, own)]
+    assert rms[0] < 0.6 * rms[1]
+    # a new run has no well-posed row before it: its rows with one sensor keep their own fit
+    runs = np.r_[np.zeros(230, dtype=int), np.ones(370, dtype=int)]
+    split = model.solve_rows(y, ok, runs)
+    np.testing.assert_allclose(split.rotation[230:260], fit.rotation[230:260])
+    np.testing.assert_allclose(split.rotation[200:230], sol.rotation[200:230])
+    # the limits' box as the table (a layout in the joint's frame): every row its own fit
+    boxed = PhysicsModel(NOMINAL, sigma, euler, LEGACY.limits.bounds())
+    np.testing.assert_allclose(
+        boxed.solve_rows(y, ok, np.zeros(600, dtype=int)).rotation[alone],
+        boxed.estimator.solve_robust(y, ok).rotation[alone],
+    )
+
+
+def test_a_physics_model_kNN_beats_on_val_is_refused_in_one_line(rigless, monkeypatch):
+    from joint_calib.train import physics_family
+    from joint_calib.train.physics_family import refuse_if_knn_does_better
+
+    rows = rows_from_dataset(rigless)
+    refuse_if_knn_does_better(rows, 0.01, rigless.path, "a note")  # better than kNN: kept
+    with pytest.raises(DatasetError) as exc:
+        refuse_if_knn_does_better(rows, 80.0, rigless.path, "a note")
+    msg = str(exc.value)
+    assert "cannot be fitted here" in msg and "kNN" in msg and "\n" not in msg
+    assert "found only roughly" in msg  # this joint moves
+    monkeypatch.setattr(physics_family, "BARELY_MOVES_DEG", 1e3)
+    with pytest.raises(DatasetError) as exc:
+        refuse_if_knn_does_better(rows, 80.0, rigless.path, "a note")
+    assert "the joint barely moves" in str(exc.value)
