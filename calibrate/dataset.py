@@ -336,13 +336,7 @@ def _coerce_columns(
     casts, with no frame (numpy arrays hold no missing integers or booleans)."""
     schema = column_schema(sensor_count)
     missing = [n for n, _, _ in schema if n not in cols]
-    if missing:
-        more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
-        raise DatasetError(
-            f"missing column(s) {', '.join(missing[:3])}{more}; expected the columns of dataset "
-            f"format {FORMAT_VERSION} (see calibrate.dataset.column_schema)",
-            path=where,
-        )
+    _require_columns(missing, where)
     out: dict[str, np.ndarray] = {}
     for name, dtype, _ in schema:
         col = np.asarray(cols[name])
@@ -351,15 +345,7 @@ def _coerce_columns(
             if codes is not None:  # every label one of SPLITS (the common case): no conversion
                 out[name] = np.array(SPLITS, dtype=object)[codes]
                 continue
-            values = col.astype(str).astype(object)
-            bad = ~np.isin(values, SPLITS)
-            if bad.any():
-                raise DatasetError(
-                    f"column split has value {values[bad][0]!r}; "
-                    f"expected one of {', '.join(SPLITS)}",
-                    path=where,
-                )
-            out[name] = values
+            out[name] = _split_labels(col.astype(str).astype(object), where)
         elif dtype == "bool" or dtype.startswith("int"):
             if col.dtype.kind not in "biu":  # floats or objects may hold NaN: the frame's checks
                 import pandas as pd
@@ -371,6 +357,28 @@ def _coerce_columns(
     for c in [c for c in cols if c not in out]:  # extra columns, after the contract ones
         out[c] = np.asarray(cols[c])
     return out
+
+
+def _require_columns(missing: list[str], where: str) -> None:
+    """One line naming the first missing contract columns (none missing: nothing)."""
+    if missing:
+        more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
+        raise DatasetError(
+            f"missing column(s) {', '.join(missing[:3])}{more}; expected the columns of dataset "
+            f"format {FORMAT_VERSION} (see calibrate.dataset.column_schema)",
+            path=where,
+        )
+
+
+def _split_labels(values: np.ndarray, where: str) -> np.ndarray:
+    """The split column's labels (object strings), each one of :data:`SPLITS`, else one line."""
+    bad = ~np.isin(values, SPLITS)
+    if bad.any():
+        raise DatasetError(
+            f"column split has value {values[bad][0]!r}; expected one of {', '.join(SPLITS)}",
+            path=where,
+        )
+    return values
 
 
 def _split_codes(values: np.ndarray) -> np.ndarray | None:
@@ -392,26 +400,12 @@ def _coerce(frames: pd.DataFrame, sensor_count: int, where: str) -> pd.DataFrame
 
     schema = column_schema(sensor_count)
     missing = [n for n, _, _ in schema if n not in frames.columns]
-    if missing:
-        more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
-        raise DatasetError(
-            f"missing column(s) {', '.join(missing[:3])}{more}; expected the columns of dataset "
-            f"format {FORMAT_VERSION} (see calibrate.dataset.column_schema)",
-            path=where,
-        )
+    _require_columns(missing, where)
     out = {}
     for name, dtype, _ in schema:
         col = frames[name]
         if dtype == "string":
-            values = col.astype(str).to_numpy(dtype=object)
-            bad = ~np.isin(values, SPLITS)
-            if bad.any():
-                raise DatasetError(
-                    f"column split has value {values[bad][0]!r}; "
-                    f"expected one of {', '.join(SPLITS)}",
-                    path=where,
-                )
-            out[name] = values
+            out[name] = _split_labels(col.astype(str).to_numpy(dtype=object), where)
         elif dtype == "bool":
             if col.isna().any():
                 raise DatasetError(

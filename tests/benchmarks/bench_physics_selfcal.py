@@ -39,6 +39,18 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 
+def perturbed_legacy_preset() -> str:
+    """The legacy preset's text with the issue's imperfections: magnets moved ≤ 3 mm and turned
+    ≤ 5°, sensors offset ≤ 2 mT, gains ±5 %."""
+    preset = (ROOT / "joint_calib/rigs/sim-roboy-legacy.toml").read_text()
+    imp = preset[preset.index("[sim.imperfections]") :]
+    return preset.replace(
+        imp,
+        "[sim.imperfections]\nmagnet_displacement_m = 0.003\nmagnet_turn_deg = 5.0\n"
+        "sensor_offset_mT = 2.0\nsensor_gain = 0.05\n",
+    )
+
+
 def run(*args: str) -> subprocess.CompletedProcess:
     t = time.monotonic()
     p = subprocess.run(
@@ -96,13 +108,7 @@ def lab_parts(out: Path, seconds: float, seed: int, skip: set[str]) -> dict:
     from joint_calib.train.bound import ReadingNoise, bound_at
 
     res: dict = {}
-    preset = (ROOT / "joint_calib/rigs/sim-roboy-legacy.toml").read_text()
-    imp = preset[preset.index("[sim.imperfections]") :]
-    perturbed = preset.replace(
-        imp,
-        "[sim.imperfections]\nmagnet_displacement_m = 0.003\nmagnet_turn_deg = 5.0\n"
-        "sensor_offset_mT = 2.0\nsensor_gain = 0.05\n",
-    )
+    perturbed = perturbed_legacy_preset()
     rig_file = out / "perturbed-legacy.toml"
     rig_file.write_text(perturbed)
     mcap, text = out / "lab.mcap", out / "lab.log"
@@ -207,13 +213,7 @@ def short_parts(out: Path, seed: int) -> dict:
     one where the joint moves and one where it barely does (``max_speed`` 0.003 rad/s): physics
     beats kNN on the same test rows or says in one line why it cannot be fitted."""
     res: dict = {}
-    preset = (ROOT / "joint_calib/rigs/sim-roboy-legacy.toml").read_text()
-    imp = preset[preset.index("[sim.imperfections]") :]
-    perturbed = preset.replace(
-        imp,
-        "[sim.imperfections]\nmagnet_displacement_m = 0.003\nmagnet_turn_deg = 5.0\n"
-        "sensor_offset_mT = 2.0\nsensor_gain = 0.05\n",
-    )
+    perturbed = perturbed_legacy_preset()
     still = perturbed.replace("max_speed = 0.6 ", "max_speed = 0.003 ")
     assert still != perturbed
     for part, text in (("90s", perturbed), ("90s-still", still)):
