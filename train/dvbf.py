@@ -158,6 +158,9 @@ class DVBFFamily(TorchFamily):
     # the weights' average over 3 epochs (~230 steps): 1.77x the bound without, 1.70x with
     default_average_epochs = 3.0
 
+    def fill_length(self, settings: Any, window: int) -> int:
+        return int(settings.chunk)
+
     def train_items(self, rows: Rows, settings: Any, window: int) -> tuple[int, str]:
         n = len(chunk_starts(rows, "train", settings.chunk, np.random.default_rng(0)))
         return n, f"chunks of {settings.chunk} rows"

@@ -78,6 +78,33 @@ class SearchRecord(Record):
     kept: Literal["final", "trial"]
 
 
+class FillRecord(Record):
+    """The torch families' coverage fill (:mod:`joint_calib.train.fill`): whether it ran, why
+    not, and what it learned from the split."""
+
+    mode: Literal["auto", "on", "off"]
+    used: bool
+    reason: str = ""
+    physics_val_rmse_deg: float | None = None
+    knn_val_rmse_deg: float | None = None
+    reach_deg: float | None = None
+    nearest_deg: float | None = None
+    windows: int = 0
+    window_rows: int = 0
+
+    def line(self) -> str:
+        """One line for ``train``'s progress and ``info``."""
+        if not self.used:
+            return f"physics fill off: {self.reason}"
+        knn = f" against kNN's {self.knn_val_rmse_deg:.3g}°" if self.knn_val_rmse_deg else ""
+        return (
+            f"physics fill: {self.windows} windows of {self.window_rows} rows at poses "
+            f"{self.nearest_deg or 0:.2g}–{self.reach_deg or 0:.3g}° beyond the train poses (the "
+            "val poses' median and farthest distance from them), from the physics model fitted to "
+            f"the train split (val {self.physics_val_rmse_deg or 0:.3g}°{knn})"
+        )
+
+
 class FitRecord(Record):
     """What a family's ``fit`` adds to ``config.json`` (None where a family has no such thing)."""
 
@@ -86,3 +113,4 @@ class FitRecord(Record):
     geometry_fit: GeometryFit | None = None  # physics
     prior: PriorRecord | None = None  # the +physics families
     search: SearchRecord | None = None  # --search
+    coverage_fill: FillRecord | None = None  # the torch families

@@ -236,7 +236,14 @@ def save_model(
     return parse_config(raw)
 
 
-_OPTIONAL_RECORDS = ("migrated_from", "clipped_steps", "geometry_fit", "prior", "search")
+_OPTIONAL_RECORDS = (
+    "migrated_from",
+    "clipped_steps",
+    "geometry_fit",
+    "prior",
+    "search",
+    "coverage_fill",
+)
 """Keys written only where they hold something (another family's record is not written as null)."""
 
 
@@ -548,6 +555,9 @@ def describe(model_dir: str | Path) -> dict[str, Any]:
             "best_epoch": config.best_epoch,
             "epochs_run": metrics.get("epochs_run"),
             "train_seconds": config.train_seconds,
+            "coverage_fill": (
+                config.coverage_fill.line() if config.coverage_fill is not None else None
+            ),
         },
         "metrics": {
             s: {

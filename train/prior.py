@@ -186,6 +186,8 @@ class PriorFamily(ModelFamily):
             rows=aug,
             norm=norm,
             sensor_count=ctx.sensor_count + PRIOR_SENSORS,
+            # the prior already extrapolates; its pseudo-sensors have no field to fill with
+            settings=replace(ctx.settings, physics_fill="off"),
             score_val=lambda net: ctx.score_val(PriorModel(self.base.name, physics, net)),
         )
         fitted = self.base.fit(inner_ctx)
@@ -200,6 +202,7 @@ class PriorFamily(ModelFamily):
         fitted.report = phys_fit.report
         fitted.config = fitted.config.model_copy(
             update={
+                "coverage_fill": None,  # the network's inner fit has none (see inner_ctx)
                 "prior": PriorRecord(
                     physics_val_geodesic_rmse_deg=phys_fit.best_val_rmse_deg,
                     network_kept=kept,

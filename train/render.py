@@ -222,6 +222,8 @@ def model_info_text(d: dict[str, Any]) -> str:
             else ""
         ),
     ]
+    if d["training"].get("coverage_fill"):
+        lines.append(f"  {d['training']['coverage_fill']}")
     for s in ("val", "test"):
         lines.append(
             f"  {s}: geodesic RMSE {figure(m[s]['geodesic_rmse_deg'])}°, median "

@@ -77,6 +77,9 @@ class TrainSettings:
     # the physics families: --rig FILE, the nominal magnet/sensor layout the geometry fit starts
     # from for a dataset whose rig has none (None: the dataset's rig, else fitted from the data)
     rig: str | None = None
+    # joint_calib.train.fill: readings at poses the session did not reach, from the physics model
+    # fitted to the train split (auto: where it beats kNN on val and the rig has a layout)
+    physics_fill: str = "auto"
 
     def check(self) -> None:
         """Refuse settings that would crash torch or silently mean something else (a 0 that falls
@@ -124,6 +127,8 @@ class TrainSettings:
             raise UserError(
                 f"--search {self.search}: give --max-minutes, the time the trials share"
             )
+        if self.physics_fill not in ("auto", "on", "off"):
+            raise UserError(f"--physics-fill {self.physics_fill}: expected auto, on or off")
         if self.rig is not None:
             if not getattr(registry.get(self.model), "uses_rig", False):
                 takes = [n for n in registry.names() if getattr(registry.get(n), "uses_rig", False)]

@@ -21,7 +21,7 @@ from torch import nn
 
 from joint_calib.errors import DatasetError, DeviceError
 
-from . import schedule
+from . import fill, schedule
 from .data import Normalisation, Rows
 from .family import FitContext, Fitted, ModelFamily
 from .fit_records import FitRecord
@@ -119,6 +119,10 @@ class TorchFamily(ModelFamily):
     def batch_loss(self, run: TrainingRun, batch: np.ndarray, settings: Any) -> torch.Tensor:
         """The loss of one batch (the model is in train mode)."""
 
+    def fill_length(self, settings: Any, window: int) -> int:
+        """Rows per coverage-fill window (:mod:`~joint_calib.train.fill`): one training item."""
+        return window
+
     # ---- ModelFamily ------------------------------------------------------------------------
 
     def build(self, sensor_count: int, norm: Normalisation | None, arch: dict[str, Any]) -> Any:
@@ -160,6 +164,7 @@ class TorchFamily(ModelFamily):
                 f"the train split holds no {what}; record a longer session or re-split",
                 path=ctx.dataset_path,
             )
+        ctx, fill_record = fill.filled(ctx, self.fill_length(st, window))
         run = self._start(ctx)
         stop_reason = "max-epochs"
         try:
@@ -199,7 +204,7 @@ class TorchFamily(ModelFamily):
             curve=run.curve,
             steps=run.step,
             epochs=run.epochs,
-            config=FitRecord(clipped_steps=run.clipped_steps),
+            config=FitRecord(clipped_steps=run.clipped_steps, coverage_fill=fill_record),
         )
 
     # ---- the loop's parts -------------------------------------------------------------------
