@@ -135,12 +135,12 @@ def test_fill_stays_off_where_the_physics_model_does_not_beat_knn(fill_ds, fill_
         score_val=lambda m: (float("nan"), float("nan")),
         dataset=fill_ds,
     )
-    model, record = fill.plan(ctx)
+    model, record, _ = fill.plan(ctx)
     assert model is None and not record.used
     assert "does not beat kNN" in record.reason and record.physics_val_rmse_deg > 0
     assert fill.describe(record).startswith("physics fill off: the physics model's val error")
     # on: the user's choice, kNN or not
-    model, record = fill.plan(
+    model, record, _ = fill.plan(
         FitContext(**{**ctx.__dict__, "settings": TrainSettings(model="mlp", physics_fill="on")})
     )
     assert model is not None and record.used

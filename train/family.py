@@ -84,7 +84,7 @@ class Bound:
         return self.kind(value)
 
 
-class _Silent:
+class SilentProgress:
     """Progress that says nothing (a fit run outside ``train_model``)."""
 
     def update(self, epoch: int, row: dict[str, Any]) -> None:
@@ -111,7 +111,7 @@ class FitContext:
     dataset_path: Path
     score_val: Callable[[Any], tuple[float, float]]  # model -> (val geodesic RMSE °, median °)
     dataset: Any = None  # the joint_calib.calibrate.dataset.Dataset (info, rig, sensor figures)
-    progress: Any = field(default_factory=lambda: _Silent())  # .update(epoch, row), .tick(), .note
+    progress: Any = field(default_factory=lambda: SilentProgress())  # .update(epoch, row), .tick(), .note
 
     t0: float = 0.0  # time.monotonic() at the start of training
 
@@ -130,6 +130,9 @@ class Fitted:
     epochs: int = 0  # epochs run (0: one per curve row)
     arch_searched: dict[str, Any] | None = None  # --search: the architecture that won
     report: dict[str, Any] | None = None  # metrics.json's fit_report (the physics fit), if any
+    # the references fitted on the rows during the fit (the physics model's kNN check, the
+    # coverage fill's): the finish reuses them instead of fitting them again
+    baselines: Any = None
 
 
 class ModelFamily(ABC):

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -41,13 +41,19 @@ from joint_calib.field import field_mT
 from joint_calib.rotations import euler_to_matrix, geodesic_angle_matrix, matrix_to_euler
 
 from .data import Rows, window_ends
-from .family import FitContext, _Silent
-from .fit_records import FillRecord
+from .family import FitContext, SilentProgress
+from .fit_records import FillMode, FillRecord
 from .schedule import spread
 
 MODES = ("auto", "on", "off")
 FILL_SHARE = 0.25
 """Fill windows per train window."""
+MAX_WINDOWS = 50_000
+"""At most this many fill windows: the draw's cost grows with them (8 candidate poses each), and a
+split of that size (over 3 hours at 65 Hz) has covered more of the joint's range."""
+TREE_ROWS = 200_000
+"""The distances to the train poses are to at most this many of them (evenly spread; at 65 Hz
+consecutive poses are a fraction of a degree apart, so a thinned hour still covers the same)."""
 VAL_ROWS = 4000
 """Val rows the physics model is scored on (evenly spread) to decide whether it fills."""
 CANDIDATES = 8
@@ -74,21 +80,29 @@ def _physics_val(model: Any, rows: Rows) -> tuple[float, float]:
     return float(np.sqrt(np.mean(ang**2))), float(np.median(ang))
 
 
-def _off(mode: str, why: str) -> FillRecord:
+def _mode(ctx: FitContext) -> FillMode:
+    mode = str(getattr(ctx.settings, "physics_fill", "off"))
+    if mode not in MODES:
+        raise UserError(f"--physics-fill {mode}: expected auto, on or off")
+    return cast(FillMode, mode)
+
+
+def _off(mode: FillMode, why: str) -> FillRecord:
     return FillRecord(mode=mode, used=False, reason=why)
 
 
-def plan(ctx: FitContext) -> tuple[Any, FillRecord]:
-    """The physics model to fill with, or ``None`` and why not."""
+def plan(ctx: FitContext) -> tuple[Any, FillRecord, Any]:
+    """The physics model to fill with (or ``None``), the record of why, and the baselines fitted
+    to decide (``None`` where none were)."""
     from joint_calib.calibrate.dataset import load_dataset
     from joint_calib.calibrate.dataset_info import dataset_frame
 
     from .baselines import fit_baselines
     from .physics_family import PHYSICS, nominal_layout
 
-    mode = str(getattr(ctx.settings, "physics_fill", "off"))
+    mode = _mode(ctx)
     if mode == "off":
-        return None, _off(mode, "--physics-fill off")
+        return None, _off(mode, "--physics-fill off"), None
     ds = ctx.dataset if ctx.dataset is not None else load_dataset(ctx.dataset_path)
     frame = dataset_frame(ds.info)
     if frame != "joint" or ds.info.rig is None:
@@ -99,24 +113,24 @@ def plan(ctx: FitContext) -> tuple[Any, FillRecord]:
         )
         if mode == "on":
             raise UserError(f"--physics-fill on: {why}; the fill needs joint angles and limits")
-        return None, _off(mode, why)
+        return None, _off(mode, why), None
     if mode == "auto" and nominal_layout(ds, None, ctx.sensor_count).geometry is None:
-        return None, _off(mode, "the dataset's rig has no magnet/sensor layout")
+        return None, _off(mode, "the dataset's rig has no magnet/sensor layout"), None
     fit_ctx = replace(
         ctx,
         arch=PHYSICS.arch({}),
         settings=replace(ctx.settings, rig=None),
         score_val=lambda m: _physics_val(m, ctx.rows),
-        progress=_Silent(),
+        progress=SilentProgress(),
     )
     try:
         phys = PHYSICS.fit(fit_ctx)
     except DatasetError as exc:
         if mode == "on":
             raise
-        return None, _off(mode, f"no physics model: {exc}")
-    _, refs = fit_baselines(ctx.rows)
-    knn = next((b.val_rmse_deg for b in refs if b.name == "knn"), math.nan)
+        return None, _off(mode, f"no physics model: {exc}"), None
+    baselines = fit_baselines(ctx.rows)
+    knn = next((b.val_rmse_deg for b in baselines[1] if b.name == "knn"), math.nan)
     record = FillRecord(
         mode=mode,
         used=True,
@@ -125,14 +139,18 @@ def plan(ctx: FitContext) -> tuple[Any, FillRecord]:
         knn_val_rmse_deg=knn if math.isfinite(knn) else None,
     )
     if mode == "auto" and not phys.best_val_rmse_deg < knn:
-        return None, record.model_copy(
-            update={
-                "used": False,
-                "reason": f"the physics model's val error {phys.best_val_rmse_deg:.3g}° does "
-                f"not beat kNN's {knn:.3g}°",
-            }
+        return (
+            None,
+            record.model_copy(
+                update={
+                    "used": False,
+                    "reason": f"the physics model's val error {phys.best_val_rmse_deg:.3g}° does "
+                    f"not beat kNN's {knn:.3g}°",
+                }
+            ),
+            baselines,
         )
-    return phys.model, record
+    return phys.model, record, baselines
 
 
 def fill_rows(
@@ -152,23 +170,28 @@ def fill_rows(
     ends = window_ends(rows, "train", length)
     if len(tr) == 0 or len(val) == 0 or len(ends) == 0:
         return rows, {"reason": "no train windows or no val rows to learn the reach from"}
-    rot64 = rows.rotation.astype(np.float64)
-    tree = cKDTree(rot64[tr].reshape(-1, 9))
-    val_deg = _chordal_to_deg(tree.query(rot64[val].reshape(-1, 9))[0])
+
+    def rot64(idx: np.ndarray) -> np.ndarray:
+        return rows.rotation[idx].astype(np.float64)
+
+    tree = cKDTree(rot64(tr[spread(len(tr), TREE_ROWS)]).reshape(-1, 9))
+    val = val[spread(len(val), TREE_ROWS)]
+    val_deg = _chordal_to_deg(tree.query(rot64(val).reshape(-1, 9))[0])
     reach, near = float(val_deg.max()), float(np.median(val_deg))
     learned = {"reach_deg": reach, "nearest_deg": near}
     if not reach > near:
         return rows, learned | {"reason": "every val pose is as near a train pose as the median"}
-    want = max(int(round(share * len(ends))), 1)
+    want = min(max(int(round(share * len(ends))), 1), MAX_WINDOWS)
     # poses drawn evenly over the joint's limits, kept where they lie beyond the covered poses
     # but within the reach; each is a turn of its nearest train window. (Turning train poses in
     # random directions mostly lands back among them: on 30 simulated minutes 75 % of such
     # turns fell within 3° of a train pose and 1 % beyond 7°, where the error is largest.)
-    src_tree = cKDTree(rot64[ends].reshape(-1, 9))
+    ends_tree = ends[spread(len(ends), TREE_ROWS)]
+    src_tree = cKDTree(rot64(ends_tree).reshape(-1, 9))
     lo, hi = np.asarray(limits.bounds(), dtype=float).T
     cut = 2.0 * math.sqrt(2.0) * math.sin(math.radians(reach) / 2.0)
     picked: list[np.ndarray] = []
-    src: list[np.ndarray] = []
+    nearest: list[np.ndarray] = []
     got = 0
     for _ in range(DRAW_ROUNDS):
         q = lo + (hi - lo) * rng.uniform(size=(CANDIDATES * want, 3))
@@ -178,19 +201,19 @@ def fill_rows(
         dist = _chordal_to_deg(np.where(np.isfinite(d), d, 4.0))
         keep = np.flatnonzero((dist > near) & (dist <= reach))[: want - got]
         picked.append(r[keep])
-        src.append(src_tree.query(r[keep].reshape(-1, 9))[1])
+        nearest.append(src_tree.query(r[keep].reshape(-1, 9))[1])
         got += len(keep)
         if got >= want:
             break
     r_far = np.concatenate(picked)
-    e = ends[np.concatenate(src).astype(np.int64)]
+    e = ends_tree[np.concatenate(nearest).astype(np.int64)]
     learned |= {"windows_drawn": want, "windows_kept": int(len(e))}
     if len(e) == 0:
         return rows, learned | {"reason": "no pose within the limits lies beyond the train poses"}
-    turns = np.einsum("nij,nkj->nik", r_far, rot64[e])  # R_far R_srcᵀ
+    turns = np.einsum("nij,nkj->nik", r_far, rot64(e))  # R_far R_srcᵀ
     src = (e[:, None] + np.arange(-length + 1, 1)[None]).reshape(-1)  # (K·L,) window rows
     turn_rows = np.repeat(turns, length, axis=0)
-    r_src = rot64[src]
+    r_src = rot64(src)
     r_new = np.einsum("nij,njk->nik", turn_rows, r_src)
     delta = field_mT(geometry, r_new) - field_mT(geometry, r_src)
     out = rows.take(src)
@@ -218,27 +241,28 @@ def concat(a: Rows, b: Rows) -> Rows:
     )
 
 
-_LAST: list[tuple[Rows, int, str, Rows, FillRecord]] = []
+_LAST: list[tuple[Rows, int, str, Rows, FillRecord, Any]] = []
 """The last fill (``--search`` fits a family several times on the same rows: fill them once)."""
 
 
-def filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord]:
+def filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord, Any]:
     """``ctx`` with fill windows of ``length`` rows in its train split where the physics model
-    allows (see the module's docstring), and the record of what was done."""
-    mode = str(getattr(ctx.settings, "physics_fill", "off"))
-    for rows_in, n, m, rows_out, rec in _LAST:
+    allows (see the module's docstring), the record of what was done, and the baselines fitted
+    on the recorded rows to decide (``None`` where none were)."""
+    mode = _mode(ctx)
+    for rows_in, n, m, rows_out, rec, refs in _LAST:
         if rows_in is ctx.rows and n == length and m == mode:
-            return (replace(ctx, rows=rows_out) if rec.used else ctx), rec
-    out, record = _filled(ctx, length)
-    _LAST[:] = [(ctx.rows, length, mode, out.rows, record)]
-    return out, record
+            return (replace(ctx, rows=rows_out) if rec.used else ctx), rec, refs
+    out, record, baselines = _filled(ctx, length)
+    _LAST[:] = [(ctx.rows, length, mode, out.rows, record, baselines)]
+    return out, record, baselines
 
 
-def _filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord]:
-    model, record = plan(ctx)
+def _filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord, Any]:
+    model, record, baselines = plan(ctx)
     if model is None:
         ctx.progress.note(describe(record))
-        return ctx, record
+        return ctx, record, baselines
     ds_rig = ctx.dataset.rig if ctx.dataset is not None else None
     if ds_rig is None:
         from joint_calib.calibrate.dataset import load_dataset
@@ -258,8 +282,8 @@ def _filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord]:
         record = record.model_copy(update={"used": False, "reason": learned["reason"]})
     ctx.progress.note(describe(record))
     if not record.used:
-        return ctx, record
-    return replace(ctx, rows=rows), record
+        return ctx, record, baselines
+    return replace(ctx, rows=rows), record, baselines
 
 
 def describe(record: FillRecord) -> str:

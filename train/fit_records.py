@@ -78,11 +78,14 @@ class SearchRecord(Record):
     kept: Literal["final", "trial"]
 
 
+FillMode = Literal["auto", "on", "off"]
+
+
 class FillRecord(Record):
     """The torch families' coverage fill (:mod:`joint_calib.train.fill`): whether it ran, why
     not, and what it learned from the split."""
 
-    mode: Literal["auto", "on", "off"]
+    mode: FillMode
     used: bool
     reason: str = ""
     physics_val_rmse_deg: float | None = None
@@ -97,8 +100,13 @@ class FillRecord(Record):
         if not self.used:
             return f"physics fill off: {self.reason}"
         knn = f" against kNN's {self.knn_val_rmse_deg:.3g}°" if self.knn_val_rmse_deg else ""
+        what = (
+            f"{self.windows} readings"
+            if self.window_rows == 1
+            else f"{self.windows} windows of {self.window_rows} readings"
+        )
         return (
-            f"physics fill: {self.windows} windows of {self.window_rows} rows at poses "
+            f"physics fill: {what} at poses "
             f"{self.nearest_deg or 0:.2g}–{self.reach_deg or 0:.3g}° beyond the train poses (the "
             "val poses' median and farthest distance from them), from the physics model fitted to "
             f"the train split (val {self.physics_val_rmse_deg or 0:.3g}°{knn})"

@@ -183,19 +183,20 @@ def refuse_if_useless(rows: Rows, val_rmse: float, path: Any, note: str) -> None
     )
 
 
-def refuse_if_knn_does_better(rows: Rows, val_rmse: float, path: Any, note: str) -> None:
+def refuse_if_knn_does_better(rows: Rows, val_rmse: float, path: Any, note: str) -> Any:
     """One line instead of a physics model that does no better on val than kNN, the lookup of
     the train poses by their readings: a joint that barely moves (every val pose is near a train
     pose, and a fitted layout's error is then more than a lookup's), or a fit that found a layout
-    only roughly (a short log). kNN's val figure is the one its ``k`` was chosen on."""
+    only roughly (a short log). kNN's val figure is the one its ``k`` was chosen on. Returns
+    :func:`~.baselines.fit_baselines`'s result (the finish reuses it)."""
     from joint_calib.rotations import geodesic_angle_matrix
 
     from .baselines import fit_baselines, project_to_rotation
 
-    _, refs = fit_baselines(rows)
-    knn = next((b for b in refs if b.name == "knn"), None)
+    fitted = fit_baselines(rows)
+    knn = next((b for b in fitted[1] if b.name == "knn"), None)
     if knn is None or not math.isfinite(knn.val_rmse_deg) or val_rmse < knn.val_rmse_deg:
-        return
+        return fitted
     tr = (rows.split == "train") & rows.gt_valid
     r_tr = rows.rotation[tr].astype(np.float64)
     mean = project_to_rotation(r_tr.mean(axis=0)[None])[0]
@@ -658,9 +659,10 @@ class PhysicsFamily(ModelFamily):
             else:
                 note += f" (a data-driven layout did worse on val: {rmse2:.3g}°)"
         refuse_if_useless(r, rmse, ctx.dataset_path, note)
+        baselines = None
         if getattr(ctx.settings, "model", self.name) == self.name:
             # the model itself must beat the lookup; a network's prior (``+physics``) need not
-            refuse_if_knn_does_better(r, rmse, ctx.dataset_path, note)
+            baselines = refuse_if_knn_does_better(r, rmse, ctx.dataset_path, note)
         seconds = time.monotonic() - ctx.t0
         span = (r.time_ns[idx[-1]] - r.time_ns[idx[0]]) / 1e9
         row = {
@@ -687,6 +689,7 @@ class PhysicsFamily(ModelFamily):
             steps=fit.evaluations,
             config=FitRecord(geometry_fit=GeometryFit.model_validate(summary)),
             report=report,
+            baselines=baselines,
         )
 
     @staticmethod

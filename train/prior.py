@@ -207,7 +207,7 @@ class PriorFamily(ModelFamily):
                     physics_val_geodesic_rmse_deg=phys_fit.best_val_rmse_deg,
                     network_kept=kept,
                     geometry_fit=phys_fit.config.geometry_fit,
-                )
+                ),
             }
         )
         return fitted

@@ -372,11 +372,17 @@ def _fit(
 
 
 def _finish(
-    model: Any, ds: Dataset, rows: Rows, budget: Budget, scorer: _ValScorer
+    model: Any,
+    ds: Dataset,
+    rows: Rows,
+    budget: Budget,
+    scorer: _ValScorer,
+    baselines: tuple[Any, list[Baseline]] | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """Val and test figures, the baselines and the bound, in what the budget has left: each on
     as many evenly spread rows as its share allows (all without a budget), the test figures of
-    the model and the references on the same rows. Returns the metrics and what was cut."""
+    the model and the references on the same rows; ``baselines``: the references the fit
+    already fitted on these rows. Returns the metrics and what was cut."""
     from .physics_family import bound_layout
 
     geometry = bound_layout(model)
@@ -384,7 +390,8 @@ def _finish(
     if not budget.bounded:
         val = score_split(model, rows, "val", euler)
         test = score_split(model, rows, "test", euler)
-        return {"val": val, "test": test, "references": references(ds, rows, "test", geometry)}, []
+        refs = references(ds, rows, "test", geometry, fitted_baselines=baselines)
+        return {"val": val, "test": test, "references": refs}, []
     clock = budget.clock
     rate = scorer.seconds_per_row * SPEED_MARGIN
     if not math.isfinite(rate):  # no val pass timed (a fit that scores no val): time one now
@@ -400,7 +407,7 @@ def _finish(
         limit=budget.rows_for(0.2 * budget.left(), rate, n_val, PROBE_ROWS),
     )
     now = clock()
-    fitted = fit_baselines(rows, Budget(now, now + 0.3 * budget.left(), clock))
+    fitted = baselines or fit_baselines(rows, Budget(now, now + 0.3 * budget.left(), clock))
     # the references' time per test row, from a probe on the rows the model would score first
     test_sub = rows.take(np.flatnonzero(rows.split == "test"))
     n_test = len(eval_rows(test_sub, "test", model.window))
@@ -517,7 +524,7 @@ def _train_into(
         model = fitted.model
         arch = fitted.arch_searched or arch  # --search may change it
         train_s = fitted.config.train_seconds
-        scores, notes = _finish(model, ds, rows, budget, scorer)
+        scores, notes = _finish(model, ds, rows, budget, scorer, fitted.baselines)
         metrics: dict[str, Any] = {
             "model": family.name,
             "stop_reason": fitted.stop_reason,
