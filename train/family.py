@@ -111,7 +111,7 @@ class FitContext:
     dataset_path: Path
     score_val: Callable[[Any], tuple[float, float]]  # model -> (val geodesic RMSE °, median °)
     dataset: Any = None  # the joint_calib.calibrate.dataset.Dataset (info, rig, sensor figures)
-    progress: Any = field(default_factory=lambda: SilentProgress())  # .update(epoch, row), .tick(), .note
+    progress: Any = field(default_factory=SilentProgress)  # .update(epoch, row), .tick(), .note
 
     t0: float = 0.0  # time.monotonic() at the start of training
 
