@@ -161,10 +161,12 @@ def fill_rows(
     length: int,
     rng: np.random.Generator,
     share: float = FILL_SHARE,
+    items: int | None = None,
 ) -> tuple[Rows, dict[str, Any]]:
     """``rows`` with fill windows of ``length`` rows appended to the train split (each its own
-    episode and segment), and what was learned: the reach, the nearest distance filled, the
-    windows drawn and kept."""
+    episode and segment), ``share`` × ``items`` of them (the family's training items: windows
+    ending at every row, or chunks that do not overlap; default every full window's end), and
+    what was learned: the reach, the nearest distance filled, the windows drawn and kept."""
     tr = np.flatnonzero((rows.split == "train") & rows.gt_valid)
     val = np.flatnonzero((rows.split == "val") & rows.gt_valid)
     ends = window_ends(rows, "train", length)
@@ -181,7 +183,8 @@ def fill_rows(
     learned = {"reach_deg": reach, "nearest_deg": near}
     if not reach > near:
         return rows, learned | {"reason": "every val pose is as near a train pose as the median"}
-    want = min(max(int(round(share * len(ends))), 1), MAX_WINDOWS)
+    count = len(ends) if items is None else items
+    want = min(max(int(round(share * count)), 1), MAX_WINDOWS)
     # poses drawn evenly over the joint's limits, kept where they lie beyond the covered poses
     # but within the reach; each is a turn of its nearest train window. (Turning train poses in
     # random directions mostly lands back among them: on 30 simulated minutes 75 % of such
@@ -245,20 +248,21 @@ _LAST: list[tuple[Rows, int, str, Rows, FillRecord, Any]] = []
 """The last fill (``--search`` fits a family several times on the same rows: fill them once)."""
 
 
-def filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord, Any]:
+def filled(ctx: FitContext, length: int, items: int) -> tuple[FitContext, FillRecord, Any]:
     """``ctx`` with fill windows of ``length`` rows in its train split where the physics model
-    allows (see the module's docstring), the record of what was done, and the baselines fitted
-    on the recorded rows to decide (``None`` where none were)."""
+    allows (see the module's docstring), :data:`FILL_SHARE` × ``items`` of them (the family's
+    training items), the record of what was done, and the baselines fitted on the recorded rows
+    to decide (``None`` where none were)."""
     mode = _mode(ctx)
     for rows_in, n, m, rows_out, rec, refs in _LAST:
         if rows_in is ctx.rows and n == length and m == mode:
             return (replace(ctx, rows=rows_out) if rec.used else ctx), rec, refs
-    out, record, baselines = _filled(ctx, length)
+    out, record, baselines = _filled(ctx, length, items)
     _LAST[:] = [(ctx.rows, length, mode, out.rows, record, baselines)]
     return out, record, baselines
 
 
-def _filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord, Any]:
+def _filled(ctx: FitContext, length: int, items: int) -> tuple[FitContext, FillRecord, Any]:
     model, record, baselines = plan(ctx)
     if model is None:
         ctx.progress.note(describe(record))
@@ -269,7 +273,9 @@ def _filled(ctx: FitContext, length: int) -> tuple[FitContext, FillRecord, Any]:
 
         ds_rig = load_dataset(ctx.dataset_path).rig
     rng = np.random.default_rng([int(getattr(ctx.settings, "seed", 0)), 0xF111])
-    rows, learned = fill_rows(ctx.rows, model.geometry, ds_rig.limits, ctx.euler, length, rng)
+    rows, learned = fill_rows(
+        ctx.rows, model.geometry, ds_rig.limits, ctx.euler, length, rng, items=items
+    )
     record = record.model_copy(
         update={
             "reach_deg": learned.get("reach_deg"),

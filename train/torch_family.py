@@ -164,7 +164,7 @@ class TorchFamily(ModelFamily):
                 f"the train split holds no {what}; record a longer session or re-split",
                 path=ctx.dataset_path,
             )
-        ctx, fill_record, baselines = fill.filled(ctx, self.fill_length(st, window))
+        ctx, fill_record, baselines = fill.filled(ctx, self.fill_length(st, window), n)
         run = self._start(ctx)
         stop_reason = "max-epochs"
         try:
