@@ -170,3 +170,14 @@ def test_physics_fill_option_is_checked(fill_ds, tmp_path):
 
     r = run_cli("train", fill_ds.path, "--physics-fill", "maybe", "-o", tmp_path / "m")
     assert r.returncode == 2 and "--physics-fill" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_fill_counts_the_familys_training_items(fill_rows):
+    """A DVBF's chunks do not overlap: its fill is a quarter of its chunks, not of its rows."""
+    rig = load_rig()
+    geom = Geometry.from_rig(rig)
+    args = (fill_rows, geom, rig.limits, rig.joint.euler, 16)
+    _, by_rows = fill.fill_rows(*args, np.random.default_rng(0))
+    _, by_items = fill.fill_rows(*args, np.random.default_rng(0), items=40)
+    assert by_items["windows_drawn"] == round(fill.FILL_SHARE * 40)
+    assert by_rows["windows_drawn"] > 10 * by_items["windows_drawn"]

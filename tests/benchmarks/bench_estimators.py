@@ -2,7 +2,7 @@
 
     python tests/benchmarks/bench_estimators.py [--work /tmp/jc_estimators] [--minutes 5]
         [--jobs 2] [--threads N] [--parts main,mc,extrapolation,small] [--seeds 11,4242,...]
-        [--kinds physics,mlp,lstm,dvbf,...]
+        [--kinds physics,mlp,lstm,dvbf,...]  (every part: only these of its models)
 
 Parts (datasets and models are cached in --work; delete it to regenerate):
 
@@ -255,7 +255,9 @@ def region_split(work: Path) -> Path:
     return out
 
 
-def part_extrapolation(work: Path, minutes: float, workers: int, threads: int) -> None:
+def part_extrapolation(
+    work: Path, minutes: float, workers: int, threads: int, only: list[str] | None = None
+) -> None:
     from scipy.spatial import cKDTree
 
     from joint_calib.calibrate.dataset import load_dataset
@@ -269,6 +271,7 @@ def part_extrapolation(work: Path, minutes: float, workers: int, threads: int) -
     d, _ = cKDTree(tr).query(te, k=1)
     far = float(np.mean(np.degrees(4 * np.arcsin(np.clip(d / 2, 0, 1))) > 5.0))
     kinds = ["physics", "mlp", "lstm", "dvbf", "mlp+physics", "lstm+physics", "dvbf+physics"]
+    kinds = [k for k in kinds if only is None or k in only]
     jobs = jobs_for(ds_path, work / "extrapolation-models", minutes, kinds)
     metrics = train_all(jobs, workers, threads)
     print("\n== extrapolation: test = q2 below its 15th percentile, absent from train "
@@ -280,14 +283,16 @@ def part_extrapolation(work: Path, minutes: float, workers: int, threads: int) -
         print(f"{k:<14}{a:>19.3f}{b:>18.3f}{b / a:>7.2f}×{target}")
 
 
-def part_small(work: Path, minutes: float, workers: int, threads: int) -> None:
+def part_small(
+    work: Path, minutes: float, workers: int, threads: int, only: list[str] | None = None
+) -> None:
     from joint_calib.rig import default_rig_path
 
     legacy = default_rig_path().parent / "sim-roboy-legacy.toml"
     rig = "sim-roboy-legacy" if legacy.exists() else None
     name = "legacy-90s" if rig else "default-90s"
     ds = session(work, name, 90, 5, rig)
-    kinds = ["physics", "mlp", "lstm", "dvbf"]
+    kinds = [k for k in ["physics", "mlp", "lstm", "dvbf"] if only is None or k in only]
     jobs = jobs_for(ds, work / f"{name}-models", minutes, kinds, search=4)
     metrics = train_all(jobs, workers, threads)
     which = "the legacy preset (TLV493D 8-bit, 1.56 mT steps, 3 sensors)" if rig else "default rig"
@@ -315,7 +320,11 @@ def main() -> None:
         default=str(MAIN_SEED),
         help="the main part's sessions, comma-separated (one 30-min session each)",
     )
-    ap.add_argument("--kinds", default=",".join(MAIN_KINDS), help="the main part's models")
+    ap.add_argument(
+        "--kinds",
+        default=None,
+        help="the models to train (default: every kind a part has), comma-separated",
+    )
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     parts = args.parts.split(",")
@@ -323,8 +332,9 @@ def main() -> None:
     print(f"start: {uptime()}")
     print(f"trainings: {args.jobs} at a time, {threads} torch thread(s) each")
     t = time.perf_counter()
+    only = [k for k in args.kinds.split(",") if k] if args.kinds else None
     if "main" in parts:
-        kinds = [k for k in args.kinds.split(",") if k]
+        kinds = [k for k in (args.kinds or ",".join(MAIN_KINDS)).split(",") if k]
         seeds = [int(x) for x in args.seeds.split(",") if x]
         runs = [part_main(args.work, args.minutes, args.jobs, threads, s, kinds) for s in seeds]
         if len(runs) > 1:
@@ -332,9 +342,9 @@ def main() -> None:
     if "mc" in parts:
         part_mc(args.work)
     if "extrapolation" in parts:
-        part_extrapolation(args.work, args.minutes, args.jobs, threads)
+        part_extrapolation(args.work, args.minutes, args.jobs, threads, only)
     if "small" in parts:
-        part_small(args.work, args.minutes, args.jobs, threads)
+        part_small(args.work, args.minutes, args.jobs, threads, only)
     print(f"\nend: {uptime()}; {time.perf_counter() - t:.0f} s in all")
 
 
