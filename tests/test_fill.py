@@ -146,11 +146,21 @@ def test_fill_stays_off_where_the_physics_model_does_not_beat_knn(fill_ds, fill_
     assert model is not None and record.used
 
 
-def test_train_records_the_fill_and_off_turns_it_off(fill_ds, tmp_path):
+def test_train_records_the_fill_and_off_turns_it_off(fill_ds, tmp_path, monkeypatch):
+    from joint_calib.train import training
     from joint_calib.train.training import TrainSettings, train_model
 
+    finish_fits = []
+    real = training.fit_baselines
+    monkeypatch.setattr(
+        training, "fit_baselines", lambda *a, **k: finish_fits.append(1) or real(*a, **k)
+    )
     quick = dict(model="mlp", epochs=2, steps_per_epoch=10, seed=0)
     on = train_model(fill_ds, tmp_path / "on", TrainSettings(**quick), progress=False)
+    # the finish reuses the baselines the fill fitted to decide: kNN's val figure is the same
+    assert not finish_fits
+    (knn,) = [b for b in on.metrics["references"]["baselines"] if b["name"] == "knn"]
+    assert knn["val_geodesic_rmse_deg"] == pytest.approx(on.config.coverage_fill.knn_val_rmse_deg)
     rec = on.config.coverage_fill
     assert rec is not None and rec.used and rec.mode == "auto"
     assert rec.windows > 0 and rec.window_rows == 1

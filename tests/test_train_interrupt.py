@@ -199,7 +199,9 @@ def _train_on_the_clock(monkeypatch, dataset: Path, out: Path, clock: _Clock, se
     result = training.train_model(
         load_dataset(dataset),
         out,
-        TrainSettings(model="mlp", epochs=1),
+        # the finish's own fit of the baselines, sized to the time left (the physics fill would
+        # hand it the ones it fitted unhurried during the fit)
+        TrainSettings(model="mlp", epochs=1, physics_fill="off"),
         progress=False,
         budget=budget,
     )
