@@ -191,3 +191,28 @@ def test_fill_counts_the_familys_training_items(fill_rows):
     _, by_items = fill.fill_rows(*args, np.random.default_rng(0), items=40)
     assert by_items["windows_drawn"] == round(fill.FILL_SHARE * 40)
     assert by_rows["windows_drawn"] > 10 * by_items["windows_drawn"]
+
+
+def test_fill_gives_way_when_its_physics_fit_outgrows_its_share_of_the_budget(fill_ds, fill_rows):
+    import time
+
+    from joint_calib.train.family import FitContext
+    from joint_calib.train.settings import TrainSettings
+
+    now = time.monotonic()
+    ctx = FitContext(
+        rows=fill_rows,
+        norm=None,  # type: ignore[arg-type]  # the fill's plan reads no normalisation
+        sensor_count=fill_ds.sensor_count,
+        euler=fill_ds.euler,
+        arch={},
+        settings=TrainSettings(model="mlp", max_minutes=0.01),
+        deadline=now + 0.5,  # a tenth of it is 50 ms: less than any physics fit
+        dataset_path=fill_ds.path,
+        score_val=lambda m: (float("nan"), float("nan")),
+        dataset=fill_ds,
+        t0=now,
+    )
+    model, record, baselines = fill.plan(ctx)
+    assert model is None and baselines is None and not record.used
+    assert "a tenth of the fit's time" in record.reason and "--max-minutes" in record.reason

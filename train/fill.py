@@ -30,6 +30,7 @@ the data first, which takes a minute or more).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 from typing import Any, cast
 
@@ -43,11 +44,16 @@ from joint_calib.rotations import euler_to_matrix, geodesic_angle_matrix, matrix
 from .data import Rows, window_ends
 from .family import FitContext, SilentProgress
 from .fit_records import FillMode, FillRecord
-from .schedule import spread
+from .schedule import Budget, spread
 
 MODES = ("auto", "on", "off")
 FILL_SHARE = 0.25
 """Fill windows per train window."""
+TIME_SHARE = 0.1
+"""Under ``--max-minutes`` the fill (its physics fit, kNN) may take about this share of the fit's
+time, or it is left out and says why: a network gains its last digits at the end of its cosine,
+which a fill that eats the budget would cut. On 30 simulated minutes the fill took 11–13 s of a
+5-minute budget's 255; on 10^7 rows with one minute, the physics fit alone took most of it."""
 MAX_WINDOWS = 50_000
 """At most this many fill windows: the draw's cost grows with them (8 candidate poses each), and a
 split of that size (over 3 hours at 65 Hz) has covered more of the joint's range."""
@@ -123,13 +129,26 @@ def plan(ctx: FitContext) -> tuple[Any, FillRecord, Any]:
         score_val=lambda m: _physics_val(m, ctx.rows),
         progress=SilentProgress(),
     )
+    start = time.monotonic()
+    allowance = TIME_SHARE * (ctx.deadline - ctx.t0)  # inf without a budget
     try:
         phys = PHYSICS.fit(fit_ctx)
     except DatasetError as exc:
         if mode == "on":
             raise
         return None, _off(mode, f"no physics model: {exc}"), None
-    baselines = fit_baselines(ctx.rows)
+    took = time.monotonic() - start
+    if mode == "auto" and took > allowance:
+        why = (
+            f"its physics fit took {took:.0f} s, more than the {allowance:.0f} s (a tenth of the "
+            "fit's time) the fill may take; a longer --max-minutes leaves it room"
+        )
+        return None, _off(mode, why), None
+    bounded = math.isfinite(allowance)
+    now = time.monotonic()
+    baselines = fit_baselines(
+        ctx.rows, Budget(now, start + max(allowance, took + 1.0)) if bounded else None
+    )
     knn = next((b.val_rmse_deg for b in baselines[1] if b.name == "knn"), math.nan)
     record = FillRecord(
         mode=mode,
