@@ -108,6 +108,25 @@ def test_fill_reading_equals_the_true_field_plus_its_sources_residual(fill_rows)
     assert np.max(gap) < 2e-4 * max(1.0, float(np.abs(rows.field_mT).max()))
 
 
+def _plan_context(ds, rows, settings, deadline=float("inf"), t0=0.0):  # type: ignore[no-untyped-def]
+    """What ``train`` hands a family's fit, as far as the fill's plan reads it."""
+    from joint_calib.train.family import FitContext
+
+    return FitContext(
+        rows=rows,
+        norm=None,  # type: ignore[arg-type]  # the fill's plan reads no normalisation
+        sensor_count=ds.sensor_count,
+        euler=ds.euler,
+        arch={},
+        settings=settings,
+        deadline=deadline,
+        dataset_path=ds.path,
+        score_val=lambda m: (float("nan"), float("nan")),
+        dataset=ds,
+        t0=t0,
+    )
+
+
 def test_fill_stays_off_where_the_physics_model_does_not_beat_knn(fill_ds, fill_rows, monkeypatch):
     from joint_calib.train import baselines
     from joint_calib.train.family import FitContext
@@ -123,18 +142,7 @@ def test_fill_stays_off_where_the_physics_model_does_not_beat_knn(fill_ds, fill_
         return feats, refs
 
     monkeypatch.setattr(baselines, "fit_baselines", knn_unbeatable)
-    ctx = FitContext(
-        rows=fill_rows,
-        norm=None,  # type: ignore[arg-type]  # the fill's plan reads no normalisation
-        sensor_count=fill_ds.sensor_count,
-        euler=fill_ds.euler,
-        arch={},
-        settings=TrainSettings(model="mlp"),
-        deadline=float("inf"),
-        dataset_path=fill_ds.path,
-        score_val=lambda m: (float("nan"), float("nan")),
-        dataset=fill_ds,
-    )
+    ctx = _plan_context(fill_ds, fill_rows, TrainSettings(model="mlp"))
     model, record, _ = fill.plan(ctx)
     assert model is None and not record.used
     assert "does not beat kNN" in record.reason and record.physics_val_rmse_deg > 0
@@ -196,23 +204,12 @@ def test_fill_counts_the_familys_training_items(fill_rows):
 def test_fill_gives_way_when_its_physics_fit_outgrows_its_share_of_the_budget(fill_ds, fill_rows):
     import time
 
-    from joint_calib.train.family import FitContext
     from joint_calib.train.settings import TrainSettings
 
     now = time.monotonic()
-    ctx = FitContext(
-        rows=fill_rows,
-        norm=None,  # type: ignore[arg-type]  # the fill's plan reads no normalisation
-        sensor_count=fill_ds.sensor_count,
-        euler=fill_ds.euler,
-        arch={},
-        settings=TrainSettings(model="mlp", max_minutes=0.01),
-        deadline=now + 0.5,  # a tenth of it is 50 ms: less than any physics fit
-        dataset_path=fill_ds.path,
-        score_val=lambda m: (float("nan"), float("nan")),
-        dataset=fill_ds,
-        t0=now,
-    )
+    settings = TrainSettings(model="mlp", max_minutes=0.01)
+    # a tenth of half a second is 50 ms: less than any physics fit
+    ctx = _plan_context(fill_ds, fill_rows, settings, deadline=now + 0.5, t0=now)
     model, record, baselines = fill.plan(ctx)
     assert model is None and baselines is None and not record.used
     assert "a tenth of the fit's time" in record.reason and "--max-minutes" in record.reason
