@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, get_args
 
 import click
 
 from joint_calib.options import output_option, rig_option, seed_option
 
 from . import registry
-from .fit_records import ArchValue
+from .fit_records import ArchValue, FillMode
 from .schedule import DEFAULT_CLIP_RATIO, DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
 
 if TYPE_CHECKING:
@@ -163,7 +163,7 @@ def _defaults(attr: str) -> str:
 )
 @click.option(
     "--physics-fill",
-    type=click.Choice(["auto", "on", "off"]),
+    type=click.Choice(list(get_args(FillMode))),
     default="auto",
     show_default=True,
     help="mlp, lstm, dvbf: also train on readings at poses the session did not reach, made from "

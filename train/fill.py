@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
-from typing import Any, cast
+from typing import Any, cast, get_args
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -46,14 +46,14 @@ from .family import FitContext, SilentProgress
 from .fit_records import FillMode, FillRecord
 from .schedule import Budget, spread
 
-MODES = ("auto", "on", "off")
+MODES: tuple[str, ...] = get_args(FillMode)
 FILL_SHARE = 0.25
 """Fill windows per train window."""
 TIME_SHARE = 0.1
 """Under ``--max-minutes`` the fill (its physics fit, kNN) may take about this share of the fit's
 time, or it is left out and says why: a network gains its last digits at the end of its cosine,
-which a fill that eats the budget would cut. On 30 simulated minutes the fill took 11–13 s of a
-5-minute budget's 255; on 10^7 rows with one minute, the physics fit alone took most of it."""
+which a fill that eats the budget would cut. On 30 simulated minutes the whole fill took 7.8 s of a
+5-minute budget's 255 s of fit; on 10^7 rows with one minute, it took most of the minute."""
 MAX_WINDOWS = 50_000
 """At most this many fill windows: the draw's cost grows with them (8 candidate poses each), and a
 split of that size (over 3 hours at 65 Hz) has covered more of the joint's range."""
@@ -74,7 +74,9 @@ def _chordal_to_deg(d: np.ndarray) -> np.ndarray:
 
 
 def _physics_val(model: Any, rows: Rows) -> tuple[float, float]:
-    """The physics model's val geodesic RMSE and median (°) on evenly spread val rows."""
+    """The physics model's val geodesic RMSE and median (°) on evenly spread val rows. Its own
+    scorer: train's sizes its val pieces and its per-row time on the models it scores, and a
+    physics model scores far slower than the network that follows."""
     from .physics_family import PHYSICS
 
     val = np.flatnonzero((rows.split == "val") & rows.gt_valid)
@@ -89,7 +91,7 @@ def _physics_val(model: Any, rows: Rows) -> tuple[float, float]:
 def _mode(ctx: FitContext) -> FillMode:
     mode = str(getattr(ctx.settings, "physics_fill", "off"))
     if mode not in MODES:
-        raise UserError(f"--physics-fill {mode}: expected auto, on or off")
+        raise UserError(f"--physics-fill {mode}: expected {', '.join(MODES)}")
     return cast(FillMode, mode)
 
 

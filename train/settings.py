@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
+from typing import get_args
 
 from pydantic import ConfigDict
 
@@ -16,7 +17,7 @@ from joint_calib.errors import UserError
 
 from . import registry
 from .family import ModelFamily
-from .fit_records import ArchValue
+from .fit_records import ArchValue, FillMode
 from .schedule import DEFAULT_CLIP_RATIO, DEFAULT_KL_WEIGHT, DEFAULT_WEIGHT_DECAY
 
 DEFAULT_THREADS = 1
@@ -127,8 +128,9 @@ class TrainSettings:
             raise UserError(
                 f"--search {self.search}: give --max-minutes, the time the trials share"
             )
-        if self.physics_fill not in ("auto", "on", "off"):
-            raise UserError(f"--physics-fill {self.physics_fill}: expected auto, on or off")
+        if self.physics_fill not in get_args(FillMode):
+            modes = ", ".join(get_args(FillMode))
+            raise UserError(f"--physics-fill {self.physics_fill}: expected {modes}")
         if self.rig is not None:
             if not getattr(registry.get(self.model), "uses_rig", False):
                 takes = [n for n in registry.names() if getattr(registry.get(n), "uses_rig", False)]
