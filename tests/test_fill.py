@@ -146,7 +146,7 @@ def test_fill_stays_off_where_the_physics_model_does_not_beat_knn(fill_ds, fill_
     model, record, _ = fill.plan(ctx)
     assert model is None and not record.used
     assert "does not beat kNN" in record.reason and record.physics_val_rmse_deg > 0
-    assert fill.describe(record).startswith("physics fill off: the physics model's val error")
+    assert record.line().startswith("physics fill off: the physics model's val error")
     # on: the user's choice, kNN or not
     model, record, _ = fill.plan(
         FitContext(**{**ctx.__dict__, "settings": TrainSettings(model="mlp", physics_fill="on")})

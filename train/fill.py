@@ -99,10 +99,16 @@ def _off(mode: FillMode, why: str) -> FillRecord:
     return FillRecord(mode=mode, used=False, reason=why)
 
 
-def plan(ctx: FitContext) -> tuple[Any, FillRecord, Any]:
-    """The physics model to fill with (or ``None``), the record of why, and the baselines fitted
-    to decide (``None`` where none were)."""
+def _dataset(ctx: FitContext) -> Any:
+    """The dataset being trained on (its info, rig and limits)."""
     from joint_calib.calibrate.dataset import load_dataset
+
+    return ctx.dataset if ctx.dataset is not None else load_dataset(ctx.dataset_path)
+
+
+def plan(ctx: FitContext, ds: Any = None) -> tuple[Any, FillRecord, Any]:
+    """The physics model to fill with (or ``None``), the record of why, and the baselines fitted
+    to decide (``None`` where none were). ``ds``: the dataset, where the caller has it."""
     from joint_calib.calibrate.dataset_info import dataset_frame
 
     from .baselines import fit_baselines
@@ -111,7 +117,7 @@ def plan(ctx: FitContext) -> tuple[Any, FillRecord, Any]:
     mode = _mode(ctx)
     if mode == "off":
         return None, _off(mode, "--physics-fill off"), None
-    ds = ctx.dataset if ctx.dataset is not None else load_dataset(ctx.dataset_path)
+    ds = ds if ds is not None else _dataset(ctx)
     frame = dataset_frame(ds.info)
     if frame != "joint" or ds.info.rig is None:
         why = (
@@ -284,18 +290,14 @@ def filled(ctx: FitContext, length: int, items: int) -> tuple[FitContext, FillRe
 
 
 def _filled(ctx: FitContext, length: int, items: int) -> tuple[FitContext, FillRecord, Any]:
-    model, record, baselines = plan(ctx)
+    ds = _dataset(ctx)
+    model, record, baselines = plan(ctx, ds)
     if model is None:
-        ctx.progress.note(describe(record))
+        ctx.progress.note(record.line())
         return ctx, record, baselines
-    ds_rig = ctx.dataset.rig if ctx.dataset is not None else None
-    if ds_rig is None:
-        from joint_calib.calibrate.dataset import load_dataset
-
-        ds_rig = load_dataset(ctx.dataset_path).rig
     rng = np.random.default_rng([int(getattr(ctx.settings, "seed", 0)), 0xF111])
     rows, learned = fill_rows(
-        ctx.rows, model.geometry, ds_rig.limits, ctx.euler, length, rng, items=items
+        ctx.rows, model.geometry, ds.rig.limits, ctx.euler, length, rng, items=items
     )
     record = record.model_copy(
         update={
@@ -307,12 +309,7 @@ def _filled(ctx: FitContext, length: int, items: int) -> tuple[FitContext, FillR
     )
     if rows is ctx.rows:
         record = record.model_copy(update={"used": False, "reason": learned["reason"]})
-    ctx.progress.note(describe(record))
+    ctx.progress.note(record.line())
     if not record.used:
         return ctx, record, baselines
     return replace(ctx, rows=rows), record, baselines
-
-
-def describe(record: FillRecord) -> str:
-    """One line for the progress display and ``info``."""
-    return record.line()
