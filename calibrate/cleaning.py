@@ -391,10 +391,15 @@ def saturated_mask(
 ) -> np.ndarray:
     """An axis at the largest code within the range (``floor(range / step)`` steps, within half
     a step): where a saturated sensor sticks. Per reading (any axis), or per axis."""
-    top = np.floor(range_mT / lsb_mT + 1e-9) * lsb_mT if lsb_mT > 0 else range_mT
     with np.errstate(invalid="ignore"):
-        at = np.abs(field_mT) >= min(top, range_mT) - 0.5 * lsb_mT
+        at = np.abs(field_mT) >= saturation_level_mT(range_mT, lsb_mT)
     return at if per_axis else np.any(at, axis=-1)
+
+
+def saturation_level_mT(range_mT: float, lsb_mT: float) -> float:
+    """The magnitude from which :func:`saturated_mask` counts an axis as saturated."""
+    top = np.floor(range_mT / lsb_mT + 1e-9) * lsb_mT if lsb_mT > 0 else range_mT
+    return float(min(top, range_mT) - 0.5 * lsb_mT)
 
 
 def error_value_candidates(facts: Any, learned_step: float) -> list[tuple[float, str]]:

@@ -48,6 +48,7 @@ from .cleaning import (
     error_value_candidates,
     joint_speed,
     saturated_mask,
+    saturation_level_mT,
 )
 from .health import (
     FLAG_DRIVER,
@@ -334,6 +335,17 @@ class LiveReadingCheck:
         self._prev_counter: np.ndarray | None = None
         self._run = np.ones(self.sensor_count, np.int64)
         self.flags = np.zeros(self.sensor_count, np.uint8)
+        # the live hot path: a reading with no status bit whose every axis is below both the
+        # error value's and the saturation's magnitudes cannot be either (most readings); it
+        # skips their tests (0: never; a test holds both paths to the same flags)
+        floors = [sensors.error_value_floor_mT(lsb, m) for c in self._error_codes for lsb, m in c]  # type: ignore[arg-type]
+        self.quiet_below_mT = (
+            0.0
+            if self.dead.any()
+            else max(
+                0.0, min([saturation_level_mT(self.facts.range_mT, self.facts.lsb_mT), *floors])
+            )
+        )
 
     @classmethod
     def from_figures(
@@ -360,6 +372,8 @@ class LiveReadingCheck:
     ) -> np.ndarray:
         """``(S,)`` bool ok-mask of one reading (``field_mT`` ``(S, 3)``); flags in ``.flags``."""
         b = np.asarray(field_mT, np.float64).reshape(self.sensor_count, 3)
+        if (status is None or not np.any(status)) and np.abs(b).max() < self.quiet_below_mT:
+            return self._quiet(b, frame_counter)  # (a NaN compares False: the full test)
         st = (
             np.zeros(self.sensor_count, np.uint32)
             if status is None
@@ -397,6 +411,25 @@ class LiveReadingCheck:
         flags[(st & ~np.uint32(KNOWN_STATUS)).astype(bool)] |= FLAG_DRIVER
         self.flags = flags
         return (flags == 0) & ~nan
+
+    def _quiet(self, b: np.ndarray, frame_counter: np.ndarray | None) -> np.ndarray:
+        """:meth:`update` of a reading that is finite, has no status bit and is neither the
+        error value nor saturated: only the frozen test can flag it."""
+        frozen = None
+        if frame_counter is not None and np.any(frame_counter):
+            fc = np.asarray(frame_counter, np.uint32).reshape(self.sensor_count)
+            if self._prev_counter is not None:
+                frozen = fc == self._prev_counter
+            self._prev_counter = fc
+        elif self._prev_field is not None:
+            self._run = np.where((b == self._prev_field).all(axis=-1), self._run + 1, 1)
+            frozen = self._run >= self.frozen_run
+        self._prev_field = b
+        flags = np.zeros(self.sensor_count, np.uint8)
+        if frozen is not None and frozen.any():
+            flags[frozen] = FLAG_FROZEN
+        self.flags = flags
+        return flags == 0
 
 
 def _median_step(row: np.ndarray) -> float:

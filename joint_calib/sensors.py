@@ -130,6 +130,17 @@ def quantise(field_mT: np.ndarray, lsb_mT: float, mode: ReadoutMode = "12bit") -
     return code12 >> 4
 
 
+def error_value_tolerance_mT(lsb_mT: float) -> float:
+    """How far from the error value an axis may read and still count as it: half a step."""
+    return 0.5 * abs(lsb_mT)
+
+
+def error_value_floor_mT(lsb_mT: float, mode: ReadoutMode = "12bit") -> float:
+    """The smallest magnitude any axis of an error reading has (:func:`error_value_mask`): a
+    reading whose every axis is smaller is not the error value."""
+    return abs(error_value_mT(lsb_mT, mode)) - error_value_tolerance_mT(lsb_mT)
+
+
 def error_value_mask(
     field_mT: np.ndarray, lsb_mT: float = DEFAULT_LSB_MT, mode: ReadoutMode = "12bit"
 ) -> np.ndarray:
@@ -140,7 +151,7 @@ def error_value_mask(
     """
     field_mT = np.asarray(field_mT, dtype=np.float64)
     err = error_value_mT(lsb_mT, mode)
-    tol = 0.5 * abs(lsb_mT)
+    tol = error_value_tolerance_mT(lsb_mT)
     with np.errstate(invalid="ignore"):
         xy = (np.abs(field_mT[..., :2] - err) <= tol).all(axis=-1)
         z = np.abs(np.abs(field_mT[..., 2]) - abs(err)) <= tol

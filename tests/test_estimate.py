@@ -410,6 +410,41 @@ def test_a_lost_link_drops_estimates_and_comes_back_without_stalling_the_joints(
     assert "rosbridge" in r.err and "lost" in r.err
 
 
+def test_a_slow_first_round_trip_does_not_stop_publishing_for_good(trained_lstm, tmp_path, capsys):
+    """The robot's bridge answers the first ping half a second late (its loop busy as the first
+    estimate arrives): those estimates are too old to send, and then publishing resumes. Pings
+    follow what is published, so the round trip is probed on its own meanwhile; else the slow
+    first round trip would be the last one measured and every estimate dropped for good."""
+    server = RosbridgeServer().start()
+    got: list[tuple[int, dict]] = []
+
+    def robot(t: int, m: dict) -> None:
+        if not got:
+            time.sleep(0.5)  # on the server's loop: every pong waits
+        got.append((t, m))
+
+    server.on_publish(LSTM_TOPIC, robot)
+    try:
+        th, box = run_in_thread(
+            capsys,
+            [
+                "estimate", "--model", str(trained_lstm), "--duration", "4", "--json",
+                "--rosbridge", f"127.0.0.1:{server.port}",
+            ],
+        )  # fmt: skip
+        th.join(60)
+    finally:
+        server.close()
+    r = box["result"]
+    assert r.code == 0, r.err
+    s = json.loads(r.out)
+    j = s["joints"]["shoulder_left"]
+    assert j["readings_skipped"] == 0 and j["readings_estimated"] > 200
+    first = got[0][0]
+    after = [t for t, _ in got if t > first + 1.5e9]
+    assert len(after) > 50, f"{len(got)} published, {len(after)} after the slow round trip"
+
+
 def test_a_held_batch_leaves_at_its_flush_in_order_and_another_threads_at_once():
     """The publisher's outbox: what the estimating thread publishes while it holds goes out at
     its flush, in order; what another thread publishes meanwhile goes out at once."""

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from joint_calib import sensors
 from joint_calib.calibrate.align import align_log
 from joint_calib.calibrate.dataset import (
     DatasetArrays,
@@ -100,6 +101,52 @@ def test_live_check_flags_a_frozen_sensor_without_counters() -> None:
     # the run starts at reading 3; the 4th identical reading (index 6) is the first flagged
     np.testing.assert_array_equal(frozen, np.arange(12) >= 6)
     assert not any(f[0] for f in flags)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    counters=st.booleans(),
+    mode=st.sampled_from(["12bit", "8bit"]),
+)
+def test_live_check_quick_path_flags_as_the_full_test(seed: int, counters: bool, mode: str) -> None:
+    """Readings near and beyond the error value and the range, NaN, status bits, repeats and
+    repeated counters: the quick path for quiet readings flags exactly as the full test."""
+    facts = SensorFacts(mode=mode, lsb_mT=0.13 if mode == "12bit" else 2.08)
+    quick = LiveReadingCheck(3, facts=facts, frozen_run=np.array([3, 4, 5]))
+    full = LiveReadingCheck(3, facts=facts, frozen_run=np.array([3, 4, 5]))
+    full.quiet_below_mT = 0.0  # every reading through the full test
+    assert 0 < quick.quiet_below_mT < facts.range_mT
+    rng = np.random.default_rng(seed)
+    err = sensors.error_value_mT(facts.lsb_mT, mode)  # type: ignore[arg-type]
+    edges = [quick.quiet_below_mT, facts.range_mT, abs(err)]
+    prev = rng.normal(0, 20, (3, 3))
+    counter = np.arange(3, dtype=np.uint32)
+    used = 0
+    for _ in range(80):
+        kind = rng.integers(8)
+        b = np.round(rng.normal(0, 30, (3, 3)) / facts.lsb_mT) * facts.lsb_mT
+        if kind == 1:
+            b = prev.copy()  # a repeat (frozen, if it lasts)
+        elif kind == 2:  # at an edge, within a step either side
+            b[rng.integers(3), rng.integers(3)] = rng.choice(edges) * rng.choice([-1, 1]) + (
+                rng.uniform(-1, 1) * facts.lsb_mT
+            )
+        elif kind == 3:
+            b[rng.integers(3)] = (err, err, -err)  # the error value (z negated by the driver)
+        elif kind == 4:
+            b[rng.integers(3), rng.integers(3)] = np.nan
+        status = None
+        if kind == 5:
+            status = rng.choice([0, 1, 2, 4, 8, 64], 3).astype(np.uint32)
+        if counters and kind != 6:
+            counter = counter + (rng.random(3) > 0.1)
+        fc = counter.copy() if counters else None
+        used += bool(np.all(np.abs(b) < quick.quiet_below_mT) and status is None)
+        np.testing.assert_array_equal(quick.update(b, status, fc), full.update(b, status, fc))
+        np.testing.assert_array_equal(quick.flags, full.flags)
+        prev = b
+    assert used > 0  # the quick path was taken
 
 
 def test_readings_need_a_magnetic_channel(tmp_path: Path) -> None:

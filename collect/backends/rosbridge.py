@@ -33,7 +33,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -384,6 +384,17 @@ class RosbridgeLink:
         """Run ``fn(*args)`` on the link's network thread (soon, in the order of calls)."""
         self._network_thread(fn, *args)
 
+    def after_this_read(self, fn: Any) -> None:
+        """On the network thread: run ``fn()`` once the frames of the data just read have all
+        been handled (the event loop's next turn), before it reads again."""
+        f = self.ros.factory
+        if hasattr(f, "stopTrying"):
+            from twisted.internet import reactor
+
+            cast(Any, reactor).callLater(0, fn)
+        else:  # pragma: no cover - the asyncio transport
+            f.manager.loop.call_soon(fn)
+
     # -- the round trip: does the link drain?
     def _network_thread(self, fn: Any, *args: Any) -> None:
         f = self.ros.factory
@@ -523,6 +534,7 @@ class RosbridgeMagneticSource(MagneticSource):
         # called (on the network thread) after each reading is queued: a live session estimating
         # several joints on one thread wakes it, instead of one thread per joint waiting
         self.on_pending: Callable[[], None] | None = None
+        self._empty: MagneticBatch | None = None
 
     @classmethod
     def probe(cls, config: MagneticRosbridgeConfig | None) -> ProbeReport:
@@ -685,14 +697,16 @@ class RosbridgeMagneticSource(MagneticSource):
             self._queue.clear()
         s = len(self.sensor_ids)
         if not items:
-            return MagneticBatch(
-                np.zeros(0, np.int64),
-                np.zeros(0, np.int64),
-                np.zeros((0, s, 3), np.float32),
-                np.zeros((0, s), np.uint32),
-                np.zeros((0, s), np.float32),
-                np.zeros((0, s), np.uint32),
-            )
+            if self._empty is None:  # asked for at every wake-up of a live session: made once
+                self._empty = MagneticBatch(
+                    np.zeros(0, np.int64),
+                    np.zeros(0, np.int64),
+                    np.zeros((0, s, 3), np.float32),
+                    np.zeros((0, s), np.uint32),
+                    np.zeros((0, s), np.float32),
+                    np.zeros((0, s), np.uint32),
+                )
+            return self._empty
         log_t = np.array([i[0] for i in items], np.int64)
         pub_t = np.array([i[1] for i in items], np.int64)
         field = np.stack([i[2] for i in items]).astype(np.float32)

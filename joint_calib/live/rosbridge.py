@@ -21,6 +21,8 @@ events.
 from __future__ import annotations
 
 import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
 from joint_calib.collect.backends.configuration_rosbridge import (
@@ -53,6 +55,10 @@ def _send_frames(held: list[tuple[Any, dict[str, Any]]]) -> None:
             return
 
 
+ROUND_TRIP_PROBE_S = 0.1
+"""While estimates are judged against the link's round trip, a ping goes out at least this often
+of its own (:meth:`JointStatePublisher.round_trip_ns`)."""
+
 DIAGNOSTIC_LEVELS = {"ok": 0, "degraded": 1, "flagged": 2, "fault": 2, "stale": 3}
 """``diagnostic_msgs/DiagnosticStatus`` levels: OK 0, WARN 1, ERROR 2, STALE 3."""
 
@@ -70,6 +76,8 @@ class SharedMagneticSubscription:
         self.foreign = 0  # messages of ids no joint of this session has
         self.foreign_ids: set[int] = set()
         self.received = 0
+        self._wakes: list[Callable[[], None]] = []
+        self._wake_scheduled = False
 
     @property
     def url(self) -> str:
@@ -123,6 +131,27 @@ class SharedMagneticSubscription:
         for src in list(self._joints.values()):
             src._on_tracking_loss(msg)
 
+    def add_wake(self, wake: Callable[[], None]) -> None:
+        """Call ``wake()`` when readings have arrived (see :meth:`wake_after_read`)."""
+        if wake not in self._wakes:
+            self._wakes.append(wake)
+
+    def wake_after_read(self) -> None:
+        """On the network thread, after a reading was queued: wake the estimating thread once
+        every frame of this read has been handled, not at each one. The robot's joints arrive
+        as a burst of frames; woken at the first, the estimating thread would contend for the
+        interpreter with the parsing of the others and estimate the burst in several rounds
+        (measured: p99 7.1 → 5.5 ms, five LSTM joints over rosbridge)."""
+        if self._wake_scheduled:
+            return
+        self._wake_scheduled = True
+        self.link.after_this_read(self._fire_wakes)
+
+    def _fire_wakes(self) -> None:
+        self._wake_scheduled = False
+        for wake in self._wakes:
+            wake()
+
     def _on_message(self, msg: dict[str, Any]) -> None:
         self.received += 1
         joint = msg.get("id", -1) if isinstance(msg, dict) else -1
@@ -153,6 +182,16 @@ class DemuxMagneticSource(RosbridgeMagneticSource):
 
     def connect(self) -> None:  # the shared subscription connects once for every joint
         self._connected = True
+
+    # the subscription wakes the estimating thread once per read of the link, not per frame
+    @property
+    def on_pending(self) -> Callable[[], None] | None:
+        return self.shared.wake_after_read if self.shared._wakes else None
+
+    @on_pending.setter
+    def on_pending(self, wake: Callable[[], None] | None) -> None:
+        if wake is not None:
+            self.shared.add_wake(wake)
 
     def disconnect(self) -> None:
         self._connected = False
@@ -205,10 +244,23 @@ class JointStatePublisher:
         self._held: list[tuple[Any, dict[str, Any]]] | None = None
         self._holder = 0  # the thread whose batch is held
         self._ping_held = False
+        self._probed_ns = 0
 
     @property
     def url(self) -> str:
         return self.link.url
+
+    def round_trip_ns(self) -> int:
+        """The link's usual round trip (an estimate older than the watchdog time on arrival is
+        not sent), measured afresh: a ping goes out every :data:`ROUND_TRIP_PROBE_S` even when
+        nothing is published. Pings follow what is published, so without its own a slow
+        round trip (a robot's bridge slow to answer at the start) that made every estimate too
+        old to send would never be measured again, and nothing would be published for good."""
+        now = time.monotonic_ns()
+        if now - self._probed_ns >= ROUND_TRIP_PROBE_S * 1e9:
+            self._probed_ns = now
+            self.link.ping()
+        return self.link.typical_round_trip_ns()
 
     def connect(self) -> None:
         if self.own_link:

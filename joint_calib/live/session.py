@@ -374,7 +374,7 @@ class Session:
             self.loops.append(j.loop)
 
     def _link_delay_ns(self) -> Any:
-        return self.publisher.link.typical_round_trip_ns
+        return self.publisher.round_trip_ns
 
     # -- run
     def run(self, stop: threading.Event) -> SessionResult:

@@ -29,6 +29,7 @@ weights). Run it on a quiet machine: timings on a shared one measure the neighbo
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import subprocess
@@ -236,6 +237,13 @@ def mode_rosbridge(
     ]
     for r in rigs:
         args += ["--rig", str(r), "--model", str(model)]
+    # The fake server and firmware share this process with everything the benchmark keeps
+    # (every message sent and received): its collector's full passes over that heap took 40-380
+    # ms, stalling the "robot" and then releasing a burst of readings. The robot's rosbridge is
+    # a process of its own: no collection here while the estimate runs (one now, before it).
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     proc = subprocess.Popen(
         args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd
     )
@@ -255,6 +263,8 @@ def mode_rosbridge(
     finally:
         firmware.stop()
         server.close()
+        gc.enable()
+        gc.unfreeze()
     if proc.returncode != 0:
         sys.exit(f"estimate failed: {stderr}")
     summary = json.loads(stdout)
@@ -291,6 +301,11 @@ def mode_rosbridge(
         and (jid, st) not in have
     )
     e2e_ms = np.array(e2e)
+    if not len(e2e_ms):
+        sys.exit(
+            f"no valid JointState of {kind} reached the server ({len(got)} messages on "
+            f"{default_topic(kind)}; the estimate said: {stderr.strip()[-2000:]!r})"
+        )
     checks["end_to_end_ms"] = {
         "p50_ms": float(np.percentile(e2e_ms, 50)),
         "p99_ms": float(np.percentile(e2e_ms, 99)),
