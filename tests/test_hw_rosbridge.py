@@ -6,6 +6,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from joint_calib.collect.backends.configs import device_configs
 from joint_calib.collect.backends.rosbridge import (
@@ -137,6 +139,44 @@ def test_missing_error_and_saturated_sensors_are_flagged(server):
         src.disconnect()
     assert batch.status[0].tolist() == [0, SENSOR_ERROR_VALUE, SENSOR_MISSING, SENSOR_SATURATED]
     assert np.isnan(batch.field_mT[0, 2]).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_the_quick_path_of_quiet_messages_flags_as_the_full_tests(seed):
+    """Messages near and beyond the range and the error value, with sensors left out, unknown
+    ids, non-finite and float32-overflowing values and repeats: the source's quick path for
+    quiet messages gives the fields and flags of the full tests, message by message."""
+    rig = _rig(free_port())
+    quick, full = _source(rig, WallClock()), _source(rig, WallClock())
+    full.quiet_below_mT = 0.0  # every message through the full tests
+    assert 0 < quick.quiet_below_mT <= rig.magnetic.range_mT
+    rng = np.random.default_rng(seed)
+    edges = [quick.quiet_below_mT, rig.magnetic.range_mT, 266.24]
+    prev = None
+    for k in range(60):
+        field = np.round(rng.normal(0, 30, (4, 3)) / 0.13) * 0.13
+        kind = rng.integers(7)
+        if kind == 1 and prev is not None:
+            field = prev.copy()  # a repeat: frozen, if it lasts
+        elif kind == 2:
+            field[rng.integers(4), rng.integers(3)] = rng.choice(edges) * rng.choice([-1, 1]) + (
+                rng.uniform(-0.2, 0.2)
+            )
+        elif kind == 3:
+            field[rng.integers(4)] = -266.24
+        elif kind == 4:
+            field[rng.integers(4), rng.integers(3)] = rng.choice([np.nan, 1e39, np.inf])
+        ids = [0, 1, 2, 3] if kind != 5 else [int(i) for i in rng.choice([0, 1, 2, 3, 9], 3)]
+        msg = magnetic_message(0, ids, field[: len(ids)], 1_000_000 + k, seq=k)
+        for src in (quick, full):
+            src._on_message(msg)
+        prev = field
+    a, b = quick.read_pending(), full.read_pending()
+    assert len(a) == len(b) == 60
+    np.testing.assert_array_equal(a.field_mT, b.field_mT)
+    np.testing.assert_array_equal(a.status, b.status)
+    assert (a.status == 0).all(axis=1).any()  # the quick path was taken
 
 
 def test_tracking_loss_topic_becomes_events(server):

@@ -442,7 +442,8 @@ def test_a_fault_in_one_stacked_joint_is_that_joints_alone(trained_lstm, reading
     alone = make_loop(trained_lstm, clock)[0]
     core = loops[1].estimator._engine.core
     w_ih, w_hh, b = core.layers[0]
-    core.layers[0] = (w_ih * np.float32(3e38), w_hh, b)  # overflows float32 on every reading
+    # the largest weight 3e38: its sums overflow float32 on every reading
+    core.layers[0] = (w_ih * (np.float32(3e38) / np.abs(w_ih).max()), w_hh, b)
     group = EstimatorGroup([lp.estimator for lp in loops])
     for k in range(5):
         clock.t += PERIOD_NS

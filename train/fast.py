@@ -30,10 +30,6 @@ def _np(t: torch.Tensor) -> np.ndarray:
 _EXP_FLOOR = np.float32(-80.0)
 
 
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-np.maximum(x, _EXP_FLOOR)))
-
-
 def _silu(x: np.ndarray) -> np.ndarray:
     return x / (1.0 + np.exp(-np.maximum(x, _EXP_FLOOR)))
 
@@ -128,12 +124,16 @@ class LSTMEngine:
         self.hidden = lstm.hidden_size
         h = self.hidden
         order = np.r_[0:h, h : 2 * h, 3 * h : 4 * h, 2 * h : 3 * h]  # torch i, f, g, o → i, f, o, g
+        # σ(x) = (1 + tanh(x / 2)) / 2: the gates i, f, o pre-scaled by 1/2, so one tanh over all
+        # four gates per step takes the place of an exp-based sigmoid and a tanh (fewer numpy
+        # calls per step: the cost of a streaming step is their overhead, not the arithmetic)
+        half = np.r_[np.full(3 * h, 0.5), np.ones(h)].astype(np.float32)
         self.layers = []
         for k in range(lstm.num_layers):
-            w_ih = _np(getattr(lstm, f"weight_ih_l{k}"))[order]
-            w_hh = _np(getattr(lstm, f"weight_hh_l{k}"))[order]
+            w_ih = _np(getattr(lstm, f"weight_ih_l{k}"))[order] * half[:, None]
+            w_hh = _np(getattr(lstm, f"weight_hh_l{k}"))[order] * half[:, None]
             b = (_np(getattr(lstm, f"bias_ih_l{k}")) + _np(getattr(lstm, f"bias_hh_l{k}")))[order]
-            self.layers.append((w_ih.T.copy(), w_hh.T.copy(), b))
+            self.layers.append((w_ih.T.copy(), w_hh.T.copy(), b * half))
         self.head = (_np(model.head.weight).T.copy(), _np(model.head.bias))
 
     def __call__(self, field: np.ndarray, usable: np.ndarray) -> np.ndarray:
@@ -148,9 +148,9 @@ class LSTMEngine:
             hs = None
             c = None
             for t in range(w_len):
-                g = gates_in[t] if hs is None else gates_in[t] + hs @ w_hh
-                s = _sigmoid(g[:h3])
-                cand = np.tanh(g[h3:])
+                g = np.tanh(gates_in[t] if hs is None else gates_in[t] + hs @ w_hh)
+                s = g[:h3] * 0.5 + 0.5  # σ of the unscaled gates i, f, o
+                cand = g[h3:]
                 i, f, o = s[: self.hidden], s[self.hidden : 2 * self.hidden], s[2 * self.hidden :]
                 c = i * cand if c is None else f * c + i * cand
                 hs = o * np.tanh(c)
@@ -194,9 +194,11 @@ class StackedLSTM:
             hs = None
             c = None
             for t in range(w_len):
-                g = gates_in[:, t] if hs is None else gates_in[:, t] + (hs[:, None] @ w_hh)[:, 0]
-                s = _sigmoid(g[:, :h3])
-                cand = np.tanh(g[:, h3:])
+                g = np.tanh(
+                    gates_in[:, t] if hs is None else gates_in[:, t] + (hs[:, None] @ w_hh)[:, 0]
+                )  # the gates pre-scaled as in LSTMEngine
+                s = g[:, :h3] * 0.5 + 0.5
+                cand = g[:, h3:]
                 i, f, o = s[:, :hid], s[:, hid : 2 * hid], s[:, 2 * hid :]
                 c = i * cand if c is None else f * c + i * cand
                 hs = o * np.tanh(c)

@@ -29,6 +29,7 @@ import base64
 import binascii
 import json
 import logging
+import math
 import threading
 import time
 from collections import Counter, deque
@@ -38,7 +39,7 @@ from typing import Any, cast
 import numpy as np
 
 from joint_calib.errors import DeviceError, require_extra
-from joint_calib.sensors import error_value_mask
+from joint_calib.sensors import error_value_floor_mT, error_value_mask
 
 from ..devices import Clock, DeviceStatus, MagneticSource, ProbeReport, RobotSink
 from ..log_format import (
@@ -169,20 +170,22 @@ def uint8_array(value: Any) -> list[int]:
     return list(value)
 
 
-def _floats(msg: dict[str, Any], key: str) -> np.ndarray:
+def _floats(msg: dict[str, Any], key: str) -> list[float]:
+    """A ``float32[]`` field as Python floats (a handful per message: lists, not arrays)."""
     value = msg.get(key)
     if value is None:
-        return np.zeros(0)
+        return []
     if not isinstance(value, list) or not all(
         isinstance(v, int | float) and not isinstance(v, bool) for v in value
     ):
         raise BadMessage(f"{key} is not a float32[]", f"bad {key}")
     try:
-        as_float = np.asarray(value, float)
+        return [float(v) for v in value]
     except OverflowError:  # a JSON integer beyond every float (10^400)
         raise BadMessage(f"{key} holds a number beyond the float range", f"bad {key}") from None
-    with np.errstate(over="ignore"):
-        return as_float.astype(np.float32)
+
+
+_NO_AXES = (math.nan, math.nan, math.nan)
 
 
 class _DropSendOnClosed(logging.Filter):
@@ -535,6 +538,9 @@ class RosbridgeMagneticSource(MagneticSource):
         # several joints on one thread wakes it, instead of one thread per joint waiting
         self.on_pending: Callable[[], None] | None = None
         self._empty: MagneticBatch | None = None
+        self.quiet_below_mT = max(
+            0.0, min(cfg.range_mT, error_value_floor_mT(cfg.lsb_mT))
+        )  # a reading whose every axis is smaller is neither saturated nor the error value
 
     @classmethod
     def probe(cls, config: MagneticRosbridgeConfig | None) -> ProbeReport:
@@ -617,15 +623,15 @@ class RosbridgeMagneticSource(MagneticSource):
     ) -> tuple[int, int, np.ndarray, np.ndarray, int]:
         ids = uint8_array(msg.get("sensor_id"))
         xs, ys, zs = _floats(msg, "x"), _floats(msg, "y"), _floats(msg, "z")
-        s = len(self.sensor_ids)
-        field = np.full((s, 3), np.nan, np.float32)
-        present = np.zeros(s, bool)
+        rows: list[tuple[float, float, float] | None] = [None] * len(self.sensor_ids)
         n = min(len(ids), len(xs), len(ys), len(zs))
         for j, sid in enumerate(ids[:n]):
             k = self._column.get(sid)
             if k is not None:
-                field[k] = (xs[j], ys[j], zs[j])
-                present[k] = True
+                rows[k] = (xs[j], ys[j], zs[j])
+        with np.errstate(over="ignore"):  # beyond float32: inf, no measurement (below)
+            field = np.array([_NO_AXES if r is None else r for r in rows], np.float32)
+        present = np.array([r is not None for r in rows])
         header = msg.get("header") or {}
         if not isinstance(header, dict):
             raise BadMessage("header is not a std_msgs/Header", "bad header")
@@ -634,7 +640,8 @@ class RosbridgeMagneticSource(MagneticSource):
         seq = seq & 0xFFFFFFFF if isinstance(seq, int) else self.received & 0xFFFFFFFF
         # non-finite values (a float32 overflow) are no measurement
         present &= np.isfinite(field).all(axis=1)
-        field[~present] = np.nan
+        if not present.all():
+            field[~present] = np.nan
         return t_recv, t_pub, field, self._flag(field, present), seq
 
     def _drop(self, t_ns: int, why: str, kind: str = "malformed field") -> None:
@@ -652,11 +659,16 @@ class RosbridgeMagneticSource(MagneticSource):
                 )
 
     def _flag(self, field: np.ndarray, present: np.ndarray) -> np.ndarray:
-        status = np.where(present, 0, SENSOR_MISSING).astype(np.uint32)
-        error = present & error_value_mask(field, self.cfg.lsb_mT)
-        status |= np.where(error, SENSOR_ERROR_VALUE, 0).astype(np.uint32)
-        saturated = present & np.any(np.abs(field) >= self.cfg.range_mT, axis=1) & ~error
-        status |= np.where(saturated, SENSOR_SATURATED, 0).astype(np.uint32)
+        if present.all() and np.abs(field).max() < self.quiet_below_mT:
+            # every sensor there, every axis below the error value and the range (most
+            # messages): neither test can flag it
+            status = np.zeros(len(present), np.uint32)
+        else:
+            status = np.where(present, 0, SENSOR_MISSING).astype(np.uint32)
+            error = present & error_value_mask(field, self.cfg.lsb_mT)
+            status |= np.where(error, SENSOR_ERROR_VALUE, 0).astype(np.uint32)
+            saturated = present & np.any(np.abs(field) >= self.cfg.range_mT, axis=1) & ~error
+            status |= np.where(saturated, SENSOR_SATURATED, 0).astype(np.uint32)
         if self._last_raw is not None:
             same = present & np.all(field == self._last_raw, axis=1)
             self._identical = np.where(same, self._identical + 1, 0)
