@@ -429,3 +429,38 @@ def test_the_link_sends_each_frame_at_once_before_and_after_a_reconnect(server):
         assert _wait(lambda: _no_delay(sink.link))  # the new connection's socket too
     finally:
         sink.disconnect()
+
+
+def test_a_burst_of_joints_wakes_the_estimating_thread_once_per_read(server):
+    """The robot's joints arrive as a burst of frames: the shared subscription queues every one
+    for its joint and wakes the estimating thread once the frames of a read are all handled,
+    not once per frame (woken at the first, it would contend with the parsing of the others)."""
+    from joint_calib.live.rosbridge import SharedMagneticSubscription
+
+    rig = _rig(server.port)
+    cfg = device_configs(rig).magnetic
+    shared = SharedMagneticSubscription(cfg, WallClock())
+    sources = [shared.source(cfg.model_copy(update={"joint_id": j}), f"j{j}") for j in range(5)]
+    wakes: list[int] = []
+
+    def wake() -> None:  # the session's one wake-up for every joint of the subscription
+        wakes.append(sum(len(s._queue) for s in sources))
+
+    for src in sources:
+        src.on_pending = wake
+    shared.connect()
+    try:
+        assert server.wait_for_subscriber(MAG_TOPIC)
+        field = np.ones((4, 3))
+        for k in range(20):
+            server.publish_many(
+                MAG_TOPIC,
+                [magnetic_message(j, [0, 1, 2, 3], field, time.time_ns(), seq=k) for j in range(5)],
+            )
+            time.sleep(0.01)
+        assert _wait(lambda: sum(len(s._queue) for s in sources) == 100)
+    finally:
+        shared.disconnect()
+    assert all(len(s._queue) == 20 for s in sources)  # every frame, each to its joint
+    assert 20 <= len(wakes) <= 40, f"{len(wakes)} wakes for 20 bursts of 5 frames"
+    assert max(wakes) >= 5  # woken with whole bursts queued
