@@ -365,49 +365,64 @@ def test_a_quiet_joint_and_an_all_flagged_joint_go_invalid_and_recover(
     assert any(m["status"][0]["level"] == 2 for m in flagged)  # ERROR while every sensor flagged
 
 
-def test_a_lost_link_drops_estimates_and_comes_back_without_stalling_the_joints(
-    trained_lstm, tmp_path, capsys
-):
-    """The simulated joint publishing to rosbridge: the link drops for a moment; the joint keeps
-    estimating every reading, nothing is queued for later, publishing resumes."""
+def publishing_to_a_fake_bridge(
+    capsys, model: Path, seconds: float, robot=None, meanwhile=None
+) -> tuple[dict, str, list[tuple[int, dict]]]:
+    """The simulated joint publishing to a local rosbridge server for ``seconds``: ``robot(t, m)``
+    runs on the server's loop at each JointState (after it is kept), ``meanwhile(server, got)``
+    beside the session. Returns the summary, stderr and every JointState with its arrival."""
     server = RosbridgeServer().start()
     got: list[tuple[int, dict]] = []
-    server.on_publish(LSTM_TOPIC, lambda t, m: got.append((t, m)))
+
+    def on_joint_state(t: int, m: dict) -> None:
+        got.append((t, m))
+        if robot is not None:
+            robot(t, m)
+
+    server.on_publish(LSTM_TOPIC, on_joint_state)
     try:
         th, box = run_in_thread(
             capsys,
             [
-                "estimate",
-                "--model",
-                str(trained_lstm),
-                "--duration",
-                "6",
-                "--json",
-                "--rosbridge",
-                f"127.0.0.1:{server.port}",
+                "estimate", "--model", str(model), "--duration", str(seconds), "--json",
+                "--rosbridge", f"127.0.0.1:{server.port}",
             ],
-        )
-        deadline = time.monotonic() + 30
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(1.0)
-        dropped_at = time.time_ns()
-        server.drop_clients()
+        )  # fmt: skip
+        if meanwhile is not None:
+            meanwhile(server, got)
         th.join(60)
     finally:
         server.close()
     r = box["result"]
     assert r.code == 0, r.err
-    s = json.loads(r.out)
+    return json.loads(r.out), r.err, got
+
+
+def test_a_lost_link_drops_estimates_and_comes_back_without_stalling_the_joints(
+    trained_lstm, tmp_path, capsys
+):
+    """The simulated joint publishing to rosbridge: the link drops for a moment; the joint keeps
+    estimating every reading, nothing is queued for later, publishing resumes."""
+    dropped: list[int] = []
+
+    def drop_the_link(server, got) -> None:
+        deadline = time.monotonic() + 30
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        dropped.append(time.time_ns())
+        server.drop_clients()
+
+    s, err, got = publishing_to_a_fake_bridge(capsys, trained_lstm, 6, meanwhile=drop_the_link)
     j = s["joints"]["shoulder_left"]
     assert j["readings_skipped"] == 0 and j["rate_hz"] > 55  # the joint never stalled
     assert s["published"]["dropped"] > 0  # while the link was down
-    later = [(t, m) for t, m in got if t > dropped_at + 0.3e9]
+    later = [(t, m) for t, m in got if t > dropped[0] + 0.3e9]
     assert later, "publishing resumed after the reconnect"
     # nothing stale came through after the reconnect: each stamp is about its arrival time
     ages = [t - stamp_ns(m) for t, m in later]
     assert max(ages) < 0.5e9
-    assert "rosbridge" in r.err and "lost" in r.err
+    assert "rosbridge" in err and "lost" in err
 
 
 def test_a_slow_first_round_trip_does_not_stop_publishing_for_good(trained_lstm, tmp_path, capsys):
@@ -415,33 +430,17 @@ def test_a_slow_first_round_trip_does_not_stop_publishing_for_good(trained_lstm,
     estimate arrives): those estimates are too old to send, and then publishing resumes. Pings
     follow what is published, so the round trip is probed on its own meanwhile; else the slow
     first round trip would be the last one measured and every estimate dropped for good."""
-    server = RosbridgeServer().start()
-    got: list[tuple[int, dict]] = []
+    slowed: list[int] = []
 
     def robot(t: int, m: dict) -> None:
-        if not got:
+        if not slowed:  # the first JointState
+            slowed.append(t)
             time.sleep(0.5)  # on the server's loop: every pong waits
-        got.append((t, m))
 
-    server.on_publish(LSTM_TOPIC, robot)
-    try:
-        th, box = run_in_thread(
-            capsys,
-            [
-                "estimate", "--model", str(trained_lstm), "--duration", "4", "--json",
-                "--rosbridge", f"127.0.0.1:{server.port}",
-            ],
-        )  # fmt: skip
-        th.join(60)
-    finally:
-        server.close()
-    r = box["result"]
-    assert r.code == 0, r.err
-    s = json.loads(r.out)
+    s, _, got = publishing_to_a_fake_bridge(capsys, trained_lstm, 4, robot=robot)
     j = s["joints"]["shoulder_left"]
     assert j["readings_skipped"] == 0 and j["readings_estimated"] > 200
-    first = got[0][0]
-    after = [t for t, _ in got if t > first + 1.5e9]
+    after = [t for t, _ in got if t > slowed[0] + 1.5e9]
     assert len(after) > 50, f"{len(got)} published, {len(after)} after the slow round trip"
 
 
