@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from joint_calib.calibrate.cleaning import SensorFigures
 from joint_calib.calibrate.readings import LiveReadingCheck
 from joint_calib.calibrate.settings import SensorFacts
-from joint_calib.collect.log_format import SENSOR_MISSING
+from joint_calib.collect.log_format import SENSOR_MISSING, MagneticBatch, SimTruthBatch
 from joint_calib.collect.sim import simulate
 from joint_calib.live.loop import (
     DEFAULT_WATCHDOG_PERIODS,
@@ -570,3 +570,166 @@ def test_a_joint_without_readings_does_not_hold_up_the_others(trained_lstm, read
     assert all(e.sent_ns >= e.receive_ns for e in a_read)
     assert outbox.flushes >= len(a_read) // 2
     assert result["r"].stopped_by == "signal"
+
+
+def _magnetic_block(t0: int, n: int, dropped: set[int]) -> MagneticBatch:
+    """``n`` readings 15 ms apart from ``t0`` with truth rows for all, readings for the kept."""
+    t = t0 + 15_000_000 * np.arange(n, dtype=np.int64)
+    kept = np.array([i for i in range(n) if i not in dropped], dtype=np.int64)
+    truth = SimTruthBatch(
+        log_time_ns=t, publish_time_ns=t - 1000, true_time_ns=t - 2000,
+        q=np.zeros((n, 3)), quat=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
+        injected=np.zeros((n, 3), np.uint32), field_true_mT=np.zeros((n, 3, 3)),
+        temperature_c=np.zeros((n, 3), np.float32),
+    )  # fmt: skip
+    field = np.arange(n * 9, dtype=np.float32).reshape(n, 3, 3)
+    return MagneticBatch(
+        t[kept], t[kept] - 1000, field[kept], np.zeros((len(kept), 3), np.uint32), truth=truth
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    blocks=st.lists(
+        st.tuples(st.integers(1, 8), st.sets(st.integers(0, 7), max_size=3)),
+        min_size=1, max_size=4,
+    ),
+    steps=st.lists(st.integers(0, 40_000_000), min_size=1, max_size=40),
+)  # fmt: skip
+def test_the_simulated_rig_releases_every_reading_and_truth_row_once_in_order_by_receive_time(
+    blocks, steps
+):
+    """Released at any increasing times, a stream's batches come out whole: every reading and
+    every truth row (a dropped reading's included) exactly once, oldest first, none before its
+    receive time, each reading with its own field."""
+    from joint_calib.live.sim import _Pending
+
+    pending, t0, made = _Pending(), 1_000_000_000, []
+    for n, dropped in blocks:
+        made.append(_magnetic_block(t0, n, dropped))
+        pending.add(made[-1])
+        t0 += 15_000_000 * n
+    out, truth_out, now = [], [], 1_000_000_000 - 1
+    for step in [*steps, 10**12]:
+        now += step
+        part = pending.release(now)
+        if part is None:
+            continue
+        assert (part.log_time_ns <= now).all() and (part.truth.log_time_ns <= now).all()
+        out.append(part)
+        truth_out.append(part.truth.log_time_ns)
+    got = np.concatenate([b.log_time_ns for b in out]) if out else np.zeros(0, np.int64)
+    np.testing.assert_array_equal(got, np.concatenate([b.log_time_ns for b in made]))
+    np.testing.assert_array_equal(
+        np.concatenate(truth_out), np.concatenate([b.truth.log_time_ns for b in made])
+    )
+    np.testing.assert_array_equal(
+        np.concatenate([b.field_mT for b in out]), np.concatenate([b.field_mT for b in made])
+    )
+    assert pending.next_ns() is None
+
+
+def test_a_reading_holds_the_newest_target_before_it_and_its_own_reference():
+    """``readings_of``: each reading carries the command last received before it (none before
+    the first) and the truth quaternion of its own sample time (none where there is none)."""
+    from joint_calib.live.sources import readings_of
+
+    batch = _magnetic_block(1_000_000_000, 4, {2})
+    sample = batch.publish_time_ns
+    targets = (
+        [1_000_000_000 + 5, 1_015_000_000, 1_040_000_000],
+        np.array([[1.0] * 3, [2.0] * 3, [3.0] * 3]),
+    )
+    reference = (sample[[0, 2]], np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 1.0, 0.0]]))
+    got = readings_of(batch, targets, reference)
+    assert [r.receive_ns for r in got] == batch.log_time_ns.tolist()
+    assert got[0].target is None  # the first target came 5 ns after the first reading
+    assert [r.target[0] for r in got[1:]] == [2.0, 3.0]  # at 15 ms (its own instant) and 45 ms
+    assert got[0].reference_quat[3] == 1.0 and got[2].reference_quat[2] == 1.0
+    assert got[1].reference_quat is None
+    np.testing.assert_array_equal(got[2].field_mT, batch.field_mT[2])
+
+
+def test_the_collection_between_readings_is_of_the_oldest_generation_past_its_count():
+    """``collect_if_due``: nothing below the young count, else the oldest generation whose
+    count is past its threshold (as the interpreter's own trigger chooses); while a session's
+    ``collections_between_readings`` is entered the interpreter's own trigger is further off,
+    and restored after."""
+    import gc
+
+    from joint_calib.live.loop import (
+        IDLE_COLLECTION_FACTOR,
+        collect_if_due,
+        collections_between_readings,
+    )
+
+    seen: list[int] = []
+
+    def on_gc(phase: str, info: dict) -> None:
+        if phase == "start":
+            seen.append(info["generation"])
+
+    gc.callbacks.append(on_gc)
+    try:
+        collect_if_due((10**9, 10, 10))
+        assert seen == []
+        collect_if_due((0, 10**9, 10**9))
+        assert seen == [0]
+        collect_if_due((0, 0, 10**9))
+        assert seen == [0, 1]
+        collect_if_due((0, 0, 0))
+        assert seen == [0, 1, 2]
+    finally:
+        gc.callbacks.remove(on_gc)
+    before = gc.get_threshold()
+    with collections_between_readings():
+        assert gc.get_threshold() == (before[0] * IDLE_COLLECTION_FACTOR, *before[1:])
+    assert gc.get_threshold() == before
+
+
+def test_the_shared_thread_is_idle_once_a_burst_of_readings_is_estimated(trained_lstm, readings):
+    """Three joints on one estimating thread, their readings arriving in bursts (one each, a
+    few hundred µs apart) 15 ms apart: ``between_readings`` runs once per burst, after every
+    reading of the burst has been estimated, never while one of them waits."""
+    import threading
+    import time
+
+    from joint_calib.live.loop import LiveSession, steady_ns
+
+    field, _ = readings
+    rig = load_rig()
+    loops = [
+        JointLoop(
+            name,
+            JointEstimator.load(trained_lstm),
+            LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig)),
+            rate_hz=RATE_HZ,
+        )
+        for name in ("a", "b", "c")
+    ]
+    sources = [_Arriving() for _ in loops]
+    idle_at: list[tuple[int, ...]] = []  # each joint's readings estimated when idle was called
+
+    def between() -> None:
+        idle_at.append(tuple(lp.stats.readings for lp in loops))
+
+    session = LiveSession(loops, sources, between_readings=between)
+    stop = threading.Event()
+    runner = threading.Thread(target=lambda: session.run(stop, duration_s=30))
+    runner.start()
+    bursts = 20
+    for k in range(bursts):
+        for src in sources:
+            src.arrive(_joint_reading(field, k, steady_ns()))
+            time.sleep(0.0003)
+        time.sleep(0.015)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and len(idle_at) < bursts:
+        time.sleep(0.01)
+    stop.set()
+    runner.join(10)
+    assert [lp.stats.readings for lp in loops] == [bursts] * 3
+    # once per burst (a burst split by the machine may make it twice), each after a whole burst
+    assert bursts <= len(idle_at) <= 2 * bursts
+    whole = [n for n in idle_at if len(set(n)) == 1]
+    assert len(whole) >= bursts and {n[0] for n in whole} == set(range(1, bursts + 1))

@@ -180,6 +180,84 @@ def test_streaming_tracks_with_a_few_steps_agrees_with_the_full_fit_and_refits_a
     assert geodesic_angle_matrix(spiked[15:], batch[26:40]).max() < 1e-3 * noise
 
 
+@settings(max_examples=25, deadline=None)
+@given(w=st.lists(st.floats(-3.0, 3.0), min_size=9, max_size=9), seed=st.integers(0, 2**16))
+def test_the_stacked_field_is_each_joints_own_field(w, seed):
+    """Three joints' geometries (one magnet and sensor layout, each off the drawing its own
+    way), each at its own rotation: the stacked readings and Jacobians are each joint's own."""
+    from joint_calib.train.physics import ReadingField, ReadingFieldStack
+
+    rng = np.random.default_rng(seed)
+    fields = [ReadingField(perturbed(NOMINAL, rng, scale=0.7)) for _ in range(3)]
+    rot = Rotation.from_rotvec(np.reshape(w, (3, 3)) * 0.3).as_matrix()
+    f, j = ReadingFieldStack(fields)(rot)
+    for k, one in enumerate(fields):
+        f1, j1 = one(rot[k])
+        np.testing.assert_allclose(f[k], f1, rtol=0, atol=1e-12 * np.abs(f1).max())
+        np.testing.assert_allclose(j[k], j1, rtol=0, atol=1e-12 * np.abs(j1).max())
+
+
+def test_physics_joints_updated_together_equal_each_joint_alone(monkeypatch):
+    """Four physics joints (four geometries of one layout) fed as one group, with rounds where
+    a joint has no reading, a reading without a usable sensor, a sensor off by 20 mT (its joint
+    goes its own way: the steps without each sensor), a reset: every estimate is the one the
+    same joint gives alone, the full and tracked fits alike, and the tracked steps were taken
+    as one stack."""
+    from joint_calib.train import physics as phys
+    from joint_calib.train.model_config import ModelConfig
+    from joint_calib.train.physics_family import PhysicsModel
+    from joint_calib.train.streaming import EstimatorGroup
+
+    stacked = []
+    solve = phys.ReadingSolverStack.solve
+
+    def counted(self, joints, *a, **k):
+        stacked.append(len(joints))
+        return solve(self, joints, *a, **k)
+
+    monkeypatch.setattr(phys.ReadingSolverStack, "solve", counted)
+    rng = np.random.default_rng(44)
+    config = ModelConfig.model_construct(sensor_count=4, euler=RIG.joint.euler, model="physics")
+    geoms = [perturbed(NOMINAL, rng, scale=0.5) for _ in range(4)]
+    q = smooth_path(160, RIG.limits.bounds(), rng)
+    ys = [_readings(g, q[::-1] if k % 2 else q, 50 + k)[1] for k, g in enumerate(geoms)]
+
+    def estimator(g):
+        model = PhysicsModel(g, np.full((4, 3), SIGMA), RIG.joint.euler, RIG.limits.bounds())
+        return JointEstimator(model, config)
+
+    together = [estimator(g) for g in geoms]
+    alone = [estimator(g) for g in geoms]
+    group = EstimatorGroup(together)
+    assert [m for m, _ in group.physics_stacks] == [[0, 1, 2, 3]]
+    for t in range(160):
+        due = [k for k in range(4) if (t + k) % 7 != 0]  # a joint without a reading
+        fields, oks = [], []
+        for k in due:
+            y, ok = ys[k][t].copy(), np.ones(4, dtype=bool)
+            if k == 1 and 40 <= t < 44:
+                ok[:] = False  # nothing usable: the last estimate held
+            if k == 2 and 60 <= t < 70:
+                y[3] += 20.0 / math.sqrt(3)  # an unflagged sensor off
+            fields.append(y)
+            oks.append(ok)
+        if t == 100:
+            together[3].reset()
+            alone[3].reset()
+        got = group.update(due, fields, oks)
+        for k, y, ok, g in zip(due, fields, oks, got, strict=True):
+            want = alone[k].update(y, ok)
+            np.testing.assert_allclose(g.rotation, want.rotation, rtol=0, atol=1e-9)
+            assert g.std == pytest.approx(want.std, rel=1e-9) or g.std == want.std == math.inf
+            assert g.sensors_used == want.sensors_used
+    for a, b in zip(together, alone, strict=True):
+        assert (a._engine.fast_fits, a._engine.full_fits) == (
+            b._engine.fast_fits,
+            b._engine.full_fits,
+        )
+    assert len(stacked) > 140 and max(stacked) == 4  # the tracked steps, stacked
+
+
 def test_a_physics_fit_that_is_not_finite_is_reported_never_a_rotation():
     """A geometry whose field overflows: the estimator says the output is not a number."""
     from joint_calib.train.model_config import ModelConfig

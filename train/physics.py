@@ -1143,3 +1143,209 @@ class ReadingSolver:
         """From the start table's nearest pose (a first reading, or a warm fit that is poor)."""
         start = self.estimator.start(y[None], ok[None])[0]
         return self.solve_robust(y, ok, start)
+
+
+# ---- several joints' readings at once: the streaming fast path, stacked ---------------------
+
+
+class ReadingFieldStack:
+    """:class:`ReadingField` of several joints (geometries of equal magnet and sensor counts)
+    at once: one rotation each ``(J, 3, 3)`` to readings ``(J, S, 3)`` and their Jacobians
+    ``(J, S, 3, 3)``, every step a stacked product, so five joints cost little more than one
+    (each of ~50 numpy calls per evaluation costs the same for one joint as for five)."""
+
+    def __init__(self, fields: Sequence[ReadingField]):
+        if len({f.shape for f in fields}) != 1:
+            raise ValueError("ReadingFieldStack: geometries of equal magnet and sensor counts")
+        self.shape = fields[0].shape  # (3, M, 8, S)
+        self.count = len(fields)
+
+        def stack(name: str) -> np.ndarray:
+            return np.ascontiguousarray(np.stack([getattr(f, name) for f in fields]))
+
+        self.sensor_position_t = stack("sensor_position_t")  # (J, 3, S)
+        self.to_corners = stack("to_corners")  # (J, 3·M·8, 3)
+        self.corner_offset = stack("corner_offset")  # (J, 3·M·8, 1)
+        self.combine = stack("combine")  # (J, 12, 13·M·8)
+        self.sensor_map = stack("sensor_map")  # (J, S, 3, 3)
+        self.offset = stack("offset")  # (J, S, 3)
+        self._terms = np.empty((self.count, 13) + self.shape[1:])
+
+    def __call__(self, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`ReadingField.__call__`, for every joint's rotation ``(J, 3, 3)``."""
+        n, s = self.count, self.shape[-1]
+        y_t = rotation.transpose(0, 2, 1) @ self.sensor_position_t  # (J, 3, S)
+        d = (self.to_corners @ y_t - self.corner_offset).reshape((n,) + self.shape)
+        d2 = d * d
+        r = np.sqrt(d2[:, 0] + d2[:, 1] + d2[:, 2])  # (J, M, 8, S)
+        r_all = r[:, None]
+        rd = r_all + np.abs(d)
+        rho2 = d2[:, _NEXT] + d2[:, _LAST]
+        neg = d < 0
+        out = self._terms
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_rd = np.log(rd)
+            out[:, 3:6] = np.where(neg, np.log(rho2) - log_rd, log_rd)  # ln(r + d)
+            inv = np.where(neg, rd / rho2, 1.0 / rd)  # 1 / (r + d)
+            np.arctan(d[:, _NEXT] * d[:, _LAST] / (d * r_all), out=out[:, 0:3])
+            np.multiply(d[:, _QA] / r_all, inv[:, _QC], out=out[:, 6:12])
+            np.divide(1.0, r, out=out[:, 12])
+        both = self.combine @ out.reshape(n, -1, s)  # (J, 12, S)
+        v = both[:, 0:3].transpose(0, 2, 1)  # (J, S, 3)
+        g_ball = both[:, 3:12].transpose(0, 2, 1).reshape(n, s, 3, 3)
+        cols = np.empty((n, s, 3, 4))
+        cols[..., 0] = v
+        np.subtract(
+            g_ball @ (y_t.transpose(0, 2, 1) @ _LEVI).reshape(n, s, 3, 3),
+            (v @ _LEVI).reshape(n, s, 3, 3),
+            out=cols[..., 1:],
+        )
+        mapped = (self.sensor_map @ rotation[:, None]) @ cols  # (J, S, 3, 4)
+        return mapped[..., 0] + self.offset, mapped[..., 1:]
+
+
+def _expm_stack(w: np.ndarray) -> np.ndarray:
+    """:func:`_expm_single` of rotation vectors ``(J, 3)``: ``(J, 3, 3)``."""
+    x, y, z = w[:, 0], w[:, 1], w[:, 2]
+    th2 = x * x + y * y + z * z
+    tiny = th2 < 1e-24
+    th = np.sqrt(np.where(tiny, 1.0, th2))
+    a = np.where(tiny, 1.0, np.sin(th) / th)
+    b = np.where(tiny, 0.5, (1.0 - np.cos(th)) / np.where(tiny, 1.0, th2))
+    out = np.empty((len(w), 3, 3))
+    out[:, 0, 0] = 1.0 - b * (y * y + z * z)
+    out[:, 0, 1] = b * x * y - a * z
+    out[:, 0, 2] = b * x * z + a * y
+    out[:, 1, 0] = b * x * y + a * z
+    out[:, 1, 1] = 1.0 - b * (x * x + z * z)
+    out[:, 1, 2] = b * y * z - a * x
+    out[:, 2, 0] = b * x * z - a * y
+    out[:, 2, 1] = b * y * z + a * x
+    out[:, 2, 2] = 1.0 - b * (x * x + y * y)
+    return out
+
+
+def _damped_step_stack(
+    h: np.ndarray, g: np.ndarray, lam: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_damped_step` of ``(J, 3, 3)`` systems: the steps ``(J, 3)`` and whether each
+    system was solvable ``(J,)``."""
+    hh = h.reshape(-1, 9).T
+    a, b, c, d, e, f, p, q, r = (hh[k] for k in range(9))
+    add = lam * np.maximum((a + e + r) / 3.0, 1e-12)
+    a, e, r = a + add, e + add, r + add
+    g0, g1, g2 = g[:, 0], g[:, 1], g[:, 2]
+    c0, c1, c2 = e * r - f * q, f * p - d * r, d * q - e * p
+    det = a * c0 + b * c1 + c * c2
+    good = (det != 0.0) & np.isfinite(det)
+    inv = 1.0 / np.where(good, det, 1.0)
+    step = np.stack(
+        [
+            -inv * (c0 * g0 + (c * q - b * r) * g1 + (b * f - c * e) * g2),
+            -inv * (c1 * g0 + (a * r - c * p) * g1 + (c * d - a * f) * g2),
+            -inv * (c2 * g0 + (b * p - a * q) * g1 + (a * e - b * d) * g2),
+        ],
+        axis=1,
+    )
+    return step, good
+
+
+def _huber_cost_stack(r: np.ndarray) -> np.ndarray:
+    """:func:`_huber_cost_single` of each row of ``(J, n)`` whitened residuals."""
+    a = np.abs(r)
+    return np.where(a <= HUBER_K, 0.5 * a * a, HUBER_K * a - 0.5 * HUBER_K**2).sum(axis=1)
+
+
+class ReadingSolverStack:
+    """:meth:`ReadingSolver.solve` of several joints' readings at once, one reading each, on
+    :class:`ReadingFieldStack`: the same Levenberg–Marquardt from each joint's own start, its
+    damping, acceptance and stopping rules applied joint by joint (a joint that has stopped
+    keeps its fit while the others go on), so each joint's fit is the one it would get alone
+    (to rounding: a test holds them to it)."""
+
+    def __init__(self, solvers: Sequence[ReadingSolver]):
+        self.field = ReadingFieldStack([s.field for s in solvers])
+        self.inv_sigma = np.stack([s.inv_sigma for s in solvers])  # (J, S, 3)
+        self.count = len(solvers)
+
+    def solve(
+        self,
+        joints: np.ndarray,
+        y: np.ndarray,
+        ok: np.ndarray,
+        rotation: np.ndarray,
+        at: tuple[np.ndarray, np.ndarray],
+        *,
+        iterations: int,
+        tol: float,
+        tol_quadratic: float,
+    ) -> list[ReadingFit]:
+        """The fits of ``joints`` (indices into the stack, each once) on readings ``y``
+        ``(n, S, 3)`` (zero where not ``ok`` ``(n, S)``), from ``rotation`` ``(n, 3, 3)`` whose
+        fields and Jacobians are ``at``. The other joints of the stack are evaluated alongside
+        at their last rotations (their rows unused): a stacked product costs the same."""
+        n = len(joints)
+        scale = self.inv_sigma[joints] * ok[..., None]  # (n, S, 3)
+        scale_j = scale[..., None]
+        rot = rotation.copy()
+        f, j = at[0].copy(), at[1].copy()
+        res = ((f - y) * scale).reshape(n, -1)
+        jm = (j * scale_j).reshape(n, -1, 3)
+        cost = _huber_cost_stack(res)
+        lam = np.full(n, 1e-3)
+        step = np.full(n, np.inf)
+        stop = np.full(n, tol)
+        done = np.zeros(n, np.int64)
+        active = np.ones(n, bool)
+        full = np.broadcast_to(np.eye(3), (self.count, 3, 3)).copy()
+        for it in range(iterations):
+            if not active.any():
+                break
+            done[active] = it + 1
+            a = np.abs(res)
+            quadratic = a.max(axis=1) <= HUBER_K  # no axis Huber-weighted: its weights are 1
+            stop = np.where(active, np.where(quadratic, tol_quadratic, tol), stop)
+            w = np.where(a <= HUBER_K, 1.0, HUBER_K / np.maximum(a, 1e-300))
+            jw = jm.transpose(0, 2, 1) * w[:, None, :]  # (n, 3, 3S)
+            h = jw @ jm
+            g = (jw @ res[..., None])[..., 0]
+            delta, solvable = _damped_step_stack(h, g, lam)
+            active &= solvable  # (a singular system stops its joint, as alone)
+            step = np.where(active, np.sqrt((delta * delta).sum(axis=1)), step)
+            cand = rot @ _expm_stack(delta)
+            linear = active & (step < stop)  # converged: the tiny last step on the linearisation
+            if linear.any():
+                d = delta[linear]
+                f[linear] += (j[linear] @ d[:, None, :, None])[..., 0]
+                rot[linear] = cand[linear]
+                res[linear] += (jm[linear] @ d[..., None])[..., 0]
+                active &= ~linear
+            if not active.any():
+                break
+            full[joints] = np.where(active[:, None, None], cand, rot)
+            f_all, j_all = self.field(full)
+            f_c, j_c = f_all[joints], j_all[joints]
+            res_c = ((f_c - y) * scale).reshape(n, -1)
+            cost_c = _huber_cost_stack(res_c)
+            better = active & (cost_c <= cost)
+            worse = active & ~better
+            rot[better], f[better], j[better] = cand[better], f_c[better], j_c[better]
+            res[better], cost[better] = res_c[better], cost_c[better]
+            jm[better] = (j_c[better] * scale_j[better]).reshape(-1, jm.shape[1], 3)
+            lam = np.where(better, np.maximum(lam / 3.0, 1e-9), np.where(worse, lam * 4.0, lam))
+            active &= lam <= 1e6
+        info = jm.transpose(0, 2, 1) @ jm
+        chi2 = (res * res).sum(axis=1)
+        return [
+            ReadingFit(
+                rot[k],
+                f[k],
+                j[k],
+                float(chi2[k]),
+                3 * int(ok[k].sum()),
+                _spread(info[k]),
+                bool(step[k] < stop[k]),
+                int(done[k]),
+            )  # fmt: skip
+            for k in range(n)
+        ]

@@ -34,11 +34,12 @@ Fail safe, never stale, never invented:
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, cast
 
@@ -76,6 +77,38 @@ VALID_STATUSES = ("ok", "degraded")
 INVALID_STATUSES = ("stale", "flagged", "fault")
 
 STEADY_BASE_NS = time.time_ns() - time.monotonic_ns()
+IDLE_SHARE = 0.125
+"""The shared estimating thread counts as idle once no reading has come for this share of the
+shortest period (65 Hz: 1.9 ms): the joints' readings of one instant come within it."""
+IDLE_COLLECTION_FACTOR = 20
+"""While a session runs, the interpreter's own collections start only at this many times their
+usual count of new objects: an estimating thread collects first, once idle (:func:`collect_if_due`
+in the session's ``between_readings``). One simulated joint's collections (51 in 15 s, 0.2–0.3
+ms each, in whichever thread allocated) overlapped 11–32 % of its slowest 2 % of readings, 0–1 %
+of the rest."""
+
+
+@contextlib.contextmanager
+def collections_between_readings() -> Iterator[None]:
+    """While entered, the interpreter collects where :func:`collect_if_due` says (its own
+    trigger kept, further off, for a thread that allocates without estimating)."""
+    old = gc.get_threshold()
+    gc.set_threshold(old[0] * IDLE_COLLECTION_FACTOR, old[1], old[2])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+
+
+def collect_if_due(threshold: tuple[int, int, int] = (700, 10, 10)) -> None:
+    """The collection the interpreter would have made by now at its usual ``threshold``
+    (Python's defaults): of the oldest generation whose count is past it. Called between
+    readings (by an idle estimating thread), so that no reading waits for one."""
+    counts = gc.get_count()
+    if counts[0] < threshold[0]:
+        return
+    gen = 2 if counts[2] >= threshold[2] else 1 if counts[1] >= threshold[1] else 0
+    gc.collect(gen)
 
 
 def steady_ns() -> int:
@@ -647,6 +680,11 @@ class LiveSession:
     and every joint with ``together=False``, runs in its own thread (one wake-up and one update
     per reading).
 
+    ``between_readings`` (if given) is called by an estimating thread once it is idle: after a
+    joint's own thread has estimated what its source delivered, and on the shared thread once
+    no reading has come for :data:`IDLE_SHARE` of the shortest period. What it does (a
+    collection, the log's writes) then waits for no reading.
+
     ``run`` returns when ``stop`` is set or ``duration_s`` has passed; an exception in any thread
     stops the others and is raised here.
     """
@@ -660,6 +698,7 @@ class LiveSession:
         tick_s: float = WATCHDOG_TICK_S,
         together: bool = True,
         outbox: Outbox | None = None,
+        between_readings: Callable[[], None] | None = None,
     ):
         if len(loops) != len(sources):
             raise ValueError("one source per joint")
@@ -672,6 +711,8 @@ class LiveSession:
             k for k, src in enumerate(self.sources) if together and getattr(src, "pending", False)
         ]
         self.together = pending if len(pending) > 1 else []
+        self.between_readings = between_readings
+        self.idle_after_s = IDLE_SHARE / max([lp.rate_hz for lp in self.loops] or [1.0])
 
     def run(
         self,
@@ -745,11 +786,14 @@ class LiveSession:
 
         return run
 
-    @staticmethod
-    def _pump(loop: JointLoop, source: ReadingSource, stop: threading.Event) -> None:
+    def _pump(self, loop: JointLoop, source: ReadingSource, stop: threading.Event) -> None:
+        between = self.between_readings
         while not stop.is_set():
-            for reading in source.read():
+            readings = source.read()
+            for reading in readings:
                 loop.on_reading(reading)
+            if readings and between is not None:
+                between()  # (the joint's next reading is a period away)
 
     def _pump_together(self, joints: list[int], stop: threading.Event) -> None:
         loops = [self.loops[k] for k in joints]
@@ -763,8 +807,11 @@ class LiveSession:
         # thread would contend for their locks and the interpreter at every tick, and while
         # this one is busy in a joint's update the watchdog would wait for its lock anyway
         next_tick = time.monotonic() + self.tick_s
+        between, woken = self.between_readings, False
         while not stop.is_set():
-            wake.wait(min(max(next_tick - time.monotonic(), 0.0), READ_WAIT_S))
+            if not woken:
+                wake.wait(min(max(next_tick - time.monotonic(), 0.0), READ_WAIT_S))
+            woken, estimated = False, False
             if time.monotonic() >= next_tick:
                 now = self.clock()
                 for lp in loops:
@@ -783,6 +830,13 @@ class LiveSession:
                     due,
                     self.outbox,
                 )
+                estimated = True
+            if estimated and between is not None:
+                # the joints' readings of one instant come within a fraction of a period: idle
+                # once no other has come for a while (a reading that comes is estimated first)
+                woken = wake.wait(self.idle_after_s)
+                if not woken:
+                    between()
 
     def _watch(self, loops: list[JointLoop], stop: threading.Event) -> None:
         while not stop.wait(self.tick_s):

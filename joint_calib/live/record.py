@@ -36,7 +36,14 @@ from .loop import LiveEstimate
 
 FLUSH_ESTIMATES_S = 0.2
 WRITE_EVERY_S = 0.02
-"""The writer thread takes what the joints queued this often."""
+"""The writer thread takes what the joints queued at least this often, and whenever an estimating
+thread is idle (:meth:`SessionRecorder.write_now`): its writes then fall in the pause before
+the joints' next readings, not across them, where each would take the interpreter from the
+estimating thread (of one simulated joint's slowest 2 % of readings, 74 % overlapped a write
+when the writer kept its own 20 ms beat, against 4 % of the rest)."""
+WRITE_GAP_S = 0.01
+"""... but not more often than this: a wake-up of the writer per joint and reading would take
+the interpreter from the other joints' threads hundreds of times a second."""
 
 
 def log_paths(out: Path, joints: list[str]) -> dict[str, Path]:
@@ -68,6 +75,8 @@ class SessionRecorder:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._estimates: dict[str, list[LiveEstimate]] = {j: [] for j in paths}
         self._stop = threading.Event()
+        self._ready = threading.Event()  # an estimating thread is idle: a moment to write
+        self._wrote_at = 0.0  # (monotonic) the writer's last pass over the queue
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
         self.written = {j: 0 for j in paths}
@@ -151,6 +160,13 @@ class SessionRecorder:
         put = self._queue.put
         return lambda est: put((joint, est))
 
+    def write_now(self) -> None:
+        """Have the writer write what is queued now (an estimating thread is idle: the writes
+        then take the interpreter from no reading's estimate), unless it wrote less than
+        :data:`WRITE_GAP_S` ago (several joints' threads, each idle after its own reading)."""
+        if not self._ready.is_set() and time.monotonic() - self._wrote_at >= WRITE_GAP_S:
+            self._ready.set()
+
     def event(self, joint: str | None, t_ns: int, level: str, text: str) -> None:
         for j in [joint] if joint is not None else list(self.paths):
             self._queue.put((j, (t_ns, level, text)))
@@ -160,16 +176,19 @@ class SessionRecorder:
         last_flush = time.monotonic()
         try:
             while True:
-                # the queue is drained every WRITE_EVERY_S, not waited on: a waiting writer is
-                # woken by every estimate and batch a joint hands it (hundreds a second), each
-                # wake-up a switch of the interpreter away from the estimating thread
-                stopping = self._stop.wait(WRITE_EVERY_S)
+                # woken by an idle estimating thread, not by every batch a joint queues
+                # (hundreds a second, each wake-up a switch of the interpreter away from the
+                # estimating thread, the reading's estimate still to come)
+                self._ready.wait(WRITE_EVERY_S)
+                stopping = self._stop.is_set()
                 while True:
                     try:
                         joint, item = self._queue.get_nowait()
                     except queue.Empty:
                         break
                     self._write(joint, item)
+                self._ready.clear()  # (what came during the writes waits for the next wake)
+                self._wrote_at = time.monotonic()
                 if stopping:
                     break
                 if time.monotonic() - last_flush >= FLUSH_ESTIMATES_S:
@@ -217,6 +236,7 @@ class SessionRecorder:
 
     def close(self, t_ns: int, reason: str) -> None:
         self._stop.set()
+        self._ready.set()
         if self._thread is not None:
             self._thread.join(timeout=30)
         else:

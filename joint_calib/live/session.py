@@ -21,7 +21,14 @@ from joint_calib.errors import UserError
 from joint_calib.signals import StopOnSignal, quick_thread_switching
 from joint_calib.train.model_config import ModelConfig
 
-from .loop import JointLoop, LiveSession, SessionResult, watchdog_time_s
+from .loop import (
+    JointLoop,
+    LiveSession,
+    SessionResult,
+    collect_if_due,
+    collections_between_readings,
+    watchdog_time_s,
+)
 from .options import Options
 from .plan import JointPlan, Plan, default_topic, parse_rosbridge
 
@@ -165,6 +172,7 @@ class Session:
         gc.collect()
         gc.freeze()
         stack.callback(gc.unfreeze)
+        stack.enter_context(collections_between_readings())
         self._make_sources()
         self._make_publisher()
         # connect: subscriptions first (they may also carry the publisher's link), then sources
@@ -221,7 +229,10 @@ class Session:
             tee = self._tee(j)
             if rig.magnetic.source == "sim":
                 with_trackers = self.opts.trackers is not False and rig.trackers.source == "sim"
-                j.source = SimReadings(rig, self.opts.seed + i, tee, with_trackers=with_trackers)
+                j.source = SimReadings(
+                    rig, self.opts.seed + i, tee, with_trackers=with_trackers,
+                    alone=len(self.joints) == 1,
+                )  # fmt: skip
             else:
                 j.source = DeviceReadings(magnetic_source(rig, self.shared, j.plan.rig_path), tee)
                 if self.opts.trackers and rig.trackers.source == "openvr":
@@ -397,6 +408,7 @@ class Session:
             [j.source for j in self.joints],
             together=self.opts.together,
             outbox=self.publisher,
+            between_readings=self._between_readings,
         )
         with self.display:
             try:
@@ -406,6 +418,12 @@ class Session:
                 raise
         self._stopped_by = result.stopped_by
         return result
+
+    def _between_readings(self) -> None:
+        """An estimating thread is idle: the interpreter's collection, then the log's writes."""
+        collect_if_due()
+        if self.recorder is not None:
+            self.recorder.write_now()
 
     def _start_line(self) -> str:
         where = f"publishing to {self.publish_url}" if self.publish_url else "not publishing"

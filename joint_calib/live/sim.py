@@ -13,13 +13,15 @@ which the estimates of every joint waited for (a 30 ms p99 latency with five joi
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import multiprocessing
+import os
 import signal
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -37,6 +39,14 @@ LEAD_S = 0.3
 ready before its first reading is due, with room for a busy machine)."""
 START_DELAY_S = 0.2
 """The simulated session starts this long after its process is ready: time to connect the rest."""
+YIELD_S = 3e-4
+"""The last part of the wait for a reading, spent in ``sched_yield`` instead of a sleep: a sleep
+of a few milliseconds wakes 0.15–0.3 ms late on a virtual machine (0.22 ms p50 measured on a
+2-core cloud VM; 1 µs p50 with the yields), lateness that would count as the estimator's latency
+although a device's reading is stamped when it arrives. Costs 2 % of a core. For a joint alone
+in its process only: several joints' threads yielding take the GIL from each other's estimates
+and 2 % of a core each (five simulated joints in one process measured no better with them: p99
+3.5–6.7 ms either way, in two rounds)."""
 START_TIMEOUT_S = 60.0
 """How long ``connect()`` waits for the simulation process to be ready (imports, magpylib)."""
 
@@ -51,37 +61,56 @@ class Due:
     events: list[tuple[int, str, str]] | None = None
 
 
-def _slice(batch: Any, a: int, b: int) -> Any:
-    """Rows ``a:b`` of a batch (views, no copy)."""
+def _row_fields(batch: Any) -> list[str]:
+    """The fields of a batch that hold one entry per row."""
     n = len(batch.log_time_ns)
-    changes = {
-        f.name: getattr(batch, f.name)[a:b]
+    return [
+        f.name
         for f in fields(batch)
         if isinstance(getattr(batch, f.name), np.ndarray)
         and getattr(batch, f.name).shape[:1] == (n,)
-    }
-    return replace(batch, **changes)
+    ]
+
+
+def _slice(batch: Any, rows: list[str], a: int, b: int, **also: Any) -> Any:
+    """Rows ``a:b`` of a batch (views, no copy); ``rows`` its per-row fields."""
+    values = dict(vars(batch))  # (a dataclass's fields, all of them init fields)
+    for name in rows:
+        values[name] = values[name][a:b]
+    values.update(also)
+    return type(batch)(**values)
 
 
 class _Pending:
     """A time-ordered queue of one stream's batches, released by receive time (``log_time``).
 
     A batch's truth rows are released by their own receive times (a dropped reading has a truth
-    row but no reading), so the truth of a reading comes out with the reading."""
+    row but no reading), so the truth of a reading comes out with the reading. The receive
+    times are kept as lists (bisected in Python: a reading is due every 15 ms, and each release
+    is of a row or two, where numpy's per-call cost would dominate)."""
 
     def __init__(self) -> None:
-        self._batches: list[list[Any]] = []  # [batch, next row, next truth row]
+        # [batch, its per-row fields, log times, next row, truth, its fields, its times, next]
+        self._batches: list[list[Any]] = []
 
     def add(self, batch: Any) -> None:
         truth = getattr(batch, "truth", None) if batch is not None else None
         if batch is None or (len(batch) == 0 and (truth is None or len(truth) == 0)):
             return
-        self._batches.append([batch, 0, 0])
+        self._batches.append(
+            [batch, _row_fields(batch), batch.log_time_ns.tolist(), 0]
+            + (
+                [truth, _row_fields(truth), truth.log_time_ns.tolist(), 0]
+                if truth is not None
+                else [None, [], [], 0]
+            )
+        )
 
     def next_ns(self) -> int | None:
-        for batch, i, _ in self._batches:
-            if i < len(batch):
-                return int(batch.log_time_ns[i])
+        for entry in self._batches:
+            times, i = entry[2], entry[3]
+            if i < len(times):
+                return int(times[i])
         return None
 
     def release(self, t_ns: int) -> Any:
@@ -89,21 +118,16 @@ class _Pending:
         parts = []
         while self._batches:
             entry = self._batches[0]
-            batch, i, ti = entry
-            j = int(np.searchsorted(batch.log_time_ns, t_ns, side="right"))
-            truth = getattr(batch, "truth", None)
-            tj = (
-                int(np.searchsorted(truth.log_time_ns, t_ns, side="right"))
-                if truth is not None
-                else 0
-            )
+            batch, rows, times, i, truth, truth_rows, truth_times, ti = entry
+            j = bisect.bisect_right(times, t_ns, lo=i)
+            tj = bisect.bisect_right(truth_times, t_ns, lo=ti)
             if j > i or tj > ti:
-                part = _slice(batch, i, j)
-                if truth is not None:
-                    part = replace(part, truth=_slice(truth, ti, tj))
-                parts.append(part)
-            entry[1], entry[2] = j, tj
-            if j >= len(batch) and (truth is None or tj >= len(truth)):
+                if truth is None:
+                    parts.append(_slice(batch, rows, i, j))
+                else:
+                    parts.append(_slice(batch, rows, i, j, truth=_slice(truth, truth_rows, ti, tj)))
+            entry[3], entry[7] = j, tj
+            if j >= len(times) and tj >= len(truth_times):
                 self._batches.pop(0)
                 continue
             break
@@ -221,11 +245,13 @@ class PacedSimRig:
         block_s: float = BLOCK_S,
         lead_s: float = LEAD_S,
         with_trackers: bool = True,
+        yield_s: float = 0.0,
     ):
         if rig.sim is None:
             raise ValueError("a simulated rig needs a [sim] table")
         self.rig, self.seed = rig, int(seed)
         self.with_trackers = with_trackers
+        self._yield_ns = int(yield_s * 1e9)  # the wait's last part in yields (:data:`YIELD_S`)
         self.world: _SimWorld | None = None
         self._mag, self._trk, self._tgt = _Pending(), _Pending(), _Pending()
         self._events: list[tuple[int, str, str]] = []
@@ -317,8 +343,15 @@ class PacedSimRig:
 
     # -- the consumer
     def read(self, timeout_s: float = 0.1) -> Due:
-        """Block until a reading is due (at most ``timeout_s``); return everything due."""
+        """Block until a reading is due (at most ``timeout_s``); return everything due.
+
+        The tracker polls and events due when the call begins are released then, before the
+        wait: they feed no estimate, so the reading's own release is all that lies between its
+        receive time and its estimate. The wait's last ``yield_s`` (:data:`YIELD_S`) are yields,
+        not a sleep, so that the reading is delivered at its receive time."""
         deadline = time.time_ns() + int(timeout_s * 1e9)
+        with self._cv:
+            polls, events = self._release_polls(time.time_ns())
         while True:
             if self.error is not None:
                 raise self.error
@@ -326,23 +359,30 @@ class PacedSimRig:
             with self._cv:
                 due = self._mag.next_ns()
                 if due is not None and due <= now:
-                    return self._release(now)
+                    return self._release(now, polls, events)
                 if due is None and now < deadline:
                     self._cv.wait(min(0.05, (deadline - now) / 1e9))
                     continue
             if due is None or now >= deadline:  # (no reading due: only past the deadline)
                 with self._cv:
-                    return self._release(now)
-            # sleep to the next reading's receive time; short sleeps are precise to ~0.1 ms
-            time.sleep(max(0.0, (min(due, deadline) - now) / 1e9))
+                    return self._release(now, polls, events)
+            wait_ns = min(due, deadline) - now
+            if wait_ns > self._yield_ns:
+                time.sleep((wait_ns - self._yield_ns) / 1e9)
+            else:
+                os.sched_yield()  # (releases the GIL: other joints' threads run meanwhile)
 
-    def _release(self, now_ns: int) -> Due:
-        events, self._events = self._events, []
-        due_events = [e for e in events if e[0] <= now_ns]
-        self._events = [e for e in events if e[0] > now_ns]
+    def _release_polls(self, now_ns: int) -> tuple[Any, list[tuple[int, str, str]]]:
+        """The tracker polls and events due by ``now_ns`` (under the condition's lock)."""
+        events = [e for e in self._events if e[0] <= now_ns]
+        if events:
+            self._events = [e for e in self._events if e[0] > now_ns]
+        return self._trk.release(now_ns), events
+
+    def _release(self, now_ns: int, polls: Any, events: list[tuple[int, str, str]]) -> Due:
         return Due(
             magnetic=self._mag.release(now_ns),
-            trackers=self._trk.release(now_ns),
+            trackers=polls,
             targets=self._tgt.release(now_ns),
-            events=due_events or None,
+            events=events or None,
         )

@@ -15,6 +15,7 @@ is also handed to ``tee`` as collect's own batches, so the session log holds the
 
 from __future__ import annotations
 
+import bisect
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any, cast
@@ -42,29 +43,33 @@ Tee = Callable[[Any], None]
 
 def readings_of(
     batch: MagneticBatch,
-    targets: tuple[np.ndarray, np.ndarray] | None = None,
+    targets: tuple[list[int], np.ndarray] | None = None,
     reference: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[Reading]:
     """One :class:`Reading` per row of ``batch``; ``targets`` = (receive times, angles) to hold
-    the newest command before each reading; ``reference`` = (sample times, quaternions)."""
-    n = len(batch)
-    out = []
+    the newest command before each reading; ``reference`` = (sample times, quaternions).
+
+    (A batch is a reading or two: the times are bisected as Python ints, not searched by numpy,
+    whose per-call cost would be most of this on the path to the estimate.)"""
+    receive, sample = batch.log_time_ns.tolist(), batch.publish_time_ns.tolist()
+    ref_t = reference[0].tolist() if reference is not None else []
     fc = batch.frame_counter
-    for i in range(n):
+    out = []
+    for i in range(len(receive)):
         target = None
-        if targets is not None and len(targets[0]):
-            k = int(np.searchsorted(targets[0], batch.log_time_ns[i], side="right")) - 1
+        if targets is not None:
+            k = bisect.bisect_right(targets[0], receive[i]) - 1
             if k >= 0:
                 target = targets[1][k]
         ref = None
-        if reference is not None and len(reference[0]):
-            k = int(np.searchsorted(reference[0], batch.publish_time_ns[i]))
-            if k < len(reference[0]) and reference[0][k] == batch.publish_time_ns[i]:
+        if reference is not None:
+            k = bisect.bisect_left(ref_t, sample[i])
+            if k < len(ref_t) and ref_t[k] == sample[i]:
                 ref = reference[1][k]
         out.append(
             Reading(
-                int(batch.log_time_ns[i]),
-                int(batch.publish_time_ns[i]),
+                receive[i],
+                sample[i],
                 batch.field_mT[i],
                 batch.status[i],
                 fc[i] if fc is not None else None,
@@ -76,15 +81,21 @@ def readings_of(
 
 
 class SimReadings:
-    """A simulated joint in real time (see :mod:`.sim`)."""
+    """A simulated joint in real time (see :mod:`.sim`); ``alone``: the only joint in this
+    process."""
 
-    def __init__(self, rig: Rig, seed: int, tee: Tee, *, with_trackers: bool = True):
-        from .sim import PacedSimRig
+    def __init__(
+        self, rig: Rig, seed: int, tee: Tee, *, with_trackers: bool = True, alone: bool = False
+    ):
+        from .sim import YIELD_S, PacedSimRig
 
-        self.sim = PacedSimRig(rig, seed, with_trackers=with_trackers)
+        # alone in the process: delivered on time (see YIELD_S)
+        self.sim = PacedSimRig(
+            rig, seed, with_trackers=with_trackers, yield_s=YIELD_S if alone else 0.0
+        )
         self.tee = tee
         self.received = 0
-        self._targets_t = np.zeros(0, np.int64)
+        self._targets_t: list[int] = []
         self._targets_q = np.zeros((0, 3))
 
     @property
@@ -123,7 +134,7 @@ class SimReadings:
 
     def _hold_targets(self, targets: TargetBatch) -> None:
         # the newest few suffice: readings come after the targets released with them
-        self._targets_t = np.concatenate([self._targets_t[-8:], targets.log_time_ns])
+        self._targets_t = self._targets_t[-8:] + targets.log_time_ns.tolist()
         self._targets_q = np.concatenate([self._targets_q[-8:], targets.q])
 
 
