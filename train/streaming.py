@@ -175,7 +175,6 @@ class EstimatorGroup:
     """
 
     def __init__(self, estimators: list[JointEstimator]):
-        from .physics_family import PhysicsEngine, PhysicsStack
         from .window_models import WindowEngine, stack_windows
 
         self.estimators = list(estimators)
@@ -199,14 +198,15 @@ class EstimatorGroup:
             key_of = getattr(est._engine, "stack_key", None) if est.backend == "numpy" else None
             if key_of is not None:
                 by_shape.setdefault(key_of(), []).append(i)
-        self.physics_stacks = [
-            (
-                members,
-                PhysicsStack([cast(PhysicsEngine, self.estimators[i]._engine) for i in members]),
-            )
-            for members in by_shape.values()
-            if len(members) > 1
-        ]
+        self.physics_stacks: list[tuple[list[int], Any]] = []
+        if any(len(members) > 1 for members in by_shape.values()):
+            from .physics_family import PhysicsStack  # (a physics engine's module: loaded)
+
+            self.physics_stacks = [
+                (members, PhysicsStack([cast(Any, self.estimators[i]._engine) for i in members]))
+                for members in by_shape.values()
+                if len(members) > 1
+            ]
         self._stacked = {i for members, _ in self.stacks for i in members}
 
     def update(

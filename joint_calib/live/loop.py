@@ -80,12 +80,14 @@ STEADY_BASE_NS = time.time_ns() - time.monotonic_ns()
 IDLE_SHARE = 0.125
 """The shared estimating thread counts as idle once no reading has come for this share of the
 shortest period (65 Hz: 1.9 ms): the joints' readings of one instant come within it."""
-IDLE_COLLECTION_FACTOR = 20
-"""While a session runs, the interpreter's own collections start only at this many times their
-usual count of new objects: an estimating thread collects first, once idle (:func:`collect_if_due`
-in the session's ``between_readings``). One simulated joint's collections (51 in 15 s, 0.2–0.3
-ms each, in whichever thread allocated) overlapped 11–32 % of its slowest 2 % of readings, 0–1 %
-of the rest."""
+IDLE_COLLECTION_FACTOR = 4
+"""While a session's threads run with ``between_readings``, the interpreter's own collections
+start only at this many times their usual count of new objects, so that an idle estimating
+thread collects first (:func:`collect_if_due`, in the session's ``between_readings``). One
+simulated joint's collections (51 in 15 s, 0.2–0.3 ms each, in whichever thread allocated)
+overlapped 11–32 % of its slowest 2 % of readings, 0–1 % of the rest. Not more: a collection
+the interpreter does make then takes that many times as long (20×: 5–10 ms each on five joints'
+rosbridge traffic, before the estimating thread first idled)."""
 
 
 @contextlib.contextmanager
@@ -752,6 +754,9 @@ class LiveSession:
                     daemon=True,
                 )
             )
+        collecting = contextlib.ExitStack()
+        if self.between_readings is not None:
+            collecting.enter_context(collections_between_readings())
         for th in threads:
             th.start()
         stopped_by = "signal"
@@ -768,6 +773,7 @@ class LiveSession:
             stop.set()
             for th in threads:
                 th.join(timeout=5)
+            collecting.close()
         if self.errors:
             raise self.errors[0]
         return SessionResult(

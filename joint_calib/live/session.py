@@ -26,7 +26,6 @@ from .loop import (
     LiveSession,
     SessionResult,
     collect_if_due,
-    collections_between_readings,
     watchdog_time_s,
 )
 from .options import Options
@@ -172,7 +171,6 @@ class Session:
         gc.collect()
         gc.freeze()
         stack.callback(gc.unfreeze)
-        stack.enter_context(collections_between_readings())
         self._make_sources()
         self._make_publisher()
         # connect: subscriptions first (they may also carry the publisher's link), then sources
