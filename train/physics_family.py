@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, cast
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -36,7 +36,6 @@ from .physics import (
     Layout,
     PhysicsEstimator,
     ReadingFit,
-    ReadingSolverStack,
     Solution,
     data_step,
     fit_geometry,
@@ -477,10 +476,6 @@ class PhysicsEngine:
         self.fast_fits = 0  # readings the tracked steps answered
         self.full_fits = 0  # readings the full fit answered
 
-    def stack_key(self) -> tuple:
-        """Engines of equal keys take their tracked steps as one stack (:class:`PhysicsStack`)."""
-        return ("physics", self.solver.field.shape)
-
     def reset(self) -> None:
         self._prev = None
 
@@ -559,54 +554,6 @@ class PhysicsEngine:
         # (a reading the steps had not reached yet), and that is the batch path's answer
         everyone = np.sum(((best.field - y) * self.solver.inv_sigma)[ok] ** 2)
         return best if everyone > OUTLIER_CHI2 * 3 * int(ok.sum()) else None
-
-
-class PhysicsStack:
-    """Several joints' :class:`PhysicsEngine` updated together, one reading each: their tracked
-    Gauss–Newton steps as one stack (:class:`~.physics.ReadingSolverStack`), five joints for
-    little more than the cost of one. A joint whose steps do not answer its reading (a first
-    reading, no usable sensor, a poor or unconverged fit: whatever sends it past the fast path
-    alone) is left to its own :meth:`PhysicsEngine.update`, from the same previous estimate, so
-    every joint's estimate is the one it gets alone (to rounding)."""
-
-    def __init__(self, engines: list[PhysicsEngine]):
-        self.engines = engines
-        self.solver = ReadingSolverStack([e.solver for e in engines])
-        s = engines[0].model.estimator.sensor_count
-        self._y = np.zeros((len(engines), s, 3))
-
-    def update(
-        self, members: list[int], fields: list[np.ndarray], usables: list[np.ndarray]
-    ) -> list[tuple[np.ndarray, float] | None]:
-        """``(rotation, std)`` of each of ``members`` (indices into the stack, each once) that
-        the tracked steps answer; None for each the caller is to update on its own."""
-        out: list[tuple[np.ndarray, float] | None] = [None] * len(members)
-        rows = [
-            k for k, i in enumerate(members)
-            if self.engines[i]._prev is not None and np.any(usables[k])
-        ]  # fmt: skip
-        if not rows:
-            return out
-        joints = np.array([members[k] for k in rows])
-        ok = np.array([usables[k] for k in rows], dtype=bool)
-        y = self._y[: len(rows)]
-        for n, k in enumerate(rows):
-            np.copyto(y[n], fields[k])
-        y[~ok] = 0.0
-        prev = [cast(ReadingFit, self.engines[i]._prev) for i in joints]
-        with np.errstate(all="ignore"):  # a fit that is not finite goes its own way below
-            fits = self.solver.solve(
-                joints, y, ok, np.stack([p.rotation for p in prev]),
-                (np.stack([p.field for p in prev]), np.stack([p.jacobian for p in prev])),
-                iterations=TRACK_STEPS, tol=TRACK_TOL_RAD, tol_quadratic=TRACK_TOL_QUADRATIC_RAD,
-            )  # fmt: skip
-        for k, i, fit in zip(rows, joints, fits, strict=True):
-            if fit.finite and fit.converged and fit.per_axis <= OUTLIER_CHI2:
-                engine = self.engines[i]
-                engine._prev = fit
-                engine.fast_fits += 1
-                out[k] = (fit.rotation.copy(), fit.std)
-        return out
 
 
 class PhysicsFamily(ModelFamily):

@@ -163,13 +163,10 @@ class EstimatorGroup:
     Window models of one architecture (equal layer shapes, each joint its own weights) run as
     one stack, a batched matmul per layer across the joints, instead of one small matmul per
     joint and step (a 2 x 100 LSTM on a window of 5 costs ~140 µs per reading, nearly all of it
-    Python overhead per step: five joints stacked cost little more than one). Physics models of
-    one geometry shape take their tracked Gauss–Newton steps as one stack likewise
-    (:class:`~.physics_family.PhysicsStack`; a reading those steps do not answer goes the
-    joint's own way). Every other estimator (the DVBF's filter, an architecture alone in the
-    group, the torch backend) updates on its own, as :meth:`JointEstimator.update`. The
-    estimates equal those of one update at a time to float32 rounding, physics' to the
-    solver's rounding (the tests hold them to it); a numpy overflow or
+    Python overhead per step: five joints stacked cost little more than one). Every other
+    estimator (the DVBF's filter, physics, an architecture alone in the group, the torch
+    backend) updates on its own, as :meth:`JointEstimator.update`. The estimates equal those of
+    one update at a time to float32 rounding (the tests hold them to it); a numpy overflow or
     invalid operation anywhere in a stack recomputes its joints one by one, so a model whose
     arithmetic fails is a ``fault`` of its own joint only, exactly as alone.
     """
@@ -192,21 +189,6 @@ class EstimatorGroup:
             for members in by_key.values()
             if len(members) > 1
         ]
-        # physics joints of one geometry shape: their tracked steps as one stack
-        by_shape: dict[tuple, list[int]] = {}
-        for i, est in enumerate(self.estimators):
-            key_of = getattr(est._engine, "stack_key", None) if est.backend == "numpy" else None
-            if key_of is not None:
-                by_shape.setdefault(key_of(), []).append(i)
-        self.physics_stacks: list[tuple[list[int], Any]] = []
-        if any(len(members) > 1 for members in by_shape.values()):
-            from .physics_family import PhysicsStack  # (a physics engine's module: loaded)
-
-            self.physics_stacks = [
-                (members, PhysicsStack([cast(Any, self.estimators[i]._engine) for i in members]))
-                for members in by_shape.values()
-                if len(members) > 1
-            ]
         self._stacked = {i for members, _ in self.stacks for i in members}
 
     def update(
@@ -255,19 +237,6 @@ class EstimatorGroup:
                     else:
                         rot, std = sixd_to_matrix_single(six[row]), math.nan
                 out[i] = est._estimate(rot, std, used[i])
-        for members, stack in self.physics_stacks:
-            due = [i for i in members if i in where]
-            if len(due) < 2:
-                continue
-            readings = [self.estimators[i]._reading(fields[where[i]], oks[where[i]]) for i in due]
-            answers = stack.update(
-                [members.index(i) for i in due], [f for f, _ in readings], [u for _, u in readings]
-            )
-            for i, (_, usable), answer in zip(due, readings, answers, strict=True):
-                if answer is not None:  # (else its own update, below: a reading it must refit)
-                    est = self.estimators[i]
-                    est._arithmetic_fault = False
-                    out[i] = est._estimate(answer[0], answer[1], int(usable.sum()))
         for k, i in enumerate(pending):
             if i not in out:
                 out[i] = self.estimators[i].update(fields[k], ok=oks[k], target=targets[k])
