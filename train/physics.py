@@ -912,17 +912,18 @@ class ReadingField:
         ``R → R·exp([δ]×)`` (as :func:`joint_calib.field.rotation_jacobian`)."""
         y_t = rotation.T @ self.sensor_position_t  # (3, S): Rᵀ x_s, the sensors in the ball frame
         d = (self.to_corners @ y_t - self.corner_offset).reshape(self.shape)  # (3, M, 8, S)
-        d2 = d * d
-        r = np.sqrt(d2[0] + d2[1] + d2[2])
-        rd = r + np.abs(d)
-        rho2 = d2[_NEXT] + d2[_LAST]  # r² − d_a² without the cancellation
-        neg = d < 0
+        d_next, d_last = d[_NEXT], d[_LAST]
+        rho2 = d_next * d_next + d_last * d_last  # r² − d_a² without the cancellation
+        r = np.sqrt(rho2[0] + d[0] * d[0])
         out = self._terms
+        # few array operations (each costs ~10 µs where the loop has slept, as a reading's does)
         with np.errstate(divide="ignore", invalid="ignore"):
-            log_rd = np.log(rd)
-            out[3:6] = np.where(neg, np.log(rho2) - log_rd, log_rd)  # ln(r + d)
-            inv = np.where(neg, rd / rho2, 1.0 / rd)  # 1 / (r + d)
-            np.arctan(d[_NEXT] * d[_LAST] / (d * r), out=out[0:3])
+            rd = r + np.abs(d)
+            # r + d, as ρ² / (r − d) where d < 0 (no cancellation)
+            rpd = np.where(d < 0, rho2 / rd, rd)
+            np.log(rpd, out=out[3:6])  # ln(r + d)
+            inv = np.divide(1.0, rpd, out=rpd)  # 1 / (r + d)
+            np.arctan(d_next * d_last / (d * r), out=out[0:3])
             np.multiply(d[_QA] / r, inv[_QC], out=out[6:12])
             np.divide(1.0, r, out=out[12])
         both = self.combine @ out.reshape(-1, out.shape[-1])  # (12, S)
@@ -952,6 +953,14 @@ TRACK_TOL_QUADRATIC_RAD = 1e-4
 """... and where none is (the Gauss–Newton iteration converges quadratically), a step below this
 leaves an error of the order of its square, 1e-8 rad: the step is then taken on the
 linearisation without evaluating the field again (one evaluation per reading instead of two)."""
+
+
+def _huber_cost_of(r: np.ndarray, a_max: float) -> float:
+    """:func:`_huber_cost_single` of residuals ``r`` whose largest magnitude is ``a_max``: where
+    no axis is Huber-weighted (most readings) half their squared norm, in one array operation."""
+    if a_max <= HUBER_K:
+        return 0.5 * float(r @ r)
+    return _huber_cost_single(r)
 
 
 def _huber_cost_single(r: np.ndarray) -> float:
@@ -1073,15 +1082,16 @@ class ReadingSolver:
         f, j = self.field(rot) if at is None else at
         res = ((f - y) * scale).reshape(-1)
         jm = (j * scale_j).reshape(-1, 3)
-        cost = _huber_cost_single(res)
+        a = np.abs(res)
+        a_max = float(a.max())
+        cost = _huber_cost_of(res, a_max)
         lam = 1e-3
         step = math.inf
         done = 0
         for it in range(iterations):
             done = it + 1
-            a = np.abs(res)
             stop = tol
-            if a.max() <= HUBER_K:
+            if a_max <= HUBER_K:
                 h = jm.T @ jm
                 g = jm.T @ res
                 stop = tol_q
@@ -1102,9 +1112,11 @@ class ReadingSolver:
                 break
             f_c, j_c = self.field(cand)
             res_c = ((f_c - y) * scale).reshape(-1)
-            cost_c = _huber_cost_single(res_c)
+            a_c = np.abs(res_c)
+            a_max_c = float(a_c.max())
+            cost_c = _huber_cost_of(res_c, a_max_c)
             if cost_c <= cost:
-                rot, f, j, res, cost = cand, f_c, j_c, res_c, cost_c
+                rot, f, j, res, a, a_max, cost = cand, f_c, j_c, res_c, a_c, a_max_c, cost_c
                 jm = (j * scale_j).reshape(-1, 3)
                 lam = max(lam / 3.0, 1e-9)
             else:
