@@ -487,6 +487,18 @@ class _Arriving:
         return self.read_pending()
 
 
+def _shared_joint(model, name: str, **kw) -> JointLoop:
+    """One joint of the default rig for a session whose joints share one estimating thread."""
+    rig = load_rig()
+    return JointLoop(
+        name,
+        JointEstimator.load(model),
+        LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig)),
+        rate_hz=RATE_HZ,
+        **kw,
+    )
+
+
 class _Outbox:
     def __init__(self) -> None:
         self.held = False
@@ -512,7 +524,6 @@ def test_a_joint_without_readings_does_not_hold_up_the_others(trained_lstm, read
     from joint_calib.live.loop import LiveSession, steady_ns
 
     field, _ = readings
-    rig = load_rig()
     outbox = _Outbox()
     published: dict[str, list[LiveEstimate]] = {"a": [], "b": []}
 
@@ -526,14 +537,7 @@ def test_a_joint_without_readings_does_not_hold_up_the_others(trained_lstm, read
         return publish
 
     loops = [
-        JointLoop(
-            name,
-            JointEstimator.load(trained_lstm),
-            LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig)),
-            rate_hz=RATE_HZ,
-            watchdog_s=0.1,
-            publisher=publisher(name),
-        )
+        _shared_joint(trained_lstm, name, watchdog_s=0.1, publisher=publisher(name))
         for name in ("a", "b")
     ]
     sources = [_Arriving(), _Arriving()]
@@ -697,16 +701,7 @@ def test_the_shared_thread_is_idle_once_a_burst_of_readings_is_estimated(trained
     from joint_calib.live.loop import LiveSession, steady_ns
 
     field, _ = readings
-    rig = load_rig()
-    loops = [
-        JointLoop(
-            name,
-            JointEstimator.load(trained_lstm),
-            LiveReadingCheck(rig.magnetic.sensor_count, facts=SensorFacts.of_rig(rig)),
-            rate_hz=RATE_HZ,
-        )
-        for name in ("a", "b", "c")
-    ]
+    loops = [_shared_joint(trained_lstm, name) for name in ("a", "b", "c")]
     sources = [_Arriving() for _ in loops]
     idle_at: list[tuple[int, ...]] = []  # each joint's readings estimated when idle was called
 
