@@ -47,6 +47,7 @@ although a device's reading is stamped when it arrives. Costs 2 % of a core. For
 in its process only: several joints' threads yielding take the GIL from each other's estimates
 and 2 % of a core each (five simulated joints in one process measured no better with them: p99
 3.5–6.7 ms either way, in two rounds)."""
+_yield = getattr(os, "sched_yield", None) or (lambda: time.sleep(0))  # (not on Windows)
 START_TIMEOUT_S = 60.0
 """How long ``connect()`` waits for the simulation process to be ready (imports, magpylib)."""
 
@@ -370,7 +371,7 @@ class PacedSimRig:
             if wait_ns > self._yield_ns:
                 time.sleep((wait_ns - self._yield_ns) / 1e9)
             else:
-                os.sched_yield()  # (releases the GIL: other joints' threads run meanwhile)
+                _yield()  # (releases the GIL: other joints' threads run meanwhile)
 
     def _release_polls(self, now_ns: int) -> tuple[Any, list[tuple[int, str, str]]]:
         """The tracker polls and events due by ``now_ns`` (under the condition's lock)."""
